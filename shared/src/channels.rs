@@ -1,0 +1,646 @@
+//! The channel contract: every service of the cell, declared once.
+//!
+//! Each `Spec` names the service, its payload type, rate, publisher, subscribers
+//! and QoS. No service name string appears anywhere else in the code base.
+//!
+//! Real-time channels carry fixed-layout `#[repr(C)]` payloads; every payload
+//! starts with `tick` and `time_ns` (cell time = tick * period), because
+//! iceoryx2's own header carries neither. The operator RPC is the one channel
+//! that carries bincode-encoded messages (see `rpc.rs`).
+
+use crate::payload;
+use iceoryx2::prelude::ZeroCopySend;
+use crate::schema::{Field, Payload};
+use core::marker::PhantomData;
+
+/// Samples per reference block: 3.2 ms of reference at 20 kHz.
+pub const REF_BLOCK: usize = 64;
+/// Samples per telemetry block: 1 ms at 20 kHz.
+pub const TELEMETRY_BLOCK: usize = 20;
+/// The controller's reference ring; the supervisor never has more in flight.
+pub const REF_RING: usize = 1 << 16;
+/// Samples kept behind the consumer for contour error look-back.
+pub const REF_LOOKBACK: usize = 4096;
+/// Reference samples the supervisor may have in flight (sent, not consumed).
+pub const REF_IN_FLIGHT: usize = REF_RING - REF_LOOKBACK - REF_BLOCK;
+
+/// Quality of service of a publish-subscribe channel.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Qos {
+    /// Samples a subscriber can hold before the oldest is overwritten.
+    pub buffer: usize,
+    /// Samples a late subscriber receives on connect.
+    pub history: usize,
+    /// true: a full subscriber loses its oldest sample, the publisher never blocks.
+    pub safe_overflow: bool,
+    pub max_publishers: usize,
+    pub max_subscribers: usize,
+}
+
+/// A typed channel: the service plus what it carries and who uses it.
+pub struct Spec<T> {
+    pub name: &'static str,
+    pub rate: &'static str,
+    pub publisher: &'static str,
+    pub subscribers: &'static str,
+    pub qos: Qos,
+    _payload: PhantomData<fn() -> T>,
+}
+
+impl<T: Payload> Spec<T> {
+    const fn new(
+        name: &'static str,
+        rate: &'static str,
+        publisher: &'static str,
+        subscribers: &'static str,
+        qos: Qos,
+    ) -> Self {
+        Self { name, rate, publisher, subscribers, qos, _payload: PhantomData }
+    }
+
+    /// The type-erased description used by `cellctl schema`, the logger and docs.
+    pub fn info(&self) -> ChannelInfo {
+        ChannelInfo {
+            name: self.name,
+            type_name: T::TYPE_NAME,
+            size: core::mem::size_of::<T>(),
+            align: core::mem::align_of::<T>(),
+            rate: self.rate,
+            publisher: self.publisher,
+            subscribers: self.subscribers,
+            qos: self.qos,
+            fields: T::fields,
+        }
+    }
+}
+
+/// A channel without its payload type: what discovery and schema need.
+#[derive(Clone, Copy)]
+pub struct ChannelInfo {
+    pub name: &'static str,
+    pub type_name: &'static str,
+    pub size: usize,
+    pub align: usize,
+    pub rate: &'static str,
+    pub publisher: &'static str,
+    pub subscribers: &'static str,
+    pub qos: Qos,
+    pub fields: fn() -> Vec<Field>,
+}
+
+const RT: Qos = Qos { buffer: 4, history: 0, safe_overflow: true, max_publishers: 2, max_subscribers: 4 };
+const STATUS: Qos = Qos { buffer: 16, history: 1, safe_overflow: true, max_publishers: 2, max_subscribers: 16 };
+const REQUEST: Qos = Qos { buffer: 16, history: 0, safe_overflow: true, max_publishers: 4, max_subscribers: 4 };
+
+pub const FEEDBACK: Spec<HalFeedback> = Spec::new(
+    "cell/hal/feedback",
+    "20 kHz (one per tick)",
+    "cell-hal",
+    "cell-controller",
+    RT,
+);
+pub const COMMAND: Spec<CurrentCommand> = Spec::new(
+    "cell/controller/command",
+    "20 kHz (one per feedback)",
+    "cell-controller",
+    "cell-hal",
+    RT,
+);
+pub const REFERENCE: Spec<ReferenceBlock> = Spec::new(
+    "cell/supervisor/reference",
+    "bursts, at most REF_IN_FLIGHT samples ahead",
+    "cell-supervisor",
+    "cell-controller",
+    Qos {
+        buffer: REF_RING / REF_BLOCK,
+        history: 0,
+        safe_overflow: true,
+        max_publishers: 4,
+        max_subscribers: 2,
+    },
+);
+pub const TELEMETRY: Spec<TelemetryBlock> = Spec::new(
+    "cell/controller/telemetry",
+    "1 kHz blocks of 20 ticks",
+    "cell-controller (telemetry thread)",
+    "cell-supervisor, cell-logger",
+    Qos { buffer: 4096, history: 0, safe_overflow: true, max_publishers: 2, max_subscribers: 16 },
+);
+pub const CONTROLLER_STATUS: Spec<ControllerStatus> = Spec::new(
+    "cell/controller/status",
+    "200 Hz wall clock",
+    "cell-controller (telemetry thread)",
+    "cell-supervisor, cell-logger",
+    STATUS,
+);
+pub const HAL_STATUS: Spec<HalStatus> = Spec::new(
+    "cell/hal/status",
+    "200 Hz wall clock",
+    "cell-hal (status thread)",
+    "cell-supervisor, cell-logger",
+    STATUS,
+);
+pub const HAL_REQUEST: Spec<HalRequest> = Spec::new(
+    "cell/supervisor/hal_request",
+    "on operator command",
+    "cell-supervisor",
+    "cell-hal",
+    REQUEST,
+);
+pub const CONTROLLER_REQUEST: Spec<ControllerRequest> = Spec::new(
+    "cell/supervisor/controller_request",
+    "on operator command",
+    "cell-supervisor",
+    "cell-controller",
+    REQUEST,
+);
+pub const SUPERVISOR_STATE: Spec<SupervisorState> = Spec::new(
+    "cell/supervisor/state",
+    "20 Hz wall clock",
+    "cell-supervisor",
+    "cell-logger, cellctl",
+    STATUS,
+);
+
+/// The operator's request-response service (bincode `rpc::Request`/`rpc::Response`).
+pub const RPC: &str = "cell/supervisor/rpc";
+
+/// Every publish-subscribe channel of the cell.
+pub fn all() -> Vec<ChannelInfo> {
+    vec![
+        FEEDBACK.info(),
+        COMMAND.info(),
+        REFERENCE.info(),
+        TELEMETRY.info(),
+        CONTROLLER_STATUS.info(),
+        HAL_STATUS.info(),
+        HAL_REQUEST.info(),
+        CONTROLLER_REQUEST.info(),
+        SUPERVISOR_STATE.info(),
+    ]
+}
+
+/// How the cell's clock runs.
+pub mod clock {
+    /// Paced to the wall clock at the configured rate.
+    pub const REALTIME: u32 = 0;
+    /// Tick k+1 only after the controller answered tick k: deterministic.
+    pub const LOCKSTEP: u32 = 1;
+}
+
+/// The control law, as carried in payloads.
+pub mod law {
+    pub const IJC: u32 = 0;
+    pub const CC: u32 = 1;
+}
+
+/// HAL fault codes (0 = none).
+pub mod fault {
+    pub const NONE: u32 = 0;
+    /// No command for `command_timeout_ticks` (realtime) or `lockstep_timeout_ms` (lockstep).
+    pub const CONTROLLER_TIMEOUT: u32 = 1;
+    /// A command carried a non-finite current.
+    pub const INVALID_COMMAND: u32 = 2;
+    /// The I^2 t integrator of a drive reached its limit.
+    pub const I2T: u32 = 3;
+    /// Disabled on request.
+    pub const OPERATOR: u32 = 4;
+    /// The joint left its configured range.
+    pub const JOINT_LIMIT: u32 = 5;
+
+    pub fn describe(code: u32) -> &'static str {
+        match code {
+            NONE => "none",
+            CONTROLLER_TIMEOUT => "controller timeout: no current command in time",
+            INVALID_COMMAND => "invalid command: non-finite current rejected",
+            I2T => "drive I2t limit reached",
+            OPERATOR => "disabled by operator",
+            JOINT_LIMIT => "joint left its range",
+            _ => "unknown fault",
+        }
+    }
+}
+
+/// Bits of `CurrentCommand::flags`.
+pub mod cmd_flags {
+    /// Lockstep only: the HAL puts the plant back to the home pose at rest before the
+    /// next tick, so every job starts from the same state.
+    pub const RESET_PLANT: u32 = 1;
+}
+
+/// Bits of `ReferenceSample::flags`.
+pub mod ref_flags {
+    /// First sample of a job.
+    pub const FIRST: u32 = 1;
+    /// Last sample of a job: afterwards the controller holds it.
+    pub const LAST: u32 = 2;
+    /// Lockstep: reset the plant when this sample is consumed.
+    pub const RESET: u32 = 4;
+    /// Part of the contour the statistics cover (constant feed).
+    pub const CONTOUR: u32 = 8;
+}
+
+/// `ReferenceSample::segment`.
+pub mod segment {
+    pub const HOLD: u32 = 0;
+    pub const APPROACH: u32 = 1;
+    pub const RAMP_IN: u32 = 2;
+    pub const FEED: u32 = 3;
+    pub const RAMP_OUT: u32 = 4;
+}
+
+/// Bits of `TelemetrySample::flags`.
+pub mod tm_flags {
+    /// No reference was available: the controller held the last one.
+    pub const UNDERRUN: u32 = 1;
+    /// A job reference was consumed this tick.
+    pub const JOB: u32 = 2;
+    /// The reference sample belongs to the contour (see `ref_flags::CONTOUR`).
+    pub const CONTOUR: u32 = 4;
+    /// The reference had no curvature: the last valid TNB frame was kept.
+    pub const FRAME_HELD: u32 = 8;
+    /// The cycle's compute time exceeded the overrun threshold.
+    pub const OVERRUN: u32 = 16;
+    /// The drives were disabled.
+    pub const DRIVES_OFF: u32 = 32;
+}
+
+/// Controller states in `ControllerStatus::state`.
+pub mod ctl_state {
+    pub const WAITING_FOR_HAL: u32 = 0;
+    pub const RUNNING: u32 = 1;
+    pub const HAL_LOST: u32 = 2;
+}
+
+/// `HalRequest::kind`.
+pub mod hal_req {
+    pub const ENABLE: u32 = 1;
+    pub const DISABLE: u32 = 2;
+}
+
+/// `ControllerRequest::kind`.
+pub mod ctl_req {
+    /// Switch the control law to `law` at the next cycle boundary.
+    pub const SWITCH: u32 = 1;
+    /// Drop the buffered reference and hold the current position.
+    pub const ABORT: u32 = 2;
+    /// Re-synchronise the hold reference to the measured position.
+    pub const RESYNC: u32 = 3;
+}
+
+payload! {
+    /// The encoder sample: what the HAL measured at the start of a tick.
+    HalFeedback = "cell::HalFeedback" {
+        /// Cell tick.
+        tick: u64,
+        /// Cell time, tick * period [ns].
+        time_ns: u64,
+        /// CLOCK_MONOTONIC when published [ns].
+        wall_ns: u64,
+        /// Output-shaft encoder counts (36000 per revolution by default), arm angle theta.
+        counts: [i64; 3],
+        /// Measured drive current [A].
+        current_a: [f64; 3],
+        /// 1 when the drives are enabled.
+        drives_enabled: u32,
+        /// `fault::*` code, 0 when healthy.
+        fault: u32,
+        /// Increments at every plant reset (lockstep jobs).
+        epoch: u32,
+        /// `clock::*`.
+        clock: u32,
+    }
+}
+
+payload! {
+    /// The current set-point for the three drives, answering one feedback tick.
+    CurrentCommand = "cell::CurrentCommand" {
+        /// The feedback tick this command answers.
+        tick: u64,
+        /// Cell time of that tick [ns].
+        time_ns: u64,
+        /// Quadrature current set-point per drive [A].
+        iq_a: [f64; 3],
+        /// `cmd_flags::*`.
+        flags: u32,
+        /// The feedback epoch this command answers.
+        epoch: u32,
+    }
+}
+
+payload! {
+    /// One reference sample, task and joint space.
+    ReferenceSample = "cell::ReferenceSample" {
+        /// Index within the job, from 0.
+        index: u64,
+        /// Job time [ns].
+        time_ns: u64,
+        /// Platform position, base frame, z up [m].
+        x_m: [f64; 3],
+        /// Platform velocity [m/s].
+        v_m_s: [f64; 3],
+        /// Platform acceleration [m/s^2].
+        a_m_s2: [f64; 3],
+        /// Rotor-side joint angle q = N * theta [rad].
+        q_rad: [f64; 3],
+        /// Rotor-side joint velocity [rad/s].
+        dq_rad_s: [f64; 3],
+        /// Rotor-side joint acceleration [rad/s^2].
+        ddq_rad_s2: [f64; 3],
+        /// `ref_flags::*`.
+        flags: u32,
+        /// `segment::*`.
+        segment: u32,
+    }
+}
+
+payload! {
+    /// A block of consecutive reference samples of one job.
+    ReferenceBlock = "cell::ReferenceBlock" {
+        /// Job index of the first sample.
+        tick: u64,
+        /// Job time of the first sample [ns].
+        time_ns: u64,
+        job_id: u64,
+        /// Valid samples in `samples`.
+        count: u32,
+        _pad: u32,
+        samples: [ReferenceSample; REF_BLOCK],
+    }
+}
+
+payload! {
+    /// What the controller saw and did in one tick.
+    TelemetrySample = "cell::TelemetrySample" {
+        tick: u64,
+        time_ns: u64,
+        /// 0 when no job has run yet.
+        job_id: u64,
+        /// Index of the reference sample used this tick.
+        ref_index: u64,
+        /// `law::*` that produced `iq_a`.
+        law: u32,
+        /// `tm_flags::*`.
+        flags: u32,
+        /// `segment::*` of the reference.
+        segment: u32,
+        _pad: u32,
+        /// Measured rotor-side joint angle [rad].
+        q_rad: [f64; 3],
+        /// Reference rotor-side joint angle [rad].
+        q_ref_rad: [f64; 3],
+        /// Observed rotor-side joint velocity [rad/s].
+        dq_hat_rad_s: [f64; 3],
+        /// Reference rotor-side joint velocity [rad/s].
+        dq_ref_rad_s: [f64; 3],
+        /// Commanded current [A].
+        iq_a: [f64; 3],
+        /// Measured drive current [A].
+        iq_meas_a: [f64; 3],
+        /// Disturbance observer estimate [A].
+        idis_hat_a: [f64; 3],
+        /// Contour-control term Jd^T J^T i_TNB, computed every tick, applied under CC [A].
+        cc_term_a: [f64; 3],
+        /// Bound of |cc_term_a| per joint from kT, kN, kB [A].
+        cc_bound_a: [f64; 3],
+        /// Measured platform position (forward kinematics) [m].
+        x_m: [f64; 3],
+        /// Reference platform position [m].
+        x_ref_m: [f64; 3],
+        /// Tracking error in the TNB frame [m].
+        e_tnb_m: [f64; 3],
+        /// Sliding surface s = de + C e [m/s].
+        s_tnb_m_s: [f64; 3],
+        /// Distance from x_m to the reference curve [m].
+        contour_error_m: f64,
+        /// Since the previous cycle started [ns].
+        period_ns: u32,
+        /// Feedback received to command sent [ns].
+        compute_ns: u32,
+        /// Feedback published to feedback received [ns].
+        lateness_ns: u32,
+        _pad2: u32,
+    }
+}
+
+payload! {
+    /// Telemetry of consecutive ticks.
+    TelemetryBlock = "cell::TelemetryBlock" {
+        /// Tick of the first sample.
+        tick: u64,
+        /// Time of the first sample [ns].
+        time_ns: u64,
+        /// Valid samples in `samples`.
+        count: u32,
+        /// Samples the controller's ring dropped just before this block.
+        lost: u32,
+        samples: [TelemetrySample; TELEMETRY_BLOCK],
+    }
+}
+
+payload! {
+    /// Loop timing over a window, like `halcmd show thread`.
+    LoopStats = "cell::LoopStats" {
+        cycles: u64,
+        period_mean_ns: f64,
+        period_max_ns: f64,
+        compute_mean_ns: f64,
+        compute_max_ns: f64,
+        lateness_mean_ns: f64,
+        lateness_max_ns: f64,
+        overruns: u64,
+        underruns: u64,
+    }
+}
+
+payload! {
+    /// The controller's health and counters.
+    ControllerStatus = "cell::ControllerStatus" {
+        tick: u64,
+        time_ns: u64,
+        wall_ns: u64,
+        pid: u32,
+        /// Active `law::*`.
+        law: u32,
+        /// `ctl_state::*`.
+        state: u32,
+        clock: u32,
+        /// Sequence of the last `ControllerRequest` carried out.
+        ack_seq: u64,
+        /// 1 when the last request was accepted, 0 when refused.
+        ack_ok: u32,
+        _pad: u32,
+        /// Tick at which the last switch took effect.
+        switch_tick: u64,
+        /// Job of the reference in use.
+        job_id: u64,
+        /// Reference samples consumed since start.
+        ref_consumed: u64,
+        /// Reference samples waiting in the ring.
+        ref_buffered: u64,
+        /// Reference samples refused (non-finite or out of range).
+        ref_rejected: u64,
+        /// 1 after the job's last sample was consumed.
+        job_done: u32,
+        /// Feedback epoch in use.
+        epoch: u32,
+        telemetry_lost: u64,
+        /// Lockstep: ticks that waited for the supervisor's reference.
+        lockstep_waits: u64,
+        total: LoopStats,
+        last_s: LoopStats,
+    }
+}
+
+payload! {
+    /// The HAL's drive state, fault and counters.
+    HalStatus = "cell::HalStatus" {
+        tick: u64,
+        time_ns: u64,
+        wall_ns: u64,
+        pid: u32,
+        clock: u32,
+        drives_enabled: u32,
+        fault: u32,
+        /// Sequence of the last `HalRequest` carried out.
+        ack_seq: u64,
+        /// Commands applied after their tick's deadline (realtime).
+        late_commands: u64,
+        /// Ticks with no fresh command to apply.
+        missed_commands: u64,
+        /// Commands refused (non-finite current).
+        rejected_commands: u64,
+        /// Commands limited to the peak current.
+        clamped_commands: u64,
+        /// Ticks that started late by more than a quarter period (realtime).
+        late_ticks: u64,
+        epoch: u32,
+        _pad: u32,
+        /// Drive current [A].
+        current_a: [f64; 3],
+        /// I^2 t integrator as a fraction of its limit.
+        i2t_fraction: [f64; 3],
+        /// Arm angle theta (output shaft) [rad].
+        theta_rad: [f64; 3],
+        total: LoopStats,
+        last_s: LoopStats,
+    }
+}
+
+payload! {
+    /// Supervisor to HAL: drive enable and disable.
+    HalRequest = "cell::HalRequest" {
+        tick: u64,
+        time_ns: u64,
+        seq: u64,
+        /// `hal_req::*`.
+        kind: u32,
+        _pad: u32,
+    }
+}
+
+payload! {
+    /// Supervisor to controller: switch law, abort, resync.
+    ControllerRequest = "cell::ControllerRequest" {
+        tick: u64,
+        time_ns: u64,
+        seq: u64,
+        /// `ctl_req::*`.
+        kind: u32,
+        /// `law::*` for SWITCH.
+        law: u32,
+    }
+}
+
+payload! {
+    /// The supervisor's state machine, for loggers and dashboards.
+    SupervisorState = "cell::SupervisorState" {
+        tick: u64,
+        time_ns: u64,
+        wall_ns: u64,
+        pid: u32,
+        /// `rpc::CellState` as u32: 0 idle, 1 approach, 2 run, 3 done, 4 fault.
+        state: u32,
+        job_id: u64,
+        /// Reference samples sent for the current job.
+        sent: u64,
+        /// Samples in the current job.
+        total: u64,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use core::mem::{align_of, offset_of, size_of};
+
+    #[test]
+    fn layouts_are_pinned() {
+        // A layout change must be deliberate: it breaks every client in every language.
+        assert_eq!((size_of::<HalFeedback>(), align_of::<HalFeedback>()), (88, 8));
+        assert_eq!((size_of::<CurrentCommand>(), align_of::<CurrentCommand>()), (48, 8));
+        assert_eq!((size_of::<ReferenceSample>(), align_of::<ReferenceSample>()), (168, 8));
+        assert_eq!(size_of::<ReferenceBlock>(), 32 + REF_BLOCK * 168);
+        assert_eq!((size_of::<TelemetrySample>(), align_of::<TelemetrySample>()), (384, 8));
+        assert_eq!(size_of::<TelemetryBlock>(), 24 + TELEMETRY_BLOCK * 384);
+        assert_eq!(size_of::<LoopStats>(), 72);
+        assert_eq!(size_of::<ControllerStatus>(), 264);
+        assert_eq!(size_of::<HalStatus>(), 304);
+        assert_eq!(size_of::<HalRequest>(), 32);
+        assert_eq!(size_of::<ControllerRequest>(), 32);
+        assert_eq!(size_of::<SupervisorState>(), 56);
+    }
+
+    #[test]
+    fn every_payload_starts_with_tick_and_time() {
+        for c in all() {
+            let f = (c.fields)();
+            assert_eq!((f[0].name.as_str(), f[0].offset), ("tick", 0), "{}", c.name);
+            assert_eq!((f[1].name.as_str(), f[1].offset), ("time_ns", 8), "{}", c.name);
+        }
+    }
+
+    #[test]
+    fn schema_matches_offsets() {
+        let f = HalFeedback::fields();
+        let counts = f.iter().find(|x| x.name == "counts").unwrap();
+        assert_eq!((counts.offset, counts.count, counts.ty), (offset_of!(HalFeedback, counts), 3, "i64"));
+        let block = TelemetryBlock::fields();
+        let last = block.iter().find(|x| x.name == "samples[19].contour_error_m").unwrap();
+        assert_eq!(
+            last.offset,
+            offset_of!(TelemetryBlock, samples)
+                + 19 * size_of::<TelemetrySample>()
+                + offset_of!(TelemetrySample, contour_error_m)
+        );
+    }
+
+    #[test]
+    fn schema_covers_every_byte_once() {
+        let widths = |t: &str| match t {
+            "u8" | "i8" | "bool" => 1,
+            "u16" | "i16" => 2,
+            "u32" | "i32" | "f32" => 4,
+            _ => 8,
+        };
+        for c in all() {
+            let mut fields = (c.fields)();
+            fields.sort_by_key(|f| f.offset);
+            let mut end = 0;
+            for f in &fields {
+                assert_eq!(f.offset, end, "{}: gap or overlap before {}", c.name, f.name);
+                end = f.offset + widths(f.ty) * f.count;
+            }
+            assert_eq!(end, c.size, "{}: schema does not cover the payload", c.name);
+        }
+    }
+
+    #[test]
+    fn names_are_unique() {
+        let mut names: Vec<_> = all().iter().map(|c| c.name).collect();
+        names.sort();
+        names.dedup();
+        assert_eq!(names.len(), all().len());
+        assert!(!names.contains(&RPC));
+    }
+}

@@ -1,0 +1,460 @@
+//! Cell configuration: `config/cell.toml`.
+//!
+//! Two stages: serde parses the file strictly (`deny_unknown_fields`, every key
+//! required, so a typo or a missing key fails with its name), then `validate`
+//! checks units and physical limits and names the offending key. Nothing here
+//! has a silent default: every number lives in the file, documented there.
+
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+/// The whole cell.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CellConfig {
+    pub cell: CellSection,
+    pub geometry: Geometry,
+    pub masses: Masses,
+    pub motor: Motor,
+    pub drive: Drive,
+    pub encoder: Encoder,
+    pub plant: PlantSection,
+    pub controller: ControllerSection,
+    pub realtime: Realtime,
+    pub supervisor: SupervisorSection,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ClockMode {
+    Realtime,
+    Lockstep,
+}
+
+impl ClockMode {
+    pub fn code(self) -> u32 {
+        match self {
+            ClockMode::Realtime => crate::channels::clock::REALTIME,
+            ClockMode::Lockstep => crate::channels::clock::LOCKSTEP,
+        }
+    }
+    pub fn name(self) -> &'static str {
+        match self {
+            ClockMode::Realtime => "realtime",
+            ClockMode::Lockstep => "lockstep",
+        }
+    }
+    pub fn from_code(code: u32) -> &'static str {
+        match code {
+            crate::channels::clock::LOCKSTEP => "lockstep",
+            _ => "realtime",
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Law {
+    Ijc,
+    Cc,
+}
+
+impl Law {
+    pub const NAMES: &'static str = "ijc, cc";
+    pub fn code(self) -> u32 {
+        match self {
+            Law::Ijc => crate::channels::law::IJC,
+            Law::Cc => crate::channels::law::CC,
+        }
+    }
+    pub fn from_code(code: u32) -> Option<Law> {
+        match code {
+            crate::channels::law::IJC => Some(Law::Ijc),
+            crate::channels::law::CC => Some(Law::Cc),
+            _ => None,
+        }
+    }
+    pub fn name(self) -> &'static str {
+        match self {
+            Law::Ijc => "ijc",
+            Law::Cc => "cc",
+        }
+    }
+}
+
+impl std::str::FromStr for Law {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "ijc" => Ok(Law::Ijc),
+            "cc" => Ok(Law::Cc),
+            _ => Err(format!("unknown controller '{s}' (valid: {})", Law::NAMES)),
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CellSection {
+    /// Control rate [Hz].
+    pub tick_hz: f64,
+    pub clock: ClockMode,
+}
+
+/// Clavel delta, arms at 0/120/240 degrees, z up, theta positive downward.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Geometry {
+    pub base_radius_m: f64,
+    pub platform_radius_m: f64,
+    pub upper_arm_m: f64,
+    pub forearm_m: f64,
+    /// Home pose of the platform [m].
+    pub home_m: [f64; 3],
+    /// Arm angle range [rad].
+    pub theta_min_rad: f64,
+    pub theta_max_rad: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Masses {
+    pub upper_arm_kg: f64,
+    pub elbow_kg: f64,
+    pub forearm_pair_kg: f64,
+    /// Fraction rho of a forearm pair lumped at the elbow.
+    pub forearm_elbow_fraction: f64,
+    pub plate_kg: f64,
+    pub payload_kg: f64,
+    pub gravity_m_s2: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Motor {
+    pub torque_constant_nm_a: f64,
+    pub rotor_inertia_kg_m2: f64,
+    pub gear_ratio: f64,
+    /// Coulomb friction at the motor shaft [N m].
+    pub coulomb_friction_nm: f64,
+    /// Viscous friction at the motor shaft [N m s/rad].
+    pub viscous_friction_nm_s_rad: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Drive {
+    /// First-order current loop time constant [s].
+    pub current_time_constant_s: f64,
+    pub peak_current_a: f64,
+    pub continuous_current_a: f64,
+    /// Thermal time constant of the I^2 t integrator [s].
+    pub i2t_time_constant_s: f64,
+    /// Ticks between a command's arrival and its effect.
+    pub transport_delay_ticks: u32,
+    /// Realtime: ticks without a fresh command before the drives disable.
+    pub command_timeout_ticks: u32,
+    /// Lockstep: wall time the HAL waits for a command before faulting [ms].
+    pub lockstep_timeout_ms: u64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Encoder {
+    /// Output-shaft counts per revolution.
+    pub counts_per_rev: u32,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PlantSection {
+    /// Integrator substeps per tick.
+    pub substeps: u32,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ControllerSection {
+    pub law: Law,
+    /// Position gain [1/s^2].
+    pub kp: f64,
+    /// Velocity gain [1/s].
+    pub kv: f64,
+    /// Disturbance observer cut-off g [rad/s].
+    pub dob_cutoff_rad_s: f64,
+    /// Velocity observer bandwidth [rad/s].
+    pub velocity_observer_rad_s: f64,
+    /// Nominal rotor-side inertia Mn per joint [kg m^2].
+    pub nominal_inertia_kg_m2: f64,
+    /// Nominal torque constant Ktn [N m/A].
+    pub nominal_torque_constant_nm_a: f64,
+    /// Sliding surface slopes cT, cN, cB [1/s].
+    pub cc_c: [f64; 3],
+    /// Switching gains kT, kN, kB [A].
+    pub cc_k: [f64; 3],
+    /// Boundary layer width of sat(s/phi) [m/s]; 0 means the paper's pure sign().
+    pub cc_boundary_layer_m_s: f64,
+    /// |v x a| below this counts as no curvature [m^2/s^3].
+    pub cc_min_curvature: f64,
+    /// Compute time above this counts as an overrun [ns].
+    pub overrun_ns: u64,
+    /// Lockstep: wall time the controller waits for a streamed reference before
+    /// counting an underrun [ms].
+    pub lockstep_reference_wait_ms: u64,
+    /// Realtime: wall time without feedback before the controller reports the HAL lost [ms].
+    pub hal_timeout_ms: u64,
+    /// Largest |q_ref - q| a reference may ask for before it is rejected [rad].
+    pub max_reference_step_rad: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Realtime {
+    pub lock_memory: bool,
+    /// SCHED_FIFO priority, 0 for SCHED_OTHER.
+    pub fifo_priority: i32,
+    /// CPU for the HAL and controller loops, -1 for none.
+    pub hal_cpu: i32,
+    pub controller_cpu: i32,
+    /// Sleep until this long before a deadline, then spin [ns].
+    pub spin_ns: u64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SupervisorSection {
+    pub feed_m_s: f64,
+    /// Default job: spiral centre [m].
+    pub spiral_center_m: [f64; 3],
+    pub spiral_radius_m: f64,
+    pub spiral_height_m: f64,
+    pub spiral_turns: f64,
+    /// Speed of the approach from the home pose to the start [m/s].
+    pub approach_speed_m_s: f64,
+    /// Duration of the ramp-in to and ramp-out from the feed [s].
+    pub ramp_s: f64,
+    /// Offset of the start from the path for convergence experiments [m].
+    pub offset_start_m: f64,
+    /// Largest feed the drives are allowed to be asked for [m/s].
+    pub max_feed_m_s: f64,
+    /// Smallest distance to a singularity, as the Jacobian's inverse condition number.
+    pub min_inverse_condition: f64,
+    /// Fraction of the peak current a trajectory may need.
+    pub current_margin: f64,
+}
+
+/// A config problem, naming the file and the key.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("cannot read config file {path}: {source}")]
+    Read { path: PathBuf, source: std::io::Error },
+    #[error("config file {path}: {message}")]
+    Parse { path: PathBuf, message: String },
+    #[error("config file {path}: key `{key}` = {value}: {problem}")]
+    Invalid { path: PathBuf, key: &'static str, value: String, problem: &'static str },
+}
+
+impl CellConfig {
+    /// Reads, parses and validates a config file.
+    pub fn load(path: &Path) -> Result<Self, ConfigError> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|source| ConfigError::Read { path: path.to_owned(), source })?;
+        Self::parse(&text, path)
+    }
+
+    /// Parses and validates config text; `path` only names it in errors.
+    pub fn parse(text: &str, path: &Path) -> Result<Self, ConfigError> {
+        let cfg: CellConfig = toml::from_str(text).map_err(|e| ConfigError::Parse {
+            path: path.to_owned(),
+            message: e.to_string().trim_end().replace('\n', " | "),
+        })?;
+        cfg.validate(path)?;
+        Ok(cfg)
+    }
+
+    /// The file the processes use: `$CELL_CONFIG`, else `config/cell.toml`.
+    pub fn default_path() -> PathBuf {
+        std::env::var_os("CELL_CONFIG")
+            .map(PathBuf::from)
+            .unwrap_or_else(|| PathBuf::from("config/cell.toml"))
+    }
+
+    /// Tick period [ns].
+    pub fn period_ns(&self) -> u64 {
+        (1e9 / self.cell.tick_hz).round() as u64
+    }
+
+    /// Tick period [s].
+    pub fn period_s(&self) -> f64 {
+        1.0 / self.cell.tick_hz
+    }
+
+    fn validate(&self, path: &Path) -> Result<(), ConfigError> {
+        let mut c = Checker { path };
+        let g = &self.geometry;
+        c.range("cell.tick_hz", self.cell.tick_hz, 100.0, 100_000.0)?;
+        c.positive("geometry.base_radius_m", g.base_radius_m)?;
+        c.positive("geometry.platform_radius_m", g.platform_radius_m)?;
+        c.positive("geometry.upper_arm_m", g.upper_arm_m)?;
+        c.positive("geometry.forearm_m", g.forearm_m)?;
+        c.finite3("geometry.home_m", g.home_m)?;
+        c.finite("geometry.theta_min_rad", g.theta_min_rad)?;
+        c.finite("geometry.theta_max_rad", g.theta_max_rad)?;
+        if g.theta_min_rad >= g.theta_max_rad {
+            return c.fail("geometry.theta_max_rad", g.theta_max_rad, "must exceed theta_min_rad");
+        }
+        if g.forearm_m <= g.upper_arm_m.min((g.base_radius_m - g.platform_radius_m).abs()) {
+            return c.fail("geometry.forearm_m", g.forearm_m, "too short for this base and arm");
+        }
+        let m = &self.masses;
+        c.positive("masses.upper_arm_kg", m.upper_arm_kg)?;
+        c.non_negative("masses.elbow_kg", m.elbow_kg)?;
+        c.positive("masses.forearm_pair_kg", m.forearm_pair_kg)?;
+        c.range("masses.forearm_elbow_fraction", m.forearm_elbow_fraction, 0.0, 1.0)?;
+        c.positive("masses.plate_kg", m.plate_kg)?;
+        c.non_negative("masses.payload_kg", m.payload_kg)?;
+        c.range("masses.gravity_m_s2", m.gravity_m_s2, 0.0, 100.0)?;
+        let mo = &self.motor;
+        c.positive("motor.torque_constant_nm_a", mo.torque_constant_nm_a)?;
+        c.positive("motor.rotor_inertia_kg_m2", mo.rotor_inertia_kg_m2)?;
+        c.range("motor.gear_ratio", mo.gear_ratio, 1.0, 10_000.0)?;
+        c.non_negative("motor.coulomb_friction_nm", mo.coulomb_friction_nm)?;
+        c.non_negative("motor.viscous_friction_nm_s_rad", mo.viscous_friction_nm_s_rad)?;
+        let d = &self.drive;
+        c.positive("drive.current_time_constant_s", d.current_time_constant_s)?;
+        c.positive("drive.peak_current_a", d.peak_current_a)?;
+        c.positive("drive.continuous_current_a", d.continuous_current_a)?;
+        if d.continuous_current_a > d.peak_current_a {
+            return c.fail("drive.continuous_current_a", d.continuous_current_a, "exceeds peak_current_a");
+        }
+        c.positive("drive.i2t_time_constant_s", d.i2t_time_constant_s)?;
+        c.range("drive.transport_delay_ticks", d.transport_delay_ticks as f64, 0.0, 16.0)?;
+        c.range("drive.command_timeout_ticks", d.command_timeout_ticks as f64, 1.0, 1e6)?;
+        c.range("drive.lockstep_timeout_ms", d.lockstep_timeout_ms as f64, 1.0, 600_000.0)?;
+        c.range("encoder.counts_per_rev", self.encoder.counts_per_rev as f64, 4.0, 1e9)?;
+        c.range("plant.substeps", self.plant.substeps as f64, 1.0, 1000.0)?;
+        let k = &self.controller;
+        c.positive("controller.kp", k.kp)?;
+        c.positive("controller.kv", k.kv)?;
+        c.positive("controller.dob_cutoff_rad_s", k.dob_cutoff_rad_s)?;
+        c.positive("controller.velocity_observer_rad_s", k.velocity_observer_rad_s)?;
+        if k.velocity_observer_rad_s <= k.dob_cutoff_rad_s / 2.0 {
+            return c.fail(
+                "controller.velocity_observer_rad_s",
+                k.velocity_observer_rad_s,
+                "must be well above dob_cutoff_rad_s / 2, or the two observers diverge",
+            );
+        }
+        let nyquist = std::f64::consts::PI * self.cell.tick_hz;
+        if k.velocity_observer_rad_s >= nyquist || k.dob_cutoff_rad_s >= nyquist {
+            return c.fail("controller.velocity_observer_rad_s", k.velocity_observer_rad_s, "above the Nyquist rate of cell.tick_hz");
+        }
+        c.positive("controller.nominal_inertia_kg_m2", k.nominal_inertia_kg_m2)?;
+        c.positive("controller.nominal_torque_constant_nm_a", k.nominal_torque_constant_nm_a)?;
+        for (i, v) in k.cc_c.iter().enumerate() {
+            c.positive(["controller.cc_c[0]", "controller.cc_c[1]", "controller.cc_c[2]"][i], *v)?;
+        }
+        for (i, v) in k.cc_k.iter().enumerate() {
+            c.non_negative(["controller.cc_k[0]", "controller.cc_k[1]", "controller.cc_k[2]"][i], *v)?;
+        }
+        c.non_negative("controller.cc_boundary_layer_m_s", k.cc_boundary_layer_m_s)?;
+        c.positive("controller.cc_min_curvature", k.cc_min_curvature)?;
+        c.range("controller.overrun_ns", k.overrun_ns as f64, 1.0, 1e9)?;
+        c.range("controller.lockstep_reference_wait_ms", k.lockstep_reference_wait_ms as f64, 1.0, 600_000.0)?;
+        c.range("controller.hal_timeout_ms", k.hal_timeout_ms as f64, 1.0, 600_000.0)?;
+        c.positive("controller.max_reference_step_rad", k.max_reference_step_rad)?;
+        c.range("realtime.fifo_priority", self.realtime.fifo_priority as f64, 0.0, 99.0)?;
+        c.range("realtime.hal_cpu", self.realtime.hal_cpu as f64, -1.0, 1023.0)?;
+        c.range("realtime.controller_cpu", self.realtime.controller_cpu as f64, -1.0, 1023.0)?;
+        c.range("realtime.spin_ns", self.realtime.spin_ns as f64, 0.0, 1e7)?;
+        let s = &self.supervisor;
+        c.positive("supervisor.feed_m_s", s.feed_m_s)?;
+        c.finite3("supervisor.spiral_center_m", s.spiral_center_m)?;
+        c.positive("supervisor.spiral_radius_m", s.spiral_radius_m)?;
+        c.non_negative("supervisor.spiral_height_m", s.spiral_height_m)?;
+        c.positive("supervisor.spiral_turns", s.spiral_turns)?;
+        c.positive("supervisor.approach_speed_m_s", s.approach_speed_m_s)?;
+        c.positive("supervisor.ramp_s", s.ramp_s)?;
+        c.non_negative("supervisor.offset_start_m", s.offset_start_m)?;
+        c.positive("supervisor.max_feed_m_s", s.max_feed_m_s)?;
+        if s.feed_m_s > s.max_feed_m_s {
+            return c.fail("supervisor.feed_m_s", s.feed_m_s, "exceeds supervisor.max_feed_m_s");
+        }
+        c.range("supervisor.min_inverse_condition", s.min_inverse_condition, 1e-6, 1.0)?;
+        c.range("supervisor.current_margin", s.current_margin, 0.01, 1.0)?;
+        Ok(())
+    }
+}
+
+struct Checker<'a> {
+    path: &'a Path,
+}
+
+impl Checker<'_> {
+    fn fail(&self, key: &'static str, value: impl std::fmt::Display, problem: &'static str) -> Result<(), ConfigError> {
+        Err(ConfigError::Invalid { path: self.path.to_owned(), key, value: value.to_string(), problem })
+    }
+    fn finite(&mut self, key: &'static str, v: f64) -> Result<(), ConfigError> {
+        if v.is_finite() { Ok(()) } else { self.fail(key, v, "must be a finite number") }
+    }
+    fn finite3(&mut self, key: &'static str, v: [f64; 3]) -> Result<(), ConfigError> {
+        if v.iter().all(|x| x.is_finite()) { Ok(()) } else { self.fail(key, format!("{v:?}"), "must be finite numbers") }
+    }
+    fn positive(&mut self, key: &'static str, v: f64) -> Result<(), ConfigError> {
+        if v.is_finite() && v > 0.0 { Ok(()) } else { self.fail(key, v, "must be positive") }
+    }
+    fn non_negative(&mut self, key: &'static str, v: f64) -> Result<(), ConfigError> {
+        if v.is_finite() && v >= 0.0 { Ok(()) } else { self.fail(key, v, "must be zero or positive") }
+    }
+    fn range(&mut self, key: &'static str, v: f64, lo: f64, hi: f64) -> Result<(), ConfigError> {
+        if v.is_finite() && v >= lo && v <= hi { Ok(()) } else { self.fail(key, v, "is outside its allowed range") }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn shipped() -> String {
+        std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../config/cell.toml")).unwrap()
+    }
+
+    #[test]
+    fn shipped_config_is_valid() {
+        CellConfig::parse(&shipped(), Path::new("cell.toml")).unwrap();
+    }
+
+    #[test]
+    fn missing_key_is_named() {
+        let text = shipped().replace("forearm_m = ", "# forearm_m = ");
+        let e = CellConfig::parse(&text, Path::new("x.toml")).unwrap_err().to_string();
+        assert!(e.contains("forearm_m") && e.contains("x.toml"), "{e}");
+    }
+
+    #[test]
+    fn unknown_key_is_named() {
+        let text = shipped().replace("[geometry]", "[geometry]\nforarm_m = 1.0");
+        let e = CellConfig::parse(&text, Path::new("x.toml")).unwrap_err().to_string();
+        assert!(e.contains("forarm_m"), "{e}");
+    }
+
+    #[test]
+    fn wrong_type_is_named() {
+        let text = shipped().replace("plate_kg = 0.008", "plate_kg = \"heavy\"");
+        let e = CellConfig::parse(&text, Path::new("x.toml")).unwrap_err().to_string();
+        assert!(e.contains("plate_kg"), "{e}");
+    }
+
+    #[test]
+    fn impossible_values_are_named() {
+        for (from, to, key) in [
+            ("plate_kg = 0.008", "plate_kg = -0.008", "masses.plate_kg"),
+            ("tick_hz = 20000.0", "tick_hz = 0.0", "cell.tick_hz"),
+            ("substeps = 4", "substeps = 0", "plant.substeps"),
+        ] {
+            assert!(shipped().contains(from), "{from}");
+            let e = CellConfig::parse(&shipped().replace(from, to), Path::new("x.toml")).unwrap_err();
+            assert!(e.to_string().contains(key), "{e}");
+        }
+    }
+}

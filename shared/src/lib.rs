@@ -1,0 +1,14 @@
+//! What more than one process of the cell needs: the channel contract, the
+//! config types, the delta robot's kinematics, the contour error, the operator
+//! RPC and the real-time helpers. No process logic lives here.
+
+pub mod channels;
+pub mod config;
+pub mod contour;
+pub mod ipc;
+pub mod kinematics;
+pub mod rpc;
+pub mod rt;
+pub mod schema;
+
+pub use config::CellConfig;
