@@ -585,7 +585,7 @@ mod tests {
         assert_eq!(size_of::<TelemetryBlock>(), 24 + TELEMETRY_BLOCK * 384);
         assert_eq!(size_of::<LoopStats>(), 72);
         assert_eq!(size_of::<ControllerStatus>(), 264);
-        assert_eq!(size_of::<HalStatus>(), 304);
+        assert_eq!(size_of::<HalStatus>(), 312);
         assert_eq!(size_of::<HalRequest>(), 32);
         assert_eq!(size_of::<ControllerRequest>(), 32);
         assert_eq!(size_of::<SupervisorState>(), 56);
