@@ -328,7 +328,7 @@ impl CellConfig {
             return c.fail("drive.continuous_current_a", d.continuous_current_a, "exceeds peak_current_a");
         }
         c.positive("drive.i2t_time_constant_s", d.i2t_time_constant_s)?;
-        c.range("drive.transport_delay_ticks", d.transport_delay_ticks as f64, 0.0, 16.0)?;
+        c.range("drive.transport_delay_ticks", d.transport_delay_ticks as f64, 1.0, 16.0)?;
         c.range("drive.command_timeout_ticks", d.command_timeout_ticks as f64, 1.0, 1e6)?;
         c.range("drive.lockstep_timeout_ms", d.lockstep_timeout_ms as f64, 1.0, 600_000.0)?;
         c.range("encoder.counts_per_rev", self.encoder.counts_per_rev as f64, 4.0, 1e9)?;

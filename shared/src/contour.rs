@@ -1,0 +1,184 @@
+//! Contour error: the shortest distance from the platform to the reference
+//! *curve* (the paper's figure of merit), not to the time-indexed reference point.
+//!
+//! The curve is the polyline of the constant-speed reference samples (4 um apart
+//! at 8 cm/s, so the chord error is far below a nanometre). The nearest segment
+//! is tracked incrementally from the previous one, which keeps the cost O(1) per
+//! tick on the 20 kHz path; a short look-ahead hops over the small local minima
+//! that encoder quantisation produces.
+
+/// Distance from `p` to the segment `a`-`b` [m].
+#[inline]
+pub fn point_segment_distance(p: &[f64; 3], a: &[f64; 3], b: &[f64; 3]) -> f64 {
+    let ab = [b[0] - a[0], b[1] - a[1], b[2] - a[2]];
+    let ap = [p[0] - a[0], p[1] - a[1], p[2] - a[2]];
+    let len2 = ab[0] * ab[0] + ab[1] * ab[1] + ab[2] * ab[2];
+    let t = if len2 > 0.0 {
+        ((ap[0] * ab[0] + ap[1] * ab[1] + ap[2] * ab[2]) / len2).clamp(0.0, 1.0)
+    } else {
+        0.0
+    };
+    let d = [ap[0] - t * ab[0], ap[1] - t * ab[1], ap[2] - t * ab[2]];
+    (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt()
+}
+
+/// Segments examined beyond the current best before the search stops.
+const LOOK_AHEAD: usize = 16;
+
+/// Tracks the nearest segment of a polyline given by index.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct ContourTracker {
+    seg: usize,
+}
+
+impl ContourTracker {
+    /// Restarts the search at segment `seg`.
+    pub fn reset(&mut self, seg: usize) {
+        self.seg = seg;
+    }
+
+    /// Nearest segment found by the last call.
+    pub fn segment(&self) -> usize {
+        self.seg
+    }
+
+    /// Distance from `p` to the polyline made of points `lo..hi` (absolute
+    /// indices, `point(i)` returns point i). `None` with fewer than two points.
+    #[inline]
+    pub fn distance(&mut self, p: &[f64; 3], lo: usize, hi: usize, point: impl Fn(usize) -> [f64; 3]) -> Option<f64> {
+        if hi < lo + 2 {
+            return None;
+        }
+        let last_seg = hi - 2;
+        let d = |s: usize| point_segment_distance(p, &point(s), &point(s + 1));
+        let mut best = self.seg.clamp(lo, last_seg);
+        let mut best_d = d(best);
+        for dir in [1isize, -1] {
+            let mut s = best;
+            let mut since_better = 0;
+            while since_better < LOOK_AHEAD {
+                let next = s as isize + dir;
+                if next < lo as isize || next > last_seg as isize {
+                    break;
+                }
+                s = next as usize;
+                let ds = d(s);
+                if ds < best_d {
+                    best_d = ds;
+                    best = s;
+                    since_better = 0;
+                } else {
+                    since_better += 1;
+                }
+            }
+        }
+        self.seg = best;
+        Some(best_d)
+    }
+}
+
+/// Distance from `p` to a whole polyline, brute force (for tests and reports).
+pub fn distance_to_polyline(p: &[f64; 3], pts: &[[f64; 3]]) -> Option<f64> {
+    if pts.len() < 2 {
+        return None;
+    }
+    pts.windows(2).map(|w| point_segment_distance(p, &w[0], &w[1])).reduce(f64::min)
+}
+
+/// Contour statistics of one run.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ContourStats {
+    pub samples: usize,
+    pub mean_m: f64,
+    pub max_m: f64,
+    /// From the start of the contour section to convergence [s].
+    pub convergence_s: f64,
+    /// The steady-state band the error converged into [m].
+    pub band_m: f64,
+}
+
+/// Smallest convergence band [m]: below this the encoder's 0.01 degree steps dominate.
+pub const MIN_BAND_M: f64 = 2e-6;
+
+/// Statistics after convergence, with convergence defined as follows.
+///
+/// The steady-state band is 1.5 times the 99th percentile of the error over the
+/// second half of the contour section (at least `MIN_BAND_M`). The run has
+/// converged at the first sample after which the error never leaves that band
+/// again; mean and maximum are taken from there to the end. `t_s` is the time
+/// of each sample [s], `e_m` its contour error [m], both over the contour section.
+pub fn contour_stats(t_s: &[f64], e_m: &[f64]) -> Option<ContourStats> {
+    let n = e_m.len().min(t_s.len());
+    if n < 4 {
+        return None;
+    }
+    let mut tail: Vec<f64> = e_m[n / 2..n].to_vec();
+    tail.sort_by(f64::total_cmp);
+    let p99 = tail[((tail.len() - 1) as f64 * 0.99).round() as usize];
+    let band = (1.5 * p99).max(MIN_BAND_M);
+    let start = e_m[..n].iter().rposition(|e| *e > band).map_or(0, |i| i + 1);
+    let settled = &e_m[start..n];
+    let mean = settled.iter().sum::<f64>() / settled.len() as f64;
+    let max = settled.iter().copied().fold(0.0, f64::max);
+    Some(ContourStats {
+        samples: settled.len(),
+        mean_m: mean,
+        max_m: max,
+        convergence_s: t_s[start.min(n - 1)] - t_s[0],
+        band_m: band,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn circle(n: usize, r: f64) -> Vec<[f64; 3]> {
+        (0..n)
+            .map(|i| {
+                let a = i as f64 / n as f64 * std::f64::consts::TAU;
+                [r * a.cos(), r * a.sin(), 0.0]
+            })
+            .collect()
+    }
+
+    #[test]
+    fn distance_is_to_the_curve_not_the_point() {
+        let pts = [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]];
+        assert!((point_segment_distance(&[0.5, 0.2, 0.0], &pts[0], &pts[1]) - 0.2).abs() < 1e-15);
+        assert!((point_segment_distance(&[2.0, 0.0, 0.0], &pts[0], &pts[1]) - 1.0).abs() < 1e-15);
+    }
+
+    #[test]
+    fn tracker_matches_brute_force_along_a_circle() {
+        let pts = circle(20_000, 0.01);
+        let mut tr = ContourTracker::default();
+        for k in 0..19_000usize {
+            let a = k as f64 / 20_000.0 * std::f64::consts::TAU - 1e-4;
+            let r = 0.01 + 5e-5 * (k as f64 * 0.01).sin();
+            let p = [r * a.cos(), r * a.sin(), 1e-5];
+            let fast = tr.distance(&p, 0, pts.len(), |i| pts[i]).unwrap();
+            let lo = k.saturating_sub(200);
+            let slow = distance_to_polyline(&p, &pts[lo..(k + 200).min(pts.len())]).unwrap();
+            assert!((fast - slow).abs() < 1e-12, "k={k} fast={fast} slow={slow}");
+        }
+    }
+
+    #[test]
+    fn convergence_from_an_offset() {
+        let t: Vec<f64> = (0..10_000).map(|i| i as f64 * 1e-4).collect();
+        let e: Vec<f64> = t.iter().map(|t| 1e-3 * (-t / 0.05).exp() + 10e-6).collect();
+        let s = contour_stats(&t, &e).unwrap();
+        // The band is about 1.5 * 10 um; the decaying part falls inside it at:
+        let expected = 0.05 * (1e-3 / (s.band_m - 10e-6)).ln();
+        assert!((s.band_m - 15e-6).abs() < 0.1e-6, "{s:?}");
+        assert!((s.convergence_s - expected).abs() < 2e-4, "{s:?}");
+        assert!(s.max_m <= s.band_m && s.mean_m > 10e-6);
+    }
+
+    #[test]
+    fn too_short_is_none() {
+        assert!(contour_stats(&[0.0], &[1.0]).is_none());
+        assert!(distance_to_polyline(&[0.0; 3], &[[0.0; 3]]).is_none());
+    }
+}

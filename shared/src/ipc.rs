@@ -1,0 +1,163 @@
+//! Opening the cell's iceoryx2 services, one domain per cell.
+//!
+//! A domain is the iceoryx2 `global.prefix`: two cells (or a test and a running
+//! cell) with different `CELL_DOMAIN` share no shared-memory resource and cannot
+//! see each other's services. The config is built in code, so no process depends
+//! on an `iceoryx2.toml` in its working directory.
+
+use crate::channels::Spec;
+use crate::schema::Payload;
+use iceoryx2::config::Config;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+use std::fmt::Debug;
+
+pub type Pub<T> = Publisher<ipc::Service, T, ()>;
+pub type Sub<T> = Subscriber<ipc::Service, T, ()>;
+pub type CellNode = Node<ipc::Service>;
+
+#[derive(Debug, thiserror::Error)]
+pub enum IpcError {
+    #[error("CELL_DOMAIN '{0}' is not valid: use 1 to 32 letters, digits, '-' or '_'")]
+    Domain(String),
+    #[error("cannot create iceoryx2 node '{name}' in domain '{domain}': {detail}")]
+    Node { name: String, domain: String, detail: String },
+    #[error("cannot open channel {channel}: {detail}")]
+    Service { channel: String, detail: String },
+    #[error("cannot create a {port} port on {channel}: {detail}")]
+    Port { port: &'static str, channel: String, detail: String },
+}
+
+/// The cell's domain: `$CELL_DOMAIN`, default `cell`.
+pub fn domain() -> Result<String, IpcError> {
+    let d = std::env::var("CELL_DOMAIN").unwrap_or_else(|_| "cell".to_string());
+    let ok = !d.is_empty()
+        && d.len() <= 32
+        && d.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_');
+    if ok {
+        Ok(d)
+    } else {
+        Err(IpcError::Domain(d))
+    }
+}
+
+/// iceoryx2 config of a domain.
+pub fn config(domain: &str) -> Result<Config, IpcError> {
+    let mut cfg = Config::default();
+    cfg.global.prefix = FileName::new(format!("{domain}_").as_bytes())
+        .map_err(|_| IpcError::Domain(domain.to_string()))?;
+    Ok(cfg)
+}
+
+/// A node of the current domain. Real-time processes pass `handle_signals = false`
+/// and install their own SIGINT/SIGTERM handling (see `rt::Shutdown`).
+pub fn node(name: &str, handle_signals: bool) -> Result<CellNode, IpcError> {
+    let domain = domain()?;
+    let cfg = config(&domain)?;
+    let err = |detail: String| IpcError::Node { name: name.into(), domain: domain.clone(), detail };
+    let node_name = NodeName::new(name).map_err(|e| err(format!("{e:?}")))?;
+    let mode = if handle_signals {
+        SignalHandlingMode::HandleTerminationRequests
+    } else {
+        SignalHandlingMode::Disabled
+    };
+    NodeBuilder::new()
+        .name(&node_name)
+        .config(&cfg)
+        .signal_handling_mode(mode)
+        .create::<ipc::Service>()
+        .map_err(|e| err(format!("{e:?}")))
+}
+
+fn service<T: Payload + Debug + ZeroCopySend>(
+    node: &CellNode,
+    spec: &Spec<T>,
+) -> Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, T, ()>, IpcError> {
+    let name = ServiceName::new(spec.name)
+        .map_err(|e| IpcError::Service { channel: spec.name.into(), detail: format!("{e:?}") })?;
+    let q = spec.qos;
+    node.service_builder(&name)
+        .publish_subscribe::<T>()
+        .subscriber_max_buffer_size(q.buffer)
+        .history_size(q.history)
+        .enable_safe_overflow(q.safe_overflow)
+        .max_publishers(q.max_publishers)
+        .max_subscribers(q.max_subscribers)
+        .max_nodes(q.max_publishers + q.max_subscribers + 4)
+        .open_or_create()
+        .map_err(|e| IpcError::Service {
+            channel: spec.name.into(),
+            detail: format!(
+                "{e:?} (a cell of another build or user may hold it; scripts/down.sh clears the domain)"
+            ),
+        })
+}
+
+pub fn publisher<T: Payload + Debug + ZeroCopySend>(node: &CellNode, spec: &Spec<T>) -> Result<Pub<T>, IpcError> {
+    service(node, spec)?
+        .publisher_builder()
+        .max_loaned_samples(2)
+        .create()
+        .map_err(|e| IpcError::Port { port: "publisher", channel: spec.name.into(), detail: format!("{e:?}") })
+}
+
+/// A subscriber; `buffer` below the channel's maximum makes a lighter port.
+pub fn subscriber<T: Payload + Debug + ZeroCopySend>(
+    node: &CellNode,
+    spec: &Spec<T>,
+    buffer: Option<usize>,
+) -> Result<Sub<T>, IpcError> {
+    let f = service(node, spec)?;
+    let b = f.subscriber_builder();
+    let b = match buffer {
+        Some(n) => b.buffer_size(n.min(spec.qos.buffer)),
+        None => b,
+    };
+    b.create()
+        .map_err(|e| IpcError::Port { port: "subscriber", channel: spec.name.into(), detail: format!("{e:?}") })
+}
+
+/// A live service of the domain, as discovery sees it.
+#[derive(Debug, Clone)]
+pub struct LiveService {
+    pub name: String,
+    pub pattern: &'static str,
+    pub type_name: String,
+    /// Nodes attached to the service.
+    pub nodes: usize,
+}
+
+/// Every service currently in the domain.
+pub fn list_services(domain: &str) -> Result<Vec<LiveService>, IpcError> {
+    let cfg = config(domain)?;
+    let mut out = Vec::new();
+    ipc::Service::list(&cfg, |s| {
+        let sc = &s.static_details;
+        use iceoryx2::service::static_config::messaging_pattern::MessagingPattern as P;
+        let (pattern, type_name) = match sc.messaging_pattern() {
+            P::PublishSubscribe(p) => {
+                ("publish_subscribe", p.message_type_details().payload.type_name().to_string())
+            }
+            P::RequestResponse(_) => ("request_response", "[u8] (bincode rpc)".to_string()),
+            P::Event(_) => ("event", String::new()),
+            _ => ("other", String::new()),
+        };
+        let nodes = s.dynamic_details.as_ref().map_or(0, |d| d.nodes.len());
+        out.push(LiveService { name: sc.name().to_string(), pattern, type_name, nodes });
+        CallbackProgression::Continue
+    })
+    .map_err(|e| IpcError::Service { channel: "*".into(), detail: format!("{e:?}") })?;
+    out.sort_by(|a, b| a.name.cmp(&b.name));
+    Ok(out)
+}
+
+/// Live publisher and subscriber counts of a contract channel, `None` when the
+/// service does not exist. Opening a service creates no port, so this never
+/// touches a publisher's send path.
+pub fn port_counts<T: Payload + Debug + ZeroCopySend>(node: &CellNode, spec: &Spec<T>) -> Option<(usize, usize)> {
+    let name = ServiceName::new(spec.name).ok()?;
+    let f = node.service_builder(&name).publish_subscribe::<T>().open().ok()?;
+    let d = f.dynamic_config();
+    Some((d.number_of_publishers(), d.number_of_subscribers()))
+}

@@ -1,0 +1,242 @@
+//! The operator's commands: `cellctl` (client) to `cell-supervisor` (server)
+//! over one iceoryx2 request-response service carrying bincode bytes.
+//!
+//! Commands change rarely and carry strings and options, so flexibility beats a
+//! fixed layout here; the real-time channels stay fixed-layout. A request that
+//! does not decode is answered with an error and counted, never acted on.
+
+use serde::{Deserialize, Serialize};
+
+/// Largest encoded request or response [bytes].
+pub const MAX_MESSAGE: usize = 64 * 1024;
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum Request {
+    Status,
+    Run(RunRequest),
+    /// Progress and, when finished, the summary of a job.
+    Job { job_id: u64 },
+    Switch { controller: String },
+    /// Enable the drives (after a fault: clears it first).
+    Enable,
+    Disable,
+    /// Stop the running job: the controller holds where it is.
+    Abort,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RunRequest {
+    pub controller: Option<String>,
+    pub feed_m_s: Option<f64>,
+    /// Point-set file; `None` runs the default spiral.
+    pub trajectory: Option<String>,
+    pub units_mm: bool,
+    /// Start ~1 mm off the path at full feed (convergence experiments).
+    pub offset_start: bool,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum Response {
+    Status(CellStatus),
+    Started { job_id: u64, samples: u64, notes: Vec<String> },
+    Job(JobReport),
+    Switched { controller: String, tick: u64 },
+    Done(String),
+    Error(String),
+}
+
+/// The cell's state machine.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum CellState {
+    Idle,
+    Approach,
+    Run,
+    Done,
+    Fault,
+}
+
+impl CellState {
+    pub fn code(self) -> u32 {
+        self as u32
+    }
+    pub fn name(self) -> &'static str {
+        match self {
+            CellState::Idle => "idle",
+            CellState::Approach => "approach",
+            CellState::Run => "run",
+            CellState::Done => "done",
+            CellState::Fault => "fault",
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct HalInfo {
+    pub alive: bool,
+    pub drives_enabled: bool,
+    pub fault: u32,
+    pub fault_text: String,
+    pub late_commands: u64,
+    pub missed_commands: u64,
+    pub rejected_commands: u64,
+    pub clamped_commands: u64,
+    pub late_ticks: u64,
+    pub current_a: [f64; 3],
+    pub i2t_fraction: [f64; 3],
+}
+
+/// Loop timing, `halcmd show thread` style, in ns.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct LoopInfo {
+    pub cycles: u64,
+    pub period_mean_ns: f64,
+    pub period_max_ns: f64,
+    pub compute_mean_ns: f64,
+    pub compute_max_ns: f64,
+    pub lateness_mean_ns: f64,
+    pub lateness_max_ns: f64,
+    pub overruns: u64,
+    pub underruns: u64,
+}
+
+impl From<&crate::channels::LoopStats> for LoopInfo {
+    fn from(s: &crate::channels::LoopStats) -> Self {
+        LoopInfo {
+            cycles: s.cycles,
+            period_mean_ns: s.period_mean_ns,
+            period_max_ns: s.period_max_ns,
+            compute_mean_ns: s.compute_mean_ns,
+            compute_max_ns: s.compute_max_ns,
+            lateness_mean_ns: s.lateness_mean_ns,
+            lateness_max_ns: s.lateness_max_ns,
+            overruns: s.overruns,
+            underruns: s.underruns,
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Processes {
+    pub hal: bool,
+    pub controller: bool,
+    pub supervisor: bool,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CellStatus {
+    pub state: CellState,
+    /// Why the cell is in `fault`, empty otherwise.
+    pub reason: String,
+    pub clock: String,
+    pub controller: String,
+    pub tick: u64,
+    pub domain: String,
+    pub processes: Processes,
+    pub hal: HalInfo,
+    /// Controller loop since start.
+    #[serde(rename = "loop")]
+    pub loop_total: LoopInfo,
+    /// Controller loop over the last second.
+    pub loop_last_s: LoopInfo,
+    /// HAL tick pacing since start.
+    pub hal_loop: LoopInfo,
+    pub job_id: u64,
+    pub reference_rejected: u64,
+    pub requests_rejected: u64,
+    pub telemetry_lost: u64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct JobReport {
+    pub job_id: u64,
+    pub state: CellState,
+    pub finished: bool,
+    /// Reference samples consumed so far / in the job.
+    pub progress: u64,
+    pub total: u64,
+    pub summary: Option<JobSummary>,
+    pub error: Option<String>,
+}
+
+/// What `cellctl run --wait --json` prints.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct JobSummary {
+    pub job_id: u64,
+    pub controller: String,
+    pub feed_m_s: f64,
+    /// Telemetry samples of the contour section.
+    pub samples: u64,
+    pub mean_contour_error_m: f64,
+    pub max_contour_error_m: f64,
+    pub convergence_s: f64,
+    /// The band the error settled into (see README, "Convergence").
+    pub convergence_band_m: f64,
+    pub overruns: u64,
+    pub underruns: u64,
+    pub telemetry_lost: u64,
+    pub first_tick: u64,
+    pub last_tick: u64,
+    pub ticks_missing: u64,
+    pub switches: u64,
+    pub duration_s: f64,
+    pub trajectory: String,
+    pub clock: String,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum RpcError {
+    #[error("message of {0} bytes exceeds the {MAX_MESSAGE} byte limit")]
+    TooLarge(usize),
+    #[error("cannot decode message: {0}")]
+    Decode(String),
+    #[error("cannot encode message: {0}")]
+    Encode(String),
+}
+
+pub fn encode<T: Serialize>(msg: &T) -> Result<Vec<u8>, RpcError> {
+    let v = bincode::serde::encode_to_vec(msg, bincode::config::standard())
+        .map_err(|e| RpcError::Encode(e.to_string()))?;
+    if v.len() > MAX_MESSAGE {
+        return Err(RpcError::TooLarge(v.len()));
+    }
+    Ok(v)
+}
+
+pub fn decode<T: for<'de> Deserialize<'de>>(bytes: &[u8]) -> Result<T, RpcError> {
+    if bytes.len() > MAX_MESSAGE {
+        return Err(RpcError::TooLarge(bytes.len()));
+    }
+    let cfg = bincode::config::standard().with_limit::<MAX_MESSAGE>();
+    let (v, used) = bincode::serde::decode_from_slice(bytes, cfg).map_err(|e| RpcError::Decode(e.to_string()))?;
+    if used != bytes.len() {
+        return Err(RpcError::Decode(format!("{} trailing bytes", bytes.len() - used)));
+    }
+    Ok(v)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn round_trip() {
+        let r = Request::Run(RunRequest {
+            controller: Some("cc".into()),
+            feed_m_s: Some(0.08),
+            trajectory: None,
+            units_mm: false,
+            offset_start: true,
+        });
+        assert_eq!(decode::<Request>(&encode(&r).unwrap()).unwrap(), r);
+    }
+
+    #[test]
+    fn garbage_is_rejected() {
+        assert!(decode::<Request>(&[0xff, 0xff, 0xff, 0xff, 0x01]).is_err());
+        assert!(decode::<Request>(&[]).is_err());
+        let mut ok = encode(&Request::Status).unwrap();
+        ok.push(0);
+        assert!(decode::<Request>(&ok).is_err());
+    }
+}
