@@ -64,6 +64,20 @@ pub fn sleep_until(deadline_ns: u64, spin_ns: u64) {
     }
 }
 
+/// One wait step of a polling loop: spin briefly, then yield, then sleep. In
+/// lockstep the two loop processes wait on each other, and the supervisor and
+/// logger must still get a core.
+#[inline]
+pub fn backoff(spins: u32) {
+    if spins < 200 {
+        std::hint::spin_loop();
+    } else if spins < 2_000 {
+        std::thread::yield_now();
+    } else {
+        std::thread::sleep(std::time::Duration::from_micros(50));
+    }
+}
+
 /// What the real-time set-up achieved, to be logged once.
 #[derive(Debug, Default, Clone)]
 pub struct RtReport {

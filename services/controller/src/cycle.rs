@@ -1,0 +1,263 @@
+//! One control cycle: feedback in, command and telemetry out.
+//!
+//! `Cycle::new` allocates everything (the reference ring); `step` allocates
+//! nothing, takes no lock and never blocks. The process shell decides *when* a
+//! cycle runs (on each HAL sample) and moves samples to and from the channels.
+//!
+//! Reference policy: a job's samples are consumed one per tick. When the ring
+//! runs dry inside a job the controller holds the last reference position with
+//! zero velocity and counts an underrun. Between jobs it holds a hold
+//! reference, re-synchronised to the measured position whenever the drives are
+//! off, so that enabling them never makes the robot jump.
+
+use crate::law::{Active, JointRef, Law, LawParams, TaskRef};
+use crate::reference::RefRing;
+use cell_shared::channels::{
+    cmd_flags, ref_flags, segment, tm_flags, CurrentCommand, HalFeedback, ReferenceSample, TelemetrySample,
+};
+use cell_shared::config::{CellConfig, Law as LawName};
+use cell_shared::contour::ContourTracker;
+use cell_shared::kinematics::Delta;
+use nalgebra::Vector3;
+
+pub struct Cycle {
+    law: Law,
+    delta: Delta,
+    pub refs: RefRing,
+    tracker: ContourTracker,
+    active: Active,
+    gear: f64,
+    rad_per_count: f64,
+    max_step_rad: f64,
+    /// The reference used when no job sample is available.
+    hold: ReferenceSample,
+    epoch: Option<u32>,
+    /// Inside a job (FIRST consumed, LAST not yet).
+    in_job: bool,
+    job_id: u64,
+    pub job_done: bool,
+    pub underruns: u64,
+    pub switch_tick: u64,
+    last_iq: [f64; 3],
+}
+
+/// What one cycle produced.
+pub struct Output {
+    pub command: CurrentCommand,
+    pub telemetry: TelemetrySample,
+    pub underrun: bool,
+}
+
+impl Cycle {
+    pub fn new(cfg: &CellConfig, law: LawName) -> Self {
+        let delta = Delta::new(&cfg.geometry);
+        let n = cfg.motor.gear_ratio;
+        Cycle {
+            law: Law::new(LawParams::from_config(cfg), delta.clone()),
+            delta,
+            refs: RefRing::new(cfg.geometry.theta_min_rad * n, cfg.geometry.theta_max_rad * n),
+            tracker: ContourTracker::default(),
+            active: to_active(law),
+            gear: n,
+            rad_per_count: std::f64::consts::TAU / cfg.encoder.counts_per_rev as f64,
+            max_step_rad: cfg.controller.max_reference_step_rad,
+            hold: ReferenceSample::default(),
+            epoch: None,
+            in_job: false,
+            job_id: 0,
+            job_done: false,
+            underruns: 0,
+            switch_tick: 0,
+            last_iq: [0.0; 3],
+        }
+    }
+
+    pub fn law(&self) -> LawName {
+        match self.active {
+            Active::Ijc => LawName::Ijc,
+            Active::Cc => LawName::Cc,
+        }
+    }
+
+    pub fn job_id(&self) -> u64 {
+        self.job_id
+    }
+
+    /// The HAL epoch the observers were started in.
+    pub fn epoch(&self) -> Option<u32> {
+        self.epoch
+    }
+
+    /// Inside a job whose next sample has not arrived yet.
+    pub fn starved(&self) -> bool {
+        self.in_job && self.refs.buffered() == 0
+    }
+
+    /// Switches the law at this cycle boundary; the observers carry on untouched.
+    pub fn switch(&mut self, law: LawName, tick: u64) {
+        self.active = to_active(law);
+        self.switch_tick = tick;
+    }
+
+    /// Drops the streamed reference and holds the last reference position.
+    pub fn abort(&mut self) {
+        self.refs.abort(self.job_id);
+        self.hold.v_m_s = [0.0; 3];
+        self.hold.a_m_s2 = [0.0; 3];
+        self.hold.dq_rad_s = [0.0; 3];
+        self.hold.ddq_rad_s2 = [0.0; 3];
+        self.in_job = false;
+    }
+
+    /// Forgets the hold reference: the next cycle holds where the robot is.
+    pub fn resync(&mut self) {
+        self.epoch = None;
+    }
+
+    fn measured_q(&self, fb: &HalFeedback) -> Vector3<f64> {
+        Vector3::from_fn(|i, _| fb.counts[i] as f64 * self.rad_per_count * self.gear)
+    }
+
+    /// Holds the measured pose from now on: observers restart, hold = here.
+    fn hold_here(&mut self, q: &Vector3<f64>) {
+        self.law.reset(q);
+        let theta = q / self.gear;
+        let x = self.delta.forward(&theta).map(|p| [p.x, p.y, p.z]).unwrap_or(self.hold.x_m);
+        self.hold = ReferenceSample { x_m: x, q_rad: [q.x, q.y, q.z], segment: segment::HOLD, ..Default::default() };
+        self.last_iq = [0.0; 3];
+    }
+
+    // --- hot path start: called once per tick ---
+    /// One cycle for the HAL sample `fb`.
+    pub fn step(&mut self, fb: &HalFeedback) -> Output {
+        let q = self.measured_q(fb);
+        let drives_on = fb.drives_enabled != 0;
+        if self.epoch != Some(fb.epoch) || !drives_on {
+            self.hold_here(&q);
+            self.epoch = Some(fb.epoch);
+        }
+
+        let mut flags = 0;
+        let mut cmd_flags_out = 0;
+        let mut underrun = false;
+        let r = match self.refs.pop() {
+            Some(s) if self.reference_ok(&s, &q) => {
+                if s.flags & ref_flags::FIRST != 0 {
+                    self.in_job = true;
+                    self.job_done = false;
+                    self.job_id = self.refs_job_id();
+                    self.tracker.reset(0);
+                }
+                if s.flags & ref_flags::RESET != 0 {
+                    cmd_flags_out |= cmd_flags::RESET_PLANT;
+                }
+                if s.flags & ref_flags::LAST != 0 {
+                    self.in_job = false;
+                    self.job_done = true;
+                }
+                flags |= tm_flags::JOB;
+                self.hold = ReferenceSample { v_m_s: [0.0; 3], a_m_s2: [0.0; 3], dq_rad_s: [0.0; 3], ddq_rad_s2: [0.0; 3], ..s };
+                if s.flags & ref_flags::LAST != 0 {
+                    self.hold.segment = segment::HOLD;
+                    self.hold.flags = 0;
+                }
+                s
+            }
+            Some(_) => {
+                // A reference the robot cannot follow from here: drop the job, hold.
+                self.abort();
+                self.refs.rejected += 1;
+                self.hold
+            }
+            None => {
+                if self.in_job {
+                    underrun = true;
+                    self.underruns += 1;
+                    flags |= tm_flags::UNDERRUN;
+                }
+                self.hold
+            }
+        };
+
+        let joint = JointRef { q_rad: r.q_rad.into(), dq_rad_s: r.dq_rad_s.into(), ddq_rad_s2: r.ddq_rad_s2.into() };
+        let task = TaskRef { x_m: r.x_m.into(), v_m_s: r.v_m_s.into(), a_m_s2: r.a_m_s2.into() };
+        let out = self.law.step(&q, &joint, &task, self.active);
+        let iq = if drives_on { [out.iq_a.x, out.iq_a.y, out.iq_a.z] } else { [0.0; 3] };
+        self.last_iq = iq;
+
+        let on_contour = r.flags & ref_flags::CONTOUR != 0;
+        if on_contour {
+            flags |= tm_flags::CONTOUR;
+        }
+        if out.frame_held {
+            flags |= tm_flags::FRAME_HELD;
+        }
+        if !drives_on {
+            flags |= tm_flags::DRIVES_OFF;
+        }
+        let x = [out.x_m.x, out.x_m.y, out.x_m.z];
+        let contour = if flags & tm_flags::JOB != 0 || underrun {
+            let (lo, hi) = self.refs.curve(on_contour);
+            let refs = &self.refs;
+            self.tracker.distance(&x, lo as usize, hi as usize, |i| refs.point(i as u64))
+        } else {
+            None
+        };
+        let contour_error_m = contour.unwrap_or_else(|| dist(&x, &r.x_m));
+
+        let v3 = |v: &Vector3<f64>| [v.x, v.y, v.z];
+        let telemetry = TelemetrySample {
+            tick: fb.tick,
+            time_ns: fb.time_ns,
+            job_id: self.job_id,
+            ref_index: r.index,
+            law: self.law().code(),
+            flags,
+            segment: r.segment,
+            _pad: 0,
+            q_rad: v3(&q),
+            q_ref_rad: r.q_rad,
+            dq_hat_rad_s: v3(&out.dq_hat_rad_s),
+            dq_ref_rad_s: r.dq_rad_s,
+            iq_a: iq,
+            iq_meas_a: fb.current_a,
+            idis_hat_a: v3(&out.idis_hat_a),
+            cc_term_a: v3(&out.cc_term_a),
+            cc_bound_a: v3(&out.cc_bound_a),
+            x_m: x,
+            x_ref_m: r.x_m,
+            e_tnb_m: v3(&out.e_tnb_m),
+            s_tnb_m_s: v3(&out.s_tnb_m_s),
+            contour_error_m,
+            period_ns: 0,
+            compute_ns: 0,
+            lateness_ns: 0,
+            _pad2: 0,
+        };
+        let command = CurrentCommand { tick: fb.tick, time_ns: fb.time_ns, iq_a: iq, flags: cmd_flags_out, epoch: fb.epoch };
+        Output { command, telemetry, underrun }
+    }
+    // --- hot path end ---
+
+    fn refs_job_id(&self) -> u64 {
+        self.refs.job_id()
+    }
+
+    /// A job sample is followed only if it starts within reach of where the
+    /// robot is (a rogue or stale reference must not yank the arms).
+    fn reference_ok(&self, s: &ReferenceSample, q: &Vector3<f64>) -> bool {
+        (0..3).all(|i| (s.q_rad[i] - q[i]).abs() <= self.max_step_rad)
+    }
+}
+
+fn to_active(law: LawName) -> Active {
+    match law {
+        LawName::Ijc => Active::Ijc,
+        LawName::Cc => Active::Cc,
+    }
+}
+
+#[inline]
+fn dist(a: &[f64; 3], b: &[f64; 3]) -> f64 {
+    ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
+}

@@ -1,1 +1,347 @@
-fn main() {}
+//! cell-controller: the 20 kHz loop, IJC or CC, hot-swappable.
+//!
+//! Story: parse args, load config, open channels, start the telemetry thread,
+//! then run one cycle per HAL sample until SIGINT/SIGTERM. The real-time thread
+//! only receives, computes and sends; telemetry and status leave through
+//! lock-free rings to a second thread that owns those publishers, so a logger
+//! attaching (which makes the publisher's next send set up a connection) never
+//! costs the loop a cycle.
+
+use anyhow::{Context, Result};
+use cell_controller::cycle::Cycle;
+use cell_shared::channels::{
+    self, ctl_req, ctl_state, ControllerRequest, ControllerStatus, CurrentCommand, HalFeedback,
+    ReferenceBlock, TelemetryBlock, TelemetrySample, TELEMETRY_BLOCK,
+};
+use cell_shared::config::{CellConfig, Law};
+use cell_shared::ipc::{self, Pub, Sub};
+use cell_shared::rt::{self, LoopTimer, Shutdown};
+use clap::Parser;
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
+
+/// Telemetry samples buffered between the loop and the telemetry thread (3.3 s at 20 kHz).
+const TELEMETRY_RING: usize = 1 << 16;
+/// Status snapshots go out this often [ns] (wall clock).
+const STATUS_PERIOD_NS: u64 = 5_000_000;
+
+#[derive(Parser, Debug)]
+#[command(name = "cell-controller", version, about = "The cell's 20 kHz control loop (IJC and CC, hot-swappable)")]
+struct Args {
+    /// Cell config file.
+    #[arg(long, default_value_os_t = CellConfig::default_path())]
+    config: PathBuf,
+    /// Control law at start (overrides config): ijc or cc.
+    #[arg(long)]
+    controller: Option<Law>,
+}
+
+struct Ports {
+    feedback: Sub<HalFeedback>,
+    command: Pub<CurrentCommand>,
+    reference: Sub<ReferenceBlock>,
+    requests: Sub<ControllerRequest>,
+}
+
+fn main() -> ExitCode {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into());
+    tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
+    match run(Args::parse()) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("cell-controller: error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn run(args: Args) -> Result<()> {
+    let cfg = CellConfig::load(&args.config)?;
+    let law = args.controller.unwrap_or(cfg.controller.law);
+    let mut cycle = Cycle::new(&cfg, law);
+    let shutdown = Shutdown::install();
+
+    let node = ipc::node("cell-controller", false)?;
+    let ports = Ports {
+        feedback: ipc::subscriber(&node, &channels::FEEDBACK, None)?,
+        command: ipc::publisher(&node, &channels::COMMAND)?,
+        reference: ipc::subscriber(&node, &channels::REFERENCE, None)?,
+        requests: ipc::subscriber(&node, &channels::CONTROLLER_REQUEST, None)?,
+    };
+    let lost = Arc::new(AtomicU64::new(0));
+    let (tm_tx, tm_rx) = rtrb::RingBuffer::<TelemetrySample>::new(TELEMETRY_RING);
+    let (st_tx, st_rx) = rtrb::RingBuffer::<ControllerStatus>::new(64);
+    let lost_reader = lost.clone();
+    let telemetry = std::thread::Builder::new()
+        .name("ctl-telemetry".into())
+        .spawn(move || publish_telemetry(tm_rx, st_rx, lost_reader))
+        .context("starting the telemetry thread")?;
+
+    for line in rt::prepare(cfg.realtime.lock_memory, cfg.realtime.fifo_priority, cfg.realtime.controller_cpu).lines {
+        tracing::info!("{line}");
+    }
+    tracing::info!(controller = law.name(), domain = %ipc::domain()?, "cell-controller waiting for the HAL");
+
+    let mut lp = Loop {
+        cfg: &cfg,
+        ports: &ports,
+        tm: tm_tx,
+        st: st_tx,
+        lost,
+        timer: LoopTimer::default(),
+        state: ctl_state::WAITING_FOR_HAL,
+        clock: 0,
+        ack_seq: 0,
+        ack_ok: 1,
+        lockstep_waits: 0,
+        last_status_ns: 0,
+        tick: 0,
+        time_ns: 0,
+        pid: std::process::id(),
+    };
+    lp.run(&mut cycle, &shutdown);
+    lp.push_status(&cycle, true);
+    drop(lp);
+    let _ = telemetry.join();
+    tracing::info!("cell-controller stopped");
+    Ok(())
+}
+
+struct Loop<'a> {
+    cfg: &'a CellConfig,
+    ports: &'a Ports,
+    tm: rtrb::Producer<TelemetrySample>,
+    st: rtrb::Producer<ControllerStatus>,
+    lost: Arc<AtomicU64>,
+    timer: LoopTimer,
+    state: u32,
+    clock: u32,
+    ack_seq: u64,
+    ack_ok: u32,
+    lockstep_waits: u64,
+    last_status_ns: u64,
+    tick: u64,
+    time_ns: u64,
+    pid: u32,
+}
+
+impl Loop<'_> {
+    fn run(&mut self, cycle: &mut Cycle, stop: &Shutdown) {
+        let period = self.cfg.period_ns();
+        let hal_timeout_ns = self.cfg.controller.hal_timeout_ms * 1_000_000;
+        let ref_wait_ns = self.cfg.controller.lockstep_reference_wait_ms * 1_000_000;
+        let spin = self.cfg.realtime.spin_ns;
+        let mut last_fb_ns = rt::now_ns();
+        let mut last_start = 0u64;
+        let mut last_tick: Option<u64> = None;
+        let mut spins = 0u32;
+        // --- hot path start: one iteration per HAL sample; no allocation, lock, log or blocking call ---
+        while !stop.requested() {
+            let mut newest = None;
+            while let Ok(Some(s)) = self.ports.feedback.receive() {
+                newest = Some(*s);
+            }
+            let Some(fb) = newest else {
+                let now = rt::now_ns();
+                if self.state == ctl_state::RUNNING && now - last_fb_ns > hal_timeout_ns {
+                    // Stop commanding: with no HAL there is nothing to command.
+                    self.state = ctl_state::HAL_LOST;
+                }
+                if self.clock == channels::clock::REALTIME && self.state == ctl_state::RUNNING {
+                    // Sleep until shortly before the next sample is due.
+                    let due = last_fb_ns + period;
+                    if now + spin < due {
+                        rt::sleep_until(due - spin, 0);
+                    }
+                } else {
+                    spins += 1;
+                    rt::backoff(spins);
+                }
+                self.push_status(cycle, false);
+                continue;
+            };
+            spins = 0;
+            let start = rt::now_ns();
+            last_fb_ns = start;
+            self.state = ctl_state::RUNNING;
+            self.clock = fb.clock;
+            let skipped = last_tick.is_some_and(|t| fb.tick > t + 1 && fb.epoch == cycle_epoch(cycle));
+            last_tick = Some(fb.tick);
+
+            self.handle_requests(cycle, fb.tick);
+            self.fill_references(cycle);
+            if fb.clock == channels::clock::LOCKSTEP && cycle.starved() {
+                // Lockstep has no deadline: wait for the stream rather than
+                // turning a slow supervisor into a nondeterministic underrun.
+                self.lockstep_waits += 1;
+                let t0 = rt::now_ns();
+                let mut n = 0;
+                while cycle.starved() && rt::now_ns() - t0 < ref_wait_ns && !stop.requested() {
+                    n += 1;
+                    rt::backoff(n);
+                    self.fill_references(cycle);
+                }
+            }
+
+            let mut out = cycle.step(&fb);
+            if let Ok(s) = self.ports.command.loan_uninit() {
+                let _ = s.write_payload(out.command).send();
+            }
+            let end = rt::now_ns();
+
+            let compute = end - start;
+            let since = if last_start == 0 { 0 } else { start - last_start };
+            let lateness = start.saturating_sub(fb.wall_ns);
+            last_start = start;
+            self.timer.add(end, since as f64, compute as f64, lateness as f64);
+            if compute > self.cfg.controller.overrun_ns || skipped {
+                self.timer.overrun();
+                out.telemetry.flags |= channels::tm_flags::OVERRUN;
+            }
+            if out.underrun {
+                self.timer.underrun();
+            }
+            out.telemetry.period_ns = since.min(u32::MAX as u64) as u32;
+            out.telemetry.compute_ns = compute.min(u32::MAX as u64) as u32;
+            out.telemetry.lateness_ns = lateness.min(u32::MAX as u64) as u32;
+            if self.tm.push(out.telemetry).is_err() {
+                self.lost.fetch_add(1, Ordering::Relaxed);
+            }
+            self.tick = fb.tick;
+            self.time_ns = fb.time_ns;
+            self.push_status(cycle, false);
+        }
+        // --- hot path end ---
+    }
+
+    /// Requests take effect here, at a cycle boundary, before the cycle runs.
+    #[inline]
+    fn handle_requests(&mut self, cycle: &mut Cycle, tick: u64) {
+        while let Ok(Some(r)) = self.ports.requests.receive() {
+            self.ack_ok = 1;
+            match r.kind {
+                ctl_req::SWITCH => match Law::from_code(r.law) {
+                    Some(law) => cycle.switch(law, tick),
+                    None => self.ack_ok = 0,
+                },
+                ctl_req::ABORT => cycle.abort(),
+                ctl_req::RESYNC => cycle.resync(),
+                _ => self.ack_ok = 0,
+            }
+            self.ack_seq = r.seq;
+            // The acknowledgement must not wait for the status period.
+            self.last_status_ns = 0;
+        }
+    }
+
+    /// Moves streamed blocks into the ring while it has room; the rest waits in
+    /// the channel (the supervisor never sends more than the ring can take).
+    #[inline]
+    fn fill_references(&mut self, cycle: &mut Cycle) {
+        while cycle.refs.has_room(channels::REF_BLOCK) {
+            match self.ports.reference.receive() {
+                Ok(Some(b)) => {
+                    let _ = cycle.refs.push(&b);
+                }
+                _ => break,
+            }
+        }
+    }
+
+    #[inline]
+    fn push_status(&mut self, cycle: &Cycle, force: bool) {
+        let now = rt::now_ns();
+        if !force && now.saturating_sub(self.last_status_ns) < STATUS_PERIOD_NS {
+            return;
+        }
+        self.last_status_ns = now;
+        let s = ControllerStatus {
+            tick: self.tick,
+            time_ns: self.time_ns,
+            wall_ns: now,
+            pid: self.pid,
+            law: cycle.law().code(),
+            state: self.state,
+            clock: self.clock,
+            ack_seq: self.ack_seq,
+            ack_ok: self.ack_ok,
+            _pad: 0,
+            switch_tick: cycle.switch_tick,
+            job_id: cycle.job_id(),
+            ref_consumed: cycle.refs.consumed(),
+            ref_buffered: cycle.refs.buffered(),
+            ref_rejected: cycle.refs.rejected,
+            job_done: cycle.job_done as u32,
+            epoch: cycle_epoch(cycle),
+            telemetry_lost: self.lost.load(Ordering::Relaxed),
+            lockstep_waits: self.lockstep_waits,
+            total: self.timer.total.to_payload(),
+            last_s: self.timer.recent().to_payload(),
+        };
+        let _ = self.st.push(s);
+    }
+}
+
+fn cycle_epoch(cycle: &Cycle) -> u32 {
+    cycle.epoch().unwrap_or(0)
+}
+
+/// The telemetry thread: packs samples into blocks and publishes them and the
+/// status. It may stall (a logger attaching, the machine busy) without the loop
+/// noticing; if it stalls for seconds the ring fills and samples are counted lost.
+fn publish_telemetry(
+    mut tm: rtrb::Consumer<TelemetrySample>,
+    mut st: rtrb::Consumer<ControllerStatus>,
+    lost: Arc<AtomicU64>,
+) {
+    let mut run = || -> Result<()> {
+        let node = ipc::node("cell-controller-telemetry", false)?;
+        let telemetry: Pub<TelemetryBlock> = ipc::publisher(&node, &channels::TELEMETRY)?;
+        let status: Pub<ControllerStatus> = ipc::publisher(&node, &channels::CONTROLLER_STATUS)?;
+        let mut reported_lost = 0u64;
+        loop {
+            let mut moved = false;
+            while tm.slots() >= 1 {
+                let n = tm.slots().min(TELEMETRY_BLOCK);
+                let Ok(mut sample) = telemetry.loan() else { break };
+                let b: &mut TelemetryBlock = sample.payload_mut();
+                for i in 0..n {
+                    match tm.pop() {
+                        Ok(s) => b.samples[i] = s,
+                        Err(_) => break,
+                    }
+                }
+                b.count = n as u32;
+                b.tick = b.samples[0].tick;
+                b.time_ns = b.samples[0].time_ns;
+                let total_lost = lost.load(Ordering::Relaxed);
+                b.lost = (total_lost - reported_lost).min(u32::MAX as u64) as u32;
+                reported_lost = total_lost;
+                let _ = sample.send();
+                moved = true;
+                if n < TELEMETRY_BLOCK {
+                    break;
+                }
+            }
+            let mut newest = None;
+            while let Ok(s) = st.pop() {
+                newest = Some(s);
+            }
+            if let Some(s) = newest {
+                let _ = status.send_copy(s);
+            }
+            if tm.is_abandoned() && tm.is_empty() && st.is_empty() {
+                return Ok(());
+            }
+            if !moved || tm.slots() < TELEMETRY_BLOCK {
+                std::thread::sleep(std::time::Duration::from_micros(500));
+            }
+        }
+    };
+    if let Err(e) = run() {
+        tracing::error!("telemetry thread: {e:#}");
+    }
+}
+

@@ -1,0 +1,241 @@
+//! The controller's reference ring: what the supervisor streamed ahead, held in
+//! memory allocated once at start.
+//!
+//! Indices are absolute (samples written since start), so the ring can keep
+//! `REF_LOOKBACK` consumed samples for the contour error and the supervisor can
+//! count credits with `ref_consumed`. A block that does not continue the current
+//! job, carries non-finite numbers or leaves the joint range is refused whole and
+//! counted; the loop never acts on it.
+
+use cell_shared::channels::{ref_flags, ReferenceBlock, ReferenceSample, REF_LOOKBACK, REF_RING};
+
+/// Why a block was refused.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Refusal {
+    /// Not enough room: keep it in the channel and try later.
+    Full,
+    /// count is zero or larger than a block.
+    BadCount,
+    /// A sample is non-finite or outside the joint range.
+    Invalid,
+    /// The block does not continue the current job, or belongs to an aborted one.
+    OutOfSequence,
+}
+
+pub struct RefRing {
+    buf: Box<[ReferenceSample]>,
+    /// Samples written since start.
+    written: u64,
+    /// Next sample to consume.
+    consumed: u64,
+    /// Job being written and the next index it expects.
+    job_id: u64,
+    next_index: u64,
+    /// Absolute index of the job's first sample, and its contour section so far.
+    job_lo: u64,
+    contour_lo: Option<u64>,
+    contour_hi: u64,
+    /// Jobs up to this id were aborted: their late blocks are dropped.
+    aborted_upto: u64,
+    q_min_rad: f64,
+    q_max_rad: f64,
+    pub rejected: u64,
+}
+
+impl RefRing {
+    /// `q_min_rad..q_max_rad`: the rotor-side joint range a reference may ask for.
+    pub fn new(q_min_rad: f64, q_max_rad: f64) -> Self {
+        RefRing {
+            buf: vec![ReferenceSample::default(); REF_RING].into_boxed_slice(),
+            written: 0,
+            consumed: 0,
+            job_id: 0,
+            next_index: 0,
+            job_lo: 0,
+            contour_lo: None,
+            contour_hi: 0,
+            aborted_upto: 0,
+            q_min_rad,
+            q_max_rad,
+            rejected: 0,
+        }
+    }
+
+    pub fn buffered(&self) -> u64 {
+        self.written - self.consumed
+    }
+
+    pub fn consumed(&self) -> u64 {
+        self.consumed
+    }
+
+    /// The job most recently written.
+    pub fn job_id(&self) -> u64 {
+        self.job_id
+    }
+
+    /// Room for `n` more samples while keeping the look-back intact.
+    pub fn has_room(&self, n: usize) -> bool {
+        let keep = self.consumed.saturating_sub(REF_LOOKBACK as u64);
+        self.written + n as u64 - keep <= REF_RING as u64
+    }
+
+    /// Appends a block. Never panics on any input.
+    pub fn push(&mut self, b: &ReferenceBlock) -> Result<(), Refusal> {
+        let n = b.count as usize;
+        if n == 0 || n > b.samples.len() {
+            self.rejected += 1;
+            return Err(Refusal::BadCount);
+        }
+        if !self.has_room(n) {
+            return Err(Refusal::Full);
+        }
+        let first = &b.samples[0];
+        let starts_job = first.flags & ref_flags::FIRST != 0 && first.index == 0;
+        let continues = b.job_id == self.job_id && first.index == self.next_index;
+        if b.job_id <= self.aborted_upto || !(starts_job && b.job_id > self.job_id || continues) {
+            self.rejected += 1;
+            return Err(Refusal::OutOfSequence);
+        }
+        for (i, s) in b.samples[..n].iter().enumerate() {
+            if s.index != first.index + i as u64 || !self.valid(s) {
+                self.rejected += 1;
+                return Err(Refusal::Invalid);
+            }
+        }
+        if starts_job {
+            self.job_id = b.job_id;
+            self.job_lo = self.written;
+            self.contour_lo = None;
+        }
+        for s in &b.samples[..n] {
+            if s.flags & ref_flags::CONTOUR != 0 {
+                self.contour_lo.get_or_insert(self.written);
+                self.contour_hi = self.written + 1;
+            }
+            let slot = (self.written % REF_RING as u64) as usize;
+            self.buf[slot] = *s;
+            self.written += 1;
+        }
+        self.next_index = first.index + n as u64;
+        Ok(())
+    }
+
+    fn valid(&self, s: &ReferenceSample) -> bool {
+        let arrays = [s.x_m, s.v_m_s, s.a_m_s2, s.q_rad, s.dq_rad_s, s.ddq_rad_s2];
+        arrays.iter().all(|a| a.iter().all(|x| x.is_finite()))
+            && s.x_m.iter().all(|x| x.abs() < 1.0)
+            && s.q_rad.iter().all(|q| (self.q_min_rad..=self.q_max_rad).contains(q))
+    }
+
+    /// Takes the next sample.
+    #[inline]
+    pub fn pop(&mut self) -> Option<ReferenceSample> {
+        if self.consumed == self.written {
+            return None;
+        }
+        let s = self.buf[(self.consumed % REF_RING as u64) as usize];
+        self.consumed += 1;
+        Some(s)
+    }
+
+    /// Drops everything buffered and refuses the rest of jobs up to `job_id`.
+    pub fn abort(&mut self, job_id: u64) {
+        self.consumed = self.written;
+        self.aborted_upto = self.aborted_upto.max(job_id);
+        self.contour_lo = None;
+    }
+
+    /// The polyline to measure contour error against at the current position:
+    /// the contour section when the last consumed sample is on it, else the job.
+    /// Returns the absolute index range `lo..hi`.
+    #[inline]
+    pub fn curve(&self, on_contour: bool) -> (u64, u64) {
+        let keep = self.consumed.saturating_sub(REF_LOOKBACK as u64);
+        match (on_contour, self.contour_lo) {
+            (true, Some(lo)) => (lo.max(keep), self.contour_hi),
+            _ => (self.job_lo.max(keep), self.written),
+        }
+    }
+
+    /// Position of the sample at absolute index `i` (valid within `curve`).
+    #[inline]
+    pub fn point(&self, i: u64) -> [f64; 3] {
+        self.buf[(i % REF_RING as u64) as usize].x_m
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use cell_shared::channels::REF_BLOCK;
+
+    fn block(job: u64, first: u64, n: usize) -> ReferenceBlock {
+        let mut b = ReferenceBlock { job_id: job, tick: first, count: n as u32, ..Default::default() };
+        for i in 0..n {
+            let s = &mut b.samples[i];
+            s.index = first + i as u64;
+            s.x_m = [s.index as f64 * 1e-6, 0.0, -0.05];
+            s.flags = if s.index == 0 { ref_flags::FIRST } else { ref_flags::CONTOUR };
+        }
+        b
+    }
+
+    #[test]
+    fn streams_in_order_and_counts_credit() {
+        let mut r = RefRing::new(-20.0, 20.0);
+        r.push(&block(1, 0, REF_BLOCK)).unwrap();
+        r.push(&block(1, 64, REF_BLOCK)).unwrap();
+        assert_eq!(r.buffered(), 128);
+        for i in 0..128 {
+            assert_eq!(r.pop().unwrap().index, i);
+        }
+        assert!(r.pop().is_none());
+        assert_eq!(r.consumed(), 128);
+    }
+
+    #[test]
+    fn refuses_garbage() {
+        let mut r = RefRing::new(-20.0, 20.0);
+        assert_eq!(r.push(&block(1, 64, 10)), Err(Refusal::OutOfSequence));
+        let mut b = block(1, 0, 10);
+        b.samples[3].q_rad[1] = f64::NAN;
+        assert_eq!(r.push(&b), Err(Refusal::Invalid));
+        let mut b = block(1, 0, 10);
+        b.samples[3].q_rad[1] = 100.0;
+        assert_eq!(r.push(&b), Err(Refusal::Invalid));
+        let mut b = block(1, 0, 10);
+        b.count = 1000;
+        assert_eq!(r.push(&b), Err(Refusal::BadCount));
+        assert_eq!(r.rejected, 4);
+        assert_eq!(r.buffered(), 0);
+    }
+
+    #[test]
+    fn never_overwrites_unconsumed_or_lookback() {
+        let mut r = RefRing::new(-20.0, 20.0);
+        let mut next = 0;
+        while r.push(&block(1, next, REF_BLOCK)).is_ok() {
+            next += REF_BLOCK as u64;
+        }
+        assert_eq!(r.buffered(), (REF_RING / REF_BLOCK * REF_BLOCK) as u64);
+        for _ in 0..REF_LOOKBACK {
+            r.pop();
+        }
+        assert_eq!(r.push(&block(1, next, REF_BLOCK)), Err(Refusal::Full));
+        for _ in 0..REF_BLOCK {
+            r.pop();
+        }
+        r.push(&block(1, next, REF_BLOCK)).unwrap();
+    }
+
+    #[test]
+    fn abort_drops_late_blocks() {
+        let mut r = RefRing::new(-20.0, 20.0);
+        r.push(&block(1, 0, 10)).unwrap();
+        r.abort(1);
+        assert!(r.pop().is_none());
+        assert_eq!(r.push(&block(1, 10, 10)), Err(Refusal::OutOfSequence));
+        r.push(&block(2, 0, 10)).unwrap();
+    }
+}

@@ -1,0 +1,295 @@
+//! The HAL's tick logic around the plant: command hand-off, the transport
+//! delay line, the watchdog, validation and counters. The process shell only
+//! moves samples between this and the channels.
+//!
+//! Order within tick k: `latch` takes the controller's answer to tick k-1 (the
+//! transport delay line makes it effective `transport_delay_ticks` after its
+//! sample), `feedback` samples the encoders at k, `step` integrates to k+1.
+//! Computing the step right after publishing keeps the next sample ready at its
+//! deadline in realtime mode and lets HAL and controller work in parallel in
+//! lockstep mode.
+
+use crate::plant::Plant;
+use cell_shared::channels::{
+    clock, cmd_flags, fault, hal_req, CurrentCommand, HalFeedback, HalRequest, HalStatus, LoopStats,
+};
+use cell_shared::config::{CellConfig, ClockMode};
+
+const MAX_DELAY: usize = 16;
+
+/// What happened to one received command.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum CommandVerdict {
+    Accepted,
+    /// Non-finite: never applied; the drives fault.
+    Rejected,
+    /// Beyond the peak current: limited and the drives fault.
+    Clamped,
+}
+
+#[derive(Debug, Default, Clone, Copy)]
+pub struct Counters {
+    pub late_commands: u64,
+    pub missed_commands: u64,
+    pub rejected_commands: u64,
+    pub clamped_commands: u64,
+    pub late_ticks: u64,
+}
+
+pub struct Hal {
+    pub plant: Plant,
+    clock: ClockMode,
+    period_ns: u64,
+    period_s: f64,
+    peak_a: f64,
+    timeout_ticks: u32,
+    /// Commands on their way to the drives, oldest first.
+    delay: [[f64; 3]; MAX_DELAY],
+    delay_len: usize,
+    delay_head: usize,
+    /// Newest command received since the last latch.
+    pending: Option<CurrentCommand>,
+    ticks_without_command: u32,
+    tick: u64,
+    epoch: u32,
+    /// HAL-level fault (timeout, invalid command); plant faults come from the plant.
+    fault: u32,
+    ack_seq: u64,
+    pub counters: Counters,
+}
+
+impl Hal {
+    pub fn new(cfg: &CellConfig, plant: Plant, clock: ClockMode) -> Self {
+        Hal {
+            plant,
+            clock,
+            period_ns: cfg.period_ns(),
+            period_s: cfg.period_s(),
+            peak_a: cfg.drive.peak_current_a,
+            timeout_ticks: cfg.drive.command_timeout_ticks,
+            delay: [[0.0; 3]; MAX_DELAY],
+            delay_len: (cfg.drive.transport_delay_ticks as usize).clamp(1, MAX_DELAY),
+            delay_head: 0,
+            pending: None,
+            ticks_without_command: 0,
+            tick: 0,
+            epoch: 0,
+            fault: fault::NONE,
+            ack_seq: 0,
+            counters: Counters::default(),
+        }
+    }
+
+    pub fn tick(&self) -> u64 {
+        self.tick
+    }
+
+    pub fn fault(&self) -> u32 {
+        if self.fault != fault::NONE { self.fault } else { self.plant.fault() }
+    }
+
+    /// Offers a received command; the newest one wins at the next latch.
+    pub fn on_command(&mut self, cmd: &CurrentCommand) -> CommandVerdict {
+        if !cmd.iq_a.iter().all(|x| x.is_finite()) {
+            self.counters.rejected_commands += 1;
+            self.trip(fault::INVALID_COMMAND);
+            return CommandVerdict::Rejected;
+        }
+        let mut verdict = CommandVerdict::Accepted;
+        let mut c = *cmd;
+        if c.iq_a.iter().any(|x| x.abs() > self.peak_a) {
+            for x in &mut c.iq_a {
+                *x = x.clamp(-self.peak_a, self.peak_a);
+            }
+            self.counters.clamped_commands += 1;
+            self.trip(fault::INVALID_COMMAND);
+            verdict = CommandVerdict::Clamped;
+        }
+        if c.flags & cmd_flags::RESET_PLANT != 0 && self.clock == ClockMode::Lockstep {
+            self.reset_plant();
+        }
+        self.pending = Some(c);
+        verdict
+    }
+
+    /// Has the controller answered the feedback of tick `k`?
+    pub fn answered(&self, k: u64) -> bool {
+        self.pending.is_some_and(|c| c.tick >= k)
+    }
+
+    /// Tick boundary: the newest command enters the delay line, the oldest one
+    /// reaches the drives. Realtime: a missing answer is counted, and too many
+    /// in a row trip the watchdog.
+    pub fn latch(&mut self) {
+        let expected = self.tick.saturating_sub(1);
+        let next = match self.pending.take() {
+            Some(c) => {
+                if c.tick < expected {
+                    self.counters.late_commands += 1;
+                }
+                self.ticks_without_command = 0;
+                c.iq_a
+            }
+            None => {
+                if self.tick > 0 {
+                    self.counters.missed_commands += 1;
+                    self.ticks_without_command = self.ticks_without_command.saturating_add(1);
+                }
+                if self.clock == ClockMode::Realtime
+                    && self.ticks_without_command >= self.timeout_ticks
+                    && self.plant.enabled()
+                {
+                    self.trip(fault::CONTROLLER_TIMEOUT);
+                }
+                // Hold the last set-point until the watchdog decides.
+                self.delay[(self.delay_head + self.delay_len - 1) % self.delay_len]
+            }
+        };
+        self.delay[self.delay_head] = next;
+        self.delay_head = (self.delay_head + 1) % self.delay_len;
+    }
+
+    /// The encoder sample of the current tick.
+    pub fn feedback(&self, wall_ns: u64) -> HalFeedback {
+        HalFeedback {
+            tick: self.tick,
+            time_ns: self.tick * self.period_ns,
+            wall_ns,
+            counts: self.plant.encoder_counts(),
+            current_a: self.plant.current_a(),
+            drives_enabled: self.plant.enabled() as u32,
+            fault: self.fault(),
+            epoch: self.epoch,
+            clock: self.clock.code(),
+        }
+    }
+
+    /// Integrates the plant to the next tick with the command at the head of the line.
+    pub fn step(&mut self) {
+        let iq = if self.plant.enabled() { self.delay[self.delay_head] } else { [0.0; 3] };
+        self.plant.step(iq, self.period_s);
+        self.tick += 1;
+    }
+
+    /// Lockstep: the controller did not answer in time.
+    pub fn controller_timeout(&mut self) {
+        self.ticks_without_command = self.ticks_without_command.saturating_add(1);
+        self.trip(fault::CONTROLLER_TIMEOUT);
+    }
+
+    pub fn on_request(&mut self, req: &HalRequest) {
+        match req.kind {
+            hal_req::ENABLE => {
+                self.fault = fault::NONE;
+                self.plant.clear_fault();
+                self.clear_line();
+                self.ticks_without_command = 0;
+                self.plant.set_enabled(true);
+            }
+            hal_req::DISABLE => self.plant.set_enabled(false),
+            _ => return,
+        }
+        self.ack_seq = req.seq;
+    }
+
+    pub fn status(&self, wall_ns: u64, pid: u32, total: LoopStats, last_s: LoopStats) -> HalStatus {
+        let theta = self.plant.theta_rad();
+        HalStatus {
+            tick: self.tick,
+            time_ns: self.tick * self.period_ns,
+            wall_ns,
+            pid,
+            clock: self.clock.code(),
+            drives_enabled: self.plant.enabled() as u32,
+            fault: self.fault(),
+            ack_seq: self.ack_seq,
+            late_commands: self.counters.late_commands,
+            missed_commands: self.counters.missed_commands,
+            rejected_commands: self.counters.rejected_commands,
+            clamped_commands: self.counters.clamped_commands,
+            late_ticks: self.counters.late_ticks,
+            epoch: self.epoch,
+            _pad: 0,
+            current_a: self.plant.current_a(),
+            i2t_fraction: self.plant.i2t_fraction(),
+            theta_rad: theta,
+            total,
+            last_s,
+        }
+    }
+
+    fn trip(&mut self, code: u32) {
+        if self.fault == fault::NONE {
+            self.fault = code;
+        }
+        self.plant.set_enabled(false);
+        self.clear_line();
+    }
+
+    fn clear_line(&mut self) {
+        self.delay = [[0.0; 3]; MAX_DELAY];
+    }
+
+    fn reset_plant(&mut self) {
+        self.plant.reset();
+        self.clear_line();
+        self.epoch = self.epoch.wrapping_add(1);
+    }
+
+    pub fn is_lockstep(&self) -> bool {
+        self.clock.code() == clock::LOCKSTEP
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn hal(clock: ClockMode) -> Hal {
+        let cfg = CellConfig::load(std::path::Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../../config/cell.toml"))).unwrap();
+        let mut h = Hal::new(&cfg, Plant::new(&cfg).unwrap(), clock);
+        h.on_request(&HalRequest { tick: 0, time_ns: 0, seq: 1, kind: hal_req::ENABLE, _pad: 0 });
+        h
+    }
+
+    fn cmd(tick: u64, iq: f64) -> CurrentCommand {
+        CurrentCommand { tick, time_ns: 0, iq_a: [iq; 3], flags: 0, epoch: 0 }
+    }
+
+    #[test]
+    fn watchdog_disables_after_timeout_ticks() {
+        let mut h = hal(ClockMode::Realtime);
+        for k in 0..25u64 {
+            h.latch();
+            let _ = h.feedback(0);
+            if k < 3 {
+                h.on_command(&cmd(k, 0.0));
+            }
+            h.step();
+        }
+        assert_eq!(h.fault(), fault::CONTROLLER_TIMEOUT);
+        assert!(!h.plant.enabled());
+    }
+
+    #[test]
+    fn non_finite_is_never_applied() {
+        let mut h = hal(ClockMode::Lockstep);
+        assert_eq!(h.on_command(&cmd(0, f64::NAN)), CommandVerdict::Rejected);
+        assert_eq!(h.fault(), fault::INVALID_COMMAND);
+        assert!(!h.plant.enabled());
+        assert_eq!(h.on_command(&cmd(0, 1e6)), CommandVerdict::Clamped);
+        assert_eq!(h.counters.rejected_commands, 1);
+        assert_eq!(h.counters.clamped_commands, 1);
+    }
+
+    #[test]
+    fn late_commands_are_counted() {
+        let mut h = hal(ClockMode::Realtime);
+        h.latch();
+        h.step();
+        h.step();
+        h.on_command(&cmd(0, 0.0));
+        h.latch();
+        assert_eq!(h.counters.late_commands, 1);
+    }
+}
