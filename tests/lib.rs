@@ -1,1 +1,207 @@
+//! Harness for end-to-end tests: start the real binaries in their own iceoryx2
+//! domain, in lockstep, talk to them with the real `cellctl`.
+//!
+//! Cells are serialised across test processes with a file lock: two spinning
+//! cells on two cores would make each other's timing meaningless.
 
+use std::fs::File;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Output, Stdio};
+use std::sync::OnceLock;
+use std::time::{Duration, Instant};
+
+pub fn repo() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).parent().expect("tests/ sits in the repository").to_path_buf()
+}
+
+/// The release binaries, built once per test process (a no-op when up to date).
+pub fn bin_dir() -> PathBuf {
+    static BUILT: OnceLock<PathBuf> = OnceLock::new();
+    BUILT
+        .get_or_init(|| {
+            if let Some(d) = std::env::var_os("CELL_BIN_DIR") {
+                return PathBuf::from(d);
+            }
+            let status = Command::new(env!("CARGO"))
+                .args(["build", "--release", "--quiet", "--bins"])
+                .current_dir(repo())
+                .status()
+                .expect("cargo runs");
+            assert!(status.success(), "building the release binaries failed");
+            repo().join("target/release")
+        })
+        .clone()
+}
+
+/// Holds the machine-wide lock for cells under test.
+pub struct CellLock(#[allow(dead_code)] File);
+
+pub fn lock() -> CellLock {
+    let f = File::create(std::env::temp_dir().join("microfactory-cell-tests.lock")).expect("lock file");
+    // SAFETY: flock on a valid descriptor; blocks until the other test's cell is gone.
+    unsafe { libc::flock(std::os::fd::AsRawFd::as_raw_fd(&f), libc::LOCK_EX) };
+    CellLock(f)
+}
+
+pub struct Cell {
+    pub domain: String,
+    pub dir: PathBuf,
+    pub config: PathBuf,
+    children: Vec<(String, Child)>,
+    _lock: CellLock,
+}
+
+#[derive(Clone, Debug)]
+pub struct Options {
+    pub clock: &'static str,
+    pub controller: &'static str,
+    /// Replacements applied to config/cell.toml, as (from, to).
+    pub config_edits: Vec<(String, String)>,
+}
+
+impl Default for Options {
+    fn default() -> Self {
+        Options { clock: "--lockstep", controller: "ijc", config_edits: Vec::new() }
+    }
+}
+
+impl Cell {
+    pub fn start(name: &str) -> Cell {
+        Self::start_with(name, Options::default())
+    }
+
+    pub fn start_with(name: &str, opts: Options) -> Cell {
+        let lock = lock();
+        let bin = bin_dir();
+        let domain = format!("t{}{}", std::process::id() % 100_000, name).chars().take(32).collect::<String>();
+        let dir = std::env::temp_dir().join(format!("cell-test-{domain}"));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).expect("test dir");
+        let mut text = std::fs::read_to_string(repo().join("config/cell.toml")).expect("config");
+        for (from, to) in &opts.config_edits {
+            assert!(text.contains(from.as_str()), "config has no '{from}'");
+            text = text.replace(from.as_str(), to);
+        }
+        let config = dir.join("cell.toml");
+        std::fs::write(&config, text).expect("write config");
+        let mut cell = Cell { domain, dir, config, children: Vec::new(), _lock: lock };
+        cell.down_resources();
+        cell.spawn("cell-hal", &[opts.clock]);
+        cell.spawn("cell-controller", &["--controller", opts.controller]);
+        cell.spawn("cell-supervisor", &[]);
+        let _ = bin;
+        cell.wait_up();
+        cell
+    }
+
+    pub fn spawn(&mut self, name: &str, args: &[&str]) {
+        let log = File::create(self.dir.join(format!("{name}.log"))).expect("log");
+        let child = Command::new(bin_dir().join(name))
+            .arg("--config")
+            .arg(&self.config)
+            .args(args)
+            .env("CELL_DOMAIN", &self.domain)
+            .env("RUST_LOG", "info")
+            .stdout(log.try_clone().expect("log"))
+            .stderr(log)
+            .spawn()
+            .unwrap_or_else(|e| panic!("cannot start {name}: {e}"));
+        self.children.push((name.to_string(), child));
+    }
+
+    /// Kills one process with a signal (SIGKILL for crash tests).
+    pub fn kill(&mut self, name: &str, signal: i32) {
+        for (n, c) in &mut self.children {
+            if n == name {
+                // SAFETY: sending a signal to our own child.
+                unsafe { libc::kill(c.id() as i32, signal) };
+                if signal == libc::SIGKILL || signal == libc::SIGTERM {
+                    let _ = c.wait();
+                }
+            }
+        }
+        if signal == libc::SIGKILL || signal == libc::SIGTERM {
+            self.children.retain(|(n, _)| n != name);
+        }
+    }
+
+    pub fn log(&self, name: &str) -> String {
+        std::fs::read_to_string(self.dir.join(format!("{name}.log"))).unwrap_or_default()
+    }
+
+    pub fn cellctl(&self, args: &[&str]) -> Output {
+        Command::new(bin_dir().join("cellctl"))
+            .args(args)
+            .env("CELL_DOMAIN", &self.domain)
+            .stdin(Stdio::null())
+            .output()
+            .expect("cellctl runs")
+    }
+
+    /// Runs cellctl, asserts success, parses its stdout as JSON.
+    pub fn json(&self, args: &[&str]) -> serde_json::Value {
+        let out = self.cellctl(args);
+        assert!(
+            out.status.success(),
+            "cellctl {args:?} failed: {}\n{}",
+            String::from_utf8_lossy(&out.stderr),
+            self.logs()
+        );
+        serde_json::from_slice(&out.stdout)
+            .unwrap_or_else(|e| panic!("cellctl {args:?}: not JSON ({e}): {}", String::from_utf8_lossy(&out.stdout)))
+    }
+
+    pub fn logs(&self) -> String {
+        ["cell-hal", "cell-controller", "cell-supervisor"]
+            .iter()
+            .map(|n| format!("--- {n} ---\n{}", self.log(n)))
+            .collect::<Vec<_>>()
+            .join("\n")
+    }
+
+    /// Waits until the supervisor sees a healthy cell with the drives on.
+    pub fn wait_up(&self) {
+        let t0 = Instant::now();
+        loop {
+            let out = self.cellctl(&["status", "--json"]);
+            if out.status.success() {
+                let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap_or_default();
+                if v["hal"]["drives_enabled"] == true && v["processes"]["controller"] == true && v["tick"].as_u64() > Some(0) {
+                    return;
+                }
+            }
+            assert!(t0.elapsed() < Duration::from_secs(30), "cell did not come up:\n{}", self.logs());
+            std::thread::sleep(Duration::from_millis(100));
+        }
+    }
+
+    pub fn status(&self) -> serde_json::Value {
+        self.json(&["status", "--json"])
+    }
+
+    fn down_resources(&self) {
+        let _ = Command::new(repo().join("scripts/down.sh"))
+            .arg("--quiet")
+            .env("CELL_DOMAIN", &self.domain)
+            .env("CELL_RUN_DIR", &self.dir)
+            .status();
+    }
+}
+
+impl Drop for Cell {
+    fn drop(&mut self) {
+        for (_, c) in &mut self.children {
+            // SAFETY: signalling our own children.
+            unsafe { libc::kill(c.id() as i32, libc::SIGTERM) };
+        }
+        let t0 = Instant::now();
+        for (_, c) in &mut self.children {
+            while c.try_wait().ok().flatten().is_none() && t0.elapsed() < Duration::from_secs(5) {
+                std::thread::sleep(Duration::from_millis(20));
+            }
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+        self.down_resources();
+    }
+}

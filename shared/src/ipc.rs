@@ -161,3 +161,82 @@ pub fn port_counts<T: Payload + Debug + ZeroCopySend>(node: &CellNode, spec: &Sp
     let d = f.dynamic_config();
     Some((d.number_of_publishers(), d.number_of_subscribers()))
 }
+
+pub type RpcServer = iceoryx2::port::server::Server<ipc::Service, [u8], (), [u8], ()>;
+pub type RpcActive = iceoryx2::active_request::ActiveRequest<ipc::Service, [u8], (), [u8], ()>;
+
+fn rpc_factory(
+    node: &CellNode,
+    create: bool,
+) -> Result<iceoryx2::service::port_factory::request_response::PortFactory<ipc::Service, [u8], (), [u8], ()>, IpcError> {
+    let name = ServiceName::new(crate::channels::RPC)
+        .map_err(|e| IpcError::Service { channel: crate::channels::RPC.into(), detail: format!("{e:?}") })?;
+    let b = node
+        .service_builder(&name)
+        .request_response::<[u8], [u8]>()
+        .max_clients(16)
+        .max_servers(1)
+        .max_active_requests_per_client(4)
+        .max_response_buffer_size(4)
+        .max_nodes(24);
+    let fail = |d: String| IpcError::Service { channel: crate::channels::RPC.into(), detail: d };
+    if create {
+        b.open_or_create().map_err(|e| fail(format!("{e:?}")))
+    } else {
+        b.open().map_err(|e| fail(format!("{e:?}")))
+    }
+}
+
+/// The supervisor's end of the operator RPC.
+pub fn rpc_server(node: &CellNode) -> Result<RpcServer, IpcError> {
+    rpc_factory(node, true)?
+        .server_builder()
+        .initial_max_slice_len(4096)
+        .allocation_strategy(AllocationStrategy::PowerOfTwo)
+        .create()
+        .map_err(|e| IpcError::Port { port: "server", channel: crate::channels::RPC.into(), detail: format!("{e:?}") })
+}
+
+/// Answers one request with encoded bytes.
+pub fn respond(req: &RpcActive, bytes: &[u8]) -> Result<(), IpcError> {
+    let err = |d: String| IpcError::Port { port: "server", channel: crate::channels::RPC.into(), detail: d };
+    let r = req.loan_slice_uninit(bytes.len()).map_err(|e| err(format!("{e:?}")))?;
+    r.write_from_slice(bytes).send().map_err(|e| err(format!("{e:?}")))
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum CallError {
+    #[error("no cell is running in domain '{0}' (start one with scripts/up.sh)")]
+    NoCell(String),
+    #[error("the supervisor of domain '{0}' did not answer within {1:?}")]
+    Timeout(String, std::time::Duration),
+    #[error(transparent)]
+    Ipc(#[from] IpcError),
+}
+
+/// Sends one request to the supervisor and waits for its answer.
+pub fn call(node: &CellNode, bytes: &[u8], timeout: std::time::Duration) -> Result<Vec<u8>, CallError> {
+    let domain = domain()?;
+    let factory = rpc_factory(node, false).map_err(|_| CallError::NoCell(domain.clone()))?;
+    if factory.dynamic_config().number_of_servers() == 0 {
+        return Err(CallError::NoCell(domain));
+    }
+    let err = |d: String| IpcError::Port { port: "client", channel: crate::channels::RPC.into(), detail: d };
+    let client = factory
+        .client_builder()
+        .initial_max_slice_len(bytes.len().max(1))
+        .create()
+        .map_err(|e| err(format!("{e:?}")))?;
+    let req = client.loan_slice_uninit(bytes.len()).map_err(|e| err(format!("{e:?}")))?;
+    let pending = req.write_from_slice(bytes).send().map_err(|e| err(format!("{e:?}")))?;
+    let t0 = std::time::Instant::now();
+    loop {
+        if let Some(r) = pending.receive().map_err(|e| err(format!("{e:?}")))? {
+            return Ok(r.payload().to_vec());
+        }
+        if t0.elapsed() > timeout {
+            return Err(CallError::Timeout(domain, timeout));
+        }
+        std::thread::sleep(std::time::Duration::from_millis(1));
+    }
+}

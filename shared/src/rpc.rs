@@ -175,8 +175,7 @@ pub struct JobSummary {
     pub overruns: u64,
     pub underruns: u64,
     pub telemetry_lost: u64,
-    pub first_tick: u64,
-    pub last_tick: u64,
+    /// Job ticks whose telemetry never arrived.
     pub ticks_missing: u64,
     pub switches: u64,
     pub duration_s: f64,

@@ -1,1 +1,276 @@
-fn main() {}
+//! cellctl: the operator's command line for a running cell.
+//!
+//! Every command talks to the supervisor over the cell's RPC service in the
+//! domain `CELL_DOMAIN` (default `cell`). Exit codes: 0 done, 1 the cell refused
+//! or the command failed, 2 bad usage, 3 no cell to talk to.
+
+mod output;
+
+use anyhow::{anyhow, bail, Context, Result};
+use cell_shared::channels;
+use cell_shared::ipc::{self, CallError, CellNode};
+use cell_shared::rpc::{self, JobReport, Request, Response, RunRequest};
+use clap::{Parser, Subcommand, ValueEnum};
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::{Duration, Instant};
+
+#[derive(Parser, Debug)]
+#[command(name = "cellctl", version, about = "Operate the microfactory cell")]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand, Debug)]
+enum Cmd {
+    /// Processes, state, clock, controller, drives and loop timing.
+    Status {
+        #[arg(long)]
+        json: bool,
+    },
+    /// Start a job: the default spiral, or a point-set file.
+    Run {
+        /// Control law for the job: ijc or cc.
+        #[arg(long)]
+        controller: Option<String>,
+        /// Tangential feed [m/s].
+        #[arg(long)]
+        feed: Option<f64>,
+        /// Point set: CSV x,y,z or whitespace-separated x y z.
+        #[arg(long)]
+        trajectory: Option<PathBuf>,
+        /// Units of the point-set file.
+        #[arg(long, value_enum, default_value_t = Units::M)]
+        units: Units,
+        /// Start ~1 mm off the path at full feed (convergence experiments).
+        #[arg(long)]
+        offset_start: bool,
+        /// Return when the job is done and print its summary.
+        #[arg(long)]
+        wait: bool,
+        /// With --wait: give up after this many seconds.
+        #[arg(long, default_value_t = 900.0)]
+        timeout: f64,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Progress or summary of a job.
+    Job {
+        job_id: u64,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Switch the running controller's law; returns when it took effect.
+    Switch {
+        /// ijc or cc.
+        controller: String,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Enable the drives (clears a fault once its cause is gone).
+    Enable,
+    /// Disable the drives (the holding brakes engage).
+    Disable,
+    /// Stop the running job; the controller holds position.
+    Abort,
+    /// The cell's live channels.
+    Services {
+        #[arg(long)]
+        json: bool,
+    },
+    /// Every channel's layout, generated from the payload types.
+    Schema {
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+enum Units {
+    M,
+    Mm,
+}
+
+/// A failure with its exit code.
+struct Failure {
+    code: u8,
+    error: anyhow::Error,
+}
+
+impl From<anyhow::Error> for Failure {
+    fn from(error: anyhow::Error) -> Self {
+        let code = if error.downcast_ref::<CallError>().is_some_and(|e| matches!(e, CallError::NoCell(_))) { 3 } else { 1 };
+        Failure { code, error }
+    }
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    match run(cli.cmd) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(f) => {
+            eprintln!("cellctl: error: {:#}", f.error);
+            ExitCode::from(f.code)
+        }
+    }
+}
+
+fn run(cmd: Cmd) -> Result<(), Failure> {
+    match cmd {
+        Cmd::Schema { json } => output::schema(json),
+        Cmd::Services { json } => services(json),
+        Cmd::Status { json } => {
+            let node = node()?;
+            match call(&node, &Request::Status)? {
+                Response::Status(s) => output::status(&s, json),
+                other => unexpected(other),
+            }
+        }
+        Cmd::Run { controller, feed, trajectory, units, offset_start, wait, timeout, json } => {
+            if let Some(f) = feed {
+                if !f.is_finite() || f <= 0.0 {
+                    return Err(anyhow!("--feed {f}: the feed must be a positive number of m/s").into());
+                }
+            }
+            let trajectory = match trajectory {
+                Some(p) => Some(
+                    std::fs::canonicalize(&p)
+                        .with_context(|| format!("trajectory file {}", p.display()))?
+                        .to_string_lossy()
+                        .into_owned(),
+                ),
+                None => None,
+            };
+            let req = RunRequest { controller, feed_m_s: feed, trajectory, units_mm: matches!(units, Units::Mm), offset_start };
+            let node = node()?;
+            let (job_id, samples, notes) = match call(&node, &Request::Run(req))? {
+                Response::Started { job_id, samples, notes } => (job_id, samples, notes),
+                Response::Error(e) => return Err(anyhow!("{e}").into()),
+                other => return unexpected(other),
+            };
+            for n in &notes {
+                eprintln!("cellctl: note: {n}");
+            }
+            if !wait {
+                if json {
+                    println!("{}", serde_json::json!({"job_id": job_id, "samples": samples, "notes": notes}));
+                } else {
+                    println!("job {job_id} started ({samples} reference samples); `cellctl job {job_id}` shows progress");
+                }
+                return Ok(());
+            }
+            let report = wait_for(&node, job_id, Duration::from_secs_f64(timeout.max(0.0)))?;
+            output::job(&report, json)
+        }
+        Cmd::Job { job_id, json } => {
+            let node = node()?;
+            match call(&node, &Request::Job { job_id })? {
+                Response::Job(r) => output::job(&r, json),
+                Response::Error(e) => Err(anyhow!("{e}").into()),
+                other => unexpected(other),
+            }
+        }
+        Cmd::Switch { controller, json } => {
+            if controller.parse::<cell_shared::config::Law>().is_err() {
+                return Err(Failure {
+                    code: 2,
+                    error: anyhow!("unknown controller '{controller}' (valid: {})", cell_shared::config::Law::NAMES),
+                });
+            }
+            let node = node()?;
+            match call(&node, &Request::Switch { controller })? {
+                Response::Switched { controller, tick } => {
+                    if json {
+                        println!("{}", serde_json::json!({"controller": controller, "tick": tick}));
+                    } else {
+                        println!("switched to {controller} at tick {tick}");
+                    }
+                    Ok(())
+                }
+                Response::Error(e) => Err(anyhow!("{e}").into()),
+                other => unexpected(other),
+            }
+        }
+        Cmd::Enable => simple(Request::Enable),
+        Cmd::Disable => simple(Request::Disable),
+        Cmd::Abort => simple(Request::Abort),
+    }
+}
+
+fn node() -> Result<CellNode> {
+    Ok(ipc::node(&format!("cellctl-{}", std::process::id()), true)?)
+}
+
+fn call(node: &CellNode, req: &Request) -> Result<Response> {
+    let bytes = rpc::encode(req)?;
+    let answer = ipc::call(node, &bytes, Duration::from_secs(10))?;
+    Ok(rpc::decode(&answer)?)
+}
+
+fn simple(req: Request) -> Result<(), Failure> {
+    let node = node()?;
+    match call(&node, &req)? {
+        Response::Done(msg) => {
+            println!("{msg}");
+            Ok(())
+        }
+        Response::Error(e) => Err(anyhow!("{e}").into()),
+        other => unexpected(other),
+    }
+}
+
+fn unexpected(r: Response) -> Result<(), Failure> {
+    Err(anyhow!("unexpected answer from the supervisor: {r:?}").into())
+}
+
+fn wait_for(node: &CellNode, job_id: u64, timeout: Duration) -> Result<JobReport> {
+    let t0 = Instant::now();
+    loop {
+        match call(node, &Request::Job { job_id })? {
+            Response::Job(r) if r.finished => return Ok(r),
+            Response::Job(_) => {}
+            Response::Error(e) => bail!("{e}"),
+            other => bail!("unexpected answer from the supervisor: {other:?}"),
+        }
+        if t0.elapsed() > timeout {
+            bail!("job {job_id} not done after {:.0} s (it keeps running; `cellctl abort` stops it)", timeout.as_secs_f64());
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+fn services(json: bool) -> Result<(), Failure> {
+    let domain = ipc::domain().map_err(anyhow::Error::from)?;
+    let live = ipc::list_services(&domain).map_err(anyhow::Error::from)?;
+    if live.is_empty() {
+        return Err(Failure { code: 3, error: anyhow!("no cell is running in domain '{domain}' (no live services)") });
+    }
+    let node = node()?;
+    let counts = port_counts(&node);
+    output::services(&domain, &live, &counts, json)
+}
+
+/// (name, publishers, subscribers) of every contract channel that exists.
+fn port_counts(node: &CellNode) -> Vec<(&'static str, usize, usize)> {
+    let mut out = Vec::new();
+    macro_rules! count {
+        ($($spec:expr),*) => {$(
+            if let Some((p, s)) = ipc::port_counts(node, &$spec) {
+                out.push(($spec.name, p, s));
+            }
+        )*};
+    }
+    count!(
+        channels::FEEDBACK,
+        channels::COMMAND,
+        channels::REFERENCE,
+        channels::TELEMETRY,
+        channels::CONTROLLER_STATUS,
+        channels::HAL_STATUS,
+        channels::HAL_REQUEST,
+        channels::CONTROLLER_REQUEST,
+        channels::SUPERVISOR_STATE
+    );
+    out
+}

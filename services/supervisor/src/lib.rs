@@ -3,6 +3,7 @@
 
 pub mod job;
 pub mod machine;
+pub mod plan;
 pub mod points;
 pub mod stats;
 pub mod trajectory;

@@ -1,1 +1,549 @@
-fn main() {}
+//! cell-supervisor: jobs, the cell's state machine and the operator's commands.
+//!
+//! Story: parse args, load config, open channels and the RPC server, then every
+//! millisecond: read health, record telemetry, stream references ahead of the
+//! controller, advance the state machine, answer operator requests. Nothing here
+//! is on the 20 kHz path; the controller never waits for this process (except in
+//! lockstep, where the clock is virtual).
+
+use anyhow::Result;
+use cell_shared::channels::{
+    self, ctl_req, hal_req, segment, ControllerRequest, ControllerStatus, HalRequest, HalStatus, ReferenceBlock,
+    ReferenceSample, SupervisorState, TelemetryBlock, REF_BLOCK, REF_IN_FLIGHT,
+};
+use cell_shared::config::{CellConfig, ClockMode, Law};
+use cell_shared::ipc::{self, Pub, RpcActive, RpcServer, Sub};
+use cell_shared::kinematics::Delta;
+use cell_shared::rpc::{self, CellState, CellStatus, HalInfo, JobReport, Processes, Request, Response, RunRequest};
+use cell_supervisor::machine::{Health, Machine};
+use cell_supervisor::plan::{self, Planned};
+use cell_supervisor::stats::JobRecorder;
+use clap::Parser;
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::{Duration, Instant};
+
+/// A process whose status is older than this is taken as dead.
+const ALIVE_WINDOW: Duration = Duration::from_millis(500);
+/// How long a controller request may wait for its acknowledgement.
+const ACK_TIMEOUT: Duration = Duration::from_secs(2);
+const CYCLE: Duration = Duration::from_millis(1);
+const STATE_PERIOD: Duration = Duration::from_millis(50);
+/// Finished job reports kept for `cellctl run --wait` and `cellctl job`.
+const KEEP_REPORTS: usize = 32;
+
+#[derive(Parser, Debug)]
+#[command(name = "cell-supervisor", version, about = "Jobs, state machine and operator commands of the cell")]
+struct Args {
+    /// Cell config file.
+    #[arg(long, default_value_os_t = CellConfig::default_path())]
+    config: PathBuf,
+    /// Do not enable the drives when the cell first comes up healthy.
+    #[arg(long)]
+    no_auto_enable: bool,
+}
+
+struct Ports {
+    reference: Pub<ReferenceBlock>,
+    hal_req: Pub<HalRequest>,
+    ctl_req: Pub<ControllerRequest>,
+    state: Pub<SupervisorState>,
+    telemetry: Sub<TelemetryBlock>,
+    ctl_status: Sub<ControllerStatus>,
+    hal_status: Sub<HalStatus>,
+    rpc: RpcServer,
+}
+
+/// A job being streamed.
+struct Running {
+    planned: Planned,
+    recorder: JobRecorder,
+    sent: usize,
+    consumed_base: u64,
+}
+
+/// A job waiting for the controller to confirm the requested law.
+struct Starting {
+    planned: Planned,
+    seq: u64,
+    since: Instant,
+}
+
+struct PendingSwitch {
+    seq: u64,
+    law: Law,
+    reply: RpcActive,
+    since: Instant,
+}
+
+struct Supervisor {
+    cfg: CellConfig,
+    delta: Delta,
+    ports: Ports,
+    machine: Machine,
+    hal: Option<(HalStatus, Instant)>,
+    ctl: Option<(ControllerStatus, Instant)>,
+    last_x_m: Option<[f64; 3]>,
+    running: Option<Running>,
+    starting: Option<Starting>,
+    switches: Vec<PendingSwitch>,
+    reports: BTreeMap<u64, JobReport>,
+    seq: u64,
+    next_job: u64,
+    auto_enable: bool,
+    requests_rejected: u64,
+    last_state_pub: Instant,
+}
+
+fn main() -> ExitCode {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into());
+    tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
+    match run(Args::parse()) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("cell-supervisor: error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn run(args: Args) -> Result<()> {
+    let cfg = CellConfig::load(&args.config)?;
+    let node = ipc::node("cell-supervisor", true)?;
+    let ports = Ports {
+        reference: ipc::publisher(&node, &channels::REFERENCE)?,
+        hal_req: ipc::publisher(&node, &channels::HAL_REQUEST)?,
+        ctl_req: ipc::publisher(&node, &channels::CONTROLLER_REQUEST)?,
+        state: ipc::publisher(&node, &channels::SUPERVISOR_STATE)?,
+        telemetry: ipc::subscriber(&node, &channels::TELEMETRY, None)?,
+        ctl_status: ipc::subscriber(&node, &channels::CONTROLLER_STATUS, None)?,
+        hal_status: ipc::subscriber(&node, &channels::HAL_STATUS, None)?,
+        rpc: ipc::rpc_server(&node)?,
+    };
+    tracing::info!(domain = %ipc::domain()?, "cell-supervisor up");
+    let mut sup = Supervisor {
+        delta: Delta::new(&cfg.geometry),
+        cfg,
+        ports,
+        machine: Machine::default(),
+        hal: None,
+        ctl: None,
+        last_x_m: None,
+        running: None,
+        starting: None,
+        switches: Vec::new(),
+        reports: BTreeMap::new(),
+        seq: seed_seq(),
+        next_job: 1,
+        auto_enable: !args.no_auto_enable,
+        requests_rejected: 0,
+        last_state_pub: Instant::now(),
+    };
+    while node.wait(CYCLE).is_ok() {
+        sup.cycle();
+    }
+    tracing::info!("cell-supervisor stopped");
+    Ok(())
+}
+
+/// Request sequence numbers start from the clock so that a restarted supervisor
+/// never reuses one the controller already acknowledged.
+fn seed_seq() -> u64 {
+    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(1, |d| d.as_micros() as u64)
+}
+
+impl Supervisor {
+    fn cycle(&mut self) {
+        self.read_status();
+        let health = self.health();
+        if self.machine.update(&health) {
+            tracing::warn!(reason = %self.machine.reason, "cell fault");
+            self.fail_job(&format!("fault: {}", self.machine.reason));
+        }
+        if self.auto_enable && health.problem().is_none() {
+            if !health.drives_enabled {
+                self.hal_request(hal_req::ENABLE);
+                tracing::info!("cell healthy: drives enabled");
+            }
+            self.auto_enable = false;
+        }
+        self.record_telemetry();
+        self.start_when_acknowledged();
+        self.stream();
+        self.answer_switches();
+        self.serve();
+        self.publish_state();
+    }
+
+    fn read_status(&mut self) {
+        let now = Instant::now();
+        while let Ok(Some(s)) = self.ports.hal_status.receive() {
+            self.hal = Some((*s, now));
+        }
+        while let Ok(Some(s)) = self.ports.ctl_status.receive() {
+            self.ctl = Some((*s, now));
+        }
+    }
+
+    fn health(&self) -> Health {
+        let fresh = |t: &Instant| t.elapsed() < ALIVE_WINDOW;
+        let hal = self.hal.as_ref().filter(|(_, t)| fresh(t)).map(|(s, _)| s);
+        let ctl = self.ctl.as_ref().filter(|(_, t)| fresh(t)).map(|(s, _)| s);
+        Health {
+            hal_alive: hal.is_some(),
+            controller_alive: ctl.is_some(),
+            hal_fault: hal.map_or(0, |h| h.fault),
+            drives_enabled: hal.is_some_and(|h| h.drives_enabled != 0),
+            controller_state: ctl.map_or(channels::ctl_state::WAITING_FOR_HAL, |c| c.state),
+        }
+    }
+
+    fn clock(&self) -> ClockMode {
+        match self.hal.as_ref().map(|(h, _)| h.clock) {
+            Some(channels::clock::LOCKSTEP) => ClockMode::Lockstep,
+            _ => ClockMode::Realtime,
+        }
+    }
+
+    fn record_telemetry(&mut self) {
+        while let Ok(Some(b)) = self.ports.telemetry.receive() {
+            let n = (b.count as usize).min(b.samples.len());
+            if let Some(last) = b.samples[..n].last() {
+                self.last_x_m = Some(last.x_m);
+            }
+            let Some(run) = self.running.as_mut() else { continue };
+            let mut finished = false;
+            for s in &b.samples[..n] {
+                finished |= run.recorder.add(s);
+            }
+            if run.recorder.segment != segment::APPROACH && run.recorder.seen > 0 {
+                self.machine.job_moving();
+            }
+            if finished {
+                self.finish_job();
+            }
+        }
+    }
+
+    fn finish_job(&mut self) {
+        let Some(run) = self.running.take() else { return };
+        let p = &run.planned;
+        let law = Law::from_code(run.recorder.law).unwrap_or(Law::Ijc);
+        let summary = run.recorder.summary(law.name(), p.feed_m_s, &p.name, self.clock().name());
+        tracing::info!(
+            job = run.recorder.job_id,
+            mean_um = summary.mean_contour_error_m * 1e6,
+            max_um = summary.max_contour_error_m * 1e6,
+            "job done"
+        );
+        self.machine.job_finished();
+        self.keep(JobReport {
+            job_id: run.recorder.job_id,
+            state: self.machine.state,
+            finished: true,
+            progress: run.recorder.progress,
+            total: run.recorder.total,
+            summary: Some(summary),
+            error: None,
+        });
+    }
+
+    fn fail_job(&mut self, why: &str) {
+        if let Some(s) = self.starting.take() {
+            self.keep(failed(s.planned.job_id, 0, s.planned.samples.len() as u64, self.machine.state, why));
+        }
+        if let Some(run) = self.running.take() {
+            self.controller_request(ctl_req::ABORT, 0);
+            let r = failed(run.recorder.job_id, run.recorder.progress, run.recorder.total, self.machine.state, why);
+            self.keep(r);
+        }
+    }
+
+    fn keep(&mut self, r: JobReport) {
+        self.reports.insert(r.job_id, r);
+        while self.reports.len() > KEEP_REPORTS {
+            self.reports.pop_first();
+        }
+    }
+
+    fn start_when_acknowledged(&mut self) {
+        let Some(st) = self.starting.as_ref() else { return };
+        let acked = self.ctl.as_ref().is_some_and(|(c, _)| c.ack_seq >= st.seq);
+        if acked {
+            let st = self.starting.take().unwrap_or_else(|| unreachable!());
+            self.begin(st.planned);
+        } else if st.since.elapsed() > ACK_TIMEOUT {
+            let st = self.starting.take().unwrap_or_else(|| unreachable!());
+            self.keep(failed(st.planned.job_id, 0, st.planned.samples.len() as u64, self.machine.state, "controller did not confirm the switch"));
+        }
+    }
+
+    fn begin(&mut self, planned: Planned) {
+        let consumed_base = self.ctl.as_ref().map_or(0, |(c, _)| c.ref_consumed);
+        let recorder = JobRecorder::new(planned.job_id, planned.samples.len() as u64);
+        self.machine.job_started();
+        self.running = Some(Running { planned, recorder, sent: 0, consumed_base });
+        self.stream();
+    }
+
+    /// Sends reference blocks while the controller has room for them.
+    fn stream(&mut self) {
+        let Some(run) = self.running.as_mut() else { return };
+        let consumed = self.ctl.as_ref().map_or(0, |(c, _)| c.ref_consumed).saturating_sub(run.consumed_base);
+        let samples = &run.planned.samples;
+        while run.sent < samples.len() {
+            let in_flight = run.sent as u64 - consumed.min(run.sent as u64);
+            let n = REF_BLOCK.min(samples.len() - run.sent);
+            if in_flight + n as u64 > REF_IN_FLIGHT as u64 {
+                break;
+            }
+            let Ok(mut sample) = self.ports.reference.loan() else { break };
+            let b = sample.payload_mut();
+            b.samples[..n].copy_from_slice(&samples[run.sent..run.sent + n]);
+            b.job_id = run.planned.job_id;
+            b.count = n as u32;
+            b.tick = samples[run.sent].index;
+            b.time_ns = samples[run.sent].time_ns;
+            if sample.send().is_err() {
+                break;
+            }
+            run.sent += n;
+        }
+    }
+
+    fn answer_switches(&mut self) {
+        let ctl = self.ctl.as_ref().map(|(c, _)| *c);
+        let mut i = 0;
+        while i < self.switches.len() {
+            let p = &self.switches[i];
+            let response = match ctl {
+                Some(c) if c.ack_seq >= p.seq => Some(if c.ack_ok != 0 && c.law == p.law.code() {
+                    Response::Switched { controller: p.law.name().into(), tick: c.switch_tick }
+                } else {
+                    Response::Error("the controller refused the switch".into())
+                }),
+                _ if p.since.elapsed() > ACK_TIMEOUT => Some(Response::Error("the controller did not confirm the switch in time".into())),
+                _ => None,
+            };
+            match response {
+                Some(r) => {
+                    let p = self.switches.swap_remove(i);
+                    reply(&p.reply, &r);
+                }
+                None => i += 1,
+            }
+        }
+    }
+
+    fn serve(&mut self) {
+        while let Ok(Some(req)) = self.ports.rpc.receive() {
+            let decoded = rpc::decode::<Request>(req.payload());
+            let response = match decoded {
+                Err(e) => {
+                    self.requests_rejected += 1;
+                    Some(Response::Error(format!("request rejected: {e}")))
+                }
+                Ok(Request::Switch { controller }) => match self.switch(&controller) {
+                    Ok((seq, law)) => {
+                        self.switches.push(PendingSwitch { seq, law, reply: req, since: Instant::now() });
+                        continue;
+                    }
+                    Err(e) => Some(Response::Error(e)),
+                },
+                Ok(r) => Some(self.handle(r)),
+            };
+            if let Some(r) = response {
+                reply(&req, &r);
+            }
+        }
+    }
+
+    fn handle(&mut self, req: Request) -> Response {
+        match req {
+            Request::Status => Response::Status(self.status()),
+            Request::Run(r) => match self.run_job(r) {
+                Ok(r) => r,
+                Err(e) => Response::Error(e),
+            },
+            Request::Job { job_id } => match self.job_report(job_id) {
+                Some(r) => Response::Job(r),
+                None => Response::Error(format!("no job {job_id} in this supervisor's memory")),
+            },
+            Request::Enable => match self.machine.enable(&self.health()) {
+                Ok(()) => {
+                    self.hal_request(hal_req::ENABLE);
+                    self.controller_request(ctl_req::RESYNC, 0);
+                    Response::Done("drives enabled; the controller holds the current position".into())
+                }
+                Err(e) => Response::Error(e),
+            },
+            Request::Disable => {
+                self.fail_job("drives disabled by operator");
+                self.machine.job_aborted();
+                self.hal_request(hal_req::DISABLE);
+                Response::Done("drives disabled".into())
+            }
+            Request::Abort => {
+                if self.running.is_none() && self.starting.is_none() {
+                    return Response::Error("no job is running".into());
+                }
+                self.fail_job("aborted by operator");
+                self.machine.job_aborted();
+                Response::Done("job aborted; the controller holds position".into())
+            }
+            Request::Switch { .. } => Response::Error("internal: switch handled elsewhere".into()),
+        }
+    }
+
+    fn switch(&mut self, name: &str) -> Result<(u64, Law), String> {
+        let law: Law = name.parse()?;
+        self.machine.can_switch(&self.health())?;
+        Ok((self.controller_request(ctl_req::SWITCH, law.code()), law))
+    }
+
+    fn run_job(&mut self, r: RunRequest) -> Result<Response, String> {
+        let health = self.health();
+        self.machine.can_run(&health)?;
+        if self.starting.is_some() || self.running.is_some() {
+            return Err("a job is starting or running".into());
+        }
+        let law: Option<Law> = r.controller.as_deref().map(str::parse).transpose()?;
+        let ctl = self.ctl.as_ref().map(|(c, _)| *c).ok_or("controller not running")?;
+        if ctl.ref_buffered != 0 {
+            return Err("the controller still holds reference samples of a previous job".into());
+        }
+        let lockstep = self.clock() == ClockMode::Lockstep;
+        let start_m = if lockstep {
+            self.cfg.geometry.home_m
+        } else {
+            self.last_x_m.ok_or("no telemetry from the controller yet")?
+        };
+        let job_id = self.next_job.max(ctl.job_id + 1);
+        let planned = plan::plan(&self.cfg, &self.delta, job_id, &r, start_m, lockstep).map_err(|e| e.to_string())?;
+        self.next_job = job_id + 1;
+        let response = Response::Started { job_id, samples: planned.samples.len() as u64, notes: planned.notes.clone() };
+        tracing::info!(job = job_id, samples = planned.samples.len(), name = %planned.name, "job accepted");
+        match law {
+            Some(l) if l.code() != ctl.law => {
+                let seq = self.controller_request(ctl_req::SWITCH, l.code());
+                self.machine.job_started();
+                self.starting = Some(Starting { planned, seq, since: Instant::now() });
+            }
+            _ => self.begin(planned),
+        }
+        Ok(response)
+    }
+
+    fn job_report(&self, job_id: u64) -> Option<JobReport> {
+        if let Some(r) = self.reports.get(&job_id) {
+            return Some(r.clone());
+        }
+        if let Some(run) = self.running.as_ref().filter(|r| r.planned.job_id == job_id) {
+            return Some(JobReport {
+                job_id,
+                state: self.machine.state,
+                finished: false,
+                progress: run.recorder.progress,
+                total: run.recorder.total,
+                summary: None,
+                error: None,
+            });
+        }
+        self.starting.as_ref().filter(|s| s.planned.job_id == job_id).map(|s| JobReport {
+            job_id,
+            state: self.machine.state,
+            finished: false,
+            progress: 0,
+            total: s.planned.samples.len() as u64,
+            summary: None,
+            error: None,
+        })
+    }
+
+    fn status(&self) -> CellStatus {
+        let h = self.health();
+        let hal = self.hal.as_ref().map(|(s, _)| *s).unwrap_or_default();
+        let ctl = self.ctl.as_ref().map(|(s, _)| *s).unwrap_or_default();
+        CellStatus {
+            state: self.machine.state,
+            reason: self.machine.reason.clone(),
+            clock: if h.hal_alive { self.clock().name().into() } else { "unknown".into() },
+            controller: if h.controller_alive { Law::from_code(ctl.law).map_or("unknown", Law::name).into() } else { "none".into() },
+            tick: hal.tick.max(ctl.tick),
+            domain: ipc::domain().unwrap_or_default(),
+            processes: Processes { hal: h.hal_alive, controller: h.controller_alive, supervisor: true },
+            hal: HalInfo {
+                alive: h.hal_alive,
+                drives_enabled: h.drives_enabled,
+                fault: hal.fault,
+                fault_text: channels::fault::describe(hal.fault).into(),
+                late_commands: hal.late_commands,
+                missed_commands: hal.missed_commands,
+                rejected_commands: hal.rejected_commands,
+                clamped_commands: hal.clamped_commands,
+                late_ticks: hal.late_ticks,
+                current_a: hal.current_a,
+                i2t_fraction: hal.i2t_fraction,
+            },
+            loop_total: (&ctl.total).into(),
+            loop_last_s: (&ctl.last_s).into(),
+            hal_loop: (&hal.total).into(),
+            job_id: self.running.as_ref().map_or(ctl.job_id, |r| r.planned.job_id),
+            reference_rejected: ctl.ref_rejected,
+            requests_rejected: self.requests_rejected,
+            telemetry_lost: ctl.telemetry_lost,
+        }
+    }
+
+    fn publish_state(&mut self) {
+        if self.last_state_pub.elapsed() < STATE_PERIOD {
+            return;
+        }
+        self.last_state_pub = Instant::now();
+        let ctl = self.ctl.as_ref().map(|(s, _)| *s).unwrap_or_default();
+        let (job_id, sent, total) = self
+            .running
+            .as_ref()
+            .map_or((ctl.job_id, 0, 0), |r| (r.planned.job_id, r.sent as u64, r.planned.samples.len() as u64));
+        let s = SupervisorState {
+            tick: ctl.tick,
+            time_ns: ctl.time_ns,
+            wall_ns: cell_shared::rt::now_ns(),
+            pid: std::process::id(),
+            state: self.machine.state.code(),
+            job_id,
+            sent,
+            total,
+        };
+        let _ = self.ports.state.send_copy(s);
+    }
+
+    fn hal_request(&mut self, kind: u32) -> u64 {
+        self.seq += 1;
+        let _ = self.ports.hal_req.send_copy(HalRequest { tick: 0, time_ns: 0, seq: self.seq, kind, _pad: 0 });
+        self.seq
+    }
+
+    fn controller_request(&mut self, kind: u32, law: u32) -> u64 {
+        self.seq += 1;
+        let _ = self.ports.ctl_req.send_copy(ControllerRequest { tick: 0, time_ns: 0, seq: self.seq, kind, law });
+        self.seq
+    }
+}
+
+fn failed(job_id: u64, progress: u64, total: u64, state: CellState, why: &str) -> JobReport {
+    JobReport { job_id, state, finished: true, progress, total, summary: None, error: Some(why.to_string()) }
+}
+
+fn reply(req: &RpcActive, r: &Response) {
+    match rpc::encode(r) {
+        Ok(bytes) => {
+            if let Err(e) = ipc::respond(req, &bytes) {
+                tracing::warn!("cannot answer an operator request: {e}");
+            }
+        }
+        Err(e) => tracing::warn!("cannot encode a response: {e}"),
+    }
+}
+

@@ -1,0 +1,165 @@
+//! A job's record, built from the controller's telemetry, and its summary.
+//!
+//! Overruns and underruns are counted from the telemetry flags of the job's own
+//! ticks, not from the controller's running counters, so the summary of a
+//! lockstep run depends on nothing but the run itself.
+
+use cell_shared::channels::{tm_flags, TelemetrySample};
+use cell_shared::contour::contour_stats;
+use cell_shared::rpc::JobSummary;
+
+#[derive(Debug, Clone)]
+pub struct JobRecorder {
+    pub job_id: u64,
+    /// Samples in the job.
+    pub total: u64,
+    t_s: Vec<f64>,
+    e_m: Vec<f64>,
+    next_tick: Option<u64>,
+    first_time_ns: Option<u64>,
+    last_time_ns: u64,
+    pub seen: u64,
+    pub ticks_missing: u64,
+    pub underruns: u64,
+    pub overruns: u64,
+    pub switches: u64,
+    last_law: Option<u32>,
+    /// Law of the contour section's samples (the last one seen).
+    pub law: u32,
+    pub finished: bool,
+    /// Highest reference index seen.
+    pub progress: u64,
+    pub segment: u32,
+}
+
+impl JobRecorder {
+    pub fn new(job_id: u64, total: u64) -> Self {
+        JobRecorder {
+            job_id,
+            total,
+            t_s: Vec::with_capacity(total as usize),
+            e_m: Vec::with_capacity(total as usize),
+            next_tick: None,
+            first_time_ns: None,
+            last_time_ns: 0,
+            seen: 0,
+            ticks_missing: 0,
+            underruns: 0,
+            overruns: 0,
+            switches: 0,
+            last_law: None,
+            law: 0,
+            finished: false,
+            progress: 0,
+            segment: 0,
+        }
+    }
+
+    /// Adds one telemetry sample; returns true when it completed the job.
+    pub fn add(&mut self, s: &TelemetrySample) -> bool {
+        let ours = s.job_id == self.job_id && s.flags & (tm_flags::JOB | tm_flags::UNDERRUN) != 0;
+        if !ours || self.finished {
+            return false;
+        }
+        if let Some(next) = self.next_tick {
+            self.ticks_missing += s.tick.saturating_sub(next);
+        }
+        self.next_tick = Some(s.tick + 1);
+        self.first_time_ns.get_or_insert(s.time_ns);
+        self.last_time_ns = s.time_ns;
+        self.seen += 1;
+        if s.flags & tm_flags::UNDERRUN != 0 {
+            self.underruns += 1;
+        }
+        if s.flags & tm_flags::OVERRUN != 0 {
+            self.overruns += 1;
+        }
+        if self.last_law.is_some_and(|l| l != s.law) {
+            self.switches += 1;
+        }
+        self.last_law = Some(s.law);
+        if s.flags & tm_flags::CONTOUR != 0 {
+            self.t_s.push(s.time_ns as f64 * 1e-9);
+            self.e_m.push(s.contour_error_m);
+            self.law = s.law;
+        }
+        self.segment = s.segment;
+        self.progress = self.progress.max(s.ref_index + 1);
+        if s.flags & tm_flags::JOB != 0 && s.ref_index + 1 == self.total {
+            self.finished = true;
+        }
+        self.finished
+    }
+
+    /// Contour error over time of the contour section: (t [s] from its start, e [m]).
+    pub fn series(&self) -> (Vec<f64>, &[f64]) {
+        let t0 = self.t_s.first().copied().unwrap_or(0.0);
+        (self.t_s.iter().map(|t| t - t0).collect(), &self.e_m)
+    }
+
+    pub fn summary(&self, controller: &str, feed_m_s: f64, trajectory: &str, clock: &str) -> JobSummary {
+        let stats = contour_stats(&self.t_s, &self.e_m);
+        JobSummary {
+            job_id: self.job_id,
+            controller: controller.to_string(),
+            feed_m_s,
+            samples: stats.map_or(0, |s| s.samples as u64),
+            mean_contour_error_m: stats.map_or(f64::NAN, |s| s.mean_m),
+            max_contour_error_m: stats.map_or(f64::NAN, |s| s.max_m),
+            convergence_s: stats.map_or(f64::NAN, |s| s.convergence_s),
+            convergence_band_m: stats.map_or(f64::NAN, |s| s.band_m),
+            overruns: self.overruns,
+            underruns: self.underruns,
+            telemetry_lost: self.ticks_missing,
+            ticks_missing: self.ticks_missing,
+            switches: self.switches,
+            duration_s: self.last_time_ns.saturating_sub(self.first_time_ns.unwrap_or(0)) as f64 * 1e-9,
+            trajectory: trajectory.to_string(),
+            clock: clock.to_string(),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sample(tick: u64, index: u64, e: f64, flags: u32) -> TelemetrySample {
+        TelemetrySample {
+            tick,
+            time_ns: tick * 50_000,
+            job_id: 7,
+            ref_index: index,
+            flags,
+            contour_error_m: e,
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn records_a_job_and_counts_gaps() {
+        let mut r = JobRecorder::new(7, 100);
+        for i in 0..100u64 {
+            if i == 50 {
+                continue; // lost telemetry
+            }
+            let flags = tm_flags::JOB | if i >= 10 { tm_flags::CONTOUR } else { 0 };
+            let done = r.add(&sample(1000 + i, i, 1e-5, flags));
+            assert_eq!(done, i == 99);
+        }
+        let s = r.summary("ijc", 0.08, "spiral", "lockstep");
+        assert_eq!(s.ticks_missing, 1);
+        assert_eq!(s.samples, 89);
+        assert!((s.mean_contour_error_m - 1e-5).abs() < 1e-15);
+    }
+
+    #[test]
+    fn ignores_other_jobs_and_idle_ticks() {
+        let mut r = JobRecorder::new(7, 10);
+        let mut s = sample(1, 0, 1.0, tm_flags::JOB);
+        s.job_id = 6;
+        assert!(!r.add(&s));
+        assert!(!r.add(&sample(2, 0, 1.0, 0)));
+        assert_eq!(r.seen, 0);
+    }
+}

@@ -1,0 +1,46 @@
+#!/usr/bin/env bash
+# Stops every process of the cell (domain CELL_DOMAIN, default "cell") and
+# removes the domain's iceoryx2 resources.   scripts/down.sh [--quiet]
+set -uo pipefail
+root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+domain="${CELL_DOMAIN:-cell}"
+rundir="${CELL_RUN_DIR:-$root/run/$domain}"
+quiet=0
+[ "${1:-}" = "--quiet" ] && quiet=1
+say() { [ "$quiet" = 1 ] || echo "$@"; }
+
+# Processes: by pid file first, then any cell binary still running in this domain.
+pids=()
+for f in "$rundir"/*.pid; do
+    [ -f "$f" ] || continue
+    p="$(cat "$f")"
+    kill -0 "$p" 2>/dev/null && pids+=("$p")
+    rm -f "$f"
+done
+for p in $(pgrep -f -x '.*/(cell-hal|cell-controller|cell-supervisor|cell-logger)( .*)?' 2>/dev/null); do
+    if tr '\0' '\n' <"/proc/$p/environ" 2>/dev/null | grep -qx "CELL_DOMAIN=$domain" ||
+       { [ "$domain" = cell ] && ! tr '\0' '\n' <"/proc/$p/environ" 2>/dev/null | grep -q '^CELL_DOMAIN='; }; then
+        pids+=("$p")
+    fi
+done
+if [ ${#pids[@]} -gt 0 ]; then
+    # Supervisor first so it does not report the others' exit as a fault.
+    kill -TERM "${pids[@]}" 2>/dev/null
+    for _ in $(seq 1 50); do
+        alive=0
+        for p in "${pids[@]}"; do kill -0 "$p" 2>/dev/null && alive=1; done
+        [ "$alive" = 0 ] && break
+        sleep 0.1
+    done
+    for p in "${pids[@]}"; do kill -0 "$p" 2>/dev/null && kill -KILL "$p" 2>/dev/null; done
+    say "stopped ${#pids[@]} process(es) of cell '$domain'"
+fi
+
+# iceoryx2 resources of the domain: shared memory and the files under its root.
+removed=0
+for f in /dev/shm/"${domain}"_* /tmp/iceoryx2/*/"${domain}"_* /tmp/iceoryx2/"${domain}"_*; do
+    [ -e "$f" ] || continue
+    rm -rf "$f" && removed=$((removed + 1))
+done
+say "removed $removed iceoryx2 resource(s) of domain '$domain'"
+exit 0

@@ -1,0 +1,99 @@
+#!/usr/bin/env bash
+# Starts the cell: HAL, controller and supervisor in the background, their logs
+# under run/<domain>/. Builds what is missing (release) first.
+#
+#   scripts/up.sh [--lockstep|--realtime] [--controller ijc|cc] [--config FILE] [--run]
+#
+# --run  also runs the default job and prints its summary (cellctl run --wait).
+# CELL_DOMAIN (default "cell") isolates this cell's iceoryx2 resources.
+set -euo pipefail
+root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+cd "$root"
+
+clock=()
+controller=()
+config="$root/config/cell.toml"
+run_job=0
+while [ $# -gt 0 ]; do
+    case "$1" in
+        --lockstep|--realtime) clock=("$1") ;;
+        --controller) controller=(--controller "${2:?--controller needs ijc or cc}"); shift ;;
+        --config) config="$(realpath "${2:?--config needs a file}")"; shift ;;
+        --run) run_job=1 ;;
+        -h|--help) sed -n '2,9p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
+        *) echo "up.sh: unknown option '$1' (see --help)" >&2; exit 2 ;;
+    esac
+    shift
+done
+[ -f "$config" ] || { echo "up.sh: config file $config not found" >&2; exit 1; }
+
+domain="${CELL_DOMAIN:-cell}"
+export CELL_DOMAIN="$domain"
+rundir="${CELL_RUN_DIR:-$root/run/$domain}"
+bin="${CELL_BIN_DIR:-$root/target/release}"
+mkdir -p "$rundir"
+
+alive() { [ -f "$rundir/$1.pid" ] && kill -0 "$(cat "$rundir/$1.pid")" 2>/dev/null; }
+
+if alive hal && alive controller && alive supervisor; then
+    echo "cell '$domain' is already up (pids $(cat "$rundir"/*.pid | tr '\n' ' ')); scripts/down.sh stops it"
+    if [ "$run_job" = 1 ]; then exec "$bin/cellctl" run --wait; fi
+    exit 0
+fi
+
+if [ -z "${CELL_BIN_DIR:-}" ]; then
+    echo "building the cell (release) ..."
+    cargo build --release --quiet --bins
+fi
+
+# Whatever survived a crash goes first: stale processes of this domain, then resources.
+"$root/scripts/down.sh" --quiet
+
+start() {
+    local name="$1"; shift
+    nohup "$bin/$name" --config "$config" "$@" >"$rundir/${name#cell-}.log" 2>&1 &
+    echo $! >"$rundir/${name#cell-}.pid"
+}
+start cell-hal "${clock[@]}"
+start cell-controller "${controller[@]}"
+start cell-supervisor
+
+# Up means: all three alive, the supervisor answers, and ticks advance.
+tick() { "$bin/cellctl" status --json 2>/dev/null | sed -n 's/^  "tick": \([0-9]*\),*/\1/p'; }
+for _ in $(seq 1 200); do
+    for p in hal controller supervisor; do
+        if ! alive "$p"; then
+            echo "up.sh: cell-$p exited during start-up; its log ($rundir/$p.log) says:" >&2
+            tail -n 20 "$rundir/$p.log" >&2
+            "$root/scripts/down.sh" --quiet
+            exit 1
+        fi
+    done
+    t1="$(tick)"
+    if [ -n "$t1" ] && [ "$t1" -gt 0 ]; then
+        sleep 0.1
+        t2="$(tick)"
+        if [ -n "$t2" ] && [ "$t2" -gt "$t1" ] && "$bin/cellctl" status --json | grep -q '"drives_enabled": true'; then
+            break
+        fi
+    fi
+    sleep 0.1
+done
+if ! "$bin/cellctl" status >/dev/null 2>&1; then
+    echo "up.sh: the cell did not come up within 20 s; logs are in $rundir" >&2
+    "$root/scripts/down.sh" --quiet
+    exit 1
+fi
+
+"$bin/cellctl" status
+cat <<EOT
+
+cell '$domain' is up; logs in $rundir
+next:  $bin/cellctl status          state, drives, loop timing
+       $bin/cellctl run --wait      run the default spiral and print its summary
+       scripts/down.sh              stop the cell
+EOT
+if [ "$run_job" = 1 ]; then
+    echo
+    exec "$bin/cellctl" run --wait
+fi

@@ -1,0 +1,158 @@
+//! How cellctl prints: a human table by default, one JSON object with `--json`.
+
+use crate::Failure;
+use cell_shared::channels;
+use cell_shared::ipc::LiveService;
+use cell_shared::rpc::{CellStatus, JobReport, JobSummary, LoopInfo};
+use serde_json::json;
+
+type Out = Result<(), Failure>;
+
+pub fn status(s: &CellStatus, as_json: bool) -> Out {
+    if as_json {
+        println!("{}", serde_json::to_string_pretty(s).map_err(anyhow::Error::from)?);
+        return Ok(());
+    }
+    let yes = |b: bool| if b { "up" } else { "DOWN" };
+    println!("cell '{}': {}{}", s.domain, s.state.name(), if s.reason.is_empty() { String::new() } else { format!(" ({})", s.reason) });
+    println!("  processes   hal {}  controller {}  supervisor {}", yes(s.processes.hal), yes(s.processes.controller), yes(s.processes.supervisor));
+    println!("  clock       {}   tick {}   controller {}   job {}", s.clock, s.tick, s.controller, s.job_id);
+    println!(
+        "  drives      {}   fault: {}   current [{:+.4} {:+.4} {:+.4}] A   I2t [{:.0}% {:.0}% {:.0}%]",
+        if s.hal.drives_enabled { "enabled" } else { "disabled" },
+        s.hal.fault_text,
+        s.hal.current_a[0],
+        s.hal.current_a[1],
+        s.hal.current_a[2],
+        s.hal.i2t_fraction[0] * 100.0,
+        s.hal.i2t_fraction[1] * 100.0,
+        s.hal.i2t_fraction[2] * 100.0
+    );
+    println!(
+        "  hal         late commands {}  missed {}  rejected {}  clamped {}  late ticks {}",
+        s.hal.late_commands, s.hal.missed_commands, s.hal.rejected_commands, s.hal.clamped_commands, s.hal.late_ticks
+    );
+    println!("  thread            cycles     period mean/max [us]   compute mean/max [us]   lateness mean/max [us]  overruns underruns");
+    row("controller total", &s.loop_total);
+    row("controller 1 s", &s.loop_last_s);
+    row("hal total", &s.hal_loop);
+    println!(
+        "  rejected    reference samples {}  operator requests {}   telemetry lost {}",
+        s.reference_rejected, s.requests_rejected, s.telemetry_lost
+    );
+    Ok(())
+}
+
+fn row(name: &str, l: &LoopInfo) {
+    println!(
+        "  {:<17} {:>10}   {:>9.2} {:>9.2}   {:>9.2} {:>9.2}   {:>9.2} {:>9.2}   {:>8} {:>8}",
+        name,
+        l.cycles,
+        l.period_mean_ns / 1e3,
+        l.period_max_ns / 1e3,
+        l.compute_mean_ns / 1e3,
+        l.compute_max_ns / 1e3,
+        l.lateness_mean_ns / 1e3,
+        l.lateness_max_ns / 1e3,
+        l.overruns,
+        l.underruns
+    );
+}
+
+pub fn job(r: &JobReport, as_json: bool) -> Out {
+    if let Some(e) = &r.error {
+        if as_json {
+            println!("{}", json!({"job_id": r.job_id, "error": e, "progress": r.progress, "total": r.total}));
+        }
+        return Err(anyhow::anyhow!("job {} failed: {e}", r.job_id).into());
+    }
+    match (&r.summary, as_json) {
+        (Some(s), true) => println!("{}", serde_json::to_string_pretty(s).map_err(anyhow::Error::from)?),
+        (Some(s), false) => summary(s),
+        (None, true) => println!("{}", json!({"job_id": r.job_id, "state": r.state, "progress": r.progress, "total": r.total})),
+        (None, false) => println!("job {}: {} ({} of {} samples)", r.job_id, r.state.name(), r.progress, r.total),
+    }
+    Ok(())
+}
+
+pub fn summary(s: &JobSummary) {
+    println!("job {} done: {} on {} at {:.3} m/s ({} clock, {:.3} s)", s.job_id, s.controller, s.trajectory, s.feed_m_s, s.clock, s.duration_s);
+    println!(
+        "  contour error   mean {:.2} um   max {:.2} um   over {} samples",
+        s.mean_contour_error_m * 1e6,
+        s.max_contour_error_m * 1e6,
+        s.samples
+    );
+    println!("  convergence     {:.4} s into the contour (band {:.2} um)", s.convergence_s, s.convergence_band_m * 1e6);
+    println!(
+        "  loop            overruns {}   underruns {}   missing ticks {}   switches {}",
+        s.overruns, s.underruns, s.ticks_missing, s.switches
+    );
+}
+
+pub fn services(domain: &str, live: &[LiveService], counts: &[(&str, usize, usize)], as_json: bool) -> Out {
+    let rows: Vec<_> = live
+        .iter()
+        .map(|l| {
+            let c = counts.iter().find(|c| c.0 == l.name);
+            json!({
+                "name": l.name,
+                "pattern": l.pattern,
+                "type_name": l.type_name,
+                "nodes": l.nodes,
+                "publishers": c.map(|c| c.1),
+                "subscribers": c.map(|c| c.2),
+            })
+        })
+        .collect();
+    if as_json {
+        println!("{}", json!({"domain": domain, "services": rows}));
+        return Ok(());
+    }
+    println!("{:<38} {:<18} {:<28} {:>5} {:>5} {:>5}", "service", "pattern", "payload", "nodes", "pubs", "subs");
+    for (l, r) in live.iter().zip(&rows) {
+        let n = |v: &serde_json::Value| v.as_u64().map_or("-".to_string(), |x| x.to_string());
+        println!("{:<38} {:<18} {:<28} {:>5} {:>5} {:>5}", l.name, l.pattern, l.type_name, l.nodes, n(&r["publishers"]), n(&r["subscribers"]));
+    }
+    Ok(())
+}
+
+pub fn schema(as_json: bool) -> Out {
+    let services: Vec<_> = channels::all()
+        .iter()
+        .map(|c| {
+            json!({
+                "name": c.name,
+                "pattern": "publish_subscribe",
+                "type_name": c.type_name,
+                "size": c.size,
+                "alignment": c.align,
+                "rate": c.rate,
+                "publisher": c.publisher,
+                "subscribers": c.subscribers,
+                "qos": {"buffer": c.qos.buffer, "history": c.qos.history, "safe_overflow": c.qos.safe_overflow},
+                "fields": (c.fields)(),
+            })
+        })
+        .collect();
+    if as_json {
+        println!("{}", json!({ "services": services }));
+        return Ok(());
+    }
+    for c in channels::all() {
+        println!("{}  ({}, {} bytes, align {}, {}; {} -> {})", c.name, c.type_name, c.size, c.align, c.rate, c.publisher, c.subscribers);
+        let fields = (c.fields)();
+        if fields.len() > 40 {
+            let shown: Vec<_> = fields.iter().filter(|f| !f.name.contains('[') || f.name.contains("[0]")).collect();
+            for f in shown {
+                println!("    {:>6}  {:<4} x{:<3} {}", f.offset, f.ty, f.count, f.name);
+            }
+            println!("    ... {} fields in all (`cellctl schema --json` lists every one)", fields.len());
+        } else {
+            for f in fields {
+                println!("    {:>6}  {:<4} x{:<3} {}", f.offset, f.ty, f.count, f.name);
+            }
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,125 @@
+//! The cell end to end: real binaries, real iceoryx2 channels, lockstep clock.
+
+use cell_tests::Cell;
+
+fn run_json(cell: &Cell, args: &[&str]) -> serde_json::Value {
+    let mut a = vec!["run", "--wait", "--json"];
+    a.extend_from_slice(args);
+    cell.json(&a)
+}
+
+/// The physics of a summary, without its job id.
+fn physics(v: &serde_json::Value) -> serde_json::Value {
+    let mut v = v.clone();
+    v.as_object_mut().expect("object").remove("job_id");
+    v
+}
+
+#[test]
+fn ijc_spiral_runs_deterministically_within_bound() {
+    let cell = Cell::start("ijc");
+    let a = run_json(&cell, &["--controller", "ijc"]);
+    let b = run_json(&cell, &["--controller", "ijc"]);
+    assert_eq!(physics(&a), physics(&b), "two lockstep runs of the same job differ");
+    for key in ["controller", "feed_m_s", "samples", "mean_contour_error_m", "max_contour_error_m", "convergence_s", "overruns", "underruns"] {
+        assert!(a.get(key).is_some(), "summary lacks {key}: {a}");
+    }
+    assert_eq!(a["controller"], "ijc");
+    assert_eq!(a["feed_m_s"], 0.08);
+    assert_eq!(a["underruns"], 0, "{a}");
+    assert_eq!(a["ticks_missing"], 0, "tick continuity: {a}");
+    assert!(a["samples"].as_u64().unwrap() > 20_000, "{a}");
+    // Bound: the encoder step alone is 0.01 deg * 25 mm = 4.4 um per arm, and the
+    // friction steps at velocity reversals cost IJC tens of um (see README).
+    let mean = a["mean_contour_error_m"].as_f64().unwrap();
+    let max = a["max_contour_error_m"].as_f64().unwrap();
+    assert!(mean > 0.0 && mean < 150e-6, "mean contour error {mean} m");
+    assert!(max >= mean && max < 400e-6, "max contour error {max} m");
+}
+
+#[test]
+fn status_reports_the_documented_keys() {
+    let cell = Cell::start("status");
+    let s = cell.status();
+    assert_eq!(s["state"], "idle", "{s}");
+    assert_eq!(s["clock"], "lockstep");
+    assert_eq!(s["controller"], "ijc");
+    assert_eq!(s["hal"]["drives_enabled"], true);
+    assert_eq!(s["hal"]["fault"], 0);
+    for key in ["period_mean_ns", "period_max_ns", "compute_mean_ns", "compute_max_ns", "overruns", "underruns"] {
+        assert!(s["loop"][key].is_number(), "loop.{key} missing: {s}");
+    }
+    let t1 = s["tick"].as_u64().unwrap();
+    std::thread::sleep(std::time::Duration::from_millis(200));
+    assert!(cell.status()["tick"].as_u64().unwrap() > t1, "ticks do not advance");
+
+    let services = cell.json(&["services", "--json"]);
+    let names: Vec<_> = services["services"].as_array().unwrap().iter().map(|s| s["name"].as_str().unwrap().to_string()).collect();
+    for n in ["cell/hal/feedback", "cell/controller/command", "cell/controller/telemetry", "cell/supervisor/rpc"] {
+        assert!(names.iter().any(|x| x == n), "{n} not live: {names:?}");
+    }
+    let fb = services["services"].as_array().unwrap().iter().find(|s| s["name"] == "cell/hal/feedback").unwrap();
+    assert_eq!(fb["type_name"], "cell::HalFeedback");
+    assert_eq!(fb["publishers"], 1);
+    assert!(fb["subscribers"].as_u64().unwrap() >= 1);
+}
+
+#[test]
+fn a_second_job_while_one_runs_is_refused() {
+    let cell = Cell::start("busy");
+    let started = cell.json(&["run", "--json"]);
+    let id = started["job_id"].as_u64().unwrap();
+    let again = cell.cellctl(&["run"]);
+    assert!(!again.status.success());
+    assert!(String::from_utf8_lossy(&again.stderr).contains("running"), "{}", String::from_utf8_lossy(&again.stderr));
+    let done = cell.json(&["job", &id.to_string(), "--json"]);
+    assert_eq!(done["job_id"], id);
+}
+
+#[test]
+fn commands_without_a_cell_fail_plainly() {
+    let _lock = cell_tests::lock();
+    let out = std::process::Command::new(cell_tests::bin_dir().join("cellctl"))
+        .args(["status"])
+        .env("CELL_DOMAIN", "nobody-here")
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(3));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("no cell is running") && err.contains("nobody-here"), "{err}");
+}
+
+#[test]
+fn bad_config_fails_at_start_naming_the_key() {
+    let _lock = cell_tests::lock();
+    let dir = std::env::temp_dir().join("cell-bad-config");
+    std::fs::create_dir_all(&dir).unwrap();
+    let good = std::fs::read_to_string(cell_tests::repo().join("config/cell.toml")).unwrap();
+    for (from, to, key) in [
+        ("plate_kg = 0.008", "plate_kg = -0.008", "masses.plate_kg"),
+        ("tick_hz = 20000.0", "tick_hz = 0.0", "cell.tick_hz"),
+        ("forearm_m = 0.055", "", "forearm_m"),
+        ("kp = 1000.0", "kp = \"stiff\"", "kp"),
+    ] {
+        let path = dir.join("cell.toml");
+        std::fs::write(&path, good.replace(from, to)).unwrap();
+        for bin in ["cell-hal", "cell-controller", "cell-supervisor"] {
+            let out = std::process::Command::new(cell_tests::bin_dir().join(bin))
+                .arg("--config")
+                .arg(&path)
+                .env("CELL_DOMAIN", "badcfg")
+                .output()
+                .unwrap();
+            let err = String::from_utf8_lossy(&out.stderr);
+            assert!(!out.status.success(), "{bin} accepted {to}");
+            assert!(err.contains(key) && err.contains("cell.toml"), "{bin}: {err}");
+        }
+    }
+    let missing = std::process::Command::new(cell_tests::bin_dir().join("cell-hal"))
+        .args(["--config", "/nonexistent/cell.toml"])
+        .output()
+        .unwrap();
+    assert!(!missing.status.success());
+    assert!(String::from_utf8_lossy(&missing.stderr).contains("/nonexistent/cell.toml"));
+}
+
