@@ -20,7 +20,7 @@ done
 for p in $(pgrep -f -x '.*/(cell-hal|cell-controller|cell-supervisor|cell-logger)( .*)?' 2>/dev/null); do
     if tr '\0' '\n' <"/proc/$p/environ" 2>/dev/null | grep -qx "CELL_DOMAIN=$domain" ||
        { [ "$domain" = cell ] && ! tr '\0' '\n' <"/proc/$p/environ" 2>/dev/null | grep -q '^CELL_DOMAIN='; }; then
-        pids+=("$p")
+        case " ${pids[*]} " in *" $p "*) ;; *) pids+=("$p") ;; esac
     fi
 done
 if [ ${#pids[@]} -gt 0 ]; then
@@ -38,9 +38,8 @@ fi
 
 # iceoryx2 resources of the domain: shared memory and the files under its root.
 removed=0
-for f in /dev/shm/"${domain}"_* /tmp/iceoryx2/*/"${domain}"_* /tmp/iceoryx2/"${domain}"_*; do
-    [ -e "$f" ] || continue
+while IFS= read -r f; do
     rm -rf "$f" && removed=$((removed + 1))
-done
+done < <(find /dev/shm /tmp/iceoryx2 -depth -name "${domain}_*" 2>/dev/null)
 say "removed $removed iceoryx2 resource(s) of domain '$domain'"
 exit 0

@@ -59,7 +59,7 @@ start cell-controller "${controller[@]}"
 start cell-supervisor
 
 # Up means: all three alive, the supervisor answers, and ticks advance.
-tick() { "$bin/cellctl" status --json 2>/dev/null | sed -n 's/^  "tick": \([0-9]*\),*/\1/p'; }
+tick() { "$bin/cellctl" status --json 2>/dev/null | sed -n 's/^  "tick": \([0-9]*\),*/\1/p' || true; }
 for _ in $(seq 1 200); do
     for p in hal controller supervisor; do
         if ! alive "$p"; then

@@ -178,6 +178,13 @@ pub struct JobSummary {
     /// Job ticks whose telemetry never arrived.
     pub ticks_missing: u64,
     pub switches: u64,
+    /// Ticks at which the telemetry shows the law changing.
+    pub switch_ticks: Vec<u64>,
+    /// Largest per-joint change of the commanded current at a switch [A].
+    pub switch_max_step_a: f64,
+    /// Switches whose current step exceeded the switching term's bound plus the
+    /// largest step of the 20 ticks before (the loop's own per-tick change).
+    pub switch_bound_violations: u64,
     pub duration_s: f64,
     pub trajectory: String,
     pub clock: String,

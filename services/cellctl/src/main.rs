@@ -4,7 +4,9 @@
 //! domain `CELL_DOMAIN` (default `cell`). Exit codes: 0 done, 1 the cell refused
 //! or the command failed, 2 bad usage, 3 no cell to talk to.
 
+mod experiment;
 mod output;
+mod plots;
 
 use anyhow::{anyhow, bail, Context, Result};
 use cell_shared::channels;
@@ -74,6 +76,11 @@ enum Cmd {
     Disable,
     /// Stop the running job; the controller holds position.
     Abort,
+    /// Experiments on the running cell (lockstep).
+    Experiment {
+        #[command(subcommand)]
+        which: Experiment,
+    },
     /// The cell's live channels.
     Services {
         #[arg(long)]
@@ -81,6 +88,18 @@ enum Cmd {
     },
     /// Every channel's layout, generated from the payload types.
     Schema {
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+#[derive(Subcommand, Debug)]
+enum Experiment {
+    /// The paper's comparison: IJC and CC from 1 mm off the path, at 4, 8 and 16 cm/s.
+    Paper {
+        /// Write PNG figures and CSV series here.
+        #[arg(long)]
+        out: Option<PathBuf>,
         #[arg(long)]
         json: bool,
     },
@@ -191,6 +210,12 @@ fn run(cmd: Cmd) -> Result<(), Failure> {
                 Response::Error(e) => Err(anyhow!("{e}").into()),
                 other => unexpected(other),
             }
+        }
+        Cmd::Experiment { which: Experiment::Paper { out, json } } => {
+            let node = node()?;
+            let rpc = |r: &Request| call(&node, r);
+            experiment::paper(&node, &rpc, out.as_deref(), json)?;
+            Ok(())
         }
         Cmd::Enable => simple(Request::Enable),
         Cmd::Disable => simple(Request::Disable),

@@ -1,0 +1,297 @@
+//! One Faulhaber MCBL 3006 S in current mode, as the plant sees it.
+//!
+//! Decisions:
+//! - The current loop is a first-order lag toward the clamped set-point. Over a
+//!   tick the set-point is constant, so the lag is solved exactly: a tick hands
+//!   the rigid-body integrator a `CurrentSegment` (the analytic current inside
+//!   the tick), not a single sample, and the step size never enters the drive's
+//!   accuracy.
+//! - The set-point is clamped to +-peak_current_a; the drive says when it did.
+//!   A non-finite set-point is refused and treated as 0 (the HAL process
+//!   decides what fault that is).
+//! - I^2 t is a first-order thermal model, `tau dx/dt = i^2 - x`, fed with the
+//!   exact mean of i^2 over the tick. Its limit is continuous_current_a^2: a
+//!   drive held at the continuous current approaches the limit and never
+//!   reaches it, anything above it trips after a time that shrinks with the
+//!   overload. Tripping disables the drive and latches `fault` until cleared.
+//! - Disabled: the bridge is off, so no torque, and the measured current
+//!   decays to zero with the loop's time constant. The thermal model keeps
+//!   running (it cools).
+
+use cell_shared::config::Drive as DriveConfig;
+
+/// The current inside one tick: `i(t) = target + (start - target) exp(-t/tau)`,
+/// `0 <= t <= dt`, and whether it makes torque.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CurrentSegment {
+    pub start_a: f64,
+    pub target_a: f64,
+    pub time_constant_s: f64,
+    /// false when the bridge is off: the current flows through no winding that
+    /// produces torque (it only decays).
+    pub torque: bool,
+}
+
+impl CurrentSegment {
+    /// Current at `t_s` into the tick [A].
+    pub fn current_at(&self, t_s: f64) -> f64 {
+        self.target_a + (self.start_a - self.target_a) * (-t_s / self.time_constant_s).exp()
+    }
+
+    /// Torque-producing current at `t_s` into the tick [A]; 0 when disabled.
+    pub fn torque_current_at(&self, t_s: f64) -> f64 {
+        if self.torque {
+            self.current_at(t_s)
+        } else {
+            0.0
+        }
+    }
+
+    /// Exact mean of i^2 over `[0, dt_s]`.
+    fn mean_square(&self, dt_s: f64) -> f64 {
+        let (a, b, tau) = (self.target_a, self.start_a - self.target_a, self.time_constant_s);
+        let x = dt_s / tau;
+        // (1 - e^-x)/x and (1 - e^-2x)/(2x), written to stay exact for small x.
+        let m1 = if x > 0.0 { -(-x).exp_m1() / x } else { 1.0 };
+        let m2 = if x > 0.0 { -(-2.0 * x).exp_m1() / (2.0 * x) } else { 1.0 };
+        a * a + 2.0 * a * b * m1 + b * b * m2
+    }
+}
+
+/// One current-mode drive.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Drive {
+    time_constant_s: f64,
+    peak_a: f64,
+    i2t_limit_a2: f64,
+    i2t_time_constant_s: f64,
+    current_a: f64,
+    i2t_a2: f64,
+    enabled: bool,
+    fault: bool,
+    clamped: bool,
+    rejected: bool,
+}
+
+impl Drive {
+    /// A disabled drive at zero current and cold.
+    pub fn new(cfg: &DriveConfig) -> Self {
+        Self {
+            time_constant_s: cfg.current_time_constant_s,
+            peak_a: cfg.peak_current_a,
+            i2t_limit_a2: cfg.continuous_current_a * cfg.continuous_current_a,
+            i2t_time_constant_s: cfg.i2t_time_constant_s,
+            current_a: 0.0,
+            i2t_a2: 0.0,
+            enabled: false,
+            fault: false,
+            clamped: false,
+            rejected: false,
+        }
+    }
+
+    /// Advances one tick of `dt_s` with set-point `cmd_a`; returns the current
+    /// inside the tick for the rigid-body integrator.
+    pub fn step(&mut self, cmd_a: f64, dt_s: f64) -> CurrentSegment {
+        self.rejected = !cmd_a.is_finite();
+        let cmd_a = if self.rejected { 0.0 } else { cmd_a };
+        let limited = cmd_a.clamp(-self.peak_a, self.peak_a);
+        self.clamped = self.enabled && limited != cmd_a;
+        let segment = CurrentSegment {
+            start_a: self.current_a,
+            target_a: if self.enabled { limited } else { 0.0 },
+            time_constant_s: self.time_constant_s,
+            torque: self.enabled,
+        };
+        if !(dt_s > 0.0 && dt_s.is_finite()) {
+            return CurrentSegment { target_a: segment.start_a, ..segment };
+        }
+        self.current_a = segment.current_at(dt_s);
+        let decay = (-dt_s / self.i2t_time_constant_s).exp();
+        self.i2t_a2 = self.i2t_a2 * decay + segment.mean_square(dt_s) * (1.0 - decay);
+        if self.i2t_a2 >= self.i2t_limit_a2 {
+            self.fault = true;
+            self.enabled = false;
+        }
+        segment
+    }
+
+    /// A faulted drive stays off until `clear_fault`.
+    pub fn set_enabled(&mut self, on: bool) {
+        self.enabled = on && !self.fault;
+    }
+
+    pub fn enabled(&self) -> bool {
+        self.enabled
+    }
+
+    /// The I^2 t limit was reached (latched).
+    pub fn fault(&self) -> bool {
+        self.fault
+    }
+
+    /// Unlatches the fault; the drive stays disabled and the thermal state is
+    /// kept (it is physical, not a flag).
+    pub fn clear_fault(&mut self) {
+        self.fault = false;
+    }
+
+    /// Back to zero current, cold, fault cleared; the enable state is kept.
+    pub fn reset(&mut self) {
+        self.current_a = 0.0;
+        self.i2t_a2 = 0.0;
+        self.fault = false;
+        self.clamped = false;
+        self.rejected = false;
+    }
+
+    /// Measured current at the end of the last tick [A].
+    pub fn current_a(&self) -> f64 {
+        self.current_a
+    }
+
+    /// Thermal state as a fraction of its limit (1 trips).
+    pub fn i2t_fraction(&self) -> f64 {
+        self.i2t_a2 / self.i2t_limit_a2
+    }
+
+    /// The last set-point exceeded the peak current and was limited.
+    pub fn clamped(&self) -> bool {
+        self.clamped
+    }
+
+    /// The last set-point was not a finite number and was replaced by 0.
+    pub fn rejected(&self) -> bool {
+        self.rejected
+    }
+
+    pub fn peak_current_a(&self) -> f64 {
+        self.peak_a
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn config() -> DriveConfig {
+        let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../../config/cell.toml")).unwrap();
+        cell_shared::CellConfig::parse(&text, std::path::Path::new("cell.toml")).unwrap().drive
+    }
+
+    const DT: f64 = 50e-6;
+
+    fn run(d: &mut Drive, cmd_a: f64, seconds: f64) {
+        for _ in 0..(seconds / DT).round() as usize {
+            d.step(cmd_a, DT);
+        }
+    }
+
+    #[test]
+    fn current_follows_a_first_order_lag() {
+        let cfg = config();
+        let mut d = Drive::new(&cfg);
+        d.set_enabled(true);
+        let tau = cfg.current_time_constant_s;
+        let mut t = 0.0;
+        for _ in 0..10 {
+            d.step(1.0, DT);
+            t += DT;
+            let want = 1.0 - (-t / tau).exp();
+            assert!((d.current_a() - want).abs() < 1e-12, "{t}: {} vs {want}", d.current_a());
+        }
+        let seg = d.step(1.0, DT);
+        assert!((seg.current_at(0.0) - seg.start_a).abs() < 1e-15);
+        assert!((seg.current_at(DT) - d.current_a()).abs() < 1e-15);
+        assert!(!d.clamped());
+    }
+
+    #[test]
+    fn set_point_is_clamped_to_the_peak_and_reported() {
+        let cfg = config();
+        let mut d = Drive::new(&cfg);
+        d.set_enabled(true);
+        let seg = d.step(-10.0, DT);
+        assert!(d.clamped());
+        assert_eq!(seg.target_a, -cfg.peak_current_a);
+        run(&mut d, -10.0, 0.002);
+        assert!((d.current_a() + cfg.peak_current_a).abs() < 1e-6);
+        d.step(0.5, DT);
+        assert!(!d.clamped());
+        d.step(f64::NAN, DT);
+        assert!(d.rejected() && d.current_a().is_finite());
+    }
+
+    #[test]
+    fn i2t_trips_under_sustained_overcurrent() {
+        let cfg = config();
+        let mut d = Drive::new(&cfg);
+        d.set_enabled(true);
+        let i = 2.0 * cfg.continuous_current_a;
+        // x(t) = i^2 (1 - exp(-t/tau)) reaches ic^2 at t = -tau ln(1 - ic^2/i^2).
+        let expect_s = -cfg.i2t_time_constant_s * (1.0 - 0.25f64).ln();
+        let mut t = 0.0;
+        while !d.fault() && t < 10.0 {
+            d.step(i, DT);
+            t += DT;
+        }
+        assert!(d.fault() && !d.enabled());
+        // The current lag delays heating by about one current time constant.
+        assert!((t - expect_s).abs() < 1e-3, "tripped after {t} s, expected {expect_s} s");
+        d.set_enabled(true);
+        assert!(!d.enabled(), "a faulted drive must not enable");
+        // It cools while off.
+        let hot = d.i2t_fraction();
+        run(&mut d, 0.0, 1.0);
+        assert!(d.i2t_fraction() < hot * 0.7 && d.current_a().abs() < 1e-9);
+        d.clear_fault();
+        d.set_enabled(true);
+        assert!(d.enabled());
+    }
+
+    #[test]
+    fn i2t_does_not_trip_at_continuous_current() {
+        let cfg = config();
+        let mut d = Drive::new(&cfg);
+        d.set_enabled(true);
+        run(&mut d, cfg.continuous_current_a, 10.0 * cfg.i2t_time_constant_s);
+        assert!(!d.fault() && d.enabled());
+        let f = d.i2t_fraction();
+        assert!(f > 0.999 && f < 1.0, "{f}");
+        // The peak for a short burst is fine too.
+        let mut d = Drive::new(&cfg);
+        d.set_enabled(true);
+        run(&mut d, cfg.peak_current_a, 0.05);
+        assert!(!d.fault());
+    }
+
+    #[test]
+    fn disabled_drive_makes_no_torque_and_its_current_decays() {
+        let cfg = config();
+        let mut d = Drive::new(&cfg);
+        d.set_enabled(true);
+        run(&mut d, 1.0, 0.001);
+        d.set_enabled(false);
+        let seg = d.step(1.0, DT);
+        assert_eq!(seg.torque_current_at(0.0), 0.0);
+        assert!(seg.current_at(0.0) > 0.9);
+        run(&mut d, 1.0, 0.002);
+        assert!(d.current_a().abs() < 1e-8, "{}", d.current_a());
+        assert!(!d.clamped());
+    }
+
+    #[test]
+    fn mean_square_is_exact() {
+        let seg = CurrentSegment { start_a: 2.0, target_a: -1.0, time_constant_s: 1e-4, torque: true };
+        let n = 100_000;
+        let h = DT / n as f64;
+        // Simpson's rule on i(t)^2.
+        let mut sum = 0.0;
+        for k in 0..=n {
+            let w = if k == 0 || k == n { 1.0 } else if k % 2 == 1 { 4.0 } else { 2.0 };
+            sum += w * seg.current_at(k as f64 * h).powi(2);
+        }
+        let numeric = sum * h / 3.0 / DT;
+        assert!((seg.mean_square(DT) - numeric).abs() < 1e-12, "{} {numeric}", seg.mean_square(DT));
+    }
+}

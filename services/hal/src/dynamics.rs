@@ -1,0 +1,441 @@
+//! Rigid-body dynamics of the delta: Codourey's lumped model, RK4, no heap.
+//!
+//! Decisions:
+//! - Lumped masses (Codourey): each upper arm is a rod (CoM at L/2) plus the
+//!   elbow and a share rho of its forearm pair at the elbow; the rest of the
+//!   forearms rides on the plate. Output side:
+//!   `Ib = Jm N^2 + m_b L^2/3 + (m_e + rho m_f) L^2`,
+//!   `mP = m_plate + m_payload + 3 (1 - rho) m_f`,
+//!   `(Ib I + mP J^T J) thetaddot = tau + G_arms - J^T mP (h + g e_z) - friction`.
+//!   This is exactly the Euler-Lagrange equation of the lumped Lagrangian
+//!   (J is the Jacobian of a map, so the velocity-product terms collapse to
+//!   `mP J^T h`), which is why energy is conserved without friction and the test
+//!   can hold the integrator to it.
+//! - Friction at the output: Coulomb `N Fc`, viscous `N^2 b` (motor-side
+//!   values reflected through the gearhead).
+//! - Coulomb friction sticks exactly (no creep, no stiff band): a joint whose
+//!   velocity is exactly zero is a candidate to stick; it stays stuck while the
+//!   torque needed to keep it still (with the coupling through mP J^T J, solved
+//!   with the other joints free) is within the Coulomb level, else it breaks
+//!   away in the direction of that torque, worst violator first. The mode
+//!   (stuck set, friction directions) is fixed over a substep, so every RK4
+//!   stage sees smooth dynamics; a sliding joint whose velocity crosses zero
+//!   inside a substep is set to exactly zero at its end and the next substep
+//!   decides stick or reverse. The cost is at most one substep (12.5 us at the
+//!   shipped rates) of mistimed friction per reversal. A smooth tanh law was
+//!   rejected: with 4.2 mNm of output-side friction against ~1e-5 kg m^2 a band
+//!   narrow enough not to creep makes the ODE stiffer than RK4 at 12.5 us can
+//!   take. Static and sliding levels are equal (the config has one number).
+//! - The motor torque inside a tick is the drive's analytic current, evaluated
+//!   at each RK4 stage time, so the current lag is not sampled away.
+
+use crate::drive::CurrentSegment;
+use cell_shared::kinematics::{Delta, KinematicsError};
+use cell_shared::CellConfig;
+use nalgebra::{Matrix3, Vector3};
+
+/// Lumped parameters, output side, SI.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Params {
+    /// Ib: rotor through the gearhead plus arm rod, elbow and forearm share [kg m^2].
+    pub arm_inertia_kg_m2: f64,
+    /// mP: plate, payload and the plate's share of the forearms [kg].
+    pub plate_mass_kg: f64,
+    /// m_b L/2 + (m_e + rho m_f) L: gravity torque per g per cos(theta) [kg m].
+    pub arm_moment_kg_m: f64,
+    pub gravity_m_s2: f64,
+    /// N, q = N theta.
+    pub gear_ratio: f64,
+    /// Kt N: output torque per ampere [N m/A].
+    pub torque_per_current_nm_a: f64,
+    /// N Fc [N m].
+    pub coulomb_nm: f64,
+    /// N^2 b [N m s/rad].
+    pub viscous_nm_s_rad: f64,
+    pub theta_min_rad: f64,
+    pub theta_max_rad: f64,
+}
+
+impl Params {
+    pub fn from_config(cfg: &CellConfig) -> Self {
+        let (g, m, mo) = (&cfg.geometry, &cfg.masses, &cfg.motor);
+        let big_l = g.upper_arm_m;
+        let n = mo.gear_ratio;
+        let elbow_kg = m.elbow_kg + m.forearm_elbow_fraction * m.forearm_pair_kg;
+        Self {
+            arm_inertia_kg_m2: mo.rotor_inertia_kg_m2 * n * n
+                + m.upper_arm_kg * big_l * big_l / 3.0
+                + elbow_kg * big_l * big_l,
+            plate_mass_kg: m.plate_kg + m.payload_kg + 3.0 * (1.0 - m.forearm_elbow_fraction) * m.forearm_pair_kg,
+            arm_moment_kg_m: m.upper_arm_kg * big_l / 2.0 + elbow_kg * big_l,
+            gravity_m_s2: m.gravity_m_s2,
+            gear_ratio: n,
+            torque_per_current_nm_a: mo.torque_constant_nm_a * n,
+            coulomb_nm: mo.coulomb_friction_nm * n,
+            viscous_nm_s_rad: mo.viscous_friction_nm_s_rad * n * n,
+            theta_min_rad: g.theta_min_rad,
+            theta_max_rad: g.theta_max_rad,
+        }
+    }
+}
+
+/// Joint state, output shaft.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct State {
+    pub theta_rad: Vector3<f64>,
+    pub dtheta_rad_s: Vector3<f64>,
+}
+
+impl State {
+    pub fn at_rest(theta_rad: Vector3<f64>) -> Self {
+        Self { theta_rad, dtheta_rad_s: Vector3::zeros() }
+    }
+}
+
+/// Why a step stopped early.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum StepError {
+    /// The joint left [theta_min_rad, theta_max_rad] (or moved further out).
+    JointLimit { joint: usize },
+    /// The pose became singular or lost its assembly.
+    Kinematics(KinematicsError),
+}
+
+impl From<KinematicsError> for StepError {
+    fn from(e: KinematicsError) -> Self {
+        StepError::Kinematics(e)
+    }
+}
+
+/// Friction mode over one substep.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Mode {
+    stuck: [bool; 3],
+    /// Sign of the Coulomb torque of each sliding joint (0: none).
+    direction: [f64; 3],
+}
+
+const FREE: Mode = Mode { stuck: [false; 3], direction: [0.0; 3] };
+
+/// Mass matrix and every generalised force except Coulomb friction at a state.
+struct Forces {
+    mass: Matrix3<f64>,
+    force: Vector3<f64>,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct Dynamics {
+    delta: Delta,
+    params: Params,
+}
+
+impl Dynamics {
+    pub fn new(cfg: &CellConfig) -> Self {
+        Self { delta: Delta::new(&cfg.geometry), params: Params::from_config(cfg) }
+    }
+
+    pub fn delta(&self) -> &Delta {
+        &self.delta
+    }
+
+    pub fn params(&self) -> &Params {
+        &self.params
+    }
+
+    fn mass(&self, j: &Matrix3<f64>) -> Matrix3<f64> {
+        Matrix3::from_diagonal_element(self.params.arm_inertia_kg_m2) + j.transpose() * j * self.params.plate_mass_kg
+    }
+
+    /// Gravity on arms and plate as joint torques, given the Jacobian.
+    fn gravity(&self, theta: &Vector3<f64>, j: &Matrix3<f64>) -> Vector3<f64> {
+        let q = &self.params;
+        let arms = theta.map(|t| q.gravity_m_s2 * q.arm_moment_kg_m * t.cos());
+        arms - j.transpose() * Vector3::z() * (q.plate_mass_kg * q.gravity_m_s2)
+    }
+
+    /// Mass matrix (Ib I + mP J^T J) at `theta` [kg m^2].
+    pub fn mass_matrix(&self, theta: &Vector3<f64>) -> Result<Matrix3<f64>, KinematicsError> {
+        let p = self.delta.forward(theta)?;
+        Ok(self.mass(&self.delta.jacobian(theta, &p)?))
+    }
+
+    /// Joint torques of gravity at rest, output side [N m]; positive pulls the
+    /// arm down.
+    pub fn gravity_torque_nm(&self, theta: &Vector3<f64>) -> Result<Vector3<f64>, KinematicsError> {
+        let p = self.delta.forward(theta)?;
+        Ok(self.gravity(theta, &self.delta.jacobian(theta, &p)?))
+    }
+
+    /// Kinetic plus potential energy, z = 0 at the base plane [J].
+    pub fn energy_j(&self, s: &State) -> Result<f64, KinematicsError> {
+        let q = &self.params;
+        let p = self.delta.forward(&s.theta_rad)?;
+        let j = self.delta.jacobian(&s.theta_rad, &p)?;
+        let kinetic = 0.5 * s.dtheta_rad_s.dot(&(self.mass(&j) * s.dtheta_rad_s));
+        let arms: f64 = s.theta_rad.iter().map(|t| -q.gravity_m_s2 * q.arm_moment_kg_m * t.sin()).sum();
+        Ok(kinetic + arms + q.plate_mass_kg * q.gravity_m_s2 * p.z)
+    }
+
+    fn forces(&self, s: &State, torque_nm: &Vector3<f64>) -> Result<Forces, KinematicsError> {
+        let q = &self.params;
+        let p = self.delta.forward(&s.theta_rad)?;
+        let (j, h) = self.delta.jacobian_and_bias(&s.theta_rad, &s.dtheta_rad_s, &p)?;
+        let force = torque_nm + self.gravity(&s.theta_rad, &j)
+            - j.transpose() * h * q.plate_mass_kg
+            - s.dtheta_rad_s * q.viscous_nm_s_rad;
+        Ok(Forces { mass: self.mass(&j), force })
+    }
+
+    /// Accelerations under `mode`: stuck joints held at zero acceleration,
+    /// sliding ones with Coulomb torque against `direction`.
+    fn solve(&self, f: &Forces, mode: &Mode) -> Result<Vector3<f64>, KinematicsError> {
+        let mut m = f.mass;
+        let mut rhs = f.force;
+        for i in 0..3 {
+            if mode.stuck[i] {
+                m.set_row(i, &Vector3::ith(i, 1.0).transpose());
+                rhs[i] = 0.0;
+            } else {
+                rhs[i] -= self.params.coulomb_nm * mode.direction[i];
+            }
+        }
+        // M is symmetric positive definite; with rows replaced by unit rows it
+        // stays invertible (its free block is a principal minor).
+        let inv = m.try_inverse().ok_or(KinematicsError::NonFinite)?;
+        Ok(inv * rhs)
+    }
+
+    /// Accelerations with no Coulomb friction at all [rad/s^2].
+    pub fn acceleration(&self, s: &State, torque_nm: &Vector3<f64>) -> Result<Vector3<f64>, KinematicsError> {
+        self.solve(&self.forces(s, torque_nm)?, &FREE)
+    }
+
+    /// Stick or slip for each joint at the start of a substep (see module doc),
+    /// from the forces `f` at that state.
+    fn mode(&self, s: &State, f: &Forces) -> Result<Mode, KinematicsError> {
+        let fc = self.params.coulomb_nm;
+        if fc <= 0.0 {
+            return Ok(FREE);
+        }
+        let mut mode = FREE;
+        for i in 0..3 {
+            let v = s.dtheta_rad_s[i];
+            mode.stuck[i] = v == 0.0;
+            mode.direction[i] = if v == 0.0 { 0.0 } else { v.signum() };
+        }
+        for _ in 0..3 {
+            if !mode.stuck.iter().any(|&x| x) {
+                break;
+            }
+            let a = self.solve(f, &mode)?;
+            let held = f.force - f.mass * a;
+            let mut worst: Option<(usize, f64)> = None;
+            for i in 0..3 {
+                let excess = held[i].abs() - fc;
+                if mode.stuck[i] && excess > 0.0 && worst.is_none_or(|(_, e)| excess > e) {
+                    worst = Some((i, excess));
+                }
+            }
+            match worst {
+                Some((i, _)) => {
+                    mode.stuck[i] = false;
+                    mode.direction[i] = held[i].signum();
+                }
+                None => break,
+            }
+        }
+        Ok(mode)
+    }
+
+    fn derivative(
+        &self,
+        s: &State,
+        torque_nm: &Vector3<f64>,
+        mode: &Mode,
+    ) -> Result<(Vector3<f64>, Vector3<f64>), KinematicsError> {
+        Ok((s.dtheta_rad_s, self.solve(&self.forces(s, torque_nm)?, mode)?))
+    }
+
+    /// Advances one tick of `dt_s` in `substeps` RK4 steps, with the motor
+    /// currents of the tick. On `JointLimit` the state is left where the joint
+    /// crossed, at rest; on `Kinematics` at the start of the failing substep,
+    /// at rest.
+    pub fn advance(
+        &self,
+        s: &mut State,
+        currents: &[CurrentSegment; 3],
+        dt_s: f64,
+        substeps: u32,
+    ) -> Result<(), StepError> {
+        let q = &self.params;
+        let n = substeps.max(1);
+        let h = dt_s / n as f64;
+        let torque = |t: f64| {
+            Vector3::new(
+                currents[0].torque_current_at(t),
+                currents[1].torque_current_at(t),
+                currents[2].torque_current_at(t),
+            ) * q.torque_per_current_nm_a
+        };
+        for k in 0..n {
+            let t0 = k as f64 * h;
+            let start = *s;
+            let result = self.rk4(s, &torque, t0, h);
+            if let Err(e) = result {
+                *s = State::at_rest(start.theta_rad);
+                return Err(e.into());
+            }
+            for i in 0..3 {
+                let (before, after) = (start.theta_rad[i], s.theta_rad[i]);
+                let outside_low = after < q.theta_min_rad && (before >= q.theta_min_rad || after < before);
+                let outside_high = after > q.theta_max_rad && (before <= q.theta_max_rad || after > before);
+                if outside_low || outside_high {
+                    s.dtheta_rad_s = Vector3::zeros();
+                    return Err(StepError::JointLimit { joint: i });
+                }
+            }
+        }
+        Ok(())
+    }
+
+    fn rk4(
+        &self,
+        s: &mut State,
+        torque: &impl Fn(f64) -> Vector3<f64>,
+        t0: f64,
+        h: f64,
+    ) -> Result<(), KinematicsError> {
+        let f1 = self.forces(s, &torque(t0))?;
+        let mode = self.mode(s, &f1)?;
+        let shifted = |dq: Vector3<f64>, dv: Vector3<f64>, by: f64| State {
+            theta_rad: s.theta_rad + dq * by,
+            dtheta_rad_s: s.dtheta_rad_s + dv * by,
+        };
+        let (q1, v1) = (s.dtheta_rad_s, self.solve(&f1, &mode)?);
+        let (q2, v2) = self.derivative(&shifted(q1, v1, h / 2.0), &torque(t0 + h / 2.0), &mode)?;
+        let (q3, v3) = self.derivative(&shifted(q2, v2, h / 2.0), &torque(t0 + h / 2.0), &mode)?;
+        let (q4, v4) = self.derivative(&shifted(q3, v3, h), &torque(t0 + h), &mode)?;
+        let mut next = State {
+            theta_rad: s.theta_rad + (q1 + (q2 + q3) * 2.0 + q4) * (h / 6.0),
+            dtheta_rad_s: s.dtheta_rad_s + (v1 + (v2 + v3) * 2.0 + v4) * (h / 6.0),
+        };
+        for i in 0..3 {
+            if mode.stuck[i] {
+                // Exactly still, not merely within rounding of it.
+                next.theta_rad[i] = s.theta_rad[i];
+                next.dtheta_rad_s[i] = 0.0;
+            } else if mode.direction[i] != 0.0 && next.dtheta_rad_s[i] * mode.direction[i] <= 0.0 {
+                // Friction stopped it inside the substep; stick or reverse is
+                // decided at the next one.
+                next.dtheta_rad_s[i] = 0.0;
+            }
+        }
+        if !(next.theta_rad.iter().chain(next.dtheta_rad_s.iter()).all(|x| x.is_finite())) {
+            return Err(KinematicsError::NonFinite);
+        }
+        *s = next;
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::drive::CurrentSegment;
+
+    fn config() -> CellConfig {
+        let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../../config/cell.toml")).unwrap();
+        CellConfig::parse(&text, std::path::Path::new("cell.toml")).unwrap()
+    }
+
+    fn constant(i_a: [f64; 3]) -> [CurrentSegment; 3] {
+        i_a.map(|i| CurrentSegment { start_a: i, target_a: i, time_constant_s: 1e-4, torque: true })
+    }
+
+    fn home(d: &Dynamics, cfg: &CellConfig) -> Vector3<f64> {
+        d.delta().inverse(&Vector3::from(cfg.geometry.home_m)).unwrap()
+    }
+
+    #[test]
+    fn lumped_parameters_follow_the_brief() {
+        let cfg = config();
+        let q = Params::from_config(&cfg);
+        let (l, n) = (0.025, 14.0);
+        let ib = 2.5e-8 * n * n + 0.002 * l * l / 3.0 + (0.0005 + 0.5 * 0.0015) * l * l;
+        assert!((q.arm_inertia_kg_m2 - ib).abs() < 1e-18);
+        assert!((q.plate_mass_kg - (0.008 + 0.001 + 3.0 * 0.5 * 0.0015)).abs() < 1e-15);
+        assert!((q.coulomb_nm - 14.0 * 0.0003).abs() < 1e-15);
+        assert!((q.viscous_nm_s_rad - 196.0 * 1e-6).abs() < 1e-15);
+    }
+
+    #[test]
+    fn gravity_is_the_gradient_of_the_potential() {
+        let cfg = config();
+        let d = Dynamics::new(&cfg);
+        let theta = home(&d, &cfg) + Vector3::new(0.1, -0.05, 0.2);
+        let g = d.gravity_torque_nm(&theta).unwrap();
+        assert!(g.iter().all(|&x| x > 0.0), "{g}");
+        let step = 1e-6;
+        for k in 0..3 {
+            let mut e = Vector3::zeros();
+            e[k] = step;
+            let v = |t: Vector3<f64>| d.energy_j(&State::at_rest(t)).unwrap();
+            let fd = -(v(theta + e) - v(theta - e)) / (2.0 * step);
+            assert!((fd - g[k]).abs() < 1e-9 * g.norm(), "{k}: {fd} vs {}", g[k]);
+        }
+    }
+
+    #[test]
+    fn model_matches_lagrange_via_power_balance() {
+        // dE/dt = thetadot . (tau - viscous) for the frictionless Coulomb-free
+        // model: checks M, h and gravity together.
+        let mut cfg = config();
+        cfg.motor.coulomb_friction_nm = 0.0;
+        let d = Dynamics::new(&cfg);
+        let theta = home(&d, &cfg) + Vector3::new(0.1, -0.05, 0.2);
+        let s = State { theta_rad: theta, dtheta_rad_s: Vector3::new(2.0, -1.0, 0.5) };
+        let tau = Vector3::new(1e-3, -2e-3, 0.5e-3);
+        let a = d.acceleration(&s, &tau).unwrap();
+        let dt = 1e-6;
+        let e = |t: f64| {
+            d.energy_j(&State {
+                theta_rad: s.theta_rad + s.dtheta_rad_s * t + a * (0.5 * t * t),
+                dtheta_rad_s: s.dtheta_rad_s + a * t,
+            })
+            .unwrap()
+        };
+        let de_dt = (e(dt) - e(-dt)) / (2.0 * dt);
+        let power = s.dtheta_rad_s.dot(&(tau - s.dtheta_rad_s * d.params().viscous_nm_s_rad));
+        assert!((de_dt - power).abs() < 1e-7 * power.abs().max(1e-6), "{de_dt} vs {power}");
+    }
+
+    #[test]
+    fn coulomb_friction_holds_below_and_breaks_away_above() {
+        let cfg = config();
+        let d = Dynamics::new(&cfg);
+        let theta = home(&d, &cfg);
+        let q = d.params().clone();
+        let g = d.gravity_torque_nm(&theta).unwrap();
+        // Gravity alone is below the output-side Coulomb level: it holds.
+        assert!(g.amax() < q.coulomb_nm, "gravity {g} vs friction {}", q.coulomb_nm);
+        let mut s = State::at_rest(theta);
+        d.advance(&mut s, &constant([0.0; 3]), 50e-6, 4).unwrap();
+        assert_eq!(s, State::at_rest(theta));
+        // A torque on joint 0 that beats friction moves it, the others stay.
+        let i = -(g[0] + 2.0 * q.coulomb_nm) / q.torque_per_current_nm_a;
+        for _ in 0..20 {
+            d.advance(&mut s, &constant([i, 0.0, 0.0]), 50e-6, 4).unwrap();
+        }
+        assert!(s.dtheta_rad_s[0] < 0.0 && s.theta_rad[0] < theta[0]);
+        // Coupling through the plate is well below friction here, so 1 and 2 stick.
+        assert_eq!((s.theta_rad[1], s.theta_rad[2]), (theta[1], theta[2]));
+        // Released, it decelerates and sticks again, exactly still.
+        for _ in 0..400 {
+            d.advance(&mut s, &constant([0.0; 3]), 50e-6, 4).unwrap();
+        }
+        assert_eq!(s.dtheta_rad_s, Vector3::zeros());
+        let held = s;
+        d.advance(&mut s, &constant([0.0; 3]), 50e-6, 4).unwrap();
+        assert_eq!(s, held);
+    }
+}

@@ -1,0 +1,652 @@
+//! The emulated cell hardware behind one facade: three drives, the gearmotors
+//! with their holding brakes, the output-shaft encoders and the rigid body.
+//!
+//! Decisions:
+//! - One tick is: the drives advance their current loops (exact first-order
+//!   lag, clamp, I^2 t), then the rigid body integrates `plant.substeps` RK4
+//!   steps under the analytic current of the tick. The transport delay of the
+//!   command path is not modelled here: the HAL process decides which command
+//!   a tick applies.
+//! - Disabled drives engage a holding brake: velocity 0, position frozen. The
+//!   three drives are enabled and disabled together.
+//! - Faults (`fault::I2T`, `fault::JOINT_LIMIT`) latch and disable; enabling
+//!   is refused until `clear_fault`. A joint faults when it leaves
+//!   [theta_min_rad, theta_max_rad] or moves further out, so after a cleared
+//!   fault it can be driven back in. A pose the kinematics cannot carry
+//!   (singular, no assembly) also reports JOINT_LIMIT, the nearest code the
+//!   channel contract has; `kinematic_error` keeps the reason.
+//! - The encoder floors theta / (2 pi / counts_per_rev): a count c means
+//!   theta in [c, c + 1) counts.
+//! - `step` touches only fixed-size values: no heap at 20 kHz.
+
+use crate::drive::{CurrentSegment, Drive};
+use crate::dynamics::{Dynamics, State, StepError};
+use cell_shared::channels::fault;
+use cell_shared::kinematics::KinematicsError;
+use cell_shared::CellConfig;
+use nalgebra::Vector3;
+
+/// Why a plant cannot be built from a config.
+// cell-hal has no thiserror dependency (its Cargo.toml is not this module's
+// to change), so Display and Error are written out.
+#[derive(Debug, Clone, PartialEq)]
+pub enum PlantError {
+    /// geometry.home_m has no inverse kinematics.
+    HomeUnreachable { home_m: [f64; 3], source: KinematicsError },
+    /// geometry.home_m is reachable but singular or without a forward solution.
+    HomeSingular { home_m: [f64; 3], source: KinematicsError },
+    /// The home arm angles lie outside [theta_min_rad, theta_max_rad].
+    HomeOutsideJointRange { home_m: [f64; 3], theta_rad: [f64; 3] },
+}
+
+impl std::fmt::Display for PlantError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            PlantError::HomeUnreachable { home_m, source } => {
+                write!(f, "geometry.home_m = {home_m:?} is unreachable: {source}")
+            }
+            PlantError::HomeSingular { home_m, source } => {
+                write!(f, "geometry.home_m = {home_m:?} is not a usable pose: {source}")
+            }
+            PlantError::HomeOutsideJointRange { home_m, theta_rad } => write!(
+                f,
+                "geometry.home_m = {home_m:?} needs arm angles {theta_rad:?} rad, \
+                 outside [theta_min_rad, theta_max_rad]"
+            ),
+        }
+    }
+}
+
+impl std::error::Error for PlantError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        match self {
+            PlantError::HomeUnreachable { source, .. } | PlantError::HomeSingular { source, .. } => Some(source),
+            PlantError::HomeOutsideJointRange { .. } => None,
+        }
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct Plant {
+    dynamics: Dynamics,
+    drives: [Drive; 3],
+    home: State,
+    home_position_m: Vector3<f64>,
+    state: State,
+    position_m: Vector3<f64>,
+    substeps: u32,
+    counts_per_rad: f64,
+    enabled: bool,
+    fault: u32,
+    clamped: bool,
+    rejected: bool,
+    kinematic_error: Option<KinematicsError>,
+}
+
+fn arr(v: &Vector3<f64>) -> [f64; 3] {
+    [v[0], v[1], v[2]]
+}
+
+impl Plant {
+    /// At rest at geometry.home_m, drives disabled.
+    pub fn new(cfg: &CellConfig) -> Result<Plant, PlantError> {
+        let dynamics = Dynamics::new(cfg);
+        let g = &cfg.geometry;
+        let home_m = g.home_m;
+        let theta = dynamics
+            .delta()
+            .inverse(&Vector3::from(home_m))
+            .map_err(|source| PlantError::HomeUnreachable { home_m, source })?;
+        if theta.iter().any(|&t| t < g.theta_min_rad || t > g.theta_max_rad) {
+            return Err(PlantError::HomeOutsideJointRange { home_m, theta_rad: arr(&theta) });
+        }
+        let position = dynamics.delta().forward(&theta).map_err(|source| PlantError::HomeSingular { home_m, source })?;
+        dynamics.mass_matrix(&theta).map_err(|source| PlantError::HomeSingular { home_m, source })?;
+        let drive = Drive::new(&cfg.drive);
+        let home = State::at_rest(theta);
+        Ok(Plant {
+            dynamics,
+            drives: [drive.clone(), drive.clone(), drive],
+            home,
+            home_position_m: position,
+            state: home,
+            position_m: position,
+            substeps: cfg.plant.substeps.max(1),
+            counts_per_rad: cfg.encoder.counts_per_rev as f64 / std::f64::consts::TAU,
+            enabled: false,
+            fault: fault::NONE,
+            clamped: false,
+            rejected: false,
+            kinematic_error: None,
+        })
+    }
+
+    /// Home pose, at rest, currents and I^2 t zero, fault cleared; the drives
+    /// keep their enable state.
+    pub fn reset(&mut self) {
+        for d in &mut self.drives {
+            d.reset();
+        }
+        self.state = self.home;
+        self.position_m = self.home_position_m;
+        self.fault = fault::NONE;
+        self.clamped = false;
+        self.rejected = false;
+        self.kinematic_error = None;
+        self.apply_enable();
+    }
+
+    /// One tick of `dt_s` with current set-points `iq_cmd_a` [A].
+    pub fn step(&mut self, iq_cmd_a: [f64; 3], dt_s: f64) {
+        if !(dt_s > 0.0 && dt_s.is_finite()) {
+            return;
+        }
+        let mut segments = [CurrentSegment { start_a: 0.0, target_a: 0.0, time_constant_s: 1.0, torque: false }; 3];
+        for (k, d) in self.drives.iter_mut().enumerate() {
+            segments[k] = d.step(iq_cmd_a[k], dt_s);
+        }
+        self.clamped = self.drives.iter().any(|d| d.clamped());
+        self.rejected = self.drives.iter().any(|d| d.rejected());
+        if self.drives.iter().any(|d| d.fault()) {
+            self.trip(fault::I2T);
+        }
+        if !self.enabled {
+            self.state.dtheta_rad_s = Vector3::zeros();
+            return;
+        }
+        match self.dynamics.advance(&mut self.state, &segments, dt_s, self.substeps) {
+            Ok(()) => {}
+            Err(StepError::JointLimit { .. }) => self.trip(fault::JOINT_LIMIT),
+            Err(StepError::Kinematics(e)) => {
+                self.kinematic_error = Some(e);
+                self.trip(fault::JOINT_LIMIT);
+            }
+        }
+        match self.dynamics.delta().forward(&self.state.theta_rad) {
+            Ok(p) => self.position_m = p,
+            Err(e) => {
+                self.kinematic_error = Some(e);
+                self.trip(fault::JOINT_LIMIT);
+            }
+        }
+    }
+
+    /// Latches the first fault and engages the brake.
+    fn trip(&mut self, code: u32) {
+        if self.fault == fault::NONE {
+            self.fault = code;
+        }
+        self.enabled = false;
+        self.apply_enable();
+        self.state.dtheta_rad_s = Vector3::zeros();
+    }
+
+    fn apply_enable(&mut self) {
+        for d in &mut self.drives {
+            d.set_enabled(self.enabled);
+        }
+    }
+
+    /// Output-shaft encoder counts, floored to the count below.
+    pub fn encoder_counts(&self) -> [i64; 3] {
+        self.state.theta_rad.map(|t| (t * self.counts_per_rad).floor() as i64).into()
+    }
+
+    /// Measured drive currents [A].
+    pub fn current_a(&self) -> [f64; 3] {
+        [self.drives[0].current_a(), self.drives[1].current_a(), self.drives[2].current_a()]
+    }
+
+    /// Arm angles, output shaft [rad].
+    pub fn theta_rad(&self) -> [f64; 3] {
+        arr(&self.state.theta_rad)
+    }
+
+    pub fn dtheta_rad_s(&self) -> [f64; 3] {
+        arr(&self.state.dtheta_rad_s)
+    }
+
+    /// Platform position, forward kinematics of the true angles [m].
+    pub fn position_m(&self) -> [f64; 3] {
+        arr(&self.position_m)
+    }
+
+    /// Enabling is refused while a fault is latched.
+    pub fn set_enabled(&mut self, on: bool) {
+        self.enabled = on && self.fault == fault::NONE;
+        self.apply_enable();
+        if !self.enabled {
+            self.state.dtheta_rad_s = Vector3::zeros();
+        }
+    }
+
+    pub fn enabled(&self) -> bool {
+        self.enabled
+    }
+
+    /// `fault::*` code, 0 when healthy.
+    pub fn fault(&self) -> u32 {
+        self.fault
+    }
+
+    /// Unlatches the fault; the drives stay disabled until `set_enabled(true)`.
+    pub fn clear_fault(&mut self) {
+        self.fault = fault::NONE;
+        self.kinematic_error = None;
+        for d in &mut self.drives {
+            d.clear_fault();
+        }
+    }
+
+    /// The kinematic reason behind a JOINT_LIMIT fault, when there was one.
+    pub fn kinematic_error(&self) -> Option<KinematicsError> {
+        self.kinematic_error
+    }
+
+    /// I^2 t state of each drive as a fraction of its limit.
+    pub fn i2t_fraction(&self) -> [f64; 3] {
+        [self.drives[0].i2t_fraction(), self.drives[1].i2t_fraction(), self.drives[2].i2t_fraction()]
+    }
+
+    /// The last step limited a set-point to the peak current.
+    pub fn clamped(&self) -> bool {
+        self.clamped
+    }
+
+    /// The last step refused a non-finite set-point (applied 0 instead).
+    pub fn rejected(&self) -> bool {
+        self.rejected
+    }
+
+    /// Motor currents that hold the arms still at `theta` against gravity
+    /// (negative with theta positive down) [A]. NaN where `theta` has no
+    /// assembly or is singular.
+    pub fn holding_current_a(&self, theta: [f64; 3]) -> [f64; 3] {
+        let per_amp = self.dynamics.params().torque_per_current_nm_a;
+        match self.dynamics.gravity_torque_nm(&Vector3::from(theta)) {
+            Ok(g) => arr(&(-g / per_amp)),
+            Err(_) => [f64::NAN; 3],
+        }
+    }
+
+    /// Kinetic plus potential energy, potential zero at the base plane [J].
+    pub fn energy_j(&self) -> f64 {
+        self.dynamics.energy_j(&self.state).unwrap_or(f64::NAN)
+    }
+
+    /// The rotor-side inertia a joint sees at home: diagonal of the mass matrix
+    /// divided by N^2 (equal for the three joints at a symmetric home; their
+    /// mean otherwise). What the controller's Mn should be.
+    pub fn nominal_rotor_inertia_kg_m2(&self) -> f64 {
+        let n = self.dynamics.params().gear_ratio;
+        match self.dynamics.mass_matrix(&self.home.theta_rad) {
+            Ok(m) => m.diagonal().mean() / (n * n),
+            Err(_) => f64::NAN,
+        }
+    }
+
+    /// The rigid-body model, for tests and tools that want its parts.
+    pub fn dynamics(&self) -> &Dynamics {
+        &self.dynamics
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::alloc::{GlobalAlloc, Layout, System};
+    use std::cell::Cell;
+
+    /// Counts heap allocations of the calling thread, so the no-allocation
+    /// test is not disturbed by tests running on other threads.
+    struct CountingAllocator;
+
+    thread_local! {
+        static ALLOCATIONS: Cell<usize> = const { Cell::new(0) };
+    }
+
+    unsafe impl GlobalAlloc for CountingAllocator {
+        unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+            let _ = ALLOCATIONS.try_with(|c| c.set(c.get() + 1));
+            unsafe { System.alloc(layout) }
+        }
+        unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+            unsafe { System.dealloc(ptr, layout) }
+        }
+    }
+
+    #[global_allocator]
+    static ALLOCATOR: CountingAllocator = CountingAllocator;
+
+    fn allocations() -> usize {
+        ALLOCATIONS.with(|c| c.get())
+    }
+
+    fn config() -> CellConfig {
+        let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../../config/cell.toml")).unwrap();
+        CellConfig::parse(&text, std::path::Path::new("cell.toml")).unwrap()
+    }
+
+    fn frictionless() -> CellConfig {
+        let mut cfg = config();
+        cfg.motor.coulomb_friction_nm = 0.0;
+        cfg.motor.viscous_friction_nm_s_rad = 0.0;
+        cfg
+    }
+
+    /// A stiff PD loop on the true state around `theta0`, plus gravity
+    /// compensation: lets tests push current through the motors without the
+    /// arms running away.
+    fn hold(plant: &Plant, theta0: [f64; 3]) -> [f64; 3] {
+        let (kp_a_rad, kd_a_s_rad) = (4.0, 0.03);
+        let (t, v, g) = (plant.theta_rad(), plant.dtheta_rad_s(), plant.holding_current_a(theta0));
+        [0, 1, 2].map(|k| g[k] + kp_a_rad * (theta0[k] - t[k]) - kd_a_s_rad * v[k])
+    }
+
+    #[test]
+    fn numbers_for_the_config() {
+        let cfg = config();
+        let plant = Plant::new(&cfg).unwrap();
+        let hold = plant.holding_current_a(plant.theta_rad());
+        println!(
+            "home {:?} m, theta {:?} rad; holding current {:?} A; nominal rotor inertia {:.4e} kg m^2 \
+             (config controller.nominal_inertia_kg_m2 = {:e})",
+            plant.position_m(),
+            plant.theta_rad(),
+            hold,
+            plant.nominal_rotor_inertia_kg_m2(),
+            cfg.controller.nominal_inertia_kg_m2
+        );
+        let m = plant.dynamics().mass_matrix(&Vector3::from(plant.theta_rad())).unwrap();
+        let n2 = cfg.motor.gear_ratio.powi(2);
+        assert!((plant.nominal_rotor_inertia_kg_m2() - m[(0, 0)] / n2).abs() < 1e-20);
+        assert!(plant.nominal_rotor_inertia_kg_m2() > cfg.motor.rotor_inertia_kg_m2);
+    }
+
+    #[test]
+    fn holding_current_is_the_analytic_gravity_torque() {
+        let cfg = config();
+        let plant = Plant::new(&cfg).unwrap();
+        let theta = plant.theta_rad();
+        let (g, m, mo, geo) = (cfg.masses.gravity_m_s2, &cfg.masses, &cfg.motor, &cfg.geometry);
+        // Arm: rod CoM at L/2, elbow mass (with its forearm share) at L.
+        let elbow = m.elbow_kg + m.forearm_elbow_fraction * m.forearm_pair_kg;
+        let arm = g * theta[0].cos() * (m.upper_arm_kg * geo.upper_arm_m / 2.0 + elbow * geo.upper_arm_m);
+        // Plate: virtual work of its weight under a symmetric arm motion, which
+        // each of the three (symmetric) arms carries a third of.
+        let plate_kg = m.plate_kg + m.payload_kg + 3.0 * (1.0 - m.forearm_elbow_fraction) * m.forearm_pair_kg;
+        let d = plant.dynamics().delta();
+        let z = |t: f64| d.forward(&Vector3::from(theta).add_scalar(t)).unwrap().z;
+        let dz_dtheta = (z(1e-6) - z(-1e-6)) / 2e-6;
+        let plate = -plate_kg * g * dz_dtheta / 3.0;
+        let want = -(arm + plate) / (mo.torque_constant_nm_a * mo.gear_ratio);
+        let got = plant.holding_current_a(theta);
+        println!("static holding current at home: {got:?} A (arm {arm:.4e} N m, plate {plate:.4e} N m)");
+        for k in 0..3 {
+            assert!((got[k] - want).abs() < 1e-8 * want.abs(), "{k}: {} vs {want}", got[k]);
+            assert!(got[k] < 0.0);
+        }
+        // It is an equilibrium of the dynamics, not only a number.
+        let per_amp = plant.dynamics().params().torque_per_current_nm_a;
+        let still = State::at_rest(Vector3::from(theta));
+        let a = Dynamics::new(&frictionless()).acceleration(&still, &(Vector3::from(got) * per_amp)).unwrap();
+        assert!(a.amax() < 1e-9, "{a}");
+        // Off home too.
+        let off = [theta[0] + 0.2, theta[1] - 0.1, theta[2] + 0.05];
+        let got = plant.holding_current_a(off);
+        let a = Dynamics::new(&frictionless())
+            .acceleration(&State::at_rest(Vector3::from(off)), &(Vector3::from(got) * per_amp))
+            .unwrap();
+        assert!(a.amax() < 1e-9, "{a}");
+    }
+
+    #[test]
+    fn holding_current_holds_with_friction_on() {
+        let cfg = config();
+        let mut plant = Plant::new(&cfg).unwrap();
+        plant.set_enabled(true);
+        let theta0 = plant.theta_rad();
+        let hold = plant.holding_current_a(theta0);
+        for _ in 0..10_000 {
+            plant.step(hold, cfg.period_s());
+        }
+        assert_eq!(plant.theta_rad(), theta0);
+        assert_eq!(plant.dtheta_rad_s(), [0.0; 3]);
+        assert_eq!(plant.fault(), fault::NONE);
+        // Stiction: up to the Coulomb level more current still holds, beyond it
+        // the arm moves.
+        let per_amp = plant.dynamics().params().torque_per_current_nm_a;
+        let breakaway_a = plant.dynamics().params().coulomb_nm / per_amp;
+        let push = [hold[0] + 0.9 * breakaway_a, hold[1], hold[2]];
+        for _ in 0..2_000 {
+            plant.step(push, cfg.period_s());
+        }
+        assert_eq!(plant.theta_rad(), theta0);
+        let push = [hold[0] + 1.2 * breakaway_a, hold[1], hold[2]];
+        for _ in 0..2_000 {
+            plant.step(push, cfg.period_s());
+        }
+        assert!(plant.theta_rad()[0] > theta0[0], "{:?}", plant.theta_rad());
+    }
+
+    #[test]
+    fn energy_is_conserved_without_friction() {
+        let mut cfg = frictionless();
+        cfg.geometry.theta_min_rad = -4.0;
+        cfg.geometry.theta_max_rad = 4.0;
+        let mut plant = Plant::new(&cfg).unwrap();
+        let start = plant.dynamics().delta().inverse(&Vector3::new(0.008, -0.005, -0.05)).unwrap();
+        plant.state = State::at_rest(start);
+        plant.set_enabled(true);
+        let e0 = plant.energy_j();
+        let (mut worst, mut kinetic_max) = (0.0f64, 0.0f64);
+        let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
+        let potential0 = e0;
+        let ticks = (1.0 / cfg.period_s()).round() as usize;
+        for tick in 0..ticks {
+            plant.step([0.0; 3], cfg.period_s());
+            assert_eq!(plant.fault(), fault::NONE, "{:?} {:?}", plant.theta_rad(), plant.kinematic_error());
+            worst = worst.max((plant.energy_j() - e0).abs());
+            let s = State { theta_rad: plant.theta_rad().into(), dtheta_rad_s: plant.dtheta_rad_s().into() };
+            let m = plant.dynamics().mass_matrix(&s.theta_rad).unwrap();
+            kinetic_max = kinetic_max.max(0.5 * s.dtheta_rad_s.dot(&(m * s.dtheta_rad_s)));
+            lo = lo.min(plant.theta_rad()[0]);
+            hi = hi.max(plant.theta_rad()[0]);
+            if tick % 500 == 0 { println!("{:?} {:?} {:?} {:e}", plant.theta_rad(), plant.dtheta_rad_s(), plant.position_m(), plant.energy_j() - e0); }
+        }
+        println!(
+            "1 s frictionless fall: E0 {potential0:.6e} J, max kinetic {kinetic_max:.4e} J, \
+             max |E - E0| {worst:.3e} J ({:.2e} of the kinetic peak); theta0 in [{lo:.4}, {hi:.4}] rad",
+            worst / kinetic_max
+        );
+        assert!(kinetic_max > 1e-4, "it did fall");
+        assert!(worst < 1e-9 * kinetic_max, "energy drift {worst:e} J");
+    }
+
+    #[test]
+    fn encoder_counts_are_whole_hundredths_of_a_degree() {
+        let cfg = config();
+        let mut plant = Plant::new(&cfg).unwrap();
+        let count_rad = std::f64::consts::TAU / cfg.encoder.counts_per_rev as f64;
+        let count_deg = 360.0 / cfg.encoder.counts_per_rev as f64;
+        assert!((count_deg - 0.01).abs() < 1e-15);
+        for theta in [0.0, 1e-9, -1e-9, 0.5, -0.5, 1.234_567, -1.1999, 0.01f64.to_radians() * 1234.5] {
+            plant.state.theta_rad = Vector3::new(theta, -theta, theta / 3.0);
+            let c = plant.encoder_counts();
+            for (k, t) in [theta, -theta, theta / 3.0].iter().enumerate() {
+                // Floor: the count names the grid line at or below the angle.
+                let below = c[k] as f64 * count_rad;
+                assert!(below <= *t && *t < below + count_rad, "{t} rad -> {} counts", c[k]);
+                let deg = c[k] as f64 * count_deg;
+                assert!((deg - (t.to_degrees() / 0.01).floor() * 0.01).abs() < 1e-9, "{t}: {deg} deg");
+            }
+        }
+        assert_eq!(plant.encoder_counts()[1], -((0.01f64.to_radians() * 1234.5) / count_rad).floor() as i64 - 1);
+        // While falling, every reading is a whole count below the true angle.
+        let mut plant = Plant::new(&frictionless()).unwrap();
+        plant.set_enabled(true);
+        for _ in 0..2000 {
+            plant.step([0.0; 3], cfg.period_s());
+            for (c, t) in plant.encoder_counts().iter().zip(plant.theta_rad()) {
+                let below = *c as f64 * count_rad;
+                assert!(below <= t && t < below + count_rad);
+            }
+        }
+    }
+
+    #[test]
+    fn i2t_faults_under_sustained_overcurrent() {
+        let cfg = config();
+        let dt = cfg.period_s();
+        let mut plant = Plant::new(&cfg).unwrap();
+        plant.set_enabled(true);
+        let theta0 = plant.theta_rad();
+        // 2.5x the continuous current as a 500 Hz square wave on top of a
+        // position hold; the hold keeps the arms near home.
+        let amp = 2.5 * cfg.drive.continuous_current_a;
+        let mut t = 0.0;
+        let mut tick = 0usize;
+        while plant.fault() == fault::NONE && t < 2.0 {
+            let sign = if (tick + 10) / 20 % 2 == 0 { 1.0 } else { -1.0 };
+            let h = hold(&plant, theta0);
+            plant.step(h.map(|x| x + sign * amp), dt);
+            t += dt;
+            tick += 1;
+        }
+        assert_eq!(plant.fault(), fault::I2T, "after {t} s, i2t {:?}", plant.i2t_fraction());
+        // Mean square about amp^2 (less the current loop's edges): trips near
+        // -tau ln(1 - (ic/i)^2).
+        let expect = -cfg.drive.i2t_time_constant_s * (1.0 - 1.0 / 2.5f64.powi(2)).ln();
+        assert!(t > expect && t < 1.2 * expect, "tripped after {t} s, about {expect} s expected");
+        assert!(!plant.enabled());
+        let frozen = plant.theta_rad();
+        plant.set_enabled(true);
+        assert!(!plant.enabled(), "enable must be refused while faulted");
+        for _ in 0..100 {
+            plant.step([1.0; 3], dt);
+        }
+        assert_eq!((plant.theta_rad(), plant.dtheta_rad_s()), (frozen, [0.0; 3]));
+        assert!(plant.current_a().iter().all(|i| i.abs() < 1e-6));
+        plant.clear_fault();
+        plant.set_enabled(true);
+        assert!(plant.enabled());
+    }
+
+    #[test]
+    fn i2t_does_not_fault_at_continuous_current() {
+        let cfg = config();
+        let dt = cfg.period_s();
+        let mut plant = Plant::new(&cfg).unwrap();
+        plant.set_enabled(true);
+        let theta0 = plant.theta_rad();
+        let amp = cfg.drive.continuous_current_a;
+        for tick in 0..(6.0 / dt) as usize {
+            let sign = if (tick + 10) / 20 % 2 == 0 { 1.0 } else { -1.0 };
+            let h = hold(&plant, theta0);
+            plant.step(h.map(|x| x + sign * amp), dt);
+        }
+        assert_eq!(plant.fault(), fault::NONE, "i2t {:?}", plant.i2t_fraction());
+        let f = plant.i2t_fraction();
+        assert!(f.iter().all(|&x| x > 0.8 && x < 1.0), "{f:?}");
+    }
+
+    #[test]
+    fn disabled_drives_brake_the_joints() {
+        let cfg = config();
+        let dt = cfg.period_s();
+        let mut plant = Plant::new(&cfg).unwrap();
+        assert!(!plant.enabled());
+        let home = plant.theta_rad();
+        for _ in 0..1000 {
+            plant.step([1.0, -1.0, 0.5], dt);
+        }
+        assert_eq!((plant.theta_rad(), plant.dtheta_rad_s(), plant.current_a()), (home, [0.0; 3], [0.0; 3]));
+        // Moving, then disabled: stops dead and stays.
+        plant.set_enabled(true);
+        for _ in 0..100 {
+            plant.step([0.2, 0.2, 0.2], dt);
+        }
+        assert!(plant.dtheta_rad_s().iter().all(|&v| v > 0.0));
+        plant.set_enabled(false);
+        assert_eq!(plant.dtheta_rad_s(), [0.0; 3]);
+        let frozen = plant.theta_rad();
+        for _ in 0..1000 {
+            plant.step([0.2, 0.2, 0.2], dt);
+        }
+        assert_eq!((plant.theta_rad(), plant.dtheta_rad_s()), (frozen, [0.0; 3]));
+        assert!(plant.current_a().iter().all(|i| i.abs() < 1e-12));
+        assert!(!plant.clamped());
+        // Reset: home, at rest, cold, still disabled.
+        plant.reset();
+        assert_eq!((plant.theta_rad(), plant.dtheta_rad_s(), plant.current_a()), (home, [0.0; 3], [0.0; 3]));
+        assert!(!plant.enabled());
+        plant.set_enabled(true);
+        plant.step([9.0; 3], dt);
+        assert!(plant.clamped());
+        plant.reset();
+        assert!(plant.enabled() && plant.i2t_fraction() == [0.0; 3]);
+        assert!((Vector3::from(plant.position_m()) - Vector3::from(cfg.geometry.home_m)).norm() < 1e-15);
+    }
+
+    #[test]
+    fn joint_limit_faults_and_can_be_driven_back() {
+        let cfg = config();
+        let dt = cfg.period_s();
+        let mut plant = Plant::new(&cfg).unwrap();
+        plant.set_enabled(true);
+        let mut ticks = 0;
+        while plant.fault() == fault::NONE && ticks < 20_000 {
+            plant.step([-0.3, 0.0, 0.0], dt);
+            ticks += 1;
+        }
+        assert_eq!(plant.fault(), fault::JOINT_LIMIT, "{:?}", plant.theta_rad());
+        assert!(plant.theta_rad()[0] < cfg.geometry.theta_min_rad);
+        assert!(!plant.enabled() && plant.dtheta_rad_s() == [0.0; 3]);
+        // Braked while the operator looks: the current dies away.
+        for _ in 0..100 {
+            plant.step([-0.3, 0.0, 0.0], dt);
+        }
+        assert!(plant.current_a()[0].abs() < 1e-6);
+        plant.clear_fault();
+        plant.set_enabled(true);
+        for k in 0..200 {
+            plant.step([0.3, 0.0, 0.0], dt);
+            assert_eq!(plant.fault(), fault::NONE, "tick {k}: {:?} {:?} {:?}", plant.theta_rad(), plant.dtheta_rad_s(), plant.kinematic_error());
+        }
+        assert!(plant.theta_rad()[0] > cfg.geometry.theta_min_rad);
+    }
+
+    #[test]
+    fn bad_home_is_refused() {
+        let mut cfg = config();
+        cfg.geometry.home_m = [0.0, 0.0, -0.2];
+        assert!(matches!(Plant::new(&cfg), Err(PlantError::HomeUnreachable { .. })));
+        let mut cfg = config();
+        cfg.geometry.theta_max_rad = 0.1;
+        let e = Plant::new(&cfg).unwrap_err();
+        assert!(matches!(e, PlantError::HomeOutsideJointRange { .. }));
+        assert!(e.to_string().contains("home_m"), "{e}");
+    }
+
+    #[test]
+    fn step_does_not_allocate() {
+        let cfg = config();
+        let dt = cfg.period_s();
+        let mut plant = Plant::new(&cfg).unwrap();
+        plant.set_enabled(true);
+        plant.step([0.0; 3], dt);
+        let theta0 = plant.theta_rad();
+        let before = allocations();
+        for tick in 0..2000 {
+            let sign = if tick / 20 % 2 == 0 { 1.0 } else { -1.0 };
+            let h = hold(&plant, theta0);
+            plant.step(h.map(|x| x + sign * 0.3), dt);
+            let _ = (plant.encoder_counts(), plant.position_m(), plant.current_a(), plant.energy_j());
+        }
+        let d = plant.dynamics().delta();
+        let (t, p) = (Vector3::from(plant.theta_rad()), Vector3::from(plant.position_m()));
+        let _ = (d.forward(&t), d.jacobian(&t, &p), d.bias_acceleration(&t, &Vector3::new(1.0, 2.0, 3.0), &p));
+        assert_eq!(allocations() - before, 0);
+        assert_eq!(plant.fault(), fault::NONE);
+    }
+}

@@ -1,0 +1,616 @@
+//! Job assembly: from a start position and a point set to the reference
+//! samples the controller consumes, one per tick.
+//!
+//! A job is a sequence of segments (`segment::*` on every sample):
+//!
+//! - **APPROACH**: a straight line from `start_m` to the path start, rest to
+//!   rest, position `start + d S(u)` with the quintic smoothstep
+//!   `S(u) = 10u^3 - 15u^4 + 6u^5`, so velocity and acceleration are zero at
+//!   both ends; its duration is `|d| / supervisor.approach_speed_m_s` rounded
+//!   up to whole ticks (the average speed never exceeds the setting; the peak
+//!   is 1.875 times it). Absent when the start already is the target.
+//! - **RAMP_IN**: along the path, speed `V S(t / T_r)` from 0 to the feed V over
+//!   `T_r = supervisor.ramp_s` (rounded to an even number of ticks), covering
+//!   `V T_r / 2`, which is then a whole number of constant-speed steps R.
+//! - **FEED**: the paper's constant-speed samples, exactly R = V T_s apart,
+//!   flagged `ref_flags::CONTOUR`; the contour statistics cover these. Their
+//!   positions are kept in [`Job::contour_m`].
+//! - **RAMP_OUT**: speed `V (1 - S(t / T'))` down to rest at the curve's end,
+//!   with T' stretched (from `T_r`, by less than one step) so the leftover
+//!   below one step R is absorbed without a jump.
+//!
+//! Position, velocity and acceleration are continuous across every boundary:
+//! `S` has zero first and second derivative at both ends, and the path
+//! segments share one speed profile `s(t)` with `v = s' T(s)`,
+//! `a = s'' T(s) + s'^2 K(s)` (see `trajectory`).
+//!
+//! With [`JobOptions::offset_start`] (convergence experiments) the approach
+//! ends `supervisor.offset_start_m` from the path start, perpendicular to the
+//! initial tangent (towards the centre of curvature, or horizontal where the
+//! path starts straight), holds there at rest for `ramp_s` so the controller
+//! starts from rest, and the first FEED sample is the path start at full feed:
+//! the reference jumps onto the path, there is no ramp-in.
+//!
+//! Joint references per sample: `theta` from inverse kinematics, `q = N theta`,
+//! `dq = N J^-1 v`, `ddq = N J^-1 (a - h(theta, dtheta))`.
+
+use crate::trajectory::{self, SampledPath};
+use crate::validate::{self, Location, Margins, ValidationError};
+use cell_shared::channels::{ref_flags, segment, ReferenceSample};
+use cell_shared::config::CellConfig;
+use cell_shared::kinematics::{Delta, KinematicsError, Singularity};
+use nalgebra::Vector3;
+use std::fmt;
+use std::ops::Range;
+
+/// Longest job accepted, in samples: 3.5 minutes at 20 kHz, about 700 MB.
+pub const MAX_JOB_SAMPLES: usize = 1 << 22;
+
+/// Options of a job.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct JobOptions {
+    /// Start `supervisor.offset_start_m` off the path, at full feed (see module comment).
+    pub offset_start: bool,
+    /// Put `ref_flags::RESET` on sample 0 (lockstep: reset the plant first).
+    pub reset_plant: bool,
+}
+
+/// A job ready to stream.
+#[derive(Debug, Clone)]
+pub struct Job {
+    /// One sample per tick, `index` from 0.
+    pub samples: Vec<ReferenceSample>,
+    /// Positions of the FEED samples [m]: the curve for contour errors.
+    pub contour_m: Vec<[f64; 3]>,
+    /// Sample indices of the FEED section: `samples[contour][i].x_m == contour_m[i]`.
+    pub contour: Range<usize>,
+    /// Each segment and its sample range, in order.
+    pub segments: Vec<(u32, Range<usize>)>,
+    pub feed_m_s: f64,
+    pub period_ns: u64,
+    /// Arc length of the path from its first point to its last [m].
+    pub path_length_m: f64,
+    /// Enhancement passes applied and the fine curve's point count.
+    pub enhance_passes: u32,
+    pub fine_points: usize,
+}
+
+impl Job {
+    /// Job duration [s].
+    pub fn duration_s(&self) -> f64 {
+        self.samples.len() as f64 * self.period_ns as f64 * 1e-9
+    }
+
+    /// Sample range of the first segment of `kind` (`segment::*`).
+    pub fn segment(&self, kind: u32) -> Option<Range<usize>> {
+        self.segments.iter().find(|(k, _)| *k == kind).map(|(_, r)| r.clone())
+    }
+}
+
+/// Why a job could not be built.
+#[derive(Debug, Clone, PartialEq)]
+pub enum JobError {
+    /// A feed, a point or a sample failed validation.
+    Invalid(ValidationError),
+    /// Fewer than two distinct path points.
+    TooFewPoints { count: usize },
+    /// The path is too short for the ramps at this feed.
+    PathTooShort { length_m: f64, needed_m: f64, feed_m_s: f64 },
+    /// The job would exceed [`MAX_JOB_SAMPLES`].
+    TooLong { samples: f64 },
+}
+
+impl fmt::Display for JobError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            JobError::Invalid(e) => e.fmt(f),
+            JobError::TooFewPoints { count } => {
+                write!(f, "the path has {count} distinct point(s); at least two are needed")
+            }
+            JobError::PathTooShort { length_m, needed_m, feed_m_s } => write!(
+                f,
+                "the path is {:.3} mm long; ramping to {feed_m_s} m/s and back needs at least {:.3} mm (lower the feed or supervisor.ramp_s)",
+                length_m * 1e3,
+                needed_m * 1e3
+            ),
+            JobError::TooLong { samples } => write!(
+                f,
+                "the job would need about {samples:.0} samples, more than {MAX_JOB_SAMPLES}; raise the feed or shorten the path"
+            ),
+        }
+    }
+}
+
+impl std::error::Error for JobError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        match self {
+            JobError::Invalid(e) => Some(e),
+            _ => None,
+        }
+    }
+}
+
+impl From<ValidationError> for JobError {
+    fn from(e: ValidationError) -> Self {
+        JobError::Invalid(e)
+    }
+}
+
+/// Quintic smoothstep and its derivatives: S(0) = 0, S(1) = 1, S' and S''
+/// zero at both ends.
+fn smoothstep(u: f64) -> (f64, f64, f64) {
+    let u2 = u * u;
+    (u2 * u * (10.0 - 15.0 * u + 6.0 * u2), 30.0 * u2 * (1.0 - u) * (1.0 - u), 60.0 * u * (1.0 - u) * (1.0 - 2.0 * u))
+}
+
+/// Integral of the smoothstep from 0 to u (1/2 at u = 1).
+fn smoothstep_integral(u: f64) -> f64 {
+    let u4 = u * u * u * u;
+    u4 * (2.5 - 3.0 * u + u * u)
+}
+
+/// Task-space sample under construction.
+struct Task {
+    x: Vector3<f64>,
+    v: Vector3<f64>,
+    a: Vector3<f64>,
+    segment: u32,
+}
+
+/// Builds a job at the configured tick period from `start_m` (usually the
+/// platform's present position) along the ordered point set `path`, at
+/// `feed_m_s`. The enhancement passes are chosen by `trajectory::passes_for`.
+///
+/// Checks the feed and that every sample has inverse kinematics (joint
+/// references need it); the other limits are [`validate::check_job`]'s
+/// job, or use [`plan_job`] for everything in order.
+pub fn build_job(
+    delta: &Delta,
+    cfg: &CellConfig,
+    start_m: Vector3<f64>,
+    path: &[Vector3<f64>],
+    feed_m_s: f64,
+    opts: JobOptions,
+) -> Result<Job, JobError> {
+    build_job_with_passes(delta, cfg, start_m, path, feed_m_s, opts, None)
+}
+
+/// [`build_job`] with the number of enhancement passes set explicitly
+/// (`None`: chosen from the resampling distance).
+pub fn build_job_with_passes(
+    delta: &Delta,
+    cfg: &CellConfig,
+    start_m: Vector3<f64>,
+    path: &[Vector3<f64>],
+    feed_m_s: f64,
+    opts: JobOptions,
+    passes: Option<u32>,
+) -> Result<Job, JobError> {
+    validate::check_feed(cfg, feed_m_s)?;
+    if !start_m.iter().all(|c| c.is_finite()) {
+        return Err(ValidationError::NonFinite { at: Location::sample(0, &start_m) }.into());
+    }
+    if let Some((index, p)) = path.iter().enumerate().find(|(_, p)| !p.iter().all(|c| c.is_finite())) {
+        return Err(ValidationError::NonFinite { at: Location::point(index, p) }.into());
+    }
+    let distinct = 1 + path.windows(2).filter(|w| w[1] != w[0]).count();
+    if path.len() < 2 || distinct < 2 {
+        return Err(JobError::TooFewPoints { count: distinct.min(path.len()) });
+    }
+    let s = &cfg.supervisor;
+    let period_s = cfg.period_s();
+    let step_m = feed_m_s * period_s;
+    // Refuse before allocating: the enhanced curve is close to the input
+    // polyline's length (a few percent longer at most on sensible data).
+    let polyline_m: f64 = path.windows(2).map(|w| (w[1] - w[0]).norm()).sum();
+    let approach_m = (path[0] - start_m).norm() + s.offset_start_m;
+    let estimate = 1.5 * polyline_m / step_m + approach_m / (s.approach_speed_m_s * period_s) + 4.0 * s.ramp_s / period_s;
+    if !(estimate <= MAX_JOB_SAMPLES as f64) {
+        return Err(JobError::TooLong { samples: estimate });
+    }
+
+    let passes = passes.unwrap_or_else(|| trajectory::passes_for(path, step_m));
+    let fine = trajectory::enhance(path, passes);
+    let fine_points = fine.len();
+    let curve = SampledPath::new(&fine, step_m).ok_or(JobError::TooFewPoints { count: distinct })?;
+    drop(fine);
+    let length_m = curve.length_m();
+    let grid = curve.samples();
+
+    // Ramps: an even number of ticks, so V T_r / 2 is a whole number of steps.
+    let ramp_ticks = (((s.ramp_s / period_s) / 2.0).round() as usize).max(1) * 2;
+    let ramp_s = ramp_ticks as f64 * period_s;
+    let ramp_m = feed_m_s * ramp_s / 2.0;
+    let last_full = grid.len() - 2; // the last sample R from its predecessor
+    let feed_first = if opts.offset_start { 0 } else { ramp_ticks / 2 };
+    let feed_last = (((length_m - ramp_m) / step_m).floor().max(0.0) as usize).min(last_full);
+    if feed_last <= feed_first {
+        let needed_m = if opts.offset_start { ramp_m } else { 2.0 * ramp_m } + 2.0 * step_m;
+        return Err(JobError::PathTooShort { length_m, needed_m, feed_m_s });
+    }
+
+    let mut tasks: Vec<Task> = Vec::with_capacity(estimate as usize + 16);
+    let mut segments: Vec<(u32, Range<usize>)> = Vec::new();
+    let open = |tasks: &Vec<Task>, kind: u32, segments: &mut Vec<(u32, Range<usize>)>| {
+        segments.push((kind, tasks.len()..tasks.len()));
+    };
+    let close = |tasks: &Vec<Task>, segments: &mut Vec<(u32, Range<usize>)>| {
+        if let Some((_, r)) = segments.last_mut() {
+            r.end = tasks.len();
+        }
+    };
+
+    // Approach target: the path start, or the offset point beside it.
+    let path_start = grid[0];
+    let target = if opts.offset_start { path_start + offset_direction(&curve) * s.offset_start_m } else { path_start };
+    let d = target - start_m;
+    let dist = d.norm();
+    if dist > 1e-12 {
+        let ticks = (dist / (s.approach_speed_m_s * period_s)).ceil().max(1.0) as usize;
+        let dur = ticks as f64 * period_s;
+        open(&tasks, segment::APPROACH, &mut segments);
+        for k in 0..ticks {
+            let (p, dp, ddp) = smoothstep(k as f64 / ticks as f64);
+            tasks.push(Task { x: start_m + d * p, v: d * (dp / dur), a: d * (ddp / (dur * dur)), segment: segment::APPROACH });
+        }
+        close(&tasks, &mut segments);
+    }
+
+    if opts.offset_start {
+        open(&tasks, segment::HOLD, &mut segments);
+        for _ in 0..ramp_ticks {
+            tasks.push(Task { x: target, v: Vector3::zeros(), a: Vector3::zeros(), segment: segment::HOLD });
+        }
+        close(&tasks, &mut segments);
+    } else {
+        open(&tasks, segment::RAMP_IN, &mut segments);
+        for k in 0..ramp_ticks {
+            let u = k as f64 / ramp_ticks as f64;
+            let (sv, dsv, _) = smoothstep(u);
+            let arc = feed_m_s * ramp_s * smoothstep_integral(u);
+            let (v, a) = curve.derivatives_at(arc, feed_m_s * sv, feed_m_s / ramp_s * dsv);
+            let x = if k == 0 { path_start } else { curve.position_at(arc) };
+            tasks.push(Task { x, v, a, segment: segment::RAMP_IN });
+        }
+        close(&tasks, &mut segments);
+    }
+
+    open(&tasks, segment::FEED, &mut segments);
+    let contour_start = tasks.len();
+    for (g, x) in grid.iter().enumerate().take(feed_last + 1).skip(feed_first) {
+        let (v, a) = curve.derivatives(g, feed_m_s);
+        tasks.push(Task { x: *x, v, a, segment: segment::FEED });
+    }
+    let contour = contour_start..tasks.len();
+    close(&tasks, &mut segments);
+
+    // Ramp-out over what is left, D' in [V T_r / 2, V T_r / 2 + R): T' = 2 D' / V.
+    let out_from = feed_last as f64 * step_m;
+    let out_m = length_m - out_from;
+    let out_s = 2.0 * out_m / feed_m_s;
+    let out_ticks = ((out_s / period_s) - 1e-9).ceil().max(1.0) as usize;
+    let end = grid[grid.len() - 1];
+    open(&tasks, segment::RAMP_OUT, &mut segments);
+    for k in 1..=out_ticks {
+        if k == out_ticks {
+            tasks.push(Task { x: end, v: Vector3::zeros(), a: Vector3::zeros(), segment: segment::RAMP_OUT });
+            break;
+        }
+        let u = (k as f64 * period_s / out_s).min(1.0);
+        let (sv, dsv, _) = smoothstep(u);
+        let arc = out_from + feed_m_s * out_s * (u - smoothstep_integral(u));
+        let (v, a) = curve.derivatives_at(arc, feed_m_s * (1.0 - sv), -feed_m_s / out_s * dsv);
+        tasks.push(Task { x: curve.position_at(arc), v, a, segment: segment::RAMP_OUT });
+    }
+    close(&tasks, &mut segments);
+
+    if tasks.len() > MAX_JOB_SAMPLES {
+        return Err(JobError::TooLong { samples: tasks.len() as f64 });
+    }
+    let samples = joint_references(delta, cfg, &tasks, opts)?;
+    let contour_m = samples[contour.clone()].iter().map(|s| s.x_m).collect();
+    Ok(Job {
+        samples,
+        contour_m,
+        contour,
+        segments,
+        feed_m_s,
+        period_ns: cfg.period_ns(),
+        path_length_m: length_m,
+        enhance_passes: passes,
+        fine_points,
+    })
+}
+
+/// Unit vector perpendicular to the initial tangent for the offset start:
+/// towards the centre of curvature where the path bends (radius below 1 m),
+/// else horizontal (or along x when the path starts vertically).
+fn offset_direction(curve: &SampledPath) -> Vector3<f64> {
+    let (t, k) = curve.frame(0);
+    if k.norm() > 1.0 {
+        return k.normalize();
+    }
+    let side = t.cross(&Vector3::z());
+    let side = if side.norm() > 1e-6 { side } else { t.cross(&Vector3::x()) };
+    side.normalize()
+}
+
+/// Fills the joint references of every task sample, in parallel chunks on
+/// long jobs; the first failing sample (lowest index) is reported.
+fn joint_references(
+    delta: &Delta,
+    cfg: &CellConfig,
+    tasks: &[Task],
+    opts: JobOptions,
+) -> Result<Vec<ReferenceSample>, JobError> {
+    let period_ns = cfg.period_ns();
+    let n_gear = cfg.motor.gear_ratio;
+    let mut samples = vec![ReferenceSample::default(); tasks.len()];
+    let fill = |offset: usize, out: &mut [ReferenceSample]| -> Result<(), ValidationError> {
+        for (k, s) in out.iter_mut().enumerate() {
+            let index = offset + k;
+            let t = &tasks[index];
+            let at = Location::sample(index, &t.x);
+            let kin = |source: KinematicsError| ValidationError::Kinematics { at, source };
+            let theta = delta.inverse(&t.x).map_err(kin)?;
+            let j = delta.jacobian(&theta, &t.x).map_err(kin)?;
+            let j_inv = j
+                .try_inverse()
+                .ok_or_else(|| kin(KinematicsError::Singular { kind: Singularity::Direct, inverse_condition: 0.0 }))?;
+            let dtheta = j_inv * t.v;
+            let h = delta.bias_acceleration(&theta, &dtheta, &t.x).map_err(kin)?;
+            let ddtheta = j_inv * (t.a - h);
+            *s = ReferenceSample {
+                index: index as u64,
+                time_ns: index as u64 * period_ns,
+                x_m: t.x.into(),
+                v_m_s: t.v.into(),
+                a_m_s2: t.a.into(),
+                q_rad: (theta * n_gear).into(),
+                dq_rad_s: (dtheta * n_gear).into(),
+                ddq_rad_s2: (ddtheta * n_gear).into(),
+                flags: if t.segment == segment::FEED { ref_flags::CONTOUR } else { 0 },
+                segment: t.segment,
+            };
+        }
+        Ok(())
+    };
+    let threads = if tasks.len() >= 20_000 { std::thread::available_parallelism().map_or(1, |n| n.get()).min(4) } else { 1 };
+    if threads <= 1 {
+        fill(0, &mut samples)?;
+    } else {
+        let chunk = tasks.len().div_ceil(threads);
+        let results: Vec<Result<(), ValidationError>> = std::thread::scope(|scope| {
+            let handles: Vec<_> = samples
+                .chunks_mut(chunk)
+                .enumerate()
+                .map(|(c, out)| {
+                    let fill = &fill;
+                    scope.spawn(move || fill(c * chunk, out))
+                })
+                .collect();
+            handles.into_iter().map(|h| h.join().unwrap_or(Ok(()))).collect()
+        });
+        // Chunks are in index order: the first error is the lowest index.
+        if let Some(e) = results.into_iter().find_map(Result::err) {
+            return Err(e.into());
+        }
+    }
+    if let Some(first) = samples.first_mut() {
+        first.flags |= ref_flags::FIRST;
+        if opts.reset_plant {
+            first.flags |= ref_flags::RESET;
+        }
+    }
+    if let Some(last) = samples.last_mut() {
+        last.flags |= ref_flags::LAST;
+    }
+    Ok(samples)
+}
+
+/// Everything before motion, in order: the feed, every input point, the job's
+/// construction, every sample. On success the job and the peaks it needs.
+pub fn plan_job(
+    delta: &Delta,
+    cfg: &CellConfig,
+    start_m: Vector3<f64>,
+    path: &[Vector3<f64>],
+    feed_m_s: f64,
+    opts: JobOptions,
+) -> Result<(Job, Margins), JobError> {
+    validate::check_feed(cfg, feed_m_s)?;
+    validate::check_points(cfg, delta, path)?;
+    let job = build_job(delta, cfg, start_m, path, feed_m_s, opts)?;
+    let margins = validate::check_job(cfg, delta, &job)?;
+    Ok((job, margins))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::path::Path;
+
+    fn cfg() -> CellConfig {
+        CellConfig::parse(include_str!("../../../config/cell.toml"), Path::new("cell.toml")).unwrap()
+    }
+
+    fn setup() -> (CellConfig, Delta, Vector3<f64>, Vec<Vector3<f64>>) {
+        let c = cfg();
+        let d = Delta::new(&c.geometry);
+        let home = Vector3::from(c.geometry.home_m);
+        let path = trajectory::default_spiral(&c.supervisor);
+        (c, d, home, path)
+    }
+
+    fn v3(a: [f64; 3]) -> Vector3<f64> {
+        Vector3::from(a)
+    }
+
+    #[test]
+    fn default_job_structure() {
+        let (c, d, home, path) = setup();
+        let job = build_job(&d, &c, home, &path, 0.08, JobOptions::default()).unwrap();
+        let n = job.samples.len();
+        let kinds: Vec<u32> = job.segments.iter().map(|(k, _)| *k).collect();
+        assert_eq!(kinds, [segment::APPROACH, segment::RAMP_IN, segment::FEED, segment::RAMP_OUT]);
+        assert_eq!(job.segments.last().unwrap().1.end, n);
+        for (i, s) in job.samples.iter().enumerate() {
+            assert_eq!(s.index, i as u64);
+            assert_eq!(s.time_ns, i as u64 * 50_000);
+            assert_eq!(s.flags & ref_flags::CONTOUR != 0, job.contour.contains(&i), "{i}");
+            assert_eq!(s.flags & ref_flags::CONTOUR != 0, s.segment == segment::FEED);
+        }
+        assert_eq!(job.samples[0].flags & (ref_flags::FIRST | ref_flags::RESET), ref_flags::FIRST);
+        assert_eq!(job.samples[n - 1].flags & ref_flags::LAST, ref_flags::LAST);
+        assert_eq!(job.samples.iter().filter(|s| s.flags & ref_flags::LAST != 0).count(), 1);
+        assert_eq!(job.samples[0].x_m, <[f64; 3]>::from(home));
+        assert_eq!(job.samples[n - 1].x_m, <[f64; 3]>::from(*path.last().unwrap()));
+        assert_eq!(job.samples[n - 1].v_m_s, [0.0; 3]);
+        assert_eq!(job.contour_m.len(), job.contour.len());
+        assert_eq!(job.contour_m[0], job.samples[job.contour.start].x_m);
+        // The ramp-in starts exactly at the first path point.
+        let ramp = job.segment(segment::RAMP_IN).unwrap();
+        assert_eq!(job.samples[ramp.start].x_m, <[f64; 3]>::from(path[0]));
+        // A 3-turn spiral at 8 cm/s: about 2.4 s of feed.
+        assert!((job.path_length_m - 0.1897).abs() < 1e-3, "{}", job.path_length_m);
+        let reset = build_job(&d, &c, home, &path, 0.08, JobOptions { reset_plant: true, ..Default::default() }).unwrap();
+        assert_ne!(reset.samples[0].flags & ref_flags::RESET, 0);
+    }
+
+    #[test]
+    fn feed_section_is_r_apart_at_the_feed() {
+        let (c, d, home, path) = setup();
+        let feed = 0.08;
+        let job = build_job(&d, &c, home, &path, feed, JobOptions::default()).unwrap();
+        let r = feed * c.period_s();
+        for w in job.contour_m.windows(2) {
+            let dist = (v3(w[1]) - v3(w[0])).norm();
+            assert!(((dist - r) / r).abs() < 1e-9, "{dist}");
+        }
+        for s in &job.samples[job.contour.clone()] {
+            let v = v3(s.v_m_s);
+            assert!(((v.norm() - feed) / feed).abs() < 1e-12, "{}", v.norm());
+            assert!(v.dot(&v3(s.a_m_s2)).abs() < 1e-9);
+        }
+    }
+
+    #[test]
+    fn no_step_in_position_or_velocity() {
+        let (c, d, home, path) = setup();
+        let feed = 0.08;
+        let period = c.period_s();
+        let job = build_job(&d, &c, home, &path, feed, JobOptions::default()).unwrap();
+        let approach_peak = 1.875 * c.supervisor.approach_speed_m_s;
+        let max_step = feed.max(approach_peak) * period * (1.0 + 1e-6);
+        // Largest acceleration anywhere, to bound velocity steps per tick.
+        let a_max = job.samples.iter().map(|s| v3(s.a_m_s2).norm()).fold(0.0, f64::max);
+        for (i, w) in job.samples.windows(2).enumerate() {
+            let dx = (v3(w[1].x_m) - v3(w[0].x_m)).norm();
+            assert!(dx <= max_step, "position step {dx} at {i} (segments {} -> {})", w[0].segment, w[1].segment);
+            let dv = (v3(w[1].v_m_s) - v3(w[0].v_m_s)).norm();
+            assert!(dv <= a_max * period * 1.05 + 1e-9, "velocity step {dv} at {i} (segments {} -> {})", w[0].segment, w[1].segment);
+            // The velocity reference matches the positions (trapezoidal rule).
+            let mid = (v3(w[0].v_m_s) + v3(w[1].v_m_s)) * 0.5 * period;
+            assert!((v3(w[1].x_m) - v3(w[0].x_m) - mid).norm() < 2e-3 * feed * period + 1e-12, "v vs x at {i}");
+        }
+        assert!(a_max < 10.0, "{a_max}");
+        // Joint references agree with their own finite differences.
+        for i in (1..job.samples.len() - 1).step_by(37) {
+            let (p, s, n) = (&job.samples[i - 1], &job.samples[i], &job.samples[i + 1]);
+            // The tangent's fine-scale ripple (a few 1e-4 rad) bounds the agreement.
+            let scale = 1.0 + v3(s.dq_rad_s).amax();
+            for k in 0..3 {
+                let fd = (n.q_rad[k] - p.q_rad[k]) / (2.0 * period);
+                assert!((fd - s.dq_rad_s[k]).abs() < 5e-3 * scale, "dq at {i}: {fd} vs {}", s.dq_rad_s[k]);
+            }
+        }
+    }
+
+    #[test]
+    fn offset_start_jumps_onto_the_path_at_full_feed() {
+        let (c, d, home, path) = setup();
+        let feed = 0.08;
+        let job = build_job(&d, &c, home, &path, feed, JobOptions { offset_start: true, reset_plant: false }).unwrap();
+        let kinds: Vec<u32> = job.segments.iter().map(|(k, _)| *k).collect();
+        assert_eq!(kinds, [segment::APPROACH, segment::HOLD, segment::FEED, segment::RAMP_OUT]);
+        let first = &job.samples[job.contour.start];
+        let before = &job.samples[job.contour.start - 1];
+        assert_eq!(first.x_m, <[f64; 3]>::from(path[0]));
+        assert!(((v3(first.v_m_s).norm() - feed) / feed).abs() < 1e-12);
+        assert_eq!(before.v_m_s, [0.0; 3]);
+        let off = v3(before.x_m) - path[0];
+        assert!((off.norm() - c.supervisor.offset_start_m).abs() < 1e-12);
+        assert!(off.dot(&v3(first.v_m_s)).abs() < 1e-9 * feed, "offset not perpendicular");
+    }
+
+    #[test]
+    fn derivative_magnitude_is_the_feed_for_several_feeds() {
+        let (c, d, home, path) = setup();
+        for feed in [0.01, 0.08, 0.3] {
+            let job = build_job(&d, &c, home, &path, feed, JobOptions::default()).unwrap();
+            for s in &job.samples[job.contour.clone()] {
+                assert!(((v3(s.v_m_s).norm() - feed) / feed).abs() < 1e-12);
+            }
+            // Ramp-out ends at rest at the end, within one step of the profile.
+            let out = job.segment(segment::RAMP_OUT).unwrap();
+            let t_out = out.len() as f64 * c.period_s();
+            assert!((t_out - c.supervisor.ramp_s).abs() < 2.0 * c.period_s() + 2.0 * feed * c.period_s() / feed, "{t_out}");
+        }
+    }
+
+    #[test]
+    fn bad_inputs_are_refused_not_panicked_on() {
+        let (c, d, home, path) = setup();
+        let o = JobOptions::default();
+        for feed in [0.0, -0.08, f64::NAN, 1.0] {
+            assert!(matches!(build_job(&d, &c, home, &path, feed, o), Err(JobError::Invalid(_))), "{feed}");
+        }
+        assert!(matches!(build_job(&d, &c, home, &[], 0.08, o), Err(JobError::TooFewPoints { .. })));
+        assert!(matches!(build_job(&d, &c, home, &[path[0]; 5], 0.08, o), Err(JobError::TooFewPoints { .. })));
+        let short = [path[0], path[0] + Vector3::new(0.001, 0.0, 0.0)];
+        let e = build_job(&d, &c, home, &short, 0.08, o).unwrap_err();
+        assert!(matches!(e, JobError::PathTooShort { .. }), "{e}");
+        let mut nan = path.clone();
+        nan[3].y = f64::NAN;
+        let e = build_job(&d, &c, home, &nan, 0.08, o).unwrap_err().to_string();
+        assert!(e.contains("point 3"), "{e}");
+        let e = build_job(&d, &c, Vector3::new(f64::INFINITY, 0.0, 0.0), &path, 0.08, o).unwrap_err();
+        assert!(matches!(e, JobError::Invalid(ValidationError::NonFinite { .. })));
+        // A huge, slow job is refused before anything is allocated.
+        let e = build_job(&d, &c, home, &path, 1e-7, o).unwrap_err();
+        assert!(matches!(e, JobError::TooLong { .. }), "{e}");
+    }
+
+    #[test]
+    fn unreachable_sample_is_refused_with_its_index() {
+        let (c, d, home, _) = setup();
+        // A straight path that leaves the workspace below.
+        let path: Vec<_> = (0..50).map(|i| Vector3::new(0.0, 0.0, -0.055 - 0.002 * i as f64)).collect();
+        let e = build_job(&d, &c, home, &path, 0.08, JobOptions::default()).unwrap_err();
+        let JobError::Invalid(ValidationError::Kinematics { at, .. }) = &e else { panic!("{e}") };
+        assert_eq!(at.subject, validate::Subject::Sample);
+        assert!(at.index > 0 && at.x_m[2] < -0.06, "{e}");
+        assert!(e.to_string().contains(&format!("sample {}", at.index)));
+        let e = plan_job(&d, &c, home, &path, 0.08, JobOptions::default()).unwrap_err().to_string();
+        assert!(e.starts_with("point "), "{e}");
+    }
+
+    #[test]
+    fn default_job_passes_validation() {
+        let (c, d, home, path) = setup();
+        let (job, m) = plan_job(&d, &c, home, &path, 0.08, JobOptions::default()).unwrap();
+        assert!(m.min_inverse_condition >= c.supervisor.min_inverse_condition);
+        assert!(m.peak_current_a.iter().all(|&i| i > 0.0 && i < m.current_limit_a), "{m:?}");
+        assert!(job.duration_s() > 3.0 && job.duration_s() < 5.0, "{}", job.duration_s());
+        let (_, m) = plan_job(&d, &c, home, &path, 0.08, JobOptions { offset_start: true, reset_plant: true }).unwrap();
+        assert!(m.min_inverse_condition >= c.supervisor.min_inverse_condition);
+    }
+
+    #[test]
+    fn validation_refuses_excess_current() {
+        let (mut c, d, home, path) = setup();
+        c.drive.peak_current_a = 0.01;
+        let e = plan_job(&d, &c, home, &path, 0.08, JobOptions::default()).unwrap_err().to_string();
+        assert!(e.contains("sample 0") && e.contains("estimated"), "{e}");
+    }
+}

@@ -9,7 +9,7 @@
 use anyhow::Result;
 use cell_shared::channels::{
     self, ctl_req, hal_req, segment, ControllerRequest, ControllerStatus, HalRequest, HalStatus, ReferenceBlock,
-    ReferenceSample, SupervisorState, TelemetryBlock, REF_BLOCK, REF_IN_FLIGHT,
+    SupervisorState, TelemetryBlock, REF_BLOCK, REF_IN_FLIGHT,
 };
 use cell_shared::config::{CellConfig, ClockMode, Law};
 use cell_shared::ipc::{self, Pub, RpcActive, RpcServer, Sub};
@@ -29,6 +29,8 @@ const ALIVE_WINDOW: Duration = Duration::from_millis(500);
 /// How long a controller request may wait for its acknowledgement.
 const ACK_TIMEOUT: Duration = Duration::from_secs(2);
 const CYCLE: Duration = Duration::from_millis(1);
+/// How long the HAL and controller have to show up after the supervisor starts.
+const STARTUP_GRACE: Duration = Duration::from_secs(5);
 const STATE_PERIOD: Duration = Duration::from_millis(50);
 /// Finished job reports kept for `cellctl run --wait` and `cellctl job`.
 const KEEP_REPORTS: usize = 32;
@@ -94,6 +96,7 @@ struct Supervisor {
     auto_enable: bool,
     requests_rejected: u64,
     last_state_pub: Instant,
+    started: Instant,
 }
 
 fn main() -> ExitCode {
@@ -139,6 +142,7 @@ fn run(args: Args) -> Result<()> {
         auto_enable: !args.no_auto_enable,
         requests_rejected: 0,
         last_state_pub: Instant::now(),
+        started: Instant::now(),
     };
     while node.wait(CYCLE).is_ok() {
         sup.cycle();
@@ -157,7 +161,9 @@ impl Supervisor {
     fn cycle(&mut self) {
         self.read_status();
         let health = self.health();
-        if self.machine.update(&health) {
+        // At start the others may not have published yet: that is not a fault.
+        let starting_up = (self.hal.is_none() || self.ctl.is_none()) && self.started.elapsed() < STARTUP_GRACE;
+        if !starting_up && self.machine.update(&health) {
             tracing::warn!(reason = %self.machine.reason, "cell fault");
             self.fail_job(&format!("fault: {}", self.machine.reason));
         }

@@ -7,7 +7,6 @@
 use crate::job::{self, JobOptions};
 use crate::points::{self, Units};
 use crate::trajectory;
-use crate::validate;
 use cell_shared::channels::ReferenceSample;
 use cell_shared::config::CellConfig;
 use cell_shared::kinematics::Delta;
@@ -33,8 +32,6 @@ pub enum PlanError {
     Points(#[from] points::PointsError),
     #[error("{0}")]
     Job(#[from] job::JobError),
-    #[error("{0}")]
-    Invalid(#[from] validate::ValidationError),
 }
 
 pub fn plan(
@@ -46,7 +43,6 @@ pub fn plan(
     lockstep: bool,
 ) -> Result<Planned, PlanError> {
     let feed_m_s = req.feed_m_s.unwrap_or(cfg.supervisor.feed_m_s);
-    validate::check_feed(cfg, feed_m_s)?;
     let mut notes = Vec::new();
     let (name, path) = match &req.trajectory {
         Some(file) => {
@@ -60,10 +56,8 @@ pub fn plan(
         }
         None => ("spiral".to_string(), trajectory::default_spiral(&cfg.supervisor)),
     };
-    validate::check_points(cfg, delta, &path)?;
     let opts = JobOptions { offset_start: req.offset_start, reset_plant: lockstep };
-    let job = job::build_job(delta, cfg, Vector3::from(start_m), &path, feed_m_s, opts)?;
-    validate::check_job(cfg, delta, &job)?;
+    let (job, _margins) = job::plan_job(delta, cfg, Vector3::from(start_m), &path, feed_m_s, opts)?;
     let samples = job.samples;
     Ok(Planned { job_id, samples, name, feed_m_s, notes })
 }

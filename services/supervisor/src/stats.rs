@@ -8,6 +8,9 @@ use cell_shared::channels::{tm_flags, TelemetrySample};
 use cell_shared::contour::contour_stats;
 use cell_shared::rpc::JobSummary;
 
+/// Ticks before a switch whose current steps set the "normal" per-tick change.
+const STEP_WINDOW: usize = 20;
+
 #[derive(Debug, Clone)]
 pub struct JobRecorder {
     pub job_id: u64,
@@ -24,6 +27,13 @@ pub struct JobRecorder {
     pub overruns: u64,
     pub switches: u64,
     last_law: Option<u32>,
+    last_iq: Option<[f64; 3]>,
+    /// Largest |delta iq| per joint over recent ticks, as a ring.
+    recent_steps: [[f64; 3]; STEP_WINDOW],
+    recent_at: usize,
+    pub switch_ticks: Vec<u64>,
+    pub switch_max_step_a: f64,
+    pub switch_bound_violations: u64,
     /// Law of the contour section's samples (the last one seen).
     pub law: u32,
     pub finished: bool,
@@ -48,6 +58,12 @@ impl JobRecorder {
             overruns: 0,
             switches: 0,
             last_law: None,
+            last_iq: None,
+            recent_steps: [[0.0; 3]; STEP_WINDOW],
+            recent_at: 0,
+            switch_ticks: Vec::new(),
+            switch_max_step_a: 0.0,
+            switch_bound_violations: 0,
             law: 0,
             finished: false,
             progress: 0,
@@ -74,10 +90,25 @@ impl JobRecorder {
         if s.flags & tm_flags::OVERRUN != 0 {
             self.overruns += 1;
         }
+        let step = self.last_iq.map(|p| [0, 1, 2].map(|j| (s.iq_a[j] - p[j]).abs()));
         if self.last_law.is_some_and(|l| l != s.law) {
             self.switches += 1;
+            self.switch_ticks.push(s.tick);
+            if let Some(step) = step {
+                for j in 0..3 {
+                    let normal = self.recent_steps.iter().map(|r| r[j]).fold(0.0, f64::max);
+                    self.switch_max_step_a = self.switch_max_step_a.max(step[j]);
+                    if step[j] > s.cc_bound_a[j] + normal + 1e-9 {
+                        self.switch_bound_violations += 1;
+                    }
+                }
+            }
+        } else if let Some(step) = step {
+            self.recent_steps[self.recent_at] = step;
+            self.recent_at = (self.recent_at + 1) % STEP_WINDOW;
         }
         self.last_law = Some(s.law);
+        self.last_iq = Some(s.iq_a);
         if s.flags & tm_flags::CONTOUR != 0 {
             self.t_s.push(s.time_ns as f64 * 1e-9);
             self.e_m.push(s.contour_error_m);
@@ -113,6 +144,9 @@ impl JobRecorder {
             telemetry_lost: self.ticks_missing,
             ticks_missing: self.ticks_missing,
             switches: self.switches,
+            switch_ticks: self.switch_ticks.clone(),
+            switch_max_step_a: self.switch_max_step_a,
+            switch_bound_violations: self.switch_bound_violations,
             duration_s: self.last_time_ns.saturating_sub(self.first_time_ns.unwrap_or(0)) as f64 * 1e-9,
             trajectory: trajectory.to_string(),
             clock: clock.to_string(),

@@ -1,0 +1,218 @@
+//! `cellctl experiment paper`: the paper's comparison, IJC against CC, on the
+//! running cell in lockstep mode.
+//!
+//! Each run starts 1 mm off the path at full feed (the paper's robot converges
+//! onto the contour from an initial error); the cell resets its plant at the
+//! start of every lockstep job, so IJC and CC start from the same state. The
+//! runs' telemetry is recorded here, from the live channel, for the plots.
+
+use anyhow::{anyhow, bail, Result};
+use cell_shared::channels::{self, tm_flags, TelemetryBlock};
+use cell_shared::ipc::{self, CellNode};
+use cell_shared::rpc::{JobSummary, Request, Response, RunRequest};
+use serde_json::json;
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+/// The paper's figures (section V): mean, max contour error [m], convergence [s].
+pub const PAPER_IJC: (f64, f64, f64) = (62.67e-6, 73.54e-6, 0.6);
+pub const PAPER_CC: (f64, f64, f64) = (17.39e-6, 29.4e-6, 0.2);
+
+/// One recorded run.
+pub struct Run {
+    pub summary: JobSummary,
+    /// Contour section: time from its start [s], contour error [m], position, reference [m].
+    pub t_s: Vec<f64>,
+    pub e_m: Vec<f64>,
+    pub x_m: Vec<[f64; 3]>,
+    pub x_ref_m: Vec<[f64; 3]>,
+}
+
+pub fn paper(node: &CellNode, call: &dyn Fn(&Request) -> Result<Response>, out: Option<&Path>, as_json: bool) -> Result<()> {
+    match call(&Request::Status)? {
+        Response::Status(s) if s.clock == "lockstep" => {}
+        Response::Status(s) => bail!("the experiment needs the lockstep clock, the cell runs {} (restart it: scripts/down.sh; scripts/up.sh --lockstep)", s.clock),
+        other => bail!("unexpected answer: {other:?}"),
+    }
+    let mut runs = Vec::new();
+    for feed in [0.08, 0.04, 0.16] {
+        for law in ["ijc", "cc"] {
+            if !as_json {
+                eprintln!("running {law} at {feed} m/s ...");
+            }
+            runs.push(record(node, call, law, feed)?);
+        }
+    }
+    if let Some(dir) = out {
+        write_outputs(dir, &runs)?;
+    }
+    let rows: Vec<_> = runs
+        .iter()
+        .map(|r| {
+            json!({
+                "controller": r.summary.controller,
+                "feed_m_s": r.summary.feed_m_s,
+                "mean_contour_error_m": r.summary.mean_contour_error_m,
+                "max_contour_error_m": r.summary.max_contour_error_m,
+                "convergence_s": r.summary.convergence_s,
+                "convergence_band_m": r.summary.convergence_band_m,
+                "samples": r.summary.samples,
+                "underruns": r.summary.underruns,
+            })
+        })
+        .collect();
+    let ratio = |feed: f64| -> Option<(f64, f64)> {
+        let get = |law: &str| runs.iter().find(|r| r.summary.controller == law && r.summary.feed_m_s == feed).map(|r| &r.summary);
+        let (i, c) = (get("ijc")?, get("cc")?);
+        Some((c.mean_contour_error_m / i.mean_contour_error_m, c.max_contour_error_m / i.max_contour_error_m))
+    };
+    if as_json {
+        let ratios: Vec<_> = [0.04, 0.08, 0.16]
+            .iter()
+            .filter_map(|f| ratio(*f).map(|(m, x)| json!({"feed_m_s": f, "cc_over_ijc_mean": m, "cc_over_ijc_max": x})))
+            .collect();
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&json!({
+                "runs": rows,
+                "ratios": ratios,
+                "paper": {
+                    "ijc": {"mean_contour_error_m": PAPER_IJC.0, "max_contour_error_m": PAPER_IJC.1, "convergence_s": PAPER_IJC.2},
+                    "cc": {"mean_contour_error_m": PAPER_CC.0, "max_contour_error_m": PAPER_CC.1, "convergence_s": PAPER_CC.2},
+                    "cc_over_ijc_mean": PAPER_CC.0 / PAPER_IJC.0,
+                    "cc_over_ijc_max": PAPER_CC.1 / PAPER_IJC.1,
+                },
+            }))?
+        );
+        return Ok(());
+    }
+    println!("{:<6} {:>9} {:>12} {:>12} {:>14}   {:>12} {:>12} {:>14}", "law", "feed m/s", "mean um", "max um", "convergence s", "paper mean", "paper max", "paper conv. s");
+    for r in &runs {
+        let s = &r.summary;
+        let p = if s.controller == "cc" { PAPER_CC } else { PAPER_IJC };
+        let paper = if s.feed_m_s == 0.08 {
+            format!("{:>12.2} {:>12.2} {:>14.1}", p.0 * 1e6, p.1 * 1e6, p.2)
+        } else {
+            format!("{:>12} {:>12} {:>14}", "-", "-", "-")
+        };
+        println!(
+            "{:<6} {:>9.3} {:>12.2} {:>12.2} {:>14.4}   {paper}",
+            s.controller,
+            s.feed_m_s,
+            s.mean_contour_error_m * 1e6,
+            s.max_contour_error_m * 1e6,
+            s.convergence_s
+        );
+    }
+    println!();
+    for f in [0.04, 0.08, 0.16] {
+        if let Some((m, x)) = ratio(f) {
+            let paper = if f == 0.08 { format!("   (paper: {:.3} mean, {:.3} max)", PAPER_CC.0 / PAPER_IJC.0, PAPER_CC.1 / PAPER_IJC.1) } else { String::new() };
+            println!("CC/IJC at {f:.2} m/s: mean {m:.3}, max {x:.3}{paper}");
+        }
+    }
+    if let Some(dir) = out {
+        println!("\nplots and series in {}", dir.display());
+    }
+    Ok(())
+}
+
+/// Runs one offset-start job and records its contour-section telemetry.
+pub fn record(node: &CellNode, call: &dyn Fn(&Request) -> Result<Response>, law: &str, feed: f64) -> Result<Run> {
+    let telemetry = ipc::subscriber(node, &channels::TELEMETRY, None)?;
+    let req = RunRequest { controller: Some(law.into()), feed_m_s: Some(feed), trajectory: None, units_mm: false, offset_start: true };
+    let job_id = match call(&Request::Run(req))? {
+        Response::Started { job_id, .. } => job_id,
+        Response::Error(e) => bail!("{e}"),
+        other => bail!("unexpected answer: {other:?}"),
+    };
+    let mut run = Run { summary: empty_summary(), t_s: Vec::new(), e_m: Vec::new(), x_m: Vec::new(), x_ref_m: Vec::new() };
+    let mut t0 = None;
+    let started = Instant::now();
+    let mut last_poll = Instant::now();
+    loop {
+        while let Ok(Some(b)) = telemetry.receive() {
+            let b: &TelemetryBlock = &b;
+            for s in &b.samples[..(b.count as usize).min(b.samples.len())] {
+                if s.job_id == job_id && s.flags & tm_flags::CONTOUR != 0 {
+                    let t = s.time_ns as f64 * 1e-9;
+                    let start = *t0.get_or_insert(t);
+                    run.t_s.push(t - start);
+                    run.e_m.push(s.contour_error_m);
+                    run.x_m.push(s.x_m);
+                    run.x_ref_m.push(s.x_ref_m);
+                }
+            }
+        }
+        if last_poll.elapsed() > Duration::from_millis(50) {
+            last_poll = Instant::now();
+            match call(&Request::Job { job_id })? {
+                Response::Job(r) if r.finished => {
+                    if let Some(e) = r.error {
+                        bail!("job {job_id} failed: {e}");
+                    }
+                    run.summary = r.summary.ok_or_else(|| anyhow!("job {job_id} finished without a summary"))?;
+                    // The last blocks may still be in flight.
+                    std::thread::sleep(Duration::from_millis(20));
+                    while let Ok(Some(b)) = telemetry.receive() {
+                        for s in &b.samples[..(b.count as usize).min(b.samples.len())] {
+                            if s.job_id == job_id && s.flags & tm_flags::CONTOUR != 0 {
+                                run.t_s.push(s.time_ns as f64 * 1e-9 - t0.unwrap_or(0.0));
+                                run.e_m.push(s.contour_error_m);
+                                run.x_m.push(s.x_m);
+                                run.x_ref_m.push(s.x_ref_m);
+                            }
+                        }
+                    }
+                    return Ok(run);
+                }
+                Response::Job(_) => {}
+                Response::Error(e) => bail!("{e}"),
+                other => bail!("unexpected answer: {other:?}"),
+            }
+        }
+        if started.elapsed() > Duration::from_secs(900) {
+            bail!("job {job_id} did not finish within 900 s");
+        }
+        std::thread::sleep(Duration::from_millis(1));
+    }
+}
+
+fn empty_summary() -> JobSummary {
+    JobSummary {
+        job_id: 0,
+        controller: String::new(),
+        feed_m_s: 0.0,
+        samples: 0,
+        mean_contour_error_m: f64::NAN,
+        max_contour_error_m: f64::NAN,
+        convergence_s: f64::NAN,
+        convergence_band_m: f64::NAN,
+        overruns: 0,
+        underruns: 0,
+        telemetry_lost: 0,
+        ticks_missing: 0,
+        switches: 0,
+        switch_ticks: Vec::new(),
+        switch_max_step_a: 0.0,
+        switch_bound_violations: 0,
+        duration_s: 0.0,
+        trajectory: String::new(),
+        clock: String::new(),
+    }
+}
+
+/// Series as CSV (one file per run) and the figures.
+fn write_outputs(dir: &Path, runs: &[Run]) -> Result<()> {
+    std::fs::create_dir_all(dir).map_err(|e| anyhow!("cannot create {}: {e}", dir.display()))?;
+    for r in runs {
+        let name = format!("{}_{:.0}mm_s.csv", r.summary.controller, r.summary.feed_m_s * 1000.0);
+        let mut text = String::from("t_s,contour_error_m,x_m,y_m,z_m,x_ref_m,y_ref_m,z_ref_m\n");
+        for i in 0..r.t_s.len() {
+            let (x, xr) = (r.x_m[i], r.x_ref_m[i]);
+            text.push_str(&format!("{},{},{},{},{},{},{},{}\n", r.t_s[i], r.e_m[i], x[0], x[1], x[2], xr[0], xr[1], xr[2]));
+        }
+        std::fs::write(dir.join(&name), text).map_err(|e| anyhow!("cannot write {name}: {e}"))?;
+    }
+    crate::plots::paper_figures(dir, runs)
+}

@@ -1,0 +1,206 @@
+//! Counting the samples a logger lost, per channel, from the samples themselves.
+//!
+//! iceoryx2 tells a subscriber nothing when safe overflow drops its oldest
+//! sample, so losses are read from the payloads:
+//!
+//! * telemetry blocks carry consecutive ticks (`tick`, `count`): the next block
+//!   must start at `tick + count`, so a gap is exact, in ticks. The controller's
+//!   own ring losses (`lost`, dropped before the block was published) also leave a
+//!   tick gap; they are subtracted and reported apart as `upstream_lost`.
+//! * reference blocks are consecutive within a job (`job_id`): exact, in samples.
+//! * status channels are published at a fixed wall-clock rate and carry `wall_ns`
+//!   (CLOCK_MONOTONIC when published): missing messages are estimated from the
+//!   spacing, `round(dt / period) - 1`. Their `tick` is the cell tick at publish
+//!   time, which in lockstep does not advance at a fixed rate, so it cannot be used.
+//! * operator requests share one sequence counter across two channels: their
+//!   losses are not countable (and with a 16-sample buffer and a few requests a
+//!   minute, never happen).
+//!
+//! A tick, wall time or pid that goes backwards or changes is a restarted
+//! publisher, not a loss.
+
+use crate::ctypes::read_uint;
+use cell_shared::channels::{self, ChannelInfo};
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Kind {
+    /// Consecutive ticks: next = tick + count (count 1 when `count_at` is None).
+    Ticks { count_at: Option<usize>, upstream_at: Option<usize>, key_at: Option<usize> },
+    /// Fixed wall-clock rate.
+    Periodic { wall_at: usize, pid_at: Option<usize>, period_ns: u64 },
+    /// Losses cannot be counted.
+    Uncountable,
+}
+
+/// Loss counter of one channel.
+#[derive(Debug, Clone)]
+pub struct GapCounter {
+    kind: Kind,
+    next_tick: Option<u64>,
+    key: u64,
+    last_wall: Option<u64>,
+    pid: u64,
+    /// Samples (ticks, reference samples or messages, see `unit`) the logger missed.
+    pub lost: u64,
+    /// Telemetry only: samples the controller's ring dropped before publishing.
+    pub upstream_lost: u64,
+}
+
+/// Parses the rate of a contract channel ("200 Hz wall clock", "1 kHz ...").
+pub fn rate_hz(rate: &str) -> Option<f64> {
+    let mut words = rate.split_whitespace();
+    let n: f64 = words.next()?.parse().ok()?;
+    match words.next()? {
+        "Hz" => Some(n),
+        "kHz" => Some(n * 1e3),
+        _ => None,
+    }
+}
+
+impl GapCounter {
+    /// The counter that fits a contract channel; field offsets come from its schema.
+    pub fn for_channel(info: &ChannelInfo) -> GapCounter {
+        let fields = (info.fields)();
+        let at = |name: &str| fields.iter().find(|f| f.name == name).map(|f| f.offset);
+        let name = info.name;
+        let kind = if name == channels::TELEMETRY.name {
+            Kind::Ticks { count_at: at("count"), upstream_at: at("lost"), key_at: None }
+        } else if name == channels::REFERENCE.name {
+            Kind::Ticks { count_at: at("count"), upstream_at: None, key_at: at("job_id") }
+        } else if name == channels::FEEDBACK.name || name == channels::COMMAND.name {
+            Kind::Ticks { count_at: None, upstream_at: None, key_at: None }
+        } else if let (Some(wall_at), Some(hz)) = (at("wall_ns"), rate_hz(info.rate)) {
+            Kind::Periodic { wall_at, pid_at: at("pid"), period_ns: (1e9 / hz) as u64 }
+        } else {
+            Kind::Uncountable
+        };
+        GapCounter { kind, next_tick: None, key: 0, last_wall: None, pid: 0, lost: 0, upstream_lost: 0 }
+    }
+
+    /// What `lost` counts.
+    pub fn unit(&self) -> &'static str {
+        match self.kind {
+            Kind::Ticks { count_at: Some(_), key_at: Some(_), .. } => "reference samples",
+            Kind::Ticks { .. } => "ticks",
+            Kind::Periodic { .. } => "messages (estimated)",
+            Kind::Uncountable => "not countable",
+        }
+    }
+
+    pub fn countable(&self) -> bool {
+        self.kind != Kind::Uncountable
+    }
+
+    /// Takes one recorded payload into account.
+    pub fn observe(&mut self, data: &[u8]) {
+        match self.kind {
+            Kind::Ticks { count_at, upstream_at, key_at } => {
+                let Some(tick) = read_uint(data, 0, 8) else { return };
+                let count = count_at.map_or(Some(1), |o| read_uint(data, o, 4)).unwrap_or(1);
+                let key = key_at.and_then(|o| read_uint(data, o, 8)).unwrap_or(0);
+                let upstream = upstream_at.and_then(|o| read_uint(data, o, 4)).unwrap_or(0);
+                match self.next_tick {
+                    // The first block: its `lost` refers to a gap before it that
+                    // this logger never saw.
+                    None => {}
+                    // A new job starts at index 0: what is missing at its start was lost.
+                    Some(_) if key_at.is_some() && key != self.key => self.lost += tick,
+                    Some(next) if tick >= next => {
+                        let gap = tick - next;
+                        self.upstream_lost += upstream;
+                        self.lost += gap.saturating_sub(upstream);
+                    }
+                    // Tick went backwards: the publisher restarted.
+                    Some(_) => {}
+                }
+                self.key = key;
+                self.next_tick = Some(tick + count);
+            }
+            Kind::Periodic { wall_at, pid_at, period_ns } => {
+                let Some(wall) = read_uint(data, wall_at, 8) else { return };
+                let pid = pid_at.and_then(|o| read_uint(data, o, 4)).unwrap_or(0);
+                if let Some(last) = self.last_wall {
+                    if pid == self.pid && wall > last && period_ns > 0 {
+                        let periods = ((wall - last) as f64 / period_ns as f64).round() as u64;
+                        self.lost += periods.saturating_sub(1);
+                    }
+                }
+                self.last_wall = Some(wall);
+                self.pid = pid;
+            }
+            Kind::Uncountable => {}
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use cell_shared::channels::{ControllerStatus, ReferenceBlock, TelemetryBlock};
+
+    fn bytes<T: Copy>(v: &T) -> Vec<u8> {
+        // SAFETY: the contract's payloads are plain #[repr(C)] data with explicit padding.
+        unsafe { core::slice::from_raw_parts(v as *const T as *const u8, core::mem::size_of::<T>()) }.to_vec()
+    }
+
+    fn block(tick: u64, count: u32, lost: u32) -> Vec<u8> {
+        bytes(&TelemetryBlock { tick, count, lost, ..Default::default() })
+    }
+
+    #[test]
+    fn telemetry_gaps_are_exact_in_ticks() {
+        let mut g = GapCounter::for_channel(&channels::TELEMETRY.info());
+        assert_eq!(g.unit(), "ticks");
+        g.observe(&block(1000, 20, 7)); // first block: its lost is not ours
+        g.observe(&block(1020, 20, 0));
+        g.observe(&block(1040, 13, 0)); // short block
+        g.observe(&block(1053, 20, 0));
+        assert_eq!((g.lost, g.upstream_lost), (0, 0));
+        g.observe(&block(1113, 20, 0)); // two blocks (40 ticks) missing
+        assert_eq!(g.lost, 40);
+        g.observe(&block(1143, 20, 10)); // the controller dropped 10 before this one
+        assert_eq!((g.lost, g.upstream_lost), (40, 10));
+        g.observe(&block(5, 20, 0)); // restarted controller
+        g.observe(&block(25, 20, 0));
+        assert_eq!(g.lost, 40);
+    }
+
+    #[test]
+    fn reference_gaps_restart_per_job() {
+        let mut g = GapCounter::for_channel(&channels::REFERENCE.info());
+        let b = |job: u64, tick: u64| bytes(&ReferenceBlock { tick, job_id: job, count: 64, ..Default::default() });
+        g.observe(&b(1, 640)); // attached mid-job
+        g.observe(&b(1, 704));
+        g.observe(&b(1, 832)); // one block missing
+        assert_eq!(g.lost, 64);
+        g.observe(&b(2, 0)); // next job from its start
+        g.observe(&b(2, 128)); // one block missing
+        g.observe(&b(3, 64)); // job 3's first block missing
+        assert_eq!((g.lost, g.unit()), (64 + 64 + 64, "reference samples"));
+    }
+
+    #[test]
+    fn status_losses_are_estimated_from_the_wall_clock() {
+        let info = channels::CONTROLLER_STATUS.info();
+        assert_eq!(rate_hz(info.rate), Some(200.0));
+        let mut g = GapCounter::for_channel(&info);
+        let s = |wall_ms: f64, pid: u32| bytes(&ControllerStatus { wall_ns: (wall_ms * 1e6) as u64, pid, ..Default::default() });
+        for (i, jitter) in [0.0, 0.8, -0.9, 0.3].iter().enumerate() {
+            g.observe(&s(100.0 + 5.0 * i as f64 + jitter, 7));
+        }
+        assert_eq!(g.lost, 0);
+        g.observe(&s(100.0 + 5.0 * 7.0, 7)); // 3 missing
+        assert_eq!(g.lost, 3);
+        g.observe(&s(3.0, 8)); // new process
+        g.observe(&s(8.1, 8));
+        assert_eq!(g.lost, 3);
+    }
+
+    #[test]
+    fn requests_are_not_countable() {
+        let g = GapCounter::for_channel(&channels::HAL_REQUEST.info());
+        assert!(!g.countable());
+        assert_eq!(rate_hz("on operator command"), None);
+        assert_eq!(rate_hz("1 kHz blocks of 20 ticks"), Some(1000.0));
+    }
+}

@@ -1,0 +1,197 @@
+//! Typed subscribers behind one type-erased interface, and channel selection.
+//!
+//! iceoryx2 checks the payload type when a port opens a service, so a subscriber
+//! needs the Rust type of each channel. The contract's channel list is fixed, so
+//! one macro line per `Spec` maps a service name to a generic `open::<T>`, and a
+//! test checks that the table covers `channels::all()`.
+//!
+//! The logger only ever *opens* services (never `open_or_create`): a logger
+//! must not bring a channel into being, and it keeps no service of a stopped cell
+//! alive beyond its own ports. It takes the largest buffer the service allows,
+//! so it rides out stalls of seconds on telemetry (4096 blocks = 4 s).
+//!
+//! The loop channels (`cell/hal/feedback`, `cell/controller/command`) are not
+//! recordable: they are published from the 20 kHz threads, and a new subscriber
+//! makes the publisher's next `send()` set the connection up (tens of us), which
+//! would cost the loop a cycle. Their content is in the telemetry blocks.
+
+use anyhow::{anyhow, bail, Context, Result};
+use cell_shared::channels::{self, ChannelInfo, Spec};
+use cell_shared::ipc::{CellNode, Sub};
+use cell_shared::schema::Payload;
+use iceoryx2::prelude::*;
+use std::fmt::Debug;
+
+/// Channels published from a real-time loop thread: never subscribed.
+pub const LOOP_CHANNELS: [&str; 2] = [channels::FEEDBACK.name, channels::COMMAND.name];
+
+/// A subscriber that hands out the raw bytes of each sample.
+pub trait Tap {
+    fn info(&self) -> &ChannelInfo;
+    /// Copies every waiting sample out through `out`; returns how many.
+    fn drain(&mut self, out: &mut dyn FnMut(&[u8])) -> Result<usize>;
+}
+
+struct Typed<T: Payload + Debug + ZeroCopySend> {
+    sub: Sub<T>,
+    info: ChannelInfo,
+}
+
+impl<T: Payload + Debug + ZeroCopySend> Tap for Typed<T> {
+    fn info(&self) -> &ChannelInfo {
+        &self.info
+    }
+
+    fn drain(&mut self, out: &mut dyn FnMut(&[u8])) -> Result<usize> {
+        let mut n = 0;
+        while let Some(s) = self.sub.receive().map_err(|e| anyhow!("receiving on {}: {e:?}", self.info.name))? {
+            let p: &T = s.payload();
+            // SAFETY: payloads are #[repr(C)] plain data whose schema covers every
+            // byte (explicit `_pad` fields, tested in cell-shared), so all
+            // `size_of::<T>()` bytes are initialised; the slice lives as long as `s`.
+            let bytes = unsafe { core::slice::from_raw_parts(p as *const T as *const u8, core::mem::size_of::<T>()) };
+            out(bytes);
+            n += 1;
+        }
+        Ok(n)
+    }
+}
+
+fn open<T: Payload + Debug + ZeroCopySend>(node: &CellNode, spec: &Spec<T>) -> Result<Box<dyn Tap>> {
+    let name = ServiceName::new(spec.name).map_err(|e| anyhow!("service name {}: {e:?}", spec.name))?;
+    let factory = node
+        .service_builder(&name)
+        .publish_subscribe::<T>()
+        .open()
+        .map_err(|e| anyhow!("opening {}: {e:?}", spec.name))?;
+    let buffer = factory.static_config().subscriber_max_buffer_size();
+    let sub = factory
+        .subscriber_builder()
+        .buffer_size(buffer)
+        .create()
+        .map_err(|e| anyhow!("subscribing to {}: {e:?}", spec.name))?;
+    Ok(Box::new(Typed { sub, info: spec.info() }))
+}
+
+macro_rules! tap_table {
+    ($($spec:ident),* $(,)?) => {
+        /// Subscribes to the live contract channel `name`; `None` for a name the
+        /// contract does not have.
+        pub fn open_tap(node: &CellNode, name: &str) -> Option<Result<Box<dyn Tap>>> {
+            $( if name == channels::$spec.name { return Some(open(node, &channels::$spec)); } )*
+            None
+        }
+        #[cfg(test)]
+        const TABLE: &[&str] = &[$(channels::$spec.name),*];
+    };
+}
+
+tap_table!(
+    FEEDBACK,
+    COMMAND,
+    REFERENCE,
+    TELEMETRY,
+    CONTROLLER_STATUS,
+    HAL_STATUS,
+    HAL_REQUEST,
+    CONTROLLER_REQUEST,
+    SUPERVISOR_STATE,
+);
+
+/// Every channel a logger may record: the contract less the loop channels (the
+/// operator RPC is not in `channels::all()`).
+pub fn recordable() -> Vec<ChannelInfo> {
+    channels::all().into_iter().filter(|c| !LOOP_CHANNELS.contains(&c.name)).collect()
+}
+
+/// Resolves `--channels`: full names or unambiguous suffixes after a `/`
+/// (`telemetry`, `hal/status`). Empty means every recordable channel.
+pub fn select(requested: &[String]) -> Result<Vec<ChannelInfo>> {
+    let all = recordable();
+    if requested.is_empty() {
+        return Ok(all);
+    }
+    let valid = || all.iter().map(|c| c.name).collect::<Vec<_>>().join(", ");
+    let mut out: Vec<ChannelInfo> = Vec::new();
+    for r in requested {
+        let r = r.trim().trim_matches('/');
+        if r.is_empty() {
+            continue;
+        }
+        if LOOP_CHANNELS.iter().any(|l| *l == r || l.ends_with(&format!("/{r}"))) {
+            bail!(
+                "channel '{r}' is published from the 20 kHz loop: subscribing would cost the loop a cycle; \
+                 its content is in cell/controller/telemetry (valid channels: {})",
+                valid()
+            );
+        }
+        let hits: Vec<&ChannelInfo> =
+            all.iter().filter(|c| c.name == r || c.name.ends_with(&format!("/{r}"))).collect();
+        match hits.as_slice() {
+            [one] => {
+                if !out.iter().any(|c| c.name == one.name) {
+                    out.push(**one);
+                }
+            }
+            [] => bail!("unknown channel '{r}' (valid channels: {})", valid()),
+            many => bail!(
+                "channel '{r}' is ambiguous: {} (give more of the name)",
+                many.iter().map(|c| c.name).collect::<Vec<_>>().join(", ")
+            ),
+        }
+    }
+    if out.is_empty() {
+        bail!("no channel given (valid channels: {})", valid());
+    }
+    Ok(out)
+}
+
+/// A node of `domain` with iceoryx2's signal handling off (the logger installs
+/// its own, see `rt::Shutdown`). The name carries the pid so that several
+/// loggers can run at once.
+pub fn logger_node(domain: &str, role: &str) -> Result<CellNode> {
+    let cfg = cell_shared::ipc::config(domain)?;
+    let name = format!("{role}-{}", std::process::id());
+    NodeBuilder::new()
+        .name(&NodeName::new(&name).map_err(|e| anyhow!("node name {name}: {e:?}"))?)
+        .config(&cfg)
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<ipc::Service>()
+        .map_err(|e| anyhow!("{e:?}"))
+        .with_context(|| format!("creating iceoryx2 node '{name}' in domain '{domain}'"))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_table_covers_the_contract() {
+        for c in channels::all() {
+            assert!(TABLE.contains(&c.name), "{} has no tap: add it to tap_table!", c.name);
+        }
+    }
+
+    #[test]
+    fn selection_by_name_and_suffix() {
+        let names = |v: Vec<ChannelInfo>| v.iter().map(|c| c.name).collect::<Vec<_>>();
+        assert_eq!(names(select(&["telemetry".into()]).unwrap()), ["cell/controller/telemetry"]);
+        assert_eq!(
+            names(select(&["cell/hal/status".into(), "controller/status".into(), "telemetry".into()]).unwrap()),
+            ["cell/hal/status", "cell/controller/status", "cell/controller/telemetry"]
+        );
+        let all = select(&[]).unwrap();
+        assert_eq!(all.len(), channels::all().len() - 2);
+        assert!(!names(all).contains(&channels::FEEDBACK.name));
+    }
+
+    #[test]
+    fn bad_selections_say_why() {
+        let e = select(&["nope".into()]).unwrap_err().to_string();
+        assert!(e.contains("unknown channel 'nope'") && e.contains("cell/controller/telemetry"), "{e}");
+        let e = select(&["status".into()]).unwrap_err().to_string();
+        assert!(e.contains("ambiguous"), "{e}");
+        let e = select(&["feedback".into()]).unwrap_err().to_string();
+        assert!(e.contains("20 kHz loop"), "{e}");
+    }
+}
