@@ -141,7 +141,8 @@ impl Cycle {
         let mut cmd_flags_out = 0;
         let mut underrun = false;
         let r = match self.refs.pop() {
-            Some(s) if self.reference_ok(&s, &q) => {
+            // A RESET sample is followed from the reset pose, not from here.
+            Some(s) if s.flags & ref_flags::RESET != 0 || self.reference_ok(&s, &q) => {
                 if s.flags & ref_flags::FIRST != 0 {
                     self.in_job = true;
                     self.job_done = false;
@@ -182,7 +183,12 @@ impl Cycle {
         let joint = JointRef { q_rad: r.q_rad.into(), dq_rad_s: r.dq_rad_s.into(), ddq_rad_s2: r.ddq_rad_s2.into() };
         let task = TaskRef { x_m: r.x_m.into(), v_m_s: r.v_m_s.into(), a_m_s2: r.a_m_s2.into() };
         let out = self.law.step(&q, &joint, &task, self.active);
-        let iq = if drives_on { [out.iq_a.x, out.iq_a.y, out.iq_a.z] } else { [0.0; 3] };
+        // On the reset tick the plant is about to jump to the home pose: no current.
+        let iq = if drives_on && cmd_flags_out & cmd_flags::RESET_PLANT == 0 {
+            [out.iq_a.x, out.iq_a.y, out.iq_a.z]
+        } else {
+            [0.0; 3]
+        };
         self.last_iq = iq;
 
         let on_contour = r.flags & ref_flags::CONTOUR != 0;

@@ -100,6 +100,7 @@ fn run(args: Args) -> Result<()> {
         tick: 0,
         time_ns: 0,
         pid: std::process::id(),
+        last_command: CurrentCommand::default(),
     };
     lp.run(&mut cycle, &shutdown);
     lp.push_status(&cycle, true);
@@ -125,6 +126,7 @@ struct Loop<'a> {
     tick: u64,
     time_ns: u64,
     pid: u32,
+    last_command: CurrentCommand,
 }
 
 impl Loop<'_> {
@@ -162,6 +164,14 @@ impl Loop<'_> {
                 self.push_status(cycle, false);
                 continue;
             };
+            if last_tick == Some(fb.tick) && cycle.epoch() == Some(fb.epoch) {
+                // The HAL sent this sample again (lockstep start-up): answer it
+                // again, compute nothing, consume no reference.
+                if let Ok(s) = self.ports.command.loan_uninit() {
+                    let _ = s.write_payload(self.last_command).send();
+                }
+                continue;
+            }
             spins = 0;
             let start = rt::now_ns();
             last_fb_ns = start;
@@ -189,6 +199,7 @@ impl Loop<'_> {
             if let Ok(s) = self.ports.command.loan_uninit() {
                 let _ = s.write_payload(out.command).send();
             }
+            self.last_command = out.command;
             let end = rt::now_ns();
 
             let compute = end - start;
@@ -196,7 +207,9 @@ impl Loop<'_> {
             let lateness = start.saturating_sub(fb.wall_ns);
             last_start = start;
             self.timer.add(end, since as f64, compute as f64, lateness as f64);
-            if compute > self.cfg.controller.overrun_ns || skipped {
+            // Lockstep has no deadline, so nothing can overrun it; compute time is still reported.
+            let realtime = fb.clock == channels::clock::REALTIME;
+            if realtime && (compute > self.cfg.controller.overrun_ns || skipped) {
                 self.timer.overrun();
                 out.telemetry.flags |= channels::tm_flags::OVERRUN;
             }

@@ -49,11 +49,19 @@ impl CurrentSegment {
 
     /// Exact mean of i^2 over `[0, dt_s]`.
     fn mean_square(&self, dt_s: f64) -> f64 {
-        let (a, b, tau) = (self.target_a, self.start_a - self.target_a, self.time_constant_s);
+        let (a, b, tau) = (
+            self.target_a,
+            self.start_a - self.target_a,
+            self.time_constant_s,
+        );
         let x = dt_s / tau;
         // (1 - e^-x)/x and (1 - e^-2x)/(2x), written to stay exact for small x.
         let m1 = if x > 0.0 { -(-x).exp_m1() / x } else { 1.0 };
-        let m2 = if x > 0.0 { -(-2.0 * x).exp_m1() / (2.0 * x) } else { 1.0 };
+        let m2 = if x > 0.0 {
+            -(-2.0 * x).exp_m1() / (2.0 * x)
+        } else {
+            1.0
+        };
         a * a + 2.0 * a * b * m1 + b * b * m2
     }
 }
@@ -104,7 +112,10 @@ impl Drive {
             torque: self.enabled,
         };
         if !(dt_s > 0.0 && dt_s.is_finite()) {
-            return CurrentSegment { target_a: segment.start_a, ..segment };
+            return CurrentSegment {
+                target_a: segment.start_a,
+                ..segment
+            };
         }
         self.current_a = segment.current_at(dt_s);
         let decay = (-dt_s / self.i2t_time_constant_s).exp();
@@ -175,8 +186,14 @@ mod tests {
     use super::*;
 
     fn config() -> DriveConfig {
-        let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../../config/cell.toml")).unwrap();
-        cell_shared::CellConfig::parse(&text, std::path::Path::new("cell.toml")).unwrap().drive
+        let text = std::fs::read_to_string(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../../config/cell.toml"
+        ))
+        .unwrap();
+        cell_shared::CellConfig::parse(&text, std::path::Path::new("cell.toml"))
+            .unwrap()
+            .drive
     }
 
     const DT: f64 = 50e-6;
@@ -198,7 +215,11 @@ mod tests {
             d.step(1.0, DT);
             t += DT;
             let want = 1.0 - (-t / tau).exp();
-            assert!((d.current_a() - want).abs() < 1e-12, "{t}: {} vs {want}", d.current_a());
+            assert!(
+                (d.current_a() - want).abs() < 1e-12,
+                "{t}: {} vs {want}",
+                d.current_a()
+            );
         }
         let seg = d.step(1.0, DT);
         assert!((seg.current_at(0.0) - seg.start_a).abs() < 1e-15);
@@ -237,7 +258,10 @@ mod tests {
         }
         assert!(d.fault() && !d.enabled());
         // The current lag delays heating by about one current time constant.
-        assert!((t - expect_s).abs() < 1e-3, "tripped after {t} s, expected {expect_s} s");
+        assert!(
+            (t - expect_s).abs() < 1e-3,
+            "tripped after {t} s, expected {expect_s} s"
+        );
         d.set_enabled(true);
         assert!(!d.enabled(), "a faulted drive must not enable");
         // It cools while off.
@@ -254,7 +278,11 @@ mod tests {
         let cfg = config();
         let mut d = Drive::new(&cfg);
         d.set_enabled(true);
-        run(&mut d, cfg.continuous_current_a, 10.0 * cfg.i2t_time_constant_s);
+        run(
+            &mut d,
+            cfg.continuous_current_a,
+            10.0 * cfg.i2t_time_constant_s,
+        );
         assert!(!d.fault() && d.enabled());
         let f = d.i2t_fraction();
         assert!(f > 0.999 && f < 1.0, "{f}");
@@ -282,16 +310,31 @@ mod tests {
 
     #[test]
     fn mean_square_is_exact() {
-        let seg = CurrentSegment { start_a: 2.0, target_a: -1.0, time_constant_s: 1e-4, torque: true };
+        let seg = CurrentSegment {
+            start_a: 2.0,
+            target_a: -1.0,
+            time_constant_s: 1e-4,
+            torque: true,
+        };
         let n = 100_000;
         let h = DT / n as f64;
         // Simpson's rule on i(t)^2.
         let mut sum = 0.0;
         for k in 0..=n {
-            let w = if k == 0 || k == n { 1.0 } else if k % 2 == 1 { 4.0 } else { 2.0 };
+            let w = if k == 0 || k == n {
+                1.0
+            } else if k % 2 == 1 {
+                4.0
+            } else {
+                2.0
+            };
             sum += w * seg.current_at(k as f64 * h).powi(2);
         }
         let numeric = sum * h / 3.0 / DT;
-        assert!((seg.mean_square(DT) - numeric).abs() < 1e-12, "{} {numeric}", seg.mean_square(DT));
+        assert!(
+            (seg.mean_square(DT) - numeric).abs() < 1e-12,
+            "{} {numeric}",
+            seg.mean_square(DT)
+        );
     }
 }

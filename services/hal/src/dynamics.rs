@@ -66,7 +66,9 @@ impl Params {
             arm_inertia_kg_m2: mo.rotor_inertia_kg_m2 * n * n
                 + m.upper_arm_kg * big_l * big_l / 3.0
                 + elbow_kg * big_l * big_l,
-            plate_mass_kg: m.plate_kg + m.payload_kg + 3.0 * (1.0 - m.forearm_elbow_fraction) * m.forearm_pair_kg,
+            plate_mass_kg: m.plate_kg
+                + m.payload_kg
+                + 3.0 * (1.0 - m.forearm_elbow_fraction) * m.forearm_pair_kg,
             arm_moment_kg_m: m.upper_arm_kg * big_l / 2.0 + elbow_kg * big_l,
             gravity_m_s2: m.gravity_m_s2,
             gear_ratio: n,
@@ -88,7 +90,10 @@ pub struct State {
 
 impl State {
     pub fn at_rest(theta_rad: Vector3<f64>) -> Self {
-        Self { theta_rad, dtheta_rad_s: Vector3::zeros() }
+        Self {
+            theta_rad,
+            dtheta_rad_s: Vector3::zeros(),
+        }
     }
 }
 
@@ -99,7 +104,15 @@ pub enum StepError {
     JointLimit { joint: usize },
     /// The pose became singular or lost its assembly.
     Kinematics(KinematicsError),
+    /// A substep moved a joint by more than `MAX_SUBSTEP_RAD`: the integration
+    /// has blown up (only near a direct singularity, outside the shipped joint
+    /// range).
+    Diverged { joint: usize },
 }
+
+/// Far beyond any physical motion per substep (0.05 rad in 12.5 us is
+/// 4000 rad/s at the output shaft).
+pub const MAX_SUBSTEP_RAD: f64 = 0.05;
 
 impl From<KinematicsError> for StepError {
     fn from(e: KinematicsError) -> Self {
@@ -115,7 +128,10 @@ struct Mode {
     direction: [f64; 3],
 }
 
-const FREE: Mode = Mode { stuck: [false; 3], direction: [0.0; 3] };
+const FREE: Mode = Mode {
+    stuck: [false; 3],
+    direction: [0.0; 3],
+};
 
 /// Mass matrix and every generalised force except Coulomb friction at a state.
 struct Forces {
@@ -131,7 +147,10 @@ pub struct Dynamics {
 
 impl Dynamics {
     pub fn new(cfg: &CellConfig) -> Self {
-        Self { delta: Delta::new(&cfg.geometry), params: Params::from_config(cfg) }
+        Self {
+            delta: Delta::new(&cfg.geometry),
+            params: Params::from_config(cfg),
+        }
     }
 
     pub fn delta(&self) -> &Delta {
@@ -143,7 +162,8 @@ impl Dynamics {
     }
 
     fn mass(&self, j: &Matrix3<f64>) -> Matrix3<f64> {
-        Matrix3::from_diagonal_element(self.params.arm_inertia_kg_m2) + j.transpose() * j * self.params.plate_mass_kg
+        Matrix3::from_diagonal_element(self.params.arm_inertia_kg_m2)
+            + j.transpose() * j * self.params.plate_mass_kg
     }
 
     /// Gravity on arms and plate as joint torques, given the Jacobian.
@@ -172,18 +192,27 @@ impl Dynamics {
         let p = self.delta.forward(&s.theta_rad)?;
         let j = self.delta.jacobian(&s.theta_rad, &p)?;
         let kinetic = 0.5 * s.dtheta_rad_s.dot(&(self.mass(&j) * s.dtheta_rad_s));
-        let arms: f64 = s.theta_rad.iter().map(|t| -q.gravity_m_s2 * q.arm_moment_kg_m * t.sin()).sum();
+        let arms: f64 = s
+            .theta_rad
+            .iter()
+            .map(|t| -q.gravity_m_s2 * q.arm_moment_kg_m * t.sin())
+            .sum();
         Ok(kinetic + arms + q.plate_mass_kg * q.gravity_m_s2 * p.z)
     }
 
     fn forces(&self, s: &State, torque_nm: &Vector3<f64>) -> Result<Forces, KinematicsError> {
         let q = &self.params;
         let p = self.delta.forward(&s.theta_rad)?;
-        let (j, h) = self.delta.jacobian_and_bias(&s.theta_rad, &s.dtheta_rad_s, &p)?;
+        let (j, h) = self
+            .delta
+            .jacobian_and_bias(&s.theta_rad, &s.dtheta_rad_s, &p)?;
         let force = torque_nm + self.gravity(&s.theta_rad, &j)
             - j.transpose() * h * q.plate_mass_kg
             - s.dtheta_rad_s * q.viscous_nm_s_rad;
-        Ok(Forces { mass: self.mass(&j), force })
+        Ok(Forces {
+            mass: self.mass(&j),
+            force,
+        })
     }
 
     /// Accelerations under `mode`: stuck joints held at zero acceleration,
@@ -206,7 +235,11 @@ impl Dynamics {
     }
 
     /// Accelerations with no Coulomb friction at all [rad/s^2].
-    pub fn acceleration(&self, s: &State, torque_nm: &Vector3<f64>) -> Result<Vector3<f64>, KinematicsError> {
+    pub fn acceleration(
+        &self,
+        s: &State,
+        torque_nm: &Vector3<f64>,
+    ) -> Result<Vector3<f64>, KinematicsError> {
         self.solve(&self.forces(s, torque_nm)?, &FREE)
     }
 
@@ -253,13 +286,16 @@ impl Dynamics {
         torque_nm: &Vector3<f64>,
         mode: &Mode,
     ) -> Result<(Vector3<f64>, Vector3<f64>), KinematicsError> {
-        Ok((s.dtheta_rad_s, self.solve(&self.forces(s, torque_nm)?, mode)?))
+        Ok((
+            s.dtheta_rad_s,
+            self.solve(&self.forces(s, torque_nm)?, mode)?,
+        ))
     }
 
     /// Advances one tick of `dt_s` in `substeps` RK4 steps, with the motor
-    /// currents of the tick. On `JointLimit` the state is left where the joint
-    /// crossed, at rest; on `Kinematics` at the start of the failing substep,
-    /// at rest.
+    /// currents of the tick. On any error the state is put back to the start
+    /// of the failing substep (the last pose known good, within one substep of
+    /// where the joint crossed), at rest.
     pub fn advance(
         &self,
         s: &mut State,
@@ -287,11 +323,18 @@ impl Dynamics {
             }
             for i in 0..3 {
                 let (before, after) = (start.theta_rad[i], s.theta_rad[i]);
-                let outside_low = after < q.theta_min_rad && (before >= q.theta_min_rad || after < before);
-                let outside_high = after > q.theta_max_rad && (before <= q.theta_max_rad || after > before);
-                if outside_low || outside_high {
-                    s.dtheta_rad_s = Vector3::zeros();
-                    return Err(StepError::JointLimit { joint: i });
+                let error = if (after - before).abs() > MAX_SUBSTEP_RAD {
+                    Some(StepError::Diverged { joint: i })
+                } else {
+                    let outside_low =
+                        after < q.theta_min_rad && (before >= q.theta_min_rad || after < before);
+                    let outside_high =
+                        after > q.theta_max_rad && (before <= q.theta_max_rad || after > before);
+                    (outside_low || outside_high).then_some(StepError::JointLimit { joint: i })
+                };
+                if let Some(e) = error {
+                    *s = State::at_rest(start.theta_rad);
+                    return Err(e);
                 }
             }
         }
@@ -330,7 +373,12 @@ impl Dynamics {
                 next.dtheta_rad_s[i] = 0.0;
             }
         }
-        if !(next.theta_rad.iter().chain(next.dtheta_rad_s.iter()).all(|x| x.is_finite())) {
+        if !(next
+            .theta_rad
+            .iter()
+            .chain(next.dtheta_rad_s.iter())
+            .all(|x| x.is_finite()))
+        {
             return Err(KinematicsError::NonFinite);
         }
         *s = next;
@@ -344,16 +392,27 @@ mod tests {
     use crate::drive::CurrentSegment;
 
     fn config() -> CellConfig {
-        let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../../config/cell.toml")).unwrap();
+        let text = std::fs::read_to_string(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../../config/cell.toml"
+        ))
+        .unwrap();
         CellConfig::parse(&text, std::path::Path::new("cell.toml")).unwrap()
     }
 
     fn constant(i_a: [f64; 3]) -> [CurrentSegment; 3] {
-        i_a.map(|i| CurrentSegment { start_a: i, target_a: i, time_constant_s: 1e-4, torque: true })
+        i_a.map(|i| CurrentSegment {
+            start_a: i,
+            target_a: i,
+            time_constant_s: 1e-4,
+            torque: true,
+        })
     }
 
     fn home(d: &Dynamics, cfg: &CellConfig) -> Vector3<f64> {
-        d.delta().inverse(&Vector3::from(cfg.geometry.home_m)).unwrap()
+        d.delta()
+            .inverse(&Vector3::from(cfg.geometry.home_m))
+            .unwrap()
     }
 
     #[test]
@@ -393,7 +452,10 @@ mod tests {
         cfg.motor.coulomb_friction_nm = 0.0;
         let d = Dynamics::new(&cfg);
         let theta = home(&d, &cfg) + Vector3::new(0.1, -0.05, 0.2);
-        let s = State { theta_rad: theta, dtheta_rad_s: Vector3::new(2.0, -1.0, 0.5) };
+        let s = State {
+            theta_rad: theta,
+            dtheta_rad_s: Vector3::new(2.0, -1.0, 0.5),
+        };
         let tau = Vector3::new(1e-3, -2e-3, 0.5e-3);
         let a = d.acceleration(&s, &tau).unwrap();
         let dt = 1e-6;
@@ -405,8 +467,13 @@ mod tests {
             .unwrap()
         };
         let de_dt = (e(dt) - e(-dt)) / (2.0 * dt);
-        let power = s.dtheta_rad_s.dot(&(tau - s.dtheta_rad_s * d.params().viscous_nm_s_rad));
-        assert!((de_dt - power).abs() < 1e-7 * power.abs().max(1e-6), "{de_dt} vs {power}");
+        let power = s
+            .dtheta_rad_s
+            .dot(&(tau - s.dtheta_rad_s * d.params().viscous_nm_s_rad));
+        assert!(
+            (de_dt - power).abs() < 1e-7 * power.abs().max(1e-6),
+            "{de_dt} vs {power}"
+        );
     }
 
     #[test]
@@ -417,14 +484,19 @@ mod tests {
         let q = d.params().clone();
         let g = d.gravity_torque_nm(&theta).unwrap();
         // Gravity alone is below the output-side Coulomb level: it holds.
-        assert!(g.amax() < q.coulomb_nm, "gravity {g} vs friction {}", q.coulomb_nm);
+        assert!(
+            g.amax() < q.coulomb_nm,
+            "gravity {g} vs friction {}",
+            q.coulomb_nm
+        );
         let mut s = State::at_rest(theta);
         d.advance(&mut s, &constant([0.0; 3]), 50e-6, 4).unwrap();
         assert_eq!(s, State::at_rest(theta));
         // A torque on joint 0 that beats friction moves it, the others stay.
         let i = -(g[0] + 2.0 * q.coulomb_nm) / q.torque_per_current_nm_a;
         for _ in 0..20 {
-            d.advance(&mut s, &constant([i, 0.0, 0.0]), 50e-6, 4).unwrap();
+            d.advance(&mut s, &constant([i, 0.0, 0.0]), 50e-6, 4)
+                .unwrap();
         }
         assert!(s.dtheta_rad_s[0] < 0.0 && s.theta_rad[0] < theta[0]);
         // Coupling through the plate is well below friction here, so 1 and 2 stick.

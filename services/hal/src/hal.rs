@@ -107,6 +107,8 @@ impl Hal {
         }
         if c.flags & cmd_flags::RESET_PLANT != 0 && self.clock == ClockMode::Lockstep {
             self.reset_plant();
+            // Whatever was computed for the old pose must not reach the new one.
+            c.iq_a = [0.0; 3];
         }
         self.pending = Some(c);
         verdict
@@ -174,7 +176,10 @@ impl Hal {
     /// Lockstep: the controller did not answer in time.
     pub fn controller_timeout(&mut self) {
         self.ticks_without_command = self.ticks_without_command.saturating_add(1);
-        self.trip(fault::CONTROLLER_TIMEOUT);
+        // Disabled drives command nothing, so there is nothing to time out.
+        if self.plant.enabled() {
+            self.trip(fault::CONTROLLER_TIMEOUT);
+        }
     }
 
     pub fn on_request(&mut self, req: &HalRequest) {

@@ -6,7 +6,7 @@
 use anyhow::{Context, Result};
 use cell_hal::hal::Hal;
 use cell_hal::plant::Plant;
-use cell_shared::channels::{self, HalRequest, HalStatus};
+use cell_shared::channels::{self, HalFeedback, HalRequest, HalStatus};
 use cell_shared::config::{CellConfig, ClockMode};
 use cell_shared::ipc::{self, Pub, Sub};
 use cell_shared::rt::{self, LoopTimer, Shutdown};
@@ -19,6 +19,8 @@ use std::process::ExitCode;
 const STATUS_PERIOD_NS: u64 = 5_000_000;
 /// Realtime: further behind than this and the clock re-anchors instead of catching up [ns].
 const MAX_CATCH_UP_NS: u64 = 100_000_000;
+/// Lockstep: a sample still unanswered after this long is sent again [ns].
+const REPUBLISH_NS: u64 = 1_000_000;
 /// Lockstep: after a controller timeout, wait this long per tick for a new controller [ns].
 const ORPHAN_WAIT_NS: u64 = 1_000_000;
 
@@ -155,9 +157,16 @@ fn drain(hal: &mut Hal, ports: &Ports) {
 }
 
 #[inline]
-fn publish(hal: &Hal, ports: &Ports) {
+fn publish(hal: &Hal, ports: &Ports) -> HalFeedback {
+    let fb = hal.feedback(rt::now_ns());
+    send(&fb, ports);
+    fb
+}
+
+#[inline]
+fn send(fb: &HalFeedback, ports: &Ports) {
     if let Ok(s) = ports.feedback.loan_uninit() {
-        let _ = s.write_payload(hal.feedback(rt::now_ns())).send();
+        let _ = s.write_payload(*fb).send();
     }
 }
 
@@ -202,9 +211,10 @@ fn run_lockstep(cfg: &CellConfig, hal: &mut Hal, ports: &Ports, status: &mut Sta
         let start = rt::now_ns();
         hal.latch();
         let k = hal.tick();
-        publish(hal, ports);
+        let mut fb = publish(hal, ports);
         hal.step();
         let stepped = rt::now_ns();
+        let mut sent = stepped;
         // Wait for the controller's answer to tick k: the clock is the slowest participant.
         let limit = if orphaned { ORPHAN_WAIT_NS } else { timeout_ns };
         let mut spins = 0u32;
@@ -215,6 +225,13 @@ fn run_lockstep(cfg: &CellConfig, hal: &mut Hal, ports: &Ports, status: &mut Sta
                 break;
             }
             let now = rt::now_ns();
+            if now - sent > REPUBLISH_NS {
+                // A controller that subscribed after the sample went out never saw
+                // it; it ignores a sample it has already answered.
+                fb.wall_ns = now;
+                send(&fb, ports);
+                sent = now;
+            }
             if now - stepped > limit {
                 if !orphaned {
                     hal.controller_timeout();

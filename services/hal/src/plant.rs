@@ -32,11 +32,20 @@ use nalgebra::Vector3;
 #[derive(Debug, Clone, PartialEq)]
 pub enum PlantError {
     /// geometry.home_m has no inverse kinematics.
-    HomeUnreachable { home_m: [f64; 3], source: KinematicsError },
+    HomeUnreachable {
+        home_m: [f64; 3],
+        source: KinematicsError,
+    },
     /// geometry.home_m is reachable but singular or without a forward solution.
-    HomeSingular { home_m: [f64; 3], source: KinematicsError },
+    HomeSingular {
+        home_m: [f64; 3],
+        source: KinematicsError,
+    },
     /// The home arm angles lie outside [theta_min_rad, theta_max_rad].
-    HomeOutsideJointRange { home_m: [f64; 3], theta_rad: [f64; 3] },
+    HomeOutsideJointRange {
+        home_m: [f64; 3],
+        theta_rad: [f64; 3],
+    },
 }
 
 impl std::fmt::Display for PlantError {
@@ -46,7 +55,10 @@ impl std::fmt::Display for PlantError {
                 write!(f, "geometry.home_m = {home_m:?} is unreachable: {source}")
             }
             PlantError::HomeSingular { home_m, source } => {
-                write!(f, "geometry.home_m = {home_m:?} is not a usable pose: {source}")
+                write!(
+                    f,
+                    "geometry.home_m = {home_m:?} is not a usable pose: {source}"
+                )
             }
             PlantError::HomeOutsideJointRange { home_m, theta_rad } => write!(
                 f,
@@ -60,7 +72,8 @@ impl std::fmt::Display for PlantError {
 impl std::error::Error for PlantError {
     fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
         match self {
-            PlantError::HomeUnreachable { source, .. } | PlantError::HomeSingular { source, .. } => Some(source),
+            PlantError::HomeUnreachable { source, .. }
+            | PlantError::HomeSingular { source, .. } => Some(source),
             PlantError::HomeOutsideJointRange { .. } => None,
         }
     }
@@ -97,11 +110,22 @@ impl Plant {
             .delta()
             .inverse(&Vector3::from(home_m))
             .map_err(|source| PlantError::HomeUnreachable { home_m, source })?;
-        if theta.iter().any(|&t| t < g.theta_min_rad || t > g.theta_max_rad) {
-            return Err(PlantError::HomeOutsideJointRange { home_m, theta_rad: arr(&theta) });
+        if theta
+            .iter()
+            .any(|&t| t < g.theta_min_rad || t > g.theta_max_rad)
+        {
+            return Err(PlantError::HomeOutsideJointRange {
+                home_m,
+                theta_rad: arr(&theta),
+            });
         }
-        let position = dynamics.delta().forward(&theta).map_err(|source| PlantError::HomeSingular { home_m, source })?;
-        dynamics.mass_matrix(&theta).map_err(|source| PlantError::HomeSingular { home_m, source })?;
+        let position = dynamics
+            .delta()
+            .forward(&theta)
+            .map_err(|source| PlantError::HomeSingular { home_m, source })?;
+        dynamics
+            .mass_matrix(&theta)
+            .map_err(|source| PlantError::HomeSingular { home_m, source })?;
         let drive = Drive::new(&cfg.drive);
         let home = State::at_rest(theta);
         Ok(Plant {
@@ -141,7 +165,12 @@ impl Plant {
         if !(dt_s > 0.0 && dt_s.is_finite()) {
             return;
         }
-        let mut segments = [CurrentSegment { start_a: 0.0, target_a: 0.0, time_constant_s: 1.0, torque: false }; 3];
+        let mut segments = [CurrentSegment {
+            start_a: 0.0,
+            target_a: 0.0,
+            time_constant_s: 1.0,
+            torque: false,
+        }; 3];
         for (k, d) in self.drives.iter_mut().enumerate() {
             segments[k] = d.step(iq_cmd_a[k], dt_s);
         }
@@ -154,9 +183,14 @@ impl Plant {
             self.state.dtheta_rad_s = Vector3::zeros();
             return;
         }
-        match self.dynamics.advance(&mut self.state, &segments, dt_s, self.substeps) {
+        match self
+            .dynamics
+            .advance(&mut self.state, &segments, dt_s, self.substeps)
+        {
             Ok(()) => {}
-            Err(StepError::JointLimit { .. }) => self.trip(fault::JOINT_LIMIT),
+            Err(StepError::JointLimit { .. } | StepError::Diverged { .. }) => {
+                self.trip(fault::JOINT_LIMIT)
+            }
             Err(StepError::Kinematics(e)) => {
                 self.kinematic_error = Some(e);
                 self.trip(fault::JOINT_LIMIT);
@@ -189,12 +223,19 @@ impl Plant {
 
     /// Output-shaft encoder counts, floored to the count below.
     pub fn encoder_counts(&self) -> [i64; 3] {
-        self.state.theta_rad.map(|t| (t * self.counts_per_rad).floor() as i64).into()
+        self.state
+            .theta_rad
+            .map(|t| (t * self.counts_per_rad).floor() as i64)
+            .into()
     }
 
     /// Measured drive currents [A].
     pub fn current_a(&self) -> [f64; 3] {
-        [self.drives[0].current_a(), self.drives[1].current_a(), self.drives[2].current_a()]
+        [
+            self.drives[0].current_a(),
+            self.drives[1].current_a(),
+            self.drives[2].current_a(),
+        ]
     }
 
     /// Arm angles, output shaft [rad].
@@ -245,7 +286,11 @@ impl Plant {
 
     /// I^2 t state of each drive as a fraction of its limit.
     pub fn i2t_fraction(&self) -> [f64; 3] {
-        [self.drives[0].i2t_fraction(), self.drives[1].i2t_fraction(), self.drives[2].i2t_fraction()]
+        [
+            self.drives[0].i2t_fraction(),
+            self.drives[1].i2t_fraction(),
+            self.drives[2].i2t_fraction(),
+        ]
     }
 
     /// The last step limited a set-point to the peak current.
@@ -323,7 +368,11 @@ mod tests {
     }
 
     fn config() -> CellConfig {
-        let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../../config/cell.toml")).unwrap();
+        let text = std::fs::read_to_string(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../../config/cell.toml"
+        ))
+        .unwrap();
         CellConfig::parse(&text, std::path::Path::new("cell.toml")).unwrap()
     }
 
@@ -339,8 +388,22 @@ mod tests {
     /// arms running away.
     fn hold(plant: &Plant, theta0: [f64; 3]) -> [f64; 3] {
         let (kp_a_rad, kd_a_s_rad) = (4.0, 0.03);
-        let (t, v, g) = (plant.theta_rad(), plant.dtheta_rad_s(), plant.holding_current_a(theta0));
+        let (t, v, g) = (
+            plant.theta_rad(),
+            plant.dtheta_rad_s(),
+            plant.holding_current_a(theta0),
+        );
         [0, 1, 2].map(|k| g[k] + kp_a_rad * (theta0[k] - t[k]) - kd_a_s_rad * v[k])
+    }
+
+    /// +-1 at 500 Hz (20 ticks per half-wave at 20 kHz), starting mid half-wave
+    /// so the velocity it causes swings about zero instead of drifting.
+    fn square_wave(tick: usize) -> f64 {
+        if ((tick + 10) / 20).is_multiple_of(2) {
+            1.0
+        } else {
+            -1.0
+        }
     }
 
     #[test]
@@ -357,7 +420,19 @@ mod tests {
             plant.nominal_rotor_inertia_kg_m2(),
             cfg.controller.nominal_inertia_kg_m2
         );
-        let m = plant.dynamics().mass_matrix(&Vector3::from(plant.theta_rad())).unwrap();
+        // Cost of a tick (informative; run with --release for real numbers).
+        let mut moving = plant.clone();
+        moving.set_enabled(true);
+        let started = std::time::Instant::now();
+        for k in 0..2000 {
+            moving.step([if k % 40 < 20 { 0.3 } else { -0.3 }; 3], cfg.period_s());
+        }
+        let per_tick_s = started.elapsed().as_secs_f64() / 2000.0;
+        println!("Plant::step: {:.2} us per tick", per_tick_s * 1e6);
+        let m = plant
+            .dynamics()
+            .mass_matrix(&Vector3::from(plant.theta_rad()))
+            .unwrap();
         let n2 = cfg.motor.gear_ratio.powi(2);
         assert!((plant.nominal_rotor_inertia_kg_m2() - m[(0, 0)] / n2).abs() < 1e-20);
         assert!(plant.nominal_rotor_inertia_kg_m2() > cfg.motor.rotor_inertia_kg_m2);
@@ -368,34 +443,48 @@ mod tests {
         let cfg = config();
         let plant = Plant::new(&cfg).unwrap();
         let theta = plant.theta_rad();
-        let (g, m, mo, geo) = (cfg.masses.gravity_m_s2, &cfg.masses, &cfg.motor, &cfg.geometry);
+        let (g, m, mo, geo) = (
+            cfg.masses.gravity_m_s2,
+            &cfg.masses,
+            &cfg.motor,
+            &cfg.geometry,
+        );
         // Arm: rod CoM at L/2, elbow mass (with its forearm share) at L.
         let elbow = m.elbow_kg + m.forearm_elbow_fraction * m.forearm_pair_kg;
-        let arm = g * theta[0].cos() * (m.upper_arm_kg * geo.upper_arm_m / 2.0 + elbow * geo.upper_arm_m);
+        let arm =
+            g * theta[0].cos() * (m.upper_arm_kg * geo.upper_arm_m / 2.0 + elbow * geo.upper_arm_m);
         // Plate: virtual work of its weight under a symmetric arm motion, which
         // each of the three (symmetric) arms carries a third of.
-        let plate_kg = m.plate_kg + m.payload_kg + 3.0 * (1.0 - m.forearm_elbow_fraction) * m.forearm_pair_kg;
+        let plate_kg =
+            m.plate_kg + m.payload_kg + 3.0 * (1.0 - m.forearm_elbow_fraction) * m.forearm_pair_kg;
         let d = plant.dynamics().delta();
         let z = |t: f64| d.forward(&Vector3::from(theta).add_scalar(t)).unwrap().z;
         let dz_dtheta = (z(1e-6) - z(-1e-6)) / 2e-6;
         let plate = -plate_kg * g * dz_dtheta / 3.0;
         let want = -(arm + plate) / (mo.torque_constant_nm_a * mo.gear_ratio);
         let got = plant.holding_current_a(theta);
-        println!("static holding current at home: {got:?} A (arm {arm:.4e} N m, plate {plate:.4e} N m)");
-        for k in 0..3 {
-            assert!((got[k] - want).abs() < 1e-8 * want.abs(), "{k}: {} vs {want}", got[k]);
-            assert!(got[k] < 0.0);
+        println!(
+            "static holding current at home: {got:?} A (arm {arm:.4e} N m, plate {plate:.4e} N m)"
+        );
+        for (k, i) in got.iter().enumerate() {
+            assert!((i - want).abs() < 1e-8 * want.abs(), "{k}: {i} vs {want}");
+            assert!(*i < 0.0);
         }
         // It is an equilibrium of the dynamics, not only a number.
         let per_amp = plant.dynamics().params().torque_per_current_nm_a;
         let still = State::at_rest(Vector3::from(theta));
-        let a = Dynamics::new(&frictionless()).acceleration(&still, &(Vector3::from(got) * per_amp)).unwrap();
+        let a = Dynamics::new(&frictionless())
+            .acceleration(&still, &(Vector3::from(got) * per_amp))
+            .unwrap();
         assert!(a.amax() < 1e-9, "{a}");
         // Off home too.
         let off = [theta[0] + 0.2, theta[1] - 0.1, theta[2] + 0.05];
         let got = plant.holding_current_a(off);
         let a = Dynamics::new(&frictionless())
-            .acceleration(&State::at_rest(Vector3::from(off)), &(Vector3::from(got) * per_amp))
+            .acceleration(
+                &State::at_rest(Vector3::from(off)),
+                &(Vector3::from(got) * per_amp),
+            )
             .unwrap();
         assert!(a.amax() < 1e-9, "{a}");
     }
@@ -431,11 +520,19 @@ mod tests {
 
     #[test]
     fn energy_is_conserved_without_friction() {
+        // Let go from 1.2 rad down, the arms swing to about 2.3 rad: past the
+        // shipped theta_max (the equilibrium, ~1.74 rad, lies beyond it) and
+        // through the stretched pose at the bottom of the workspace (an inverse
+        // singularity, harmless to the dynamics since J stays finite there).
+        // So this copy of the config opens the range.
         let mut cfg = frictionless();
-        cfg.geometry.theta_min_rad = -4.0;
-        cfg.geometry.theta_max_rad = 4.0;
+        cfg.geometry.theta_max_rad = 2.6;
         let mut plant = Plant::new(&cfg).unwrap();
-        let start = plant.dynamics().delta().inverse(&Vector3::new(0.008, -0.005, -0.05)).unwrap();
+        let start = plant
+            .dynamics()
+            .delta()
+            .inverse(&Vector3::new(0.004, -0.003, -0.07))
+            .unwrap();
         plant.state = State::at_rest(start);
         plant.set_enabled(true);
         let e0 = plant.energy_j();
@@ -443,16 +540,24 @@ mod tests {
         let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
         let potential0 = e0;
         let ticks = (1.0 / cfg.period_s()).round() as usize;
-        for tick in 0..ticks {
+        for _ in 0..ticks {
             plant.step([0.0; 3], cfg.period_s());
-            assert_eq!(plant.fault(), fault::NONE, "{:?} {:?}", plant.theta_rad(), plant.kinematic_error());
+            assert_eq!(
+                plant.fault(),
+                fault::NONE,
+                "{:?} {:?}",
+                plant.theta_rad(),
+                plant.kinematic_error()
+            );
             worst = worst.max((plant.energy_j() - e0).abs());
-            let s = State { theta_rad: plant.theta_rad().into(), dtheta_rad_s: plant.dtheta_rad_s().into() };
+            let s = State {
+                theta_rad: plant.theta_rad().into(),
+                dtheta_rad_s: plant.dtheta_rad_s().into(),
+            };
             let m = plant.dynamics().mass_matrix(&s.theta_rad).unwrap();
             kinetic_max = kinetic_max.max(0.5 * s.dtheta_rad_s.dot(&(m * s.dtheta_rad_s)));
             lo = lo.min(plant.theta_rad()[0]);
             hi = hi.max(plant.theta_rad()[0]);
-            if tick % 500 == 0 { println!("{:?} {:?} {:?} {:e}", plant.theta_rad(), plant.dtheta_rad_s(), plant.position_m(), plant.energy_j() - e0); }
         }
         println!(
             "1 s frictionless fall: E0 {potential0:.6e} J, max kinetic {kinetic_max:.4e} J, \
@@ -470,18 +575,37 @@ mod tests {
         let count_rad = std::f64::consts::TAU / cfg.encoder.counts_per_rev as f64;
         let count_deg = 360.0 / cfg.encoder.counts_per_rev as f64;
         assert!((count_deg - 0.01).abs() < 1e-15);
-        for theta in [0.0, 1e-9, -1e-9, 0.5, -0.5, 1.234_567, -1.1999, 0.01f64.to_radians() * 1234.5] {
+        for theta in [
+            0.0,
+            1e-9,
+            -1e-9,
+            0.5,
+            -0.5,
+            1.234_567,
+            -1.1999,
+            0.01f64.to_radians() * 1234.5,
+        ] {
             plant.state.theta_rad = Vector3::new(theta, -theta, theta / 3.0);
             let c = plant.encoder_counts();
             for (k, t) in [theta, -theta, theta / 3.0].iter().enumerate() {
                 // Floor: the count names the grid line at or below the angle.
                 let below = c[k] as f64 * count_rad;
-                assert!(below <= *t && *t < below + count_rad, "{t} rad -> {} counts", c[k]);
+                assert!(
+                    below <= *t && *t < below + count_rad,
+                    "{t} rad -> {} counts",
+                    c[k]
+                );
                 let deg = c[k] as f64 * count_deg;
-                assert!((deg - (t.to_degrees() / 0.01).floor() * 0.01).abs() < 1e-9, "{t}: {deg} deg");
+                assert!(
+                    (deg - (t.to_degrees() / 0.01).floor() * 0.01).abs() < 1e-9,
+                    "{t}: {deg} deg"
+                );
             }
         }
-        assert_eq!(plant.encoder_counts()[1], -((0.01f64.to_radians() * 1234.5) / count_rad).floor() as i64 - 1);
+        assert_eq!(
+            plant.encoder_counts()[1],
+            -((0.01f64.to_radians() * 1234.5) / count_rad).floor() as i64 - 1
+        );
         // While falling, every reading is a whole count below the true angle.
         let mut plant = Plant::new(&frictionless()).unwrap();
         plant.set_enabled(true);
@@ -507,17 +631,28 @@ mod tests {
         let mut t = 0.0;
         let mut tick = 0usize;
         while plant.fault() == fault::NONE && t < 2.0 {
-            let sign = if (tick + 10) / 20 % 2 == 0 { 1.0 } else { -1.0 };
+            let sign = square_wave(tick);
             let h = hold(&plant, theta0);
             plant.step(h.map(|x| x + sign * amp), dt);
             t += dt;
             tick += 1;
         }
-        assert_eq!(plant.fault(), fault::I2T, "after {t} s, i2t {:?}", plant.i2t_fraction());
-        // Mean square about amp^2 (less the current loop's edges): trips near
-        // -tau ln(1 - (ic/i)^2).
-        let expect = -cfg.drive.i2t_time_constant_s * (1.0 - 1.0 / 2.5f64.powi(2)).ln();
-        assert!(t > expect && t < 1.2 * expect, "tripped after {t} s, about {expect} s expected");
+        assert_eq!(
+            plant.fault(),
+            fault::I2T,
+            "after {t} s, i2t {:?}",
+            plant.i2t_fraction()
+        );
+        // Each 1 ms half-wave loses about 2 tau_current of amp^2 to the current
+        // loop's edges; with that mean square x(t) = ms (1 - exp(-t/tau))
+        // reaches ic^2 at -tau ln(1 - ic^2/ms).
+        let ms = amp * amp * (1.0 - 2.0 * cfg.drive.current_time_constant_s / 1e-3);
+        let ic2 = cfg.drive.continuous_current_a.powi(2);
+        let expect = -cfg.drive.i2t_time_constant_s * (1.0 - ic2 / ms).ln();
+        assert!(
+            (t - expect).abs() < 0.1 * expect,
+            "tripped after {t} s, about {expect} s expected"
+        );
         assert!(!plant.enabled());
         let frozen = plant.theta_rad();
         plant.set_enabled(true);
@@ -525,7 +660,10 @@ mod tests {
         for _ in 0..100 {
             plant.step([1.0; 3], dt);
         }
-        assert_eq!((plant.theta_rad(), plant.dtheta_rad_s()), (frozen, [0.0; 3]));
+        assert_eq!(
+            (plant.theta_rad(), plant.dtheta_rad_s()),
+            (frozen, [0.0; 3])
+        );
         assert!(plant.current_a().iter().all(|i| i.abs() < 1e-6));
         plant.clear_fault();
         plant.set_enabled(true);
@@ -534,20 +672,23 @@ mod tests {
 
     #[test]
     fn i2t_does_not_fault_at_continuous_current() {
-        let cfg = config();
+        // A short thermal time constant so ten of them fit in a quick test.
+        let mut cfg = config();
+        cfg.drive.i2t_time_constant_s = 0.2;
         let dt = cfg.period_s();
         let mut plant = Plant::new(&cfg).unwrap();
         plant.set_enabled(true);
         let theta0 = plant.theta_rad();
         let amp = cfg.drive.continuous_current_a;
-        for tick in 0..(6.0 / dt) as usize {
-            let sign = if (tick + 10) / 20 % 2 == 0 { 1.0 } else { -1.0 };
+        for tick in 0..(10.0 * cfg.drive.i2t_time_constant_s / dt) as usize {
+            let sign = square_wave(tick);
             let h = hold(&plant, theta0);
             plant.step(h.map(|x| x + sign * amp), dt);
         }
         assert_eq!(plant.fault(), fault::NONE, "i2t {:?}", plant.i2t_fraction());
         let f = plant.i2t_fraction();
-        assert!(f.iter().all(|&x| x > 0.8 && x < 1.0), "{f:?}");
+        // The current loop's edges take about 20 % off the command's mean square.
+        assert!(f.iter().all(|&x| x > 0.7 && x < 1.0), "{f:?}");
     }
 
     #[test]
@@ -560,7 +701,10 @@ mod tests {
         for _ in 0..1000 {
             plant.step([1.0, -1.0, 0.5], dt);
         }
-        assert_eq!((plant.theta_rad(), plant.dtheta_rad_s(), plant.current_a()), (home, [0.0; 3], [0.0; 3]));
+        assert_eq!(
+            (plant.theta_rad(), plant.dtheta_rad_s(), plant.current_a()),
+            (home, [0.0; 3], [0.0; 3])
+        );
         // Moving, then disabled: stops dead and stays.
         plant.set_enabled(true);
         for _ in 0..100 {
@@ -573,19 +717,27 @@ mod tests {
         for _ in 0..1000 {
             plant.step([0.2, 0.2, 0.2], dt);
         }
-        assert_eq!((plant.theta_rad(), plant.dtheta_rad_s()), (frozen, [0.0; 3]));
+        assert_eq!(
+            (plant.theta_rad(), plant.dtheta_rad_s()),
+            (frozen, [0.0; 3])
+        );
         assert!(plant.current_a().iter().all(|i| i.abs() < 1e-12));
         assert!(!plant.clamped());
         // Reset: home, at rest, cold, still disabled.
         plant.reset();
-        assert_eq!((plant.theta_rad(), plant.dtheta_rad_s(), plant.current_a()), (home, [0.0; 3], [0.0; 3]));
+        assert_eq!(
+            (plant.theta_rad(), plant.dtheta_rad_s(), plant.current_a()),
+            (home, [0.0; 3], [0.0; 3])
+        );
         assert!(!plant.enabled());
         plant.set_enabled(true);
         plant.step([9.0; 3], dt);
         assert!(plant.clamped());
         plant.reset();
         assert!(plant.enabled() && plant.i2t_fraction() == [0.0; 3]);
-        assert!((Vector3::from(plant.position_m()) - Vector3::from(cfg.geometry.home_m)).norm() < 1e-15);
+        assert!(
+            (Vector3::from(plant.position_m()) - Vector3::from(cfg.geometry.home_m)).norm() < 1e-15
+        );
     }
 
     #[test]
@@ -600,7 +752,12 @@ mod tests {
             ticks += 1;
         }
         assert_eq!(plant.fault(), fault::JOINT_LIMIT, "{:?}", plant.theta_rad());
-        assert!(plant.theta_rad()[0] < cfg.geometry.theta_min_rad);
+        // Braked at the last pose inside the range, within a substep of the limit.
+        let t0 = plant.theta_rad()[0];
+        assert!(
+            t0 >= cfg.geometry.theta_min_rad && t0 < cfg.geometry.theta_min_rad + 1e-3,
+            "{t0}"
+        );
         assert!(!plant.enabled() && plant.dtheta_rad_s() == [0.0; 3]);
         // Braked while the operator looks: the current dies away.
         for _ in 0..100 {
@@ -611,7 +768,14 @@ mod tests {
         plant.set_enabled(true);
         for k in 0..200 {
             plant.step([0.3, 0.0, 0.0], dt);
-            assert_eq!(plant.fault(), fault::NONE, "tick {k}: {:?} {:?} {:?}", plant.theta_rad(), plant.dtheta_rad_s(), plant.kinematic_error());
+            assert_eq!(
+                plant.fault(),
+                fault::NONE,
+                "tick {k}: {:?} {:?} {:?}",
+                plant.theta_rad(),
+                plant.dtheta_rad_s(),
+                plant.kinematic_error()
+            );
         }
         assert!(plant.theta_rad()[0] > cfg.geometry.theta_min_rad);
     }
@@ -620,7 +784,10 @@ mod tests {
     fn bad_home_is_refused() {
         let mut cfg = config();
         cfg.geometry.home_m = [0.0, 0.0, -0.2];
-        assert!(matches!(Plant::new(&cfg), Err(PlantError::HomeUnreachable { .. })));
+        assert!(matches!(
+            Plant::new(&cfg),
+            Err(PlantError::HomeUnreachable { .. })
+        ));
         let mut cfg = config();
         cfg.geometry.theta_max_rad = 0.1;
         let e = Plant::new(&cfg).unwrap_err();
@@ -638,14 +805,26 @@ mod tests {
         let theta0 = plant.theta_rad();
         let before = allocations();
         for tick in 0..2000 {
-            let sign = if tick / 20 % 2 == 0 { 1.0 } else { -1.0 };
+            let sign = square_wave(tick);
             let h = hold(&plant, theta0);
             plant.step(h.map(|x| x + sign * 0.3), dt);
-            let _ = (plant.encoder_counts(), plant.position_m(), plant.current_a(), plant.energy_j());
+            let _ = (
+                plant.encoder_counts(),
+                plant.position_m(),
+                plant.current_a(),
+                plant.energy_j(),
+            );
         }
         let d = plant.dynamics().delta();
-        let (t, p) = (Vector3::from(plant.theta_rad()), Vector3::from(plant.position_m()));
-        let _ = (d.forward(&t), d.jacobian(&t, &p), d.bias_acceleration(&t, &Vector3::new(1.0, 2.0, 3.0), &p));
+        let (t, p) = (
+            Vector3::from(plant.theta_rad()),
+            Vector3::from(plant.position_m()),
+        );
+        let _ = (
+            d.forward(&t),
+            d.jacobian(&t, &p),
+            d.bias_acceleration(&t, &Vector3::new(1.0, 2.0, 3.0), &p),
+        );
         assert_eq!(allocations() - before, 0);
         assert_eq!(plant.fault(), fault::NONE);
     }

@@ -9,9 +9,12 @@
 //!   tick gap; they are subtracted and reported apart as `upstream_lost`.
 //! * reference blocks are consecutive within a job (`job_id`): exact, in samples.
 //! * status channels are published at a fixed wall-clock rate and carry `wall_ns`
-//!   (CLOCK_MONOTONIC when published): missing messages are estimated from the
-//!   spacing, `round(dt / period) - 1`. Their `tick` is the cell tick at publish
-//!   time, which in lockstep does not advance at a fixed rate, so it cannot be used.
+//!   (CLOCK_MONOTONIC when published). Their `tick` is the cell tick at publish
+//!   time, which in lockstep does not advance at a fixed rate, and their wall
+//!   spacing jitters by milliseconds on a busy machine, so spacing alone would
+//!   report losses that never happened. The receiver knows when a loss was
+//!   possible at all (it drained a full buffer, or dropped for a full queue);
+//!   only then are the missing messages estimated, `round(dt / period) - 1`.
 //! * operator requests share one sequence counter across two channels: their
 //!   losses are not countable (and with a 16-sample buffer and a few requests a
 //!   minute, never happen).
@@ -91,8 +94,14 @@ impl GapCounter {
         self.kind != Kind::Uncountable
     }
 
-    /// Takes one recorded payload into account.
-    pub fn observe(&mut self, data: &[u8]) {
+    /// true when `lost` is exact (ticks), false when estimated or not countable.
+    pub fn exact(&self) -> bool {
+        matches!(self.kind, Kind::Ticks { .. })
+    }
+
+    /// Takes one recorded payload into account; `may_follow_loss`: samples may
+    /// have been dropped just before this one (see the module comment).
+    pub fn observe(&mut self, data: &[u8], may_follow_loss: bool) {
         match self.kind {
             Kind::Ticks { count_at, upstream_at, key_at } => {
                 let Some(tick) = read_uint(data, 0, 8) else { return };
@@ -120,7 +129,7 @@ impl GapCounter {
                 let Some(wall) = read_uint(data, wall_at, 8) else { return };
                 let pid = pid_at.and_then(|o| read_uint(data, o, 4)).unwrap_or(0);
                 if let Some(last) = self.last_wall {
-                    if pid == self.pid && wall > last && period_ns > 0 {
+                    if may_follow_loss && pid == self.pid && wall > last && period_ns > 0 {
                         let periods = ((wall - last) as f64 / period_ns as f64).round() as u64;
                         self.lost += periods.saturating_sub(1);
                     }
@@ -151,17 +160,17 @@ mod tests {
     fn telemetry_gaps_are_exact_in_ticks() {
         let mut g = GapCounter::for_channel(&channels::TELEMETRY.info());
         assert_eq!(g.unit(), "ticks");
-        g.observe(&block(1000, 20, 7)); // first block: its lost is not ours
-        g.observe(&block(1020, 20, 0));
-        g.observe(&block(1040, 13, 0)); // short block
-        g.observe(&block(1053, 20, 0));
+        g.observe(&block(1000, 20, 7), true); // first block: its lost is not ours
+        g.observe(&block(1020, 20, 0), true);
+        g.observe(&block(1040, 13, 0), true); // short block
+        g.observe(&block(1053, 20, 0), true);
         assert_eq!((g.lost, g.upstream_lost), (0, 0));
-        g.observe(&block(1113, 20, 0)); // two blocks (40 ticks) missing
+        g.observe(&block(1113, 20, 0), true); // two blocks (40 ticks) missing
         assert_eq!(g.lost, 40);
-        g.observe(&block(1143, 20, 10)); // the controller dropped 10 before this one
+        g.observe(&block(1143, 20, 10), true); // the controller dropped 10 before this one
         assert_eq!((g.lost, g.upstream_lost), (40, 10));
-        g.observe(&block(5, 20, 0)); // restarted controller
-        g.observe(&block(25, 20, 0));
+        g.observe(&block(5, 20, 0), true); // restarted controller
+        g.observe(&block(25, 20, 0), true);
         assert_eq!(g.lost, 40);
     }
 
@@ -169,13 +178,13 @@ mod tests {
     fn reference_gaps_restart_per_job() {
         let mut g = GapCounter::for_channel(&channels::REFERENCE.info());
         let b = |job: u64, tick: u64| bytes(&ReferenceBlock { tick, job_id: job, count: 64, ..Default::default() });
-        g.observe(&b(1, 640)); // attached mid-job
-        g.observe(&b(1, 704));
-        g.observe(&b(1, 832)); // one block missing
+        g.observe(&b(1, 640), true); // attached mid-job
+        g.observe(&b(1, 704), true);
+        g.observe(&b(1, 832), true); // one block missing
         assert_eq!(g.lost, 64);
-        g.observe(&b(2, 0)); // next job from its start
-        g.observe(&b(2, 128)); // one block missing
-        g.observe(&b(3, 64)); // job 3's first block missing
+        g.observe(&b(2, 0), true); // next job from its start
+        g.observe(&b(2, 128), true); // one block missing
+        g.observe(&b(3, 64), true); // job 3's first block missing
         assert_eq!((g.lost, g.unit()), (64 + 64 + 64, "reference samples"));
     }
 
@@ -186,13 +195,15 @@ mod tests {
         let mut g = GapCounter::for_channel(&info);
         let s = |wall_ms: f64, pid: u32| bytes(&ControllerStatus { wall_ns: (wall_ms * 1e6) as u64, pid, ..Default::default() });
         for (i, jitter) in [0.0, 0.8, -0.9, 0.3].iter().enumerate() {
-            g.observe(&s(100.0 + 5.0 * i as f64 + jitter, 7));
+            g.observe(&s(100.0 + 5.0 * i as f64 + jitter, 7), true);
         }
         assert_eq!(g.lost, 0);
-        g.observe(&s(100.0 + 5.0 * 7.0, 7)); // 3 missing
+        g.observe(&s(100.0 + 5.0 * 5.0, 7), false); // a late publisher, nothing dropped
+        assert_eq!(g.lost, 0);
+        g.observe(&s(100.0 + 5.0 * 9.0, 7), true); // full buffer: 3 missing
         assert_eq!(g.lost, 3);
-        g.observe(&s(3.0, 8)); // new process
-        g.observe(&s(8.1, 8));
+        g.observe(&s(3.0, 8), true); // new process
+        g.observe(&s(8.1, 8), true);
         assert_eq!(g.lost, 3);
     }
 

@@ -28,6 +28,8 @@ pub const LOOP_CHANNELS: [&str; 2] = [channels::FEEDBACK.name, channels::COMMAND
 /// A subscriber that hands out the raw bytes of each sample.
 pub trait Tap {
     fn info(&self) -> &ChannelInfo;
+    /// Samples the subscriber holds before safe overflow drops the oldest.
+    fn buffer(&self) -> usize;
     /// Copies every waiting sample out through `out`; returns how many.
     fn drain(&mut self, out: &mut dyn FnMut(&[u8])) -> Result<usize>;
 }
@@ -35,11 +37,16 @@ pub trait Tap {
 struct Typed<T: Payload + Debug + ZeroCopySend> {
     sub: Sub<T>,
     info: ChannelInfo,
+    buffer: usize,
 }
 
 impl<T: Payload + Debug + ZeroCopySend> Tap for Typed<T> {
     fn info(&self) -> &ChannelInfo {
         &self.info
+    }
+
+    fn buffer(&self) -> usize {
+        self.buffer
     }
 
     fn drain(&mut self, out: &mut dyn FnMut(&[u8])) -> Result<usize> {
@@ -70,7 +77,7 @@ fn open<T: Payload + Debug + ZeroCopySend>(node: &CellNode, spec: &Spec<T>) -> R
         .buffer_size(buffer)
         .create()
         .map_err(|e| anyhow!("subscribing to {}: {e:?}", spec.name))?;
-    Ok(Box::new(Typed { sub, info: spec.info() }))
+    Ok(Box::new(Typed { sub, info: spec.info(), buffer }))
 }
 
 macro_rules! tap_table {
@@ -187,11 +194,11 @@ mod tests {
 
     #[test]
     fn bad_selections_say_why() {
-        let e = select(&["nope".into()]).unwrap_err().to_string();
+        let e = select(&["nope".into()]).err().expect("refused").to_string();
         assert!(e.contains("unknown channel 'nope'") && e.contains("cell/controller/telemetry"), "{e}");
-        let e = select(&["status".into()]).unwrap_err().to_string();
+        let e = select(&["status".into()]).err().expect("refused").to_string();
         assert!(e.contains("ambiguous"), "{e}");
-        let e = select(&["feedback".into()]).unwrap_err().to_string();
+        let e = select(&["feedback".into()]).err().expect("refused").to_string();
         assert!(e.contains("20 kHz loop"), "{e}");
     }
 }

@@ -40,7 +40,6 @@ use cell_shared::channels::{ref_flags, segment, ReferenceSample};
 use cell_shared::config::CellConfig;
 use cell_shared::kinematics::{Delta, KinematicsError, Singularity};
 use nalgebra::Vector3;
-use std::fmt;
 use std::ops::Range;
 
 /// Longest job accepted, in samples: 3.5 minutes at 20 kHz, about 700 MB.
@@ -83,64 +82,47 @@ impl Job {
 
     /// Sample range of the first segment of `kind` (`segment::*`).
     pub fn segment(&self, kind: u32) -> Option<Range<usize>> {
-        self.segments.iter().find(|(k, _)| *k == kind).map(|(_, r)| r.clone())
+        self.segments
+            .iter()
+            .find(|(k, _)| *k == kind)
+            .map(|(_, r)| r.clone())
     }
 }
 
 /// Why a job could not be built.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum JobError {
     /// A feed, a point or a sample failed validation.
-    Invalid(ValidationError),
+    #[error(transparent)]
+    Invalid(#[from] ValidationError),
     /// Fewer than two distinct path points.
+    #[error("the path has {count} distinct point(s); at least two are needed")]
     TooFewPoints { count: usize },
     /// The path is too short for the ramps at this feed.
-    PathTooShort { length_m: f64, needed_m: f64, feed_m_s: f64 },
+    #[error(
+        "the path is {:.3} mm long; ramping to {feed_m_s} m/s and back needs at least {:.3} mm (lower the feed or supervisor.ramp_s)",
+        .length_m * 1e3,
+        .needed_m * 1e3
+    )]
+    PathTooShort {
+        length_m: f64,
+        needed_m: f64,
+        feed_m_s: f64,
+    },
     /// The job would exceed [`MAX_JOB_SAMPLES`].
+    #[error("the job would need about {samples:.0} samples, more than {MAX_JOB_SAMPLES}; raise the feed or shorten the path")]
     TooLong { samples: f64 },
-}
-
-impl fmt::Display for JobError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        match self {
-            JobError::Invalid(e) => e.fmt(f),
-            JobError::TooFewPoints { count } => {
-                write!(f, "the path has {count} distinct point(s); at least two are needed")
-            }
-            JobError::PathTooShort { length_m, needed_m, feed_m_s } => write!(
-                f,
-                "the path is {:.3} mm long; ramping to {feed_m_s} m/s and back needs at least {:.3} mm (lower the feed or supervisor.ramp_s)",
-                length_m * 1e3,
-                needed_m * 1e3
-            ),
-            JobError::TooLong { samples } => write!(
-                f,
-                "the job would need about {samples:.0} samples, more than {MAX_JOB_SAMPLES}; raise the feed or shorten the path"
-            ),
-        }
-    }
-}
-
-impl std::error::Error for JobError {
-    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
-        match self {
-            JobError::Invalid(e) => Some(e),
-            _ => None,
-        }
-    }
-}
-
-impl From<ValidationError> for JobError {
-    fn from(e: ValidationError) -> Self {
-        JobError::Invalid(e)
-    }
 }
 
 /// Quintic smoothstep and its derivatives: S(0) = 0, S(1) = 1, S' and S''
 /// zero at both ends.
 fn smoothstep(u: f64) -> (f64, f64, f64) {
     let u2 = u * u;
-    (u2 * u * (10.0 - 15.0 * u + 6.0 * u2), 30.0 * u2 * (1.0 - u) * (1.0 - u), 60.0 * u * (1.0 - u) * (1.0 - 2.0 * u))
+    (
+        u2 * u * (10.0 - 15.0 * u + 6.0 * u2),
+        30.0 * u2 * (1.0 - u) * (1.0 - u),
+        60.0 * u * (1.0 - u) * (1.0 - 2.0 * u),
+    )
 }
 
 /// Integral of the smoothstep from 0 to u (1/2 at u = 1).
@@ -188,14 +170,26 @@ pub fn build_job_with_passes(
 ) -> Result<Job, JobError> {
     validate::check_feed(cfg, feed_m_s)?;
     if !start_m.iter().all(|c| c.is_finite()) {
-        return Err(ValidationError::NonFinite { at: Location::sample(0, &start_m) }.into());
+        return Err(ValidationError::NonFinite {
+            at: Location::sample(0, &start_m),
+        }
+        .into());
     }
-    if let Some((index, p)) = path.iter().enumerate().find(|(_, p)| !p.iter().all(|c| c.is_finite())) {
-        return Err(ValidationError::NonFinite { at: Location::point(index, p) }.into());
+    if let Some((index, p)) = path
+        .iter()
+        .enumerate()
+        .find(|(_, p)| !p.iter().all(|c| c.is_finite()))
+    {
+        return Err(ValidationError::NonFinite {
+            at: Location::point(index, p),
+        }
+        .into());
     }
     let distinct = 1 + path.windows(2).filter(|w| w[1] != w[0]).count();
     if path.len() < 2 || distinct < 2 {
-        return Err(JobError::TooFewPoints { count: distinct.min(path.len()) });
+        return Err(JobError::TooFewPoints {
+            count: distinct.min(path.len()),
+        });
     }
     let s = &cfg.supervisor;
     let period_s = cfg.period_s();
@@ -204,15 +198,18 @@ pub fn build_job_with_passes(
     // polyline's length (a few percent longer at most on sensible data).
     let polyline_m: f64 = path.windows(2).map(|w| (w[1] - w[0]).norm()).sum();
     let approach_m = (path[0] - start_m).norm() + s.offset_start_m;
-    let estimate = 1.5 * polyline_m / step_m + approach_m / (s.approach_speed_m_s * period_s) + 4.0 * s.ramp_s / period_s;
-    if !(estimate <= MAX_JOB_SAMPLES as f64) {
+    let estimate = 1.5 * polyline_m / step_m
+        + approach_m / (s.approach_speed_m_s * period_s)
+        + 4.0 * s.ramp_s / period_s;
+    if estimate.is_nan() || estimate > MAX_JOB_SAMPLES as f64 {
         return Err(JobError::TooLong { samples: estimate });
     }
 
     let passes = passes.unwrap_or_else(|| trajectory::passes_for(path, step_m));
     let fine = trajectory::enhance(path, passes);
     let fine_points = fine.len();
-    let curve = SampledPath::new(&fine, step_m).ok_or(JobError::TooFewPoints { count: distinct })?;
+    let curve =
+        SampledPath::new(&fine, step_m).ok_or(JobError::TooFewPoints { count: distinct })?;
     drop(fine);
     let length_m = curve.length_m();
     let grid = curve.samples();
@@ -225,8 +222,16 @@ pub fn build_job_with_passes(
     let feed_first = if opts.offset_start { 0 } else { ramp_ticks / 2 };
     let feed_last = (((length_m - ramp_m) / step_m).floor().max(0.0) as usize).min(last_full);
     if feed_last <= feed_first {
-        let needed_m = if opts.offset_start { ramp_m } else { 2.0 * ramp_m } + 2.0 * step_m;
-        return Err(JobError::PathTooShort { length_m, needed_m, feed_m_s });
+        let needed_m = if opts.offset_start {
+            ramp_m
+        } else {
+            2.0 * ramp_m
+        } + 2.0 * step_m;
+        return Err(JobError::PathTooShort {
+            length_m,
+            needed_m,
+            feed_m_s,
+        });
     }
 
     let mut tasks: Vec<Task> = Vec::with_capacity(estimate as usize + 16);
@@ -242,7 +247,11 @@ pub fn build_job_with_passes(
 
     // Approach target: the path start, or the offset point beside it.
     let path_start = grid[0];
-    let target = if opts.offset_start { path_start + offset_direction(&curve) * s.offset_start_m } else { path_start };
+    let target = if opts.offset_start {
+        path_start + offset_direction(&curve) * s.offset_start_m
+    } else {
+        path_start
+    };
     let d = target - start_m;
     let dist = d.norm();
     if dist > 1e-12 {
@@ -251,7 +260,12 @@ pub fn build_job_with_passes(
         open(&tasks, segment::APPROACH, &mut segments);
         for k in 0..ticks {
             let (p, dp, ddp) = smoothstep(k as f64 / ticks as f64);
-            tasks.push(Task { x: start_m + d * p, v: d * (dp / dur), a: d * (ddp / (dur * dur)), segment: segment::APPROACH });
+            tasks.push(Task {
+                x: start_m + d * p,
+                v: d * (dp / dur),
+                a: d * (ddp / (dur * dur)),
+                segment: segment::APPROACH,
+            });
         }
         close(&tasks, &mut segments);
     }
@@ -259,7 +273,12 @@ pub fn build_job_with_passes(
     if opts.offset_start {
         open(&tasks, segment::HOLD, &mut segments);
         for _ in 0..ramp_ticks {
-            tasks.push(Task { x: target, v: Vector3::zeros(), a: Vector3::zeros(), segment: segment::HOLD });
+            tasks.push(Task {
+                x: target,
+                v: Vector3::zeros(),
+                a: Vector3::zeros(),
+                segment: segment::HOLD,
+            });
         }
         close(&tasks, &mut segments);
     } else {
@@ -269,8 +288,17 @@ pub fn build_job_with_passes(
             let (sv, dsv, _) = smoothstep(u);
             let arc = feed_m_s * ramp_s * smoothstep_integral(u);
             let (v, a) = curve.derivatives_at(arc, feed_m_s * sv, feed_m_s / ramp_s * dsv);
-            let x = if k == 0 { path_start } else { curve.position_at(arc) };
-            tasks.push(Task { x, v, a, segment: segment::RAMP_IN });
+            let x = if k == 0 {
+                path_start
+            } else {
+                curve.position_at(arc)
+            };
+            tasks.push(Task {
+                x,
+                v,
+                a,
+                segment: segment::RAMP_IN,
+            });
         }
         close(&tasks, &mut segments);
     }
@@ -279,7 +307,12 @@ pub fn build_job_with_passes(
     let contour_start = tasks.len();
     for (g, x) in grid.iter().enumerate().take(feed_last + 1).skip(feed_first) {
         let (v, a) = curve.derivatives(g, feed_m_s);
-        tasks.push(Task { x: *x, v, a, segment: segment::FEED });
+        tasks.push(Task {
+            x: *x,
+            v,
+            a,
+            segment: segment::FEED,
+        });
     }
     let contour = contour_start..tasks.len();
     close(&tasks, &mut segments);
@@ -293,19 +326,31 @@ pub fn build_job_with_passes(
     open(&tasks, segment::RAMP_OUT, &mut segments);
     for k in 1..=out_ticks {
         if k == out_ticks {
-            tasks.push(Task { x: end, v: Vector3::zeros(), a: Vector3::zeros(), segment: segment::RAMP_OUT });
+            tasks.push(Task {
+                x: end,
+                v: Vector3::zeros(),
+                a: Vector3::zeros(),
+                segment: segment::RAMP_OUT,
+            });
             break;
         }
         let u = (k as f64 * period_s / out_s).min(1.0);
         let (sv, dsv, _) = smoothstep(u);
         let arc = out_from + feed_m_s * out_s * (u - smoothstep_integral(u));
         let (v, a) = curve.derivatives_at(arc, feed_m_s * (1.0 - sv), -feed_m_s / out_s * dsv);
-        tasks.push(Task { x: curve.position_at(arc), v, a, segment: segment::RAMP_OUT });
+        tasks.push(Task {
+            x: curve.position_at(arc),
+            v,
+            a,
+            segment: segment::RAMP_OUT,
+        });
     }
     close(&tasks, &mut segments);
 
     if tasks.len() > MAX_JOB_SAMPLES {
-        return Err(JobError::TooLong { samples: tasks.len() as f64 });
+        return Err(JobError::TooLong {
+            samples: tasks.len() as f64,
+        });
     }
     let samples = joint_references(delta, cfg, &tasks, opts)?;
     let contour_m = samples[contour.clone()].iter().map(|s| s.x_m).collect();
@@ -331,7 +376,11 @@ fn offset_direction(curve: &SampledPath) -> Vector3<f64> {
         return k.normalize();
     }
     let side = t.cross(&Vector3::z());
-    let side = if side.norm() > 1e-6 { side } else { t.cross(&Vector3::x()) };
+    let side = if side.norm() > 1e-6 {
+        side
+    } else {
+        t.cross(&Vector3::x())
+    };
     side.normalize()
 }
 
@@ -354,11 +403,16 @@ fn joint_references(
             let kin = |source: KinematicsError| ValidationError::Kinematics { at, source };
             let theta = delta.inverse(&t.x).map_err(kin)?;
             let j = delta.jacobian(&theta, &t.x).map_err(kin)?;
-            let j_inv = j
-                .try_inverse()
-                .ok_or_else(|| kin(KinematicsError::Singular { kind: Singularity::Direct, inverse_condition: 0.0 }))?;
+            let j_inv = j.try_inverse().ok_or_else(|| {
+                kin(KinematicsError::Singular {
+                    kind: Singularity::Direct,
+                    inverse_condition: 0.0,
+                })
+            })?;
             let dtheta = j_inv * t.v;
-            let h = delta.bias_acceleration(&theta, &dtheta, &t.x).map_err(kin)?;
+            let h = delta
+                .bias_acceleration(&theta, &dtheta, &t.x)
+                .map_err(kin)?;
             let ddtheta = j_inv * (t.a - h);
             *s = ReferenceSample {
                 index: index as u64,
@@ -369,13 +423,23 @@ fn joint_references(
                 q_rad: (theta * n_gear).into(),
                 dq_rad_s: (dtheta * n_gear).into(),
                 ddq_rad_s2: (ddtheta * n_gear).into(),
-                flags: if t.segment == segment::FEED { ref_flags::CONTOUR } else { 0 },
+                flags: if t.segment == segment::FEED {
+                    ref_flags::CONTOUR
+                } else {
+                    0
+                },
                 segment: t.segment,
             };
         }
         Ok(())
     };
-    let threads = if tasks.len() >= 20_000 { std::thread::available_parallelism().map_or(1, |n| n.get()).min(4) } else { 1 };
+    let threads = if tasks.len() >= 20_000 {
+        std::thread::available_parallelism()
+            .map_or(1, |n| n.get())
+            .min(4)
+    } else {
+        1
+    };
     if threads <= 1 {
         fill(0, &mut samples)?;
     } else {
@@ -389,7 +453,10 @@ fn joint_references(
                     scope.spawn(move || fill(c * chunk, out))
                 })
                 .collect();
-            handles.into_iter().map(|h| h.join().unwrap_or(Ok(()))).collect()
+            handles
+                .into_iter()
+                .map(|h| h.join().unwrap_or(Ok(())))
+                .collect()
         });
         // Chunks are in index order: the first error is the lowest index.
         if let Some(e) = results.into_iter().find_map(Result::err) {
@@ -431,7 +498,11 @@ mod tests {
     use std::path::Path;
 
     fn cfg() -> CellConfig {
-        CellConfig::parse(include_str!("../../../config/cell.toml"), Path::new("cell.toml")).unwrap()
+        CellConfig::parse(
+            include_str!("../../../config/cell.toml"),
+            Path::new("cell.toml"),
+        )
+        .unwrap()
     }
 
     fn setup() -> (CellConfig, Delta, Vector3<f64>, Vec<Vector3<f64>>) {
@@ -452,19 +523,46 @@ mod tests {
         let job = build_job(&d, &c, home, &path, 0.08, JobOptions::default()).unwrap();
         let n = job.samples.len();
         let kinds: Vec<u32> = job.segments.iter().map(|(k, _)| *k).collect();
-        assert_eq!(kinds, [segment::APPROACH, segment::RAMP_IN, segment::FEED, segment::RAMP_OUT]);
+        assert_eq!(
+            kinds,
+            [
+                segment::APPROACH,
+                segment::RAMP_IN,
+                segment::FEED,
+                segment::RAMP_OUT
+            ]
+        );
         assert_eq!(job.segments.last().unwrap().1.end, n);
         for (i, s) in job.samples.iter().enumerate() {
             assert_eq!(s.index, i as u64);
             assert_eq!(s.time_ns, i as u64 * 50_000);
-            assert_eq!(s.flags & ref_flags::CONTOUR != 0, job.contour.contains(&i), "{i}");
-            assert_eq!(s.flags & ref_flags::CONTOUR != 0, s.segment == segment::FEED);
+            assert_eq!(
+                s.flags & ref_flags::CONTOUR != 0,
+                job.contour.contains(&i),
+                "{i}"
+            );
+            assert_eq!(
+                s.flags & ref_flags::CONTOUR != 0,
+                s.segment == segment::FEED
+            );
         }
-        assert_eq!(job.samples[0].flags & (ref_flags::FIRST | ref_flags::RESET), ref_flags::FIRST);
+        assert_eq!(
+            job.samples[0].flags & (ref_flags::FIRST | ref_flags::RESET),
+            ref_flags::FIRST
+        );
         assert_eq!(job.samples[n - 1].flags & ref_flags::LAST, ref_flags::LAST);
-        assert_eq!(job.samples.iter().filter(|s| s.flags & ref_flags::LAST != 0).count(), 1);
+        assert_eq!(
+            job.samples
+                .iter()
+                .filter(|s| s.flags & ref_flags::LAST != 0)
+                .count(),
+            1
+        );
         assert_eq!(job.samples[0].x_m, <[f64; 3]>::from(home));
-        assert_eq!(job.samples[n - 1].x_m, <[f64; 3]>::from(*path.last().unwrap()));
+        assert_eq!(
+            job.samples[n - 1].x_m,
+            <[f64; 3]>::from(*path.last().unwrap())
+        );
         assert_eq!(job.samples[n - 1].v_m_s, [0.0; 3]);
         assert_eq!(job.contour_m.len(), job.contour.len());
         assert_eq!(job.contour_m[0], job.samples[job.contour.start].x_m);
@@ -472,8 +570,23 @@ mod tests {
         let ramp = job.segment(segment::RAMP_IN).unwrap();
         assert_eq!(job.samples[ramp.start].x_m, <[f64; 3]>::from(path[0]));
         // A 3-turn spiral at 8 cm/s: about 2.4 s of feed.
-        assert!((job.path_length_m - 0.1897).abs() < 1e-3, "{}", job.path_length_m);
-        let reset = build_job(&d, &c, home, &path, 0.08, JobOptions { reset_plant: true, ..Default::default() }).unwrap();
+        assert!(
+            (job.path_length_m - 0.1897).abs() < 1e-3,
+            "{}",
+            job.path_length_m
+        );
+        let reset = build_job(
+            &d,
+            &c,
+            home,
+            &path,
+            0.08,
+            JobOptions {
+                reset_plant: true,
+                ..Default::default()
+            },
+        )
+        .unwrap();
         assert_ne!(reset.samples[0].flags & ref_flags::RESET, 0);
     }
 
@@ -503,15 +616,32 @@ mod tests {
         let approach_peak = 1.875 * c.supervisor.approach_speed_m_s;
         let max_step = feed.max(approach_peak) * period * (1.0 + 1e-6);
         // Largest acceleration anywhere, to bound velocity steps per tick.
-        let a_max = job.samples.iter().map(|s| v3(s.a_m_s2).norm()).fold(0.0, f64::max);
+        let a_max = job
+            .samples
+            .iter()
+            .map(|s| v3(s.a_m_s2).norm())
+            .fold(0.0, f64::max);
         for (i, w) in job.samples.windows(2).enumerate() {
             let dx = (v3(w[1].x_m) - v3(w[0].x_m)).norm();
-            assert!(dx <= max_step, "position step {dx} at {i} (segments {} -> {})", w[0].segment, w[1].segment);
+            assert!(
+                dx <= max_step,
+                "position step {dx} at {i} (segments {} -> {})",
+                w[0].segment,
+                w[1].segment
+            );
             let dv = (v3(w[1].v_m_s) - v3(w[0].v_m_s)).norm();
-            assert!(dv <= a_max * period * 1.05 + 1e-9, "velocity step {dv} at {i} (segments {} -> {})", w[0].segment, w[1].segment);
+            assert!(
+                dv <= a_max * period * 1.05 + 1e-9,
+                "velocity step {dv} at {i} (segments {} -> {})",
+                w[0].segment,
+                w[1].segment
+            );
             // The velocity reference matches the positions (trapezoidal rule).
             let mid = (v3(w[0].v_m_s) + v3(w[1].v_m_s)) * 0.5 * period;
-            assert!((v3(w[1].x_m) - v3(w[0].x_m) - mid).norm() < 2e-3 * feed * period + 1e-12, "v vs x at {i}");
+            assert!(
+                (v3(w[1].x_m) - v3(w[0].x_m) - mid).norm() < 2e-3 * feed * period + 1e-12,
+                "v vs x at {i}"
+            );
         }
         assert!(a_max < 10.0, "{a_max}");
         // Joint references agree with their own finite differences.
@@ -521,7 +651,11 @@ mod tests {
             let scale = 1.0 + v3(s.dq_rad_s).amax();
             for k in 0..3 {
                 let fd = (n.q_rad[k] - p.q_rad[k]) / (2.0 * period);
-                assert!((fd - s.dq_rad_s[k]).abs() < 5e-3 * scale, "dq at {i}: {fd} vs {}", s.dq_rad_s[k]);
+                assert!(
+                    (fd - s.dq_rad_s[k]).abs() < 5e-3 * scale,
+                    "dq at {i}: {fd} vs {}",
+                    s.dq_rad_s[k]
+                );
             }
         }
     }
@@ -530,9 +664,28 @@ mod tests {
     fn offset_start_jumps_onto_the_path_at_full_feed() {
         let (c, d, home, path) = setup();
         let feed = 0.08;
-        let job = build_job(&d, &c, home, &path, feed, JobOptions { offset_start: true, reset_plant: false }).unwrap();
+        let job = build_job(
+            &d,
+            &c,
+            home,
+            &path,
+            feed,
+            JobOptions {
+                offset_start: true,
+                reset_plant: false,
+            },
+        )
+        .unwrap();
         let kinds: Vec<u32> = job.segments.iter().map(|(k, _)| *k).collect();
-        assert_eq!(kinds, [segment::APPROACH, segment::HOLD, segment::FEED, segment::RAMP_OUT]);
+        assert_eq!(
+            kinds,
+            [
+                segment::APPROACH,
+                segment::HOLD,
+                segment::FEED,
+                segment::RAMP_OUT
+            ]
+        );
         let first = &job.samples[job.contour.start];
         let before = &job.samples[job.contour.start - 1];
         assert_eq!(first.x_m, <[f64; 3]>::from(path[0]));
@@ -540,7 +693,10 @@ mod tests {
         assert_eq!(before.v_m_s, [0.0; 3]);
         let off = v3(before.x_m) - path[0];
         assert!((off.norm() - c.supervisor.offset_start_m).abs() < 1e-12);
-        assert!(off.dot(&v3(first.v_m_s)).abs() < 1e-9 * feed, "offset not perpendicular");
+        assert!(
+            off.dot(&v3(first.v_m_s)).abs() < 1e-9 * feed,
+            "offset not perpendicular"
+        );
     }
 
     #[test]
@@ -554,7 +710,11 @@ mod tests {
             // Ramp-out ends at rest at the end, within one step of the profile.
             let out = job.segment(segment::RAMP_OUT).unwrap();
             let t_out = out.len() as f64 * c.period_s();
-            assert!((t_out - c.supervisor.ramp_s).abs() < 2.0 * c.period_s() + 2.0 * feed * c.period_s() / feed, "{t_out}");
+            assert!(
+                (t_out - c.supervisor.ramp_s).abs()
+                    < 2.0 * c.period_s() + 2.0 * feed * c.period_s() / feed,
+                "{t_out}"
+            );
         }
     }
 
@@ -563,19 +723,44 @@ mod tests {
         let (c, d, home, path) = setup();
         let o = JobOptions::default();
         for feed in [0.0, -0.08, f64::NAN, 1.0] {
-            assert!(matches!(build_job(&d, &c, home, &path, feed, o), Err(JobError::Invalid(_))), "{feed}");
+            assert!(
+                matches!(
+                    build_job(&d, &c, home, &path, feed, o),
+                    Err(JobError::Invalid(_))
+                ),
+                "{feed}"
+            );
         }
-        assert!(matches!(build_job(&d, &c, home, &[], 0.08, o), Err(JobError::TooFewPoints { .. })));
-        assert!(matches!(build_job(&d, &c, home, &[path[0]; 5], 0.08, o), Err(JobError::TooFewPoints { .. })));
+        assert!(matches!(
+            build_job(&d, &c, home, &[], 0.08, o),
+            Err(JobError::TooFewPoints { .. })
+        ));
+        assert!(matches!(
+            build_job(&d, &c, home, &[path[0]; 5], 0.08, o),
+            Err(JobError::TooFewPoints { .. })
+        ));
         let short = [path[0], path[0] + Vector3::new(0.001, 0.0, 0.0)];
         let e = build_job(&d, &c, home, &short, 0.08, o).unwrap_err();
         assert!(matches!(e, JobError::PathTooShort { .. }), "{e}");
         let mut nan = path.clone();
         nan[3].y = f64::NAN;
-        let e = build_job(&d, &c, home, &nan, 0.08, o).unwrap_err().to_string();
+        let e = build_job(&d, &c, home, &nan, 0.08, o)
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("point 3"), "{e}");
-        let e = build_job(&d, &c, Vector3::new(f64::INFINITY, 0.0, 0.0), &path, 0.08, o).unwrap_err();
-        assert!(matches!(e, JobError::Invalid(ValidationError::NonFinite { .. })));
+        let e = build_job(
+            &d,
+            &c,
+            Vector3::new(f64::INFINITY, 0.0, 0.0),
+            &path,
+            0.08,
+            o,
+        )
+        .unwrap_err();
+        assert!(matches!(
+            e,
+            JobError::Invalid(ValidationError::NonFinite { .. })
+        ));
         // A huge, slow job is refused before anything is allocated.
         let e = build_job(&d, &c, home, &path, 1e-7, o).unwrap_err();
         assert!(matches!(e, JobError::TooLong { .. }), "{e}");
@@ -585,13 +770,19 @@ mod tests {
     fn unreachable_sample_is_refused_with_its_index() {
         let (c, d, home, _) = setup();
         // A straight path that leaves the workspace below.
-        let path: Vec<_> = (0..50).map(|i| Vector3::new(0.0, 0.0, -0.055 - 0.002 * i as f64)).collect();
+        let path: Vec<_> = (0..50)
+            .map(|i| Vector3::new(0.0, 0.0, -0.055 - 0.002 * i as f64))
+            .collect();
         let e = build_job(&d, &c, home, &path, 0.08, JobOptions::default()).unwrap_err();
-        let JobError::Invalid(ValidationError::Kinematics { at, .. }) = &e else { panic!("{e}") };
+        let JobError::Invalid(ValidationError::Kinematics { at, .. }) = &e else {
+            panic!("{e}")
+        };
         assert_eq!(at.subject, validate::Subject::Sample);
         assert!(at.index > 0 && at.x_m[2] < -0.06, "{e}");
         assert!(e.to_string().contains(&format!("sample {}", at.index)));
-        let e = plan_job(&d, &c, home, &path, 0.08, JobOptions::default()).unwrap_err().to_string();
+        let e = plan_job(&d, &c, home, &path, 0.08, JobOptions::default())
+            .unwrap_err()
+            .to_string();
         assert!(e.starts_with("point "), "{e}");
     }
 
@@ -600,9 +791,29 @@ mod tests {
         let (c, d, home, path) = setup();
         let (job, m) = plan_job(&d, &c, home, &path, 0.08, JobOptions::default()).unwrap();
         assert!(m.min_inverse_condition >= c.supervisor.min_inverse_condition);
-        assert!(m.peak_current_a.iter().all(|&i| i > 0.0 && i < m.current_limit_a), "{m:?}");
-        assert!(job.duration_s() > 3.0 && job.duration_s() < 5.0, "{}", job.duration_s());
-        let (_, m) = plan_job(&d, &c, home, &path, 0.08, JobOptions { offset_start: true, reset_plant: true }).unwrap();
+        assert!(
+            m.peak_current_a
+                .iter()
+                .all(|&i| i > 0.0 && i < m.current_limit_a),
+            "{m:?}"
+        );
+        assert!(
+            job.duration_s() > 3.0 && job.duration_s() < 5.0,
+            "{}",
+            job.duration_s()
+        );
+        let (_, m) = plan_job(
+            &d,
+            &c,
+            home,
+            &path,
+            0.08,
+            JobOptions {
+                offset_start: true,
+                reset_plant: true,
+            },
+        )
+        .unwrap();
         assert!(m.min_inverse_condition >= c.supervisor.min_inverse_condition);
     }
 
@@ -610,7 +821,53 @@ mod tests {
     fn validation_refuses_excess_current() {
         let (mut c, d, home, path) = setup();
         c.drive.peak_current_a = 0.01;
-        let e = plan_job(&d, &c, home, &path, 0.08, JobOptions::default()).unwrap_err().to_string();
+        let e = plan_job(&d, &c, home, &path, 0.08, JobOptions::default())
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("sample 0") && e.contains("estimated"), "{e}");
+    }
+
+    #[test]
+    fn shipped_point_sets_plan_at_the_default_feed() {
+        use crate::points::{load_points, Units};
+        let (c, d, home, _) = setup();
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/paths");
+        for name in [
+            "helix.csv",
+            "figure8.txt",
+            "trefoil.csv",
+            "rounded_square.csv",
+        ] {
+            let units = if name.ends_with(".txt") {
+                Units::Millimetres
+            } else {
+                Units::Metres
+            };
+            let set = load_points(&dir.join(name), units).unwrap();
+            let (job, m) = plan_job(
+                &d,
+                &c,
+                home,
+                &set.points,
+                c.supervisor.feed_m_s,
+                JobOptions::default(),
+            )
+            .unwrap_or_else(|e| panic!("{name}: {e}"));
+            let a_max = job
+                .samples
+                .iter()
+                .map(|s| v3(s.a_m_s2).norm())
+                .fold(0.0, f64::max);
+            println!(
+                "{name}: {} points, {:.1} mm, {} samples ({:.2} s), {} passes, a_max {a_max:.2} m/s^2, 1/cond >= {:.3}, peak current {:.3} A",
+                set.points.len(),
+                job.path_length_m * 1e3,
+                job.samples.len(),
+                job.duration_s(),
+                job.enhance_passes,
+                m.min_inverse_condition,
+                m.peak_current_a.iter().fold(0.0f64, |a, &b| a.max(b))
+            );
+        }
     }
 }

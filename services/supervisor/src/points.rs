@@ -23,11 +23,9 @@
 //! - Every error names the 1-based line and what is wrong; the whole file is
 //!   refused on the first error, nothing is guessed.
 //!
-//! Errors have a hand-written `Display` (the crate does not depend on
-//! `thiserror`); the messages are what `cellctl` prints.
+//! The error messages are what `cellctl` prints.
 
 use nalgebra::Vector3;
-use std::fmt;
 use std::io::{self, BufRead};
 use std::path::{Path, PathBuf};
 
@@ -90,85 +88,74 @@ pub struct PointSet {
     pub lines: usize,
 }
 
-/// Axis names for messages, by 0-based column.
-const AXES: [&str; 3] = ["x", "y", "z"];
-
-/// Why a point-set file was refused. Lines are 1-based.
-#[derive(Debug)]
+/// Why a point-set file was refused. Lines and columns are 1-based.
+#[derive(Debug, thiserror::Error)]
 pub enum PointsError {
     /// The file could not be opened.
+    #[error("cannot open point file {}: {source}", path.display())]
     Open { path: PathBuf, source: io::Error },
     /// Reading failed part-way.
+    #[error("line {line}: read failed: {source}")]
     Read { line: usize, source: io::Error },
     /// A line is not UTF-8 text (a binary file, or another encoding).
+    #[error("line {line}: not UTF-8 text (is this a point file?)")]
     NotText { line: usize },
     /// A line is longer than [`MAX_LINE_BYTES`].
+    #[error("line {line}: longer than {MAX_LINE_BYTES} bytes")]
     LineTooLong { line: usize },
     /// More than [`MAX_POINTS`] point lines.
+    #[error("line {line}: more than {MAX_POINTS} points; thin the point set (the enhancement adds resolution)")]
     TooManyPoints { line: usize },
     /// More than [`MAX_LINES`] lines.
+    #[error("more than {MAX_LINES} lines")]
     TooManyLines,
     /// No points at all: empty, or only comments and blank lines.
+    #[error("no points: the file is empty or holds only comments and blank lines")]
     Empty,
     /// Exactly one point: no path to follow.
+    #[error("line {line}: the only point; a path needs at least two distinct points")]
     SinglePoint { line: usize },
     /// Several points, all at the same place.
+    #[error(
+        "all {count} points are identical ({:.6}, {:.6}, {:.6}) m; a path needs at least two distinct points",
+        .x_m[0], .x_m[1], .x_m[2]
+    )]
     AllIdentical { count: usize, x_m: [f64; 3] },
     /// A line has other than three fields.
+    #[error("line {line}: expected 3 columns (x, y, z), found {found}")]
     ColumnCount { line: usize, found: usize },
     /// A field is not a number.
-    NonNumeric { line: usize, column: usize, field: String },
+    #[error("line {line}: column {column} ({}) '{field}' is not a number", axis(.column))]
+    NonNumeric {
+        line: usize,
+        column: usize,
+        field: String,
+    },
     /// A field is NaN or infinite.
-    NonFinite { line: usize, column: usize, field: String },
+    #[error("line {line}: column {column} ({}) is '{field}'; coordinates must be finite", axis(.column))]
+    NonFinite {
+        line: usize,
+        column: usize,
+        field: String,
+    },
     /// A value in metres is implausibly large: millimetres without `--units mm`.
-    LooksLikeMillimetres { line: usize, column: usize, value: f64 },
+    #[error(
+        "line {line}: column {column} ({}) = {value} m is beyond {MM_SUSPECT_M} m: looks like millimetres, pass --units mm",
+        axis(.column)
+    )]
+    LooksLikeMillimetres {
+        line: usize,
+        column: usize,
+        value: f64,
+    },
 }
 
-impl fmt::Display for PointsError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        use PointsError::*;
-        match self {
-            Open { path, source } => write!(f, "cannot open point file {}: {source}", path.display()),
-            Read { line, source } => write!(f, "line {line}: read failed: {source}"),
-            NotText { line } => write!(f, "line {line}: not UTF-8 text (is this a point file?)"),
-            LineTooLong { line } => write!(f, "line {line}: longer than {MAX_LINE_BYTES} bytes"),
-            TooManyPoints { line } => {
-                write!(f, "line {line}: more than {MAX_POINTS} points; thin the point set (the enhancement adds resolution)")
-            }
-            TooManyLines => write!(f, "more than {MAX_LINES} lines"),
-            Empty => write!(f, "no points: the file is empty or holds only comments and blank lines"),
-            SinglePoint { line } => write!(f, "line {line}: the only point; a path needs at least two distinct points"),
-            AllIdentical { count, x_m } => write!(
-                f,
-                "all {count} points are identical ({:.6}, {:.6}, {:.6}) m; a path needs at least two distinct points",
-                x_m[0], x_m[1], x_m[2]
-            ),
-            ColumnCount { line, found } => {
-                write!(f, "line {line}: expected 3 columns (x, y, z), found {found}")
-            }
-            NonNumeric { line, column, field } => {
-                write!(f, "line {line}: column {} ({}) '{field}' is not a number", column + 1, AXES[*column])
-            }
-            NonFinite { line, column, field } => {
-                write!(f, "line {line}: column {} ({}) is '{field}'; coordinates must be finite", column + 1, AXES[*column])
-            }
-            LooksLikeMillimetres { line, column, value } => write!(
-                f,
-                "line {line}: column {} ({}) = {value} m is beyond {MM_SUSPECT_M} m: looks like millimetres, pass --units mm",
-                column + 1,
-                AXES[*column]
-            ),
-        }
-    }
-}
-
-impl std::error::Error for PointsError {
-    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
-        match self {
-            PointsError::Open { source, .. } | PointsError::Read { source, .. } => Some(source),
-            _ => None,
-        }
-    }
+/// Axis name of a 1-based column.
+fn axis(column: &usize) -> &'static str {
+    ["x", "y", "z"]
+        .get(column.wrapping_sub(1))
+        .copied()
+        .unwrap_or("?")
 }
 
 /// A field quoted in a message, cut to a readable length.
@@ -236,7 +223,12 @@ pub fn parse_points(mut text_reader: impl BufRead, units: Units) -> Result<Point
             Ok(LineRead::Eof) => break,
             Ok(LineRead::Line) => {}
             Ok(LineRead::TooLong) => return Err(PointsError::LineTooLong { line: line + 1 }),
-            Err(source) => return Err(PointsError::Read { line: line + 1, source }),
+            Err(source) => {
+                return Err(PointsError::Read {
+                    line: line + 1,
+                    source,
+                })
+            }
         }
         line += 1;
         if line > MAX_LINES {
@@ -249,7 +241,11 @@ pub fn parse_points(mut text_reader: impl BufRead, units: Units) -> Result<Point
             return Err(PointsError::LineTooLong { line });
         }
         let text = std::str::from_utf8(&buf).map_err(|_| PointsError::NotText { line })?;
-        let text = if line == 1 { text.trim_start_matches('\u{feff}') } else { text };
+        let text = if line == 1 {
+            text.trim_start_matches('\u{feff}')
+        } else {
+            text
+        };
         let content = text.split('#').next().unwrap_or("").trim();
         if content.is_empty() {
             continue;
@@ -266,19 +262,34 @@ pub fn parse_points(mut text_reader: impl BufRead, units: Units) -> Result<Point
             continue;
         }
         if fields.len() != 3 {
-            return Err(PointsError::ColumnCount { line, found: fields.len() });
+            return Err(PointsError::ColumnCount {
+                line,
+                found: fields.len(),
+            });
         }
         let mut xyz = [0.0; 3];
-        for (column, field) in fields.iter().enumerate() {
-            let value: f64 =
-                field.parse().map_err(|_| PointsError::NonNumeric { line, column, field: quote(field) })?;
+        for (i, field) in fields.iter().enumerate() {
+            let column = i + 1;
+            let value: f64 = field.parse().map_err(|_| PointsError::NonNumeric {
+                line,
+                column,
+                field: quote(field),
+            })?;
             if !value.is_finite() {
-                return Err(PointsError::NonFinite { line, column, field: quote(field) });
+                return Err(PointsError::NonFinite {
+                    line,
+                    column,
+                    field: quote(field),
+                });
             }
             if units == Units::Metres && value.abs() > MM_SUSPECT_M {
-                return Err(PointsError::LooksLikeMillimetres { line, column, value });
+                return Err(PointsError::LooksLikeMillimetres {
+                    line,
+                    column,
+                    value,
+                });
             }
-            xyz[column] = value * scale;
+            xyz[i] = value * scale;
         }
         point_lines += 1;
         if point_lines > MAX_POINTS {
@@ -295,18 +306,34 @@ pub fn parse_points(mut text_reader: impl BufRead, units: Units) -> Result<Point
     }
     match (point_lines, points.len()) {
         (0, _) => Err(PointsError::Empty),
-        (1, _) => Err(PointsError::SinglePoint { line: first_point_line }),
-        (count, 1) => Err(PointsError::AllIdentical { count, x_m: points[0].into() }),
-        _ => Ok(PointSet { points, dropped_duplicates, header, lines: line }),
+        (1, _) => Err(PointsError::SinglePoint {
+            line: first_point_line,
+        }),
+        (count, 1) => Err(PointsError::AllIdentical {
+            count,
+            x_m: points[0].into(),
+        }),
+        _ => Ok(PointSet {
+            points,
+            dropped_duplicates,
+            header,
+            lines: line,
+        }),
     }
 }
 
 /// Opens and parses a point-set file; open errors name the path.
 pub fn load_points(path: &Path, units: Units) -> Result<PointSet, PointsError> {
-    let open_error = |source| PointsError::Open { path: path.to_owned(), source };
+    let open_error = |source| PointsError::Open {
+        path: path.to_owned(),
+        source,
+    };
     let file = std::fs::File::open(path).map_err(open_error)?;
     if file.metadata().map_err(open_error)?.is_dir() {
-        return Err(open_error(io::Error::new(io::ErrorKind::InvalidInput, "is a directory")));
+        return Err(open_error(io::Error::new(
+            io::ErrorKind::InvalidInput,
+            "is a directory",
+        )));
     }
     parse_points(io::BufReader::with_capacity(1 << 16, file), units)
 }
@@ -344,7 +371,9 @@ mod tests {
 
     #[test]
     fn consecutive_duplicates_are_dropped_and_counted() {
-        let set = parse("0,0,-0.05\n0,0,-0.05\n0.001,0,-0.05\n0.001,0,-0.05\n0.001,0,-0.05\n0,0,-0.05\n").unwrap();
+        let set =
+            parse("0,0,-0.05\n0,0,-0.05\n0.001,0,-0.05\n0.001,0,-0.05\n0.001,0,-0.05\n0,0,-0.05\n")
+                .unwrap();
         assert_eq!(set.points.len(), 3);
         assert_eq!(set.dropped_duplicates, 3);
     }
@@ -372,14 +401,20 @@ mod tests {
     fn nan_and_inf() {
         for bad in ["NaN", "inf", "-inf", "infinity"] {
             let e = err(&format!("0,0,-0.05\n0.001,{bad},-0.05\n"));
-            assert!(e.contains("line 2") && e.contains("column 2 (y)") && e.contains("finite"), "{e}");
+            assert!(
+                e.contains("line 2") && e.contains("column 2 (y)") && e.contains("finite"),
+                "{e}"
+            );
         }
     }
 
     #[test]
     fn non_numeric_field() {
         let e = err("0,0,-0.05\n0.001,abc,-0.05\n");
-        assert!(e.contains("line 2") && e.contains("'abc' is not a number"), "{e}");
+        assert!(
+            e.contains("line 2") && e.contains("'abc' is not a number"),
+            "{e}"
+        );
         let e = err("0,0,-0.05\n0.001,,-0.05\n");
         assert!(e.contains("line 2") && e.contains("column 2"), "{e}");
         // A header is only accepted as the first content line.
@@ -404,13 +439,22 @@ mod tests {
 
     #[test]
     fn line_too_long() {
-        let ok = format!("0,0,-0.05 #{}\n0.001,0,-0.05\n", "c".repeat(MAX_LINE_BYTES - 11));
+        let ok = format!(
+            "0,0,-0.05 #{}\n0.001,0,-0.05\n",
+            "c".repeat(MAX_LINE_BYTES - 11)
+        );
         assert!(parse(&ok).is_ok());
         let bad = format!("0,0,-0.05\n0.001,0,-0.05 #{}\n", "c".repeat(MAX_LINE_BYTES));
         let e = err(&bad);
-        assert!(e.contains("line 2") && e.contains("longer than 1024"), "{e}");
+        assert!(
+            e.contains("line 2") && e.contains("longer than 1024"),
+            "{e}"
+        );
         // A line end of CRLF does not count against the limit.
-        let crlf = format!("0,0,-0.05 #{}\r\n0.001,0,-0.05\r\n", "c".repeat(MAX_LINE_BYTES - 11));
+        let crlf = format!(
+            "0,0,-0.05 #{}\r\n0.001,0,-0.05\r\n",
+            "c".repeat(MAX_LINE_BYTES - 11)
+        );
         assert!(parse(&crlf).is_ok());
     }
 
@@ -458,32 +502,60 @@ mod tests {
 
     #[test]
     fn a_million_points_is_the_limit() {
-        let src = io::BufReader::new(ManyPoints { n: MAX_POINTS + 5, i: 0, pending: Vec::new() });
+        let src = io::BufReader::new(ManyPoints {
+            n: MAX_POINTS + 5,
+            i: 0,
+            pending: Vec::new(),
+        });
         let e = parse_points(src, Units::Metres).unwrap_err();
-        assert!(matches!(e, PointsError::TooManyPoints { line } if line == MAX_POINTS + 1), "{e}");
+        assert!(
+            matches!(e, PointsError::TooManyPoints { line } if line == MAX_POINTS + 1),
+            "{e}"
+        );
         assert!(e.to_string().contains("more than 1000000 points"));
-        let src = io::BufReader::new(ManyPoints { n: MAX_POINTS, i: 0, pending: Vec::new() });
-        assert_eq!(parse_points(src, Units::Metres).unwrap().points.len(), MAX_POINTS);
+        let src = io::BufReader::new(ManyPoints {
+            n: MAX_POINTS,
+            i: 0,
+            pending: Vec::new(),
+        });
+        assert_eq!(
+            parse_points(src, Units::Metres).unwrap().points.len(),
+            MAX_POINTS
+        );
     }
 
     #[test]
     fn millimetres_without_units() {
         let e = err("0,0,-50\n1,0,-50\n");
-        assert!(e.contains("line 1") && e.contains("looks like millimetres, pass --units mm"), "{e}");
+        assert!(
+            e.contains("line 1") && e.contains("looks like millimetres, pass --units mm"),
+            "{e}"
+        );
         assert!(parse_points(Cursor::new("0,0,-50\n1,0,-50\n"), Units::Millimetres).is_ok());
     }
 
     #[test]
     fn binary_input() {
-        let e = parse_points(Cursor::new(vec![0x30, 0x2c, 0xff, 0xfe, b'\n']), Units::Metres).unwrap_err();
-        assert!(e.to_string().contains("line 1") && e.to_string().contains("UTF-8"), "{e}");
+        let e = parse_points(
+            Cursor::new(vec![0x30, 0x2c, 0xff, 0xfe, b'\n']),
+            Units::Metres,
+        )
+        .unwrap_err();
+        assert!(
+            e.to_string().contains("line 1") && e.to_string().contains("UTF-8"),
+            "{e}"
+        );
     }
 
     #[test]
     fn missing_file_names_the_path() {
-        let e = load_points(Path::new("/nonexistent/helix.csv"), Units::Metres).unwrap_err().to_string();
+        let e = load_points(Path::new("/nonexistent/helix.csv"), Units::Metres)
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("/nonexistent/helix.csv"), "{e}");
-        let e = load_points(Path::new("/"), Units::Metres).unwrap_err().to_string();
+        let e = load_points(Path::new("/"), Units::Metres)
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("directory"), "{e}");
     }
 

@@ -66,29 +66,29 @@ pub const FIT_HALF_WINDOW_M: f64 = 250e-6;
 /// Nodes on each side of a fitted sample at most; beyond this the fit strides.
 const FIT_MAX_HALF_NODES: usize = 8;
 
-/// One enhancement pass: N points to 2N-1, originals kept exactly.
-fn enhance_once(p: &[Vector3<f64>]) -> Vec<Vector3<f64>> {
+/// One enhancement pass: N points to 2N-1 written into `out`, originals kept exactly.
+fn enhance_once(p: &[Vector3<f64>], out: &mut Vec<Vector3<f64>>) {
+    out.clear();
     let n = p.len();
     if n < 2 {
-        return p.to_vec();
+        out.extend_from_slice(p);
+        return;
     }
-    let mut out = Vec::with_capacity(2 * n - 1);
-    for i in 0..n - 1 {
-        out.push(p[i]);
-        let mid = if n == 2 {
-            // No 3-point window exists: the quadratic degenerates to the chord.
-            (p[0] + p[1]) * 0.5
-        } else if i + 2 < n {
-            // Quadratic through indices i, i+1, i+2, evaluated at i + 1/2.
-            (p[i] * 3.0 + p[i + 1] * 6.0 - p[i + 2]) * 0.125
-        } else {
-            // Last window (n-3, n-2, n-1): its second midpoint, at n - 3/2.
-            (p[n - 1] * 3.0 + p[n - 2] * 6.0 - p[n - 3]) * 0.125
-        };
-        out.push(mid);
+    out.reserve(2 * n - 1);
+    if n == 2 {
+        // No 3-point window exists: the quadratic degenerates to the chord.
+        out.extend_from_slice(&[p[0], (p[0] + p[1]) * 0.5, p[1]]);
+        return;
     }
+    for w in p.windows(3) {
+        // Quadratic through indices i, i+1, i+2, evaluated at i + 1/2.
+        out.push(w[0]);
+        out.push((w[0] * 3.0 + w[1] * 6.0 - w[2]) * 0.125);
+    }
+    // Last window (n-3, n-2, n-1): its second midpoint, at n - 3/2.
+    out.push(p[n - 2]);
+    out.push((p[n - 1] * 3.0 + p[n - 2] * 6.0 - p[n - 3]) * 0.125);
     out.push(p[n - 1]);
-    out
 }
 
 /// Point count after `passes` enhancement passes of `n` points, if it fits `usize`.
@@ -96,7 +96,10 @@ pub fn enhanced_len(n: usize, passes: u32) -> Option<usize> {
     if n < 2 {
         return Some(n);
     }
-    1usize.checked_shl(passes)?.checked_mul(n - 1)?.checked_add(1)
+    1usize
+        .checked_shl(passes)?
+        .checked_mul(n - 1)?
+        .checked_add(1)
 }
 
 /// The paper's resolution enhancement, `passes` times.
@@ -104,12 +107,23 @@ pub fn enhanced_len(n: usize, passes: u32) -> Option<usize> {
 /// Passes that would grow the curve beyond [`MAX_FINE_POINTS`] are not applied
 /// (so a bad argument cannot exhaust memory); [`passes_for`] never asks for them.
 pub fn enhance(points: &[Vector3<f64>], passes: u32) -> Vec<Vector3<f64>> {
-    let mut cur = points.to_vec();
-    for _ in 0..passes {
-        if cur.len() < 2 || 2 * cur.len() - 1 > MAX_FINE_POINTS {
-            break;
-        }
-        cur = enhance_once(&cur);
+    let mut applied = 0;
+    while applied < passes
+        && enhanced_len(points.len(), applied + 1).is_some_and(|n| n <= MAX_FINE_POINTS)
+    {
+        applied += 1;
+    }
+    if applied == 0 || points.len() < 2 {
+        return points.to_vec();
+    }
+    // Two buffers sized for the result, swapped between passes: no reallocation.
+    let size = enhanced_len(points.len(), applied).unwrap_or(points.len());
+    let mut cur = Vec::with_capacity(size);
+    let mut next = Vec::with_capacity(size);
+    cur.extend_from_slice(points);
+    for _ in 0..applied {
+        enhance_once(&cur, &mut next);
+        std::mem::swap(&mut cur, &mut next);
     }
     cur
 }
@@ -122,7 +136,10 @@ pub fn passes_for(points: &[Vector3<f64>], spacing_m: f64) -> u32 {
     if points.len() < 2 || !(spacing_m.is_finite() && spacing_m > 0.0) {
         return 0;
     }
-    let widest = points.windows(2).map(|w| (w[1] - w[0]).norm()).fold(0.0, f64::max);
+    let widest = points
+        .windows(2)
+        .map(|w| (w[1] - w[0]).norm())
+        .fold(0.0, f64::max);
     if !widest.is_finite() {
         return 0;
     }
@@ -145,7 +162,11 @@ fn sphere_crossing(w: &Vector3<f64>, d: &Vector3<f64>, r: f64) -> f64 {
     let c = w.norm_squared() - r * r; // <= 0: the start is inside the sphere
     let disc = (b * b - 4.0 * a * c).max(0.0).sqrt();
     // Avoid subtracting nearly equal numbers: the two forms are algebraically equal.
-    let u = if b >= 0.0 { -2.0 * c / (b + disc) } else { (-b + disc) / (2.0 * a) };
+    let u = if b >= 0.0 {
+        -2.0 * c / (b + disc)
+    } else {
+        (-b + disc) / (2.0 * a)
+    };
     if u.is_finite() {
         u.clamp(0.0, 1.0)
     } else {
@@ -160,10 +181,16 @@ fn sphere_crossing(w: &Vector3<f64>, d: &Vector3<f64>, r: f64) -> f64 {
 ///
 /// The output has about `length / step_m` points; callers bound that ratio.
 pub fn resample_constant_speed(fine: &[Vector3<f64>], step_m: f64) -> Vec<Vector3<f64>> {
-    let Some(&first) = fine.first() else { return Vec::new() };
+    let Some(&first) = fine.first() else {
+        return Vec::new();
+    };
     let end = fine[fine.len() - 1];
     if !(step_m.is_finite() && step_m > 0.0) {
-        return if end == first { vec![first] } else { vec![first, end] };
+        return if end == first {
+            vec![first]
+        } else {
+            vec![first, end]
+        };
     }
     let length: f64 = fine.windows(2).map(|w| (w[1] - w[0]).norm()).sum();
     let mut out = Vec::with_capacity((length / step_m).min(MAX_FINE_POINTS as f64) as usize + 2);
@@ -223,7 +250,10 @@ impl SampledPath {
     /// From samples that are already `step_m` apart (the last may be closer).
     pub fn from_samples(samples: Vec<Vector3<f64>>, step_m: f64) -> Option<Self> {
         let n = samples.len();
-        if n < 2 || !(step_m.is_finite() && step_m > 0.0) || samples.iter().any(|p| !p.iter().all(|c| c.is_finite())) {
+        if n < 2
+            || !(step_m.is_finite() && step_m > 0.0)
+            || samples.iter().any(|p| !p.iter().all(|c| c.is_finite()))
+        {
             return None;
         }
         let tail = (samples[n - 1] - samples[n - 2]).norm();
@@ -233,7 +263,14 @@ impl SampledPath {
         let length_m = (n - 2) as f64 * step_m + tail;
         let half_nodes = ((FIT_HALF_WINDOW_M / step_m).ceil() as usize).max(2);
         let stride = half_nodes.div_ceil(FIT_MAX_HALF_NODES).max(1);
-        let mut path = SampledPath { samples, step_m, length_m, stride, tangent: Vec::new(), curvature: Vec::new() };
+        let mut path = SampledPath {
+            samples,
+            step_m,
+            length_m,
+            stride,
+            tangent: Vec::new(),
+            curvature: Vec::new(),
+        };
         path.fit(half_nodes.div_ceil(stride).max(2));
         Some(path)
     }
@@ -251,7 +288,10 @@ impl SampledPath {
     /// the stride's spacing) on each side.
     fn fit(&mut self, m: usize) {
         let n = self.samples.len();
-        let nodes: Vec<usize> = (0..n).step_by(self.stride).chain((!(n - 1).is_multiple_of(self.stride)).then_some(n - 1)).collect();
+        let nodes: Vec<usize> = (0..n)
+            .step_by(self.stride)
+            .chain((!(n - 1).is_multiple_of(self.stride)).then_some(n - 1))
+            .collect();
         let h = self.stride as f64 * self.step_m;
         // Savitzky-Golay weights for a symmetric window k = -m..m at spacing h:
         // first derivative sum k p_k / (h S2), second 2 sum (k^2 - S2/S0) p_k / (h^2 (S4 - S2^2/S0)).
@@ -284,7 +324,11 @@ impl SampledPath {
             } else {
                 self.fit_general(i, m)
             };
-            let t = if d1.norm() > 0.0 { d1.normalize() } else { self.chord_direction(i) };
+            let t = if d1.norm() > 0.0 {
+                d1.normalize()
+            } else {
+                self.chord_direction(i)
+            };
             self.tangent.push(t);
             self.curvature.push(d2 - t * d2.dot(&t));
         }
@@ -295,7 +339,11 @@ impl SampledPath {
     fn fit_general(&self, i: usize, m: usize) -> (Vector3<f64>, Vector3<f64>) {
         let n = self.samples.len();
         let span = 2 * m * self.stride;
-        let lo = if span >= n - 1 { 0 } else { i.saturating_sub(m * self.stride).min(n - 1 - span) };
+        let lo = if span >= n - 1 {
+            0
+        } else {
+            i.saturating_sub(m * self.stride).min(n - 1 - span)
+        };
         let s_i = self.arc_of(i);
         let centre = self.samples[i];
         let mut ata = nalgebra::Matrix3::<f64>::zeros();
@@ -348,7 +396,11 @@ impl SampledPath {
         let k = ((pos / self.stride as f64).floor() as usize).min(nodes - 2);
         let lo = (k * self.stride) as f64;
         let hi = ((k + 1) * self.stride).min(self.samples.len() - 1) as f64;
-        let w = if hi > lo { ((pos - lo) / (hi - lo)).clamp(0.0, 1.0) } else { 0.0 };
+        let w = if hi > lo {
+            ((pos - lo) / (hi - lo)).clamp(0.0, 1.0)
+        } else {
+            0.0
+        };
         (k, w)
     }
 
@@ -397,7 +449,12 @@ impl SampledPath {
     /// Velocity and acceleration for speed `speed_m_s` and tangential
     /// acceleration `accel_m_s2` along the curve at arc length `s`:
     /// `v = s' T`, `a = s'' T + s'^2 K`.
-    pub fn derivatives_at(&self, s: f64, speed_m_s: f64, accel_m_s2: f64) -> (Vector3<f64>, Vector3<f64>) {
+    pub fn derivatives_at(
+        &self,
+        s: f64,
+        speed_m_s: f64,
+        accel_m_s2: f64,
+    ) -> (Vector3<f64>, Vector3<f64>) {
         let (t, k) = self.frame_at(s);
         (t * speed_m_s, t * accel_m_s2 + k * (speed_m_s * speed_m_s))
     }
@@ -416,13 +473,24 @@ fn shift(center: &Vector3<f64>, x: f64, y: f64, z: f64) -> Vector3<f64> {
 /// A helix-like spiral: `turns` turns of `radius` about the vertical through
 /// `center`, rising `height` from `center.z - height/2` to `center.z + height/2`,
 /// starting at `center + (radius, 0, -height/2)`; `n_points` points (at least 2).
-pub fn spiral(center: Vector3<f64>, radius: f64, height: f64, turns: f64, n_points: usize) -> Vec<Vector3<f64>> {
+pub fn spiral(
+    center: Vector3<f64>,
+    radius: f64,
+    height: f64,
+    turns: f64,
+    n_points: usize,
+) -> Vec<Vector3<f64>> {
     let n = n_points.max(2);
     (0..n)
         .map(|i| {
             let u = i as f64 / (n - 1) as f64;
             let phi = std::f64::consts::TAU * turns * u;
-            shift(&center, radius * phi.cos(), radius * phi.sin(), height * (u - 0.5))
+            shift(
+                &center,
+                radius * phi.cos(),
+                radius * phi.sin(),
+                height * (u - 0.5),
+            )
         })
         .collect()
 }
@@ -431,17 +499,35 @@ pub fn spiral(center: Vector3<f64>, radius: f64, height: f64, turns: f64, n_poin
 /// (64 points per turn: the enhancement does the rest).
 pub fn default_spiral(s: &cell_shared::config::SupervisorSection) -> Vec<Vector3<f64>> {
     let n = (s.spiral_turns * 64.0).ceil().clamp(8.0, 1e6) as usize + 1;
-    spiral(Vector3::from(s.spiral_center_m), s.spiral_radius_m, s.spiral_height_m, s.spiral_turns, n)
+    spiral(
+        Vector3::from(s.spiral_center_m),
+        s.spiral_radius_m,
+        s.spiral_height_m,
+        s.spiral_turns,
+        n,
+    )
 }
 
-/// A closed figure-eight (lemniscate of Gerono) of half-width `half_width` in
-/// x and y, with a saddle-shaped z swing of `dz` so it is a space curve.
-pub fn figure_eight(center: Vector3<f64>, half_width: f64, dz: f64, n_points: usize) -> Vec<Vector3<f64>> {
+/// A closed figure-eight, the lemniscate of Gerono `(w sin t, w sin t cos t)`
+/// of half-width `w = half_width` in x (and `w / 2` in y), with a z swing
+/// `dz cos t` so the two passes through the centre are `2 dz` apart: a space
+/// curve without self-intersection. Its tightest turns have radius `w / 4`.
+pub fn figure_eight(
+    center: Vector3<f64>,
+    half_width: f64,
+    dz: f64,
+    n_points: usize,
+) -> Vec<Vector3<f64>> {
     let n = n_points.max(3);
     (0..n)
         .map(|i| {
             let t = std::f64::consts::TAU * i as f64 / (n - 1) as f64;
-            shift(&center, half_width * t.sin(), half_width * (2.0 * t).sin(), dz * t.cos())
+            shift(
+                &center,
+                half_width * t.sin(),
+                half_width * t.sin() * t.cos(),
+                dz * t.cos(),
+            )
         })
         .collect()
 }
@@ -465,7 +551,12 @@ pub fn trefoil(center: Vector3<f64>, scale: f64, n_points: usize) -> Vec<Vector3
 /// A closed square of side `side` with corners rounded to `corner_radius`, in
 /// the horizontal plane through `center`, starting in the middle of the +x
 /// side; points spaced about `spacing` apart along the outline.
-pub fn rounded_square(center: Vector3<f64>, side: f64, corner_radius: f64, spacing: f64) -> Vec<Vector3<f64>> {
+pub fn rounded_square(
+    center: Vector3<f64>,
+    side: f64,
+    corner_radius: f64,
+    spacing: f64,
+) -> Vec<Vector3<f64>> {
     let h = side / 2.0;
     let rc = corner_radius.clamp(0.0, h);
     let straight = 2.0 * (h - rc);
@@ -485,7 +576,12 @@ pub fn rounded_square(center: Vector3<f64>, side: f64, corner_radius: f64, spaci
         s -= half;
         for q in 0..4 {
             let a0 = std::f64::consts::FRAC_PI_2 * q as f64;
-            let (cx, cy) = [(h - rc, h - rc), (-(h - rc), h - rc), (-(h - rc), -(h - rc)), (h - rc, -(h - rc))][q];
+            let (cx, cy) = [
+                (h - rc, h - rc),
+                (-(h - rc), h - rc),
+                (-(h - rc), -(h - rc)),
+                (h - rc, -(h - rc)),
+            ][q];
             if s <= arc {
                 let phi = a0 + if rc > 0.0 { s / rc } else { 0.0 };
                 return shift(&center, cx + rc * phi.cos(), cy + rc * phi.sin(), 0.0);
@@ -502,7 +598,9 @@ pub fn rounded_square(center: Vector3<f64>, side: f64, corner_radius: f64, spaci
         }
         shift(&center, h, 0.0, 0.0)
     };
-    (0..=n).map(|i| at(perimeter * i as f64 / n as f64)).collect()
+    (0..=n)
+        .map(|i| at(perimeter * i as f64 / n as f64))
+        .collect()
 }
 
 #[cfg(test)]
@@ -511,7 +609,11 @@ mod tests {
 
     fn quad(i: f64) -> Vector3<f64> {
         // A quadratic in the index with distinct coefficients per axis.
-        Vector3::new(0.001 + 0.002 * i - 0.0003 * i * i, -0.004 + 0.0001 * i + 0.0005 * i * i, -0.05 - 0.001 * i)
+        Vector3::new(
+            0.001 + 0.002 * i - 0.0003 * i * i,
+            -0.004 + 0.0001 * i + 0.0005 * i * i,
+            -0.05 - 0.001 * i,
+        )
     }
 
     fn helix() -> Vec<Vector3<f64>> {
@@ -571,7 +673,10 @@ mod tests {
         let r = 4e-6;
         let k = passes_for(&pts, r);
         let fine = enhance(&pts, k);
-        let widest = fine.windows(2).map(|w| (w[1] - w[0]).norm()).fold(0.0, f64::max);
+        let widest = fine
+            .windows(2)
+            .map(|w| (w[1] - w[0]).norm())
+            .fold(0.0, f64::max);
         assert!(widest < r / 4.0, "k={k} widest={widest}");
         assert!(k > 0 && passes_for(&pts, f64::NAN) == 0 && passes_for(&pts[..1], r) == 0);
     }
@@ -627,7 +732,10 @@ mod tests {
         for i in (n / 20..n - n / 20).step_by(97) {
             let (v, a) = path.derivatives(i, feed);
             assert!(((v.norm() - feed) / feed).abs() < 1e-12, "|v| at {i}");
-            assert!(v.dot(&a).abs() < 1e-12 * feed * a.norm().max(1.0), "a not normal at {i}");
+            assert!(
+                v.dot(&a).abs() < 1e-12 * feed * a.norm().max(1.0),
+                "a not normal at {i}"
+            );
             worst = worst.max((a.norm() / (feed * feed * kappa) - 1.0).abs());
         }
         assert!(worst < 0.02, "curvature off by {worst}");
@@ -666,7 +774,11 @@ mod tests {
         let mut prev = path.derivatives(0, feed).1;
         for i in 1..path.samples().len() {
             let a = path.derivatives(i, feed).1;
-            assert!((a - prev).norm() < 5e-3 * a_ref, "jump at {i}: {}", (a - prev).norm());
+            assert!(
+                (a - prev).norm() < 5e-3 * a_ref,
+                "jump at {i}: {}",
+                (a - prev).norm()
+            );
             prev = a;
         }
     }
@@ -695,7 +807,91 @@ mod tests {
         let sq = rounded_square(c, 0.016, 0.003, 0.00025);
         assert!((sq[0] - sq[sq.len() - 1]).norm() < 1e-12);
         let d: Vec<f64> = sq.windows(2).map(|w| (w[1] - w[0]).norm()).collect();
-        let (lo, hi) = d.iter().fold((f64::MAX, 0.0f64), |(l, h), &x| (l.min(x), h.max(x)));
+        let (lo, hi) = d
+            .iter()
+            .fold((f64::MAX, 0.0f64), |(l, h), &x| (l.min(x), h.max(x)));
         assert!(lo > 0.9 * hi, "spacing {lo}..{hi}");
+    }
+
+    /// The point sets shipped in `config/paths/`: file name, generator output
+    /// (metres) and the file text.
+    fn shipped_sets() -> Vec<(&'static str, Vec<Vector3<f64>>, String)> {
+        let c = Vector3::new(0.0, 0.0, -0.055);
+        let tag = "# Generated by cell-supervisor trajectory::tests::write_shipped_point_sets; inside the 20 mm cube\n# centred at (0, 0, -55) mm.\n";
+        let csv = |pts: &[Vector3<f64>]| -> String {
+            pts.iter()
+                .map(|p| format!("{:.9},{:.9},{:.9}\n", p.x, p.y, p.z))
+                .collect()
+        };
+        let helix = spiral(c, 0.009, 0.018, 3.0, 301);
+        let eight = figure_eight(c, 0.009, 0.004, 241);
+        let knot = trefoil(c, 0.003, 301);
+        let square = rounded_square(c, 0.016, 0.003, 0.00025);
+        vec![
+            (
+                "helix.csv",
+                helix.clone(),
+                format!("# Helix: 3 turns of radius 9 mm rising 18 mm, 301 points. Metres.\n{tag}x_m,y_m,z_m\n{}", csv(&helix)),
+            ),
+            (
+                "figure8.txt",
+                eight.clone(),
+                format!(
+                    "# Figure-eight (lemniscate of Gerono), 18 mm x 9 mm, z swing +-4 mm, closed, 241 points.\n# Units: MILLIMETRES: run with --units mm.\n# Whitespace-separated x y z, as CAD exports write it.\n{tag}{}",
+                    eight.iter().map(|p| format!("{:.6} {:.6} {:.6}\n", p.x * 1e3, p.y * 1e3, p.z * 1e3)).collect::<String>()
+                ),
+            ),
+            (
+                "trefoil.csv",
+                knot.clone(),
+                format!("# Trefoil knot (sin t + 2 sin 2t, cos t - 2 cos 2t, -sin 3t) x 3 mm, closed, 301 points. Metres.\n{tag}{}", csv(&knot)),
+            ),
+            (
+                "rounded_square.csv",
+                square.clone(),
+                format!(
+                    "# Square of side 16 mm with 3 mm corner radii, horizontal at z = -55 mm, closed, {} points. Metres.\n# Its straight sides have no curvature: no Frenet-Serret normal there.\n{tag}x_m,y_m,z_m\n{}",
+                    square.len(),
+                    csv(&square)
+                ),
+            ),
+        ]
+    }
+
+    fn paths_dir() -> std::path::PathBuf {
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/paths")
+    }
+
+    /// Regenerates `config/paths/`: `cargo test -p cell-supervisor --lib write_shipped -- --ignored`.
+    #[test]
+    #[ignore]
+    fn write_shipped_point_sets() {
+        std::fs::create_dir_all(paths_dir()).unwrap();
+        for (name, _, text) in shipped_sets() {
+            std::fs::write(paths_dir().join(name), text).unwrap();
+        }
+    }
+
+    #[test]
+    fn shipped_point_sets_match_their_generators() {
+        use crate::points::{load_points, Units};
+        for (name, pts, _) in shipped_sets() {
+            let units = if name.ends_with(".txt") {
+                Units::Millimetres
+            } else {
+                Units::Metres
+            };
+            let set = load_points(&paths_dir().join(name), units)
+                .unwrap_or_else(|e| panic!("{name}: {e}"));
+            assert_eq!(set.points.len(), pts.len(), "{name}");
+            assert!(set.points.len() >= 200, "{name}");
+            for (a, b) in set.points.iter().zip(&pts) {
+                assert!((a - b).norm() < 2e-9, "{name}: {a:?} vs {b:?}");
+                assert!(
+                    (a - Vector3::new(0.0, 0.0, -0.055)).amax() <= 0.010,
+                    "{name}: {a:?}"
+                );
+            }
+        }
     }
 }

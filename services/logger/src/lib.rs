@@ -1,0 +1,36 @@
+//! cell-logger: records the cell's live channels to MCAP, and reads them back.
+//!
+//! Decisions, and why:
+//!
+//! * **Subscribers only, opened, never created.** Attaching or stalling a
+//!   logger must never cost a publisher anything beyond iceoryx2's connection
+//!   set-up, so the logger never creates a service and uses safe overflow (a slow
+//!   logger loses its own oldest samples). It refuses the two channels published
+//!   from the 20 kHz loop threads: their connection set-up would land inside a
+//!   cycle, and everything in them is also in the telemetry blocks (`taps`).
+//! * **Raw bytes plus a self-describing schema.** Messages are the payload bytes
+//!   as they were in shared memory; each channel's Schema record carries the
+//!   generated field table as JSON under the encoding `cell-ctypes` (`ctypes`).
+//!   No conversion costs CPU while recording, and any reader decodes with
+//!   `struct`/`numpy` from the file alone (see README.md).
+//! * **Cell time on the MCAP time axis.** log and publish time are the sample's
+//!   own `time_ns` (tick * period), sequence its tick: a lockstep run that ran
+//!   faster or slower than real time still has a true time axis.
+//! * **Losses from the data** (`gaps`): ticks make them exact on telemetry.
+//! * **Crash-safe chunks** (`recorder`): chunks are written whole and flushed.
+//!
+//! Library API: [`report`], [`export_csv`] and the [`plots`] module, used by
+//! `cellctl report`/`cellctl export` and the experiment runner.
+
+pub mod csv;
+pub mod ctypes;
+pub mod gaps;
+pub mod plots;
+pub mod read;
+pub mod recorder;
+pub mod report;
+pub mod synthetic;
+pub mod taps;
+
+pub use csv::export_csv;
+pub use report::report;

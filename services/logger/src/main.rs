@@ -1,0 +1,82 @@
+//! cell-logger: attach to a running cell at any time and record its channels to MCAP.
+//!
+//! `cell-logger [--channels a,b,...] [--out FILE.mcap] [--duration S] [--wait S]`
+//!
+//! Stops on SIGINT/SIGTERM or after `--duration`, and always finishes the file.
+//! Prints one line per channel (samples, bytes, lost) on stdout at the end; the
+//! live progress line goes to stderr only when stderr is a terminal. Exit codes:
+//! 0 recorded, 1 failed, 3 no cell in the domain.
+
+use anyhow::Result;
+use cell_logger::recorder::{self, RecordOptions};
+use cell_logger::taps;
+use cell_shared::{ipc, rt};
+use clap::Parser;
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::Duration;
+
+#[derive(Parser, Debug)]
+#[command(name = "cell-logger", version, about = "Record the cell's live channels to an MCAP file")]
+struct Args {
+    /// Channels to record, full names or suffixes (`telemetry`, `hal/status`);
+    /// default: every channel except the two 20 kHz loop channels.
+    #[arg(long, value_delimiter = ',')]
+    channels: Vec<String>,
+    /// Output file; default `<domain>-<UTC date>-<time>.mcap` here.
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Stop after this many seconds of recording.
+    #[arg(long)]
+    duration: Option<f64>,
+    /// Seconds to wait for the cell's channels to appear before giving up.
+    #[arg(long, default_value_t = 5.0)]
+    wait: f64,
+}
+
+fn main() -> ExitCode {
+    match run(Args::parse()) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("cell-logger: error: {e:#}");
+            if format!("{e}").starts_with("no cell in domain") {
+                ExitCode::from(3)
+            } else {
+                ExitCode::FAILURE
+            }
+        }
+    }
+}
+
+fn seconds(what: &str, s: f64) -> Result<Duration> {
+    anyhow::ensure!(s.is_finite() && s >= 0.0, "{what} must be a number of seconds >= 0, not {s}");
+    Ok(Duration::from_secs_f64(s))
+}
+
+fn run(args: Args) -> Result<()> {
+    let channels = taps::select(&args.channels)?;
+    let domain = ipc::domain()?;
+    let opts = RecordOptions {
+        out: args.out.unwrap_or_else(|| recorder::default_out(&domain)),
+        domain,
+        channels,
+        duration: args.duration.map(|d| seconds("--duration", d)).transpose()?,
+        wait_for_cell: seconds("--wait", args.wait)?,
+        progress: recorder::stderr_is_terminal(),
+    };
+    // iceoryx2's own signal handling is off on the logger's node: one flag, seen
+    // by the writer, finishes the file whatever the receiver is doing.
+    let shutdown = rt::Shutdown::install();
+    let summary = recorder::record(&opts, &|| shutdown.requested())?;
+    for line in summary.lines() {
+        println!("{line}");
+    }
+    if summary.dropped_in_memory > 0 {
+        eprintln!(
+            "cell-logger: warning: the disk fell {} MiB behind; {} samples were dropped (counted as lost)",
+            recorder::QUEUE_LIMIT >> 20,
+            summary.dropped_in_memory
+        );
+    }
+    Ok(())
+}

@@ -1,0 +1,483 @@
+//! Recording live channels to MCAP.
+//!
+//! Two threads, so that a slow disk or a compression burst never leaves the
+//! subscribers undrained:
+//!
+//! * the *receiver* owns the iceoryx2 node and subscribers (ports stay on the
+//!   thread that made them). Every `POLL` it copies waiting samples out, and every
+//!   `RESCAN` it lists the domain's services and subscribes to wanted channels
+//!   that have appeared. It only ever receives: a stalled logger loses its oldest
+//!   samples through iceoryx2's safe overflow and never blocks a publisher.
+//! * the *writer* (the caller's thread) turns them into MCAP messages: log and
+//!   publish time from the payload's `time_ns`, sequence from its `tick`, data =
+//!   the raw bytes. It counts losses from the ticks (`gaps`).
+//!
+//! Between them an in-memory queue absorbs writer stalls up to `QUEUE_LIMIT`
+//! bytes (telemetry is about 7.7 MB/s); beyond it the receiver drops samples,
+//! which the writer then sees as tick gaps and reports as lost.
+//!
+//! Crash safety: the writer buffers a whole chunk in memory (the mcap crate's
+//! `disable_seeking` mode) and writes it out in one piece, then flushes the
+//! file, at most every `CHUNK_BYTES` of payload or `FLUSH_EVERY`. A killed
+//! logger therefore leaves complete chunks followed by at most one partial
+//! record, which MCAP readers read up to the last complete chunk.
+
+use crate::ctypes::{read_uint, CtypesSchema, ENCODING};
+use crate::gaps::GapCounter;
+use crate::taps::{logger_node, open_tap, Tap};
+use anyhow::{anyhow, bail, Context, Result};
+use cell_shared::channels::ChannelInfo;
+use cell_shared::ipc;
+use mcap::records::{MessageHeader, Metadata};
+use mcap::{Compression, WriteOptions, Writer};
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::io::{BufWriter, IsTerminal, Write};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
+use std::sync::mpsc;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+/// How often the receiver drains its subscribers. Telemetry arrives at 1 kHz in
+/// a 4096-block buffer and status at 200 Hz in 16 (80 ms): 5 ms keeps both far
+/// from overflow at 200 wake-ups a second (each costs a context switch).
+pub const POLL: Duration = Duration::from_millis(5);
+/// How often service discovery looks for channels that appeared.
+pub const RESCAN: Duration = Duration::from_millis(500);
+/// Payload bytes per MCAP chunk (uncompressed): about 0.13 s of telemetry, small
+/// enough that a crash loses little, large enough for zstd to work well.
+pub const CHUNK_BYTES: usize = 1 << 20;
+/// A chunk is closed at least this often, so a crash of a slow recording loses
+/// at most this much.
+pub const FLUSH_EVERY: Duration = Duration::from_secs(1);
+/// zstd level of the chunks (see `open_writer`).
+pub const ZSTD_LEVEL: u32 = 1;
+/// Bytes the writer may fall behind the receiver before samples are dropped.
+pub const QUEUE_LIMIT: usize = 512 << 20;
+
+/// What to record and how.
+#[derive(Clone)]
+pub struct RecordOptions {
+    pub domain: String,
+    pub channels: Vec<ChannelInfo>,
+    pub out: PathBuf,
+    /// Stop after this long, counted from the first channel attached.
+    pub duration: Option<Duration>,
+    /// How long to wait for the first wanted channel to be live.
+    pub wait_for_cell: Duration,
+    /// Live progress line and attach notices on stderr.
+    pub progress: bool,
+}
+
+/// Per-channel figures of a recording.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct ChannelStats {
+    pub channel: String,
+    pub messages: u64,
+    pub bytes: u64,
+    /// Samples missed by this logger, in `lost_unit`.
+    pub lost: u64,
+    pub lost_unit: &'static str,
+    /// Telemetry: samples the controller's ring dropped before publishing.
+    pub upstream_lost: u64,
+}
+
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct RecordSummary {
+    pub file: PathBuf,
+    pub file_bytes: u64,
+    pub seconds: f64,
+    pub channels: Vec<ChannelStats>,
+    /// Samples dropped because the writer fell `QUEUE_LIMIT` behind (also in `lost`).
+    pub dropped_in_memory: u64,
+}
+
+impl RecordSummary {
+    pub fn messages(&self) -> u64 {
+        self.channels.iter().map(|c| c.messages).sum()
+    }
+    pub fn bytes(&self) -> u64 {
+        self.channels.iter().map(|c| c.bytes).sum()
+    }
+    pub fn lost(&self) -> u64 {
+        self.channels.iter().map(|c| c.lost).sum()
+    }
+
+    /// One line per channel, then a total: `key=value` so scripts can read it.
+    pub fn lines(&self) -> Vec<String> {
+        let mut out: Vec<String> = self
+            .channels
+            .iter()
+            .map(|c| {
+                let upstream =
+                    if c.upstream_lost > 0 { format!(" upstream_lost={}", c.upstream_lost) } else { String::new() };
+                format!(
+                    "{:<36} samples={} bytes={} lost={} ({}){upstream}",
+                    c.channel, c.messages, c.bytes, c.lost, c.lost_unit
+                )
+            })
+            .collect();
+        out.push(format!(
+            "{:<36} samples={} bytes={} lost={} file={} file_bytes={} seconds={:.2}",
+            "total",
+            self.messages(),
+            self.bytes(),
+            self.lost(),
+            self.file.display(),
+            self.file_bytes,
+            self.seconds
+        ));
+        out
+    }
+}
+
+/// One sample on its way to the writer.
+struct Received {
+    chan: usize,
+    /// Samples may have been lost just before this one: the subscriber's buffer
+    /// was full when drained, or the queue to the writer was.
+    may_follow_loss: bool,
+    data: Vec<u8>,
+}
+
+enum Event {
+    Attached(usize),
+    Batch(Vec<Received>),
+    Warning(String),
+    Failed(anyhow::Error),
+}
+
+struct Shared {
+    stop: AtomicBool,
+    queued: AtomicUsize,
+    dropped: AtomicU64,
+}
+
+/// Records until `stop()` returns true or the duration is over, then finishes
+/// the file. Fails when no wanted channel is live within `wait_for_cell`.
+pub fn record(opts: &RecordOptions, stop: &dyn Fn() -> bool) -> Result<RecordSummary> {
+    if opts.channels.is_empty() {
+        bail!("no channel to record");
+    }
+    let shared = Arc::new(Shared { stop: AtomicBool::new(false), queued: AtomicUsize::new(0), dropped: AtomicU64::new(0) });
+    let (tx, rx) = mpsc::channel::<Event>();
+    let receiver = {
+        let (domain, wanted, shared) = (opts.domain.clone(), opts.channels.clone(), shared.clone());
+        std::thread::Builder::new()
+            .name("logger-rx".into())
+            .spawn(move || {
+                if let Err(e) = receive(&domain, &wanted, &tx, &shared) {
+                    let _ = tx.send(Event::Failed(e));
+                }
+            })
+            .context("starting the receiver thread")?
+    };
+    let result = write(opts, &rx, &shared, stop);
+    shared.stop.store(true, Ordering::Relaxed);
+    let _ = receiver.join();
+    result
+}
+
+fn receive(domain: &str, wanted: &[ChannelInfo], tx: &mpsc::Sender<Event>, shared: &Shared) -> Result<()> {
+    let node = logger_node(domain, "cell-logger")?;
+    let mut taps: Vec<Option<Box<dyn Tap>>> = wanted.iter().map(|_| None).collect();
+    let mut warned = vec![false; wanted.len()];
+    let mut dropped_before = vec![false; wanted.len()];
+    let mut last_scan: Option<Instant> = None;
+    loop {
+        let stopping = shared.stop.load(Ordering::Relaxed);
+        if !stopping && last_scan.is_none_or(|t| t.elapsed() >= RESCAN) {
+            last_scan = Some(Instant::now());
+            let live = ipc::list_services(domain).map_err(|e| anyhow!("service discovery: {e}"))?;
+            for (i, c) in wanted.iter().enumerate() {
+                // A service whose nodes are all gone belongs to a dead cell.
+                let is_live = live.iter().any(|s| s.name == c.name && s.pattern == "publish_subscribe" && s.nodes > 0);
+                if taps[i].is_some() || !is_live {
+                    continue;
+                }
+                match open_tap(&node, c.name) {
+                    Some(Ok(t)) => {
+                        taps[i] = Some(t);
+                        let _ = tx.send(Event::Attached(i));
+                    }
+                    Some(Err(e)) if !warned[i] => {
+                        warned[i] = true;
+                        let _ = tx.send(Event::Warning(format!("{e:#} (retrying)")));
+                    }
+                    _ => {}
+                }
+            }
+        }
+        let mut batch = Vec::new();
+        for (i, t) in taps.iter_mut().enumerate() {
+            let Some(t) = t else { continue };
+            let first = batch.len();
+            let mut mark = std::mem::take(&mut dropped_before[i]);
+            let n = t.drain(&mut |b: &[u8]| {
+                if shared.queued.load(Ordering::Relaxed) < QUEUE_LIMIT {
+                    shared.queued.fetch_add(b.len(), Ordering::Relaxed);
+                    batch.push(Received { chan: i, may_follow_loss: mark, data: b.to_vec() });
+                    mark = false;
+                } else {
+                    shared.dropped.fetch_add(1, Ordering::Relaxed);
+                    mark = true;
+                }
+            })?;
+            dropped_before[i] = mark;
+            // Fewer samples than the buffer holds: it never filled, so safe
+            // overflow dropped nothing since the last drain.
+            if n >= t.buffer() && batch.len() > first {
+                batch[first].may_follow_loss = true;
+            }
+        }
+        if !batch.is_empty() && tx.send(Event::Batch(batch)).is_err() {
+            return Ok(());
+        }
+        // The drain above ran after the stop request: what was published up to
+        // the stop is in the file.
+        if stopping {
+            return Ok(());
+        }
+        std::thread::sleep(POLL);
+    }
+}
+
+struct Chan {
+    info: ChannelInfo,
+    id: u16,
+    gaps: GapCounter,
+    messages: u64,
+    bytes: u64,
+}
+
+struct Progress {
+    enabled: bool,
+    last: Option<Instant>,
+}
+
+impl Progress {
+    fn say(&mut self, line: &str) {
+        if self.enabled {
+            eprintln!("\r\x1b[K{line}");
+        }
+    }
+    fn tick(&mut self, chans: &[Option<Chan>], started: Instant, force: bool) {
+        if !self.enabled || (!force && self.last.is_some_and(|t| t.elapsed() < Duration::from_millis(500))) {
+            return;
+        }
+        self.last = Some(Instant::now());
+        let live: Vec<&Chan> = chans.iter().flatten().collect();
+        let samples: u64 = live.iter().map(|c| c.messages).sum();
+        let bytes: u64 = live.iter().map(|c| c.bytes).sum();
+        let lost: u64 = live.iter().map(|c| c.gaps.lost).sum();
+        eprint!(
+            "\r\x1b[K{:7.1} s  {} channels  {samples} samples  {:.1} MB  lost {lost}",
+            started.elapsed().as_secs_f64(),
+            live.len(),
+            bytes as f64 / 1e6
+        );
+        let _ = std::io::stderr().flush();
+    }
+}
+
+/// The progress line is for people: only when stderr is a terminal.
+pub fn stderr_is_terminal() -> bool {
+    std::io::stderr().is_terminal()
+}
+
+fn open_writer(path: &Path) -> Result<Writer<BufWriter<File>>> {
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    let file = File::create(path).with_context(|| format!("creating {}", path.display()))?;
+    WriteOptions::new()
+        .compression(Some(Compression::Zstd))
+        // One thread, level 1: compression is most of the logger's CPU time, and
+        // level 3 (zstd's default) costs about twice as much for ~10 % smaller files.
+        .compression_level(ZSTD_LEVEL)
+        .compression_threads(0)
+        // Chunks are closed by `write()` below (size or age), buffered in memory
+        // and written whole: see the module comment on crash safety.
+        .chunk_size(None)
+        .disable_seeking(true)
+        .library(format!("cell-logger {}", env!("CARGO_PKG_VERSION")))
+        .create(BufWriter::with_capacity(CHUNK_BYTES, file))
+        .with_context(|| format!("starting MCAP file {}", path.display()))
+}
+
+fn add_channel(w: &mut Writer<BufWriter<File>>, info: &ChannelInfo) -> Result<u16> {
+    let schema = CtypesSchema::of(info).to_json();
+    let schema_id = w.add_schema(info.type_name, ENCODING, schema.as_bytes())?;
+    let metadata: BTreeMap<String, String> = [
+        ("schema", schema),
+        ("type_name", info.type_name.to_string()),
+        ("rate", info.rate.to_string()),
+        ("publisher", info.publisher.to_string()),
+    ]
+    .into_iter()
+    .map(|(k, v)| (k.to_string(), v))
+    .collect();
+    Ok(w.add_channel(schema_id, info.name, ENCODING, &metadata)?)
+}
+
+fn write(opts: &RecordOptions, rx: &mpsc::Receiver<Event>, shared: &Shared, stop: &dyn Fn() -> bool) -> Result<RecordSummary> {
+    let mut progress = Progress { enabled: opts.progress, last: None };
+    let t0 = Instant::now();
+    let mut chans: Vec<Option<Chan>> = opts.channels.iter().map(|_| None).collect();
+    let mut writer: Option<Writer<BufWriter<File>>> = None;
+    let mut started: Option<Instant> = None;
+    let mut pending = 0usize;
+    let mut last_flush = Instant::now();
+    // Operator requests carry no time of their own (time_ns 0): they are logged at
+    // the latest cell time seen on any channel.
+    let mut cell_time_ns = 0u64;
+    let mut finishing = false;
+    loop {
+        if !finishing {
+            let over = match started {
+                Some(s) => opts.duration.is_some_and(|d| s.elapsed() >= d),
+                None => false,
+            };
+            if stop() || over {
+                // Let the receiver drain once more, then take what it sent.
+                finishing = true;
+                shared.stop.store(true, Ordering::Relaxed);
+            } else if started.is_none() && t0.elapsed() >= opts.wait_for_cell {
+                bail!(
+                    "no cell in domain '{}': none of {} appeared within {:.1} s \
+                     (start the cell with scripts/up.sh, or set CELL_DOMAIN to its domain)",
+                    opts.domain,
+                    opts.channels.iter().map(|c| c.name).collect::<Vec<_>>().join(", "),
+                    opts.wait_for_cell.as_secs_f64()
+                );
+            }
+        }
+        let ev = match rx.recv_timeout(Duration::from_millis(50)) {
+            Ok(ev) => Some(ev),
+            Err(mpsc::RecvTimeoutError::Timeout) => None,
+            // The receiver is gone: after a stop request that is the end.
+            Err(mpsc::RecvTimeoutError::Disconnected) if finishing => break,
+            Err(mpsc::RecvTimeoutError::Disconnected) => bail!("the receiver thread ended unexpectedly"),
+        };
+        match ev {
+            Some(Event::Failed(e)) => return Err(e.context(format!("recording domain '{}'", opts.domain))),
+            Some(Event::Warning(w)) => eprintln!("cell-logger: warning: {w}"),
+            Some(Event::Attached(i)) => {
+                if writer.is_none() {
+                    writer = Some(open_writer(&opts.out)?);
+                    started = Some(Instant::now());
+                }
+                let w = writer.as_mut().expect("opened above");
+                let info = opts.channels[i];
+                let id = add_channel(w, &info).with_context(|| format!("adding channel {}", info.name))?;
+                chans[i] = Some(Chan { info, id, gaps: GapCounter::for_channel(&info), messages: 0, bytes: 0 });
+                progress.say(&format!("cell-logger: recording {}", info.name));
+            }
+            Some(Event::Batch(batch)) => {
+                let w = writer.as_mut().ok_or_else(|| anyhow!("samples before any channel was attached"))?;
+                for Received { chan, may_follow_loss, data } in batch {
+                    shared.queued.fetch_sub(data.len(), Ordering::Relaxed);
+                    let c = chans[chan].as_mut().ok_or_else(|| anyhow!("samples of an unattached channel"))?;
+                    let tick = read_uint(&data, 0, 8).unwrap_or(0);
+                    let time_ns = read_uint(&data, 8, 8).unwrap_or(0);
+                    if time_ns > 0 {
+                        cell_time_ns = cell_time_ns.max(time_ns);
+                    }
+                    let header = MessageHeader {
+                        channel_id: c.id,
+                        // MCAP sequences are 32 bits; ticks wrap after 2.5 days at 20 kHz.
+                        sequence: tick as u32,
+                        log_time: if time_ns > 0 { time_ns } else { cell_time_ns },
+                        publish_time: time_ns,
+                    };
+                    w.write_to_known_channel(&header, &data)
+                        .with_context(|| format!("writing {}", opts.out.display()))?;
+                    c.gaps.observe(&data, may_follow_loss);
+                    c.messages += 1;
+                    c.bytes += data.len() as u64;
+                    pending += data.len();
+                }
+            }
+            None => {}
+        }
+        if let Some(w) = writer.as_mut() {
+            if pending >= CHUNK_BYTES || (pending > 0 && last_flush.elapsed() >= FLUSH_EVERY) {
+                w.flush().with_context(|| format!("writing {}", opts.out.display()))?;
+                pending = 0;
+                last_flush = Instant::now();
+            }
+        }
+        if let Some(s) = started {
+            progress.tick(&chans, s, false);
+        }
+    }
+    let Some(mut w) = writer else {
+        bail!("stopped before any channel of domain '{}' was live: no file written", opts.domain)
+    };
+    if let Some(s) = started {
+        progress.tick(&chans, s, true);
+    }
+    if progress.enabled {
+        eprintln!();
+    }
+    let seconds = started.map_or(0.0, |s| s.elapsed().as_secs_f64());
+    let stats: Vec<ChannelStats> = chans
+        .iter()
+        .flatten()
+        .map(|c| ChannelStats {
+            channel: c.info.name.to_string(),
+            messages: c.messages,
+            bytes: c.bytes,
+            lost: c.gaps.lost,
+            lost_unit: c.gaps.unit(),
+            upstream_lost: c.gaps.upstream_lost,
+        })
+        .collect();
+    let dropped = shared.dropped.load(Ordering::Relaxed);
+    let mut meta = BTreeMap::new();
+    meta.insert("domain".to_string(), opts.domain.clone());
+    meta.insert("seconds".to_string(), format!("{seconds:.3}"));
+    meta.insert("dropped_in_memory".to_string(), dropped.to_string());
+    meta.insert("channels".to_string(), serde_json::to_string(&stats)?);
+    w.write_metadata(&Metadata { name: "cell-logger".into(), metadata: meta })?;
+    w.finish().with_context(|| format!("finishing {}", opts.out.display()))?;
+    let mut inner = w.into_inner();
+    inner.flush().with_context(|| format!("writing {}", opts.out.display()))?;
+    drop(inner);
+    let file_bytes = std::fs::metadata(&opts.out).map(|m| m.len()).unwrap_or(0);
+    Ok(RecordSummary { file: opts.out.clone(), file_bytes, seconds, channels: stats, dropped_in_memory: dropped })
+}
+
+/// `cell-<domain>-<UTC date>-<time>.mcap` in the working directory.
+pub fn default_out(domain: &str) -> PathBuf {
+    let secs = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs());
+    let (y, mo, d) = civil_from_days((secs / 86_400) as i64);
+    let s = secs % 86_400;
+    PathBuf::from(format!("{domain}-{y:04}{mo:02}{d:02}-{:02}{:02}{:02}.mcap", s / 3600, s / 60 % 60, s % 60))
+}
+
+/// Gregorian date of a day count since 1970-01-01 (H. Hinnant's algorithm).
+fn civil_from_days(z: i64) -> (i64, u32, u32) {
+    let z = z + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z.rem_euclid(146_097);
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let d = (doy - (153 * mp + 2) / 5 + 1) as u32;
+    let m = if mp < 10 { mp + 3 } else { mp - 9 } as u32;
+    (yoe + era * 400 + i64::from(m <= 2), m, d)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn dates() {
+        assert_eq!(civil_from_days(0), (1970, 1, 1));
+        assert_eq!(civil_from_days(19_723), (2024, 1, 1));
+        assert_eq!(civil_from_days(11_016), (2000, 2, 29));
+    }
+}
