@@ -182,8 +182,8 @@ pub struct JobSummary {
     pub switch_ticks: Vec<u64>,
     /// Largest per-joint change of the commanded current at a switch [A].
     pub switch_max_step_a: f64,
-    /// Switches whose current step exceeded the switching term's bound plus the
-    /// largest step of the 20 ticks before (the loop's own per-tick change).
+    /// Switches whose current step exceeded the switching term's bound plus twice
+    /// the largest step of the 400 ticks before (the loop's own per-tick change).
     pub switch_bound_violations: u64,
     pub duration_s: f64,
     pub trajectory: String,

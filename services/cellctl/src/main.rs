@@ -60,6 +60,9 @@ enum Cmd {
     /// Progress or summary of a job.
     Job {
         job_id: u64,
+        /// Return when the job is done.
+        #[arg(long)]
+        wait: bool,
         #[arg(long)]
         json: bool,
     },
@@ -182,7 +185,11 @@ fn run(cmd: Cmd) -> Result<(), Failure> {
             let report = wait_for(&node, job_id, Duration::from_secs_f64(timeout.max(0.0)))?;
             output::job(&report, json)
         }
-        Cmd::Job { job_id, json } => {
+        Cmd::Job { job_id, wait: true, json } => {
+            let node = node()?;
+            output::job(&wait_for(&node, job_id, Duration::from_secs(900))?, json)
+        }
+        Cmd::Job { job_id, wait: false, json } => {
             let node = node()?;
             match call(&node, &Request::Job { job_id })? {
                 Response::Job(r) => output::job(&r, json),

@@ -15,7 +15,9 @@
 //!   `struct`/`numpy` from the file alone (see README.md).
 //! * **Cell time on the MCAP time axis.** log and publish time are the sample's
 //!   own `time_ns` (tick * period), sequence its tick: a lockstep run that ran
-//!   faster or slower than real time still has a true time axis.
+//!   faster or slower than real time still has a true time axis. Reference
+//!   blocks (job time) and operator requests (no time) keep their own time as
+//!   publish time and are logged at the cell time of their arrival.
 //! * **Losses from the data** (`gaps`): ticks make them exact on telemetry.
 //! * **Crash-safe chunks** (`recorder`): chunks are written whole and flushed.
 //!

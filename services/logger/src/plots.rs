@@ -18,6 +18,51 @@ pub const MAX_POINTS: usize = 20_000;
 
 const FONT: &str = "sans-serif";
 
+/// Where a sans-serif TrueType font is looked for, after `$CELL_PLOT_FONT` and
+/// fontconfig's answer. plotters renders text with ab_glyph from font bytes
+/// registered here: its font-kit path drops glyphs that reach left of their
+/// origin (the `j` of "ijc" vanished), and ab_glyph needs no system library
+/// at build time.
+const FONT_FILES: [&str; 4] = [
+    "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
+    "/usr/share/fonts/TTF/DejaVuSans.ttf",
+    "/usr/share/fonts/dejavu/DejaVuSans.ttf",
+    "/usr/share/fonts/truetype/liberation/LiberationSans-Regular.ttf",
+];
+
+fn font_file() -> Option<std::path::PathBuf> {
+    let mut candidates: Vec<std::path::PathBuf> = Vec::new();
+    if let Some(p) = std::env::var_os("CELL_PLOT_FONT") {
+        candidates.push(p.into());
+    }
+    if let Ok(o) = std::process::Command::new("fc-match").args(["--format=%{file}", "sans-serif"]).output() {
+        let p = String::from_utf8_lossy(&o.stdout).trim().to_string();
+        if o.status.success() && (p.ends_with(".ttf") || p.ends_with(".otf")) {
+            candidates.push(p.into());
+        }
+    }
+    candidates.extend(FONT_FILES.iter().map(std::path::PathBuf::from));
+    candidates.into_iter().find(|p| p.is_file())
+}
+
+/// Registers the plot font once per process.
+fn ensure_font() -> Result<()> {
+    static FONT_READY: std::sync::OnceLock<std::result::Result<(), String>> = std::sync::OnceLock::new();
+    FONT_READY
+        .get_or_init(|| {
+            let path = font_file().ok_or_else(|| {
+                format!("no TrueType font found (tried $CELL_PLOT_FONT, fc-match, {})", FONT_FILES.join(", "))
+            })?;
+            let bytes = std::fs::read(&path).map_err(|e| format!("reading font {}: {e}", path.display()))?;
+            // Registered fonts must live for the whole process.
+            let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
+            plotters::style::register_font(FONT, FontStyle::Normal, bytes)
+                .map_err(|_| format!("{} is not a usable font", path.display()))
+        })
+        .clone()
+        .map_err(|e| anyhow!("plotting: {e}"))
+}
+
 fn err<E: std::fmt::Display>(e: E) -> anyhow::Error {
     anyhow!("plotting: {e}")
 }
@@ -35,6 +80,16 @@ fn color(i: usize) -> RGBColor {
         RGBColor(140, 86, 75),
     ];
     C[i % C.len()]
+}
+
+/// The reference (first series) is drawn wider, so that it shows around runs
+/// that follow it closely.
+fn width(i: usize) -> u32 {
+    if i == 0 {
+        3
+    } else {
+        1
+    }
 }
 
 fn stride(n: usize) -> usize {
@@ -56,6 +111,7 @@ fn span(values: impl Iterator<Item = f64>) -> Option<(f64, f64)> {
 }
 
 fn prepare(out: &Path) -> Result<()> {
+    ensure_font()?;
     if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
@@ -85,12 +141,14 @@ fn runs(points: &[[f64; 3]], scale: f64, origin: [f64; 3], keep: impl Fn(&[f64; 
 /// By convention the first series is the reference (black).
 pub fn path_3d(out: &Path, title: &str, series: &[(&str, &[[f64; 3]])]) -> Result<()> {
     let drawn: Vec<(&str, Runs)> = series.iter().map(|(n, p)| (*n, runs(p, 1e3, [0.0; 3], |_| true))).collect();
-    draw_paths(out, title, "mm", &drawn)
+    draw_paths(out, title, "mm", &drawn, true)
 }
 
 /// A magnified detail of `path_3d`: only what lies within `half_width_m` of
 /// `center_m` (a cube), drawn in um relative to the centre, so that errors of
-/// a few um become visible on a path of centimetres.
+/// a few um become visible on a path of centimetres. Each axis is scaled to
+/// what is inside (not one scale for all), so that the deviation across the
+/// path is as visible as the run along it.
 pub fn path_3d_detail(
     out: &Path,
     title: &str,
@@ -103,19 +161,23 @@ pub fn path_3d_detail(
     }
     let inside = |p: &[f64; 3]| (0..3).all(|i| (p[i] - center_m[i]).abs() <= half_width_m);
     let drawn: Vec<(&str, Runs)> = series.iter().map(|(n, p)| (*n, runs(p, 1e6, center_m, inside))).collect();
-    draw_paths(out, title, "um from centre", &drawn)
+    draw_paths(out, title, "um from centre", &drawn, false)
 }
 
-fn draw_paths(out: &Path, title: &str, unit: &str, series: &[(&str, Runs)]) -> Result<()> {
+fn draw_paths(out: &Path, title: &str, unit: &str, series: &[(&str, Runs)], equal_scale: bool) -> Result<()> {
     let all = || series.iter().flat_map(|(_, r)| r.iter().flatten());
     let (Some(x), Some(y), Some(z)) = (span(all().map(|p| p.0)), span(all().map(|p| p.1)), span(all().map(|p| p.2)))
     else {
         bail!("plotting {title}: no finite point to draw");
     };
     // One scale for all axes: the widest span, centred on each axis.
-    let half = [x, y, z].iter().map(|(l, h)| (h - l) / 2.0).fold(0.0, f64::max);
-    let c = |(l, h): (f64, f64)| (l + h) / 2.0;
-    let (x, y, z) = ((c(x) - half, c(x) + half), (c(y) - half, c(y) + half), (c(z) - half, c(z) + half));
+    let (x, y, z) = if equal_scale {
+        let half = [x, y, z].iter().map(|(l, h)| (h - l) / 2.0).fold(0.0, f64::max);
+        let c = |(l, h): (f64, f64)| (l + h) / 2.0;
+        ((c(x) - half, c(x) + half), (c(y) - half, c(y) + half), (c(z) - half, c(z) + half))
+    } else {
+        (x, y, z)
+    };
     prepare(out)?;
     let root = BitMapBackend::new(out, (1400, 1400)).into_drawing_area();
     root.fill(&WHITE).map_err(err)?;
@@ -140,7 +202,7 @@ fn draw_paths(out: &Path, title: &str, unit: &str, series: &[(&str, Runs)]) -> R
             let col = color(i);
             for (k, r) in rs.iter().enumerate() {
                 let s = chart
-                    .draw_series(LineSeries::new(r.iter().map(|p| (p.0, p.2, p.1)), col.stroke_width(1)))
+                    .draw_series(LineSeries::new(r.iter().map(|p| (p.0, p.2, p.1)), col.stroke_width(width(i))))
                     .map_err(err)?;
                 if k == 0 {
                     s.label(*name).legend(move |(a, b)| PathElement::new(vec![(a, b), (a + 18, b)], col.stroke_width(2)));
@@ -174,7 +236,10 @@ fn draw_paths(out: &Path, title: &str, unit: &str, series: &[(&str, Runs)]) -> R
         for (i, (_, rs)) in series.iter().enumerate() {
             for r in rs {
                 chart
-                    .draw_series(LineSeries::new(r.iter().map(|p| (pick(p, a), pick(p, b))), color(i).stroke_width(1)))
+                    .draw_series(LineSeries::new(
+                        r.iter().map(|p| (pick(p, a), pick(p, b))),
+                        color(i).stroke_width(width(i)),
+                    ))
                     .map_err(err)?;
             }
         }
@@ -280,7 +345,8 @@ mod tests {
 
     #[test]
     fn plots_are_written() {
-        let dir = std::env::temp_dir().join(format!("cell-logger-plots-{}", std::process::id()));
+        let keep = std::env::var_os("CELL_LOGGER_KEEP");
+        let dir = keep.clone().map_or_else(|| std::env::temp_dir().join(format!("cell-logger-plots-{}", std::process::id())), Into::into);
         let r = helix(50_000, 0.0);
         let m = helix(50_000, 0.001);
         path_3d(&dir.join("p.png"), "helix", &[("reference", &r), ("run", &m)]).unwrap();
@@ -293,7 +359,9 @@ mod tests {
             let len = std::fs::metadata(dir.join(f)).unwrap().len();
             assert!(len > 5_000, "{f} is only {len} bytes");
         }
-        let _ = std::fs::remove_dir_all(&dir);
+        if keep.is_none() {
+            let _ = std::fs::remove_dir_all(&dir);
+        }
     }
 
     #[test]

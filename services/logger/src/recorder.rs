@@ -26,7 +26,7 @@ use crate::ctypes::{read_uint, CtypesSchema, ENCODING};
 use crate::gaps::GapCounter;
 use crate::taps::{logger_node, open_tap, Tap};
 use anyhow::{anyhow, bail, Context, Result};
-use cell_shared::channels::ChannelInfo;
+use cell_shared::channels::{self, ChannelInfo};
 use cell_shared::ipc;
 use mcap::records::{MessageHeader, Metadata};
 use mcap::{Compression, WriteOptions, Writer};
@@ -243,9 +243,15 @@ fn receive(domain: &str, wanted: &[ChannelInfo], tx: &mpsc::Sender<Event>, share
     }
 }
 
+/// Channels whose `time_ns` is not cell time (see `write`).
+pub const NOT_CELL_TIME: [&str; 3] =
+    [channels::REFERENCE.name, channels::HAL_REQUEST.name, channels::CONTROLLER_REQUEST.name];
+
 struct Chan {
     info: ChannelInfo,
     id: u16,
+    /// `time_ns` is cell time (tick * period).
+    cell_time: bool,
     gaps: GapCounter,
     messages: u64,
     bytes: u64,
@@ -329,8 +335,10 @@ fn write(opts: &RecordOptions, rx: &mpsc::Receiver<Event>, shared: &Shared, stop
     let mut started: Option<Instant> = None;
     let mut pending = 0usize;
     let mut last_flush = Instant::now();
-    // Operator requests carry no time of their own (time_ns 0): they are logged at
-    // the latest cell time seen on any channel.
+    // The MCAP time axis is cell time. Reference blocks carry *job* time and
+    // operator requests none (0): they are logged at the latest cell time seen
+    // on the other channels (at most one poll behind), and keep their own time as
+    // publish time.
     let mut cell_time_ns = 0u64;
     let mut finishing = false;
     loop {
@@ -371,7 +379,8 @@ fn write(opts: &RecordOptions, rx: &mpsc::Receiver<Event>, shared: &Shared, stop
                 let w = writer.as_mut().expect("opened above");
                 let info = opts.channels[i];
                 let id = add_channel(w, &info).with_context(|| format!("adding channel {}", info.name))?;
-                chans[i] = Some(Chan { info, id, gaps: GapCounter::for_channel(&info), messages: 0, bytes: 0 });
+                let cell_time = !NOT_CELL_TIME.contains(&info.name);
+                chans[i] = Some(Chan { info, id, cell_time, gaps: GapCounter::for_channel(&info), messages: 0, bytes: 0 });
                 progress.say(&format!("cell-logger: recording {}", info.name));
             }
             Some(Event::Batch(batch)) => {
@@ -381,14 +390,14 @@ fn write(opts: &RecordOptions, rx: &mpsc::Receiver<Event>, shared: &Shared, stop
                     let c = chans[chan].as_mut().ok_or_else(|| anyhow!("samples of an unattached channel"))?;
                     let tick = read_uint(&data, 0, 8).unwrap_or(0);
                     let time_ns = read_uint(&data, 8, 8).unwrap_or(0);
-                    if time_ns > 0 {
-                        cell_time_ns = cell_time_ns.max(time_ns);
+                    if c.cell_time {
+                        cell_time_ns = time_ns;
                     }
                     let header = MessageHeader {
                         channel_id: c.id,
                         // MCAP sequences are 32 bits; ticks wrap after 2.5 days at 20 kHz.
                         sequence: tick as u32,
-                        log_time: if time_ns > 0 { time_ns } else { cell_time_ns },
+                        log_time: if c.cell_time { time_ns } else { cell_time_ns },
                         publish_time: time_ns,
                     };
                     w.write_to_known_channel(&header, &data)

@@ -108,7 +108,7 @@ fn records_every_sample_and_reads_back() {
         &d,
         SynthOptions {
             domain: d.name.clone(),
-            blocks: Some(2_000),
+            blocks: Some(3_000),
             seconds: Some(30.0),
             switch_at_block: Some(1_000),
             wait_for_subscribers: true,
@@ -124,7 +124,7 @@ fn records_every_sample_and_reads_back() {
     assert!(o.status.success(), "cell-logger failed: {}\n{stdout}", String::from_utf8_lossy(&o.stderr));
     // Not a terminal: no progress line.
     assert!(!String::from_utf8_lossy(&o.stderr).contains("samples"), "{}", String::from_utf8_lossy(&o.stderr));
-    assert_eq!(published.telemetry_blocks, 2_000);
+    assert_eq!(published.telemetry_blocks, 3_000);
     assert!(published.reference_blocks > 100 && published.hal_requests + published.controller_requests >= 1, "{published:?}");
 
     // The summary lines: one per channel, nothing lost.
@@ -167,6 +167,9 @@ fn records_every_sample_and_reads_back() {
                 assert_eq!(tick, n, "telemetry ticks are consecutive");
             }
             next_tick = Some(tick + 20);
+        } else if m.channel.topic == channels::REFERENCE.name {
+            // Job time in the payload, cell time of arrival on the time axis.
+            assert!(m.log_time >= 1_000 * synthetic::TICK_NS, "{}", m.log_time);
         }
     }
 
@@ -174,7 +177,7 @@ fn records_every_sample_and_reads_back() {
     let plots = d.dir.join("plots");
     let r = cell_logger::report(&out, Some(&plots)).unwrap();
     assert!(r["truncated"].is_null(), "{r:#}");
-    assert_eq!(r["telemetry"]["samples"], 40_000);
+    assert_eq!(r["telemetry"]["samples"], 60_000);
     assert_eq!(r["telemetry"]["lost_ticks"], 0);
     let seg = r["segments"].as_array().unwrap();
     assert_eq!(seg.iter().map(|s| s["controller"].as_str().unwrap()).collect::<Vec<_>>(), ["ijc", "cc"], "{r:#}");
@@ -203,7 +206,7 @@ fn records_every_sample_and_reads_back() {
     let mut lines = text.lines();
     let header: Vec<&str> = lines.next().unwrap().split(',').collect();
     assert!(header.contains(&"x_m[2]") && header.contains(&"contour_error_m"));
-    assert_eq!(lines.count(), 40_000);
+    assert_eq!(lines.count(), 60_000);
     if let Some(keep) = std::env::var_os("CELL_LOGGER_KEEP") {
         let keep = PathBuf::from(keep);
         std::fs::create_dir_all(&keep).unwrap();

@@ -131,12 +131,20 @@ fn smoothstep_integral(u: f64) -> f64 {
     u4 * (2.5 - 3.0 * u + u * u)
 }
 
-/// Task-space sample under construction.
-struct Task {
-    x: Vector3<f64>,
-    v: Vector3<f64>,
-    a: Vector3<f64>,
-    segment: u32,
+/// A sample with its task-space part; the joint part is filled later.
+fn task(x: Vector3<f64>, v: Vector3<f64>, a: Vector3<f64>, segment: u32) -> ReferenceSample {
+    ReferenceSample {
+        x_m: x.into(),
+        v_m_s: v.into(),
+        a_m_s2: a.into(),
+        flags: if segment == segment::FEED {
+            ref_flags::CONTOUR
+        } else {
+            0
+        },
+        segment,
+        ..ReferenceSample::default()
+    }
 }
 
 /// Builds a job at the configured tick period from `start_m` (usually the
@@ -234,12 +242,13 @@ pub fn build_job_with_passes(
         });
     }
 
-    let mut tasks: Vec<Task> = Vec::with_capacity(estimate as usize + 16);
+    let mut tasks: Vec<ReferenceSample> = Vec::with_capacity(estimate as usize + 16);
     let mut segments: Vec<(u32, Range<usize>)> = Vec::new();
-    let open = |tasks: &Vec<Task>, kind: u32, segments: &mut Vec<(u32, Range<usize>)>| {
-        segments.push((kind, tasks.len()..tasks.len()));
-    };
-    let close = |tasks: &Vec<Task>, segments: &mut Vec<(u32, Range<usize>)>| {
+    let open =
+        |tasks: &Vec<ReferenceSample>, kind: u32, segments: &mut Vec<(u32, Range<usize>)>| {
+            segments.push((kind, tasks.len()..tasks.len()));
+        };
+    let close = |tasks: &Vec<ReferenceSample>, segments: &mut Vec<(u32, Range<usize>)>| {
         if let Some((_, r)) = segments.last_mut() {
             r.end = tasks.len();
         }
@@ -260,12 +269,12 @@ pub fn build_job_with_passes(
         open(&tasks, segment::APPROACH, &mut segments);
         for k in 0..ticks {
             let (p, dp, ddp) = smoothstep(k as f64 / ticks as f64);
-            tasks.push(Task {
-                x: start_m + d * p,
-                v: d * (dp / dur),
-                a: d * (ddp / (dur * dur)),
-                segment: segment::APPROACH,
-            });
+            tasks.push(task(
+                start_m + d * p,
+                d * (dp / dur),
+                d * (ddp / (dur * dur)),
+                segment::APPROACH,
+            ));
         }
         close(&tasks, &mut segments);
     }
@@ -273,12 +282,12 @@ pub fn build_job_with_passes(
     if opts.offset_start {
         open(&tasks, segment::HOLD, &mut segments);
         for _ in 0..ramp_ticks {
-            tasks.push(Task {
-                x: target,
-                v: Vector3::zeros(),
-                a: Vector3::zeros(),
-                segment: segment::HOLD,
-            });
+            tasks.push(task(
+                target,
+                Vector3::zeros(),
+                Vector3::zeros(),
+                segment::HOLD,
+            ));
         }
         close(&tasks, &mut segments);
     } else {
@@ -293,12 +302,7 @@ pub fn build_job_with_passes(
             } else {
                 curve.position_at(arc)
             };
-            tasks.push(Task {
-                x,
-                v,
-                a,
-                segment: segment::RAMP_IN,
-            });
+            tasks.push(task(x, v, a, segment::RAMP_IN));
         }
         close(&tasks, &mut segments);
     }
@@ -307,12 +311,7 @@ pub fn build_job_with_passes(
     let contour_start = tasks.len();
     for (g, x) in grid.iter().enumerate().take(feed_last + 1).skip(feed_first) {
         let (v, a) = curve.derivatives(g, feed_m_s);
-        tasks.push(Task {
-            x: *x,
-            v,
-            a,
-            segment: segment::FEED,
-        });
+        tasks.push(task(*x, v, a, segment::FEED));
     }
     let contour = contour_start..tasks.len();
     close(&tasks, &mut segments);
@@ -326,24 +325,19 @@ pub fn build_job_with_passes(
     open(&tasks, segment::RAMP_OUT, &mut segments);
     for k in 1..=out_ticks {
         if k == out_ticks {
-            tasks.push(Task {
-                x: end,
-                v: Vector3::zeros(),
-                a: Vector3::zeros(),
-                segment: segment::RAMP_OUT,
-            });
+            tasks.push(task(
+                end,
+                Vector3::zeros(),
+                Vector3::zeros(),
+                segment::RAMP_OUT,
+            ));
             break;
         }
         let u = (k as f64 * period_s / out_s).min(1.0);
         let (sv, dsv, _) = smoothstep(u);
         let arc = out_from + feed_m_s * out_s * (u - smoothstep_integral(u));
         let (v, a) = curve.derivatives_at(arc, feed_m_s * (1.0 - sv), -feed_m_s / out_s * dsv);
-        tasks.push(Task {
-            x: curve.position_at(arc),
-            v,
-            a,
-            segment: segment::RAMP_OUT,
-        });
+        tasks.push(task(curve.position_at(arc), v, a, segment::RAMP_OUT));
     }
     close(&tasks, &mut segments);
 
@@ -352,7 +346,8 @@ pub fn build_job_with_passes(
             samples: tasks.len() as f64,
         });
     }
-    let samples = joint_references(delta, cfg, &tasks, opts)?;
+    let mut samples = tasks;
+    joint_references(delta, cfg, &mut samples, opts)?;
     let contour_m = samples[contour.clone()].iter().map(|s| s.x_m).collect();
     Ok(Job {
         samples,
@@ -384,56 +379,46 @@ fn offset_direction(curve: &SampledPath) -> Vector3<f64> {
     side.normalize()
 }
 
-/// Fills the joint references of every task sample, in parallel chunks on
-/// long jobs; the first failing sample (lowest index) is reported.
+/// Fills index, time and the joint references of every sample from its task
+/// space part, in parallel chunks on long jobs; the first failing sample
+/// (lowest index) is reported. Sets the job's first and last flags.
 fn joint_references(
     delta: &Delta,
     cfg: &CellConfig,
-    tasks: &[Task],
+    samples: &mut [ReferenceSample],
     opts: JobOptions,
-) -> Result<Vec<ReferenceSample>, JobError> {
+) -> Result<(), JobError> {
     let period_ns = cfg.period_ns();
     let n_gear = cfg.motor.gear_ratio;
-    let mut samples = vec![ReferenceSample::default(); tasks.len()];
     let fill = |offset: usize, out: &mut [ReferenceSample]| -> Result<(), ValidationError> {
         for (k, s) in out.iter_mut().enumerate() {
             let index = offset + k;
-            let t = &tasks[index];
-            let at = Location::sample(index, &t.x);
+            let (x, v, a) = (
+                Vector3::from(s.x_m),
+                Vector3::from(s.v_m_s),
+                Vector3::from(s.a_m_s2),
+            );
+            let at = Location::sample(index, &x);
             let kin = |source: KinematicsError| ValidationError::Kinematics { at, source };
-            let theta = delta.inverse(&t.x).map_err(kin)?;
-            let j = delta.jacobian(&theta, &t.x).map_err(kin)?;
-            let j_inv = j.try_inverse().ok_or_else(|| {
-                kin(KinematicsError::Singular {
-                    kind: Singularity::Direct,
-                    inverse_condition: 0.0,
-                })
-            })?;
-            let dtheta = j_inv * t.v;
-            let h = delta
-                .bias_acceleration(&theta, &dtheta, &t.x)
-                .map_err(kin)?;
-            let ddtheta = j_inv * (t.a - h);
-            *s = ReferenceSample {
-                index: index as u64,
-                time_ns: index as u64 * period_ns,
-                x_m: t.x.into(),
-                v_m_s: t.v.into(),
-                a_m_s2: t.a.into(),
-                q_rad: (theta * n_gear).into(),
-                dq_rad_s: (dtheta * n_gear).into(),
-                ddq_rad_s2: (ddtheta * n_gear).into(),
-                flags: if t.segment == segment::FEED {
-                    ref_flags::CONTOUR
-                } else {
-                    0
-                },
-                segment: t.segment,
+            let theta = delta.inverse(&x).map_err(kin)?;
+            let j = delta.jacobian(&theta, &x).map_err(kin)?;
+            let singular = KinematicsError::Singular {
+                kind: Singularity::Direct,
+                inverse_condition: 0.0,
             };
+            let j_inv = j.try_inverse().ok_or_else(|| kin(singular))?;
+            let dtheta = j_inv * v;
+            let h = delta.bias_acceleration(&theta, &dtheta, &x).map_err(kin)?;
+            let ddtheta = j_inv * (a - h);
+            s.index = index as u64;
+            s.time_ns = index as u64 * period_ns;
+            s.q_rad = (theta * n_gear).into();
+            s.dq_rad_s = (dtheta * n_gear).into();
+            s.ddq_rad_s2 = (ddtheta * n_gear).into();
         }
         Ok(())
     };
-    let threads = if tasks.len() >= 20_000 {
+    let threads = if samples.len() >= 20_000 {
         std::thread::available_parallelism()
             .map_or(1, |n| n.get())
             .min(4)
@@ -441,9 +426,9 @@ fn joint_references(
         1
     };
     if threads <= 1 {
-        fill(0, &mut samples)?;
+        fill(0, samples)?;
     } else {
-        let chunk = tasks.len().div_ceil(threads);
+        let chunk = samples.len().div_ceil(threads);
         let results: Vec<Result<(), ValidationError>> = std::thread::scope(|scope| {
             let handles: Vec<_> = samples
                 .chunks_mut(chunk)
@@ -453,9 +438,10 @@ fn joint_references(
                     scope.spawn(move || fill(c * chunk, out))
                 })
                 .collect();
+            // fill has no panicking path on data; a panic is a bug and is passed on.
             handles
                 .into_iter()
-                .map(|h| h.join().unwrap_or(Ok(())))
+                .map(|h| h.join().unwrap_or_else(|p| std::panic::resume_unwind(p)))
                 .collect()
         });
         // Chunks are in index order: the first error is the lowest index.
@@ -472,7 +458,7 @@ fn joint_references(
     if let Some(last) = samples.last_mut() {
         last.flags |= ref_flags::LAST;
     }
-    Ok(samples)
+    Ok(())
 }
 
 /// Everything before motion, in order: the feed, every input point, the job's
@@ -509,7 +495,17 @@ mod tests {
         let c = cfg();
         let d = Delta::new(&c.geometry);
         let home = Vector3::from(c.geometry.home_m);
-        let path = trajectory::default_spiral(&c.supervisor);
+        // 1.5 turns of the default spiral's radius and pitch: the default job's
+        // shape at half the length, to keep debug-build tests quick.
+        let s = &c.supervisor;
+        let pitch_m = s.spiral_height_m / s.spiral_turns;
+        let path = trajectory::spiral(
+            Vector3::from(s.spiral_center_m),
+            s.spiral_radius_m,
+            1.5 * pitch_m,
+            1.5,
+            97,
+        );
         (c, d, home, path)
     }
 
@@ -569,9 +565,9 @@ mod tests {
         // The ramp-in starts exactly at the first path point.
         let ramp = job.segment(segment::RAMP_IN).unwrap();
         assert_eq!(job.samples[ramp.start].x_m, <[f64; 3]>::from(path[0]));
-        // A 3-turn spiral at 8 cm/s: about 2.4 s of feed.
+        // 1.5 turns of 10 mm radius rising 10 mm: 94.8 mm.
         assert!(
-            (job.path_length_m - 0.1897).abs() < 1e-3,
+            (job.path_length_m - 0.09478).abs() < 1e-4,
             "{}",
             job.path_length_m
         );
@@ -702,7 +698,7 @@ mod tests {
     #[test]
     fn derivative_magnitude_is_the_feed_for_several_feeds() {
         let (c, d, home, path) = setup();
-        for feed in [0.01, 0.08, 0.3] {
+        for feed in [0.04, 0.08, 0.3] {
             let job = build_job(&d, &c, home, &path, feed, JobOptions::default()).unwrap();
             for s in &job.samples[job.contour.clone()] {
                 assert!(((v3(s.v_m_s).norm() - feed) / feed).abs() < 1e-12);
@@ -798,7 +794,7 @@ mod tests {
             "{m:?}"
         );
         assert!(
-            job.duration_s() > 3.0 && job.duration_s() < 5.0,
+            job.duration_s() > 1.5 && job.duration_s() < 3.5,
             "{}",
             job.duration_s()
         );

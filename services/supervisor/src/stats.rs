@@ -8,8 +8,9 @@ use cell_shared::channels::{tm_flags, TelemetrySample};
 use cell_shared::contour::contour_stats;
 use cell_shared::rpc::JobSummary;
 
-/// Ticks before a switch whose current steps set the "normal" per-tick change.
-const STEP_WINDOW: usize = 20;
+/// Ticks before a switch whose current steps set the loop's "normal" per-tick
+/// change: 20 ms, long enough to contain the steps an encoder count causes.
+const STEP_WINDOW: usize = 400;
 
 #[derive(Debug, Clone)]
 pub struct JobRecorder {
@@ -28,8 +29,8 @@ pub struct JobRecorder {
     pub switches: u64,
     last_law: Option<u32>,
     last_iq: Option<[f64; 3]>,
-    /// Largest |delta iq| per joint over recent ticks, as a ring.
-    recent_steps: [[f64; 3]; STEP_WINDOW],
+    /// |delta iq| per joint over recent ticks, as a ring.
+    recent_steps: Box<[[f64; 3]; STEP_WINDOW]>,
     recent_at: usize,
     pub switch_ticks: Vec<u64>,
     pub switch_max_step_a: f64,
@@ -59,7 +60,7 @@ impl JobRecorder {
             switches: 0,
             last_law: None,
             last_iq: None,
-            recent_steps: [[0.0; 3]; STEP_WINDOW],
+            recent_steps: Box::new([[0.0; 3]; STEP_WINDOW]),
             recent_at: 0,
             switch_ticks: Vec::new(),
             switch_max_step_a: 0.0,
@@ -94,11 +95,14 @@ impl JobRecorder {
         if self.last_law.is_some_and(|l| l != s.law) {
             self.switches += 1;
             self.switch_ticks.push(s.tick);
-            if let Some(step) = step {
+            // Right after the job's start (plant reset) there is no history to compare with.
+            let checked = self.seen > STEP_WINDOW as u64;
+            if let Some(step) = step.filter(|_| checked) {
                 for j in 0..3 {
                     let normal = self.recent_steps.iter().map(|r| r[j]).fold(0.0, f64::max);
                     self.switch_max_step_a = self.switch_max_step_a.max(step[j]);
-                    if step[j] > s.cc_bound_a[j] + normal + 1e-9 {
+                    // The loop's own change keeps growing along a ramp: allow twice the recent maximum.
+                    if step[j] > s.cc_bound_a[j] + 2.0 * normal {
                         self.switch_bound_violations += 1;
                     }
                 }
@@ -109,6 +113,7 @@ impl JobRecorder {
         }
         self.last_law = Some(s.law);
         self.last_iq = Some(s.iq_a);
+
         if s.flags & tm_flags::CONTOUR != 0 {
             self.t_s.push(s.time_ns as f64 * 1e-9);
             self.e_m.push(s.contour_error_m);

@@ -66,29 +66,33 @@ pub const FIT_HALF_WINDOW_M: f64 = 250e-6;
 /// Nodes on each side of a fitted sample at most; beyond this the fit strides.
 const FIT_MAX_HALF_NODES: usize = 8;
 
-/// One enhancement pass: N points to 2N-1 written into `out`, originals kept exactly.
-fn enhance_once(p: &[Vector3<f64>], out: &mut Vec<Vector3<f64>>) {
-    out.clear();
-    let n = p.len();
-    if n < 2 {
-        out.extend_from_slice(p);
+/// One enhancement pass in place: the first `n` points of `buf` become the
+/// first 2n-1, originals kept exactly. Works from the end backwards, so each
+/// original is read before its slot is overwritten (slot 2i >= i); the two
+/// originals ahead of the window are carried in locals.
+fn enhance_in_place(buf: &mut [Vector3<f64>], n: usize) {
+    if n < 2 || buf.len() < 2 * n - 1 {
         return;
     }
-    out.reserve(2 * n - 1);
+    let (mut b, mut c) = (buf[n - 2], buf[n - 1]);
+    buf[2 * n - 2] = c;
     if n == 2 {
         // No 3-point window exists: the quadratic degenerates to the chord.
-        out.extend_from_slice(&[p[0], (p[0] + p[1]) * 0.5, p[1]]);
+        buf[1] = (b + c) * 0.5;
+        buf[0] = b;
         return;
     }
-    for w in p.windows(3) {
-        // Quadratic through indices i, i+1, i+2, evaluated at i + 1/2.
-        out.push(w[0]);
-        out.push((w[0] * 3.0 + w[1] * 6.0 - w[2]) * 0.125);
-    }
     // Last window (n-3, n-2, n-1): its second midpoint, at n - 3/2.
-    out.push(p[n - 2]);
-    out.push((p[n - 1] * 3.0 + p[n - 2] * 6.0 - p[n - 3]) * 0.125);
-    out.push(p[n - 1]);
+    buf[2 * n - 3] = (c * 3.0 + b * 6.0 - buf[n - 3]) * 0.125;
+    buf[2 * n - 4] = b;
+    for i in (0..n - 2).rev() {
+        // Quadratic through indices i, i+1, i+2, evaluated at i + 1/2.
+        let a = buf[i];
+        buf[2 * i + 1] = (a * 3.0 + b * 6.0 - c) * 0.125;
+        buf[2 * i] = a;
+        c = b;
+        b = a;
+    }
 }
 
 /// Point count after `passes` enhancement passes of `n` points, if it fits `usize`.
@@ -116,16 +120,17 @@ pub fn enhance(points: &[Vector3<f64>], passes: u32) -> Vec<Vector3<f64>> {
     if applied == 0 || points.len() < 2 {
         return points.to_vec();
     }
-    // Two buffers sized for the result, swapped between passes: no reallocation.
+    // One buffer of the final size, refined in place: no reallocation, and
+    // half the memory of a ping-pong pair.
     let size = enhanced_len(points.len(), applied).unwrap_or(points.len());
-    let mut cur = Vec::with_capacity(size);
-    let mut next = Vec::with_capacity(size);
-    cur.extend_from_slice(points);
+    let mut buf = vec![Vector3::zeros(); size];
+    buf[..points.len()].copy_from_slice(points);
+    let mut n = points.len();
     for _ in 0..applied {
-        enhance_once(&cur, &mut next);
-        std::mem::swap(&mut cur, &mut next);
+        enhance_in_place(&mut buf, n);
+        n = 2 * n - 1;
     }
-    cur
+    buf
 }
 
 /// Passes that bring the largest spacing of `points` below `spacing_m / 4`,
@@ -192,7 +197,12 @@ pub fn resample_constant_speed(fine: &[Vector3<f64>], step_m: f64) -> Vec<Vector
             vec![first, end]
         };
     }
-    let length: f64 = fine.windows(2).map(|w| (w[1] - w[0]).norm()).sum();
+    // Capacity from chords over every 64th fine point: close to the length, without a sqrt per point.
+    let stride = 64;
+    let length: f64 = (0..fine.len())
+        .step_by(stride)
+        .map(|i| (fine[(i + stride).min(fine.len() - 1)] - fine[i]).norm())
+        .sum();
     let mut out = Vec::with_capacity((length / step_m).min(MAX_FINE_POINTS as f64) as usize + 2);
     out.push(first);
     let r2 = step_m * step_m;
@@ -893,5 +903,23 @@ mod tests {
                 );
             }
         }
+    }
+
+    #[test]
+    fn default_spiral_is_the_papers() {
+        let text = include_str!("../../../config/cell.toml");
+        let c = cell_shared::CellConfig::parse(text, std::path::Path::new("cell.toml")).unwrap();
+        let pts = default_spiral(&c.supervisor);
+        let centre = Vector3::from(c.supervisor.spiral_center_m);
+        assert!(pts.iter().all(|p| (p - centre).amax() <= 0.010 + 1e-12));
+        let r = 0.08 * c.period_s();
+        let path = SampledPath::new(&enhance(&pts, passes_for(&pts, r)), r).unwrap();
+        // 3 turns of 10 mm radius rising 20 mm.
+        let want = ((std::f64::consts::TAU * 0.01 * 3.0).powi(2) + 0.02f64.powi(2)).sqrt();
+        assert!(
+            (path.length_m() - want).abs() < 1e-4 * want,
+            "{} vs {want}",
+            path.length_m()
+        );
     }
 }

@@ -1,0 +1,42 @@
+//! Hot swap between IJC and CC while the robot moves (lockstep, real processes).
+
+use cell_tests::Cell;
+
+#[test]
+fn fifty_switches_during_one_spiral_are_bumpless_and_acknowledged() {
+    let cell = Cell::start("swap");
+    // A slow feed makes the job long enough for 50 switches from the command line.
+    let started = cell.json(&["run", "--controller", "ijc", "--feed", "0.01", "--json"]);
+    let job = started["job_id"].as_u64().unwrap();
+    let mut seed = 0x2545_f491_4f6c_dd1du64;
+    let mut acked = Vec::new();
+    for i in 0..50 {
+        let law = if i % 2 == 0 { "cc" } else { "ijc" };
+        let v = cell.json(&["switch", law, "--json"]);
+        assert_eq!(v["controller"], law, "{v}");
+        acked.push(v["tick"].as_u64().expect("tick"));
+        seed ^= seed << 13;
+        seed ^= seed >> 7;
+        seed ^= seed << 17;
+        std::thread::sleep(std::time::Duration::from_millis(seed % 20));
+    }
+    assert!(acked.windows(2).all(|w| w[1] > w[0]), "switch ticks not increasing: {acked:?}");
+    let r = cell.json(&["job", &job.to_string(), "--wait", "--json"]);
+    assert_eq!(r["underruns"], 0, "{r}");
+    assert_eq!(r["ticks_missing"], 0, "{r}");
+    let seen: Vec<u64> = r["switch_ticks"].as_array().unwrap().iter().map(|t| t.as_u64().unwrap()).collect();
+    assert_eq!(seen, acked, "telemetry shows the law changing at other ticks than acknowledged");
+    assert_eq!(r["switch_bound_violations"], 0, "{r}");
+    assert!(r["switch_max_step_a"].as_f64().unwrap() > 0.0, "{r}");
+}
+
+#[test]
+fn switch_refuses_unknown_laws_and_faulted_cells() {
+    let cell = Cell::start("swapbad");
+    let out = cell.cellctl(&["switch", "pid"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("ijc, cc"));
+    let v = cell.json(&["switch", "cc", "--json"]);
+    assert_eq!(v["controller"], "cc");
+    assert_eq!(cell.status()["controller"], "cc");
+}
