@@ -33,30 +33,45 @@ rundir="${CELL_RUN_DIR:-$root/run/$domain}"
 bin="${CELL_BIN_DIR:-$root/target/release}"
 mkdir -p "$rundir"
 
-alive() { [ -f "$rundir/$1.pid" ] && kill -0 "$(cat "$rundir/$1.pid")" 2>/dev/null; }
+# Alive: the pid runs and is not a zombie waiting to be reaped.
+alive() {
+    local p
+    [ -f "$rundir/$1.pid" ] || return 1
+    p="$(cat "$rundir/$1.pid")"
+    kill -0 "$p" 2>/dev/null && ! grep -q '^State:.*zombie' "/proc/$p/status" 2>/dev/null
+}
 
 if alive hal && alive controller && alive supervisor; then
     echo "cell '$domain' is already up (pids $(cat "$rundir"/*.pid | tr '\n' ' ')); scripts/down.sh stops it"
     if [ "$run_job" = 1 ]; then exec "$bin/cellctl" run --wait; fi
     exit 0
 fi
+# Some processes alive: restart only the missing ones (after a crash). iceoryx2
+# removes a dead node's stale resources when the new node is created.
+partial=0
+if alive hal || alive controller || alive supervisor; then partial=1; fi
 
 if [ -z "${CELL_BIN_DIR:-}" ]; then
     echo "building the cell (release) ..."
     cargo build --release --quiet --bins
 fi
 
-# Whatever survived a crash goes first: stale processes of this domain, then resources.
-"$root/scripts/down.sh" --quiet
+# A fresh start clears whatever a crash left: stray processes, then resources.
+if [ "$partial" = 0 ]; then "$root/scripts/down.sh" --quiet; fi
 
 start() {
     local name="$1"; shift
     nohup "$bin/$name" --config "$config" "$@" >"$rundir/${name#cell-}.log" 2>&1 &
     echo $! >"$rundir/${name#cell-}.pid"
 }
-start cell-hal "${clock[@]}"
-start cell-controller "${controller[@]}"
-start cell-supervisor
+restarted=()
+alive hal || { start cell-hal "${clock[@]}"; restarted+=(hal); }
+alive controller || { start cell-controller "${controller[@]}"; restarted+=(controller); }
+# A supervisor joining a running cell must not switch drives on by itself.
+sup_args=()
+[ "$partial" = 1 ] && sup_args=(--no-auto-enable)
+alive supervisor || { start cell-supervisor "${sup_args[@]}"; restarted+=(supervisor); }
+[ "$partial" = 1 ] && echo "restarted: ${restarted[*]} (the drives stay off until \`cellctl enable\`)"
 
 # Up means: all three alive, the supervisor answers, and ticks advance.
 tick() { "$bin/cellctl" status --json 2>/dev/null | sed -n 's/^  "tick": \([0-9]*\),*/\1/p' || true; }
@@ -65,7 +80,7 @@ for _ in $(seq 1 200); do
         if ! alive "$p"; then
             echo "up.sh: cell-$p exited during start-up; its log ($rundir/$p.log) says:" >&2
             tail -n 20 "$rundir/$p.log" >&2
-            "$root/scripts/down.sh" --quiet
+            [ "$partial" = 1 ] || "$root/scripts/down.sh" --quiet
             exit 1
         fi
     done
@@ -73,7 +88,9 @@ for _ in $(seq 1 200); do
     if [ -n "$t1" ] && [ "$t1" -gt 0 ]; then
         sleep 0.1
         t2="$(tick)"
-        if [ -n "$t2" ] && [ "$t2" -gt "$t1" ] && "$bin/cellctl" status --json | grep -q '"drives_enabled": true'; then
+        st="$("$bin/cellctl" status --json 2>/dev/null || true)"
+        if [ -n "$t2" ] && [ "$t2" -gt "$t1" ] && grep -q '"controller": true' <<<"$st" &&
+           { [ "$partial" = 1 ] || grep -q '"drives_enabled": true' <<<"$st"; }; then
             break
         fi
     fi

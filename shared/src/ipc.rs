@@ -23,6 +23,8 @@ pub enum IpcError {
     Domain(String),
     #[error("cannot create iceoryx2 node '{name}' in domain '{domain}': {detail}")]
     Node { name: String, domain: String, detail: String },
+    #[error("domain '{domain}' belongs to another user (uid {owner}, found {path}); a cell only trusts processes of its own user: pick another CELL_DOMAIN")]
+    ForeignDomain { domain: String, owner: u32, path: String },
     #[error("cannot open channel {channel}: {detail}")]
     Service { channel: String, detail: String },
     #[error("cannot create a {port} port on {channel}: {detail}")]
@@ -54,6 +56,7 @@ pub fn config(domain: &str) -> Result<Config, IpcError> {
 /// and install their own SIGINT/SIGTERM handling (see `rt::Shutdown`).
 pub fn node(name: &str, handle_signals: bool) -> Result<CellNode, IpcError> {
     let domain = domain()?;
+    check_owner(&domain)?;
     let cfg = config(&domain)?;
     let err = |detail: String| IpcError::Node { name: name.into(), domain: domain.clone(), detail };
     let node_name = NodeName::new(name).map_err(|e| err(format!("{e:?}")))?;
@@ -68,6 +71,33 @@ pub fn node(name: &str, handle_signals: bool) -> Result<CellNode, IpcError> {
         .signal_handling_mode(mode)
         .create::<ipc::Service>()
         .map_err(|e| err(format!("{e:?}")))
+}
+
+/// Refuses to join a domain whose shared memory another user created: iceoryx2
+/// makes its resources owner-only, and the cell trusts only its own user.
+fn check_owner(domain: &str) -> Result<(), IpcError> {
+    use std::os::unix::fs::MetadataExt;
+    // SAFETY: getuid has no preconditions.
+    let me = unsafe { libc::getuid() };
+    let prefix = format!("{domain}_");
+    for dir in ["/dev/shm", "/tmp/iceoryx2/nodes", "/tmp/iceoryx2/services"] {
+        let Ok(entries) = std::fs::read_dir(dir) else { continue };
+        for e in entries.flatten() {
+            if !e.file_name().to_string_lossy().starts_with(&prefix) {
+                continue;
+            }
+            if let Ok(m) = e.metadata() {
+                if m.uid() != me {
+                    return Err(IpcError::ForeignDomain {
+                        domain: domain.into(),
+                        owner: m.uid(),
+                        path: e.path().display().to_string(),
+                    });
+                }
+            }
+        }
+    }
+    Ok(())
 }
 
 fn service<T: Payload + Debug + ZeroCopySend>(

@@ -242,6 +242,8 @@ fn run_lockstep(cfg: &CellConfig, hal: &mut Hal, ports: &Ports, status: &mut Sta
             if stop.requested() {
                 break;
             }
+            // A long wait must not look like a dead HAL to the supervisor.
+            status.push(hal, &timer, false);
             spins += 1;
             rt::backoff(spins);
         }

@@ -28,7 +28,9 @@ pub struct Plan {
 }
 
 fn is_padding(name: &str) -> bool {
-    name.rsplit('.').next().is_some_and(|last| last.starts_with('_'))
+    name.rsplit('.')
+        .next()
+        .is_some_and(|last| last.starts_with('_'))
 }
 
 fn expand(fields: &[&FieldDesc], prefix: &str, strip: &str, header: &mut Vec<String>) -> Cols {
@@ -36,7 +38,11 @@ fn expand(fields: &[&FieldDesc], prefix: &str, strip: &str, header: &mut Vec<Str
     for f in fields.iter().filter(|f| !is_padding(&f.name)) {
         let name = f.name.strip_prefix(strip).unwrap_or(&f.name);
         for i in 0..f.count {
-            header.push(if f.count == 1 { format!("{prefix}{name}") } else { format!("{prefix}{name}[{i}]") });
+            header.push(if f.count == 1 {
+                format!("{prefix}{name}")
+            } else {
+                format!("{prefix}{name}[{i}]")
+            });
             cols.push(((*f).clone(), i));
         }
     }
@@ -54,15 +60,28 @@ impl Plan {
     pub fn new(s: &CtypesSchema) -> Plan {
         let mut header = vec!["log_time_ns".to_string()];
         let count = s.field("count").cloned();
-        let n_samples = s.fields.iter().filter_map(|f| sample_index(&f.name)).map(|(i, _)| i + 1).max();
+        let n_samples = s
+            .fields
+            .iter()
+            .filter_map(|f| sample_index(&f.name))
+            .map(|(i, _)| i + 1)
+            .max();
         match (count, n_samples) {
             (Some(count), Some(n)) => {
-                let outer: Vec<&FieldDesc> = s.fields.iter().filter(|f| sample_index(&f.name).is_none()).collect();
+                let outer: Vec<&FieldDesc> = s
+                    .fields
+                    .iter()
+                    .filter(|f| sample_index(&f.name).is_none())
+                    .collect();
                 let outer = expand(&outer, "block.", "", &mut header);
                 let mut per = Vec::with_capacity(n);
                 for k in 0..n {
                     let prefix = format!("samples[{k}].");
-                    let fs: Vec<&FieldDesc> = s.fields.iter().filter(|f| f.name.starts_with(&prefix)).collect();
+                    let fs: Vec<&FieldDesc> = s
+                        .fields
+                        .iter()
+                        .filter(|f| f.name.starts_with(&prefix))
+                        .collect();
                     // Only the first sample's columns go into the header; the others
                     // have the same names in the same order.
                     let mut h = Vec::new();
@@ -71,12 +90,20 @@ impl Plan {
                         header.extend(h);
                     }
                 }
-                Plan { header, outer, samples: Some((per, count)) }
+                Plan {
+                    header,
+                    outer,
+                    samples: Some((per, count)),
+                }
             }
             _ => {
                 let all: Vec<&FieldDesc> = s.fields.iter().collect();
                 let outer = expand(&all, "", "", &mut header);
-                Plan { header, outer, samples: None }
+                Plan {
+                    header,
+                    outer,
+                    samples: None,
+                }
             }
         }
     }
@@ -87,13 +114,17 @@ impl Plan {
 
     /// The rows of one message.
     pub fn rows(&self, log_time_ns: u64, data: &[u8]) -> Vec<Vec<String>> {
-        let cell = |(f, i): &(FieldDesc, usize)| ctypes::read(data, f, *i).map_or(String::new(), |v| v.to_string());
+        let cell = |(f, i): &(FieldDesc, usize)| {
+            ctypes::read(data, f, *i).map_or(String::new(), |v| v.to_string())
+        };
         let mut first = vec![log_time_ns.to_string()];
         first.extend(self.outer.iter().map(cell));
         match &self.samples {
             None => vec![first],
             Some((per, count)) => {
-                let n = ctypes::read(data, count, 0).map_or(0, |v| v.as_u64() as usize).min(per.len());
+                let n = ctypes::read(data, count, 0)
+                    .map_or(0, |v| v.as_u64() as usize)
+                    .min(per.len());
                 (0..n)
                     .map(|k| {
                         let mut row = first.clone();
@@ -107,7 +138,16 @@ impl Plan {
 }
 
 fn file_name(topic: &str) -> String {
-    let s: String = topic.chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' { c } else { '_' }).collect();
+    let s: String = topic
+        .chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || c == '-' || c == '_' {
+                c
+            } else {
+                '_'
+            }
+        })
+        .collect();
     format!("{}.csv", s.trim_matches('_'))
 }
 
@@ -119,12 +159,16 @@ pub fn export_csv(file: &Path, dir: &Path) -> Result<Vec<PathBuf>> {
     let mut outs: HashMap<u16, (Plan, BufWriter<File>, PathBuf)> = HashMap::new();
     let mut order: Vec<u16> = Vec::new();
     let info = for_each_message(&buf, |m| {
-        let Some(schema) = schemas.of(m)? else { return Ok(()) };
+        let Some(schema) = schemas.of(m)? else {
+            return Ok(());
+        };
         let (plan, w, path) = match outs.entry(m.channel.id) {
             Entry::Occupied(e) => e.into_mut(),
             Entry::Vacant(v) => {
                 let path = dir.join(file_name(&m.channel.topic));
-                let mut w = BufWriter::new(File::create(&path).with_context(|| format!("creating {}", path.display()))?);
+                let mut w = BufWriter::new(
+                    File::create(&path).with_context(|| format!("creating {}", path.display()))?,
+                );
                 let plan = Plan::new(schema);
                 writeln!(w, "{}", plan.header().join(","))?;
                 order.push(m.channel.id);
@@ -132,21 +176,33 @@ pub fn export_csv(file: &Path, dir: &Path) -> Result<Vec<PathBuf>> {
             }
         };
         for row in plan.rows(m.log_time, &m.data) {
-            writeln!(w, "{}", row.join(",")).with_context(|| format!("writing {}", path.display()))?;
+            writeln!(w, "{}", row.join(","))
+                .with_context(|| format!("writing {}", path.display()))?;
         }
         Ok(())
     })?;
     // Channels without a message still get a file (the header), when the
     // summary lists them.
     if let Ok(Some(summary)) = mcap::Summary::read(&buf) {
-        let mut ids: Vec<&u16> = summary.channels.keys().filter(|id| !outs.contains_key(id)).collect();
+        let mut ids: Vec<&u16> = summary
+            .channels
+            .keys()
+            .filter(|id| !outs.contains_key(id))
+            .collect();
         ids.sort();
         for id in ids {
             let c = &summary.channels[id];
-            let Some(schema) = c.schema.as_ref().filter(|s| s.encoding == ctypes::ENCODING) else { continue };
-            let plan = Plan::new(&CtypesSchema::parse(&schema.data).with_context(|| format!("schema of {}", c.topic))?);
+            let Some(schema) = c.schema.as_ref().filter(|s| s.encoding == ctypes::ENCODING) else {
+                continue;
+            };
+            let plan = Plan::new(
+                &CtypesSchema::parse(&schema.data)
+                    .with_context(|| format!("schema of {}", c.topic))?,
+            );
             let path = dir.join(file_name(&c.topic));
-            let mut w = BufWriter::new(File::create(&path).with_context(|| format!("creating {}", path.display()))?);
+            let mut w = BufWriter::new(
+                File::create(&path).with_context(|| format!("creating {}", path.display()))?,
+            );
             writeln!(w, "{}", plan.header().join(","))?;
             outs.insert(*id, (plan, w, path));
             order.push(*id);
@@ -155,11 +211,15 @@ pub fn export_csv(file: &Path, dir: &Path) -> Result<Vec<PathBuf>> {
     let mut written = Vec::new();
     for id in order {
         let (_, mut w, path) = outs.remove(&id).expect("every id in order has a writer");
-        w.flush().with_context(|| format!("writing {}", path.display()))?;
+        w.flush()
+            .with_context(|| format!("writing {}", path.display()))?;
         written.push(path);
     }
     if let Some(t) = info.truncated {
-        eprintln!("cell-logger: {} is cut short ({t}); exported up to the last complete chunk", file.display());
+        eprintln!(
+            "cell-logger: {} is cut short ({t}); exported up to the last complete chunk",
+            file.display()
+        );
     }
     Ok(written)
 }
@@ -171,7 +231,10 @@ mod tests {
 
     fn bytes<T: Copy>(v: &T) -> Vec<u8> {
         // SAFETY: the contract's payloads are plain #[repr(C)] data with explicit padding.
-        unsafe { core::slice::from_raw_parts(v as *const T as *const u8, core::mem::size_of::<T>()) }.to_vec()
+        unsafe {
+            core::slice::from_raw_parts(v as *const T as *const u8, core::mem::size_of::<T>())
+        }
+        .to_vec()
     }
 
     #[test]
@@ -181,21 +244,41 @@ mod tests {
         assert_eq!(&h[..4], ["log_time_ns", "tick", "time_ns", "wall_ns"]);
         assert!(h.contains(&"current_a[2]".to_string()) && h.contains(&"total.cycles".to_string()));
         assert!(!h.iter().any(|c| c.contains("_pad")), "{h:?}");
-        let s = HalStatus { tick: 7, current_a: [0.5, -1.0, 2.25], ..Default::default() };
+        let s = HalStatus {
+            tick: 7,
+            current_a: [0.5, -1.0, 2.25],
+            ..Default::default()
+        };
         let rows = plan.rows(99, &bytes(&s));
         assert_eq!(rows.len(), 1);
         let col = |name: &str| rows[0][h.iter().position(|c| c == name).unwrap()].clone();
-        assert_eq!((col("log_time_ns"), col("tick"), col("current_a[1]")), ("99".into(), "7".into(), "-1.0".into()));
+        assert_eq!(
+            (col("log_time_ns"), col("tick"), col("current_a[1]")),
+            ("99".into(), "7".into(), "-1.0".into())
+        );
     }
 
     #[test]
     fn telemetry_blocks_become_one_row_per_sample() {
         let plan = Plan::new(&CtypesSchema::of(&channels::TELEMETRY.info()));
         let h = plan.header().to_vec();
-        assert_eq!(&h[..5], ["log_time_ns", "block.tick", "block.time_ns", "block.count", "block.lost"]);
+        assert_eq!(
+            &h[..5],
+            [
+                "log_time_ns",
+                "block.tick",
+                "block.time_ns",
+                "block.count",
+                "block.lost"
+            ]
+        );
         assert_eq!(h[5], "tick");
         assert!(h.contains(&"x_m[2]".to_string()) && h.contains(&"contour_error_m".to_string()));
-        let mut b = TelemetryBlock { tick: 100, count: 3, ..Default::default() };
+        let mut b = TelemetryBlock {
+            tick: 100,
+            count: 3,
+            ..Default::default()
+        };
         for k in 0..3 {
             b.samples[k].tick = 100 + k as u64;
             b.samples[k].x_m = [k as f64, 0.0, -0.25];
@@ -205,11 +288,21 @@ mod tests {
         let ti = h.iter().position(|c| c == "tick").unwrap();
         let xi = h.iter().position(|c| c == "x_m[0]").unwrap();
         assert!(rows.iter().all(|r| r.len() == h.len()));
-        assert_eq!((rows[2][1].as_str(), rows[2][ti].as_str(), rows[2][xi].as_str()), ("100", "102", "2.0"));
+        assert_eq!(
+            (
+                rows[2][1].as_str(),
+                rows[2][ti].as_str(),
+                rows[2][xi].as_str()
+            ),
+            ("100", "102", "2.0")
+        );
     }
 
     #[test]
     fn file_names_are_safe() {
-        assert_eq!(file_name("cell/controller/telemetry"), "cell_controller_telemetry.csv");
+        assert_eq!(
+            file_name("cell/controller/telemetry"),
+            "cell_controller_telemetry.csv"
+        );
     }
 }

@@ -48,7 +48,12 @@ impl CtypesSchema {
             alignment: info.align,
             fields: (info.fields)()
                 .into_iter()
-                .map(|f| FieldDesc { name: f.name, ty: f.ty.to_string(), offset: f.offset, count: f.count })
+                .map(|f| FieldDesc {
+                    name: f.name,
+                    ty: f.ty.to_string(),
+                    offset: f.offset,
+                    count: f.count,
+                })
                 .collect(),
         }
     }
@@ -60,11 +65,24 @@ impl CtypesSchema {
     /// Parses and checks a schema read back from a file: every field must be a
     /// known primitive and lie inside the payload.
     pub fn parse(data: &[u8]) -> Result<CtypesSchema> {
-        let s: CtypesSchema = serde_json::from_slice(data).context("schema data is not cell-ctypes JSON")?;
+        let s: CtypesSchema =
+            serde_json::from_slice(data).context("schema data is not cell-ctypes JSON")?;
         for f in &s.fields {
-            let Some(w) = width(&f.ty) else { bail!("{}: field {} has unknown type {}", s.type_name, f.name, f.ty) };
+            let Some(w) = width(&f.ty) else {
+                bail!(
+                    "{}: field {} has unknown type {}",
+                    s.type_name,
+                    f.name,
+                    f.ty
+                )
+            };
             if f.offset + w * f.count > s.size {
-                bail!("{}: field {} lies outside the {}-byte payload", s.type_name, f.name, s.size);
+                bail!(
+                    "{}: field {} lies outside the {}-byte payload",
+                    s.type_name,
+                    f.name,
+                    s.size
+                );
             }
         }
         Ok(s)
@@ -167,11 +185,23 @@ mod tests {
         assert_eq!(v["size"], size_of::<TelemetryBlock>());
         assert_eq!(v["alignment"], 8);
         let f0 = &v["fields"][0];
-        assert_eq!((f0["name"].as_str(), f0["type"].as_str(), f0["offset"].as_u64()), (Some("tick"), Some("u64"), Some(0)));
+        assert_eq!(
+            (
+                f0["name"].as_str(),
+                f0["type"].as_str(),
+                f0["offset"].as_u64()
+            ),
+            (Some("tick"), Some("u64"), Some(0))
+        );
         let back = CtypesSchema::parse(json.as_bytes()).unwrap();
         assert_eq!(back, s);
         let x = back.field("samples[2].x_m").unwrap();
-        assert_eq!(x.offset, offset_of!(TelemetryBlock, samples) + 2 * size_of::<TelemetrySample>() + offset_of!(TelemetrySample, x_m));
+        assert_eq!(
+            x.offset,
+            offset_of!(TelemetryBlock, samples)
+                + 2 * size_of::<TelemetrySample>()
+                + offset_of!(TelemetrySample, x_m)
+        );
         assert_eq!((x.ty.as_str(), x.count), ("f64", 3));
     }
 
@@ -179,7 +209,8 @@ mod tests {
     fn every_contract_schema_parses() {
         for c in channels::all() {
             let s = CtypesSchema::of(&c);
-            CtypesSchema::parse(s.to_json().as_bytes()).unwrap_or_else(|e| panic!("{}: {e:#}", c.name));
+            CtypesSchema::parse(s.to_json().as_bytes())
+                .unwrap_or_else(|e| panic!("{}: {e:#}", c.name));
         }
     }
 
@@ -196,8 +227,18 @@ mod tests {
         let mut d = vec![0u8; 16];
         d[0..8].copy_from_slice(&(-3i64).to_le_bytes());
         d[8..16].copy_from_slice(&1.25f64.to_le_bytes());
-        let i = FieldDesc { name: "i".into(), ty: "i64".into(), offset: 0, count: 1 };
-        let f = FieldDesc { name: "f".into(), ty: "f64".into(), offset: 8, count: 1 };
+        let i = FieldDesc {
+            name: "i".into(),
+            ty: "i64".into(),
+            offset: 0,
+            count: 1,
+        };
+        let f = FieldDesc {
+            name: "f".into(),
+            ty: "f64".into(),
+            offset: 8,
+            count: 1,
+        };
         assert_eq!(read(&d, &i, 0), Some(Value::I(-3)));
         assert_eq!(read(&d, &f, 0), Some(Value::F(1.25)));
         assert_eq!(read(&d, &f, 1), None);

@@ -28,9 +28,17 @@ use cell_shared::channels::{self, ChannelInfo};
 #[derive(Debug, Clone, Copy, PartialEq)]
 enum Kind {
     /// Consecutive ticks: next = tick + count (count 1 when `count_at` is None).
-    Ticks { count_at: Option<usize>, upstream_at: Option<usize>, key_at: Option<usize> },
+    Ticks {
+        count_at: Option<usize>,
+        upstream_at: Option<usize>,
+        key_at: Option<usize>,
+    },
     /// Fixed wall-clock rate.
-    Periodic { wall_at: usize, pid_at: Option<usize>, period_ns: u64 },
+    Periodic {
+        wall_at: usize,
+        pid_at: Option<usize>,
+        period_ns: u64,
+    },
     /// Losses cannot be counted.
     Uncountable,
 }
@@ -67,23 +75,51 @@ impl GapCounter {
         let at = |name: &str| fields.iter().find(|f| f.name == name).map(|f| f.offset);
         let name = info.name;
         let kind = if name == channels::TELEMETRY.name {
-            Kind::Ticks { count_at: at("count"), upstream_at: at("lost"), key_at: None }
+            Kind::Ticks {
+                count_at: at("count"),
+                upstream_at: at("lost"),
+                key_at: None,
+            }
         } else if name == channels::REFERENCE.name {
-            Kind::Ticks { count_at: at("count"), upstream_at: None, key_at: at("job_id") }
+            Kind::Ticks {
+                count_at: at("count"),
+                upstream_at: None,
+                key_at: at("job_id"),
+            }
         } else if name == channels::FEEDBACK.name || name == channels::COMMAND.name {
-            Kind::Ticks { count_at: None, upstream_at: None, key_at: None }
+            Kind::Ticks {
+                count_at: None,
+                upstream_at: None,
+                key_at: None,
+            }
         } else if let (Some(wall_at), Some(hz)) = (at("wall_ns"), rate_hz(info.rate)) {
-            Kind::Periodic { wall_at, pid_at: at("pid"), period_ns: (1e9 / hz) as u64 }
+            Kind::Periodic {
+                wall_at,
+                pid_at: at("pid"),
+                period_ns: (1e9 / hz) as u64,
+            }
         } else {
             Kind::Uncountable
         };
-        GapCounter { kind, next_tick: None, key: 0, last_wall: None, pid: 0, lost: 0, upstream_lost: 0 }
+        GapCounter {
+            kind,
+            next_tick: None,
+            key: 0,
+            last_wall: None,
+            pid: 0,
+            lost: 0,
+            upstream_lost: 0,
+        }
     }
 
     /// What `lost` counts.
     pub fn unit(&self) -> &'static str {
         match self.kind {
-            Kind::Ticks { count_at: Some(_), key_at: Some(_), .. } => "reference samples",
+            Kind::Ticks {
+                count_at: Some(_),
+                key_at: Some(_),
+                ..
+            } => "reference samples",
             Kind::Ticks { .. } => "ticks",
             Kind::Periodic { .. } => "messages (estimated)",
             Kind::Uncountable => "not countable",
@@ -103,9 +139,17 @@ impl GapCounter {
     /// have been dropped just before this one (see the module comment).
     pub fn observe(&mut self, data: &[u8], may_follow_loss: bool) {
         match self.kind {
-            Kind::Ticks { count_at, upstream_at, key_at } => {
-                let Some(tick) = read_uint(data, 0, 8) else { return };
-                let count = count_at.map_or(Some(1), |o| read_uint(data, o, 4)).unwrap_or(1);
+            Kind::Ticks {
+                count_at,
+                upstream_at,
+                key_at,
+            } => {
+                let Some(tick) = read_uint(data, 0, 8) else {
+                    return;
+                };
+                let count = count_at
+                    .map_or(Some(1), |o| read_uint(data, o, 4))
+                    .unwrap_or(1);
                 let key = key_at.and_then(|o| read_uint(data, o, 8)).unwrap_or(0);
                 let upstream = upstream_at.and_then(|o| read_uint(data, o, 4)).unwrap_or(0);
                 match self.next_tick {
@@ -125,8 +169,14 @@ impl GapCounter {
                 self.key = key;
                 self.next_tick = Some(tick + count);
             }
-            Kind::Periodic { wall_at, pid_at, period_ns } => {
-                let Some(wall) = read_uint(data, wall_at, 8) else { return };
+            Kind::Periodic {
+                wall_at,
+                pid_at,
+                period_ns,
+            } => {
+                let Some(wall) = read_uint(data, wall_at, 8) else {
+                    return;
+                };
                 let pid = pid_at.and_then(|o| read_uint(data, o, 4)).unwrap_or(0);
                 if let Some(last) = self.last_wall {
                     if may_follow_loss && pid == self.pid && wall > last && period_ns > 0 {
@@ -149,11 +199,19 @@ mod tests {
 
     fn bytes<T: Copy>(v: &T) -> Vec<u8> {
         // SAFETY: the contract's payloads are plain #[repr(C)] data with explicit padding.
-        unsafe { core::slice::from_raw_parts(v as *const T as *const u8, core::mem::size_of::<T>()) }.to_vec()
+        unsafe {
+            core::slice::from_raw_parts(v as *const T as *const u8, core::mem::size_of::<T>())
+        }
+        .to_vec()
     }
 
     fn block(tick: u64, count: u32, lost: u32) -> Vec<u8> {
-        bytes(&TelemetryBlock { tick, count, lost, ..Default::default() })
+        bytes(&TelemetryBlock {
+            tick,
+            count,
+            lost,
+            ..Default::default()
+        })
     }
 
     #[test]
@@ -177,7 +235,14 @@ mod tests {
     #[test]
     fn reference_gaps_restart_per_job() {
         let mut g = GapCounter::for_channel(&channels::REFERENCE.info());
-        let b = |job: u64, tick: u64| bytes(&ReferenceBlock { tick, job_id: job, count: 64, ..Default::default() });
+        let b = |job: u64, tick: u64| {
+            bytes(&ReferenceBlock {
+                tick,
+                job_id: job,
+                count: 64,
+                ..Default::default()
+            })
+        };
         g.observe(&b(1, 640), true); // attached mid-job
         g.observe(&b(1, 704), true);
         g.observe(&b(1, 832), true); // one block missing
@@ -193,7 +258,13 @@ mod tests {
         let info = channels::CONTROLLER_STATUS.info();
         assert_eq!(rate_hz(info.rate), Some(200.0));
         let mut g = GapCounter::for_channel(&info);
-        let s = |wall_ms: f64, pid: u32| bytes(&ControllerStatus { wall_ns: (wall_ms * 1e6) as u64, pid, ..Default::default() });
+        let s = |wall_ms: f64, pid: u32| {
+            bytes(&ControllerStatus {
+                wall_ns: (wall_ms * 1e6) as u64,
+                pid,
+                ..Default::default()
+            })
+        };
         for (i, jitter) in [0.0, 0.8, -0.9, 0.3].iter().enumerate() {
             g.observe(&s(100.0 + 5.0 * i as f64 + jitter, 7), true);
         }

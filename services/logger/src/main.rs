@@ -17,7 +17,11 @@ use std::process::ExitCode;
 use std::time::Duration;
 
 #[derive(Parser, Debug)]
-#[command(name = "cell-logger", version, about = "Record the cell's live channels to an MCAP file")]
+#[command(
+    name = "cell-logger",
+    version,
+    about = "Record the cell's live channels to an MCAP file"
+)]
 struct Args {
     /// Channels to record, full names or suffixes (`telemetry`, `hal/status`);
     /// default: every channel except the two 20 kHz loop channels.
@@ -49,7 +53,10 @@ fn main() -> ExitCode {
 }
 
 fn seconds(what: &str, s: f64) -> Result<Duration> {
-    anyhow::ensure!(s.is_finite() && s >= 0.0, "{what} must be a number of seconds >= 0, not {s}");
+    anyhow::ensure!(
+        s.is_finite() && s >= 0.0,
+        "{what} must be a number of seconds >= 0, not {s}"
+    );
     Ok(Duration::from_secs_f64(s))
 }
 
@@ -60,7 +67,10 @@ fn run(args: Args) -> Result<()> {
         out: args.out.unwrap_or_else(|| recorder::default_out(&domain)),
         domain,
         channels,
-        duration: args.duration.map(|d| seconds("--duration", d)).transpose()?,
+        duration: args
+            .duration
+            .map(|d| seconds("--duration", d))
+            .transpose()?,
         wait_for_cell: seconds("--wait", args.wait)?,
         progress: recorder::stderr_is_terminal(),
     };

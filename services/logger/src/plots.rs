@@ -35,7 +35,10 @@ fn font_file() -> Option<std::path::PathBuf> {
     if let Some(p) = std::env::var_os("CELL_PLOT_FONT") {
         candidates.push(p.into());
     }
-    if let Ok(o) = std::process::Command::new("fc-match").args(["--format=%{file}", "sans-serif"]).output() {
+    if let Ok(o) = std::process::Command::new("fc-match")
+        .args(["--format=%{file}", "sans-serif"])
+        .output()
+    {
         let p = String::from_utf8_lossy(&o.stdout).trim().to_string();
         if o.status.success() && (p.ends_with(".ttf") || p.ends_with(".otf")) {
             candidates.push(p.into());
@@ -47,13 +50,18 @@ fn font_file() -> Option<std::path::PathBuf> {
 
 /// Registers the plot font once per process.
 fn ensure_font() -> Result<()> {
-    static FONT_READY: std::sync::OnceLock<std::result::Result<(), String>> = std::sync::OnceLock::new();
+    static FONT_READY: std::sync::OnceLock<std::result::Result<(), String>> =
+        std::sync::OnceLock::new();
     FONT_READY
         .get_or_init(|| {
             let path = font_file().ok_or_else(|| {
-                format!("no TrueType font found (tried $CELL_PLOT_FONT, fc-match, {})", FONT_FILES.join(", "))
+                format!(
+                    "no TrueType font found (tried $CELL_PLOT_FONT, fc-match, {})",
+                    FONT_FILES.join(", ")
+                )
             })?;
-            let bytes = std::fs::read(&path).map_err(|e| format!("reading font {}: {e}", path.display()))?;
+            let bytes = std::fs::read(&path)
+                .map_err(|e| format!("reading font {}: {e}", path.display()))?;
             // Registered fonts must live for the whole process.
             let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
             plotters::style::register_font(FONT, FontStyle::Normal, bytes)
@@ -102,7 +110,11 @@ fn thin<T: Copy>(v: &[T]) -> Vec<T> {
 
 /// [min, max] of finite values, widened so that the range is never empty.
 fn span(values: impl Iterator<Item = f64>) -> Option<(f64, f64)> {
-    let (lo, hi) = values.filter(|v| v.is_finite()).fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), v| (l.min(v), h.max(v)));
+    let (lo, hi) = values
+        .filter(|v| v.is_finite())
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), v| {
+            (l.min(v), h.max(v))
+        });
     if !lo.is_finite() {
         return None;
     }
@@ -121,12 +133,21 @@ fn prepare(out: &Path) -> Result<()> {
 /// Polylines of points, already in drawing units, split where a point is not finite.
 type Runs = Vec<Vec<(f64, f64, f64)>>;
 
-fn runs(points: &[[f64; 3]], scale: f64, origin: [f64; 3], keep: impl Fn(&[f64; 3]) -> bool) -> Runs {
+fn runs(
+    points: &[[f64; 3]],
+    scale: f64,
+    origin: [f64; 3],
+    keep: impl Fn(&[f64; 3]) -> bool,
+) -> Runs {
     let mut out: Runs = Vec::new();
     let mut cur = Vec::new();
     for p in thin(points) {
         if p.iter().all(|v| v.is_finite()) && keep(&p) {
-            cur.push(((p[0] - origin[0]) * scale, (p[1] - origin[1]) * scale, (p[2] - origin[2]) * scale));
+            cur.push((
+                (p[0] - origin[0]) * scale,
+                (p[1] - origin[1]) * scale,
+                (p[2] - origin[2]) * scale,
+            ));
         } else if !cur.is_empty() {
             out.push(std::mem::take(&mut cur));
         }
@@ -140,7 +161,10 @@ fn runs(points: &[[f64; 3]], scale: f64, origin: [f64; 3], keep: impl Fn(&[f64; 
 /// Reference and runs in 3-D: `series` = (label, points [m]); drawn in mm.
 /// By convention the first series is the reference (black).
 pub fn path_3d(out: &Path, title: &str, series: &[(&str, &[[f64; 3]])]) -> Result<()> {
-    let drawn: Vec<(&str, Runs)> = series.iter().map(|(n, p)| (*n, runs(p, 1e3, [0.0; 3], |_| true))).collect();
+    let drawn: Vec<(&str, Runs)> = series
+        .iter()
+        .map(|(n, p)| (*n, runs(p, 1e3, [0.0; 3], |_| true)))
+        .collect();
     draw_paths(out, title, "mm", &drawn, true)
 }
 
@@ -160,21 +184,40 @@ pub fn path_3d_detail(
         bail!("plotting {title}: the detail half-width must be > 0 m, not {half_width_m}");
     }
     let inside = |p: &[f64; 3]| (0..3).all(|i| (p[i] - center_m[i]).abs() <= half_width_m);
-    let drawn: Vec<(&str, Runs)> = series.iter().map(|(n, p)| (*n, runs(p, 1e6, center_m, inside))).collect();
+    let drawn: Vec<(&str, Runs)> = series
+        .iter()
+        .map(|(n, p)| (*n, runs(p, 1e6, center_m, inside)))
+        .collect();
     draw_paths(out, title, "um from centre", &drawn, false)
 }
 
-fn draw_paths(out: &Path, title: &str, unit: &str, series: &[(&str, Runs)], equal_scale: bool) -> Result<()> {
+fn draw_paths(
+    out: &Path,
+    title: &str,
+    unit: &str,
+    series: &[(&str, Runs)],
+    equal_scale: bool,
+) -> Result<()> {
     let all = || series.iter().flat_map(|(_, r)| r.iter().flatten());
-    let (Some(x), Some(y), Some(z)) = (span(all().map(|p| p.0)), span(all().map(|p| p.1)), span(all().map(|p| p.2)))
-    else {
+    let (Some(x), Some(y), Some(z)) = (
+        span(all().map(|p| p.0)),
+        span(all().map(|p| p.1)),
+        span(all().map(|p| p.2)),
+    ) else {
         bail!("plotting {title}: no finite point to draw");
     };
     // One scale for all axes: the widest span, centred on each axis.
     let (x, y, z) = if equal_scale {
-        let half = [x, y, z].iter().map(|(l, h)| (h - l) / 2.0).fold(0.0, f64::max);
+        let half = [x, y, z]
+            .iter()
+            .map(|(l, h)| (h - l) / 2.0)
+            .fold(0.0, f64::max);
         let c = |(l, h): (f64, f64)| (l + h) / 2.0;
-        ((c(x) - half, c(x) + half), (c(y) - half, c(y) + half), (c(z) - half, c(z) + half))
+        (
+            (c(x) - half, c(x) + half),
+            (c(y) - half, c(y) + half),
+            (c(z) - half, c(z) + half),
+        )
     } else {
         (x, y, z)
     };
@@ -197,25 +240,43 @@ fn draw_paths(out: &Path, title: &str, unit: &str, series: &[(&str, Runs)], equa
             p.scale = 0.8;
             p.into_matrix()
         });
-        chart.configure_axes().light_grid_style(BLACK.mix(0.08)).max_light_lines(4).draw().map_err(err)?;
+        chart
+            .configure_axes()
+            .light_grid_style(BLACK.mix(0.08))
+            .max_light_lines(4)
+            .draw()
+            .map_err(err)?;
         for (i, (name, rs)) in series.iter().enumerate() {
             let col = color(i);
             for (k, r) in rs.iter().enumerate() {
                 let s = chart
-                    .draw_series(LineSeries::new(r.iter().map(|p| (p.0, p.2, p.1)), col.stroke_width(width(i))))
+                    .draw_series(LineSeries::new(
+                        r.iter().map(|p| (p.0, p.2, p.1)),
+                        col.stroke_width(width(i)),
+                    ))
                     .map_err(err)?;
                 if k == 0 {
-                    s.label(*name).legend(move |(a, b)| PathElement::new(vec![(a, b), (a + 18, b)], col.stroke_width(2)));
+                    s.label(*name).legend(move |(a, b)| {
+                        PathElement::new(vec![(a, b), (a + 18, b)], col.stroke_width(2))
+                    });
                 }
             }
         }
-        chart.configure_series_labels().background_style(WHITE.mix(0.85)).border_style(BLACK).draw().map_err(err)?;
+        chart
+            .configure_series_labels()
+            .background_style(WHITE.mix(0.85))
+            .border_style(BLACK)
+            .draw()
+            .map_err(err)?;
     }
 
     // (caption, horizontal axis, vertical axis, their ranges)
     type View<'a> = (&'a str, usize, usize, (f64, f64), (f64, f64));
-    let views: [View; 3] =
-        [("top view x-y", 0, 1, x, y), ("side view x-z", 0, 2, x, z), ("side view y-z", 1, 2, y, z)];
+    let views: [View; 3] = [
+        ("top view x-y", 0, 1, x, y),
+        ("side view x-z", 0, 2, x, z),
+        ("side view y-z", 1, 2, y, z),
+    ];
     let axis = ["x", "y", "z"];
     for (area, (name, a, b, ra, rb)) in areas[1..].iter().zip(views) {
         let mut chart = ChartBuilder::on(area)
@@ -244,11 +305,18 @@ fn draw_paths(out: &Path, title: &str, unit: &str, series: &[(&str, Runs)], equa
             }
         }
     }
-    root.present().map_err(err).with_context(|| format!("writing {}", out.display()))
+    root.present()
+        .map_err(err)
+        .with_context(|| format!("writing {}", out.display()))
 }
 
 /// Lines against time: `series` = (label, t [s], y), y in `y_label`'s unit.
-pub fn lines_vs_time(out: &Path, title: &str, y_label: &str, series: &[(&str, &[f64], &[f64])]) -> Result<()> {
+pub fn lines_vs_time(
+    out: &Path,
+    title: &str,
+    y_label: &str,
+    series: &[(&str, &[f64], &[f64])],
+) -> Result<()> {
     let pts: Vec<(&str, Vec<(f64, f64)>)> = series
         .iter()
         .map(|(n, t, y)| {
@@ -276,7 +344,13 @@ pub fn lines_vs_time(out: &Path, title: &str, y_label: &str, series: &[(&str, &[
         .y_label_area_size(70)
         .build_cartesian_2d(tr.0..tr.1, yr.0..yr.1)
         .map_err(err)?;
-    chart.configure_mesh().x_desc("t [s]").y_desc(y_label).light_line_style(BLACK.mix(0.05)).draw().map_err(err)?;
+    chart
+        .configure_mesh()
+        .x_desc("t [s]")
+        .y_desc(y_label)
+        .light_line_style(BLACK.mix(0.05))
+        .draw()
+        .map_err(err)?;
     for (i, (name, v)) in pts.iter().enumerate() {
         let col = color(i + 1);
         chart
@@ -285,20 +359,40 @@ pub fn lines_vs_time(out: &Path, title: &str, y_label: &str, series: &[(&str, &[
             .label(*name)
             .legend(move |(a, b)| PathElement::new(vec![(a, b), (a + 18, b)], col.stroke_width(2)));
     }
-    chart.configure_series_labels().background_style(WHITE.mix(0.85)).border_style(BLACK).draw().map_err(err)?;
-    root.present().map_err(err).with_context(|| format!("writing {}", out.display()))
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .draw()
+        .map_err(err)?;
+    root.present()
+        .map_err(err)
+        .with_context(|| format!("writing {}", out.display()))
 }
 
 /// Contour error against time: `series` = (label, t [s], e [m]); drawn in um.
 pub fn error_vs_time(out: &Path, title: &str, series: &[(&str, &[f64], &[f64])]) -> Result<()> {
-    let um: Vec<Vec<f64>> = series.iter().map(|(_, _, e)| e.iter().map(|v| v * 1e6).collect()).collect();
-    let s: Vec<(&str, &[f64], &[f64])> = series.iter().zip(&um).map(|((n, t, _), e)| (*n, *t, e.as_slice())).collect();
+    let um: Vec<Vec<f64>> = series
+        .iter()
+        .map(|(_, _, e)| e.iter().map(|v| v * 1e6).collect())
+        .collect();
+    let s: Vec<(&str, &[f64], &[f64])> = series
+        .iter()
+        .zip(&um)
+        .map(|((n, t, _), e)| (*n, *t, e.as_slice()))
+        .collect();
     lines_vs_time(out, title, "contour error [um]", &s)
 }
 
 /// Histogram of `values` (in `x_label`'s unit) over `bins` bins, counts on a
 /// log scale so that rare outliers (overruns) stay visible.
-pub fn histogram(out: &Path, title: &str, x_label: &str, values: &[f64], bins: usize) -> Result<()> {
+pub fn histogram(
+    out: &Path,
+    title: &str,
+    x_label: &str,
+    values: &[f64],
+    bins: usize,
+) -> Result<()> {
     let v: Vec<f64> = values.iter().copied().filter(|x| x.is_finite()).collect();
     let Some((lo, hi)) = span(v.iter().copied()) else {
         bail!("plotting {title}: no finite value to draw");
@@ -320,14 +414,28 @@ pub fn histogram(out: &Path, title: &str, x_label: &str, values: &[f64], bins: u
         .y_label_area_size(70)
         .build_cartesian_2d(lo..hi, (0.5f64..top * 2.0).log_scale())
         .map_err(err)?;
-    chart.configure_mesh().x_desc(x_label).y_desc("count").light_line_style(BLACK.mix(0.05)).draw().map_err(err)?;
     chart
-        .draw_series(counts.iter().enumerate().filter(|(_, c)| **c > 0).map(|(i, c)| {
-            let x0 = lo + i as f64 * w;
-            Rectangle::new([(x0, 0.5), (x0 + w, *c as f64)], color(2).filled())
-        }))
+        .configure_mesh()
+        .x_desc(x_label)
+        .y_desc("count")
+        .light_line_style(BLACK.mix(0.05))
+        .draw()
         .map_err(err)?;
-    root.present().map_err(err).with_context(|| format!("writing {}", out.display()))
+    chart
+        .draw_series(
+            counts
+                .iter()
+                .enumerate()
+                .filter(|(_, c)| **c > 0)
+                .map(|(i, c)| {
+                    let x0 = lo + i as f64 * w;
+                    Rectangle::new([(x0, 0.5), (x0 + w, *c as f64)], color(2).filled())
+                }),
+        )
+        .map_err(err)?;
+    root.present()
+        .map_err(err)
+        .with_context(|| format!("writing {}", out.display()))
 }
 
 #[cfg(test)]
@@ -346,15 +454,37 @@ mod tests {
     #[test]
     fn plots_are_written() {
         let keep = std::env::var_os("CELL_LOGGER_KEEP");
-        let dir = keep.clone().map_or_else(|| std::env::temp_dir().join(format!("cell-logger-plots-{}", std::process::id())), Into::into);
+        let dir = keep.clone().map_or_else(
+            || std::env::temp_dir().join(format!("cell-logger-plots-{}", std::process::id())),
+            Into::into,
+        );
         let r = helix(50_000, 0.0);
         let m = helix(50_000, 0.001);
-        path_3d(&dir.join("p.png"), "helix", &[("reference", &r), ("run", &m)]).unwrap();
-        path_3d_detail(&dir.join("d.png"), "detail", &[("reference", &r), ("run", &m)], r[100], 200e-6).unwrap();
+        path_3d(
+            &dir.join("p.png"),
+            "helix",
+            &[("reference", &r), ("run", &m)],
+        )
+        .unwrap();
+        path_3d_detail(
+            &dir.join("d.png"),
+            "detail",
+            &[("reference", &r), ("run", &m)],
+            r[100],
+            200e-6,
+        )
+        .unwrap();
         let t: Vec<f64> = (0..30_000).map(|i| i as f64 * 5e-5).collect();
         let e: Vec<f64> = t.iter().map(|t| 5e-6 + 1e-4 * (-t / 0.1).exp()).collect();
         error_vs_time(&dir.join("e.png"), "error", &[("ijc", &t, &e)]).unwrap();
-        histogram(&dir.join("h.png"), "period", "period [us]", &[50.0, 50.1, 49.9, 75.0], 50).unwrap();
+        histogram(
+            &dir.join("h.png"),
+            "period",
+            "period [us]",
+            &[50.0, 50.1, 49.9, 75.0],
+            50,
+        )
+        .unwrap();
         for f in ["p.png", "d.png", "e.png", "h.png"] {
             let len = std::fs::metadata(dir.join(f)).unwrap().len();
             assert!(len > 5_000, "{f} is only {len} bytes");
@@ -371,8 +501,22 @@ mod tests {
         assert!(path_3d(&dir.join("a.png"), "x", &[]).is_err());
         assert!(path_3d(&dir.join("a.png"), "x", &[("r", &empty)]).is_err());
         assert!(path_3d(&dir.join("a.png"), "x", &[("r", &[[f64::NAN; 3]])]).is_err());
-        assert!(path_3d_detail(&dir.join("a.png"), "x", &[("r", &[[0.0; 3]])], [1.0; 3], 1e-6).is_err());
-        assert!(path_3d_detail(&dir.join("a.png"), "x", &[("r", &[[0.0; 3]])], [0.0; 3], 0.0).is_err());
+        assert!(path_3d_detail(
+            &dir.join("a.png"),
+            "x",
+            &[("r", &[[0.0; 3]])],
+            [1.0; 3],
+            1e-6
+        )
+        .is_err());
+        assert!(path_3d_detail(
+            &dir.join("a.png"),
+            "x",
+            &[("r", &[[0.0; 3]])],
+            [0.0; 3],
+            0.0
+        )
+        .is_err());
         assert!(error_vs_time(&dir.join("a.png"), "x", &[("e", &[], &[])]).is_err());
         assert!(histogram(&dir.join("a.png"), "x", "x", &[], 10).is_err());
         // A single point is drawable (the range is widened, not empty).

@@ -27,10 +27,14 @@ pub fn load(file: &Path) -> Result<Vec<u8>> {
 }
 
 /// Calls `f` for every message in file order. Stops quietly at a truncation.
-pub fn for_each_message(buf: &[u8], mut f: impl FnMut(&mcap::Message) -> Result<()>) -> Result<ReadInfo> {
+pub fn for_each_message(
+    buf: &[u8],
+    mut f: impl FnMut(&mcap::Message) -> Result<()>,
+) -> Result<ReadInfo> {
     let mut info = ReadInfo::default();
-    let stream = mcap::MessageStream::new_with_options(buf, mcap::read::Options::IgnoreEndMagic.into())
-        .context("not an MCAP file")?;
+    let stream =
+        mcap::MessageStream::new_with_options(buf, mcap::read::Options::IgnoreEndMagic.into())
+            .context("not an MCAP file")?;
     for m in stream {
         match m {
             Ok(m) => {
@@ -65,9 +69,12 @@ impl Schemas {
         let entry = match self.by_channel.entry(m.channel.id) {
             Entry::Occupied(e) => e.into_mut(),
             Entry::Vacant(v) => v.insert(match &m.channel.schema {
-                Some(s) if s.encoding == ENCODING && m.channel.message_encoding == ENCODING => Some(
-                    CtypesSchema::parse(&s.data).with_context(|| format!("schema of channel {}", m.channel.topic))?,
-                ),
+                Some(s) if s.encoding == ENCODING && m.channel.message_encoding == ENCODING => {
+                    Some(
+                        CtypesSchema::parse(&s.data)
+                            .with_context(|| format!("schema of channel {}", m.channel.topic))?,
+                    )
+                }
                 _ => None,
             }),
         };

@@ -110,8 +110,11 @@ impl RecordSummary {
             .channels
             .iter()
             .map(|c| {
-                let upstream =
-                    if c.upstream_lost > 0 { format!(" upstream_lost={}", c.upstream_lost) } else { String::new() };
+                let upstream = if c.upstream_lost > 0 {
+                    format!(" upstream_lost={}", c.upstream_lost)
+                } else {
+                    String::new()
+                };
                 format!(
                     "{:<36} samples={} bytes={} lost={} ({}){upstream}",
                     c.channel, c.messages, c.bytes, c.lost, c.lost_unit
@@ -160,7 +163,11 @@ pub fn record(opts: &RecordOptions, stop: &dyn Fn() -> bool) -> Result<RecordSum
     if opts.channels.is_empty() {
         bail!("no channel to record");
     }
-    let shared = Arc::new(Shared { stop: AtomicBool::new(false), queued: AtomicUsize::new(0), dropped: AtomicU64::new(0) });
+    let shared = Arc::new(Shared {
+        stop: AtomicBool::new(false),
+        queued: AtomicUsize::new(0),
+        dropped: AtomicU64::new(0),
+    });
     let (tx, rx) = mpsc::channel::<Event>();
     let receiver = {
         let (domain, wanted, shared) = (opts.domain.clone(), opts.channels.clone(), shared.clone());
@@ -179,7 +186,12 @@ pub fn record(opts: &RecordOptions, stop: &dyn Fn() -> bool) -> Result<RecordSum
     result
 }
 
-fn receive(domain: &str, wanted: &[ChannelInfo], tx: &mpsc::Sender<Event>, shared: &Shared) -> Result<()> {
+fn receive(
+    domain: &str,
+    wanted: &[ChannelInfo],
+    tx: &mpsc::Sender<Event>,
+    shared: &Shared,
+) -> Result<()> {
     let node = logger_node(domain, "cell-logger")?;
     let mut taps: Vec<Option<Box<dyn Tap>>> = wanted.iter().map(|_| None).collect();
     let mut warned = vec![false; wanted.len()];
@@ -192,7 +204,9 @@ fn receive(domain: &str, wanted: &[ChannelInfo], tx: &mpsc::Sender<Event>, share
             let live = ipc::list_services(domain).map_err(|e| anyhow!("service discovery: {e}"))?;
             for (i, c) in wanted.iter().enumerate() {
                 // A service whose nodes are all gone belongs to a dead cell.
-                let is_live = live.iter().any(|s| s.name == c.name && s.pattern == "publish_subscribe" && s.nodes > 0);
+                let is_live = live
+                    .iter()
+                    .any(|s| s.name == c.name && s.pattern == "publish_subscribe" && s.nodes > 0);
                 if taps[i].is_some() || !is_live {
                     continue;
                 }
@@ -217,7 +231,11 @@ fn receive(domain: &str, wanted: &[ChannelInfo], tx: &mpsc::Sender<Event>, share
             let n = t.drain(&mut |b: &[u8]| {
                 if shared.queued.load(Ordering::Relaxed) < QUEUE_LIMIT {
                     shared.queued.fetch_add(b.len(), Ordering::Relaxed);
-                    batch.push(Received { chan: i, may_follow_loss: mark, data: b.to_vec() });
+                    batch.push(Received {
+                        chan: i,
+                        may_follow_loss: mark,
+                        data: b.to_vec(),
+                    });
                     mark = false;
                 } else {
                     shared.dropped.fetch_add(1, Ordering::Relaxed);
@@ -244,8 +262,11 @@ fn receive(domain: &str, wanted: &[ChannelInfo], tx: &mpsc::Sender<Event>, share
 }
 
 /// Channels whose `time_ns` is not cell time (see `write`).
-pub const NOT_CELL_TIME: [&str; 3] =
-    [channels::REFERENCE.name, channels::HAL_REQUEST.name, channels::CONTROLLER_REQUEST.name];
+pub const NOT_CELL_TIME: [&str; 3] = [
+    channels::REFERENCE.name,
+    channels::HAL_REQUEST.name,
+    channels::CONTROLLER_REQUEST.name,
+];
 
 struct Chan {
     info: ChannelInfo,
@@ -269,7 +290,12 @@ impl Progress {
         }
     }
     fn tick(&mut self, chans: &[Option<Chan>], started: Instant, force: bool) {
-        if !self.enabled || (!force && self.last.is_some_and(|t| t.elapsed() < Duration::from_millis(500))) {
+        if !self.enabled
+            || (!force
+                && self
+                    .last
+                    .is_some_and(|t| t.elapsed() < Duration::from_millis(500)))
+        {
             return;
         }
         self.last = Some(Instant::now());
@@ -327,8 +353,16 @@ fn add_channel(w: &mut Writer<BufWriter<File>>, info: &ChannelInfo) -> Result<u1
     Ok(w.add_channel(schema_id, info.name, ENCODING, &metadata)?)
 }
 
-fn write(opts: &RecordOptions, rx: &mpsc::Receiver<Event>, shared: &Shared, stop: &dyn Fn() -> bool) -> Result<RecordSummary> {
-    let mut progress = Progress { enabled: opts.progress, last: None };
+fn write(
+    opts: &RecordOptions,
+    rx: &mpsc::Receiver<Event>,
+    shared: &Shared,
+    stop: &dyn Fn() -> bool,
+) -> Result<RecordSummary> {
+    let mut progress = Progress {
+        enabled: opts.progress,
+        last: None,
+    };
     let t0 = Instant::now();
     let mut chans: Vec<Option<Chan>> = opts.channels.iter().map(|_| None).collect();
     let mut writer: Option<Writer<BufWriter<File>>> = None;
@@ -356,7 +390,11 @@ fn write(opts: &RecordOptions, rx: &mpsc::Receiver<Event>, shared: &Shared, stop
                     "no cell in domain '{}': none of {} appeared within {:.1} s \
                      (start the cell with scripts/up.sh, or set CELL_DOMAIN to its domain)",
                     opts.domain,
-                    opts.channels.iter().map(|c| c.name).collect::<Vec<_>>().join(", "),
+                    opts.channels
+                        .iter()
+                        .map(|c| c.name)
+                        .collect::<Vec<_>>()
+                        .join(", "),
                     opts.wait_for_cell.as_secs_f64()
                 );
             }
@@ -366,10 +404,14 @@ fn write(opts: &RecordOptions, rx: &mpsc::Receiver<Event>, shared: &Shared, stop
             Err(mpsc::RecvTimeoutError::Timeout) => None,
             // The receiver is gone: after a stop request that is the end.
             Err(mpsc::RecvTimeoutError::Disconnected) if finishing => break,
-            Err(mpsc::RecvTimeoutError::Disconnected) => bail!("the receiver thread ended unexpectedly"),
+            Err(mpsc::RecvTimeoutError::Disconnected) => {
+                bail!("the receiver thread ended unexpectedly")
+            }
         };
         match ev {
-            Some(Event::Failed(e)) => return Err(e.context(format!("recording domain '{}'", opts.domain))),
+            Some(Event::Failed(e)) => {
+                return Err(e.context(format!("recording domain '{}'", opts.domain)))
+            }
             Some(Event::Warning(w)) => eprintln!("cell-logger: warning: {w}"),
             Some(Event::Attached(i)) => {
                 if writer.is_none() {
@@ -378,16 +420,33 @@ fn write(opts: &RecordOptions, rx: &mpsc::Receiver<Event>, shared: &Shared, stop
                 }
                 let w = writer.as_mut().expect("opened above");
                 let info = opts.channels[i];
-                let id = add_channel(w, &info).with_context(|| format!("adding channel {}", info.name))?;
+                let id = add_channel(w, &info)
+                    .with_context(|| format!("adding channel {}", info.name))?;
                 let cell_time = !NOT_CELL_TIME.contains(&info.name);
-                chans[i] = Some(Chan { info, id, cell_time, gaps: GapCounter::for_channel(&info), messages: 0, bytes: 0 });
+                chans[i] = Some(Chan {
+                    info,
+                    id,
+                    cell_time,
+                    gaps: GapCounter::for_channel(&info),
+                    messages: 0,
+                    bytes: 0,
+                });
                 progress.say(&format!("cell-logger: recording {}", info.name));
             }
             Some(Event::Batch(batch)) => {
-                let w = writer.as_mut().ok_or_else(|| anyhow!("samples before any channel was attached"))?;
-                for Received { chan, may_follow_loss, data } in batch {
+                let w = writer
+                    .as_mut()
+                    .ok_or_else(|| anyhow!("samples before any channel was attached"))?;
+                for Received {
+                    chan,
+                    may_follow_loss,
+                    data,
+                } in batch
+                {
                     shared.queued.fetch_sub(data.len(), Ordering::Relaxed);
-                    let c = chans[chan].as_mut().ok_or_else(|| anyhow!("samples of an unattached channel"))?;
+                    let c = chans[chan]
+                        .as_mut()
+                        .ok_or_else(|| anyhow!("samples of an unattached channel"))?;
                     let tick = read_uint(&data, 0, 8).unwrap_or(0);
                     let time_ns = read_uint(&data, 8, 8).unwrap_or(0);
                     if c.cell_time {
@@ -412,7 +471,8 @@ fn write(opts: &RecordOptions, rx: &mpsc::Receiver<Event>, shared: &Shared, stop
         }
         if let Some(w) = writer.as_mut() {
             if pending >= CHUNK_BYTES || (pending > 0 && last_flush.elapsed() >= FLUSH_EVERY) {
-                w.flush().with_context(|| format!("writing {}", opts.out.display()))?;
+                w.flush()
+                    .with_context(|| format!("writing {}", opts.out.display()))?;
                 pending = 0;
                 last_flush = Instant::now();
             }
@@ -422,7 +482,10 @@ fn write(opts: &RecordOptions, rx: &mpsc::Receiver<Event>, shared: &Shared, stop
         }
     }
     let Some(mut w) = writer else {
-        bail!("stopped before any channel of domain '{}' was live: no file written", opts.domain)
+        bail!(
+            "stopped before any channel of domain '{}' was live: no file written",
+            opts.domain
+        )
     };
     if let Some(s) = started {
         progress.tick(&chans, s, true);
@@ -449,21 +512,40 @@ fn write(opts: &RecordOptions, rx: &mpsc::Receiver<Event>, shared: &Shared, stop
     meta.insert("seconds".to_string(), format!("{seconds:.3}"));
     meta.insert("dropped_in_memory".to_string(), dropped.to_string());
     meta.insert("channels".to_string(), serde_json::to_string(&stats)?);
-    w.write_metadata(&Metadata { name: "cell-logger".into(), metadata: meta })?;
-    w.finish().with_context(|| format!("finishing {}", opts.out.display()))?;
+    w.write_metadata(&Metadata {
+        name: "cell-logger".into(),
+        metadata: meta,
+    })?;
+    w.finish()
+        .with_context(|| format!("finishing {}", opts.out.display()))?;
     let mut inner = w.into_inner();
-    inner.flush().with_context(|| format!("writing {}", opts.out.display()))?;
+    inner
+        .flush()
+        .with_context(|| format!("writing {}", opts.out.display()))?;
     drop(inner);
     let file_bytes = std::fs::metadata(&opts.out).map(|m| m.len()).unwrap_or(0);
-    Ok(RecordSummary { file: opts.out.clone(), file_bytes, seconds, channels: stats, dropped_in_memory: dropped })
+    Ok(RecordSummary {
+        file: opts.out.clone(),
+        file_bytes,
+        seconds,
+        channels: stats,
+        dropped_in_memory: dropped,
+    })
 }
 
 /// `cell-<domain>-<UTC date>-<time>.mcap` in the working directory.
 pub fn default_out(domain: &str) -> PathBuf {
-    let secs = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs());
+    let secs = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_secs());
     let (y, mo, d) = civil_from_days((secs / 86_400) as i64);
     let s = secs % 86_400;
-    PathBuf::from(format!("{domain}-{y:04}{mo:02}{d:02}-{:02}{:02}{:02}.mcap", s / 3600, s / 60 % 60, s % 60))
+    PathBuf::from(format!(
+        "{domain}-{y:04}{mo:02}{d:02}-{:02}{:02}{:02}.mcap",
+        s / 3600,
+        s / 60 % 60,
+        s % 60
+    ))
 }
 
 /// Gregorian date of a day count since 1970-01-01 (H. Hinnant's algorithm).

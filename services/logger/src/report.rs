@@ -42,7 +42,12 @@ pub struct Thin<T> {
 
 impl<T: Copy> Thin<T> {
     pub fn new(cap: usize) -> Self {
-        Thin { cap: cap.max(1), stride: 1, n: 0, v: Vec::new() }
+        Thin {
+            cap: cap.max(1),
+            stride: 1,
+            n: 0,
+            v: Vec::new(),
+        }
     }
     pub fn push(&mut self, x: T) {
         if self.n.is_multiple_of(self.stride) {
@@ -112,7 +117,8 @@ fn decode_block(data: &[u8]) -> Option<TelemetryBlock> {
 /// `period_hist.png` there (their paths are listed under `plots`).
 pub fn report(file: &Path, out_dir: Option<&Path>) -> Result<Value> {
     let buf = load(file)?;
-    let contract: BTreeMap<&str, channels::ChannelInfo> = channels::all().into_iter().map(|c| (c.name, c)).collect();
+    let contract: BTreeMap<&str, channels::ChannelInfo> =
+        channels::all().into_iter().map(|c| (c.name, c)).collect();
     let mut schemas = Schemas::default();
     let mut per_channel: BTreeMap<String, (u64, u64, Option<GapCounter>)> = BTreeMap::new();
     let mut segments: Vec<Segment> = Vec::new();
@@ -143,7 +149,12 @@ pub fn report(file: &Path, out_dir: Option<&Path>) -> Result<Value> {
             check_layout(s)?;
         }
         let Some(b) = decode_block(&m.data) else {
-            bail!("a {} message has {} bytes, not {}", topic, m.data.len(), core::mem::size_of::<TelemetryBlock>());
+            bail!(
+                "a {} message has {} bytes, not {}",
+                topic,
+                m.data.len(),
+                core::mem::size_of::<TelemetryBlock>()
+            );
         };
         blocks += 1;
         for s in &b.samples[..(b.count as usize).min(TELEMETRY_BLOCK)] {
@@ -151,7 +162,9 @@ pub fn report(file: &Path, out_dir: Option<&Path>) -> Result<Value> {
             let t = s.time_ns as f64 * 1e-9;
             first_s = first_s.min(t);
             last_s = last_s.max(t);
-            let same = segments.last().is_some_and(|g| g.law == s.law && g.job_id == s.job_id);
+            let same = segments
+                .last()
+                .is_some_and(|g| g.law == s.law && g.job_id == s.job_id);
             if !same {
                 segments.push(Segment {
                     law: s.law,
@@ -185,6 +198,18 @@ pub fn report(file: &Path, out_dir: Option<&Path>) -> Result<Value> {
         Ok(())
     })?;
 
+    // Channels that carried no message are still listed (from the summary).
+    if let Ok(Some(summary)) = mcap::Summary::read(&buf) {
+        for c in summary.channels.values() {
+            per_channel.entry(c.topic.clone()).or_insert_with(|| {
+                (
+                    0,
+                    0,
+                    contract.get(c.topic.as_str()).map(GapCounter::for_channel),
+                )
+            });
+        }
+    }
     // The logger's own counts (written when it finished) know about overflows;
     // a file cut short has only the recount from ticks.
     let logged: BTreeMap<String, Value> = info
@@ -216,7 +241,9 @@ pub fn report(file: &Path, out_dir: Option<&Path>) -> Result<Value> {
             })
         })
         .collect();
-    let tm_gaps = per_channel.get(channels::TELEMETRY.name).and_then(|c| c.2.as_ref());
+    let tm_gaps = per_channel
+        .get(channels::TELEMETRY.name)
+        .and_then(|c| c.2.as_ref());
     let telemetry = (blocks > 0).then(|| {
         json!({
             "blocks": blocks,
@@ -281,29 +308,69 @@ pub fn report(file: &Path, out_dir: Option<&Path>) -> Result<Value> {
                 Ok(()) => plots_written.push(dir.join(name).display().to_string()),
                 Err(e) => plot_errors.push(format!("{name}: {e:#}")),
             };
-            let title = file.file_name().map_or(String::new(), |f| f.to_string_lossy().into_owned());
+            let title = file
+                .file_name()
+                .map_or(String::new(), |f| f.to_string_lossy().into_owned());
             let labels: Vec<String> = segments.iter().map(Segment::label).collect();
             // At most 7 runs besides the reference: more would not be readable.
             let mut paths: Vec<(&str, &[[f64; 3]])> = vec![("reference", reference.v.as_slice())];
-            paths.extend(segments.iter().zip(&labels).take(7).map(|(g, l)| (l.as_str(), g.path.v.as_slice())));
-            try_plot("path_3d.png", plots::path_3d(&dir.join("path_3d.png"), &format!("path against reference: {title}"), &paths));
+            paths.extend(
+                segments
+                    .iter()
+                    .zip(&labels)
+                    .take(7)
+                    .map(|(g, l)| (l.as_str(), g.path.v.as_slice())),
+            );
+            try_plot(
+                "path_3d.png",
+                plots::path_3d(
+                    &dir.join("path_3d.png"),
+                    &format!("path against reference: {title}"),
+                    &paths,
+                ),
+            );
             let errs: Vec<(&str, &[f64], &[f64])> = segments
                 .iter()
                 .zip(&labels)
                 .filter(|(g, _)| !g.e_m.is_empty())
                 .map(|(g, l)| (l.as_str(), g.t_s.as_slice(), g.e_m.as_slice()))
                 .collect();
-            try_plot("contour_error.png", plots::error_vs_time(&dir.join("contour_error.png"), &format!("contour error: {title}"), &errs));
+            try_plot(
+                "contour_error.png",
+                plots::error_vs_time(
+                    &dir.join("contour_error.png"),
+                    &format!("contour error: {title}"),
+                    &errs,
+                ),
+            );
             let t: Vec<f64> = currents.v.iter().map(|c| c.0).collect();
-            let iq: Vec<Vec<f64>> = (0..3).map(|j| currents.v.iter().map(|c| c.1[j]).collect()).collect();
+            let iq: Vec<Vec<f64>> = (0..3)
+                .map(|j| currents.v.iter().map(|c| c.1[j]).collect())
+                .collect();
             let names = ["iq_a[0]", "iq_a[1]", "iq_a[2]"];
-            let series: Vec<(&str, &[f64], &[f64])> = (0..3).map(|j| (names[j], t.as_slice(), iq[j].as_slice())).collect();
+            let series: Vec<(&str, &[f64], &[f64])> = (0..3)
+                .map(|j| (names[j], t.as_slice(), iq[j].as_slice()))
+                .collect();
             try_plot(
                 "currents.png",
-                plots::lines_vs_time(&dir.join("currents.png"), &format!("commanded joint currents: {title}"), "iq [A]", &series),
+                plots::lines_vs_time(
+                    &dir.join("currents.png"),
+                    &format!("commanded joint currents: {title}"),
+                    "iq [A]",
+                    &series,
+                ),
             );
             let us: Vec<f64> = period.iter().map(|p| *p as f64 * 1e-3).collect();
-            try_plot("period_hist.png", plots::histogram(&dir.join("period_hist.png"), &format!("loop period: {title}"), "period [us]", &us, 100));
+            try_plot(
+                "period_hist.png",
+                plots::histogram(
+                    &dir.join("period_hist.png"),
+                    &format!("loop period: {title}"),
+                    "period [us]",
+                    &us,
+                    100,
+                ),
+            );
         }
     }
 
@@ -354,7 +421,10 @@ mod tests {
     fn timing_summary() {
         let mut v: Vec<u32> = (1..=100).collect();
         let s = summary(&mut v);
-        assert_eq!((s["mean"].as_f64(), s["p99"].as_u64(), s["max"].as_u64()), (Some(50.5), Some(99), Some(100)));
+        assert_eq!(
+            (s["mean"].as_f64(), s["p99"].as_u64(), s["max"].as_u64()),
+            (Some(50.5), Some(99), Some(100))
+        );
         assert_eq!(summary(&mut []), Value::Null);
     }
 }

@@ -10,7 +10,9 @@
 
 use crate::taps::logger_node;
 use anyhow::{anyhow, Result};
-use cell_shared::channels::{self, law, tm_flags, ControllerStatus, HalRequest, HalStatus, ReferenceBlock};
+use cell_shared::channels::{
+    self, law, tm_flags, ControllerStatus, HalRequest, HalStatus, ReferenceBlock,
+};
 use cell_shared::channels::{ControllerRequest, SupervisorState, TelemetryBlock, TELEMETRY_BLOCK};
 use cell_shared::ipc::{self, CellNode, Pub};
 use cell_shared::rt;
@@ -71,12 +73,17 @@ impl Published {
 struct Lcg(u64);
 impl Lcg {
     fn next(&mut self) -> f64 {
-        self.0 = self.0.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        self.0 = self
+            .0
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
         (self.0 >> 11) as f64 / (1u64 << 52) as f64 - 1.0
     }
 }
 
-fn has_subscriber<T: cell_shared::schema::Payload + std::fmt::Debug + iceoryx2::prelude::ZeroCopySend>(
+fn has_subscriber<
+    T: cell_shared::schema::Payload + std::fmt::Debug + iceoryx2::prelude::ZeroCopySend,
+>(
     node: &CellNode,
     spec: &channels::Spec<T>,
 ) -> bool {
@@ -100,9 +107,11 @@ pub fn publish(opts: &SynthOptions, stop: &AtomicBool) -> Result<Published> {
     let node = logger_node(&opts.domain, "synthetic-cell")?;
     let e = |e: ipc::IpcError| anyhow!("{e}");
     let telemetry: Pub<TelemetryBlock> = ipc::publisher(&node, &channels::TELEMETRY).map_err(e)?;
-    let ctl: Pub<ControllerStatus> = ipc::publisher(&node, &channels::CONTROLLER_STATUS).map_err(e)?;
+    let ctl: Pub<ControllerStatus> =
+        ipc::publisher(&node, &channels::CONTROLLER_STATUS).map_err(e)?;
     let hal: Pub<HalStatus> = ipc::publisher(&node, &channels::HAL_STATUS).map_err(e)?;
-    let sup: Pub<SupervisorState> = ipc::publisher(&node, &channels::SUPERVISOR_STATE).map_err(e)?;
+    let sup: Pub<SupervisorState> =
+        ipc::publisher(&node, &channels::SUPERVISOR_STATE).map_err(e)?;
     let mut late: Option<(Pub<ReferenceBlock>, Pub<HalRequest>, Pub<ControllerRequest>)> = None;
     let mut gates: Vec<Gate> = (0..7).map(|_| Gate { ready: false }).collect();
     let wait = opts.wait_for_subscribers;
@@ -120,7 +129,9 @@ pub fn publish(opts: &SynthOptions, stop: &AtomicBool) -> Result<Published> {
     loop {
         if stop.load(Ordering::Relaxed)
             || opts.blocks.is_some_and(|n| p.telemetry_blocks >= n)
-            || opts.seconds.is_some_and(|s| (rt::now_ns() - start) as f64 * 1e-9 >= s)
+            || opts
+                .seconds
+                .is_some_and(|s| (rt::now_ns() - start) as f64 * 1e-9 >= s)
         {
             return Ok(p);
         }
@@ -133,7 +144,14 @@ pub fn publish(opts: &SynthOptions, stop: &AtomicBool) -> Result<Published> {
                 ipc::publisher(&node, &channels::CONTROLLER_REQUEST).map_err(e)?,
             ));
         }
-        let law_now = if opts.switch_at_block.is_some_and(|s| p.telemetry_blocks >= s) { law::CC } else { law::IJC };
+        let law_now = if opts
+            .switch_at_block
+            .is_some_and(|s| p.telemetry_blocks >= s)
+        {
+            law::CC
+        } else {
+            law::IJC
+        };
 
         if gates[0].open(wait, || has_subscriber(&node, &channels::TELEMETRY)) {
             block.tick = tick;
@@ -157,9 +175,15 @@ pub fn publish(opts: &SynthOptions, stop: &AtomicBool) -> Result<Published> {
                 }
                 s.x_ref_m = [r * a.cos(), r * a.sin(), -0.25];
                 // A contour error that decays from 100 um to a 5 um ripple.
-                let e = 100e-6 * (-t / 0.05).exp() + 5e-6 * (1.0 + 0.3 * (40.0 * a).sin()) + 0.2e-6 * noise.next();
+                let e = 100e-6 * (-t / 0.05).exp()
+                    + 5e-6 * (1.0 + 0.3 * (40.0 * a).sin())
+                    + 0.2e-6 * noise.next();
                 s.contour_error_m = e.abs();
-                s.x_m = [(r + e) * a.cos(), (r + e) * a.sin(), -0.25 + 0.5e-6 * noise.next()];
+                s.x_m = [
+                    (r + e) * a.cos(),
+                    (r + e) * a.sin(),
+                    -0.25 + 0.5e-6 * noise.next(),
+                ];
                 for j in 0..3 {
                     let ph = j as f64 * 2.1;
                     s.q_rad[j] = 0.4 + 0.1 * (a + ph).sin();
@@ -174,13 +198,17 @@ pub fn publish(opts: &SynthOptions, stop: &AtomicBool) -> Result<Published> {
                     s.period_ns = 120_000;
                 }
             }
-            telemetry.send_copy(block).map_err(|e| anyhow!("send telemetry: {e:?}"))?;
+            telemetry
+                .send_copy(block)
+                .map_err(|e| anyhow!("send telemetry: {e:?}"))?;
             tick += TELEMETRY_BLOCK as u64;
             p.telemetry_blocks += 1;
             p.telemetry_ticks += TELEMETRY_BLOCK as u64;
         }
         let now_tick = tick;
-        if k.is_multiple_of(5) && gates[1].open(wait, || has_subscriber(&node, &channels::CONTROLLER_STATUS)) {
+        if k.is_multiple_of(5)
+            && gates[1].open(wait, || has_subscriber(&node, &channels::CONTROLLER_STATUS))
+        {
             let s = ControllerStatus {
                 tick: now_tick,
                 time_ns: now_tick * TICK_NS,
@@ -190,10 +218,13 @@ pub fn publish(opts: &SynthOptions, stop: &AtomicBool) -> Result<Published> {
                 state: channels::ctl_state::RUNNING,
                 ..Default::default()
             };
-            ctl.send_copy(s).map_err(|e| anyhow!("send status: {e:?}"))?;
+            ctl.send_copy(s)
+                .map_err(|e| anyhow!("send status: {e:?}"))?;
             p.controller_status += 1;
         }
-        if k.is_multiple_of(5) && gates[2].open(wait, || has_subscriber(&node, &channels::HAL_STATUS)) {
+        if k.is_multiple_of(5)
+            && gates[2].open(wait, || has_subscriber(&node, &channels::HAL_STATUS))
+        {
             let s = HalStatus {
                 tick: now_tick,
                 time_ns: now_tick * TICK_NS,
@@ -203,11 +234,22 @@ pub fn publish(opts: &SynthOptions, stop: &AtomicBool) -> Result<Published> {
                 current_a: [noise.next(), noise.next(), noise.next()],
                 ..Default::default()
             };
-            hal.send_copy(s).map_err(|e| anyhow!("send status: {e:?}"))?;
+            hal.send_copy(s)
+                .map_err(|e| anyhow!("send status: {e:?}"))?;
             p.hal_status += 1;
         }
-        if k.is_multiple_of(50) && gates[3].open(wait, || has_subscriber(&node, &channels::SUPERVISOR_STATE)) {
-            let s = SupervisorState { tick: now_tick, time_ns: now_tick * TICK_NS, wall_ns: wall, pid, state: 2, job_id: 1, ..Default::default() };
+        if k.is_multiple_of(50)
+            && gates[3].open(wait, || has_subscriber(&node, &channels::SUPERVISOR_STATE))
+        {
+            let s = SupervisorState {
+                tick: now_tick,
+                time_ns: now_tick * TICK_NS,
+                wall_ns: wall,
+                pid,
+                state: 2,
+                job_id: 1,
+                ..Default::default()
+            };
             sup.send_copy(s).map_err(|e| anyhow!("send state: {e:?}"))?;
             p.supervisor_state += 1;
         }
@@ -224,11 +266,17 @@ pub fn publish(opts: &SynthOptions, stop: &AtomicBool) -> Result<Published> {
                     let t = (ref_index + i as u64) as f64 * TICK_NS as f64 * 1e-9;
                     s.index = ref_index + i as u64;
                     s.time_ns = s.index * TICK_NS;
-                    s.x_m = [0.02 * (t * std::f64::consts::PI).cos(), 0.02 * (t * std::f64::consts::PI).sin(), -0.25];
+                    s.x_m = [
+                        0.02 * (t * std::f64::consts::PI).cos(),
+                        0.02 * (t * std::f64::consts::PI).sin(),
+                        -0.25,
+                    ];
                     s.flags = channels::ref_flags::CONTOUR;
                     s.segment = channels::segment::FEED;
                 }
-                reference.send_copy(rblock).map_err(|e| anyhow!("send reference: {e:?}"))?;
+                reference
+                    .send_copy(rblock)
+                    .map_err(|e| anyhow!("send reference: {e:?}"))?;
                 ref_index += 64;
                 p.reference_blocks += 1;
             }
@@ -236,13 +284,24 @@ pub fn publish(opts: &SynthOptions, stop: &AtomicBool) -> Result<Published> {
                 seq += 1;
                 if (k / 500).is_multiple_of(2) {
                     if gates[5].open(wait, || has_subscriber(&node, &channels::HAL_REQUEST)) {
-                        hal_req.send_copy(HalRequest { seq, kind: channels::hal_req::ENABLE, ..Default::default() })
+                        hal_req
+                            .send_copy(HalRequest {
+                                seq,
+                                kind: channels::hal_req::ENABLE,
+                                ..Default::default()
+                            })
                             .map_err(|e| anyhow!("send request: {e:?}"))?;
                         p.hal_requests += 1;
                     }
-                } else if gates[6].open(wait, || has_subscriber(&node, &channels::CONTROLLER_REQUEST)) {
+                } else if gates[6].open(wait, || {
+                    has_subscriber(&node, &channels::CONTROLLER_REQUEST)
+                }) {
                     ctl_req
-                        .send_copy(ControllerRequest { seq, kind: channels::ctl_req::RESYNC, ..Default::default() })
+                        .send_copy(ControllerRequest {
+                            seq,
+                            kind: channels::ctl_req::RESYNC,
+                            ..Default::default()
+                        })
                         .map_err(|e| anyhow!("send request: {e:?}"))?;
                     p.controller_requests += 1;
                 }
@@ -261,16 +320,25 @@ pub fn publish(opts: &SynthOptions, stop: &AtomicBool) -> Result<Published> {
 /// Removes a domain's iceoryx2 resources (what `scripts/down.sh` does for them).
 pub fn remove_domain(domain: &str) {
     let prefix = format!("{domain}_");
-    let mut dirs = vec![std::path::PathBuf::from("/dev/shm"), std::path::PathBuf::from("/tmp/iceoryx2")];
+    let mut dirs = vec![
+        std::path::PathBuf::from("/dev/shm"),
+        std::path::PathBuf::from("/tmp/iceoryx2"),
+    ];
     if let Ok(rd) = std::fs::read_dir("/tmp/iceoryx2") {
         dirs.extend(rd.flatten().map(|e| e.path()).filter(|p| p.is_dir()));
     }
     for d in dirs {
-        let Ok(rd) = std::fs::read_dir(&d) else { continue };
+        let Ok(rd) = std::fs::read_dir(&d) else {
+            continue;
+        };
         for e in rd.flatten() {
             if e.file_name().to_string_lossy().starts_with(&prefix) {
                 let p = e.path();
-                let _ = if p.is_dir() { std::fs::remove_dir_all(&p) } else { std::fs::remove_file(&p) };
+                let _ = if p.is_dir() {
+                    std::fs::remove_dir_all(&p)
+                } else {
+                    std::fs::remove_file(&p)
+                };
             }
         }
     }

@@ -51,12 +51,18 @@ impl<T: Payload + Debug + ZeroCopySend> Tap for Typed<T> {
 
     fn drain(&mut self, out: &mut dyn FnMut(&[u8])) -> Result<usize> {
         let mut n = 0;
-        while let Some(s) = self.sub.receive().map_err(|e| anyhow!("receiving on {}: {e:?}", self.info.name))? {
+        while let Some(s) = self
+            .sub
+            .receive()
+            .map_err(|e| anyhow!("receiving on {}: {e:?}", self.info.name))?
+        {
             let p: &T = s.payload();
             // SAFETY: payloads are #[repr(C)] plain data whose schema covers every
             // byte (explicit `_pad` fields, tested in cell-shared), so all
             // `size_of::<T>()` bytes are initialised; the slice lives as long as `s`.
-            let bytes = unsafe { core::slice::from_raw_parts(p as *const T as *const u8, core::mem::size_of::<T>()) };
+            let bytes = unsafe {
+                core::slice::from_raw_parts(p as *const T as *const u8, core::mem::size_of::<T>())
+            };
             out(bytes);
             n += 1;
         }
@@ -64,8 +70,12 @@ impl<T: Payload + Debug + ZeroCopySend> Tap for Typed<T> {
     }
 }
 
-fn open<T: Payload + Debug + ZeroCopySend>(node: &CellNode, spec: &Spec<T>) -> Result<Box<dyn Tap>> {
-    let name = ServiceName::new(spec.name).map_err(|e| anyhow!("service name {}: {e:?}", spec.name))?;
+fn open<T: Payload + Debug + ZeroCopySend>(
+    node: &CellNode,
+    spec: &Spec<T>,
+) -> Result<Box<dyn Tap>> {
+    let name =
+        ServiceName::new(spec.name).map_err(|e| anyhow!("service name {}: {e:?}", spec.name))?;
     let factory = node
         .service_builder(&name)
         .publish_subscribe::<T>()
@@ -77,7 +87,11 @@ fn open<T: Payload + Debug + ZeroCopySend>(node: &CellNode, spec: &Spec<T>) -> R
         .buffer_size(buffer)
         .create()
         .map_err(|e| anyhow!("subscribing to {}: {e:?}", spec.name))?;
-    Ok(Box::new(Typed { sub, info: spec.info(), buffer }))
+    Ok(Box::new(Typed {
+        sub,
+        info: spec.info(),
+        buffer,
+    }))
 }
 
 macro_rules! tap_table {
@@ -108,7 +122,10 @@ tap_table!(
 /// Every channel a logger may record: the contract less the loop channels (the
 /// operator RPC is not in `channels::all()`).
 pub fn recordable() -> Vec<ChannelInfo> {
-    channels::all().into_iter().filter(|c| !LOOP_CHANNELS.contains(&c.name)).collect()
+    channels::all()
+        .into_iter()
+        .filter(|c| !LOOP_CHANNELS.contains(&c.name))
+        .collect()
 }
 
 /// Resolves `--channels`: full names or unambiguous suffixes after a `/`
@@ -125,15 +142,20 @@ pub fn select(requested: &[String]) -> Result<Vec<ChannelInfo>> {
         if r.is_empty() {
             continue;
         }
-        if LOOP_CHANNELS.iter().any(|l| *l == r || l.ends_with(&format!("/{r}"))) {
+        if LOOP_CHANNELS
+            .iter()
+            .any(|l| *l == r || l.ends_with(&format!("/{r}")))
+        {
             bail!(
                 "channel '{r}' is published from the 20 kHz loop: subscribing would cost the loop a cycle; \
                  its content is in cell/controller/telemetry (valid channels: {})",
                 valid()
             );
         }
-        let hits: Vec<&ChannelInfo> =
-            all.iter().filter(|c| c.name == r || c.name.ends_with(&format!("/{r}"))).collect();
+        let hits: Vec<&ChannelInfo> = all
+            .iter()
+            .filter(|c| c.name == r || c.name.ends_with(&format!("/{r}")))
+            .collect();
         match hits.as_slice() {
             [one] => {
                 if !out.iter().any(|c| c.name == one.name) {
@@ -175,17 +197,35 @@ mod tests {
     #[test]
     fn the_table_covers_the_contract() {
         for c in channels::all() {
-            assert!(TABLE.contains(&c.name), "{} has no tap: add it to tap_table!", c.name);
+            assert!(
+                TABLE.contains(&c.name),
+                "{} has no tap: add it to tap_table!",
+                c.name
+            );
         }
     }
 
     #[test]
     fn selection_by_name_and_suffix() {
         let names = |v: Vec<ChannelInfo>| v.iter().map(|c| c.name).collect::<Vec<_>>();
-        assert_eq!(names(select(&["telemetry".into()]).unwrap()), ["cell/controller/telemetry"]);
         assert_eq!(
-            names(select(&["cell/hal/status".into(), "controller/status".into(), "telemetry".into()]).unwrap()),
-            ["cell/hal/status", "cell/controller/status", "cell/controller/telemetry"]
+            names(select(&["telemetry".into()]).unwrap()),
+            ["cell/controller/telemetry"]
+        );
+        assert_eq!(
+            names(
+                select(&[
+                    "cell/hal/status".into(),
+                    "controller/status".into(),
+                    "telemetry".into()
+                ])
+                .unwrap()
+            ),
+            [
+                "cell/hal/status",
+                "cell/controller/status",
+                "cell/controller/telemetry"
+            ]
         );
         let all = select(&[]).unwrap();
         assert_eq!(all.len(), channels::all().len() - 2);
@@ -195,10 +235,19 @@ mod tests {
     #[test]
     fn bad_selections_say_why() {
         let e = select(&["nope".into()]).err().expect("refused").to_string();
-        assert!(e.contains("unknown channel 'nope'") && e.contains("cell/controller/telemetry"), "{e}");
-        let e = select(&["status".into()]).err().expect("refused").to_string();
+        assert!(
+            e.contains("unknown channel 'nope'") && e.contains("cell/controller/telemetry"),
+            "{e}"
+        );
+        let e = select(&["status".into()])
+            .err()
+            .expect("refused")
+            .to_string();
         assert!(e.contains("ambiguous"), "{e}");
-        let e = select(&["feedback".into()]).err().expect("refused").to_string();
+        let e = select(&["feedback".into()])
+            .err()
+            .expect("refused")
+            .to_string();
         assert!(e.contains("20 kHz loop"), "{e}");
     }
 }

@@ -21,7 +21,8 @@ use std::time::{Duration, Instant};
 struct Lock(#[allow(dead_code)] File);
 
 fn lock() -> Lock {
-    let f = File::create(std::env::temp_dir().join("microfactory-cell-tests.lock")).expect("lock file");
+    let f =
+        File::create(std::env::temp_dir().join("microfactory-cell-tests.lock")).expect("lock file");
     // SAFETY: flock on a valid descriptor; blocks until the other test's cell is gone.
     unsafe { libc::flock(std::os::fd::AsRawFd::as_raw_fd(&f), libc::LOCK_EX) };
     Lock(f)
@@ -88,11 +89,19 @@ fn finish(c: Child, timeout: Duration) -> Output {
     c.wait_with_output().unwrap()
 }
 
-fn publisher(d: &Domain, opts: SynthOptions) -> (Arc<AtomicBool>, std::thread::JoinHandle<Published>) {
+fn publisher(
+    d: &Domain,
+    opts: SynthOptions,
+) -> (Arc<AtomicBool>, std::thread::JoinHandle<Published>) {
     let _ = d;
     let stop = Arc::new(AtomicBool::new(false));
     let s = stop.clone();
-    (stop, std::thread::spawn(move || synthetic::publish(&opts, &s).expect("synthetic cell publishes")))
+    (
+        stop,
+        std::thread::spawn(move || {
+            synthetic::publish(&opts, &s).expect("synthetic cell publishes")
+        }),
+    )
 }
 
 #[test]
@@ -102,7 +111,17 @@ fn records_every_sample_and_reads_back() {
     let out = d.dir.join("rec.mcap");
     // The logger first: it must wait for the cell, and pick up the reference
     // and request channels that appear a second later still.
-    let child = logger(&d, &["--out", out.to_str().unwrap(), "--duration", "60", "--wait", "10"]);
+    let child = logger(
+        &d,
+        &[
+            "--out",
+            out.to_str().unwrap(),
+            "--duration",
+            "60",
+            "--wait",
+            "10",
+        ],
+    );
     std::thread::sleep(Duration::from_millis(500));
     let (stop, pubh) = publisher(
         &d,
@@ -121,37 +140,82 @@ fn records_every_sample_and_reads_back() {
     let o = finish(child, Duration::from_secs(20));
     stop.store(true, Ordering::Relaxed);
     let stdout = String::from_utf8_lossy(&o.stdout);
-    assert!(o.status.success(), "cell-logger failed: {}\n{stdout}", String::from_utf8_lossy(&o.stderr));
+    assert!(
+        o.status.success(),
+        "cell-logger failed: {}\n{stdout}",
+        String::from_utf8_lossy(&o.stderr)
+    );
     // Not a terminal: no progress line.
-    assert!(!String::from_utf8_lossy(&o.stderr).contains("samples"), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(
+        !String::from_utf8_lossy(&o.stderr).contains("samples"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
     assert_eq!(published.telemetry_blocks, 3_000);
-    assert!(published.reference_blocks > 100 && published.hal_requests + published.controller_requests >= 1, "{published:?}");
+    assert!(
+        published.reference_blocks > 100
+            && published.hal_requests + published.controller_requests >= 1,
+        "{published:?}"
+    );
 
     // The summary lines: one per channel, nothing lost.
     for (name, n) in published.by_channel() {
-        let line = stdout.lines().find(|l| l.starts_with(name)).unwrap_or_else(|| panic!("no line for {name}:\n{stdout}"));
-        assert!(line.contains(&format!("samples={n} ")), "{line} (published {n})");
+        let line = stdout
+            .lines()
+            .find(|l| l.starts_with(name))
+            .unwrap_or_else(|| panic!("no line for {name}:\n{stdout}"));
+        assert!(
+            line.contains(&format!("samples={n} ")),
+            "{line} (published {n})"
+        );
         assert!(line.contains("lost=0 "), "{line}");
     }
 
     // The file, with the mcap crate and no code of ours.
     let buf = std::fs::read(&out).unwrap();
-    let summary = mcap::Summary::read(&buf).unwrap().expect("finished file has a summary");
-    let topics: BTreeMap<String, u16> = summary.channels.values().map(|c| (c.topic.clone(), c.id)).collect();
+    let summary = mcap::Summary::read(&buf)
+        .unwrap()
+        .expect("finished file has a summary");
+    let topics: BTreeMap<String, u16> = summary
+        .channels
+        .values()
+        .map(|c| (c.topic.clone(), c.id))
+        .collect();
     let mut expected: Vec<&str> = taps::recordable().iter().map(|c| c.name).collect();
     expected.sort();
-    assert_eq!(topics.keys().map(String::as_str).collect::<Vec<_>>(), expected);
+    assert_eq!(
+        topics.keys().map(String::as_str).collect::<Vec<_>>(),
+        expected
+    );
     let stats = summary.stats.as_ref().expect("statistics");
     for (name, n) in published.by_channel() {
-        assert_eq!(stats.channel_message_counts.get(&topics[name]).copied().unwrap_or(0), n, "{name}");
+        assert_eq!(
+            stats
+                .channel_message_counts
+                .get(&topics[name])
+                .copied()
+                .unwrap_or(0),
+            n,
+            "{name}"
+        );
     }
     for c in summary.channels.values() {
         let schema = c.schema.as_ref().expect("every channel has a schema");
-        assert_eq!((schema.encoding.as_str(), c.message_encoding.as_str()), (ENCODING, ENCODING));
+        assert_eq!(
+            (schema.encoding.as_str(), c.message_encoding.as_str()),
+            (ENCODING, ENCODING)
+        );
         let s = CtypesSchema::parse(&schema.data).unwrap();
-        let info = channels::all().into_iter().find(|i| i.name == c.topic).unwrap();
+        let info = channels::all()
+            .into_iter()
+            .find(|i| i.name == c.topic)
+            .unwrap();
         assert_eq!((s.type_name.as_str(), s.size), (info.type_name, info.size));
-        assert_eq!(c.metadata["schema"].as_bytes(), &schema.data[..], "metadata carries the same schema");
+        assert_eq!(
+            c.metadata["schema"].as_bytes(),
+            &schema.data[..],
+            "metadata carries the same schema"
+        );
     }
     let mut next_tick = None;
     let tm = topics[channels::TELEMETRY.name];
@@ -180,28 +244,59 @@ fn records_every_sample_and_reads_back() {
     assert_eq!(r["telemetry"]["samples"], 60_000);
     assert_eq!(r["telemetry"]["lost_ticks"], 0);
     let seg = r["segments"].as_array().unwrap();
-    assert_eq!(seg.iter().map(|s| s["controller"].as_str().unwrap()).collect::<Vec<_>>(), ["ijc", "cc"], "{r:#}");
+    assert_eq!(
+        seg.iter()
+            .map(|s| s["controller"].as_str().unwrap())
+            .collect::<Vec<_>>(),
+        ["ijc", "cc"],
+        "{r:#}"
+    );
     assert_eq!(seg[0]["samples"], 20_000);
     for s in seg {
         let c = &s["contour"];
-        let (mean, max) = (c["mean_um"].as_f64().unwrap(), c["max_um"].as_f64().unwrap());
-        assert!(mean > 3.0 && mean < 8.0 && max >= mean && max < 10.0, "{s:#}");
+        let (mean, max) = (
+            c["mean_um"].as_f64().unwrap(),
+            c["max_um"].as_f64().unwrap(),
+        );
+        assert!(
+            mean > 3.0 && mean < 8.0 && max >= mean && max < 10.0,
+            "{s:#}"
+        );
     }
-    assert!(seg[0]["contour"]["convergence_s"].as_f64().unwrap() > 0.05, "the first segment starts with a decaying error");
+    assert!(
+        seg[0]["contour"]["convergence_s"].as_f64().unwrap() > 0.05,
+        "the first segment starts with a decaying error"
+    );
     let t = &r["timing"];
     assert_eq!(t["overruns"], published.overruns);
-    assert!((t["period_ns"]["mean"].as_f64().unwrap() - 50_000.0).abs() < 500.0, "{t:#}");
+    assert!(
+        (t["period_ns"]["mean"].as_f64().unwrap() - 50_000.0).abs() < 500.0,
+        "{t:#}"
+    );
     assert_eq!(t["period_ns"]["max"], 120_000);
-    assert!(r["channels"].as_array().unwrap().iter().all(|c| c["lost"] == 0 || c["lost"].is_null()), "{r:#}");
+    assert!(
+        r["channels"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .all(|c| c["lost"] == 0 || c["lost"].is_null()),
+        "{r:#}"
+    );
     assert_eq!(r["plots"].as_array().unwrap().len(), 4, "{r:#}");
     for p in r["plots"].as_array().unwrap() {
-        assert!(std::fs::metadata(p.as_str().unwrap()).unwrap().len() > 10_000, "{p}");
+        assert!(
+            std::fs::metadata(p.as_str().unwrap()).unwrap().len() > 10_000,
+            "{p}"
+        );
     }
 
     // CSV: one file per channel, one row per telemetry sample.
     let csv = cell_logger::export_csv(&out, &d.dir.join("csv")).unwrap();
     assert_eq!(csv.len(), expected.len());
-    let tm_csv = csv.iter().find(|p| p.ends_with("cell_controller_telemetry.csv")).unwrap();
+    let tm_csv = csv
+        .iter()
+        .find(|p| p.ends_with("cell_controller_telemetry.csv"))
+        .unwrap();
     let text = std::fs::read_to_string(tm_csv).unwrap();
     let mut lines = text.lines();
     let header: Vec<&str> = lines.next().unwrap().split(',').collect();
@@ -235,7 +330,15 @@ fn a_killed_logger_leaves_a_readable_file() {
         },
     );
     std::thread::sleep(Duration::from_millis(300));
-    let child = logger(&d, &["--out", out.to_str().unwrap(), "--channels", "telemetry,controller/status"]);
+    let child = logger(
+        &d,
+        &[
+            "--out",
+            out.to_str().unwrap(),
+            "--channels",
+            "telemetry,controller/status",
+        ],
+    );
     std::thread::sleep(Duration::from_millis(2_500));
     signal(&child, libc::SIGKILL);
     let _ = finish(child, Duration::from_secs(5));
@@ -243,10 +346,17 @@ fn a_killed_logger_leaves_a_readable_file() {
     let _ = pubh.join();
 
     let buf = std::fs::read(&out).unwrap();
-    assert!(mcap::Summary::read(&buf).map(|s| s.is_none()).unwrap_or(true), "a killed logger wrote no summary");
+    assert!(
+        mcap::Summary::read(&buf)
+            .map(|s| s.is_none())
+            .unwrap_or(true),
+        "a killed logger wrote no summary"
+    );
     let mut n = 0;
     let mut topics = std::collections::BTreeSet::new();
-    for m in mcap::MessageStream::new_with_options(&buf, mcap::read::Options::IgnoreEndMagic.into()).unwrap() {
+    for m in mcap::MessageStream::new_with_options(&buf, mcap::read::Options::IgnoreEndMagic.into())
+        .unwrap()
+    {
         let Ok(m) = m else { break };
         topics.insert(m.channel.topic.clone());
         n += 1;
@@ -255,7 +365,10 @@ fn a_killed_logger_leaves_a_readable_file() {
     assert!(n > 500, "only {n} messages readable");
     assert!(topics.contains(channels::TELEMETRY.name), "{topics:?}");
     let r = cell_logger::report(&out, None).unwrap();
-    assert!(r["telemetry"]["samples"].as_u64().unwrap() > 10_000, "{r:#}");
+    assert!(
+        r["telemetry"]["samples"].as_u64().unwrap() > 10_000,
+        "{r:#}"
+    );
     assert_eq!(r["telemetry"]["lost_ticks"], 0);
 }
 
@@ -263,19 +376,42 @@ fn a_killed_logger_leaves_a_readable_file() {
 fn no_cell_is_a_plain_error_naming_the_domain() {
     let d = Domain::new("n");
     let t0 = Instant::now();
-    let o = finish(logger(&d, &["--out", d.dir.join("x.mcap").to_str().unwrap(), "--wait", "0.5"]), Duration::from_secs(10));
+    let o = finish(
+        logger(
+            &d,
+            &[
+                "--out",
+                d.dir.join("x.mcap").to_str().unwrap(),
+                "--wait",
+                "0.5",
+            ],
+        ),
+        Duration::from_secs(10),
+    );
     let err = String::from_utf8_lossy(&o.stderr);
     assert_eq!(o.status.code(), Some(3), "{err}");
-    assert!(err.contains(&format!("no cell in domain '{}'", d.name)), "{err}");
+    assert!(
+        err.contains(&format!("no cell in domain '{}'", d.name)),
+        "{err}"
+    );
     assert!(t0.elapsed() < Duration::from_secs(5));
-    assert!(!d.dir.join("x.mcap").exists(), "no empty file is left behind");
+    assert!(
+        !d.dir.join("x.mcap").exists(),
+        "no empty file is left behind"
+    );
 }
 
 #[test]
 fn an_unknown_channel_lists_the_valid_ones() {
     let d = Domain::new("u");
-    let o = finish(logger(&d, &["--channels", "telemetry,bogus"]), Duration::from_secs(10));
+    let o = finish(
+        logger(&d, &["--channels", "telemetry,bogus"]),
+        Duration::from_secs(10),
+    );
     let err = String::from_utf8_lossy(&o.stderr);
     assert_eq!(o.status.code(), Some(1), "{err}");
-    assert!(err.contains("unknown channel 'bogus'") && err.contains("cell/controller/telemetry"), "{err}");
+    assert!(
+        err.contains("unknown channel 'bogus'") && err.contains("cell/controller/telemetry"),
+        "{err}"
+    );
 }

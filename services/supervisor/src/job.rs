@@ -19,6 +19,8 @@
 //!   with T' stretched (from `T_r`, by less than one step) so the leftover
 //!   below one step R is absorbed without a jump.
 //!
+//! - **HOLD** (offset start only, see below): at rest at the offset point.
+//!
 //! Position, velocity and acceleration are continuous across every boundary:
 //! `S` has zero first and second derivative at both ends, and the path
 //! segments share one speed profile `s(t)` with `v = s' T(s)`,
@@ -216,6 +218,8 @@ pub fn build_job_with_passes(
     let passes = passes.unwrap_or_else(|| trajectory::passes_for(path, step_m));
     let fine = trajectory::enhance(path, passes);
     let fine_points = fine.len();
+    // What enhance applied (it stops short of MAX_FINE_POINTS): N - 1 grew by 2^k.
+    let passes = ((fine_points - 1) / (path.len() - 1)).trailing_zeros();
     let curve =
         SampledPath::new(&fine, step_m).ok_or(JobError::TooFewPoints { count: distinct })?;
     drop(fine);
@@ -242,7 +246,33 @@ pub fn build_job_with_passes(
         });
     }
 
-    let mut tasks: Vec<ReferenceSample> = Vec::with_capacity(estimate as usize + 16);
+    // Approach target: the path start, or the offset point beside it.
+    let path_start = grid[0];
+    let target = if opts.offset_start {
+        path_start + offset_direction(&curve) * s.offset_start_m
+    } else {
+        path_start
+    };
+    let d = target - start_m;
+    let dist = d.norm();
+    let approach_ticks = if dist > 1e-12 {
+        (dist / (s.approach_speed_m_s * period_s)).ceil().max(1.0) as usize
+    } else {
+        0
+    };
+    // Ramp-out over what is left, D' in [V T_r / 2, V T_r / 2 + R): T' = 2 D' / V.
+    let out_from = feed_last as f64 * step_m;
+    let out_m = length_m - out_from;
+    let out_s = 2.0 * out_m / feed_m_s;
+    let out_ticks = ((out_s / period_s) - 1e-9).ceil().max(1.0) as usize;
+    // Exact size: approach, ramp-in or hold, feed, ramp-out.
+    let total = approach_ticks + ramp_ticks + (feed_last + 1 - feed_first) + out_ticks;
+    if total > MAX_JOB_SAMPLES {
+        return Err(JobError::TooLong {
+            samples: total as f64,
+        });
+    }
+    let mut tasks: Vec<ReferenceSample> = Vec::with_capacity(total);
     let mut segments: Vec<(u32, Range<usize>)> = Vec::new();
     let open =
         |tasks: &Vec<ReferenceSample>, kind: u32, segments: &mut Vec<(u32, Range<usize>)>| {
@@ -254,17 +284,8 @@ pub fn build_job_with_passes(
         }
     };
 
-    // Approach target: the path start, or the offset point beside it.
-    let path_start = grid[0];
-    let target = if opts.offset_start {
-        path_start + offset_direction(&curve) * s.offset_start_m
-    } else {
-        path_start
-    };
-    let d = target - start_m;
-    let dist = d.norm();
-    if dist > 1e-12 {
-        let ticks = (dist / (s.approach_speed_m_s * period_s)).ceil().max(1.0) as usize;
+    if approach_ticks > 0 {
+        let ticks = approach_ticks;
         let dur = ticks as f64 * period_s;
         open(&tasks, segment::APPROACH, &mut segments);
         for k in 0..ticks {
@@ -316,11 +337,6 @@ pub fn build_job_with_passes(
     let contour = contour_start..tasks.len();
     close(&tasks, &mut segments);
 
-    // Ramp-out over what is left, D' in [V T_r / 2, V T_r / 2 + R): T' = 2 D' / V.
-    let out_from = feed_last as f64 * step_m;
-    let out_m = length_m - out_from;
-    let out_s = 2.0 * out_m / feed_m_s;
-    let out_ticks = ((out_s / period_s) - 1e-9).ceil().max(1.0) as usize;
     let end = grid[grid.len() - 1];
     open(&tasks, segment::RAMP_OUT, &mut segments);
     for k in 1..=out_ticks {
@@ -341,11 +357,7 @@ pub fn build_job_with_passes(
     }
     close(&tasks, &mut segments);
 
-    if tasks.len() > MAX_JOB_SAMPLES {
-        return Err(JobError::TooLong {
-            samples: tasks.len() as f64,
-        });
-    }
+    debug_assert_eq!(tasks.len(), total);
     let mut samples = tasks;
     joint_references(delta, cfg, &mut samples, opts)?;
     let contour_m = samples[contour.clone()].iter().map(|s| s.x_m).collect();

@@ -97,6 +97,8 @@ struct Supervisor {
     requests_rejected: u64,
     last_state_pub: Instant,
     started: Instant,
+    /// An enable request the HAL has not acknowledged yet.
+    enabling: Option<(u64, Instant)>,
 }
 
 fn main() -> ExitCode {
@@ -143,6 +145,7 @@ fn run(args: Args) -> Result<()> {
         requests_rejected: 0,
         last_state_pub: Instant::now(),
         started: Instant::now(),
+        enabling: None,
     };
     while node.wait(CYCLE).is_ok() {
         sup.cycle();
@@ -163,7 +166,15 @@ impl Supervisor {
         let health = self.health();
         // At start the others may not have published yet: that is not a fault.
         let starting_up = (self.hal.is_none() || self.ctl.is_none()) && self.started.elapsed() < STARTUP_GRACE;
-        if !starting_up && self.machine.update(&health) {
+        // After an enable, the HAL's latched fault stays in its status until it
+        // has carried the request out.
+        if let Some((seq, since)) = self.enabling {
+            let done = self.hal.as_ref().is_some_and(|(h, _)| h.ack_seq >= seq);
+            if done || since.elapsed() > ACK_TIMEOUT {
+                self.enabling = None;
+            }
+        }
+        if !starting_up && self.enabling.is_none() && self.machine.update(&health) {
             tracing::warn!(reason = %self.machine.reason, "cell fault");
             self.fail_job(&format!("fault: {}", self.machine.reason));
         }
@@ -378,7 +389,8 @@ impl Supervisor {
             },
             Request::Enable => match self.machine.enable(&self.health()) {
                 Ok(()) => {
-                    self.hal_request(hal_req::ENABLE);
+                    let seq = self.hal_request(hal_req::ENABLE);
+                    self.enabling = Some((seq, Instant::now()));
                     self.controller_request(ctl_req::RESYNC, 0);
                     Response::Done("drives enabled; the controller holds the current position".into())
                 }

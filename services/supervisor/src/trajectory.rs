@@ -41,9 +41,13 @@
 //!    Then for any speed profile `s(t)` along the curve
 //!    `v = s' T`, `a = s'' T + s'^2 K`: at constant feed `|v|` is exactly the
 //!    feed and `a` is normal to `v`, and ramps use the same fields. The fit is
-//!    computed on every `stride`-th sample and interpolated linearly between
-//!    (the fields vary on a millimetre scale, the samples are micrometres
-//!    apart), which keeps a 200 000-sample job cheap.
+//!    computed on every `stride`-th sample (at most 8 fitted nodes each side)
+//!    and interpolated linearly between (the fields vary on a millimetre scale,
+//!    the samples are micrometres apart), which keeps a 200 000-sample job
+//!    cheap. Where the curve's curvature itself jumps (a straight side meeting
+//!    a corner arc) the fit spreads the jump over the window, 0.5 mm, instead
+//!    of stepping the acceleration; on a straight stretch `K` is zero and the
+//!    Frenet-Serret normal is undefined, which the contour controller handles.
 //!
 //! Generators for the shipped point sets and the default job ([`spiral`],
 //! [`figure_eight`], [`trefoil`], [`rounded_square`]) produce ordinary point

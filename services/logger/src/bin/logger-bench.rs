@@ -33,11 +33,20 @@ struct Args {
 }
 
 fn args() -> Result<Args> {
-    let mut a = Args { seconds: 60.0, keep: None };
+    let mut a = Args {
+        seconds: 60.0,
+        keep: None,
+    };
     let mut it = std::env::args().skip(1);
     while let Some(x) = it.next() {
         match x.as_str() {
-            "--seconds" => a.seconds = it.next().context("--seconds needs a value")?.parse().context("--seconds")?,
+            "--seconds" => {
+                a.seconds = it
+                    .next()
+                    .context("--seconds needs a value")?
+                    .parse()
+                    .context("--seconds")?
+            }
             "--keep" => a.keep = Some(it.next().context("--keep needs a directory")?.into()),
             "-h" | "--help" => {
                 println!("logger-bench [--seconds S (60)] [--keep DIR (keep the MCAP there)]");
@@ -67,7 +76,10 @@ fn proc_cpu(pid: u32) -> Option<(f64, char)> {
 }
 
 fn thread_cpu_s() -> f64 {
-    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
     // SAFETY: valid timespec pointer; the clock always exists on Linux.
     unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) };
     ts.tv_sec as f64 + ts.tv_nsec as f64 * 1e-9
@@ -112,11 +124,19 @@ fn baseline(domain: &str, stop: &AtomicBool) -> Result<Baseline> {
         }
         std::thread::sleep(POLL);
     }
-    Ok(Baseline { messages, lost_ticks: gaps.lost, cpu_s: thread_cpu_s() - cpu0, wall_s: t0.elapsed().as_secs_f64() })
+    Ok(Baseline {
+        messages,
+        lost_ticks: gaps.lost,
+        cpu_s: thread_cpu_s() - cpu0,
+        wall_s: t0.elapsed().as_secs_f64(),
+    })
 }
 
 fn field(line: &str, key: &str) -> Option<f64> {
-    line.split_whitespace().find_map(|w| w.strip_prefix(&format!("{key}=")).and_then(|v| v.parse().ok()))
+    line.split_whitespace().find_map(|w| {
+        w.strip_prefix(&format!("{key}="))
+            .and_then(|v| v.parse().ok())
+    })
 }
 
 fn main() {
@@ -133,11 +153,19 @@ fn main() {
 fn run() -> Result<bool> {
     let a = args()?;
     let domain = format!("lgb{}", std::process::id());
-    let exe = std::env::current_exe()?.parent().context("bench directory")?.join("cell-logger");
+    let exe = std::env::current_exe()?
+        .parent()
+        .context("bench directory")?
+        .join("cell-logger");
     if !exe.exists() {
-        bail!("{} not found: build it first (cargo build --release -p cell-logger)", exe.display());
+        bail!(
+            "{} not found: build it first (cargo build --release -p cell-logger)",
+            exe.display()
+        );
     }
-    let dir = a.keep.clone().unwrap_or_else(|| std::env::temp_dir().join(format!("logger-bench-{}", std::process::id())));
+    let dir = a.keep.clone().unwrap_or_else(|| {
+        std::env::temp_dir().join(format!("logger-bench-{}", std::process::id()))
+    });
     std::fs::create_dir_all(&dir)?;
     let out = dir.join("bench.mcap");
     let stop = Arc::new(AtomicBool::new(false));
@@ -161,10 +189,18 @@ fn run() -> Result<bool> {
             let (stop, domain) = (stop.clone(), domain.clone());
             std::thread::spawn(move || baseline(&domain, &stop))
         };
-        eprintln!("logger-bench: recording {} s of synthetic 20 kHz traffic in domain {domain}", a.seconds);
+        eprintln!(
+            "logger-bench: recording {} s of synthetic 20 kHz traffic in domain {domain}",
+            a.seconds
+        );
         let t0 = Instant::now();
         let child = Command::new(&exe)
-            .args(["--out", out.to_str().context("path")?, "--duration", &a.seconds.to_string()])
+            .args([
+                "--out",
+                out.to_str().context("path")?,
+                "--duration",
+                &a.seconds.to_string(),
+            ])
             .env("CELL_DOMAIN", &domain)
             .stdout(Stdio::piped())
             .stderr(Stdio::piped())
@@ -174,7 +210,9 @@ fn run() -> Result<bool> {
         // CPU after start-up (2 s in) to the end: the steady-state share.
         let mut at_2s: Option<(f64, Instant)> = None;
         let (cpu, t_end) = loop {
-            let Some((cpu, state)) = proc_cpu(pid) else { bail!("lost track of the logger (pid {pid})") };
+            let Some((cpu, state)) = proc_cpu(pid) else {
+                bail!("lost track of the logger (pid {pid})")
+            };
             if at_2s.is_none() && t0.elapsed() >= Duration::from_secs(2) {
                 at_2s = Some((cpu, Instant::now()));
             }
@@ -190,30 +228,81 @@ fn run() -> Result<bool> {
         let published = publisher.join().expect("publisher thread")?;
         let stdout = String::from_utf8_lossy(&output.stdout);
         if !output.status.success() {
-            bail!("cell-logger failed ({}): {}", output.status, String::from_utf8_lossy(&output.stderr));
+            bail!(
+                "cell-logger failed ({}): {}",
+                output.status,
+                String::from_utf8_lossy(&output.stderr)
+            );
         }
-        let total = stdout.lines().find(|l| l.starts_with("total")).context("no total line from cell-logger")?;
-        let tm = stdout.lines().find(|l| l.starts_with(cell_shared::channels::TELEMETRY.name)).unwrap_or("");
-        let (samples, lost) = (field(total, "samples").unwrap_or(0.0), field(total, "lost").unwrap_or(f64::NAN));
-        let (file_bytes, secs) = (field(total, "file_bytes").unwrap_or(0.0), field(total, "seconds").unwrap_or(a.seconds));
+        let total = stdout
+            .lines()
+            .find(|l| l.starts_with("total"))
+            .context("no total line from cell-logger")?;
+        let tm = stdout
+            .lines()
+            .find(|l| l.starts_with(cell_shared::channels::TELEMETRY.name))
+            .unwrap_or("");
+        let (samples, lost) = (
+            field(total, "samples").unwrap_or(0.0),
+            field(total, "lost").unwrap_or(f64::NAN),
+        );
+        let (file_bytes, secs) = (
+            field(total, "file_bytes").unwrap_or(0.0),
+            field(total, "seconds").unwrap_or(a.seconds),
+        );
         let share = cpu / wall;
-        let steady = at_2s.map(|(c, t)| (cpu - c) / t_end.duration_since(t).as_secs_f64().max(1e-3));
+        let steady =
+            at_2s.map(|(c, t)| (cpu - c) / t_end.duration_since(t).as_secs_f64().max(1e-3));
         let base_share = base.cpu_s / base.wall_s;
 
-        println!("logger-bench: {} s, synthetic cell at 20 kHz (all recordable channels)", a.seconds);
+        println!(
+            "logger-bench: {} s, synthetic cell at 20 kHz (all recordable channels)",
+            a.seconds
+        );
         println!("  published: {} telemetry blocks ({} ticks), {} reference blocks, {} status/state messages",
             published.telemetry_blocks, published.telemetry_ticks, published.reference_blocks,
             published.controller_status + published.hal_status + published.supervisor_state);
-        println!("  {:<34} {:>14} {:>16}", "", "cell-logger", "bare subscriber");
-        println!("  {:<34} {:>13.2}% {:>15.2}%", "CPU share of one core (whole run)", share * 100.0, base_share * 100.0);
+        println!(
+            "  {:<34} {:>14} {:>16}",
+            "", "cell-logger", "bare subscriber"
+        );
+        println!(
+            "  {:<34} {:>13.2}% {:>15.2}%",
+            "CPU share of one core (whole run)",
+            share * 100.0,
+            base_share * 100.0
+        );
         if let Some(s) = steady {
-            println!("  {:<34} {:>13.2}% {:>16}", "CPU share of one core (after 2 s)", s * 100.0, "");
+            println!(
+                "  {:<34} {:>13.2}% {:>16}",
+                "CPU share of one core (after 2 s)",
+                s * 100.0,
+                ""
+            );
         }
-        println!("  {:<34} {:>14} {:>16}", "samples (messages)", samples, base.messages);
-        println!("  {:<34} {:>14} {:>16}", "telemetry blocks", field(tm, "samples").unwrap_or(0.0), "");
+        println!(
+            "  {:<34} {:>14} {:>16}",
+            "samples (messages)", samples, base.messages
+        );
+        println!(
+            "  {:<34} {:>14} {:>16}",
+            "telemetry blocks",
+            field(tm, "samples").unwrap_or(0.0),
+            ""
+        );
         println!("  {:<34} {:>14} {:>16}", "lost", lost, base.lost_ticks);
-        println!("  {:<34} {:>11.1} MB {:>16}", "MCAP bytes per minute", file_bytes / secs * 60.0 / 1e6, "");
-        println!("  {:<34} {:>11.1} MB {:>16}", "payload bytes per minute", field(total, "bytes").unwrap_or(0.0) / secs * 60.0 / 1e6, "");
+        println!(
+            "  {:<34} {:>11.1} MB {:>16}",
+            "MCAP bytes per minute",
+            file_bytes / secs * 60.0 / 1e6,
+            ""
+        );
+        println!(
+            "  {:<34} {:>11.1} MB {:>16}",
+            "payload bytes per minute",
+            field(total, "bytes").unwrap_or(0.0) / secs * 60.0 / 1e6,
+            ""
+        );
         println!("  cell-logger's own figures:");
         for l in stdout.lines() {
             println!("    {l}");
