@@ -11,7 +11,10 @@ use std::sync::OnceLock;
 use std::time::{Duration, Instant};
 
 pub fn repo() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).parent().expect("tests/ sits in the repository").to_path_buf()
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .expect("tests/ sits in the repository")
+        .to_path_buf()
 }
 
 /// The release binaries, built once per test process (a no-op when up to date).
@@ -37,7 +40,8 @@ pub fn bin_dir() -> PathBuf {
 pub struct CellLock(#[allow(dead_code)] File);
 
 pub fn lock() -> CellLock {
-    let f = File::create(std::env::temp_dir().join("microfactory-cell-tests.lock")).expect("lock file");
+    let f =
+        File::create(std::env::temp_dir().join("microfactory-cell-tests.lock")).expect("lock file");
     // SAFETY: flock on a valid descriptor; blocks until the other test's cell is gone.
     unsafe { libc::flock(std::os::fd::AsRawFd::as_raw_fd(&f), libc::LOCK_EX) };
     CellLock(f)
@@ -61,7 +65,11 @@ pub struct Options {
 
 impl Default for Options {
     fn default() -> Self {
-        Options { clock: "--lockstep", controller: "ijc", config_edits: Vec::new() }
+        Options {
+            clock: "--lockstep",
+            controller: "ijc",
+            config_edits: Vec::new(),
+        }
     }
 }
 
@@ -73,7 +81,10 @@ impl Cell {
     pub fn start_with(name: &str, opts: Options) -> Cell {
         let lock = lock();
         let bin = bin_dir();
-        let domain = format!("t{}{}", std::process::id() % 100_000, name).chars().take(32).collect::<String>();
+        let domain = format!("t{}{}", std::process::id() % 100_000, name)
+            .chars()
+            .take(32)
+            .collect::<String>();
         let dir = std::env::temp_dir().join(format!("cell-test-{domain}"));
         let _ = std::fs::remove_dir_all(&dir);
         std::fs::create_dir_all(&dir).expect("test dir");
@@ -84,7 +95,13 @@ impl Cell {
         }
         let config = dir.join("cell.toml");
         std::fs::write(&config, text).expect("write config");
-        let mut cell = Cell { domain, dir, config, children: Vec::new(), _lock: lock };
+        let mut cell = Cell {
+            domain,
+            dir,
+            config,
+            children: Vec::new(),
+            _lock: lock,
+        };
         cell.down_resources();
         cell.spawn("cell-hal", &[opts.clock]);
         cell.spawn("cell-controller", &["--controller", opts.controller]);
@@ -147,8 +164,12 @@ impl Cell {
             String::from_utf8_lossy(&out.stderr),
             self.logs()
         );
-        serde_json::from_slice(&out.stdout)
-            .unwrap_or_else(|e| panic!("cellctl {args:?}: not JSON ({e}): {}", String::from_utf8_lossy(&out.stdout)))
+        serde_json::from_slice(&out.stdout).unwrap_or_else(|e| {
+            panic!(
+                "cellctl {args:?}: not JSON ({e}): {}",
+                String::from_utf8_lossy(&out.stdout)
+            )
+        })
     }
 
     pub fn logs(&self) -> String {
@@ -166,11 +187,18 @@ impl Cell {
             let out = self.cellctl(&["status", "--json"]);
             if out.status.success() {
                 let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap_or_default();
-                if v["hal"]["drives_enabled"] == true && v["processes"]["controller"] == true && v["tick"].as_u64() > Some(0) {
+                if v["hal"]["drives_enabled"] == true
+                    && v["processes"]["controller"] == true
+                    && v["tick"].as_u64() > Some(0)
+                {
                     return;
                 }
             }
-            assert!(t0.elapsed() < Duration::from_secs(30), "cell did not come up:\n{}", self.logs());
+            assert!(
+                t0.elapsed() < Duration::from_secs(30),
+                "cell did not come up:\n{}",
+                self.logs()
+            );
             std::thread::sleep(Duration::from_millis(100));
         }
     }

@@ -9,9 +9,9 @@
 //! that carries bincode-encoded messages (see `rpc.rs`).
 
 use crate::payload;
-use iceoryx2::prelude::ZeroCopySend;
 use crate::schema::{Field, Payload};
 use core::marker::PhantomData;
+use iceoryx2::prelude::ZeroCopySend;
 
 /// Samples per reference block: 3.2 ms of reference at 20 kHz.
 pub const REF_BLOCK: usize = 64;
@@ -55,7 +55,14 @@ impl<T: Payload> Spec<T> {
         subscribers: &'static str,
         qos: Qos,
     ) -> Self {
-        Self { name, rate, publisher, subscribers, qos, _payload: PhantomData }
+        Self {
+            name,
+            rate,
+            publisher,
+            subscribers,
+            qos,
+            _payload: PhantomData,
+        }
     }
 
     /// The type-erased description used by `cellctl schema`, the logger and docs.
@@ -88,9 +95,27 @@ pub struct ChannelInfo {
     pub fields: fn() -> Vec<Field>,
 }
 
-const RT: Qos = Qos { buffer: 4, history: 0, safe_overflow: true, max_publishers: 2, max_subscribers: 4 };
-const STATUS: Qos = Qos { buffer: 16, history: 1, safe_overflow: true, max_publishers: 2, max_subscribers: 16 };
-const REQUEST: Qos = Qos { buffer: 16, history: 0, safe_overflow: true, max_publishers: 4, max_subscribers: 4 };
+const RT: Qos = Qos {
+    buffer: 4,
+    history: 0,
+    safe_overflow: true,
+    max_publishers: 2,
+    max_subscribers: 4,
+};
+const STATUS: Qos = Qos {
+    buffer: 256,
+    history: 1,
+    safe_overflow: true,
+    max_publishers: 2,
+    max_subscribers: 16,
+};
+const REQUEST: Qos = Qos {
+    buffer: 16,
+    history: 0,
+    safe_overflow: true,
+    max_publishers: 4,
+    max_subscribers: 4,
+};
 
 pub const FEEDBACK: Spec<HalFeedback> = Spec::new(
     "cell/hal/feedback",
@@ -116,7 +141,7 @@ pub const REFERENCE: Spec<ReferenceBlock> = Spec::new(
         history: 0,
         safe_overflow: true,
         max_publishers: 4,
-        max_subscribers: 2,
+        max_subscribers: 8,
     },
 );
 pub const TELEMETRY: Spec<TelemetryBlock> = Spec::new(
@@ -124,7 +149,13 @@ pub const TELEMETRY: Spec<TelemetryBlock> = Spec::new(
     "1 kHz blocks of 20 ticks",
     "cell-controller (telemetry thread)",
     "cell-supervisor, cell-logger",
-    Qos { buffer: 4096, history: 0, safe_overflow: true, max_publishers: 2, max_subscribers: 16 },
+    Qos {
+        buffer: 4096,
+        history: 0,
+        safe_overflow: true,
+        max_publishers: 2,
+        max_subscribers: 16,
+    },
 );
 pub const CONTROLLER_STATUS: Spec<ControllerStatus> = Spec::new(
     "cell/controller/status",
@@ -577,11 +608,23 @@ mod tests {
     #[test]
     fn layouts_are_pinned() {
         // A layout change must be deliberate: it breaks every client in every language.
-        assert_eq!((size_of::<HalFeedback>(), align_of::<HalFeedback>()), (88, 8));
-        assert_eq!((size_of::<CurrentCommand>(), align_of::<CurrentCommand>()), (48, 8));
-        assert_eq!((size_of::<ReferenceSample>(), align_of::<ReferenceSample>()), (168, 8));
+        assert_eq!(
+            (size_of::<HalFeedback>(), align_of::<HalFeedback>()),
+            (88, 8)
+        );
+        assert_eq!(
+            (size_of::<CurrentCommand>(), align_of::<CurrentCommand>()),
+            (48, 8)
+        );
+        assert_eq!(
+            (size_of::<ReferenceSample>(), align_of::<ReferenceSample>()),
+            (168, 8)
+        );
         assert_eq!(size_of::<ReferenceBlock>(), 32 + REF_BLOCK * 168);
-        assert_eq!((size_of::<TelemetrySample>(), align_of::<TelemetrySample>()), (384, 8));
+        assert_eq!(
+            (size_of::<TelemetrySample>(), align_of::<TelemetrySample>()),
+            (384, 8)
+        );
         assert_eq!(size_of::<TelemetryBlock>(), 24 + TELEMETRY_BLOCK * 384);
         assert_eq!(size_of::<LoopStats>(), 72);
         assert_eq!(size_of::<ControllerStatus>(), 264);
@@ -596,7 +639,12 @@ mod tests {
         for c in all() {
             let f = (c.fields)();
             assert_eq!((f[0].name.as_str(), f[0].offset), ("tick", 0), "{}", c.name);
-            assert_eq!((f[1].name.as_str(), f[1].offset), ("time_ns", 8), "{}", c.name);
+            assert_eq!(
+                (f[1].name.as_str(), f[1].offset),
+                ("time_ns", 8),
+                "{}",
+                c.name
+            );
         }
     }
 
@@ -604,9 +652,15 @@ mod tests {
     fn schema_matches_offsets() {
         let f = HalFeedback::fields();
         let counts = f.iter().find(|x| x.name == "counts").unwrap();
-        assert_eq!((counts.offset, counts.count, counts.ty), (offset_of!(HalFeedback, counts), 3, "i64"));
+        assert_eq!(
+            (counts.offset, counts.count, counts.ty),
+            (offset_of!(HalFeedback, counts), 3, "i64")
+        );
         let block = TelemetryBlock::fields();
-        let last = block.iter().find(|x| x.name == "samples[19].contour_error_m").unwrap();
+        let last = block
+            .iter()
+            .find(|x| x.name == "samples[19].contour_error_m")
+            .unwrap();
         assert_eq!(
             last.offset,
             offset_of!(TelemetryBlock, samples)
@@ -628,7 +682,11 @@ mod tests {
             fields.sort_by_key(|f| f.offset);
             let mut end = 0;
             for f in &fields {
-                assert_eq!(f.offset, end, "{}: gap or overlap before {}", c.name, f.name);
+                assert_eq!(
+                    f.offset, end,
+                    "{}: gap or overlap before {}",
+                    c.name, f.name
+                );
                 end = f.offset + widths(f.ty) * f.count;
             }
             assert_eq!(end, c.size, "{}: schema does not cover the payload", c.name);

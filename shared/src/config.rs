@@ -247,18 +247,28 @@ pub struct SupervisorSection {
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
     #[error("cannot read config file {path}: {source}")]
-    Read { path: PathBuf, source: std::io::Error },
+    Read {
+        path: PathBuf,
+        source: std::io::Error,
+    },
     #[error("config file {path}: {message}")]
     Parse { path: PathBuf, message: String },
     #[error("config file {path}: key `{key}` = {value}: {problem}")]
-    Invalid { path: PathBuf, key: &'static str, value: String, problem: &'static str },
+    Invalid {
+        path: PathBuf,
+        key: &'static str,
+        value: String,
+        problem: &'static str,
+    },
 }
 
 impl CellConfig {
     /// Reads, parses and validates a config file.
     pub fn load(path: &Path) -> Result<Self, ConfigError> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|source| ConfigError::Read { path: path.to_owned(), source })?;
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+            path: path.to_owned(),
+            source,
+        })?;
         Self::parse(&text, path)
     }
 
@@ -301,16 +311,32 @@ impl CellConfig {
         c.finite("geometry.theta_min_rad", g.theta_min_rad)?;
         c.finite("geometry.theta_max_rad", g.theta_max_rad)?;
         if g.theta_min_rad >= g.theta_max_rad {
-            return c.fail("geometry.theta_max_rad", g.theta_max_rad, "must exceed theta_min_rad");
+            return c.fail(
+                "geometry.theta_max_rad",
+                g.theta_max_rad,
+                "must exceed theta_min_rad",
+            );
         }
-        if g.forearm_m <= g.upper_arm_m.min((g.base_radius_m - g.platform_radius_m).abs()) {
-            return c.fail("geometry.forearm_m", g.forearm_m, "too short for this base and arm");
+        if g.forearm_m
+            <= g.upper_arm_m
+                .min((g.base_radius_m - g.platform_radius_m).abs())
+        {
+            return c.fail(
+                "geometry.forearm_m",
+                g.forearm_m,
+                "too short for this base and arm",
+            );
         }
         let m = &self.masses;
         c.positive("masses.upper_arm_kg", m.upper_arm_kg)?;
         c.non_negative("masses.elbow_kg", m.elbow_kg)?;
         c.positive("masses.forearm_pair_kg", m.forearm_pair_kg)?;
-        c.range("masses.forearm_elbow_fraction", m.forearm_elbow_fraction, 0.0, 1.0)?;
+        c.range(
+            "masses.forearm_elbow_fraction",
+            m.forearm_elbow_fraction,
+            0.0,
+            1.0,
+        )?;
         c.positive("masses.plate_kg", m.plate_kg)?;
         c.non_negative("masses.payload_kg", m.payload_kg)?;
         c.range("masses.gravity_m_s2", m.gravity_m_s2, 0.0, 100.0)?;
@@ -319,25 +345,55 @@ impl CellConfig {
         c.positive("motor.rotor_inertia_kg_m2", mo.rotor_inertia_kg_m2)?;
         c.range("motor.gear_ratio", mo.gear_ratio, 1.0, 10_000.0)?;
         c.non_negative("motor.coulomb_friction_nm", mo.coulomb_friction_nm)?;
-        c.non_negative("motor.viscous_friction_nm_s_rad", mo.viscous_friction_nm_s_rad)?;
+        c.non_negative(
+            "motor.viscous_friction_nm_s_rad",
+            mo.viscous_friction_nm_s_rad,
+        )?;
         let d = &self.drive;
         c.positive("drive.current_time_constant_s", d.current_time_constant_s)?;
         c.positive("drive.peak_current_a", d.peak_current_a)?;
         c.positive("drive.continuous_current_a", d.continuous_current_a)?;
         if d.continuous_current_a > d.peak_current_a {
-            return c.fail("drive.continuous_current_a", d.continuous_current_a, "exceeds peak_current_a");
+            return c.fail(
+                "drive.continuous_current_a",
+                d.continuous_current_a,
+                "exceeds peak_current_a",
+            );
         }
         c.positive("drive.i2t_time_constant_s", d.i2t_time_constant_s)?;
-        c.range("drive.transport_delay_ticks", d.transport_delay_ticks as f64, 1.0, 16.0)?;
-        c.range("drive.command_timeout_ticks", d.command_timeout_ticks as f64, 1.0, 1e6)?;
-        c.range("drive.lockstep_timeout_ms", d.lockstep_timeout_ms as f64, 1.0, 600_000.0)?;
-        c.range("encoder.counts_per_rev", self.encoder.counts_per_rev as f64, 4.0, 1e9)?;
+        c.range(
+            "drive.transport_delay_ticks",
+            d.transport_delay_ticks as f64,
+            1.0,
+            16.0,
+        )?;
+        c.range(
+            "drive.command_timeout_ticks",
+            d.command_timeout_ticks as f64,
+            1.0,
+            1e6,
+        )?;
+        c.range(
+            "drive.lockstep_timeout_ms",
+            d.lockstep_timeout_ms as f64,
+            1.0,
+            600_000.0,
+        )?;
+        c.range(
+            "encoder.counts_per_rev",
+            self.encoder.counts_per_rev as f64,
+            4.0,
+            1e9,
+        )?;
         c.range("plant.substeps", self.plant.substeps as f64, 1.0, 1000.0)?;
         let k = &self.controller;
         c.positive("controller.kp", k.kp)?;
         c.positive("controller.kv", k.kv)?;
         c.positive("controller.dob_cutoff_rad_s", k.dob_cutoff_rad_s)?;
-        c.positive("controller.velocity_observer_rad_s", k.velocity_observer_rad_s)?;
+        c.positive(
+            "controller.velocity_observer_rad_s",
+            k.velocity_observer_rad_s,
+        )?;
         if k.velocity_observer_rad_s <= k.dob_cutoff_rad_s / 2.0 {
             return c.fail(
                 "controller.velocity_observer_rad_s",
@@ -347,25 +403,74 @@ impl CellConfig {
         }
         let nyquist = std::f64::consts::PI * self.cell.tick_hz;
         if k.velocity_observer_rad_s >= nyquist || k.dob_cutoff_rad_s >= nyquist {
-            return c.fail("controller.velocity_observer_rad_s", k.velocity_observer_rad_s, "above the Nyquist rate of cell.tick_hz");
+            return c.fail(
+                "controller.velocity_observer_rad_s",
+                k.velocity_observer_rad_s,
+                "above the Nyquist rate of cell.tick_hz",
+            );
         }
         c.positive("controller.nominal_inertia_kg_m2", k.nominal_inertia_kg_m2)?;
-        c.positive("controller.nominal_torque_constant_nm_a", k.nominal_torque_constant_nm_a)?;
+        c.positive(
+            "controller.nominal_torque_constant_nm_a",
+            k.nominal_torque_constant_nm_a,
+        )?;
         for (i, v) in k.cc_c.iter().enumerate() {
-            c.positive(["controller.cc_c[0]", "controller.cc_c[1]", "controller.cc_c[2]"][i], *v)?;
+            c.positive(
+                [
+                    "controller.cc_c[0]",
+                    "controller.cc_c[1]",
+                    "controller.cc_c[2]",
+                ][i],
+                *v,
+            )?;
         }
         for (i, v) in k.cc_k.iter().enumerate() {
-            c.non_negative(["controller.cc_k[0]", "controller.cc_k[1]", "controller.cc_k[2]"][i], *v)?;
+            c.non_negative(
+                [
+                    "controller.cc_k[0]",
+                    "controller.cc_k[1]",
+                    "controller.cc_k[2]",
+                ][i],
+                *v,
+            )?;
         }
         c.non_negative("controller.cc_boundary_layer_m_s", k.cc_boundary_layer_m_s)?;
         c.positive("controller.cc_min_curvature", k.cc_min_curvature)?;
         c.range("controller.overrun_ns", k.overrun_ns as f64, 1.0, 1e9)?;
-        c.range("controller.lockstep_reference_wait_ms", k.lockstep_reference_wait_ms as f64, 1.0, 600_000.0)?;
-        c.range("controller.hal_timeout_ms", k.hal_timeout_ms as f64, 1.0, 600_000.0)?;
-        c.positive("controller.max_reference_step_rad", k.max_reference_step_rad)?;
-        c.range("realtime.fifo_priority", self.realtime.fifo_priority as f64, 0.0, 99.0)?;
-        c.range("realtime.hal_cpu", self.realtime.hal_cpu as f64, -1.0, 1023.0)?;
-        c.range("realtime.controller_cpu", self.realtime.controller_cpu as f64, -1.0, 1023.0)?;
+        c.range(
+            "controller.lockstep_reference_wait_ms",
+            k.lockstep_reference_wait_ms as f64,
+            1.0,
+            600_000.0,
+        )?;
+        c.range(
+            "controller.hal_timeout_ms",
+            k.hal_timeout_ms as f64,
+            1.0,
+            600_000.0,
+        )?;
+        c.positive(
+            "controller.max_reference_step_rad",
+            k.max_reference_step_rad,
+        )?;
+        c.range(
+            "realtime.fifo_priority",
+            self.realtime.fifo_priority as f64,
+            0.0,
+            99.0,
+        )?;
+        c.range(
+            "realtime.hal_cpu",
+            self.realtime.hal_cpu as f64,
+            -1.0,
+            1023.0,
+        )?;
+        c.range(
+            "realtime.controller_cpu",
+            self.realtime.controller_cpu as f64,
+            -1.0,
+            1023.0,
+        )?;
         c.range("realtime.spin_ns", self.realtime.spin_ns as f64, 0.0, 1e7)?;
         let s = &self.supervisor;
         c.positive("supervisor.feed_m_s", s.feed_m_s)?;
@@ -378,9 +483,18 @@ impl CellConfig {
         c.non_negative("supervisor.offset_start_m", s.offset_start_m)?;
         c.positive("supervisor.max_feed_m_s", s.max_feed_m_s)?;
         if s.feed_m_s > s.max_feed_m_s {
-            return c.fail("supervisor.feed_m_s", s.feed_m_s, "exceeds supervisor.max_feed_m_s");
+            return c.fail(
+                "supervisor.feed_m_s",
+                s.feed_m_s,
+                "exceeds supervisor.max_feed_m_s",
+            );
         }
-        c.range("supervisor.min_inverse_condition", s.min_inverse_condition, 1e-6, 1.0)?;
+        c.range(
+            "supervisor.min_inverse_condition",
+            s.min_inverse_condition,
+            1e-6,
+            1.0,
+        )?;
         c.range("supervisor.current_margin", s.current_margin, 0.01, 1.0)?;
         Ok(())
     }
@@ -391,23 +505,53 @@ struct Checker<'a> {
 }
 
 impl Checker<'_> {
-    fn fail(&self, key: &'static str, value: impl std::fmt::Display, problem: &'static str) -> Result<(), ConfigError> {
-        Err(ConfigError::Invalid { path: self.path.to_owned(), key, value: value.to_string(), problem })
+    fn fail(
+        &self,
+        key: &'static str,
+        value: impl std::fmt::Display,
+        problem: &'static str,
+    ) -> Result<(), ConfigError> {
+        Err(ConfigError::Invalid {
+            path: self.path.to_owned(),
+            key,
+            value: value.to_string(),
+            problem,
+        })
     }
     fn finite(&mut self, key: &'static str, v: f64) -> Result<(), ConfigError> {
-        if v.is_finite() { Ok(()) } else { self.fail(key, v, "must be a finite number") }
+        if v.is_finite() {
+            Ok(())
+        } else {
+            self.fail(key, v, "must be a finite number")
+        }
     }
     fn finite3(&mut self, key: &'static str, v: [f64; 3]) -> Result<(), ConfigError> {
-        if v.iter().all(|x| x.is_finite()) { Ok(()) } else { self.fail(key, format!("{v:?}"), "must be finite numbers") }
+        if v.iter().all(|x| x.is_finite()) {
+            Ok(())
+        } else {
+            self.fail(key, format!("{v:?}"), "must be finite numbers")
+        }
     }
     fn positive(&mut self, key: &'static str, v: f64) -> Result<(), ConfigError> {
-        if v.is_finite() && v > 0.0 { Ok(()) } else { self.fail(key, v, "must be positive") }
+        if v.is_finite() && v > 0.0 {
+            Ok(())
+        } else {
+            self.fail(key, v, "must be positive")
+        }
     }
     fn non_negative(&mut self, key: &'static str, v: f64) -> Result<(), ConfigError> {
-        if v.is_finite() && v >= 0.0 { Ok(()) } else { self.fail(key, v, "must be zero or positive") }
+        if v.is_finite() && v >= 0.0 {
+            Ok(())
+        } else {
+            self.fail(key, v, "must be zero or positive")
+        }
     }
     fn range(&mut self, key: &'static str, v: f64, lo: f64, hi: f64) -> Result<(), ConfigError> {
-        if v.is_finite() && v >= lo && v <= hi { Ok(()) } else { self.fail(key, v, "is outside its allowed range") }
+        if v.is_finite() && v >= lo && v <= hi {
+            Ok(())
+        } else {
+            self.fail(key, v, "is outside its allowed range")
+        }
     }
 }
 
@@ -416,7 +560,8 @@ mod tests {
     use super::*;
 
     fn shipped() -> String {
-        std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../config/cell.toml")).unwrap()
+        std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../config/cell.toml"))
+            .unwrap()
     }
 
     #[test]
@@ -427,21 +572,27 @@ mod tests {
     #[test]
     fn missing_key_is_named() {
         let text = shipped().replace("forearm_m = ", "# forearm_m = ");
-        let e = CellConfig::parse(&text, Path::new("x.toml")).unwrap_err().to_string();
+        let e = CellConfig::parse(&text, Path::new("x.toml"))
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("forearm_m") && e.contains("x.toml"), "{e}");
     }
 
     #[test]
     fn unknown_key_is_named() {
         let text = shipped().replace("[geometry]", "[geometry]\nforarm_m = 1.0");
-        let e = CellConfig::parse(&text, Path::new("x.toml")).unwrap_err().to_string();
+        let e = CellConfig::parse(&text, Path::new("x.toml"))
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("forarm_m"), "{e}");
     }
 
     #[test]
     fn wrong_type_is_named() {
         let text = shipped().replace("plate_kg = 0.008", "plate_kg = \"heavy\"");
-        let e = CellConfig::parse(&text, Path::new("x.toml")).unwrap_err().to_string();
+        let e = CellConfig::parse(&text, Path::new("x.toml"))
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("plate_kg"), "{e}");
     }
 
@@ -453,7 +604,8 @@ mod tests {
             ("substeps = 4", "substeps = 0", "plant.substeps"),
         ] {
             assert!(shipped().contains(from), "{from}");
-            let e = CellConfig::parse(&shipped().replace(from, to), Path::new("x.toml")).unwrap_err();
+            let e =
+                CellConfig::parse(&shipped().replace(from, to), Path::new("x.toml")).unwrap_err();
             assert!(e.to_string().contains(key), "{e}");
         }
     }

@@ -45,7 +45,13 @@ impl ContourTracker {
     /// Distance from `p` to the polyline made of points `lo..hi` (absolute
     /// indices, `point(i)` returns point i). `None` with fewer than two points.
     #[inline]
-    pub fn distance(&mut self, p: &[f64; 3], lo: usize, hi: usize, point: impl Fn(usize) -> [f64; 3]) -> Option<f64> {
+    pub fn distance(
+        &mut self,
+        p: &[f64; 3],
+        lo: usize,
+        hi: usize,
+        point: impl Fn(usize) -> [f64; 3],
+    ) -> Option<f64> {
         if hi < lo + 2 {
             return None;
         }
@@ -82,7 +88,9 @@ pub fn distance_to_polyline(p: &[f64; 3], pts: &[[f64; 3]]) -> Option<f64> {
     if pts.len() < 2 {
         return None;
     }
-    pts.windows(2).map(|w| point_segment_distance(p, &w[0], &w[1])).reduce(f64::min)
+    pts.windows(2)
+        .map(|w| point_segment_distance(p, &w[0], &w[1]))
+        .reduce(f64::min)
 }
 
 /// Contour statistics of one run.
@@ -100,13 +108,18 @@ pub struct ContourStats {
 /// Smallest convergence band [m]: below this the encoder's 0.01 degree steps dominate.
 pub const MIN_BAND_M: f64 = 2e-6;
 
+/// How long the error must stay inside the band to count as converged [s].
+pub const HOLD_S: f64 = 0.05;
+
 /// Statistics after convergence, with convergence defined as follows.
 ///
 /// The steady-state band is 1.5 times the 99th percentile of the error over the
 /// second half of the contour section (at least `MIN_BAND_M`). The run has
-/// converged at the first sample after which the error never leaves that band
-/// again; mean and maximum are taken from there to the end. `t_s` is the time
-/// of each sample [s], `e_m` its contour error [m], both over the contour section.
+/// converged at the first sample from which the error stays inside that band
+/// for `HOLD_S` (50 ms); mean and maximum are taken from there to the end, so a
+/// later excursion counts in the maximum instead of postponing convergence.
+/// `t_s` is the time of each sample [s], `e_m` its contour error [m], both over
+/// the contour section.
 pub fn contour_stats(t_s: &[f64], e_m: &[f64]) -> Option<ContourStats> {
     let n = e_m.len().min(t_s.len());
     if n < 4 {
@@ -116,7 +129,22 @@ pub fn contour_stats(t_s: &[f64], e_m: &[f64]) -> Option<ContourStats> {
     tail.sort_by(f64::total_cmp);
     let p99 = tail[((tail.len() - 1) as f64 * 0.99).round() as usize];
     let band = (1.5 * p99).max(MIN_BAND_M);
-    let start = e_m[..n].iter().rposition(|e| *e > band).map_or(0, |i| i + 1);
+    let mut start = n - 1;
+    let mut inside_since = None;
+    for i in 0..n {
+        if e_m[i] > band {
+            inside_since = None;
+            continue;
+        }
+        let first = *inside_since.get_or_insert(i);
+        if t_s[i] - t_s[first] >= HOLD_S {
+            start = first;
+            break;
+        }
+    }
+    if let (Some(first), true) = (inside_since, start == n - 1) {
+        start = first; // inside until the end, but for less than the hold time
+    }
     let settled = &e_m[start..n];
     let mean = settled.iter().sum::<f64>() / settled.len() as f64;
     let max = settled.iter().copied().fold(0.0, f64::max);
@@ -174,6 +202,16 @@ mod tests {
         assert!((s.band_m - 15e-6).abs() < 0.1e-6, "{s:?}");
         assert!((s.convergence_s - expected).abs() < 2e-4, "{s:?}");
         assert!(s.max_m <= s.band_m && s.mean_m > 10e-6);
+    }
+
+    #[test]
+    fn a_late_excursion_counts_in_the_max_not_the_convergence() {
+        let t: Vec<f64> = (0..10_000).map(|i| i as f64 * 1e-4).collect();
+        let mut e: Vec<f64> = t.iter().map(|t| 1e-3 * (-t / 0.05).exp() + 10e-6).collect();
+        e[6000] = 100e-6;
+        let s = contour_stats(&t, &e).unwrap();
+        assert!(s.convergence_s < 0.3, "{s:?}");
+        assert_eq!(s.max_m, 100e-6);
     }
 
     #[test]

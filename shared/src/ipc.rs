@@ -22,13 +22,25 @@ pub enum IpcError {
     #[error("CELL_DOMAIN '{0}' is not valid: use 1 to 32 letters, digits, '-' or '_'")]
     Domain(String),
     #[error("cannot create iceoryx2 node '{name}' in domain '{domain}': {detail}")]
-    Node { name: String, domain: String, detail: String },
+    Node {
+        name: String,
+        domain: String,
+        detail: String,
+    },
     #[error("domain '{domain}' belongs to another user (uid {owner}, found {path}); a cell only trusts processes of its own user: pick another CELL_DOMAIN")]
-    ForeignDomain { domain: String, owner: u32, path: String },
+    ForeignDomain {
+        domain: String,
+        owner: u32,
+        path: String,
+    },
     #[error("cannot open channel {channel}: {detail}")]
     Service { channel: String, detail: String },
     #[error("cannot create a {port} port on {channel}: {detail}")]
-    Port { port: &'static str, channel: String, detail: String },
+    Port {
+        port: &'static str,
+        channel: String,
+        detail: String,
+    },
 }
 
 /// The cell's domain: `$CELL_DOMAIN`, default `cell`.
@@ -36,7 +48,8 @@ pub fn domain() -> Result<String, IpcError> {
     let d = std::env::var("CELL_DOMAIN").unwrap_or_else(|_| "cell".to_string());
     let ok = !d.is_empty()
         && d.len() <= 32
-        && d.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_');
+        && d.chars()
+            .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_');
     if ok {
         Ok(d)
     } else {
@@ -58,7 +71,11 @@ pub fn node(name: &str, handle_signals: bool) -> Result<CellNode, IpcError> {
     let domain = domain()?;
     check_owner(&domain)?;
     let cfg = config(&domain)?;
-    let err = |detail: String| IpcError::Node { name: name.into(), domain: domain.clone(), detail };
+    let err = |detail: String| IpcError::Node {
+        name: name.into(),
+        domain: domain.clone(),
+        detail,
+    };
     let node_name = NodeName::new(name).map_err(|e| err(format!("{e:?}")))?;
     let mode = if handle_signals {
         SignalHandlingMode::HandleTerminationRequests
@@ -81,7 +98,9 @@ fn check_owner(domain: &str) -> Result<(), IpcError> {
     let me = unsafe { libc::getuid() };
     let prefix = format!("{domain}_");
     for dir in ["/dev/shm", "/tmp/iceoryx2/nodes", "/tmp/iceoryx2/services"] {
-        let Ok(entries) = std::fs::read_dir(dir) else { continue };
+        let Ok(entries) = std::fs::read_dir(dir) else {
+            continue;
+        };
         for e in entries.flatten() {
             if !e.file_name().to_string_lossy().starts_with(&prefix) {
                 continue;
@@ -103,9 +122,14 @@ fn check_owner(domain: &str) -> Result<(), IpcError> {
 fn service<T: Payload + Debug + ZeroCopySend>(
     node: &CellNode,
     spec: &Spec<T>,
-) -> Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, T, ()>, IpcError> {
-    let name = ServiceName::new(spec.name)
-        .map_err(|e| IpcError::Service { channel: spec.name.into(), detail: format!("{e:?}") })?;
+) -> Result<
+    iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, T, ()>,
+    IpcError,
+> {
+    let name = ServiceName::new(spec.name).map_err(|e| IpcError::Service {
+        channel: spec.name.into(),
+        detail: format!("{e:?}"),
+    })?;
     let q = spec.qos;
     node.service_builder(&name)
         .publish_subscribe::<T>()
@@ -124,12 +148,19 @@ fn service<T: Payload + Debug + ZeroCopySend>(
         })
 }
 
-pub fn publisher<T: Payload + Debug + ZeroCopySend>(node: &CellNode, spec: &Spec<T>) -> Result<Pub<T>, IpcError> {
+pub fn publisher<T: Payload + Debug + ZeroCopySend>(
+    node: &CellNode,
+    spec: &Spec<T>,
+) -> Result<Pub<T>, IpcError> {
     service(node, spec)?
         .publisher_builder()
         .max_loaned_samples(2)
         .create()
-        .map_err(|e| IpcError::Port { port: "publisher", channel: spec.name.into(), detail: format!("{e:?}") })
+        .map_err(|e| IpcError::Port {
+            port: "publisher",
+            channel: spec.name.into(),
+            detail: format!("{e:?}"),
+        })
 }
 
 /// A subscriber; `buffer` below the channel's maximum makes a lighter port.
@@ -144,8 +175,11 @@ pub fn subscriber<T: Payload + Debug + ZeroCopySend>(
         Some(n) => b.buffer_size(n.min(spec.qos.buffer)),
         None => b,
     };
-    b.create()
-        .map_err(|e| IpcError::Port { port: "subscriber", channel: spec.name.into(), detail: format!("{e:?}") })
+    b.create().map_err(|e| IpcError::Port {
+        port: "subscriber",
+        channel: spec.name.into(),
+        detail: format!("{e:?}"),
+    })
 }
 
 /// A live service of the domain, as discovery sees it.
@@ -166,18 +200,27 @@ pub fn list_services(domain: &str) -> Result<Vec<LiveService>, IpcError> {
         let sc = &s.static_details;
         use iceoryx2::service::static_config::messaging_pattern::MessagingPattern as P;
         let (pattern, type_name) = match sc.messaging_pattern() {
-            P::PublishSubscribe(p) => {
-                ("publish_subscribe", p.message_type_details().payload.type_name().to_string())
-            }
+            P::PublishSubscribe(p) => (
+                "publish_subscribe",
+                p.message_type_details().payload.type_name().to_string(),
+            ),
             P::RequestResponse(_) => ("request_response", "[u8] (bincode rpc)".to_string()),
             P::Event(_) => ("event", String::new()),
             _ => ("other", String::new()),
         };
         let nodes = s.dynamic_details.as_ref().map_or(0, |d| d.nodes.len());
-        out.push(LiveService { name: sc.name().to_string(), pattern, type_name, nodes });
+        out.push(LiveService {
+            name: sc.name().to_string(),
+            pattern,
+            type_name,
+            nodes,
+        });
         CallbackProgression::Continue
     })
-    .map_err(|e| IpcError::Service { channel: "*".into(), detail: format!("{e:?}") })?;
+    .map_err(|e| IpcError::Service {
+        channel: "*".into(),
+        detail: format!("{e:?}"),
+    })?;
     out.sort_by(|a, b| a.name.cmp(&b.name));
     Ok(out)
 }
@@ -185,9 +228,16 @@ pub fn list_services(domain: &str) -> Result<Vec<LiveService>, IpcError> {
 /// Live publisher and subscriber counts of a contract channel, `None` when the
 /// service does not exist. Opening a service creates no port, so this never
 /// touches a publisher's send path.
-pub fn port_counts<T: Payload + Debug + ZeroCopySend>(node: &CellNode, spec: &Spec<T>) -> Option<(usize, usize)> {
+pub fn port_counts<T: Payload + Debug + ZeroCopySend>(
+    node: &CellNode,
+    spec: &Spec<T>,
+) -> Option<(usize, usize)> {
     let name = ServiceName::new(spec.name).ok()?;
-    let f = node.service_builder(&name).publish_subscribe::<T>().open().ok()?;
+    let f = node
+        .service_builder(&name)
+        .publish_subscribe::<T>()
+        .open()
+        .ok()?;
     let d = f.dynamic_config();
     Some((d.number_of_publishers(), d.number_of_subscribers()))
 }
@@ -198,9 +248,20 @@ pub type RpcActive = iceoryx2::active_request::ActiveRequest<ipc::Service, [u8],
 fn rpc_factory(
     node: &CellNode,
     create: bool,
-) -> Result<iceoryx2::service::port_factory::request_response::PortFactory<ipc::Service, [u8], (), [u8], ()>, IpcError> {
-    let name = ServiceName::new(crate::channels::RPC)
-        .map_err(|e| IpcError::Service { channel: crate::channels::RPC.into(), detail: format!("{e:?}") })?;
+) -> Result<
+    iceoryx2::service::port_factory::request_response::PortFactory<
+        ipc::Service,
+        [u8],
+        (),
+        [u8],
+        (),
+    >,
+    IpcError,
+> {
+    let name = ServiceName::new(crate::channels::RPC).map_err(|e| IpcError::Service {
+        channel: crate::channels::RPC.into(),
+        detail: format!("{e:?}"),
+    })?;
     let b = node
         .service_builder(&name)
         .request_response::<[u8], [u8]>()
@@ -209,7 +270,10 @@ fn rpc_factory(
         .max_active_requests_per_client(4)
         .max_response_buffer_size(4)
         .max_nodes(24);
-    let fail = |d: String| IpcError::Service { channel: crate::channels::RPC.into(), detail: d };
+    let fail = |d: String| IpcError::Service {
+        channel: crate::channels::RPC.into(),
+        detail: d,
+    };
     if create {
         b.open_or_create().map_err(|e| fail(format!("{e:?}")))
     } else {
@@ -224,14 +288,26 @@ pub fn rpc_server(node: &CellNode) -> Result<RpcServer, IpcError> {
         .initial_max_slice_len(4096)
         .allocation_strategy(AllocationStrategy::PowerOfTwo)
         .create()
-        .map_err(|e| IpcError::Port { port: "server", channel: crate::channels::RPC.into(), detail: format!("{e:?}") })
+        .map_err(|e| IpcError::Port {
+            port: "server",
+            channel: crate::channels::RPC.into(),
+            detail: format!("{e:?}"),
+        })
 }
 
 /// Answers one request with encoded bytes.
 pub fn respond(req: &RpcActive, bytes: &[u8]) -> Result<(), IpcError> {
-    let err = |d: String| IpcError::Port { port: "server", channel: crate::channels::RPC.into(), detail: d };
-    let r = req.loan_slice_uninit(bytes.len()).map_err(|e| err(format!("{e:?}")))?;
-    r.write_from_slice(bytes).send().map_err(|e| err(format!("{e:?}")))
+    let err = |d: String| IpcError::Port {
+        port: "server",
+        channel: crate::channels::RPC.into(),
+        detail: d,
+    };
+    let r = req
+        .loan_slice_uninit(bytes.len())
+        .map_err(|e| err(format!("{e:?}")))?;
+    r.write_from_slice(bytes)
+        .send()
+        .map_err(|e| err(format!("{e:?}")))
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -245,20 +321,33 @@ pub enum CallError {
 }
 
 /// Sends one request to the supervisor and waits for its answer.
-pub fn call(node: &CellNode, bytes: &[u8], timeout: std::time::Duration) -> Result<Vec<u8>, CallError> {
+pub fn call(
+    node: &CellNode,
+    bytes: &[u8],
+    timeout: std::time::Duration,
+) -> Result<Vec<u8>, CallError> {
     let domain = domain()?;
     let factory = rpc_factory(node, false).map_err(|_| CallError::NoCell(domain.clone()))?;
     if factory.dynamic_config().number_of_servers() == 0 {
         return Err(CallError::NoCell(domain));
     }
-    let err = |d: String| IpcError::Port { port: "client", channel: crate::channels::RPC.into(), detail: d };
+    let err = |d: String| IpcError::Port {
+        port: "client",
+        channel: crate::channels::RPC.into(),
+        detail: d,
+    };
     let client = factory
         .client_builder()
         .initial_max_slice_len(bytes.len().max(1))
         .create()
         .map_err(|e| err(format!("{e:?}")))?;
-    let req = client.loan_slice_uninit(bytes.len()).map_err(|e| err(format!("{e:?}")))?;
-    let pending = req.write_from_slice(bytes).send().map_err(|e| err(format!("{e:?}")))?;
+    let req = client
+        .loan_slice_uninit(bytes.len())
+        .map_err(|e| err(format!("{e:?}")))?;
+    let pending = req
+        .write_from_slice(bytes)
+        .send()
+        .map_err(|e| err(format!("{e:?}")))?;
     let t0 = std::time::Instant::now();
     loop {
         if let Some(r) = pending.receive().map_err(|e| err(format!("{e:?}")))? {

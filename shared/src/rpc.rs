@@ -15,8 +15,12 @@ pub enum Request {
     Status,
     Run(RunRequest),
     /// Progress and, when finished, the summary of a job.
-    Job { job_id: u64 },
-    Switch { controller: String },
+    Job {
+        job_id: u64,
+    },
+    Switch {
+        controller: String,
+    },
     /// Enable the drives (after a fault: clears it first).
     Enable,
     Disable,
@@ -38,9 +42,16 @@ pub struct RunRequest {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub enum Response {
     Status(CellStatus),
-    Started { job_id: u64, samples: u64, notes: Vec<String> },
+    Started {
+        job_id: u64,
+        samples: u64,
+        notes: Vec<String>,
+    },
     Job(JobReport),
-    Switched { controller: String, tick: u64 },
+    Switched {
+        controller: String,
+        tick: u64,
+    },
     Done(String),
     Error(String),
 }
@@ -214,9 +225,13 @@ pub fn decode<T: for<'de> Deserialize<'de>>(bytes: &[u8]) -> Result<T, RpcError>
         return Err(RpcError::TooLarge(bytes.len()));
     }
     let cfg = bincode::config::standard().with_limit::<MAX_MESSAGE>();
-    let (v, used) = bincode::serde::decode_from_slice(bytes, cfg).map_err(|e| RpcError::Decode(e.to_string()))?;
+    let (v, used) = bincode::serde::decode_from_slice(bytes, cfg)
+        .map_err(|e| RpcError::Decode(e.to_string()))?;
     if used != bytes.len() {
-        return Err(RpcError::Decode(format!("{} trailing bytes", bytes.len() - used)));
+        return Err(RpcError::Decode(format!(
+            "{} trailing bytes",
+            bytes.len() - used
+        )));
     }
     Ok(v)
 }

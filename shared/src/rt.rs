@@ -39,7 +39,10 @@ impl Shutdown {
 /// CLOCK_MONOTONIC [ns]; comparable across the cell's processes.
 #[inline]
 pub fn now_ns() -> u64 {
-    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
     // SAFETY: valid pointer to a timespec; CLOCK_MONOTONIC always exists on Linux.
     unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
     ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
@@ -56,7 +59,12 @@ pub fn sleep_until(deadline_ns: u64, spin_ns: u64) {
         };
         // SAFETY: absolute sleep on a valid timespec; EINTR just ends it early.
         unsafe {
-            libc::clock_nanosleep(libc::CLOCK_MONOTONIC, libc::TIMER_ABSTIME, &ts, std::ptr::null_mut())
+            libc::clock_nanosleep(
+                libc::CLOCK_MONOTONIC,
+                libc::TIMER_ABSTIME,
+                &ts,
+                std::ptr::null_mut(),
+            )
         };
     }
     while now_ns() < deadline_ns {
@@ -93,13 +101,19 @@ pub fn prepare(lock_memory: bool, fifo_priority: i32, cpu: i32) -> RtReport {
         if libc::prctl(libc::PR_SET_TIMERSLACK, 1, 0, 0, 0) == 0 {
             r.lines.push("timer slack 1 ns".into());
         } else {
-            r.lines.push(format!("timer slack not set: {}", std::io::Error::last_os_error()));
+            r.lines.push(format!(
+                "timer slack not set: {}",
+                std::io::Error::last_os_error()
+            ));
         }
         if lock_memory {
             if libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) == 0 {
                 r.lines.push("memory locked (mlockall)".into());
             } else {
-                r.lines.push(format!("mlockall refused: {}", std::io::Error::last_os_error()));
+                r.lines.push(format!(
+                    "mlockall refused: {}",
+                    std::io::Error::last_os_error()
+                ));
             }
         }
         if cpu >= 0 {
@@ -108,15 +122,23 @@ pub fn prepare(lock_memory: bool, fifo_priority: i32, cpu: i32) -> RtReport {
             if libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set) == 0 {
                 r.lines.push(format!("pinned to CPU {cpu}"));
             } else {
-                r.lines.push(format!("CPU affinity {cpu} refused: {}", std::io::Error::last_os_error()));
+                r.lines.push(format!(
+                    "CPU affinity {cpu} refused: {}",
+                    std::io::Error::last_os_error()
+                ));
             }
         }
         if fifo_priority > 0 {
-            let p = libc::sched_param { sched_priority: fifo_priority };
+            let p = libc::sched_param {
+                sched_priority: fifo_priority,
+            };
             if libc::sched_setscheduler(0, libc::SCHED_FIFO, &p) == 0 {
                 r.lines.push(format!("SCHED_FIFO priority {fifo_priority}"));
             } else {
-                r.lines.push(format!("SCHED_FIFO refused: {}", std::io::Error::last_os_error()));
+                r.lines.push(format!(
+                    "SCHED_FIFO refused: {}",
+                    std::io::Error::last_os_error()
+                ));
             }
         }
     }
@@ -152,7 +174,11 @@ impl Running {
         }
     }
     pub fn mean(&self) -> f64 {
-        if self.n == 0 { 0.0 } else { self.sum / self.n as f64 }
+        if self.n == 0 {
+            0.0
+        } else {
+            self.sum / self.n as f64
+        }
     }
 }
 
@@ -223,7 +249,11 @@ impl LoopTimer {
     }
     /// The last full second, or the running one before the first second ends.
     pub fn recent(&self) -> &LoopWindow {
-        if self.last_s.compute.n > 0 { &self.last_s } else { &self.current }
+        if self.last_s.compute.n > 0 {
+            &self.last_s
+        } else {
+            &self.current
+        }
     }
 }
 

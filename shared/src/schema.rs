@@ -44,7 +44,12 @@ primitive!(u8 => "u8", u16 => "u16", u32 => "u32", u64 => "u64", i8 => "i8", i16
 impl<T: FieldType, const N: usize> FieldType for [T; N] {
     fn describe(name: &str, offset: usize, out: &mut Vec<Field>) {
         match T::PRIMITIVE {
-            Some(ty) => out.push(Field { name: name.to_string(), ty, offset, count: N }),
+            Some(ty) => out.push(Field {
+                name: name.to_string(),
+                ty,
+                offset,
+                count: N,
+            }),
             None => {
                 let stride = core::mem::size_of::<T>();
                 for i in 0..N {

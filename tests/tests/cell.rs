@@ -20,8 +20,21 @@ fn ijc_spiral_runs_deterministically_within_bound() {
     let cell = Cell::start("ijc");
     let a = run_json(&cell, &["--controller", "ijc"]);
     let b = run_json(&cell, &["--controller", "ijc"]);
-    assert_eq!(physics(&a), physics(&b), "two lockstep runs of the same job differ");
-    for key in ["controller", "feed_m_s", "samples", "mean_contour_error_m", "max_contour_error_m", "convergence_s", "overruns", "underruns"] {
+    assert_eq!(
+        physics(&a),
+        physics(&b),
+        "two lockstep runs of the same job differ"
+    );
+    for key in [
+        "controller",
+        "feed_m_s",
+        "samples",
+        "mean_contour_error_m",
+        "max_contour_error_m",
+        "convergence_s",
+        "overruns",
+        "underruns",
+    ] {
         assert!(a.get(key).is_some(), "summary lacks {key}: {a}");
     }
     assert_eq!(a["controller"], "ijc");
@@ -46,19 +59,44 @@ fn status_reports_the_documented_keys() {
     assert_eq!(s["controller"], "ijc");
     assert_eq!(s["hal"]["drives_enabled"], true);
     assert_eq!(s["hal"]["fault"], 0);
-    for key in ["period_mean_ns", "period_max_ns", "compute_mean_ns", "compute_max_ns", "overruns", "underruns"] {
+    for key in [
+        "period_mean_ns",
+        "period_max_ns",
+        "compute_mean_ns",
+        "compute_max_ns",
+        "overruns",
+        "underruns",
+    ] {
         assert!(s["loop"][key].is_number(), "loop.{key} missing: {s}");
     }
     let t1 = s["tick"].as_u64().unwrap();
     std::thread::sleep(std::time::Duration::from_millis(200));
-    assert!(cell.status()["tick"].as_u64().unwrap() > t1, "ticks do not advance");
+    assert!(
+        cell.status()["tick"].as_u64().unwrap() > t1,
+        "ticks do not advance"
+    );
 
     let services = cell.json(&["services", "--json"]);
-    let names: Vec<_> = services["services"].as_array().unwrap().iter().map(|s| s["name"].as_str().unwrap().to_string()).collect();
-    for n in ["cell/hal/feedback", "cell/controller/command", "cell/controller/telemetry", "cell/supervisor/rpc"] {
+    let names: Vec<_> = services["services"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s["name"].as_str().unwrap().to_string())
+        .collect();
+    for n in [
+        "cell/hal/feedback",
+        "cell/controller/command",
+        "cell/controller/telemetry",
+        "cell/supervisor/rpc",
+    ] {
         assert!(names.iter().any(|x| x == n), "{n} not live: {names:?}");
     }
-    let fb = services["services"].as_array().unwrap().iter().find(|s| s["name"] == "cell/hal/feedback").unwrap();
+    let fb = services["services"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|s| s["name"] == "cell/hal/feedback")
+        .unwrap();
     assert_eq!(fb["type_name"], "cell::HalFeedback");
     assert_eq!(fb["publishers"], 1);
     assert!(fb["subscribers"].as_u64().unwrap() >= 1);
@@ -71,7 +109,11 @@ fn a_second_job_while_one_runs_is_refused() {
     let id = started["job_id"].as_u64().unwrap();
     let again = cell.cellctl(&["run"]);
     assert!(!again.status.success());
-    assert!(String::from_utf8_lossy(&again.stderr).contains("running"), "{}", String::from_utf8_lossy(&again.stderr));
+    assert!(
+        String::from_utf8_lossy(&again.stderr).contains("running"),
+        "{}",
+        String::from_utf8_lossy(&again.stderr)
+    );
     let done = cell.json(&["job", &id.to_string(), "--json"]);
     assert_eq!(done["job_id"], id);
 }
@@ -86,7 +128,10 @@ fn commands_without_a_cell_fail_plainly() {
         .unwrap();
     assert_eq!(out.status.code(), Some(3));
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("no cell is running") && err.contains("nobody-here"), "{err}");
+    assert!(
+        err.contains("no cell is running") && err.contains("nobody-here"),
+        "{err}"
+    );
 }
 
 #[test]
@@ -112,7 +157,10 @@ fn bad_config_fails_at_start_naming_the_key() {
                 .unwrap();
             let err = String::from_utf8_lossy(&out.stderr);
             assert!(!out.status.success(), "{bin} accepted {to}");
-            assert!(err.contains(key) && err.contains("cell.toml"), "{bin}: {err}");
+            assert!(
+                err.contains(key) && err.contains("cell.toml"),
+                "{bin}: {err}"
+            );
         }
     }
     let missing = std::process::Command::new(cell_tests::bin_dir().join("cell-hal"))
@@ -122,4 +170,3 @@ fn bad_config_fails_at_start_naming_the_key() {
     assert!(!missing.status.success());
     assert!(String::from_utf8_lossy(&missing.stderr).contains("/nonexistent/cell.toml"));
 }
-

@@ -20,12 +20,23 @@ fn fifty_switches_during_one_spiral_are_bumpless_and_acknowledged() {
         seed ^= seed << 17;
         std::thread::sleep(std::time::Duration::from_millis(seed % 20));
     }
-    assert!(acked.windows(2).all(|w| w[1] > w[0]), "switch ticks not increasing: {acked:?}");
+    assert!(
+        acked.windows(2).all(|w| w[1] > w[0]),
+        "switch ticks not increasing: {acked:?}"
+    );
     let r = cell.json(&["job", &job.to_string(), "--wait", "--json"]);
     assert_eq!(r["underruns"], 0, "{r}");
     assert_eq!(r["ticks_missing"], 0, "{r}");
-    let seen: Vec<u64> = r["switch_ticks"].as_array().unwrap().iter().map(|t| t.as_u64().unwrap()).collect();
-    assert_eq!(seen, acked, "telemetry shows the law changing at other ticks than acknowledged");
+    let seen: Vec<u64> = r["switch_ticks"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|t| t.as_u64().unwrap())
+        .collect();
+    assert_eq!(
+        seen, acked,
+        "telemetry shows the law changing at other ticks than acknowledged"
+    );
     assert_eq!(r["switch_bound_violations"], 0, "{r}");
     assert!(r["switch_max_step_a"].as_f64().unwrap() > 0.0, "{r}");
 }

@@ -15,7 +15,14 @@ fn circle(n: usize, scale: f64, z: f64) -> String {
     let mut s = String::from("x,y,z\n");
     for i in 0..n {
         let a = i as f64 / n as f64 * std::f64::consts::PI;
-        writeln!(s, "{},{},{}", scale * 0.008 * a.cos(), scale * 0.008 * a.sin(), scale * z).unwrap();
+        writeln!(
+            s,
+            "{},{},{}",
+            scale * 0.008 * a.cos(),
+            scale * 0.008 * a.sin(),
+            scale * z
+        )
+        .unwrap();
     }
     s
 }
@@ -23,13 +30,31 @@ fn circle(n: usize, scale: f64, z: f64) -> String {
 #[test]
 fn shipped_point_sets_run_with_cc() {
     let cell = Cell::start("paths");
-    for (file, units) in [("helix.csv", "m"), ("trefoil.csv", "m"), ("rounded_square.csv", "m"), ("figure8.txt", "mm")] {
+    for (file, units) in [
+        ("helix.csv", "m"),
+        ("trefoil.csv", "m"),
+        ("rounded_square.csv", "m"),
+        ("figure8.txt", "mm"),
+    ] {
         let path = repo().join("config/paths").join(file);
-        let s = cell.json(&["run", "--trajectory", path.to_str().unwrap(), "--units", units, "--controller", "cc", "--wait", "--json"]);
+        let s = cell.json(&[
+            "run",
+            "--trajectory",
+            path.to_str().unwrap(),
+            "--units",
+            units,
+            "--controller",
+            "cc",
+            "--wait",
+            "--json",
+        ]);
         assert_eq!(s["trajectory"], file);
         assert_eq!(s["underruns"], 0, "{s}");
         assert!(s["samples"].as_u64().unwrap() > 1000, "{s}");
-        assert!(s["mean_contour_error_m"].as_f64().unwrap() < 50e-6, "{file}: {s}");
+        assert!(
+            s["mean_contour_error_m"].as_f64().unwrap() < 50e-6,
+            "{file}: {s}"
+        );
     }
 }
 
@@ -45,18 +70,58 @@ fn bad_point_sets_are_refused_and_nothing_moves() {
     let cases: Vec<(&str, String, Vec<&str>, &str)> = vec![
         ("empty.csv", String::new(), vec![], "empty"),
         ("one.csv", "0.0,0.0,-0.05\n".into(), vec![], "point"),
-        ("same.csv", "0,0,-0.05\n0,0,-0.05\n0,0,-0.05\n".into(), vec![], "identical"),
-        ("nan.csv", "0,0,-0.05\nNaN,0,-0.05\n0.001,0,-0.05\n".into(), vec![], "line 2"),
-        ("inf.csv", "0,0,-0.05\n0.001,inf,-0.05\n0.002,0,-0.05\n".into(), vec![], "line 2"),
-        ("text.csv", "0,0,-0.05\n0.001,zero,-0.05\n".into(), vec![], "line 2"),
+        (
+            "same.csv",
+            "0,0,-0.05\n0,0,-0.05\n0,0,-0.05\n".into(),
+            vec![],
+            "identical",
+        ),
+        (
+            "nan.csv",
+            "0,0,-0.05\nNaN,0,-0.05\n0.001,0,-0.05\n".into(),
+            vec![],
+            "line 2",
+        ),
+        (
+            "inf.csv",
+            "0,0,-0.05\n0.001,inf,-0.05\n0.002,0,-0.05\n".into(),
+            vec![],
+            "line 2",
+        ),
+        (
+            "text.csv",
+            "0,0,-0.05\n0.001,zero,-0.05\n".into(),
+            vec![],
+            "line 2",
+        ),
         ("cols.csv", "0,0,-0.05\n0.001,0\n".into(), vec![], "line 2"),
-        ("long.csv", format!("0,0,-0.05\n{long_line}"), vec![], "line 2"),
+        (
+            "long.csv",
+            format!("0,0,-0.05\n{long_line}"),
+            vec![],
+            "line 2",
+        ),
         ("million.csv", million, vec![], "1000000"),
         ("mm.csv", circle(50, 1000.0, -0.05), vec![], "--units mm"),
         ("outside.csv", circle(50, 1.0, -0.2), vec![], "reach"),
-        ("feed0.csv", circle(50, 1.0, -0.05), vec!["--feed", "0"], "feed"),
-        ("feedneg.csv", circle(50, 1.0, -0.05), vec!["--feed=-0.1"], "feed"),
-        ("feedhigh.csv", circle(50, 1.0, -0.05), vec!["--feed", "5"], "feed"),
+        (
+            "feed0.csv",
+            circle(50, 1.0, -0.05),
+            vec!["--feed", "0"],
+            "feed",
+        ),
+        (
+            "feedneg.csv",
+            circle(50, 1.0, -0.05),
+            vec!["--feed=-0.1"],
+            "feed",
+        ),
+        (
+            "feedhigh.csv",
+            circle(50, 1.0, -0.05),
+            vec!["--feed", "5"],
+            "feed",
+        ),
     ];
     for (name, text, extra, needle) in &cases {
         let path = write(&cell, name, text);
@@ -66,8 +131,15 @@ fn bad_point_sets_are_refused_and_nothing_moves() {
         let out = cell.cellctl(&args);
         let err = String::from_utf8_lossy(&out.stderr);
         assert!(!out.status.success(), "{name} was accepted");
-        assert!(err.to_lowercase().contains(&needle.to_lowercase()), "{name}: message does not say '{needle}': {err}");
-        assert!(t0.elapsed().as_secs() < 20, "{name} took {:?}", t0.elapsed());
+        assert!(
+            err.to_lowercase().contains(&needle.to_lowercase()),
+            "{name}: message does not say '{needle}': {err}"
+        );
+        assert!(
+            t0.elapsed().as_secs() < 20,
+            "{name} took {:?}",
+            t0.elapsed()
+        );
         let s = cell.status();
         assert_eq!(s["state"], "idle", "{name} moved the cell: {s}");
         assert_eq!(s["job_id"], before["job_id"], "{name} started a job");
@@ -78,7 +150,11 @@ fn bad_point_sets_are_refused_and_nothing_moves() {
     dup.push('\n');
     let path = write(&cell, "dup.csv", &dup);
     let out = cell.cellctl(&["run", "--trajectory", path.to_str().unwrap(), "--wait"]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     assert!(String::from_utf8_lossy(&out.stderr).contains("duplicate"));
     let missing = cell.cellctl(&["run", "--trajectory", "/nonexistent/path.csv"]);
     assert!(!missing.status.success());

@@ -28,7 +28,12 @@ pub struct Run {
     pub x_ref_m: Vec<[f64; 3]>,
 }
 
-pub fn paper(node: &CellNode, call: &dyn Fn(&Request) -> Result<Response>, out: Option<&Path>, as_json: bool) -> Result<()> {
+pub fn paper(
+    node: &CellNode,
+    call: &dyn Fn(&Request) -> Result<Response>,
+    out: Option<&Path>,
+    as_json: bool,
+) -> Result<()> {
     match call(&Request::Status)? {
         Response::Status(s) if s.clock == "lockstep" => {}
         Response::Status(s) => bail!("the experiment needs the lockstep clock, the cell runs {} (restart it: scripts/down.sh; scripts/up.sh --lockstep)", s.clock),
@@ -62,14 +67,25 @@ pub fn paper(node: &CellNode, call: &dyn Fn(&Request) -> Result<Response>, out: 
         })
         .collect();
     let ratio = |feed: f64| -> Option<(f64, f64)> {
-        let get = |law: &str| runs.iter().find(|r| r.summary.controller == law && r.summary.feed_m_s == feed).map(|r| &r.summary);
+        let get = |law: &str| {
+            runs.iter()
+                .find(|r| r.summary.controller == law && r.summary.feed_m_s == feed)
+                .map(|r| &r.summary)
+        };
         let (i, c) = (get("ijc")?, get("cc")?);
-        Some((c.mean_contour_error_m / i.mean_contour_error_m, c.max_contour_error_m / i.max_contour_error_m))
+        Some((
+            c.mean_contour_error_m / i.mean_contour_error_m,
+            c.max_contour_error_m / i.max_contour_error_m,
+        ))
     };
     if as_json {
         let ratios: Vec<_> = [0.04, 0.08, 0.16]
             .iter()
-            .filter_map(|f| ratio(*f).map(|(m, x)| json!({"feed_m_s": f, "cc_over_ijc_mean": m, "cc_over_ijc_max": x})))
+            .filter_map(|f| {
+                ratio(*f).map(
+                    |(m, x)| json!({"feed_m_s": f, "cc_over_ijc_mean": m, "cc_over_ijc_max": x}),
+                )
+            })
             .collect();
         println!(
             "{}",
@@ -86,10 +102,24 @@ pub fn paper(node: &CellNode, call: &dyn Fn(&Request) -> Result<Response>, out: 
         );
         return Ok(());
     }
-    println!("{:<6} {:>9} {:>12} {:>12} {:>14}   {:>12} {:>12} {:>14}", "law", "feed m/s", "mean um", "max um", "convergence s", "paper mean", "paper max", "paper conv. s");
+    println!(
+        "{:<6} {:>9} {:>12} {:>12} {:>14}   {:>12} {:>12} {:>14}",
+        "law",
+        "feed m/s",
+        "mean um",
+        "max um",
+        "convergence s",
+        "paper mean",
+        "paper max",
+        "paper conv. s"
+    );
     for r in &runs {
         let s = &r.summary;
-        let p = if s.controller == "cc" { PAPER_CC } else { PAPER_IJC };
+        let p = if s.controller == "cc" {
+            PAPER_CC
+        } else {
+            PAPER_IJC
+        };
         let paper = if s.feed_m_s == 0.08 {
             format!("{:>12.2} {:>12.2} {:>14.1}", p.0 * 1e6, p.1 * 1e6, p.2)
         } else {
@@ -107,7 +137,15 @@ pub fn paper(node: &CellNode, call: &dyn Fn(&Request) -> Result<Response>, out: 
     println!();
     for f in [0.04, 0.08, 0.16] {
         if let Some((m, x)) = ratio(f) {
-            let paper = if f == 0.08 { format!("   (paper: {:.3} mean, {:.3} max)", PAPER_CC.0 / PAPER_IJC.0, PAPER_CC.1 / PAPER_IJC.1) } else { String::new() };
+            let paper = if f == 0.08 {
+                format!(
+                    "   (paper: {:.3} mean, {:.3} max)",
+                    PAPER_CC.0 / PAPER_IJC.0,
+                    PAPER_CC.1 / PAPER_IJC.1
+                )
+            } else {
+                String::new()
+            };
             println!("CC/IJC at {f:.2} m/s: mean {m:.3}, max {x:.3}{paper}");
         }
     }
@@ -118,15 +156,32 @@ pub fn paper(node: &CellNode, call: &dyn Fn(&Request) -> Result<Response>, out: 
 }
 
 /// Runs one offset-start job and records its contour-section telemetry.
-pub fn record(node: &CellNode, call: &dyn Fn(&Request) -> Result<Response>, law: &str, feed: f64) -> Result<Run> {
+pub fn record(
+    node: &CellNode,
+    call: &dyn Fn(&Request) -> Result<Response>,
+    law: &str,
+    feed: f64,
+) -> Result<Run> {
     let telemetry = ipc::subscriber(node, &channels::TELEMETRY, None)?;
-    let req = RunRequest { controller: Some(law.into()), feed_m_s: Some(feed), trajectory: None, units_mm: false, offset_start: true };
+    let req = RunRequest {
+        controller: Some(law.into()),
+        feed_m_s: Some(feed),
+        trajectory: None,
+        units_mm: false,
+        offset_start: true,
+    };
     let job_id = match call(&Request::Run(req))? {
         Response::Started { job_id, .. } => job_id,
         Response::Error(e) => bail!("{e}"),
         other => bail!("unexpected answer: {other:?}"),
     };
-    let mut run = Run { summary: empty_summary(), t_s: Vec::new(), e_m: Vec::new(), x_m: Vec::new(), x_ref_m: Vec::new() };
+    let mut run = Run {
+        summary: empty_summary(),
+        t_s: Vec::new(),
+        e_m: Vec::new(),
+        x_m: Vec::new(),
+        x_ref_m: Vec::new(),
+    };
     let mut t0 = None;
     let started = Instant::now();
     let mut last_poll = Instant::now();
@@ -151,7 +206,9 @@ pub fn record(node: &CellNode, call: &dyn Fn(&Request) -> Result<Response>, law:
                     if let Some(e) = r.error {
                         bail!("job {job_id} failed: {e}");
                     }
-                    run.summary = r.summary.ok_or_else(|| anyhow!("job {job_id} finished without a summary"))?;
+                    run.summary = r
+                        .summary
+                        .ok_or_else(|| anyhow!("job {job_id} finished without a summary"))?;
                     // The last blocks may still be in flight.
                     std::thread::sleep(Duration::from_millis(20));
                     while let Ok(Some(b)) = telemetry.receive() {
@@ -206,11 +263,18 @@ fn empty_summary() -> JobSummary {
 fn write_outputs(dir: &Path, runs: &[Run]) -> Result<()> {
     std::fs::create_dir_all(dir).map_err(|e| anyhow!("cannot create {}: {e}", dir.display()))?;
     for r in runs {
-        let name = format!("{}_{:.0}mm_s.csv", r.summary.controller, r.summary.feed_m_s * 1000.0);
+        let name = format!(
+            "{}_{:.0}mm_s.csv",
+            r.summary.controller,
+            r.summary.feed_m_s * 1000.0
+        );
         let mut text = String::from("t_s,contour_error_m,x_m,y_m,z_m,x_ref_m,y_ref_m,z_ref_m\n");
         for i in 0..r.t_s.len() {
             let (x, xr) = (r.x_m[i], r.x_ref_m[i]);
-            text.push_str(&format!("{},{},{},{},{},{},{},{}\n", r.t_s[i], r.e_m[i], x[0], x[1], x[2], xr[0], xr[1], xr[2]));
+            text.push_str(&format!(
+                "{},{},{},{},{},{},{},{}\n",
+                r.t_s[i], r.e_m[i], x[0], x[1], x[2], xr[0], xr[1], xr[2]
+            ));
         }
         std::fs::write(dir.join(&name), text).map_err(|e| anyhow!("cannot write {name}: {e}"))?;
     }

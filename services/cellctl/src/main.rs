@@ -84,6 +84,21 @@ enum Cmd {
         #[command(subcommand)]
         which: Experiment,
     },
+    /// Statistics and plots of a recording made by cell-logger.
+    Report {
+        file: PathBuf,
+        /// Write PNG plots here.
+        #[arg(long)]
+        out: Option<PathBuf>,
+        #[arg(long)]
+        json: bool,
+    },
+    /// One CSV per channel of a recording, for spreadsheets and pandas.
+    Export {
+        file: PathBuf,
+        #[arg(long, value_name = "DIR")]
+        csv: PathBuf,
+    },
     /// The cell's live channels.
     Services {
         #[arg(long)]
@@ -122,7 +137,14 @@ struct Failure {
 
 impl From<anyhow::Error> for Failure {
     fn from(error: anyhow::Error) -> Self {
-        let code = if error.downcast_ref::<CallError>().is_some_and(|e| matches!(e, CallError::NoCell(_))) { 3 } else { 1 };
+        let code = if error
+            .downcast_ref::<CallError>()
+            .is_some_and(|e| matches!(e, CallError::NoCell(_)))
+        {
+            3
+        } else {
+            1
+        };
         Failure { code, error }
     }
 }
@@ -149,10 +171,21 @@ fn run(cmd: Cmd) -> Result<(), Failure> {
                 other => unexpected(other),
             }
         }
-        Cmd::Run { controller, feed, trajectory, units, offset_start, wait, timeout, json } => {
+        Cmd::Run {
+            controller,
+            feed,
+            trajectory,
+            units,
+            offset_start,
+            wait,
+            timeout,
+            json,
+        } => {
             if let Some(f) = feed {
                 if !f.is_finite() || f <= 0.0 {
-                    return Err(anyhow!("--feed {f}: the feed must be a positive number of m/s").into());
+                    return Err(
+                        anyhow!("--feed {f}: the feed must be a positive number of m/s").into(),
+                    );
                 }
             }
             let trajectory = match trajectory {
@@ -164,10 +197,20 @@ fn run(cmd: Cmd) -> Result<(), Failure> {
                 ),
                 None => None,
             };
-            let req = RunRequest { controller, feed_m_s: feed, trajectory, units_mm: matches!(units, Units::Mm), offset_start };
+            let req = RunRequest {
+                controller,
+                feed_m_s: feed,
+                trajectory,
+                units_mm: matches!(units, Units::Mm),
+                offset_start,
+            };
             let node = node()?;
             let (job_id, samples, notes) = match call(&node, &Request::Run(req))? {
-                Response::Started { job_id, samples, notes } => (job_id, samples, notes),
+                Response::Started {
+                    job_id,
+                    samples,
+                    notes,
+                } => (job_id, samples, notes),
                 Response::Error(e) => return Err(anyhow!("{e}").into()),
                 other => return unexpected(other),
             };
@@ -176,7 +219,10 @@ fn run(cmd: Cmd) -> Result<(), Failure> {
             }
             if !wait {
                 if json {
-                    println!("{}", serde_json::json!({"job_id": job_id, "samples": samples, "notes": notes}));
+                    println!(
+                        "{}",
+                        serde_json::json!({"job_id": job_id, "samples": samples, "notes": notes})
+                    );
                 } else {
                     println!("job {job_id} started ({samples} reference samples); `cellctl job {job_id}` shows progress");
                 }
@@ -185,11 +231,19 @@ fn run(cmd: Cmd) -> Result<(), Failure> {
             let report = wait_for(&node, job_id, Duration::from_secs_f64(timeout.max(0.0)))?;
             output::job(&report, json)
         }
-        Cmd::Job { job_id, wait: true, json } => {
+        Cmd::Job {
+            job_id,
+            wait: true,
+            json,
+        } => {
             let node = node()?;
             output::job(&wait_for(&node, job_id, Duration::from_secs(900))?, json)
         }
-        Cmd::Job { job_id, wait: false, json } => {
+        Cmd::Job {
+            job_id,
+            wait: false,
+            json,
+        } => {
             let node = node()?;
             match call(&node, &Request::Job { job_id })? {
                 Response::Job(r) => output::job(&r, json),
@@ -201,14 +255,20 @@ fn run(cmd: Cmd) -> Result<(), Failure> {
             if controller.parse::<cell_shared::config::Law>().is_err() {
                 return Err(Failure {
                     code: 2,
-                    error: anyhow!("unknown controller '{controller}' (valid: {})", cell_shared::config::Law::NAMES),
+                    error: anyhow!(
+                        "unknown controller '{controller}' (valid: {})",
+                        cell_shared::config::Law::NAMES
+                    ),
                 });
             }
             let node = node()?;
             match call(&node, &Request::Switch { controller })? {
                 Response::Switched { controller, tick } => {
                     if json {
-                        println!("{}", serde_json::json!({"controller": controller, "tick": tick}));
+                        println!(
+                            "{}",
+                            serde_json::json!({"controller": controller, "tick": tick})
+                        );
                     } else {
                         println!("switched to {controller} at tick {tick}");
                     }
@@ -218,10 +278,22 @@ fn run(cmd: Cmd) -> Result<(), Failure> {
                 other => unexpected(other),
             }
         }
-        Cmd::Experiment { which: Experiment::Paper { out, json } } => {
+        Cmd::Experiment {
+            which: Experiment::Paper { out, json },
+        } => {
             let node = node()?;
             let rpc = |r: &Request| call(&node, r);
             experiment::paper(&node, &rpc, out.as_deref(), json)?;
+            Ok(())
+        }
+        Cmd::Report { file, out, json } => {
+            let v = cell_logger::report::report(&file, out.as_deref())?;
+            output::report(&v, json)
+        }
+        Cmd::Export { file, csv } => {
+            for p in cell_logger::export_csv(&file, &csv)? {
+                println!("{}", p.display());
+            }
             Ok(())
         }
         Cmd::Enable => simple(Request::Enable),
@@ -266,7 +338,10 @@ fn wait_for(node: &CellNode, job_id: u64, timeout: Duration) -> Result<JobReport
             other => bail!("unexpected answer from the supervisor: {other:?}"),
         }
         if t0.elapsed() > timeout {
-            bail!("job {job_id} not done after {:.0} s (it keeps running; `cellctl abort` stops it)", timeout.as_secs_f64());
+            bail!(
+                "job {job_id} not done after {:.0} s (it keeps running; `cellctl abort` stops it)",
+                timeout.as_secs_f64()
+            );
         }
         std::thread::sleep(Duration::from_millis(50));
     }
@@ -276,7 +351,10 @@ fn services(json: bool) -> Result<(), Failure> {
     let domain = ipc::domain().map_err(anyhow::Error::from)?;
     let live = ipc::list_services(&domain).map_err(anyhow::Error::from)?;
     if live.is_empty() {
-        return Err(Failure { code: 3, error: anyhow!("no cell is running in domain '{domain}' (no live services)") });
+        return Err(Failure {
+            code: 3,
+            error: anyhow!("no cell is running in domain '{domain}' (no live services)"),
+        });
     }
     let node = node()?;
     let counts = port_counts(&node);

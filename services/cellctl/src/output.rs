@@ -10,13 +10,33 @@ type Out = Result<(), Failure>;
 
 pub fn status(s: &CellStatus, as_json: bool) -> Out {
     if as_json {
-        println!("{}", serde_json::to_string_pretty(s).map_err(anyhow::Error::from)?);
+        println!(
+            "{}",
+            serde_json::to_string_pretty(s).map_err(anyhow::Error::from)?
+        );
         return Ok(());
     }
     let yes = |b: bool| if b { "up" } else { "DOWN" };
-    println!("cell '{}': {}{}", s.domain, s.state.name(), if s.reason.is_empty() { String::new() } else { format!(" ({})", s.reason) });
-    println!("  processes   hal {}  controller {}  supervisor {}", yes(s.processes.hal), yes(s.processes.controller), yes(s.processes.supervisor));
-    println!("  clock       {}   tick {}   controller {}   job {}", s.clock, s.tick, s.controller, s.job_id);
+    println!(
+        "cell '{}': {}{}",
+        s.domain,
+        s.state.name(),
+        if s.reason.is_empty() {
+            String::new()
+        } else {
+            format!(" ({})", s.reason)
+        }
+    );
+    println!(
+        "  processes   hal {}  controller {}  supervisor {}",
+        yes(s.processes.hal),
+        yes(s.processes.controller),
+        yes(s.processes.supervisor)
+    );
+    println!(
+        "  clock       {}   tick {}   controller {}   job {}",
+        s.clock, s.tick, s.controller, s.job_id
+    );
     println!(
         "  drives      {}   fault: {}   current [{:+.4} {:+.4} {:+.4}] A   I2t [{:.0}% {:.0}% {:.0}%]",
         if s.hal.drives_enabled { "enabled" } else { "disabled" },
@@ -30,7 +50,11 @@ pub fn status(s: &CellStatus, as_json: bool) -> Out {
     );
     println!(
         "  hal         late commands {}  missed {}  rejected {}  clamped {}  late ticks {}",
-        s.hal.late_commands, s.hal.missed_commands, s.hal.rejected_commands, s.hal.clamped_commands, s.hal.late_ticks
+        s.hal.late_commands,
+        s.hal.missed_commands,
+        s.hal.rejected_commands,
+        s.hal.clamped_commands,
+        s.hal.late_ticks
     );
     println!("  thread            cycles     period mean/max [us]   compute mean/max [us]   lateness mean/max [us]  overruns underruns");
     row("controller total", &s.loop_total);
@@ -62,35 +86,62 @@ fn row(name: &str, l: &LoopInfo) {
 pub fn job(r: &JobReport, as_json: bool) -> Out {
     if let Some(e) = &r.error {
         if as_json {
-            println!("{}", json!({"job_id": r.job_id, "error": e, "progress": r.progress, "total": r.total}));
+            println!(
+                "{}",
+                json!({"job_id": r.job_id, "error": e, "progress": r.progress, "total": r.total})
+            );
         }
         return Err(anyhow::anyhow!("job {} failed: {e}", r.job_id).into());
     }
     match (&r.summary, as_json) {
-        (Some(s), true) => println!("{}", serde_json::to_string_pretty(s).map_err(anyhow::Error::from)?),
+        (Some(s), true) => println!(
+            "{}",
+            serde_json::to_string_pretty(s).map_err(anyhow::Error::from)?
+        ),
         (Some(s), false) => summary(s),
-        (None, true) => println!("{}", json!({"job_id": r.job_id, "state": r.state, "progress": r.progress, "total": r.total})),
-        (None, false) => println!("job {}: {} ({} of {} samples)", r.job_id, r.state.name(), r.progress, r.total),
+        (None, true) => println!(
+            "{}",
+            json!({"job_id": r.job_id, "state": r.state, "progress": r.progress, "total": r.total})
+        ),
+        (None, false) => println!(
+            "job {}: {} ({} of {} samples)",
+            r.job_id,
+            r.state.name(),
+            r.progress,
+            r.total
+        ),
     }
     Ok(())
 }
 
 pub fn summary(s: &JobSummary) {
-    println!("job {} done: {} on {} at {:.3} m/s ({} clock, {:.3} s)", s.job_id, s.controller, s.trajectory, s.feed_m_s, s.clock, s.duration_s);
+    println!(
+        "job {} done: {} on {} at {:.3} m/s ({} clock, {:.3} s)",
+        s.job_id, s.controller, s.trajectory, s.feed_m_s, s.clock, s.duration_s
+    );
     println!(
         "  contour error   mean {:.2} um   max {:.2} um   over {} samples",
         s.mean_contour_error_m * 1e6,
         s.max_contour_error_m * 1e6,
         s.samples
     );
-    println!("  convergence     {:.4} s into the contour (band {:.2} um)", s.convergence_s, s.convergence_band_m * 1e6);
+    println!(
+        "  convergence     {:.4} s into the contour (band {:.2} um)",
+        s.convergence_s,
+        s.convergence_band_m * 1e6
+    );
     println!(
         "  loop            overruns {}   underruns {}   missing ticks {}   switches {}",
         s.overruns, s.underruns, s.ticks_missing, s.switches
     );
 }
 
-pub fn services(domain: &str, live: &[LiveService], counts: &[(&str, usize, usize)], as_json: bool) -> Out {
+pub fn services(
+    domain: &str,
+    live: &[LiveService],
+    counts: &[(&str, usize, usize)],
+    as_json: bool,
+) -> Out {
     let rows: Vec<_> = live
         .iter()
         .map(|l| {
@@ -109,10 +160,21 @@ pub fn services(domain: &str, live: &[LiveService], counts: &[(&str, usize, usiz
         println!("{}", json!({"domain": domain, "services": rows}));
         return Ok(());
     }
-    println!("{:<38} {:<18} {:<28} {:>5} {:>5} {:>5}", "service", "pattern", "payload", "nodes", "pubs", "subs");
+    println!(
+        "{:<38} {:<18} {:<28} {:>5} {:>5} {:>5}",
+        "service", "pattern", "payload", "nodes", "pubs", "subs"
+    );
     for (l, r) in live.iter().zip(&rows) {
         let n = |v: &serde_json::Value| v.as_u64().map_or("-".to_string(), |x| x.to_string());
-        println!("{:<38} {:<18} {:<28} {:>5} {:>5} {:>5}", l.name, l.pattern, l.type_name, l.nodes, n(&r["publishers"]), n(&r["subscribers"]));
+        println!(
+            "{:<38} {:<18} {:<28} {:>5} {:>5} {:>5}",
+            l.name,
+            l.pattern,
+            l.type_name,
+            l.nodes,
+            n(&r["publishers"]),
+            n(&r["subscribers"])
+        );
     }
     Ok(())
 }
@@ -140,19 +202,50 @@ pub fn schema(as_json: bool) -> Out {
         return Ok(());
     }
     for c in channels::all() {
-        println!("{}  ({}, {} bytes, align {}, {}; {} -> {})", c.name, c.type_name, c.size, c.align, c.rate, c.publisher, c.subscribers);
+        println!(
+            "{}  ({}, {} bytes, align {}, {}; {} -> {})",
+            c.name, c.type_name, c.size, c.align, c.rate, c.publisher, c.subscribers
+        );
         let fields = (c.fields)();
         if fields.len() > 40 {
-            let shown: Vec<_> = fields.iter().filter(|f| !f.name.contains('[') || f.name.contains("[0]")).collect();
+            let shown: Vec<_> = fields
+                .iter()
+                .filter(|f| !f.name.contains('[') || f.name.contains("[0]"))
+                .collect();
             for f in shown {
-                println!("    {:>6}  {:<4} x{:<3} {}", f.offset, f.ty, f.count, f.name);
+                println!(
+                    "    {:>6}  {:<4} x{:<3} {}",
+                    f.offset, f.ty, f.count, f.name
+                );
             }
-            println!("    ... {} fields in all (`cellctl schema --json` lists every one)", fields.len());
+            println!(
+                "    ... {} fields in all (`cellctl schema --json` lists every one)",
+                fields.len()
+            );
         } else {
             for f in fields {
-                println!("    {:>6}  {:<4} x{:<3} {}", f.offset, f.ty, f.count, f.name);
+                println!(
+                    "    {:>6}  {:<4} x{:<3} {}",
+                    f.offset, f.ty, f.count, f.name
+                );
             }
         }
     }
+    Ok(())
+}
+
+/// A recording's report: the JSON as is, or its main figures.
+pub fn report(v: &serde_json::Value, as_json: bool) -> Out {
+    if as_json {
+        println!(
+            "{}",
+            serde_json::to_string_pretty(v).map_err(anyhow::Error::from)?
+        );
+        return Ok(());
+    }
+    println!(
+        "{}",
+        serde_json::to_string_pretty(v).map_err(anyhow::Error::from)?
+    );
     Ok(())
 }

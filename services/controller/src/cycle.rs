@@ -13,7 +13,8 @@
 use crate::law::{Active, JointRef, Law, LawParams, TaskRef};
 use crate::reference::RefRing;
 use cell_shared::channels::{
-    cmd_flags, ref_flags, segment, tm_flags, CurrentCommand, HalFeedback, ReferenceSample, TelemetrySample,
+    cmd_flags, ref_flags, segment, tm_flags, CurrentCommand, HalFeedback, ReferenceSample,
+    TelemetrySample,
 };
 use cell_shared::config::{CellConfig, Law as LawName};
 use cell_shared::contour::ContourTracker;
@@ -55,7 +56,10 @@ impl Cycle {
         Cycle {
             law: Law::new(LawParams::from_config(cfg), delta.clone()),
             delta,
-            refs: RefRing::new(cfg.geometry.theta_min_rad * n, cfg.geometry.theta_max_rad * n),
+            refs: RefRing::new(
+                cfg.geometry.theta_min_rad * n,
+                cfg.geometry.theta_max_rad * n,
+            ),
             tracker: ContourTracker::default(),
             active: to_active(law),
             gear: n,
@@ -122,8 +126,17 @@ impl Cycle {
     fn hold_here(&mut self, q: &Vector3<f64>) {
         self.law.reset(q);
         let theta = q / self.gear;
-        let x = self.delta.forward(&theta).map(|p| [p.x, p.y, p.z]).unwrap_or(self.hold.x_m);
-        self.hold = ReferenceSample { x_m: x, q_rad: [q.x, q.y, q.z], segment: segment::HOLD, ..Default::default() };
+        let x = self
+            .delta
+            .forward(&theta)
+            .map(|p| [p.x, p.y, p.z])
+            .unwrap_or(self.hold.x_m);
+        self.hold = ReferenceSample {
+            x_m: x,
+            q_rad: [q.x, q.y, q.z],
+            segment: segment::HOLD,
+            ..Default::default()
+        };
         self.last_iq = [0.0; 3];
     }
 
@@ -157,7 +170,13 @@ impl Cycle {
                     self.job_done = true;
                 }
                 flags |= tm_flags::JOB;
-                self.hold = ReferenceSample { v_m_s: [0.0; 3], a_m_s2: [0.0; 3], dq_rad_s: [0.0; 3], ddq_rad_s2: [0.0; 3], ..s };
+                self.hold = ReferenceSample {
+                    v_m_s: [0.0; 3],
+                    a_m_s2: [0.0; 3],
+                    dq_rad_s: [0.0; 3],
+                    ddq_rad_s2: [0.0; 3],
+                    ..s
+                };
                 if s.flags & ref_flags::LAST != 0 {
                     self.hold.segment = segment::HOLD;
                     self.hold.flags = 0;
@@ -180,8 +199,16 @@ impl Cycle {
             }
         };
 
-        let joint = JointRef { q_rad: r.q_rad.into(), dq_rad_s: r.dq_rad_s.into(), ddq_rad_s2: r.ddq_rad_s2.into() };
-        let task = TaskRef { x_m: r.x_m.into(), v_m_s: r.v_m_s.into(), a_m_s2: r.a_m_s2.into() };
+        let joint = JointRef {
+            q_rad: r.q_rad.into(),
+            dq_rad_s: r.dq_rad_s.into(),
+            ddq_rad_s2: r.ddq_rad_s2.into(),
+        };
+        let task = TaskRef {
+            x_m: r.x_m.into(),
+            v_m_s: r.v_m_s.into(),
+            a_m_s2: r.a_m_s2.into(),
+        };
         let out = self.law.step(&q, &joint, &task, self.active);
         // On the reset tick the plant is about to jump to the home pose: no current.
         let iq = if drives_on && cmd_flags_out & cmd_flags::RESET_PLANT == 0 {
@@ -205,7 +232,8 @@ impl Cycle {
         let contour = if flags & tm_flags::JOB != 0 || underrun {
             let (lo, hi) = self.refs.curve(on_contour);
             let refs = &self.refs;
-            self.tracker.distance(&x, lo as usize, hi as usize, |i| refs.point(i as u64))
+            self.tracker
+                .distance(&x, lo as usize, hi as usize, |i| refs.point(i as u64))
         } else {
             None
         };
@@ -240,8 +268,18 @@ impl Cycle {
             lateness_ns: 0,
             _pad2: 0,
         };
-        let command = CurrentCommand { tick: fb.tick, time_ns: fb.time_ns, iq_a: iq, flags: cmd_flags_out, epoch: fb.epoch };
-        Output { command, telemetry, underrun }
+        let command = CurrentCommand {
+            tick: fb.tick,
+            time_ns: fb.time_ns,
+            iq_a: iq,
+            flags: cmd_flags_out,
+            epoch: fb.epoch,
+        };
+        Output {
+            command,
+            telemetry,
+            underrun,
+        }
     }
     // --- hot path end ---
 

@@ -28,7 +28,11 @@ const TELEMETRY_RING: usize = 1 << 16;
 const STATUS_PERIOD_NS: u64 = 5_000_000;
 
 #[derive(Parser, Debug)]
-#[command(name = "cell-controller", version, about = "The cell's 20 kHz control loop (IJC and CC, hot-swappable)")]
+#[command(
+    name = "cell-controller",
+    version,
+    about = "The cell's 20 kHz control loop (IJC and CC, hot-swappable)"
+)]
 struct Args {
     /// Cell config file.
     #[arg(long, default_value_os_t = CellConfig::default_path())]
@@ -46,8 +50,12 @@ struct Ports {
 }
 
 fn main() -> ExitCode {
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into());
-    tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
+    let filter =
+        tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into());
+    tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .init();
     match run(Args::parse()) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
@@ -79,7 +87,13 @@ fn run(args: Args) -> Result<()> {
         .spawn(move || publish_telemetry(tm_rx, st_rx, lost_reader))
         .context("starting the telemetry thread")?;
 
-    for line in rt::prepare(cfg.realtime.lock_memory, cfg.realtime.fifo_priority, cfg.realtime.controller_cpu).lines {
+    for line in rt::prepare(
+        cfg.realtime.lock_memory,
+        cfg.realtime.fifo_priority,
+        cfg.realtime.controller_cpu,
+    )
+    .lines
+    {
         tracing::info!("{line}");
     }
     tracing::info!(controller = law.name(), domain = %ipc::domain()?, "cell-controller waiting for the HAL");
@@ -132,7 +146,10 @@ struct Loop<'a> {
 impl Loop<'_> {
     fn run(&mut self, cycle: &mut Cycle, stop: &Shutdown) {
         let period = self.cfg.period_ns();
-        let hal_timeout_ns = self.cfg.controller.hal_timeout_ms * 1_000_000;
+        let realtime_hal_timeout_ns = self.cfg.controller.hal_timeout_ms * 1_000_000;
+        // In lockstep a busy machine may stall the HAL for a while: only its own
+        // lockstep timeout says it is gone.
+        let lockstep_hal_timeout_ns = self.cfg.drive.lockstep_timeout_ms * 1_000_000;
         let ref_wait_ns = self.cfg.controller.lockstep_reference_wait_ms * 1_000_000;
         let spin = self.cfg.realtime.spin_ns;
         let mut last_fb_ns = rt::now_ns();
@@ -147,6 +164,11 @@ impl Loop<'_> {
             }
             let Some(fb) = newest else {
                 let now = rt::now_ns();
+                let hal_timeout_ns = if self.clock == channels::clock::LOCKSTEP {
+                    lockstep_hal_timeout_ns
+                } else {
+                    realtime_hal_timeout_ns
+                };
                 if self.state == ctl_state::RUNNING && now - last_fb_ns > hal_timeout_ns {
                     // Stop commanding: with no HAL there is nothing to command.
                     self.state = ctl_state::HAL_LOST;
@@ -177,7 +199,8 @@ impl Loop<'_> {
             last_fb_ns = start;
             self.state = ctl_state::RUNNING;
             self.clock = fb.clock;
-            let skipped = last_tick.is_some_and(|t| fb.tick > t + 1 && fb.epoch == cycle_epoch(cycle));
+            let skipped =
+                last_tick.is_some_and(|t| fb.tick > t + 1 && fb.epoch == cycle_epoch(cycle));
             last_tick = Some(fb.tick);
 
             self.handle_requests(cycle, fb.tick);
@@ -203,10 +226,15 @@ impl Loop<'_> {
             let end = rt::now_ns();
 
             let compute = end - start;
-            let since = if last_start == 0 { 0 } else { start - last_start };
+            let since = if last_start == 0 {
+                0
+            } else {
+                start - last_start
+            };
             let lateness = start.saturating_sub(fb.wall_ns);
             last_start = start;
-            self.timer.add(end, since as f64, compute as f64, lateness as f64);
+            self.timer
+                .add(end, since as f64, compute as f64, lateness as f64);
             // Lockstep has no deadline, so nothing can overrun it; compute time is still reported.
             let realtime = fb.clock == channels::clock::REALTIME;
             if realtime && (compute > self.cfg.controller.overrun_ns || skipped) {
@@ -318,7 +346,9 @@ fn publish_telemetry(
             let mut moved = false;
             while tm.slots() >= 1 {
                 let n = tm.slots().min(TELEMETRY_BLOCK);
-                let Ok(mut sample) = telemetry.loan() else { break };
+                let Ok(mut sample) = telemetry.loan() else {
+                    break;
+                };
                 let b: &mut TelemetryBlock = sample.payload_mut();
                 for i in 0..n {
                     match tm.pop() {
@@ -357,4 +387,3 @@ fn publish_telemetry(
         tracing::error!("telemetry thread: {e:#}");
     }
 }
-

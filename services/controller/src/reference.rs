@@ -125,7 +125,9 @@ impl RefRing {
         let arrays = [s.x_m, s.v_m_s, s.a_m_s2, s.q_rad, s.dq_rad_s, s.ddq_rad_s2];
         arrays.iter().all(|a| a.iter().all(|x| x.is_finite()))
             && s.x_m.iter().all(|x| x.abs() < 1.0)
-            && s.q_rad.iter().all(|q| (self.q_min_rad..=self.q_max_rad).contains(q))
+            && s.q_rad
+                .iter()
+                .all(|q| (self.q_min_rad..=self.q_max_rad).contains(q))
     }
 
     /// Takes the next sample.
@@ -171,12 +173,21 @@ mod tests {
     use cell_shared::channels::REF_BLOCK;
 
     fn block(job: u64, first: u64, n: usize) -> ReferenceBlock {
-        let mut b = ReferenceBlock { job_id: job, tick: first, count: n as u32, ..Default::default() };
+        let mut b = ReferenceBlock {
+            job_id: job,
+            tick: first,
+            count: n as u32,
+            ..Default::default()
+        };
         for i in 0..n {
             let s = &mut b.samples[i];
             s.index = first + i as u64;
             s.x_m = [s.index as f64 * 1e-6, 0.0, -0.05];
-            s.flags = if s.index == 0 { ref_flags::FIRST } else { ref_flags::CONTOUR };
+            s.flags = if s.index == 0 {
+                ref_flags::FIRST
+            } else {
+                ref_flags::CONTOUR
+            };
         }
         b
     }

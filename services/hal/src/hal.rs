@@ -85,7 +85,11 @@ impl Hal {
     }
 
     pub fn fault(&self) -> u32 {
-        if self.fault != fault::NONE { self.fault } else { self.plant.fault() }
+        if self.fault != fault::NONE {
+            self.fault
+        } else {
+            self.plant.fault()
+        }
     }
 
     /// Offers a received command; the newest one wins at the next latch.
@@ -168,7 +172,11 @@ impl Hal {
 
     /// Integrates the plant to the next tick with the command at the head of the line.
     pub fn step(&mut self) {
-        let iq = if self.plant.enabled() { self.delay[self.delay_head] } else { [0.0; 3] };
+        let iq = if self.plant.enabled() {
+            self.delay[self.delay_head]
+        } else {
+            [0.0; 3]
+        };
         self.plant.step(iq, self.period_s);
         self.tick += 1;
     }
@@ -251,14 +259,30 @@ mod tests {
     use super::*;
 
     fn hal(clock: ClockMode) -> Hal {
-        let cfg = CellConfig::load(std::path::Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../../config/cell.toml"))).unwrap();
+        let cfg = CellConfig::load(std::path::Path::new(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../../config/cell.toml"
+        )))
+        .unwrap();
         let mut h = Hal::new(&cfg, Plant::new(&cfg).unwrap(), clock);
-        h.on_request(&HalRequest { tick: 0, time_ns: 0, seq: 1, kind: hal_req::ENABLE, _pad: 0 });
+        h.on_request(&HalRequest {
+            tick: 0,
+            time_ns: 0,
+            seq: 1,
+            kind: hal_req::ENABLE,
+            _pad: 0,
+        });
         h
     }
 
     fn cmd(tick: u64, iq: f64) -> CurrentCommand {
-        CurrentCommand { tick, time_ns: 0, iq_a: [iq; 3], flags: 0, epoch: 0 }
+        CurrentCommand {
+            tick,
+            time_ns: 0,
+            iq_a: [iq; 3],
+            flags: 0,
+            epoch: 0,
+        }
     }
 
     #[test]

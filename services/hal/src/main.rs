@@ -6,11 +6,11 @@
 use anyhow::{Context, Result};
 use cell_hal::hal::Hal;
 use cell_hal::plant::Plant;
+use cell_shared::channels::CurrentCommand;
 use cell_shared::channels::{self, HalFeedback, HalRequest, HalStatus};
 use cell_shared::config::{CellConfig, ClockMode};
 use cell_shared::ipc::{self, Pub, Sub};
 use cell_shared::rt::{self, LoopTimer, Shutdown};
-use cell_shared::channels::CurrentCommand;
 use clap::Parser;
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -25,7 +25,11 @@ const REPUBLISH_NS: u64 = 1_000_000;
 const ORPHAN_WAIT_NS: u64 = 1_000_000;
 
 #[derive(Parser, Debug)]
-#[command(name = "cell-hal", version, about = "Emulated MCBL 3006 S drives, motors, encoders and delta robot; the cell's clock")]
+#[command(
+    name = "cell-hal",
+    version,
+    about = "Emulated MCBL 3006 S drives, motors, encoders and delta robot; the cell's clock"
+)]
 struct Args {
     /// Cell config file.
     #[arg(long, default_value_os_t = CellConfig::default_path())]
@@ -45,7 +49,10 @@ struct Ports {
 }
 
 fn main() -> ExitCode {
-    tracing_subscriber::fmt().with_env_filter(env_filter()).with_writer(std::io::stderr).init();
+    tracing_subscriber::fmt()
+        .with_env_filter(env_filter())
+        .with_writer(std::io::stderr)
+        .init();
     match run(Args::parse()) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
@@ -82,13 +89,21 @@ fn run(args: Args) -> Result<()> {
         .spawn(move || publish_status(status_rx))
         .context("starting the status thread")?;
 
-    let rt_cpu = if clock == ClockMode::Realtime { cfg.realtime.hal_cpu } else { -1 };
+    let rt_cpu = if clock == ClockMode::Realtime {
+        cfg.realtime.hal_cpu
+    } else {
+        -1
+    };
     for line in rt::prepare(cfg.realtime.lock_memory, cfg.realtime.fifo_priority, rt_cpu).lines {
         tracing::info!("{line}");
     }
     tracing::info!(clock = clock.name(), domain = %ipc::domain()?, "cell-hal running at {} Hz", cfg.cell.tick_hz);
 
-    let mut status = StatusPump { tx: status_tx, last_ns: 0, pid: std::process::id() };
+    let mut status = StatusPump {
+        tx: status_tx,
+        last_ns: 0,
+        pid: std::process::id(),
+    };
     let result = match clock {
         ClockMode::Realtime => run_realtime(&cfg, &mut hal, &ports, &mut status, &shutdown),
         ClockMode::Lockstep => run_lockstep(&cfg, &mut hal, &ports, &mut status, &shutdown),
@@ -114,7 +129,12 @@ impl StatusPump {
         let now = rt::now_ns();
         if force || now.saturating_sub(self.last_ns) >= STATUS_PERIOD_NS {
             self.last_ns = now;
-            let s = hal.status(now, self.pid, timer.total.to_payload(), timer.recent().to_payload());
+            let s = hal.status(
+                now,
+                self.pid,
+                timer.total.to_payload(),
+                timer.recent().to_payload(),
+            );
             let _ = self.tx.push(s);
         }
     }
@@ -170,7 +190,13 @@ fn send(fb: &HalFeedback, ports: &Ports) {
     }
 }
 
-fn run_realtime(cfg: &CellConfig, hal: &mut Hal, ports: &Ports, status: &mut StatusPump, stop: &Shutdown) -> Result<()> {
+fn run_realtime(
+    cfg: &CellConfig,
+    hal: &mut Hal,
+    ports: &Ports,
+    status: &mut StatusPump,
+    stop: &Shutdown,
+) -> Result<()> {
     let period = cfg.period_ns();
     let spin = cfg.realtime.spin_ns;
     let mut timer = LoopTimer::default();
@@ -189,7 +215,11 @@ fn run_realtime(cfg: &CellConfig, hal: &mut Hal, ports: &Ports, status: &mut Sta
         }
         hal.step();
         let end = rt::now_ns();
-        let since = if last_start == 0 { 0.0 } else { (start - last_start) as f64 };
+        let since = if last_start == 0 {
+            0.0
+        } else {
+            (start - last_start) as f64
+        };
         timer.add(end, since, (end - start) as f64, lateness as f64);
         last_start = start;
         status.push(hal, &timer, false);
@@ -202,7 +232,13 @@ fn run_realtime(cfg: &CellConfig, hal: &mut Hal, ports: &Ports, status: &mut Sta
     Ok(())
 }
 
-fn run_lockstep(cfg: &CellConfig, hal: &mut Hal, ports: &Ports, status: &mut StatusPump, stop: &Shutdown) -> Result<()> {
+fn run_lockstep(
+    cfg: &CellConfig,
+    hal: &mut Hal,
+    ports: &Ports,
+    status: &mut StatusPump,
+    stop: &Shutdown,
+) -> Result<()> {
     let timeout_ns = cfg.drive.lockstep_timeout_ms * 1_000_000;
     let mut timer = LoopTimer::default();
     let mut orphaned = false;
@@ -248,7 +284,11 @@ fn run_lockstep(cfg: &CellConfig, hal: &mut Hal, ports: &Ports, status: &mut Sta
             rt::backoff(spins);
         }
         let end = rt::now_ns();
-        let since = if last_start == 0 { 0.0 } else { (start - last_start) as f64 };
+        let since = if last_start == 0 {
+            0.0
+        } else {
+            (start - last_start) as f64
+        };
         timer.add(end, since, (stepped - start) as f64, 0.0);
         last_start = start;
         status.push(hal, &timer, false);

@@ -43,7 +43,10 @@ pub struct Machine {
 
 impl Default for Machine {
     fn default() -> Self {
-        Machine { state: CellState::Idle, reason: String::new() }
+        Machine {
+            state: CellState::Idle,
+            reason: String::new(),
+        }
     }
 }
 
@@ -65,8 +68,13 @@ impl Machine {
 
     pub fn can_run(&self, h: &Health) -> Result<(), String> {
         match self.state {
-            CellState::Approach | CellState::Run => Err("a job is running; wait for it or `cellctl abort`".into()),
-            CellState::Fault => Err(format!("cell is in fault ({}); fix it, then `cellctl enable`", self.reason)),
+            CellState::Approach | CellState::Run => {
+                Err("a job is running; wait for it or `cellctl abort`".into())
+            }
+            CellState::Fault => Err(format!(
+                "cell is in fault ({}); fix it, then `cellctl enable`",
+                self.reason
+            )),
             _ if !h.drives_enabled => Err("drives are disabled; `cellctl enable` first".into()),
             _ => h.problem().map_or(Ok(()), Err),
         }
@@ -74,7 +82,10 @@ impl Machine {
 
     pub fn can_switch(&self, h: &Health) -> Result<(), String> {
         if self.state == CellState::Fault {
-            return Err(format!("cell is in fault ({}); a controller switch is refused", self.reason));
+            return Err(format!(
+                "cell is in fault ({}); a controller switch is refused",
+                self.reason
+            ));
         }
         if !h.controller_alive {
             return Err("controller not running".into());
@@ -125,14 +136,23 @@ mod tests {
     use super::*;
 
     fn healthy() -> Health {
-        Health { hal_alive: true, controller_alive: true, hal_fault: 0, drives_enabled: true, controller_state: ctl_state::RUNNING }
+        Health {
+            hal_alive: true,
+            controller_alive: true,
+            hal_fault: 0,
+            drives_enabled: true,
+            controller_state: ctl_state::RUNNING,
+        }
     }
 
     #[test]
     fn fault_latches_until_enable() {
         let mut m = Machine::default();
         m.job_started();
-        assert!(m.update(&Health { controller_alive: false, ..healthy() }));
+        assert!(m.update(&Health {
+            controller_alive: false,
+            ..healthy()
+        }));
         assert_eq!(m.state, CellState::Fault);
         assert!(m.reason.contains("controller"));
         assert!(!m.update(&healthy()));
@@ -158,7 +178,15 @@ mod tests {
     #[test]
     fn enable_refused_while_a_process_is_dead() {
         let mut m = Machine::default();
-        m.update(&Health { hal_alive: false, ..healthy() });
-        assert!(m.enable(&Health { hal_alive: false, ..healthy() }).is_err());
+        m.update(&Health {
+            hal_alive: false,
+            ..healthy()
+        });
+        assert!(m
+            .enable(&Health {
+                hal_alive: false,
+                ..healthy()
+            })
+            .is_err());
     }
 }

@@ -8,13 +8,15 @@
 
 use anyhow::Result;
 use cell_shared::channels::{
-    self, ctl_req, hal_req, segment, ControllerRequest, ControllerStatus, HalRequest, HalStatus, ReferenceBlock,
-    SupervisorState, TelemetryBlock, REF_BLOCK, REF_IN_FLIGHT,
+    self, ctl_req, hal_req, segment, ControllerRequest, ControllerStatus, HalRequest, HalStatus,
+    ReferenceBlock, SupervisorState, TelemetryBlock, REF_BLOCK, REF_IN_FLIGHT,
 };
 use cell_shared::config::{CellConfig, ClockMode, Law};
 use cell_shared::ipc::{self, Pub, RpcActive, RpcServer, Sub};
 use cell_shared::kinematics::Delta;
-use cell_shared::rpc::{self, CellState, CellStatus, HalInfo, JobReport, Processes, Request, Response, RunRequest};
+use cell_shared::rpc::{
+    self, CellState, CellStatus, HalInfo, JobReport, Processes, Request, Response, RunRequest,
+};
 use cell_supervisor::machine::{Health, Machine};
 use cell_supervisor::plan::{self, Planned};
 use cell_supervisor::stats::JobRecorder;
@@ -36,7 +38,11 @@ const STATE_PERIOD: Duration = Duration::from_millis(50);
 const KEEP_REPORTS: usize = 32;
 
 #[derive(Parser, Debug)]
-#[command(name = "cell-supervisor", version, about = "Jobs, state machine and operator commands of the cell")]
+#[command(
+    name = "cell-supervisor",
+    version,
+    about = "Jobs, state machine and operator commands of the cell"
+)]
 struct Args {
     /// Cell config file.
     #[arg(long, default_value_os_t = CellConfig::default_path())]
@@ -102,8 +108,12 @@ struct Supervisor {
 }
 
 fn main() -> ExitCode {
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into());
-    tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
+    let filter =
+        tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into());
+    tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .init();
     match run(Args::parse()) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
@@ -157,7 +167,9 @@ fn run(args: Args) -> Result<()> {
 /// Request sequence numbers start from the clock so that a restarted supervisor
 /// never reuses one the controller already acknowledged.
 fn seed_seq() -> u64 {
-    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(1, |d| d.as_micros() as u64)
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(1, |d| d.as_micros() as u64)
 }
 
 impl Supervisor {
@@ -165,7 +177,8 @@ impl Supervisor {
         self.read_status();
         let health = self.health();
         // At start the others may not have published yet: that is not a fault.
-        let starting_up = (self.hal.is_none() || self.ctl.is_none()) && self.started.elapsed() < STARTUP_GRACE;
+        let starting_up =
+            (self.hal.is_none() || self.ctl.is_none()) && self.started.elapsed() < STARTUP_GRACE;
         // After an enable, the HAL's latched fault stays in its status until it
         // has carried the request out.
         if let Some((seq, since)) = self.enabling {
@@ -229,7 +242,9 @@ impl Supervisor {
             if let Some(last) = b.samples[..n].last() {
                 self.last_x_m = Some(last.x_m);
             }
-            let Some(run) = self.running.as_mut() else { continue };
+            let Some(run) = self.running.as_mut() else {
+                continue;
+            };
             let mut finished = false;
             for s in &b.samples[..n] {
                 finished |= run.recorder.add(s);
@@ -244,10 +259,14 @@ impl Supervisor {
     }
 
     fn finish_job(&mut self) {
-        let Some(run) = self.running.take() else { return };
+        let Some(run) = self.running.take() else {
+            return;
+        };
         let p = &run.planned;
         let law = Law::from_code(run.recorder.law).unwrap_or(Law::Ijc);
-        let summary = run.recorder.summary(law.name(), p.feed_m_s, &p.name, self.clock().name());
+        let summary = run
+            .recorder
+            .summary(law.name(), p.feed_m_s, &p.name, self.clock().name());
         tracing::info!(
             job = run.recorder.job_id,
             mean_um = summary.mean_contour_error_m * 1e6,
@@ -268,11 +287,23 @@ impl Supervisor {
 
     fn fail_job(&mut self, why: &str) {
         if let Some(s) = self.starting.take() {
-            self.keep(failed(s.planned.job_id, 0, s.planned.samples.len() as u64, self.machine.state, why));
+            self.keep(failed(
+                s.planned.job_id,
+                0,
+                s.planned.samples.len() as u64,
+                self.machine.state,
+                why,
+            ));
         }
         if let Some(run) = self.running.take() {
             self.controller_request(ctl_req::ABORT, 0);
-            let r = failed(run.recorder.job_id, run.recorder.progress, run.recorder.total, self.machine.state, why);
+            let r = failed(
+                run.recorder.job_id,
+                run.recorder.progress,
+                run.recorder.total,
+                self.machine.state,
+                why,
+            );
             self.keep(r);
         }
     }
@@ -285,14 +316,22 @@ impl Supervisor {
     }
 
     fn start_when_acknowledged(&mut self) {
-        let Some(st) = self.starting.as_ref() else { return };
+        let Some(st) = self.starting.as_ref() else {
+            return;
+        };
         let acked = self.ctl.as_ref().is_some_and(|(c, _)| c.ack_seq >= st.seq);
         if acked {
             let st = self.starting.take().unwrap_or_else(|| unreachable!());
             self.begin(st.planned);
         } else if st.since.elapsed() > ACK_TIMEOUT {
             let st = self.starting.take().unwrap_or_else(|| unreachable!());
-            self.keep(failed(st.planned.job_id, 0, st.planned.samples.len() as u64, self.machine.state, "controller did not confirm the switch"));
+            self.keep(failed(
+                st.planned.job_id,
+                0,
+                st.planned.samples.len() as u64,
+                self.machine.state,
+                "controller did not confirm the switch",
+            ));
         }
     }
 
@@ -300,14 +339,25 @@ impl Supervisor {
         let consumed_base = self.ctl.as_ref().map_or(0, |(c, _)| c.ref_consumed);
         let recorder = JobRecorder::new(planned.job_id, planned.samples.len() as u64);
         self.machine.job_started();
-        self.running = Some(Running { planned, recorder, sent: 0, consumed_base });
+        self.running = Some(Running {
+            planned,
+            recorder,
+            sent: 0,
+            consumed_base,
+        });
         self.stream();
     }
 
     /// Sends reference blocks while the controller has room for them.
     fn stream(&mut self) {
-        let Some(run) = self.running.as_mut() else { return };
-        let consumed = self.ctl.as_ref().map_or(0, |(c, _)| c.ref_consumed).saturating_sub(run.consumed_base);
+        let Some(run) = self.running.as_mut() else {
+            return;
+        };
+        let consumed = self
+            .ctl
+            .as_ref()
+            .map_or(0, |(c, _)| c.ref_consumed)
+            .saturating_sub(run.consumed_base);
         let samples = &run.planned.samples;
         while run.sent < samples.len() {
             let in_flight = run.sent as u64 - consumed.min(run.sent as u64);
@@ -315,7 +365,9 @@ impl Supervisor {
             if in_flight + n as u64 > REF_IN_FLIGHT as u64 {
                 break;
             }
-            let Ok(mut sample) = self.ports.reference.loan() else { break };
+            let Ok(mut sample) = self.ports.reference.loan() else {
+                break;
+            };
             let b = sample.payload_mut();
             b.samples[..n].copy_from_slice(&samples[run.sent..run.sent + n]);
             b.job_id = run.planned.job_id;
@@ -336,11 +388,16 @@ impl Supervisor {
             let p = &self.switches[i];
             let response = match ctl {
                 Some(c) if c.ack_seq >= p.seq => Some(if c.ack_ok != 0 && c.law == p.law.code() {
-                    Response::Switched { controller: p.law.name().into(), tick: c.switch_tick }
+                    Response::Switched {
+                        controller: p.law.name().into(),
+                        tick: c.switch_tick,
+                    }
                 } else {
                     Response::Error("the controller refused the switch".into())
                 }),
-                _ if p.since.elapsed() > ACK_TIMEOUT => Some(Response::Error("the controller did not confirm the switch in time".into())),
+                _ if p.since.elapsed() > ACK_TIMEOUT => Some(Response::Error(
+                    "the controller did not confirm the switch in time".into(),
+                )),
                 _ => None,
             };
             match response {
@@ -363,7 +420,12 @@ impl Supervisor {
                 }
                 Ok(Request::Switch { controller }) => match self.switch(&controller) {
                     Ok((seq, law)) => {
-                        self.switches.push(PendingSwitch { seq, law, reply: req, since: Instant::now() });
+                        self.switches.push(PendingSwitch {
+                            seq,
+                            law,
+                            reply: req,
+                            since: Instant::now(),
+                        });
                         continue;
                     }
                     Err(e) => Some(Response::Error(e)),
@@ -392,7 +454,9 @@ impl Supervisor {
                     let seq = self.hal_request(hal_req::ENABLE);
                     self.enabling = Some((seq, Instant::now()));
                     self.controller_request(ctl_req::RESYNC, 0);
-                    Response::Done("drives enabled; the controller holds the current position".into())
+                    Response::Done(
+                        "drives enabled; the controller holds the current position".into(),
+                    )
                 }
                 Err(e) => Response::Error(e),
             },
@@ -427,7 +491,11 @@ impl Supervisor {
             return Err("a job is starting or running".into());
         }
         let law: Option<Law> = r.controller.as_deref().map(str::parse).transpose()?;
-        let ctl = self.ctl.as_ref().map(|(c, _)| *c).ok_or("controller not running")?;
+        let ctl = self
+            .ctl
+            .as_ref()
+            .map(|(c, _)| *c)
+            .ok_or("controller not running")?;
         if ctl.ref_buffered != 0 {
             return Err("the controller still holds reference samples of a previous job".into());
         }
@@ -435,18 +503,28 @@ impl Supervisor {
         let start_m = if lockstep {
             self.cfg.geometry.home_m
         } else {
-            self.last_x_m.ok_or("no telemetry from the controller yet")?
+            self.last_x_m
+                .ok_or("no telemetry from the controller yet")?
         };
         let job_id = self.next_job.max(ctl.job_id + 1);
-        let planned = plan::plan(&self.cfg, &self.delta, job_id, &r, start_m, lockstep).map_err(|e| e.to_string())?;
+        let planned = plan::plan(&self.cfg, &self.delta, job_id, &r, start_m, lockstep)
+            .map_err(|e| e.to_string())?;
         self.next_job = job_id + 1;
-        let response = Response::Started { job_id, samples: planned.samples.len() as u64, notes: planned.notes.clone() };
+        let response = Response::Started {
+            job_id,
+            samples: planned.samples.len() as u64,
+            notes: planned.notes.clone(),
+        };
         tracing::info!(job = job_id, samples = planned.samples.len(), name = %planned.name, "job accepted");
         match law {
             Some(l) if l.code() != ctl.law => {
                 let seq = self.controller_request(ctl_req::SWITCH, l.code());
                 self.machine.job_started();
-                self.starting = Some(Starting { planned, seq, since: Instant::now() });
+                self.starting = Some(Starting {
+                    planned,
+                    seq,
+                    since: Instant::now(),
+                });
             }
             _ => self.begin(planned),
         }
@@ -468,15 +546,18 @@ impl Supervisor {
                 error: None,
             });
         }
-        self.starting.as_ref().filter(|s| s.planned.job_id == job_id).map(|s| JobReport {
-            job_id,
-            state: self.machine.state,
-            finished: false,
-            progress: 0,
-            total: s.planned.samples.len() as u64,
-            summary: None,
-            error: None,
-        })
+        self.starting
+            .as_ref()
+            .filter(|s| s.planned.job_id == job_id)
+            .map(|s| JobReport {
+                job_id,
+                state: self.machine.state,
+                finished: false,
+                progress: 0,
+                total: s.planned.samples.len() as u64,
+                summary: None,
+                error: None,
+            })
     }
 
     fn status(&self) -> CellStatus {
@@ -486,11 +567,23 @@ impl Supervisor {
         CellStatus {
             state: self.machine.state,
             reason: self.machine.reason.clone(),
-            clock: if h.hal_alive { self.clock().name().into() } else { "unknown".into() },
-            controller: if h.controller_alive { Law::from_code(ctl.law).map_or("unknown", Law::name).into() } else { "none".into() },
+            clock: if h.hal_alive {
+                self.clock().name().into()
+            } else {
+                "unknown".into()
+            },
+            controller: if h.controller_alive {
+                Law::from_code(ctl.law).map_or("unknown", Law::name).into()
+            } else {
+                "none".into()
+            },
             tick: hal.tick.max(ctl.tick),
             domain: ipc::domain().unwrap_or_default(),
-            processes: Processes { hal: h.hal_alive, controller: h.controller_alive, supervisor: true },
+            processes: Processes {
+                hal: h.hal_alive,
+                controller: h.controller_alive,
+                supervisor: true,
+            },
             hal: HalInfo {
                 alive: h.hal_alive,
                 drives_enabled: h.drives_enabled,
@@ -507,7 +600,10 @@ impl Supervisor {
             loop_total: (&ctl.total).into(),
             loop_last_s: (&ctl.last_s).into(),
             hal_loop: (&hal.total).into(),
-            job_id: self.running.as_ref().map_or(ctl.job_id, |r| r.planned.job_id),
+            job_id: self
+                .running
+                .as_ref()
+                .map_or(ctl.job_id, |r| r.planned.job_id),
             reference_rejected: ctl.ref_rejected,
             requests_rejected: self.requests_rejected,
             telemetry_lost: ctl.telemetry_lost,
@@ -520,10 +616,13 @@ impl Supervisor {
         }
         self.last_state_pub = Instant::now();
         let ctl = self.ctl.as_ref().map(|(s, _)| *s).unwrap_or_default();
-        let (job_id, sent, total) = self
-            .running
-            .as_ref()
-            .map_or((ctl.job_id, 0, 0), |r| (r.planned.job_id, r.sent as u64, r.planned.samples.len() as u64));
+        let (job_id, sent, total) = self.running.as_ref().map_or((ctl.job_id, 0, 0), |r| {
+            (
+                r.planned.job_id,
+                r.sent as u64,
+                r.planned.samples.len() as u64,
+            )
+        });
         let s = SupervisorState {
             tick: ctl.tick,
             time_ns: ctl.time_ns,
@@ -539,19 +638,39 @@ impl Supervisor {
 
     fn hal_request(&mut self, kind: u32) -> u64 {
         self.seq += 1;
-        let _ = self.ports.hal_req.send_copy(HalRequest { tick: 0, time_ns: 0, seq: self.seq, kind, _pad: 0 });
+        let _ = self.ports.hal_req.send_copy(HalRequest {
+            tick: 0,
+            time_ns: 0,
+            seq: self.seq,
+            kind,
+            _pad: 0,
+        });
         self.seq
     }
 
     fn controller_request(&mut self, kind: u32, law: u32) -> u64 {
         self.seq += 1;
-        let _ = self.ports.ctl_req.send_copy(ControllerRequest { tick: 0, time_ns: 0, seq: self.seq, kind, law });
+        let _ = self.ports.ctl_req.send_copy(ControllerRequest {
+            tick: 0,
+            time_ns: 0,
+            seq: self.seq,
+            kind,
+            law,
+        });
         self.seq
     }
 }
 
 fn failed(job_id: u64, progress: u64, total: u64, state: CellState, why: &str) -> JobReport {
-    JobReport { job_id, state, finished: true, progress, total, summary: None, error: Some(why.to_string()) }
+    JobReport {
+        job_id,
+        state,
+        finished: true,
+        progress,
+        total,
+        summary: None,
+        error: Some(why.to_string()),
+    }
 }
 
 fn reply(req: &RpcActive, r: &Response) {
@@ -564,4 +683,3 @@ fn reply(req: &RpcActive, r: &Response) {
         Err(e) => tracing::warn!("cannot encode a response: {e}"),
     }
 }
-

@@ -46,18 +46,39 @@ pub fn plan(
     let mut notes = Vec::new();
     let (name, path) = match &req.trajectory {
         Some(file) => {
-            let units = if req.units_mm { Units::Millimetres } else { Units::Metres };
+            let units = if req.units_mm {
+                Units::Millimetres
+            } else {
+                Units::Metres
+            };
             let set = points::load_points(Path::new(file), units)?;
             if set.dropped_duplicates > 0 {
-                notes.push(format!("dropped {} consecutive duplicate points", set.dropped_duplicates));
+                notes.push(format!(
+                    "dropped {} consecutive duplicate points",
+                    set.dropped_duplicates
+                ));
             }
-            let name = Path::new(file).file_name().map_or(file.clone(), |n| n.to_string_lossy().into_owned());
+            let name = Path::new(file)
+                .file_name()
+                .map_or(file.clone(), |n| n.to_string_lossy().into_owned());
             (name, set.points)
         }
-        None => ("spiral".to_string(), trajectory::default_spiral(&cfg.supervisor)),
+        None => (
+            "spiral".to_string(),
+            trajectory::default_spiral(&cfg.supervisor),
+        ),
     };
-    let opts = JobOptions { offset_start: req.offset_start, reset_plant: lockstep };
+    let opts = JobOptions {
+        offset_start: req.offset_start,
+        reset_plant: lockstep,
+    };
     let (job, _margins) = job::plan_job(delta, cfg, Vector3::from(start_m), &path, feed_m_s, opts)?;
     let samples = job.samples;
-    Ok(Planned { job_id, samples, name, feed_m_s, notes })
+    Ok(Planned {
+        job_id,
+        samples,
+        name,
+        feed_m_s,
+        notes,
+    })
 }

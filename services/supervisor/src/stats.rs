@@ -91,7 +91,9 @@ impl JobRecorder {
         if s.flags & tm_flags::OVERRUN != 0 {
             self.overruns += 1;
         }
-        let step = self.last_iq.map(|p| [0, 1, 2].map(|j| (s.iq_a[j] - p[j]).abs()));
+        let step = self
+            .last_iq
+            .map(|p| [0, 1, 2].map(|j| (s.iq_a[j] - p[j]).abs()));
         if self.last_law.is_some_and(|l| l != s.law) {
             self.switches += 1;
             self.switch_ticks.push(s.tick);
@@ -133,7 +135,13 @@ impl JobRecorder {
         (self.t_s.iter().map(|t| t - t0).collect(), &self.e_m)
     }
 
-    pub fn summary(&self, controller: &str, feed_m_s: f64, trajectory: &str, clock: &str) -> JobSummary {
+    pub fn summary(
+        &self,
+        controller: &str,
+        feed_m_s: f64,
+        trajectory: &str,
+        clock: &str,
+    ) -> JobSummary {
         let stats = contour_stats(&self.t_s, &self.e_m);
         JobSummary {
             job_id: self.job_id,
@@ -152,7 +160,10 @@ impl JobRecorder {
             switch_ticks: self.switch_ticks.clone(),
             switch_max_step_a: self.switch_max_step_a,
             switch_bound_violations: self.switch_bound_violations,
-            duration_s: self.last_time_ns.saturating_sub(self.first_time_ns.unwrap_or(0)) as f64 * 1e-9,
+            duration_s: self
+                .last_time_ns
+                .saturating_sub(self.first_time_ns.unwrap_or(0)) as f64
+                * 1e-9,
             trajectory: trajectory.to_string(),
             clock: clock.to_string(),
         }
