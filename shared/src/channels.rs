@@ -545,6 +545,10 @@ payload! {
         clamped_commands: u64,
         /// Ticks that started late by more than a quarter period (realtime).
         late_ticks: u64,
+        /// Tick at which the current fault latched (0 when healthy).
+        fault_tick: u64,
+        /// Tick the newest command answered.
+        last_command_tick: u64,
         epoch: u32,
         _pad: u32,
         /// Drive current [A].
@@ -628,7 +632,7 @@ mod tests {
         assert_eq!(size_of::<TelemetryBlock>(), 24 + TELEMETRY_BLOCK * 384);
         assert_eq!(size_of::<LoopStats>(), 72);
         assert_eq!(size_of::<ControllerStatus>(), 264);
-        assert_eq!(size_of::<HalStatus>(), 312);
+        assert_eq!(size_of::<HalStatus>(), 328);
         assert_eq!(size_of::<HalRequest>(), 32);
         assert_eq!(size_of::<ControllerRequest>(), 32);
         assert_eq!(size_of::<SupervisorState>(), 56);

@@ -93,6 +93,9 @@ pub struct HalInfo {
     pub rejected_commands: u64,
     pub clamped_commands: u64,
     pub late_ticks: u64,
+    /// Tick at which the fault latched, and the tick the newest command answered.
+    pub fault_tick: u64,
+    pub last_command_tick: u64,
     pub current_a: [f64; 3],
     pub i2t_fraction: [f64; 3],
 }
@@ -153,6 +156,8 @@ pub struct CellStatus {
     /// HAL tick pacing since start.
     pub hal_loop: LoopInfo,
     pub job_id: u64,
+    /// Measured platform position (latest telemetry) [m].
+    pub platform_m: [f64; 3],
     pub reference_rejected: u64,
     pub requests_rejected: u64,
     pub telemetry_lost: u64,

@@ -21,6 +21,9 @@ use cell_shared::contour::ContourTracker;
 use cell_shared::kinematics::Delta;
 use nalgebra::Vector3;
 
+/// Ticks without reference inside a job before the job is given up (0.1 s at 20 kHz).
+const ABANDON_TICKS: u32 = 2_000;
+
 pub struct Cycle {
     law: Law,
     delta: Delta,
@@ -38,6 +41,10 @@ pub struct Cycle {
     job_id: u64,
     pub job_done: bool,
     pub underruns: u64,
+    /// Jobs given up because their stream stopped.
+    pub abandoned: u64,
+    /// Consecutive ticks without a job sample inside a job.
+    dry_ticks: u32,
     pub switch_tick: u64,
     last_iq: [f64; 3],
 }
@@ -71,6 +78,8 @@ impl Cycle {
             job_id: 0,
             job_done: false,
             underruns: 0,
+            abandoned: 0,
+            dry_ticks: 0,
             switch_tick: 0,
             last_iq: [0.0; 3],
         }
@@ -111,6 +120,15 @@ impl Cycle {
         self.hold.dq_rad_s = [0.0; 3];
         self.hold.ddq_rad_s2 = [0.0; 3];
         self.in_job = false;
+    }
+
+    /// The stream stopped inside a job (the supervisor died): hold the last
+    /// reference for good instead of counting an underrun every tick.
+    pub fn abandon(&mut self) {
+        if self.in_job {
+            self.abort();
+            self.abandoned += 1;
+        }
     }
 
     /// Forgets the hold reference: the next cycle holds where the robot is.
@@ -156,6 +174,7 @@ impl Cycle {
         let r = match self.refs.pop() {
             // A RESET sample is followed from the reset pose, not from here.
             Some(s) if s.flags & ref_flags::RESET != 0 || self.reference_ok(&s, &q) => {
+                self.dry_ticks = 0;
                 if s.flags & ref_flags::FIRST != 0 {
                     self.in_job = true;
                     self.job_done = false;
@@ -194,6 +213,10 @@ impl Cycle {
                     underrun = true;
                     self.underruns += 1;
                     flags |= tm_flags::UNDERRUN;
+                    self.dry_ticks += 1;
+                    if self.dry_ticks >= ABANDON_TICKS {
+                        self.abandon();
+                    }
                 }
                 self.hold
             }

@@ -216,6 +216,10 @@ impl Loop<'_> {
                     rt::backoff(n);
                     self.fill_references(cycle);
                 }
+                if cycle.starved() {
+                    // Waited the full time: the stream is gone, hold for good.
+                    cycle.abandon();
+                }
             }
 
             let mut out = cycle.step(&fb);

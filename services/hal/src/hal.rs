@@ -55,6 +55,8 @@ pub struct Hal {
     /// HAL-level fault (timeout, invalid command); plant faults come from the plant.
     fault: u32,
     ack_seq: u64,
+    fault_tick: u64,
+    last_command_tick: u64,
     pub counters: Counters,
 }
 
@@ -76,6 +78,8 @@ impl Hal {
             epoch: 0,
             fault: fault::NONE,
             ack_seq: 0,
+            fault_tick: 0,
+            last_command_tick: 0,
             counters: Counters::default(),
         }
     }
@@ -114,6 +118,7 @@ impl Hal {
             // Whatever was computed for the old pose must not reach the new one.
             c.iq_a = [0.0; 3];
         }
+        self.last_command_tick = c.tick;
         self.pending = Some(c);
         verdict
     }
@@ -221,6 +226,8 @@ impl Hal {
             rejected_commands: self.counters.rejected_commands,
             clamped_commands: self.counters.clamped_commands,
             late_ticks: self.counters.late_ticks,
+            fault_tick: if self.fault() == fault::NONE { 0 } else { self.fault_tick },
+            last_command_tick: self.last_command_tick,
             epoch: self.epoch,
             _pad: 0,
             current_a: self.plant.current_a(),
@@ -234,6 +241,7 @@ impl Hal {
     fn trip(&mut self, code: u32) {
         if self.fault == fault::NONE {
             self.fault = code;
+            self.fault_tick = self.tick;
         }
         self.plant.set_enabled(false);
         self.clear_line();

@@ -594,6 +594,8 @@ impl Supervisor {
                 rejected_commands: hal.rejected_commands,
                 clamped_commands: hal.clamped_commands,
                 late_ticks: hal.late_ticks,
+                fault_tick: hal.fault_tick,
+                last_command_tick: hal.last_command_tick,
                 current_a: hal.current_a,
                 i2t_fraction: hal.i2t_fraction,
             },
@@ -604,6 +606,7 @@ impl Supervisor {
                 .running
                 .as_ref()
                 .map_or(ctl.job_id, |r| r.planned.job_id),
+            platform_m: self.last_x_m.unwrap_or([f64::NAN; 3]),
             reference_rejected: ctl.ref_rejected,
             requests_rejected: self.requests_rejected,
             telemetry_lost: ctl.telemetry_lost,

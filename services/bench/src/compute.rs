@@ -1,0 +1,243 @@
+//! The controller's compute time: `Cycle::step`, the whole per-tick cycle the
+//! real controller runs (reference pop, observers, IJC, kinematics, CC term,
+//! contour error, telemetry sample), on a realistic stream.
+//!
+//! A [`Scenario`] is recorded once per law: the default job (the supervisor's
+//! own `plan_job` for the default spiral, from home, with the lockstep plant
+//! reset) runs in closed loop against the real HAL tick logic and plant
+//! (`cell_hal::hal::Hal`), and every encoder sample is kept. A [`Replay`] then
+//! feeds those samples to a fresh `Cycle` with the job's reference blocks
+//! pushed into its ring exactly as the controller does, so each timed step sees
+//! the numbers it would see in the cell. Ring refills and restarts happen
+//! between timed stretches, never inside them.
+
+use anyhow::{anyhow, ensure, Result};
+use cell_controller::cycle::Cycle;
+use cell_hal::hal::Hal;
+use cell_hal::plant::Plant;
+use cell_shared::channels::{
+    hal_req, CurrentCommand, HalFeedback, HalRequest, ReferenceBlock, ReferenceSample, REF_BLOCK,
+};
+use cell_shared::config::{CellConfig, ClockMode, Law};
+use cell_shared::kinematics::Delta;
+use cell_shared::rt;
+use cell_supervisor::job::{plan_job, JobOptions};
+use cell_supervisor::trajectory::default_spiral;
+use nalgebra::Vector3;
+use std::hint::black_box;
+use std::time::{Duration, Instant};
+
+/// The default job as the supervisor plans it in lockstep: from home, plant reset first.
+pub fn default_job(cfg: &CellConfig) -> Result<Vec<ReferenceSample>> {
+    let delta = Delta::new(&cfg.geometry);
+    let path = default_spiral(&cfg.supervisor);
+    let (job, _) = plan_job(
+        &delta,
+        cfg,
+        Vector3::from(cfg.geometry.home_m),
+        &path,
+        cfg.supervisor.feed_m_s,
+        JobOptions {
+            offset_start: false,
+            reset_plant: true,
+        },
+    )
+    .map_err(|e| anyhow!("planning the default job: {e}"))?;
+    Ok(job.samples)
+}
+
+/// The job cut into reference blocks, as the supervisor streams it.
+pub fn blocks(samples: &[ReferenceSample], job_id: u64) -> Vec<ReferenceBlock> {
+    samples
+        .chunks(REF_BLOCK)
+        .map(|c| {
+            let mut b = ReferenceBlock {
+                tick: c[0].index,
+                time_ns: c[0].time_ns,
+                job_id,
+                count: c.len() as u32,
+                ..Default::default()
+            };
+            b.samples[..c.len()].copy_from_slice(c);
+            b
+        })
+        .collect()
+}
+
+/// One law's closed-loop run of the default job, recorded.
+pub struct Scenario {
+    pub cfg: CellConfig,
+    pub law: Law,
+    pub blocks: Vec<ReferenceBlock>,
+    /// The encoder sample of every tick of the job (and one after it).
+    pub feedback: Vec<HalFeedback>,
+}
+
+impl Scenario {
+    pub fn record(cfg: &CellConfig, law: Law) -> Result<Scenario> {
+        let samples = default_job(cfg)?;
+        let blocks = blocks(&samples, 1);
+        let plant = Plant::new(cfg).map_err(|e| anyhow!("building the plant: {e}"))?;
+        let mut hal = Hal::new(cfg, plant, ClockMode::Lockstep);
+        hal.on_request(&HalRequest {
+            seq: 1,
+            kind: hal_req::ENABLE,
+            ..Default::default()
+        });
+        let mut cycle = Cycle::new(cfg, law);
+        let mut next = 0;
+        let ticks = samples.len() + 1;
+        let mut feedback = Vec::with_capacity(ticks);
+        for _ in 0..ticks {
+            while next < blocks.len() && cycle.refs.has_room(REF_BLOCK) {
+                cycle
+                    .refs
+                    .push(&blocks[next])
+                    .map_err(|e| anyhow!("reference block {next} refused: {e:?}"))?;
+                next += 1;
+            }
+            // The lockstep HAL's order: latch, sample, integrate, then the answer.
+            hal.latch();
+            let fb = hal.feedback(0);
+            hal.step();
+            let out = cycle.step(&fb);
+            hal.on_command(&out.command);
+            feedback.push(fb);
+        }
+        ensure!(
+            cycle.job_done && cycle.underruns == 0 && cycle.refs.rejected == 0,
+            "the recorded {} run did not complete the job cleanly (done {}, underruns {}, rejected {})",
+            law.name(),
+            cycle.job_done,
+            cycle.underruns,
+            cycle.refs.rejected
+        );
+        ensure!(
+            hal.fault() == 0,
+            "the recorded {} run faulted the drives (fault {})",
+            law.name(),
+            hal.fault()
+        );
+        Ok(Scenario {
+            cfg: cfg.clone(),
+            law,
+            blocks,
+            feedback,
+        })
+    }
+}
+
+/// Replays a scenario through fresh cycles, as often as asked.
+pub struct Replay<'a> {
+    sc: &'a Scenario,
+    cycle: Cycle,
+    next_block: usize,
+    pos: usize,
+}
+
+impl<'a> Replay<'a> {
+    pub fn new(sc: &'a Scenario) -> Self {
+        let mut r = Replay {
+            sc,
+            cycle: Cycle::new(&sc.cfg, sc.law),
+            next_block: 0,
+            pos: 0,
+        };
+        r.refill();
+        r
+    }
+
+    fn refill(&mut self) {
+        while self.next_block < self.sc.blocks.len() && self.cycle.refs.has_room(REF_BLOCK) {
+            let _ = self.cycle.refs.push(&self.sc.blocks[self.next_block]);
+            self.next_block += 1;
+        }
+    }
+
+    /// Steps that can run now without a refill or a restart (at least 1).
+    fn ready(&mut self) -> usize {
+        if self.pos >= self.sc.feedback.len() {
+            self.cycle = Cycle::new(&self.sc.cfg, self.sc.law);
+            self.next_block = 0;
+            self.pos = 0;
+        }
+        self.refill();
+        let left = self.sc.feedback.len() - self.pos;
+        if self.next_block < self.sc.blocks.len() {
+            left.min(self.cycle.refs.buffered() as usize).max(1)
+        } else {
+            left
+        }
+    }
+
+    /// Runs up to `n` steps in one timed stretch; returns the steps and their time.
+    pub fn run(&mut self, n: u64) -> (u64, Duration) {
+        let m = (self.ready() as u64).min(n);
+        let fb = &self.sc.feedback[self.pos..self.pos + m as usize];
+        let t0 = Instant::now();
+        for f in fb {
+            black_box(self.cycle.step(black_box(f)));
+        }
+        let d = t0.elapsed();
+        self.pos += m as usize;
+        (m, d)
+    }
+
+    /// `n` steps, each timed on CLOCK_MONOTONIC [ns] (includes one clock read).
+    pub fn timed(&mut self, n: usize) -> Vec<u64> {
+        let mut out = Vec::with_capacity(n);
+        while out.len() < n {
+            let m = self.ready().min(n - out.len());
+            for _ in 0..m {
+                let f = &self.sc.feedback[self.pos];
+                let t0 = rt::now_ns();
+                black_box(self.cycle.step(black_box(f)));
+                out.push(rt::now_ns() - t0);
+                self.pos += 1;
+            }
+        }
+        out
+    }
+}
+
+/// The empty cycle: what any controller must do per tick (scale the encoder
+/// counts, answer with a command) and nothing else. Its time is the floor of
+/// the measurement: mostly the clock read.
+#[inline(never)]
+pub fn empty_cycle(fb: &HalFeedback, rad_per_count: f64) -> CurrentCommand {
+    let q = [
+        fb.counts[0] as f64 * rad_per_count,
+        fb.counts[1] as f64 * rad_per_count,
+        fb.counts[2] as f64 * rad_per_count,
+    ];
+    CurrentCommand {
+        tick: fb.tick,
+        time_ns: fb.time_ns,
+        iq_a: q,
+        flags: 0,
+        epoch: fb.epoch,
+    }
+}
+
+/// `n` empty cycles over the scenario's samples, each timed like [`Replay::timed`].
+pub fn timed_empty(sc: &Scenario, n: usize) -> Vec<u64> {
+    let k = std::f64::consts::TAU / sc.cfg.encoder.counts_per_rev as f64 * sc.cfg.motor.gear_ratio;
+    (0..n)
+        .map(|i| {
+            let f = &sc.feedback[i % sc.feedback.len()];
+            let t0 = rt::now_ns();
+            black_box(empty_cycle(black_box(f), k));
+            rt::now_ns() - t0
+        })
+        .collect()
+}
+
+/// Back-to-back clock reads [ns]: the overhead inside every timed sample.
+pub fn clock_overhead(n: usize) -> Vec<u64> {
+    (0..n)
+        .map(|_| {
+            let t0 = rt::now_ns();
+            rt::now_ns() - t0
+        })
+        .collect()
+}

@@ -1,0 +1,16 @@
+//! The cell's performance figures, each measured side by side with its
+//! baseline in the same run (issue 6). `cell-bench` (src/main.rs) runs them and
+//! prints the table or one JSON object; `scripts/bench.sh` is the one command.
+//!
+//! - [`compute`]: the controller's `Cycle::step` replayed on a recorded
+//!   closed-loop run of the default job (IJC, CC, and an empty cycle);
+//! - [`raw`]: bare iceoryx2 exchanges of the loop's payloads between this
+//!   process and a child of it (the ping-pong and the paced 20 kHz exchange);
+//! - [`cell`]: the real binaries in a private domain, driven with `cellctl`;
+//! - [`sys`]: the machine-wide cell lock, CPU shares, machine facts.
+
+pub mod cell;
+pub mod compute;
+pub mod raw;
+pub mod stats;
+pub mod sys;

@@ -1,0 +1,512 @@
+//! Bare iceoryx2 exchanges of the loop's two payloads (`HalFeedback`, 88 B,
+//! out; `CurrentCommand`, 48 B, back) between this process and a child of the
+//! same binary (`cell-bench peer ...`), in a private domain, with the loop
+//! channels' QoS (buffer 4, no history, safe overflow). No cell code runs in
+//! them: they are the baselines.
+//!
+//! - ping-pong: both sides busy-poll; one round trip at a time.
+//! - paced exchange: the HAL's realtime pacing (absolute deadlines,
+//!   `rt::sleep_until` with spin, newest-answer-wins latch, the same late and
+//!   missed counting) on one side and the controller's realtime polling (sleep
+//!   until shortly before the next sample is due, then poll) on the other, with
+//!   no plant and no control law.
+
+use anyhow::{anyhow, bail, Context, Result};
+use cell_shared::channels::{CurrentCommand, HalFeedback};
+use cell_shared::ipc;
+use cell_shared::rt;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+use std::fmt::Debug;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+pub const OUT: &str = "bench/feedback";
+pub const BACK: &str = "bench/command";
+/// `HalFeedback.fault` of the sample that tells the peer to exit.
+pub const STOP: u32 = u32::MAX;
+/// `HalFeedback.tick` of the hello samples sent until the peer answers.
+pub const HELLO: u64 = u64::MAX;
+
+pub type RawNode = Node<ipc::Service>;
+pub type RawPub<T> = Publisher<ipc::Service, T, ()>;
+pub type RawSub<T> = Subscriber<ipc::Service, T, ()>;
+
+/// A node of `domain`, iceoryx2's signal handling off (as in the loop processes).
+pub fn node(domain: &str, name: &str) -> Result<RawNode> {
+    let cfg = ipc::config(domain)?;
+    NodeBuilder::new()
+        .name(&NodeName::new(name).map_err(|e| anyhow!("node name {name}: {e:?}"))?)
+        .config(&cfg)
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<ipc::Service>()
+        .map_err(|e| anyhow!("creating node {name} in domain {domain}: {e:?}"))
+}
+
+fn factory<T: Debug + ZeroCopySend>(
+    node: &RawNode,
+    name: &str,
+) -> Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, T, ()>>
+{
+    node.service_builder(&ServiceName::new(name).map_err(|e| anyhow!("{e:?}"))?)
+        .publish_subscribe::<T>()
+        .subscriber_max_buffer_size(4)
+        .history_size(0)
+        .enable_safe_overflow(true)
+        .max_publishers(2)
+        .max_subscribers(4)
+        .max_nodes(8)
+        .open_or_create()
+        .map_err(|e| anyhow!("service {name}: {e:?}"))
+}
+
+pub fn publisher<T: Debug + ZeroCopySend>(node: &RawNode, name: &str) -> Result<RawPub<T>> {
+    factory::<T>(node, name)?
+        .publisher_builder()
+        .max_loaned_samples(2)
+        .create()
+        .map_err(|e| anyhow!("publisher {name}: {e:?}"))
+}
+
+pub fn subscriber<T: Debug + ZeroCopySend>(node: &RawNode, name: &str) -> Result<RawSub<T>> {
+    factory::<T>(node, name)?
+        .subscriber_builder()
+        .create()
+        .map_err(|e| anyhow!("subscriber {name}: {e:?}"))
+}
+
+#[inline]
+fn send<T: Debug + ZeroCopySend + Copy>(p: &RawPub<T>, v: T) {
+    if let Ok(s) = p.loan_uninit() {
+        let _ = s.write_payload(v).send();
+    }
+}
+
+/// The peer process: this binary again, `peer <mode>` in `domain`.
+pub fn spawn_peer(mode: &str, domain: &str, extra: &[String]) -> Result<Child> {
+    let exe = std::env::current_exe().context("own executable")?;
+    Command::new(exe)
+        .args(["peer", mode, "--domain", domain])
+        .args(extra)
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .context("starting the peer process")
+}
+
+/// Sends hello samples until the peer answers one (it is subscribed and polling).
+fn handshake(tx: &RawPub<HalFeedback>, rx: &RawSub<CurrentCommand>) -> Result<()> {
+    let t0 = Instant::now();
+    loop {
+        send(
+            tx,
+            HalFeedback {
+                tick: HELLO,
+                ..Default::default()
+            },
+        );
+        let until = Instant::now() + Duration::from_millis(5);
+        while Instant::now() < until {
+            if let Ok(Some(s)) = rx.receive() {
+                if s.tick == HELLO {
+                    // Drain the answers to the other hellos.
+                    std::thread::sleep(Duration::from_millis(20));
+                    while let Ok(Some(_)) = rx.receive() {}
+                    return Ok(());
+                }
+            }
+            std::hint::spin_loop();
+        }
+        if t0.elapsed() > Duration::from_secs(10) {
+            bail!("the peer process did not answer within 10 s");
+        }
+    }
+}
+
+fn stop_peer(tx: &RawPub<HalFeedback>, mut child: Child) {
+    for _ in 0..5 {
+        send(
+            tx,
+            HalFeedback {
+                tick: HELLO - 1,
+                fault: STOP,
+                ..Default::default()
+            },
+        );
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let t0 = Instant::now();
+    while child.try_wait().ok().flatten().is_none() && t0.elapsed() < Duration::from_secs(3) {
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    let _ = child.kill();
+    let _ = child.wait();
+}
+
+/// Per-round figures of the ping-pong [ns].
+#[derive(Debug, Default)]
+pub struct PingPong {
+    /// Send of the 88 B sample to receipt of the 48 B answer.
+    pub rtt: Vec<u64>,
+    /// `rtt` minus the peer's own receive-to-sent time: the hand-off alone.
+    pub handoff: Vec<u64>,
+    /// Send to the peer's receipt.
+    pub out: Vec<u64>,
+    /// The peer's send completed to our receipt.
+    pub back: Vec<u64>,
+    pub peer_cpu_s: f64,
+    pub own_cpu_s: f64,
+    pub wall_s: f64,
+}
+
+/// `rounds` measured round trips after `warmup` unmeasured ones (or until `max_time`).
+pub fn ping_pong(
+    domain: &str,
+    rounds: usize,
+    warmup: usize,
+    max_time: Duration,
+    poll: &str,
+) -> Result<PingPong> {
+    let node = node(domain, "bench-ping")?;
+    let tx = publisher::<HalFeedback>(&node, OUT)?;
+    let rx = subscriber::<CurrentCommand>(&node, BACK)?;
+    let child = spawn_peer("pong", domain, &["--poll".into(), poll.into()])?;
+    let pid = child.id();
+    let result = (|| -> Result<PingPong> {
+        handshake(&tx, &rx)?;
+        let mut r = PingPong {
+            rtt: Vec::with_capacity(rounds),
+            handoff: Vec::with_capacity(rounds),
+            out: Vec::with_capacity(rounds),
+            back: Vec::with_capacity(rounds),
+            ..Default::default()
+        };
+        let peer0 = crate::sys::proc_cpu_s(pid).unwrap_or(0.0);
+        let own0 = crate::sys::thread_cpu_s();
+        let t_start = Instant::now();
+        // (rtt, out, t_rx) of the previous round, completed by the next answer's
+        // report of the peer's processing time for it.
+        let mut prev: Option<(u64, u64, u64)> = None;
+        let mut i = 0u64;
+        while r.rtt.len() < rounds && t_start.elapsed() < max_time {
+            let t0 = rt::now_ns();
+            send(
+                &tx,
+                HalFeedback {
+                    tick: i,
+                    wall_ns: t0,
+                    ..Default::default()
+                },
+            );
+            let mut spins = 0u32;
+            let answer = loop {
+                if let Ok(Some(s)) = rx.receive() {
+                    if s.tick == i {
+                        break Some(*s);
+                    }
+                    continue;
+                }
+                spins = spins.wrapping_add(1);
+                if spins % 100_000 == 0 && rt::now_ns() - t0 > 1_000_000_000 {
+                    break None;
+                }
+                std::hint::spin_loop();
+            };
+            let t1 = rt::now_ns();
+            let Some(a) = answer else {
+                // Lost round (should not happen with safe overflow and buffer 4).
+                prev = None;
+                i += 1;
+                continue;
+            };
+            // The answer carries the peer's time for the previous round.
+            if let Some((rtt, out, t_rx_prev)) = prev {
+                let proc_prev = a.iq_a[0] as u64;
+                if i as usize > warmup {
+                    r.rtt.push(rtt);
+                    r.out.push(out);
+                    r.handoff.push(rtt.saturating_sub(proc_prev));
+                    r.back.push(rtt.saturating_sub(proc_prev).saturating_sub(out));
+                }
+                let _ = t_rx_prev;
+            }
+            prev = Some((t1 - t0, a.time_ns.saturating_sub(t0), a.time_ns));
+            i += 1;
+        }
+        r.wall_s = t_start.elapsed().as_secs_f64();
+        r.peer_cpu_s = crate::sys::proc_cpu_s(pid).unwrap_or(0.0) - peer0;
+        r.own_cpu_s = crate::sys::thread_cpu_s() - own0;
+        Ok(r)
+    })();
+    stop_peer(&tx, child);
+    result
+}
+
+/// The answering side of the ping-pong (runs in the child process).
+pub fn pong(domain: &str, poll: &str) -> Result<()> {
+    let backoff = match poll {
+        "spin" => false,
+        "backoff" => true,
+        other => bail!("--poll {other}: use spin or backoff"),
+    };
+    let node = node(domain, "bench-pong")?;
+    let rx = subscriber::<HalFeedback>(&node, OUT)?;
+    let tx = publisher::<CurrentCommand>(&node, BACK)?;
+    let mut proc_prev = 0u64;
+    let mut last_seen = Instant::now();
+    let mut spins = 0u32;
+    loop {
+        match rx.receive() {
+            Ok(Some(s)) => {
+                let t_rx = rt::now_ns();
+                if s.fault == STOP {
+                    return Ok(());
+                }
+                send(
+                    &tx,
+                    CurrentCommand {
+                        tick: s.tick,
+                        time_ns: t_rx,
+                        iq_a: [proc_prev as f64, 0.0, 0.0],
+                        flags: 0,
+                        epoch: 0,
+                    },
+                );
+                proc_prev = rt::now_ns() - t_rx;
+                spins = 0;
+                last_seen = Instant::now();
+            }
+            _ => {
+                spins = spins.wrapping_add(1);
+                if backoff {
+                    rt::backoff(spins);
+                } else {
+                    std::hint::spin_loop();
+                }
+                if spins % 65_536 == 0 && last_seen.elapsed() > Duration::from_secs(10) {
+                    bail!("no sample for 10 s; the bench went away");
+                }
+            }
+        }
+    }
+}
+
+/// Counts of the paced exchange, with the HAL's definitions.
+#[derive(Debug, Default, Clone)]
+pub struct Paced {
+    pub ticks: u64,
+    /// Ticks that started more than a quarter period after their deadline.
+    pub late_ticks: u64,
+    /// Ticks whose newest answer was for an older tick than the previous one.
+    pub late_commands: u64,
+    /// Ticks with no fresh answer at all.
+    pub missed_commands: u64,
+    pub lateness_mean_ns: f64,
+    pub lateness_max_ns: f64,
+    pub pacer_cpu_s: f64,
+    pub peer_cpu_s: f64,
+    pub wall_s: f64,
+    pub rt_lines: Vec<String>,
+}
+
+/// RT settings of one side: memory lock, SCHED_FIFO priority, CPU (-1 none).
+#[derive(Debug, Clone, Copy)]
+pub struct RtSetup {
+    pub lock_memory: bool,
+    pub fifo_priority: i32,
+    pub cpu: i32,
+}
+
+/// The paced exchange for `seconds`: this process paces and publishes (in a
+/// thread of its own, so its RT set-up stays there), the child replies.
+pub fn paced(
+    domain: &str,
+    seconds: f64,
+    period_ns: u64,
+    spin_ns: u64,
+    pacer: RtSetup,
+    replier: RtSetup,
+) -> Result<Paced> {
+    let mut child = spawn_peer(
+        "reply",
+        domain,
+        &[
+            "--period-ns".into(),
+            period_ns.to_string(),
+            "--spin-ns".into(),
+            spin_ns.to_string(),
+            "--lock-memory".into(),
+            replier.lock_memory.to_string(),
+            "--fifo".into(),
+            replier.fifo_priority.to_string(),
+            "--cpu".into(),
+            replier.cpu.to_string(),
+        ],
+    )?;
+    let pid = child.id();
+    let domain_s = domain.to_string();
+    // iceoryx2 ports are not Send: the pacer thread opens its own.
+    let handle = std::thread::Builder::new()
+        .name("bench-pacer".into())
+        .spawn(move || -> Result<Paced> {
+            let node = node(&domain_s, "bench-pacer")?;
+            let tx = publisher::<HalFeedback>(&node, OUT)?;
+            let rx = subscriber::<CurrentCommand>(&node, BACK)?;
+            handshake(&tx, &rx)?;
+            let lines = rt::prepare(pacer.lock_memory, pacer.fifo_priority, pacer.cpu).lines;
+            let peer0 = crate::sys::proc_cpu_s(pid).unwrap_or(0.0);
+            let mut p = pace(&tx, &rx, seconds, period_ns, spin_ns);
+            p.peer_cpu_s = crate::sys::proc_cpu_s(pid).unwrap_or(0.0) - peer0;
+            p.rt_lines = lines;
+            for _ in 0..5 {
+                send(
+                    &tx,
+                    HalFeedback {
+                        tick: HELLO - 1,
+                        fault: STOP,
+                        ..Default::default()
+                    },
+                );
+                std::thread::sleep(Duration::from_millis(5));
+            }
+            Ok(p)
+        })
+        .context("starting the pacer thread")?;
+    let joined = handle
+        .join()
+        .map_err(|_| anyhow!("the pacer thread panicked"));
+    let t0 = Instant::now();
+    while child.try_wait().ok().flatten().is_none() && t0.elapsed() < Duration::from_secs(3) {
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    let _ = child.kill();
+    let _ = child.wait();
+    joined?
+}
+
+/// Behind by more than this, the pacer re-anchors instead of catching up (as the HAL).
+const MAX_CATCH_UP_NS: u64 = 100_000_000;
+
+/// The HAL's `run_realtime` without the plant: pace, latch the newest answer,
+/// publish, count.
+fn pace(
+    tx: &RawPub<HalFeedback>,
+    rx: &RawSub<CurrentCommand>,
+    seconds: f64,
+    period_ns: u64,
+    spin_ns: u64,
+) -> Paced {
+    let mut p = Paced::default();
+    let cpu0 = crate::sys::thread_cpu_s();
+    let t_start = rt::now_ns();
+    let t_end = t_start + (seconds * 1e9) as u64;
+    let mut deadline = t_start + 1_000_000;
+    let mut tick = 0u64;
+    let mut lateness_sum = 0.0;
+    // --- the HAL's hot path, minus the plant ---
+    loop {
+        rt::sleep_until(deadline, spin_ns);
+        let start = rt::now_ns();
+        if start >= t_end {
+            break;
+        }
+        let mut pending: Option<u64> = None;
+        while let Ok(Some(c)) = rx.receive() {
+            pending = Some(c.tick);
+        }
+        let expected = tick.saturating_sub(1);
+        match pending {
+            Some(t) if t < expected => p.late_commands += 1,
+            Some(_) => {}
+            None if tick > 0 => p.missed_commands += 1,
+            None => {}
+        }
+        send(
+            tx,
+            HalFeedback {
+                tick,
+                time_ns: tick * period_ns,
+                wall_ns: rt::now_ns(),
+                ..Default::default()
+            },
+        );
+        let lateness = start.saturating_sub(deadline);
+        if lateness > period_ns / 4 {
+            p.late_ticks += 1;
+        }
+        lateness_sum += lateness as f64;
+        if lateness as f64 > p.lateness_max_ns {
+            p.lateness_max_ns = lateness as f64;
+        }
+        tick += 1;
+        let end = rt::now_ns();
+        deadline += period_ns;
+        if end > deadline + MAX_CATCH_UP_NS {
+            deadline = end + period_ns;
+        }
+    }
+    p.ticks = tick;
+    p.lateness_mean_ns = if tick > 0 {
+        lateness_sum / tick as f64
+    } else {
+        0.0
+    };
+    p.wall_s = (rt::now_ns() - t_start) as f64 * 1e-9;
+    p.pacer_cpu_s = crate::sys::thread_cpu_s() - cpu0;
+    p
+}
+
+/// The replying side of the paced exchange (runs in the child process): the
+/// controller's realtime wait, then an immediate answer.
+pub fn reply(domain: &str, period_ns: u64, spin_ns: u64, setup: RtSetup) -> Result<()> {
+    let node = node(domain, "bench-reply")?;
+    let rx = subscriber::<HalFeedback>(&node, OUT)?;
+    let tx = publisher::<CurrentCommand>(&node, BACK)?;
+    for line in rt::prepare(setup.lock_memory, setup.fifo_priority, setup.cpu).lines {
+        eprintln!("cell-bench peer: {line}");
+    }
+    let mut running = false;
+    let mut last_fb_ns = rt::now_ns();
+    let mut spins = 0u32;
+    loop {
+        let mut newest = None;
+        while let Ok(Some(s)) = rx.receive() {
+            newest = Some(*s);
+        }
+        let Some(fb) = newest else {
+            let now = rt::now_ns();
+            if running {
+                let due = last_fb_ns + period_ns;
+                if now + spin_ns < due {
+                    rt::sleep_until(due - spin_ns, 0);
+                }
+                if now - last_fb_ns > 10_000_000_000 {
+                    bail!("no sample for 10 s; the bench went away");
+                }
+            } else {
+                spins = spins.wrapping_add(1);
+                rt::backoff(spins);
+                if now - last_fb_ns > 30_000_000_000 {
+                    bail!("no sample for 30 s; the bench went away");
+                }
+            }
+            continue;
+        };
+        if fb.fault == STOP {
+            return Ok(());
+        }
+        last_fb_ns = rt::now_ns();
+        // Hellos come before pacing starts: answer them without pacing on them.
+        running = fb.tick != HELLO;
+        send(
+            &tx,
+            CurrentCommand {
+                tick: fb.tick,
+                time_ns: fb.time_ns,
+                ..Default::default()
+            },
+        );
+    }
+}

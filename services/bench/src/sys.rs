@@ -1,0 +1,174 @@
+//! Machine facts, the machine-wide cell lock, CPU time of processes.
+
+use serde_json::{json, Value};
+use std::fs::File;
+use std::time::{Duration, Instant};
+
+/// The lock the end-to-end tests take around every cell (tests/lib.rs): held
+/// while a benchmark runs, so a benchmark never shares the machine with a test
+/// cell.
+pub struct CellLock(#[allow(dead_code)] File);
+
+pub fn lock() -> std::io::Result<(CellLock, Duration)> {
+    let f = File::create(std::env::temp_dir().join("microfactory-cell-tests.lock"))?;
+    let t0 = Instant::now();
+    // SAFETY: flock on a valid descriptor; blocks until the holder releases it.
+    unsafe { libc::flock(std::os::fd::AsRawFd::as_raw_fd(&f), libc::LOCK_EX) };
+    Ok((CellLock(f), t0.elapsed()))
+}
+
+/// utime + stime of a process, all threads [s]; `None` once it is gone.
+pub fn proc_cpu_s(pid: u32) -> Option<f64> {
+    let s = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+    let rest = &s[s.rfind(')')? + 2..];
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let ticks: u64 = f.get(11)?.parse::<u64>().ok()? + f.get(12)?.parse::<u64>().ok()?;
+    Some(ticks as f64 / clk_tck())
+}
+
+fn clk_tck() -> f64 {
+    // SAFETY: sysconf has no preconditions.
+    unsafe { libc::sysconf(libc::_SC_CLK_TCK) as f64 }
+}
+
+/// CPU time of this thread [s].
+pub fn thread_cpu_s() -> f64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: valid timespec pointer; the clock always exists on Linux.
+    unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) };
+    ts.tv_sec as f64 + ts.tv_nsec as f64 * 1e-9
+}
+
+/// (busy, total) jiffies of all CPUs from /proc/stat.
+fn cpu_jiffies() -> Option<(u64, u64)> {
+    let s = std::fs::read_to_string("/proc/stat").ok()?;
+    let line = s.lines().next()?;
+    let v: Vec<u64> = line
+        .split_whitespace()
+        .skip(1)
+        .filter_map(|x| x.parse().ok())
+        .collect();
+    let total: u64 = v.iter().take(8).sum();
+    let idle = v.get(3)? + v.get(4).copied().unwrap_or(0);
+    Some((total - idle, total))
+}
+
+/// Share of the machine's CPUs busy over `d` (0..1), before we start anything.
+pub fn busy_share(d: Duration) -> f64 {
+    let a = cpu_jiffies();
+    std::thread::sleep(d);
+    match (a, cpu_jiffies()) {
+        (Some((b0, t0)), Some((b1, t1))) if t1 > t0 => (b1 - b0) as f64 / (t1 - t0) as f64,
+        _ => f64::NAN,
+    }
+}
+
+/// Processes other than ours using the most CPU over `d`: (pid, name, share of one core).
+pub fn top_processes(d: Duration, min_share: f64) -> Vec<(u32, String, f64)> {
+    let me = std::process::id();
+    let snapshot = || -> Vec<(u32, String, f64)> {
+        let Ok(rd) = std::fs::read_dir("/proc") else {
+            return Vec::new();
+        };
+        rd.flatten()
+            .filter_map(|e| e.file_name().to_str()?.parse::<u32>().ok())
+            .filter(|&p| p != me)
+            .filter_map(|p| {
+                let name = std::fs::read_to_string(format!("/proc/{p}/comm")).ok()?;
+                Some((p, name.trim().to_string(), proc_cpu_s(p)?))
+            })
+            .collect()
+    };
+    let a = snapshot();
+    std::thread::sleep(d);
+    let b = snapshot();
+    let mut out: Vec<(u32, String, f64)> = b
+        .into_iter()
+        .filter_map(|(p, n, c1)| {
+            let (_, _, c0) = a.iter().find(|(q, _, _)| *q == p)?;
+            let share = (c1 - c0) / d.as_secs_f64();
+            (share >= min_share).then_some((p, n, share))
+        })
+        .collect();
+    out.sort_by(|x, y| y.2.total_cmp(&x.2));
+    out
+}
+
+pub fn loadavg() -> [f64; 3] {
+    let s = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
+    let v: Vec<f64> = s
+        .split_whitespace()
+        .take(3)
+        .filter_map(|x| x.parse().ok())
+        .collect();
+    [
+        v.first().copied().unwrap_or(f64::NAN),
+        v.get(1).copied().unwrap_or(f64::NAN),
+        v.get(2).copied().unwrap_or(f64::NAN),
+    ]
+}
+
+pub fn nproc() -> usize {
+    std::thread::available_parallelism().map_or(0, |n| n.get())
+}
+
+pub fn kernel() -> String {
+    std::fs::read_to_string("/proc/sys/kernel/osrelease")
+        .map(|s| s.trim().to_string())
+        .unwrap_or_default()
+}
+
+pub fn cpu_model() -> String {
+    std::fs::read_to_string("/proc/cpuinfo")
+        .unwrap_or_default()
+        .lines()
+        .find(|l| l.starts_with("model name"))
+        .and_then(|l| l.split(':').nth(1))
+        .map(|s| s.trim().to_string())
+        .unwrap_or_default()
+}
+
+/// What the machine looked like when the run started.
+pub fn machine(sample: Duration) -> Value {
+    let busy = busy_share(sample);
+    let others = top_processes(sample, 0.05);
+    json!({
+        "nproc": nproc(),
+        "kernel": kernel(),
+        "cpu": cpu_model(),
+        "loadavg": loadavg(),
+        "busy_share_before": (busy * 1000.0).round() / 1000.0,
+        "other_busy_processes": others
+            .iter()
+            .map(|(p, n, s)| json!({"pid": p, "name": n, "core_share": (s * 100.0).round() / 100.0}))
+            .collect::<Vec<_>>(),
+    })
+}
+
+/// Removes every iceoryx2 resource of a domain (what scripts/down.sh does).
+pub fn remove_domain(domain: &str) {
+    let prefix = format!("{domain}_");
+    fn walk(dir: &std::path::Path, prefix: &str) {
+        let Ok(rd) = std::fs::read_dir(dir) else {
+            return;
+        };
+        for e in rd.flatten() {
+            let p = e.path();
+            let name = e.file_name().to_string_lossy().into_owned();
+            if name.starts_with(prefix) {
+                if p.is_dir() {
+                    let _ = std::fs::remove_dir_all(&p);
+                } else {
+                    let _ = std::fs::remove_file(&p);
+                }
+            } else if p.is_dir() {
+                walk(&p, prefix);
+            }
+        }
+    }
+    walk(std::path::Path::new("/dev/shm"), &prefix);
+    walk(std::path::Path::new("/tmp/iceoryx2"), &prefix);
+}

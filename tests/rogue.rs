@@ -1,0 +1,47 @@
+//! cell-rogue: a misbehaving local process for the fault tests. It publishes
+//! garbage on the command or reference channel of the domain `CELL_DOMAIN`.
+//!
+//!   cell-rogue command-nan | command-huge | reference-nan | reference-far | rpc-garbage
+
+use cell_shared::channels::{self, ref_flags, CurrentCommand};
+use cell_shared::ipc;
+use std::time::Duration;
+
+fn main() -> anyhow::Result<()> {
+    let what = std::env::args().nth(1).unwrap_or_default();
+    let node = ipc::node(&format!("rogue-{}", std::process::id()), true)?;
+    match what.as_str() {
+        "command-nan" | "command-huge" => {
+            let p = ipc::publisher(&node, &channels::COMMAND)?;
+            let v = if what == "command-nan" { f64::NAN } else { 1e6 };
+            for i in 0..200u64 {
+                let _ = p.send_copy(CurrentCommand { tick: u64::MAX / 2 + i, time_ns: 0, iq_a: [v, 0.0, -v], flags: 0, epoch: 0 });
+                std::thread::sleep(Duration::from_millis(1));
+            }
+        }
+        "reference-nan" | "reference-far" => {
+            let p = ipc::publisher(&node, &channels::REFERENCE)?;
+            for k in 0..20u64 {
+                let mut s = p.loan()?;
+                let b = s.payload_mut();
+                b.job_id = 1_000_000 + k;
+                b.count = 8;
+                for (i, r) in b.samples[..8].iter_mut().enumerate() {
+                    r.index = i as u64;
+                    r.flags = if i == 0 { ref_flags::FIRST } else { 0 };
+                    r.x_m = [0.0, 0.0, -0.05];
+                    r.q_rad = if what == "reference-nan" { [f64::NAN; 3] } else { [1e3; 3] };
+                }
+                s.send()?;
+                std::thread::sleep(Duration::from_millis(5));
+            }
+        }
+        "rpc-garbage" => {
+            let bytes = [0xffu8, 0xfe, 0x00, 0x13, 0x37];
+            let answer = ipc::call(&node, &bytes, Duration::from_secs(5))?;
+            println!("{}", String::from_utf8_lossy(&answer));
+        }
+        _ => anyhow::bail!("usage: cell-rogue command-nan|command-huge|reference-nan|reference-far|rpc-garbage"),
+    }
+    Ok(())
+}
