@@ -15,7 +15,13 @@ fn main() -> anyhow::Result<()> {
             let p = ipc::publisher(&node, &channels::COMMAND)?;
             let v = if what == "command-nan" { f64::NAN } else { 1e6 };
             for i in 0..200u64 {
-                let _ = p.send_copy(CurrentCommand { tick: u64::MAX / 2 + i, time_ns: 0, iq_a: [v, 0.0, -v], flags: 0, epoch: 0 });
+                let _ = p.send_copy(CurrentCommand {
+                    tick: u64::MAX / 2 + i,
+                    time_ns: 0,
+                    iq_a: [v, 0.0, -v],
+                    flags: 0,
+                    epoch: 0,
+                });
                 std::thread::sleep(Duration::from_millis(1));
             }
         }
@@ -30,7 +36,11 @@ fn main() -> anyhow::Result<()> {
                     r.index = i as u64;
                     r.flags = if i == 0 { ref_flags::FIRST } else { 0 };
                     r.x_m = [0.0, 0.0, -0.05];
-                    r.q_rad = if what == "reference-nan" { [f64::NAN; 3] } else { [1e3; 3] };
+                    r.q_rad = if what == "reference-nan" {
+                        [f64::NAN; 3]
+                    } else {
+                        [1e3; 3]
+                    };
                 }
                 s.send()?;
                 std::thread::sleep(Duration::from_millis(5));
@@ -41,7 +51,9 @@ fn main() -> anyhow::Result<()> {
             let answer = ipc::call(&node, &bytes, Duration::from_secs(5))?;
             println!("{}", String::from_utf8_lossy(&answer));
         }
-        _ => anyhow::bail!("usage: cell-rogue command-nan|command-huge|reference-nan|reference-far|rpc-garbage"),
+        _ => anyhow::bail!(
+            "usage: cell-rogue command-nan|command-huge|reference-nan|reference-far|rpc-garbage"
+        ),
     }
     Ok(())
 }

@@ -245,19 +245,15 @@ pub fn port_counts<T: Payload + Debug + ZeroCopySend>(
 pub type RpcServer = iceoryx2::port::server::Server<ipc::Service, [u8], (), [u8], ()>;
 pub type RpcActive = iceoryx2::active_request::ActiveRequest<ipc::Service, [u8], (), [u8], ()>;
 
-fn rpc_factory(
-    node: &CellNode,
-    create: bool,
-) -> Result<
-    iceoryx2::service::port_factory::request_response::PortFactory<
-        ipc::Service,
-        [u8],
-        (),
-        [u8],
-        (),
-    >,
-    IpcError,
-> {
+type RpcFactory = iceoryx2::service::port_factory::request_response::PortFactory<
+    ipc::Service,
+    [u8],
+    (),
+    [u8],
+    (),
+>;
+
+fn rpc_factory(node: &CellNode, create: bool) -> Result<RpcFactory, IpcError> {
     let name = ServiceName::new(crate::channels::RPC).map_err(|e| IpcError::Service {
         channel: crate::channels::RPC.into(),
         detail: format!("{e:?}"),

@@ -40,6 +40,8 @@ pub struct RunRequest {
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+// One response per operator command: its size in memory does not matter.
+#[allow(clippy::large_enum_variant)]
 pub enum Response {
     Status(CellStatus),
     Started {

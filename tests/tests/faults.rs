@@ -5,7 +5,12 @@
 use cell_tests::{Cell, Options};
 use std::time::{Duration, Instant};
 
-fn wait_for(cell: &Cell, what: &str, timeout: Duration, ok: impl Fn(&serde_json::Value) -> bool) -> (serde_json::Value, Duration) {
+fn wait_for(
+    cell: &Cell,
+    what: &str,
+    timeout: Duration,
+    ok: impl Fn(&serde_json::Value) -> bool,
+) -> (serde_json::Value, Duration) {
     let t0 = Instant::now();
     loop {
         let out = cell.cellctl(&["status", "--json"]);
@@ -15,18 +20,31 @@ fn wait_for(cell: &Cell, what: &str, timeout: Duration, ok: impl Fn(&serde_json:
                 return (v, t0.elapsed());
             }
         }
-        assert!(t0.elapsed() < timeout, "{what} did not happen within {timeout:?}:\n{}", cell.logs());
+        assert!(
+            t0.elapsed() < timeout,
+            "{what} did not happen within {timeout:?}:\n{}",
+            cell.logs()
+        );
         std::thread::sleep(Duration::from_millis(20));
     }
 }
 
 fn dist(a: &serde_json::Value, b: &serde_json::Value) -> f64 {
-    (0..3).map(|i| (a[i].as_f64().unwrap() - b[i].as_f64().unwrap()).powi(2)).sum::<f64>().sqrt()
+    (0..3)
+        .map(|i| (a[i].as_f64().unwrap() - b[i].as_f64().unwrap()).powi(2))
+        .sum::<f64>()
+        .sqrt()
 }
 
 #[test]
 fn controller_killed_in_realtime_disables_the_drives_within_1_ms() {
-    let mut cell = Cell::start_with("rtkill", Options { clock: "--realtime", ..Options::default() });
+    let mut cell = Cell::start_with(
+        "rtkill",
+        Options {
+            clock: "--realtime",
+            ..Options::default()
+        },
+    );
     // Two spinning processes on a shared 2-vCPU VM can trip the watchdog on their
     // own (a hypervisor pause of a millisecond does it): enable until healthy.
     let mut healthy = false;
@@ -39,15 +57,24 @@ fn controller_killed_in_realtime_disables_the_drives_within_1_ms() {
         let _ = cell.cellctl(&["enable"]);
         std::thread::sleep(Duration::from_millis(300));
     }
-    assert!(healthy, "realtime cell never stayed healthy:\n{}", cell.logs());
+    assert!(
+        healthy,
+        "realtime cell never stayed healthy:\n{}",
+        cell.logs()
+    );
     cell.kill("cell-controller", libc::SIGKILL);
-    let (s, t) = wait_for(&cell, "fault", Duration::from_secs(5), |v| v["state"] == "fault");
+    let (s, t) = wait_for(&cell, "fault", Duration::from_secs(5), |v| {
+        v["state"] == "fault"
+    });
     let hal = &s["hal"];
     assert_eq!(hal["drives_enabled"], false, "{s}");
     assert_eq!(hal["fault"], 1, "controller timeout expected: {s}");
     let ticks = hal["fault_tick"].as_u64().unwrap() - hal["last_command_tick"].as_u64().unwrap();
     println!("realtime: drives disabled {ticks} ticks ({} us) after the last command; supervisor fault after {t:?}", ticks * 50);
-    assert!(ticks <= 21, "drives disabled {ticks} ticks after the last command: {s}");
+    assert!(
+        ticks <= 21,
+        "drives disabled {ticks} ticks after the last command: {s}"
+    );
     assert!(s["reason"].as_str().unwrap().contains("controller"), "{s}");
 }
 
@@ -57,7 +84,9 @@ fn controller_killed_mid_motion_recovers_without_a_jump() {
     cell.json(&["run", "--json"]);
     std::thread::sleep(Duration::from_millis(300));
     cell.kill("cell-controller", libc::SIGKILL);
-    let (s, t) = wait_for(&cell, "fault", Duration::from_secs(10), |v| v["state"] == "fault" && v["hal"]["drives_enabled"] == false);
+    let (s, t) = wait_for(&cell, "fault", Duration::from_secs(10), |v| {
+        v["state"] == "fault" && v["hal"]["drives_enabled"] == false
+    });
     println!("lockstep: fault seen {t:?} after the kill: {}", s["reason"]);
     assert!(s["reason"].as_str().unwrap().contains("controller"), "{s}");
     // No switch and no job while in fault.
@@ -66,13 +95,24 @@ fn controller_killed_mid_motion_recovers_without_a_jump() {
     assert!(!cell.cellctl(&["run"]).status.success());
 
     cell.spawn("cell-controller", &["--controller", "ijc"]);
-    let (s, _) = wait_for(&cell, "controller back", Duration::from_secs(10), |v| v["processes"]["controller"] == true);
-    assert_eq!(s["hal"]["drives_enabled"], false, "drives must stay off until enabled: {s}");
+    let (s, _) = wait_for(&cell, "controller back", Duration::from_secs(10), |v| {
+        v["processes"]["controller"] == true
+    });
+    assert_eq!(
+        s["hal"]["drives_enabled"], false,
+        "drives must stay off until enabled: {s}"
+    );
     std::thread::sleep(Duration::from_millis(300));
     let before = cell.status()["platform_m"].clone();
     let out = cell.cellctl(&["enable"]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    let (s, _) = wait_for(&cell, "idle", Duration::from_secs(5), |v| v["state"] == "idle" && v["hal"]["drives_enabled"] == true);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let (s, _) = wait_for(&cell, "idle", Duration::from_secs(5), |v| {
+        v["state"] == "idle" && v["hal"]["drives_enabled"] == true
+    });
     std::thread::sleep(Duration::from_millis(500));
     let after = cell.status()["platform_m"].clone();
     let jump = dist(&before, &after);
@@ -91,7 +131,9 @@ fn supervisor_killed_the_controller_holds_and_a_new_supervisor_comes_up_idle() {
     // The buffered reference runs out, the lockstep wait expires, the controller holds.
     std::thread::sleep(Duration::from_secs(6));
     cell.spawn("cell-supervisor", &["--no-auto-enable"]);
-    let (s, _) = wait_for(&cell, "supervisor back", Duration::from_secs(10), |v| v["processes"]["controller"] == true);
+    let (s, _) = wait_for(&cell, "supervisor back", Duration::from_secs(10), |v| {
+        v["processes"]["controller"] == true
+    });
     assert_eq!(s["state"], "idle", "{s}");
     assert_eq!(s["hal"]["drives_enabled"], true, "{s}");
     let a = s["platform_m"].clone();
@@ -108,9 +150,14 @@ fn supervisor_killed_the_controller_holds_and_a_new_supervisor_comes_up_idle() {
 fn hal_killed_the_controller_reports_and_the_cell_faults() {
     let mut cell = Cell::start("halkill");
     cell.kill("cell-hal", libc::SIGKILL);
-    let (s, t) = wait_for(&cell, "fault", Duration::from_secs(10), |v| v["state"] == "fault");
+    let (s, t) = wait_for(&cell, "fault", Duration::from_secs(10), |v| {
+        v["state"] == "fault"
+    });
     println!("lockstep: HAL death seen after {t:?}: {}", s["reason"]);
-    assert!(s["reason"].as_str().unwrap().to_lowercase().contains("hal"), "{s}");
+    assert!(
+        s["reason"].as_str().unwrap().to_lowercase().contains("hal"),
+        "{s}"
+    );
 }
 
 #[test]
@@ -122,7 +169,11 @@ fn rogue_publishers_are_rejected_and_counted() {
             .env("CELL_DOMAIN", &cell.domain)
             .output()
             .unwrap();
-        assert!(out.status.success(), "rogue {what}: {}", String::from_utf8_lossy(&out.stderr));
+        assert!(
+            out.status.success(),
+            "rogue {what}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
         String::from_utf8_lossy(&out.stdout).into_owned()
     };
     rogue("reference-nan");
@@ -137,16 +188,29 @@ fn rogue_publishers_are_rejected_and_counted() {
     assert!(cell.status()["requests_rejected"].as_u64().unwrap() >= 1);
 
     rogue("command-nan");
-    let (s, _) = wait_for(&cell, "fault", Duration::from_secs(5), |v| v["state"] == "fault");
+    let (s, _) = wait_for(&cell, "fault", Duration::from_secs(5), |v| {
+        v["state"] == "fault"
+    });
     assert_eq!(s["hal"]["drives_enabled"], false, "{s}");
     assert_eq!(s["hal"]["fault"], 2, "{s}");
     assert!(s["hal"]["rejected_commands"].as_u64().unwrap() >= 1, "{s}");
     assert!(cell.cellctl(&["enable"]).status.success());
-    wait_for(&cell, "idle", Duration::from_secs(5), |v| v["state"] == "idle" && v["hal"]["drives_enabled"] == true);
+    wait_for(&cell, "idle", Duration::from_secs(5), |v| {
+        v["state"] == "idle" && v["hal"]["drives_enabled"] == true
+    });
     rogue("command-huge");
-    let (s, _) = wait_for(&cell, "fault", Duration::from_secs(5), |v| v["state"] == "fault");
+    let (s, _) = wait_for(&cell, "fault", Duration::from_secs(5), |v| {
+        v["state"] == "fault"
+    });
     assert!(s["hal"]["clamped_commands"].as_u64().unwrap() >= 1, "{s}");
-    assert!(s["hal"]["current_a"].as_array().unwrap().iter().all(|c| c.as_f64().unwrap().abs() <= 3.0), "{s}");
+    assert!(
+        s["hal"]["current_a"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .all(|c| c.as_f64().unwrap().abs() <= 3.0),
+        "{s}"
+    );
 }
 
 #[test]

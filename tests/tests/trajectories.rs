@@ -146,7 +146,8 @@ fn bad_point_sets_are_refused_and_nothing_moves() {
     }
     // Consecutive duplicates are dropped and said so; the job runs.
     let mut dup = circle(40, 1.0, -0.05);
-    dup.push_str(&dup.lines().last().unwrap().to_string());
+    let last = dup.lines().last().unwrap().to_string();
+    dup.push_str(&last);
     dup.push('\n');
     let path = write(&cell, "dup.csv", &dup);
     let out = cell.cellctl(&["run", "--trajectory", path.to_str().unwrap(), "--wait"]);

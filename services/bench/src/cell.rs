@@ -203,7 +203,12 @@ impl Cell {
 
     pub fn stop(&mut self) {
         // Supervisor first, so it does not report the others' exit as a fault.
-        for name in ["cell-logger", "cell-supervisor", "cell-controller", "cell-hal"] {
+        for name in [
+            "cell-logger",
+            "cell-supervisor",
+            "cell-controller",
+            "cell-hal",
+        ] {
             for (n, c) in &mut self.children {
                 if n == name {
                     // SAFETY: signalling our own children.
@@ -253,9 +258,8 @@ impl TelemetryTap {
         let stop = Arc::new(AtomicBool::new(false));
         let (ready_tx, ready_rx) = std::sync::mpsc::channel();
         let (d, s) = (domain.to_string(), stop.clone());
-        let handle = std::thread::Builder::new()
-            .name("bench-tap".into())
-            .spawn(move || -> Result<(Vec<TickTiming>, u64)> {
+        let handle = std::thread::Builder::new().name("bench-tap".into()).spawn(
+            move || -> Result<(Vec<TickTiming>, u64)> {
                 let node = crate::raw::node(&d, "bench-tap")?;
                 let sub = ipc::subscriber::<TelemetryBlock>(&node, &channels::TELEMETRY, None)?;
                 let _ = ready_tx.send(());
@@ -277,7 +281,8 @@ impl TelemetryTap {
                     std::thread::sleep(Duration::from_millis(1));
                 }
                 Ok((out, lost))
-            })?;
+            },
+        )?;
         ready_rx
             .recv_timeout(Duration::from_secs(10))
             .map_err(|_| anyhow!("the telemetry tap did not start"))?;

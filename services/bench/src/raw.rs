@@ -13,7 +13,7 @@
 
 use anyhow::{anyhow, bail, Context, Result};
 use cell_shared::channels::{CurrentCommand, HalFeedback};
-use cell_shared::ipc;
+use cell_shared::ipc as cell_ipc;
 use cell_shared::rt;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
@@ -35,7 +35,7 @@ pub type RawSub<T> = Subscriber<ipc::Service, T, ()>;
 
 /// A node of `domain`, iceoryx2's signal handling off (as in the loop processes).
 pub fn node(domain: &str, name: &str) -> Result<RawNode> {
-    let cfg = ipc::config(domain)?;
+    let cfg = cell_ipc::config(domain)?;
     NodeBuilder::new()
         .name(&NodeName::new(name).map_err(|e| anyhow!("node name {name}: {e:?}"))?)
         .config(&cfg)
@@ -47,8 +47,7 @@ pub fn node(domain: &str, name: &str) -> Result<RawNode> {
 fn factory<T: Debug + ZeroCopySend>(
     node: &RawNode,
     name: &str,
-) -> Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, T, ()>>
-{
+) -> Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, T, ()>> {
     node.service_builder(&ServiceName::new(name).map_err(|e| anyhow!("{e:?}"))?)
         .publish_subscribe::<T>()
         .subscriber_max_buffer_size(4)
@@ -228,7 +227,8 @@ pub fn ping_pong(
                     r.rtt.push(rtt);
                     r.out.push(out);
                     r.handoff.push(rtt.saturating_sub(proc_prev));
-                    r.back.push(rtt.saturating_sub(proc_prev).saturating_sub(out));
+                    r.back
+                        .push(rtt.saturating_sub(proc_prev).saturating_sub(out));
                 }
                 let _ = t_rx_prev;
             }

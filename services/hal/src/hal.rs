@@ -226,7 +226,11 @@ impl Hal {
             rejected_commands: self.counters.rejected_commands,
             clamped_commands: self.counters.clamped_commands,
             late_ticks: self.counters.late_ticks,
-            fault_tick: if self.fault() == fault::NONE { 0 } else { self.fault_tick },
+            fault_tick: if self.fault() == fault::NONE {
+                0
+            } else {
+                self.fault_tick
+            },
             last_command_tick: self.last_command_tick,
             epoch: self.epoch,
             _pad: 0,

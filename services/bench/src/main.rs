@@ -1,0 +1,1119 @@
+//! cell-bench: the cell's performance figures, each side by side with its
+//! baseline in the same run (issue 6; README "Performance").
+//!
+//!     cell-bench all [--quick] [--json]     every figure, a table or one JSON object
+//!     cell-bench compute | handoff | lockstep | realtime | trajectory | logger
+//!
+//! Figures that run processes take the machine-wide cell lock the end-to-end
+//! tests take, so a benchmark never shares the machine with a test cell. The
+//! benchmarks only measure and print; nothing here asserts on timing.
+
+use anyhow::{bail, Context, Result};
+use cell_bench::cell::{self, Cell, TelemetryTap};
+use cell_bench::compute::{self, Replay, Scenario};
+use cell_bench::raw::{self, RtSetup};
+use cell_bench::stats::{ratio, round1, Summary};
+use cell_bench::sys;
+use cell_shared::config::{CellConfig, Law};
+use cell_shared::kinematics::Delta;
+use cell_supervisor::job::{build_job, JobOptions};
+use cell_supervisor::trajectory::spiral;
+use clap::{Args, Parser, Subcommand};
+use nalgebra::Vector3;
+use serde_json::{json, Map, Value};
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "cell-bench",
+    version,
+    about = "The cell's performance figures, each side by side with its baseline"
+)]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Args, Debug, Clone)]
+struct Common {
+    /// Directory of the cell's release binaries (default: this binary's directory).
+    #[arg(long)]
+    bin_dir: Option<PathBuf>,
+    /// Cell config file (default: $CELL_CONFIG or config/cell.toml).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Print one JSON object instead of the table.
+    #[arg(long)]
+    json: bool,
+    /// Short runs: the whole `all` within about 45 s (figures are noisier).
+    #[arg(long)]
+    quick: bool,
+}
+
+#[derive(Subcommand, Debug)]
+enum Cmd {
+    /// Every figure; `--quick` for the short version.
+    All {
+        #[command(flatten)]
+        common: Common,
+        /// Realtime windows and logger-bench length [s] (default 60, --quick 4).
+        #[arg(long)]
+        seconds: Option<f64>,
+        /// Criterion output to include in the table (cargo bench ran first).
+        #[arg(long)]
+        criterion: Option<PathBuf>,
+    },
+    /// Controller cycle time, IJC and CC, per step (p99 from 100k samples).
+    Compute {
+        #[command(flatten)]
+        common: Common,
+        #[arg(long)]
+        samples: Option<usize>,
+    },
+    /// Lockstep hand-off of the real cell against a raw iceoryx2 ping-pong.
+    Handoff {
+        #[command(flatten)]
+        common: Common,
+    },
+    /// Lockstep speed of the real cell with and without a logger (also runs the hand-off).
+    Lockstep {
+        #[command(flatten)]
+        common: Common,
+    },
+    /// Late ticks and missed commands at 20 kHz: cell, cell + logger, stalled logger, bare exchange.
+    Realtime {
+        #[command(flatten)]
+        common: Common,
+        #[arg(long)]
+        seconds: Option<f64>,
+    },
+    /// Generation time of the default job and of a 10 s job.
+    Trajectory {
+        #[command(flatten)]
+        common: Common,
+    },
+    /// logger-bench (recording a synthetic 20 kHz cell) and its bare subscriber.
+    Logger {
+        #[command(flatten)]
+        common: Common,
+        #[arg(long)]
+        seconds: Option<f64>,
+    },
+    /// Internal: the peer process of the raw exchanges.
+    #[command(hide = true)]
+    Peer {
+        /// pong (ping-pong) or reply (paced exchange).
+        mode: String,
+        #[arg(long)]
+        domain: String,
+        #[arg(long, default_value = "spin")]
+        poll: String,
+        #[arg(long, default_value_t = 50_000)]
+        period_ns: u64,
+        #[arg(long, default_value_t = 20_000)]
+        spin_ns: u64,
+        #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
+        lock_memory: bool,
+        #[arg(long, default_value_t = 0)]
+        fifo: i32,
+        #[arg(long, default_value_t = -1, allow_hyphen_values = true)]
+        cpu: i32,
+    },
+}
+
+fn main() {
+    let cli = Cli::parse();
+    if let Err(e) = run(cli) {
+        eprintln!("cell-bench: error: {e:#}");
+        std::process::exit(1);
+    }
+}
+
+struct Ctx {
+    bins: PathBuf,
+    config_path: PathBuf,
+    cfg: CellConfig,
+    quick: bool,
+    tag: String,
+}
+
+impl Ctx {
+    fn new(c: &Common) -> Result<Ctx> {
+        let bins = match &c.bin_dir {
+            Some(d) => d.clone(),
+            None => std::env::current_exe()?
+                .parent()
+                .context("binary directory")?
+                .to_path_buf(),
+        };
+        for b in [
+            "cell-hal",
+            "cell-controller",
+            "cell-supervisor",
+            "cellctl",
+            "cell-logger",
+        ] {
+            if !bins.join(b).exists() {
+                bail!(
+                    "{} not found: build the cell first (cargo build --release --bins)",
+                    bins.join(b).display()
+                );
+            }
+        }
+        let config_path = c.config.clone().unwrap_or_else(CellConfig::default_path);
+        let cfg = CellConfig::load(&config_path)?;
+        Ok(Ctx {
+            bins,
+            config_path,
+            cfg,
+            quick: c.quick,
+            tag: format!("{}", std::process::id() % 100_000),
+        })
+    }
+
+    fn domain(&self, what: &str) -> String {
+        format!("bench{}{}", self.tag, what)
+    }
+}
+
+fn lock() -> Result<sys::CellLock> {
+    let (l, waited) = sys::lock().context("taking the cell lock")?;
+    if waited > Duration::from_millis(100) {
+        eprintln!(
+            "cell-bench: waited {:.1} s for the cell lock (a test cell was running)",
+            waited.as_secs_f64()
+        );
+    }
+    Ok(l)
+}
+
+fn say(msg: &str) {
+    eprintln!("cell-bench: {msg}");
+}
+
+fn run(cli: Cli) -> Result<()> {
+    match cli.cmd {
+        Cmd::Peer {
+            mode,
+            domain,
+            poll,
+            period_ns,
+            spin_ns,
+            lock_memory,
+            fifo,
+            cpu,
+        } => match mode.as_str() {
+            "pong" => raw::pong(&domain, &poll),
+            "reply" => raw::reply(
+                &domain,
+                period_ns,
+                spin_ns,
+                RtSetup {
+                    lock_memory,
+                    fifo_priority: fifo,
+                    cpu,
+                },
+            ),
+            other => bail!("unknown peer mode {other}"),
+        },
+        Cmd::All {
+            common,
+            seconds,
+            criterion,
+        } => {
+            let ctx = Ctx::new(&common)?;
+            let seconds = seconds.unwrap_or(if ctx.quick { 4.0 } else { 60.0 });
+            let _l = lock()?;
+            let t0 = Instant::now();
+            let mut r = Map::new();
+            r.insert("machine".into(), sys::machine(Duration::from_millis(500)));
+            r.insert("compute".into(), fig_compute(&ctx, None)?);
+            r.insert("trajectory".into(), fig_trajectory(&ctx)?);
+            let (h, l) = fig_lockstep(&ctx)?;
+            r.insert("handoff".into(), h);
+            r.insert("lockstep".into(), l);
+            r.insert("realtime".into(), fig_realtime(&ctx, seconds)?);
+            let logger_s = if ctx.quick { 2.0 } else { seconds };
+            r.insert("logger".into(), fig_logger(&ctx, logger_s)?);
+            if let Some(dir) = criterion {
+                r.insert("criterion".into(), criterion_results(&dir));
+            }
+            r.insert("machine_after".into(), json!({"loadavg": sys::loadavg()}));
+            r.insert("wall_s".into(), json!(round1(t0.elapsed().as_secs_f64())));
+            let all = Value::Object(r);
+            if common.json {
+                println!("{}", serde_json::to_string(&summary_json(&all))?);
+            } else {
+                print_table(&all);
+            }
+            Ok(())
+        }
+        Cmd::Compute { common, samples } => {
+            let ctx = Ctx::new(&common)?;
+            let _l = lock()?;
+            emit(&common, fig_compute(&ctx, samples)?)
+        }
+        Cmd::Handoff { common } | Cmd::Lockstep { common } => {
+            let ctx = Ctx::new(&common)?;
+            let _l = lock()?;
+            let (h, l) = fig_lockstep(&ctx)?;
+            emit(&common, json!({"handoff": h, "lockstep": l}))
+        }
+        Cmd::Realtime { common, seconds } => {
+            let ctx = Ctx::new(&common)?;
+            let _l = lock()?;
+            let s = seconds.unwrap_or(if ctx.quick { 4.0 } else { 60.0 });
+            emit(&common, fig_realtime(&ctx, s)?)
+        }
+        Cmd::Trajectory { common } => {
+            let ctx = Ctx::new(&common)?;
+            emit(&common, fig_trajectory(&ctx)?)
+        }
+        Cmd::Logger { common, seconds } => {
+            let ctx = Ctx::new(&common)?;
+            let _l = lock()?;
+            let s = seconds.unwrap_or(if ctx.quick { 2.0 } else { 60.0 });
+            emit(&common, fig_logger(&ctx, s)?)
+        }
+    }
+}
+
+fn emit(c: &Common, v: Value) -> Result<()> {
+    if c.json {
+        println!("{}", serde_json::to_string(&v)?);
+    } else {
+        println!("{}", serde_json::to_string_pretty(&v)?);
+    }
+    Ok(())
+}
+
+// ---------------------------------------------------------------- compute
+
+fn fig_compute(ctx: &Ctx, samples: Option<usize>) -> Result<Value> {
+    let n = samples.unwrap_or(if ctx.quick { 30_000 } else { 100_000 });
+    say(&format!(
+        "compute: recording the default job in closed loop (IJC, CC), then {n} timed cycles each"
+    ));
+    let mut out = Map::new();
+    let mut figures = Vec::new();
+    for law in [Law::Ijc, Law::Cc] {
+        let sc = Scenario::record(&ctx.cfg, law)?;
+        let mut rp = Replay::new(&sc);
+        let _ = rp.timed(5_000);
+        let t = Summary::of_u64(&rp.timed(n));
+        // Throughput over stretches (no per-step clock read), like criterion.
+        let mut rp2 = Replay::new(&sc);
+        let (mut steps, mut d) = (0u64, Duration::ZERO);
+        while steps < n as u64 {
+            let (m, dt) = rp2.run(n as u64 - steps);
+            steps += m;
+            d += dt;
+        }
+        let mean_batch = d.as_nanos() as f64 / steps as f64;
+        out.insert(
+            law.name().into(),
+            json!({"per_step": t.json(), "mean_batched_ns": round1(mean_batch), "job_ticks": sc.feedback.len()}),
+        );
+        if law == Law::Ijc {
+            let e = Summary::of_u64(&compute::timed_empty(&sc, n));
+            out.insert("empty".into(), json!({"per_step": e.json()}));
+        }
+        figures.push(t);
+    }
+    let clock = Summary::of_u64(&compute::clock_overhead(n));
+    out.insert("clock_read".into(), clock.json());
+    let (ijc, cc) = (figures[0], figures[1]);
+    out.insert("cc_p99_ns".into(), json!(round1(cc.p99)));
+    out.insert("cc_mean_ns".into(), json!(round1(cc.mean)));
+    out.insert("cc_over_ijc_p99".into(), json!(ratio(cc.p99, ijc.p99)));
+    out.insert(
+        "cc_p99_budget_share".into(),
+        json!(cc.p99 / ctx.cfg.period_ns() as f64),
+    );
+    out.insert("samples".into(), json!(n));
+    Ok(Value::Object(out))
+}
+
+// ---------------------------------------------------------------- trajectory
+
+fn fig_trajectory(ctx: &Ctx) -> Result<Value> {
+    let runs = if ctx.quick { 3 } else { 10 };
+    say(&format!(
+        "trajectory: building the default job and a 10 s job, {runs} times each"
+    ));
+    let cfg = &ctx.cfg;
+    let delta = Delta::new(&cfg.geometry);
+    let home = Vector3::from(cfg.geometry.home_m);
+    let time = |path: &[Vector3<f64>]| -> Result<(Summary, usize)> {
+        let mut ms = Vec::new();
+        let mut samples = 0;
+        for _ in 0..runs {
+            let t0 = Instant::now();
+            let job = build_job(
+                &delta,
+                cfg,
+                home,
+                path,
+                cfg.supervisor.feed_m_s,
+                JobOptions::default(),
+            )
+            .map_err(|e| anyhow::anyhow!("building the job: {e}"))?;
+            ms.push(t0.elapsed().as_secs_f64() * 1e3);
+            samples = job.samples.len();
+        }
+        Ok((Summary::of(&mut ms), samples))
+    };
+    let default_path = cell_supervisor::trajectory::default_spiral(&cfg.supervisor);
+    let (d, dn) = time(&default_path)?;
+    // The criterion bench's 10 s job: 11.2 turns of the default spiral's size.
+    let turns = 11.2;
+    let long = spiral(
+        Vector3::new(0.0, 0.0, -0.055),
+        0.010,
+        0.020,
+        turns,
+        (turns * 64.0) as usize + 1,
+    );
+    let (l, ln) = time(&long)?;
+    Ok(json!({
+        "default_job": {"samples": dn, "median_ms": round3(d.median), "max_ms": round3(d.max)},
+        "job_10s": {"samples": ln, "seconds": ln as f64 * cfg.period_s(), "median_ms": round3(l.median), "max_ms": round3(l.max)},
+        "runs": runs,
+    }))
+}
+
+fn round3(x: f64) -> f64 {
+    (x * 1000.0).round() / 1000.0
+}
+
+// ---------------------------------------------------------------- lockstep
+
+fn job_speed(cell: &Cell, what: &str) -> Result<Value> {
+    let pids = cell.pids();
+    let c0 = cell::cpu_of(&pids);
+    let (s, wall) = cell.run_job(&[])?;
+    let c1 = cell::cpu_of(&pids);
+    let dur = s["duration_s"].as_f64().unwrap_or(0.0);
+    say(&format!(
+        "lockstep: {what}: {dur:.3} s simulated in {wall:.3} s wall = {:.2}x",
+        dur / wall
+    ));
+    Ok(json!({
+        "duration_s": dur,
+        "wall_s": round3(wall),
+        "speed_x": dur / wall,
+        "ticks_missing": s["ticks_missing"],
+        "underruns": s["underruns"],
+        "cpu_share": cell::cpu_share(&c0, &c1, wall),
+    }))
+}
+
+fn median(v: &mut [f64]) -> f64 {
+    Summary::of(v).median
+}
+
+/// The lockstep cell: speed with and without a logger, then the hand-off
+/// (telemetry tap), then the raw ping-pong right after the cell is gone.
+fn fig_lockstep(ctx: &Ctx) -> Result<(Value, Value)> {
+    let repeats = if ctx.quick { 1 } else { 3 };
+    let domain = ctx.domain("ls");
+    say(&format!("lockstep: starting the cell in domain {domain}"));
+    let mut c = Cell::start(&ctx.bins, &ctx.config_path, &domain, "--lockstep")?;
+    let mcap = c.dir.join("bench.mcap");
+    let mut plain = Vec::new();
+    let mut logged = Vec::new();
+    let mut logger_lines = String::new();
+    if !ctx.quick {
+        // Warm-up: the first job pays for page faults and cold caches.
+        let _ = job_speed(&c, "warm-up job")?;
+    }
+    for _ in 0..repeats {
+        plain.push(job_speed(&c, "default job, no logger")?);
+        c.attach_logger(&mcap)?;
+        logged.push(job_speed(&c, "default job, cell-logger attached")?);
+        logger_lines = c.detach_logger();
+    }
+    let mcap_bytes = std::fs::metadata(&mcap).map(|m| m.len()).unwrap_or(0);
+    // Hand-off: per-tick timing from the controller's own telemetry.
+    let tap = TelemetryTap::start(&domain)?;
+    let tapped = job_speed(&c, "default job, telemetry tap (hand-off)")?;
+    std::thread::sleep(Duration::from_millis(200));
+    let (ticks, tap_lost) = tap.stop()?;
+    let status = c.status().unwrap_or(Value::Null);
+    drop(c);
+    let hd = cell::handoff(&ticks);
+
+    let rounds = if ctx.quick { 30_000 } else { 200_000 };
+    say(&format!(
+        "handoff: raw iceoryx2 ping-pong, {rounds} round trips (busy poll)"
+    ));
+    let pp = raw::ping_pong(
+        &ctx.domain("pp"),
+        rounds,
+        2_000,
+        Duration::from_secs(20),
+        "spin",
+    )?;
+    let pp_backoff = if ctx.quick {
+        None
+    } else {
+        say("handoff: raw ping-pong with the cell's rt::backoff polling on the answering side");
+        Some(raw::ping_pong(
+            &ctx.domain("pb"),
+            rounds,
+            2_000,
+            Duration::from_secs(20),
+            "backoff",
+        )?)
+    };
+
+    let cell_h = Summary::of_u64(&hd.handoff);
+    let raw_h = Summary::of_u64(&pp.handoff);
+    let handoff = json!({
+        "method": "cell: per-tick controller telemetry of a lockstep default job (period of tick k+1 minus compute of tick k); raw: busy-polling iceoryx2 ping-pong of HalFeedback/CurrentCommand between two processes, minus the peer's receive-to-sent time",
+        "cell": {
+            "handoff": cell_h.json(),
+            "out_leg": Summary::of_u64(&hd.out).json(),
+            "back_leg_and_hal_turnaround": Summary::of_u64(&hd.back).json(),
+            "lockstep_tick": Summary::of_u64(&hd.tick).json(),
+            "controller_compute": Summary::of_u64(&hd.compute).json(),
+            "ticks": hd.handoff.len(),
+            "telemetry_lost": tap_lost,
+            "hal_compute_mean_ns": status["hal_loop"]["compute_mean_ns"],
+            "hal_period_mean_ns": status["hal_loop"]["period_mean_ns"],
+        },
+        "raw": {
+            "handoff": raw_h.json(),
+            "rtt": Summary::of_u64(&pp.rtt).json(),
+            "out_leg": Summary::of_u64(&pp.out).json(),
+            "back_leg": Summary::of_u64(&pp.back).json(),
+            "rounds": pp.handoff.len(),
+            "cpu_share": {"ping": pp.own_cpu_s / pp.wall_s, "pong": pp.peer_cpu_s / pp.wall_s},
+        },
+        "raw_backoff": pp_backoff.as_ref().map(|b| json!({
+            "handoff": Summary::of_u64(&b.handoff).json(),
+            "rtt": Summary::of_u64(&b.rtt).json(),
+        })),
+        "ratio_median": ratio(cell_h.median, raw_h.median),
+        "ratio_p99": ratio(cell_h.p99, raw_h.p99),
+        "goal_median_ratio": 1.25,
+    });
+    let speeds = |v: &[Value]| -> f64 {
+        let mut s: Vec<f64> = v.iter().filter_map(|x| x["speed_x"].as_f64()).collect();
+        median(&mut s)
+    };
+    let (sp, sl) = (speeds(&plain), speeds(&logged));
+    let lockstep = json!({
+        "speed_x_with_logger": sl,
+        "speed_x_without_logger": sp,
+        "logger_ratio": ratio(sl, sp),
+        "with_telemetry_tap": tapped,
+        "runs_without_logger": plain,
+        "runs_with_logger": logged,
+        "mcap_bytes": mcap_bytes,
+        "logger_summary": logger_lines.lines().filter(|l| !l.contains("INFO")).collect::<Vec<_>>(),
+        "goal_x": 10.0,
+    });
+    Ok((handoff, lockstep))
+}
+
+// ---------------------------------------------------------------- realtime
+
+#[derive(Clone, Copy, PartialEq)]
+enum Logger {
+    None,
+    Attached,
+    Stalled(f64),
+}
+
+fn counter(v: &Value, path: &[&str]) -> f64 {
+    let mut x = v;
+    for p in path {
+        x = &x[*p];
+    }
+    x.as_f64().unwrap_or(f64::NAN)
+}
+
+/// One realtime window over the running cell, jobs back to back.
+fn rt_window(c: &mut Cell, seconds: f64, logger: Logger, mcap: &Path) -> Result<Value> {
+    if logger != Logger::None {
+        c.attach_logger(mcap)?;
+    }
+    let s0 = c.status()?;
+    let pids = c.pids();
+    let cpu0 = cell::cpu_of(&pids);
+    let t0 = Instant::now();
+    let stop = AtomicBool::new(false);
+    let (jobs_ok, jobs_failed, stall_note) =
+        std::thread::scope(|sc| -> Result<(u64, Vec<String>, Option<String>)> {
+            let cref: &Cell = c;
+            let jobs = sc.spawn(|| {
+                let (mut ok, mut failed) = (0u64, Vec::new());
+                while !stop.load(Ordering::Relaxed) {
+                    match cref.run_job(&[]) {
+                        Ok(_) => ok += 1,
+                        Err(e) => {
+                            if !stop.load(Ordering::Relaxed) {
+                                failed.push(format!("{e:#}"));
+                                // A fault: re-enable and carry on, counted.
+                                let _ = cref.cellctl(&["enable"]);
+                                std::thread::sleep(Duration::from_millis(200));
+                            }
+                        }
+                    }
+                }
+                (ok, failed)
+            });
+            let mut note = None;
+            if let Logger::Stalled(stall) = logger {
+                let pid = cref.pid("cell-logger").context("logger pid")?;
+                let before = (seconds - stall) / 2.0;
+                std::thread::sleep(Duration::from_secs_f64(before.max(0.5)));
+                // SAFETY: signalling our own child.
+                unsafe { libc::kill(pid as i32, libc::SIGSTOP) };
+                std::thread::sleep(Duration::from_secs_f64(stall));
+                unsafe { libc::kill(pid as i32, libc::SIGCONT) };
+                note = Some(format!(
+                    "logger SIGSTOPped for {stall} s after {before:.1} s"
+                ));
+            }
+            let left = seconds - t0.elapsed().as_secs_f64();
+            if left > 0.0 {
+                std::thread::sleep(Duration::from_secs_f64(left));
+            }
+            stop.store(true, Ordering::Relaxed);
+            let _ = cref.cellctl(&["abort"]);
+            let (ok, failed) = jobs
+                .join()
+                .map_err(|_| anyhow::anyhow!("job thread panicked"))?;
+            Ok((ok, failed, note))
+        })?;
+    let wall = t0.elapsed().as_secs_f64();
+    let s1 = c.status()?;
+    let cpu1 = cell::cpu_of(&pids);
+    let logger_lines = if logger != Logger::None {
+        c.detach_logger()
+    } else {
+        String::new()
+    };
+    let d = |p: &[&str]| counter(&s1, p) - counter(&s0, p);
+    let cycles = d(&["hal_loop", "cycles"]);
+    let rate = |p: &[&str]| d(p) / cycles;
+    Ok(json!({
+        "seconds": round3(wall),
+        "ticks": cycles,
+        "late_ticks": d(&["hal", "late_ticks"]),
+        "late_commands": d(&["hal", "late_commands"]),
+        "missed_commands": d(&["hal", "missed_commands"]),
+        "late_tick_rate": rate(&["hal", "late_ticks"]),
+        "late_command_rate": rate(&["hal", "late_commands"]),
+        "missed_command_rate": rate(&["hal", "missed_commands"]),
+        "controller_overruns": d(&["loop", "overruns"]),
+        "jobs_done": jobs_ok,
+        "jobs_failed": jobs_failed,
+        "state_after": s1["state"],
+        "cpu_share": cell::cpu_share(&cpu0, &cpu1, wall),
+        "stall": stall_note,
+        "logger_summary": logger_lines.lines().filter(|l| l.starts_with("total") || l.contains("lost")).collect::<Vec<_>>(),
+    }))
+}
+
+fn fig_realtime(ctx: &Ctx, seconds: f64) -> Result<Value> {
+    let cfg = &ctx.cfg;
+    let stall = 5.0;
+    let stalled_window = seconds.max(stall + 2.0);
+    let hal = RtSetup {
+        lock_memory: cfg.realtime.lock_memory,
+        fifo_priority: cfg.realtime.fifo_priority,
+        cpu: cfg.realtime.hal_cpu,
+    };
+    let ctl = RtSetup {
+        cpu: cfg.realtime.controller_cpu,
+        ..hal
+    };
+    say(&format!(
+        "realtime: bare paced exchange at {} Hz for {seconds} s",
+        cfg.cell.tick_hz
+    ));
+    let bare = raw::paced(
+        &ctx.domain("rx"),
+        seconds,
+        cfg.period_ns(),
+        cfg.realtime.spin_ns,
+        hal,
+        ctl,
+    )?;
+    let t = bare.ticks as f64;
+    let bare_v = json!({
+        "seconds": round3(bare.wall_s),
+        "ticks": bare.ticks,
+        "late_ticks": bare.late_ticks,
+        "late_commands": bare.late_commands,
+        "missed_commands": bare.missed_commands,
+        "late_tick_rate": bare.late_ticks as f64 / t,
+        "late_command_rate": bare.late_commands as f64 / t,
+        "missed_command_rate": bare.missed_commands as f64 / t,
+        "lateness_mean_ns": round1(bare.lateness_mean_ns),
+        "lateness_max_ns": bare.lateness_max_ns,
+        "cpu_share": {"pacer": bare.pacer_cpu_s / bare.wall_s, "replier": bare.peer_cpu_s / bare.wall_s},
+        "rt_setup": bare.rt_lines,
+    });
+    let domain = ctx.domain("rt");
+    say(&format!("realtime: starting the cell in domain {domain}"));
+    let mut c = Cell::start(&ctx.bins, &ctx.config_path, &domain, "--realtime")?;
+    std::thread::sleep(Duration::from_millis(500));
+    let mcap = c.dir.join("rt.mcap");
+    say(&format!("realtime: cell, jobs back to back, {seconds} s"));
+    let plain = rt_window(&mut c, seconds, Logger::None, &mcap)?;
+    say(&format!("realtime: cell + cell-logger, {seconds} s"));
+    let logged = rt_window(&mut c, seconds, Logger::Attached, &mcap)?;
+    say(&format!(
+        "realtime: cell + cell-logger stalled {stall} s (SIGSTOP/SIGCONT), {stalled_window} s"
+    ));
+    let stalled = rt_window(&mut c, stalled_window, Logger::Stalled(stall), &mcap)?;
+    let rt_lines: Vec<String> = c
+        .log("cell-hal")
+        .lines()
+        .chain(c.log("cell-controller").lines())
+        .filter(|l| {
+            l.contains("slack")
+                || l.contains("mlockall")
+                || l.contains("memory")
+                || l.contains("FIFO")
+                || l.contains("CPU")
+        })
+        .map(strip_ansi)
+        .collect();
+    drop(c);
+    let ratios = |w: &Value| {
+        json!({
+            "late_tick_ratio": ratio(w["late_tick_rate"].as_f64().unwrap_or(f64::NAN), bare_v["late_tick_rate"].as_f64().unwrap_or(f64::NAN)),
+            "missed_command_ratio": ratio(w["missed_command_rate"].as_f64().unwrap_or(f64::NAN), bare_v["missed_command_rate"].as_f64().unwrap_or(f64::NAN)),
+            "late_command_ratio": ratio(w["late_command_rate"].as_f64().unwrap_or(f64::NAN), bare_v["late_command_rate"].as_f64().unwrap_or(f64::NAN)),
+        })
+    };
+    Ok(json!({
+        "bare": bare_v,
+        "cell": plain,
+        "cell_logger": logged,
+        "cell_logger_stalled": stalled,
+        "ratios": {
+            "cell": ratios(&plain),
+            "cell_logger": ratios(&logged),
+            "cell_logger_stalled": ratios(&stalled),
+        },
+        "cell_rt_setup": rt_lines,
+        "goal_ratio": 1.5,
+    }))
+}
+
+fn strip_ansi(s: &str) -> String {
+    let mut out = String::new();
+    let mut esc = false;
+    for ch in s.chars() {
+        if esc {
+            if ch.is_ascii_alphabetic() {
+                esc = false;
+            }
+        } else if ch == '\x1b' {
+            esc = true;
+        } else {
+            out.push(ch);
+        }
+    }
+    out
+}
+
+// ---------------------------------------------------------------- logger
+
+fn fig_logger(ctx: &Ctx, seconds: f64) -> Result<Value> {
+    let exe = ctx.bins.join("logger-bench");
+    if !exe.exists() {
+        return Ok(json!({"error": format!("{} not found", exe.display())}));
+    }
+    say(&format!("logger: logger-bench --seconds {seconds}"));
+    let out = Command::new(&exe)
+        .args(["--seconds", &seconds.to_string()])
+        .output()
+        .with_context(|| format!("running {}", exe.display()))?;
+    let text = String::from_utf8_lossy(&out.stdout).into_owned();
+    let pct = |key: &str| -> Vec<f64> {
+        text.lines()
+            .find(|l| l.contains(key))
+            .map(|l| {
+                l.split_whitespace()
+                    .filter_map(|w| w.strip_suffix('%').and_then(|x| x.parse().ok()))
+                    .collect()
+            })
+            .unwrap_or_default()
+    };
+    let nums = |key: &str| -> Vec<f64> {
+        text.lines()
+            .find(|l| l.trim_start().starts_with(key))
+            .map(|l| {
+                l.split_whitespace()
+                    .filter_map(|w| w.parse().ok())
+                    .collect()
+            })
+            .unwrap_or_default()
+    };
+    let whole = pct("CPU share of one core (whole run)");
+    let steady = pct("CPU share of one core (after 2 s)");
+    let lost = nums("lost");
+    let samples = nums("samples (messages)");
+    let mb = text
+        .lines()
+        .find(|l| l.contains("MCAP bytes per minute"))
+        .and_then(|l| l.split_whitespace().rev().nth(1)?.parse::<f64>().ok());
+    Ok(json!({
+        "seconds": seconds,
+        "pass": out.status.success(),
+        "logger_cpu_share": whole.first().map(|x| x / 100.0),
+        "bare_subscriber_cpu_share": whole.get(1).map(|x| x / 100.0),
+        "logger_cpu_share_after_2s": steady.first().map(|x| x / 100.0),
+        "cpu_ratio": match (whole.first(), whole.get(1)) { (Some(a), Some(b)) => ratio(*a, *b), _ => None },
+        "messages": samples.first(),
+        "bare_messages": samples.get(1),
+        "lost": lost.first(),
+        "mcap_mb_per_minute": mb,
+        "budget_cpu_share": 0.15,
+    }))
+}
+
+fn criterion_results(dir: &Path) -> Value {
+    let mut m = Map::new();
+    for id in [
+        "cycle/empty",
+        "cycle/ijc",
+        "cycle/cc",
+        "trajectory/build_job_10s_20khz",
+    ] {
+        let p = dir.join(id).join("new/estimates.json");
+        if let Ok(t) = std::fs::read_to_string(&p) {
+            if let Ok(v) = serde_json::from_str::<Value>(&t) {
+                m.insert(
+                    id.into(),
+                    json!({
+                        "mean_ns": v["mean"]["point_estimate"],
+                        "median_ns": v["median"]["point_estimate"],
+                    }),
+                );
+            }
+        }
+    }
+    Value::Object(m)
+}
+
+// ---------------------------------------------------------------- output
+
+fn f(v: &Value) -> f64 {
+    v.as_f64().unwrap_or(f64::NAN)
+}
+
+/// The one JSON object of `--json`: the ratios and headline figures first,
+/// everything measured under `details`.
+fn summary_json(all: &Value) -> Value {
+    let h = &all["handoff"];
+    let c = &all["compute"];
+    let l = &all["lockstep"];
+    let r = &all["realtime"];
+    let lg = &all["logger"];
+    let m = &all["machine"];
+    json!({
+        "handoff_ratio": h["ratio_median"],
+        "handoff_p99_ratio": h["ratio_p99"],
+        "handoff_cell_median_ns": h["cell"]["handoff"]["median_ns"],
+        "handoff_cell_p99_ns": h["cell"]["handoff"]["p99_ns"],
+        "handoff_raw_median_ns": h["raw"]["handoff"]["median_ns"],
+        "handoff_raw_p99_ns": h["raw"]["handoff"]["p99_ns"],
+        "lockstep_tick_median_ns": h["cell"]["lockstep_tick"]["median_ns"],
+        "ijc_mean_ns": c["ijc"]["per_step"]["mean_ns"],
+        "ijc_p99_ns": c["ijc"]["per_step"]["p99_ns"],
+        "cc_mean_ns": c["cc"]["per_step"]["mean_ns"],
+        "cc_p99_ns": c["cc"]["per_step"]["p99_ns"],
+        "empty_cycle_p99_ns": c["empty"]["per_step"]["p99_ns"],
+        "cc_over_ijc_p99": c["cc_over_ijc_p99"],
+        "lockstep_speed_x": l["speed_x_with_logger"],
+        "lockstep_speed_nolog_x": l["speed_x_without_logger"],
+        "lockstep_logger_ratio": l["logger_ratio"],
+        "realtime_bare_late_tick_rate": r["bare"]["late_tick_rate"],
+        "realtime_bare_missed_rate": r["bare"]["missed_command_rate"],
+        "realtime_bare_late_command_rate": r["bare"]["late_command_rate"],
+        "realtime_cell_late_tick_rate": r["cell"]["late_tick_rate"],
+        "realtime_cell_missed_rate": r["cell"]["missed_command_rate"],
+        "realtime_cell_late_command_rate": r["cell"]["late_command_rate"],
+        "realtime_late_ratio": r["ratios"]["cell"]["late_tick_ratio"],
+        "realtime_missed_ratio": r["ratios"]["cell"]["missed_command_ratio"],
+        "realtime_logger_late_ratio": r["ratios"]["cell_logger"]["late_tick_ratio"],
+        "realtime_logger_missed_ratio": r["ratios"]["cell_logger"]["missed_command_ratio"],
+        "realtime_stalled_late_ratio": r["ratios"]["cell_logger_stalled"]["late_tick_ratio"],
+        "realtime_stalled_missed_ratio": r["ratios"]["cell_logger_stalled"]["missed_command_ratio"],
+        "realtime_seconds": r["cell"]["seconds"],
+        "trajectory_10s_job_ms": all["trajectory"]["job_10s"]["median_ms"],
+        "logger_cpu_share": lg["logger_cpu_share"],
+        "logger_bare_cpu_share": lg["bare_subscriber_cpu_share"],
+        "logger_lost": lg["lost"],
+        "goals": {
+            "handoff_median_ratio_le_1_25": f(&h["ratio_median"]) <= 1.25,
+            "cc_p99_le_2000_ns": f(&c["cc"]["per_step"]["p99_ns"]) <= 2000.0,
+            "lockstep_speed_ge_10x": f(&l["speed_x_with_logger"]) >= 10.0,
+            "realtime_late_ratio_le_1_5": f(&r["ratios"]["cell"]["late_tick_ratio"]) <= 1.5,
+            "realtime_missed_ratio_le_1_5": f(&r["ratios"]["cell"]["missed_command_ratio"]) <= 1.5,
+        },
+        "machine": {"nproc": m["nproc"], "kernel": m["kernel"], "loadavg": m["loadavg"], "busy_share_before": m["busy_share_before"], "other_busy_processes": m["other_busy_processes"]},
+        "wall_s": all["wall_s"],
+        "details": all,
+    })
+}
+
+fn us(x: f64) -> String {
+    if x.is_finite() {
+        format!("{:.2} us", x / 1e3)
+    } else {
+        "-".into()
+    }
+}
+
+fn pct(x: f64) -> String {
+    if x.is_finite() {
+        format!("{:.3} %", x * 100.0)
+    } else {
+        "-".into()
+    }
+}
+
+fn xr(v: &Value) -> String {
+    match v.as_f64() {
+        Some(x) if x.is_finite() => format!("{x:.2}x"),
+        _ => "n/a".into(),
+    }
+}
+
+fn ok(b: bool) -> &'static str {
+    if b {
+        "yes"
+    } else {
+        "NO"
+    }
+}
+
+fn print_table(all: &Value) {
+    let m = &all["machine"];
+    println!(
+        "cell-bench: {} vCPU, kernel {}, {}; load average {} at start, CPU busy {:.0} % before the run{}",
+        m["nproc"],
+        m["kernel"].as_str().unwrap_or(""),
+        m["cpu"].as_str().unwrap_or(""),
+        m["loadavg"],
+        f(&m["busy_share_before"]) * 100.0,
+        match m["other_busy_processes"].as_array() {
+            Some(a) if !a.is_empty() => format!(
+                " (busy: {})",
+                a.iter()
+                    .map(|p| format!("{} pid {} {:.0} %", p["name"].as_str().unwrap_or(""), p["pid"], f(&p["core_share"]) * 100.0))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            ),
+            _ => String::new(),
+        }
+    );
+    println!();
+    println!(
+        "{:<44} {:>16} {:>16} {:>9} {:>14} {:>4}",
+        "figure", "cell", "baseline", "ratio", "goal", "met"
+    );
+    println!("{}", "-".repeat(108));
+    let row = |name: &str, a: String, b: String, r: String, goal: &str, met: &str| {
+        println!("{name:<44} {a:>16} {b:>16} {r:>9} {goal:>14} {met:>4}");
+    };
+    let h = &all["handoff"];
+    let (hc, hr) = (&h["cell"], &h["raw"]);
+    row(
+        "1 hand-off median (raw: iceoryx2 ping-pong)",
+        us(f(&hc["handoff"]["median_ns"])),
+        us(f(&hr["handoff"]["median_ns"])),
+        xr(&h["ratio_median"]),
+        "<= 1.25x",
+        ok(f(&h["ratio_median"]) <= 1.25),
+    );
+    row(
+        "  hand-off p99",
+        us(f(&hc["handoff"]["p99_ns"])),
+        us(f(&hr["handoff"]["p99_ns"])),
+        xr(&h["ratio_p99"]),
+        "",
+        "",
+    );
+    row(
+        "  out leg median (HAL -> controller)",
+        us(f(&hc["out_leg"]["median_ns"])),
+        us(f(&hr["out_leg"]["median_ns"])),
+        xr(&json!(ratio(
+            f(&hc["out_leg"]["median_ns"]),
+            f(&hr["out_leg"]["median_ns"])
+        ))),
+        "",
+        "",
+    );
+    row(
+        "  back leg + HAL turnaround median",
+        us(f(&hc["back_leg_and_hal_turnaround"]["median_ns"])),
+        us(f(&hr["back_leg"]["median_ns"])),
+        xr(&json!(ratio(
+            f(&hc["back_leg_and_hal_turnaround"]["median_ns"]),
+            f(&hr["back_leg"]["median_ns"])
+        ))),
+        "",
+        "",
+    );
+    row(
+        "  whole lockstep tick median (raw: rtt)",
+        us(f(&hc["lockstep_tick"]["median_ns"])),
+        us(f(&hr["rtt"]["median_ns"])),
+        "".into(),
+        "",
+        "",
+    );
+    let c = &all["compute"];
+    row(
+        "2 CC cycle p99 (baseline IJC)",
+        us(f(&c["cc"]["per_step"]["p99_ns"])),
+        us(f(&c["ijc"]["per_step"]["p99_ns"])),
+        xr(&c["cc_over_ijc_p99"]),
+        "CC <= 2 us",
+        ok(f(&c["cc"]["per_step"]["p99_ns"]) <= 2000.0),
+    );
+    row(
+        "  cycle mean (per-step clock read incl.)",
+        us(f(&c["cc"]["per_step"]["mean_ns"])),
+        us(f(&c["ijc"]["per_step"]["mean_ns"])),
+        xr(&json!(ratio(
+            f(&c["cc"]["per_step"]["mean_ns"]),
+            f(&c["ijc"]["per_step"]["mean_ns"])
+        ))),
+        "",
+        "",
+    );
+    row(
+        "  cycle mean, batched (no clock read)",
+        us(f(&c["cc"]["mean_batched_ns"])),
+        us(f(&c["ijc"]["mean_batched_ns"])),
+        "".into(),
+        "",
+        "",
+    );
+    row(
+        "  empty cycle p99 / clock read p99",
+        us(f(&c["empty"]["per_step"]["p99_ns"])),
+        us(f(&c["clock_read"]["p99_ns"])),
+        "".into(),
+        "",
+        "",
+    );
+    if let Some(cr) = all.get("criterion").and_then(|v| v.as_object()) {
+        let g = |id: &str, k: &str| f(&cr.get(id).cloned().unwrap_or(Value::Null)[k]);
+        if cr.contains_key("cycle/cc") {
+            row(
+                "  criterion Cycle::step mean CC / IJC",
+                us(g("cycle/cc", "mean_ns")),
+                us(g("cycle/ijc", "mean_ns")),
+                xr(&json!(ratio(
+                    g("cycle/cc", "mean_ns"),
+                    g("cycle/ijc", "mean_ns")
+                ))),
+                "",
+                "",
+            );
+        }
+    }
+    let l = &all["lockstep"];
+    row(
+        "3 lockstep speed, logger (base: none)",
+        format!("{:.2}x", f(&l["speed_x_with_logger"])),
+        format!("{:.2}x", f(&l["speed_x_without_logger"])),
+        xr(&l["logger_ratio"]),
+        ">= 10x",
+        ok(f(&l["speed_x_with_logger"]) >= 10.0),
+    );
+    let r = &all["realtime"];
+    let b = &r["bare"];
+    for (key, name) in [
+        ("cell", "4 realtime cell"),
+        ("cell_logger", "4 realtime cell + logger"),
+        ("cell_logger_stalled", "4 realtime cell + stalled logger"),
+    ] {
+        let w = &r[key];
+        let rr = &r["ratios"][key];
+        row(
+            &format!("{name}: late ticks"),
+            pct(f(&w["late_tick_rate"])),
+            pct(f(&b["late_tick_rate"])),
+            xr(&rr["late_tick_ratio"]),
+            "<= 1.5x",
+            ok(f(&rr["late_tick_ratio"]) <= 1.5),
+        );
+        row(
+            "  missed commands (no fresh answer)",
+            pct(f(&w["missed_command_rate"])),
+            pct(f(&b["missed_command_rate"])),
+            xr(&rr["missed_command_ratio"]),
+            "<= 1.5x",
+            ok(f(&rr["missed_command_ratio"]) <= 1.5),
+        );
+        row(
+            "  late commands (answer after its tick)",
+            pct(f(&w["late_command_rate"])),
+            pct(f(&b["late_command_rate"])),
+            xr(&rr["late_command_ratio"]),
+            "",
+            "",
+        );
+    }
+    let t = &all["trajectory"];
+    row(
+        "5 trajectory: 10 s job generation",
+        format!("{:.1} ms", f(&t["job_10s"]["median_ms"])),
+        "".into(),
+        "".into(),
+        "<= 100 ms",
+        ok(f(&t["job_10s"]["median_ms"]) <= 100.0),
+    );
+    let lg = &all["logger"];
+    row(
+        "5 logger CPU share (base: bare subscriber)",
+        pct(f(&lg["logger_cpu_share"])),
+        pct(f(&lg["bare_subscriber_cpu_share"])),
+        xr(&lg["cpu_ratio"]),
+        "<= 15 %, 0 lost",
+        ok(f(&lg["logger_cpu_share"]) <= 0.15 && f(&lg["lost"]) == 0.0),
+    );
+    println!();
+    println!(
+        "realtime windows: {} s each (stalled: {} s), {} / {} / {} ticks; bare exchange {} ticks",
+        f(&r["cell"]["seconds"]),
+        f(&r["cell_logger_stalled"]["seconds"]),
+        r["cell"]["ticks"],
+        r["cell_logger"]["ticks"],
+        r["cell_logger_stalled"]["ticks"],
+        b["ticks"]
+    );
+    println!(
+        "CPU share of one core: lockstep job {}; realtime {}; bare exchange {}",
+        l["runs_with_logger"][0]["cpu_share"], r["cell_logger"]["cpu_share"], b["cpu_share"]
+    );
+    println!(
+        "hand-off: {} lockstep ticks (telemetry lost {}), HAL compute mean {} per tick; {} raw rounds",
+        hc["ticks"],
+        hc["telemetry_lost"],
+        us(f(&hc["hal_compute_mean_ns"])),
+        hr["rounds"]
+    );
+    println!(
+        "load average at the end {}; whole run {:.0} s",
+        all["machine_after"]["loadavg"],
+        f(&all["wall_s"])
+    );
+}
