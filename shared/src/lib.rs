@@ -7,6 +7,7 @@ pub mod config;
 pub mod contour;
 pub mod ipc;
 pub mod kinematics;
+pub mod process;
 pub mod rpc;
 pub mod rt;
 pub mod schema;

@@ -1081,6 +1081,16 @@ fn print_table(all: &Value) {
         "<= 100 ms",
         ok(f(&t["job_10s"]["median_ms"]) <= 100.0),
     );
+    if let Some(tr) = all["criterion"].get("trajectory/build_job_10s_20khz") {
+        row(
+            "  criterion build_job_10s_20khz mean",
+            format!("{:.1} ms", f(&tr["mean_ns"]) / 1e6),
+            "".into(),
+            "".into(),
+            "<= 100 ms",
+            ok(f(&tr["mean_ns"]) <= 100e6),
+        );
+    }
     let lg = &all["logger"];
     row(
         "5 logger CPU share (base: bare subscriber)",

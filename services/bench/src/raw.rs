@@ -208,7 +208,7 @@ pub fn ping_pong(
                     continue;
                 }
                 spins = spins.wrapping_add(1);
-                if spins % 100_000 == 0 && rt::now_ns() - t0 > 1_000_000_000 {
+                if spins.is_multiple_of(100_000) && rt::now_ns() - t0 > 1_000_000_000 {
                     break None;
                 }
                 std::hint::spin_loop();
@@ -285,7 +285,7 @@ pub fn pong(domain: &str, poll: &str) -> Result<()> {
                 } else {
                     std::hint::spin_loop();
                 }
-                if spins % 65_536 == 0 && last_seen.elapsed() > Duration::from_secs(10) {
+                if spins.is_multiple_of(65_536) && last_seen.elapsed() > Duration::from_secs(10) {
                     bail!("no sample for 10 s; the bench went away");
                 }
             }

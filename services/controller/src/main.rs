@@ -50,19 +50,8 @@ struct Ports {
 }
 
 fn main() -> ExitCode {
-    let filter =
-        tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into());
-    tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_writer(std::io::stderr)
-        .init();
-    match run(Args::parse()) {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(e) => {
-            eprintln!("cell-controller: error: {e:#}");
-            ExitCode::FAILURE
-        }
-    }
+    cell_shared::process::init_logging();
+    cell_shared::process::exit("cell-controller", run(Args::parse()))
 }
 
 fn run(args: Args) -> Result<()> {

@@ -49,21 +49,8 @@ struct Ports {
 }
 
 fn main() -> ExitCode {
-    tracing_subscriber::fmt()
-        .with_env_filter(env_filter())
-        .with_writer(std::io::stderr)
-        .init();
-    match run(Args::parse()) {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(e) => {
-            eprintln!("cell-hal: error: {e:#}");
-            ExitCode::FAILURE
-        }
-    }
-}
-
-fn env_filter() -> tracing_subscriber::EnvFilter {
-    tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into())
+    cell_shared::process::init_logging();
+    cell_shared::process::exit("cell-hal", run(Args::parse()))
 }
 
 fn run(args: Args) -> Result<()> {

@@ -1,0 +1,60 @@
+#!/usr/bin/env bash
+# Runs every benchmark of the cell, each figure side by side with its baseline
+# in the same run, and prints the table (README "Performance" explains it).
+#
+#   scripts/bench.sh [--seconds N]   everything: criterion benches, then all
+#                                    figures with N s realtime windows (default 60);
+#                                    about 10 minutes
+#   scripts/bench.sh --quick         short runs (under 60 s once built); prints ONE
+#                                    JSON object with the ratios on stdout
+#
+# Builds the release binaries first and runs a private copy of them, so a
+# rebuild by someone else during the run cannot mix versions. Benchmarks that
+# run processes take the machine-wide cell lock of the end-to-end tests.
+# Progress goes to stderr. Nothing here fails on a missed goal: it reports.
+set -euo pipefail
+root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+cd "$root"
+
+quick=0
+seconds=()
+while [ $# -gt 0 ]; do
+    case "$1" in
+        --quick) quick=1 ;;
+        --seconds) seconds=(--seconds "${2:?--seconds needs a number}"); shift ;;
+        -h|--help) sed -n '2,15p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
+        *) echo "bench.sh: unknown option '$1' (see --help)" >&2; exit 2 ;;
+    esac
+    shift
+done
+
+echo "bench.sh: building (release) ..." >&2
+cargo build --release --quiet --bins >&2
+
+snap="$(mktemp -d "${TMPDIR:-/tmp}/cell-bench-bin.XXXXXX")"
+trap 'rm -rf "$snap"' EXIT
+for b in cell-hal cell-controller cell-supervisor cellctl cell-logger logger-bench cell-bench; do
+    cp "target/release/$b" "$snap/"
+done
+config="$root/config/cell.toml"
+
+if [ "$quick" = 1 ]; then
+    exec "$snap/cell-bench" all --quick --json --config "$config" "${seconds[@]}"
+fi
+
+lock="${TMPDIR:-/tmp}/microfactory-cell-tests.lock"
+# Criterion writes under the workspace target whatever directory it runs in.
+export CRITERION_HOME="$root/target/criterion"
+benches=(-p cell-bench --bench cycle)
+if [ -f services/supervisor/benches/trajectory.rs ]; then
+    benches+=(-p cell-supervisor --bench trajectory)
+fi
+echo "bench.sh: building the criterion benches ..." >&2
+cargo bench --quiet --no-run "${benches[@]}" >&2
+echo "bench.sh: criterion: Cycle::step (IJC, CC, empty) and trajectory generation" >&2
+# The lock keeps a test cell from sharing the machine with the measurement.
+flock "$lock" cargo bench --quiet -p cell-bench --bench cycle >&2
+if [ -f services/supervisor/benches/trajectory.rs ]; then
+    flock "$lock" cargo bench --quiet -p cell-supervisor --bench trajectory >&2
+fi
+"$snap/cell-bench" all --config "$config" --criterion "$root/target/criterion" "${seconds[@]}"
