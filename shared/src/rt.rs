@@ -128,22 +128,30 @@ pub fn prepare(lock_memory: bool, fifo_priority: i32, cpu: i32) -> RtReport {
                 ));
             }
         }
-        if fifo_priority > 0 {
-            let p = libc::sched_param {
-                sched_priority: fifo_priority,
-            };
-            if libc::sched_setscheduler(0, libc::SCHED_FIFO, &p) == 0 {
-                r.lines.push(format!("SCHED_FIFO priority {fifo_priority}"));
-            } else {
-                r.lines.push(format!(
-                    "SCHED_FIFO refused: {}",
-                    std::io::Error::last_os_error()
-                ));
-            }
-        }
+    }
+    if fifo_priority > 0 {
+        r.lines.push(set_fifo(fifo_priority));
     }
     prefault_stack();
     r
+}
+
+/// Puts the calling thread under SCHED_FIFO and says what happened. Only for
+/// loops that sleep most of their period: a FIFO thread that spins starves the
+/// rest of the cell.
+pub fn set_fifo(priority: i32) -> String {
+    let p = libc::sched_param {
+        sched_priority: priority,
+    };
+    // SAFETY: plain syscall on the calling thread with a valid parameter.
+    if unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &p) } == 0 {
+        format!("SCHED_FIFO priority {priority}")
+    } else {
+        format!(
+            "SCHED_FIFO refused ({}), running as SCHED_OTHER",
+            std::io::Error::last_os_error()
+        )
+    }
 }
 
 /// Touches stack pages now so the loop never page-faults on them.

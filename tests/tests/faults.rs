@@ -45,37 +45,60 @@ fn controller_killed_in_realtime_disables_the_drives_within_1_ms() {
             ..Options::default()
         },
     );
-    // Two spinning processes on a shared 2-vCPU VM can trip the watchdog on their
-    // own (a hypervisor pause of a millisecond does it): enable until healthy.
-    let mut healthy = false;
-    for _ in 0..10 {
-        let s = cell.status();
-        if s["state"] == "idle" && s["hal"]["drives_enabled"] == true {
-            healthy = true;
-            break;
+    // Two spinning processes on a shared 2-vCPU VM can trip the 1 ms watchdog on
+    // their own (a hypervisor pause does it). Such a trip before the kill voids
+    // the attempt: restart, enable, try again.
+    for attempt in 1..=5 {
+        let mut healthy = false;
+        for _ in 0..10 {
+            let s = cell.status();
+            if s["state"] == "idle"
+                && s["hal"]["drives_enabled"] == true
+                && s["processes"]["controller"] == true
+            {
+                healthy = true;
+                break;
+            }
+            let _ = cell.cellctl(&["enable"]);
+            std::thread::sleep(Duration::from_millis(300));
         }
-        let _ = cell.cellctl(&["enable"]);
-        std::thread::sleep(Duration::from_millis(300));
+        assert!(
+            healthy,
+            "realtime cell never stayed healthy:\n{}",
+            cell.logs()
+        );
+        cell.kill("cell-controller", libc::SIGKILL);
+        let (s, t) = wait_for(&cell, "fault", Duration::from_secs(5), |v| {
+            v["state"] == "fault"
+        });
+        let hal = &s["hal"];
+        assert_eq!(hal["drives_enabled"], false, "{s}");
+        let (fault_tick, last) = (
+            hal["fault_tick"].as_u64().unwrap(),
+            hal["last_command_tick"].as_u64().unwrap(),
+        );
+        if hal["fault"] == 1 && fault_tick > last {
+            // The command answering tick `last` arrived during that tick; 20
+            // ticks without one follow before the trip.
+            let ticks = fault_tick - last;
+            println!("realtime: drives disabled {ticks} ticks ({} us) after the last command's tick; supervisor fault after {t:?}", ticks * 50);
+            assert!(
+                ticks <= 21,
+                "drives disabled {ticks} ticks after the last command: {s}"
+            );
+            assert!(s["reason"].as_str().unwrap().contains("controller"), "{s}");
+            return;
+        }
+        println!("attempt {attempt}: the watchdog tripped before the kill (fault tick {fault_tick}, last command {last}); again");
+        cell.spawn("cell-controller", &["--controller", "ijc"]);
+        wait_for(&cell, "controller back", Duration::from_secs(10), |v| {
+            v["processes"]["controller"] == true
+        });
     }
-    assert!(
-        healthy,
-        "realtime cell never stayed healthy:\n{}",
+    panic!(
+        "no clean attempt in 5: the machine is too loaded for a realtime cell:\n{}",
         cell.logs()
     );
-    cell.kill("cell-controller", libc::SIGKILL);
-    let (s, t) = wait_for(&cell, "fault", Duration::from_secs(5), |v| {
-        v["state"] == "fault"
-    });
-    let hal = &s["hal"];
-    assert_eq!(hal["drives_enabled"], false, "{s}");
-    assert_eq!(hal["fault"], 1, "controller timeout expected: {s}");
-    let ticks = hal["fault_tick"].as_u64().unwrap() - hal["last_command_tick"].as_u64().unwrap();
-    println!("realtime: drives disabled {ticks} ticks ({} us) after the last command; supervisor fault after {t:?}", ticks * 50);
-    assert!(
-        ticks <= 21,
-        "drives disabled {ticks} ticks after the last command: {s}"
-    );
-    assert!(s["reason"].as_str().unwrap().contains("controller"), "{s}");
 }
 
 #[test]

@@ -76,13 +76,8 @@ fn run(args: Args) -> Result<()> {
         .spawn(move || publish_telemetry(tm_rx, st_rx, lost_reader))
         .context("starting the telemetry thread")?;
 
-    for line in rt::prepare(
-        cfg.realtime.lock_memory,
-        cfg.realtime.fifo_priority,
-        cfg.realtime.controller_cpu,
-    )
-    .lines
-    {
+    // FIFO comes later, once the HAL's samples say realtime (see Loop::run).
+    for line in rt::prepare(cfg.realtime.lock_memory, 0, cfg.realtime.controller_cpu).lines {
         tracing::info!("{line}");
     }
     tracing::info!(controller = law.name(), domain = %ipc::domain()?, "cell-controller waiting for the HAL");
@@ -104,8 +99,13 @@ fn run(args: Args) -> Result<()> {
         time_ns: 0,
         pid: std::process::id(),
         last_command: CurrentCommand::default(),
+        fifo_tried: false,
+        fifo_result: String::new(),
     };
     lp.run(&mut cycle, &shutdown);
+    if !lp.fifo_result.is_empty() {
+        tracing::info!("loop thread: {}", lp.fifo_result);
+    }
     lp.push_status(&cycle, true);
     drop(lp);
     let _ = telemetry.join();
@@ -130,6 +130,8 @@ struct Loop<'a> {
     time_ns: u64,
     pid: u32,
     last_command: CurrentCommand,
+    fifo_tried: bool,
+    fifo_result: String,
 }
 
 impl Loop<'_> {
@@ -187,6 +189,14 @@ impl Loop<'_> {
             let start = rt::now_ns();
             last_fb_ns = start;
             self.state = ctl_state::RUNNING;
+            if fb.clock == channels::clock::REALTIME && !self.fifo_tried {
+                // Once, on the first realtime sample; a lockstep controller
+                // spins and must stay SCHED_OTHER.
+                self.fifo_tried = true;
+                if self.cfg.realtime.fifo_priority > 0 {
+                    self.fifo_result = rt::set_fifo(self.cfg.realtime.fifo_priority);
+                }
+            }
             self.clock = fb.clock;
             let skipped =
                 last_tick.is_some_and(|t| fb.tick > t + 1 && fb.epoch == cycle_epoch(cycle));

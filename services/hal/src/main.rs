@@ -76,12 +76,12 @@ fn run(args: Args) -> Result<()> {
         .spawn(move || publish_status(status_rx))
         .context("starting the status thread")?;
 
-    let rt_cpu = if clock == ClockMode::Realtime {
-        cfg.realtime.hal_cpu
-    } else {
-        -1
+    // Lockstep spins on the controller's answer: no pinned CPU, no FIFO.
+    let (rt_cpu, fifo) = match clock {
+        ClockMode::Realtime => (cfg.realtime.hal_cpu, cfg.realtime.fifo_priority),
+        ClockMode::Lockstep => (-1, 0),
     };
-    for line in rt::prepare(cfg.realtime.lock_memory, cfg.realtime.fifo_priority, rt_cpu).lines {
+    for line in rt::prepare(cfg.realtime.lock_memory, fifo, rt_cpu).lines {
         tracing::info!("{line}");
     }
     tracing::info!(clock = clock.name(), domain = %ipc::domain()?, "cell-hal running at {} Hz", cfg.cell.tick_hz);
