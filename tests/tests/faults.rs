@@ -255,3 +255,45 @@ fn bad_command_lines_fail_with_a_message() {
     }
     assert_eq!(cell.status()["state"], "idle");
 }
+
+#[test]
+fn logger_killed_or_stopped_does_not_touch_the_loop_and_a_new_one_reattaches() {
+    let cell = Cell::start("logkill");
+    let logger = |out: &str| {
+        std::process::Command::new(cell_tests::bin_dir().join("cell-logger"))
+            .args(["--out", out])
+            .env("CELL_DOMAIN", &cell.domain)
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .unwrap()
+    };
+    let first = cell.dir.join("first.mcap");
+    let mut l = logger(first.to_str().unwrap());
+    std::thread::sleep(Duration::from_millis(800));
+    // SAFETY: signalling our own child.
+    unsafe { libc::kill(l.id() as i32, libc::SIGSTOP) };
+    let job = cell.json(&["run", "--wait", "--json"]);
+    assert_eq!(job["underruns"], 0, "{job}");
+    assert_eq!(job["ticks_missing"], 0, "{job}");
+    unsafe { libc::kill(l.id() as i32, libc::SIGKILL) };
+    let _ = l.wait();
+    let s = cell.status();
+    assert_eq!(s["state"], "done", "{s}");
+    assert_eq!(s["telemetry_lost"], 0, "{s}");
+
+    let second = cell.dir.join("second.mcap");
+    let mut l = logger(second.to_str().unwrap());
+    std::thread::sleep(Duration::from_millis(800));
+    cell.json(&["run", "--wait", "--json"]);
+    unsafe { libc::kill(l.id() as i32, libc::SIGINT) };
+    assert!(l.wait().unwrap().success());
+    let report = cell.cellctl(&["report", second.to_str().unwrap(), "--json"]);
+    assert!(
+        report.status.success(),
+        "{}",
+        String::from_utf8_lossy(&report.stderr)
+    );
+    let text = String::from_utf8_lossy(&report.stdout);
+    assert!(text.contains("cell/controller/telemetry"), "{text}");
+}
