@@ -280,3 +280,134 @@ fn write_outputs(dir: &Path, runs: &[Run]) -> Result<()> {
     }
     crate::plots::paper_figures(dir, runs)
 }
+
+/// The switch waits for IJC's contour error to exceed this [m].
+const SWITCH_ABOVE_M: f64 = 100e-6;
+
+/// `cellctl experiment switch`: IJC on the spiral, a switch to CC `after_s`
+/// into the contour (at the first moment IJC's error is above 100 um), and how long the contour error takes to settle into CC's
+/// steady-state band (the convergence definition of the README, applied to the
+/// samples after the switch).
+pub fn switch(
+    node: &CellNode,
+    call: &dyn Fn(&Request) -> Result<Response>,
+    after_s: f64,
+    as_json: bool,
+) -> Result<()> {
+    match call(&Request::Status)? {
+        Response::Status(s) if s.clock == "lockstep" => {}
+        Response::Status(s) => bail!(
+            "the experiment needs the lockstep clock, the cell runs {}",
+            s.clock
+        ),
+        other => bail!("unexpected answer: {other:?}"),
+    }
+    let telemetry = ipc::subscriber(node, &channels::TELEMETRY, None)?;
+    let req = RunRequest {
+        controller: Some("ijc".into()),
+        feed_m_s: None,
+        trajectory: None,
+        units_mm: false,
+        offset_start: false,
+    };
+    let job_id = match call(&Request::Run(req))? {
+        Response::Started { job_id, .. } => job_id,
+        Response::Error(e) => bail!("{e}"),
+        other => bail!("unexpected answer: {other:?}"),
+    };
+    let (mut t, mut e, mut ticks) = (Vec::new(), Vec::new(), Vec::new());
+    let mut t0 = None;
+    let mut switch_tick = None;
+    let started = Instant::now();
+    loop {
+        while let Ok(Some(b)) = telemetry.receive() {
+            for s in &b.samples[..(b.count as usize).min(b.samples.len())] {
+                if s.job_id == job_id && s.flags & tm_flags::CONTOUR != 0 {
+                    let ts = s.time_ns as f64 * 1e-9;
+                    t.push(ts - *t0.get_or_insert(ts));
+                    e.push(s.contour_error_m);
+                    ticks.push(s.tick);
+                }
+            }
+        }
+        // Switch while IJC's error is large, so there is something to settle from.
+        if switch_tick.is_none()
+            && t.last().is_some_and(|x| *x >= after_s)
+            && e.last().is_some_and(|x| *x > SWITCH_ABOVE_M)
+        {
+            match call(&Request::Switch {
+                controller: "cc".into(),
+            })? {
+                Response::Switched { tick, .. } => switch_tick = Some(tick),
+                Response::Error(e) => bail!("switch refused: {e}"),
+                other => bail!("unexpected answer: {other:?}"),
+            }
+        }
+        if let Response::Job(r) = call(&Request::Job { job_id })? {
+            if r.finished {
+                let summary = r
+                    .summary
+                    .ok_or_else(|| anyhow!("job {job_id} failed: {:?}", r.error))?;
+                std::thread::sleep(Duration::from_millis(20));
+                while let Ok(Some(b)) = telemetry.receive() {
+                    for s in &b.samples[..(b.count as usize).min(b.samples.len())] {
+                        if s.job_id == job_id && s.flags & tm_flags::CONTOUR != 0 {
+                            t.push(s.time_ns as f64 * 1e-9 - t0.unwrap_or(0.0));
+                            e.push(s.contour_error_m);
+                            ticks.push(s.tick);
+                        }
+                    }
+                }
+                let k = switch_tick
+                    .ok_or_else(|| anyhow!("the job ended before {after_s} s of contour"))?;
+                let at = ticks
+                    .iter()
+                    .position(|x| *x >= k)
+                    .ok_or_else(|| anyhow!("no telemetry after the switch"))?;
+                let before: Vec<f64> = e[..at].to_vec();
+                let stats = cell_shared::contour::contour_stats(&t[at..], &e[at..])
+                    .ok_or_else(|| anyhow!("too few samples after the switch"))?;
+                let ijc_mean = before.iter().sum::<f64>() / before.len().max(1) as f64;
+                let v = json!({
+                    "switch_tick": k,
+                    "switch_at_s": t[at],
+                    "ijc_mean_contour_error_m": ijc_mean,
+                    "cc_mean_contour_error_m": stats.mean_m,
+                    "cc_band_m": stats.band_m,
+                    "settling_s": stats.convergence_s,
+                    "switch_max_step_a": summary.switch_max_step_a,
+                    "switch_bound_violations": summary.switch_bound_violations,
+                    "underruns": summary.underruns,
+                });
+                if as_json {
+                    println!("{}", serde_json::to_string_pretty(&v)?);
+                } else {
+                    println!(
+                        "switch IJC -> CC at tick {k} ({:.3} s into the contour)",
+                        t[at]
+                    );
+                    println!("  IJC mean before  {:.2} um", ijc_mean * 1e6);
+                    println!(
+                        "  CC mean after    {:.2} um (band {:.2} um)",
+                        stats.mean_m * 1e6,
+                        stats.band_m * 1e6
+                    );
+                    println!(
+                        "  settled into CC's band {:.4} s after the switch",
+                        stats.convergence_s
+                    );
+                    println!(
+                        "  largest current step at the switch {:.2} mA; bound violations {}",
+                        summary.switch_max_step_a * 1e3,
+                        summary.switch_bound_violations
+                    );
+                }
+                return Ok(());
+            }
+        }
+        if started.elapsed() > Duration::from_secs(600) {
+            bail!("job {job_id} did not finish");
+        }
+        std::thread::sleep(Duration::from_millis(2));
+    }
+}

@@ -113,6 +113,14 @@ enum Cmd {
 
 #[derive(Subcommand, Debug)]
 enum Experiment {
+    /// IJC on the spiral, a hot swap to CC, and the time to settle into CC's band.
+    Switch {
+        /// Seconds into the contour at which to switch.
+        #[arg(long, default_value_t = 1.0)]
+        after: f64,
+        #[arg(long)]
+        json: bool,
+    },
     /// The paper's comparison: IJC and CC from 1 mm off the path, at 4, 8 and 16 cm/s.
     Paper {
         /// Write PNG figures and CSV series here.
@@ -277,6 +285,14 @@ fn run(cmd: Cmd) -> Result<(), Failure> {
                 Response::Error(e) => Err(anyhow!("{e}").into()),
                 other => unexpected(other),
             }
+        }
+        Cmd::Experiment {
+            which: Experiment::Switch { after, json },
+        } => {
+            let node = node()?;
+            let rpc = |r: &Request| call(&node, r);
+            experiment::switch(&node, &rpc, after, json)?;
+            Ok(())
         }
         Cmd::Experiment {
             which: Experiment::Paper { out, json },
