@@ -18,6 +18,8 @@ pub struct Cell {
     pub config: PathBuf,
     bins: PathBuf,
     children: Vec<(String, Child)>,
+    /// Faults the cell came up with (re-enabled by `start`).
+    pub start_faults: Vec<String>,
 }
 
 impl Cell {
@@ -34,6 +36,7 @@ impl Cell {
             config: config.canonicalize().context("config file")?,
             bins: bins.to_path_buf(),
             children: Vec::new(),
+            start_faults: Vec::new(),
         };
         cell.spawn("cell-hal", &[clock])?;
         cell.spawn("cell-controller", &[])?;
@@ -131,8 +134,12 @@ impl Cell {
         self.json(&["status", "--json"])
     }
 
-    fn wait_up(&self, timeout: Duration) -> Result<()> {
+    /// Waits for drives on, controller up and ticks advancing. A cell that
+    /// comes up in fault is re-enabled (at most every 2 s) and counted in
+    /// `start_faults`, with the reason.
+    fn wait_up(&mut self, timeout: Duration) -> Result<()> {
         let t0 = Instant::now();
+        let mut last_enable = Instant::now() - Duration::from_secs(10);
         loop {
             if let Ok(v) = self.status() {
                 if v["hal"]["drives_enabled"] == true
@@ -140,6 +147,12 @@ impl Cell {
                     && v["tick"].as_u64() > Some(0)
                 {
                     return Ok(());
+                }
+                if v["state"] == "fault" && last_enable.elapsed() > Duration::from_secs(2) {
+                    self.start_faults
+                        .push(v["reason"].as_str().unwrap_or("").to_string());
+                    let _ = self.cellctl(&["enable"]);
+                    last_enable = Instant::now();
                 }
             }
             if t0.elapsed() > timeout {

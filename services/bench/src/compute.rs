@@ -71,6 +71,9 @@ pub struct Scenario {
     pub blocks: Vec<ReferenceBlock>,
     /// The encoder sample of every tick of the job (and one after it).
     pub feedback: Vec<HalFeedback>,
+    /// The HAL's plant step (`Hal::step`) of every recorded tick [ns]: the work
+    /// the lockstep HAL does while the controller computes.
+    pub plant_step_ns: Vec<u64>,
 }
 
 impl Scenario {
@@ -88,6 +91,7 @@ impl Scenario {
         let mut next = 0;
         let ticks = samples.len() + 1;
         let mut feedback = Vec::with_capacity(ticks);
+        let mut plant_step_ns = Vec::with_capacity(ticks);
         for _ in 0..ticks {
             while next < blocks.len() && cycle.refs.has_room(REF_BLOCK) {
                 cycle
@@ -99,7 +103,9 @@ impl Scenario {
             // The lockstep HAL's order: latch, sample, integrate, then the answer.
             hal.latch();
             let fb = hal.feedback(0);
+            let t0 = rt::now_ns();
             hal.step();
+            plant_step_ns.push(rt::now_ns() - t0);
             let out = cycle.step(&fb);
             hal.on_command(&out.command);
             feedback.push(fb);
@@ -123,6 +129,7 @@ impl Scenario {
             law,
             blocks,
             feedback,
+            plant_step_ns,
         })
     }
 }

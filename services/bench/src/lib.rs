@@ -4,6 +4,8 @@
 //!
 //! - [`compute`]: the controller's `Cycle::step` replayed on a recorded
 //!   closed-loop run of the default job (IJC, CC, and an empty cycle);
+//! - [`pair`]: the lockstep hand-off with the HAL's and controller's own code,
+//!   instrumented per tick;
 //! - [`raw`]: bare iceoryx2 exchanges of the loop's payloads between this
 //!   process and a child of it (the ping-pong and the paced 20 kHz exchange);
 //! - [`cell`]: the real binaries in a private domain, driven with `cellctl`;
@@ -11,6 +13,7 @@
 
 pub mod cell;
 pub mod compute;
+pub mod pair;
 pub mod raw;
 pub mod stats;
 pub mod sys;

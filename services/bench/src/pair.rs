@@ -1,0 +1,282 @@
+//! The lockstep hand-off with the cell's own code paths, instrumented.
+//!
+//! In the running cell the HAL integrates the plant between publishing sample
+//! k and polling for the answer, so the moment the command arrives is hidden
+//! behind the plant step (see README "Performance"). This pair runs the same
+//! pieces in two processes of this binary, in a private domain:
+//!
+//! - HAL side (this process): the real `cell_hal::hal::Hal` tick logic and
+//!   `Plant`, the cell's `FEEDBACK`/`COMMAND`/`HAL_REQUEST` channels opened
+//!   with `cell_shared::ipc`, the lockstep loop's drain (newest command wins,
+//!   requests polled), republish and `rt::backoff` wait. One change: the plant
+//!   step runs after the answer arrived instead of while waiting, and is timed
+//!   on its own, so the round trip is visible.
+//! - controller side (child): the real `Cycle` on the default job, the cell's
+//!   `FEEDBACK`/`COMMAND`/`REFERENCE`/`CONTROLLER_REQUEST` channels, the
+//!   controller loop's drain, request poll, reference fill and `rt::backoff`
+//!   wait. The reference blocks come from memory (the supervisor is not part
+//!   of the hand-off); the empty reference channel is still polled.
+//!
+//! Per tick: out = HAL publish stamp to controller holding the sample; ctl =
+//! controller holding it to its command sent; back = command sent to the HAL
+//! seeing `answered`; hand-off = out + back (the round trip without the
+//! controller's work).
+
+use crate::compute;
+use anyhow::{anyhow, bail, Context, Result};
+use cell_controller::cycle::Cycle;
+use cell_hal::hal::Hal;
+use cell_hal::plant::Plant;
+use cell_shared::channels::{
+    self, hal_req, ControllerRequest, CurrentCommand, HalFeedback, HalRequest, ReferenceBlock,
+    REF_BLOCK,
+};
+use cell_shared::config::{CellConfig, ClockMode, Law};
+use cell_shared::ipc::{self, Pub, Sub};
+use cell_shared::rt;
+use std::io::Write;
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+/// `HalFeedback.fault` of the sample that ends the controller side.
+const STOP: u32 = u32::MAX;
+/// Lockstep: an unanswered sample is sent again after this long (as the HAL).
+const REPUBLISH_NS: u64 = 1_000_000;
+
+/// Per-tick figures of the pair [ns].
+#[derive(Debug, Default)]
+pub struct PairRun {
+    pub handoff: Vec<u64>,
+    pub out: Vec<u64>,
+    pub back: Vec<u64>,
+    pub ctl: Vec<u64>,
+    pub rtt: Vec<u64>,
+    /// The plant step the real HAL overlaps with the controller's turn.
+    pub plant_step: Vec<u64>,
+    pub wall_s: f64,
+}
+
+#[inline]
+fn send<T: Copy + std::fmt::Debug + iceoryx2::prelude::ZeroCopySend>(p: &Pub<T>, v: T) {
+    if let Ok(s) = p.loan_uninit() {
+        let _ = s.write_payload(v).send();
+    }
+}
+
+/// Runs `ticks` lockstep ticks (after `warmup`) of the pair.
+pub fn run(
+    cfg: &CellConfig,
+    config_path: &Path,
+    domain: &str,
+    ticks: usize,
+    warmup: usize,
+) -> Result<PairRun> {
+    let dir = std::env::temp_dir().join(format!("cell-bench-pair-{domain}"));
+    std::fs::create_dir_all(&dir)?;
+    let rec = dir.join("controller.bin");
+    let exe = std::env::current_exe()?;
+    let mut child = std::process::Command::new(exe)
+        .args(["peer", "controller", "--domain", domain, "--config"])
+        .arg(config_path)
+        .arg("--out")
+        .arg(&rec)
+        .stdin(std::process::Stdio::null())
+        .stdout(std::process::Stdio::null())
+        .spawn()
+        .context("starting the controller side")?;
+    let cfg2 = cfg.clone();
+    let d = domain.to_string();
+    let total = ticks + warmup;
+    let hal_side = std::thread::Builder::new()
+        .name("bench-pair-hal".into())
+        .spawn(move || hal_side(&cfg2, &d, total))?;
+    let hal = hal_side
+        .join()
+        .map_err(|_| anyhow!("the HAL side panicked"))?;
+    let t0 = Instant::now();
+    while child.try_wait().ok().flatten().is_none() && t0.elapsed() < Duration::from_secs(5) {
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    let _ = child.kill();
+    let _ = child.wait();
+    let (hal, wall_s) = hal?;
+    let bytes = std::fs::read(&rec).context("the controller side's record")?;
+    let _ = std::fs::remove_dir_all(&dir);
+    let mut ctl = std::collections::HashMap::with_capacity(bytes.len() / 24);
+    for c in bytes.chunks_exact(24) {
+        let v = |i: usize| u64::from_le_bytes(c[i * 8..i * 8 + 8].try_into().unwrap());
+        ctl.insert(v(0), (v(1), v(2)));
+    }
+    let mut r = PairRun {
+        wall_s,
+        ..Default::default()
+    };
+    for &(k, t_pub, t_seen, step) in hal.iter().skip(warmup) {
+        let Some(&(t_rx, t_tx)) = ctl.get(&k) else {
+            continue;
+        };
+        if t_rx < t_pub || t_tx < t_rx || t_seen < t_tx {
+            continue;
+        }
+        r.out.push(t_rx - t_pub);
+        r.back.push(t_seen - t_tx);
+        r.ctl.push(t_tx - t_rx);
+        r.handoff.push((t_rx - t_pub) + (t_seen - t_tx));
+        r.rtt.push(t_seen - t_pub);
+        r.plant_step.push(step);
+    }
+    if r.handoff.len() < ticks / 2 {
+        bail!("the pair matched only {} of {ticks} ticks", r.handoff.len());
+    }
+    Ok(r)
+}
+
+type HalRecord = Vec<(u64, u64, u64, u64)>;
+
+fn hal_side(cfg: &CellConfig, domain: &str, ticks: usize) -> Result<(HalRecord, f64)> {
+    let node = crate::raw::node(domain, "bench-pair-hal")?;
+    let feedback: Pub<HalFeedback> = ipc::publisher(&node, &channels::FEEDBACK)?;
+    let commands: Sub<CurrentCommand> = ipc::subscriber(&node, &channels::COMMAND, None)?;
+    let requests: Sub<HalRequest> = ipc::subscriber(&node, &channels::HAL_REQUEST, None)?;
+    let plant = Plant::new(cfg).map_err(|e| anyhow!("building the plant: {e}"))?;
+    let mut hal = Hal::new(cfg, plant, ClockMode::Lockstep);
+    hal.on_request(&HalRequest {
+        seq: 1,
+        kind: hal_req::ENABLE,
+        ..Default::default()
+    });
+    // As the HAL in lockstep: no pinned CPU, no FIFO.
+    let _ = rt::prepare(cfg.realtime.lock_memory, 0, -1);
+    let mut out: HalRecord = Vec::with_capacity(ticks);
+    let t_start = Instant::now();
+    let drain = |hal: &mut Hal| {
+        while let Ok(Some(c)) = commands.receive() {
+            hal.on_command(&c);
+        }
+        while let Ok(Some(r)) = requests.receive() {
+            hal.on_request(&r);
+        }
+    };
+    for _ in 0..ticks {
+        hal.latch();
+        let k = hal.tick();
+        let t_pub = rt::now_ns();
+        let mut fb = hal.feedback(t_pub);
+        send(&feedback, fb);
+        let mut sent = t_pub;
+        let mut spins = 0u32;
+        loop {
+            drain(&mut hal);
+            if hal.answered(k) {
+                break;
+            }
+            let now = rt::now_ns();
+            if now - sent > REPUBLISH_NS {
+                fb.wall_ns = now;
+                send(&feedback, fb);
+                sent = now;
+            }
+            if now - t_pub > 10_000_000_000 {
+                bail!("the controller side did not answer tick {k} within 10 s");
+            }
+            spins += 1;
+            rt::backoff(spins);
+        }
+        let t_seen = rt::now_ns();
+        hal.step();
+        let stepped = rt::now_ns();
+        // A republished sample carries a later stamp: the round trip starts there.
+        out.push((k, sent.max(t_pub), t_seen, stepped - t_seen));
+    }
+    let wall = t_start.elapsed().as_secs_f64();
+    for _ in 0..5 {
+        send(
+            &feedback,
+            HalFeedback {
+                fault: STOP,
+                tick: u64::MAX,
+                ..Default::default()
+            },
+        );
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    Ok((out, wall))
+}
+
+/// The controller side (runs in the child process).
+pub fn controller_side(domain: &str, config: &Path, out: &Path) -> Result<()> {
+    let cfg = CellConfig::load(config)?;
+    let node = crate::raw::node(domain, "bench-pair-ctl")?;
+    let feedback: Sub<HalFeedback> = ipc::subscriber(&node, &channels::FEEDBACK, None)?;
+    let command: Pub<CurrentCommand> = ipc::publisher(&node, &channels::COMMAND)?;
+    let reference: Sub<ReferenceBlock> = ipc::subscriber(&node, &channels::REFERENCE, None)?;
+    let requests: Sub<ControllerRequest> =
+        ipc::subscriber(&node, &channels::CONTROLLER_REQUEST, None)?;
+    let law: Law = cfg.controller.law;
+    let mut cycle = Cycle::new(&cfg, law);
+    let blocks = compute::blocks(&compute::default_job(&cfg)?, 1);
+    let mut next_block = 0usize;
+    // As the controller in lockstep: FIFO only comes with a realtime HAL.
+    let _ = rt::prepare(cfg.realtime.lock_memory, 0, cfg.realtime.controller_cpu);
+    let mut rec: Vec<(u64, u64, u64)> = Vec::with_capacity(1 << 18);
+    let mut last_tick: Option<u64> = None;
+    let mut last_command = CurrentCommand::default();
+    let mut spins = 0u32;
+    let mut last_fb = Instant::now();
+    loop {
+        let mut newest = None;
+        while let Ok(Some(s)) = feedback.receive() {
+            newest = Some(*s);
+        }
+        let Some(fb) = newest else {
+            spins += 1;
+            rt::backoff(spins);
+            if spins.is_multiple_of(1024) && last_fb.elapsed() > Duration::from_secs(20) {
+                bail!("no feedback for 20 s; the bench went away");
+            }
+            continue;
+        };
+        if fb.fault == STOP {
+            break;
+        }
+        if last_tick == Some(fb.tick) {
+            send(&command, last_command);
+            continue;
+        }
+        spins = 0;
+        let t_rx = rt::now_ns();
+        last_fb = Instant::now();
+        last_tick = Some(fb.tick);
+        while let Ok(Some(_)) = requests.receive() {}
+        // The controller's reference fill: the channel (empty here), then the job.
+        while cycle.refs.has_room(REF_BLOCK) {
+            if let Ok(Some(b)) = reference.receive() {
+                let _ = cycle.refs.push(&b);
+            } else if next_block < blocks.len() {
+                let _ = cycle.refs.push(&blocks[next_block]);
+                next_block += 1;
+            } else {
+                break;
+            }
+        }
+        if cycle.job_done && cycle.refs.buffered() == 0 {
+            // Job over: start it again (the RESET sample resets the plant).
+            cycle = Cycle::new(&cfg, law);
+            next_block = 0;
+        }
+        let o = cycle.step(&fb);
+        send(&command, o.command);
+        last_command = o.command;
+        let t_tx = rt::now_ns();
+        std::hint::black_box(&o.telemetry);
+        rec.push((fb.tick, t_rx, t_tx));
+    }
+    let mut f = std::io::BufWriter::new(std::fs::File::create(out)?);
+    for (k, a, b) in rec {
+        f.write_all(&k.to_le_bytes())?;
+        f.write_all(&a.to_le_bytes())?;
+        f.write_all(&b.to_le_bytes())?;
+    }
+    f.flush()?;
+    Ok(())
+}
