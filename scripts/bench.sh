@@ -7,6 +7,8 @@
 #                                    about 10 minutes
 #   scripts/bench.sh --quick         short runs (under 60 s once built); prints ONE
 #                                    JSON object with the ratios on stdout
+#   --wait-quiet S                   first wait up to S s for the machine to be
+#                                    under 25 % busy (default 300, --quick 0)
 #
 # Builds the release binaries first and runs a private copy of them, so a
 # rebuild by someone else during the run cannot mix versions. Benchmarks that
@@ -18,11 +20,13 @@ cd "$root"
 
 quick=0
 seconds=()
+wait_quiet=""
 while [ $# -gt 0 ]; do
     case "$1" in
         --quick) quick=1 ;;
         --seconds) seconds=(--seconds "${2:?--seconds needs a number}"); shift ;;
-        -h|--help) sed -n '2,15p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
+        --wait-quiet) wait_quiet="${2:?--wait-quiet needs a number}"; shift ;;
+        -h|--help) sed -n '2,17p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
         *) echo "bench.sh: unknown option '$1' (see --help)" >&2; exit 2 ;;
     esac
     shift
@@ -39,7 +43,9 @@ done
 config="$root/config/cell.toml"
 
 if [ "$quick" = 1 ]; then
-    exec "$snap/cell-bench" all --quick --json --config "$config" "${seconds[@]}"
+    "$snap/cell-bench" all --quick --json --config "$config" \
+        --wait-quiet "${wait_quiet:-0}" "${seconds[@]}"
+    exit 0
 fi
 
 lock="${TMPDIR:-/tmp}/microfactory-cell-tests.lock"
@@ -51,10 +57,12 @@ if [ -f services/supervisor/benches/trajectory.rs ]; then
 fi
 echo "bench.sh: building the criterion benches ..." >&2
 cargo bench --quiet --no-run "${benches[@]}" >&2
+"$snap/cell-bench" wait-quiet --seconds "${wait_quiet:-300}"
 echo "bench.sh: criterion: Cycle::step (IJC, CC, empty) and trajectory generation" >&2
 # The lock keeps a test cell from sharing the machine with the measurement.
 flock "$lock" cargo bench --quiet -p cell-bench --bench cycle >&2
 if [ -f services/supervisor/benches/trajectory.rs ]; then
     flock "$lock" cargo bench --quiet -p cell-supervisor --bench trajectory >&2
 fi
-"$snap/cell-bench" all --config "$config" --criterion "$root/target/criterion" "${seconds[@]}"
+"$snap/cell-bench" all --config "$config" --criterion "$root/target/criterion" \
+    --wait-quiet "${wait_quiet:-60}" "${seconds[@]}"

@@ -20,6 +20,9 @@ pub struct Cell {
     children: Vec<(String, Child)>,
     /// Faults the cell came up with (re-enabled by `start`).
     pub start_faults: Vec<String>,
+    /// Keep `dir` (logs, recordings) after stopping: set when start-up failed,
+    /// or by `CELL_BENCH_KEEP=1`.
+    keep: bool,
 }
 
 impl Cell {
@@ -37,6 +40,7 @@ impl Cell {
             bins: bins.to_path_buf(),
             children: Vec::new(),
             start_faults: Vec::new(),
+            keep: std::env::var_os("CELL_BENCH_KEEP").is_some_and(|v| v == "1"),
         };
         cell.spawn("cell-hal", &[clock])?;
         cell.spawn("cell-controller", &[])?;
@@ -156,6 +160,7 @@ impl Cell {
                 }
             }
             if t0.elapsed() > timeout {
+                self.keep = true;
                 bail!(
                     "cell in domain {} did not come up within {timeout:?}; logs in {}",
                     self.domain,
@@ -240,6 +245,9 @@ impl Cell {
         }
         self.children.clear();
         crate::sys::remove_domain(&self.domain);
+        if !self.keep {
+            let _ = std::fs::remove_dir_all(&self.dir);
+        }
     }
 }
 

@@ -68,6 +68,10 @@ enum Cmd {
         /// Criterion output to include in the table (cargo bench ran first).
         #[arg(long)]
         criterion: Option<PathBuf>,
+        /// Wait up to this long [s] for the machine to be quiet (under 25 %
+        /// busy) before starting; the table says how busy it was.
+        #[arg(long, default_value_t = 0.0)]
+        wait_quiet: f64,
     },
     /// Controller cycle time, IJC and CC, per step (p99 from 100k samples).
     Compute {
@@ -92,6 +96,9 @@ enum Cmd {
         common: Common,
         #[arg(long)]
         seconds: Option<f64>,
+        /// Only the bare exchange (no cell).
+        #[arg(long)]
+        bare_only: bool,
     },
     /// Generation time of the default job and of a 10 s job.
     Trajectory {
@@ -104,6 +111,11 @@ enum Cmd {
         common: Common,
         #[arg(long)]
         seconds: Option<f64>,
+    },
+    /// Waits up to SECONDS for the machine to be under 25 % busy; prints how long it waited.
+    WaitQuiet {
+        #[arg(long, default_value_t = 300.0)]
+        seconds: f64,
     },
     /// Internal: the peer process of the raw exchanges.
     #[command(hide = true)]
@@ -237,21 +249,41 @@ fn run(cli: Cli) -> Result<()> {
             common,
             seconds,
             criterion,
+            wait_quiet,
         } => {
             let ctx = Ctx::new(&common)?;
             let seconds = seconds.unwrap_or(if ctx.quick { 4.0 } else { 60.0 });
-            let _l = lock()?;
             let t0 = Instant::now();
+            let mut waited = (0.0, f64::NAN);
+            if wait_quiet > 0.0 {
+                say(&format!(
+                    "waiting up to {wait_quiet} s for the machine to be quiet"
+                ));
+                waited = sys::wait_quiet(Duration::from_secs_f64(wait_quiet), 0.25);
+            }
+            let _l = lock()?;
             let mut r = Map::new();
-            r.insert("machine".into(), sys::machine(Duration::from_millis(500)));
+            let mut machine = sys::machine(Duration::from_millis(500));
+            machine["waited_for_quiet_s"] = json!(round1(waited.0));
+            r.insert("machine".into(), machine);
+            let mut loads = Map::new();
+            let load = sys::Load::start();
             r.insert("compute".into(), fig_compute(&ctx, None)?);
             r.insert("trajectory".into(), fig_trajectory(&ctx)?);
+            loads.insert("compute".into(), load.json());
+            let load = sys::Load::start();
             let (h, l) = fig_lockstep(&ctx)?;
+            loads.insert("lockstep".into(), load.json());
             r.insert("handoff".into(), h);
             r.insert("lockstep".into(), l);
+            let load = sys::Load::start();
             r.insert("realtime".into(), fig_realtime(&ctx, seconds)?);
+            loads.insert("realtime".into(), load.json());
             let logger_s = if ctx.quick { 2.0 } else { seconds };
+            let load = sys::Load::start();
             r.insert("logger".into(), fig_logger(&ctx, logger_s)?);
+            loads.insert("logger".into(), load.json());
+            r.insert("foreign_load".into(), Value::Object(loads));
             if let Some(dir) = criterion {
                 r.insert("criterion".into(), criterion_results(&dir));
             }
@@ -265,6 +297,14 @@ fn run(cli: Cli) -> Result<()> {
             }
             Ok(())
         }
+        Cmd::WaitQuiet { seconds } => {
+            let (w, b) = sys::wait_quiet(Duration::from_secs_f64(seconds), 0.25);
+            say(&format!(
+                "waited {w:.0} s for a quiet machine; {:.0} % busy now",
+                b * 100.0
+            ));
+            Ok(())
+        }
         Cmd::Compute { common, samples } => {
             let ctx = Ctx::new(&common)?;
             let _l = lock()?;
@@ -276,10 +316,26 @@ fn run(cli: Cli) -> Result<()> {
             let (h, l) = fig_lockstep(&ctx)?;
             emit(&common, json!({"handoff": h, "lockstep": l}))
         }
-        Cmd::Realtime { common, seconds } => {
+        Cmd::Realtime {
+            common,
+            seconds,
+            bare_only,
+        } => {
             let ctx = Ctx::new(&common)?;
             let _l = lock()?;
             let s = seconds.unwrap_or(if ctx.quick { 4.0 } else { 60.0 });
+            if bare_only {
+                let (hal, ctl) = rt_setups(&ctx.cfg);
+                let p = raw::paced(
+                    &ctx.domain("rx"),
+                    s,
+                    ctx.cfg.period_ns(),
+                    ctx.cfg.realtime.spin_ns,
+                    hal,
+                    ctl,
+                )?;
+                return emit(&common, paced_json(&[&p]));
+            }
             emit(&common, fig_realtime(&ctx, s)?)
         }
         Cmd::Trajectory { common } => {
@@ -433,6 +489,17 @@ fn median(v: &mut [f64]) -> f64 {
     Summary::of(v).median
 }
 
+/// Share of the summed tick time spent in ticks longer than `ns`.
+fn share_over(ticks: &[u64], ns: u64) -> f64 {
+    let total: u64 = ticks.iter().sum();
+    let slow: u64 = ticks.iter().filter(|&&t| t > ns).sum();
+    if total == 0 {
+        0.0
+    } else {
+        slow as f64 / total as f64
+    }
+}
+
 /// The lockstep cell: speed with and without a logger, then the hand-off
 /// (telemetry tap), then the raw ping-pong right after the cell is gone.
 fn fig_lockstep(ctx: &Ctx) -> Result<(Value, Value)> {
@@ -535,6 +602,9 @@ fn fig_lockstep(ctx: &Ctx) -> Result<(Value, Value)> {
             "back_leg_plant_and_hal_turnaround": Summary::of_u64(&hd.back).json(),
             "controller_compute": Summary::of_u64(&hd.compute).json(),
             "ticks": hd.handoff.len(),
+            "wall_share_in_ticks_over_20us": share_over(&hd.tick, 20_000),
+            "wall_share_in_ticks_over_1ms": share_over(&hd.tick, 1_000_000),
+            "ticks_over_20us": hd.tick.iter().filter(|&&t| t > 20_000).count(),
             "telemetry_lost": tap_lost,
             "hal_compute_mean_ns": status["hal_loop"]["compute_mean_ns"],
             "hal_period_mean_ns": status["hal_loop"]["period_mean_ns"],
@@ -665,10 +735,8 @@ fn rt_window(c: &mut Cell, seconds: f64, logger: Logger, mcap: &Path) -> Result<
     }))
 }
 
-fn fig_realtime(ctx: &Ctx, seconds: f64) -> Result<Value> {
-    let cfg = &ctx.cfg;
-    let stall = 5.0;
-    let stalled_window = seconds.max(stall + 2.0);
+/// The realtime set-up of the HAL and the controller loops, from the config.
+fn rt_setups(cfg: &CellConfig) -> (RtSetup, RtSetup) {
     let hal = RtSetup {
         lock_memory: cfg.realtime.lock_memory,
         fifo_priority: cfg.realtime.fifo_priority,
@@ -678,33 +746,32 @@ fn fig_realtime(ctx: &Ctx, seconds: f64) -> Result<Value> {
         cpu: cfg.realtime.controller_cpu,
         ..hal
     };
-    say(&format!(
-        "realtime: bare paced exchange at {} Hz for {seconds} s",
-        cfg.cell.tick_hz
-    ));
-    let bare = raw::paced(
-        &ctx.domain("rx"),
-        seconds,
-        cfg.period_ns(),
-        cfg.realtime.spin_ns,
-        hal,
-        ctl,
-    )?;
-    let t = bare.ticks as f64;
-    let bare_v = json!({
-        "seconds": round3(bare.wall_s),
-        "ticks": bare.ticks,
-        "late_ticks": bare.late_ticks,
-        "late_commands": bare.late_commands,
-        "missed_commands": bare.missed_commands,
-        "late_tick_rate": bare.late_ticks as f64 / t,
-        "late_command_rate": bare.late_commands as f64 / t,
-        "missed_command_rate": bare.missed_commands as f64 / t,
-        "lateness_mean_ns": round1(bare.lateness_mean_ns),
-        "lateness_max_ns": bare.lateness_max_ns,
-        "cpu_share": {"pacer": bare.pacer_cpu_s / bare.wall_s, "replier": bare.peer_cpu_s / bare.wall_s},
-        "rt_setup": bare.rt_lines,
-    });
+    (hal, ctl)
+}
+
+fn fig_realtime(ctx: &Ctx, seconds: f64) -> Result<Value> {
+    let cfg = &ctx.cfg;
+    let stall = 5.0;
+    let stalled_window = seconds.max(stall + 2.0);
+    let (hal, ctl) = rt_setups(cfg);
+    // The baseline brackets the cell's windows: half before, half after, so a
+    // drift of the machine's timing during the run hits both sides alike.
+    let bare_run = |part: &str| -> Result<raw::Paced> {
+        say(&format!(
+            "realtime: bare paced exchange at {} Hz for {} s ({part})",
+            cfg.cell.tick_hz,
+            seconds / 2.0
+        ));
+        raw::paced(
+            &ctx.domain(&format!("rx{part}")),
+            seconds / 2.0,
+            cfg.period_ns(),
+            cfg.realtime.spin_ns,
+            hal,
+            ctl,
+        )
+    };
+    let bare_before = bare_run("before")?;
     let domain = ctx.domain("rt");
     say(&format!("realtime: starting the cell in domain {domain}"));
     let mut c = Cell::start(&ctx.bins, &ctx.config_path, &domain, "--realtime")?;
@@ -738,6 +805,8 @@ fn fig_realtime(ctx: &Ctx, seconds: f64) -> Result<Value> {
         .map(strip_ansi)
         .collect();
     drop(c);
+    let bare_after = bare_run("after")?;
+    let bare_v = paced_json(&[&bare_before, &bare_after]);
     let ratios = |w: &Value| {
         json!({
             "late_tick_ratio": ratio(w["late_tick_rate"].as_f64().unwrap_or(f64::NAN), bare_v["late_tick_rate"].as_f64().unwrap_or(f64::NAN)),
@@ -759,6 +828,40 @@ fn fig_realtime(ctx: &Ctx, seconds: f64) -> Result<Value> {
         "cell_start_faults": start_faults,
         "goal_ratio": 1.5,
     }))
+}
+
+/// The bare exchange's counts and rates over its parts.
+fn paced_json(parts: &[&raw::Paced]) -> Value {
+    let sum = |g: fn(&raw::Paced) -> u64| parts.iter().map(|p| g(p)).sum::<u64>();
+    let t = sum(|p| p.ticks) as f64;
+    let wall: f64 = parts.iter().map(|p| p.wall_s).sum();
+    let lateness_mean = parts
+        .iter()
+        .map(|p| p.lateness_mean_ns * p.ticks as f64)
+        .sum::<f64>()
+        / t;
+    let rate = |g: fn(&raw::Paced) -> u64| -> Vec<f64> {
+        parts.iter().map(|p| g(p) as f64 / p.ticks as f64).collect()
+    };
+    json!({
+        "seconds": round3(wall),
+        "ticks": t,
+        "late_ticks": sum(|p| p.late_ticks),
+        "late_commands": sum(|p| p.late_commands),
+        "missed_commands": sum(|p| p.missed_commands),
+        "late_tick_rate": sum(|p| p.late_ticks) as f64 / t,
+        "late_command_rate": sum(|p| p.late_commands) as f64 / t,
+        "missed_command_rate": sum(|p| p.missed_commands) as f64 / t,
+        "late_tick_rate_parts": rate(|p| p.late_ticks),
+        "missed_command_rate_parts": rate(|p| p.missed_commands),
+        "lateness_mean_ns": round1(lateness_mean),
+        "lateness_max_ns": parts.iter().map(|p| p.lateness_max_ns).fold(0.0, f64::max),
+        "cpu_share": {
+            "pacer": parts.iter().map(|p| p.pacer_cpu_s).sum::<f64>() / wall,
+            "replier": parts.iter().map(|p| p.peer_cpu_s).sum::<f64>() / wall,
+        },
+        "rt_setup": parts.first().map(|p| p.rt_lines.clone()),
+    })
 }
 
 fn strip_ansi(s: &str) -> String {
@@ -917,6 +1020,12 @@ fn summary_json(all: &Value) -> Value {
             "realtime_missed_ratio_le_1_5": f(&r["ratios"]["cell"]["missed_command_ratio"]) <= 1.5,
         },
         "machine": {"nproc": m["nproc"], "kernel": m["kernel"], "loadavg": m["loadavg"], "busy_share_before": m["busy_share_before"], "other_busy_processes": m["other_busy_processes"]},
+        "foreign_load_cores": {
+            "compute": all["foreign_load"]["compute"]["foreign_cores"],
+            "lockstep": all["foreign_load"]["lockstep"]["foreign_cores"],
+            "realtime": all["foreign_load"]["realtime"]["foreign_cores"],
+            "logger": all["foreign_load"]["logger"]["foreign_cores"],
+        },
         "wall_s": all["wall_s"],
         "details": all,
     })
@@ -956,12 +1065,13 @@ fn ok(b: bool) -> &'static str {
 fn print_table(all: &Value) {
     let m = &all["machine"];
     println!(
-        "cell-bench: {} vCPU, kernel {}, {}; load average {} at start, CPU busy {:.0} % before the run{}",
+        "cell-bench: {} vCPU, kernel {}, {}; load average {} at start, CPU busy {:.0} % before the run (after waiting {} s for quiet){}",
         m["nproc"],
         m["kernel"].as_str().unwrap_or(""),
         m["cpu"].as_str().unwrap_or(""),
         m["loadavg"],
         f(&m["busy_share_before"]) * 100.0,
+        m["waited_for_quiet_s"],
         match m["other_busy_processes"].as_array() {
             Some(a) if !a.is_empty() => format!(
                 " (busy: {})",
@@ -1001,6 +1111,16 @@ fn print_table(all: &Value) {
         "",
         "",
     );
+    if h["raw_backoff"].is_object() {
+        row(
+            "  raw ping-pong, answering with rt::backoff",
+            "".into(),
+            us(med(&h["raw_backoff"], "handoff")),
+            "".into(),
+            "",
+            "",
+        );
+    }
     row(
         "  out leg median (HAL -> controller)",
         us(med(hp, "out_leg")),
@@ -1182,6 +1302,24 @@ fn print_table(all: &Value) {
         r["cell_logger_stalled"]["ticks"],
         b["ticks"]
     );
+    let jobs = |k: &str| {
+        format!(
+            "{} done / {} failed",
+            r[k]["jobs_done"],
+            r[k]["jobs_failed"].as_array().map_or(0, |a| a.len())
+        )
+    };
+    println!(
+        "realtime jobs (back to back): cell {}, + logger {}, + stalled logger {}; cell start-up faults {}; first failure: {}",
+        jobs("cell"),
+        jobs("cell_logger"),
+        jobs("cell_logger_stalled"),
+        r["cell_start_faults"],
+        ["cell", "cell_logger", "cell_logger_stalled"]
+            .iter()
+            .find_map(|k| r[*k]["jobs_failed"][0].as_str())
+            .unwrap_or("none")
+    );
     println!(
         "CPU share of one core: lockstep job {}; realtime {}; bare exchange {}",
         l["runs_with_logger"][0]["cpu_share"], r["cell_logger"]["cpu_share"], b["cpu_share"]
@@ -1193,6 +1331,21 @@ fn print_table(all: &Value) {
         hc["ticks"],
         hc["telemetry_lost"],
         us(f(&hc["hal_compute_mean_ns"])),
+    );
+    println!(
+        "real lockstep cell: {} of {} ticks took over 20 us and hold {:.0} % of the job's tick time ({:.0} % in ticks over 1 ms)",
+        hc["ticks_over_20us"],
+        hc["ticks"],
+        f(&hc["wall_share_in_ticks_over_20us"]) * 100.0,
+        f(&hc["wall_share_in_ticks_over_1ms"]) * 100.0
+    );
+    let fl = &all["foreign_load"];
+    println!(
+        "other work on the machine during the figures (cores busy not counting ours): compute {}, lockstep + hand-off {}, realtime {}, logger {}",
+        fl["compute"]["foreign_cores"],
+        fl["lockstep"]["foreign_cores"],
+        fl["realtime"]["foreign_cores"],
+        fl["logger"]["foreign_cores"]
     );
     println!(
         "load average at the end {}; whole run {:.0} s",

@@ -99,9 +99,11 @@ pub fn run(
     }
     let _ = child.kill();
     let _ = child.wait();
+    crate::sys::remove_domain(domain);
     let (hal, wall_s) = hal?;
-    let bytes = std::fs::read(&rec).context("the controller side's record")?;
+    let bytes = std::fs::read(&rec).context("the controller side's record");
     let _ = std::fs::remove_dir_all(&dir);
+    let bytes = bytes?;
     let mut ctl = std::collections::HashMap::with_capacity(bytes.len() / 24);
     for c in bytes.chunks_exact(24) {
         let v = |i: usize| u64::from_le_bytes(c[i * 8..i * 8 + 8].try_into().unwrap());

@@ -241,6 +241,8 @@ pub fn ping_pong(
         Ok(r)
     })();
     stop_peer(&tx, child);
+    drop((tx, rx, node));
+    crate::sys::remove_domain(domain);
     result
 }
 
@@ -383,6 +385,7 @@ pub fn paced(
     }
     let _ = child.kill();
     let _ = child.wait();
+    crate::sys::remove_domain(domain);
     joined?
 }
 

@@ -172,3 +172,67 @@ pub fn remove_domain(domain: &str) {
     walk(std::path::Path::new("/dev/shm"), &prefix);
     walk(std::path::Path::new("/tmp/iceoryx2"), &prefix);
 }
+
+/// CPU time of this process and of its reaped children (cellctl calls, peers,
+/// cells once stopped) [s].
+pub fn own_cpu_s() -> f64 {
+    let Ok(s) = std::fs::read_to_string("/proc/self/stat") else {
+        return f64::NAN;
+    };
+    let Some(close) = s.rfind(')') else {
+        return f64::NAN;
+    };
+    let f: Vec<&str> = s[close + 2..].split_whitespace().collect();
+    // stat(5) fields 14..17 (utime, stime, cutime, cstime) are 11..14 after the name.
+    let t: u64 = (11..15)
+        .filter_map(|i| f.get(i).and_then(|x| x.parse::<u64>().ok()))
+        .sum();
+    t as f64 / clk_tck()
+}
+
+/// What else the machine did while a figure was measured: the machine's busy
+/// CPU time minus ours (this process and its reaped children), in cores.
+/// Measure `json()` after the figure's processes have been reaped.
+pub struct Load {
+    busy0: u64,
+    ours0: f64,
+    t0: Instant,
+}
+
+impl Load {
+    pub fn start() -> Load {
+        Load {
+            busy0: cpu_jiffies().map_or(0, |(b, _)| b),
+            ours0: own_cpu_s(),
+            t0: Instant::now(),
+        }
+    }
+
+    pub fn json(&self) -> Value {
+        let wall = self.t0.elapsed().as_secs_f64();
+        let busy = cpu_jiffies()
+            .map_or(0, |(b, _)| b)
+            .saturating_sub(self.busy0) as f64
+            / clk_tck();
+        let ours = own_cpu_s() - self.ours0;
+        let r = |x: f64| (x * 100.0).round() / 100.0;
+        json!({
+            "wall_s": r(wall),
+            "machine_busy_cores": r(busy / wall),
+            "ours_cores": r(ours / wall),
+            "foreign_cores": r(((busy - ours) / wall).max(0.0)),
+        })
+    }
+}
+
+/// Waits up to `max` until the machine is quiet (busy share under `share`
+/// over one second); returns the seconds waited and the last busy share.
+pub fn wait_quiet(max: Duration, share: f64) -> (f64, f64) {
+    let t0 = Instant::now();
+    loop {
+        let b = busy_share(Duration::from_secs(1));
+        if b < share || t0.elapsed() >= max {
+            return (t0.elapsed().as_secs_f64(), b);
+        }
+    }
+}
