@@ -42,7 +42,9 @@ fn main() -> anyhow::Result<()> {
                         [1e3; 3]
                     };
                 }
-                s.send()?;
+                if s.send()? == 0 {
+                    anyhow::bail!("no controller subscribed to the reference channel");
+                }
                 std::thread::sleep(Duration::from_millis(5));
             }
         }

@@ -201,8 +201,14 @@ fn rogue_publishers_are_rejected_and_counted() {
     };
     rogue("reference-nan");
     rogue("reference-far");
-    let s = cell.status();
-    assert!(s["reference_rejected"].as_u64().unwrap() >= 40, "{s}");
+    // Every block is delivered (the rogue checks), but the count reaches the
+    // status only through the controller's 200 Hz status: wait for it.
+    let (s, _) = wait_for(
+        &cell,
+        "40 rejected reference blocks",
+        Duration::from_secs(5),
+        |v| v["reference_rejected"].as_u64().unwrap_or(0) >= 40,
+    );
     assert_eq!(s["state"], "idle");
     assert_eq!(s["job_id"], 0, "a rogue reference started a job: {s}");
 
