@@ -500,7 +500,9 @@ payload! {
         ack_seq: u64,
         /// 1 when the last request was accepted, 0 when refused.
         ack_ok: u32,
-        _pad: u32,
+        /// Loop thread scheduling: 0 SCHED_OTHER (not asked, or lockstep),
+        /// the priority under SCHED_FIFO, or minus the errno of a refusal.
+        fifo: i32,
         /// Tick at which the last switch took effect.
         switch_tick: u64,
         /// Job of the reference in use.
@@ -518,6 +520,12 @@ payload! {
         telemetry_lost: u64,
         /// Lockstep: ticks that waited for the supervisor's reference.
         lockstep_waits: u64,
+        /// Heap allocations on the loop thread since its hot path started,
+        /// outside iceoryx2 calls (counted with `cell_shared::alloc::Counting`).
+        loop_allocations: u64,
+        /// Heap allocations inside iceoryx2 calls on the loop thread: one per
+        /// command loaned (iceoryx2 0.10), plus connection set-ups.
+        transport_allocations: u64,
         total: LoopStats,
         last_s: LoopStats,
     }
@@ -631,7 +639,7 @@ mod tests {
         );
         assert_eq!(size_of::<TelemetryBlock>(), 24 + TELEMETRY_BLOCK * 384);
         assert_eq!(size_of::<LoopStats>(), 72);
-        assert_eq!(size_of::<ControllerStatus>(), 264);
+        assert_eq!(size_of::<ControllerStatus>(), 280);
         assert_eq!(size_of::<HalStatus>(), 328);
         assert_eq!(size_of::<HalRequest>(), 32);
         assert_eq!(size_of::<ControllerRequest>(), 32);

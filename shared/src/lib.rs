@@ -2,6 +2,7 @@
 //! config types, the delta robot's kinematics, the contour error, the operator
 //! RPC and the real-time helpers. No process logic lives here.
 
+pub mod alloc;
 pub mod channels;
 pub mod config;
 pub mod contour;

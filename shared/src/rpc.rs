@@ -163,6 +163,14 @@ pub struct CellStatus {
     pub reference_rejected: u64,
     pub requests_rejected: u64,
     pub telemetry_lost: u64,
+    /// Heap allocations by the controller loop's own code since its hot path
+    /// started: 0 in a healthy cell.
+    pub loop_allocations: u64,
+    /// Heap allocations inside iceoryx2 calls on that thread (iceoryx2 0.10
+    /// allocates one `Arc` per loaned sample): about one per tick.
+    pub transport_allocations: u64,
+    /// The controller loop thread's scheduling, e.g. "SCHED_FIFO 50".
+    pub loop_sched: String,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

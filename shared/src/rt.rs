@@ -74,7 +74,9 @@ pub fn sleep_until(deadline_ns: u64, spin_ns: u64) {
 
 /// One wait step of a polling loop: spin briefly, then yield, then sleep. In
 /// lockstep the two loop processes wait on each other, and the supervisor and
-/// logger must still get a core.
+/// logger must still get a core. The spin phase (1000 polls, 20-40 us) outlasts
+/// the HAL's plant step (p99 under 7 us), so the controller is still spinning,
+/// not inside `sched_yield`, when the next sample arrives.
 #[inline]
 pub fn backoff(spins: u32) {
     if spins < 200 {
@@ -140,17 +142,31 @@ pub fn prepare(lock_memory: bool, fifo_priority: i32, cpu: i32) -> RtReport {
 /// loops that sleep most of their period: a FIFO thread that spins starves the
 /// rest of the cell.
 pub fn set_fifo(priority: i32) -> String {
+    fifo_text(priority, try_fifo(priority))
+}
+
+/// `set_fifo` without the text, so a hot loop can call it without allocating:
+/// `Err` carries the errno.
+pub fn try_fifo(priority: i32) -> Result<(), i32> {
     let p = libc::sched_param {
         sched_priority: priority,
     };
     // SAFETY: plain syscall on the calling thread with a valid parameter.
     if unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &p) } == 0 {
-        format!("SCHED_FIFO priority {priority}")
+        Ok(())
     } else {
-        format!(
+        Err(std::io::Error::last_os_error().raw_os_error().unwrap_or(0))
+    }
+}
+
+/// What `try_fifo` did, for the log.
+pub fn fifo_text(priority: i32, result: Result<(), i32>) -> String {
+    match result {
+        Ok(()) => format!("SCHED_FIFO priority {priority}"),
+        Err(errno) => format!(
             "SCHED_FIFO refused ({}), running as SCHED_OTHER",
-            std::io::Error::last_os_error()
-        )
+            std::io::Error::from_raw_os_error(errno)
+        ),
     }
 }
 

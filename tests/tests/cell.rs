@@ -59,6 +59,9 @@ fn status_reports_the_documented_keys() {
     assert_eq!(s["controller"], "ijc");
     assert_eq!(s["hal"]["drives_enabled"], true);
     assert_eq!(s["hal"]["fault"], 0);
+    // Lockstep loops spin and must not be FIFO (they would starve the cell).
+    assert_eq!(s["loop_sched"], "SCHED_OTHER", "{s}");
+    assert_eq!(s["loop_allocations"], 0, "{s}");
     for key in [
         "period_mean_ns",
         "period_max_ns",

@@ -167,6 +167,10 @@ fn supervisor_killed_the_controller_holds_and_a_new_supervisor_comes_up_idle() {
     assert!(drift < 10e-6, "held position drifted {drift} m");
     assert!(s2["tick"].as_u64() > s["tick"].as_u64(), "loop stopped");
     cell.json(&["run", "--wait", "--json"]);
+    // A new supervisor's reference publisher is set up inside iceoryx2 (counted
+    // apart); the loop's own code still allocates nothing.
+    let s = cell.status();
+    assert_eq!(s["loop_allocations"], 0, "{s}");
 }
 
 #[test]

@@ -39,6 +39,18 @@ fn fifty_switches_during_one_spiral_are_bumpless_and_acknowledged() {
     );
     assert_eq!(r["switch_bound_violations"], 0, "{r}");
     assert!(r["switch_max_step_a"].as_f64().unwrap() > 0.0, "{r}");
+    // The whole loop body (receive, requests, reference fill, 50 swaps, the
+    // job, send, telemetry push) ran without one allocation of its own; inside
+    // iceoryx2 there is one per command loaned (iceoryx2 0.10): one per tick,
+    // plus the few answers sent again to a republished sample at start-up.
+    let s = cell.status();
+    assert_eq!(s["loop_allocations"], 0, "the loop's code allocated: {s}");
+    let transport = s["transport_allocations"].as_u64().unwrap();
+    let ticks = s["loop"]["cycles"].as_u64().unwrap();
+    assert!(
+        transport <= ticks + ticks / 100 + 1000,
+        "iceoryx2 allocated {transport} times in {ticks} cycles: {s}"
+    );
 }
 
 #[test]

@@ -50,23 +50,28 @@ impl Cell {
     }
 
     pub fn spawn(&mut self, name: &str, args: &[&str]) -> Result<u32> {
-        let log = File::create(self.dir.join(format!("{name}.log")))?;
+        let child = self.launch(name, args, name)?;
+        let pid = child.id();
+        self.children.push((name.into(), child));
+        Ok(pid)
+    }
+
+    /// Starts `name` in the cell's domain, output to `<log>.log`; not one of
+    /// the cell's children, so the caller stops it.
+    fn launch(&self, name: &str, args: &[&str], log: &str) -> Result<Child> {
+        let log = File::create(self.dir.join(format!("{log}.log")))?;
         let mut cmd = Command::new(self.bins.join(name));
         if name != "cell-logger" {
             cmd.arg("--config").arg(&self.config);
         }
-        let child = cmd
-            .args(args)
+        cmd.args(args)
             .env("CELL_DOMAIN", &self.domain)
             .env("RUST_LOG", "info")
             .stdin(Stdio::null())
             .stdout(log.try_clone()?)
             .stderr(log)
             .spawn()
-            .with_context(|| format!("starting {}", self.bins.join(name).display()))?;
-        let pid = child.id();
-        self.children.push((name.into(), child));
-        Ok(pid)
+            .with_context(|| format!("starting {}", self.bins.join(name).display()))
     }
 
     pub fn pid(&self, name: &str) -> Option<u32> {
@@ -193,24 +198,52 @@ impl Cell {
 
     /// Starts `cell-logger --out <out>` and waits until it has subscribed.
     pub fn attach_logger(&mut self, out: &Path) -> Result<u32> {
+        let child = self.launch_logger(out, "cell-logger")?;
+        // Let it open the other channels too.
+        std::thread::sleep(Duration::from_millis(300));
+        let pid = child.id();
+        self.children.push(("cell-logger".into(), child));
+        Ok(pid)
+    }
+
+    /// Starts a `cell-logger` the caller owns (see `stop_logger`) and waits
+    /// until it has subscribed to the telemetry.
+    pub fn launch_logger(&self, out: &Path, log: &str) -> Result<Child> {
         let before = self.telemetry_subscribers().unwrap_or(0);
-        let pid = self.spawn(
+        let mut child = self.launch(
             "cell-logger",
             &["--out", out.to_str().context("logger path")?],
+            log,
         )?;
         let t0 = Instant::now();
         while self.telemetry_subscribers().unwrap_or(0) <= before {
             if t0.elapsed() > Duration::from_secs(10) {
+                let _ = child.kill();
+                let _ = child.wait();
                 bail!(
                     "the logger did not subscribe within 10 s: {}",
-                    self.log("cell-logger")
+                    self.log(log)
                 );
             }
-            std::thread::sleep(Duration::from_millis(20));
+            std::thread::sleep(Duration::from_millis(5));
         }
-        // Let it open the other channels too.
-        std::thread::sleep(Duration::from_millis(300));
-        Ok(pid)
+        Ok(child)
+    }
+
+    /// SIGINT a logger from `launch_logger` and reaps it (killed after 10 s).
+    pub fn stop_logger(child: &mut Child) -> Result<()> {
+        // SAFETY: signalling our own child.
+        unsafe { libc::kill(child.id() as i32, libc::SIGINT) };
+        let t0 = Instant::now();
+        while child.try_wait()?.is_none() {
+            if t0.elapsed() > Duration::from_secs(10) {
+                let _ = child.kill();
+                let _ = child.wait();
+                bail!("the logger did not finish within 10 s of SIGINT");
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        Ok(())
     }
 
     /// SIGINT the logger (it finishes its file) and returns its summary lines.

@@ -641,6 +641,30 @@ enum Logger {
     None,
     Attached,
     Stalled(f64),
+    /// Start and stop a logger this many times, evenly over the window.
+    Cycling(u32),
+}
+
+impl Logger {
+    /// One logger attached for the whole window.
+    fn throughout(self) -> bool {
+        matches!(self, Logger::Attached | Logger::Stalled(_))
+    }
+}
+
+/// Controller and HAL counters between two status snapshots.
+fn counts_between(s0: &Value, s1: &Value, seconds: f64) -> Value {
+    let d = |p: &[&str]| counter(s1, p) - counter(s0, p);
+    let ticks = d(&["hal_loop", "cycles"]);
+    json!({
+        "seconds": round3(seconds),
+        "ticks": ticks,
+        "controller_overruns": d(&["loop", "overruns"]),
+        "controller_overrun_rate": d(&["loop", "overruns"]) / ticks,
+        "late_ticks": d(&["hal", "late_ticks"]),
+        "missed_commands": d(&["hal", "missed_commands"]),
+        "missed_command_rate": d(&["hal", "missed_commands"]) / ticks,
+    })
 }
 
 fn counter(v: &Value, path: &[&str]) -> f64 {
@@ -653,7 +677,7 @@ fn counter(v: &Value, path: &[&str]) -> f64 {
 
 /// One realtime window over the running cell, jobs back to back.
 fn rt_window(c: &mut Cell, seconds: f64, logger: Logger, mcap: &Path) -> Result<Value> {
-    if logger != Logger::None {
+    if logger.throughout() {
         c.attach_logger(mcap)?;
     }
     let s0 = c.status()?;
@@ -662,7 +686,7 @@ fn rt_window(c: &mut Cell, seconds: f64, logger: Logger, mcap: &Path) -> Result<
     let t0 = Instant::now();
     let stop = AtomicBool::new(false);
     let (jobs_ok, jobs_failed, stall_note) =
-        std::thread::scope(|sc| -> Result<(u64, Vec<String>, Option<String>)> {
+        std::thread::scope(|sc| -> Result<(u64, Vec<String>, Option<Value>)> {
             let cref: &Cell = c;
             let jobs = sc.spawn(|| {
                 let (mut ok, mut failed) = (0u64, Vec::new());
@@ -686,13 +710,40 @@ fn rt_window(c: &mut Cell, seconds: f64, logger: Logger, mcap: &Path) -> Result<
                 let pid = cref.pid("cell-logger").context("logger pid")?;
                 let before = (seconds - stall) / 2.0;
                 std::thread::sleep(Duration::from_secs_f64(before.max(0.5)));
+                let a = cref.status()?;
+                let t = Instant::now();
                 // SAFETY: signalling our own child.
                 unsafe { libc::kill(pid as i32, libc::SIGSTOP) };
                 std::thread::sleep(Duration::from_secs_f64(stall));
                 unsafe { libc::kill(pid as i32, libc::SIGCONT) };
-                note = Some(format!(
-                    "logger SIGSTOPped for {stall} s after {before:.1} s"
-                ));
+                let b = cref.status()?;
+                note = Some(json!({
+                    "what": format!("logger SIGSTOPped for {stall} s after {before:.1} s"),
+                    "during_stall": counts_between(&a, &b, t.elapsed().as_secs_f64()),
+                }));
+            }
+            if let Logger::Cycling(n) = logger {
+                let a = cref.status()?;
+                let t = Instant::now();
+                let each = seconds / f64::from(n);
+                for i in 0..n {
+                    let due = each * f64::from(i);
+                    let wait = due - t0.elapsed().as_secs_f64();
+                    if wait > 0.0 {
+                        std::thread::sleep(Duration::from_secs_f64(wait));
+                    }
+                    let out = cref.dir.join(format!("cycle{i}.mcap"));
+                    let mut logger = cref.launch_logger(&out, "cell-logger-cycle")?;
+                    // Attached for half of its share, so it records and then leaves.
+                    std::thread::sleep(Duration::from_secs_f64(each / 2.0));
+                    Cell::stop_logger(&mut logger)?;
+                    let _ = std::fs::remove_file(&out);
+                }
+                let b = cref.status()?;
+                note = Some(json!({
+                    "what": format!("{n} logger attach/detach cycles"),
+                    "during_cycles": counts_between(&a, &b, t.elapsed().as_secs_f64()),
+                }));
             }
             let left = seconds - t0.elapsed().as_secs_f64();
             if left > 0.0 {
@@ -708,7 +759,7 @@ fn rt_window(c: &mut Cell, seconds: f64, logger: Logger, mcap: &Path) -> Result<
     let wall = t0.elapsed().as_secs_f64();
     let s1 = c.status()?;
     let cpu1 = cell::cpu_of(&pids);
-    let logger_lines = if logger != Logger::None {
+    let logger_lines = if logger.throughout() {
         c.detach_logger()
     } else {
         String::new()
@@ -726,6 +777,8 @@ fn rt_window(c: &mut Cell, seconds: f64, logger: Logger, mcap: &Path) -> Result<
         "late_command_rate": rate(&["hal", "late_commands"]),
         "missed_command_rate": rate(&["hal", "missed_commands"]),
         "controller_overruns": d(&["loop", "overruns"]),
+        "controller_overrun_rate": rate(&["loop", "overruns"]),
+        "logger_cycles": match logger { Logger::Cycling(n) => n, _ => 0 },
         "jobs_done": jobs_ok,
         "jobs_failed": jobs_failed,
         "state_after": s1["state"],
@@ -791,6 +844,19 @@ fn fig_realtime(ctx: &Ctx, seconds: f64) -> Result<Value> {
         "realtime: cell + cell-logger stalled {stall} s (SIGSTOP/SIGCONT), {stalled_window} s"
     ));
     let stalled = rt_window(&mut c, stalled_window, Logger::Stalled(stall), &mcap)?;
+    let cycles = if ctx.quick { 5 } else { 20 };
+    say(&format!(
+        "realtime: cell + {cycles} cell-logger attach/detach cycles, {seconds} s"
+    ));
+    let cycling = rt_window(&mut c, seconds, Logger::Cycling(cycles), &mcap)?;
+    // A second window without a logger shows how much the counts move by
+    // themselves: the noise the logger windows are judged against.
+    let plain_again = if ctx.quick {
+        Value::Null
+    } else {
+        say(&format!("realtime: cell again, no logger, {seconds} s"));
+        rt_window(&mut c, seconds, Logger::None, &mcap)?
+    };
     let rt_lines: Vec<String> = c
         .log("cell-hal")
         .lines()
@@ -819,10 +885,13 @@ fn fig_realtime(ctx: &Ctx, seconds: f64) -> Result<Value> {
         "cell": plain,
         "cell_logger": logged,
         "cell_logger_stalled": stalled,
+        "cell_logger_cycling": cycling,
+        "cell_again": plain_again,
         "ratios": {
             "cell": ratios(&plain),
             "cell_logger": ratios(&logged),
             "cell_logger_stalled": ratios(&stalled),
+            "cell_logger_cycling": ratios(&cycling),
         },
         "cell_rt_setup": rt_lines,
         "cell_start_faults": start_faults,
@@ -1008,6 +1077,10 @@ fn summary_json(all: &Value) -> Value {
         "realtime_stalled_late_ratio": r["ratios"]["cell_logger_stalled"]["late_tick_ratio"],
         "realtime_stalled_missed_ratio": r["ratios"]["cell_logger_stalled"]["missed_command_ratio"],
         "realtime_seconds": r["cell"]["seconds"],
+        "realtime_overrun_rate_no_logger": r["cell"]["controller_overrun_rate"],
+        "realtime_overrun_rate_logger_cycling": r["cell_logger_cycling"]["stall"]["during_cycles"]["controller_overrun_rate"],
+        "realtime_overrun_rate_logger_stalled": r["cell_logger_stalled"]["stall"]["during_stall"]["controller_overrun_rate"],
+        "realtime_logger_cycles": r["cell_logger_cycling"]["logger_cycles"],
         "trajectory_10s_job_ms": all["trajectory"]["job_10s"]["median_ms"],
         "logger_cpu_share": lg["logger_cpu_share"],
         "logger_bare_cpu_share": lg["bare_subscriber_cpu_share"],
@@ -1264,6 +1337,35 @@ fn print_table(all: &Value) {
             "",
         );
     }
+    // Issue 5: a logger coming, going or stalling must not cost the loop cycles.
+    let none = f(&r["cell"]["controller_overrun_rate"]);
+    let lrow = |name: &str, w: &Value| {
+        let rate = f(&w["controller_overrun_rate"]);
+        row(
+            name,
+            format!("{} ({})", pct(rate), w["controller_overruns"]),
+            pct(none),
+            xr(&json!(ratio(rate, none))),
+            "within noise",
+            "",
+        );
+    };
+    lrow(
+        "4 controller overruns: cell again (noise)",
+        &r["cell_again"],
+    );
+    lrow("  logger attached throughout", &r["cell_logger"]);
+    lrow(
+        &format!(
+            "  during {} logger attach/detach cycles",
+            r["cell_logger_cycling"]["logger_cycles"]
+        ),
+        &r["cell_logger_cycling"]["stall"]["during_cycles"],
+    );
+    lrow(
+        "  during the 5 s logger stall",
+        &r["cell_logger_stalled"]["stall"]["during_stall"],
+    );
     let t = &all["trajectory"];
     row(
         "5 trajectory: 10 s job generation",

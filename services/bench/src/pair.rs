@@ -7,14 +7,14 @@
 //!
 //! - HAL side (this process): the real `cell_hal::hal::Hal` tick logic and
 //!   `Plant`, the cell's `FEEDBACK`/`COMMAND`/`HAL_REQUEST` channels opened
-//!   with `cell_shared::ipc`, the lockstep loop's drain (newest command wins,
-//!   requests polled), republish and `rt::backoff` wait. One change: the plant
+//!   with `cell_shared::ipc`, the lockstep wait (the answer first; requests,
+//!   clock and republish every 16 polls), republish and `rt::backoff` wait. One change: the plant
 //!   step runs after the answer arrived instead of while waiting, and is timed
 //!   on its own, so the round trip is visible.
 //! - controller side (child): the real `Cycle` on the default job, the cell's
 //!   `FEEDBACK`/`COMMAND`/`REFERENCE`/`CONTROLLER_REQUEST` channels, the
-//!   controller loop's drain, request poll, reference fill and `rt::backoff`
-//!   wait. The reference blocks come from memory (the supervisor is not part
+//!   controller loop's lockstep receive (first sample), request poll,
+//!   reference fill and `rt::backoff` wait. The reference blocks come from memory (the supervisor is not part
 //!   of the hand-off); the empty reference channel is still polled.
 //!
 //! Per tick: out = HAL publish stamp to controller holding the sample; ctl =
@@ -151,10 +151,18 @@ fn hal_side(cfg: &CellConfig, domain: &str, ticks: usize) -> Result<(HalRecord, 
     let _ = rt::prepare(cfg.realtime.lock_memory, 0, -1);
     let mut out: HalRecord = Vec::with_capacity(ticks);
     let t_start = Instant::now();
-    let drain = |hal: &mut Hal| {
+    // As the HAL's lockstep wait: the answer first, requests, clock and
+    // republish every 16 polls, requests again at the tick boundary.
+    let take_answer = |hal: &mut Hal, k: u64| {
         while let Ok(Some(c)) = commands.receive() {
             hal.on_command(&c);
+            if hal.answered(k) {
+                return true;
+            }
         }
+        false
+    };
+    let drain_requests = |hal: &mut Hal| {
         while let Ok(Some(r)) = requests.receive() {
             hal.on_request(&r);
         }
@@ -168,10 +176,15 @@ fn hal_side(cfg: &CellConfig, domain: &str, ticks: usize) -> Result<(HalRecord, 
         let mut sent = t_pub;
         let mut spins = 0u32;
         loop {
-            drain(&mut hal);
-            if hal.answered(k) {
+            if take_answer(&mut hal, k) {
                 break;
             }
+            spins += 1;
+            if !spins.is_multiple_of(16) {
+                rt::backoff(spins);
+                continue;
+            }
+            drain_requests(&mut hal);
             let now = rt::now_ns();
             if now - sent > REPUBLISH_NS {
                 fb.wall_ns = now;
@@ -181,10 +194,10 @@ fn hal_side(cfg: &CellConfig, domain: &str, ticks: usize) -> Result<(HalRecord, 
             if now - t_pub > 10_000_000_000 {
                 bail!("the controller side did not answer tick {k} within 10 s");
             }
-            spins += 1;
             rt::backoff(spins);
         }
         let t_seen = rt::now_ns();
+        drain_requests(&mut hal);
         hal.step();
         let stepped = rt::now_ns();
         // A republished sample carries a later stamp: the round trip starts there.
@@ -227,7 +240,8 @@ pub fn controller_side(domain: &str, config: &Path, out: &Path) -> Result<()> {
     let mut last_fb = Instant::now();
     loop {
         let mut newest = None;
-        while let Ok(Some(s)) = feedback.receive() {
+        // As the controller in lockstep: act on the first sample.
+        if let Ok(Some(s)) = feedback.receive() {
             newest = Some(*s);
         }
         let Some(fb) = newest else {

@@ -61,6 +61,10 @@ pub fn status(s: &CellStatus, as_json: bool) -> Out {
     row("controller 1 s", &s.loop_last_s);
     row("hal total", &s.hal_loop);
     println!(
+        "  loop        {}   allocations on the loop thread: own code {}, inside iceoryx2 {}",
+        s.loop_sched, s.loop_allocations, s.transport_allocations
+    );
+    println!(
         "  rejected    reference samples {}  operator requests {}   telemetry lost {}",
         s.reference_rejected, s.requests_rejected, s.telemetry_lost
     );

@@ -643,51 +643,11 @@ impl Law {
     }
 }
 
+// The counting allocator of this crate's test binary: tests check that the
+// loop's code allocates nothing.
 #[cfg(test)]
-mod alloc_count {
-    //! Counts heap allocations per thread, so a test can check that `step`
-    //! allocates nothing while other tests run in parallel. (The only
-    //! `#[global_allocator]` of this crate's test binary.)
-    use std::alloc::{GlobalAlloc, Layout, System};
-    use std::cell::Cell;
-
-    thread_local! {
-        static COUNT: Cell<u64> = const { Cell::new(0) };
-    }
-
-    pub struct Counting;
-
-    fn bump() {
-        let _ = COUNT.try_with(|c| c.set(c.get() + 1));
-    }
-
-    // SAFETY: forwards to the system allocator unchanged; counting touches only
-    // a const-initialised thread-local without destructor (no allocation).
-    unsafe impl GlobalAlloc for Counting {
-        unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-            bump();
-            unsafe { System.alloc(layout) }
-        }
-        unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
-            bump();
-            unsafe { System.alloc_zeroed(layout) }
-        }
-        unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-            bump();
-            unsafe { System.realloc(ptr, layout, new_size) }
-        }
-        unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-            unsafe { System.dealloc(ptr, layout) }
-        }
-    }
-
-    #[global_allocator]
-    static GLOBAL: Counting = Counting;
-
-    pub fn allocations() -> u64 {
-        COUNT.with(|c| c.get())
-    }
-}
+#[global_allocator]
+static GLOBAL: cell_shared::alloc::Counting = cell_shared::alloc::Counting;
 
 #[cfg(test)]
 mod tests {
@@ -1298,7 +1258,7 @@ mod tests {
             },
         ];
         law.set_frame_policy(FramePolicy::Transport);
-        let before = alloc_count::allocations();
+        let before = cell_shared::alloc::thread_allocations();
         let started = std::time::Instant::now();
         let mut sum = 0.0;
         for k in 0..3000 {
@@ -1311,7 +1271,7 @@ mod tests {
             sum += out.iq_a.x;
             plant.advance(&p, &out.iq_a);
         }
-        let after = alloc_count::allocations();
+        let after = cell_shared::alloc::thread_allocations();
         // Includes the test plant; for information only (debug builds are slow).
         println!(
             "step + plant: {:.0} ns per tick",

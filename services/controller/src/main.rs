@@ -26,6 +26,13 @@ use std::sync::Arc;
 const TELEMETRY_RING: usize = 1 << 16;
 /// Status snapshots go out this often [ns] (wall clock).
 const STATUS_PERIOD_NS: u64 = 5_000_000;
+/// Idle polling looks at the clock and the status every this many polls.
+const CHECK_EVERY: u32 = 16;
+
+// Counts allocations per thread: the loop reports its own in the status, and
+// the end-to-end tests hold it to zero.
+#[global_allocator]
+static ALLOCATOR: cell_shared::alloc::Counting = cell_shared::alloc::Counting;
 
 #[derive(Parser, Debug)]
 #[command(
@@ -71,9 +78,10 @@ fn run(args: Args) -> Result<()> {
     let (tm_tx, tm_rx) = rtrb::RingBuffer::<TelemetrySample>::new(TELEMETRY_RING);
     let (st_tx, st_rx) = rtrb::RingBuffer::<ControllerStatus>::new(64);
     let lost_reader = lost.clone();
+    let fifo_priority = cfg.realtime.fifo_priority;
     let telemetry = std::thread::Builder::new()
         .name("ctl-telemetry".into())
-        .spawn(move || publish_telemetry(tm_rx, st_rx, lost_reader))
+        .spawn(move || publish_telemetry(tm_rx, st_rx, lost_reader, fifo_priority))
         .context("starting the telemetry thread")?;
 
     // FIFO comes later, once the HAL's samples say realtime (see Loop::run).
@@ -99,13 +107,11 @@ fn run(args: Args) -> Result<()> {
         time_ns: 0,
         pid: std::process::id(),
         last_command: CurrentCommand::default(),
-        fifo_tried: false,
-        fifo_result: String::new(),
+        fifo: None,
+        allocs_at_start: 0,
+        transport_allocs: 0,
     };
     lp.run(&mut cycle, &shutdown);
-    if !lp.fifo_result.is_empty() {
-        tracing::info!("loop thread: {}", lp.fifo_result);
-    }
     lp.push_status(&cycle, true);
     drop(lp);
     let _ = telemetry.join();
@@ -130,8 +136,31 @@ struct Loop<'a> {
     time_ns: u64,
     pid: u32,
     last_command: CurrentCommand,
-    fifo_tried: bool,
-    fifo_result: String,
+    /// As in `ControllerStatus::fifo`; `None` until the first realtime sample.
+    fifo: Option<i32>,
+    /// This thread's allocation count when the hot path started.
+    allocs_at_start: u64,
+    /// Allocations made inside iceoryx2 calls since then.
+    transport_allocs: u64,
+}
+
+/// Runs an iceoryx2 call and adds what it allocated to `count`. iceoryx2 0.10
+/// allocates one `Arc` per loaned sample (eclipse-iceoryx/iceoryx2#101) and
+/// some memory when it sets up a connection; counting these apart lets the
+/// status hold the loop's own code to zero allocations.
+#[inline(always)]
+fn transport<R>(count: &mut u64, f: impl FnOnce() -> R) -> R {
+    let before = cell_shared::alloc::thread_allocations();
+    let r = f();
+    *count += cell_shared::alloc::thread_allocations() - before;
+    r
+}
+
+#[inline]
+fn send_command(ports: &Ports, c: CurrentCommand) {
+    if let Ok(s) = ports.command.loan_uninit() {
+        let _ = s.write_payload(c).send();
+    }
 }
 
 impl Loop<'_> {
@@ -147,15 +176,38 @@ impl Loop<'_> {
         let mut last_start = 0u64;
         let mut last_tick: Option<u64> = None;
         let mut spins = 0u32;
+        self.allocs_at_start = cell_shared::alloc::thread_allocations();
         // --- hot path start: one iteration per HAL sample; no allocation, lock, log or blocking call ---
         while !stop.requested() {
             let mut newest = None;
-            while let Ok(Some(s)) = self.ports.feedback.receive() {
+            let ports = self.ports;
+            let lockstep = self.clock == channels::clock::LOCKSTEP;
+            while let Ok(Some(s)) =
+                transport(&mut self.transport_allocs, || ports.feedback.receive())
+            {
                 newest = Some(*s);
+                if lockstep {
+                    // The HAL sends one sample and waits for its answer: act on
+                    // it now (a queued republish is answered as a duplicate
+                    // next). In realtime the newest sample wins.
+                    break;
+                }
             }
             let Some(fb) = newest else {
+                // Realtime and running: sleep until shortly before the next
+                // sample is due. Otherwise poll, and look at the clock and the
+                // status only every CHECK_EVERY polls (lockstep hand-off).
+                let paced =
+                    self.clock == channels::clock::REALTIME && self.state == ctl_state::RUNNING;
+                if !paced {
+                    spins += 1;
+                    rt::backoff(spins);
+                    if !spins.is_multiple_of(CHECK_EVERY) {
+                        continue;
+                    }
+                }
                 let now = rt::now_ns();
-                let hal_timeout_ns = if self.clock == channels::clock::LOCKSTEP {
+                let hal_timeout_ns = if lockstep {
                     lockstep_hal_timeout_ns
                 } else {
                     realtime_hal_timeout_ns
@@ -164,15 +216,11 @@ impl Loop<'_> {
                     // Stop commanding: with no HAL there is nothing to command.
                     self.state = ctl_state::HAL_LOST;
                 }
-                if self.clock == channels::clock::REALTIME && self.state == ctl_state::RUNNING {
-                    // Sleep until shortly before the next sample is due.
+                if paced {
                     let due = last_fb_ns + period;
                     if now + spin < due {
                         rt::sleep_until(due - spin, 0);
                     }
-                } else {
-                    spins += 1;
-                    rt::backoff(spins);
                 }
                 self.push_status(cycle, false);
                 continue;
@@ -180,22 +228,22 @@ impl Loop<'_> {
             if last_tick == Some(fb.tick) && cycle.epoch() == Some(fb.epoch) {
                 // The HAL sent this sample again (lockstep start-up): answer it
                 // again, compute nothing, consume no reference.
-                if let Ok(s) = self.ports.command.loan_uninit() {
-                    let _ = s.write_payload(self.last_command).send();
-                }
+                let c = self.last_command;
+                transport(&mut self.transport_allocs, || send_command(ports, c));
                 continue;
             }
             spins = 0;
             let start = rt::now_ns();
             last_fb_ns = start;
             self.state = ctl_state::RUNNING;
-            if fb.clock == channels::clock::REALTIME && !self.fifo_tried {
+            if fb.clock == channels::clock::REALTIME && self.fifo.is_none() {
                 // Once, on the first realtime sample; a lockstep controller
-                // spins and must stay SCHED_OTHER.
-                self.fifo_tried = true;
-                if self.cfg.realtime.fifo_priority > 0 {
-                    self.fifo_result = rt::set_fifo(self.cfg.realtime.fifo_priority);
-                }
+                // spins and must stay SCHED_OTHER. The telemetry thread logs it.
+                let prio = self.cfg.realtime.fifo_priority;
+                self.fifo = Some(match prio {
+                    0 => 0,
+                    _ => rt::try_fifo(prio).map_or_else(|errno| -errno.max(1), |()| prio),
+                });
             }
             self.clock = fb.clock;
             let skipped =
@@ -222,9 +270,9 @@ impl Loop<'_> {
             }
 
             let mut out = cycle.step(&fb);
-            if let Ok(s) = self.ports.command.loan_uninit() {
-                let _ = s.write_payload(out.command).send();
-            }
+            transport(&mut self.transport_allocs, || {
+                send_command(ports, out.command)
+            });
             self.last_command = out.command;
             let end = rt::now_ns();
 
@@ -263,7 +311,8 @@ impl Loop<'_> {
     /// Requests take effect here, at a cycle boundary, before the cycle runs.
     #[inline]
     fn handle_requests(&mut self, cycle: &mut Cycle, tick: u64) {
-        while let Ok(Some(r)) = self.ports.requests.receive() {
+        let ports = self.ports;
+        while let Ok(Some(r)) = transport(&mut self.transport_allocs, || ports.requests.receive()) {
             self.ack_ok = 1;
             match r.kind {
                 ctl_req::SWITCH => match Law::from_code(r.law) {
@@ -285,7 +334,8 @@ impl Loop<'_> {
     #[inline]
     fn fill_references(&mut self, cycle: &mut Cycle) {
         while cycle.refs.has_room(channels::REF_BLOCK) {
-            match self.ports.reference.receive() {
+            let ports = self.ports;
+            match transport(&mut self.transport_allocs, || ports.reference.receive()) {
                 Ok(Some(b)) => {
                     let _ = cycle.refs.push(&b);
                 }
@@ -311,7 +361,7 @@ impl Loop<'_> {
             clock: self.clock,
             ack_seq: self.ack_seq,
             ack_ok: self.ack_ok,
-            _pad: 0,
+            fifo: self.fifo.unwrap_or(0),
             switch_tick: cycle.switch_tick,
             job_id: cycle.job_id(),
             ref_consumed: cycle.refs.consumed(),
@@ -321,6 +371,10 @@ impl Loop<'_> {
             epoch: cycle_epoch(cycle),
             telemetry_lost: self.lost.load(Ordering::Relaxed),
             lockstep_waits: self.lockstep_waits,
+            loop_allocations: cell_shared::alloc::thread_allocations()
+                - self.allocs_at_start
+                - self.transport_allocs,
+            transport_allocations: self.transport_allocs,
             total: self.timer.total.to_payload(),
             last_s: self.timer.recent().to_payload(),
         };
@@ -332,6 +386,12 @@ fn cycle_epoch(cycle: &Cycle) -> u32 {
     cycle.epoch().unwrap_or(0)
 }
 
+/// Says once what the loop thread's scheduling became (see `ControllerStatus::fifo`).
+fn log_fifo(fifo: i32, priority: i32) {
+    let result = if fifo > 0 { Ok(()) } else { Err(-fifo) };
+    tracing::info!("loop thread: {}", rt::fifo_text(priority, result));
+}
+
 /// The telemetry thread: packs samples into blocks and publishes them and the
 /// status. It may stall (a logger attaching, the machine busy) without the loop
 /// noticing; if it stalls for seconds the ring fills and samples are counted lost.
@@ -339,12 +399,14 @@ fn publish_telemetry(
     mut tm: rtrb::Consumer<TelemetrySample>,
     mut st: rtrb::Consumer<ControllerStatus>,
     lost: Arc<AtomicU64>,
+    fifo_priority: i32,
 ) {
     let mut run = || -> Result<()> {
         let node = ipc::node("cell-controller-telemetry", false)?;
         let telemetry: Pub<TelemetryBlock> = ipc::publisher(&node, &channels::TELEMETRY)?;
         let status: Pub<ControllerStatus> = ipc::publisher(&node, &channels::CONTROLLER_STATUS)?;
         let mut reported_lost = 0u64;
+        let mut fifo_logged = 0;
         loop {
             let mut moved = false;
             while tm.slots() >= 1 {
@@ -376,6 +438,10 @@ fn publish_telemetry(
                 newest = Some(s);
             }
             if let Some(s) = newest {
+                if s.fifo != fifo_logged {
+                    fifo_logged = s.fifo;
+                    log_fifo(s.fifo, fifo_priority);
+                }
                 let _ = status.send_copy(s);
             }
             if tm.is_abandoned() && tm.is_empty() && st.is_empty() {

@@ -23,6 +23,10 @@ const MAX_CATCH_UP_NS: u64 = 100_000_000;
 const REPUBLISH_NS: u64 = 1_000_000;
 /// Lockstep: after a controller timeout, wait this long per tick for a new controller [ns].
 const ORPHAN_WAIT_NS: u64 = 1_000_000;
+/// Lockstep wait: requests, clock and status are looked at every this many
+/// polls for the answer, so a poll is one `receive()` (an idle spin is a few
+/// tens of ns; 16 of them stay far below the 1 ms republish period).
+const CHECK_EVERY: u32 = 16;
 
 #[derive(Parser, Debug)]
 #[command(
@@ -163,6 +167,18 @@ fn drain(hal: &mut Hal, ports: &Ports) {
     }
 }
 
+/// Lockstep: receives commands until one answers tick `k`, and stops there.
+#[inline]
+fn take_answer(hal: &mut Hal, ports: &Ports, k: u64) -> bool {
+    while let Ok(Some(c)) = ports.commands.receive() {
+        hal.on_command(&c);
+        if hal.answered(k) {
+            return true;
+        }
+    }
+    false
+}
+
 #[inline]
 fn publish(hal: &Hal, ports: &Ports) -> HalFeedback {
     let fb = hal.feedback(rt::now_ns());
@@ -242,11 +258,18 @@ fn run_lockstep(
         let limit = if orphaned { ORPHAN_WAIT_NS } else { timeout_ns };
         let mut spins = 0u32;
         loop {
-            drain(hal, ports);
-            if hal.answered(k) {
+            // The answer first, and nothing else before acting on it: this is
+            // the hand-off's critical path (see README "Performance").
+            if take_answer(hal, ports, k) {
                 orphaned = false;
                 break;
             }
+            spins += 1;
+            if !spins.is_multiple_of(CHECK_EVERY) {
+                rt::backoff(spins);
+                continue;
+            }
+            drain(hal, ports);
             let now = rt::now_ns();
             if now - sent > REPUBLISH_NS {
                 // A controller that subscribed after the sample went out never saw
@@ -267,9 +290,10 @@ fn run_lockstep(
             }
             // A long wait must not look like a dead HAL to the supervisor.
             status.push(hal, &timer, false);
-            spins += 1;
             rt::backoff(spins);
         }
+        // Requests (enable, disable) take effect at a tick boundary.
+        drain(hal, ports);
         let end = rt::now_ns();
         let since = if last_start == 0 {
             0.0

@@ -339,32 +339,12 @@ impl Plant {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use std::alloc::{GlobalAlloc, Layout, System};
-    use std::cell::Cell;
-
-    /// Counts heap allocations of the calling thread, so the no-allocation
-    /// test is not disturbed by tests running on other threads.
-    struct CountingAllocator;
-
-    thread_local! {
-        static ALLOCATIONS: Cell<usize> = const { Cell::new(0) };
-    }
-
-    unsafe impl GlobalAlloc for CountingAllocator {
-        unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-            let _ = ALLOCATIONS.try_with(|c| c.set(c.get() + 1));
-            unsafe { System.alloc(layout) }
-        }
-        unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-            unsafe { System.dealloc(ptr, layout) }
-        }
-    }
 
     #[global_allocator]
-    static ALLOCATOR: CountingAllocator = CountingAllocator;
+    static ALLOCATOR: cell_shared::alloc::Counting = cell_shared::alloc::Counting;
 
-    fn allocations() -> usize {
-        ALLOCATIONS.with(|c| c.get())
+    fn allocations() -> u64 {
+        cell_shared::alloc::thread_allocations()
     }
 
     fn config() -> CellConfig {

@@ -599,6 +599,16 @@ impl Supervisor {
             reference_rejected: ctl.ref_rejected,
             requests_rejected: self.requests_rejected,
             telemetry_lost: ctl.telemetry_lost,
+            loop_allocations: ctl.loop_allocations,
+            transport_allocations: ctl.transport_allocations,
+            loop_sched: match ctl.fifo {
+                0 => "SCHED_OTHER".into(),
+                p if p > 0 => format!("SCHED_FIFO {p}"),
+                e => format!(
+                    "SCHED_OTHER (SCHED_FIFO refused: {})",
+                    std::io::Error::from_raw_os_error(-e)
+                ),
+            },
         }
     }
 

@@ -106,6 +106,15 @@ impl JobRecorder {
                     // The loop's own change keeps growing along a ramp: allow twice the recent maximum.
                     if step[j] > s.cc_bound_a[j] + 2.0 * normal {
                         self.switch_bound_violations += 1;
+                        tracing::warn!(
+                            tick = s.tick,
+                            joint = j,
+                            step_a = step[j],
+                            cc_bound_a = s.cc_bound_a[j],
+                            recent_max_step_a = normal,
+                            cc_term_a = s.cc_term_a[j],
+                            "current step at a switch above the bound"
+                        );
                     }
                 }
             }
