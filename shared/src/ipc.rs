@@ -277,12 +277,18 @@ fn rpc_factory(node: &CellNode, create: bool) -> Result<RpcFactory, IpcError> {
     }
 }
 
+/// The largest encoded RPC answer [bytes]. A fixed-size response segment: with
+/// a growing one (`AllocationStrategy::PowerOfTwo`) iceoryx2 0.10 walks every
+/// possible segment each time a client leaves, which cost the supervisor
+/// about a third of a core with `cellctl` polling (measured with perf).
+pub const RPC_MAX_RESPONSE: usize = 64 * 1024;
+
 /// The supervisor's end of the operator RPC.
 pub fn rpc_server(node: &CellNode) -> Result<RpcServer, IpcError> {
     rpc_factory(node, true)?
         .server_builder()
-        .initial_max_slice_len(4096)
-        .allocation_strategy(AllocationStrategy::PowerOfTwo)
+        .initial_max_slice_len(RPC_MAX_RESPONSE)
+        .allocation_strategy(AllocationStrategy::Static)
         .create()
         .map_err(|e| IpcError::Port {
             port: "server",
@@ -298,6 +304,12 @@ pub fn respond(req: &RpcActive, bytes: &[u8]) -> Result<(), IpcError> {
         channel: crate::channels::RPC.into(),
         detail: d,
     };
+    if bytes.len() > RPC_MAX_RESPONSE {
+        return Err(err(format!(
+            "the answer has {} bytes, more than the RPC limit of {RPC_MAX_RESPONSE}",
+            bytes.len()
+        )));
+    }
     let r = req
         .loan_slice_uninit(bytes.len())
         .map_err(|e| err(format!("{e:?}")))?;
@@ -316,42 +328,80 @@ pub enum CallError {
     Ipc(#[from] IpcError),
 }
 
-/// Sends one request to the supervisor and waits for its answer.
+/// The client type of the operator RPC.
+pub type RpcClientPort = iceoryx2::port::client::Client<ipc::Service, [u8], (), [u8], ()>;
+
+/// A connection to the supervisor's RPC, kept for many calls: each new client
+/// costs a connection set-up and tear-down on both sides.
+pub struct RpcClient {
+    factory: RpcFactory,
+    client: RpcClientPort,
+    domain: String,
+}
+
+impl RpcClient {
+    pub fn connect(node: &CellNode) -> Result<RpcClient, CallError> {
+        let domain = domain()?;
+        let factory = rpc_factory(node, false).map_err(|_| CallError::NoCell(domain.clone()))?;
+        let client = factory
+            .client_builder()
+            .initial_max_slice_len(RPC_MAX_REQUEST)
+            .create()
+            .map_err(|e| client_error(format!("{e:?}")))?;
+        Ok(RpcClient {
+            factory,
+            client,
+            domain,
+        })
+    }
+
+    /// Sends one request to the supervisor and waits for its answer.
+    pub fn call(&self, bytes: &[u8], timeout: std::time::Duration) -> Result<Vec<u8>, CallError> {
+        if self.factory.dynamic_config().number_of_servers() == 0 {
+            return Err(CallError::NoCell(self.domain.clone()));
+        }
+        if bytes.len() > RPC_MAX_REQUEST {
+            return Err(client_error(format!(
+                "the request has {} bytes, more than the RPC limit of {RPC_MAX_REQUEST}",
+                bytes.len()
+            ))
+            .into());
+        }
+        let err = |e: &dyn Debug| client_error(format!("{e:?}"));
+        let req = self
+            .client
+            .loan_slice_uninit(bytes.len())
+            .map_err(|e| err(&e))?;
+        let pending = req.write_from_slice(bytes).send().map_err(|e| err(&e))?;
+        let t0 = std::time::Instant::now();
+        loop {
+            if let Some(r) = pending.receive().map_err(|e| err(&e))? {
+                return Ok(r.payload().to_vec());
+            }
+            if t0.elapsed() > timeout {
+                return Err(CallError::Timeout(self.domain.clone(), timeout));
+            }
+            std::thread::sleep(std::time::Duration::from_millis(1));
+        }
+    }
+}
+
+/// The largest encoded RPC request [bytes].
+pub const RPC_MAX_REQUEST: usize = 16 * 1024;
+
+fn client_error(detail: String) -> IpcError {
+    IpcError::Port {
+        port: "client",
+        channel: crate::channels::RPC.into(),
+        detail,
+    }
+}
+
+/// One request on a new connection (see `RpcClient` for many).
 pub fn call(
     node: &CellNode,
     bytes: &[u8],
     timeout: std::time::Duration,
 ) -> Result<Vec<u8>, CallError> {
-    let domain = domain()?;
-    let factory = rpc_factory(node, false).map_err(|_| CallError::NoCell(domain.clone()))?;
-    if factory.dynamic_config().number_of_servers() == 0 {
-        return Err(CallError::NoCell(domain));
-    }
-    let err = |d: String| IpcError::Port {
-        port: "client",
-        channel: crate::channels::RPC.into(),
-        detail: d,
-    };
-    let client = factory
-        .client_builder()
-        .initial_max_slice_len(bytes.len().max(1))
-        .create()
-        .map_err(|e| err(format!("{e:?}")))?;
-    let req = client
-        .loan_slice_uninit(bytes.len())
-        .map_err(|e| err(format!("{e:?}")))?;
-    let pending = req
-        .write_from_slice(bytes)
-        .send()
-        .map_err(|e| err(format!("{e:?}")))?;
-    let t0 = std::time::Instant::now();
-    loop {
-        if let Some(r) = pending.receive().map_err(|e| err(format!("{e:?}")))? {
-            return Ok(r.payload().to_vec());
-        }
-        if t0.elapsed() > timeout {
-            return Err(CallError::Timeout(domain, timeout));
-        }
-        std::thread::sleep(std::time::Duration::from_millis(1));
-    }
+    RpcClient::connect(node)?.call(bytes, timeout)
 }

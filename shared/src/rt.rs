@@ -74,14 +74,16 @@ pub fn sleep_until(deadline_ns: u64, spin_ns: u64) {
 
 /// One wait step of a polling loop: spin briefly, then yield, then sleep. In
 /// lockstep the two loop processes wait on each other, and the supervisor and
-/// logger must still get a core. The spin phase (1000 polls, 20-40 us) outlasts
-/// the HAL's plant step (p99 under 7 us), so the controller is still spinning,
-/// not inside `sched_yield`, when the next sample arrives.
+/// logger must still get a core: yielding hands them the waiting core. Only a
+/// peer silent for 10 ms or more (gone, stopped) gets the 50 us sleeps: a
+/// sleep that starts while the peer is merely preempted turns a 30 us delay
+/// into a 100 us one, and in lockstep such delays cascade (perf showed about
+/// 1000 sleeps a second per loop process with the sleep at 2000 polls).
 #[inline]
 pub fn backoff(spins: u32) {
     if spins < 200 {
         std::hint::spin_loop();
-    } else if spins < 2_000 {
+    } else if spins < 20_000 {
         std::thread::yield_now();
     } else {
         std::thread::sleep(std::time::Duration::from_micros(50));

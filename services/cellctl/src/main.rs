@@ -13,6 +13,7 @@ use cell_shared::channels;
 use cell_shared::ipc::{self, CallError, CellNode};
 use cell_shared::rpc::{self, JobReport, Request, Response, RunRequest};
 use clap::{Parser, Subcommand, ValueEnum};
+use std::cell::RefCell;
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::{Duration, Instant};
@@ -318,13 +319,41 @@ fn run(cmd: Cmd) -> Result<(), Failure> {
     }
 }
 
-fn node() -> Result<CellNode> {
-    Ok(ipc::node(&format!("cellctl-{}", std::process::id()), true)?)
+/// The process's node and its one RPC connection, made on first use and kept
+/// (a `--wait` loop asks many times; each new client is a connection set-up).
+struct Conn {
+    // Declared first: dropped before the node it belongs to.
+    client: RefCell<Option<ipc::RpcClient>>,
+    node: CellNode,
 }
 
-fn call(node: &CellNode, req: &Request) -> Result<Response> {
+impl std::ops::Deref for Conn {
+    type Target = CellNode;
+    fn deref(&self) -> &CellNode {
+        &self.node
+    }
+}
+
+fn node() -> Result<Conn> {
+    Ok(Conn {
+        client: RefCell::new(None),
+        node: ipc::node(&format!("cellctl-{}", std::process::id()), true)?,
+    })
+}
+
+fn call(conn: &Conn, req: &Request) -> Result<Response> {
     let bytes = rpc::encode(req)?;
-    let answer = ipc::call(node, &bytes, Duration::from_secs(10))?;
+    let timeout = Duration::from_secs(10);
+    let mut client = conn.client.borrow_mut();
+    let answer = match client.as_ref() {
+        Some(c) => c.call(&bytes, timeout)?,
+        None => {
+            let c = ipc::RpcClient::connect(&conn.node)?;
+            let answer = c.call(&bytes, timeout)?;
+            *client = Some(c);
+            answer
+        }
+    };
     Ok(rpc::decode(&answer)?)
 }
 
@@ -344,7 +373,7 @@ fn unexpected(r: Response) -> Result<(), Failure> {
     Err(anyhow!("unexpected answer from the supervisor: {r:?}").into())
 }
 
-fn wait_for(node: &CellNode, job_id: u64, timeout: Duration) -> Result<JobReport> {
+fn wait_for(node: &Conn, job_id: u64, timeout: Duration) -> Result<JobReport> {
     let t0 = Instant::now();
     loop {
         match call(node, &Request::Job { job_id })? {

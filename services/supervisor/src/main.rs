@@ -680,6 +680,11 @@ fn reply(req: &RpcActive, r: &Response) {
         Ok(bytes) => {
             if let Err(e) = ipc::respond(req, &bytes) {
                 tracing::warn!("cannot answer an operator request: {e}");
+                // Say so rather than leave the caller waiting for its timeout.
+                let fallback = Response::Error(format!("the supervisor could not answer: {e}"));
+                if let Ok(b) = rpc::encode(&fallback) {
+                    let _ = ipc::respond(req, &b);
+                }
             }
         }
         Err(e) => tracing::warn!("cannot encode a response: {e}"),
