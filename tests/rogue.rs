@@ -47,6 +47,12 @@ fn main() -> anyhow::Result<()> {
                 }
                 std::thread::sleep(Duration::from_millis(5));
             }
+            // Stay a while: iceoryx2 0.10 may hand the samples of a publisher
+            // that leaves right after sending to the subscriber only when the
+            // service's publisher list changes next (seen here: a rogue run's
+            // blocks counted when the next rogue started). The test is about
+            // the controller's rejection, not about that.
+            std::thread::sleep(Duration::from_millis(500));
         }
         "rpc-garbage" => {
             let bytes = [0xffu8, 0xfe, 0x00, 0x13, 0x37];

@@ -22,7 +22,8 @@ fn wait_for(
         }
         assert!(
             t0.elapsed() < timeout,
-            "{what} did not happen within {timeout:?}:\n{}",
+            "{what} did not happen within {timeout:?}; last status {}:\n{}",
+            String::from_utf8_lossy(&out.stdout),
             cell.logs()
         );
         std::thread::sleep(Duration::from_millis(20));
