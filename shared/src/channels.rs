@@ -426,6 +426,9 @@ payload! {
         dq_ref_rad_s: [f64; 3],
         /// Commanded current [A].
         iq_a: [f64; 3],
+        /// IJC's current alone, computed every tick under both laws [A]:
+        /// `iq_a - ijc_a` is the CC term actually applied (0 under IJC).
+        ijc_a: [f64; 3],
         /// Measured drive current [A].
         iq_meas_a: [f64; 3],
         /// Disturbance observer estimate [A].
@@ -635,9 +638,9 @@ mod tests {
         assert_eq!(size_of::<ReferenceBlock>(), 32 + REF_BLOCK * 168);
         assert_eq!(
             (size_of::<TelemetrySample>(), align_of::<TelemetrySample>()),
-            (384, 8)
+            (408, 8)
         );
-        assert_eq!(size_of::<TelemetryBlock>(), 24 + TELEMETRY_BLOCK * 384);
+        assert_eq!(size_of::<TelemetryBlock>(), 24 + TELEMETRY_BLOCK * 408);
         assert_eq!(size_of::<LoopStats>(), 72);
         assert_eq!(size_of::<ControllerStatus>(), 280);
         assert_eq!(size_of::<HalStatus>(), 328);

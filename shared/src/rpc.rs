@@ -208,8 +208,8 @@ pub struct JobSummary {
     pub switch_ticks: Vec<u64>,
     /// Largest per-joint change of the commanded current at a switch [A].
     pub switch_max_step_a: f64,
-    /// Switches whose current step exceeded the switching term's bound plus twice
-    /// the largest step of the 400 ticks before (the loop's own per-tick change).
+    /// Per switch and joint: the applied CC term (`iq_a - ijc_a`) changed by
+    /// more than its bound `cc_bound_a` (IJC's own step taken out exactly).
     pub switch_bound_violations: u64,
     pub duration_s: f64,
     pub trajectory: String,

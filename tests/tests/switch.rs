@@ -37,6 +37,8 @@ fn fifty_switches_during_one_spiral_are_bumpless_and_acknowledged() {
         seen, acked,
         "telemetry shows the law changing at other ticks than acknowledged"
     );
+    // Per switch and joint: the current may change by IJC's own step plus
+    // the CC term switched on or off, within that term's bound.
     assert_eq!(r["switch_bound_violations"], 0, "{r}");
     assert!(r["switch_max_step_a"].as_f64().unwrap() > 0.0, "{r}");
     // The whole loop body (receive, requests, reference fill, 50 swaps, the

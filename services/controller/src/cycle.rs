@@ -234,10 +234,11 @@ impl Cycle {
         };
         let out = self.law.step(&q, &joint, &task, self.active);
         // On the reset tick the plant is about to jump to the home pose: no current.
-        let iq = if drives_on && cmd_flags_out & cmd_flags::RESET_PLANT == 0 {
-            [out.iq_a.x, out.iq_a.y, out.iq_a.z]
+        let powered = drives_on && cmd_flags_out & cmd_flags::RESET_PLANT == 0;
+        let (iq, ijc) = if powered {
+            (v3(&out.iq_a), v3(&out.ijc_a))
         } else {
-            [0.0; 3]
+            ([0.0; 3], [0.0; 3])
         };
         self.last_iq = iq;
 
@@ -262,7 +263,6 @@ impl Cycle {
         };
         let contour_error_m = contour.unwrap_or_else(|| dist(&x, &r.x_m));
 
-        let v3 = |v: &Vector3<f64>| [v.x, v.y, v.z];
         let telemetry = TelemetrySample {
             tick: fb.tick,
             time_ns: fb.time_ns,
@@ -277,6 +277,7 @@ impl Cycle {
             dq_hat_rad_s: v3(&out.dq_hat_rad_s),
             dq_ref_rad_s: r.dq_rad_s,
             iq_a: iq,
+            ijc_a: ijc,
             iq_meas_a: fb.current_a,
             idis_hat_a: v3(&out.idis_hat_a),
             cc_term_a: v3(&out.cc_term_a),
@@ -325,6 +326,10 @@ fn to_active(law: LawName) -> Active {
 }
 
 #[inline]
+fn v3(v: &Vector3<f64>) -> [f64; 3] {
+    [v.x, v.y, v.z]
+}
+
 fn dist(a: &[f64; 3], b: &[f64; 3]) -> f64 {
     ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
 }

@@ -8,9 +8,8 @@ use cell_shared::channels::{tm_flags, TelemetrySample};
 use cell_shared::contour::contour_stats;
 use cell_shared::rpc::JobSummary;
 
-/// Ticks before a switch whose current steps set the loop's "normal" per-tick
-/// change: 20 ms, long enough to contain the steps an encoder count causes.
-const STEP_WINDOW: usize = 400;
+/// Rounding allowance of the switch check [A].
+const SWITCH_TOLERANCE_A: f64 = 1e-9;
 
 #[derive(Debug, Clone)]
 pub struct JobRecorder {
@@ -27,11 +26,7 @@ pub struct JobRecorder {
     pub underruns: u64,
     pub overruns: u64,
     pub switches: u64,
-    last_law: Option<u32>,
-    last_iq: Option<[f64; 3]>,
-    /// |delta iq| per joint over recent ticks, as a ring.
-    recent_steps: Box<[[f64; 3]; STEP_WINDOW]>,
-    recent_at: usize,
+    last: Option<TelemetrySample>,
     pub switch_ticks: Vec<u64>,
     pub switch_max_step_a: f64,
     pub switch_bound_violations: u64,
@@ -58,10 +53,7 @@ impl JobRecorder {
             underruns: 0,
             overruns: 0,
             switches: 0,
-            last_law: None,
-            last_iq: None,
-            recent_steps: Box::new([[0.0; 3]; STEP_WINDOW]),
-            recent_at: 0,
+            last: None,
             switch_ticks: Vec::new(),
             switch_max_step_a: 0.0,
             switch_bound_violations: 0,
@@ -69,6 +61,31 @@ impl JobRecorder {
             finished: false,
             progress: 0,
             segment: 0,
+        }
+    }
+
+    /// A switch between `p` and `s`: the applied current may change by IJC's
+    /// own step plus the CC term switched on or off, and that term must stay
+    /// within its bound (the paper's bounded `k sw(s)`). `iq - ijc` is the CC
+    /// term actually applied, so the check needs no statistics: IJC runs
+    /// every tick under both laws and its step is taken out exactly.
+    fn check_switch(&mut self, p: &TelemetrySample, s: &TelemetrySample) {
+        for j in 0..3 {
+            let step = (s.iq_a[j] - p.iq_a[j]).abs();
+            self.switch_max_step_a = self.switch_max_step_a.max(step);
+            let switched = ((s.iq_a[j] - s.ijc_a[j]) - (p.iq_a[j] - p.ijc_a[j])).abs();
+            let bound = s.cc_bound_a[j].max(p.cc_bound_a[j]);
+            if switched > bound + SWITCH_TOLERANCE_A {
+                self.switch_bound_violations += 1;
+                tracing::warn!(
+                    tick = s.tick,
+                    joint = j,
+                    step_a = step,
+                    switched_a = switched,
+                    cc_bound_a = bound,
+                    "current step at a switch above the CC term's bound"
+                );
+            }
         }
     }
 
@@ -91,39 +108,12 @@ impl JobRecorder {
         if s.flags & tm_flags::OVERRUN != 0 {
             self.overruns += 1;
         }
-        let step = self
-            .last_iq
-            .map(|p| [0, 1, 2].map(|j| (s.iq_a[j] - p[j]).abs()));
-        if self.last_law.is_some_and(|l| l != s.law) {
+        if let Some(p) = self.last.filter(|p| p.law != s.law) {
             self.switches += 1;
             self.switch_ticks.push(s.tick);
-            // Right after the job's start (plant reset) there is no history to compare with.
-            let checked = self.seen > STEP_WINDOW as u64;
-            if let Some(step) = step.filter(|_| checked) {
-                for j in 0..3 {
-                    let normal = self.recent_steps.iter().map(|r| r[j]).fold(0.0, f64::max);
-                    self.switch_max_step_a = self.switch_max_step_a.max(step[j]);
-                    // The loop's own change keeps growing along a ramp: allow twice the recent maximum.
-                    if step[j] > s.cc_bound_a[j] + 2.0 * normal {
-                        self.switch_bound_violations += 1;
-                        tracing::warn!(
-                            tick = s.tick,
-                            joint = j,
-                            step_a = step[j],
-                            cc_bound_a = s.cc_bound_a[j],
-                            recent_max_step_a = normal,
-                            cc_term_a = s.cc_term_a[j],
-                            "current step at a switch above the bound"
-                        );
-                    }
-                }
-            }
-        } else if let Some(step) = step {
-            self.recent_steps[self.recent_at] = step;
-            self.recent_at = (self.recent_at + 1) % STEP_WINDOW;
+            self.check_switch(&p, s);
         }
-        self.last_law = Some(s.law);
-        self.last_iq = Some(s.iq_a);
+        self.last = Some(*s);
 
         if s.flags & tm_flags::CONTOUR != 0 {
             self.t_s.push(s.time_ns as f64 * 1e-9);
@@ -210,6 +200,40 @@ mod tests {
         assert_eq!(s.ticks_missing, 1);
         assert_eq!(s.samples, 89);
         assert!((s.mean_contour_error_m - 1e-5).abs() < 1e-15);
+    }
+
+    /// A sample under `law` whose IJC current is `ijc` and applied CC term `cc`.
+    fn powered(tick: u64, law: u32, ijc: f64, cc: f64, bound: f64) -> TelemetrySample {
+        let mut s = sample(tick, tick, 1e-5, tm_flags::JOB);
+        s.law = law;
+        s.ijc_a = [ijc; 3];
+        s.iq_a = [ijc + cc; 3];
+        s.cc_term_a = [cc; 3];
+        s.cc_bound_a = [bound; 3];
+        s
+    }
+
+    #[test]
+    fn a_switch_may_add_or_drop_the_bounded_term_on_top_of_ijcs_own_step() {
+        let mut r = JobRecorder::new(7, 100);
+        r.add(&powered(1, 1, 0.10, 0.0, 0.02));
+        // IJC jumps by 50 mA on the switch tick (an encoder count), CC adds 20 mA.
+        r.add(&powered(2, 2, 0.15, 0.02, 0.02));
+        r.add(&powered(3, 2, 0.15, -0.02, 0.02));
+        r.add(&powered(4, 1, 0.16, 0.0, 0.02));
+        assert_eq!(r.switches, 2);
+        assert_eq!(r.switch_bound_violations, 0);
+        assert!((r.switch_max_step_a - 0.07).abs() < 1e-12);
+    }
+
+    #[test]
+    fn a_switch_that_applies_more_than_the_bound_is_counted_per_joint() {
+        let mut r = JobRecorder::new(7, 100);
+        r.add(&powered(1, 1, 0.10, 0.0, 0.02));
+        let mut s = powered(2, 2, 0.10, 0.02, 0.02);
+        s.iq_a[1] += 0.01; // 30 mA applied on joint 1 against a 20 mA bound
+        r.add(&s);
+        assert_eq!(r.switch_bound_violations, 1);
     }
 
     #[test]
