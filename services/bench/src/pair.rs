@@ -155,6 +155,9 @@ fn hal_side(cfg: &CellConfig, domain: &str, ticks: usize) -> Result<(HalRecord, 
     // republish every 16 polls, requests again at the tick boundary.
     let take_answer = |hal: &mut Hal, k: u64| {
         while let Ok(Some(c)) = commands.receive() {
+            if c.tick < k {
+                continue; // a second answer to a sample sent again
+            }
             hal.on_command(&c);
             if hal.answered(k) {
                 return true;

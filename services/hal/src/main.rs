@@ -167,10 +167,25 @@ fn drain(hal: &mut Hal, ports: &Ports) {
     }
 }
 
+/// Lockstep: requests only; commands come through `take_answer`.
+#[inline]
+fn drain_requests(hal: &mut Hal, ports: &Ports) {
+    while let Ok(Some(r)) = ports.requests.receive() {
+        hal.on_request(&r);
+    }
+}
+
 /// Lockstep: receives commands until one answers tick `k`, and stops there.
 #[inline]
 fn take_answer(hal: &mut Hal, ports: &Ports, k: u64) -> bool {
     while let Ok(Some(c)) = ports.commands.receive() {
+        if c.tick < k {
+            // A second answer to a sample sent again (see REPUBLISH_NS): it
+            // was carried out once already, and a RESET_PLANT in it must not
+            // reset the plant a tick late. Skipping it keeps lockstep
+            // independent of when the machine stalled.
+            continue;
+        }
         hal.on_command(&c);
         if hal.answered(k) {
             return true;
@@ -269,7 +284,7 @@ fn run_lockstep(
                 rt::backoff(spins);
                 continue;
             }
-            drain(hal, ports);
+            drain_requests(hal, ports);
             let now = rt::now_ns();
             if now - sent > REPUBLISH_NS {
                 // A controller that subscribed after the sample went out never saw
@@ -293,7 +308,7 @@ fn run_lockstep(
             rt::backoff(spins);
         }
         // Requests (enable, disable) take effect at a tick boundary.
-        drain(hal, ports);
+        drain_requests(hal, ports);
         let end = rt::now_ns();
         let since = if last_start == 0 {
             0.0
