@@ -135,6 +135,13 @@ fn commands_without_a_cell_fail_plainly() {
         err.contains("no cell is running") && err.contains("nobody-here"),
         "{err}"
     );
+    // cellctl's own node leaves the domain's iceoryx2 management file behind.
+    let down = std::process::Command::new(cell_tests::repo().join("scripts/down.sh"))
+        .arg("--quiet")
+        .env("CELL_DOMAIN", "nobody-here")
+        .status()
+        .unwrap();
+    assert!(down.success());
 }
 
 #[test]
