@@ -169,7 +169,8 @@ pub struct CellStatus {
     /// Heap allocations inside iceoryx2 calls on that thread (iceoryx2 0.10
     /// allocates one `Arc` per loaned sample): about one per tick.
     pub transport_allocations: u64,
-    /// The controller loop thread's scheduling, e.g. "SCHED_FIFO 50".
+    /// The controller loop thread's scheduling, e.g. "SCHED_FIFO priority 50"
+    /// (`rt::sched_text`).
     pub loop_sched: String,
 }
 

@@ -144,30 +144,36 @@ pub fn prepare(lock_memory: bool, fifo_priority: i32, cpu: i32) -> RtReport {
 /// loops that sleep most of their period: a FIFO thread that spins starves the
 /// rest of the cell.
 pub fn set_fifo(priority: i32) -> String {
-    fifo_text(priority, try_fifo(priority))
+    sched_text(try_fifo(priority))
 }
 
-/// `set_fifo` without the text, so a hot loop can call it without allocating:
-/// `Err` carries the errno.
-pub fn try_fifo(priority: i32) -> Result<(), i32> {
+/// `set_fifo` without the text, so a hot loop can call it without allocating.
+/// Returns the scheduling code `sched_text` reads: the priority when
+/// SCHED_FIFO was granted, minus the errno when it was refused.
+pub fn try_fifo(priority: i32) -> i32 {
     let p = libc::sched_param {
         sched_priority: priority,
     };
     // SAFETY: plain syscall on the calling thread with a valid parameter.
     if unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &p) } == 0 {
-        Ok(())
+        priority
     } else {
-        Err(std::io::Error::last_os_error().raw_os_error().unwrap_or(0))
+        -std::io::Error::last_os_error()
+            .raw_os_error()
+            .unwrap_or(1)
+            .max(1)
     }
 }
 
-/// What `try_fifo` did, for the log.
-pub fn fifo_text(priority: i32, result: Result<(), i32>) -> String {
-    match result {
-        Ok(()) => format!("SCHED_FIFO priority {priority}"),
-        Err(errno) => format!(
+/// A scheduling code in words: 0 SCHED_OTHER (not asked), the priority under
+/// SCHED_FIFO, or minus the errno of a refusal (see `try_fifo`).
+pub fn sched_text(code: i32) -> String {
+    match code {
+        0 => "SCHED_OTHER".into(),
+        p if p > 0 => format!("SCHED_FIFO priority {p}"),
+        e => format!(
             "SCHED_FIFO refused ({}), running as SCHED_OTHER",
-            std::io::Error::from_raw_os_error(errno)
+            std::io::Error::from_raw_os_error(-e)
         ),
     }
 }

@@ -78,10 +78,9 @@ fn run(args: Args) -> Result<()> {
     let (tm_tx, tm_rx) = rtrb::RingBuffer::<TelemetrySample>::new(TELEMETRY_RING);
     let (st_tx, st_rx) = rtrb::RingBuffer::<ControllerStatus>::new(64);
     let lost_reader = lost.clone();
-    let fifo_priority = cfg.realtime.fifo_priority;
     let telemetry = std::thread::Builder::new()
         .name("ctl-telemetry".into())
-        .spawn(move || publish_telemetry(tm_rx, st_rx, lost_reader, fifo_priority))
+        .spawn(move || publish_telemetry(tm_rx, st_rx, lost_reader))
         .context("starting the telemetry thread")?;
 
     // FIFO comes later, once the HAL's samples say realtime (see Loop::run).
@@ -242,7 +241,7 @@ impl Loop<'_> {
                 let prio = self.cfg.realtime.fifo_priority;
                 self.fifo = Some(match prio {
                     0 => 0,
-                    _ => rt::try_fifo(prio).map_or_else(|errno| -errno.max(1), |()| prio),
+                    _ => rt::try_fifo(prio),
                 });
             }
             self.clock = fb.clock;
@@ -386,12 +385,6 @@ fn cycle_epoch(cycle: &Cycle) -> u32 {
     cycle.epoch().unwrap_or(0)
 }
 
-/// Says once what the loop thread's scheduling became (see `ControllerStatus::fifo`).
-fn log_fifo(fifo: i32, priority: i32) {
-    let result = if fifo > 0 { Ok(()) } else { Err(-fifo) };
-    tracing::info!("loop thread: {}", rt::fifo_text(priority, result));
-}
-
 /// The telemetry thread: packs samples into blocks and publishes them and the
 /// status. It may stall (a logger attaching, the machine busy) without the loop
 /// noticing; if it stalls for seconds the ring fills and samples are counted lost.
@@ -399,7 +392,6 @@ fn publish_telemetry(
     mut tm: rtrb::Consumer<TelemetrySample>,
     mut st: rtrb::Consumer<ControllerStatus>,
     lost: Arc<AtomicU64>,
-    fifo_priority: i32,
 ) {
     let mut run = || -> Result<()> {
         let node = ipc::node("cell-controller-telemetry", false)?;
@@ -440,7 +432,8 @@ fn publish_telemetry(
             if let Some(s) = newest {
                 if s.fifo != fifo_logged {
                     fifo_logged = s.fifo;
-                    log_fifo(s.fifo, fifo_priority);
+                    // Said once, here: the loop thread does not log.
+                    tracing::info!("loop thread: {}", rt::sched_text(s.fifo));
                 }
                 let _ = status.send_copy(s);
             }

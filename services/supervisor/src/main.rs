@@ -601,14 +601,7 @@ impl Supervisor {
             telemetry_lost: ctl.telemetry_lost,
             loop_allocations: ctl.loop_allocations,
             transport_allocations: ctl.transport_allocations,
-            loop_sched: match ctl.fifo {
-                0 => "SCHED_OTHER".into(),
-                p if p > 0 => format!("SCHED_FIFO {p}"),
-                e => format!(
-                    "SCHED_OTHER (SCHED_FIFO refused: {})",
-                    std::io::Error::from_raw_os_error(-e)
-                ),
-            },
+            loop_sched: cell_shared::rt::sched_text(ctl.fifo),
         }
     }
 
