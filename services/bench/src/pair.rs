@@ -153,18 +153,6 @@ fn hal_side(cfg: &CellConfig, domain: &str, ticks: usize) -> Result<(HalRecord, 
     let t_start = Instant::now();
     // As the HAL's lockstep wait: the answer first, requests, clock and
     // republish every 16 polls, requests again at the tick boundary.
-    let take_answer = |hal: &mut Hal, k: u64| {
-        while let Ok(Some(c)) = commands.receive() {
-            if c.tick < k {
-                continue; // a second answer to a sample sent again
-            }
-            hal.on_command(&c);
-            if hal.answered(k) {
-                return true;
-            }
-        }
-        false
-    };
     let drain_requests = |hal: &mut Hal| {
         while let Ok(Some(r)) = requests.receive() {
             hal.on_request(&r);
@@ -179,7 +167,7 @@ fn hal_side(cfg: &CellConfig, domain: &str, ticks: usize) -> Result<(HalRecord, 
         let mut sent = t_pub;
         let mut spins = 0u32;
         loop {
-            if take_answer(&mut hal, k) {
+            if hal.take_answer(k, || commands.receive().ok().flatten().map(|c| *c)) {
                 break;
             }
             spins += 1;

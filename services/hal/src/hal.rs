@@ -123,6 +123,29 @@ impl Hal {
         verdict
     }
 
+    /// Lockstep: takes commands from `next` until one answers tick `k`, and
+    /// stops there (the hand-off's critical path). Commands for an earlier
+    /// tick are second answers to a sample sent again: carried out once
+    /// already, and a `RESET_PLANT` in one must not reset the plant a tick
+    /// late, so they are skipped, which keeps lockstep independent of when
+    /// the machine stalled.
+    pub fn take_answer(
+        &mut self,
+        k: u64,
+        mut next: impl FnMut() -> Option<CurrentCommand>,
+    ) -> bool {
+        while let Some(c) = next() {
+            if c.tick < k {
+                continue;
+            }
+            self.on_command(&c);
+            if self.answered(k) {
+                return true;
+            }
+        }
+        false
+    }
+
     /// Has the controller answered the feedback of tick `k`?
     pub fn answered(&self, k: u64) -> bool {
         self.pending.is_some_and(|c| c.tick >= k)
@@ -295,6 +318,20 @@ mod tests {
             flags: 0,
             epoch: 0,
         }
+    }
+
+    #[test]
+    fn take_answer_skips_second_answers_and_stops_at_the_answer() {
+        let mut h = hal(ClockMode::Lockstep);
+        let mut late = cmd(4, 0.0);
+        late.flags = cmd_flags::RESET_PLANT;
+        let mut queue = vec![cmd(6, 0.2), cmd(5, 0.1), late];
+        let epoch = h.epoch;
+        assert!(h.take_answer(5, || queue.pop()));
+        assert_eq!(h.epoch, epoch, "a second answer for tick 4 reset the plant");
+        assert_eq!(h.pending.map(|c| c.tick), Some(5));
+        assert_eq!(queue.len(), 1, "the answer for tick 6 waits for its tick");
+        assert!(!h.take_answer(7, || None));
     }
 
     #[test]

@@ -175,25 +175,6 @@ fn drain_requests(hal: &mut Hal, ports: &Ports) {
     }
 }
 
-/// Lockstep: receives commands until one answers tick `k`, and stops there.
-#[inline]
-fn take_answer(hal: &mut Hal, ports: &Ports, k: u64) -> bool {
-    while let Ok(Some(c)) = ports.commands.receive() {
-        if c.tick < k {
-            // A second answer to a sample sent again (see REPUBLISH_NS): it
-            // was carried out once already, and a RESET_PLANT in it must not
-            // reset the plant a tick late. Skipping it keeps lockstep
-            // independent of when the machine stalled.
-            continue;
-        }
-        hal.on_command(&c);
-        if hal.answered(k) {
-            return true;
-        }
-    }
-    false
-}
-
 #[inline]
 fn publish(hal: &Hal, ports: &Ports) -> HalFeedback {
     let fb = hal.feedback(rt::now_ns());
@@ -275,7 +256,7 @@ fn run_lockstep(
         loop {
             // The answer first, and nothing else before acting on it: this is
             // the hand-off's critical path (see README "Performance").
-            if take_answer(hal, ports, k) {
+            if hal.take_answer(k, || ports.commands.receive().ok().flatten().map(|c| *c)) {
                 orphaned = false;
                 break;
             }
