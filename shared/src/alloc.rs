@@ -57,16 +57,18 @@ mod tests {
         let v = std::hint::black_box(vec![1u8; 64]);
         assert_eq!(thread_allocations(), before + 1);
         drop(v);
-        let other = std::thread::spawn(|| {
-            let _ = std::hint::black_box(String::from("elsewhere"));
+        // Another thread's allocations land in its own count, not in ours
+        // (spawn and join allocate a few times on this thread themselves).
+        let start = thread_allocations();
+        let theirs = std::thread::spawn(|| {
+            for i in 0..1000 {
+                std::hint::black_box(vec![i as u8; 8]);
+            }
             thread_allocations()
-        });
-        let theirs = other.join().unwrap();
-        assert!(theirs >= 1);
-        let now = thread_allocations();
-        // spawn/join allocate on this thread too; the point is that the other
-        // thread's string is not among them, which a no-alloc test relies on.
-        let x = std::hint::black_box(7u64) * 3;
-        assert_eq!(thread_allocations(), now, "{x}");
+        })
+        .join()
+        .unwrap();
+        assert!(theirs >= 1000, "{theirs}");
+        assert!(thread_allocations() - start < 100);
     }
 }
