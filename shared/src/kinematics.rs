@@ -24,9 +24,12 @@
 //!   when all three arms stretch out together at the bottom of the workspace,
 //!   which is exactly the serial singularity it is meant to catch.
 //! - The hot-path functions (`forward`, `jacobian`, `bias_acceleration`,
-//!   `jacobian_and_bias`) use fixed-size nalgebra types only and decide the
-//!   1e-9 singularity test with a determinant bound first; the SVD runs only
-//!   when that bound cannot decide.
+//!   `jacobian_and_bias`, and `motion`, which is the plant's all-in-one) use
+//!   fixed-size nalgebra types only and decide the 1e-9 singularity test with
+//!   a determinant bound first; 1/cond itself is computed only when that
+//!   bound cannot decide, and then (as in `inverse_condition`, which path
+//!   validation calls per sample) in closed form, with nalgebra's SVD only
+//!   near the singularity.
 
 // Negated comparisons (`!(x > 0.0)`) are deliberate: NaN from an overflowing
 // input must land in the error branch.
@@ -93,6 +96,36 @@ struct ArmVectors {
     db: [Vector3<f64>; 3],
 }
 
+/// Sines and cosines of the three arm angles, computed once and shared by
+/// forward kinematics, the arm vectors and gravity.
+struct ArmTrig {
+    sin: [f64; 3],
+    cos: [f64; 3],
+}
+
+impl ArmTrig {
+    fn of(theta: &Vector3<f64>) -> Self {
+        let t = [theta[0].sin_cos(), theta[1].sin_cos(), theta[2].sin_cos()];
+        Self {
+            sin: [t[0].0, t[1].0, t[2].0],
+            cos: [t[0].1, t[1].1, t[2].1],
+        }
+    }
+}
+
+/// The kinematic terms of one dynamics evaluation (`Delta::motion`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Motion {
+    /// Platform position p [m].
+    pub position_m: Vector3<f64>,
+    /// J with pdot = J thetadot [m/rad].
+    pub jacobian: Matrix3<f64>,
+    /// h with pddot = J thetaddot + h [m/s^2].
+    pub bias_m_s2: Vector3<f64>,
+    /// cos(theta_i), for the arms' gravity torque.
+    pub cos_theta: Vector3<f64>,
+}
+
 fn finite3(v: &Vector3<f64>) -> bool {
     v.iter().all(|x| x.is_finite())
 }
@@ -115,28 +148,44 @@ fn unit_dir(i: usize) -> Vector3<f64> {
     Vector3::new(c, s, 0.0)
 }
 
-/// 1/cond_2 of a 3x3 matrix whose rows have unit length.
+/// Below this 1/cond the closed form of `inverse_condition_of` leaves the
+/// exact SVD to decide: its smallest eigenvalue carries an absolute error of
+/// a few eps times the largest, i.e. about 1e-10 relative at 1/cond = 1e-3.
+const CLOSED_FORM_MIN: f64 = 1e-3;
+
+/// 1/cond_2 = sigma_min / sigma_max of a 3x3 matrix, in [0, 1].
 ///
-/// Rows of unit length give `sigma_max <= sqrt(3)` and `sigma_max >= 1`, and
-/// `sigma_1 sigma_2 sigma_3 = |det|`, so `|det| / 3^(3/2) <= 1/cond`. When that
-/// lower bound already clears `threshold` the (exact) SVD is skipped and
-/// `None` is returned.
-fn unit_rows_inverse_condition(m: &Matrix3<f64>, threshold: Option<f64>) -> Option<f64> {
+/// From the eigenvalues of the symmetric `M^T M` in closed form (the
+/// trigonometric solution of its characteristic cubic), about ten times
+/// cheaper than nalgebra's iterative SVD, which runs only near a
+/// singularity where the closed form loses precision. Path validation calls
+/// this for every sample of a job.
+fn inverse_condition_of(m: &Matrix3<f64>) -> f64 {
     if !finite_matrix(m) {
-        return Some(0.0);
+        return 0.0;
     }
-    if let Some(t) = threshold {
-        const SQRT27: f64 = 5.196_152_422_706_632;
-        if m.determinant().abs() / SQRT27 >= t {
-            return None;
-        }
+    let a = m.transpose() * m;
+    let off = a[(0, 1)].powi(2) + a[(0, 2)].powi(2) + a[(1, 2)].powi(2);
+    let q = a.trace() / 3.0;
+    let p2 =
+        (a[(0, 0)] - q).powi(2) + (a[(1, 1)] - q).powi(2) + (a[(2, 2)] - q).powi(2) + 2.0 * off;
+    if q > 0.0 && p2 <= (1e-30 * q).powi(2) {
+        return 1.0;
+    }
+    let p = (p2 / 6.0).sqrt();
+    let b = (a - Matrix3::from_diagonal_element(q)) * (1.0 / p);
+    let phi = (b.determinant() / 2.0).clamp(-1.0, 1.0).acos() / 3.0;
+    let largest = q + 2.0 * p * phi.cos();
+    let smallest = q + 2.0 * p * (phi + 2.0 * std::f64::consts::FRAC_PI_3).cos();
+    if largest > 0.0 && smallest >= CLOSED_FORM_MIN * CLOSED_FORM_MIN * largest {
+        return (smallest / largest).sqrt().clamp(0.0, 1.0);
     }
     let sv = m.singular_values();
     let max = sv.max();
     if !(max > 0.0) {
-        return Some(0.0);
+        return 0.0;
     }
-    Some((sv.min() / max).clamp(0.0, 1.0))
+    (sv.min() / max).clamp(0.0, 1.0)
 }
 
 impl Delta {
@@ -193,12 +242,16 @@ impl Delta {
         if !finite3(theta) {
             return Err(KinematicsError::NonFinite);
         }
+        self.forward_trig(&ArmTrig::of(theta))
+    }
+
+    fn forward_trig(&self, trig: &ArmTrig) -> Result<Vector3<f64>, KinematicsError> {
         let g = &self.geometry;
         let l = g.forearm_m;
         // Sphere centres: elbows moved inward by the platform radius, so the
         // spheres meet at the platform centre instead of at the joints.
         let centre = |i: usize| {
-            let (st, ct) = theta[i].sin_cos();
+            let (st, ct) = (trig.sin[i], trig.cos[i]);
             let radial = g.base_radius_m - g.platform_radius_m + g.upper_arm_m * ct;
             let (cu, su) = ARM_DIR[i];
             Vector3::new(radial * cu, radial * su, -g.upper_arm_m * st)
@@ -215,7 +268,7 @@ impl Delta {
                 inverse_condition: 0.0,
             });
         }
-        let ex = e12 / d;
+        let ex = e12 * (1.0 / d);
         let i = ex.dot(&w);
         let ey_raw = w - ex * i;
         let j = ey_raw.norm();
@@ -225,11 +278,12 @@ impl Delta {
                 inverse_condition: 0.0,
             });
         }
-        let ey = ey_raw / j;
+        let inv_j = 1.0 / j;
+        let ey = ey_raw * inv_j;
         let ez = ex.cross(&ey);
         // Equal radii: the radical planes give x = d/2 and y from the third sphere.
         let x = 0.5 * d;
-        let y = (i * i + j * j - 2.0 * i * x) / (2.0 * j);
+        let y = (i * i + j * j - 2.0 * i * x) * (0.5 * inv_j);
         let z2 = l * l - x * x - y * y;
         if !(z2 >= 0.0) {
             return Err(KinematicsError::NoAssembly);
@@ -239,7 +293,7 @@ impl Delta {
         checked(c1 + ex * x + ey * y + ez * down)
     }
 
-    fn arm_vectors(&self, theta: &Vector3<f64>, p: &Vector3<f64>) -> ArmVectors {
+    fn arm_vectors(&self, trig: &ArmTrig, p: &Vector3<f64>) -> ArmVectors {
         let g = &self.geometry;
         let big_l = g.upper_arm_m;
         let mut out = ArmVectors {
@@ -249,7 +303,7 @@ impl Delta {
         };
         for i in 0..3 {
             let u = unit_dir(i);
-            let (st, ct) = theta[i].sin_cos();
+            let (st, ct) = (trig.sin[i], trig.cos[i]);
             let elbow = u * (g.base_radius_m + big_l * ct) - Vector3::z() * (big_l * st);
             out.s[i] = p + u * g.platform_radius_m - elbow;
             out.b[i] = -(u * (big_l * st)) - Vector3::z() * (big_l * ct);
@@ -259,9 +313,8 @@ impl Delta {
     }
 
     /// Both distances to singularity, (direct: 1/cond of unit-row J_x, inverse:
-    /// min_i cos angle(s_i, b_i)); with `threshold` the direct one is only
-    /// computed exactly when it might be below it (else reported as 1).
-    fn conditions(&self, v: &ArmVectors, threshold: Option<f64>) -> (f64, f64) {
+    /// min_i cos angle(s_i, b_i)).
+    fn conditions(&self, v: &ArmVectors) -> (f64, f64) {
         let mut rows = Matrix3::zeros();
         let mut inverse = f64::INFINITY;
         let big_l = self.geometry.upper_arm_m;
@@ -274,22 +327,61 @@ impl Delta {
             rows.set_row(i, &unit.transpose());
             inverse = inverse.min((unit.dot(&v.b[i]) / big_l).abs());
         }
-        let direct = unit_rows_inverse_condition(&rows, threshold).unwrap_or(1.0);
+        let direct = inverse_condition_of(&rows);
         (direct, inverse.min(1.0))
     }
 
-    /// J_x^-1 and the diagonal of J_theta at a pose, after the singularity test.
-    fn checked_parts(
+    /// The arm vectors at a pose, after the finiteness test.
+    fn checked_arms(
         &self,
         theta: &Vector3<f64>,
         p: &Vector3<f64>,
-    ) -> Result<(ArmVectors, Matrix3<f64>, Vector3<f64>), KinematicsError> {
+    ) -> Result<ArmVectors, KinematicsError> {
         if !finite3(theta) || !finite3(p) {
             return Err(KinematicsError::NonFinite);
         }
-        let v = self.arm_vectors(theta, p);
-        let (direct, inverse) = self.conditions(&v, Some(SINGULAR_INVERSE_CONDITION));
-        if direct < SINGULAR_INVERSE_CONDITION || inverse < SINGULAR_INVERSE_CONDITION {
+        Ok(self.arm_vectors(&ArmTrig::of(theta), p))
+    }
+
+    /// J_x^-1 and the diagonal of J_theta at a pose, after the singularity test.
+    // The arm vectors are borrowed, never moved through a `Result`: that copy
+    // was a tenth of the plant's time.
+    fn parts(&self, v: &ArmVectors) -> Result<(Matrix3<f64>, Vector3<f64>), KinematicsError> {
+        // One pass for the singularity test and J_x^-1 (16 of these run per
+        // plant tick): the inverse is the adjugate (cross products of the
+        // rows) over the determinant, and the determinant decides the direct
+        // test: unit rows have sigma_max in [1, sqrt(3)] and
+        // sigma_1 sigma_2 sigma_3 = |det|, so |det| / 3^(3/2) <= 1/cond; only
+        // when that bound cannot clear the threshold is 1/cond computed.
+        const SQRT27: f64 = 5.196_152_422_706_632;
+        let big_l = self.geometry.upper_arm_m;
+        let mut norm_product = 1.0;
+        let mut jtheta = Vector3::zeros();
+        let mut inverse = 1.0f64;
+        for i in 0..3 {
+            let n = v.s[i].norm();
+            if !(n > 0.0 && n.is_finite()) {
+                return Err(KinematicsError::Singular {
+                    kind: Singularity::Direct,
+                    inverse_condition: 0.0,
+                });
+            }
+            norm_product *= n;
+            jtheta[i] = v.s[i].dot(&v.b[i]);
+            inverse = inverse.min((jtheta[i] / (n * big_l)).abs());
+        }
+        let adjugate = Matrix3::from_columns(&[
+            v.s[1].cross(&v.s[2]),
+            v.s[2].cross(&v.s[0]),
+            v.s[0].cross(&v.s[1]),
+        ]);
+        let det = v.s[0].dot(&adjugate.column(0));
+        let direct = if (det / norm_product).abs() / SQRT27 >= SINGULAR_INVERSE_CONDITION {
+            1.0
+        } else {
+            self.conditions(v).0
+        };
+        if direct < SINGULAR_INVERSE_CONDITION || !(inverse >= SINGULAR_INVERSE_CONDITION) {
             let (kind, inverse_condition) = if direct <= inverse {
                 (Singularity::Direct, direct)
             } else {
@@ -300,17 +392,14 @@ impl Delta {
                 inverse_condition,
             });
         }
-        let jx = Matrix3::from_rows(&[v.s[0].transpose(), v.s[1].transpose(), v.s[2].transpose()]);
-        let jx_inv = jx.try_inverse().ok_or(KinematicsError::Singular {
-            kind: Singularity::Direct,
-            inverse_condition: direct,
-        })?;
-        let jtheta = Vector3::new(
-            v.s[0].dot(&v.b[0]),
-            v.s[1].dot(&v.b[1]),
-            v.s[2].dot(&v.b[2]),
-        );
-        Ok((v, jx_inv, jtheta))
+        let jx_inv = adjugate * (1.0 / det);
+        if !finite_matrix(&jx_inv) {
+            return Err(KinematicsError::Singular {
+                kind: Singularity::Direct,
+                inverse_condition: direct,
+            });
+        }
+        Ok((jx_inv, jtheta))
     }
 
     /// J with pdot = J thetadot, at a consistent pair (theta, p).
@@ -320,7 +409,7 @@ impl Delta {
         theta: &Vector3<f64>,
         p: &Vector3<f64>,
     ) -> Result<Matrix3<f64>, KinematicsError> {
-        let (_, jx_inv, jtheta) = self.checked_parts(theta, p)?;
+        let (jx_inv, jtheta) = self.parts(&self.checked_arms(theta, p)?)?;
         let j = jx_inv * Matrix3::from_diagonal(&jtheta);
         if !finite_matrix(&j) {
             return Err(KinematicsError::NonFinite);
@@ -350,7 +439,16 @@ impl Delta {
         if !finite3(dtheta) {
             return Err(KinematicsError::NonFinite);
         }
-        let (v, jx_inv, jtheta) = self.checked_parts(theta, p)?;
+        let v = self.checked_arms(theta, p)?;
+        self.jacobian_and_bias_of(&v, dtheta)
+    }
+
+    fn jacobian_and_bias_of(
+        &self,
+        v: &ArmVectors,
+        dtheta: &Vector3<f64>,
+    ) -> Result<(Matrix3<f64>, Vector3<f64>), KinematicsError> {
+        let (jx_inv, jtheta) = self.parts(v)?;
         let j = jx_inv * Matrix3::from_diagonal(&jtheta);
         let pdot = j * dtheta;
         let mut k = Vector3::zeros();
@@ -363,6 +461,30 @@ impl Delta {
             return Err(KinematicsError::NonFinite);
         }
         Ok((j, h))
+    }
+
+    /// Position, `J` and `h` at `(theta, thetadot)` in one pass, from one
+    /// `sin_cos` per arm: what a dynamics model needs per evaluation (the
+    /// plant runs 16 a tick). Same values and errors as `forward` followed by
+    /// `jacobian_and_bias`.
+    pub fn motion(
+        &self,
+        theta: &Vector3<f64>,
+        dtheta: &Vector3<f64>,
+    ) -> Result<Motion, KinematicsError> {
+        if !finite3(theta) || !finite3(dtheta) {
+            return Err(KinematicsError::NonFinite);
+        }
+        let trig = ArmTrig::of(theta);
+        let position_m = self.forward_trig(&trig)?;
+        let arms = self.arm_vectors(&trig, &position_m);
+        let (jacobian, bias_m_s2) = self.jacobian_and_bias_of(&arms, dtheta)?;
+        Ok(Motion {
+            position_m,
+            jacobian,
+            bias_m_s2,
+            cos_theta: Vector3::from(trig.cos),
+        })
     }
 
     /// Distance from both singularities: min(1/cond(J_x), 1/cond(J_theta)) in [0, 1].
@@ -378,8 +500,8 @@ impl Delta {
         if !finite3(theta) || !finite3(p) {
             return 0.0;
         }
-        let v = self.arm_vectors(theta, p);
-        let (direct, inverse) = self.conditions(&v, None);
+        let v = self.arm_vectors(&ArmTrig::of(theta), p);
+        let (direct, inverse) = self.conditions(&v);
         let k = direct.min(inverse);
         if k.is_finite() {
             k
@@ -522,7 +644,7 @@ mod tests {
             let k = d.inverse_condition(&theta, &p);
             lo = lo.min(k);
             hi = hi.max(k);
-            let (kx, kt) = d.conditions(&d.arm_vectors(&theta, &p), None);
+            let (kx, kt) = d.conditions(&d.arm_vectors(&ArmTrig::of(&theta), &p));
             lo_x = lo_x.min(kx);
             lo_t = lo_t.min(kt);
             let sv = d.jacobian(&theta, &p).unwrap().singular_values();
@@ -535,6 +657,65 @@ mod tests {
              (min 1/cond(J_x) {lo_x:.4}, min 1/cond(J_theta) {lo_t:.4}); cond(J) {cond_lo:.3} .. {cond_hi:.3}"
         );
         assert!(lo > 0.05, "inverse_condition down to {lo}");
+    }
+
+    #[test]
+    fn closed_form_condition_matches_the_svd() {
+        // Pseudo-random matrices from well conditioned down to nearly
+        // singular (the last column pulled onto the first two).
+        let mut seed = 0x2545_f491_4f6c_dd1du64;
+        let mut next = move || {
+            seed ^= seed << 13;
+            seed ^= seed >> 7;
+            seed ^= seed << 17;
+            (seed >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0
+        };
+        let mut closed_form = 0;
+        for k in 0..3000 {
+            let mut m = Matrix3::from_fn(|_, _| next());
+            let squash = 10f64.powi(-(k % 12));
+            let mixed = m.column(0) * next() + m.column(1) * next();
+            let last = mixed + (m.column(2) - mixed) * squash;
+            m.set_column(2, &last);
+            let sv = m.singular_values();
+            let want = sv.min() / sv.max();
+            let got = inverse_condition_of(&m);
+            assert!(
+                (got - want).abs() <= 1e-9 * want.max(1e-6),
+                "matrix {m}: closed form {got}, SVD {want}"
+            );
+            closed_form += usize::from(want >= CLOSED_FORM_MIN);
+        }
+        assert!(closed_form > 500, "only {closed_form} took the closed form");
+        assert_eq!(inverse_condition_of(&Matrix3::identity()), 1.0);
+        assert_eq!(inverse_condition_of(&Matrix3::zeros()), 0.0);
+        let nan = Matrix3::from_element(f64::NAN);
+        assert_eq!(inverse_condition_of(&nan), 0.0);
+    }
+
+    #[test]
+    fn motion_agrees_with_forward_and_jacobian_and_bias() {
+        let d = delta();
+        let dtheta = Vector3::new(0.7, -1.3, 2.1);
+        for p in grid(CUBE_CENTRE, 0.010, 5) {
+            let theta = d.inverse(&p).unwrap();
+            let x = d.forward(&theta).unwrap();
+            let (j, h) = d.jacobian_and_bias(&theta, &dtheta, &x).unwrap();
+            let m = d.motion(&theta, &dtheta).unwrap();
+            assert_eq!(m.position_m, x);
+            assert_eq!(m.jacobian, j);
+            assert_eq!(m.bias_m_s2, h);
+            assert_eq!(m.cos_theta, theta.map(|t| t.sin_cos().1));
+        }
+        let nan = Vector3::new(f64::NAN, 0.0, 0.0);
+        assert_eq!(
+            d.motion(&nan, &dtheta).unwrap_err(),
+            KinematicsError::NonFinite
+        );
+        assert_eq!(
+            d.motion(&Vector3::zeros(), &nan).unwrap_err(),
+            KinematicsError::NonFinite
+        );
     }
 
     #[test]

@@ -21,10 +21,10 @@
 //!   (stuck set, friction directions) is fixed over a substep, so every RK4
 //!   stage sees smooth dynamics; a sliding joint whose velocity crosses zero
 //!   inside a substep is set to exactly zero at its end and the next substep
-//!   decides stick or reverse. The cost is at most one substep (12.5 us at the
+//!   decides stick or reverse. The cost is at most one substep (25 us at the
 //!   shipped rates) of mistimed friction per reversal. A smooth tanh law was
 //!   rejected: with 4.2 mNm of output-side friction against ~1e-5 kg m^2 a band
-//!   narrow enough not to creep makes the ODE stiffer than RK4 at 12.5 us can
+//!   narrow enough not to creep makes the ODE stiffer than RK4 at 25 us can
 //!   take. Static and sliding levels are equal (the config has one number).
 //! - The motor torque inside a tick is the drive's analytic current, evaluated
 //!   at each RK4 stage time, so the current lag is not sampled away.
@@ -110,8 +110,8 @@ pub enum StepError {
     Diverged { joint: usize },
 }
 
-/// Far beyond any physical motion per substep (0.05 rad in 12.5 us is
-/// 4000 rad/s at the output shaft).
+/// Far beyond any physical motion per substep (0.05 rad in 25 us is
+/// 2000 rad/s at the output shaft).
 pub const MAX_SUBSTEP_RAD: f64 = 0.05;
 
 impl From<KinematicsError> for StepError {
@@ -166,10 +166,10 @@ impl Dynamics {
             + j.transpose() * j * self.params.plate_mass_kg
     }
 
-    /// Gravity on arms and plate as joint torques, given the Jacobian.
-    fn gravity(&self, theta: &Vector3<f64>, j: &Matrix3<f64>) -> Vector3<f64> {
+    /// Gravity on arms and plate as joint torques, given cos(theta) and the Jacobian.
+    fn gravity(&self, cos_theta: &Vector3<f64>, j: &Matrix3<f64>) -> Vector3<f64> {
         let q = &self.params;
-        let arms = theta.map(|t| q.gravity_m_s2 * q.arm_moment_kg_m * t.cos());
+        let arms = cos_theta * (q.gravity_m_s2 * q.arm_moment_kg_m);
         arms - j.transpose() * Vector3::z() * (q.plate_mass_kg * q.gravity_m_s2)
     }
 
@@ -183,7 +183,7 @@ impl Dynamics {
     /// arm down.
     pub fn gravity_torque_nm(&self, theta: &Vector3<f64>) -> Result<Vector3<f64>, KinematicsError> {
         let p = self.delta.forward(theta)?;
-        Ok(self.gravity(theta, &self.delta.jacobian(theta, &p)?))
+        Ok(self.gravity(&theta.map(f64::cos), &self.delta.jacobian(theta, &p)?))
     }
 
     /// Kinetic plus potential energy, z = 0 at the base plane [J].
@@ -202,15 +202,13 @@ impl Dynamics {
 
     fn forces(&self, s: &State, torque_nm: &Vector3<f64>) -> Result<Forces, KinematicsError> {
         let q = &self.params;
-        let p = self.delta.forward(&s.theta_rad)?;
-        let (j, h) = self
-            .delta
-            .jacobian_and_bias(&s.theta_rad, &s.dtheta_rad_s, &p)?;
-        let force = torque_nm + self.gravity(&s.theta_rad, &j)
-            - j.transpose() * h * q.plate_mass_kg
+        let m = self.delta.motion(&s.theta_rad, &s.dtheta_rad_s)?;
+        let j = &m.jacobian;
+        let force = torque_nm + self.gravity(&m.cos_theta, j)
+            - j.transpose() * m.bias_m_s2 * q.plate_mass_kg
             - s.dtheta_rad_s * q.viscous_nm_s_rad;
         Ok(Forces {
-            mass: self.mass(&j),
+            mass: self.mass(j),
             force,
         })
     }
@@ -355,8 +353,9 @@ impl Dynamics {
             dtheta_rad_s: s.dtheta_rad_s + dv * by,
         };
         let (q1, v1) = (s.dtheta_rad_s, self.solve(&f1, &mode)?);
-        let (q2, v2) = self.derivative(&shifted(q1, v1, h / 2.0), &torque(t0 + h / 2.0), &mode)?;
-        let (q3, v3) = self.derivative(&shifted(q2, v2, h / 2.0), &torque(t0 + h / 2.0), &mode)?;
+        let mid = torque(t0 + h / 2.0);
+        let (q2, v2) = self.derivative(&shifted(q1, v1, h / 2.0), &mid, &mode)?;
+        let (q3, v3) = self.derivative(&shifted(q2, v2, h / 2.0), &mid, &mode)?;
         let (q4, v4) = self.derivative(&shifted(q3, v3, h), &torque(t0 + h), &mode)?;
         let mut next = State {
             theta_rad: s.theta_rad + (q1 + (q2 + q3) * 2.0 + q4) * (h / 6.0),
