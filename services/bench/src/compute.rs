@@ -248,3 +248,54 @@ pub fn clock_overhead(n: usize) -> Vec<u64> {
         })
         .collect()
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::path::Path;
+
+    /// Closed loop, the default job: what the encoders report with the
+    /// shipped `plant.substeps` against eight times as many. Open loop the
+    /// question has no good answer (friction's stick and slip moments shift by
+    /// up to a substep and the arms drift apart); in closed loop the
+    /// controller sees the difference, so it is measured there, in counts.
+    #[test]
+    fn the_shipped_substeps_are_converged_in_closed_loop() {
+        let cfg = CellConfig::parse(
+            include_str!("../../../config/cell.toml"),
+            Path::new("config/cell.toml"),
+        )
+        .unwrap();
+        let mut fine = cfg.clone();
+        fine.plant.substeps = cfg.plant.substeps * 8;
+        for law in [Law::Ijc, Law::Cc] {
+            let a = Scenario::record(&cfg, law).unwrap();
+            let b = Scenario::record(&fine, law).unwrap();
+            assert_eq!(a.feedback.len(), b.feedback.len());
+            let (mut worst, mut differ) = (0i64, 0usize);
+            for (x, y) in a.feedback.iter().zip(&b.feedback) {
+                let d = (0..3)
+                    .map(|j| (x.counts[j] - y.counts[j]).abs())
+                    .max()
+                    .unwrap();
+                worst = worst.max(d);
+                differ += usize::from(d > 0);
+            }
+            println!(
+                "{}: substeps {} against {}: {differ} of {} ticks differ, by at most {worst} counts",
+                law.name(),
+                cfg.plant.substeps,
+                fine.plant.substeps,
+                a.feedback.len()
+            );
+            // Encoder quantisation alone flips counts where the finer
+            // integration lands on the other side of a count boundary.
+            assert!(worst <= 2, "{}: {worst} counts", law.name());
+            assert!(
+                differ * 4 <= a.feedback.len(),
+                "{}: {differ} ticks",
+                law.name()
+            );
+        }
+    }
+}
