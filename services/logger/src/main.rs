@@ -8,7 +8,7 @@
 //! 0 recorded, 1 failed, 3 no cell in the domain.
 
 use anyhow::Result;
-use cell_logger::recorder::{self, RecordOptions};
+use cell_logger::recorder::{self, ChunkCompression, RecordOptions};
 use cell_logger::taps;
 use cell_shared::{ipc, rt};
 use clap::Parser;
@@ -36,6 +36,10 @@ struct Args {
     /// Seconds to wait for the cell's channels to appear before giving up.
     #[arg(long, default_value_t = 5.0)]
     wait: f64,
+    /// Chunk compression: lz4 (fast), zstd (level 1, ~10 % smaller files, more
+    /// CPU) or none.
+    #[arg(long, value_enum, default_value_t = ChunkCompression::Lz4)]
+    compression: ChunkCompression,
 }
 
 fn main() -> ExitCode {
@@ -73,6 +77,7 @@ fn run(args: Args) -> Result<()> {
             .transpose()?,
         wait_for_cell: seconds("--wait", args.wait)?,
         progress: recorder::stderr_is_terminal(),
+        compression: args.compression,
     };
     // iceoryx2's own signal handling is off on the logger's node: one flag, seen
     // by the writer, finishes the file whatever the receiver is doing.

@@ -51,8 +51,33 @@ pub const CHUNK_BYTES: usize = 1 << 20;
 /// A chunk is closed at least this often, so a crash of a slow recording loses
 /// at most this much.
 pub const FLUSH_EVERY: Duration = Duration::from_secs(1);
-/// zstd level of the chunks (see `open_writer`).
+/// zstd level of the chunks with `--compression zstd` (see `open_writer`).
 pub const ZSTD_LEVEL: u32 = 1;
+
+/// How the MCAP chunks are compressed (`cell-logger --compression`).
+///
+/// lz4 is the default: on the cell's telemetry it costs the logger about a
+/// third less CPU than zstd level 1 for files about 12 % larger (lockstep
+/// default job: 31.4 MB against 28.0 MB, logger 0.21 against 0.31 of a
+/// core), and the logger shares the machine with a 20 kHz loop. zstd is for
+/// recordings that are kept; none is for the fastest disk.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
+pub enum ChunkCompression {
+    #[default]
+    Lz4,
+    Zstd,
+    None,
+}
+
+impl ChunkCompression {
+    fn mcap(self) -> Option<Compression> {
+        match self {
+            ChunkCompression::Lz4 => Some(Compression::Lz4),
+            ChunkCompression::Zstd => Some(Compression::Zstd),
+            ChunkCompression::None => None,
+        }
+    }
+}
 /// Bytes the writer may fall behind the receiver before samples are dropped.
 pub const QUEUE_LIMIT: usize = 512 << 20;
 
@@ -68,6 +93,7 @@ pub struct RecordOptions {
     pub wait_for_cell: Duration,
     /// Live progress line and attach notices on stderr.
     pub progress: bool,
+    pub compression: ChunkCompression,
 }
 
 /// Per-channel figures of a recording.
@@ -318,16 +344,20 @@ pub fn stderr_is_terminal() -> bool {
     std::io::stderr().is_terminal()
 }
 
-fn open_writer(path: &Path) -> Result<Writer<BufWriter<File>>> {
+fn open_writer(path: &Path, compression: ChunkCompression) -> Result<Writer<BufWriter<File>>> {
     if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
     let file = File::create(path).with_context(|| format!("creating {}", path.display()))?;
     WriteOptions::new()
-        .compression(Some(Compression::Zstd))
-        // One thread, level 1: compression is most of the logger's CPU time, and
-        // level 3 (zstd's default) costs about twice as much for ~10 % smaller files.
-        .compression_level(ZSTD_LEVEL)
+        .compression(compression.mcap())
+        // One thread; zstd at level 1: compression is most of the logger's CPU
+        // time, and level 3 (zstd's default) costs about twice as much for
+        // ~10 % smaller files. The level is zstd's only (lz4 runs its fast mode).
+        .compression_level(match compression {
+            ChunkCompression::Zstd => ZSTD_LEVEL,
+            _ => 0,
+        })
         .compression_threads(0)
         // Chunks are closed by `write()` below (size or age), buffered in memory
         // and written whole: see the module comment on crash safety.
@@ -415,7 +445,7 @@ fn write(
             Some(Event::Warning(w)) => eprintln!("cell-logger: warning: {w}"),
             Some(Event::Attached(i)) => {
                 if writer.is_none() {
-                    writer = Some(open_writer(&opts.out)?);
+                    writer = Some(open_writer(&opts.out, opts.compression)?);
                     started = Some(Instant::now());
                 }
                 let w = writer.as_mut().expect("opened above");

@@ -187,6 +187,11 @@ fn records_every_sample_and_reads_back() {
         topics.keys().map(String::as_str).collect::<Vec<_>>(),
         expected
     );
+    // lz4 chunks unless asked otherwise.
+    assert!(!summary.chunk_indexes.is_empty());
+    for c in &summary.chunk_indexes {
+        assert_eq!(c.compression, "lz4", "chunk at {}", c.chunk_start_offset);
+    }
     let stats = summary.stats.as_ref().expect("statistics");
     for (name, n) in published.by_channel() {
         assert_eq!(
@@ -337,6 +342,8 @@ fn a_killed_logger_leaves_a_readable_file() {
             out.to_str().unwrap(),
             "--channels",
             "telemetry,controller/status",
+            "--compression",
+            "zstd",
         ],
     );
     std::thread::sleep(Duration::from_millis(2_500));
@@ -352,6 +359,19 @@ fn a_killed_logger_leaves_a_readable_file() {
             .unwrap_or(true),
         "a killed logger wrote no summary"
     );
+    // --compression zstd: every complete chunk says so.
+    let mut chunks = 0;
+    for r in
+        mcap::read::LinearReader::new_with_options(&buf, mcap::read::Options::IgnoreEndMagic.into())
+            .unwrap()
+    {
+        let Ok(r) = r else { break };
+        if let mcap::records::Record::Chunk { header, .. } = r {
+            assert_eq!(header.compression, "zstd");
+            chunks += 1;
+        }
+    }
+    assert!(chunks > 0, "no complete chunk");
     let mut n = 0;
     let mut topics = std::collections::BTreeSet::new();
     for m in mcap::MessageStream::new_with_options(&buf, mcap::read::Options::IgnoreEndMagic.into())
