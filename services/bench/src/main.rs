@@ -471,14 +471,20 @@ fn job_speed(cell: &Cell, what: &str) -> Result<Value> {
     let (s, wall) = cell.run_job(&[])?;
     let c1 = cell::cpu_of(&pids);
     let dur = s["duration_s"].as_f64().unwrap_or(0.0);
+    let run = s["speed_x"].as_f64().unwrap_or(f64::NAN);
     say(&format!(
-        "lockstep: {what}: {dur:.3} s simulated in {wall:.3} s wall = {:.2}x",
+        "lockstep: {what}: {dur:.3} s simulated at {run:.2}x while running; \
+         {wall:.3} s wall per job = {:.2}x end to end",
         dur / wall
     ));
     Ok(json!({
         "duration_s": dur,
         "wall_s": round3(wall),
-        "speed_x": dur / wall,
+        // The job's ticks alone (the summary's speed_x): the cell's simulation speed.
+        "speed_x": run,
+        "run_wall_s": s["wall_s"],
+        // `cellctl run --wait` from start to exit: planning and round trips too.
+        "end_to_end_x": dur / wall,
         "ticks_missing": s["ticks_missing"],
         "underruns": s["underruns"],
         "cpu_share": cell::cpu_share(&c0, &c1, wall),
@@ -614,15 +620,21 @@ fn fig_lockstep(ctx: &Ctx) -> Result<(Value, Value)> {
         "cell_out_leg_ratio_median": ratio(cell_out.median, raw_out.median),
         "goal_median_ratio": 1.25,
     });
-    let speeds = |v: &[Value]| -> f64 {
-        let mut s: Vec<f64> = v.iter().filter_map(|x| x["speed_x"].as_f64()).collect();
+    let speeds = |v: &[Value], key: &str| -> f64 {
+        let mut s: Vec<f64> = v.iter().filter_map(|x| x[key].as_f64()).collect();
         median(&mut s)
     };
-    let (sp, sl) = (speeds(&plain), speeds(&logged));
+    let (sp, sl) = (speeds(&plain, "speed_x"), speeds(&logged, "speed_x"));
+    let (ep, el) = (
+        speeds(&plain, "end_to_end_x"),
+        speeds(&logged, "end_to_end_x"),
+    );
     let lockstep = json!({
         "speed_x_with_logger": sl,
         "speed_x_without_logger": sp,
         "logger_ratio": ratio(sl, sp),
+        "end_to_end_x_with_logger": el,
+        "end_to_end_x_without_logger": ep,
         "with_telemetry_tap": tapped,
         "runs_without_logger": plain,
         "runs_with_logger": logged,
@@ -1064,6 +1076,8 @@ fn summary_json(all: &Value) -> Value {
         "lockstep_speed_x": l["speed_x_with_logger"],
         "lockstep_speed_nolog_x": l["speed_x_without_logger"],
         "lockstep_logger_ratio": l["logger_ratio"],
+        "lockstep_end_to_end_x": l["end_to_end_x_with_logger"],
+        "lockstep_end_to_end_nolog_x": l["end_to_end_x_without_logger"],
         "realtime_bare_late_tick_rate": r["bare"]["late_tick_rate"],
         "realtime_bare_missed_rate": r["bare"]["missed_command_rate"],
         "realtime_bare_late_command_rate": r["bare"]["late_command_rate"],
@@ -1302,6 +1316,17 @@ fn print_table(all: &Value) {
         xr(&l["logger_ratio"]),
         ">= 10x",
         ok(f(&l["speed_x_with_logger"]) >= 10.0),
+    );
+    row(
+        "  end to end per job (planning, round trips)",
+        format!("{:.2}x", f(&l["end_to_end_x_with_logger"])),
+        format!("{:.2}x", f(&l["end_to_end_x_without_logger"])),
+        xr(&json!(ratio(
+            f(&l["end_to_end_x_with_logger"]),
+            f(&l["end_to_end_x_without_logger"])
+        ))),
+        "",
+        "",
     );
     let r = &all["realtime"];
     let b = &r["bare"];

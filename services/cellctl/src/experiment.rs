@@ -254,6 +254,8 @@ fn empty_summary() -> JobSummary {
         switch_max_step_a: 0.0,
         switch_bound_violations: 0,
         duration_s: 0.0,
+        wall_s: 0.0,
+        speed_x: 0.0,
         trajectory: String::new(),
         clock: String::new(),
     }

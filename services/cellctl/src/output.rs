@@ -120,8 +120,15 @@ pub fn job(r: &JobReport, as_json: bool) -> Out {
 
 pub fn summary(s: &JobSummary) {
     println!(
-        "job {} done: {} on {} at {:.3} m/s ({} clock, {:.3} s)",
-        s.job_id, s.controller, s.trajectory, s.feed_m_s, s.clock, s.duration_s
+        "job {} done: {} on {} at {:.3} m/s ({} clock, {:.3} s in {:.3} s wall, {:.2}x real time)",
+        s.job_id,
+        s.controller,
+        s.trajectory,
+        s.feed_m_s,
+        s.clock,
+        s.duration_s,
+        s.wall_s,
+        s.speed_x
     );
     println!(
         "  contour error   mean {:.2} um   max {:.2} um   over {} samples",

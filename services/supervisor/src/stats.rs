@@ -21,6 +21,8 @@ pub struct JobRecorder {
     next_tick: Option<u64>,
     first_time_ns: Option<u64>,
     last_time_ns: u64,
+    /// Sum of the tick periods after the job's first tick [ns].
+    wall_ns: u64,
     pub seen: u64,
     pub ticks_missing: u64,
     pub underruns: u64,
@@ -48,6 +50,7 @@ impl JobRecorder {
             next_tick: None,
             first_time_ns: None,
             last_time_ns: 0,
+            wall_ns: 0,
             seen: 0,
             ticks_missing: 0,
             underruns: 0,
@@ -99,6 +102,10 @@ impl JobRecorder {
             self.ticks_missing += s.tick.saturating_sub(next);
         }
         self.next_tick = Some(s.tick + 1);
+        if self.first_time_ns.is_some() {
+            // The first tick's period reaches back to before the job.
+            self.wall_ns += u64::from(s.period_ns);
+        }
         self.first_time_ns.get_or_insert(s.time_ns);
         self.last_time_ns = s.time_ns;
         self.seen += 1;
@@ -142,6 +149,11 @@ impl JobRecorder {
         clock: &str,
     ) -> JobSummary {
         let stats = contour_stats(&self.t_s, &self.e_m);
+        let duration_s = self
+            .last_time_ns
+            .saturating_sub(self.first_time_ns.unwrap_or(0)) as f64
+            * 1e-9;
+        let wall_s = self.wall_ns as f64 * 1e-9;
         JobSummary {
             job_id: self.job_id,
             controller: controller.to_string(),
@@ -159,10 +171,13 @@ impl JobRecorder {
             switch_ticks: self.switch_ticks.clone(),
             switch_max_step_a: self.switch_max_step_a,
             switch_bound_violations: self.switch_bound_violations,
-            duration_s: self
-                .last_time_ns
-                .saturating_sub(self.first_time_ns.unwrap_or(0)) as f64
-                * 1e-9,
+            duration_s,
+            wall_s,
+            speed_x: if wall_s > 0.0 {
+                duration_s / wall_s
+            } else {
+                f64::NAN
+            },
             trajectory: trajectory.to_string(),
             clock: clock.to_string(),
         }
@@ -181,6 +196,8 @@ mod tests {
             ref_index: index,
             flags,
             contour_error_m: e,
+            // Five times real time.
+            period_ns: 10_000,
             ..Default::default()
         }
     }
@@ -200,6 +217,18 @@ mod tests {
         assert_eq!(s.ticks_missing, 1);
         assert_eq!(s.samples, 89);
         assert!((s.mean_contour_error_m - 1e-5).abs() < 1e-15);
+        assert!(
+            (s.duration_s - 99.0 * 50e-6).abs() < 1e-12,
+            "{}",
+            s.duration_s
+        );
+        // 98 periods arrived after the first sample (one sample was lost).
+        assert!((s.wall_s - 98.0 * 10e-6).abs() < 1e-12, "{}", s.wall_s);
+        assert!(
+            (s.speed_x - 99.0 * 5.0 / 98.0).abs() < 1e-9,
+            "{}",
+            s.speed_x
+        );
     }
 
     /// A sample under `law` whose IJC current is `ijc` and applied CC term `cc`.
