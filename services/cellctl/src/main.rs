@@ -388,7 +388,10 @@ fn wait_for(node: &Conn, job_id: u64, timeout: Duration) -> Result<JobReport> {
                 timeout.as_secs_f64()
             );
         }
-        std::thread::sleep(Duration::from_millis(50));
+        // A lockstep job can finish in a few hundred ms: a coarse poll would
+        // be a visible share of its wall time. One call costs the supervisor
+        // microseconds.
+        std::thread::sleep(Duration::from_millis(5));
     }
 }
 

@@ -250,7 +250,6 @@ impl Loop<'_> {
             last_tick = Some(fb.tick);
 
             self.handle_requests(cycle, fb.tick);
-            self.fill_references(cycle);
             if fb.clock == channels::clock::LOCKSTEP && cycle.starved() {
                 // Lockstep has no deadline: wait for the stream rather than
                 // turning a slow supervisor into a nondeterministic underrun.
@@ -274,6 +273,9 @@ impl Loop<'_> {
             });
             self.last_command = out.command;
             let end = rt::now_ns();
+            // The reference for the next ticks is taken in while the HAL steps
+            // its plant, not between its sample and this answer.
+            self.fill_references(cycle);
 
             let compute = end - start;
             let since = if last_start == 0 {

@@ -496,6 +496,7 @@ impl Supervisor {
                 .ok_or("no telemetry from the controller yet")?
         };
         let job_id = self.next_job.max(ctl.job_id + 1);
+        let t0 = Instant::now();
         let planned = plan::plan(&self.cfg, &self.delta, job_id, &r, start_m, lockstep)
             .map_err(|e| e.to_string())?;
         self.next_job = job_id + 1;
@@ -504,7 +505,13 @@ impl Supervisor {
             samples: planned.samples.len() as u64,
             notes: planned.notes.clone(),
         };
-        tracing::info!(job = job_id, samples = planned.samples.len(), name = %planned.name, "job accepted");
+        tracing::info!(
+            job = job_id,
+            samples = planned.samples.len(),
+            name = %planned.name,
+            plan_ms = t0.elapsed().as_secs_f64() * 1e3,
+            "job accepted"
+        );
         match law {
             Some(l) if l.code() != ctl.law => {
                 let seq = self.controller_request(ctl_req::SWITCH, l.code());
