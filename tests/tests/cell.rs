@@ -8,10 +8,13 @@ fn run_json(cell: &Cell, args: &[&str]) -> serde_json::Value {
     cell.json(&a)
 }
 
-/// The physics of a summary, without its job id.
+/// The physics of a summary, without its job id and wall-clock figures.
 fn physics(v: &serde_json::Value) -> serde_json::Value {
     let mut v = v.clone();
-    v.as_object_mut().expect("object").remove("job_id");
+    let o = v.as_object_mut().expect("object");
+    for key in ["job_id", "wall_s", "speed_x"] {
+        o.remove(key);
+    }
     v
 }
 
@@ -25,6 +28,15 @@ fn ijc_spiral_runs_deterministically_within_bound() {
         physics(&b),
         "two lockstep runs of the same job differ"
     );
+    // Lockstep runs as fast as the machine allows: at least faster than
+    // real time, even on a loaded 2-core VM.
+    let (wall, speed) = (
+        a["wall_s"].as_f64().unwrap(),
+        a["speed_x"].as_f64().unwrap(),
+    );
+    assert!(wall > 0.0 && speed > 1.0, "{a}");
+    let duration = a["duration_s"].as_f64().unwrap();
+    assert!((speed * wall - duration).abs() < 1e-9 * duration, "{a}");
     for key in [
         "controller",
         "feed_m_s",

@@ -13,8 +13,8 @@
 //!   on its own, so the round trip is visible.
 //! - controller side (child): the real `Cycle` on the default job, the cell's
 //!   `FEEDBACK`/`COMMAND`/`REFERENCE`/`CONTROLLER_REQUEST` channels, the
-//!   controller loop's lockstep receive (first sample), request poll,
-//!   reference fill and `rt::backoff` wait. The reference blocks come from memory (the supervisor is not part
+//!   controller loop's lockstep receive (first sample), request poll and
+//!   reference fill after the answer, and `rt::backoff` wait. The reference blocks come from memory (the supervisor is not part
 //!   of the hand-off); the empty reference channel is still polled.
 //!
 //! Per tick: out = HAL publish stamp to controller holding the sample; ctl =
@@ -229,6 +229,20 @@ pub fn controller_side(domain: &str, config: &Path, out: &Path) -> Result<()> {
     let mut last_command = CurrentCommand::default();
     let mut spins = 0u32;
     let mut last_fb = Instant::now();
+    // The controller's reference fill: the channel (empty here), then the job.
+    let fill = |cycle: &mut Cycle, next_block: &mut usize| {
+        while cycle.refs.has_room(REF_BLOCK) {
+            if let Ok(Some(b)) = reference.receive() {
+                let _ = cycle.refs.push(&b);
+            } else if *next_block < blocks.len() {
+                let _ = cycle.refs.push(&blocks[*next_block]);
+                *next_block += 1;
+            } else {
+                break;
+            }
+        }
+    };
+    fill(&mut cycle, &mut next_block);
     loop {
         let mut newest = None;
         // As the controller in lockstep: act on the first sample.
@@ -254,29 +268,20 @@ pub fn controller_side(domain: &str, config: &Path, out: &Path) -> Result<()> {
         let t_rx = rt::now_ns();
         last_fb = Instant::now();
         last_tick = Some(fb.tick);
-        while let Ok(Some(_)) = requests.receive() {}
-        // The controller's reference fill: the channel (empty here), then the job.
-        while cycle.refs.has_room(REF_BLOCK) {
-            if let Ok(Some(b)) = reference.receive() {
-                let _ = cycle.refs.push(&b);
-            } else if next_block < blocks.len() {
-                let _ = cycle.refs.push(&blocks[next_block]);
-                next_block += 1;
-            } else {
-                break;
-            }
-        }
-        if cycle.job_done && cycle.refs.buffered() == 0 {
-            // Job over: start it again (the RESET sample resets the plant).
-            cycle = Cycle::new(&cfg, law);
-            next_block = 0;
-        }
         let o = cycle.step(&fb);
         send(&command, o.command);
         last_command = o.command;
         let t_tx = rt::now_ns();
         std::hint::black_box(&o.telemetry);
         rec.push((fb.tick, t_rx, t_tx));
+        // As the controller: requests and reference after the answer.
+        while let Ok(Some(_)) = requests.receive() {}
+        if cycle.job_done && cycle.refs.buffered() == 0 {
+            // Job over: start it again (the RESET sample resets the plant).
+            cycle = Cycle::new(&cfg, law);
+            next_block = 0;
+        }
+        fill(&mut cycle, &mut next_block);
     }
     let mut f = std::io::BufWriter::new(std::fs::File::create(out)?);
     for (k, a, b) in rec {

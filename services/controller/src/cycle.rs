@@ -46,6 +46,8 @@ pub struct Cycle {
     /// Consecutive ticks without a job sample inside a job.
     dry_ticks: u32,
     pub switch_tick: u64,
+    /// A switch waits for its first cycle, whose tick is `switch_tick`.
+    switch_pending: bool,
     last_iq: [f64; 3],
 }
 
@@ -81,6 +83,7 @@ impl Cycle {
             abandoned: 0,
             dry_ticks: 0,
             switch_tick: 0,
+            switch_pending: false,
             last_iq: [0.0; 3],
         }
     }
@@ -107,9 +110,9 @@ impl Cycle {
     }
 
     /// Switches the law at this cycle boundary; the observers carry on untouched.
-    pub fn switch(&mut self, law: LawName, tick: u64) {
+    pub fn switch(&mut self, law: LawName) {
         self.active = to_active(law);
-        self.switch_tick = tick;
+        self.switch_pending = true;
     }
 
     /// Drops the streamed reference and holds the last reference position.
@@ -161,6 +164,10 @@ impl Cycle {
     // --- hot path start: called once per tick ---
     /// One cycle for the HAL sample `fb`.
     pub fn step(&mut self, fb: &HalFeedback) -> Output {
+        if self.switch_pending {
+            self.switch_pending = false;
+            self.switch_tick = fb.tick;
+        }
         let q = self.measured_q(fb);
         let drives_on = fb.drives_enabled != 0;
         if self.epoch != Some(fb.epoch) || !drives_on {

@@ -249,7 +249,6 @@ impl Loop<'_> {
                 last_tick.is_some_and(|t| fb.tick > t + 1 && fb.epoch == cycle_epoch(cycle));
             last_tick = Some(fb.tick);
 
-            self.handle_requests(cycle, fb.tick);
             if fb.clock == channels::clock::LOCKSTEP && cycle.starved() {
                 // Lockstep has no deadline: wait for the stream rather than
                 // turning a slow supervisor into a nondeterministic underrun.
@@ -273,8 +272,10 @@ impl Loop<'_> {
             });
             self.last_command = out.command;
             let end = rt::now_ns();
-            // The reference for the next ticks is taken in while the HAL steps
-            // its plant, not between its sample and this answer.
+            // Requests and the reference for the next ticks are taken in while
+            // the HAL steps its plant, not between its sample and this answer:
+            // a switch or an abort acts from the next cycle on.
+            self.handle_requests(cycle);
             self.fill_references(cycle);
 
             let compute = end - start;
@@ -309,15 +310,16 @@ impl Loop<'_> {
         // --- hot path end ---
     }
 
-    /// Requests take effect here, at a cycle boundary, before the cycle runs.
+    /// Requests take effect here, at a cycle boundary, after the answer: from
+    /// the next cycle on.
     #[inline]
-    fn handle_requests(&mut self, cycle: &mut Cycle, tick: u64) {
+    fn handle_requests(&mut self, cycle: &mut Cycle) {
         let ports = self.ports;
         while let Ok(Some(r)) = transport(&mut self.transport_allocs, || ports.requests.receive()) {
             self.ack_ok = 1;
             match r.kind {
                 ctl_req::SWITCH => match Law::from_code(r.law) {
-                    Some(law) => cycle.switch(law, tick),
+                    Some(law) => cycle.switch(law),
                     None => self.ack_ok = 0,
                 },
                 ctl_req::ABORT => cycle.abort(),
