@@ -157,9 +157,10 @@ const CLOSED_FORM_MIN: f64 = 1e-3;
 ///
 /// From the eigenvalues of the symmetric `M^T M` in closed form (the
 /// trigonometric solution of its characteristic cubic), about ten times
-/// cheaper than nalgebra's iterative SVD, which runs only near a
-/// singularity where the closed form loses precision. Path validation calls
-/// this for every sample of a job.
+/// cheaper than nalgebra's iterative SVD, which runs only where the closed
+/// form loses precision: near a singularity, at a double eigenvalue (the
+/// delta's symmetric poses) and on overflow. Path validation calls this for
+/// every sample of a job.
 fn inverse_condition_of(m: &Matrix3<f64>) -> f64 {
     if !finite_matrix(m) {
         return 0.0;
@@ -169,16 +170,22 @@ fn inverse_condition_of(m: &Matrix3<f64>) -> f64 {
     let q = a.trace() / 3.0;
     let p2 =
         (a[(0, 0)] - q).powi(2) + (a[(1, 1)] - q).powi(2) + (a[(2, 2)] - q).powi(2) + 2.0 * off;
-    if q > 0.0 && p2 <= (1e-30 * q).powi(2) {
-        return 1.0;
-    }
-    let p = (p2 / 6.0).sqrt();
-    let b = (a - Matrix3::from_diagonal_element(q)) * (1.0 / p);
-    let phi = (b.determinant() / 2.0).clamp(-1.0, 1.0).acos() / 3.0;
-    let largest = q + 2.0 * p * phi.cos();
-    let smallest = q + 2.0 * p * (phi + 2.0 * std::f64::consts::FRAC_PI_3).cos();
-    if largest > 0.0 && smallest >= CLOSED_FORM_MIN * CLOSED_FORM_MIN * largest {
-        return (smallest / largest).sqrt().clamp(0.0, 1.0);
+    if q.is_finite() && p2.is_finite() {
+        if q > 0.0 && p2 <= (1e-30 * q).powi(2) {
+            return 1.0;
+        }
+        let p = (p2 / 6.0).sqrt();
+        let b = (a - Matrix3::from_diagonal_element(q)) * (1.0 / p);
+        let r = b.determinant() / 2.0;
+        // |r| near 1 is a double eigenvalue, where acos turns eps into sqrt(eps).
+        if r.abs() < 1.0 - 1e-6 {
+            let phi = r.acos() / 3.0;
+            let largest = q + 2.0 * p * phi.cos();
+            let smallest = q + 2.0 * p * (phi + 2.0 * std::f64::consts::FRAC_PI_3).cos();
+            if largest > 0.0 && smallest >= CLOSED_FORM_MIN * CLOSED_FORM_MIN * largest {
+                return (smallest / largest).sqrt().clamp(0.0, 1.0);
+            }
+        }
     }
     let sv = m.singular_values();
     let max = sv.max();
@@ -347,8 +354,8 @@ impl Delta {
     // The arm vectors are borrowed, never moved through a `Result`: that copy
     // was a tenth of the plant's time.
     fn parts(&self, v: &ArmVectors) -> Result<(Matrix3<f64>, Vector3<f64>), KinematicsError> {
-        // One pass for the singularity test and J_x^-1 (16 of these run per
-        // plant tick): the inverse is the adjugate (cross products of the
+        // One pass for the singularity test and J_x^-1 (four of these run
+        // per plant substep): the inverse is the adjugate (cross products of the
         // rows) over the determinant, and the determinant decides the direct
         // test: unit rows have sigma_max in [1, sqrt(3)] and
         // sigma_1 sigma_2 sigma_3 = |det|, so |det| / 3^(3/2) <= 1/cond; only
@@ -368,7 +375,11 @@ impl Delta {
             }
             norm_product *= n;
             jtheta[i] = v.s[i].dot(&v.b[i]);
-            inverse = inverse.min((jtheta[i] / (n * big_l)).abs());
+            let c = (jtheta[i] / (n * big_l)).abs();
+            if c.is_nan() {
+                return Err(KinematicsError::NonFinite);
+            }
+            inverse = inverse.min(c);
         }
         let adjugate = Matrix3::from_columns(&[
             v.s[1].cross(&v.s[2]),
@@ -465,8 +476,9 @@ impl Delta {
 
     /// Position, `J` and `h` at `(theta, thetadot)` in one pass, from one
     /// `sin_cos` per arm: what a dynamics model needs per evaluation (the
-    /// plant runs 16 a tick). Same values and errors as `forward` followed by
-    /// `jacobian_and_bias`.
+    /// plant runs four per RK4 substep). Same values and errors as `forward`
+    /// followed by `jacobian_and_bias`, except that a non-finite `thetadot` is
+    /// reported before any kinematic error.
     pub fn motion(
         &self,
         theta: &Vector3<f64>,
@@ -687,6 +699,25 @@ mod tests {
             closed_form += usize::from(want >= CLOSED_FORM_MIN);
         }
         assert!(closed_form > 500, "only {closed_form} took the closed form");
+        // The delta's symmetric pose (three rows 120 degrees apart): a double
+        // eigenvalue, left to the SVD.
+        let d = delta();
+        let p = CUBE_CENTRE;
+        let theta = d.inverse(&p).unwrap();
+        let arms = d.arm_vectors(&ArmTrig::of(&theta), &p);
+        let rows = Matrix3::from_rows(&[
+            arms.s[0].normalize().transpose(),
+            arms.s[1].normalize().transpose(),
+            arms.s[2].normalize().transpose(),
+        ]);
+        let sv = rows.singular_values();
+        assert_eq!(
+            inverse_condition_of(&rows),
+            (sv.min() / sv.max()).clamp(0.0, 1.0)
+        );
+        // Overflowing entries: the SVD's answer, not a made-up 1.
+        let huge = Matrix3::new(1e200, 1e200, 1e200, 1e200, 1e200, 1e200, 1.0, 2.0, 3.0);
+        assert!(inverse_condition_of(&huge) < 1e-3);
         assert_eq!(inverse_condition_of(&Matrix3::identity()), 1.0);
         assert_eq!(inverse_condition_of(&Matrix3::zeros()), 0.0);
         let nan = Matrix3::from_element(f64::NAN);

@@ -214,11 +214,12 @@ pub struct JobSummary {
     pub switch_bound_violations: u64,
     pub duration_s: f64,
     /// Wall-clock time of the same ticks: the sum of the controller's tick
-    /// periods after the first [s].
+    /// periods after the first [s] (ticks whose telemetry was lost, see
+    /// `ticks_missing`, are not in it).
     pub wall_s: f64,
     /// `duration_s / wall_s`: the real-time factor while the job ran (1 in
-    /// realtime; lockstep runs as fast as the machine allows). Planning and
-    /// the operator's round trips are not in it.
+    /// realtime; lockstep runs as fast as the machine allows; 0 when no tick
+    /// period arrived). Planning and the operator's round trips are not in it.
     pub speed_x: f64,
     pub trajectory: String,
     pub clock: String,

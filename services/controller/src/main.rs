@@ -100,6 +100,7 @@ fn run(args: Args) -> Result<()> {
         clock: 0,
         ack_seq: 0,
         ack_ok: 1,
+        pending_ack: None,
         lockstep_waits: 0,
         last_status_ns: 0,
         tick: 0,
@@ -129,6 +130,8 @@ struct Loop<'a> {
     clock: u32,
     ack_seq: u64,
     ack_ok: u32,
+    /// Requests handled, acknowledged after the next cycle.
+    pending_ack: Option<(u64, u32)>,
     lockstep_waits: u64,
     last_status_ns: u64,
     tick: u64,
@@ -250,6 +253,10 @@ impl Loop<'_> {
             last_tick = Some(fb.tick);
 
             if fb.clock == channels::clock::LOCKSTEP && cycle.starved() {
+                // Blocks that came in since the last answer first.
+                self.fill_references(cycle);
+            }
+            if fb.clock == channels::clock::LOCKSTEP && cycle.starved() {
                 // Lockstep has no deadline: wait for the stream rather than
                 // turning a slow supervisor into a nondeterministic underrun.
                 self.lockstep_waits += 1;
@@ -271,10 +278,12 @@ impl Loop<'_> {
                 send_command(ports, out.command)
             });
             self.last_command = out.command;
+            // Compute time is receive to answer sent: what the HAL waits for.
             let end = rt::now_ns();
             // Requests and the reference for the next ticks are taken in while
             // the HAL steps its plant, not between its sample and this answer:
             // a switch or an abort acts from the next cycle on.
+            self.acknowledge();
             self.handle_requests(cycle);
             self.fill_references(cycle);
 
@@ -316,18 +325,28 @@ impl Loop<'_> {
     fn handle_requests(&mut self, cycle: &mut Cycle) {
         let ports = self.ports;
         while let Ok(Some(r)) = transport(&mut self.transport_allocs, || ports.requests.receive()) {
-            self.ack_ok = 1;
+            let mut ok = 1;
             match r.kind {
                 ctl_req::SWITCH => match Law::from_code(r.law) {
                     Some(law) => cycle.switch(law),
-                    None => self.ack_ok = 0,
+                    None => ok = 0,
                 },
                 ctl_req::ABORT => cycle.abort(),
                 ctl_req::RESYNC => cycle.resync(),
-                _ => self.ack_ok = 0,
+                _ => ok = 0,
             }
-            self.ack_seq = r.seq;
-            // The acknowledgement must not wait for the status period.
+            self.pending_ack = Some((r.seq, ok));
+        }
+    }
+
+    /// Acknowledges the requests taken in after the previous answer, now
+    /// that a cycle has run under them (a switch's ack carries the tick it
+    /// took effect at), without waiting for the status period.
+    #[inline]
+    fn acknowledge(&mut self) {
+        if let Some((seq, ok)) = self.pending_ack.take() {
+            self.ack_seq = seq;
+            self.ack_ok = ok;
             self.last_status_ns = 0;
         }
     }

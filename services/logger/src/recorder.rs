@@ -46,7 +46,7 @@ pub const POLL: Duration = Duration::from_millis(5);
 /// How often service discovery looks for channels that appeared.
 pub const RESCAN: Duration = Duration::from_millis(500);
 /// Payload bytes per MCAP chunk (uncompressed): about 0.13 s of telemetry, small
-/// enough that a crash loses little, large enough for zstd to work well.
+/// enough that a crash loses little, large enough for lz4 and zstd to work well.
 pub const CHUNK_BYTES: usize = 1 << 20;
 /// A chunk is closed at least this often, so a crash of a slow recording loses
 /// at most this much.

@@ -176,7 +176,7 @@ impl JobRecorder {
             speed_x: if wall_s > 0.0 {
                 duration_s / wall_s
             } else {
-                f64::NAN
+                0.0
             },
             trajectory: trajectory.to_string(),
             clock: clock.to_string(),
