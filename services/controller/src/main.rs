@@ -255,21 +255,21 @@ impl Loop<'_> {
             if fb.clock == channels::clock::LOCKSTEP && cycle.starved() {
                 // Blocks that came in since the last answer first.
                 self.fill_references(cycle);
-            }
-            if fb.clock == channels::clock::LOCKSTEP && cycle.starved() {
-                // Lockstep has no deadline: wait for the stream rather than
-                // turning a slow supervisor into a nondeterministic underrun.
-                self.lockstep_waits += 1;
-                let t0 = rt::now_ns();
-                let mut n = 0;
-                while cycle.starved() && rt::now_ns() - t0 < ref_wait_ns && !stop.requested() {
-                    n += 1;
-                    rt::backoff(n);
-                    self.fill_references(cycle);
-                }
                 if cycle.starved() {
-                    // Waited the full time: the stream is gone, hold for good.
-                    cycle.abandon();
+                    // Lockstep has no deadline: wait for the stream rather than
+                    // turning a slow supervisor into a nondeterministic underrun.
+                    self.lockstep_waits += 1;
+                    let t0 = rt::now_ns();
+                    let mut n = 0;
+                    while cycle.starved() && rt::now_ns() - t0 < ref_wait_ns && !stop.requested() {
+                        n += 1;
+                        rt::backoff(n);
+                        self.fill_references(cycle);
+                    }
+                    if cycle.starved() {
+                        // Waited the full time: the stream is gone, hold for good.
+                        cycle.abandon();
+                    }
                 }
             }
 

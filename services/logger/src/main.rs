@@ -38,7 +38,7 @@ struct Args {
     wait: f64,
     /// Chunk compression: lz4 (fast), zstd (level 1, ~10 % smaller files, more
     /// CPU) or none.
-    #[arg(long, value_enum, default_value_t = ChunkCompression::Lz4)]
+    #[arg(long, value_enum, default_value_t = ChunkCompression::default())]
     compression: ChunkCompression,
 }
 
