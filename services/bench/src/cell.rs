@@ -196,9 +196,9 @@ impl Cell {
         ipc::port_counts(&node, &channels::TELEMETRY).map(|(_, s)| s)
     }
 
-    /// Starts `cell-logger --out <out>` and waits until it has subscribed.
-    pub fn attach_logger(&mut self, out: &Path) -> Result<u32> {
-        let child = self.launch_logger(out, "cell-logger")?;
+    /// Starts `cell-logger --out <out> <args>` and waits until it has subscribed.
+    pub fn attach_logger(&mut self, out: &Path, args: &[&str]) -> Result<u32> {
+        let child = self.launch_logger(out, args, "cell-logger")?;
         // Let it open the other channels too.
         std::thread::sleep(Duration::from_millis(300));
         let pid = child.id();
@@ -208,13 +208,11 @@ impl Cell {
 
     /// Starts a `cell-logger` the caller owns (see `stop_logger`) and waits
     /// until it has subscribed to the telemetry.
-    pub fn launch_logger(&self, out: &Path, log: &str) -> Result<Child> {
+    pub fn launch_logger(&self, out: &Path, args: &[&str], log: &str) -> Result<Child> {
         let before = self.telemetry_subscribers().unwrap_or(0);
-        let mut child = self.launch(
-            "cell-logger",
-            &["--out", out.to_str().context("logger path")?],
-            log,
-        )?;
+        let mut all = vec!["--out", out.to_str().context("logger path")?];
+        all.extend_from_slice(args);
+        let mut child = self.launch("cell-logger", &all, log)?;
         let t0 = Instant::now();
         while self.telemetry_subscribers().unwrap_or(0) <= before {
             if t0.elapsed() > Duration::from_secs(10) {

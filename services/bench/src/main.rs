@@ -515,8 +515,10 @@ fn fig_lockstep(ctx: &Ctx) -> Result<(Value, Value)> {
     let mut c = Cell::start(&ctx.bins, &ctx.config_path, &domain, "--lockstep")?;
     let start_faults = c.start_faults.clone();
     let mcap = c.dir.join("bench.mcap");
+    let lz4_mcap = c.dir.join("bench-lz4.mcap");
     let mut plain = Vec::new();
     let mut logged = Vec::new();
+    let mut logged_lz4 = Vec::new();
     let mut logger_lines = String::new();
     if !ctx.quick {
         // Warm-up: the first job pays for page faults and cold caches.
@@ -524,11 +526,16 @@ fn fig_lockstep(ctx: &Ctx) -> Result<(Value, Value)> {
     }
     for _ in 0..repeats {
         plain.push(job_speed(&c, "default job, no logger")?);
-        c.attach_logger(&mcap)?;
+        c.attach_logger(&mcap, &[])?;
         logged.push(job_speed(&c, "default job, cell-logger attached")?);
         logger_lines = c.detach_logger();
+        // What the default (no compression) saves, side by side.
+        c.attach_logger(&lz4_mcap, &["--compression", "lz4"])?;
+        logged_lz4.push(job_speed(&c, "default job, cell-logger --compression lz4")?);
+        c.detach_logger();
     }
-    let mcap_bytes = std::fs::metadata(&mcap).map(|m| m.len()).unwrap_or(0);
+    let file_bytes = |f: &Path| std::fs::metadata(f).map(|m| m.len()).unwrap_or(0);
+    let (mcap_bytes, lz4_mcap_bytes) = (file_bytes(&mcap), file_bytes(&lz4_mcap));
     // Hand-off: per-tick timing from the controller's own telemetry.
     let tap = TelemetryTap::start(&domain)?;
     let tapped = job_speed(&c, "default job, telemetry tap (hand-off)")?;
@@ -625,6 +632,7 @@ fn fig_lockstep(ctx: &Ctx) -> Result<(Value, Value)> {
         median(&mut s)
     };
     let (sp, sl) = (speeds(&plain, "speed_x"), speeds(&logged, "speed_x"));
+    let sz = speeds(&logged_lz4, "speed_x");
     let (ep, el) = (
         speeds(&plain, "end_to_end_x"),
         speeds(&logged, "end_to_end_x"),
@@ -633,12 +641,16 @@ fn fig_lockstep(ctx: &Ctx) -> Result<(Value, Value)> {
         "speed_x_with_logger": sl,
         "speed_x_without_logger": sp,
         "logger_ratio": ratio(sl, sp),
+        "speed_x_with_logger_lz4": sz,
+        "logger_lz4_ratio": ratio(sz, sp),
         "end_to_end_x_with_logger": el,
         "end_to_end_x_without_logger": ep,
         "with_telemetry_tap": tapped,
         "runs_without_logger": plain,
         "runs_with_logger": logged,
+        "runs_with_logger_lz4": logged_lz4,
         "mcap_bytes": mcap_bytes,
+        "lz4_mcap_bytes": lz4_mcap_bytes,
         "cell_start_faults": start_faults,
         "logger_summary": logger_lines.lines().filter(|l| !l.contains("INFO")).collect::<Vec<_>>(),
         "goal_x": 10.0,
@@ -690,7 +702,7 @@ fn counter(v: &Value, path: &[&str]) -> f64 {
 /// One realtime window over the running cell, jobs back to back.
 fn rt_window(c: &mut Cell, seconds: f64, logger: Logger, mcap: &Path) -> Result<Value> {
     if logger.throughout() {
-        c.attach_logger(mcap)?;
+        c.attach_logger(mcap, &[])?;
     }
     let s0 = c.status()?;
     let pids = c.pids();
@@ -745,7 +757,7 @@ fn rt_window(c: &mut Cell, seconds: f64, logger: Logger, mcap: &Path) -> Result<
                         std::thread::sleep(Duration::from_secs_f64(wait));
                     }
                     let out = cref.dir.join(format!("cycle{i}.mcap"));
-                    let mut logger = cref.launch_logger(&out, "cell-logger-cycle")?;
+                    let mut logger = cref.launch_logger(&out, &[], "cell-logger-cycle")?;
                     // Attached for half of its share, so it records and then leaves.
                     std::thread::sleep(Duration::from_secs_f64(each / 2.0));
                     Cell::stop_logger(&mut logger)?;
@@ -1316,6 +1328,14 @@ fn print_table(all: &Value) {
         xr(&l["logger_ratio"]),
         ">= 10x",
         ok(f(&l["speed_x_with_logger"]) >= 10.0),
+    );
+    row(
+        "  logger --compression lz4 (base: none)",
+        format!("{:.2}x", f(&l["speed_x_with_logger_lz4"])),
+        format!("{:.2}x", f(&l["speed_x_without_logger"])),
+        xr(&l["logger_lz4_ratio"]),
+        "",
+        "",
     );
     row(
         "  end to end per job (planning, round trips)",

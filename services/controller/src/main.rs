@@ -26,6 +26,10 @@ use std::sync::Arc;
 const TELEMETRY_RING: usize = 1 << 16;
 /// Status snapshots go out this often [ns] (wall clock).
 const STATUS_PERIOD_NS: u64 = 5_000_000;
+/// The telemetry thread looks for new samples this often. Each wake-up takes
+/// a core from one of the spinning loops (both cores are theirs), so it comes
+/// rarely: 40 samples (two blocks) in realtime, about 30 blocks in lockstep.
+const TELEMETRY_POLL: std::time::Duration = std::time::Duration::from_millis(2);
 /// Idle polling looks at the clock and the status every this many polls.
 const CHECK_EVERY: u32 = 16;
 
@@ -464,7 +468,7 @@ fn publish_telemetry(
                 return Ok(());
             }
             if !moved || tm.slots() < TELEMETRY_BLOCK {
-                std::thread::sleep(std::time::Duration::from_micros(500));
+                std::thread::sleep(TELEMETRY_POLL);
             }
         }
     };

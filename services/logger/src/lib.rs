@@ -26,6 +26,7 @@
 
 pub mod csv;
 pub mod ctypes;
+pub mod direct;
 pub mod gaps;
 pub mod plots;
 pub mod read;

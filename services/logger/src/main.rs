@@ -36,8 +36,8 @@ struct Args {
     /// Seconds to wait for the cell's channels to appear before giving up.
     #[arg(long, default_value_t = 5.0)]
     wait: f64,
-    /// Chunk compression: lz4 (fast), zstd (level 1, ~10 % smaller files, more
-    /// CPU) or none.
+    /// Chunk compression: none (least CPU next to the loops), lz4 (files about
+    /// a quarter smaller during jobs) or zstd (level 1, smallest, most CPU).
     #[arg(long, value_enum, default_value_t = ChunkCompression::default())]
     compression: ChunkCompression,
 }

@@ -18,11 +18,13 @@
 //!
 //! Crash safety: the writer buffers a whole chunk in memory (the mcap crate's
 //! `disable_seeking` mode) and writes it out in one piece, then flushes the
-//! file, at most every `CHUNK_BYTES` of payload or `FLUSH_EVERY`. A killed
-//! logger therefore leaves complete chunks followed by at most one partial
-//! record, which MCAP readers read up to the last complete chunk.
+//! file (`direct::RecordingFile`, around the page cache), at most every
+//! `CHUNK_BYTES` of payload or `FLUSH_EVERY`. A killed logger therefore leaves
+//! complete chunks followed by at most one partial record and a block of
+//! zeros, which MCAP readers read up to the last complete chunk.
 
 use crate::ctypes::{read_uint, CtypesSchema, ENCODING};
+use crate::direct::RecordingFile;
 use crate::gaps::GapCounter;
 use crate::taps::{logger_node, open_tap, Tap};
 use anyhow::{anyhow, bail, Context, Result};
@@ -31,8 +33,7 @@ use cell_shared::ipc;
 use mcap::records::{MessageHeader, Metadata};
 use mcap::{Compression, WriteOptions, Writer};
 use std::collections::BTreeMap;
-use std::fs::File;
-use std::io::{BufWriter, IsTerminal, Write};
+use std::io::{IsTerminal, Write};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
 use std::sync::mpsc;
@@ -46,7 +47,8 @@ pub const POLL: Duration = Duration::from_millis(5);
 /// How often service discovery looks for channels that appeared.
 pub const RESCAN: Duration = Duration::from_millis(500);
 /// Payload bytes per MCAP chunk (uncompressed): about 0.13 s of telemetry, small
-/// enough that a crash loses little, large enough for lz4 and zstd to work well.
+/// enough that a crash loses little, large enough for lz4 and zstd to work well
+/// and for the file's writes to go out in large pieces.
 pub const CHUNK_BYTES: usize = 1 << 20;
 /// A chunk is closed at least this often, so a crash of a slow recording loses
 /// at most this much.
@@ -56,17 +58,19 @@ pub const ZSTD_LEVEL: u32 = 1;
 
 /// How the MCAP chunks are compressed (`cell-logger --compression`).
 ///
-/// lz4 is the default: on the cell's telemetry it costs the logger about a
-/// third less CPU than zstd level 1 for files about 12 % larger (lockstep
-/// default job: 31.4 MB against 28.0 MB, logger 0.21 against 0.31 of a
-/// core), and the logger shares the machine with a 20 kHz loop. zstd is for
-/// recordings that are kept; none is for the fastest disk.
+/// None by default: the cell's telemetry is mostly changing floats, which lz4
+/// shrinks by only about a quarter during a job, and the logger shares two
+/// cores with two spinning loops. Uncompressed, the logger takes about a third
+/// of lz4's CPU time per job, and a lockstep job with a logger runs at 0.88 of
+/// its speed without one, against 0.75 with lz4 (`scripts/bench.sh`, row 3).
+/// lz4 and zstd (level 1, the smallest files) are for recordings that are
+/// kept, or disks that are slower than the CPU.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
 pub enum ChunkCompression {
     #[default]
+    None,
     Lz4,
     Zstd,
-    None,
 }
 
 impl ChunkCompression {
@@ -161,18 +165,50 @@ impl RecordSummary {
     }
 }
 
-/// One sample on its way to the writer.
+/// One drain of every subscriber on its way to the writer: the samples back
+/// to back in one buffer, which the writer hands back for the next drain (a
+/// buffer per sample cost the logger a malloc, a free and fresh pages each).
+#[derive(Default)]
+struct Batch {
+    bytes: Vec<u8>,
+    samples: Vec<Received>,
+}
+
+/// One sample of a `Batch`: `bytes[start..end]`.
 struct Received {
     chan: usize,
     /// Samples may have been lost just before this one: the subscriber's buffer
     /// was full when drained, or the queue to the writer was.
     may_follow_loss: bool,
-    data: Vec<u8>,
+    start: usize,
+    end: usize,
 }
+
+impl Batch {
+    fn push(&mut self, chan: usize, may_follow_loss: bool, data: &[u8]) {
+        let start = self.bytes.len();
+        self.bytes.extend_from_slice(data);
+        self.samples.push(Received {
+            chan,
+            may_follow_loss,
+            start,
+            end: self.bytes.len(),
+        });
+    }
+
+    fn clear(&mut self) {
+        self.bytes.clear();
+        self.samples.clear();
+    }
+}
+
+/// Emptied batches kept for reuse; more are dropped, so a writer stall does
+/// not pin its backlog's memory for the rest of the recording.
+const SPARE_BATCHES: usize = 4;
 
 enum Event {
     Attached(usize),
-    Batch(Vec<Received>),
+    Batch(Batch),
     Warning(String),
     Failed(anyhow::Error),
 }
@@ -195,18 +231,19 @@ pub fn record(opts: &RecordOptions, stop: &dyn Fn() -> bool) -> Result<RecordSum
         dropped: AtomicU64::new(0),
     });
     let (tx, rx) = mpsc::channel::<Event>();
+    let (spare_tx, spare_rx) = mpsc::sync_channel::<Batch>(SPARE_BATCHES);
     let receiver = {
         let (domain, wanted, shared) = (opts.domain.clone(), opts.channels.clone(), shared.clone());
         std::thread::Builder::new()
             .name("logger-rx".into())
             .spawn(move || {
-                if let Err(e) = receive(&domain, &wanted, &tx, &shared) {
+                if let Err(e) = receive(&domain, &wanted, &tx, &spare_rx, &shared) {
                     let _ = tx.send(Event::Failed(e));
                 }
             })
             .context("starting the receiver thread")?
     };
-    let result = write(opts, &rx, &shared, stop);
+    let result = write(opts, &rx, &spare_tx, &shared, stop);
     shared.stop.store(true, Ordering::Relaxed);
     let _ = receiver.join();
     result
@@ -216,6 +253,7 @@ fn receive(
     domain: &str,
     wanted: &[ChannelInfo],
     tx: &mpsc::Sender<Event>,
+    spare: &mpsc::Receiver<Batch>,
     shared: &Shared,
 ) -> Result<()> {
     let node = logger_node(domain, "cell-logger")?;
@@ -223,6 +261,7 @@ fn receive(
     let mut warned = vec![false; wanted.len()];
     let mut dropped_before = vec![false; wanted.len()];
     let mut last_scan: Option<Instant> = None;
+    let mut unused: Option<Batch> = None;
     loop {
         let stopping = shared.stop.load(Ordering::Relaxed);
         if !stopping && last_scan.is_none_or(|t| t.elapsed() >= RESCAN) {
@@ -249,19 +288,18 @@ fn receive(
                 }
             }
         }
-        let mut batch = Vec::new();
+        let mut batch = unused
+            .take()
+            .or_else(|| spare.try_recv().ok())
+            .unwrap_or_default();
         for (i, t) in taps.iter_mut().enumerate() {
             let Some(t) = t else { continue };
-            let first = batch.len();
+            let first = batch.samples.len();
             let mut mark = std::mem::take(&mut dropped_before[i]);
             let n = t.drain(&mut |b: &[u8]| {
                 if shared.queued.load(Ordering::Relaxed) < QUEUE_LIMIT {
                     shared.queued.fetch_add(b.len(), Ordering::Relaxed);
-                    batch.push(Received {
-                        chan: i,
-                        may_follow_loss: mark,
-                        data: b.to_vec(),
-                    });
+                    batch.push(i, mark, b);
                     mark = false;
                 } else {
                     shared.dropped.fetch_add(1, Ordering::Relaxed);
@@ -271,11 +309,13 @@ fn receive(
             dropped_before[i] = mark;
             // Fewer samples than the buffer holds: it never filled, so safe
             // overflow dropped nothing since the last drain.
-            if n >= t.buffer() && batch.len() > first {
-                batch[first].may_follow_loss = true;
+            if n >= t.buffer() && batch.samples.len() > first {
+                batch.samples[first].may_follow_loss = true;
             }
         }
-        if !batch.is_empty() && tx.send(Event::Batch(batch)).is_err() {
+        if batch.samples.is_empty() {
+            unused = Some(batch);
+        } else if tx.send(Event::Batch(batch)).is_err() {
             return Ok(());
         }
         // The drain above ran after the stop request: what was published up to
@@ -344,11 +384,19 @@ pub fn stderr_is_terminal() -> bool {
     std::io::stderr().is_terminal()
 }
 
-fn open_writer(path: &Path, compression: ChunkCompression) -> Result<Writer<BufWriter<File>>> {
+fn open_writer(path: &Path, compression: ChunkCompression) -> Result<Writer<RecordingFile>> {
     if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
-    let file = File::create(path).with_context(|| format!("creating {}", path.display()))?;
+    let file = RecordingFile::create(path, true)
+        .with_context(|| format!("creating {}", path.display()))?;
+    if !file.is_direct() {
+        eprintln!(
+            "cell-logger: the file system of {} refuses O_DIRECT; writing through the page cache \
+             (more CPU time per byte)",
+            path.display()
+        );
+    }
     WriteOptions::new()
         .compression(compression.mcap())
         // One thread; zstd at level 1: compression is most of the logger's CPU
@@ -364,11 +412,11 @@ fn open_writer(path: &Path, compression: ChunkCompression) -> Result<Writer<BufW
         .chunk_size(None)
         .disable_seeking(true)
         .library(format!("cell-logger {}", env!("CARGO_PKG_VERSION")))
-        .create(BufWriter::with_capacity(CHUNK_BYTES, file))
+        .create(file)
         .with_context(|| format!("starting MCAP file {}", path.display()))
 }
 
-fn add_channel(w: &mut Writer<BufWriter<File>>, info: &ChannelInfo) -> Result<u16> {
+fn add_channel(w: &mut Writer<RecordingFile>, info: &ChannelInfo) -> Result<u16> {
     let schema = CtypesSchema::of(info).to_json();
     let schema_id = w.add_schema(info.type_name, ENCODING, schema.as_bytes())?;
     let metadata: BTreeMap<String, String> = [
@@ -386,6 +434,7 @@ fn add_channel(w: &mut Writer<BufWriter<File>>, info: &ChannelInfo) -> Result<u1
 fn write(
     opts: &RecordOptions,
     rx: &mpsc::Receiver<Event>,
+    spare: &mpsc::SyncSender<Batch>,
     shared: &Shared,
     stop: &dyn Fn() -> bool,
 ) -> Result<RecordSummary> {
@@ -395,7 +444,7 @@ fn write(
     };
     let t0 = Instant::now();
     let mut chans: Vec<Option<Chan>> = opts.channels.iter().map(|_| None).collect();
-    let mut writer: Option<Writer<BufWriter<File>>> = None;
+    let mut writer: Option<Writer<RecordingFile>> = None;
     let mut started: Option<Instant> = None;
     let mut pending = 0usize;
     let mut last_flush = Instant::now();
@@ -463,22 +512,24 @@ fn write(
                 });
                 progress.say(&format!("cell-logger: recording {}", info.name));
             }
-            Some(Event::Batch(batch)) => {
+            Some(Event::Batch(mut batch)) => {
                 let w = writer
                     .as_mut()
                     .ok_or_else(|| anyhow!("samples before any channel was attached"))?;
-                for Received {
+                for &Received {
                     chan,
                     may_follow_loss,
-                    data,
-                } in batch
+                    start,
+                    end,
+                } in &batch.samples
                 {
+                    let data = &batch.bytes[start..end];
                     shared.queued.fetch_sub(data.len(), Ordering::Relaxed);
                     let c = chans[chan]
                         .as_mut()
                         .ok_or_else(|| anyhow!("samples of an unattached channel"))?;
-                    let tick = read_uint(&data, 0, 8).unwrap_or(0);
-                    let time_ns = read_uint(&data, 8, 8).unwrap_or(0);
+                    let tick = read_uint(data, 0, 8).unwrap_or(0);
+                    let time_ns = read_uint(data, 8, 8).unwrap_or(0);
                     if c.cell_time {
                         cell_time_ns = time_ns;
                     }
@@ -489,13 +540,16 @@ fn write(
                         log_time: if c.cell_time { time_ns } else { cell_time_ns },
                         publish_time: time_ns,
                     };
-                    w.write_to_known_channel(&header, &data)
+                    w.write_to_known_channel(&header, data)
                         .with_context(|| format!("writing {}", opts.out.display()))?;
-                    c.gaps.observe(&data, may_follow_loss);
+                    c.gaps.observe(data, may_follow_loss);
                     c.messages += 1;
                     c.bytes += data.len() as u64;
                     pending += data.len();
                 }
+                batch.clear();
+                // Full: enough spares already, this one is freed.
+                let _ = spare.try_send(batch);
             }
             None => {}
         }
@@ -548,11 +602,9 @@ fn write(
     })?;
     w.finish()
         .with_context(|| format!("finishing {}", opts.out.display()))?;
-    let mut inner = w.into_inner();
-    inner
-        .flush()
+    w.into_inner()
+        .finish()
         .with_context(|| format!("writing {}", opts.out.display()))?;
-    drop(inner);
     let file_bytes = std::fs::metadata(&opts.out).map(|m| m.len()).unwrap_or(0);
     Ok(RecordSummary {
         file: opts.out.clone(),

@@ -187,10 +187,10 @@ fn records_every_sample_and_reads_back() {
         topics.keys().map(String::as_str).collect::<Vec<_>>(),
         expected
     );
-    // lz4 chunks unless asked otherwise.
+    // Uncompressed chunks unless asked otherwise.
     assert!(!summary.chunk_indexes.is_empty());
     for c in &summary.chunk_indexes {
-        assert_eq!(c.compression, "lz4", "chunk at {}", c.chunk_start_offset);
+        assert_eq!(c.compression, "", "chunk at {}", c.chunk_start_offset);
     }
     let stats = summary.stats.as_ref().expect("statistics");
     for (name, n) in published.by_channel() {
@@ -390,6 +390,49 @@ fn a_killed_logger_leaves_a_readable_file() {
         "{r:#}"
     );
     assert_eq!(r["telemetry"]["lost_ticks"], 0);
+}
+
+#[test]
+fn lz4_chunks_hold_every_sample() {
+    let _l = lock();
+    let d = Domain::new("z");
+    let out = d.dir.join("lz4.mcap");
+    let (stop, pubh) = publisher(
+        &d,
+        SynthOptions {
+            domain: d.name.clone(),
+            blocks: Some(1_000),
+            seconds: Some(30.0),
+            switch_at_block: None,
+            wait_for_subscribers: true,
+            late_channels: Duration::ZERO,
+        },
+    );
+    let child = logger(
+        &d,
+        &["--out", out.to_str().unwrap(), "--compression", "lz4"],
+    );
+    let published = pubh.join().unwrap();
+    std::thread::sleep(Duration::from_millis(300));
+    signal(&child, libc::SIGINT);
+    let o = finish(child, Duration::from_secs(20));
+    stop.store(true, Ordering::Relaxed);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+
+    let buf = std::fs::read(&out).unwrap();
+    let summary = mcap::Summary::read(&buf).unwrap().expect("summary");
+    assert!(!summary.chunk_indexes.is_empty());
+    for c in &summary.chunk_indexes {
+        assert_eq!(c.compression, "lz4", "chunk at {}", c.chunk_start_offset);
+    }
+    let mut telemetry = 0;
+    for m in mcap::MessageStream::new(&buf).unwrap() {
+        if m.unwrap().channel.topic == channels::TELEMETRY.name {
+            telemetry += 1;
+        }
+    }
+    assert_eq!(telemetry, published.telemetry_blocks);
+    assert_eq!(published.telemetry_blocks, 1_000);
 }
 
 #[test]
