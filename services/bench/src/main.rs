@@ -509,7 +509,7 @@ fn share_over(ticks: &[u64], ns: u64) -> f64 {
 /// The lockstep cell: speed with and without a logger, then the hand-off
 /// (telemetry tap), then the raw ping-pong right after the cell is gone.
 fn fig_lockstep(ctx: &Ctx) -> Result<(Value, Value)> {
-    let repeats = if ctx.quick { 1 } else { 3 };
+    let repeats = if ctx.quick { 1 } else { 5 };
     let domain = ctx.domain("ls");
     say(&format!("lockstep: starting the cell in domain {domain}"));
     let mut c = Cell::start(&ctx.bins, &ctx.config_path, &domain, "--lockstep")?;
