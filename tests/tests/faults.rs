@@ -37,6 +37,9 @@ fn dist(a: &serde_json::Value, b: &serde_json::Value) -> f64 {
         .sqrt()
 }
 
+/// Tries of the realtime kill test (see the comment inside it).
+const ATTEMPTS: u32 = 10;
+
 #[test]
 fn controller_killed_in_realtime_disables_the_drives_within_1_ms() {
     let mut cell = Cell::start_with(
@@ -47,27 +50,35 @@ fn controller_killed_in_realtime_disables_the_drives_within_1_ms() {
         },
     );
     // Two spinning processes on a shared 2-vCPU VM can trip the 1 ms watchdog on
-    // their own (a hypervisor pause does it). Such a trip before the kill voids
-    // the attempt: restart, enable, try again.
-    for attempt in 1..=5 {
-        let mut healthy = false;
-        for _ in 0..10 {
+    // their own (a hypervisor pause does it; on a busy host several times a
+    // second). Such a trip before the kill voids the attempt: enable, look for
+    // a healthy cell right away, kill; or try again.
+    let healthy = |s: &serde_json::Value| {
+        s["state"] == "idle"
+            && s["hal"]["drives_enabled"] == true
+            && s["processes"]["controller"] == true
+    };
+    wait_for(&cell, "controller up", Duration::from_secs(20), |v| {
+        v["processes"]["controller"] == true
+    });
+    for attempt in 1..=ATTEMPTS {
+        let _ = cell.cellctl(&["enable"]);
+        let t0 = Instant::now();
+        let mut ready = false;
+        while !ready && t0.elapsed() < Duration::from_secs(1) {
             let s = cell.status();
-            if s["state"] == "idle"
-                && s["hal"]["drives_enabled"] == true
-                && s["processes"]["controller"] == true
-            {
-                healthy = true;
-                break;
+            ready = healthy(&s);
+            if !ready {
+                if s["state"] == "fault" {
+                    let _ = cell.cellctl(&["enable"]);
+                }
+                std::thread::sleep(Duration::from_millis(20));
             }
-            let _ = cell.cellctl(&["enable"]);
-            std::thread::sleep(Duration::from_millis(300));
         }
-        assert!(
-            healthy,
-            "realtime cell never stayed healthy:\n{}",
-            cell.logs()
-        );
+        if !ready {
+            println!("attempt {attempt}: the cell did not stay healthy for a status poll; again");
+            continue;
+        }
         cell.kill("cell-controller", libc::SIGKILL);
         let (s, t) = wait_for(&cell, "fault", Duration::from_secs(5), |v| {
             v["state"] == "fault"
@@ -97,7 +108,7 @@ fn controller_killed_in_realtime_disables_the_drives_within_1_ms() {
         });
     }
     panic!(
-        "no clean attempt in 5: the machine is too loaded for a realtime cell:\n{}",
+        "no clean attempt in {ATTEMPTS}: the machine is too loaded for a realtime cell:\n{}",
         cell.logs()
     );
 }
