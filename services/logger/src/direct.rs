@@ -49,6 +49,8 @@ pub struct RecordingFile {
     /// File offset of the buffer's first byte (a multiple of `BLOCK`).
     base: u64,
     direct: bool,
+    /// `finish` ran: dropping has nothing left to do.
+    finished: bool,
 }
 
 impl RecordingFile {
@@ -77,6 +79,7 @@ impl RecordingFile {
             len: 0,
             base: 0,
             direct,
+            finished: false,
         })
     }
 
@@ -106,7 +109,9 @@ impl RecordingFile {
     /// Writes what is buffered and cuts the file to the bytes written.
     pub fn finish(&mut self) -> io::Result<()> {
         self.write_out()?;
-        self.file.set_len(self.position())
+        self.file.set_len(self.position())?;
+        self.finished = true;
+        Ok(())
     }
 
     fn position(&self) -> u64 {
@@ -116,6 +121,7 @@ impl RecordingFile {
 
 impl Write for RecordingFile {
     fn write(&mut self, data: &[u8]) -> io::Result<usize> {
+        self.finished = false;
         let at = self.len;
         let n = data.len().min(BUFFER_BYTES - at);
         as_bytes(&mut self.blocks)[at..at + n].copy_from_slice(&data[..n]);
@@ -157,7 +163,9 @@ impl Seek for RecordingFile {
 
 impl Drop for RecordingFile {
     fn drop(&mut self) {
-        let _ = self.finish();
+        if !self.finished {
+            let _ = self.finish();
+        }
     }
 }
 
