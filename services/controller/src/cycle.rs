@@ -10,7 +10,7 @@
 //! reference, re-synchronised to the measured position whenever the drives are
 //! off, so that enabling them never makes the robot jump.
 
-use crate::law::{Active, JointRef, Law, LawParams, TaskRef};
+use crate::law::{Active, JointRef, Law, LawOutput, LawParams, TaskRef};
 use crate::reference::RefRing;
 use cell_shared::channels::{
     cmd_flags, ref_flags, segment, tm_flags, CurrentCommand, HalFeedback, ReferenceSample,
@@ -49,6 +49,8 @@ pub struct Cycle {
     /// A switch waits for its first cycle, whose tick is `switch_tick`.
     switch_pending: bool,
     last_iq: [f64; 3],
+    /// What the last `answer` worked out, for `record`.
+    worked: Worked,
 }
 
 /// What one cycle produced.
@@ -56,6 +58,22 @@ pub struct Output {
     pub command: CurrentCommand,
     pub telemetry: TelemetrySample,
     pub underrun: bool,
+}
+
+/// What `answer` computed that the tick's telemetry still needs.
+#[derive(Clone, Copy, Default)]
+struct Worked {
+    tick: u64,
+    time_ns: u64,
+    current_a: [f64; 3],
+    drives_on: bool,
+    q: Vector3<f64>,
+    r: ReferenceSample,
+    out: LawOutput,
+    iq: [f64; 3],
+    ijc: [f64; 3],
+    flags: u32,
+    underrun: bool,
 }
 
 impl Cycle {
@@ -85,6 +103,7 @@ impl Cycle {
             switch_tick: 0,
             switch_pending: false,
             last_iq: [0.0; 3],
+            worked: Worked::default(),
         }
     }
 
@@ -162,8 +181,21 @@ impl Cycle {
     }
 
     // --- hot path start: called once per tick ---
-    /// One cycle for the HAL sample `fb`.
+    /// One cycle for the HAL sample `fb`: `answer`, then `record`.
     pub fn step(&mut self, fb: &HalFeedback) -> Output {
+        let command = self.answer(fb);
+        let (telemetry, underrun) = self.record();
+        Output {
+            command,
+            telemetry,
+            underrun,
+        }
+    }
+
+    /// The command for the HAL sample `fb`. What only the telemetry needs (the
+    /// contour error above all) is left to `record`, so that a loop can send
+    /// the command first: the HAL waits for it.
+    pub fn answer(&mut self, fb: &HalFeedback) -> CurrentCommand {
         if self.switch_pending {
             self.switch_pending = false;
             self.switch_tick = fb.tick;
@@ -248,7 +280,44 @@ impl Cycle {
             ([0.0; 3], [0.0; 3])
         };
         self.last_iq = iq;
+        self.worked = Worked {
+            tick: fb.tick,
+            time_ns: fb.time_ns,
+            current_a: fb.current_a,
+            drives_on,
+            q,
+            r,
+            out,
+            iq,
+            ijc,
+            flags,
+            underrun,
+        };
+        CurrentCommand {
+            tick: fb.tick,
+            time_ns: fb.time_ns,
+            iq_a: iq,
+            flags: cmd_flags_out,
+            epoch: fb.epoch,
+        }
+    }
 
+    /// The telemetry of the last `answer`'s tick, and whether it ran dry of
+    /// reference. Call it before anything changes the reference ring.
+    pub fn record(&mut self) -> (TelemetrySample, bool) {
+        let Worked {
+            tick,
+            time_ns,
+            current_a,
+            drives_on,
+            q,
+            r,
+            out,
+            iq,
+            ijc,
+            mut flags,
+            underrun,
+        } = self.worked;
         let on_contour = r.flags & ref_flags::CONTOUR != 0;
         if on_contour {
             flags |= tm_flags::CONTOUR;
@@ -271,8 +340,8 @@ impl Cycle {
         let contour_error_m = contour.unwrap_or_else(|| dist(&x, &r.x_m));
 
         let telemetry = TelemetrySample {
-            tick: fb.tick,
-            time_ns: fb.time_ns,
+            tick,
+            time_ns,
             job_id: self.job_id,
             ref_index: r.index,
             law: self.law().code(),
@@ -285,7 +354,7 @@ impl Cycle {
             dq_ref_rad_s: r.dq_rad_s,
             iq_a: iq,
             ijc_a: ijc,
-            iq_meas_a: fb.current_a,
+            iq_meas_a: current_a,
             idis_hat_a: v3(&out.idis_hat_a),
             cc_term_a: v3(&out.cc_term_a),
             cc_bound_a: v3(&out.cc_bound_a),
@@ -299,18 +368,7 @@ impl Cycle {
             lateness_ns: 0,
             _pad2: 0,
         };
-        let command = CurrentCommand {
-            tick: fb.tick,
-            time_ns: fb.time_ns,
-            iq_a: iq,
-            flags: cmd_flags_out,
-            epoch: fb.epoch,
-        };
-        Output {
-            command,
-            telemetry,
-            underrun,
-        }
+        (telemetry, underrun)
     }
     // --- hot path end ---
 

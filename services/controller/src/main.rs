@@ -14,7 +14,7 @@ use cell_shared::channels::{
     ReferenceBlock, TelemetryBlock, TelemetrySample, TELEMETRY_BLOCK,
 };
 use cell_shared::config::{CellConfig, Law};
-use cell_shared::ipc::{self, Pub, Sub};
+use cell_shared::ipc::{self, Outbox, Pub, Sub};
 use cell_shared::rt::{self, LoopTimer, Shutdown};
 use clap::Parser;
 use std::path::PathBuf;
@@ -55,7 +55,7 @@ struct Args {
 
 struct Ports {
     feedback: Sub<HalFeedback>,
-    command: Pub<CurrentCommand>,
+    command: Outbox<CurrentCommand>,
     reference: Sub<ReferenceBlock>,
     requests: Sub<ControllerRequest>,
 }
@@ -74,7 +74,7 @@ fn run(args: Args) -> Result<()> {
     let node = ipc::node("cell-controller", false)?;
     let ports = Ports {
         feedback: ipc::subscriber(&node, &channels::FEEDBACK, None)?,
-        command: ipc::publisher(&node, &channels::COMMAND)?,
+        command: Outbox::new(ipc::publisher(&node, &channels::COMMAND)?),
         reference: ipc::subscriber(&node, &channels::REFERENCE, None)?,
         requests: ipc::subscriber(&node, &channels::CONTROLLER_REQUEST, None)?,
     };
@@ -164,9 +164,7 @@ fn transport<R>(count: &mut u64, f: impl FnOnce() -> R) -> R {
 
 #[inline]
 fn send_command(ports: &Ports, c: CurrentCommand) {
-    if let Ok(s) = ports.command.loan_uninit() {
-        let _ = s.write_payload(c).send();
-    }
+    ports.command.send(c);
 }
 
 impl Loop<'_> {
@@ -186,12 +184,16 @@ impl Loop<'_> {
         // --- hot path start: one iteration per HAL sample; no allocation, lock, log or blocking call ---
         while !stop.requested() {
             let mut newest = None;
+            // The newest sample stays loaned until the answer is out: handing
+            // it back is not on the hand-off's critical path.
+            let mut held = None;
             let ports = self.ports;
             let lockstep = self.clock == channels::clock::LOCKSTEP;
             while let Ok(Some(s)) =
                 transport(&mut self.transport_allocs, || ports.feedback.receive())
             {
                 newest = Some(*s);
+                held = Some(s);
                 if lockstep {
                     // The HAL sends one sample and waits for its answer: act on
                     // it now (a queued republish is answered as a duplicate
@@ -205,6 +207,11 @@ impl Loop<'_> {
                 // status only every CHECK_EVERY polls (lockstep hand-off).
                 let paced =
                     self.clock == channels::clock::REALTIME && self.state == ctl_state::RUNNING;
+                if spins == 0 {
+                    // Waiting anyway: loan the next answer now, not after the
+                    // sample (a no-op while one is loaned).
+                    transport(&mut self.transport_allocs, || ports.command.prepare());
+                }
                 if !paced {
                     spins += 1;
                     rt::backoff(spins);
@@ -235,7 +242,10 @@ impl Loop<'_> {
                 // The HAL sent this sample again (lockstep start-up): answer it
                 // again, compute nothing, consume no reference.
                 let c = self.last_command;
-                transport(&mut self.transport_allocs, || send_command(ports, c));
+                transport(&mut self.transport_allocs, || {
+                    send_command(ports, c);
+                    drop(held);
+                });
                 continue;
             }
             spins = 0;
@@ -277,16 +287,18 @@ impl Loop<'_> {
                 }
             }
 
-            let mut out = cycle.step(&fb);
+            let command = cycle.answer(&fb);
             transport(&mut self.transport_allocs, || {
-                send_command(ports, out.command)
+                send_command(ports, command);
+                drop(held);
             });
-            self.last_command = out.command;
+            self.last_command = command;
             // Compute time is receive to answer sent: what the HAL waits for.
             let end = rt::now_ns();
-            // Requests and the reference for the next ticks are taken in while
-            // the HAL steps its plant, not between its sample and this answer:
-            // a switch or an abort acts from the next cycle on.
+            // The tick's record, requests and the reference for the next ticks
+            // are taken in while the HAL steps its plant, not between its sample
+            // and this answer: a switch or an abort acts from the next cycle on.
+            let (mut telemetry, underrun) = cycle.record();
             self.acknowledge();
             self.handle_requests(cycle);
             self.fill_references(cycle);
@@ -305,15 +317,15 @@ impl Loop<'_> {
             let realtime = fb.clock == channels::clock::REALTIME;
             if realtime && (compute > self.cfg.controller.overrun_ns || skipped) {
                 self.timer.overrun();
-                out.telemetry.flags |= channels::tm_flags::OVERRUN;
+                telemetry.flags |= channels::tm_flags::OVERRUN;
             }
-            if out.underrun {
+            if underrun {
                 self.timer.underrun();
             }
-            out.telemetry.period_ns = since.min(u32::MAX as u64) as u32;
-            out.telemetry.compute_ns = compute.min(u32::MAX as u64) as u32;
-            out.telemetry.lateness_ns = lateness.min(u32::MAX as u64) as u32;
-            if self.tm.push(out.telemetry).is_err() {
+            telemetry.period_ns = since.min(u32::MAX as u64) as u32;
+            telemetry.compute_ns = compute.min(u32::MAX as u64) as u32;
+            telemetry.lateness_ns = lateness.min(u32::MAX as u64) as u32;
+            if self.tm.push(telemetry).is_err() {
                 self.lost.fetch_add(1, Ordering::Relaxed);
             }
             self.tick = fb.tick;
