@@ -7,7 +7,7 @@
 //!
 //! - HAL side (this process): the real `cell_hal::hal::Hal` tick logic and
 //!   `Plant`, the cell's `FEEDBACK`/`COMMAND`/`HAL_REQUEST` channels opened
-//!   with `cell_shared::ipc`, the next sample loaned while waiting
+//!   with `cell_shared::ipc`, the next sample loaned after the plant step
 //!   (`ipc::Outbox`) and the answer handed back after the next sample is out,
 //!   the lockstep wait (the answer first; requests, clock and republish every
 //!   16 polls), republish and `rt::backoff` wait. One change: the plant
@@ -176,9 +176,6 @@ fn hal_side(cfg: &CellConfig, domain: &str, ticks: usize) -> Result<(HalRecord, 
                 break;
             }
             spins += 1;
-            if spins == 1 {
-                feedback.prepare();
-            }
             if !spins.is_multiple_of(16) {
                 rt::backoff(spins);
                 continue;
@@ -199,6 +196,9 @@ fn hal_side(cfg: &CellConfig, domain: &str, ticks: usize) -> Result<(HalRecord, 
         drain_requests(&mut hal);
         hal.step();
         let stepped = rt::now_ns();
+        // Where the HAL loans its next sample: after its plant step, which
+        // here comes after the answer.
+        feedback.prepare();
         // A republished sample carries a later stamp: the round trip starts there.
         out.push((k, sent.max(t_pub), t_seen, stepped - t_seen));
     }

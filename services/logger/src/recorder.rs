@@ -16,12 +16,14 @@
 //! bytes (telemetry is about 7.7 MB/s); beyond it the receiver drops samples,
 //! which the writer then sees as tick gaps and reports as lost.
 //!
-//! Crash safety: the writer buffers a whole chunk in memory (the mcap crate's
-//! `disable_seeking` mode) and writes it out in one piece, then flushes the
-//! file (`direct::RecordingFile`, around the page cache), at most every
-//! `CHUNK_BYTES` of payload or `FLUSH_EVERY`. A killed logger therefore leaves
-//! complete chunks followed by at most one partial record and a block of
-//! zeros, which MCAP readers read up to the last complete chunk.
+//! Crash safety: the mcap crate streams each chunk into the file's buffer
+//! (`direct::RecordingFile`, around the page cache), which holds a whole chunk,
+//! and fills in the chunk's header when it closes; the file is flushed right
+//! after, every `CHUNK_BYTES` of payload or `FLUSH_EVERY`. A killed logger
+//! therefore leaves complete chunks followed by at most one partial record and
+//! a block of zeros, which MCAP readers read up to the last complete chunk.
+//! Each message is copied once on the writer's side, from the batch into that
+//! buffer (the crate's own chunk buffer, `disable_seeking`, was a second copy).
 
 use crate::ctypes::{read_uint, CtypesSchema, ENCODING};
 use crate::direct::RecordingFile;
@@ -408,10 +410,13 @@ fn open_writer(path: &Path, compression: ChunkCompression) -> Result<Writer<Reco
             _ => 0,
         })
         .compression_threads(0)
-        // Chunks are closed by `write()` below (size or age), buffered in memory
-        // and written whole: see the module comment on crash safety.
+        // Chunks are closed by `write()` below (size or age) and streamed into
+        // the file's buffer: see the module comment on crash safety.
         .chunk_size(None)
-        .disable_seeking(true)
+        .disable_seeking(false)
+        // Each chunk keeps its CRC; the one over the whole data section would
+        // be a second pass over every byte (0 = not computed, as MCAP allows).
+        .calculate_data_section_crc(false)
         .library(format!("cell-logger {}", env!("CARGO_PKG_VERSION")))
         .create(file)
         .with_context(|| format!("starting MCAP file {}", path.display()))
@@ -547,6 +552,14 @@ fn write(
                     c.messages += 1;
                     c.bytes += data.len() as u64;
                     pending += data.len();
+                    if pending >= CHUNK_BYTES {
+                        // Per message, so a chunk stays within the file's buffer
+                        // even when a burst (a job's reference) arrives at once.
+                        w.flush()
+                            .with_context(|| format!("writing {}", opts.out.display()))?;
+                        pending = 0;
+                        last_flush = Instant::now();
+                    }
                 }
                 batch.clear();
                 // Full: enough spares already, this one is freed.
@@ -555,7 +568,7 @@ fn write(
             None => {}
         }
         if let Some(w) = writer.as_mut() {
-            if pending >= CHUNK_BYTES || (pending > 0 && last_flush.elapsed() >= FLUSH_EVERY) {
+            if pending > 0 && last_flush.elapsed() >= FLUSH_EVERY {
                 w.flush()
                     .with_context(|| format!("writing {}", opts.out.display()))?;
                 pending = 0;
