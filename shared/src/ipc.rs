@@ -11,10 +11,7 @@ use iceoryx2::config::Config;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
-use iceoryx2::sample_mut_uninit::SampleMutUninit;
-use std::cell::Cell;
 use std::fmt::Debug;
-use std::mem::MaybeUninit;
 
 pub type Pub<T> = Publisher<ipc::Service, T, ()>;
 pub type Sub<T> = Subscriber<ipc::Service, T, ()>;
@@ -164,47 +161,6 @@ pub fn publisher<T: Payload + Debug + ZeroCopySend>(
             channel: spec.name.into(),
             detail: format!("{e:?}"),
         })
-}
-
-/// A loop's publisher with its next sample loaned ahead of time.
-///
-/// A loan reclaims the chunks the subscribers returned and allocates one: about
-/// half of what a publish costs. `prepare` does it while the loop waits for its
-/// peer anyway, so `send`, on the hand-off's critical path, only writes and
-/// delivers. One sample stays loaned between ticks, within `max_loaned_samples`.
-pub struct Outbox<T: Payload + Debug + ZeroCopySend> {
-    port: Pub<T>,
-    spare: Cell<Option<SampleMutUninit<ipc::Service, MaybeUninit<T>, ()>>>,
-}
-
-impl<T: Payload + Debug + ZeroCopySend> Outbox<T> {
-    pub fn new(port: Pub<T>) -> Self {
-        Self {
-            port,
-            spare: Cell::new(None),
-        }
-    }
-
-    /// Loans the next sample now, unless one is loaned already.
-    #[inline]
-    pub fn prepare(&self) {
-        let spare = self.spare.take().or_else(|| self.port.loan_uninit().ok());
-        self.spare.set(spare);
-    }
-
-    /// Publishes `value` in the loaned sample, or in a fresh one; false when
-    /// no sample could be loaned or delivered.
-    #[inline]
-    pub fn send(&self, value: T) -> bool {
-        let sample = match self.spare.take() {
-            Some(s) => s,
-            None => match self.port.loan_uninit() {
-                Ok(s) => s,
-                Err(_) => return false,
-            },
-        };
-        sample.write_payload(value).send().is_ok()
-    }
 }
 
 /// A subscriber; `buffer` below the channel's maximum makes a lighter port.
@@ -448,46 +404,4 @@ pub fn call(
     timeout: std::time::Duration,
 ) -> Result<Vec<u8>, CallError> {
     RpcClient::connect(node)?.call(bytes, timeout)
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use crate::channels::{HalFeedback, FEEDBACK};
-
-    fn private_node() -> CellNode {
-        let cfg = config(&format!("outbox{}", std::process::id())).unwrap();
-        NodeBuilder::new()
-            .config(&cfg)
-            .signal_handling_mode(SignalHandlingMode::Disabled)
-            .create::<ipc::Service>()
-            .unwrap()
-    }
-
-    fn sample(tick: u64) -> HalFeedback {
-        HalFeedback {
-            tick,
-            ..Default::default()
-        }
-    }
-
-    #[test]
-    fn outbox_sends_in_the_loaned_sample_and_without_one() {
-        let node = private_node();
-        let out = Outbox::new(publisher(&node, &FEEDBACK).unwrap());
-        let sub = subscriber(&node, &FEEDBACK, None).unwrap();
-        out.prepare();
-        out.prepare();
-        // Two prepares hold one loan: the port has room for exactly one more.
-        let extra = out.port.loan_uninit().expect("a second loan");
-        assert!(out.port.loan_uninit().is_err(), "prepare loaned twice");
-        drop(extra);
-        assert!(out.send(sample(1)));
-        assert!(
-            out.send(sample(2)),
-            "a send with nothing loaned loans itself"
-        );
-        let got: Vec<u64> = std::iter::from_fn(|| sub.receive().unwrap().map(|s| s.tick)).collect();
-        assert_eq!(got, [1, 2]);
-    }
 }

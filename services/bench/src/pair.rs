@@ -7,17 +7,15 @@
 //!
 //! - HAL side (this process): the real `cell_hal::hal::Hal` tick logic and
 //!   `Plant`, the cell's `FEEDBACK`/`COMMAND`/`HAL_REQUEST` channels opened
-//!   with `cell_shared::ipc`, the next sample loaned after the plant step
-//!   (`ipc::Outbox`) and the answer handed back after the next sample is out,
-//!   the lockstep wait (the answer first; requests, clock and republish every
-//!   16 polls), republish and `rt::backoff` wait. One change: the plant
+//!   with `cell_shared::ipc`, the lockstep wait (the answer first; requests,
+//!   clock and republish every 16 polls), republish and `rt::backoff` wait. One change: the plant
 //!   step runs after the answer arrived instead of while waiting, and is timed
 //!   on its own, so the round trip is visible.
 //! - controller side (child): the real `Cycle` on the default job, the cell's
 //!   `FEEDBACK`/`COMMAND`/`REFERENCE`/`CONTROLLER_REQUEST` channels, the
-//!   controller loop's lockstep receive (first sample, held until the answer
-//!   is out), the answer sent before the tick's record (`Cycle::answer`, then
-//!   `Cycle::record`), the next answer loaned while waiting, request poll and
+//!   controller loop's lockstep receive (first sample), the answer sent
+//!   before the tick's record (`Cycle::answer`, then `Cycle::record`), request
+//!   poll and
 //!   reference fill after the answer, and `rt::backoff` wait. The reference blocks come from memory (the supervisor is not part
 //!   of the hand-off); the empty reference channel is still polled.
 //!
@@ -36,7 +34,7 @@ use cell_shared::channels::{
     REF_BLOCK,
 };
 use cell_shared::config::{CellConfig, ClockMode, Law};
-use cell_shared::ipc::{self, Outbox, Sub};
+use cell_shared::ipc::{self, Pub, Sub};
 use cell_shared::rt;
 use std::io::Write;
 use std::path::Path;
@@ -58,6 +56,13 @@ pub struct PairRun {
     /// The plant step the real HAL overlaps with the controller's turn.
     pub plant_step: Vec<u64>,
     pub wall_s: f64,
+}
+
+#[inline]
+fn send<T: Copy + std::fmt::Debug + iceoryx2::prelude::ZeroCopySend>(p: &Pub<T>, v: T) {
+    if let Ok(s) = p.loan_uninit() {
+        let _ = s.write_payload(v).send();
+    }
 }
 
 /// Runs `ticks` lockstep ticks (after `warmup`) of the pair.
@@ -134,7 +139,7 @@ type HalRecord = Vec<(u64, u64, u64, u64)>;
 
 fn hal_side(cfg: &CellConfig, domain: &str, ticks: usize) -> Result<(HalRecord, f64)> {
     let node = crate::raw::node(domain, "bench-pair-hal")?;
-    let feedback: Outbox<HalFeedback> = Outbox::new(ipc::publisher(&node, &channels::FEEDBACK)?);
+    let feedback: Pub<HalFeedback> = ipc::publisher(&node, &channels::FEEDBACK)?;
     let commands: Sub<CurrentCommand> = ipc::subscriber(&node, &channels::COMMAND, None)?;
     let requests: Sub<HalRequest> = ipc::subscriber(&node, &channels::HAL_REQUEST, None)?;
     let plant = Plant::new(cfg).map_err(|e| anyhow!("building the plant: {e}"))?;
@@ -155,24 +160,16 @@ fn hal_side(cfg: &CellConfig, domain: &str, ticks: usize) -> Result<(HalRecord, 
             hal.on_request(&r);
         }
     };
-    let mut answer = None;
     for _ in 0..ticks {
         hal.latch();
         let k = hal.tick();
         let t_pub = rt::now_ns();
         let mut fb = hal.feedback(t_pub);
-        feedback.send(fb);
-        drop(answer.take());
+        send(&feedback, fb);
         let mut sent = t_pub;
         let mut spins = 0u32;
         loop {
-            let take = || {
-                let s = commands.receive().ok().flatten()?;
-                let c = *s;
-                answer = Some(s);
-                Some(c)
-            };
-            if hal.take_answer(k, take) {
+            if hal.take_answer(k, || commands.receive().ok().flatten().map(|c| *c)) {
                 break;
             }
             spins += 1;
@@ -184,7 +181,7 @@ fn hal_side(cfg: &CellConfig, domain: &str, ticks: usize) -> Result<(HalRecord, 
             let now = rt::now_ns();
             if now - sent > REPUBLISH_NS {
                 fb.wall_ns = now;
-                feedback.send(fb);
+                send(&feedback, fb);
                 sent = now;
             }
             if now - t_pub > 10_000_000_000 {
@@ -196,19 +193,19 @@ fn hal_side(cfg: &CellConfig, domain: &str, ticks: usize) -> Result<(HalRecord, 
         drain_requests(&mut hal);
         hal.step();
         let stepped = rt::now_ns();
-        // Where the HAL loans its next sample: after its plant step, which
-        // here comes after the answer.
-        feedback.prepare();
         // A republished sample carries a later stamp: the round trip starts there.
         out.push((k, sent.max(t_pub), t_seen, stepped - t_seen));
     }
     let wall = t_start.elapsed().as_secs_f64();
     for _ in 0..5 {
-        feedback.send(HalFeedback {
-            fault: STOP,
-            tick: u64::MAX,
-            ..Default::default()
-        });
+        send(
+            &feedback,
+            HalFeedback {
+                fault: STOP,
+                tick: u64::MAX,
+                ..Default::default()
+            },
+        );
         std::thread::sleep(Duration::from_millis(5));
     }
     Ok((out, wall))
@@ -219,7 +216,7 @@ pub fn controller_side(domain: &str, config: &Path, out: &Path) -> Result<()> {
     let cfg = CellConfig::load(config)?;
     let node = crate::raw::node(domain, "bench-pair-ctl")?;
     let feedback: Sub<HalFeedback> = ipc::subscriber(&node, &channels::FEEDBACK, None)?;
-    let command: Outbox<CurrentCommand> = Outbox::new(ipc::publisher(&node, &channels::COMMAND)?);
+    let command: Pub<CurrentCommand> = ipc::publisher(&node, &channels::COMMAND)?;
     let reference: Sub<ReferenceBlock> = ipc::subscriber(&node, &channels::REFERENCE, None)?;
     let requests: Sub<ControllerRequest> =
         ipc::subscriber(&node, &channels::CONTROLLER_REQUEST, None)?;
@@ -250,17 +247,11 @@ pub fn controller_side(domain: &str, config: &Path, out: &Path) -> Result<()> {
     fill(&mut cycle, &mut next_block);
     loop {
         let mut newest = None;
-        // As the controller in lockstep: act on the first sample, hand it back
-        // once the answer is out.
-        let mut held = None;
+        // As the controller in lockstep: act on the first sample.
         if let Ok(Some(s)) = feedback.receive() {
             newest = Some(*s);
-            held = Some(s);
         }
         let Some(fb) = newest else {
-            if spins == 0 {
-                command.prepare();
-            }
             spins += 1;
             rt::backoff(spins);
             if spins.is_multiple_of(1024) && last_fb.elapsed() > Duration::from_secs(20) {
@@ -272,8 +263,7 @@ pub fn controller_side(domain: &str, config: &Path, out: &Path) -> Result<()> {
             break;
         }
         if last_tick == Some(fb.tick) {
-            command.send(last_command);
-            drop(held);
+            send(&command, last_command);
             continue;
         }
         spins = 0;
@@ -281,8 +271,7 @@ pub fn controller_side(domain: &str, config: &Path, out: &Path) -> Result<()> {
         last_fb = Instant::now();
         last_tick = Some(fb.tick);
         let c = cycle.answer(&fb);
-        command.send(c);
-        drop(held);
+        send(&command, c);
         last_command = c;
         let t_tx = rt::now_ns();
         std::hint::black_box(cycle.record());

@@ -14,7 +14,7 @@ use cell_shared::channels::{
     ReferenceBlock, TelemetryBlock, TelemetrySample, TELEMETRY_BLOCK,
 };
 use cell_shared::config::{CellConfig, Law};
-use cell_shared::ipc::{self, Outbox, Pub, Sub};
+use cell_shared::ipc::{self, Pub, Sub};
 use cell_shared::rt::{self, LoopTimer, Shutdown};
 use clap::Parser;
 use std::path::PathBuf;
@@ -55,7 +55,7 @@ struct Args {
 
 struct Ports {
     feedback: Sub<HalFeedback>,
-    command: Outbox<CurrentCommand>,
+    command: Pub<CurrentCommand>,
     reference: Sub<ReferenceBlock>,
     requests: Sub<ControllerRequest>,
 }
@@ -74,7 +74,7 @@ fn run(args: Args) -> Result<()> {
     let node = ipc::node("cell-controller", false)?;
     let ports = Ports {
         feedback: ipc::subscriber(&node, &channels::FEEDBACK, None)?,
-        command: Outbox::new(ipc::publisher(&node, &channels::COMMAND)?),
+        command: ipc::publisher(&node, &channels::COMMAND)?,
         reference: ipc::subscriber(&node, &channels::REFERENCE, None)?,
         requests: ipc::subscriber(&node, &channels::CONTROLLER_REQUEST, None)?,
     };
@@ -164,7 +164,9 @@ fn transport<R>(count: &mut u64, f: impl FnOnce() -> R) -> R {
 
 #[inline]
 fn send_command(ports: &Ports, c: CurrentCommand) {
-    ports.command.send(c);
+    if let Ok(s) = ports.command.loan_uninit() {
+        let _ = s.write_payload(c).send();
+    }
 }
 
 impl Loop<'_> {
@@ -184,16 +186,12 @@ impl Loop<'_> {
         // --- hot path start: one iteration per HAL sample; no allocation, lock, log or blocking call ---
         while !stop.requested() {
             let mut newest = None;
-            // The newest sample stays loaned until the answer is out: handing
-            // it back is not on the hand-off's critical path.
-            let mut held = None;
             let ports = self.ports;
             let lockstep = self.clock == channels::clock::LOCKSTEP;
             while let Ok(Some(s)) =
                 transport(&mut self.transport_allocs, || ports.feedback.receive())
             {
                 newest = Some(*s);
-                held = Some(s);
                 if lockstep {
                     // The HAL sends one sample and waits for its answer: act on
                     // it now (a queued republish is answered as a duplicate
@@ -207,11 +205,6 @@ impl Loop<'_> {
                 // status only every CHECK_EVERY polls (lockstep hand-off).
                 let paced =
                     self.clock == channels::clock::REALTIME && self.state == ctl_state::RUNNING;
-                if spins == 0 {
-                    // Waiting anyway: loan the next answer now, not after the
-                    // sample (a no-op while one is loaned).
-                    transport(&mut self.transport_allocs, || ports.command.prepare());
-                }
                 if !paced {
                     spins += 1;
                     rt::backoff(spins);
@@ -242,10 +235,7 @@ impl Loop<'_> {
                 // The HAL sent this sample again (lockstep start-up): answer it
                 // again, compute nothing, consume no reference.
                 let c = self.last_command;
-                transport(&mut self.transport_allocs, || {
-                    send_command(ports, c);
-                    drop(held);
-                });
+                transport(&mut self.transport_allocs, || send_command(ports, c));
                 continue;
             }
             spins = 0;
@@ -288,10 +278,7 @@ impl Loop<'_> {
             }
 
             let command = cycle.answer(&fb);
-            transport(&mut self.transport_allocs, || {
-                send_command(ports, command);
-                drop(held);
-            });
+            transport(&mut self.transport_allocs, || send_command(ports, command));
             self.last_command = command;
             // Compute time is receive to answer sent: what the HAL waits for.
             let end = rt::now_ns();

@@ -9,7 +9,7 @@ use cell_hal::plant::Plant;
 use cell_shared::channels::CurrentCommand;
 use cell_shared::channels::{self, HalFeedback, HalRequest, HalStatus};
 use cell_shared::config::{CellConfig, ClockMode};
-use cell_shared::ipc::{self, Outbox, Sub};
+use cell_shared::ipc::{self, Pub, Sub};
 use cell_shared::rt::{self, LoopTimer, Shutdown};
 use clap::Parser;
 use std::path::PathBuf;
@@ -47,7 +47,7 @@ struct Args {
 }
 
 struct Ports {
-    feedback: Outbox<channels::HalFeedback>,
+    feedback: Pub<channels::HalFeedback>,
     commands: Sub<CurrentCommand>,
     requests: Sub<HalRequest>,
 }
@@ -70,7 +70,7 @@ fn run(args: Args) -> Result<()> {
 
     let node = ipc::node("cell-hal", false)?;
     let ports = Ports {
-        feedback: Outbox::new(ipc::publisher(&node, &channels::FEEDBACK)?),
+        feedback: ipc::publisher(&node, &channels::FEEDBACK)?,
         commands: ipc::subscriber(&node, &channels::COMMAND, None)?,
         requests: ipc::subscriber(&node, &channels::HAL_REQUEST, None)?,
     };
@@ -184,7 +184,9 @@ fn publish(hal: &Hal, ports: &Ports) -> HalFeedback {
 
 #[inline]
 fn send(fb: &HalFeedback, ports: &Ports) {
-    ports.feedback.send(*fb);
+    if let Ok(s) = ports.feedback.loan_uninit() {
+        let _ = s.write_payload(*fb).send();
+    }
 }
 
 fn run_realtime(
@@ -212,8 +214,6 @@ fn run_realtime(
         }
         hal.step();
         let end = rt::now_ns();
-        // The next sample's loan, before the sleep to the next deadline.
-        ports.feedback.prepare();
         let since = if last_start == 0 {
             0.0
         } else {
@@ -242,15 +242,11 @@ fn run_lockstep(
     let mut timer = LoopTimer::default();
     let mut orphaned = false;
     let mut last_start = 0u64;
-    let mut answer = None;
     while !stop.requested() {
         let start = rt::now_ns();
         hal.latch();
         let k = hal.tick();
         let mut fb = publish(hal, ports);
-        // The answer that led here stays loaned until the next sample is out:
-        // handing it back is not on the hand-off's critical path.
-        drop(answer.take());
         hal.step();
         let stepped = rt::now_ns();
         let mut sent = stepped;
@@ -260,21 +256,11 @@ fn run_lockstep(
         loop {
             // The answer first, and nothing else before acting on it: this is
             // the hand-off's critical path (see README "Performance").
-            let take = || {
-                let s = ports.commands.receive().ok().flatten()?;
-                let c = *s;
-                answer = Some(s);
-                Some(c)
-            };
-            if hal.take_answer(k, take) {
+            if hal.take_answer(k, || ports.commands.receive().ok().flatten().map(|c| *c)) {
                 orphaned = false;
                 break;
             }
             spins += 1;
-            if spins == 1 {
-                // Waiting anyway: loan the next sample now, not after the answer.
-                ports.feedback.prepare();
-            }
             if !spins.is_multiple_of(CHECK_EVERY) {
                 rt::backoff(spins);
                 continue;
