@@ -63,10 +63,7 @@ pub struct Output {
 /// What `answer` computed that the tick's telemetry still needs.
 #[derive(Clone, Copy, Default)]
 struct Worked {
-    tick: u64,
-    time_ns: u64,
-    current_a: [f64; 3],
-    drives_on: bool,
+    fb: HalFeedback,
     q: Vector3<f64>,
     r: ReferenceSample,
     out: LawOutput,
@@ -281,10 +278,7 @@ impl Cycle {
         };
         self.last_iq = iq;
         self.worked = Worked {
-            tick: fb.tick,
-            time_ns: fb.time_ns,
-            current_a: fb.current_a,
-            drives_on,
+            fb: *fb,
             q,
             r,
             out,
@@ -306,10 +300,7 @@ impl Cycle {
     /// reference. Call it before anything changes the reference ring.
     pub fn record(&mut self) -> (TelemetrySample, bool) {
         let Worked {
-            tick,
-            time_ns,
-            current_a,
-            drives_on,
+            fb,
             q,
             r,
             out,
@@ -325,7 +316,7 @@ impl Cycle {
         if out.frame_held {
             flags |= tm_flags::FRAME_HELD;
         }
-        if !drives_on {
+        if fb.drives_enabled == 0 {
             flags |= tm_flags::DRIVES_OFF;
         }
         let x = [out.x_m.x, out.x_m.y, out.x_m.z];
@@ -340,8 +331,8 @@ impl Cycle {
         let contour_error_m = contour.unwrap_or_else(|| dist(&x, &r.x_m));
 
         let telemetry = TelemetrySample {
-            tick,
-            time_ns,
+            tick: fb.tick,
+            time_ns: fb.time_ns,
             job_id: self.job_id,
             ref_index: r.index,
             law: self.law().code(),
@@ -354,7 +345,7 @@ impl Cycle {
             dq_ref_rad_s: r.dq_rad_s,
             iq_a: iq,
             ijc_a: ijc,
-            iq_meas_a: current_a,
+            iq_meas_a: fb.current_a,
             idis_hat_a: v3(&out.idis_hat_a),
             cc_term_a: v3(&out.cc_term_a),
             cc_bound_a: v3(&out.cc_bound_a),

@@ -422,6 +422,20 @@ fn open_writer(path: &Path, compression: ChunkCompression) -> Result<Writer<Reco
         .with_context(|| format!("starting MCAP file {}", path.display()))
 }
 
+/// Closes the open chunk and flushes the file (see the module comment).
+fn close_chunk(
+    w: &mut Writer<RecordingFile>,
+    out: &Path,
+    pending: &mut usize,
+    last_flush: &mut Instant,
+) -> Result<()> {
+    w.flush()
+        .with_context(|| format!("writing {}", out.display()))?;
+    *pending = 0;
+    *last_flush = Instant::now();
+    Ok(())
+}
+
 fn add_channel(w: &mut Writer<RecordingFile>, info: &ChannelInfo) -> Result<u16> {
     let schema = CtypesSchema::of(info).to_json();
     let schema_id = w.add_schema(info.type_name, ENCODING, schema.as_bytes())?;
@@ -555,10 +569,7 @@ fn write(
                     if pending >= CHUNK_BYTES {
                         // Per message, so a chunk stays within the file's buffer
                         // even when a burst (a job's reference) arrives at once.
-                        w.flush()
-                            .with_context(|| format!("writing {}", opts.out.display()))?;
-                        pending = 0;
-                        last_flush = Instant::now();
+                        close_chunk(w, &opts.out, &mut pending, &mut last_flush)?;
                     }
                 }
                 batch.clear();
@@ -569,10 +580,7 @@ fn write(
         }
         if let Some(w) = writer.as_mut() {
             if pending > 0 && last_flush.elapsed() >= FLUSH_EVERY {
-                w.flush()
-                    .with_context(|| format!("writing {}", opts.out.display()))?;
-                pending = 0;
-                last_flush = Instant::now();
+                close_chunk(w, &opts.out, &mut pending, &mut last_flush)?;
             }
         }
         if let Some(s) = started {
