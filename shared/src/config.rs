@@ -601,7 +601,7 @@ mod tests {
         for (from, to, key) in [
             ("plate_kg = 0.008", "plate_kg = -0.008", "masses.plate_kg"),
             ("tick_hz = 20000.0", "tick_hz = 0.0", "cell.tick_hz"),
-            ("substeps = 2", "substeps = 0", "plant.substeps"),
+            ("substeps = 1", "substeps = 0", "plant.substeps"),
         ] {
             assert!(shipped().contains(from), "{from}");
             let e =

@@ -255,7 +255,7 @@ mod tests {
     use std::path::Path;
 
     /// Closed loop, the default job: what the encoders report with the
-    /// shipped `plant.substeps` against eight times as many. Open loop the
+    /// shipped `plant.substeps` against 16. Open loop the
     /// question has no good answer (friction's stick and slip moments shift by
     /// up to a substep and the arms drift apart); in closed loop the
     /// controller sees the difference, so it is measured there, in counts.
@@ -267,7 +267,7 @@ mod tests {
         )
         .unwrap();
         let mut fine = cfg.clone();
-        fine.plant.substeps = cfg.plant.substeps * 8;
+        fine.plant.substeps = 16;
         for law in [Law::Ijc, Law::Cc] {
             let a = Scenario::record(&cfg, law).unwrap();
             let b = Scenario::record(&fine, law).unwrap();

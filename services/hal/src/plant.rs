@@ -726,17 +726,19 @@ mod tests {
         let dt = cfg.period_s();
         let mut plant = Plant::new(&cfg).unwrap();
         plant.set_enabled(true);
-        let mut ticks = 0;
+        let (mut ticks, mut speed_rad_s) = (0, 0.0f64);
         while plant.fault() == fault::NONE && ticks < 20_000 {
+            speed_rad_s = speed_rad_s.max(plant.dtheta_rad_s()[0].abs());
             plant.step([-0.3, 0.0, 0.0], dt);
             ticks += 1;
         }
         assert_eq!(plant.fault(), fault::JOINT_LIMIT, "{:?}", plant.theta_rad());
         // Braked at the last pose inside the range, within a substep of the limit.
         let t0 = plant.theta_rad()[0];
+        let substep_rad = speed_rad_s * dt / cfg.plant.substeps as f64;
         assert!(
-            t0 >= cfg.geometry.theta_min_rad && t0 < cfg.geometry.theta_min_rad + 1e-3,
-            "{t0}"
+            t0 >= cfg.geometry.theta_min_rad && t0 < cfg.geometry.theta_min_rad + substep_rad,
+            "{t0}, a substep {substep_rad} rad"
         );
         assert!(!plant.enabled() && plant.dtheta_rad_s() == [0.0; 3]);
         // Braked while the operator looks: the current dies away.
