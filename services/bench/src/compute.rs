@@ -192,14 +192,30 @@ impl<'a> Replay<'a> {
 
     /// `n` steps, each timed on CLOCK_MONOTONIC [ns] (includes one clock read).
     pub fn timed(&mut self, n: usize) -> Vec<u64> {
+        self.timed_part(n, false)
+    }
+
+    /// `n` steps, each one's `Cycle::answer` alone timed [ns]: what a lockstep
+    /// tick waits for (the loop sends, then records).
+    pub fn timed_answer(&mut self, n: usize) -> Vec<u64> {
+        self.timed_part(n, true)
+    }
+
+    fn timed_part(&mut self, n: usize, answer_only: bool) -> Vec<u64> {
         let mut out = Vec::with_capacity(n);
         while out.len() < n {
             let m = self.ready().min(n - out.len());
             for _ in 0..m {
                 let f = &self.sc.feedback[self.pos];
                 let t0 = rt::now_ns();
-                black_box(self.cycle.step(black_box(f)));
-                out.push(rt::now_ns() - t0);
+                if answer_only {
+                    black_box(self.cycle.answer(black_box(f)));
+                    out.push(rt::now_ns() - t0);
+                    black_box(self.cycle.record());
+                } else {
+                    black_box(self.cycle.step(black_box(f)));
+                    out.push(rt::now_ns() - t0);
+                }
                 self.pos += 1;
             }
         }

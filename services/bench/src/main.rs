@@ -383,9 +383,12 @@ fn fig_compute(ctx: &Ctx, samples: Option<usize>) -> Result<Value> {
             d += dt;
         }
         let mean_batch = d.as_nanos() as f64 / steps as f64;
+        let mut rp3 = Replay::new(&sc);
+        let _ = rp3.timed_answer(5_000);
+        let answer = Summary::of_u64(&rp3.timed_answer(n));
         out.insert(
             law.name().into(),
-            json!({"per_step": t.json(), "mean_batched_ns": round1(mean_batch), "job_ticks": sc.feedback.len()}),
+            json!({"per_step": t.json(), "per_answer": answer.json(), "mean_batched_ns": round1(mean_batch), "job_ticks": sc.feedback.len()}),
         );
         if law == Law::Ijc {
             let e = Summary::of_u64(&compute::timed_empty(&sc, n));
@@ -1276,6 +1279,17 @@ fn print_table(all: &Value) {
         xr(&json!(ratio(
             f(&c["cc"]["per_step"]["mean_ns"]),
             f(&c["ijc"]["per_step"]["mean_ns"])
+        ))),
+        "",
+        "",
+    );
+    row(
+        "  answer alone median (what lockstep waits for)",
+        us(f(&c["cc"]["per_answer"]["median_ns"])),
+        us(f(&c["ijc"]["per_answer"]["median_ns"])),
+        xr(&json!(ratio(
+            f(&c["cc"]["per_answer"]["median_ns"]),
+            f(&c["ijc"]["per_answer"]["median_ns"])
         ))),
         "",
         "",

@@ -10,7 +10,7 @@
 //! reference, re-synchronised to the measured position whenever the drives are
 //! off, so that enabling them never makes the robot jump.
 
-use crate::law::{Active, JointRef, Law, LawOutput, LawParams, TaskRef};
+use crate::law::{Active, JointRef, Law, LawParams, TaskRef};
 use crate::reference::RefRing;
 use cell_shared::channels::{
     cmd_flags, ref_flags, segment, tm_flags, CurrentCommand, HalFeedback, ReferenceSample,
@@ -66,9 +66,9 @@ struct Worked {
     fb: HalFeedback,
     q: Vector3<f64>,
     r: ReferenceSample,
-    out: LawOutput,
+    /// The command went to the drives (they are on, no plant reset).
+    powered: bool,
     iq: [f64; 3],
-    ijc: [f64; 3],
     flags: u32,
     underrun: bool,
 }
@@ -190,8 +190,8 @@ impl Cycle {
     }
 
     /// The command for the HAL sample `fb`. What only the telemetry needs (the
-    /// contour error above all) is left to `record`, so that a loop can send
-    /// the command first: the HAL waits for it.
+    /// contour error, and under IJC the kinematics and CC terms) is left to
+    /// `record`, so that a loop can send the command first: the HAL waits for it.
     pub fn answer(&mut self, fb: &HalFeedback) -> CurrentCommand {
         if self.switch_pending {
             self.switch_pending = false;
@@ -268,22 +268,17 @@ impl Cycle {
             v_m_s: r.v_m_s.into(),
             a_m_s2: r.a_m_s2.into(),
         };
-        let out = self.law.step(&q, &joint, &task, self.active);
+        let law_iq = self.law.command(&q, &joint, &task, self.active);
         // On the reset tick the plant is about to jump to the home pose: no current.
         let powered = drives_on && cmd_flags_out & cmd_flags::RESET_PLANT == 0;
-        let (iq, ijc) = if powered {
-            (v3(&out.iq_a), v3(&out.ijc_a))
-        } else {
-            ([0.0; 3], [0.0; 3])
-        };
+        let iq = if powered { v3(&law_iq) } else { [0.0; 3] };
         self.last_iq = iq;
         self.worked = Worked {
             fb: *fb,
             q,
             r,
-            out,
+            powered,
             iq,
-            ijc,
             flags,
             underrun,
         };
@@ -297,18 +292,20 @@ impl Cycle {
     }
 
     /// The telemetry of the last `answer`'s tick, and whether it ran dry of
-    /// reference. Call it before anything changes the reference ring.
+    /// reference. Call it once per `answer`, before anything changes the
+    /// reference ring.
     pub fn record(&mut self) -> (TelemetrySample, bool) {
         let Worked {
             fb,
             q,
             r,
-            out,
+            powered,
             iq,
-            ijc,
             mut flags,
             underrun,
         } = self.worked;
+        let out = self.law.complete();
+        let ijc = if powered { v3(&out.ijc_a) } else { [0.0; 3] };
         let on_contour = r.flags & ref_flags::CONTOUR != 0;
         if on_contour {
             flags |= tm_flags::CONTOUR;

@@ -426,6 +426,22 @@ pub struct Law {
     started: bool,
     nonfinite_ticks: u64,
     kinematics_failures: u64,
+    /// What the last `command` left for `complete`.
+    pending: Pending,
+}
+
+/// The output of a commanded tick, or what is still needed to work it out.
+#[derive(Clone, Copy, Debug)]
+enum Pending {
+    None,
+    Done(LawOutput),
+    /// IJC commanded; kinematics and CC terms are still to do.
+    Telemetry {
+        q_rad: Vector3<f64>,
+        obs: Observers,
+        task: TaskRef,
+        ijc: Vector3<f64>,
+    },
 }
 
 impl Law {
@@ -442,6 +458,7 @@ impl Law {
             started: false,
             nonfinite_ticks: 0,
             kinematics_failures: 0,
+            pending: Pending::None,
         }
     }
 
@@ -451,6 +468,8 @@ impl Law {
     /// non-finite `q_rad` leaves the law unstarted: the first finite
     /// [`Law::step`] then starts it at its measurement. Counters are kept.
     pub fn reset(&mut self, q_rad: &Vector3<f64>) {
+        // The last tick's frame update happens before the frame is forgotten.
+        self.complete();
         self.iq_prev_a = Vector3::zeros();
         self.frame = None;
         if finite(q_rad) {
@@ -508,7 +527,8 @@ impl Law {
         self.kinematics_failures
     }
 
-    /// One control cycle. `q_rad`: measured rotor-side joint angles (N * encoder angle).
+    /// One control cycle, `command` then `complete`. `q_rad`: measured
+    /// rotor-side joint angles (N * encoder angle).
     pub fn step(
         &mut self,
         q_rad: &Vector3<f64>,
@@ -516,15 +536,82 @@ impl Law {
         task: &TaskRef,
         active: Active,
     ) -> LawOutput {
+        self.command(q_rad, joint, task, active);
+        self.complete()
+    }
+
+    /// The command of one control cycle [A]. Under IJC the kinematics and the
+    /// CC terms, which only the telemetry needs then, are left to `complete`,
+    /// so that a loop can send the command first; under CC they are part of
+    /// the command. Either way `complete` gives the whole tick's output.
+    pub fn command(
+        &mut self,
+        q_rad: &Vector3<f64>,
+        joint: &JointRef,
+        task: &TaskRef,
+        active: Active,
+    ) -> Vector3<f64> {
+        // A tick that was never completed still owes its frame update.
+        self.complete();
+        let out = match self.observe(q_rad, joint, task) {
+            None => self.hold(),
+            Some((obs, ijc)) if active == Active::Ijc => {
+                self.iq_prev_a = ijc;
+                self.pending = Pending::Telemetry {
+                    q_rad: *q_rad,
+                    obs,
+                    task: *task,
+                    ijc,
+                };
+                return ijc;
+            }
+            Some((obs, ijc)) => {
+                let out = self.finish(q_rad, &obs, task, ijc, active);
+                if finite(&out.iq_a) {
+                    self.iq_prev_a = out.iq_a;
+                    out
+                } else {
+                    self.hold()
+                }
+            }
+        };
+        self.pending = Pending::Done(out);
+        out.iq_a
+    }
+
+    /// The whole output of the last `command`'s tick (working out what it
+    /// left for the telemetry). Called again, or before any `command`, it
+    /// gives the default output.
+    pub fn complete(&mut self) -> LawOutput {
+        match std::mem::replace(&mut self.pending, Pending::None) {
+            Pending::None => LawOutput::default(),
+            Pending::Done(out) => out,
+            Pending::Telemetry {
+                q_rad,
+                obs,
+                task,
+                ijc,
+            } => self.finish(&q_rad, &obs, &task, ijc, Active::Ijc),
+        }
+    }
+
+    /// Observers and IJC: what both laws need. `None`: something was
+    /// non-finite and the tick holds.
+    fn observe(
+        &mut self,
+        q_rad: &Vector3<f64>,
+        joint: &JointRef,
+        task: &TaskRef,
+    ) -> Option<(Observers, Vector3<f64>)> {
         if !finite(q_rad) {
-            return self.hold();
+            return None;
         }
         if !self.started {
             self.reset(q_rad);
         }
         let obs = self.obs.update(&self.coeffs, q_rad, &self.iq_prev_a);
         if !obs.is_finite() {
-            return self.hold();
+            return None;
         }
         // The observers run on the measurement alone, so they stay current even
         // when a reference is bad below.
@@ -536,14 +623,23 @@ impl Law {
             && finite(&task.v_m_s)
             && finite(&task.a_m_s2);
         if !refs_ok {
-            return self.hold();
+            return None;
         }
-        let c = self.coeffs;
-        let ijc = ijc_current(&c, q_rad, &obs, joint);
-        if !finite(&ijc) {
-            return self.hold();
-        }
+        let ijc = ijc_current(&self.coeffs, q_rad, &obs, joint);
+        finite(&ijc).then_some((obs, ijc))
+    }
 
+    /// Kinematics, frame and CC terms, then the output with `active`'s
+    /// command (the caller checks that it is finite).
+    fn finish(
+        &mut self,
+        q_rad: &Vector3<f64>,
+        obs: &Observers,
+        task: &TaskRef,
+        ijc: Vector3<f64>,
+        active: Active,
+    ) -> LawOutput {
+        let c = self.coeffs;
         // Kinematics every tick: x_m is telemetry under IJC too, and CC must be
         // ready the moment it is switched in.
         let theta = q_rad * c.inv_gear;
@@ -581,16 +677,11 @@ impl Law {
             _ => Contour::default(),
         };
 
-        let iq = match active {
-            Active::Ijc => ijc,
-            Active::Cc => ijc + contour.cc_term_a,
-        };
-        if !finite(&iq) {
-            return self.hold();
-        }
-        self.iq_prev_a = iq;
         LawOutput {
-            iq_a: iq,
+            iq_a: match active {
+                Active::Ijc => ijc,
+                Active::Cc => ijc + contour.cc_term_a,
+            },
             ijc_a: ijc,
             cc_term_a: contour.cc_term_a,
             cc_bound_a: contour.cc_bound_a,
@@ -1034,6 +1125,54 @@ mod tests {
             }
             plant.advance(&p, &oa.iq_a);
         }
+    }
+
+    /// `command` under IJC leaves kinematics, frame and CC terms to
+    /// `complete`; a law driven that way, with some `complete`s left out (the
+    /// next `command` catches up), stays exactly on the path of one driven by
+    /// `step`, through a switch to CC.
+    #[test]
+    fn command_then_complete_is_step_even_when_complete_is_skipped() {
+        let p = params();
+        let x0 = Vector3::new(0.001, 0.002, -0.056);
+        let q0 = rotor_at(&x0);
+        let d = Vector3::new(-0.03, 0.01, 0.02);
+        let mut a = Law::new(p, delta());
+        let mut b = Law::new(p, delta());
+        for law in [&mut a, &mut b] {
+            law.set_frame_policy(FramePolicy::Transport);
+            law.reset(&q0);
+        }
+        let mut plant = Plant::new(q0, d);
+        let joint = JointRef {
+            q_rad: q0 + Vector3::new(0.01, 0.0, -0.01),
+            ..JointRef::default()
+        };
+        let curved = curved_task(&x0, &Vector3::new(3e-6, -2e-6, 4e-6));
+        let straight = TaskRef {
+            v_m_s: Vector3::new(0.0, 0.03, 0.01),
+            ..curved
+        };
+        for k in 0..400 {
+            let task = if (k / 50) % 2 == 0 { curved } else { straight };
+            let active = if k < 300 { Active::Ijc } else { Active::Cc };
+            let oa = a.step(&plant.q, &joint, &task, active);
+            let iq = b.command(&plant.q, &joint, &task, active);
+            assert_eq!(iq, oa.iq_a, "tick {k}");
+            if k % 3 != 0 {
+                let ob = b.complete();
+                assert_eq!(
+                    (ob.iq_a, ob.ijc_a, ob.cc_term_a, ob.e_tnb_m, ob.x_m),
+                    (oa.iq_a, oa.ijc_a, oa.cc_term_a, oa.e_tnb_m, oa.x_m),
+                    "tick {k}"
+                );
+                assert_eq!(ob.frame_held, oa.frame_held, "tick {k}");
+            }
+            plant.advance(&p, &oa.iq_a);
+        }
+        assert_eq!(b.complete().iq_a, a.last_command_a());
+        assert_eq!(b.complete().iq_a, Vector3::zeros(), "completed only once");
+        assert!(a.frame.is_some() && a.frame == b.frame);
     }
 
     #[test]
