@@ -509,32 +509,53 @@ fn share_over(ticks: &[u64], ns: u64) -> f64 {
     }
 }
 
+/// How long a logger runs before the first job it is measured in: past its
+/// start-up, as a logger attached to a running cell is.
+const LOGGER_SETTLE: Duration = Duration::from_secs(1);
+
 /// The lockstep cell: speed with and without a logger, then the hand-off
 /// (telemetry tap), then the raw ping-pong right after the cell is gone.
 fn fig_lockstep(ctx: &Ctx) -> Result<(Value, Value)> {
-    let repeats = if ctx.quick { 1 } else { 5 };
+    // Rounds of: jobs without a logger; a logger attached (LOGGER_SETTLE
+    // before) for a block of jobs; the same with lz4; one job right after a
+    // fresh logger's attach, whose start-up (mapping the channels, first
+    // buffers) then lands in the job.
+    let (rounds, per_block) = if ctx.quick { (1, 1) } else { (3, 3) };
     let domain = ctx.domain("ls");
     say(&format!("lockstep: starting the cell in domain {domain}"));
     let mut c = Cell::start(&ctx.bins, &ctx.config_path, &domain, "--lockstep")?;
     let start_faults = c.start_faults.clone();
     let mcap = c.dir.join("bench.mcap");
     let lz4_mcap = c.dir.join("bench-lz4.mcap");
+    let fresh_mcap = c.dir.join("bench-fresh.mcap");
     let mut plain = Vec::new();
     let mut logged = Vec::new();
     let mut logged_lz4 = Vec::new();
+    let mut fresh = Vec::new();
     let mut logger_lines = String::new();
     if !ctx.quick {
         // Warm-up: the first job pays for page faults and cold caches.
         let _ = job_speed(&c, "warm-up job")?;
     }
-    for _ in 0..repeats {
-        plain.push(job_speed(&c, "default job, no logger")?);
+    let block = |c: &Cell, runs: &mut Vec<Value>, what: &str| -> Result<()> {
+        for _ in 0..per_block {
+            runs.push(job_speed(c, what)?);
+        }
+        Ok(())
+    };
+    for _ in 0..rounds {
+        block(&c, &mut plain, "default job, no logger")?;
         c.attach_logger(&mcap, &[])?;
-        logged.push(job_speed(&c, "default job, cell-logger attached")?);
+        std::thread::sleep(LOGGER_SETTLE);
+        block(&c, &mut logged, "default job, cell-logger attached")?;
         logger_lines = c.detach_logger();
         // What the default (no compression) saves, side by side.
         c.attach_logger(&lz4_mcap, &["--compression", "lz4"])?;
-        logged_lz4.push(job_speed(&c, "default job, cell-logger --compression lz4")?);
+        std::thread::sleep(LOGGER_SETTLE);
+        block(&c, &mut logged_lz4, "default job, cell-logger --compression lz4")?;
+        c.detach_logger();
+        c.attach_logger(&fresh_mcap, &[])?;
+        fresh.push(job_speed(&c, "default job, cell-logger just attached")?);
         c.detach_logger();
     }
     let file_bytes = |f: &Path| std::fs::metadata(f).map(|m| m.len()).unwrap_or(0);
@@ -635,7 +656,7 @@ fn fig_lockstep(ctx: &Ctx) -> Result<(Value, Value)> {
         median(&mut s)
     };
     let (sp, sl) = (speeds(&plain, "speed_x"), speeds(&logged, "speed_x"));
-    let sz = speeds(&logged_lz4, "speed_x");
+    let (sz, sf) = (speeds(&logged_lz4, "speed_x"), speeds(&fresh, "speed_x"));
     let (ep, el) = (
         speeds(&plain, "end_to_end_x"),
         speeds(&logged, "end_to_end_x"),
@@ -646,12 +667,16 @@ fn fig_lockstep(ctx: &Ctx) -> Result<(Value, Value)> {
         "logger_ratio": ratio(sl, sp),
         "speed_x_with_logger_lz4": sz,
         "logger_lz4_ratio": ratio(sz, sp),
+        "speed_x_with_fresh_logger": sf,
+        "fresh_logger_ratio": ratio(sf, sp),
+        "logger_settle_s": LOGGER_SETTLE.as_secs_f64(),
         "end_to_end_x_with_logger": el,
         "end_to_end_x_without_logger": ep,
         "with_telemetry_tap": tapped,
         "runs_without_logger": plain,
         "runs_with_logger": logged,
         "runs_with_logger_lz4": logged_lz4,
+        "runs_with_fresh_logger": fresh,
         "mcap_bytes": mcap_bytes,
         "lz4_mcap_bytes": lz4_mcap_bytes,
         "cell_start_faults": start_faults,
@@ -1091,6 +1116,8 @@ fn summary_json(all: &Value) -> Value {
         "lockstep_speed_x": l["speed_x_with_logger"],
         "lockstep_speed_nolog_x": l["speed_x_without_logger"],
         "lockstep_logger_ratio": l["logger_ratio"],
+        "lockstep_fresh_logger_x": l["speed_x_with_fresh_logger"],
+        "lockstep_fresh_logger_ratio": l["fresh_logger_ratio"],
         "lockstep_end_to_end_x": l["end_to_end_x_with_logger"],
         "lockstep_end_to_end_nolog_x": l["end_to_end_x_without_logger"],
         "realtime_bare_late_tick_rate": r["bare"]["late_tick_rate"],
@@ -1336,7 +1363,7 @@ fn print_table(all: &Value) {
     }
     let l = &all["lockstep"];
     row(
-        "3 lockstep speed, logger (base: none)",
+        "3 lockstep speed, logger attached (base: none)",
         format!("{:.2}x", f(&l["speed_x_with_logger"])),
         format!("{:.2}x", f(&l["speed_x_without_logger"])),
         xr(&l["logger_ratio"]),
@@ -1348,6 +1375,14 @@ fn print_table(all: &Value) {
         format!("{:.2}x", f(&l["speed_x_with_logger_lz4"])),
         format!("{:.2}x", f(&l["speed_x_without_logger"])),
         xr(&l["logger_lz4_ratio"]),
+        "",
+        "",
+    );
+    row(
+        "  logger started just before the job",
+        format!("{:.2}x", f(&l["speed_x_with_fresh_logger"])),
+        format!("{:.2}x", f(&l["speed_x_without_logger"])),
+        xr(&l["fresh_logger_ratio"]),
         "",
         "",
     );
