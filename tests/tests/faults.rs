@@ -166,8 +166,10 @@ fn supervisor_killed_the_controller_holds_and_a_new_supervisor_comes_up_idle() {
     // The buffered reference runs out, the lockstep wait expires, the controller holds.
     std::thread::sleep(Duration::from_secs(6));
     cell.spawn("cell-supervisor", &["--no-auto-enable"]);
+    // The controller's status is kept for late subscribers (history 1), its
+    // telemetry is not: the position is known from the first block on.
     let (s, _) = wait_for(&cell, "supervisor back", Duration::from_secs(10), |v| {
-        v["processes"]["controller"] == true
+        v["processes"]["controller"] == true && v["platform_m"][0].is_f64()
     });
     assert_eq!(s["state"], "idle", "{s}");
     assert_eq!(s["hal"]["drives_enabled"], true, "{s}");

@@ -552,7 +552,11 @@ fn fig_lockstep(ctx: &Ctx) -> Result<(Value, Value)> {
         // What the default (no compression) saves, side by side.
         c.attach_logger(&lz4_mcap, &["--compression", "lz4"])?;
         std::thread::sleep(LOGGER_SETTLE);
-        block(&c, &mut logged_lz4, "default job, cell-logger --compression lz4")?;
+        block(
+            &c,
+            &mut logged_lz4,
+            "default job, cell-logger --compression lz4",
+        )?;
         c.detach_logger();
         c.attach_logger(&fresh_mcap, &[])?;
         fresh.push(job_speed(&c, "default job, cell-logger just attached")?);
