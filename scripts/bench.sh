@@ -4,7 +4,8 @@
 #
 #   scripts/bench.sh [--seconds N]   everything: criterion benches, then all
 #                                    figures with N s realtime windows (default 60);
-#                                    about 10 minutes
+#                                    about 10 minutes; the details behind the table
+#                                    go to target/bench/bench-<UTC time>.json
 #   scripts/bench.sh --quick         short runs (under 60 s once built); prints ONE
 #                                    JSON object with the ratios on stdout
 #   --wait-quiet S                   first wait up to S s for the machine to be
@@ -64,5 +65,8 @@ flock "$lock" cargo bench --quiet -p cell-bench --bench cycle >&2
 if [ -f services/supervisor/benches/trajectory.rs ]; then
     flock "$lock" cargo bench --quiet -p cell-supervisor --bench trajectory >&2
 fi
+details="$root/target/bench/bench-$(date -u +%Y%m%dT%H%M%SZ).json"
 "$snap/cell-bench" all --config "$config" --criterion "$root/target/criterion" \
-    --wait-quiet "${wait_quiet:-60}" "${seconds[@]}"
+    --wait-quiet "${wait_quiet:-60}" --save "$details" "${seconds[@]}"
+ln -sf "$(basename "$details")" "$root/target/bench/latest.json"
+echo "bench.sh: every run and distribution behind the table: $details (also target/bench/latest.json)" >&2

@@ -72,6 +72,10 @@ enum Cmd {
         /// busy) before starting; the table says how busy it was.
         #[arg(long, default_value_t = 0.0)]
         wait_quiet: f64,
+        /// Also write every figure's details (all runs, distributions, CPU
+        /// shares) to this file as pretty JSON.
+        #[arg(long)]
+        save: Option<PathBuf>,
     },
     /// Controller cycle time, IJC and CC, per step (p99 from 100k samples).
     Compute {
@@ -250,6 +254,7 @@ fn run(cli: Cli) -> Result<()> {
             seconds,
             criterion,
             wait_quiet,
+            save,
         } => {
             let ctx = Ctx::new(&common)?;
             let seconds = seconds.unwrap_or(if ctx.quick { 4.0 } else { 60.0 });
@@ -290,6 +295,15 @@ fn run(cli: Cli) -> Result<()> {
             r.insert("machine_after".into(), json!({"loadavg": sys::loadavg()}));
             r.insert("wall_s".into(), json!(round1(t0.elapsed().as_secs_f64())));
             let all = Value::Object(r);
+            if let Some(path) = &save {
+                if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+                    std::fs::create_dir_all(dir)
+                        .with_context(|| format!("creating {}", dir.display()))?;
+                }
+                std::fs::write(path, serde_json::to_string_pretty(&all)?)
+                    .with_context(|| format!("writing {}", path.display()))?;
+                say(&format!("details written to {}", path.display()));
+            }
             if common.json {
                 println!("{}", serde_json::to_string(&summary_json(&all))?);
             } else {
