@@ -13,7 +13,7 @@
 use crate::law::{Active, JointRef, Law, LawParams, TaskRef};
 use crate::reference::RefRing;
 use cell_shared::channels::{
-    cmd_flags, ref_flags, segment, tm_flags, CurrentCommand, HalFeedback, ReferenceSample,
+    clock, cmd_flags, ref_flags, segment, tm_flags, CurrentCommand, HalFeedback, ReferenceSample,
     TelemetrySample,
 };
 use cell_shared::config::{CellConfig, Law as LawName};
@@ -49,6 +49,9 @@ pub struct Cycle {
     /// A switch waits for its first cycle, whose tick is `switch_tick`.
     switch_pending: bool,
     last_iq: [f64; 3],
+    /// Epoch and tick of the lockstep sample answered with a plant reset: the
+    /// HAL may have sent later samples of that epoch before the reset.
+    reset_at: Option<(u32, u64)>,
     /// What the last `answer` worked out, for `record`.
     worked: Worked,
 }
@@ -100,6 +103,7 @@ impl Cycle {
             switch_tick: 0,
             switch_pending: false,
             last_iq: [0.0; 3],
+            reset_at: None,
             worked: Worked::default(),
         }
     }
@@ -150,6 +154,16 @@ impl Cycle {
         }
     }
 
+    /// A lockstep sample the HAL sent before it carried out this controller's
+    /// plant reset: it shows the old pose, and the HAL sends the same tick
+    /// again from the new one. Skip it (no answer, no reference used).
+    pub fn superseded(&self, fb: &HalFeedback) -> bool {
+        fb.clock == clock::LOCKSTEP
+            && self
+                .reset_at
+                .is_some_and(|(epoch, tick)| fb.epoch == epoch && fb.tick > tick)
+    }
+
     /// Forgets the hold reference: the next cycle holds where the robot is.
     pub fn resync(&mut self) {
         self.epoch = None;
@@ -197,6 +211,9 @@ impl Cycle {
             self.switch_pending = false;
             self.switch_tick = fb.tick;
         }
+        if self.reset_at.is_some_and(|(epoch, _)| epoch != fb.epoch) {
+            self.reset_at = None;
+        }
         let q = self.measured_q(fb);
         let drives_on = fb.drives_enabled != 0;
         if self.epoch != Some(fb.epoch) || !drives_on {
@@ -219,6 +236,9 @@ impl Cycle {
                 }
                 if s.flags & ref_flags::RESET != 0 {
                     cmd_flags_out |= cmd_flags::RESET_PLANT;
+                    if fb.clock == clock::LOCKSTEP {
+                        self.reset_at = Some((fb.epoch, fb.tick));
+                    }
                 }
                 if s.flags & ref_flags::LAST != 0 {
                     self.in_job = false;

@@ -193,9 +193,10 @@ impl Loop<'_> {
             {
                 newest = Some(*s);
                 if lockstep {
-                    // The HAL sends one sample and waits for its answer: act on
-                    // it now (a queued republish is answered as a duplicate
-                    // next). In realtime the newest sample wins.
+                    // The HAL runs at most one sample ahead of the answers:
+                    // act on the oldest now, the next one (or a republish,
+                    // answered as a duplicate) in turn. In realtime the
+                    // newest sample wins.
                     break;
                 }
             }
@@ -231,6 +232,9 @@ impl Loop<'_> {
                 self.push_status(cycle, false);
                 continue;
             };
+            if cycle.superseded(&fb) {
+                continue;
+            }
             if last_tick == Some(fb.tick) && cycle.epoch() == Some(fb.epoch) {
                 // The HAL sent this sample again (lockstep start-up): answer it
                 // again, compute nothing, consume no reference.

@@ -88,6 +88,12 @@ impl Hal {
         self.tick
     }
 
+    /// Counts plant resets: samples and answers of an older epoch belong to
+    /// the pose before the last reset.
+    pub fn epoch(&self) -> u32 {
+        self.epoch
+    }
+
     pub fn fault(&self) -> u32 {
         if self.fault != fault::NONE {
             self.fault
@@ -128,14 +134,15 @@ impl Hal {
     /// tick are second answers to a sample sent again: carried out once
     /// already, and a `RESET_PLANT` in one must not reset the plant a tick
     /// late, so they are skipped, which keeps lockstep independent of when
-    /// the machine stalled.
+    /// the machine stalled. So are answers to a sample of the pose before a
+    /// reset (an older epoch), sent before the reset was known.
     pub fn take_answer(
         &mut self,
         k: u64,
         mut next: impl FnMut() -> Option<CurrentCommand>,
     ) -> bool {
         while let Some(c) = next() {
-            if c.tick < k {
+            if c.tick < k || c.epoch != self.epoch {
                 continue;
             }
             self.on_command(&c);
@@ -332,6 +339,36 @@ mod tests {
         assert_eq!(h.pending.map(|c| c.tick), Some(5));
         assert_eq!(queue.len(), 1, "the answer for tick 6 waits for its tick");
         assert!(!h.take_answer(7, || None));
+    }
+
+    /// Two samples in flight: the answer to k - 1 resets the plant while the
+    /// sample of k from the old pose is already out. Its answer (old epoch)
+    /// must not drive the new pose; the one to k sent again from it does.
+    #[test]
+    fn after_a_reset_answers_of_the_old_epoch_are_skipped() {
+        let mut h = hal(ClockMode::Lockstep);
+        let old = h.epoch();
+        let mut reset = cmd(4, 0.3);
+        reset.flags = cmd_flags::RESET_PLANT;
+        let mut stale = cmd(5, 0.2);
+        stale.epoch = old;
+        let mut fresh = cmd(5, 0.1);
+        fresh.epoch = old.wrapping_add(1);
+        let mut queue = vec![fresh, stale, reset];
+        assert!(h.take_answer(4, || queue.pop()));
+        assert_eq!(h.epoch(), old.wrapping_add(1), "the reset was carried out");
+        assert_eq!(
+            h.pending.map(|c| c.iq_a),
+            Some([0.0; 3]),
+            "no current into the new pose"
+        );
+        h.latch();
+        assert!(h.take_answer(5, || queue.pop()));
+        assert!(queue.is_empty());
+        assert_eq!(
+            h.pending.map(|c| (c.epoch, c.iq_a)),
+            Some((fresh.epoch, [0.1; 3]))
+        );
     }
 
     #[test]

@@ -242,21 +242,31 @@ fn run_lockstep(
     let mut timer = LoopTimer::default();
     let mut orphaned = false;
     let mut last_start = 0u64;
+    // Sample k goes out as soon as tick k - 1 is integrated, before the answer
+    // to k - 1 is in: with a transport delay of at least one tick it does not
+    // depend on that answer. So the controller works on k while this loop waits
+    // for, latches and integrates the answer to k - 1: two samples in flight,
+    // the same samples and commands as one at a time.
+    let mut fb = publish(hal, ports);
     while !stop.requested() {
-        let start = rt::now_ns();
-        hal.latch();
         let k = hal.tick();
-        let mut fb = publish(hal, ports);
-        hal.step();
-        let stepped = rt::now_ns();
-        let mut sent = stepped;
-        // Wait for the controller's answer to tick k: the clock is the slowest participant.
+        let waited = rt::now_ns();
+        let mut sent = waited;
+        let epoch = hal.epoch();
+        // Wait for the answer to k - 1, which drives tick k: the clock is the
+        // slowest participant.
         let limit = if orphaned { ORPHAN_WAIT_NS } else { timeout_ns };
         let mut spins = 0u32;
         loop {
+            if k == 0 {
+                // Tick 0 is driven by no answer.
+                break;
+            }
             // The answer first, and nothing else before acting on it: this is
             // the hand-off's critical path (see README "Performance").
-            if hal.take_answer(k, || ports.commands.receive().ok().flatten().map(|c| *c)) {
+            if hal.take_answer(k - 1, || {
+                ports.commands.receive().ok().flatten().map(|c| *c)
+            }) {
                 orphaned = false;
                 break;
             }
@@ -274,7 +284,7 @@ fn run_lockstep(
                 send(&fb, ports);
                 sent = now;
             }
-            if now - stepped > limit {
+            if now - waited > limit {
                 if !orphaned {
                     hal.controller_timeout();
                     orphaned = true;
@@ -288,15 +298,24 @@ fn run_lockstep(
             status.push(hal, &timer, false);
             rt::backoff(spins);
         }
+        let start = rt::now_ns();
+        if hal.epoch() != epoch {
+            // The answer reset the plant: sample k as it is now replaces the
+            // one sent before the reset, which the controller then skips.
+            publish(hal, ports);
+        }
         // Requests (enable, disable) take effect at a tick boundary.
         drain_requests(hal, ports);
+        hal.latch();
+        hal.step();
+        fb = publish(hal, ports);
         let end = rt::now_ns();
         let since = if last_start == 0 {
             0.0
         } else {
             (start - last_start) as f64
         };
-        timer.add(end, since, (stepped - start) as f64, 0.0);
+        timer.add(end, since, (end - start) as f64, 0.0);
         last_start = start;
         status.push(hal, &timer, false);
     }
