@@ -6,8 +6,9 @@
 //! transport delay line makes it effective `transport_delay_ticks` after its
 //! sample), `feedback` samples the encoders at k, `step` integrates to k+1.
 //! Computing the step right after publishing keeps the next sample ready at its
-//! deadline in realtime mode and lets HAL and controller work in parallel in
-//! lockstep mode.
+//! deadline in realtime mode. In lockstep mode the sample of k+1 goes out right
+//! after the step, before the answer to k is in (it does not depend on it), so
+//! HAL and controller work in parallel with two samples in flight.
 
 use crate::plant::Plant;
 use cell_shared::channels::{

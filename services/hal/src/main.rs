@@ -19,8 +19,12 @@ use std::process::ExitCode;
 const STATUS_PERIOD_NS: u64 = 5_000_000;
 /// Realtime: further behind than this and the clock re-anchors instead of catching up [ns].
 const MAX_CATCH_UP_NS: u64 = 100_000_000;
-/// Lockstep: a sample still unanswered after this long is sent again [ns].
-const REPUBLISH_NS: u64 = 1_000_000;
+/// Lockstep: the newest sample is sent again when the answer it waits for is
+/// still missing this long after the wait began [ns], for a controller that
+/// subscribed after it went out. Only twice: with the sample and its two
+/// copies the controller's queue (4, oldest dropped) still holds the last copy
+/// of the older unanswered sample, however long the controller stalls.
+const REPUBLISH_AT_NS: [u64; 2] = [1_000_000, 50_000_000];
 /// Lockstep: after a controller timeout, wait this long per tick for a new controller [ns].
 const ORPHAN_WAIT_NS: u64 = 1_000_000;
 /// Lockstep wait: requests, clock and status are looked at every this many
@@ -251,7 +255,7 @@ fn run_lockstep(
     while !stop.requested() {
         let k = hal.tick();
         let waited = rt::now_ns();
-        let mut sent = waited;
+        let mut republished = 0;
         let epoch = hal.epoch();
         // Wait for the answer to k - 1, which drives tick k: the clock is the
         // slowest participant.
@@ -277,12 +281,15 @@ fn run_lockstep(
             }
             drain_requests(hal, ports);
             let now = rt::now_ns();
-            if now - sent > REPUBLISH_NS {
+            if REPUBLISH_AT_NS
+                .get(republished)
+                .is_some_and(|&at| now - waited > at)
+            {
                 // A controller that subscribed after the sample went out never saw
-                // it; it ignores a sample it has already answered.
+                // it; it answers a sample it has already answered again.
                 fb.wall_ns = now;
                 send(&fb, ports);
-                sent = now;
+                republished += 1;
             }
             if now - waited > limit {
                 if !orphaned {
