@@ -49,8 +49,9 @@ pub struct Cycle {
     /// A switch waits for its first cycle, whose tick is `switch_tick`.
     switch_pending: bool,
     last_iq: [f64; 3],
-    /// Epoch and tick of the lockstep sample answered with a plant reset: the
-    /// HAL may have sent later samples of that epoch before the reset.
+    /// Epoch and tick of the lockstep sample answered with a plant reset, until
+    /// the next answer: the HAL may have sent the following sample (and copies
+    /// of it) from the old pose before it reset.
     reset_at: Option<(u32, u64)>,
     /// What the last `answer` worked out, for `record`.
     worked: Worked,
@@ -161,7 +162,7 @@ impl Cycle {
         fb.clock == clock::LOCKSTEP
             && self
                 .reset_at
-                .is_some_and(|(epoch, tick)| fb.epoch == epoch && fb.tick > tick)
+                .is_some_and(|(epoch, tick)| fb.epoch == epoch && fb.tick == tick + 1)
     }
 
     /// Forgets the hold reference: the next cycle holds where the robot is.
@@ -211,9 +212,8 @@ impl Cycle {
             self.switch_pending = false;
             self.switch_tick = fb.tick;
         }
-        if self.reset_at.is_some_and(|(epoch, _)| epoch != fb.epoch) {
-            self.reset_at = None;
-        }
+        // Only the sample right after the reset's one can be from the old pose.
+        self.reset_at = None;
         let q = self.measured_q(fb);
         let drives_on = fb.drives_enabled != 0;
         if self.epoch != Some(fb.epoch) || !drives_on {
