@@ -24,6 +24,8 @@ use std::sync::Arc;
 
 /// Telemetry samples buffered between the loop and the telemetry thread (3.3 s at 20 kHz).
 const TELEMETRY_RING: usize = 1 << 16;
+/// Lockstep: how long the loop waits for room in a full telemetry ring [ns].
+const TELEMETRY_WAIT_NS: u64 = 1_000_000_000;
 /// Status snapshots go out this often [ns] (wall clock).
 const STATUS_PERIOD_NS: u64 = 5_000_000;
 /// The telemetry thread looks for new samples this often. Each wake-up takes
@@ -114,6 +116,7 @@ fn run(args: Args) -> Result<()> {
         fifo: None,
         allocs_at_start: 0,
         transport_allocs: 0,
+        telemetry_stalled: false,
     };
     lp.run(&mut cycle, &shutdown);
     lp.push_status(&cycle, true);
@@ -148,6 +151,9 @@ struct Loop<'a> {
     allocs_at_start: u64,
     /// Allocations made inside iceoryx2 calls since then.
     transport_allocs: u64,
+    /// Lockstep: the telemetry thread did not make room within
+    /// `TELEMETRY_WAIT_NS`; samples are dropped (counted) until it does.
+    telemetry_stalled: bool,
 }
 
 /// Runs an iceoryx2 call and adds what it allocated to `count`. iceoryx2 0.10
@@ -316,6 +322,9 @@ impl Loop<'_> {
             telemetry.period_ns = since.min(u32::MAX as u64) as u32;
             telemetry.compute_ns = compute.min(u32::MAX as u64) as u32;
             telemetry.lateness_ns = lateness.min(u32::MAX as u64) as u32;
+            if lockstep {
+                self.wait_for_telemetry_room(stop);
+            }
             if self.tm.push(telemetry).is_err() {
                 self.lost.fetch_add(1, Ordering::Relaxed);
             }
@@ -324,6 +333,31 @@ impl Loop<'_> {
             self.push_status(cycle, false);
         }
         // --- hot path end ---
+    }
+
+    /// Lockstep has no deadline: a full telemetry ring waits for the telemetry
+    /// thread (it may be short of a core while both loops spin) rather than
+    /// losing a sample, the command for this tick already sent. A thread that
+    /// makes no room within `TELEMETRY_WAIT_NS` is given up on until it does.
+    #[inline]
+    fn wait_for_telemetry_room(&mut self, stop: &Shutdown) {
+        if !self.tm.is_full() {
+            self.telemetry_stalled = false;
+            return;
+        }
+        if self.telemetry_stalled {
+            return;
+        }
+        let t0 = rt::now_ns();
+        let mut n = 0;
+        while self.tm.is_full() && !stop.requested() {
+            if rt::now_ns() - t0 > TELEMETRY_WAIT_NS {
+                self.telemetry_stalled = true;
+                return;
+            }
+            n += 1;
+            rt::backoff(n);
+        }
     }
 
     /// Requests take effect here, at a cycle boundary, after the answer: from
