@@ -587,28 +587,41 @@ fn fig_lockstep(ctx: &Ctx) -> Result<(Value, Value)> {
     drop(c);
     let hd = cell::handoff(&ticks);
 
-    let pair_ticks = if ctx.quick { 30_000 } else { 70_000 };
-    say(&format!(
-        "handoff: HAL/controller pair (real Hal, Plant, Cycle and channels), {pair_ticks} lockstep ticks"
-    ));
-    let pr = pair::run(
-        &ctx.cfg,
-        &ctx.config_path,
-        &ctx.domain("pr"),
-        pair_ticks,
-        2_000,
-    )?;
-    let rounds = if ctx.quick { 30_000 } else { 200_000 };
-    say(&format!(
-        "handoff: raw iceoryx2 ping-pong, {rounds} round trips (busy poll)"
-    ));
-    let pp = raw::ping_pong(
-        &ctx.domain("pp"),
-        rounds,
-        2_000,
-        Duration::from_secs(20),
-        "spin",
-    )?;
+    // Pair and raw ping-pong in alternating rounds, so that a noisy stretch
+    // of the host lands on both.
+    let (hand_rounds, pair_ticks, rounds) = if ctx.quick {
+        (1, 30_000, 30_000)
+    } else {
+        (3, 70_000, 200_000)
+    };
+    let mut pr = pair::PairRun::default();
+    let mut pp = raw::PingPong::default();
+    for r in 0..hand_rounds {
+        say(&format!(
+            "handoff {}/{hand_rounds}: HAL/controller pair (real Hal, Plant, Cycle and channels), {} lockstep ticks",
+            r + 1,
+            pair_ticks / hand_rounds
+        ));
+        pr.extend(pair::run(
+            &ctx.cfg,
+            &ctx.config_path,
+            &ctx.domain(&format!("pr{r}")),
+            pair_ticks / hand_rounds,
+            2_000,
+        )?);
+        say(&format!(
+            "handoff {}/{hand_rounds}: raw iceoryx2 ping-pong, {} round trips (busy poll)",
+            r + 1,
+            rounds / hand_rounds
+        ));
+        pp.extend(raw::ping_pong(
+            &ctx.domain(&format!("pp{r}")),
+            rounds / hand_rounds,
+            2_000,
+            Duration::from_secs(20),
+            "spin",
+        )?);
+    }
     let pp_backoff = if ctx.quick {
         None
     } else {

@@ -58,6 +58,19 @@ pub struct PairRun {
     pub wall_s: f64,
 }
 
+impl PairRun {
+    /// Appends another run's ticks (rounds of one figure).
+    pub fn extend(&mut self, other: PairRun) {
+        self.handoff.extend(other.handoff);
+        self.out.extend(other.out);
+        self.back.extend(other.back);
+        self.ctl.extend(other.ctl);
+        self.rtt.extend(other.rtt);
+        self.plant_step.extend(other.plant_step);
+        self.wall_s += other.wall_s;
+    }
+}
+
 #[inline]
 fn send<T: Copy + std::fmt::Debug + iceoryx2::prelude::ZeroCopySend>(p: &Pub<T>, v: T) {
     if let Ok(s) = p.loan_uninit() {

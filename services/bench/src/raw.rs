@@ -160,6 +160,19 @@ pub struct PingPong {
     pub wall_s: f64,
 }
 
+impl PingPong {
+    /// Appends another run's round trips (rounds of one figure).
+    pub fn extend(&mut self, other: PingPong) {
+        self.rtt.extend(other.rtt);
+        self.handoff.extend(other.handoff);
+        self.out.extend(other.out);
+        self.back.extend(other.back);
+        self.peer_cpu_s += other.peer_cpu_s;
+        self.own_cpu_s += other.own_cpu_s;
+        self.wall_s += other.wall_s;
+    }
+}
+
 /// `rounds` measured round trips after `warmup` unmeasured ones (or until `max_time`).
 pub fn ping_pong(
     domain: &str,
