@@ -163,6 +163,15 @@ pub fn publisher<T: Payload + Debug + ZeroCopySend>(
         })
 }
 
+/// Sends `v` on a loop channel: loan, write, send. A failed loan (every
+/// sample out) drops `v`; the loops count what the peer never answered.
+#[inline]
+pub fn send<T: Debug + ZeroCopySend + Copy>(p: &Pub<T>, v: T) {
+    if let Ok(s) = p.loan_uninit() {
+        let _ = s.write_payload(v).send();
+    }
+}
+
 /// A subscriber; `buffer` below the channel's maximum makes a lighter port.
 pub fn subscriber<T: Payload + Debug + ZeroCopySend>(
     node: &CellNode,

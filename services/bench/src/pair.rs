@@ -71,13 +71,6 @@ impl PairRun {
     }
 }
 
-#[inline]
-fn send<T: Copy + std::fmt::Debug + iceoryx2::prelude::ZeroCopySend>(p: &Pub<T>, v: T) {
-    if let Ok(s) = p.loan_uninit() {
-        let _ = s.write_payload(v).send();
-    }
-}
-
 /// Runs `ticks` lockstep ticks (after `warmup`) of the pair.
 pub fn run(
     cfg: &CellConfig,
@@ -178,7 +171,7 @@ fn hal_side(cfg: &CellConfig, domain: &str, ticks: usize) -> Result<(HalRecord, 
         let k = hal.tick();
         let t_pub = rt::now_ns();
         let mut fb = hal.feedback(t_pub);
-        send(&feedback, fb);
+        ipc::send(&feedback, fb);
         let mut sent = t_pub;
         let mut spins = 0u32;
         loop {
@@ -194,7 +187,7 @@ fn hal_side(cfg: &CellConfig, domain: &str, ticks: usize) -> Result<(HalRecord, 
             let now = rt::now_ns();
             if now - sent > REPUBLISH_NS {
                 fb.wall_ns = now;
-                send(&feedback, fb);
+                ipc::send(&feedback, fb);
                 sent = now;
             }
             if now - t_pub > 10_000_000_000 {
@@ -211,7 +204,7 @@ fn hal_side(cfg: &CellConfig, domain: &str, ticks: usize) -> Result<(HalRecord, 
     }
     let wall = t_start.elapsed().as_secs_f64();
     for _ in 0..5 {
-        send(
+        ipc::send(
             &feedback,
             HalFeedback {
                 fault: STOP,
@@ -276,7 +269,7 @@ pub fn controller_side(domain: &str, config: &Path, out: &Path) -> Result<()> {
             break;
         }
         if last_tick == Some(fb.tick) {
-            send(&command, last_command);
+            ipc::send(&command, last_command);
             continue;
         }
         spins = 0;
@@ -284,7 +277,7 @@ pub fn controller_side(domain: &str, config: &Path, out: &Path) -> Result<()> {
         last_fb = Instant::now();
         last_tick = Some(fb.tick);
         let c = cycle.answer(&fb);
-        send(&command, c);
+        ipc::send(&command, c);
         last_command = c;
         let t_tx = rt::now_ns();
         std::hint::black_box(cycle.record());

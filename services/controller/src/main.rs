@@ -170,9 +170,7 @@ fn transport<R>(count: &mut u64, f: impl FnOnce() -> R) -> R {
 
 #[inline]
 fn send_command(ports: &Ports, c: CurrentCommand) {
-    if let Ok(s) = ports.command.loan_uninit() {
-        let _ = s.write_payload(c).send();
-    }
+    ipc::send(&ports.command, c);
 }
 
 impl Loop<'_> {

@@ -188,9 +188,7 @@ fn publish(hal: &Hal, ports: &Ports) -> HalFeedback {
 
 #[inline]
 fn send(fb: &HalFeedback, ports: &Ports) {
-    if let Ok(s) = ports.feedback.loan_uninit() {
-        let _ = s.write_payload(*fb).send();
-    }
+    ipc::send(&ports.feedback, *fb);
 }
 
 fn run_realtime(
