@@ -587,41 +587,41 @@ fn fig_lockstep(ctx: &Ctx) -> Result<(Value, Value)> {
     drop(c);
     let hd = cell::handoff(&ticks);
 
-    // Pair and raw ping-pong in alternating rounds, so that a noisy stretch
-    // of the host lands on both.
-    let (hand_rounds, pair_ticks, rounds) = if ctx.quick {
-        (1, 30_000, 30_000)
+    // The pair with the raw ping-pong interleaved in blocks of a few
+    // milliseconds, in the same two processes: the host moves the VM's cores
+    // between faster and slower placements every few tenths of a second, and
+    // blocks put both on the same placements (pair.rs).
+    // Each run has its own processes and shared memory, and runs differ by
+    // more than blocks within a run do: several runs.
+    let (pair_runs, pair_blocks, own_rounds) = if ctx.quick {
+        (3, 20, 30_000)
     } else {
-        (3, 70_000, 200_000)
+        (8, 50, 200_000)
     };
     let mut pr = pair::PairRun::default();
-    let mut pp = raw::PingPong::default();
-    for r in 0..hand_rounds {
+    for r in 0..pair_runs {
         say(&format!(
-            "handoff {}/{hand_rounds}: HAL/controller pair (real Hal, Plant, Cycle and channels), {} lockstep ticks",
+            "handoff {}/{pair_runs}: HAL/controller pair (real Hal, Plant, Cycle and channels) and raw iceoryx2 ping-pong, {pair_blocks} blocks of {} ticks each, interleaved",
             r + 1,
-            pair_ticks / hand_rounds
+            pair::BLOCK
         ));
         pr.extend(pair::run(
             &ctx.cfg,
             &ctx.config_path,
             &ctx.domain(&format!("pr{r}")),
-            pair_ticks / hand_rounds,
-            2_000,
-        )?);
-        say(&format!(
-            "handoff {}/{hand_rounds}: raw iceoryx2 ping-pong, {} round trips (busy poll)",
-            r + 1,
-            rounds / hand_rounds
-        ));
-        pp.extend(raw::ping_pong(
-            &ctx.domain(&format!("pp{r}")),
-            rounds / hand_rounds,
-            2_000,
-            Duration::from_secs(20),
-            "spin",
+            pair_blocks,
         )?);
     }
+    say(&format!(
+        "handoff: raw iceoryx2 ping-pong in processes of its own, {own_rounds} round trips (busy poll)"
+    ));
+    let pp = raw::ping_pong(
+        &ctx.domain("pp"),
+        own_rounds,
+        2_000,
+        Duration::from_secs(20),
+        "spin",
+    )?;
     let pp_backoff = if ctx.quick {
         None
     } else {
@@ -636,11 +636,12 @@ fn fig_lockstep(ctx: &Ctx) -> Result<(Value, Value)> {
     };
 
     let pair_h = Summary::of_u64(&pr.handoff);
-    let raw_h = Summary::of_u64(&pp.handoff);
+    let raw_h = Summary::of_u64(&pr.raw.handoff);
     let cell_out = Summary::of_u64(&hd.out);
-    let raw_out = Summary::of_u64(&pp.out);
+    let raw_out = Summary::of_u64(&pr.raw.out);
+    let block_ratio = Summary::of(&mut pr.block_ratio.clone());
     let handoff = json!({
-        "method": "pair: the HAL's tick logic, plant and lockstep wait and the controller's Cycle and loop over the cell's channels in two processes, stamped per tick, hand-off = round trip minus the controller's receive-to-sent time; raw: busy-polling iceoryx2 ping-pong of HalFeedback/CurrentCommand between two processes, minus the peer's receive-to-sent time; cell: per-tick telemetry of the real binaries in a lockstep default job",
+        "method": "pair: the HAL's tick logic, plant and lockstep wait and the controller's Cycle and loop over the cell's channels in two processes, stamped per tick, hand-off = round trip minus the controller's receive-to-sent time; raw: busy-polling iceoryx2 ping-pong of HalFeedback/CurrentCommand on bare services between the same two processes, in blocks interleaved with the pair's, minus the peer's receive-to-sent time (raw_own_processes: the same in two processes of its own, run after); block_ratio: per block, the pair's median over the raw block's next to it; cell: per-tick telemetry of the real binaries in a lockstep default job",
         "pair": {
             "handoff": pair_h.json(),
             "out_leg": Summary::of_u64(&pr.out).json(),
@@ -652,10 +653,27 @@ fn fig_lockstep(ctx: &Ctx) -> Result<(Value, Value)> {
         },
         "raw": {
             "handoff": raw_h.json(),
-            "rtt": Summary::of_u64(&pp.rtt).json(),
+            "rtt": Summary::of_u64(&pr.raw.rtt).json(),
             "out_leg": raw_out.json(),
+            "back_leg": Summary::of_u64(&pr.raw.back).json(),
+            "rounds": pr.raw.handoff.len(),
+            "lost": pr.raw.lost,
+            "interleaved_with_pair": true,
+        },
+        "blocks": pr.block_ratio.len(),
+        "block_ticks": pair::BLOCK,
+        "block_ratio": {
+            "median": round3(block_ratio.median),
+            "mean": round3(block_ratio.mean),
+            "max": round3(block_ratio.max),
+        },
+        "raw_own_processes": {
+            "handoff": Summary::of_u64(&pp.handoff).json(),
+            "rtt": Summary::of_u64(&pp.rtt).json(),
+            "out_leg": Summary::of_u64(&pp.out).json(),
             "back_leg": Summary::of_u64(&pp.back).json(),
             "rounds": pp.handoff.len(),
+            "lost": pp.lost,
             "cpu_share": {"ping": pp.own_cpu_s / pp.wall_s, "pong": pp.peer_cpu_s / pp.wall_s},
         },
         "raw_backoff": pp_backoff.as_ref().map(|b| json!({
@@ -677,8 +695,13 @@ fn fig_lockstep(ctx: &Ctx) -> Result<(Value, Value)> {
             "hal_compute_mean_ns": status["hal_loop"]["compute_mean_ns"],
             "hal_period_mean_ns": status["hal_loop"]["period_mean_ns"],
         },
+        // The figure: blocks side by side, so the host's placement of the
+        // cores cancels; the pooled medians mix placements in whatever shares
+        // the two sides happened to get.
+        "ratio": round3(block_ratio.median),
         "ratio_median": ratio(pair_h.median, raw_h.median),
         "ratio_p99": ratio(pair_h.p99, raw_h.p99),
+        "runs": pair_runs,
         "cell_out_leg_ratio_median": ratio(cell_out.median, raw_out.median),
         "goal_median_ratio": 1.25,
     });
@@ -1129,7 +1152,8 @@ fn summary_json(all: &Value) -> Value {
     let lg = &all["logger"];
     let m = &all["machine"];
     json!({
-        "handoff_ratio": h["ratio_median"],
+        "handoff_ratio": h["ratio"],
+        "handoff_pooled_ratio": h["ratio_median"],
         "handoff_p99_ratio": h["ratio_p99"],
         "handoff_cell_median_ns": h["pair"]["handoff"]["median_ns"],
         "handoff_cell_p99_ns": h["pair"]["handoff"]["p99_ns"],
@@ -1173,7 +1197,7 @@ fn summary_json(all: &Value) -> Value {
         "logger_bare_cpu_share": lg["bare_subscriber_cpu_share"],
         "logger_lost": lg["lost"],
         "goals": {
-            "handoff_median_ratio_le_1_25": f(&h["ratio_median"]) <= 1.25,
+            "handoff_median_ratio_le_1_25": f(&h["ratio"]) <= 1.25,
             "cc_p99_le_2000_ns": f(&c["cc"]["per_step"]["p99_ns"]) <= 2000.0,
             "lockstep_speed_ge_10x": f(&l["speed_x_with_logger"]) >= 10.0,
             "realtime_late_ratio_le_1_5": f(&r["ratios"]["cell"]["late_tick_ratio"]) <= 1.5,
@@ -1256,18 +1280,38 @@ fn print_table(all: &Value) {
     let (hp, hr, hc) = (&h["pair"], &h["raw"], &h["cell"]);
     let med = |v: &Value, k: &str| f(&v[k]["median_ns"]);
     row(
-        "1 hand-off median (raw: iceoryx2 ping-pong)",
+        "1 hand-off median, per block (raw: ping-pong)",
         us(med(hp, "handoff")),
         us(med(hr, "handoff")),
-        xr(&h["ratio_median"]),
+        xr(&h["ratio"]),
         "<= 1.25x",
-        ok(f(&h["ratio_median"]) <= 1.25),
+        ok(f(&h["ratio"]) <= 1.25),
+    );
+    row(
+        &format!(
+            "  pooled medians ({} runs, {} blocks)",
+            h["runs"].as_u64().unwrap_or(0),
+            h["blocks"].as_u64().unwrap_or(0)
+        ),
+        "".into(),
+        "".into(),
+        xr(&h["ratio_median"]),
+        "",
+        "",
     );
     row(
         "  hand-off p99",
         us(f(&hp["handoff"]["p99_ns"])),
         us(f(&hr["handoff"]["p99_ns"])),
         xr(&h["ratio_p99"]),
+        "",
+        "",
+    );
+    row(
+        "  raw ping-pong, processes of its own",
+        "".into(),
+        us(med(&h["raw_own_processes"], "handoff")),
+        "".into(),
         "",
         "",
     );

@@ -5,26 +5,36 @@
 //! behind the plant step (see README "Performance"). This pair runs the same
 //! pieces in two processes of this binary, in a private domain:
 //!
-//! - HAL side (this process): the real `cell_hal::hal::Hal` tick logic and
-//!   `Plant`, the cell's `FEEDBACK`/`COMMAND`/`HAL_REQUEST` channels opened
-//!   with `cell_shared::ipc`, the lockstep wait (the answer first; requests,
-//!   clock and republish every 16 polls), republish and `rt::backoff` wait. One change: the plant
-//!   step runs after the answer arrived instead of while waiting, and is timed
-//!   on its own, so the round trip is visible.
+//! - HAL side (a thread of this process): the real `cell_hal::hal::Hal` tick
+//!   logic and `Plant`, the cell's `FEEDBACK`/`COMMAND`/`HAL_REQUEST`
+//!   channels opened with `cell_shared::ipc`, the lockstep wait (the answer
+//!   first; requests, clock and republish every 16 polls) with `rt::backoff`.
+//!   One change: the plant step runs after the answer arrived instead of
+//!   while waiting, and is timed on its own, so the round trip is visible.
 //! - controller side (child): the real `Cycle` on the default job, the cell's
 //!   `FEEDBACK`/`COMMAND`/`REFERENCE`/`CONTROLLER_REQUEST` channels, the
 //!   controller loop's lockstep receive (first sample), the answer sent
-//!   before the tick's record (`Cycle::answer`, then `Cycle::record`), request
-//!   poll and
-//!   reference fill after the answer, and `rt::backoff` wait. The reference blocks come from memory (the supervisor is not part
+//!   before the tick's record (`Cycle::answer`, then `Cycle::record`), the
+//!   request poll and reference fill after the answer, and `rt::backoff`
+//!   wait. The reference blocks come from memory (the supervisor is not part
 //!   of the hand-off); the empty reference channel is still polled.
 //!
-//! Per tick: out = HAL publish stamp to controller holding the sample; ctl =
-//! controller holding it to its command sent; back = command sent to the HAL
-//! seeing `answered`; hand-off = out + back (the round trip without the
-//! controller's work).
+//! Per tick: out = sample handed to the transport to the controller holding
+//! it (copied out, released); ctl = controller holding it to its command
+//! sent; back = command sent to the HAL seeing `answered`; hand-off = out +
+//! back (the round trip without the controller's work).
+//!
+//! The baseline runs in the same two processes, interleaved: blocks of `BLOCK`
+//! pair ticks alternate with blocks of `BLOCK` raw ping-pong round trips
+//! (`raw::Ping` / `raw::Pong`, bare iceoryx2 services of the same payloads,
+//! no cell code). On these VMs the host moves the two vCPUs between faster and
+//! slower placements every few tenths of a second (the ping-pong's median jumps
+//! between about 1.4 and 3.5 us); blocks of a few milliseconds put both sides
+//! of the figure on the same placements.
 
 use crate::compute;
+use crate::raw::{self, PingPong, Served};
+use crate::stats::Summary;
 use anyhow::{anyhow, bail, Context, Result};
 use cell_controller::cycle::Cycle;
 use cell_hal::hal::Hal;
@@ -45,7 +55,15 @@ const STOP: u32 = u32::MAX;
 /// Lockstep: an unanswered sample is sent again after this long (as the HAL).
 const REPUBLISH_NS: u64 = 1_000_000;
 
-/// Per-tick figures of the pair [ns].
+/// `HalFeedback.fault` of the sample that sends the controller side to its
+/// raw ping-pong block.
+const SWITCH: u32 = raw::SWITCH;
+/// Pair ticks, and raw round trips, per block.
+pub const BLOCK: usize = 500;
+/// Blocks of each kind run before the recorded ones.
+const WARMUP_BLOCKS: usize = 4;
+
+/// Per-tick figures of the pair [ns], and the raw ping-pong interleaved with it.
 #[derive(Debug, Default)]
 pub struct PairRun {
     pub handoff: Vec<u64>,
@@ -55,11 +73,16 @@ pub struct PairRun {
     pub rtt: Vec<u64>,
     /// The plant step the real HAL overlaps with the controller's turn.
     pub plant_step: Vec<u64>,
+    /// Wall time of the pair's ticks, without the raw blocks.
     pub wall_s: f64,
+    /// The raw ping-pong blocks, between the pair's.
+    pub raw: PingPong,
+    /// Per block: the pair's hand-off median over the raw blocks' next to it.
+    pub block_ratio: Vec<f64>,
 }
 
 impl PairRun {
-    /// Appends another run's ticks (rounds of one figure).
+    /// Appends another run's ticks and blocks (runs of one figure).
     pub fn extend(&mut self, other: PairRun) {
         self.handoff.extend(other.handoff);
         self.out.extend(other.out);
@@ -68,17 +91,14 @@ impl PairRun {
         self.rtt.extend(other.rtt);
         self.plant_step.extend(other.plant_step);
         self.wall_s += other.wall_s;
+        self.raw.extend(other.raw);
+        self.block_ratio.extend(other.block_ratio);
     }
 }
 
-/// Runs `ticks` lockstep ticks (after `warmup`) of the pair.
-pub fn run(
-    cfg: &CellConfig,
-    config_path: &Path,
-    domain: &str,
-    ticks: usize,
-    warmup: usize,
-) -> Result<PairRun> {
+/// Runs `blocks` recorded blocks of `BLOCK` pair ticks, each followed by
+/// `BLOCK` raw round trips, after `WARMUP_BLOCKS` unrecorded ones.
+pub fn run(cfg: &CellConfig, config_path: &Path, domain: &str, blocks: usize) -> Result<PairRun> {
     let dir = std::env::temp_dir().join(format!("cell-bench-pair-{domain}"));
     std::fs::create_dir_all(&dir)?;
     let rec = dir.join("controller.bin");
@@ -94,7 +114,7 @@ pub fn run(
         .context("starting the controller side")?;
     let cfg2 = cfg.clone();
     let d = domain.to_string();
-    let total = ticks + warmup;
+    let total = blocks + WARMUP_BLOCKS;
     let hal_side = std::thread::Builder::new()
         .name("bench-pair-hal".into())
         .spawn(move || hal_side(&cfg2, &d, total))?;
@@ -108,7 +128,7 @@ pub fn run(
     let _ = child.kill();
     let _ = child.wait();
     crate::sys::remove_domain(domain);
-    let (hal, wall_s) = hal?;
+    let (hal, raws, wall_s) = hal?;
     let bytes = std::fs::read(&rec).context("the controller side's record");
     let _ = std::fs::remove_dir_all(&dir);
     let bytes = bytes?;
@@ -121,73 +141,87 @@ pub fn run(
         wall_s,
         ..Default::default()
     };
-    for &(k, t_pub, t_seen, step) in hal.iter().skip(warmup) {
-        let Some(&(t_rx, t_tx)) = ctl.get(&k) else {
-            continue;
-        };
-        if t_rx < t_pub || t_tx < t_rx || t_seen < t_tx {
-            continue;
+    let median = |v: &[u64]| Summary::of_u64(v).median;
+    for (block, raw) in hal.chunks(BLOCK).zip(raws).skip(WARMUP_BLOCKS) {
+        let n = r.handoff.len();
+        for &(k, t_pub, t_seen, step) in block {
+            let Some(&(t_rx, t_tx)) = ctl.get(&k) else {
+                continue;
+            };
+            if t_rx < t_pub || t_tx < t_rx || t_seen < t_tx {
+                continue;
+            }
+            r.out.push(t_rx - t_pub);
+            r.back.push(t_seen - t_tx);
+            r.ctl.push(t_tx - t_rx);
+            r.handoff.push((t_rx - t_pub) + (t_seen - t_tx));
+            r.rtt.push(t_seen - t_pub);
+            r.plant_step.push(step);
         }
-        r.out.push(t_rx - t_pub);
-        r.back.push(t_seen - t_tx);
-        r.ctl.push(t_tx - t_rx);
-        r.handoff.push((t_rx - t_pub) + (t_seen - t_tx));
-        r.rtt.push(t_seen - t_pub);
-        r.plant_step.push(step);
+        if r.handoff.len() > n && !raw.handoff.is_empty() {
+            r.block_ratio
+                .push(median(&r.handoff[n..]) / median(&raw.handoff));
+        }
+        r.raw.extend(raw);
     }
-    if r.handoff.len() < ticks / 2 {
-        bail!("the pair matched only {} of {ticks} ticks", r.handoff.len());
+    let ticks = blocks * BLOCK;
+    if r.handoff.len() < ticks / 2 || r.raw.handoff.len() < ticks / 2 {
+        bail!(
+            "the pair matched only {} of {ticks} ticks and {} raw round trips",
+            r.handoff.len(),
+            r.raw.handoff.len()
+        );
     }
     Ok(r)
 }
 
+/// Per tick: (tick, sample stamp, answer seen, plant step) [ns].
 type HalRecord = Vec<(u64, u64, u64, u64)>;
 
-fn hal_side(cfg: &CellConfig, domain: &str, ticks: usize) -> Result<(HalRecord, f64)> {
-    let node = crate::raw::node(domain, "bench-pair-hal")?;
-    let feedback: Pub<HalFeedback> = ipc::publisher(&node, &channels::FEEDBACK)?;
-    let commands: Sub<CurrentCommand> = ipc::subscriber(&node, &channels::COMMAND, None)?;
-    let requests: Sub<HalRequest> = ipc::subscriber(&node, &channels::HAL_REQUEST, None)?;
-    let plant = Plant::new(cfg).map_err(|e| anyhow!("building the plant: {e}"))?;
-    let mut hal = Hal::new(cfg, plant, ClockMode::Lockstep);
-    hal.on_request(&HalRequest {
-        seq: 1,
-        kind: hal_req::ENABLE,
-        ..Default::default()
-    });
-    // As the HAL in lockstep: no pinned CPU, no FIFO.
-    let _ = rt::prepare(cfg.realtime.lock_memory, 0, -1);
-    let mut out: HalRecord = Vec::with_capacity(ticks);
-    let t_start = Instant::now();
-    // As the HAL's lockstep wait: the answer first, requests, clock and
-    // republish every 16 polls, requests again at the tick boundary.
-    let drain_requests = |hal: &mut Hal| {
-        while let Ok(Some(r)) = requests.receive() {
-            hal.on_request(&r);
-        }
-    };
-    for _ in 0..ticks {
+/// The HAL side's ports and tick logic.
+struct HalSide {
+    hal: Hal,
+    feedback: Pub<HalFeedback>,
+    commands: Sub<CurrentCommand>,
+    requests: Sub<HalRequest>,
+}
+
+impl HalSide {
+    /// One lockstep tick as the HAL's wait does it: the answer first;
+    /// requests, clock and republish every 16 polls; requests again at the
+    /// tick boundary. Then the plant step, timed on its own.
+    fn tick(&mut self, out: &mut HalRecord) -> Result<()> {
+        let HalSide {
+            hal,
+            feedback,
+            commands,
+            requests,
+        } = self;
+        let drain_requests = |hal: &mut Hal| {
+            while let Ok(Some(r)) = requests.receive() {
+                hal.on_request(&r);
+            }
+        };
         hal.latch();
         let k = hal.tick();
+        // Stamped as the sample goes to the transport, as the raw ping does.
+        let mut fb = hal.feedback(0);
         let t_pub = rt::now_ns();
-        let mut fb = hal.feedback(t_pub);
-        ipc::send(&feedback, fb);
+        fb.wall_ns = t_pub;
+        ipc::send(feedback, fb);
         let mut sent = t_pub;
         let mut spins = 0u32;
-        loop {
-            if hal.take_answer(k, || commands.receive().ok().flatten().map(|c| *c)) {
-                break;
-            }
+        while !hal.take_answer(k, || commands.receive().ok().flatten().map(|c| *c)) {
             spins += 1;
             if !spins.is_multiple_of(16) {
                 rt::backoff(spins);
                 continue;
             }
-            drain_requests(&mut hal);
+            drain_requests(hal);
             let now = rt::now_ns();
             if now - sent > REPUBLISH_NS {
                 fb.wall_ns = now;
-                ipc::send(&feedback, fb);
+                ipc::send(feedback, fb);
                 sent = now;
             }
             if now - t_pub > 10_000_000_000 {
@@ -196,25 +230,76 @@ fn hal_side(cfg: &CellConfig, domain: &str, ticks: usize) -> Result<(HalRecord, 
             rt::backoff(spins);
         }
         let t_seen = rt::now_ns();
-        drain_requests(&mut hal);
+        drain_requests(hal);
         hal.step();
         let stepped = rt::now_ns();
         // A republished sample carries a later stamp: the round trip starts there.
         out.push((k, sent.max(t_pub), t_seen, stepped - t_seen));
+        Ok(())
     }
-    let wall = t_start.elapsed().as_secs_f64();
-    for _ in 0..5 {
+
+    /// A sample with `fault` set and no tick: `SWITCH` or `STOP` for the controller side.
+    fn signal(&self, fault: u32) {
         ipc::send(
-            &feedback,
+            &self.feedback,
             HalFeedback {
-                fault: STOP,
+                fault,
                 tick: u64::MAX,
                 ..Default::default()
             },
         );
+    }
+}
+
+/// The HAL side and the raw ping-pong's initiating side, block after block.
+fn hal_side(
+    cfg: &CellConfig,
+    domain: &str,
+    blocks: usize,
+) -> Result<(HalRecord, Vec<PingPong>, f64)> {
+    let node = crate::raw::node(domain, "bench-pair-hal")?;
+    let plant = Plant::new(cfg).map_err(|e| anyhow!("building the plant: {e}"))?;
+    let mut side = HalSide {
+        hal: Hal::new(cfg, plant, ClockMode::Lockstep),
+        feedback: ipc::publisher(&node, &channels::FEEDBACK)?,
+        commands: ipc::subscriber(&node, &channels::COMMAND, None)?,
+        requests: ipc::subscriber(&node, &channels::HAL_REQUEST, None)?,
+    };
+    side.hal.on_request(&HalRequest {
+        seq: 1,
+        kind: hal_req::ENABLE,
+        ..Default::default()
+    });
+    let mut ping = raw::Ping::open(&node)?;
+    // As the HAL in lockstep: no pinned CPU, no FIFO.
+    let _ = rt::prepare(cfg.realtime.lock_memory, 0, -1);
+    // The controller side starts in a raw block, which the handshake reaches.
+    ping.handshake()?;
+    ping.release(SWITCH);
+    let mut out: HalRecord = Vec::with_capacity(blocks * BLOCK);
+    let mut raws = Vec::with_capacity(blocks);
+    let mut wall_s = 0.0;
+    for _ in 0..blocks {
+        let t_block = Instant::now();
+        for _ in 0..BLOCK {
+            side.tick(&mut out)?;
+        }
+        wall_s += t_block.elapsed().as_secs_f64();
+        side.signal(SWITCH);
+        let mut r = PingPong::default();
+        // One round more: the first answer of a block gives no figure.
+        ping.rounds(BLOCK + 1, 0, Duration::from_secs(10), &mut r);
+        if r.lost > 0 {
+            bail!("the controller side stopped answering the raw ping-pong");
+        }
+        ping.release(SWITCH);
+        raws.push(r);
+    }
+    for _ in 0..5 {
+        side.signal(STOP);
         std::thread::sleep(Duration::from_millis(5));
     }
-    Ok((out, wall))
+    Ok((out, raws, wall_s))
 }
 
 /// The controller side (runs in the child process).
@@ -251,6 +336,11 @@ pub fn controller_side(domain: &str, config: &Path, out: &Path) -> Result<()> {
         }
     };
     fill(&mut cycle, &mut next_block);
+    let mut pong = raw::Pong::open(&node, "spin")?;
+    // The handshake and the HAL side's go come in a raw block.
+    if pong.serve()? == Served::Stopped {
+        return Ok(());
+    }
     loop {
         let mut newest = None;
         // As the controller in lockstep: act on the first sample.
@@ -267,6 +357,13 @@ pub fn controller_side(domain: &str, config: &Path, out: &Path) -> Result<()> {
         };
         if fb.fault == STOP {
             break;
+        }
+        if fb.fault == SWITCH {
+            if pong.serve()? == Served::Stopped {
+                break;
+            }
+            last_fb = Instant::now();
+            continue;
         }
         if last_tick == Some(fb.tick) {
             ipc::send(&command, last_command);

@@ -4,7 +4,9 @@
 //! channels' QoS (buffer 4, no history, safe overflow). No cell code runs in
 //! them: they are the baselines.
 //!
-//! - ping-pong: both sides busy-poll; one round trip at a time.
+//! - ping-pong: both sides busy-poll; one round trip at a time. `Ping` and
+//!   `Pong` also run inside the hand-off pair's two processes, in blocks
+//!   between the pair's (pair.rs), on services of their own.
 //! - paced exchange: the HAL's realtime pacing (absolute deadlines,
 //!   `rt::sleep_until` with spin, newest-answer-wins latch, the same late and
 //!   missed counting) on one side and the controller's realtime polling (sleep
@@ -26,6 +28,9 @@ pub const OUT: &str = "bench/feedback";
 pub const BACK: &str = "bench/command";
 /// `HalFeedback.fault` of the sample that tells the peer to exit.
 pub const STOP: u32 = u32::MAX;
+/// `HalFeedback.fault` of the sample that hands a peer back to its caller
+/// (the pair's controller side, between its blocks).
+pub const SWITCH: u32 = u32::MAX - 1;
 /// `HalFeedback.tick` of the hello samples sent until the peer answers.
 pub const HELLO: u64 = u64::MAX;
 
@@ -95,45 +100,129 @@ pub fn spawn_peer(mode: &str, domain: &str, extra: &[String]) -> Result<Child> {
         .context("starting the peer process")
 }
 
-/// Sends hello samples until the peer answers one (it is subscribed and polling).
-fn handshake(tx: &RawPub<HalFeedback>, rx: &RawSub<CurrentCommand>) -> Result<()> {
-    let t0 = Instant::now();
-    loop {
+/// The initiating side of the ping-pong: sends a `HalFeedback` and waits for
+/// the `CurrentCommand` that answers it, busy-polling.
+pub struct Ping {
+    tx: RawPub<HalFeedback>,
+    rx: RawSub<CurrentCommand>,
+    next: u64,
+}
+
+impl Ping {
+    pub fn open(node: &RawNode) -> Result<Ping> {
+        Ok(Ping {
+            tx: publisher::<HalFeedback>(node, OUT)?,
+            rx: subscriber::<CurrentCommand>(node, BACK)?,
+            next: 0,
+        })
+    }
+
+    /// Sends hello samples until the peer answers one (it is subscribed and polling).
+    pub fn handshake(&self) -> Result<()> {
+        let t0 = Instant::now();
+        loop {
+            send(
+                &self.tx,
+                HalFeedback {
+                    tick: HELLO,
+                    ..Default::default()
+                },
+            );
+            let until = Instant::now() + Duration::from_millis(5);
+            while Instant::now() < until {
+                if let Ok(Some(s)) = self.rx.receive() {
+                    if s.tick == HELLO {
+                        // Drain the answers to the other hellos.
+                        std::thread::sleep(Duration::from_millis(20));
+                        while let Ok(Some(_)) = self.rx.receive() {}
+                        return Ok(());
+                    }
+                }
+                std::hint::spin_loop();
+            }
+            if t0.elapsed() > Duration::from_secs(10) {
+                bail!("the peer process did not answer within 10 s");
+            }
+        }
+    }
+
+    /// `n` round trips (or until `max_time`, or the first without an answer
+    /// within 1 s), the first `skip` not recorded. An answer carries the
+    /// peer's time for the round before it, so the first round of a call
+    /// gives no figure.
+    pub fn rounds(&mut self, n: usize, skip: usize, max_time: Duration, r: &mut PingPong) {
+        let t_start = Instant::now();
+        // (rtt, out) of the previous round, completed by the next answer's
+        // report of the peer's processing time for it.
+        let mut prev: Option<(u64, u64)> = None;
+        for j in 0..n {
+            if t_start.elapsed() > max_time {
+                break;
+            }
+            let i = self.next;
+            self.next += 1;
+            let t0 = rt::now_ns();
+            send(
+                &self.tx,
+                HalFeedback {
+                    tick: i,
+                    wall_ns: t0,
+                    ..Default::default()
+                },
+            );
+            let mut spins = 0u32;
+            let answer = loop {
+                if let Ok(Some(s)) = self.rx.receive() {
+                    if s.tick == i {
+                        break Some(*s);
+                    }
+                    continue;
+                }
+                spins = spins.wrapping_add(1);
+                if spins.is_multiple_of(100_000) && rt::now_ns() - t0 > 1_000_000_000 {
+                    break None;
+                }
+                std::hint::spin_loop();
+            };
+            let t1 = rt::now_ns();
+            let Some(a) = answer else {
+                // Should not happen with safe overflow and buffer 4: the peer
+                // is gone or stalled, and waiting on would cost a second a round.
+                r.lost += 1;
+                break;
+            };
+            if let Some((rtt, out)) = prev {
+                let proc_prev = a.iq_a[0] as u64;
+                if j > skip {
+                    r.rtt.push(rtt);
+                    r.out.push(out);
+                    r.handoff.push(rtt.saturating_sub(proc_prev));
+                    r.back
+                        .push(rtt.saturating_sub(proc_prev).saturating_sub(out));
+                }
+            }
+            prev = Some((t1 - t0, a.time_ns.saturating_sub(t0)));
+        }
+        r.wall_s += t_start.elapsed().as_secs_f64();
+    }
+
+    /// Sends the peer out of `Pong::serve`: `SWITCH` returns to its caller,
+    /// `STOP` ends it.
+    pub fn release(&self, fault: u32) {
         send(
-            tx,
+            &self.tx,
             HalFeedback {
-                tick: HELLO,
+                tick: HELLO - 1,
+                fault,
                 ..Default::default()
             },
         );
-        let until = Instant::now() + Duration::from_millis(5);
-        while Instant::now() < until {
-            if let Ok(Some(s)) = rx.receive() {
-                if s.tick == HELLO {
-                    // Drain the answers to the other hellos.
-                    std::thread::sleep(Duration::from_millis(20));
-                    while let Ok(Some(_)) = rx.receive() {}
-                    return Ok(());
-                }
-            }
-            std::hint::spin_loop();
-        }
-        if t0.elapsed() > Duration::from_secs(10) {
-            bail!("the peer process did not answer within 10 s");
-        }
     }
 }
 
-fn stop_peer(tx: &RawPub<HalFeedback>, mut child: Child) {
+fn stop_peer(ping: &Ping, mut child: Child) {
     for _ in 0..5 {
-        send(
-            tx,
-            HalFeedback {
-                tick: HELLO - 1,
-                fault: STOP,
-                ..Default::default()
-            },
-        );
+        ping.release(STOP);
         std::thread::sleep(Duration::from_millis(5));
     }
     let t0 = Instant::now();
@@ -155,6 +244,8 @@ pub struct PingPong {
     pub out: Vec<u64>,
     /// The peer's send completed to our receipt.
     pub back: Vec<u64>,
+    /// Rounds with no answer within 1 s (each ends its call).
+    pub lost: usize,
     pub peer_cpu_s: f64,
     pub own_cpu_s: f64,
     pub wall_s: f64,
@@ -167,13 +258,15 @@ impl PingPong {
         self.handoff.extend(other.handoff);
         self.out.extend(other.out);
         self.back.extend(other.back);
+        self.lost += other.lost;
         self.peer_cpu_s += other.peer_cpu_s;
         self.own_cpu_s += other.own_cpu_s;
         self.wall_s += other.wall_s;
     }
 }
 
-/// `rounds` measured round trips after `warmup` unmeasured ones (or until `max_time`).
+/// `rounds` measured round trips after `warmup` unmeasured ones (or until
+/// `max_time`), with a peer process of its own.
 pub fn ping_pong(
     domain: &str,
     rounds: usize,
@@ -182,12 +275,11 @@ pub fn ping_pong(
     poll: &str,
 ) -> Result<PingPong> {
     let node = node(domain, "bench-ping")?;
-    let tx = publisher::<HalFeedback>(&node, OUT)?;
-    let rx = subscriber::<CurrentCommand>(&node, BACK)?;
+    let mut ping = Ping::open(&node)?;
     let child = spawn_peer("pong", domain, &["--poll".into(), poll.into()])?;
     let pid = child.id();
     let result = (|| -> Result<PingPong> {
-        handshake(&tx, &rx)?;
+        ping.handshake()?;
         let mut r = PingPong {
             rtt: Vec::with_capacity(rounds),
             handoff: Vec::with_capacity(rounds),
@@ -197,115 +289,102 @@ pub fn ping_pong(
         };
         let peer0 = crate::sys::proc_cpu_s(pid).unwrap_or(0.0);
         let own0 = crate::sys::thread_cpu_s();
-        let t_start = Instant::now();
-        // (rtt, out, t_rx) of the previous round, completed by the next answer's
-        // report of the peer's processing time for it.
-        let mut prev: Option<(u64, u64, u64)> = None;
-        let mut i = 0u64;
-        while r.rtt.len() < rounds && t_start.elapsed() < max_time {
-            let t0 = rt::now_ns();
-            send(
-                &tx,
-                HalFeedback {
-                    tick: i,
-                    wall_ns: t0,
-                    ..Default::default()
-                },
-            );
-            let mut spins = 0u32;
-            let answer = loop {
-                if let Ok(Some(s)) = rx.receive() {
-                    if s.tick == i {
-                        break Some(*s);
-                    }
-                    continue;
-                }
-                spins = spins.wrapping_add(1);
-                if spins.is_multiple_of(100_000) && rt::now_ns() - t0 > 1_000_000_000 {
-                    break None;
-                }
-                std::hint::spin_loop();
-            };
-            let t1 = rt::now_ns();
-            let Some(a) = answer else {
-                // Lost round (should not happen with safe overflow and buffer 4).
-                prev = None;
-                i += 1;
-                continue;
-            };
-            // The answer carries the peer's time for the previous round.
-            if let Some((rtt, out, t_rx_prev)) = prev {
-                let proc_prev = a.iq_a[0] as u64;
-                if i as usize > warmup {
-                    r.rtt.push(rtt);
-                    r.out.push(out);
-                    r.handoff.push(rtt.saturating_sub(proc_prev));
-                    r.back
-                        .push(rtt.saturating_sub(proc_prev).saturating_sub(out));
-                }
-                let _ = t_rx_prev;
-            }
-            prev = Some((t1 - t0, a.time_ns.saturating_sub(t0), a.time_ns));
-            i += 1;
-        }
-        r.wall_s = t_start.elapsed().as_secs_f64();
+        ping.rounds(rounds + warmup + 1, warmup, max_time, &mut r);
         r.peer_cpu_s = crate::sys::proc_cpu_s(pid).unwrap_or(0.0) - peer0;
         r.own_cpu_s = crate::sys::thread_cpu_s() - own0;
         Ok(r)
     })();
-    stop_peer(&tx, child);
-    drop((tx, rx, node));
+    stop_peer(&ping, child);
+    drop((ping, node));
     crate::sys::remove_domain(domain);
     result
 }
 
-/// The answering side of the ping-pong (runs in the child process).
-pub fn pong(domain: &str, poll: &str) -> Result<()> {
-    let backoff = match poll {
-        "spin" => false,
-        "backoff" => true,
-        other => bail!("--poll {other}: use spin or backoff"),
-    };
-    let node = node(domain, "bench-pong")?;
-    let rx = subscriber::<HalFeedback>(&node, OUT)?;
-    let tx = publisher::<CurrentCommand>(&node, BACK)?;
-    let mut proc_prev = 0u64;
-    let mut last_seen = Instant::now();
-    let mut spins = 0u32;
-    loop {
-        match rx.receive() {
-            Ok(Some(s)) => {
-                let t_rx = rt::now_ns();
-                if s.fault == STOP {
-                    return Ok(());
+/// How `Pong::serve` ended.
+#[derive(Debug, PartialEq, Eq)]
+pub enum Served {
+    Stopped,
+    Switched,
+}
+
+/// The answering side of the ping-pong.
+pub struct Pong {
+    rx: RawSub<HalFeedback>,
+    tx: RawPub<CurrentCommand>,
+    backoff: bool,
+    /// Receive to sent of the last answer [ns], reported with the next one.
+    proc_prev: u64,
+}
+
+impl Pong {
+    /// `poll`: `spin` (busy poll) or `backoff` (the cell's `rt::backoff`).
+    pub fn open(node: &RawNode, poll: &str) -> Result<Pong> {
+        let backoff = match poll {
+            "spin" => false,
+            "backoff" => true,
+            other => bail!("--poll {other}: use spin or backoff"),
+        };
+        Ok(Pong {
+            rx: subscriber::<HalFeedback>(node, OUT)?,
+            tx: publisher::<CurrentCommand>(node, BACK)?,
+            backoff,
+            proc_prev: 0,
+        })
+    }
+
+    /// Answers every sample until `STOP` or `SWITCH` arrives.
+    pub fn serve(&mut self) -> Result<Served> {
+        let mut last_seen = Instant::now();
+        let mut spins = 0u32;
+        loop {
+            match self.rx.receive() {
+                Ok(Some(s)) => {
+                    // Copied out and released first, as the controller does:
+                    // the release is part of the hand-off on both sides.
+                    let s = *s;
+                    let t_rx = rt::now_ns();
+                    match s.fault {
+                        STOP => return Ok(Served::Stopped),
+                        SWITCH => return Ok(Served::Switched),
+                        _ => {}
+                    }
+                    send(
+                        &self.tx,
+                        CurrentCommand {
+                            tick: s.tick,
+                            time_ns: t_rx,
+                            iq_a: [self.proc_prev as f64, 0.0, 0.0],
+                            flags: 0,
+                            epoch: 0,
+                        },
+                    );
+                    self.proc_prev = rt::now_ns() - t_rx;
+                    spins = 0;
+                    last_seen = Instant::now();
                 }
-                send(
-                    &tx,
-                    CurrentCommand {
-                        tick: s.tick,
-                        time_ns: t_rx,
-                        iq_a: [proc_prev as f64, 0.0, 0.0],
-                        flags: 0,
-                        epoch: 0,
-                    },
-                );
-                proc_prev = rt::now_ns() - t_rx;
-                spins = 0;
-                last_seen = Instant::now();
-            }
-            _ => {
-                spins = spins.wrapping_add(1);
-                if backoff {
-                    rt::backoff(spins);
-                } else {
-                    std::hint::spin_loop();
-                }
-                if spins.is_multiple_of(65_536) && last_seen.elapsed() > Duration::from_secs(10) {
-                    bail!("no sample for 10 s; the bench went away");
+                _ => {
+                    spins = spins.wrapping_add(1);
+                    if self.backoff {
+                        rt::backoff(spins);
+                    } else {
+                        std::hint::spin_loop();
+                    }
+                    if spins.is_multiple_of(65_536) && last_seen.elapsed() > Duration::from_secs(10)
+                    {
+                        bail!("no sample for 10 s; the bench went away");
+                    }
                 }
             }
         }
     }
+}
+
+/// The answering side of the ping-pong (runs in the child process).
+pub fn pong(domain: &str, poll: &str) -> Result<()> {
+    let node = node(domain, "bench-pong")?;
+    let mut pong = Pong::open(&node, poll)?;
+    while pong.serve()? == Served::Switched {}
+    Ok(())
 }
 
 /// Counts of the paced exchange, with the HAL's definitions.
@@ -367,23 +446,15 @@ pub fn paced(
         .name("bench-pacer".into())
         .spawn(move || -> Result<Paced> {
             let node = node(&domain_s, "bench-pacer")?;
-            let tx = publisher::<HalFeedback>(&node, OUT)?;
-            let rx = subscriber::<CurrentCommand>(&node, BACK)?;
-            handshake(&tx, &rx)?;
+            let ping = Ping::open(&node)?;
+            ping.handshake()?;
             let lines = rt::prepare(pacer.lock_memory, pacer.fifo_priority, pacer.cpu).lines;
             let peer0 = crate::sys::proc_cpu_s(pid).unwrap_or(0.0);
-            let mut p = pace(&tx, &rx, seconds, period_ns, spin_ns);
+            let mut p = pace(&ping.tx, &ping.rx, seconds, period_ns, spin_ns);
             p.peer_cpu_s = crate::sys::proc_cpu_s(pid).unwrap_or(0.0) - peer0;
             p.rt_lines = lines;
             for _ in 0..5 {
-                send(
-                    &tx,
-                    HalFeedback {
-                        tick: HELLO - 1,
-                        fault: STOP,
-                        ..Default::default()
-                    },
-                );
+                ping.release(STOP);
                 std::thread::sleep(Duration::from_millis(5));
             }
             Ok(p)
