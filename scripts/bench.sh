@@ -9,7 +9,8 @@
 #   scripts/bench.sh --quick         short runs (under 60 s once built); prints ONE
 #                                    JSON object with the ratios on stdout
 #   --wait-quiet S                   first wait up to S s for the machine to be
-#                                    under 25 % busy (default 300, --quick 0)
+#                                    under 25 % busy (default 300, --quick 0);
+#                                    the figures wait up to 60 s more
 #
 # Builds the release binaries first and runs a private copy of them, so a
 # rebuild by someone else during the run cannot mix versions. Benchmarks that
@@ -27,7 +28,7 @@ while [ $# -gt 0 ]; do
         --quick) quick=1 ;;
         --seconds) seconds=(--seconds "${2:?--seconds needs a number}"); shift ;;
         --wait-quiet) wait_quiet="${2:?--wait-quiet needs a number}"; shift ;;
-        -h|--help) sed -n '2,17p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
+        -h|--help) sed -n '2,18p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
         *) echo "bench.sh: unknown option '$1' (see --help)" >&2; exit 2 ;;
     esac
     shift

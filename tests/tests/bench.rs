@@ -31,8 +31,8 @@ fn handoff_bench_answers_every_tick_and_round_of_its_interleaved_blocks() {
     // Every recorded raw block gives `block` round trips, none lost.
     assert_eq!(h["raw"]["rounds"].as_u64(), Some(blocks * block), "{h}");
     assert_eq!(h["raw"]["lost"].as_u64(), Some(0), "{h}");
-    // A pair tick whose sample went out again (the 1 ms republish) has no
-    // round trip to show and is left out; the rest are kept.
+    // A pair tick whose sample went out again (the HAL's republish) counts
+    // from the last copy, and is left out when an earlier copy was answered.
     let ticks = h["pair"]["ticks"].as_u64().unwrap();
     assert!(
         ticks * 100 >= blocks * block * 99,

@@ -84,7 +84,9 @@ enum Cmd {
         #[arg(long)]
         samples: Option<usize>,
     },
-    /// Lockstep hand-off of the real cell against a raw iceoryx2 ping-pong.
+    /// Lockstep hand-off (the bench pair) against a raw iceoryx2 ping-pong
+    /// interleaved with it; runs the lockstep figure too (its tap job gives the
+    /// real cell's rows).
     Handoff {
         #[command(flatten)]
         common: Common,
@@ -527,8 +529,10 @@ fn share_over(ticks: &[u64], ns: u64) -> f64 {
 /// start-up, as a logger attached to a running cell is.
 const LOGGER_SETTLE: Duration = Duration::from_secs(1);
 
-/// The lockstep cell: speed with and without a logger, then the hand-off
-/// (telemetry tap), then the raw ping-pong right after the cell is gone.
+/// The lockstep cell: speed with and without a logger and a job under the
+/// telemetry tap (the real cell's hand-off rows); then, the cell gone, the
+/// hand-off pair interleaved with its raw ping-pong, and the raw ping-pong in
+/// processes of its own.
 fn fig_lockstep(ctx: &Ctx) -> Result<(Value, Value)> {
     // Rounds of: jobs without a logger; a logger attached (LOGGER_SETTLE
     // before) for a block of jobs; the same with lz4; one job right after a
@@ -628,7 +632,7 @@ fn fig_lockstep(ctx: &Ctx) -> Result<(Value, Value)> {
         say("handoff: raw ping-pong with the cell's rt::backoff polling on the answering side");
         Some(raw::ping_pong(
             &ctx.domain("pb"),
-            rounds,
+            own_rounds,
             2_000,
             Duration::from_secs(20),
             "backoff",
@@ -1280,7 +1284,7 @@ fn print_table(all: &Value) {
     let (hp, hr, hc) = (&h["pair"], &h["raw"], &h["cell"]);
     let med = |v: &Value, k: &str| f(&v[k]["median_ns"]);
     row(
-        "1 hand-off median, per block (raw: ping-pong)",
+        "1 hand-off median (ratio per block; raw ping-pong)",
         us(med(hp, "handoff")),
         us(med(hr, "handoff")),
         xr(&h["ratio"]),

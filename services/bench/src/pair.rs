@@ -1,16 +1,18 @@
 //! The lockstep hand-off with the cell's own code paths, instrumented.
 //!
-//! In the running cell the HAL integrates the plant between publishing sample
-//! k and polling for the answer, so the moment the command arrives is hidden
-//! behind the plant step (see README "Performance"). This pair runs the same
-//! pieces in two processes of this binary, in a private domain:
+//! In the running cell two samples are in flight (the HAL publishes sample
+//! k + 1 before the answer to k is in), so a sample often waits in the
+//! controller's queue and no round trip shows (see README "Performance").
+//! This pair runs the same pieces with one sample in flight, in two processes
+//! of this binary, in a private domain:
 //!
 //! - HAL side (a thread of this process): the real `cell_hal::hal::Hal` tick
 //!   logic and `Plant`, the cell's `FEEDBACK`/`COMMAND`/`HAL_REQUEST`
 //!   channels opened with `cell_shared::ipc`, the lockstep wait (the answer
-//!   first; requests, clock and republish every 16 polls) with `rt::backoff`.
-//!   One change: the plant step runs after the answer arrived instead of
-//!   while waiting, and is timed on its own, so the round trip is visible.
+//!   first; requests and the clock every `CHECK_EVERY` polls, the HAL's
+//!   `REPUBLISH_AT_NS`) with `rt::backoff`. One change: the plant step runs
+//!   after the answer arrived instead of while waiting, and is timed on its
+//!   own, so the round trip is visible.
 //! - controller side (child): the real `Cycle` on the default job, the cell's
 //!   `FEEDBACK`/`COMMAND`/`REFERENCE`/`CONTROLLER_REQUEST` channels, the
 //!   controller loop's lockstep receive (first sample), the answer sent
@@ -21,23 +23,23 @@
 //!
 //! Per tick: out = sample handed to the transport to the controller holding
 //! it (copied out, released); ctl = controller holding it to its command
-//! sent; back = command sent to the HAL seeing `answered`; hand-off = out +
-//! back (the round trip without the controller's work).
+//! sent; back = command sent to the HAL holding it (copied out, released);
+//! hand-off = out + back (the round trip without the controller's work).
 //!
 //! The baseline runs in the same two processes, interleaved: blocks of `BLOCK`
 //! pair ticks alternate with blocks of `BLOCK` raw ping-pong round trips
 //! (`raw::Ping` / `raw::Pong`, bare iceoryx2 services of the same payloads,
-//! no cell code). On these VMs the host moves the two vCPUs between faster and
-//! slower placements every few tenths of a second (the ping-pong's median jumps
-//! between about 1.4 and 3.5 us); blocks of a few milliseconds put both sides
-//! of the figure on the same placements.
+//! no cell code). On these VMs the host moves the two vCPUs between faster
+//! and slower placements every few tenths of a second (the ping-pong's median
+//! jumps between about 0.4, 1.4 and 3.5 us); blocks of a few milliseconds put
+//! both sides of the figure on the same placements.
 
 use crate::compute;
 use crate::raw::{self, PingPong, Served};
 use crate::stats::Summary;
 use anyhow::{anyhow, bail, Context, Result};
 use cell_controller::cycle::Cycle;
-use cell_hal::hal::Hal;
+use cell_hal::hal::{Hal, CHECK_EVERY, REPUBLISH_AT_NS};
 use cell_hal::plant::Plant;
 use cell_shared::channels::{
     self, hal_req, ControllerRequest, CurrentCommand, HalFeedback, HalRequest, ReferenceBlock,
@@ -52,8 +54,6 @@ use std::time::{Duration, Instant};
 
 /// `HalFeedback.fault` of the sample that ends the controller side.
 const STOP: u32 = u32::MAX;
-/// Lockstep: an unanswered sample is sent again after this long (as the HAL).
-const REPUBLISH_NS: u64 = 1_000_000;
 
 /// `HalFeedback.fault` of the sample that sends the controller side to its
 /// raw ping-pong block.
@@ -122,14 +122,24 @@ pub fn run(cfg: &CellConfig, config_path: &Path, domain: &str, blocks: usize) ->
         .join()
         .map_err(|_| anyhow!("the HAL side panicked"))?;
     let t0 = Instant::now();
-    while child.try_wait().ok().flatten().is_none() && t0.elapsed() < Duration::from_secs(5) {
+    let mut exit = None;
+    while exit.is_none() && t0.elapsed() < Duration::from_secs(5) {
+        exit = child.try_wait().ok().flatten();
         std::thread::sleep(Duration::from_millis(10));
     }
-    let _ = child.kill();
-    let _ = child.wait();
+    if exit.is_none() {
+        let _ = child.kill();
+        let _ = child.wait();
+    }
     crate::sys::remove_domain(domain);
-    let (hal, raws, wall_s) = hal?;
-    let bytes = std::fs::read(&rec).context("the controller side's record");
+    let peer = match exit {
+        Some(s) if s.success() => "the controller side exited cleanly".to_string(),
+        Some(s) => format!("the controller side ended with {s}"),
+        None => "the controller side did not exit and was killed".to_string(),
+    };
+    let (hal, raws, wall_s) = hal.with_context(|| format!("the hand-off pair failed; {peer}"))?;
+    let bytes =
+        std::fs::read(&rec).with_context(|| format!("the controller side's record ({peer})"));
     let _ = std::fs::remove_dir_all(&dir);
     let bytes = bytes?;
     let mut ctl = std::collections::HashMap::with_capacity(bytes.len() / 24);
@@ -188,8 +198,9 @@ struct HalSide {
 
 impl HalSide {
     /// One lockstep tick as the HAL's wait does it: the answer first;
-    /// requests, clock and republish every 16 polls; requests again at the
-    /// tick boundary. Then the plant step, timed on its own.
+    /// requests and the clock every `CHECK_EVERY` polls, the sample again at
+    /// `REPUBLISH_AT_NS`; requests again at the tick boundary. Then the plant
+    /// step, timed on its own.
     fn tick(&mut self, out: &mut HalRecord) -> Result<()> {
         let HalSide {
             hal,
@@ -210,31 +221,45 @@ impl HalSide {
         fb.wall_ns = t_pub;
         ipc::send(feedback, fb);
         let mut sent = t_pub;
+        let mut republished = 0;
         let mut spins = 0u32;
-        while !hal.take_answer(k, || commands.receive().ok().flatten().map(|c| *c)) {
+        // The answer's receipt (copied out, released), before the HAL acts on it.
+        let mut t_seen = 0;
+        let mut next = || {
+            let c = commands.receive().ok().flatten().map(|c| *c);
+            if c.is_some() {
+                t_seen = rt::now_ns();
+            }
+            c
+        };
+        while !hal.take_answer(k, &mut next) {
             spins += 1;
-            if !spins.is_multiple_of(16) {
+            if !spins.is_multiple_of(CHECK_EVERY) {
                 rt::backoff(spins);
                 continue;
             }
             drain_requests(hal);
             let now = rt::now_ns();
-            if now - sent > REPUBLISH_NS {
+            if REPUBLISH_AT_NS
+                .get(republished)
+                .is_some_and(|&at| now - t_pub > at)
+            {
                 fb.wall_ns = now;
                 ipc::send(feedback, fb);
                 sent = now;
+                republished += 1;
             }
             if now - t_pub > 10_000_000_000 {
                 bail!("the controller side did not answer tick {k} within 10 s");
             }
             rt::backoff(spins);
         }
-        let t_seen = rt::now_ns();
+        let answered = rt::now_ns();
         drain_requests(hal);
         hal.step();
         let stepped = rt::now_ns();
         // A republished sample carries a later stamp: the round trip starts there.
-        out.push((k, sent.max(t_pub), t_seen, stepped - t_seen));
+        out.push((k, sent, t_seen, stepped - answered));
         Ok(())
     }
 

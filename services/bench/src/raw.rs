@@ -290,6 +290,12 @@ pub fn ping_pong(
         let peer0 = crate::sys::proc_cpu_s(pid).unwrap_or(0.0);
         let own0 = crate::sys::thread_cpu_s();
         ping.rounds(rounds + warmup + 1, warmup, max_time, &mut r);
+        if r.lost > 0 {
+            bail!(
+                "the pong process stopped answering after {} round trips",
+                r.rtt.len()
+            );
+        }
         r.peer_cpu_s = crate::sys::proc_cpu_s(pid).unwrap_or(0.0) - peer0;
         r.own_cpu_s = crate::sys::thread_cpu_s() - own0;
         Ok(r)
@@ -338,10 +344,11 @@ impl Pong {
         let mut spins = 0u32;
         loop {
             match self.rx.receive() {
-                Ok(Some(s)) => {
+                Ok(Some(sample)) => {
                     // Copied out and released first, as the controller does:
                     // the release is part of the hand-off on both sides.
-                    let s = *s;
+                    let s = *sample;
+                    drop(sample);
                     let t_rx = rt::now_ns();
                     match s.fault {
                         STOP => return Ok(Served::Stopped),

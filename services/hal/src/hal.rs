@@ -18,6 +18,17 @@ use cell_shared::config::{CellConfig, ClockMode};
 
 const MAX_DELAY: usize = 16;
 
+/// Lockstep: the newest sample is sent again when the answer it waits for is
+/// still missing this long after the wait began [ns], for a controller that
+/// subscribed after it went out. Only twice: with the sample and its two
+/// copies the controller's queue (4, oldest dropped) still holds the last copy
+/// of the older unanswered sample, however long the controller stalls.
+pub const REPUBLISH_AT_NS: [u64; 2] = [1_000_000, 50_000_000];
+/// Lockstep wait: requests, clock and status are looked at every this many
+/// polls for the answer, so a poll is one `receive()` (an idle spin is a few
+/// tens of ns; 16 of them stay far below the 1 ms republish period).
+pub const CHECK_EVERY: u32 = 16;
+
 /// What happened to one received command.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum CommandVerdict {

@@ -4,7 +4,7 @@
 //! status thread, run the clock loop (realtime or lockstep) until SIGINT/SIGTERM.
 
 use anyhow::{Context, Result};
-use cell_hal::hal::Hal;
+use cell_hal::hal::{Hal, CHECK_EVERY, REPUBLISH_AT_NS};
 use cell_hal::plant::Plant;
 use cell_shared::channels::CurrentCommand;
 use cell_shared::channels::{self, HalFeedback, HalRequest, HalStatus};
@@ -19,18 +19,8 @@ use std::process::ExitCode;
 const STATUS_PERIOD_NS: u64 = 5_000_000;
 /// Realtime: further behind than this and the clock re-anchors instead of catching up [ns].
 const MAX_CATCH_UP_NS: u64 = 100_000_000;
-/// Lockstep: the newest sample is sent again when the answer it waits for is
-/// still missing this long after the wait began [ns], for a controller that
-/// subscribed after it went out. Only twice: with the sample and its two
-/// copies the controller's queue (4, oldest dropped) still holds the last copy
-/// of the older unanswered sample, however long the controller stalls.
-const REPUBLISH_AT_NS: [u64; 2] = [1_000_000, 50_000_000];
 /// Lockstep: after a controller timeout, wait this long per tick for a new controller [ns].
 const ORPHAN_WAIT_NS: u64 = 1_000_000;
-/// Lockstep wait: requests, clock and status are looked at every this many
-/// polls for the answer, so a poll is one `receive()` (an idle spin is a few
-/// tens of ns; 16 of them stay far below the 1 ms republish period).
-const CHECK_EVERY: u32 = 16;
 
 #[derive(Parser, Debug)]
 #[command(
