@@ -1284,7 +1284,7 @@ fn print_table(all: &Value) {
     let (hp, hr, hc) = (&h["pair"], &h["raw"], &h["cell"]);
     let med = |v: &Value, k: &str| f(&v[k]["median_ns"]);
     row(
-        "1 hand-off median (ratio per block; raw ping-pong)",
+        "1 hand-off median (per-block ratio, raw)",
         us(med(hp, "handoff")),
         us(med(hr, "handoff")),
         xr(&h["ratio"]),
