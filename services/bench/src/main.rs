@@ -643,7 +643,7 @@ fn fig_lockstep(ctx: &Ctx) -> Result<(Value, Value)> {
     let raw_h = Summary::of_u64(&pr.raw.handoff);
     let cell_out = Summary::of_u64(&hd.out);
     let raw_out = Summary::of_u64(&pr.raw.out);
-    let block_ratio = Summary::of(&mut pr.block_ratio.clone());
+    let block_ratio = Summary::of(&mut pr.block_ratio);
     let handoff = json!({
         "method": "pair: the HAL's tick logic, plant and lockstep wait and the controller's Cycle and loop over the cell's channels in two processes, stamped per tick, hand-off = round trip minus the controller's receive-to-sent time; raw: busy-polling iceoryx2 ping-pong of HalFeedback/CurrentCommand on bare services between the same two processes, in blocks interleaved with the pair's, minus the peer's receive-to-sent time (raw_own_processes: the same in two processes of its own, run after); block_ratio: per block, the pair's median over the raw block's next to it; cell: per-tick telemetry of the real binaries in a lockstep default job",
         "pair": {

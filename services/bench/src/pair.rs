@@ -35,7 +35,9 @@
 //! both sides of the figure on the same placements.
 
 use crate::compute;
-use crate::raw::{self, PingPong, Served};
+// `STOP` ends the controller side and `SWITCH` sends it to a raw block, on
+// the cell's FEEDBACK as on the raw ping-pong's channel.
+use crate::raw::{self, PingPong, Served, STOP, SWITCH};
 use crate::stats::Summary;
 use anyhow::{anyhow, bail, Context, Result};
 use cell_controller::cycle::Cycle;
@@ -52,12 +54,6 @@ use std::io::Write;
 use std::path::Path;
 use std::time::{Duration, Instant};
 
-/// `HalFeedback.fault` of the sample that ends the controller side.
-const STOP: u32 = u32::MAX;
-
-/// `HalFeedback.fault` of the sample that sends the controller side to its
-/// raw ping-pong block.
-const SWITCH: u32 = raw::SWITCH;
 /// Pair ticks, and raw round trips, per block.
 pub const BLOCK: usize = 500;
 /// Blocks of each kind run before the recorded ones.
