@@ -307,6 +307,8 @@ pub mod ctl_state {
 pub mod hal_req {
     pub const ENABLE: u32 = 1;
     pub const DISABLE: u32 = 2;
+    /// Run the clock in mode `HalRequest::clock` from the next tick on.
+    pub const SET_CLOCK: u32 = 3;
 }
 
 /// `ControllerRequest::kind`.
@@ -340,6 +342,18 @@ payload! {
         epoch: u32,
         /// `clock::*`.
         clock: u32,
+        /// Realtime, cumulative since the HAL started: ticks held without a
+        /// fresh command although the controller had the sample for a whole period.
+        missed_commands: u64,
+        /// Realtime, cumulative: ticks that started more than a quarter period late.
+        late_ticks: u64,
+        /// Realtime, cumulative: ticks of emulated time that never happened
+        /// because the HAL itself was stalled (the world paused with it).
+        slipped_ticks: u64,
+        /// Realtime, cumulative: stalls that made emulated time slip.
+        slips: u32,
+        /// Realtime: ticks in a row, up to this one, held without a fresh command.
+        miss_run: u32,
     }
 }
 
@@ -453,7 +467,16 @@ payload! {
         compute_ns: u32,
         /// Feedback published to feedback received [ns].
         lateness_ns: u32,
-        _pad2: u32,
+        /// The HAL's `miss_run` in this tick's sample.
+        hal_miss_run: u32,
+        /// The HAL's cumulative counters in this tick's sample (see `HalFeedback`).
+        hal_missed_commands: u64,
+        hal_late_ticks: u64,
+        hal_slipped_ticks: u64,
+        /// Ticks the controller never ran (their samples were superseded
+        /// before it looked), cumulative since it started. A gap in the ticks
+        /// of the telemetry is these plus samples lost on the way.
+        skipped_ticks: u64,
     }
 }
 
@@ -506,6 +529,10 @@ payload! {
         /// Loop thread scheduling: 0 SCHED_OTHER (not asked, or lockstep),
         /// the priority under SCHED_FIFO, or minus the errno of a refusal.
         fifo: i32,
+        /// Loop thread's CPU, -1 when not pinned to one (see `rt::Applied`).
+        loop_cpu: i32,
+        /// Loop thread's nice value (see `rt::Applied`).
+        loop_nice: i32,
         /// Tick at which the last switch took effect.
         switch_tick: u64,
         /// Job of the reference in use.
@@ -548,7 +575,8 @@ payload! {
         ack_seq: u64,
         /// Commands applied after their tick's deadline (realtime).
         late_commands: u64,
-        /// Ticks with no fresh command to apply.
+        /// Ticks held without a fresh command although the controller had
+        /// the sample for a whole period (realtime).
         missed_commands: u64,
         /// Commands refused (non-finite current).
         rejected_commands: u64,
@@ -561,7 +589,21 @@ payload! {
         /// Tick the newest command answered.
         last_command_tick: u64,
         epoch: u32,
-        _pad: u32,
+        /// Stalls of the HAL that made emulated time slip (realtime).
+        slips: u32,
+        /// Ticks of emulated time skipped by those stalls.
+        slipped_ticks: u64,
+        /// Ticks held without a fresh command, all of them (ride-through),
+        /// including those after a HAL stall that `missed_commands` excuses.
+        held_ticks: u64,
+        /// Longest run of ticks in a row held without a fresh command.
+        longest_miss_run_ticks: u64,
+        /// The watchdog: no fresh command for this long switches the drives off [ns].
+        watchdog_timeout_ns: u64,
+        /// Clock loop's CPU, -1 when not pinned to one (see `rt::Applied`).
+        loop_cpu: i32,
+        /// Clock loop's nice value (see `rt::Applied`).
+        loop_nice: i32,
         /// Drive current [A].
         current_a: [f64; 3],
         /// I^2 t integrator as a fraction of its limit.
@@ -581,7 +623,8 @@ payload! {
         seq: u64,
         /// `hal_req::*`.
         kind: u32,
-        _pad: u32,
+        /// `clock::*` for SET_CLOCK.
+        clock: u32,
     }
 }
 
@@ -625,7 +668,7 @@ mod tests {
         // A layout change must be deliberate: it breaks every client in every language.
         assert_eq!(
             (size_of::<HalFeedback>(), align_of::<HalFeedback>()),
-            (88, 8)
+            (120, 8)
         );
         assert_eq!(
             (size_of::<CurrentCommand>(), align_of::<CurrentCommand>()),
@@ -638,12 +681,12 @@ mod tests {
         assert_eq!(size_of::<ReferenceBlock>(), 32 + REF_BLOCK * 168);
         assert_eq!(
             (size_of::<TelemetrySample>(), align_of::<TelemetrySample>()),
-            (408, 8)
+            (448, 8)
         );
-        assert_eq!(size_of::<TelemetryBlock>(), 24 + TELEMETRY_BLOCK * 408);
+        assert_eq!(size_of::<TelemetryBlock>(), 24 + TELEMETRY_BLOCK * 448);
         assert_eq!(size_of::<LoopStats>(), 72);
-        assert_eq!(size_of::<ControllerStatus>(), 280);
-        assert_eq!(size_of::<HalStatus>(), 328);
+        assert_eq!(size_of::<ControllerStatus>(), 288);
+        assert_eq!(size_of::<HalStatus>(), 368);
         assert_eq!(size_of::<HalRequest>(), 32);
         assert_eq!(size_of::<ControllerRequest>(), 32);
         assert_eq!(size_of::<SupervisorState>(), 56);

@@ -52,6 +52,28 @@ impl ClockMode {
     }
 }
 
+impl TryFrom<u32> for ClockMode {
+    type Error = u32;
+    fn try_from(code: u32) -> Result<Self, u32> {
+        match code {
+            crate::channels::clock::REALTIME => Ok(ClockMode::Realtime),
+            crate::channels::clock::LOCKSTEP => Ok(ClockMode::Lockstep),
+            other => Err(other),
+        }
+    }
+}
+
+impl std::str::FromStr for ClockMode {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "realtime" => Ok(ClockMode::Realtime),
+            "lockstep" => Ok(ClockMode::Lockstep),
+            _ => Err(format!("unknown clock '{s}' (valid: realtime, lockstep)")),
+        }
+    }
+}
+
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Law {
@@ -152,8 +174,10 @@ pub struct Drive {
     pub i2t_time_constant_s: f64,
     /// Ticks between a command's arrival and its effect.
     pub transport_delay_ticks: u32,
-    /// Realtime: ticks without a fresh command before the drives disable.
-    pub command_timeout_ticks: u32,
+    /// Realtime watchdog: wall time without a fresh command (not counting
+    /// the HAL's own stalls) before the drives switch off; until then the
+    /// last set-point is held [ns].
+    pub watchdog_timeout_ns: u64,
     /// Lockstep: wall time the HAL waits for a command before faulting [ms].
     pub lockstep_timeout_ms: u64,
 }
@@ -211,13 +235,36 @@ pub struct ControllerSection {
 #[serde(deny_unknown_fields)]
 pub struct Realtime {
     pub lock_memory: bool,
-    /// SCHED_FIFO priority, 0 for SCHED_OTHER.
+    /// Where the two loops run (see `Placement`).
+    pub placement: Placement,
+    /// The loops' CPU (`separate`: the HAL's; the controller takes the one
+    /// below), -1 for the last CPU.
+    pub loop_cpu: i32,
+    /// Nice value of the loop threads (where permitted).
+    pub loop_nice: i32,
+    /// Nice value of the cell's other threads and processes.
+    pub helper_nice: i32,
+    /// SCHED_FIFO priority of the loop threads, 0 for SCHED_OTHER.
     pub fifo_priority: i32,
-    /// CPU for the HAL and controller loops, -1 for none.
-    pub hal_cpu: i32,
-    pub controller_cpu: i32,
-    /// Sleep until this long before a deadline, then spin [ns].
+    /// Sleep until this long before a deadline, then wait the rest with the
+    /// core handed to the other loop; at least the period: never sleep [ns].
     pub spin_ns: u64,
+    /// The HAL further behind its deadline than this many ticks lets
+    /// emulated time slip instead of catching up.
+    pub slip_after_ticks: u32,
+}
+
+/// Where the realtime loops run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Placement {
+    /// Both loops on one CPU, handing it to each other while they wait; the
+    /// cell's other threads keep off it.
+    Shared,
+    /// Each loop on a CPU of its own; the other threads keep off both.
+    Separate,
+    /// No pinning.
+    None,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -368,10 +415,10 @@ impl CellConfig {
             16.0,
         )?;
         c.range(
-            "drive.command_timeout_ticks",
-            d.command_timeout_ticks as f64,
-            1.0,
-            1e6,
+            "drive.watchdog_timeout_ns",
+            d.watchdog_timeout_ns as f64,
+            2.0 * 1e9 / self.cell.tick_hz,
+            1e9,
         )?;
         c.range(
             "drive.lockstep_timeout_ms",
@@ -460,18 +507,30 @@ impl CellConfig {
             99.0,
         )?;
         c.range(
-            "realtime.hal_cpu",
-            self.realtime.hal_cpu as f64,
+            "realtime.loop_cpu",
+            self.realtime.loop_cpu as f64,
             -1.0,
             1023.0,
         )?;
         c.range(
-            "realtime.controller_cpu",
-            self.realtime.controller_cpu as f64,
-            -1.0,
-            1023.0,
+            "realtime.loop_nice",
+            self.realtime.loop_nice as f64,
+            -20.0,
+            19.0,
+        )?;
+        c.range(
+            "realtime.helper_nice",
+            self.realtime.helper_nice as f64,
+            -20.0,
+            19.0,
         )?;
         c.range("realtime.spin_ns", self.realtime.spin_ns as f64, 0.0, 1e7)?;
+        c.range(
+            "realtime.slip_after_ticks",
+            self.realtime.slip_after_ticks as f64,
+            1.0,
+            1e6,
+        )?;
         let s = &self.supervisor;
         c.positive("supervisor.feed_m_s", s.feed_m_s)?;
         c.finite3("supervisor.spiral_center_m", s.spiral_center_m)?;

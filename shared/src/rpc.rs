@@ -26,6 +26,11 @@ pub enum Request {
     Disable,
     /// Stop the running job: the controller holds where it is.
     Abort,
+    /// Run the clock as `clock` ("realtime" or "lockstep") from the next
+    /// tick on; refused while a job runs.
+    Clock {
+        clock: String,
+    },
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -100,6 +105,16 @@ pub struct HalInfo {
     pub last_command_tick: u64,
     pub current_a: [f64; 3],
     pub i2t_fraction: [f64; 3],
+    /// Realtime: stalls of the HAL that made emulated time slip, and the
+    /// ticks that slipped.
+    pub slips: u64,
+    pub slipped_ticks: u64,
+    /// Ticks held without a fresh command, all of them (`missed_commands`
+    /// excuses those after the HAL's own lateness).
+    pub held_ticks: u64,
+    pub longest_miss_run_ticks: u64,
+    /// No fresh command for this long switches the drives off [ns].
+    pub watchdog_timeout_ns: u64,
 }
 
 /// Loop timing, `halcmd show thread` style, in ns.
@@ -169,8 +184,8 @@ pub struct CellStatus {
     /// Heap allocations inside iceoryx2 calls on that thread (iceoryx2 0.10
     /// allocates one `Arc` per loaned sample): about one per tick.
     pub transport_allocations: u64,
-    /// The controller loop thread's scheduling, e.g. "SCHED_FIFO priority 50"
-    /// (`rt::sched_text`).
+    /// The controller loop thread's placement and scheduling, e.g.
+    /// "CPU 1, nice -20, SCHED_OTHER" (`rt::Applied::text`).
     pub loop_sched: String,
 }
 
@@ -187,7 +202,7 @@ pub struct JobReport {
 }
 
 /// What `cellctl run --wait --json` prints.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
 pub struct JobSummary {
     pub job_id: u64,
     pub controller: String,
@@ -223,6 +238,20 @@ pub struct JobSummary {
     pub speed_x: f64,
     pub trajectory: String,
     pub clock: String,
+    /// Realtime: job ticks the HAL started more than a quarter period late.
+    pub late_ticks: u64,
+    /// Realtime: job ticks the drives held the last set-point because no
+    /// fresh command had come, although the controller had had the sample
+    /// for a whole period.
+    pub missed_commands: u64,
+    /// Realtime: ticks of emulated time that never happened because the HAL
+    /// itself was stalled (the world paused with it).
+    pub slipped_ticks: u64,
+    /// Longest run of ticks in a row held without a fresh command.
+    pub longest_miss_run_ticks: u64,
+    /// Job ticks the controller never ran (their samples were superseded
+    /// before it looked): together with lost telemetry, `ticks_missing`.
+    pub skipped_ticks: u64,
 }
 
 #[derive(Debug, thiserror::Error)]

@@ -1,10 +1,9 @@
 //! Real-time helpers for the processes that pace or run the loop.
 //!
 //! Everything that may be refused by the system (mlockall, SCHED_FIFO, CPU
-//! affinity) reports what happened instead of failing: the caller says it once
-//! and carries on, as the brief asks. Pacing uses absolute deadlines on
-//! CLOCK_MONOTONIC: sleep until `spin_ns` before the deadline, spin the rest, so
-//! lateness never accumulates into drift.
+//! affinity, nice) reports what happened instead of failing: the caller says
+//! it once and carries on, since a cell without those privileges still runs,
+//! only with more jitter. Pacing uses absolute deadlines on CLOCK_MONOTONIC.
 
 use std::sync::atomic::{AtomicBool, Ordering};
 
@@ -90,15 +89,24 @@ pub fn backoff(spins: u32) {
     }
 }
 
+/// Hands the CPU to another runnable thread, if any, and returns. The loops
+/// wait this way: on a CPU they share it gives the other loop its turn at
+/// once, on a CPU of their own it is a spin.
+#[inline]
+pub fn relax() {
+    // SAFETY: sched_yield has no preconditions.
+    unsafe { libc::sched_yield() };
+}
+
 /// What the real-time set-up achieved, to be logged once.
 #[derive(Debug, Default, Clone)]
 pub struct RtReport {
     pub lines: Vec<String>,
 }
 
-/// Locks memory, minimises timer slack, and applies SCHED_FIFO and affinity when
-/// asked and permitted. Call before the loop starts; never fails.
-pub fn prepare(lock_memory: bool, fifo_priority: i32, cpu: i32) -> RtReport {
+/// Locks memory and minimises timer slack. Scheduling and placement are
+/// `Sched::apply`'s. Call before the loop starts; never fails.
+pub fn prepare(lock_memory: bool) -> RtReport {
     let mut r = RtReport::default();
     // SAFETY: plain syscalls with valid arguments.
     unsafe {
@@ -120,36 +128,381 @@ pub fn prepare(lock_memory: bool, fifo_priority: i32, cpu: i32) -> RtReport {
                 ));
             }
         }
-        if cpu >= 0 {
-            let mut set: libc::cpu_set_t = std::mem::zeroed();
-            libc::CPU_SET(cpu as usize, &mut set);
-            if libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set) == 0 {
-                r.lines.push(format!("pinned to CPU {cpu}"));
-            } else {
-                r.lines.push(format!(
-                    "CPU affinity {cpu} refused: {}",
-                    std::io::Error::last_os_error()
-                ));
-            }
-        }
-    }
-    if fifo_priority > 0 {
-        r.lines.push(set_fifo(fifo_priority));
     }
     prefault_stack();
     r
 }
 
-/// Puts the calling thread under SCHED_FIFO and says what happened. Only for
-/// loops that sleep most of their period: a FIFO thread that spins starves the
-/// rest of the cell.
-pub fn set_fifo(priority: i32) -> String {
-    sched_text(try_fifo(priority))
+/// A set of CPUs, fixed-size so that applying it never allocates.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct CpuSet {
+    bits: [u64; 16],
 }
 
-/// `set_fifo` without the text, so a hot loop can call it without allocating.
-/// Returns the scheduling code `sched_text` reads: the priority when
-/// SCHED_FIFO was granted, minus the errno when it was refused.
+impl CpuSet {
+    pub const EMPTY: CpuSet = CpuSet { bits: [0; 16] };
+
+    pub fn one(cpu: usize) -> CpuSet {
+        CpuSet::EMPTY.with(cpu)
+    }
+
+    pub fn with(mut self, cpu: usize) -> CpuSet {
+        if cpu < 1024 {
+            self.bits[cpu / 64] |= 1 << (cpu % 64);
+        }
+        self
+    }
+
+    pub fn without(mut self, cpu: usize) -> CpuSet {
+        if cpu < 1024 {
+            self.bits[cpu / 64] &= !(1 << (cpu % 64));
+        }
+        self
+    }
+
+    pub fn contains(&self, cpu: usize) -> bool {
+        cpu < 1024 && self.bits[cpu / 64] & (1 << (cpu % 64)) != 0
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.bits.iter().all(|b| *b == 0)
+    }
+
+    pub fn cpus(&self) -> impl Iterator<Item = usize> + '_ {
+        (0..1024).filter(|c| self.contains(*c))
+    }
+
+    /// The lowest CPU of the set, for a one-CPU set its CPU.
+    pub fn first(&self) -> Option<usize> {
+        self.cpus().next()
+    }
+
+    /// The CPUs this process may run on (taskset, cgroup cpusets).
+    pub fn allowed() -> CpuSet {
+        // SAFETY: a zeroed cpu_set_t is valid; the call fills it.
+        let mut set: libc::cpu_set_t = unsafe { std::mem::zeroed() };
+        let ok =
+            unsafe { libc::sched_getaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &mut set) }
+                == 0;
+        let mut out = CpuSet::EMPTY;
+        for cpu in 0..1024usize.min(libc::CPU_SETSIZE as usize) {
+            // SAFETY: cpu < CPU_SETSIZE.
+            if !ok || unsafe { libc::CPU_ISSET(cpu, &set) } {
+                out = out.with(cpu);
+            }
+        }
+        if !ok {
+            // Unknown: every online CPU.
+            // SAFETY: sysconf has no preconditions.
+            let n = unsafe { libc::sysconf(libc::_SC_NPROCESSORS_ONLN) }.max(1) as usize;
+            out = CpuSet::EMPTY;
+            for cpu in 0..n.min(1024) {
+                out = out.with(cpu);
+            }
+        }
+        out
+    }
+
+    /// Restricts the calling thread to this set; the errno on refusal.
+    pub fn pin_this_thread(&self) -> Result<(), i32> {
+        // SAFETY: a zeroed cpu_set_t is valid; CPU_SET stays within CPU_SETSIZE.
+        let mut set: libc::cpu_set_t = unsafe { std::mem::zeroed() };
+        for (w, bits) in self.bits.iter().enumerate() {
+            for b in 0..64 {
+                let cpu = w * 64 + b;
+                if bits & (1 << b) != 0 && cpu < libc::CPU_SETSIZE as usize {
+                    unsafe { libc::CPU_SET(cpu, &mut set) };
+                }
+            }
+        }
+        // SAFETY: valid set of the right size, for the calling thread.
+        if unsafe { libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set) } == 0
+        {
+            Ok(())
+        } else {
+            Err(errno())
+        }
+    }
+}
+
+impl std::fmt::Display for CpuSet {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let list: Vec<String> = self.cpus().map(|c| c.to_string()).collect();
+        write!(f, "{}", list.join(","))
+    }
+}
+
+/// The cell's threads, as far as placement and scheduling go.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Role {
+    /// The HAL's clock loop.
+    HalLoop,
+    /// The controller's loop.
+    ControllerLoop,
+    /// Everything else: supervisor, logger, telemetry and status threads.
+    Helper,
+}
+
+/// Where each role runs in realtime mode, from `[realtime]`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Layout {
+    pub hal: CpuSet,
+    pub controller: CpuSet,
+    pub helpers: CpuSet,
+    /// Every CPU the process was allowed when the layout was made.
+    pub all: CpuSet,
+}
+
+impl Layout {
+    /// The layout for `placement` on the CPUs this process may use. The loop
+    /// CPU is `loop_cpu`, or the last allowed one for -1; a CPU that is not
+    /// allowed falls back to the last one. Helpers get every other CPU, or
+    /// all of them on a machine with no CPU to spare.
+    pub fn new(placement: crate::config::Placement, loop_cpu: i32) -> Layout {
+        use crate::config::Placement;
+        let allowed = CpuSet::allowed();
+        let last = allowed.cpus().last().unwrap_or(0);
+        let hal_cpu = usize::try_from(loop_cpu)
+            .ok()
+            .filter(|c| allowed.contains(*c))
+            .unwrap_or(last);
+        let spare = |taken: CpuSet| {
+            let rest = taken.cpus().fold(allowed, |s, c| s.without(c));
+            if rest.is_empty() {
+                allowed
+            } else {
+                rest
+            }
+        };
+        match placement {
+            Placement::None => Layout {
+                hal: allowed,
+                controller: allowed,
+                helpers: allowed,
+                all: allowed,
+            },
+            Placement::Shared => {
+                let one = CpuSet::one(hal_cpu);
+                Layout {
+                    hal: one,
+                    controller: one,
+                    helpers: spare(one),
+                    all: allowed,
+                }
+            }
+            Placement::Separate => {
+                let below = allowed
+                    .cpus()
+                    .filter(|c| *c != hal_cpu)
+                    .filter(|c| *c < hal_cpu)
+                    .last()
+                    .or_else(|| allowed.cpus().find(|c| *c != hal_cpu))
+                    .unwrap_or(hal_cpu);
+                let both = CpuSet::one(hal_cpu).with(below);
+                Layout {
+                    hal: CpuSet::one(hal_cpu),
+                    controller: CpuSet::one(below),
+                    helpers: spare(both),
+                    all: allowed,
+                }
+            }
+        }
+    }
+
+    pub fn cpus(&self, role: Role) -> CpuSet {
+        match role {
+            Role::HalLoop => self.hal,
+            Role::ControllerLoop => self.controller,
+            Role::Helper => self.helpers,
+        }
+    }
+}
+
+/// How a thread is scheduled: its CPUs, nice value and SCHED_FIFO priority.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Sched {
+    pub cpus: CpuSet,
+    pub nice: i32,
+    /// 0 for SCHED_OTHER.
+    pub fifo_priority: i32,
+}
+
+/// What `Sched::apply` achieved: codes, so that a loop can apply it without
+/// allocating and a helper thread can say it in words (`Applied::text`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Applied {
+    /// The lowest CPU pinned to, -1 when not pinned to one CPU, minus the
+    /// errno - 1000 when refused.
+    pub cpu: i32,
+    /// The nice value set, or the errno + 1000 when refused.
+    pub nice: i32,
+    /// As `try_fifo`: the priority, 0 for SCHED_OTHER, minus the errno.
+    pub fifo: i32,
+}
+
+impl Sched {
+    /// The realtime scheduling of `role` under `[realtime]`.
+    pub fn realtime(rt: &crate::config::Realtime, layout: &Layout, role: Role) -> Sched {
+        let looped = role != Role::Helper;
+        Sched {
+            cpus: layout.cpus(role),
+            nice: if looped { rt.loop_nice } else { rt.helper_nice },
+            fifo_priority: if looped { rt.fifo_priority } else { 0 },
+        }
+    }
+
+    /// Lockstep: every CPU, nice 0, SCHED_OTHER (its loops wait on each
+    /// other and must not starve anything).
+    pub fn lockstep(layout: &Layout) -> Sched {
+        Sched {
+            cpus: layout.all,
+            nice: 0,
+            fifo_priority: 0,
+        }
+    }
+
+    /// Applies this to the calling thread. Allocation-free; refusals are
+    /// reported in the result, never fatal.
+    pub fn apply(&self) -> Applied {
+        let single = self.cpus.cpus().nth(1).is_none();
+        let cpu = match self.cpus.pin_this_thread() {
+            Ok(()) if single => self.cpus.first().map_or(-1, |c| c as i32),
+            Ok(()) => -1,
+            Err(e) => -1000 - e,
+        };
+        let nice = match set_nice(self.nice) {
+            Ok(()) => self.nice,
+            Err(e) => 1000 + e,
+        };
+        let fifo = if self.fifo_priority > 0 {
+            try_fifo(self.fifo_priority)
+        } else {
+            set_other()
+        };
+        Applied { cpu, nice, fifo }
+    }
+}
+
+/// The scheduling of a helper thread that follows the cell's clock: off the
+/// loops' CPUs at `helper_nice` in realtime, anywhere at nice 0 in lockstep.
+#[derive(Debug, Clone, Copy)]
+pub struct Follower {
+    realtime: Sched,
+    lockstep: Sched,
+    clock: Option<u32>,
+}
+
+impl Follower {
+    pub fn new(rt: &crate::config::Realtime, layout: &Layout) -> Follower {
+        Follower {
+            realtime: Sched::realtime(rt, layout, Role::Helper),
+            lockstep: Sched::lockstep(layout),
+            clock: None,
+        }
+    }
+
+    /// Applies the scheduling for `clock` (`channels::clock::*`) to the
+    /// calling thread when it differs from the last one applied.
+    pub fn follow(&mut self, clock: u32) -> Option<Applied> {
+        if self.clock == Some(clock) {
+            return None;
+        }
+        self.clock = Some(clock);
+        Some(if clock == crate::channels::clock::REALTIME {
+            self.realtime.apply()
+        } else {
+            self.lockstep.apply()
+        })
+    }
+}
+
+impl Default for Applied {
+    /// Nothing applied: not pinned, nice 0, SCHED_OTHER.
+    fn default() -> Self {
+        Applied {
+            cpu: -1,
+            nice: 0,
+            fifo: 0,
+        }
+    }
+}
+
+impl Applied {
+    pub fn text(&self) -> String {
+        let cpu = match self.cpu {
+            -1 => "not pinned to one CPU".to_string(),
+            c if c >= 0 => format!("CPU {c}"),
+            e => format!(
+                "CPU pinning refused ({})",
+                std::io::Error::from_raw_os_error(-e - 1000)
+            ),
+        };
+        let nice = if self.nice >= 1000 {
+            format!(
+                "nice refused ({})",
+                std::io::Error::from_raw_os_error(self.nice - 1000)
+            )
+        } else {
+            format!("nice {}", self.nice)
+        };
+        format!("{cpu}, {nice}, {}", sched_text(self.fifo))
+    }
+}
+
+fn errno() -> i32 {
+    std::io::Error::last_os_error()
+        .raw_os_error()
+        .unwrap_or(1)
+        .max(1)
+}
+
+/// Sets the calling thread's nice value (Linux: per thread).
+pub fn set_nice(nice: i32) -> Result<(), i32> {
+    // SAFETY: plain syscalls; gettid has no preconditions.
+    let tid = unsafe { libc::syscall(libc::SYS_gettid) } as libc::id_t;
+    if unsafe { libc::setpriority(libc::PRIO_PROCESS, tid, nice) } == 0 {
+        Ok(())
+    } else {
+        Err(errno())
+    }
+}
+
+/// Puts the calling process's I/O in the idle class (the logger: its writes
+/// wait for a disk nobody else needs). The errno on refusal.
+pub fn io_idle() -> Result<(), i32> {
+    const IOPRIO_WHO_PROCESS: libc::c_long = 1;
+    const IOPRIO_CLASS_IDLE: libc::c_long = 3;
+    const IOPRIO_CLASS_SHIFT: libc::c_long = 13;
+    // SAFETY: ioprio_set on this process with a valid priority value.
+    let r = unsafe {
+        libc::syscall(
+            libc::SYS_ioprio_set,
+            IOPRIO_WHO_PROCESS,
+            0 as libc::c_long,
+            IOPRIO_CLASS_IDLE << IOPRIO_CLASS_SHIFT,
+        )
+    };
+    if r == 0 {
+        Ok(())
+    } else {
+        Err(errno())
+    }
+}
+
+/// Back to SCHED_OTHER; returns 0, or minus the errno.
+fn set_other() -> i32 {
+    let p = libc::sched_param { sched_priority: 0 };
+    // SAFETY: plain syscall on the calling thread with a valid parameter.
+    if unsafe { libc::sched_setscheduler(0, libc::SCHED_OTHER, &p) } == 0 {
+        0
+    } else {
+        -errno()
+    }
+}
+
+/// Puts the calling thread under SCHED_FIFO; returns the scheduling code
+/// `sched_text` reads: the priority when SCHED_FIFO was granted, minus the
+/// errno when it was refused. Allocation-free.
 pub fn try_fifo(priority: i32) -> i32 {
     let p = libc::sched_param {
         sched_priority: priority,
@@ -158,14 +511,11 @@ pub fn try_fifo(priority: i32) -> i32 {
     if unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &p) } == 0 {
         priority
     } else {
-        -std::io::Error::last_os_error()
-            .raw_os_error()
-            .unwrap_or(1)
-            .max(1)
+        -errno()
     }
 }
 
-/// A scheduling code in words: 0 SCHED_OTHER (not asked), the priority under
+/// A scheduling code in words: 0 SCHED_OTHER, the priority under
 /// SCHED_FIFO, or minus the errno of a refusal (see `try_fifo`).
 pub fn sched_text(code: i32) -> String {
     match code {
@@ -298,6 +648,39 @@ mod tests {
         let d = now_ns() + 2_000_000;
         sleep_until(d, 20_000);
         assert!(now_ns() >= d);
+    }
+
+    #[test]
+    fn layouts_keep_helpers_off_the_loop_cpus() {
+        use crate::config::Placement;
+        let all = CpuSet::allowed();
+        let n = all.cpus().count();
+        let last = all.cpus().last().unwrap();
+        let shared = Layout::new(Placement::Shared, -1);
+        assert_eq!(shared.hal, CpuSet::one(last));
+        assert_eq!(shared.controller, shared.hal);
+        if n > 1 {
+            assert!(!shared.helpers.contains(last));
+            let sep = Layout::new(Placement::Separate, -1);
+            assert_ne!(sep.hal, sep.controller);
+            if n > 2 {
+                assert!(!sep.helpers.contains(sep.controller.first().unwrap()));
+            }
+        } else {
+            assert_eq!(shared.helpers, all);
+        }
+        // A CPU the process may not use falls back to the last one.
+        assert_eq!(Layout::new(Placement::Shared, 1023).hal, CpuSet::one(last));
+        assert_eq!(Layout::new(Placement::None, -1).hal, all);
+    }
+
+    #[test]
+    fn cpu_sets_add_and_remove() {
+        let s = CpuSet::one(3).with(70).without(3);
+        assert!(!s.contains(3) && s.contains(70));
+        assert_eq!(s.first(), Some(70));
+        assert_eq!(s.to_string(), "70");
+        assert!(CpuSet::EMPTY.is_empty());
     }
 
     #[test]

@@ -101,7 +101,7 @@ impl Scenario {
                 next += 1;
             }
             // The lockstep HAL's order: latch, sample, integrate, then the answer.
-            hal.latch();
+            hal.latch(cell_hal::pacer::TickStart::default());
             let fb = hal.feedback(0);
             let t0 = rt::now_ns();
             hal.step();

@@ -903,10 +903,10 @@ fn rt_setups(cfg: &CellConfig) -> (RtSetup, RtSetup) {
     let hal = RtSetup {
         lock_memory: cfg.realtime.lock_memory,
         fifo_priority: cfg.realtime.fifo_priority,
-        cpu: cfg.realtime.hal_cpu,
+        cpu: cfg.realtime.loop_cpu,
     };
     let ctl = RtSetup {
-        cpu: cfg.realtime.controller_cpu,
+        cpu: cfg.realtime.loop_cpu,
         ..hal
     };
     (hal, ctl)

@@ -209,7 +209,7 @@ impl HalSide {
                 hal.on_request(&r);
             }
         };
-        hal.latch();
+        hal.latch(cell_hal::pacer::TickStart::default());
         let k = hal.tick();
         // Stamped as the sample goes to the transport, as the raw ping does.
         let mut fb = hal.feedback(0);
@@ -293,7 +293,7 @@ fn hal_side(
     });
     let mut ping = raw::Ping::open(&node)?;
     // As the HAL in lockstep: no pinned CPU, no FIFO.
-    let _ = rt::prepare(cfg.realtime.lock_memory, 0, -1);
+    let _ = rt::prepare(cfg.realtime.lock_memory);
     // The controller side starts in a raw block, which the handshake reaches.
     ping.handshake()?;
     ping.release(SWITCH);
@@ -337,7 +337,7 @@ pub fn controller_side(domain: &str, config: &Path, out: &Path) -> Result<()> {
     let blocks = compute::blocks(&compute::default_job(&cfg)?, 1);
     let mut next_block = 0usize;
     // As the controller in lockstep: FIFO only comes with a realtime HAL.
-    let _ = rt::prepare(cfg.realtime.lock_memory, 0, cfg.realtime.controller_cpu);
+    let _ = rt::prepare(cfg.realtime.lock_memory);
     let mut rec: Vec<(u64, u64, u64)> = Vec::with_capacity(1 << 18);
     let mut last_tick: Option<u64> = None;
     let mut last_command = CurrentCommand::default();

@@ -420,6 +420,24 @@ pub struct RtSetup {
     pub cpu: i32,
 }
 
+impl RtSetup {
+    /// Applies this to the calling thread; what happened, in words.
+    pub fn apply(&self) -> Vec<String> {
+        let mut lines = rt::prepare(self.lock_memory).lines;
+        let cpus = match usize::try_from(self.cpu) {
+            Ok(c) => rt::CpuSet::one(c),
+            Err(_) => rt::CpuSet::allowed(),
+        };
+        let sched = rt::Sched {
+            cpus,
+            nice: 0,
+            fifo_priority: self.fifo_priority,
+        };
+        lines.push(sched.apply().text());
+        lines
+    }
+}
+
 /// The paced exchange for `seconds`: this process paces and publishes (in a
 /// thread of its own, so its RT set-up stays there), the child replies.
 pub fn paced(
@@ -455,7 +473,7 @@ pub fn paced(
             let node = node(&domain_s, "bench-pacer")?;
             let ping = Ping::open(&node)?;
             ping.handshake()?;
-            let lines = rt::prepare(pacer.lock_memory, pacer.fifo_priority, pacer.cpu).lines;
+            let lines = pacer.apply();
             let peer0 = crate::sys::proc_cpu_s(pid).unwrap_or(0.0);
             let mut p = pace(&ping.tx, &ping.rx, seconds, period_ns, spin_ns);
             p.peer_cpu_s = crate::sys::proc_cpu_s(pid).unwrap_or(0.0) - peer0;
@@ -558,7 +576,7 @@ pub fn reply(domain: &str, period_ns: u64, spin_ns: u64, setup: RtSetup) -> Resu
     let node = node(domain, "bench-reply")?;
     let rx = subscriber::<HalFeedback>(&node, OUT)?;
     let tx = publisher::<CurrentCommand>(&node, BACK)?;
-    for line in rt::prepare(setup.lock_memory, setup.fifo_priority, setup.cpu).lines {
+    for line in setup.apply() {
         eprintln!("cell-bench peer: {line}");
     }
     let mut running = false;

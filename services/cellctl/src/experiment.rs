@@ -1,10 +1,12 @@
 //! `cellctl experiment paper`: the paper's comparison, IJC against CC, on the
-//! running cell in lockstep mode.
+//! running cell, in lockstep mode, realtime mode or both.
 //!
 //! Each run starts 1 mm off the path at full feed (the paper's robot converges
 //! onto the contour from an initial error); the cell resets its plant at the
-//! start of every lockstep job, so IJC and CC start from the same state. The
-//! runs' telemetry is recorded here, from the live channel, for the plots.
+//! start of every lockstep job, so IJC and CC start from the same state (a
+//! realtime job approaches its start from wherever the last one ended, at
+//! rest). The runs' telemetry is recorded here, from the live channel, for the
+//! plots.
 
 use anyhow::{anyhow, bail, Result};
 use cell_shared::channels::{self, tm_flags, TelemetryBlock};
@@ -28,62 +30,138 @@ pub struct Run {
     pub x_ref_m: Vec<[f64; 3]>,
 }
 
+/// Which clocks `experiment paper` runs on.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum Clocks {
+    Lockstep,
+    Realtime,
+    /// Every run on both, with the realtime/lockstep ratios.
+    Both,
+}
+
+impl Clocks {
+    fn names(self) -> &'static [&'static str] {
+        match self {
+            Clocks::Lockstep => &["lockstep"],
+            Clocks::Realtime => &["realtime"],
+            Clocks::Both => &["lockstep", "realtime"],
+        }
+    }
+}
+
+const FEEDS: [f64; 3] = [0.08, 0.04, 0.16];
+
+/// The cell's clock, from its status.
+fn current_clock(call: &dyn Fn(&Request) -> Result<Response>) -> Result<String> {
+    match call(&Request::Status)? {
+        Response::Status(s) if s.clock == "lockstep" || s.clock == "realtime" => Ok(s.clock),
+        Response::Status(s) => bail!("the cell's clock is {} (is the HAL running?)", s.clock),
+        other => bail!("unexpected answer: {other:?}"),
+    }
+}
+
+/// Switches the cell's clock to `clock` unless it runs that already.
+fn set_clock(call: &dyn Fn(&Request) -> Result<Response>, clock: &str) -> Result<()> {
+    if current_clock(call)? == clock {
+        return Ok(());
+    }
+    match call(&Request::Clock {
+        clock: clock.into(),
+    })? {
+        Response::Done(_) => Ok(()),
+        Response::Error(e) => bail!("cannot switch the clock to {clock}: {e}"),
+        other => bail!("unexpected answer: {other:?}"),
+    }
+}
+
 pub fn paper(
     node: &CellNode,
     call: &dyn Fn(&Request) -> Result<Response>,
     out: Option<&Path>,
+    clocks: Clocks,
     as_json: bool,
 ) -> Result<()> {
-    match call(&Request::Status)? {
-        Response::Status(s) if s.clock == "lockstep" => {}
-        Response::Status(s) => bail!("the experiment needs the lockstep clock, the cell runs {} (restart it: scripts/down.sh; scripts/up.sh --lockstep)", s.clock),
-        other => bail!("unexpected answer: {other:?}"),
-    }
-    let mut runs = Vec::new();
-    for feed in [0.08, 0.04, 0.16] {
-        for law in ["ijc", "cc"] {
-            if !as_json {
-                eprintln!("running {law} at {feed} m/s ...");
+    let original = current_clock(call)?;
+    let recorded = (|| -> Result<Vec<Run>> {
+        let mut runs = Vec::new();
+        for clock in clocks.names() {
+            set_clock(call, clock)?;
+            for feed in FEEDS {
+                for law in ["ijc", "cc"] {
+                    if !as_json {
+                        eprintln!("running {law} at {feed} m/s ({clock}) ...");
+                    }
+                    runs.push(record(node, call, law, feed)?);
+                }
             }
-            runs.push(record(node, call, law, feed)?);
         }
-    }
+        Ok(runs)
+    })();
+    // The cell goes back to its clock whatever happened.
+    let restored = set_clock(call, &original);
+    let runs = recorded?;
+    restored?;
     if let Some(dir) = out {
-        write_outputs(dir, &runs)?;
+        write_outputs(dir, &runs, clocks.names()[0])?;
     }
-    let rows: Vec<_> = runs
-        .iter()
-        .map(|r| {
-            json!({
-                "controller": r.summary.controller,
-                "feed_m_s": r.summary.feed_m_s,
-                "mean_contour_error_m": r.summary.mean_contour_error_m,
-                "max_contour_error_m": r.summary.max_contour_error_m,
-                "convergence_s": r.summary.convergence_s,
-                "convergence_band_m": r.summary.convergence_band_m,
-                "samples": r.summary.samples,
-                "underruns": r.summary.underruns,
+    let find = |clock: &str, law: &str, feed: f64| {
+        runs.iter()
+            .find(|r| {
+                r.summary.clock == clock
+                    && r.summary.controller == law
+                    && r.summary.feed_m_s == feed
             })
-        })
-        .collect();
-    let ratio = |feed: f64| -> Option<(f64, f64)> {
-        let get = |law: &str| {
-            runs.iter()
-                .find(|r| r.summary.controller == law && r.summary.feed_m_s == feed)
-                .map(|r| &r.summary)
-        };
-        let (i, c) = (get("ijc")?, get("cc")?);
+            .map(|r| &r.summary)
+    };
+    let cc_over_ijc = |clock: &str, feed: f64| -> Option<(f64, f64)> {
+        let (i, c) = (find(clock, "ijc", feed)?, find(clock, "cc", feed)?);
         Some((
             c.mean_contour_error_m / i.mean_contour_error_m,
             c.max_contour_error_m / i.max_contour_error_m,
         ))
     };
+    let rt_over_lockstep = |law: &str, feed: f64| -> Option<f64> {
+        let (l, r) = (find("lockstep", law, feed)?, find("realtime", law, feed)?);
+        Some(r.mean_contour_error_m / l.mean_contour_error_m)
+    };
+    let mut sorted_feeds = FEEDS;
+    sorted_feeds.sort_by(f64::total_cmp);
     if as_json {
-        let ratios: Vec<_> = [0.04, 0.08, 0.16]
+        let rows: Vec<_> = runs
             .iter()
-            .filter_map(|f| {
-                ratio(*f).map(
-                    |(m, x)| json!({"feed_m_s": f, "cc_over_ijc_mean": m, "cc_over_ijc_max": x}),
+            .map(|r| {
+                let s = &r.summary;
+                json!({
+                    "controller": s.controller,
+                    "clock": s.clock,
+                    "feed_m_s": s.feed_m_s,
+                    "mean_contour_error_m": s.mean_contour_error_m,
+                    "max_contour_error_m": s.max_contour_error_m,
+                    "convergence_s": s.convergence_s,
+                    "convergence_band_m": s.convergence_band_m,
+                    "samples": s.samples,
+                    "underruns": s.underruns,
+                    "late_ticks": s.late_ticks,
+                    "missed_commands": s.missed_commands,
+                    "slipped_ticks": s.slipped_ticks,
+                    "longest_miss_run_ticks": s.longest_miss_run_ticks,
+                })
+            })
+            .collect();
+        let mut ratios = Vec::new();
+        for clock in clocks.names() {
+            for f in sorted_feeds {
+                if let Some((m, x)) = cc_over_ijc(clock, f) {
+                    ratios.push(json!({"clock": clock, "feed_m_s": f, "cc_over_ijc_mean": m, "cc_over_ijc_max": x}));
+                }
+            }
+        }
+        let clock_ratios: Vec<_> = sorted_feeds
+            .iter()
+            .flat_map(|f| ["ijc", "cc"].map(|law| (law, *f)))
+            .filter_map(|(law, f)| {
+                rt_over_lockstep(law, f).map(
+                    |m| json!({"controller": law, "feed_m_s": f, "realtime_over_lockstep_mean": m}),
                 )
             })
             .collect();
@@ -92,6 +170,7 @@ pub fn paper(
             serde_json::to_string_pretty(&json!({
                 "runs": rows,
                 "ratios": ratios,
+                "realtime_over_lockstep": clock_ratios,
                 "paper": {
                     "ijc": {"mean_contour_error_m": PAPER_IJC.0, "max_contour_error_m": PAPER_IJC.1, "convergence_s": PAPER_IJC.2},
                     "cc": {"mean_contour_error_m": PAPER_CC.0, "max_contour_error_m": PAPER_CC.1, "convergence_s": PAPER_CC.2},
@@ -103,8 +182,9 @@ pub fn paper(
         return Ok(());
     }
     println!(
-        "{:<6} {:>9} {:>12} {:>12} {:>14}   {:>12} {:>12} {:>14}",
+        "{:<6} {:<9} {:>9} {:>12} {:>12} {:>14}   {:>12} {:>12} {:>14}",
         "law",
+        "clock",
         "feed m/s",
         "mean um",
         "max um",
@@ -126,8 +206,9 @@ pub fn paper(
             format!("{:>12} {:>12} {:>14}", "-", "-", "-")
         };
         println!(
-            "{:<6} {:>9.3} {:>12.2} {:>12.2} {:>14.4}   {paper}",
+            "{:<6} {:<9} {:>9.3} {:>12.2} {:>12.2} {:>14.4}   {paper}",
             s.controller,
+            s.clock,
             s.feed_m_s,
             s.mean_contour_error_m * 1e6,
             s.max_contour_error_m * 1e6,
@@ -135,19 +216,40 @@ pub fn paper(
         );
     }
     println!();
-    for f in [0.04, 0.08, 0.16] {
-        if let Some((m, x)) = ratio(f) {
-            let paper = if f == 0.08 {
-                format!(
-                    "   (paper: {:.3} mean, {:.3} max)",
-                    PAPER_CC.0 / PAPER_IJC.0,
-                    PAPER_CC.1 / PAPER_IJC.1
-                )
-            } else {
-                String::new()
-            };
-            println!("CC/IJC at {f:.2} m/s: mean {m:.3}, max {x:.3}{paper}");
+    for clock in clocks.names() {
+        for f in sorted_feeds {
+            if let Some((m, x)) = cc_over_ijc(clock, f) {
+                let paper = if f == 0.08 {
+                    format!(
+                        "   (paper: {:.3} mean, {:.3} max)",
+                        PAPER_CC.0 / PAPER_IJC.0,
+                        PAPER_CC.1 / PAPER_IJC.1
+                    )
+                } else {
+                    String::new()
+                };
+                println!("CC/IJC at {f:.2} m/s ({clock}): mean {m:.3}, max {x:.3}{paper}");
+            }
         }
+    }
+    if clocks == Clocks::Both {
+        println!();
+        for f in sorted_feeds {
+            if let (Some(i), Some(c)) = (rt_over_lockstep("ijc", f), rt_over_lockstep("cc", f)) {
+                println!("realtime / lockstep mean at {f:.2} m/s: IJC {i:.3}, CC {c:.3}");
+            }
+        }
+        let held: u64 = runs
+            .iter()
+            .filter(|r| r.summary.clock == "realtime")
+            .map(|r| r.summary.missed_commands)
+            .sum();
+        let slipped: u64 = runs
+            .iter()
+            .filter(|r| r.summary.clock == "realtime")
+            .map(|r| r.summary.slipped_ticks)
+            .sum();
+        println!("realtime runs: {held} missed commands, {slipped} slipped ticks in all");
     }
     if let Some(dir) = out {
         println!("\nplots and series in {}", dir.display());
@@ -237,38 +339,28 @@ pub fn record(
 
 fn empty_summary() -> JobSummary {
     JobSummary {
-        job_id: 0,
-        controller: String::new(),
-        feed_m_s: 0.0,
-        samples: 0,
         mean_contour_error_m: f64::NAN,
         max_contour_error_m: f64::NAN,
         convergence_s: f64::NAN,
         convergence_band_m: f64::NAN,
-        overruns: 0,
-        underruns: 0,
-        telemetry_lost: 0,
-        ticks_missing: 0,
-        switches: 0,
-        switch_ticks: Vec::new(),
-        switch_max_step_a: 0.0,
-        switch_bound_violations: 0,
-        duration_s: 0.0,
-        wall_s: 0.0,
-        speed_x: 0.0,
-        trajectory: String::new(),
-        clock: String::new(),
+        ..Default::default()
     }
 }
 
-/// Series as CSV (one file per run) and the figures.
-fn write_outputs(dir: &Path, runs: &[Run]) -> Result<()> {
+/// Series as CSV (one file per run; realtime runs' names end in
+/// `_realtime`) and the figures, drawn from the runs on `plotted`.
+fn write_outputs(dir: &Path, runs: &[Run], plotted: &str) -> Result<()> {
     std::fs::create_dir_all(dir).map_err(|e| anyhow!("cannot create {}: {e}", dir.display()))?;
     for r in runs {
         let name = format!(
-            "{}_{:.0}mm_s.csv",
+            "{}_{:.0}mm_s{}.csv",
             r.summary.controller,
-            r.summary.feed_m_s * 1000.0
+            r.summary.feed_m_s * 1000.0,
+            if r.summary.clock == "realtime" {
+                "_realtime"
+            } else {
+                ""
+            }
         );
         let mut text = String::from("t_s,contour_error_m,x_m,y_m,z_m,x_ref_m,y_ref_m,z_ref_m\n");
         for i in 0..r.t_s.len() {
@@ -280,7 +372,8 @@ fn write_outputs(dir: &Path, runs: &[Run]) -> Result<()> {
         }
         std::fs::write(dir.join(&name), text).map_err(|e| anyhow!("cannot write {name}: {e}"))?;
     }
-    crate::plots::paper_figures(dir, runs)
+    let plotted: Vec<&Run> = runs.iter().filter(|r| r.summary.clock == plotted).collect();
+    crate::plots::paper_figures(dir, &plotted)
 }
 
 /// The switch waits for IJC's contour error to exceed this [m].

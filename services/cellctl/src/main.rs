@@ -80,6 +80,12 @@ enum Cmd {
     Disable,
     /// Stop the running job; the controller holds position.
     Abort,
+    /// Run the cell's clock as realtime (20 kHz on the wall clock) or
+    /// lockstep (deterministic, as fast as the machine allows); between jobs.
+    Clock {
+        #[arg(value_enum)]
+        clock: ClockArg,
+    },
     /// Experiments on the running cell (lockstep).
     Experiment {
         #[command(subcommand)]
@@ -127,9 +133,19 @@ enum Experiment {
         /// Write PNG figures and CSV series here.
         #[arg(long)]
         out: Option<PathBuf>,
+        /// Clock of the runs; `both` runs each on both and compares them.
+        /// The cell's clock is switched as needed and put back afterwards.
+        #[arg(long, value_enum, default_value_t = experiment::Clocks::Lockstep)]
+        clock: experiment::Clocks,
         #[arg(long)]
         json: bool,
     },
+}
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+enum ClockArg {
+    Realtime,
+    Lockstep,
 }
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
@@ -296,13 +312,20 @@ fn run(cmd: Cmd) -> Result<(), Failure> {
             Ok(())
         }
         Cmd::Experiment {
-            which: Experiment::Paper { out, json },
+            which: Experiment::Paper { out, clock, json },
         } => {
             let node = node()?;
             let rpc = |r: &Request| call(&node, r);
-            experiment::paper(&node, &rpc, out.as_deref(), json)?;
+            experiment::paper(&node, &rpc, out.as_deref(), clock, json)?;
             Ok(())
         }
+        Cmd::Clock { clock } => simple(Request::Clock {
+            clock: match clock {
+                ClockArg::Realtime => "realtime",
+                ClockArg::Lockstep => "lockstep",
+            }
+            .into(),
+        }),
         Cmd::Report { file, out, json } => {
             let v = cell_logger::report::report(&file, out.as_deref())?;
             output::report(&v, json)

@@ -56,6 +56,14 @@ pub fn status(s: &CellStatus, as_json: bool) -> Out {
         s.hal.clamped_commands,
         s.hal.late_ticks
     );
+    println!(
+        "  watchdog    {:.1} ms   held ticks {}  longest run {} ticks   HAL stalls {} ({} ticks slipped)",
+        s.hal.watchdog_timeout_ns as f64 * 1e-6,
+        s.hal.held_ticks,
+        s.hal.longest_miss_run_ticks,
+        s.hal.slips,
+        s.hal.slipped_ticks
+    );
     println!("  thread            cycles     period mean/max [us]   compute mean/max [us]   lateness mean/max [us]  overruns underruns");
     row("controller total", &s.loop_total);
     row("controller 1 s", &s.loop_last_s);
@@ -145,6 +153,12 @@ pub fn summary(s: &JobSummary) {
         "  loop            overruns {}   underruns {}   missing ticks {}   switches {}",
         s.overruns, s.underruns, s.ticks_missing, s.switches
     );
+    if s.clock == "realtime" {
+        println!(
+            "  realtime        late ticks {}   missed commands {}   longest miss run {} ticks   slipped ticks {}   skipped ticks {}",
+            s.late_ticks, s.missed_commands, s.longest_miss_run_ticks, s.slipped_ticks, s.skipped_ticks
+        );
+    }
 }
 
 pub fn services(

@@ -6,9 +6,13 @@ use anyhow::Result;
 use cell_logger::plots;
 use std::path::Path;
 
-pub fn paper_figures(dir: &Path, runs: &[Run]) -> Result<()> {
+pub fn paper_figures(dir: &Path, runs: &[&Run]) -> Result<()> {
     for feed in [0.04, 0.08, 0.16] {
-        let at: Vec<&Run> = runs.iter().filter(|r| r.summary.feed_m_s == feed).collect();
+        let at: Vec<&Run> = runs
+            .iter()
+            .copied()
+            .filter(|r| r.summary.feed_m_s == feed)
+            .collect();
         let Some(first) = at.first() else { continue };
         let tag = format!("{:.0}mm_s", feed * 1000.0);
         let mut series: Vec<(&str, &[[f64; 3]])> = vec![("reference", &first.x_ref_m)];

@@ -374,7 +374,11 @@ impl Cycle {
             period_ns: 0,
             compute_ns: 0,
             lateness_ns: 0,
-            _pad2: 0,
+            hal_miss_run: 0,
+            hal_missed_commands: 0,
+            hal_late_ticks: 0,
+            hal_slipped_ticks: 0,
+            skipped_ticks: 0,
         };
         (telemetry, underrun)
     }

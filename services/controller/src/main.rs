@@ -13,9 +13,9 @@ use cell_shared::channels::{
     self, ctl_req, ctl_state, ControllerRequest, ControllerStatus, CurrentCommand, HalFeedback,
     ReferenceBlock, TelemetryBlock, TelemetrySample, TELEMETRY_BLOCK,
 };
-use cell_shared::config::{CellConfig, Law};
+use cell_shared::config::{CellConfig, ClockMode, Law};
 use cell_shared::ipc::{self, Pub, Sub};
-use cell_shared::rt::{self, LoopTimer, Shutdown};
+use cell_shared::rt::{self, Layout, LoopTimer, Role, Sched, Shutdown};
 use clap::Parser;
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -84,13 +84,17 @@ fn run(args: Args) -> Result<()> {
     let (tm_tx, tm_rx) = rtrb::RingBuffer::<TelemetrySample>::new(TELEMETRY_RING);
     let (st_tx, st_rx) = rtrb::RingBuffer::<ControllerStatus>::new(64);
     let lost_reader = lost.clone();
+    // Before any thread pins itself: the CPUs this process may use.
+    let layout = Layout::new(cfg.realtime.placement, cfg.realtime.loop_cpu);
+    let follower = rt::Follower::new(&cfg.realtime, &layout);
     let telemetry = std::thread::Builder::new()
         .name("ctl-telemetry".into())
-        .spawn(move || publish_telemetry(tm_rx, st_rx, lost_reader))
+        .spawn(move || publish_telemetry(tm_rx, st_rx, lost_reader, follower))
         .context("starting the telemetry thread")?;
 
-    // FIFO comes later, once the HAL's samples say realtime (see Loop::run).
-    for line in rt::prepare(cfg.realtime.lock_memory, 0, cfg.realtime.controller_cpu).lines {
+    // Placement and scheduling come later, once the HAL's samples say which
+    // clock runs (see Loop::follow_clock).
+    for line in rt::prepare(cfg.realtime.lock_memory).lines {
         tracing::info!("{line}");
     }
     tracing::info!(controller = law.name(), domain = %ipc::domain()?, "cell-controller waiting for the HAL");
@@ -113,7 +117,9 @@ fn run(args: Args) -> Result<()> {
         time_ns: 0,
         pid: std::process::id(),
         last_command: CurrentCommand::default(),
-        fifo: None,
+        layout,
+        sched: None,
+        skipped_ticks: 0,
         allocs_at_start: 0,
         transport_allocs: 0,
         telemetry_stalled: false,
@@ -145,8 +151,12 @@ struct Loop<'a> {
     time_ns: u64,
     pid: u32,
     last_command: CurrentCommand,
-    /// As in `ControllerStatus::fifo`; `None` until the first realtime sample.
-    fifo: Option<i32>,
+    layout: Layout,
+    /// The clock the loop thread's scheduling was set up for, and what that
+    /// achieved; `None` until the first sample.
+    sched: Option<(u32, rt::Applied)>,
+    /// Ticks whose samples this loop never acted on.
+    skipped_ticks: u64,
     /// This thread's allocation count when the hot path started.
     allocs_at_start: u64,
     /// Allocations made inside iceoryx2 calls since then.
@@ -175,13 +185,11 @@ fn send_command(ports: &Ports, c: CurrentCommand) {
 
 impl Loop<'_> {
     fn run(&mut self, cycle: &mut Cycle, stop: &Shutdown) {
-        let period = self.cfg.period_ns();
         let realtime_hal_timeout_ns = self.cfg.controller.hal_timeout_ms * 1_000_000;
         // In lockstep a busy machine may stall the HAL for a while: only its own
         // lockstep timeout says it is gone.
         let lockstep_hal_timeout_ns = self.cfg.drive.lockstep_timeout_ms * 1_000_000;
         let ref_wait_ns = self.cfg.controller.lockstep_reference_wait_ms * 1_000_000;
-        let spin = self.cfg.realtime.spin_ns;
         let mut last_fb_ns = rt::now_ns();
         let mut last_start = 0u64;
         let mut last_tick: Option<u64> = None;
@@ -205,17 +213,18 @@ impl Loop<'_> {
                 }
             }
             let Some(fb) = newest else {
-                // Realtime and running: sleep until shortly before the next
-                // sample is due. Otherwise poll, and look at the clock and the
-                // status only every CHECK_EVERY polls (lockstep hand-off).
-                let paced =
-                    self.clock == channels::clock::REALTIME && self.state == ctl_state::RUNNING;
-                if !paced {
-                    spins += 1;
+                // Realtime and running: hand the CPU over while waiting (to the
+                // HAL, when the loops share one). Otherwise spin, yield, then
+                // sleep. The clock and the status are looked at only every
+                // CHECK_EVERY polls.
+                spins = spins.wrapping_add(1);
+                if self.clock == channels::clock::REALTIME && self.state == ctl_state::RUNNING {
+                    rt::relax();
+                } else {
                     rt::backoff(spins);
-                    if !spins.is_multiple_of(CHECK_EVERY) {
-                        continue;
-                    }
+                }
+                if !spins.is_multiple_of(CHECK_EVERY) {
+                    continue;
                 }
                 let now = rt::now_ns();
                 let hal_timeout_ns = if lockstep {
@@ -226,12 +235,6 @@ impl Loop<'_> {
                 if self.state == ctl_state::RUNNING && now - last_fb_ns > hal_timeout_ns {
                     // Stop commanding: with no HAL there is nothing to command.
                     self.state = ctl_state::HAL_LOST;
-                }
-                if paced {
-                    let due = last_fb_ns + period;
-                    if now + spin < due {
-                        rt::sleep_until(due - spin, 0);
-                    }
                 }
                 self.push_status(cycle, false);
                 continue;
@@ -250,18 +253,14 @@ impl Loop<'_> {
             let start = rt::now_ns();
             last_fb_ns = start;
             self.state = ctl_state::RUNNING;
-            if fb.clock == channels::clock::REALTIME && self.fifo.is_none() {
-                // Once, on the first realtime sample; a lockstep controller
-                // spins and must stay SCHED_OTHER. The telemetry thread logs it.
-                let prio = self.cfg.realtime.fifo_priority;
-                self.fifo = Some(match prio {
-                    0 => 0,
-                    _ => rt::try_fifo(prio),
-                });
-            }
+            self.follow_clock(fb.clock);
             self.clock = fb.clock;
-            let skipped =
-                last_tick.is_some_and(|t| fb.tick > t + 1 && fb.epoch == cycle_epoch(cycle));
+            let gap = match last_tick {
+                Some(t) if fb.tick > t + 1 && fb.epoch == cycle_epoch(cycle) => fb.tick - t - 1,
+                _ => 0,
+            };
+            self.skipped_ticks += gap;
+            let skipped = gap > 0;
             last_tick = Some(fb.tick);
 
             if fb.clock == channels::clock::LOCKSTEP && cycle.starved() {
@@ -320,6 +319,11 @@ impl Loop<'_> {
             telemetry.period_ns = since.min(u32::MAX as u64) as u32;
             telemetry.compute_ns = compute.min(u32::MAX as u64) as u32;
             telemetry.lateness_ns = lateness.min(u32::MAX as u64) as u32;
+            telemetry.hal_miss_run = fb.miss_run;
+            telemetry.hal_missed_commands = fb.missed_commands;
+            telemetry.hal_late_ticks = fb.late_ticks;
+            telemetry.hal_slipped_ticks = fb.slipped_ticks;
+            telemetry.skipped_ticks = self.skipped_ticks;
             if lockstep {
                 self.wait_for_telemetry_room(stop);
             }
@@ -331,6 +335,23 @@ impl Loop<'_> {
             self.push_status(cycle, false);
         }
         // --- hot path end ---
+    }
+
+    /// Sets the loop thread up for `clock` when it changed: in realtime on
+    /// the loop CPU at `loop_nice` (SCHED_FIFO if configured), in lockstep
+    /// anywhere at nice 0 (its loop spins on the HAL and must not starve the
+    /// cell). Allocation-free; the telemetry thread logs the outcome.
+    #[inline]
+    fn follow_clock(&mut self, clock: u32) {
+        if self.sched.is_some_and(|(c, _)| c == clock) {
+            return;
+        }
+        let sched = if clock == channels::clock::REALTIME {
+            Sched::realtime(&self.cfg.realtime, &self.layout, Role::ControllerLoop)
+        } else {
+            Sched::lockstep(&self.layout)
+        };
+        self.sched = Some((clock, sched.apply()));
     }
 
     /// Lockstep has no deadline: a full telemetry ring waits for the telemetry
@@ -422,7 +443,9 @@ impl Loop<'_> {
             clock: self.clock,
             ack_seq: self.ack_seq,
             ack_ok: self.ack_ok,
-            fifo: self.fifo.unwrap_or(0),
+            fifo: self.sched.map_or(0, |(_, a)| a.fifo),
+            loop_cpu: self.sched.map_or(-1, |(_, a)| a.cpu),
+            loop_nice: self.sched.map_or(0, |(_, a)| a.nice),
             switch_tick: cycle.switch_tick,
             job_id: cycle.job_id(),
             ref_consumed: cycle.refs.consumed(),
@@ -454,13 +477,14 @@ fn publish_telemetry(
     mut tm: rtrb::Consumer<TelemetrySample>,
     mut st: rtrb::Consumer<ControllerStatus>,
     lost: Arc<AtomicU64>,
+    mut follower: rt::Follower,
 ) {
     let mut run = || -> Result<()> {
         let node = ipc::node("cell-controller-telemetry", false)?;
         let telemetry: Pub<TelemetryBlock> = ipc::publisher(&node, &channels::TELEMETRY)?;
         let status: Pub<ControllerStatus> = ipc::publisher(&node, &channels::CONTROLLER_STATUS)?;
         let mut reported_lost = 0u64;
-        let mut fifo_logged = 0;
+        let mut sched_logged = None;
         loop {
             let mut moved = false;
             while tm.slots() >= 1 {
@@ -492,10 +516,25 @@ fn publish_telemetry(
                 newest = Some(s);
             }
             if let Some(s) = newest {
-                if s.fifo != fifo_logged {
-                    fifo_logged = s.fifo;
-                    // Said once, here: the loop thread does not log.
-                    tracing::info!("loop thread: {}", rt::sched_text(s.fifo));
+                let sched = (s.clock, s.loop_cpu, s.loop_nice, s.fifo);
+                if s.state == ctl_state::RUNNING && sched_logged != Some(sched) {
+                    sched_logged = Some(sched);
+                    // Said here: the loop thread does not log.
+                    let applied = rt::Applied {
+                        cpu: s.loop_cpu,
+                        nice: s.loop_nice,
+                        fifo: s.fifo,
+                    };
+                    tracing::info!(
+                        clock = ClockMode::from_code(s.clock),
+                        "loop thread: {}",
+                        applied.text()
+                    );
+                }
+                if s.state == ctl_state::RUNNING {
+                    if let Some(applied) = follower.follow(s.clock) {
+                        tracing::info!("telemetry thread: {}", applied.text());
+                    }
                 }
                 let _ = status.send_copy(s);
             }

@@ -10,9 +10,10 @@
 //! after the step, before the answer to k is in (it does not depend on it), so
 //! HAL and controller work in parallel with two samples in flight.
 
+use crate::pacer::TickStart;
 use crate::plant::Plant;
 use cell_shared::channels::{
-    clock, cmd_flags, fault, hal_req, CurrentCommand, HalFeedback, HalRequest, HalStatus, LoopStats,
+    cmd_flags, fault, hal_req, CurrentCommand, HalFeedback, HalRequest, HalStatus, LoopStats,
 };
 use cell_shared::config::{CellConfig, ClockMode};
 
@@ -42,10 +43,18 @@ pub enum CommandVerdict {
 #[derive(Debug, Default, Clone, Copy)]
 pub struct Counters {
     pub late_commands: u64,
+    /// Held ticks the controller had a whole period to prevent.
     pub missed_commands: u64,
+    /// Every tick held without a fresh command.
+    pub held_ticks: u64,
     pub rejected_commands: u64,
     pub clamped_commands: u64,
     pub late_ticks: u64,
+    pub slips: u64,
+    pub slipped_ticks: u64,
+    /// Ticks in a row held so far, and the longest such run.
+    pub miss_run: u64,
+    pub longest_miss_run: u64,
 }
 
 pub struct Hal {
@@ -54,22 +63,31 @@ pub struct Hal {
     period_ns: u64,
     period_s: f64,
     peak_a: f64,
-    timeout_ticks: u32,
+    watchdog_timeout_ns: u64,
+    /// Wall time since the last fresh command, the HAL's own stalls not
+    /// counted [ns].
+    silence_ns: u64,
+    /// The previous tick started late: its sample gave the controller less
+    /// than a period.
+    prev_late: bool,
     /// Commands on their way to the drives, oldest first.
     delay: [[f64; 3]; MAX_DELAY],
     delay_len: usize,
     delay_head: usize,
     /// Newest command received since the last latch.
     pending: Option<CurrentCommand>,
-    ticks_without_command: u32,
     tick: u64,
     epoch: u32,
     /// HAL-level fault (timeout, invalid command); plant faults come from the plant.
     fault: u32,
     ack_seq: u64,
+    /// A SET_CLOCK request waiting for the clock loop.
+    requested_clock: Option<ClockMode>,
     fault_tick: u64,
     last_command_tick: u64,
     pub counters: Counters,
+    /// How the clock loop is placed and scheduled, for the status.
+    pub sched: cell_shared::rt::Applied,
 }
 
 impl Hal {
@@ -80,19 +98,22 @@ impl Hal {
             period_ns: cfg.period_ns(),
             period_s: cfg.period_s(),
             peak_a: cfg.drive.peak_current_a,
-            timeout_ticks: cfg.drive.command_timeout_ticks,
+            watchdog_timeout_ns: cfg.drive.watchdog_timeout_ns,
+            silence_ns: 0,
+            prev_late: false,
             delay: [[0.0; 3]; MAX_DELAY],
             delay_len: (cfg.drive.transport_delay_ticks as usize).clamp(1, MAX_DELAY),
             delay_head: 0,
             pending: None,
-            ticks_without_command: 0,
             tick: 0,
             epoch: 0,
             fault: fault::NONE,
             ack_seq: 0,
+            requested_clock: None,
             fault_tick: 0,
             last_command_tick: 0,
             counters: Counters::default(),
+            sched: cell_shared::rt::Applied::default(),
         }
     }
 
@@ -153,6 +174,10 @@ impl Hal {
         k: u64,
         mut next: impl FnMut() -> Option<CurrentCommand>,
     ) -> bool {
+        // Taken in already: the clock was realtime until this tick.
+        if self.answered(k) {
+            return true;
+        }
         while let Some(c) = next() {
             if c.tick < k || c.epoch != self.epoch {
                 continue;
@@ -171,28 +196,49 @@ impl Hal {
     }
 
     /// Tick boundary: the newest command enters the delay line, the oldest one
-    /// reaches the drives. Realtime: a missing answer is counted, and too many
-    /// in a row trip the watchdog.
-    pub fn latch(&mut self) {
+    /// reaches the drives. Without a fresh command the last set-point is held
+    /// (ride-through). Realtime: `t` says when the tick started; the
+    /// watchdog switches the drives off once the controller has been silent
+    /// for `watchdog_timeout_ns` of wall time, not counting the HAL's own
+    /// stalls, and a held tick counts as the controller's miss only when it
+    /// had the sample for a whole period. Lockstep passes a default `t`.
+    pub fn latch(&mut self, t: TickStart) {
         let expected = self.tick.saturating_sub(1);
+        let realtime = self.clock == ClockMode::Realtime;
+        if realtime {
+            self.counters.late_ticks += u64::from(t.late);
+            if t.slipped > 0 {
+                self.counters.slips += 1;
+                self.counters.slipped_ticks += t.slipped;
+            }
+        }
+        let had_whole_period = !self.prev_late && t.slipped == 0;
+        self.prev_late = t.late;
         let next = match self.pending.take() {
             Some(c) => {
                 if c.tick < expected {
                     self.counters.late_commands += 1;
                 }
-                self.ticks_without_command = 0;
+                self.silence_ns = 0;
+                self.counters.miss_run = 0;
                 c.iq_a
             }
             None => {
-                if self.tick > 0 {
-                    self.counters.missed_commands += 1;
-                    self.ticks_without_command = self.ticks_without_command.saturating_add(1);
+                // Disabled drives hold nothing: no miss to count.
+                if self.tick > 0 && self.plant.enabled() {
+                    self.counters.held_ticks += 1;
+                    self.counters.miss_run += 1;
+                    self.counters.longest_miss_run =
+                        self.counters.longest_miss_run.max(self.counters.miss_run);
+                    if !realtime || had_whole_period {
+                        self.counters.missed_commands += 1;
+                    }
                 }
-                if self.clock == ClockMode::Realtime
-                    && self.ticks_without_command >= self.timeout_ticks
-                    && self.plant.enabled()
-                {
-                    self.trip(fault::CONTROLLER_TIMEOUT);
+                if realtime && self.plant.enabled() {
+                    self.silence_ns += t.elapsed_ns;
+                    if self.silence_ns >= self.watchdog_timeout_ns {
+                        self.trip(fault::CONTROLLER_TIMEOUT);
+                    }
                 }
                 // Hold the last set-point until the watchdog decides.
                 self.delay[(self.delay_head + self.delay_len - 1) % self.delay_len]
@@ -200,6 +246,11 @@ impl Hal {
         };
         self.delay[self.delay_head] = next;
         self.delay_head = (self.delay_head + 1) % self.delay_len;
+    }
+
+    /// Wall time the controller has been silent, as the watchdog counts it [ns].
+    pub fn silence_ns(&self) -> u64 {
+        self.silence_ns
     }
 
     /// The encoder sample of the current tick.
@@ -214,6 +265,11 @@ impl Hal {
             fault: self.fault(),
             epoch: self.epoch,
             clock: self.clock.code(),
+            missed_commands: self.counters.missed_commands,
+            late_ticks: self.counters.late_ticks,
+            slipped_ticks: self.counters.slipped_ticks,
+            slips: self.counters.slips.min(u32::MAX as u64) as u32,
+            miss_run: self.counters.miss_run.min(u32::MAX as u64) as u32,
         }
     }
 
@@ -230,7 +286,6 @@ impl Hal {
 
     /// Lockstep: the controller did not answer in time.
     pub fn controller_timeout(&mut self) {
-        self.ticks_without_command = self.ticks_without_command.saturating_add(1);
         // Disabled drives command nothing, so there is nothing to time out.
         if self.plant.enabled() {
             self.trip(fault::CONTROLLER_TIMEOUT);
@@ -243,13 +298,36 @@ impl Hal {
                 self.fault = fault::NONE;
                 self.plant.clear_fault();
                 self.clear_line();
-                self.ticks_without_command = 0;
+                self.silence_ns = 0;
                 self.plant.set_enabled(true);
             }
             hal_req::DISABLE => self.plant.set_enabled(false),
+            hal_req::SET_CLOCK => match ClockMode::try_from(req.clock) {
+                Ok(mode) => self.requested_clock = Some(mode),
+                Err(_) => return,
+            },
             _ => return,
         }
         self.ack_seq = req.seq;
+    }
+
+    /// The clock mode asked for by the last SET_CLOCK request, once.
+    pub fn take_clock_request(&mut self) -> Option<ClockMode> {
+        self.requested_clock
+            .take()
+            .filter(|mode| *mode != self.clock)
+    }
+
+    pub fn clock(&self) -> ClockMode {
+        self.clock
+    }
+
+    /// Runs the clock in `mode` from the next tick on. Drives stay as they
+    /// are; the watchdog starts afresh.
+    pub fn set_clock(&mut self, mode: ClockMode) {
+        self.clock = mode;
+        self.silence_ns = 0;
+        self.prev_late = false;
     }
 
     pub fn status(&self, wall_ns: u64, pid: u32, total: LoopStats, last_s: LoopStats) -> HalStatus {
@@ -275,7 +353,13 @@ impl Hal {
             },
             last_command_tick: self.last_command_tick,
             epoch: self.epoch,
-            _pad: 0,
+            slips: self.counters.slips.min(u32::MAX as u64) as u32,
+            slipped_ticks: self.counters.slipped_ticks,
+            held_ticks: self.counters.held_ticks,
+            longest_miss_run_ticks: self.counters.longest_miss_run,
+            watchdog_timeout_ns: self.watchdog_timeout_ns,
+            loop_cpu: self.sched.cpu,
+            loop_nice: self.sched.nice,
             current_a: self.plant.current_a(),
             i2t_fraction: self.plant.i2t_fraction(),
             theta_rad: theta,
@@ -304,7 +388,7 @@ impl Hal {
     }
 
     pub fn is_lockstep(&self) -> bool {
-        self.clock.code() == clock::LOCKSTEP
+        self.clock == ClockMode::Lockstep
     }
 }
 
@@ -324,9 +408,18 @@ mod tests {
             time_ns: 0,
             seq: 1,
             kind: hal_req::ENABLE,
-            _pad: 0,
+            clock: 0,
         });
         h
+    }
+
+    const P: u64 = 50_000;
+
+    fn on_time() -> TickStart {
+        TickStart {
+            elapsed_ns: P,
+            ..Default::default()
+        }
     }
 
     fn cmd(tick: u64, iq: f64) -> CurrentCommand {
@@ -374,7 +467,7 @@ mod tests {
             Some([0.0; 3]),
             "no current into the new pose"
         );
-        h.latch();
+        h.latch(TickStart::default());
         assert!(h.take_answer(5, || queue.pop()));
         assert!(queue.is_empty());
         assert_eq!(
@@ -383,19 +476,95 @@ mod tests {
         );
     }
 
-    #[test]
-    fn watchdog_disables_after_timeout_ticks() {
-        let mut h = hal(ClockMode::Realtime);
-        for k in 0..25u64 {
-            h.latch();
+    /// Ticks `k` of a realtime HAL whose controller answers while `answer(k)`.
+    fn run(h: &mut Hal, ticks: std::ops::Range<u64>, answer: impl Fn(u64) -> bool) {
+        for k in ticks {
+            h.latch(on_time());
             let _ = h.feedback(0);
-            if k < 3 {
-                h.on_command(&cmd(k, 0.0));
+            if answer(k) {
+                h.on_command(&cmd(k, 0.1));
             }
             h.step();
         }
+    }
+
+    #[test]
+    fn watchdog_rides_through_then_switches_off() {
+        let mut h = hal(ClockMode::Realtime);
+        run(&mut h, 0..10, |_| true);
+        // Silent for just under the 5 ms timeout (the answer to tick 9
+        // still drives tick 10, the answer to 10 + limit - 1 comes after
+        // the latch of its tick): the set-point is held.
+        let limit = h.watchdog_timeout_ns / P;
+        run(&mut h, 10..10 + limit - 1, |_| false);
+        assert!(h.plant.enabled(), "tripped before the timeout");
+        assert_eq!(
+            h.delay[(h.delay_head + h.delay_len - 1) % h.delay_len],
+            [0.1; 3]
+        );
+        assert_eq!(h.counters.missed_commands, limit - 2);
+        // The controller comes back: the run ends, nothing latched.
+        run(&mut h, 10 + limit - 1..20 + limit, |_| true);
+        assert_eq!(h.fault(), fault::NONE);
+        assert_eq!(h.counters.longest_miss_run, limit - 1);
+        assert_eq!(h.counters.miss_run, 0);
+        // Silent for the whole timeout: off.
+        run(&mut h, 20 + limit..21 + 2 * limit, |_| false);
         assert_eq!(h.fault(), fault::CONTROLLER_TIMEOUT);
         assert!(!h.plant.enabled());
+    }
+
+    #[test]
+    fn a_hal_stall_is_a_slip_not_the_controllers_miss() {
+        let mut h = hal(ClockMode::Realtime);
+        run(&mut h, 0..5, |_| true);
+        // The HAL was stopped for 20 ms after publishing tick 4.
+        h.latch(TickStart {
+            lateness_ns: 20_000_000,
+            late: true,
+            slipped: 400,
+            elapsed_ns: P,
+        });
+        assert_eq!((h.counters.slips, h.counters.slipped_ticks), (1, 400));
+        assert_eq!(
+            h.counters.held_ticks, 0,
+            "the answer was in before the stall"
+        );
+        h.step();
+        // Stalled again, this time before the answer came.
+        h.latch(TickStart {
+            lateness_ns: 20_000_000,
+            late: true,
+            slipped: 400,
+            elapsed_ns: P,
+        });
+        assert_eq!(h.counters.missed_commands, 0, "a slip is not a miss");
+        assert_eq!(h.counters.held_ticks, 1);
+        assert_eq!(h.silence_ns(), P);
+        assert!(h.plant.enabled());
+    }
+
+    #[test]
+    fn a_miss_after_a_late_tick_is_excused_but_watched() {
+        let mut h = hal(ClockMode::Realtime);
+        run(&mut h, 0..5, |_| true);
+        h.latch(TickStart {
+            lateness_ns: 30_000,
+            late: true,
+            slipped: 0,
+            elapsed_ns: P + 30_000,
+        });
+        h.step();
+        // Its sample went out 30 us late: no answer 20 us later is no miss.
+        h.latch(TickStart {
+            lateness_ns: 0,
+            late: false,
+            slipped: 0,
+            elapsed_ns: 20_000,
+        });
+        assert_eq!(h.counters.missed_commands, 0);
+        assert_eq!(h.counters.held_ticks, 1);
+        assert_eq!(h.silence_ns(), 20_000);
     }
 
     #[test]
@@ -412,11 +581,11 @@ mod tests {
     #[test]
     fn late_commands_are_counted() {
         let mut h = hal(ClockMode::Realtime);
-        h.latch();
+        h.latch(on_time());
         h.step();
         h.step();
         h.on_command(&cmd(0, 0.0));
-        h.latch();
+        h.latch(on_time());
         assert_eq!(h.counters.late_commands, 1);
     }
 }

@@ -5,4 +5,5 @@
 pub mod drive;
 pub mod dynamics;
 pub mod hal;
+pub mod pacer;
 pub mod plant;

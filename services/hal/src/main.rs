@@ -5,20 +5,19 @@
 
 use anyhow::{Context, Result};
 use cell_hal::hal::{Hal, CHECK_EVERY, REPUBLISH_AT_NS};
+use cell_hal::pacer::{Pacer, TickStart};
 use cell_hal::plant::Plant;
 use cell_shared::channels::CurrentCommand;
 use cell_shared::channels::{self, HalFeedback, HalRequest, HalStatus};
 use cell_shared::config::{CellConfig, ClockMode};
 use cell_shared::ipc::{self, Pub, Sub};
-use cell_shared::rt::{self, LoopTimer, Shutdown};
+use cell_shared::rt::{self, Layout, LoopTimer, Role, Sched, Shutdown};
 use clap::Parser;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
 /// Status snapshots go out this often [ns] (wall clock).
 const STATUS_PERIOD_NS: u64 = 5_000_000;
-/// Realtime: further behind than this and the clock re-anchors instead of catching up [ns].
-const MAX_CATCH_UP_NS: u64 = 100_000_000;
 /// Lockstep: after a controller timeout, wait this long per tick for a new controller [ns].
 const ORPHAN_WAIT_NS: u64 = 1_000_000;
 
@@ -68,30 +67,46 @@ fn run(args: Args) -> Result<()> {
         commands: ipc::subscriber(&node, &channels::COMMAND, None)?,
         requests: ipc::subscriber(&node, &channels::HAL_REQUEST, None)?,
     };
+    // Before any thread pins itself: the CPUs this process may use.
+    let layout = Layout::new(cfg.realtime.placement, cfg.realtime.loop_cpu);
     let (status_tx, status_rx) = rtrb::RingBuffer::<HalStatus>::new(64);
+    let follower = rt::Follower::new(&cfg.realtime, &layout);
     let status_thread = std::thread::Builder::new()
         .name("hal-status".into())
-        .spawn(move || publish_status(status_rx))
+        .spawn(move || publish_status(status_rx, follower))
         .context("starting the status thread")?;
 
-    // Lockstep spins on the controller's answer: no pinned CPU, no FIFO.
-    let (rt_cpu, fifo) = match clock {
-        ClockMode::Realtime => (cfg.realtime.hal_cpu, cfg.realtime.fifo_priority),
-        ClockMode::Lockstep => (-1, 0),
-    };
-    for line in rt::prepare(cfg.realtime.lock_memory, fifo, rt_cpu).lines {
+    for line in rt::prepare(cfg.realtime.lock_memory).lines {
         tracing::info!("{line}");
     }
-    tracing::info!(clock = clock.name(), domain = %ipc::domain()?, "cell-hal running at {} Hz", cfg.cell.tick_hz);
-
     let mut status = StatusPump {
         tx: status_tx,
         last_ns: 0,
         pid: std::process::id(),
     };
-    let result = match clock {
-        ClockMode::Realtime => run_realtime(&cfg, &mut hal, &ports, &mut status, &shutdown),
-        ClockMode::Lockstep => run_lockstep(&cfg, &mut hal, &ports, &mut status, &shutdown),
+    hal.set_clock(clock);
+    let result = loop {
+        let mode = hal.clock();
+        let sched = match mode {
+            ClockMode::Realtime => Sched::realtime(&cfg.realtime, &layout, Role::HalLoop),
+            ClockMode::Lockstep => Sched::lockstep(&layout),
+        };
+        hal.sched = sched.apply();
+        tracing::info!(
+            clock = mode.name(),
+            domain = %ipc::domain()?,
+            "cell-hal running at {} Hz; clock loop: {}",
+            cfg.cell.tick_hz,
+            hal.sched.text()
+        );
+        let next = match mode {
+            ClockMode::Realtime => run_realtime(&cfg, &mut hal, &ports, &mut status, &shutdown),
+            ClockMode::Lockstep => run_lockstep(&cfg, &mut hal, &ports, &mut status, &shutdown),
+        };
+        match next {
+            Some(mode) => hal.set_clock(mode),
+            None => break Ok(()),
+        }
     };
     hal.plant.set_enabled(false);
     status.push(&hal, &LoopTimer::default(), true);
@@ -126,8 +141,9 @@ impl StatusPump {
 }
 
 /// The status thread owns the status publisher, so a subscriber attaching to it
-/// costs this thread the connection set-up, never the clock loop.
-fn publish_status(mut rx: rtrb::Consumer<HalStatus>) {
+/// costs this thread the connection set-up, never the clock loop. In realtime
+/// it keeps off the loops' CPUs.
+fn publish_status(mut rx: rtrb::Consumer<HalStatus>, mut follower: rt::Follower) {
     let mut run = || -> Result<()> {
         let node = ipc::node("cell-hal-status", false)?;
         let publisher = ipc::publisher(&node, &channels::HAL_STATUS)?;
@@ -137,6 +153,9 @@ fn publish_status(mut rx: rtrb::Consumer<HalStatus>) {
                 newest = Some(s);
             }
             if let Some(s) = newest {
+                if let Some(applied) = follower.follow(s.clock) {
+                    tracing::info!("status thread: {}", applied.text());
+                }
                 let _ = publisher.send_copy(s);
             }
             if rx.is_abandoned() && rx.is_empty() {
@@ -181,29 +200,28 @@ fn send(fb: &HalFeedback, ports: &Ports) {
     ipc::send(&ports.feedback, *fb);
 }
 
+/// Realtime: one tick per period on the wall clock. Returns the clock mode
+/// asked for next, or `None` on shutdown.
 fn run_realtime(
     cfg: &CellConfig,
     hal: &mut Hal,
     ports: &Ports,
     status: &mut StatusPump,
     stop: &Shutdown,
-) -> Result<()> {
+) -> Option<ClockMode> {
     let period = cfg.period_ns();
     let spin = cfg.realtime.spin_ns;
+    let mut pacer = Pacer::new(period, cfg.realtime.slip_after_ticks, rt::now_ns() + period);
     let mut timer = LoopTimer::default();
-    let mut deadline = rt::now_ns() + 1_000_000;
     let mut last_start = 0u64;
     // --- hot path start: one iteration per tick, no allocation, no lock, no log ---
     while !stop.requested() {
-        rt::sleep_until(deadline, spin);
+        wait_for_deadline(pacer.deadline_ns(), spin, hal, ports);
         let start = rt::now_ns();
+        let t = pacer.start(start);
         drain(hal, ports);
-        hal.latch();
+        hal.latch(t);
         publish(hal, ports);
-        let lateness = start.saturating_sub(deadline);
-        if lateness > period / 4 {
-            hal.counters.late_ticks += 1;
-        }
         hal.step();
         let end = rt::now_ns();
         let since = if last_start == 0 {
@@ -211,25 +229,49 @@ fn run_realtime(
         } else {
             (start - last_start) as f64
         };
-        timer.add(end, since, (end - start) as f64, lateness as f64);
+        timer.add(end, since, (end - start) as f64, t.lateness_ns as f64);
         last_start = start;
         status.push(hal, &timer, false);
-        deadline += period;
-        if end > deadline + MAX_CATCH_UP_NS {
-            deadline = end + period;
+        if let Some(mode) = hal.take_clock_request() {
+            return Some(mode);
         }
     }
     // --- hot path end ---
-    Ok(())
+    None
 }
 
+/// Waits for the tick's deadline, taking commands as they come. The wait
+/// hands the CPU over (`rt::relax`), at least once even when the deadline
+/// has passed already: with the loops sharing one CPU that is when the
+/// controller answers, and a HAL catching up must not publish over a sample
+/// the controller never had a turn to see. Sleeps only when the deadline is
+/// further than `spin_ns` away (never, with the shipped config: this
+/// machine's timers wake tens of microseconds late).
+#[inline]
+fn wait_for_deadline(deadline_ns: u64, spin_ns: u64, hal: &mut Hal, ports: &Ports) {
+    loop {
+        let now = rt::now_ns();
+        if deadline_ns.saturating_sub(now) > spin_ns {
+            rt::sleep_until(deadline_ns - spin_ns, 0);
+        } else {
+            rt::relax();
+        }
+        drain(hal, ports);
+        if rt::now_ns() >= deadline_ns {
+            return;
+        }
+    }
+}
+
+/// Lockstep: tick k only after the answer to k - 1. Returns the clock mode
+/// asked for next, or `None` on shutdown.
 fn run_lockstep(
     cfg: &CellConfig,
     hal: &mut Hal,
     ports: &Ports,
     status: &mut StatusPump,
     stop: &Shutdown,
-) -> Result<()> {
+) -> Option<ClockMode> {
     let timeout_ns = cfg.drive.lockstep_timeout_ms * 1_000_000;
     let mut timer = LoopTimer::default();
     let mut orphaned = false;
@@ -301,7 +343,7 @@ fn run_lockstep(
         }
         // Requests (enable, disable) take effect at a tick boundary.
         drain_requests(hal, ports);
-        hal.latch();
+        hal.latch(TickStart::default());
         hal.step();
         fb = publish(hal, ports);
         let end = rt::now_ns();
@@ -313,6 +355,9 @@ fn run_lockstep(
         timer.add(end, since, (end - start) as f64, 0.0);
         last_start = start;
         status.push(hal, &timer, false);
+        if let Some(mode) = hal.take_clock_request() {
+            return Some(mode);
+        }
     }
-    Ok(())
+    None
 }

@@ -3,10 +3,13 @@
 //! iceoryx2 tells a subscriber nothing when safe overflow drops its oldest
 //! sample, so losses are read from the payloads:
 //!
-//! * telemetry blocks carry consecutive ticks (`tick`, `count`): the next block
-//!   must start at `tick + count`, so a gap is exact, in ticks. The controller's
-//!   own ring losses (`lost`, dropped before the block was published) also leave a
-//!   tick gap; they are subtracted and reported apart as `upstream_lost`.
+//! * telemetry samples carry their tick and the controller's cumulative count
+//!   of ticks it never ran (`skipped_ticks`, realtime: a sample superseded
+//!   before the controller looked). A gap in the ticks is those plus samples
+//!   lost on the way, so the loss is exact: the tick gap less the skipped
+//!   ticks. The controller's own ring losses (`lost`, dropped before the block
+//!   was published) are subtracted too and reported apart as `upstream_lost`;
+//!   skipped ticks are reported as `skipped`, never as a loss.
 //! * reference blocks are consecutive within a job (`job_id`): exact, in samples.
 //! * status channels are published at a fixed wall-clock rate and carry `wall_ns`
 //!   (CLOCK_MONOTONIC when published). Their `tick` is the cell tick at publish
@@ -27,6 +30,14 @@ use cell_shared::channels::{self, ChannelInfo};
 
 #[derive(Debug, Clone, Copy, PartialEq)]
 enum Kind {
+    /// Telemetry blocks: ticks and skipped-tick counters of each sample.
+    Telemetry {
+        count_at: usize,
+        upstream_at: usize,
+        tick_at: usize,
+        skipped_at: usize,
+        stride: usize,
+    },
     /// Consecutive ticks: next = tick + count (count 1 when `count_at` is None).
     Ticks {
         count_at: Option<usize>,
@@ -55,6 +66,10 @@ pub struct GapCounter {
     pub lost: u64,
     /// Telemetry only: samples the controller's ring dropped before publishing.
     pub upstream_lost: u64,
+    /// Telemetry only: ticks the controller never ran (not a loss).
+    pub skipped: u64,
+    /// Telemetry: tick and skipped-tick counter of the last sample seen.
+    last_sample: Option<(u64, u64)>,
 }
 
 /// Parses the rate of a contract channel ("200 Hz wall clock", "1 kHz ...").
@@ -74,11 +89,22 @@ impl GapCounter {
         let fields = (info.fields)();
         let at = |name: &str| fields.iter().find(|f| f.name == name).map(|f| f.offset);
         let name = info.name;
-        let kind = if name == channels::TELEMETRY.name {
-            Kind::Ticks {
-                count_at: at("count"),
-                upstream_at: at("lost"),
-                key_at: None,
+        let telemetry = (
+            at("count"),
+            at("lost"),
+            at("samples[0].tick"),
+            at("samples[0].skipped_ticks"),
+            at("samples[1].tick"),
+        );
+        let kind = if let (true, (Some(c), Some(u), Some(t), Some(k), Some(t1))) =
+            (name == channels::TELEMETRY.name, telemetry)
+        {
+            Kind::Telemetry {
+                count_at: c,
+                upstream_at: u,
+                tick_at: t,
+                skipped_at: k,
+                stride: t1 - t,
             }
         } else if name == channels::REFERENCE.name {
             Kind::Ticks {
@@ -109,6 +135,8 @@ impl GapCounter {
             pid: 0,
             lost: 0,
             upstream_lost: 0,
+            skipped: 0,
+            last_sample: None,
         }
     }
 
@@ -120,7 +148,7 @@ impl GapCounter {
                 key_at: Some(_),
                 ..
             } => "reference samples",
-            Kind::Ticks { .. } => "ticks",
+            Kind::Ticks { .. } | Kind::Telemetry { .. } => "ticks",
             Kind::Periodic { .. } => "messages (estimated)",
             Kind::Uncountable => "not countable",
         }
@@ -132,13 +160,51 @@ impl GapCounter {
 
     /// true when `lost` is exact (ticks), false when estimated or not countable.
     pub fn exact(&self) -> bool {
-        matches!(self.kind, Kind::Ticks { .. })
+        matches!(self.kind, Kind::Ticks { .. } | Kind::Telemetry { .. })
     }
 
     /// Takes one recorded payload into account; `may_follow_loss`: samples may
     /// have been dropped just before this one (see the module comment).
     pub fn observe(&mut self, data: &[u8], may_follow_loss: bool) {
         match self.kind {
+            Kind::Telemetry {
+                count_at,
+                upstream_at,
+                tick_at,
+                skipped_at,
+                stride,
+            } => {
+                let count = read_uint(data, count_at, 4).unwrap_or(0) as usize;
+                let upstream = read_uint(data, upstream_at, 4).unwrap_or(0);
+                let sample = |i: usize| {
+                    Some((
+                        read_uint(data, tick_at + i * stride, 8)?,
+                        read_uint(data, skipped_at + i * stride, 8)?,
+                    ))
+                };
+                let (Some(first), Some(last)) = (sample(0), sample(count.max(1) - 1)) else {
+                    return;
+                };
+                if count == 0 {
+                    return;
+                }
+                match self.last_sample {
+                    // The first block: its `lost` refers to a gap before it
+                    // that this logger never saw.
+                    None => {}
+                    Some((tick, skipped)) if first.0 > tick && first.1 >= skipped => {
+                        let gap = first.0 - tick - 1;
+                        let never_ran = first.1 - skipped;
+                        self.skipped += never_ran;
+                        self.upstream_lost += upstream;
+                        self.lost += gap.saturating_sub(never_ran).saturating_sub(upstream);
+                    }
+                    // Tick went backwards: the publisher restarted.
+                    Some(_) => {}
+                }
+                self.skipped += last.1.saturating_sub(first.1);
+                self.last_sample = Some(last);
+            }
             Kind::Ticks {
                 count_at,
                 upstream_at,
@@ -206,12 +272,42 @@ mod tests {
     }
 
     fn block(tick: u64, count: u32, lost: u32) -> Vec<u8> {
-        bytes(&TelemetryBlock {
+        skipping(tick, count, lost, 0, 0)
+    }
+
+    /// A block of `count` samples from `tick` after `skipped_before` ticks the
+    /// controller never ran, skipping `skip_inside` more after its first sample.
+    fn skipping(
+        tick: u64,
+        count: u32,
+        lost: u32,
+        skipped_before: u64,
+        skip_inside: u64,
+    ) -> Vec<u8> {
+        let mut b = TelemetryBlock {
             tick,
             count,
             lost,
             ..Default::default()
-        })
+        };
+        for i in 0..count as usize {
+            let extra = if i > 0 { skip_inside } else { 0 };
+            b.samples[i].tick = tick + i as u64 + extra;
+            b.samples[i].skipped_ticks = skipped_before + extra;
+        }
+        bytes(&b)
+    }
+
+    #[test]
+    fn ticks_the_controller_never_ran_are_not_losses() {
+        let mut g = GapCounter::for_channel(&channels::TELEMETRY.info());
+        g.observe(&skipping(1000, 20, 0, 0, 0), true);
+        // Three ticks skipped between the blocks, two inside the next one.
+        g.observe(&skipping(1023, 20, 0, 3, 2), true);
+        assert_eq!((g.lost, g.skipped), (0, 5));
+        // The next block starts after 1023 + 19 + 2 = 1044: 10 lost, 1 skipped.
+        g.observe(&skipping(1056, 20, 0, 6, 0), true);
+        assert_eq!((g.lost, g.skipped), (10, 6));
     }
 
     #[test]

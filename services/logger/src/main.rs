@@ -56,6 +56,25 @@ fn main() -> ExitCode {
     }
 }
 
+/// The logger's nice value: below every thread of the cell.
+const NICE: i32 = 15;
+
+/// Before any thread starts (they inherit it): off the CPUs a realtime
+/// cell's loops run on, at a low nice value, with idle-class I/O, so that
+/// recording costs the loop nothing. Refusals are not fatal: the logger
+/// still records, the loop may then see it.
+fn keep_out_of_the_loops_way(domain: &str) {
+    let loops = taps::logger_node(domain, "cell-logger-probe")
+        .map(|node| taps::loop_cpus(&node, Duration::from_millis(50)))
+        .unwrap_or(rt::CpuSet::EMPTY);
+    let allowed = rt::CpuSet::allowed();
+    let spare = loops.cpus().fold(allowed, |s, c| s.without(c));
+    let cpus = if spare.is_empty() { allowed } else { spare };
+    let _ = cpus.pin_this_thread();
+    let _ = rt::set_nice(NICE);
+    let _ = rt::io_idle();
+}
+
 fn seconds(what: &str, s: f64) -> Result<Duration> {
     anyhow::ensure!(
         s.is_finite() && s >= 0.0,
@@ -79,6 +98,7 @@ fn run(args: Args) -> Result<()> {
         progress: recorder::stderr_is_terminal(),
         compression: args.compression,
     };
+    keep_out_of_the_loops_way(&opts.domain);
     // iceoryx2's own signal handling is off on the logger's node: one flag, seen
     // by the writer, finishes the file whatever the receiver is doing.
     let shutdown = rt::Shutdown::install();

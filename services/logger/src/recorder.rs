@@ -114,6 +114,8 @@ pub struct ChannelStats {
     pub lost_unit: &'static str,
     /// Telemetry: samples the controller's ring dropped before publishing.
     pub upstream_lost: u64,
+    /// Telemetry: ticks the controller never ran (not lost: there was no sample).
+    pub skipped: u64,
 }
 
 #[derive(Debug, Clone, serde::Serialize)]
@@ -143,11 +145,14 @@ impl RecordSummary {
             .channels
             .iter()
             .map(|c| {
-                let upstream = if c.upstream_lost > 0 {
+                let mut upstream = if c.upstream_lost > 0 {
                     format!(" upstream_lost={}", c.upstream_lost)
                 } else {
                     String::new()
                 };
+                if c.skipped > 0 {
+                    upstream += &format!(" skipped={} (ticks the controller never ran)", c.skipped);
+                }
                 format!(
                     "{:<36} samples={} bytes={} lost={} ({}){upstream}",
                     c.channel, c.messages, c.bytes, c.lost, c.lost_unit
@@ -610,6 +615,7 @@ fn write(
             lost: c.gaps.lost,
             lost_unit: c.gaps.unit(),
             upstream_lost: c.gaps.upstream_lost,
+            skipped: c.gaps.skipped,
         })
         .collect();
     let dropped = shared.dropped.load(Ordering::Relaxed);

@@ -238,6 +238,7 @@ pub fn report(file: &Path, out_dir: Option<&Path>) -> Result<Value> {
                 "lost_unit": unit,
                 "lost_source": source,
                 "upstream_lost": g.as_ref().map(|g| g.upstream_lost),
+                "skipped_ticks": g.as_ref().map(|g| g.skipped),
             })
         })
         .collect();
@@ -252,6 +253,7 @@ pub fn report(file: &Path, out_dir: Option<&Path>) -> Result<Value> {
             "end_s": last_s,
             "lost_ticks": tm_gaps.map(|g| g.lost),
             "upstream_lost": tm_gaps.map(|g| g.upstream_lost),
+            "skipped_ticks": tm_gaps.map(|g| g.skipped),
         })
     });
     let segments_json: Vec<Value> = segments

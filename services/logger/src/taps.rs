@@ -175,6 +175,43 @@ pub fn select(requested: &[String]) -> Result<Vec<ChannelInfo>> {
     Ok(out)
 }
 
+/// The CPUs the cell's loops are pinned to, read from the newest HAL and
+/// controller status (empty when the cell runs lockstep, is not pinned, or
+/// has published no status within `wait`). A logger keeps off them.
+pub fn loop_cpus(node: &CellNode, wait: std::time::Duration) -> cell_shared::rt::CpuSet {
+    use cell_shared::channels::{ControllerStatus, HalStatus};
+    fn sub<T: Payload + Debug + ZeroCopySend>(node: &CellNode, spec: &Spec<T>) -> Option<Sub<T>> {
+        let name = ServiceName::new(spec.name).ok()?;
+        let factory = node
+            .service_builder(&name)
+            .publish_subscribe::<T>()
+            .open()
+            .ok()?;
+        factory.subscriber_builder().create().ok()
+    }
+    let hal = sub(node, &channels::HAL_STATUS);
+    let ctl = sub(node, &channels::CONTROLLER_STATUS);
+    let (mut hal_cpu, mut ctl_cpu) = (None, None);
+    let t0 = std::time::Instant::now();
+    while t0.elapsed() < wait && (hal_cpu.is_none() || ctl_cpu.is_none()) {
+        if let Some(Ok(Some(s))) = hal.as_ref().map(|h| h.receive()) {
+            let s: &HalStatus = s.payload();
+            hal_cpu = Some((s.clock, s.loop_cpu));
+        }
+        if let Some(Ok(Some(s))) = ctl.as_ref().map(|c| c.receive()) {
+            let s: &ControllerStatus = s.payload();
+            ctl_cpu = Some((s.clock, s.loop_cpu));
+        }
+        std::thread::sleep(std::time::Duration::from_millis(1));
+    }
+    [hal_cpu, ctl_cpu]
+        .into_iter()
+        .flatten()
+        .filter(|(clock, _)| *clock == channels::clock::REALTIME)
+        .filter_map(|(_, cpu)| usize::try_from(cpu).ok())
+        .fold(cell_shared::rt::CpuSet::EMPTY, |set, cpu| set.with(cpu))
+}
+
 /// A node of `domain` with iceoryx2's signal handling off (the logger installs
 /// its own, see `rt::Shutdown`). The name carries the pid so that several
 /// loggers can run at once.

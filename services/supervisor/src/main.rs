@@ -78,6 +78,14 @@ struct Starting {
     since: Instant,
 }
 
+/// A clock change waiting for the HAL to carry it out.
+struct PendingClock {
+    seq: u64,
+    clock: ClockMode,
+    reply: RpcActive,
+    since: Instant,
+}
+
 struct PendingSwitch {
     seq: u64,
     law: Law,
@@ -96,6 +104,7 @@ struct Supervisor {
     running: Option<Running>,
     starting: Option<Starting>,
     switches: Vec<PendingSwitch>,
+    clock_change: Option<PendingClock>,
     reports: BTreeMap<u64, JobReport>,
     seq: u64,
     next_job: u64,
@@ -105,6 +114,8 @@ struct Supervisor {
     started: Instant,
     /// An enable request the HAL has not acknowledged yet.
     enabling: Option<(u64, Instant)>,
+    /// Keeps this process off the loops' CPUs while the clock is realtime.
+    sched: cell_shared::rt::Follower,
 }
 
 fn main() -> ExitCode {
@@ -114,6 +125,8 @@ fn main() -> ExitCode {
 
 fn run(args: Args) -> Result<()> {
     let cfg = CellConfig::load(&args.config)?;
+    let layout = cell_shared::rt::Layout::new(cfg.realtime.placement, cfg.realtime.loop_cpu);
+    let sched = cell_shared::rt::Follower::new(&cfg.realtime, &layout);
     let node = ipc::node("cell-supervisor", true)?;
     let ports = Ports {
         reference: ipc::publisher(&node, &channels::REFERENCE)?,
@@ -137,6 +150,7 @@ fn run(args: Args) -> Result<()> {
         running: None,
         starting: None,
         switches: Vec::new(),
+        clock_change: None,
         reports: BTreeMap::new(),
         seq: seed_seq(),
         next_job: 1,
@@ -145,6 +159,7 @@ fn run(args: Args) -> Result<()> {
         last_state_pub: Instant::now(),
         started: Instant::now(),
         enabling: None,
+        sched,
     };
     while node.wait(CYCLE).is_ok() {
         sup.cycle();
@@ -191,6 +206,7 @@ impl Supervisor {
         self.start_when_acknowledged();
         self.stream();
         self.answer_switches();
+        self.answer_clock_change();
         self.serve();
         self.publish_state();
     }
@@ -199,6 +215,11 @@ impl Supervisor {
         let now = Instant::now();
         while let Ok(Some(s)) = self.ports.hal_status.receive() {
             self.hal = Some((*s, now));
+        }
+        if let Some((h, _)) = &self.hal {
+            if let Some(applied) = self.sched.follow(h.clock) {
+                tracing::info!("supervisor: {}", applied.text());
+            }
         }
         while let Ok(Some(s)) = self.ports.ctl_status.receive() {
             self.ctl = Some((*s, now));
@@ -399,6 +420,42 @@ impl Supervisor {
         }
     }
 
+    fn answer_clock_change(&mut self) {
+        let Some(p) = self.clock_change.as_ref() else {
+            return;
+        };
+        let hal = self.hal.as_ref().map(|(h, _)| *h);
+        let response = match hal {
+            Some(h) if h.ack_seq >= p.seq && h.clock == p.clock.code() => {
+                Response::Done(format!("clock is {} from tick {}", p.clock.name(), h.tick))
+            }
+            _ if p.since.elapsed() > ACK_TIMEOUT => {
+                Response::Error("the HAL did not confirm the clock change in time".into())
+            }
+            _ => return,
+        };
+        if let Some(p) = self.clock_change.take() {
+            reply(&p.reply, &response);
+        }
+    }
+
+    fn change_clock(&mut self, name: &str) -> Result<(u64, ClockMode), String> {
+        let clock: ClockMode = name.parse()?;
+        if self.starting.is_some() || self.running.is_some() {
+            return Err(
+                "a job is running: the clock changes between jobs (`cellctl abort` stops it)"
+                    .into(),
+            );
+        }
+        if self.clock_change.is_some() {
+            return Err("a clock change is already in progress".into());
+        }
+        if !self.health().hal_alive {
+            return Err("the HAL is not running".into());
+        }
+        Ok((self.hal_request_clock(clock), clock))
+    }
+
     fn serve(&mut self) {
         while let Ok(Some(req)) = self.ports.rpc.receive() {
             let decoded = rpc::decode::<Request>(req.payload());
@@ -412,6 +469,18 @@ impl Supervisor {
                         self.switches.push(PendingSwitch {
                             seq,
                             law,
+                            reply: req,
+                            since: Instant::now(),
+                        });
+                        continue;
+                    }
+                    Err(e) => Some(Response::Error(e)),
+                },
+                Ok(Request::Clock { clock }) => match self.change_clock(&clock) {
+                    Ok((seq, clock)) => {
+                        self.clock_change = Some(PendingClock {
+                            seq,
+                            clock,
                             reply: req,
                             since: Instant::now(),
                         });
@@ -463,7 +532,9 @@ impl Supervisor {
                 self.machine.job_aborted();
                 Response::Done("job aborted; the controller holds position".into())
             }
-            Request::Switch { .. } => Response::Error("internal: switch handled elsewhere".into()),
+            Request::Switch { .. } | Request::Clock { .. } => {
+                Response::Error("internal: handled elsewhere".into())
+            }
         }
     }
 
@@ -478,6 +549,9 @@ impl Supervisor {
         self.machine.can_run(&health)?;
         if self.starting.is_some() || self.running.is_some() {
             return Err("a job is starting or running".into());
+        }
+        if self.clock_change.is_some() {
+            return Err("the clock is changing; try again in a moment".into());
         }
         let law: Option<Law> = r.controller.as_deref().map(str::parse).transpose()?;
         let ctl = self
@@ -594,6 +668,11 @@ impl Supervisor {
                 last_command_tick: hal.last_command_tick,
                 current_a: hal.current_a,
                 i2t_fraction: hal.i2t_fraction,
+                slips: u64::from(hal.slips),
+                slipped_ticks: hal.slipped_ticks,
+                held_ticks: hal.held_ticks,
+                longest_miss_run_ticks: hal.longest_miss_run_ticks,
+                watchdog_timeout_ns: hal.watchdog_timeout_ns,
             },
             loop_total: (&ctl.total).into(),
             loop_last_s: (&ctl.last_s).into(),
@@ -608,7 +687,12 @@ impl Supervisor {
             telemetry_lost: ctl.telemetry_lost,
             loop_allocations: ctl.loop_allocations,
             transport_allocations: ctl.transport_allocations,
-            loop_sched: cell_shared::rt::sched_text(ctl.fifo),
+            loop_sched: cell_shared::rt::Applied {
+                cpu: ctl.loop_cpu,
+                nice: ctl.loop_nice,
+                fifo: ctl.fifo,
+            }
+            .text(),
         }
     }
 
@@ -639,13 +723,21 @@ impl Supervisor {
     }
 
     fn hal_request(&mut self, kind: u32) -> u64 {
+        self.send_hal_request(kind, 0)
+    }
+
+    fn hal_request_clock(&mut self, clock: ClockMode) -> u64 {
+        self.send_hal_request(hal_req::SET_CLOCK, clock.code())
+    }
+
+    fn send_hal_request(&mut self, kind: u32, clock: u32) -> u64 {
         self.seq += 1;
         let _ = self.ports.hal_req.send_copy(HalRequest {
             tick: 0,
             time_ns: 0,
             seq: self.seq,
             kind,
-            _pad: 0,
+            clock,
         });
         self.seq
     }

@@ -38,6 +38,39 @@ pub struct JobRecorder {
     /// Highest reference index seen.
     pub progress: u64,
     pub segment: u32,
+    /// The job's first and latest samples' cumulative loop counters.
+    first_counters: Option<LoopCounters>,
+    last_counters: LoopCounters,
+    longest_miss_run: u64,
+}
+
+/// The cumulative counters a telemetry sample carries.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+struct LoopCounters {
+    late_ticks: u64,
+    missed_commands: u64,
+    slipped_ticks: u64,
+    skipped_ticks: u64,
+}
+
+impl LoopCounters {
+    fn of(s: &TelemetrySample) -> Self {
+        LoopCounters {
+            late_ticks: s.hal_late_ticks,
+            missed_commands: s.hal_missed_commands,
+            slipped_ticks: s.hal_slipped_ticks,
+            skipped_ticks: s.skipped_ticks,
+        }
+    }
+
+    fn since(&self, start: &LoopCounters) -> LoopCounters {
+        LoopCounters {
+            late_ticks: self.late_ticks.saturating_sub(start.late_ticks),
+            missed_commands: self.missed_commands.saturating_sub(start.missed_commands),
+            slipped_ticks: self.slipped_ticks.saturating_sub(start.slipped_ticks),
+            skipped_ticks: self.skipped_ticks.saturating_sub(start.skipped_ticks),
+        }
+    }
 }
 
 impl JobRecorder {
@@ -64,6 +97,9 @@ impl JobRecorder {
             finished: false,
             progress: 0,
             segment: 0,
+            first_counters: None,
+            last_counters: LoopCounters::default(),
+            longest_miss_run: 0,
         }
     }
 
@@ -108,6 +144,9 @@ impl JobRecorder {
         }
         self.first_time_ns.get_or_insert(s.time_ns);
         self.last_time_ns = s.time_ns;
+        self.last_counters = LoopCounters::of(s);
+        self.first_counters.get_or_insert(self.last_counters);
+        self.longest_miss_run = self.longest_miss_run.max(u64::from(s.hal_miss_run));
         self.seen += 1;
         if s.flags & tm_flags::UNDERRUN != 0 {
             self.underruns += 1;
@@ -154,6 +193,9 @@ impl JobRecorder {
             .saturating_sub(self.first_time_ns.unwrap_or(0)) as f64
             * 1e-9;
         let wall_s = self.wall_ns as f64 * 1e-9;
+        let counted = self
+            .last_counters
+            .since(&self.first_counters.unwrap_or_default());
         JobSummary {
             job_id: self.job_id,
             controller: controller.to_string(),
@@ -165,7 +207,7 @@ impl JobRecorder {
             convergence_band_m: stats.map_or(f64::NAN, |s| s.band_m),
             overruns: self.overruns,
             underruns: self.underruns,
-            telemetry_lost: self.ticks_missing,
+            telemetry_lost: self.ticks_missing.saturating_sub(counted.skipped_ticks),
             ticks_missing: self.ticks_missing,
             switches: self.switches,
             switch_ticks: self.switch_ticks.clone(),
@@ -180,6 +222,11 @@ impl JobRecorder {
             },
             trajectory: trajectory.to_string(),
             clock: clock.to_string(),
+            late_ticks: counted.late_ticks,
+            missed_commands: counted.missed_commands,
+            slipped_ticks: counted.slipped_ticks,
+            longest_miss_run_ticks: self.longest_miss_run,
+            skipped_ticks: counted.skipped_ticks,
         }
     }
 }
@@ -263,6 +310,32 @@ mod tests {
         s.iq_a[1] += 0.01; // 30 mA applied on joint 1 against a 20 mA bound
         r.add(&s);
         assert_eq!(r.switch_bound_violations, 1);
+    }
+
+    #[test]
+    fn counts_the_hal_and_controller_events_of_the_job() {
+        let mut r = JobRecorder::new(7, 10);
+        for i in 0..10u64 {
+            let mut s = sample(100 + i, i, 1e-5, tm_flags::JOB);
+            // Events before the job (at i = 0) are not the job's.
+            s.hal_late_ticks = 40 + i / 2;
+            s.hal_missed_commands = 5 + u64::from(i >= 6);
+            s.hal_slipped_ticks = 1000 + if i >= 3 { 200 } else { 0 };
+            s.skipped_ticks = 3 + i / 5;
+            s.hal_miss_run = if i == 6 { 4 } else { 0 };
+            r.add(&s);
+        }
+        let s = r.summary("ijc", 0.08, "spiral", "realtime");
+        assert_eq!(
+            (
+                s.late_ticks,
+                s.missed_commands,
+                s.slipped_ticks,
+                s.skipped_ticks,
+                s.longest_miss_run_ticks
+            ),
+            (4, 1, 200, 1, 4)
+        );
     }
 
     #[test]
