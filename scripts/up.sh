@@ -91,9 +91,9 @@ for _ in $(seq 1 200); do
         st="$("$bin/cellctl" status --json 2>/dev/null || true)"
         if [ "$partial" = 0 ] && grep -q '"state": "fault"' <<<"$st"; then
             "$bin/cellctl" status >&2 || true
-            echo "up.sh: the cell came up in fault (above). A realtime cell on a busy or shared" >&2
-            echo "machine can trip its 1 ms watchdog; \`cellctl enable\` retries, scripts/up.sh --lockstep" >&2
-            echo "runs the deterministic clock. The processes are left running for inspection." >&2
+            echo "up.sh: the cell came up in fault (above). \`cellctl latency\` says whether this machine's" >&2
+            echo "realtime floor fits the watchdog; \`cellctl enable\` retries, scripts/up.sh --lockstep runs" >&2
+            echo "the deterministic clock. The processes are left running for inspection." >&2
             exit 1
         fi
         if [ -n "$t2" ] && [ "$t2" -gt "$t1" ] && grep -q '"controller": true' <<<"$st" &&

@@ -142,6 +142,14 @@ impl Cell {
         }
     }
 
+    /// The pid of a running child.
+    pub fn pid(&self, name: &str) -> Option<u32> {
+        self.children
+            .iter()
+            .find(|(n, _)| n == name)
+            .map(|(_, c)| c.id())
+    }
+
     pub fn log(&self, name: &str) -> String {
         std::fs::read_to_string(self.dir.join(format!("{name}.log"))).unwrap_or_default()
     }
@@ -187,8 +195,7 @@ impl Cell {
             let out = self.cellctl(&["status", "--json"]);
             if out.status.success() {
                 let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap_or_default();
-                // A realtime cell on a busy machine may trip its 1 ms watchdog at
-                // once; the tests that use one handle the drives themselves.
+                // The tests that use a realtime cell handle the drives themselves.
                 let drives = v["hal"]["drives_enabled"] == true || v["clock"] == "realtime";
                 if drives && v["processes"]["controller"] == true && v["tick"].as_u64() > Some(0) {
                     return;

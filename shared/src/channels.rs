@@ -238,6 +238,8 @@ pub mod fault {
     pub const OPERATOR: u32 = 4;
     /// The joint left its configured range.
     pub const JOINT_LIMIT: u32 = 5;
+    /// A command asked for more than the drives' peak current: limited to it.
+    pub const OVER_CURRENT: u32 = 6;
 
     pub fn describe(code: u32) -> &'static str {
         match code {
@@ -247,6 +249,7 @@ pub mod fault {
             I2T => "drive I2t limit reached",
             OPERATOR => "disabled by operator",
             JOINT_LIMIT => "joint left its range",
+            OVER_CURRENT => "command over the peak current: limited and the drives switched off",
             _ => "unknown fault",
         }
     }
@@ -294,6 +297,25 @@ pub mod tm_flags {
     pub const OVERRUN: u32 = 16;
     /// The drives were disabled.
     pub const DRIVES_OFF: u32 = 32;
+}
+
+/// Runs of ticks in a row held without a fresh command, bucketed by length
+/// (`HalStatus::miss_runs`).
+pub mod miss_runs {
+    /// Lower bound of each bucket [ticks] and its label.
+    pub const BUCKETS: [(u64, &str); 6] = [
+        (1, "1"),
+        (2, "2-3"),
+        (4, "4-7"),
+        (8, "8-19"),
+        (20, "20-99"),
+        (100, ">=100"),
+    ];
+
+    /// The bucket of a run of `n` ticks.
+    pub fn bucket(n: u64) -> usize {
+        BUCKETS.iter().rposition(|(lo, _)| n >= *lo).unwrap_or(0)
+    }
 }
 
 /// Controller states in `ControllerStatus::state`.
@@ -604,6 +626,13 @@ payload! {
         loop_cpu: i32,
         /// Clock loop's nice value (see `rt::Applied`).
         loop_nice: i32,
+        /// Runs of held ticks by length (`miss_runs::BUCKETS`).
+        miss_runs: [u64; 6],
+        /// CLOCK_MONOTONIC of the tick at which the watchdog switched the
+        /// drives off, 0 unless that is the current fault [ns].
+        fault_wall_ns: u64,
+        /// CLOCK_MONOTONIC of the tick that took in the newest fresh command [ns].
+        last_command_wall_ns: u64,
         /// Drive current [A].
         current_a: [f64; 3],
         /// I^2 t integrator as a fraction of its limit.
@@ -681,12 +710,12 @@ mod tests {
         assert_eq!(size_of::<ReferenceBlock>(), 32 + REF_BLOCK * 168);
         assert_eq!(
             (size_of::<TelemetrySample>(), align_of::<TelemetrySample>()),
-            (448, 8)
+            (440, 8)
         );
-        assert_eq!(size_of::<TelemetryBlock>(), 24 + TELEMETRY_BLOCK * 448);
+        assert_eq!(size_of::<TelemetryBlock>(), 24 + TELEMETRY_BLOCK * 440);
         assert_eq!(size_of::<LoopStats>(), 72);
         assert_eq!(size_of::<ControllerStatus>(), 288);
-        assert_eq!(size_of::<HalStatus>(), 368);
+        assert_eq!(size_of::<HalStatus>(), 432);
         assert_eq!(size_of::<HalRequest>(), 32);
         assert_eq!(size_of::<ControllerRequest>(), 32);
         assert_eq!(size_of::<SupervisorState>(), 56);

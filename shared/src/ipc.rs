@@ -90,6 +90,33 @@ pub fn node(name: &str, handle_signals: bool) -> Result<CellNode, IpcError> {
         .map_err(|e| err(format!("{e:?}")))
 }
 
+/// Removes every iceoryx2 resource of a domain: its shared memory and the
+/// files under iceoryx2's root (what `scripts/down.sh` does). For domains no
+/// process uses any more: a test's, a bench's, a stopped cell's.
+pub fn remove_domain(domain: &str) {
+    let prefix = format!("{domain}_");
+    fn walk(dir: &std::path::Path, prefix: &str) {
+        let Ok(rd) = std::fs::read_dir(dir) else {
+            return;
+        };
+        for e in rd.flatten() {
+            let p = e.path();
+            let name = e.file_name().to_string_lossy().into_owned();
+            if name.starts_with(prefix) {
+                let _ = if p.is_dir() {
+                    std::fs::remove_dir_all(&p)
+                } else {
+                    std::fs::remove_file(&p)
+                };
+            } else if p.is_dir() {
+                walk(&p, prefix);
+            }
+        }
+    }
+    walk(std::path::Path::new("/dev/shm"), &prefix);
+    walk(std::path::Path::new("/tmp/iceoryx2"), &prefix);
+}
+
 /// Refuses to join a domain whose shared memory another user created: iceoryx2
 /// makes its resources owner-only, and the cell trusts only its own user.
 fn check_owner(domain: &str) -> Result<(), IpcError> {

@@ -115,6 +115,12 @@ pub struct HalInfo {
     pub longest_miss_run_ticks: u64,
     /// No fresh command for this long switches the drives off [ns].
     pub watchdog_timeout_ns: u64,
+    /// Ended runs of held ticks by length (`channels::miss_runs::BUCKETS`).
+    pub miss_runs: [u64; 6],
+    /// CLOCK_MONOTONIC of the watchdog's trip (0 unless that is the
+    /// fault) and of the tick that took in the newest fresh command [ns].
+    pub watchdog_trip_wall_ns: u64,
+    pub last_command_wall_ns: u64,
 }
 
 /// Loop timing, `halcmd show thread` style, in ns.

@@ -467,19 +467,22 @@ pub fn set_nice(nice: i32) -> Result<(), i32> {
     }
 }
 
-/// Puts the calling process's I/O in the idle class (the logger: its writes
-/// wait for a disk nobody else needs). The errno on refusal.
-pub fn io_idle() -> Result<(), i32> {
+/// Puts the calling process's I/O at the lowest best-effort priority (the
+/// logger: its writes give way to everyone else's, but are never starved as
+/// in the idle class, which would make a recording fall behind and drop).
+/// The errno on refusal.
+pub fn io_low() -> Result<(), i32> {
     const IOPRIO_WHO_PROCESS: libc::c_long = 1;
-    const IOPRIO_CLASS_IDLE: libc::c_long = 3;
+    const IOPRIO_CLASS_BE: libc::c_long = 2;
     const IOPRIO_CLASS_SHIFT: libc::c_long = 13;
+    const LOWEST: libc::c_long = 7;
     // SAFETY: ioprio_set on this process with a valid priority value.
     let r = unsafe {
         libc::syscall(
             libc::SYS_ioprio_set,
             IOPRIO_WHO_PROCESS,
             0 as libc::c_long,
-            IOPRIO_CLASS_IDLE << IOPRIO_CLASS_SHIFT,
+            (IOPRIO_CLASS_BE << IOPRIO_CLASS_SHIFT) | LOWEST,
         )
     };
     if r == 0 {

@@ -71,8 +71,13 @@ fn status_reports_the_documented_keys() {
     assert_eq!(s["controller"], "ijc");
     assert_eq!(s["hal"]["drives_enabled"], true);
     assert_eq!(s["hal"]["fault"], 0);
-    // Lockstep loops spin and must not be FIFO (they would starve the cell).
-    assert_eq!(s["loop_sched"], "SCHED_OTHER", "{s}");
+    // Lockstep loops spin and must not be FIFO (they would starve the cell),
+    // nor pinned or reniced.
+    let sched = s["loop_sched"].as_str().unwrap();
+    assert!(
+        sched.ends_with("nice 0, SCHED_OTHER") && sched.contains("not pinned"),
+        "{s}"
+    );
     assert_eq!(s["loop_allocations"], 0, "{s}");
     for key in [
         "period_mean_ns",

@@ -38,10 +38,10 @@ fn dist(a: &serde_json::Value, b: &serde_json::Value) -> f64 {
 }
 
 /// Tries of the realtime kill test (see the comment inside it).
-const ATTEMPTS: u32 = 10;
+const ATTEMPTS: u32 = 5;
 
 #[test]
-fn controller_killed_in_realtime_disables_the_drives_within_1_ms() {
+fn controller_killed_in_realtime_switches_the_drives_off_at_the_watchdog_timeout() {
     let mut cell = Cell::start_with(
         "rtkill",
         Options {
@@ -49,10 +49,9 @@ fn controller_killed_in_realtime_disables_the_drives_within_1_ms() {
             ..Options::default()
         },
     );
-    // Two spinning processes on a shared 2-vCPU VM can trip the 1 ms watchdog on
-    // their own (a hypervisor pause does it; on a busy host several times a
-    // second). Such a trip before the kill voids the attempt: enable, look for
-    // a healthy cell right away, kill; or try again.
+    // A trip before the kill (a machine loaded far beyond what the watchdog
+    // rides through) voids the attempt: enable, look for a healthy cell,
+    // kill; or try again.
     let healthy = |s: &serde_json::Value| {
         s["state"] == "idle"
             && s["hal"]["drives_enabled"] == true
@@ -63,20 +62,11 @@ fn controller_killed_in_realtime_disables_the_drives_within_1_ms() {
     });
     for attempt in 1..=ATTEMPTS {
         let _ = cell.cellctl(&["enable"]);
-        let t0 = Instant::now();
-        let mut ready = false;
-        while !ready && t0.elapsed() < Duration::from_secs(1) {
-            let s = cell.status();
-            ready = healthy(&s);
-            if !ready {
-                if s["state"] == "fault" {
-                    let _ = cell.cellctl(&["enable"]);
-                }
-                std::thread::sleep(Duration::from_millis(20));
-            }
-        }
-        if !ready {
-            println!("attempt {attempt}: the cell did not stay healthy for a status poll; again");
+        let (_, _) = wait_for(&cell, "healthy", Duration::from_secs(5), |v| {
+            healthy(v) || v["state"] == "fault"
+        });
+        if !healthy(&cell.status()) {
+            println!("attempt {attempt}: the cell was not healthy before the kill; again");
             continue;
         }
         cell.kill("cell-controller", libc::SIGKILL);
@@ -89,14 +79,15 @@ fn controller_killed_in_realtime_disables_the_drives_within_1_ms() {
             hal["fault_tick"].as_u64().unwrap(),
             hal["last_command_tick"].as_u64().unwrap(),
         );
+        let timeout_ticks = hal["watchdog_timeout_ns"].as_u64().unwrap() / 50_000;
         if hal["fault"] == 1 && fault_tick > last {
-            // The command answering tick `last` arrived during that tick; 20
-            // ticks without one follow before the trip.
+            // The watchdog counts wall time without the HAL's own stalls: at
+            // most one tick per period of it, plus the tick of the last answer.
             let ticks = fault_tick - last;
-            println!("realtime: drives disabled {ticks} ticks ({} us) after the last command's tick; supervisor fault after {t:?}", ticks * 50);
+            println!("realtime: drives off {ticks} ticks after the last command's tick; supervisor fault after {t:?}");
             assert!(
-                ticks <= 21,
-                "drives disabled {ticks} ticks after the last command: {s}"
+                ticks <= timeout_ticks + 1,
+                "drives off {ticks} ticks after the last command: {s}"
             );
             assert!(s["reason"].as_str().unwrap().contains("controller"), "{s}");
             return;

@@ -32,7 +32,7 @@ impl Cell {
         let dir = std::env::temp_dir().join(format!("cell-bench-{domain}"));
         let _ = std::fs::remove_dir_all(&dir);
         std::fs::create_dir_all(&dir)?;
-        crate::sys::remove_domain(domain);
+        cell_shared::ipc::remove_domain(domain);
         let mut cell = Cell {
             domain: domain.into(),
             dir,
@@ -109,6 +109,17 @@ impl Cell {
         if sig == libc::SIGTERM || sig == libc::SIGINT {
             self.children.retain(|(n, _)| n != name);
         }
+    }
+
+    /// Reaps a child that was killed from outside and forgets it.
+    pub fn forget(&mut self, name: &str) {
+        for (n, c) in &mut self.children {
+            if n == name {
+                let _ = c.kill();
+                let _ = c.wait();
+            }
+        }
+        self.children.retain(|(n, _)| n != name);
     }
 
     pub fn log(&self, name: &str) -> String {
@@ -275,7 +286,7 @@ impl Cell {
             let _ = c.wait();
         }
         self.children.clear();
-        crate::sys::remove_domain(&self.domain);
+        cell_shared::ipc::remove_domain(&self.domain);
         if !self.keep {
             let _ = std::fs::remove_dir_all(&self.dir);
         }

@@ -13,7 +13,13 @@
 
 pub mod cell;
 pub mod compute;
+pub mod figures;
 pub mod pair;
 pub mod raw;
 pub mod stats;
 pub mod sys;
+
+/// A progress line on stderr.
+pub fn say(msg: &str) {
+    eprintln!("cell-bench: {msg}");
+}

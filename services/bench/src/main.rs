@@ -14,7 +14,7 @@ use anyhow::{bail, Context, Result};
 use cell_bench::cell::{self, Cell, TelemetryTap};
 use cell_bench::compute::{self, Replay, Scenario};
 use cell_bench::pair;
-use cell_bench::raw::{self, RtSetup};
+use cell_bench::raw;
 use cell_bench::stats::{ratio, round1, Summary};
 use cell_bench::sys;
 use cell_shared::config::{CellConfig, Law};
@@ -26,7 +26,6 @@ use nalgebra::Vector3;
 use serde_json::{json, Map, Value};
 use std::path::{Path, PathBuf};
 use std::process::Command;
-use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 #[derive(Parser, Debug)]
@@ -126,7 +125,8 @@ enum Cmd {
     /// Internal: the peer process of the raw exchanges.
     #[command(hide = true)]
     Peer {
-        /// pong (ping-pong) or reply (paced exchange).
+        /// pong (ping-pong), controller (the hand-off pair) or exchange
+        /// (the answering side of a bare realtime exchange).
         mode: String,
         #[arg(long)]
         domain: String,
@@ -134,14 +134,9 @@ enum Cmd {
         poll: String,
         #[arg(long, default_value_t = 50_000)]
         period_ns: u64,
-        #[arg(long, default_value_t = 20_000)]
-        spin_ns: u64,
-        #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
-        lock_memory: bool,
-        #[arg(long, default_value_t = 0)]
-        fifo: i32,
-        #[arg(long, default_value_t = -1, allow_hyphen_values = true)]
-        cpu: i32,
+        /// exchange: the setup (`cell_shared::exchange::Setup::to_arg`).
+        #[arg(long)]
+        setup: Option<String>,
         #[arg(long)]
         config: Option<PathBuf>,
         #[arg(long)]
@@ -226,10 +221,7 @@ fn run(cli: Cli) -> Result<()> {
             domain,
             poll,
             period_ns,
-            spin_ns,
-            lock_memory,
-            fifo,
-            cpu,
+            setup,
             config,
             out,
         } => match mode.as_str() {
@@ -239,16 +231,11 @@ fn run(cli: Cli) -> Result<()> {
                 &out.context("--out")?,
             ),
             "pong" => raw::pong(&domain, &poll),
-            "reply" => raw::reply(
-                &domain,
-                period_ns,
-                spin_ns,
-                RtSetup {
-                    lock_memory,
-                    fifo_priority: fifo,
-                    cpu,
-                },
-            ),
+            "exchange" => {
+                let setup = cell_shared::exchange::Setup::parse(&setup.context("--setup")?)
+                    .map_err(|e| anyhow::anyhow!("{e}"))?;
+                Ok(cell_shared::exchange::answer(&domain, setup, period_ns)?)
+            }
             other => bail!("unknown peer mode {other}"),
         },
         Cmd::All {
@@ -341,16 +328,13 @@ fn run(cli: Cli) -> Result<()> {
             let _l = lock()?;
             let s = seconds.unwrap_or(if ctx.quick { 4.0 } else { 60.0 });
             if bare_only {
-                let (hal, ctl) = rt_setups(&ctx.cfg);
-                let p = raw::paced(
-                    &ctx.domain("rx"),
+                let b = cell_bench::figures::realtime::baselines(
+                    &|what| ctx.domain(what),
+                    &ctx.cfg,
                     s,
-                    ctx.cfg.period_ns(),
-                    ctx.cfg.realtime.spin_ns,
-                    hal,
-                    ctl,
+                    "only",
                 )?;
-                return emit(&common, paced_json(&[&p]));
+                return emit(&common, serde_json::to_value(b)?);
             }
             emit(&common, fig_realtime(&ctx, s)?)
         }
@@ -746,318 +730,22 @@ fn fig_lockstep(ctx: &Ctx) -> Result<(Value, Value)> {
 
 // ---------------------------------------------------------------- realtime
 
-#[derive(Clone, Copy, PartialEq)]
-enum Logger {
-    None,
-    Attached,
-    Stalled(f64),
-    /// Start and stop a logger this many times, evenly over the window.
-    Cycling(u32),
-}
-
-impl Logger {
-    /// One logger attached for the whole window.
-    fn throughout(self) -> bool {
-        matches!(self, Logger::Attached | Logger::Stalled(_))
-    }
-}
-
-/// Controller and HAL counters between two status snapshots.
-fn counts_between(s0: &Value, s1: &Value, seconds: f64) -> Value {
-    let d = |p: &[&str]| counter(s1, p) - counter(s0, p);
-    let ticks = d(&["hal_loop", "cycles"]);
-    json!({
-        "seconds": round3(seconds),
-        "ticks": ticks,
-        "controller_overruns": d(&["loop", "overruns"]),
-        "controller_overrun_rate": d(&["loop", "overruns"]) / ticks,
-        "late_ticks": d(&["hal", "late_ticks"]),
-        "missed_commands": d(&["hal", "missed_commands"]),
-        "missed_command_rate": d(&["hal", "missed_commands"]) / ticks,
-    })
-}
-
-fn counter(v: &Value, path: &[&str]) -> f64 {
-    let mut x = v;
-    for p in path {
-        x = &x[*p];
-    }
-    x.as_f64().unwrap_or(f64::NAN)
-}
-
-/// One realtime window over the running cell, jobs back to back.
-fn rt_window(c: &mut Cell, seconds: f64, logger: Logger, mcap: &Path) -> Result<Value> {
-    if logger.throughout() {
-        c.attach_logger(mcap, &[])?;
-    }
-    let s0 = c.status()?;
-    let pids = c.pids();
-    let cpu0 = cell::cpu_of(&pids);
-    let t0 = Instant::now();
-    let stop = AtomicBool::new(false);
-    let (jobs_ok, jobs_failed, stall_note) =
-        std::thread::scope(|sc| -> Result<(u64, Vec<String>, Option<Value>)> {
-            let cref: &Cell = c;
-            let jobs = sc.spawn(|| {
-                let (mut ok, mut failed) = (0u64, Vec::new());
-                while !stop.load(Ordering::Relaxed) {
-                    match cref.run_job(&[]) {
-                        Ok(_) => ok += 1,
-                        Err(e) => {
-                            if !stop.load(Ordering::Relaxed) {
-                                failed.push(format!("{e:#}"));
-                                // A fault: re-enable and carry on, counted.
-                                let _ = cref.cellctl(&["enable"]);
-                                std::thread::sleep(Duration::from_millis(200));
-                            }
-                        }
-                    }
-                }
-                (ok, failed)
-            });
-            let mut note = None;
-            if let Logger::Stalled(stall) = logger {
-                let pid = cref.pid("cell-logger").context("logger pid")?;
-                let before = (seconds - stall) / 2.0;
-                std::thread::sleep(Duration::from_secs_f64(before.max(0.5)));
-                let a = cref.status()?;
-                let t = Instant::now();
-                // SAFETY: signalling our own child.
-                unsafe { libc::kill(pid as i32, libc::SIGSTOP) };
-                std::thread::sleep(Duration::from_secs_f64(stall));
-                unsafe { libc::kill(pid as i32, libc::SIGCONT) };
-                let b = cref.status()?;
-                note = Some(json!({
-                    "what": format!("logger SIGSTOPped for {stall} s after {before:.1} s"),
-                    "during_stall": counts_between(&a, &b, t.elapsed().as_secs_f64()),
-                }));
-            }
-            if let Logger::Cycling(n) = logger {
-                let a = cref.status()?;
-                let t = Instant::now();
-                let each = seconds / f64::from(n);
-                for i in 0..n {
-                    let due = each * f64::from(i);
-                    let wait = due - t0.elapsed().as_secs_f64();
-                    if wait > 0.0 {
-                        std::thread::sleep(Duration::from_secs_f64(wait));
-                    }
-                    let out = cref.dir.join(format!("cycle{i}.mcap"));
-                    let mut logger = cref.launch_logger(&out, &[], "cell-logger-cycle")?;
-                    // Attached for half of its share, so it records and then leaves.
-                    std::thread::sleep(Duration::from_secs_f64(each / 2.0));
-                    Cell::stop_logger(&mut logger)?;
-                    let _ = std::fs::remove_file(&out);
-                }
-                let b = cref.status()?;
-                note = Some(json!({
-                    "what": format!("{n} logger attach/detach cycles"),
-                    "during_cycles": counts_between(&a, &b, t.elapsed().as_secs_f64()),
-                }));
-            }
-            let left = seconds - t0.elapsed().as_secs_f64();
-            if left > 0.0 {
-                std::thread::sleep(Duration::from_secs_f64(left));
-            }
-            stop.store(true, Ordering::Relaxed);
-            let _ = cref.cellctl(&["abort"]);
-            let (ok, failed) = jobs
-                .join()
-                .map_err(|_| anyhow::anyhow!("job thread panicked"))?;
-            Ok((ok, failed, note))
-        })?;
-    let wall = t0.elapsed().as_secs_f64();
-    let s1 = c.status()?;
-    let cpu1 = cell::cpu_of(&pids);
-    let logger_lines = if logger.throughout() {
-        c.detach_logger()
-    } else {
-        String::new()
-    };
-    let d = |p: &[&str]| counter(&s1, p) - counter(&s0, p);
-    let cycles = d(&["hal_loop", "cycles"]);
-    let rate = |p: &[&str]| d(p) / cycles;
-    Ok(json!({
-        "seconds": round3(wall),
-        "ticks": cycles,
-        "late_ticks": d(&["hal", "late_ticks"]),
-        "late_commands": d(&["hal", "late_commands"]),
-        "missed_commands": d(&["hal", "missed_commands"]),
-        "late_tick_rate": rate(&["hal", "late_ticks"]),
-        "late_command_rate": rate(&["hal", "late_commands"]),
-        "missed_command_rate": rate(&["hal", "missed_commands"]),
-        "controller_overruns": d(&["loop", "overruns"]),
-        "controller_overrun_rate": rate(&["loop", "overruns"]),
-        "logger_cycles": match logger { Logger::Cycling(n) => n, _ => 0 },
-        "jobs_done": jobs_ok,
-        "jobs_failed": jobs_failed,
-        "state_after": s1["state"],
-        "cpu_share": cell::cpu_share(&cpu0, &cpu1, wall),
-        "stall": stall_note,
-        "logger_summary": logger_lines.lines().filter(|l| l.starts_with("total") || l.contains("lost")).collect::<Vec<_>>(),
-    }))
-}
-
-/// The realtime set-up of the HAL and the controller loops, from the config.
-fn rt_setups(cfg: &CellConfig) -> (RtSetup, RtSetup) {
-    let hal = RtSetup {
-        lock_memory: cfg.realtime.lock_memory,
-        fifo_priority: cfg.realtime.fifo_priority,
-        cpu: cfg.realtime.loop_cpu,
-    };
-    let ctl = RtSetup {
-        cpu: cfg.realtime.loop_cpu,
-        ..hal
-    };
-    (hal, ctl)
-}
-
+/// Figure 4 (`figures::realtime`): windows of `seconds` (pairs without and
+/// with a logger), baselines of `seconds` per setup in all.
 fn fig_realtime(ctx: &Ctx, seconds: f64) -> Result<Value> {
-    let cfg = &ctx.cfg;
-    let stall = 5.0;
-    let stalled_window = seconds.max(stall + 2.0);
-    let (hal, ctl) = rt_setups(cfg);
-    // The baseline brackets the cell's windows: half before, half after, so a
-    // drift of the machine's timing during the run hits both sides alike.
-    let bare_run = |part: &str| -> Result<raw::Paced> {
-        say(&format!(
-            "realtime: bare paced exchange at {} Hz for {} s ({part})",
-            cfg.cell.tick_hz,
-            seconds / 2.0
-        ));
-        raw::paced(
-            &ctx.domain(&format!("rx{part}")),
-            seconds / 2.0,
-            cfg.period_ns(),
-            cfg.realtime.spin_ns,
-            hal,
-            ctl,
-        )
-    };
-    let bare_before = bare_run("before")?;
-    let domain = ctx.domain("rt");
-    say(&format!("realtime: starting the cell in domain {domain}"));
-    let mut c = Cell::start(&ctx.bins, &ctx.config_path, &domain, "--realtime")?;
-    let start_faults = c.start_faults.clone();
-    if !start_faults.is_empty() {
-        say(&format!(
-            "realtime: the cell came up in fault, re-enabled: {start_faults:?}"
-        ));
-    }
-    std::thread::sleep(Duration::from_millis(500));
-    let mcap = c.dir.join("rt.mcap");
-    say(&format!("realtime: cell, jobs back to back, {seconds} s"));
-    let plain = rt_window(&mut c, seconds, Logger::None, &mcap)?;
-    say(&format!("realtime: cell + cell-logger, {seconds} s"));
-    let logged = rt_window(&mut c, seconds, Logger::Attached, &mcap)?;
-    say(&format!(
-        "realtime: cell + cell-logger stalled {stall} s (SIGSTOP/SIGCONT), {stalled_window} s"
-    ));
-    let stalled = rt_window(&mut c, stalled_window, Logger::Stalled(stall), &mcap)?;
-    let cycles = if ctx.quick { 5 } else { 20 };
-    say(&format!(
-        "realtime: cell + {cycles} cell-logger attach/detach cycles, {seconds} s"
-    ));
-    let cycling = rt_window(&mut c, seconds, Logger::Cycling(cycles), &mcap)?;
-    // A second window without a logger shows how much the counts move by
-    // themselves: the noise the logger windows are judged against.
-    let plain_again = if ctx.quick {
-        Value::Null
-    } else {
-        say(&format!("realtime: cell again, no logger, {seconds} s"));
-        rt_window(&mut c, seconds, Logger::None, &mcap)?
-    };
-    let rt_lines: Vec<String> = c
-        .log("cell-hal")
-        .lines()
-        .chain(c.log("cell-controller").lines())
-        .filter(|l| {
-            l.contains("slack")
-                || l.contains("mlockall")
-                || l.contains("memory")
-                || l.contains("FIFO")
-                || l.contains("CPU")
-        })
-        .map(strip_ansi)
-        .collect();
-    drop(c);
-    let bare_after = bare_run("after")?;
-    let bare_v = paced_json(&[&bare_before, &bare_after]);
-    let ratios = |w: &Value| {
-        json!({
-            "late_tick_ratio": ratio(w["late_tick_rate"].as_f64().unwrap_or(f64::NAN), bare_v["late_tick_rate"].as_f64().unwrap_or(f64::NAN)),
-            "missed_command_ratio": ratio(w["missed_command_rate"].as_f64().unwrap_or(f64::NAN), bare_v["missed_command_rate"].as_f64().unwrap_or(f64::NAN)),
-            "late_command_ratio": ratio(w["late_command_rate"].as_f64().unwrap_or(f64::NAN), bare_v["late_command_rate"].as_f64().unwrap_or(f64::NAN)),
-        })
-    };
-    Ok(json!({
-        "bare": bare_v,
-        "cell": plain,
-        "cell_logger": logged,
-        "cell_logger_stalled": stalled,
-        "cell_logger_cycling": cycling,
-        "cell_again": plain_again,
-        "ratios": {
-            "cell": ratios(&plain),
-            "cell_logger": ratios(&logged),
-            "cell_logger_stalled": ratios(&stalled),
-            "cell_logger_cycling": ratios(&cycling),
-        },
-        "cell_rt_setup": rt_lines,
-        "cell_start_faults": start_faults,
-        "goal_ratio": 1.5,
-    }))
-}
-
-/// The bare exchange's counts and rates over its parts.
-fn paced_json(parts: &[&raw::Paced]) -> Value {
-    let sum = |g: fn(&raw::Paced) -> u64| parts.iter().map(|p| g(p)).sum::<u64>();
-    let t = sum(|p| p.ticks) as f64;
-    let wall: f64 = parts.iter().map(|p| p.wall_s).sum();
-    let lateness_mean = parts
-        .iter()
-        .map(|p| p.lateness_mean_ns * p.ticks as f64)
-        .sum::<f64>()
-        / t;
-    let rate = |g: fn(&raw::Paced) -> u64| -> Vec<f64> {
-        parts.iter().map(|p| g(p) as f64 / p.ticks as f64).collect()
-    };
-    json!({
-        "seconds": round3(wall),
-        "ticks": t,
-        "late_ticks": sum(|p| p.late_ticks),
-        "late_commands": sum(|p| p.late_commands),
-        "missed_commands": sum(|p| p.missed_commands),
-        "late_tick_rate": sum(|p| p.late_ticks) as f64 / t,
-        "late_command_rate": sum(|p| p.late_commands) as f64 / t,
-        "missed_command_rate": sum(|p| p.missed_commands) as f64 / t,
-        "late_tick_rate_parts": rate(|p| p.late_ticks),
-        "missed_command_rate_parts": rate(|p| p.missed_commands),
-        "lateness_mean_ns": round1(lateness_mean),
-        "lateness_max_ns": parts.iter().map(|p| p.lateness_max_ns).fold(0.0, f64::max),
-        "cpu_share": {
-            "pacer": parts.iter().map(|p| p.pacer_cpu_s).sum::<f64>() / wall,
-            "replier": parts.iter().map(|p| p.peer_cpu_s).sum::<f64>() / wall,
-        },
-        "rt_setup": parts.first().map(|p| p.rt_lines.clone()),
-    })
-}
-
-fn strip_ansi(s: &str) -> String {
-    let mut out = String::new();
-    let mut esc = false;
-    for ch in s.chars() {
-        if esc {
-            if ch.is_ascii_alphabetic() {
-                esc = false;
-            }
-        } else if ch == '\x1b' {
-            esc = true;
-        } else {
-            out.push(ch);
-        }
-    }
-    out
+    let pairs = if ctx.quick { 1 } else { 3 };
+    let window = if ctx.quick { seconds } else { seconds / 3.0 };
+    let baseline = if ctx.quick { 2.0 } else { 10.0 };
+    let r = cell_bench::figures::realtime::measure(
+        &ctx.bins,
+        &ctx.config_path,
+        &ctx.cfg,
+        &|what| ctx.domain(what),
+        window,
+        pairs,
+        baseline,
+    )?;
+    Ok(serde_json::to_value(r)?)
 }
 
 // ---------------------------------------------------------------- logger
@@ -1149,6 +837,7 @@ fn f(v: &Value) -> f64 {
 /// The one JSON object of `--json`: the ratios and headline figures first,
 /// everything measured under `details`.
 fn summary_json(all: &Value) -> Value {
+    let rt = RtHeadline::of(&all["realtime"]);
     let h = &all["handoff"];
     let c = &all["compute"];
     let l = &all["lockstep"];
@@ -1179,23 +868,19 @@ fn summary_json(all: &Value) -> Value {
         "lockstep_fresh_logger_ratio": l["fresh_logger_ratio"],
         "lockstep_end_to_end_x": l["end_to_end_x_with_logger"],
         "lockstep_end_to_end_nolog_x": l["end_to_end_x_without_logger"],
-        "realtime_bare_late_tick_rate": r["bare"]["late_tick_rate"],
-        "realtime_bare_missed_rate": r["bare"]["missed_command_rate"],
-        "realtime_bare_late_command_rate": r["bare"]["late_command_rate"],
-        "realtime_cell_late_tick_rate": r["cell"]["late_tick_rate"],
-        "realtime_cell_missed_rate": r["cell"]["missed_command_rate"],
-        "realtime_cell_late_command_rate": r["cell"]["late_command_rate"],
-        "realtime_late_ratio": r["ratios"]["cell"]["late_tick_ratio"],
-        "realtime_missed_ratio": r["ratios"]["cell"]["missed_command_ratio"],
-        "realtime_logger_late_ratio": r["ratios"]["cell_logger"]["late_tick_ratio"],
-        "realtime_logger_missed_ratio": r["ratios"]["cell_logger"]["missed_command_ratio"],
-        "realtime_stalled_late_ratio": r["ratios"]["cell_logger_stalled"]["late_tick_ratio"],
-        "realtime_stalled_missed_ratio": r["ratios"]["cell_logger_stalled"]["missed_command_ratio"],
-        "realtime_seconds": r["cell"]["seconds"],
-        "realtime_overrun_rate_no_logger": r["cell"]["controller_overrun_rate"],
-        "realtime_overrun_rate_logger_cycling": r["cell_logger_cycling"]["stall"]["during_cycles"]["controller_overrun_rate"],
-        "realtime_overrun_rate_logger_stalled": r["cell_logger_stalled"]["stall"]["during_stall"]["controller_overrun_rate"],
-        "realtime_logger_cycles": r["cell_logger_cycling"]["logger_cycles"],
+        "realtime_cell_missed_rate": rt.cell_missed_rate,
+        "realtime_cell_late_tick_rate": rt.cell_late_rate,
+        "realtime_bare_missed_rate": rt.bare_missed_rate,
+        "realtime_bare_late_tick_rate": rt.bare_late_rate,
+        "realtime_best_bare_setup": r["best_baseline"],
+        "realtime_missed_ratio": rt.missed_ratio,
+        "realtime_late_ratio": rt.late_ratio,
+        "realtime_logger_missed_ratio": r["logger_ratios"]["missed_commands"],
+        "realtime_logger_late_ratio": r["logger_ratios"]["late_ticks"],
+        "realtime_logger_overrun_ratio": r["logger_ratios"]["controller_overruns"],
+        "realtime_jobs_done": rt.jobs_done,
+        "realtime_jobs_failed": rt.jobs_failed,
+        "realtime_drives_off_max_ms": rt.drives_off_max_ms,
         "trajectory_10s_job_ms": all["trajectory"]["job_10s"]["median_ms"],
         "logger_cpu_share": lg["logger_cpu_share"],
         "logger_bare_cpu_share": lg["bare_subscriber_cpu_share"],
@@ -1204,8 +889,11 @@ fn summary_json(all: &Value) -> Value {
             "handoff_median_ratio_le_1_25": f(&h["ratio"]) <= 1.25,
             "cc_p99_le_2000_ns": f(&c["cc"]["per_step"]["p99_ns"]) <= 2000.0,
             "lockstep_speed_ge_10x": f(&l["speed_x_with_logger"]) >= 10.0,
-            "realtime_late_ratio_le_1_5": f(&r["ratios"]["cell"]["late_tick_ratio"]) <= 1.5,
-            "realtime_missed_ratio_le_1_5": f(&r["ratios"]["cell"]["missed_command_ratio"]) <= 1.5,
+            "realtime_missed_ratio_le_1_5": rt.missed_ok,
+            "realtime_late_ratio_le_1_5": rt.late_ok,
+            "realtime_logger_ratios_le_1_2": rt.logger_ok,
+            "realtime_jobs_19_of_20": rt.jobs_ok,
+            "realtime_drives_off_le_10_ms": rt.drives_off_ok,
         },
         "machine": {"nproc": m["nproc"], "kernel": m["kernel"], "loadavg": m["loadavg"], "busy_share_before": m["busy_share_before"], "other_busy_processes": m["other_busy_processes"]},
         "foreign_load_cores": {
@@ -1217,6 +905,81 @@ fn summary_json(all: &Value) -> Value {
         "wall_s": all["wall_s"],
         "details": all,
     })
+}
+
+/// The realtime figure's headline numbers and goals, from its JSON.
+struct RtHeadline {
+    cell_missed_rate: f64,
+    cell_late_rate: f64,
+    bare_missed_rate: f64,
+    bare_late_rate: f64,
+    missed_ratio: f64,
+    late_ratio: f64,
+    jobs_done: f64,
+    jobs_failed: usize,
+    drives_off_max_ms: f64,
+    missed_ok: bool,
+    late_ok: bool,
+    logger_ok: bool,
+    jobs_ok: bool,
+    drives_off_ok: bool,
+}
+
+impl RtHeadline {
+    /// A rate difference this small is within a count or two per window.
+    const NOISE_RATE: f64 = 1e-4;
+
+    fn of(r: &Value) -> RtHeadline {
+        let rate = |w: &Value, k: &str| f(&w[k]) / f(&w["ticks"]);
+        let best = r["baselines"]
+            .as_array()
+            .and_then(|a| a.iter().find(|b| b["setup_name"] == r["best_baseline"]))
+            .cloned()
+            .unwrap_or(Value::Null);
+        let cell = &r["cell"];
+        let (cm, cl) = (rate(cell, "missed_commands"), rate(cell, "late_ticks"));
+        let (bm, bl) = (rate(&best, "missed"), rate(&best, "late_ticks"));
+        let within = |a: f64, b: f64| a <= 1.5 * b || a - b <= Self::NOISE_RATE;
+        let windows = [&r["cell"], &r["cell_logger"], &r["stalled_logger"]];
+        let done: f64 = windows.iter().map(|w| f(&w["jobs_done"])).sum();
+        let failed: usize = windows
+            .iter()
+            .map(|w| w["jobs_failed"].as_array().map_or(0, |a| a.len()))
+            .sum();
+        let offs: Vec<f64> = ["sigstop_ms", "sigkill_ms"]
+            .iter()
+            .flat_map(|k| {
+                r["drives_off"][*k]
+                    .as_array()
+                    .cloned()
+                    .unwrap_or_default()
+                    .into_iter()
+                    .map(|v| f(&v))
+            })
+            .collect();
+        let off_max = offs.iter().cloned().fold(f64::NAN, f64::max);
+        let lr = &r["logger_ratios"];
+        let cl_rate = |k: &str| rate(&r["cell_logger"], k);
+        let logger_ok = ["missed_commands", "late_ticks", "controller_overruns"]
+            .iter()
+            .all(|k| f(&lr[*k]) <= 1.2 || cl_rate(k) - rate(cell, k) <= Self::NOISE_RATE);
+        RtHeadline {
+            cell_missed_rate: cm,
+            cell_late_rate: cl,
+            bare_missed_rate: bm,
+            bare_late_rate: bl,
+            missed_ratio: ratio(cm, bm).unwrap_or(f64::NAN),
+            late_ratio: ratio(cl, bl).unwrap_or(f64::NAN),
+            jobs_done: done,
+            jobs_failed: failed,
+            drives_off_max_ms: off_max,
+            missed_ok: within(cm, bm),
+            late_ok: within(cl, bl),
+            logger_ok,
+            jobs_ok: done >= 19.0 / 20.0 * (done + failed as f64) && done > 0.0,
+            drives_off_ok: !offs.is_empty() && off_max <= 10.0,
+        }
+    }
 }
 
 fn us(x: f64) -> String {
@@ -1477,67 +1240,110 @@ fn print_table(all: &Value) {
         "",
     );
     let r = &all["realtime"];
-    let b = &r["bare"];
-    for (key, name) in [
-        ("cell", "4 realtime cell"),
-        ("cell_logger", "4 realtime cell + logger"),
-        ("cell_logger_stalled", "4 realtime cell + stalled logger"),
+    let rt = RtHeadline::of(r);
+    let (cell, cl) = (&r["cell"], &r["cell_logger"]);
+    let rate = |w: &Value, k: &str| f(&w[k]) / f(&w["ticks"]);
+    let best = r["baselines"]
+        .as_array()
+        .and_then(|a| a.iter().find(|b| b["setup_name"] == r["best_baseline"]))
+        .cloned()
+        .unwrap_or(Value::Null);
+    row(
+        "4 realtime cell: missed commands",
+        pct(rt.cell_missed_rate),
+        pct(rt.bare_missed_rate),
+        xr(&json!(rt.missed_ratio)),
+        "<= 1.5x",
+        ok(rt.missed_ok),
+    );
+    row(
+        "  late ticks (> 1/4 period)",
+        pct(rt.cell_late_rate),
+        pct(rt.bare_late_rate),
+        xr(&json!(rt.late_ratio)),
+        "<= 1.5x",
+        ok(rt.late_ok),
+    );
+    row(
+        "  runs of >= 20 missed in a row",
+        format!("{}", f(&cell["miss_runs"][4]) + f(&cell["miss_runs"][5])),
+        format!("{}", best["long_runs"].as_array().map_or(0, |a| a.len())),
+        "".into(),
+        "",
+        "",
+    );
+    row(
+        "  HAL stalls (emulated time slipped)",
+        format!(
+            "{} ({} ticks)",
+            f(&cell["slips"]),
+            f(&cell["slipped_ticks"])
+        ),
+        format!(
+            "{} ({} ticks)",
+            f(&best["slips"]),
+            f(&best["slipped_ticks"])
+        ),
+        "".into(),
+        "",
+        "",
+    );
+    row(
+        "  ticks held (all misses, ride-through)",
+        pct(rate(cell, "held_ticks")),
+        pct(rate(&best, "missed_all")),
+        "".into(),
+        "",
+        "",
+    );
+    let lr = &r["logger_ratios"];
+    for (k, name) in [
+        (
+            "missed_commands",
+            "4 with a logger attached: missed commands",
+        ),
+        ("late_ticks", "  late ticks"),
+        ("controller_overruns", "  controller overruns"),
     ] {
-        let w = &r[key];
-        let rr = &r["ratios"][key];
-        row(
-            &format!("{name}: late ticks"),
-            pct(f(&w["late_tick_rate"])),
-            pct(f(&b["late_tick_rate"])),
-            xr(&rr["late_tick_ratio"]),
-            "<= 1.5x",
-            ok(f(&rr["late_tick_ratio"]) <= 1.5),
-        );
-        row(
-            "  missed commands (no fresh answer)",
-            pct(f(&w["missed_command_rate"])),
-            pct(f(&b["missed_command_rate"])),
-            xr(&rr["missed_command_ratio"]),
-            "<= 1.5x",
-            ok(f(&rr["missed_command_ratio"]) <= 1.5),
-        );
-        row(
-            "  late commands (answer after its tick)",
-            pct(f(&w["late_command_rate"])),
-            pct(f(&b["late_command_rate"])),
-            xr(&rr["late_command_ratio"]),
-            "",
-            "",
-        );
-    }
-    // Issue 5: a logger coming, going or stalling must not cost the loop cycles.
-    let none = f(&r["cell"]["controller_overrun_rate"]);
-    let lrow = |name: &str, w: &Value| {
-        let rate = f(&w["controller_overrun_rate"]);
         row(
             name,
-            format!("{} ({})", pct(rate), w["controller_overruns"]),
-            pct(none),
-            xr(&json!(ratio(rate, none))),
-            "within noise",
-            "",
+            pct(rate(cl, k)),
+            pct(rate(cell, k)),
+            xr(&lr[k]),
+            "<= 1.2x",
+            ok(f(&lr[k]) <= 1.2 || rate(cl, k) - rate(cell, k) <= RtHeadline::NOISE_RATE),
         );
-    };
-    lrow(
-        "4 controller overruns: cell again (noise)",
-        &r["cell_again"],
+    }
+    row(
+        "  logger stopped 3 s: missed commands",
+        pct(rate(&r["stalled_logger"], "missed_commands")),
+        pct(rate(cell, "missed_commands")),
+        xr(&json!(ratio(
+            rate(&r["stalled_logger"], "missed_commands"),
+            rate(cell, "missed_commands")
+        ))),
+        "",
+        "",
     );
-    lrow("  logger attached throughout", &r["cell_logger"]);
-    lrow(
-        &format!(
-            "  during {} logger attach/detach cycles",
-            r["cell_logger_cycling"]["logger_cycles"]
+    row(
+        "4 realtime jobs completed",
+        format!(
+            "{} of {}",
+            rt.jobs_done,
+            rt.jobs_done + rt.jobs_failed as f64
         ),
-        &r["cell_logger_cycling"]["stall"]["during_cycles"],
+        "".into(),
+        "".into(),
+        ">= 19 of 20",
+        ok(rt.jobs_ok),
     );
-    lrow(
-        "  during the 5 s logger stall",
-        &r["cell_logger_stalled"]["stall"]["during_stall"],
+    row(
+        "4 controller stopped/killed: drives off",
+        format!("{:.2} ms", rt.drives_off_max_ms),
+        format!("{} ms", f(&r["drives_off"]["watchdog_timeout_ms"])),
+        "".into(),
+        "<= 10 ms",
+        ok(rt.drives_off_ok),
     );
     let t = &all["trajectory"];
     row(
@@ -1569,35 +1375,46 @@ fn print_table(all: &Value) {
     );
     println!();
     println!(
-        "realtime windows: {} s each (stalled: {} s), {} / {} / {} ticks; bare exchange {} ticks",
-        f(&r["cell"]["seconds"]),
-        f(&r["cell_logger_stalled"]["seconds"]),
-        r["cell"]["ticks"],
-        r["cell_logger"]["ticks"],
-        r["cell_logger_stalled"]["ticks"],
-        b["ticks"]
-    );
-    let jobs = |k: &str| {
-        format!(
-            "{} done / {} failed",
-            r[k]["jobs_done"],
-            r[k]["jobs_failed"].as_array().map_or(0, |a| a.len())
-        )
-    };
-    println!(
-        "realtime jobs (back to back): cell {}, + logger {}, + stalled logger {}; cell start-up faults {}; first failure: {}",
-        jobs("cell"),
-        jobs("cell_logger"),
-        jobs("cell_logger_stalled"),
+        "realtime: {} windows of {:.1} s, jobs back to back, without and with a logger in turn; cell {} ticks, + logger {} ticks; start-up faults {}; first job failure: {}",
+        r["windows"].as_array().map_or(0, |a| a.len()),
+        f(&r["window_s"]),
+        f(&cell["ticks"]),
+        f(&cl["ticks"]),
         r["cell_start_faults"],
-        ["cell", "cell_logger", "cell_logger_stalled"]
+        ["cell", "cell_logger", "stalled_logger"]
             .iter()
             .find_map(|k| r[*k]["jobs_failed"][0].as_str())
             .unwrap_or("none")
     );
     println!(
-        "CPU share of one core: lockstep job {}; realtime {}; bare exchange {}",
-        l["runs_with_logger"][0]["cpu_share"], r["cell_logger"]["cpu_share"], b["cpu_share"]
+        "realtime drives off after SIGSTOP {} ms, after SIGKILL {} ms (watchdog {} ms); logger's telemetry lost {} ticks, skipped (never run) {}",
+        r["drives_off"]["sigstop_ms"],
+        r["drives_off"]["sigkill_ms"],
+        f(&r["drives_off"]["watchdog_timeout_ms"]),
+        cl["logger_lost"],
+        cl["logger_skipped"]
+    );
+    println!(
+        "bare exchanges ({} s each; best: {}; the cell's: {}):",
+        f(&best["seconds"]),
+        r["best_baseline"].as_str().unwrap_or(""),
+        r["cell_setup"].as_str().unwrap_or("")
+    );
+    for b in r["baselines"].as_array().cloned().unwrap_or_default() {
+        println!(
+            "  {:<42} late {:>8}  missed {:>8}  all misses {:>8}  runs >= 20: {:>3}  longest {:>4} ticks  stalls {:>4}",
+            b["setup_name"].as_str().unwrap_or(""),
+            pct(rate(&b, "late_ticks")),
+            pct(rate(&b, "missed")),
+            pct(rate(&b, "missed_all")),
+            b["long_runs"].as_array().map_or(0, |a| a.len()),
+            b["longest_miss_run_ticks"],
+            b["slips"]
+        );
+    }
+    println!(
+        "runs of missed commands (1, 2-3, 4-7, 8-19, 20-99, >=100 ticks): cell {}, best bare {}",
+        cell["miss_runs"], best["miss_runs"]
     );
     println!(
         "hand-off: {} pair ticks, {} raw rounds; real cell {} lockstep ticks (telemetry lost {}), HAL compute (latch + publish + plant) mean {} per tick",

@@ -127,7 +127,7 @@ pub fn run(cfg: &CellConfig, config_path: &Path, domain: &str, blocks: usize) ->
         let _ = child.kill();
         let _ = child.wait();
     }
-    crate::sys::remove_domain(domain);
+    cell_shared::ipc::remove_domain(domain);
     let peer = match exit {
         Some(s) if s.success() => "the controller side exited cleanly".to_string(),
         Some(s) => format!("the controller side ended with {s}"),
@@ -228,7 +228,7 @@ impl HalSide {
             }
             c
         };
-        while !hal.take_answer(k, &mut next) {
+        while hal.take_answer(k, &mut next) == cell_hal::hal::Answer::Waiting {
             spins += 1;
             if !spins.is_multiple_of(CHECK_EVERY) {
                 rt::backoff(spins);

@@ -1,4 +1,4 @@
-//! Bare iceoryx2 exchanges of the loop's two payloads (`HalFeedback`, 88 B,
+//! Bare iceoryx2 exchanges of the loop's two payloads (`HalFeedback`, 120 B,
 //! out; `CurrentCommand`, 48 B, back) between this process and a child of the
 //! same binary (`cell-bench peer ...`), in a private domain, with the loop
 //! channels' QoS (buffer 4, no history, safe overflow). No cell code runs in
@@ -7,11 +7,9 @@
 //! - ping-pong: both sides busy-poll; one round trip at a time. `Ping` and
 //!   `Pong` also run inside the hand-off pair's two processes, in blocks
 //!   between the pair's (pair.rs), on services of their own.
-//! - paced exchange: the HAL's realtime pacing (absolute deadlines,
-//!   `rt::sleep_until` with spin, newest-answer-wins latch, the same late and
-//!   missed counting) on one side and the controller's realtime polling (sleep
-//!   until shortly before the next sample is due, then poll) on the other, with
-//!   no plant and no control law.
+//!
+//! The realtime baseline, a paced exchange in several ways of waiting, is
+//! `cell_shared::exchange` (`cellctl latency` runs it too).
 
 use anyhow::{anyhow, bail, Context, Result};
 use cell_shared::channels::{CurrentCommand, HalFeedback};
@@ -302,7 +300,7 @@ pub fn ping_pong(
     })();
     stop_peer(&ping, child);
     drop((ping, node));
-    crate::sys::remove_domain(domain);
+    cell_shared::ipc::remove_domain(domain);
     result
 }
 
@@ -392,233 +390,4 @@ pub fn pong(domain: &str, poll: &str) -> Result<()> {
     let mut pong = Pong::open(&node, poll)?;
     while pong.serve()? == Served::Switched {}
     Ok(())
-}
-
-/// Counts of the paced exchange, with the HAL's definitions.
-#[derive(Debug, Default, Clone)]
-pub struct Paced {
-    pub ticks: u64,
-    /// Ticks that started more than a quarter period after their deadline.
-    pub late_ticks: u64,
-    /// Ticks whose newest answer was for an older tick than the previous one.
-    pub late_commands: u64,
-    /// Ticks with no fresh answer at all.
-    pub missed_commands: u64,
-    pub lateness_mean_ns: f64,
-    pub lateness_max_ns: f64,
-    pub pacer_cpu_s: f64,
-    pub peer_cpu_s: f64,
-    pub wall_s: f64,
-    pub rt_lines: Vec<String>,
-}
-
-/// RT settings of one side: memory lock, SCHED_FIFO priority, CPU (-1 none).
-#[derive(Debug, Clone, Copy)]
-pub struct RtSetup {
-    pub lock_memory: bool,
-    pub fifo_priority: i32,
-    pub cpu: i32,
-}
-
-impl RtSetup {
-    /// Applies this to the calling thread; what happened, in words.
-    pub fn apply(&self) -> Vec<String> {
-        let mut lines = rt::prepare(self.lock_memory).lines;
-        let cpus = match usize::try_from(self.cpu) {
-            Ok(c) => rt::CpuSet::one(c),
-            Err(_) => rt::CpuSet::allowed(),
-        };
-        let sched = rt::Sched {
-            cpus,
-            nice: 0,
-            fifo_priority: self.fifo_priority,
-        };
-        lines.push(sched.apply().text());
-        lines
-    }
-}
-
-/// The paced exchange for `seconds`: this process paces and publishes (in a
-/// thread of its own, so its RT set-up stays there), the child replies.
-pub fn paced(
-    domain: &str,
-    seconds: f64,
-    period_ns: u64,
-    spin_ns: u64,
-    pacer: RtSetup,
-    replier: RtSetup,
-) -> Result<Paced> {
-    let mut child = spawn_peer(
-        "reply",
-        domain,
-        &[
-            "--period-ns".into(),
-            period_ns.to_string(),
-            "--spin-ns".into(),
-            spin_ns.to_string(),
-            "--lock-memory".into(),
-            replier.lock_memory.to_string(),
-            "--fifo".into(),
-            replier.fifo_priority.to_string(),
-            "--cpu".into(),
-            replier.cpu.to_string(),
-        ],
-    )?;
-    let pid = child.id();
-    let domain_s = domain.to_string();
-    // iceoryx2 ports are not Send: the pacer thread opens its own.
-    let handle = std::thread::Builder::new()
-        .name("bench-pacer".into())
-        .spawn(move || -> Result<Paced> {
-            let node = node(&domain_s, "bench-pacer")?;
-            let ping = Ping::open(&node)?;
-            ping.handshake()?;
-            let lines = pacer.apply();
-            let peer0 = crate::sys::proc_cpu_s(pid).unwrap_or(0.0);
-            let mut p = pace(&ping.tx, &ping.rx, seconds, period_ns, spin_ns);
-            p.peer_cpu_s = crate::sys::proc_cpu_s(pid).unwrap_or(0.0) - peer0;
-            p.rt_lines = lines;
-            for _ in 0..5 {
-                ping.release(STOP);
-                std::thread::sleep(Duration::from_millis(5));
-            }
-            Ok(p)
-        })
-        .context("starting the pacer thread")?;
-    let joined = handle
-        .join()
-        .map_err(|_| anyhow!("the pacer thread panicked"));
-    let t0 = Instant::now();
-    while child.try_wait().ok().flatten().is_none() && t0.elapsed() < Duration::from_secs(3) {
-        std::thread::sleep(Duration::from_millis(10));
-    }
-    let _ = child.kill();
-    let _ = child.wait();
-    crate::sys::remove_domain(domain);
-    joined?
-}
-
-/// Behind by more than this, the pacer re-anchors instead of catching up (as the HAL).
-const MAX_CATCH_UP_NS: u64 = 100_000_000;
-
-/// The HAL's `run_realtime` without the plant: pace, latch the newest answer,
-/// publish, count.
-fn pace(
-    tx: &RawPub<HalFeedback>,
-    rx: &RawSub<CurrentCommand>,
-    seconds: f64,
-    period_ns: u64,
-    spin_ns: u64,
-) -> Paced {
-    let mut p = Paced::default();
-    let cpu0 = crate::sys::thread_cpu_s();
-    let t_start = rt::now_ns();
-    let t_end = t_start + (seconds * 1e9) as u64;
-    let mut deadline = t_start + 1_000_000;
-    let mut tick = 0u64;
-    let mut lateness_sum = 0.0;
-    // --- the HAL's hot path, minus the plant ---
-    loop {
-        rt::sleep_until(deadline, spin_ns);
-        let start = rt::now_ns();
-        if start >= t_end {
-            break;
-        }
-        let mut pending: Option<u64> = None;
-        while let Ok(Some(c)) = rx.receive() {
-            pending = Some(c.tick);
-        }
-        let expected = tick.saturating_sub(1);
-        match pending {
-            Some(t) if t < expected => p.late_commands += 1,
-            Some(_) => {}
-            None if tick > 0 => p.missed_commands += 1,
-            None => {}
-        }
-        send(
-            tx,
-            HalFeedback {
-                tick,
-                time_ns: tick * period_ns,
-                wall_ns: rt::now_ns(),
-                ..Default::default()
-            },
-        );
-        let lateness = start.saturating_sub(deadline);
-        if lateness > period_ns / 4 {
-            p.late_ticks += 1;
-        }
-        lateness_sum += lateness as f64;
-        if lateness as f64 > p.lateness_max_ns {
-            p.lateness_max_ns = lateness as f64;
-        }
-        tick += 1;
-        let end = rt::now_ns();
-        deadline += period_ns;
-        if end > deadline + MAX_CATCH_UP_NS {
-            deadline = end + period_ns;
-        }
-    }
-    p.ticks = tick;
-    p.lateness_mean_ns = if tick > 0 {
-        lateness_sum / tick as f64
-    } else {
-        0.0
-    };
-    p.wall_s = (rt::now_ns() - t_start) as f64 * 1e-9;
-    p.pacer_cpu_s = crate::sys::thread_cpu_s() - cpu0;
-    p
-}
-
-/// The replying side of the paced exchange (runs in the child process): the
-/// controller's realtime wait, then an immediate answer.
-pub fn reply(domain: &str, period_ns: u64, spin_ns: u64, setup: RtSetup) -> Result<()> {
-    let node = node(domain, "bench-reply")?;
-    let rx = subscriber::<HalFeedback>(&node, OUT)?;
-    let tx = publisher::<CurrentCommand>(&node, BACK)?;
-    for line in setup.apply() {
-        eprintln!("cell-bench peer: {line}");
-    }
-    let mut running = false;
-    let mut last_fb_ns = rt::now_ns();
-    let mut spins = 0u32;
-    loop {
-        let mut newest = None;
-        while let Ok(Some(s)) = rx.receive() {
-            newest = Some(*s);
-        }
-        let Some(fb) = newest else {
-            let now = rt::now_ns();
-            if running {
-                let due = last_fb_ns + period_ns;
-                if now + spin_ns < due {
-                    rt::sleep_until(due - spin_ns, 0);
-                }
-                if now - last_fb_ns > 10_000_000_000 {
-                    bail!("no sample for 10 s; the bench went away");
-                }
-            } else {
-                spins = spins.wrapping_add(1);
-                rt::backoff(spins);
-                if now - last_fb_ns > 30_000_000_000 {
-                    bail!("no sample for 30 s; the bench went away");
-                }
-            }
-            continue;
-        };
-        if fb.fault == STOP {
-            return Ok(());
-        }
-        last_fb_ns = rt::now_ns();
-        // Hellos come before pacing starts: answer them without pacing on them.
-        running = fb.tick != HELLO;
-        send(
-            &tx,
-            CurrentCommand {
-                tick: fb.tick,
-                time_ns: fb.time_ns,
-                ..Default::default()
-            },
-        );
-    }
 }

@@ -148,31 +148,6 @@ pub fn machine(sample: Duration) -> Value {
     })
 }
 
-/// Removes every iceoryx2 resource of a domain (what scripts/down.sh does).
-pub fn remove_domain(domain: &str) {
-    let prefix = format!("{domain}_");
-    fn walk(dir: &std::path::Path, prefix: &str) {
-        let Ok(rd) = std::fs::read_dir(dir) else {
-            return;
-        };
-        for e in rd.flatten() {
-            let p = e.path();
-            let name = e.file_name().to_string_lossy().into_owned();
-            if name.starts_with(prefix) {
-                if p.is_dir() {
-                    let _ = std::fs::remove_dir_all(&p);
-                } else {
-                    let _ = std::fs::remove_file(&p);
-                }
-            } else if p.is_dir() {
-                walk(&p, prefix);
-            }
-        }
-    }
-    walk(std::path::Path::new("/dev/shm"), &prefix);
-    walk(std::path::Path::new("/tmp/iceoryx2"), &prefix);
-}
-
 /// CPU time of this process and of its reaped children (cellctl calls, peers,
 /// cells once stopped) [s].
 pub fn own_cpu_s() -> f64 {

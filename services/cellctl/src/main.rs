@@ -5,6 +5,7 @@
 //! or the command failed, 2 bad usage, 3 no cell to talk to.
 
 mod experiment;
+mod latency;
 mod output;
 mod plots;
 
@@ -116,6 +117,33 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
+    /// This machine's realtime floor (like LinuxCNC's latency test): a bare
+    /// two-process exchange at the cell's rate, with no cell code, and
+    /// whether the shipped watchdog fits it. Run it with no cell running.
+    Latency {
+        /// Seconds per setup measured.
+        #[arg(long, default_value_t = 10.0)]
+        seconds: f64,
+        /// Every way of waiting (busy-poll, sleep-then-poll, yield; FIFO and
+        /// not), not only the cell's.
+        #[arg(long)]
+        all: bool,
+        /// Cell config: the rate, the placement and the watchdog.
+        #[arg(long, default_value_os_t = cell_shared::config::CellConfig::default_path())]
+        config: PathBuf,
+        #[arg(long)]
+        json: bool,
+    },
+    /// The answering process of `latency` (started by it).
+    #[command(hide = true)]
+    LatencyAnswer {
+        #[arg(long)]
+        domain: String,
+        #[arg(long)]
+        setup: String,
+        #[arg(long)]
+        period_ns: u64,
+    },
 }
 
 #[derive(Subcommand, Debug)]
@@ -175,6 +203,10 @@ impl From<anyhow::Error> for Failure {
 }
 
 fn main() -> ExitCode {
+    // A closed stdout (`cellctl status | head -1`) ends the process quietly,
+    // as it does for other command-line tools, instead of a panic on EPIPE.
+    // SAFETY: restoring the default disposition of SIGPIPE before any thread starts.
+    unsafe { libc::signal(libc::SIGPIPE, libc::SIG_DFL) };
     let cli = Cli::parse();
     match run(cli.cmd) {
         Ok(()) => ExitCode::SUCCESS,
@@ -336,6 +368,17 @@ fn run(cmd: Cmd) -> Result<(), Failure> {
             }
             Ok(())
         }
+        Cmd::Latency {
+            seconds,
+            all,
+            config,
+            json,
+        } => Ok(latency::run(&config, seconds, all, json)?),
+        Cmd::LatencyAnswer {
+            domain,
+            setup,
+            period_ns,
+        } => Ok(latency::answer(&domain, &setup, period_ns)?),
         Cmd::Enable => simple(Request::Enable),
         Cmd::Disable => simple(Request::Disable),
         Cmd::Abort => simple(Request::Abort),

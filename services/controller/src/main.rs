@@ -485,9 +485,14 @@ fn publish_telemetry(
         let status: Pub<ControllerStatus> = ipc::publisher(&node, &channels::CONTROLLER_STATUS)?;
         let mut reported_lost = 0u64;
         let mut sched_logged = None;
+        let mut remainder_waiting = false;
         loop {
             let mut moved = false;
-            while tm.slots() >= 1 {
+            // Full blocks only, so that a subscriber's buffer of blocks holds
+            // as many ticks as it can; a remainder goes out once it has
+            // waited one poll (a live viewer sees it within two).
+            let flush = std::mem::replace(&mut remainder_waiting, false);
+            while tm.slots() >= TELEMETRY_BLOCK || (flush && tm.slots() > 0) {
                 let n = tm.slots().min(TELEMETRY_BLOCK);
                 let Ok(mut sample) = telemetry.loan() else {
                     break;
@@ -511,6 +516,7 @@ fn publish_telemetry(
                     break;
                 }
             }
+            remainder_waiting = tm.slots() > 0;
             let mut newest = None;
             while let Ok(s) = st.pop() {
                 newest = Some(s);

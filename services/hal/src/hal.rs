@@ -13,7 +13,8 @@
 use crate::pacer::TickStart;
 use crate::plant::Plant;
 use cell_shared::channels::{
-    cmd_flags, fault, hal_req, CurrentCommand, HalFeedback, HalRequest, HalStatus, LoopStats,
+    cmd_flags, fault, hal_req, miss_runs, CurrentCommand, HalFeedback, HalRequest, HalStatus,
+    LoopStats,
 };
 use cell_shared::config::{CellConfig, ClockMode};
 
@@ -29,6 +30,17 @@ pub const REPUBLISH_AT_NS: [u64; 2] = [1_000_000, 50_000_000];
 /// polls for the answer, so a poll is one `receive()` (an idle spin is a few
 /// tens of ns; 16 of them stay far below the 1 ms republish period).
 pub const CHECK_EVERY: u32 = 16;
+
+/// What the lockstep wait for an answer found.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Answer {
+    /// The answer to the awaited sample: tick on.
+    Taken,
+    /// An answer to a later sample: the awaited one will never be answered.
+    Skipped,
+    /// Nothing yet.
+    Waiting,
+}
 
 /// What happened to one received command.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -55,6 +67,8 @@ pub struct Counters {
     /// Ticks in a row held so far, and the longest such run.
     pub miss_run: u64,
     pub longest_miss_run: u64,
+    /// Ended runs of held ticks by length (`channels::miss_runs`).
+    pub miss_runs: [u64; 6],
 }
 
 pub struct Hal {
@@ -76,6 +90,8 @@ pub struct Hal {
     delay_head: usize,
     /// Newest command received since the last latch.
     pending: Option<CurrentCommand>,
+    /// Lockstep: an answer to a sample after the awaited one, kept for its tick.
+    early: Option<CurrentCommand>,
     tick: u64,
     epoch: u32,
     /// HAL-level fault (timeout, invalid command); plant faults come from the plant.
@@ -88,6 +104,9 @@ pub struct Hal {
     pub counters: Counters,
     /// How the clock loop is placed and scheduled, for the status.
     pub sched: cell_shared::rt::Applied,
+    /// Wall time of the watchdog's trip and of the newest fresh command [ns].
+    fault_wall_ns: u64,
+    last_fresh_wall_ns: u64,
 }
 
 impl Hal {
@@ -105,6 +124,7 @@ impl Hal {
             delay_len: (cfg.drive.transport_delay_ticks as usize).clamp(1, MAX_DELAY),
             delay_head: 0,
             pending: None,
+            early: None,
             tick: 0,
             epoch: 0,
             fault: fault::NONE,
@@ -114,6 +134,8 @@ impl Hal {
             last_command_tick: 0,
             counters: Counters::default(),
             sched: cell_shared::rt::Applied::default(),
+            fault_wall_ns: 0,
+            last_fresh_wall_ns: 0,
         }
     }
 
@@ -149,7 +171,7 @@ impl Hal {
                 *x = x.clamp(-self.peak_a, self.peak_a);
             }
             self.counters.clamped_commands += 1;
-            self.trip(fault::INVALID_COMMAND);
+            self.trip(fault::OVER_CURRENT);
             verdict = CommandVerdict::Clamped;
         }
         if c.flags & cmd_flags::RESET_PLANT != 0 && self.clock == ClockMode::Lockstep {
@@ -169,25 +191,38 @@ impl Hal {
     /// late, so they are skipped, which keeps lockstep independent of when
     /// the machine stalled. So are answers to a sample of the pose before a
     /// reset (an older epoch), sent before the reset was known.
+    ///
+    /// An answer to a *later* sample means the controller never saw sample
+    /// `k` (it subscribed after it went out): tick `k + 1` holds the last
+    /// set-point (`Answer::Skipped`), and that answer waits for its own tick.
+    /// Taking it for `k`'s would leave the loops a sample out of step: each
+    /// command would then drive the tick of its own sample, and the next plant
+    /// reset would cost a tick.
     pub fn take_answer(
         &mut self,
         k: u64,
         mut next: impl FnMut() -> Option<CurrentCommand>,
-    ) -> bool {
+    ) -> Answer {
         // Taken in already: the clock was realtime until this tick.
-        if self.answered(k) {
-            return true;
+        if self.pending.is_some_and(|c| c.tick == k) {
+            return Answer::Taken;
         }
-        while let Some(c) = next() {
+        loop {
+            let Some(c) = self.early.take().or_else(&mut next) else {
+                return Answer::Waiting;
+            };
             if c.tick < k || c.epoch != self.epoch {
                 continue;
             }
+            if c.tick > k {
+                self.early = Some(c);
+                return Answer::Skipped;
+            }
             self.on_command(&c);
             if self.answered(k) {
-                return true;
+                return Answer::Taken;
             }
         }
-        false
     }
 
     /// Has the controller answered the feedback of tick `k`?
@@ -220,7 +255,11 @@ impl Hal {
                     self.counters.late_commands += 1;
                 }
                 self.silence_ns = 0;
-                self.counters.miss_run = 0;
+                self.last_fresh_wall_ns = t.start_ns;
+                if self.counters.miss_run > 0 {
+                    self.counters.miss_runs[miss_runs::bucket(self.counters.miss_run)] += 1;
+                    self.counters.miss_run = 0;
+                }
                 c.iq_a
             }
             None => {
@@ -237,6 +276,7 @@ impl Hal {
                 if realtime && self.plant.enabled() {
                     self.silence_ns += t.elapsed_ns;
                     if self.silence_ns >= self.watchdog_timeout_ns {
+                        self.fault_wall_ns = t.start_ns;
                         self.trip(fault::CONTROLLER_TIMEOUT);
                     }
                 }
@@ -299,6 +339,7 @@ impl Hal {
                 self.plant.clear_fault();
                 self.clear_line();
                 self.silence_ns = 0;
+                self.fault_wall_ns = 0;
                 self.plant.set_enabled(true);
             }
             hal_req::DISABLE => self.plant.set_enabled(false),
@@ -360,6 +401,13 @@ impl Hal {
             watchdog_timeout_ns: self.watchdog_timeout_ns,
             loop_cpu: self.sched.cpu,
             loop_nice: self.sched.nice,
+            miss_runs: self.counters.miss_runs,
+            fault_wall_ns: if self.fault() == fault::CONTROLLER_TIMEOUT {
+                self.fault_wall_ns
+            } else {
+                0
+            },
+            last_command_wall_ns: self.last_fresh_wall_ns,
             current_a: self.plant.current_a(),
             i2t_fraction: self.plant.i2t_fraction(),
             theta_rad: theta,
@@ -439,11 +487,11 @@ mod tests {
         late.flags = cmd_flags::RESET_PLANT;
         let mut queue = vec![cmd(6, 0.2), cmd(5, 0.1), late];
         let epoch = h.epoch;
-        assert!(h.take_answer(5, || queue.pop()));
+        assert_eq!(h.take_answer(5, || queue.pop()), Answer::Taken);
         assert_eq!(h.epoch, epoch, "a second answer for tick 4 reset the plant");
         assert_eq!(h.pending.map(|c| c.tick), Some(5));
         assert_eq!(queue.len(), 1, "the answer for tick 6 waits for its tick");
-        assert!(!h.take_answer(7, || None));
+        assert_eq!(h.take_answer(7, || None), Answer::Waiting);
     }
 
     /// Two samples in flight: the answer to k - 1 resets the plant while the
@@ -460,7 +508,7 @@ mod tests {
         let mut fresh = cmd(5, 0.1);
         fresh.epoch = old.wrapping_add(1);
         let mut queue = vec![fresh, stale, reset];
-        assert!(h.take_answer(4, || queue.pop()));
+        assert_eq!(h.take_answer(4, || queue.pop()), Answer::Taken);
         assert_eq!(h.epoch(), old.wrapping_add(1), "the reset was carried out");
         assert_eq!(
             h.pending.map(|c| c.iq_a),
@@ -468,7 +516,7 @@ mod tests {
             "no current into the new pose"
         );
         h.latch(TickStart::default());
-        assert!(h.take_answer(5, || queue.pop()));
+        assert_eq!(h.take_answer(5, || queue.pop()), Answer::Taken);
         assert!(queue.is_empty());
         assert_eq!(
             h.pending.map(|c| (c.epoch, c.iq_a)),
@@ -486,6 +534,24 @@ mod tests {
             }
             h.step();
         }
+    }
+
+    /// A controller that subscribed late answers sample 1 first: tick 1 holds,
+    /// and that answer drives tick 2, never tick 1 (the loops stay in step).
+    #[test]
+    fn an_answer_to_a_later_sample_waits_for_its_own_tick() {
+        let mut h = hal(ClockMode::Lockstep);
+        h.step();
+        let mut queue = vec![cmd(2, 0.2), cmd(1, 0.1)];
+        assert_eq!(h.take_answer(0, || queue.pop()), Answer::Skipped);
+        h.latch(TickStart::default());
+        assert_eq!(h.counters.missed_commands, 1);
+        assert_eq!(h.take_answer(1, || queue.pop()), Answer::Taken);
+        assert_eq!(h.pending.map(|c| c.tick), Some(1));
+        h.latch(TickStart::default());
+        h.step();
+        assert_eq!(h.take_answer(2, || queue.pop()), Answer::Taken);
+        assert_eq!(h.pending.map(|c| c.iq_a), Some([0.2; 3]));
     }
 
     #[test]
@@ -524,6 +590,7 @@ mod tests {
             late: true,
             slipped: 400,
             elapsed_ns: P,
+            ..Default::default()
         });
         assert_eq!((h.counters.slips, h.counters.slipped_ticks), (1, 400));
         assert_eq!(
@@ -537,6 +604,7 @@ mod tests {
             late: true,
             slipped: 400,
             elapsed_ns: P,
+            ..Default::default()
         });
         assert_eq!(h.counters.missed_commands, 0, "a slip is not a miss");
         assert_eq!(h.counters.held_ticks, 1);
@@ -553,6 +621,7 @@ mod tests {
             late: true,
             slipped: 0,
             elapsed_ns: P + 30_000,
+            ..Default::default()
         });
         h.step();
         // Its sample went out 30 us late: no answer 20 us later is no miss.
@@ -561,6 +630,7 @@ mod tests {
             late: false,
             slipped: 0,
             elapsed_ns: 20_000,
+            ..Default::default()
         });
         assert_eq!(h.counters.missed_commands, 0);
         assert_eq!(h.counters.held_ticks, 1);
@@ -573,8 +643,11 @@ mod tests {
         assert_eq!(h.on_command(&cmd(0, f64::NAN)), CommandVerdict::Rejected);
         assert_eq!(h.fault(), fault::INVALID_COMMAND);
         assert!(!h.plant.enabled());
-        assert_eq!(h.on_command(&cmd(0, 1e6)), CommandVerdict::Clamped);
         assert_eq!(h.counters.rejected_commands, 1);
+        let mut h = hal(ClockMode::Lockstep);
+        assert_eq!(h.on_command(&cmd(0, 1e6)), CommandVerdict::Clamped);
+        assert_eq!(h.fault(), fault::OVER_CURRENT);
+        assert!(fault::describe(h.fault()).contains("over the peak current"));
         assert_eq!(h.counters.clamped_commands, 1);
     }
 

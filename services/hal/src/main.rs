@@ -4,7 +4,7 @@
 //! status thread, run the clock loop (realtime or lockstep) until SIGINT/SIGTERM.
 
 use anyhow::{Context, Result};
-use cell_hal::hal::{Hal, CHECK_EVERY, REPUBLISH_AT_NS};
+use cell_hal::hal::{Answer, Hal, CHECK_EVERY, REPUBLISH_AT_NS};
 use cell_hal::pacer::{Pacer, TickStart};
 use cell_hal::plant::Plant;
 use cell_shared::channels::CurrentCommand;
@@ -298,9 +298,10 @@ fn run_lockstep(
             }
             // The answer first, and nothing else before acting on it: this is
             // the hand-off's critical path (see README "Performance").
-            if hal.take_answer(k - 1, || {
+            let answer = hal.take_answer(k - 1, || {
                 ports.commands.receive().ok().flatten().map(|c| *c)
-            }) {
+            });
+            if answer != Answer::Waiting {
                 orphaned = false;
                 break;
             }

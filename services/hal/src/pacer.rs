@@ -14,6 +14,8 @@
 /// When one tick started, measured against its deadline.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub struct TickStart {
+    /// When the tick started [ns, CLOCK_MONOTONIC].
+    pub start_ns: u64,
     /// Behind the deadline [ns].
     pub lateness_ns: u64,
     /// More than a quarter period behind.
@@ -75,6 +77,7 @@ impl Pacer {
         self.prev_start_ns = Some(now_ns);
         self.deadline_ns += self.period_ns;
         TickStart {
+            start_ns: now_ns,
             lateness_ns,
             late,
             slipped,

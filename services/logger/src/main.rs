@@ -60,7 +60,7 @@ fn main() -> ExitCode {
 const NICE: i32 = 15;
 
 /// Before any thread starts (they inherit it): off the CPUs a realtime
-/// cell's loops run on, at a low nice value, with idle-class I/O, so that
+/// cell's loops run on, at a low nice value and I/O priority, so that
 /// recording costs the loop nothing. Refusals are not fatal: the logger
 /// still records, the loop may then see it.
 fn keep_out_of_the_loops_way(domain: &str) {
@@ -72,7 +72,7 @@ fn keep_out_of_the_loops_way(domain: &str) {
     let cpus = if spare.is_empty() { allowed } else { spare };
     let _ = cpus.pin_this_thread();
     let _ = rt::set_nice(NICE);
-    let _ = rt::io_idle();
+    let _ = rt::io_low();
 }
 
 fn seconds(what: &str, s: f64) -> Result<Duration> {

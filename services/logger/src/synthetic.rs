@@ -316,30 +316,3 @@ pub fn publish(opts: &SynthOptions, stop: &AtomicBool) -> Result<Published> {
         }
     }
 }
-
-/// Removes a domain's iceoryx2 resources (what `scripts/down.sh` does for them).
-pub fn remove_domain(domain: &str) {
-    let prefix = format!("{domain}_");
-    let mut dirs = vec![
-        std::path::PathBuf::from("/dev/shm"),
-        std::path::PathBuf::from("/tmp/iceoryx2"),
-    ];
-    if let Ok(rd) = std::fs::read_dir("/tmp/iceoryx2") {
-        dirs.extend(rd.flatten().map(|e| e.path()).filter(|p| p.is_dir()));
-    }
-    for d in dirs {
-        let Ok(rd) = std::fs::read_dir(&d) else {
-            continue;
-        };
-        for e in rd.flatten() {
-            if e.file_name().to_string_lossy().starts_with(&prefix) {
-                let p = e.path();
-                let _ = if p.is_dir() {
-                    std::fs::remove_dir_all(&p)
-                } else {
-                    std::fs::remove_file(&p)
-                };
-            }
-        }
-    }
-}

@@ -55,7 +55,7 @@ impl Drop for Domain {
             .status()
             .is_ok_and(|s| s.success());
         if !ran {
-            synthetic::remove_domain(&self.name);
+            cell_shared::ipc::remove_domain(&self.name);
         }
         let _ = std::fs::remove_dir_all(&self.dir);
     }

@@ -323,16 +323,31 @@ pub fn parse_points(mut text_reader: impl BufRead, units: Units) -> Result<Point
 }
 
 /// Opens and parses a point-set file; open errors name the path.
+/// Opens a point-set file: a regular file only. A FIFO, a device or a
+/// socket could block the reader forever or never end, so it is refused
+/// before it is read; the open itself never waits (`O_NONBLOCK`), and the
+/// type is checked on the opened file, not on the name.
 pub fn load_points(path: &Path, units: Units) -> Result<PointSet, PointsError> {
+    use std::os::unix::fs::OpenOptionsExt;
     let open_error = |source| PointsError::Open {
         path: path.to_owned(),
         source,
     };
-    let file = std::fs::File::open(path).map_err(open_error)?;
-    if file.metadata().map_err(open_error)?.is_dir() {
+    let file = std::fs::OpenOptions::new()
+        .read(true)
+        .custom_flags(libc::O_NONBLOCK)
+        .open(path)
+        .map_err(open_error)?;
+    let meta = file.metadata().map_err(open_error)?;
+    if !meta.is_file() {
+        let what = if meta.is_dir() {
+            "is a directory"
+        } else {
+            "is not a regular file (a FIFO, socket or device): give a file"
+        };
         return Err(open_error(io::Error::new(
             io::ErrorKind::InvalidInput,
-            "is a directory",
+            what,
         )));
     }
     parse_points(io::BufReader::with_capacity(1 << 16, file), units)
@@ -349,6 +364,19 @@ mod tests {
 
     fn err(text: &str) -> String {
         parse(text).expect_err("should be refused").to_string()
+    }
+
+    #[test]
+    fn a_fifo_is_refused_without_blocking() {
+        let dir = std::env::temp_dir().join(format!("points-fifo-{}", std::process::id()));
+        let _ = std::fs::create_dir_all(&dir);
+        let fifo = dir.join("f.fifo");
+        let c = std::ffi::CString::new(fifo.to_str().unwrap()).unwrap();
+        // SAFETY: valid NUL-terminated path.
+        assert_eq!(unsafe { libc::mkfifo(c.as_ptr(), 0o600) }, 0);
+        let e = load_points(&fifo, Units::Metres).unwrap_err().to_string();
+        let _ = std::fs::remove_dir_all(&dir);
+        assert!(e.contains("not a regular file"), "{e}");
     }
 
     #[test]

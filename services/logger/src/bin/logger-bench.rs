@@ -316,7 +316,7 @@ fn run() -> Result<bool> {
         Ok(pass)
     })();
     stop.store(true, Ordering::Relaxed);
-    synthetic::remove_domain(&domain);
+    cell_shared::ipc::remove_domain(&domain);
     if a.keep.is_none() {
         let _ = std::fs::remove_dir_all(&dir);
     }

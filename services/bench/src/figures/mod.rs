@@ -1,0 +1,3 @@
+//! One module per figure, each returning a typed result.
+
+pub mod realtime;

@@ -1,0 +1,234 @@
+//! `cellctl latency`: this machine's realtime floor, measured the way
+//! LinuxCNC's latency test does it, with no cell code in the loop: a bare
+//! two-process exchange at the cell's rate (`cell_shared::exchange`), its
+//! lateness distribution, the runs of missed answers and the longest stall,
+//! and whether the shipped watchdog fits them.
+
+use anyhow::{anyhow, bail, Context, Result};
+use cell_shared::config::CellConfig;
+use cell_shared::exchange::{self, Setup, Stats, LATENESS_BUCKETS_US, RUN_BUCKETS};
+use serde_json::json;
+use std::path::Path;
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+/// Runs every setup (`all`) or the cell's own for `seconds` each and prints
+/// the result.
+pub fn run(config: &Path, seconds: f64, all: bool, as_json: bool) -> Result<()> {
+    if !(seconds.is_finite() && seconds > 0.0 && seconds <= 3600.0) {
+        bail!("--seconds {seconds}: give a number of seconds between 0 and 3600");
+    }
+    let cfg = CellConfig::load(config)?;
+    let period_ns = cfg.period_ns();
+    let cell_setup = Setup::of_config(&cfg.realtime);
+    let setups = if all {
+        let mut v = Setup::all();
+        if !v.contains(&cell_setup) {
+            v.push(cell_setup);
+        }
+        v
+    } else {
+        vec![cell_setup]
+    };
+    let busy = running_cells();
+    if !busy.is_empty() && !as_json {
+        eprintln!(
+            "cellctl: note: cell processes are running here ({}); the figures include their load",
+            busy.join(", ")
+        );
+    }
+    let mut results = Vec::new();
+    for s in &setups {
+        if !as_json {
+            eprintln!("measuring {} for {seconds} s ...", s.name());
+        }
+        results.push(measure(*s, seconds, period_ns)?);
+    }
+    let timeout_ns = cfg.drive.watchdog_timeout_ns;
+    let best = results
+        .iter()
+        .min_by(|a, b| {
+            (a.trips(timeout_ns), a.missed)
+                .partial_cmp(&(b.trips(timeout_ns), b.missed))
+                .unwrap_or(std::cmp::Ordering::Equal)
+        })
+        .map(|s| s.setup_name.clone())
+        .unwrap_or_default();
+    let cell = results
+        .iter()
+        .find(|s| s.setup == cell_setup)
+        .ok_or_else(|| anyhow!("the cell's setup was not measured"))?;
+    let trips = cell.trips(timeout_ns);
+    let verdict = verdict(cell, timeout_ns);
+    if as_json {
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&json!({
+                "period_ns": period_ns,
+                "seconds_per_setup": seconds,
+                "cpus": cell_shared::rt::CpuSet::allowed().cpus().count(),
+                "setups": results,
+                "cell_setup": cell.setup_name,
+                "best_setup": best,
+                "watchdog_timeout_ns": timeout_ns,
+                "watchdog_trips": trips,
+                "watchdog_fits": trips == 0,
+                "verdict": verdict,
+            }))?
+        );
+        return Ok(());
+    }
+    print_table(&results, &cell_setup, &best);
+    println!();
+    print_distributions(cell);
+    println!();
+    println!("{verdict}");
+    Ok(())
+}
+
+/// One setup: an answering process of this binary, the pacer in a thread of
+/// ours, a private domain removed afterwards.
+fn measure(setup: Setup, seconds: f64, period_ns: u64) -> Result<Stats> {
+    let domain = format!("latency-{}", std::process::id());
+    let exe = std::env::current_exe().context("finding cellctl's own executable")?;
+    let mut child = Command::new(exe)
+        .args([
+            "latency-answer",
+            "--domain",
+            &domain,
+            "--setup",
+            &setup.to_arg(),
+            "--period-ns",
+            &period_ns.to_string(),
+        ])
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .context("starting the answering process")?;
+    let pacer_domain = domain.clone();
+    let pacer = std::thread::Builder::new()
+        .name("latency-pacer".into())
+        .spawn(move || exchange::pace(&pacer_domain, setup, seconds, period_ns))
+        .context("starting the pacer thread")?;
+    let result = pacer
+        .join()
+        .map_err(|_| anyhow!("the pacer thread panicked"));
+    let t0 = Instant::now();
+    while child.try_wait().ok().flatten().is_none() && t0.elapsed() < Duration::from_secs(3) {
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    let _ = child.kill();
+    let _ = child.wait();
+    cell_shared::ipc::remove_domain(&domain);
+    Ok(result??)
+}
+
+/// The answering process (`cellctl latency-answer`, started by `measure`).
+pub fn answer(domain: &str, setup: &str, period_ns: u64) -> Result<()> {
+    let setup = Setup::parse(setup).map_err(|e| anyhow!("{e}"))?;
+    exchange::answer(domain, setup, period_ns)?;
+    Ok(())
+}
+
+fn verdict(cell: &Stats, timeout_ns: u64) -> String {
+    let ms = |ticks: u64| ticks as f64 * cell.period_ns as f64 * 1e-6;
+    let trips = cell.trips(timeout_ns);
+    let head = format!(
+        "watchdog (drive.watchdog_timeout_ns = {:.1} ms) against the cell's setup ({}):",
+        timeout_ns as f64 * 1e-6,
+        cell.setup_name
+    );
+    if trips == 0 {
+        format!(
+            "{head} fits. The longest run of missed answers was {} ticks ({:.2} ms); the \
+             pacer's own stalls (longest {:.2} ms) pause emulated time and trip nothing.",
+            cell.longest_miss_run_ticks,
+            ms(cell.longest_miss_run_ticks),
+            cell.longest_stall_ns as f64 * 1e-6
+        )
+    } else {
+        format!(
+            "{head} does NOT fit: it would have tripped {trips} times in {:.0} s (longest run of \
+             missed answers {} ticks, {:.2} ms). Raise it above that, or run the cell on a \
+             quieter machine or with a CPU to itself.",
+            cell.seconds,
+            cell.longest_miss_run_ticks,
+            ms(cell.longest_miss_run_ticks)
+        )
+    }
+}
+
+fn print_table(results: &[Stats], cell: &Setup, best: &str) {
+    println!(
+        "{:<40} {:>9} {:>10} {:>9} {:>9} {:>8} {:>13} {:>13} {:>12}",
+        "setup",
+        "ticks",
+        "late >1/4",
+        "missed",
+        "all miss",
+        "runs>=20",
+        "longest run",
+        "longest stall",
+        "max late us"
+    );
+    for s in results {
+        let mut name = s.setup_name.clone();
+        if s.setup == *cell {
+            name += " (cell)";
+        }
+        if s.setup_name == best {
+            name += " *";
+        }
+        println!(
+            "{:<40} {:>9} {:>9.3}% {:>8.3}% {:>8.3}% {:>8} {:>7} ticks {:>10.2} ms {:>12.1}",
+            name,
+            s.ticks,
+            s.rate(s.late_ticks) * 100.0,
+            s.rate(s.missed) * 100.0,
+            s.rate(s.missed_all) * 100.0,
+            s.long_runs.len(),
+            s.longest_miss_run_ticks,
+            s.longest_stall_ns as f64 * 1e-6,
+            s.lateness_max_ns as f64 * 1e-3
+        );
+    }
+    println!(
+        "late: ticks that started more than a quarter period late; missed: answers not in by \
+         the next tick although the sample went out on time (what the HAL counts); all miss: \
+         including those after a late tick; * best"
+    );
+}
+
+fn print_distributions(s: &Stats) {
+    let mut lat = String::from("lateness:");
+    for (i, n) in s.lateness_hist.iter().enumerate() {
+        match LATENESS_BUCKETS_US.get(i) {
+            Some(us) => lat += &format!("  <{us} us {n}"),
+            None => lat += &format!("  >={} us {n}", LATENESS_BUCKETS_US[i - 1]),
+        }
+    }
+    println!("{lat}");
+    let mut runs = String::from("runs of missed answers [ticks]:");
+    for ((_, label), n) in RUN_BUCKETS.iter().zip(s.miss_runs) {
+        runs += &format!("  {label}: {n}");
+    }
+    println!("{runs}");
+}
+
+/// Names and pids of the cell processes running on this machine.
+fn running_cells() -> Vec<String> {
+    let Ok(rd) = std::fs::read_dir("/proc") else {
+        return Vec::new();
+    };
+    rd.flatten()
+        .filter_map(|e| {
+            let pid: u32 = e.file_name().to_str()?.parse().ok()?;
+            let comm = std::fs::read_to_string(e.path().join("comm")).ok()?;
+            let comm = comm.trim();
+            ["cell-hal", "cell-controller"]
+                .contains(&comm)
+                .then(|| format!("{comm} {pid}"))
+        })
+        .collect()
+}

@@ -1,0 +1,201 @@
+//! Realtime mode with the real processes: a job completes and says what
+//! happened, the watchdog switches the drives off when the controller stops,
+//! and a HAL that is itself stalled slips emulated time instead of blaming the
+//! controller. Checked by counts and states, never by wall-clock thresholds.
+
+use cell_tests::{Cell, Options};
+use std::time::{Duration, Instant};
+
+fn realtime() -> Options {
+    Options {
+        clock: "--realtime",
+        ..Options::default()
+    }
+}
+
+/// Polls `cellctl status --json` until `ok`, or panics after `timeout`.
+fn wait_for(
+    cell: &Cell,
+    what: &str,
+    timeout: Duration,
+    ok: impl Fn(&serde_json::Value) -> bool,
+) -> serde_json::Value {
+    let t0 = Instant::now();
+    loop {
+        let out = cell.cellctl(&["status", "--json"]);
+        if out.status.success() {
+            let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+            if ok(&v) {
+                return v;
+            }
+        }
+        assert!(
+            t0.elapsed() < timeout,
+            "{what} did not happen within {timeout:?}; last status {}:\n{}",
+            String::from_utf8_lossy(&out.stdout),
+            cell.logs()
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+fn healthy(s: &serde_json::Value) -> bool {
+    s["hal"]["drives_enabled"] == true
+        && s["processes"]["controller"] == true
+        && s["hal"]["fault"] == 0
+}
+
+fn counter(s: &serde_json::Value, key: &str) -> u64 {
+    s["hal"][key]
+        .as_u64()
+        .unwrap_or_else(|| panic!("status has no hal.{key}: {s}"))
+}
+
+#[test]
+fn a_realtime_job_completes_and_its_summary_says_what_happened() {
+    let cell = Cell::start_with("rtjob", realtime());
+    wait_for(&cell, "drives on", Duration::from_secs(20), healthy);
+    let out = cell.cellctl(&["run", "--wait", "--json"]);
+    assert!(
+        out.status.success(),
+        "the realtime job failed: {}\n{}",
+        String::from_utf8_lossy(&out.stderr),
+        cell.logs()
+    );
+    let s: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(s["clock"], "realtime", "{s}");
+    for key in [
+        "late_ticks",
+        "missed_commands",
+        "slipped_ticks",
+        "longest_miss_run_ticks",
+        "skipped_ticks",
+    ] {
+        assert!(s[key].is_u64(), "summary has no {key}: {s}");
+    }
+    assert!(s["samples"].as_u64().unwrap() > 40_000, "{s}");
+    assert!(s["mean_contour_error_m"].as_f64().unwrap() < 150e-6, "{s}");
+    // Every tick of the job is either in the telemetry, or one the controller
+    // never ran, or lost on the way: the summary accounts for all of them.
+    let missing = s["ticks_missing"].as_u64().unwrap();
+    let (skipped, lost) = (
+        s["skipped_ticks"].as_u64().unwrap(),
+        s["telemetry_lost"].as_u64().unwrap(),
+    );
+    assert_eq!(missing, skipped + lost, "{s}");
+    let text = cell.cellctl(&["run", "--wait"]);
+    let text = String::from_utf8_lossy(&text.stdout);
+    assert!(
+        text.contains("realtime") && text.contains("missed commands"),
+        "{text}"
+    );
+}
+
+#[test]
+fn a_stopped_controller_switches_the_drives_off_and_enable_brings_them_back() {
+    let cell = Cell::start_with("rtstop", realtime());
+    let before = wait_for(&cell, "drives on", Duration::from_secs(20), healthy);
+    assert_eq!(
+        counter(&before, "watchdog_timeout_ns"),
+        5_000_000,
+        "{before}"
+    );
+    let pid = cell.pid("cell-controller").expect("controller pid");
+    // SAFETY: signalling our own child.
+    unsafe { libc::kill(pid as i32, libc::SIGSTOP) };
+    let s = wait_for(&cell, "watchdog trip", Duration::from_secs(10), |v| {
+        v["hal"]["drives_enabled"] == false
+    });
+    unsafe { libc::kill(pid as i32, libc::SIGCONT) };
+    assert_eq!(s["hal"]["fault"], 1, "not a controller timeout: {s}");
+    assert!(counter(&s, "watchdog_trip_wall_ns") > 0, "{s}");
+    // The set-point was held until the trip: the whole run is on record.
+    assert!(counter(&s, "longest_miss_run_ticks") >= 2, "{s}");
+    let s = wait_for(&cell, "fault state", Duration::from_secs(5), |v| {
+        v["state"] == "fault"
+    });
+    assert!(s["reason"].as_str().unwrap().contains("controller"), "{s}");
+    let out = cell.cellctl(&["enable"]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    wait_for(&cell, "drives back on", Duration::from_secs(10), |v| {
+        healthy(v) && v["state"] != "fault"
+    });
+}
+
+#[test]
+fn a_stalled_hal_slips_emulated_time_and_is_no_controller_timeout() {
+    let cell = Cell::start_with("rtslip", realtime());
+    let before = wait_for(&cell, "drives on", Duration::from_secs(20), healthy);
+    let pid = cell.pid("cell-hal").expect("HAL pid");
+    let stops = 5;
+    for _ in 0..stops {
+        // Four times the watchdog's timeout: the controller had no sample
+        // for 20 ms, and must not be blamed for it.
+        // SAFETY: signalling our own child.
+        unsafe { libc::kill(pid as i32, libc::SIGSTOP) };
+        std::thread::sleep(Duration::from_millis(20));
+        unsafe { libc::kill(pid as i32, libc::SIGCONT) };
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    let after = wait_for(
+        &cell,
+        "status after the stalls",
+        Duration::from_secs(5),
+        |v| counter(v, "slips") >= counter(&before, "slips") + stops,
+    );
+    assert!(healthy(&after), "a HAL stall tripped the watchdog: {after}");
+    assert_eq!(after["state"], "idle", "{after}");
+    let slipped = counter(&after, "slipped_ticks") - counter(&before, "slipped_ticks");
+    // 20 ms is 400 ticks; a stop lasts at least that long.
+    assert!(slipped >= stops * 400, "slipped {slipped} ticks: {after}");
+}
+
+#[test]
+fn a_lockstep_job_after_a_realtime_stretch_is_the_same_as_before() {
+    let cell = Cell::start("clockswap");
+    let physics = |v: &serde_json::Value| {
+        (
+            v["duration_s"].clone(),
+            v["mean_contour_error_m"].clone(),
+            v["max_contour_error_m"].clone(),
+            v["samples"].clone(),
+        )
+    };
+    let first = cell.json(&["run", "--wait", "--json"]);
+    let out = cell.cellctl(&["clock", "realtime"]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let s = wait_for(&cell, "realtime", Duration::from_secs(5), |v| {
+        v["clock"] == "realtime" && healthy(v)
+    });
+    assert!(s["loop_sched"].as_str().unwrap().contains("nice"), "{s}");
+    let rt = cell.json(&["run", "--wait", "--json"]);
+    assert_eq!(rt["clock"], "realtime", "{rt}");
+    let out = cell.cellctl(&["clock", "lockstep"]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let again = cell.json(&["run", "--wait", "--json"]);
+    assert_eq!(again["clock"], "lockstep");
+    assert_eq!(physics(&first), physics(&again), "{first}\n{again}");
+    // A clock change while a job runs is refused.
+    let out = cell.cellctl(&["run", "--feed", "0.01"]);
+    assert!(out.status.success());
+    let out = cell.cellctl(&["clock", "realtime"]);
+    assert_eq!(out.status.code(), Some(1));
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains("job"),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let _ = cell.cellctl(&["abort"]);
+}
