@@ -36,10 +36,13 @@ if [ ${#pids[@]} -gt 0 ]; then
     say "stopped ${#pids[@]} process(es) of cell '$domain'"
 fi
 
-# iceoryx2 resources of the domain: shared memory and the files under its root.
+# iceoryx2 resources of the domain: shared memory and the files under this
+# user's iceoryx2 root (cell_shared::ipc::root_dir and ::prefix).
+uid="$(id -u)"
+ipc_root="${CELL_IPC_ROOT:-/tmp/iceoryx2-$uid}"
 removed=0
 while IFS= read -r f; do
     rm -rf "$f" && removed=$((removed + 1))
-done < <(find /dev/shm /tmp/iceoryx2 -depth -name "${domain}_*" 2>/dev/null)
+done < <(find /dev/shm "$ipc_root" -depth -name "${domain}_${uid}_*" 2>/dev/null)
 say "removed $removed iceoryx2 resource(s) of domain '$domain'"
 exit 0

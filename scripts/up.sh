@@ -71,7 +71,6 @@ alive controller || { start cell-controller "${controller[@]}"; restarted+=(cont
 sup_args=()
 [ "$partial" = 1 ] && sup_args=(--no-auto-enable)
 alive supervisor || { start cell-supervisor "${sup_args[@]}"; restarted+=(supervisor); }
-[ "$partial" = 1 ] && echo "restarted: ${restarted[*]} (the drives stay off until \`cellctl enable\`)"
 
 # Up means: all three alive, the supervisor answers, and ticks advance.
 tick() { "$bin/cellctl" status --json 2>/dev/null | sed -n 's/^  "tick": \([0-9]*\),*/\1/p' || true; }
@@ -107,6 +106,14 @@ if ! "$bin/cellctl" status >/dev/null 2>&1; then
     echo "up.sh: the cell did not come up within 20 s; logs are in $rundir" >&2
     "$root/scripts/down.sh" --quiet
     exit 1
+fi
+if [ "$partial" = 1 ]; then
+    # A restarted supervisor never switches the drives on by itself: say how they are.
+    if "$bin/cellctl" status --json 2>/dev/null | grep -q '"drives_enabled": true'; then
+        echo "restarted: ${restarted[*]}; the drives are on, as they were"
+    else
+        echo "restarted: ${restarted[*]}; the drives are off until \`cellctl enable\`"
+    fi
 fi
 
 "$bin/cellctl" status

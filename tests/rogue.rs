@@ -2,6 +2,7 @@
 //! garbage on the command or reference channel of the domain `CELL_DOMAIN`.
 //!
 //!   cell-rogue command-nan | command-huge | reference-nan | reference-far | rpc-garbage
+//!   cell-rogue reference-reset-far | reference-far-huge-id | rpc-hold N SECONDS
 
 use cell_shared::channels::{self, ref_flags, CurrentCommand};
 use cell_shared::ipc;
@@ -54,13 +55,53 @@ fn main() -> anyhow::Result<()> {
             // the controller's rejection, not about that.
             std::thread::sleep(Duration::from_millis(500));
         }
+        "reference-reset-far" | "reference-far-huge-id" => {
+            // One block of one sample: a fresh job flagged FIRST | LAST | RESET
+            // (or a huge job id), asking for a pose far from the robot's.
+            let p = ipc::publisher(&node, &channels::REFERENCE)?;
+            let mut s = p.loan()?;
+            let b = s.payload_mut();
+            let huge = what == "reference-far-huge-id";
+            b.job_id = if huge { 1 << 62 } else { 900_000 };
+            b.count = 1;
+            let r = &mut b.samples[0];
+            r.index = 0;
+            r.flags = if huge {
+                ref_flags::FIRST
+            } else {
+                ref_flags::FIRST | ref_flags::LAST | ref_flags::RESET
+            };
+            r.x_m = [0.0, 0.0, -0.06];
+            r.q_rad = [15.0; 3];
+            if s.send()? == 0 {
+                anyhow::bail!("no controller subscribed to the reference channel");
+            }
+            std::thread::sleep(Duration::from_millis(500));
+        }
+        "rpc-hold" => {
+            // Idle operator clients that never let go of their slots.
+            let n: usize = std::env::args().nth(2).and_then(|x| x.parse().ok()).unwrap_or(32);
+            let secs: f64 = std::env::args().nth(3).and_then(|x| x.parse().ok()).unwrap_or(10.0);
+            let mut held = Vec::new();
+            for _ in 0..n {
+                match ipc::RpcClient::connect(&node) {
+                    Ok(c) => held.push(c),
+                    Err(e) => {
+                        println!("held {} clients: {e}", held.len());
+                        break;
+                    }
+                }
+            }
+            println!("holding {} clients", held.len());
+            std::thread::sleep(Duration::from_secs_f64(secs));
+        }
         "rpc-garbage" => {
             let bytes = [0xffu8, 0xfe, 0x00, 0x13, 0x37];
             let answer = ipc::call(&node, &bytes, Duration::from_secs(5))?;
             println!("{}", String::from_utf8_lossy(&answer));
         }
         _ => anyhow::bail!(
-            "usage: cell-rogue command-nan|command-huge|reference-nan|reference-far|rpc-garbage"
+            "usage: cell-rogue command-nan|command-huge|reference-nan|reference-far|rpc-garbage|reference-reset-far|reference-far-huge-id|rpc-hold N SECONDS"
         ),
     }
     Ok(())

@@ -318,6 +318,32 @@ pub mod miss_runs {
     }
 }
 
+/// Why the controller refused a job's reference (`ControllerStatus::refusal`).
+pub mod refusal {
+    pub const NONE: u32 = 0;
+    /// A sample out of reach of where the robot is, or of the pose a lockstep
+    /// reset puts it in (`controller.max_reference_step_rad`).
+    pub const TOO_FAR: u32 = 1;
+    /// A non-finite sample, or one outside the joint range or faster than
+    /// the reference limits (`controller.max_reference_*`).
+    pub const INVALID: u32 = 2;
+    /// A block that neither starts a new job nor continues the current one.
+    pub const OUT_OF_SEQUENCE: u32 = 3;
+    /// A block with no samples, or more than fit.
+    pub const BAD_COUNT: u32 = 4;
+
+    pub fn describe(code: u32) -> &'static str {
+        match code {
+            NONE => "none",
+            TOO_FAR => "a reference sample is out of reach of where the robot is (controller.max_reference_step_rad)",
+            INVALID => "a reference sample is non-finite, outside the joint range, or faster than the reference limits (controller.max_reference_*)",
+            OUT_OF_SEQUENCE => "a reference block neither starts a new job nor continues the current one",
+            BAD_COUNT => "a reference block has no samples or more than fit",
+            _ => "unknown refusal",
+        }
+    }
+}
+
 /// Controller states in `ControllerStatus::state`.
 pub mod ctl_state {
     pub const WAITING_FOR_HAL: u32 = 0;
@@ -565,6 +591,12 @@ payload! {
         ref_buffered: u64,
         /// Reference samples refused (non-finite or out of range).
         ref_rejected: u64,
+        /// The job whose reference was refused last (0 none), and why (`refusal::*`).
+        refused_job_id: u64,
+        refusal: u32,
+        _pad_refusal: u32,
+        /// The job given up last because its reference stopped coming (0 none).
+        given_up_job_id: u64,
         /// 1 after the job's last sample was consumed.
         job_done: u32,
         /// Feedback epoch in use.
@@ -600,7 +632,8 @@ payload! {
         /// Ticks held without a fresh command although the controller had
         /// the sample for a whole period (realtime).
         missed_commands: u64,
-        /// Commands refused (non-finite current).
+        /// Commands refused: a non-finite current, or (lockstep) an answer to
+        /// a sample never published.
         rejected_commands: u64,
         /// Commands limited to the peak current.
         clamped_commands: u64,
@@ -714,7 +747,7 @@ mod tests {
         );
         assert_eq!(size_of::<TelemetryBlock>(), 24 + TELEMETRY_BLOCK * 440);
         assert_eq!(size_of::<LoopStats>(), 72);
-        assert_eq!(size_of::<ControllerStatus>(), 288);
+        assert_eq!(size_of::<ControllerStatus>(), 312);
         assert_eq!(size_of::<HalStatus>(), 432);
         assert_eq!(size_of::<HalRequest>(), 32);
         assert_eq!(size_of::<ControllerRequest>(), 32);

@@ -229,6 +229,10 @@ pub struct ControllerSection {
     pub hal_timeout_ms: u64,
     /// Largest |q_ref - q| a reference may ask for before it is rejected [rad].
     pub max_reference_step_rad: f64,
+    /// Largest rotor-side joint speed a reference may ask for [rad/s].
+    pub max_reference_speed_rad_s: f64,
+    /// Largest rotor-side joint acceleration a reference may ask for [rad/s^2].
+    pub max_reference_accel_rad_s2: f64,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -499,6 +503,14 @@ impl CellConfig {
         c.positive(
             "controller.max_reference_step_rad",
             k.max_reference_step_rad,
+        )?;
+        c.positive(
+            "controller.max_reference_speed_rad_s",
+            k.max_reference_speed_rad_s,
+        )?;
+        c.positive(
+            "controller.max_reference_accel_rad_s2",
+            k.max_reference_accel_rad_s2,
         )?;
         c.range(
             "realtime.fifo_priority",

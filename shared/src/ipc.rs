@@ -1,9 +1,19 @@
 //! Opening the cell's iceoryx2 services, one domain per cell.
 //!
-//! A domain is the iceoryx2 `global.prefix`: two cells (or a test and a running
-//! cell) with different `CELL_DOMAIN` share no shared-memory resource and cannot
-//! see each other's services. The config is built in code, so no process depends
-//! on an `iceoryx2.toml` in its working directory.
+//! A domain is the iceoryx2 `global.prefix` (`<domain>_<uid>_`): two cells (or a
+//! test and a running cell) with different `CELL_DOMAIN` share no shared-memory
+//! resource and cannot see each other's services, and neither can two users'
+//! cells of the same name. Each user has an iceoryx2 root directory of their
+//! own (`root_dir`, owner-only), so another user's directory never stands in
+//! the way. The config is built in code, so no process depends on an
+//! `iceoryx2.toml` in its working directory.
+//!
+//! Threat model: other users are not trusted. Every file of a domain is
+//! owner-only: iceoryx2 makes its shared memory 0600, except the node-id
+//! management file (`*.global_mgmt`, 0666 by design in 0.10), which `node`
+//! closes to 0600 as soon as it exists. A domain with a file of another user,
+//! or a management file that is not the size iceoryx2 writes, is refused with
+//! the file's name; it is never joined.
 
 use crate::channels::Spec;
 use crate::schema::Payload;
@@ -33,6 +43,14 @@ pub enum IpcError {
         owner: u32,
         path: String,
     },
+    #[error("the iceoryx2 root directory {path} cannot be trusted: {why}; remove it or set CELL_IPC_ROOT to a directory of your own")]
+    UnsafeRoot { path: String, why: String },
+    #[error("the iceoryx2 management file {path} of domain '{domain}' was tampered with ({why}); with no cell of yours running in the domain, scripts/down.sh removes it")]
+    Tampered {
+        domain: String,
+        path: String,
+        why: String,
+    },
     #[error("cannot open channel {channel}: {detail}")]
     Service { channel: String, detail: String },
     #[error("cannot create a {port} port on {channel}: {detail}")]
@@ -57,18 +75,106 @@ pub fn domain() -> Result<String, IpcError> {
     }
 }
 
+fn uid() -> u32 {
+    // SAFETY: getuid has no preconditions.
+    unsafe { libc::getuid() }
+}
+
+/// This user's iceoryx2 root directory: `$CELL_IPC_ROOT`, or
+/// `/tmp/iceoryx2-<uid>`. Every process of a cell must use the same one.
+pub fn root_dir() -> std::path::PathBuf {
+    match std::env::var_os("CELL_IPC_ROOT") {
+        Some(p) if !p.is_empty() => std::path::PathBuf::from(p),
+        _ => std::path::PathBuf::from(format!("/tmp/iceoryx2-{}", uid())),
+    }
+}
+
+/// The name prefix of every iceoryx2 resource of `domain`.
+pub fn prefix(domain: &str) -> String {
+    format!("{domain}_{}_", uid())
+}
+
+/// Creates the root directory owner-only if it is missing, and refuses one
+/// that is a symlink, another user's, or open to others.
+fn ensure_root(root: &std::path::Path) -> Result<(), IpcError> {
+    use std::os::unix::fs::{DirBuilderExt, MetadataExt, PermissionsExt};
+    let unsafe_root = |why: String| IpcError::UnsafeRoot {
+        path: root.display().to_string(),
+        why,
+    };
+    if let Err(e) = std::fs::DirBuilder::new().mode(0o700).create(root) {
+        if e.kind() != std::io::ErrorKind::AlreadyExists {
+            return Err(unsafe_root(format!("cannot create it: {e}")));
+        }
+    }
+    let m = std::fs::symlink_metadata(root).map_err(|e| unsafe_root(e.to_string()))?;
+    if m.file_type().is_symlink() || !m.is_dir() {
+        return Err(unsafe_root("it is not a directory".into()));
+    }
+    if m.uid() != uid() {
+        return Err(unsafe_root(format!("it belongs to uid {}", m.uid())));
+    }
+    if m.permissions().mode() & 0o077 != 0 {
+        return Err(unsafe_root(format!(
+            "its mode is {:o}, open to other users",
+            m.permissions().mode() & 0o777
+        )));
+    }
+    Ok(())
+}
+
 /// iceoryx2 config of a domain.
 pub fn config(domain: &str) -> Result<Config, IpcError> {
+    let root = root_dir();
+    ensure_root(&root)?;
     let mut cfg = Config::default();
-    cfg.global.prefix = FileName::new(format!("{domain}_").as_bytes())
+    cfg.global.prefix = FileName::new(prefix(domain).as_bytes())
         .map_err(|_| IpcError::Domain(domain.to_string()))?;
+    let mut dir = root.display().to_string();
+    if !dir.ends_with('/') {
+        dir.push('/');
+    }
+    cfg.global.set_root_path(
+        &Path::new(dir.as_bytes()).map_err(|_| IpcError::UnsafeRoot {
+            path: dir.clone(),
+            why: "not a usable path".into(),
+        })?,
+    );
     Ok(cfg)
+}
+
+/// The names of the live nodes of `domain` (cell-hal, cell-controller, ...),
+/// without creating a node or any other resource.
+pub fn live_nodes(domain: &str) -> Result<Vec<String>, IpcError> {
+    use iceoryx2::node::NodeView;
+    let cfg = config(domain)?;
+    let mut names = Vec::new();
+    Node::<ipc::Service>::list(&cfg, |state| {
+        if let NodeState::Alive(view) = state {
+            if let Some(d) = view.details() {
+                names.push(d.name().to_string());
+            }
+        }
+        CallbackProgression::Continue
+    })
+    .map_err(|e| IpcError::Node {
+        name: "*".into(),
+        domain: domain.into(),
+        detail: format!("listing nodes: {e:?}"),
+    })?;
+    names.sort();
+    Ok(names)
 }
 
 /// A node of the current domain. Real-time processes pass `handle_signals = false`
 /// and install their own SIGINT/SIGTERM handling (see `rt::Shutdown`).
 pub fn node(name: &str, handle_signals: bool) -> Result<CellNode, IpcError> {
-    let domain = domain()?;
+    node_in(&domain()?, name, handle_signals)
+}
+
+/// A node of `domain` (see `node`).
+pub fn node_in(domain: &str, name: &str, handle_signals: bool) -> Result<CellNode, IpcError> {
+    let domain = domain.to_string();
     check_owner(&domain)?;
     let cfg = config(&domain)?;
     let err = |detail: String| IpcError::Node {
@@ -82,19 +188,62 @@ pub fn node(name: &str, handle_signals: bool) -> Result<CellNode, IpcError> {
     } else {
         SignalHandlingMode::Disabled
     };
-    NodeBuilder::new()
+    let node = NodeBuilder::new()
         .name(&node_name)
         .config(&cfg)
         .signal_handling_mode(mode)
         .create::<ipc::Service>()
-        .map_err(|e| err(format!("{e:?}")))
+        .map_err(|e| match e {
+            iceoryx2::node::NodeCreationFailure::UnableToGenerateUniqueNodeId => {
+                IpcError::Tampered {
+                    domain: domain.clone(),
+                    path: mgmt_files(&domain)
+                        .first()
+                        .map_or("/dev/shm/*global_mgmt".into(), |p| p.display().to_string()),
+                    why: "iceoryx2 cannot read a node id from it".into(),
+                }
+            }
+            e => err(format!("{e:?}")),
+        })?;
+    close_mgmt_files(&domain);
+    Ok(node)
+}
+
+/// The domain's node-id management files in /dev/shm (one per iceoryx2 version).
+fn mgmt_files(domain: &str) -> Vec<std::path::PathBuf> {
+    let prefix = prefix(domain);
+    let Ok(rd) = std::fs::read_dir("/dev/shm") else {
+        return Vec::new();
+    };
+    rd.flatten()
+        .map(|e| e.path())
+        .filter(|p| {
+            p.file_name()
+                .and_then(|n| n.to_str())
+                .is_some_and(|n| n.starts_with(&prefix) && n.ends_with(".global_mgmt"))
+        })
+        .collect()
+}
+
+/// Makes the domain's management files owner-only: iceoryx2 0.10 creates
+/// them 0666 so that any user could join a domain, which this cell does not
+/// want. Another user cannot change the mode of a file of ours.
+fn close_mgmt_files(domain: &str) {
+    use std::os::unix::fs::{MetadataExt, PermissionsExt};
+    for p in mgmt_files(domain) {
+        if let Ok(m) = std::fs::symlink_metadata(&p) {
+            if m.uid() == uid() && m.permissions().mode() & 0o077 != 0 {
+                let _ = std::fs::set_permissions(&p, std::fs::Permissions::from_mode(0o600));
+            }
+        }
+    }
 }
 
 /// Removes every iceoryx2 resource of a domain: its shared memory and the
 /// files under iceoryx2's root (what `scripts/down.sh` does). For domains no
 /// process uses any more: a test's, a bench's, a stopped cell's.
 pub fn remove_domain(domain: &str) {
-    let prefix = format!("{domain}_");
+    let prefix = prefix(domain);
     fn walk(dir: &std::path::Path, prefix: &str) {
         let Ok(rd) = std::fs::read_dir(dir) else {
             return;
@@ -114,37 +263,56 @@ pub fn remove_domain(domain: &str) {
         }
     }
     walk(std::path::Path::new("/dev/shm"), &prefix);
-    walk(std::path::Path::new("/tmp/iceoryx2"), &prefix);
+    walk(&root_dir(), &prefix);
 }
 
-/// Refuses to join a domain whose shared memory another user created: iceoryx2
-/// makes its resources owner-only, and the cell trusts only its own user.
+/// Refuses to join a domain with a file another user made, or whose
+/// management file is not the 16 bytes iceoryx2 writes (someone overwrote it
+/// while it was open to others).
 fn check_owner(domain: &str) -> Result<(), IpcError> {
     use std::os::unix::fs::MetadataExt;
-    // SAFETY: getuid has no preconditions.
-    let me = unsafe { libc::getuid() };
-    let prefix = format!("{domain}_");
-    for dir in ["/dev/shm", "/tmp/iceoryx2/nodes", "/tmp/iceoryx2/services"] {
-        let Ok(entries) = std::fs::read_dir(dir) else {
+    let me = uid();
+    let prefix = prefix(domain);
+    let root = root_dir();
+    let mut dirs = vec![std::path::PathBuf::from("/dev/shm")];
+    for sub in ["nodes", "services"] {
+        dirs.push(root.join(sub));
+    }
+    for dir in dirs {
+        let Ok(entries) = std::fs::read_dir(&dir) else {
             continue;
         };
         for e in entries.flatten() {
-            if !e.file_name().to_string_lossy().starts_with(&prefix) {
+            let name = e.file_name();
+            let name = name.to_string_lossy();
+            if !name.starts_with(&prefix) {
                 continue;
             }
-            if let Ok(m) = e.metadata() {
-                if m.uid() != me {
-                    return Err(IpcError::ForeignDomain {
-                        domain: domain.into(),
-                        owner: m.uid(),
-                        path: e.path().display().to_string(),
-                    });
-                }
+            let Ok(m) = std::fs::symlink_metadata(e.path()) else {
+                continue;
+            };
+            let path = e.path().display().to_string();
+            if m.uid() != me {
+                return Err(IpcError::ForeignDomain {
+                    domain: domain.into(),
+                    owner: m.uid(),
+                    path,
+                });
+            }
+            if name.ends_with(".global_mgmt") && m.len() != MGMT_FILE_BYTES {
+                return Err(IpcError::Tampered {
+                    domain: domain.into(),
+                    path,
+                    why: format!("{} bytes, not {MGMT_FILE_BYTES}", m.len()),
+                });
             }
         }
     }
     Ok(())
 }
+
+/// Size of iceoryx2 0.10's node-id management file.
+const MGMT_FILE_BYTES: u64 = 16;
 
 fn service<T: Payload + Debug + ZeroCopySend>(
     node: &CellNode,
@@ -297,11 +465,11 @@ fn rpc_factory(node: &CellNode, create: bool) -> Result<RpcFactory, IpcError> {
     let b = node
         .service_builder(&name)
         .request_response::<[u8], [u8]>()
-        .max_clients(16)
+        .max_clients(RPC_MAX_CLIENTS)
         .max_servers(1)
-        .max_active_requests_per_client(4)
-        .max_response_buffer_size(4)
-        .max_nodes(24);
+        .max_active_requests_per_client(2)
+        .max_response_buffer_size(2)
+        .max_nodes(RPC_MAX_CLIENTS + 8);
     let fail = |d: String| IpcError::Service {
         channel: crate::channels::RPC.into(),
         detail: d,
@@ -312,6 +480,13 @@ fn rpc_factory(node: &CellNode, create: bool) -> Result<RpcFactory, IpcError> {
         b.open().map_err(|e| fail(format!("{e:?}")))
     }
 }
+
+/// Operator clients the RPC serves at once. iceoryx2 0.10 reserves the
+/// server's response memory for all of them (about 1.5 MB each with
+/// `RPC_MAX_RESPONSE`) and cannot drop a live idle client: `cellctl` holds
+/// its slot only while it runs, and abort and disable do not need one
+/// (`stopline`).
+pub const RPC_MAX_CLIENTS: usize = 32;
 
 /// The largest encoded RPC answer [bytes]. A fixed-size response segment: with
 /// a growing one (`AllocationStrategy::PowerOfTwo`) iceoryx2 0.10 walks every
@@ -358,6 +533,10 @@ pub fn respond(req: &RpcActive, bytes: &[u8]) -> Result<(), IpcError> {
 pub enum CallError {
     #[error("no cell is running in domain '{0}' (start one with scripts/up.sh)")]
     NoCell(String),
+    #[error("the supervisor of domain '{domain}' is not running ({up} up); scripts/up.sh starts what is missing")]
+    NoSupervisor { domain: String, up: String },
+    #[error("the operator service of domain '{0}' has all {RPC_MAX_CLIENTS} client slots taken (idle clients, e.g. open Python sessions, hold them); close some and retry. `cellctl abort` and `cellctl disable` work regardless")]
+    Busy(String),
     #[error("the supervisor of domain '{0}' did not answer within {1:?}")]
     Timeout(String, std::time::Duration),
     #[error(transparent)]
@@ -383,7 +562,12 @@ impl RpcClient {
             .client_builder()
             .initial_max_slice_len(RPC_MAX_REQUEST)
             .create()
-            .map_err(|e| client_error(format!("{e:?}")))?;
+            .map_err(|e| match e {
+                iceoryx2::service::port_factory::client::ClientCreateError::ExceedsMaxSupportedClients => {
+                    CallError::Busy(domain.clone())
+                }
+                e => client_error(format!("{e:?}")).into(),
+            })?;
         Ok(RpcClient {
             factory,
             client,

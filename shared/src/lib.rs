@@ -13,5 +13,6 @@ pub mod process;
 pub mod rpc;
 pub mod rt;
 pub mod schema;
+pub mod stopline;
 
 pub use config::CellConfig;

@@ -87,7 +87,7 @@ impl Scenario {
             kind: hal_req::ENABLE,
             ..Default::default()
         });
-        let mut cycle = Cycle::new(cfg, law);
+        let mut cycle = Cycle::new(cfg, law).map_err(|e| anyhow!("the home pose: {e}"))?;
         let mut next = 0;
         let ticks = samples.len() + 1;
         let mut feedback = Vec::with_capacity(ticks);
@@ -146,7 +146,8 @@ impl<'a> Replay<'a> {
     pub fn new(sc: &'a Scenario) -> Self {
         let mut r = Replay {
             sc,
-            cycle: Cycle::new(&sc.cfg, sc.law),
+            cycle: Cycle::new(&sc.cfg, sc.law)
+                .expect("the scenario's config built a cycle when it was recorded"),
             next_block: 0,
             pos: 0,
         };
@@ -164,7 +165,8 @@ impl<'a> Replay<'a> {
     /// Steps that can run now without a refill or a restart (at least 1).
     fn ready(&mut self) -> usize {
         if self.pos >= self.sc.feedback.len() {
-            self.cycle = Cycle::new(&self.sc.cfg, self.sc.law);
+            self.cycle = Cycle::new(&self.sc.cfg, self.sc.law)
+                .expect("the scenario's config built a cycle when it was recorded");
             self.next_block = 0;
             self.pos = 0;
         }

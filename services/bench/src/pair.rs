@@ -333,7 +333,7 @@ pub fn controller_side(domain: &str, config: &Path, out: &Path) -> Result<()> {
     let requests: Sub<ControllerRequest> =
         ipc::subscriber(&node, &channels::CONTROLLER_REQUEST, None)?;
     let law: Law = cfg.controller.law;
-    let mut cycle = Cycle::new(&cfg, law);
+    let mut cycle = Cycle::new(&cfg, law)?;
     let blocks = compute::blocks(&compute::default_job(&cfg)?, 1);
     let mut next_block = 0usize;
     // As the controller in lockstep: FIFO only comes with a realtime HAL.
@@ -404,7 +404,7 @@ pub fn controller_side(domain: &str, config: &Path, out: &Path) -> Result<()> {
         while let Ok(Some(_)) = requests.receive() {}
         if cycle.job_done && cycle.refs.buffered() == 0 {
             // Job over: start it again (the RESET sample resets the plant).
-            cycle = Cycle::new(&cfg, law);
+            cycle = Cycle::new(&cfg, law)?;
             next_block = 0;
         }
         fill(&mut cycle, &mut next_block);

@@ -13,6 +13,7 @@ use anyhow::{anyhow, bail, Context, Result};
 use cell_shared::channels;
 use cell_shared::ipc::{self, CallError, CellNode};
 use cell_shared::rpc::{self, JobReport, Request, Response, RunRequest};
+use cell_shared::stopline::{self, Stop, StopError};
 use clap::{Parser, Subcommand, ValueEnum};
 use std::cell::RefCell;
 use std::path::PathBuf;
@@ -190,15 +191,14 @@ struct Failure {
 
 impl From<anyhow::Error> for Failure {
     fn from(error: anyhow::Error) -> Self {
-        let code = if error
-            .downcast_ref::<CallError>()
-            .is_some_and(|e| matches!(e, CallError::NoCell(_)))
-        {
-            3
-        } else {
-            1
-        };
-        Failure { code, error }
+        let no_cell = error.chain().any(|e| {
+            e.downcast_ref::<CallError>()
+                .is_some_and(|e| matches!(e, CallError::NoCell(_)))
+        });
+        Failure {
+            code: if no_cell { 3 } else { 1 },
+            error,
+        }
     }
 }
 
@@ -223,9 +223,11 @@ fn run(cmd: Cmd) -> Result<(), Failure> {
         Cmd::Services { json } => services(json),
         Cmd::Status { json } => {
             let node = node()?;
-            match call(&node, &Request::Status)? {
-                Response::Status(s) => output::status(&s, json),
-                other => unexpected(other),
+            match call(&node, &Request::Status) {
+                Ok(Response::Status(s)) => output::status(&s, json),
+                Ok(other) => unexpected(other),
+                Err(e) if is_no_supervisor(&e) => without_supervisor(&node, json),
+                Err(e) => Err(e.into()),
             }
         }
         Cmd::Run {
@@ -380,8 +382,8 @@ fn run(cmd: Cmd) -> Result<(), Failure> {
             period_ns,
         } => Ok(latency::answer(&domain, &setup, period_ns)?),
         Cmd::Enable => simple(Request::Enable),
-        Cmd::Disable => simple(Request::Disable),
-        Cmd::Abort => simple(Request::Abort),
+        Cmd::Disable => stop(Stop::Disable),
+        Cmd::Abort => stop(Stop::Abort),
     }
 }
 
@@ -400,11 +402,54 @@ impl std::ops::Deref for Conn {
     }
 }
 
+/// The cell's processes that have a node in the domain, by what they are.
+fn cell_processes(domain: &str) -> Result<Vec<&'static str>> {
+    let nodes = ipc::live_nodes(domain)?;
+    Ok(["cell-hal", "cell-controller", "cell-supervisor"]
+        .into_iter()
+        .filter(|p| nodes.iter().any(|n| n == p))
+        .collect())
+}
+
+/// A node of the domain, made only when a cell runs there: a command against
+/// an empty domain leaves nothing behind.
 fn node() -> Result<Conn> {
+    let domain = ipc::domain()?;
+    if cell_processes(&domain)?.is_empty() {
+        return Err(CallError::NoCell(domain).into());
+    }
     Ok(Conn {
         client: RefCell::new(None),
         node: ipc::node(&format!("cellctl-{}", std::process::id()), true)?,
     })
+}
+
+/// Connecting to a supervisor whose client slots are all taken is retried
+/// this long: `cellctl` clients hold theirs only for a moment.
+const BUSY_RETRY: Duration = Duration::from_secs(3);
+
+fn connect(conn: &Conn) -> Result<ipc::RpcClient> {
+    let t0 = Instant::now();
+    loop {
+        match ipc::RpcClient::connect(&conn.node) {
+            Ok(c) => return Ok(c),
+            Err(CallError::Busy(_)) if t0.elapsed() < BUSY_RETRY => {
+                std::thread::sleep(Duration::from_millis(20));
+            }
+            Err(CallError::NoCell(domain)) => {
+                let up = cell_processes(&domain)?;
+                if up.is_empty() {
+                    return Err(CallError::NoCell(domain).into());
+                }
+                return Err(CallError::NoSupervisor {
+                    domain,
+                    up: up.join(" and "),
+                }
+                .into());
+            }
+            Err(e) => return Err(e.into()),
+        }
+    }
 }
 
 fn call(conn: &Conn, req: &Request) -> Result<Response> {
@@ -414,13 +459,176 @@ fn call(conn: &Conn, req: &Request) -> Result<Response> {
     let answer = match client.as_ref() {
         Some(c) => c.call(&bytes, timeout)?,
         None => {
-            let c = ipc::RpcClient::connect(&conn.node)?;
+            let c = connect(conn)?;
             let answer = c.call(&bytes, timeout)?;
             *client = Some(c);
             answer
         }
     };
     Ok(rpc::decode(&answer)?)
+}
+
+fn is_no_supervisor(e: &anyhow::Error) -> bool {
+    e.chain().any(|e| {
+        e.downcast_ref::<CallError>()
+            .is_some_and(|e| matches!(e, CallError::NoSupervisor { .. }))
+    })
+}
+
+/// `cellctl status` of a cell whose supervisor is gone: which processes are
+/// up, and the drives' state straight from the HAL. Fails (1): the full
+/// status needs the supervisor.
+fn without_supervisor(conn: &Conn, as_json: bool) -> Result<(), Failure> {
+    let domain = ipc::domain().map_err(anyhow::Error::from)?;
+    let up = cell_processes(&domain)?;
+    let hal = newest::<channels::HalStatus>(conn, &channels::HAL_STATUS);
+    let is_up = |p: &str| up.contains(&p);
+    let message = format!(
+        "the supervisor of domain '{domain}' is not running ({} up); scripts/up.sh starts what is missing",
+        up.join(" and ")
+    );
+    if as_json {
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&serde_json::json!({
+                "domain": domain,
+                "processes": {
+                    "hal": is_up("cell-hal"),
+                    "controller": is_up("cell-controller"),
+                    "supervisor": false,
+                },
+                "drives_enabled": hal.map(|h| h.drives_enabled != 0),
+                "fault_text": hal.map(|h| channels::fault::describe(h.fault)),
+                "clock": hal.map(|h| cell_shared::config::ClockMode::from_code(h.clock)),
+                "tick": hal.map(|h| h.tick),
+                "error": message,
+            }))
+            .map_err(anyhow::Error::from)?
+        );
+    } else {
+        let yes = |b: bool| if b { "up" } else { "DOWN" };
+        println!("cell '{domain}': the supervisor is not running");
+        println!(
+            "  processes   hal {}  controller {}  supervisor DOWN",
+            yes(is_up("cell-hal")),
+            yes(is_up("cell-controller"))
+        );
+        if let Some(h) = hal {
+            println!(
+                "  drives      {}   fault: {}   clock {}   tick {}",
+                if h.drives_enabled != 0 {
+                    "enabled"
+                } else {
+                    "disabled"
+                },
+                channels::fault::describe(h.fault),
+                cell_shared::config::ClockMode::from_code(h.clock),
+                h.tick
+            );
+        }
+        println!("  scripts/up.sh starts what is missing; cellctl disable works without it");
+    }
+    Err(Failure {
+        code: 1,
+        error: anyhow!(message),
+    })
+}
+
+/// The newest sample on a status channel (they keep one for late subscribers).
+fn newest<
+    T: Copy + std::fmt::Debug + iceoryx2::prelude::ZeroCopySend + cell_shared::schema::Payload,
+>(
+    conn: &Conn,
+    spec: &channels::Spec<T>,
+) -> Option<T> {
+    let sub = ipc::subscriber(&conn.node, spec, None).ok()?;
+    let t0 = Instant::now();
+    let mut last = None;
+    while t0.elapsed() < Duration::from_millis(100) {
+        while let Ok(Some(s)) = sub.receive() {
+            last = Some(*s);
+        }
+        if last.is_some() {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    last
+}
+
+/// `cellctl abort|disable`: on the stop line, which no number of other
+/// clients can block; without a supervisor, straight to the HAL (disable)
+/// or the controller (abort).
+fn stop(what: Stop) -> Result<(), Failure> {
+    let domain = ipc::domain().map_err(anyhow::Error::from)?;
+    match stopline::send(&domain, what, Duration::from_secs(5)) {
+        Ok(Ok(msg)) => {
+            println!("{msg}");
+            Ok(())
+        }
+        Ok(Err(e)) => Err(anyhow!("{e}").into()),
+        Err(StopError::NoSupervisor(_)) => direct_stop(&domain, what),
+        Err(e) => Err(anyhow::Error::from(e).into()),
+    }
+}
+
+fn direct_stop(domain: &str, what: Stop) -> Result<(), Failure> {
+    let conn = node()?;
+    let seq = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(1, |d| d.as_micros() as u64);
+    let t0 = Instant::now();
+    let limit = Duration::from_secs(2);
+    match what {
+        Stop::Disable => {
+            let p =
+                ipc::publisher(&conn.node, &channels::HAL_REQUEST).map_err(anyhow::Error::from)?;
+            let status = ipc::subscriber(&conn.node, &channels::HAL_STATUS, None)
+                .map_err(anyhow::Error::from)?;
+            while t0.elapsed() < limit {
+                let _ = p.send_copy(channels::HalRequest {
+                    seq,
+                    kind: channels::hal_req::DISABLE,
+                    ..Default::default()
+                });
+                std::thread::sleep(Duration::from_millis(20));
+                while let Ok(Some(s)) = status.receive() {
+                    if s.ack_seq >= seq && s.drives_enabled == 0 {
+                        println!("drives disabled at the HAL (the supervisor of domain '{domain}' is not running)");
+                        return Ok(());
+                    }
+                }
+            }
+            Err(anyhow!(
+                "the HAL of domain '{domain}' did not confirm the disable within {limit:?}"
+            )
+            .into())
+        }
+        Stop::Abort => {
+            let p = ipc::publisher(&conn.node, &channels::CONTROLLER_REQUEST)
+                .map_err(anyhow::Error::from)?;
+            let status = ipc::subscriber(&conn.node, &channels::CONTROLLER_STATUS, None)
+                .map_err(anyhow::Error::from)?;
+            while t0.elapsed() < limit {
+                let _ = p.send_copy(channels::ControllerRequest {
+                    seq,
+                    kind: channels::ctl_req::ABORT,
+                    ..Default::default()
+                });
+                std::thread::sleep(Duration::from_millis(20));
+                while let Ok(Some(s)) = status.receive() {
+                    if s.ack_seq >= seq {
+                        println!("the controller dropped its reference and holds position (the supervisor of domain '{domain}' is not running)");
+                        return Ok(());
+                    }
+                }
+            }
+            Err(anyhow!(
+                "the controller of domain '{domain}' did not confirm the abort within {limit:?}"
+            )
+            .into())
+        }
+    }
 }
 
 fn simple(req: Request) -> Result<(), Failure> {

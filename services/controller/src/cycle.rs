@@ -11,14 +11,14 @@
 //! off, so that enabling them never makes the robot jump.
 
 use crate::law::{Active, JointRef, Law, LawParams, TaskRef};
-use crate::reference::RefRing;
+use crate::reference::{Limits, RefRing};
 use cell_shared::channels::{
-    clock, cmd_flags, ref_flags, segment, tm_flags, CurrentCommand, HalFeedback, ReferenceSample,
-    TelemetrySample,
+    clock, cmd_flags, ref_flags, refusal, segment, tm_flags, CurrentCommand, HalFeedback,
+    ReferenceSample, TelemetrySample,
 };
 use cell_shared::config::{CellConfig, Law as LawName};
 use cell_shared::contour::ContourTracker;
-use cell_shared::kinematics::Delta;
+use cell_shared::kinematics::{Delta, KinematicsError};
 use nalgebra::Vector3;
 
 /// Ticks without reference inside a job before the job is given up (0.1 s at 20 kHz).
@@ -33,6 +33,8 @@ pub struct Cycle {
     gear: f64,
     rad_per_count: f64,
     max_step_rad: f64,
+    /// Rotor-side joint angles of the home pose a lockstep reset puts the plant in.
+    home_q: Vector3<f64>,
     /// The reference used when no job sample is available.
     hold: ReferenceSample,
     epoch: Option<u32>,
@@ -41,8 +43,9 @@ pub struct Cycle {
     job_id: u64,
     pub job_done: bool,
     pub underruns: u64,
-    /// Jobs given up because their stream stopped.
+    /// Jobs given up because their stream stopped, and the last of them.
     pub abandoned: u64,
+    pub given_up_job_id: u64,
     /// Consecutive ticks without a job sample inside a job.
     dry_ticks: u32,
     pub switch_tick: u64,
@@ -78,21 +81,26 @@ struct Worked {
 }
 
 impl Cycle {
-    pub fn new(cfg: &CellConfig, law: LawName) -> Self {
+    /// Fails only when the configured home pose is out of reach.
+    pub fn new(cfg: &CellConfig, law: LawName) -> Result<Self, KinematicsError> {
         let delta = Delta::new(&cfg.geometry);
         let n = cfg.motor.gear_ratio;
-        Cycle {
+        let home_q = delta.inverse(&Vector3::from(cfg.geometry.home_m))? * n;
+        Ok(Cycle {
             law: Law::new(LawParams::from_config(cfg), delta.clone()),
             delta,
-            refs: RefRing::new(
-                cfg.geometry.theta_min_rad * n,
-                cfg.geometry.theta_max_rad * n,
-            ),
+            refs: RefRing::new(Limits {
+                q_min_rad: cfg.geometry.theta_min_rad * n,
+                q_max_rad: cfg.geometry.theta_max_rad * n,
+                max_speed_rad_s: cfg.controller.max_reference_speed_rad_s,
+                max_accel_rad_s2: cfg.controller.max_reference_accel_rad_s2,
+            }),
             tracker: ContourTracker::default(),
             active: to_active(law),
             gear: n,
             rad_per_count: std::f64::consts::TAU / cfg.encoder.counts_per_rev as f64,
             max_step_rad: cfg.controller.max_reference_step_rad,
+            home_q,
             hold: ReferenceSample::default(),
             epoch: None,
             in_job: false,
@@ -100,13 +108,14 @@ impl Cycle {
             job_done: false,
             underruns: 0,
             abandoned: 0,
+            given_up_job_id: 0,
             dry_ticks: 0,
             switch_tick: 0,
             switch_pending: false,
             last_iq: [0.0; 3],
             reset_at: None,
             worked: Worked::default(),
-        }
+        })
     }
 
     pub fn law(&self) -> LawName {
@@ -139,6 +148,11 @@ impl Cycle {
     /// Drops the streamed reference and holds the last reference position.
     pub fn abort(&mut self) {
         self.refs.abort(self.job_id);
+        self.hold_still();
+    }
+
+    /// Holds the last reference position, at rest, outside any job.
+    fn hold_still(&mut self) {
         self.hold.v_m_s = [0.0; 3];
         self.hold.a_m_s2 = [0.0; 3];
         self.hold.dq_rad_s = [0.0; 3];
@@ -152,6 +166,7 @@ impl Cycle {
         if self.in_job {
             self.abort();
             self.abandoned += 1;
+            self.given_up_job_id = self.job_id;
         }
     }
 
@@ -225,8 +240,7 @@ impl Cycle {
         let mut cmd_flags_out = 0;
         let mut underrun = false;
         let r = match self.refs.pop() {
-            // A RESET sample is followed from the reset pose, not from here.
-            Some(s) if s.flags & ref_flags::RESET != 0 || self.reference_ok(&s, &q) => {
+            Some(s) if self.reference_ok(&s, &q, fb.clock) => {
                 self.dry_ticks = 0;
                 if s.flags & ref_flags::FIRST != 0 {
                     self.in_job = true;
@@ -234,11 +248,10 @@ impl Cycle {
                     self.job_id = self.refs_job_id();
                     self.tracker.reset(0);
                 }
-                if s.flags & ref_flags::RESET != 0 {
+                // Realtime resets nothing: the world does not jump.
+                if s.flags & ref_flags::RESET != 0 && fb.clock == clock::LOCKSTEP {
                     cmd_flags_out |= cmd_flags::RESET_PLANT;
-                    if fb.clock == clock::LOCKSTEP {
-                        self.reset_at = Some((fb.epoch, fb.tick));
-                    }
+                    self.reset_at = Some((fb.epoch, fb.tick));
                 }
                 if s.flags & ref_flags::LAST != 0 {
                     self.in_job = false;
@@ -259,9 +272,10 @@ impl Cycle {
                 s
             }
             Some(_) => {
-                // A reference the robot cannot follow from here: drop the job, hold.
-                self.abort();
-                self.refs.rejected += 1;
+                // A reference the robot cannot follow from here: drop the job,
+                // hold, and leave nothing behind that could refuse the next.
+                self.refs.refuse(refusal::TOO_FAR);
+                self.hold_still();
                 self.hold
             }
             None => {
@@ -388,10 +402,18 @@ impl Cycle {
         self.refs.job_id()
     }
 
-    /// A job sample is followed only if it starts within reach of where the
-    /// robot is (a rogue or stale reference must not yank the arms).
-    fn reference_ok(&self, s: &ReferenceSample, q: &Vector3<f64>) -> bool {
-        (0..3).all(|i| (s.q_rad[i] - q[i]).abs() <= self.max_step_rad)
+    /// A job sample is followed only if it is within reach of where the
+    /// robot is (a rogue or stale reference must not yank the arms). No flag
+    /// exempts a sample: a lockstep RESET sample is measured against the home
+    /// pose the reset puts the plant in, and in realtime, where nothing is
+    /// reset, against the robot.
+    fn reference_ok(&self, s: &ReferenceSample, q: &Vector3<f64>, clock: u32) -> bool {
+        let from = if s.flags & ref_flags::RESET != 0 && clock == clock::LOCKSTEP {
+            self.home_q
+        } else {
+            *q
+        };
+        (0..3).all(|i| (s.q_rad[i] - from[i]).abs() <= self.max_step_rad)
     }
 }
 

@@ -70,7 +70,7 @@ fn main() -> ExitCode {
 fn run(args: Args) -> Result<()> {
     let cfg = CellConfig::load(&args.config)?;
     let law = args.controller.unwrap_or(cfg.controller.law);
-    let mut cycle = Cycle::new(&cfg, law);
+    let mut cycle = Cycle::new(&cfg, law).context("the configured home pose")?;
     let shutdown = Shutdown::install();
 
     let node = ipc::node("cell-controller", false)?;
@@ -451,6 +451,10 @@ impl Loop<'_> {
             ref_consumed: cycle.refs.consumed(),
             ref_buffered: cycle.refs.buffered(),
             ref_rejected: cycle.refs.rejected,
+            refused_job_id: cycle.refs.refused.0,
+            refusal: cycle.refs.refused.1,
+            _pad_refusal: 0,
+            given_up_job_id: cycle.given_up_job_id,
             job_done: cycle.job_done as u32,
             epoch: cycle_epoch(cycle),
             telemetry_lost: self.lost.load(Ordering::Relaxed),

@@ -4,10 +4,14 @@
 //! Indices are absolute (samples written since start), so the ring can keep
 //! `REF_LOOKBACK` consumed samples for the contour error and the supervisor can
 //! count credits with `ref_consumed`. A block that does not continue the current
-//! job, carries non-finite numbers or leaves the joint range is refused whole and
-//! counted; the loop never acts on it.
+//! job, carries non-finite numbers, leaves the joint range or asks for more
+//! speed or acceleration than the limits is refused whole and counted; the loop
+//! never acts on it. A refusal changes nothing but the counters: a rogue block
+//! with any job id cannot keep a later job out.
 
-use cell_shared::channels::{ref_flags, ReferenceBlock, ReferenceSample, REF_LOOKBACK, REF_RING};
+use cell_shared::channels::{
+    ref_flags, refusal, ReferenceBlock, ReferenceSample, REF_LOOKBACK, REF_RING,
+};
 
 /// Why a block was refused.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -20,6 +24,31 @@ pub enum Refusal {
     Invalid,
     /// The block does not continue the current job, or belongs to an aborted one.
     OutOfSequence,
+}
+
+impl Refusal {
+    /// As `channels::refusal::*`.
+    pub fn code(self) -> u32 {
+        match self {
+            Refusal::Full => refusal::NONE,
+            Refusal::BadCount => refusal::BAD_COUNT,
+            Refusal::Invalid => refusal::INVALID,
+            Refusal::OutOfSequence => refusal::OUT_OF_SEQUENCE,
+        }
+    }
+}
+
+/// How many aborted jobs are remembered, so that their late blocks are dropped.
+const ABORTED_KEPT: usize = 4;
+
+/// What a reference sample may ask for.
+#[derive(Debug, Clone, Copy)]
+pub struct Limits {
+    /// Rotor-side joint range [rad].
+    pub q_min_rad: f64,
+    pub q_max_rad: f64,
+    pub max_speed_rad_s: f64,
+    pub max_accel_rad_s2: f64,
 }
 
 pub struct RefRing {
@@ -35,16 +64,17 @@ pub struct RefRing {
     job_lo: u64,
     contour_lo: Option<u64>,
     contour_hi: u64,
-    /// Jobs up to this id were aborted: their late blocks are dropped.
-    aborted_upto: u64,
-    q_min_rad: f64,
-    q_max_rad: f64,
+    /// Recently aborted jobs: their late blocks are dropped.
+    aborted: [u64; ABORTED_KEPT],
+    aborted_next: usize,
+    limits: Limits,
     pub rejected: u64,
+    /// The job of the last refused block, and why (`channels::refusal::*`).
+    pub refused: (u64, u32),
 }
 
 impl RefRing {
-    /// `q_min_rad..q_max_rad`: the rotor-side joint range a reference may ask for.
-    pub fn new(q_min_rad: f64, q_max_rad: f64) -> Self {
+    pub fn new(limits: Limits) -> Self {
         RefRing {
             buf: vec![ReferenceSample::default(); REF_RING].into_boxed_slice(),
             written: 0,
@@ -54,10 +84,11 @@ impl RefRing {
             job_lo: 0,
             contour_lo: None,
             contour_hi: 0,
-            aborted_upto: 0,
-            q_min_rad,
-            q_max_rad,
+            aborted: [0; ABORTED_KEPT],
+            aborted_next: 0,
+            limits,
             rejected: 0,
+            refused: (0, refusal::NONE),
         }
     }
 
@@ -82,9 +113,22 @@ impl RefRing {
 
     /// Appends a block. Never panics on any input.
     pub fn push(&mut self, b: &ReferenceBlock) -> Result<(), Refusal> {
+        let r = self.check(b);
+        match r {
+            Ok(()) => self.append(b),
+            Err(Refusal::Full) => {}
+            Err(why) => {
+                self.rejected += 1;
+                self.refused = (b.job_id, why.code());
+            }
+        }
+        r
+    }
+
+    /// Whether `b` may be appended now; changes nothing.
+    fn check(&self, b: &ReferenceBlock) -> Result<(), Refusal> {
         let n = b.count as usize;
         if n == 0 || n > b.samples.len() {
-            self.rejected += 1;
             return Err(Refusal::BadCount);
         }
         if !self.has_room(n) {
@@ -93,17 +137,22 @@ impl RefRing {
         let first = &b.samples[0];
         let starts_job = first.flags & ref_flags::FIRST != 0 && first.index == 0;
         let continues = b.job_id == self.job_id && first.index == self.next_index;
-        if b.job_id <= self.aborted_upto || !(starts_job && b.job_id > self.job_id || continues) {
-            self.rejected += 1;
+        let new_job = starts_job && b.job_id != self.job_id && b.job_id != 0;
+        if self.aborted.contains(&b.job_id) || !(new_job || continues) {
             return Err(Refusal::OutOfSequence);
         }
         for (i, s) in b.samples[..n].iter().enumerate() {
             if s.index != first.index + i as u64 || !self.valid(s) {
-                self.rejected += 1;
                 return Err(Refusal::Invalid);
             }
         }
-        if starts_job {
+        Ok(())
+    }
+
+    fn append(&mut self, b: &ReferenceBlock) {
+        let n = b.count as usize;
+        let first = &b.samples[0];
+        if first.flags & ref_flags::FIRST != 0 && first.index == 0 {
             self.job_id = b.job_id;
             self.job_lo = self.written;
             self.contour_lo = None;
@@ -118,16 +167,18 @@ impl RefRing {
             self.written += 1;
         }
         self.next_index = first.index + n as u64;
-        Ok(())
     }
 
     fn valid(&self, s: &ReferenceSample) -> bool {
+        let l = &self.limits;
         let arrays = [s.x_m, s.v_m_s, s.a_m_s2, s.q_rad, s.dq_rad_s, s.ddq_rad_s2];
         arrays.iter().all(|a| a.iter().all(|x| x.is_finite()))
             && s.x_m.iter().all(|x| x.abs() < 1.0)
             && s.q_rad
                 .iter()
-                .all(|q| (self.q_min_rad..=self.q_max_rad).contains(q))
+                .all(|q| (l.q_min_rad..=l.q_max_rad).contains(q))
+            && s.dq_rad_s.iter().all(|v| v.abs() <= l.max_speed_rad_s)
+            && s.ddq_rad_s2.iter().all(|a| a.abs() <= l.max_accel_rad_s2)
     }
 
     /// Takes the next sample.
@@ -141,11 +192,23 @@ impl RefRing {
         Some(s)
     }
 
-    /// Drops everything buffered and refuses the rest of jobs up to `job_id`.
+    /// Drops everything buffered and refuses the rest of job `job_id`, whose
+    /// late blocks may still be on their way. Any other job may start next.
     pub fn abort(&mut self, job_id: u64) {
         self.consumed = self.written;
-        self.aborted_upto = self.aborted_upto.max(job_id);
+        if job_id != 0 && !self.aborted.contains(&job_id) {
+            self.aborted[self.aborted_next] = job_id;
+            self.aborted_next = (self.aborted_next + 1) % ABORTED_KEPT;
+        }
         self.contour_lo = None;
+    }
+
+    /// The job being consumed was refused (`refusal::*`): dropped, and it
+    /// leaves nothing behind that could refuse the next one.
+    pub fn refuse(&mut self, why: u32) {
+        self.rejected += 1;
+        self.refused = (self.job_id, why);
+        self.abort(self.job_id);
     }
 
     /// The polyline to measure contour error against at the current position:
@@ -192,9 +255,18 @@ mod tests {
         b
     }
 
+    fn ring() -> RefRing {
+        RefRing::new(Limits {
+            q_min_rad: -20.0,
+            q_max_rad: 20.0,
+            max_speed_rad_s: 1000.0,
+            max_accel_rad_s2: 3e5,
+        })
+    }
+
     #[test]
     fn streams_in_order_and_counts_credit() {
-        let mut r = RefRing::new(-20.0, 20.0);
+        let mut r = ring();
         r.push(&block(1, 0, REF_BLOCK)).unwrap();
         r.push(&block(1, 64, REF_BLOCK)).unwrap();
         assert_eq!(r.buffered(), 128);
@@ -207,7 +279,7 @@ mod tests {
 
     #[test]
     fn refuses_garbage() {
-        let mut r = RefRing::new(-20.0, 20.0);
+        let mut r = ring();
         assert_eq!(r.push(&block(1, 64, 10)), Err(Refusal::OutOfSequence));
         let mut b = block(1, 0, 10);
         b.samples[3].q_rad[1] = f64::NAN;
@@ -218,13 +290,20 @@ mod tests {
         let mut b = block(1, 0, 10);
         b.count = 1000;
         assert_eq!(r.push(&b), Err(Refusal::BadCount));
-        assert_eq!(r.rejected, 4);
+        let mut b = block(1, 0, 10);
+        b.samples[5].dq_rad_s[2] = 1e4;
+        assert_eq!(r.push(&b), Err(Refusal::Invalid));
+        let mut b = block(1, 0, 10);
+        b.samples[5].ddq_rad_s2[0] = -1e6;
+        assert_eq!(r.push(&b), Err(Refusal::Invalid));
+        assert_eq!(r.rejected, 6);
+        assert_eq!(r.refused, (1, refusal::INVALID));
         assert_eq!(r.buffered(), 0);
     }
 
     #[test]
     fn never_overwrites_unconsumed_or_lookback() {
-        let mut r = RefRing::new(-20.0, 20.0);
+        let mut r = ring();
         let mut next = 0;
         while r.push(&block(1, next, REF_BLOCK)).is_ok() {
             next += REF_BLOCK as u64;
@@ -242,11 +321,26 @@ mod tests {
 
     #[test]
     fn abort_drops_late_blocks() {
-        let mut r = RefRing::new(-20.0, 20.0);
+        let mut r = ring();
         r.push(&block(1, 0, 10)).unwrap();
         r.abort(1);
         assert!(r.pop().is_none());
         assert_eq!(r.push(&block(1, 10, 10)), Err(Refusal::OutOfSequence));
         r.push(&block(2, 0, 10)).unwrap();
+    }
+
+    /// A rogue block with a huge job id, refused when consumed, must not keep
+    /// the next real job (with a smaller id) out.
+    #[test]
+    fn a_refused_job_leaves_nothing_behind() {
+        let mut r = ring();
+        r.push(&block(1 << 60, 0, 1)).unwrap();
+        assert!(r.pop().is_some());
+        r.refuse(refusal::TOO_FAR);
+        assert_eq!(r.refused, (1 << 60, refusal::TOO_FAR));
+        r.push(&block(7, 0, 10)).unwrap();
+        assert_eq!(r.pop().unwrap().index, 0);
+        // Its late blocks stay out.
+        assert_eq!(r.push(&block(1 << 60, 1, 10)), Err(Refusal::OutOfSequence));
     }
 }

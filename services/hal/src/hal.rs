@@ -159,21 +159,16 @@ impl Hal {
 
     /// Offers a received command; the newest one wins at the next latch.
     pub fn on_command(&mut self, cmd: &CurrentCommand) -> CommandVerdict {
-        if !cmd.iq_a.iter().all(|x| x.is_finite()) {
-            self.counters.rejected_commands += 1;
-            self.trip(fault::INVALID_COMMAND);
-            return CommandVerdict::Rejected;
-        }
-        let mut verdict = CommandVerdict::Accepted;
         let mut c = *cmd;
-        if c.iq_a.iter().any(|x| x.abs() > self.peak_a) {
-            for x in &mut c.iq_a {
-                *x = x.clamp(-self.peak_a, self.peak_a);
-            }
-            self.counters.clamped_commands += 1;
-            self.trip(fault::OVER_CURRENT);
-            verdict = CommandVerdict::Clamped;
+        let verdict = self.screen(&mut c);
+        if verdict != CommandVerdict::Rejected {
+            self.accept(c);
         }
+        verdict
+    }
+
+    /// Takes a screened command as the newest one.
+    fn accept(&mut self, mut c: CurrentCommand) {
         if c.flags & cmd_flags::RESET_PLANT != 0 && self.clock == ClockMode::Lockstep {
             self.reset_plant();
             // Whatever was computed for the old pose must not reach the new one.
@@ -181,7 +176,26 @@ impl Hal {
         }
         self.last_command_tick = c.tick;
         self.pending = Some(c);
-        verdict
+    }
+
+    /// Trips the drives on a command no controller in its right mind sends,
+    /// whatever tick it claims to answer: a non-finite current (never
+    /// applied) or one over the peak current (limited to it).
+    fn screen(&mut self, c: &mut CurrentCommand) -> CommandVerdict {
+        if !c.iq_a.iter().all(|x| x.is_finite()) {
+            self.counters.rejected_commands += 1;
+            self.trip(fault::INVALID_COMMAND);
+            return CommandVerdict::Rejected;
+        }
+        if c.iq_a.iter().any(|x| x.abs() > self.peak_a) {
+            for x in &mut c.iq_a {
+                *x = x.clamp(-self.peak_a, self.peak_a);
+            }
+            self.counters.clamped_commands += 1;
+            self.trip(fault::OVER_CURRENT);
+            return CommandVerdict::Clamped;
+        }
+        CommandVerdict::Accepted
     }
 
     /// Lockstep: takes commands from `next` until one answers tick `k`, and
@@ -208,20 +222,30 @@ impl Hal {
             return Answer::Taken;
         }
         loop {
-            let Some(c) = self.early.take().or_else(&mut next) else {
-                return Answer::Waiting;
+            let (mut c, stashed) = match self.early.take() {
+                Some(c) => (c, true),
+                None => match next() {
+                    Some(c) => (c, false),
+                    None => return Answer::Waiting,
+                },
             };
+            if !stashed && self.screen(&mut c) == CommandVerdict::Rejected {
+                continue;
+            }
             if c.tick < k || c.epoch != self.epoch {
+                continue;
+            }
+            // Samples up to k + 1 are out: a later tick answers none of them.
+            if c.tick > k + 1 {
+                self.counters.rejected_commands += 1;
                 continue;
             }
             if c.tick > k {
                 self.early = Some(c);
                 return Answer::Skipped;
             }
-            self.on_command(&c);
-            if self.answered(k) {
-                return Answer::Taken;
-            }
+            self.accept(c);
+            return Answer::Taken;
         }
     }
 
@@ -552,6 +576,22 @@ mod tests {
         h.step();
         assert_eq!(h.take_answer(2, || queue.pop()), Answer::Taken);
         assert_eq!(h.pending.map(|c| c.iq_a), Some([0.2; 3]));
+    }
+
+    /// A rogue command for a sample never published neither stands in for
+    /// the answer nor blocks the real one; a non-finite one faults whatever
+    /// tick it claims.
+    #[test]
+    fn commands_for_unpublished_samples_are_dropped_and_bad_values_trip() {
+        let mut h = hal(ClockMode::Lockstep);
+        h.step();
+        let mut queue = vec![cmd(0, 0.1), cmd(u64::MAX / 2, 0.3)];
+        assert_eq!(h.take_answer(0, || queue.pop()), Answer::Taken);
+        assert_eq!(h.pending.map(|c| c.iq_a), Some([0.1; 3]));
+        assert_eq!(h.counters.rejected_commands, 1);
+        let mut queue = vec![cmd(u64::MAX / 2, f64::NAN)];
+        assert_eq!(h.take_answer(1, || queue.pop()), Answer::Waiting);
+        assert_eq!(h.fault(), fault::INVALID_COMMAND);
     }
 
     #[test]

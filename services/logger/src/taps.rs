@@ -216,14 +216,8 @@ pub fn loop_cpus(node: &CellNode, wait: std::time::Duration) -> cell_shared::rt:
 /// its own, see `rt::Shutdown`). The name carries the pid so that several
 /// loggers can run at once.
 pub fn logger_node(domain: &str, role: &str) -> Result<CellNode> {
-    let cfg = cell_shared::ipc::config(domain)?;
     let name = format!("{role}-{}", std::process::id());
-    NodeBuilder::new()
-        .name(&NodeName::new(&name).map_err(|e| anyhow!("node name {name}: {e:?}"))?)
-        .config(&cfg)
-        .signal_handling_mode(SignalHandlingMode::Disabled)
-        .create::<ipc::Service>()
-        .map_err(|e| anyhow!("{e:?}"))
+    cell_shared::ipc::node_in(domain, &name, false)
         .with_context(|| format!("creating iceoryx2 node '{name}' in domain '{domain}'"))
 }
 

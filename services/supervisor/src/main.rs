@@ -6,7 +6,7 @@
 //! is on the 20 kHz path; the controller never waits for this process (except in
 //! lockstep, where the clock is virtual).
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use cell_shared::channels::{
     self, ctl_req, hal_req, segment, ControllerRequest, ControllerStatus, HalRequest, HalStatus,
     ReferenceBlock, SupervisorState, TelemetryBlock, REF_BLOCK, REF_IN_FLIGHT,
@@ -17,6 +17,7 @@ use cell_shared::kinematics::Delta;
 use cell_shared::rpc::{
     self, CellState, CellStatus, HalInfo, JobReport, Processes, Request, Response, RunRequest,
 };
+use cell_shared::stopline::{Stop, StopLine};
 use cell_supervisor::machine::{Health, Machine};
 use cell_supervisor::plan::{self, Planned};
 use cell_supervisor::stats::JobRecorder;
@@ -31,6 +32,8 @@ const ALIVE_WINDOW: Duration = Duration::from_millis(500);
 /// How long a controller request may wait for its acknowledgement.
 const ACK_TIMEOUT: Duration = Duration::from_secs(2);
 const CYCLE: Duration = Duration::from_millis(1);
+/// Dead nodes (crashed clients) are cleaned up this often.
+const CLEANUP_PERIOD: Duration = Duration::from_secs(1);
 /// How long the HAL and controller have to show up after the supervisor starts.
 const STARTUP_GRACE: Duration = Duration::from_secs(5);
 const STATE_PERIOD: Duration = Duration::from_millis(50);
@@ -69,6 +72,9 @@ struct Running {
     recorder: JobRecorder,
     sent: usize,
     consumed_base: u64,
+    /// The controller's refusal count when the job began: a refusal of this
+    /// job's id after it is the controller's verdict on this job.
+    rejected_base: u64,
 }
 
 /// A job waiting for the controller to confirm the requested law.
@@ -77,6 +83,17 @@ struct Starting {
     seq: u64,
     since: Instant,
 }
+
+/// A run request being planned in a worker thread.
+struct Planning {
+    job_id: u64,
+    law: Option<Law>,
+    worker: std::thread::JoinHandle<Result<Planned, String>>,
+    since: Instant,
+}
+
+/// A plan not ready after this long is given up [s].
+const PLAN_TIMEOUT: Duration = Duration::from_secs(10);
 
 /// A clock change waiting for the HAL to carry it out.
 struct PendingClock {
@@ -105,6 +122,8 @@ struct Supervisor {
     starting: Option<Starting>,
     switches: Vec<PendingSwitch>,
     clock_change: Option<PendingClock>,
+    /// The run request being planned, and where its answer goes.
+    planning: Option<(Planning, RpcActive)>,
     reports: BTreeMap<u64, JobReport>,
     seq: u64,
     next_job: u64,
@@ -116,6 +135,8 @@ struct Supervisor {
     enabling: Option<(u64, Instant)>,
     /// Keeps this process off the loops' CPUs while the clock is realtime.
     sched: cell_shared::rt::Follower,
+    /// Abort and disable, outside the RPC's client limit.
+    stop_line: Option<StopLine>,
 }
 
 fn main() -> ExitCode {
@@ -127,7 +148,11 @@ fn run(args: Args) -> Result<()> {
     let cfg = CellConfig::load(&args.config)?;
     let layout = cell_shared::rt::Layout::new(cfg.realtime.placement, cfg.realtime.loop_cpu);
     let sched = cell_shared::rt::Follower::new(&cfg.realtime, &layout);
-    let node = ipc::node("cell-supervisor", true)?;
+    // Our own SIGINT/SIGTERM flag: iceoryx2's `node.wait` also ends on a
+    // signal that only interrupted the sleep (SIGSTOP then SIGCONT), and a
+    // supervisor that was merely stopped must carry on.
+    let shutdown = cell_shared::rt::Shutdown::install();
+    let node = ipc::node("cell-supervisor", false)?;
     let ports = Ports {
         reference: ipc::publisher(&node, &channels::REFERENCE)?,
         hal_req: ipc::publisher(&node, &channels::HAL_REQUEST)?,
@@ -151,6 +176,7 @@ fn run(args: Args) -> Result<()> {
         starting: None,
         switches: Vec::new(),
         clock_change: None,
+        planning: None,
         reports: BTreeMap::new(),
         seq: seed_seq(),
         next_job: 1,
@@ -160,9 +186,17 @@ fn run(args: Args) -> Result<()> {
         started: Instant::now(),
         enabling: None,
         sched,
+        stop_line: Some(StopLine::bind(&ipc::domain()?).context("binding the stop line")?),
     };
-    while node.wait(CYCLE).is_ok() {
+    let mut last_cleanup = Instant::now();
+    while !shutdown.requested() {
         sup.cycle();
+        if last_cleanup.elapsed() > CLEANUP_PERIOD {
+            // Frees the RPC client slots of crashed operator tools.
+            last_cleanup = Instant::now();
+            let _ = node.try_cleanup_dead_nodes();
+        }
+        std::thread::sleep(CYCLE);
     }
     tracing::info!("cell-supervisor stopped");
     Ok(())
@@ -203,10 +237,13 @@ impl Supervisor {
             self.auto_enable = false;
         }
         self.record_telemetry();
+        self.heed_the_controller();
         self.start_when_acknowledged();
         self.stream();
         self.answer_switches();
         self.answer_clock_change();
+        self.finish_planning();
+        self.serve_stop_line();
         self.serve();
         self.publish_state();
     }
@@ -266,6 +303,32 @@ impl Supervisor {
                 self.finish_job();
             }
         }
+    }
+
+    /// The controller's verdict on the running job: it refused its reference,
+    /// or gave it up when its reference stopped coming. Either ends the job
+    /// here too, with the reason, instead of streaming into a job the
+    /// controller no longer runs.
+    fn heed_the_controller(&mut self) {
+        let (Some(run), Some((ctl, _))) = (self.running.as_ref(), self.ctl.as_ref()) else {
+            return;
+        };
+        let id = run.planned.job_id;
+        let why = if ctl.refused_job_id == id && ctl.ref_rejected > run.rejected_base {
+            format!(
+                "the controller refused the job's reference: {}",
+                channels::refusal::describe(ctl.refusal)
+            )
+        } else if ctl.given_up_job_id == id {
+            "the controller gave the job up: its reference stopped coming for longer than it \
+             waits (was the supervisor stopped?)"
+                .to_string()
+        } else {
+            return;
+        };
+        tracing::warn!(job = id, "{why}");
+        self.fail_job(&why);
+        self.machine.job_aborted();
     }
 
     fn finish_job(&mut self) {
@@ -347,6 +410,7 @@ impl Supervisor {
 
     fn begin(&mut self, planned: Planned) {
         let consumed_base = self.ctl.as_ref().map_or(0, |(c, _)| c.ref_consumed);
+        let rejected_base = self.ctl.as_ref().map_or(0, |(c, _)| c.ref_rejected);
         let recorder = JobRecorder::new(planned.job_id, planned.samples.len() as u64);
         self.machine.job_started();
         self.running = Some(Running {
@@ -354,6 +418,7 @@ impl Supervisor {
             recorder,
             sent: 0,
             consumed_base,
+            rejected_base,
         });
         self.stream();
     }
@@ -476,6 +541,13 @@ impl Supervisor {
                     }
                     Err(e) => Some(Response::Error(e)),
                 },
+                Ok(Request::Run(r)) => match self.start_planning(r) {
+                    Ok(p) => {
+                        self.planning = Some((p, req));
+                        continue;
+                    }
+                    Err(e) => Some(Response::Error(e)),
+                },
                 Ok(Request::Clock { clock }) => match self.change_clock(&clock) {
                     Ok((seq, clock)) => {
                         self.clock_change = Some(PendingClock {
@@ -499,10 +571,7 @@ impl Supervisor {
     fn handle(&mut self, req: Request) -> Response {
         match req {
             Request::Status => Response::Status(self.status()),
-            Request::Run(r) => match self.run_job(r) {
-                Ok(r) => r,
-                Err(e) => Response::Error(e),
-            },
+            Request::Run(_) => Response::Error("internal: handled elsewhere".into()),
             Request::Job { job_id } => match self.job_report(job_id) {
                 Some(r) => Response::Job(r),
                 None => Response::Error(format!("no job {job_id} in this supervisor's memory")),
@@ -518,24 +587,52 @@ impl Supervisor {
                 }
                 Err(e) => Response::Error(e),
             },
-            Request::Disable => {
-                self.fail_job("drives disabled by operator");
-                self.machine.job_aborted();
-                self.hal_request(hal_req::DISABLE);
-                Response::Done("drives disabled".into())
-            }
-            Request::Abort => {
-                if self.running.is_none() && self.starting.is_none() {
-                    return Response::Error("no job is running".into());
-                }
-                self.fail_job("aborted by operator");
-                self.machine.job_aborted();
-                Response::Done("job aborted; the controller holds position".into())
-            }
+            Request::Disable => Response::Done(self.disable()),
+            Request::Abort => match self.abort() {
+                Ok(m) => Response::Done(m),
+                Err(e) => Response::Error(e),
+            },
             Request::Switch { .. } | Request::Clock { .. } => {
                 Response::Error("internal: handled elsewhere".into())
             }
         }
+    }
+
+    fn disable(&mut self) -> String {
+        self.fail_job("drives disabled by operator");
+        self.machine.job_aborted();
+        self.hal_request(hal_req::DISABLE);
+        "drives disabled".into()
+    }
+
+    fn abort(&mut self) -> Result<String, String> {
+        if self.running.is_none() && self.starting.is_none() && self.planning.is_none() {
+            return Err("no job is running".into());
+        }
+        if let Some((p, answer)) = self.planning.take() {
+            reply(
+                &answer,
+                &Response::Error(format!(
+                    "job {} aborted by operator while planned",
+                    p.job_id
+                )),
+            );
+        }
+        self.fail_job("aborted by operator");
+        self.machine.job_aborted();
+        Ok("job aborted; the controller holds position".into())
+    }
+
+    /// Abort and disable from the stop line (`cellctl abort|disable`).
+    fn serve_stop_line(&mut self) {
+        let Some(line) = self.stop_line.take() else {
+            return;
+        };
+        line.poll(|stop| match stop {
+            Stop::Abort => self.abort(),
+            Stop::Disable => Ok(self.disable()),
+        });
+        self.stop_line = Some(line);
     }
 
     fn switch(&mut self, name: &str) -> Result<(u64, Law), String> {
@@ -544,24 +641,17 @@ impl Supervisor {
         Ok((self.controller_request(ctl_req::SWITCH, law.code()), law))
     }
 
-    fn run_job(&mut self, r: RunRequest) -> Result<Response, String> {
-        let health = self.health();
-        self.machine.can_run(&health)?;
-        if self.starting.is_some() || self.running.is_some() {
-            return Err("a job is starting or running".into());
-        }
-        if self.clock_change.is_some() {
-            return Err("the clock is changing; try again in a moment".into());
-        }
+    /// Checks a run request and plans it in a worker thread: a long point
+    /// set (or a file that reads slowly) never holds up this loop, and the
+    /// answer goes out when the plan is ready (`finish_planning`).
+    fn start_planning(&mut self, r: RunRequest) -> Result<Planning, String> {
+        self.check_can_run()?;
         let law: Option<Law> = r.controller.as_deref().map(str::parse).transpose()?;
         let ctl = self
             .ctl
             .as_ref()
             .map(|(c, _)| *c)
             .ok_or("controller not running")?;
-        if ctl.ref_buffered != 0 {
-            return Err("the controller still holds reference samples of a previous job".into());
-        }
         let lockstep = self.clock() == ClockMode::Lockstep;
         let start_m = if lockstep {
             self.cfg.geometry.home_m
@@ -569,25 +659,104 @@ impl Supervisor {
             self.last_x_m
                 .ok_or("no telemetry from the controller yet")?
         };
-        let job_id = self.next_job.max(ctl.job_id + 1);
-        let t0 = Instant::now();
-        let planned = plan::plan(&self.cfg, &self.delta, job_id, &r, start_m, lockstep)
-            .map_err(|e| e.to_string())?;
-        self.next_job = job_id + 1;
-        let response = Response::Started {
+        let job_id = self.next_job.max(ctl.job_id.saturating_add(1));
+        self.next_job = job_id.saturating_add(1);
+        let (cfg, delta) = (self.cfg.clone(), self.delta.clone());
+        let worker = std::thread::Builder::new()
+            .name("planner".into())
+            .spawn(move || {
+                plan::plan(&cfg, &delta, job_id, &r, start_m, lockstep).map_err(|e| e.to_string())
+            })
+            .map_err(|e| format!("cannot start the planner: {e}"))?;
+        Ok(Planning {
             job_id,
-            samples: planned.samples.len() as u64,
-            notes: planned.notes.clone(),
+            law,
+            worker,
+            since: Instant::now(),
+        })
+    }
+
+    /// Why a job cannot start now, if it cannot.
+    fn check_can_run(&self) -> Result<(), String> {
+        self.machine.can_run(&self.health())?;
+        if self.starting.is_some() || self.running.is_some() {
+            return Err("a job is starting or running".into());
+        }
+        if self.planning.is_some() {
+            return Err("a job is being planned".into());
+        }
+        if self.clock_change.is_some() {
+            return Err("the clock is changing; try again in a moment".into());
+        }
+        match self.ctl.as_ref() {
+            Some((c, _)) if c.ref_buffered != 0 => {
+                Err("the controller still holds reference samples of a previous job".into())
+            }
+            Some(_) => Ok(()),
+            None => Err("controller not running".into()),
+        }
+    }
+
+    /// Answers the run request being planned once its plan is ready (or has
+    /// taken too long), and starts the job.
+    fn finish_planning(&mut self) {
+        let Some((p, _)) = self.planning.as_ref() else {
+            return;
         };
-        tracing::info!(
-            job = job_id,
-            samples = planned.samples.len(),
-            name = %planned.name,
-            plan_ms = t0.elapsed().as_secs_f64() * 1e3,
-            "job accepted"
-        );
+        if !p.worker.is_finished() {
+            if p.since.elapsed() > PLAN_TIMEOUT {
+                let (_, answer) = self.planning.take().unwrap_or_else(|| unreachable!());
+                // The worker ends by itself (every input is bounded); its plan
+                // is dropped.
+                reply(
+                    &answer,
+                    &Response::Error(format!(
+                        "planning the job took longer than {} s; nothing was started",
+                        PLAN_TIMEOUT.as_secs()
+                    )),
+                );
+            }
+            return;
+        }
+        let (p, answer) = self.planning.take().unwrap_or_else(|| unreachable!());
+        let planned = match p.worker.join() {
+            Ok(Ok(planned)) => planned,
+            Ok(Err(e)) => return reply(&answer, &Response::Error(e)),
+            Err(_) => {
+                return reply(
+                    &answer,
+                    &Response::Error("the planner failed; nothing was started".into()),
+                )
+            }
+        };
+        // The cell may have changed while the plan was made.
+        let response = match self.check_can_run() {
+            Err(e) => Response::Error(format!("{e}; nothing was started")),
+            Ok(()) => {
+                tracing::info!(
+                    job = p.job_id,
+                    samples = planned.samples.len(),
+                    name = %planned.name,
+                    plan_ms = p.since.elapsed().as_secs_f64() * 1e3,
+                    "job accepted"
+                );
+                let response = Response::Started {
+                    job_id: p.job_id,
+                    samples: planned.samples.len() as u64,
+                    notes: planned.notes.clone(),
+                };
+                self.start(planned, p.law);
+                response
+            }
+        };
+        reply(&answer, &response);
+    }
+
+    /// Starts a planned job, switching the law first when it asks for another.
+    fn start(&mut self, planned: Planned, law: Option<Law>) {
+        let current = self.ctl.as_ref().map(|(c, _)| c.law);
         match law {
-            Some(l) if l.code() != ctl.law => {
+            Some(l) if Some(l.code()) != current => {
                 let seq = self.controller_request(ctl_req::SWITCH, l.code());
                 self.machine.job_started();
                 self.starting = Some(Starting {
@@ -598,7 +767,6 @@ impl Supervisor {
             }
             _ => self.begin(planned),
         }
-        Ok(response)
     }
 
     fn job_report(&self, job_id: u64) -> Option<JobReport> {

@@ -31,6 +31,8 @@ use std::path::{Path, PathBuf};
 
 /// Longest accepted line, without its line end [bytes].
 pub const MAX_LINE_BYTES: usize = 1024;
+/// Larger point-set files are refused before a byte is read.
+pub const MAX_FILE_BYTES: u64 = 128 << 20;
 /// Most point lines a file may hold.
 pub const MAX_POINTS: usize = 1_000_000;
 /// Most lines of any kind (comments, blanks, points) a file may hold.
