@@ -149,12 +149,15 @@ pub const TELEMETRY: Spec<TelemetryBlock> = Spec::new(
     "1 kHz blocks of 20 ticks",
     "cell-controller (telemetry thread)",
     "cell-supervisor, cell-logger",
+    // 2048 blocks ride out about 2 s of a subscriber that does not drain;
+    // iceoryx2 sizes the publisher's pool for every subscriber's buffer full
+    // (8 x 2048 x 8.8 kB), so more would cost memory for no use.
     Qos {
-        buffer: 4096,
+        buffer: 2048,
         history: 0,
         safe_overflow: true,
         max_publishers: 2,
-        max_subscribers: 16,
+        max_subscribers: 8,
     },
 );
 pub const CONTROLLER_STATUS: Spec<ControllerStatus> = Spec::new(

@@ -119,8 +119,14 @@ pub fn prepare(lock_memory: bool) -> RtReport {
             ));
         }
         if lock_memory {
-            if libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) == 0 {
-                r.lines.push("memory locked (mlockall)".into());
+            // On fault: a page is locked when first touched, not all at
+            // once. The shared-memory pools iceoryx2 maps for the worst case
+            // (every subscriber's buffer full) are hundreds of MB that the
+            // loop never touches; populating them would cost seconds at
+            // start, and unlocking them at exit stalls the CPU the process
+            // dies on for tens of ms.
+            if libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE | libc::MCL_ONFAULT) == 0 {
+                r.lines.push("memory locked as it is touched (mlockall, on fault)".into());
             } else {
                 r.lines.push(format!(
                     "mlockall refused: {}",
