@@ -10,6 +10,7 @@
 
 use crate::payload;
 use crate::schema::{Field, Payload};
+pub use crate::wire::{ClockMode, ControllerRequestKind, HalRequestKind, Law, LoopState};
 use core::marker::PhantomData;
 use iceoryx2::prelude::ZeroCopySend;
 
@@ -214,20 +215,6 @@ pub fn all() -> Vec<ChannelInfo> {
     ]
 }
 
-/// How the cell's clock runs.
-pub mod clock {
-    /// Paced to the wall clock at the configured rate.
-    pub const REALTIME: u32 = 0;
-    /// Tick k+1 only after the controller answered tick k: deterministic.
-    pub const LOCKSTEP: u32 = 1;
-}
-
-/// The control law, as carried in payloads.
-pub mod law {
-    pub const IJC: u32 = 0;
-    pub const CC: u32 = 1;
-}
-
 /// HAL fault codes (0 = none).
 pub mod fault {
     pub const NONE: u32 = 0;
@@ -347,31 +334,6 @@ pub mod refusal {
     }
 }
 
-/// Controller states in `ControllerStatus::state`.
-pub mod ctl_state {
-    pub const WAITING_FOR_HAL: u32 = 0;
-    pub const RUNNING: u32 = 1;
-    pub const HAL_LOST: u32 = 2;
-}
-
-/// `HalRequest::kind`.
-pub mod hal_req {
-    pub const ENABLE: u32 = 1;
-    pub const DISABLE: u32 = 2;
-    /// Run the clock in mode `HalRequest::clock` from the next tick on.
-    pub const SET_CLOCK: u32 = 3;
-}
-
-/// `ControllerRequest::kind`.
-pub mod ctl_req {
-    /// Switch the control law to `law` at the next cycle boundary.
-    pub const SWITCH: u32 = 1;
-    /// Drop the buffered reference and hold the current position.
-    pub const ABORT: u32 = 2;
-    /// Re-synchronise the hold reference to the measured position.
-    pub const RESYNC: u32 = 3;
-}
-
 payload! {
     /// The encoder sample: what the HAL measured at the start of a tick.
     HalFeedback = "cell::HalFeedback" {
@@ -391,7 +353,7 @@ payload! {
         fault: u32,
         /// Increments at every plant reset (lockstep jobs).
         epoch: u32,
-        /// `clock::*`.
+        /// `ClockMode` code.
         clock: u32,
         /// Realtime, cumulative since the HAL started: ticks held without a
         /// fresh command although the controller had the sample for a whole period.
@@ -474,7 +436,7 @@ payload! {
         job_id: u64,
         /// Index of the reference sample used this tick.
         ref_index: u64,
-        /// `law::*` that produced `iq_a`.
+        /// `Law` code of the law that produced `iq_a`.
         law: u32,
         /// `tm_flags::*`.
         flags: u32,
@@ -568,9 +530,9 @@ payload! {
         time_ns: u64,
         wall_ns: u64,
         pid: u32,
-        /// Active `law::*`.
+        /// `Law` code of the active law.
         law: u32,
-        /// `ctl_state::*`.
+        /// `LoopState` code.
         state: u32,
         clock: u32,
         /// Sequence of the last `ControllerRequest` carried out.
@@ -686,9 +648,9 @@ payload! {
         tick: u64,
         time_ns: u64,
         seq: u64,
-        /// `hal_req::*`.
+        /// `HalRequestKind` code.
         kind: u32,
-        /// `clock::*` for SET_CLOCK.
+        /// `ClockMode` code for SET_CLOCK.
         clock: u32,
     }
 }
@@ -699,9 +661,9 @@ payload! {
         tick: u64,
         time_ns: u64,
         seq: u64,
-        /// `ctl_req::*`.
+        /// `ControllerRequestKind` code.
         kind: u32,
-        /// `law::*` for SWITCH.
+        /// `Law` code for SWITCH.
         law: u32,
     }
 }

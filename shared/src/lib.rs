@@ -13,6 +13,8 @@ pub mod process;
 pub mod rpc;
 pub mod rt;
 pub mod schema;
+pub mod status;
 pub mod stopline;
+pub mod wire;
 
 pub use config::CellConfig;

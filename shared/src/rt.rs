@@ -126,7 +126,8 @@ pub fn prepare(lock_memory: bool) -> RtReport {
             // start, and unlocking them at exit stalls the CPU the process
             // dies on for tens of ms.
             if libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE | libc::MCL_ONFAULT) == 0 {
-                r.lines.push("memory locked as it is touched (mlockall, on fault)".into());
+                r.lines
+                    .push("memory locked as it is touched (mlockall, on fault)".into());
             } else {
                 r.lines.push(format!(
                     "mlockall refused: {}",
@@ -414,7 +415,7 @@ impl Follower {
             return None;
         }
         self.clock = Some(clock);
-        Some(if clock == crate::channels::clock::REALTIME {
+        Some(if clock == crate::wire::ClockMode::Realtime.code() {
             self.realtime.apply()
         } else {
             self.lockstep.apply()
@@ -608,16 +609,41 @@ impl LoopWindow {
     }
 }
 
-/// Total and last-second windows of a loop.
+/// Total and last-second windows of a loop, and when its last cycle started.
 #[derive(Debug, Clone, Copy, Default)]
 pub struct LoopTimer {
     pub total: LoopWindow,
     pub current: LoopWindow,
     pub last_s: LoopWindow,
     window_start_ns: u64,
+    last_start_ns: Option<u64>,
 }
 
 impl LoopTimer {
+    /// One cycle that ran from `start_ns` to `end_ns`, `lateness_ns` behind
+    /// its due time; its period is the time since the previous cycle's
+    /// start (none for the first). Returns that period [ns].
+    #[inline]
+    pub fn cycle(&mut self, start_ns: u64, end_ns: u64, lateness_ns: u64) -> u64 {
+        let period = self
+            .last_start_ns
+            .map_or(0, |last| start_ns.saturating_sub(last));
+        self.last_start_ns = Some(start_ns);
+        self.add(
+            end_ns,
+            period as f64,
+            end_ns.saturating_sub(start_ns) as f64,
+            lateness_ns as f64,
+        );
+        period
+    }
+
+    /// Forgets the last start: the next cycle has no period (a loop that
+    /// was not running in between, e.g. after a clock change).
+    pub fn restart(&mut self) {
+        self.last_start_ns = None;
+    }
+
     #[inline]
     pub fn add(&mut self, now_ns: u64, period_ns: f64, compute_ns: f64, lateness_ns: f64) {
         self.total.add(period_ns, compute_ns, lateness_ns);
@@ -690,6 +716,16 @@ mod tests {
         assert_eq!(s.first(), Some(70));
         assert_eq!(s.to_string(), "70");
         assert!(CpuSet::EMPTY.is_empty());
+    }
+
+    #[test]
+    fn a_cycle_s_period_runs_from_the_last_start() {
+        let mut t = LoopTimer::default();
+        assert_eq!(t.cycle(1_000, 2_000, 0), 0);
+        assert_eq!(t.cycle(51_000, 52_500, 10), 50_000);
+        assert_eq!(t.total.compute.max, 1_500.0);
+        t.restart();
+        assert_eq!(t.cycle(900_000, 901_000, 0), 0);
     }
 
     #[test]

@@ -16,7 +16,8 @@ use cell_controller::cycle::Cycle;
 use cell_hal::hal::Hal;
 use cell_hal::plant::Plant;
 use cell_shared::channels::{
-    hal_req, CurrentCommand, HalFeedback, HalRequest, ReferenceBlock, ReferenceSample, REF_BLOCK,
+    CurrentCommand, HalFeedback, HalRequest, HalRequestKind, ReferenceBlock, ReferenceSample,
+    REF_BLOCK,
 };
 use cell_shared::config::{CellConfig, ClockMode, Law};
 use cell_shared::kinematics::Delta;
@@ -84,7 +85,7 @@ impl Scenario {
         let mut hal = Hal::new(cfg, plant, ClockMode::Lockstep);
         hal.on_request(&HalRequest {
             seq: 1,
-            kind: hal_req::ENABLE,
+            kind: HalRequestKind::Enable.code(),
             ..Default::default()
         });
         let mut cycle = Cycle::new(cfg, law).map_err(|e| anyhow!("the home pose: {e}"))?;
@@ -93,10 +94,9 @@ impl Scenario {
         let mut feedback = Vec::with_capacity(ticks);
         let mut plant_step_ns = Vec::with_capacity(ticks);
         for _ in 0..ticks {
-            while next < blocks.len() && cycle.refs.has_room(REF_BLOCK) {
+            while next < blocks.len() && cycle.has_room_for_block() {
                 cycle
-                    .refs
-                    .push(&blocks[next])
+                    .take_block(&blocks[next])
                     .map_err(|e| anyhow!("reference block {next} refused: {e:?}"))?;
                 next += 1;
             }
@@ -111,12 +111,12 @@ impl Scenario {
             feedback.push(fb);
         }
         ensure!(
-            cycle.job_done && cycle.underruns == 0 && cycle.refs.rejected == 0,
+            cycle.stream().job_done && cycle.stream().underruns == 0 && cycle.stream().rejected == 0,
             "the recorded {} run did not complete the job cleanly (done {}, underruns {}, rejected {})",
             law.name(),
-            cycle.job_done,
-            cycle.underruns,
-            cycle.refs.rejected
+            cycle.stream().job_done,
+            cycle.stream().underruns,
+            cycle.stream().rejected
         );
         ensure!(
             hal.fault() == 0,
@@ -156,8 +156,8 @@ impl<'a> Replay<'a> {
     }
 
     fn refill(&mut self) {
-        while self.next_block < self.sc.blocks.len() && self.cycle.refs.has_room(REF_BLOCK) {
-            let _ = self.cycle.refs.push(&self.sc.blocks[self.next_block]);
+        while self.next_block < self.sc.blocks.len() && self.cycle.has_room_for_block() {
+            let _ = self.cycle.take_block(&self.sc.blocks[self.next_block]);
             self.next_block += 1;
         }
     }
@@ -173,7 +173,7 @@ impl<'a> Replay<'a> {
         self.refill();
         let left = self.sc.feedback.len() - self.pos;
         if self.next_block < self.sc.blocks.len() {
-            left.min(self.cycle.refs.buffered() as usize).max(1)
+            left.min(self.cycle.stream().buffered as usize).max(1)
         } else {
             left
         }

@@ -44,8 +44,8 @@ use cell_controller::cycle::Cycle;
 use cell_hal::hal::{Hal, CHECK_EVERY, REPUBLISH_AT_NS};
 use cell_hal::plant::Plant;
 use cell_shared::channels::{
-    self, hal_req, ControllerRequest, CurrentCommand, HalFeedback, HalRequest, ReferenceBlock,
-    REF_BLOCK,
+    self, ControllerRequest, CurrentCommand, HalFeedback, HalRequest, HalRequestKind,
+    ReferenceBlock,
 };
 use cell_shared::config::{CellConfig, ClockMode, Law};
 use cell_shared::ipc::{self, Pub, Sub};
@@ -288,7 +288,7 @@ fn hal_side(
     };
     side.hal.on_request(&HalRequest {
         seq: 1,
-        kind: hal_req::ENABLE,
+        kind: HalRequestKind::Enable.code(),
         ..Default::default()
     });
     let mut ping = raw::Ping::open(&node)?;
@@ -345,11 +345,11 @@ pub fn controller_side(domain: &str, config: &Path, out: &Path) -> Result<()> {
     let mut last_fb = Instant::now();
     // The controller's reference fill: the channel (empty here), then the job.
     let fill = |cycle: &mut Cycle, next_block: &mut usize| {
-        while cycle.refs.has_room(REF_BLOCK) {
+        while cycle.has_room_for_block() {
             if let Ok(Some(b)) = reference.receive() {
-                let _ = cycle.refs.push(&b);
+                let _ = cycle.take_block(&b);
             } else if *next_block < blocks.len() {
-                let _ = cycle.refs.push(&blocks[*next_block]);
+                let _ = cycle.take_block(&blocks[*next_block]);
                 *next_block += 1;
             } else {
                 break;
@@ -402,7 +402,7 @@ pub fn controller_side(domain: &str, config: &Path, out: &Path) -> Result<()> {
         rec.push((fb.tick, t_rx, t_tx));
         // As the controller: requests and reference after the answer.
         while let Ok(Some(_)) = requests.receive() {}
-        if cycle.job_done && cycle.refs.buffered() == 0 {
+        if cycle.stream().job_done && cycle.stream().buffered == 0 {
             // Job over: start it again (the RESET sample resets the plant).
             cycle = Cycle::new(&cfg, law)?;
             next_block = 0;

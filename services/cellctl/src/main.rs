@@ -316,7 +316,7 @@ fn run(cmd: Cmd) -> Result<(), Failure> {
                     code: 2,
                     error: anyhow!(
                         "unknown controller '{controller}' (valid: {})",
-                        cell_shared::config::Law::NAMES
+                        cell_shared::config::Law::names()
                     ),
                 });
             }
@@ -499,7 +499,7 @@ fn without_supervisor(conn: &Conn, as_json: bool) -> Result<(), Failure> {
                 },
                 "drives_enabled": hal.map(|h| h.drives_enabled != 0),
                 "fault_text": hal.map(|h| channels::fault::describe(h.fault)),
-                "clock": hal.map(|h| cell_shared::config::ClockMode::from_code(h.clock)),
+                "clock": hal.and_then(|h| channels::ClockMode::try_from(h.clock).ok()),
                 "tick": hal.map(|h| h.tick),
                 "error": message,
             }))
@@ -522,7 +522,7 @@ fn without_supervisor(conn: &Conn, as_json: bool) -> Result<(), Failure> {
                     "disabled"
                 },
                 channels::fault::describe(h.fault),
-                cell_shared::config::ClockMode::from_code(h.clock),
+                channels::ClockMode::try_from(h.clock).map_or("unknown", channels::ClockMode::name),
                 h.tick
             );
         }
@@ -588,7 +588,7 @@ fn direct_stop(domain: &str, what: Stop) -> Result<(), Failure> {
             while t0.elapsed() < limit {
                 let _ = p.send_copy(channels::HalRequest {
                     seq,
-                    kind: channels::hal_req::DISABLE,
+                    kind: channels::HalRequestKind::Disable.code(),
                     ..Default::default()
                 });
                 std::thread::sleep(Duration::from_millis(20));
@@ -612,7 +612,7 @@ fn direct_stop(domain: &str, what: Stop) -> Result<(), Failure> {
             while t0.elapsed() < limit {
                 let _ = p.send_copy(channels::ControllerRequest {
                     seq,
-                    kind: channels::ctl_req::ABORT,
+                    kind: channels::ControllerRequestKind::Abort.code(),
                     ..Default::default()
                 });
                 std::thread::sleep(Duration::from_millis(20));

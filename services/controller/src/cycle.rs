@@ -10,13 +10,13 @@
 //! reference, re-synchronised to the measured position whenever the drives are
 //! off, so that enabling them never makes the robot jump.
 
-use crate::law::{Active, JointRef, Law, LawParams, TaskRef};
-use crate::reference::{Limits, RefRing};
+use crate::law::{ControlLaw, JointRef, LawParams, TaskRef};
+use crate::reference::{Limits, RefRing, Refusal};
 use cell_shared::channels::{
-    clock, cmd_flags, ref_flags, refusal, segment, tm_flags, CurrentCommand, HalFeedback,
+    cmd_flags, ref_flags, refusal, segment, tm_flags, ClockMode, CurrentCommand, HalFeedback,
     ReferenceSample, TelemetrySample,
 };
-use cell_shared::config::{CellConfig, Law as LawName};
+use cell_shared::config::{CellConfig, Law};
 use cell_shared::contour::ContourTracker;
 use cell_shared::kinematics::{Delta, KinematicsError};
 use nalgebra::Vector3;
@@ -25,11 +25,11 @@ use nalgebra::Vector3;
 const ABANDON_TICKS: u32 = 2_000;
 
 pub struct Cycle {
-    law: Law,
+    law: ControlLaw,
     delta: Delta,
-    pub refs: RefRing,
+    refs: RefRing,
     tracker: ContourTracker,
-    active: Active,
+    active: Law,
     gear: f64,
     rad_per_count: f64,
     max_step_rad: f64,
@@ -41,14 +41,14 @@ pub struct Cycle {
     /// Inside a job (FIRST consumed, LAST not yet).
     in_job: bool,
     job_id: u64,
-    pub job_done: bool,
-    pub underruns: u64,
+    job_done: bool,
+    underruns: u64,
     /// Jobs given up because their stream stopped, and the last of them.
-    pub abandoned: u64,
-    pub given_up_job_id: u64,
+    abandoned: u64,
+    given_up_job_id: u64,
     /// Consecutive ticks without a job sample inside a job.
     dry_ticks: u32,
-    pub switch_tick: u64,
+    switch_tick: u64,
     /// A switch waits for its first cycle, whose tick is `switch_tick`.
     switch_pending: bool,
     last_iq: [f64; 3],
@@ -58,6 +58,24 @@ pub struct Cycle {
     reset_at: Option<(u32, u64)>,
     /// What the last `answer` worked out, for `record`.
     worked: Worked,
+}
+
+/// The reference stream as the controller's status reports it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct Stream {
+    /// Samples consumed since start, and waiting in the ring.
+    pub consumed: u64,
+    pub buffered: u64,
+    /// Blocks and samples refused, the job refused last and why (`refusal::*`).
+    pub rejected: u64,
+    pub refused_job_id: u64,
+    pub refusal: u32,
+    /// The job given up last because its reference stopped coming.
+    pub given_up_job_id: u64,
+    /// The last job's last sample was consumed.
+    pub job_done: bool,
+    /// Ticks inside a job without a reference sample.
+    pub underruns: u64,
 }
 
 /// What one cycle produced.
@@ -82,12 +100,12 @@ struct Worked {
 
 impl Cycle {
     /// Fails only when the configured home pose is out of reach.
-    pub fn new(cfg: &CellConfig, law: LawName) -> Result<Self, KinematicsError> {
+    pub fn new(cfg: &CellConfig, law: Law) -> Result<Self, KinematicsError> {
         let delta = Delta::new(&cfg.geometry);
         let n = cfg.motor.gear_ratio;
         let home_q = delta.inverse(&Vector3::from(cfg.geometry.home_m))? * n;
         Ok(Cycle {
-            law: Law::new(LawParams::from_config(cfg), delta.clone()),
+            law: ControlLaw::new(LawParams::from_config(cfg), delta.clone()),
             delta,
             refs: RefRing::new(Limits {
                 q_min_rad: cfg.geometry.theta_min_rad * n,
@@ -96,7 +114,7 @@ impl Cycle {
                 max_accel_rad_s2: cfg.controller.max_reference_accel_rad_s2,
             }),
             tracker: ContourTracker::default(),
-            active: to_active(law),
+            active: law,
             gear: n,
             rad_per_count: std::f64::consts::TAU / cfg.encoder.counts_per_rev as f64,
             max_step_rad: cfg.controller.max_reference_step_rad,
@@ -118,11 +136,39 @@ impl Cycle {
         })
     }
 
-    pub fn law(&self) -> LawName {
-        match self.active {
-            Active::Ijc => LawName::Ijc,
-            Active::Cc => LawName::Cc,
+    pub fn law(&self) -> Law {
+        self.active
+    }
+
+    /// The reference stream's counters.
+    pub fn stream(&self) -> Stream {
+        Stream {
+            consumed: self.refs.consumed(),
+            buffered: self.refs.buffered(),
+            rejected: self.refs.rejected,
+            refused_job_id: self.refs.refused.0,
+            refusal: self.refs.refused.1,
+            given_up_job_id: self.given_up_job_id,
+            job_done: self.job_done,
+            underruns: self.underruns,
         }
+    }
+
+    /// The ring has room for one more reference block.
+    #[inline]
+    pub fn has_room_for_block(&self) -> bool {
+        self.refs.has_room(cell_shared::channels::REF_BLOCK)
+    }
+
+    /// Takes a streamed reference block into the ring (see `RefRing::push`).
+    #[inline]
+    pub fn take_block(&mut self, b: &cell_shared::channels::ReferenceBlock) -> Result<(), Refusal> {
+        self.refs.push(b)
+    }
+
+    /// The tick at which the last switch took effect.
+    pub fn switch_tick(&self) -> u64 {
+        self.switch_tick
     }
 
     pub fn job_id(&self) -> u64 {
@@ -140,8 +186,8 @@ impl Cycle {
     }
 
     /// Switches the law at this cycle boundary; the observers carry on untouched.
-    pub fn switch(&mut self, law: LawName) {
-        self.active = to_active(law);
+    pub fn switch(&mut self, law: Law) {
+        self.active = law;
         self.switch_pending = true;
     }
 
@@ -174,7 +220,7 @@ impl Cycle {
     /// plant reset: it shows the old pose, and the HAL sends the same tick
     /// again from the new one. Skip it (no answer, no reference used).
     pub fn superseded(&self, fb: &HalFeedback) -> bool {
-        fb.clock == clock::LOCKSTEP
+        fb.clock == ClockMode::Lockstep.code()
             && self
                 .reset_at
                 .is_some_and(|(epoch, tick)| fb.epoch == epoch && fb.tick == tick + 1)
@@ -249,7 +295,7 @@ impl Cycle {
                     self.tracker.reset(0);
                 }
                 // Realtime resets nothing: the world does not jump.
-                if s.flags & ref_flags::RESET != 0 && fb.clock == clock::LOCKSTEP {
+                if s.flags & ref_flags::RESET != 0 && fb.clock == ClockMode::Lockstep.code() {
                     cmd_flags_out |= cmd_flags::RESET_PLANT;
                     self.reset_at = Some((fb.epoch, fb.tick));
                 }
@@ -408,19 +454,12 @@ impl Cycle {
     /// pose the reset puts the plant in, and in realtime, where nothing is
     /// reset, against the robot.
     fn reference_ok(&self, s: &ReferenceSample, q: &Vector3<f64>, clock: u32) -> bool {
-        let from = if s.flags & ref_flags::RESET != 0 && clock == clock::LOCKSTEP {
+        let from = if s.flags & ref_flags::RESET != 0 && clock == ClockMode::Lockstep.code() {
             self.home_q
         } else {
             *q
         };
         (0..3).all(|i| (s.q_rad[i] - from[i]).abs() <= self.max_step_rad)
-    }
-}
-
-fn to_active(law: LawName) -> Active {
-    match law {
-        LawName::Ijc => Active::Ijc,
-        LawName::Cc => Active::Cc,
     }
 }
 

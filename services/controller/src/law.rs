@@ -2,10 +2,10 @@
 //! controller (CC), with the velocity and disturbance observers they share.
 //!
 //! Pure logic, called once per 20 kHz tick: no iceoryx2, no heap allocation and
-//! no panic in [`Law::step`] (nalgebra fixed-size types only). Everything is SI;
+//! no panic in [`ControlLaw::step`] (nalgebra fixed-size types only). Everything is SI;
 //! joint quantities are rotor side (`q = N * theta`).
 //!
-//! # One tick ([`Law::step`])
+//! # One tick ([`ControlLaw::step`])
 //!
 //! 1. **Velocity observer** (per joint, a discrete 2nd-order Luenberger observer
 //!    in current-estimator form, both poles at `exp(-w_obs T)`). It is fed the
@@ -26,10 +26,10 @@
 //!    `de = Jd dq_hat - v_ref` with `Jd = J_delta / N` (rotor rad/s to platform
 //!    m/s at the measured pose), `s = J de + C J e`,
 //!    `i_tnb = -k * sw(s)` and `cc_term = Jd^T J^T i_tnb` ([`contour_correction`]).
-//! 5. `iq = ijc` under [`Active::Ijc`], `iq = ijc + cc_term` under [`Active::Cc`].
+//! 5. `iq = ijc` under [`Law::Ijc`], `iq = ijc + cc_term` under [`Law::Cc`].
 //!
 //! The observers see the command the law itself put out last tick (or what the
-//! caller reports with [`Law::set_applied_command`] after clamping), and run
+//! caller reports with [`ControlLaw::set_applied_command`] after clamping), and run
 //! identically in both modes, so a switch is bumpless: at any tick the only
 //! difference between the modes is `cc_term`.
 //!
@@ -37,9 +37,9 @@
 //!
 //! - **Straight segments and standstill** (`|v x a| < min_curvature`): there is
 //!   no Frenet normal. The last valid frame is kept (`frame_held = true`).
-//!   If there never was a valid frame since [`Law::reset`] (e.g. the straight
+//!   If there never was a valid frame since [`ControlLaw::reset`] (e.g. the straight
 //!   approach from home), CC adds nothing: `cc_term = 0`, `frame_held = false`,
-//!   [`Law::has_frame`] is false. Optionally ([`FramePolicy::Transport`]) a
+//!   [`ControlLaw::has_frame`] is false. Optionally ([`FramePolicy::Transport`]) a
 //!   held frame is turned each tick so that its T follows the reference
 //!   velocity (the normal is carried along, parallel transport), which keeps the
 //!   tangential axis right on a straight segment that follows a curve.
@@ -54,7 +54,7 @@
 //!   acceleration demand, no CC). The observers are not updated from a
 //!   non-finite measurement and never store a non-finite state, so the law
 //!   recovers by itself at the next finite tick. `held_nonfinite` flags such
-//!   ticks and [`Law::nonfinite_ticks`] counts them. Nothing non-finite ever
+//!   ticks and [`ControlLaw::nonfinite_ticks`] counts them. Nothing non-finite ever
 //!   leaves `step`.
 
 use cell_shared::kinematics::Delta;
@@ -155,12 +155,7 @@ pub struct LawOutput {
     pub held_nonfinite: bool,
 }
 
-/// Which law's output is commanded.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Active {
-    Ijc,
-    Cc,
-}
+pub use cell_shared::wire::Law;
 
 /// What to do with the TNB frame while the reference has no curvature.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
@@ -408,9 +403,9 @@ fn finite_m(m: &Matrix3<f64>) -> bool {
     m.iter().all(|x| x.is_finite())
 }
 
-/// IJC and CC with their observers; one [`Law::step`] per tick.
+/// IJC and CC with their observers; one [`ControlLaw::step`] per tick.
 #[derive(Clone, Debug)]
-pub struct Law {
+pub struct ControlLaw {
     params: LawParams,
     coeffs: Coeffs,
     delta: Delta,
@@ -444,7 +439,7 @@ enum Pending {
     },
 }
 
-impl Law {
+impl ControlLaw {
     pub fn new(params: LawParams, delta: Delta) -> Self {
         Self {
             coeffs: Coeffs::new(&params),
@@ -466,7 +461,7 @@ impl Law {
     /// disturbance; forgets the last command (taken as zero) and the TNB frame
     /// (a frame from an earlier job says nothing about the next one). A
     /// non-finite `q_rad` leaves the law unstarted: the first finite
-    /// [`Law::step`] then starts it at its measurement. Counters are kept.
+    /// [`ControlLaw::step`] then starts it at its measurement. Counters are kept.
     pub fn reset(&mut self, q_rad: &Vector3<f64>) {
         // The last tick's frame update happens before the frame is forgotten.
         self.complete();
@@ -534,7 +529,7 @@ impl Law {
         q_rad: &Vector3<f64>,
         joint: &JointRef,
         task: &TaskRef,
-        active: Active,
+        active: Law,
     ) -> LawOutput {
         self.command(q_rad, joint, task, active);
         self.complete()
@@ -549,13 +544,13 @@ impl Law {
         q_rad: &Vector3<f64>,
         joint: &JointRef,
         task: &TaskRef,
-        active: Active,
+        active: Law,
     ) -> Vector3<f64> {
         // A tick that was never completed still owes its frame update.
         self.complete();
         let out = match self.observe(q_rad, joint, task) {
             None => self.hold(),
-            Some((obs, ijc)) if active == Active::Ijc => {
+            Some((obs, ijc)) if active == Law::Ijc => {
                 self.iq_prev_a = ijc;
                 self.pending = Pending::Telemetry {
                     q_rad: *q_rad,
@@ -591,7 +586,7 @@ impl Law {
                 obs,
                 task,
                 ijc,
-            } => self.finish(&q_rad, &obs, &task, ijc, Active::Ijc),
+            } => self.finish(&q_rad, &obs, &task, ijc, Law::Ijc),
         }
     }
 
@@ -637,7 +632,7 @@ impl Law {
         obs: &Observers,
         task: &TaskRef,
         ijc: Vector3<f64>,
-        active: Active,
+        active: Law,
     ) -> LawOutput {
         let c = self.coeffs;
         // Kinematics every tick: x_m is telemetry under IJC too, and CC must be
@@ -679,8 +674,8 @@ impl Law {
 
         LawOutput {
             iq_a: match active {
-                Active::Ijc => ijc,
-                Active::Cc => ijc + contour.cc_term_a,
+                Law::Ijc => ijc,
+                Law::Cc => ijc + contour.cc_term_a,
             },
             ijc_a: ijc,
             cc_term_a: contour.cc_term_a,
@@ -985,7 +980,7 @@ mod tests {
         let q0 = rotor_at(&x0);
         let q_ref = q0 + Vector3::new(0.05, -0.03, 0.02);
         let d = Vector3::new(-0.03, 0.02, 0.05);
-        let mut law = Law::new(p, delta());
+        let mut law = ControlLaw::new(p, delta());
         law.reset(&q0);
         let mut plant = Plant::new(q0, d);
         let joint = JointRef {
@@ -998,7 +993,7 @@ mod tests {
         };
         let mut out = LawOutput::default();
         for _ in 0..50_000 {
-            out = law.step(&plant.q, &joint, &task, Active::Ijc);
+            out = law.step(&plant.q, &joint, &task, Law::Ijc);
             plant.advance(&p, &out.iq_a);
         }
         assert!((plant.q - q_ref).norm() < 1e-9, "{}", plant.q - q_ref);
@@ -1016,7 +1011,7 @@ mod tests {
         // with an error of about (jerk T/2) / |Kp - w^2 + j Kv w|, which the DOB
         // cannot see (for it the model is exact). Both are measured here.
         for (mid_period, bound) in [(true, 1e-6), (false, 2e-4)] {
-            let mut law = Law::new(p, delta());
+            let mut law = ControlLaw::new(p, delta());
             law.reset(&q0);
             let mut plant = Plant::new(q0, d);
             let mut worst_late = 0.0f64;
@@ -1028,7 +1023,7 @@ mod tests {
                     dq_rad_s: amp * (w * (w * t).cos()),
                     ddq_rad_s2: amp * (-w * w * (w * t_acc).sin()),
                 };
-                let out = law.step(&plant.q, &joint, &task, Active::Ijc);
+                let out = law.step(&plant.q, &joint, &task, Law::Ijc);
                 if t > 2.0 {
                     worst_late = worst_late.max((plant.q - joint.q_rad).amax());
                 }
@@ -1052,7 +1047,7 @@ mod tests {
         let q_ref = q0 + Vector3::new(0.02, 0.02, -0.02);
         let d = Vector3::new(-0.03, 0.02, 0.05);
         for (ratio, delay) in [(0.6, false), (1.6, false), (1.0, true), (0.8, true)] {
-            let mut law = Law::new(p, delta());
+            let mut law = ControlLaw::new(p, delta());
             law.reset(&q0);
             let mut plant = Plant::new(q0, d);
             plant.inertia_ratio = ratio;
@@ -1063,7 +1058,7 @@ mod tests {
             };
             let mut out = LawOutput::default();
             for _ in 0..60_000 {
-                out = law.step(&plant.q, &joint, &TaskRef::default(), Active::Ijc);
+                out = law.step(&plant.q, &joint, &TaskRef::default(), Law::Ijc);
                 plant.advance(&p, &out.iq_a);
             }
             assert!(
@@ -1094,8 +1089,8 @@ mod tests {
         let x0 = Vector3::new(0.001, 0.002, -0.056);
         let q0 = rotor_at(&x0);
         let d = Vector3::new(-0.03, 0.01, 0.02);
-        let mut a = Law::new(p, delta());
-        let mut b = Law::new(p, delta());
+        let mut a = ControlLaw::new(p, delta());
+        let mut b = ControlLaw::new(p, delta());
         a.reset(&q0);
         b.reset(&q0);
         let mut plant = Plant::new(q0, d);
@@ -1105,12 +1100,12 @@ mod tests {
         };
         let task = curved_task(&x0, &Vector3::new(3e-6, -2e-6, 4e-6));
         for k in 0..300 {
-            let oa = a.step(&plant.q, &joint, &task, Active::Ijc);
+            let oa = a.step(&plant.q, &joint, &task, Law::Ijc);
             let ob = b.step(
                 &plant.q,
                 &joint,
                 &task,
-                if k < 200 { Active::Ijc } else { Active::Cc },
+                if k < 200 { Law::Ijc } else { Law::Cc },
             );
             if k < 200 {
                 assert_eq!(oa.iq_a, ob.iq_a);
@@ -1137,8 +1132,8 @@ mod tests {
         let x0 = Vector3::new(0.001, 0.002, -0.056);
         let q0 = rotor_at(&x0);
         let d = Vector3::new(-0.03, 0.01, 0.02);
-        let mut a = Law::new(p, delta());
-        let mut b = Law::new(p, delta());
+        let mut a = ControlLaw::new(p, delta());
+        let mut b = ControlLaw::new(p, delta());
         for law in [&mut a, &mut b] {
             law.set_frame_policy(FramePolicy::Transport);
             law.reset(&q0);
@@ -1155,7 +1150,7 @@ mod tests {
         };
         for k in 0..400 {
             let task = if (k / 50) % 2 == 0 { curved } else { straight };
-            let active = if k < 300 { Active::Ijc } else { Active::Cc };
+            let active = if k < 300 { Law::Ijc } else { Law::Cc };
             let oa = a.step(&plant.q, &joint, &task, active);
             let iq = b.command(&plant.q, &joint, &task, active);
             assert_eq!(iq, oa.iq_a, "tick {k}");
@@ -1180,7 +1175,7 @@ mod tests {
         let p = params();
         let x0 = Vector3::new(-0.004, 0.003, -0.06);
         let q0 = rotor_at(&x0);
-        let mut law = Law::new(p, delta());
+        let mut law = ControlLaw::new(p, delta());
         law.reset(&q0);
         let task = curved_task(&x0, &Vector3::new(10e-6, 0.0, 0.0));
         let out = law.step(
@@ -1190,7 +1185,7 @@ mod tests {
                 ..JointRef::default()
             },
             &task,
-            Active::Cc,
+            Law::Cc,
         );
         assert!(out.kinematics_ok);
         assert!((out.x_m - x0).norm() < 1e-9, "{}", out.x_m - x0);
@@ -1243,18 +1238,18 @@ mod tests {
             a_m_s2: Vector3::zeros(),
         };
         for policy in [FramePolicy::Hold, FramePolicy::Transport] {
-            let mut law = Law::new(p, delta());
+            let mut law = ControlLaw::new(p, delta());
             law.set_frame_policy(policy);
             law.reset(&q0);
-            let out = law.step(&q0, &joint, &straight, Active::Cc);
+            let out = law.step(&q0, &joint, &straight, Law::Cc);
             assert!(!law.has_frame() && !out.frame_held);
             assert_eq!(out.cc_term_a, Vector3::zeros());
             assert_eq!(out.iq_a, out.ijc_a);
             let curved = curved_task(&x0, &Vector3::new(0.0, 5e-6, 0.0));
-            let out = law.step(&q0, &joint, &curved, Active::Cc);
+            let out = law.step(&q0, &joint, &curved, Law::Cc);
             assert!(law.has_frame() && !out.frame_held && out.cc_term_a.norm() > 0.0);
             let curved_frame = law.frame.unwrap();
-            let out = law.step(&q0, &joint, &straight, Active::Cc);
+            let out = law.step(&q0, &joint, &straight, Law::Cc);
             assert!(out.frame_held && out.cc_term_a.norm() > 0.0);
             let held = law.frame.unwrap();
             match policy {
@@ -1270,7 +1265,7 @@ mod tests {
                 x_m: straight.x_m,
                 ..TaskRef::default()
             };
-            let out = law.step(&q0, &joint, &stop, Active::Cc);
+            let out = law.step(&q0, &joint, &stop, Law::Cc);
             assert!(out.frame_held && law.frame == Some(held));
             law.reset(&q0);
             assert!(!law.has_frame());
@@ -1283,7 +1278,7 @@ mod tests {
         let x0 = Vector3::new(0.0, 0.002, -0.055);
         let q0 = rotor_at(&x0);
         let d = Vector3::new(-0.03, 0.01, 0.02);
-        let mut law = Law::new(p, delta());
+        let mut law = ControlLaw::new(p, delta());
         law.reset(&q0);
         let mut plant = Plant::new(q0, d);
         let good_joint = JointRef {
@@ -1321,9 +1316,9 @@ mod tests {
             // reference stands still, so CC would pull away from q0: switch it
             // in only during the bad stretch, then let IJC settle.
             let active = if k < 6000 && k % 2 == 0 {
-                Active::Cc
+                Law::Cc
             } else {
-                Active::Ijc
+                Law::Ijc
             };
             let out = law.step(&q, &joint, &task, active);
             for v in [
@@ -1349,7 +1344,7 @@ mod tests {
         assert!(held >= 6, "{held}");
         assert!((plant.q - q0).norm() < 1e-6, "recovers: {}", plant.q - q0);
         // Fully non-finite input from the start, including the reset.
-        let mut law = Law::new(p, delta());
+        let mut law = ControlLaw::new(p, delta());
         law.reset(&Vector3::repeat(f64::NAN));
         let all_nan = Vector3::repeat(f64::NAN);
         let out = law.step(
@@ -1364,11 +1359,11 @@ mod tests {
                 v_m_s: all_nan,
                 a_m_s2: all_nan,
             },
-            Active::Cc,
+            Law::Cc,
         );
         assert!(finite(&out.iq_a) && out.held_nonfinite);
         // The first finite measurement starts it.
-        let out = law.step(&q0, &good_joint, &good_task, Active::Cc);
+        let out = law.step(&q0, &good_joint, &good_task, Law::Cc);
         assert!(!out.held_nonfinite && finite(&out.iq_a));
     }
 
@@ -1377,7 +1372,7 @@ mod tests {
         let p = params();
         let x0 = Vector3::new(0.0, 0.0, -0.055);
         let q0 = rotor_at(&x0);
-        let mut law = Law::new(p, delta());
+        let mut law = ControlLaw::new(p, delta());
         law.reset(&q0);
         let mut plant = Plant::new(q0, Vector3::new(-0.02, 0.0, 0.01));
         let joint = JointRef {
@@ -1405,7 +1400,7 @@ mod tests {
                 &plant.q,
                 &joint,
                 &tasks[k % 3],
-                if k % 7 < 3 { Active::Cc } else { Active::Ijc },
+                if k % 7 < 3 { Law::Cc } else { Law::Ijc },
             );
             sum += out.iq_a.x;
             plant.advance(&p, &out.iq_a);

@@ -3,19 +3,22 @@
 //! Story: parse args, load config, open channels, start the telemetry thread,
 //! then run one cycle per HAL sample until SIGINT/SIGTERM. The real-time thread
 //! only receives, computes and sends; telemetry and status leave through
-//! lock-free rings to a second thread that owns those publishers, so a logger
-//! attaching (which makes the publisher's next send set up a connection) never
-//! costs the loop a cycle.
+//! lock-free rings to a second thread that owns those publishers (`publish`),
+//! so a logger attaching (which makes the publisher's next send set up a
+//! connection) never costs the loop a cycle.
+
+mod publish;
 
 use anyhow::{Context, Result};
 use cell_controller::cycle::Cycle;
 use cell_shared::channels::{
-    self, ctl_req, ctl_state, ControllerRequest, ControllerStatus, CurrentCommand, HalFeedback,
-    ReferenceBlock, TelemetryBlock, TelemetrySample, TELEMETRY_BLOCK,
+    self, ClockMode, ControllerRequest, ControllerRequestKind, ControllerStatus, CurrentCommand,
+    HalFeedback, Law, LoopState, ReferenceBlock, TelemetrySample,
 };
-use cell_shared::config::{CellConfig, ClockMode, Law};
-use cell_shared::ipc::{self, Pub, Sub};
+use cell_shared::config::CellConfig;
+use cell_shared::ipc::{self, CellNode, Pub, Sub};
 use cell_shared::rt::{self, Layout, LoopTimer, Role, Sched, Shutdown};
+use cell_shared::status::Outbox;
 use clap::Parser;
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -28,10 +31,6 @@ const TELEMETRY_RING: usize = 1 << 16;
 const TELEMETRY_WAIT_NS: u64 = 1_000_000_000;
 /// Status snapshots go out this often [ns] (wall clock).
 const STATUS_PERIOD_NS: u64 = 5_000_000;
-/// The telemetry thread looks for new samples this often. Each wake-up takes
-/// a core from one of the spinning loops (both cores are theirs), so it comes
-/// rarely: 40 samples (two blocks) in realtime, about 30 blocks in lockstep.
-const TELEMETRY_POLL: std::time::Duration = std::time::Duration::from_millis(2);
 /// Idle polling looks at the clock and the status every this many polls.
 const CHECK_EVERY: u32 = 16;
 
@@ -55,13 +54,6 @@ struct Args {
     controller: Option<Law>,
 }
 
-struct Ports {
-    feedback: Sub<HalFeedback>,
-    command: Pub<CurrentCommand>,
-    reference: Sub<ReferenceBlock>,
-    requests: Sub<ControllerRequest>,
-}
-
 fn main() -> ExitCode {
     cell_shared::process::init_logging();
     cell_shared::process::exit("cell-controller", run(Args::parse()))
@@ -74,22 +66,21 @@ fn run(args: Args) -> Result<()> {
     let shutdown = Shutdown::install();
 
     let node = ipc::node("cell-controller", false)?;
-    let ports = Ports {
-        feedback: ipc::subscriber(&node, &channels::FEEDBACK, None)?,
-        command: ipc::publisher(&node, &channels::COMMAND)?,
-        reference: ipc::subscriber(&node, &channels::REFERENCE, None)?,
-        requests: ipc::subscriber(&node, &channels::CONTROLLER_REQUEST, None)?,
-    };
-    let lost = Arc::new(AtomicU64::new(0));
-    let (tm_tx, tm_rx) = rtrb::RingBuffer::<TelemetrySample>::new(TELEMETRY_RING);
-    let (st_tx, st_rx) = rtrb::RingBuffer::<ControllerStatus>::new(64);
-    let lost_reader = lost.clone();
+    let ports = Ports::open(&node)?;
     // Before any thread pins itself: the CPUs this process may use.
     let layout = Layout::new(cfg.realtime.placement, cfg.realtime.loop_cpu);
+    let lost = Arc::new(AtomicU64::new(0));
+    let (samples, samples_rx) = rtrb::RingBuffer::<TelemetrySample>::new(TELEMETRY_RING);
+    let (status, status_rx) = cell_shared::status::outbox(64, STATUS_PERIOD_NS);
+    let inbox = publish::Inbox {
+        samples: samples_rx,
+        status: status_rx,
+        lost: lost.clone(),
+    };
     let follower = rt::Follower::new(&cfg.realtime, &layout);
-    let telemetry = std::thread::Builder::new()
+    let telemetry_thread = std::thread::Builder::new()
         .name("ctl-telemetry".into())
-        .spawn(move || publish_telemetry(tm_rx, st_rx, lost_reader, follower))
+        .spawn(move || publish::run(inbox, follower))
         .context("starting the telemetry thread")?;
 
     // Placement and scheduling come later, once the HAL's samples say which
@@ -99,242 +90,324 @@ fn run(args: Args) -> Result<()> {
     }
     tracing::info!(controller = law.name(), domain = %ipc::domain()?, "cell-controller waiting for the HAL");
 
-    let mut lp = Loop {
-        cfg: &cfg,
-        ports: &ports,
-        tm: tm_tx,
-        st: st_tx,
-        lost,
-        timer: LoopTimer::default(),
-        state: ctl_state::WAITING_FOR_HAL,
-        clock: 0,
-        ack_seq: 0,
-        ack_ok: 1,
-        pending_ack: None,
-        lockstep_waits: 0,
-        last_status_ns: 0,
-        tick: 0,
-        time_ns: 0,
-        pid: std::process::id(),
-        last_command: CurrentCommand::default(),
-        layout,
-        sched: None,
-        skipped_ticks: 0,
-        allocs_at_start: 0,
-        transport_allocs: 0,
-        telemetry_stalled: false,
-    };
+    let telemetry = publish::Telemetry { samples, lost };
+    let mut lp = Loop::new(&cfg, &ports, telemetry, status, layout);
     lp.run(&mut cycle, &shutdown);
     lp.push_status(&cycle, true);
     drop(lp);
-    let _ = telemetry.join();
+    let _ = telemetry_thread.join();
     tracing::info!("cell-controller stopped");
     Ok(())
+}
+
+struct Ports {
+    feedback: Sub<HalFeedback>,
+    command: Pub<CurrentCommand>,
+    reference: Sub<ReferenceBlock>,
+    requests: Sub<ControllerRequest>,
+}
+
+impl Ports {
+    fn open(node: &CellNode) -> Result<Ports> {
+        Ok(Ports {
+            feedback: ipc::subscriber(node, &channels::FEEDBACK, None)?,
+            command: ipc::publisher(node, &channels::COMMAND)?,
+            reference: ipc::subscriber(node, &channels::REFERENCE, None)?,
+            requests: ipc::subscriber(node, &channels::CONTROLLER_REQUEST, None)?,
+        })
+    }
+}
+
+/// Requests carried out, acknowledged in the status.
+#[derive(Default)]
+struct Acks {
+    seq: u64,
+    ok: u32,
+    /// Taken in after an answer, acknowledged after the next cycle.
+    pending: Option<(u64, u32)>,
+}
+
+/// Allocations on the loop thread, counted apart for iceoryx2's calls.
+#[derive(Default)]
+struct Allocs {
+    at_start: u64,
+    transport: u64,
+}
+
+impl Allocs {
+    /// Runs an iceoryx2 call and counts what it allocated. iceoryx2 0.10
+    /// allocates one `Arc` per loaned sample (eclipse-iceoryx/iceoryx2#101)
+    /// and some memory when it sets up a connection; counted apart, the
+    /// status can hold the loop's own code to zero allocations.
+    #[inline(always)]
+    fn transport<R>(&mut self, f: impl FnOnce() -> R) -> R {
+        let before = cell_shared::alloc::thread_allocations();
+        let r = f();
+        self.transport += cell_shared::alloc::thread_allocations() - before;
+        r
+    }
+
+    fn own(&self) -> u64 {
+        cell_shared::alloc::thread_allocations() - self.at_start - self.transport
+    }
+}
+
+/// How long the loop has waited for a sample.
+struct Idle {
+    spins: u32,
+    last_sample_ns: u64,
 }
 
 struct Loop<'a> {
     cfg: &'a CellConfig,
     ports: &'a Ports,
-    tm: rtrb::Producer<TelemetrySample>,
-    st: rtrb::Producer<ControllerStatus>,
-    lost: Arc<AtomicU64>,
+    telemetry: publish::Telemetry,
+    status: Outbox<ControllerStatus>,
     timer: LoopTimer,
-    state: u32,
-    clock: u32,
-    ack_seq: u64,
-    ack_ok: u32,
-    /// Requests handled, acknowledged after the next cycle.
-    pending_ack: Option<(u64, u32)>,
+    state: LoopState,
+    /// The clock of the newest sample; `None` before the first.
+    clock: Option<ClockMode>,
+    acks: Acks,
+    allocs: Allocs,
     lockstep_waits: u64,
-    last_status_ns: u64,
-    tick: u64,
-    time_ns: u64,
+    /// The newest sample acted on, and the command that answered it.
+    last: Option<(HalFeedback, CurrentCommand)>,
     pid: u32,
-    last_command: CurrentCommand,
     layout: Layout,
     /// The clock the loop thread's scheduling was set up for, and what that
-    /// achieved; `None` until the first sample.
-    sched: Option<(u32, rt::Applied)>,
+    /// achieved.
+    sched: Option<(ClockMode, rt::Applied)>,
     /// Ticks whose samples this loop never acted on.
     skipped_ticks: u64,
-    /// This thread's allocation count when the hot path started.
-    allocs_at_start: u64,
-    /// Allocations made inside iceoryx2 calls since then.
-    transport_allocs: u64,
     /// Lockstep: the telemetry thread did not make room within
     /// `TELEMETRY_WAIT_NS`; samples are dropped (counted) until it does.
     telemetry_stalled: bool,
 }
 
-/// Runs an iceoryx2 call and adds what it allocated to `count`. iceoryx2 0.10
-/// allocates one `Arc` per loaned sample (eclipse-iceoryx/iceoryx2#101) and
-/// some memory when it sets up a connection; counting these apart lets the
-/// status hold the loop's own code to zero allocations.
-#[inline(always)]
-fn transport<R>(count: &mut u64, f: impl FnOnce() -> R) -> R {
-    let before = cell_shared::alloc::thread_allocations();
-    let r = f();
-    *count += cell_shared::alloc::thread_allocations() - before;
-    r
-}
+impl<'a> Loop<'a> {
+    fn new(
+        cfg: &'a CellConfig,
+        ports: &'a Ports,
+        telemetry: publish::Telemetry,
+        status: Outbox<ControllerStatus>,
+        layout: Layout,
+    ) -> Self {
+        Loop {
+            cfg,
+            ports,
+            telemetry,
+            status,
+            timer: LoopTimer::default(),
+            state: LoopState::WaitingForHal,
+            clock: None,
+            acks: Acks {
+                ok: 1,
+                ..Acks::default()
+            },
+            allocs: Allocs::default(),
+            lockstep_waits: 0,
+            last: None,
+            pid: std::process::id(),
+            layout,
+            sched: None,
+            skipped_ticks: 0,
+            telemetry_stalled: false,
+        }
+    }
 
-#[inline]
-fn send_command(ports: &Ports, c: CurrentCommand) {
-    ipc::send(&ports.command, c);
-}
-
-impl Loop<'_> {
     fn run(&mut self, cycle: &mut Cycle, stop: &Shutdown) {
-        let realtime_hal_timeout_ns = self.cfg.controller.hal_timeout_ms * 1_000_000;
-        // In lockstep a busy machine may stall the HAL for a while: only its own
-        // lockstep timeout says it is gone.
-        let lockstep_hal_timeout_ns = self.cfg.drive.lockstep_timeout_ms * 1_000_000;
-        let ref_wait_ns = self.cfg.controller.lockstep_reference_wait_ms * 1_000_000;
-        let mut last_fb_ns = rt::now_ns();
-        let mut last_start = 0u64;
-        let mut last_tick: Option<u64> = None;
-        let mut spins = 0u32;
-        self.allocs_at_start = cell_shared::alloc::thread_allocations();
+        let mut idle = Idle {
+            spins: 0,
+            last_sample_ns: rt::now_ns(),
+        };
+        self.allocs.at_start = cell_shared::alloc::thread_allocations();
         // --- hot path start: one iteration per HAL sample; no allocation, lock, log or blocking call ---
         while !stop.requested() {
-            let mut newest = None;
-            let ports = self.ports;
-            let lockstep = self.clock == channels::clock::LOCKSTEP;
-            while let Ok(Some(s)) =
-                transport(&mut self.transport_allocs, || ports.feedback.receive())
-            {
-                newest = Some(*s);
-                if lockstep {
-                    // The HAL runs at most one sample ahead of the answers:
-                    // act on the oldest now, the next one (or a republish,
-                    // answered as a duplicate) in turn. In realtime the
-                    // newest sample wins.
-                    break;
-                }
-            }
-            let Some(fb) = newest else {
-                // Realtime and running: hand the CPU over while waiting (to the
-                // HAL, when the loops share one). Otherwise spin, yield, then
-                // sleep. The clock and the status are looked at only every
-                // CHECK_EVERY polls.
-                spins = spins.wrapping_add(1);
-                if self.clock == channels::clock::REALTIME && self.state == ctl_state::RUNNING {
-                    rt::relax();
-                } else {
-                    rt::backoff(spins);
-                }
-                if !spins.is_multiple_of(CHECK_EVERY) {
-                    continue;
-                }
-                let now = rt::now_ns();
-                let hal_timeout_ns = if lockstep {
-                    lockstep_hal_timeout_ns
-                } else {
-                    realtime_hal_timeout_ns
-                };
-                if self.state == ctl_state::RUNNING && now - last_fb_ns > hal_timeout_ns {
-                    // Stop commanding: with no HAL there is nothing to command.
-                    self.state = ctl_state::HAL_LOST;
-                }
-                self.push_status(cycle, false);
+            let Some((fb, clock)) = self.receive() else {
+                self.idle(cycle, &mut idle);
                 continue;
             };
             if cycle.superseded(&fb) {
                 continue;
             }
-            if last_tick == Some(fb.tick) && cycle.epoch() == Some(fb.epoch) {
+            if self.is_repeat(&fb, cycle) {
                 // The HAL sent this sample again (lockstep start-up): answer it
                 // again, compute nothing, consume no reference.
-                let c = self.last_command;
-                transport(&mut self.transport_allocs, || send_command(ports, c));
+                self.answer_again();
                 continue;
             }
-            spins = 0;
+            idle.spins = 0;
             let start = rt::now_ns();
-            last_fb_ns = start;
-            self.state = ctl_state::RUNNING;
-            self.follow_clock(fb.clock);
-            self.clock = fb.clock;
-            let gap = match last_tick {
-                Some(t) if fb.tick > t + 1 && fb.epoch == cycle_epoch(cycle) => fb.tick - t - 1,
-                _ => 0,
-            };
-            self.skipped_ticks += gap;
-            let skipped = gap > 0;
-            last_tick = Some(fb.tick);
-
-            if fb.clock == channels::clock::LOCKSTEP && cycle.starved() {
-                // Blocks that came in since the last answer first.
-                self.fill_references(cycle);
-                if cycle.starved() {
-                    // Lockstep has no deadline: wait for the stream rather than
-                    // turning a slow supervisor into a nondeterministic underrun.
-                    self.lockstep_waits += 1;
-                    let t0 = rt::now_ns();
-                    let mut n = 0;
-                    while cycle.starved() && rt::now_ns() - t0 < ref_wait_ns && !stop.requested() {
-                        n += 1;
-                        rt::backoff(n);
-                        self.fill_references(cycle);
-                    }
-                    if cycle.starved() {
-                        // Waited the full time: the stream is gone, hold for good.
-                        cycle.abandon();
-                    }
-                }
+            idle.last_sample_ns = start;
+            let gap = self.take_in(&fb, clock, cycle);
+            if clock == ClockMode::Lockstep {
+                self.wait_for_reference(cycle, stop);
             }
-
             let command = cycle.answer(&fb);
-            transport(&mut self.transport_allocs, || send_command(ports, command));
-            self.last_command = command;
+            let ports = self.ports;
+            self.allocs.transport(|| ipc::send(&ports.command, command));
             // Compute time is receive to answer sent: what the HAL waits for.
             let end = rt::now_ns();
             // The tick's record, requests and the reference for the next ticks
             // are taken in while the HAL steps its plant, not between its sample
             // and this answer: a switch or an abort acts from the next cycle on.
-            let (mut telemetry, underrun) = cycle.record();
+            let (telemetry, underrun) = cycle.record();
             self.acknowledge();
             self.handle_requests(cycle);
             self.fill_references(cycle);
-
-            let compute = end - start;
-            let since = if last_start == 0 {
-                0
-            } else {
-                start - last_start
-            };
-            let lateness = start.saturating_sub(fb.wall_ns);
-            last_start = start;
-            self.timer
-                .add(end, since as f64, compute as f64, lateness as f64);
-            // Lockstep has no deadline, so nothing can overrun it; compute time is still reported.
-            let realtime = fb.clock == channels::clock::REALTIME;
-            if realtime && (compute > self.cfg.controller.overrun_ns || skipped) {
-                self.timer.overrun();
-                telemetry.flags |= channels::tm_flags::OVERRUN;
-            }
-            if underrun {
-                self.timer.underrun();
-            }
-            telemetry.period_ns = since.min(u32::MAX as u64) as u32;
-            telemetry.compute_ns = compute.min(u32::MAX as u64) as u32;
-            telemetry.lateness_ns = lateness.min(u32::MAX as u64) as u32;
-            telemetry.hal_miss_run = fb.miss_run;
-            telemetry.hal_missed_commands = fb.missed_commands;
-            telemetry.hal_late_ticks = fb.late_ticks;
-            telemetry.hal_slipped_ticks = fb.slipped_ticks;
-            telemetry.skipped_ticks = self.skipped_ticks;
-            if lockstep {
-                self.wait_for_telemetry_room(stop);
-            }
-            if self.tm.push(telemetry).is_err() {
-                self.lost.fetch_add(1, Ordering::Relaxed);
-            }
-            self.tick = fb.tick;
-            self.time_ns = fb.time_ns;
+            self.last = Some((fb, command));
+            self.account(&fb, clock, start, end, gap, telemetry, underrun, stop);
             self.push_status(cycle, false);
         }
         // --- hot path end ---
+    }
+
+    /// The next sample to act on, with its clock. In lockstep the HAL runs at
+    /// most one sample ahead of the answers: the oldest now, the next one (or
+    /// a republish, answered as a duplicate) in turn. In realtime the newest
+    /// wins. A sample with an unknown clock is no HAL's: skipped.
+    #[inline]
+    fn receive(&mut self) -> Option<(HalFeedback, ClockMode)> {
+        let ports = self.ports;
+        let oldest_first = self.clock == Some(ClockMode::Lockstep);
+        let mut newest = None;
+        while let Ok(Some(s)) = self.allocs.transport(|| ports.feedback.receive()) {
+            newest = Some(*s);
+            if oldest_first {
+                break;
+            }
+        }
+        let fb = newest?;
+        ClockMode::try_from(fb.clock).ok().map(|c| (fb, c))
+    }
+
+    /// No sample: realtime and running, hand the CPU over (to the HAL, when
+    /// the loops share one); otherwise spin, yield, then sleep. The HAL's
+    /// silence and the status are looked at every `CHECK_EVERY` polls.
+    #[inline]
+    fn idle(&mut self, cycle: &Cycle, idle: &mut Idle) {
+        idle.spins = idle.spins.wrapping_add(1);
+        if self.clock == Some(ClockMode::Realtime) && self.state == LoopState::Running {
+            rt::relax();
+        } else {
+            rt::backoff(idle.spins);
+        }
+        if !idle.spins.is_multiple_of(CHECK_EVERY) {
+            return;
+        }
+        // In lockstep a busy machine may stall the HAL for a while: only its
+        // own lockstep timeout says it is gone.
+        let hal_timeout_ns = match self.clock {
+            Some(ClockMode::Lockstep) => self.cfg.drive.lockstep_timeout_ms * 1_000_000,
+            _ => self.cfg.controller.hal_timeout_ms * 1_000_000,
+        };
+        if self.state == LoopState::Running && rt::now_ns() - idle.last_sample_ns > hal_timeout_ns {
+            // Stop commanding: with no HAL there is nothing to command.
+            self.state = LoopState::HalLost;
+        }
+        self.push_status(cycle, false);
+    }
+
+    /// The sample answered last, sent again.
+    #[inline]
+    fn is_repeat(&self, fb: &HalFeedback, cycle: &Cycle) -> bool {
+        self.last
+            .is_some_and(|(last, _)| last.tick == fb.tick && cycle.epoch() == Some(fb.epoch))
+    }
+
+    #[inline]
+    fn answer_again(&mut self) {
+        if let Some((_, c)) = self.last {
+            let ports = self.ports;
+            self.allocs.transport(|| ipc::send(&ports.command, c));
+        }
+    }
+
+    /// A new sample: the loop runs, under the sample's clock. Returns how
+    /// many ticks the loop never acted on before it.
+    #[inline]
+    fn take_in(&mut self, fb: &HalFeedback, clock: ClockMode, cycle: &Cycle) -> u64 {
+        self.state = LoopState::Running;
+        self.follow_clock(clock);
+        self.clock = Some(clock);
+        let gap = match self.last {
+            Some((last, _)) if fb.tick > last.tick + 1 && fb.epoch == cycle_epoch(cycle) => {
+                fb.tick - last.tick - 1
+            }
+            _ => 0,
+        };
+        self.skipped_ticks += gap;
+        gap
+    }
+
+    /// Lockstep has no deadline: inside a job, wait for the stream rather
+    /// than turning a slow supervisor into a nondeterministic underrun; after
+    /// `lockstep_reference_wait_ms` the stream is taken as gone.
+    #[inline]
+    fn wait_for_reference(&mut self, cycle: &mut Cycle, stop: &Shutdown) {
+        if !cycle.starved() {
+            return;
+        }
+        // Blocks that came in since the last answer first.
+        self.fill_references(cycle);
+        if !cycle.starved() {
+            return;
+        }
+        self.lockstep_waits += 1;
+        let wait_ns = self.cfg.controller.lockstep_reference_wait_ms * 1_000_000;
+        let t0 = rt::now_ns();
+        let mut n = 0;
+        while cycle.starved() && rt::now_ns() - t0 < wait_ns && !stop.requested() {
+            n += 1;
+            rt::backoff(n);
+            self.fill_references(cycle);
+        }
+        if cycle.starved() {
+            // Waited the full time: the stream is gone, hold for good.
+            cycle.abandon();
+        }
+    }
+
+    /// The tick's timing, counters and telemetry.
+    #[allow(clippy::too_many_arguments)]
+    #[inline]
+    fn account(
+        &mut self,
+        fb: &HalFeedback,
+        clock: ClockMode,
+        start: u64,
+        end: u64,
+        gap: u64,
+        mut telemetry: TelemetrySample,
+        underrun: bool,
+        stop: &Shutdown,
+    ) {
+        let lateness = start.saturating_sub(fb.wall_ns);
+        let period = self.timer.cycle(start, end, lateness);
+        let compute = end - start;
+        // Lockstep has no deadline, so nothing can overrun it; compute time is still reported.
+        if clock == ClockMode::Realtime && (compute > self.cfg.controller.overrun_ns || gap > 0) {
+            self.timer.overrun();
+            telemetry.flags |= channels::tm_flags::OVERRUN;
+        }
+        if underrun {
+            self.timer.underrun();
+        }
+        let to_u32 = |x: u64| x.min(u32::MAX as u64) as u32;
+        telemetry.period_ns = to_u32(period);
+        telemetry.compute_ns = to_u32(compute);
+        telemetry.lateness_ns = to_u32(lateness);
+        telemetry.hal_miss_run = fb.miss_run;
+        telemetry.hal_missed_commands = fb.missed_commands;
+        telemetry.hal_late_ticks = fb.late_ticks;
+        telemetry.hal_slipped_ticks = fb.slipped_ticks;
+        telemetry.skipped_ticks = self.skipped_ticks;
+        if clock == ClockMode::Lockstep {
+            self.wait_for_telemetry_room(stop);
+        }
+        if self.telemetry.samples.push(telemetry).is_err() {
+            self.telemetry.lost.fetch_add(1, Ordering::Relaxed);
+        }
     }
 
     /// Sets the loop thread up for `clock` when it changed: in realtime on
@@ -342,14 +415,15 @@ impl Loop<'_> {
     /// anywhere at nice 0 (its loop spins on the HAL and must not starve the
     /// cell). Allocation-free; the telemetry thread logs the outcome.
     #[inline]
-    fn follow_clock(&mut self, clock: u32) {
+    fn follow_clock(&mut self, clock: ClockMode) {
         if self.sched.is_some_and(|(c, _)| c == clock) {
             return;
         }
-        let sched = if clock == channels::clock::REALTIME {
-            Sched::realtime(&self.cfg.realtime, &self.layout, Role::ControllerLoop)
-        } else {
-            Sched::lockstep(&self.layout)
+        let sched = match clock {
+            ClockMode::Realtime => {
+                Sched::realtime(&self.cfg.realtime, &self.layout, Role::ControllerLoop)
+            }
+            ClockMode::Lockstep => Sched::lockstep(&self.layout),
         };
         self.sched = Some((clock, sched.apply()));
     }
@@ -360,7 +434,8 @@ impl Loop<'_> {
     /// makes no room within `TELEMETRY_WAIT_NS` is given up on until it does.
     #[inline]
     fn wait_for_telemetry_room(&mut self, stop: &Shutdown) {
-        if !self.tm.is_full() {
+        let ring = &self.telemetry.samples;
+        if !ring.is_full() {
             self.telemetry_stalled = false;
             return;
         }
@@ -369,7 +444,7 @@ impl Loop<'_> {
         }
         let t0 = rt::now_ns();
         let mut n = 0;
-        while self.tm.is_full() && !stop.requested() {
+        while ring.is_full() && !stop.requested() {
             if rt::now_ns() - t0 > TELEMETRY_WAIT_NS {
                 self.telemetry_stalled = true;
                 return;
@@ -380,22 +455,31 @@ impl Loop<'_> {
     }
 
     /// Requests take effect here, at a cycle boundary, after the answer: from
-    /// the next cycle on.
+    /// the next cycle on. One of an unknown kind, or a switch to an unknown
+    /// law, is refused in its acknowledgement.
     #[inline]
     fn handle_requests(&mut self, cycle: &mut Cycle) {
         let ports = self.ports;
-        while let Ok(Some(r)) = transport(&mut self.transport_allocs, || ports.requests.receive()) {
-            let mut ok = 1;
-            match r.kind {
-                ctl_req::SWITCH => match Law::from_code(r.law) {
-                    Some(law) => cycle.switch(law),
-                    None => ok = 0,
+        while let Ok(Some(r)) = self.allocs.transport(|| ports.requests.receive()) {
+            let ok = match ControllerRequestKind::try_from(r.kind) {
+                Ok(ControllerRequestKind::Switch) => match Law::try_from(r.law) {
+                    Ok(law) => {
+                        cycle.switch(law);
+                        true
+                    }
+                    Err(_) => false,
                 },
-                ctl_req::ABORT => cycle.abort(),
-                ctl_req::RESYNC => cycle.resync(),
-                _ => ok = 0,
-            }
-            self.pending_ack = Some((r.seq, ok));
+                Ok(ControllerRequestKind::Abort) => {
+                    cycle.abort();
+                    true
+                }
+                Ok(ControllerRequestKind::Resync) => {
+                    cycle.resync();
+                    true
+                }
+                Err(_) => false,
+            };
+            self.acks.pending = Some((r.seq, u32::from(ok)));
         }
     }
 
@@ -404,10 +488,10 @@ impl Loop<'_> {
     /// took effect at), without waiting for the status period.
     #[inline]
     fn acknowledge(&mut self) {
-        if let Some((seq, ok)) = self.pending_ack.take() {
-            self.ack_seq = seq;
-            self.ack_ok = ok;
-            self.last_status_ns = 0;
+        if let Some((seq, ok)) = self.acks.pending.take() {
+            self.acks.seq = seq;
+            self.acks.ok = ok;
+            self.status.hurry();
         }
     }
 
@@ -415,11 +499,11 @@ impl Loop<'_> {
     /// the channel (the supervisor never sends more than the ring can take).
     #[inline]
     fn fill_references(&mut self, cycle: &mut Cycle) {
-        while cycle.refs.has_room(channels::REF_BLOCK) {
-            let ports = self.ports;
-            match transport(&mut self.transport_allocs, || ports.reference.receive()) {
+        let ports = self.ports;
+        while cycle.has_room_for_block() {
+            match self.allocs.transport(|| ports.reference.receive()) {
                 Ok(Some(b)) => {
-                    let _ = cycle.refs.push(&b);
+                    let _ = cycle.take_block(&b);
                 }
                 _ => break,
             }
@@ -429,134 +513,47 @@ impl Loop<'_> {
     #[inline]
     fn push_status(&mut self, cycle: &Cycle, force: bool) {
         let now = rt::now_ns();
-        if !force && now.saturating_sub(self.last_status_ns) < STATUS_PERIOD_NS {
+        if !force && !self.status.due(now) {
             return;
         }
-        self.last_status_ns = now;
+        let stream = cycle.stream();
+        let (tick, time_ns) = self.last.map_or((0, 0), |(fb, _)| (fb.tick, fb.time_ns));
+        let applied = self.sched.map(|(_, a)| a).unwrap_or_default();
         let s = ControllerStatus {
-            tick: self.tick,
-            time_ns: self.time_ns,
+            tick,
+            time_ns,
             wall_ns: now,
             pid: self.pid,
             law: cycle.law().code(),
-            state: self.state,
-            clock: self.clock,
-            ack_seq: self.ack_seq,
-            ack_ok: self.ack_ok,
-            fifo: self.sched.map_or(0, |(_, a)| a.fifo),
-            loop_cpu: self.sched.map_or(-1, |(_, a)| a.cpu),
-            loop_nice: self.sched.map_or(0, |(_, a)| a.nice),
-            switch_tick: cycle.switch_tick,
+            state: self.state.code(),
+            clock: self.clock.map_or(u32::MAX, ClockMode::code),
+            ack_seq: self.acks.seq,
+            ack_ok: self.acks.ok,
+            fifo: applied.fifo,
+            loop_cpu: applied.cpu,
+            loop_nice: applied.nice,
+            switch_tick: cycle.switch_tick(),
             job_id: cycle.job_id(),
-            ref_consumed: cycle.refs.consumed(),
-            ref_buffered: cycle.refs.buffered(),
-            ref_rejected: cycle.refs.rejected,
-            refused_job_id: cycle.refs.refused.0,
-            refusal: cycle.refs.refused.1,
+            ref_consumed: stream.consumed,
+            ref_buffered: stream.buffered,
+            ref_rejected: stream.rejected,
+            refused_job_id: stream.refused_job_id,
+            refusal: stream.refusal,
             _pad_refusal: 0,
-            given_up_job_id: cycle.given_up_job_id,
-            job_done: cycle.job_done as u32,
+            given_up_job_id: stream.given_up_job_id,
+            job_done: u32::from(stream.job_done),
             epoch: cycle_epoch(cycle),
-            telemetry_lost: self.lost.load(Ordering::Relaxed),
+            telemetry_lost: self.telemetry.lost.load(Ordering::Relaxed),
             lockstep_waits: self.lockstep_waits,
-            loop_allocations: cell_shared::alloc::thread_allocations()
-                - self.allocs_at_start
-                - self.transport_allocs,
-            transport_allocations: self.transport_allocs,
+            loop_allocations: self.allocs.own(),
+            transport_allocations: self.allocs.transport,
             total: self.timer.total.to_payload(),
             last_s: self.timer.recent().to_payload(),
         };
-        let _ = self.st.push(s);
+        self.status.push(now, s);
     }
 }
 
 fn cycle_epoch(cycle: &Cycle) -> u32 {
     cycle.epoch().unwrap_or(0)
-}
-
-/// The telemetry thread: packs samples into blocks and publishes them and the
-/// status. It may stall (a logger attaching, the machine busy) without the loop
-/// noticing; if it stalls for seconds the ring fills and samples are counted lost.
-fn publish_telemetry(
-    mut tm: rtrb::Consumer<TelemetrySample>,
-    mut st: rtrb::Consumer<ControllerStatus>,
-    lost: Arc<AtomicU64>,
-    mut follower: rt::Follower,
-) {
-    let mut run = || -> Result<()> {
-        let node = ipc::node("cell-controller-telemetry", false)?;
-        let telemetry: Pub<TelemetryBlock> = ipc::publisher(&node, &channels::TELEMETRY)?;
-        let status: Pub<ControllerStatus> = ipc::publisher(&node, &channels::CONTROLLER_STATUS)?;
-        let mut reported_lost = 0u64;
-        let mut sched_logged = None;
-        let mut remainder_waiting = false;
-        loop {
-            let mut moved = false;
-            // Full blocks only, so that a subscriber's buffer of blocks holds
-            // as many ticks as it can; a remainder goes out once it has
-            // waited one poll (a live viewer sees it within two).
-            let flush = std::mem::replace(&mut remainder_waiting, false);
-            while tm.slots() >= TELEMETRY_BLOCK || (flush && tm.slots() > 0) {
-                let n = tm.slots().min(TELEMETRY_BLOCK);
-                let Ok(mut sample) = telemetry.loan() else {
-                    break;
-                };
-                let b: &mut TelemetryBlock = sample.payload_mut();
-                for i in 0..n {
-                    match tm.pop() {
-                        Ok(s) => b.samples[i] = s,
-                        Err(_) => break,
-                    }
-                }
-                b.count = n as u32;
-                b.tick = b.samples[0].tick;
-                b.time_ns = b.samples[0].time_ns;
-                let total_lost = lost.load(Ordering::Relaxed);
-                b.lost = (total_lost - reported_lost).min(u32::MAX as u64) as u32;
-                reported_lost = total_lost;
-                let _ = sample.send();
-                moved = true;
-                if n < TELEMETRY_BLOCK {
-                    break;
-                }
-            }
-            remainder_waiting = tm.slots() > 0;
-            let mut newest = None;
-            while let Ok(s) = st.pop() {
-                newest = Some(s);
-            }
-            if let Some(s) = newest {
-                let sched = (s.clock, s.loop_cpu, s.loop_nice, s.fifo);
-                if s.state == ctl_state::RUNNING && sched_logged != Some(sched) {
-                    sched_logged = Some(sched);
-                    // Said here: the loop thread does not log.
-                    let applied = rt::Applied {
-                        cpu: s.loop_cpu,
-                        nice: s.loop_nice,
-                        fifo: s.fifo,
-                    };
-                    tracing::info!(
-                        clock = ClockMode::from_code(s.clock),
-                        "loop thread: {}",
-                        applied.text()
-                    );
-                }
-                if s.state == ctl_state::RUNNING {
-                    if let Some(applied) = follower.follow(s.clock) {
-                        tracing::info!("telemetry thread: {}", applied.text());
-                    }
-                }
-                let _ = status.send_copy(s);
-            }
-            if tm.is_abandoned() && tm.is_empty() && st.is_empty() {
-                return Ok(());
-            }
-            if !moved || tm.slots() < TELEMETRY_BLOCK {
-                std::thread::sleep(TELEMETRY_POLL);
-            }
-        }
-    };
-    if let Err(e) = run() {
-        tracing::error!("telemetry thread: {e:#}");
-    }
 }

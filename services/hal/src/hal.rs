@@ -13,8 +13,8 @@
 use crate::pacer::TickStart;
 use crate::plant::Plant;
 use cell_shared::channels::{
-    cmd_flags, fault, hal_req, miss_runs, CurrentCommand, HalFeedback, HalRequest, HalStatus,
-    LoopStats,
+    cmd_flags, fault, miss_runs, CurrentCommand, HalFeedback, HalRequest, HalRequestKind,
+    HalStatus, LoopStats,
 };
 use cell_shared::config::{CellConfig, ClockMode};
 
@@ -356,9 +356,14 @@ impl Hal {
         }
     }
 
+    /// Carries out a request; one of an unknown kind is ignored (and not
+    /// acknowledged, so its sender learns it was not carried out).
     pub fn on_request(&mut self, req: &HalRequest) {
-        match req.kind {
-            hal_req::ENABLE => {
+        let Ok(kind) = HalRequestKind::try_from(req.kind) else {
+            return;
+        };
+        match kind {
+            HalRequestKind::Enable => {
                 self.fault = fault::NONE;
                 self.plant.clear_fault();
                 self.clear_line();
@@ -366,12 +371,11 @@ impl Hal {
                 self.fault_wall_ns = 0;
                 self.plant.set_enabled(true);
             }
-            hal_req::DISABLE => self.plant.set_enabled(false),
-            hal_req::SET_CLOCK => match ClockMode::try_from(req.clock) {
+            HalRequestKind::Disable => self.plant.set_enabled(false),
+            HalRequestKind::SetClock => match ClockMode::try_from(req.clock) {
                 Ok(mode) => self.requested_clock = Some(mode),
                 Err(_) => return,
             },
-            _ => return,
         }
         self.ack_seq = req.seq;
     }
@@ -479,7 +483,7 @@ mod tests {
             tick: 0,
             time_ns: 0,
             seq: 1,
-            kind: hal_req::ENABLE,
+            kind: HalRequestKind::Enable.code(),
             clock: 0,
         });
         h

@@ -20,7 +20,7 @@ use crate::gaps::GapCounter;
 use crate::plots;
 use crate::read::{for_each_message, load, Schemas};
 use anyhow::{bail, Result};
-use cell_shared::channels::{self, law, tm_flags, TelemetryBlock, TELEMETRY_BLOCK};
+use cell_shared::channels::{self, tm_flags, Law, TelemetryBlock, TELEMETRY_BLOCK};
 use cell_shared::contour::contour_stats;
 use cell_shared::schema::Payload;
 use serde_json::{json, Value};
@@ -62,10 +62,9 @@ impl<T: Copy> Thin<T> {
 }
 
 pub fn controller_name(code: u32) -> String {
-    match code {
-        law::IJC => "ijc".into(),
-        law::CC => "cc".into(),
-        n => format!("law{n}"),
+    match Law::try_from(code) {
+        Ok(law) => law.name().into(),
+        Err(n) => format!("law{n}"),
     }
 }
 

@@ -11,7 +11,8 @@
 use crate::taps::logger_node;
 use anyhow::{anyhow, Result};
 use cell_shared::channels::{
-    self, law, tm_flags, ControllerStatus, HalRequest, HalStatus, ReferenceBlock,
+    self, tm_flags, ControllerRequestKind, ControllerStatus, HalRequest, HalRequestKind, HalStatus,
+    Law, LoopState, ReferenceBlock,
 };
 use cell_shared::channels::{ControllerRequest, SupervisorState, TelemetryBlock, TELEMETRY_BLOCK};
 use cell_shared::ipc::{self, CellNode, Pub};
@@ -148,9 +149,9 @@ pub fn publish(opts: &SynthOptions, stop: &AtomicBool) -> Result<Published> {
             .switch_at_block
             .is_some_and(|s| p.telemetry_blocks >= s)
         {
-            law::CC
+            Law::Cc.code()
         } else {
-            law::IJC
+            Law::Ijc.code()
         };
 
         if gates[0].open(wait, || has_subscriber(&node, &channels::TELEMETRY)) {
@@ -215,7 +216,7 @@ pub fn publish(opts: &SynthOptions, stop: &AtomicBool) -> Result<Published> {
                 wall_ns: wall,
                 pid,
                 law: law_now,
-                state: channels::ctl_state::RUNNING,
+                state: LoopState::Running.code(),
                 ..Default::default()
             };
             ctl.send_copy(s)
@@ -287,7 +288,7 @@ pub fn publish(opts: &SynthOptions, stop: &AtomicBool) -> Result<Published> {
                         hal_req
                             .send_copy(HalRequest {
                                 seq,
-                                kind: channels::hal_req::ENABLE,
+                                kind: HalRequestKind::Enable.code(),
                                 ..Default::default()
                             })
                             .map_err(|e| anyhow!("send request: {e:?}"))?;
@@ -299,7 +300,7 @@ pub fn publish(opts: &SynthOptions, stop: &AtomicBool) -> Result<Published> {
                     ctl_req
                         .send_copy(ControllerRequest {
                             seq,
-                            kind: channels::ctl_req::RESYNC,
+                            kind: ControllerRequestKind::Resync.code(),
                             ..Default::default()
                         })
                         .map_err(|e| anyhow!("send request: {e:?}"))?;

@@ -207,7 +207,7 @@ pub fn loop_cpus(node: &CellNode, wait: std::time::Duration) -> cell_shared::rt:
     [hal_cpu, ctl_cpu]
         .into_iter()
         .flatten()
-        .filter(|(clock, _)| *clock == channels::clock::REALTIME)
+        .filter(|(clock, _)| *clock == channels::ClockMode::Realtime.code())
         .filter_map(|(_, cpu)| usize::try_from(cpu).ok())
         .fold(cell_shared::rt::CpuSet::EMPTY, |set, cpu| set.with(cpu))
 }

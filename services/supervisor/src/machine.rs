@@ -5,7 +5,7 @@
 //! cell to `fault` with a reason an operator can read; only an explicit enable
 //! (`cellctl enable`) leaves it, and only when the cause is gone.
 
-use cell_shared::channels::{ctl_state, fault};
+use cell_shared::channels::{fault, LoopState};
 use cell_shared::rpc::CellState;
 
 /// What the supervisor knows of the other processes right now.
@@ -15,7 +15,8 @@ pub struct Health {
     pub controller_alive: bool,
     pub hal_fault: u32,
     pub drives_enabled: bool,
-    pub controller_state: u32,
+    /// `None` while no controller status has come (or it carried an unknown state).
+    pub controller_state: Option<LoopState>,
 }
 
 impl Health {
@@ -27,7 +28,7 @@ impl Health {
             Some(format!("HAL fault: {}", fault::describe(self.hal_fault)))
         } else if !self.controller_alive {
             Some("controller not running (no status from cell-controller)".into())
-        } else if self.controller_state == ctl_state::HAL_LOST {
+        } else if self.controller_state == Some(LoopState::HalLost) {
             Some("controller lost the HAL's samples".into())
         } else {
             None
@@ -141,7 +142,7 @@ mod tests {
             controller_alive: true,
             hal_fault: 0,
             drives_enabled: true,
-            controller_state: ctl_state::RUNNING,
+            controller_state: Some(LoopState::Running),
         }
     }
 

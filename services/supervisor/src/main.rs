@@ -8,8 +8,9 @@
 
 use anyhow::{Context, Result};
 use cell_shared::channels::{
-    self, ctl_req, hal_req, segment, ControllerRequest, ControllerStatus, HalRequest, HalStatus,
-    ReferenceBlock, SupervisorState, TelemetryBlock, REF_BLOCK, REF_IN_FLIGHT,
+    self, segment, ControllerRequest, ControllerRequestKind, ControllerStatus, HalRequest,
+    HalRequestKind, HalStatus, LoopState, ReferenceBlock, SupervisorState, TelemetryBlock,
+    REF_BLOCK, REF_IN_FLIGHT,
 };
 use cell_shared::config::{CellConfig, ClockMode, Law};
 use cell_shared::ipc::{self, Pub, RpcActive, RpcServer, Sub};
@@ -231,7 +232,7 @@ impl Supervisor {
         }
         if self.auto_enable && health.problem().is_none() {
             if !health.drives_enabled {
-                self.hal_request(hal_req::ENABLE);
+                self.hal_request(HalRequestKind::Enable);
                 tracing::info!("cell healthy: drives enabled");
             }
             self.auto_enable = false;
@@ -272,15 +273,19 @@ impl Supervisor {
             controller_alive: ctl.is_some(),
             hal_fault: hal.map_or(0, |h| h.fault),
             drives_enabled: hal.is_some_and(|h| h.drives_enabled != 0),
-            controller_state: ctl.map_or(channels::ctl_state::WAITING_FOR_HAL, |c| c.state),
+            controller_state: ctl.and_then(|c| LoopState::try_from(c.state).ok()),
         }
     }
 
-    fn clock(&self) -> ClockMode {
-        match self.hal.as_ref().map(|(h, _)| h.clock) {
-            Some(channels::clock::LOCKSTEP) => ClockMode::Lockstep,
-            _ => ClockMode::Realtime,
-        }
+    /// The HAL's clock, once its status has said which.
+    fn clock(&self) -> Option<ClockMode> {
+        self.hal
+            .as_ref()
+            .and_then(|(h, _)| ClockMode::try_from(h.clock).ok())
+    }
+
+    fn clock_name(&self) -> &'static str {
+        self.clock().map_or("unknown", ClockMode::name)
     }
 
     fn record_telemetry(&mut self) {
@@ -336,10 +341,10 @@ impl Supervisor {
             return;
         };
         let p = &run.planned;
-        let law = Law::from_code(run.recorder.law).unwrap_or(Law::Ijc);
+        let law = Law::try_from(run.recorder.law).map_or("unknown", Law::name);
         let summary = run
             .recorder
-            .summary(law.name(), p.feed_m_s, &p.name, self.clock().name());
+            .summary(law, p.feed_m_s, &p.name, self.clock_name());
         tracing::info!(
             job = run.recorder.job_id,
             mean_um = summary.mean_contour_error_m * 1e6,
@@ -369,7 +374,7 @@ impl Supervisor {
             ));
         }
         if let Some(run) = self.running.take() {
-            self.controller_request(ctl_req::ABORT, 0);
+            self.controller_request(ControllerRequestKind::Abort, 0);
             let r = failed(
                 run.recorder.job_id,
                 run.recorder.progress,
@@ -578,9 +583,9 @@ impl Supervisor {
             },
             Request::Enable => match self.machine.enable(&self.health()) {
                 Ok(()) => {
-                    let seq = self.hal_request(hal_req::ENABLE);
+                    let seq = self.hal_request(HalRequestKind::Enable);
                     self.enabling = Some((seq, Instant::now()));
-                    self.controller_request(ctl_req::RESYNC, 0);
+                    self.controller_request(ControllerRequestKind::Resync, 0);
                     Response::Done(
                         "drives enabled; the controller holds the current position".into(),
                     )
@@ -601,7 +606,7 @@ impl Supervisor {
     fn disable(&mut self) -> String {
         self.fail_job("drives disabled by operator");
         self.machine.job_aborted();
-        self.hal_request(hal_req::DISABLE);
+        self.hal_request(HalRequestKind::Disable);
         "drives disabled".into()
     }
 
@@ -638,7 +643,10 @@ impl Supervisor {
     fn switch(&mut self, name: &str) -> Result<(u64, Law), String> {
         let law: Law = name.parse()?;
         self.machine.can_switch(&self.health())?;
-        Ok((self.controller_request(ctl_req::SWITCH, law.code()), law))
+        Ok((
+            self.controller_request(ControllerRequestKind::Switch, law.code()),
+            law,
+        ))
     }
 
     /// Checks a run request and plans it in a worker thread: a long point
@@ -652,7 +660,10 @@ impl Supervisor {
             .as_ref()
             .map(|(c, _)| *c)
             .ok_or("controller not running")?;
-        let lockstep = self.clock() == ClockMode::Lockstep;
+        let lockstep = match self.clock() {
+            Some(clock) => clock == ClockMode::Lockstep,
+            None => return Err("the HAL has not said which clock it runs".into()),
+        };
         let start_m = if lockstep {
             self.cfg.geometry.home_m
         } else {
@@ -757,7 +768,7 @@ impl Supervisor {
         let current = self.ctl.as_ref().map(|(c, _)| c.law);
         match law {
             Some(l) if Some(l.code()) != current => {
-                let seq = self.controller_request(ctl_req::SWITCH, l.code());
+                let seq = self.controller_request(ControllerRequestKind::Switch, l.code());
                 self.machine.job_started();
                 self.starting = Some(Starting {
                     planned,
@@ -806,12 +817,12 @@ impl Supervisor {
             state: self.machine.state,
             reason: self.machine.reason.clone(),
             clock: if h.hal_alive {
-                self.clock().name().into()
+                self.clock_name().into()
             } else {
                 "unknown".into()
             },
             controller: if h.controller_alive {
-                Law::from_code(ctl.law).map_or("unknown", Law::name).into()
+                Law::try_from(ctl.law).map_or("unknown", Law::name).into()
             } else {
                 "none".into()
             },
@@ -893,33 +904,33 @@ impl Supervisor {
         let _ = self.ports.state.send_copy(s);
     }
 
-    fn hal_request(&mut self, kind: u32) -> u64 {
+    fn hal_request(&mut self, kind: HalRequestKind) -> u64 {
         self.send_hal_request(kind, 0)
     }
 
     fn hal_request_clock(&mut self, clock: ClockMode) -> u64 {
-        self.send_hal_request(hal_req::SET_CLOCK, clock.code())
+        self.send_hal_request(HalRequestKind::SetClock, clock.code())
     }
 
-    fn send_hal_request(&mut self, kind: u32, clock: u32) -> u64 {
+    fn send_hal_request(&mut self, kind: HalRequestKind, clock: u32) -> u64 {
         self.seq += 1;
         let _ = self.ports.hal_req.send_copy(HalRequest {
             tick: 0,
             time_ns: 0,
             seq: self.seq,
-            kind,
+            kind: kind.code(),
             clock,
         });
         self.seq
     }
 
-    fn controller_request(&mut self, kind: u32, law: u32) -> u64 {
+    fn controller_request(&mut self, kind: ControllerRequestKind, law: u32) -> u64 {
         self.seq += 1;
         let _ = self.ports.ctl_req.send_copy(ControllerRequest {
             tick: 0,
             time_ns: 0,
             seq: self.seq,
-            kind,
+            kind: kind.code(),
             law,
         });
         self.seq

@@ -1,0 +1,127 @@
+//! The telemetry thread: packs the loop's samples into blocks and publishes
+//! them and the status. It owns both publishers, so a logger attaching (which
+//! makes a publisher's next send set up a connection) costs this thread,
+//! never the loop. It may stall (a logger attaching, the machine busy)
+//! without the loop noticing; a stall of seconds fills the ring and samples
+//! are counted lost.
+
+use anyhow::Result;
+use cell_shared::channels::{
+    self, ClockMode, ControllerStatus, LoopState, TelemetryBlock, TelemetrySample, TELEMETRY_BLOCK,
+};
+use cell_shared::ipc::{self, Pub};
+use cell_shared::rt;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
+
+/// The thread looks for new samples this often. Each wake-up takes a core
+/// from the other work of the machine, so it comes rarely: 40 samples (two
+/// blocks) in realtime, about 30 blocks in lockstep.
+const POLL: std::time::Duration = std::time::Duration::from_millis(2);
+
+/// The loop's end of the telemetry thread.
+pub struct Telemetry {
+    pub samples: rtrb::Producer<TelemetrySample>,
+    /// Samples the ring had no room for.
+    pub lost: Arc<AtomicU64>,
+}
+
+/// What the thread reads from the loop.
+pub struct Inbox {
+    pub samples: rtrb::Consumer<TelemetrySample>,
+    pub status: rtrb::Consumer<ControllerStatus>,
+    pub lost: Arc<AtomicU64>,
+}
+
+/// Runs until the loop's rings are dropped and drained.
+pub fn run(inbox: Inbox, follower: rt::Follower) {
+    if let Err(e) = publish(inbox, follower) {
+        tracing::error!("telemetry thread: {e:#}");
+    }
+}
+
+fn publish(mut inbox: Inbox, mut follower: rt::Follower) -> Result<()> {
+    let node = ipc::node("cell-controller-telemetry", false)?;
+    let telemetry: Pub<TelemetryBlock> = ipc::publisher(&node, &channels::TELEMETRY)?;
+    let status: Pub<ControllerStatus> = ipc::publisher(&node, &channels::CONTROLLER_STATUS)?;
+    let mut blocks = Blocks::default();
+    let mut sched_logged = None;
+    loop {
+        let moved = blocks.send(&mut inbox, &telemetry);
+        if let Some(s) = cell_shared::status::newest(&mut inbox.status) {
+            if s.state == LoopState::Running.code() {
+                let sched = (s.clock, s.loop_cpu, s.loop_nice, s.fifo);
+                if sched_logged != Some(sched) {
+                    sched_logged = Some(sched);
+                    // Said here: the loop thread does not log.
+                    let applied = rt::Applied {
+                        cpu: s.loop_cpu,
+                        nice: s.loop_nice,
+                        fifo: s.fifo,
+                    };
+                    tracing::info!(
+                        clock = ClockMode::try_from(s.clock).map_or("unknown", ClockMode::name),
+                        "loop thread: {}",
+                        applied.text()
+                    );
+                }
+                if let Some(applied) = follower.follow(s.clock) {
+                    tracing::info!("telemetry thread: {}", applied.text());
+                }
+            }
+            let _ = status.send_copy(s);
+        }
+        let samples = &inbox.samples;
+        if samples.is_abandoned() && samples.is_empty() && inbox.status.is_empty() {
+            return Ok(());
+        }
+        if !moved || samples.slots() < TELEMETRY_BLOCK {
+            std::thread::sleep(POLL);
+        }
+    }
+}
+
+/// Packs samples into blocks.
+#[derive(Default)]
+struct Blocks {
+    reported_lost: u64,
+    remainder_waiting: bool,
+}
+
+impl Blocks {
+    /// Sends what is waiting as blocks; returns whether any went out. Full
+    /// blocks only, so that a subscriber's buffer of blocks holds as many
+    /// ticks as it can; a remainder goes out once it has waited one poll (a
+    /// live viewer sees it within two).
+    fn send(&mut self, inbox: &mut Inbox, publisher: &Pub<TelemetryBlock>) -> bool {
+        let tm = &mut inbox.samples;
+        let mut moved = false;
+        let flush = std::mem::replace(&mut self.remainder_waiting, false);
+        while tm.slots() >= TELEMETRY_BLOCK || (flush && tm.slots() > 0) {
+            let n = tm.slots().min(TELEMETRY_BLOCK);
+            let Ok(mut sample) = publisher.loan() else {
+                break;
+            };
+            let b: &mut TelemetryBlock = sample.payload_mut();
+            for i in 0..n {
+                match tm.pop() {
+                    Ok(s) => b.samples[i] = s,
+                    Err(_) => break,
+                }
+            }
+            b.count = n as u32;
+            b.tick = b.samples[0].tick;
+            b.time_ns = b.samples[0].time_ns;
+            let total_lost = inbox.lost.load(Ordering::Relaxed);
+            b.lost = (total_lost - self.reported_lost).min(u32::MAX as u64) as u32;
+            self.reported_lost = total_lost;
+            let _ = sample.send();
+            moved = true;
+            if n < TELEMETRY_BLOCK {
+                break;
+            }
+        }
+        self.remainder_waiting = tm.slots() > 0;
+        moved
+    }
+}

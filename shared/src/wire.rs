@@ -1,0 +1,156 @@
+//! The cell's wire concepts as enums: one `#[repr(u32)]` type each. Payload
+//! fields carry the `u32` code (`code()`); a code read off the wire becomes
+//! the enum with `TryFrom<u32>`, and an unknown code is an error there, never
+//! a silent default.
+
+/// Defines a `#[repr(u32)]` enum with its code, its name (also its config
+/// and command-line spelling), `TryFrom<u32>`, `FromStr` and `Display`.
+macro_rules! wire_enum {
+    (
+        $(#[$meta:meta])*
+        $name:ident, $what:literal {
+            $( $(#[$vmeta:meta])* $variant:ident = $code:literal => $text:literal, )*
+        }
+    ) => {
+        $(#[$meta])*
+        #[repr(u32)]
+        #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+        pub enum $name {
+            $( $(#[$vmeta])* #[serde(rename = $text)] $variant = $code, )*
+        }
+
+        impl $name {
+            /// Every value, in code order.
+            pub const ALL: &'static [$name] = &[$($name::$variant),*];
+
+            /// The code carried in payloads.
+            pub const fn code(self) -> u32 {
+                self as u32
+            }
+
+            pub const fn name(self) -> &'static str {
+                match self {
+                    $($name::$variant => $text,)*
+                }
+            }
+
+            /// The valid names, for messages: "a, b".
+            pub fn names() -> String {
+                Self::ALL.iter().map(|v| v.name()).collect::<Vec<_>>().join(", ")
+            }
+        }
+
+        impl TryFrom<u32> for $name {
+            /// The unknown code.
+            type Error = u32;
+            fn try_from(code: u32) -> Result<Self, u32> {
+                match code {
+                    $($code => Ok($name::$variant),)*
+                    other => Err(other),
+                }
+            }
+        }
+
+        impl std::str::FromStr for $name {
+            type Err = String;
+            fn from_str(s: &str) -> Result<Self, String> {
+                Self::ALL
+                    .iter()
+                    .copied()
+                    .find(|v| v.name() == s)
+                    .ok_or_else(|| format!("unknown {} '{s}' (valid: {})", $what, Self::names()))
+            }
+        }
+
+        impl std::fmt::Display for $name {
+            fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+                f.write_str(self.name())
+            }
+        }
+    };
+}
+
+wire_enum! {
+    /// How the cell's clock runs.
+    ClockMode, "clock" {
+        /// Paced to the wall clock at the configured rate.
+        Realtime = 0 => "realtime",
+        /// Tick k + 1 only after the controller answered tick k: deterministic.
+        Lockstep = 1 => "lockstep",
+    }
+}
+
+wire_enum! {
+    /// The control law.
+    Law, "controller" {
+        /// Independent joint control.
+        Ijc = 0 => "ijc",
+        /// IJC plus the Frenet-Serret sliding-mode contour correction.
+        Cc = 1 => "cc",
+    }
+}
+
+wire_enum! {
+    /// The controller loop's state (`ControllerStatus::state`).
+    LoopState, "controller state" {
+        WaitingForHal = 0 => "waiting-for-hal",
+        Running = 1 => "running",
+        /// No sample for `controller.hal_timeout_ms`: the loop commands nothing.
+        HalLost = 2 => "hal-lost",
+    }
+}
+
+wire_enum! {
+    /// What a `HalRequest` asks for.
+    HalRequestKind, "HAL request" {
+        Enable = 1 => "enable",
+        Disable = 2 => "disable",
+        /// Run the clock in mode `HalRequest::clock` from the next tick on.
+        SetClock = 3 => "set-clock",
+    }
+}
+
+wire_enum! {
+    /// What a `ControllerRequest` asks for.
+    ControllerRequestKind, "controller request" {
+        /// Switch the control law to `ControllerRequest::law` at the next cycle boundary.
+        Switch = 1 => "switch",
+        /// Drop the buffered reference and hold the current position.
+        Abort = 2 => "abort",
+        /// Re-synchronise the hold reference to the measured position.
+        Resync = 3 => "resync",
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn codes_names_and_parsing_agree() {
+        for c in ClockMode::ALL {
+            assert_eq!(ClockMode::try_from(c.code()), Ok(*c));
+            assert_eq!(c.name().parse::<ClockMode>(), Ok(*c));
+        }
+        assert_eq!(Law::try_from(7), Err(7));
+        assert_eq!(Law::names(), "ijc, cc");
+        assert_eq!(
+            "pid".parse::<Law>(),
+            Err("unknown controller 'pid' (valid: ijc, cc)".to_string())
+        );
+        assert_eq!(HalRequestKind::SetClock.code(), 3);
+        assert_eq!(ControllerRequestKind::Resync.code(), 3);
+        assert_eq!(LoopState::HalLost.code(), 2);
+    }
+
+    #[test]
+    fn config_spellings_are_the_names() {
+        #[derive(serde::Deserialize)]
+        struct C {
+            law: Law,
+            clock: ClockMode,
+        }
+        let c: C = toml::from_str("law = \"cc\"\nclock = \"lockstep\"").unwrap();
+        assert_eq!((c.law, c.clock), (Law::Cc, ClockMode::Lockstep));
+    }
+}
