@@ -38,12 +38,47 @@ pub struct Qos {
     pub max_subscribers: usize,
 }
 
-/// A typed channel: the service plus what it carries and who uses it.
+/// Who publishes on a channel: a process, and the thread in it when that is
+/// not its main (loop) thread.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Publisher {
+    pub process: &'static str,
+    pub thread: Option<&'static str>,
+}
+
+impl Publisher {
+    const fn main(process: &'static str) -> Publisher {
+        Publisher {
+            process,
+            thread: None,
+        }
+    }
+
+    const fn thread(process: &'static str, thread: &'static str) -> Publisher {
+        Publisher {
+            process,
+            thread: Some(thread),
+        }
+    }
+}
+
+impl std::fmt::Display for Publisher {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self.thread {
+            Some(t) => write!(f, "{} ({t} thread)", self.process),
+            None => f.write_str(self.process),
+        }
+    }
+}
+
+/// A typed channel: the service plus what it carries and who uses it. The
+/// processes named here are the ones that open it (`tests/tests/contract.rs`
+/// checks them against a running cell).
 pub struct Spec<T> {
     pub name: &'static str,
     pub rate: &'static str,
-    pub publisher: &'static str,
-    pub subscribers: &'static str,
+    pub publisher: Publisher,
+    pub subscribers: &'static [&'static str],
     pub qos: Qos,
     _payload: PhantomData<fn() -> T>,
 }
@@ -52,8 +87,8 @@ impl<T: Payload> Spec<T> {
     const fn new(
         name: &'static str,
         rate: &'static str,
-        publisher: &'static str,
-        subscribers: &'static str,
+        publisher: Publisher,
+        subscribers: &'static [&'static str],
         qos: Qos,
     ) -> Self {
         Self {
@@ -90,11 +125,50 @@ pub struct ChannelInfo {
     pub size: usize,
     pub align: usize,
     pub rate: &'static str,
-    pub publisher: &'static str,
-    pub subscribers: &'static str,
+    pub publisher: Publisher,
+    pub subscribers: &'static [&'static str],
     pub qos: Qos,
     pub fields: fn() -> Vec<Field>,
 }
+
+impl ChannelInfo {
+    /// The subscribers as text: "cell-supervisor, cell-logger".
+    pub fn subscribers_text(&self) -> String {
+        self.subscribers.join(", ")
+    }
+}
+
+/// The operator's request-response service: bincode `rpc::Request` and
+/// `rpc::Response` as bytes.
+pub struct RpcSpec {
+    pub name: &'static str,
+    pub server: &'static str,
+    pub clients: &'static [&'static str],
+    /// Clients served at once. iceoryx2 0.10 reserves the server's response
+    /// memory for all of them (about 1.5 MB each) and cannot drop a live idle
+    /// client: `cellctl` holds its slot only while it runs, and abort and
+    /// disable do not need one (`stopline`).
+    pub max_clients: usize,
+    pub max_active_requests_per_client: usize,
+    pub max_response_buffer: usize,
+    /// The largest encoded request and answer [bytes]. The answers' segment is
+    /// fixed-size: with a growing one iceoryx2 0.10 walks every possible
+    /// segment each time a client leaves, which cost the supervisor about a
+    /// third of a core with `cellctl` polling (measured with perf).
+    pub max_request_bytes: usize,
+    pub max_response_bytes: usize,
+}
+
+pub const RPC: RpcSpec = RpcSpec {
+    name: "cell/supervisor/rpc",
+    server: "cell-supervisor",
+    clients: &["cellctl"],
+    max_clients: 32,
+    max_active_requests_per_client: 2,
+    max_response_buffer: 2,
+    max_request_bytes: 16 * 1024,
+    max_response_bytes: 64 * 1024,
+};
 
 const RT: Qos = Qos {
     buffer: 4,
@@ -121,22 +195,22 @@ const REQUEST: Qos = Qos {
 pub const FEEDBACK: Spec<HalFeedback> = Spec::new(
     "cell/hal/feedback",
     "20 kHz (one per tick)",
-    "cell-hal",
-    "cell-controller",
+    Publisher::main("cell-hal"),
+    &["cell-controller"],
     RT,
 );
 pub const COMMAND: Spec<CurrentCommand> = Spec::new(
     "cell/controller/command",
     "20 kHz (one per feedback)",
-    "cell-controller",
-    "cell-hal",
+    Publisher::main("cell-controller"),
+    &["cell-hal"],
     RT,
 );
 pub const REFERENCE: Spec<ReferenceBlock> = Spec::new(
     "cell/supervisor/reference",
     "bursts, at most REF_IN_FLIGHT samples ahead",
-    "cell-supervisor",
-    "cell-controller",
+    Publisher::main("cell-supervisor"),
+    &["cell-controller", "cell-logger"],
     Qos {
         buffer: REF_RING / REF_BLOCK,
         history: 0,
@@ -148,8 +222,8 @@ pub const REFERENCE: Spec<ReferenceBlock> = Spec::new(
 pub const TELEMETRY: Spec<TelemetryBlock> = Spec::new(
     "cell/controller/telemetry",
     "1 kHz blocks of 20 ticks",
-    "cell-controller (telemetry thread)",
-    "cell-supervisor, cell-logger",
+    Publisher::thread("cell-controller", "telemetry"),
+    &["cell-supervisor", "cell-logger", "cellctl"],
     // 2048 blocks ride out about 2 s of a subscriber that does not drain;
     // iceoryx2 sizes the publisher's pool for every subscriber's buffer full
     // (8 x 2048 x 8.8 kB), so more would cost memory for no use.
@@ -164,41 +238,38 @@ pub const TELEMETRY: Spec<TelemetryBlock> = Spec::new(
 pub const CONTROLLER_STATUS: Spec<ControllerStatus> = Spec::new(
     "cell/controller/status",
     "200 Hz wall clock",
-    "cell-controller (telemetry thread)",
-    "cell-supervisor, cell-logger",
+    Publisher::thread("cell-controller", "telemetry"),
+    &["cell-supervisor", "cell-logger", "cellctl"],
     STATUS,
 );
 pub const HAL_STATUS: Spec<HalStatus> = Spec::new(
     "cell/hal/status",
     "200 Hz wall clock",
-    "cell-hal (status thread)",
-    "cell-supervisor, cell-logger",
+    Publisher::thread("cell-hal", "status"),
+    &["cell-supervisor", "cell-logger", "cellctl"],
     STATUS,
 );
 pub const HAL_REQUEST: Spec<HalRequest> = Spec::new(
     "cell/supervisor/hal_request",
     "on operator command",
-    "cell-supervisor",
-    "cell-hal",
+    Publisher::main("cell-supervisor"),
+    &["cell-hal", "cell-logger"],
     REQUEST,
 );
 pub const CONTROLLER_REQUEST: Spec<ControllerRequest> = Spec::new(
     "cell/supervisor/controller_request",
     "on operator command",
-    "cell-supervisor",
-    "cell-controller",
+    Publisher::main("cell-supervisor"),
+    &["cell-controller", "cell-logger"],
     REQUEST,
 );
 pub const SUPERVISOR_STATE: Spec<SupervisorState> = Spec::new(
     "cell/supervisor/state",
     "20 Hz wall clock",
-    "cell-supervisor",
-    "cell-logger, cellctl",
+    Publisher::main("cell-supervisor"),
+    &["cell-logger", "cellctl"],
     STATUS,
 );
-
-/// The operator's request-response service (bincode `rpc::Request`/`rpc::Response`).
-pub const RPC: &str = "cell/supervisor/rpc";
 
 /// Every publish-subscribe channel of the cell.
 pub fn all() -> Vec<ChannelInfo> {
@@ -784,6 +855,6 @@ mod tests {
         names.sort();
         names.dedup();
         assert_eq!(names.len(), all().len());
-        assert!(!names.contains(&RPC));
+        assert!(!names.contains(&RPC.name));
     }
 }

@@ -218,7 +218,7 @@ pub enum ConfigError {
     #[error("config file {path}: key `{key}` = {value}: {problem}")]
     Invalid {
         path: PathBuf,
-        key: &'static str,
+        key: String,
         value: String,
         problem: &'static str,
     },
@@ -262,16 +262,16 @@ impl CellConfig {
     }
 
     fn validate(&self, path: &Path) -> Result<(), ConfigError> {
-        let mut c = Checker { path };
+        let c = Checker { path };
+        for rule in RULES {
+            c.check(rule, self)?;
+        }
+        self.check_relations(&c)
+    }
+
+    /// What no single key's range can say.
+    fn check_relations(&self, c: &Checker) -> Result<(), ConfigError> {
         let g = &self.geometry;
-        c.range("cell.tick_hz", self.cell.tick_hz, 100.0, 100_000.0)?;
-        c.positive("geometry.base_radius_m", g.base_radius_m)?;
-        c.positive("geometry.platform_radius_m", g.platform_radius_m)?;
-        c.positive("geometry.upper_arm_m", g.upper_arm_m)?;
-        c.positive("geometry.forearm_m", g.forearm_m)?;
-        c.finite3("geometry.home_m", g.home_m)?;
-        c.finite("geometry.theta_min_rad", g.theta_min_rad)?;
-        c.finite("geometry.theta_max_rad", g.theta_max_rad)?;
         if g.theta_min_rad >= g.theta_max_rad {
             return c.fail(
                 "geometry.theta_max_rad",
@@ -289,32 +289,7 @@ impl CellConfig {
                 "too short for this base and arm",
             );
         }
-        let m = &self.masses;
-        c.positive("masses.upper_arm_kg", m.upper_arm_kg)?;
-        c.non_negative("masses.elbow_kg", m.elbow_kg)?;
-        c.positive("masses.forearm_pair_kg", m.forearm_pair_kg)?;
-        c.range(
-            "masses.forearm_elbow_fraction",
-            m.forearm_elbow_fraction,
-            0.0,
-            1.0,
-        )?;
-        c.positive("masses.plate_kg", m.plate_kg)?;
-        c.non_negative("masses.payload_kg", m.payload_kg)?;
-        c.range("masses.gravity_m_s2", m.gravity_m_s2, 0.0, 100.0)?;
-        let mo = &self.motor;
-        c.positive("motor.torque_constant_nm_a", mo.torque_constant_nm_a)?;
-        c.positive("motor.rotor_inertia_kg_m2", mo.rotor_inertia_kg_m2)?;
-        c.range("motor.gear_ratio", mo.gear_ratio, 1.0, 10_000.0)?;
-        c.non_negative("motor.coulomb_friction_nm", mo.coulomb_friction_nm)?;
-        c.non_negative(
-            "motor.viscous_friction_nm_s_rad",
-            mo.viscous_friction_nm_s_rad,
-        )?;
         let d = &self.drive;
-        c.positive("drive.current_time_constant_s", d.current_time_constant_s)?;
-        c.positive("drive.peak_current_a", d.peak_current_a)?;
-        c.positive("drive.continuous_current_a", d.continuous_current_a)?;
         if d.continuous_current_a > d.peak_current_a {
             return c.fail(
                 "drive.continuous_current_a",
@@ -322,40 +297,14 @@ impl CellConfig {
                 "exceeds peak_current_a",
             );
         }
-        c.positive("drive.i2t_time_constant_s", d.i2t_time_constant_s)?;
-        c.range(
-            "drive.transport_delay_ticks",
-            d.transport_delay_ticks as f64,
-            1.0,
-            16.0,
-        )?;
-        c.range(
-            "drive.watchdog_timeout_ns",
-            d.watchdog_timeout_ns as f64,
-            2.0 * 1e9 / self.cell.tick_hz,
-            1e9,
-        )?;
-        c.range(
-            "drive.lockstep_timeout_ms",
-            d.lockstep_timeout_ms as f64,
-            1.0,
-            600_000.0,
-        )?;
-        c.range(
-            "encoder.counts_per_rev",
-            self.encoder.counts_per_rev as f64,
-            4.0,
-            1e9,
-        )?;
-        c.range("plant.substeps", self.plant.substeps as f64, 1.0, 1000.0)?;
+        if (d.watchdog_timeout_ns as f64) < 2.0 * 1e9 / self.cell.tick_hz {
+            return c.fail(
+                "drive.watchdog_timeout_ns",
+                d.watchdog_timeout_ns,
+                "is shorter than two ticks",
+            );
+        }
         let k = &self.controller;
-        c.positive("controller.kp", k.kp)?;
-        c.positive("controller.kv", k.kv)?;
-        c.positive("controller.dob_cutoff_rad_s", k.dob_cutoff_rad_s)?;
-        c.positive(
-            "controller.velocity_observer_rad_s",
-            k.velocity_observer_rad_s,
-        )?;
         if k.velocity_observer_rad_s <= k.dob_cutoff_rad_s / 2.0 {
             return c.fail(
                 "controller.velocity_observer_rad_s",
@@ -371,99 +320,7 @@ impl CellConfig {
                 "above the Nyquist rate of cell.tick_hz",
             );
         }
-        c.positive("controller.nominal_inertia_kg_m2", k.nominal_inertia_kg_m2)?;
-        c.positive(
-            "controller.nominal_torque_constant_nm_a",
-            k.nominal_torque_constant_nm_a,
-        )?;
-        for (i, v) in k.cc_c.iter().enumerate() {
-            c.positive(
-                [
-                    "controller.cc_c[0]",
-                    "controller.cc_c[1]",
-                    "controller.cc_c[2]",
-                ][i],
-                *v,
-            )?;
-        }
-        for (i, v) in k.cc_k.iter().enumerate() {
-            c.non_negative(
-                [
-                    "controller.cc_k[0]",
-                    "controller.cc_k[1]",
-                    "controller.cc_k[2]",
-                ][i],
-                *v,
-            )?;
-        }
-        c.non_negative("controller.cc_boundary_layer_m_s", k.cc_boundary_layer_m_s)?;
-        c.positive("controller.cc_min_curvature", k.cc_min_curvature)?;
-        c.range("controller.overrun_ns", k.overrun_ns as f64, 1.0, 1e9)?;
-        c.range(
-            "controller.lockstep_reference_wait_ms",
-            k.lockstep_reference_wait_ms as f64,
-            1.0,
-            600_000.0,
-        )?;
-        c.range(
-            "controller.hal_timeout_ms",
-            k.hal_timeout_ms as f64,
-            1.0,
-            600_000.0,
-        )?;
-        c.positive(
-            "controller.max_reference_step_rad",
-            k.max_reference_step_rad,
-        )?;
-        c.positive(
-            "controller.max_reference_speed_rad_s",
-            k.max_reference_speed_rad_s,
-        )?;
-        c.positive(
-            "controller.max_reference_accel_rad_s2",
-            k.max_reference_accel_rad_s2,
-        )?;
-        c.range(
-            "realtime.fifo_priority",
-            self.realtime.fifo_priority as f64,
-            0.0,
-            99.0,
-        )?;
-        c.range(
-            "realtime.loop_cpu",
-            self.realtime.loop_cpu as f64,
-            -1.0,
-            1023.0,
-        )?;
-        c.range(
-            "realtime.loop_nice",
-            self.realtime.loop_nice as f64,
-            -20.0,
-            19.0,
-        )?;
-        c.range(
-            "realtime.helper_nice",
-            self.realtime.helper_nice as f64,
-            -20.0,
-            19.0,
-        )?;
-        c.range("realtime.spin_ns", self.realtime.spin_ns as f64, 0.0, 1e7)?;
-        c.range(
-            "realtime.slip_after_ticks",
-            self.realtime.slip_after_ticks as f64,
-            1.0,
-            1e6,
-        )?;
         let s = &self.supervisor;
-        c.positive("supervisor.feed_m_s", s.feed_m_s)?;
-        c.finite3("supervisor.spiral_center_m", s.spiral_center_m)?;
-        c.positive("supervisor.spiral_radius_m", s.spiral_radius_m)?;
-        c.non_negative("supervisor.spiral_height_m", s.spiral_height_m)?;
-        c.positive("supervisor.spiral_turns", s.spiral_turns)?;
-        c.positive("supervisor.approach_speed_m_s", s.approach_speed_m_s)?;
-        c.positive("supervisor.ramp_s", s.ramp_s)?;
-        c.non_negative("supervisor.offset_start_m", s.offset_start_m)?;
-        c.positive("supervisor.max_feed_m_s", s.max_feed_m_s)?;
         if s.feed_m_s > s.max_feed_m_s {
             return c.fail(
                 "supervisor.feed_m_s",
@@ -471,16 +328,132 @@ impl CellConfig {
                 "exceeds supervisor.max_feed_m_s",
             );
         }
-        c.range(
-            "supervisor.min_inverse_condition",
-            s.min_inverse_condition,
-            1e-6,
-            1.0,
-        )?;
-        c.range("supervisor.current_margin", s.current_margin, 0.01, 1.0)?;
         Ok(())
     }
 }
+
+/// What a key's value must be.
+#[derive(Clone, Copy)]
+enum Must {
+    Finite,
+    Positive,
+    NonNegative,
+    Within(f64, f64),
+}
+
+/// One key's check: its name in the file, how to read it, what it must be.
+struct Rule {
+    key: &'static str,
+    value: fn(&CellConfig) -> Vec<f64>,
+    must: Must,
+}
+
+/// `rule!(section.key => Must)`: the key is written once, as its path.
+macro_rules! rule {
+    ($section:ident . $key:ident => $must:expr) => {
+        Rule {
+            key: concat!(stringify!($section), ".", stringify!($key)),
+            value: |c| Values::of(&c.$section.$key),
+            must: $must,
+        }
+    };
+}
+
+/// A key's value as numbers: one, or one per element of an array.
+trait Values {
+    fn of(&self) -> Vec<f64>;
+}
+
+impl Values for f64 {
+    fn of(&self) -> Vec<f64> {
+        vec![*self]
+    }
+}
+
+impl Values for [f64; 3] {
+    fn of(&self) -> Vec<f64> {
+        self.to_vec()
+    }
+}
+
+macro_rules! integer_values {
+    ($($t:ty),*) => {$(
+        impl Values for $t {
+            fn of(&self) -> Vec<f64> {
+                vec![*self as f64]
+            }
+        }
+    )*};
+}
+integer_values!(u32, u64, i32);
+
+use Must::*;
+
+/// Every numeric key with its range, in the file's order.
+const RULES: &[Rule] = &[
+    rule!(cell.tick_hz => Within(100.0, 100_000.0)),
+    rule!(geometry.base_radius_m => Positive),
+    rule!(geometry.platform_radius_m => Positive),
+    rule!(geometry.upper_arm_m => Positive),
+    rule!(geometry.forearm_m => Positive),
+    rule!(geometry.home_m => Finite),
+    rule!(geometry.theta_min_rad => Finite),
+    rule!(geometry.theta_max_rad => Finite),
+    rule!(masses.upper_arm_kg => Positive),
+    rule!(masses.elbow_kg => NonNegative),
+    rule!(masses.forearm_pair_kg => Positive),
+    rule!(masses.forearm_elbow_fraction => Within(0.0, 1.0)),
+    rule!(masses.plate_kg => Positive),
+    rule!(masses.payload_kg => NonNegative),
+    rule!(masses.gravity_m_s2 => Within(0.0, 100.0)),
+    rule!(motor.torque_constant_nm_a => Positive),
+    rule!(motor.rotor_inertia_kg_m2 => Positive),
+    rule!(motor.gear_ratio => Within(1.0, 10_000.0)),
+    rule!(motor.coulomb_friction_nm => NonNegative),
+    rule!(motor.viscous_friction_nm_s_rad => NonNegative),
+    rule!(drive.current_time_constant_s => Positive),
+    rule!(drive.peak_current_a => Positive),
+    rule!(drive.continuous_current_a => Positive),
+    rule!(drive.i2t_time_constant_s => Positive),
+    rule!(drive.transport_delay_ticks => Within(1.0, 16.0)),
+    rule!(drive.watchdog_timeout_ns => Within(1.0, 1e9)),
+    rule!(drive.lockstep_timeout_ms => Within(1.0, 600_000.0)),
+    rule!(encoder.counts_per_rev => Within(4.0, 1e9)),
+    rule!(plant.substeps => Within(1.0, 1000.0)),
+    rule!(controller.kp => Positive),
+    rule!(controller.kv => Positive),
+    rule!(controller.dob_cutoff_rad_s => Positive),
+    rule!(controller.velocity_observer_rad_s => Positive),
+    rule!(controller.nominal_inertia_kg_m2 => Positive),
+    rule!(controller.nominal_torque_constant_nm_a => Positive),
+    rule!(controller.cc_c => Positive),
+    rule!(controller.cc_k => NonNegative),
+    rule!(controller.cc_boundary_layer_m_s => NonNegative),
+    rule!(controller.cc_min_curvature => Positive),
+    rule!(controller.overrun_ns => Within(1.0, 1e9)),
+    rule!(controller.lockstep_reference_wait_ms => Within(1.0, 600_000.0)),
+    rule!(controller.hal_timeout_ms => Within(1.0, 600_000.0)),
+    rule!(controller.max_reference_step_rad => Positive),
+    rule!(controller.max_reference_speed_rad_s => Positive),
+    rule!(controller.max_reference_accel_rad_s2 => Positive),
+    rule!(realtime.fifo_priority => Within(0.0, 99.0)),
+    rule!(realtime.loop_cpu => Within(-1.0, 1023.0)),
+    rule!(realtime.loop_nice => Within(-20.0, 19.0)),
+    rule!(realtime.helper_nice => Within(-20.0, 19.0)),
+    rule!(realtime.spin_ns => Within(0.0, 1e7)),
+    rule!(realtime.slip_after_ticks => Within(1.0, 1e6)),
+    rule!(supervisor.feed_m_s => Positive),
+    rule!(supervisor.spiral_center_m => Finite),
+    rule!(supervisor.spiral_radius_m => Positive),
+    rule!(supervisor.spiral_height_m => NonNegative),
+    rule!(supervisor.spiral_turns => Positive),
+    rule!(supervisor.approach_speed_m_s => Positive),
+    rule!(supervisor.ramp_s => Positive),
+    rule!(supervisor.offset_start_m => NonNegative),
+    rule!(supervisor.max_feed_m_s => Positive),
+    rule!(supervisor.min_inverse_condition => Within(1e-6, 1.0)),
+    rule!(supervisor.current_margin => Within(0.01, 1.0)),
+];
 
 struct Checker<'a> {
     path: &'a Path,
@@ -489,51 +462,40 @@ struct Checker<'a> {
 impl Checker<'_> {
     fn fail(
         &self,
-        key: &'static str,
+        key: &str,
         value: impl std::fmt::Display,
         problem: &'static str,
     ) -> Result<(), ConfigError> {
         Err(ConfigError::Invalid {
             path: self.path.to_owned(),
-            key,
+            key: key.to_string(),
             value: value.to_string(),
             problem,
         })
     }
-    fn finite(&mut self, key: &'static str, v: f64) -> Result<(), ConfigError> {
-        if v.is_finite() {
-            Ok(())
-        } else {
-            self.fail(key, v, "must be a finite number")
+
+    /// Applies one rule; an array's elements are named `key[i]`.
+    fn check(&self, rule: &Rule, cfg: &CellConfig) -> Result<(), ConfigError> {
+        let values = (rule.value)(cfg);
+        for (i, v) in values.iter().enumerate() {
+            let problem = match rule.must {
+                _ if !v.is_finite() => Some("must be a finite number"),
+                Finite => None,
+                Positive if *v <= 0.0 => Some("must be positive"),
+                NonNegative if *v < 0.0 => Some("must be zero or positive"),
+                Within(lo, hi) if *v < lo || *v > hi => Some("is outside its allowed range"),
+                _ => None,
+            };
+            if let Some(problem) = problem {
+                let key = if values.len() > 1 {
+                    format!("{}[{i}]", rule.key)
+                } else {
+                    rule.key.to_string()
+                };
+                return self.fail(&key, v, problem);
+            }
         }
-    }
-    fn finite3(&mut self, key: &'static str, v: [f64; 3]) -> Result<(), ConfigError> {
-        if v.iter().all(|x| x.is_finite()) {
-            Ok(())
-        } else {
-            self.fail(key, format!("{v:?}"), "must be finite numbers")
-        }
-    }
-    fn positive(&mut self, key: &'static str, v: f64) -> Result<(), ConfigError> {
-        if v.is_finite() && v > 0.0 {
-            Ok(())
-        } else {
-            self.fail(key, v, "must be positive")
-        }
-    }
-    fn non_negative(&mut self, key: &'static str, v: f64) -> Result<(), ConfigError> {
-        if v.is_finite() && v >= 0.0 {
-            Ok(())
-        } else {
-            self.fail(key, v, "must be zero or positive")
-        }
-    }
-    fn range(&mut self, key: &'static str, v: f64, lo: f64, hi: f64) -> Result<(), ConfigError> {
-        if v.is_finite() && v >= lo && v <= hi {
-            Ok(())
-        } else {
-            self.fail(key, v, "is outside its allowed range")
-        }
+        Ok(())
     }
 }
 
@@ -544,6 +506,25 @@ mod tests {
     fn shipped() -> String {
         std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../config/cell.toml"))
             .unwrap()
+    }
+
+    /// A number in the file without a rule would go unchecked.
+    #[test]
+    fn every_number_in_the_file_has_a_rule() {
+        let doc: toml::Table = shipped().parse().unwrap();
+        for (section, table) in &doc {
+            for (key, value) in table.as_table().unwrap() {
+                let numeric = match value {
+                    toml::Value::Integer(_) | toml::Value::Float(_) => true,
+                    toml::Value::Array(a) => a.iter().all(|x| x.is_float() || x.is_integer()),
+                    _ => false,
+                };
+                let name = format!("{section}.{key}");
+                if numeric {
+                    assert!(RULES.iter().any(|r| r.key == name), "no rule for {name}");
+                }
+            }
+        }
     }
 
     #[test]
@@ -584,6 +565,16 @@ mod tests {
             ("plate_kg = 0.008", "plate_kg = -0.008", "masses.plate_kg"),
             ("tick_hz = 20000.0", "tick_hz = 0.0", "cell.tick_hz"),
             ("substeps = 1", "substeps = 0", "plant.substeps"),
+            (
+                "cc_c = [350.0, 350.0, 350.0]",
+                "cc_c = [350.0, -1.0, 350.0]",
+                "controller.cc_c[1]",
+            ),
+            (
+                "watchdog_timeout_ns = 5000000",
+                "watchdog_timeout_ns = 60000",
+                "drive.watchdog_timeout_ns",
+            ),
         ] {
             assert!(shipped().contains(from), "{from}");
             let e =

@@ -446,6 +446,50 @@ pub fn port_counts<T: Payload + Debug + ZeroCopySend>(
     Some((d.number_of_publishers(), d.number_of_subscribers()))
 }
 
+/// The names of the nodes that hold the publishers and the subscribers of a
+/// contract channel (`None` when the service does not exist); opening the
+/// service creates no port.
+pub fn port_owners<T: Payload + Debug + ZeroCopySend>(
+    node: &CellNode,
+    domain: &str,
+    spec: &Spec<T>,
+) -> Option<(Vec<String>, Vec<String>)> {
+    use iceoryx2::node::NodeView;
+    let name = ServiceName::new(spec.name).ok()?;
+    let f = node
+        .service_builder(&name)
+        .publish_subscribe::<T>()
+        .open()
+        .ok()?;
+    let cfg = config(domain).ok()?;
+    let mut names = Vec::new();
+    let _ = Node::<ipc::Service>::list(&cfg, |state| {
+        if let NodeState::Alive(view) = state {
+            if let Some(d) = view.details() {
+                names.push((*view.id(), d.name().to_string()));
+            }
+        }
+        CallbackProgression::Continue
+    });
+    let name_of = |id: &iceoryx2::identifiers::UniqueNodeId| {
+        names
+            .iter()
+            .find(|(n, _)| n == id)
+            .map_or_else(|| "?".to_string(), |(_, s)| s.clone())
+    };
+    let d = f.dynamic_config();
+    let (mut pubs, mut subs) = (Vec::new(), Vec::new());
+    d.list_publishers(|p| {
+        pubs.push(name_of(&p.node_id));
+        CallbackProgression::Continue
+    });
+    d.list_subscribers(|s| {
+        subs.push(name_of(&s.node_id));
+        CallbackProgression::Continue
+    });
+    Some((pubs, subs))
+}
+
 pub type RpcServer = iceoryx2::port::server::Server<ipc::Service, [u8], (), [u8], ()>;
 pub type RpcActive = iceoryx2::active_request::ActiveRequest<ipc::Service, [u8], (), [u8], ()>;
 
@@ -458,20 +502,21 @@ type RpcFactory = iceoryx2::service::port_factory::request_response::PortFactory
 >;
 
 fn rpc_factory(node: &CellNode, create: bool) -> Result<RpcFactory, IpcError> {
-    let name = ServiceName::new(crate::channels::RPC).map_err(|e| IpcError::Service {
-        channel: crate::channels::RPC.into(),
+    let rpc = &crate::channels::RPC;
+    let name = ServiceName::new(rpc.name).map_err(|e| IpcError::Service {
+        channel: rpc.name.into(),
         detail: format!("{e:?}"),
     })?;
     let b = node
         .service_builder(&name)
         .request_response::<[u8], [u8]>()
-        .max_clients(RPC_MAX_CLIENTS)
+        .max_clients(rpc.max_clients)
         .max_servers(1)
-        .max_active_requests_per_client(2)
-        .max_response_buffer_size(2)
-        .max_nodes(RPC_MAX_CLIENTS + 8);
+        .max_active_requests_per_client(rpc.max_active_requests_per_client)
+        .max_response_buffer_size(rpc.max_response_buffer)
+        .max_nodes(rpc.max_clients + 8);
     let fail = |d: String| IpcError::Service {
-        channel: crate::channels::RPC.into(),
+        channel: rpc.name.into(),
         detail: d,
     };
     if create {
@@ -481,18 +526,12 @@ fn rpc_factory(node: &CellNode, create: bool) -> Result<RpcFactory, IpcError> {
     }
 }
 
-/// Operator clients the RPC serves at once. iceoryx2 0.10 reserves the
-/// server's response memory for all of them (about 1.5 MB each with
-/// `RPC_MAX_RESPONSE`) and cannot drop a live idle client: `cellctl` holds
-/// its slot only while it runs, and abort and disable do not need one
-/// (`stopline`).
-pub const RPC_MAX_CLIENTS: usize = 32;
-
-/// The largest encoded RPC answer [bytes]. A fixed-size response segment: with
-/// a growing one (`AllocationStrategy::PowerOfTwo`) iceoryx2 0.10 walks every
-/// possible segment each time a client leaves, which cost the supervisor
-/// about a third of a core with `cellctl` polling (measured with perf).
-pub const RPC_MAX_RESPONSE: usize = 64 * 1024;
+/// The largest encoded RPC answer [bytes] (`channels::RPC`).
+pub const RPC_MAX_RESPONSE: usize = crate::channels::RPC.max_response_bytes;
+/// The largest encoded RPC request [bytes] (`channels::RPC`).
+pub const RPC_MAX_REQUEST: usize = crate::channels::RPC.max_request_bytes;
+/// Operator clients served at once (`channels::RPC`).
+pub const RPC_MAX_CLIENTS: usize = crate::channels::RPC.max_clients;
 
 /// The supervisor's end of the operator RPC.
 pub fn rpc_server(node: &CellNode) -> Result<RpcServer, IpcError> {
@@ -503,7 +542,7 @@ pub fn rpc_server(node: &CellNode) -> Result<RpcServer, IpcError> {
         .create()
         .map_err(|e| IpcError::Port {
             port: "server",
-            channel: crate::channels::RPC.into(),
+            channel: crate::channels::RPC.name.into(),
             detail: format!("{e:?}"),
         })
 }
@@ -512,7 +551,7 @@ pub fn rpc_server(node: &CellNode) -> Result<RpcServer, IpcError> {
 pub fn respond(req: &RpcActive, bytes: &[u8]) -> Result<(), IpcError> {
     let err = |d: String| IpcError::Port {
         port: "server",
-        channel: crate::channels::RPC.into(),
+        channel: crate::channels::RPC.name.into(),
         detail: d,
     };
     if bytes.len() > RPC_MAX_RESPONSE {
@@ -606,13 +645,10 @@ impl RpcClient {
     }
 }
 
-/// The largest encoded RPC request [bytes].
-pub const RPC_MAX_REQUEST: usize = 16 * 1024;
-
 fn client_error(detail: String) -> IpcError {
     IpcError::Port {
         port: "client",
-        channel: crate::channels::RPC.into(),
+        channel: crate::channels::RPC.name.into(),
         detail,
     }
 }

@@ -205,7 +205,8 @@ pub fn services(
 }
 
 pub fn schema(as_json: bool) -> Out {
-    let services: Vec<_> = channels::all()
+    let rpc = &channels::RPC;
+    let mut services: Vec<_> = channels::all()
         .iter()
         .map(|c| {
             json!({
@@ -215,13 +216,23 @@ pub fn schema(as_json: bool) -> Out {
                 "size": c.size,
                 "alignment": c.align,
                 "rate": c.rate,
-                "publisher": c.publisher,
-                "subscribers": c.subscribers,
+                "publisher": c.publisher.to_string(),
+                "subscribers": c.subscribers_text(),
                 "qos": {"buffer": c.qos.buffer, "history": c.qos.history, "safe_overflow": c.qos.safe_overflow},
                 "fields": (c.fields)(),
             })
         })
         .collect();
+    services.push(json!({
+        "name": rpc.name,
+        "pattern": "request_response",
+        "type_name": "[u8] (bincode rpc::Request / rpc::Response)",
+        "server": rpc.server,
+        "clients": rpc.clients.join(", "),
+        "max_clients": rpc.max_clients,
+        "max_request_bytes": rpc.max_request_bytes,
+        "max_response_bytes": rpc.max_response_bytes,
+    }));
     if as_json {
         println!("{}", json!({ "services": services }));
         return Ok(());
@@ -229,7 +240,13 @@ pub fn schema(as_json: bool) -> Out {
     for c in channels::all() {
         println!(
             "{}  ({}, {} bytes, align {}, {}; {} -> {})",
-            c.name, c.type_name, c.size, c.align, c.rate, c.publisher, c.subscribers
+            c.name,
+            c.type_name,
+            c.size,
+            c.align,
+            c.rate,
+            c.publisher,
+            c.subscribers_text()
         );
         let fields = (c.fields)();
         if fields.len() > 40 {

@@ -12,6 +12,7 @@ use cell_shared::channels::{self, HalFeedback, HalRequest, HalStatus};
 use cell_shared::config::{CellConfig, ClockMode};
 use cell_shared::ipc::{self, Pub, Sub};
 use cell_shared::rt::{self, Layout, LoopTimer, Role, Sched, Shutdown};
+use cell_shared::status::Outbox;
 use clap::Parser;
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -69,7 +70,7 @@ fn run(args: Args) -> Result<()> {
     };
     // Before any thread pins itself: the CPUs this process may use.
     let layout = Layout::new(cfg.realtime.placement, cfg.realtime.loop_cpu);
-    let (status_tx, status_rx) = rtrb::RingBuffer::<HalStatus>::new(64);
+    let (outbox, status_rx) = cell_shared::status::outbox(64, STATUS_PERIOD_NS);
     let follower = rt::Follower::new(&cfg.realtime, &layout);
     let status_thread = std::thread::Builder::new()
         .name("hal-status".into())
@@ -79,9 +80,9 @@ fn run(args: Args) -> Result<()> {
     for line in rt::prepare(cfg.realtime.lock_memory).lines {
         tracing::info!("{line}");
     }
-    let mut status = StatusPump {
-        tx: status_tx,
-        last_ns: 0,
+    let mut status = Status {
+        outbox,
+        timer: LoopTimer::default(),
         pid: std::process::id(),
     };
     hal.set_clock(clock);
@@ -104,38 +105,40 @@ fn run(args: Args) -> Result<()> {
             ClockMode::Lockstep => run_lockstep(&cfg, &mut hal, &ports, &mut status, &shutdown),
         };
         match next {
-            Some(mode) => hal.set_clock(mode),
+            Some(mode) => {
+                hal.set_clock(mode);
+                status.timer.restart();
+            }
             None => break Ok(()),
         }
     };
     hal.plant.set_enabled(false);
-    status.push(&hal, &LoopTimer::default(), true);
+    status.push(&hal, true);
     drop(status);
     let _ = status_thread.join();
     tracing::info!(tick = hal.tick(), "cell-hal stopped, drives disabled");
     result
 }
 
-/// Moves status snapshots from the clock loop to the status thread.
-struct StatusPump {
-    tx: rtrb::Producer<HalStatus>,
-    last_ns: u64,
+/// The clock loop's timing and its status snapshots for the status thread.
+struct Status {
+    outbox: Outbox<HalStatus>,
+    timer: LoopTimer,
     pid: u32,
 }
 
-impl StatusPump {
+impl Status {
     #[inline]
-    fn push(&mut self, hal: &Hal, timer: &LoopTimer, force: bool) {
+    fn push(&mut self, hal: &Hal, force: bool) {
         let now = rt::now_ns();
-        if force || now.saturating_sub(self.last_ns) >= STATUS_PERIOD_NS {
-            self.last_ns = now;
+        if force || self.outbox.due(now) {
             let s = hal.status(
                 now,
                 self.pid,
-                timer.total.to_payload(),
-                timer.recent().to_payload(),
+                self.timer.total.to_payload(),
+                self.timer.recent().to_payload(),
             );
-            let _ = self.tx.push(s);
+            self.outbox.push(now, s);
         }
     }
 }
@@ -148,11 +151,7 @@ fn publish_status(mut rx: rtrb::Consumer<HalStatus>, mut follower: rt::Follower)
         let node = ipc::node("cell-hal-status", false)?;
         let publisher = ipc::publisher(&node, &channels::HAL_STATUS)?;
         loop {
-            let mut newest = None;
-            while let Ok(s) = rx.pop() {
-                newest = Some(s);
-            }
-            if let Some(s) = newest {
+            if let Some(s) = cell_shared::status::newest(&mut rx) {
                 if let Some(applied) = follower.follow(s.clock) {
                     tracing::info!("status thread: {}", applied.text());
                 }
@@ -206,14 +205,12 @@ fn run_realtime(
     cfg: &CellConfig,
     hal: &mut Hal,
     ports: &Ports,
-    status: &mut StatusPump,
+    status: &mut Status,
     stop: &Shutdown,
 ) -> Option<ClockMode> {
     let period = cfg.period_ns();
     let spin = cfg.realtime.spin_ns;
     let mut pacer = Pacer::new(period, cfg.realtime.slip_after_ticks, rt::now_ns() + period);
-    let mut timer = LoopTimer::default();
-    let mut last_start = 0u64;
     // --- hot path start: one iteration per tick, no allocation, no lock, no log ---
     while !stop.requested() {
         wait_for_deadline(pacer.deadline_ns(), spin, hal, ports);
@@ -224,14 +221,8 @@ fn run_realtime(
         publish(hal, ports);
         hal.step();
         let end = rt::now_ns();
-        let since = if last_start == 0 {
-            0.0
-        } else {
-            (start - last_start) as f64
-        };
-        timer.add(end, since, (end - start) as f64, t.lateness_ns as f64);
-        last_start = start;
-        status.push(hal, &timer, false);
+        status.timer.cycle(start, end, t.lateness_ns);
+        status.push(hal, false);
         if let Some(mode) = hal.take_clock_request() {
             return Some(mode);
         }
@@ -269,13 +260,11 @@ fn run_lockstep(
     cfg: &CellConfig,
     hal: &mut Hal,
     ports: &Ports,
-    status: &mut StatusPump,
+    status: &mut Status,
     stop: &Shutdown,
 ) -> Option<ClockMode> {
     let timeout_ns = cfg.drive.lockstep_timeout_ms * 1_000_000;
-    let mut timer = LoopTimer::default();
     let mut orphaned = false;
-    let mut last_start = 0u64;
     // Sample k goes out as soon as tick k - 1 is integrated, before the answer
     // to k - 1 is in: with a transport delay of at least one tick it does not
     // depend on that answer. So the controller works on k while this loop waits
@@ -333,7 +322,7 @@ fn run_lockstep(
                 break;
             }
             // A long wait must not look like a dead HAL to the supervisor.
-            status.push(hal, &timer, false);
+            status.push(hal, false);
             rt::backoff(spins);
         }
         let start = rt::now_ns();
@@ -348,14 +337,8 @@ fn run_lockstep(
         hal.step();
         fb = publish(hal, ports);
         let end = rt::now_ns();
-        let since = if last_start == 0 {
-            0.0
-        } else {
-            (start - last_start) as f64
-        };
-        timer.add(end, since, (end - start) as f64, 0.0);
-        last_start = start;
-        status.push(hal, &timer, false);
+        status.timer.cycle(start, end, 0);
+        status.push(hal, false);
         if let Some(mode) = hal.take_clock_request() {
             return Some(mode);
         }

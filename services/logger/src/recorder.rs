@@ -449,6 +449,7 @@ fn add_channel(w: &mut Writer<RecordingFile>, info: &ChannelInfo) -> Result<u16>
         ("type_name", info.type_name.to_string()),
         ("rate", info.rate.to_string()),
         ("publisher", info.publisher.to_string()),
+        ("subscribers", info.subscribers_text()),
     ]
     .into_iter()
     .map(|(k, v)| (k.to_string(), v))

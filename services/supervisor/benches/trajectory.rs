@@ -13,7 +13,7 @@ use cell_supervisor::job::{build_job, JobOptions};
 use cell_supervisor::trajectory::{
     enhance, passes_for, resample_constant_speed, spiral, SampledPath,
 };
-use cell_supervisor::validate::check_job;
+use cell_supervisor::validate::check_samples;
 use criterion::{criterion_group, criterion_main, Criterion};
 use nalgebra::Vector3;
 use std::hint::black_box;
@@ -81,7 +81,7 @@ fn bench(c: &mut Criterion) {
         b.iter(|| SampledPath::from_samples(black_box(grid.clone()), step_m))
     });
     g.bench_function("validate_10s_job", |b| {
-        b.iter(|| check_job(&cfg, &delta, black_box(&job)).expect("valid"))
+        b.iter(|| check_samples(&cfg, &delta, black_box(&job.samples)).expect("valid"))
     });
     g.finish();
 }

@@ -154,7 +154,7 @@ fn task(x: Vector3<f64>, v: Vector3<f64>, a: Vector3<f64>, segment: u32) -> Refe
 /// `feed_m_s`. The enhancement passes are chosen by `trajectory::passes_for`.
 ///
 /// Checks the feed and that every sample has inverse kinematics (joint
-/// references need it); the other limits are [`validate::check_job`]'s
+/// references need it); the other limits are [`validate::check_samples`]'s
 /// job, or use [`plan_job`] for everything in order.
 pub fn build_job(
     delta: &Delta,
@@ -178,6 +178,42 @@ pub fn build_job_with_passes(
     opts: JobOptions,
     passes: Option<u32>,
 ) -> Result<Job, JobError> {
+    check_inputs(cfg, start_m, path, feed_m_s)?;
+    let shape = Shape::of(cfg, start_m, path, feed_m_s, opts, passes)?;
+    let mut b = Builder::with_capacity(shape.total);
+    b.approach(&shape, start_m, cfg.period_s());
+    if opts.offset_start {
+        b.hold(&shape);
+    } else {
+        b.ramp_in(&shape, feed_m_s);
+    }
+    let contour = b.feed(&shape, feed_m_s);
+    b.ramp_out(&shape, feed_m_s, cfg.period_s());
+    debug_assert_eq!(b.tasks.len(), shape.total);
+    let (mut samples, segments) = (b.tasks, b.segments);
+    joint_references(delta, cfg, &mut samples, opts)?;
+    let contour_m = samples[contour.clone()].iter().map(|s| s.x_m).collect();
+    Ok(Job {
+        samples,
+        contour_m,
+        contour,
+        segments,
+        feed_m_s,
+        period_ns: cfg.period_ns(),
+        path_length_m: shape.curve.length_m(),
+        enhance_passes: shape.passes,
+        fine_points: shape.fine_points,
+    })
+}
+
+/// The inputs a job can be built from: a valid feed, finite numbers, and at
+/// least two distinct points.
+fn check_inputs(
+    cfg: &CellConfig,
+    start_m: Vector3<f64>,
+    path: &[Vector3<f64>],
+    feed_m_s: f64,
+) -> Result<(), JobError> {
     validate::check_feed(cfg, feed_m_s)?;
     if !start_m.iter().all(|c| c.is_finite()) {
         return Err(ValidationError::NonFinite {
@@ -195,183 +231,255 @@ pub fn build_job_with_passes(
         }
         .into());
     }
-    let distinct = 1 + path.windows(2).filter(|w| w[1] != w[0]).count();
+    let distinct = distinct_points(path);
     if path.len() < 2 || distinct < 2 {
         return Err(JobError::TooFewPoints {
             count: distinct.min(path.len()),
         });
     }
-    let s = &cfg.supervisor;
-    let period_s = cfg.period_s();
-    let step_m = feed_m_s * period_s;
-    // Refuse before allocating: the enhanced curve is close to the input
-    // polyline's length (a few percent longer at most on sensible data).
-    let polyline_m: f64 = path.windows(2).map(|w| (w[1] - w[0]).norm()).sum();
-    let approach_m = (path[0] - start_m).norm() + s.offset_start_m;
-    let estimate = 1.5 * polyline_m / step_m
-        + approach_m / (s.approach_speed_m_s * period_s)
-        + 4.0 * s.ramp_s / period_s;
-    if estimate.is_nan() || estimate > MAX_JOB_SAMPLES as f64 {
-        return Err(JobError::TooLong { samples: estimate });
-    }
+    Ok(())
+}
 
-    let passes = passes.unwrap_or_else(|| trajectory::passes_for(path, step_m));
-    let fine = trajectory::enhance(path, passes);
-    let fine_points = fine.len();
-    // What enhance applied (it stops short of MAX_FINE_POINTS): N - 1 grew by 2^k.
-    let passes = ((fine_points - 1) / (path.len() - 1)).trailing_zeros();
-    let curve =
-        SampledPath::new(&fine, step_m).ok_or(JobError::TooFewPoints { count: distinct })?;
-    drop(fine);
-    let length_m = curve.length_m();
-    let grid = curve.samples();
+fn distinct_points(path: &[Vector3<f64>]) -> usize {
+    1 + path.windows(2).filter(|w| w[1] != w[0]).count()
+}
 
-    // Ramps: an even number of ticks, so V T_r / 2 is a whole number of steps.
-    let ramp_ticks = (((s.ramp_s / period_s) / 2.0).round() as usize).max(1) * 2;
-    let ramp_s = ramp_ticks as f64 * period_s;
-    let ramp_m = feed_m_s * ramp_s / 2.0;
-    let last_full = grid.len() - 2; // the last sample R from its predecessor
-    let feed_first = if opts.offset_start { 0 } else { ramp_ticks / 2 };
-    let feed_last = (((length_m - ramp_m) / step_m).floor().max(0.0) as usize).min(last_full);
-    if feed_last <= feed_first {
-        let needed_m = if opts.offset_start {
-            ramp_m
-        } else {
-            2.0 * ramp_m
-        } + 2.0 * step_m;
-        return Err(JobError::PathTooShort {
-            length_m,
-            needed_m,
-            feed_m_s,
-        });
-    }
+/// Everything a job's samples follow from: the resampled curve and each
+/// segment's extent.
+struct Shape {
+    curve: SampledPath,
+    passes: u32,
+    fine_points: usize,
+    /// Where the approach ends: the path start, or the offset point beside it.
+    target: Vector3<f64>,
+    approach_ticks: usize,
+    /// Ticks of the ramp-in (or, offset start, of the hold), and its length [s].
+    ramp_ticks: usize,
+    ramp_s: f64,
+    /// Grid indices of the first and last FEED sample.
+    feed_first: usize,
+    feed_last: usize,
+    /// Ramp-out: from this arc length [m], over `out_s` [s] in `out_ticks` ticks.
+    out_from_m: f64,
+    out_s: f64,
+    out_ticks: usize,
+    total: usize,
+}
 
-    // Approach target: the path start, or the offset point beside it.
-    let path_start = grid[0];
-    let target = if opts.offset_start {
-        path_start + offset_direction(&curve) * s.offset_start_m
-    } else {
-        path_start
-    };
-    let d = target - start_m;
-    let dist = d.norm();
-    let approach_ticks = if dist > 1e-12 {
-        (dist / (s.approach_speed_m_s * period_s)).ceil().max(1.0) as usize
-    } else {
-        0
-    };
-    // Ramp-out over what is left, D' in [V T_r / 2, V T_r / 2 + R): T' = 2 D' / V.
-    let out_from = feed_last as f64 * step_m;
-    let out_m = length_m - out_from;
-    let out_s = 2.0 * out_m / feed_m_s;
-    let out_ticks = ((out_s / period_s) - 1e-9).ceil().max(1.0) as usize;
-    // Exact size: approach, ramp-in or hold, feed, ramp-out.
-    let total = approach_ticks + ramp_ticks + (feed_last + 1 - feed_first) + out_ticks;
-    if total > MAX_JOB_SAMPLES {
-        return Err(JobError::TooLong {
-            samples: total as f64,
-        });
-    }
-    let mut tasks: Vec<ReferenceSample> = Vec::with_capacity(total);
-    let mut segments: Vec<(u32, Range<usize>)> = Vec::new();
-    let open =
-        |tasks: &Vec<ReferenceSample>, kind: u32, segments: &mut Vec<(u32, Range<usize>)>| {
-            segments.push((kind, tasks.len()..tasks.len()));
-        };
-    let close = |tasks: &Vec<ReferenceSample>, segments: &mut Vec<(u32, Range<usize>)>| {
-        if let Some((_, r)) = segments.last_mut() {
-            r.end = tasks.len();
+impl Shape {
+    fn of(
+        cfg: &CellConfig,
+        start_m: Vector3<f64>,
+        path: &[Vector3<f64>],
+        feed_m_s: f64,
+        opts: JobOptions,
+        passes: Option<u32>,
+    ) -> Result<Shape, JobError> {
+        let s = &cfg.supervisor;
+        let period_s = cfg.period_s();
+        let step_m = feed_m_s * period_s;
+        // Refuse before allocating: the enhanced curve is close to the input
+        // polyline's length (a few percent longer at most on sensible data).
+        let polyline_m: f64 = path.windows(2).map(|w| (w[1] - w[0]).norm()).sum();
+        let approach_m = (path[0] - start_m).norm() + s.offset_start_m;
+        let estimate = 1.5 * polyline_m / step_m
+            + approach_m / (s.approach_speed_m_s * period_s)
+            + 4.0 * s.ramp_s / period_s;
+        if estimate.is_nan() || estimate > MAX_JOB_SAMPLES as f64 {
+            return Err(JobError::TooLong { samples: estimate });
         }
-    };
 
-    if approach_ticks > 0 {
-        let ticks = approach_ticks;
-        let dur = ticks as f64 * period_s;
-        open(&tasks, segment::APPROACH, &mut segments);
-        for k in 0..ticks {
-            let (p, dp, ddp) = smoothstep(k as f64 / ticks as f64);
-            tasks.push(task(
-                start_m + d * p,
-                d * (dp / dur),
-                d * (ddp / (dur * dur)),
-                segment::APPROACH,
-            ));
-        }
-        close(&tasks, &mut segments);
-    }
+        let passes = passes.unwrap_or_else(|| trajectory::passes_for(path, step_m));
+        let fine = trajectory::enhance(path, passes);
+        let fine_points = fine.len();
+        // What enhance applied (it stops short of MAX_FINE_POINTS): N - 1 grew by 2^k.
+        let passes = ((fine_points - 1) / (path.len() - 1)).trailing_zeros();
+        let curve = SampledPath::new(&fine, step_m).ok_or(JobError::TooFewPoints {
+            count: distinct_points(path),
+        })?;
+        drop(fine);
+        let length_m = curve.length_m();
+        let grid = curve.samples();
 
-    if opts.offset_start {
-        open(&tasks, segment::HOLD, &mut segments);
-        for _ in 0..ramp_ticks {
-            tasks.push(task(
-                target,
-                Vector3::zeros(),
-                Vector3::zeros(),
-                segment::HOLD,
-            ));
-        }
-        close(&tasks, &mut segments);
-    } else {
-        open(&tasks, segment::RAMP_IN, &mut segments);
-        for k in 0..ramp_ticks {
-            let u = k as f64 / ramp_ticks as f64;
-            let (sv, dsv, _) = smoothstep(u);
-            let arc = feed_m_s * ramp_s * smoothstep_integral(u);
-            let (v, a) = curve.derivatives_at(arc, feed_m_s * sv, feed_m_s / ramp_s * dsv);
-            let x = if k == 0 {
-                path_start
+        // Ramps: an even number of ticks, so V T_r / 2 is a whole number of steps.
+        let ramp_ticks = (((s.ramp_s / period_s) / 2.0).round() as usize).max(1) * 2;
+        let ramp_s = ramp_ticks as f64 * period_s;
+        let ramp_m = feed_m_s * ramp_s / 2.0;
+        let last_full = grid.len() - 2; // the last sample R from its predecessor
+        let feed_first = if opts.offset_start { 0 } else { ramp_ticks / 2 };
+        let feed_last = (((length_m - ramp_m) / step_m).floor().max(0.0) as usize).min(last_full);
+        if feed_last <= feed_first {
+            let needed_m = if opts.offset_start {
+                ramp_m
             } else {
-                curve.position_at(arc)
-            };
-            tasks.push(task(x, v, a, segment::RAMP_IN));
+                2.0 * ramp_m
+            } + 2.0 * step_m;
+            return Err(JobError::PathTooShort {
+                length_m,
+                needed_m,
+                feed_m_s,
+            });
         }
-        close(&tasks, &mut segments);
-    }
 
-    open(&tasks, segment::FEED, &mut segments);
-    let contour_start = tasks.len();
-    for (g, x) in grid.iter().enumerate().take(feed_last + 1).skip(feed_first) {
-        let (v, a) = curve.derivatives(g, feed_m_s);
-        tasks.push(task(*x, v, a, segment::FEED));
-    }
-    let contour = contour_start..tasks.len();
-    close(&tasks, &mut segments);
-
-    let end = grid[grid.len() - 1];
-    open(&tasks, segment::RAMP_OUT, &mut segments);
-    for k in 1..=out_ticks {
-        if k == out_ticks {
-            tasks.push(task(
-                end,
-                Vector3::zeros(),
-                Vector3::zeros(),
-                segment::RAMP_OUT,
-            ));
-            break;
+        let target = if opts.offset_start {
+            grid[0] + offset_direction(&curve) * s.offset_start_m
+        } else {
+            grid[0]
+        };
+        let dist = (target - start_m).norm();
+        let approach_ticks = if dist > 1e-12 {
+            (dist / (s.approach_speed_m_s * period_s)).ceil().max(1.0) as usize
+        } else {
+            0
+        };
+        // Ramp-out over what is left, D' in [V T_r / 2, V T_r / 2 + R): T' = 2 D' / V.
+        let out_from_m = feed_last as f64 * step_m;
+        let out_s = 2.0 * (length_m - out_from_m) / feed_m_s;
+        let out_ticks = ((out_s / period_s) - 1e-9).ceil().max(1.0) as usize;
+        // Exact size: approach, ramp-in or hold, feed, ramp-out.
+        let total = approach_ticks + ramp_ticks + (feed_last + 1 - feed_first) + out_ticks;
+        if total > MAX_JOB_SAMPLES {
+            return Err(JobError::TooLong {
+                samples: total as f64,
+            });
         }
-        let u = (k as f64 * period_s / out_s).min(1.0);
-        let (sv, dsv, _) = smoothstep(u);
-        let arc = out_from + feed_m_s * out_s * (u - smoothstep_integral(u));
-        let (v, a) = curve.derivatives_at(arc, feed_m_s * (1.0 - sv), -feed_m_s / out_s * dsv);
-        tasks.push(task(curve.position_at(arc), v, a, segment::RAMP_OUT));
+        Ok(Shape {
+            curve,
+            passes,
+            fine_points,
+            target,
+            approach_ticks,
+            ramp_ticks,
+            ramp_s,
+            feed_first,
+            feed_last,
+            out_from_m,
+            out_s,
+            out_ticks,
+            total,
+        })
     }
-    close(&tasks, &mut segments);
+}
 
-    debug_assert_eq!(tasks.len(), total);
-    let mut samples = tasks;
-    joint_references(delta, cfg, &mut samples, opts)?;
-    let contour_m = samples[contour.clone()].iter().map(|s| s.x_m).collect();
-    Ok(Job {
-        samples,
-        contour_m,
-        contour,
-        segments,
-        feed_m_s,
-        period_ns: cfg.period_ns(),
-        path_length_m: length_m,
-        enhance_passes: passes,
-        fine_points,
-    })
+/// The task-space samples of a job, segment by segment.
+struct Builder {
+    tasks: Vec<ReferenceSample>,
+    segments: Vec<(u32, Range<usize>)>,
+}
+
+impl Builder {
+    fn with_capacity(total: usize) -> Builder {
+        Builder {
+            tasks: Vec::with_capacity(total),
+            segments: Vec::new(),
+        }
+    }
+
+    /// Appends the samples `fill` pushes as one segment of `kind`.
+    fn segment(&mut self, kind: u32, fill: impl FnOnce(&mut Vec<ReferenceSample>)) -> Range<usize> {
+        let start = self.tasks.len();
+        fill(&mut self.tasks);
+        let range = start..self.tasks.len();
+        self.segments.push((kind, range.clone()));
+        range
+    }
+
+    /// Rest to rest from `start_m` to the target (absent when already there).
+    fn approach(&mut self, shape: &Shape, start_m: Vector3<f64>, period_s: f64) {
+        let ticks = shape.approach_ticks;
+        if ticks == 0 {
+            return;
+        }
+        let d = shape.target - start_m;
+        let dur = ticks as f64 * period_s;
+        self.segment(segment::APPROACH, |tasks| {
+            for k in 0..ticks {
+                let (p, dp, ddp) = smoothstep(k as f64 / ticks as f64);
+                tasks.push(task(
+                    start_m + d * p,
+                    d * (dp / dur),
+                    d * (ddp / (dur * dur)),
+                    segment::APPROACH,
+                ));
+            }
+        });
+    }
+
+    /// Offset start: at rest at the offset point.
+    fn hold(&mut self, shape: &Shape) {
+        self.segment(segment::HOLD, |tasks| {
+            for _ in 0..shape.ramp_ticks {
+                tasks.push(task(
+                    shape.target,
+                    Vector3::zeros(),
+                    Vector3::zeros(),
+                    segment::HOLD,
+                ));
+            }
+        });
+    }
+
+    /// From rest to the feed along the path.
+    fn ramp_in(&mut self, shape: &Shape, feed_m_s: f64) {
+        let (ticks, ramp_s, curve) = (shape.ramp_ticks, shape.ramp_s, &shape.curve);
+        self.segment(segment::RAMP_IN, |tasks| {
+            for k in 0..ticks {
+                let u = k as f64 / ticks as f64;
+                let (sv, dsv, _) = smoothstep(u);
+                let arc = feed_m_s * ramp_s * smoothstep_integral(u);
+                let (v, a) = curve.derivatives_at(arc, feed_m_s * sv, feed_m_s / ramp_s * dsv);
+                let x = if k == 0 {
+                    curve.samples()[0]
+                } else {
+                    curve.position_at(arc)
+                };
+                tasks.push(task(x, v, a, segment::RAMP_IN));
+            }
+        });
+    }
+
+    /// The paper's constant-speed samples; returns their sample range.
+    fn feed(&mut self, shape: &Shape, feed_m_s: f64) -> Range<usize> {
+        self.segment(segment::FEED, |tasks| {
+            for (g, x) in shape
+                .curve
+                .samples()
+                .iter()
+                .enumerate()
+                .take(shape.feed_last + 1)
+                .skip(shape.feed_first)
+            {
+                let (v, a) = shape.curve.derivatives(g, feed_m_s);
+                tasks.push(task(*x, v, a, segment::FEED));
+            }
+        })
+    }
+
+    /// From the feed to rest at the curve's end.
+    fn ramp_out(&mut self, shape: &Shape, feed_m_s: f64, period_s: f64) {
+        let (ticks, out_s, curve) = (shape.out_ticks, shape.out_s, &shape.curve);
+        let grid = curve.samples();
+        let end = grid[grid.len() - 1];
+        self.segment(segment::RAMP_OUT, |tasks| {
+            for k in 1..=ticks {
+                if k == ticks {
+                    tasks.push(task(
+                        end,
+                        Vector3::zeros(),
+                        Vector3::zeros(),
+                        segment::RAMP_OUT,
+                    ));
+                    break;
+                }
+                let u = (k as f64 * period_s / out_s).min(1.0);
+                let (sv, dsv, _) = smoothstep(u);
+                let arc = shape.out_from_m + feed_m_s * out_s * (u - smoothstep_integral(u));
+                let (v, a) =
+                    curve.derivatives_at(arc, feed_m_s * (1.0 - sv), -feed_m_s / out_s * dsv);
+                tasks.push(task(curve.position_at(arc), v, a, segment::RAMP_OUT));
+            }
+        });
+    }
 }
 
 /// Unit vector perpendicular to the initial tangent for the offset start:
@@ -486,7 +594,7 @@ pub fn plan_job(
     validate::check_feed(cfg, feed_m_s)?;
     validate::check_points(cfg, delta, path)?;
     let job = build_job(delta, cfg, start_m, path, feed_m_s, opts)?;
-    let margins = validate::check_job(cfg, delta, &job)?;
+    let margins = validate::check_samples(cfg, delta, &job.samples)?;
     Ok((job, margins))
 }
 

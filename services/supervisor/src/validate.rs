@@ -279,15 +279,6 @@ pub fn current_estimate(
     })
 }
 
-/// Checks every sample of a job; on success returns the peaks it needs.
-pub fn check_job(
-    cfg: &CellConfig,
-    delta: &Delta,
-    job: &crate::job::Job,
-) -> Result<Margins, ValidationError> {
-    check_samples(cfg, delta, &job.samples)
-}
-
 /// Checks every sample of a sample sequence; on success returns the peaks it
 /// needs. Long sequences are checked in parallel chunks; the failure reported
 /// is still the first in index order.

@@ -1,0 +1,147 @@
+//! The channel table says who publishes and who subscribes on each channel;
+//! a running cell (with a logger attached) must agree: every publisher is the
+//! named process (in the named thread), every subscriber one of those named.
+
+use cell_shared::channels::{
+    self, ControllerRequest, ControllerStatus, CurrentCommand, HalFeedback, HalRequest, HalStatus,
+    ReferenceBlock, Spec, SupervisorState, TelemetryBlock,
+};
+use cell_shared::ipc::{self, CellNode};
+use cell_shared::schema::Payload;
+use cell_tests::{bin_dir, Cell};
+use iceoryx2::prelude::ZeroCopySend;
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+/// The process (and thread) behind a node name of the cell.
+fn process_of(node: &str) -> (String, Option<&'static str>) {
+    for (prefix, process, thread) in [
+        ("cell-hal-status", "cell-hal", Some("status")),
+        (
+            "cell-controller-telemetry",
+            "cell-controller",
+            Some("telemetry"),
+        ),
+        ("cell-hal", "cell-hal", None),
+        ("cell-controller", "cell-controller", None),
+        ("cell-supervisor", "cell-supervisor", None),
+        ("cell-logger", "cell-logger", None),
+        ("cellctl", "cellctl", None),
+    ] {
+        let with_pid = node
+            .strip_prefix(prefix)
+            .and_then(|rest| rest.strip_prefix('-'))
+            .is_some_and(|pid| pid.chars().all(|c| c.is_ascii_digit()));
+        if node == prefix || with_pid {
+            return (process.to_string(), thread);
+        }
+    }
+    (node.to_string(), None)
+}
+
+fn check<T: Payload + std::fmt::Debug + ZeroCopySend>(
+    node: &CellNode,
+    domain: &str,
+    spec: &Spec<T>,
+) -> Vec<String> {
+    let mut wrong = Vec::new();
+    let Some((pubs, subs)) = ipc::port_owners(node, domain, spec) else {
+        return vec![format!("{}: not live", spec.name)];
+    };
+    if pubs.is_empty() {
+        wrong.push(format!("{}: no publisher", spec.name));
+    }
+    for p in &pubs {
+        let (process, thread) = process_of(p);
+        if process != spec.publisher.process || thread != spec.publisher.thread {
+            wrong.push(format!(
+                "{}: published by {process} ({thread:?} thread), the table says {}",
+                spec.name, spec.publisher
+            ));
+        }
+    }
+    for s in subs.iter().filter(|s| *s != "contract-test") {
+        let (process, _) = process_of(s);
+        if !spec.subscribers.contains(&process.as_str()) {
+            wrong.push(format!(
+                "{}: subscribed by {process}, not in the table's {:?}",
+                spec.name, spec.subscribers
+            ));
+        }
+    }
+    wrong
+}
+
+#[test]
+fn every_channel_is_opened_by_the_processes_the_table_names() {
+    let cell = Cell::start("contract");
+    let mut logger = Command::new(bin_dir().join("cell-logger"))
+        .args(["--out", cell.dir.join("c.mcap").to_str().unwrap()])
+        .env("CELL_DOMAIN", &cell.domain)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    // A job, so that the reference and request channels carry traffic too.
+    cell.json(&["run", "--wait", "--json"]);
+    let node = ipc::node_in(&cell.domain, "contract-test", false).unwrap();
+    let t0 = Instant::now();
+    let wrong = loop {
+        let mut wrong = Vec::new();
+        wrong.extend(check::<HalFeedback>(
+            &node,
+            &cell.domain,
+            &channels::FEEDBACK,
+        ));
+        wrong.extend(check::<CurrentCommand>(
+            &node,
+            &cell.domain,
+            &channels::COMMAND,
+        ));
+        wrong.extend(check::<ReferenceBlock>(
+            &node,
+            &cell.domain,
+            &channels::REFERENCE,
+        ));
+        wrong.extend(check::<TelemetryBlock>(
+            &node,
+            &cell.domain,
+            &channels::TELEMETRY,
+        ));
+        wrong.extend(check::<ControllerStatus>(
+            &node,
+            &cell.domain,
+            &channels::CONTROLLER_STATUS,
+        ));
+        wrong.extend(check::<HalStatus>(
+            &node,
+            &cell.domain,
+            &channels::HAL_STATUS,
+        ));
+        wrong.extend(check::<HalRequest>(
+            &node,
+            &cell.domain,
+            &channels::HAL_REQUEST,
+        ));
+        wrong.extend(check::<ControllerRequest>(
+            &node,
+            &cell.domain,
+            &channels::CONTROLLER_REQUEST,
+        ));
+        wrong.extend(check::<SupervisorState>(
+            &node,
+            &cell.domain,
+            &channels::SUPERVISOR_STATE,
+        ));
+        // The logger opens its channels within a second of starting.
+        if wrong.is_empty() || t0.elapsed() > Duration::from_secs(5) {
+            break wrong;
+        }
+        std::thread::sleep(Duration::from_millis(200));
+    };
+    // SAFETY: signalling our own child.
+    unsafe { libc::kill(logger.id() as i32, libc::SIGINT) };
+    let _ = logger.wait();
+    assert!(wrong.is_empty(), "{}", wrong.join("\n"));
+    assert_eq!(channels::all().len(), 9, "a new channel needs a line above");
+}
