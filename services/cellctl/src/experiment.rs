@@ -16,19 +16,11 @@ use serde_json::json;
 use std::path::Path;
 use std::time::{Duration, Instant};
 
+pub use crate::series::Run;
+
 /// The paper's figures (section V): mean, max contour error [m], convergence [s].
 pub const PAPER_IJC: (f64, f64, f64) = (62.67e-6, 73.54e-6, 0.6);
 pub const PAPER_CC: (f64, f64, f64) = (17.39e-6, 29.4e-6, 0.2);
-
-/// One recorded run.
-pub struct Run {
-    pub summary: JobSummary,
-    /// Contour section: time from its start [s], contour error [m], position, reference [m].
-    pub t_s: Vec<f64>,
-    pub e_m: Vec<f64>,
-    pub x_m: Vec<[f64; 3]>,
-    pub x_ref_m: Vec<[f64; 3]>,
-}
 
 /// Which clocks `experiment paper` runs on.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]

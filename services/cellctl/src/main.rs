@@ -8,6 +8,7 @@ mod experiment;
 mod latency;
 mod output;
 mod plots;
+mod series;
 
 use anyhow::{anyhow, bail, Context, Result};
 use cell_shared::channels;

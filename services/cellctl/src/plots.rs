@@ -1,7 +1,7 @@
 //! The paper's figures 4 to 6 from recorded runs: the 3-D path of reference,
 //! IJC and CC, a magnified detail, and contour error against time.
 
-use crate::experiment::Run;
+use crate::series::Run;
 use anyhow::Result;
 use cell_logger::plots;
 use std::path::Path;

@@ -26,7 +26,6 @@ const ABANDON_TICKS: u32 = 2_000;
 
 pub struct Cycle {
     law: ControlLaw,
-    delta: Delta,
     refs: RefRing,
     tracker: ContourTracker,
     active: Law,
@@ -105,8 +104,7 @@ impl Cycle {
         let n = cfg.motor.gear_ratio;
         let home_q = delta.inverse(&Vector3::from(cfg.geometry.home_m))? * n;
         Ok(Cycle {
-            law: ControlLaw::new(LawParams::from_config(cfg), delta.clone()),
-            delta,
+            law: ControlLaw::new(LawParams::from_config(cfg), delta),
             refs: RefRing::new(Limits {
                 q_min_rad: cfg.geometry.theta_min_rad * n,
                 q_max_rad: cfg.geometry.theta_max_rad * n,
@@ -238,11 +236,10 @@ impl Cycle {
     /// Holds the measured pose from now on: observers restart, hold = here.
     fn hold_here(&mut self, q: &Vector3<f64>) {
         self.law.reset(q);
-        let theta = q / self.gear;
         let x = self
-            .delta
-            .forward(&theta)
-            .map(|p| [p.x, p.y, p.z])
+            .law
+            .platform_m(q)
+            .map(|p| p.into())
             .unwrap_or(self.hold.x_m);
         self.hold = ReferenceSample {
             x_m: x,
@@ -351,7 +348,7 @@ impl Cycle {
         let law_iq = self.law.command(&q, &joint, &task, self.active);
         // On the reset tick the plant is about to jump to the home pose: no current.
         let powered = drives_on && cmd_flags_out & cmd_flags::RESET_PLANT == 0;
-        let iq = if powered { v3(&law_iq) } else { [0.0; 3] };
+        let iq = if powered { law_iq.into() } else { [0.0; 3] };
         self.last_iq = iq;
         self.worked = Worked {
             fb: *fb,
@@ -385,7 +382,7 @@ impl Cycle {
             underrun,
         } = self.worked;
         let out = self.law.complete();
-        let ijc = if powered { v3(&out.ijc_a) } else { [0.0; 3] };
+        let ijc = if powered { out.ijc_a.into() } else { [0.0; 3] };
         let on_contour = r.flags & ref_flags::CONTOUR != 0;
         if on_contour {
             flags |= tm_flags::CONTOUR;
@@ -416,20 +413,20 @@ impl Cycle {
             flags,
             segment: r.segment,
             _pad: 0,
-            q_rad: v3(&q),
+            q_rad: q.into(),
             q_ref_rad: r.q_rad,
-            dq_hat_rad_s: v3(&out.dq_hat_rad_s),
+            dq_hat_rad_s: out.dq_hat_rad_s.into(),
             dq_ref_rad_s: r.dq_rad_s,
             iq_a: iq,
             ijc_a: ijc,
             iq_meas_a: fb.current_a,
-            idis_hat_a: v3(&out.idis_hat_a),
-            cc_term_a: v3(&out.cc_term_a),
-            cc_bound_a: v3(&out.cc_bound_a),
+            idis_hat_a: out.idis_hat_a.into(),
+            cc_term_a: out.cc_term_a.into(),
+            cc_bound_a: out.cc_bound_a.into(),
             x_m: x,
             x_ref_m: r.x_m,
-            e_tnb_m: v3(&out.e_tnb_m),
-            s_tnb_m_s: v3(&out.s_tnb_m_s),
+            e_tnb_m: out.e_tnb_m.into(),
+            s_tnb_m_s: out.s_tnb_m_s.into(),
             contour_error_m,
             period_ns: 0,
             compute_ns: 0,
@@ -461,11 +458,6 @@ impl Cycle {
         };
         (0..3).all(|i| (s.q_rad[i] - from[i]).abs() <= self.max_step_rad)
     }
-}
-
-#[inline]
-fn v3(v: &Vector3<f64>) -> [f64; 3] {
-    [v.x, v.y, v.z]
 }
 
 fn dist(a: &[f64; 3], b: &[f64; 3]) -> f64 {

@@ -440,6 +440,16 @@ enum Pending {
 }
 
 impl ControlLaw {
+    /// The platform position of the rotor-side joint angles `q_rad`
+    /// (forward kinematics): the one place the controller computes it.
+    #[inline]
+    pub fn platform_m(
+        &self,
+        q_rad: &Vector3<f64>,
+    ) -> Result<Vector3<f64>, cell_shared::kinematics::KinematicsError> {
+        self.delta.forward(&(q_rad * self.coeffs.inv_gear))
+    }
+
     pub fn new(params: LawParams, delta: Delta) -> Self {
         Self {
             coeffs: Coeffs::new(&params),
@@ -639,8 +649,7 @@ impl ControlLaw {
         // ready the moment it is switched in.
         let theta = q_rad * c.inv_gear;
         let kin = self
-            .delta
-            .forward(&theta)
+            .platform_m(q_rad)
             .and_then(|x| self.delta.jacobian(&theta, &x).map(|j| (x, j)));
         let kin = match kin {
             Ok((x, j)) if finite(&x) && finite_m(&j) => Some((x, j)),

@@ -27,56 +27,24 @@ use cell_shared::CellConfig;
 use nalgebra::Vector3;
 
 /// Why a plant cannot be built from a config.
-// cell-hal has no thiserror dependency (its Cargo.toml is not this module's
-// to change), so Display and Error are written out.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum PlantError {
-    /// geometry.home_m has no inverse kinematics.
+    #[error("geometry.home_m = {home_m:?} is unreachable: {source}")]
     HomeUnreachable {
         home_m: [f64; 3],
         source: KinematicsError,
     },
-    /// geometry.home_m is reachable but singular or without a forward solution.
+    /// Reachable, but singular or without a forward solution.
+    #[error("geometry.home_m = {home_m:?} is not a usable pose: {source}")]
     HomeSingular {
         home_m: [f64; 3],
         source: KinematicsError,
     },
-    /// The home arm angles lie outside [theta_min_rad, theta_max_rad].
+    #[error("geometry.home_m = {home_m:?} needs arm angles {theta_rad:?} rad, outside [theta_min_rad, theta_max_rad]")]
     HomeOutsideJointRange {
         home_m: [f64; 3],
         theta_rad: [f64; 3],
     },
-}
-
-impl std::fmt::Display for PlantError {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        match self {
-            PlantError::HomeUnreachable { home_m, source } => {
-                write!(f, "geometry.home_m = {home_m:?} is unreachable: {source}")
-            }
-            PlantError::HomeSingular { home_m, source } => {
-                write!(
-                    f,
-                    "geometry.home_m = {home_m:?} is not a usable pose: {source}"
-                )
-            }
-            PlantError::HomeOutsideJointRange { home_m, theta_rad } => write!(
-                f,
-                "geometry.home_m = {home_m:?} needs arm angles {theta_rad:?} rad, \
-                 outside [theta_min_rad, theta_max_rad]"
-            ),
-        }
-    }
-}
-
-impl std::error::Error for PlantError {
-    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
-        match self {
-            PlantError::HomeUnreachable { source, .. }
-            | PlantError::HomeSingular { source, .. } => Some(source),
-            PlantError::HomeOutsideJointRange { .. } => None,
-        }
-    }
 }
 
 #[derive(Debug, Clone)]
@@ -96,10 +64,6 @@ pub struct Plant {
     kinematic_error: Option<KinematicsError>,
 }
 
-fn arr(v: &Vector3<f64>) -> [f64; 3] {
-    [v[0], v[1], v[2]]
-}
-
 impl Plant {
     /// At rest at geometry.home_m, drives disabled.
     pub fn new(cfg: &CellConfig) -> Result<Plant, PlantError> {
@@ -116,7 +80,7 @@ impl Plant {
         {
             return Err(PlantError::HomeOutsideJointRange {
                 home_m,
-                theta_rad: arr(&theta),
+                theta_rad: theta.into(),
             });
         }
         let position = dynamics
@@ -240,16 +204,16 @@ impl Plant {
 
     /// Arm angles, output shaft [rad].
     pub fn theta_rad(&self) -> [f64; 3] {
-        arr(&self.state.theta_rad)
+        self.state.theta_rad.into()
     }
 
     pub fn dtheta_rad_s(&self) -> [f64; 3] {
-        arr(&self.state.dtheta_rad_s)
+        self.state.dtheta_rad_s.into()
     }
 
     /// Platform position, forward kinematics of the true angles [m].
     pub fn position_m(&self) -> [f64; 3] {
-        arr(&self.position_m)
+        self.position_m.into()
     }
 
     /// Enabling is refused while a fault is latched.
@@ -309,7 +273,7 @@ impl Plant {
     pub fn holding_current_a(&self, theta: [f64; 3]) -> [f64; 3] {
         let per_amp = self.dynamics.params().torque_per_current_nm_a;
         match self.dynamics.gravity_torque_nm(&Vector3::from(theta)) {
-            Ok(g) => arr(&(-g / per_amp)),
+            Ok(g) => (-g / per_amp).into(),
             Err(_) => [f64::NAN; 3],
         }
     }

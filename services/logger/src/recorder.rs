@@ -61,11 +61,9 @@ pub const ZSTD_LEVEL: u32 = 1;
 /// How the MCAP chunks are compressed (`cell-logger --compression`).
 ///
 /// None by default: the cell's telemetry is mostly changing floats, which lz4
-/// shrinks by only about a quarter during a job, and the logger shares two
-/// cores with two spinning loops. Uncompressed, the logger takes about a third
-/// of lz4's CPU time per job, and a lockstep job with a logger ran at 0.88 of
-/// its speed without one, against 0.68 to 0.78 with lz4 (`cell-bench lockstep`
-/// and interleaved jobs, 2026-12-16).
+/// shrinks by only about a quarter during a job, and the logger shares the
+/// machine with the loops. Uncompressed, the logger takes about a third of
+/// lz4's CPU time per job (`cell-bench lockstep` has both side by side).
 /// lz4 and zstd (level 1, the smallest files) are for recordings that are
 /// kept, or disks that are slower than the CPU.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]

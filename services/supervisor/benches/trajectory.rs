@@ -1,4 +1,4 @@
-//! Generation time of a 10 s job at 20 kHz (issue 4: at most 100 ms in release).
+//! Generation time of a 10 s job at 20 kHz (the goal: at most 100 ms in release).
 //!
 //! The path is a spiral inside the 20 mm cube, 64 points per turn, long
 //! enough that home-to-start approach, ramps and 8 cm/s feed come to about
