@@ -358,6 +358,11 @@ pub mod tm_flags {
     pub const OVERRUN: u32 = 16;
     /// The drives were disabled.
     pub const DRIVES_OFF: u32 = 32;
+    /// The HAL's sample came from the lockstep clock.
+    pub const LOCKSTEP: u32 = 64;
+    /// The cycle took the measured pose as its hold and restarted its
+    /// observers (new epoch, drives off, or a resync request).
+    pub const RESYNCED: u32 = 128;
 }
 
 /// Runs of ticks in a row held without a fresh command, bucketed by length
@@ -513,7 +518,9 @@ payload! {
         flags: u32,
         /// `segment::*` of the reference.
         segment: u32,
-        _pad: u32,
+        /// The HAL sample's epoch (plant resets so far): with `q_rad`, the
+        /// clock (`tm_flags::LOCKSTEP`) and `flags`, what replay needs.
+        epoch: u32,
         /// Measured rotor-side joint angle [rad].
         q_rad: [f64; 3],
         /// Reference rotor-side joint angle [rad].

@@ -6,6 +6,7 @@ pub mod alloc;
 pub mod channels;
 pub mod config;
 pub mod contour;
+pub mod doorbell;
 pub mod exchange;
 pub mod ipc;
 pub mod kinematics;

@@ -8,6 +8,7 @@ mod experiment;
 mod latency;
 mod output;
 mod plots;
+mod replay;
 mod series;
 
 use anyhow::{anyhow, bail, Context, Result};
@@ -131,6 +132,20 @@ enum Cmd {
         #[arg(long)]
         all: bool,
         /// Cell config: the rate, the placement and the watchdog.
+        #[arg(long, default_value_os_t = cell_shared::config::CellConfig::default_path())]
+        config: PathBuf,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Feed a recording's encoder samples and reference through the
+    /// controller offline and compare every command with the recorded one.
+    /// Exit status 2 when a command of the recording's own law differs.
+    Replay {
+        file: PathBuf,
+        /// Replay another law than the recording's (open loop).
+        #[arg(long)]
+        controller: Option<cell_shared::config::Law>,
+        /// Cell config the recording was made with (gains, geometry).
         #[arg(long, default_value_os_t = cell_shared::config::CellConfig::default_path())]
         config: PathBuf,
         #[arg(long)]
@@ -377,6 +392,36 @@ fn run(cmd: Cmd) -> Result<(), Failure> {
             config,
             json,
         } => Ok(latency::run(&config, seconds, all, json)?),
+        Cmd::Replay {
+            file,
+            controller,
+            config,
+            json,
+        } => {
+            let r = replay::run(&file, &config, controller)?;
+            if json {
+                println!(
+                    "{}",
+                    serde_json::to_string_pretty(&r).map_err(anyhow::Error::from)?
+                );
+            } else {
+                replay::print(&r);
+            }
+            // A regression run: commands that differ from the recording's own
+            // law's fail it, as `diff` does.
+            if r.mismatches > 0 && !r.open_loop {
+                return Err(Failure {
+                    code: 2,
+                    error: anyhow!(
+                        "{} of {} commands differ from the recording (first at tick {})",
+                        r.mismatches,
+                        r.commands_compared,
+                        r.first_mismatch_tick.unwrap_or(0)
+                    ),
+                });
+            }
+            Ok(())
+        }
         Cmd::LatencyAnswer {
             domain,
             setup,

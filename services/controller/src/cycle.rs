@@ -274,12 +274,13 @@ impl Cycle {
         self.reset_at = None;
         let q = self.measured_q(fb);
         let drives_on = fb.drives_enabled != 0;
+        let mut flags = 0;
         if self.epoch != Some(fb.epoch) || !drives_on {
             self.hold_here(&q);
             self.epoch = Some(fb.epoch);
+            flags |= tm_flags::RESYNCED;
         }
 
-        let mut flags = 0;
         let mut cmd_flags_out = 0;
         let mut underrun = false;
         let r = match self.refs.pop() {
@@ -393,6 +394,9 @@ impl Cycle {
         if fb.drives_enabled == 0 {
             flags |= tm_flags::DRIVES_OFF;
         }
+        if fb.clock == ClockMode::Lockstep.code() {
+            flags |= tm_flags::LOCKSTEP;
+        }
         let x = [out.x_m.x, out.x_m.y, out.x_m.z];
         let contour = if flags & tm_flags::JOB != 0 || underrun {
             let (lo, hi) = self.refs.curve(on_contour);
@@ -412,7 +416,7 @@ impl Cycle {
             law: self.law().code(),
             flags,
             segment: r.segment,
-            _pad: 0,
+            epoch: fb.epoch,
             q_rad: q.into(),
             q_ref_rad: r.q_rad,
             dq_hat_rad_s: out.dq_hat_rad_s.into(),

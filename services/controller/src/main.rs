@@ -16,6 +16,7 @@ use cell_shared::channels::{
     HalFeedback, Law, LoopState, ReferenceBlock, TelemetrySample,
 };
 use cell_shared::config::CellConfig;
+use cell_shared::doorbell::{self, Doorbell, Patience, Side};
 use cell_shared::ipc::{self, CellNode, Pub, Sub};
 use cell_shared::rt::{self, Layout, LoopTimer, Role, Sched, Shutdown};
 use cell_shared::status::Outbox;
@@ -156,6 +157,8 @@ impl Allocs {
 struct Idle {
     spins: u32,
     last_sample_ns: u64,
+    /// Lockstep: when the wait began, to spin only while the HAL is likely running.
+    patience: Patience,
 }
 
 struct Loop<'a> {
@@ -182,6 +185,11 @@ struct Loop<'a> {
     /// Lockstep: the telemetry thread did not make room within
     /// `TELEMETRY_WAIT_NS`; samples are dropped (counted) until it does.
     telemetry_stalled: bool,
+    /// Lockstep: the HAL's doorbell, to sleep on instead of spinning when
+    /// the HAL is descheduled; and its rings when the channel was last empty.
+    bell: Option<Doorbell>,
+    bell_tried: bool,
+    seen_hal: u32,
 }
 
 impl<'a> Loop<'a> {
@@ -212,6 +220,9 @@ impl<'a> Loop<'a> {
             sched: None,
             skipped_ticks: 0,
             telemetry_stalled: false,
+            bell: None,
+            bell_tried: false,
+            seen_hal: 0,
         }
     }
 
@@ -219,6 +230,7 @@ impl<'a> Loop<'a> {
         let mut idle = Idle {
             spins: 0,
             last_sample_ns: rt::now_ns(),
+            patience: Patience::new(rt::now_ns()),
         };
         self.allocs.at_start = cell_shared::alloc::thread_allocations();
         // --- hot path start: one iteration per HAL sample; no allocation, lock, log or blocking call ---
@@ -244,10 +256,10 @@ impl<'a> Loop<'a> {
                 self.wait_for_reference(cycle, stop);
             }
             let command = cycle.answer(&fb);
-            let ports = self.ports;
-            self.allocs.transport(|| ipc::send(&ports.command, command));
+            self.send(command, clock);
             // Compute time is receive to answer sent: what the HAL waits for.
             let end = rt::now_ns();
+            idle.patience = Patience::new(end);
             // The tick's record, requests and the reference for the next ticks
             // are taken in while the HAL steps its plant, not between its sample
             // and this answer: a switch or an abort acts from the next cycle on.
@@ -270,6 +282,8 @@ impl<'a> Loop<'a> {
     fn receive(&mut self) -> Option<(HalFeedback, ClockMode)> {
         let ports = self.ports;
         let oldest_first = self.clock == Some(ClockMode::Lockstep);
+        // Read before looking: a ring after this wakes a sleep in `idle`.
+        self.seen_hal = self.bell.as_ref().map_or(0, |b| b.rings(Side::Hal));
         let mut newest = None;
         while let Ok(Some(s)) = self.allocs.transport(|| ports.feedback.receive()) {
             newest = Some(*s);
@@ -287,12 +301,24 @@ impl<'a> Loop<'a> {
     #[inline]
     fn idle(&mut self, cycle: &Cycle, idle: &mut Idle) {
         idle.spins = idle.spins.wrapping_add(1);
-        if self.clock == Some(ClockMode::Realtime) && self.state == LoopState::Running {
-            rt::relax();
-        } else {
-            rt::backoff(idle.spins);
-        }
-        if !idle.spins.is_multiple_of(CHECK_EVERY) {
+        let slept = match self.clock {
+            Some(ClockMode::Realtime) if self.state == LoopState::Running => {
+                rt::relax();
+                false
+            }
+            Some(ClockMode::Lockstep) => doorbell::wait_step(
+                self.bell.as_ref(),
+                Side::Hal,
+                self.seen_hal,
+                &idle.patience,
+                idle.spins,
+            ),
+            _ => {
+                rt::backoff(idle.spins);
+                false
+            }
+        };
+        if !slept && !idle.spins.is_multiple_of(CHECK_EVERY) {
             return;
         }
         // In lockstep a busy machine may stall the HAL for a while: only its
@@ -317,9 +343,21 @@ impl<'a> Loop<'a> {
 
     #[inline]
     fn answer_again(&mut self) {
-        if let Some((_, c)) = self.last {
-            let ports = self.ports;
-            self.allocs.transport(|| ipc::send(&ports.command, c));
+        if let Some((fb, c)) = self.last {
+            let clock = ClockMode::try_from(fb.clock).unwrap_or(ClockMode::Lockstep);
+            self.send(c, clock);
+        }
+    }
+
+    /// Sends a command; in lockstep rings the doorbell for a HAL asleep on it.
+    #[inline]
+    fn send(&mut self, command: CurrentCommand, clock: ClockMode) {
+        let ports = self.ports;
+        self.allocs.transport(|| ipc::send(&ports.command, command));
+        if clock == ClockMode::Lockstep {
+            if let Some(b) = &self.bell {
+                b.ring(Side::Controller);
+            }
         }
     }
 
@@ -329,6 +367,14 @@ impl<'a> Loop<'a> {
     fn take_in(&mut self, fb: &HalFeedback, clock: ClockMode, cycle: &Cycle) -> u64 {
         self.state = LoopState::Running;
         self.follow_clock(clock);
+        if clock == ClockMode::Lockstep && !self.bell_tried {
+            // Once: the HAL made its doorbell before its first sample. The
+            // file and the mapping are set-up of the transport, counted so.
+            self.bell_tried = true;
+            self.bell = self
+                .allocs
+                .transport(|| ipc::domain().ok().and_then(|d| Doorbell::open(&d).ok()));
+        }
         self.clock = Some(clock);
         let gap = match self.last {
             Some((last, _)) if fb.tick > last.tick + 1 && fb.epoch == cycle_epoch(cycle) => {

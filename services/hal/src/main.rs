@@ -10,6 +10,7 @@ use cell_hal::plant::Plant;
 use cell_shared::channels::CurrentCommand;
 use cell_shared::channels::{self, HalFeedback, HalRequest, HalStatus};
 use cell_shared::config::{CellConfig, ClockMode};
+use cell_shared::doorbell::{self, Doorbell, Patience, Side};
 use cell_shared::ipc::{self, Pub, Sub};
 use cell_shared::rt::{self, Layout, LoopTimer, Role, Sched, Shutdown};
 use cell_shared::status::Outbox;
@@ -68,6 +69,13 @@ fn run(args: Args) -> Result<()> {
         commands: ipc::subscriber(&node, &channels::COMMAND, None)?,
         requests: ipc::subscriber(&node, &channels::HAL_REQUEST, None)?,
     };
+    let bell = match Doorbell::create(&ipc::domain()?) {
+        Ok(b) => Some(b),
+        Err(e) => {
+            tracing::warn!("no lockstep doorbell ({e}); lockstep waits spin and yield");
+            None
+        }
+    };
     // Before any thread pins itself: the CPUs this process may use.
     let layout = Layout::new(cfg.realtime.placement, cfg.realtime.loop_cpu);
     let (outbox, status_rx) = cell_shared::status::outbox(64, STATUS_PERIOD_NS);
@@ -102,7 +110,9 @@ fn run(args: Args) -> Result<()> {
         );
         let next = match mode {
             ClockMode::Realtime => run_realtime(&cfg, &mut hal, &ports, &mut status, &shutdown),
-            ClockMode::Lockstep => run_lockstep(&cfg, &mut hal, &ports, &mut status, &shutdown),
+            ClockMode::Lockstep => {
+                run_lockstep(&cfg, &mut hal, &ports, &mut status, bell.as_ref(), &shutdown)
+            }
         };
         match next {
             Some(mode) => {
@@ -254,13 +264,23 @@ fn wait_for_deadline(deadline_ns: u64, spin_ns: u64, hal: &mut Hal, ports: &Port
     }
 }
 
+/// Tells a controller that sleeps on the doorbell that a sample went out.
+#[inline]
+fn ring(bell: Option<&Doorbell>) {
+    if let Some(b) = bell {
+        b.ring(Side::Hal);
+    }
+}
+
 /// Lockstep: tick k only after the answer to k - 1. Returns the clock mode
-/// asked for next, or `None` on shutdown.
+/// asked for next, or `None` on shutdown. A wait that outlasts a quiet
+/// hand-off sleeps on the doorbell (`cell_shared::doorbell`).
 fn run_lockstep(
     cfg: &CellConfig,
     hal: &mut Hal,
     ports: &Ports,
     status: &mut Status,
+    bell: Option<&Doorbell>,
     stop: &Shutdown,
 ) -> Option<ClockMode> {
     let timeout_ns = cfg.drive.lockstep_timeout_ms * 1_000_000;
@@ -271,6 +291,7 @@ fn run_lockstep(
     // for, latches and integrates the answer to k - 1: two samples in flight,
     // the same samples and commands as one at a time.
     let mut fb = publish(hal, ports);
+    ring(bell);
     while !stop.requested() {
         let k = hal.tick();
         let waited = rt::now_ns();
@@ -280,13 +301,16 @@ fn run_lockstep(
         // slowest participant.
         let limit = if orphaned { ORPHAN_WAIT_NS } else { timeout_ns };
         let mut spins = 0u32;
+        let patience = Patience::new(waited);
         loop {
             if k == 0 {
                 // Tick 0 is driven by no answer.
                 break;
             }
+            // Read before looking: a ring after this wakes the sleep below.
+            let seen = bell.as_ref().map_or(0, |b| b.rings(Side::Controller));
             // The answer first, and nothing else before acting on it: this is
-            // the hand-off's critical path (see README "Performance").
+            // the hand-off's critical path.
             let answer = hal.take_answer(k - 1, || {
                 ports.commands.receive().ok().flatten().map(|c| *c)
             });
@@ -295,8 +319,8 @@ fn run_lockstep(
                 break;
             }
             spins += 1;
-            if !spins.is_multiple_of(CHECK_EVERY) {
-                rt::backoff(spins);
+            let slept = doorbell::wait_step(bell, Side::Controller, seen, &patience, spins);
+            if !slept && !spins.is_multiple_of(CHECK_EVERY) {
                 continue;
             }
             drain_requests(hal, ports);
@@ -309,6 +333,7 @@ fn run_lockstep(
                 // it; it answers a sample it has already answered again.
                 fb.wall_ns = now;
                 send(&fb, ports);
+                ring(bell);
                 republished += 1;
             }
             if now - waited > limit {
@@ -323,7 +348,6 @@ fn run_lockstep(
             }
             // A long wait must not look like a dead HAL to the supervisor.
             status.push(hal, false);
-            rt::backoff(spins);
         }
         let start = rt::now_ns();
         if hal.epoch() != epoch {
@@ -336,6 +360,7 @@ fn run_lockstep(
         hal.latch(TickStart::default());
         hal.step();
         fb = publish(hal, ports);
+        ring(bell);
         let end = rt::now_ns();
         status.timer.cycle(start, end, 0);
         status.push(hal, false);

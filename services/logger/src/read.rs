@@ -32,6 +32,10 @@ pub fn for_each_message(
     mut f: impl FnMut(&mcap::Message) -> Result<()>,
 ) -> Result<ReadInfo> {
     let mut info = ReadInfo::default();
+    // The stream reader takes a bad start for a file cut short at once.
+    if !buf.starts_with(mcap::MAGIC) {
+        anyhow::bail!("not an MCAP file: it does not start with the MCAP magic bytes");
+    }
     let stream =
         mcap::MessageStream::new_with_options(buf, mcap::read::Options::IgnoreEndMagic.into())
             .context("not an MCAP file")?;

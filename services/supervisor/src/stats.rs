@@ -42,6 +42,47 @@ pub struct JobRecorder {
     first_counters: Option<LoopCounters>,
     last_counters: LoopCounters,
     longest_miss_run: u64,
+    digest: Digest,
+}
+
+/// FNV-1a, 64 bits, over the job's telemetry (see `JobSummary::telemetry_digest`).
+#[derive(Debug, Clone, Copy)]
+struct Digest {
+    hash: u64,
+    first_tick: Option<u64>,
+}
+
+impl Default for Digest {
+    fn default() -> Self {
+        Digest {
+            hash: 0xcbf2_9ce4_8422_2325,
+            first_tick: None,
+        }
+    }
+}
+
+impl Digest {
+    fn bytes(&mut self, b: &[u8]) {
+        for x in b {
+            self.hash ^= u64::from(*x);
+            self.hash = self.hash.wrapping_mul(0x0100_0000_01b3);
+        }
+    }
+
+    fn add(&mut self, s: &TelemetrySample) {
+        let Some(first) = self.first_tick else {
+            // The first sample is answered before the plant reset.
+            self.first_tick = Some(s.tick);
+            return;
+        };
+        self.bytes(&(s.tick - first).to_le_bytes());
+        self.bytes(&s.ref_index.to_le_bytes());
+        self.bytes(&s.law.to_le_bytes());
+        self.bytes(&s.flags.to_le_bytes());
+        for v in s.q_rad.iter().chain(&s.iq_a).chain([&s.contour_error_m]) {
+            self.bytes(&v.to_bits().to_le_bytes());
+        }
+    }
 }
 
 /// The cumulative counters a telemetry sample carries.
@@ -100,6 +141,7 @@ impl JobRecorder {
             first_counters: None,
             last_counters: LoopCounters::default(),
             longest_miss_run: 0,
+            digest: Digest::default(),
         }
     }
 
@@ -147,6 +189,7 @@ impl JobRecorder {
         self.last_counters = LoopCounters::of(s);
         self.first_counters.get_or_insert(self.last_counters);
         self.longest_miss_run = self.longest_miss_run.max(u64::from(s.hal_miss_run));
+        self.digest.add(s);
         self.seen += 1;
         if s.flags & tm_flags::UNDERRUN != 0 {
             self.underruns += 1;
@@ -162,7 +205,10 @@ impl JobRecorder {
         self.last = Some(*s);
 
         if s.flags & tm_flags::CONTOUR != 0 {
-            self.t_s.push(s.time_ns as f64 * 1e-9);
+            // From the job's first tick in integer nanoseconds, so that the
+            // figures do not depend on how long the cell ran before the job.
+            let since_ns = s.time_ns.saturating_sub(self.first_time_ns.unwrap_or(s.time_ns));
+            self.t_s.push(since_ns as f64 * 1e-9);
             self.e_m.push(s.contour_error_m);
             self.law = s.law;
         }
@@ -227,6 +273,7 @@ impl JobRecorder {
             slipped_ticks: counted.slipped_ticks,
             longest_miss_run_ticks: self.longest_miss_run,
             skipped_ticks: counted.skipped_ticks,
+            telemetry_digest: format!("{:016x}", self.digest.hash),
         }
     }
 }
@@ -336,6 +383,25 @@ mod tests {
             ),
             (4, 1, 200, 1, 4)
         );
+    }
+
+    #[test]
+    fn the_digest_covers_the_stream_after_the_first_sample() {
+        let run = |first_q: f64, shift: u64, bump: Option<u64>| {
+            let mut r = JobRecorder::new(7, 10);
+            for i in 0..10u64 {
+                let mut s = sample(shift + i, i, 1e-5, tm_flags::JOB);
+                s.q_rad = [if i == 0 { first_q } else { 0.1 * i as f64 }; 3];
+                if bump == Some(i) {
+                    s.iq_a[1] = f64::from_bits(1);
+                }
+                r.add(&s);
+            }
+            r.summary("ijc", 0.08, "spiral", "lockstep").telemetry_digest
+        };
+        let a = run(0.5, 100, None);
+        assert_eq!(a, run(9.0, 5000, None), "the pre-reset sample or the start tick counted");
+        assert_ne!(a, run(0.5, 100, Some(4)), "a one-bit change went unseen");
     }
 
     #[test]

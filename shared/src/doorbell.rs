@@ -1,0 +1,258 @@
+//! The lockstep doorbell: a pair of futex words in shared memory that let a
+//! loop waiting for its peer sleep in the kernel instead of burning the CPU
+//! it shares with something else.
+//!
+//! Each side rings after it has sent (the HAL after a sample, the controller
+//! after a command); a side that has spun for a while without news sleeps on
+//! the peer's word until the peer rings. On a quiet machine the answer comes
+//! within the spin and nobody sleeps (`ring` is then one atomic increment and
+//! one load); on a busy one the sleeper's CPU goes to the peer or to the
+//! other work at once, and the hand-off costs a wake-up instead of a
+//! scheduler time slice.
+//!
+//! The words live in a file of the domain in /dev/shm, owner-only, created by
+//! the HAL and opened by the controller.
+
+use std::sync::atomic::{AtomicU32, Ordering};
+use std::time::Duration;
+
+/// Who rings.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Side {
+    Hal,
+    Controller,
+}
+
+#[repr(C, align(64))]
+struct Word {
+    /// Rings so far.
+    seq: AtomicU32,
+    /// Nonzero while the other side sleeps on `seq`.
+    sleepers: AtomicU32,
+}
+
+#[repr(C)]
+struct Bells {
+    hal: Word,
+    controller: Word,
+}
+
+const SIZE: usize = std::mem::size_of::<Bells>();
+
+/// A mapping of the domain's doorbell.
+pub struct Doorbell {
+    bells: *mut Bells,
+}
+
+// SAFETY: the mapping is only accessed through atomics.
+unsafe impl Send for Doorbell {}
+
+fn path(domain: &str) -> std::path::PathBuf {
+    std::path::PathBuf::from(format!(
+        "/dev/shm/{}lockstep.bell",
+        crate::ipc::prefix(domain)
+    ))
+}
+
+impl Doorbell {
+    /// The HAL's end: creates (or takes over) the domain's doorbell.
+    pub fn create(domain: &str) -> std::io::Result<Doorbell> {
+        Self::map(domain, true)
+    }
+
+    /// The controller's end: the HAL's doorbell, if it has made one.
+    pub fn open(domain: &str) -> std::io::Result<Doorbell> {
+        Self::map(domain, false)
+    }
+
+    fn map(domain: &str, create: bool) -> std::io::Result<Doorbell> {
+        use std::os::unix::fs::OpenOptionsExt;
+        use std::os::unix::io::AsRawFd;
+        let file = std::fs::OpenOptions::new()
+            .read(true)
+            .write(true)
+            .create(create)
+            .mode(0o600)
+            .open(path(domain))?;
+        if create {
+            file.set_len(SIZE as u64)?;
+        } else if file.metadata()?.len() < SIZE as u64 {
+            return Err(std::io::Error::new(
+                std::io::ErrorKind::InvalidData,
+                "the doorbell file is too short",
+            ));
+        }
+        // SAFETY: a shared mapping of a file at least SIZE long; the file
+        // descriptor may close afterwards, the mapping stays.
+        let p = unsafe {
+            libc::mmap(
+                std::ptr::null_mut(),
+                SIZE,
+                libc::PROT_READ | libc::PROT_WRITE,
+                libc::MAP_SHARED,
+                file.as_raw_fd(),
+                0,
+            )
+        };
+        if p == libc::MAP_FAILED {
+            return Err(std::io::Error::last_os_error());
+        }
+        Ok(Doorbell {
+            bells: p as *mut Bells,
+        })
+    }
+
+    fn word(&self, side: Side) -> &Word {
+        // SAFETY: the mapping lives as long as self and is only used atomically.
+        let bells = unsafe { &*self.bells };
+        match side {
+            Side::Hal => &bells.hal,
+            Side::Controller => &bells.controller,
+        }
+    }
+
+    /// How many times `side` has rung: read before the last look at the
+    /// channel, then passed to `sleep`.
+    #[inline]
+    pub fn rings(&self, side: Side) -> u32 {
+        self.word(side).seq.load(Ordering::Acquire)
+    }
+
+    /// `side` has sent: wakes the peer if it sleeps. Allocation-free; a
+    /// syscall only when someone sleeps.
+    #[inline]
+    pub fn ring(&self, side: Side) {
+        let w = self.word(side);
+        w.seq.fetch_add(1, Ordering::AcqRel);
+        if w.sleepers.load(Ordering::Acquire) != 0 {
+            // SAFETY: FUTEX_WAKE on a valid, shared, aligned u32.
+            unsafe {
+                libc::syscall(
+                    libc::SYS_futex,
+                    w.seq.as_ptr(),
+                    libc::FUTEX_WAKE,
+                    i32::MAX,
+                    std::ptr::null::<libc::timespec>(),
+                );
+            }
+        }
+    }
+
+    /// Sleeps until `side` rings past `seen` (a value of `rings` read before
+    /// the caller last found nothing), or `timeout` passes.
+    #[inline]
+    pub fn sleep(&self, side: Side, seen: u32, timeout: Duration) {
+        let w = self.word(side);
+        w.sleepers.fetch_add(1, Ordering::AcqRel);
+        if w.seq.load(Ordering::Acquire) == seen {
+            let ts = libc::timespec {
+                tv_sec: timeout.as_secs() as libc::time_t,
+                tv_nsec: timeout.subsec_nanos() as libc::c_long,
+            };
+            // SAFETY: FUTEX_WAIT on a valid, shared, aligned u32 with a
+            // relative timeout; it returns at once if the word moved.
+            unsafe {
+                libc::syscall(
+                    libc::SYS_futex,
+                    w.seq.as_ptr(),
+                    libc::FUTEX_WAIT,
+                    seen,
+                    &ts as *const libc::timespec,
+                );
+            }
+        }
+        w.sleepers.fetch_sub(1, Ordering::AcqRel);
+    }
+}
+
+impl Drop for Doorbell {
+    fn drop(&mut self) {
+        // SAFETY: unmapping what `map` mapped.
+        unsafe { libc::munmap(self.bells as *mut libc::c_void, SIZE) };
+    }
+}
+
+/// How a lockstep loop waits for its peer: spin while an answer is likely
+/// to be on its way (the peer runs), then sleep on the doorbell.
+#[derive(Debug, Clone, Copy)]
+pub struct Patience {
+    started_ns: u64,
+}
+
+/// A peer that has not answered within this long is most likely not running:
+/// sleep instead of spinning [ns]. A quiet hand-off takes 1 to 3 µs.
+pub const SPIN_NS: u64 = 30_000;
+
+impl Patience {
+    pub fn new(now_ns: u64) -> Patience {
+        Patience { started_ns: now_ns }
+    }
+
+    /// Still worth spinning at `now_ns`.
+    #[inline]
+    pub fn spin(&self, now_ns: u64) -> bool {
+        now_ns.saturating_sub(self.started_ns) < SPIN_NS
+    }
+}
+
+/// How long one sleep on the doorbell lasts at most, so that a waiting loop
+/// still looks after its timeouts and status.
+pub const SLEEP: Duration = Duration::from_millis(1);
+
+/// One step of a lockstep wait for `peer`: spin while the peer is likely to
+/// answer soon (`patience`), then sleep on the doorbell until it rings past
+/// `seen`. Without a doorbell, `rt::backoff`. Returns true when it slept.
+#[inline]
+pub fn wait_step(
+    bell: Option<&Doorbell>,
+    peer: Side,
+    seen: u32,
+    patience: &Patience,
+    spins: u32,
+) -> bool {
+    match bell {
+        Some(b) if !patience.spin(crate::rt::now_ns()) => {
+            b.sleep(peer, seen, SLEEP);
+            true
+        }
+        Some(_) => {
+            std::hint::spin_loop();
+            false
+        }
+        None => {
+            crate::rt::backoff(spins);
+            false
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::time::Instant;
+
+    #[test]
+    fn a_ring_wakes_a_sleeper_and_a_missed_one_does_not_block() {
+        let domain = format!("belltest{}", std::process::id());
+        let hal = Doorbell::create(&domain).unwrap();
+        let ctl = Doorbell::open(&domain).unwrap();
+        // Rung before the sleep: the sleep returns at once.
+        let seen = ctl.rings(Side::Hal);
+        hal.ring(Side::Hal);
+        let t0 = Instant::now();
+        ctl.sleep(Side::Hal, seen, Duration::from_secs(5));
+        assert!(t0.elapsed() < Duration::from_secs(1));
+        // Rung while asleep: woken.
+        let seen = ctl.rings(Side::Hal);
+        let t = std::thread::spawn(move || {
+            std::thread::sleep(Duration::from_millis(50));
+            hal.ring(Side::Hal);
+            hal
+        });
+        let t0 = Instant::now();
+        ctl.sleep(Side::Hal, seen, Duration::from_secs(5));
+        assert!(t0.elapsed() < Duration::from_secs(2));
+        drop(t.join().unwrap());
+        let _ = std::fs::remove_file(path(&domain));
+    }
+}

@@ -1,0 +1,86 @@
+//! Lockstep results do not depend on timing: the same job gives the same
+//! summary and the same telemetry (its digest) first or later in a cell, on a
+//! quiet machine and with CPU-bound processes beside the cell.
+
+use cell_tests::Cell;
+use std::process::{Child, Command, Stdio};
+
+/// Busy loops beside the cell, stopped when dropped.
+struct Hogs(Vec<Child>);
+
+impl Hogs {
+    fn start(n: usize) -> Hogs {
+        Hogs(
+            (0..n)
+                .map(|_| {
+                    Command::new("sh")
+                        .args(["-c", "while :; do :; done"])
+                        .stdin(Stdio::null())
+                        .spawn()
+                        .expect("a busy loop")
+                })
+                .collect(),
+        )
+    }
+}
+
+impl Drop for Hogs {
+    fn drop(&mut self) {
+        for c in &mut self.0 {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
+/// What must not depend on the machine: everything but the job id and the
+/// wall-clock figures.
+fn physics(v: &serde_json::Value) -> serde_json::Value {
+    let mut v = v.clone();
+    let o = v.as_object_mut().expect("object");
+    for key in ["job_id", "wall_s", "speed_x"] {
+        o.remove(key);
+    }
+    v
+}
+
+fn run(cell: &Cell, law: &[&str]) -> serde_json::Value {
+    let mut a = vec!["run", "--wait", "--json", "--timeout", "600"];
+    a.extend_from_slice(law);
+    physics(&cell.json(&a))
+}
+
+const JOBS: [&[&str]; 2] = [&["--controller", "ijc"], &["--controller", "cc", "--offset-start"]];
+
+#[test]
+fn lockstep_jobs_are_bit_identical_with_busy_processes_beside_the_cell() {
+    let mut firsts = Vec::new();
+    {
+        let cell = Cell::start("detload");
+        for law in JOBS {
+            let first = run(&cell, law);
+            assert_eq!(first["ticks_missing"], 0, "{first}");
+            assert_eq!(first["telemetry_digest"].as_str().unwrap().len(), 16);
+            let loaded = {
+                let _hogs = Hogs::start(2);
+                run(&cell, law)
+            };
+            let one = {
+                let _hogs = Hogs::start(1);
+                run(&cell, law)
+            };
+            let quiet = run(&cell, law);
+            assert_eq!(first, loaded, "with two busy loops beside the cell");
+            assert_eq!(first, one, "with one busy loop beside the cell");
+            assert_eq!(first, quiet, "again on a quiet machine");
+            firsts.push(first);
+        }
+    }
+    // A fresh cell started and run under load: its first jobs match the
+    // quiet cell's.
+    let _hogs = Hogs::start(2);
+    let cell = Cell::start("detload2");
+    for (law, quiet) in JOBS.iter().zip(&firsts) {
+        assert_eq!(&run(&cell, law), quiet, "a fresh cell under load");
+    }
+}
