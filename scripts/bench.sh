@@ -5,7 +5,9 @@
 #   scripts/bench.sh [--seconds N]   everything: criterion benches, then all
 #                                    figures with N s realtime windows (default 60);
 #                                    about 10 minutes; the details behind the table
-#                                    go to target/bench/bench-<UTC time>.json
+#                                    go to target/bench/bench-<UTC time>.json, and
+#                                    the table in docs/performance.md is
+#                                    regenerated from them (cell-bench table)
 #   scripts/bench.sh --quick         short runs (under 60 s once built); prints ONE
 #                                    JSON object with the ratios on stdout
 #   --wait-quiet S                   first wait up to S s for the machine to be
@@ -28,7 +30,7 @@ while [ $# -gt 0 ]; do
         --quick) quick=1 ;;
         --seconds) seconds=(--seconds "${2:?--seconds needs a number}"); shift ;;
         --wait-quiet) wait_quiet="${2:?--wait-quiet needs a number}"; shift ;;
-        -h|--help) sed -n '2,18p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
+        -h|--help) sed -n '2,20p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
         *) echo "bench.sh: unknown option '$1' (see --help)" >&2; exit 2 ;;
     esac
     shift
@@ -71,3 +73,23 @@ details="$root/target/bench/bench-$(date -u +%Y%m%dT%H%M%SZ).json"
     --wait-quiet "${wait_quiet:-60}" --save "$details" "${seconds[@]}"
 ln -sf "$(basename "$details")" "$root/target/bench/latest.json"
 echo "bench.sh: every run and distribution behind the table: $details (also target/bench/latest.json)" >&2
+
+# The table in docs/performance.md comes from the details, never by hand:
+# everything between its markers is replaced.
+doc="$root/docs/performance.md"
+if grep -q '^<!-- bench-table:begin -->$' "$doc" && grep -q '^<!-- bench-table:end -->$' "$doc"; then
+    "$snap/cell-bench" table "$root/target/bench/latest.json" --markdown >"$snap/table.md"
+    awk -v table="$snap/table.md" '
+        /^<!-- bench-table:end -->$/ { skip = 0; print "" }
+        !skip { print }
+        /^<!-- bench-table:begin -->$/ {
+            print ""
+            while ((getline line < table) > 0) print line
+            skip = 1
+        }
+    ' "$doc" >"$snap/performance.md"
+    cp "$snap/performance.md" "$doc"
+    echo "bench.sh: table regenerated in docs/performance.md" >&2
+else
+    echo "bench.sh: no bench-table markers in docs/performance.md; table not written" >&2
+fi

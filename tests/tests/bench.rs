@@ -10,7 +10,7 @@ use std::process::Command;
 fn handoff_bench_answers_every_tick_and_round_of_its_interleaved_blocks() {
     // cell-bench takes the machine-wide cell lock itself.
     let out = Command::new(bin_dir().join("cell-bench"))
-        .args(["handoff", "--quick", "--bin-dir"])
+        .args(["handoff", "--quick", "--json", "--bin-dir"])
         .arg(bin_dir())
         .current_dir(repo())
         .output()

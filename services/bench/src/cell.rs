@@ -5,6 +5,7 @@ use anyhow::{anyhow, bail, Context, Result};
 use cell_shared::channels::{self, TelemetryBlock};
 use cell_shared::ipc;
 use serde_json::Value;
+use std::collections::BTreeMap;
 use std::fs::File;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};
@@ -403,16 +404,16 @@ pub fn cpu_of(pids: &[(String, u32)]) -> Vec<(String, f64)> {
         .collect()
 }
 
-/// Share of one core per process between two `cpu_of` snapshots.
-pub fn cpu_share(a: &[(String, f64)], b: &[(String, f64)], wall_s: f64) -> Value {
-    let mut m = serde_json::Map::new();
+/// Share of one core per process between two `cpu_of` snapshots, to 0.001.
+pub fn cpu_share(a: &[(String, f64)], b: &[(String, f64)], wall_s: f64) -> BTreeMap<String, f64> {
+    let mut m = BTreeMap::new();
     for (n, c1) in b {
         if let Some((_, c0)) = a.iter().find(|(x, _)| x == n) {
             let s = (c1 - c0) / wall_s;
             if s.is_finite() {
-                m.insert(n.clone(), Value::from((s * 1000.0).round() / 1000.0));
+                m.insert(n.clone(), (s * 1000.0).round() / 1000.0);
             }
         }
     }
-    Value::Object(m)
+    m
 }

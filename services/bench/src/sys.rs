@@ -1,8 +1,9 @@
 //! Machine facts, the machine-wide cell lock, CPU time of processes.
 
-use serde_json::{json, Value};
+use crate::stats::or_nan;
+use serde::{Deserialize, Serialize};
 use std::fs::File;
-use std::time::{Duration, Instant};
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 /// The lock the end-to-end tests take around every cell (tests/lib.rs): held
 /// while a benchmark runs, so a benchmark never shares the machine with a test
@@ -132,20 +133,84 @@ pub fn cpu_model() -> String {
 }
 
 /// What the machine looked like when the run started.
-pub fn machine(sample: Duration) -> Value {
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+pub struct Machine {
+    pub nproc: usize,
+    pub kernel: String,
+    pub cpu: String,
+    pub loadavg: [f64; 3],
+    /// Share of all CPUs busy just before the run (0..1).
+    #[serde(deserialize_with = "or_nan")]
+    pub busy_share_before: f64,
+    pub other_busy_processes: Vec<BusyProcess>,
+    /// How long the run waited for the machine to be quiet first [s].
+    #[serde(default)]
+    pub waited_for_quiet_s: f64,
+    /// When the run started, UTC (`2026-12-16T19:19:05Z`).
+    #[serde(default)]
+    pub started_utc: String,
+}
+
+/// Another process using CPU when the run started.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct BusyProcess {
+    pub pid: u32,
+    pub name: String,
+    /// Share of one core.
+    pub core_share: f64,
+}
+
+/// The machine's facts and how busy it is over `sample`, now.
+pub fn machine(sample: Duration) -> Machine {
+    let started_utc = utc_now();
     let busy = busy_share(sample);
     let others = top_processes(sample, 0.05);
-    json!({
-        "nproc": nproc(),
-        "kernel": kernel(),
-        "cpu": cpu_model(),
-        "loadavg": loadavg(),
-        "busy_share_before": (busy * 1000.0).round() / 1000.0,
-        "other_busy_processes": others
-            .iter()
-            .map(|(p, n, s)| json!({"pid": p, "name": n, "core_share": (s * 100.0).round() / 100.0}))
-            .collect::<Vec<_>>(),
-    })
+    Machine {
+        nproc: nproc(),
+        kernel: kernel(),
+        cpu: cpu_model(),
+        loadavg: loadavg(),
+        busy_share_before: (busy * 1000.0).round() / 1000.0,
+        other_busy_processes: others
+            .into_iter()
+            .map(|(pid, name, s)| BusyProcess {
+                pid,
+                name,
+                core_share: (s * 100.0).round() / 100.0,
+            })
+            .collect(),
+        waited_for_quiet_s: 0.0,
+        started_utc,
+    }
+}
+
+/// The current time, UTC, as `YYYY-MM-DDThh:mm:ssZ`.
+pub fn utc_now() -> String {
+    let s = SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map_or(0, |d| d.as_secs());
+    utc(s)
+}
+
+/// `secs` since the Unix epoch as `YYYY-MM-DDThh:mm:ssZ` (proleptic
+/// Gregorian calendar, days to civil date after H. Hinnant).
+fn utc(secs: u64) -> String {
+    let (days, rem) = ((secs / 86_400) as i64, secs % 86_400);
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z.rem_euclid(146_097);
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let d = doy - (153 * mp + 2) / 5 + 1;
+    let m = if mp < 10 { mp + 3 } else { mp - 9 };
+    let y = yoe + era * 400 + i64::from(m <= 2);
+    format!(
+        "{y:04}-{m:02}-{d:02}T{:02}:{:02}:{:02}Z",
+        rem / 3600,
+        rem / 60 % 60,
+        rem % 60
+    )
 }
 
 /// CPU time of this process and of its reaped children (cellctl calls, peers,
@@ -167,7 +232,7 @@ pub fn own_cpu_s() -> f64 {
 
 /// What else the machine did while a figure was measured: the machine's busy
 /// CPU time minus ours (this process and its reaped children), in cores.
-/// Measure `json()` after the figure's processes have been reaped.
+/// Call `stop` after the figure's processes have been reaped.
 pub struct Load {
     busy0: u64,
     ours0: f64,
@@ -183,7 +248,8 @@ impl Load {
         }
     }
 
-    pub fn json(&self) -> Value {
+    /// The figure's share of the machine, once its processes are reaped.
+    pub fn stop(&self) -> LoadShare {
         let wall = self.t0.elapsed().as_secs_f64();
         let busy = cpu_jiffies()
             .map_or(0, |(b, _)| b)
@@ -191,13 +257,25 @@ impl Load {
             / clk_tck();
         let ours = own_cpu_s() - self.ours0;
         let r = |x: f64| (x * 100.0).round() / 100.0;
-        json!({
-            "wall_s": r(wall),
-            "machine_busy_cores": r(busy / wall),
-            "ours_cores": r(ours / wall),
-            "foreign_cores": r(((busy - ours) / wall).max(0.0)),
-        })
+        LoadShare {
+            wall_s: r(wall),
+            machine_busy_cores: r(busy / wall),
+            ours_cores: r(ours / wall),
+            foreign_cores: r(((busy - ours) / wall).max(0.0)),
+        }
     }
+}
+
+/// CPU use during one figure [cores, to 0.01].
+#[derive(Debug, Clone, Copy, Default, Serialize, Deserialize)]
+pub struct LoadShare {
+    pub wall_s: f64,
+    pub machine_busy_cores: f64,
+    #[serde(deserialize_with = "or_nan")]
+    pub ours_cores: f64,
+    /// Busy cores not counting ours: other work on the machine.
+    #[serde(deserialize_with = "or_nan")]
+    pub foreign_cores: f64,
 }
 
 /// Waits up to `max` until the machine is quiet (busy share under `share`
@@ -209,5 +287,15 @@ pub fn wait_quiet(max: Duration, share: f64) -> (f64, f64) {
         if b < share || t0.elapsed() >= max {
             return (t0.elapsed().as_secs_f64(), b);
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn utc_dates() {
+        assert_eq!(super::utc(0), "1970-01-01T00:00:00Z");
+        assert_eq!(super::utc(951_782_400), "2000-02-29T00:00:00Z");
+        assert_eq!(super::utc(1_798_053_545), "2026-12-23T19:19:05Z");
     }
 }

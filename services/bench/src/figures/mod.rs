@@ -1,3 +1,11 @@
-//! One module per figure, each returning a typed result.
+//! One module per figure: each measures with `measure` into a typed result
+//! (Serialize + Deserialize, the saved details) and gives its table rows
+//! ([`crate::table::Figure`]), goals included.
 
+pub mod compute;
+pub mod criterion;
+pub mod handoff;
+pub mod lockstep;
+pub mod logger;
 pub mod realtime;
+pub mod trajectory;

@@ -14,27 +14,38 @@
 //!   (`watchdog_trip_wall_ns`, CLOCK_MONOTONIC like the bench's clock).
 
 use crate::cell::Cell;
+use crate::context::Ctx;
+use crate::stats::{or_nan, ratio};
+use crate::table::{js, pct, Figure, Row};
 use anyhow::{bail, Context, Result};
 use cell_shared::config::CellConfig;
 use cell_shared::exchange::{self, Setup, Stats};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use serde_json::Value;
 use std::path::Path;
 use std::process::{Command, Stdio};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
-/// What one window of the running cell counted.
-#[derive(Debug, Clone, Default, Serialize)]
+/// What one window of the running cell counted (differences of the
+/// status counters: NaN when the status lacked one).
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
 pub struct Window {
     pub logger: bool,
     pub seconds: f64,
+    #[serde(deserialize_with = "or_nan")]
     pub ticks: f64,
+    #[serde(deserialize_with = "or_nan")]
     pub late_ticks: f64,
+    #[serde(deserialize_with = "or_nan")]
     pub missed_commands: f64,
+    #[serde(deserialize_with = "or_nan")]
     pub held_ticks: f64,
+    #[serde(deserialize_with = "or_nan")]
     pub slips: f64,
+    #[serde(deserialize_with = "or_nan")]
     pub slipped_ticks: f64,
+    #[serde(deserialize_with = "or_nan")]
     pub controller_overruns: f64,
     /// Runs of held ticks by length (`channels::miss_runs::BUCKETS`).
     pub miss_runs: [f64; 6],
@@ -44,7 +55,9 @@ pub struct Window {
     /// the controller never ran.
     pub logger_lost: Option<u64>,
     pub logger_skipped: Option<u64>,
-    /// Contour error of the window's jobs [m]: mean of the means.
+    /// Contour error of the window's jobs [m]: mean of the means (NaN
+    /// when no job completed).
+    #[serde(deserialize_with = "or_nan")]
     pub job_mean_contour_error_m: f64,
 }
 
@@ -84,27 +97,113 @@ impl Window {
     }
 }
 
-/// With a logger over without, per count.
-#[derive(Debug, Clone, Serialize)]
+/// With a logger over without, per count (infinite, written as `null`, when
+/// only the window with a logger counted any).
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
 pub struct LoggerRatios {
+    #[serde(deserialize_with = "or_nan")]
     pub missed_commands: f64,
+    #[serde(deserialize_with = "or_nan")]
     pub late_ticks: f64,
+    #[serde(deserialize_with = "or_nan")]
     pub controller_overruns: f64,
+    #[serde(deserialize_with = "or_nan")]
     pub held_ticks: f64,
 }
 
 /// Signal to drives off [ms], per try.
-#[derive(Debug, Clone, Default, Serialize)]
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
 pub struct DrivesOff {
     pub sigstop_ms: Vec<f64>,
     pub sigkill_ms: Vec<f64>,
     pub watchdog_timeout_ms: f64,
 }
 
-#[derive(Debug, Clone, Serialize)]
+/// A bare exchange's counts: [`Stats`] as it serializes, readable back.
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+pub struct Baseline {
+    pub setup: BaselineSetup,
+    pub setup_name: String,
+    pub seconds: f64,
+    pub period_ns: u64,
+    pub ticks: u64,
+    /// Ticks that started more than a quarter period late.
+    pub late_ticks: u64,
+    /// Ticks whose previous sample was not answered by then.
+    pub missed_all: u64,
+    /// Those whose sample went out on time and that did not follow a stall:
+    /// what the HAL counts as `missed_commands`.
+    pub missed: u64,
+    /// Stalls of the pacer, and the ticks they skipped.
+    pub slips: u64,
+    pub slipped_ticks: u64,
+    /// Runs of consecutive missed answers by length (`exchange::RUN_BUCKETS`).
+    pub miss_runs: [u64; 6],
+    pub longest_miss_run_ticks: u64,
+    /// Every run of 20 ticks or more, in ticks, in order.
+    pub long_runs: Vec<u64>,
+    pub longest_stall_ns: u64,
+    pub lateness_max_ns: u64,
+    /// Ticks by lateness (`exchange::LATENESS_BUCKETS_US`, and above the last).
+    pub lateness_hist: [u64; 9],
+    pub pacer_cpu_s: f64,
+}
+
+/// [`Setup`] as it serializes.
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+pub struct BaselineSetup {
+    /// `spin`, `sleep-then-poll` or `yield`.
+    pub wait: String,
+    pub shared_cpu: bool,
+    pub fifo: i32,
+}
+
+impl From<&Stats> for Baseline {
+    fn from(s: &Stats) -> Baseline {
+        Baseline {
+            setup: BaselineSetup {
+                wait: serde_json::to_value(s.setup.wait)
+                    .ok()
+                    .and_then(|v| v.as_str().map(String::from))
+                    .unwrap_or_default(),
+                shared_cpu: s.setup.shared_cpu,
+                fifo: s.setup.fifo,
+            },
+            setup_name: s.setup_name.clone(),
+            seconds: s.seconds,
+            period_ns: s.period_ns,
+            ticks: s.ticks,
+            late_ticks: s.late_ticks,
+            missed_all: s.missed_all,
+            missed: s.missed,
+            slips: s.slips,
+            slipped_ticks: s.slipped_ticks,
+            miss_runs: s.miss_runs,
+            longest_miss_run_ticks: s.longest_miss_run_ticks,
+            long_runs: s.long_runs.clone(),
+            longest_stall_ns: s.longest_stall_ns,
+            lateness_max_ns: s.lateness_max_ns,
+            lateness_hist: s.lateness_hist,
+            pacer_cpu_s: s.pacer_cpu_s,
+        }
+    }
+}
+
+impl Baseline {
+    /// `n` over the ticks, NaN without ticks.
+    pub fn rate(&self, n: u64) -> f64 {
+        if self.ticks == 0 {
+            f64::NAN
+        } else {
+            n as f64 / self.ticks as f64
+        }
+    }
+}
+
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
 pub struct Realtime {
     pub window_s: f64,
-    pub baselines: Vec<Stats>,
+    pub baselines: Vec<Baseline>,
     pub best_baseline: String,
     pub cell_setup: String,
     pub windows: Vec<Window>,
@@ -113,6 +212,7 @@ pub struct Realtime {
     pub logger_ratios: LoggerRatios,
     /// The no-logger windows' largest over smallest missed-command count:
     /// how much the figure moves by itself.
+    #[serde(deserialize_with = "or_nan")]
     pub cell_noise: f64,
     pub stalled_logger: Window,
     pub drives_off: DrivesOff,
@@ -120,12 +220,12 @@ pub struct Realtime {
 }
 
 impl Realtime {
-    pub fn best(&self) -> Option<&Stats> {
+    pub fn best(&self) -> Option<&Baseline> {
         self.baselines
             .iter()
             .find(|s| s.setup_name == self.best_baseline)
     }
-    pub fn cells_own(&self) -> Option<&Stats> {
+    pub fn cells_own(&self) -> Option<&Baseline> {
         self.baselines
             .iter()
             .find(|s| s.setup_name == self.cell_setup)
@@ -185,7 +285,7 @@ pub fn baseline(domain: &str, setup: Setup, seconds: f64, period_ns: u64) -> Res
 }
 
 /// Every setup's bare exchange for `seconds` each (and the cell's own).
-pub fn baselines(
+fn baselines(
     domain: &dyn Fn(&str) -> String,
     cfg: &CellConfig,
     seconds: f64,
@@ -359,7 +459,40 @@ fn watchdog(c: &mut Cell, tries: usize) -> Result<DrivesOff> {
     Ok(d)
 }
 
-pub fn measure(
+/// The windows' length in all [s] when none is given (`--quick` 4).
+pub fn default_seconds(quick: bool) -> f64 {
+    if quick {
+        4.0
+    } else {
+        60.0
+    }
+}
+
+/// `seconds` of the cell's windows in all: 3 pairs of windows without and
+/// with a logger (`--quick` 1 pair of `seconds` each), 10 s of baselines per
+/// setup (`--quick` 2 s).
+pub fn measure(ctx: &Ctx, seconds: f64) -> Result<Realtime> {
+    let pairs = if ctx.quick { 1 } else { 3 };
+    let window = if ctx.quick { seconds } else { seconds / 3.0 };
+    let baseline = if ctx.quick { 2.0 } else { 10.0 };
+    run(
+        &ctx.bins,
+        &ctx.config_path,
+        &ctx.cfg,
+        &|what| ctx.domain(what),
+        window,
+        pairs,
+        baseline,
+    )
+}
+
+/// Only the bare exchanges, `seconds` each.
+pub fn measure_baselines(ctx: &Ctx, seconds: f64) -> Result<Baselines> {
+    let b = baselines(&|what| ctx.domain(what), &ctx.cfg, seconds, "only")?;
+    Ok(Baselines(b.iter().map(Baseline::from).collect()))
+}
+
+fn run(
     bins: &Path,
     config: &Path,
     cfg: &CellConfig,
@@ -448,7 +581,7 @@ pub fn measure(
                 cell.rate(cell.held_ticks),
             ),
         },
-        baselines: base,
+        baselines: base.iter().map(Baseline::from).collect(),
         windows,
         cell,
         cell_logger,
@@ -457,4 +590,267 @@ pub fn measure(
         drives_off,
         cell_start_faults: start_faults,
     })
+}
+
+/// The cell's rates may be at most this many times the best bare exchange's.
+pub const GOAL_RATIO: f64 = 1.5;
+/// With a logger attached, at most this many times those without.
+pub const GOAL_LOGGER_RATIO: f64 = 1.2;
+/// The drives must be off this soon after the controller stops [ms].
+pub const GOAL_DRIVES_OFF_MS: f64 = 10.0;
+/// A rate difference this small is within a count or two per window.
+const NOISE_RATE: f64 = 1e-4;
+
+/// The realtime figure's headline numbers and whether they meet the goals.
+#[derive(Debug, Clone)]
+pub struct Verdict {
+    pub cell_missed_rate: f64,
+    pub cell_late_rate: f64,
+    pub bare_missed_rate: f64,
+    pub bare_late_rate: f64,
+    pub missed_ratio: f64,
+    pub late_ratio: f64,
+    pub jobs_done: u64,
+    pub jobs_failed: usize,
+    /// The slowest drives-off over every SIGSTOP and SIGKILL [ms].
+    pub drives_off_max_ms: f64,
+    pub missed_ok: bool,
+    pub late_ok: bool,
+    /// Every [`LoggerCount`] met.
+    pub logger_ok: bool,
+    /// At least 19 of 20 jobs done, and one at least.
+    pub jobs_ok: bool,
+    pub drives_off_ok: bool,
+}
+
+/// One count with a logger attached against the windows without.
+#[derive(Debug, Clone)]
+pub struct LoggerCount {
+    pub name: &'static str,
+    /// Rates per tick with and without a logger.
+    pub with: f64,
+    pub without: f64,
+    pub ratio: f64,
+}
+
+impl LoggerCount {
+    pub fn met(&self) -> bool {
+        self.ratio <= GOAL_LOGGER_RATIO || self.with - self.without <= NOISE_RATE
+    }
+}
+
+impl Realtime {
+    /// The counts the logger is judged on.
+    pub fn logger_counts(&self) -> [LoggerCount; 3] {
+        let (c, l, r) = (&self.cell, &self.cell_logger, &self.logger_ratios);
+        [
+            LoggerCount {
+                name: "missed commands",
+                with: l.rate(l.missed_commands),
+                without: c.rate(c.missed_commands),
+                ratio: r.missed_commands,
+            },
+            LoggerCount {
+                name: "late ticks",
+                with: l.rate(l.late_ticks),
+                without: c.rate(c.late_ticks),
+                ratio: r.late_ticks,
+            },
+            LoggerCount {
+                name: "controller overruns",
+                with: l.rate(l.controller_overruns),
+                without: c.rate(c.controller_overruns),
+                ratio: r.controller_overruns,
+            },
+        ]
+    }
+
+    pub fn verdict(&self) -> Verdict {
+        let cell = &self.cell;
+        let (cm, cl) = (cell.rate(cell.missed_commands), cell.rate(cell.late_ticks));
+        let best = self.best();
+        let bare = |n: fn(&Baseline) -> u64| best.map_or(f64::NAN, |b| b.rate(n(b)));
+        let (bm, bl) = (bare(|b| b.missed), bare(|b| b.late_ticks));
+        let within = |a: f64, b: f64| a <= GOAL_RATIO * b || a - b <= NOISE_RATE;
+        let (done, failed) = self.jobs();
+        let offs: Vec<f64> = self
+            .drives_off
+            .sigstop_ms
+            .iter()
+            .chain(&self.drives_off.sigkill_ms)
+            .copied()
+            .collect();
+        let off_max = offs.iter().cloned().fold(f64::NAN, f64::max);
+        Verdict {
+            cell_missed_rate: cm,
+            cell_late_rate: cl,
+            bare_missed_rate: bm,
+            bare_late_rate: bl,
+            missed_ratio: ratio(cm, bm).unwrap_or(f64::NAN),
+            late_ratio: ratio(cl, bl).unwrap_or(f64::NAN),
+            jobs_done: done,
+            jobs_failed: failed,
+            drives_off_max_ms: off_max,
+            missed_ok: within(cm, bm),
+            late_ok: within(cl, bl),
+            logger_ok: self.logger_counts().iter().all(LoggerCount::met),
+            jobs_ok: done as f64 >= 19.0 / 20.0 * (done as f64 + failed as f64) && done > 0,
+            drives_off_ok: !offs.is_empty() && off_max <= GOAL_DRIVES_OFF_MS,
+        }
+    }
+}
+
+impl Figure for Realtime {
+    fn rows(&self) -> Vec<Row> {
+        let v = self.verdict();
+        let (cell, stalled) = (&self.cell, &self.stalled_logger);
+        let best = self.best();
+        let best_n = |n: fn(&Baseline) -> u64| best.map_or(f64::NAN, |b| n(b) as f64);
+        let mut rows = vec![
+            Row::new(
+                "4 realtime cell: missed commands",
+                pct(v.cell_missed_rate),
+                pct(v.bare_missed_rate),
+            )
+            .ratio(Some(v.missed_ratio))
+            .goal("<= 1.5x", v.missed_ok),
+            Row::new(
+                "  late ticks (> 1/4 period)",
+                pct(v.cell_late_rate),
+                pct(v.bare_late_rate),
+            )
+            .ratio(Some(v.late_ratio))
+            .goal("<= 1.5x", v.late_ok),
+            Row::new(
+                "  runs of >= 20 missed in a row",
+                format!("{}", cell.miss_runs[4] + cell.miss_runs[5]),
+                format!("{}", best.map_or(0, |b| b.long_runs.len())),
+            ),
+            Row::new(
+                "  HAL stalls (emulated time slipped)",
+                format!("{} ({} ticks)", cell.slips, cell.slipped_ticks),
+                format!(
+                    "{} ({} ticks)",
+                    best_n(|b| b.slips),
+                    best_n(|b| b.slipped_ticks)
+                ),
+            ),
+            Row::new(
+                "  ticks held (all misses, ride-through)",
+                pct(cell.rate(cell.held_ticks)),
+                pct(best.map_or(f64::NAN, |b| b.rate(b.missed_all))),
+            ),
+        ];
+        for (i, c) in self.logger_counts().iter().enumerate() {
+            let name = if i == 0 {
+                format!("4 with a logger attached: {}", c.name)
+            } else {
+                format!("  {}", c.name)
+            };
+            rows.push(
+                Row::new(name, pct(c.with), pct(c.without))
+                    .ratio(Some(c.ratio))
+                    .goal("<= 1.2x", c.met()),
+            );
+        }
+        rows.extend([
+            Row::new(
+                "  logger stopped 3 s: missed commands",
+                pct(stalled.rate(stalled.missed_commands)),
+                pct(cell.rate(cell.missed_commands)),
+            )
+            .ratio(ratio(
+                stalled.rate(stalled.missed_commands),
+                cell.rate(cell.missed_commands),
+            )),
+            Row::new(
+                "4 realtime jobs completed",
+                format!("{} of {}", v.jobs_done, v.jobs_done + v.jobs_failed as u64),
+                "",
+            )
+            .goal(">= 19 of 20", v.jobs_ok),
+            Row::new(
+                "4 controller stopped/killed: drives off",
+                format!("{:.2} ms", v.drives_off_max_ms),
+                format!("{} ms", self.drives_off.watchdog_timeout_ms),
+            )
+            .goal("<= 10 ms", v.drives_off_ok),
+        ]);
+        rows
+    }
+
+    fn notes(&self) -> Vec<String> {
+        let (cell, cl) = (&self.cell, &self.cell_logger);
+        let best = self.best();
+        let first_failure = [cell, cl, &self.stalled_logger]
+            .iter()
+            .find_map(|w| w.jobs_failed.first())
+            .map_or("none", |s| s.as_str());
+        let mut notes = vec![
+            format!(
+                "realtime: {} windows of {:.1} s, jobs back to back, without and with a logger in turn; cell {} ticks, + logger {} ticks; start-up faults {}; first job failure: {}",
+                self.windows.len(),
+                self.window_s,
+                cell.ticks,
+                cl.ticks,
+                js(&self.cell_start_faults),
+                first_failure
+            ),
+            format!(
+                "realtime drives off after SIGSTOP {} ms, after SIGKILL {} ms (watchdog {} ms); logger's telemetry lost {} ticks, skipped (never run) {}",
+                js(&self.drives_off.sigstop_ms),
+                js(&self.drives_off.sigkill_ms),
+                self.drives_off.watchdog_timeout_ms,
+                js(&cl.logger_lost),
+                js(&cl.logger_skipped)
+            ),
+            format!(
+                "bare exchanges ({} s each; best: {}; the cell's: {}):",
+                best.map_or(f64::NAN, |b| b.seconds),
+                self.best_baseline,
+                self.cell_setup
+            ),
+        ];
+        notes.extend(baseline_lines(&self.baselines));
+        notes.push(format!(
+            "runs of missed commands (1, 2-3, 4-7, 8-19, 20-99, >=100 ticks): cell {}, best bare {}",
+            js(&cell.miss_runs),
+            js(&best.map(|b| b.miss_runs))
+        ));
+        notes
+    }
+}
+
+/// One line per bare exchange.
+pub fn baseline_lines(baselines: &[Baseline]) -> Vec<String> {
+    baselines
+        .iter()
+        .map(|b| {
+            format!(
+                "  {:<42} late {:>8}  missed {:>8}  all misses {:>8}  runs >= 20: {:>3}  longest {:>4} ticks  stalls {:>4}",
+                b.setup_name,
+                pct(b.rate(b.late_ticks)),
+                pct(b.rate(b.missed)),
+                pct(b.rate(b.missed_all)),
+                b.long_runs.len(),
+                b.longest_miss_run_ticks,
+                b.slips
+            )
+        })
+        .collect()
+}
+
+/// The bare exchanges alone (`cell-bench realtime --bare-only`).
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+#[serde(transparent)]
+pub struct Baselines(pub Vec<Baseline>);
+
+impl Figure for Baselines {
+    fn rows(&self) -> Vec<Row> {
+        Vec::new()
+    }
+
+    fn notes(&self) -> Vec<String> {
+        baseline_lines(&self.0)
+    }
 }

@@ -1,0 +1,132 @@
+//! Figure 5, logger: `logger-bench` records a synthetic 20 kHz cell with the
+//! real `cell-logger` against a bare subscriber on the same channels; this
+//! reads the CPU shares, counts and file rate off its report.
+
+use crate::context::Ctx;
+use crate::stats::ratio;
+use crate::table::{pct, Figure, Row};
+use anyhow::{Context, Result};
+use serde::{Deserialize, Serialize};
+use std::process::Command;
+
+/// The logger may take this share of one core, losing nothing.
+pub const BUDGET_CPU_SHARE: f64 = 0.15;
+
+/// logger-bench's length with `--quick` [s].
+pub const QUICK_SECONDS: f64 = 2.0;
+
+/// logger-bench's length when none is given [s].
+pub fn default_seconds(quick: bool) -> f64 {
+    if quick {
+        QUICK_SECONDS
+    } else {
+        60.0
+    }
+}
+
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+pub struct Logger {
+    pub seconds: f64,
+    /// logger-bench's own verdict (its exit status).
+    pub pass: bool,
+    /// Shares of one core over the whole run (0..1).
+    pub logger_cpu_share: Option<f64>,
+    pub bare_subscriber_cpu_share: Option<f64>,
+    pub logger_cpu_share_after_2s: Option<f64>,
+    pub cpu_ratio: Option<f64>,
+    pub messages: Option<f64>,
+    pub bare_messages: Option<f64>,
+    pub lost: Option<f64>,
+    pub mcap_mb_per_minute: Option<f64>,
+    pub budget_cpu_share: f64,
+    /// Why there are no figures (logger-bench not built).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub error: Option<String>,
+}
+
+impl Logger {
+    pub fn goal_met(&self) -> bool {
+        self.logger_cpu_share.is_some_and(|s| s <= BUDGET_CPU_SHARE) && self.lost == Some(0.0)
+    }
+}
+
+/// `logger-bench --seconds <seconds>`, from the cell's binary directory.
+pub fn measure(ctx: &Ctx, seconds: f64) -> Result<Logger> {
+    let exe = ctx.bins.join("logger-bench");
+    if !exe.exists() {
+        return Ok(Logger {
+            seconds,
+            budget_cpu_share: BUDGET_CPU_SHARE,
+            error: Some(format!("{} not found", exe.display())),
+            ..Default::default()
+        });
+    }
+    crate::say(&format!("logger: logger-bench --seconds {seconds}"));
+    let out = Command::new(&exe)
+        .args(["--seconds", &seconds.to_string()])
+        .output()
+        .with_context(|| format!("running {}", exe.display()))?;
+    let text = String::from_utf8_lossy(&out.stdout).into_owned();
+    let pct = |key: &str| -> Vec<f64> {
+        text.lines()
+            .find(|l| l.contains(key))
+            .map(|l| {
+                l.split_whitespace()
+                    .filter_map(|w| w.strip_suffix('%').and_then(|x| x.parse().ok()))
+                    .collect()
+            })
+            .unwrap_or_default()
+    };
+    let nums = |key: &str| -> Vec<f64> {
+        text.lines()
+            .find(|l| l.trim_start().starts_with(key))
+            .map(|l| {
+                l.split_whitespace()
+                    .filter_map(|w| w.parse().ok())
+                    .collect()
+            })
+            .unwrap_or_default()
+    };
+    let whole = pct("CPU share of one core (whole run)");
+    let steady = pct("CPU share of one core (after 2 s)");
+    let lost = nums("lost");
+    let samples = nums("samples (messages)");
+    let mb = text
+        .lines()
+        .find(|l| l.contains("MCAP bytes per minute"))
+        .and_then(|l| l.split_whitespace().rev().nth(1)?.parse::<f64>().ok());
+    Ok(Logger {
+        seconds,
+        pass: out.status.success(),
+        logger_cpu_share: whole.first().map(|x| x / 100.0),
+        bare_subscriber_cpu_share: whole.get(1).map(|x| x / 100.0),
+        logger_cpu_share_after_2s: steady.first().map(|x| x / 100.0),
+        cpu_ratio: match (whole.first(), whole.get(1)) {
+            (Some(a), Some(b)) => ratio(*a, *b),
+            _ => None,
+        },
+        messages: samples.first().copied(),
+        bare_messages: samples.get(1).copied(),
+        lost: lost.first().copied(),
+        mcap_mb_per_minute: mb,
+        budget_cpu_share: BUDGET_CPU_SHARE,
+        error: None,
+    })
+}
+
+impl Figure for Logger {
+    fn rows(&self) -> Vec<Row> {
+        let share = |s: Option<f64>| pct(s.unwrap_or(f64::NAN));
+        vec![Row::new(
+            "5 logger CPU share (base: bare subscriber)",
+            share(self.logger_cpu_share),
+            share(self.bare_subscriber_cpu_share),
+        )
+        .ratio(self.cpu_ratio)
+        .goal("<= 15 %, 0 lost", self.goal_met())]
+    }
+
+    fn notes(&self) -> Vec<String> {
+        self.error.iter().map(|e| format!("logger: {e}")).collect()
+    }
+}
