@@ -163,9 +163,9 @@ impl All {
         t.heading = Some(format!(
             "Run of {}, {:.0} s: {} vCPU, kernel {}, {}; load average {} at start, CPU busy {:.0} % before the run.",
             if m.started_utc.is_empty() {
-                "an unknown date"
+                "an unknown date".to_string()
             } else {
-                &m.started_utc
+                m.started_utc.replace('T', " ").replace('Z', " UTC")
             },
             self.wall_s,
             m.nproc,

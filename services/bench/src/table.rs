@@ -130,10 +130,12 @@ impl Table {
             );
         }
         if !self.notes.is_empty() {
-            out += "\n";
+            // As printed: some notes are aligned columns.
+            out += "\n```text\n";
             for n in &self.notes {
-                out += &format!("- {}\n", md(n.trim_start()));
+                out += &format!("{n}\n");
             }
+            out += "```\n";
         }
         out
     }
@@ -211,6 +213,6 @@ mod tests {
         );
         assert!(md.contains("| … sub-row |  |  | n/a |  |  |"), "{md}");
         assert!(md.contains("| … plain | x |  |  |  |  |"), "{md}");
-        assert!(md.ends_with("- a note\n"), "{md}");
+        assert!(md.ends_with("```text\na note\n```\n"), "{md}");
     }
 }

@@ -459,7 +459,7 @@ fn watchdog(c: &mut Cell, tries: usize) -> Result<DrivesOff> {
     Ok(d)
 }
 
-/// The windows' length in all [s] when none is given (`--quick` 4).
+/// `measure`'s `seconds` when none is given (`--quick` 4).
 pub fn default_seconds(quick: bool) -> f64 {
     if quick {
         4.0
@@ -468,9 +468,10 @@ pub fn default_seconds(quick: bool) -> f64 {
     }
 }
 
-/// `seconds` of the cell's windows in all: 3 pairs of windows without and
-/// with a logger (`--quick` 1 pair of `seconds` each), 10 s of baselines per
-/// setup (`--quick` 2 s).
+/// 3 pairs of windows, without and then with a logger, of `seconds / 3`
+/// each (`--quick`: 1 pair of `seconds` each), then the stalled logger and
+/// the watchdog; 10 s of bare exchange per setup (`--quick` 2 s), half
+/// before the cell and half after.
 pub fn measure(ctx: &Ctx, seconds: f64) -> Result<Realtime> {
     let pairs = if ctx.quick { 1 } else { 3 };
     let window = if ctx.quick { seconds } else { seconds / 3.0 };

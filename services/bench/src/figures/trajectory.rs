@@ -33,6 +33,7 @@ pub struct Trajectory {
 pub struct Job {
     pub samples: usize,
     /// Its length at the control period.
+    #[serde(default)]
     pub seconds: f64,
     pub median_ms: f64,
     pub max_ms: f64,
