@@ -32,6 +32,20 @@ pub struct CellSection {
     /// Control rate [Hz].
     pub tick_hz: f64,
     pub clock: ClockMode,
+    /// How a lockstep loop waits for its peer (see `LockstepWait`).
+    pub lockstep_wait: LockstepWait,
+}
+
+/// How a lockstep loop waits for its peer.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum LockstepWait {
+    /// Spin while the peer is likely to answer soon, then sleep on the
+    /// doorbell until it rings (`doorbell`): fast on a quiet machine and
+    /// graceful on a busy one.
+    Doorbell,
+    /// Spin, then yield, never sleep: the policy to compare the doorbell with.
+    Spin,
 }
 
 /// Clavel delta, arms at 0/120/240 degrees, z up, theta positive downward.

@@ -29,6 +29,22 @@ struct Word {
     seq: AtomicU32,
     /// Nonzero while the other side sleeps on `seq`.
     sleepers: AtomicU32,
+    /// The CPU the ringing side ran on when it last rang, plus one (0: not
+    /// known yet).
+    cpu: AtomicU32,
+}
+
+/// The CPU this thread runs on, plus one (0 if unknown). A load from the
+/// kernel's restartable-sequences area in glibc, no system call.
+#[inline]
+fn this_cpu() -> u32 {
+    // SAFETY: sched_getcpu has no preconditions.
+    let c = unsafe { libc::sched_getcpu() };
+    if c < 0 {
+        0
+    } else {
+        c as u32 + 1
+    }
 }
 
 #[repr(C)]
@@ -63,6 +79,12 @@ impl Doorbell {
     /// The controller's end: the HAL's doorbell, if it has made one.
     pub fn open(domain: &str) -> std::io::Result<Doorbell> {
         Self::map(domain, false)
+    }
+
+    /// Removes the domain's doorbell file, if any: a controller that starts
+    /// later then finds none.
+    pub fn remove(domain: &str) {
+        let _ = std::fs::remove_file(path(domain));
     }
 
     fn map(domain: &str, create: bool) -> std::io::Result<Doorbell> {
@@ -123,6 +145,7 @@ impl Doorbell {
     #[inline]
     pub fn ring(&self, side: Side) {
         let w = self.word(side);
+        w.cpu.store(this_cpu(), Ordering::Relaxed);
         w.seq.fetch_add(1, Ordering::AcqRel);
         if w.sleepers.load(Ordering::Acquire) != 0 {
             // SAFETY: FUTEX_WAKE on a valid, shared, aligned u32.
@@ -136,6 +159,14 @@ impl Doorbell {
                 );
             }
         }
+    }
+
+    /// `side` last rang from the CPU this thread runs on: while it waits
+    /// for the CPU there, spinning only keeps it off.
+    #[inline]
+    pub fn shares_cpu_with(&self, side: Side) -> bool {
+        let peer = self.word(side).cpu.load(Ordering::Relaxed);
+        peer != 0 && peer == this_cpu()
     }
 
     /// Sleeps until `side` rings past `seen` (a value of `rings` read before
@@ -172,26 +203,65 @@ impl Drop for Doorbell {
     }
 }
 
-/// How a lockstep loop waits for its peer: spin while an answer is likely
-/// to be on its way (the peer runs), then sleep on the doorbell.
+/// How a lockstep loop waits for its peer.
+///
+/// - The peer last rang from another CPU: it is most likely running, and
+///   its answer comes within a quiet hand-off (1 to 3 µs). Spin for up to
+///   `SPIN_NS`, then sleep on the doorbell.
+/// - The peer last rang from this loop's own CPU: it cannot answer while
+///   this loop spins there. Yield to it (`YIELDS` times: with nothing else
+///   on the CPU that hands it over at once, and while both are runnable an
+///   idle CPU can pull one of them away), then sleep.
 #[derive(Debug, Clone, Copy)]
 pub struct Patience {
     started_ns: u64,
+    /// Whether the peer is on this loop's CPU.
+    shared: bool,
+    /// Look at where the peer is in the next plan. Looking reads the word
+    /// the peer writes each tick, so it happens every `RECHECK` waits and
+    /// after a sleep (the machine changed), not every wait.
+    recheck: bool,
+    waits: u32,
+    /// Looks in this wait.
+    polls: u32,
 }
 
-/// A peer that has not answered within this long is most likely not running:
-/// sleep instead of spinning [ns]. A quiet hand-off takes 1 to 3 µs.
-pub const SPIN_NS: u64 = 30_000;
+/// A peer on another CPU that has not answered within this long is most
+/// likely not running: sleep instead of spinning [ns]. Long enough that a
+/// quiet machine's rare slow hand-offs (another thread of the cell taking the
+/// CPU for a moment) end in the spin: waking a sleeper on an idle virtual CPU
+/// costs tens of microseconds.
+pub const SPIN_NS: u64 = 200_000;
+
+/// How long a loop yields to a peer on its own CPU before it sleeps [ns].
+pub const YIELD_NS: u64 = 50_000;
+
+/// Polls between clock reads while spinning.
+const CLOCK_EVERY: u32 = 16;
+
+/// Waits between looks at which CPU the peer is on.
+pub const RECHECK: u32 = 16;
 
 impl Patience {
     pub fn new(now_ns: u64) -> Patience {
-        Patience { started_ns: now_ns }
+        Patience {
+            started_ns: now_ns,
+            shared: false,
+            recheck: true,
+            waits: 0,
+            polls: 0,
+        }
     }
 
-    /// Still worth spinning at `now_ns`.
+    /// A new wait begins at `now_ns`.
     #[inline]
-    pub fn spin(&self, now_ns: u64) -> bool {
-        now_ns.saturating_sub(self.started_ns) < SPIN_NS
+    pub fn begin(&mut self, now_ns: u64) {
+        self.started_ns = now_ns;
+        self.polls = 0;
+        self.waits = self.waits.wrapping_add(1);
+        if self.waits.is_multiple_of(RECHECK) {
+            self.recheck = true;
+        }
     }
 }
 
@@ -199,30 +269,64 @@ impl Patience {
 /// still looks after its timeouts and status.
 pub const SLEEP: Duration = Duration::from_millis(1);
 
-/// One step of a lockstep wait for `peer`: spin while the peer is likely to
-/// answer soon (`patience`), then sleep on the doorbell until it rings past
-/// `seen`. Without a doorbell, `rt::backoff`. Returns true when it slept.
-#[inline]
-pub fn wait_step(
-    bell: Option<&Doorbell>,
-    peer: Side,
-    seen: u32,
-    patience: &Patience,
-    spins: u32,
-) -> bool {
-    match bell {
-        Some(b) if !patience.spin(crate::rt::now_ns()) => {
-            b.sleep(peer, seen, SLEEP);
-            true
+/// What a lockstep wait does after its next look at the channel.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Step {
+    Spin,
+    Yield,
+    /// Sleep unless the peer has rung past this count, read before the look.
+    Sleep(u32),
+    /// No doorbell: `rt::backoff`.
+    Backoff,
+}
+
+impl Patience {
+    /// The step after the next look, decided before it (see [`Patience`]).
+    /// Only a sleep reads the peer's rings, so that a spinning loop leaves
+    /// the peer's word alone and its ring costs no cache-line transfer.
+    #[inline]
+    pub fn plan(&mut self, bell: Option<&Doorbell>, peer: Side) -> Step {
+        let Some(b) = bell else {
+            return Step::Backoff;
+        };
+        if self.recheck {
+            self.shared = b.shares_cpu_with(peer);
+            self.recheck = false;
         }
-        Some(_) => {
-            std::hint::spin_loop();
-            false
+        self.polls = self.polls.wrapping_add(1);
+        if !self.shared && !self.polls.is_multiple_of(CLOCK_EVERY) {
+            // A quiet hand-off is over within a few polls: no clock read
+            // between them.
+            return Step::Spin;
         }
-        None => {
-            crate::rt::backoff(spins);
-            false
+        let waited_ns = crate::rt::now_ns().saturating_sub(self.started_ns);
+        if self.shared {
+            if waited_ns < YIELD_NS {
+                return Step::Yield;
+            }
+        } else if waited_ns < SPIN_NS {
+            return Step::Spin;
         }
+        self.recheck = true;
+        Step::Sleep(b.rings(peer))
+    }
+}
+
+impl Step {
+    /// Takes the step, after a look that found nothing: `spins` looks so
+    /// far in this wait. Returns true when it slept.
+    #[inline]
+    pub fn take(self, bell: Option<&Doorbell>, peer: Side, spins: u32) -> bool {
+        match (self, bell) {
+            (Step::Spin, _) => std::hint::spin_loop(),
+            (Step::Yield, _) => crate::rt::relax(),
+            (Step::Sleep(seen), Some(b)) => {
+                b.sleep(peer, seen, SLEEP);
+                return true;
+            }
+            _ => crate::rt::backoff(spins),
+        }
+        false
     }
 }
 

@@ -50,7 +50,10 @@ fn run(cell: &Cell, law: &[&str]) -> serde_json::Value {
     physics(&cell.json(&a))
 }
 
-const JOBS: [&[&str]; 2] = [&["--controller", "ijc"], &["--controller", "cc", "--offset-start"]];
+const JOBS: [&[&str]; 2] = [
+    &["--controller", "ijc"],
+    &["--controller", "cc", "--offset-start"],
+];
 
 #[test]
 fn lockstep_jobs_are_bit_identical_with_busy_processes_beside_the_cell() {

@@ -213,7 +213,12 @@ fn a_realtime_recording_with_skipped_ticks_replays_bit_for_bit() {
     // drives off. So the recording starts with them off.
     let ok = |args: &[&str]| {
         let out = cell.cellctl(args);
-        assert!(out.status.success(), "cellctl {args:?}: {}\n{}", String::from_utf8_lossy(&out.stderr), cell.logs());
+        assert!(
+            out.status.success(),
+            "cellctl {args:?}: {}\n{}",
+            String::from_utf8_lossy(&out.stderr),
+            cell.logs()
+        );
     };
     ok(&["disable"]);
     let file = cell.dir.join("rt.mcap");
@@ -243,5 +248,8 @@ fn a_realtime_recording_with_skipped_ticks_replays_bit_for_bit() {
     assert_eq!(r["sync"], "drives off", "{r}");
     assert_eq!(r["mismatches"], 0, "{r}");
     assert_eq!(r["lost_at_tick"], serde_json::Value::Null, "{r}");
-    assert!(r["jobs"].as_array().unwrap().contains(&started["job_id"]), "{r}");
+    assert!(
+        r["jobs"].as_array().unwrap().contains(&started["job_id"]),
+        "{r}"
+    );
 }

@@ -4,7 +4,7 @@
 
 use crate::context::{self, Ctx};
 use crate::figures::criterion::{self, Criterion};
-use crate::figures::{compute, handoff, lockstep, logger, realtime, trajectory};
+use crate::figures::{compute, contention, handoff, lockstep, logger, realtime, trajectory};
 use crate::stats::{or_nan, round1};
 use crate::sys::{self, LoadShare, Machine};
 use crate::table::{js, Figure, Table};
@@ -32,6 +32,9 @@ pub struct All {
     pub trajectory: trajectory::Trajectory,
     pub handoff: handoff::Handoff,
     pub lockstep: lockstep::Lockstep,
+    /// Older saved runs have none.
+    #[serde(default)]
+    pub contention: contention::Contention,
     pub realtime: realtime::Realtime,
     pub logger: logger::Logger,
     /// Other work on the machine during each figure.
@@ -84,6 +87,8 @@ impl All {
         let load = sys::Load::start();
         let lockstep::WithHandoff { handoff, lockstep } = lockstep::measure_with_handoff(ctx)?;
         let lockstep_load = load.stop();
+        // Outside a load window: its busy loops are the figure's own load.
+        let contention = contention::measure(ctx)?;
 
         let load = sys::Load::start();
         let realtime = realtime::measure(ctx, seconds)?;
@@ -104,6 +109,7 @@ impl All {
             trajectory,
             handoff,
             lockstep,
+            contention,
             realtime,
             logger,
             foreign_load: ForeignLoad {
@@ -129,6 +135,7 @@ impl All {
         rows.extend(self.compute.rows());
         rows.extend(crit.cycle_rows());
         rows.extend(self.lockstep.rows());
+        rows.extend(self.contention.rows());
         rows.extend(self.realtime.rows());
         rows.extend(self.trajectory.rows());
         rows.extend(crit.trajectory_rows());
@@ -232,6 +239,17 @@ pub struct Headline {
     pub lockstep_fresh_logger_ratio: Option<f64>,
     pub lockstep_end_to_end_x: f64,
     pub lockstep_end_to_end_nolog_x: f64,
+    /// Doorbell over spin-and-yield on a quiet machine.
+    pub lockstep_quiet_wait_ratio: Option<f64>,
+    /// Lockstep speed with the doorbell and 1 or 2 busy processes beside the cell.
+    #[serde(deserialize_with = "or_nan")]
+    pub lockstep_one_busy_x: f64,
+    #[serde(deserialize_with = "or_nan")]
+    pub lockstep_two_busy_x: f64,
+    #[serde(deserialize_with = "or_nan")]
+    pub lockstep_one_busy_spin_x: f64,
+    #[serde(deserialize_with = "or_nan")]
+    pub lockstep_two_busy_spin_x: f64,
     #[serde(deserialize_with = "or_nan")]
     pub realtime_cell_missed_rate: f64,
     #[serde(deserialize_with = "or_nan")]
@@ -272,6 +290,9 @@ pub struct Goals {
     pub handoff_median_ratio_le_1_25: bool,
     pub cc_p99_le_2000_ns: bool,
     pub lockstep_speed_ge_10x: bool,
+    pub lockstep_quiet_wait_ratio_ge_0_95: bool,
+    pub lockstep_one_busy_ge_2x: bool,
+    pub lockstep_two_busy_ge_1x: bool,
     pub realtime_missed_ratio_le_1_5: bool,
     pub realtime_late_ratio_le_1_5: bool,
     pub realtime_logger_ratios_le_1_2: bool,
@@ -295,6 +316,7 @@ pub struct ForeignCores {
 impl Headline {
     pub fn of(all: All) -> Headline {
         let (h, c, l) = (&all.handoff, &all.compute, &all.lockstep);
+        let ct = &all.contention;
         let (r, lg) = (&all.realtime, &all.logger);
         let v = r.verdict();
         let fl = &all.foreign_load;
@@ -322,6 +344,11 @@ impl Headline {
             lockstep_fresh_logger_ratio: l.fresh_logger_ratio,
             lockstep_end_to_end_x: l.end_to_end_x_with_logger,
             lockstep_end_to_end_nolog_x: l.end_to_end_x_without_logger,
+            lockstep_quiet_wait_ratio: ct.quiet_ratio(),
+            lockstep_one_busy_x: ct.load(1).doorbell_x,
+            lockstep_two_busy_x: ct.load(2).doorbell_x,
+            lockstep_one_busy_spin_x: ct.load(1).spin_x,
+            lockstep_two_busy_spin_x: ct.load(2).spin_x,
             realtime_cell_missed_rate: v.cell_missed_rate,
             realtime_cell_late_tick_rate: v.cell_late_rate,
             realtime_bare_missed_rate: v.bare_missed_rate,
@@ -343,6 +370,9 @@ impl Headline {
                 handoff_median_ratio_le_1_25: h.goal_met(),
                 cc_p99_le_2000_ns: c.goal_met(),
                 lockstep_speed_ge_10x: l.goal_met(),
+                lockstep_quiet_wait_ratio_ge_0_95: ct.load(0).goal_met(),
+                lockstep_one_busy_ge_2x: ct.load(1).goal_met(),
+                lockstep_two_busy_ge_1x: ct.load(2).goal_met(),
                 realtime_missed_ratio_le_1_5: v.missed_ok,
                 realtime_late_ratio_le_1_5: v.late_ok,
                 realtime_logger_ratios_le_1_2: v.logger_ok,
@@ -417,6 +447,9 @@ mod tests {
             "lockstep_speed_x",
             "lockstep_speed_nolog_x",
             "lockstep_logger_ratio",
+            "lockstep_quiet_wait_ratio",
+            "lockstep_one_busy_x",
+            "lockstep_two_busy_x",
             "realtime_missed_ratio",
             "realtime_late_ratio",
             "realtime_logger_missed_ratio",
@@ -436,7 +469,7 @@ mod tests {
         ] {
             assert!(v.get(k).is_some(), "{k} missing");
         }
-        assert_eq!(v["goals"].as_object().unwrap().len(), 8);
+        assert_eq!(v["goals"].as_object().unwrap().len(), 11);
         assert_eq!(v["details"]["handoff"]["raw"]["lost"], 0);
         let back: Headline = serde_json::from_value(v).expect("the headline reads back");
         assert!(!back.goals.realtime_jobs_19_of_20);

@@ -2,7 +2,7 @@
 //! baseline in the same run (README "Performance", docs/performance.md).
 //!
 //!     cell-bench all [--quick] [--json] [--save FILE]   every figure: the table or one JSON object
-//!     cell-bench compute | handoff | lockstep | realtime | trajectory | logger
+//!     cell-bench compute | handoff | lockstep | contention | realtime | trajectory | logger
 //!     cell-bench table FILE [--markdown]                the table of a saved run
 //!
 //! Figures that run processes take the machine-wide cell lock the end-to-end
@@ -12,7 +12,7 @@
 use anyhow::{bail, Context, Result};
 use cell_bench::all::{self, All, Headline};
 use cell_bench::context::{lock, Ctx};
-use cell_bench::figures::{compute, lockstep, logger, realtime, trajectory};
+use cell_bench::figures::{compute, contention, handoff, lockstep, logger, realtime, trajectory};
 use cell_bench::table::{Figure, Table};
 use cell_bench::{pair, raw, say, sys};
 use clap::{Args, Parser, Subcommand};
@@ -105,8 +105,16 @@ enum Cmd {
         #[command(flatten)]
         common: Common,
     },
-    /// Lockstep speed of the real cell with and without a logger (also runs the hand-off).
+    /// Lockstep speed of the real cell with and without a logger (also runs
+    /// the hand-off), and with 0, 1, 2 busy processes beside it under the
+    /// doorbell and under spin-and-yield.
     Lockstep {
+        #[command(flatten)]
+        common: Common,
+    },
+    /// Only the lockstep speed with 0, 1, 2 busy processes beside the cell,
+    /// doorbell against spin-and-yield (part of `lockstep`).
+    Contention {
         #[command(flatten)]
         common: Common,
     },
@@ -208,11 +216,29 @@ fn run(cli: Cli) -> Result<()> {
             let c = compute::measure(&ctx, samples)?;
             common.show(&c, &[&c])
         }
-        Cmd::Handoff { common } | Cmd::Lockstep { common } => {
+        Cmd::Handoff { common } => {
             let ctx = common.ctx()?;
             let _l = lock()?;
             let r = lockstep::measure_with_handoff(&ctx)?;
             common.show(&r, &[&r.handoff, &r.lockstep])
+        }
+        Cmd::Contention { common } => {
+            let ctx = common.ctx()?;
+            let _l = lock()?;
+            let c = contention::measure(&ctx)?;
+            common.show(&c, &[&c])
+        }
+        Cmd::Lockstep { common } => {
+            let ctx = common.ctx()?;
+            let _l = lock()?;
+            let contention = contention::measure(&ctx)?;
+            let r = lockstep::measure_with_handoff(&ctx)?;
+            let both = LockstepRun {
+                handoff: r.handoff,
+                lockstep: r.lockstep,
+                contention,
+            };
+            common.show(&both, &[&both.handoff, &both.lockstep, &both.contention])
         }
         Cmd::Realtime {
             common,
@@ -294,4 +320,12 @@ fn read_details(path: &Path) -> Result<All> {
             path.display()
         )
     })
+}
+
+/// What `cell-bench lockstep` measures.
+#[derive(Serialize)]
+struct LockstepRun {
+    handoff: handoff::Handoff,
+    lockstep: lockstep::Lockstep,
+    contention: contention::Contention,
 }

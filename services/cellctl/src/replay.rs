@@ -103,20 +103,22 @@ fn read(file: &Path) -> Result<Recording> {
 
 /// Where the controller's state is known from the recording alone.
 fn sync_point(samples: &[TelemetrySample]) -> Option<(usize, &'static str)> {
-    samples.iter().position(|s| {
-        s.flags & tm_flags::DRIVES_OFF != 0
-            || (s.flags & tm_flags::LOCKSTEP != 0
-                && s.flags & tm_flags::JOB != 0
-                && s.ref_index == 0)
-    })
-    .map(|i| {
-        let why = if samples[i].flags & tm_flags::DRIVES_OFF != 0 {
-            "drives off"
-        } else {
-            "lockstep job start"
-        };
-        (i, why)
-    })
+    samples
+        .iter()
+        .position(|s| {
+            s.flags & tm_flags::DRIVES_OFF != 0
+                || (s.flags & tm_flags::LOCKSTEP != 0
+                    && s.flags & tm_flags::JOB != 0
+                    && s.ref_index == 0)
+        })
+        .map(|i| {
+            let why = if samples[i].flags & tm_flags::DRIVES_OFF != 0 {
+                "drives off"
+            } else {
+                "lockstep job start"
+            };
+            (i, why)
+        })
 }
 
 pub fn run(file: &Path, config: &Path, controller: Option<Law>) -> Result<Replay> {
@@ -143,8 +145,8 @@ pub fn run(file: &Path, config: &Path, controller: Option<Law>) -> Result<Replay
     }
     let first = &rec.samples[start];
     let recorded_law = Law::try_from(first.law).map_err(|c| anyhow!("unknown law code {c}"))?;
-    let mut cycle = Cycle::new(&cfg, controller.unwrap_or(recorded_law))
-        .context("the configured home pose")?;
+    let mut cycle =
+        Cycle::new(&cfg, controller.unwrap_or(recorded_law)).context("the configured home pose")?;
     let rad_per_count =
         std::f64::consts::TAU / cfg.encoder.counts_per_rev as f64 * cfg.motor.gear_ratio;
     let mut out = Replay {
@@ -201,7 +203,8 @@ pub fn run(file: &Path, config: &Path, controller: Option<Law>) -> Result<Replay
         }
         // A switch takes effect at the tick whose telemetry first shows it.
         if controller.is_none() {
-            let law = Law::try_from(s.law).map_err(|c| anyhow!("tick {}: unknown law code {c}", s.tick))?;
+            let law = Law::try_from(s.law)
+                .map_err(|c| anyhow!("tick {}: unknown law code {c}", s.tick))?;
             if law != cycle.law() {
                 cycle.switch(law);
             }

@@ -16,7 +16,7 @@ use cell_shared::channels::{
     HalFeedback, Law, LoopState, ReferenceBlock, TelemetrySample,
 };
 use cell_shared::config::CellConfig;
-use cell_shared::doorbell::{self, Doorbell, Patience, Side};
+use cell_shared::doorbell::{Doorbell, Patience, Side, Step};
 use cell_shared::ipc::{self, CellNode, Pub, Sub};
 use cell_shared::rt::{self, Layout, LoopTimer, Role, Sched, Shutdown};
 use cell_shared::status::Outbox;
@@ -186,10 +186,9 @@ struct Loop<'a> {
     /// `TELEMETRY_WAIT_NS`; samples are dropped (counted) until it does.
     telemetry_stalled: bool,
     /// Lockstep: the HAL's doorbell, to sleep on instead of spinning when
-    /// the HAL is descheduled; and its rings when the channel was last empty.
+    /// the HAL is descheduled.
     bell: Option<Doorbell>,
     bell_tried: bool,
-    seen_hal: u32,
 }
 
 impl<'a> Loop<'a> {
@@ -222,7 +221,6 @@ impl<'a> Loop<'a> {
             telemetry_stalled: false,
             bell: None,
             bell_tried: false,
-            seen_hal: 0,
         }
     }
 
@@ -235,8 +233,13 @@ impl<'a> Loop<'a> {
         self.allocs.at_start = cell_shared::alloc::thread_allocations();
         // --- hot path start: one iteration per HAL sample; no allocation, lock, log or blocking call ---
         while !stop.requested() {
+            // Decided before looking: a ring after this wakes a sleep in `idle`.
+            let step = match self.clock {
+                Some(ClockMode::Lockstep) => idle.patience.plan(self.bell.as_ref(), Side::Hal),
+                _ => Step::Backoff,
+            };
             let Some((fb, clock)) = self.receive() else {
-                self.idle(cycle, &mut idle);
+                self.idle(cycle, &mut idle, step);
                 continue;
             };
             if cycle.superseded(&fb) {
@@ -259,7 +262,7 @@ impl<'a> Loop<'a> {
             self.send(command, clock);
             // Compute time is receive to answer sent: what the HAL waits for.
             let end = rt::now_ns();
-            idle.patience = Patience::new(end);
+            idle.patience.begin(end);
             // The tick's record, requests and the reference for the next ticks
             // are taken in while the HAL steps its plant, not between its sample
             // and this answer: a switch or an abort acts from the next cycle on.
@@ -282,8 +285,6 @@ impl<'a> Loop<'a> {
     fn receive(&mut self) -> Option<(HalFeedback, ClockMode)> {
         let ports = self.ports;
         let oldest_first = self.clock == Some(ClockMode::Lockstep);
-        // Read before looking: a ring after this wakes a sleep in `idle`.
-        self.seen_hal = self.bell.as_ref().map_or(0, |b| b.rings(Side::Hal));
         let mut newest = None;
         while let Ok(Some(s)) = self.allocs.transport(|| ports.feedback.receive()) {
             newest = Some(*s);
@@ -299,20 +300,14 @@ impl<'a> Loop<'a> {
     /// the loops share one); otherwise spin, yield, then sleep. The HAL's
     /// silence and the status are looked at every `CHECK_EVERY` polls.
     #[inline]
-    fn idle(&mut self, cycle: &Cycle, idle: &mut Idle) {
+    fn idle(&mut self, cycle: &Cycle, idle: &mut Idle, step: Step) {
         idle.spins = idle.spins.wrapping_add(1);
         let slept = match self.clock {
             Some(ClockMode::Realtime) if self.state == LoopState::Running => {
                 rt::relax();
                 false
             }
-            Some(ClockMode::Lockstep) => doorbell::wait_step(
-                self.bell.as_ref(),
-                Side::Hal,
-                self.seen_hal,
-                &idle.patience,
-                idle.spins,
-            ),
+            Some(ClockMode::Lockstep) => step.take(self.bell.as_ref(), Side::Hal, idle.spins),
             _ => {
                 rt::backoff(idle.spins);
                 false

@@ -9,8 +9,8 @@ use cell_hal::pacer::{Pacer, TickStart};
 use cell_hal::plant::Plant;
 use cell_shared::channels::CurrentCommand;
 use cell_shared::channels::{self, HalFeedback, HalRequest, HalStatus};
-use cell_shared::config::{CellConfig, ClockMode};
-use cell_shared::doorbell::{self, Doorbell, Patience, Side};
+use cell_shared::config::{CellConfig, ClockMode, LockstepWait};
+use cell_shared::doorbell::{Doorbell, Patience, Side};
 use cell_shared::ipc::{self, Pub, Sub};
 use cell_shared::rt::{self, Layout, LoopTimer, Role, Sched, Shutdown};
 use cell_shared::status::Outbox;
@@ -69,13 +69,7 @@ fn run(args: Args) -> Result<()> {
         commands: ipc::subscriber(&node, &channels::COMMAND, None)?,
         requests: ipc::subscriber(&node, &channels::HAL_REQUEST, None)?,
     };
-    let bell = match Doorbell::create(&ipc::domain()?) {
-        Ok(b) => Some(b),
-        Err(e) => {
-            tracing::warn!("no lockstep doorbell ({e}); lockstep waits spin and yield");
-            None
-        }
-    };
+    let bell = lockstep_doorbell(cfg.cell.lockstep_wait)?;
     // Before any thread pins itself: the CPUs this process may use.
     let layout = Layout::new(cfg.realtime.placement, cfg.realtime.loop_cpu);
     let (outbox, status_rx) = cell_shared::status::outbox(64, STATUS_PERIOD_NS);
@@ -110,9 +104,14 @@ fn run(args: Args) -> Result<()> {
         );
         let next = match mode {
             ClockMode::Realtime => run_realtime(&cfg, &mut hal, &ports, &mut status, &shutdown),
-            ClockMode::Lockstep => {
-                run_lockstep(&cfg, &mut hal, &ports, &mut status, bell.as_ref(), &shutdown)
-            }
+            ClockMode::Lockstep => run_lockstep(
+                &cfg,
+                &mut hal,
+                &ports,
+                &mut status,
+                bell.as_ref(),
+                &shutdown,
+            ),
         };
         match next {
             Some(mode) => {
@@ -264,6 +263,24 @@ fn wait_for_deadline(deadline_ns: u64, spin_ns: u64, hal: &mut Hal, ports: &Port
     }
 }
 
+/// The domain's doorbell under `lockstep_wait = "doorbell"`. Under "spin"
+/// none, and an old one is removed so that the controller does not sleep on
+/// a bell nobody rings.
+fn lockstep_doorbell(wait: LockstepWait) -> Result<Option<Doorbell>> {
+    let domain = ipc::domain()?;
+    if wait == LockstepWait::Spin {
+        Doorbell::remove(&domain);
+        return Ok(None);
+    }
+    match Doorbell::create(&domain) {
+        Ok(b) => Ok(Some(b)),
+        Err(e) => {
+            tracing::warn!("no lockstep doorbell ({e}); lockstep waits spin and yield");
+            Ok(None)
+        }
+    }
+}
+
 /// Tells a controller that sleeps on the doorbell that a sample went out.
 #[inline]
 fn ring(bell: Option<&Doorbell>) {
@@ -285,6 +302,7 @@ fn run_lockstep(
 ) -> Option<ClockMode> {
     let timeout_ns = cfg.drive.lockstep_timeout_ms * 1_000_000;
     let mut orphaned = false;
+    let mut patience = Patience::new(rt::now_ns());
     // Sample k goes out as soon as tick k - 1 is integrated, before the answer
     // to k - 1 is in: with a transport delay of at least one tick it does not
     // depend on that answer. So the controller works on k while this loop waits
@@ -301,14 +319,14 @@ fn run_lockstep(
         // slowest participant.
         let limit = if orphaned { ORPHAN_WAIT_NS } else { timeout_ns };
         let mut spins = 0u32;
-        let patience = Patience::new(waited);
+        patience.begin(waited);
         loop {
             if k == 0 {
                 // Tick 0 is driven by no answer.
                 break;
             }
-            // Read before looking: a ring after this wakes the sleep below.
-            let seen = bell.as_ref().map_or(0, |b| b.rings(Side::Controller));
+            // Decided before looking: a ring after this wakes the sleep below.
+            let step = patience.plan(bell, Side::Controller);
             // The answer first, and nothing else before acting on it: this is
             // the hand-off's critical path.
             let answer = hal.take_answer(k - 1, || {
@@ -319,7 +337,7 @@ fn run_lockstep(
                 break;
             }
             spins += 1;
-            let slept = doorbell::wait_step(bell, Side::Controller, seen, &patience, spins);
+            let slept = step.take(bell, Side::Controller, spins);
             if !slept && !spins.is_multiple_of(CHECK_EVERY) {
                 continue;
             }

@@ -207,7 +207,9 @@ impl JobRecorder {
         if s.flags & tm_flags::CONTOUR != 0 {
             // From the job's first tick in integer nanoseconds, so that the
             // figures do not depend on how long the cell ran before the job.
-            let since_ns = s.time_ns.saturating_sub(self.first_time_ns.unwrap_or(s.time_ns));
+            let since_ns = s
+                .time_ns
+                .saturating_sub(self.first_time_ns.unwrap_or(s.time_ns));
             self.t_s.push(since_ns as f64 * 1e-9);
             self.e_m.push(s.contour_error_m);
             self.law = s.law;
@@ -397,10 +399,15 @@ mod tests {
                 }
                 r.add(&s);
             }
-            r.summary("ijc", 0.08, "spiral", "lockstep").telemetry_digest
+            r.summary("ijc", 0.08, "spiral", "lockstep")
+                .telemetry_digest
         };
         let a = run(0.5, 100, None);
-        assert_eq!(a, run(9.0, 5000, None), "the pre-reset sample or the start tick counted");
+        assert_eq!(
+            a,
+            run(9.0, 5000, None),
+            "the pre-reset sample or the start tick counted"
+        );
         assert_ne!(a, run(0.5, 100, Some(4)), "a one-bit change went unseen");
     }
 

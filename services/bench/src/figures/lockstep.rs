@@ -89,10 +89,10 @@ impl Lockstep {
     }
 }
 
-fn job_speed(cell: &Cell, what: &str) -> Result<JobRun> {
+pub(crate) fn job_speed(cell: &Cell, what: &str, args: &[&str]) -> Result<JobRun> {
     let pids = cell.pids();
     let c0 = cell::cpu_of(&pids);
-    let (s, wall) = cell.run_job(&[])?;
+    let (s, wall) = cell.run_job(args)?;
     let c1 = cell::cpu_of(&pids);
     let dur = s["duration_s"].as_f64().unwrap_or(0.0);
     let run = s["speed_x"].as_f64();
@@ -115,7 +115,7 @@ fn job_speed(cell: &Cell, what: &str) -> Result<JobRun> {
 }
 
 /// Median over the runs that have the figure.
-fn median_of(runs: &[JobRun], x: impl Fn(&JobRun) -> Option<f64>) -> f64 {
+pub(crate) fn median_of(runs: &[JobRun], x: impl Fn(&JobRun) -> Option<f64>) -> f64 {
     let mut v: Vec<f64> = runs.iter().filter_map(x).collect();
     Summary::of(&mut v).median
 }
@@ -143,11 +143,11 @@ pub fn measure(ctx: &Ctx) -> Result<(Lockstep, TapJob)> {
     let mut logger_lines = String::new();
     if !ctx.quick {
         // Warm-up: the first job pays for page faults and cold caches.
-        let _ = job_speed(&c, "warm-up job")?;
+        let _ = job_speed(&c, "warm-up job", &[])?;
     }
     let block = |c: &Cell, runs: &mut Vec<JobRun>, what: &str| -> Result<()> {
         for _ in 0..per_block {
-            runs.push(job_speed(c, what)?);
+            runs.push(job_speed(c, what, &[])?);
         }
         Ok(())
     };
@@ -167,14 +167,18 @@ pub fn measure(ctx: &Ctx) -> Result<(Lockstep, TapJob)> {
         )?;
         c.detach_logger();
         c.attach_logger(&fresh_mcap, &[])?;
-        fresh.push(job_speed(&c, "default job, cell-logger just attached")?);
+        fresh.push(job_speed(
+            &c,
+            "default job, cell-logger just attached",
+            &[],
+        )?);
         c.detach_logger();
     }
     let file_bytes = |f: &Path| std::fs::metadata(f).map(|m| m.len()).unwrap_or(0);
     let (mcap_bytes, lz4_mcap_bytes) = (file_bytes(&mcap), file_bytes(&lz4_mcap));
     // The hand-off's real-cell rows: per-tick timing from the controller's own telemetry.
     let tap = TelemetryTap::start(&domain)?;
-    let tapped = job_speed(&c, "default job, telemetry tap (hand-off)")?;
+    let tapped = job_speed(&c, "default job, telemetry tap (hand-off)", &[])?;
     std::thread::sleep(Duration::from_millis(200));
     let (ticks, tap_lost) = tap.stop()?;
     let status = c.status().unwrap_or_default();

@@ -3,6 +3,7 @@
 //! ([`crate::table::Figure`]), goals included.
 
 pub mod compute;
+pub mod contention;
 pub mod criterion;
 pub mod handoff;
 pub mod lockstep;
