@@ -443,6 +443,10 @@ payload! {
         slips: u32,
         /// Realtime: ticks in a row, up to this one, held without a fresh command.
         miss_run: u32,
+        /// The emulator's true platform position, from the arms' true angles
+        /// [m]. Not a sensor: the controller only reports it (true contour
+        /// error) and never acts on it.
+        true_x_m: [f64; 3],
     }
 }
 
@@ -552,6 +556,11 @@ payload! {
         s_tnb_m_s: [f64; 3],
         /// Distance from x_m to the reference curve [m].
         contour_error_m: f64,
+        /// The HAL's true platform position (`HalFeedback::true_x_m`) [m].
+        true_x_m: [f64; 3],
+        /// Distance from true_x_m to the reference curve: the contour error
+        /// the encoders cannot see [m].
+        true_contour_error_m: f64,
         /// Since the previous cycle started [ns].
         period_ns: u32,
         /// Feedback received to command sent [ns].
@@ -773,7 +782,7 @@ mod tests {
         // A layout change must be deliberate: it breaks every client in every language.
         assert_eq!(
             (size_of::<HalFeedback>(), align_of::<HalFeedback>()),
-            (120, 8)
+            (144, 8)
         );
         assert_eq!(
             (size_of::<CurrentCommand>(), align_of::<CurrentCommand>()),
@@ -786,9 +795,9 @@ mod tests {
         assert_eq!(size_of::<ReferenceBlock>(), 32 + REF_BLOCK * 168);
         assert_eq!(
             (size_of::<TelemetrySample>(), align_of::<TelemetrySample>()),
-            (440, 8)
+            (472, 8)
         );
-        assert_eq!(size_of::<TelemetryBlock>(), 24 + TELEMETRY_BLOCK * 440);
+        assert_eq!(size_of::<TelemetryBlock>(), 24 + TELEMETRY_BLOCK * 472);
         assert_eq!(size_of::<LoopStats>(), 72);
         assert_eq!(size_of::<ControllerStatus>(), 312);
         assert_eq!(size_of::<HalStatus>(), 432);

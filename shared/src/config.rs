@@ -139,7 +139,7 @@ pub struct ControllerSection {
     pub nominal_torque_constant_nm_a: f64,
     /// Sliding surface slopes cT, cN, cB [1/s].
     pub cc_c: [f64; 3],
-    /// Switching gains kT, kN, kB [A].
+    /// Switching gains kT, kN, kB [A·rad/m] (they act through Jd^T J^T).
     pub cc_k: [f64; 3],
     /// Boundary layer width of sat(s/phi) [m/s]; 0 means the paper's pure sign().
     pub cc_boundary_layer_m_s: f64,

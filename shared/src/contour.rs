@@ -157,6 +157,123 @@ pub fn contour_stats(t_s: &[f64], e_m: &[f64]) -> Option<ContourStats> {
     })
 }
 
+/// The steady-state window starts this long after the first constant-feed
+/// sample [s], for every controller alike, and ends with the constant feed.
+pub const STEADY_AFTER_S: f64 = 0.3;
+
+/// Absolute convergence bands, the same for every controller [m].
+pub const BAND_50UM_M: f64 = 50e-6;
+pub const BAND_10UM_M: f64 = 10e-6;
+
+/// First sample from which the error stays within `band_m` for `HOLD_S`
+/// (or to the end of the section): the convergence rule of `contour_stats`
+/// against a band fixed in advance. `None` when the error never gets there.
+pub fn converged_at(t_s: &[f64], e_m: &[f64], band_m: f64) -> Option<usize> {
+    let n = e_m.len().min(t_s.len());
+    let mut inside_since = None;
+    for i in 0..n {
+        if e_m[i] > band_m {
+            inside_since = None;
+            continue;
+        }
+        let first = *inside_since.get_or_insert(i);
+        if t_s[i] - t_s[first] >= HOLD_S {
+            return Some(first);
+        }
+    }
+    inside_since
+}
+
+/// Mean and maximum [m] of `e_m`, NaN when empty.
+pub fn mean_max(e_m: &[f64]) -> (f64, f64) {
+    if e_m.is_empty() {
+        return (f64::NAN, f64::NAN);
+    }
+    let mean = e_m.iter().sum::<f64>() / e_m.len() as f64;
+    (mean, e_m.iter().copied().fold(0.0, f64::max))
+}
+
+/// The contour section of one job, sample by sample: time [s] (any origin), measured (encoder) and true contour error [m], and
+/// whether the sample is at constant feed.
+#[derive(Debug, Clone, Default)]
+pub struct Section {
+    pub t_s: Vec<f64>,
+    pub e_m: Vec<f64>,
+    pub true_e_m: Vec<f64>,
+    pub feed: Vec<bool>,
+}
+
+/// A job's contour figures under every definition the cell reports.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Figures {
+    /// Per-controller band (`contour_stats`): mean and max after convergence.
+    pub stats: ContourStats,
+    /// The true error over the same samples as `stats`.
+    pub true_mean_m: f64,
+    pub true_max_m: f64,
+    /// The steady-state window: `STEADY_AFTER_S` after the constant feed
+    /// starts to its end, from the section's start [s]; NaN when the feed is
+    /// shorter.
+    pub steady_from_s: f64,
+    pub steady_to_s: f64,
+    pub steady_mean_m: f64,
+    pub steady_max_m: f64,
+    pub true_steady_mean_m: f64,
+    pub true_steady_max_m: f64,
+    /// Convergence against the absolute bands, from the section's start [s].
+    pub convergence_s_at_50um: Option<f64>,
+    pub convergence_s_at_10um: Option<f64>,
+}
+
+impl Section {
+    pub fn push(&mut self, t_s: f64, e_m: f64, true_e_m: f64, feed: bool) {
+        self.t_s.push(t_s);
+        self.e_m.push(e_m);
+        self.true_e_m.push(true_e_m);
+        self.feed.push(feed);
+    }
+
+    pub fn figures(&self) -> Option<Figures> {
+        let stats = contour_stats(&self.t_s, &self.e_m)?;
+        let n = self.e_m.len();
+        let from = n - stats.samples;
+        let (true_mean_m, true_max_m) = mean_max(&self.true_e_m[from..n]);
+        let feed_start = self.feed.iter().position(|f| *f);
+        let feed_end = self.feed.iter().rposition(|f| *f);
+        let window = match (feed_start, feed_end) {
+            (Some(a), Some(b)) => {
+                let t_from = self.t_s[a] + STEADY_AFTER_S;
+                let first = (a..=b).find(|&i| self.t_s[i] >= t_from);
+                first.map(|f| (f, b + 1))
+            }
+            _ => None,
+        };
+        let (steady_from_s, steady_to_s) = window.map_or((f64::NAN, f64::NAN), |(a, b)| {
+            (self.t_s[a] - self.t_s[0], self.t_s[b - 1] - self.t_s[0])
+        });
+        let (steady_mean_m, steady_max_m) =
+            window.map_or((f64::NAN, f64::NAN), |(a, b)| mean_max(&self.e_m[a..b]));
+        let (true_steady_mean_m, true_steady_max_m) = window
+            .map_or((f64::NAN, f64::NAN), |(a, b)| {
+                mean_max(&self.true_e_m[a..b])
+            });
+        let at = |band| converged_at(&self.t_s, &self.e_m, band).map(|i| self.t_s[i] - self.t_s[0]);
+        Some(Figures {
+            stats,
+            true_mean_m,
+            true_max_m,
+            steady_from_s,
+            steady_to_s,
+            steady_mean_m,
+            steady_max_m,
+            true_steady_mean_m,
+            true_steady_max_m,
+            convergence_s_at_50um: at(BAND_50UM_M),
+            convergence_s_at_10um: at(BAND_10UM_M),
+        })
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -218,5 +335,51 @@ mod tests {
     fn too_short_is_none() {
         assert!(contour_stats(&[0.0], &[1.0]).is_none());
         assert!(distance_to_polyline(&[0.0; 3], &[[0.0; 3]]).is_none());
+    }
+
+    #[test]
+    fn the_steady_window_and_the_absolute_bands_are_the_same_for_every_run() {
+        // 20 kHz: 0.1 s of ramp-in, then constant feed for 1 s. The error
+        // decays from 200 um with a 50 ms time constant to a floor of 5 um;
+        // the true error is 1 um above the measured one.
+        let dt = 5e-5;
+        let mut sec = Section::default();
+        for i in 0..22_000 {
+            let t = i as f64 * dt;
+            let e = 5e-6 + 195e-6 * (-t / 0.05).exp();
+            sec.push(t + 7.0, e, e + 1e-6, t >= 0.1);
+        }
+        let f = sec.figures().unwrap();
+        // From 0.3 s after the feed starts to its end.
+        assert!((f.steady_from_s - 0.4).abs() < 1.5 * dt, "{f:?}");
+        assert!((f.steady_to_s - 21_999.0 * dt).abs() < 1e-9, "{f:?}");
+        let at = |t: f64| 5e-6 + 195e-6 * (-t / 0.05).exp();
+        assert!(
+            (f.steady_max_m - at(f.steady_from_s)).abs() < 1e-12,
+            "{f:?}"
+        );
+        assert!((f.true_steady_max_m - f.steady_max_m - 1e-6).abs() < 1e-12);
+        assert!((f.true_steady_mean_m - f.steady_mean_m - 1e-6).abs() < 1e-12);
+        assert!((f.true_mean_m - f.stats.mean_m - 1e-6).abs() < 1e-12);
+        // 50 um is crossed at t = 0.05 ln(195/45), 10 um at 0.05 ln(195/5).
+        let t50 = 0.05 * (195.0f64 / 45.0).ln();
+        let t10 = 0.05 * (195.0f64 / 5.0).ln();
+        assert!(
+            (f.convergence_s_at_50um.unwrap() - t50).abs() < 1.5 * dt,
+            "{f:?}"
+        );
+        assert!(
+            (f.convergence_s_at_10um.unwrap() - t10).abs() < 1.5 * dt,
+            "{f:?}"
+        );
+        // A floor above a band never converges into it.
+        let mut high = Section::default();
+        for i in 0..4_000 {
+            high.push(i as f64 * dt, 60e-6, 60e-6, true);
+        }
+        let h = high.figures().unwrap();
+        assert_eq!(h.convergence_s_at_50um, None);
+        // A feed shorter than the steady-state delay has no window.
+        assert!(h.steady_mean_m.is_nan() && h.steady_from_s.is_nan());
     }
 }

@@ -169,6 +169,10 @@ pub struct CellStatus {
     pub controller: String,
     pub tick: u64,
     pub domain: String,
+    /// The supervisor's config file: `scripts/up.sh` starts every process
+    /// of the cell with the same one, so it names the plant.
+    #[serde(default)]
+    pub config: String,
     pub processes: Processes,
     pub hal: HalInfo,
     /// Controller loop since start.
@@ -220,6 +224,25 @@ pub struct JobSummary {
     pub convergence_s: f64,
     /// The band the error settled into (see README, "Convergence").
     pub convergence_band_m: f64,
+    /// The emulator's true contour error over the same samples as
+    /// `mean_contour_error_m` / `max_contour_error_m` (those are from the
+    /// encoders, as a real cell measures).
+    pub true_mean_contour_error_m: f64,
+    pub true_max_contour_error_m: f64,
+    /// The steady-state window, the same for every controller:
+    /// `contour::STEADY_AFTER_S` (0.3 s) after the constant feed starts to
+    /// its end, from the contour section's start [s].
+    pub steady_from_s: f64,
+    pub steady_to_s: f64,
+    pub steady_mean_contour_error_m: f64,
+    pub steady_max_contour_error_m: f64,
+    pub true_steady_mean_contour_error_m: f64,
+    pub true_steady_max_contour_error_m: f64,
+    /// From the contour section's start until the error stays within 50 um
+    /// (10 um) for 50 ms, the same band for every controller [s]; null when
+    /// it never does.
+    pub convergence_s_at_50um: Option<f64>,
+    pub convergence_s_at_10um: Option<f64>,
     pub overruns: u64,
     pub underruns: u64,
     pub telemetry_lost: u64,

@@ -66,14 +66,32 @@ fn set_clock(call: &dyn Fn(&Request) -> Result<Response>, clock: &str) -> Result
     }
 }
 
+/// The plant's name: the stem of the config file the cell runs with.
+fn plant_of(call: &dyn Fn(&Request) -> Result<Response>) -> Result<String> {
+    match call(&Request::Status)? {
+        Response::Status(s) if !s.config.is_empty() => Ok(Path::new(&s.config)
+            .file_stem()
+            .map_or(s.config.clone(), |f| f.to_string_lossy().into_owned())),
+        Response::Status(_) => {
+            bail!("the supervisor does not say which config it runs; name the plant with --plant-name")
+        }
+        other => bail!("unexpected answer: {other:?}"),
+    }
+}
+
 pub fn paper(
     node: &CellNode,
     call: &dyn Fn(&Request) -> Result<Response>,
     out: Option<&Path>,
     clocks: Clocks,
+    plant_name: Option<&str>,
     as_json: bool,
 ) -> Result<()> {
     let original = current_clock(call)?;
+    let plant = match plant_name {
+        Some(p) => p.to_string(),
+        None => plant_of(call)?,
+    };
     let recorded = (|| -> Result<Vec<Run>> {
         let mut runs = Vec::new();
         for clock in clocks.names() {
@@ -112,6 +130,13 @@ pub fn paper(
             c.max_contour_error_m / i.max_contour_error_m,
         ))
     };
+    let steady_cc_over_ijc = |clock: &str, feed: f64| -> Option<(f64, f64)> {
+        let (i, c) = (find(clock, "ijc", feed)?, find(clock, "cc", feed)?);
+        Some((
+            c.steady_mean_contour_error_m / i.steady_mean_contour_error_m,
+            c.steady_max_contour_error_m / i.steady_max_contour_error_m,
+        ))
+    };
     let rt_over_lockstep = |law: &str, feed: f64| -> Option<f64> {
         let (l, r) = (find("lockstep", law, feed)?, find("realtime", law, feed)?);
         Some(r.mean_contour_error_m / l.mean_contour_error_m)
@@ -131,6 +156,16 @@ pub fn paper(
                     "max_contour_error_m": s.max_contour_error_m,
                     "convergence_s": s.convergence_s,
                     "convergence_band_m": s.convergence_band_m,
+                    "convergence_s_at_50um": s.convergence_s_at_50um,
+                    "convergence_s_at_10um": s.convergence_s_at_10um,
+                    "true_mean_contour_error_m": s.true_mean_contour_error_m,
+                    "true_max_contour_error_m": s.true_max_contour_error_m,
+                    "steady_from_s": s.steady_from_s,
+                    "steady_to_s": s.steady_to_s,
+                    "steady_mean_contour_error_m": s.steady_mean_contour_error_m,
+                    "steady_max_contour_error_m": s.steady_max_contour_error_m,
+                    "true_steady_mean_contour_error_m": s.true_steady_mean_contour_error_m,
+                    "true_steady_max_contour_error_m": s.true_steady_max_contour_error_m,
                     "samples": s.samples,
                     "underruns": s.underruns,
                     "late_ticks": s.late_ticks,
@@ -143,8 +178,14 @@ pub fn paper(
         let mut ratios = Vec::new();
         for clock in clocks.names() {
             for f in sorted_feeds {
-                if let Some((m, x)) = cc_over_ijc(clock, f) {
-                    ratios.push(json!({"clock": clock, "feed_m_s": f, "cc_over_ijc_mean": m, "cc_over_ijc_max": x}));
+                if let (Some((m, x)), Some((sm, sx))) =
+                    (cc_over_ijc(clock, f), steady_cc_over_ijc(clock, f))
+                {
+                    ratios.push(json!({
+                        "clock": clock, "feed_m_s": f,
+                        "cc_over_ijc_mean": m, "cc_over_ijc_max": x,
+                        "cc_over_ijc_steady_mean": sm, "cc_over_ijc_steady_max": sx,
+                    }));
                 }
             }
         }
@@ -160,6 +201,8 @@ pub fn paper(
         println!(
             "{}",
             serde_json::to_string_pretty(&json!({
+                "plant": plant,
+                "steady_after_feed_start_s": cell_shared::contour::STEADY_AFTER_S,
                 "runs": rows,
                 "ratios": ratios,
                 "realtime_over_lockstep": clock_ratios,
@@ -174,16 +217,28 @@ pub fn paper(
         return Ok(());
     }
     println!(
-        "{:<6} {:<9} {:>9} {:>12} {:>12} {:>14}   {:>12} {:>12} {:>14}",
+        "plant: {plant}. mean/max: after convergence into the controller's own band; \
+         steady: from {} s after the constant feed starts to its end, the same window \
+         for both; true: the emulator's platform, not the encoders; conv. 50 um: until \
+         the error stays within 50 um for 50 ms.",
+        cell_shared::contour::STEADY_AFTER_S
+    );
+    println!(
+        "{:<6} {:<9} {:>8} {:>9} {:>9} {:>11} {:>11} {:>12} {:>12} {:>8} {:>9}   {:>10} {:>9} {:>11}",
         "law",
         "clock",
         "feed m/s",
         "mean um",
         "max um",
-        "convergence s",
+        "steady mean",
+        "steady max",
+        "true s. mean",
+        "true s. max",
+        "conv. s",
+        "conv. 50um",
         "paper mean",
         "paper max",
-        "paper conv. s"
+        "paper conv."
     );
     for r in &runs {
         let s = &r.summary;
@@ -193,18 +248,26 @@ pub fn paper(
             PAPER_IJC
         };
         let paper = if s.feed_m_s == 0.08 {
-            format!("{:>12.2} {:>12.2} {:>14.1}", p.0 * 1e6, p.1 * 1e6, p.2)
+            format!("{:>10.2} {:>9.2} {:>11.1}", p.0 * 1e6, p.1 * 1e6, p.2)
         } else {
-            format!("{:>12} {:>12} {:>14}", "-", "-", "-")
+            format!("{:>10} {:>9} {:>11}", "-", "-", "-")
         };
+        let at50 = s
+            .convergence_s_at_50um
+            .map_or("never".to_string(), |t| format!("{t:.4}"));
         println!(
-            "{:<6} {:<9} {:>9.3} {:>12.2} {:>12.2} {:>14.4}   {paper}",
+            "{:<6} {:<9} {:>8.3} {:>9.2} {:>9.2} {:>11.2} {:>11.2} {:>12.2} {:>12.2} {:>8.4} {:>9}   {paper}",
             s.controller,
             s.clock,
             s.feed_m_s,
             s.mean_contour_error_m * 1e6,
             s.max_contour_error_m * 1e6,
-            s.convergence_s
+            s.steady_mean_contour_error_m * 1e6,
+            s.steady_max_contour_error_m * 1e6,
+            s.true_steady_mean_contour_error_m * 1e6,
+            s.true_steady_max_contour_error_m * 1e6,
+            s.convergence_s,
+            at50,
         );
     }
     println!();
@@ -220,7 +283,10 @@ pub fn paper(
                 } else {
                     String::new()
                 };
-                println!("CC/IJC at {f:.2} m/s ({clock}): mean {m:.3}, max {x:.3}{paper}");
+                let steady = steady_cc_over_ijc(clock, f).map_or(String::new(), |(sm, sx)| {
+                    format!("; steady mean {sm:.3}, max {sx:.3}")
+                });
+                println!("CC/IJC at {f:.2} m/s ({clock}): mean {m:.3}, max {x:.3}{steady}{paper}");
             }
         }
     }

@@ -182,6 +182,10 @@ enum Experiment {
         /// The cell's clock is switched as needed and put back afterwards.
         #[arg(long, value_enum, default_value_t = experiment::Clocks::Lockstep)]
         clock: experiment::Clocks,
+        /// Name of the plant in the output (default: the stem of the
+        /// config file the cell runs with, e.g. `robot`).
+        #[arg(long)]
+        plant_name: Option<String>,
         #[arg(long)]
         json: bool,
     },
@@ -362,11 +366,24 @@ fn run(cmd: Cmd) -> Result<(), Failure> {
             Ok(())
         }
         Cmd::Experiment {
-            which: Experiment::Paper { out, clock, json },
+            which:
+                Experiment::Paper {
+                    out,
+                    clock,
+                    plant_name,
+                    json,
+                },
         } => {
             let node = node()?;
             let rpc = |r: &Request| call(&node, r);
-            experiment::paper(&node, &rpc, out.as_deref(), clock, json)?;
+            experiment::paper(
+                &node,
+                &rpc,
+                out.as_deref(),
+                clock,
+                plant_name.as_deref(),
+                json,
+            )?;
             Ok(())
         }
         Cmd::Clock { clock } => simple(Request::Clock {

@@ -220,6 +220,7 @@ pub fn run(file: &Path, config: &Path, controller: Option<Law>) -> Result<Replay
             time_ns: s.time_ns,
             counts: s.q_rad.map(|q| (q / rad_per_count).round() as i64),
             current_a: s.iq_meas_a,
+            true_x_m: s.true_x_m,
             drives_enabled: u32::from(s.flags & tm_flags::DRIVES_OFF == 0),
             epoch: s.epoch,
             clock: if s.flags & tm_flags::LOCKSTEP != 0 {

@@ -28,6 +28,8 @@ pub struct Cycle {
     law: ControlLaw,
     refs: RefRing,
     tracker: ContourTracker,
+    /// The same search for the HAL's true position.
+    true_tracker: ContourTracker,
     active: Law,
     gear: f64,
     rad_per_count: f64,
@@ -112,6 +114,7 @@ impl Cycle {
                 max_accel_rad_s2: cfg.controller.max_reference_accel_rad_s2,
             }),
             tracker: ContourTracker::default(),
+            true_tracker: ContourTracker::default(),
             active: law,
             gear: n,
             rad_per_count: std::f64::consts::TAU / cfg.encoder.counts_per_rev as f64,
@@ -291,6 +294,7 @@ impl Cycle {
                     self.job_done = false;
                     self.job_id = self.refs_job_id();
                     self.tracker.reset(0);
+                    self.true_tracker.reset(0);
                 }
                 // Realtime resets nothing: the world does not jump.
                 if s.flags & ref_flags::RESET != 0 && fb.clock == ClockMode::Lockstep.code() {
@@ -398,15 +402,20 @@ impl Cycle {
             flags |= tm_flags::LOCKSTEP;
         }
         let x = [out.x_m.x, out.x_m.y, out.x_m.z];
-        let contour = if flags & tm_flags::JOB != 0 || underrun {
+        let (contour, true_contour) = if flags & tm_flags::JOB != 0 || underrun {
             let (lo, hi) = self.refs.curve(on_contour);
             let refs = &self.refs;
-            self.tracker
-                .distance(&x, lo as usize, hi as usize, |i| refs.point(i as u64))
+            let point = |i: usize| refs.point(i as u64);
+            (
+                self.tracker.distance(&x, lo as usize, hi as usize, point),
+                self.true_tracker
+                    .distance(&fb.true_x_m, lo as usize, hi as usize, point),
+            )
         } else {
-            None
+            (None, None)
         };
         let contour_error_m = contour.unwrap_or_else(|| dist(&x, &r.x_m));
+        let true_contour_error_m = true_contour.unwrap_or_else(|| dist(&fb.true_x_m, &r.x_m));
 
         let telemetry = TelemetrySample {
             tick: fb.tick,
@@ -432,6 +441,8 @@ impl Cycle {
             e_tnb_m: out.e_tnb_m.into(),
             s_tnb_m_s: out.s_tnb_m_s.into(),
             contour_error_m,
+            true_x_m: fb.true_x_m,
+            true_contour_error_m,
             period_ns: 0,
             compute_ns: 0,
             lateness_ns: 0,

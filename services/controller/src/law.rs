@@ -80,7 +80,8 @@ pub struct LawParams {
     pub gear_ratio: f64,
     /// Sliding surface slopes cT, cN, cB [1/s].
     pub cc_c: [f64; 3],
-    /// Switching gains kT, kN, kB [A].
+    /// Switching gains kT, kN, kB [A·rad/m]: they act on the TNB surface
+    /// through Jd^T J^T, so a gain times a joint angle per metre is a current.
     pub cc_k: [f64; 3],
     /// Boundary layer phi of sat(s/phi) [m/s]; 0 = pure sign().
     pub boundary_layer_m_s: f64,
@@ -360,8 +361,11 @@ impl Observers {
             && finite(&self.idis_hat_a)
     }
 
-    /// One tick with the new measurement `q_rad`; `iq_prev_a` acted on the plant
-    /// during the period that just ended.
+    /// One tick with the new measurement `q_rad`; `iq_prev_a` is the command
+    /// of the previous tick. With `transport_delay_ticks = 1` that command
+    /// acts during the period that starts now, not the one that just ended:
+    /// the observers take it as the nominal model's input, one tick early,
+    /// as the paper's discrete observers do with the last command.
     fn update(&self, c: &Coeffs, q_rad: &Vector3<f64>, iq_prev_a: &Vector3<f64>) -> Self {
         let t = c.period_s;
         // Nominal model acceleration over the last period: without it the
@@ -410,7 +414,8 @@ pub struct ControlLaw {
     coeffs: Coeffs,
     delta: Delta,
     obs: Observers,
-    /// The command that acted during the period that is ending [A].
+    /// The previous tick's command [A]: with `transport_delay_ticks = 1` it
+    /// drives the period that starts at this tick.
     iq_prev_a: Vector3<f64>,
     /// Last valid (or transported) TNB frame since reset.
     frame: Option<Matrix3<f64>>,

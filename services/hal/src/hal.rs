@@ -334,6 +334,7 @@ impl Hal {
             slipped_ticks: self.counters.slipped_ticks,
             slips: self.counters.slips.min(u32::MAX as u64) as u32,
             miss_run: self.counters.miss_run.min(u32::MAX as u64) as u32,
+            true_x_m: self.plant.position_m(),
         }
     }
 

@@ -138,6 +138,8 @@ struct Supervisor {
     sched: cell_shared::rt::Follower,
     /// Abort and disable, outside the RPC's client limit.
     stop_line: Option<StopLine>,
+    /// The config file the cell was started with (its plant).
+    config_file: String,
 }
 
 fn main() -> ExitCode {
@@ -167,6 +169,7 @@ fn run(args: Args) -> Result<()> {
     tracing::info!(domain = %ipc::domain()?, "cell-supervisor up");
     let mut sup = Supervisor {
         delta: Delta::new(&cfg.geometry),
+        config_file: args.config.display().to_string(),
         cfg,
         ports,
         machine: Machine::default(),
@@ -828,6 +831,7 @@ impl Supervisor {
             },
             tick: hal.tick.max(ctl.tick),
             domain: ipc::domain().unwrap_or_default(),
+            config: self.config_file.clone(),
             processes: Processes {
                 hal: h.hal_alive,
                 controller: h.controller_alive,

@@ -4,8 +4,8 @@
 //! ticks, not from the controller's running counters, so the summary of a
 //! lockstep run depends on nothing but the run itself.
 
-use cell_shared::channels::{tm_flags, TelemetrySample};
-use cell_shared::contour::contour_stats;
+use cell_shared::channels::{segment, tm_flags, TelemetrySample};
+use cell_shared::contour::Section;
 use cell_shared::rpc::JobSummary;
 
 /// Rounding allowance of the switch check [A].
@@ -16,8 +16,8 @@ pub struct JobRecorder {
     pub job_id: u64,
     /// Samples in the job.
     pub total: u64,
-    t_s: Vec<f64>,
-    e_m: Vec<f64>,
+    /// The contour section's samples.
+    section: Section,
     next_tick: Option<u64>,
     first_time_ns: Option<u64>,
     last_time_ns: u64,
@@ -119,8 +119,7 @@ impl JobRecorder {
         JobRecorder {
             job_id,
             total,
-            t_s: Vec::with_capacity(total as usize),
-            e_m: Vec::with_capacity(total as usize),
+            section: Section::default(),
             next_tick: None,
             first_time_ns: None,
             last_time_ns: 0,
@@ -210,8 +209,12 @@ impl JobRecorder {
             let since_ns = s
                 .time_ns
                 .saturating_sub(self.first_time_ns.unwrap_or(s.time_ns));
-            self.t_s.push(since_ns as f64 * 1e-9);
-            self.e_m.push(s.contour_error_m);
+            self.section.push(
+                since_ns as f64 * 1e-9,
+                s.contour_error_m,
+                s.true_contour_error_m,
+                s.segment == segment::FEED,
+            );
             self.law = s.law;
         }
         self.segment = s.segment;
@@ -224,8 +227,11 @@ impl JobRecorder {
 
     /// Contour error over time of the contour section: (t [s] from its start, e [m]).
     pub fn series(&self) -> (Vec<f64>, &[f64]) {
-        let t0 = self.t_s.first().copied().unwrap_or(0.0);
-        (self.t_s.iter().map(|t| t - t0).collect(), &self.e_m)
+        let t0 = self.section.t_s.first().copied().unwrap_or(0.0);
+        (
+            self.section.t_s.iter().map(|t| t - t0).collect(),
+            &self.section.e_m,
+        )
     }
 
     pub fn summary(
@@ -235,7 +241,10 @@ impl JobRecorder {
         trajectory: &str,
         clock: &str,
     ) -> JobSummary {
-        let stats = contour_stats(&self.t_s, &self.e_m);
+        let figures = self.section.figures();
+        let stats = figures.map(|f| f.stats);
+        let fig =
+            |f: fn(&cell_shared::contour::Figures) -> f64| figures.as_ref().map_or(f64::NAN, f);
         let duration_s = self
             .last_time_ns
             .saturating_sub(self.first_time_ns.unwrap_or(0)) as f64
@@ -253,6 +262,16 @@ impl JobRecorder {
             max_contour_error_m: stats.map_or(f64::NAN, |s| s.max_m),
             convergence_s: stats.map_or(f64::NAN, |s| s.convergence_s),
             convergence_band_m: stats.map_or(f64::NAN, |s| s.band_m),
+            true_mean_contour_error_m: fig(|f| f.true_mean_m),
+            true_max_contour_error_m: fig(|f| f.true_max_m),
+            steady_from_s: fig(|f| f.steady_from_s),
+            steady_to_s: fig(|f| f.steady_to_s),
+            steady_mean_contour_error_m: fig(|f| f.steady_mean_m),
+            steady_max_contour_error_m: fig(|f| f.steady_max_m),
+            true_steady_mean_contour_error_m: fig(|f| f.true_steady_mean_m),
+            true_steady_max_contour_error_m: fig(|f| f.true_steady_max_m),
+            convergence_s_at_50um: figures.and_then(|f| f.convergence_s_at_50um),
+            convergence_s_at_10um: figures.and_then(|f| f.convergence_s_at_10um),
             overruns: self.overruns,
             underruns: self.underruns,
             telemetry_lost: self.ticks_missing.saturating_sub(counted.skipped_ticks),

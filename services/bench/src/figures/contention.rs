@@ -205,7 +205,7 @@ impl Figure for Contention {
             .map(|l| {
                 let (name, goal) = match l.busy {
                     0 => (
-                        "3 lockstep wait: doorbell, quiet (base: spin and yield)",
+                        "3 doorbell wait, quiet (base: spin, yield)",
                         format!(">= {GOAL_QUIET_RATIO} of base"),
                     ),
                     1 => (
