@@ -234,9 +234,18 @@ fn a_realtime_recording_with_skipped_ticks_replays_bit_for_bit() {
         unsafe { libc::kill(controller, libc::SIGCONT) };
     }
     let id = started["job_id"].to_string();
-    let summary = cell.json(&["job", &id, "--wait", "--json"]);
-    assert!(summary["skipped_ticks"].as_u64().unwrap() > 0, "{summary}");
-    assert_eq!(summary["telemetry_lost"], 0, "{summary}");
+    // On a loaded machine a stop can outlast the drives' 5 ms watchdog (the
+    // CONT comes late): the job then ends in a fault, and its recording must
+    // replay all the same.
+    let waited = cell.cellctl(&["job", &id, "--wait", "--json"]);
+    if waited.status.success() {
+        let summary = json(&waited);
+        assert!(summary["skipped_ticks"].as_u64().unwrap() > 0, "{summary}");
+        assert_eq!(summary["telemetry_lost"], 0, "{summary}");
+    } else {
+        let err = String::from_utf8_lossy(&waited.stderr);
+        assert!(err.contains("controller timeout"), "{err}");
+    }
     stop(rec);
     let out = replay(&cell, &[file.to_str().unwrap(), "--json"]);
     assert!(
@@ -248,6 +257,7 @@ fn a_realtime_recording_with_skipped_ticks_replays_bit_for_bit() {
     assert_eq!(r["sync"], "drives off", "{r}");
     assert_eq!(r["mismatches"], 0, "{r}");
     assert_eq!(r["lost_at_tick"], serde_json::Value::Null, "{r}");
+    assert!(r["skipped_ticks"].as_u64().unwrap() > 0, "{r}");
     assert!(
         r["jobs"].as_array().unwrap().contains(&started["job_id"]),
         "{r}"

@@ -46,6 +46,8 @@ pub struct Replay {
     /// tick's telemetry, or the reference block it took its sample from.
     pub lost_at_tick: Option<u64>,
     pub lost: Option<&'static str>,
+    /// Ticks the recorded controller never ran, which replay passed over too.
+    pub skipped_ticks: u64,
     pub jobs: Vec<u64>,
 }
 
@@ -162,6 +164,7 @@ pub fn run(file: &Path, config: &Path, controller: Option<Law>) -> Result<Replay
         ticks_before_sync: start as u64,
         lost_at_tick: None,
         lost: None,
+        skipped_ticks: 0,
         jobs: Vec::new(),
     };
     let mut next_block = 0;
@@ -176,6 +179,7 @@ pub fn run(file: &Path, config: &Path, controller: Option<Law>) -> Result<Replay
                 out.lost = Some("telemetry");
                 break;
             }
+            out.skipped_ticks += gap;
         }
         prev = Some(s);
         if s.flags & tm_flags::JOB != 0 && !out.jobs.contains(&s.job_id) {

@@ -1,0 +1,420 @@
+//! `cellctl experiment ablation`: the paper's comparison at 8 cm/s (IJC and
+//! CC, 1 mm offset start, lockstep) on the realistic plant with each of its
+//! imperfections alone, all together and none.
+//!
+//! The plant is fixed when the HAL starts, so each variant runs in a cell of
+//! its own: the cell's binaries from this program's directory, in a private
+//! iceoryx2 domain, with a config that takes the realistic plant as its
+//! `base` and switches every other imperfection off. The operator's own cell
+//! is not touched. Each run's summary comes from `cellctl run --wait --json`
+//! in that domain.
+
+use crate::experiment::{PAPER_CC, PAPER_IJC};
+use anyhow::{anyhow, bail, Context, Result};
+use cell_shared::config::CellConfig;
+use cell_shared::rpc::JobSummary;
+use serde::Serialize;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+/// The feed of the paper's comparison [m/s].
+const FEED_M_S: f64 = 0.08;
+
+/// A variant: its name, what it is, and the `[imperfections]` keys it
+/// leaves as the realistic plant has them (every other one is switched off).
+struct Variant {
+    name: &'static str,
+    what: &'static str,
+    keep: &'static [&'static str],
+}
+
+/// Every imperfection key with the value that switches it off.
+const OFF: &[(&str, &str)] = &[
+    ("backlash_rad", "0.0"),
+    ("joint_stiffness_n_m_rad", "0.0"),
+    ("joint_damping_n_m_s_rad", "0.0"),
+    ("encoder_eccentricity_rad", "0.0"),
+    ("current_noise_std_a", "0.0"),
+    ("current_offset_a", "[0.0, 0.0, 0.0]"),
+    ("cogging_torque_n_m", "0.0"),
+    ("plant_mass_factor", "1.0"),
+    ("plant_rotor_inertia_factor", "1.0"),
+    ("plant_torque_constant_factor", "1.0"),
+];
+
+const VARIANTS: &[Variant] = &[
+    Variant {
+        name: "none",
+        what: "the ideal plant",
+        keep: &[],
+    },
+    Variant {
+        name: "compliance",
+        what: "joint stiffness and damping",
+        keep: &["joint_stiffness_n_m_rad", "joint_damping_n_m_s_rad"],
+    },
+    Variant {
+        name: "backlash",
+        what: "gearhead backlash (with the joint compliance, its contact law)",
+        keep: &[
+            "backlash_rad",
+            "joint_stiffness_n_m_rad",
+            "joint_damping_n_m_s_rad",
+        ],
+    },
+    Variant {
+        name: "eccentricity",
+        what: "encoder eccentricity",
+        keep: &["encoder_eccentricity_rad"],
+    },
+    Variant {
+        name: "current",
+        what: "current-measurement noise and offset",
+        keep: &["current_noise_std_a", "current_offset_a"],
+    },
+    Variant {
+        name: "cogging",
+        what: "cogging torque",
+        keep: &["cogging_torque_n_m"],
+    },
+    Variant {
+        name: "mismatch",
+        what: "plant masses, rotor inertia and torque constant off the nominal model",
+        keep: &[
+            "plant_mass_factor",
+            "plant_rotor_inertia_factor",
+            "plant_torque_constant_factor",
+        ],
+    },
+    Variant {
+        name: "all",
+        what: "every imperfection of the realistic plant",
+        keep: &[
+            "backlash_rad",
+            "joint_stiffness_n_m_rad",
+            "joint_damping_n_m_s_rad",
+            "encoder_eccentricity_rad",
+            "current_noise_std_a",
+            "current_offset_a",
+            "cogging_torque_n_m",
+            "plant_mass_factor",
+            "plant_rotor_inertia_factor",
+            "plant_torque_constant_factor",
+        ],
+    },
+];
+
+/// One variant's two runs.
+#[derive(Debug, Serialize)]
+pub struct Row {
+    pub variant: String,
+    pub what: String,
+    pub ijc: JobSummary,
+    pub cc: JobSummary,
+    /// CC over IJC, steady-state mean and max (measured).
+    pub cc_over_ijc_steady_mean: f64,
+    pub cc_over_ijc_steady_max: f64,
+    /// The same on the true contour error.
+    pub true_cc_over_ijc_steady_mean: f64,
+}
+
+/// The config of `variant`: `plant` as its base, the other imperfections off.
+fn variant_config(plant: &Path, variant: &Variant) -> String {
+    let mut text = format!(
+        "# cellctl experiment ablation, variant {}: {}\nbase = {:?}\n\n[imperfections]\n",
+        variant.name,
+        variant.what,
+        plant.display().to_string()
+    );
+    for (key, off) in OFF {
+        if !variant.keep.contains(key) {
+            text += &format!("{key} = {off}\n");
+        }
+    }
+    text
+}
+
+/// A cell of one variant, stopped and cleaned up when dropped.
+struct PrivateCell {
+    domain: String,
+    children: Vec<Child>,
+}
+
+impl PrivateCell {
+    fn start(bins: &Path, config: &Path, domain: &str, logs: &Path) -> Result<PrivateCell> {
+        cell_shared::ipc::remove_domain(domain);
+        let mut cell = PrivateCell {
+            domain: domain.to_string(),
+            children: Vec::new(),
+        };
+        for (bin, extra) in [
+            ("cell-hal", &["--lockstep"][..]),
+            ("cell-controller", &[][..]),
+            ("cell-supervisor", &[][..]),
+        ] {
+            let log = std::fs::File::create(logs.join(format!("{domain}-{bin}.log")))?;
+            let child = Command::new(bins.join(bin))
+                .arg("--config")
+                .arg(config)
+                .args(extra)
+                .env("CELL_DOMAIN", domain)
+                .stdin(Stdio::null())
+                .stdout(log.try_clone()?)
+                .stderr(log)
+                .spawn()
+                .with_context(|| format!("starting {}", bins.join(bin).display()))?;
+            cell.children.push(child);
+        }
+        cell.wait_up(bins, Duration::from_secs(30))?;
+        Ok(cell)
+    }
+
+    fn cellctl(&self, bins: &Path, args: &[&str]) -> Result<std::process::Output> {
+        Command::new(bins.join("cellctl"))
+            .args(args)
+            .env("CELL_DOMAIN", &self.domain)
+            .output()
+            .context("running cellctl")
+    }
+
+    /// Until the supervisor sees the drives on and ticks advancing.
+    fn wait_up(&mut self, bins: &Path, limit: Duration) -> Result<()> {
+        let t0 = Instant::now();
+        loop {
+            for c in &mut self.children {
+                if let Some(status) = c.try_wait()? {
+                    bail!(
+                        "a process of the cell in domain {} exited at start ({status}); see its log",
+                        self.domain
+                    );
+                }
+            }
+            let out = self.cellctl(bins, &["status", "--json"])?;
+            if out.status.success() {
+                let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap_or_default();
+                if v["hal"]["drives_enabled"] == true && v["tick"].as_u64() > Some(0) {
+                    return Ok(());
+                }
+            }
+            if t0.elapsed() > limit {
+                bail!("the cell in domain {} did not come up within {limit:?}", self.domain);
+            }
+            std::thread::sleep(Duration::from_millis(100));
+        }
+    }
+
+    fn run(&self, bins: &Path, law: &str) -> Result<JobSummary> {
+        let feed = FEED_M_S.to_string();
+        let out = self.cellctl(
+            bins,
+            &[
+                "run",
+                "--controller",
+                law,
+                "--feed",
+                &feed,
+                "--offset-start",
+                "--wait",
+                "--json",
+                "--timeout",
+                "600",
+            ],
+        )?;
+        if !out.status.success() {
+            bail!(
+                "{law} in domain {}: {}",
+                self.domain,
+                String::from_utf8_lossy(&out.stderr).trim()
+            );
+        }
+        serde_json::from_slice(&out.stdout)
+            .map_err(|e| anyhow!("{law} in domain {}: unreadable summary: {e}", self.domain))
+    }
+}
+
+impl Drop for PrivateCell {
+    fn drop(&mut self) {
+        for c in &mut self.children {
+            // SAFETY: kill with a valid signal on our own child's pid.
+            unsafe { libc::kill(c.id() as i32, libc::SIGTERM) };
+        }
+        let t0 = Instant::now();
+        for c in &mut self.children {
+            while matches!(c.try_wait(), Ok(None)) && t0.elapsed() < Duration::from_secs(5) {
+                std::thread::sleep(Duration::from_millis(20));
+            }
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+        cell_shared::ipc::remove_domain(&self.domain);
+    }
+}
+
+fn ratio(a: f64, b: f64) -> f64 {
+    if b > 0.0 {
+        a / b
+    } else {
+        f64::NAN
+    }
+}
+
+pub fn ablation(plant: &Path, out: &Path, as_json: bool) -> Result<()> {
+    // The realistic plant must load as it is before any variant is built on it.
+    let cfg = CellConfig::load(plant)?;
+    if cfg.imperfections_off() {
+        bail!(
+            "{} has no imperfection switched on: nothing to ablate (use config/robot.toml)",
+            plant.display()
+        );
+    }
+    let plant = plant
+        .canonicalize()
+        .with_context(|| format!("config {}", plant.display()))?;
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let bins: PathBuf = std::env::current_exe()?
+        .parent()
+        .context("this program's directory")?
+        .to_path_buf();
+    for b in ["cell-hal", "cell-controller", "cell-supervisor"] {
+        if !bins.join(b).exists() {
+            bail!(
+                "{} not found: build the cell first (cargo build --release --bins)",
+                bins.join(b).display()
+            );
+        }
+    }
+    let mut rows = Vec::new();
+    for (i, v) in VARIANTS.iter().enumerate() {
+        let path = out.join(format!("ablation-{}.toml", v.name));
+        std::fs::write(&path, variant_config(&plant, v))
+            .with_context(|| format!("writing {}", path.display()))?;
+        // The variant's config must load before a cell is started on it.
+        CellConfig::load(&path)?;
+        if !as_json {
+            eprintln!("variant {}: {} ...", v.name, v.what);
+        }
+        let domain = format!("abl{}v{i}", std::process::id());
+        let cell = PrivateCell::start(&bins, &path, &domain, out)?;
+        let ijc = cell.run(&bins, "ijc")?;
+        let cc = cell.run(&bins, "cc")?;
+        drop(cell);
+        rows.push(Row {
+            variant: v.name.into(),
+            what: v.what.into(),
+            cc_over_ijc_steady_mean: ratio(
+                cc.steady_mean_contour_error_m,
+                ijc.steady_mean_contour_error_m,
+            ),
+            cc_over_ijc_steady_max: ratio(cc.steady_max_contour_error_m, ijc.steady_max_contour_error_m),
+            true_cc_over_ijc_steady_mean: ratio(
+                cc.true_steady_mean_contour_error_m,
+                ijc.true_steady_mean_contour_error_m,
+            ),
+            ijc,
+            cc,
+        });
+    }
+    let paper = serde_json::json!({
+        "ijc": {"mean_contour_error_m": PAPER_IJC.0, "max_contour_error_m": PAPER_IJC.1},
+        "cc": {"mean_contour_error_m": PAPER_CC.0, "max_contour_error_m": PAPER_CC.1},
+        "cc_over_ijc_mean": PAPER_CC.0 / PAPER_IJC.0,
+        "cc_over_ijc_max": PAPER_CC.1 / PAPER_IJC.1,
+    });
+    let json = serde_json::json!({
+        "plant": plant.display().to_string(),
+        "feed_m_s": FEED_M_S,
+        "steady_after_feed_start_s": cell_shared::contour::STEADY_AFTER_S,
+        "variants": rows,
+        "paper": paper,
+    });
+    std::fs::write(
+        out.join("ablation.json"),
+        serde_json::to_string_pretty(&json)?,
+    )?;
+    if as_json {
+        println!("{}", serde_json::to_string_pretty(&json)?);
+        return Ok(());
+    }
+    println!(
+        "ablation on {} at {FEED_M_S} m/s, 1 mm offset start, lockstep. Steady state: from {} s \
+         after the constant feed starts to its end. Measured: from the encoders; true: the \
+         emulator's platform. [um]",
+        plant.display(),
+        cell_shared::contour::STEADY_AFTER_S
+    );
+    println!(
+        "{:<13} {:>9} {:>9} {:>9} {:>9}   {:>9} {:>9} {:>9} {:>9}   {:>7} {:>7} {:>7}",
+        "variant",
+        "IJC mean",
+        "IJC max",
+        "true mean",
+        "true max",
+        "CC mean",
+        "CC max",
+        "true mean",
+        "true max",
+        "CC/IJC",
+        "max",
+        "true"
+    );
+    let um = |v: f64| v * 1e6;
+    for r in &rows {
+        let (i, c) = (&r.ijc, &r.cc);
+        println!(
+            "{:<13} {:>9.2} {:>9.2} {:>9.2} {:>9.2}   {:>9.2} {:>9.2} {:>9.2} {:>9.2}   {:>7.3} {:>7.3} {:>7.3}",
+            r.variant,
+            um(i.steady_mean_contour_error_m),
+            um(i.steady_max_contour_error_m),
+            um(i.true_steady_mean_contour_error_m),
+            um(i.true_steady_max_contour_error_m),
+            um(c.steady_mean_contour_error_m),
+            um(c.steady_max_contour_error_m),
+            um(c.true_steady_mean_contour_error_m),
+            um(c.true_steady_max_contour_error_m),
+            r.cc_over_ijc_steady_mean,
+            r.cc_over_ijc_steady_max,
+            r.true_cc_over_ijc_steady_mean,
+        );
+    }
+    println!(
+        "{:<13} {:>9.2} {:>9.2} {:>9} {:>9}   {:>9.2} {:>9.2} {:>9} {:>9}   {:>7.3} {:>7.3} {:>7}",
+        "paper",
+        um(PAPER_IJC.0),
+        um(PAPER_IJC.1),
+        "-",
+        "-",
+        um(PAPER_CC.0),
+        um(PAPER_CC.1),
+        "-",
+        "-",
+        PAPER_CC.0 / PAPER_IJC.0,
+        PAPER_CC.1 / PAPER_IJC.1,
+        "-"
+    );
+    println!("\nconfigs, logs and ablation.json in {}", out.display());
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_variant_switches_off_what_it_does_not_keep() {
+        for v in VARIANTS {
+            for k in v.keep {
+                assert!(OFF.iter().any(|(o, _)| o == k), "{}: unknown key {k}", v.name);
+            }
+            let text = variant_config(Path::new("/x/robot.toml"), v);
+            for (k, _) in OFF {
+                assert_eq!(
+                    text.contains(&format!("\n{k} = ")),
+                    !v.keep.contains(k),
+                    "{}: {k}",
+                    v.name
+                );
+            }
+        }
+    }
+}
