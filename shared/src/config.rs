@@ -19,6 +19,7 @@ pub struct CellConfig {
     pub drive: Drive,
     pub encoder: Encoder,
     pub plant: PlantSection,
+    pub imperfections: Imperfections,
     pub controller: ControllerSection,
     pub realtime: Realtime,
     pub supervisor: SupervisorSection,
@@ -119,6 +120,42 @@ pub struct Encoder {
 pub struct PlantSection {
     /// Integrator substeps per tick.
     pub substeps: u32,
+}
+
+/// What the emulated plant has that the controller's model does not. Every
+/// item is off at zero (the factors at one), so `config/cell.toml` lists them
+/// all switched off and `config/robot.toml` switches them on.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Imperfections {
+    /// Full gearhead dead band between gear output and arm, output side [rad].
+    /// Needs `joint_stiffness_n_m_rad` > 0: the stiffness is the contact law.
+    pub backlash_rad: f64,
+    /// Gear and link stiffness between gear output and arm [N m/rad]; 0 = rigid.
+    pub joint_stiffness_n_m_rad: f64,
+    /// Damping of that joint while in contact [N m s/rad].
+    pub joint_damping_n_m_s_rad: f64,
+    /// Once-per-motor-revolution encoder angle error, amplitude at the motor
+    /// shaft (the output sees it divided by the gear ratio) [rad].
+    pub encoder_eccentricity_rad: f64,
+    /// Phase of that error at motor angle 0 [rad].
+    pub encoder_eccentricity_phase_rad: f64,
+    /// Standard deviation of the measured-current noise, per sample [A].
+    pub current_noise_std_a: f64,
+    /// Offset of each drive's current measurement [A].
+    pub current_offset_a: [f64; 3],
+    /// Seed of the noise generator; the same seed gives the same noise.
+    pub noise_seed: u64,
+    /// Cogging torque amplitude at the motor shaft [N m].
+    pub cogging_torque_n_m: f64,
+    /// Cogging periods per motor revolution.
+    pub cogging_periods_per_rev: u32,
+    /// The plant's masses are the configured ones times this.
+    pub plant_mass_factor: f64,
+    /// The plant's rotor inertia is the configured one times this.
+    pub plant_rotor_inertia_factor: f64,
+    /// The plant's torque constant is the configured one times this.
+    pub plant_torque_constant_factor: f64,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -229,6 +266,12 @@ pub enum ConfigError {
     },
     #[error("config file {path}: {message}")]
     Parse { path: PathBuf, message: String },
+    #[error("config file {path}: key `base` = {base:?}: {problem}")]
+    Base {
+        path: PathBuf,
+        base: String,
+        problem: String,
+    },
     #[error("config file {path}: key `{key}` = {value}: {problem}")]
     Invalid {
         path: PathBuf,
@@ -248,12 +291,23 @@ impl CellConfig {
         Self::parse(&text, path)
     }
 
-    /// Parses and validates config text; `path` only names it in errors.
+    /// Parses and validates config text; `path` names it in errors and, when
+    /// the text names a `base`, is where that base is looked for.
     pub fn parse(text: &str, path: &Path) -> Result<Self, ConfigError> {
-        let cfg: CellConfig = toml::from_str(text).map_err(|e| ConfigError::Parse {
+        let parse_error = |e: &dyn std::fmt::Display| ConfigError::Parse {
             path: path.to_owned(),
             message: e.to_string().trim_end().replace('\n', " | "),
-        })?;
+        };
+        let doc: toml::Table = text.parse().map_err(|e| parse_error(&e))?;
+        let cfg: CellConfig = if doc.contains_key("base") {
+            let merged = resolve(doc, path, &mut Vec::new())?;
+            toml::Value::Table(merged)
+                .try_into()
+                .map_err(|e| parse_error(&e))?
+        } else {
+            // Straight from the text: its errors carry line and column.
+            toml::from_str(text).map_err(|e| parse_error(&e))?
+        };
         cfg.validate(path)?;
         Ok(cfg)
     }
@@ -334,6 +388,7 @@ impl CellConfig {
                 "above the Nyquist rate of cell.tick_hz",
             );
         }
+        self.check_imperfections(c)?;
         let s = &self.supervisor;
         if s.feed_m_s > s.max_feed_m_s {
             return c.fail(
@@ -344,6 +399,109 @@ impl CellConfig {
         }
         Ok(())
     }
+}
+
+impl CellConfig {
+    /// The joint model must be one the plant can integrate.
+    fn check_imperfections(&self, c: &Checker) -> Result<(), ConfigError> {
+        let im = &self.imperfections;
+        let rigid = im.joint_stiffness_n_m_rad == 0.0;
+        if rigid && im.backlash_rad > 0.0 {
+            return c.fail(
+                "imperfections.backlash_rad",
+                im.backlash_rad,
+                "needs imperfections.joint_stiffness_n_m_rad > 0 (the stiffness is the contact law)",
+            );
+        }
+        if rigid && im.joint_damping_n_m_s_rad > 0.0 {
+            return c.fail(
+                "imperfections.joint_damping_n_m_s_rad",
+                im.joint_damping_n_m_s_rad,
+                "needs imperfections.joint_stiffness_n_m_rad > 0",
+            );
+        }
+        if !rigid {
+            // The fastest joint mode is the gear output's own inertia on the
+            // spring; RK4 is accurate to well under a percent per period below
+            // omega h = 0.5 (and unstable from 2.8).
+            let n = self.motor.gear_ratio;
+            let motor_kg_m2 =
+                self.motor.rotor_inertia_kg_m2 * im.plant_rotor_inertia_factor * n * n;
+            let omega_rad_s = (im.joint_stiffness_n_m_rad / motor_kg_m2).sqrt();
+            let h_s = self.period_s() / self.plant.substeps.max(1) as f64;
+            if omega_rad_s * h_s > 0.5 {
+                return c.fail(
+                    "imperfections.joint_stiffness_n_m_rad",
+                    im.joint_stiffness_n_m_rad,
+                    "makes a joint mode too fast for the integrator: raise plant.substeps",
+                );
+            }
+        }
+        Ok(())
+    }
+}
+
+/// `doc` (read from `path`) with its `base` chain merged under it: the base's
+/// tables first, then this file's keys over them, table by table and key by
+/// key. `seen` holds the files already on the chain, to refuse a loop.
+fn resolve(
+    mut doc: toml::Table,
+    path: &Path,
+    seen: &mut Vec<PathBuf>,
+) -> Result<toml::Table, ConfigError> {
+    let here = std::fs::canonicalize(path).unwrap_or_else(|_| path.to_owned());
+    seen.push(here);
+    let Some(base) = doc.remove("base") else {
+        return Ok(doc);
+    };
+    let fail = |base: &str, problem: String| ConfigError::Base {
+        path: path.to_owned(),
+        base: base.to_owned(),
+        problem,
+    };
+    let name = match base {
+        toml::Value::String(s) => s,
+        other => {
+            return Err(fail(
+                &other.to_string(),
+                "must be a file name (a string)".into(),
+            ))
+        }
+    };
+    let base_path = path.parent().unwrap_or(Path::new("")).join(&name);
+    let canonical = std::fs::canonicalize(&base_path)
+        .map_err(|e| fail(&name, format!("cannot read {}: {e}", base_path.display())))?;
+    if seen.contains(&canonical) {
+        return Err(fail(
+            &name,
+            format!(
+                "{} is already on this file's base chain (a loop)",
+                base_path.display()
+            ),
+        ));
+    }
+    let text = std::fs::read_to_string(&canonical)
+        .map_err(|e| fail(&name, format!("cannot read {}: {e}", base_path.display())))?;
+    let base_doc: toml::Table = text
+        .parse()
+        .map_err(|e: toml::de::Error| ConfigError::Parse {
+            path: base_path.clone(),
+            message: e.to_string().trim_end().replace('\n', " | "),
+        })?;
+    let mut merged = resolve(base_doc, &base_path, seen)?;
+    for (key, value) in doc {
+        match (merged.get_mut(&key), value) {
+            (Some(toml::Value::Table(under)), toml::Value::Table(over)) => {
+                for (k, v) in over {
+                    under.insert(k, v);
+                }
+            }
+            (_, value) => {
+                merged.insert(key, value);
+            }
+        }
+    }
+    Ok(merged)
 }
 
 /// What a key's value must be.
@@ -434,6 +592,19 @@ const RULES: &[Rule] = &[
     rule!(drive.lockstep_timeout_ms => Within(1.0, 600_000.0)),
     rule!(encoder.counts_per_rev => Within(4.0, 1e9)),
     rule!(plant.substeps => Within(1.0, 1000.0)),
+    rule!(imperfections.backlash_rad => Within(0.0, 0.1)),
+    rule!(imperfections.joint_stiffness_n_m_rad => NonNegative),
+    rule!(imperfections.joint_damping_n_m_s_rad => NonNegative),
+    rule!(imperfections.encoder_eccentricity_rad => Within(0.0, 0.1)),
+    rule!(imperfections.encoder_eccentricity_phase_rad => Finite),
+    rule!(imperfections.current_noise_std_a => Within(0.0, 1.0)),
+    rule!(imperfections.current_offset_a => Within(-1.0, 1.0)),
+    rule!(imperfections.noise_seed => NonNegative),
+    rule!(imperfections.cogging_torque_n_m => Within(0.0, 0.01)),
+    rule!(imperfections.cogging_periods_per_rev => Within(1.0, 1000.0)),
+    rule!(imperfections.plant_mass_factor => Within(0.5, 2.0)),
+    rule!(imperfections.plant_rotor_inertia_factor => Within(0.5, 2.0)),
+    rule!(imperfections.plant_torque_constant_factor => Within(0.5, 2.0)),
     rule!(controller.kp => Positive),
     rule!(controller.kv => Positive),
     rule!(controller.dob_cutoff_rad_s => Positive),
@@ -522,11 +693,25 @@ mod tests {
             .unwrap()
     }
 
-    /// A number in the file without a rule would go unchecked.
+    fn config_dir() -> PathBuf {
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../config")
+    }
+
+    /// A number in a shipped file without a rule would go unchecked.
     #[test]
     fn every_number_in_the_file_has_a_rule() {
-        let doc: toml::Table = shipped().parse().unwrap();
-        for (section, table) in &doc {
+        for file in ["cell.toml", "robot.toml"] {
+            let text = std::fs::read_to_string(config_dir().join(file)).unwrap();
+            let doc: toml::Table = text.parse().unwrap();
+            every_number_has_a_rule(&doc);
+        }
+    }
+
+    fn every_number_has_a_rule(doc: &toml::Table) {
+        for (section, table) in doc {
+            if section == "base" {
+                continue;
+            }
             for (key, value) in table.as_table().unwrap() {
                 let numeric = match value {
                     toml::Value::Integer(_) | toml::Value::Float(_) => true,
@@ -544,6 +729,140 @@ mod tests {
     #[test]
     fn shipped_config_is_valid() {
         CellConfig::parse(&shipped(), Path::new("cell.toml")).unwrap();
+    }
+
+    #[test]
+    fn ideal_plant_has_every_imperfection_off() {
+        let im = CellConfig::parse(&shipped(), Path::new("cell.toml"))
+            .unwrap()
+            .imperfections;
+        let zeros = [
+            im.backlash_rad,
+            im.joint_stiffness_n_m_rad,
+            im.joint_damping_n_m_s_rad,
+            im.encoder_eccentricity_rad,
+            im.current_noise_std_a,
+            im.cogging_torque_n_m,
+        ];
+        assert!(zeros.iter().all(|&x| x == 0.0), "{im:?}");
+        assert_eq!(im.current_offset_a, [0.0; 3]);
+        let factors = [
+            im.plant_mass_factor,
+            im.plant_rotor_inertia_factor,
+            im.plant_torque_constant_factor,
+        ];
+        assert_eq!(factors, [1.0; 3]);
+    }
+
+    /// robot.toml is cell.toml with its own keys over it, nothing else.
+    #[test]
+    fn robot_config_is_cell_with_its_imperfections() {
+        let robot = CellConfig::load(&config_dir().join("robot.toml")).unwrap();
+        let cell = CellConfig::load(&config_dir().join("cell.toml")).unwrap();
+        assert!(robot.imperfections.joint_stiffness_n_m_rad > 0.0);
+        assert!(robot.imperfections.backlash_rad > 0.0);
+        assert_ne!(robot.imperfections, cell.imperfections);
+        // Keys robot.toml does not name come from the base, within a table too.
+        let same = CellConfig {
+            imperfections: cell.imperfections.clone(),
+            ..robot.clone()
+        };
+        assert_eq!(same, cell);
+        assert_eq!(robot.imperfections.cogging_periods_per_rev, 6);
+    }
+
+    fn temp_dir(name: &str) -> PathBuf {
+        let dir = std::env::temp_dir().join(format!("cell-config-{}-{name}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        dir
+    }
+
+    #[test]
+    fn base_overrides_key_by_key() {
+        let dir = temp_dir("merge");
+        std::fs::write(dir.join("cell.toml"), shipped()).unwrap();
+        std::fs::write(
+            dir.join("over.toml"),
+            "base = \"cell.toml\"\n[masses]\nplate_kg = 0.009\n",
+        )
+        .unwrap();
+        let cfg = CellConfig::load(&dir.join("over.toml")).unwrap();
+        assert_eq!(cfg.masses.plate_kg, 0.009);
+        assert_eq!(cfg.masses.payload_kg, 0.001);
+        // A value the base would refuse is named, with the overlay's path.
+        std::fs::write(
+            dir.join("bad.toml"),
+            "base = \"cell.toml\"\n[masses]\nplate_kg = -1.0\n",
+        )
+        .unwrap();
+        let e = CellConfig::load(&dir.join("bad.toml"))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("masses.plate_kg") && e.contains("bad.toml"),
+            "{e}"
+        );
+        std::fs::write(
+            dir.join("typo.toml"),
+            "base = \"cell.toml\"\n[masses]\nplate_kgs = 1.0\n",
+        )
+        .unwrap();
+        let e = CellConfig::load(&dir.join("typo.toml"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("plate_kgs"), "{e}");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn missing_or_looping_base_is_named() {
+        let dir = temp_dir("base");
+        std::fs::write(dir.join("a.toml"), "base = \"nowhere.toml\"\n").unwrap();
+        let e = CellConfig::load(&dir.join("a.toml"))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("base") && e.contains("nowhere.toml") && e.contains("a.toml"),
+            "{e}"
+        );
+        std::fs::write(dir.join("b.toml"), "base = \"c.toml\"\n").unwrap();
+        std::fs::write(dir.join("c.toml"), "base = \"b.toml\"\n").unwrap();
+        let e = CellConfig::load(&dir.join("b.toml"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("base") && e.contains("loop"), "{e}");
+        std::fs::write(dir.join("d.toml"), "base = \"d.toml\"\n").unwrap();
+        let e = CellConfig::load(&dir.join("d.toml"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("loop"), "{e}");
+        std::fs::write(dir.join("e.toml"), "base = 3\n").unwrap();
+        let e = CellConfig::load(&dir.join("e.toml"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("base"), "{e}");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn backlash_needs_a_stiffness() {
+        let text = shipped().replace("backlash_rad = 0.0", "backlash_rad = 0.001");
+        let e = CellConfig::parse(&text, Path::new("x.toml"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("imperfections.backlash_rad"), "{e}");
+        let text = shipped().replace(
+            "joint_stiffness_n_m_rad = 0.0",
+            "joint_stiffness_n_m_rad = 1.0e6",
+        );
+        let e = CellConfig::parse(&text, Path::new("x.toml"))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("imperfections.joint_stiffness_n_m_rad") && e.contains("substeps"),
+            "{e}"
+        );
     }
 
     #[test]
