@@ -28,6 +28,22 @@
 //!   take. Static and sliding levels are equal (the config has one number).
 //! - The motor torque inside a tick is the drive's analytic current, evaluated
 //!   at each RK4 stage time, so the current lag is not sampled away.
+//! - Parameters are the plant's truth: the configured masses, rotor inertia and
+//!   torque constant times `imperfections.plant_*_factor` (the controller keeps
+//!   the configured, nominal values).
+//! - Cogging is a torque `Tc sin(p q)` on the motor shaft (q the motor angle),
+//!   `N Tc sin(p N theta)` at the output; it is evaluated at every RK4 stage
+//!   and enters the stick/slip decision like any other torque.
+//! - A compliant joint (`imperfections.joint_stiffness_n_m_rad` > 0) splits each
+//!   joint in two bodies: the gear output (rotor through the gearhead, with the
+//!   motor's friction and cogging) and the arm (rod, elbow and forearm share,
+//!   coupled through the plate). Between them a spring with damping and a dead
+//!   band: `tau = k (d -+ b/2) + c d'` outside the band, 0 inside, where
+//!   `d = theta_motor - theta_arm`. Damping acts only in contact (free flanks
+//!   touch nothing). Friction sticks the gear output alone (its mass matrix is
+//!   diagonal), with the same substep mode rule as the rigid model. A rigid
+//!   joint keeps the rigid model's code path, so the ideal plant is computed
+//!   exactly as before.
 
 use crate::drive::CurrentSegment;
 use cell_shared::kinematics::{Delta, KinematicsError};
@@ -54,31 +70,107 @@ pub struct Params {
     pub viscous_nm_s_rad: f64,
     pub theta_min_rad: f64,
     pub theta_max_rad: f64,
+    /// Jm N^2: the gear output's own inertia [kg m^2].
+    pub motor_inertia_kg_m2: f64,
+    /// Ib - Jm N^2: the arm's inertia without the rotor [kg m^2].
+    pub link_inertia_kg_m2: f64,
+    /// N Tc: cogging amplitude at the output [N m]; 0 = none.
+    pub cogging_nm: f64,
+    /// p N: cogging periods per output radian [1/rad].
+    pub cogging_per_rad: f64,
+    /// The gear-to-arm joint when it is compliant; `None` = rigid.
+    pub joint: Option<Joint>,
 }
 
 impl Params {
     pub fn from_config(cfg: &CellConfig) -> Self {
-        let (g, m, mo) = (&cfg.geometry, &cfg.masses, &cfg.motor);
+        let (g, mo, im) = (&cfg.geometry, &cfg.motor, &cfg.imperfections);
+        let m = &cfg.masses;
+        let mass = |kg: f64| kg * im.plant_mass_factor;
         let big_l = g.upper_arm_m;
         let n = mo.gear_ratio;
-        let elbow_kg = m.elbow_kg + m.forearm_elbow_fraction * m.forearm_pair_kg;
+        let elbow_kg = mass(m.elbow_kg) + m.forearm_elbow_fraction * mass(m.forearm_pair_kg);
+        let motor_inertia_kg_m2 = mo.rotor_inertia_kg_m2 * im.plant_rotor_inertia_factor * n * n;
+        let link_inertia_kg_m2 =
+            mass(m.upper_arm_kg) * big_l * big_l / 3.0 + elbow_kg * big_l * big_l;
         Self {
-            arm_inertia_kg_m2: mo.rotor_inertia_kg_m2 * n * n
-                + m.upper_arm_kg * big_l * big_l / 3.0
+            arm_inertia_kg_m2: motor_inertia_kg_m2
+                + mass(m.upper_arm_kg) * big_l * big_l / 3.0
                 + elbow_kg * big_l * big_l,
-            plate_mass_kg: m.plate_kg
-                + m.payload_kg
-                + 3.0 * (1.0 - m.forearm_elbow_fraction) * m.forearm_pair_kg,
-            arm_moment_kg_m: m.upper_arm_kg * big_l / 2.0 + elbow_kg * big_l,
+            plate_mass_kg: mass(m.plate_kg)
+                + mass(m.payload_kg)
+                + 3.0 * (1.0 - m.forearm_elbow_fraction) * mass(m.forearm_pair_kg),
+            arm_moment_kg_m: mass(m.upper_arm_kg) * big_l / 2.0 + elbow_kg * big_l,
             gravity_m_s2: m.gravity_m_s2,
             gear_ratio: n,
-            torque_per_current_nm_a: mo.torque_constant_nm_a * n,
+            torque_per_current_nm_a: mo.torque_constant_nm_a * im.plant_torque_constant_factor * n,
             coulomb_nm: mo.coulomb_friction_nm * n,
             viscous_nm_s_rad: mo.viscous_friction_nm_s_rad * n * n,
             theta_min_rad: g.theta_min_rad,
             theta_max_rad: g.theta_max_rad,
+            motor_inertia_kg_m2,
+            link_inertia_kg_m2,
+            cogging_nm: im.cogging_torque_n_m * n,
+            cogging_per_rad: im.cogging_periods_per_rev as f64 * n,
+            joint: (im.joint_stiffness_n_m_rad > 0.0).then_some(Joint {
+                stiffness_n_m_rad: im.joint_stiffness_n_m_rad,
+                damping_n_m_s_rad: im.joint_damping_n_m_s_rad,
+                half_backlash_rad: im.backlash_rad / 2.0,
+            }),
         }
     }
+}
+
+/// The compliant joint between gear output and arm, output side.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Joint {
+    pub stiffness_n_m_rad: f64,
+    pub damping_n_m_s_rad: f64,
+    /// Half the dead band: the flanks are at d = +-b/2 [rad].
+    pub half_backlash_rad: f64,
+}
+
+impl Joint {
+    /// Spring wind-up beyond the flank, `d` = theta_motor - theta_arm; 0 in
+    /// the band [rad].
+    pub fn wind_rad(&self, d_rad: f64) -> f64 {
+        let b = self.half_backlash_rad;
+        if d_rad > b {
+            d_rad - b
+        } else if d_rad < -b {
+            d_rad + b
+        } else {
+            0.0
+        }
+    }
+
+    /// Torque the gear output puts on the arm (the arm puts its negative on
+    /// the gear) [N m].
+    pub fn torque_nm(&self, d_rad: f64, dd_rad_s: f64) -> f64 {
+        let wind = self.wind_rad(d_rad);
+        if wind == 0.0 {
+            0.0
+        } else {
+            self.stiffness_n_m_rad * wind + self.damping_n_m_s_rad * dd_rad_s
+        }
+    }
+
+    /// `d` at which the joint, at rest, carries `torque_nm` to the arm [rad].
+    pub fn deflection_rad(&self, torque_nm: f64) -> f64 {
+        if torque_nm == 0.0 {
+            0.0
+        } else {
+            torque_nm / self.stiffness_n_m_rad + self.half_backlash_rad * torque_nm.signum()
+        }
+    }
+}
+
+/// The two sides of compliant joints: the gear output (where the motor, its
+/// friction and the encoder are) and the arm (what the platform follows).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FlexState {
+    pub motor: State,
+    pub arm: State,
 }
 
 /// Joint state, output shaft.
@@ -197,13 +289,44 @@ impl Dynamics {
             .iter()
             .map(|t| -q.gravity_m_s2 * q.arm_moment_kg_m * t.sin())
             .sum();
-        Ok(kinetic + arms + q.plate_mass_kg * q.gravity_m_s2 * p.z)
+        Ok(kinetic
+            + arms
+            + q.plate_mass_kg * q.gravity_m_s2 * p.z
+            + self.cogging_energy_j(&s.theta_rad))
+    }
+
+    /// Cogging torque at output angle `theta_rad`, output side [N m].
+    pub fn cogging_torque_nm(&self, theta_rad: f64) -> f64 {
+        self.params.cogging_nm * (self.params.cogging_per_rad * theta_rad).sin()
+    }
+
+    /// `torque_nm` plus cogging at `theta` (untouched when there is none, so
+    /// the ideal plant's numbers stay exactly what they were).
+    fn with_cogging(&self, theta: &Vector3<f64>, torque_nm: &Vector3<f64>) -> Vector3<f64> {
+        if self.params.cogging_nm == 0.0 {
+            *torque_nm
+        } else {
+            torque_nm + theta.map(|t| self.cogging_torque_nm(t))
+        }
+    }
+
+    /// Potential of the cogging torque, `tau = -dV/dtheta` [J].
+    fn cogging_energy_j(&self, theta: &Vector3<f64>) -> f64 {
+        let q = &self.params;
+        if q.cogging_nm == 0.0 {
+            return 0.0;
+        }
+        theta
+            .iter()
+            .map(|t| q.cogging_nm / q.cogging_per_rad * (q.cogging_per_rad * t).cos())
+            .sum()
     }
 
     fn forces(&self, s: &State, torque_nm: &Vector3<f64>) -> Result<Forces, KinematicsError> {
         let q = &self.params;
         let m = self.delta.motion(&s.theta_rad, &s.dtheta_rad_s)?;
         let j = &m.jacobian;
+        let torque_nm = &self.with_cogging(&s.theta_rad, torque_nm);
         let force = torque_nm + self.gravity(&m.cos_theta, j)
             - j.transpose() * m.bias_m_s2 * q.plate_mass_kg
             - s.dtheta_rad_s * q.viscous_nm_s_rad;
@@ -377,6 +500,237 @@ impl Dynamics {
             .iter()
             .chain(next.dtheta_rad_s.iter())
             .all(|x| x.is_finite()))
+        {
+            return Err(KinematicsError::NonFinite);
+        }
+        *s = next;
+        Ok(())
+    }
+}
+
+/// Compliant joints: the gear output and the arm integrated as two bodies
+/// per joint (see the module doc).
+impl Dynamics {
+    /// Kinetic plus potential energy of both sides, the spring included [J].
+    pub fn flex_energy_j(&self, s: &FlexState) -> Result<f64, KinematicsError> {
+        let q = &self.params;
+        let joint = self.params.joint.ok_or(KinematicsError::NonFinite)?;
+        let p = self.delta.forward(&s.arm.theta_rad)?;
+        let j = self.delta.jacobian(&s.arm.theta_rad, &p)?;
+        let arm_mass = self.mass_with(q.link_inertia_kg_m2, &j);
+        let kinetic = 0.5 * s.arm.dtheta_rad_s.dot(&(arm_mass * s.arm.dtheta_rad_s))
+            + 0.5 * q.motor_inertia_kg_m2 * s.motor.dtheta_rad_s.norm_squared();
+        let arms: f64 = s
+            .arm
+            .theta_rad
+            .iter()
+            .map(|t| -q.gravity_m_s2 * q.arm_moment_kg_m * t.sin())
+            .sum();
+        let spring: f64 = (0..3)
+            .map(|i| {
+                let w = joint.wind_rad(s.motor.theta_rad[i] - s.arm.theta_rad[i]);
+                0.5 * joint.stiffness_n_m_rad * w * w
+            })
+            .sum();
+        Ok(kinetic
+            + arms
+            + q.plate_mass_kg * q.gravity_m_s2 * p.z
+            + spring
+            + self.cogging_energy_j(&s.motor.theta_rad))
+    }
+
+    fn mass_with(&self, inertia_kg_m2: f64, j: &Matrix3<f64>) -> Matrix3<f64> {
+        Matrix3::from_diagonal_element(inertia_kg_m2)
+            + j.transpose() * j * self.params.plate_mass_kg
+    }
+
+    /// Torque of each joint on its arm [N m].
+    fn joint_torque(joint: &Joint, s: &FlexState) -> Vector3<f64> {
+        Vector3::from_fn(|i, _| {
+            joint.torque_nm(
+                s.motor.theta_rad[i] - s.arm.theta_rad[i],
+                s.motor.dtheta_rad_s[i] - s.arm.dtheta_rad_s[i],
+            )
+        })
+    }
+
+    /// Net torque on each gear output except Coulomb friction [N m].
+    fn motor_torque(&self, joint: &Joint, s: &FlexState, torque_nm: &Vector3<f64>) -> Vector3<f64> {
+        self.with_cogging(&s.motor.theta_rad, torque_nm)
+            - s.motor.dtheta_rad_s * self.params.viscous_nm_s_rad
+            - Self::joint_torque(joint, s)
+    }
+
+    /// Stick or slip of each gear output at the start of a substep.
+    fn flex_mode(&self, net_nm: &Vector3<f64>, s: &FlexState, held: bool) -> Mode {
+        let fc = self.params.coulomb_nm;
+        let mut mode = FREE;
+        for i in 0..3 {
+            let v = s.motor.dtheta_rad_s[i];
+            if held {
+                mode.stuck[i] = true;
+            } else if fc <= 0.0 {
+                continue;
+            } else if v != 0.0 {
+                mode.direction[i] = v.signum();
+            } else if net_nm[i].abs() <= fc {
+                mode.stuck[i] = true;
+            } else {
+                mode.direction[i] = net_nm[i].signum();
+            }
+        }
+        mode
+    }
+
+    /// Time derivative of the flex state: (motor, arm) velocities and
+    /// accelerations, each packed as a `State`.
+    fn flex_derivative(
+        &self,
+        joint: &Joint,
+        s: &FlexState,
+        torque_nm: &Vector3<f64>,
+        mode: &Mode,
+    ) -> Result<FlexState, KinematicsError> {
+        let q = &self.params;
+        let net = self.motor_torque(joint, s, torque_nm);
+        let motor_accel = Vector3::from_fn(|i, _| {
+            if mode.stuck[i] {
+                0.0
+            } else {
+                (net[i] - q.coulomb_nm * mode.direction[i]) / q.motor_inertia_kg_m2
+            }
+        });
+        let m = self.delta.motion(&s.arm.theta_rad, &s.arm.dtheta_rad_s)?;
+        let force = Self::joint_torque(joint, s) + self.gravity(&m.cos_theta, &m.jacobian)
+            - m.jacobian.transpose() * m.bias_m_s2 * q.plate_mass_kg;
+        let inv = self
+            .mass_with(q.link_inertia_kg_m2, &m.jacobian)
+            .try_inverse()
+            .ok_or(KinematicsError::NonFinite)?;
+        Ok(FlexState {
+            motor: State {
+                theta_rad: s.motor.dtheta_rad_s,
+                dtheta_rad_s: motor_accel,
+            },
+            arm: State {
+                theta_rad: s.arm.dtheta_rad_s,
+                dtheta_rad_s: inv * force,
+            },
+        })
+    }
+
+    /// As `advance`, for compliant joints; `held`: the brakes hold the gear
+    /// outputs still (drives off) while the arms swing on the joints. Joint
+    /// limits apply to the arms. Needs `params().joint`.
+    pub fn advance_flex(
+        &self,
+        s: &mut FlexState,
+        currents: &[CurrentSegment; 3],
+        dt_s: f64,
+        substeps: u32,
+        held: bool,
+    ) -> Result<(), StepError> {
+        let q = &self.params;
+        let Some(joint) = q.joint else {
+            return Err(StepError::Kinematics(KinematicsError::NonFinite));
+        };
+        let n = substeps.max(1);
+        let h = dt_s / n as f64;
+        let torque = |t: f64| {
+            Vector3::new(
+                currents[0].torque_current_at(t),
+                currents[1].torque_current_at(t),
+                currents[2].torque_current_at(t),
+            ) * q.torque_per_current_nm_a
+        };
+        if held {
+            s.motor.dtheta_rad_s = Vector3::zeros();
+        }
+        for k in 0..n {
+            let start = *s;
+            let at_rest = FlexState {
+                motor: State::at_rest(start.motor.theta_rad),
+                arm: State::at_rest(start.arm.theta_rad),
+            };
+            if let Err(e) = self.flex_rk4(&joint, s, &torque, k as f64 * h, h, held) {
+                *s = at_rest;
+                return Err(e.into());
+            }
+            for i in 0..3 {
+                let (before, after) = (start.arm.theta_rad[i], s.arm.theta_rad[i]);
+                let moved = (s.motor.theta_rad[i] - start.motor.theta_rad[i]).abs();
+                let error = if (after - before).abs() > MAX_SUBSTEP_RAD || moved > MAX_SUBSTEP_RAD {
+                    Some(StepError::Diverged { joint: i })
+                } else {
+                    let outside_low =
+                        after < q.theta_min_rad && (before >= q.theta_min_rad || after < before);
+                    let outside_high =
+                        after > q.theta_max_rad && (before <= q.theta_max_rad || after > before);
+                    (outside_low || outside_high).then_some(StepError::JointLimit { joint: i })
+                };
+                if let Some(e) = error {
+                    *s = at_rest;
+                    return Err(e);
+                }
+            }
+        }
+        Ok(())
+    }
+
+    fn flex_rk4(
+        &self,
+        joint: &Joint,
+        s: &mut FlexState,
+        torque: &impl Fn(f64) -> Vector3<f64>,
+        t0: f64,
+        h: f64,
+        held: bool,
+    ) -> Result<(), KinematicsError> {
+        let tau0 = torque(t0);
+        let mode = self.flex_mode(&self.motor_torque(joint, s, &tau0), s, held);
+        let shifted = |d: &FlexState, by: f64| FlexState {
+            motor: State {
+                theta_rad: s.motor.theta_rad + d.motor.theta_rad * by,
+                dtheta_rad_s: s.motor.dtheta_rad_s + d.motor.dtheta_rad_s * by,
+            },
+            arm: State {
+                theta_rad: s.arm.theta_rad + d.arm.theta_rad * by,
+                dtheta_rad_s: s.arm.dtheta_rad_s + d.arm.dtheta_rad_s * by,
+            },
+        };
+        let mid = torque(t0 + h / 2.0);
+        let k1 = self.flex_derivative(joint, s, &tau0, &mode)?;
+        let k2 = self.flex_derivative(joint, &shifted(&k1, h / 2.0), &mid, &mode)?;
+        let k3 = self.flex_derivative(joint, &shifted(&k2, h / 2.0), &mid, &mode)?;
+        let k4 = self.flex_derivative(joint, &shifted(&k3, h), &torque(t0 + h), &mode)?;
+        let avg = |f: fn(&FlexState) -> Vector3<f64>| {
+            (f(&k1) + (f(&k2) + f(&k3)) * 2.0 + f(&k4)) * (h / 6.0)
+        };
+        let mut next = FlexState {
+            motor: State {
+                theta_rad: s.motor.theta_rad + avg(|d| d.motor.theta_rad),
+                dtheta_rad_s: s.motor.dtheta_rad_s + avg(|d| d.motor.dtheta_rad_s),
+            },
+            arm: State {
+                theta_rad: s.arm.theta_rad + avg(|d| d.arm.theta_rad),
+                dtheta_rad_s: s.arm.dtheta_rad_s + avg(|d| d.arm.dtheta_rad_s),
+            },
+        };
+        for i in 0..3 {
+            if mode.stuck[i] {
+                next.motor.theta_rad[i] = s.motor.theta_rad[i];
+                next.motor.dtheta_rad_s[i] = 0.0;
+            } else if mode.direction[i] != 0.0
+                && next.motor.dtheta_rad_s[i] * mode.direction[i] <= 0.0
+            {
+                next.motor.dtheta_rad_s[i] = 0.0;
+            }
+        }
+        let all = [next.motor, next.arm];
+        if !all
+            .iter()
+            .flat_map(|x| x.theta_rad.iter().chain(x.dtheta_rad_s.iter()))
+            .all(|x| x.is_finite())
         {
             return Err(KinematicsError::NonFinite);
         }

@@ -7,3 +7,4 @@ pub mod dynamics;
 pub mod hal;
 pub mod pacer;
 pub mod plant;
+pub mod sensors;

@@ -1,5 +1,6 @@
 //! The emulated cell hardware behind one facade: three drives, the gearmotors
-//! with their holding brakes, the output-shaft encoders and the rigid body.
+//! with their holding brakes, the encoders and the robot's body, with the
+//! imperfections `[imperfections]` switches on (`config/robot.toml`).
 //!
 //! Decisions:
 //! - One tick is: the drives advance their current loops (exact first-order
@@ -16,11 +17,22 @@
 //!   (singular, no assembly) also reports JOINT_LIMIT, the nearest code the
 //!   channel contract has; `kinematic_error` keeps the reason.
 //! - The encoder floors theta / (2 pi / counts_per_rev): a count c means
-//!   theta in [c, c + 1) counts.
+//!   theta in [c, c + 1) counts (theta with the encoder's eccentricity, see
+//!   `sensors`).
+//! - Two angles per joint when the joint is compliant: `theta_rad` is the gear
+//!   output (motor side, what the encoder reads, what the brake holds) and
+//!   `arm_theta_rad` the arm (link side). The platform position is the
+//!   forward kinematics of the arm angles: the true pose, not the measured
+//!   one. A rigid joint has one angle and both report it. A compliant plant
+//!   starts (and resets) at rest at home with each joint already wound up to
+//!   carry the arm's weight, so home is an equilibrium with the brakes on.
+//! - `current_a` is what the drives measure: the true current plus offset and
+//!   the tick's noise sample; the torque comes from the true current.
 //! - `step` touches only fixed-size values: no heap at 20 kHz.
 
 use crate::drive::{CurrentSegment, Drive};
-use crate::dynamics::{Dynamics, State, StepError};
+use crate::dynamics::{Dynamics, FlexState, State, StepError};
+use crate::sensors::Sensors;
 use cell_shared::channels::fault;
 use cell_shared::kinematics::KinematicsError;
 use cell_shared::CellConfig;
@@ -53,10 +65,14 @@ pub struct Plant {
     drives: [Drive; 3],
     home: State,
     home_position_m: Vector3<f64>,
+    /// Gear output (motor side); the whole joint when it is rigid.
     state: State,
+    /// Arm (link side) of compliant joints, with its home; `None` when rigid.
+    arm: Option<State>,
+    home_arm: Option<State>,
     position_m: Vector3<f64>,
     substeps: u32,
-    counts_per_rad: f64,
+    sensors: Sensors,
     enabled: bool,
     fault: u32,
     clamped: bool,
@@ -91,16 +107,28 @@ impl Plant {
             .mass_matrix(&theta)
             .map_err(|source| PlantError::HomeSingular { home_m, source })?;
         let drive = Drive::new(&cfg.drive);
-        let home = State::at_rest(theta);
+        let home_arm = dynamics.params().joint.map(|_| State::at_rest(theta));
+        let home = match dynamics.params().joint {
+            // The gear output wound up against the arm's weight.
+            Some(joint) => {
+                let weight = dynamics
+                    .gravity_torque_nm(&theta)
+                    .map_err(|source| PlantError::HomeSingular { home_m, source })?;
+                State::at_rest(theta + weight.map(|g| joint.deflection_rad(-g)))
+            }
+            None => State::at_rest(theta),
+        };
         Ok(Plant {
             dynamics,
             drives: [drive.clone(), drive.clone(), drive],
             home,
             home_position_m: position,
             state: home,
+            arm: home_arm,
+            home_arm,
             position_m: position,
             substeps: cfg.plant.substeps.max(1),
-            counts_per_rad: cfg.encoder.counts_per_rev as f64 / std::f64::consts::TAU,
+            sensors: Sensors::new(cfg),
             enabled: false,
             fault: fault::NONE,
             clamped: false,
@@ -116,6 +144,8 @@ impl Plant {
             d.reset();
         }
         self.state = self.home;
+        self.arm = self.home_arm;
+        self.sensors.reset();
         self.position_m = self.home_position_m;
         self.fault = fault::NONE;
         self.clamped = false;
@@ -143,6 +173,10 @@ impl Plant {
         if self.drives.iter().any(|d| d.fault()) {
             self.trip(fault::I2T);
         }
+        self.sensors.sample();
+        if self.arm.is_some() {
+            return self.step_flex(&segments, dt_s);
+        }
         if !self.enabled {
             self.state.dtheta_rad_s = Vector3::zeros();
             return;
@@ -169,6 +203,38 @@ impl Plant {
         }
     }
 
+    /// A tick of compliant joints: with the brakes on the arms still swing on
+    /// the joints.
+    fn step_flex(&mut self, segments: &[CurrentSegment; 3], dt_s: f64) {
+        let Some(arm) = self.arm else { return };
+        let mut s = FlexState {
+            motor: self.state,
+            arm,
+        };
+        let result =
+            self.dynamics
+                .advance_flex(&mut s, segments, dt_s, self.substeps, !self.enabled);
+        self.state = s.motor;
+        self.arm = Some(s.arm);
+        match result {
+            Ok(()) => {}
+            Err(StepError::JointLimit { .. } | StepError::Diverged { .. }) => {
+                self.trip(fault::JOINT_LIMIT)
+            }
+            Err(StepError::Kinematics(e)) => {
+                self.kinematic_error = Some(e);
+                self.trip(fault::JOINT_LIMIT);
+            }
+        }
+        match self.dynamics.delta().forward(&s.arm.theta_rad) {
+            Ok(p) => self.position_m = p,
+            Err(e) => {
+                self.kinematic_error = Some(e);
+                self.trip(fault::JOINT_LIMIT);
+            }
+        }
+    }
+
     /// Latches the first fault and engages the brake.
     fn trip(&mut self, code: u32) {
         if self.fault == fault::NONE {
@@ -185,33 +251,53 @@ impl Plant {
         }
     }
 
-    /// Output-shaft encoder counts, floored to the count below.
+    /// Encoder counts at the output, floored to the count below; the encoder
+    /// reads the gear output (motor side).
     pub fn encoder_counts(&self) -> [i64; 3] {
         self.state
             .theta_rad
-            .map(|t| (t * self.counts_per_rad).floor() as i64)
+            .map(|t| self.sensors.encoder_counts(t))
             .into()
     }
 
-    /// Measured drive currents [A].
+    /// Measured drive currents (offset and noise included) [A].
     pub fn current_a(&self) -> [f64; 3] {
-        [
-            self.drives[0].current_a(),
-            self.drives[1].current_a(),
-            self.drives[2].current_a(),
-        ]
+        [0, 1, 2].map(|k| {
+            self.sensors
+                .measured_current_a(k, self.drives[k].current_a())
+        })
     }
 
-    /// Arm angles, output shaft [rad].
+    /// True drive currents, what makes the torque [A].
+    pub fn true_current_a(&self) -> [f64; 3] {
+        [0, 1, 2].map(|k| self.drives[k].current_a())
+    }
+
+    /// Gear-output angles, output side: the motor side of the joint, what the
+    /// encoder reads (before its own errors) [rad]. The arm angles when the
+    /// joint is rigid.
     pub fn theta_rad(&self) -> [f64; 3] {
         self.state.theta_rad.into()
     }
 
+    /// Gear-output velocities, output side [rad/s].
     pub fn dtheta_rad_s(&self) -> [f64; 3] {
         self.state.dtheta_rad_s.into()
     }
 
-    /// Platform position, forward kinematics of the true angles [m].
+    /// Arm angles (link side), what the platform follows [rad]; equal to
+    /// `theta_rad` when the joint is rigid.
+    pub fn arm_theta_rad(&self) -> [f64; 3] {
+        self.arm.unwrap_or(self.state).theta_rad.into()
+    }
+
+    /// Arm velocities (link side) [rad/s].
+    pub fn arm_dtheta_rad_s(&self) -> [f64; 3] {
+        self.arm.unwrap_or(self.state).dtheta_rad_s.into()
+    }
+
+    /// True platform position: forward kinematics of the arm (link-side)
+    /// angles [m].
     pub fn position_m(&self) -> [f64; 3] {
         self.position_m.into()
     }
@@ -278,9 +364,17 @@ impl Plant {
         }
     }
 
-    /// Kinetic plus potential energy, potential zero at the base plane [J].
+    /// Kinetic plus potential energy, potential zero at the base plane; with
+    /// compliant joints both sides and the springs [J].
     pub fn energy_j(&self) -> f64 {
-        self.dynamics.energy_j(&self.state).unwrap_or(f64::NAN)
+        match self.arm {
+            Some(arm) => self.dynamics.flex_energy_j(&FlexState {
+                motor: self.state,
+                arm,
+            }),
+            None => self.dynamics.energy_j(&self.state),
+        }
+        .unwrap_or(f64::NAN)
     }
 
     /// The rotor-side inertia a joint sees at home: diagonal of the mass matrix
@@ -348,6 +442,46 @@ mod tests {
         } else {
             -1.0
         }
+    }
+
+    /// FNV-1a over the bits of everything the plant shows, tick by tick, for a
+    /// run that moves, sticks, reverses and brakes.
+    fn digest(cfg: &CellConfig) -> u64 {
+        let mut plant = Plant::new(cfg).unwrap();
+        plant.set_enabled(true);
+        let theta0 = plant.theta_rad();
+        let mut h = 0xcbf2_9ce4_8422_2325u64;
+        let mut eat = |x: u64| {
+            for b in x.to_le_bytes() {
+                h = (h ^ b as u64).wrapping_mul(0x0100_0000_01b3);
+            }
+        };
+        for tick in 0..4000 {
+            if tick == 3000 {
+                plant.set_enabled(false);
+            }
+            let sign = square_wave(tick);
+            let hold = hold(&plant, theta0);
+            plant.step(hold.map(|x| x + sign * 0.3), cfg.period_s());
+            for k in 0..3 {
+                eat(plant.theta_rad()[k].to_bits());
+                eat(plant.dtheta_rad_s()[k].to_bits());
+                eat(plant.position_m()[k].to_bits());
+                eat(plant.current_a()[k].to_bits());
+                eat(plant.encoder_counts()[k] as u64);
+            }
+        }
+        h
+    }
+
+    /// What the rigid, ideal plant computed before the imperfections existed
+    /// (taken from that code, x86-64 Linux): switching them all off must give
+    /// exactly it.
+    const IDEAL_DIGEST: u64 = 0x8e29_d145_967e_6cbd;
+
+    #[test]
+    fn ideal_plant_is_bit_identical_to_the_rigid_model() {
+        assert_eq!(digest(&config()), IDEAL_DIGEST, "{:#x}", digest(&config()));
     }
 
     #[test]
