@@ -829,6 +829,85 @@ mod tests {
         );
     }
 
+    /// Gravity and friction off, at rest: the mass matrix times the
+    /// acceleration is the cogging torque alone.
+    #[test]
+    fn cogging_has_its_period_and_amplitude() {
+        let mut cfg = config();
+        cfg.masses.gravity_m_s2 = 0.0;
+        cfg.motor.coulomb_friction_nm = 0.0;
+        cfg.imperfections.cogging_torque_n_m = 1e-5;
+        cfg.imperfections.cogging_periods_per_rev = 6;
+        let d = Dynamics::new(&cfg);
+        let n = cfg.motor.gear_ratio;
+        let theta = home(&d, &cfg);
+        let period_rad = std::f64::consts::TAU / (6.0 * n);
+        let steps = 3000;
+        let step_rad = 3.0 * period_rad / steps as f64;
+        let torque: Vec<f64> = (0..steps)
+            .map(|k| {
+                let t = theta + Vector3::new(k as f64 * step_rad, 0.0, 0.0);
+                let a = d
+                    .acceleration(&State::at_rest(t), &Vector3::zeros())
+                    .unwrap();
+                (d.mass_matrix(&t).unwrap() * a)[0]
+            })
+            .collect();
+        let peak = torque.iter().fold(0.0f64, |a, x| a.max(x.abs()));
+        let want_nm = n * 1e-5;
+        assert!(
+            (peak - want_nm).abs() < 1e-3 * want_nm,
+            "{peak} vs {want_nm}"
+        );
+        let ups: Vec<usize> = (1..steps)
+            .filter(|&k| torque[k - 1] < 0.0 && torque[k] >= 0.0)
+            .collect();
+        let measured_rad = (ups[ups.len() - 1] - ups[0]) as f64 * step_rad / (ups.len() - 1) as f64;
+        assert!(
+            (measured_rad - period_rad).abs() < 2.0 * step_rad,
+            "{measured_rad}"
+        );
+        for (k, x) in torque.iter().enumerate() {
+            let t = theta[0] + k as f64 * step_rad;
+            assert!((x - want_nm * (6.0 * n * t).sin()).abs() < 1e-12, "{k}");
+        }
+    }
+
+    /// No friction and no damping: the compliant model (both sides, the
+    /// springs and the band) conserves energy.
+    #[test]
+    fn compliant_joints_conserve_energy() {
+        let mut cfg = config();
+        cfg.motor.coulomb_friction_nm = 0.0;
+        cfg.motor.viscous_friction_nm_s_rad = 0.0;
+        cfg.imperfections.joint_stiffness_n_m_rad = 10.0;
+        cfg.imperfections.backlash_rad = 1e-3;
+        cfg.imperfections.cogging_torque_n_m = 1e-5;
+        // The arms fall as well; past the shipped theta_max (see the plant's
+        // energy test).
+        cfg.geometry.theta_max_rad = 2.6;
+        let d = Dynamics::new(&cfg);
+        let theta = home(&d, &cfg);
+        let mut s = FlexState {
+            motor: State::at_rest(theta + Vector3::new(0.01, -0.005, 0.0)),
+            arm: State::at_rest(theta),
+        };
+        let e0 = d.flex_energy_j(&s).unwrap();
+        let (mut worst, mut swing) = (0.0f64, 0.0f64);
+        for _ in 0..2000 {
+            d.advance_flex(&mut s, &constant([0.0; 3]), 50e-6, 1, false)
+                .unwrap();
+            worst = worst.max((d.flex_energy_j(&s).unwrap() - e0).abs());
+            swing = swing
+                .max(0.5 * d.params().motor_inertia_kg_m2 * s.motor.dtheta_rad_s.norm_squared());
+        }
+        assert!(swing > 1e-7, "{swing}");
+        assert!(
+            worst < 1e-3 * swing,
+            "drift {worst:e} J against {swing:e} J"
+        );
+    }
+
     #[test]
     fn coulomb_friction_holds_below_and_breaks_away_above() {
         let cfg = config();

@@ -444,10 +444,37 @@ mod tests {
         }
     }
 
+    /// The realistic plant, config/robot.toml over config/cell.toml.
+    fn robot() -> CellConfig {
+        CellConfig::load(std::path::Path::new(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../../config/robot.toml"
+        )))
+        .unwrap()
+    }
+
+    /// Zero crossings (upward) of a sampled signal, linearly interpolated [s].
+    fn upward_crossings(samples: &[f64], dt_s: f64) -> Vec<f64> {
+        samples
+            .windows(2)
+            .enumerate()
+            .filter(|(_, w)| w[0] < 0.0 && w[1] >= 0.0)
+            .map(|(k, w)| (k as f64 + w[0] / (w[0] - w[1])) * dt_s)
+            .collect()
+    }
+
+    fn mean_period(crossings: &[f64]) -> f64 {
+        (crossings[crossings.len() - 1] - crossings[0]) / (crossings.len() - 1) as f64
+    }
+
     /// FNV-1a over the bits of everything the plant shows, tick by tick, for a
     /// run that moves, sticks, reverses and brakes.
     fn digest(cfg: &CellConfig) -> u64 {
         let mut plant = Plant::new(cfg).unwrap();
+        trace(&mut plant, cfg)
+    }
+
+    fn trace(plant: &mut Plant, cfg: &CellConfig) -> u64 {
         plant.set_enabled(true);
         let theta0 = plant.theta_rad();
         let mut h = 0xcbf2_9ce4_8422_2325u64;
@@ -461,7 +488,7 @@ mod tests {
                 plant.set_enabled(false);
             }
             let sign = square_wave(tick);
-            let hold = hold(&plant, theta0);
+            let hold = hold(plant, theta0);
             plant.step(hold.map(|x| x + sign * 0.3), cfg.period_s());
             for k in 0..3 {
                 eat(plant.theta_rad()[k].to_bits());
@@ -482,6 +509,250 @@ mod tests {
     #[test]
     fn ideal_plant_is_bit_identical_to_the_rigid_model() {
         assert_eq!(digest(&config()), IDEAL_DIGEST, "{:#x}", digest(&config()));
+    }
+
+    /// Each imperfection's off value removes it, whatever its other settings
+    /// say; and robot.toml with every one off is the ideal plant.
+    #[test]
+    fn every_imperfection_switches_off_on_its_own() {
+        let mut cfg = config();
+        let im = &mut cfg.imperfections;
+        im.cogging_periods_per_rev = 13;
+        im.encoder_eccentricity_phase_rad = 1.3;
+        im.noise_seed = 99;
+        assert_eq!(digest(&cfg), IDEAL_DIGEST);
+        let mut cfg = robot();
+        let im = &mut cfg.imperfections;
+        im.backlash_rad = 0.0;
+        im.joint_stiffness_n_m_rad = 0.0;
+        im.joint_damping_n_m_s_rad = 0.0;
+        im.encoder_eccentricity_rad = 0.0;
+        im.current_noise_std_a = 0.0;
+        im.current_offset_a = [0.0; 3];
+        im.cogging_torque_n_m = 0.0;
+        im.plant_mass_factor = 1.0;
+        im.plant_rotor_inertia_factor = 1.0;
+        im.plant_torque_constant_factor = 1.0;
+        assert_eq!(digest(&cfg), IDEAL_DIGEST);
+        // And each one on alone changes the plant.
+        let base = cfg.clone();
+        let on: [fn(&mut CellConfig); 7] = [
+            |c| c.imperfections.joint_stiffness_n_m_rad = 10.0,
+            |c| c.imperfections.encoder_eccentricity_rad = 2e-3,
+            |c| c.imperfections.current_noise_std_a = 0.005,
+            |c| c.imperfections.current_offset_a = [0.0, 0.001, 0.0],
+            |c| c.imperfections.cogging_torque_n_m = 1e-5,
+            |c| c.imperfections.plant_mass_factor = 1.1,
+            |c| c.imperfections.plant_torque_constant_factor = 0.95,
+        ];
+        for (k, f) in on.iter().enumerate() {
+            let mut c = base.clone();
+            f(&mut c);
+            assert_ne!(digest(&c), IDEAL_DIGEST, "item {k}");
+        }
+    }
+
+    /// Lockstep needs the realistic plant deterministic, and a reset must
+    /// replay a run exactly (noise included).
+    #[test]
+    fn robot_plant_is_deterministic_across_resets() {
+        let cfg = robot();
+        let mut plant = Plant::new(&cfg).unwrap();
+        let first = trace(&mut plant, &cfg);
+        assert_eq!(first, digest(&cfg));
+        plant.clear_fault();
+        plant.reset();
+        assert_eq!(trace(&mut plant, &cfg), first);
+        assert_ne!(first, IDEAL_DIGEST);
+    }
+
+    #[test]
+    fn robot_plant_rests_at_home_with_the_joints_wound_up() {
+        let cfg = robot();
+        let mut plant = Plant::new(&cfg).unwrap();
+        let joint = plant.dynamics().params().joint.unwrap();
+        let arm0 = plant.arm_theta_rad();
+        let g = plant
+            .dynamics()
+            .gravity_torque_nm(&Vector3::from(arm0))
+            .unwrap();
+        // The arm hangs on the upper flank of the band (theta positive down).
+        for k in 0..3 {
+            let d = plant.theta_rad()[k] - arm0[k];
+            assert!(
+                (joint.torque_nm(d, 0.0) + g[k]).abs() < 1e-12 * g[k].abs(),
+                "{k}"
+            );
+            assert!(d < -joint.half_backlash_rad, "{d}");
+        }
+        // Brakes on: it stays (to rounding), and the pose is the configured home.
+        for _ in 0..2000 {
+            plant.step([0.0; 3], cfg.period_s());
+        }
+        let moved = (Vector3::from(plant.arm_theta_rad()) - Vector3::from(arm0)).amax();
+        assert!(moved < 1e-12, "{moved}");
+        let off = (Vector3::from(plant.position_m()) - Vector3::from(cfg.geometry.home_m)).norm();
+        assert!(off < 1e-12, "{off}");
+        let m = plant.dynamics().mass_matrix(&Vector3::from(arm0)).unwrap();
+        let q = plant.dynamics().params();
+        let sym = (m.sum() / 3.0 - q.motor_inertia_kg_m2) / 1.0;
+        println!(
+            "robot plant: wind-up at home {:.3e} rad beyond the flank; arm-side inertia of the \
+             symmetric mode {sym:.3e} kg m^2, gear-output inertia {:.3e} kg m^2; joint modes: \
+             motor held {:.0} Hz, free {:.0} Hz",
+            g[0] / joint.stiffness_n_m_rad,
+            q.motor_inertia_kg_m2,
+            (joint.stiffness_n_m_rad / sym).sqrt() / std::f64::consts::TAU,
+            (joint.stiffness_n_m_rad * (1.0 / sym + 1.0 / q.motor_inertia_kg_m2)).sqrt()
+                / std::f64::consts::TAU,
+        );
+    }
+
+    /// No gravity and no friction: the gear output driven slowly from one
+    /// flank must turn through the whole band before the arm moves.
+    #[test]
+    fn backlash_dead_band_is_the_configured_one() {
+        let mut cfg = robot();
+        cfg.masses.gravity_m_s2 = 0.0;
+        cfg.motor.coulomb_friction_nm = 0.0;
+        cfg.motor.viscous_friction_nm_s_rad = 0.0;
+        cfg.imperfections.cogging_torque_n_m = 0.0;
+        let band_rad = cfg.imperfections.backlash_rad;
+        let dt = cfg.period_s();
+        let mut plant = Plant::new(&cfg).unwrap();
+        // Without gravity home sits in the middle of the band.
+        let arm0 = plant.arm_theta_rad();
+        assert_eq!(plant.theta_rad(), arm0);
+        // Onto the lower flank, at rest.
+        let start = Vector3::from(arm0).add_scalar(-band_rad / 2.0);
+        plant.state = State::at_rest(start);
+        plant.set_enabled(true);
+        let (mut travel_rad, mut per_tick_rad) = (0.0f64, 0.0f64);
+        for _ in 0..5000 {
+            let before = plant.theta_rad()[0];
+            plant.step([0.001; 3], dt);
+            per_tick_rad = plant.theta_rad()[0] - before;
+            if (plant.arm_theta_rad()[0] - arm0[0]).abs() > 1e-9 {
+                travel_rad = plant.theta_rad()[0] - start[0];
+                break;
+            }
+        }
+        assert_eq!(plant.fault(), fault::NONE);
+        println!(
+            "dead band: gear output turned {travel_rad:.5e} rad before the arm moved \
+             (configured {band_rad:.5e} rad, {per_tick_rad:.2e} rad a tick)"
+        );
+        assert!(
+            travel_rad >= band_rad - per_tick_rad && travel_rad <= band_rad + 3.0 * per_tick_rad,
+            "{travel_rad} vs {band_rad}"
+        );
+        assert!(per_tick_rad < 0.02 * band_rad);
+    }
+
+    /// Brakes on (gear outputs held), no gravity, no damping, no band: the
+    /// arms swing on the joint springs at sqrt(k/J)/(2 pi), J the arm-side
+    /// inertia of the mode (all three arms together: at the symmetric home
+    /// that is an eigenvector of the mass matrix).
+    #[test]
+    fn compliance_natural_frequency_is_sqrt_k_over_j() {
+        let mut cfg = robot();
+        cfg.masses.gravity_m_s2 = 0.0;
+        cfg.imperfections.backlash_rad = 0.0;
+        cfg.imperfections.joint_damping_n_m_s_rad = 0.0;
+        let dt = cfg.period_s();
+        let mut plant = Plant::new(&cfg).unwrap();
+        assert!(!plant.enabled());
+        let home = Vector3::from(plant.arm_theta_rad());
+        plant.arm = Some(State::at_rest(home.add_scalar(1e-4)));
+        let mut x = Vec::new();
+        for _ in 0..(0.2 / dt) as usize {
+            plant.step([0.0; 3], dt);
+            x.push(plant.arm_theta_rad()[0] - home[0]);
+            assert_eq!(plant.theta_rad(), <[f64; 3]>::from(home), "the brake holds");
+        }
+        let q = plant.dynamics().params();
+        let m = plant.dynamics().mass_matrix(&home).unwrap();
+        let j_arm = m.sum() / 3.0 - q.motor_inertia_kg_m2;
+        let want_hz =
+            (cfg.imperfections.joint_stiffness_n_m_rad / j_arm).sqrt() / std::f64::consts::TAU;
+        let got_hz = 1.0 / mean_period(&upward_crossings(&x, dt));
+        println!("joint mode, gear held: {got_hz:.3} Hz measured, {want_hz:.3} Hz from sqrt(k/J)");
+        assert!((got_hz - want_hz).abs() < 2e-3 * want_hz);
+        // Undamped: the amplitude stays.
+        let late = x[x.len() - 400..]
+            .iter()
+            .fold(0.0f64, |a, v| a.max(v.abs()));
+        assert!((late - 1e-4).abs() < 1e-6, "{late}");
+    }
+
+    #[test]
+    fn current_noise_has_the_configured_statistics_and_replays() {
+        let cfg = robot();
+        let im = &cfg.imperfections;
+        let dt = cfg.period_s();
+        let mut plant = Plant::new(&cfg).unwrap();
+        let n = 100_000;
+        let mut samples = vec![[0.0; 3]; n];
+        for s in samples.iter_mut() {
+            plant.step([0.0; 3], dt);
+            *s = plant.current_a();
+            assert_eq!(plant.true_current_a(), [0.0; 3]);
+        }
+        for k in 0..3 {
+            let mean = samples.iter().map(|s| s[k]).sum::<f64>() / n as f64;
+            let var = samples.iter().map(|s| (s[k] - mean).powi(2)).sum::<f64>() / (n - 1) as f64;
+            let std = var.sqrt();
+            println!(
+                "drive {k}: mean {mean:.3e} A (offset {:.3e}), std {std:.4e} A (configured {:.4e})",
+                im.current_offset_a[k], im.current_noise_std_a
+            );
+            // Four standard errors of each estimate.
+            let sigma = im.current_noise_std_a;
+            assert!((mean - im.current_offset_a[k]).abs() < 4.0 * sigma / (n as f64).sqrt());
+            assert!((std - sigma).abs() < 4.0 * sigma / (2.0 * n as f64).sqrt());
+        }
+        plant.reset();
+        for s in samples.iter().take(1000) {
+            plant.step([0.0; 3], dt);
+            assert_eq!(plant.current_a().map(f64::to_bits), s.map(f64::to_bits));
+        }
+    }
+
+    /// A fine encoder so the counts show the eccentricity, not the grid.
+    #[test]
+    fn encoder_eccentricity_repeats_once_per_motor_revolution() {
+        let mut cfg = robot();
+        cfg.encoder.counts_per_rev = 1_000_000_000;
+        let count_rad = std::f64::consts::TAU / cfg.encoder.counts_per_rev as f64;
+        let n = cfg.motor.gear_ratio;
+        let amp_rad = cfg.imperfections.encoder_eccentricity_rad / n;
+        let motor_rev_rad = std::f64::consts::TAU / n;
+        let mut plant = Plant::new(&cfg).unwrap();
+        let theta0 = plant.theta_rad()[0];
+        let steps = 20_000;
+        let step_rad = 3.0 * motor_rev_rad / steps as f64;
+        let error: Vec<f64> = (0..steps)
+            .map(|k| {
+                let t = theta0 + k as f64 * step_rad;
+                plant.state.theta_rad = Vector3::new(t, t, t);
+                plant.encoder_counts()[0] as f64 * count_rad - t
+            })
+            .collect();
+        // Floor: the error sits within one count below the eccentricity.
+        let peak = error.iter().fold(0.0f64, |a, e| a.max(e.abs()));
+        let period_rad = mean_period(&upward_crossings(&error, step_rad));
+        println!(
+            "eccentricity: peak {peak:.4e} rad (configured {amp_rad:.4e} at the output), period \
+             {period_rad:.5e} rad (one motor revolution {motor_rev_rad:.5e})"
+        );
+        assert!((peak - amp_rad).abs() < 2.0 * count_rad + 1e-4 * amp_rad);
+        assert!((period_rad - motor_rev_rad).abs() < 1e-4 * motor_rev_rad);
+        let per_rev = (motor_rev_rad / step_rad).round() as usize;
+        for k in 0..steps - per_rev {
+            // The same a motor revolution later, to the grid and the sweep's rounding.
+            let shifted = (error[k + per_rev] - error[k]).abs();
+            assert!(shifted < 0.02 * amp_rad, "{k}: {shifted}");
+        }
     }
 
     #[test]

@@ -53,7 +53,7 @@ impl Gaussian {
     }
 
     /// A standard normal deviate.
-    pub fn next(&mut self) -> f64 {
+    pub fn normal(&mut self) -> f64 {
         if let Some(x) = self.spare.take() {
             return x;
         }
@@ -107,7 +107,7 @@ impl Sensors {
     pub fn sample(&mut self) {
         if self.noise_std_a > 0.0 {
             for n in &mut self.noise_a {
-                *n = self.noise_std_a * self.noise.next();
+                *n = self.noise_std_a * self.noise.normal();
             }
         }
     }
@@ -145,7 +145,7 @@ mod tests {
     fn gaussian_is_standard_and_replays_from_its_seed() {
         let mut g = Gaussian::new(42);
         let n = 200_000;
-        let first: Vec<f64> = (0..n).map(|_| g.next()).collect();
+        let first: Vec<f64> = (0..n).map(|_| g.normal()).collect();
         let mean = first.iter().sum::<f64>() / n as f64;
         let var = first.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1) as f64;
         // Standard errors: 1/sqrt(n) = 0.0022 for the mean, sqrt(2/n) = 0.0032
@@ -153,11 +153,11 @@ mod tests {
         assert!(mean.abs() < 0.009, "{mean}");
         assert!((var - 1.0).abs() < 0.013, "{var}");
         g.reset();
-        let again: Vec<f64> = (0..n).map(|_| g.next()).collect();
+        let again: Vec<f64> = (0..n).map(|_| g.normal()).collect();
         assert!(first
             .iter()
             .zip(&again)
             .all(|(a, b)| a.to_bits() == b.to_bits()));
-        assert_ne!(Gaussian::new(43).next(), first[0]);
+        assert_ne!(Gaussian::new(43).normal(), first[0]);
     }
 }
