@@ -421,13 +421,22 @@ impl CellConfig {
             );
         }
         if !rigid {
-            // The fastest joint mode is the gear output's own inertia on the
-            // spring; RK4 is accurate to well under a percent per period below
-            // omega h = 0.5 (and unstable from 2.8).
+            // No joint mode is faster than the gear output against the arm
+            // without the plate's share, sqrt(k (1/J_gear + 1/J_link)); RK4 is
+            // accurate to well under a percent per period below omega h = 0.5
+            // (and unstable from 2.8).
             let n = self.motor.gear_ratio;
             let motor_kg_m2 =
                 self.motor.rotor_inertia_kg_m2 * im.plant_rotor_inertia_factor * n * n;
-            let omega_rad_s = (im.joint_stiffness_n_m_rad / motor_kg_m2).sqrt();
+            let (m, l) = (&self.masses, self.geometry.upper_arm_m);
+            let link_kg_m2 = im.plant_mass_factor
+                * (m.upper_arm_kg / 3.0
+                    + m.elbow_kg
+                    + m.forearm_elbow_fraction * m.forearm_pair_kg)
+                * l
+                * l;
+            let omega_rad_s =
+                (im.joint_stiffness_n_m_rad * (1.0 / motor_kg_m2 + 1.0 / link_kg_m2)).sqrt();
             let h_s = self.period_s() / self.plant.substeps.max(1) as f64;
             if omega_rad_s * h_s > 0.5 {
                 return c.fail(
