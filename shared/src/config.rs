@@ -158,6 +158,30 @@ pub struct Imperfections {
     pub plant_torque_constant_factor: f64,
 }
 
+impl Imperfections {
+    /// Every imperfection switched off: the ideal plant.
+    pub fn all_off(&self) -> bool {
+        [
+            self.backlash_rad,
+            self.joint_stiffness_n_m_rad,
+            self.joint_damping_n_m_s_rad,
+            self.encoder_eccentricity_rad,
+            self.current_noise_std_a,
+            self.cogging_torque_n_m,
+        ]
+        .iter()
+        .all(|&x| x == 0.0)
+            && self.current_offset_a == [0.0; 3]
+            && [
+                self.plant_mass_factor,
+                self.plant_rotor_inertia_factor,
+                self.plant_torque_constant_factor,
+            ]
+            .iter()
+            .all(|&f| f == 1.0)
+    }
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ControllerSection {
@@ -755,6 +779,7 @@ mod tests {
         ];
         assert!(zeros.iter().all(|&x| x == 0.0), "{im:?}");
         assert_eq!(im.current_offset_a, [0.0; 3]);
+        assert!(im.all_off());
         let factors = [
             im.plant_mass_factor,
             im.plant_rotor_inertia_factor,

@@ -198,7 +198,10 @@ impl PrivateCell {
                 }
             }
             if t0.elapsed() > limit {
-                bail!("the cell in domain {} did not come up within {limit:?}", self.domain);
+                bail!(
+                    "the cell in domain {} did not come up within {limit:?}",
+                    self.domain
+                );
             }
             std::thread::sleep(Duration::from_millis(100));
         }
@@ -262,7 +265,7 @@ fn ratio(a: f64, b: f64) -> f64 {
 pub fn ablation(plant: &Path, out: &Path, as_json: bool) -> Result<()> {
     // The realistic plant must load as it is before any variant is built on it.
     let cfg = CellConfig::load(plant)?;
-    if cfg.imperfections_off() {
+    if cfg.imperfections.all_off() {
         bail!(
             "{} has no imperfection switched on: nothing to ablate (use config/robot.toml)",
             plant.display()
@@ -306,7 +309,10 @@ pub fn ablation(plant: &Path, out: &Path, as_json: bool) -> Result<()> {
                 cc.steady_mean_contour_error_m,
                 ijc.steady_mean_contour_error_m,
             ),
-            cc_over_ijc_steady_max: ratio(cc.steady_max_contour_error_m, ijc.steady_max_contour_error_m),
+            cc_over_ijc_steady_max: ratio(
+                cc.steady_max_contour_error_m,
+                ijc.steady_max_contour_error_m,
+            ),
             true_cc_over_ijc_steady_mean: ratio(
                 cc.true_steady_mean_contour_error_m,
                 ijc.true_steady_mean_contour_error_m,
@@ -404,7 +410,11 @@ mod tests {
     fn every_variant_switches_off_what_it_does_not_keep() {
         for v in VARIANTS {
             for k in v.keep {
-                assert!(OFF.iter().any(|(o, _)| o == k), "{}: unknown key {k}", v.name);
+                assert!(
+                    OFF.iter().any(|(o, _)| o == k),
+                    "{}: unknown key {k}",
+                    v.name
+                );
             }
             let text = variant_config(Path::new("/x/robot.toml"), v);
             for (k, _) in OFF {

@@ -4,6 +4,7 @@
 //! domain `CELL_DOMAIN` (default `cell`). Exit codes: 0 done, 1 the cell refused
 //! or the command failed, 2 bad usage, 3 no cell to talk to.
 
+mod ablation;
 mod experiment;
 mod latency;
 mod output;
@@ -186,6 +187,19 @@ enum Experiment {
         /// config file the cell runs with, e.g. `robot`).
         #[arg(long)]
         plant_name: Option<String>,
+        #[arg(long)]
+        json: bool,
+    },
+    /// The paper's comparison at 8 cm/s on the realistic plant with each of
+    /// its imperfections alone, all together and none, each variant in a
+    /// private lockstep cell of its own (the running cell is not touched).
+    Ablation {
+        /// Where the variants' configs, the cells' logs and ablation.json go.
+        #[arg(long)]
+        out: PathBuf,
+        /// The realistic plant to take apart.
+        #[arg(long, default_value = "config/robot.toml")]
+        plant: PathBuf,
         #[arg(long)]
         json: bool,
     },
@@ -384,6 +398,12 @@ fn run(cmd: Cmd) -> Result<(), Failure> {
                 plant_name.as_deref(),
                 json,
             )?;
+            Ok(())
+        }
+        Cmd::Experiment {
+            which: Experiment::Ablation { out, plant, json },
+        } => {
+            ablation::ablation(&plant, &out, json)?;
             Ok(())
         }
         Cmd::Clock { clock } => simple(Request::Clock {
