@@ -61,6 +61,9 @@ pub struct Options {
     pub controller: &'static str,
     /// Replacements applied to config/cell.toml, as (from, to).
     pub config_edits: Vec<(String, String)>,
+    /// The shipped plant the cell runs: "cell" (ideal) or "robot" (with
+    /// its imperfections, over the edited cell.toml as its base).
+    pub plant: &'static str,
 }
 
 impl Default for Options {
@@ -69,6 +72,7 @@ impl Default for Options {
             clock: "--lockstep",
             controller: "ijc",
             config_edits: Vec::new(),
+            plant: "cell",
         }
     }
 }
@@ -93,8 +97,12 @@ impl Cell {
             assert!(text.contains(from.as_str()), "config has no '{from}'");
             text = text.replace(from.as_str(), to);
         }
-        let config = dir.join("cell.toml");
-        std::fs::write(&config, text).expect("write config");
+        std::fs::write(dir.join("cell.toml"), text).expect("write config");
+        let config = dir.join(format!("{}.toml", opts.plant));
+        if opts.plant != "cell" {
+            let file = repo().join(format!("config/{}.toml", opts.plant));
+            std::fs::copy(&file, &config).expect("copy the plant's config");
+        }
         let mut cell = Cell {
             domain,
             dir,
