@@ -299,17 +299,40 @@ fn check_owner(domain: &str) -> Result<(), IpcError> {
                     path,
                 });
             }
-            if name.ends_with(".global_mgmt") && m.len() != MGMT_FILE_BYTES {
-                return Err(IpcError::Tampered {
-                    domain: domain.into(),
-                    path,
-                    why: format!("{} bytes, not {MGMT_FILE_BYTES}", m.len()),
-                });
+            if name.ends_with(".global_mgmt") {
+                let len = settled_len(&e.path(), m.len());
+                if len != MGMT_FILE_BYTES {
+                    return Err(IpcError::Tampered {
+                        domain: domain.into(),
+                        path,
+                        why: format!("{len} bytes, not {MGMT_FILE_BYTES}"),
+                    });
+                }
             }
         }
     }
     Ok(())
 }
+
+/// The management file's size once a peer that is creating it has written
+/// it: iceoryx2 creates the file empty and writes its 16 bytes after, so a
+/// process of the cell starting at the same moment can see it short. Only a
+/// size that stays wrong for `MGMT_SETTLE` counts.
+fn settled_len(path: &std::path::Path, mut len: u64) -> u64 {
+    let t0 = std::time::Instant::now();
+    while len != MGMT_FILE_BYTES && t0.elapsed() < MGMT_SETTLE {
+        std::thread::sleep(std::time::Duration::from_millis(10));
+        match std::fs::symlink_metadata(path) {
+            Ok(m) => len = m.len(),
+            // Removed meanwhile (its creator gave up): nothing to judge.
+            Err(_) => return MGMT_FILE_BYTES,
+        }
+    }
+    len
+}
+
+/// How long a management file may take to reach its size.
+const MGMT_SETTLE: std::time::Duration = std::time::Duration::from_millis(500);
 
 /// Size of iceoryx2 0.10's node-id management file.
 const MGMT_FILE_BYTES: u64 = 16;
