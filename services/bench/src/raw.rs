@@ -1,4 +1,4 @@
-//! Bare iceoryx2 exchanges of the loop's two payloads (`HalFeedback`, 120 B,
+//! Bare iceoryx2 exchanges of the loop's two payloads (`HalFeedback`, 144 B,
 //! out; `CurrentCommand`, 48 B, back) between this process and a child of the
 //! same binary (`cell-bench peer ...`), in a private domain, with the loop
 //! channels' QoS (buffer 4, no history, safe overflow). No cell code runs in
