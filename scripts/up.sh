@@ -95,7 +95,10 @@ for _ in $(seq 1 200); do
             echo "the deterministic clock. The processes are left running for inspection." >&2
             exit 1
         fi
+        # The supervisor has heard from both loops (a restarted one learns
+        # the drives' state from the HAL's first status).
         if [ -n "$t2" ] && [ "$t2" -gt "$t1" ] && grep -q '"controller": true' <<<"$st" &&
+           grep -q '"hal": true' <<<"$st" &&
            { [ "$partial" = 1 ] || grep -q '"drives_enabled": true' <<<"$st"; }; then
             break
         fi
