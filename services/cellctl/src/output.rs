@@ -145,7 +145,24 @@ pub fn summary(s: &JobSummary) {
         s.samples
     );
     println!(
-        "  convergence     {:.4} s into the contour (band {:.2} um)",
+        "  true error      mean {:.2} um   max {:.2} um   (the emulator's platform, not the encoders)",
+        s.true_mean_contour_error_m * 1e6,
+        s.true_max_contour_error_m * 1e6
+    );
+    println!(
+        "  steady state    mean {:.2} um   max {:.2} um   true {:.2} / {:.2} um   ({:.2} to {:.2} s into the contour)",
+        s.steady_mean_contour_error_m * 1e6,
+        s.steady_max_contour_error_m * 1e6,
+        s.true_steady_mean_contour_error_m * 1e6,
+        s.true_steady_max_contour_error_m * 1e6,
+        s.steady_from_s,
+        s.steady_to_s
+    );
+    let at50 = s
+        .convergence_s_at_50um
+        .map_or("never".to_string(), |t| format!("{t:.4} s"));
+    println!(
+        "  convergence     {:.4} s into the contour (band {:.2} um)   into 50 um: {at50}",
         s.convergence_s,
         s.convergence_band_m * 1e6
     );
