@@ -181,16 +181,10 @@ impl Plant {
             self.state.dtheta_rad_s = Vector3::zeros();
             return;
         }
-        let result = self
+        match self
             .dynamics
-            .advance(&mut self.state, &segments, dt_s, self.substeps);
-        self.settle(result, self.state.theta_rad);
-    }
-
-    /// After a step: a failed step trips the drives, and the platform's
-    /// position follows the arms' angles `arm_theta_rad`.
-    fn settle(&mut self, result: Result<(), StepError>, arm_theta_rad: Vector3<f64>) {
-        match result {
+            .advance(&mut self.state, &segments, dt_s, self.substeps)
+        {
             Ok(()) => {}
             Err(StepError::JointLimit { .. } | StepError::Diverged { .. }) => {
                 self.trip(fault::JOINT_LIMIT)
@@ -200,7 +194,7 @@ impl Plant {
                 self.trip(fault::JOINT_LIMIT);
             }
         }
-        match self.dynamics.delta().forward(&arm_theta_rad) {
+        match self.dynamics.delta().forward(&self.state.theta_rad) {
             Ok(p) => self.position_m = p,
             Err(e) => {
                 self.kinematic_error = Some(e);
@@ -222,7 +216,23 @@ impl Plant {
                 .advance_flex(&mut s, segments, dt_s, self.substeps, !self.enabled);
         self.state = s.motor;
         self.arm = Some(s.arm);
-        self.settle(result, s.arm.theta_rad);
+        match result {
+            Ok(()) => {}
+            Err(StepError::JointLimit { .. } | StepError::Diverged { .. }) => {
+                self.trip(fault::JOINT_LIMIT)
+            }
+            Err(StepError::Kinematics(e)) => {
+                self.kinematic_error = Some(e);
+                self.trip(fault::JOINT_LIMIT);
+            }
+        }
+        match self.dynamics.delta().forward(&s.arm.theta_rad) {
+            Ok(p) => self.position_m = p,
+            Err(e) => {
+                self.kinematic_error = Some(e);
+                self.trip(fault::JOINT_LIMIT);
+            }
+        }
     }
 
     /// Latches the first fault and engages the brake.
