@@ -162,6 +162,50 @@ impl Cell {
         std::fs::read_to_string(self.dir.join(format!("{name}.log"))).unwrap_or_default()
     }
 
+    /// Starts `cell-logger --out <out> <args>` in this cell's domain and
+    /// returns once it says every channel is attached, so that all published
+    /// from then on is in the file. The caller owns the child.
+    pub fn logger(&self, out: &Path, args: &[&str]) -> Child {
+        let mut child = Command::new(bin_dir().join("cell-logger"))
+            .arg("--out")
+            .arg(out)
+            .args(args)
+            .env("CELL_DOMAIN", &self.domain)
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .expect("cell-logger starts");
+        let stderr = child.stderr.take().expect("piped");
+        let (tx, rx) = std::sync::mpsc::channel();
+        // Reads to the end, so that the logger never blocks on a full pipe.
+        std::thread::spawn(move || {
+            use std::io::BufRead;
+            for line in std::io::BufReader::new(stderr).lines() {
+                let Ok(line) = line else { break };
+                let _ = tx.send(line);
+            }
+        });
+        let mut seen = Vec::new();
+        let t0 = Instant::now();
+        while t0.elapsed() < Duration::from_secs(20) {
+            match rx.recv_timeout(Duration::from_millis(100)) {
+                Ok(line) if line.starts_with("cell-logger: all channels attached") => {
+                    // Later lines are read and dropped.
+                    return child;
+                }
+                Ok(line) => seen.push(line),
+                Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {}
+                Err(_) => break,
+            }
+        }
+        let _ = child.kill();
+        let _ = child.wait();
+        panic!(
+            "cell-logger did not attach every channel within 20 s:\n{}",
+            seen.join("\n")
+        );
+    }
+
     pub fn cellctl(&self, args: &[&str]) -> Output {
         Command::new(bin_dir().join("cellctl"))
             .args(args)

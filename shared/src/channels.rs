@@ -22,8 +22,12 @@ pub const TELEMETRY_BLOCK: usize = 20;
 pub const REF_RING: usize = 1 << 16;
 /// Samples kept behind the consumer for contour error look-back.
 pub const REF_LOOKBACK: usize = 4096;
-/// Reference samples the supervisor may have in flight (sent, not consumed).
-pub const REF_IN_FLIGHT: usize = REF_RING - REF_LOOKBACK - REF_BLOCK;
+/// Reference samples the supervisor may have in flight (sent, not consumed):
+/// 1.6 s at 20 kHz, to ride out a stalled supervisor. Half the ring, so that a
+/// logger's subscriber buffer (the ring in blocks) still has half its room free
+/// right after a job's first burst: about 0.1 s of a lockstep cell at full
+/// speed in which the logger may go unscheduled without losing a block.
+pub const REF_IN_FLIGHT: usize = REF_RING / 2;
 
 /// Quality of service of a publish-subscribe channel.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

@@ -8,9 +8,8 @@ use cell_shared::channels::{
 };
 use cell_shared::ipc::{self, CellNode};
 use cell_shared::schema::Payload;
-use cell_tests::{bin_dir, Cell};
+use cell_tests::Cell;
 use iceoryx2::prelude::ZeroCopySend;
-use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 /// The process (and thread) behind a node name of the cell.
@@ -75,13 +74,7 @@ fn check<T: Payload + std::fmt::Debug + ZeroCopySend>(
 #[test]
 fn every_channel_is_opened_by_the_processes_the_table_names() {
     let cell = Cell::start("contract");
-    let mut logger = Command::new(bin_dir().join("cell-logger"))
-        .args(["--out", cell.dir.join("c.mcap").to_str().unwrap()])
-        .env("CELL_DOMAIN", &cell.domain)
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
+    let mut logger = cell.logger(&cell.dir.join("c.mcap"), &[]);
     // A job, so that the reference and request channels carry traffic too.
     cell.json(&["run", "--wait", "--json"]);
     let node = ipc::node_in(&cell.domain, "contract-test", false).unwrap();

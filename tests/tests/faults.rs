@@ -278,18 +278,8 @@ fn bad_command_lines_fail_with_a_message() {
 #[test]
 fn logger_killed_or_stopped_does_not_touch_the_loop_and_a_new_one_reattaches() {
     let cell = Cell::start("logkill");
-    let logger = |out: &str| {
-        std::process::Command::new(cell_tests::bin_dir().join("cell-logger"))
-            .args(["--out", out])
-            .env("CELL_DOMAIN", &cell.domain)
-            .stdout(std::process::Stdio::null())
-            .stderr(std::process::Stdio::null())
-            .spawn()
-            .unwrap()
-    };
     let first = cell.dir.join("first.mcap");
-    let mut l = logger(first.to_str().unwrap());
-    std::thread::sleep(Duration::from_millis(800));
+    let mut l = cell.logger(&first, &[]);
     // SAFETY: signalling our own child.
     unsafe { libc::kill(l.id() as i32, libc::SIGSTOP) };
     let job = cell.json(&["run", "--wait", "--json"]);
@@ -302,8 +292,7 @@ fn logger_killed_or_stopped_does_not_touch_the_loop_and_a_new_one_reattaches() {
     assert_eq!(s["telemetry_lost"], 0, "{s}");
 
     let second = cell.dir.join("second.mcap");
-    let mut l = logger(second.to_str().unwrap());
-    std::thread::sleep(Duration::from_millis(800));
+    let mut l = cell.logger(&second, &[]);
     cell.json(&["run", "--wait", "--json"]);
     unsafe { libc::kill(l.id() as i32, libc::SIGINT) };
     assert!(l.wait().unwrap().success());

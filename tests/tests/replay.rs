@@ -9,21 +9,10 @@ use std::process::{Child, Command, Output, Stdio};
 use std::time::Duration;
 
 fn logger(cell: &Cell, out: &Path, channels: Option<&str>) -> Child {
-    let mut c = Command::new(bin_dir().join("cell-logger"));
-    c.arg("--out").arg(out);
-    if let Some(ch) = channels {
-        c.args(["--channels", ch]);
+    match channels {
+        Some(ch) => cell.logger(out, &["--channels", ch]),
+        None => cell.logger(out, &[]),
     }
-    let child = c
-        .env("CELL_DOMAIN", &cell.domain)
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .expect("cell-logger starts");
-    // Attached once its channels are open (the lockstep cell holds at full
-    // speed meanwhile: each wall second is megabytes of telemetry).
-    std::thread::sleep(Duration::from_millis(400));
-    child
 }
 
 fn stop(mut logger: Child) {

@@ -4,7 +4,9 @@
 //!
 //! Stops on SIGINT/SIGTERM or after `--duration`, and always finishes the file.
 //! Prints one line per channel (samples, bytes, lost) on stdout at the end; the
-//! live progress line goes to stderr only when stderr is a terminal. Exit codes:
+//! live progress line goes to stderr only when stderr is a terminal. Each
+//! channel's attach is a line on stderr, and `cell-logger: all channels
+//! attached (N)` follows the last: from then on everything is recorded. Exit codes:
 //! 0 recorded, 1 failed, 3 no cell in the domain.
 
 use anyhow::Result;
@@ -56,22 +58,38 @@ fn main() -> ExitCode {
     }
 }
 
-/// The logger's nice value: below every thread of the cell.
-const NICE: i32 = 15;
+/// The logger's nice value where it shares a CPU with a realtime cell's loops
+/// (they are all loop CPUs, or the loops are not pinned): below every thread
+/// of the cell.
+const NICE_ON_LOOP_CPUS: i32 = 15;
+/// Off the loops' CPUs it can take nothing from them, and sits beside the
+/// cell's other helpers (config `realtime.helper_nice`, 10 as shipped). At 15
+/// there, one busy process beside the cell starved it into losing telemetry.
+const NICE_OFF_LOOP_CPUS: i32 = 10;
 
 /// Before any thread starts (they inherit it): off the CPUs a realtime
 /// cell's loops run on, at a low nice value and I/O priority, so that
-/// recording costs the loop nothing. Refusals are not fatal: the logger
-/// still records, the loop may then see it.
+/// recording costs the loop nothing. Beside a lockstep cell, whose threads
+/// run at nice 0 everywhere and as fast as they can, it takes its fair share
+/// (a lockstep result does not depend on the loop's speed). Refusals are not
+/// fatal: the logger still records, the loop may then see it.
 fn keep_out_of_the_loops_way(domain: &str) {
     let loops = taps::logger_node(domain, "cell-logger-probe")
-        .map(|node| taps::loop_cpus(&node, Duration::from_millis(50)))
-        .unwrap_or(rt::CpuSet::EMPTY);
+        .map(|node| taps::loops(&node, Duration::from_millis(50)))
+        .ok();
+    if loops.is_some_and(|l| l.lockstep) {
+        return;
+    }
+    let pinned = loops.map_or(rt::CpuSet::EMPTY, |l| l.cpus);
     let allowed = rt::CpuSet::allowed();
-    let spare = loops.cpus().fold(allowed, |s, c| s.without(c));
-    let cpus = if spare.is_empty() { allowed } else { spare };
+    let spare = pinned.cpus().fold(allowed, |s, c| s.without(c));
+    let (cpus, nice) = if spare.is_empty() || pinned.is_empty() {
+        (allowed, NICE_ON_LOOP_CPUS)
+    } else {
+        (spare, NICE_OFF_LOOP_CPUS)
+    };
     let _ = cpus.pin_this_thread();
-    let _ = rt::set_nice(NICE);
+    let _ = rt::set_nice(nice);
     let _ = rt::io_low();
 }
 

@@ -43,9 +43,13 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 /// How often the receiver drains its subscribers. Telemetry arrives at 1 kHz in
-/// a 4096-block buffer and status at 200 Hz in 16 (80 ms): 5 ms keeps both far
-/// from overflow at 200 wake-ups a second (each costs a context switch).
+/// a 2048-block buffer and status at 200 Hz in 256: 5 ms keeps both far from
+/// overflow at 200 wake-ups a second (each costs a context switch). A drain that
+/// finds a buffer a quarter full or more is followed by another at once (a
+/// lockstep cell publishes many times faster than real time).
 pub const POLL: Duration = Duration::from_millis(5);
+/// The stderr line that says every channel asked for is being recorded.
+pub const ATTACHED_ALL: &str = "cell-logger: all channels attached";
 /// How often service discovery looks for channels that appeared.
 pub const RESCAN: Duration = Duration::from_millis(500);
 /// Payload bytes per MCAP chunk (uncompressed): about 0.13 s of telemetry, small
@@ -298,6 +302,7 @@ fn receive(
             .take()
             .or_else(|| spare.try_recv().ok())
             .unwrap_or_default();
+        let mut busy = false;
         for (i, t) in taps.iter_mut().enumerate() {
             let Some(t) = t else { continue };
             let first = batch.samples.len();
@@ -313,6 +318,7 @@ fn receive(
                 }
             })?;
             dropped_before[i] = mark;
+            busy |= n > 0 && n >= t.buffer().div_ceil(4);
             // Fewer samples than the buffer holds: it never filled, so safe
             // overflow dropped nothing since the last drain.
             if n >= t.buffer() && batch.samples.len() > first {
@@ -329,7 +335,9 @@ fn receive(
         if stopping {
             return Ok(());
         }
-        std::thread::sleep(POLL);
+        if !busy {
+            std::thread::sleep(POLL);
+        }
     }
 }
 
@@ -356,9 +364,13 @@ struct Progress {
 }
 
 impl Progress {
+    /// A line that stays, on a terminal or not (scripts wait for the last
+    /// attach line, `ATTACHED_ALL`, to know the recording has begun).
     fn say(&mut self, line: &str) {
         if self.enabled {
             eprintln!("\r\x1b[K{line}");
+        } else {
+            eprintln!("{line}");
         }
     }
     fn tick(&mut self, chans: &[Option<Chan>], started: Instant, force: bool) {
@@ -535,6 +547,9 @@ fn write(
                     bytes: 0,
                 });
                 progress.say(&format!("cell-logger: recording {}", info.name));
+                if chans.iter().all(Option::is_some) {
+                    progress.say(&format!("{ATTACHED_ALL} ({})", chans.len()));
+                }
             }
             Some(Event::Batch(mut batch)) => {
                 let w = writer

@@ -175,10 +175,19 @@ pub fn select(requested: &[String]) -> Result<Vec<ChannelInfo>> {
     Ok(out)
 }
 
-/// The CPUs the cell's loops are pinned to, read from the newest HAL and
-/// controller status (empty when the cell runs lockstep, is not pinned, or
-/// has published no status within `wait`). A logger keeps off them.
-pub fn loop_cpus(node: &CellNode, wait: std::time::Duration) -> cell_shared::rt::CpuSet {
+/// How the cell's loops run, as its newest HAL and controller status say.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Loops {
+    /// The CPUs the loops are pinned to (empty in lockstep or when unpinned).
+    pub cpus: cell_shared::rt::CpuSet,
+    /// A loop runs lockstep: its results do not depend on timing, so a
+    /// logger competing with it for a CPU changes its speed only.
+    pub lockstep: bool,
+}
+
+/// The cell's loops, from the HAL and controller status published within
+/// `wait` (nothing pinned, not lockstep, when there is none).
+pub fn loops(node: &CellNode, wait: std::time::Duration) -> Loops {
     use cell_shared::channels::{ControllerStatus, HalStatus};
     fn sub<T: Payload + Debug + ZeroCopySend>(node: &CellNode, spec: &Spec<T>) -> Option<Sub<T>> {
         let name = ServiceName::new(spec.name).ok()?;
@@ -204,12 +213,17 @@ pub fn loop_cpus(node: &CellNode, wait: std::time::Duration) -> cell_shared::rt:
         }
         std::thread::sleep(std::time::Duration::from_millis(1));
     }
-    [hal_cpu, ctl_cpu]
-        .into_iter()
-        .flatten()
-        .filter(|(clock, _)| *clock == channels::ClockMode::Realtime.code())
-        .filter_map(|(_, cpu)| usize::try_from(cpu).ok())
-        .fold(cell_shared::rt::CpuSet::EMPTY, |set, cpu| set.with(cpu))
+    let seen = [hal_cpu, ctl_cpu].into_iter().flatten();
+    Loops {
+        cpus: seen
+            .clone()
+            .filter(|(clock, _)| *clock == channels::ClockMode::Realtime.code())
+            .filter_map(|(_, cpu)| usize::try_from(cpu).ok())
+            .fold(cell_shared::rt::CpuSet::EMPTY, |set, cpu| set.with(cpu)),
+        lockstep: seen
+            .clone()
+            .any(|(clock, _)| clock == channels::ClockMode::Lockstep.code()),
+    }
 }
 
 /// A node of `domain` with iceoryx2's signal handling off (the logger installs
