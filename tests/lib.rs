@@ -169,6 +169,8 @@ impl Cell {
         let mut child = Command::new(bin_dir().join("cell-logger"))
             .arg("--out")
             .arg(out)
+            .arg("--config")
+            .arg(&self.config)
             .args(args)
             .env("CELL_DOMAIN", &self.domain)
             .stdout(Stdio::null())

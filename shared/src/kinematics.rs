@@ -523,6 +523,39 @@ impl Delta {
     }
 }
 
+/// The robot's joints at a pose, for drawing it: shoulders on the base, elbows,
+/// and the platform's joints, per arm [m].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Skeleton {
+    pub shoulders: [Vector3<f64>; 3],
+    pub elbows: [Vector3<f64>; 3],
+    pub wrists: [Vector3<f64>; 3],
+}
+
+impl Delta {
+    /// The joints for arm angles `theta` and the platform at `p` (both as
+    /// measured: the forearms then join them whatever their lengths say).
+    pub fn skeleton(&self, theta: &Vector3<f64>, p: &Vector3<f64>) -> Skeleton {
+        let g = &self.geometry;
+        let arm = |i: usize| {
+            let (cu, su) = ARM_DIR[i];
+            let (st, ct) = theta[i].sin_cos();
+            let radial = g.base_radius_m + g.upper_arm_m * ct;
+            (
+                Vector3::new(g.base_radius_m * cu, g.base_radius_m * su, 0.0),
+                Vector3::new(radial * cu, radial * su, -g.upper_arm_m * st),
+                p + Vector3::new(g.platform_radius_m * cu, g.platform_radius_m * su, 0.0),
+            )
+        };
+        let a = [arm(0), arm(1), arm(2)];
+        Skeleton {
+            shoulders: a.map(|x| x.0),
+            elbows: a.map(|x| x.1),
+            wrists: a.map(|x| x.2),
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -919,5 +952,18 @@ mod tests {
             d.forward(&family(lo - 0.01)),
             Err(KinematicsError::NoAssembly)
         );
+    }
+
+    #[test]
+    fn the_skeleton_of_an_inverse_pose_has_forearms_of_their_length() {
+        let d = Delta::new(&geometry());
+        let p = Vector3::new(0.01, -0.005, -0.06);
+        let sk = d.skeleton(&d.inverse(&p).unwrap(), &p);
+        for i in 0..3 {
+            let l = (sk.wrists[i] - sk.elbows[i]).norm();
+            assert!((l - d.geometry.forearm_m).abs() < 1e-12, "arm {i}: {l}");
+            let u = (sk.elbows[i] - sk.shoulders[i]).norm();
+            assert!((u - d.geometry.upper_arm_m).abs() < 1e-12, "arm {i}: {u}");
+        }
     }
 }

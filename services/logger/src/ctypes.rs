@@ -169,6 +169,14 @@ pub fn read_uint(data: &[u8], offset: usize, width: usize) -> Option<u64> {
     Some(u64::from_le_bytes(buf))
 }
 
+/// A payload read out of its bytes; `None` when the length is not its size.
+pub fn payload<T: Copy>(data: &[u8]) -> Option<T> {
+    (data.len() == std::mem::size_of::<T>())
+        // SAFETY: the contract's payloads are plain #[repr(C)] numbers (any bit
+        // pattern is a value) and the length matches; read_unaligned copies.
+        .then(|| unsafe { std::ptr::read_unaligned(data.as_ptr() as *const T) })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

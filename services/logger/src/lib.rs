@@ -8,11 +8,18 @@
 //!   logger loses its own oldest samples). It refuses the two channels published
 //!   from the 20 kHz loop threads: their connection set-up would land inside a
 //!   cycle, and everything in them is also in the telemetry blocks (`taps`).
-//! * **Raw bytes plus a self-describing schema.** Messages are the payload bytes
-//!   as they were in shared memory; each channel's Schema record carries the
-//!   generated field table as JSON under the encoding `cell-ctypes` (`ctypes`).
-//!   No conversion costs CPU while recording, and any reader decodes with
-//!   `struct`/`numpy` from the file alone (see README.md).
+//! * **Protobuf from the field table, raw bytes on request.** Foxglove,
+//!   Lichtblick and the `mcap` readers decode protobuf from the schema in the
+//!   file, so by default every channel is protobuf whose descriptor is
+//!   generated from the contract's field table (`proto`), telemetry one
+//!   message per tick; encoding costs the logger about 3 % of a core more than
+//!   copying. `--raw` keeps the payload bytes with the same table as JSON under
+//!   the encoding `cell-ctypes` (`ctypes`) for numpy/ctypes readers. Both read
+//!   back through `read` as raw payloads, so reports, export and replay take
+//!   either kind of file.
+//! * **A 3-D scene drawn from what is recorded** (`scene`): `foxglove.SceneUpdate`
+//!   at 50 Hz of cell time, from the telemetry and reference, with the SDK's
+//!   well-known schema.
 //! * **Cell time on the MCAP time axis.** log and publish time are the sample's
 //!   own `time_ns` (tick * period), sequence its tick: a lockstep run that ran
 //!   faster or slower than real time still has a true time axis. Reference
@@ -29,9 +36,11 @@ pub mod ctypes;
 pub mod direct;
 pub mod gaps;
 pub mod plots;
+pub mod proto;
 pub mod read;
 pub mod recorder;
 pub mod report;
+pub mod scene;
 pub mod synthetic;
 pub mod taps;
 

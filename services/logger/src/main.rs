@@ -11,7 +11,7 @@
 
 use anyhow::Result;
 use cell_logger::recorder::{self, ChunkCompression, RecordOptions};
-use cell_logger::taps;
+use cell_logger::{scene, taps};
 use cell_shared::{ipc, rt};
 use clap::Parser;
 use std::path::PathBuf;
@@ -42,6 +42,17 @@ struct Args {
     /// a quarter smaller during jobs) or zstd (level 1, smallest, most CPU).
     #[arg(long, value_enum, default_value_t = ChunkCompression::default())]
     compression: ChunkCompression,
+    /// Write the payloads' raw bytes (encoding `cell-ctypes`, for the Python
+    /// ctypes clients) instead of protobuf, which Foxglove decodes as it is.
+    #[arg(long)]
+    raw: bool,
+    /// Leave out the 3-D scene (`cell/view/scene`, drawn from the telemetry).
+    #[arg(long)]
+    no_scene: bool,
+    /// Cell config whose geometry draws the scene (default: $CELL_CONFIG or
+    /// config/cell.toml).
+    #[arg(long)]
+    config: Option<PathBuf>,
 }
 
 fn main() -> ExitCode {
@@ -58,41 +69,6 @@ fn main() -> ExitCode {
     }
 }
 
-/// The logger's nice value where it shares a CPU with a realtime cell's loops
-/// (they are all loop CPUs, or the loops are not pinned): below every thread
-/// of the cell.
-const NICE_ON_LOOP_CPUS: i32 = 15;
-/// Off the loops' CPUs it can take nothing from them, and sits beside the
-/// cell's other helpers (config `realtime.helper_nice`, 10 as shipped). At 15
-/// there, one busy process beside the cell starved it into losing telemetry.
-const NICE_OFF_LOOP_CPUS: i32 = 10;
-
-/// Before any thread starts (they inherit it): off the CPUs a realtime
-/// cell's loops run on, at a low nice value and I/O priority, so that
-/// recording costs the loop nothing. Beside a lockstep cell, whose threads
-/// run at nice 0 everywhere and as fast as they can, it takes its fair share
-/// (a lockstep result does not depend on the loop's speed). Refusals are not
-/// fatal: the logger still records, the loop may then see it.
-fn keep_out_of_the_loops_way(domain: &str) {
-    let loops = taps::logger_node(domain, "cell-logger-probe")
-        .map(|node| taps::loops(&node, Duration::from_millis(50)))
-        .ok();
-    if loops.is_some_and(|l| l.lockstep) {
-        return;
-    }
-    let pinned = loops.map_or(rt::CpuSet::EMPTY, |l| l.cpus);
-    let allowed = rt::CpuSet::allowed();
-    let spare = pinned.cpus().fold(allowed, |s, c| s.without(c));
-    let (cpus, nice) = if spare.is_empty() || pinned.is_empty() {
-        (allowed, NICE_ON_LOOP_CPUS)
-    } else {
-        (spare, NICE_OFF_LOOP_CPUS)
-    };
-    let _ = cpus.pin_this_thread();
-    let _ = rt::set_nice(nice);
-    let _ = rt::io_low();
-}
-
 fn seconds(what: &str, s: f64) -> Result<Duration> {
     anyhow::ensure!(
         s.is_finite() && s >= 0.0,
@@ -104,6 +80,11 @@ fn seconds(what: &str, s: f64) -> Result<Duration> {
 fn run(args: Args) -> Result<()> {
     let channels = taps::select(&args.channels)?;
     let domain = ipc::domain()?;
+    let scene = if args.no_scene {
+        None
+    } else {
+        scene::geometry(args.config.as_deref(), "cell-logger")?
+    };
     let opts = RecordOptions {
         out: args.out.unwrap_or_else(|| recorder::default_out(&domain)),
         domain,
@@ -115,8 +96,10 @@ fn run(args: Args) -> Result<()> {
         wait_for_cell: seconds("--wait", args.wait)?,
         progress: recorder::stderr_is_terminal(),
         compression: args.compression,
+        raw: args.raw,
+        scene,
     };
-    keep_out_of_the_loops_way(&opts.domain);
+    taps::keep_out_of_the_loops_way(&opts.domain);
     // iceoryx2's own signal handling is off on the logger's node: one flag, seen
     // by the writer, finishes the file whatever the receiver is doing.
     let shutdown = rt::Shutdown::install();

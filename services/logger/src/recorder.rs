@@ -10,7 +10,9 @@
 //!   samples through iceoryx2's safe overflow and never blocks a publisher.
 //! * the *writer* (the caller's thread) turns them into MCAP messages: log and
 //!   publish time from the payload's `time_ns`, sequence from its `tick`, data =
-//!   the raw bytes. It counts losses from the ticks (`gaps`).
+//!   the payload as protobuf (`proto`: telemetry one message per tick), or the
+//!   raw bytes with `raw`. It counts losses from the ticks (`gaps`), and draws
+//!   the 3-D scene from the telemetry and reference it writes (`scene`).
 //!
 //! Between them an in-memory queue absorbs writer stalls up to `QUEUE_LIMIT`
 //! bytes (telemetry is about 7.7 MB/s); beyond it the receiver drops samples,
@@ -25,13 +27,17 @@
 //! Each message is copied once on the writer's side, from the batch into that
 //! buffer (the crate's own chunk buffer, `disable_seeking`, was a second copy).
 
-use crate::ctypes::{read_uint, CtypesSchema, ENCODING};
+use crate::ctypes::{self, read_uint, CtypesSchema, ENCODING};
 use crate::direct::RecordingFile;
 use crate::gaps::GapCounter;
+use crate::proto::{self, Layout, Shape};
+use crate::scene::{self, Scene};
 use crate::taps::{logger_node, open_tap, Tap};
 use anyhow::{anyhow, bail, Context, Result};
-use cell_shared::channels::{self, ChannelInfo};
+use cell_shared::channels::{self, ChannelInfo, ReferenceBlock, TelemetryBlock};
+use cell_shared::config::Geometry;
 use cell_shared::ipc;
+use foxglove::Encode;
 use mcap::records::{MessageHeader, Metadata};
 use mcap::{Compression, WriteOptions, Writer};
 use std::collections::BTreeMap;
@@ -103,6 +109,10 @@ pub struct RecordOptions {
     /// Live progress line and attach notices on stderr.
     pub progress: bool,
     pub compression: ChunkCompression,
+    /// Payloads as the raw `cell-ctypes` bytes instead of protobuf.
+    pub raw: bool,
+    /// Draw the 3-D scene (`scene::TOPIC`) with this geometry.
+    pub scene: Option<Geometry>,
 }
 
 /// Per-channel figures of a recording.
@@ -351,6 +361,8 @@ pub const NOT_CELL_TIME: [&str; 3] = [
 struct Chan {
     info: ChannelInfo,
     id: u16,
+    /// The protobuf form; `None` writes the raw bytes.
+    proto: Option<Layout>,
     /// `time_ns` is cell time (tick * period).
     cell_time: bool,
     gaps: GapCounter,
@@ -451,11 +463,27 @@ fn close_chunk(
     Ok(())
 }
 
-fn add_channel(w: &mut Writer<RecordingFile>, info: &ChannelInfo) -> Result<u16> {
+/// How a channel is written: protobuf (telemetry one message per tick, blocks
+/// of reference whole) or the raw bytes.
+fn layout_of(info: &ChannelInfo, raw: bool) -> Result<Option<Layout>> {
+    if raw {
+        return Ok(None);
+    }
+    let shape = match info.name {
+        n if n == channels::TELEMETRY.name => Shape::PerSample,
+        n if n == channels::REFERENCE.name => Shape::Block,
+        _ => Shape::Whole,
+    };
+    Ok(Some(Layout::new(&CtypesSchema::of(info), shape)?))
+}
+
+fn add_channel(
+    w: &mut Writer<RecordingFile>,
+    info: &ChannelInfo,
+    layout: Option<&Layout>,
+) -> Result<u16> {
     let schema = CtypesSchema::of(info).to_json();
-    let schema_id = w.add_schema(info.type_name, ENCODING, schema.as_bytes())?;
-    let metadata: BTreeMap<String, String> = [
-        ("schema", schema),
+    let mut metadata: BTreeMap<String, String> = [
         ("type_name", info.type_name.to_string()),
         ("rate", info.rate.to_string()),
         ("publisher", info.publisher.to_string()),
@@ -464,7 +492,94 @@ fn add_channel(w: &mut Writer<RecordingFile>, info: &ChannelInfo) -> Result<u16>
     .into_iter()
     .map(|(k, v)| (k.to_string(), v))
     .collect();
-    Ok(w.add_channel(schema_id, info.name, ENCODING, &metadata)?)
+    let (schema_id, encoding) = match layout {
+        Some(l) => {
+            metadata.insert(proto::SHAPE_KEY.into(), l.shape.key().into());
+            let id = w.add_schema(&l.message_name, proto::ENCODING, &l.descriptor)?;
+            (id, proto::ENCODING)
+        }
+        None => (
+            w.add_schema(info.type_name, ENCODING, schema.as_bytes())?,
+            ENCODING,
+        ),
+    };
+    // The raw layout goes along either way: readers of ours turn a protobuf
+    // message back into it (`proto::Layout::decode`).
+    metadata.insert("schema".into(), schema);
+    Ok(w.add_channel(schema_id, info.name, encoding, &metadata)?)
+}
+
+/// The 3-D scene channel and what it has written.
+struct SceneOut {
+    scene: Scene,
+    id: u16,
+    messages: u64,
+    bytes: u64,
+    buf: Vec<u8>,
+}
+
+impl SceneOut {
+    fn add(w: &mut Writer<RecordingFile>, geometry: &Geometry) -> Result<SceneOut> {
+        let schema = foxglove::messages::SceneUpdate::get_schema()
+            .ok_or_else(|| anyhow!("the SDK has no schema for foxglove.SceneUpdate"))?;
+        let schema_id = w.add_schema(&schema.name, &schema.encoding, &schema.data)?;
+        let metadata = BTreeMap::from([(
+            "rate".to_string(),
+            format!("{} Hz of cell time", 1_000_000_000 / scene::PERIOD_NS),
+        )]);
+        let id = w.add_channel(
+            schema_id,
+            scene::TOPIC,
+            &foxglove::messages::SceneUpdate::get_message_encoding(),
+            &metadata,
+        )?;
+        Ok(SceneOut {
+            scene: Scene::new(geometry),
+            id,
+            messages: 0,
+            bytes: 0,
+            buf: Vec::new(),
+        })
+    }
+
+    /// Feeds one raw payload of `topic`; writes the scene when one is due.
+    fn feed(&mut self, w: &mut Writer<RecordingFile>, topic: &str, data: &[u8]) -> Result<usize> {
+        if topic == channels::REFERENCE.name {
+            if let Some(b) = ctypes::payload::<ReferenceBlock>(data) {
+                self.scene.on_reference(&b);
+            }
+            return Ok(0);
+        }
+        if topic != channels::TELEMETRY.name {
+            return Ok(0);
+        }
+        let Some(b) = ctypes::payload::<TelemetryBlock>(data) else {
+            return Ok(0);
+        };
+        let mut written = 0;
+        for s in &b.samples[..(b.count as usize).min(b.samples.len())] {
+            let Some(update) = self.scene.on_sample(s) else {
+                continue;
+            };
+            self.buf.clear();
+            update
+                .encode(&mut self.buf)
+                .map_err(|e| anyhow!("encoding the scene: {e}"))?;
+            w.write_to_known_channel(
+                &MessageHeader {
+                    channel_id: self.id,
+                    sequence: self.messages as u32,
+                    log_time: s.time_ns,
+                    publish_time: s.time_ns,
+                },
+                &self.buf,
+            )?;
+            self.messages += 1;
+            self.bytes += self.buf.len() as u64;
+            written += self.buf.len();
+        }
+        Ok(written)
+    }
 }
 
 fn write(
@@ -481,6 +596,8 @@ fn write(
     let t0 = Instant::now();
     let mut chans: Vec<Option<Chan>> = opts.channels.iter().map(|_| None).collect();
     let mut writer: Option<Writer<RecordingFile>> = None;
+    let mut scene: Option<SceneOut> = None;
+    let mut encoded = Vec::new();
     let mut started: Option<Instant> = None;
     let mut pending = 0usize;
     let mut last_flush = Instant::now();
@@ -535,12 +652,19 @@ fn write(
                 }
                 let w = writer.as_mut().expect("opened above");
                 let info = opts.channels[i];
-                let id = add_channel(w, &info)
+                let layout = layout_of(&info, opts.raw)?;
+                let id = add_channel(w, &info, layout.as_ref())
                     .with_context(|| format!("adding channel {}", info.name))?;
+                if let (Some(g), None, true) =
+                    (&opts.scene, &scene, info.name == channels::TELEMETRY.name)
+                {
+                    scene = Some(SceneOut::add(w, g).context("adding the 3-D scene")?);
+                }
                 let cell_time = !NOT_CELL_TIME.contains(&info.name);
                 chans[i] = Some(Chan {
                     info,
                     id,
+                    proto: layout,
                     cell_time,
                     gaps: GapCounter::for_channel(&info),
                     messages: 0,
@@ -572,19 +696,55 @@ fn write(
                     if c.cell_time {
                         cell_time_ns = time_ns;
                     }
-                    let header = MessageHeader {
+                    let mut header = MessageHeader {
                         channel_id: c.id,
                         // MCAP sequences are 32 bits; ticks wrap after 2.5 days at 20 kHz.
                         sequence: tick as u32,
                         log_time: if c.cell_time { time_ns } else { cell_time_ns },
                         publish_time: time_ns,
                     };
-                    w.write_to_known_channel(&header, data)
-                        .with_context(|| format!("writing {}", opts.out.display()))?;
+                    let written = match &c.proto {
+                        None => {
+                            w.write_to_known_channel(&header, data)
+                                .with_context(|| format!("writing {}", opts.out.display()))?;
+                            c.messages += 1;
+                            data.len()
+                        }
+                        Some(l) if l.shape == Shape::PerSample => {
+                            // One message per tick, at the tick's own time.
+                            let mut n = 0;
+                            for k in 0..l.count(data) {
+                                encoded.clear();
+                                l.encode(data, k, &mut encoded)?;
+                                let t = l.sample_u64(data, k, "tick").unwrap_or(tick);
+                                let at = l.sample_u64(data, k, "time_ns").unwrap_or(time_ns);
+                                header.sequence = t as u32;
+                                header.log_time = at;
+                                header.publish_time = at;
+                                w.write_to_known_channel(&header, &encoded)
+                                    .with_context(|| format!("writing {}", opts.out.display()))?;
+                                c.messages += 1;
+                                n += encoded.len();
+                            }
+                            n
+                        }
+                        Some(l) => {
+                            encoded.clear();
+                            l.encode(data, 0, &mut encoded)?;
+                            w.write_to_known_channel(&header, &encoded)
+                                .with_context(|| format!("writing {}", opts.out.display()))?;
+                            c.messages += 1;
+                            encoded.len()
+                        }
+                    };
                     c.gaps.observe(data, may_follow_loss);
-                    c.messages += 1;
-                    c.bytes += data.len() as u64;
-                    pending += data.len();
+                    c.bytes += written as u64;
+                    pending += written;
+                    if let Some(sc) = scene.as_mut() {
+                        pending += sc
+                            .feed(w, c.info.name, data)
+                            .with_context(|| format!("writing {}", opts.out.display()))?;
+                    }
                     if pending >= CHUNK_BYTES {
                         // Per message, so a chunk stays within the file's buffer
                         // even when a burst (a job's reference) arrives at once.
@@ -631,6 +791,15 @@ fn write(
             upstream_lost: c.gaps.upstream_lost,
             skipped: c.gaps.skipped,
         })
+        .chain(scene.as_ref().map(|sc| ChannelStats {
+            channel: scene::TOPIC.to_string(),
+            messages: sc.messages,
+            bytes: sc.bytes,
+            lost: 0,
+            lost_unit: "drawn from the telemetry",
+            upstream_lost: 0,
+            skipped: 0,
+        }))
         .collect();
     let dropped = shared.dropped.load(Ordering::Relaxed);
     let mut meta = BTreeMap::new();

@@ -232,7 +232,7 @@ pub fn report(file: &Path, out_dir: Option<&Path>) -> Result<Value> {
             json!({
                 "channel": name,
                 "messages": n,
-                "bytes": bytes,
+                "bytes": info.stored_bytes.get(name).copied().unwrap_or(*bytes),
                 "lost": lost,
                 "lost_unit": unit,
                 "lost_source": source,

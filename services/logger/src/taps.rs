@@ -226,6 +226,42 @@ pub fn loops(node: &CellNode, wait: std::time::Duration) -> Loops {
     }
 }
 
+/// A reader's nice value where it shares a CPU with a realtime cell's loops
+/// (they are all loop CPUs, or the loops are not pinned): below every thread
+/// of the cell.
+const NICE_ON_LOOP_CPUS: i32 = 15;
+/// Off the loops' CPUs it can take nothing from them, and sits beside the
+/// cell's other helpers (config `realtime.helper_nice`, 10 as shipped). At 15
+/// there, one busy process beside the cell starved it into losing telemetry.
+const NICE_OFF_LOOP_CPUS: i32 = 10;
+
+/// For a process that reads a cell (a logger, a viewer), before any thread
+/// starts (they inherit it): off the CPUs a realtime
+/// cell's loops run on, at a low nice value and I/O priority, so that
+/// reading costs the loop nothing. Beside a lockstep cell, whose threads
+/// run at nice 0 everywhere and as fast as they can, it takes its fair share
+/// (a lockstep result does not depend on the loop's speed). Refusals are not
+/// fatal: the reader still reads, the loop may then see it.
+pub fn keep_out_of_the_loops_way(domain: &str) {
+    let loops = logger_node(domain, "cell-logger-probe")
+        .map(|node| loops(&node, std::time::Duration::from_millis(50)))
+        .ok();
+    if loops.is_some_and(|l| l.lockstep) {
+        return;
+    }
+    let pinned = loops.map_or(cell_shared::rt::CpuSet::EMPTY, |l| l.cpus);
+    let allowed = cell_shared::rt::CpuSet::allowed();
+    let spare = pinned.cpus().fold(allowed, |s, c| s.without(c));
+    let (cpus, nice) = if spare.is_empty() || pinned.is_empty() {
+        (allowed, NICE_ON_LOOP_CPUS)
+    } else {
+        (spare, NICE_OFF_LOOP_CPUS)
+    };
+    let _ = cpus.pin_this_thread();
+    let _ = cell_shared::rt::set_nice(nice);
+    let _ = cell_shared::rt::io_low();
+}
+
 /// A node of `domain` with iceoryx2's signal handling off (the logger installs
 /// its own, see `rt::Shutdown`). The name carries the pid so that several
 /// loggers can run at once.

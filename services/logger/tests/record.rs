@@ -1,6 +1,8 @@
 //! End-to-end: the real `cell-logger` binary records a synthetic cell published
 //! from this test process, in a domain of its own; the file is read back with
-//! the mcap crate and through `report` and `export_csv`.
+//! the mcap crate and through `report` and `export_csv`. The file-format checks
+//! here are of `--raw` (the payload bytes); the protobuf default is decoded by
+//! a stock decoder in `tests/tests/foxglove.rs`.
 //!
 //! Tests take the machine-wide lock of the cell tests (`tests/lib.rs`): a
 //! spinning lockstep cell on the second core would make the publisher late and
@@ -120,6 +122,8 @@ fn records_every_sample_and_reads_back() {
             "60",
             "--wait",
             "10",
+            "--raw",
+            "--no-scene",
         ],
     );
     std::thread::sleep(Duration::from_millis(500));
@@ -410,7 +414,14 @@ fn lz4_chunks_hold_every_sample() {
     );
     let child = logger(
         &d,
-        &["--out", out.to_str().unwrap(), "--compression", "lz4"],
+        &[
+            "--out",
+            out.to_str().unwrap(),
+            "--compression",
+            "lz4",
+            "--raw",
+            "--no-scene",
+        ],
     );
     let published = pubh.join().unwrap();
     std::thread::sleep(Duration::from_millis(300));

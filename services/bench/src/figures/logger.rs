@@ -1,6 +1,8 @@
 //! Figure 5, logger: `logger-bench` records a synthetic 20 kHz cell with the
 //! real `cell-logger` against a bare subscriber on the same channels; this
-//! reads the CPU shares, counts and file rate off its report.
+//! reads the CPU shares, counts and file rate off its report. It runs twice,
+//! one after the other: the default (protobuf, the 3-D scene drawn) and
+//! `--raw` (the payload bytes as they are).
 
 use crate::context::Ctx;
 use crate::stats::ratio;
@@ -39,6 +41,9 @@ pub struct Logger {
     pub lost: Option<f64>,
     pub mcap_mb_per_minute: Option<f64>,
     pub budget_cpu_share: f64,
+    /// The same with `cell-logger --raw`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub raw: Option<Box<Logger>>,
     /// Why there are no figures (logger-bench not built).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub error: Option<String>,
@@ -50,8 +55,17 @@ impl Logger {
     }
 }
 
-/// `logger-bench --seconds <seconds>`, from the cell's binary directory.
+/// `logger-bench --seconds <seconds>` and the same with `--raw`, from the
+/// cell's binary directory.
 pub fn measure(ctx: &Ctx, seconds: f64) -> Result<Logger> {
+    let mut l = measure_one(ctx, seconds, false)?;
+    if l.error.is_none() {
+        l.raw = Some(Box::new(measure_one(ctx, seconds, true)?));
+    }
+    Ok(l)
+}
+
+fn measure_one(ctx: &Ctx, seconds: f64, raw: bool) -> Result<Logger> {
     let exe = ctx.bins.join("logger-bench");
     if !exe.exists() {
         return Ok(Logger {
@@ -61,9 +75,11 @@ pub fn measure(ctx: &Ctx, seconds: f64) -> Result<Logger> {
             ..Default::default()
         });
     }
-    crate::say(&format!("logger: logger-bench --seconds {seconds}"));
+    let flag = if raw { " --raw" } else { "" };
+    crate::say(&format!("logger: logger-bench --seconds {seconds}{flag}"));
     let out = Command::new(&exe)
         .args(["--seconds", &seconds.to_string()])
+        .args(raw.then_some("--raw"))
         .output()
         .with_context(|| format!("running {}", exe.display()))?;
     let text = String::from_utf8_lossy(&out.stdout).into_owned();
@@ -110,6 +126,7 @@ pub fn measure(ctx: &Ctx, seconds: f64) -> Result<Logger> {
         lost: lost.first().copied(),
         mcap_mb_per_minute: mb,
         budget_cpu_share: BUDGET_CPU_SHARE,
+        raw: None,
         error: None,
     })
 }
@@ -117,13 +134,25 @@ pub fn measure(ctx: &Ctx, seconds: f64) -> Result<Logger> {
 impl Figure for Logger {
     fn rows(&self) -> Vec<Row> {
         let share = |s: Option<f64>| pct(s.unwrap_or(f64::NAN));
-        vec![Row::new(
-            "5 logger CPU share (base: bare subscriber)",
-            share(self.logger_cpu_share),
-            share(self.bare_subscriber_cpu_share),
-        )
-        .ratio(self.cpu_ratio)
-        .goal("<= 15 %, 0 lost", self.goal_met())]
+        let row = |name: &str, l: &Logger| {
+            Row::new(
+                name,
+                share(l.logger_cpu_share),
+                share(l.bare_subscriber_cpu_share),
+            )
+            .ratio(l.cpu_ratio)
+            .goal("<= 15 %, 0 lost", l.goal_met())
+        };
+        let mut rows = vec![row(
+            "5 logger CPU share, protobuf + scene (base: bare subscriber)",
+            self,
+        )];
+        rows.extend(
+            self.raw
+                .iter()
+                .map(|r| row("5 logger CPU share, --raw (base: bare subscriber)", r)),
+        );
+        rows
     }
 
     fn notes(&self) -> Vec<String> {

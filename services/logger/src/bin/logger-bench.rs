@@ -1,7 +1,7 @@
 //! logger-bench: proves that recording every cell channel at 20 kHz loses no
 //! sample and costs at most 15 % of one core.
 //!
-//! `logger-bench [--seconds 60] [--keep DIR]`
+//! `logger-bench [--seconds 60] [--raw] [--keep DIR]`
 //!
 //! In its own domain (`lgb<pid>`), a thread publishes synthetic traffic at the
 //! cell's rates (`cell_logger::synthetic`: telemetry 20 kHz ticks in 1 kHz
@@ -30,12 +30,15 @@ const CPU_BUDGET: f64 = 0.15;
 struct Args {
     seconds: f64,
     keep: Option<PathBuf>,
+    /// Record with `cell-logger --raw`.
+    raw: bool,
 }
 
 fn args() -> Result<Args> {
     let mut a = Args {
         seconds: 60.0,
         keep: None,
+        raw: false,
     };
     let mut it = std::env::args().skip(1);
     while let Some(x) = it.next() {
@@ -47,9 +50,10 @@ fn args() -> Result<Args> {
                     .parse()
                     .context("--seconds")?
             }
+            "--raw" => a.raw = true,
             "--keep" => a.keep = Some(it.next().context("--keep needs a directory")?.into()),
             "-h" | "--help" => {
-                println!("logger-bench [--seconds S (60)] [--keep DIR (keep the MCAP there)]");
+                println!("logger-bench [--seconds S (60)] [--raw (cell-logger --raw)] [--keep DIR (keep the MCAP there)]");
                 std::process::exit(0);
             }
             other => bail!("unknown argument {other}"),
@@ -201,6 +205,7 @@ fn run() -> Result<bool> {
                 "--duration",
                 &a.seconds.to_string(),
             ])
+            .args(a.raw.then_some("--raw"))
             .env("CELL_DOMAIN", &domain)
             .stdout(Stdio::piped())
             .stderr(Stdio::piped())
@@ -256,8 +261,13 @@ fn run() -> Result<bool> {
         let base_share = base.cpu_s / base.wall_s;
 
         println!(
-            "logger-bench: {} s, synthetic cell at 20 kHz (all recordable channels)",
-            a.seconds
+            "logger-bench: {} s, synthetic cell at 20 kHz (all recordable channels), {}",
+            a.seconds,
+            if a.raw {
+                "cell-logger --raw"
+            } else {
+                "cell-logger (protobuf, 3-D scene)"
+            }
         );
         println!("  published: {} telemetry blocks ({} ticks), {} reference blocks, {} status/state messages",
             published.telemetry_blocks, published.telemetry_ticks, published.reference_blocks,
@@ -286,7 +296,7 @@ fn run() -> Result<bool> {
         );
         println!(
             "  {:<34} {:>14} {:>16}",
-            "telemetry blocks",
+            "telemetry messages",
             field(tm, "samples").unwrap_or(0.0),
             ""
         );

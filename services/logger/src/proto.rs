@@ -1,0 +1,603 @@
+//! Protobuf messages of the contract's payloads, generated from their field tables.
+//!
+//! Foxglove, Lichtblick and the `mcap` Python package decode protobuf from the
+//! schema alone: the Schema record holds a `FileDescriptorSet`, so every field
+//! is plottable with no code of ours. The descriptor and the field order come
+//! from the same generated field table as the raw layout (`ctypes`), so the two
+//! cannot drift, and a reader turns a message back into the raw payload
+//! (`Layout::decode`), which is how `cellctl export`, `report` and `replay` read
+//! both kinds of recording.
+//!
+//! Mapping: each primitive field is one protobuf field, numbered in table order
+//! from 1 (fixed-size arrays are packed `repeated`); nested struct fields are
+//! flattened with `_` (`total.cycles` -> `total_cycles`); padding (`_pad...`) is
+//! left out. A block payload (a `count` field and `samples[i].*`) is either one
+//! message per sample (`Shape::PerSample`: telemetry, so each tick has its own
+//! `log_time`) or one message with the first `count` samples as a repeated
+//! nested message (`Shape::Block`: a reference block, the unit the controller
+//! takes). The encoding itself is prost's.
+
+use crate::ctypes::{self, CtypesSchema, FieldDesc, Value};
+use anyhow::{anyhow, bail, ensure, Result};
+use prost::encoding::{self, DecodeContext, WireType};
+use prost::Message as _;
+use prost_types::field_descriptor_proto::{Label, Type};
+use prost_types::{DescriptorProto, FieldDescriptorProto, FileDescriptorProto, FileDescriptorSet};
+
+/// Message encoding (and schema encoding) of a protobuf channel.
+pub const ENCODING: &str = "protobuf";
+/// Protobuf package of every message the cell writes.
+pub const PACKAGE: &str = "cell";
+/// Channel metadata key that tells a reader how the channel's messages map to
+/// the raw payload (`Shape::key`); absent on raw channels.
+pub const SHAPE_KEY: &str = "cell_shape";
+
+/// How a payload's messages are cut.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Shape {
+    /// One message per payload.
+    Whole,
+    /// A block payload as one message with its samples nested.
+    Block,
+    /// A block payload as one message per sample it holds.
+    PerSample,
+}
+
+impl Shape {
+    pub fn key(self) -> &'static str {
+        match self {
+            Shape::Whole => "whole",
+            Shape::Block => "block",
+            Shape::PerSample => "per-sample",
+        }
+    }
+
+    pub fn from_key(key: &str) -> Option<Shape> {
+        [Shape::Whole, Shape::Block, Shape::PerSample]
+            .into_iter()
+            .find(|s| s.key() == key)
+    }
+}
+
+/// One primitive field and its protobuf number.
+#[derive(Debug, Clone)]
+struct Slot {
+    tag: u32,
+    field: FieldDesc,
+}
+
+/// The samples of a block payload: where they start, their stride, their fields
+/// (offsets relative to a sample's start) and the `count` field.
+#[derive(Debug, Clone)]
+struct Samples {
+    base: usize,
+    stride: usize,
+    max: usize,
+    count: FieldDesc,
+    slots: Vec<Slot>,
+    type_name: String,
+}
+
+/// A payload's protobuf form: its descriptor and the field mapping both ways.
+#[derive(Debug, Clone)]
+pub struct Layout {
+    pub shape: Shape,
+    /// Full message name, `cell.TelemetrySample`.
+    pub message_name: String,
+    /// `FileDescriptorSet` bytes for the Schema record.
+    pub descriptor: Vec<u8>,
+    raw: CtypesSchema,
+    /// Top-level fields (all of them for `Whole`; the block's own for `Block`).
+    slots: Vec<Slot>,
+    samples: Option<Samples>,
+    /// The number of the nested samples field (`Block`).
+    samples_tag: u32,
+}
+
+/// `samples[12].x_m` -> (12, "x_m").
+fn sample_field(name: &str) -> Option<(usize, &str)> {
+    let rest = name.strip_prefix("samples[")?;
+    let (i, field) = rest.split_once("].")?;
+    Some((i.parse().ok()?, field))
+}
+
+/// A protobuf field name for a flattened field name.
+fn proto_name(name: &str) -> String {
+    name.replace(['.', '['], "_").replace(']', "")
+}
+
+fn proto_type(ty: &str) -> Result<Type> {
+    Ok(match ty {
+        "f64" => Type::Double,
+        "f32" => Type::Float,
+        "u64" => Type::Uint64,
+        "i64" => Type::Int64,
+        "u32" | "u16" | "u8" => Type::Uint32,
+        "i32" | "i16" | "i8" => Type::Int32,
+        "bool" => Type::Bool,
+        _ => bail!("no protobuf type for field type {ty}"),
+    })
+}
+
+/// The short name of a type: `cell::TelemetryBlock` -> `TelemetryBlock`.
+fn short(type_name: &str) -> &str {
+    type_name.rsplit("::").next().unwrap_or(type_name)
+}
+
+fn descriptor_fields(slots: &[Slot]) -> Result<Vec<FieldDescriptorProto>> {
+    slots
+        .iter()
+        .map(|s| {
+            Ok(FieldDescriptorProto {
+                name: Some(proto_name(&s.field.name)),
+                number: Some(s.tag as i32),
+                label: Some(if s.field.count > 1 {
+                    Label::Repeated
+                } else {
+                    Label::Optional
+                } as i32),
+                r#type: Some(proto_type(&s.field.ty)? as i32),
+                ..Default::default()
+            })
+        })
+        .collect()
+}
+
+fn numbered(fields: impl Iterator<Item = FieldDesc>) -> Vec<Slot> {
+    fields
+        .filter(|f| !f.name.starts_with('_'))
+        .enumerate()
+        .map(|(i, field)| Slot {
+            tag: i as u32 + 1,
+            field,
+        })
+        .collect()
+}
+
+impl Layout {
+    /// The protobuf form of a payload described by `raw`. `Block` and
+    /// `PerSample` need a block payload.
+    pub fn new(raw: &CtypesSchema, shape: Shape) -> Result<Layout> {
+        let top = raw
+            .fields
+            .iter()
+            .filter(|f| sample_field(&f.name).is_none())
+            .cloned();
+        let samples = Self::samples(raw)?;
+        if shape != Shape::Whole && samples.is_none() {
+            bail!("{} is not a block payload", raw.type_name);
+        }
+        let name = short(&raw.type_name).to_string();
+        let (slots, samples, samples_tag) = match shape {
+            Shape::Whole => (numbered(raw.fields.iter().cloned()), None, 0),
+            Shape::Block => {
+                let slots = numbered(top);
+                let tag = slots.len() as u32 + 1;
+                (slots, samples, tag)
+            }
+            Shape::PerSample => (Vec::new(), samples, 0),
+        };
+        let mut file = FileDescriptorProto {
+            name: Some(format!("{PACKAGE}/{name}.proto")),
+            package: Some(PACKAGE.into()),
+            syntax: Some("proto3".into()),
+            ..Default::default()
+        };
+        let message_name = match (shape, &samples) {
+            (Shape::PerSample, Some(s)) => {
+                file.message_type.push(DescriptorProto {
+                    name: Some(s.type_name.clone()),
+                    field: descriptor_fields(&s.slots)?,
+                    ..Default::default()
+                });
+                s.type_name.clone()
+            }
+            (Shape::Block, Some(s)) => {
+                let mut fields = descriptor_fields(&slots)?;
+                fields.push(FieldDescriptorProto {
+                    name: Some("samples".into()),
+                    number: Some(samples_tag as i32),
+                    label: Some(Label::Repeated as i32),
+                    r#type: Some(Type::Message as i32),
+                    type_name: Some(format!(".{PACKAGE}.{name}.{}", s.type_name)),
+                    ..Default::default()
+                });
+                file.message_type.push(DescriptorProto {
+                    name: Some(name.clone()),
+                    field: fields,
+                    nested_type: vec![DescriptorProto {
+                        name: Some(s.type_name.clone()),
+                        field: descriptor_fields(&s.slots)?,
+                        ..Default::default()
+                    }],
+                    ..Default::default()
+                });
+                name
+            }
+            _ => {
+                file.message_type.push(DescriptorProto {
+                    name: Some(name.clone()),
+                    field: descriptor_fields(&slots)?,
+                    ..Default::default()
+                });
+                name
+            }
+        };
+        let descriptor = FileDescriptorSet { file: vec![file] }.encode_to_vec();
+        Ok(Layout {
+            shape,
+            message_name: format!("{PACKAGE}.{message_name}"),
+            descriptor,
+            raw: raw.clone(),
+            slots,
+            samples,
+            samples_tag,
+        })
+    }
+
+    /// The samples of a block payload, `None` for any other.
+    fn samples(raw: &CtypesSchema) -> Result<Option<Samples>> {
+        let Some(count) = raw.field("count").cloned() else {
+            return Ok(None);
+        };
+        let first: Vec<&FieldDesc> = raw
+            .fields
+            .iter()
+            .filter(|f| sample_field(&f.name).is_some_and(|(i, _)| i == 0))
+            .collect();
+        let Some(base) = first.iter().map(|f| f.offset).min() else {
+            return Ok(None);
+        };
+        let max = raw
+            .fields
+            .iter()
+            .filter_map(|f| sample_field(&f.name).map(|(i, _)| i + 1))
+            .max()
+            .unwrap_or(0);
+        let stride = if max > 1 {
+            let second = raw
+                .fields
+                .iter()
+                .filter(|f| sample_field(&f.name).is_some_and(|(i, _)| i == 1))
+                .map(|f| f.offset)
+                .min()
+                .ok_or_else(|| anyhow!("{}: samples[1] has no fields", raw.type_name))?;
+            second - base
+        } else {
+            raw.size - base
+        };
+        let fields = first.into_iter().map(|f| FieldDesc {
+            name: sample_field(&f.name).expect("filtered").1.to_string(),
+            offset: f.offset - base,
+            ..f.clone()
+        });
+        // TelemetryBlock -> TelemetrySample, ReferenceBlock -> ReferenceSample.
+        let stem = short(&raw.type_name);
+        let type_name = format!("{}Sample", stem.strip_suffix("Block").unwrap_or(stem));
+        Ok(Some(Samples {
+            base,
+            stride,
+            max,
+            count,
+            slots: numbered(fields),
+            type_name,
+        }))
+    }
+
+    /// The samples a block holds (`count`, at most the block's room).
+    pub fn count(&self, data: &[u8]) -> usize {
+        self.samples.as_ref().map_or(1, |s| {
+            ctypes::read(data, &s.count, 0).map_or(0, |v| (v.as_u64() as usize).min(s.max))
+        })
+    }
+
+    /// Field `name` of sample `k` of a block payload, as an integer.
+    pub fn sample_u64(&self, data: &[u8], k: usize, name: &str) -> Option<u64> {
+        let s = self.samples.as_ref()?;
+        let f = &s.slots.iter().find(|x| x.field.name == name)?.field;
+        let at = s.base + k * s.stride;
+        ctypes::read(data.get(at..at + s.stride)?, f, 0).map(Value::as_u64)
+    }
+
+    /// Appends the message of `data` (the raw payload; for `PerSample` the
+    /// block and the sample's index in it) to `out`.
+    pub fn encode(&self, data: &[u8], sample: usize, out: &mut Vec<u8>) -> Result<()> {
+        ensure!(
+            data.len() == self.raw.size,
+            "a {} payload has {} bytes, not {}",
+            self.raw.type_name,
+            data.len(),
+            self.raw.size
+        );
+        match (self.shape, &self.samples) {
+            (Shape::PerSample, Some(s)) => {
+                let at = s.base + sample * s.stride;
+                encode_slots(&s.slots, &data[at..at + s.stride], out);
+            }
+            (Shape::Block, Some(s)) => {
+                encode_slots(&self.slots, data, out);
+                let mut nested = Vec::with_capacity(s.stride);
+                for i in 0..self.count(data) {
+                    nested.clear();
+                    let at = s.base + i * s.stride;
+                    encode_slots(&s.slots, &data[at..at + s.stride], &mut nested);
+                    encoding::bytes::encode(self.samples_tag, &nested, out);
+                }
+            }
+            _ => encode_slots(&self.slots, data, out),
+        }
+        Ok(())
+    }
+
+    /// The raw payload of a message: a block of one sample for `PerSample`
+    /// (its `tick` and `time_ns` those of the sample, as the cell's blocks
+    /// carry their first sample's).
+    pub fn decode(&self, mut msg: &[u8]) -> Result<Vec<u8>> {
+        let mut raw = vec![0u8; self.raw.size];
+        match (self.shape, &self.samples) {
+            (Shape::PerSample, Some(s)) => {
+                decode_slots(&s.slots, &mut msg, &mut raw[s.base..s.base + s.stride])?;
+                write(&mut raw, &s.count, 0, Value::U(1));
+                for name in ["tick", "time_ns"] {
+                    if let (Some(top), Some(inner)) = (
+                        self.raw.field(name),
+                        s.slots.iter().find(|x| x.field.name == name),
+                    ) {
+                        let v = ctypes::read(&raw[s.base..], &inner.field, 0)
+                            .ok_or_else(|| anyhow!("sample field {name} out of range"))?;
+                        write(&mut raw, top, 0, v);
+                    }
+                }
+            }
+            (Shape::Block, Some(s)) => {
+                let mut n = 0;
+                while !msg.is_empty() {
+                    let (tag, wire) = encoding::decode_key(&mut msg)?;
+                    if tag == self.samples_tag {
+                        ensure!(n < s.max, "more than {} samples in a block", s.max);
+                        let len = encoding::decode_varint(&mut msg)? as usize;
+                        ensure!(len <= msg.len(), "a sample runs past the message");
+                        let (mut inner, rest) = msg.split_at(len);
+                        let at = s.base + n * s.stride;
+                        decode_slots(&s.slots, &mut inner, &mut raw[at..at + s.stride])?;
+                        msg = rest;
+                        n += 1;
+                    } else {
+                        decode_one(&self.slots, tag, wire, &mut msg, &mut raw)?;
+                    }
+                }
+            }
+            _ => decode_slots(&self.slots, &mut msg, &mut raw)?,
+        }
+        Ok(raw)
+    }
+}
+
+/// Encodes every slot of `data` (fields always written, zeros too, so a reader
+/// sees each field in every message).
+fn encode_slots(slots: &[Slot], data: &[u8], out: &mut Vec<u8>) {
+    for s in slots {
+        let f = &s.field;
+        let vals = (0..f.count).map(|i| ctypes::read(data, f, i).unwrap_or(Value::U(0)));
+        if f.count > 1 {
+            // Packed: key, length, then the values back to back.
+            let mut body = Vec::with_capacity(f.count * 8);
+            for v in vals {
+                put(&f.ty, v, &mut body);
+            }
+            encoding::encode_key(s.tag, WireType::LengthDelimited, out);
+            encoding::encode_varint(body.len() as u64, out);
+            out.extend_from_slice(&body);
+        } else {
+            encoding::encode_key(s.tag, wire_type(&f.ty), out);
+            for v in vals {
+                put(&f.ty, v, out);
+            }
+        }
+    }
+}
+
+fn wire_type(ty: &str) -> WireType {
+    match ty {
+        "f64" => WireType::SixtyFourBit,
+        "f32" => WireType::ThirtyTwoBit,
+        _ => WireType::Varint,
+    }
+}
+
+/// One value without its key, as prost writes it.
+fn put(ty: &str, v: Value, out: &mut Vec<u8>) {
+    match (ty, v) {
+        ("f64", Value::F(x)) => out.extend_from_slice(&x.to_le_bytes()),
+        ("f32", Value::F(x)) => out.extend_from_slice(&(x as f32).to_le_bytes()),
+        // int32 and int64 are sign-extended varints; unsigned ones as they are.
+        (_, Value::I(x)) => encoding::encode_varint(x as u64, out),
+        (_, v) => encoding::encode_varint(v.as_u64(), out),
+    }
+}
+
+fn decode_slots(slots: &[Slot], msg: &mut &[u8], raw: &mut [u8]) -> Result<()> {
+    while !msg.is_empty() {
+        let (tag, wire) = encoding::decode_key(msg)?;
+        decode_one(slots, tag, wire, msg, raw)?;
+    }
+    Ok(())
+}
+
+/// Reads the field `tag` into `raw`; an unknown field is skipped.
+fn decode_one(
+    slots: &[Slot],
+    tag: u32,
+    wire: WireType,
+    msg: &mut &[u8],
+    raw: &mut [u8],
+) -> Result<()> {
+    let Some(s) = slots.iter().find(|s| s.tag == tag) else {
+        encoding::skip_field(wire, tag, msg, DecodeContext::default())?;
+        return Ok(());
+    };
+    let f = &s.field;
+    let mut values = Vec::with_capacity(f.count);
+    if wire == WireType::LengthDelimited {
+        let len = encoding::decode_varint(msg)? as usize;
+        ensure!(len <= msg.len(), "field {} runs past the message", f.name);
+        let (mut body, rest) = msg.split_at(len);
+        while !body.is_empty() {
+            values.push(take(&f.ty, &mut body)?);
+        }
+        *msg = rest;
+    } else {
+        ensure!(
+            wire == wire_type(&f.ty),
+            "field {} has wire type {wire:?}",
+            f.name
+        );
+        values.push(take(&f.ty, msg)?);
+    }
+    ensure!(
+        values.len() <= f.count,
+        "field {} has {} values, room for {}",
+        f.name,
+        values.len(),
+        f.count
+    );
+    for (i, v) in values.into_iter().enumerate() {
+        write(raw, f, i, v);
+    }
+    Ok(())
+}
+
+fn take(ty: &str, buf: &mut &[u8]) -> Result<Value> {
+    let fixed = |buf: &mut &[u8], n: usize| -> Result<u64> {
+        ensure!(buf.len() >= n, "a value runs past the message");
+        let mut b = [0u8; 8];
+        b[..n].copy_from_slice(&buf[..n]);
+        *buf = &buf[n..];
+        Ok(u64::from_le_bytes(b))
+    };
+    Ok(match ty {
+        "f64" => Value::F(f64::from_bits(fixed(buf, 8)?)),
+        "f32" => Value::F(f32::from_bits(fixed(buf, 4)? as u32) as f64),
+        "i64" | "i32" | "i16" | "i8" => Value::I(encoding::decode_varint(buf)? as i64),
+        _ => Value::U(encoding::decode_varint(buf)?),
+    })
+}
+
+/// Writes element `i` of `f` into `raw` (little endian, truncated to width).
+fn write(raw: &mut [u8], f: &FieldDesc, i: usize, v: Value) {
+    let Some(w) = ctypes::width(&f.ty) else {
+        return;
+    };
+    let at = f.offset + i * w;
+    let Some(dst) = raw.get_mut(at..at + w) else {
+        return;
+    };
+    let bits = match (f.ty.as_str(), v) {
+        ("f64", v) => v.as_f64().to_bits(),
+        ("f32", v) => (v.as_f64() as f32).to_bits() as u64,
+        (_, Value::I(x)) => x as u64,
+        (_, v) => v.as_u64(),
+    };
+    dst.copy_from_slice(&bits.to_le_bytes()[..w]);
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use cell_shared::channels::{self, ReferenceBlock, TelemetryBlock};
+
+    fn bytes<T>(v: &T) -> &[u8] {
+        // SAFETY: test payloads are plain #[repr(C)] data, fully initialised.
+        unsafe { std::slice::from_raw_parts(v as *const T as *const u8, std::mem::size_of::<T>()) }
+    }
+
+    #[test]
+    fn a_telemetry_sample_goes_there_and_back_bit_for_bit() {
+        let raw = CtypesSchema::of(&channels::TELEMETRY.info());
+        let layout = Layout::new(&raw, Shape::PerSample).unwrap();
+        assert_eq!(layout.message_name, "cell.TelemetrySample");
+        let mut b = TelemetryBlock {
+            count: 2,
+            ..Default::default()
+        };
+        b.samples[1].tick = 1234;
+        b.samples[1].time_ns = 61_700_000;
+        b.samples[1].q_rad = [0.1, -0.2, f64::MIN_POSITIVE];
+        b.samples[1].iq_a = [-1.5, 2.0, -0.0];
+        b.samples[1].flags = 7;
+        let mut msg = Vec::new();
+        layout.encode(bytes(&b), 1, &mut msg).unwrap();
+        let back = layout.decode(&msg).unwrap();
+        // SAFETY: `decode` returns exactly size_of::<TelemetryBlock>() bytes.
+        let d: TelemetryBlock = unsafe { std::ptr::read_unaligned(back.as_ptr() as *const _) };
+        assert_eq!(d.count, 1);
+        assert_eq!((d.tick, d.time_ns), (1234, 61_700_000));
+        assert_eq!(bytes(&d.samples[0]), bytes(&b.samples[1]));
+    }
+
+    #[test]
+    fn a_reference_block_keeps_its_samples_and_only_those_counted() {
+        let raw = CtypesSchema::of(&channels::REFERENCE.info());
+        let layout = Layout::new(&raw, Shape::Block).unwrap();
+        let mut b = ReferenceBlock {
+            job_id: 9,
+            count: 3,
+            tick: 64,
+            ..Default::default()
+        };
+        for i in 0..5 {
+            b.samples[i].index = 64 + i as u64;
+            b.samples[i].x_m = [i as f64, -1.0, 0.25];
+        }
+        let mut msg = Vec::new();
+        layout.encode(bytes(&b), 0, &mut msg).unwrap();
+        let back = layout.decode(&msg).unwrap();
+        // SAFETY: as above.
+        let d: ReferenceBlock = unsafe { std::ptr::read_unaligned(back.as_ptr() as *const _) };
+        assert_eq!((d.job_id, d.count, d.tick), (9, 3, 64));
+        for i in 0..3 {
+            assert_eq!(bytes(&d.samples[i]), bytes(&b.samples[i]));
+        }
+        assert_eq!(d.samples[3].index, 0, "samples beyond count are not sent");
+    }
+
+    #[test]
+    fn every_channel_has_a_descriptor_prost_reads_back() {
+        for info in channels::all() {
+            let raw = CtypesSchema::of(&info);
+            let layout = Layout::new(&raw, Shape::Whole).unwrap();
+            let set = FileDescriptorSet::decode(layout.descriptor.as_slice()).unwrap();
+            let m = &set.file[0].message_type[0];
+            let names: Vec<_> = m.field.iter().map(|f| f.name().to_string()).collect();
+            assert!(names.iter().all(|n| !n.contains('.')), "{names:?}");
+            let unique: std::collections::BTreeSet<_> = names.iter().collect();
+            assert_eq!(unique.len(), names.len(), "{} {names:?}", info.name);
+            let zero = vec![0u8; info.size];
+            let mut msg = Vec::new();
+            layout.encode(&zero, 0, &mut msg).unwrap();
+            assert_eq!(layout.decode(&msg).unwrap(), zero, "{}", info.name);
+        }
+    }
+
+    #[test]
+    fn a_signed_field_survives_the_varint() {
+        let raw = CtypesSchema::of(&channels::FEEDBACK.info());
+        let layout = Layout::new(&raw, Shape::Whole).unwrap();
+        let fb = channels::HalFeedback {
+            counts: [-5, i64::MIN, i64::MAX],
+            ..Default::default()
+        };
+        let mut msg = Vec::new();
+        layout.encode(bytes(&fb), 0, &mut msg).unwrap();
+        assert_eq!(layout.decode(&msg).unwrap(), bytes(&fb));
+    }
+
+    #[test]
+    fn a_broken_message_is_an_error_not_a_panic() {
+        let raw = CtypesSchema::of(&channels::TELEMETRY.info());
+        let layout = Layout::new(&raw, Shape::PerSample).unwrap();
+        for bad in [&[0xffu8][..], &[0x0a, 0x50, 1, 2], &[0x09, 1, 2, 3]] {
+            assert!(layout.decode(bad).is_err(), "{bad:?}");
+        }
+    }
+}

@@ -1,0 +1,387 @@
+//! The cell in 3-D as Foxglove's well-known `foxglove.SceneUpdate`.
+//!
+//! Built from the telemetry and reference samples a recorder or viewer sees
+//! anyway, at a viewer's rate (`PERIOD_NS` of cell time, not 20 kHz):
+//!
+//! * `robot`: the base triangle, the three upper arms, the forearm
+//!   parallelograms and the platform, from the measured arm angles and platform
+//!   position through the configured geometry;
+//! * `reference`: the current job's path as streamed so far (sent when a job
+//!   starts and once a second, so that a viewer that seeks or joins late has it);
+//! * `trail`: the measured platform path of the last `TRAIL_NS`.
+//!
+//! Everything is in the frame `base` (the base triangle's centre, z up), in
+//! metres.
+
+use cell_shared::channels::{ReferenceBlock, TelemetrySample};
+use cell_shared::config::Geometry;
+use cell_shared::kinematics::Delta;
+use foxglove::messages::{
+    line_primitive, Color, Duration as FoxDuration, LinePrimitive, Point3, Pose, Quaternion,
+    SceneEntity, SceneUpdate, SpherePrimitive, Timestamp, Vector3 as FoxVector3,
+};
+use nalgebra::Vector3;
+use std::collections::VecDeque;
+
+/// Topic of the scene in a recording and on a live view.
+pub const TOPIC: &str = "cell/view/scene";
+/// Frame of every entity.
+pub const FRAME: &str = "base";
+/// Cell time between two scene updates: 50 Hz.
+pub const PERIOD_NS: u64 = 20_000_000;
+/// Measured path kept in the trail.
+pub const TRAIL_NS: u64 = 1_000_000_000;
+/// Time between two trail points, and two reference path points (0.4 mm at
+/// the paper's 8 cm/s): a scene of a few kB, 50 times a second.
+const POINT_NS: u64 = 5_000_000;
+/// The reference path is sent again this often (and when a job starts).
+const PATH_EVERY_NS: u64 = 1_000_000_000;
+/// Half the width drawn for a forearm parallelogram [m] (a drawing choice:
+/// the geometry has no width).
+const HALF_WIDTH_M: f64 = 0.006;
+
+/// The geometry that draws the scene. A config named on the command line must
+/// load; without one, a missing default file only leaves the scene out.
+pub fn geometry(config: Option<&std::path::Path>, who: &str) -> anyhow::Result<Option<Geometry>> {
+    let path = config.map_or_else(cell_shared::config::CellConfig::default_path, |p| {
+        p.to_path_buf()
+    });
+    match cell_shared::config::CellConfig::load(&path) {
+        Ok(c) => Ok(Some(c.geometry)),
+        Err(e) if config.is_none() && !path.exists() => {
+            eprintln!("{who}: warning: no scene: {e} (--config FILE gives the cell's geometry)");
+            Ok(None)
+        }
+        Err(e) => Err(e.into()),
+    }
+}
+
+pub struct Scene {
+    delta: Delta,
+    path_job: u64,
+    path: Vec<Point3>,
+    path_changed: bool,
+    last_path_ns: Option<u64>,
+    last_point_ref_ns: Option<u64>,
+    trail: VecDeque<(u64, Point3)>,
+    last_update_ns: Option<u64>,
+}
+
+fn point(v: &Vector3<f64>) -> Point3 {
+    Point3 {
+        x: v.x,
+        y: v.y,
+        z: v.z,
+    }
+}
+
+fn color(r: f64, g: f64, b: f64) -> Option<Color> {
+    Some(Color { r, g, b, a: 1.0 })
+}
+
+fn line(
+    kind: line_primitive::Type,
+    points: Vec<Point3>,
+    c: Option<Color>,
+    px: f64,
+) -> LinePrimitive {
+    LinePrimitive {
+        r#type: kind as i32,
+        pose: Some(identity()),
+        thickness: px,
+        scale_invariant: true,
+        points,
+        color: c,
+        ..Default::default()
+    }
+}
+
+fn identity() -> Pose {
+    Pose {
+        position: Some(FoxVector3::default()),
+        orientation: Some(Quaternion {
+            x: 0.0,
+            y: 0.0,
+            z: 0.0,
+            w: 1.0,
+        }),
+    }
+}
+
+fn timestamp(ns: u64) -> Option<Timestamp> {
+    Some(Timestamp::new(
+        (ns / 1_000_000_000) as u32,
+        (ns % 1_000_000_000) as u32,
+    ))
+}
+
+impl Scene {
+    pub fn new(geometry: &Geometry) -> Scene {
+        Scene {
+            delta: Delta::new(geometry),
+            path_job: 0,
+            path: Vec::new(),
+            path_changed: false,
+            last_path_ns: None,
+            last_point_ref_ns: None,
+            trail: VecDeque::new(),
+            last_update_ns: None,
+        }
+    }
+
+    /// Takes a job's reference block: a new job starts a new path.
+    pub fn on_reference(&mut self, b: &ReferenceBlock) {
+        if b.job_id != self.path_job {
+            self.path_job = b.job_id;
+            self.path.clear();
+            self.last_point_ref_ns = None;
+            self.path_changed = true;
+        }
+        for s in &b.samples[..(b.count as usize).min(b.samples.len())] {
+            if self
+                .last_point_ref_ns
+                .is_some_and(|t| s.time_ns < t + POINT_NS && s.time_ns >= t)
+            {
+                continue;
+            }
+            self.last_point_ref_ns = Some(s.time_ns);
+            self.path.push(point(&Vector3::from(s.x_m)));
+        }
+    }
+
+    /// Takes a telemetry sample; returns the scene when one is due.
+    pub fn on_sample(&mut self, s: &TelemetrySample) -> Option<SceneUpdate> {
+        let t = s.time_ns;
+        // A new epoch (reset) or a clock that went back starts afresh.
+        if self.last_update_ns.is_some_and(|last| t < last) {
+            self.trail.clear();
+            self.last_update_ns = None;
+        }
+        let x = Vector3::from(s.x_m);
+        if self
+            .trail
+            .back()
+            .is_none_or(|(last, _)| t >= last + POINT_NS)
+        {
+            self.trail.push_back((t, point(&x)));
+        }
+        while self
+            .trail
+            .front()
+            .is_some_and(|(first, _)| first + TRAIL_NS < t)
+        {
+            self.trail.pop_front();
+        }
+        if self.last_update_ns.is_some_and(|last| t < last + PERIOD_NS) {
+            return None;
+        }
+        self.last_update_ns = Some(t);
+        let mut entities = vec![self.robot(s), self.trail_entity(t)];
+        let path_due = self
+            .last_path_ns
+            .is_none_or(|last| t < last || t >= last + PATH_EVERY_NS);
+        if self.path_changed || path_due {
+            self.path_changed = false;
+            self.last_path_ns = Some(t);
+            entities.push(self.path_entity(t));
+        }
+        Some(SceneUpdate {
+            deletions: Vec::new(),
+            entities,
+        })
+    }
+
+    fn entity(id: &str, t: u64, lines: Vec<LinePrimitive>) -> SceneEntity {
+        SceneEntity {
+            timestamp: timestamp(t),
+            frame_id: FRAME.into(),
+            id: id.into(),
+            lifetime: Some(FoxDuration::new(0, 0)),
+            frame_locked: true,
+            lines,
+            ..Default::default()
+        }
+    }
+
+    fn robot(&self, s: &TelemetrySample) -> SceneEntity {
+        use line_primitive::Type::{LineList, LineLoop};
+        let p = Vector3::from(s.x_m);
+        let sk = self.delta.skeleton(&Vector3::from(s.q_rad), &p);
+        let base = sk.shoulders.iter().map(point).collect();
+        let platform = sk.wrists.iter().map(point).collect();
+        let mut arms = Vec::new();
+        let mut forearms = Vec::new();
+        for i in 0..3 {
+            arms.push(point(&sk.shoulders[i]));
+            arms.push(point(&sk.elbows[i]));
+            // The parallelogram's two rods, apart along the elbow's axis.
+            let axis =
+                Vector3::new(-sk.shoulders[i].y, sk.shoulders[i].x, 0.0).normalize() * HALF_WIDTH_M;
+            for side in [-1.0, 1.0] {
+                forearms.push(point(&(sk.elbows[i] + axis * side)));
+                forearms.push(point(&(sk.wrists[i] + axis * side)));
+            }
+        }
+        let mut e = Self::entity(
+            "robot",
+            s.time_ns,
+            vec![
+                line(LineLoop, base, color(0.55, 0.55, 0.6), 4.0),
+                line(LineList, arms, color(0.95, 0.55, 0.1), 6.0),
+                line(LineList, forearms, color(0.3, 0.6, 0.95), 3.0),
+                line(LineLoop, platform, color(0.2, 0.8, 0.4), 4.0),
+            ],
+        );
+        e.spheres.push(SpherePrimitive {
+            pose: Some(Pose {
+                position: Some(FoxVector3 {
+                    x: p.x,
+                    y: p.y,
+                    z: p.z,
+                }),
+                ..identity()
+            }),
+            size: Some(FoxVector3 {
+                x: 0.003,
+                y: 0.003,
+                z: 0.003,
+            }),
+            color: color(0.9, 0.1, 0.1),
+        });
+        e
+    }
+
+    fn trail_entity(&self, t: u64) -> SceneEntity {
+        let points = self.trail.iter().map(|(_, p)| *p).collect();
+        Self::entity(
+            "trail",
+            t,
+            vec![line(
+                line_primitive::Type::LineStrip,
+                points,
+                color(0.9, 0.1, 0.1),
+                2.0,
+            )],
+        )
+    }
+
+    fn path_entity(&self, t: u64) -> SceneEntity {
+        Self::entity(
+            "reference",
+            t,
+            vec![line(
+                line_primitive::Type::LineStrip,
+                self.path.clone(),
+                color(0.85, 0.85, 0.85),
+                1.5,
+            )],
+        )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use cell_shared::config::CellConfig;
+
+    fn config() -> CellConfig {
+        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/cell.toml");
+        CellConfig::load(&root).unwrap()
+    }
+
+    fn sample(cfg: &CellConfig, t_ns: u64, x: [f64; 3]) -> TelemetrySample {
+        let d = Delta::new(&cfg.geometry);
+        let q = d.inverse(&Vector3::from(x)).unwrap();
+        TelemetrySample {
+            time_ns: t_ns,
+            x_m: x,
+            q_rad: [q.x, q.y, q.z],
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn updates_come_at_fifty_hertz_of_cell_time_with_the_robot_in_them() {
+        let cfg = config();
+        let mut scene = Scene::new(&cfg.geometry);
+        let mut updates = Vec::new();
+        for k in 0..20_000u64 {
+            let x = [0.005 * (k as f64 * 1e-4).sin(), 0.0, -0.055];
+            if let Some(u) = scene.on_sample(&sample(&cfg, k * 50_000, x)) {
+                updates.push(u);
+            }
+        }
+        assert_eq!(updates.len(), 50, "one second of 20 kHz at 50 Hz");
+        let paths = updates.iter().filter(|u| u.entities.len() == 3).count();
+        assert_eq!(paths, 1, "the path once a second");
+        let robot = &updates[10].entities[0];
+        assert_eq!(robot.id, "robot");
+        // Base loop, arms, forearm rods, platform loop.
+        let n: Vec<usize> = robot.lines.iter().map(|l| l.points.len()).collect();
+        assert_eq!(n, vec![3, 6, 12, 3]);
+        let trail = &updates[49].entities[1];
+        assert_eq!(trail.id, "trail");
+        let n = trail.lines[0].points.len();
+        assert!((190..=201).contains(&n), "a second at 5 ms: {n}");
+    }
+
+    #[test]
+    fn a_new_job_replaces_the_reference_path() {
+        let cfg = config();
+        let mut scene = Scene::new(&cfg.geometry);
+        let mut b = ReferenceBlock {
+            job_id: 1,
+            count: 64,
+            ..Default::default()
+        };
+        for (i, s) in b.samples.iter_mut().enumerate() {
+            s.time_ns = i as u64 * 50_000;
+            s.x_m = [0.0, 0.0, -0.05];
+        }
+        scene.on_reference(&b);
+        assert_eq!(scene.path.len(), 1, "one point per 5 ms of 3.2 ms");
+        b.job_id = 2;
+        b.count = 1;
+        scene.on_reference(&b);
+        assert_eq!(scene.path.len(), 1);
+        let u = scene
+            .on_sample(&sample(&cfg, 0, [0.0, 0.0, -0.05]))
+            .unwrap();
+        assert!(u.entities.iter().any(|e| e.id == "reference"));
+    }
+
+    #[test]
+    fn the_shipped_layout_plots_fields_the_recording_has() {
+        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+        let text = std::fs::read_to_string(root.join("config/foxglove-layout.json")).unwrap();
+        let layout: serde_json::Value = serde_json::from_str(&text).unwrap();
+        let raw = crate::ctypes::CtypesSchema::of(&cell_shared::channels::TELEMETRY.info());
+        let sample = crate::proto::Layout::new(&raw, crate::proto::Shape::PerSample).unwrap();
+        let set = <prost_types::FileDescriptorSet as prost::Message>::decode(
+            sample.descriptor.as_slice(),
+        )
+        .unwrap();
+        let fields: Vec<&str> = set.file[0].message_type[0]
+            .field
+            .iter()
+            .map(|f| f.name())
+            .collect();
+        let mut checked = 0;
+        for panel in layout["configById"].as_object().unwrap().values() {
+            for p in panel["paths"].as_array().into_iter().flatten() {
+                let path = p["value"].as_str().unwrap();
+                if let Some(rest) = path.strip_prefix("\"cell/controller/telemetry\".") {
+                    let field = rest.split('[').next().unwrap();
+                    assert!(
+                        fields.contains(&field),
+                        "{path}: no field {field} in {fields:?}"
+                    );
+                    checked += 1;
+                }
+            }
+        }
+        assert!(checked >= 5, "{checked} telemetry paths");
+        let topics = &layout["configById"]["3D!cell"]["topics"];
+        assert!(topics.get(TOPIC).is_some(), "the 3-D panel shows {TOPIC}");
+    }
+}

@@ -1,0 +1,237 @@
+//! Reading the cell and handing it to the WebSocket server.
+//!
+//! One thread does both: every `POLL` it drains its subscribers (the logger's
+//! taps, so nothing here can block a publisher of the cell) and logs what a
+//! viewer needs to the SDK's channels. Logging never blocks either: the SDK
+//! queues each client's messages (`BACKLOG`) and drops the oldest when a client
+//! falls behind, so a slow or vanished client costs the reading nothing. What
+//! the view itself missed of the cell is counted from the ticks, as the
+//! logger does.
+
+use anyhow::{anyhow, Result};
+use cell_logger::ctypes::{self, CtypesSchema};
+use cell_logger::gaps::GapCounter;
+use cell_logger::proto::{self, Layout, Shape};
+use cell_logger::scene::{self, Scene};
+use cell_logger::taps::{self, Tap};
+use cell_shared::channels::{self, ChannelInfo, ReferenceBlock, TelemetryBlock};
+use cell_shared::config::Geometry;
+use foxglove::messages::SceneUpdate;
+use foxglove::{ChannelBuilder, Context, PartialMetadata, RawChannel, Schema};
+use std::net::SocketAddr;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+/// How often the subscribers are drained (as the logger's).
+const POLL: Duration = Duration::from_millis(5);
+/// How often channels that are not open yet are looked for.
+const RESCAN: Duration = Duration::from_millis(500);
+/// Messages queued per client before the oldest are dropped: 2 s of
+/// telemetry at the default rate.
+const BACKLOG: usize = 4096;
+/// The loop's tick rate.
+const TICK_HZ: f64 = 20_000.0;
+
+/// What a viewer sees of one cell channel.
+struct Served {
+    info: ChannelInfo,
+    tap: Option<Box<dyn Tap>>,
+    layout: Layout,
+    channel: Arc<RawChannel>,
+    gaps: GapCounter,
+    messages: u64,
+}
+
+pub struct Server {
+    handle: foxglove::WebSocketServerHandle,
+    address: SocketAddr,
+    context: Arc<Context>,
+    served: Vec<Served>,
+    scene: Option<(Scene, foxglove::Channel<SceneUpdate>)>,
+    /// Serve one telemetry tick in this many.
+    every: u64,
+}
+
+/// The channels a viewer gets: telemetry, status, state, and the reference
+/// (for the scene's path; cheap: bursts at job start).
+fn wanted() -> [ChannelInfo; 5] {
+    [
+        channels::TELEMETRY.info(),
+        channels::CONTROLLER_STATUS.info(),
+        channels::HAL_STATUS.info(),
+        channels::SUPERVISOR_STATE.info(),
+        channels::REFERENCE.info(),
+    ]
+}
+
+impl Server {
+    pub fn start(
+        listen: SocketAddr,
+        domain: &str,
+        rate_hz: f64,
+        geometry: Option<&Geometry>,
+    ) -> Result<Server> {
+        let context = Context::new();
+        let handle = foxglove::WebSocketServer::new()
+            .name(format!("cell-view {domain}"))
+            .bind(listen.ip().to_string(), listen.port())
+            .message_backlog_size(BACKLOG)
+            .context(&context)
+            .start_blocking()
+            .map_err(|e| anyhow!("{e}"))?;
+        let address = SocketAddr::new(listen.ip(), handle.port());
+        let mut served = Vec::new();
+        for info in wanted() {
+            let shape = match info.name {
+                n if n == channels::TELEMETRY.name => Shape::PerSample,
+                n if n == channels::REFERENCE.name => Shape::Block,
+                _ => Shape::Whole,
+            };
+            let raw = CtypesSchema::of(&info);
+            let layout = Layout::new(&raw, shape)?;
+            let channel = ChannelBuilder::new(info.name)
+                .message_encoding(proto::ENCODING)
+                .schema(Schema::new(
+                    layout.message_name.clone(),
+                    proto::ENCODING,
+                    layout.descriptor.clone(),
+                ))
+                .add_metadata(proto::SHAPE_KEY, shape.key())
+                .add_metadata("schema", &raw.to_json())
+                .context(&context)
+                .build_raw()
+                .map_err(|e| anyhow!("channel {}: {e}", info.name))?;
+            served.push(Served {
+                gaps: GapCounter::for_channel(&info),
+                info,
+                tap: None,
+                layout,
+                channel,
+                messages: 0,
+            });
+        }
+        let scene = geometry.map(|g| {
+            (
+                Scene::new(g),
+                ChannelBuilder::new(scene::TOPIC)
+                    .context(&context)
+                    .build::<SceneUpdate>(),
+            )
+        });
+        Ok(Server {
+            handle,
+            address,
+            context,
+            served,
+            scene,
+            every: (TICK_HZ / rate_hz).round().max(1.0) as u64,
+        })
+    }
+
+    pub fn address(&self) -> SocketAddr {
+        self.address
+    }
+
+    /// Serves until `stop()`; returns what was served.
+    pub fn run(mut self, domain: &str, stop: &dyn Fn() -> bool) -> Result<String> {
+        let node = taps::logger_node(domain, "cell-view")?;
+        let mut last_scan: Option<Instant> = None;
+        let mut buf = Vec::new();
+        // Each drain's samples back to back, reused from drain to drain.
+        let mut arena: Vec<u8> = Vec::new();
+        let mut ranges: Vec<std::ops::Range<usize>> = Vec::new();
+        let mut clients_max = 0;
+        while !stop() {
+            if last_scan.is_none_or(|t| t.elapsed() >= RESCAN) {
+                last_scan = Some(Instant::now());
+                for s in self.served.iter_mut().filter(|s| s.tap.is_none()) {
+                    // Not there yet (None or an error): the cell may start later.
+                    if let Some(Ok(t)) = taps::open_tap(&node, s.info.name) {
+                        eprintln!("cell-view: serving {}", s.info.name);
+                        s.tap = Some(t);
+                    }
+                }
+            }
+            for s in &mut self.served {
+                let Some(tap) = s.tap.as_mut() else { continue };
+                arena.clear();
+                ranges.clear();
+                let n = tap.drain(&mut |b: &[u8]| {
+                    ranges.push(arena.len()..arena.len() + b.len());
+                    arena.extend_from_slice(b);
+                })?;
+                let full = n >= tap.buffer();
+                for (i, r) in ranges.iter().enumerate() {
+                    let data = &arena[r.clone()];
+                    // A full buffer may have dropped samples before the first.
+                    s.gaps.observe(data, i == 0 && full);
+                    publish(s, data, self.every, &mut buf, &mut self.scene)?;
+                }
+            }
+            clients_max = clients_max.max(self.handle.client_count());
+            std::thread::sleep(POLL);
+        }
+        let served = self
+            .served
+            .iter()
+            .map(|s| {
+                format!(
+                    "{:<36} messages={} lost={} ({})",
+                    s.info.name,
+                    s.messages,
+                    s.gaps.lost,
+                    s.gaps.unit()
+                )
+            })
+            .collect::<Vec<_>>()
+            .join("\n");
+        self.handle.stop().wait_blocking();
+        drop(self.context);
+        Ok(format!("{served}\nclients at most={clients_max}"))
+    }
+}
+
+/// Logs one raw payload of `s` (telemetry decimated to one tick in `every`).
+fn publish(
+    s: &mut Served,
+    data: &[u8],
+    every: u64,
+    buf: &mut Vec<u8>,
+    scene: &mut Option<(Scene, foxglove::Channel<SceneUpdate>)>,
+) -> Result<()> {
+    let l = &s.layout;
+    if s.info.name == channels::TELEMETRY.name {
+        let block: Option<TelemetryBlock> = ctypes::payload(data);
+        for k in 0..l.count(data) {
+            let tick = l.sample_u64(data, k, "tick").unwrap_or(0);
+            let time_ns = l.sample_u64(data, k, "time_ns").unwrap_or(0);
+            if let (Some((sc, ch)), Some(b)) = (scene.as_mut(), block.as_ref()) {
+                if let Some(update) = sc.on_sample(&b.samples[k]) {
+                    ch.log_with_meta(&update, PartialMetadata::with_log_time(time_ns));
+                }
+            }
+            if !tick.is_multiple_of(every) {
+                continue;
+            }
+            buf.clear();
+            l.encode(data, k, buf)?;
+            s.channel
+                .log_with_meta(buf, PartialMetadata::with_log_time(time_ns));
+            s.messages += 1;
+        }
+        return Ok(());
+    }
+    if s.info.name == channels::REFERENCE.name {
+        if let (Some((sc, _)), Some(b)) = (scene.as_mut(), ctypes::payload::<ReferenceBlock>(data))
+        {
+            sc.on_reference(&b);
+        }
+    }
+    buf.clear();
+    l.encode(data, 0, buf)?;
+    let time_ns = ctypes::read_uint(data, 8, 8).unwrap_or(0);
+    s.channel
+        .log_with_meta(buf, PartialMetadata::with_log_time(time_ns));
+    s.messages += 1;
+    Ok(())
+}
