@@ -129,22 +129,7 @@ pub fn contour_stats(t_s: &[f64], e_m: &[f64]) -> Option<ContourStats> {
     tail.sort_by(f64::total_cmp);
     let p99 = tail[((tail.len() - 1) as f64 * 0.99).round() as usize];
     let band = (1.5 * p99).max(MIN_BAND_M);
-    let mut start = n - 1;
-    let mut inside_since = None;
-    for i in 0..n {
-        if e_m[i] > band {
-            inside_since = None;
-            continue;
-        }
-        let first = *inside_since.get_or_insert(i);
-        if t_s[i] - t_s[first] >= HOLD_S {
-            start = first;
-            break;
-        }
-    }
-    if let (Some(first), true) = (inside_since, start == n - 1) {
-        start = first; // inside until the end, but for less than the hold time
-    }
+    let start = converged_at(&t_s[..n], &e_m[..n], band).unwrap_or(n - 1);
     let settled = &e_m[start..n];
     let mean = settled.iter().sum::<f64>() / settled.len() as f64;
     let max = settled.iter().copied().fold(0.0, f64::max);

@@ -231,6 +231,14 @@ struct Forces {
     force: Vector3<f64>,
 }
 
+/// A substep that took joint `i` from `before` to `after` [rad] left its
+/// range, or moved further out of it.
+fn beyond_limit(q: &Params, i: usize, before: f64, after: f64) -> Option<StepError> {
+    let outside_low = after < q.theta_min_rad && (before >= q.theta_min_rad || after < before);
+    let outside_high = after > q.theta_max_rad && (before <= q.theta_max_rad || after > before);
+    (outside_low || outside_high).then_some(StepError::JointLimit { joint: i })
+}
+
 #[derive(Debug, Clone, PartialEq)]
 pub struct Dynamics {
     delta: Delta,
@@ -447,11 +455,7 @@ impl Dynamics {
                 let error = if (after - before).abs() > MAX_SUBSTEP_RAD {
                     Some(StepError::Diverged { joint: i })
                 } else {
-                    let outside_low =
-                        after < q.theta_min_rad && (before >= q.theta_min_rad || after < before);
-                    let outside_high =
-                        after > q.theta_max_rad && (before <= q.theta_max_rad || after > before);
-                    (outside_low || outside_high).then_some(StepError::JointLimit { joint: i })
+                    beyond_limit(q, i, before, after)
                 };
                 if let Some(e) = error {
                     *s = State::at_rest(start.theta_rad);
@@ -662,11 +666,7 @@ impl Dynamics {
                 let error = if (after - before).abs() > MAX_SUBSTEP_RAD || moved > MAX_SUBSTEP_RAD {
                     Some(StepError::Diverged { joint: i })
                 } else {
-                    let outside_low =
-                        after < q.theta_min_rad && (before >= q.theta_min_rad || after < before);
-                    let outside_high =
-                        after > q.theta_max_rad && (before <= q.theta_max_rad || after > before);
-                    (outside_low || outside_high).then_some(StepError::JointLimit { joint: i })
+                    beyond_limit(q, i, before, after)
                 };
                 if let Some(e) = error {
                     *s = at_rest;

@@ -181,10 +181,16 @@ impl Plant {
             self.state.dtheta_rad_s = Vector3::zeros();
             return;
         }
-        match self
+        let result = self
             .dynamics
-            .advance(&mut self.state, &segments, dt_s, self.substeps)
-        {
+            .advance(&mut self.state, &segments, dt_s, self.substeps);
+        self.settle(result, self.state.theta_rad);
+    }
+
+    /// After a step: a failed step trips the drives, and the platform's
+    /// position follows the arms' angles `arm_theta_rad`.
+    fn settle(&mut self, result: Result<(), StepError>, arm_theta_rad: Vector3<f64>) {
+        match result {
             Ok(()) => {}
             Err(StepError::JointLimit { .. } | StepError::Diverged { .. }) => {
                 self.trip(fault::JOINT_LIMIT)
@@ -194,7 +200,7 @@ impl Plant {
                 self.trip(fault::JOINT_LIMIT);
             }
         }
-        match self.dynamics.delta().forward(&self.state.theta_rad) {
+        match self.dynamics.delta().forward(&arm_theta_rad) {
             Ok(p) => self.position_m = p,
             Err(e) => {
                 self.kinematic_error = Some(e);
@@ -216,23 +222,7 @@ impl Plant {
                 .advance_flex(&mut s, segments, dt_s, self.substeps, !self.enabled);
         self.state = s.motor;
         self.arm = Some(s.arm);
-        match result {
-            Ok(()) => {}
-            Err(StepError::JointLimit { .. } | StepError::Diverged { .. }) => {
-                self.trip(fault::JOINT_LIMIT)
-            }
-            Err(StepError::Kinematics(e)) => {
-                self.kinematic_error = Some(e);
-                self.trip(fault::JOINT_LIMIT);
-            }
-        }
-        match self.dynamics.delta().forward(&s.arm.theta_rad) {
-            Ok(p) => self.position_m = p,
-            Err(e) => {
-                self.kinematic_error = Some(e);
-                self.trip(fault::JOINT_LIMIT);
-            }
-        }
+        self.settle(result, s.arm.theta_rad);
     }
 
     /// Latches the first fault and engages the brake.
