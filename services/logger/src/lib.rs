@@ -12,7 +12,7 @@
 //!   Lichtblick and the `mcap` readers decode protobuf from the schema in the
 //!   file, so by default every channel is protobuf whose descriptor is
 //!   generated from the contract's field table (`proto`), telemetry one
-//!   message per tick; encoding costs the logger about 3 % of a core more than
+//!   message per tick; encoding costs the logger about 2 % of a core more than
 //!   copying. `--raw` keeps the payload bytes with the same table as JSON under
 //!   the encoding `cell-ctypes` (`ctypes`) for numpy/ctypes readers. Both read
 //!   back through `read` as raw payloads, so reports, export and replay take
