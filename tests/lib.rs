@@ -47,6 +47,45 @@ pub fn lock() -> CellLock {
     CellLock(f)
 }
 
+/// A child process that is killed if it still runs when dropped: a test that
+/// fails must not leave a logger or viewer behind.
+pub struct Reaped(Option<Child>);
+
+impl Reaped {
+    pub fn new(child: Child) -> Reaped {
+        Reaped(Some(child))
+    }
+
+    /// The child, no longer killed on drop.
+    pub fn into_inner(mut self) -> Child {
+        self.0.take().expect("taken only here")
+    }
+}
+
+impl std::ops::Deref for Reaped {
+    type Target = Child;
+    fn deref(&self) -> &Child {
+        self.0.as_ref().expect("taken only by into_inner")
+    }
+}
+
+impl std::ops::DerefMut for Reaped {
+    fn deref_mut(&mut self) -> &mut Child {
+        self.0.as_mut().expect("taken only by into_inner")
+    }
+}
+
+impl Drop for Reaped {
+    fn drop(&mut self) {
+        if let Some(c) = self.0.as_mut() {
+            if c.try_wait().ok().flatten().is_none() {
+                let _ = c.kill();
+                let _ = c.wait();
+            }
+        }
+    }
+}
+
 pub struct Cell {
     pub domain: String,
     pub dir: PathBuf,
@@ -165,7 +204,7 @@ impl Cell {
     /// Starts `cell-logger --out <out> <args>` in this cell's domain and
     /// returns once it says every channel is attached, so that all published
     /// from then on is in the file. The caller owns the child.
-    pub fn logger(&self, out: &Path, args: &[&str]) -> Child {
+    pub fn logger(&self, out: &Path, args: &[&str]) -> Reaped {
         let mut child = Command::new(bin_dir().join("cell-logger"))
             .arg("--out")
             .arg(out)
@@ -193,7 +232,7 @@ impl Cell {
             match rx.recv_timeout(Duration::from_millis(100)) {
                 Ok(line) if line.starts_with("cell-logger: all channels attached") => {
                     // Later lines are read and dropped.
-                    return child;
+                    return Reaped::new(child);
                 }
                 Ok(line) => seen.push(line),
                 Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {}

@@ -7,13 +7,13 @@
 //! messages that decode from the advertised schemas.
 
 use base64::Engine;
-use cell_tests::{bin_dir, Cell};
+use cell_tests::{bin_dir, Cell, Reaped};
 use prost_reflect::{DescriptorPool, DynamicMessage, MessageDescriptor, Value};
 use std::collections::{BTreeMap, HashMap};
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-fn stop(mut child: Child) {
+fn stop(mut child: Reaped) {
     // SAFETY: signalling our own child.
     unsafe { libc::kill(child.id() as i32, libc::SIGINT) };
     assert!(child.wait().unwrap().success());
@@ -227,6 +227,7 @@ fn cell_view_serves_a_live_cell_to_a_foxglove_websocket_client() {
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()
+        .map(Reaped::new)
         .expect("cell-view starts");
     let stderr = view.stderr.take().unwrap();
     let (tx, rx) = std::sync::mpsc::channel();
@@ -330,7 +331,7 @@ fn cell_view_serves_a_live_cell_to_a_foxglove_websocket_client() {
     let _ = cell.cellctl(&["job", &job["job_id"].to_string(), "--wait", "--json"]);
     // SAFETY: signalling our own child.
     unsafe { libc::kill(view.id() as i32, libc::SIGINT) };
-    let out = view.wait_with_output().unwrap();
+    let out = view.into_inner().wait_with_output().unwrap();
     assert!(out.status.success());
     let served = String::from_utf8_lossy(&out.stdout);
     let line = served

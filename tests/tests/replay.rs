@@ -3,19 +3,19 @@
 //! bit; another law is replayed open loop; files that are no recording, are
 //! cut short or lack a channel are refused by name.
 
-use cell_tests::{bin_dir, Cell};
+use cell_tests::{bin_dir, Cell, Reaped};
 use std::path::Path;
-use std::process::{Child, Command, Output, Stdio};
+use std::process::{Command, Output, Stdio};
 use std::time::Duration;
 
-fn logger(cell: &Cell, out: &Path, channels: Option<&str>) -> Child {
+fn logger(cell: &Cell, out: &Path, channels: Option<&str>) -> Reaped {
     match channels {
         Some(ch) => cell.logger(out, &["--channels", ch]),
         None => cell.logger(out, &[]),
     }
 }
 
-fn stop(mut logger: Child) {
+fn stop(mut logger: Reaped) {
     // SAFETY: signalling our own child.
     unsafe { libc::kill(logger.id() as i32, libc::SIGINT) };
     assert!(logger.wait().unwrap().success());
