@@ -111,8 +111,10 @@ if ! "$bin/cellctl" status >/dev/null 2>&1; then
     exit 1
 fi
 if [ "$partial" = 1 ]; then
-    # A restarted supervisor never switches the drives on by itself: say how they are.
-    if "$bin/cellctl" status --json 2>/dev/null | grep -q '"drives_enabled": true'; then
+    # A restarted supervisor never switches the drives on by itself: say how
+    # they are, from the status the wait above ended on (the one that showed
+    # the supervisor had heard from the HAL; asking again could time out).
+    if grep -q '"drives_enabled": true' <<<"${st:-}"; then
         echo "restarted: ${restarted[*]}; the drives are on, as they were"
     else
         echo "restarted: ${restarted[*]}; the drives are off until \`cellctl enable\`"
