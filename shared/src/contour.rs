@@ -211,6 +211,16 @@ pub struct Figures {
 }
 
 impl Section {
+    /// Room for `n` samples, so a job's recording never reallocates.
+    pub fn with_capacity(n: usize) -> Section {
+        Section {
+            t_s: Vec::with_capacity(n),
+            e_m: Vec::with_capacity(n),
+            true_e_m: Vec::with_capacity(n),
+            feed: Vec::with_capacity(n),
+        }
+    }
+
     pub fn push(&mut self, t_s: f64, e_m: f64, true_e_m: f64, feed: bool) {
         self.t_s.push(t_s);
         self.e_m.push(e_m);

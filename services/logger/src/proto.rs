@@ -76,6 +76,8 @@ struct Samples {
     count: FieldDesc,
     slots: Vec<Slot>,
     type_name: String,
+    /// A sample's own `tick` and `time_ns`, where it has them.
+    stamp: Option<(FieldDesc, FieldDesc)>,
 }
 
 /// A payload's protobuf form: its descriptor and the field mapping both ways.
@@ -155,6 +157,18 @@ fn numbered(fields: impl Iterator<Item = FieldDesc>) -> Vec<Slot> {
 }
 
 impl Layout {
+    /// How the cell writes a contract channel: telemetry one message per tick
+    /// (each at its own time), a reference block whole, the rest as they are.
+    pub fn for_channel(info: &cell_shared::channels::ChannelInfo) -> Result<Layout> {
+        use cell_shared::channels::{REFERENCE, TELEMETRY};
+        let shape = match info.name {
+            n if n == TELEMETRY.name => Shape::PerSample,
+            n if n == REFERENCE.name => Shape::Block,
+            _ => Shape::Whole,
+        };
+        Layout::new(&CtypesSchema::of(info), shape)
+    }
+
     /// The protobuf form of a payload described by `raw`. `Block` and
     /// `PerSample` need a block payload.
     pub fn new(raw: &CtypesSchema, shape: Shape) -> Result<Layout> {
@@ -266,11 +280,16 @@ impl Layout {
         } else {
             raw.size - base
         };
-        let fields = first.into_iter().map(|f| FieldDesc {
-            name: sample_field(&f.name).expect("filtered").1.to_string(),
-            offset: f.offset - base,
-            ..f.clone()
-        });
+        let fields: Vec<FieldDesc> = first
+            .into_iter()
+            .map(|f| FieldDesc {
+                name: sample_field(&f.name).expect("filtered").1.to_string(),
+                offset: f.offset - base,
+                ..f.clone()
+            })
+            .collect();
+        let named = |n: &str| fields.iter().find(|f| f.name == n).cloned();
+        let stamp = named("tick").zip(named("time_ns"));
         // TelemetryBlock -> TelemetrySample, ReferenceBlock -> ReferenceSample.
         let stem = short(&raw.type_name);
         let type_name = format!("{}Sample", stem.strip_suffix("Block").unwrap_or(stem));
@@ -279,8 +298,9 @@ impl Layout {
             stride,
             max,
             count,
-            slots: numbered(fields),
+            slots: numbered(fields.into_iter()),
             type_name,
+            stamp,
         }))
     }
 
@@ -291,12 +311,16 @@ impl Layout {
         })
     }
 
-    /// Field `name` of sample `k` of a block payload, as an integer.
-    pub fn sample_u64(&self, data: &[u8], k: usize, name: &str) -> Option<u64> {
+    /// The `tick` and `time_ns` of sample `k` of a block payload.
+    pub fn sample_stamp(&self, data: &[u8], k: usize) -> Option<(u64, u64)> {
         let s = self.samples.as_ref()?;
-        let f = &s.slots.iter().find(|x| x.field.name == name)?.field;
+        let (tick, time) = s.stamp.as_ref()?;
         let at = s.base + k * s.stride;
-        ctypes::read(data.get(at..at + s.stride)?, f, 0).map(Value::as_u64)
+        let sample = data.get(at..at + s.stride)?;
+        Some((
+            ctypes::read(sample, tick, 0)?.as_u64(),
+            ctypes::read(sample, time, 0)?.as_u64(),
+        ))
     }
 
     /// Appends the message of `data` (the raw payload; for `PerSample` the
@@ -338,13 +362,10 @@ impl Layout {
             (Shape::PerSample, Some(s)) => {
                 decode_slots(&s.slots, &mut msg, &mut raw[s.base..s.base + s.stride])?;
                 write(&mut raw, &s.count, 0, Value::U(1));
-                for name in ["tick", "time_ns"] {
-                    if let (Some(top), Some(inner)) = (
-                        self.raw.field(name),
-                        s.slots.iter().find(|x| x.field.name == name),
-                    ) {
-                        let v = ctypes::read(&raw[s.base..], &inner.field, 0)
-                            .ok_or_else(|| anyhow!("sample field {name} out of range"))?;
+                for inner in s.stamp.iter().flat_map(|(t, n)| [t, n]) {
+                    if let Some(top) = self.raw.field(&inner.name) {
+                        let v = ctypes::read(&raw[s.base..], inner, 0)
+                            .ok_or_else(|| anyhow!("sample field {} out of range", inner.name))?;
                         write(&mut raw, top, 0, v);
                     }
                 }

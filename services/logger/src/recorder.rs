@@ -469,12 +469,7 @@ fn layout_of(info: &ChannelInfo, raw: bool) -> Result<Option<Layout>> {
     if raw {
         return Ok(None);
     }
-    let shape = match info.name {
-        n if n == channels::TELEMETRY.name => Shape::PerSample,
-        n if n == channels::REFERENCE.name => Shape::Block,
-        _ => Shape::Whole,
-    };
-    Ok(Some(Layout::new(&CtypesSchema::of(info), shape)?))
+    Ok(Some(Layout::for_channel(info)?))
 }
 
 fn add_channel(
@@ -716,8 +711,7 @@ fn write(
                             for k in 0..l.count(data) {
                                 encoded.clear();
                                 l.encode(data, k, &mut encoded)?;
-                                let t = l.sample_u64(data, k, "tick").unwrap_or(tick);
-                                let at = l.sample_u64(data, k, "time_ns").unwrap_or(time_ns);
+                                let (t, at) = l.sample_stamp(data, k).unwrap_or((tick, time_ns));
                                 header.sequence = t as u32;
                                 header.log_time = at;
                                 header.publish_time = at;

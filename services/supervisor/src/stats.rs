@@ -119,7 +119,7 @@ impl JobRecorder {
         JobRecorder {
             job_id,
             total,
-            section: Section::default(),
+            section: Section::with_capacity(total as usize),
             next_tick: None,
             first_time_ns: None,
             last_time_ns: 0,

@@ -11,7 +11,7 @@
 use anyhow::{anyhow, Result};
 use cell_logger::ctypes::{self, CtypesSchema};
 use cell_logger::gaps::GapCounter;
-use cell_logger::proto::{self, Layout, Shape};
+use cell_logger::proto::{self, Layout};
 use cell_logger::scene::{self, Scene};
 use cell_logger::taps::{self, Tap};
 use cell_shared::channels::{self, ChannelInfo, ReferenceBlock, TelemetryBlock};
@@ -82,13 +82,7 @@ impl Server {
         let address = SocketAddr::new(listen.ip(), handle.port());
         let mut served = Vec::new();
         for info in wanted() {
-            let shape = match info.name {
-                n if n == channels::TELEMETRY.name => Shape::PerSample,
-                n if n == channels::REFERENCE.name => Shape::Block,
-                _ => Shape::Whole,
-            };
-            let raw = CtypesSchema::of(&info);
-            let layout = Layout::new(&raw, shape)?;
+            let layout = Layout::for_channel(&info)?;
             let channel = ChannelBuilder::new(info.name)
                 .message_encoding(proto::ENCODING)
                 .schema(Schema::new(
@@ -96,8 +90,8 @@ impl Server {
                     proto::ENCODING,
                     layout.descriptor.clone(),
                 ))
-                .add_metadata(proto::SHAPE_KEY, shape.key())
-                .add_metadata("schema", &raw.to_json())
+                .add_metadata(proto::SHAPE_KEY, layout.shape.key())
+                .add_metadata("schema", &CtypesSchema::of(&info).to_json())
                 .context(&context)
                 .build_raw()
                 .map_err(|e| anyhow!("channel {}: {e}", info.name))?;
@@ -203,8 +197,7 @@ fn publish(
     if s.info.name == channels::TELEMETRY.name {
         let block: Option<TelemetryBlock> = ctypes::payload(data);
         for k in 0..l.count(data) {
-            let tick = l.sample_u64(data, k, "tick").unwrap_or(0);
-            let time_ns = l.sample_u64(data, k, "time_ns").unwrap_or(0);
+            let (tick, time_ns) = l.sample_stamp(data, k).unwrap_or((0, 0));
             if let (Some((sc, ch)), Some(b)) = (scene.as_mut(), block.as_ref()) {
                 if let Some(update) = sc.on_sample(&b.samples[k]) {
                     ch.log_with_meta(&update, PartialMetadata::with_log_time(time_ns));
