@@ -5,8 +5,11 @@ use cell_tests::Cell;
 #[test]
 fn fifty_switches_during_one_spiral_are_bumpless_and_acknowledged() {
     let cell = Cell::start("swap");
-    // A slow feed makes the job long enough for 50 switches from the command line.
-    let started = cell.json(&["run", "--controller", "ijc", "--feed", "0.01", "--json"]);
+    // A slow feed makes the job long enough for 50 switches from the command
+    // line: about 95 s of cell time, while 50 switches take about 25 s of it at
+    // a quiet lockstep cell's speed (each `cellctl` call costs some 30 ms of
+    // wall time, about 0.5 s of cell time).
+    let started = cell.json(&["run", "--controller", "ijc", "--feed", "0.003", "--json"]);
     let job = started["job_id"].as_u64().unwrap();
     let mut seed = 0x2545_f491_4f6c_dd1du64;
     let mut acked = Vec::new();
@@ -23,6 +26,14 @@ fn fifty_switches_during_one_spiral_are_bumpless_and_acknowledged() {
     assert!(
         acked.windows(2).all(|w| w[1] > w[0]),
         "switch ticks not increasing: {acked:?}"
+    );
+    let s = cell.status();
+    assert_eq!(
+        s["state"],
+        "run",
+        "the job ended before the last switch (at tick {:?}): the cell ran faster than \
+         the test switches, so the job is too short: {s}",
+        acked.last()
     );
     let r = cell.json(&["job", &job.to_string(), "--wait", "--json"]);
     assert_eq!(r["underruns"], 0, "{r}");
