@@ -41,9 +41,18 @@ cargo build --release --quiet --bins >&2
 
 snap="$(mktemp -d "${TMPDIR:-/tmp}/cell-bench-bin.XXXXXX")"
 trap 'rm -rf "$snap"' EXIT
-for b in cell-hal cell-controller cell-supervisor cellctl cell-logger logger-bench cell-bench; do
+for b in cell-hal cell-controller cell-supervisor cellctl cell-logger cell-bridge logger-bench cell-bench; do
     cp "target/release/$b" "$snap/"
 done
+# The bridge's baseline: iceoryx2's own zenoh tunnel, built once into
+# target/tools (about 15 minutes the first time; CELL_TUNNEL_BIN overrides).
+tunnel="${CELL_TUNNEL_BIN:-$root/target/tools/bin/iox2-link-tunnel-zenoh}"
+if [ ! -x "$tunnel" ] && [ "$quick" = 0 ]; then
+    echo "bench.sh: installing the iceoryx2 zenoh tunnel (the bridge's baseline) into target/tools ..." >&2
+    cargo install --quiet --locked iceoryx2-integrations-zenoh-link-tunnel-cli --version 0.10.0 \
+        --root "$root/target/tools" >&2 || echo "bench.sh: the tunnel did not install; the bridge rows have no baseline" >&2
+fi
+export CELL_TUNNEL_BIN="$tunnel"
 config="$root/config/cell.toml"
 
 if [ "$quick" = 1 ]; then

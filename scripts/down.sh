@@ -17,7 +17,7 @@ for f in "$rundir"/*.pid; do
     kill -0 "$p" 2>/dev/null && pids+=("$p")
     rm -f "$f"
 done
-for p in $(pgrep -f -x '.*/(cell-hal|cell-controller|cell-supervisor|cell-logger)( .*)?' 2>/dev/null); do
+for p in $(pgrep -f -x '.*/(cell-hal|cell-controller|cell-supervisor|cell-logger|cell-bridge|cell-view)( .*)?' 2>/dev/null); do
     if tr '\0' '\n' <"/proc/$p/environ" 2>/dev/null | grep -qx "CELL_DOMAIN=$domain" ||
        { [ "$domain" = cell ] && ! tr '\0' '\n' <"/proc/$p/environ" 2>/dev/null | grep -q '^CELL_DOMAIN='; }; then
         case " ${pids[*]} " in *" $p "*) ;; *) pids+=("$p") ;; esac

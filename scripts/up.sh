@@ -2,9 +2,10 @@
 # Starts the cell: HAL, controller and supervisor in the background, their logs
 # under run/<domain>/. Builds what is missing (release) first.
 #
-#   scripts/up.sh [--lockstep|--realtime] [--controller ijc|cc] [--config FILE] [--run]
+#   scripts/up.sh [--lockstep|--realtime] [--controller ijc|cc] [--config FILE] [--bridge] [--run]
 #
-# --run  also runs the default job and prints its summary (cellctl run --wait).
+# --bridge  also starts cell-bridge: the cell on zenoh at the config's [bridge] listen endpoints.
+# --run     also runs the default job and prints its summary (cellctl run --wait).
 # CELL_DOMAIN (default "cell") isolates this cell's iceoryx2 resources.
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -14,13 +15,15 @@ clock=()
 controller=()
 config="$root/config/cell.toml"
 run_job=0
+bridge=0
 while [ $# -gt 0 ]; do
     case "$1" in
         --lockstep|--realtime) clock=("$1") ;;
         --controller) controller=(--controller "${2:?--controller needs ijc or cc}"); shift ;;
         --config) config="$(realpath "${2:?--config needs a file}")"; shift ;;
         --run) run_job=1 ;;
-        -h|--help) sed -n '2,9p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
+        --bridge) bridge=1 ;;
+        -h|--help) sed -n '2,10p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
         *) echo "up.sh: unknown option '$1' (see --help)" >&2; exit 2 ;;
     esac
     shift
@@ -41,8 +44,31 @@ alive() {
     kill -0 "$p" 2>/dev/null && ! grep -q '^State:.*zombie' "/proc/$p/status" 2>/dev/null
 }
 
+start() {
+    local name="$1"; shift
+    nohup "$bin/$name" --config "$config" "$@" >"$rundir/${name#cell-}.log" 2>&1 &
+    echo $! >"$rundir/${name#cell-}.pid"
+}
+# Started after the cell is up: it has nothing to relay before.
+start_bridge() {
+    [ "$bridge" = 1 ] || return 0
+    if alive bridge; then echo "cell-bridge is already running (pid $(cat "$rundir/bridge.pid"))"; return 0; fi
+    start cell-bridge
+    for _ in $(seq 1 100); do
+        grep -q '^cell-bridge: serving' "$rundir/bridge.log" 2>/dev/null && break
+        if ! alive bridge; then
+            echo "up.sh: cell-bridge exited; its log ($rundir/bridge.log) says:" >&2
+            tail -n 20 "$rundir/bridge.log" >&2
+            exit 1
+        fi
+        sleep 0.1
+    done
+    sed -n 's/^cell-bridge: //p' "$rundir/bridge.log" | head -1
+}
+
 if alive hal && alive controller && alive supervisor; then
     echo "cell '$domain' is already up (pids $(cat "$rundir"/*.pid | tr '\n' ' ')); scripts/down.sh stops it"
+    start_bridge
     if [ "$run_job" = 1 ]; then exec "$bin/cellctl" run --wait; fi
     exit 0
 fi
@@ -59,11 +85,6 @@ fi
 # A fresh start clears whatever a crash left: stray processes, then resources.
 if [ "$partial" = 0 ]; then "$root/scripts/down.sh" --quiet; fi
 
-start() {
-    local name="$1"; shift
-    nohup "$bin/$name" --config "$config" "$@" >"$rundir/${name#cell-}.log" 2>&1 &
-    echo $! >"$rundir/${name#cell-}.pid"
-}
 restarted=()
 alive hal || { start cell-hal "${clock[@]}"; restarted+=(hal); }
 alive controller || { start cell-controller "${controller[@]}"; restarted+=(controller); }
@@ -122,6 +143,7 @@ if [ "$partial" = 1 ]; then
 fi
 
 "$bin/cellctl" status
+start_bridge
 cat <<EOT
 
 cell '$domain' is up; logs in $rundir

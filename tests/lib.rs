@@ -91,7 +91,8 @@ pub struct Cell {
     pub dir: PathBuf,
     pub config: PathBuf,
     children: Vec<(String, Child)>,
-    _lock: CellLock,
+    /// `None` for a cell started beside another, whose lock covers both.
+    _lock: Option<CellLock>,
 }
 
 #[derive(Clone, Debug)]
@@ -122,7 +123,16 @@ impl Cell {
     }
 
     pub fn start_with(name: &str, opts: Options) -> Cell {
-        let lock = lock();
+        Self::start_locked(name, opts, Some(lock()))
+    }
+
+    /// A second cell beside `first`, for a test that needs two at once: the
+    /// first's lock covers both.
+    pub fn start_beside(_first: &Cell, name: &str, opts: Options) -> Cell {
+        Self::start_locked(name, opts, None)
+    }
+
+    fn start_locked(name: &str, opts: Options, lock: Option<CellLock>) -> Cell {
         let bin = bin_dir();
         let domain = format!("t{}{}", std::process::id() % 100_000, name)
             .chars()
@@ -307,6 +317,38 @@ impl Cell {
         self.json(&["status", "--json"])
     }
 
+    /// `cellctl --remote ENDPOINT --cell <this cell> <args>`, from outside the
+    /// cell's domain.
+    pub fn remote(&self, endpoint: &str, args: &[&str]) -> Output {
+        Command::new(bin_dir().join("cellctl"))
+            .args(["--remote", endpoint, "--cell", &self.domain])
+            .args(args)
+            .env_remove("CELL_DOMAIN")
+            .stdin(Stdio::null())
+            .output()
+            .expect("cellctl runs")
+    }
+
+    /// Starts this cell's `cell-bridge` (its config's `[bridge]`) and waits
+    /// until it answers at `endpoint`.
+    pub fn bridge(&mut self, endpoint: &str) {
+        self.spawn("cell-bridge", &[]);
+        let t0 = Instant::now();
+        loop {
+            let out = self.remote(endpoint, &["status", "--json"]);
+            if out.status.success() {
+                return;
+            }
+            assert!(
+                t0.elapsed() < Duration::from_secs(20),
+                "cell-bridge did not answer at {endpoint}: {}\n{}",
+                String::from_utf8_lossy(&out.stderr),
+                self.log("cell-bridge")
+            );
+            std::thread::sleep(Duration::from_millis(100));
+        }
+    }
+
     fn down_resources(&self) {
         let _ = Command::new(repo().join("scripts/down.sh"))
             .arg("--quiet")
@@ -314,6 +356,35 @@ impl Cell {
             .env("CELL_RUN_DIR", &self.dir)
             .status();
     }
+}
+
+/// A loopback port nobody listens on now (the kernel's choice).
+pub fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .and_then(|l| l.local_addr())
+        .map(|a| a.port())
+        .expect("a free loopback port")
+}
+
+/// Config edits for a bridge on `tcp/127.0.0.1:port`, joining `connect`.
+pub fn bridge_edits(port: u16, connect: Option<u16>, allow_control: bool) -> Vec<(String, String)> {
+    let mut v = vec![(
+        r#"listen = ["tcp/127.0.0.1:7447"]"#.to_string(),
+        format!(r#"listen = ["tcp/127.0.0.1:{port}"]"#),
+    )];
+    if let Some(c) = connect {
+        v.push((
+            "connect = []".to_string(),
+            format!(r#"connect = ["tcp/127.0.0.1:{c}"]"#),
+        ));
+    }
+    if allow_control {
+        v.push((
+            "allow_control = false".to_string(),
+            "allow_control = true".to_string(),
+        ));
+    }
+    v
 }
 
 impl Drop for Cell {

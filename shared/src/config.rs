@@ -23,6 +23,7 @@ pub struct CellConfig {
     pub controller: ControllerSection,
     pub realtime: Realtime,
     pub supervisor: SupervisorSection,
+    pub bridge: BridgeSection,
 }
 
 pub use crate::wire::{ClockMode, Law};
@@ -280,6 +281,75 @@ pub struct SupervisorSection {
     pub current_margin: f64,
 }
 
+/// `cell-bridge`: the cell's non-real-time face on a zenoh network.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BridgeSection {
+    /// zenoh endpoints the bridge listens on (`tcp/127.0.0.1:7447`). An
+    /// address other than loopback needs `tls/` and the three `tls_*` files.
+    pub listen: Vec<String>,
+    /// Other bridges or zenoh routers to join, for a fleet on one network.
+    pub connect: Vec<String>,
+    /// Allow the commands that move the robot (run, switch, enable) and the
+    /// clock change over the network. Status, job reports, abort and
+    /// disable are always allowed.
+    pub allow_control: bool,
+    /// How often the status is published [Hz] (also on every change of state).
+    pub status_hz: f64,
+    /// TLS with client certificates (mutual TLS) for `tls/` endpoints: the
+    /// certificate authority both sides trust, and the bridge's own
+    /// certificate and key (PEM files; relative to the config file).
+    pub tls_root_ca: String,
+    pub tls_certificate: String,
+    pub tls_private_key: String,
+}
+
+impl BridgeSection {
+    /// Whether `tls_*` are all given.
+    pub fn has_tls(&self) -> bool {
+        [
+            &self.tls_root_ca,
+            &self.tls_certificate,
+            &self.tls_private_key,
+        ]
+        .iter()
+        .all(|f| !f.is_empty())
+    }
+}
+
+/// What is wrong with a zenoh endpoint `proto/host:port` a bridge would
+/// listen on, if anything: the host must be loopback unless it is `tls/` and
+/// TLS is configured.
+pub fn listen_problem(endpoint: &str, has_tls: bool) -> Option<&'static str> {
+    let Some((proto, address)) = endpoint.split_once('/') else {
+        return Some("is not a zenoh endpoint such as tcp/127.0.0.1:7447");
+    };
+    let Some((host, port)) = address.rsplit_once(':') else {
+        return Some("has no port (tcp/127.0.0.1:7447)");
+    };
+    if port.parse::<u16>().is_err() {
+        return Some("has no valid port (tcp/127.0.0.1:7447)");
+    }
+    let host = host.trim_start_matches('[').trim_end_matches(']');
+    let loopback = host == "localhost"
+        || host
+            .parse::<std::net::IpAddr>()
+            .is_ok_and(|ip| ip.is_loopback());
+    match proto {
+        "tcp" | "tls" if loopback => None,
+        "tls" if has_tls => None,
+        "tls" => Some(
+            "needs bridge.tls_root_ca, tls_certificate and tls_private_key: off loopback the bridge \
+             accepts only clients with a certificate",
+        ),
+        "tcp" => Some(
+            "is not loopback: a bridge on another address must use tls/ with client certificates \
+             (bridge.tls_root_ca, tls_certificate, tls_private_key)",
+        ),
+        _ => Some("has a protocol the bridge does not offer (tcp or tls)"),
+    }
+}
+
 /// A config problem, naming the file and the key.
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
@@ -420,6 +490,24 @@ impl CellConfig {
                 s.feed_m_s,
                 "exceeds supervisor.max_feed_m_s",
             );
+        }
+        let b = &self.bridge;
+        if b.listen.is_empty() {
+            return c.fail("bridge.listen", "[]", "needs at least one endpoint");
+        }
+        for (i, e) in b.listen.iter().enumerate() {
+            if let Some(problem) = listen_problem(e, b.has_tls()) {
+                return c.fail(&format!("bridge.listen[{i}]"), e, problem);
+            }
+        }
+        for (i, e) in b.connect.iter().enumerate() {
+            if !e.contains('/') {
+                return c.fail(
+                    &format!("bridge.connect[{i}]"),
+                    e,
+                    "is not a zenoh endpoint such as tcp/127.0.0.1:7447",
+                );
+            }
         }
         Ok(())
     }
@@ -671,6 +759,7 @@ const RULES: &[Rule] = &[
     rule!(supervisor.max_feed_m_s => Positive),
     rule!(supervisor.min_inverse_condition => Within(1e-6, 1.0)),
     rule!(supervisor.current_margin => Within(0.01, 1.0)),
+    rule!(bridge.status_hz => Within(0.1, 1000.0)),
 ];
 
 struct Checker<'a> {
@@ -948,5 +1037,38 @@ mod tests {
                 CellConfig::parse(&shipped().replace(from, to), Path::new("x.toml")).unwrap_err();
             assert!(e.to_string().contains(key), "{e}");
         }
+    }
+
+    #[test]
+    fn a_bridge_off_loopback_needs_tls_with_client_certificates() {
+        for ok in [
+            "tcp/127.0.0.1:7447",
+            "tcp/[::1]:7447",
+            "tcp/localhost:7447",
+            "tls/127.0.0.1:1",
+        ] {
+            assert_eq!(listen_problem(ok, false), None, "{ok}");
+        }
+        assert_eq!(listen_problem("tls/0.0.0.0:7447", true), None);
+        for (bad, why) in [
+            ("tcp/0.0.0.0:7447", "not loopback"),
+            ("tcp/10.1.2.3:7447", "not loopback"),
+            ("tls/0.0.0.0:7447", "tls_root_ca"),
+            ("udp/127.0.0.1:7447", "protocol"),
+            ("127.0.0.1:7447", "not a zenoh endpoint"),
+            ("tcp/127.0.0.1", "port"),
+            ("tcp/127.0.0.1:99999", "port"),
+        ] {
+            let p = listen_problem(bad, false).unwrap_or_else(|| panic!("{bad} accepted"));
+            assert!(p.contains(why), "{bad}: {p}");
+        }
+        let open = shipped().replace(
+            r#"listen = ["tcp/127.0.0.1:7447"]"#,
+            r#"listen = ["tcp/0.0.0.0:7447"]"#,
+        );
+        let e = CellConfig::parse(&open, Path::new("x.toml"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("bridge.listen[0]") && e.contains("tls/"), "{e}");
     }
 }

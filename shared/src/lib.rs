@@ -11,6 +11,8 @@ pub mod exchange;
 pub mod ipc;
 pub mod kinematics;
 pub mod process;
+#[cfg(feature = "remote")]
+pub mod remote;
 pub mod rpc;
 pub mod rt;
 pub mod schema;

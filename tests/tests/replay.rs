@@ -49,7 +49,9 @@ fn a_recorded_cc_job_with_a_switch_replays_bit_for_bit() {
     let cell = Cell::start("replay");
     let file = cell.dir.join("job.mcap");
     let rec = logger(&cell, &file, None);
-    let started = cell.json(&["run", "--controller", "cc", "--json"]);
+    // Half the default feed: the job outlasts the two switches however fast
+    // the cell runs beside the `cellctl` calls.
+    let started = cell.json(&["run", "--controller", "cc", "--feed", "0.04", "--json"]);
     let job = started["job_id"].as_u64().unwrap();
     // Switch on the contour (in the approach both laws command the same):
     // to IJC a quarter of the way in, back to CC halfway.

@@ -9,7 +9,7 @@ fn fifty_switches_during_one_spiral_are_bumpless_and_acknowledged() {
     // line: about 95 s of cell time, while 50 switches take about 25 s of it at
     // a quiet lockstep cell's speed (each `cellctl` call costs some 30 ms of
     // wall time, about 0.5 s of cell time).
-    let started = cell.json(&["run", "--controller", "ijc", "--feed", "0.003", "--json"]);
+    let started = cell.json(&["run", "--controller", "ijc", "--feed", "0.002", "--json"]);
     let job = started["job_id"].as_u64().unwrap();
     let mut seed = 0x2545_f491_4f6c_dd1du64;
     let mut acked = Vec::new();

@@ -4,7 +4,9 @@
 
 use crate::context::{self, Ctx};
 use crate::figures::criterion::{self, Criterion};
-use crate::figures::{compute, contention, handoff, lockstep, logger, realtime, trajectory};
+use crate::figures::{
+    bridge, compute, contention, handoff, lockstep, logger, realtime, trajectory,
+};
 use crate::stats::{or_nan, round1};
 use crate::sys::{self, LoadShare, Machine};
 use crate::table::{js, Figure, Table};
@@ -37,6 +39,9 @@ pub struct All {
     pub contention: contention::Contention,
     pub realtime: realtime::Realtime,
     pub logger: logger::Logger,
+    /// Older saved runs have none.
+    #[serde(default)]
+    pub bridge: bridge::Bridge,
     /// Other work on the machine during each figure.
     pub foreign_load: ForeignLoad,
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -54,6 +59,8 @@ pub struct ForeignLoad {
     pub lockstep: LoadShare,
     pub realtime: LoadShare,
     pub logger: LoadShare,
+    #[serde(default)]
+    pub bridge: LoadShare,
 }
 
 #[derive(Debug, Clone, Default, Serialize, Deserialize)]
@@ -103,6 +110,10 @@ impl All {
         let logger = logger::measure(ctx, logger_s)?;
         let logger_load = load.stop();
 
+        let load = sys::Load::start();
+        let bridge = bridge::measure(ctx, seconds)?;
+        let bridge_load = load.stop();
+
         Ok(All {
             machine,
             compute,
@@ -112,11 +123,13 @@ impl All {
             contention,
             realtime,
             logger,
+            bridge,
             foreign_load: ForeignLoad {
                 compute: compute_load,
                 lockstep: lockstep_load,
                 realtime: realtime_load,
                 logger: logger_load,
+                bridge: bridge_load,
             },
             criterion: opts.criterion.as_deref().map(criterion::read),
             machine_after: MachineAfter {
@@ -140,16 +153,19 @@ impl All {
         rows.extend(self.trajectory.rows());
         rows.extend(crit.trajectory_rows());
         rows.extend(self.logger.rows());
+        rows.extend(self.bridge.rows());
         let mut notes = self.realtime.notes();
         notes.extend(self.handoff.notes());
         notes.extend(self.logger.notes());
+        notes.extend(self.bridge.notes());
         let fl = &self.foreign_load;
         notes.push(format!(
-            "other work on the machine during the figures (cores busy not counting ours): compute {}, lockstep + hand-off {}, realtime {}, logger {}",
+            "other work on the machine during the figures (cores busy not counting ours): compute {}, lockstep + hand-off {}, realtime {}, logger {}, bridge {}",
             js(&fl.compute.foreign_cores),
             js(&fl.lockstep.foreign_cores),
             js(&fl.realtime.foreign_cores),
-            js(&fl.logger.foreign_cores)
+            js(&fl.logger.foreign_cores),
+            js(&fl.bridge.foreign_cores)
         ));
         notes.push(format!(
             "load average at the end {}; whole run {:.0} s",

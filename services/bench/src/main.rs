@@ -2,7 +2,7 @@
 //! baseline in the same run (README "Performance", docs/performance.md).
 //!
 //!     cell-bench all [--quick] [--json] [--save FILE]   every figure: the table or one JSON object
-//!     cell-bench compute | handoff | lockstep | contention | realtime | trajectory | logger
+//!     cell-bench compute | handoff | lockstep | contention | realtime | trajectory | logger | bridge
 //!     cell-bench table FILE [--markdown]                the table of a saved run
 //!
 //! Figures that run processes take the machine-wide cell lock the end-to-end
@@ -12,7 +12,9 @@
 use anyhow::{bail, Context, Result};
 use cell_bench::all::{self, All, Headline};
 use cell_bench::context::{lock, Ctx};
-use cell_bench::figures::{compute, contention, handoff, lockstep, logger, realtime, trajectory};
+use cell_bench::figures::{
+    bridge, compute, contention, handoff, lockstep, logger, realtime, trajectory,
+};
 use cell_bench::table::{Figure, Table};
 use cell_bench::{pair, raw, say, sys};
 use clap::{Args, Parser, Subcommand};
@@ -140,6 +142,16 @@ enum Cmd {
         #[arg(long)]
         seconds: Option<f64>,
     },
+    /// Telemetry through cell-bridge and zenoh on loopback against a direct
+    /// iceoryx2 reader: loss, one-way latency, the bridge's CPU, and the
+    /// realtime counters with and without it (lockstep and realtime).
+    Bridge {
+        #[command(flatten)]
+        common: Common,
+        /// Seconds per window (default 60, --quick 4).
+        #[arg(long)]
+        seconds: Option<f64>,
+    },
     /// Waits up to SECONDS for the machine to be under 25 % busy; prints how long it waited.
     WaitQuiet {
         #[arg(long, default_value_t = 300.0)]
@@ -209,6 +221,13 @@ fn run(cli: Cli) -> Result<()> {
                 print!("{}", all.table().text());
             }
             Ok(())
+        }
+        Cmd::Bridge { common, seconds } => {
+            let ctx = common.ctx()?;
+            let _l = lock()?;
+            let seconds = seconds.unwrap_or(if ctx.quick { 4.0 } else { 60.0 });
+            let b = bridge::measure(&ctx, seconds)?;
+            common.show(&b, &[&b])
         }
         Cmd::Compute { common, samples } => {
             let ctx = common.ctx()?;

@@ -1,8 +1,12 @@
 //! cellctl: the operator's command line for a running cell.
 //!
 //! Every command talks to the supervisor over the cell's RPC service in the
-//! domain `CELL_DOMAIN` (default `cell`). Exit codes: 0 done, 1 the cell refused
-//! or the command failed, 2 bad usage, 3 no cell to talk to.
+//! domain `CELL_DOMAIN` (default `cell`). With `--remote ENDPOINT --cell NAME`,
+//! status, run, job, switch, enable, disable, abort and clock go to the cell
+//! NAME on a zenoh network through its `cell-bridge` instead, with the same
+//! output; `--remote ENDPOINT fleet` lists the cells there. Exit codes: 0
+//! done, 1 the cell refused or the command failed, 2 bad usage, 3 no cell to
+//! talk to.
 
 mod ablation;
 mod experiment;
@@ -15,6 +19,7 @@ mod series;
 use anyhow::{anyhow, bail, Context, Result};
 use cell_shared::channels;
 use cell_shared::ipc::{self, CallError, CellNode};
+use cell_shared::remote::{Remote, RemoteError};
 use cell_shared::rpc::{self, JobReport, Request, Response, RunRequest};
 use cell_shared::stopline::{self, Stop, StopError};
 use clap::{Parser, Subcommand, ValueEnum};
@@ -26,12 +31,28 @@ use std::time::{Duration, Instant};
 #[derive(Parser, Debug)]
 #[command(name = "cellctl", version, about = "Operate the microfactory cell")]
 struct Cli {
+    /// zenoh endpoint of a cell network (a cell-bridge, e.g.
+    /// tcp/127.0.0.1:7447): operate a cell on another host.
+    #[arg(long, global = true, value_name = "ENDPOINT")]
+    remote: Option<String>,
+    /// With --remote: the cell to operate (its domain name, as `fleet` lists it).
+    #[arg(long, global = true, value_name = "NAME")]
+    cell: Option<String>,
+    /// With --remote: a zenoh config file for this client (TLS certificates).
+    #[arg(long, global = true, value_name = "FILE")]
+    zenoh_config: Option<PathBuf>,
     #[command(subcommand)]
     cmd: Cmd,
 }
 
 #[derive(Subcommand, Debug)]
 enum Cmd {
+    /// The cells on a zenoh network (with --remote): name, state, clock,
+    /// controller, tick and fault of each.
+    Fleet {
+        #[arg(long)]
+        json: bool,
+    },
     /// Processes, state, clock, controller, drives and loop timing.
     Status {
         #[arg(long)]
@@ -229,8 +250,16 @@ impl From<anyhow::Error> for Failure {
             e.downcast_ref::<CallError>()
                 .is_some_and(|e| matches!(e, CallError::NoCell(_)))
         });
+        let no_remote_cell = error.chain().any(|e| {
+            e.downcast_ref::<RemoteError>().is_some_and(|e| {
+                matches!(
+                    e,
+                    RemoteError::NoCell { .. } | RemoteError::Unreachable { .. }
+                )
+            })
+        });
         Failure {
-            code: if no_cell { 3 } else { 1 },
+            code: if no_cell || no_remote_cell { 3 } else { 1 },
             error,
         }
     }
@@ -242,7 +271,14 @@ fn main() -> ExitCode {
     // SAFETY: restoring the default disposition of SIGPIPE before any thread starts.
     unsafe { libc::signal(libc::SIGPIPE, libc::SIG_DFL) };
     let cli = Cli::parse();
-    match run(cli.cmd) {
+    let target = match Target::of(&cli) {
+        Ok(t) => t,
+        Err(f) => {
+            eprintln!("cellctl: error: {:#}", f.error);
+            return ExitCode::from(f.code);
+        }
+    };
+    match run(cli.cmd, &target) {
         Ok(()) => ExitCode::SUCCESS,
         Err(f) => {
             eprintln!("cellctl: error: {:#}", f.error);
@@ -251,16 +287,130 @@ fn main() -> ExitCode {
     }
 }
 
-fn run(cmd: Cmd) -> Result<(), Failure> {
+/// Where the commands go: the cell of this machine's `CELL_DOMAIN`, or a
+/// cell on a zenoh network.
+enum Target {
+    Local,
+    Remote {
+        endpoint: String,
+        cell: Option<String>,
+        zenoh_config: Option<PathBuf>,
+    },
+}
+
+impl Target {
+    fn of(cli: &Cli) -> Result<Target, Failure> {
+        let usage = |m: String| Failure {
+            code: 2,
+            error: anyhow!(m),
+        };
+        let Some(endpoint) = cli.remote.clone() else {
+            if cli.cell.is_some() || cli.zenoh_config.is_some() {
+                return Err(usage(
+                    "--cell and --zenoh-config go with --remote ENDPOINT".into(),
+                ));
+            }
+            if matches!(cli.cmd, Cmd::Fleet { .. }) {
+                return Err(usage(
+                    "fleet lists the cells of a zenoh network: give --remote ENDPOINT (e.g. tcp/127.0.0.1:7447)".into(),
+                ));
+            }
+            return Ok(Target::Local);
+        };
+        let remote_ok = matches!(
+            cli.cmd,
+            Cmd::Fleet { .. }
+                | Cmd::Status { .. }
+                | Cmd::Run { .. }
+                | Cmd::Job { .. }
+                | Cmd::Switch { .. }
+                | Cmd::Enable
+                | Cmd::Disable
+                | Cmd::Abort
+                | Cmd::Clock { .. }
+        );
+        if !remote_ok {
+            return Err(usage(
+                "over --remote: fleet, status, run, job, switch, enable, disable, abort and clock; \
+                 run the others on the cell's host"
+                    .into(),
+            ));
+        }
+        if cli.cell.is_none() && !matches!(cli.cmd, Cmd::Fleet { .. }) {
+            return Err(usage(format!(
+                "--remote needs --cell NAME (`cellctl --remote {endpoint} fleet` lists the cells)"
+            )));
+        }
+        if let Some(c) = &cli.cell {
+            cell_shared::remote::check_cell_name(c).map_err(|e| usage(e.to_string()))?;
+        }
+        Ok(Target::Remote {
+            endpoint,
+            cell: cli.cell.clone(),
+            zenoh_config: cli.zenoh_config.clone(),
+        })
+    }
+}
+
+/// A connection the operator commands go over.
+enum Link {
+    Local(Conn),
+    Remote { remote: Remote, cell: String },
+}
+
+impl Link {
+    fn open(target: &Target) -> Result<Link> {
+        match target {
+            Target::Local => Ok(Link::Local(node()?)),
+            Target::Remote {
+                endpoint,
+                cell,
+                zenoh_config,
+            } => Ok(Link::Remote {
+                remote: Remote::connect(endpoint, zenoh_config.as_deref())?,
+                cell: cell.clone().unwrap_or_default(),
+            }),
+        }
+    }
+
+    fn call(&self, req: &Request) -> Result<Response> {
+        match self {
+            Link::Local(conn) => call(conn, req),
+            Link::Remote { remote, cell } => Ok(remote.call(cell, req, Duration::from_secs(15))?),
+        }
+    }
+}
+
+fn fleet(target: &Target, json: bool) -> Result<(), Failure> {
+    let Target::Remote {
+        endpoint,
+        zenoh_config,
+        ..
+    } = target
+    else {
+        return Err(anyhow!("fleet needs --remote ENDPOINT").into());
+    };
+    let remote = Remote::connect(endpoint, zenoh_config.as_deref()).map_err(anyhow::Error::from)?;
+    let cells = remote
+        .fleet(Duration::from_secs(2))
+        .map_err(anyhow::Error::from)?;
+    output::fleet(endpoint, &cells, json)
+}
+
+fn run(cmd: Cmd, target: &Target) -> Result<(), Failure> {
     match cmd {
         Cmd::Schema { json } => output::schema(json),
         Cmd::Services { json } => services(json),
+        Cmd::Fleet { json } => fleet(target, json),
         Cmd::Status { json } => {
-            let node = node()?;
-            match call(&node, &Request::Status) {
+            let link = Link::open(target)?;
+            match link.call(&Request::Status) {
                 Ok(Response::Status(s)) => output::status(&s, json),
                 Ok(other) => unexpected(other),
-                Err(e) if is_no_supervisor(&e) => without_supervisor(&node, json),
+                Err(e) if is_no_supervisor(&e) => match &link {
+                    Link::Local(conn) => without_supervisor(conn, json),
+                    Link::Remote { .. } => Err(e.into()),
+                },
                 Err(e) => Err(e.into()),
             }
         }
@@ -297,8 +447,8 @@ fn run(cmd: Cmd) -> Result<(), Failure> {
                 units_mm: matches!(units, Units::Mm),
                 offset_start,
             };
-            let node = node()?;
-            let (job_id, samples, notes) = match call(&node, &Request::Run(req))? {
+            let link = Link::open(target)?;
+            let (job_id, samples, notes) = match link.call(&Request::Run(req))? {
                 Response::Started {
                     job_id,
                     samples,
@@ -321,7 +471,7 @@ fn run(cmd: Cmd) -> Result<(), Failure> {
                 }
                 return Ok(());
             }
-            let report = wait_for(&node, job_id, Duration::from_secs_f64(timeout.max(0.0)))?;
+            let report = wait_for(&link, job_id, Duration::from_secs_f64(timeout.max(0.0)))?;
             output::job(&report, json)
         }
         Cmd::Job {
@@ -329,16 +479,16 @@ fn run(cmd: Cmd) -> Result<(), Failure> {
             wait: true,
             json,
         } => {
-            let node = node()?;
-            output::job(&wait_for(&node, job_id, Duration::from_secs(900))?, json)
+            let link = Link::open(target)?;
+            output::job(&wait_for(&link, job_id, Duration::from_secs(900))?, json)
         }
         Cmd::Job {
             job_id,
             wait: false,
             json,
         } => {
-            let node = node()?;
-            match call(&node, &Request::Job { job_id })? {
+            let link = Link::open(target)?;
+            match link.call(&Request::Job { job_id })? {
                 Response::Job(r) => output::job(&r, json),
                 Response::Error(e) => Err(anyhow!("{e}").into()),
                 other => unexpected(other),
@@ -354,8 +504,8 @@ fn run(cmd: Cmd) -> Result<(), Failure> {
                     ),
                 });
             }
-            let node = node()?;
-            match call(&node, &Request::Switch { controller })? {
+            let link = Link::open(target)?;
+            match link.call(&Request::Switch { controller })? {
                 Response::Switched { controller, tick } => {
                     if json {
                         println!(
@@ -406,13 +556,16 @@ fn run(cmd: Cmd) -> Result<(), Failure> {
             ablation::ablation(&plant, &out, json)?;
             Ok(())
         }
-        Cmd::Clock { clock } => simple(Request::Clock {
-            clock: match clock {
-                ClockArg::Realtime => "realtime",
-                ClockArg::Lockstep => "lockstep",
-            }
-            .into(),
-        }),
+        Cmd::Clock { clock } => simple(
+            target,
+            Request::Clock {
+                clock: match clock {
+                    ClockArg::Realtime => "realtime",
+                    ClockArg::Lockstep => "lockstep",
+                }
+                .into(),
+            },
+        ),
         Cmd::Report { file, out, json } => {
             let v = cell_logger::report::report(&file, out.as_deref())?;
             output::report(&v, json)
@@ -464,7 +617,10 @@ fn run(cmd: Cmd) -> Result<(), Failure> {
             setup,
             period_ns,
         } => Ok(latency::answer(&domain, &setup, period_ns)?),
-        Cmd::Enable => simple(Request::Enable),
+        Cmd::Enable => simple(target, Request::Enable),
+        // The bridge sends them on over the cell's stop line.
+        Cmd::Disable if matches!(target, Target::Remote { .. }) => simple(target, Request::Disable),
+        Cmd::Abort if matches!(target, Target::Remote { .. }) => simple(target, Request::Abort),
         Cmd::Disable => stop(Stop::Disable),
         Cmd::Abort => stop(Stop::Abort),
     }
@@ -714,9 +870,9 @@ fn direct_stop(domain: &str, what: Stop) -> Result<(), Failure> {
     }
 }
 
-fn simple(req: Request) -> Result<(), Failure> {
-    let node = node()?;
-    match call(&node, &req)? {
+fn simple(target: &Target, req: Request) -> Result<(), Failure> {
+    let link = Link::open(target)?;
+    match link.call(&req)? {
         Response::Done(msg) => {
             println!("{msg}");
             Ok(())
@@ -730,10 +886,10 @@ fn unexpected(r: Response) -> Result<(), Failure> {
     Err(anyhow!("unexpected answer from the supervisor: {r:?}").into())
 }
 
-fn wait_for(node: &Conn, job_id: u64, timeout: Duration) -> Result<JobReport> {
+fn wait_for(link: &Link, job_id: u64, timeout: Duration) -> Result<JobReport> {
     let t0 = Instant::now();
     loop {
-        match call(node, &Request::Job { job_id })? {
+        match link.call(&Request::Job { job_id })? {
             Response::Job(r) if r.finished => return Ok(r),
             Response::Job(_) => {}
             Response::Error(e) => bail!("{e}"),

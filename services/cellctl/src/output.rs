@@ -308,3 +308,35 @@ pub fn report(v: &serde_json::Value, as_json: bool) -> Out {
     );
     Ok(())
 }
+
+/// `cellctl --remote ENDPOINT fleet`.
+pub fn fleet(endpoint: &str, cells: &[cell_shared::remote::FleetEntry], as_json: bool) -> Out {
+    if as_json {
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&serde_json::json!({ "cells": cells }))
+                .map_err(anyhow::Error::from)?
+        );
+        return Ok(());
+    }
+    if cells.is_empty() {
+        println!("no cell answers at {endpoint}");
+        return Ok(());
+    }
+    println!(
+        "{:<20} {:<10} {:<9} {:<10} {:>12}  fault",
+        "cell", "state", "clock", "controller", "tick"
+    );
+    for c in cells {
+        println!(
+            "{:<20} {:<10} {:<9} {:<10} {:>12}  {}",
+            c.name,
+            c.state,
+            c.clock,
+            c.controller,
+            c.tick,
+            c.fault.as_deref().unwrap_or("-")
+        );
+    }
+    Ok(())
+}

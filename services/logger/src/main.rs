@@ -1,6 +1,8 @@
 //! cell-logger: attach to a running cell at any time and record its channels to MCAP.
 //!
 //! `cell-logger [--channels a,b,...] [--out FILE.mcap] [--duration S] [--wait S]`
+//! `cell-logger --remote ENDPOINT --cell NAME ...` records the cell NAME on a
+//! zenoh network through its `cell-bridge`, into the same file format.
 //!
 //! Stops on SIGINT/SIGTERM or after `--duration`, and always finishes the file.
 //! Prints one line per channel (samples, bytes, lost) on stdout at the end; the
@@ -10,7 +12,7 @@
 //! 0 recorded, 1 failed, 3 no cell in the domain.
 
 use anyhow::Result;
-use cell_logger::recorder::{self, ChunkCompression, RecordOptions};
+use cell_logger::recorder::{self, ChunkCompression, RecordOptions, Source};
 use cell_logger::{scene, taps};
 use cell_shared::{ipc, rt};
 use clap::Parser;
@@ -53,6 +55,16 @@ struct Args {
     /// config/cell.toml).
     #[arg(long)]
     config: Option<PathBuf>,
+    /// zenoh endpoint of a cell network (a cell-bridge): record a cell on
+    /// another host.
+    #[arg(long, value_name = "ENDPOINT", requires = "cell")]
+    remote: Option<String>,
+    /// With --remote: the cell to record (its domain name).
+    #[arg(long, value_name = "NAME", requires = "remote")]
+    cell: Option<String>,
+    /// With --remote: a zenoh config file for this client (TLS certificates).
+    #[arg(long, value_name = "FILE", requires = "remote")]
+    zenoh_config: Option<PathBuf>,
 }
 
 fn main() -> ExitCode {
@@ -60,7 +72,14 @@ fn main() -> ExitCode {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("cell-logger: error: {e:#}");
-            if format!("{e}").starts_with("no cell in domain") {
+            let no_cell = format!("{e}").starts_with("no cell in domain")
+                || e.chain().any(|c| {
+                    c.downcast_ref::<cell_shared::remote::RemoteError>()
+                        .is_some_and(|r| {
+                            matches!(r, cell_shared::remote::RemoteError::Unreachable { .. })
+                        })
+                });
+            if no_cell {
                 ExitCode::from(3)
             } else {
                 ExitCode::FAILURE
@@ -79,7 +98,15 @@ fn seconds(what: &str, s: f64) -> Result<Duration> {
 
 fn run(args: Args) -> Result<()> {
     let channels = taps::select(&args.channels)?;
-    let domain = ipc::domain()?;
+    let (domain, source) = match (&args.remote, &args.cell) {
+        (Some(endpoint), Some(cell)) => {
+            cell_shared::remote::check_cell_name(cell)?;
+            let remote =
+                cell_shared::remote::Remote::connect(endpoint, args.zenoh_config.as_deref())?;
+            (cell.clone(), Source::Remote(std::sync::Arc::new(remote)))
+        }
+        _ => (ipc::domain()?, Source::Local),
+    };
     let scene = if args.no_scene {
         None
     } else {
@@ -98,8 +125,11 @@ fn run(args: Args) -> Result<()> {
         compression: args.compression,
         raw: args.raw,
         scene,
+        source,
     };
-    taps::keep_out_of_the_loops_way(&opts.domain);
+    if matches!(opts.source, Source::Local) {
+        taps::keep_out_of_the_loops_way(&opts.domain);
+    }
     // iceoryx2's own signal handling is off on the logger's node: one flag, seen
     // by the writer, finishes the file whatever the receiver is doing.
     let shutdown = rt::Shutdown::install();

@@ -113,6 +113,18 @@ pub struct RecordOptions {
     pub raw: bool,
     /// Draw the 3-D scene (`scene::TOPIC`) with this geometry.
     pub scene: Option<Geometry>,
+    /// Where the samples come from: this machine's domain, or a cell's
+    /// bridge on a zenoh network (`domain` is then the cell's name).
+    pub source: Source,
+}
+
+/// Where a recording's samples come from.
+#[derive(Clone)]
+pub enum Source {
+    /// The iceoryx2 domain `RecordOptions::domain` on this machine.
+    Local,
+    /// The cell `RecordOptions::domain` through its `cell-bridge`.
+    Remote(Arc<cell_shared::remote::Remote>),
 }
 
 /// Per-channel figures of a recording.
@@ -254,10 +266,15 @@ pub fn record(opts: &RecordOptions, stop: &dyn Fn() -> bool) -> Result<RecordSum
     let (spare_tx, spare_rx) = mpsc::sync_channel::<Batch>(SPARE_BATCHES);
     let receiver = {
         let (domain, wanted, shared) = (opts.domain.clone(), opts.channels.clone(), shared.clone());
+        let source = opts.source.clone();
         std::thread::Builder::new()
             .name("logger-rx".into())
             .spawn(move || {
-                if let Err(e) = receive(&domain, &wanted, &tx, &spare_rx, &shared) {
+                let attach = match source {
+                    Source::Local => Attacher::Local(LocalAttacher::new(&domain, wanted.len())),
+                    Source::Remote(r) => Attacher::Remote(r, domain.clone(), false),
+                };
+                if let Err(e) = receive(attach, &wanted, &tx, &spare_rx, &shared) {
                     let _ = tx.send(Event::Failed(e));
                 }
             })
@@ -269,16 +286,108 @@ pub fn record(opts: &RecordOptions, stop: &dyn Fn() -> bool) -> Result<RecordSum
     result
 }
 
+/// The receiver's way to its channels.
+enum Attacher {
+    Local(Result<LocalAttacher>),
+    /// The remote, the cell's name, and whether its channels are subscribed.
+    Remote(Arc<cell_shared::remote::Remote>, String, bool),
+}
+
+/// Service discovery in a local domain.
+struct LocalAttacher {
+    domain: String,
+    node: ipc::CellNode,
+    warned: Vec<bool>,
+}
+
+impl LocalAttacher {
+    fn new(domain: &str, n: usize) -> Result<LocalAttacher> {
+        Ok(LocalAttacher {
+            domain: domain.to_string(),
+            node: logger_node(domain, "cell-logger")?,
+            warned: vec![false; n],
+        })
+    }
+
+    /// Subscribes to wanted channels that have appeared.
+    fn scan(
+        &mut self,
+        wanted: &[ChannelInfo],
+        taps: &mut [Option<Box<dyn Tap>>],
+        tx: &mpsc::Sender<Event>,
+    ) -> Result<()> {
+        let live =
+            ipc::list_services(&self.domain).map_err(|e| anyhow!("service discovery: {e}"))?;
+        for (i, c) in wanted.iter().enumerate() {
+            // A service whose nodes are all gone belongs to a dead cell.
+            let is_live = live
+                .iter()
+                .any(|s| s.name == c.name && s.pattern == "publish_subscribe" && s.nodes > 0);
+            if taps[i].is_some() || !is_live {
+                continue;
+            }
+            match open_tap(&self.node, c.name) {
+                Some(Ok(t)) => {
+                    taps[i] = Some(t);
+                    let _ = tx.send(Event::Attached(i));
+                }
+                Some(Err(e)) if !self.warned[i] => {
+                    self.warned[i] = true;
+                    let _ = tx.send(Event::Warning(format!("{e:#} (retrying)")));
+                }
+                _ => {}
+            }
+        }
+        Ok(())
+    }
+}
+
+impl Attacher {
+    fn scan(
+        &mut self,
+        wanted: &[ChannelInfo],
+        taps: &mut [Option<Box<dyn Tap>>],
+        tx: &mpsc::Sender<Event>,
+    ) -> Result<()> {
+        match self {
+            Attacher::Local(Ok(local)) => local.scan(wanted, taps, tx),
+            Attacher::Local(Err(e)) => Err(anyhow!("{e:#}")),
+            Attacher::Remote(_, _, true) => Ok(()),
+            Attacher::Remote(remote, cell, subscribed) => {
+                // Subscribed first, then asked: the answer comes back over the
+                // same route, after the subscriptions reached the bridge.
+                let mut opened = Vec::with_capacity(wanted.len());
+                for c in wanted {
+                    opened.push(crate::taps::open_remote(remote, cell, c)?);
+                }
+                match remote.call(
+                    cell,
+                    &cell_shared::rpc::Request::Status,
+                    Duration::from_secs(2),
+                ) {
+                    Ok(_) => {}
+                    Err(cell_shared::remote::RemoteError::NoCell { .. }) => return Ok(()),
+                    Err(e) => return Err(e.into()),
+                }
+                for (i, t) in opened.into_iter().enumerate() {
+                    taps[i] = Some(t);
+                    let _ = tx.send(Event::Attached(i));
+                }
+                *subscribed = true;
+                Ok(())
+            }
+        }
+    }
+}
+
 fn receive(
-    domain: &str,
+    mut attach: Attacher,
     wanted: &[ChannelInfo],
     tx: &mpsc::Sender<Event>,
     spare: &mpsc::Receiver<Batch>,
     shared: &Shared,
 ) -> Result<()> {
-    let node = logger_node(domain, "cell-logger")?;
     let mut taps: Vec<Option<Box<dyn Tap>>> = wanted.iter().map(|_| None).collect();
-    let mut warned = vec![false; wanted.len()];
     let mut dropped_before = vec![false; wanted.len()];
     let mut last_scan: Option<Instant> = None;
     let mut unused: Option<Batch> = None;
@@ -286,27 +395,7 @@ fn receive(
         let stopping = shared.stop.load(Ordering::Relaxed);
         if !stopping && last_scan.is_none_or(|t| t.elapsed() >= RESCAN) {
             last_scan = Some(Instant::now());
-            let live = ipc::list_services(domain).map_err(|e| anyhow!("service discovery: {e}"))?;
-            for (i, c) in wanted.iter().enumerate() {
-                // A service whose nodes are all gone belongs to a dead cell.
-                let is_live = live
-                    .iter()
-                    .any(|s| s.name == c.name && s.pattern == "publish_subscribe" && s.nodes > 0);
-                if taps[i].is_some() || !is_live {
-                    continue;
-                }
-                match open_tap(&node, c.name) {
-                    Some(Ok(t)) => {
-                        taps[i] = Some(t);
-                        let _ = tx.send(Event::Attached(i));
-                    }
-                    Some(Err(e)) if !warned[i] => {
-                        warned[i] = true;
-                        let _ = tx.send(Event::Warning(format!("{e:#} (retrying)")));
-                    }
-                    _ => {}
-                }
-            }
+            attach.scan(wanted, &mut taps, tx)?;
         }
         let mut batch = unused
             .take()
@@ -613,6 +702,16 @@ fn write(
                 finishing = true;
                 shared.stop.store(true, Ordering::Relaxed);
             } else if started.is_none() && t0.elapsed() >= opts.wait_for_cell {
+                if let Source::Remote(r) = &opts.source {
+                    bail!(
+                        "no cell in domain '{}' answered through a cell-bridge at {} within {:.1} s \
+                         (`cellctl --remote {} fleet` lists the cells there)",
+                        opts.domain,
+                        r.endpoint(),
+                        opts.wait_for_cell.as_secs_f64(),
+                        r.endpoint()
+                    );
+                }
                 bail!(
                     "no cell in domain '{}': none of {} appeared within {:.1} s \
                      (start the cell with scripts/up.sh, or set CELL_DOMAIN to its domain)",

@@ -175,6 +175,89 @@ pub fn select(requested: &[String]) -> Result<Vec<ChannelInfo>> {
     Ok(out)
 }
 
+/// A channel of a remote cell, through its bridge (`remote::channel_key`).
+struct Remote {
+    sub: zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>,
+    info: ChannelInfo,
+}
+
+/// Samples a remote tap holds before zenoh makes the bridge wait: 4 s of
+/// telemetry.
+const REMOTE_BUFFER: usize = 4096;
+
+impl Tap for Remote {
+    fn info(&self) -> &ChannelInfo {
+        &self.info
+    }
+
+    fn buffer(&self) -> usize {
+        REMOTE_BUFFER
+    }
+
+    fn drain(&mut self, out: &mut dyn FnMut(&[u8])) -> Result<usize> {
+        let mut n = 0;
+        while let Ok(Some(s)) = self.sub.try_recv() {
+            out(&cell_shared::remote::payload(&s));
+            n += 1;
+        }
+        Ok(n)
+    }
+}
+
+/// Subscribes to channel `info` of the remote cell `cell`.
+pub fn open_remote(
+    remote: &cell_shared::remote::Remote,
+    cell: &str,
+    info: &ChannelInfo,
+) -> Result<Box<dyn Tap>> {
+    let key = cell_shared::remote::channel_key(cell, info.name);
+    let sub = remote
+        .subscribe(&key, REMOTE_BUFFER)
+        .with_context(|| format!("subscribing to {key}"))?;
+    Ok(Box::new(Remote { sub, info: *info }))
+}
+
+/// A reader's channels, each subscribed to once its service is there (the
+/// cell may start after the reader, or restart under it).
+pub struct Attach {
+    node: CellNode,
+    /// In the order asked for; `None` until attached.
+    pub taps: Vec<(ChannelInfo, Option<Box<dyn Tap>>)>,
+    last_scan: Option<std::time::Instant>,
+}
+
+impl Attach {
+    /// How often channels not attached yet are looked for.
+    pub const RESCAN: std::time::Duration = std::time::Duration::from_millis(500);
+
+    pub fn new(domain: &str, role: &str, wanted: Vec<ChannelInfo>) -> Result<Attach> {
+        Ok(Attach {
+            node: logger_node(domain, role)?,
+            taps: wanted.into_iter().map(|c| (c, None)).collect(),
+            last_scan: None,
+        })
+    }
+
+    /// At most every `RESCAN`: opens the wanted channels that have appeared;
+    /// returns their indexes. A channel that fails to open is tried again.
+    pub fn rescan(&mut self) -> Vec<usize> {
+        if self.last_scan.is_some_and(|t| t.elapsed() < Self::RESCAN) {
+            return Vec::new();
+        }
+        self.last_scan = Some(std::time::Instant::now());
+        let mut attached = Vec::new();
+        for (i, (info, tap)) in self.taps.iter_mut().enumerate() {
+            if tap.is_none() {
+                if let Some(Ok(t)) = open_tap(&self.node, info.name) {
+                    *tap = Some(t);
+                    attached.push(i);
+                }
+            }
+        }
+        attached
+    }
+}
+
 /// How the cell's loops run, as its newest HAL and controller status say.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Loops {
@@ -183,6 +266,8 @@ pub struct Loops {
     /// A loop runs lockstep: its results do not depend on timing, so a
     /// logger competing with it for a CPU changes its speed only.
     pub lockstep: bool,
+    /// A status of the HAL or the controller arrived at all.
+    pub seen: bool,
 }
 
 /// The cell's loops, from the HAL and controller status published within
@@ -215,6 +300,7 @@ pub fn loops(node: &CellNode, wait: std::time::Duration) -> Loops {
     }
     let seen = [hal_cpu, ctl_cpu].into_iter().flatten();
     Loops {
+        seen: seen.clone().next().is_some(),
         cpus: seen
             .clone()
             .filter(|(clock, _)| *clock == channels::ClockMode::Realtime.code())
@@ -243,14 +329,22 @@ const NICE_OFF_LOOP_CPUS: i32 = 10;
 /// (a lockstep result does not depend on the loop's speed). Refusals are not
 /// fatal: the reader still reads, the loop may then see it.
 pub fn keep_out_of_the_loops_way(domain: &str) {
+    // Both statuses come at 200 Hz: this returns within milliseconds when a
+    // cell runs, and waits the whole second only when none does yet.
     let loops = logger_node(domain, "cell-logger-probe")
-        .map(|node| loops(&node, std::time::Duration::from_millis(50)))
+        .map(|node| loops(&node, std::time::Duration::from_secs(1)))
         .ok();
     if loops.is_some_and(|l| l.lockstep) {
         return;
     }
-    let pinned = loops.map_or(cell_shared::rt::CpuSet::EMPTY, |l| l.cpus);
     let allowed = cell_shared::rt::CpuSet::allowed();
+    // No cell yet: the helpers' level. Lower, a lockstep cell that starts
+    // later would starve the reader; a realtime one has its loops at -20.
+    let Some(pinned) = loops.filter(|l| l.seen).map(|l| l.cpus) else {
+        let _ = cell_shared::rt::set_nice(NICE_OFF_LOOP_CPUS);
+        let _ = cell_shared::rt::io_low();
+        return;
+    };
     let spare = pinned.cpus().fold(allowed, |s, c| s.without(c));
     let (cpus, nice) = if spare.is_empty() || pinned.is_empty() {
         (allowed, NICE_ON_LOOP_CPUS)

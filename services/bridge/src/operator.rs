@@ -1,0 +1,268 @@
+//! The operator's side of the bridge: the RPC and status queryables, and the
+//! status, state and faults publications.
+//!
+//! Requests are decoded and checked here (`policy`) before anything reaches
+//! the cell. The supervisor answers them over the cell's own RPC, as it
+//! answers `cellctl`; abort and disable go over the stop line, which no number
+//! of other clients can block. A malformed query gets an error reply and
+//! changes nothing.
+
+use crate::policy;
+use crate::relay::Counters;
+use anyhow::{anyhow, Result};
+use cell_shared::ipc::{self, CellNode, RpcClient};
+use cell_shared::remote;
+use cell_shared::rpc::{self, CellStatus, Request, Response};
+use cell_shared::stopline::{self, Stop};
+use std::time::{Duration, Instant};
+use zenoh::handlers::FifoChannelHandler;
+use zenoh::pubsub::Publisher;
+use zenoh::query::{Query, Queryable};
+use zenoh::{Session, Wait};
+
+/// How long the supervisor may take to answer one forwarded request.
+const CALL_TIMEOUT: Duration = Duration::from_secs(10);
+/// A status poll gives up sooner: it must not hold up the queries behind it.
+const STATUS_TIMEOUT: Duration = Duration::from_secs(1);
+/// How often the queryables are looked at.
+const POLL: Duration = Duration::from_millis(2);
+
+pub struct Options {
+    pub domain: String,
+    pub allow_control: bool,
+    /// The config file, named in refusals.
+    pub config: String,
+    pub status_period: Duration,
+}
+
+/// What the bridge has answered, for its own status and summary.
+#[derive(Debug, Default, Clone, Copy)]
+pub struct Answered {
+    pub requests: u64,
+    pub refused: u64,
+    pub malformed: u64,
+    pub status_published: u64,
+}
+
+struct Ports {
+    rpc: Queryable<FifoChannelHandler<Query>>,
+    status_query: Queryable<FifoChannelHandler<Query>>,
+    bridge_query: Queryable<FifoChannelHandler<Query>>,
+    status: Publisher<'static>,
+    state: Publisher<'static>,
+    faults: Publisher<'static>,
+}
+
+fn declare(session: &Session, domain: &str) -> Result<Ports> {
+    let q = |what: &str| {
+        session
+            .declare_queryable(remote::key(domain, what))
+            .wait()
+            .map_err(|e| anyhow!("zenoh queryable {what}: {e}"))
+    };
+    let p = |what: &str| {
+        session
+            .declare_publisher(remote::key(domain, what))
+            .wait()
+            .map_err(|e| anyhow!("zenoh publisher {what}: {e}"))
+    };
+    Ok(Ports {
+        rpc: q("rpc")?,
+        status_query: q("status")?,
+        bridge_query: q("bridge")?,
+        status: p("status")?,
+        state: p("state")?,
+        faults: p("faults")?,
+    })
+}
+
+struct Operator<'a> {
+    opts: &'a Options,
+    node: CellNode,
+    client: Option<RpcClient>,
+    latest: Option<CellStatus>,
+    /// Why the newest status poll failed.
+    unavailable: String,
+    answered: Answered,
+}
+
+impl Operator<'_> {
+    /// One request to the supervisor over the cell's RPC; the connection is
+    /// made on first use and again after a failure (a restarted supervisor).
+    fn forward(&mut self, req: &Request, timeout: Duration) -> Result<Response, String> {
+        let bytes = rpc::encode(req).map_err(|e| e.to_string())?;
+        if self.client.is_none() {
+            self.client = Some(RpcClient::connect(&self.node).map_err(|e| e.to_string())?);
+        }
+        let answer = self.client.as_ref().map(|c| c.call(&bytes, timeout));
+        match answer {
+            Some(Ok(a)) => rpc::decode(&a).map_err(|e| e.to_string()),
+            Some(Err(e)) => {
+                self.client = None;
+                Err(e.to_string())
+            }
+            None => Err("internal: no RPC client".into()),
+        }
+    }
+
+    /// The answer to one remote request.
+    fn answer(&mut self, req: &Request) -> Response {
+        self.answered.requests += 1;
+        if let Err(refusal) = policy::check(req, self.opts.allow_control, &self.opts.config) {
+            self.answered.refused += 1;
+            return Response::Error(refusal);
+        }
+        let stop = match req {
+            Request::Abort => Some(Stop::Abort),
+            Request::Disable => Some(Stop::Disable),
+            _ => None,
+        };
+        let result = match stop {
+            Some(s) => match stopline::send(&self.opts.domain, s, Duration::from_secs(5)) {
+                Ok(Ok(msg)) => Ok(Response::Done(msg)),
+                Ok(Err(refusal)) => Ok(Response::Error(refusal)),
+                Err(e) => Err(e.to_string()),
+            },
+            None => self.forward(req, CALL_TIMEOUT),
+        };
+        result.unwrap_or_else(Response::Error)
+    }
+
+    fn serve_rpc(&mut self, query: &Query) {
+        let decoded = match query.payload() {
+            None => {
+                Err("an empty query: a bincode cell_shared::rpc::Request is expected".to_string())
+            }
+            Some(p) => {
+                rpc::decode::<Request>(&p.to_bytes()).map_err(|e| format!("malformed request: {e}"))
+            }
+        };
+        let reply = match decoded {
+            Ok(req) => {
+                let response = self.answer(&req);
+                rpc::encode(&response)
+                    .map(|b| query.reply(remote::key(&self.opts.domain, "rpc"), b).wait())
+                    .map_err(|e| e.to_string())
+            }
+            Err(e) => {
+                self.answered.malformed += 1;
+                Ok(query.reply_err(e).wait())
+            }
+        };
+        if let Err(e) | Ok(Err(e)) = reply.map(|r| r.map_err(|e| e.to_string())) {
+            eprintln!("cell-bridge: warning: a reply was not sent: {e}");
+        }
+    }
+
+    /// Replies carry the cell's own key, not the query's (`cells/*/status`):
+    /// zenoh consolidates replies by key, and one per cell must come back.
+    fn serve_status(&self, query: &Query) {
+        let r = match &self.latest {
+            Some(s) => match serde_json::to_vec(s) {
+                Ok(b) => query
+                    .reply(remote::key(&self.opts.domain, "status"), b)
+                    .wait(),
+                Err(e) => query.reply_err(e.to_string()).wait(),
+            },
+            None => query.reply_err(self.unavailable.clone()).wait(),
+        };
+        if let Err(e) = r {
+            eprintln!("cell-bridge: warning: a status reply was not sent: {e}");
+        }
+    }
+
+    /// Polls the status; publishes it, and the state and faults that changed.
+    fn poll_status(&mut self, ports: &Ports) {
+        let s = match self.forward(&Request::Status, STATUS_TIMEOUT) {
+            Ok(Response::Status(s)) => s,
+            Ok(other) => {
+                self.unavailable = format!("unexpected answer from the supervisor: {other:?}");
+                self.latest = None;
+                return;
+            }
+            Err(e) => {
+                self.unavailable = e;
+                self.latest = None;
+                return;
+            }
+        };
+        let state = |s: &CellStatus| (s.state, s.reason.clone(), s.job_id);
+        let changed = self.latest.as_ref().map(state) != Some(state(&s));
+        let new_fault = !s.reason.is_empty()
+            && (self.latest.as_ref().map(|l| (&l.reason, l.hal.fault))
+                != Some((&s.reason, s.hal.fault)));
+        let put = |p: &Publisher, v: serde_json::Value| {
+            let _ = p.put(v.to_string()).wait();
+        };
+        if let Ok(b) = serde_json::to_vec(&s) {
+            let _ = ports.status.put(b).wait();
+            self.answered.status_published += 1;
+        }
+        if changed {
+            put(
+                &ports.state,
+                serde_json::json!({"state": s.state.name(), "reason": s.reason, "job_id": s.job_id, "tick": s.tick}),
+            );
+        }
+        if new_fault {
+            put(
+                &ports.faults,
+                serde_json::json!({"tick": s.tick, "reason": s.reason, "hal_fault": s.hal.fault_text}),
+            );
+        }
+        self.latest = Some(s);
+    }
+}
+
+/// Serves until `stop()`; returns what was answered.
+pub fn run(
+    session: &Session,
+    opts: &Options,
+    counters: &Counters,
+    stop: &dyn Fn() -> bool,
+) -> Result<Answered> {
+    let ports = declare(session, &opts.domain)?;
+    let node = ipc::node_in(
+        &opts.domain,
+        &format!("cell-bridge-rpc-{}", std::process::id()),
+        false,
+    )?;
+    let mut op = Operator {
+        opts,
+        node,
+        client: None,
+        latest: None,
+        unavailable: format!(
+            "no status from the supervisor of domain '{}' yet",
+            opts.domain
+        ),
+        answered: Answered::default(),
+    };
+    let mut next_status = Instant::now();
+    while !stop() {
+        while let Ok(Some(q)) = ports.rpc.try_recv() {
+            op.serve_rpc(&q);
+            // A command changes the state: publish it at once.
+            next_status = Instant::now();
+        }
+        if Instant::now() >= next_status {
+            op.poll_status(&ports);
+            next_status = Instant::now() + opts.status_period;
+        }
+        while let Ok(Some(q)) = ports.status_query.try_recv() {
+            op.serve_status(&q);
+        }
+        while let Ok(Some(q)) = ports.bridge_query.try_recv() {
+            let mut v = counters.to_json();
+            v["requests"] = op.answered.requests.into();
+            v["refused"] = op.answered.refused.into();
+            v["malformed"] = op.answered.malformed.into();
+            v["allow_control"] = opts.allow_control.into();
+            let _ = q
+                .reply(remote::key(&opts.domain, "bridge"), v.to_string())
+                .wait();
+        }
+        std::thread::sleep(POLL);
+    }
+    Ok(op.answered)
+}

@@ -1,0 +1,117 @@
+//! The cell's channels onto zenoh, every sample as it is.
+//!
+//! One thread drains the logger's taps (subscribers only: nothing here can
+//! block a publisher of the cell) every `POLL` and puts each sample on its
+//! key (`remote::channel_key`). zenoh's reliable transport pushes back when a
+//! remote reader falls behind (congestion control `Block`): the bridge then
+//! drains later, and what iceoryx2's safe overflow drops meanwhile shows as
+//! tick gaps, here (`Counters::lost`) and at the reader.
+
+use anyhow::{anyhow, Result};
+use cell_logger::gaps::GapCounter;
+use cell_logger::taps::{self, Attach};
+use cell_shared::channels::ChannelInfo;
+use cell_shared::remote;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::time::Duration;
+use zenoh::qos::CongestionControl;
+use zenoh::{Session, Wait};
+
+/// How often the subscribers are drained: telemetry arrives at 1 kHz, so a
+/// block waits at most this long before it is on the network.
+const POLL: Duration = Duration::from_millis(1);
+
+/// What the relay has done, per channel, for the bridge's status.
+pub struct Counters {
+    pub channels: Vec<ChannelInfo>,
+    pub attached: Vec<AtomicBool>,
+    pub published: Vec<AtomicU64>,
+    /// Samples the bridge itself missed (in the channel's unit, see `GapCounter`).
+    pub lost: Vec<AtomicU64>,
+}
+
+impl Counters {
+    pub fn new(channels: Vec<ChannelInfo>) -> Counters {
+        let n = channels.len();
+        Counters {
+            channels,
+            attached: (0..n).map(|_| AtomicBool::new(false)).collect(),
+            published: (0..n).map(|_| AtomicU64::new(0)).collect(),
+            lost: (0..n).map(|_| AtomicU64::new(0)).collect(),
+        }
+    }
+
+    pub fn to_json(&self) -> serde_json::Value {
+        let per: Vec<serde_json::Value> = self
+            .channels
+            .iter()
+            .enumerate()
+            .map(|(i, c)| {
+                serde_json::json!({
+                    "channel": c.name,
+                    "attached": self.attached[i].load(Ordering::Relaxed),
+                    "published": self.published[i].load(Ordering::Relaxed),
+                    "lost": self.lost[i].load(Ordering::Relaxed),
+                })
+            })
+            .collect();
+        serde_json::json!({ "channels": per })
+    }
+}
+
+/// Relays until `stop()`.
+pub fn run(
+    session: &Session,
+    domain: &str,
+    counters: &Counters,
+    stop: &dyn Fn() -> bool,
+) -> Result<()> {
+    let mut attach = Attach::new(domain, "cell-bridge", counters.channels.clone())?;
+    let mut publishers = Vec::new();
+    let mut gaps = Vec::new();
+    for c in &counters.channels {
+        publishers.push(
+            session
+                .declare_publisher(remote::channel_key(domain, c.name))
+                .congestion_control(CongestionControl::Block)
+                .wait()
+                .map_err(|e| anyhow!("zenoh publisher for {}: {e}", c.name))?,
+        );
+        gaps.push(GapCounter::for_channel(c));
+    }
+    let mut arena: Vec<u8> = Vec::new();
+    let mut ranges: Vec<std::ops::Range<usize>> = Vec::new();
+    while !stop() {
+        for i in attach.rescan() {
+            counters.attached[i].store(true, Ordering::Relaxed);
+            eprintln!("cell-bridge: relaying {}", counters.channels[i].name);
+        }
+        for (i, (_, tap)) in attach.taps.iter_mut().enumerate() {
+            let Some(tap) = tap.as_mut() else { continue };
+            arena.clear();
+            ranges.clear();
+            let n = tap.drain(&mut |b: &[u8]| {
+                ranges.push(arena.len()..arena.len() + b.len());
+                arena.extend_from_slice(b);
+            })?;
+            let full = n >= tap.buffer();
+            for (k, r) in ranges.iter().enumerate() {
+                let data = &arena[r.clone()];
+                gaps[i].observe(data, k == 0 && full);
+                publishers[i]
+                    .put(data.to_vec())
+                    .wait()
+                    .map_err(|e| anyhow!("zenoh put on {}: {e}", counters.channels[i].name))?;
+            }
+            counters.published[i].fetch_add(ranges.len() as u64, Ordering::Relaxed);
+            counters.lost[i].store(gaps[i].lost, Ordering::Relaxed);
+        }
+        std::thread::sleep(POLL);
+    }
+    Ok(())
+}
+
+/// The channels a bridge relays: every channel a logger may record.
+pub fn channels() -> Vec<ChannelInfo> {
+    taps::recordable()
+}
