@@ -336,10 +336,10 @@ pub fn listen_problem(endpoint: &str, has_tls: bool) -> Option<&'static str> {
             .parse::<std::net::IpAddr>()
             .is_ok_and(|ip| ip.is_loopback());
     match proto {
-        "tcp" | "tls" if loopback => None,
+        "tcp" if loopback => None,
         "tls" if has_tls => None,
         "tls" => Some(
-            "needs bridge.tls_root_ca, tls_certificate and tls_private_key: off loopback the bridge \
+            "needs bridge.tls_root_ca, tls_certificate and tls_private_key: a TLS bridge \
              accepts only clients with a certificate",
         ),
         "tcp" => Some(
@@ -837,7 +837,9 @@ mod tests {
             for (key, value) in table.as_table().unwrap() {
                 let numeric = match value {
                     toml::Value::Integer(_) | toml::Value::Float(_) => true,
-                    toml::Value::Array(a) => a.iter().all(|x| x.is_float() || x.is_integer()),
+                    toml::Value::Array(a) => {
+                        !a.is_empty() && a.iter().all(|x| x.is_float() || x.is_integer())
+                    }
                     _ => false,
                 };
                 let name = format!("{section}.{key}");
@@ -1041,12 +1043,7 @@ mod tests {
 
     #[test]
     fn a_bridge_off_loopback_needs_tls_with_client_certificates() {
-        for ok in [
-            "tcp/127.0.0.1:7447",
-            "tcp/[::1]:7447",
-            "tcp/localhost:7447",
-            "tls/127.0.0.1:1",
-        ] {
+        for ok in ["tcp/127.0.0.1:7447", "tcp/[::1]:7447", "tcp/localhost:7447"] {
             assert_eq!(listen_problem(ok, false), None, "{ok}");
         }
         assert_eq!(listen_problem("tls/0.0.0.0:7447", true), None);
@@ -1054,6 +1051,7 @@ mod tests {
             ("tcp/0.0.0.0:7447", "not loopback"),
             ("tcp/10.1.2.3:7447", "not loopback"),
             ("tls/0.0.0.0:7447", "tls_root_ca"),
+            ("tls/127.0.0.1:7447", "tls_root_ca"),
             ("udp/127.0.0.1:7447", "protocol"),
             ("127.0.0.1:7447", "not a zenoh endpoint"),
             ("tcp/127.0.0.1", "port"),

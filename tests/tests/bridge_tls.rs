@@ -1,0 +1,209 @@
+//! A bridge with TLS and client certificates (mutual TLS), on loopback: a
+//! client with a certificate from the cell's CA gets in; one without, or
+//! one speaking plain TCP, does not.
+
+use cell_tests::{bin_dir, free_port, Cell, Options};
+use std::path::Path;
+use std::process::Command;
+
+fn openssl(dir: &Path, args: &[&str]) {
+    let out = Command::new("openssl")
+        .args(args)
+        .current_dir(dir)
+        .output()
+        .expect("openssl runs (Debian's openssl package)");
+    assert!(
+        out.status.success(),
+        "openssl {args:?}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+/// A CA, and a certificate it signs for `name` (for localhost and 127.0.0.1).
+fn certificates(dir: &Path, names: &[&str]) {
+    openssl(
+        dir,
+        &[
+            "req",
+            "-x509",
+            "-newkey",
+            "rsa:2048",
+            "-nodes",
+            "-keyout",
+            "ca-key.pem",
+            "-out",
+            "ca.pem",
+            "-days",
+            "2",
+            "-subj",
+            "/CN=cell-test-ca",
+        ],
+    );
+    std::fs::write(
+        dir.join("san.ext"),
+        "subjectAltName=DNS:localhost,IP:127.0.0.1\n",
+    )
+    .unwrap();
+    for name in names {
+        let (key, csr, pem) = (
+            format!("{name}-key.pem"),
+            format!("{name}.csr"),
+            format!("{name}.pem"),
+        );
+        openssl(
+            dir,
+            &[
+                "req",
+                "-newkey",
+                "rsa:2048",
+                "-nodes",
+                "-keyout",
+                &key,
+                "-out",
+                &csr,
+                "-subj",
+                "/CN=localhost",
+            ],
+        );
+        openssl(
+            dir,
+            &[
+                "x509",
+                "-req",
+                "-in",
+                &csr,
+                "-CA",
+                "ca.pem",
+                "-CAkey",
+                "ca-key.pem",
+                "-CAcreateserial",
+                "-out",
+                &pem,
+                "-days",
+                "2",
+                "-extfile",
+                "san.ext",
+            ],
+        );
+    }
+}
+
+fn remote(cell: &Cell, endpoint: &str, zenoh_config: Option<&Path>) -> std::process::Output {
+    let mut c = Command::new(bin_dir().join("cellctl"));
+    if let Some(z) = zenoh_config {
+        c.arg("--zenoh-config").arg(z);
+    }
+    c.args([
+        "--remote",
+        endpoint,
+        "--cell",
+        &cell.domain,
+        "status",
+        "--json",
+    ])
+    .env_remove("CELL_DOMAIN")
+    .output()
+    .unwrap()
+}
+
+#[test]
+fn a_tls_bridge_lets_in_only_clients_with_a_certificate() {
+    let port = free_port();
+    let tls_edits = vec![
+        (
+            r#"listen = ["tcp/127.0.0.1:7447"]"#.to_string(),
+            format!(r#"listen = ["tls/localhost:{port}"]"#),
+        ),
+        (
+            r#"tls_root_ca = """#.to_string(),
+            r#"tls_root_ca = "ca.pem""#.to_string(),
+        ),
+        (
+            r#"tls_certificate = """#.to_string(),
+            r#"tls_certificate = "bridge.pem""#.to_string(),
+        ),
+        (
+            r#"tls_private_key = """#.to_string(),
+            r#"tls_private_key = "bridge-key.pem""#.to_string(),
+        ),
+    ];
+    let mut cell = Cell::start_with(
+        "brtls",
+        Options {
+            config_edits: tls_edits,
+            ..Options::default()
+        },
+    );
+    certificates(&cell.dir, &["bridge", "client"]);
+    let dir = cell.dir.clone();
+    let client = |name: &str, ca: &str| {
+        let file = dir.join(format!("{name}.json5"));
+        let d = dir.display();
+        std::fs::write(
+            &file,
+            format!(
+                r#"{{ transport: {{ link: {{ tls: {{ root_ca_certificate: "{d}/{ca}", connect_certificate: "{d}/{name}.pem", connect_private_key: "{d}/{name}-key.pem", enable_mtls: true }} }} }} }}"#
+            ),
+        )
+        .unwrap();
+        file
+    };
+    let with_cert = client("client", "ca.pem");
+    let endpoint = format!("tls/localhost:{port}");
+    cell.spawn("cell-bridge", &[]);
+    let t0 = std::time::Instant::now();
+    let out = loop {
+        let out = remote(&cell, &endpoint, Some(&with_cert));
+        if out.status.success() || t0.elapsed() > std::time::Duration::from_secs(20) {
+            break out;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(200));
+    };
+    assert!(
+        out.status.success(),
+        "a client with a certificate was refused: {}\n{}",
+        String::from_utf8_lossy(&out.stderr),
+        cell.log("cell-bridge")
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["domain"], cell.domain.as_str());
+    // A certificate the cell's CA did not sign: refused (its own CA).
+    let stranger_dir = dir.join("stranger");
+    std::fs::create_dir_all(&stranger_dir).unwrap();
+    certificates(&stranger_dir, &["stranger"]);
+    let stranger = stranger_dir.join("stranger.json5");
+    let sd = stranger_dir.display();
+    std::fs::write(
+        &stranger,
+        format!(
+            r#"{{ transport: {{ link: {{ tls: {{ root_ca_certificate: "{}/ca.pem", connect_certificate: "{sd}/stranger.pem", connect_private_key: "{sd}/stranger-key.pem", enable_mtls: true }} }} }} }}"#,
+            dir.display()
+        ),
+    )
+    .unwrap();
+    let out = remote(&cell, &endpoint, Some(&stranger));
+    assert_eq!(
+        out.status.code(),
+        Some(3),
+        "a foreign certificate got in: {}",
+        String::from_utf8_lossy(&out.stdout)
+    );
+    // No certificate at all, and plain TCP to the TLS port: refused.
+    let no_cert = dir.join("nocert.json5");
+    std::fs::write(
+        &no_cert,
+        format!(
+            r#"{{ transport: {{ link: {{ tls: {{ root_ca_certificate: "{}/ca.pem" }} }} }} }}"#,
+            dir.display()
+        ),
+    )
+    .unwrap();
+    let out = remote(&cell, &endpoint, Some(&no_cert));
+    assert_eq!(
+        out.status.code(),
+        Some(3),
+        "a client without a certificate got in"
+    );
+    let out = remote(&cell, &format!("tcp/127.0.0.1:{port}"), None);
+    assert_eq!(out.status.code(), Some(3), "plain TCP got in");
+}
