@@ -226,16 +226,7 @@ impl Cell {
             .stderr(Stdio::piped())
             .spawn()
             .expect("cell-logger starts");
-        let stderr = child.stderr.take().expect("piped");
-        let (tx, rx) = std::sync::mpsc::channel();
-        // Reads to the end, so that the logger never blocks on a full pipe.
-        std::thread::spawn(move || {
-            use std::io::BufRead;
-            for line in std::io::BufReader::new(stderr).lines() {
-                let Ok(line) = line else { break };
-                let _ = tx.send(line);
-            }
-        });
+        let rx = stderr_lines(&mut child);
         let mut seen = Vec::new();
         let t0 = Instant::now();
         while t0.elapsed() < Duration::from_secs(20) {
@@ -356,6 +347,23 @@ impl Cell {
             .env("CELL_RUN_DIR", &self.dir)
             .status();
     }
+}
+
+/// The lines a child writes on its piped stderr, as they come. The pipe is
+/// read to the end, so the child never blocks on it.
+pub fn stderr_lines(child: &mut Child) -> std::sync::mpsc::Receiver<String> {
+    let stderr = child.stderr.take().expect("stderr piped");
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        use std::io::BufRead;
+        for line in std::io::BufReader::new(stderr)
+            .lines()
+            .map_while(Result::ok)
+        {
+            let _ = tx.send(line);
+        }
+    });
+    rx
 }
 
 /// A loopback port nobody listens on now (the kernel's choice).

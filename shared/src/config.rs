@@ -467,6 +467,15 @@ impl CellConfig {
             );
         }
         let k = &self.controller;
+        // The controller waits for streamed reference inside its tick; the
+        // HAL must not take that wait for a dead controller.
+        if k.lockstep_reference_wait_ms * 2 > d.lockstep_timeout_ms {
+            return c.fail(
+                "controller.lockstep_reference_wait_ms",
+                k.lockstep_reference_wait_ms,
+                "must be at most half of drive.lockstep_timeout_ms: the HAL would fault the controller while it waits",
+            );
+        }
         if k.velocity_observer_rad_s <= k.dob_cutoff_rad_s / 2.0 {
             return c.fail(
                 "controller.velocity_observer_rad_s",
@@ -1032,6 +1041,11 @@ mod tests {
                 "watchdog_timeout_ns = 5000000",
                 "watchdog_timeout_ns = 60000",
                 "drive.watchdog_timeout_ns",
+            ),
+            (
+                "lockstep_reference_wait_ms = 1000",
+                "lockstep_reference_wait_ms = 1500",
+                "controller.lockstep_reference_wait_ms",
             ),
         ] {
             assert!(shipped().contains(from), "{from}");

@@ -148,7 +148,6 @@ fn the_network_may_watch_and_stop_but_not_move_without_allow_control() {
 
 /// `cell-logger --remote`, returned once every channel is attached.
 fn remote_logger(e: &str, cell: &str, out: &std::path::Path) -> Reaped {
-    use std::io::BufRead;
     let mut child = Command::new(bin_dir().join("cell-logger"))
         .args(["--remote", e, "--cell", cell, "--no-scene", "--out"])
         .arg(out)
@@ -157,16 +156,7 @@ fn remote_logger(e: &str, cell: &str, out: &std::path::Path) -> Reaped {
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
-    let stderr = child.stderr.take().unwrap();
-    let (tx, rx) = std::sync::mpsc::channel();
-    std::thread::spawn(move || {
-        for line in std::io::BufReader::new(stderr)
-            .lines()
-            .map_while(Result::ok)
-        {
-            let _ = tx.send(line);
-        }
-    });
+    let rx = cell_tests::stderr_lines(&mut child);
     let t0 = Instant::now();
     while t0.elapsed() < Duration::from_secs(20) {
         if let Ok(line) = rx.recv_timeout(Duration::from_millis(100)) {

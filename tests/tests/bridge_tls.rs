@@ -88,6 +88,32 @@ fn certificates(dir: &Path, names: &[&str]) {
     }
 }
 
+/// A zenoh client config that trusts the CA in `ca_dir` and, given
+/// `cert` (a path without `.pem`), shows that certificate.
+fn client_config(ca_dir: &Path, cert: Option<&Path>) -> std::path::PathBuf {
+    let ca = ca_dir.join("ca.pem");
+    let (file, show) = match cert {
+        Some(c) => (
+            c.with_extension("json5"),
+            format!(
+                r#", connect_certificate: "{}.pem", connect_private_key: "{}-key.pem", enable_mtls: true"#,
+                c.display(),
+                c.display()
+            ),
+        ),
+        None => (ca_dir.join("nocert.json5"), String::new()),
+    };
+    std::fs::write(
+        &file,
+        format!(
+            r#"{{ transport: {{ link: {{ tls: {{ root_ca_certificate: "{}"{show} }} }} }} }}"#,
+            ca.display()
+        ),
+    )
+    .unwrap();
+    file
+}
+
 fn remote(cell: &Cell, endpoint: &str, zenoh_config: Option<&Path>) -> std::process::Output {
     let mut c = Command::new(bin_dir().join("cellctl"));
     if let Some(z) = zenoh_config {
@@ -136,19 +162,7 @@ fn a_tls_bridge_lets_in_only_clients_with_a_certificate() {
     );
     certificates(&cell.dir, &["bridge", "client"]);
     let dir = cell.dir.clone();
-    let client = |name: &str, ca: &str| {
-        let file = dir.join(format!("{name}.json5"));
-        let d = dir.display();
-        std::fs::write(
-            &file,
-            format!(
-                r#"{{ transport: {{ link: {{ tls: {{ root_ca_certificate: "{d}/{ca}", connect_certificate: "{d}/{name}.pem", connect_private_key: "{d}/{name}-key.pem", enable_mtls: true }} }} }} }}"#
-            ),
-        )
-        .unwrap();
-        file
-    };
-    let with_cert = client("client", "ca.pem");
+    let with_cert = client_config(&dir, Some(&dir.join("client")));
     let endpoint = format!("tls/localhost:{port}");
     cell.spawn("cell-bridge", &[]);
     let t0 = std::time::Instant::now();
@@ -171,16 +185,7 @@ fn a_tls_bridge_lets_in_only_clients_with_a_certificate() {
     let stranger_dir = dir.join("stranger");
     std::fs::create_dir_all(&stranger_dir).unwrap();
     certificates(&stranger_dir, &["stranger"]);
-    let stranger = stranger_dir.join("stranger.json5");
-    let sd = stranger_dir.display();
-    std::fs::write(
-        &stranger,
-        format!(
-            r#"{{ transport: {{ link: {{ tls: {{ root_ca_certificate: "{}/ca.pem", connect_certificate: "{sd}/stranger.pem", connect_private_key: "{sd}/stranger-key.pem", enable_mtls: true }} }} }} }}"#,
-            dir.display()
-        ),
-    )
-    .unwrap();
+    let stranger = client_config(&dir, Some(&stranger_dir.join("stranger")));
     let out = remote(&cell, &endpoint, Some(&stranger));
     assert_eq!(
         out.status.code(),
@@ -189,15 +194,7 @@ fn a_tls_bridge_lets_in_only_clients_with_a_certificate() {
         String::from_utf8_lossy(&out.stdout)
     );
     // No certificate at all, and plain TCP to the TLS port: refused.
-    let no_cert = dir.join("nocert.json5");
-    std::fs::write(
-        &no_cert,
-        format!(
-            r#"{{ transport: {{ link: {{ tls: {{ root_ca_certificate: "{}/ca.pem" }} }} }} }}"#,
-            dir.display()
-        ),
-    )
-    .unwrap();
+    let no_cert = client_config(&dir, None);
     let out = remote(&cell, &endpoint, Some(&no_cert));
     assert_eq!(
         out.status.code(),

@@ -108,18 +108,22 @@ fn controller_killed_in_realtime_switches_the_drives_off_at_the_watchdog_timeout
     );
 }
 
-#[test]
-fn controller_killed_mid_motion_recovers_without_a_jump() {
-    let mut cell = Cell::start("kill");
-    // A slow job, killed while the robot moves on the contour (a fast cell
-    // would finish the default one before any fixed sleep ends).
+/// Starts a slow job and returns once the robot moves on the contour: a
+/// fast cell would finish the default job before any fixed sleep ends.
+fn start_moving(cell: &Cell) {
     cell.json(&["run", "--feed", "0.02", "--json"]);
     wait_for(
-        &cell,
+        cell,
         "the job on the contour",
         Duration::from_secs(20),
         |v| v["state"] == "run",
     );
+}
+
+#[test]
+fn controller_killed_mid_motion_recovers_without_a_jump() {
+    let mut cell = Cell::start("kill");
+    start_moving(&cell);
     cell.kill("cell-controller", libc::SIGKILL);
     let (s, t) = wait_for(&cell, "fault", Duration::from_secs(10), |v| {
         v["state"] == "fault" && v["hal"]["drives_enabled"] == false
@@ -162,15 +166,7 @@ fn controller_killed_mid_motion_recovers_without_a_jump() {
 #[test]
 fn supervisor_killed_the_controller_holds_and_a_new_supervisor_comes_up_idle() {
     let mut cell = Cell::start("supkill");
-    // A slow job, killed while the robot moves on the contour (a fast cell
-    // would finish the default one before any fixed sleep ends).
-    cell.json(&["run", "--feed", "0.02", "--json"]);
-    wait_for(
-        &cell,
-        "the job on the contour",
-        Duration::from_secs(20),
-        |v| v["state"] == "run",
-    );
+    start_moving(&cell);
     cell.kill("cell-supervisor", libc::SIGKILL);
     // The buffered reference runs out, the lockstep wait expires, the controller holds.
     std::thread::sleep(Duration::from_secs(6));

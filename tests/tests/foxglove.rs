@@ -229,17 +229,7 @@ fn cell_view_serves_a_live_cell_to_a_foxglove_websocket_client() {
         .spawn()
         .map(Reaped::new)
         .expect("cell-view starts");
-    let stderr = view.stderr.take().unwrap();
-    let (tx, rx) = std::sync::mpsc::channel();
-    std::thread::spawn(move || {
-        use std::io::BufRead;
-        for line in std::io::BufReader::new(stderr)
-            .lines()
-            .map_while(Result::ok)
-        {
-            let _ = tx.send(line);
-        }
-    });
+    let rx = cell_tests::stderr_lines(&mut view);
     let port: u16 = loop {
         let line = rx
             .recv_timeout(Duration::from_secs(20))

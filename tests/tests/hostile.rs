@@ -186,7 +186,7 @@ fn a_stopped_supervisor_lives_and_agrees_with_the_controller() {
         "supstop",
         Options {
             config_edits: vec![(
-                "lockstep_reference_wait_ms = 2000".into(),
+                "lockstep_reference_wait_ms = 1000".into(),
                 "lockstep_reference_wait_ms = 300".into(),
             )],
             ..Options::default()

@@ -9,7 +9,7 @@
 
 use anyhow::{anyhow, Result};
 use cell_logger::gaps::GapCounter;
-use cell_logger::taps::{self, Attach};
+use cell_logger::taps::{self, Attach, Drained};
 use cell_shared::channels::ChannelInfo;
 use cell_shared::remote;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -79,8 +79,7 @@ pub fn run(
         );
         gaps.push(GapCounter::for_channel(c));
     }
-    let mut arena: Vec<u8> = Vec::new();
-    let mut ranges: Vec<std::ops::Range<usize>> = Vec::new();
+    let mut drained = Drained::default();
     while !stop() {
         for i in attach.rescan() {
             counters.attached[i].store(true, Ordering::Relaxed);
@@ -88,22 +87,15 @@ pub fn run(
         }
         for (i, (_, tap)) in attach.taps.iter_mut().enumerate() {
             let Some(tap) = tap.as_mut() else { continue };
-            arena.clear();
-            ranges.clear();
-            let n = tap.drain(&mut |b: &[u8]| {
-                ranges.push(arena.len()..arena.len() + b.len());
-                arena.extend_from_slice(b);
-            })?;
-            let full = n >= tap.buffer();
-            for (k, r) in ranges.iter().enumerate() {
-                let data = &arena[r.clone()];
-                gaps[i].observe(data, k == 0 && full);
+            drained.take(tap.as_mut())?;
+            for (k, data) in drained.samples().enumerate() {
+                gaps[i].observe(data, k == 0 && drained.full);
                 publishers[i]
                     .put(data.to_vec())
                     .wait()
                     .map_err(|e| anyhow!("zenoh put on {}: {e}", counters.channels[i].name))?;
             }
-            counters.published[i].fetch_add(ranges.len() as u64, Ordering::Relaxed);
+            counters.published[i].fetch_add(drained.len() as u64, Ordering::Relaxed);
             counters.lost[i].store(gaps[i].lost, Ordering::Relaxed);
         }
         std::thread::sleep(POLL);

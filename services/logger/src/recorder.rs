@@ -271,10 +271,11 @@ pub fn record(opts: &RecordOptions, stop: &dyn Fn() -> bool) -> Result<RecordSum
             .name("logger-rx".into())
             .spawn(move || {
                 let attach = match source {
-                    Source::Local => Attacher::Local(LocalAttacher::new(&domain, wanted.len())),
-                    Source::Remote(r) => Attacher::Remote(r, domain.clone(), false),
+                    Source::Local => LocalAttacher::new(&domain, wanted.len()).map(Attacher::Local),
+                    Source::Remote(r) => Ok(Attacher::Remote(r, domain.clone(), false)),
                 };
-                if let Err(e) = receive(attach, &wanted, &tx, &spare_rx, &shared) {
+                let received = attach.and_then(|a| receive(a, &wanted, &tx, &spare_rx, &shared));
+                if let Err(e) = received {
                     let _ = tx.send(Event::Failed(e));
                 }
             })
@@ -288,7 +289,7 @@ pub fn record(opts: &RecordOptions, stop: &dyn Fn() -> bool) -> Result<RecordSum
 
 /// The receiver's way to its channels.
 enum Attacher {
-    Local(Result<LocalAttacher>),
+    Local(LocalAttacher),
     /// The remote, the cell's name, and whether its channels are subscribed.
     Remote(Arc<cell_shared::remote::Remote>, String, bool),
 }
@@ -350,8 +351,7 @@ impl Attacher {
         tx: &mpsc::Sender<Event>,
     ) -> Result<()> {
         match self {
-            Attacher::Local(Ok(local)) => local.scan(wanted, taps, tx),
-            Attacher::Local(Err(e)) => Err(anyhow!("{e:#}")),
+            Attacher::Local(local) => local.scan(wanted, taps, tx),
             Attacher::Remote(_, _, true) => Ok(()),
             Attacher::Remote(remote, cell, subscribed) => {
                 // Subscribed first, then asked: the answer comes back over the

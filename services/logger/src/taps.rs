@@ -258,6 +258,46 @@ impl Attach {
     }
 }
 
+/// One drain's samples, back to back in a buffer reused from drain to drain.
+#[derive(Default)]
+pub struct Drained {
+    bytes: Vec<u8>,
+    ends: Vec<usize>,
+    /// The tap's buffer was full: samples may have been dropped before the
+    /// first of these.
+    pub full: bool,
+}
+
+impl Drained {
+    /// Takes every waiting sample of `tap`.
+    pub fn take(&mut self, tap: &mut dyn Tap) -> Result<()> {
+        self.bytes.clear();
+        self.ends.clear();
+        let n = tap.drain(&mut |b: &[u8]| {
+            self.bytes.extend_from_slice(b);
+            self.ends.push(self.bytes.len());
+        })?;
+        self.full = n >= tap.buffer();
+        Ok(())
+    }
+
+    pub fn len(&self) -> usize {
+        self.ends.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.ends.is_empty()
+    }
+
+    /// The samples in the order they came.
+    pub fn samples(&self) -> impl Iterator<Item = &[u8]> {
+        let starts = std::iter::once(0).chain(self.ends.iter().copied());
+        starts
+            .zip(self.ends.iter())
+            .map(|(a, &b)| &self.bytes[a..b])
+    }
+}
+
 /// How the cell's loops run, as its newest HAL and controller status say.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Loops {

@@ -13,19 +13,17 @@ use cell_logger::ctypes::{self, CtypesSchema};
 use cell_logger::gaps::GapCounter;
 use cell_logger::proto::{self, Layout};
 use cell_logger::scene::{self, Scene};
-use cell_logger::taps::{self, Tap};
+use cell_logger::taps::{Attach, Drained};
 use cell_shared::channels::{self, ChannelInfo, ReferenceBlock, TelemetryBlock};
 use cell_shared::config::Geometry;
 use foxglove::messages::SceneUpdate;
 use foxglove::{ChannelBuilder, Context, PartialMetadata, RawChannel, Schema};
 use std::net::SocketAddr;
 use std::sync::Arc;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 /// How often the subscribers are drained (as the logger's).
 const POLL: Duration = Duration::from_millis(5);
-/// How often channels that are not open yet are looked for.
-const RESCAN: Duration = Duration::from_millis(500);
 /// Messages queued per client before the oldest are dropped: 2 s of
 /// telemetry at the default rate.
 const BACKLOG: usize = 4096;
@@ -35,7 +33,6 @@ const TICK_HZ: f64 = 20_000.0;
 /// What a viewer sees of one cell channel.
 struct Served {
     info: ChannelInfo,
-    tap: Option<Box<dyn Tap>>,
     layout: Layout,
     channel: Arc<RawChannel>,
     gaps: GapCounter,
@@ -98,7 +95,6 @@ impl Server {
             served.push(Served {
                 gaps: GapCounter::for_channel(&info),
                 info,
-                tap: None,
                 layout,
                 channel,
                 messages: 0,
@@ -128,37 +124,21 @@ impl Server {
 
     /// Serves until `stop()`; returns what was served.
     pub fn run(mut self, domain: &str, stop: &dyn Fn() -> bool) -> Result<String> {
-        let node = taps::logger_node(domain, "cell-view")?;
-        let mut last_scan: Option<Instant> = None;
+        let mut attach = Attach::new(domain, "cell-view", wanted().to_vec())?;
         let mut buf = Vec::new();
-        // Each drain's samples back to back, reused from drain to drain.
-        let mut arena: Vec<u8> = Vec::new();
-        let mut ranges: Vec<std::ops::Range<usize>> = Vec::new();
+        let mut drained = Drained::default();
         let mut clients_max = 0;
         while !stop() {
-            if last_scan.is_none_or(|t| t.elapsed() >= RESCAN) {
-                last_scan = Some(Instant::now());
-                for s in self.served.iter_mut().filter(|s| s.tap.is_none()) {
-                    // Not there yet (None or an error): the cell may start later.
-                    if let Some(Ok(t)) = taps::open_tap(&node, s.info.name) {
-                        eprintln!("cell-view: serving {}", s.info.name);
-                        s.tap = Some(t);
-                    }
-                }
+            // Channels not there yet are looked for again: the cell may start later.
+            for i in attach.rescan() {
+                eprintln!("cell-view: serving {}", self.served[i].info.name);
             }
-            for s in &mut self.served {
-                let Some(tap) = s.tap.as_mut() else { continue };
-                arena.clear();
-                ranges.clear();
-                let n = tap.drain(&mut |b: &[u8]| {
-                    ranges.push(arena.len()..arena.len() + b.len());
-                    arena.extend_from_slice(b);
-                })?;
-                let full = n >= tap.buffer();
-                for (i, r) in ranges.iter().enumerate() {
-                    let data = &arena[r.clone()];
+            for (s, (_, tap)) in self.served.iter_mut().zip(attach.taps.iter_mut()) {
+                let Some(tap) = tap.as_mut() else { continue };
+                drained.take(tap.as_mut())?;
+                for (i, data) in drained.samples().enumerate() {
                     // A full buffer may have dropped samples before the first.
-                    s.gaps.observe(data, i == 0 && full);
+                    s.gaps.observe(data, i == 0 && drained.full);
                     publish(s, data, self.every, &mut buf, &mut self.scene)?;
                 }
             }

@@ -154,10 +154,12 @@ fn reader(name: &str, open: impl FnOnce() -> Result<Take> + Send + 'static) -> R
     Ok(Reader { stop, handle })
 }
 
-fn direct_reader(domain: &str) -> Result<Reader> {
+/// An iceoryx2 subscriber of the telemetry in `domain`: the direct path, or
+/// the far side of the tunnel.
+fn iceoryx_reader(name: &'static str, domain: &str) -> Result<Reader> {
     let d = domain.to_string();
-    reader("bench-direct", move || {
-        let node = crate::raw::node(&d, "bench-direct")?;
+    reader(name, move || {
+        let node = crate::raw::node(&d, name)?;
         let sub = ipc::subscriber::<TelemetryBlock>(&node, &channels::TELEMETRY, Some(2048))?;
         Ok(Box::new(move |out: &mut dyn FnMut(&[u8])| {
             let _keep = &node;
@@ -290,26 +292,7 @@ fn measure_tunnel(ctx: &Ctx, cell: &Cell, window: Duration) -> Result<Tunnel> {
     let result = (|| -> Result<Tunnel> {
         let t0 = Instant::now();
         let far = loop {
-            let d = far_domain.clone();
-            match reader("bench-tunnel", move || {
-                let node = crate::raw::node(&d, "bench-tunnel")?;
-                let sub =
-                    ipc::subscriber::<TelemetryBlock>(&node, &channels::TELEMETRY, Some(2048))?;
-                Ok(Box::new(move |out: &mut dyn FnMut(&[u8])| {
-                    let _keep = &node;
-                    while let Ok(Some(b)) = sub.receive() {
-                        let p: &TelemetryBlock = &b;
-                        // SAFETY: as in `direct_reader`.
-                        out(unsafe {
-                            std::slice::from_raw_parts(
-                                p as *const TelemetryBlock as *const u8,
-                                std::mem::size_of::<TelemetryBlock>(),
-                            )
-                        });
-                    }
-                    Ok(())
-                }) as Take)
-            }) {
+            match iceoryx_reader("bench-tunnel", &far_domain) {
                 Ok(r) => break r,
                 Err(_) if t0.elapsed() < Duration::from_secs(20) => {
                     std::thread::sleep(Duration::from_millis(200))
@@ -317,7 +300,7 @@ fn measure_tunnel(ctx: &Ctx, cell: &Cell, window: Duration) -> Result<Tunnel> {
                 Err(e) => return Err(e.context("the tunnel's mirrored service never appeared")),
             }
         };
-        let near = direct_reader(&cell.domain)?;
+        let near = iceoryx_reader("bench-direct", &cell.domain)?;
         let c0 = [send.id(), receive.id()].map(|p| crate::sys::proc_cpu_s(p).unwrap_or(f64::NAN));
         let w0 = Instant::now();
         std::thread::sleep(window);
@@ -415,7 +398,7 @@ fn measure_clock(ctx: &Ctx, clock: &str, seconds: f64) -> Result<Run> {
         std::thread::sleep(Duration::from_millis(100));
     };
     crate::say(&format!("bridge: {clock}, {seconds} s with the bridge"));
-    let direct = direct_reader(&domain)?;
+    let direct = iceoryx_reader("bench-direct", &domain)?;
     let far = remote_reader(&remote, &domain)?;
     let c0 = counters(&cell)?;
     let cpu0 = crate::sys::proc_cpu_s(pid).unwrap_or(f64::NAN);
