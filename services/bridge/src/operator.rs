@@ -81,6 +81,8 @@ struct Operator<'a> {
     node: CellNode,
     client: Option<RpcClient>,
     latest: Option<CellStatus>,
+    /// `latest` as the JSON it is published and answered with.
+    latest_json: Option<Vec<u8>>,
     /// Why the newest status poll failed.
     unavailable: String,
     answered: Answered,
@@ -91,18 +93,13 @@ impl Operator<'_> {
     /// made on first use and again after a failure (a restarted supervisor).
     fn forward(&mut self, req: &Request, timeout: Duration) -> Result<Response, String> {
         let bytes = rpc::encode(req).map_err(|e| e.to_string())?;
-        if self.client.is_none() {
-            self.client = Some(RpcClient::connect(&self.node).map_err(|e| e.to_string())?);
-        }
-        let answer = self.client.as_ref().map(|c| c.call(&bytes, timeout));
-        match answer {
-            Some(Ok(a)) => rpc::decode(&a).map_err(|e| e.to_string()),
-            Some(Err(e)) => {
-                self.client = None;
-                Err(e.to_string())
-            }
-            None => Err("internal: no RPC client".into()),
-        }
+        let client = match self.client.take() {
+            Some(c) => c,
+            None => RpcClient::connect(&self.node).map_err(|e| e.to_string())?,
+        };
+        let answer = client.call(&bytes, timeout).map_err(|e| e.to_string())?;
+        self.client = Some(client);
+        rpc::decode(&answer).map_err(|e| e.to_string())
     }
 
     /// The answer to one remote request.
@@ -128,7 +125,9 @@ impl Operator<'_> {
         result.unwrap_or_else(Response::Error)
     }
 
-    fn serve_rpc(&mut self, query: &Query) {
+    /// Answers one RPC query; returns whether it was a command that may
+    /// change the cell's state (not a status or job report).
+    fn serve_rpc(&mut self, query: &Query) -> bool {
         let decoded = match query.payload() {
             None => {
                 Err("an empty query: a bincode cell_shared::rpc::Request is expected".to_string())
@@ -137,33 +136,37 @@ impl Operator<'_> {
                 rpc::decode::<Request>(&p.to_bytes()).map_err(|e| format!("malformed request: {e}"))
             }
         };
-        let reply = match decoded {
+        let (sent, command) = match decoded {
             Ok(req) => {
                 let response = self.answer(&req);
-                rpc::encode(&response)
-                    .map(|b| query.reply(remote::key(&self.opts.domain, "rpc"), b).wait())
+                let sent = rpc::encode(&response)
                     .map_err(|e| e.to_string())
+                    .and_then(|b| {
+                        query
+                            .reply(remote::key(&self.opts.domain, "rpc"), b)
+                            .wait()
+                            .map_err(|e| e.to_string())
+                    });
+                (sent, policy::changes_state(&req))
             }
             Err(e) => {
                 self.answered.malformed += 1;
-                Ok(query.reply_err(e).wait())
+                (query.reply_err(e).wait().map_err(|e| e.to_string()), false)
             }
         };
-        if let Err(e) | Ok(Err(e)) = reply.map(|r| r.map_err(|e| e.to_string())) {
+        if let Err(e) = sent {
             eprintln!("cell-bridge: warning: a reply was not sent: {e}");
         }
+        command
     }
 
     /// Replies carry the cell's own key, not the query's (`cells/*/status`):
     /// zenoh consolidates replies by key, and one per cell must come back.
     fn serve_status(&self, query: &Query) {
-        let r = match &self.latest {
-            Some(s) => match serde_json::to_vec(s) {
-                Ok(b) => query
-                    .reply(remote::key(&self.opts.domain, "status"), b)
-                    .wait(),
-                Err(e) => query.reply_err(e.to_string()).wait(),
-            },
+        let r = match &self.latest_json {
+            Some(b) => query
+                .reply(remote::key(&self.opts.domain, "status"), b.clone())
+                .wait(),
             None => query.reply_err(self.unavailable.clone()).wait(),
         };
         if let Err(e) = r {
@@ -177,12 +180,12 @@ impl Operator<'_> {
             Ok(Response::Status(s)) => s,
             Ok(other) => {
                 self.unavailable = format!("unexpected answer from the supervisor: {other:?}");
-                self.latest = None;
+                (self.latest, self.latest_json) = (None, None);
                 return;
             }
             Err(e) => {
                 self.unavailable = e;
-                self.latest = None;
+                (self.latest, self.latest_json) = (None, None);
                 return;
             }
         };
@@ -194,8 +197,9 @@ impl Operator<'_> {
         let put = |p: &Publisher, v: serde_json::Value| {
             let _ = p.put(v.to_string()).wait();
         };
-        if let Ok(b) = serde_json::to_vec(&s) {
-            let _ = ports.status.put(b).wait();
+        self.latest_json = serde_json::to_vec(&s).ok();
+        if let Some(b) = &self.latest_json {
+            let _ = ports.status.put(b.clone()).wait();
             self.answered.status_published += 1;
         }
         if changed {
@@ -232,6 +236,7 @@ pub fn run(
         node,
         client: None,
         latest: None,
+        latest_json: None,
         unavailable: format!(
             "no status from the supervisor of domain '{}' yet",
             opts.domain
@@ -241,9 +246,10 @@ pub fn run(
     let mut next_status = Instant::now();
     while !stop() {
         while let Ok(Some(q)) = ports.rpc.try_recv() {
-            op.serve_rpc(&q);
-            // A command changes the state: publish it at once.
-            next_status = Instant::now();
+            if op.serve_rpc(&q) {
+                // Publish what the command changed at once.
+                next_status = Instant::now();
+            }
         }
         if Instant::now() >= next_status {
             op.poll_status(&ports);

@@ -30,6 +30,11 @@ pub fn is_control(req: &Request) -> bool {
     )
 }
 
+/// Whether `req` may change the cell's state (anything but reading it).
+pub fn changes_state(req: &Request) -> bool {
+    !matches!(req, Request::Status | Request::Job { .. })
+}
+
 /// `Err(refusal)` when the network may not ask `req` of this cell.
 pub fn check(req: &Request, allow_control: bool, config: &str) -> Result<(), String> {
     if allow_control || !is_control(req) {
@@ -83,5 +88,7 @@ mod tests {
         ] {
             assert!(check(&req, false, "x").is_ok(), "{req:?}");
         }
+        assert!(!changes_state(&Request::Status) && !changes_state(&Request::Job { job_id: 1 }));
+        assert!(changes_state(&Request::Abort) && changes_state(&run()));
     }
 }
