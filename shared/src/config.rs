@@ -50,6 +50,18 @@ pub enum LockstepWait {
     Spin,
 }
 
+/// The IJC's nominal inertia Mn.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum NominalInertia {
+    /// `controller.nominal_inertia_kg_m2` for every joint at every pose: the
+    /// paper's choice.
+    Constant,
+    /// Each joint's diagonal of the nominal lumped mass matrix at the
+    /// reference pose, over N^2, every tick (`inertia::Lumped`).
+    Pose,
+}
+
 /// Clavel delta, arms at 0/120/240 degrees, z up, theta positive downward.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -195,8 +207,10 @@ pub struct ControllerSection {
     pub dob_cutoff_rad_s: f64,
     /// Velocity observer bandwidth [rad/s].
     pub velocity_observer_rad_s: f64,
-    /// Nominal rotor-side inertia Mn per joint [kg m^2].
+    /// Nominal rotor-side inertia Mn per joint [kg m^2] (the constant model's).
     pub nominal_inertia_kg_m2: f64,
+    /// Where Mn comes from (see `NominalInertia`).
+    pub nominal_inertia_model: NominalInertia,
     /// Nominal torque constant Ktn [N m/A].
     pub nominal_torque_constant_nm_a: f64,
     /// Sliding surface slopes cT, cN, cB [1/s].

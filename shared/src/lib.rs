@@ -8,6 +8,7 @@ pub mod config;
 pub mod contour;
 pub mod doorbell;
 pub mod exchange;
+pub mod inertia;
 pub mod ipc;
 pub mod kinematics;
 pub mod process;

@@ -57,6 +57,7 @@ fn a_default_recording_decodes_with_a_stock_protobuf_decoder_and_matches_the_exp
     let mut ticks: BTreeMap<u64, (Vec<f64>, Vec<f64>, f64)> = BTreeMap::new();
     let mut last_tick: Option<u64> = None;
     let mut robots = 0;
+    let mut path_points = 0;
     for m in mcap::MessageStream::new(&buf).unwrap() {
         let m = m.unwrap();
         let ch = &m.channel;
@@ -104,6 +105,24 @@ fn a_default_recording_decodes_with_a_stock_protobuf_decoder_and_matches_the_exp
                     robots += 1;
                 }
             }
+            "cell/view/path" => {
+                assert_eq!(schema.name, "foxglove.SceneUpdate");
+                let entities = msg.get_field_by_name("entities").unwrap();
+                let entity = entities.as_list().unwrap()[0].as_message().unwrap().clone();
+                assert_eq!(
+                    entity.get_field_by_name("id").unwrap().as_str(),
+                    Some("reference")
+                );
+                let lines = entity.get_field_by_name("lines").unwrap();
+                let line = lines.as_list().unwrap()[0].as_message().unwrap().clone();
+                let points = line
+                    .get_field_by_name("points")
+                    .unwrap()
+                    .as_list()
+                    .unwrap()
+                    .len();
+                path_points = path_points.max(points);
+            }
             _ => {}
         }
     }
@@ -114,6 +133,7 @@ fn a_default_recording_decodes_with_a_stock_protobuf_decoder_and_matches_the_exp
         "cell/supervisor/state",
         "cell/supervisor/reference",
         "cell/view/scene",
+        "cell/view/path",
     ] {
         assert!(
             per_topic.get(topic).copied().unwrap_or(0) > 0,
@@ -125,6 +145,11 @@ fn a_default_recording_decodes_with_a_stock_protobuf_decoder_and_matches_the_exp
         ticks.len() + 1 >= job_ticks,
         "{} of {job_ticks} ticks",
         ticks.len()
+    );
+    // The job's whole path, a point per 5 ms of its reference.
+    assert!(
+        path_points as f64 >= 0.9 * summary["duration_s"].as_f64().unwrap() / 0.005,
+        "{path_points} path points"
     );
     // 50 Hz of cell time over the recording.
     let recorded_s = per_topic["cell/controller/telemetry"] as f64 / 20_000.0;
@@ -242,8 +267,13 @@ fn cell_view_serves_a_live_cell_to_a_foxglove_websocket_client() {
     // serverInfo, then the advertisement of every channel (possibly in pieces).
     let mut channels: HashMap<String, (u64, MessageDescriptor)> = HashMap::new();
     let t0 = Instant::now();
-    while !(channels.contains_key("cell/controller/telemetry")
-        && channels.contains_key("cell/view/scene"))
+    while ![
+        "cell/controller/telemetry",
+        "cell/view/scene",
+        "cell/view/path",
+    ]
+    .iter()
+    .all(|t| channels.contains_key(*t))
     {
         assert!(
             t0.elapsed() < Duration::from_secs(20),
@@ -268,7 +298,11 @@ fn cell_view_serves_a_live_cell_to_a_foxglove_websocket_client() {
             }
         }
     }
-    let subs = [("cell/controller/telemetry", 1u32), ("cell/view/scene", 2)];
+    let subs = [
+        ("cell/controller/telemetry", 1u32),
+        ("cell/view/scene", 2),
+        ("cell/view/path", 3),
+    ];
     let subscribe = serde_json::json!({
         "op": "subscribe",
         "subscriptions": subs
@@ -288,12 +322,12 @@ fn cell_view_serves_a_live_cell_to_a_foxglove_websocket_client() {
     // A job, so that the scene has a path and the telemetry moves.
     let job = cell.json(&["run", "--json"]);
     let mut ticks = Vec::new();
-    let mut scenes = 0;
+    let (mut scenes, mut paths) = (0, 0);
     let t0 = Instant::now();
-    while ticks.len() < 200 || scenes < 5 {
+    while ticks.len() < 200 || scenes < 5 || paths < 1 {
         assert!(
             t0.elapsed() < Duration::from_secs(30),
-            "{} ticks, {scenes} scenes",
+            "{} ticks, {scenes} scenes, {paths} paths",
             ticks.len()
         );
         let tungstenite::Message::Binary(b) = c.next() else {
@@ -311,8 +345,10 @@ fn cell_view_serves_a_live_cell_to_a_foxglove_websocket_client() {
             assert_eq!(log_time, u64_of(&msg, "time_ns"));
             assert_eq!(f64s(&msg, "q_rad").len(), 3);
             ticks.push(u64_of(&msg, "tick"));
-        } else {
+        } else if sub == 2 {
             scenes += 1;
+        } else {
+            paths += 1;
         }
     }
     // --rate 500: one tick in 40 of the 20 kHz.

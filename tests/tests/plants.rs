@@ -127,3 +127,45 @@ fn the_ablation_runs_every_imperfection_alone_all_and_none() {
     assert!(String::from_utf8_lossy(&refused.stderr).contains("no imperfection"));
     let _ = std::fs::remove_dir_all(&out);
 }
+
+/// `nominal_inertia_model = "pose"` reaches the running controller: the same
+/// job under IJC tracks better with Mn taken at the reference pose (the
+/// spiral runs below home, where the true inertia is higher than the
+/// constant), and CC's accuracy is kept.
+#[test]
+fn ijc_with_mn_by_pose_beats_the_home_constant_on_the_same_job() {
+    let steady = |model: &str| {
+        let cell = Cell::start_with(
+            &format!("mn-{model}"),
+            Options {
+                config_edits: vec![(
+                    "nominal_inertia_model = \"constant\"".into(),
+                    format!("nominal_inertia_model = \"{model}\""),
+                )],
+                ..Default::default()
+            },
+        );
+        let mut got = Vec::new();
+        for law in ["ijc", "cc"] {
+            let done = cell.json(&[
+                "run",
+                "--controller",
+                law,
+                "--offset-start",
+                "--wait",
+                "--json",
+            ]);
+            assert_eq!(done["controller"], law, "{done}");
+            got.push(done["steady_mean_contour_error_m"].as_f64().unwrap());
+        }
+        got
+    };
+    let constant = steady("constant");
+    let pose = steady("pose");
+    println!("steady mean [m], ijc and cc: constant Mn {constant:?}, Mn by pose {pose:?}");
+    assert!(
+        pose[0] < 0.95 * constant[0],
+        "ijc: {pose:?} vs {constant:?}"
+    );
+    assert!(pose[1] < 1.2 * constant[1], "cc: {pose:?} vs {constant:?}");
+}

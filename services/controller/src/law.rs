@@ -28,6 +28,10 @@
 //!    `i_tnb = -k * sw(s)` and `cc_term = Jd^T J^T i_tnb` ([`contour_correction`]).
 //! 5. `iq = ijc` under [`Law::Ijc`], `iq = ijc + cc_term` under [`Law::Cc`].
 //!
+//! `Mn` is the paper's constant (`nominal_inertia_model = "constant"`), or
+//! per joint and per tick the nominal lumped model's diagonal at the reference
+//! pose (`"pose"`, see `ControlLaw::schedule_inertia`).
+//!
 //! The observers see the command the law itself put out last tick (or what the
 //! caller reports with [`ControlLaw::set_applied_command`] after clamping), and run
 //! identically in both modes, so a switch is bumpless: at any tick the only
@@ -57,6 +61,8 @@
 //!   ticks and [`ControlLaw::nonfinite_ticks`] counts them. Nothing non-finite ever
 //!   leaves `step`.
 
+use cell_shared::config::NominalInertia;
+use cell_shared::inertia::Lumped;
 use cell_shared::kinematics::Delta;
 use cell_shared::CellConfig;
 use nalgebra::{Matrix3, Vector3};
@@ -72,8 +78,12 @@ pub struct LawParams {
     pub dob_cutoff_rad_s: f64,
     /// Velocity observer bandwidth: both observer poles sit at `exp(-w T)` [rad/s].
     pub velocity_observer_rad_s: f64,
-    /// Nominal rotor-side inertia Mn [kg m^2].
+    /// Nominal rotor-side inertia Mn of the constant model [kg m^2].
     pub mn_kg_m2: f64,
+    /// Constant Mn, or scheduled on the reference pose.
+    pub inertia_model: NominalInertia,
+    /// The nominal lumped model `inertia_model = pose` takes Mn from.
+    pub lumped: Lumped,
     /// Nominal torque constant Ktn [N m/A].
     pub ktn_nm_a: f64,
     /// Gear ratio N (q = N * theta).
@@ -100,6 +110,8 @@ impl LawParams {
             dob_cutoff_rad_s: k.dob_cutoff_rad_s,
             velocity_observer_rad_s: k.velocity_observer_rad_s,
             mn_kg_m2: k.nominal_inertia_kg_m2,
+            inertia_model: k.nominal_inertia_model,
+            lumped: Lumped::nominal(cfg),
             ktn_nm_a: k.nominal_torque_constant_nm_a,
             gear_ratio: cfg.motor.gear_ratio,
             cc_c: k.cc_c,
@@ -288,18 +300,20 @@ pub fn contour_correction(
 #[derive(Clone, Copy, Debug)]
 struct Coeffs {
     period_s: f64,
-    /// Ktn/Mn [rad/s^2 per A].
-    accel_per_a: f64,
-    /// Mn/Ktn [A per rad/s^2].
-    a_per_accel: f64,
+    /// Ktn/Mn per joint [rad/s^2 per A].
+    accel_per_a: Vector3<f64>,
+    /// Mn/Ktn per joint [A per rad/s^2].
+    a_per_accel: Vector3<f64>,
     /// Observer gain on position (dimensionless).
     obs_l1: f64,
     /// Observer gain on velocity [1/s].
     obs_l2_per_s: f64,
     /// DOB filter pole exp(-g T).
     dob_pole: f64,
-    /// Discrete g Mn/Ktn [A s/rad].
-    dob_gain_a_s_rad: f64,
+    /// Discrete g Mn/Ktn per joint [A s/rad].
+    dob_gain_a_s_rad: Vector3<f64>,
+    /// Ktn [N m/A], to rescale the three above when Mn changes.
+    ktn_nm_a: f64,
     kp: f64,
     kv: f64,
     inv_gear: f64,
@@ -316,15 +330,15 @@ impl Coeffs {
         // z^2 - (2 - l1 - l2 T) z + (1 - l1); both roots at p_obs gives these.
         let p_obs = (-p.velocity_observer_rad_s * t).exp();
         let dob_pole = (-p.dob_cutoff_rad_s * t).exp();
-        let a_per_accel = p.mn_kg_m2 / p.ktn_nm_a;
-        Self {
+        let mut c = Self {
             period_s: t,
-            accel_per_a: p.ktn_nm_a / p.mn_kg_m2,
-            a_per_accel,
+            accel_per_a: Vector3::zeros(),
+            a_per_accel: Vector3::zeros(),
             obs_l1: 1.0 - p_obs * p_obs,
             obs_l2_per_s: (1.0 - p_obs) * (1.0 - p_obs) / t,
             dob_pole,
-            dob_gain_a_s_rad: (1.0 - dob_pole) / (dob_pole * t) * a_per_accel,
+            dob_gain_a_s_rad: Vector3::zeros(),
+            ktn_nm_a: p.ktn_nm_a,
             kp: p.kp,
             kv: p.kv,
             inv_gear: 1.0 / p.gear_ratio,
@@ -332,6 +346,20 @@ impl Coeffs {
             k_a: Vector3::from(p.cc_k),
             phi_m_s: p.boundary_layer_m_s,
             min_curvature: p.min_curvature,
+        };
+        c.set_inertia(&Vector3::repeat(p.mn_kg_m2));
+        c
+    }
+
+    /// The coefficients that follow Mn, per joint.
+    #[inline]
+    fn set_inertia(&mut self, mn_kg_m2: &Vector3<f64>) {
+        let t = self.period_s;
+        for i in 0..3 {
+            let a_per_accel = mn_kg_m2[i] / self.ktn_nm_a;
+            self.accel_per_a[i] = self.ktn_nm_a / mn_kg_m2[i];
+            self.a_per_accel[i] = a_per_accel;
+            self.dob_gain_a_s_rad[i] = (1.0 - self.dob_pole) / (self.dob_pole * t) * a_per_accel;
         }
     }
 }
@@ -370,18 +398,18 @@ impl Observers {
         let t = c.period_s;
         // Nominal model acceleration over the last period: without it the
         // velocity estimate would lag by about 2/w_obs.
-        let u = (iq_prev_a - self.idis_hat_a) * c.accel_per_a;
+        let u = (iq_prev_a - self.idis_hat_a).component_mul(&c.accel_per_a);
         let q_pred = self.q_hat_rad + self.dq_hat_rad_s * t + u * (0.5 * t * t);
         let dq_pred = self.dq_hat_rad_s + u * t;
         let innovation = q_rad - q_pred;
         let dq_hat = dq_pred + innovation * c.obs_l2_per_s;
-        let z =
-            self.z_a * c.dob_pole + (iq_prev_a + dq_hat * c.dob_gain_a_s_rad) * (1.0 - c.dob_pole);
+        let k_dq = dq_hat.component_mul(&c.dob_gain_a_s_rad);
+        let z = self.z_a * c.dob_pole + (iq_prev_a + k_dq) * (1.0 - c.dob_pole);
         Self {
             q_hat_rad: q_pred + innovation * c.obs_l1,
             dq_hat_rad_s: dq_hat,
             z_a: z,
-            idis_hat_a: z - dq_hat * c.dob_gain_a_s_rad,
+            idis_hat_a: z - k_dq,
         }
     }
 }
@@ -396,7 +424,7 @@ fn ijc_current(
     let ddq_des = joint.ddq_rad_s2
         - (q_rad - joint.q_rad) * c.kp
         - (obs.dq_hat_rad_s - joint.dq_rad_s) * c.kv;
-    ddq_des * c.a_per_accel + obs.idis_hat_a
+    ddq_des.component_mul(&c.a_per_accel) + obs.idis_hat_a
 }
 
 fn finite(v: &Vector3<f64>) -> bool {
@@ -528,6 +556,11 @@ impl ControlLaw {
     }
 
     /// Ticks that held because something was non-finite.
+    /// The Mn the last tick used, per joint [kg m^2].
+    pub fn nominal_inertia_kg_m2(&self) -> Vector3<f64> {
+        self.coeffs.a_per_accel * self.coeffs.ktn_nm_a
+    }
+
     pub fn nonfinite_ticks(&self) -> u64 {
         self.nonfinite_ticks
     }
@@ -619,6 +652,9 @@ impl ControlLaw {
         if !self.started {
             self.reset(q_rad);
         }
+        if self.params.inertia_model == NominalInertia::Pose {
+            self.schedule_inertia(joint, task);
+        }
         let obs = self.obs.update(&self.coeffs, q_rad, &self.iq_prev_a);
         if !obs.is_finite() {
             return None;
@@ -637,6 +673,34 @@ impl ControlLaw {
         }
         let ijc = ijc_current(&self.coeffs, q_rad, &obs, joint);
         finite(&ijc).then_some((obs, ijc))
+    }
+
+    /// `nominal_inertia_model = "pose"`: Mn from the nominal lumped model at
+    /// the reference pose, where the arms are meant to be (smooth, known ahead,
+    /// free of encoder noise). A reference the kinematics cannot carry keeps
+    /// the last Mn.
+    ///
+    /// The DOB's filter state moves with the gain, `z += (K_new - K_old)
+    /// dq_hat`, so that the estimate stays the filtered per-tick disturbance
+    /// `iq - Mn (dq[k] - dq[k-1]) / (T Ktn)` with this tick's Mn. Without it
+    /// the `z` form would estimate `iq - d(Mn dq)/dt / Ktn`, whose `dMn/dt dq`
+    /// part the IJC does not command: IJC at 16 cm/s measured 114 against
+    /// 67 um steady mean that way.
+    fn schedule_inertia(&mut self, joint: &JointRef, task: &TaskRef) {
+        if !(finite(&joint.q_rad) && finite(&task.x_m)) {
+            return;
+        }
+        let theta = joint.q_rad * self.coeffs.inv_gear;
+        if let Ok(j) = self.delta.jacobian(&theta, &task.x_m) {
+            let mn = self.params.lumped.rotor_side_diagonal_kg_m2(&j);
+            if mn.iter().all(|m| m.is_finite() && *m > 0.0) {
+                let old_gain = self.coeffs.dob_gain_a_s_rad;
+                self.coeffs.set_inertia(&mn);
+                let shift =
+                    (self.coeffs.dob_gain_a_s_rad - old_gain).component_mul(&self.obs.dq_hat_rad_s);
+                self.obs.z_a += shift;
+            }
+        }
     }
 
     /// Kinematics, frame and CC terms, then the output with `active`'s
@@ -1383,7 +1447,15 @@ mod tests {
 
     #[test]
     fn step_allocates_nothing() {
-        let p = params();
+        for model in [NominalInertia::Constant, NominalInertia::Pose] {
+            step_allocates_nothing_with(LawParams {
+                inertia_model: model,
+                ..params()
+            });
+        }
+    }
+
+    fn step_allocates_nothing_with(p: LawParams) {
         let x0 = Vector3::new(0.0, 0.0, -0.055);
         let q0 = rotor_at(&x0);
         let mut law = ControlLaw::new(p, delta());
@@ -1427,6 +1499,116 @@ mod tests {
         );
         assert!(sum.is_finite());
         assert_eq!(after - before, 0, "step allocated {} times", after - before);
+    }
+
+    /// Under either inertia model the DOB's estimate is the first-order
+    /// filtered per-tick disturbance `iq_prev - Mn (dq[k] - dq[k-1]) / (T Ktn)`
+    /// with the tick's own Mn, also while a pose-scheduled Mn changes.
+    #[test]
+    fn dob_is_the_filtered_per_tick_disturbance_under_both_inertia_models() {
+        for model in [NominalInertia::Constant, NominalInertia::Pose] {
+            let p = LawParams {
+                inertia_model: model,
+                ..params()
+            };
+            let (t, a) = (p.period_s, (-p.dob_cutoff_rad_s * p.period_s).exp());
+            let centre = Vector3::new(0.0, 0.0, -0.055);
+            let x_at = |k: usize| {
+                let w = std::f64::consts::TAU * 4.0 * k as f64 * t;
+                centre + Vector3::new(0.012 * w.sin(), 0.012 * w.cos(), 0.008 * w.sin())
+            };
+            let q0 = rotor_at(&x_at(0));
+            let mut law = ControlLaw::new(p, delta());
+            law.reset(&q0);
+            let mut plant = Plant::new(q0, Vector3::new(-0.02, 0.0, 0.01));
+            let (mut idis, mut dq_prev, mut iq_prev) =
+                (Vector3::zeros(), Vector3::zeros(), Vector3::zeros());
+            let (mut mn_min, mut mn_max) = (f64::INFINITY, 0.0f64);
+            for k in 0..4000 {
+                let x = x_at(k);
+                let joint = JointRef {
+                    q_rad: rotor_at(&x),
+                    ..JointRef::default()
+                };
+                let task = TaskRef {
+                    x_m: x,
+                    ..TaskRef::default()
+                };
+                let out = law.step(&plant.q, &joint, &task, Law::Ijc);
+                let mn = law.nominal_inertia_kg_m2();
+                (mn_min, mn_max) = (mn_min.min(mn.x), mn_max.max(mn.x));
+                let per_tick =
+                    iq_prev - (out.dq_hat_rad_s - dq_prev).component_mul(&mn) / (t * p.ktn_nm_a);
+                let want = idis * a + per_tick * (1.0 - a);
+                let err = (out.idis_hat_a - want).amax();
+                assert!(
+                    err < 1e-12,
+                    "{model:?} tick {k}: {:?} vs {want:?}",
+                    out.idis_hat_a
+                );
+                (idis, dq_prev, iq_prev) = (out.idis_hat_a, out.dq_hat_rad_s, out.iq_a);
+                plant.advance(&p, &out.iq_a);
+            }
+            if model == NominalInertia::Pose {
+                assert!(
+                    mn_max > 1.02 * mn_min,
+                    "Mn did not change: {mn_min:e}..{mn_max:e}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn pose_inertia_is_the_lumped_diagonal_at_the_reference_pose() {
+        let cfg = config();
+        let d = delta();
+        let pose = LawParams {
+            inertia_model: NominalInertia::Pose,
+            ..params()
+        };
+        let home = Vector3::from(cfg.geometry.home_m);
+        let at = |model: LawParams, x: Vector3<f64>| {
+            let q = rotor_at(&x);
+            let mut law = ControlLaw::new(model, delta());
+            law.reset(&q);
+            let joint = JointRef {
+                q_rad: q,
+                ..JointRef::default()
+            };
+            let task = TaskRef {
+                x_m: x,
+                ..TaskRef::default()
+            };
+            law.step(&q, &joint, &task, Law::Ijc);
+            let j = d.jacobian(&(q / model.gear_ratio), &x).unwrap();
+            (
+                law.nominal_inertia_kg_m2(),
+                model.lumped.rotor_side_diagonal_kg_m2(&j),
+            )
+        };
+        let close = |a: f64, b: f64, rel: f64| (a - b).abs() <= rel * b;
+        for x in [
+            home,
+            Vector3::new(0.0, 0.0, -0.055),
+            Vector3::new(0.012, -0.008, -0.058),
+        ] {
+            let (got, want) = at(pose, x);
+            for i in 0..3 {
+                assert!(
+                    close(got[i], want[i], 1e-12),
+                    "{x:?} joint {i}: {got:?} vs {want:?}"
+                );
+            }
+            let (constant, _) = at(params(), x);
+            assert_eq!(constant, Vector3::repeat(params().mn_kg_m2));
+        }
+        // The shipped constant is the home pose's value; lower poses weigh more.
+        let (at_home, _) = at(pose, home);
+        let (lower, _) = at(pose, Vector3::new(0.0, 0.0, -0.055));
+        for i in 0..3 {
+            assert!(close(at_home[i], params().mn_kg_m2, 1e-3), "{at_home:?}");
+            assert!(lower[i] > 1.05 * at_home[i], "{lower:?} vs {at_home:?}");
+        }
     }
 
     // ---- Observer stability margins (linear analysis of one joint) ----

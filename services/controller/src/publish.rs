@@ -47,7 +47,7 @@ fn publish(mut inbox: Inbox, mut follower: rt::Follower) -> Result<()> {
     let mut blocks = Blocks::default();
     let mut sched_logged = None;
     loop {
-        let moved = blocks.send(&mut inbox, &telemetry);
+        let moved = blocks.send(&mut inbox, &telemetry, BLOCKS_PER_PASS);
         if let Some(s) = cell_shared::status::newest(&mut inbox.status) {
             if s.state == LoopState::Running.code() {
                 let sched = (s.clock, s.loop_cpu, s.loop_nice, s.fifo);
@@ -81,6 +81,13 @@ fn publish(mut inbox: Inbox, mut follower: rt::Follower) -> Result<()> {
     }
 }
 
+/// Blocks sent before the status gets its turn. A thread that gets too little
+/// CPU to keep up with the telemetry would otherwise drain forever and never
+/// publish a status, and the supervisor would take the controller for dead
+/// (seen beside a browser rendering in software on two cores). 50 blocks are
+/// 50 ms of telemetry.
+const BLOCKS_PER_PASS: usize = 50;
+
 /// Packs samples into blocks.
 #[derive(Default)]
 struct Blocks {
@@ -89,15 +96,22 @@ struct Blocks {
 }
 
 impl Blocks {
-    /// Sends what is waiting as blocks; returns whether any went out. Full
-    /// blocks only, so that a subscriber's buffer of blocks holds as many
-    /// ticks as it can; a remainder goes out once it has waited one poll (a
-    /// live viewer sees it within two).
-    fn send(&mut self, inbox: &mut Inbox, publisher: &Pub<TelemetryBlock>) -> bool {
+    /// Sends what is waiting as blocks, at most `max_blocks`; returns whether
+    /// any went out. Full blocks only, so that a subscriber's buffer of blocks
+    /// holds as many ticks as it can; a remainder goes out once it has waited
+    /// one poll (a live viewer sees it within two).
+    fn send(
+        &mut self,
+        inbox: &mut Inbox,
+        publisher: &Pub<TelemetryBlock>,
+        max_blocks: usize,
+    ) -> bool {
         let tm = &mut inbox.samples;
         let mut moved = false;
         let flush = std::mem::replace(&mut self.remainder_waiting, false);
-        while tm.slots() >= TELEMETRY_BLOCK || (flush && tm.slots() > 0) {
+        let mut sent = 0;
+        while sent < max_blocks && (tm.slots() >= TELEMETRY_BLOCK || (flush && tm.slots() > 0)) {
+            sent += 1;
             let n = tm.slots().min(TELEMETRY_BLOCK);
             let Ok(mut sample) = publisher.loan() else {
                 break;

@@ -14,6 +14,9 @@
 //!   drive held at the continuous current approaches the limit and never
 //!   reaches it, anything above it trips after a time that shrinks with the
 //!   overload. Tripping disables the drive and latches `fault` until cleared.
+//! - The loop regulates the *measured* current: a measurement error `e` (the
+//!   shunt's offset and noise, `sensors`) moves the true current's target to
+//!   `set-point - e`.
 //! - Disabled: the bridge is off, so no torque, and the measured current
 //!   decays to zero with the loop's time constant. The thermal model keeps
 //!   running (it cools).
@@ -98,16 +101,23 @@ impl Drive {
         }
     }
 
-    /// Advances one tick of `dt_s` with set-point `cmd_a`; returns the current
-    /// inside the tick for the rigid-body integrator.
-    pub fn step(&mut self, cmd_a: f64, dt_s: f64) -> CurrentSegment {
+    /// Advances one tick of `dt_s` with set-point `cmd_a`, while the drive's
+    /// current measurement reads `sense_error_a` above the truth; returns the
+    /// current inside the tick for the rigid-body integrator.
+    pub fn step(&mut self, cmd_a: f64, sense_error_a: f64, dt_s: f64) -> CurrentSegment {
         self.rejected = !cmd_a.is_finite();
         let cmd_a = if self.rejected { 0.0 } else { cmd_a };
         let limited = cmd_a.clamp(-self.peak_a, self.peak_a);
         self.clamped = self.enabled && limited != cmd_a;
         let segment = CurrentSegment {
             start_a: self.current_a,
-            target_a: if self.enabled { limited } else { 0.0 },
+            // The loop brings the measured current, true plus error, to the
+            // set-point.
+            target_a: if self.enabled {
+                limited - sense_error_a
+            } else {
+                0.0
+            },
             time_constant_s: self.time_constant_s,
             torque: self.enabled,
         };
@@ -200,8 +210,25 @@ mod tests {
 
     fn run(d: &mut Drive, cmd_a: f64, seconds: f64) {
         for _ in 0..(seconds / DT).round() as usize {
-            d.step(cmd_a, DT);
+            d.step(cmd_a, 0.0, DT);
         }
+    }
+
+    #[test]
+    fn loop_brings_the_measured_current_to_the_set_point() {
+        let cfg = config();
+        let mut d = Drive::new(&cfg);
+        d.set_enabled(true);
+        let error_a = 0.004;
+        for _ in 0..(20.0 * cfg.current_time_constant_s / DT) as usize {
+            d.step(1.0, error_a, DT);
+        }
+        // What it measures is the set-point; what flows is short by the error.
+        assert!(
+            (d.current_a() - (1.0 - error_a)).abs() < 1e-6,
+            "{}",
+            d.current_a()
+        );
     }
 
     #[test]
@@ -212,7 +239,7 @@ mod tests {
         let tau = cfg.current_time_constant_s;
         let mut t = 0.0;
         for _ in 0..10 {
-            d.step(1.0, DT);
+            d.step(1.0, 0.0, DT);
             t += DT;
             let want = 1.0 - (-t / tau).exp();
             assert!(
@@ -221,7 +248,7 @@ mod tests {
                 d.current_a()
             );
         }
-        let seg = d.step(1.0, DT);
+        let seg = d.step(1.0, 0.0, DT);
         assert!((seg.current_at(0.0) - seg.start_a).abs() < 1e-15);
         assert!((seg.current_at(DT) - d.current_a()).abs() < 1e-15);
         assert!(!d.clamped());
@@ -232,14 +259,14 @@ mod tests {
         let cfg = config();
         let mut d = Drive::new(&cfg);
         d.set_enabled(true);
-        let seg = d.step(-10.0, DT);
+        let seg = d.step(-10.0, 0.0, DT);
         assert!(d.clamped());
         assert_eq!(seg.target_a, -cfg.peak_current_a);
         run(&mut d, -10.0, 0.002);
         assert!((d.current_a() + cfg.peak_current_a).abs() < 1e-6);
-        d.step(0.5, DT);
+        d.step(0.5, 0.0, DT);
         assert!(!d.clamped());
-        d.step(f64::NAN, DT);
+        d.step(f64::NAN, 0.0, DT);
         assert!(d.rejected() && d.current_a().is_finite());
     }
 
@@ -253,7 +280,7 @@ mod tests {
         let expect_s = -cfg.i2t_time_constant_s * (1.0 - 0.25f64).ln();
         let mut t = 0.0;
         while !d.fault() && t < 10.0 {
-            d.step(i, DT);
+            d.step(i, 0.0, DT);
             t += DT;
         }
         assert!(d.fault() && !d.enabled());
@@ -300,7 +327,7 @@ mod tests {
         d.set_enabled(true);
         run(&mut d, 1.0, 0.001);
         d.set_enabled(false);
-        let seg = d.step(1.0, DT);
+        let seg = d.step(1.0, 0.0, DT);
         assert_eq!(seg.torque_current_at(0.0), 0.0);
         assert!(seg.current_at(0.0) > 0.9);
         run(&mut d, 1.0, 0.002);

@@ -46,6 +46,7 @@
 //!   exactly as before.
 
 use crate::drive::CurrentSegment;
+use cell_shared::inertia::Lumped;
 use cell_shared::kinematics::{Delta, KinematicsError};
 use cell_shared::CellConfig;
 use nalgebra::{Matrix3, Vector3};
@@ -80,36 +81,29 @@ pub struct Params {
     pub cogging_per_rad: f64,
     /// The gear-to-arm joint when it is compliant; `None` = rigid.
     pub joint: Option<Joint>,
+    /// The same masses as one model, with the mass matrix.
+    pub lumped: Lumped,
 }
 
 impl Params {
     pub fn from_config(cfg: &CellConfig) -> Self {
         let (g, mo, im) = (&cfg.geometry, &cfg.motor, &cfg.imperfections);
-        let m = &cfg.masses;
-        let mass = |kg: f64| kg * im.plant_mass_factor;
-        let big_l = g.upper_arm_m;
+        let lumped = Lumped::new(cfg, im.plant_mass_factor, im.plant_rotor_inertia_factor);
         let n = mo.gear_ratio;
-        let elbow_kg = mass(m.elbow_kg) + m.forearm_elbow_fraction * mass(m.forearm_pair_kg);
-        let motor_inertia_kg_m2 = mo.rotor_inertia_kg_m2 * im.plant_rotor_inertia_factor * n * n;
-        let link_inertia_kg_m2 =
-            mass(m.upper_arm_kg) * big_l * big_l / 3.0 + elbow_kg * big_l * big_l;
         Self {
-            arm_inertia_kg_m2: motor_inertia_kg_m2
-                + mass(m.upper_arm_kg) * big_l * big_l / 3.0
-                + elbow_kg * big_l * big_l,
-            plate_mass_kg: mass(m.plate_kg)
-                + mass(m.payload_kg)
-                + 3.0 * (1.0 - m.forearm_elbow_fraction) * mass(m.forearm_pair_kg),
-            arm_moment_kg_m: mass(m.upper_arm_kg) * big_l / 2.0 + elbow_kg * big_l,
-            gravity_m_s2: m.gravity_m_s2,
+            arm_inertia_kg_m2: lumped.arm_inertia_kg_m2,
+            plate_mass_kg: lumped.plate_mass_kg,
+            arm_moment_kg_m: lumped.arm_moment_kg_m,
+            gravity_m_s2: cfg.masses.gravity_m_s2,
             gear_ratio: n,
             torque_per_current_nm_a: mo.torque_constant_nm_a * im.plant_torque_constant_factor * n,
             coulomb_nm: mo.coulomb_friction_nm * n,
             viscous_nm_s_rad: mo.viscous_friction_nm_s_rad * n * n,
             theta_min_rad: g.theta_min_rad,
             theta_max_rad: g.theta_max_rad,
-            motor_inertia_kg_m2,
-            link_inertia_kg_m2,
+            motor_inertia_kg_m2: lumped.motor_inertia_kg_m2,
+            link_inertia_kg_m2: lumped.link_inertia_kg_m2,
+            lumped,
             cogging_nm: im.cogging_torque_n_m * n,
             cogging_per_rad: im.cogging_periods_per_rev as f64 * n,
             joint: (im.joint_stiffness_n_m_rad > 0.0).then_some(Joint {
@@ -262,8 +256,7 @@ impl Dynamics {
     }
 
     fn mass(&self, j: &Matrix3<f64>) -> Matrix3<f64> {
-        Matrix3::from_diagonal_element(self.params.arm_inertia_kg_m2)
-            + j.transpose() * j * self.params.plate_mass_kg
+        self.params.lumped.mass_matrix(j)
     }
 
     /// Gravity on arms and plate as joint torques, given cos(theta) and the Jacobian.
@@ -544,8 +537,7 @@ impl Dynamics {
     }
 
     fn mass_with(&self, inertia_kg_m2: f64, j: &Matrix3<f64>) -> Matrix3<f64> {
-        Matrix3::from_diagonal_element(inertia_kg_m2)
-            + j.transpose() * j * self.params.plate_mass_kg
+        self.params.lumped.mass_with(inertia_kg_m2, j)
     }
 
     /// Torque of each joint on its arm [N m].

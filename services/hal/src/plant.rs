@@ -27,7 +27,8 @@
 //!   starts (and resets) at rest at home with each joint already wound up to
 //!   carry the arm's weight, so home is an equilibrium with the brakes on.
 //! - `current_a` is what the drives measure: the true current plus offset and
-//!   the tick's noise sample; the torque comes from the true current.
+//!   the tick's noise sample. The drives close their loops on it, so the true
+//!   current, which makes the torque, follows the set-point minus that error.
 //! - `step` touches only fixed-size values: no heap at 20 kHz.
 
 use crate::drive::{CurrentSegment, Drive};
@@ -165,15 +166,16 @@ impl Plant {
             time_constant_s: 1.0,
             torque: false,
         }; 3];
+        // The drives regulate what they measure: this tick's measurement error.
+        self.sensors.sample();
         for (k, d) in self.drives.iter_mut().enumerate() {
-            segments[k] = d.step(iq_cmd_a[k], dt_s);
+            segments[k] = d.step(iq_cmd_a[k], self.sensors.current_error_a(k), dt_s);
         }
         self.clamped = self.drives.iter().any(|d| d.clamped());
         self.rejected = self.drives.iter().any(|d| d.rejected());
         if self.drives.iter().any(|d| d.fault()) {
             self.trip(fault::I2T);
         }
-        self.sensors.sample();
         if self.arm.is_some() {
             return self.step_flex(&segments, dt_s);
         }
@@ -607,6 +609,9 @@ mod tests {
         cfg.motor.coulomb_friction_nm = 0.0;
         cfg.motor.viscous_friction_nm_s_rad = 0.0;
         cfg.imperfections.cogging_torque_n_m = 0.0;
+        // A 1 mA push: the measurement's offset would outweigh it.
+        cfg.imperfections.current_noise_std_a = 0.0;
+        cfg.imperfections.current_offset_a = [0.0; 3];
         let band_rad = cfg.imperfections.backlash_rad;
         let dt = cfg.period_s();
         let mut plant = Plant::new(&cfg).unwrap();
@@ -705,6 +710,53 @@ mod tests {
         for s in samples.iter().take(1000) {
             plant.step([0.0; 3], dt);
             assert_eq!(plant.current_a().map(f64::to_bits), s.map(f64::to_bits));
+        }
+    }
+
+    /// The drives regulate what they measure: an offset moves the true current
+    /// by minus the offset, and noise reaches the true current through the
+    /// current loop's lag.
+    #[test]
+    fn current_error_reaches_the_true_current_through_the_loop() {
+        let mut cfg = robot();
+        cfg.imperfections.backlash_rad = 0.0;
+        cfg.imperfections.joint_stiffness_n_m_rad = 0.0;
+        let im = cfg.imperfections.clone();
+        let dt = cfg.period_s();
+        let mut plant = Plant::new(&cfg).unwrap();
+        plant.set_enabled(true);
+        let hold = plant.holding_current_a(plant.theta_rad());
+        let n = 20_000;
+        let (mut truth, mut measured) = ([0.0; 3], [0.0; 3]);
+        let mut wander: [f64; 3] = [0.0; 3];
+        for tick in 0..n {
+            plant.step(hold, dt);
+            if tick < n / 2 {
+                continue;
+            }
+            for k in 0..3 {
+                let t = plant.true_current_a()[k];
+                truth[k] += t / (n / 2) as f64;
+                measured[k] += plant.current_a()[k] / (n / 2) as f64;
+                wander[k] = wander[k].max((t - (hold[k] - im.current_offset_a[k])).abs());
+            }
+        }
+        let sigma = im.current_noise_std_a;
+        for k in 0..3 {
+            println!(
+                "drive {k}: set-point {:.5} A, true mean {:.5} A, measured mean {:.5} A, \
+                 largest true deviation {:.2e} A",
+                hold[k], truth[k], measured[k], wander[k]
+            );
+            let tol = 1e-4;
+            assert!((truth[k] - (hold[k] - im.current_offset_a[k])).abs() < tol);
+            assert!((measured[k] - hold[k]).abs() < tol);
+            // Noise moves the true current, less than it moves the measurement
+            // (the loop's lag filters it).
+            assert!(
+                wander[k] > 0.1 * sigma && wander[k] < 6.0 * sigma,
+                "{wander:?}"
+            );
         }
     }
 

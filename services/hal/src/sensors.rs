@@ -10,8 +10,11 @@
 //!   the config (never from the clock or the OS), one draw per drive per tick,
 //!   so a lockstep run is the same bit for bit and `reset` replays it. The
 //!   normal deviates come from Box-Muller (both of each pair used).
-//! - Noise and offset are in the measurement only; the torque comes from the
-//!   true current.
+//! - Noise and offset are errors of the drive's current measurement, and the
+//!   drive closes its current loop on that measurement: it drives the
+//!   *measured* current to the set-point, so the true current, which makes the
+//!   torque, settles at the set-point minus offset and noise (`drive`). That
+//!   is how a shunt's error reaches the robot through a current-mode drive.
 
 use cell_shared::CellConfig;
 
@@ -127,13 +130,18 @@ impl Sensors {
         (self.encoder_angle_rad(theta_rad) * self.counts_per_rad).floor() as i64
     }
 
+    /// Drive `k`'s measurement error this tick, offset plus noise [A].
+    pub fn current_error_a(&self, k: usize) -> f64 {
+        if self.current_error {
+            self.offset_a[k] + self.noise_a[k]
+        } else {
+            0.0
+        }
+    }
+
     /// What drive `k` measures when `true_a` flows [A].
     pub fn measured_current_a(&self, k: usize, true_a: f64) -> f64 {
-        if self.current_error {
-            true_a + self.offset_a[k] + self.noise_a[k]
-        } else {
-            true_a
-        }
+        true_a + self.current_error_a(k)
     }
 }
 

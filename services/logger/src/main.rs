@@ -48,7 +48,7 @@ struct Args {
     /// ctypes clients) instead of protobuf, which Foxglove decodes as it is.
     #[arg(long)]
     raw: bool,
-    /// Leave out the 3-D scene (`cell/view/scene`, drawn from the telemetry).
+    /// Leave out the 3-D scene (`cell/view/scene` and `cell/view/path`, drawn from the telemetry).
     #[arg(long)]
     no_scene: bool,
     /// Cell config whose geometry draws the scene (default: $CELL_CONFIG or

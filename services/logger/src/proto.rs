@@ -64,6 +64,69 @@ impl Shape {
 struct Slot {
     tag: u32,
     field: FieldDesc,
+    /// The field's type, decided once (the encoder runs per 20 kHz tick).
+    prim: Option<Prim>,
+}
+
+/// A primitive of the raw layout, as the encoder reads and writes it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Prim {
+    Unsigned(usize),
+    Signed(usize),
+    F32,
+    F64,
+}
+
+impl Prim {
+    fn of(ty: &str) -> Option<Prim> {
+        Some(match ty {
+            "u8" | "bool" => Prim::Unsigned(1),
+            "u16" => Prim::Unsigned(2),
+            "u32" => Prim::Unsigned(4),
+            "u64" => Prim::Unsigned(8),
+            "i8" => Prim::Signed(1),
+            "i16" => Prim::Signed(2),
+            "i32" => Prim::Signed(4),
+            "i64" => Prim::Signed(8),
+            "f32" => Prim::F32,
+            "f64" => Prim::F64,
+            _ => return None,
+        })
+    }
+
+    fn width(self) -> usize {
+        match self {
+            Prim::Unsigned(w) | Prim::Signed(w) => w,
+            Prim::F32 => 4,
+            Prim::F64 => 8,
+        }
+    }
+
+    /// The raw bits of value `i` of `f`, little-endian, zero-extended; 0
+    /// past the payload's end.
+    #[inline]
+    fn bits(self, data: &[u8], f: &FieldDesc, i: usize) -> u64 {
+        let w = self.width();
+        let at = f.offset + i * w;
+        let Some(b) = data.get(at..at + w) else {
+            return 0;
+        };
+        let mut buf = [0u8; 8];
+        buf[..w].copy_from_slice(b);
+        u64::from_le_bytes(buf)
+    }
+
+    /// A varint's value: unsigned as it is, signed sign-extended (as prost
+    /// writes int32 and int64).
+    #[inline]
+    fn varint(self, bits: u64) -> u64 {
+        match self {
+            Prim::Signed(1) => bits as u8 as i8 as i64 as u64,
+            Prim::Signed(2) => bits as u16 as i16 as i64 as u64,
+            Prim::Signed(4) => bits as u32 as i32 as i64 as u64,
+            _ => bits,
+        }
+    }
 }
 
 /// The samples of a block payload: where they start, their stride, their fields
@@ -151,6 +214,7 @@ fn numbered(fields: impl Iterator<Item = FieldDesc>) -> Vec<Slot> {
         .enumerate()
         .map(|(i, field)| Slot {
             tag: i as u32 + 1,
+            prim: Prim::of(&field.ty),
             field,
         })
         .collect()
@@ -399,21 +463,30 @@ impl Layout {
 fn encode_slots(slots: &[Slot], data: &[u8], out: &mut Vec<u8>) {
     for s in slots {
         let f = &s.field;
-        let vals = (0..f.count).map(|i| ctypes::read(data, f, i).unwrap_or(Value::U(0)));
+        let Some(prim) = s.prim else {
+            // Not a primitive the descriptor could name: zeros, as before.
+            encoding::encode_key(s.tag, WireType::Varint, out);
+            encoding::encode_varint(0, out);
+            continue;
+        };
         if f.count > 1 {
-            // Packed: key, length, then the values back to back.
-            let mut body = Vec::with_capacity(f.count * 8);
-            for v in vals {
-                put(&f.ty, v, &mut body);
-            }
+            // Packed: key, length, then the values back to back; the length
+            // is worked out first, so nothing is staged on the heap.
+            let len = match prim {
+                Prim::F64 => 8 * f.count,
+                Prim::F32 => 4 * f.count,
+                _ => (0..f.count)
+                    .map(|i| encoding::encoded_len_varint(prim.varint(prim.bits(data, f, i))))
+                    .sum(),
+            };
             encoding::encode_key(s.tag, WireType::LengthDelimited, out);
-            encoding::encode_varint(body.len() as u64, out);
-            out.extend_from_slice(&body);
+            encoding::encode_varint(len as u64, out);
+            for i in 0..f.count {
+                put(prim, prim.bits(data, f, i), out);
+            }
         } else {
             encoding::encode_key(s.tag, wire_type(&f.ty), out);
-            for v in vals {
-                put(&f.ty, v, out);
-            }
+            put(prim, prim.bits(data, f, 0), out);
         }
     }
 }
@@ -426,14 +499,13 @@ fn wire_type(ty: &str) -> WireType {
     }
 }
 
-/// One value without its key, as prost writes it.
-fn put(ty: &str, v: Value, out: &mut Vec<u8>) {
-    match (ty, v) {
-        ("f64", Value::F(x)) => out.extend_from_slice(&x.to_le_bytes()),
-        ("f32", Value::F(x)) => out.extend_from_slice(&(x as f32).to_le_bytes()),
-        // int32 and int64 are sign-extended varints; unsigned ones as they are.
-        (_, Value::I(x)) => encoding::encode_varint(x as u64, out),
-        (_, v) => encoding::encode_varint(v.as_u64(), out),
+/// One value without its key, as prost writes it, from its raw bits.
+#[inline]
+fn put(prim: Prim, bits: u64, out: &mut Vec<u8>) {
+    match prim {
+        Prim::F64 => out.extend_from_slice(&bits.to_le_bytes()),
+        Prim::F32 => out.extend_from_slice(&(bits as u32).to_le_bytes()),
+        _ => encoding::encode_varint(prim.varint(bits), out),
     }
 }
 

@@ -593,12 +593,77 @@ fn add_channel(
     Ok(w.add_channel(schema_id, info.name, encoding, &metadata)?)
 }
 
-/// The 3-D scene channel and what it has written.
-struct SceneOut {
-    scene: Scene,
+/// A channel drawn from the telemetry, and what it has written.
+struct Drawn {
+    topic: &'static str,
     id: u16,
     messages: u64,
     bytes: u64,
+}
+
+impl Drawn {
+    fn add(w: &mut Writer<RecordingFile>, schema_id: u16, topic: &'static str) -> Result<Drawn> {
+        let metadata = BTreeMap::from([(
+            "rate".to_string(),
+            format!("{} Hz of cell time", 1_000_000_000 / scene::PERIOD_NS),
+        )]);
+        let id = w.add_channel(
+            schema_id,
+            topic,
+            &foxglove::messages::SceneUpdate::get_message_encoding(),
+            &metadata,
+        )?;
+        Ok(Drawn {
+            topic,
+            id,
+            messages: 0,
+            bytes: 0,
+        })
+    }
+
+    fn write(
+        &mut self,
+        w: &mut Writer<RecordingFile>,
+        update: &foxglove::messages::SceneUpdate,
+        time_ns: u64,
+        buf: &mut Vec<u8>,
+    ) -> Result<usize> {
+        buf.clear();
+        update
+            .encode(buf)
+            .map_err(|e| anyhow!("encoding {}: {e}", self.topic))?;
+        w.write_to_known_channel(
+            &MessageHeader {
+                channel_id: self.id,
+                sequence: self.messages as u32,
+                log_time: time_ns,
+                publish_time: time_ns,
+            },
+            buf,
+        )?;
+        self.messages += 1;
+        self.bytes += buf.len() as u64;
+        Ok(buf.len())
+    }
+
+    fn stats(&self) -> ChannelStats {
+        ChannelStats {
+            channel: self.topic.to_string(),
+            messages: self.messages,
+            bytes: self.bytes,
+            lost: 0,
+            lost_unit: "drawn from the telemetry",
+            upstream_lost: 0,
+            skipped: 0,
+        }
+    }
+}
+
+/// The 3-D scene and the reference path channels.
+struct SceneOut {
+    scene: Scene,
+    robot: Drawn,
+    path: Drawn,
     buf: Vec<u8>,
 }
 
@@ -607,21 +672,10 @@ impl SceneOut {
         let schema = foxglove::messages::SceneUpdate::get_schema()
             .ok_or_else(|| anyhow!("the SDK has no schema for foxglove.SceneUpdate"))?;
         let schema_id = w.add_schema(&schema.name, &schema.encoding, &schema.data)?;
-        let metadata = BTreeMap::from([(
-            "rate".to_string(),
-            format!("{} Hz of cell time", 1_000_000_000 / scene::PERIOD_NS),
-        )]);
-        let id = w.add_channel(
-            schema_id,
-            scene::TOPIC,
-            &foxglove::messages::SceneUpdate::get_message_encoding(),
-            &metadata,
-        )?;
         Ok(SceneOut {
             scene: Scene::new(geometry),
-            id,
-            messages: 0,
-            bytes: 0,
+            robot: Drawn::add(w, schema_id, scene::TOPIC)?,
+            path: Drawn::add(w, schema_id, scene::PATH_TOPIC)?,
             buf: Vec::new(),
         })
     }
@@ -642,25 +696,13 @@ impl SceneOut {
         };
         let mut written = 0;
         for s in &b.samples[..(b.count as usize).min(b.samples.len())] {
-            let Some(update) = self.scene.on_sample(s) else {
+            let Some((update, path)) = self.scene.on_sample(s) else {
                 continue;
             };
-            self.buf.clear();
-            update
-                .encode(&mut self.buf)
-                .map_err(|e| anyhow!("encoding the scene: {e}"))?;
-            w.write_to_known_channel(
-                &MessageHeader {
-                    channel_id: self.id,
-                    sequence: self.messages as u32,
-                    log_time: s.time_ns,
-                    publish_time: s.time_ns,
-                },
-                &self.buf,
-            )?;
-            self.messages += 1;
-            self.bytes += self.buf.len() as u64;
-            written += self.buf.len();
+            written += self.robot.write(w, &update, s.time_ns, &mut self.buf)?;
+            if let Some(path) = path {
+                written += self.path.write(w, &path, s.time_ns, &mut self.buf)?;
+            }
         }
         Ok(written)
     }
@@ -884,15 +926,11 @@ fn write(
             upstream_lost: c.gaps.upstream_lost,
             skipped: c.gaps.skipped,
         })
-        .chain(scene.as_ref().map(|sc| ChannelStats {
-            channel: scene::TOPIC.to_string(),
-            messages: sc.messages,
-            bytes: sc.bytes,
-            lost: 0,
-            lost_unit: "drawn from the telemetry",
-            upstream_lost: 0,
-            skipped: 0,
-        }))
+        .chain(
+            scene
+                .iter()
+                .flat_map(|sc| [sc.robot.stats(), sc.path.stats()]),
+        )
         .collect();
     let dropped = shared.dropped.load(Ordering::Relaxed);
     let mut meta = BTreeMap::new();

@@ -6,9 +6,12 @@
 //! * `robot`: the base triangle, the three upper arms, the forearm
 //!   parallelograms and the platform, from the measured arm angles and platform
 //!   position through the configured geometry;
-//! * `reference`: the current job's path as streamed so far (sent when a job
-//!   starts and once a second, so that a viewer that seeks or joins late has it);
-//! * `trail`: the measured platform path of the last `TRAIL_NS`.
+//! * `trail`: the measured platform path of the last `TRAIL_NS`;
+//! * `reference`: the current job's path as streamed so far, on a topic of its
+//!   own (`PATH_TOPIC`), sent when a job starts, once a second while it grows
+//!   and once when it stops growing. A viewer that seeks fills each topic with its last message before
+//!   the seek time, so on its own topic the path is there at once; inside the
+//!   50 Hz scene it would be missing until its next resend.
 //!
 //! Everything is in the frame `base` (the base triangle's centre, z up), in
 //! metres.
@@ -25,6 +28,8 @@ use std::collections::VecDeque;
 
 /// Topic of the scene in a recording and on a live view.
 pub const TOPIC: &str = "cell/view/scene";
+/// Topic of the reference path, also a `foxglove.SceneUpdate`.
+pub const PATH_TOPIC: &str = "cell/view/path";
 /// Frame of every entity.
 pub const FRAME: &str = "base";
 /// Cell time between two scene updates: 50 Hz.
@@ -34,7 +39,8 @@ pub const TRAIL_NS: u64 = 1_000_000_000;
 /// Time between two trail points, and two reference path points (0.4 mm at
 /// the paper's 8 cm/s): a scene of a few kB, 50 times a second.
 const POINT_NS: u64 = 5_000_000;
-/// The reference path is sent again this often (and when a job starts).
+/// The reference path is sent again this often while it grows (and at once
+/// when a job starts).
 const PATH_EVERY_NS: u64 = 1_000_000_000;
 /// Half the width drawn for a forearm parallelogram [m] (a drawing choice:
 /// the geometry has no width).
@@ -60,7 +66,12 @@ pub struct Scene {
     delta: Delta,
     path_job: u64,
     path: Vec<Point3>,
+    /// A new job (or none yet): the path goes out at the next update.
     path_changed: bool,
+    /// Points in the path when it last went out.
+    path_sent: usize,
+    /// Points in the path at the last update.
+    path_at_update: usize,
     last_path_ns: Option<u64>,
     last_point_ref_ns: Option<u64>,
     trail: VecDeque<(u64, Point3)>,
@@ -121,7 +132,9 @@ impl Scene {
             delta: Delta::new(geometry),
             path_job: 0,
             path: Vec::new(),
-            path_changed: false,
+            path_changed: true,
+            path_sent: 0,
+            path_at_update: 0,
             last_path_ns: None,
             last_point_ref_ns: None,
             trail: VecDeque::new(),
@@ -149,8 +162,10 @@ impl Scene {
         }
     }
 
-    /// Takes a telemetry sample; returns the scene when one is due.
-    pub fn on_sample(&mut self, s: &TelemetrySample) -> Option<SceneUpdate> {
+    /// Takes a telemetry sample; returns the robot and the trail when an update
+    /// is due, and with it the reference path when that is due
+    /// (`PATH_TOPIC`).
+    pub fn on_sample(&mut self, s: &TelemetrySample) -> Option<(SceneUpdate, Option<SceneUpdate>)> {
         let t = s.time_ns;
         // A new epoch (reset) or a clock that went back starts afresh.
         if self.last_update_ns.is_some_and(|last| t < last) {
@@ -176,19 +191,29 @@ impl Scene {
             return None;
         }
         self.last_update_ns = Some(t);
-        let mut entities = vec![self.robot(s), self.trail_entity(t)];
-        let path_due = self
-            .last_path_ns
-            .is_none_or(|last| t < last || t >= last + PATH_EVERY_NS);
-        if self.path_changed || path_due {
+        let scene = SceneUpdate {
+            deletions: Vec::new(),
+            entities: vec![self.robot(s), self.trail_entity(t)],
+        };
+        // Once a second while it grows, and once more when it stops growing,
+        // so that the last message holds the whole path.
+        let grew = self.path.len() != self.path_at_update;
+        self.path_at_update = self.path.len();
+        let path_due = self.path.len() != self.path_sent
+            && (!grew
+                || self
+                    .last_path_ns
+                    .is_none_or(|last| t < last || t >= last + PATH_EVERY_NS));
+        let path = (self.path_changed || path_due).then(|| {
             self.path_changed = false;
             self.last_path_ns = Some(t);
-            entities.push(self.path_entity(t));
-        }
-        Some(SceneUpdate {
-            deletions: Vec::new(),
-            entities,
-        })
+            self.path_sent = self.path.len();
+            SceneUpdate {
+                deletions: Vec::new(),
+                entities: vec![self.path_entity(t)],
+            }
+        });
+        Some((scene, path))
     }
 
     fn entity(id: &str, t: u64, lines: Vec<LinePrimitive>) -> SceneEntity {
@@ -272,8 +297,8 @@ impl Scene {
             vec![line(
                 line_primitive::Type::LineStrip,
                 self.path.clone(),
-                color(0.85, 0.85, 0.85),
-                1.5,
+                color(0.65, 0.2, 0.8),
+                2.0,
             )],
         )
     }
@@ -305,15 +330,20 @@ mod tests {
         let cfg = config();
         let mut scene = Scene::new(&cfg.geometry);
         let mut updates = Vec::new();
+        let mut paths = 0;
         for k in 0..20_000u64 {
             let x = [0.005 * (k as f64 * 1e-4).sin(), 0.0, -0.055];
-            if let Some(u) = scene.on_sample(&sample(&cfg, k * 50_000, x)) {
+            if let Some((u, path)) = scene.on_sample(&sample(&cfg, k * 50_000, x)) {
+                assert_eq!(u.entities.len(), 2, "robot and trail");
                 updates.push(u);
+                paths += path.is_some() as usize;
             }
         }
         assert_eq!(updates.len(), 50, "one second of 20 kHz at 50 Hz");
-        let paths = updates.iter().filter(|u| u.entities.len() == 3).count();
-        assert_eq!(paths, 1, "the path once a second");
+        assert_eq!(
+            paths, 1,
+            "the (empty) path once, at the start: no job streams"
+        );
         let robot = &updates[10].entities[0];
         assert_eq!(robot.id, "robot");
         // Base loop, arms, forearm rods, platform loop.
@@ -344,10 +374,48 @@ mod tests {
         b.count = 1;
         scene.on_reference(&b);
         assert_eq!(scene.path.len(), 1);
-        let u = scene
+        let (_, path) = scene
             .on_sample(&sample(&cfg, 0, [0.0, 0.0, -0.05]))
             .unwrap();
-        assert!(u.entities.iter().any(|e| e.id == "reference"));
+        let path = path.expect("a new job's path goes out at once");
+        assert_eq!(path.entities[0].id, "reference");
+        assert_eq!(path.entities[0].lines[0].points.len(), 1);
+    }
+
+    /// While a job streams, its path goes out once a second, each time with
+    /// what has streamed so far, and once more when it stops growing; then it
+    /// is not resent.
+    #[test]
+    fn a_growing_path_goes_out_once_a_second() {
+        let cfg = config();
+        let mut scene = Scene::new(&cfg.geometry);
+        let mut sent = Vec::new();
+        let mut ref_ns = 0u64;
+        for k in 0..60_000u64 {
+            let t_ns = k * 50_000;
+            // 2.5 s of job, 64 samples a block, then the job is done.
+            if k % 64 == 0 && t_ns < 2_500_000_000 {
+                let mut b = ReferenceBlock {
+                    job_id: 7,
+                    count: 64,
+                    ..Default::default()
+                };
+                for s in b.samples.iter_mut() {
+                    s.time_ns = ref_ns;
+                    s.x_m = [1e-3 * (ref_ns as f64 * 1e-9), 0.0, -0.05];
+                    ref_ns += 50_000;
+                }
+                scene.on_reference(&b);
+            }
+            if let Some((_, Some(path))) = scene.on_sample(&sample(&cfg, t_ns, [0.0, 0.0, -0.05])) {
+                sent.push((t_ns, path.entities[0].lines[0].points.len()));
+            }
+        }
+        let times: Vec<u64> = sent.iter().map(|(t, _)| t / 1_000_000).collect();
+        // Once a second, and once at the first update after it stopped growing.
+        assert_eq!(times, vec![0, 1000, 2000, 2520], "{sent:?}");
+        assert!(sent.windows(2).all(|w| w[1].1 > w[0].1), "{sent:?}");
+        assert_eq!(sent[3].1, 501, "2.5 s of path at 5 ms: {sent:?}");
     }
 
     #[test]
@@ -382,6 +450,17 @@ mod tests {
         }
         assert!(checked >= 5, "{checked} telemetry paths");
         let topics = &layout["configById"]["3D!cell"]["topics"];
-        assert!(topics.get(TOPIC).is_some(), "the 3-D panel shows {TOPIC}");
+        for topic in [TOPIC, PATH_TOPIC] {
+            assert_eq!(
+                topics[topic]["visible"], true,
+                "the 3-D panel shows {topic}"
+            );
+        }
+        // Lichtblick and Foxglove read a panel's title under their own keys.
+        for (id, panel) in layout["configById"].as_object().unwrap() {
+            for key in ["lichtblickPanelTitle", "foxglovePanelTitle"] {
+                assert!(panel[key].is_string(), "{id} has no {key}");
+            }
+        }
     }
 }

@@ -31,6 +31,7 @@
 
 use cell_shared::channels::ReferenceSample;
 use cell_shared::config::CellConfig;
+use cell_shared::inertia::Lumped;
 use cell_shared::kinematics::{Delta, KinematicsError};
 use nalgebra::{Matrix3, Vector3};
 use std::fmt;
@@ -261,11 +262,11 @@ pub fn current_estimate(
     let m = &cfg.masses;
     let mo = &cfg.motor;
     let k = &cfg.controller;
-    let plate_kg =
-        m.plate_kg + m.payload_kg + 3.0 * (1.0 - m.forearm_elbow_fraction) * m.forearm_pair_kg;
-    let arm_moment_kg_m =
-        (m.upper_arm_kg / 2.0 + m.elbow_kg + m.forearm_elbow_fraction * m.forearm_pair_kg)
-            * cfg.geometry.upper_arm_m;
+    let Lumped {
+        plate_mass_kg: plate_kg,
+        arm_moment_kg_m,
+        ..
+    } = Lumped::nominal(cfg);
     let plate_force_n = (a_m_s2 + Vector3::z() * m.gravity_m_s2) * plate_kg;
     let plate_torque_nm = jacobian.transpose() * plate_force_n;
     Vector3::from_fn(|i, _| {

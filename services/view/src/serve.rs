@@ -39,12 +39,19 @@ struct Served {
     messages: u64,
 }
 
+/// The 3-D scene and its two channels: robot and trail, reference path.
+struct Drawing {
+    scene: Scene,
+    robot: foxglove::Channel<SceneUpdate>,
+    path: foxglove::Channel<SceneUpdate>,
+}
+
 pub struct Server {
     handle: foxglove::WebSocketServerHandle,
     address: SocketAddr,
     context: Arc<Context>,
     served: Vec<Served>,
-    scene: Option<(Scene, foxglove::Channel<SceneUpdate>)>,
+    scene: Option<Drawing>,
     /// Serve one telemetry tick in this many.
     every: u64,
 }
@@ -100,13 +107,14 @@ impl Server {
                 messages: 0,
             });
         }
-        let scene = geometry.map(|g| {
-            (
-                Scene::new(g),
-                ChannelBuilder::new(scene::TOPIC)
-                    .context(&context)
-                    .build::<SceneUpdate>(),
-            )
+        let scene = geometry.map(|g| Drawing {
+            scene: Scene::new(g),
+            robot: ChannelBuilder::new(scene::TOPIC)
+                .context(&context)
+                .build::<SceneUpdate>(),
+            path: ChannelBuilder::new(scene::PATH_TOPIC)
+                .context(&context)
+                .build::<SceneUpdate>(),
         });
         Ok(Server {
             handle,
@@ -171,16 +179,20 @@ fn publish(
     data: &[u8],
     every: u64,
     buf: &mut Vec<u8>,
-    scene: &mut Option<(Scene, foxglove::Channel<SceneUpdate>)>,
+    scene: &mut Option<Drawing>,
 ) -> Result<()> {
     let l = &s.layout;
     if s.info.name == channels::TELEMETRY.name {
         let block: Option<TelemetryBlock> = ctypes::payload(data);
         for k in 0..l.count(data) {
             let (tick, time_ns) = l.sample_stamp(data, k).unwrap_or((0, 0));
-            if let (Some((sc, ch)), Some(b)) = (scene.as_mut(), block.as_ref()) {
-                if let Some(update) = sc.on_sample(&b.samples[k]) {
-                    ch.log_with_meta(&update, PartialMetadata::with_log_time(time_ns));
+            if let (Some(d), Some(b)) = (scene.as_mut(), block.as_ref()) {
+                if let Some((update, path)) = d.scene.on_sample(&b.samples[k]) {
+                    let meta = || PartialMetadata::with_log_time(time_ns);
+                    d.robot.log_with_meta(&update, meta());
+                    if let Some(path) = path {
+                        d.path.log_with_meta(&path, meta());
+                    }
                 }
             }
             if !tick.is_multiple_of(every) {
@@ -195,9 +207,8 @@ fn publish(
         return Ok(());
     }
     if s.info.name == channels::REFERENCE.name {
-        if let (Some((sc, _)), Some(b)) = (scene.as_mut(), ctypes::payload::<ReferenceBlock>(data))
-        {
-            sc.on_reference(&b);
+        if let (Some(d), Some(b)) = (scene.as_mut(), ctypes::payload::<ReferenceBlock>(data)) {
+            d.scene.on_reference(&b);
         }
     }
     buf.clear();
