@@ -54,12 +54,6 @@ use nalgebra::{Matrix3, Vector3};
 /// Lumped parameters, output side, SI.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Params {
-    /// Ib: rotor through the gearhead plus arm rod, elbow and forearm share [kg m^2].
-    pub arm_inertia_kg_m2: f64,
-    /// mP: plate, payload and the plate's share of the forearms [kg].
-    pub plate_mass_kg: f64,
-    /// m_b L/2 + (m_e + rho m_f) L: gravity torque per g per cos(theta) [kg m].
-    pub arm_moment_kg_m: f64,
     pub gravity_m_s2: f64,
     /// N, q = N theta.
     pub gear_ratio: f64,
@@ -71,17 +65,14 @@ pub struct Params {
     pub viscous_nm_s_rad: f64,
     pub theta_min_rad: f64,
     pub theta_max_rad: f64,
-    /// Jm N^2: the gear output's own inertia [kg m^2].
-    pub motor_inertia_kg_m2: f64,
-    /// Ib - Jm N^2: the arm's inertia without the rotor [kg m^2].
-    pub link_inertia_kg_m2: f64,
     /// N Tc: cogging amplitude at the output [N m]; 0 = none.
     pub cogging_nm: f64,
     /// p N: cogging periods per output radian [1/rad].
     pub cogging_per_rad: f64,
     /// The gear-to-arm joint when it is compliant; `None` = rigid.
     pub joint: Option<Joint>,
-    /// The same masses as one model, with the mass matrix.
+    /// Inertias, plate mass and arm moment (with the plant's mismatch
+    /// factors), and the mass matrix.
     pub lumped: Lumped,
 }
 
@@ -91,9 +82,6 @@ impl Params {
         let lumped = Lumped::new(cfg, im.plant_mass_factor, im.plant_rotor_inertia_factor);
         let n = mo.gear_ratio;
         Self {
-            arm_inertia_kg_m2: lumped.arm_inertia_kg_m2,
-            plate_mass_kg: lumped.plate_mass_kg,
-            arm_moment_kg_m: lumped.arm_moment_kg_m,
             gravity_m_s2: cfg.masses.gravity_m_s2,
             gear_ratio: n,
             torque_per_current_nm_a: mo.torque_constant_nm_a * im.plant_torque_constant_factor * n,
@@ -101,8 +89,6 @@ impl Params {
             viscous_nm_s_rad: mo.viscous_friction_nm_s_rad * n * n,
             theta_min_rad: g.theta_min_rad,
             theta_max_rad: g.theta_max_rad,
-            motor_inertia_kg_m2: lumped.motor_inertia_kg_m2,
-            link_inertia_kg_m2: lumped.link_inertia_kg_m2,
             lumped,
             cogging_nm: im.cogging_torque_n_m * n,
             cogging_per_rad: im.cogging_periods_per_rev as f64 * n,
@@ -262,8 +248,8 @@ impl Dynamics {
     /// Gravity on arms and plate as joint torques, given cos(theta) and the Jacobian.
     fn gravity(&self, cos_theta: &Vector3<f64>, j: &Matrix3<f64>) -> Vector3<f64> {
         let q = &self.params;
-        let arms = cos_theta * (q.gravity_m_s2 * q.arm_moment_kg_m);
-        arms - j.transpose() * Vector3::z() * (q.plate_mass_kg * q.gravity_m_s2)
+        let arms = cos_theta * (q.gravity_m_s2 * q.lumped.arm_moment_kg_m);
+        arms - j.transpose() * Vector3::z() * (q.lumped.plate_mass_kg * q.gravity_m_s2)
     }
 
     /// Mass matrix (Ib I + mP J^T J) at `theta` [kg m^2].
@@ -288,11 +274,11 @@ impl Dynamics {
         let arms: f64 = s
             .theta_rad
             .iter()
-            .map(|t| -q.gravity_m_s2 * q.arm_moment_kg_m * t.sin())
+            .map(|t| -q.gravity_m_s2 * q.lumped.arm_moment_kg_m * t.sin())
             .sum();
         Ok(kinetic
             + arms
-            + q.plate_mass_kg * q.gravity_m_s2 * p.z
+            + q.lumped.plate_mass_kg * q.gravity_m_s2 * p.z
             + self.cogging_energy_j(&s.theta_rad))
     }
 
@@ -329,7 +315,7 @@ impl Dynamics {
         let j = &m.jacobian;
         let torque_nm = &self.with_cogging(&s.theta_rad, torque_nm);
         let force = torque_nm + self.gravity(&m.cos_theta, j)
-            - j.transpose() * m.bias_m_s2 * q.plate_mass_kg
+            - j.transpose() * m.bias_m_s2 * q.lumped.plate_mass_kg
             - s.dtheta_rad_s * q.viscous_nm_s_rad;
         Ok(Forces {
             mass: self.mass(j),
@@ -514,14 +500,14 @@ impl Dynamics {
         let joint = self.params.joint.ok_or(KinematicsError::NonFinite)?;
         let p = self.delta.forward(&s.arm.theta_rad)?;
         let j = self.delta.jacobian(&s.arm.theta_rad, &p)?;
-        let arm_mass = self.mass_with(q.link_inertia_kg_m2, &j);
+        let arm_mass = self.mass_with(q.lumped.link_inertia_kg_m2, &j);
         let kinetic = 0.5 * s.arm.dtheta_rad_s.dot(&(arm_mass * s.arm.dtheta_rad_s))
-            + 0.5 * q.motor_inertia_kg_m2 * s.motor.dtheta_rad_s.norm_squared();
+            + 0.5 * q.lumped.motor_inertia_kg_m2 * s.motor.dtheta_rad_s.norm_squared();
         let arms: f64 = s
             .arm
             .theta_rad
             .iter()
-            .map(|t| -q.gravity_m_s2 * q.arm_moment_kg_m * t.sin())
+            .map(|t| -q.gravity_m_s2 * q.lumped.arm_moment_kg_m * t.sin())
             .sum();
         let spring: f64 = (0..3)
             .map(|i| {
@@ -531,7 +517,7 @@ impl Dynamics {
             .sum();
         Ok(kinetic
             + arms
-            + q.plate_mass_kg * q.gravity_m_s2 * p.z
+            + q.lumped.plate_mass_kg * q.gravity_m_s2 * p.z
             + spring
             + self.cogging_energy_j(&s.motor.theta_rad))
     }
@@ -593,14 +579,14 @@ impl Dynamics {
             if mode.stuck[i] {
                 0.0
             } else {
-                (net[i] - q.coulomb_nm * mode.direction[i]) / q.motor_inertia_kg_m2
+                (net[i] - q.coulomb_nm * mode.direction[i]) / q.lumped.motor_inertia_kg_m2
             }
         });
         let m = self.delta.motion(&s.arm.theta_rad, &s.arm.dtheta_rad_s)?;
         let force = Self::joint_torque(joint, s) + self.gravity(&m.cos_theta, &m.jacobian)
-            - m.jacobian.transpose() * m.bias_m_s2 * q.plate_mass_kg;
+            - m.jacobian.transpose() * m.bias_m_s2 * q.lumped.plate_mass_kg;
         let inv = self
-            .mass_with(q.link_inertia_kg_m2, &m.jacobian)
+            .mass_with(q.lumped.link_inertia_kg_m2, &m.jacobian)
             .try_inverse()
             .ok_or(KinematicsError::NonFinite)?;
         Ok(FlexState {
@@ -766,8 +752,8 @@ mod tests {
         let q = Params::from_config(&cfg);
         let (l, n) = (0.025, 14.0);
         let ib = 2.5e-8 * n * n + 0.002 * l * l / 3.0 + (0.0005 + 0.5 * 0.0015) * l * l;
-        assert!((q.arm_inertia_kg_m2 - ib).abs() < 1e-18);
-        assert!((q.plate_mass_kg - (0.008 + 0.001 + 3.0 * 0.5 * 0.0015)).abs() < 1e-15);
+        assert!((q.lumped.arm_inertia_kg_m2 - ib).abs() < 1e-18);
+        assert!((q.lumped.plate_mass_kg - (0.008 + 0.001 + 3.0 * 0.5 * 0.0015)).abs() < 1e-15);
         assert!((q.coulomb_nm - 14.0 * 0.0003).abs() < 1e-15);
         assert!((q.viscous_nm_s_rad - 196.0 * 1e-6).abs() < 1e-15);
     }
@@ -890,8 +876,9 @@ mod tests {
             d.advance_flex(&mut s, &constant([0.0; 3]), 50e-6, 1, false)
                 .unwrap();
             worst = worst.max((d.flex_energy_j(&s).unwrap() - e0).abs());
-            swing = swing
-                .max(0.5 * d.params().motor_inertia_kg_m2 * s.motor.dtheta_rad_s.norm_squared());
+            swing = swing.max(
+                0.5 * d.params().lumped.motor_inertia_kg_m2 * s.motor.dtheta_rad_s.norm_squared(),
+            );
         }
         assert!(swing > 1e-7, "{swing}");
         assert!(

@@ -587,15 +587,15 @@ mod tests {
         assert!(off < 1e-12, "{off}");
         let m = plant.dynamics().mass_matrix(&Vector3::from(arm0)).unwrap();
         let q = plant.dynamics().params();
-        let sym = (m.sum() / 3.0 - q.motor_inertia_kg_m2) / 1.0;
+        let sym = (m.sum() / 3.0 - q.lumped.motor_inertia_kg_m2) / 1.0;
         println!(
             "robot plant: wind-up at home {:.3e} rad beyond the flank; arm-side inertia of the \
              symmetric mode {sym:.3e} kg m^2, gear-output inertia {:.3e} kg m^2; joint modes: \
              motor held {:.0} Hz, free {:.0} Hz",
             g[0] / joint.stiffness_n_m_rad,
-            q.motor_inertia_kg_m2,
+            q.lumped.motor_inertia_kg_m2,
             (joint.stiffness_n_m_rad / sym).sqrt() / std::f64::consts::TAU,
-            (joint.stiffness_n_m_rad * (1.0 / sym + 1.0 / q.motor_inertia_kg_m2)).sqrt()
+            (joint.stiffness_n_m_rad * (1.0 / sym + 1.0 / q.lumped.motor_inertia_kg_m2)).sqrt()
                 / std::f64::consts::TAU,
         );
     }
@@ -667,7 +667,7 @@ mod tests {
         }
         let q = plant.dynamics().params();
         let m = plant.dynamics().mass_matrix(&home).unwrap();
-        let j_arm = m.sum() / 3.0 - q.motor_inertia_kg_m2;
+        let j_arm = m.sum() / 3.0 - q.lumped.motor_inertia_kg_m2;
         let want_hz =
             (cfg.imperfections.joint_stiffness_n_m_rad / j_arm).sqrt() / std::f64::consts::TAU;
         let got_hz = 1.0 / mean_period(&upward_crossings(&x, dt));

@@ -141,7 +141,13 @@ impl Sensors {
 
     /// What drive `k` measures when `true_a` flows [A].
     pub fn measured_current_a(&self, k: usize, true_a: f64) -> f64 {
-        true_a + self.current_error_a(k)
+        // The ideal plant adds nothing, not even 0.0 (which would turn -0.0
+        // into 0.0).
+        if self.current_error {
+            true_a + self.current_error_a(k)
+        } else {
+            true_a
+        }
     }
 }
 
