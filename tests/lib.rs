@@ -412,3 +412,47 @@ impl Drop for Cell {
         self.down_resources();
     }
 }
+
+/// CPU-bound programs, each in a session of its own as a program started
+/// from another terminal is: the load a realtime cell must keep its jobs
+/// beside. Ended when dropped.
+pub struct Busy {
+    children: Vec<Child>,
+}
+
+impl Busy {
+    /// `n` busy loops at nice `nice`.
+    pub fn loops(n: usize, nice: i32) -> Busy {
+        use std::os::unix::process::CommandExt;
+        let children = (0..n)
+            .map(|_| {
+                let mut cmd = Command::new("sh");
+                cmd.args([
+                    "-c",
+                    &format!("renice -n {nice} $$ >/dev/null; while :; do :; done"),
+                ])
+                .stdin(Stdio::null())
+                .stdout(Stdio::null())
+                .stderr(Stdio::null());
+                // SAFETY: setsid is async-signal-safe and touches no memory.
+                unsafe {
+                    cmd.pre_exec(|| {
+                        libc::setsid();
+                        Ok(())
+                    });
+                }
+                cmd.spawn().expect("start a busy loop")
+            })
+            .collect();
+        Busy { children }
+    }
+}
+
+impl Drop for Busy {
+    fn drop(&mut self) {
+        for c in &mut self.children {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}

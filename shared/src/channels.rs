@@ -637,6 +637,10 @@ payload! {
         loop_cpu: i32,
         /// Loop thread's nice value (see `rt::Applied`).
         loop_nice: i32,
+        /// Loop thread's EEVDF slice under SCHED_OTHER (see `rt::Applied`).
+        slice_us: i32,
+        /// The process's session group (see `group::code`).
+        group_nice: i32,
         /// Tick at which the last switch took effect.
         switch_tick: u64,
         /// Job of the reference in use.
@@ -715,6 +719,13 @@ payload! {
         loop_cpu: i32,
         /// Clock loop's nice value (see `rt::Applied`).
         loop_nice: i32,
+        /// Clock loop's scheduling, as `ControllerStatus.fifo`.
+        fifo: i32,
+        /// Clock loop's EEVDF slice under SCHED_OTHER (see `rt::Applied`).
+        slice_us: i32,
+        /// The process's session group (see `group::code`).
+        group_nice: i32,
+        _pad_sched: i32,
         /// Runs of held ticks by length (`miss_runs::BUCKETS`).
         miss_runs: [u64; 6],
         /// CLOCK_MONOTONIC of the tick at which the watchdog switched the
@@ -803,8 +814,8 @@ mod tests {
         );
         assert_eq!(size_of::<TelemetryBlock>(), 24 + TELEMETRY_BLOCK * 472);
         assert_eq!(size_of::<LoopStats>(), 72);
-        assert_eq!(size_of::<ControllerStatus>(), 312);
-        assert_eq!(size_of::<HalStatus>(), 432);
+        assert_eq!(size_of::<ControllerStatus>(), 320);
+        assert_eq!(size_of::<HalStatus>(), 448);
         assert_eq!(size_of::<HalRequest>(), 32);
         assert_eq!(size_of::<ControllerRequest>(), 32);
         assert_eq!(size_of::<SupervisorState>(), 56);

@@ -251,6 +251,12 @@ pub struct Realtime {
     pub helper_nice: i32,
     /// SCHED_FIFO priority of the loop threads, 0 for SCHED_OTHER.
     pub fifo_priority: i32,
+    /// Under SCHED_OTHER (FIFO not asked for or refused): the EEVDF slice
+    /// the loop threads ask for, 0 for the kernel's default [ns].
+    pub slice_ns: u64,
+    /// Nice of each cell process's own session group (autogroup) while the
+    /// clock is realtime, where permitted; lockstep sets it back to 0.
+    pub session_nice: i32,
     /// Sleep until this long before a deadline, then wait the rest with the
     /// core handed to the other loop; at least the period: never sleep [ns].
     pub spin_ns: u64,
@@ -389,10 +395,36 @@ pub enum ConfigError {
     },
 }
 
+/// A config file is at most this long [bytes]: the shipped ones are 10 kB.
+pub const MAX_CONFIG_BYTES: u64 = 1 << 20;
+
+/// Reads a config file: a regular file of at most `MAX_CONFIG_BYTES`, so
+/// that `/dev/zero` or a FIFO is refused by name instead of read for ever.
+pub fn read_capped(path: &Path) -> std::io::Result<String> {
+    use std::io::Read;
+    let file = std::fs::File::open(path)?;
+    let meta = file.metadata()?;
+    if !meta.is_file() {
+        return Err(std::io::Error::new(
+            std::io::ErrorKind::InvalidInput,
+            "not a regular file",
+        ));
+    }
+    let mut text = String::new();
+    file.take(MAX_CONFIG_BYTES + 1).read_to_string(&mut text)?;
+    if text.len() as u64 > MAX_CONFIG_BYTES {
+        return Err(std::io::Error::new(
+            std::io::ErrorKind::InvalidData,
+            format!("longer than {MAX_CONFIG_BYTES} bytes"),
+        ));
+    }
+    Ok(text)
+}
+
 impl CellConfig {
     /// Reads, parses and validates a config file.
     pub fn load(path: &Path) -> Result<Self, ConfigError> {
-        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+        let text = read_capped(path).map_err(|source| ConfigError::Read {
             path: path.to_owned(),
             source,
         })?;
@@ -624,7 +656,7 @@ fn resolve(
             ),
         ));
     }
-    let text = std::fs::read_to_string(&canonical)
+    let text = read_capped(&canonical)
         .map_err(|e| fail(&name, format!("cannot read {}: {e}", base_path.display())))?;
     let base_doc: toml::Table = text
         .parse()
@@ -770,6 +802,8 @@ const RULES: &[Rule] = &[
     rule!(realtime.loop_nice => Within(-20.0, 19.0)),
     rule!(realtime.helper_nice => Within(-20.0, 19.0)),
     rule!(realtime.spin_ns => Within(0.0, 1e7)),
+    rule!(realtime.slice_ns => Within(0.0, 1e8)),
+    rule!(realtime.session_nice => Within(-20.0, 19.0)),
     rule!(realtime.slip_after_ticks => Within(1.0, 1e6)),
     rule!(supervisor.feed_m_s => Positive),
     rule!(supervisor.spiral_center_m => Finite),

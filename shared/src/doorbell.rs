@@ -1,17 +1,23 @@
-//! The lockstep doorbell: a pair of futex words in shared memory that let a
+//! The loops' doorbell: a pair of futex words in shared memory that let a
 //! loop waiting for its peer sleep in the kernel instead of burning the CPU
 //! it shares with something else.
 //!
 //! Each side rings after it has sent (the HAL after a sample, the controller
-//! after a command); a side that has spun for a while without news sleeps on
-//! the peer's word until the peer rings. On a quiet machine the answer comes
-//! within the spin and nobody sleeps (`ring` is then one atomic increment and
-//! one load); on a busy one the sleeper's CPU goes to the peer or to the
-//! other work at once, and the hand-off costs a wake-up instead of a
-//! scheduler time slice.
+//! after a command), in both clock modes. In lockstep a side that has spun
+//! for a while without news sleeps on the peer's word until the peer rings:
+//! on a quiet machine the answer comes within the spin and nobody sleeps
+//! (`ring` is then one atomic increment and one load); on a busy one the
+//! sleeper's CPU goes to the peer or to the other work at once. In realtime,
+//! with the loops on one CPU, the controller sleeps on it between samples,
+//! so the CPU is free for others between the loops' turns instead of spun
+//! away (the kernel throttles SCHED_FIFO threads that never sleep).
+//!
+//! The ring counts are also the loops' pulse: only the loop threads advance
+//! them, so the supervisor tells a running loop whose helper threads are late
+//! from a stopped or dead one (`Pulse`).
 //!
 //! The words live in a file of the domain in /dev/shm, owner-only, created by
-//! the HAL and opened by the controller.
+//! the HAL and opened by the controller and the supervisor.
 
 use std::sync::atomic::{AtomicU32, Ordering};
 use std::time::Duration;
@@ -19,8 +25,8 @@ use std::time::Duration;
 /// Who rings.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Side {
-    Hal,
-    Controller,
+    Hal = 0,
+    Controller = 1,
 }
 
 #[repr(C, align(64))]
@@ -64,10 +70,7 @@ pub struct Doorbell {
 unsafe impl Send for Doorbell {}
 
 fn path(domain: &str) -> std::path::PathBuf {
-    std::path::PathBuf::from(format!(
-        "/dev/shm/{}lockstep.bell",
-        crate::ipc::prefix(domain)
-    ))
+    std::path::PathBuf::from(format!("/dev/shm/{}loops.bell", crate::ipc::prefix(domain)))
 }
 
 impl Doorbell {
@@ -161,6 +164,13 @@ impl Doorbell {
         }
     }
 
+    /// Whether a thread sleeps until `side` rings (the controller between
+    /// samples): the ringing side then need not hand it the CPU.
+    #[inline]
+    pub fn awaited(&self, side: Side) -> bool {
+        self.word(side).sleepers.load(Ordering::Relaxed) != 0
+    }
+
     /// `side` last rang from the CPU this thread runs on: while it waits
     /// for the CPU there, spinning only keeps it off.
     #[inline]
@@ -200,6 +210,69 @@ impl Drop for Doorbell {
     fn drop(&mut self) {
         // SAFETY: unmapping what `map` mapped.
         unsafe { libc::munmap(self.bells as *mut libc::c_void, SIZE) };
+    }
+}
+
+/// The loops' pulse as another process sees it: when each loop last rang.
+/// Only the loop threads ring, so a pulse that keeps moving is a running
+/// loop whatever its status thread does, and a pulse that stops is a loop
+/// that stopped (killed, SIGSTOP, a HAL waiting for a lockstep controller
+/// that is gone).
+pub struct Pulse {
+    bell: Option<Doorbell>,
+    /// Ring counts at the last look, HAL then controller.
+    seen: [u32; 2],
+    /// When each count last moved [ns, CLOCK_MONOTONIC], 0 never.
+    moved_ns: [u64; 2],
+    opened_ns: u64,
+}
+
+/// A pulse silent this long on both sides maps the doorbell again: a HAL
+/// started anew may have made a new file.
+const REOPEN_NS: u64 = 1_000_000_000;
+
+impl Default for Pulse {
+    fn default() -> Self {
+        Pulse::new()
+    }
+}
+
+impl Pulse {
+    pub fn new() -> Pulse {
+        Pulse {
+            bell: None,
+            seen: [0; 2],
+            moved_ns: [0; 2],
+            opened_ns: 0,
+        }
+    }
+
+    /// Looks at the ring counts of `domain`'s loops at `now_ns`.
+    pub fn look(&mut self, domain: &str, now_ns: u64) {
+        let stale = |t: u64| now_ns.saturating_sub(t) > REOPEN_NS;
+        if self.bell.is_none()
+            || (stale(self.moved_ns[0]) && stale(self.moved_ns[1]) && stale(self.opened_ns))
+        {
+            self.bell = Doorbell::open(domain).ok();
+            self.opened_ns = now_ns;
+        }
+        let Some(b) = &self.bell else {
+            return;
+        };
+        for (i, side) in [Side::Hal, Side::Controller].into_iter().enumerate() {
+            let n = b.rings(side);
+            if n != self.seen[i] {
+                self.seen[i] = n;
+                self.moved_ns[i] = now_ns;
+            }
+        }
+    }
+
+    /// How long `side`'s loop has not rung at `now_ns` [ns]; `None` when it
+    /// was never seen to ring.
+    pub fn silent_ns(&self, side: Side, now_ns: u64) -> Option<u64> {
+        let t = self.moved_ns[side as usize];
+        (t != 0).then(|| now_ns.saturating_sub(t))
     }
 }
 

@@ -14,6 +14,7 @@
 //! payloads and QoS (buffer 4, no history, safe overflow).
 
 use crate::channels::{CurrentCommand, HalFeedback};
+use crate::doorbell::{Doorbell, Side};
 use crate::rt::{self, CpuSet, Sched};
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
@@ -46,9 +47,12 @@ pub enum Wait {
     Spin,
     /// Sleep until shortly before the next event, then poll.
     SleepThenPoll,
-    /// Poll and hand the CPU over (`sched_yield`) between polls: what the
-    /// cell's loops do.
+    /// Poll and hand the CPU over (`sched_yield`) between polls.
     Yield,
+    /// What the cell's loops do on one CPU: the pacer sleeps until shortly
+    /// before its deadline and rings a doorbell after each sample; the
+    /// answerer sleeps on the doorbell between samples.
+    Bell,
 }
 
 /// One way of running the exchange.
@@ -81,15 +85,21 @@ impl Setup {
                 shared_cpu: true,
                 fifo,
             });
+            v.push(Setup {
+                wait: Wait::Bell,
+                shared_cpu: true,
+                fifo,
+            });
         }
         v
     }
 
     /// The setup the cell's config asks for.
     pub fn of_config(rt: &crate::config::Realtime) -> Setup {
+        let shared_cpu = rt.placement == crate::config::Placement::Shared;
         Setup {
-            wait: Wait::Yield,
-            shared_cpu: rt.placement == crate::config::Placement::Shared,
+            wait: if shared_cpu { Wait::Bell } else { Wait::Yield },
+            shared_cpu,
             fifo: rt.fifo_priority,
         }
     }
@@ -99,6 +109,7 @@ impl Setup {
             Wait::Spin => "busy-poll",
             Wait::SleepThenPoll => "sleep-then-poll",
             Wait::Yield => "yield",
+            Wait::Bell => "sleep-and-doorbell",
         };
         let cpu = if self.shared_cpu {
             "one CPU"
@@ -119,6 +130,7 @@ impl Setup {
             Wait::Spin => "spin",
             Wait::SleepThenPoll => "sleep",
             Wait::Yield => "yield",
+            Wait::Bell => "bell",
         };
         format!(
             "{wait}:{}:{}",
@@ -138,6 +150,7 @@ impl Setup {
             Some("spin") => Wait::Spin,
             Some("sleep") => Wait::SleepThenPoll,
             Some("yield") => Wait::Yield,
+            Some("bell") => Wait::Bell,
             _ => return Err(bad()),
         };
         let shared_cpu = match it.next() {
@@ -176,6 +189,7 @@ impl Setup {
             cpus,
             nice: -20,
             fifo_priority: self.fifo,
+            slice_ns: 0,
         }
     }
 }
@@ -370,7 +384,11 @@ pub fn answer(domain: &str, setup: Setup, period_ns: u64) -> Result<(), Exchange
     let _ = setup.sched(setup.cpus().1).apply();
     let mut next_due_ns = 0u64;
     let mut idle_since = Instant::now();
+    let mut bell: Option<Doorbell> = None;
+    let mut polls = 0u32;
     loop {
+        // Read before looking: a ring after this ends the sleep below.
+        let seen = bell.as_ref().map(|b| b.rings(Side::Hal));
         let mut newest = None;
         while let Ok(Some(s)) = rx.receive() {
             newest = Some(*s);
@@ -401,6 +419,17 @@ pub fn answer(domain: &str, setup: Setup, period_ns: u64) -> Result<(), Exchange
         match setup.wait {
             Wait::Spin => std::hint::spin_loop(),
             Wait::Yield => rt::relax(),
+            Wait::Bell => match (&bell, seen) {
+                (Some(b), Some(seen)) => b.sleep(Side::Hal, seen, crate::doorbell::SLEEP),
+                _ => {
+                    // The pacer makes the doorbell once it has an answerer.
+                    polls = polls.wrapping_add(1);
+                    if polls.is_multiple_of(1000) {
+                        bell = Doorbell::open(domain).ok();
+                    }
+                    rt::relax();
+                }
+            },
             Wait::SleepThenPoll => {
                 // Anchored on the pacer's own publish time, so a late wake-up
                 // does not push every later one back.
@@ -426,6 +455,10 @@ pub fn pace(
 ) -> Result<Stats, ExchangeError> {
     let node = node(domain, "exchange-pace")?;
     let (tx, rx) = ports::<HalFeedback, CurrentCommand>(&node, domain, OUT, BACK)?;
+    let bell = match setup.wait {
+        Wait::Bell => Some(Doorbell::create(domain).map_err(|e| ipc_err(domain, e))?),
+        _ => None,
+    };
     handshake(&tx, &rx)?;
     let _ = rt::prepare(true);
     let _ = setup.sched(setup.cpus().0).apply();
@@ -439,14 +472,18 @@ pub fn pace(
     let mut prev_late = false;
     let mut run = 0u64;
     loop {
-        wait_for(deadline, setup.wait);
+        let mut answers = || {
+            while let Ok(Some(c)) = rx.receive() {
+                answered = Some(c.tick);
+            }
+            answered
+        };
+        wait_for(deadline, setup.wait, bell.as_ref(), tick, &mut answers);
         let start = rt::now_ns();
         if start >= t_end {
             break;
         }
-        while let Ok(Some(c)) = rx.receive() {
-            answered = Some(c.tick);
-        }
+        answers();
         let lateness = start.saturating_sub(deadline);
         let late = lateness > period_ns / 4;
         let slipped = lateness > SLIP_AFTER_TICKS * period_ns;
@@ -477,6 +514,9 @@ pub fn pace(
                 ..Default::default()
             },
         );
+        if let Some(b) = &bell {
+            b.ring(Side::Hal);
+        }
         st.late_ticks += u64::from(late);
         st.lateness_max_ns = st.lateness_max_ns.max(lateness);
         let bucket = LATENESS_BUCKETS_US
@@ -527,9 +567,34 @@ fn handshake(tx: &XPub<HalFeedback>, rx: &XSub<CurrentCommand>) -> Result<(), Ex
     Err(ExchangeError::NoAnswer(limit))
 }
 
+/// Waits for the deadline of tick `tick` (`answers` drains the answers
+/// and says the newest answered tick).
 #[inline]
-fn wait_for(deadline_ns: u64, wait: Wait) {
+fn wait_for(
+    deadline_ns: u64,
+    wait: Wait,
+    bell: Option<&Doorbell>,
+    tick: u64,
+    answers: &mut impl FnMut() -> Option<u64>,
+) {
     match wait {
+        Wait::Bell => loop {
+            // As the HAL: sleep to `PACER_SPIN_NS` before the deadline, then
+            // spin if the answerer has answered and sleeps, else hand it the CPU.
+            let now = rt::now_ns();
+            if deadline_ns.saturating_sub(now) > PACER_SPIN_NS {
+                rt::sleep_until(deadline_ns - PACER_SPIN_NS, 0);
+            } else if tick == 0
+                || (answers() == Some(tick - 1) && bell.is_some_and(|b| b.awaited(Side::Hal)))
+            {
+                std::hint::spin_loop();
+            } else {
+                rt::relax();
+            }
+            if rt::now_ns() >= deadline_ns {
+                break;
+            }
+        },
         Wait::Spin => {
             while rt::now_ns() < deadline_ns {
                 std::hint::spin_loop();

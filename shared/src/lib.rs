@@ -8,9 +8,12 @@ pub mod config;
 pub mod contour;
 pub mod doorbell;
 pub mod exchange;
+pub mod group;
 pub mod inertia;
 pub mod ipc;
 pub mod kinematics;
+pub mod load;
+pub mod privileges;
 pub mod process;
 #[cfg(feature = "remote")]
 pub mod remote;

@@ -197,6 +197,30 @@ pub struct CellStatus {
     /// The controller loop thread's placement and scheduling, e.g.
     /// "CPU 1, nice -20, SCHED_OTHER" (`rt::Applied::text`).
     pub loop_sched: String,
+    /// How the supervisor sees the loops: their pulse and their status.
+    #[serde(default)]
+    pub liveness: Liveness,
+    /// What the cell asked of the kernel in realtime and did not get, what
+    /// that costs under load and how to grant it; empty when it got all.
+    #[serde(default)]
+    pub privileges: Vec<String>,
+}
+
+/// The loops as the supervisor sees them. A loop is alive while its pulse
+/// (the doorbell's ring count, advanced by the loop thread itself) or its
+/// status moves; a status that is old while the pulse moves is late (its
+/// helper thread was starved), not a dead process.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+pub struct Liveness {
+    /// Since the HAL's loop last rang [ms]; null when it was never seen to.
+    pub hal_pulse_age_ms: Option<f64>,
+    pub controller_pulse_age_ms: Option<f64>,
+    /// Age of the newest status received [ms]; null before the first.
+    pub hal_status_age_ms: Option<f64>,
+    pub controller_status_age_ms: Option<f64>,
+    /// Statuses that arrived more than 100 ms after they were sent, HAL and
+    /// controller together.
+    pub late_statuses: u64,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -332,6 +332,10 @@ pub struct Sched {
     pub nice: i32,
     /// 0 for SCHED_OTHER.
     pub fifo_priority: i32,
+    /// Under SCHED_OTHER: the EEVDF slice to ask for, 0 for the kernel's
+    /// default [ns]. A short slice lets a thread that wakes preempt a
+    /// CPU-bound one at once instead of at the end of that one's slice.
+    pub slice_ns: u64,
 }
 
 /// What `Sched::apply` achieved: codes, so that a loop can apply it without
@@ -345,6 +349,9 @@ pub struct Applied {
     pub nice: i32,
     /// As `try_fifo`: the priority, 0 for SCHED_OTHER, minus the errno.
     pub fifo: i32,
+    /// Under SCHED_OTHER: the slice granted [us], 0 for the kernel's
+    /// default, minus the errno when refused (see `set_slice`).
+    pub slice_us: i32,
 }
 
 impl Sched {
@@ -355,6 +362,7 @@ impl Sched {
             cpus: layout.cpus(role),
             nice: if looped { rt.loop_nice } else { rt.helper_nice },
             fifo_priority: if looped { rt.fifo_priority } else { 0 },
+            slice_ns: if looped { rt.slice_ns } else { 0 },
         }
     }
 
@@ -365,6 +373,7 @@ impl Sched {
             cpus: layout.all,
             nice: 0,
             fifo_priority: 0,
+            slice_ns: 0,
         }
     }
 
@@ -386,16 +395,33 @@ impl Sched {
         } else {
             set_other()
         };
-        Applied { cpu, nice, fifo }
+        // A thread that did not get SCHED_FIFO still asks for the short
+        // slice: that needs no privilege.
+        let slice_us = if fifo > 0 {
+            0
+        } else {
+            let granted = if nice < 1000 { nice } else { current_nice() };
+            set_slice(granted, self.slice_ns)
+        };
+        Applied {
+            cpu,
+            nice,
+            fifo,
+            slice_us,
+        }
     }
 }
 
 /// The scheduling of a helper thread that follows the cell's clock: off the
 /// loops' CPUs at `helper_nice` in realtime, anywhere at nice 0 in lockstep.
 #[derive(Debug, Clone, Copy)]
+///
+/// It also sets the process's session group for the clock
+/// (`crate::group::follow`): one follower per process does.
 pub struct Follower {
     realtime: Sched,
     lockstep: Sched,
+    session_nice: i32,
     clock: Option<u32>,
 }
 
@@ -404,6 +430,7 @@ impl Follower {
         Follower {
             realtime: Sched::realtime(rt, layout, Role::Helper),
             lockstep: Sched::lockstep(layout),
+            session_nice: rt.session_nice,
             clock: None,
         }
     }
@@ -415,7 +442,9 @@ impl Follower {
             return None;
         }
         self.clock = Some(clock);
-        Some(if clock == crate::wire::ClockMode::Realtime.code() {
+        let realtime = clock == crate::wire::ClockMode::Realtime.code();
+        crate::group::follow(realtime, self.session_nice);
+        Some(if realtime {
             self.realtime.apply()
         } else {
             self.lockstep.apply()
@@ -430,6 +459,7 @@ impl Default for Applied {
             cpu: -1,
             nice: 0,
             fifo: 0,
+            slice_us: 0,
         }
     }
 }
@@ -452,7 +482,20 @@ impl Applied {
         } else {
             format!("nice {}", self.nice)
         };
-        format!("{cpu}, {nice}, {}", sched_text(self.fifo))
+        let slice = match self.slice_us {
+            0 => String::new(),
+            us if us > 0 => format!(", slice {us} us"),
+            e => format!(
+                ", short slice refused ({})",
+                std::io::Error::from_raw_os_error(-e)
+            ),
+        };
+        format!("{cpu}, {nice}, {}{slice}", sched_text(self.fifo))
+    }
+
+    /// The loops asked for SCHED_FIFO and did not get it.
+    pub fn fifo_refused(&self) -> bool {
+        self.fifo < 0
     }
 }
 
@@ -496,6 +539,56 @@ pub fn io_low() -> Result<(), i32> {
         Ok(())
     } else {
         Err(errno())
+    }
+}
+
+/// The calling thread's nice value.
+fn current_nice() -> i32 {
+    // SAFETY: plain syscalls; gettid has no preconditions.
+    let tid = unsafe { libc::syscall(libc::SYS_gettid) } as libc::id_t;
+    unsafe { libc::getpriority(libc::PRIO_PROCESS, tid) }
+}
+
+/// `struct sched_attr` of sched_setattr(2), its first version.
+#[repr(C)]
+struct SchedAttr {
+    size: u32,
+    policy: u32,
+    flags: u64,
+    nice: i32,
+    priority: u32,
+    runtime: u64,
+    deadline: u64,
+    period: u64,
+}
+
+/// Asks for an EEVDF slice of `slice_ns` under SCHED_OTHER at `nice`
+/// (sched_setattr's `sched_runtime`, Linux 6.12 and later, clamped by the
+/// kernel to 0.1 to 100 ms). No privilege is needed. Returns the slice in
+/// us, 0 when none was asked for, or minus the errno (an older kernel
+/// takes the call but ignores the runtime: that shows only in the timing).
+/// Allocation-free.
+pub fn set_slice(nice: i32, slice_ns: u64) -> i32 {
+    if slice_ns == 0 {
+        return 0;
+    }
+    let attr = SchedAttr {
+        size: std::mem::size_of::<SchedAttr>() as u32,
+        policy: libc::SCHED_OTHER as u32,
+        flags: 0,
+        nice,
+        priority: 0,
+        runtime: slice_ns,
+        deadline: 0,
+        period: 0,
+    };
+    // SAFETY: sched_setattr on the calling thread (pid 0) with a valid,
+    // correctly sized attribute block.
+    let r = unsafe { libc::syscall(libc::SYS_sched_setattr, 0, &attr as *const SchedAttr, 0) };
+    if r == 0 {
+        (slice_ns / 1000).min(i32::MAX as u64) as i32
+    } else {
+        -errno()
     }
 }
 

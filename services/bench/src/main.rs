@@ -157,6 +157,9 @@ enum Cmd {
         #[arg(long, default_value_t = 300.0)]
         seconds: f64,
     },
+    /// Internal: a load of the busy-machine rows (`cell_shared::load`).
+    #[command(hide = true)]
+    LoadChild { what: String, nice: i32 },
     /// Internal: the peer process of the raw exchanges.
     #[command(hide = true)]
     Peer {
@@ -294,6 +297,7 @@ fn run(cli: Cli) -> Result<()> {
             ));
             Ok(())
         }
+        Cmd::LoadChild { what, nice } => cell_shared::load::child_main(&what, nice),
         Cmd::Peer {
             mode,
             domain,

@@ -2,7 +2,9 @@
 //! LinuxCNC's latency test does it, with no cell code in the loop: a bare
 //! two-process exchange at the cell's rate (`cell_shared::exchange`), its
 //! lateness distribution, the runs of missed answers and the longest stall,
-//! and whether the shipped watchdog fits them.
+//! and whether the shipped watchdog fits them. With `--load` it qualifies
+//! the machine as LinuxCNC's acceptance does: the same figures beside each
+//! load a cell's PC runs (`cell_shared::load`), and a verdict.
 
 use anyhow::{anyhow, bail, Context, Result};
 use cell_shared::config::CellConfig;
@@ -14,10 +16,14 @@ use std::time::{Duration, Instant};
 
 /// Runs every setup (`all`) or the cell's own for `seconds` each and prints
 /// the result.
-pub fn run(config: &Path, seconds: f64, all: bool, as_json: bool) -> Result<()> {
-    if !(seconds.is_finite() && seconds > 0.0 && seconds <= 3600.0) {
-        bail!("--seconds {seconds}: give a number of seconds between 0 and 3600");
-    }
+pub fn run(
+    config: &Path,
+    seconds: f64,
+    all: bool,
+    out: Option<&Path>,
+    as_json: bool,
+) -> Result<()> {
+    check_seconds(seconds)?;
     let cfg = CellConfig::load(config)?;
     let period_ns = cfg.period_ns();
     let cell_setup = Setup::of_config(&cfg.realtime);
@@ -78,12 +84,193 @@ pub fn run(config: &Path, seconds: f64, all: bool, as_json: bool) -> Result<()> 
         );
         return Ok(());
     }
+    if let Some(dir) = out {
+        let png = dir.join("latency.png");
+        histogram_png(&png, cell, "quiet")?;
+        eprintln!("wrote {}", png.display());
+    }
     print_table(&results, &cell_setup, &best);
     println!();
     print_distributions(cell);
     println!();
     println!("{verdict}");
     Ok(())
+}
+
+fn check_seconds(seconds: f64) -> Result<()> {
+    if !(seconds.is_finite() && seconds > 0.0 && seconds <= 3600.0) {
+        bail!("--seconds {seconds}: give a number of seconds between 0 and 3600");
+    }
+    Ok(())
+}
+
+/// The cell's setup under one load.
+#[derive(serde::Serialize)]
+struct Loaded {
+    load: String,
+    name: String,
+    stats: Stats,
+    /// The hypervisor's steal time over the measurement, share of all CPU
+    /// time [%]: what the machine took, as against what the cell lost.
+    steal_percent: f64,
+    watchdog_trips: usize,
+    pass: bool,
+}
+
+/// `latency --load`: the cell's setup beside each load in turn; passes
+/// when the watchdog would not have tripped under any of them.
+pub fn qualify(
+    config: &Path,
+    seconds: f64,
+    letters: Option<&str>,
+    out: Option<&Path>,
+    as_json: bool,
+) -> Result<()> {
+    use cell_shared::load::{self, Kind, Load};
+    check_seconds(seconds)?;
+    let kinds: Vec<Kind> = match letters {
+        None => Kind::ALL.to_vec(),
+        Some(l) => l
+            .chars()
+            .map(|c| {
+                Kind::from_letter(c)
+                    .ok_or_else(|| anyhow!("--loads {l}: '{c}' is no load (a to e)"))
+            })
+            .collect::<Result<_>>()?,
+    };
+    let cfg = CellConfig::load(config)?;
+    let period_ns = cfg.period_ns();
+    let setup = Setup::of_config(&cfg.realtime);
+    let timeout_ns = cfg.drive.watchdog_timeout_ns;
+    let exe = std::env::current_exe().context("finding cellctl's own executable")?;
+    let mut rows = Vec::new();
+    for kind in kinds {
+        if !as_json {
+            eprintln!(
+                "load {}: {} for {seconds} s ...",
+                kind.letter(),
+                kind.name()
+            );
+        }
+        let running = Load::start(kind, &exe, "latency-load")?;
+        // Let it take hold (a build starts slowly).
+        std::thread::sleep(Duration::from_secs(1));
+        let before = load::steal_now();
+        let stats = measure(setup, seconds, period_ns);
+        let steal = load::steal_share(before, load::steal_now()) * 100.0;
+        drop(running);
+        let stats = stats?;
+        let trips = stats.trips(timeout_ns);
+        if let Some(dir) = out {
+            let png = dir.join(format!("latency-load-{}.png", kind.letter()));
+            histogram_png(&png, &stats, kind.name())?;
+        }
+        rows.push(Loaded {
+            load: kind.letter().to_string(),
+            name: kind.name().into(),
+            stats,
+            steal_percent: steal,
+            watchdog_trips: trips,
+            pass: trips == 0,
+        });
+    }
+    let pass = rows.iter().all(|r| r.pass);
+    let verdict = format!(
+        "{}: the watchdog ({:.1} ms) {} under {} of {} loads with the cell's setup ({})",
+        if pass { "PASS" } else { "FAIL" },
+        timeout_ns as f64 * 1e-6,
+        if pass {
+            "would not have tripped"
+        } else {
+            "would have tripped"
+        },
+        if pass {
+            rows.len()
+        } else {
+            rows.iter().filter(|r| !r.pass).count()
+        },
+        rows.len(),
+        setup.name()
+    );
+    if as_json {
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&json!({
+                "period_ns": period_ns,
+                "seconds_per_load": seconds,
+                "setup": setup.name(),
+                "watchdog_timeout_ns": timeout_ns,
+                "loads": rows,
+                "pass": pass,
+                "verdict": verdict,
+            }))?
+        );
+    } else {
+        print_loads(&rows);
+        println!();
+        println!("{verdict}");
+    }
+    if pass {
+        Ok(())
+    } else {
+        Err(anyhow!("{verdict}"))
+    }
+}
+
+fn print_loads(rows: &[Loaded]) {
+    println!(
+        "{:<4} {:<48} {:>9} {:>10} {:>9} {:>8} {:>12} {:>9} {:>8} {:>6}",
+        "load",
+        "",
+        "ticks",
+        "late >1/4",
+        "missed",
+        "runs>=20",
+        "longest run",
+        "slipped",
+        "steal",
+        "trips"
+    );
+    for r in rows {
+        let s = &r.stats;
+        println!(
+            "{:<4} {:<48} {:>9} {:>9.3}% {:>8.4}% {:>8} {:>6} ticks {:>8.3}% {:>7.2}% {:>6}",
+            r.load,
+            r.name,
+            s.ticks,
+            s.rate(s.late_ticks) * 100.0,
+            s.rate(s.missed) * 100.0,
+            s.long_runs.len(),
+            s.longest_miss_run_ticks,
+            s.rate(s.slipped_ticks) * 100.0,
+            r.steal_percent,
+            r.watchdog_trips
+        );
+    }
+    for r in rows {
+        println!();
+        println!("load {} ({}):", r.load, r.name);
+        print_distributions(&r.stats);
+    }
+}
+
+/// The lateness histogram of `s` as a PNG.
+fn histogram_png(path: &Path, s: &Stats, what: &str) -> Result<()> {
+    let mut labels: Vec<String> = LATENESS_BUCKETS_US
+        .iter()
+        .map(|us| format!("<{us}"))
+        .collect();
+    labels.push(format!(
+        ">={}",
+        LATENESS_BUCKETS_US[LATENESS_BUCKETS_US.len() - 1]
+    ));
+    cell_logger::plots::bars(
+        path,
+        &format!("tick lateness, {} ({what})", s.setup_name),
+        "lateness [us]",
+        &labels,
+        &s.lateness_hist,
+    )
 }
 
 /// One setup: an answering process of this binary, the pacer in a thread of

@@ -79,7 +79,7 @@ enum Cmd {
         #[arg(long)]
         wait: bool,
         /// With --wait: give up after this many seconds.
-        #[arg(long, default_value_t = 900.0)]
+        #[arg(long, default_value_t = 900.0, value_parser = cell_shared::process::parse_seconds)]
         timeout: f64,
         #[arg(long)]
         json: bool,
@@ -156,9 +156,24 @@ enum Cmd {
         /// Cell config: the rate, the placement and the watchdog.
         #[arg(long, default_value_os_t = cell_shared::config::CellConfig::default_path())]
         config: PathBuf,
+        /// Qualify the machine under load: the cell's setup beside each of
+        /// the loads a to e (busy loops at nice 0 and 19, a two-job build,
+        /// an I/O and memory churner), each started by this command in a
+        /// session of its own and stopped after; a pass or fail verdict.
+        #[arg(long)]
+        load: bool,
+        /// Only these loads, as letters (e.g. "abd"); with --load.
+        #[arg(long, requires = "load", value_name = "LETTERS")]
+        loads: Option<String>,
+        /// Write a lateness histogram PNG per load to this directory.
+        #[arg(long)]
+        out: Option<PathBuf>,
         #[arg(long)]
         json: bool,
     },
+    /// A load of `latency --load` (started by it).
+    #[command(hide = true)]
+    LatencyLoad { what: String, nice: i32 },
     /// Feed a recording's encoder samples and reference through the
     /// controller offline and compare every command with the recorded one.
     /// Exit status 2 when a command of the recording's own law differs.
@@ -580,8 +595,19 @@ fn run(cmd: Cmd, target: &Target) -> Result<(), Failure> {
             seconds,
             all,
             config,
+            load,
+            loads,
+            out,
             json,
-        } => Ok(latency::run(&config, seconds, all, json)?),
+        } => {
+            if load {
+                latency::qualify(&config, seconds, loads.as_deref(), out.as_deref(), json)?;
+            } else {
+                latency::run(&config, seconds, all, out.as_deref(), json)?;
+            }
+            Ok(())
+        }
+        Cmd::LatencyLoad { what, nice } => Ok(cell_shared::load::child_main(&what, nice)?),
         Cmd::Replay {
             file,
             controller,

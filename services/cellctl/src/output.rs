@@ -76,6 +76,19 @@ pub fn status(s: &CellStatus, as_json: bool) -> Out {
         "  rejected    reference samples {}  operator requests {}   telemetry lost {}",
         s.reference_rejected, s.requests_rejected, s.telemetry_lost
     );
+    let l = &s.liveness;
+    let ms = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.0} ms"));
+    println!(
+        "  liveness    pulse hal {} controller {}   status age hal {} controller {}   late statuses {}",
+        ms(l.hal_pulse_age_ms),
+        ms(l.controller_pulse_age_ms),
+        ms(l.hal_status_age_ms),
+        ms(l.controller_status_age_ms),
+        l.late_statuses
+    );
+    for p in &s.privileges {
+        println!("  privileges  {p}");
+    }
     Ok(())
 }
 

@@ -15,7 +15,7 @@ use cell_shared::channels::{
     self, ClockMode, ControllerRequest, ControllerRequestKind, ControllerStatus, CurrentCommand,
     HalFeedback, Law, LoopState, ReferenceBlock, TelemetrySample,
 };
-use cell_shared::config::CellConfig;
+use cell_shared::config::{CellConfig, LockstepWait, Placement};
 use cell_shared::doorbell::{Doorbell, Patience, Side, Step};
 use cell_shared::ipc::{self, CellNode, Pub, Sub};
 use cell_shared::rt::{self, Layout, LoopTimer, Role, Sched, Shutdown};
@@ -61,6 +61,7 @@ fn main() -> ExitCode {
 }
 
 fn run(args: Args) -> Result<()> {
+    let session = cell_shared::group::lead_own_session();
     let cfg = CellConfig::load(&args.config)?;
     let law = args.controller.unwrap_or(cfg.controller.law);
     let mut cycle = Cycle::new(&cfg, law).context("the configured home pose")?;
@@ -86,6 +87,7 @@ fn run(args: Args) -> Result<()> {
 
     // Placement and scheduling come later, once the HAL's samples say which
     // clock runs (see Loop::follow_clock).
+    tracing::info!("cell-controller {session}");
     for line in rt::prepare(cfg.realtime.lock_memory).lines {
         tracing::info!("{line}");
     }
@@ -235,7 +237,10 @@ impl<'a> Loop<'a> {
         while !stop.requested() {
             // Decided before looking: a ring after this wakes a sleep in `idle`.
             let step = match self.clock {
-                Some(ClockMode::Lockstep) => idle.patience.plan(self.bell.as_ref(), Side::Hal),
+                Some(ClockMode::Lockstep) => idle.patience.plan(self.lockstep_bell(), Side::Hal),
+                Some(ClockMode::Realtime) if self.state == LoopState::Running => self
+                    .realtime_bell()
+                    .map_or(Step::Backoff, |b| Step::Sleep(b.rings(Side::Hal))),
                 _ => Step::Backoff,
             };
             let Some((fb, clock)) = self.receive() else {
@@ -296,18 +301,21 @@ impl<'a> Loop<'a> {
         ClockMode::try_from(fb.clock).ok().map(|c| (fb, c))
     }
 
-    /// No sample: realtime and running, hand the CPU over (to the HAL, when
-    /// the loops share one); otherwise spin, yield, then sleep. The HAL's
-    /// silence and the status are looked at every `CHECK_EVERY` polls.
+    /// No sample: realtime and running, sleep until the HAL rings (loops on
+    /// one CPU) or hand the CPU over; lockstep, spin, yield, then sleep on
+    /// the doorbell; otherwise back off. The HAL's silence and the status
+    /// are looked at after a sleep and every `CHECK_EVERY` polls.
     #[inline]
     fn idle(&mut self, cycle: &Cycle, idle: &mut Idle, step: Step) {
         idle.spins = idle.spins.wrapping_add(1);
-        let slept = match self.clock {
-            Some(ClockMode::Realtime) if self.state == LoopState::Running => {
+        let slept = match (self.clock, step) {
+            (Some(ClockMode::Realtime), Step::Sleep(_)) | (Some(ClockMode::Lockstep), _) => {
+                step.take(self.bell.as_ref(), Side::Hal, idle.spins)
+            }
+            (Some(ClockMode::Realtime), _) if self.state == LoopState::Running => {
                 rt::relax();
                 false
             }
-            Some(ClockMode::Lockstep) => step.take(self.bell.as_ref(), Side::Hal, idle.spins),
             _ => {
                 rt::backoff(idle.spins);
                 false
@@ -344,16 +352,34 @@ impl<'a> Loop<'a> {
         }
     }
 
-    /// Sends a command; in lockstep rings the doorbell for a HAL asleep on it.
+    /// Sends a command and rings the doorbell: for a lockstep HAL asleep on
+    /// it, and as the loop's pulse in either clock.
     #[inline]
-    fn send(&mut self, command: CurrentCommand, clock: ClockMode) {
+    fn send(&mut self, command: CurrentCommand, _clock: ClockMode) {
         let ports = self.ports;
         self.allocs.transport(|| ipc::send(&ports.command, command));
-        if clock == ClockMode::Lockstep {
-            if let Some(b) = &self.bell {
-                b.ring(Side::Controller);
-            }
+        if let Some(b) = &self.bell {
+            b.ring(Side::Controller);
         }
+    }
+
+    /// The doorbell to sleep on in lockstep, under `lockstep_wait = "doorbell"`.
+    #[inline]
+    fn lockstep_bell(&self) -> Option<&Doorbell> {
+        self.bell
+            .as_ref()
+            .filter(|_| self.cfg.cell.lockstep_wait == LockstepWait::Doorbell)
+    }
+
+    /// The doorbell to sleep on between realtime samples: only with the
+    /// loops on one CPU, where the HAL's ring makes this loop runnable on
+    /// the CPU the HAL is about to leave. A wake-up across CPUs costs tens of
+    /// microseconds here: a loop on a CPU of its own spins instead.
+    #[inline]
+    fn realtime_bell(&self) -> Option<&Doorbell> {
+        self.bell
+            .as_ref()
+            .filter(|_| self.cfg.realtime.placement == Placement::Shared)
     }
 
     /// A new sample: the loop runs, under the sample's clock. Returns how
@@ -362,7 +388,7 @@ impl<'a> Loop<'a> {
     fn take_in(&mut self, fb: &HalFeedback, clock: ClockMode, cycle: &Cycle) -> u64 {
         self.state = LoopState::Running;
         self.follow_clock(clock);
-        if clock == ClockMode::Lockstep && !self.bell_tried {
+        if !self.bell_tried {
             // Once: the HAL made its doorbell before its first sample. The
             // file and the mapping are set-up of the transport, counted so.
             self.bell_tried = true;
@@ -571,6 +597,8 @@ impl<'a> Loop<'a> {
             ack_seq: self.acks.seq,
             ack_ok: self.acks.ok,
             fifo: applied.fifo,
+            slice_us: applied.slice_us,
+            group_nice: cell_shared::group::code(),
             loop_cpu: applied.cpu,
             loop_nice: applied.nice,
             switch_tick: cycle.switch_tick(),

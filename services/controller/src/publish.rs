@@ -50,7 +50,7 @@ fn publish(mut inbox: Inbox, mut follower: rt::Follower) -> Result<()> {
         let moved = blocks.send(&mut inbox, &telemetry, BLOCKS_PER_PASS);
         if let Some(s) = cell_shared::status::newest(&mut inbox.status) {
             if s.state == LoopState::Running.code() {
-                let sched = (s.clock, s.loop_cpu, s.loop_nice, s.fifo);
+                let sched = (s.clock, s.loop_cpu, s.loop_nice, s.fifo, s.slice_us);
                 if sched_logged != Some(sched) {
                     sched_logged = Some(sched);
                     // Said here: the loop thread does not log.
@@ -58,6 +58,7 @@ fn publish(mut inbox: Inbox, mut follower: rt::Follower) -> Result<()> {
                         cpu: s.loop_cpu,
                         nice: s.loop_nice,
                         fifo: s.fifo,
+                        slice_us: s.slice_us,
                     };
                     tracing::info!(
                         clock = ClockMode::try_from(s.clock).map_or("unknown", ClockMode::name),

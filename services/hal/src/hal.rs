@@ -430,6 +430,10 @@ impl Hal {
             watchdog_timeout_ns: self.watchdog_timeout_ns,
             loop_cpu: self.sched.cpu,
             loop_nice: self.sched.nice,
+            fifo: self.sched.fifo,
+            slice_us: self.sched.slice_us,
+            group_nice: cell_shared::group::code(),
+            _pad_sched: 0,
             miss_runs: self.counters.miss_runs,
             fault_wall_ns: if self.fault() == fault::CONTROLLER_TIMEOUT {
                 self.fault_wall_ns

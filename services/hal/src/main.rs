@@ -53,6 +53,7 @@ fn main() -> ExitCode {
 }
 
 fn run(args: Args) -> Result<()> {
+    let session = cell_shared::group::lead_own_session();
     let cfg = CellConfig::load(&args.config)?;
     let clock = match (args.lockstep, args.realtime) {
         (true, _) => ClockMode::Lockstep,
@@ -69,7 +70,7 @@ fn run(args: Args) -> Result<()> {
         commands: ipc::subscriber(&node, &channels::COMMAND, None)?,
         requests: ipc::subscriber(&node, &channels::HAL_REQUEST, None)?,
     };
-    let bell = lockstep_doorbell(cfg.cell.lockstep_wait)?;
+    let bell = doorbell()?;
     // Before any thread pins itself: the CPUs this process may use.
     let layout = Layout::new(cfg.realtime.placement, cfg.realtime.loop_cpu);
     let (outbox, status_rx) = cell_shared::status::outbox(64, STATUS_PERIOD_NS);
@@ -79,6 +80,7 @@ fn run(args: Args) -> Result<()> {
         .spawn(move || publish_status(status_rx, follower))
         .context("starting the status thread")?;
 
+    tracing::info!("cell-hal {session}");
     for line in rt::prepare(cfg.realtime.lock_memory).lines {
         tracing::info!("{line}");
     }
@@ -103,7 +105,14 @@ fn run(args: Args) -> Result<()> {
             hal.sched.text()
         );
         let next = match mode {
-            ClockMode::Realtime => run_realtime(&cfg, &mut hal, &ports, &mut status, &shutdown),
+            ClockMode::Realtime => run_realtime(
+                &cfg,
+                &mut hal,
+                &ports,
+                &mut status,
+                bell.as_ref(),
+                &shutdown,
+            ),
             ClockMode::Lockstep => run_lockstep(
                 &cfg,
                 &mut hal,
@@ -215,6 +224,7 @@ fn run_realtime(
     hal: &mut Hal,
     ports: &Ports,
     status: &mut Status,
+    bell: Option<&Doorbell>,
     stop: &Shutdown,
 ) -> Option<ClockMode> {
     let period = cfg.period_ns();
@@ -222,12 +232,15 @@ fn run_realtime(
     let mut pacer = Pacer::new(period, cfg.realtime.slip_after_ticks, rt::now_ns() + period);
     // --- hot path start: one iteration per tick, no allocation, no lock, no log ---
     while !stop.requested() {
-        wait_for_deadline(pacer.deadline_ns(), spin, hal, ports);
+        wait_for_deadline(pacer.deadline_ns(), spin, hal, ports, bell);
         let start = rt::now_ns();
         let t = pacer.start(start);
         drain(hal, ports);
         hal.latch(t);
         publish(hal, ports);
+        // Wakes a controller asleep until the sample; it runs as soon as
+        // this loop sleeps or hands the CPU over.
+        ring(bell);
         hal.step();
         let end = rt::now_ns();
         status.timer.cycle(start, end, t.lateness_ns);
@@ -240,19 +253,31 @@ fn run_realtime(
     None
 }
 
-/// Waits for the tick's deadline, taking commands as they come. The wait
-/// hands the CPU over (`rt::relax`), at least once even when the deadline
-/// has passed already: with the loops sharing one CPU that is when the
-/// controller answers, and a HAL catching up must not publish over a sample
-/// the controller never had a turn to see. Sleeps only when the deadline is
-/// further than `spin_ns` away (never, with the shipped config: this
-/// machine's timers wake tens of microseconds late).
+/// Waits for the tick's deadline, taking commands as they come. Sleeps
+/// while the deadline is further than `spin_ns` away: that is when the
+/// controller answers, on the CPU the loops share, and when other programs
+/// get that CPU. Closer to the deadline it hands the CPU over
+/// (`rt::relax`), at least once even when the deadline has passed already
+/// (a HAL catching up must not publish over a sample the controller never
+/// had a turn to see), unless the controller is asleep waiting for the next
+/// sample: then it has answered the newest one, and a hand-over would only
+/// give the CPU to another program for a whole time slice.
 #[inline]
-fn wait_for_deadline(deadline_ns: u64, spin_ns: u64, hal: &mut Hal, ports: &Ports) {
+fn wait_for_deadline(
+    deadline_ns: u64,
+    spin_ns: u64,
+    hal: &mut Hal,
+    ports: &Ports,
+    bell: Option<&Doorbell>,
+) {
     loop {
         let now = rt::now_ns();
         if deadline_ns.saturating_sub(now) > spin_ns {
             rt::sleep_until(deadline_ns - spin_ns, 0);
+        } else if hal.answered(hal.tick().saturating_sub(1))
+            && bell.is_some_and(|b| b.awaited(Side::Hal))
+        {
+            std::hint::spin_loop();
         } else {
             rt::relax();
         }
@@ -263,19 +288,14 @@ fn wait_for_deadline(deadline_ns: u64, spin_ns: u64, hal: &mut Hal, ports: &Port
     }
 }
 
-/// The domain's doorbell under `lockstep_wait = "doorbell"`. Under "spin"
-/// none, and an old one is removed so that the controller does not sleep on
-/// a bell nobody rings.
-fn lockstep_doorbell(wait: LockstepWait) -> Result<Option<Doorbell>> {
+/// The domain's doorbell, made anew. Without one (no /dev/shm) the
+/// controller spins and yields in both clocks.
+fn doorbell() -> Result<Option<Doorbell>> {
     let domain = ipc::domain()?;
-    if wait == LockstepWait::Spin {
-        Doorbell::remove(&domain);
-        return Ok(None);
-    }
     match Doorbell::create(&domain) {
         Ok(b) => Ok(Some(b)),
         Err(e) => {
-            tracing::warn!("no lockstep doorbell ({e}); lockstep waits spin and yield");
+            tracing::warn!("no doorbell for the loops ({e}); their waits spin and yield");
             Ok(None)
         }
     }
@@ -303,6 +323,8 @@ fn run_lockstep(
     let timeout_ns = cfg.drive.lockstep_timeout_ms * 1_000_000;
     let mut orphaned = false;
     let mut patience = Patience::new(rt::now_ns());
+    // Rung always (it is the loop's pulse), slept on only when configured.
+    let sleep_bell = bell.filter(|_| cfg.cell.lockstep_wait == LockstepWait::Doorbell);
     // Sample k goes out as soon as tick k - 1 is integrated, before the answer
     // to k - 1 is in: with a transport delay of at least one tick it does not
     // depend on that answer. So the controller works on k while this loop waits
@@ -326,7 +348,7 @@ fn run_lockstep(
                 break;
             }
             // Decided before looking: a ring after this wakes the sleep below.
-            let step = patience.plan(bell, Side::Controller);
+            let step = patience.plan(sleep_bell, Side::Controller);
             // The answer first, and nothing else before acting on it: this is
             // the hand-off's critical path.
             let answer = hal.take_answer(k - 1, || {
@@ -337,7 +359,7 @@ fn run_lockstep(
                 break;
             }
             spins += 1;
-            let slept = step.take(bell, Side::Controller, spins);
+            let slept = step.take(sleep_bell, Side::Controller, spins);
             if !slept && !spins.is_multiple_of(CHECK_EVERY) {
                 continue;
             }

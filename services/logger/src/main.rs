@@ -35,10 +35,10 @@ struct Args {
     #[arg(long)]
     out: Option<PathBuf>,
     /// Stop after this many seconds of recording.
-    #[arg(long)]
+    #[arg(long, value_parser = cell_shared::process::parse_seconds)]
     duration: Option<f64>,
     /// Seconds to wait for the cell's channels to appear before giving up.
-    #[arg(long, default_value_t = 5.0)]
+    #[arg(long, default_value_t = 5.0, value_parser = cell_shared::process::parse_seconds)]
     wait: f64,
     /// Chunk compression: none (least CPU next to the loops), lz4 (files about
     /// a quarter smaller during jobs) or zstd (level 1, smallest, most CPU).

@@ -438,6 +438,68 @@ pub fn histogram(
         .with_context(|| format!("writing {}", out.display()))
 }
 
+/// Counts per labelled bucket as bars, on a log scale (the rare buckets
+/// are the ones that matter).
+pub fn bars(
+    out: &Path,
+    title: &str,
+    x_label: &str,
+    labels: &[String],
+    counts: &[u64],
+) -> Result<()> {
+    if labels.len() != counts.len() || counts.is_empty() {
+        bail!(
+            "plotting {title}: {} labels for {} counts",
+            labels.len(),
+            counts.len()
+        );
+    }
+    let top = counts.iter().copied().max().unwrap_or(1).max(1) as f64;
+    prepare(out)?;
+    let root = BitMapBackend::new(out, (1200, 700)).into_drawing_area();
+    root.fill(&WHITE).map_err(err)?;
+    let n = counts.len();
+    let mut chart = ChartBuilder::on(&root)
+        .caption(title, (FONT, 26))
+        .margin(20)
+        .x_label_area_size(45)
+        .y_label_area_size(70)
+        .build_cartesian_2d((0..n).into_segmented(), (0.5f64..top * 2.0).log_scale())
+        .map_err(err)?;
+    chart
+        .configure_mesh()
+        .x_desc(x_label)
+        .y_desc("count")
+        .x_labels(n)
+        .x_label_formatter(&|v| match v {
+            SegmentValue::CenterOf(i) => labels.get(*i).cloned().unwrap_or_default(),
+            _ => String::new(),
+        })
+        .light_line_style(BLACK.mix(0.05))
+        .draw()
+        .map_err(err)?;
+    chart
+        .draw_series(
+            counts
+                .iter()
+                .enumerate()
+                .filter(|(_, c)| **c > 0)
+                .map(|(i, c)| {
+                    Rectangle::new(
+                        [
+                            (SegmentValue::Exact(i), 0.5),
+                            (SegmentValue::Exact(i + 1), *c as f64),
+                        ],
+                        color(2).filled(),
+                    )
+                }),
+        )
+        .map_err(err)?;
+    root.present()
+        .map_err(err)
+        .with_context(|| format!("writing {}", out.display()))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -485,7 +547,9 @@ mod tests {
             50,
         )
         .unwrap();
-        for f in ["p.png", "d.png", "e.png", "h.png"] {
+        let labels: Vec<String> = ["<1", "<10", ">=10"].map(String::from).to_vec();
+        bars(&dir.join("b.png"), "lateness", "us", &labels, &[900, 0, 3]).unwrap();
+        for f in ["p.png", "d.png", "e.png", "h.png", "b.png"] {
             let len = std::fs::metadata(dir.join(f)).unwrap().len();
             assert!(len > 5_000, "{f} is only {len} bytes");
         }
@@ -519,6 +583,7 @@ mod tests {
         .is_err());
         assert!(error_vs_time(&dir.join("a.png"), "x", &[("e", &[], &[])]).is_err());
         assert!(histogram(&dir.join("a.png"), "x", "x", &[], 10).is_err());
+        assert!(bars(&dir.join("a.png"), "x", "x", &["a".into()], &[]).is_err());
         // A single point is drawable (the range is widened, not empty).
         path_3d(&dir.join("one.png"), "x", &[("r", &[[0.0, 0.0, -0.25]])]).unwrap();
         let _ = std::fs::remove_dir_all(&dir);

@@ -505,7 +505,13 @@ pub fn stderr_is_terminal() -> bool {
 
 fn open_writer(path: &Path, compression: ChunkCompression) -> Result<Writer<RecordingFile>> {
     if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        // A typo in a path must not leave a tree of directories behind.
+        anyhow::ensure!(
+            dir.is_dir(),
+            "--out {}: the directory {} does not exist (cell-logger creates no directories)",
+            path.display(),
+            dir.display()
+        );
     }
     let file = RecordingFile::create(path, true)
         .with_context(|| format!("creating {}", path.display()))?;

@@ -356,9 +356,10 @@ pub fn loops(node: &CellNode, wait: std::time::Duration) -> Loops {
 /// (they are all loop CPUs, or the loops are not pinned): below every thread
 /// of the cell.
 const NICE_ON_LOOP_CPUS: i32 = 15;
-/// Off the loops' CPUs it can take nothing from them, and sits beside the
-/// cell's other helpers (config `realtime.helper_nice`, 10 as shipped). At 15
-/// there, one busy process beside the cell starved it into losing telemetry.
+/// Off the loops' CPUs it can take nothing from them. Nice orders threads
+/// only inside the reader's own session group, so this mostly yields to
+/// what the user runs beside it in that session. At 15 there, one busy
+/// process beside the cell starved it into losing telemetry.
 const NICE_OFF_LOOP_CPUS: i32 = 10;
 
 /// For a process that reads a cell (a logger, a viewer), before any thread

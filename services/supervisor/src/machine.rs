@@ -1,18 +1,53 @@
 //! The cell's state machine: idle, approach, run, done, fault.
 //!
-//! Health comes from the HAL's and the controller's status channels; a process
-//! whose status stops arriving is taken as dead. Any fault or death moves the
-//! cell to `fault` with a reason an operator can read; only an explicit enable
+//! Health comes from what the HAL's and the controller's loops do: their
+//! pulse (the doorbell's ring counts, advanced by the loop threads only) and
+//! their status channels. A process is taken as dead only when both stop; a
+//! status that is merely late (its helper thread starved on a busy machine)
+//! is reported as late, never as a death. Any fault or death moves the cell
+//! to `fault` with a reason an operator can read; only an explicit enable
 //! (`cellctl enable`) leaves it, and only when the cause is gone.
 
 use cell_shared::channels::{fault, LoopState};
 use cell_shared::rpc::CellState;
+
+/// What became of a process that is not alive.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Gone {
+    /// Nothing from it yet, or nothing known of its pid.
+    #[default]
+    Silent,
+    /// Its pid no longer runs.
+    Exited(u32),
+    /// Its pid is stopped (SIGSTOP, a debugger).
+    Stopped(u32),
+    /// Its pid runs but neither its loop nor its status moves.
+    Hung(u32),
+}
+
+impl Gone {
+    fn text(&self, binary: &str) -> String {
+        match self {
+            Gone::Silent => format!("no loop pulse and no status from {binary}"),
+            Gone::Exited(pid) => format!("{binary} (pid {pid}) exited"),
+            Gone::Stopped(pid) => {
+                format!("{binary} (pid {pid}) was stopped (SIGSTOP or a debugger)")
+            }
+            Gone::Hung(pid) => format!(
+                "{binary} (pid {pid}) ran, but neither its loop nor its status moved for 0.5 s"
+            ),
+        }
+    }
+}
 
 /// What the supervisor knows of the other processes right now.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub struct Health {
     pub hal_alive: bool,
     pub controller_alive: bool,
+    /// Why the HAL or the controller is not alive.
+    pub hal_gone: Gone,
+    pub controller_gone: Gone,
     pub hal_fault: u32,
     pub drives_enabled: bool,
     /// `None` while no controller status has come (or it carried an unknown state).
@@ -20,14 +55,37 @@ pub struct Health {
 }
 
 impl Health {
+    /// Which loop process is not alive, if one is not.
+    pub fn gone(&self) -> Option<String> {
+        if !self.hal_alive {
+            Some(format!(
+                "HAL not running: {}",
+                self.hal_gone.text("cell-hal")
+            ))
+        } else if !self.controller_alive {
+            Some(format!(
+                "controller not running: {}",
+                self.controller_gone.text("cell-controller")
+            ))
+        } else {
+            None
+        }
+    }
+
     /// Why the cell cannot run, if it cannot.
     pub fn problem(&self) -> Option<String> {
         if !self.hal_alive {
-            Some("HAL not running (no status from cell-hal)".into())
+            Some(format!(
+                "HAL not running: {}",
+                self.hal_gone.text("cell-hal")
+            ))
         } else if self.hal_fault != fault::NONE {
             Some(format!("HAL fault: {}", fault::describe(self.hal_fault)))
         } else if !self.controller_alive {
-            Some("controller not running (no status from cell-controller)".into())
+            Some(format!(
+                "controller not running: {}",
+                self.controller_gone.text("cell-controller")
+            ))
         } else if self.controller_state == Some(LoopState::HalLost) {
             Some("controller lost the HAL's samples".into())
         } else {
@@ -55,6 +113,14 @@ impl Machine {
     /// Applies the latest health; returns true when this moved the cell to fault.
     pub fn update(&mut self, h: &Health) -> bool {
         if self.state == CellState::Fault {
+            // A process found gone after the fault latched is often its
+            // cause (the HAL's watchdog trips long before a stopped
+            // controller's status is missed): said once, beside the first.
+            if let Some(why) = h.gone() {
+                if !self.reason.contains(&why) && !self.reason.contains("; then ") {
+                    self.reason = format!("{}; then {why}", self.reason);
+                }
+            }
             return false;
         }
         match h.problem() {
@@ -140,6 +206,8 @@ mod tests {
         Health {
             hal_alive: true,
             controller_alive: true,
+            hal_gone: Gone::Silent,
+            controller_gone: Gone::Silent,
             hal_fault: 0,
             drives_enabled: true,
             controller_state: Some(LoopState::Running),
@@ -162,6 +230,42 @@ mod tests {
         assert!(m.can_switch(&healthy()).is_err());
         m.enable(&healthy()).unwrap();
         assert_eq!(m.state, CellState::Idle);
+    }
+
+    #[test]
+    fn a_stopped_process_is_named_with_its_pid() {
+        let h = Health {
+            controller_alive: false,
+            controller_gone: Gone::Stopped(42),
+            ..healthy()
+        };
+        let why = h.problem().unwrap();
+        assert!(why.starts_with("controller not running"), "{why}");
+        assert!(why.contains("pid 42") && why.contains("stopped"), "{why}");
+    }
+
+    #[test]
+    fn a_process_found_gone_after_the_fault_is_added_to_its_reason_once() {
+        let mut m = Machine::default();
+        assert!(m.update(&Health {
+            hal_fault: fault::CONTROLLER_TIMEOUT,
+            ..healthy()
+        }));
+        let gone = Health {
+            hal_fault: fault::CONTROLLER_TIMEOUT,
+            controller_alive: false,
+            controller_gone: Gone::Stopped(7),
+            ..healthy()
+        };
+        // The HAL's fault is still the first problem; the controller's is
+        // named as what came of it.
+        assert!(!m.update(&Health {
+            hal_fault: fault::NONE,
+            ..gone
+        }));
+        assert!(!m.update(&gone));
+        assert!(m.reason.starts_with("HAL fault"), "{}", m.reason);
+        assert_eq!(m.reason.matches("pid 7").count(), 1, "{}", m.reason);
     }
 
     #[test]

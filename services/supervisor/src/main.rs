@@ -13,13 +13,15 @@ use cell_shared::channels::{
     REF_BLOCK, REF_IN_FLIGHT,
 };
 use cell_shared::config::{CellConfig, ClockMode, Law};
+use cell_shared::doorbell::{Pulse, Side};
 use cell_shared::ipc::{self, Pub, RpcActive, RpcServer, Sub};
 use cell_shared::kinematics::Delta;
 use cell_shared::rpc::{
-    self, CellState, CellStatus, HalInfo, JobReport, Processes, Request, Response, RunRequest,
+    self, CellState, CellStatus, HalInfo, JobReport, Liveness, Processes, Request, Response,
+    RunRequest,
 };
 use cell_shared::stopline::{Stop, StopLine};
-use cell_supervisor::machine::{Health, Machine};
+use cell_supervisor::machine::{Gone, Health, Machine};
 use cell_supervisor::plan::{self, Planned};
 use cell_supervisor::stats::JobRecorder;
 use clap::Parser;
@@ -28,8 +30,10 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::{Duration, Instant};
 
-/// A process whose status is older than this is taken as dead.
+/// A loop whose pulse and status both stopped this long ago is taken as
+/// dead; a status older than `LATE_STATUS` with the pulse moving is late.
 const ALIVE_WINDOW: Duration = Duration::from_millis(500);
+const LATE_STATUS: Duration = Duration::from_millis(100);
 /// How long a controller request may wait for its acknowledgement.
 const ACK_TIMEOUT: Duration = Duration::from_secs(2);
 const CYCLE: Duration = Duration::from_millis(1);
@@ -118,6 +122,12 @@ struct Supervisor {
     machine: Machine,
     hal: Option<(HalStatus, Instant)>,
     ctl: Option<(ControllerStatus, Instant)>,
+    /// The loops' pulse (the doorbell's ring counts).
+    pulse: Pulse,
+    domain: String,
+    /// Statuses that came late (older than `LATE_STATUS` at arrival), HAL
+    /// then controller.
+    late_statuses: [u64; 2],
     last_x_m: Option<[f64; 3]>,
     running: Option<Running>,
     starting: Option<Starting>,
@@ -148,6 +158,7 @@ fn main() -> ExitCode {
 }
 
 fn run(args: Args) -> Result<()> {
+    let session = cell_shared::group::lead_own_session();
     let cfg = CellConfig::load(&args.config)?;
     let layout = cell_shared::rt::Layout::new(cfg.realtime.placement, cfg.realtime.loop_cpu);
     let sched = cell_shared::rt::Follower::new(&cfg.realtime, &layout);
@@ -166,7 +177,7 @@ fn run(args: Args) -> Result<()> {
         hal_status: ipc::subscriber(&node, &channels::HAL_STATUS, None)?,
         rpc: ipc::rpc_server(&node)?,
     };
-    tracing::info!(domain = %ipc::domain()?, "cell-supervisor up");
+    tracing::info!(domain = %ipc::domain()?, "cell-supervisor up; {session}");
     let mut sup = Supervisor {
         delta: Delta::new(&cfg.geometry),
         config_file: args.config.display().to_string(),
@@ -175,6 +186,9 @@ fn run(args: Args) -> Result<()> {
         machine: Machine::default(),
         hal: None,
         ctl: None,
+        pulse: Pulse::new(),
+        domain: ipc::domain()?,
+        late_statuses: [0; 2],
         last_x_m: None,
         running: None,
         starting: None,
@@ -206,6 +220,25 @@ fn run(args: Args) -> Result<()> {
     Ok(())
 }
 
+/// What became of a loop process that is not alive, from its last pid.
+fn gone(pid: Option<u32>) -> Gone {
+    let Some(pid) = pid.filter(|p| *p != 0) else {
+        return Gone::Silent;
+    };
+    // The state is the field after the parenthesised command name.
+    match std::fs::read_to_string(format!("/proc/{pid}/stat")) {
+        Err(_) => Gone::Exited(pid),
+        Ok(stat) => match stat
+            .rsplit_once(')')
+            .and_then(|(_, r)| r.trim().chars().next())
+        {
+            Some('T' | 't') => Gone::Stopped(pid),
+            Some('Z' | 'X') | None => Gone::Exited(pid),
+            Some(_) => Gone::Hung(pid),
+        },
+    }
+}
+
 /// Request sequence numbers start from the clock so that a restarted supervisor
 /// never reuses one the controller already acknowledged.
 fn seed_seq() -> u64 {
@@ -231,6 +264,9 @@ impl Supervisor {
         }
         if !starting_up && self.enabling.is_none() && self.machine.update(&health) {
             tracing::warn!(reason = %self.machine.reason, "cell fault");
+            // A cell in fault has its drives off: a HAL that was stalled
+            // takes this in when it runs again, before it moves anything.
+            self.hal_request(HalRequestKind::Disable);
             self.fail_job(&format!("fault: {}", self.machine.reason));
         }
         if self.auto_enable && health.problem().is_none() {
@@ -254,7 +290,13 @@ impl Supervisor {
 
     fn read_status(&mut self) {
         let now = Instant::now();
+        let wall = cell_shared::rt::now_ns();
+        self.pulse.look(&self.domain, wall);
+        let late = |sent_ns: u64| wall.saturating_sub(sent_ns) > LATE_STATUS.as_nanos() as u64;
         while let Ok(Some(s)) = self.ports.hal_status.receive() {
+            if late(s.wall_ns) {
+                self.late_statuses[0] += 1;
+            }
             self.hal = Some((*s, now));
         }
         if let Some((h, _)) = &self.hal {
@@ -263,17 +305,42 @@ impl Supervisor {
             }
         }
         while let Ok(Some(s)) = self.ports.ctl_status.receive() {
+            if late(s.wall_ns) {
+                self.late_statuses[1] += 1;
+            }
             self.ctl = Some((*s, now));
         }
     }
 
+    /// A loop is alive while its pulse or its status moves: the pulse is
+    /// the loop thread's own, the status a helper thread's, which a busy
+    /// machine may make late without anything being wrong with the loop.
     fn health(&self) -> Health {
-        let fresh = |t: &Instant| t.elapsed() < ALIVE_WINDOW;
-        let hal = self.hal.as_ref().filter(|(_, t)| fresh(t)).map(|(s, _)| s);
-        let ctl = self.ctl.as_ref().filter(|(_, t)| fresh(t)).map(|(s, _)| s);
+        let now = cell_shared::rt::now_ns();
+        let window = ALIVE_WINDOW.as_nanos() as u64;
+        let beating = |side| self.pulse.silent_ns(side, now).is_some_and(|s| s < window);
+        let alive = |t: &Instant, side| t.elapsed() < ALIVE_WINDOW || beating(side);
+        let hal = self
+            .hal
+            .as_ref()
+            .filter(|(_, t)| alive(t, Side::Hal))
+            .map(|(s, _)| s);
+        let ctl = self
+            .ctl
+            .as_ref()
+            .filter(|(_, t)| alive(t, Side::Controller))
+            .map(|(s, _)| s);
         Health {
             hal_alive: hal.is_some(),
             controller_alive: ctl.is_some(),
+            hal_gone: match hal {
+                Some(_) => Gone::Silent,
+                None => gone(self.hal.as_ref().map(|(s, _)| s.pid)),
+            },
+            controller_gone: match ctl {
+                Some(_) => Gone::Silent,
+                None => gone(self.ctl.as_ref().map(|(s, _)| s.pid)),
+            },
             hal_fault: hal.map_or(0, |h| h.fault),
             drives_enabled: hal.is_some_and(|h| h.drives_enabled != 0),
             controller_state: ctl.and_then(|c| LoopState::try_from(c.state).ok()),
@@ -877,9 +944,43 @@ impl Supervisor {
                 cpu: ctl.loop_cpu,
                 nice: ctl.loop_nice,
                 fifo: ctl.fifo,
+                slice_us: ctl.slice_us,
             }
             .text(),
+            liveness: self.liveness(),
+            privileges: self.privileges(),
         }
+    }
+
+    fn liveness(&self) -> Liveness {
+        let now = cell_shared::rt::now_ns();
+        let ms = |ns: u64| ns as f64 * 1e-6;
+        let age = |t: &Instant| t.elapsed().as_secs_f64() * 1e3;
+        Liveness {
+            hal_pulse_age_ms: self.pulse.silent_ns(Side::Hal, now).map(ms),
+            controller_pulse_age_ms: self.pulse.silent_ns(Side::Controller, now).map(ms),
+            hal_status_age_ms: self.hal.as_ref().map(|(_, t)| age(t)),
+            controller_status_age_ms: self.ctl.as_ref().map(|(_, t)| age(t)),
+            late_statuses: self.late_statuses.iter().sum(),
+        }
+    }
+
+    /// What the realtime cell asked for and did not get (see
+    /// `privileges::gaps`).
+    fn privileges(&self) -> Vec<String> {
+        if self.clock() != Some(ClockMode::Realtime) {
+            return Vec::new();
+        }
+        let hal = self.hal.as_ref().map(|(s, _)| s);
+        let ctl = self.ctl.as_ref().map(|(s, _)| s);
+        cell_shared::privileges::gaps(
+            &self.cfg.realtime,
+            &[
+                ("cell-hal", hal.map(|h| (h.fifo, h.group_nice))),
+                ("cell-controller", ctl.map(|c| (c.fifo, c.group_nice))),
+                ("cell-supervisor", Some((0, cell_shared::group::code()))),
+            ],
+        )
     }
 
     fn publish_state(&mut self) {

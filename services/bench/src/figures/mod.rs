@@ -3,6 +3,7 @@
 //! ([`crate::table::Figure`]), goals included.
 
 pub mod bridge;
+pub mod busy;
 pub mod compute;
 pub mod contention;
 pub mod criterion;

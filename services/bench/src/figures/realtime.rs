@@ -217,6 +217,9 @@ pub struct Realtime {
     pub stalled_logger: Window,
     pub drives_off: DrivesOff,
     pub cell_start_faults: Vec<String>,
+    /// The busy machine: the cell and the bare exchanges under loads.
+    #[serde(default)]
+    pub busy: Vec<super::busy::BusyRow>,
 }
 
 impl Realtime {
@@ -368,7 +371,7 @@ fn jobs_until(c: &Cell, stop: &AtomicBool) -> (u64, Vec<String>, f64) {
 
 /// One window of `seconds`: jobs back to back, a logger attached throughout
 /// when `logger`, stopped for `stall_s` in the middle when given.
-fn window(
+pub(crate) fn window(
     c: &mut Cell,
     seconds: f64,
     logger: bool,
@@ -533,6 +536,14 @@ fn run(
     for (b, a) in base.iter_mut().zip(&after) {
         b.merge(a);
     }
+    let busy = super::busy::measure(
+        bins,
+        config,
+        cfg,
+        domain,
+        window_s * pairs as f64,
+        baseline_s / 2.0,
+    )?;
     let mut cell = Window::default();
     let mut cell_logger = Window {
         logger: true,
@@ -590,6 +601,7 @@ fn run(
         stalled_logger: stalled,
         drives_off,
         cell_start_faults: start_faults,
+        busy,
     })
 }
 
@@ -777,6 +789,7 @@ impl Figure for Realtime {
             )
             .goal("<= 10 ms", v.drives_off_ok),
         ]);
+        rows.extend(super::busy::rows(&self.busy));
         rows
     }
 
@@ -818,6 +831,7 @@ impl Figure for Realtime {
             js(&cell.miss_runs),
             js(&best.map(|b| b.miss_runs))
         ));
+        notes.extend(super::busy::notes(&self.busy));
         notes
     }
 }

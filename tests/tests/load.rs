@@ -1,0 +1,185 @@
+//! A realtime cell on a busy machine: CPU-bound programs in sessions of
+//! their own (as programs started from another terminal are) beside it. The
+//! cell finishes its jobs without a fault, its operators are answered, and a
+//! loop that really stops still switches the drives off and is named.
+//! Checked by counts and states.
+
+use cell_tests::{Busy, Cell, Options};
+use std::time::{Duration, Instant};
+
+fn realtime() -> Options {
+    Options {
+        clock: "--realtime",
+        ..Options::default()
+    }
+}
+
+fn wait_for(
+    cell: &Cell,
+    what: &str,
+    timeout: Duration,
+    ok: impl Fn(&serde_json::Value) -> bool,
+) -> serde_json::Value {
+    let t0 = Instant::now();
+    loop {
+        let out = cell.cellctl(&["status", "--json"]);
+        if out.status.success() {
+            let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+            if ok(&v) {
+                return v;
+            }
+        }
+        assert!(
+            t0.elapsed() < timeout,
+            "{what} did not happen within {timeout:?}; last status {}:\n{}",
+            String::from_utf8_lossy(&out.stdout),
+            cell.logs()
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+fn healthy(s: &serde_json::Value) -> bool {
+    s["hal"]["drives_enabled"] == true
+        && s["processes"]["controller"] == true
+        && s["hal"]["fault"] == 0
+        && s["state"] != "fault"
+}
+
+#[test]
+fn a_realtime_cell_beside_two_busy_programs_finishes_its_jobs_without_a_fault() {
+    // Built before the load starts; the cell itself starts under it.
+    cell_tests::bin_dir();
+    let _load = Busy::loops(2, 0);
+    let cell = Cell::start_with("rtbusy", realtime());
+    let s = wait_for(&cell, "drives on", Duration::from_secs(20), healthy);
+    let granted = s["privileges"].as_array().is_some_and(|p| p.is_empty());
+    let ticks_before = s["hal"]["held_ticks"].as_u64().unwrap();
+    for job in 1..=3 {
+        let t0 = Instant::now();
+        let out = cell.cellctl(&["run", "--wait", "--json"]);
+        assert!(
+            out.status.success(),
+            "job {job} beside two busy programs failed: {}\n{}",
+            String::from_utf8_lossy(&out.stderr),
+            cell.logs()
+        );
+        let j: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        println!(
+            "job {job}: speed {} slipped {} missed {} longest miss run {} in {:?}",
+            j["speed_x"],
+            j["slipped_ticks"],
+            j["missed_commands"],
+            j["longest_miss_run_ticks"],
+            t0.elapsed()
+        );
+        // The drives' watchdog (5 ms, 100 ticks) never came near.
+        assert!(j["longest_miss_run_ticks"].as_u64().unwrap() < 100, "{j}");
+        if granted {
+            // With SCHED_FIFO the busy programs cannot take the loops'
+            // CPU: misses stay at the quiet machine's level (0.05 % of the
+            // job's ticks at most).
+            let ticks = j["samples"].as_u64().unwrap();
+            assert!(
+                j["missed_commands"].as_u64().unwrap() * 2000 <= ticks,
+                "{j}"
+            );
+        }
+    }
+    let s = cell.status();
+    assert!(healthy(&s), "{s}");
+    assert!(s["hal"]["held_ticks"].as_u64().unwrap() >= ticks_before);
+    // An operator is answered while the load runs.
+    let t0 = Instant::now();
+    let out = cell.cellctl(&["status"]);
+    assert!(out.status.success());
+    println!("status answered in {:?}", t0.elapsed());
+}
+
+#[test]
+fn a_stopped_controller_beside_busy_programs_switches_the_drives_off_and_is_named() {
+    cell_tests::bin_dir();
+    let _load = Busy::loops(2, 0);
+    let cell = Cell::start_with("rtbusystop", realtime());
+    wait_for(&cell, "drives on", Duration::from_secs(20), healthy);
+    let pid = cell.pid("cell-controller").expect("controller pid");
+    // SAFETY: signalling our own child.
+    unsafe { libc::kill(pid as i32, libc::SIGSTOP) };
+    let s = wait_for(&cell, "drives off", Duration::from_secs(10), |v| {
+        v["hal"]["drives_enabled"] == false
+    });
+    assert_eq!(s["hal"]["fault"], 1, "not the watchdog: {s}");
+    let s = wait_for(
+        &cell,
+        "the stopped controller named",
+        Duration::from_secs(5),
+        |v| {
+            v["state"] == "fault"
+                && v["reason"]
+                    .as_str()
+                    .is_some_and(|r| r.contains(&format!("pid {pid}")) && r.contains("stopped"))
+        },
+    );
+    println!("reason: {}", s["reason"]);
+    unsafe { libc::kill(pid as i32, libc::SIGCONT) };
+    // Back, it is alive again, but the cell stays in fault with its drives
+    // off until the operator enables.
+    let s = wait_for(&cell, "controller back", Duration::from_secs(5), |v| {
+        v["processes"]["controller"] == true
+    });
+    assert_eq!(s["state"], "fault", "{s}");
+    assert_eq!(s["hal"]["drives_enabled"], false, "{s}");
+    let out = cell.cellctl(&["enable"]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    wait_for(&cell, "healthy again", Duration::from_secs(10), healthy);
+}
+
+#[test]
+fn a_stalled_hal_leaves_a_faulted_cell_with_its_drives_off() {
+    let cell = Cell::start_with("rthalstall", realtime());
+    wait_for(&cell, "drives on", Duration::from_secs(20), healthy);
+    let pid = cell.pid("cell-hal").expect("HAL pid");
+    // SAFETY: signalling our own child.
+    unsafe { libc::kill(pid as i32, libc::SIGSTOP) };
+    // The controller misses the samples first (50 ms); the supervisor then
+    // names the stalled HAL beside that.
+    let s = wait_for(
+        &cell,
+        "the stalled HAL named",
+        Duration::from_secs(5),
+        |v| {
+            v["state"] == "fault"
+                && v["reason"].as_str().is_some_and(|r| {
+                    r.contains("HAL not running") && r.contains(&format!("pid {pid}"))
+                })
+        },
+    );
+    println!("reason: {}", s["reason"]);
+    std::thread::sleep(Duration::from_millis(500));
+    unsafe { libc::kill(pid as i32, libc::SIGCONT) };
+    // Running again, the HAL takes in the fault's disable before it moves
+    // anything: the drives stay off until the operator enables.
+    wait_for(&cell, "HAL back, drives off", Duration::from_secs(5), |v| {
+        v["processes"]["hal"] == true && v["hal"]["drives_enabled"] == false
+    });
+    std::thread::sleep(Duration::from_millis(300));
+    let s = cell.status();
+    assert_eq!(s["state"], "fault", "{s}");
+    assert_eq!(s["hal"]["drives_enabled"], false, "{s}");
+    let currents = s["hal"]["current_a"].as_array().unwrap();
+    assert!(
+        currents.iter().all(|c| c.as_f64().unwrap().abs() < 1e-3),
+        "current flows in a faulted cell: {s}"
+    );
+    let out = cell.cellctl(&["enable"]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    wait_for(&cell, "healthy again", Duration::from_secs(10), healthy);
+}
