@@ -4,4 +4,7 @@
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 cargo build --release --bins
+# The end-to-end tests run these binaries as built here, without building
+# them again under the test build's features.
+export CELL_BIN_DIR="${CELL_BIN_DIR:-$PWD/target/release}"
 cargo test --workspace --release "$@"
