@@ -34,6 +34,9 @@ const TELEMETRY_WAIT_NS: u64 = 1_000_000_000;
 const STATUS_PERIOD_NS: u64 = 5_000_000;
 /// Idle polling looks at the clock and the status every this many polls.
 const CHECK_EVERY: u32 = 16;
+/// Between two looks at the HAL's silence the loop sleeps 1 ms at most: a
+/// longer gap is a stall of this loop's own [ns].
+const OWN_STALL_NS: u64 = 2_000_000;
 
 // Counts allocations per thread: the loop reports its own in the status, and
 // the end-to-end tests hold it to zero.
@@ -159,6 +162,9 @@ impl Allocs {
 struct Idle {
     spins: u32,
     last_sample_ns: u64,
+    /// When the HAL's silence was last looked at: a longer gap than
+    /// `OWN_STALL_NS` since then means this loop was itself paused.
+    last_check_ns: u64,
     /// Lockstep: when the wait began, to spin only while the HAL is likely running.
     patience: Patience,
 }
@@ -230,6 +236,7 @@ impl<'a> Loop<'a> {
         let mut idle = Idle {
             spins: 0,
             last_sample_ns: rt::now_ns(),
+            last_check_ns: rt::now_ns(),
             patience: Patience::new(rt::now_ns()),
         };
         self.allocs.at_start = cell_shared::alloc::thread_allocations();
@@ -330,7 +337,15 @@ impl<'a> Loop<'a> {
             Some(ClockMode::Lockstep) => self.cfg.drive.lockstep_timeout_ms * 1_000_000,
             _ => self.cfg.controller.hal_timeout_ms * 1_000_000,
         };
-        if self.state == LoopState::Running && rt::now_ns() - idle.last_sample_ns > hal_timeout_ns {
+        let now = rt::now_ns();
+        let gap = now.saturating_sub(idle.last_check_ns);
+        idle.last_check_ns = now;
+        if gap > OWN_STALL_NS {
+            // This loop did not run either (the hypervisor paused the CPU
+            // both loops share): its own stall is not the HAL's silence.
+            idle.last_sample_ns = idle.last_sample_ns.saturating_add(gap).min(now);
+        }
+        if self.state == LoopState::Running && now - idle.last_sample_ns > hal_timeout_ns {
             // Stop commanding: with no HAL there is nothing to command.
             self.state = LoopState::HalLost;
         }

@@ -334,7 +334,7 @@ fn run_lockstep(
     ring(bell);
     while !stop.requested() {
         let k = hal.tick();
-        let mut waited = rt::now_ns();
+        let waited = rt::now_ns();
         let mut republished = 0;
         let epoch = hal.epoch();
         // Wait for the answer to k - 1, which drives tick k: the clock is the
@@ -363,17 +363,8 @@ fn run_lockstep(
             if !slept && !spins.is_multiple_of(CHECK_EVERY) {
                 continue;
             }
-            let was_enabled = hal.plant.enabled();
             drain_requests(hal, ports);
             let now = rt::now_ns();
-            if !was_enabled && hal.plant.enabled() {
-                // An enable while waiting (a controller that died, a new one
-                // started): the wait starts afresh, with its republishes, so
-                // the new controller sees a sample before the timeout can
-                // blame it for the dead one's silence.
-                waited = now;
-                republished = 0;
-            }
             if REPUBLISH_AT_NS
                 .get(republished)
                 .is_some_and(|&at| now - waited > at)
@@ -385,6 +376,15 @@ fn run_lockstep(
                 ring(bell);
                 republished += 1;
             }
+            // Disabled drives command nothing, so a silent controller holds
+            // nothing up (a fault disabled them after it died): the plant
+            // coasts on at the orphan's pace, and a new controller finds
+            // samples to take up.
+            let limit = if hal.plant.enabled() {
+                limit
+            } else {
+                limit.min(ORPHAN_WAIT_NS)
+            };
             if now - waited > limit {
                 if !orphaned {
                     hal.controller_timeout();

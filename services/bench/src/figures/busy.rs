@@ -98,9 +98,12 @@ pub fn measure(
         drop(c);
         drop(running);
         let timeout = cfg.drive.watchdog_timeout_ns;
+        // Best: no watchdog trip, then the fewest ticks lost to real time,
+        // answers missed or emulated time slipped (a setup that yields to
+        // the load misses nothing while time slips away).
         let best = bare
             .iter()
-            .min_by_key(|s| (s.trips(timeout), s.missed))
+            .min_by_key(|s| (s.trips(timeout), s.missed_all + s.slipped_ticks))
             .map(Baseline::from)
             .unwrap_or_default();
         let cells_own = bare
