@@ -183,3 +183,58 @@ fn a_stalled_hal_leaves_a_faulted_cell_with_its_drives_off() {
     );
     wait_for(&cell, "healthy again", Duration::from_secs(10), healthy);
 }
+
+#[test]
+fn an_unprivileged_user_is_told_what_the_cell_could_not_get_and_how_to_grant_it() {
+    use std::process::Command;
+    if unsafe { libc::getuid() } != 0 || Command::new("setpriv").arg("--help").output().is_err() {
+        println!("skipped: needs root and setpriv to run as another user");
+        return;
+    }
+    let bin = cell_tests::bin_dir();
+    let _lock = cell_tests::lock();
+    let dir = std::env::temp_dir().join(format!("cell-test-nobody-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    use std::os::unix::fs::PermissionsExt;
+    std::fs::set_permissions(&dir, std::fs::Permissions::from_mode(0o777)).unwrap();
+    let as_nobody = |script: &str, args: &[&str]| {
+        Command::new("setpriv")
+            .args(["--reuid=65534", "--regid=65534", "--clear-groups"])
+            .arg(cell_tests::repo().join(script))
+            .args(args)
+            .env("HOME", &dir)
+            .env("CELL_DOMAIN", "nobodyrt")
+            .env("CELL_RUN_DIR", &dir)
+            .env("CELL_BIN_DIR", &bin)
+            .output()
+            .unwrap()
+    };
+    let up = as_nobody("scripts/up.sh", &["--realtime"]);
+    let text = String::from_utf8_lossy(&up.stdout).to_string();
+    let down = as_nobody("scripts/down.sh", &[]);
+    let _ = std::fs::remove_dir_all(&dir);
+    assert!(
+        up.status.success(),
+        "up.sh as nobody failed: {text}\n{}",
+        String::from_utf8_lossy(&up.stderr)
+    );
+    assert!(
+        down.status.success(),
+        "{}",
+        String::from_utf8_lossy(&down.stderr)
+    );
+    // Said once by up.sh's status, with what it costs and the fix.
+    let line = text
+        .lines()
+        .find(|l| l.contains("privileges") && l.contains("SCHED_FIFO 50 refused"))
+        .unwrap_or_else(|| panic!("no privileges line for the refused FIFO: {text}"));
+    assert!(
+        line.contains("real time") && line.contains("limits.d/cell.conf"),
+        "{line}"
+    );
+    assert!(
+        text.contains("session group nice refused"),
+        "no line for the refused group nice: {text}"
+    );
+}
