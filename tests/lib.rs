@@ -106,6 +106,16 @@ pub struct Options {
     pub plant: &'static str,
 }
 
+impl Options {
+    /// The default cell on the realtime clock.
+    pub fn realtime() -> Options {
+        Options {
+            clock: "--realtime",
+            ..Options::default()
+        }
+    }
+}
+
 impl Default for Options {
     fn default() -> Self {
         Options {
@@ -306,6 +316,33 @@ impl Cell {
 
     pub fn status(&self) -> serde_json::Value {
         self.json(&["status", "--json"])
+    }
+
+    /// Polls `cellctl status --json` until `ok`, or panics after `timeout`
+    /// with the last status and the logs.
+    pub fn wait_until(
+        &self,
+        what: &str,
+        timeout: Duration,
+        ok: impl Fn(&serde_json::Value) -> bool,
+    ) -> serde_json::Value {
+        let t0 = Instant::now();
+        loop {
+            let out = self.cellctl(&["status", "--json"]);
+            if out.status.success() {
+                let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap_or_default();
+                if ok(&v) {
+                    return v;
+                }
+            }
+            assert!(
+                t0.elapsed() < timeout,
+                "{what} did not happen within {timeout:?}; last status {}:\n{}",
+                String::from_utf8_lossy(&out.stdout),
+                self.logs()
+            );
+            std::thread::sleep(Duration::from_millis(20));
+        }
     }
 
     /// `cellctl --remote ENDPOINT --cell <this cell> <args>`, from outside the

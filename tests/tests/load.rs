@@ -7,38 +7,6 @@
 use cell_tests::{Busy, Cell, Options};
 use std::time::{Duration, Instant};
 
-fn realtime() -> Options {
-    Options {
-        clock: "--realtime",
-        ..Options::default()
-    }
-}
-
-fn wait_for(
-    cell: &Cell,
-    what: &str,
-    timeout: Duration,
-    ok: impl Fn(&serde_json::Value) -> bool,
-) -> serde_json::Value {
-    let t0 = Instant::now();
-    loop {
-        let out = cell.cellctl(&["status", "--json"]);
-        if out.status.success() {
-            let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
-            if ok(&v) {
-                return v;
-            }
-        }
-        assert!(
-            t0.elapsed() < timeout,
-            "{what} did not happen within {timeout:?}; last status {}:\n{}",
-            String::from_utf8_lossy(&out.stdout),
-            cell.logs()
-        );
-        std::thread::sleep(Duration::from_millis(20));
-    }
-}
-
 fn healthy(s: &serde_json::Value) -> bool {
     s["hal"]["drives_enabled"] == true
         && s["processes"]["controller"] == true
@@ -51,8 +19,8 @@ fn a_realtime_cell_beside_two_busy_programs_finishes_its_jobs_without_a_fault() 
     // Built before the load starts; the cell itself starts under it.
     cell_tests::bin_dir();
     let _load = Busy::loops(2, 0);
-    let cell = Cell::start_with("rtbusy", realtime());
-    let s = wait_for(&cell, "drives on", Duration::from_secs(20), healthy);
+    let cell = Cell::start_with("rtbusy", Options::realtime());
+    let s = cell.wait_until("drives on", Duration::from_secs(20), healthy);
     let granted = s["privileges"].as_array().is_some_and(|p| p.is_empty());
     let ticks_before = s["hal"]["held_ticks"].as_u64().unwrap();
     for job in 1..=3 {
@@ -100,17 +68,16 @@ fn a_realtime_cell_beside_two_busy_programs_finishes_its_jobs_without_a_fault() 
 fn a_stopped_controller_beside_busy_programs_switches_the_drives_off_and_is_named() {
     cell_tests::bin_dir();
     let _load = Busy::loops(2, 0);
-    let cell = Cell::start_with("rtbusystop", realtime());
-    wait_for(&cell, "drives on", Duration::from_secs(20), healthy);
+    let cell = Cell::start_with("rtbusystop", Options::realtime());
+    cell.wait_until("drives on", Duration::from_secs(20), healthy);
     let pid = cell.pid("cell-controller").expect("controller pid");
     // SAFETY: signalling our own child.
     unsafe { libc::kill(pid as i32, libc::SIGSTOP) };
-    let s = wait_for(&cell, "drives off", Duration::from_secs(10), |v| {
+    let s = cell.wait_until("drives off", Duration::from_secs(10), |v| {
         v["hal"]["drives_enabled"] == false
     });
     assert_eq!(s["hal"]["fault"], 1, "not the watchdog: {s}");
-    let s = wait_for(
-        &cell,
+    let s = cell.wait_until(
         "the stopped controller named",
         Duration::from_secs(5),
         |v| {
@@ -124,7 +91,7 @@ fn a_stopped_controller_beside_busy_programs_switches_the_drives_off_and_is_name
     unsafe { libc::kill(pid as i32, libc::SIGCONT) };
     // Back, it is alive again, but the cell stays in fault with its drives
     // off until the operator enables.
-    let s = wait_for(&cell, "controller back", Duration::from_secs(5), |v| {
+    let s = cell.wait_until("controller back", Duration::from_secs(5), |v| {
         v["processes"]["controller"] == true
     });
     assert_eq!(s["state"], "fault", "{s}");
@@ -135,35 +102,30 @@ fn a_stopped_controller_beside_busy_programs_switches_the_drives_off_and_is_name
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    wait_for(&cell, "healthy again", Duration::from_secs(10), healthy);
+    cell.wait_until("healthy again", Duration::from_secs(10), healthy);
 }
 
 #[test]
 fn a_stalled_hal_leaves_a_faulted_cell_with_its_drives_off() {
-    let cell = Cell::start_with("rthalstall", realtime());
-    wait_for(&cell, "drives on", Duration::from_secs(20), healthy);
+    let cell = Cell::start_with("rthalstall", Options::realtime());
+    cell.wait_until("drives on", Duration::from_secs(20), healthy);
     let pid = cell.pid("cell-hal").expect("HAL pid");
     // SAFETY: signalling our own child.
     unsafe { libc::kill(pid as i32, libc::SIGSTOP) };
     // The controller misses the samples first (50 ms); the supervisor then
     // names the stalled HAL beside that.
-    let s = wait_for(
-        &cell,
-        "the stalled HAL named",
-        Duration::from_secs(5),
-        |v| {
-            v["state"] == "fault"
-                && v["reason"].as_str().is_some_and(|r| {
-                    r.contains("HAL not running") && r.contains(&format!("pid {pid}"))
-                })
-        },
-    );
+    let s = cell.wait_until("the stalled HAL named", Duration::from_secs(5), |v| {
+        v["state"] == "fault"
+            && v["reason"]
+                .as_str()
+                .is_some_and(|r| r.contains("HAL not running") && r.contains(&format!("pid {pid}")))
+    });
     println!("reason: {}", s["reason"]);
     std::thread::sleep(Duration::from_millis(500));
     unsafe { libc::kill(pid as i32, libc::SIGCONT) };
     // Running again, the HAL takes in the fault's disable before it moves
     // anything: the drives stay off until the operator enables.
-    wait_for(&cell, "HAL back, drives off", Duration::from_secs(5), |v| {
+    cell.wait_until("HAL back, drives off", Duration::from_secs(5), |v| {
         v["processes"]["hal"] == true && v["hal"]["drives_enabled"] == false
     });
     std::thread::sleep(Duration::from_millis(300));
@@ -181,7 +143,7 @@ fn a_stalled_hal_leaves_a_faulted_cell_with_its_drives_off() {
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    wait_for(&cell, "healthy again", Duration::from_secs(10), healthy);
+    cell.wait_until("healthy again", Duration::from_secs(10), healthy);
 }
 
 #[test]
