@@ -373,10 +373,12 @@ pub fn listen_problem(endpoint: &str, has_tls: bool) -> Option<&'static str> {
 /// A config problem, naming the file and the key.
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
-    #[error("cannot read config file {path}: {source}")]
+    // The I/O error is in the message, not a `source`: an error chain
+    // printed with `{:#}` would say it twice.
+    #[error("cannot read config file {path}: {error}")]
     Read {
         path: PathBuf,
-        source: std::io::Error,
+        error: std::io::Error,
     },
     #[error("config file {path}: {message}")]
     Parse { path: PathBuf, message: String },
@@ -424,9 +426,9 @@ pub fn read_capped(path: &Path) -> std::io::Result<String> {
 impl CellConfig {
     /// Reads, parses and validates a config file.
     pub fn load(path: &Path) -> Result<Self, ConfigError> {
-        let text = read_capped(path).map_err(|source| ConfigError::Read {
+        let text = read_capped(path).map_err(|error| ConfigError::Read {
             path: path.to_owned(),
-            source,
+            error,
         })?;
         Self::parse(&text, path)
     }

@@ -412,3 +412,40 @@ fn up_sh_tells_the_truth_about_the_drives_after_a_restart() {
     );
     assert!(text.contains("the drives are on, as they were"), "{text}");
 }
+
+/// Out-of-range durations and files that never end are refused by name
+/// before anything starts: no panic, no silent default.
+#[test]
+fn absurd_durations_and_endless_files_are_refused_by_name() {
+    let run = |bin: &str, args: &[&str]| {
+        let out = Command::new(bin_dir().join(bin))
+            .args(args)
+            .env("CELL_DOMAIN", "nocellhere")
+            .output()
+            .unwrap();
+        (
+            out.status.code(),
+            String::from_utf8_lossy(&out.stderr).to_string(),
+        )
+    };
+    for v in ["1e30", "inf", "nan", "-1", "18446744073709551615"] {
+        let (code, err) = run("cellctl", &["run", "--wait", &format!("--timeout={v}")]);
+        assert_eq!(code, Some(2), "--timeout={v}: {err}");
+        assert!(
+            err.contains("864000") || err.contains("not a number"),
+            "{err}"
+        );
+        let (code, err) = run("cell-logger", &[&format!("--duration={v}")]);
+        assert_eq!(code, Some(2), "--duration={v}: {err}");
+        assert!(!err.contains("panicked"), "{err}");
+    }
+    let (code, err) = run("cell-hal", &["--config", "/dev/zero"]);
+    assert_eq!(code, Some(1), "{err}");
+    assert!(
+        err.contains("/dev/zero") && err.contains("not a regular file"),
+        "{err}"
+    );
+    let (code, err) = run("cellctl", &["report", "/dev/zero"]);
+    assert_eq!(code, Some(1), "{err}");
+    assert!(err.contains("not a regular file"), "{err}");
+}

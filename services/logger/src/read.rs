@@ -28,7 +28,15 @@ pub struct ReadInfo {
 }
 
 /// The whole file in memory (compressed: about a tenth of its payload).
+/// Only a regular file: `/dev/zero` or a FIFO would be read until memory
+/// runs out.
 pub fn load(file: &Path) -> Result<Vec<u8>> {
+    let meta = std::fs::metadata(file).with_context(|| format!("reading {}", file.display()))?;
+    anyhow::ensure!(
+        meta.is_file(),
+        "{} is not a regular file (a recording is an MCAP file)",
+        file.display()
+    );
     std::fs::read(file).with_context(|| format!("reading {}", file.display()))
 }
 
