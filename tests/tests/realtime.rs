@@ -4,40 +4,7 @@
 //! controller. Checked by counts and states, never by wall-clock thresholds.
 
 use cell_tests::{Cell, Options};
-use std::time::{Duration, Instant};
-
-fn realtime() -> Options {
-    Options {
-        clock: "--realtime",
-        ..Options::default()
-    }
-}
-
-/// Polls `cellctl status --json` until `ok`, or panics after `timeout`.
-fn wait_for(
-    cell: &Cell,
-    what: &str,
-    timeout: Duration,
-    ok: impl Fn(&serde_json::Value) -> bool,
-) -> serde_json::Value {
-    let t0 = Instant::now();
-    loop {
-        let out = cell.cellctl(&["status", "--json"]);
-        if out.status.success() {
-            let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
-            if ok(&v) {
-                return v;
-            }
-        }
-        assert!(
-            t0.elapsed() < timeout,
-            "{what} did not happen within {timeout:?}; last status {}:\n{}",
-            String::from_utf8_lossy(&out.stdout),
-            cell.logs()
-        );
-        std::thread::sleep(Duration::from_millis(20));
-    }
-}
+use std::time::Duration;
 
 fn healthy(s: &serde_json::Value) -> bool {
     s["hal"]["drives_enabled"] == true
@@ -53,8 +20,8 @@ fn counter(s: &serde_json::Value, key: &str) -> u64 {
 
 #[test]
 fn a_realtime_job_completes_and_its_summary_says_what_happened() {
-    let cell = Cell::start_with("rtjob", realtime());
-    wait_for(&cell, "drives on", Duration::from_secs(20), healthy);
+    let cell = Cell::start_with("rtjob", Options::realtime());
+    cell.wait_until("drives on", Duration::from_secs(20), healthy);
     let out = cell.cellctl(&["run", "--wait", "--json"]);
     assert!(
         out.status.success(),
@@ -93,8 +60,8 @@ fn a_realtime_job_completes_and_its_summary_says_what_happened() {
 
 #[test]
 fn a_stopped_controller_switches_the_drives_off_and_enable_brings_them_back() {
-    let cell = Cell::start_with("rtstop", realtime());
-    let before = wait_for(&cell, "drives on", Duration::from_secs(20), healthy);
+    let cell = Cell::start_with("rtstop", Options::realtime());
+    let before = cell.wait_until("drives on", Duration::from_secs(20), healthy);
     assert_eq!(
         counter(&before, "watchdog_timeout_ns"),
         5_000_000,
@@ -103,7 +70,7 @@ fn a_stopped_controller_switches_the_drives_off_and_enable_brings_them_back() {
     let pid = cell.pid("cell-controller").expect("controller pid");
     // SAFETY: signalling our own child.
     unsafe { libc::kill(pid as i32, libc::SIGSTOP) };
-    let s = wait_for(&cell, "watchdog trip", Duration::from_secs(10), |v| {
+    let s = cell.wait_until("watchdog trip", Duration::from_secs(10), |v| {
         v["hal"]["drives_enabled"] == false
     });
     unsafe { libc::kill(pid as i32, libc::SIGCONT) };
@@ -111,7 +78,7 @@ fn a_stopped_controller_switches_the_drives_off_and_enable_brings_them_back() {
     assert!(counter(&s, "watchdog_trip_wall_ns") > 0, "{s}");
     // The set-point was held until the trip: the whole run is on record.
     assert!(counter(&s, "longest_miss_run_ticks") >= 2, "{s}");
-    let s = wait_for(&cell, "fault state", Duration::from_secs(5), |v| {
+    let s = cell.wait_until("fault state", Duration::from_secs(5), |v| {
         v["state"] == "fault"
     });
     assert!(s["reason"].as_str().unwrap().contains("controller"), "{s}");
@@ -121,15 +88,15 @@ fn a_stopped_controller_switches_the_drives_off_and_enable_brings_them_back() {
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    wait_for(&cell, "drives back on", Duration::from_secs(10), |v| {
+    cell.wait_until("drives back on", Duration::from_secs(10), |v| {
         healthy(v) && v["state"] != "fault"
     });
 }
 
 #[test]
 fn a_stalled_hal_slips_emulated_time_and_is_no_controller_timeout() {
-    let cell = Cell::start_with("rtslip", realtime());
-    let before = wait_for(&cell, "drives on", Duration::from_secs(20), healthy);
+    let cell = Cell::start_with("rtslip", Options::realtime());
+    let before = cell.wait_until("drives on", Duration::from_secs(20), healthy);
     let pid = cell.pid("cell-hal").expect("HAL pid");
     let stops = 5;
     for _ in 0..stops {
@@ -141,12 +108,9 @@ fn a_stalled_hal_slips_emulated_time_and_is_no_controller_timeout() {
         unsafe { libc::kill(pid as i32, libc::SIGCONT) };
         std::thread::sleep(Duration::from_millis(200));
     }
-    let after = wait_for(
-        &cell,
-        "status after the stalls",
-        Duration::from_secs(5),
-        |v| counter(v, "slips") >= counter(&before, "slips") + stops,
-    );
+    let after = cell.wait_until("status after the stalls", Duration::from_secs(5), |v| {
+        counter(v, "slips") >= counter(&before, "slips") + stops
+    });
     assert!(healthy(&after), "a HAL stall tripped the watchdog: {after}");
     assert_eq!(after["state"], "idle", "{after}");
     let slipped = counter(&after, "slipped_ticks") - counter(&before, "slipped_ticks");
@@ -172,7 +136,7 @@ fn a_lockstep_job_after_a_realtime_stretch_is_the_same_as_before() {
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    let s = wait_for(&cell, "realtime", Duration::from_secs(5), |v| {
+    let s = cell.wait_until("realtime", Duration::from_secs(5), |v| {
         v["clock"] == "realtime" && healthy(v)
     });
     assert!(s["loop_sched"].as_str().unwrap().contains("nice"), "{s}");
