@@ -271,7 +271,7 @@ impl<'a> Loop<'a> {
                 self.wait_for_reference(cycle, stop);
             }
             let command = cycle.answer(&fb);
-            self.send(command, clock);
+            self.send(command);
             // Compute time is receive to answer sent: what the HAL waits for.
             let end = rt::now_ns();
             idle.patience.begin(end);
@@ -361,16 +361,15 @@ impl<'a> Loop<'a> {
 
     #[inline]
     fn answer_again(&mut self) {
-        if let Some((fb, c)) = self.last {
-            let clock = ClockMode::try_from(fb.clock).unwrap_or(ClockMode::Lockstep);
-            self.send(c, clock);
+        if let Some((_, c)) = self.last {
+            self.send(c);
         }
     }
 
     /// Sends a command and rings the doorbell: for a lockstep HAL asleep on
     /// it, and as the loop's pulse in either clock.
     #[inline]
-    fn send(&mut self, command: CurrentCommand, _clock: ClockMode) {
+    fn send(&mut self, command: CurrentCommand) {
         let ports = self.ports;
         self.allocs.transport(|| ipc::send(&ports.command, command));
         if let Some(b) = &self.bell {
