@@ -3,6 +3,7 @@
 //!
 //!   cell-rogue command-nan | command-huge | reference-nan | reference-far | rpc-garbage
 //!   cell-rogue reference-reset-far | reference-far-huge-id | rpc-hold N SECONDS
+//!   cell-rogue feedback-copy | forge-feedback SECONDS
 
 use cell_shared::channels::{self, ref_flags, CurrentCommand};
 use cell_shared::ipc;
@@ -78,6 +79,37 @@ fn main() -> anyhow::Result<()> {
             }
             std::thread::sleep(Duration::from_millis(500));
         }
+        "feedback-copy" => {
+            // An impostor HAL: the HAL's own samples, one tick on, three
+            // counts added on joint 0.
+            let p = ipc::publisher(&node, &channels::FEEDBACK)?;
+            let s = ipc::subscriber(&node, &channels::FEEDBACK, None)?;
+            let t0 = std::time::Instant::now();
+            while t0.elapsed() < Duration::from_secs(2) {
+                while let Some(v) = s.receive()? {
+                    let mut f = *v.payload();
+                    f.tick += 1;
+                    f.counts[0] += 3;
+                    ipc::send(&p, f);
+                }
+                std::thread::sleep(Duration::from_micros(50));
+            }
+        }
+        "forge-feedback" => {
+            // The feedback service made before the cell, with room for two
+            // publishers.
+            let secs: f64 = std::env::args().nth(2).and_then(|x| x.parse().ok()).unwrap_or(10.0);
+            let name = iceoryx2::prelude::ServiceName::new(channels::FEEDBACK.name)?;
+            let _service = node
+                .service_builder(&name)
+                .publish_subscribe::<channels::HalFeedback>()
+                .max_publishers(2)
+                .subscriber_max_buffer_size(channels::FEEDBACK.qos.buffer)
+                .enable_safe_overflow(true)
+                .create()?;
+            println!("forged {}", channels::FEEDBACK.name);
+            std::thread::sleep(Duration::from_secs_f64(secs));
+        }
         "rpc-hold" => {
             // Idle operator clients that never let go of their slots.
             let n: usize = std::env::args().nth(2).and_then(|x| x.parse().ok()).unwrap_or(32);
@@ -101,7 +133,7 @@ fn main() -> anyhow::Result<()> {
             println!("{}", String::from_utf8_lossy(&answer));
         }
         _ => anyhow::bail!(
-            "usage: cell-rogue command-nan|command-huge|reference-nan|reference-far|rpc-garbage|reference-reset-far|reference-far-huge-id|rpc-hold N SECONDS"
+            "usage: cell-rogue command-nan|command-huge|reference-nan|reference-far|rpc-garbage|reference-reset-far|reference-far-huge-id|rpc-hold N SECONDS|feedback-copy|forge-feedback SECONDS"
         ),
     }
     Ok(())

@@ -174,11 +174,15 @@ pub const RPC: RpcSpec = RpcSpec {
     max_response_bytes: 64 * 1024,
 };
 
+/// The loop channels admit exactly the one publisher this table names: a
+/// second HAL, controller or impostor is refused its port, by name
+/// (`ipc::IpcError::Taken`). A controller tried beside the live one publishes
+/// on a channel of its own, never on the command channel.
 const RT: Qos = Qos {
     buffer: 4,
     history: 0,
     safe_overflow: true,
-    max_publishers: 2,
+    max_publishers: 1,
     max_subscribers: 4,
 };
 const STATUS: Qos = Qos {

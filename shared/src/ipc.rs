@@ -18,9 +18,10 @@
 use crate::channels::Spec;
 use crate::schema::Payload;
 use iceoryx2::config::Config;
-use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::publisher::{Publisher, PublisherCreateError};
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
+use iceoryx2::service::port_factory::server::ServerCreateError;
 use std::fmt::Debug;
 
 pub type Pub<T> = Publisher<ipc::Service, T, ()>;
@@ -53,6 +54,21 @@ pub enum IpcError {
     },
     #[error("cannot open channel {channel}: {detail}")]
     Service { channel: String, detail: String },
+    #[error("{channel} admits {max} {port}{plural} and {holders} already holds it in domain '{domain}': stop it first (scripts/down.sh stops the cell) or use another CELL_DOMAIN", plural = if *max == 1 { "" } else { "s" })]
+    Taken {
+        port: &'static str,
+        channel: String,
+        max: usize,
+        holders: String,
+        domain: String,
+    },
+    #[error("{channel} was created by another program with room for {found} publishers, where the channel table admits {contract}; with no cell running in domain '{domain}', scripts/down.sh clears it")]
+    Forged {
+        channel: String,
+        found: usize,
+        contract: usize,
+        domain: String,
+    },
     #[error("cannot create a {port} port on {channel}: {detail}")]
     Port {
         port: &'static str,
@@ -364,20 +380,96 @@ fn service<T: Payload + Debug + ZeroCopySend>(
                 "{e:?} (a cell of another build or user may hold it; scripts/down.sh clears the domain)"
             ),
         })
+        .and_then(|f| {
+            // Opening takes an existing service's limits as they are: one
+            // made with more publisher slots than the table admits would let
+            // a second publisher in beside the cell's own.
+            let found = f.static_config().max_publishers();
+            if found > q.max_publishers {
+                return Err(IpcError::Forged {
+                    channel: spec.name.into(),
+                    found,
+                    contract: q.max_publishers,
+                    domain: domain().unwrap_or_default(),
+                });
+            }
+            Ok(f)
+        })
+}
+
+/// The processes that hold ports of a service, as "cell-hal (pid 123)",
+/// from their node ids.
+fn holders(domain: &str, ids: &[iceoryx2::identifiers::UniqueNodeId]) -> Vec<String> {
+    use iceoryx2::node::NodeView;
+    let mut names = Vec::new();
+    if let Ok(cfg) = config(domain) {
+        let _ = Node::<ipc::Service>::list(&cfg, |state| {
+            if let NodeState::Alive(view) = state {
+                if let Some(d) = view.details() {
+                    names.push((*view.id(), d.name().to_string()));
+                }
+            }
+            CallbackProgression::Continue
+        });
+    }
+    ids.iter()
+        .map(|id| {
+            let name = names
+                .iter()
+                .find(|(n, _)| n == id)
+                .map_or("?", |(_, s)| s.as_str());
+            match id.pid::<ipc::Service>() {
+                Ok(pid) => format!("{name} (pid {})", pid.value()),
+                Err(_) => name.to_string(),
+            }
+        })
+        .collect()
+}
+
+/// The named holders of a full channel, for `IpcError::Taken`.
+fn taken(
+    port: &'static str,
+    channel: &str,
+    max: usize,
+    ids: &[iceoryx2::identifiers::UniqueNodeId],
+) -> IpcError {
+    let domain = domain().unwrap_or_default();
+    let holders = holders(&domain, ids);
+    IpcError::Taken {
+        port,
+        channel: channel.into(),
+        max,
+        holders: if holders.is_empty() {
+            "another process".into()
+        } else {
+            holders.join(" and ")
+        },
+        domain,
+    }
 }
 
 pub fn publisher<T: Payload + Debug + ZeroCopySend>(
     node: &CellNode,
     spec: &Spec<T>,
 ) -> Result<Pub<T>, IpcError> {
-    service(node, spec)?
-        .publisher_builder()
+    let f = service(node, spec)?;
+    f.publisher_builder()
         .max_loaned_samples(2)
         .create()
-        .map_err(|e| IpcError::Port {
-            port: "publisher",
-            channel: spec.name.into(),
-            detail: format!("{e:?}"),
+        .map_err(|e| match e {
+            PublisherCreateError::ExceedsMaxSupportedPublishers => {
+                let mut ids = Vec::new();
+                f.dynamic_config().list_publishers(|p| {
+                    ids.push(p.node_id);
+                    CallbackProgression::Continue
+                });
+                taken("publisher", spec.name, spec.qos.max_publishers, &ids)
+            }
+            e => IpcError::Port {
+                port: "publisher",
+                channel: spec.name.into(),
+                detail: format!("{e:?}"),
+            },
         })
 }
 
@@ -477,40 +569,29 @@ pub fn port_owners<T: Payload + Debug + ZeroCopySend>(
     domain: &str,
     spec: &Spec<T>,
 ) -> Option<(Vec<String>, Vec<String>)> {
-    use iceoryx2::node::NodeView;
     let name = ServiceName::new(spec.name).ok()?;
     let f = node
         .service_builder(&name)
         .publish_subscribe::<T>()
         .open()
         .ok()?;
-    let cfg = config(domain).ok()?;
-    let mut names = Vec::new();
-    let _ = Node::<ipc::Service>::list(&cfg, |state| {
-        if let NodeState::Alive(view) = state {
-            if let Some(d) = view.details() {
-                names.push((*view.id(), d.name().to_string()));
-            }
-        }
-        CallbackProgression::Continue
-    });
-    let name_of = |id: &iceoryx2::identifiers::UniqueNodeId| {
-        names
-            .iter()
-            .find(|(n, _)| n == id)
-            .map_or_else(|| "?".to_string(), |(_, s)| s.clone())
-    };
     let d = f.dynamic_config();
     let (mut pubs, mut subs) = (Vec::new(), Vec::new());
     d.list_publishers(|p| {
-        pubs.push(name_of(&p.node_id));
+        pubs.push(p.node_id);
         CallbackProgression::Continue
     });
     d.list_subscribers(|s| {
-        subs.push(name_of(&s.node_id));
+        subs.push(s.node_id);
         CallbackProgression::Continue
     });
-    Some((pubs, subs))
+    let name_only = |ids: &[_]| {
+        holders(domain, ids)
+            .into_iter()
+            .map(|h| h.split(" (pid").next().unwrap_or_default().to_string())
+            .collect()
+    };
+    Some((name_only(&pubs), name_only(&subs)))
 }
 
 pub type RpcServer = iceoryx2::port::server::Server<ipc::Service, [u8], (), [u8], ()>;
@@ -558,15 +639,25 @@ pub const RPC_MAX_CLIENTS: usize = crate::channels::RPC.max_clients;
 
 /// The supervisor's end of the operator RPC.
 pub fn rpc_server(node: &CellNode) -> Result<RpcServer, IpcError> {
-    rpc_factory(node, true)?
-        .server_builder()
+    let f = rpc_factory(node, true)?;
+    f.server_builder()
         .initial_max_slice_len(RPC_MAX_RESPONSE)
         .allocation_strategy(AllocationStrategy::Static)
         .create()
-        .map_err(|e| IpcError::Port {
-            port: "server",
-            channel: crate::channels::RPC.name.into(),
-            detail: format!("{e:?}"),
+        .map_err(|e| match e {
+            ServerCreateError::ExceedsMaxSupportedServers => {
+                let mut ids = Vec::new();
+                f.dynamic_config().list_servers(|p| {
+                    ids.push(p.node_id);
+                    CallbackProgression::Continue
+                });
+                taken("server", crate::channels::RPC.name, 1, &ids)
+            }
+            e => IpcError::Port {
+                port: "server",
+                channel: crate::channels::RPC.name.into(),
+                detail: format!("{e:?}"),
+            },
         })
 }
 

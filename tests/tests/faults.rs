@@ -239,30 +239,9 @@ fn rogue_publishers_are_rejected_and_counted() {
     assert!(answer.contains("rejected") || !answer.is_empty());
     assert!(cell.status()["requests_rejected"].as_u64().unwrap() >= 1);
 
-    rogue("command-nan");
-    let (s, _) = wait_for(&cell, "fault", Duration::from_secs(5), |v| {
-        v["state"] == "fault"
-    });
-    assert_eq!(s["hal"]["drives_enabled"], false, "{s}");
-    assert_eq!(s["hal"]["fault"], 2, "{s}");
-    assert!(s["hal"]["rejected_commands"].as_u64().unwrap() >= 1, "{s}");
-    assert!(cell.cellctl(&["enable"]).status.success());
-    wait_for(&cell, "idle", Duration::from_secs(5), |v| {
-        v["state"] == "idle" && v["hal"]["drives_enabled"] == true
-    });
-    rogue("command-huge");
-    let (s, _) = wait_for(&cell, "fault", Duration::from_secs(5), |v| {
-        v["state"] == "fault"
-    });
-    assert!(s["hal"]["clamped_commands"].as_u64().unwrap() >= 1, "{s}");
-    assert!(
-        s["hal"]["current_a"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .all(|c| c.as_f64().unwrap().abs() <= 3.0),
-        "{s}"
-    );
+    // A rogue command publisher is refused its port (tests/tests/impostors.rs);
+    // the HAL's checks of what the one controller sends are unit tests of
+    // cell_hal::hal.
 }
 
 #[test]

@@ -307,8 +307,7 @@ fn another_user_has_a_root_of_their_own() {
 }
 
 /// Messages: a dead supervisor is named as such, a closed stdout is a quiet
-/// exit, a huge current says "over the peak current", and an empty domain
-/// is left empty.
+/// exit, and an empty domain is left empty.
 #[test]
 fn messages_say_what_happened() {
     let mut cell = Cell::start("msgs");
@@ -324,18 +323,6 @@ fn messages_say_what_happened() {
     let out = child.wait_with_output().unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!err.contains("panicked"), "{err}");
-
-    rogue(&cell, &["command-huge"]);
-    let s = wait_for(&cell, "fault", Duration::from_secs(5), |v| {
-        v["state"] == "fault"
-    });
-    assert!(
-        s["reason"]
-            .as_str()
-            .unwrap()
-            .contains("over the peak current"),
-        "{s}"
-    );
 
     cell.kill("cell-supervisor", libc::SIGKILL);
     let out = cell.cellctl(&["status"]);

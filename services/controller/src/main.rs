@@ -115,9 +115,12 @@ struct Ports {
 
 impl Ports {
     fn open(node: &CellNode) -> Result<Ports> {
+        // The command port first: a second controller is refused it before
+        // it attaches to anything else.
+        let command = ipc::publisher(node, &channels::COMMAND)?;
         Ok(Ports {
             feedback: ipc::subscriber(node, &channels::FEEDBACK, None)?,
-            command: ipc::publisher(node, &channels::COMMAND)?,
+            command,
             reference: ipc::subscriber(node, &channels::REFERENCE, None)?,
             requests: ipc::subscriber(node, &channels::CONTROLLER_REQUEST, None)?,
         })

@@ -150,6 +150,8 @@ pub struct RecordSummary {
     pub channels: Vec<ChannelStats>,
     /// Samples dropped because the writer fell `QUEUE_LIMIT` behind (also in `lost`).
     pub dropped_in_memory: u64,
+    /// Wanted channels that never attached: the recording lacks them.
+    pub missing: Vec<String>,
 }
 
 impl RecordSummary {
@@ -183,6 +185,9 @@ impl RecordSummary {
                 )
             })
             .collect();
+        for m in &self.missing {
+            out.push(format!("{m:<36} not recorded: it never attached"));
+        }
         out.push(format!(
             "{:<36} samples={} bytes={} lost={} file={} file_bytes={} seconds={:.2}",
             "total",
@@ -331,6 +336,9 @@ impl LocalAttacher {
                 Some(Ok(t)) => {
                     taps[i] = Some(t);
                     let _ = tx.send(Event::Attached(i));
+                }
+                Some(Err(e)) if e.is::<crate::taps::Full>() => {
+                    let _ = tx.send(Event::Failed(e));
                 }
                 Some(Err(e)) if !self.warned[i] => {
                     self.warned[i] = true;
@@ -938,8 +946,15 @@ fn write(
                 .flat_map(|sc| [sc.robot.stats(), sc.path.stats()]),
         )
         .collect();
+    let missing: Vec<String> = chans
+        .iter()
+        .zip(&opts.channels)
+        .filter(|(c, _)| c.is_none())
+        .map(|(_, info)| info.name.to_string())
+        .collect();
     let dropped = shared.dropped.load(Ordering::Relaxed);
     let mut meta = BTreeMap::new();
+    meta.insert("missing".to_string(), missing.join(","));
     meta.insert("domain".to_string(), opts.domain.clone());
     meta.insert("seconds".to_string(), format!("{seconds:.3}"));
     meta.insert("dropped_in_memory".to_string(), dropped.to_string());
@@ -955,6 +970,7 @@ fn write(
         .with_context(|| format!("writing {}", opts.out.display()))?;
     let file_bytes = std::fs::metadata(&opts.out).map(|m| m.len()).unwrap_or(0);
     Ok(RecordSummary {
+        missing,
         file: opts.out.clone(),
         file_bytes,
         seconds,
@@ -1000,5 +1016,21 @@ mod tests {
         assert_eq!(civil_from_days(0), (1970, 1, 1));
         assert_eq!(civil_from_days(19_723), (2024, 1, 1));
         assert_eq!(civil_from_days(11_016), (2000, 2, 29));
+    }
+
+    #[test]
+    fn a_summary_names_the_channels_it_lacks() {
+        let s = RecordSummary {
+            file: PathBuf::from("x.mcap"),
+            file_bytes: 0,
+            seconds: 1.0,
+            channels: Vec::new(),
+            dropped_in_memory: 0,
+            missing: vec!["cell/controller/telemetry".into()],
+        };
+        let lines = s.lines();
+        assert!(lines[0].starts_with("cell/controller/telemetry"));
+        assert!(lines[0].ends_with("not recorded: it never attached"));
+        assert!(lines[1].starts_with("total"));
     }
 }

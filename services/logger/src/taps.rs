@@ -19,6 +19,7 @@ use anyhow::{anyhow, bail, Context, Result};
 use cell_shared::channels::{self, ChannelInfo, Spec};
 use cell_shared::ipc::{CellNode, Sub};
 use cell_shared::schema::Payload;
+use iceoryx2::port::subscriber::SubscriberCreateError;
 use iceoryx2::prelude::*;
 use std::fmt::Debug;
 
@@ -70,6 +71,15 @@ impl<T: Payload + Debug + ZeroCopySend> Tap for Typed<T> {
     }
 }
 
+/// A channel whose subscriber slots are all taken: the cell runs, but this
+/// reader cannot join it until another leaves.
+#[derive(Debug, thiserror::Error)]
+#[error("the cell runs, but all {max} subscriber slots of {channel} are taken by other readers (its max_subscribers in the channel table, shared/src/channels.rs; `cellctl services` counts them): stop a logger, view or bridge and retry")]
+pub struct Full {
+    pub channel: &'static str,
+    pub max: usize,
+}
+
 fn open<T: Payload + Debug + ZeroCopySend>(
     node: &CellNode,
     spec: &Spec<T>,
@@ -86,7 +96,13 @@ fn open<T: Payload + Debug + ZeroCopySend>(
         .subscriber_builder()
         .buffer_size(buffer)
         .create()
-        .map_err(|e| anyhow!("subscribing to {}: {e:?}", spec.name))?;
+        .map_err(|e| match e {
+            SubscriberCreateError::ExceedsMaxSupportedSubscribers => anyhow::Error::new(Full {
+                channel: spec.name,
+                max: factory.static_config().max_subscribers(),
+            }),
+            e => anyhow!("subscribing to {}: {e:?}", spec.name),
+        })?;
     Ok(Box::new(Typed {
         sub,
         info: spec.info(),

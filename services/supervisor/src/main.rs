@@ -167,7 +167,11 @@ fn run(args: Args) -> Result<()> {
     // supervisor that was merely stopped must carry on.
     let shutdown = cell_shared::rt::Shutdown::install();
     let node = ipc::node("cell-supervisor", false)?;
+    // The RPC server first: a second supervisor is refused it before it
+    // publishes anything.
+    let rpc = ipc::rpc_server(&node)?;
     let ports = Ports {
+        rpc,
         reference: ipc::publisher(&node, &channels::REFERENCE)?,
         hal_req: ipc::publisher(&node, &channels::HAL_REQUEST)?,
         ctl_req: ipc::publisher(&node, &channels::CONTROLLER_REQUEST)?,
@@ -175,7 +179,6 @@ fn run(args: Args) -> Result<()> {
         telemetry: ipc::subscriber(&node, &channels::TELEMETRY, None)?,
         ctl_status: ipc::subscriber(&node, &channels::CONTROLLER_STATUS, None)?,
         hal_status: ipc::subscriber(&node, &channels::HAL_STATUS, None)?,
-        rpc: ipc::rpc_server(&node)?,
     };
     tracing::info!(domain = %ipc::domain()?, "cell-supervisor up; {session}");
     let mut sup = Supervisor {
