@@ -878,6 +878,18 @@ mod tests {
         Path::new(env!("CARGO_MANIFEST_DIR")).join("../config")
     }
 
+    /// A recording keeps its cell's config as TOML (the logger writes it):
+    /// read back, it is the same config, for every shipped file.
+    #[test]
+    fn a_config_written_as_toml_reads_back_the_same() {
+        for name in ["cell.toml", "robot.toml"] {
+            let cfg = CellConfig::load(&config_dir().join(name)).unwrap();
+            let text = toml::to_string(&cfg).unwrap();
+            let back = CellConfig::parse(&text, Path::new("kept")).unwrap();
+            assert_eq!(back, cfg, "{name}");
+        }
+    }
+
     /// A number in a shipped file without a rule would go unchecked.
     #[test]
     fn every_number_in_the_file_has_a_rule() {

@@ -13,6 +13,7 @@ pub mod inertia;
 pub mod ipc;
 pub mod kinematics;
 pub mod load;
+pub mod locate;
 pub mod privileges;
 pub mod process;
 #[cfg(feature = "remote")]

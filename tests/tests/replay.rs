@@ -15,6 +15,30 @@ fn logger(cell: &Cell, out: &Path, channels: Option<&str>) -> Reaped {
     }
 }
 
+/// A logger started outside the repository with no `--config`: it finds the
+/// running cell's config by itself and keeps it in the recording.
+fn logger_elsewhere(cell: &Cell, out: &Path) -> Reaped {
+    let mut child = Command::new(bin_dir().join("cell-logger"))
+        .arg("--out")
+        .arg(out)
+        .current_dir("/")
+        .env_remove("CELL_CONFIG")
+        .env("CELL_DOMAIN", &cell.domain)
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let rx = cell_tests::stderr_lines(&mut child);
+    let mut seen = Vec::new();
+    while let Ok(line) = rx.recv_timeout(Duration::from_secs(20)) {
+        if line.starts_with("cell-logger: all channels attached") {
+            return Reaped::new(child);
+        }
+        seen.push(line);
+    }
+    panic!("the logger did not attach:\n{}", seen.join("\n"));
+}
+
 fn stop(mut logger: Reaped) {
     // SAFETY: signalling our own child.
     unsafe { libc::kill(logger.id() as i32, libc::SIGINT) };
@@ -28,6 +52,19 @@ fn replay(cell: &Cell, args: &[&str]) -> Output {
         .args(args)
         .arg("--config")
         .arg(&cell.config)
+        .env("CELL_DOMAIN", "replay-needs-no-cell")
+        .stdin(Stdio::null())
+        .output()
+        .expect("cellctl runs")
+}
+
+/// `cellctl replay` of the recording alone: another directory, no config.
+fn replay_alone(args: &[&str]) -> Output {
+    Command::new(bin_dir().join("cellctl"))
+        .arg("replay")
+        .args(args)
+        .current_dir("/")
+        .env_remove("CELL_CONFIG")
         .env("CELL_DOMAIN", "replay-needs-no-cell")
         .stdin(Stdio::null())
         .output()
@@ -48,7 +85,7 @@ fn json(out: &Output) -> serde_json::Value {
 fn a_recorded_cc_job_with_a_switch_replays_bit_for_bit() {
     let cell = Cell::start("replay");
     let file = cell.dir.join("job.mcap");
-    let rec = logger(&cell, &file, None);
+    let rec = logger_elsewhere(&cell, &file);
     // Half the default feed: the job outlasts the two switches however fast
     // the cell runs beside the `cellctl` calls.
     let started = cell.json(&["run", "--controller", "cc", "--feed", "0.04", "--json"]);
@@ -79,7 +116,7 @@ fn a_recorded_cc_job_with_a_switch_replays_bit_for_bit() {
     stop(rec);
     let path = file.to_str().unwrap();
 
-    let out = replay(&cell, &[path, "--json"]);
+    let out = replay_alone(&[path, "--json"]);
     assert!(
         out.status.success(),
         "{}",

@@ -161,3 +161,19 @@ fn bad_point_sets_are_refused_and_nothing_moves() {
     assert!(!missing.status.success());
     assert!(String::from_utf8_lossy(&missing.stderr).contains("/nonexistent/path.csv"));
 }
+
+#[test]
+fn a_job_too_short_for_a_steady_window_says_so() {
+    let cell = Cell::start("short");
+    // 6 mm: the feed ramps up and down in 4 mm, and holds for 25 ms.
+    let path = write(&cell, "short.csv", "x,y,z\n0,0,-0.055\n0.006,0,-0.055\n");
+    let out = cell.cellctl(&["run", "--trajectory", path.to_str().unwrap(), "--wait"]);
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{text}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(text.contains("no steady window"), "{text}");
+    assert!(!text.contains("NaN"), "{text}");
+}

@@ -182,9 +182,10 @@ enum Cmd {
         /// Replay another law than the recording's (open loop).
         #[arg(long)]
         controller: Option<cell_shared::config::Law>,
-        /// Cell config the recording was made with (gains, geometry).
-        #[arg(long, default_value_os_t = cell_shared::config::CellConfig::default_path())]
-        config: PathBuf,
+        /// Cell config to replay with (gains, geometry); default: the one
+        /// the recording keeps.
+        #[arg(long)]
+        config: Option<PathBuf>,
         #[arg(long)]
         json: bool,
     },
@@ -614,7 +615,7 @@ fn run(cmd: Cmd, target: &Target) -> Result<(), Failure> {
             config,
             json,
         } => {
-            let r = replay::run(&file, &config, controller)?;
+            let r = replay::run(&file, config.as_deref(), controller)?;
             if json {
                 println!(
                     "{}",

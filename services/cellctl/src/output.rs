@@ -162,15 +162,22 @@ pub fn summary(s: &JobSummary) {
         s.true_mean_contour_error_m * 1e6,
         s.true_max_contour_error_m * 1e6
     );
-    println!(
-        "  steady state    mean {:.2} um   max {:.2} um   true {:.2} / {:.2} um   ({:.2} to {:.2} s into the contour)",
-        s.steady_mean_contour_error_m * 1e6,
-        s.steady_max_contour_error_m * 1e6,
-        s.true_steady_mean_contour_error_m * 1e6,
-        s.true_steady_max_contour_error_m * 1e6,
-        s.steady_from_s,
-        s.steady_to_s
-    );
+    if s.steady_mean_contour_error_m.is_finite() {
+        println!(
+            "  steady state    mean {:.2} um   max {:.2} um   true {:.2} / {:.2} um   ({:.2} to {:.2} s into the contour)",
+            s.steady_mean_contour_error_m * 1e6,
+            s.steady_max_contour_error_m * 1e6,
+            s.true_steady_mean_contour_error_m * 1e6,
+            s.true_steady_max_contour_error_m * 1e6,
+            s.steady_from_s,
+            s.steady_to_s
+        );
+    } else {
+        println!(
+            "  steady state    none: the job has no steady window (it starts {} s into the constant feed; the job did not get there)",
+            cell_shared::contour::STEADY_AFTER_S
+        );
+    }
     let at50 = s
         .convergence_s_at_50um
         .map_or("never".to_string(), |t| format!("{t:.4} s"));

@@ -56,6 +56,8 @@ struct Recording {
     samples: Vec<TelemetrySample>,
     blocks: Vec<ReferenceBlock>,
     truncated: Option<String>,
+    /// The cell's config as the logger kept it, TOML.
+    config: Option<String>,
 }
 
 fn decode<T: Copy>(data: &[u8], what: &str) -> Result<T> {
@@ -77,6 +79,7 @@ fn read(file: &Path) -> Result<Recording> {
         samples: Vec::new(),
         blocks: Vec::new(),
         truncated: None,
+        config: None,
     };
     let mut seen_telemetry = false;
     let info = cell_logger::read::for_each_message(&buf, |m| {
@@ -93,6 +96,11 @@ fn read(file: &Path) -> Result<Recording> {
     })
     .with_context(|| format!("{} is not a cell recording", file.display()))?;
     rec.truncated = info.truncated;
+    rec.config = info
+        .metadata
+        .get(cell_logger::recorder::CONFIG_RECORD)
+        .and_then(|m| m.get("toml"))
+        .cloned();
     if !seen_telemetry {
         bail!(
             "{} has no {} channel: replay needs the controller's telemetry (record it with cell-logger, its default channels)",
@@ -123,9 +131,26 @@ fn sync_point(samples: &[TelemetrySample]) -> Option<(usize, &'static str)> {
         })
 }
 
-pub fn run(file: &Path, config: &Path, controller: Option<Law>) -> Result<Replay> {
-    let cfg = CellConfig::load(config)?;
+/// The config to replay with: `--config`, else the one the recording
+/// keeps, else the one every command finds (`cell_shared::locate`).
+fn config_for(file: &Path, explicit: Option<&Path>, kept: Option<&str>) -> Result<CellConfig> {
+    if let (None, Some(text)) = (explicit, kept) {
+        let name = format!("{} (the config it was recorded with)", file.display());
+        return Ok(CellConfig::parse(text, Path::new(&name))?);
+    }
+    let (path, source) = cell_shared::locate::config_file(explicit, false).ok_or_else(|| {
+        anyhow!(
+            "{} keeps no cell config (recorded by an older logger) and none was found in {}: give --config FILE",
+            file.display(),
+            cell_shared::locate::places()
+        )
+    })?;
+    CellConfig::load(&path).with_context(|| format!("{} config", source.text()))
+}
+
+pub fn run(file: &Path, config: Option<&Path>, controller: Option<Law>) -> Result<Replay> {
     let rec = read(file)?;
+    let cfg = config_for(file, config, rec.config.as_deref())?;
     if rec.samples.is_empty() {
         bail!("{} has no telemetry samples", file.display());
     }

@@ -51,8 +51,9 @@ struct Args {
     /// Leave out the 3-D scene (`cell/view/scene` and `cell/view/path`, drawn from the telemetry).
     #[arg(long)]
     no_scene: bool,
-    /// Cell config whose geometry draws the scene (default: $CELL_CONFIG or
-    /// config/cell.toml).
+    /// Cell config whose geometry draws the scene, kept in the recording
+    /// for replay (default: $CELL_CONFIG, the running cell's, or
+    /// config/cell.toml here or above the binaries).
     #[arg(long)]
     config: Option<PathBuf>,
     /// zenoh endpoint of a cell network (a cell-bridge): record a cell on
@@ -107,10 +108,11 @@ fn run(args: Args) -> Result<()> {
         }
         _ => (ipc::domain()?, Source::Local),
     };
-    let scene = if args.no_scene {
-        None
-    } else {
-        scene::geometry(args.config.as_deref(), "cell-logger")?
+    let local = matches!(source, Source::Local);
+    let config = scene::config(args.config.as_deref(), local, "cell-logger")?;
+    let scene = match &config {
+        Some(c) if !args.no_scene => Some(c.geometry.clone()),
+        _ => None,
     };
     let opts = RecordOptions {
         out: args.out.unwrap_or_else(|| recorder::default_out(&domain)),
@@ -125,6 +127,7 @@ fn run(args: Args) -> Result<()> {
         compression: args.compression,
         raw: args.raw,
         scene,
+        config,
         source,
     };
     if matches!(opts.source, Source::Local) {

@@ -113,6 +113,9 @@ pub struct RecordOptions {
     pub raw: bool,
     /// Draw the 3-D scene (`scene::TOPIC`) with this geometry.
     pub scene: Option<Geometry>,
+    /// The cell's config, kept in the recording (metadata `CONFIG_RECORD`)
+    /// so that `cellctl replay` needs nothing but the file.
+    pub config: Option<cell_shared::config::CellConfig>,
     /// Where the samples come from: this machine's domain, or a cell's
     /// bridge on a zenoh network (`domain` is then the cell's name).
     pub source: Source,
@@ -126,6 +129,9 @@ pub enum Source {
     /// The cell `RecordOptions::domain` through its `cell-bridge`.
     Remote(Arc<cell_shared::remote::Remote>),
 }
+
+/// The metadata record that holds the cell's config (key `toml`).
+pub const CONFIG_RECORD: &str = "cell-config";
 
 /// Per-channel figures of a recording.
 #[derive(Debug, Clone, serde::Serialize)]
@@ -963,6 +969,13 @@ fn write(
         name: "cell-logger".into(),
         metadata: meta,
     })?;
+    if let Some(cfg) = &opts.config {
+        let text = toml::to_string(cfg).context("writing the cell's config as TOML")?;
+        w.write_metadata(&Metadata {
+            name: CONFIG_RECORD.into(),
+            metadata: BTreeMap::from([("toml".to_string(), text)]),
+        })?;
+    }
     w.finish()
         .with_context(|| format!("finishing {}", opts.out.display()))?;
     w.into_inner()

@@ -48,18 +48,25 @@ const HALF_WIDTH_M: f64 = 0.006;
 
 /// The geometry that draws the scene. A config named on the command line must
 /// load; without one, a missing default file only leaves the scene out.
-pub fn geometry(config: Option<&std::path::Path>, who: &str) -> anyhow::Result<Option<Geometry>> {
-    let path = config.map_or_else(cell_shared::config::CellConfig::default_path, |p| {
-        p.to_path_buf()
-    });
-    match cell_shared::config::CellConfig::load(&path) {
-        Ok(c) => Ok(Some(c.geometry)),
-        Err(e) if config.is_none() && !path.exists() => {
-            eprintln!("{who}: warning: no scene: {e} (--config FILE gives the cell's geometry)");
-            Ok(None)
-        }
-        Err(e) => Err(e.into()),
-    }
+/// The cell's config, found as every command of the cell finds it
+/// (`cell_shared::locate`); `None`, with a warning, when no place has one.
+/// `ask_cell`: the running cell of this domain may be asked for its file.
+pub fn config(
+    explicit: Option<&std::path::Path>,
+    ask_cell: bool,
+    who: &str,
+) -> anyhow::Result<Option<cell_shared::config::CellConfig>> {
+    use anyhow::Context;
+    let Some((path, source)) = cell_shared::locate::config_file(explicit, ask_cell) else {
+        eprintln!(
+            "{who}: warning: no scene: no cell config in any of {} (--config FILE gives the cell's geometry)",
+            cell_shared::locate::places()
+        );
+        return Ok(None);
+    };
+    let cfg = cell_shared::config::CellConfig::load(&path)
+        .with_context(|| format!("{} config", source.text()))?;
+    Ok(Some(cfg))
 }
 
 pub struct Scene {

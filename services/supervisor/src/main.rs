@@ -183,7 +183,12 @@ fn run(args: Args) -> Result<()> {
     tracing::info!(domain = %ipc::domain()?, "cell-supervisor up; {session}");
     let mut sup = Supervisor {
         delta: Delta::new(&cfg.geometry),
-        config_file: args.config.display().to_string(),
+        // Absolute, so that a tool in another directory finds the same file
+        // (`cell_shared::locate`).
+        config_file: std::fs::canonicalize(&args.config)
+            .unwrap_or_else(|_| args.config.clone())
+            .display()
+            .to_string(),
         cfg,
         ports,
         machine: Machine::default(),
@@ -545,8 +550,27 @@ impl Supervisor {
                         controller: p.law.name().into(),
                         tick: c.switch_tick,
                     }
+                } else if c.ack_seq > p.seq {
+                    // The controller answers the newest request only: a later
+                    // switch reached it first.
+                    let by = self
+                        .switches
+                        .iter()
+                        .find(|q| q.seq == c.ack_seq)
+                        .map_or("a later request".to_string(), |q| {
+                            format!("a switch to {} (request {})", q.law.name(), q.seq)
+                        });
+                    Response::Error(format!(
+                        "the switch to {} (request {}) was superseded by {by} before it took effect; the law is {}",
+                        p.law.name(),
+                        p.seq,
+                        Law::try_from(c.law).map_or("unknown", |l| l.name())
+                    ))
                 } else {
-                    Response::Error("the controller refused the switch".into())
+                    Response::Error(format!(
+                        "the controller refused the switch to {}",
+                        p.law.name()
+                    ))
                 }),
                 _ if p.since.elapsed() > ACK_TIMEOUT => Some(Response::Error(
                     "the controller did not confirm the switch in time".into(),

@@ -37,8 +37,8 @@ struct Args {
     /// the loop).
     #[arg(long, default_value_t = 1000.0)]
     rate: f64,
-    /// Cell config whose geometry draws the scene (default: $CELL_CONFIG or
-    /// config/cell.toml).
+    /// Cell config whose geometry draws the scene (default: $CELL_CONFIG, the
+    /// running cell's, or config/cell.toml here or above the binaries).
     #[arg(long)]
     config: Option<PathBuf>,
 }
@@ -60,7 +60,7 @@ fn run(args: Args) -> Result<()> {
         args.rate
     );
     let domain = ipc::domain()?;
-    let geometry = scene::geometry(args.config.as_deref(), "cell-view")?;
+    let geometry = scene::config(args.config.as_deref(), true, "cell-view")?.map(|c| c.geometry);
     taps::keep_out_of_the_loops_way(&domain);
     let shutdown = rt::Shutdown::install();
     let server = serve::Server::start(args.listen, &domain, args.rate, geometry.as_ref())
