@@ -41,8 +41,24 @@ fi
 uid="$(id -u)"
 ipc_root="${CELL_IPC_ROOT:-/tmp/iceoryx2-$uid}"
 removed=0
+kept=0
 while IFS= read -r f; do
-    rm -rf "$f" && removed=$((removed + 1))
+    if rm -rf "$f" 2>/dev/null && [ ! -e "$f" ]; then
+        removed=$((removed + 1))
+        continue
+    fi
+    kept=$((kept + 1))
+    owner="$(stat -c '%U (uid %u)' "$f" 2>/dev/null || echo unknown)"
+    if [ "$(stat -c %u "$f" 2>/dev/null)" != "$uid" ]; then
+        why="it belongs to $owner, and in $(dirname "$f") only its owner or root may remove it"
+    else
+        why="$(rm -rf "$f" 2>&1 | sed 's/^rm: //' | head -1)"
+    fi
+    # Always said, --quiet or not: it may concern the next start.
+    echo "down.sh: could not remove $f: $why" >&2
 done < <(find /dev/shm "$ipc_root" -depth -name "${domain}_${uid}_*" 2>/dev/null)
 say "removed $removed iceoryx2 resource(s) of domain '$domain'"
+if [ "$kept" -gt 0 ]; then
+    echo "down.sh: $kept file(s) of domain '$domain' remain; the cell ignores another user's file unless it stands where the cell opens its own (a cell start then names it; CELL_DOMAIN=<other> avoids it)" >&2
+fi
 exit 0

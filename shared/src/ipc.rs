@@ -282,9 +282,20 @@ pub fn remove_domain(domain: &str) {
     walk(&root_dir(), &prefix);
 }
 
-/// Refuses to join a domain with a file another user made, or whose
-/// management file is not the 16 bytes iceoryx2 writes (someone overwrote it
-/// while it was open to others).
+/// Whether a file of a domain is one a process of the cell may open by its
+/// name: the node-id management file, a service's static config, and a
+/// service's dynamic config, whose names follow from the service's name.
+/// The other files of a domain (data segments, connections) are named by
+/// port ids drawn at random when a port is made, so a file another user
+/// placed there is never one the cell opens.
+fn opened_by_name(name: &str) -> bool {
+    name.ends_with(".global_mgmt") || name.ends_with(".service") || name.ends_with(".dynamic")
+}
+
+/// Refuses to join a domain with a file another user made where the cell
+/// would open one of its own, or whose management file is not the 16 bytes
+/// iceoryx2 writes (someone overwrote it while it was open to others).
+/// Another user's file of any other name is no threat and locks no one out.
 fn check_owner(domain: &str) -> Result<(), IpcError> {
     use std::os::unix::fs::MetadataExt;
     let me = uid();
@@ -308,7 +319,7 @@ fn check_owner(domain: &str) -> Result<(), IpcError> {
                 continue;
             };
             let path = e.path().display().to_string();
-            if m.uid() != me {
+            if m.uid() != me && opened_by_name(&name) {
                 return Err(IpcError::ForeignDomain {
                     domain: domain.into(),
                     owner: m.uid(),

@@ -436,3 +436,74 @@ fn absurd_durations_and_endless_files_are_refused_by_name() {
     assert_eq!(code, Some(1), "{err}");
     assert!(err.contains("not a regular file"), "{err}");
 }
+
+/// Another user's file in a domain locks no one out unless it stands where
+/// the cell opens its own, and `down.sh` says what it could not remove.
+#[test]
+fn another_users_stray_file_in_the_domain_locks_no_one_out() {
+    use std::os::unix::fs::MetadataExt;
+    let cell = Cell::start("squat");
+    // SAFETY: getuid has no preconditions.
+    let me = unsafe { libc::getuid() };
+    let as_nobody = |args: &[&str]| {
+        Command::new("setpriv")
+            .args(["--reuid=65534", "--regid=65534", "--clear-groups"])
+            .args(args)
+            .output()
+            .unwrap()
+    };
+    let stray = format!("/dev/shm/{}_{me}_x", cell.domain);
+    assert!(as_nobody(&["touch", &stray]).status.success());
+    assert_eq!(std::fs::metadata(&stray).unwrap().uid(), 65534);
+    let s = cell.status();
+    assert_eq!(s["state"], "idle", "{s}");
+    let job = cell.json(&["run", "--feed", "0.05", "--wait", "--json"]);
+    assert_eq!(job["ticks_missing"], 0, "{job}");
+    let out = cell.cellctl(&["switch", "cc"]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let rec = cell.dir.join("squat.mcap");
+    drop(cell.logger(&rec, &["--channels", "supervisor/state"]));
+
+    // Where the cell opens a file by name, another user's is refused by name.
+    let forged = format!("/dev/shm/{}_{me}_{}_1.dynamic", cell.domain, "0".repeat(40));
+    assert!(as_nobody(&["touch", &forged]).status.success());
+    let out = cell.cellctl(&["status"]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{err}");
+    assert!(
+        err.contains("belongs to another user") && err.contains(&forged),
+        "{err}"
+    );
+    std::fs::remove_file(&forged).unwrap();
+    std::fs::remove_file(&stray).unwrap();
+    assert!(cell.cellctl(&["status"]).status.success());
+
+    // A non-root operator's down.sh over a file of root's.
+    let dir = std::env::temp_dir().join(format!("cell-squat-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    std::fs::set_permissions(&dir, std::os::unix::fs::PermissionsExt::from_mode(0o777)).unwrap();
+    let rooted = "/dev/shm/squatnobody_65534_x".to_string();
+    std::fs::write(&rooted, b"").unwrap();
+    let down = Command::new("setpriv")
+        .args(["--reuid=65534", "--regid=65534", "--clear-groups"])
+        .arg(repo().join("scripts/down.sh"))
+        .env("HOME", &dir)
+        .env("CELL_DOMAIN", "squatnobody")
+        .env("CELL_RUN_DIR", &dir)
+        .output()
+        .unwrap();
+    let _ = std::fs::remove_file(&rooted);
+    let _ = std::fs::remove_dir_all(&dir);
+    let err = String::from_utf8_lossy(&down.stderr);
+    assert!(down.status.success(), "{err}");
+    assert!(
+        err.contains(&format!(
+            "could not remove {rooted}: it belongs to root (uid {me})"
+        )),
+        "{err}"
+    );
+}

@@ -162,6 +162,7 @@ fn a_feedback_service_made_with_room_for_two_is_refused() {
         .unwrap();
     let _ = forger.kill();
     let _ = forger.wait();
+    cell_shared::ipc::remove_domain(&domain);
     refused(
         &out,
         "a HAL in a forged domain",
