@@ -411,12 +411,19 @@ pub fn free_port() -> u16 {
         .expect("a free loopback port")
 }
 
-/// Config edits for a bridge on `tcp/127.0.0.1:port`, joining `connect`.
+/// Config edits for a bridge on `tcp/127.0.0.1:port` (loopback TCP
+/// accepted), joining `connect`.
 pub fn bridge_edits(port: u16, connect: Option<u16>, allow_control: bool) -> Vec<(String, String)> {
-    let mut v = vec![(
-        r#"listen = ["tcp/127.0.0.1:7447"]"#.to_string(),
-        format!(r#"listen = ["tcp/127.0.0.1:{port}"]"#),
-    )];
+    let mut v = vec![
+        (
+            r#"listen = ["local"]"#.to_string(),
+            format!(r#"listen = ["tcp/127.0.0.1:{port}"]"#),
+        ),
+        (
+            "loopback_tcp = false".to_string(),
+            "loopback_tcp = true".to_string(),
+        ),
+    ];
     if let Some(c) = connect {
         v.push((
             "connect = []".to_string(),

@@ -305,9 +305,16 @@ pub struct SupervisorSection {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct BridgeSection {
-    /// zenoh endpoints the bridge listens on (`tcp/127.0.0.1:7447`). An
-    /// address other than loopback needs `tls/` and the three `tls_*` files.
+    /// zenoh endpoints the bridge listens on. `local` is this user's
+    /// owner-only Unix socket of the cell (`remote::local_socket`), which no
+    /// other user of the host reaches; `tcp/` on loopback only with
+    /// `loopback_tcp`; any other address needs `tls/` and the `tls_*` files.
     pub listen: Vec<String>,
+    /// Accept plain `tcp/` endpoints on loopback, which every user of this
+    /// host can reach (watch, abort and disable; control too with
+    /// `allow_control`).
+    #[serde(default)]
+    pub loopback_tcp: bool,
     /// Other bridges or zenoh routers to join, for a fleet on one network.
     pub connect: Vec<String>,
     /// Allow the commands that move the robot (run, switch, enable) and the
@@ -337,18 +344,29 @@ impl BridgeSection {
     }
 }
 
-/// What is wrong with a zenoh endpoint `proto/host:port` a bridge would
-/// listen on, if anything: the host must be loopback unless it is `tls/` and
-/// TLS is configured.
-pub fn listen_problem(endpoint: &str, has_tls: bool) -> Option<&'static str> {
+/// What is wrong with a zenoh endpoint a bridge would listen on, if
+/// anything: `local` and absolute `unixsock-stream/` paths are fine; `tcp/`
+/// must be loopback and allowed by `loopback_tcp`; `tls/` needs TLS
+/// configured.
+pub fn listen_problem(endpoint: &str, has_tls: bool, loopback_tcp: bool) -> Option<&'static str> {
+    if endpoint == "local" {
+        return None;
+    }
     let Some((proto, address)) = endpoint.split_once('/') else {
-        return Some("is not a zenoh endpoint such as tcp/127.0.0.1:7447");
+        return Some("is not a zenoh endpoint such as local or tls/0.0.0.0:7447");
     };
+    if proto == "unixsock-stream" {
+        return if address.starts_with('/') {
+            None
+        } else {
+            Some("needs an absolute socket path (unixsock-stream//run/cell/bridge.sock)")
+        };
+    }
     let Some((host, port)) = address.rsplit_once(':') else {
-        return Some("has no port (tcp/127.0.0.1:7447)");
+        return Some("has no port (tls/0.0.0.0:7447)");
     };
     if port.parse::<u16>().is_err() {
-        return Some("has no valid port (tcp/127.0.0.1:7447)");
+        return Some("has no valid port (tls/0.0.0.0:7447)");
     }
     let host = host.trim_start_matches('[').trim_end_matches(']');
     let loopback = host == "localhost"
@@ -356,7 +374,11 @@ pub fn listen_problem(endpoint: &str, has_tls: bool) -> Option<&'static str> {
             .parse::<std::net::IpAddr>()
             .is_ok_and(|ip| ip.is_loopback());
     match proto {
-        "tcp" if loopback => None,
+        "tcp" if loopback && loopback_tcp => None,
+        "tcp" if loopback => Some(
+            "is reachable by every user of this host: use \"local\" (an owner-only Unix socket), \
+             tls/ with client certificates, or set bridge.loopback_tcp = true to accept that",
+        ),
         "tls" if has_tls => None,
         "tls" => Some(
             "needs bridge.tls_root_ca, tls_certificate and tls_private_key: a TLS bridge \
@@ -366,7 +388,7 @@ pub fn listen_problem(endpoint: &str, has_tls: bool) -> Option<&'static str> {
             "is not loopback: a bridge on another address must use tls/ with client certificates \
              (bridge.tls_root_ca, tls_certificate, tls_private_key)",
         ),
-        _ => Some("has a protocol the bridge does not offer (tcp or tls)"),
+        _ => Some("has a protocol the bridge does not offer (local, unixsock-stream, tcp or tls)"),
     }
 }
 
@@ -553,7 +575,7 @@ impl CellConfig {
             return c.fail("bridge.listen", "[]", "needs at least one endpoint");
         }
         for (i, e) in b.listen.iter().enumerate() {
-            if let Some(problem) = listen_problem(e, b.has_tls()) {
+            if let Some(problem) = listen_problem(e, b.has_tls(), b.loopback_tcp) {
                 return c.fail(&format!("bridge.listen[{i}]"), e, problem);
             }
         }
@@ -1120,9 +1142,17 @@ mod tests {
     #[test]
     fn a_bridge_off_loopback_needs_tls_with_client_certificates() {
         for ok in ["tcp/127.0.0.1:7447", "tcp/[::1]:7447", "tcp/localhost:7447"] {
-            assert_eq!(listen_problem(ok, false), None, "{ok}");
+            assert_eq!(listen_problem(ok, false, true), None, "{ok}");
+            let p = listen_problem(ok, false, false).unwrap_or_else(|| panic!("{ok} accepted"));
+            assert!(
+                p.contains("every user") && p.contains("loopback_tcp"),
+                "{p}"
+            );
         }
-        assert_eq!(listen_problem("tls/0.0.0.0:7447", true), None);
+        for ok in ["local", "unixsock-stream//run/cell/b.sock"] {
+            assert_eq!(listen_problem(ok, false, false), None, "{ok}");
+        }
+        assert_eq!(listen_problem("tls/0.0.0.0:7447", true, false), None);
         for (bad, why) in [
             ("tcp/0.0.0.0:7447", "not loopback"),
             ("tcp/10.1.2.3:7447", "not loopback"),
@@ -1132,14 +1162,12 @@ mod tests {
             ("127.0.0.1:7447", "not a zenoh endpoint"),
             ("tcp/127.0.0.1", "port"),
             ("tcp/127.0.0.1:99999", "port"),
+            ("unixsock-stream/relative.sock", "absolute"),
         ] {
-            let p = listen_problem(bad, false).unwrap_or_else(|| panic!("{bad} accepted"));
+            let p = listen_problem(bad, false, true).unwrap_or_else(|| panic!("{bad} accepted"));
             assert!(p.contains(why), "{bad}: {p}");
         }
-        let open = shipped().replace(
-            r#"listen = ["tcp/127.0.0.1:7447"]"#,
-            r#"listen = ["tcp/0.0.0.0:7447"]"#,
-        );
+        let open = shipped().replace(r#"listen = ["local"]"#, r#"listen = ["tcp/0.0.0.0:7447"]"#);
         let e = CellConfig::parse(&open, Path::new("x.toml"))
             .unwrap_err()
             .to_string();

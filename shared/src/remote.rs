@@ -50,8 +50,79 @@ pub fn check_cell_name(cell: &str) -> Result<(), RemoteError> {
     Ok(())
 }
 
+/// The listen entry and `--remote` value for this user's owner-only Unix
+/// socket of a cell (`local_socket`).
+pub const LOCAL: &str = "local";
+
+/// The directory of this user's bridge sockets: `$CELL_SOCKET_DIR`, or
+/// `/tmp/cell-<uid>`. Owner-only, so no other user reaches a bridge in it.
+pub fn socket_dir() -> std::path::PathBuf {
+    match std::env::var_os("CELL_SOCKET_DIR") {
+        Some(p) if !p.is_empty() => std::path::PathBuf::from(p),
+        // SAFETY: getuid has no preconditions.
+        _ => std::path::PathBuf::from(format!("/tmp/cell-{}", unsafe { libc::getuid() })),
+    }
+}
+
+/// The Unix socket of cell `cell`'s bridge for this user.
+pub fn local_socket(cell: &str) -> std::path::PathBuf {
+    socket_dir().join(format!("{cell}.bridge.sock"))
+}
+
+/// Creates the socket directory owner-only if missing, and refuses one that
+/// is a symlink, another user's, or open to others.
+pub fn ensure_socket_dir() -> Result<std::path::PathBuf, RemoteError> {
+    use std::os::unix::fs::{DirBuilderExt, MetadataExt, PermissionsExt};
+    let dir = socket_dir();
+    let bad = |why: String| RemoteError::SocketDir {
+        path: dir.display().to_string(),
+        why,
+    };
+    if let Err(e) = std::fs::DirBuilder::new().mode(0o700).create(&dir) {
+        if e.kind() != std::io::ErrorKind::AlreadyExists {
+            return Err(bad(format!("cannot create it: {e}")));
+        }
+    }
+    let m = std::fs::symlink_metadata(&dir).map_err(|e| bad(e.to_string()))?;
+    // SAFETY: getuid has no preconditions.
+    let me = unsafe { libc::getuid() };
+    if m.file_type().is_symlink() || !m.is_dir() {
+        return Err(bad("it is not a directory".into()));
+    }
+    if m.uid() != me {
+        return Err(bad(format!("it belongs to uid {}", m.uid())));
+    }
+    if m.permissions().mode() & 0o077 != 0 {
+        return Err(bad(format!(
+            "its mode is {:o}, open to other users",
+            m.permissions().mode() & 0o777
+        )));
+    }
+    Ok(dir)
+}
+
+/// A zenoh endpoint for `entry`: `local` becomes this user's socket of
+/// `cell` (`unixsock-stream/<socket_dir>/<cell>.bridge.sock`); anything
+/// else is taken as it is.
+pub fn endpoint(entry: &str, cell: Option<&str>) -> Result<String, RemoteError> {
+    if entry != LOCAL {
+        return Ok(entry.to_string());
+    }
+    match cell {
+        Some(c) => {
+            check_cell_name(c)?;
+            Ok(format!("unixsock-stream/{}", local_socket(c).display()))
+        }
+        None => Err(RemoteError::LocalNeedsCell),
+    }
+}
+
 #[derive(Debug, thiserror::Error)]
 pub enum RemoteError {
+    #[error("the bridge socket directory {path} cannot be trusted: {why}; remove it or set CELL_SOCKET_DIR to a directory of your own")]
+    SocketDir { path: String, why: String },
+    #[error("--remote local is one cell's own socket: give --cell NAME (a fleet needs tcp/ or tls/ endpoints)")]
+    LocalNeedsCell,
     #[error("cannot reach zenoh endpoint {endpoint}: {message}")]
     Unreachable { endpoint: String, message: String },
     #[error(
@@ -179,7 +250,13 @@ pub struct Remote {
 }
 
 impl Remote {
-    pub fn connect(endpoint: &str, config_file: Option<&Path>) -> Result<Remote, RemoteError> {
+    /// Connects to `endpoint`; `local` is `cell`'s owner-only socket.
+    pub fn connect(
+        endpoint: &str,
+        cell: Option<&str>,
+        config_file: Option<&Path>,
+    ) -> Result<Remote, RemoteError> {
+        let endpoint = &self::endpoint(endpoint, cell)?;
         let config = client_config(endpoint, config_file)?;
         let session = zenoh::open(config)
             .wait()

@@ -125,7 +125,7 @@ fn the_network_may_watch_and_stop_but_not_move_without_allow_control() {
     assert!(out.status.success(), "{}", text(&out));
     assert_eq!(cell.status()["hal"]["drives_enabled"], false);
     // A malformed query gets an error reply; the bridge keeps answering.
-    let client = Remote::connect(&e, None).unwrap();
+    let client = Remote::connect(&e, None, None).unwrap();
     let key = cell_shared::remote::key(&cell.domain, "rpc");
     for garbage in [vec![], vec![0xff; 7], b"{\"Run\":1}".to_vec()] {
         let replies = client

@@ -137,7 +137,7 @@ fn a_tls_bridge_lets_in_only_clients_with_a_certificate() {
     let port = free_port();
     let tls_edits = vec![
         (
-            r#"listen = ["tcp/127.0.0.1:7447"]"#.to_string(),
+            r#"listen = ["local"]"#.to_string(),
             format!(r#"listen = ["tls/localhost:{port}"]"#),
         ),
         (

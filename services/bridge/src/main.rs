@@ -83,8 +83,23 @@ fn run(args: Args) -> Result<()> {
     let tls = tls_files(&path, b)?;
     taps::keep_out_of_the_loops_way(&domain);
     let shutdown = rt::Shutdown::install();
+    if b.listen.iter().any(|e| e == remote::LOCAL) {
+        remote::ensure_socket_dir()?;
+    }
+    let listen = b
+        .listen
+        .iter()
+        .map(|e| remote::endpoint(e, Some(&domain)))
+        .collect::<Result<Vec<_>, _>>()?;
+    if b.loopback_tcp && listen.iter().any(|e| e.starts_with("tcp/")) {
+        eprintln!(
+            "cell-bridge: warning: bridge.loopback_tcp: every user of this host can reach {} (watch, abort, disable{})",
+            listen.iter().filter(|e| e.starts_with("tcp/")).cloned().collect::<Vec<_>>().join(", "),
+            if b.allow_control { ", control" } else { "" }
+        );
+    }
     let zconfig = remote::router_config(&RouterSetup {
-        listen: &b.listen,
+        listen: &listen,
         connect: &b.connect,
         tls: tls
             .as_ref()
@@ -93,10 +108,10 @@ fn run(args: Args) -> Result<()> {
     let session = zenoh::open(zconfig)
         .wait()
         .map_err(|e| anyhow::anyhow!("{e}"))
-        .with_context(|| format!("opening the zenoh router on {}", b.listen.join(", ")))?;
+        .with_context(|| format!("opening the zenoh router on {}", listen.join(", ")))?;
     eprintln!(
         "cell-bridge: serving domain '{domain}' as cells/{domain}/ on {} (control {})",
-        b.listen.join(", "),
+        listen.join(", "),
         if b.allow_control {
             "allowed"
         } else {

@@ -383,7 +383,7 @@ impl Link {
                 cell,
                 zenoh_config,
             } => Ok(Link::Remote {
-                remote: Remote::connect(endpoint, zenoh_config.as_deref())?,
+                remote: Remote::connect(endpoint, cell.as_deref(), zenoh_config.as_deref())?,
                 cell: cell.clone().unwrap_or_default(),
             }),
         }
@@ -406,7 +406,8 @@ fn fleet(target: &Target, json: bool) -> Result<(), Failure> {
     else {
         return Err(anyhow!("fleet needs --remote ENDPOINT").into());
     };
-    let remote = Remote::connect(endpoint, zenoh_config.as_deref()).map_err(anyhow::Error::from)?;
+    let remote =
+        Remote::connect(endpoint, None, zenoh_config.as_deref()).map_err(anyhow::Error::from)?;
     let cells = remote
         .fleet(Duration::from_secs(2))
         .map_err(anyhow::Error::from)?;

@@ -102,8 +102,11 @@ fn run(args: Args) -> Result<()> {
     let (domain, source) = match (&args.remote, &args.cell) {
         (Some(endpoint), Some(cell)) => {
             cell_shared::remote::check_cell_name(cell)?;
-            let remote =
-                cell_shared::remote::Remote::connect(endpoint, args.zenoh_config.as_deref())?;
+            let remote = cell_shared::remote::Remote::connect(
+                endpoint,
+                Some(cell),
+                args.zenoh_config.as_deref(),
+            )?;
             (cell.clone(), Source::Remote(std::sync::Arc::new(remote)))
         }
         _ => (ipc::domain()?, Source::Local),

@@ -357,7 +357,7 @@ fn measure_clock(ctx: &Ctx, clock: &str, seconds: f64) -> Result<Run> {
     std::fs::write(
         &config,
         format!(
-            "base = {:?}\n[bridge]\nlisten = [\"tcp/127.0.0.1:{port}\"]\nallow_control = false\n",
+            "base = {:?}\n[bridge]\nlisten = [\"tcp/127.0.0.1:{port}\"]\nloopback_tcp = true\nallow_control = false\n",
             ctx.config_path.canonicalize()?.display().to_string()
         ),
     )?;
@@ -381,7 +381,7 @@ fn measure_clock(ctx: &Ctx, clock: &str, seconds: f64) -> Result<Run> {
     let endpoint = format!("tcp/127.0.0.1:{port}");
     let t0 = Instant::now();
     let remote = loop {
-        if let Ok(r) = Remote::connect(&endpoint, None) {
+        if let Ok(r) = Remote::connect(&endpoint, None, None) {
             if r.call(
                 &domain,
                 &cell_shared::rpc::Request::Status,
