@@ -16,7 +16,7 @@ mod policy;
 mod relay;
 
 use anyhow::{Context, Result};
-use cell_logger::taps;
+use cell_readers::taps;
 use cell_shared::config::{BridgeSection, CellConfig};
 use cell_shared::remote::{self, RouterSetup};
 use cell_shared::{ipc, rt};

@@ -8,8 +8,8 @@
 //! tick gaps, here (`Counters::lost`) and at the reader.
 
 use anyhow::{anyhow, Result};
-use cell_logger::gaps::GapCounter;
-use cell_logger::taps::{self, Attach, Drained};
+use cell_readers::gaps::GapCounter;
+use cell_readers::taps::{self, Attach, Drained};
 use cell_shared::channels::ChannelInfo;
 use cell_shared::remote;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};

@@ -264,7 +264,7 @@ fn histogram_png(path: &Path, s: &Stats, what: &str) -> Result<()> {
         ">={}",
         LATENESS_BUCKETS_US[LATENESS_BUCKETS_US.len() - 1]
     ));
-    cell_logger::plots::bars(
+    cell_readers::plots::bars(
         path,
         &format!("tick lateness, {} ({what})", s.setup_name),
         "lateness [us]",

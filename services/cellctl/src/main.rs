@@ -584,11 +584,11 @@ fn run(cmd: Cmd, target: &Target) -> Result<(), Failure> {
             },
         ),
         Cmd::Report { file, out, json } => {
-            let v = cell_logger::report::report(&file, out.as_deref())?;
+            let v = cell_readers::report::report(&file, out.as_deref())?;
             output::report(&v, json)
         }
         Cmd::Export { file, csv } => {
-            for p in cell_logger::export_csv(&file, &csv)? {
+            for p in cell_readers::export_csv(&file, &csv)? {
                 println!("{}", p.display());
             }
             Ok(())

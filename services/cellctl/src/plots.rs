@@ -3,7 +3,7 @@
 
 use crate::series::Run;
 use anyhow::Result;
-use cell_logger::plots;
+use cell_readers::plots;
 use std::path::Path;
 
 pub fn paper_figures(dir: &Path, runs: &[&Run]) -> Result<()> {

@@ -74,7 +74,7 @@ fn decode<T: Copy>(data: &[u8], what: &str) -> Result<T> {
 }
 
 fn read(file: &Path) -> Result<Recording> {
-    let buf = cell_logger::read::load(file)?;
+    let buf = cell_readers::read::load(file)?;
     let mut rec = Recording {
         samples: Vec::new(),
         blocks: Vec::new(),
@@ -82,7 +82,7 @@ fn read(file: &Path) -> Result<Recording> {
         config: None,
     };
     let mut seen_telemetry = false;
-    let info = cell_logger::read::for_each_message(&buf, |m| {
+    let info = cell_readers::read::for_each_message(&buf, |m| {
         let topic = m.channel.topic.as_str();
         if topic == channels::TELEMETRY.name {
             seen_telemetry = true;
@@ -98,7 +98,7 @@ fn read(file: &Path) -> Result<Recording> {
     rec.truncated = info.truncated;
     rec.config = info
         .metadata
-        .get(cell_logger::recorder::CONFIG_RECORD)
+        .get(cell_readers::CONFIG_RECORD)
         .and_then(|m| m.get("toml"))
         .cloned();
     if !seen_telemetry {

@@ -1,4 +1,6 @@
-//! cell-logger: records the cell's live channels to MCAP, and reads them back.
+//! cell-logger: records the cell's live channels to MCAP. What it shares
+//! with the other readers (subscribing, losses, protobuf, the scene, reading
+//! recordings back) is the `cell-readers` library.
 //!
 //! Decisions, and why:
 //!
@@ -27,22 +29,7 @@
 //!   publish time and are logged at the cell time of their arrival.
 //! * **Losses from the data** (`gaps`): ticks make them exact on telemetry.
 //! * **Crash-safe chunks** (`recorder`): chunks are written whole and flushed.
-//!
-//! Library API: [`report`], [`export_csv`] and the [`plots`] module, used by
-//! `cellctl report`/`cellctl export` and the experiment runner.
 
-pub mod csv;
-pub mod ctypes;
 pub mod direct;
-pub mod gaps;
-pub mod plots;
-pub mod proto;
-pub mod read;
 pub mod recorder;
-pub mod report;
-pub mod scene;
 pub mod synthetic;
-pub mod taps;
-
-pub use csv::export_csv;
-pub use report::report;

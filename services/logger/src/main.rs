@@ -13,7 +13,7 @@
 
 use anyhow::Result;
 use cell_logger::recorder::{self, ChunkCompression, RecordOptions, Source};
-use cell_logger::{scene, taps};
+use cell_readers::{scene, taps};
 use cell_shared::{ipc, rt};
 use clap::Parser;
 use std::path::PathBuf;

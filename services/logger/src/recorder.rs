@@ -27,13 +27,13 @@
 //! Each message is copied once on the writer's side, from the batch into that
 //! buffer (the crate's own chunk buffer, `disable_seeking`, was a second copy).
 
-use crate::ctypes::{self, read_uint, CtypesSchema, ENCODING};
 use crate::direct::RecordingFile;
-use crate::gaps::GapCounter;
-use crate::proto::{self, Layout, Shape};
-use crate::scene::{self, Scene};
-use crate::taps::{logger_node, open_tap, Tap};
 use anyhow::{anyhow, bail, Context, Result};
+use cell_readers::ctypes::{self, read_uint, CtypesSchema, ENCODING};
+use cell_readers::gaps::GapCounter;
+use cell_readers::proto::{self, Layout, Shape};
+use cell_readers::scene::{self, Scene};
+use cell_readers::taps::{logger_node, open_tap, Tap};
 use cell_shared::channels::{self, ChannelInfo, ReferenceBlock, TelemetryBlock};
 use cell_shared::config::Geometry;
 use cell_shared::ipc;
@@ -129,9 +129,6 @@ pub enum Source {
     /// The cell `RecordOptions::domain` through its `cell-bridge`.
     Remote(Arc<cell_shared::remote::Remote>),
 }
-
-/// The metadata record that holds the cell's config (key `toml`).
-pub const CONFIG_RECORD: &str = "cell-config";
 
 /// Per-channel figures of a recording.
 #[derive(Debug, Clone, serde::Serialize)]
@@ -343,7 +340,7 @@ impl LocalAttacher {
                     taps[i] = Some(t);
                     let _ = tx.send(Event::Attached(i));
                 }
-                Some(Err(e)) if e.is::<crate::taps::Full>() => {
+                Some(Err(e)) if e.is::<cell_readers::taps::Full>() => {
                     let _ = tx.send(Event::Failed(e));
                 }
                 Some(Err(e)) if !self.warned[i] => {
@@ -372,7 +369,7 @@ impl Attacher {
                 // same route, after the subscriptions reached the bridge.
                 let mut opened = Vec::with_capacity(wanted.len());
                 for c in wanted {
-                    opened.push(crate::taps::open_remote(remote, cell, c)?);
+                    opened.push(cell_readers::taps::open_remote(remote, cell, c)?);
                 }
                 match remote.call(
                     cell,
@@ -972,7 +969,7 @@ fn write(
     if let Some(cfg) = &opts.config {
         let text = toml::to_string(cfg).context("writing the cell's config as TOML")?;
         w.write_metadata(&Metadata {
-            name: CONFIG_RECORD.into(),
+            name: cell_readers::CONFIG_RECORD.into(),
             metadata: BTreeMap::from([("toml".to_string(), text)]),
         })?;
     }

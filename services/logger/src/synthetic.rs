@@ -8,8 +8,8 @@
 //! decaying then steady contour error and jittered loop timing, so that it
 //! compresses like real data and `report` has something to find.
 
-use crate::taps::logger_node;
 use anyhow::{anyhow, Result};
+use cell_readers::taps::logger_node;
 use cell_shared::channels::{
     self, tm_flags, ControllerRequestKind, ControllerStatus, HalRequest, HalRequestKind, HalStatus,
     Law, LoopState, ReferenceBlock,

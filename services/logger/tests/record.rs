@@ -8,9 +8,9 @@
 //! spinning lockstep cell on the second core would make the publisher late and
 //! the timing figures meaningless.
 
-use cell_logger::ctypes::{CtypesSchema, ENCODING};
 use cell_logger::synthetic::{self, Published, SynthOptions};
-use cell_logger::taps;
+use cell_readers::ctypes::{CtypesSchema, ENCODING};
+use cell_readers::taps;
 use cell_shared::channels;
 use std::collections::BTreeMap;
 use std::fs::File;
@@ -248,7 +248,7 @@ fn records_every_sample_and_reads_back() {
 
     // report: two segments (the law switched at block 1000), stats, plots.
     let plots = d.dir.join("plots");
-    let r = cell_logger::report(&out, Some(&plots)).unwrap();
+    let r = cell_readers::report(&out, Some(&plots)).unwrap();
     assert!(r["truncated"].is_null(), "{r:#}");
     assert_eq!(r["telemetry"]["samples"], 60_000);
     assert_eq!(r["telemetry"]["lost_ticks"], 0);
@@ -300,7 +300,7 @@ fn records_every_sample_and_reads_back() {
     }
 
     // CSV: one file per channel, one row per telemetry sample.
-    let csv = cell_logger::export_csv(&out, &d.dir.join("csv")).unwrap();
+    let csv = cell_readers::export_csv(&out, &d.dir.join("csv")).unwrap();
     assert_eq!(csv.len(), expected.len());
     let tm_csv = csv
         .iter()
@@ -388,7 +388,7 @@ fn a_killed_logger_leaves_a_readable_file() {
     // Chunks close every 1 MiB (~0.13 s of telemetry) or 1 s: most of ~2 s is there.
     assert!(n > 500, "only {n} messages readable");
     assert!(topics.contains(channels::TELEMETRY.name), "{topics:?}");
-    let r = cell_logger::report(&out, None).unwrap();
+    let r = cell_readers::report(&out, None).unwrap();
     assert!(
         r["telemetry"]["samples"].as_u64().unwrap() > 10_000,
         "{r:#}"

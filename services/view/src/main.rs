@@ -14,7 +14,7 @@
 mod serve;
 
 use anyhow::{ensure, Context, Result};
-use cell_logger::{scene, taps};
+use cell_readers::{scene, taps};
 use cell_shared::{ipc, rt};
 use clap::Parser;
 use std::net::SocketAddr;

@@ -9,11 +9,11 @@
 //! logger does.
 
 use anyhow::{anyhow, Result};
-use cell_logger::ctypes::{self, CtypesSchema};
-use cell_logger::gaps::GapCounter;
-use cell_logger::proto::{self, Layout};
-use cell_logger::scene::{self, Scene};
-use cell_logger::taps::{Attach, Drained};
+use cell_readers::ctypes::{self, CtypesSchema};
+use cell_readers::gaps::GapCounter;
+use cell_readers::proto::{self, Layout};
+use cell_readers::scene::{self, Scene};
+use cell_readers::taps::{Attach, Drained};
 use cell_shared::channels::{self, ChannelInfo, ReferenceBlock, TelemetryBlock};
 use cell_shared::config::Geometry;
 use foxglove::messages::SceneUpdate;

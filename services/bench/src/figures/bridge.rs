@@ -16,7 +16,7 @@ use crate::context::Ctx;
 use crate::stats::ratio;
 use crate::table::{pct, Figure, Row};
 use anyhow::{anyhow, Context, Result};
-use cell_logger::gaps::GapCounter;
+use cell_readers::gaps::GapCounter;
 use cell_shared::channels::{self, TelemetryBlock};
 use cell_shared::remote::{self, Remote};
 use cell_shared::{ipc, rt};
@@ -138,7 +138,7 @@ fn reader(name: &str, open: impl FnOnce() -> Result<Take> + Send + 'static) -> R
                 take(&mut |bytes: &[u8]| {
                     let now = rt::now_ns();
                     seen.gaps.observe(bytes, false);
-                    if let Some(b) = cell_logger::ctypes::payload::<TelemetryBlock>(bytes) {
+                    if let Some(b) = cell_readers::ctypes::payload::<TelemetryBlock>(bytes) {
                         seen.arrivals.insert(b.tick, now);
                         seen.ticks += b.count as u64;
                     }
@@ -166,7 +166,7 @@ fn iceoryx_reader(name: &'static str, domain: &str) -> Result<Reader> {
             while let Ok(Some(b)) = sub.receive() {
                 let p: &TelemetryBlock = &b;
                 // SAFETY: a #[repr(C)] payload whose every byte is initialised
-                // (see cell_logger::taps).
+                // (see cell_readers::taps).
                 let bytes = unsafe {
                     std::slice::from_raw_parts(
                         p as *const TelemetryBlock as *const u8,

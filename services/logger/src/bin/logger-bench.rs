@@ -14,10 +14,10 @@
 //! Exit 0 when the logger lost nothing and stayed within the CPU budget.
 
 use anyhow::{bail, Context, Result};
-use cell_logger::gaps::GapCounter;
 use cell_logger::recorder::POLL;
 use cell_logger::synthetic::{self, SynthOptions};
-use cell_logger::taps::{self, logger_node};
+use cell_readers::gaps::GapCounter;
+use cell_readers::taps::{self, logger_node};
 use std::path::PathBuf;
 use std::process::{Command, Stdio};
 use std::sync::atomic::{AtomicBool, Ordering};
