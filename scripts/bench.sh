@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Runs every benchmark of the cell, each figure side by side with its baseline
-# in the same run, and prints the table (README "Performance" explains it).
+# in the same run, and prints the table (docs/performance.md explains it).
 #
 #   scripts/bench.sh [--seconds N]   everything: criterion benches, then all
 #                                    figures with N s realtime windows (default 60);

@@ -246,7 +246,7 @@ pub struct JobSummary {
     pub mean_contour_error_m: f64,
     pub max_contour_error_m: f64,
     pub convergence_s: f64,
-    /// The band the error settled into (see README, "Convergence").
+    /// The band the error settled into (see docs/experiments.md, "Contour error and convergence").
     pub convergence_band_m: f64,
     /// The emulator's true contour error over the same samples as
     /// `mean_contour_error_m` / `max_contour_error_m` (those are from the

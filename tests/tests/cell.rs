@@ -55,7 +55,7 @@ fn ijc_spiral_runs_deterministically_within_bound() {
     assert_eq!(a["ticks_missing"], 0, "tick continuity: {a}");
     assert!(a["samples"].as_u64().unwrap() > 20_000, "{a}");
     // Bound: the encoder step alone is 0.01 deg * 25 mm = 4.4 um per arm, and the
-    // friction steps at velocity reversals cost IJC tens of um (see README).
+    // friction steps at velocity reversals cost IJC tens of um (see docs/experiments.md).
     let mean = a["mean_contour_error_m"].as_f64().unwrap();
     let max = a["max_contour_error_m"].as_f64().unwrap();
     assert!(mean > 0.0 && mean < 150e-6, "mean contour error {mean} m");

@@ -1,5 +1,5 @@
 //! cell-bench: the cell's performance figures, each side by side with its
-//! baseline in the same run (README "Performance", docs/performance.md).
+//! baseline in the same run (docs/performance.md).
 //!
 //!     cell-bench all [--quick] [--json] [--save FILE]   every figure: the table or one JSON object
 //!     cell-bench compute | handoff | lockstep | contention | realtime | trajectory | logger | bridge

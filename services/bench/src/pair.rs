@@ -2,7 +2,7 @@
 //!
 //! In the running cell two samples are in flight (the HAL publishes sample
 //! k + 1 before the answer to k is in), so a sample often waits in the
-//! controller's queue and no round trip shows (see README "Performance").
+//! controller's queue and no round trip shows (see docs/performance.md).
 //! This pair runs the same pieces with one sample in flight, in two processes
 //! of this binary, in a private domain:
 //!

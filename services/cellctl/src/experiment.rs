@@ -439,7 +439,7 @@ const SWITCH_ABOVE_M: f64 = 100e-6;
 
 /// `cellctl experiment switch`: IJC on the spiral, a switch to CC `after_s`
 /// into the contour (at the first moment IJC's error is above 100 um), and how long the contour error takes to settle into CC's
-/// steady-state band (the convergence definition of the README, applied to the
+/// steady-state band (the convergence definition of docs/experiments.md, applied to the
 /// samples after the switch).
 pub fn switch(
     node: &CellNode,
