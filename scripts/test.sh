@@ -7,4 +7,12 @@ cargo build --release --bins
 # The end-to-end tests run these binaries as built here, without building
 # them again under the test build's features.
 export CELL_BIN_DIR="${CELL_BIN_DIR:-$PWD/target/release}"
+# The Python client of docs/clients.md runs in a virtual environment of its own.
+if [ -z "${CELL_PYTHON:-}" ]; then
+    if py="$(scripts/pyenv.sh)"; then
+        export CELL_PYTHON="$py"
+    else
+        echo "test.sh: no Python virtual environment (python3 -m venv and pip install iceoryx2); the Python client test will fail" >&2
+    fi
+fi
 cargo test --workspace --release "$@"

@@ -255,7 +255,13 @@ pub fn schema(as_json: bool) -> Out {
                 "rate": c.rate,
                 "publisher": c.publisher.to_string(),
                 "subscribers": c.subscribers_text(),
-                "qos": {"buffer": c.qos.buffer, "history": c.qos.history, "safe_overflow": c.qos.safe_overflow},
+                "qos": {
+                    "buffer": c.qos.buffer,
+                    "history": c.qos.history,
+                    "safe_overflow": c.qos.safe_overflow,
+                    "max_publishers": c.qos.max_publishers,
+                    "max_subscribers": c.qos.max_subscribers,
+                },
                 "fields": (c.fields)(),
             })
         })
@@ -270,10 +276,25 @@ pub fn schema(as_json: bool) -> Out {
         "max_request_bytes": rpc.max_request_bytes,
         "max_response_bytes": rpc.max_response_bytes,
     }));
+    // Where a client of another language finds the services: iceoryx2's
+    // root directory and this domain's name prefix (`cell_shared::ipc`).
+    let domain = cell_shared::ipc::domain().map_err(anyhow::Error::from)?;
+    let mut root = cell_shared::ipc::root_dir().display().to_string();
+    if !root.ends_with('/') {
+        root.push('/');
+    }
+    let prefix = cell_shared::ipc::prefix(&domain);
     if as_json {
-        println!("{}", json!({ "services": services }));
+        println!(
+            "{}",
+            json!({
+                "iceoryx2": {"root": root, "prefix": prefix, "domain": domain},
+                "services": services,
+            })
+        );
         return Ok(());
     }
+    println!("iceoryx2 root {root}, prefix {prefix} (domain {domain})");
     for c in channels::all() {
         println!(
             "{}  ({}, {} bytes, align {}, {}; {} -> {})",
