@@ -411,13 +411,14 @@ impl Headline {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::figures::realtime::{Baseline, Window};
+    use crate::figures::realtime::Window;
+    use cell_lab::exchange::Stats;
 
     /// A run in which nothing could be computed: every ratio and rate NaN.
     fn empty_run() -> All {
         let mut a = All::default();
         a.realtime.best_baseline = "spin".into();
-        a.realtime.baselines.push(Baseline {
+        a.realtime.baselines.push(Stats {
             setup_name: "spin".into(),
             ..Default::default()
         });

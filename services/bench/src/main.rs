@@ -157,7 +157,7 @@ enum Cmd {
         #[arg(long, default_value_t = 300.0)]
         seconds: f64,
     },
-    /// Internal: a load of the busy-machine rows (`cell_shared::load`).
+    /// Internal: a load of the busy-machine rows (`cell_lab::load`).
     #[command(hide = true)]
     LoadChild { what: String, nice: i32 },
     /// Internal: the peer process of the raw exchanges.
@@ -172,7 +172,7 @@ enum Cmd {
         poll: String,
         #[arg(long, default_value_t = 50_000)]
         period_ns: u64,
-        /// exchange: the setup (`cell_shared::exchange::Setup::to_arg`).
+        /// exchange: the setup (`cell_lab::exchange::Setup::to_arg`).
         #[arg(long)]
         setup: Option<String>,
         #[arg(long)]
@@ -297,7 +297,7 @@ fn run(cli: Cli) -> Result<()> {
             ));
             Ok(())
         }
-        Cmd::LoadChild { what, nice } => cell_shared::load::child_main(&what, nice),
+        Cmd::LoadChild { what, nice } => cell_lab::load::child_main(&what, nice),
         Cmd::Peer {
             mode,
             domain,
@@ -314,9 +314,9 @@ fn run(cli: Cli) -> Result<()> {
             ),
             "pong" => raw::pong(&domain, &poll),
             "exchange" => {
-                let setup = cell_shared::exchange::Setup::parse(&setup.context("--setup")?)
+                let setup = cell_lab::exchange::Setup::parse(&setup.context("--setup")?)
                     .map_err(|e| anyhow::anyhow!("{e}"))?;
-                Ok(cell_shared::exchange::answer(&domain, setup, period_ns)?)
+                Ok(cell_lab::exchange::answer(&domain, setup, period_ns)?)
             }
             other => bail!("unknown peer mode {other}"),
         },

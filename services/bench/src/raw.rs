@@ -9,7 +9,7 @@
 //!   between the pair's (pair.rs), on services of their own.
 //!
 //! The realtime baseline, a paced exchange in several ways of waiting, is
-//! `cell_shared::exchange` (`cellctl latency` runs it too).
+//! `cell_lab::exchange` (`cellctl latency` runs it too).
 
 use anyhow::{anyhow, bail, Context, Result};
 use cell_shared::channels::{CurrentCommand, HalFeedback};

@@ -8,13 +8,10 @@
 //! done, 1 the cell refused or the command failed, 2 bad usage, 3 no cell to
 //! talk to.
 
-mod ablation;
-mod experiment;
-mod latency;
 mod output;
-mod plots;
 mod replay;
-mod series;
+
+use cell_lab::{ablation, experiment, latency};
 
 use anyhow::{anyhow, bail, Context, Result};
 use cell_shared::channels;
@@ -609,7 +606,7 @@ fn run(cmd: Cmd, target: &Target) -> Result<(), Failure> {
             }
             Ok(())
         }
-        Cmd::LatencyLoad { what, nice } => Ok(cell_shared::load::child_main(&what, nice)?),
+        Cmd::LatencyLoad { what, nice } => Ok(cell_lab::load::child_main(&what, nice)?),
         Cmd::Replay {
             file,
             controller,

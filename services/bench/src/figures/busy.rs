@@ -1,17 +1,17 @@
 //! Figure 4, busy machine: the realtime cell beside loads a cell's PC runs
-//! (`cell_shared::load`: a, b and d), against the best bare exchange under
+//! (`cell_lab::load`: a, b and d), against the best bare exchange under
 //! the same load, side by side in one run. Per load: the load starts, every
 //! bare exchange runs under it, then a fresh cell runs jobs back to back for
 //! a window, then the load stops. The hypervisor's steal time over each
 //! part says what the machine took.
 
-use super::realtime::{baseline, window, Baseline, Window, GOAL_RATIO};
+use super::realtime::{baseline, window, Window, GOAL_RATIO};
 use crate::cell::Cell;
 use crate::table::{js, pct, Row};
 use anyhow::{Context, Result};
+use cell_lab::exchange::{Setup, Stats};
+use cell_lab::load::{self, Kind, Load};
 use cell_shared::config::CellConfig;
-use cell_shared::exchange::{Setup, Stats};
-use cell_shared::load::{self, Kind, Load};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 use std::time::Duration;
@@ -25,8 +25,8 @@ pub struct BusyRow {
     pub name: String,
     pub cell: Window,
     /// The best bare exchange under this load, and the cell's own setup's.
-    pub best: Baseline,
-    pub cells_own: Baseline,
+    pub best: Stats,
+    pub cells_own: Stats,
     /// Steal time during the cell's window and during the bare exchanges [%].
     pub steal_cell_percent: f64,
     pub steal_bare_percent: f64,
@@ -104,12 +104,12 @@ pub fn measure(
         let best = bare
             .iter()
             .min_by_key(|s| (s.trips(timeout), s.missed_all + s.slipped_ticks))
-            .map(Baseline::from)
+            .cloned()
             .unwrap_or_default();
         let cells_own = bare
             .iter()
             .find(|s| s.setup == own)
-            .map(Baseline::from)
+            .cloned()
             .unwrap_or_default();
         rows.push(BusyRow {
             load: kind.letter().to_string(),

@@ -1,6 +1,6 @@
 //! Figure 4: the realtime cell against the machine's floor.
 //!
-//! - **Baselines**: the bare two-process exchange (`cell_shared::exchange`) in
+//! - **Baselines**: the bare two-process exchange (`cell_lab::exchange`) in
 //!   every way of waiting, FIFO and not, half before the cell's windows and
 //!   half after, so that a drift of the machine hits both sides. The best one
 //!   is the floor; the one the cell's config uses is reported beside it.
@@ -18,12 +18,11 @@ use crate::context::Ctx;
 use crate::stats::{or_nan, ratio};
 use crate::table::{js, pct, Figure, Row};
 use anyhow::{bail, Context, Result};
+use cell_lab::exchange::{self, Setup, Stats};
 use cell_shared::config::CellConfig;
-use cell_shared::exchange::{self, Setup, Stats};
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
 use std::path::Path;
-use std::process::{Command, Stdio};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
@@ -119,91 +118,10 @@ pub struct DrivesOff {
     pub watchdog_timeout_ms: f64,
 }
 
-/// A bare exchange's counts: [`Stats`] as it serializes, readable back.
-#[derive(Debug, Clone, Default, Serialize, Deserialize)]
-pub struct Baseline {
-    pub setup: BaselineSetup,
-    pub setup_name: String,
-    pub seconds: f64,
-    pub period_ns: u64,
-    pub ticks: u64,
-    /// Ticks that started more than a quarter period late.
-    pub late_ticks: u64,
-    /// Ticks whose previous sample was not answered by then.
-    pub missed_all: u64,
-    /// Those whose sample went out on time and that did not follow a stall:
-    /// what the HAL counts as `missed_commands`.
-    pub missed: u64,
-    /// Stalls of the pacer, and the ticks they skipped.
-    pub slips: u64,
-    pub slipped_ticks: u64,
-    /// Runs of consecutive missed answers by length (`exchange::RUN_BUCKETS`).
-    pub miss_runs: [u64; 6],
-    pub longest_miss_run_ticks: u64,
-    /// Every run of 20 ticks or more, in ticks, in order.
-    pub long_runs: Vec<u64>,
-    pub longest_stall_ns: u64,
-    pub lateness_max_ns: u64,
-    /// Ticks by lateness (`exchange::LATENESS_BUCKETS_US`, and above the last).
-    pub lateness_hist: [u64; 9],
-    pub pacer_cpu_s: f64,
-}
-
-/// [`Setup`] as it serializes.
-#[derive(Debug, Clone, Default, Serialize, Deserialize)]
-pub struct BaselineSetup {
-    /// `spin`, `sleep-then-poll` or `yield`.
-    pub wait: String,
-    pub shared_cpu: bool,
-    pub fifo: i32,
-}
-
-impl From<&Stats> for Baseline {
-    fn from(s: &Stats) -> Baseline {
-        Baseline {
-            setup: BaselineSetup {
-                wait: serde_json::to_value(s.setup.wait)
-                    .ok()
-                    .and_then(|v| v.as_str().map(String::from))
-                    .unwrap_or_default(),
-                shared_cpu: s.setup.shared_cpu,
-                fifo: s.setup.fifo,
-            },
-            setup_name: s.setup_name.clone(),
-            seconds: s.seconds,
-            period_ns: s.period_ns,
-            ticks: s.ticks,
-            late_ticks: s.late_ticks,
-            missed_all: s.missed_all,
-            missed: s.missed,
-            slips: s.slips,
-            slipped_ticks: s.slipped_ticks,
-            miss_runs: s.miss_runs,
-            longest_miss_run_ticks: s.longest_miss_run_ticks,
-            long_runs: s.long_runs.clone(),
-            longest_stall_ns: s.longest_stall_ns,
-            lateness_max_ns: s.lateness_max_ns,
-            lateness_hist: s.lateness_hist,
-            pacer_cpu_s: s.pacer_cpu_s,
-        }
-    }
-}
-
-impl Baseline {
-    /// `n` over the ticks, NaN without ticks.
-    pub fn rate(&self, n: u64) -> f64 {
-        if self.ticks == 0 {
-            f64::NAN
-        } else {
-            n as f64 / self.ticks as f64
-        }
-    }
-}
-
 #[derive(Debug, Clone, Default, Serialize, Deserialize)]
 pub struct Realtime {
     pub window_s: f64,
-    pub baselines: Vec<Baseline>,
+    pub baselines: Vec<Stats>,
     pub best_baseline: String,
     pub cell_setup: String,
     pub windows: Vec<Window>,
@@ -223,12 +141,12 @@ pub struct Realtime {
 }
 
 impl Realtime {
-    pub fn best(&self) -> Option<&Baseline> {
+    pub fn best(&self) -> Option<&Stats> {
         self.baselines
             .iter()
             .find(|s| s.setup_name == self.best_baseline)
     }
-    pub fn cells_own(&self) -> Option<&Baseline> {
+    pub fn cells_own(&self) -> Option<&Stats> {
         self.baselines
             .iter()
             .find(|s| s.setup_name == self.cell_setup)
@@ -254,37 +172,7 @@ fn count_ratio(a: f64, b: f64) -> f64 {
 /// One bare exchange of `setup`: the answering process is this binary again
 /// (`cell-bench peer exchange`), the pacer a thread of ours.
 pub fn baseline(domain: &str, setup: Setup, seconds: f64, period_ns: u64) -> Result<Stats> {
-    let exe = std::env::current_exe().context("own executable")?;
-    let mut child = Command::new(exe)
-        .args([
-            "peer",
-            "exchange",
-            "--domain",
-            domain,
-            "--setup",
-            &setup.to_arg(),
-            "--period-ns",
-            &period_ns.to_string(),
-        ])
-        .stdin(Stdio::null())
-        .stdout(Stdio::null())
-        .stderr(Stdio::inherit())
-        .spawn()
-        .context("starting the exchange's answering process")?;
-    let d = domain.to_string();
-    let pacer = std::thread::Builder::new()
-        .name("bench-pacer".into())
-        .spawn(move || exchange::pace(&d, setup, seconds, period_ns))
-        .context("starting the pacer thread")?;
-    let r = pacer.join().map_err(|_| anyhow::anyhow!("pacer panicked"));
-    let t0 = Instant::now();
-    while child.try_wait().ok().flatten().is_none() && t0.elapsed() < Duration::from_secs(3) {
-        std::thread::sleep(Duration::from_millis(10));
-    }
-    let _ = child.kill();
-    let _ = child.wait();
-    cell_shared::ipc::remove_domain(domain);
-    Ok(r??)
+    exchange::measure(domain, setup, seconds, period_ns, &["peer", "exchange"])
 }
 
 /// Every setup's bare exchange for `seconds` each (and the cell's own).
@@ -493,7 +381,7 @@ pub fn measure(ctx: &Ctx, seconds: f64) -> Result<Realtime> {
 /// Only the bare exchanges, `seconds` each.
 pub fn measure_baselines(ctx: &Ctx, seconds: f64) -> Result<Baselines> {
     let b = baselines(&|what| ctx.domain(what), &ctx.cfg, seconds, "only")?;
-    Ok(Baselines(b.iter().map(Baseline::from).collect()))
+    Ok(Baselines(b.iter().cloned().collect()))
 }
 
 fn run(
@@ -593,7 +481,7 @@ fn run(
                 cell.rate(cell.held_ticks),
             ),
         },
-        baselines: base.iter().map(Baseline::from).collect(),
+        baselines: base.iter().cloned().collect(),
         windows,
         cell,
         cell_logger,
@@ -682,7 +570,7 @@ impl Realtime {
         let cell = &self.cell;
         let (cm, cl) = (cell.rate(cell.missed_commands), cell.rate(cell.late_ticks));
         let best = self.best();
-        let bare = |n: fn(&Baseline) -> u64| best.map_or(f64::NAN, |b| b.rate(n(b)));
+        let bare = |n: fn(&Stats) -> u64| best.map_or(f64::NAN, |b| b.rate(n(b)));
         let (bm, bl) = (bare(|b| b.missed), bare(|b| b.late_ticks));
         let within = |a: f64, b: f64| a <= GOAL_RATIO * b || a - b <= NOISE_RATE;
         let (done, failed) = self.jobs();
@@ -718,7 +606,7 @@ impl Figure for Realtime {
         let v = self.verdict();
         let (cell, stalled) = (&self.cell, &self.stalled_logger);
         let best = self.best();
-        let best_n = |n: fn(&Baseline) -> u64| best.map_or(f64::NAN, |b| n(b) as f64);
+        let best_n = |n: fn(&Stats) -> u64| best.map_or(f64::NAN, |b| n(b) as f64);
         let mut rows = vec![
             Row::new(
                 "4 realtime cell: missed commands",
@@ -837,7 +725,7 @@ impl Figure for Realtime {
 }
 
 /// One line per bare exchange.
-pub fn baseline_lines(baselines: &[Baseline]) -> Vec<String> {
+pub fn baseline_lines(baselines: &[Stats]) -> Vec<String> {
     baselines
         .iter()
         .map(|b| {
@@ -858,7 +746,7 @@ pub fn baseline_lines(baselines: &[Baseline]) -> Vec<String> {
 /// The bare exchanges alone (`cell-bench realtime --bare-only`).
 #[derive(Debug, Clone, Default, Serialize, Deserialize)]
 #[serde(transparent)]
-pub struct Baselines(pub Vec<Baseline>);
+pub struct Baselines(pub Vec<Stats>);
 
 impl Figure for Baselines {
     fn rows(&self) -> Vec<Row> {

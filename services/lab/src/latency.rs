@@ -1,18 +1,17 @@
 //! `cellctl latency`: this machine's realtime floor, measured the way
 //! LinuxCNC's latency test does it, with no cell code in the loop: a bare
-//! two-process exchange at the cell's rate (`cell_shared::exchange`), its
+//! two-process exchange at the cell's rate (`crate::exchange`), its
 //! lateness distribution, the runs of missed answers and the longest stall,
 //! and whether the shipped watchdog fits them. With `--load` it qualifies
 //! the machine as LinuxCNC's acceptance does: the same figures beside each
-//! load a cell's PC runs (`cell_shared::load`), and a verdict.
+//! load a cell's PC runs (`crate::load`), and a verdict.
 
+use crate::exchange::{self, Setup, Stats, LATENESS_BUCKETS_US, RUN_BUCKETS};
 use anyhow::{anyhow, bail, Context, Result};
 use cell_shared::config::CellConfig;
-use cell_shared::exchange::{self, Setup, Stats, LATENESS_BUCKETS_US, RUN_BUCKETS};
 use serde_json::json;
 use std::path::Path;
-use std::process::{Command, Stdio};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 /// Runs every setup (`all`) or the cell's own for `seconds` each and prints
 /// the result.
@@ -126,7 +125,7 @@ pub fn qualify(
     out: Option<&Path>,
     as_json: bool,
 ) -> Result<()> {
-    use cell_shared::load::{self, Kind, Load};
+    use crate::load::{self, Kind, Load};
     check_seconds(seconds)?;
     let kinds: Vec<Kind> = match letters {
         None => Kind::ALL.to_vec(),
@@ -273,42 +272,10 @@ fn histogram_png(path: &Path, s: &Stats, what: &str) -> Result<()> {
     )
 }
 
-/// One setup: an answering process of this binary, the pacer in a thread of
-/// ours, a private domain removed afterwards.
+/// One setup in a private domain (the answerer: `cellctl latency-answer`).
 fn measure(setup: Setup, seconds: f64, period_ns: u64) -> Result<Stats> {
     let domain = format!("latency-{}", std::process::id());
-    let exe = std::env::current_exe().context("finding cellctl's own executable")?;
-    let mut child = Command::new(exe)
-        .args([
-            "latency-answer",
-            "--domain",
-            &domain,
-            "--setup",
-            &setup.to_arg(),
-            "--period-ns",
-            &period_ns.to_string(),
-        ])
-        .stdin(Stdio::null())
-        .stdout(Stdio::null())
-        .stderr(Stdio::inherit())
-        .spawn()
-        .context("starting the answering process")?;
-    let pacer_domain = domain.clone();
-    let pacer = std::thread::Builder::new()
-        .name("latency-pacer".into())
-        .spawn(move || exchange::pace(&pacer_domain, setup, seconds, period_ns))
-        .context("starting the pacer thread")?;
-    let result = pacer
-        .join()
-        .map_err(|_| anyhow!("the pacer thread panicked"));
-    let t0 = Instant::now();
-    while child.try_wait().ok().flatten().is_none() && t0.elapsed() < Duration::from_secs(3) {
-        std::thread::sleep(Duration::from_millis(10));
-    }
-    let _ = child.kill();
-    let _ = child.wait();
-    cell_shared::ipc::remove_domain(&domain);
-    Ok(result??)
+    exchange::measure(&domain, setup, seconds, period_ns, &["latency-answer"])
 }
 
 /// The answering process (`cellctl latency-answer`, started by `measure`).

@@ -13,13 +13,13 @@
 //! The services live in a domain of their own, with the loop channels'
 //! payloads and QoS (buffer 4, no history, safe overflow).
 
-use crate::channels::{CurrentCommand, HalFeedback};
-use crate::doorbell::{Doorbell, Side};
-use crate::rt::{self, CpuSet, Sched};
+use cell_shared::channels::{CurrentCommand, HalFeedback};
+use cell_shared::doorbell::{Doorbell, Side};
+use cell_shared::rt::{self, CpuSet, Sched};
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use std::fmt::Debug;
 use std::time::{Duration, Instant};
 
@@ -40,10 +40,11 @@ type XPub<T> = Publisher<ipc::Service, T, ()>;
 type XSub<T> = Subscriber<ipc::Service, T, ()>;
 
 /// How both sides wait between samples.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Wait {
     /// Busy-poll: each side keeps a CPU of its own.
+    #[default]
     Spin,
     /// Sleep until shortly before the next event, then poll.
     SleepThenPoll,
@@ -56,7 +57,7 @@ pub enum Wait {
 }
 
 /// One way of running the exchange.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Setup {
     pub wait: Wait,
     /// Both processes on one CPU (else one CPU each).
@@ -95,8 +96,8 @@ impl Setup {
     }
 
     /// The setup the cell's config asks for.
-    pub fn of_config(rt: &crate::config::Realtime) -> Setup {
-        let shared_cpu = rt.placement == crate::config::Placement::Shared;
+    pub fn of_config(rt: &cell_shared::config::Realtime) -> Setup {
+        let shared_cpu = rt.placement == cell_shared::config::Placement::Shared;
         Setup {
             wait: if shared_cpu { Wait::Bell } else { Wait::Yield },
             shared_cpu,
@@ -194,13 +195,13 @@ impl Setup {
     }
 }
 
-pub use crate::channels::miss_runs::{bucket as run_bucket, BUCKETS as RUN_BUCKETS};
+pub use cell_shared::channels::miss_runs::{bucket as run_bucket, BUCKETS as RUN_BUCKETS};
 
 /// Lateness of the ticks, bucketed: upper bounds [us].
 pub const LATENESS_BUCKETS_US: [u64; 8] = [1, 2, 5, 10, 20, 50, 100, 1000];
 
-/// What the pacer measured.
-#[derive(Debug, Clone, Serialize)]
+/// What the pacer measured; the bench keeps it in its JSON as it is.
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
 pub struct Stats {
     pub setup: Setup,
     pub setup_name: String,
@@ -321,7 +322,7 @@ fn ipc_err(domain: &str, what: impl std::fmt::Display) -> ExchangeError {
 }
 
 fn node(domain: &str, name: &str) -> Result<Node<ipc::Service>, ExchangeError> {
-    let cfg = crate::ipc::config(domain).map_err(|e| ipc_err(domain, e))?;
+    let cfg = cell_shared::ipc::config(domain).map_err(|e| ipc_err(domain, e))?;
     NodeBuilder::new()
         .name(&NodeName::new(name).map_err(|e| ipc_err(domain, format!("{e:?}")))?)
         .config(&cfg)
@@ -420,7 +421,7 @@ pub fn answer(domain: &str, setup: Setup, period_ns: u64) -> Result<(), Exchange
             Wait::Spin => std::hint::spin_loop(),
             Wait::Yield => rt::relax(),
             Wait::Bell => match (&bell, seen) {
-                (Some(b), Some(seen)) => b.sleep(Side::Hal, seen, crate::doorbell::SLEEP),
+                (Some(b), Some(seen)) => b.sleep(Side::Hal, seen, cell_shared::doorbell::SLEEP),
                 _ => {
                     // The pacer makes the doorbell once it has an answerer.
                     polls = polls.wrapping_add(1);
@@ -648,4 +649,43 @@ mod tests {
         assert_eq!(s.trips(5_000_000), 1, "150 ticks = 7.5 ms");
         assert_eq!(s.trips(1_000_000), 2);
     }
+}
+
+/// One setup measured: an answering process (this executable run with the
+/// subcommand `answerer`, which calls [`answer`]), the pacer in a thread of
+/// ours, the domain removed afterwards.
+pub fn measure(
+    domain: &str,
+    setup: Setup,
+    seconds: f64,
+    period_ns: u64,
+    answerer: &[&str],
+) -> anyhow::Result<Stats> {
+    use anyhow::Context;
+    let exe = std::env::current_exe().context("finding our own executable")?;
+    let mut child = std::process::Command::new(exe)
+        .args(answerer)
+        .args(["--domain", domain, "--setup", &setup.to_arg()])
+        .args(["--period-ns", &period_ns.to_string()])
+        .stdin(std::process::Stdio::null())
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::inherit())
+        .spawn()
+        .context("starting the exchange's answering process")?;
+    let pacer_domain = domain.to_string();
+    let pacer = std::thread::Builder::new()
+        .name("exchange-pacer".into())
+        .spawn(move || pace(&pacer_domain, setup, seconds, period_ns))
+        .context("starting the pacer thread")?;
+    let result = pacer
+        .join()
+        .map_err(|_| anyhow::anyhow!("the pacer thread panicked"));
+    let t0 = Instant::now();
+    while child.try_wait().ok().flatten().is_none() && t0.elapsed() < Duration::from_secs(3) {
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    let _ = child.kill();
+    let _ = child.wait();
+    cell_shared::ipc::remove_domain(domain);
+    Ok(result??)
 }
