@@ -622,35 +622,6 @@ fn thread_cpu_s() -> f64 {
     ts.tv_sec as f64 + ts.tv_nsec as f64 * 1e-9
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn setups_round_trip_through_their_argument() {
-        for s in Setup::all() {
-            assert_eq!(Setup::parse(&s.to_arg()), Ok(s));
-        }
-        assert!(Setup::parse("nap:shared:0").is_err());
-        assert!(Setup::parse("yield:shared:100").is_err());
-    }
-
-    #[test]
-    fn runs_land_in_their_buckets() {
-        assert_eq!(run_bucket(1), 0);
-        assert_eq!(run_bucket(3), 1);
-        assert_eq!(run_bucket(7), 2);
-        assert_eq!(run_bucket(19), 3);
-        assert_eq!(run_bucket(20), 4);
-        assert_eq!(run_bucket(5000), 5);
-        let mut s = Stats::new(Setup::all()[0], 50_000);
-        s.end_run(150);
-        s.end_run(30);
-        assert_eq!(s.trips(5_000_000), 1, "150 ticks = 7.5 ms");
-        assert_eq!(s.trips(1_000_000), 2);
-    }
-}
-
 /// One setup measured: an answering process (this executable run with the
 /// subcommand `answerer`, which calls [`answer`]), the pacer in a thread of
 /// ours, the domain removed afterwards.
@@ -688,4 +659,33 @@ pub fn measure(
     let _ = child.wait();
     cell_shared::ipc::remove_domain(domain);
     Ok(result??)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn setups_round_trip_through_their_argument() {
+        for s in Setup::all() {
+            assert_eq!(Setup::parse(&s.to_arg()), Ok(s));
+        }
+        assert!(Setup::parse("nap:shared:0").is_err());
+        assert!(Setup::parse("yield:shared:100").is_err());
+    }
+
+    #[test]
+    fn runs_land_in_their_buckets() {
+        assert_eq!(run_bucket(1), 0);
+        assert_eq!(run_bucket(3), 1);
+        assert_eq!(run_bucket(7), 2);
+        assert_eq!(run_bucket(19), 3);
+        assert_eq!(run_bucket(20), 4);
+        assert_eq!(run_bucket(5000), 5);
+        let mut s = Stats::new(Setup::all()[0], 50_000);
+        s.end_run(150);
+        s.end_run(30);
+        assert_eq!(s.trips(5_000_000), 1, "150 ticks = 7.5 ms");
+        assert_eq!(s.trips(1_000_000), 2);
+    }
 }

@@ -381,7 +381,7 @@ pub fn measure(ctx: &Ctx, seconds: f64) -> Result<Realtime> {
 /// Only the bare exchanges, `seconds` each.
 pub fn measure_baselines(ctx: &Ctx, seconds: f64) -> Result<Baselines> {
     let b = baselines(&|what| ctx.domain(what), &ctx.cfg, seconds, "only")?;
-    Ok(Baselines(b.iter().cloned().collect()))
+    Ok(Baselines(b.to_vec()))
 }
 
 fn run(
@@ -481,7 +481,7 @@ fn run(
                 cell.rate(cell.held_ticks),
             ),
         },
-        baselines: base.iter().cloned().collect(),
+        baselines: base.to_vec(),
         windows,
         cell,
         cell_logger,
