@@ -326,13 +326,23 @@ impl Cell {
         timeout: Duration,
         ok: impl Fn(&serde_json::Value) -> bool,
     ) -> serde_json::Value {
+        self.wait_timed(what, timeout, ok).0
+    }
+
+    /// `wait_until`, and how long it took.
+    pub fn wait_timed(
+        &self,
+        what: &str,
+        timeout: Duration,
+        ok: impl Fn(&serde_json::Value) -> bool,
+    ) -> (serde_json::Value, Duration) {
         let t0 = Instant::now();
         loop {
             let out = self.cellctl(&["status", "--json"]);
             if out.status.success() {
                 let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap_or_default();
                 if ok(&v) {
-                    return v;
+                    return (v, t0.elapsed());
                 }
             }
             assert!(
@@ -343,6 +353,23 @@ impl Cell {
             );
             std::thread::sleep(Duration::from_millis(20));
         }
+    }
+
+    /// Runs `cell-rogue <args>` (tests/rogue.rs) in this cell's domain,
+    /// asserts it succeeded, and returns what it printed.
+    pub fn rogue(&self, args: &[&str]) -> String {
+        let out = Command::new(bin_dir().join("cell-rogue"))
+            .args(args)
+            .env("CELL_DOMAIN", &self.domain)
+            .env("RUST_BACKTRACE", "0")
+            .output()
+            .expect("cell-rogue runs");
+        assert!(
+            out.status.success(),
+            "rogue {args:?}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        String::from_utf8_lossy(&out.stdout).into_owned()
     }
 
     /// `cellctl --remote ENDPOINT --cell <this cell> <args>`, from outside the
@@ -384,6 +411,17 @@ impl Cell {
             .env("CELL_RUN_DIR", &self.dir)
             .status();
     }
+}
+
+/// What of a job summary must not depend on the machine: everything but
+/// the job id and the wall-clock figures.
+pub fn physics(v: &serde_json::Value) -> serde_json::Value {
+    let mut v = v.clone();
+    let o = v.as_object_mut().expect("a summary is an object");
+    for key in ["job_id", "wall_s", "speed_x"] {
+        o.remove(key);
+    }
+    v
 }
 
 /// The lines a child writes on its piped stderr, as they come. The pipe is

@@ -1,21 +1,11 @@
 //! The cell end to end: real binaries, real iceoryx2 channels, lockstep clock.
 
-use cell_tests::Cell;
+use cell_tests::{physics, Cell};
 
 fn run_json(cell: &Cell, args: &[&str]) -> serde_json::Value {
     let mut a = vec!["run", "--wait", "--json"];
     a.extend_from_slice(args);
     cell.json(&a)
-}
-
-/// The physics of a summary, without its job id and wall-clock figures.
-fn physics(v: &serde_json::Value) -> serde_json::Value {
-    let mut v = v.clone();
-    let o = v.as_object_mut().expect("object");
-    for key in ["job_id", "wall_s", "speed_x"] {
-        o.remove(key);
-    }
-    v
 }
 
 #[test]

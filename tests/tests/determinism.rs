@@ -2,7 +2,7 @@
 //! summary and the same telemetry (its digest) first or later in a cell, on a
 //! quiet machine and with CPU-bound processes beside the cell.
 
-use cell_tests::Cell;
+use cell_tests::{physics, Cell};
 use std::process::{Child, Command, Stdio};
 
 /// Busy loops beside the cell, stopped when dropped.
@@ -31,17 +31,6 @@ impl Drop for Hogs {
             let _ = c.wait();
         }
     }
-}
-
-/// What must not depend on the machine: everything but the job id and the
-/// wall-clock figures.
-fn physics(v: &serde_json::Value) -> serde_json::Value {
-    let mut v = v.clone();
-    let o = v.as_object_mut().expect("object");
-    for key in ["job_id", "wall_s", "speed_x"] {
-        o.remove(key);
-    }
-    v
 }
 
 fn run(cell: &Cell, law: &[&str]) -> serde_json::Value {

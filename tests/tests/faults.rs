@@ -3,32 +3,7 @@
 //! the point. Detection times are printed for the record (run with --nocapture).
 
 use cell_tests::{Cell, Options};
-use std::time::{Duration, Instant};
-
-fn wait_for(
-    cell: &Cell,
-    what: &str,
-    timeout: Duration,
-    ok: impl Fn(&serde_json::Value) -> bool,
-) -> (serde_json::Value, Duration) {
-    let t0 = Instant::now();
-    loop {
-        let out = cell.cellctl(&["status", "--json"]);
-        if out.status.success() {
-            let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
-            if ok(&v) {
-                return (v, t0.elapsed());
-            }
-        }
-        assert!(
-            t0.elapsed() < timeout,
-            "{what} did not happen within {timeout:?}; last status {}:\n{}",
-            String::from_utf8_lossy(&out.stdout),
-            cell.logs()
-        );
-        std::thread::sleep(Duration::from_millis(20));
-    }
-}
+use std::time::Duration;
 
 fn dist(a: &serde_json::Value, b: &serde_json::Value) -> f64 {
     (0..3)
@@ -57,12 +32,12 @@ fn controller_killed_in_realtime_switches_the_drives_off_at_the_watchdog_timeout
             && s["hal"]["drives_enabled"] == true
             && s["processes"]["controller"] == true
     };
-    wait_for(&cell, "controller up", Duration::from_secs(20), |v| {
+    cell.wait_timed("controller up", Duration::from_secs(20), |v| {
         v["processes"]["controller"] == true
     });
     for attempt in 1..=ATTEMPTS {
         let _ = cell.cellctl(&["enable"]);
-        let (_, _) = wait_for(&cell, "healthy", Duration::from_secs(5), |v| {
+        let (_, _) = cell.wait_timed("healthy", Duration::from_secs(5), |v| {
             healthy(v) || v["state"] == "fault"
         });
         if !healthy(&cell.status()) {
@@ -70,9 +45,7 @@ fn controller_killed_in_realtime_switches_the_drives_off_at_the_watchdog_timeout
             continue;
         }
         cell.kill("cell-controller", libc::SIGKILL);
-        let (s, t) = wait_for(&cell, "fault", Duration::from_secs(5), |v| {
-            v["state"] == "fault"
-        });
+        let (s, t) = cell.wait_timed("fault", Duration::from_secs(5), |v| v["state"] == "fault");
         let hal = &s["hal"];
         assert_eq!(hal["drives_enabled"], false, "{s}");
         let (fault_tick, last) = (
@@ -98,7 +71,7 @@ fn controller_killed_in_realtime_switches_the_drives_off_at_the_watchdog_timeout
         }
         println!("attempt {attempt}: the watchdog tripped before the kill (fault tick {fault_tick}, last command {last}); again");
         cell.spawn("cell-controller", &["--controller", "ijc"]);
-        wait_for(&cell, "controller back", Duration::from_secs(10), |v| {
+        cell.wait_timed("controller back", Duration::from_secs(10), |v| {
             v["processes"]["controller"] == true
         });
     }
@@ -112,12 +85,9 @@ fn controller_killed_in_realtime_switches_the_drives_off_at_the_watchdog_timeout
 /// fast cell would finish the default job before any fixed sleep ends.
 fn start_moving(cell: &Cell) {
     cell.json(&["run", "--feed", "0.02", "--json"]);
-    wait_for(
-        cell,
-        "the job on the contour",
-        Duration::from_secs(20),
-        |v| v["state"] == "run",
-    );
+    cell.wait_timed("the job on the contour", Duration::from_secs(20), |v| {
+        v["state"] == "run"
+    });
 }
 
 #[test]
@@ -125,7 +95,7 @@ fn controller_killed_mid_motion_recovers_without_a_jump() {
     let mut cell = Cell::start("kill");
     start_moving(&cell);
     cell.kill("cell-controller", libc::SIGKILL);
-    let (s, t) = wait_for(&cell, "fault", Duration::from_secs(10), |v| {
+    let (s, t) = cell.wait_timed("fault", Duration::from_secs(10), |v| {
         v["state"] == "fault" && v["hal"]["drives_enabled"] == false
     });
     println!("lockstep: fault seen {t:?} after the kill: {}", s["reason"]);
@@ -136,7 +106,7 @@ fn controller_killed_mid_motion_recovers_without_a_jump() {
     assert!(!cell.cellctl(&["run"]).status.success());
 
     cell.spawn("cell-controller", &["--controller", "ijc"]);
-    let (s, _) = wait_for(&cell, "controller back", Duration::from_secs(10), |v| {
+    let (s, _) = cell.wait_timed("controller back", Duration::from_secs(10), |v| {
         v["processes"]["controller"] == true
     });
     assert_eq!(
@@ -151,7 +121,7 @@ fn controller_killed_mid_motion_recovers_without_a_jump() {
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    let (s, _) = wait_for(&cell, "idle", Duration::from_secs(5), |v| {
+    let (s, _) = cell.wait_timed("idle", Duration::from_secs(5), |v| {
         v["state"] == "idle" && v["hal"]["drives_enabled"] == true
     });
     std::thread::sleep(Duration::from_millis(500));
@@ -173,7 +143,7 @@ fn supervisor_killed_the_controller_holds_and_a_new_supervisor_comes_up_idle() {
     cell.spawn("cell-supervisor", &["--no-auto-enable"]);
     // The controller's status is kept for late subscribers (history 1), its
     // telemetry is not: the position is known from the first block on.
-    let (s, _) = wait_for(&cell, "supervisor back", Duration::from_secs(10), |v| {
+    let (s, _) = cell.wait_timed("supervisor back", Duration::from_secs(10), |v| {
         v["processes"]["controller"] == true && v["platform_m"][0].is_f64()
     });
     assert_eq!(s["state"], "idle", "{s}");
@@ -196,9 +166,7 @@ fn supervisor_killed_the_controller_holds_and_a_new_supervisor_comes_up_idle() {
 fn hal_killed_the_controller_reports_and_the_cell_faults() {
     let mut cell = Cell::start("halkill");
     cell.kill("cell-hal", libc::SIGKILL);
-    let (s, t) = wait_for(&cell, "fault", Duration::from_secs(10), |v| {
-        v["state"] == "fault"
-    });
+    let (s, t) = cell.wait_timed("fault", Duration::from_secs(10), |v| v["state"] == "fault");
     println!("lockstep: HAL death seen after {t:?}: {}", s["reason"]);
     assert!(
         s["reason"].as_str().unwrap().to_lowercase().contains("hal"),
@@ -209,25 +177,11 @@ fn hal_killed_the_controller_reports_and_the_cell_faults() {
 #[test]
 fn rogue_publishers_are_rejected_and_counted() {
     let cell = Cell::start("rogue");
-    let rogue = |what: &str| {
-        let out = std::process::Command::new(env!("CARGO_BIN_EXE_cell-rogue"))
-            .arg(what)
-            .env("CELL_DOMAIN", &cell.domain)
-            .output()
-            .unwrap();
-        assert!(
-            out.status.success(),
-            "rogue {what}: {}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-        String::from_utf8_lossy(&out.stdout).into_owned()
-    };
-    rogue("reference-nan");
-    rogue("reference-far");
+    cell.rogue(&["reference-nan"]);
+    cell.rogue(&["reference-far"]);
     // Every block is delivered (the rogue checks), but the count reaches the
     // status only through the controller's 200 Hz status: wait for it.
-    let (s, _) = wait_for(
-        &cell,
+    let (s, _) = cell.wait_timed(
         "40 rejected reference blocks",
         Duration::from_secs(5),
         |v| v["reference_rejected"].as_u64().unwrap_or(0) >= 40,
@@ -235,7 +189,7 @@ fn rogue_publishers_are_rejected_and_counted() {
     assert_eq!(s["state"], "idle");
     assert_eq!(s["job_id"], 0, "a rogue reference started a job: {s}");
 
-    let answer = rogue("rpc-garbage");
+    let answer = cell.rogue(&["rpc-garbage"]);
     assert!(answer.contains("rejected") || !answer.is_empty());
     assert!(cell.status()["requests_rejected"].as_u64().unwrap() >= 1);
 

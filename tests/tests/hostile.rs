@@ -8,44 +8,6 @@ use std::io::{BufRead, BufReader};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-fn wait_for(
-    cell: &Cell,
-    what: &str,
-    timeout: Duration,
-    ok: impl Fn(&serde_json::Value) -> bool,
-) -> serde_json::Value {
-    let t0 = Instant::now();
-    loop {
-        let out = cell.cellctl(&["status", "--json"]);
-        if let Ok(v) = serde_json::from_slice::<serde_json::Value>(&out.stdout) {
-            if out.status.success() && ok(&v) {
-                return v;
-            }
-        }
-        assert!(
-            t0.elapsed() < timeout,
-            "{what} did not happen within {timeout:?}; last status {}:\n{}",
-            String::from_utf8_lossy(&out.stdout),
-            cell.logs()
-        );
-        std::thread::sleep(Duration::from_millis(20));
-    }
-}
-
-fn rogue(cell: &Cell, args: &[&str]) -> String {
-    let out = Command::new(bin_dir().join("cell-rogue"))
-        .args(args)
-        .env("CELL_DOMAIN", &cell.domain)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "rogue {args:?}: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8_lossy(&out.stdout).into_owned()
-}
-
 fn joints(s: &serde_json::Value) -> Vec<f64> {
     s["platform_m"]
         .as_array()
@@ -76,11 +38,11 @@ fn a_reset_flag_exempts_no_reference_from_the_limits() {
                 ..Options::default()
             },
         );
-        let before = wait_for(&cell, "drives on", Duration::from_secs(20), |v| {
+        let before = cell.wait_until("drives on", Duration::from_secs(20), |v| {
             v["hal"]["drives_enabled"] == true && v["processes"]["controller"] == true
         });
-        rogue(&cell, &["reference-reset-far"]);
-        let after = wait_for(&cell, "the refusal", Duration::from_secs(5), |v| {
+        cell.rogue(&["reference-reset-far"]);
+        let after = cell.wait_until("the refusal", Duration::from_secs(5), |v| {
             v["reference_rejected"].as_u64() > before["reference_rejected"].as_u64()
         });
         std::thread::sleep(Duration::from_millis(600));
@@ -110,8 +72,8 @@ fn a_reset_flag_exempts_no_reference_from_the_limits() {
 #[test]
 fn a_refused_rogue_job_does_not_wedge_later_jobs() {
     let cell = Cell::start("wedge");
-    rogue(&cell, &["reference-far-huge-id"]);
-    wait_for(&cell, "the refusal", Duration::from_secs(5), |v| {
+    cell.rogue(&["reference-far-huge-id"]);
+    cell.wait_until("the refusal", Duration::from_secs(5), |v| {
         v["reference_rejected"].as_u64().unwrap_or(0) >= 1
     });
     for _ in 0..2 {
@@ -200,7 +162,7 @@ fn a_stopped_supervisor_lives_and_agrees_with_the_controller() {
         unsafe { libc::kill(pid, libc::SIGCONT) };
         std::thread::sleep(Duration::from_millis(100));
     }
-    let s = wait_for(&cell, "supervisor answers", Duration::from_secs(5), |v| {
+    let s = cell.wait_until("supervisor answers", Duration::from_secs(5), |v| {
         v["processes"]["supervisor"] == true
     });
     assert_eq!(s["state"], "idle", "{s}");
@@ -212,7 +174,7 @@ fn a_stopped_supervisor_lives_and_agrees_with_the_controller() {
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
-    wait_for(&cell, "the job runs", Duration::from_secs(20), |v| {
+    cell.wait_until("the job runs", Duration::from_secs(20), |v| {
         v["state"] == "run"
     });
     unsafe { libc::kill(pid, libc::SIGSTOP) };
@@ -222,7 +184,7 @@ fn a_stopped_supervisor_lives_and_agrees_with_the_controller() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert_eq!(out.status.code(), Some(1), "{err}");
     assert!(err.contains("gave the job up"), "{err}");
-    let s = wait_for(&cell, "idle again", Duration::from_secs(5), |v| {
+    let s = cell.wait_until("idle again", Duration::from_secs(5), |v| {
         v["state"] != "run" && v["state"] != "approach"
     });
     assert_eq!(s["processes"]["supervisor"], true, "{s}");

@@ -8,6 +8,7 @@
 //! done, 1 the cell refused or the command failed, 2 bad usage, 3 no cell to
 //! talk to.
 
+mod monitor;
 mod output;
 mod replay;
 
@@ -50,6 +51,10 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
+    /// A live screen of the cell at 10 Hz (state, job, contour error, loops,
+    /// drives, readers, faults), with keys: s switch, a abort, d disable,
+    /// e enable, q quit. Needs a terminal.
+    Monitor,
     /// Processes, state, clock, controller, drives and loop timing.
     Status {
         #[arg(long)]
@@ -333,6 +338,7 @@ impl Target {
         let remote_ok = matches!(
             cli.cmd,
             Cmd::Fleet { .. }
+                | Cmd::Monitor
                 | Cmd::Status { .. }
                 | Cmd::Run { .. }
                 | Cmd::Job { .. }
@@ -344,7 +350,7 @@ impl Target {
         );
         if !remote_ok {
             return Err(usage(
-                "over --remote: fleet, status, run, job, switch, enable, disable, abort and clock; \
+                "over --remote: fleet, monitor, status, run, job, switch, enable, disable, abort and clock; \
                  run the others on the cell's host"
                     .into(),
             ));
@@ -416,6 +422,7 @@ fn run(cmd: Cmd, target: &Target) -> Result<(), Failure> {
         Cmd::Schema { json } => output::schema(json),
         Cmd::Services { json } => services(json),
         Cmd::Fleet { json } => fleet(target, json),
+        Cmd::Monitor => monitor(target),
         Cmd::Status { json } => {
             let link = Link::open(target)?;
             match link.call(&Request::Status) {
@@ -485,7 +492,12 @@ fn run(cmd: Cmd, target: &Target) -> Result<(), Failure> {
                 }
                 return Ok(());
             }
-            let report = wait_for(&link, job_id, Duration::from_secs_f64(timeout.max(0.0)))?;
+            let report = wait_for(
+                &link,
+                job_id,
+                Duration::from_secs_f64(timeout.max(0.0)),
+                !json,
+            )?;
             output::job(&report, json)
         }
         Cmd::Job {
@@ -494,7 +506,10 @@ fn run(cmd: Cmd, target: &Target) -> Result<(), Failure> {
             json,
         } => {
             let link = Link::open(target)?;
-            output::job(&wait_for(&link, job_id, Duration::from_secs(900))?, json)
+            output::job(
+                &wait_for(&link, job_id, Duration::from_secs(900), !json)?,
+                json,
+            )
         }
         Cmd::Job {
             job_id,
@@ -911,26 +926,51 @@ fn unexpected(r: Response) -> Result<(), Failure> {
     Err(anyhow!("unexpected answer from the supervisor: {r:?}").into())
 }
 
-fn wait_for(link: &Link, job_id: u64, timeout: Duration) -> Result<JobReport> {
+/// Polls a job until it ends. `progress`: a progress bar on stderr, when
+/// that is a terminal (nothing is added to a pipe or to `--json`).
+fn wait_for(link: &Link, job_id: u64, timeout: Duration, progress: bool) -> Result<JobReport> {
+    use std::io::IsTerminal;
+    let bar = (progress && std::io::stderr().is_terminal()).then(|| {
+        let b = indicatif::ProgressBar::new(0);
+        b.set_style(
+            indicatif::ProgressStyle::with_template(
+                "job {prefix} {msg:8} [{bar:40}] {percent:>3} %  {elapsed} elapsed, {eta} to go",
+            )
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
+            .progress_chars("=> "),
+        );
+        b.set_prefix(job_id.to_string());
+        b
+    });
     let t0 = Instant::now();
-    loop {
+    let result = loop {
         match link.call(&Request::Job { job_id })? {
-            Response::Job(r) if r.finished => return Ok(r),
-            Response::Job(_) => {}
-            Response::Error(e) => bail!("{e}"),
-            other => bail!("unexpected answer from the supervisor: {other:?}"),
+            Response::Job(r) if r.finished => break Ok(r),
+            Response::Job(r) => {
+                if let Some(b) = &bar {
+                    b.set_length(r.total);
+                    b.set_position(r.progress);
+                    b.set_message(r.state.name());
+                }
+            }
+            Response::Error(e) => break Err(anyhow!("{e}")),
+            other => break Err(anyhow!("unexpected answer from the supervisor: {other:?}")),
         }
         if t0.elapsed() > timeout {
-            bail!(
+            break Err(anyhow!(
                 "job {job_id} not done after {:.0} s (it keeps running; `cellctl abort` stops it)",
                 timeout.as_secs_f64()
-            );
+            ));
         }
         // A lockstep job can finish in a few hundred ms: a coarse poll would
         // be a visible share of its wall time. One call costs the supervisor
         // microseconds.
         std::thread::sleep(Duration::from_millis(5));
+    };
+    if let Some(b) = bar {
+        b.finish_and_clear();
     }
+    result
 }
 
 fn services(json: bool) -> Result<(), Failure> {
@@ -969,4 +1009,80 @@ fn port_counts(node: &CellNode) -> Vec<(&'static str, usize, usize)> {
         channels::SUPERVISOR_STATE
     );
     out
+}
+
+/// `cellctl monitor`: the live screen, on this machine's cell or through a
+/// bridge (whose policy then decides the keys that move the robot).
+fn monitor(target: &Target) -> Result<(), Failure> {
+    let link = Link::open(target)?;
+    let call = |req: &Request| link.call(req);
+    let limits = |cfg: Option<cell_shared::config::CellConfig>| {
+        cfg.map(|c| (c.drive.peak_current_a, c.drive.continuous_current_a))
+    };
+    match target {
+        Target::Local => {
+            let domain = ipc::domain().map_err(anyhow::Error::from)?;
+            let node = cell_readers::taps::logger_node(&domain, "cellctl-monitor")?;
+            let telemetry =
+                cell_readers::taps::open_tap(&node, channels::TELEMETRY.name).and_then(|t| t.ok());
+            let stop = |a: monitor::Action| -> Result<String> {
+                let what = match a {
+                    monitor::Action::Abort => Stop::Abort,
+                    _ => Stop::Disable,
+                };
+                match stopline::send(&domain, what, Duration::from_secs(5))? {
+                    Ok(msg) => Ok(msg),
+                    Err(e) => bail!("{e}"),
+                }
+            };
+            let readers = || {
+                port_counts(&node)
+                    .into_iter()
+                    .filter(|(n, _, _)| {
+                        *n != channels::FEEDBACK.name && *n != channels::COMMAND.name
+                    })
+                    .map(|(n, _, subs)| (n.to_string(), subs))
+                    .collect()
+            };
+            let cfg = cell_shared::locate::config_file(None, true)
+                .and_then(|(p, _)| cell_shared::config::CellConfig::load(&p).ok());
+            monitor::run(monitor::Sources {
+                title: format!("cell in domain {domain}"),
+                call: &call,
+                stop: &stop,
+                telemetry,
+                readers: &readers,
+                limits_a: limits(cfg),
+            })?;
+        }
+        Target::Remote { endpoint, cell, .. } => {
+            let cell = cell.clone().unwrap_or_default();
+            let Link::Remote { remote, .. } = &link else {
+                return Err(anyhow!("a remote target without a remote link").into());
+            };
+            let info = channels::TELEMETRY.info();
+            let telemetry = cell_readers::taps::open_remote(remote, &cell, &info).ok();
+            let stop = |a: monitor::Action| -> Result<String> {
+                let req = match a {
+                    monitor::Action::Abort => Request::Abort,
+                    _ => Request::Disable,
+                };
+                match link.call(&req)? {
+                    Response::Done(t) => Ok(t),
+                    Response::Error(e) => bail!("{e}"),
+                    other => Ok(format!("{other:?}")),
+                }
+            };
+            let readers = Vec::new;
+            monitor::run(monitor::Sources {
+                title: format!("cell {cell} through {endpoint}"),
+                call: &call,
+                stop: &stop,
+                telemetry,
+                readers: &readers,
+                limits_a: None,
+            })?;
+        }
+    }
+    Ok(())
 }

@@ -1,0 +1,182 @@
+//! `cellctl monitor` as a person uses it: in a terminal (tmux) beside a
+//! lockstep cell, read off the screen, driven by keys.
+
+use cell_tests::{bin_dir, Cell};
+use std::process::{Command, Output, Stdio};
+use std::time::{Duration, Instant};
+
+/// A tmux server of this test's own (`-L`), so no other session is touched.
+struct Tmux {
+    socket: String,
+    session: String,
+}
+
+impl Tmux {
+    fn cmd(&self, args: &[&str]) -> Output {
+        Command::new("tmux")
+            .args(["-L", &self.socket])
+            .args(args)
+            .stdin(Stdio::null())
+            .output()
+            .expect("tmux runs (Debian's tmux package)")
+    }
+
+    fn screen(&self) -> String {
+        let out = self.cmd(&["capture-pane", "-p", "-t", &self.session]);
+        String::from_utf8_lossy(&out.stdout).into_owned()
+    }
+
+    /// Waits until the screen shows every one of `needles`.
+    fn wait_for(&self, needles: &[&str], timeout: Duration) -> String {
+        let t0 = Instant::now();
+        loop {
+            let s = self.screen();
+            if needles.iter().all(|n| s.contains(n)) {
+                return s;
+            }
+            assert!(
+                t0.elapsed() < timeout,
+                "the screen did not show {needles:?} within {timeout:?}:\n{s}"
+            );
+            std::thread::sleep(Duration::from_millis(100));
+        }
+    }
+
+    fn keys(&self, keys: &str) {
+        assert!(self
+            .cmd(&["send-keys", "-t", &self.session, keys])
+            .status
+            .success());
+    }
+}
+
+impl Drop for Tmux {
+    fn drop(&mut self) {
+        let _ = self.cmd(&["kill-server"]);
+    }
+}
+
+#[test]
+fn the_monitor_shows_the_cell_and_answers_its_keys() {
+    let cell = Cell::start("monitor");
+    let started = cell.json(&["run", "--feed", "0.005", "--json"]);
+    let job = started["job_id"].as_u64().unwrap();
+    let tmux = Tmux {
+        socket: format!("cell-monitor-{}", std::process::id()),
+        session: "monitor".into(),
+    };
+    let command = format!(
+        "env CELL_DOMAIN={} {} monitor",
+        cell.domain,
+        bin_dir().join("cellctl").display()
+    );
+    let out = tmux.cmd(&[
+        "new-session",
+        "-d",
+        "-s",
+        &tmux.session,
+        "-x",
+        "140",
+        "-y",
+        "45",
+        &command,
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+
+    let screen = tmux.wait_for(
+        &[
+            "state run",
+            "clock lockstep",
+            "law ijc",
+            &format!("job {job} run"),
+            "contour error now",
+            "on the contour: mean",
+            "per second: ticks",
+        ],
+        Duration::from_secs(20),
+    );
+    println!("{screen}");
+
+    tmux.keys("s");
+    let screen = tmux.wait_for(
+        &["switched to cc at tick", "law cc"],
+        Duration::from_secs(10),
+    );
+    assert_eq!(cell.status()["controller"], "cc");
+    println!("{screen}");
+
+    tmux.keys("a");
+    tmux.wait_for(&["abort the job? y to confirm"], Duration::from_secs(5));
+    tmux.keys("y");
+    tmux.wait_for(&["job aborted"], Duration::from_secs(10));
+    let s = cell.status();
+    assert_ne!(s["state"], "run", "{s}");
+    let report = cell.cellctl(&["job", &job.to_string()]);
+    let err = String::from_utf8_lossy(&report.stderr);
+    assert!(err.contains("aborted by operator"), "{err}");
+
+    tmux.keys("q");
+    let t0 = Instant::now();
+    while tmux
+        .cmd(&["has-session", "-t", &tmux.session])
+        .status
+        .success()
+    {
+        assert!(
+            t0.elapsed() < Duration::from_secs(5),
+            "q did not end the monitor"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+#[test]
+fn without_a_terminal_the_monitor_points_to_status_json() {
+    let cell = Cell::start("monitornotty");
+    let out = cell.cellctl(&["monitor"]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(
+        err.contains("needs a terminal") && err.contains("status --json"),
+        "{err}"
+    );
+}
+
+#[test]
+fn run_wait_on_a_terminal_shows_its_progress() {
+    let cell = Cell::start("progress");
+    let tmux = Tmux {
+        socket: format!("cell-progress-{}", std::process::id()),
+        session: "progress".into(),
+    };
+    let command = format!(
+        "env CELL_DOMAIN={} {} run --feed 0.01 --wait; sleep 30",
+        cell.domain,
+        bin_dir().join("cellctl").display()
+    );
+    let out = tmux.cmd(&[
+        "new-session",
+        "-d",
+        "-s",
+        &tmux.session,
+        "-x",
+        "120",
+        "-y",
+        "30",
+        &command,
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let bar = tmux.wait_for(&["job 1 run", "elapsed", "to go"], Duration::from_secs(20));
+    println!("{bar}");
+    // The bar gives way to the summary.
+    let done = tmux.wait_for(&["contour error"], Duration::from_secs(60));
+    assert!(!done.contains("to go"), "{done}");
+}
