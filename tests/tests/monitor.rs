@@ -179,4 +179,34 @@ fn run_wait_on_a_terminal_shows_its_progress() {
     // The bar gives way to the summary.
     let done = tmux.wait_for(&["contour error"], Duration::from_secs(60));
     assert!(!done.contains("to go"), "{done}");
+
+    // A long command of the lab says what it is doing, then its result.
+    let _ = tmux.cmd(&["kill-session", "-t", &tmux.session]);
+    let command = format!(
+        "env CELL_DOMAIN={} {} experiment switch; sleep 30",
+        cell.domain,
+        bin_dir().join("cellctl").display()
+    );
+    let out = tmux.cmd(&[
+        "new-session",
+        "-d",
+        "-s",
+        &tmux.session,
+        "-x",
+        "120",
+        "-y",
+        "30",
+        &command,
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    tmux.wait_for(
+        &["experiment switch IJC on the spiral, then the switch to CC"],
+        Duration::from_secs(20),
+    );
+    let done = tmux.wait_for(&["switch IJC -> CC at tick"], Duration::from_secs(120));
+    assert!(!done.contains("then the switch to CC"), "{done}");
 }

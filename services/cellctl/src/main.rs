@@ -596,7 +596,13 @@ fn run(cmd: Cmd, target: &Target) -> Result<(), Failure> {
             },
         ),
         Cmd::Report { file, out, json } => {
+            let steps = cell_lab::progress::Steps::new("report", 0, json);
+            steps.doing(match &out {
+                Some(d) => format!("{}: figures and plots into {}", file.display(), d.display()),
+                None => format!("{}: figures", file.display()),
+            });
             let v = cell_readers::report::report(&file, out.as_deref())?;
+            drop(steps);
             output::report(&v, json)
         }
         Cmd::Export { file, csv } => {
@@ -628,7 +634,10 @@ fn run(cmd: Cmd, target: &Target) -> Result<(), Failure> {
             config,
             json,
         } => {
+            let steps = cell_lab::progress::Steps::new("replay", 0, json);
+            steps.doing(format!("{} through the controller", file.display()));
             let r = replay::run(&file, config.as_deref(), controller)?;
+            drop(steps);
             if json {
                 println!(
                     "{}",

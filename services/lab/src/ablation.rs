@@ -288,20 +288,20 @@ pub fn ablation(plant: &Path, out: &Path, as_json: bool) -> Result<()> {
         }
     }
     let mut rows = Vec::new();
+    let steps = crate::progress::Steps::new("ablation", VARIANTS.len() as u64, as_json);
     for (i, v) in VARIANTS.iter().enumerate() {
         let path = out.join(format!("ablation-{}.toml", v.name));
         std::fs::write(&path, variant_config(&plant, v))
             .with_context(|| format!("writing {}", path.display()))?;
         // The variant's config must load before a cell is started on it.
         CellConfig::load(&path)?;
-        if !as_json {
-            eprintln!("variant {}: {} ...", v.name, v.what);
-        }
+        steps.doing(format!("{}: {}", v.name, v.what));
         let domain = format!("abl{}v{i}", std::process::id());
         let cell = PrivateCell::start(&bins, &path, &domain, out)?;
         let ijc = cell.run(&bins, "ijc")?;
         let cc = cell.run(&bins, "cc")?;
         drop(cell);
+        steps.done_one();
         rows.push(Row {
             variant: v.name.into(),
             what: v.what.into(),

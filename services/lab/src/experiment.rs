@@ -92,21 +92,26 @@ pub fn paper(
         Some(p) => p.to_string(),
         None => plant_of(call)?,
     };
+    let steps = crate::progress::Steps::new(
+        "experiment paper",
+        (clocks.names().len() * FEEDS.len() * 2) as u64,
+        as_json,
+    );
     let recorded = (|| -> Result<Vec<Run>> {
         let mut runs = Vec::new();
         for clock in clocks.names() {
             set_clock(call, clock)?;
             for feed in FEEDS {
                 for law in ["ijc", "cc"] {
-                    if !as_json {
-                        eprintln!("running {law} at {feed} m/s ({clock}) ...");
-                    }
+                    steps.doing(format!("{law} at {feed} m/s ({clock})"));
                     runs.push(record(node, call, law, feed)?);
+                    steps.done_one();
                 }
             }
         }
         Ok(runs)
     })();
+    drop(steps);
     // The cell goes back to its clock whatever happened.
     let restored = set_clock(call, &original);
     let runs = recorded?;
@@ -455,6 +460,8 @@ pub fn switch(
         ),
         other => bail!("unexpected answer: {other:?}"),
     }
+    let steps = crate::progress::Steps::new("experiment switch", 0, as_json);
+    steps.doing("IJC on the spiral, then the switch to CC");
     let telemetry = ipc::subscriber(node, &channels::TELEMETRY, None)?;
     let req = RunRequest {
         controller: Some("ijc".into()),
@@ -532,6 +539,7 @@ pub fn switch(
                     "switch_bound_violations": summary.switch_bound_violations,
                     "underruns": summary.underruns,
                 });
+                drop(steps);
                 if as_json {
                     println!("{}", serde_json::to_string_pretty(&v)?);
                 } else {

@@ -15,4 +15,5 @@ pub mod experiment;
 pub mod latency;
 pub mod load;
 pub mod plots;
+pub mod progress;
 pub mod series;
