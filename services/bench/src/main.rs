@@ -130,6 +130,18 @@ enum Cmd {
         #[arg(long)]
         bare_only: bool,
     },
+    /// The realtime loop's missed commands and late ticks with `cellctl
+    /// monitor` open in a terminal (tmux) against without, alternating.
+    Monitor {
+        #[command(flatten)]
+        common: Common,
+        /// Length of each window [s].
+        #[arg(long, default_value_t = 60.0)]
+        seconds: f64,
+        /// Window pairs (without, with).
+        #[arg(long, default_value_t = 1)]
+        pairs: usize,
+    },
     /// Generation time of the default job and of a 10 s job.
     Trajectory {
         #[command(flatten)]
@@ -243,6 +255,16 @@ fn run(cli: Cli) -> Result<()> {
             let _l = lock()?;
             let r = lockstep::measure_with_handoff(&ctx)?;
             common.show(&r, &[&r.handoff, &r.lockstep])
+        }
+        Cmd::Monitor {
+            common,
+            seconds,
+            pairs,
+        } => {
+            let ctx = common.ctx()?;
+            let _l = lock()?;
+            let m = cell_bench::figures::monitor::measure(&ctx, seconds, pairs.max(1))?;
+            common.show(&m, &[&m])
         }
         Cmd::Contention { common } => {
             let ctx = common.ctx()?;

@@ -1031,6 +1031,8 @@ fn monitor(target: &Target) -> Result<(), Failure> {
     match target {
         Target::Local => {
             let domain = ipc::domain().map_err(anyhow::Error::from)?;
+            // Like every reader: off a realtime cell's loop CPUs.
+            cell_readers::taps::keep_out_of_the_loops_way(&domain);
             let node = cell_readers::taps::logger_node(&domain, "cellctl-monitor")?;
             let telemetry =
                 cell_readers::taps::open_tap(&node, channels::TELEMETRY.name).and_then(|t| t.ok());

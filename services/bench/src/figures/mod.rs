@@ -10,5 +10,6 @@ pub mod criterion;
 pub mod handoff;
 pub mod lockstep;
 pub mod logger;
+pub mod monitor;
 pub mod realtime;
 pub mod trajectory;

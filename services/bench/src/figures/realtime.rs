@@ -65,7 +65,7 @@ impl Window {
         n / self.ticks
     }
 
-    fn add(&mut self, o: &Window) {
+    pub(crate) fn add(&mut self, o: &Window) {
         let jobs = self.jobs_done + o.jobs_done;
         if jobs > 0 {
             self.job_mean_contour_error_m = (self.job_mean_contour_error_m * self.jobs_done as f64
