@@ -17,6 +17,9 @@ use std::time::Duration;
 /// late ticks of the windows without it.
 pub const GOAL_RATIO: f64 = 1.2;
 
+/// One count of a window.
+type Count = fn(&Window) -> f64;
+
 #[derive(Debug, Clone, Default, Serialize, Deserialize)]
 pub struct MonitorCost {
     pub window_s: f64,
@@ -25,7 +28,7 @@ pub struct MonitorCost {
 }
 
 impl MonitorCost {
-    fn ratio_of(&self, n: fn(&Window) -> f64) -> Option<f64> {
+    fn ratio_of(&self, n: Count) -> Option<f64> {
         ratio(
             self.with.rate(n(&self.with)),
             self.without.rate(n(&self.without)),
@@ -34,7 +37,7 @@ impl MonitorCost {
 
     /// Within the goal: at most `GOAL_RATIO` times, or no more than one
     /// count beyond a base of zero.
-    fn met(&self, n: fn(&Window) -> f64) -> bool {
+    fn met(&self, n: Count) -> bool {
         match self.ratio_of(n) {
             Some(r) => r <= GOAL_RATIO,
             None => n(&self.with) <= 1.0,
@@ -128,7 +131,7 @@ pub fn measure(ctx: &Ctx, seconds: f64, pairs: usize) -> Result<MonitorCost> {
 impl Figure for MonitorCost {
     fn rows(&self) -> Vec<Row> {
         let x = |v: f64| format!("{v:.0}");
-        let rows: [(&str, fn(&Window) -> f64); 2] = [
+        let rows: [(&str, Count); 2] = [
             ("monitor open: missed commands (base: closed)", |w| {
                 w.missed_commands
             }),
