@@ -21,6 +21,33 @@ impl Tmux {
             .expect("tmux runs (Debian's tmux package)")
     }
 
+    /// A new session running `cellctl <args>` in `cell`'s domain (then a
+    /// pause, so the screen stays to be read), `cols` x `rows`.
+    fn start(&self, cell: &Cell, args: &str, cols: u16, rows: u16) {
+        let command = format!(
+            "env CELL_DOMAIN={} {} {args}",
+            cell.domain,
+            bin_dir().join("cellctl").display()
+        );
+        let (x, y) = (cols.to_string(), rows.to_string());
+        let out = self.cmd(&[
+            "new-session",
+            "-d",
+            "-s",
+            &self.session,
+            "-x",
+            &x,
+            "-y",
+            &y,
+            &command,
+        ]);
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+
     fn screen(&self) -> String {
         let out = self.cmd(&["capture-pane", "-p", "-t", &self.session]);
         String::from_utf8_lossy(&out.stdout).into_owned()
@@ -65,27 +92,7 @@ fn the_monitor_shows_the_cell_and_answers_its_keys() {
         socket: format!("cell-monitor-{}", std::process::id()),
         session: "monitor".into(),
     };
-    let command = format!(
-        "env CELL_DOMAIN={} {} monitor",
-        cell.domain,
-        bin_dir().join("cellctl").display()
-    );
-    let out = tmux.cmd(&[
-        "new-session",
-        "-d",
-        "-s",
-        &tmux.session,
-        "-x",
-        "140",
-        "-y",
-        "45",
-        &command,
-    ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    tmux.start(&cell, "monitor", 140, 45);
 
     let screen = tmux.wait_for(
         &[
@@ -153,27 +160,7 @@ fn run_wait_on_a_terminal_shows_its_progress() {
         socket: format!("cell-progress-{}", std::process::id()),
         session: "progress".into(),
     };
-    let command = format!(
-        "env CELL_DOMAIN={} {} run --feed 0.01 --wait; sleep 30",
-        cell.domain,
-        bin_dir().join("cellctl").display()
-    );
-    let out = tmux.cmd(&[
-        "new-session",
-        "-d",
-        "-s",
-        &tmux.session,
-        "-x",
-        "120",
-        "-y",
-        "30",
-        &command,
-    ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    tmux.start(&cell, "run --feed 0.01 --wait; sleep 30", 120, 30);
     let bar = tmux.wait_for(&["job 1 run", "elapsed", "to go"], Duration::from_secs(20));
     println!("{bar}");
     // The bar gives way to the summary.
@@ -182,27 +169,7 @@ fn run_wait_on_a_terminal_shows_its_progress() {
 
     // A long command of the lab says what it is doing, then its result.
     let _ = tmux.cmd(&["kill-session", "-t", &tmux.session]);
-    let command = format!(
-        "env CELL_DOMAIN={} {} experiment switch; sleep 30",
-        cell.domain,
-        bin_dir().join("cellctl").display()
-    );
-    let out = tmux.cmd(&[
-        "new-session",
-        "-d",
-        "-s",
-        &tmux.session,
-        "-x",
-        "120",
-        "-y",
-        "30",
-        &command,
-    ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    tmux.start(&cell, "experiment switch; sleep 30", 120, 30);
     tmux.wait_for(
         &["experiment switch IJC on the spiral, then the switch to CC"],
         Duration::from_secs(20),
