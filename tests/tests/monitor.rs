@@ -168,7 +168,11 @@ fn run_wait_on_a_terminal_shows_its_progress() {
     assert!(!done.contains("to go"), "{done}");
 
     // A long command of the lab says what it is doing, then its result.
-    let _ = tmux.cmd(&["kill-session", "-t", &tmux.session]);
+    drop(tmux);
+    let tmux = Tmux {
+        socket: format!("cell-lab-{}", std::process::id()),
+        session: "lab".into(),
+    };
     tmux.start(&cell, "experiment switch; sleep 30", 120, 30);
     tmux.wait_for(
         &["experiment switch IJC on the spiral, then the switch to CC"],
