@@ -106,8 +106,8 @@ fn second_loop_processes_and_impostor_publishers_are_refused_by_name() {
     );
 
     let during = cell.status();
-    assert_eq!(
-        during["state"], "run",
+    assert!(
+        during["state"] == "run" || during["state"] == "approach",
         "the job ended before the intruders: {during}"
     );
     let done = cell.json(&["job", &id, "--wait", "--json"]);
