@@ -143,8 +143,12 @@ fn supervisor_killed_the_controller_holds_and_a_new_supervisor_comes_up_idle() {
     cell.spawn("cell-supervisor", &["--no-auto-enable"]);
     // The controller's status is kept for late subscribers (history 1), its
     // telemetry is not: the position is known from the first block on.
+    // Both loops' statuses, not only the controller's: under load the HAL's
+    // may reach the new supervisor a moment later.
     let (s, _) = cell.wait_timed("supervisor back", Duration::from_secs(10), |v| {
-        v["processes"]["controller"] == true && v["platform_m"][0].is_f64()
+        v["processes"]["controller"] == true
+            && v["processes"]["hal"] == true
+            && v["platform_m"][0].is_f64()
     });
     assert_eq!(s["state"], "idle", "{s}");
     assert_eq!(s["hal"]["drives_enabled"], true, "{s}");

@@ -7,6 +7,7 @@
 //! drawing has no I/O of its own.
 
 use anyhow::{bail, Result};
+use cell_lab::exchange::LATENESS_BUCKETS_US;
 use cell_readers::taps::Tap;
 use cell_shared::channels::{tm_flags, TelemetryBlock};
 use cell_shared::config::Law;
@@ -84,6 +85,9 @@ struct View {
     events: VecDeque<String>,
     last_state: Option<CellState>,
     readers: Vec<(String, usize)>,
+    /// Ticks by the controller's lateness since the monitor opened: below
+    /// each of `LATENESS_BUCKETS_US`, and above the last.
+    lateness: [u64; 9],
     confirm: Option<Action>,
     help: bool,
 }
@@ -145,6 +149,12 @@ impl View {
         let n = (b.count as usize).min(b.samples.len());
         let job = self.status.as_ref().map_or(0, |s| s.job_id);
         for s in &b.samples[..n] {
+            let us = u64::from(s.lateness_ns) / 1000;
+            let bucket = LATENESS_BUCKETS_US
+                .iter()
+                .position(|b| us < *b)
+                .unwrap_or(LATENESS_BUCKETS_US.len());
+            self.lateness[bucket] += 1;
             if s.flags & tm_flags::CONTOUR != 0 && job != 0 {
                 let entry = self.job_stats.get_or_insert((job, JobErrors::default()));
                 if entry.0 != job {
@@ -307,7 +317,7 @@ fn draw(f: &mut Frame, view: &View, src: &Sources) {
     let [head, job, loops, drives, bottom, keys] = Layout::vertical([
         Constraint::Length(5),
         Constraint::Length(6),
-        Constraint::Length(6),
+        Constraint::Length(7),
         Constraint::Length(6),
         Constraint::Min(4),
         Constraint::Length(1),
@@ -480,9 +490,28 @@ fn draw_loops(f: &mut Frame, area: Rect, view: &View) {
             runs.join("  "),
             s.hal.longest_miss_run_ticks,
         )),
+        Line::from(format!(
+            "controller lateness since opened [us] {}",
+            lateness_text(&view.lateness)
+        )),
         Line::from(format!("loop: {}", s.loop_sched)),
     ];
     f.render_widget(Paragraph::new(lines).block(boxed("loops")), area);
+}
+
+/// "<1: n  <2: n ... >=1000: n".
+fn lateness_text(hist: &[u64; 9]) -> String {
+    let mut parts: Vec<String> = LATENESS_BUCKETS_US
+        .iter()
+        .zip(hist)
+        .map(|(b, n)| format!("<{b}: {n}"))
+        .collect();
+    parts.push(format!(
+        ">={}: {}",
+        LATENESS_BUCKETS_US[LATENESS_BUCKETS_US.len() - 1],
+        hist[8]
+    ));
+    parts.join("  ")
 }
 
 fn draw_drives(f: &mut Frame, area: Rect, view: &View, src: &Sources) {
