@@ -110,31 +110,28 @@ pub fn prefix(domain: &str) -> String {
     format!("{domain}_{}_", uid())
 }
 
-/// Creates the root directory owner-only if it is missing, and refuses one
-/// that is a symlink, another user's, or open to others.
-fn ensure_root(root: &std::path::Path) -> Result<(), IpcError> {
+/// Creates `dir` owner-only if it is missing, and refuses one that is a
+/// symlink, another user's, or open to others; `Err` says why. The iceoryx2
+/// root and the bridge's socket directory are both such directories.
+pub fn ensure_private_dir(dir: &std::path::Path) -> Result<(), String> {
     use std::os::unix::fs::{DirBuilderExt, MetadataExt, PermissionsExt};
-    let unsafe_root = |why: String| IpcError::UnsafeRoot {
-        path: root.display().to_string(),
-        why,
-    };
-    if let Err(e) = std::fs::DirBuilder::new().mode(0o700).create(root) {
+    if let Err(e) = std::fs::DirBuilder::new().mode(0o700).create(dir) {
         if e.kind() != std::io::ErrorKind::AlreadyExists {
-            return Err(unsafe_root(format!("cannot create it: {e}")));
+            return Err(format!("cannot create it: {e}"));
         }
     }
-    let m = std::fs::symlink_metadata(root).map_err(|e| unsafe_root(e.to_string()))?;
+    let m = std::fs::symlink_metadata(dir).map_err(|e| e.to_string())?;
     if m.file_type().is_symlink() || !m.is_dir() {
-        return Err(unsafe_root("it is not a directory".into()));
+        return Err("it is not a directory".into());
     }
     if m.uid() != uid() {
-        return Err(unsafe_root(format!("it belongs to uid {}", m.uid())));
+        return Err(format!("it belongs to uid {}", m.uid()));
     }
     if m.permissions().mode() & 0o077 != 0 {
-        return Err(unsafe_root(format!(
+        return Err(format!(
             "its mode is {:o}, open to other users",
             m.permissions().mode() & 0o777
-        )));
+        ));
     }
     Ok(())
 }
@@ -142,7 +139,10 @@ fn ensure_root(root: &std::path::Path) -> Result<(), IpcError> {
 /// iceoryx2 config of a domain.
 pub fn config(domain: &str) -> Result<Config, IpcError> {
     let root = root_dir();
-    ensure_root(&root)?;
+    ensure_private_dir(&root).map_err(|why| IpcError::UnsafeRoot {
+        path: root.display().to_string(),
+        why,
+    })?;
     let mut cfg = Config::default();
     cfg.global.prefix = FileName::new(prefix(domain).as_bytes())
         .map_err(|_| IpcError::Domain(domain.to_string()))?;
@@ -408,9 +408,12 @@ fn service<T: Payload + Debug + ZeroCopySend>(
         })
 }
 
-/// The processes that hold ports of a service, as "cell-hal (pid 123)",
-/// from their node ids.
-fn holders(domain: &str, ids: &[iceoryx2::identifiers::UniqueNodeId]) -> Vec<String> {
+/// The processes that hold ports of a service: each node's name and pid,
+/// from its node id.
+fn holders(
+    domain: &str,
+    ids: &[iceoryx2::identifiers::UniqueNodeId],
+) -> Vec<(String, Option<u32>)> {
     use iceoryx2::node::NodeView;
     let mut names = Vec::new();
     if let Ok(cfg) = config(domain) {
@@ -428,11 +431,9 @@ fn holders(domain: &str, ids: &[iceoryx2::identifiers::UniqueNodeId]) -> Vec<Str
             let name = names
                 .iter()
                 .find(|(n, _)| n == id)
-                .map_or("?", |(_, s)| s.as_str());
-            match id.pid::<ipc::Service>() {
-                Ok(pid) => format!("{name} (pid {})", pid.value()),
-                Err(_) => name.to_string(),
-            }
+                .map_or_else(|| "?".to_string(), |(_, s)| s.clone());
+            let pid = id.pid::<ipc::Service>().ok().map(|p| p.value() as u32);
+            (name, pid)
         })
         .collect()
 }
@@ -445,7 +446,13 @@ fn taken(
     ids: &[iceoryx2::identifiers::UniqueNodeId],
 ) -> IpcError {
     let domain = domain().unwrap_or_default();
-    let holders = holders(&domain, ids);
+    let holders: Vec<String> = holders(&domain, ids)
+        .into_iter()
+        .map(|(name, pid)| match pid {
+            Some(pid) => format!("{name} (pid {pid})"),
+            None => name,
+        })
+        .collect();
     IpcError::Taken {
         port,
         channel: channel.into(),
@@ -596,12 +603,7 @@ pub fn port_owners<T: Payload + Debug + ZeroCopySend>(
         subs.push(s.node_id);
         CallbackProgression::Continue
     });
-    let name_only = |ids: &[_]| {
-        holders(domain, ids)
-            .into_iter()
-            .map(|h| h.split(" (pid").next().unwrap_or_default().to_string())
-            .collect()
-    };
+    let name_only = |ids: &[_]| holders(domain, ids).into_iter().map(|(n, _)| n).collect();
     Some((name_only(&pubs), name_only(&subs)))
 }
 

@@ -72,32 +72,11 @@ pub fn local_socket(cell: &str) -> std::path::PathBuf {
 /// Creates the socket directory owner-only if missing, and refuses one that
 /// is a symlink, another user's, or open to others.
 pub fn ensure_socket_dir() -> Result<std::path::PathBuf, RemoteError> {
-    use std::os::unix::fs::{DirBuilderExt, MetadataExt, PermissionsExt};
     let dir = socket_dir();
-    let bad = |why: String| RemoteError::SocketDir {
+    crate::ipc::ensure_private_dir(&dir).map_err(|why| RemoteError::SocketDir {
         path: dir.display().to_string(),
         why,
-    };
-    if let Err(e) = std::fs::DirBuilder::new().mode(0o700).create(&dir) {
-        if e.kind() != std::io::ErrorKind::AlreadyExists {
-            return Err(bad(format!("cannot create it: {e}")));
-        }
-    }
-    let m = std::fs::symlink_metadata(&dir).map_err(|e| bad(e.to_string()))?;
-    // SAFETY: getuid has no preconditions.
-    let me = unsafe { libc::getuid() };
-    if m.file_type().is_symlink() || !m.is_dir() {
-        return Err(bad("it is not a directory".into()));
-    }
-    if m.uid() != me {
-        return Err(bad(format!("it belongs to uid {}", m.uid())));
-    }
-    if m.permissions().mode() & 0o077 != 0 {
-        return Err(bad(format!(
-            "its mode is {:o}, open to other users",
-            m.permissions().mode() & 0o777
-        )));
-    }
+    })?;
     Ok(dir)
 }
 

@@ -938,48 +938,26 @@ fn unexpected(r: Response) -> Result<(), Failure> {
 /// Polls a job until it ends. `progress`: a progress bar on stderr, when
 /// that is a terminal (nothing is added to a pipe or to `--json`).
 fn wait_for(link: &Link, job_id: u64, timeout: Duration, progress: bool) -> Result<JobReport> {
-    use std::io::IsTerminal;
-    let bar = (progress && std::io::stderr().is_terminal()).then(|| {
-        let b = indicatif::ProgressBar::new(0);
-        b.set_style(
-            indicatif::ProgressStyle::with_template(
-                "job {prefix} {msg:8} [{bar:40}] {percent:>3} %  {elapsed} elapsed, {eta} to go",
-            )
-            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
-            .progress_chars("=> "),
-        );
-        b.set_prefix(job_id.to_string());
-        b
-    });
+    let bar = cell_lab::progress::Steps::new(&format!("job {job_id}"), 1, !progress);
     let t0 = Instant::now();
-    let result = loop {
+    loop {
         match link.call(&Request::Job { job_id })? {
-            Response::Job(r) if r.finished => break Ok(r),
-            Response::Job(r) => {
-                if let Some(b) = &bar {
-                    b.set_length(r.total);
-                    b.set_position(r.progress);
-                    b.set_message(r.state.name());
-                }
-            }
-            Response::Error(e) => break Err(anyhow!("{e}")),
-            other => break Err(anyhow!("unexpected answer from the supervisor: {other:?}")),
+            Response::Job(r) if r.finished => return Ok(r),
+            Response::Job(r) => bar.at(r.progress, r.total, r.state.name()),
+            Response::Error(e) => bail!("{e}"),
+            other => bail!("unexpected answer from the supervisor: {other:?}"),
         }
         if t0.elapsed() > timeout {
-            break Err(anyhow!(
+            bail!(
                 "job {job_id} not done after {:.0} s (it keeps running; `cellctl abort` stops it)",
                 timeout.as_secs_f64()
-            ));
+            );
         }
         // A lockstep job can finish in a few hundred ms: a coarse poll would
         // be a visible share of its wall time. One call costs the supervisor
         // microseconds.
         std::thread::sleep(Duration::from_millis(5));
-    };
-    if let Some(b) = bar {
-        b.finish_and_clear();
     }
-    result
 }
 
 fn services(json: bool) -> Result<(), Failure> {
@@ -1036,15 +1014,8 @@ fn monitor(target: &Target) -> Result<(), Failure> {
             let node = cell_readers::taps::logger_node(&domain, "cellctl-monitor")?;
             let telemetry =
                 cell_readers::taps::open_tap(&node, channels::TELEMETRY.name).and_then(|t| t.ok());
-            let stop = |a: monitor::Action| -> Result<String> {
-                let what = match a {
-                    monitor::Action::Abort => Stop::Abort,
-                    _ => Stop::Disable,
-                };
-                match stopline::send(&domain, what, Duration::from_secs(5))? {
-                    Ok(msg) => Ok(msg),
-                    Err(e) => bail!("{e}"),
-                }
+            let stop = |what: Stop| -> Result<String> {
+                stopline::send(&domain, what, Duration::from_secs(5))?.map_err(|e| anyhow!("{e}"))
             };
             let readers = || {
                 port_counts(&node)
@@ -1055,8 +1026,13 @@ fn monitor(target: &Target) -> Result<(), Failure> {
                     .map(|(n, _, subs)| (n.to_string(), subs))
                     .collect()
             };
-            let cfg = cell_shared::locate::config_file(None, true)
-                .and_then(|(p, _)| cell_shared::config::CellConfig::load(&p).ok());
+            // The drives' limits from the file the cell runs with.
+            let cfg = match link.call(&Request::Status) {
+                Ok(Response::Status(s)) => {
+                    cell_shared::config::CellConfig::load(std::path::Path::new(&s.config)).ok()
+                }
+                _ => None,
+            };
             monitor::run(monitor::Sources {
                 title: format!("cell in domain {domain}"),
                 call: &call,
@@ -1073,16 +1049,12 @@ fn monitor(target: &Target) -> Result<(), Failure> {
             };
             let info = channels::TELEMETRY.info();
             let telemetry = cell_readers::taps::open_remote(remote, &cell, &info).ok();
-            let stop = |a: monitor::Action| -> Result<String> {
-                let req = match a {
-                    monitor::Action::Abort => Request::Abort,
-                    _ => Request::Disable,
-                };
-                match link.call(&req)? {
-                    Response::Done(t) => Ok(t),
-                    Response::Error(e) => bail!("{e}"),
-                    other => Ok(format!("{other:?}")),
-                }
+            // The bridge sends them on over the cell's stop line.
+            let stop = |what: Stop| {
+                monitor::answer_text(link.call(&match what {
+                    Stop::Abort => Request::Abort,
+                    Stop::Disable => Request::Disable,
+                }))
             };
             let readers = Vec::new;
             monitor::run(monitor::Sources {

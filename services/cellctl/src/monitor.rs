@@ -12,6 +12,7 @@ use cell_readers::taps::Tap;
 use cell_shared::channels::{tm_flags, TelemetryBlock};
 use cell_shared::config::Law;
 use cell_shared::rpc::{CellState, CellStatus, JobReport, Request, Response};
+use cell_shared::stopline::Stop;
 use ratatui::crossterm::event::{self, Event, KeyCode, KeyEventKind};
 use ratatui::layout::{Constraint, Layout, Rect};
 use ratatui::style::{Color, Modifier, Style};
@@ -53,7 +54,7 @@ pub struct Sources<'a> {
     pub title: String,
     pub call: &'a dyn Fn(&Request) -> Result<Response>,
     /// Abort and disable (locally over the stop line).
-    pub stop: &'a dyn Fn(Action) -> Result<String>,
+    pub stop: &'a dyn Fn(Stop) -> Result<String>,
     pub telemetry: Option<Box<dyn Tap>>,
     /// Readers attached: (channel, subscribers beyond the cell's own).
     pub readers: &'a dyn Fn() -> Vec<(String, usize)>,
@@ -261,7 +262,8 @@ fn key(view: &mut View, src: &Sources, code: KeyCode) -> bool {
     if let Some(action) = view.confirm.take() {
         if code == KeyCode::Char('y') {
             let answer = match action {
-                Action::Abort | Action::Disable => (src.stop)(action),
+                Action::Abort => (src.stop)(Stop::Abort),
+                Action::Disable => (src.stop)(Stop::Disable),
                 Action::Enable => answer_text((src.call)(&Request::Enable)),
             };
             view.event(match answer {
@@ -305,7 +307,8 @@ fn key(view: &mut View, src: &Sources, code: KeyCode) -> bool {
     true
 }
 
-fn answer_text(r: Result<Response>) -> Result<String> {
+/// An RPC's answer as the text shown among the answers; a refusal is `Err`.
+pub fn answer_text(r: Result<Response>) -> Result<String> {
     match r? {
         Response::Done(t) => Ok(t),
         Response::Error(e) => bail!("{e}"),

@@ -26,7 +26,7 @@ impl Steps {
             let b = indicatif::ProgressBar::new(total);
             b.set_style(
                 indicatif::ProgressStyle::with_template(
-                    "{prefix} [{bar:30}] {pos}/{len}  {msg}  {elapsed} elapsed, {eta} to go",
+                    "{prefix} {msg} [{bar:30}] {percent:>3} % ({pos}/{len})  {elapsed} elapsed, {eta} to go",
                 )
                 .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
                 .progress_chars("=> "),
@@ -40,6 +40,15 @@ impl Steps {
     /// What runs now.
     pub fn doing(&self, msg: impl Into<String>) {
         if let Some(b) = &self.0 {
+            b.set_message(msg.into());
+        }
+    }
+
+    /// Where the work is: `pos` of `len`, doing `msg`.
+    pub fn at(&self, pos: u64, len: u64, msg: impl Into<String>) {
+        if let Some(b) = &self.0 {
+            b.set_length(len);
+            b.set_position(pos);
             b.set_message(msg.into());
         }
     }
