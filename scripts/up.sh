@@ -2,7 +2,7 @@
 # Starts the cell: HAL, controller and supervisor in the background, their logs
 # under run/<domain>/. Builds what is missing (release) first.
 #
-#   scripts/up.sh [--lockstep|--realtime] [--controller ijc|cc] [--config FILE] [--bridge] [--run]
+#   scripts/up.sh [--lockstep|--realtime] [--controller LAW] [--config FILE] [--bridge] [--run]
 #
 # --bridge  also starts cell-bridge: the cell on zenoh at the config's [bridge] listen endpoints.
 # --run     also runs the default job and prints its summary (cellctl run --wait).
@@ -19,7 +19,7 @@ bridge=0
 while [ $# -gt 0 ]; do
     case "$1" in
         --lockstep|--realtime) clock=("$1") ;;
-        --controller) controller=(--controller "${2:?--controller needs ijc or cc}"); shift ;;
+        --controller) controller=(--controller "${2:?--controller needs a law (cellctl switch --help lists them)}"); shift ;;
         --config) config="$(realpath "${2:?--config needs a file}")"; shift ;;
         --run) run_job=1 ;;
         --bridge) bridge=1 ;;

@@ -329,9 +329,88 @@ pub struct BridgeSection {
     pub tls_root_ca: String,
     pub tls_certificate: String,
     pub tls_private_key: String,
+    /// Further endpoints, each with its own privilege (`[[bridge.access]]`).
+    #[serde(default)]
+    pub access: Vec<AccessRule>,
+}
+
+/// What a bridge client may ask of the cell. Each level includes the ones
+/// before it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Privilege {
+    /// Status, job reports, the state and faults, every relayed channel.
+    Watch,
+    /// Also abort and disable.
+    Stop,
+    /// Also run, switch, enable and clock: what moves the robot.
+    Control,
+}
+
+impl Privilege {
+    pub fn name(self) -> &'static str {
+        match self {
+            Privilege::Watch => "watch",
+            Privilege::Stop => "stop",
+            Privilege::Control => "control",
+        }
+    }
+}
+
+/// One more endpoint of the bridge and what its clients may do. The
+/// endpoint is the identity: who can reach a Unix socket is who its file
+/// mode lets in (`who`); who gets through a `tls/` endpoint is who holds a
+/// certificate its CA signed (`tls_root_ca`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AccessRule {
+    /// A `unixsock-stream/` path, a `tls/` address, or loopback `tcp/` with
+    /// `bridge.loopback_tcp`; not one of `bridge.listen`.
+    pub listen: String,
+    /// What its clients may do: `watch`, `stop` or `control`.
+    pub may: Privilege,
+    /// For a Unix socket, who may connect: `owner` (the default),
+    /// `group:NAME` (the socket's group, mode 0660) or `anyone` (0666).
+    #[serde(default)]
+    pub who: String,
+    /// For `tls/`: the CA whose client certificates this endpoint accepts
+    /// (default: `bridge.tls_root_ca`).
+    #[serde(default)]
+    pub tls_root_ca: String,
+}
+
+/// Who may connect to a bridge's Unix socket.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum SocketUsers {
+    Owner,
+    Group(String),
+    Anyone,
+}
+
+impl AccessRule {
+    /// `who` as a value, or why it is not one.
+    pub fn socket_users(&self) -> Result<SocketUsers, &'static str> {
+        match self.who.as_str() {
+            "" | "owner" => Ok(SocketUsers::Owner),
+            "anyone" => Ok(SocketUsers::Anyone),
+            w => match w.strip_prefix("group:") {
+                Some(g) if !g.is_empty() => Ok(SocketUsers::Group(g.to_string())),
+                _ => Err("is not owner, group:NAME or anyone"),
+            },
+        }
+    }
 }
 
 impl BridgeSection {
+    /// What clients of `listen` may do: stop, or control with `allow_control`.
+    pub fn listen_may(&self) -> Privilege {
+        if self.allow_control {
+            Privilege::Control
+        } else {
+            Privilege::Stop
+        }
+    }
+
     /// Whether `tls_*` are all given.
     pub fn has_tls(&self) -> bool {
         [
@@ -570,13 +649,75 @@ impl CellConfig {
                 "exceeds supervisor.max_feed_m_s",
             );
         }
+        self.check_bridge(c)
+    }
+}
+
+impl CellConfig {
+    fn check_bridge(&self, c: &Checker) -> Result<(), ConfigError> {
         let b = &self.bridge;
-        if b.listen.is_empty() {
-            return c.fail("bridge.listen", "[]", "needs at least one endpoint");
+        if b.listen.is_empty() && b.access.is_empty() {
+            return c.fail(
+                "bridge.listen",
+                "[]",
+                "needs at least one endpoint (here or in [[bridge.access]])",
+            );
         }
         for (i, e) in b.listen.iter().enumerate() {
             if let Some(problem) = listen_problem(e, b.has_tls(), b.loopback_tcp) {
                 return c.fail(&format!("bridge.listen[{i}]"), e, problem);
+            }
+        }
+        for (i, r) in b.access.iter().enumerate() {
+            let key = |k: &str| format!("bridge.access[{i}].{k}");
+            if r.listen == "local" {
+                return c.fail(
+                    &key("listen"),
+                    &r.listen,
+                    "is the owner's socket of bridge.listen: give a socket path of its own \
+                     (unixsock-stream//run/cell/watch.sock)",
+                );
+            }
+            let ca = if r.tls_root_ca.is_empty() {
+                &b.tls_root_ca
+            } else {
+                &r.tls_root_ca
+            };
+            let has_tls = [ca, &b.tls_certificate, &b.tls_private_key]
+                .iter()
+                .all(|f| !f.is_empty());
+            if let Some(problem) = listen_problem(&r.listen, has_tls, b.loopback_tcp) {
+                return c.fail(&key("listen"), &r.listen, problem);
+            }
+            let taken = b
+                .listen
+                .iter()
+                .chain(b.access[..i].iter().map(|r| &r.listen));
+            if taken.into_iter().any(|e| *e == r.listen) {
+                return c.fail(
+                    &key("listen"),
+                    &r.listen,
+                    "is already an endpoint of this bridge: one endpoint, one privilege",
+                );
+            }
+            let unix = r.listen.starts_with("unixsock-stream/");
+            if let Err(problem) = r.socket_users() {
+                return c.fail(&key("who"), &r.who, problem);
+            }
+            if !unix && !r.who.is_empty() {
+                return c.fail(
+                    &key("who"),
+                    &r.who,
+                    "applies to unixsock-stream/ endpoints only: a tls/ endpoint lets in who \
+                     holds a certificate of its tls_root_ca",
+                );
+            }
+            if !r.listen.starts_with("tls/") && !r.tls_root_ca.is_empty() {
+                return c.fail(
+                    &key("tls_root_ca"),
+                    &r.tls_root_ca,
+                    "applies to tls/ endpoints only",
+                );
             }
         }
         for (i, e) in b.connect.iter().enumerate() {
@@ -590,9 +731,7 @@ impl CellConfig {
         }
         Ok(())
     }
-}
 
-impl CellConfig {
     /// The joint model must be one the plant can integrate.
     fn check_imperfections(&self, c: &Checker) -> Result<(), ConfigError> {
         let im = &self.imperfections;
@@ -1172,5 +1311,61 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("bridge.listen[0]") && e.contains("tls/"), "{e}");
+    }
+
+    #[test]
+    fn access_rules_are_checked_by_their_key() {
+        let with = |rules: &str| {
+            CellConfig::parse(&format!("{}\n{rules}", shipped()), Path::new("x.toml"))
+                .map(|c| c.bridge.access)
+                .map_err(|e| e.to_string())
+        };
+        let ok = with(
+            "[[bridge.access]]\nlisten = \"unixsock-stream//run/cell/w.sock\"\nmay = \"watch\"\nwho = \"group:ops\"\n",
+        )
+        .unwrap();
+        assert_eq!(ok[0].may, Privilege::Watch);
+        assert_eq!(ok[0].socket_users(), Ok(SocketUsers::Group("ops".into())));
+        for (rule, key, says) in [
+            (
+                "listen = \"local\"\nmay = \"watch\"",
+                "bridge.access[0].listen",
+                "owner's socket",
+            ),
+            (
+                "listen = \"unixsock-stream//a.sock\"\nmay = \"all\"",
+                "may",
+                "unknown variant",
+            ),
+            (
+                "listen = \"unixsock-stream//a.sock\"\nmay = \"stop\"\nwho = \"root\"",
+                "bridge.access[0].who",
+                "group:NAME",
+            ),
+            (
+                "listen = \"tls/0.0.0.0:7448\"\nmay = \"stop\"",
+                "bridge.access[0].listen",
+                "tls_root_ca",
+            ),
+            (
+                "listen = \"tcp/127.0.0.1:7448\"\nmay = \"watch\"",
+                "bridge.access[0].listen",
+                "every user",
+            ),
+            (
+                "listen = \"unixsock-stream//a.sock\"\nmay = \"stop\"\ntls_root_ca = \"ca.pem\"",
+                "tls_root_ca",
+                "tls/ endpoints only",
+            ),
+        ] {
+            let e = with(&format!("[[bridge.access]]\n{rule}\n")).unwrap_err();
+            assert!(e.contains(key) && e.contains(says), "{rule}: {e}");
+        }
+        let twice = "[[bridge.access]]\nlisten = \"unixsock-stream//a.sock\"\nmay = \"watch\"\n";
+        let e = with(&format!("{twice}{twice}")).unwrap_err();
+        assert!(
+            e.contains("bridge.access[1].listen") && e.contains("one endpoint, one privilege"),
+            "{e}"
+        );
     }
 }

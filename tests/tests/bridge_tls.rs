@@ -115,21 +115,24 @@ fn client_config(ca_dir: &Path, cert: Option<&Path>) -> std::path::PathBuf {
 }
 
 fn remote(cell: &Cell, endpoint: &str, zenoh_config: Option<&Path>) -> std::process::Output {
+    remote_cmd(cell, endpoint, zenoh_config, &["status", "--json"])
+}
+
+fn remote_cmd(
+    cell: &Cell,
+    endpoint: &str,
+    zenoh_config: Option<&Path>,
+    args: &[&str],
+) -> std::process::Output {
     let mut c = Command::new(bin_dir().join("cellctl"));
     if let Some(z) = zenoh_config {
         c.arg("--zenoh-config").arg(z);
     }
-    c.args([
-        "--remote",
-        endpoint,
-        "--cell",
-        &cell.domain,
-        "status",
-        "--json",
-    ])
-    .env_remove("CELL_DOMAIN")
-    .output()
-    .unwrap()
+    c.args(["--remote", endpoint, "--cell", &cell.domain])
+        .args(args)
+        .env_remove("CELL_DOMAIN")
+        .output()
+        .unwrap()
 }
 
 #[test]
@@ -162,6 +165,17 @@ fn a_tls_bridge_lets_in_only_clients_with_a_certificate() {
     );
     certificates(&cell.dir, &["bridge", "client"]);
     let dir = cell.dir.clone();
+    // A second endpoint for the certificates of a second CA, watch only.
+    let watchers = dir.join("watchers");
+    std::fs::create_dir_all(&watchers).unwrap();
+    certificates(&watchers, &["watcher"]);
+    let watch_port = free_port();
+    let watch_endpoint = format!("tls/localhost:{watch_port}");
+    let mut text = std::fs::read_to_string(&cell.config).unwrap();
+    text.push_str(&format!(
+        "\n[[bridge.access]]\nlisten = \"{watch_endpoint}\"\nmay = \"watch\"\ntls_root_ca = \"watchers/ca.pem\"\n"
+    ));
+    std::fs::write(&cell.config, text).unwrap();
     let with_cert = client_config(&dir, Some(&dir.join("client")));
     let endpoint = format!("tls/localhost:{port}");
     cell.spawn("cell-bridge", &[]);
@@ -203,4 +217,43 @@ fn a_tls_bridge_lets_in_only_clients_with_a_certificate() {
     );
     let out = remote(&cell, &format!("tcp/127.0.0.1:{port}"), None);
     assert_eq!(out.status.code(), Some(3), "plain TCP got in");
+
+    // The watchers' CA: status on its own endpoint, a named refusal for
+    // disable, and nothing at all on the main endpoint.
+    let watcher = client_config(&dir, Some(&watchers.join("watcher")));
+    let out = remote(&cell, &watch_endpoint, Some(&watcher));
+    assert!(
+        out.status.success(),
+        "a watcher's certificate was refused on its endpoint: {}\n{}",
+        String::from_utf8_lossy(&out.stderr),
+        cell.log("cell-bridge")
+    );
+    let out = remote_cmd(&cell, &watch_endpoint, Some(&watcher), &["disable"]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "a watcher disabled the drives");
+    assert!(
+        err.contains("bridge.access[0]")
+            && err.contains("may = \"watch\"")
+            && err.contains("disable"),
+        "{err}"
+    );
+    assert_eq!(cell.status()["hal"]["drives_enabled"], true);
+    let out = remote(&cell, &endpoint, Some(&watcher));
+    assert_eq!(
+        out.status.code(),
+        Some(3),
+        "a watcher got onto the main endpoint"
+    );
+    let out = remote(&cell, &watch_endpoint, Some(&with_cert));
+    assert_eq!(
+        out.status.code(),
+        Some(3),
+        "the main CA's client got onto the watchers' endpoint"
+    );
+    let out = remote_cmd(&cell, &endpoint, Some(&with_cert), &["disable"]);
+    assert!(
+        out.status.success(),
+        "the main endpoint's client could not stop: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
 }

@@ -126,6 +126,10 @@ fn a_second_job_while_one_runs_is_refused() {
     );
     let done = cell.json(&["job", &id.to_string(), "--json"]);
     assert_eq!(done["job_id"], id);
+    // Without an id, `job` means the current or last job.
+    let waited = cell.json(&["job", "--wait", "--json"]);
+    assert_eq!(waited["job_id"], id);
+    assert!(waited["samples"].as_u64() > Some(0), "not a summary: {waited}");
 }
 
 #[test]

@@ -7,9 +7,10 @@
 //! of other clients can block. A malformed query gets an error reply and
 //! changes nothing.
 
-use crate::policy;
+use crate::policy::{self, Grant};
 use crate::relay::Counters;
 use anyhow::{anyhow, Result};
+use cell_shared::config::Privilege;
 use cell_shared::ipc::{self, CellNode, RpcClient};
 use cell_shared::remote;
 use cell_shared::rpc::{self, CellStatus, Request, Response};
@@ -29,7 +30,6 @@ const POLL: Duration = Duration::from_millis(2);
 
 pub struct Options {
     pub domain: String,
-    pub allow_control: bool,
     /// The config file, named in refusals.
     pub config: String,
     pub status_period: Duration,
@@ -44,7 +44,9 @@ pub struct Answered {
     pub status_published: u64,
 }
 
+/// One session's queryables and publications, and what its endpoint grants.
 struct Ports {
+    grant: Grant,
     rpc: Queryable<FifoChannelHandler<Query>>,
     status_query: Queryable<FifoChannelHandler<Query>>,
     bridge_query: Queryable<FifoChannelHandler<Query>>,
@@ -53,7 +55,7 @@ struct Ports {
     faults: Publisher<'static>,
 }
 
-fn declare(session: &Session, domain: &str) -> Result<Ports> {
+fn declare(session: &Session, grant: Grant, domain: &str) -> Result<Ports> {
     let q = |what: &str| {
         session
             .declare_queryable(remote::key(domain, what))
@@ -67,6 +69,7 @@ fn declare(session: &Session, domain: &str) -> Result<Ports> {
             .map_err(|e| anyhow!("zenoh publisher {what}: {e}"))
     };
     Ok(Ports {
+        grant,
         rpc: q("rpc")?,
         status_query: q("status")?,
         bridge_query: q("bridge")?,
@@ -103,9 +106,9 @@ impl Operator<'_> {
     }
 
     /// The answer to one remote request.
-    fn answer(&mut self, req: &Request) -> Response {
+    fn answer(&mut self, req: &Request, grant: &Grant) -> Response {
         self.answered.requests += 1;
-        if let Err(refusal) = policy::check(req, self.opts.allow_control, &self.opts.config) {
+        if let Err(refusal) = policy::check(req, grant, &self.opts.config) {
             self.answered.refused += 1;
             return Response::Error(refusal);
         }
@@ -127,7 +130,7 @@ impl Operator<'_> {
 
     /// Answers one RPC query; returns whether it was a command that may
     /// change the cell's state (not a status or job report).
-    fn serve_rpc(&mut self, query: &Query) -> bool {
+    fn serve_rpc(&mut self, query: &Query, grant: &Grant) -> bool {
         let decoded = match query.payload() {
             None => {
                 Err("an empty query: a bincode cell_shared::rpc::Request is expected".to_string())
@@ -138,7 +141,7 @@ impl Operator<'_> {
         };
         let (sent, command) = match decoded {
             Ok(req) => {
-                let response = self.answer(&req);
+                let response = self.answer(&req, grant);
                 let sent = rpc::encode(&response)
                     .map_err(|e| e.to_string())
                     .and_then(|b| {
@@ -174,8 +177,9 @@ impl Operator<'_> {
         }
     }
 
-    /// Polls the status; publishes it, and the state and faults that changed.
-    fn poll_status(&mut self, ports: &Ports) {
+    /// Polls the status; publishes it, and the state and faults that
+    /// changed, on every session.
+    fn poll_status(&mut self, all: &[Ports]) {
         let s = match self.forward(&Request::Status, STATUS_TIMEOUT) {
             Ok(Response::Status(s)) => s,
             Ok(other) => {
@@ -194,38 +198,40 @@ impl Operator<'_> {
         let new_fault = !s.reason.is_empty()
             && (self.latest.as_ref().map(|l| (&l.reason, l.hal.fault))
                 != Some((&s.reason, s.hal.fault)));
-        let put = |p: &Publisher, v: serde_json::Value| {
-            let _ = p.put(v.to_string()).wait();
+        let put = |p: fn(&Ports) -> &Publisher<'static>, v: &[u8]| {
+            for ports in all {
+                let _ = p(ports).put(v.to_vec()).wait();
+            }
         };
         self.latest_json = serde_json::to_vec(&s).ok();
         if let Some(b) = &self.latest_json {
-            let _ = ports.status.put(b.clone()).wait();
+            put(|p| &p.status, b);
             self.answered.status_published += 1;
         }
         if changed {
-            put(
-                &ports.state,
-                serde_json::json!({"state": s.state.name(), "reason": s.reason, "job_id": s.job_id, "tick": s.tick}),
-            );
+            let v = serde_json::json!({"state": s.state.name(), "reason": s.reason, "job_id": s.job_id, "tick": s.tick});
+            put(|p| &p.state, v.to_string().as_bytes());
         }
         if new_fault {
-            put(
-                &ports.faults,
-                serde_json::json!({"tick": s.tick, "reason": s.reason, "hal_fault": s.hal.fault_text}),
-            );
+            let v = serde_json::json!({"tick": s.tick, "reason": s.reason, "hal_fault": s.hal.fault_text});
+            put(|p| &p.faults, v.to_string().as_bytes());
         }
         self.latest = Some(s);
     }
 }
 
-/// Serves until `stop()`; returns what was answered.
+/// Serves every session with what its endpoint grants until `stop()`;
+/// returns what was answered.
 pub fn run(
-    session: &Session,
+    sessions: &[(&Session, Grant)],
     opts: &Options,
     counters: &Counters,
     stop: &dyn Fn() -> bool,
 ) -> Result<Answered> {
-    let ports = declare(session, &opts.domain)?;
+    let all = sessions
+        .iter()
+        .map(|(session, grant)| declare(session, grant.clone(), &opts.domain))
+        .collect::<Result<Vec<_>>>()?;
     let node = ipc::node_in(
         &opts.domain,
         &format!("cell-bridge-rpc-{}", std::process::id()),
@@ -245,28 +251,34 @@ pub fn run(
     };
     let mut next_status = Instant::now();
     while !stop() {
-        while let Ok(Some(q)) = ports.rpc.try_recv() {
-            if op.serve_rpc(&q) {
-                // Publish what the command changed at once.
-                next_status = Instant::now();
+        for ports in &all {
+            while let Ok(Some(q)) = ports.rpc.try_recv() {
+                if op.serve_rpc(&q, &ports.grant) {
+                    // Publish what the command changed at once.
+                    next_status = Instant::now();
+                }
             }
         }
         if Instant::now() >= next_status {
-            op.poll_status(&ports);
+            op.poll_status(&all);
             next_status = Instant::now() + opts.status_period;
         }
-        while let Ok(Some(q)) = ports.status_query.try_recv() {
-            op.serve_status(&q);
-        }
-        while let Ok(Some(q)) = ports.bridge_query.try_recv() {
-            let mut v = counters.to_json();
-            v["requests"] = op.answered.requests.into();
-            v["refused"] = op.answered.refused.into();
-            v["malformed"] = op.answered.malformed.into();
-            v["allow_control"] = opts.allow_control.into();
-            let _ = q
-                .reply(remote::key(&opts.domain, "bridge"), v.to_string())
-                .wait();
+        for ports in &all {
+            while let Ok(Some(q)) = ports.status_query.try_recv() {
+                op.serve_status(&q);
+            }
+            while let Ok(Some(q)) = ports.bridge_query.try_recv() {
+                let mut v = counters.to_json();
+                v["requests"] = op.answered.requests.into();
+                v["refused"] = op.answered.refused.into();
+                v["malformed"] = op.answered.malformed.into();
+                v["allow_control"] = (ports.grant.may == Privilege::Control).into();
+                v["may"] = ports.grant.may.name().into();
+                v["rule"] = ports.grant.rule_name().into();
+                let _ = q
+                    .reply(remote::key(&opts.domain, "bridge"), v.to_string())
+                    .wait();
+            }
         }
         std::thread::sleep(POLL);
     }

@@ -14,6 +14,7 @@ use cell_shared::channels::ChannelInfo;
 use cell_shared::remote;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::Duration;
+use zenoh::bytes::ZBytes;
 use zenoh::qos::CongestionControl;
 use zenoh::{Session, Wait};
 
@@ -59,9 +60,9 @@ impl Counters {
     }
 }
 
-/// Relays until `stop()`.
+/// Relays onto every session until `stop()`.
 pub fn run(
-    session: &Session,
+    sessions: &[&Session],
     domain: &str,
     counters: &Counters,
     stop: &dyn Fn() -> bool,
@@ -70,13 +71,17 @@ pub fn run(
     let mut publishers = Vec::new();
     let mut gaps = Vec::new();
     for c in &counters.channels {
-        publishers.push(
-            session
-                .declare_publisher(remote::channel_key(domain, c.name))
-                .congestion_control(CongestionControl::Block)
-                .wait()
-                .map_err(|e| anyhow!("zenoh publisher for {}: {e}", c.name))?,
-        );
+        let on_each = sessions
+            .iter()
+            .map(|session| {
+                session
+                    .declare_publisher(remote::channel_key(domain, c.name))
+                    .congestion_control(CongestionControl::Block)
+                    .wait()
+                    .map_err(|e| anyhow!("zenoh publisher for {}: {e}", c.name))
+            })
+            .collect::<Result<Vec<_>>>()?;
+        publishers.push(on_each);
         gaps.push(GapCounter::for_channel(c));
     }
     let mut drained = Drained::default();
@@ -90,10 +95,12 @@ pub fn run(
             drained.take(tap.as_mut())?;
             for (k, data) in drained.samples().enumerate() {
                 gaps[i].observe(data, k == 0 && drained.full);
-                publishers[i]
-                    .put(data.to_vec())
-                    .wait()
-                    .map_err(|e| anyhow!("zenoh put on {}: {e}", counters.channels[i].name))?;
+                let bytes = ZBytes::from(data.to_vec());
+                for p in &publishers[i] {
+                    p.put(bytes.clone())
+                        .wait()
+                        .map_err(|e| anyhow!("zenoh put on {}: {e}", counters.channels[i].name))?;
+                }
             }
             counters.published[i].fetch_add(drained.len() as u64, Ordering::Relaxed);
             counters.lost[i].store(gaps[i].lost, Ordering::Relaxed);

@@ -16,6 +16,7 @@ use cell_lab::{ablation, experiment, latency};
 
 use anyhow::{anyhow, bail, Context, Result};
 use cell_shared::channels;
+use cell_shared::config::Law;
 use cell_shared::ipc::{self, CallError, CellNode};
 use cell_shared::remote::{Remote, RemoteError};
 use cell_shared::rpc::{self, JobReport, Request, Response, RunRequest};
@@ -62,9 +63,9 @@ enum Cmd {
     },
     /// Start a job: the default spiral, or a point-set file.
     Run {
-        /// Control law for the job: ijc or cc.
-        #[arg(long)]
-        controller: Option<String>,
+        /// Control law for the job (default: the running one).
+        #[arg(long, value_parser = law_parser())]
+        controller: Option<Law>,
         /// Tangential feed [m/s].
         #[arg(long)]
         feed: Option<f64>,
@@ -88,7 +89,8 @@ enum Cmd {
     },
     /// Progress or summary of a job.
     Job {
-        job_id: u64,
+        /// The job (default: the current or last one).
+        job_id: Option<u64>,
         /// Return when the job is done.
         #[arg(long)]
         wait: bool,
@@ -97,8 +99,9 @@ enum Cmd {
     },
     /// Switch the running controller's law; returns when it took effect.
     Switch {
-        /// ijc or cc.
-        controller: String,
+        /// The law to switch to.
+        #[arg(value_parser = law_parser())]
+        controller: Law,
         #[arg(long)]
         json: bool,
     },
@@ -182,8 +185,8 @@ enum Cmd {
     Replay {
         file: PathBuf,
         /// Replay another law than the recording's (open loop).
-        #[arg(long)]
-        controller: Option<cell_shared::config::Law>,
+        #[arg(long, value_parser = law_parser())]
+        controller: Option<Law>,
         /// Cell config to replay with (gains, geometry); default: the one
         /// the recording keeps.
         #[arg(long)]
@@ -462,7 +465,7 @@ fn run(cmd: Cmd, target: &Target) -> Result<(), Failure> {
                 None => None,
             };
             let req = RunRequest {
-                controller,
+                controller: controller.map(|l| l.name().to_string()),
                 feed_m_s: feed,
                 trajectory,
                 units_mm: matches!(units, Units::Mm),
@@ -506,6 +509,7 @@ fn run(cmd: Cmd, target: &Target) -> Result<(), Failure> {
             json,
         } => {
             let link = Link::open(target)?;
+            let job_id = job_or_last(&link, job_id)?;
             output::job(
                 &wait_for(&link, job_id, Duration::from_secs(900), !json)?,
                 json,
@@ -517,6 +521,7 @@ fn run(cmd: Cmd, target: &Target) -> Result<(), Failure> {
             json,
         } => {
             let link = Link::open(target)?;
+            let job_id = job_or_last(&link, job_id)?;
             match link.call(&Request::Job { job_id })? {
                 Response::Job(r) => output::job(&r, json),
                 Response::Error(e) => Err(anyhow!("{e}").into()),
@@ -524,16 +529,8 @@ fn run(cmd: Cmd, target: &Target) -> Result<(), Failure> {
             }
         }
         Cmd::Switch { controller, json } => {
-            if controller.parse::<cell_shared::config::Law>().is_err() {
-                return Err(Failure {
-                    code: 2,
-                    error: anyhow!(
-                        "unknown controller '{controller}' (valid: {})",
-                        cell_shared::config::Law::names()
-                    ),
-                });
-            }
             let link = Link::open(target)?;
+            let controller = controller.name().to_string();
             match link.call(&Request::Switch { controller })? {
                 Response::Switched { controller, tick } => {
                     if json {
@@ -937,6 +934,26 @@ fn unexpected(r: Response) -> Result<(), Failure> {
 
 /// Polls a job until it ends. `progress`: a progress bar on stderr, when
 /// that is a terminal (nothing is added to a pipe or to `--json`).
+/// `job_id`, or the cell's current or last job.
+fn job_or_last(link: &Link, job_id: Option<u64>) -> Result<u64> {
+    if let Some(id) = job_id {
+        return Ok(id);
+    }
+    match link.call(&Request::Status)? {
+        Response::Status(s) if s.job_id > 0 => Ok(s.job_id),
+        Response::Status(_) => bail!("no job has run on this cell yet (`cellctl run` starts one)"),
+        Response::Error(e) => bail!("{e}"),
+        other => bail!("unexpected answer from the supervisor: {other:?}"),
+    }
+}
+
+/// Parses a law by name; `--help` lists the laws.
+fn law_parser() -> impl clap::builder::TypedValueParser<Value = Law> {
+    use clap::builder::TypedValueParser;
+    clap::builder::PossibleValuesParser::new(Law::ALL.iter().map(|l| l.name()))
+        .try_map(|s| s.parse::<Law>())
+}
+
 fn wait_for(link: &Link, job_id: u64, timeout: Duration, progress: bool) -> Result<JobReport> {
     let bar = cell_lab::progress::Steps::new(&format!("job {job_id}"), 1, !progress);
     let t0 = Instant::now();

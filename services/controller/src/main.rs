@@ -20,6 +20,7 @@ use cell_shared::doorbell::{Doorbell, Patience, Side, Step};
 use cell_shared::ipc::{self, CellNode, Pub, Sub};
 use cell_shared::rt::{self, Layout, LoopTimer, Role, Sched, Shutdown};
 use cell_shared::status::Outbox;
+use clap::builder::TypedValueParser;
 use clap::Parser;
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -53,8 +54,9 @@ struct Args {
     /// Cell config file.
     #[arg(long, default_value_os_t = CellConfig::default_path())]
     config: PathBuf,
-    /// Control law at start (overrides config): ijc or cc.
-    #[arg(long)]
+    /// Control law at start (overrides config).
+    #[arg(long, value_parser = clap::builder::PossibleValuesParser::new(Law::ALL.iter().map(|l| l.name()))
+        .try_map(|s| s.parse::<Law>()))]
     controller: Option<Law>,
 }
 
