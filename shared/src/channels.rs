@@ -9,6 +9,7 @@
 //! that carries bincode-encoded messages (see `rpc.rs`).
 
 use crate::payload;
+use crate::process::Process;
 use crate::schema::{Field, Payload};
 pub use crate::wire::{ClockMode, ControllerRequestKind, HalRequestKind, Law, LoopState};
 use core::marker::PhantomData;
@@ -46,19 +47,19 @@ pub struct Qos {
 /// not its main (loop) thread.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Publisher {
-    pub process: &'static str,
+    pub process: Process,
     pub thread: Option<&'static str>,
 }
 
 impl Publisher {
-    const fn main(process: &'static str) -> Publisher {
+    const fn main(process: Process) -> Publisher {
         Publisher {
             process,
             thread: None,
         }
     }
 
-    const fn thread(process: &'static str, thread: &'static str) -> Publisher {
+    const fn thread(process: Process, thread: &'static str) -> Publisher {
         Publisher {
             process,
             thread: Some(thread),
@@ -70,7 +71,7 @@ impl std::fmt::Display for Publisher {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match self.thread {
             Some(t) => write!(f, "{} ({t} thread)", self.process),
-            None => f.write_str(self.process),
+            None => f.write_str(self.process.name()),
         }
     }
 }
@@ -82,7 +83,7 @@ pub struct Spec<T> {
     pub name: &'static str,
     pub rate: &'static str,
     pub publisher: Publisher,
-    pub subscribers: &'static [&'static str],
+    pub subscribers: &'static [Process],
     pub qos: Qos,
     _payload: PhantomData<fn() -> T>,
 }
@@ -92,7 +93,7 @@ impl<T: Payload> Spec<T> {
         name: &'static str,
         rate: &'static str,
         publisher: Publisher,
-        subscribers: &'static [&'static str],
+        subscribers: &'static [Process],
         qos: Qos,
     ) -> Self {
         Self {
@@ -130,7 +131,7 @@ pub struct ChannelInfo {
     pub align: usize,
     pub rate: &'static str,
     pub publisher: Publisher,
-    pub subscribers: &'static [&'static str],
+    pub subscribers: &'static [Process],
     pub qos: Qos,
     pub fields: fn() -> Vec<Field>,
 }
@@ -138,7 +139,8 @@ pub struct ChannelInfo {
 impl ChannelInfo {
     /// The subscribers as text: "cell-supervisor, cell-logger".
     pub fn subscribers_text(&self) -> String {
-        self.subscribers.join(", ")
+        let names: Vec<&str> = self.subscribers.iter().map(|p| p.name()).collect();
+        names.join(", ")
     }
 }
 
@@ -146,8 +148,8 @@ impl ChannelInfo {
 /// `rpc::Response` as bytes.
 pub struct RpcSpec {
     pub name: &'static str,
-    pub server: &'static str,
-    pub clients: &'static [&'static str],
+    pub server: Process,
+    pub clients: &'static [Process],
     /// Clients served at once. iceoryx2 0.10 reserves the server's response
     /// memory for all of them (about 1.5 MB each) and cannot drop a live idle
     /// client: `cellctl` holds its slot only while it runs, and abort and
@@ -165,8 +167,8 @@ pub struct RpcSpec {
 
 pub const RPC: RpcSpec = RpcSpec {
     name: "cell/supervisor/rpc",
-    server: "cell-supervisor",
-    clients: &["cellctl"],
+    server: Process::Supervisor,
+    clients: &[Process::Cellctl],
     max_clients: 32,
     max_active_requests_per_client: 2,
     max_response_buffer: 2,
@@ -203,22 +205,22 @@ const REQUEST: Qos = Qos {
 pub const FEEDBACK: Spec<HalFeedback> = Spec::new(
     "cell/hal/feedback",
     "20 kHz (one per tick)",
-    Publisher::main("cell-hal"),
-    &["cell-controller"],
+    Publisher::main(Process::Hal),
+    &[Process::Controller],
     RT,
 );
 pub const COMMAND: Spec<CurrentCommand> = Spec::new(
     "cell/controller/command",
     "20 kHz (one per feedback)",
-    Publisher::main("cell-controller"),
-    &["cell-hal"],
+    Publisher::main(Process::Controller),
+    &[Process::Hal],
     RT,
 );
 pub const REFERENCE: Spec<ReferenceBlock> = Spec::new(
     "cell/supervisor/reference",
     "bursts, at most REF_IN_FLIGHT samples ahead",
-    Publisher::main("cell-supervisor"),
-    &["cell-controller", "cell-logger"],
+    Publisher::main(Process::Supervisor),
+    &[Process::Controller, Process::Logger],
     Qos {
         buffer: REF_RING / REF_BLOCK,
         history: 0,
@@ -230,8 +232,8 @@ pub const REFERENCE: Spec<ReferenceBlock> = Spec::new(
 pub const TELEMETRY: Spec<TelemetryBlock> = Spec::new(
     "cell/controller/telemetry",
     "1 kHz blocks of 20 ticks",
-    Publisher::thread("cell-controller", "telemetry"),
-    &["cell-supervisor", "cell-logger", "cellctl"],
+    Publisher::thread(Process::Controller, "telemetry"),
+    &[Process::Supervisor, Process::Logger, Process::Cellctl],
     // 2048 blocks ride out about 2 s of a subscriber that does not drain;
     // iceoryx2 sizes the publisher's pool for every subscriber's buffer full
     // (8 x 2048 x 8.8 kB), so more would cost memory for no use.
@@ -246,36 +248,36 @@ pub const TELEMETRY: Spec<TelemetryBlock> = Spec::new(
 pub const CONTROLLER_STATUS: Spec<ControllerStatus> = Spec::new(
     "cell/controller/status",
     "200 Hz wall clock",
-    Publisher::thread("cell-controller", "telemetry"),
-    &["cell-supervisor", "cell-logger", "cellctl"],
+    Publisher::thread(Process::Controller, "telemetry"),
+    &[Process::Supervisor, Process::Logger, Process::Cellctl],
     STATUS,
 );
 pub const HAL_STATUS: Spec<HalStatus> = Spec::new(
     "cell/hal/status",
     "200 Hz wall clock",
-    Publisher::thread("cell-hal", "status"),
-    &["cell-supervisor", "cell-logger", "cellctl"],
+    Publisher::thread(Process::Hal, "status"),
+    &[Process::Supervisor, Process::Logger, Process::Cellctl],
     STATUS,
 );
 pub const HAL_REQUEST: Spec<HalRequest> = Spec::new(
     "cell/supervisor/hal_request",
     "on operator command",
-    Publisher::main("cell-supervisor"),
-    &["cell-hal", "cell-logger"],
+    Publisher::main(Process::Supervisor),
+    &[Process::Hal, Process::Logger],
     REQUEST,
 );
 pub const CONTROLLER_REQUEST: Spec<ControllerRequest> = Spec::new(
     "cell/supervisor/controller_request",
     "on operator command",
-    Publisher::main("cell-supervisor"),
-    &["cell-controller", "cell-logger"],
+    Publisher::main(Process::Supervisor),
+    &[Process::Controller, Process::Logger],
     REQUEST,
 );
 pub const SUPERVISOR_STATE: Spec<SupervisorState> = Spec::new(
     "cell/supervisor/state",
     "20 Hz wall clock",
-    Publisher::main("cell-supervisor"),
-    &["cell-logger", "cellctl"],
+    Publisher::main(Process::Supervisor),
+    &[Process::Logger, Process::Cellctl],
     STATUS,
 );
 

@@ -67,7 +67,7 @@ fn running_cell_config() -> Option<PathBuf> {
     if crate::ipc::live_nodes(&domain)
         .ok()?
         .iter()
-        .all(|n| n != "cell-supervisor")
+        .all(|n| n != crate::process::Process::Supervisor.name())
     {
         return None;
     }

@@ -3,6 +3,7 @@
 
 use crate::config::Realtime;
 use crate::group;
+use crate::process::Process;
 
 /// Where the deployment files live, relative to the repository.
 pub const LIMITS_FILE: &str = "config/limits.d/cell.conf";
@@ -11,12 +12,12 @@ pub const UNIT_FILE: &str = "config/systemd/cell.service";
 /// One line per gap: `procs` names each process with its loop's
 /// scheduling code (`rt::try_fifo`'s; 0 for a process without a loop) and
 /// its session group code (`group::code`), or `None` when it has not said.
-pub fn gaps(rt: &Realtime, procs: &[(&str, Option<(i32, i32)>)]) -> Vec<String> {
+pub fn gaps(rt: &Realtime, procs: &[(Process, Option<(i32, i32)>)]) -> Vec<String> {
     let mut out = Vec::new();
     let refused_fifo: Vec<&str> = procs
         .iter()
         .filter(|(_, s)| s.is_some_and(|(fifo, _)| fifo < 0))
-        .map(|(n, _)| *n)
+        .map(|(p, _)| p.name())
         .collect();
     if rt.fifo_priority > 0 && !refused_fifo.is_empty() {
         out.push(format!(
@@ -64,11 +65,11 @@ mod tests {
             &rt(),
             &[
                 (
-                    "cell-hal",
+                    Process::Hal,
                     Some((-libc::EPERM, group::REFUSED + libc::EPERM)),
                 ),
-                ("cell-controller", Some((-libc::EPERM, -20))),
-                ("cell-supervisor", Some((0, -20))),
+                (Process::Controller, Some((-libc::EPERM, -20))),
+                (Process::Supervisor, Some((0, -20))),
             ],
         );
         assert_eq!(g.len(), 2, "{g:?}");
@@ -87,7 +88,7 @@ mod tests {
     fn nothing_to_say_when_all_was_granted() {
         let g = gaps(
             &rt(),
-            &[("cell-hal", Some((50, -20))), ("cell-controller", None)],
+            &[(Process::Hal, Some((50, -20))), (Process::Controller, None)],
         );
         assert!(g.is_empty(), "{g:?}");
     }

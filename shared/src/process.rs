@@ -2,6 +2,57 @@
 
 use std::process::ExitCode;
 
+/// The cell's programs, each named once: `name()` is the binary's name, the
+/// prefix of its iceoryx2 node names and what messages call it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Process {
+    Hal,
+    Controller,
+    Supervisor,
+    Logger,
+    View,
+    Bridge,
+    Cellctl,
+}
+
+impl Process {
+    pub const ALL: [Process; 7] = [
+        Process::Hal,
+        Process::Controller,
+        Process::Supervisor,
+        Process::Logger,
+        Process::View,
+        Process::Bridge,
+        Process::Cellctl,
+    ];
+
+    /// The three processes a cell is made of (what `scripts/up.sh` starts).
+    pub const CELL: [Process; 3] = [Process::Hal, Process::Controller, Process::Supervisor];
+
+    pub const fn name(self) -> &'static str {
+        match self {
+            Process::Hal => "cell-hal",
+            Process::Controller => "cell-controller",
+            Process::Supervisor => "cell-supervisor",
+            Process::Logger => "cell-logger",
+            Process::View => "cell-view",
+            Process::Bridge => "cell-bridge",
+            Process::Cellctl => "cellctl",
+        }
+    }
+
+    /// Exits with this process's name on the error (`exit`).
+    pub fn exit(self, result: anyhow::Result<()>) -> ExitCode {
+        exit(self.name(), result)
+    }
+}
+
+impl std::fmt::Display for Process {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
 /// Logs to stderr, level from `RUST_LOG` (default info).
 pub fn init_logging() {
     let filter =

@@ -239,6 +239,8 @@ pub struct JobReport {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
 pub struct JobSummary {
     pub job_id: u64,
+    /// The job's law on the contour; a job switched while it ran names every
+    /// law in the order they first ran (`ijc+cc`).
     pub controller: String,
     pub feed_m_s: f64,
     /// Telemetry samples of the contour section.

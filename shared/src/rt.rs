@@ -252,7 +252,7 @@ pub enum Role {
 
 /// Where each role runs in realtime mode, from `[realtime]`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct Layout {
+pub struct RoleCpus {
     pub hal: CpuSet,
     pub controller: CpuSet,
     pub helpers: CpuSet,
@@ -260,12 +260,12 @@ pub struct Layout {
     pub all: CpuSet,
 }
 
-impl Layout {
+impl RoleCpus {
     /// The layout for `placement` on the CPUs this process may use. The loop
     /// CPU is `loop_cpu`, or the last allowed one for -1; a CPU that is not
     /// allowed falls back to the last one. Helpers get every other CPU, or
     /// all of them on a machine with no CPU to spare.
-    pub fn new(placement: crate::config::Placement, loop_cpu: i32) -> Layout {
+    pub fn new(placement: crate::config::Placement, loop_cpu: i32) -> RoleCpus {
         use crate::config::Placement;
         let allowed = CpuSet::allowed();
         let last = allowed.cpus().last().unwrap_or(0);
@@ -282,7 +282,7 @@ impl Layout {
             }
         };
         match placement {
-            Placement::None => Layout {
+            Placement::None => RoleCpus {
                 hal: allowed,
                 controller: allowed,
                 helpers: allowed,
@@ -290,7 +290,7 @@ impl Layout {
             },
             Placement::Shared => {
                 let one = CpuSet::one(hal_cpu);
-                Layout {
+                RoleCpus {
                     hal: one,
                     controller: one,
                     helpers: spare(one),
@@ -306,7 +306,7 @@ impl Layout {
                     .or_else(|| allowed.cpus().find(|c| *c != hal_cpu))
                     .unwrap_or(hal_cpu);
                 let both = CpuSet::one(hal_cpu).with(below);
-                Layout {
+                RoleCpus {
                     hal: CpuSet::one(hal_cpu),
                     controller: CpuSet::one(below),
                     helpers: spare(both),
@@ -356,7 +356,7 @@ pub struct Applied {
 
 impl Sched {
     /// The realtime scheduling of `role` under `[realtime]`.
-    pub fn realtime(rt: &crate::config::Realtime, layout: &Layout, role: Role) -> Sched {
+    pub fn realtime(rt: &crate::config::Realtime, layout: &RoleCpus, role: Role) -> Sched {
         let looped = role != Role::Helper;
         Sched {
             cpus: layout.cpus(role),
@@ -368,7 +368,7 @@ impl Sched {
 
     /// Lockstep: every CPU, nice 0, SCHED_OTHER (its loops wait on each
     /// other and must not starve anything).
-    pub fn lockstep(layout: &Layout) -> Sched {
+    pub fn lockstep(layout: &RoleCpus) -> Sched {
         Sched {
             cpus: layout.all,
             nice: 0,
@@ -426,7 +426,7 @@ pub struct Follower {
 }
 
 impl Follower {
-    pub fn new(rt: &crate::config::Realtime, layout: &Layout) -> Follower {
+    pub fn new(rt: &crate::config::Realtime, layout: &RoleCpus) -> Follower {
         Follower {
             realtime: Sched::realtime(rt, layout, Role::Helper),
             lockstep: Sched::lockstep(layout),
@@ -784,12 +784,12 @@ mod tests {
         let all = CpuSet::allowed();
         let n = all.cpus().count();
         let last = all.cpus().last().unwrap();
-        let shared = Layout::new(Placement::Shared, -1);
+        let shared = RoleCpus::new(Placement::Shared, -1);
         assert_eq!(shared.hal, CpuSet::one(last));
         assert_eq!(shared.controller, shared.hal);
         if n > 1 {
             assert!(!shared.helpers.contains(last));
-            let sep = Layout::new(Placement::Separate, -1);
+            let sep = RoleCpus::new(Placement::Separate, -1);
             assert_ne!(sep.hal, sep.controller);
             if n > 2 {
                 assert!(!sep.helpers.contains(sep.controller.first().unwrap()));
@@ -798,8 +798,11 @@ mod tests {
             assert_eq!(shared.helpers, all);
         }
         // A CPU the process may not use falls back to the last one.
-        assert_eq!(Layout::new(Placement::Shared, 1023).hal, CpuSet::one(last));
-        assert_eq!(Layout::new(Placement::None, -1).hal, all);
+        assert_eq!(
+            RoleCpus::new(Placement::Shared, 1023).hal,
+            CpuSet::one(last)
+        );
+        assert_eq!(RoleCpus::new(Placement::None, -1).hal, all);
     }
 
     #[test]

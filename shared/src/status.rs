@@ -3,6 +3,10 @@
 //! the newest. A subscriber attaching to a status channel then costs that
 //! thread the connection set-up, never the loop.
 
+/// How often the loops' status snapshots go out [ns] of wall time: the
+/// 200 Hz of the status channels in the channel table.
+pub const PERIOD_NS: u64 = 5_000_000;
+
 /// The loop's end: allocation- and lock-free.
 pub struct Outbox<T> {
     tx: rtrb::Producer<T>,

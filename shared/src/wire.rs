@@ -90,6 +90,31 @@ wire_enum! {
     }
 }
 
+/// What the rest of the cell must know of each law. Each is an exhaustive
+/// match, so a new law is named here by the compiler, not found later on a
+/// slower path or as a false alarm.
+impl Law {
+    /// Whether the law commands the IJC current alone, known before the
+    /// tick's kinematics: the loop then sends it first and leaves the
+    /// contour work to the telemetry (`ControlLaw::command`).
+    pub const fn commands_ijc_alone(self) -> bool {
+        match self {
+            Law::Ijc => true,
+            Law::Cc => false,
+        }
+    }
+
+    /// Whether the law's current beyond IJC's is the CC term, bounded by
+    /// its switching gain: a switch between two such laws steps the current
+    /// by at most that bound, which the job summary checks
+    /// (`switch_bound_violations`).
+    pub const fn beyond_ijc_is_the_cc_term(self) -> bool {
+        match self {
+            Law::Ijc | Law::Cc => true,
+        }
+    }
+}
+
 wire_enum! {
     /// The controller loop's state (`ControllerStatus::state`).
     LoopState, "controller state" {

@@ -129,7 +129,10 @@ fn a_second_job_while_one_runs_is_refused() {
     // Without an id, `job` means the current or last job.
     let waited = cell.json(&["job", "--wait", "--json"]);
     assert_eq!(waited["job_id"], id);
-    assert!(waited["samples"].as_u64() > Some(0), "not a summary: {waited}");
+    assert!(
+        waited["samples"].as_u64() > Some(0),
+        "not a summary: {waited}"
+    );
 }
 
 #[test]

@@ -52,7 +52,7 @@ fn check<T: Payload + std::fmt::Debug + ZeroCopySend>(
     }
     for p in &pubs {
         let (process, thread) = process_of(p);
-        if process != spec.publisher.process || thread != spec.publisher.thread {
+        if process != spec.publisher.process.name() || thread != spec.publisher.thread {
             wrong.push(format!(
                 "{}: published by {process} ({thread:?} thread), the table says {}",
                 spec.name, spec.publisher
@@ -61,7 +61,7 @@ fn check<T: Payload + std::fmt::Debug + ZeroCopySend>(
     }
     for s in subs.iter().filter(|s| *s != "contract-test") {
         let (process, _) = process_of(s);
-        if !spec.subscribers.contains(&process.as_str()) {
+        if !spec.subscribers.iter().any(|p| p.name() == process) {
             wrong.push(format!(
                 "{}: subscribed by {process}, not in the table's {:?}",
                 spec.name, spec.subscribers

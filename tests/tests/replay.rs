@@ -109,6 +109,8 @@ fn a_recorded_cc_job_with_a_switch_replays_bit_for_bit() {
     }
     let summary = cell.json(&["job", &job.to_string(), "--wait", "--json"]);
     assert_eq!(summary["ticks_missing"], 0, "{summary}");
+    // Named after every law it ran, in order, not the last one.
+    assert_eq!(summary["controller"], "cc+ijc", "{summary}");
     let switches = summary["switch_ticks"].as_array().unwrap().len();
     assert!(switches >= 2, "{summary}");
     // A stretch of holding after the job, so the recording ends outside it.

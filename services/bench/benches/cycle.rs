@@ -24,7 +24,7 @@ fn bench(c: &mut Criterion) {
     let cfg = config();
     let mut g = c.benchmark_group("cycle");
     g.measurement_time(Duration::from_secs(5));
-    for law in [Law::Ijc, Law::Cc] {
+    for &law in Law::ALL {
         let sc = Scenario::record(&cfg, law).expect("recording the default job");
         let mut rp = Replay::new(&sc);
         g.bench_function(law.name(), |b| {

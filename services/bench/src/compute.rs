@@ -286,7 +286,7 @@ mod tests {
         .unwrap();
         let mut fine = cfg.clone();
         fine.plant.substeps = 16;
-        for law in [Law::Ijc, Law::Cc] {
+        for &law in Law::ALL {
             let a = Scenario::record(&cfg, law).unwrap();
             let b = Scenario::record(&fine, law).unwrap();
             assert_eq!(a.feedback.len(), b.feedback.len());

@@ -18,6 +18,7 @@ use anyhow::{anyhow, bail, Context, Result};
 use cell_shared::channels;
 use cell_shared::config::Law;
 use cell_shared::ipc::{self, CallError, CellNode};
+use cell_shared::process::Process;
 use cell_shared::remote::{Remote, RemoteError};
 use cell_shared::rpc::{self, JobReport, Request, Response, RunRequest};
 use cell_shared::stopline::{self, Stop, StopError};
@@ -688,11 +689,11 @@ impl std::ops::Deref for Conn {
 }
 
 /// The cell's processes that have a node in the domain, by what they are.
-fn cell_processes(domain: &str) -> Result<Vec<&'static str>> {
+fn cell_processes(domain: &str) -> Result<Vec<Process>> {
     let nodes = ipc::live_nodes(domain)?;
-    Ok(["cell-hal", "cell-controller", "cell-supervisor"]
+    Ok(Process::CELL
         .into_iter()
-        .filter(|p| nodes.iter().any(|n| n == p))
+        .filter(|p| nodes.iter().any(|n| n == p.name()))
         .collect())
 }
 
@@ -728,7 +729,11 @@ fn connect(conn: &Conn) -> Result<ipc::RpcClient> {
                 }
                 return Err(CallError::NoSupervisor {
                     domain,
-                    up: up.join(" and "),
+                    up: up
+                        .iter()
+                        .map(|p| p.name())
+                        .collect::<Vec<_>>()
+                        .join(" and "),
                 }
                 .into());
             }
@@ -767,10 +772,11 @@ fn without_supervisor(conn: &Conn, as_json: bool) -> Result<(), Failure> {
     let domain = ipc::domain().map_err(anyhow::Error::from)?;
     let up = cell_processes(&domain)?;
     let hal = newest::<channels::HalStatus>(conn, &channels::HAL_STATUS);
-    let is_up = |p: &str| up.contains(&p);
+    let is_up = |p: Process| up.contains(&p);
+    let names: Vec<&str> = up.iter().map(|p| p.name()).collect();
     let message = format!(
         "the supervisor of domain '{domain}' is not running ({} up); scripts/up.sh starts what is missing",
-        up.join(" and ")
+        names.join(" and ")
     );
     if as_json {
         println!(
@@ -778,8 +784,8 @@ fn without_supervisor(conn: &Conn, as_json: bool) -> Result<(), Failure> {
             serde_json::to_string_pretty(&serde_json::json!({
                 "domain": domain,
                 "processes": {
-                    "hal": is_up("cell-hal"),
-                    "controller": is_up("cell-controller"),
+                    "hal": is_up(Process::Hal),
+                    "controller": is_up(Process::Controller),
                     "supervisor": false,
                 },
                 "drives_enabled": hal.map(|h| h.drives_enabled != 0),
@@ -795,8 +801,8 @@ fn without_supervisor(conn: &Conn, as_json: bool) -> Result<(), Failure> {
         println!("cell '{domain}': the supervisor is not running");
         println!(
             "  processes   hal {}  controller {}  supervisor DOWN",
-            yes(is_up("cell-hal")),
-            yes(is_up("cell-controller"))
+            yes(is_up(Process::Hal)),
+            yes(is_up(Process::Controller))
         );
         if let Some(h) = hal {
             println!(

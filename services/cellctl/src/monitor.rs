@@ -283,10 +283,9 @@ fn key(view: &mut View, src: &Sources, code: KeyCode) -> bool {
                 .status
                 .as_ref()
                 .and_then(|s| s.controller.parse::<Law>().ok());
-            let next = match now {
-                Some(Law::Ijc) => Law::Cc,
-                _ => Law::Ijc,
-            };
+            // The next law in the list, round.
+            let at = now.and_then(|l| Law::ALL.iter().position(|x| *x == l));
+            let next = Law::ALL[at.map_or(0, |i| (i + 1) % Law::ALL.len())];
             let r = (src.call)(&Request::Switch {
                 controller: next.name().to_string(),
             });
@@ -336,7 +335,7 @@ fn draw(f: &mut Frame, view: &View, src: &Sources) {
     draw_events(f, events, view);
     let prompt = match view.confirm {
         Some(a) => format!(" {}? y to confirm, any other key to cancel", a.name()),
-        None => " s switch IJC/CC   a abort   d disable   e enable   ? help   q quit".into(),
+        None => " s switch law   a abort   d disable   e enable   ? help   q quit".into(),
     };
     f.render_widget(
         Paragraph::new(prompt).style(Style::default().add_modifier(Modifier::REVERSED)),

@@ -598,7 +598,7 @@ impl ControlLaw {
         self.complete();
         let out = match self.observe(q_rad, joint, task) {
             None => self.hold(),
-            Some((obs, ijc)) if active == Law::Ijc => {
+            Some((obs, ijc)) if active.commands_ijc_alone() => {
                 self.iq_prev_a = ijc;
                 self.pending = Pending::Telemetry {
                     q_rad: *q_rad,

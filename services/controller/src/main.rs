@@ -18,7 +18,8 @@ use cell_shared::channels::{
 use cell_shared::config::{CellConfig, LockstepWait, Placement};
 use cell_shared::doorbell::{Doorbell, Patience, Side, Step};
 use cell_shared::ipc::{self, CellNode, Pub, Sub};
-use cell_shared::rt::{self, Layout, LoopTimer, Role, Sched, Shutdown};
+use cell_shared::process::Process;
+use cell_shared::rt::{self, LoopTimer, Role, RoleCpus, Sched, Shutdown};
 use cell_shared::status::Outbox;
 use clap::builder::TypedValueParser;
 use clap::Parser;
@@ -31,8 +32,6 @@ use std::sync::Arc;
 const TELEMETRY_RING: usize = 1 << 16;
 /// Lockstep: how long the loop waits for room in a full telemetry ring [ns].
 const TELEMETRY_WAIT_NS: u64 = 1_000_000_000;
-/// Status snapshots go out this often [ns] (wall clock).
-const STATUS_PERIOD_NS: u64 = 5_000_000;
 /// Idle polling looks at the clock and the status every this many polls.
 const CHECK_EVERY: u32 = 16;
 /// Between two looks at the HAL's silence the loop sleeps 1 ms at most: a
@@ -62,7 +61,7 @@ struct Args {
 
 fn main() -> ExitCode {
     cell_shared::process::init_logging();
-    cell_shared::process::exit("cell-controller", run(Args::parse()))
+    Process::Controller.exit(run(Args::parse()))
 }
 
 fn run(args: Args) -> Result<()> {
@@ -72,13 +71,13 @@ fn run(args: Args) -> Result<()> {
     let mut cycle = Cycle::new(&cfg, law).context("the configured home pose")?;
     let shutdown = Shutdown::install();
 
-    let node = ipc::node("cell-controller", false)?;
+    let node = ipc::node(Process::Controller.name(), false)?;
     let ports = Ports::open(&node)?;
     // Before any thread pins itself: the CPUs this process may use.
-    let layout = Layout::new(cfg.realtime.placement, cfg.realtime.loop_cpu);
+    let layout = RoleCpus::new(cfg.realtime.placement, cfg.realtime.loop_cpu);
     let lost = Arc::new(AtomicU64::new(0));
     let (samples, samples_rx) = rtrb::RingBuffer::<TelemetrySample>::new(TELEMETRY_RING);
-    let (status, status_rx) = cell_shared::status::outbox(64, STATUS_PERIOD_NS);
+    let (status, status_rx) = cell_shared::status::outbox(64, cell_shared::status::PERIOD_NS);
     let inbox = publish::Inbox {
         samples: samples_rx,
         status: status_rx,
@@ -189,7 +188,7 @@ struct Loop<'a> {
     /// The newest sample acted on, and the command that answered it.
     last: Option<(HalFeedback, CurrentCommand)>,
     pid: u32,
-    layout: Layout,
+    layout: RoleCpus,
     /// The clock the loop thread's scheduling was set up for, and what that
     /// achieved.
     sched: Option<(ClockMode, rt::Applied)>,
@@ -210,7 +209,7 @@ impl<'a> Loop<'a> {
         ports: &'a Ports,
         telemetry: publish::Telemetry,
         status: Outbox<ControllerStatus>,
-        layout: Layout,
+        layout: RoleCpus,
     ) -> Self {
         Loop {
             cfg,

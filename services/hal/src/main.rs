@@ -12,14 +12,13 @@ use cell_shared::channels::{self, HalFeedback, HalRequest, HalStatus};
 use cell_shared::config::{CellConfig, ClockMode, LockstepWait};
 use cell_shared::doorbell::{Doorbell, Patience, Side};
 use cell_shared::ipc::{self, Pub, Sub};
-use cell_shared::rt::{self, Layout, LoopTimer, Role, Sched, Shutdown};
+use cell_shared::process::Process;
+use cell_shared::rt::{self, LoopTimer, Role, RoleCpus, Sched, Shutdown};
 use cell_shared::status::Outbox;
 use clap::Parser;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-/// Status snapshots go out this often [ns] (wall clock).
-const STATUS_PERIOD_NS: u64 = 5_000_000;
 /// Lockstep: after a controller timeout, wait this long per tick for a new controller [ns].
 const ORPHAN_WAIT_NS: u64 = 1_000_000;
 
@@ -49,7 +48,7 @@ struct Ports {
 
 fn main() -> ExitCode {
     cell_shared::process::init_logging();
-    cell_shared::process::exit("cell-hal", run(Args::parse()))
+    Process::Hal.exit(run(Args::parse()))
 }
 
 fn run(args: Args) -> Result<()> {
@@ -64,7 +63,7 @@ fn run(args: Args) -> Result<()> {
     let mut hal = Hal::new(&cfg, plant, clock);
     let shutdown = Shutdown::install();
 
-    let node = ipc::node("cell-hal", false)?;
+    let node = ipc::node(Process::Hal.name(), false)?;
     let ports = Ports {
         feedback: ipc::publisher(&node, &channels::FEEDBACK)?,
         commands: ipc::subscriber(&node, &channels::COMMAND, None)?,
@@ -72,8 +71,8 @@ fn run(args: Args) -> Result<()> {
     };
     let bell = doorbell()?;
     // Before any thread pins itself: the CPUs this process may use.
-    let layout = Layout::new(cfg.realtime.placement, cfg.realtime.loop_cpu);
-    let (outbox, status_rx) = cell_shared::status::outbox(64, STATUS_PERIOD_NS);
+    let layout = RoleCpus::new(cfg.realtime.placement, cfg.realtime.loop_cpu);
+    let (outbox, status_rx) = cell_shared::status::outbox(64, cell_shared::status::PERIOD_NS);
     let follower = rt::Follower::new(&cfg.realtime, &layout);
     let status_thread = std::thread::Builder::new()
         .name("hal-status".into())

@@ -12,6 +12,7 @@
 use crate::experiment::{PAPER_CC, PAPER_IJC};
 use anyhow::{anyhow, bail, Context, Result};
 use cell_shared::config::CellConfig;
+use cell_shared::process::Process;
 use cell_shared::rpc::JobSummary;
 use serde::Serialize;
 use std::path::{Path, PathBuf};
@@ -149,12 +150,12 @@ impl PrivateCell {
             children: Vec::new(),
         };
         for (bin, extra) in [
-            ("cell-hal", &["--lockstep"][..]),
-            ("cell-controller", &[][..]),
-            ("cell-supervisor", &[][..]),
+            (Process::Hal, &["--lockstep"][..]),
+            (Process::Controller, &[][..]),
+            (Process::Supervisor, &[][..]),
         ] {
             let log = std::fs::File::create(logs.join(format!("{domain}-{bin}.log")))?;
-            let child = Command::new(bins.join(bin))
+            let child = Command::new(bins.join(bin.name()))
                 .arg("--config")
                 .arg(config)
                 .args(extra)
@@ -163,7 +164,7 @@ impl PrivateCell {
                 .stdout(log.try_clone()?)
                 .stderr(log)
                 .spawn()
-                .with_context(|| format!("starting {}", bins.join(bin).display()))?;
+                .with_context(|| format!("starting {}", bins.join(bin.name()).display()))?;
             cell.children.push(child);
         }
         cell.wait_up(bins, Duration::from_secs(30))?;
@@ -279,7 +280,7 @@ pub fn ablation(plant: &Path, out: &Path, as_json: bool) -> Result<()> {
         .parent()
         .context("this program's directory")?
         .to_path_buf();
-    for b in ["cell-hal", "cell-controller", "cell-supervisor"] {
+    for b in Process::CELL.map(Process::name) {
         if !bins.join(b).exists() {
             bail!(
                 "{} not found: build the cell first (cargo build --release --bins)",

@@ -10,6 +10,7 @@
 
 use anyhow::{anyhow, bail, Result};
 use cell_shared::channels::{self, tm_flags, TelemetryBlock};
+use cell_shared::config::Law;
 use cell_shared::ipc::{self, CellNode};
 use cell_shared::rpc::{JobSummary, Request, Response, RunRequest};
 use serde_json::json;
@@ -102,7 +103,7 @@ pub fn paper(
         for clock in clocks.names() {
             set_clock(call, clock)?;
             for feed in FEEDS {
-                for law in ["ijc", "cc"] {
+                for law in Law::ALL.iter().map(|l| l.name()) {
                     steps.doing(format!("{law} at {feed} m/s ({clock})"));
                     runs.push(record(node, call, law, feed)?);
                     steps.done_one();
@@ -196,7 +197,7 @@ pub fn paper(
         }
         let clock_ratios: Vec<_> = sorted_feeds
             .iter()
-            .flat_map(|f| ["ijc", "cc"].map(|law| (law, *f)))
+            .flat_map(|f| Law::ALL.iter().map(move |law| (law.name(), *f)))
             .filter_map(|(law, f)| {
                 rt_over_lockstep(law, f).map(
                     |m| json!({"controller": law, "feed_m_s": f, "realtime_over_lockstep_mean": m}),

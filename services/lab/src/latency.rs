@@ -9,6 +9,7 @@
 use crate::exchange::{self, Setup, Stats, LATENESS_BUCKETS_US, RUN_BUCKETS};
 use anyhow::{anyhow, bail, Context, Result};
 use cell_shared::config::CellConfig;
+use cell_shared::process::Process;
 use serde_json::json;
 use std::path::Path;
 use std::time::Duration;
@@ -380,8 +381,9 @@ fn running_cells() -> Vec<String> {
             let pid: u32 = e.file_name().to_str()?.parse().ok()?;
             let comm = std::fs::read_to_string(e.path().join("comm")).ok()?;
             let comm = comm.trim();
-            ["cell-hal", "cell-controller"]
-                .contains(&comm)
+            [Process::Hal, Process::Controller]
+                .iter()
+                .any(|p| p.name() == comm)
                 .then(|| format!("{comm} {pid}"))
         })
         .collect()

@@ -9,6 +9,7 @@
 //! (`cellctl enable`) leaves it, and only when the cause is gone.
 
 use cell_shared::channels::{fault, LoopState};
+use cell_shared::process::Process;
 use cell_shared::rpc::CellState;
 
 /// What became of a process that is not alive.
@@ -60,12 +61,12 @@ impl Health {
         if !self.hal_alive {
             Some(format!(
                 "HAL not running: {}",
-                self.hal_gone.text("cell-hal")
+                self.hal_gone.text(Process::Hal.name())
             ))
         } else if !self.controller_alive {
             Some(format!(
                 "controller not running: {}",
-                self.controller_gone.text("cell-controller")
+                self.controller_gone.text(Process::Controller.name())
             ))
         } else {
             None
@@ -77,14 +78,14 @@ impl Health {
         if !self.hal_alive {
             Some(format!(
                 "HAL not running: {}",
-                self.hal_gone.text("cell-hal")
+                self.hal_gone.text(Process::Hal.name())
             ))
         } else if self.hal_fault != fault::NONE {
             Some(format!("HAL fault: {}", fault::describe(self.hal_fault)))
         } else if !self.controller_alive {
             Some(format!(
                 "controller not running: {}",
-                self.controller_gone.text("cell-controller")
+                self.controller_gone.text(Process::Controller.name())
             ))
         } else if self.controller_state == Some(LoopState::HalLost) {
             Some("controller lost the HAL's samples".into())

@@ -16,6 +16,7 @@ use cell_shared::config::{CellConfig, ClockMode, Law};
 use cell_shared::doorbell::{Pulse, Side};
 use cell_shared::ipc::{self, Pub, RpcActive, RpcServer, Sub};
 use cell_shared::kinematics::Delta;
+use cell_shared::process::Process;
 use cell_shared::rpc::{
     self, CellState, CellStatus, HalInfo, JobReport, Liveness, Processes, Request, Response,
     RunRequest,
@@ -154,19 +155,19 @@ struct Supervisor {
 
 fn main() -> ExitCode {
     cell_shared::process::init_logging();
-    cell_shared::process::exit("cell-supervisor", run(Args::parse()))
+    Process::Supervisor.exit(run(Args::parse()))
 }
 
 fn run(args: Args) -> Result<()> {
     let session = cell_shared::group::lead_own_session();
     let cfg = CellConfig::load(&args.config)?;
-    let layout = cell_shared::rt::Layout::new(cfg.realtime.placement, cfg.realtime.loop_cpu);
+    let layout = cell_shared::rt::RoleCpus::new(cfg.realtime.placement, cfg.realtime.loop_cpu);
     let sched = cell_shared::rt::Follower::new(&cfg.realtime, &layout);
     // Our own SIGINT/SIGTERM flag: iceoryx2's `node.wait` also ends on a
     // signal that only interrupted the sleep (SIGSTOP then SIGCONT), and a
     // supervisor that was merely stopped must carry on.
     let shutdown = cell_shared::rt::Shutdown::install();
-    let node = ipc::node("cell-supervisor", false)?;
+    let node = ipc::node(Process::Supervisor.name(), false)?;
     // The RPC server first: a second supervisor is refused it before it
     // publishes anything.
     let rpc = ipc::rpc_server(&node)?;
@@ -419,10 +420,10 @@ impl Supervisor {
             return;
         };
         let p = &run.planned;
-        let law = Law::try_from(run.recorder.law).map_or("unknown", Law::name);
+        let law = run.recorder.controller();
         let summary = run
             .recorder
-            .summary(law, p.feed_m_s, &p.name, self.clock_name());
+            .summary(&law, p.feed_m_s, &p.name, self.clock_name());
         tracing::info!(
             job = run.recorder.job_id,
             mean_um = summary.mean_contour_error_m * 1e6,
@@ -1003,9 +1004,9 @@ impl Supervisor {
         cell_shared::privileges::gaps(
             &self.cfg.realtime,
             &[
-                ("cell-hal", hal.map(|h| (h.fifo, h.group_nice))),
-                ("cell-controller", ctl.map(|c| (c.fifo, c.group_nice))),
-                ("cell-supervisor", Some((0, cell_shared::group::code()))),
+                (Process::Hal, hal.map(|h| (h.fifo, h.group_nice))),
+                (Process::Controller, ctl.map(|c| (c.fifo, c.group_nice))),
+                (Process::Supervisor, Some((0, cell_shared::group::code()))),
             ],
         )
     }

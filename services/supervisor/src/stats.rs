@@ -5,6 +5,7 @@
 //! lockstep run depends on nothing but the run itself.
 
 use cell_shared::channels::{segment, tm_flags, TelemetrySample};
+use cell_shared::config::Law;
 use cell_shared::contour::Section;
 use cell_shared::rpc::JobSummary;
 
@@ -32,8 +33,8 @@ pub struct JobRecorder {
     pub switch_ticks: Vec<u64>,
     pub switch_max_step_a: f64,
     pub switch_bound_violations: u64,
-    /// Law of the contour section's samples (the last one seen).
-    pub law: u32,
+    /// The laws of the contour section's samples, in the order they first ran.
+    pub laws: Vec<u32>,
     pub finished: bool,
     /// Highest reference index seen.
     pub progress: u64,
@@ -133,7 +134,7 @@ impl JobRecorder {
             switch_ticks: Vec::new(),
             switch_max_step_a: 0.0,
             switch_bound_violations: 0,
-            law: 0,
+            laws: Vec::new(),
             finished: false,
             progress: 0,
             segment: 0,
@@ -150,9 +151,16 @@ impl JobRecorder {
     /// term actually applied, so the check needs no statistics: IJC runs
     /// every tick under both laws and its step is taken out exactly.
     fn check_switch(&mut self, p: &TelemetrySample, s: &TelemetrySample) {
+        let bounded = |code: u32| Law::try_from(code).is_ok_and(Law::beyond_ijc_is_the_cc_term);
         for j in 0..3 {
             let step = (s.iq_a[j] - p.iq_a[j]).abs();
             self.switch_max_step_a = self.switch_max_step_a.max(step);
+        }
+        if !(bounded(p.law) && bounded(s.law)) {
+            return;
+        }
+        for j in 0..3 {
+            let step = (s.iq_a[j] - p.iq_a[j]).abs();
             let switched = ((s.iq_a[j] - s.ijc_a[j]) - (p.iq_a[j] - p.ijc_a[j])).abs();
             let bound = s.cc_bound_a[j].max(p.cc_bound_a[j]);
             if switched > bound + SWITCH_TOLERANCE_A {
@@ -215,7 +223,9 @@ impl JobRecorder {
                 s.true_contour_error_m,
                 s.segment == segment::FEED,
             );
-            self.law = s.law;
+            if !self.laws.contains(&s.law) {
+                self.laws.push(s.law);
+            }
         }
         self.segment = s.segment;
         self.progress = self.progress.max(s.ref_index + 1);
@@ -232,6 +242,21 @@ impl JobRecorder {
             self.section.t_s.iter().map(|t| t - t0).collect(),
             &self.section.e_m,
         )
+    }
+
+    /// The job's law by name: one law, or the laws of a job switched while
+    /// it ran in the order they first ran ("ijc+cc"); "none" before the
+    /// contour.
+    pub fn controller(&self) -> String {
+        if self.laws.is_empty() {
+            return "none".into();
+        }
+        let names: Vec<&str> = self
+            .laws
+            .iter()
+            .map(|&c| Law::try_from(c).map_or("unknown", |l| l.name()))
+            .collect();
+        names.join("+")
     }
 
     pub fn summary(
@@ -315,6 +340,19 @@ mod tests {
             period_ns: 10_000,
             ..Default::default()
         }
+    }
+
+    #[test]
+    fn a_switched_job_is_named_after_every_law_it_ran() {
+        let mut r = JobRecorder::new(7, 30);
+        assert_eq!(r.controller(), "none");
+        for i in 0..30u64 {
+            let mut s = sample(1000 + i, i, 1e-5, tm_flags::JOB | tm_flags::CONTOUR);
+            s.law = if (10..20).contains(&i) { 1 } else { 0 };
+            r.add(&s);
+        }
+        assert_eq!(r.controller(), "ijc+cc");
+        assert_eq!(r.switches, 2);
     }
 
     #[test]

@@ -62,7 +62,7 @@ pub fn measure(ctx: &Ctx, samples: Option<usize>) -> anyhow::Result<Compute> {
     ));
     let (mut laws, mut steps_of) = (Vec::new(), Vec::new());
     let (mut empty, mut plant_step) = (Steps::default(), Steps::default());
-    for law in [Law::Ijc, Law::Cc] {
+    for &law in Law::ALL {
         let sc = Scenario::record(&ctx.cfg, law)?;
         let mut rp = Replay::new(&sc);
         let _ = rp.timed(5_000);
