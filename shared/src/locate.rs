@@ -55,6 +55,13 @@ pub fn config_file(explicit: Option<&Path>, ask_cell: bool) -> Option<(PathBuf, 
     beside_binaries().map(|p| (p, Source::Install))
 }
 
+/// `config_file`, or an error naming the places it looked.
+pub fn find(explicit: Option<&Path>, ask_cell: bool) -> anyhow::Result<PathBuf> {
+    config_file(explicit, ask_cell)
+        .map(|(p, _)| p)
+        .ok_or_else(|| anyhow::anyhow!("no cell config found (looked at {})", places()))
+}
+
 /// Where `config_file` found nothing: the places it looked, for an error.
 pub fn places() -> String {
     format!("--config, $CELL_CONFIG, the running cell, ./{RELATIVE}, {RELATIVE} above the binaries")

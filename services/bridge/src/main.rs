@@ -34,8 +34,8 @@ use zenoh::{Session, Wait};
     about = "Serve a running cell on a zenoh network: status, telemetry, operator commands"
 )]
 struct Args {
-    /// Cell config with the `[bridge]` section (default: $CELL_CONFIG or
-    /// config/cell.toml).
+    /// Cell config with the `[bridge]` section (default: $CELL_CONFIG, the
+    /// running cell's, ./config/cell.toml, then the installation's).
     #[arg(long)]
     config: Option<PathBuf>,
 }
@@ -51,7 +51,7 @@ fn main() -> ExitCode {
 }
 
 fn run(args: Args) -> Result<()> {
-    let path = args.config.unwrap_or_else(CellConfig::default_path);
+    let path = cell_shared::locate::find(args.config.as_deref(), true)?;
     let config = CellConfig::load(&path)?;
     let domain = ipc::domain()?;
     remote::check_cell_name(&domain)?;

@@ -159,9 +159,10 @@ enum Cmd {
         /// not), not only the cell's.
         #[arg(long)]
         all: bool,
-        /// Cell config: the rate, the placement and the watchdog.
-        #[arg(long, default_value_os_t = cell_shared::config::CellConfig::default_path())]
-        config: PathBuf,
+        /// Cell config: the rate, the placement and the watchdog (default:
+        /// found as every command finds it).
+        #[arg(long)]
+        config: Option<PathBuf>,
         /// Qualify the machine under load: the cell's setup beside each of
         /// the loads a to e (busy loops at nice 0 and 19, a two-job build,
         /// an I/O and memory churner), each started by this command in a
@@ -618,6 +619,7 @@ fn run(cmd: Cmd, target: &Target) -> Result<(), Failure> {
             out,
             json,
         } => {
+            let config = cell_shared::locate::find(config.as_deref(), true)?;
             if load {
                 latency::qualify(&config, seconds, loads.as_deref(), out.as_deref(), json)?;
             } else {

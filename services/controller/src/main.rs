@@ -50,9 +50,10 @@ static ALLOCATOR: cell_shared::alloc::Counting = cell_shared::alloc::Counting;
     about = "The cell's 20 kHz control loop (IJC and CC, hot-swappable)"
 )]
 struct Args {
-    /// Cell config file.
-    #[arg(long, default_value_os_t = CellConfig::default_path())]
-    config: PathBuf,
+    /// Cell config file (default: $CELL_CONFIG, ./config/cell.toml, then
+    /// config/cell.toml above the binaries).
+    #[arg(long)]
+    config: Option<PathBuf>,
     /// Control law at start (overrides config).
     #[arg(long, value_parser = clap::builder::PossibleValuesParser::new(Law::ALL.iter().map(|l| l.name()))
         .try_map(|s| s.parse::<Law>()))]
@@ -66,7 +67,8 @@ fn main() -> ExitCode {
 
 fn run(args: Args) -> Result<()> {
     let session = cell_shared::group::lead_own_session();
-    let cfg = CellConfig::load(&args.config)?;
+    let config = cell_shared::locate::find(args.config.as_deref(), false)?;
+    let cfg = CellConfig::load(&config)?;
     let law = args.controller.unwrap_or(cfg.controller.law);
     let mut cycle = Cycle::new(&cfg, law).context("the configured home pose")?;
     let shutdown = Shutdown::install();

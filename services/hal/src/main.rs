@@ -29,9 +29,10 @@ const ORPHAN_WAIT_NS: u64 = 1_000_000;
     about = "Emulated MCBL 3006 S drives, motors, encoders and delta robot; the cell's clock"
 )]
 struct Args {
-    /// Cell config file.
-    #[arg(long, default_value_os_t = CellConfig::default_path())]
-    config: PathBuf,
+    /// Cell config file (default: $CELL_CONFIG, ./config/cell.toml, then
+    /// config/cell.toml above the binaries).
+    #[arg(long)]
+    config: Option<PathBuf>,
     /// Run the deterministic lockstep clock (overrides config).
     #[arg(long, conflicts_with = "realtime")]
     lockstep: bool,
@@ -53,7 +54,8 @@ fn main() -> ExitCode {
 
 fn run(args: Args) -> Result<()> {
     let session = cell_shared::group::lead_own_session();
-    let cfg = CellConfig::load(&args.config)?;
+    let config = cell_shared::locate::find(args.config.as_deref(), false)?;
+    let cfg = CellConfig::load(&config)?;
     let clock = match (args.lockstep, args.realtime) {
         (true, _) => ClockMode::Lockstep,
         (_, true) => ClockMode::Realtime,

@@ -53,9 +53,10 @@ const KEEP_REPORTS: usize = 32;
     about = "Jobs, state machine and operator commands of the cell"
 )]
 struct Args {
-    /// Cell config file.
-    #[arg(long, default_value_os_t = CellConfig::default_path())]
-    config: PathBuf,
+    /// Cell config file (default: $CELL_CONFIG, ./config/cell.toml, then
+    /// config/cell.toml above the binaries).
+    #[arg(long)]
+    config: Option<PathBuf>,
     /// Do not enable the drives when the cell first comes up healthy.
     #[arg(long)]
     no_auto_enable: bool,
@@ -160,7 +161,8 @@ fn main() -> ExitCode {
 
 fn run(args: Args) -> Result<()> {
     let session = cell_shared::group::lead_own_session();
-    let cfg = CellConfig::load(&args.config)?;
+    let config = cell_shared::locate::find(args.config.as_deref(), false)?;
+    let cfg = CellConfig::load(&config)?;
     let layout = cell_shared::rt::RoleCpus::new(cfg.realtime.placement, cfg.realtime.loop_cpu);
     let sched = cell_shared::rt::Follower::new(&cfg.realtime, &layout);
     // Our own SIGINT/SIGTERM flag: iceoryx2's `node.wait` also ends on a
@@ -186,8 +188,8 @@ fn run(args: Args) -> Result<()> {
         delta: Delta::new(&cfg.geometry),
         // Absolute, so that a tool in another directory finds the same file
         // (`cell_shared::locate`).
-        config_file: std::fs::canonicalize(&args.config)
-            .unwrap_or_else(|_| args.config.clone())
+        config_file: std::fs::canonicalize(&config)
+            .unwrap_or_else(|_| config.clone())
             .display()
             .to_string(),
         cfg,
