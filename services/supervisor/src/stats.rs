@@ -348,7 +348,7 @@ mod tests {
         assert_eq!(r.controller(), "none");
         for i in 0..30u64 {
             let mut s = sample(1000 + i, i, 1e-5, tm_flags::JOB | tm_flags::CONTOUR);
-            s.law = if (10..20).contains(&i) { 1 } else { 0 };
+            s.law = if (10..20).contains(&i) { CC } else { IJC };
             r.add(&s);
         }
         assert_eq!(r.controller(), "ijc+cc");
@@ -384,6 +384,9 @@ mod tests {
         );
     }
 
+    const IJC: u32 = Law::Ijc.code();
+    const CC: u32 = Law::Cc.code();
+
     /// A sample under `law` whose IJC current is `ijc` and applied CC term `cc`.
     fn powered(tick: u64, law: u32, ijc: f64, cc: f64, bound: f64) -> TelemetrySample {
         let mut s = sample(tick, tick, 1e-5, tm_flags::JOB);
@@ -398,11 +401,11 @@ mod tests {
     #[test]
     fn a_switch_may_add_or_drop_the_bounded_term_on_top_of_ijcs_own_step() {
         let mut r = JobRecorder::new(7, 100);
-        r.add(&powered(1, 1, 0.10, 0.0, 0.02));
+        r.add(&powered(1, IJC, 0.10, 0.0, 0.02));
         // IJC jumps by 50 mA on the switch tick (an encoder count), CC adds 20 mA.
-        r.add(&powered(2, 2, 0.15, 0.02, 0.02));
-        r.add(&powered(3, 2, 0.15, -0.02, 0.02));
-        r.add(&powered(4, 1, 0.16, 0.0, 0.02));
+        r.add(&powered(2, CC, 0.15, 0.02, 0.02));
+        r.add(&powered(3, CC, 0.15, -0.02, 0.02));
+        r.add(&powered(4, IJC, 0.16, 0.0, 0.02));
         assert_eq!(r.switches, 2);
         assert_eq!(r.switch_bound_violations, 0);
         assert!((r.switch_max_step_a - 0.07).abs() < 1e-12);
@@ -411,8 +414,8 @@ mod tests {
     #[test]
     fn a_switch_that_applies_more_than_the_bound_is_counted_per_joint() {
         let mut r = JobRecorder::new(7, 100);
-        r.add(&powered(1, 1, 0.10, 0.0, 0.02));
-        let mut s = powered(2, 2, 0.10, 0.02, 0.02);
+        r.add(&powered(1, IJC, 0.10, 0.0, 0.02));
+        let mut s = powered(2, CC, 0.10, 0.02, 0.02);
         s.iq_a[1] += 0.01; // 30 mA applied on joint 1 against a 20 mA bound
         r.add(&s);
         assert_eq!(r.switch_bound_violations, 1);
