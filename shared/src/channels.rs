@@ -139,8 +139,7 @@ pub struct ChannelInfo {
 impl ChannelInfo {
     /// The subscribers as text: "cell-supervisor, cell-logger".
     pub fn subscribers_text(&self) -> String {
-        let names: Vec<&str> = self.subscribers.iter().map(|p| p.name()).collect();
-        names.join(", ")
+        Process::names(self.subscribers, ", ")
     }
 }
 

@@ -402,6 +402,14 @@ impl AccessRule {
 }
 
 impl BridgeSection {
+    /// The (CA, certificate, key) file names a TLS session uses, with `ca`
+    /// in place of `tls_root_ca` when given; `None` unless all three are set.
+    pub fn tls_names<'a>(&'a self, ca: &'a str) -> Option<[&'a str; 3]> {
+        let ca = if ca.is_empty() { &self.tls_root_ca } else { ca };
+        let names = [ca, &self.tls_certificate, &self.tls_private_key];
+        names.iter().all(|f| !f.is_empty()).then_some(names)
+    }
+
     /// What clients of `listen` may do: stop, or control with `allow_control`.
     pub fn listen_may(&self) -> Privilege {
         if self.allow_control {
@@ -413,13 +421,7 @@ impl BridgeSection {
 
     /// Whether `tls_*` are all given.
     pub fn has_tls(&self) -> bool {
-        [
-            &self.tls_root_ca,
-            &self.tls_certificate,
-            &self.tls_private_key,
-        ]
-        .iter()
-        .all(|f| !f.is_empty())
+        self.tls_names("").is_some()
     }
 }
 
@@ -678,14 +680,7 @@ impl CellConfig {
                      (unixsock-stream//run/cell/watch.sock)",
                 );
             }
-            let ca = if r.tls_root_ca.is_empty() {
-                &b.tls_root_ca
-            } else {
-                &r.tls_root_ca
-            };
-            let has_tls = [ca, &b.tls_certificate, &b.tls_private_key]
-                .iter()
-                .all(|f| !f.is_empty());
+            let has_tls = b.tls_names(&r.tls_root_ca).is_some();
             if let Some(problem) = listen_problem(&r.listen, has_tls, b.loopback_tcp) {
                 return c.fail(&key("listen"), &r.listen, problem);
             }

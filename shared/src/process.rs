@@ -16,16 +16,6 @@ pub enum Process {
 }
 
 impl Process {
-    pub const ALL: [Process; 7] = [
-        Process::Hal,
-        Process::Controller,
-        Process::Supervisor,
-        Process::Logger,
-        Process::View,
-        Process::Bridge,
-        Process::Cellctl,
-    ];
-
     /// The three processes a cell is made of (what `scripts/up.sh` starts).
     pub const CELL: [Process; 3] = [Process::Hal, Process::Controller, Process::Supervisor];
 
@@ -39,6 +29,12 @@ impl Process {
             Process::Bridge => "cell-bridge",
             Process::Cellctl => "cellctl",
         }
+    }
+
+    /// The names of `list`, joined by `sep`: "cell-hal and cell-controller".
+    pub fn names(list: &[Process], sep: &str) -> String {
+        let names: Vec<&str> = list.iter().map(|p| p.name()).collect();
+        names.join(sep)
     }
 
     /// Exits with this process's name on the error (`exit`).

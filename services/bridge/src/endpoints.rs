@@ -36,11 +36,9 @@ fn beside(config: &Path, file: &str) -> PathBuf {
 /// (CA, certificate, key) for a session, when TLS is configured: `ca`
 /// overrides `bridge.tls_root_ca`.
 fn tls_files(config: &Path, b: &BridgeSection, ca: &str) -> Result<Option<[PathBuf; 3]>> {
-    let ca = if ca.is_empty() { &b.tls_root_ca } else { ca };
-    let names = [ca, &b.tls_certificate, &b.tls_private_key];
-    if names.iter().any(|f| f.is_empty()) {
+    let Some(names) = b.tls_names(ca) else {
         return Ok(None);
-    }
+    };
     let files = names.map(|f| beside(config, f));
     for f in &files {
         anyhow::ensure!(
@@ -70,8 +68,8 @@ fn open_router(
 
 /// Opens `bridge.listen` (with the fleet) and every access rule's endpoint.
 pub fn open(config: &Path, b: &BridgeSection, domain: &str) -> Result<Vec<Endpoint>> {
-    let all_listen = b.listen.iter().chain(b.access.iter().map(|r| &r.listen));
-    if all_listen.into_iter().any(|e| e == remote::LOCAL) {
+    // An access rule cannot be `local` (the config refuses it).
+    if b.listen.iter().any(|e| e == remote::LOCAL) {
         remote::ensure_socket_dir()?;
     }
     let listen = b

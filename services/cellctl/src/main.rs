@@ -731,11 +731,7 @@ fn connect(conn: &Conn) -> Result<ipc::RpcClient> {
                 }
                 return Err(CallError::NoSupervisor {
                     domain,
-                    up: up
-                        .iter()
-                        .map(|p| p.name())
-                        .collect::<Vec<_>>()
-                        .join(" and "),
+                    up: Process::names(&up, " and "),
                 }
                 .into());
             }
@@ -775,10 +771,9 @@ fn without_supervisor(conn: &Conn, as_json: bool) -> Result<(), Failure> {
     let up = cell_processes(&domain)?;
     let hal = newest::<channels::HalStatus>(conn, &channels::HAL_STATUS);
     let is_up = |p: Process| up.contains(&p);
-    let names: Vec<&str> = up.iter().map(|p| p.name()).collect();
     let message = format!(
         "the supervisor of domain '{domain}' is not running ({} up); scripts/up.sh starts what is missing",
-        names.join(" and ")
+        Process::names(&up, " and ")
     );
     if as_json {
         println!(

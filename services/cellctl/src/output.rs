@@ -271,7 +271,7 @@ pub fn schema(as_json: bool) -> Out {
         "pattern": "request_response",
         "type_name": "[u8] (bincode rpc::Request / rpc::Response)",
         "server": rpc.server.name(),
-        "clients": rpc.clients.iter().map(|p| p.name()).collect::<Vec<_>>().join(", "),
+        "clients": cell_shared::process::Process::names(rpc.clients, ", "),
         "max_clients": rpc.max_clients,
         "max_request_bytes": rpc.max_request_bytes,
         "max_response_bytes": rpc.max_response_bytes,

@@ -152,15 +152,13 @@ impl JobRecorder {
     /// every tick under both laws and its step is taken out exactly.
     fn check_switch(&mut self, p: &TelemetrySample, s: &TelemetrySample) {
         let bounded = |code: u32| Law::try_from(code).is_ok_and(Law::beyond_ijc_is_the_cc_term);
+        let checked = bounded(p.law) && bounded(s.law);
         for j in 0..3 {
             let step = (s.iq_a[j] - p.iq_a[j]).abs();
             self.switch_max_step_a = self.switch_max_step_a.max(step);
-        }
-        if !(bounded(p.law) && bounded(s.law)) {
-            return;
-        }
-        for j in 0..3 {
-            let step = (s.iq_a[j] - p.iq_a[j]).abs();
+            if !checked {
+                continue;
+            }
             let switched = ((s.iq_a[j] - s.ijc_a[j]) - (p.iq_a[j] - p.ijc_a[j])).abs();
             let bound = s.cc_bound_a[j].max(p.cc_bound_a[j]);
             if switched > bound + SWITCH_TOLERANCE_A {
