@@ -260,8 +260,9 @@ pub struct Realtime {
     /// Sleep until this long before a deadline, then wait the rest with the
     /// core handed to the other loop; at least the period: never sleep [ns].
     pub spin_ns: u64,
-    /// The HAL further behind its deadline than this many ticks lets
-    /// emulated time slip instead of catching up.
+    /// The HAL catches up on the ticks it owes, tick by tick with the
+    /// controller's answers, while it is at most this many ticks behind its
+    /// deadline; further behind, emulated time slips.
     pub slip_after_ticks: u32,
 }
 

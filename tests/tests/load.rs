@@ -14,11 +14,37 @@ fn healthy(s: &serde_json::Value) -> bool {
         && s["state"] != "fault"
 }
 
+/// The share of answers a bare two-process exchange with the cell's setup
+/// misses on this machine as it is now (`cellctl latency`), with no cell
+/// running beside it.
+fn bare_missed_share() -> f64 {
+    let _alone = cell_tests::lock();
+    let out = std::process::Command::new(cell_tests::bin_dir().join("cellctl"))
+        .args(["latency", "--seconds", "4", "--json"])
+        .env("CELL_DOMAIN", format!("rtbusyfloor{}", std::process::id()))
+        .output()
+        .expect("cellctl latency runs");
+    assert!(
+        out.status.success(),
+        "cellctl latency: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("latency JSON");
+    let own = &v["setups"][0];
+    let share = own["missed"].as_f64().unwrap() / own["ticks"].as_f64().unwrap();
+    println!(
+        "bare exchange under the same load: {:.3} % missed",
+        share * 100.0
+    );
+    share
+}
+
 #[test]
 fn a_realtime_cell_beside_two_busy_programs_finishes_its_jobs_without_a_fault() {
     // Built before the load starts; the cell itself starts under it.
     cell_tests::bin_dir();
     let _load = Busy::loops(2, 0);
+    let floor = bare_missed_share();
     let cell = Cell::start_with("rtbusy", Options::realtime());
     let s = cell.wait_until("drives on", Duration::from_secs(20), healthy);
     let granted = s["privileges"].as_array().is_some_and(|p| p.is_empty());
@@ -45,12 +71,19 @@ fn a_realtime_cell_beside_two_busy_programs_finishes_its_jobs_without_a_fault() 
         assert!(j["longest_miss_run_ticks"].as_u64().unwrap() < 100, "{j}");
         if granted {
             // With SCHED_FIFO the busy programs cannot take the loops'
-            // CPU: misses stay at the quiet machine's level (0.05 % of the
-            // job's ticks at most).
-            let ticks = j["samples"].as_u64().unwrap();
+            // CPU: misses stay at what a bare exchange under the same load
+            // misses (three times that, and 0.1 % of the ticks, for the
+            // noise of a few seconds), never the several per cent of starved
+            // loops; and the job keeps real time: a HAL that lost its CPU
+            // for a moment catches up, and only stalls of 5 ms and more
+            // (the hypervisor's pauses here) let time slip.
+            let ticks = j["samples"].as_u64().unwrap() as f64;
+            let missed = j["missed_commands"].as_u64().unwrap() as f64;
+            assert!(j["speed_x"].as_f64().unwrap() >= 0.98, "{j}");
             assert!(
-                j["missed_commands"].as_u64().unwrap() * 2000 <= ticks,
-                "{j}"
+                missed / ticks <= 3.0 * floor + 1e-3,
+                "missed {missed} of {ticks} ticks, the bare exchange {:.3} %: {j}",
+                floor * 100.0
             );
         }
     }

@@ -59,6 +59,8 @@ pub struct Cycle {
     reset_at: Option<(u32, u64)>,
     /// What the last `answer` worked out, for `record`.
     worked: Worked,
+    /// The sample answered last and its command, to answer a copy of it.
+    answered: Option<(HalFeedback, CurrentCommand)>,
 }
 
 /// The reference stream as the controller's status reports it.
@@ -77,6 +79,29 @@ pub struct Stream {
     pub job_done: bool,
     /// Ticks inside a job without a reference sample.
     pub underruns: u64,
+}
+
+/// What `update` made of one HAL sample.
+pub enum Update {
+    /// A lockstep sample from before this controller's plant reset: the HAL
+    /// sends the same tick again from the new pose. Nothing was sent.
+    Superseded,
+    /// The sample answered last, sent again (lockstep start-up): its command
+    /// went out again; nothing was computed and no reference consumed.
+    Repeat,
+    /// A new sample: its command went out, and this is the tick's record.
+    Tick(Tick),
+}
+
+/// A new sample's cycle, for the loop to account and publish.
+pub struct Tick {
+    pub command: CurrentCommand,
+    pub telemetry: TelemetrySample,
+    /// Inside a job without a reference sample.
+    pub underrun: bool,
+    /// Ticks of the same epoch between the sample answered before and this
+    /// one, which the loop never acted on.
+    pub skipped: u64,
 }
 
 /// What one cycle produced.
@@ -134,6 +159,7 @@ impl Cycle {
             last_iq: [0.0; 3],
             reset_at: None,
             worked: Worked::default(),
+            answered: None,
         })
     }
 
@@ -220,7 +246,7 @@ impl Cycle {
     /// A lockstep sample the HAL sent before it carried out this controller's
     /// plant reset: it shows the old pose, and the HAL sends the same tick
     /// again from the new one. Skip it (no answer, no reference used).
-    pub fn superseded(&self, fb: &HalFeedback) -> bool {
+    fn superseded(&self, fb: &HalFeedback) -> bool {
         fb.clock == ClockMode::Lockstep.code()
             && self
                 .reset_at
@@ -253,7 +279,43 @@ impl Cycle {
         self.last_iq = [0.0; 3];
     }
 
+    /// The sample answered last: its tick and emulated time.
+    pub fn last_answered(&self) -> Option<(u64, u64)> {
+        self.answered.map(|(fb, _)| (fb.tick, fb.time_ns))
+    }
+
     // --- hot path start: called once per tick ---
+    /// One HAL sample in, as the loop gets it. The command goes out through
+    /// `send` as soon as it is known, before the tick's telemetry is worked
+    /// out: the HAL waits for the command, nobody for the telemetry.
+    #[inline]
+    pub fn update(&mut self, fb: &HalFeedback, send: impl FnOnce(&CurrentCommand)) -> Update {
+        if self.superseded(fb) {
+            return Update::Superseded;
+        }
+        let epoch = self.epoch;
+        let skipped = match self.answered {
+            Some((last, c)) if last.tick == fb.tick && epoch == Some(fb.epoch) => {
+                send(&c);
+                return Update::Repeat;
+            }
+            Some((last, _)) if fb.tick > last.tick + 1 && fb.epoch == epoch.unwrap_or(0) => {
+                fb.tick - last.tick - 1
+            }
+            _ => 0,
+        };
+        let command = self.answer(fb);
+        send(&command);
+        self.answered = Some((*fb, command));
+        let (telemetry, underrun) = self.record();
+        Update::Tick(Tick {
+            command,
+            telemetry,
+            underrun,
+            skipped,
+        })
+    }
+
     /// One cycle for the HAL sample `fb`: `answer`, then `record`.
     pub fn step(&mut self, fb: &HalFeedback) -> Output {
         let command = self.answer(fb);
@@ -477,4 +539,71 @@ impl Cycle {
 
 fn dist(a: &[f64; 3], b: &[f64; 3]) -> f64 {
     ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::path::Path;
+
+    fn cycle() -> Cycle {
+        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../../config/cell.toml");
+        let cfg = CellConfig::load(Path::new(path)).unwrap();
+        Cycle::new(&cfg, Law::Ijc).unwrap()
+    }
+
+    fn sample(tick: u64, clock: ClockMode) -> HalFeedback {
+        HalFeedback {
+            tick,
+            time_ns: tick * 50_000,
+            counts: [1000, -2000, 3000],
+            drives_enabled: 1,
+            epoch: 1,
+            clock: clock.code(),
+            ..Default::default()
+        }
+    }
+
+    /// Calls `update` and returns what it did, with every command it sent.
+    fn update(c: &mut Cycle, fb: &HalFeedback) -> (Update, Vec<CurrentCommand>) {
+        let mut sent = Vec::new();
+        let u = c.update(fb, |cmd| sent.push(*cmd));
+        (u, sent)
+    }
+
+    #[test]
+    fn a_new_sample_sends_its_command_once_and_counts_the_ticks_between() {
+        let mut c = cycle();
+        let (u, sent) = update(&mut c, &sample(10, ClockMode::Realtime));
+        let Update::Tick(t) = u else {
+            panic!("a first sample is a tick")
+        };
+        assert_eq!((sent.len(), sent[0].tick, t.skipped), (1, 10, 0));
+        assert_eq!(t.command, sent[0]);
+        assert_eq!(t.telemetry.tick, 10);
+        let (u, _) = update(&mut c, &sample(14, ClockMode::Realtime));
+        assert!(matches!(u, Update::Tick(Tick { skipped: 3, .. })));
+        assert_eq!(c.last_answered(), Some((14, 14 * 50_000)));
+    }
+
+    #[test]
+    fn a_copy_of_the_last_sample_is_answered_again_without_a_cycle() {
+        let mut c = cycle();
+        let fb = sample(5, ClockMode::Lockstep);
+        let (_, first) = update(&mut c, &fb);
+        let consumed = c.stream().consumed;
+        let (u, again) = update(&mut c, &fb);
+        assert!(matches!(u, Update::Repeat));
+        assert_eq!(again, first);
+        assert_eq!(c.stream().consumed, consumed);
+    }
+
+    #[test]
+    fn a_sample_from_before_a_lockstep_reset_is_skipped_unanswered() {
+        let mut c = cycle();
+        c.reset_at = Some((1, 7));
+        let (u, sent) = update(&mut c, &sample(8, ClockMode::Lockstep));
+        assert!(matches!(u, Update::Superseded));
+        assert!(sent.is_empty());
+    }
 }

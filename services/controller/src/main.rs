@@ -10,7 +10,7 @@
 mod publish;
 
 use anyhow::{Context, Result};
-use cell_controller::cycle::Cycle;
+use cell_controller::cycle::{Cycle, Tick, Update};
 use cell_shared::channels::{
     self, ClockMode, ControllerRequest, ControllerRequestKind, ControllerStatus, CurrentCommand,
     HalFeedback, Law, LoopState, ReferenceBlock, TelemetrySample,
@@ -187,8 +187,6 @@ struct Loop<'a> {
     acks: Acks,
     allocs: Allocs,
     lockstep_waits: u64,
-    /// The newest sample acted on, and the command that answered it.
-    last: Option<(HalFeedback, CurrentCommand)>,
     pid: u32,
     layout: RoleCpus,
     /// The clock the loop thread's scheduling was set up for, and what that
@@ -203,6 +201,15 @@ struct Loop<'a> {
     /// the HAL is descheduled.
     bell: Option<Doorbell>,
     bell_tried: bool,
+}
+
+/// When a tick's cycle ran, under which clock [ns, CLOCK_MONOTONIC].
+struct Timing {
+    clock: ClockMode,
+    /// The sample taken in.
+    start: u64,
+    /// Its command sent.
+    end: u64,
 }
 
 impl<'a> Loop<'a> {
@@ -227,7 +234,6 @@ impl<'a> Loop<'a> {
             },
             allocs: Allocs::default(),
             lockstep_waits: 0,
-            last: None,
             pid: std::process::id(),
             layout,
             sched: None,
@@ -260,36 +266,31 @@ impl<'a> Loop<'a> {
                 self.idle(cycle, &mut idle, step);
                 continue;
             };
-            if cycle.superseded(&fb) {
-                continue;
-            }
-            if self.is_repeat(&fb, cycle) {
-                // The HAL sent this sample again (lockstep start-up): answer it
-                // again, compute nothing, consume no reference.
-                self.answer_again();
-                continue;
-            }
-            idle.spins = 0;
             let start = rt::now_ns();
-            idle.last_sample_ns = start;
-            let gap = self.take_in(&fb, clock, cycle);
+            self.take_in(clock);
             if clock == ClockMode::Lockstep {
                 self.wait_for_reference(cycle, stop);
             }
-            let command = cycle.answer(&fb);
-            self.send(command);
             // Compute time is receive to answer sent: what the HAL waits for.
-            let end = rt::now_ns();
+            let mut end = start;
+            let update = cycle.update(&fb, |c| {
+                self.send(*c);
+                end = rt::now_ns();
+            });
+            let Update::Tick(tick) = update else {
+                // A copy answered again, or a sample from before a reset.
+                continue;
+            };
+            idle.spins = 0;
+            idle.last_sample_ns = start;
             idle.patience.begin(end);
-            // The tick's record, requests and the reference for the next ticks
-            // are taken in while the HAL steps its plant, not between its sample
-            // and this answer: a switch or an abort acts from the next cycle on.
-            let (telemetry, underrun) = cycle.record();
+            // Requests and the reference for the next ticks are taken in
+            // while the HAL steps its plant, not between its sample and this
+            // answer: a switch or an abort acts from the next cycle on.
             self.acknowledge();
             self.handle_requests(cycle);
             self.fill_references(cycle);
-            self.last = Some((fb, command));
-            self.account(&fb, clock, start, end, gap, telemetry, underrun, stop);
+            self.account(&fb, tick, Timing { clock, start, end }, stop);
             self.push_status(cycle, false);
         }
         // --- hot path end ---
@@ -358,20 +359,6 @@ impl<'a> Loop<'a> {
         self.push_status(cycle, false);
     }
 
-    /// The sample answered last, sent again.
-    #[inline]
-    fn is_repeat(&self, fb: &HalFeedback, cycle: &Cycle) -> bool {
-        self.last
-            .is_some_and(|(last, _)| last.tick == fb.tick && cycle.epoch() == Some(fb.epoch))
-    }
-
-    #[inline]
-    fn answer_again(&mut self) {
-        if let Some((_, c)) = self.last {
-            self.send(c);
-        }
-    }
-
     /// Sends a command and rings the doorbell: for a lockstep HAL asleep on
     /// it, and as the loop's pulse in either clock.
     #[inline]
@@ -402,10 +389,9 @@ impl<'a> Loop<'a> {
             .filter(|_| self.cfg.realtime.placement == Placement::Shared)
     }
 
-    /// A new sample: the loop runs, under the sample's clock. Returns how
-    /// many ticks the loop never acted on before it.
+    /// A sample came: the loop runs, under the sample's clock.
     #[inline]
-    fn take_in(&mut self, fb: &HalFeedback, clock: ClockMode, cycle: &Cycle) -> u64 {
+    fn take_in(&mut self, clock: ClockMode) {
         self.state = LoopState::Running;
         self.follow_clock(clock);
         if !self.bell_tried {
@@ -417,14 +403,6 @@ impl<'a> Loop<'a> {
                 .transport(|| ipc::domain().ok().and_then(|d| Doorbell::open(&d).ok()));
         }
         self.clock = Some(clock);
-        let gap = match self.last {
-            Some((last, _)) if fb.tick > last.tick + 1 && fb.epoch == cycle_epoch(cycle) => {
-                fb.tick - last.tick - 1
-            }
-            _ => 0,
-        };
-        self.skipped_ticks += gap;
-        gap
     }
 
     /// Lockstep has no deadline: inside a job, wait for the stream rather
@@ -456,24 +434,22 @@ impl<'a> Loop<'a> {
     }
 
     /// The tick's timing, counters and telemetry.
-    #[allow(clippy::too_many_arguments)]
     #[inline]
-    fn account(
-        &mut self,
-        fb: &HalFeedback,
-        clock: ClockMode,
-        start: u64,
-        end: u64,
-        gap: u64,
-        mut telemetry: TelemetrySample,
-        underrun: bool,
-        stop: &Shutdown,
-    ) {
+    fn account(&mut self, fb: &HalFeedback, tick: Tick, t: Timing, stop: &Shutdown) {
+        let Timing { clock, start, end } = t;
+        let Tick {
+            mut telemetry,
+            underrun,
+            skipped,
+            ..
+        } = tick;
+        self.skipped_ticks += skipped;
         let lateness = start.saturating_sub(fb.wall_ns);
         let period = self.timer.cycle(start, end, lateness);
         let compute = end - start;
         // Lockstep has no deadline, so nothing can overrun it; compute time is still reported.
-        if clock == ClockMode::Realtime && (compute > self.cfg.controller.overrun_ns || gap > 0) {
+        if clock == ClockMode::Realtime && (compute > self.cfg.controller.overrun_ns || skipped > 0)
+        {
             self.timer.overrun();
             telemetry.flags |= channels::tm_flags::OVERRUN;
         }
@@ -604,7 +580,7 @@ impl<'a> Loop<'a> {
             return;
         }
         let stream = cycle.stream();
-        let (tick, time_ns) = self.last.map_or((0, 0), |(fb, _)| (fb.tick, fb.time_ns));
+        let (tick, time_ns) = cycle.last_answered().unwrap_or((0, 0));
         let applied = self.sched.map(|(_, a)| a).unwrap_or_default();
         let s = ControllerStatus {
             tick,

@@ -233,7 +233,7 @@ fn run_realtime(
     let mut pacer = Pacer::new(period, cfg.realtime.slip_after_ticks, rt::now_ns() + period);
     // --- hot path start: one iteration per tick, no allocation, no lock, no log ---
     while !stop.requested() {
-        wait_for_deadline(pacer.deadline_ns(), spin, hal, ports, bell);
+        wait_for_deadline(pacer.deadline_ns(), spin, period, hal, ports, bell);
         let start = rt::now_ns();
         let t = pacer.start(start);
         drain(hal, ports);
@@ -258,19 +258,23 @@ fn run_realtime(
 /// while the deadline is further than `spin_ns` away: that is when the
 /// controller answers, on the CPU the loops share, and when other programs
 /// get that CPU. Closer to the deadline it hands the CPU over
-/// (`rt::relax`), at least once even when the deadline has passed already
-/// (a HAL catching up must not publish over a sample the controller never
-/// had a turn to see), unless the controller is asleep waiting for the next
-/// sample: then it has answered the newest one, and a hand-over would only
-/// give the CPU to another program for a whole time slice.
+/// (`rt::relax`), at least once even when the deadline has passed already,
+/// unless the controller is asleep waiting for the next sample: then it has
+/// answered the newest one, and a hand-over would only give the CPU to
+/// another program for a whole time slice. A HAL that came in behind its
+/// deadline is catching up: it goes on only once the controller has
+/// answered the sample before (or had `catch_up_wait_ns` for it), so a burst
+/// of owed ticks never publishes over a sample the controller did not see.
 #[inline]
 fn wait_for_deadline(
     deadline_ns: u64,
     spin_ns: u64,
+    catch_up_wait_ns: u64,
     hal: &mut Hal,
     ports: &Ports,
     bell: Option<&Doorbell>,
 ) {
+    let behind = rt::now_ns() >= deadline_ns;
     loop {
         let now = rt::now_ns();
         if deadline_ns.saturating_sub(now) > spin_ns {
@@ -283,10 +287,22 @@ fn wait_for_deadline(
             rt::relax();
         }
         drain(hal, ports);
-        if rt::now_ns() >= deadline_ns {
+        let now = rt::now_ns();
+        if now >= deadline_ns && (!behind || caught_up(hal) || now - deadline_ns > catch_up_wait_ns)
+        {
             return;
         }
     }
+}
+
+/// Behind its deadlines, the HAL runs the ticks it owes back to back, each
+/// only after the controller has answered the sample before it (or had
+/// `catch_up_wait_ns` to do so): the controller sees every sample, as the
+/// emulated drives would have given it, and emulated time catches up with
+/// the wall clock instead of slipping.
+#[inline]
+fn caught_up(hal: &Hal) -> bool {
+    hal.tick() == 0 || hal.answered(hal.tick() - 1) || !hal.plant.enabled()
 }
 
 /// The domain's doorbell, made anew. Without one (no /dev/shm) the

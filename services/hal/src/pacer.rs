@@ -1,15 +1,18 @@
 //! The realtime clock: an absolute deadline every period, and what happens
 //! when the HAL itself falls behind them.
 //!
-//! A tick that starts a little late (the HAL was preempted for a few
-//! microseconds) is caught up: the next deadline stays where it was, so
-//! emulated time keeps pace with the wall clock. A HAL further behind than
-//! `slip_after_ticks` was stalled (the hypervisor paused its vCPU, a signal
-//! stopped it): the emulated world paused with it. Emulated time then
-//! *slips*: the tick runs now, the ticks it missed never happen, and the next
-//! deadline is one period from now. Catching up instead would hand the
-//! controller a burst of samples it had no time to answer, and the emulator's
-//! stall would look like the controller's fault.
+//! A tick that starts late is caught up: the next deadline stays where it
+//! was, so emulated time keeps pace with the wall clock. A real drive's
+//! clock does not stop when the PC that emulates it is paused (the
+//! hypervisor took its vCPU, a busy program its CPU), so the HAL owes the
+//! ticks it missed and runs them back to back, each after the controller's
+//! answer to the sample before it (`cell-hal`'s `wait_for_deadline`).
+//! Only a HAL further behind than `slip_after_ticks` (by default the
+//! watchdog's time) lets emulated time *slip*: the tick runs now, the ticks
+//! it missed never happen, and the next deadline is one period from now. A
+//! stall that long is a stopped process (SIGSTOP, a debugger), not a busy
+//! machine, and a burst of that many ticks would be one the controller
+//! never asked for.
 
 /// When one tick started, measured against its deadline.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]

@@ -1,0 +1,116 @@
+#!/usr/bin/env bash
+# Default realtime jobs in a row beside each load of `cellctl latency --load`,
+# each load started in a session of its own as a program from another
+# terminal is, with a logger recording the default channels throughout.
+# Prints one Markdown row per load (the table in docs/performance.md,
+# "Realtime on a busy machine") and keeps each job's JSON summary.
+#
+#   scripts/loaded-jobs.sh [--jobs N] [--loads LETTERS] [--config FILE]
+#
+# --jobs N        jobs per load (default 20)
+# --loads LETTERS any of "-abcde" ("-": no load; default "-abcde"):
+#                 a one busy loop, b two, c one at nice 19,
+#                 d a two-job release build of cell-shared, e an I/O and memory churner
+# A job keeps real time when its speed_x is at least 0.99 and its
+# slipped_ticks at most 0.5 % of its samples. Steal is the hypervisor's share
+# of all CPU time over the load's jobs (/proc/stat).
+set -euo pipefail
+root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+cd "$root"
+
+jobs=20
+loads="-abcde"
+config="$root/config/cell.toml"
+while [ $# -gt 0 ]; do
+    case "$1" in
+        --jobs) jobs="${2:?--jobs needs a number}"; shift ;;
+        --loads) loads="${2:?--loads needs letters}"; shift ;;
+        --config) config="$(realpath "${2:?--config needs a file}")"; shift ;;
+        -h|--help) sed -n '2,16p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
+        *) echo "loaded-jobs.sh: unknown option '$1' (see --help)" >&2; exit 2 ;;
+    esac
+    shift
+done
+command -v jq >/dev/null || { echo "loaded-jobs.sh: needs jq" >&2; exit 1; }
+
+bin="${CELL_BIN_DIR:-$root/target/release}"
+export CELL_BIN_DIR="$bin"
+export CELL_DOMAIN="loaded$$"
+out="$root/target/loaded-jobs/$(date -u +%Y%m%d-%H%M%S)"
+mkdir -p "$out"
+load_pids=()
+
+stop_load() {
+    local p
+    for p in "${load_pids[@]}"; do kill -- "-$p" 2>/dev/null || kill "$p" 2>/dev/null || true; done
+    load_pids=()
+}
+cleanup() {
+    stop_load
+    scripts/down.sh >/dev/null 2>&1 || true
+    rm -rf "$out/build-target"
+}
+trap cleanup EXIT
+
+# A program of its own session, as if started from another terminal.
+detached() {
+    setsid "$@" >/dev/null 2>&1 </dev/null &
+    load_pids+=($!)
+}
+
+start_load() {
+    case "$1" in
+        -) ;;
+        a) detached "$bin/cellctl" latency-load spin 0 ;;
+        b) detached "$bin/cellctl" latency-load spin 0; detached "$bin/cellctl" latency-load spin 0 ;;
+        c) detached "$bin/cellctl" latency-load spin 19 ;;
+        d) detached bash -c "while :; do rm -rf '$out/build-target'; CARGO_TARGET_DIR='$out/build-target' cargo build --release -j2 -p cell-shared; done" ;;
+        e) detached "$bin/cellctl" latency-load churn 0 ;;
+        *) echo "loaded-jobs.sh: unknown load '$1' (letters of -abcde)" >&2; exit 2 ;;
+    esac
+}
+
+# steal and total jiffies of all CPUs
+cpu_times() { awk '/^cpu /{t=0; for(i=2;i<=NF;i++) t+=$i; print $9, t}' /proc/stat; }
+
+[ -x "$bin/cellctl" ] || { echo "loaded-jobs.sh: no binaries in $bin (cargo build --release first)" >&2; exit 1; }
+scripts/up.sh --realtime --config "$config" >"$out/up.log" 2>&1 || { cat "$out/up.log" >&2; exit 1; }
+"$bin/cell-logger" --out "$out/recording.mcap" >"$out/logger.log" 2>&1 &
+logger=$!
+
+echo "| load | jobs completed | within 0.99x and 0.5 % slipped | speed_x | slipped ticks per job | missed commands, $jobs jobs | longest miss run | steal | slowest status |"
+echo "|---|---|---|---|---|---|---|---|---|"
+for (( i = 0; i < ${#loads}; i++ )); do
+    l="${loads:$i:1}"
+    start_load "$l"
+    sleep 2
+    read -r s0 t0 < <(cpu_times)
+    : >"$out/jobs-$l.jsonl"
+    slowest=0
+    for (( j = 0; j < jobs; j++ )); do
+        "$bin/cellctl" run --wait --json >>"$out/jobs-$l.jsonl" 2>>"$out/errors-$l.log" || echo '{"failed":true}' >>"$out/jobs-$l.jsonl"
+        a=$(date +%s%N)
+        "$bin/cellctl" status >/dev/null 2>&1 || true
+        ms=$(( ($(date +%s%N) - a) / 1000000 ))
+        [ "$ms" -gt "$slowest" ] && slowest=$ms
+    done
+    read -r s1 t1 < <(cpu_times)
+    stop_load
+    steal=$(awk -v a="$s0" -v b="$s1" -v c="$t0" -v d="$t1" 'BEGIN { printf "%.2f", 100 * (b - a) / (d - c) }')
+    jq -rs --arg load "$l" --arg steal "$steal" --arg slowest "$slowest" '
+        def range(f): (map(f) | min) as $lo | (map(f) | max) as $hi | "\($lo) to \($hi)";
+        (map(select(.speed_x != null))) as $ok
+        | ($ok | map(select(.speed_x >= 0.99 and .slipped_ticks * 200 <= .samples)) | length) as $kept
+        | "| \($load) | \($ok | length) of \(length) | \($kept) | "
+          + ($ok | range(.speed_x * 1000 | round / 1000)) + " | "
+          + ($ok | range(.slipped_ticks)) + " | "
+          + ($ok | map(.missed_commands) | add | tostring) + " | "
+          + ($ok | map(.longest_miss_run_ticks) | max | tostring) + " | "
+          + "\($steal) % | \($slowest) ms |"
+    ' "$out/jobs-$l.jsonl"
+done
+kill -INT "$logger" 2>/dev/null || true
+wait "$logger" 2>/dev/null || true
+echo
+echo "logger: $(grep -E '^cell/controller/telemetry' "$out/logger.log" | head -1)"
+echo "job summaries in $out"
