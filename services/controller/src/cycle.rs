@@ -82,6 +82,8 @@ pub struct Stream {
 }
 
 /// What `update` made of one HAL sample.
+// Returned by value on the hot path: boxing the tick would allocate per tick.
+#[allow(clippy::large_enum_variant)]
 pub enum Update {
     /// A lockstep sample from before this controller's plant reset: the HAL
     /// sends the same tick again from the new pose. Nothing was sent.
