@@ -93,7 +93,9 @@ sup_args=()
 [ "$partial" = 1 ] && sup_args=(--no-auto-enable)
 alive supervisor || { start cell-supervisor "${sup_args[@]}"; restarted+=(supervisor); }
 
-# Up means: all three alive, the supervisor answers, and ticks advance.
+# Up means what it means for every private cell (cell_harness::is_up): all three
+# alive, the supervisor answers and has heard from both loops, ticks advance, no
+# fault, and the drives on (a restarted cell keeps its drives as they were).
 tick() { "$bin/cellctl" status --json 2>/dev/null | sed -n 's/^  "tick": \([0-9]*\),*/\1/p' || true; }
 for _ in $(seq 1 200); do
     for p in hal controller supervisor; do

@@ -4,7 +4,8 @@
 //! Cells are serialised across test processes with a file lock: two spinning
 //! cells on two cores would make each other's timing meaningless.
 
-use std::fs::File;
+use cell_shared::config::{ClockMode, Law};
+use cell_shared::rpc::{CellState, CellStatus};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};
 use std::sync::OnceLock;
@@ -36,15 +37,11 @@ pub fn bin_dir() -> PathBuf {
         .clone()
 }
 
-/// Holds the machine-wide lock for cells under test.
-pub struct CellLock(#[allow(dead_code)] File);
+pub use cell_harness::CellLock;
 
+/// Takes the machine-wide lock for cells under test (`cell_harness::lock`).
 pub fn lock() -> CellLock {
-    let f =
-        File::create(std::env::temp_dir().join("microfactory-cell-tests.lock")).expect("lock file");
-    // SAFETY: flock on a valid descriptor; blocks until the other test's cell is gone.
-    unsafe { libc::flock(std::os::fd::AsRawFd::as_raw_fd(&f), libc::LOCK_EX) };
-    CellLock(f)
+    cell_harness::lock().expect("the machine-wide cell lock")
 }
 
 /// A child process that is killed if it still runs when dropped: a test that
@@ -86,13 +83,26 @@ impl Drop for Reaped {
     }
 }
 
+/// A private cell under test (`cell_harness::Cell`, which it derefs to for
+/// `domain`, `dir`, `config`, `pid`, `log` and `logs`), with helpers that
+/// panic with the logs instead of returning errors.
 pub struct Cell {
-    pub domain: String,
-    pub dir: PathBuf,
-    pub config: PathBuf,
-    children: Vec<(String, Child)>,
+    inner: cell_harness::Cell,
     /// `None` for a cell started beside another, whose lock covers both.
     _lock: Option<CellLock>,
+}
+
+impl std::ops::Deref for Cell {
+    type Target = cell_harness::Cell;
+    fn deref(&self) -> &cell_harness::Cell {
+        &self.inner
+    }
+}
+
+impl std::ops::DerefMut for Cell {
+    fn deref_mut(&mut self) -> &mut cell_harness::Cell {
+        &mut self.inner
+    }
 }
 
 #[derive(Clone, Debug)]
@@ -136,21 +146,41 @@ impl Cell {
         Self::start_locked(name, opts, Some(lock()))
     }
 
+    /// A cell under a lock the test took itself, to start a load (`Busy`)
+    /// or measure the machine before the cell and not beside another test's.
+    pub fn start_holding(lock: CellLock, name: &str, opts: Options) -> Cell {
+        Self::start_locked(name, opts, Some(lock))
+    }
+
     /// A second cell beside `first`, for a test that needs two at once: the
     /// first's lock covers both.
     pub fn start_beside(_first: &Cell, name: &str, opts: Options) -> Cell {
         Self::start_locked(name, opts, None)
     }
 
+    /// Up as `cell_harness::is_up` says. A realtime cell that comes up in
+    /// fault (a machine loaded beyond what the watchdog rides through) is
+    /// enabled again, as the bench does; a lockstep one fails the test.
     fn start_locked(name: &str, opts: Options, lock: Option<CellLock>) -> Cell {
-        let bin = bin_dir();
         let domain = format!("t{}{}", std::process::id() % 100_000, name)
             .chars()
             .take(32)
             .collect::<String>();
-        let dir = std::env::temp_dir().join(format!("cell-test-{domain}"));
-        let _ = std::fs::remove_dir_all(&dir);
-        std::fs::create_dir_all(&dir).expect("test dir");
+        let clock: ClockMode = opts
+            .clock
+            .trim_start_matches("--")
+            .parse()
+            .expect("a clock");
+        let law: Law = opts.controller.parse().expect("a law");
+        let mut builder = cell_harness::Cell::builder(&bin_dir(), &domain)
+            .dir(std::env::temp_dir().join(format!("cell-test-{domain}")))
+            .clock(clock)
+            .law(law)
+            .enable_after_start_fault(clock == ClockMode::Realtime);
+        let dir = builder
+            .prepare()
+            .expect("the test's directory")
+            .to_path_buf();
         let mut text = std::fs::read_to_string(repo().join("config/cell.toml")).expect("config");
         for (from, to) in &opts.config_edits {
             assert!(text.contains(from.as_str()), "config has no '{from}'");
@@ -162,63 +192,23 @@ impl Cell {
             let file = repo().join(format!("config/{}.toml", opts.plant));
             std::fs::copy(&file, &config).expect("copy the plant's config");
         }
-        let mut cell = Cell {
-            domain,
-            dir,
-            config,
-            children: Vec::new(),
-            _lock: lock,
-        };
-        cell.down_resources();
-        cell.spawn("cell-hal", &[opts.clock]);
-        cell.spawn("cell-controller", &["--controller", opts.controller]);
-        cell.spawn("cell-supervisor", &[]);
-        let _ = bin;
-        cell.wait_up();
-        cell
+        let inner = builder
+            .config(&config)
+            .start()
+            .unwrap_or_else(|e| panic!("{e:#}"));
+        Cell { inner, _lock: lock }
     }
 
     pub fn spawn(&mut self, name: &str, args: &[&str]) {
-        let log = File::create(self.dir.join(format!("{name}.log"))).expect("log");
-        let child = Command::new(bin_dir().join(name))
-            .arg("--config")
-            .arg(&self.config)
-            .args(args)
-            .env("CELL_DOMAIN", &self.domain)
-            .env("RUST_LOG", "info")
-            .stdout(log.try_clone().expect("log"))
-            .stderr(log)
-            .spawn()
-            .unwrap_or_else(|e| panic!("cannot start {name}: {e}"));
-        self.children.push((name.to_string(), child));
+        self.inner
+            .spawn(name, args)
+            .unwrap_or_else(|e| panic!("cannot start {name}: {e:#}"));
     }
 
-    /// Kills one process with a signal (SIGKILL for crash tests).
+    /// Sends a signal to one process (SIGKILL for crash tests); after
+    /// SIGKILL, SIGTERM or SIGINT it is reaped and forgotten.
     pub fn kill(&mut self, name: &str, signal: i32) {
-        for (n, c) in &mut self.children {
-            if n == name {
-                // SAFETY: sending a signal to our own child.
-                unsafe { libc::kill(c.id() as i32, signal) };
-                if signal == libc::SIGKILL || signal == libc::SIGTERM {
-                    let _ = c.wait();
-                }
-            }
-        }
-        if signal == libc::SIGKILL || signal == libc::SIGTERM {
-            self.children.retain(|(n, _)| n != name);
-        }
-    }
-
-    /// The pid of a running child.
-    pub fn pid(&self, name: &str) -> Option<u32> {
-        self.children
-            .iter()
-            .find(|(n, _)| n == name)
-            .map(|(_, c)| c.id())
-    }
-
-    pub fn log(&self, name: &str) -> String {
-        std::fs::read_to_string(self.dir.join(format!("{name}.log"))).unwrap_or_default()
+        self.inner.signal(name, signal);
     }
 
     /// Starts `cell-logger --out <out> <args>` in this cell's domain and
@@ -259,12 +249,7 @@ impl Cell {
     }
 
     pub fn cellctl(&self, args: &[&str]) -> Output {
-        Command::new(bin_dir().join("cellctl"))
-            .args(args)
-            .env("CELL_DOMAIN", &self.domain)
-            .stdin(Stdio::null())
-            .output()
-            .expect("cellctl runs")
+        self.inner.cellctl(args).expect("cellctl runs")
     }
 
     /// Runs cellctl, asserts success, parses its stdout as JSON.
@@ -284,38 +269,11 @@ impl Cell {
         })
     }
 
-    pub fn logs(&self) -> String {
-        ["cell-hal", "cell-controller", "cell-supervisor"]
-            .iter()
-            .map(|n| format!("--- {n} ---\n{}", self.log(n)))
-            .collect::<Vec<_>>()
-            .join("\n")
-    }
-
-    /// Waits until the supervisor sees a healthy cell with the drives on.
-    pub fn wait_up(&self) {
-        let t0 = Instant::now();
-        loop {
-            let out = self.cellctl(&["status", "--json"]);
-            if out.status.success() {
-                let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap_or_default();
-                // The tests that use a realtime cell handle the drives themselves.
-                let drives = v["hal"]["drives_enabled"] == true || v["clock"] == "realtime";
-                if drives && v["processes"]["controller"] == true && v["tick"].as_u64() > Some(0) {
-                    return;
-                }
-            }
-            assert!(
-                t0.elapsed() < Duration::from_secs(30),
-                "cell did not come up:\n{}",
-                self.logs()
-            );
-            std::thread::sleep(Duration::from_millis(100));
-        }
-    }
-
-    pub fn status(&self) -> serde_json::Value {
-        self.json(&["status", "--json"])
+    /// `cellctl status --json`, typed and by key (`Status`).
+    pub fn status(&self) -> Status {
+        let v = self.json(&["status", "--json"]);
+        Status::from_json(v.clone())
+            .unwrap_or_else(|e| panic!("cellctl status --json is not a CellStatus ({e}): {v}"))
     }
 
     /// Polls `cellctl status --json` until `ok`, or panics after `timeout`
@@ -324,8 +282,8 @@ impl Cell {
         &self,
         what: &str,
         timeout: Duration,
-        ok: impl Fn(&serde_json::Value) -> bool,
-    ) -> serde_json::Value {
+        ok: impl Fn(&Status) -> bool,
+    ) -> Status {
         self.wait_timed(what, timeout, ok).0
     }
 
@@ -334,15 +292,17 @@ impl Cell {
         &self,
         what: &str,
         timeout: Duration,
-        ok: impl Fn(&serde_json::Value) -> bool,
-    ) -> (serde_json::Value, Duration) {
+        ok: impl Fn(&Status) -> bool,
+    ) -> (Status, Duration) {
         let t0 = Instant::now();
         loop {
             let out = self.cellctl(&["status", "--json"]);
             if out.status.success() {
-                let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap_or_default();
-                if ok(&v) {
-                    return (v, t0.elapsed());
+                let status = serde_json::from_slice(&out.stdout)
+                    .ok()
+                    .and_then(|v| Status::from_json(v).ok());
+                if let Some(s) = status.filter(|s| ok(s)) {
+                    return (s, t0.elapsed());
                 }
             }
             assert!(
@@ -403,13 +363,55 @@ impl Cell {
             std::thread::sleep(Duration::from_millis(100));
         }
     }
+}
 
-    fn down_resources(&self) {
-        let _ = Command::new(repo().join("scripts/down.sh"))
-            .arg("--quiet")
-            .env("CELL_DOMAIN", &self.domain)
-            .env("CELL_RUN_DIR", &self.dir)
-            .status();
+/// `cellctl status --json` as the tests read it: typed (it derefs to
+/// `CellStatus`: `s.hal.drives_enabled`), and by key for the JSON as a
+/// client sees it (`s["hal"]["fault"]`); printed as that JSON.
+#[derive(Debug, Clone)]
+pub struct Status {
+    typed: CellStatus,
+    json: serde_json::Value,
+}
+
+impl Status {
+    pub fn from_json(json: serde_json::Value) -> Result<Status, serde_json::Error> {
+        Ok(Status {
+            typed: serde_json::from_value(json.clone())?,
+            json,
+        })
+    }
+
+    pub fn json(&self) -> &serde_json::Value {
+        &self.json
+    }
+
+    /// Drives on, both loops heard from, no fault latched, not in fault.
+    pub fn healthy(&self) -> bool {
+        self.hal.drives_enabled
+            && self.processes.controller
+            && self.hal.fault == 0
+            && self.state != CellState::Fault
+    }
+}
+
+impl std::ops::Deref for Status {
+    type Target = CellStatus;
+    fn deref(&self) -> &CellStatus {
+        &self.typed
+    }
+}
+
+impl std::ops::Index<&str> for Status {
+    type Output = serde_json::Value;
+    fn index(&self, key: &str) -> &serde_json::Value {
+        &self.json[key]
+    }
+}
+
+impl std::fmt::Display for Status {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        self.json.fmt(f)
     }
 }
 
@@ -478,20 +480,11 @@ pub fn bridge_edits(port: u16, connect: Option<u16>, allow_control: bool) -> Vec
 }
 
 impl Drop for Cell {
+    /// A failed test keeps its cell's directory (logs, recordings).
     fn drop(&mut self) {
-        for (_, c) in &mut self.children {
-            // SAFETY: signalling our own children.
-            unsafe { libc::kill(c.id() as i32, libc::SIGTERM) };
+        if std::thread::panicking() {
+            self.inner.keep();
         }
-        let t0 = Instant::now();
-        for (_, c) in &mut self.children {
-            while c.try_wait().ok().flatten().is_none() && t0.elapsed() < Duration::from_secs(5) {
-                std::thread::sleep(Duration::from_millis(20));
-            }
-            let _ = c.kill();
-            let _ = c.wait();
-        }
-        self.down_resources();
     }
 }
 

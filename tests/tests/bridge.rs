@@ -2,6 +2,7 @@
 //! --remote`. Every endpoint is on loopback (127.0.0.1).
 
 use cell_shared::remote::Remote;
+use cell_shared::rpc::CellState;
 use cell_tests::{bin_dir, bridge_edits, free_port, Cell, Options, Reaped};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
@@ -94,7 +95,7 @@ fn the_network_may_watch_and_stop_but_not_move_without_allow_control() {
         k.sort();
         k
     };
-    assert_eq!(keys(&remote), keys(&local));
+    assert_eq!(keys(&remote), keys(local.json()));
     assert_eq!(remote["domain"], local["domain"]);
     assert_eq!(remote["state"], "idle");
     // Moving is refused, with how to allow it; nothing starts.
@@ -113,7 +114,7 @@ fn the_network_may_watch_and_stop_but_not_move_without_allow_control() {
         );
     }
     let s = cell.status();
-    assert_eq!(s["state"], "idle", "{s}");
+    assert_eq!(s.state, CellState::Idle, "{s}");
     assert_eq!(s["job_id"], 0, "{s}");
     assert_eq!(s["controller"], "ijc", "{s}");
     // Stopping is always allowed, with the local command's answers.
@@ -230,7 +231,11 @@ fn killing_a_bridge_mid_job_leaves_the_job_and_the_cell_untouched() {
     }
     cell.kill("cell-bridge", libc::SIGKILL);
     let s = cell.status();
-    assert_eq!(s["state"], "run", "the job did not outlive the bridge: {s}");
+    assert_eq!(
+        s.state,
+        CellState::Run,
+        "the job did not outlive the bridge: {s}"
+    );
     let with_kill = cell.json(&["job", &job["job_id"].to_string(), "--wait", "--json"]);
     assert_eq!(with_kill["ticks_missing"], 0, "{with_kill}");
     // The same job again, no bridge anywhere: bit for bit the same.
@@ -240,7 +245,7 @@ fn killing_a_bridge_mid_job_leaves_the_job_and_the_cell_untouched() {
         "{with_kill}\n{alone}"
     );
     let s = cell.status();
-    assert_eq!(s["state"], "done", "{s}");
+    assert_eq!(s.state, CellState::Done, "{s}");
     assert_eq!(s["reason"], "", "{s}");
     // The remote side says the cell is gone, with exit 3.
     let out = cell.remote(&e, &["status"]);

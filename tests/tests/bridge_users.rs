@@ -231,7 +231,7 @@ fn access_rules_give_another_user_what_the_config_names_and_no_more() {
         String::from_utf8_lossy(&out.stderr)
     );
     cell.wait_until("the drives off", Duration::from_secs(10), |s| {
-        s["hal"]["drives_enabled"] == false
+        !s.hal.drives_enabled
     });
     // The owner's own socket keeps what bridge.listen grants (stop), and the
     // operator at the cell enables again.

@@ -1,5 +1,6 @@
 //! The cell end to end: real binaries, real iceoryx2 channels, lockstep clock.
 
+use cell_shared::rpc::CellState;
 use cell_tests::{physics, Cell};
 
 fn run_json(cell: &Cell, args: &[&str]) -> serde_json::Value {
@@ -56,7 +57,7 @@ fn ijc_spiral_runs_deterministically_within_bound() {
 fn status_reports_the_documented_keys() {
     let cell = Cell::start("status");
     let s = cell.status();
-    assert_eq!(s["state"], "idle", "{s}");
+    assert_eq!(s.state, CellState::Idle, "{s}");
     assert_eq!(s["clock"], "lockstep");
     assert_eq!(s["controller"], "ijc");
     assert_eq!(s["hal"]["drives_enabled"], true);
@@ -79,7 +80,7 @@ fn status_reports_the_documented_keys() {
     ] {
         assert!(s["loop"][key].is_number(), "loop.{key} missing: {s}");
     }
-    let t1 = s["tick"].as_u64().unwrap();
+    let t1 = s.tick;
     std::thread::sleep(std::time::Duration::from_millis(200));
     assert!(
         cell.status()["tick"].as_u64().unwrap() > t1,

@@ -2,7 +2,8 @@
 //! the result must not depend on the machine, realtime where the watchdog is
 //! the point. Detection times are printed for the record (run with --nocapture).
 
-use cell_tests::{Cell, Options};
+use cell_shared::rpc::CellState;
+use cell_tests::{Cell, Options, Status};
 use std::time::Duration;
 
 fn dist(a: &serde_json::Value, b: &serde_json::Value) -> f64 {
@@ -27,25 +28,24 @@ fn controller_killed_in_realtime_switches_the_drives_off_at_the_watchdog_timeout
     // A trip before the kill (a machine loaded far beyond what the watchdog
     // rides through) voids the attempt: enable, look for a healthy cell,
     // kill; or try again.
-    let healthy = |s: &serde_json::Value| {
-        s["state"] == "idle"
-            && s["hal"]["drives_enabled"] == true
-            && s["processes"]["controller"] == true
-    };
+    let healthy =
+        |s: &Status| s.state == CellState::Idle && s.hal.drives_enabled && s.processes.controller;
     cell.wait_timed("controller up", Duration::from_secs(20), |v| {
-        v["processes"]["controller"] == true
+        v.processes.controller
     });
     for attempt in 1..=ATTEMPTS {
         let _ = cell.cellctl(&["enable"]);
         let (_, _) = cell.wait_timed("healthy", Duration::from_secs(5), |v| {
-            healthy(v) || v["state"] == "fault"
+            healthy(v) || v.state == CellState::Fault
         });
         if !healthy(&cell.status()) {
             println!("attempt {attempt}: the cell was not healthy before the kill; again");
             continue;
         }
         cell.kill("cell-controller", libc::SIGKILL);
-        let (s, t) = cell.wait_timed("fault", Duration::from_secs(5), |v| v["state"] == "fault");
+        let (s, t) = cell.wait_timed("fault", Duration::from_secs(5), |v| {
+            v.state == CellState::Fault
+        });
         let hal = &s["hal"];
         assert_eq!(hal["drives_enabled"], false, "{s}");
         let (fault_tick, last) = (
@@ -72,7 +72,7 @@ fn controller_killed_in_realtime_switches_the_drives_off_at_the_watchdog_timeout
         println!("attempt {attempt}: the watchdog tripped before the kill (fault tick {fault_tick}, last command {last}); again");
         cell.spawn("cell-controller", &["--controller", "ijc"]);
         cell.wait_timed("controller back", Duration::from_secs(10), |v| {
-            v["processes"]["controller"] == true
+            v.processes.controller
         });
     }
     panic!(
@@ -86,7 +86,7 @@ fn controller_killed_in_realtime_switches_the_drives_off_at_the_watchdog_timeout
 fn start_moving(cell: &Cell) {
     cell.json(&["run", "--feed", "0.02", "--json"]);
     cell.wait_timed("the job on the contour", Duration::from_secs(20), |v| {
-        v["state"] == "run"
+        v.state == CellState::Run
     });
 }
 
@@ -96,7 +96,7 @@ fn controller_killed_mid_motion_recovers_without_a_jump() {
     start_moving(&cell);
     cell.kill("cell-controller", libc::SIGKILL);
     let (s, t) = cell.wait_timed("fault", Duration::from_secs(10), |v| {
-        v["state"] == "fault" && v["hal"]["drives_enabled"] == false
+        v.state == CellState::Fault && !v.hal.drives_enabled
     });
     println!("lockstep: fault seen {t:?} after the kill: {}", s["reason"]);
     assert!(s["reason"].as_str().unwrap().contains("controller"), "{s}");
@@ -107,7 +107,7 @@ fn controller_killed_mid_motion_recovers_without_a_jump() {
 
     cell.spawn("cell-controller", &["--controller", "ijc"]);
     let (s, _) = cell.wait_timed("controller back", Duration::from_secs(10), |v| {
-        v["processes"]["controller"] == true
+        v.processes.controller
     });
     assert_eq!(
         s["hal"]["drives_enabled"], false,
@@ -122,7 +122,7 @@ fn controller_killed_mid_motion_recovers_without_a_jump() {
         String::from_utf8_lossy(&out.stderr)
     );
     let (s, _) = cell.wait_timed("idle", Duration::from_secs(5), |v| {
-        v["state"] == "idle" && v["hal"]["drives_enabled"] == true
+        v.state == CellState::Idle && v.hal.drives_enabled
     });
     std::thread::sleep(Duration::from_millis(500));
     let after = cell.status()["platform_m"].clone();
@@ -146,12 +146,10 @@ fn supervisor_killed_the_controller_holds_and_a_new_supervisor_comes_up_idle() {
     // Both loops' statuses, not only the controller's: under load the HAL's
     // may reach the new supervisor a moment later.
     let (s, _) = cell.wait_timed("supervisor back", Duration::from_secs(10), |v| {
-        v["processes"]["controller"] == true
-            && v["processes"]["hal"] == true
-            && v["platform_m"][0].is_f64()
+        v.processes.controller && v.processes.hal && v["platform_m"][0].is_f64()
     });
-    assert_eq!(s["state"], "idle", "{s}");
-    assert_eq!(s["hal"]["drives_enabled"], true, "{s}");
+    assert_eq!(s.state, CellState::Idle, "{s}");
+    assert!(s.hal.drives_enabled, "{s}");
     let a = s["platform_m"].clone();
     std::thread::sleep(Duration::from_millis(500));
     let s2 = cell.status();
@@ -170,7 +168,9 @@ fn supervisor_killed_the_controller_holds_and_a_new_supervisor_comes_up_idle() {
 fn hal_killed_the_controller_reports_and_the_cell_faults() {
     let mut cell = Cell::start("halkill");
     cell.kill("cell-hal", libc::SIGKILL);
-    let (s, t) = cell.wait_timed("fault", Duration::from_secs(10), |v| v["state"] == "fault");
+    let (s, t) = cell.wait_timed("fault", Duration::from_secs(10), |v| {
+        v.state == CellState::Fault
+    });
     println!("lockstep: HAL death seen after {t:?}: {}", s["reason"]);
     assert!(
         s["reason"].as_str().unwrap().to_lowercase().contains("hal"),
@@ -236,7 +236,7 @@ fn logger_killed_or_stopped_does_not_touch_the_loop_and_a_new_one_reattaches() {
     unsafe { libc::kill(l.id() as i32, libc::SIGKILL) };
     let _ = l.wait();
     let s = cell.status();
-    assert_eq!(s["state"], "done", "{s}");
+    assert_eq!(s.state, CellState::Done, "{s}");
     assert_eq!(s["telemetry_lost"], 0, "{s}");
 
     let second = cell.dir.join("second.mcap");

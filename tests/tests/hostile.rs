@@ -3,25 +3,16 @@
 //! files, and the messages a user sees. Every test starts the real binaries,
 //! with a rogue process where one is needed.
 
-use cell_tests::{bin_dir, repo, Cell, Options};
+use cell_shared::rpc::CellState;
+use cell_tests::{bin_dir, repo, Cell, Options, Status};
 use std::io::{BufRead, BufReader};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-fn joints(s: &serde_json::Value) -> Vec<f64> {
-    s["platform_m"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|x| x.as_f64().unwrap())
-        .collect()
-}
-
-fn moved(a: &serde_json::Value, b: &serde_json::Value) -> f64 {
-    joints(a)
-        .iter()
-        .zip(joints(b))
-        .map(|(x, y)| (x - y).powi(2))
+/// How far the platform moved between two statuses [m].
+fn moved(a: &Status, b: &Status) -> f64 {
+    (0..3)
+        .map(|i| (a.platform_m[i] - b.platform_m[i]).powi(2))
         .sum::<f64>()
         .sqrt()
 }
@@ -39,7 +30,7 @@ fn a_reset_flag_exempts_no_reference_from_the_limits() {
             },
         );
         let before = cell.wait_until("drives on", Duration::from_secs(20), |v| {
-            v["hal"]["drives_enabled"] == true && v["processes"]["controller"] == true
+            v.hal.drives_enabled && v.processes.controller
         });
         cell.rogue(&["reference-reset-far"]);
         let after = cell.wait_until("the refusal", Duration::from_secs(5), |v| {
@@ -52,7 +43,7 @@ fn a_reset_flag_exempts_no_reference_from_the_limits() {
             "{clock}: the platform moved {} m: {before}\n{later}",
             moved(&before, &later)
         );
-        assert_eq!(later["hal"]["drives_enabled"], true, "{later}");
+        assert!(later.hal.drives_enabled, "{later}");
         assert_eq!(
             after["job_id"], before["job_id"],
             "a rogue job started: {after}"
@@ -86,7 +77,7 @@ fn a_refused_rogue_job_does_not_wedge_later_jobs() {
         );
     }
     let s = cell.status();
-    assert!(s["job_id"].as_u64().unwrap() < 1000, "job ids jumped: {s}");
+    assert!(s.job_id < 1000, "job ids jumped: {s}");
 }
 
 /// Abort and disable work with every RPC client slot held by idle clients;
@@ -137,7 +128,7 @@ fn the_operator_can_always_stop_the_robot() {
         std::thread::sleep(Duration::from_millis(100));
     }
     let s = cell.status();
-    assert_eq!(s["hal"]["drives_enabled"], false, "{s}");
+    assert!(!s.hal.drives_enabled, "{s}");
 }
 
 /// Stopped and continued, the supervisor carries on; stopped long enough
@@ -163,9 +154,9 @@ fn a_stopped_supervisor_lives_and_agrees_with_the_controller() {
         std::thread::sleep(Duration::from_millis(100));
     }
     let s = cell.wait_until("supervisor answers", Duration::from_secs(5), |v| {
-        v["processes"]["supervisor"] == true
+        v.processes.supervisor
     });
-    assert_eq!(s["state"], "idle", "{s}");
+    assert_eq!(s.state, CellState::Idle, "{s}");
     // A long, slow job: stop the supervisor while it streams.
     let waiter = Command::new(bin_dir().join("cellctl"))
         .args(["run", "--feed", "0.002", "--wait", "--json"])
@@ -175,7 +166,7 @@ fn a_stopped_supervisor_lives_and_agrees_with_the_controller() {
         .spawn()
         .unwrap();
     cell.wait_until("the job runs", Duration::from_secs(20), |v| {
-        v["state"] == "run"
+        v.state == CellState::Run
     });
     unsafe { libc::kill(pid, libc::SIGSTOP) };
     std::thread::sleep(Duration::from_millis(1500));
@@ -185,7 +176,7 @@ fn a_stopped_supervisor_lives_and_agrees_with_the_controller() {
     assert_eq!(out.status.code(), Some(1), "{err}");
     assert!(err.contains("gave the job up"), "{err}");
     let s = cell.wait_until("idle again", Duration::from_secs(5), |v| {
-        v["state"] != "run" && v["state"] != "approach"
+        v.state != CellState::Run && v.state != CellState::Approach
     });
     assert_eq!(s["processes"]["supervisor"], true, "{s}");
 }
@@ -418,7 +409,7 @@ fn another_users_stray_file_in_the_domain_locks_no_one_out() {
     assert!(as_nobody(&["touch", &stray]).status.success());
     assert_eq!(std::fs::metadata(&stray).unwrap().uid(), 65534);
     let s = cell.status();
-    assert_eq!(s["state"], "idle", "{s}");
+    assert_eq!(s.state, CellState::Idle, "{s}");
     let job = cell.json(&["run", "--feed", "0.05", "--wait", "--json"]);
     assert_eq!(job["ticks_missing"], 0, "{job}");
     let out = cell.cellctl(&["switch", "cc"]);

@@ -3,6 +3,7 @@
 //! start with the running process named, while the cell's job goes on
 //! untouched.
 
+use cell_shared::rpc::CellState;
 use cell_tests::{bin_dir, Cell};
 use std::process::{Command, Output};
 use std::time::Duration;
@@ -107,7 +108,7 @@ fn second_loop_processes_and_impostor_publishers_are_refused_by_name() {
 
     let during = cell.status();
     assert!(
-        during["state"] == "run" || during["state"] == "approach",
+        during.state == CellState::Run || during.state == CellState::Approach,
         "the job ended before the intruders: {during}"
     );
     let done = cell.json(&["job", &id, "--wait", "--json"]);
@@ -116,9 +117,9 @@ fn second_loop_processes_and_impostor_publishers_are_refused_by_name() {
         "the intruders changed the job: {done}\n{quiet}"
     );
     let s = cell.status();
-    assert_eq!(s["state"], "done", "{s}");
+    assert_eq!(s.state, CellState::Done, "{s}");
     assert_eq!(s["reason"], "", "{s}");
-    assert_eq!(s["hal"]["drives_enabled"], true, "{s}");
+    assert!(s.hal.drives_enabled, "{s}");
     assert_eq!(
         s["hal"]["rejected_commands"],
         idle["hal"]["rejected_commands"]
@@ -201,5 +202,5 @@ fn readers_beyond_the_subscriber_limit_are_told_the_slots_are_taken() {
     assert!(!err.contains("no cell in domain"), "{err}");
     drop(held);
     let s = cell.status();
-    assert_eq!(s["state"], "idle", "{s}");
+    assert_eq!(s.state, CellState::Idle, "{s}");
 }

@@ -4,21 +4,14 @@
 //! loop that really stops still switches the drives off and is named.
 //! Checked by counts and states.
 
-use cell_tests::{Busy, Cell, Options};
+use cell_shared::rpc::CellState;
+use cell_tests::{Busy, Cell, Options, Status};
 use std::time::{Duration, Instant};
 
-fn healthy(s: &serde_json::Value) -> bool {
-    s["hal"]["drives_enabled"] == true
-        && s["processes"]["controller"] == true
-        && s["hal"]["fault"] == 0
-        && s["state"] != "fault"
-}
-
 /// The share of answers a bare two-process exchange with the cell's setup
-/// misses on this machine as it is now (`cellctl latency`), with no cell
-/// running beside it.
+/// misses on this machine as it is now (`cellctl latency`); the caller holds
+/// the cell lock, so no cell runs beside it.
 fn bare_missed_share() -> f64 {
-    let _alone = cell_tests::lock();
     let out = std::process::Command::new(cell_tests::bin_dir().join("cellctl"))
         .args(["latency", "--seconds", "4", "--json"])
         .env("CELL_DOMAIN", format!("rtbusyfloor{}", std::process::id()))
@@ -43,12 +36,15 @@ fn bare_missed_share() -> f64 {
 fn a_realtime_cell_beside_two_busy_programs_finishes_its_jobs_without_a_fault() {
     // Built before the load starts; the cell itself starts under it.
     cell_tests::bin_dir();
+    // The load and the floor under it, then the cell, all under one lock:
+    // no other test's cell or load beside them.
+    let lock = cell_tests::lock();
     let _load = Busy::loops(2, 0);
     let floor = bare_missed_share();
-    let cell = Cell::start_with("rtbusy", Options::realtime());
-    let s = cell.wait_until("drives on", Duration::from_secs(20), healthy);
+    let cell = Cell::start_holding(lock, "rtbusy", Options::realtime());
+    let s = cell.wait_until("drives on", Duration::from_secs(20), Status::healthy);
     let granted = s["privileges"].as_array().is_some_and(|p| p.is_empty());
-    let ticks_before = s["hal"]["held_ticks"].as_u64().unwrap();
+    let ticks_before = s.hal.held_ticks;
     for job in 1..=3 {
         let t0 = Instant::now();
         let out = cell.cellctl(&["run", "--wait", "--json"]);
@@ -72,24 +68,25 @@ fn a_realtime_cell_beside_two_busy_programs_finishes_its_jobs_without_a_fault() 
         if granted {
             // With SCHED_FIFO the busy programs cannot take the loops'
             // CPU: misses stay at what a bare exchange under the same load
-            // misses (three times that, and 0.1 % of the ticks, for the
-            // noise of a few seconds), never the several per cent of starved
-            // loops; and the job keeps real time: a HAL that lost its CPU
+            // misses (four times that and 0.5 % of the ticks: the cell's
+            // loops do more than the bare exchange's, and a few seconds are
+            // noisy), never the several per cent of starved loops; and the
+            // job keeps real time: a HAL that lost its CPU
             // for a moment catches up, and only stalls of 5 ms and more
             // (the hypervisor's pauses here) let time slip.
             let ticks = j["samples"].as_u64().unwrap() as f64;
             let missed = j["missed_commands"].as_u64().unwrap() as f64;
             assert!(j["speed_x"].as_f64().unwrap() >= 0.98, "{j}");
             assert!(
-                missed / ticks <= 3.0 * floor + 1e-3,
+                missed / ticks <= 4.0 * floor + 5e-3,
                 "missed {missed} of {ticks} ticks, the bare exchange {:.3} %: {j}",
                 floor * 100.0
             );
         }
     }
     let s = cell.status();
-    assert!(healthy(&s), "{s}");
-    assert!(s["hal"]["held_ticks"].as_u64().unwrap() >= ticks_before);
+    assert!(s.healthy(), "{s}");
+    assert!(s.hal.held_ticks >= ticks_before);
     // An operator is answered while the load runs.
     let t0 = Instant::now();
     let out = cell.cellctl(&["status"]);
@@ -100,21 +97,22 @@ fn a_realtime_cell_beside_two_busy_programs_finishes_its_jobs_without_a_fault() 
 #[test]
 fn a_stopped_controller_beside_busy_programs_switches_the_drives_off_and_is_named() {
     cell_tests::bin_dir();
+    let lock = cell_tests::lock();
     let _load = Busy::loops(2, 0);
-    let cell = Cell::start_with("rtbusystop", Options::realtime());
-    cell.wait_until("drives on", Duration::from_secs(20), healthy);
+    let cell = Cell::start_holding(lock, "rtbusystop", Options::realtime());
+    cell.wait_until("drives on", Duration::from_secs(20), Status::healthy);
     let pid = cell.pid("cell-controller").expect("controller pid");
     // SAFETY: signalling our own child.
     unsafe { libc::kill(pid as i32, libc::SIGSTOP) };
     let s = cell.wait_until("drives off", Duration::from_secs(10), |v| {
-        v["hal"]["drives_enabled"] == false
+        !v.hal.drives_enabled
     });
-    assert_eq!(s["hal"]["fault"], 1, "not the watchdog: {s}");
+    assert_eq!(s.hal.fault, 1, "not the watchdog: {s}");
     let s = cell.wait_until(
         "the stopped controller named",
         Duration::from_secs(5),
         |v| {
-            v["state"] == "fault"
+            v.state == CellState::Fault
                 && v["reason"]
                     .as_str()
                     .is_some_and(|r| r.contains(&format!("pid {pid}")) && r.contains("stopped"))
@@ -125,30 +123,30 @@ fn a_stopped_controller_beside_busy_programs_switches_the_drives_off_and_is_name
     // Back, it is alive again, but the cell stays in fault with its drives
     // off until the operator enables.
     let s = cell.wait_until("controller back", Duration::from_secs(5), |v| {
-        v["processes"]["controller"] == true
+        v.processes.controller
     });
-    assert_eq!(s["state"], "fault", "{s}");
-    assert_eq!(s["hal"]["drives_enabled"], false, "{s}");
+    assert_eq!(s.state, CellState::Fault, "{s}");
+    assert!(!s.hal.drives_enabled, "{s}");
     let out = cell.cellctl(&["enable"]);
     assert!(
         out.status.success(),
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    cell.wait_until("healthy again", Duration::from_secs(10), healthy);
+    cell.wait_until("healthy again", Duration::from_secs(10), Status::healthy);
 }
 
 #[test]
 fn a_stalled_hal_leaves_a_faulted_cell_with_its_drives_off() {
     let cell = Cell::start_with("rthalstall", Options::realtime());
-    cell.wait_until("drives on", Duration::from_secs(20), healthy);
+    cell.wait_until("drives on", Duration::from_secs(20), Status::healthy);
     let pid = cell.pid("cell-hal").expect("HAL pid");
     // SAFETY: signalling our own child.
     unsafe { libc::kill(pid as i32, libc::SIGSTOP) };
     // The controller misses the samples first (50 ms); the supervisor then
     // names the stalled HAL beside that.
     let s = cell.wait_until("the stalled HAL named", Duration::from_secs(5), |v| {
-        v["state"] == "fault"
+        v.state == CellState::Fault
             && v["reason"]
                 .as_str()
                 .is_some_and(|r| r.contains("HAL not running") && r.contains(&format!("pid {pid}")))
@@ -159,12 +157,12 @@ fn a_stalled_hal_leaves_a_faulted_cell_with_its_drives_off() {
     // Running again, the HAL takes in the fault's disable before it moves
     // anything: the drives stay off until the operator enables.
     cell.wait_until("HAL back, drives off", Duration::from_secs(5), |v| {
-        v["processes"]["hal"] == true && v["hal"]["drives_enabled"] == false
+        v.processes.hal && !v.hal.drives_enabled
     });
     std::thread::sleep(Duration::from_millis(300));
     let s = cell.status();
-    assert_eq!(s["state"], "fault", "{s}");
-    assert_eq!(s["hal"]["drives_enabled"], false, "{s}");
+    assert_eq!(s.state, CellState::Fault, "{s}");
+    assert!(!s.hal.drives_enabled, "{s}");
     let currents = s["hal"]["current_a"].as_array().unwrap();
     assert!(
         currents.iter().all(|c| c.as_f64().unwrap().abs() < 1e-3),
@@ -176,7 +174,7 @@ fn a_stalled_hal_leaves_a_faulted_cell_with_its_drives_off() {
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    cell.wait_until("healthy again", Duration::from_secs(10), healthy);
+    cell.wait_until("healthy again", Duration::from_secs(10), Status::healthy);
 }
 
 #[test]

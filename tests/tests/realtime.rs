@@ -3,25 +3,14 @@
 //! and a HAL that is itself stalled slips emulated time instead of blaming the
 //! controller. Checked by counts and states, never by wall-clock thresholds.
 
-use cell_tests::{Cell, Options};
+use cell_shared::rpc::CellState;
+use cell_tests::{Cell, Options, Status};
 use std::time::Duration;
-
-fn healthy(s: &serde_json::Value) -> bool {
-    s["hal"]["drives_enabled"] == true
-        && s["processes"]["controller"] == true
-        && s["hal"]["fault"] == 0
-}
-
-fn counter(s: &serde_json::Value, key: &str) -> u64 {
-    s["hal"][key]
-        .as_u64()
-        .unwrap_or_else(|| panic!("status has no hal.{key}: {s}"))
-}
 
 #[test]
 fn a_realtime_job_completes_and_its_summary_says_what_happened() {
     let cell = Cell::start_with("rtjob", Options::realtime());
-    cell.wait_until("drives on", Duration::from_secs(20), healthy);
+    cell.wait_until("drives on", Duration::from_secs(20), Status::healthy);
     let out = cell.cellctl(&["run", "--wait", "--json"]);
     assert!(
         out.status.success(),
@@ -61,25 +50,21 @@ fn a_realtime_job_completes_and_its_summary_says_what_happened() {
 #[test]
 fn a_stopped_controller_switches_the_drives_off_and_enable_brings_them_back() {
     let cell = Cell::start_with("rtstop", Options::realtime());
-    let before = cell.wait_until("drives on", Duration::from_secs(20), healthy);
-    assert_eq!(
-        counter(&before, "watchdog_timeout_ns"),
-        5_000_000,
-        "{before}"
-    );
+    let before = cell.wait_until("drives on", Duration::from_secs(20), Status::healthy);
+    assert_eq!(before.hal.watchdog_timeout_ns, 5_000_000, "{before}");
     let pid = cell.pid("cell-controller").expect("controller pid");
     // SAFETY: signalling our own child.
     unsafe { libc::kill(pid as i32, libc::SIGSTOP) };
     let s = cell.wait_until("watchdog trip", Duration::from_secs(10), |v| {
-        v["hal"]["drives_enabled"] == false
+        !v.hal.drives_enabled
     });
     unsafe { libc::kill(pid as i32, libc::SIGCONT) };
-    assert_eq!(s["hal"]["fault"], 1, "not a controller timeout: {s}");
-    assert!(counter(&s, "watchdog_trip_wall_ns") > 0, "{s}");
+    assert_eq!(s.hal.fault, 1, "not a controller timeout: {s}");
+    assert!(s.hal.watchdog_trip_wall_ns > 0, "{s}");
     // The set-point was held until the trip: the whole run is on record.
-    assert!(counter(&s, "longest_miss_run_ticks") >= 2, "{s}");
+    assert!(s.hal.longest_miss_run_ticks >= 2, "{s}");
     let s = cell.wait_until("fault state", Duration::from_secs(5), |v| {
-        v["state"] == "fault"
+        v.state == CellState::Fault
     });
     assert!(s["reason"].as_str().unwrap().contains("controller"), "{s}");
     let out = cell.cellctl(&["enable"]);
@@ -88,15 +73,13 @@ fn a_stopped_controller_switches_the_drives_off_and_enable_brings_them_back() {
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    cell.wait_until("drives back on", Duration::from_secs(10), |v| {
-        healthy(v) && v["state"] != "fault"
-    });
+    cell.wait_until("drives back on", Duration::from_secs(10), |v| v.healthy());
 }
 
 #[test]
 fn a_stalled_hal_slips_emulated_time_and_is_no_controller_timeout() {
     let cell = Cell::start_with("rtslip", Options::realtime());
-    let before = cell.wait_until("drives on", Duration::from_secs(20), healthy);
+    let before = cell.wait_until("drives on", Duration::from_secs(20), Status::healthy);
     let pid = cell.pid("cell-hal").expect("HAL pid");
     let stops = 5;
     for _ in 0..stops {
@@ -109,11 +92,11 @@ fn a_stalled_hal_slips_emulated_time_and_is_no_controller_timeout() {
         std::thread::sleep(Duration::from_millis(200));
     }
     let after = cell.wait_until("status after the stalls", Duration::from_secs(5), |v| {
-        counter(v, "slips") >= counter(&before, "slips") + stops
+        v.hal.slips >= before.hal.slips + stops
     });
-    assert!(healthy(&after), "a HAL stall tripped the watchdog: {after}");
-    assert_eq!(after["state"], "idle", "{after}");
-    let slipped = counter(&after, "slipped_ticks") - counter(&before, "slipped_ticks");
+    assert!(after.healthy(), "a HAL stall tripped the watchdog: {after}");
+    assert_eq!(after.state, CellState::Idle, "{after}");
+    let slipped = after.hal.slipped_ticks - before.hal.slipped_ticks;
     // 20 ms is 400 ticks; a stop lasts at least that long.
     assert!(slipped >= stops * 400, "slipped {slipped} ticks: {after}");
 }
@@ -137,7 +120,7 @@ fn a_lockstep_job_after_a_realtime_stretch_is_the_same_as_before() {
         String::from_utf8_lossy(&out.stderr)
     );
     let s = cell.wait_until("realtime", Duration::from_secs(5), |v| {
-        v["clock"] == "realtime" && healthy(v)
+        v.clock == "realtime" && v.healthy()
     });
     assert!(s["loop_sched"].as_str().unwrap().contains("nice"), "{s}");
     let rt = cell.json(&["run", "--wait", "--json"]);

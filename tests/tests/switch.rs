@@ -58,7 +58,7 @@ fn fifty_switches_during_one_spiral_are_bumpless_and_acknowledged() {
     // plus the few answers sent again to a republished sample at start-up.
     let s = cell.status();
     assert_eq!(s["loop_allocations"], 0, "the loop's code allocated: {s}");
-    let transport = s["transport_allocations"].as_u64().unwrap();
+    let transport = s.transport_allocations;
     let ticks = s["loop"]["cycles"].as_u64().unwrap();
     assert!(
         transport <= ticks + ticks / 100 + 1000,

@@ -1,6 +1,7 @@
 //! Point sets through the real cell: the shipped samples run, bad input is
 //! refused before anything moves.
 
+use cell_shared::rpc::CellState;
 use cell_tests::{repo, Cell};
 use std::fmt::Write as _;
 use std::path::PathBuf;
@@ -141,7 +142,7 @@ fn bad_point_sets_are_refused_and_nothing_moves() {
             t0.elapsed()
         );
         let s = cell.status();
-        assert_eq!(s["state"], "idle", "{name} moved the cell: {s}");
+        assert_eq!(s.state, CellState::Idle, "{name} moved the cell: {s}");
         assert_eq!(s["job_id"], before["job_id"], "{name} started a job");
     }
     // Consecutive duplicates are dropped and said so; the job runs.

@@ -3,194 +3,51 @@
 
 use anyhow::{anyhow, bail, Context, Result};
 use cell_shared::channels::{self, TelemetryBlock};
+use cell_shared::config::ClockMode;
 use cell_shared::ipc;
 use serde_json::Value;
 use std::collections::BTreeMap;
-use std::fs::File;
-use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Output, Stdio};
+use std::path::Path;
+use std::process::Child;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-pub struct Cell {
-    pub domain: String,
-    pub dir: PathBuf,
-    pub config: PathBuf,
-    bins: PathBuf,
-    children: Vec<(String, Child)>,
-    /// Faults the cell came up with (re-enabled by `start`).
-    pub start_faults: Vec<String>,
-    /// Keep `dir` (logs, recordings) after stopping: set when start-up failed,
-    /// or by `CELL_BENCH_KEEP=1`.
-    keep: bool,
+pub use cell_harness::Cell;
+
+/// HAL on `clock`, controller, supervisor in `domain`, up as the harness
+/// means it (`cell_harness::is_up`). A cell that comes up in fault is
+/// enabled again and the fault counted in `start_faults`: a figure on a
+/// machine whose floor brushes the watchdog still measures. Logs are kept
+/// with `CELL_BENCH_KEEP=1`.
+pub fn start(bins: &Path, config: &Path, domain: &str, clock: ClockMode) -> Result<Cell> {
+    Cell::builder(bins, domain)
+        .dir(std::env::temp_dir().join(format!("cell-bench-{domain}")))
+        .config(config)
+        .clock(clock)
+        .keep_logs(std::env::var_os("CELL_BENCH_KEEP").is_some_and(|v| v == "1"))
+        .enable_after_start_fault(true)
+        .start()
 }
 
-impl Cell {
-    /// HAL (`clock`: `--lockstep` or `--realtime`), controller, supervisor; waits
-    /// until the drives are on and ticks advance.
-    pub fn start(bins: &Path, config: &Path, domain: &str, clock: &str) -> Result<Cell> {
-        let dir = std::env::temp_dir().join(format!("cell-bench-{domain}"));
-        let _ = std::fs::remove_dir_all(&dir);
-        std::fs::create_dir_all(&dir)?;
-        cell_shared::ipc::remove_domain(domain);
-        let mut cell = Cell {
-            domain: domain.into(),
-            dir,
-            config: config.canonicalize().context("config file")?,
-            bins: bins.to_path_buf(),
-            children: Vec::new(),
-            start_faults: Vec::new(),
-            keep: std::env::var_os("CELL_BENCH_KEEP").is_some_and(|v| v == "1"),
-        };
-        cell.spawn("cell-hal", &[clock])?;
-        cell.spawn("cell-controller", &[])?;
-        cell.spawn("cell-supervisor", &[])?;
-        cell.wait_up(Duration::from_secs(30))?;
-        Ok(cell)
-    }
+/// What the bench does with a cell beyond the harness: jobs, loggers.
+pub trait BenchCell {
+    /// Runs one job to its summary; returns the summary and the wall time
+    /// of the `cellctl run --wait --json` call [s].
+    fn run_job(&self, args: &[&str]) -> Result<(Value, f64)>;
+    /// Subscribers of the controller's telemetry channel right now.
+    fn telemetry_subscribers(&self) -> Option<usize>;
+    /// Starts `cell-logger --out <out> <args>` and waits until it has subscribed.
+    fn attach_logger(&mut self, out: &Path, args: &[&str]) -> Result<u32>;
+    /// Starts a `cell-logger` the caller owns (see `stop_logger`) and waits
+    /// until it has subscribed to the telemetry.
+    fn launch_logger(&self, out: &Path, args: &[&str], log: &str) -> Result<Child>;
+    /// SIGINT the logger (it finishes its file) and returns its summary lines.
+    fn detach_logger(&mut self) -> String;
+}
 
-    pub fn spawn(&mut self, name: &str, args: &[&str]) -> Result<u32> {
-        let child = self.launch(name, args, name)?;
-        let pid = child.id();
-        self.children.push((name.into(), child));
-        Ok(pid)
-    }
-
-    /// Starts `name` in the cell's domain, output to `<log>.log`; not one of
-    /// the cell's children, so the caller stops it.
-    fn launch(&self, name: &str, args: &[&str], log: &str) -> Result<Child> {
-        let log = File::create(self.dir.join(format!("{log}.log")))?;
-        let mut cmd = Command::new(self.bins.join(name));
-        if name != "cell-logger" {
-            cmd.arg("--config").arg(&self.config);
-        }
-        cmd.args(args)
-            .env("CELL_DOMAIN", &self.domain)
-            .env("RUST_LOG", "info")
-            .stdin(Stdio::null())
-            .stdout(log.try_clone()?)
-            .stderr(log)
-            .spawn()
-            .with_context(|| format!("starting {}", self.bins.join(name).display()))
-    }
-
-    pub fn pid(&self, name: &str) -> Option<u32> {
-        self.children
-            .iter()
-            .find(|(n, _)| n == name)
-            .map(|(_, c)| c.id())
-    }
-
-    pub fn pids(&self) -> Vec<(String, u32)> {
-        self.children
-            .iter()
-            .map(|(n, c)| (n.clone(), c.id()))
-            .collect()
-    }
-
-    /// Sends `sig` to a child; SIGTERM/SIGINT also reap it (up to 10 s).
-    pub fn signal(&mut self, name: &str, sig: i32) {
-        for (n, c) in &mut self.children {
-            if n == name {
-                // SAFETY: signalling our own child.
-                unsafe { libc::kill(c.id() as i32, sig) };
-                if sig == libc::SIGTERM || sig == libc::SIGINT {
-                    let t0 = Instant::now();
-                    while c.try_wait().ok().flatten().is_none()
-                        && t0.elapsed() < Duration::from_secs(10)
-                    {
-                        std::thread::sleep(Duration::from_millis(10));
-                    }
-                    let _ = c.kill();
-                    let _ = c.wait();
-                }
-            }
-        }
-        if sig == libc::SIGTERM || sig == libc::SIGINT {
-            self.children.retain(|(n, _)| n != name);
-        }
-    }
-
-    /// Reaps a child that was killed from outside and forgets it.
-    pub fn forget(&mut self, name: &str) {
-        for (n, c) in &mut self.children {
-            if n == name {
-                let _ = c.kill();
-                let _ = c.wait();
-            }
-        }
-        self.children.retain(|(n, _)| n != name);
-    }
-
-    pub fn log(&self, name: &str) -> String {
-        std::fs::read_to_string(self.dir.join(format!("{name}.log"))).unwrap_or_default()
-    }
-
-    pub fn cellctl(&self, args: &[&str]) -> Result<Output> {
-        Command::new(self.bins.join("cellctl"))
-            .args(args)
-            .env("CELL_DOMAIN", &self.domain)
-            .stdin(Stdio::null())
-            .output()
-            .context("running cellctl")
-    }
-
-    pub fn json(&self, args: &[&str]) -> Result<Value> {
-        let out = self.cellctl(args)?;
-        let v: Result<Value, _> = serde_json::from_slice(&out.stdout);
-        match (out.status.success(), v) {
-            (true, Ok(v)) => Ok(v),
-            (ok, v) => bail!(
-                "cellctl {} {}: {}{}",
-                args.join(" "),
-                if ok { "printed no JSON" } else { "failed" },
-                String::from_utf8_lossy(&out.stderr).trim(),
-                v.map(|v| format!(" {v}")).unwrap_or_default()
-            ),
-        }
-    }
-
-    pub fn status(&self) -> Result<Value> {
-        self.json(&["status", "--json"])
-    }
-
-    /// Waits for drives on, controller up and ticks advancing. A cell that
-    /// comes up in fault is re-enabled (at most every 2 s) and counted in
-    /// `start_faults`, with the reason.
-    fn wait_up(&mut self, timeout: Duration) -> Result<()> {
-        let t0 = Instant::now();
-        let mut last_enable = Instant::now() - Duration::from_secs(10);
-        loop {
-            if let Ok(v) = self.status() {
-                if v["hal"]["drives_enabled"] == true
-                    && v["processes"]["controller"] == true
-                    && v["tick"].as_u64() > Some(0)
-                {
-                    return Ok(());
-                }
-                if v["state"] == "fault" && last_enable.elapsed() > Duration::from_secs(2) {
-                    self.start_faults
-                        .push(v["reason"].as_str().unwrap_or("").to_string());
-                    let _ = self.cellctl(&["enable"]);
-                    last_enable = Instant::now();
-                }
-            }
-            if t0.elapsed() > timeout {
-                self.keep = true;
-                bail!(
-                    "cell in domain {} did not come up within {timeout:?}; logs in {}",
-                    self.domain,
-                    self.dir.display()
-                );
-            }
-            std::thread::sleep(Duration::from_millis(100));
-        }
-    }
-
-    /// Runs one job to its summary; returns the summary and the wall time of
-    /// the `cellctl run --wait --json` call [s].
-    pub fn run_job(&self, args: &[&str]) -> Result<(Value, f64)> {
+impl BenchCell for Cell {
+    fn run_job(&self, args: &[&str]) -> Result<(Value, f64)> {
         let mut a = vec!["run", "--wait", "--json"];
         a.extend_from_slice(args);
         let t0 = Instant::now();
@@ -202,25 +59,21 @@ impl Cell {
         Ok((v, wall))
     }
 
-    /// Subscribers of the controller's telemetry channel right now.
-    pub fn telemetry_subscribers(&self) -> Option<usize> {
+    fn telemetry_subscribers(&self) -> Option<usize> {
         let node = crate::raw::node(&self.domain, "bench-probe").ok()?;
         ipc::port_counts(&node, &channels::TELEMETRY).map(|(_, s)| s)
     }
 
-    /// Starts `cell-logger --out <out> <args>` and waits until it has subscribed.
-    pub fn attach_logger(&mut self, out: &Path, args: &[&str]) -> Result<u32> {
+    fn attach_logger(&mut self, out: &Path, args: &[&str]) -> Result<u32> {
         let child = self.launch_logger(out, args, "cell-logger")?;
+        let pid = child.id();
         // Let it open the other channels too.
         std::thread::sleep(Duration::from_millis(300));
-        let pid = child.id();
-        self.children.push(("cell-logger".into(), child));
+        self.adopt("cell-logger", child);
         Ok(pid)
     }
 
-    /// Starts a `cell-logger` the caller owns (see `stop_logger`) and waits
-    /// until it has subscribed to the telemetry.
-    pub fn launch_logger(&self, out: &Path, args: &[&str], log: &str) -> Result<Child> {
+    fn launch_logger(&self, out: &Path, args: &[&str], log: &str) -> Result<Child> {
         let before = self.telemetry_subscribers().unwrap_or(0);
         let mut all = vec!["--out", out.to_str().context("logger path")?];
         all.extend_from_slice(args);
@@ -240,64 +93,26 @@ impl Cell {
         Ok(child)
     }
 
-    /// SIGINT a logger from `launch_logger` and reaps it (killed after 10 s).
-    pub fn stop_logger(child: &mut Child) -> Result<()> {
-        // SAFETY: signalling our own child.
-        unsafe { libc::kill(child.id() as i32, libc::SIGINT) };
-        let t0 = Instant::now();
-        while child.try_wait()?.is_none() {
-            if t0.elapsed() > Duration::from_secs(10) {
-                let _ = child.kill();
-                let _ = child.wait();
-                bail!("the logger did not finish within 10 s of SIGINT");
-            }
-            std::thread::sleep(Duration::from_millis(5));
-        }
-        Ok(())
-    }
-
-    /// SIGINT the logger (it finishes its file) and returns its summary lines.
-    pub fn detach_logger(&mut self) -> String {
+    fn detach_logger(&mut self) -> String {
         self.signal("cell-logger", libc::SIGINT);
         self.log("cell-logger")
     }
-
-    pub fn stop(&mut self) {
-        // Supervisor first, so it does not report the others' exit as a fault.
-        for name in [
-            "cell-logger",
-            "cell-supervisor",
-            "cell-controller",
-            "cell-hal",
-        ] {
-            for (n, c) in &mut self.children {
-                if n == name {
-                    // SAFETY: signalling our own children.
-                    unsafe { libc::kill(c.id() as i32, libc::SIGCONT) };
-                    unsafe { libc::kill(c.id() as i32, libc::SIGTERM) };
-                }
-            }
-        }
-        let t0 = Instant::now();
-        for (_, c) in &mut self.children {
-            while c.try_wait().ok().flatten().is_none() && t0.elapsed() < Duration::from_secs(5) {
-                std::thread::sleep(Duration::from_millis(10));
-            }
-            let _ = c.kill();
-            let _ = c.wait();
-        }
-        self.children.clear();
-        cell_shared::ipc::remove_domain(&self.domain);
-        if !self.keep {
-            let _ = std::fs::remove_dir_all(&self.dir);
-        }
-    }
 }
 
-impl Drop for Cell {
-    fn drop(&mut self) {
-        self.stop();
+/// SIGINT a logger from `launch_logger` and reaps it (killed after 10 s).
+pub fn stop_logger(child: &mut Child) -> Result<()> {
+    // SAFETY: signalling our own child.
+    unsafe { libc::kill(child.id() as i32, libc::SIGINT) };
+    let t0 = Instant::now();
+    while child.try_wait()?.is_none() {
+        if t0.elapsed() > Duration::from_secs(10) {
+            let _ = child.kill();
+            let _ = child.wait();
+            bail!("the logger did not finish within 10 s of SIGINT");
+        }
+        std::thread::sleep(Duration::from_millis(5));
     }
+    Ok(())
 }
 
 /// One tick of telemetry, the fields the hand-off needs [ns].

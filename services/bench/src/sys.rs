@@ -2,20 +2,17 @@
 
 use crate::stats::or_nan;
 use serde::{Deserialize, Serialize};
-use std::fs::File;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
-/// The lock the end-to-end tests take around every cell (tests/lib.rs): held
-/// while a benchmark runs, so a benchmark never shares the machine with a test
-/// cell.
-pub struct CellLock(#[allow(dead_code)] File);
+pub use cell_harness::CellLock;
 
+/// The lock the end-to-end tests take around every cell (`cell_harness::lock`):
+/// held while a benchmark runs, so a benchmark never shares the machine with
+/// a test cell. Returns it and how long it took to get.
 pub fn lock() -> std::io::Result<(CellLock, Duration)> {
-    let f = File::create(std::env::temp_dir().join("microfactory-cell-tests.lock"))?;
     let t0 = Instant::now();
-    // SAFETY: flock on a valid descriptor; blocks until the holder releases it.
-    unsafe { libc::flock(std::os::fd::AsRawFd::as_raw_fd(&f), libc::LOCK_EX) };
-    Ok((CellLock(f), t0.elapsed()))
+    let l = cell_harness::lock()?;
+    Ok((l, t0.elapsed()))
 }
 
 /// utime + stime of a process, all threads [s]; `None` once it is gone.

@@ -233,7 +233,11 @@ fn run_realtime(
     let mut pacer = Pacer::new(period, cfg.realtime.slip_after_ticks, rt::now_ns() + period);
     // --- hot path start: one iteration per tick, no allocation, no lock, no log ---
     while !stop.requested() {
-        wait_for_deadline(pacer.deadline_ns(), spin, period, hal, ports, bell);
+        if wait_for_deadline(pacer.deadline_ns(), spin, period, hal, ports, bell)
+            == Wait::Unanswered
+        {
+            pacer.give_up_catching_up(rt::now_ns());
+        }
         let start = rt::now_ns();
         let t = pacer.start(start);
         drain(hal, ports);
@@ -273,7 +277,7 @@ fn wait_for_deadline(
     hal: &mut Hal,
     ports: &Ports,
     bell: Option<&Doorbell>,
-) {
+) -> Wait {
     let behind = rt::now_ns() >= deadline_ns;
     loop {
         let now = rt::now_ns();
@@ -288,11 +292,27 @@ fn wait_for_deadline(
         }
         drain(hal, ports);
         let now = rt::now_ns();
-        if now >= deadline_ns && (!behind || caught_up(hal) || now - deadline_ns > catch_up_wait_ns)
-        {
-            return;
+        if now >= deadline_ns {
+            if !behind || caught_up(hal) {
+                return Wait::OnTime;
+            }
+            if now - deadline_ns > catch_up_wait_ns {
+                return Wait::Unanswered;
+            }
         }
     }
+}
+
+/// How a wait for a deadline ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Wait {
+    /// At the deadline, or catching up with the controller's answer in.
+    OnTime,
+    /// Catching up, and the controller did not answer within a period: it
+    /// does not share the CPU at the loops' priority (yet), so a HAL that
+    /// went on catching up would keep it off that CPU. The ticks still owed
+    /// slip.
+    Unanswered,
 }
 
 /// Behind its deadlines, the HAL runs the ticks it owes back to back, each

@@ -37,6 +37,8 @@ pub struct Pacer {
     slip_after_ns: u64,
     deadline_ns: u64,
     prev_start_ns: Option<u64>,
+    /// Ticks given up on since the last start (`give_up_catching_up`).
+    owed: u64,
 }
 
 impl Pacer {
@@ -47,6 +49,7 @@ impl Pacer {
             slip_after_ns: period_ns * u64::from(slip_after_ticks),
             deadline_ns: first_deadline_ns,
             prev_start_ns: None,
+            owed: 0,
         }
     }
 
@@ -63,14 +66,24 @@ impl Pacer {
         self.prev_start_ns = None;
     }
 
+    /// The ticks owed up to `now_ns` will not be caught up (the controller
+    /// is not answering them): the tick due now starts the schedule anew,
+    /// and those before it slip (counted in its `slipped`).
+    pub fn give_up_catching_up(&mut self, now_ns: u64) {
+        if now_ns > self.deadline_ns {
+            self.owed = (now_ns - self.deadline_ns) / self.period_ns;
+            self.deadline_ns = now_ns;
+        }
+    }
+
     /// The tick due at `deadline_ns()` starts at `now_ns`; the deadline moves
     /// on to the next tick.
     pub fn start(&mut self, now_ns: u64) -> TickStart {
         let lateness_ns = now_ns.saturating_sub(self.deadline_ns);
         let late = lateness_ns > self.period_ns / 4;
-        let mut slipped = 0;
+        let mut slipped = std::mem::take(&mut self.owed);
         if lateness_ns > self.slip_after_ns {
-            slipped = lateness_ns / self.period_ns;
+            slipped += lateness_ns / self.period_ns;
             self.deadline_ns = now_ns;
         }
         let elapsed_ns = match self.prev_start_ns {
@@ -115,6 +128,18 @@ mod tests {
         assert_eq!(t.slipped, 0);
         assert_eq!(t.elapsed_ns, 5 * P / 2);
         assert_eq!(p.deadline_ns(), 2 * P);
+    }
+
+    #[test]
+    fn ticks_given_up_on_slip_and_the_schedule_starts_anew() {
+        let mut p = Pacer::new(P, 100, 1_000_000);
+        p.start(1_000_000);
+        // Ten periods behind, the controller silent: the owed ticks slip.
+        p.give_up_catching_up(1_000_000 + 11 * P);
+        let t = p.start(1_000_000 + 11 * P);
+        assert_eq!((t.slipped, t.lateness_ns), (10, 0));
+        assert_eq!(p.deadline_ns(), 1_000_000 + 12 * P);
+        assert_eq!(p.start(1_000_000 + 12 * P).slipped, 0);
     }
 
     #[test]

@@ -11,13 +11,12 @@
 
 use crate::experiment::{PAPER_CC, PAPER_IJC};
 use anyhow::{anyhow, bail, Context, Result};
-use cell_shared::config::CellConfig;
+use cell_harness::Cell;
+use cell_shared::config::{CellConfig, Law};
 use cell_shared::process::Process;
 use cell_shared::rpc::JobSummary;
 use serde::Serialize;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
-use std::time::{Duration, Instant};
 
 /// The feed of the paper's comparison [m/s].
 const FEED_M_S: f64 = 0.08;
@@ -136,123 +135,30 @@ fn variant_config(plant: &Path, variant: &Variant) -> String {
     text
 }
 
-/// A cell of one variant, stopped and cleaned up when dropped.
-struct PrivateCell {
-    domain: String,
-    children: Vec<Child>,
-}
-
-impl PrivateCell {
-    fn start(bins: &Path, config: &Path, domain: &str, logs: &Path) -> Result<PrivateCell> {
-        cell_shared::ipc::remove_domain(domain);
-        let mut cell = PrivateCell {
-            domain: domain.to_string(),
-            children: Vec::new(),
-        };
-        for (bin, extra) in [
-            (Process::Hal, &["--lockstep"][..]),
-            (Process::Controller, &[][..]),
-            (Process::Supervisor, &[][..]),
-        ] {
-            let log = std::fs::File::create(logs.join(format!("{domain}-{bin}.log")))?;
-            let child = Command::new(bins.join(bin.name()))
-                .arg("--config")
-                .arg(config)
-                .args(extra)
-                .env("CELL_DOMAIN", domain)
-                .stdin(Stdio::null())
-                .stdout(log.try_clone()?)
-                .stderr(log)
-                .spawn()
-                .with_context(|| format!("starting {}", bins.join(bin.name()).display()))?;
-            cell.children.push(child);
-        }
-        cell.wait_up(bins, Duration::from_secs(30))?;
-        Ok(cell)
+/// One job of the paper's comparison in a variant's cell, to its summary.
+fn run(cell: &Cell, law: Law) -> Result<JobSummary> {
+    let feed = FEED_M_S.to_string();
+    let out = cell.cellctl(&[
+        "run",
+        "--controller",
+        law.name(),
+        "--feed",
+        &feed,
+        "--offset-start",
+        "--wait",
+        "--json",
+        "--timeout",
+        "600",
+    ])?;
+    if !out.status.success() {
+        bail!(
+            "{law} in domain {}: {}",
+            cell.domain,
+            String::from_utf8_lossy(&out.stderr).trim()
+        );
     }
-
-    fn cellctl(&self, bins: &Path, args: &[&str]) -> Result<std::process::Output> {
-        Command::new(bins.join("cellctl"))
-            .args(args)
-            .env("CELL_DOMAIN", &self.domain)
-            .output()
-            .context("running cellctl")
-    }
-
-    /// Until the supervisor sees the drives on and ticks advancing.
-    fn wait_up(&mut self, bins: &Path, limit: Duration) -> Result<()> {
-        let t0 = Instant::now();
-        loop {
-            for c in &mut self.children {
-                if let Some(status) = c.try_wait()? {
-                    bail!(
-                        "a process of the cell in domain {} exited at start ({status}); see its log",
-                        self.domain
-                    );
-                }
-            }
-            let out = self.cellctl(bins, &["status", "--json"])?;
-            if out.status.success() {
-                let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap_or_default();
-                if v["hal"]["drives_enabled"] == true && v["tick"].as_u64() > Some(0) {
-                    return Ok(());
-                }
-            }
-            if t0.elapsed() > limit {
-                bail!(
-                    "the cell in domain {} did not come up within {limit:?}",
-                    self.domain
-                );
-            }
-            std::thread::sleep(Duration::from_millis(100));
-        }
-    }
-
-    fn run(&self, bins: &Path, law: &str) -> Result<JobSummary> {
-        let feed = FEED_M_S.to_string();
-        let out = self.cellctl(
-            bins,
-            &[
-                "run",
-                "--controller",
-                law,
-                "--feed",
-                &feed,
-                "--offset-start",
-                "--wait",
-                "--json",
-                "--timeout",
-                "600",
-            ],
-        )?;
-        if !out.status.success() {
-            bail!(
-                "{law} in domain {}: {}",
-                self.domain,
-                String::from_utf8_lossy(&out.stderr).trim()
-            );
-        }
-        serde_json::from_slice(&out.stdout)
-            .map_err(|e| anyhow!("{law} in domain {}: unreadable summary: {e}", self.domain))
-    }
-}
-
-impl Drop for PrivateCell {
-    fn drop(&mut self) {
-        for c in &mut self.children {
-            // SAFETY: kill with a valid signal on our own child's pid.
-            unsafe { libc::kill(c.id() as i32, libc::SIGTERM) };
-        }
-        let t0 = Instant::now();
-        for c in &mut self.children {
-            while matches!(c.try_wait(), Ok(None)) && t0.elapsed() < Duration::from_secs(5) {
-                std::thread::sleep(Duration::from_millis(20));
-            }
-            let _ = c.kill();
-            let _ = c.wait();
-        }
-        cell_shared::ipc::remove_domain(&self.domain);
-    }
+    serde_json::from_slice(&out.stdout)
+        .map_err(|e| anyhow!("{law} in domain {}: unreadable summary: {e}", cell.domain))
 }
 
 fn ratio(a: f64, b: f64) -> f64 {
@@ -298,9 +204,13 @@ pub fn ablation(plant: &Path, out: &Path, as_json: bool) -> Result<()> {
         CellConfig::load(&path)?;
         steps.doing(format!("{}: {}", v.name, v.what));
         let domain = format!("abl{}v{i}", std::process::id());
-        let cell = PrivateCell::start(&bins, &path, &domain, out)?;
-        let ijc = cell.run(&bins, "ijc")?;
-        let cc = cell.run(&bins, "cc")?;
+        let cell = Cell::builder(&bins, &domain)
+            .dir(out.join(format!("logs-{}", v.name)))
+            .keep_logs(true)
+            .config(&path)
+            .start()?;
+        let ijc = run(&cell, Law::Ijc)?;
+        let cc = run(&cell, Law::Cc)?;
         drop(cell);
         steps.done_one();
         rows.push(Row {

@@ -11,13 +11,14 @@
 //! bridge's CPU from /proc. In realtime the cell's missed commands and
 //! overruns are taken over one window without the bridge and one with it.
 
-use crate::cell::Cell;
+use crate::cell::{self, Cell};
 use crate::context::Ctx;
 use crate::stats::ratio;
 use crate::table::{pct, Figure, Row};
 use anyhow::{anyhow, Context, Result};
 use cell_readers::gaps::GapCounter;
 use cell_shared::channels::{self, TelemetryBlock};
+use cell_shared::config::ClockMode;
 use cell_shared::remote::{self, Remote};
 use cell_shared::{ipc, rt};
 use serde::{Deserialize, Serialize};
@@ -336,10 +337,7 @@ fn measure_tunnel(ctx: &Ctx, cell: &Cell, window: Duration) -> Result<Tunnel> {
 
 fn counters(cell: &Cell) -> Result<(u64, u64)> {
     let s = cell.status()?;
-    Ok((
-        s["hal"]["missed_commands"].as_u64().unwrap_or(0),
-        s["loop"]["overruns"].as_u64().unwrap_or(0),
-    ))
+    Ok((s.hal.missed_commands, s.loop_total.overruns))
 }
 
 fn free_port() -> Result<u16> {
@@ -361,7 +359,8 @@ fn measure_clock(ctx: &Ctx, clock: &str, seconds: f64) -> Result<Run> {
             ctx.config_path.canonicalize()?.display().to_string()
         ),
     )?;
-    let mut cell = Cell::start(&ctx.bins, &config, &domain, &format!("--{clock}"))?;
+    let clock_mode: ClockMode = clock.parse().map_err(anyhow::Error::msg)?;
+    let mut cell = cell::start(&ctx.bins, &config, &domain, clock_mode)?;
     let window = Duration::from_secs_f64(seconds);
     // A job that outlasts the windows: the default spiral at a slow feed
     // (realtime: 2 x window; lockstep runs it many times faster).

@@ -6,12 +6,13 @@
 //! part says what the machine took.
 
 use super::realtime::{baseline, window, Window, GOAL_RATIO};
-use crate::cell::Cell;
+use crate::cell;
 use crate::table::{js, pct, Row};
 use anyhow::{Context, Result};
 use cell_lab::exchange::{Setup, Stats};
 use cell_lab::load::{self, Kind, Load};
 use cell_shared::config::CellConfig;
+use cell_shared::config::ClockMode;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 use std::time::Duration;
@@ -89,7 +90,7 @@ pub fn measure(
         }
         let steal_bare = load::steal_share(before, load::steal_now()) * 100.0;
         let name = domain(&format!("busyrt{}", kind.letter()));
-        let mut c = Cell::start(bins, config, &name, "--realtime")?;
+        let mut c = cell::start(bins, config, &name, ClockMode::Realtime)?;
         std::thread::sleep(Duration::from_millis(500));
         let before = load::steal_now();
         let mcap = c.dir.join("busy.mcap");

@@ -9,11 +9,12 @@
 //! The figure is the median `speed_x` of each policy's jobs per load.
 
 use super::lockstep::{job_speed, median_of, JobRun};
-use crate::cell::Cell;
+use crate::cell;
 use crate::context::Ctx;
 use crate::stats::{or_nan, ratio};
 use crate::table::{Figure, Row};
 use anyhow::{bail, Context, Result};
+use cell_shared::config::ClockMode;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
@@ -168,7 +169,7 @@ pub fn measure(ctx: &Ctx) -> Result<Contention> {
             for p in order {
                 let policy = POLICIES[p];
                 let domain = ctx.domain(&format!("ct{}{}", load.busy, &policy[..1]));
-                let cell = Cell::start(&ctx.bins, &configs[p], &domain, "--lockstep")?;
+                let cell = cell::start(&ctx.bins, &configs[p], &domain, ClockMode::Lockstep)?;
                 let busy = Busy::start(load.busy)?;
                 let what = format!(
                     "round {}: {policy}, {} busy process(es) beside the cell",

@@ -6,11 +6,12 @@
 //! and gives the hand-off figure its real-cell rows ([`TapJob`]).
 
 use super::handoff::{self, Handoff, TapJob};
-use crate::cell::{self, Cell, TelemetryTap};
+use crate::cell::{self, BenchCell, Cell, TelemetryTap};
 use crate::context::Ctx;
 use crate::stats::{ratio, round3, Summary};
 use crate::table::{Figure, Row};
 use anyhow::Result;
+use cell_shared::config::ClockMode;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -131,7 +132,7 @@ pub fn measure(ctx: &Ctx) -> Result<(Lockstep, TapJob)> {
     let (rounds, per_block) = if ctx.quick { (1, 1) } else { (3, 3) };
     let domain = ctx.domain("ls");
     crate::say(&format!("lockstep: starting the cell in domain {domain}"));
-    let mut c = Cell::start(&ctx.bins, &ctx.config_path, &domain, "--lockstep")?;
+    let mut c = cell::start(&ctx.bins, &ctx.config_path, &domain, ClockMode::Lockstep)?;
     let start_faults = c.start_faults.clone();
     let mcap = c.dir.join("bench.mcap");
     let lz4_mcap = c.dir.join("bench-lz4.mcap");
@@ -181,13 +182,13 @@ pub fn measure(ctx: &Ctx) -> Result<(Lockstep, TapJob)> {
     let tapped = job_speed(&c, "default job, telemetry tap (hand-off)", &[])?;
     std::thread::sleep(Duration::from_millis(200));
     let (ticks, tap_lost) = tap.stop()?;
-    let status = c.status().unwrap_or_default();
+    let status = c.status().ok();
     drop(c);
     let tap = TapJob {
         ticks,
         lost: tap_lost,
-        hal_compute_mean_ns: status["hal_loop"]["compute_mean_ns"].as_f64(),
-        hal_period_mean_ns: status["hal_loop"]["period_mean_ns"].as_f64(),
+        hal_compute_mean_ns: status.as_ref().map(|s| s.hal_loop.compute_mean_ns),
+        hal_period_mean_ns: status.as_ref().map(|s| s.hal_loop.period_mean_ns),
     };
 
     let speed = |r: &JobRun| r.speed_x;

@@ -4,11 +4,12 @@
 //! missed commands and late ticks of the two are compared.
 
 use super::realtime::{window, Window};
-use crate::cell::Cell;
+use crate::cell::{self, Cell};
 use crate::context::Ctx;
 use crate::stats::ratio;
 use crate::table::{Figure, Row};
 use anyhow::{bail, Context, Result};
+use cell_shared::config::ClockMode;
 use serde::{Deserialize, Serialize};
 use std::process::{Command, Stdio};
 use std::time::Duration;
@@ -100,7 +101,7 @@ pub fn measure(ctx: &Ctx, seconds: f64, pairs: usize) -> Result<MonitorCost> {
     crate::say(&format!(
         "monitor: starting a realtime cell in domain {name}"
     ));
-    let mut c = Cell::start(&ctx.bins, &ctx.config_path, &name, "--realtime")?;
+    let mut c = cell::start(&ctx.bins, &ctx.config_path, &name, ClockMode::Realtime)?;
     std::thread::sleep(Duration::from_millis(500));
     let mcap = c.dir.join("unused.mcap");
     let mut cost = MonitorCost {

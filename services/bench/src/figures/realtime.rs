@@ -13,15 +13,16 @@
 //!   from the signal to the drives off, from the HAL's own record of the trip
 //!   (`watchdog_trip_wall_ns`, CLOCK_MONOTONIC like the bench's clock).
 
-use crate::cell::Cell;
+use crate::cell::{self, BenchCell, Cell};
 use crate::context::Ctx;
 use crate::stats::{or_nan, ratio};
 use crate::table::{js, pct, Figure, Row};
 use anyhow::{bail, Context, Result};
 use cell_lab::exchange::{self, Setup, Stats};
 use cell_shared::config::CellConfig;
+use cell_shared::config::ClockMode;
+use cell_shared::rpc::CellStatus;
 use serde::{Deserialize, Serialize};
-use serde_json::Value;
 use std::path::Path;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
@@ -203,32 +204,23 @@ fn baselines(
     Ok(out)
 }
 
-fn num(v: &Value, path: &[&str]) -> f64 {
-    let mut x = v;
-    for p in path {
-        x = &x[*p];
-    }
-    x.as_f64().unwrap_or(f64::NAN)
-}
-
 /// The HAL's and controller's counters between two `cellctl status --json`.
-fn counted(s0: &Value, s1: &Value, seconds: f64, logger: bool) -> Window {
-    let d = |p: &[&str]| num(s1, p) - num(s0, p);
+fn counted(s0: &CellStatus, s1: &CellStatus, seconds: f64, logger: bool) -> Window {
+    let d = |f: fn(&CellStatus) -> u64| f(s1).saturating_sub(f(s0)) as f64;
     let mut runs = [0.0; 6];
     for (i, r) in runs.iter_mut().enumerate() {
-        *r = s1["hal"]["miss_runs"][i].as_f64().unwrap_or(0.0)
-            - s0["hal"]["miss_runs"][i].as_f64().unwrap_or(0.0);
+        *r = s1.hal.miss_runs[i].saturating_sub(s0.hal.miss_runs[i]) as f64;
     }
     Window {
         logger,
         seconds,
-        ticks: d(&["hal_loop", "cycles"]),
-        late_ticks: d(&["hal", "late_ticks"]),
-        missed_commands: d(&["hal", "missed_commands"]),
-        held_ticks: d(&["hal", "held_ticks"]),
-        slips: d(&["hal", "slips"]),
-        slipped_ticks: d(&["hal", "slipped_ticks"]),
-        controller_overruns: d(&["loop", "overruns"]),
+        ticks: d(|s| s.hal_loop.cycles),
+        late_ticks: d(|s| s.hal.late_ticks),
+        missed_commands: d(|s| s.hal.missed_commands),
+        held_ticks: d(|s| s.hal.held_ticks),
+        slips: d(|s| s.hal.slips),
+        slipped_ticks: d(|s| s.hal.slipped_ticks),
+        controller_overruns: d(|s| s.loop_total.overruns),
         miss_runs: runs,
         ..Default::default()
     }
@@ -327,9 +319,9 @@ fn drives_off_after(c: &mut Cell, sig: i32) -> Result<f64> {
     if sig == libc::SIGSTOP {
         unsafe { libc::kill(pid as i32, libc::SIGCONT) };
     }
-    let trip = s["hal"]["watchdog_trip_wall_ns"].as_u64().unwrap_or(0);
-    if trip == 0 || s["hal"]["drives_enabled"] != false {
-        bail!("the drives were still on 300 ms after the controller got signal {sig}: {s}");
+    let trip = s.hal.watchdog_trip_wall_ns;
+    if trip == 0 || s.hal.drives_enabled {
+        bail!("the drives were still on 300 ms after the controller got signal {sig}: {s:?}");
     }
     Ok(trip.saturating_sub(t) as f64 * 1e-6)
 }
@@ -396,7 +388,7 @@ fn run(
     let mut base = baselines(domain, cfg, baseline_s / 2.0, "before")?;
     let name = domain("rt");
     crate::say(&format!("realtime: starting the cell in domain {name}"));
-    let mut c = Cell::start(bins, config, &name, "--realtime")?;
+    let mut c = cell::start(bins, config, &name, ClockMode::Realtime)?;
     let start_faults = c.start_faults.clone();
     std::thread::sleep(Duration::from_millis(500));
     let mcap = c.dir.join("rt.mcap");
