@@ -6,7 +6,9 @@
 //! clock does not stop when the PC that emulates it is paused (the
 //! hypervisor took its vCPU, a busy program its CPU), so the HAL owes the
 //! ticks it missed and runs them back to back, each after the controller's
-//! answer to the sample before it (`cell-hal`'s `wait_for_deadline`).
+//! answer to the sample before it (`cell-hal`'s `wait_for_deadline`); a
+//! controller that does not answer gives the catch-up up
+//! (`give_up_catching_up`) and the owed ticks slip.
 //! Only a HAL further behind than `slip_after_ticks` (by default the
 //! watchdog's time) lets emulated time *slip*: the tick runs now, the ticks
 //! it missed never happen, and the next deadline is one period from now. A
