@@ -28,7 +28,9 @@ pub struct TickStart {
     /// Ticks of emulated time that slipped before this one (0 normally).
     pub slipped: u64,
     /// Wall time since the previous tick started, for the watchdog: one
-    /// period across a slip, since the HAL's own stall is nobody's silence [ns].
+    /// period across a slip and for a late tick (one caught up), since the
+    /// HAL's own stall is nobody's silence: the watchdog then counts the
+    /// emulated time the controller had [ns].
     pub elapsed_ns: u64,
 }
 
@@ -89,7 +91,7 @@ impl Pacer {
             self.deadline_ns = now_ns;
         }
         let elapsed_ns = match self.prev_start_ns {
-            Some(prev) if slipped == 0 => now_ns.saturating_sub(prev),
+            Some(prev) if slipped == 0 && !late => now_ns.saturating_sub(prev),
             _ => self.period_ns,
         };
         self.prev_start_ns = Some(now_ns);
@@ -128,7 +130,8 @@ mod tests {
         let t = p.start(P + 3 * P / 2);
         assert!(t.late);
         assert_eq!(t.slipped, 0);
-        assert_eq!(t.elapsed_ns, 5 * P / 2);
+        // The watchdog counts the period the controller had, not the HAL's lateness.
+        assert_eq!(t.elapsed_ns, P);
         assert_eq!(p.deadline_ns(), 2 * P);
     }
 
