@@ -19,6 +19,9 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
+/// How long `start` waits for a cell to be up.
+const UP_WITHIN: Duration = Duration::from_secs(30);
+
 /// The loop processes of a cell, in start order.
 const LOOPS: [Process; 3] = [Process::Hal, Process::Controller, Process::Supervisor];
 
@@ -56,7 +59,6 @@ pub struct Builder {
     law: Law,
     keep: bool,
     enable_after_start_fault: bool,
-    up_within: Duration,
     prepared: bool,
 }
 
@@ -100,12 +102,6 @@ impl Builder {
         self
     }
 
-    /// How long `start` waits for the cell to be up (default 30 s).
-    pub fn up_within(mut self, limit: Duration) -> Self {
-        self.up_within = limit;
-        self
-    }
-
     /// Starts the HAL, the controller and the supervisor and waits until
     /// the cell is up (`is_up`).
     pub fn start(mut self) -> Result<Cell> {
@@ -113,7 +109,7 @@ impl Builder {
             self.prepare()?;
         }
         let mut cell = self.spawn_loops()?;
-        if let Err(e) = cell.wait_up(self.up_within) {
+        if let Err(e) = cell.wait_up(UP_WITHIN) {
             cell.keep = true;
             return Err(e);
         }
@@ -187,7 +183,6 @@ impl Cell {
             law: Law::Ijc,
             keep: false,
             enable_after_start_fault: false,
-            up_within: Duration::from_secs(30),
             prepared: false,
         }
     }
@@ -227,10 +222,6 @@ impl Cell {
         let mut c = Command::new(self.bins.join(name));
         c.env("CELL_DOMAIN", &self.domain);
         c
-    }
-
-    pub fn bins(&self) -> &Path {
-        &self.bins
     }
 
     pub fn pid(&self, name: &str) -> Option<u32> {
@@ -414,11 +405,12 @@ impl Cell {
     /// Stops every child (the supervisor before the loops, so it reports
     /// no fault), clears the domain, removes the directory unless kept.
     pub fn stop(&mut self) {
-        let order = |n: &str| match n {
-            "cell-hal" => 3,
-            "cell-controller" => 2,
-            "cell-supervisor" => 1,
-            _ => 0,
+        // Readers first, then the loops in the reverse of their start order.
+        let order = |n: &str| {
+            LOOPS
+                .iter()
+                .position(|p| p.name() == n)
+                .map_or(0, |i| LOOPS.len() - i)
         };
         self.children.sort_by_key(|(n, _)| order(n));
         for (_, c) in &mut self.children {
