@@ -58,7 +58,7 @@ pub enum NominalInertia {
     /// paper's choice.
     Constant,
     /// Each joint's diagonal of the nominal lumped mass matrix at the
-    /// reference pose, over N^2, every tick (`inertia::Lumped`).
+    /// reference pose, over N^2, every tick (`model::Lumped`).
     Pose,
 }
 

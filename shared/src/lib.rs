@@ -8,10 +8,10 @@ pub mod config;
 pub mod contour;
 pub mod doorbell;
 pub mod group;
-pub mod inertia;
 pub mod ipc;
 pub mod kinematics;
 pub mod locate;
+pub mod model;
 pub mod privileges;
 pub mod process;
 #[cfg(feature = "remote")]

@@ -62,8 +62,8 @@
 //!   leaves `step`.
 
 use cell_shared::config::NominalInertia;
-use cell_shared::inertia::Lumped;
 use cell_shared::kinematics::Delta;
+use cell_shared::model::Lumped;
 use cell_shared::CellConfig;
 use nalgebra::{Matrix3, Vector3};
 

@@ -10,7 +10,9 @@
 //!   This is exactly the Euler-Lagrange equation of the lumped Lagrangian
 //!   (J is the Jacobian of a map, so the velocity-product terms collapse to
 //!   `mP J^T h`), which is why energy is conserved without friction and the test
-//!   can hold the integrator to it.
+//!   can hold the integrator to it. The rigid-body terms are the cell's one
+//!   model, `cell_shared::model::Lumped` (with the plant's factors); this file
+//!   adds friction, cogging and compliance, and integrates.
 //! - Friction at the output: Coulomb `N Fc`, viscous `N^2 b` (motor-side
 //!   values reflected through the gearhead).
 //! - Coulomb friction sticks exactly (no creep, no stiff band): a joint whose
@@ -46,15 +48,14 @@
 //!   exactly as before.
 
 use crate::drive::CurrentSegment;
-use cell_shared::inertia::Lumped;
 use cell_shared::kinematics::{Delta, KinematicsError};
+use cell_shared::model::Lumped;
 use cell_shared::CellConfig;
 use nalgebra::{Matrix3, Vector3};
 
 /// Lumped parameters, output side, SI.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Params {
-    pub gravity_m_s2: f64,
     /// N, q = N theta.
     pub gear_ratio: f64,
     /// Kt N: output torque per ampere [N m/A].
@@ -82,7 +83,6 @@ impl Params {
         let lumped = Lumped::new(cfg, im.plant_mass_factor, im.plant_rotor_inertia_factor);
         let n = mo.gear_ratio;
         Self {
-            gravity_m_s2: cfg.masses.gravity_m_s2,
             gear_ratio: n,
             torque_per_current_nm_a: mo.torque_constant_nm_a * im.plant_torque_constant_factor * n,
             coulomb_nm: mo.coulomb_friction_nm * n,
@@ -245,13 +245,6 @@ impl Dynamics {
         self.params.lumped.mass_matrix(j)
     }
 
-    /// Gravity on arms and plate as joint torques, given cos(theta) and the Jacobian.
-    fn gravity(&self, cos_theta: &Vector3<f64>, j: &Matrix3<f64>) -> Vector3<f64> {
-        let q = &self.params;
-        let arms = cos_theta * (q.gravity_m_s2 * q.lumped.arm_moment_kg_m);
-        arms - j.transpose() * Vector3::z() * (q.lumped.plate_mass_kg * q.gravity_m_s2)
-    }
-
     /// Mass matrix (Ib I + mP J^T J) at `theta` [kg m^2].
     pub fn mass_matrix(&self, theta: &Vector3<f64>) -> Result<Matrix3<f64>, KinematicsError> {
         let p = self.delta.forward(theta)?;
@@ -262,7 +255,8 @@ impl Dynamics {
     /// arm down.
     pub fn gravity_torque_nm(&self, theta: &Vector3<f64>) -> Result<Vector3<f64>, KinematicsError> {
         let p = self.delta.forward(theta)?;
-        Ok(self.gravity(&theta.map(f64::cos), &self.delta.jacobian(theta, &p)?))
+        let j = self.delta.jacobian(theta, &p)?;
+        Ok(self.params.lumped.gravity_nm(&theta.map(f64::cos), &j))
     }
 
     /// Kinetic plus potential energy, z = 0 at the base plane [J].
@@ -271,15 +265,7 @@ impl Dynamics {
         let p = self.delta.forward(&s.theta_rad)?;
         let j = self.delta.jacobian(&s.theta_rad, &p)?;
         let kinetic = 0.5 * s.dtheta_rad_s.dot(&(self.mass(&j) * s.dtheta_rad_s));
-        let arms: f64 = s
-            .theta_rad
-            .iter()
-            .map(|t| -q.gravity_m_s2 * q.lumped.arm_moment_kg_m * t.sin())
-            .sum();
-        Ok(kinetic
-            + arms
-            + q.lumped.plate_mass_kg * q.gravity_m_s2 * p.z
-            + self.cogging_energy_j(&s.theta_rad))
+        Ok(kinetic + q.lumped.potential_j(&s.theta_rad, &p) + self.cogging_energy_j(&s.theta_rad))
     }
 
     /// Cogging torque at output angle `theta_rad`, output side [N m].
@@ -314,8 +300,8 @@ impl Dynamics {
         let m = self.delta.motion(&s.theta_rad, &s.dtheta_rad_s)?;
         let j = &m.jacobian;
         let torque_nm = &self.with_cogging(&s.theta_rad, torque_nm);
-        let force = torque_nm + self.gravity(&m.cos_theta, j)
-            - j.transpose() * m.bias_m_s2 * q.lumped.plate_mass_kg
+        let force = torque_nm + q.lumped.gravity_nm(&m.cos_theta, j)
+            - q.lumped.velocity_nm(&m)
             - s.dtheta_rad_s * q.viscous_nm_s_rad;
         Ok(Forces {
             mass: self.mass(j),
@@ -503,12 +489,6 @@ impl Dynamics {
         let arm_mass = self.mass_with(q.lumped.link_inertia_kg_m2, &j);
         let kinetic = 0.5 * s.arm.dtheta_rad_s.dot(&(arm_mass * s.arm.dtheta_rad_s))
             + 0.5 * q.lumped.motor_inertia_kg_m2 * s.motor.dtheta_rad_s.norm_squared();
-        let arms: f64 = s
-            .arm
-            .theta_rad
-            .iter()
-            .map(|t| -q.gravity_m_s2 * q.lumped.arm_moment_kg_m * t.sin())
-            .sum();
         let spring: f64 = (0..3)
             .map(|i| {
                 let w = joint.wind_rad(s.motor.theta_rad[i] - s.arm.theta_rad[i]);
@@ -516,8 +496,7 @@ impl Dynamics {
             })
             .sum();
         Ok(kinetic
-            + arms
-            + q.lumped.plate_mass_kg * q.gravity_m_s2 * p.z
+            + q.lumped.potential_j(&s.arm.theta_rad, &p)
             + spring
             + self.cogging_energy_j(&s.motor.theta_rad))
     }
@@ -583,8 +562,8 @@ impl Dynamics {
             }
         });
         let m = self.delta.motion(&s.arm.theta_rad, &s.arm.dtheta_rad_s)?;
-        let force = Self::joint_torque(joint, s) + self.gravity(&m.cos_theta, &m.jacobian)
-            - m.jacobian.transpose() * m.bias_m_s2 * q.lumped.plate_mass_kg;
+        let force = Self::joint_torque(joint, s) + q.lumped.gravity_nm(&m.cos_theta, &m.jacobian)
+            - q.lumped.velocity_nm(&m);
         let inv = self
             .mass_with(q.lumped.link_inertia_kg_m2, &m.jacobian)
             .try_inverse()
@@ -805,6 +784,31 @@ mod tests {
             (de_dt - power).abs() < 1e-7 * power.abs().max(1e-6),
             "{de_dt} vs {power}"
         );
+    }
+
+    /// The nominal model the laws may use and the plant are one: with the
+    /// plant's factors at 1 and no friction or cogging, the torques of the
+    /// nominal inverse dynamics give the plant exactly the accelerations
+    /// asked for.
+    #[test]
+    fn plant_follows_the_nominal_inverse_dynamics() {
+        let mut cfg = config();
+        cfg.motor.coulomb_friction_nm = 0.0;
+        cfg.motor.viscous_friction_nm_s_rad = 0.0;
+        cfg.imperfections.cogging_torque_n_m = 0.0;
+        cfg.imperfections.plant_mass_factor = 1.0;
+        cfg.imperfections.plant_rotor_inertia_factor = 1.0;
+        let d = Dynamics::new(&cfg);
+        let nominal = Lumped::nominal(&cfg);
+        let s = State {
+            theta_rad: home(&d, &cfg) + Vector3::new(0.1, -0.05, 0.2),
+            dtheta_rad_s: Vector3::new(2.0, -1.0, 0.5),
+        };
+        let want = Vector3::new(30.0, -12.0, 4.0);
+        let motion = d.delta().motion(&s.theta_rad, &s.dtheta_rad_s).unwrap();
+        let tau = nominal.inverse_dynamics_nm(&motion, &want);
+        let got = d.acceleration(&s, &tau).unwrap();
+        assert!((got - want).norm() < 1e-9 * want.norm(), "{got} vs {want}");
     }
 
     /// Gravity and friction off, at rest: the mass matrix times the

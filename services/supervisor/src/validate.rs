@@ -31,8 +31,8 @@
 
 use cell_shared::channels::ReferenceSample;
 use cell_shared::config::CellConfig;
-use cell_shared::inertia::Lumped;
 use cell_shared::kinematics::{Delta, KinematicsError};
+use cell_shared::model::Lumped;
 use nalgebra::{Matrix3, Vector3};
 use std::fmt;
 
@@ -259,19 +259,13 @@ pub fn current_estimate(
     dq_rad_s: &Vector3<f64>,
     ddq_rad_s2: &Vector3<f64>,
 ) -> Vector3<f64> {
-    let m = &cfg.masses;
     let mo = &cfg.motor;
     let k = &cfg.controller;
-    let Lumped {
-        plate_mass_kg: plate_kg,
-        arm_moment_kg_m,
-        ..
-    } = Lumped::nominal(cfg);
-    let plate_force_n = (a_m_s2 + Vector3::z() * m.gravity_m_s2) * plate_kg;
-    let plate_torque_nm = jacobian.transpose() * plate_force_n;
+    let model = Lumped::nominal(cfg);
+    let plate_nm = model.plate_load_nm(jacobian, a_m_s2);
+    let arms_nm = model.arm_gravity_nm(&theta.map(f64::cos));
     Vector3::from_fn(|i, _| {
-        let load_nm =
-            plate_torque_nm[i].abs() + arm_moment_kg_m * m.gravity_m_s2 * theta[i].cos().abs();
+        let load_nm = plate_nm[i].abs() + arms_nm[i].abs();
         let rotor_nm = k.nominal_inertia_kg_m2 * ddq_rad_s2[i].abs()
             + load_nm / mo.gear_ratio
             + mo.coulomb_friction_nm
