@@ -201,9 +201,11 @@ pub fn client_config(endpoint: &str, file: Option<&Path>) -> Result<Config, Remo
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct FleetEntry {
     pub name: String,
-    pub state: String,
-    pub clock: String,
-    pub controller: String,
+    pub state: crate::rpc::CellState,
+    #[serde(with = "crate::rpc::clock_or_unknown")]
+    pub clock: Option<crate::wire::ClockMode>,
+    #[serde(with = "crate::rpc::law_or_none")]
+    pub controller: Option<crate::wire::Law>,
     pub tick: u64,
     /// Why the cell is in fault; `None` when it is not.
     pub fault: Option<String>,
@@ -213,9 +215,9 @@ impl FleetEntry {
     pub fn of(s: &CellStatus) -> FleetEntry {
         FleetEntry {
             name: s.domain.clone(),
-            state: s.state.name().to_string(),
-            clock: s.clock.clone(),
-            controller: s.controller.clone(),
+            state: s.state,
+            clock: s.clock,
+            controller: s.controller,
             tick: s.tick,
             fault: (!s.reason.is_empty()).then(|| s.reason.clone()),
         }

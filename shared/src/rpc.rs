@@ -5,6 +5,7 @@
 //! fixed layout here; the real-time channels stay fixed-layout. A request that
 //! does not decode is answered with an error and counted, never acted on.
 
+use crate::wire::{ClockMode, Law};
 use serde::{Deserialize, Serialize};
 
 /// Largest encoded request or response [bytes].
@@ -165,8 +166,13 @@ pub struct CellStatus {
     pub state: CellState,
     /// Why the cell is in `fault`, empty otherwise.
     pub reason: String,
-    pub clock: String,
-    pub controller: String,
+    /// The HAL's clock; `None` (`"unknown"` on the wire) while no HAL runs.
+    #[serde(with = "clock_or_unknown")]
+    pub clock: Option<ClockMode>,
+    /// The controller's active law; `None` (`"none"` on the wire) while no
+    /// controller runs.
+    #[serde(with = "law_or_none")]
+    pub controller: Option<Law>,
     pub tick: u64,
     pub domain: String,
     /// The supervisor's config file: `scripts/up.sh` starts every process
@@ -205,6 +211,59 @@ pub struct CellStatus {
     #[serde(default)]
     pub privileges: Vec<String>,
 }
+
+impl CellStatus {
+    /// The clock as the status prints it.
+    pub fn clock_name(&self) -> &'static str {
+        clock_text(self.clock)
+    }
+
+    /// The law as the status prints it.
+    pub fn law_name(&self) -> &'static str {
+        law_text(self.controller)
+    }
+}
+
+/// A reported clock as the status prints it: its name, or "unknown".
+pub fn clock_text(clock: Option<ClockMode>) -> &'static str {
+    clock.map_or(clock_or_unknown::ABSENT, ClockMode::name)
+}
+
+/// A reported law as the status prints it: its name, or "none".
+pub fn law_text(law: Option<Law>) -> &'static str {
+    law.map_or(law_or_none::ABSENT, Law::name)
+}
+
+/// Serde for an optional wire enum as its name, or a fixed word when absent,
+/// so that the JSON keeps the plain strings scripts read.
+macro_rules! name_or {
+    ($module:ident, $ty:ty, $absent:literal) => {
+        pub mod $module {
+            use super::*;
+
+            pub const ABSENT: &str = $absent;
+
+            pub fn serialize<S: serde::Serializer>(
+                v: &Option<$ty>,
+                s: S,
+            ) -> Result<S::Ok, S::Error> {
+                s.serialize_str(v.map_or(ABSENT, |v| v.name()))
+            }
+
+            pub fn deserialize<'de, D: serde::Deserializer<'de>>(
+                d: D,
+            ) -> Result<Option<$ty>, D::Error> {
+                let text = String::deserialize(d)?;
+                if text == ABSENT {
+                    return Ok(None);
+                }
+                text.parse().map(Some).map_err(serde::de::Error::custom)
+            }
+        }
+    };
+}
+name_or!(clock_or_unknown, ClockMode, "unknown");
+name_or!(law_or_none, Law, "none");
 
 /// The loops as the supervisor sees them. A loop is alive while its pulse
 /// (the doorbell's ring count, advanced by the loop thread itself) or its

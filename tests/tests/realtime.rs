@@ -3,6 +3,7 @@
 //! and a HAL that is itself stalled slips emulated time instead of blaming the
 //! controller. Checked by counts and states, never by wall-clock thresholds.
 
+use cell_shared::config::ClockMode;
 use cell_shared::rpc::CellState;
 use cell_tests::{Cell, Options, Status};
 use std::time::Duration;
@@ -120,7 +121,7 @@ fn a_lockstep_job_after_a_realtime_stretch_is_the_same_as_before() {
         String::from_utf8_lossy(&out.stderr)
     );
     let s = cell.wait_until("realtime", Duration::from_secs(5), |v| {
-        v.clock == "realtime" && v.healthy()
+        v.clock == Some(ClockMode::Realtime) && v.healthy()
     });
     assert!(s["loop_sched"].as_str().unwrap().contains("nice"), "{s}");
     let rt = cell.json(&["run", "--wait", "--json"]);

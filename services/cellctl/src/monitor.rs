@@ -279,10 +279,7 @@ fn key(view: &mut View, src: &Sources, code: KeyCode) -> bool {
         KeyCode::Char('q') | KeyCode::Esc => return false,
         KeyCode::Char('?') => view.help = !view.help,
         KeyCode::Char('s') => {
-            let now = view
-                .status
-                .as_ref()
-                .and_then(|s| s.controller.parse::<Law>().ok());
+            let now = view.status.as_ref().and_then(|s| s.controller);
             // The next law in the list, round.
             let at = now.and_then(|l| Law::ALL.iter().position(|x| *x == l));
             let next = Law::ALL[at.map_or(0, |i| (i + 1) % Law::ALL.len())];
@@ -373,8 +370,8 @@ fn draw_cell(f: &mut Frame, area: Rect, view: &View, src: &Sources) {
                 ),
                 Span::raw(format!(
                     "   clock {}   law {}   tick {}   drives {}   processes {} {} {}",
-                    s.clock,
-                    s.controller,
+                    s.clock_name(),
+                    s.law_name(),
                     s.tick,
                     if s.hal.drives_enabled { "on" } else { "off" },
                     up(s.processes.hal, "hal"),

@@ -35,7 +35,10 @@ pub fn status(s: &CellStatus, as_json: bool) -> Out {
     );
     println!(
         "  clock       {}   tick {}   controller {}   job {}",
-        s.clock, s.tick, s.controller, s.job_id
+        s.clock_name(),
+        s.tick,
+        s.law_name(),
+        s.job_id
     );
     println!(
         "  drives      {}   fault: {}   current [{:+.4} {:+.4} {:+.4}] A   I2t [{:.0}% {:.0}% {:.0}%]",
@@ -372,9 +375,9 @@ pub fn fleet(endpoint: &str, cells: &[cell_shared::remote::FleetEntry], as_json:
         println!(
             "{:<20} {:<10} {:<9} {:<10} {:>12}  {}",
             c.name,
-            c.state,
-            c.clock,
-            c.controller,
+            c.state.name(),
+            cell_shared::rpc::clock_text(c.clock),
+            cell_shared::rpc::law_text(c.controller),
             c.tick,
             c.fault.as_deref().unwrap_or("-")
         );

@@ -10,7 +10,7 @@
 
 use anyhow::{anyhow, bail, Result};
 use cell_shared::channels::{self, tm_flags, TelemetryBlock};
-use cell_shared::config::Law;
+use cell_shared::config::{ClockMode, Law};
 use cell_shared::ipc::{self, CellNode};
 use cell_shared::rpc::{JobSummary, Request, Response, RunRequest};
 use serde_json::json;
@@ -47,8 +47,10 @@ const FEEDS: [f64; 3] = [0.08, 0.04, 0.16];
 /// The cell's clock, from its status.
 fn current_clock(call: &dyn Fn(&Request) -> Result<Response>) -> Result<String> {
     match call(&Request::Status)? {
-        Response::Status(s) if s.clock == "lockstep" || s.clock == "realtime" => Ok(s.clock),
-        Response::Status(s) => bail!("the cell's clock is {} (is the HAL running?)", s.clock),
+        Response::Status(s) => match s.clock {
+            Some(c) => Ok(c.name().to_string()),
+            None => bail!("the cell's clock is unknown (is the HAL running?)"),
+        },
         other => bail!("unexpected answer: {other:?}"),
     }
 }
@@ -454,10 +456,10 @@ pub fn switch(
     as_json: bool,
 ) -> Result<()> {
     match call(&Request::Status)? {
-        Response::Status(s) if s.clock == "lockstep" => {}
+        Response::Status(s) if s.clock == Some(ClockMode::Lockstep) => {}
         Response::Status(s) => bail!(
             "the experiment needs the lockstep clock, the cell runs {}",
-            s.clock
+            s.clock_name()
         ),
         other => bail!("unexpected answer: {other:?}"),
     }

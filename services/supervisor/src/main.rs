@@ -916,16 +916,8 @@ impl Supervisor {
         CellStatus {
             state: self.machine.state,
             reason: self.machine.reason.clone(),
-            clock: if h.hal_alive {
-                self.clock_name().into()
-            } else {
-                "unknown".into()
-            },
-            controller: if h.controller_alive {
-                Law::try_from(ctl.law).map_or("unknown", Law::name).into()
-            } else {
-                "none".into()
-            },
+            clock: self.clock().filter(|_| h.hal_alive),
+            controller: Law::try_from(ctl.law).ok().filter(|_| h.controller_alive),
             tick: hal.tick.max(ctl.tick),
             domain: ipc::domain().unwrap_or_default(),
             config: self.config_file.clone(),
