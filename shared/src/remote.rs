@@ -6,8 +6,8 @@
 //! | key                 | what                                              |
 //! |---------------------|---------------------------------------------------|
 //! | `status`            | `CellStatus` as JSON: published at `status_hz` and on change; a queryable answers the newest |
-//! | `state`             | `{"state", "reason", "job_id", "tick"}` JSON, on change |
-//! | `faults`            | `{"tick", "reason", "hal_fault"}` JSON, on every new fault |
+//! | `state`             | [`StateEvent`] as JSON, on change                 |
+//! | `faults`            | [`FaultEvent`] as JSON, on every new fault        |
 //! | `telemetry`         | every `TelemetryBlock`, raw bytes (1 kHz, 20 ticks each) |
 //! | `raw/<channel>`     | every other recordable channel, raw bytes         |
 //! | `rpc`               | queryable: a bincode `rpc::Request` in, a bincode `rpc::Response` out |
@@ -197,6 +197,48 @@ pub fn client_config(endpoint: &str, file: Option<&Path>) -> Result<Config, Remo
     Ok(c)
 }
 
+/// What the bridge publishes on `state` when the cell's state, reason or
+/// job changes.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct StateEvent {
+    pub state: rpc::CellState,
+    /// Why the cell is in `fault`, empty otherwise.
+    pub reason: String,
+    pub job_id: u64,
+    pub tick: u64,
+}
+
+impl StateEvent {
+    pub fn of(s: &CellStatus) -> StateEvent {
+        StateEvent {
+            state: s.state,
+            reason: s.reason.clone(),
+            job_id: s.job_id,
+            tick: s.tick,
+        }
+    }
+}
+
+/// What the bridge publishes on `faults` for each new fault.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct FaultEvent {
+    pub tick: u64,
+    /// The cell's fault reason.
+    pub reason: String,
+    /// The HAL's latched fault, as `cellctl status` names it.
+    pub hal_fault: String,
+}
+
+impl FaultEvent {
+    pub fn of(s: &CellStatus) -> FaultEvent {
+        FaultEvent {
+            tick: s.tick,
+            reason: s.reason.clone(),
+            hal_fault: s.hal.fault_text.clone(),
+        }
+    }
+}
+
 /// One cell as `cellctl --remote ... fleet` lists it.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct FleetEntry {
@@ -360,6 +402,28 @@ mod tests {
         for bad in ["", "a/b", "*", "a b", "x$"] {
             assert!(check_cell_name(bad).is_err(), "{bad}");
         }
+    }
+
+    #[test]
+    fn events_carry_the_documented_keys() {
+        let e = StateEvent {
+            state: rpc::CellState::Fault,
+            reason: "drives off".into(),
+            job_id: 3,
+            tick: 9,
+        };
+        let v = serde_json::to_value(&e).unwrap();
+        assert_eq!(
+            v,
+            serde_json::json!({"state": "fault", "reason": "drives off", "job_id": 3, "tick": 9})
+        );
+        let f = FaultEvent {
+            tick: 9,
+            reason: "drives off".into(),
+            hal_fault: "watchdog".into(),
+        };
+        let text = serde_json::to_string(&f).unwrap();
+        assert_eq!(serde_json::from_str::<FaultEvent>(&text).unwrap(), f);
     }
 
     #[test]

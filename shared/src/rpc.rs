@@ -425,6 +425,43 @@ mod tests {
         assert_eq!(decode::<Request>(&encode(&r).unwrap()).unwrap(), r);
     }
 
+    #[derive(Debug, PartialEq, Serialize, Deserialize)]
+    struct Reported {
+        #[serde(with = "clock_or_unknown")]
+        clock: Option<ClockMode>,
+        #[serde(with = "law_or_none")]
+        law: Option<Law>,
+    }
+
+    #[test]
+    fn reported_enums_are_their_names_or_the_absent_word() {
+        for (r, text) in [
+            (
+                Reported {
+                    clock: Some(ClockMode::Realtime),
+                    law: Some(Law::Cc),
+                },
+                r#"{"clock":"realtime","law":"cc"}"#,
+            ),
+            (
+                Reported {
+                    clock: None,
+                    law: None,
+                },
+                r#"{"clock":"unknown","law":"none"}"#,
+            ),
+        ] {
+            assert_eq!(serde_json::to_string(&r).unwrap(), text);
+            assert_eq!(serde_json::from_str::<Reported>(text).unwrap(), r);
+            assert_eq!(decode::<Reported>(&encode(&r).unwrap()).unwrap(), r);
+        }
+        let bad = serde_json::from_str::<Reported>(r#"{"clock":"fast","law":"none"}"#);
+        assert!(bad
+            .unwrap_err()
+            .to_string()
+            .contains("unknown clock 'fast'"));
+    }
+
     #[test]
     fn garbage_is_rejected() {
         assert!(decode::<Request>(&[0xff, 0xff, 0xff, 0xff, 0x01]).is_err());

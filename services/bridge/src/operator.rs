@@ -12,7 +12,7 @@ use crate::relay::Counters;
 use anyhow::{anyhow, Result};
 use cell_shared::config::Privilege;
 use cell_shared::ipc::{self, CellNode, RpcClient};
-use cell_shared::remote;
+use cell_shared::remote::{self, FaultEvent, StateEvent};
 use cell_shared::rpc::{self, CellStatus, Request, Response};
 use cell_shared::stopline::{self, Stop};
 use std::time::{Duration, Instant};
@@ -209,12 +209,14 @@ impl Operator<'_> {
             self.answered.status_published += 1;
         }
         if changed {
-            let v = serde_json::json!({"state": s.state.name(), "reason": s.reason, "job_id": s.job_id, "tick": s.tick});
-            put(|p| &p.state, v.to_string().as_bytes());
+            if let Ok(v) = serde_json::to_vec(&StateEvent::of(&s)) {
+                put(|p| &p.state, &v);
+            }
         }
         if new_fault {
-            let v = serde_json::json!({"tick": s.tick, "reason": s.reason, "hal_fault": s.hal.fault_text});
-            put(|p| &p.faults, v.to_string().as_bytes());
+            if let Ok(v) = serde_json::to_vec(&FaultEvent::of(&s)) {
+                put(|p| &p.faults, &v);
+            }
         }
         self.latest = Some(s);
     }
