@@ -11,7 +11,9 @@
 use crate::payload;
 use crate::process::Process;
 use crate::schema::{Field, Payload};
-pub use crate::wire::{ClockMode, ControllerRequestKind, HalRequestKind, Law, LoopState};
+pub use crate::wire::{
+    ClockMode, ControllerRequestKind, Fault, HalRequestKind, Law, LoopState, Refusal, Segment,
+};
 use core::marker::PhantomData;
 use iceoryx2::prelude::ZeroCopySend;
 
@@ -295,36 +297,6 @@ pub fn all() -> Vec<ChannelInfo> {
     ]
 }
 
-/// HAL fault codes (0 = none).
-pub mod fault {
-    pub const NONE: u32 = 0;
-    /// No command for `command_timeout_ticks` (realtime) or `lockstep_timeout_ms` (lockstep).
-    pub const CONTROLLER_TIMEOUT: u32 = 1;
-    /// A command carried a non-finite current.
-    pub const INVALID_COMMAND: u32 = 2;
-    /// The I^2 t integrator of a drive reached its limit.
-    pub const I2T: u32 = 3;
-    /// Disabled on request.
-    pub const OPERATOR: u32 = 4;
-    /// The joint left its configured range.
-    pub const JOINT_LIMIT: u32 = 5;
-    /// A command asked for more than the drives' peak current: limited to it.
-    pub const OVER_CURRENT: u32 = 6;
-
-    pub fn describe(code: u32) -> &'static str {
-        match code {
-            NONE => "none",
-            CONTROLLER_TIMEOUT => "controller timeout: no current command in time",
-            INVALID_COMMAND => "invalid command: non-finite current rejected",
-            I2T => "drive I2t limit reached",
-            OPERATOR => "disabled by operator",
-            JOINT_LIMIT => "joint left its range",
-            OVER_CURRENT => "command over the peak current: limited and the drives switched off",
-            _ => "unknown fault",
-        }
-    }
-}
-
 /// Bits of `CurrentCommand::flags`.
 pub mod cmd_flags {
     /// Lockstep only: the HAL puts the plant back to the home pose at rest before the
@@ -342,15 +314,6 @@ pub mod ref_flags {
     pub const RESET: u32 = 4;
     /// Part of the contour the statistics cover (constant feed).
     pub const CONTOUR: u32 = 8;
-}
-
-/// `ReferenceSample::segment`.
-pub mod segment {
-    pub const HOLD: u32 = 0;
-    pub const APPROACH: u32 = 1;
-    pub const RAMP_IN: u32 = 2;
-    pub const FEED: u32 = 3;
-    pub const RAMP_OUT: u32 = 4;
 }
 
 /// Bits of `TelemetrySample::flags`.
@@ -393,32 +356,6 @@ pub mod miss_runs {
     }
 }
 
-/// Why the controller refused a job's reference (`ControllerStatus::refusal`).
-pub mod refusal {
-    pub const NONE: u32 = 0;
-    /// A sample out of reach of where the robot is, or of the pose a lockstep
-    /// reset puts it in (`controller.max_reference_step_rad`).
-    pub const TOO_FAR: u32 = 1;
-    /// A non-finite sample, or one outside the joint range or faster than
-    /// the reference limits (`controller.max_reference_*`).
-    pub const INVALID: u32 = 2;
-    /// A block that neither starts a new job nor continues the current one.
-    pub const OUT_OF_SEQUENCE: u32 = 3;
-    /// A block with no samples, or more than fit.
-    pub const BAD_COUNT: u32 = 4;
-
-    pub fn describe(code: u32) -> &'static str {
-        match code {
-            NONE => "none",
-            TOO_FAR => "a reference sample is out of reach of where the robot is (controller.max_reference_step_rad)",
-            INVALID => "a reference sample is non-finite, outside the joint range, or faster than the reference limits (controller.max_reference_*)",
-            OUT_OF_SEQUENCE => "a reference block neither starts a new job nor continues the current one",
-            BAD_COUNT => "a reference block has no samples or more than fit",
-            _ => "unknown refusal",
-        }
-    }
-}
-
 payload! {
     /// The encoder sample: what the HAL measured at the start of a tick.
     HalFeedback = "cell::HalFeedback" {
@@ -434,7 +371,7 @@ payload! {
         current_a: [f64; 3],
         /// 1 when the drives are enabled.
         drives_enabled: u32,
-        /// `fault::*` code, 0 when healthy.
+        /// `Fault` code, 0 when healthy.
         fault: u32,
         /// Increments at every plant reset (lockstep jobs).
         epoch: u32,
@@ -496,7 +433,7 @@ payload! {
         ddq_rad_s2: [f64; 3],
         /// `ref_flags::*`.
         flags: u32,
-        /// `segment::*`.
+        /// `Segment` code.
         segment: u32,
     }
 }
@@ -529,7 +466,7 @@ payload! {
         law: u32,
         /// `tm_flags::*`.
         flags: u32,
-        /// `segment::*` of the reference.
+        /// `Segment` code of the reference.
         segment: u32,
         /// The HAL sample's epoch (plant resets so far): with `q_rad`, the
         /// clock (`tm_flags::LOCKSTEP`) and `flags`, what replay needs.
@@ -656,7 +593,7 @@ payload! {
         ref_buffered: u64,
         /// Reference samples refused (non-finite or out of range).
         ref_rejected: u64,
-        /// The job whose reference was refused last (0 none), and why (`refusal::*`).
+        /// The job whose reference was refused last (0 none), and why (`Refusal` code).
         refused_job_id: u64,
         refusal: u32,
         _pad_refusal: u32,

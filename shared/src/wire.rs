@@ -116,6 +116,93 @@ impl Law {
 }
 
 wire_enum! {
+    /// A HAL fault, latched until the drives are enabled again (`HalStatus::fault`).
+    Fault, "fault" {
+        None = 0 => "none",
+        /// No command for `command_timeout_ticks` (realtime) or `lockstep_timeout_ms` (lockstep).
+        ControllerTimeout = 1 => "controller-timeout",
+        /// A command carried a non-finite current.
+        InvalidCommand = 2 => "invalid-command",
+        /// The I^2 t integrator of a drive reached its limit.
+        I2t = 3 => "i2t",
+        /// Disabled on request.
+        Operator = 4 => "operator",
+        /// The joint left its configured range.
+        JointLimit = 5 => "joint-limit",
+        /// A command asked for more than the drives' peak current: limited to it.
+        OverCurrent = 6 => "over-current",
+    }
+}
+
+impl Fault {
+    /// What the fault means, for the operator.
+    pub const fn describe(self) -> &'static str {
+        match self {
+            Fault::None => "none",
+            Fault::ControllerTimeout => "controller timeout: no current command in time",
+            Fault::InvalidCommand => "invalid command: non-finite current rejected",
+            Fault::I2t => "drive I2t limit reached",
+            Fault::Operator => "disabled by operator",
+            Fault::JointLimit => "joint left its range",
+            Fault::OverCurrent => {
+                "command over the peak current: limited and the drives switched off"
+            }
+        }
+    }
+
+    /// [`Fault::describe`] of a code read off the wire.
+    pub fn describe_code(code: u32) -> &'static str {
+        Fault::try_from(code).map_or("unknown fault", Fault::describe)
+    }
+}
+
+wire_enum! {
+    /// Why the controller refused a job's reference (`ControllerStatus::refusal`).
+    Refusal, "refusal" {
+        None = 0 => "none",
+        /// A sample out of reach of where the robot is, or of the pose a lockstep
+        /// reset puts it in (`controller.max_reference_step_rad`).
+        TooFar = 1 => "too-far",
+        /// A non-finite sample, or one outside the joint range or faster than
+        /// the reference limits (`controller.max_reference_*`).
+        Invalid = 2 => "invalid",
+        /// A block that neither starts a new job nor continues the current one.
+        OutOfSequence = 3 => "out-of-sequence",
+        /// A block with no samples, or more than fit.
+        BadCount = 4 => "bad-count",
+    }
+}
+
+impl Refusal {
+    /// What the refusal means, for the operator.
+    pub const fn describe(self) -> &'static str {
+        match self {
+            Refusal::None => "none",
+            Refusal::TooFar => "a reference sample is out of reach of where the robot is (controller.max_reference_step_rad)",
+            Refusal::Invalid => "a reference sample is non-finite, outside the joint range, or faster than the reference limits (controller.max_reference_*)",
+            Refusal::OutOfSequence => "a reference block neither starts a new job nor continues the current one",
+            Refusal::BadCount => "a reference block has no samples or more than fit",
+        }
+    }
+
+    /// [`Refusal::describe`] of a code read off the wire.
+    pub fn describe_code(code: u32) -> &'static str {
+        Refusal::try_from(code).map_or("unknown refusal", Refusal::describe)
+    }
+}
+
+wire_enum! {
+    /// The part of a job a reference sample belongs to (`ReferenceSample::segment`).
+    Segment, "segment" {
+        Hold = 0 => "hold",
+        Approach = 1 => "approach",
+        RampIn = 2 => "ramp-in",
+        Feed = 3 => "feed",
+        RampOut = 4 => "ramp-out",
+    }
+}
+
+wire_enum! {
     /// The controller loop's state (`ControllerStatus::state`).
     LoopState, "controller state" {
         WaitingForHal = 0 => "waiting-for-hal",

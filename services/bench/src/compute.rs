@@ -119,10 +119,10 @@ impl Scenario {
             cycle.stream().rejected
         );
         ensure!(
-            hal.fault() == 0,
-            "the recorded {} run faulted the drives (fault {})",
+            hal.fault() == cell_shared::channels::Fault::None,
+            "the recorded {} run faulted the drives ({})",
             law.name(),
-            hal.fault()
+            hal.fault().describe()
         );
         Ok(Scenario {
             cfg: cfg.clone(),

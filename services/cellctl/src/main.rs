@@ -786,7 +786,7 @@ fn without_supervisor(conn: &Conn, as_json: bool) -> Result<(), Failure> {
                     "supervisor": false,
                 },
                 "drives_enabled": hal.map(|h| h.drives_enabled != 0),
-                "fault_text": hal.map(|h| channels::fault::describe(h.fault)),
+                "fault_text": hal.map(|h| channels::Fault::describe_code(h.fault)),
                 "clock": hal.and_then(|h| channels::ClockMode::try_from(h.clock).ok()),
                 "tick": hal.map(|h| h.tick),
                 "error": message,
@@ -809,7 +809,7 @@ fn without_supervisor(conn: &Conn, as_json: bool) -> Result<(), Failure> {
                 } else {
                     "disabled"
                 },
-                channels::fault::describe(h.fault),
+                channels::Fault::describe_code(h.fault),
                 channels::ClockMode::try_from(h.clock).map_or("unknown", channels::ClockMode::name),
                 h.tick
             );

@@ -11,10 +11,10 @@
 //! off, so that enabling them never makes the robot jump.
 
 use crate::law::{ControlLaw, JointRef, LawParams, TaskRef};
-use crate::reference::{Limits, RefRing, Refusal};
+use crate::reference::{Limits, RefRing, Rejected};
 use cell_shared::channels::{
-    cmd_flags, ref_flags, refusal, segment, tm_flags, ClockMode, CurrentCommand, HalFeedback,
-    ReferenceSample, TelemetrySample,
+    cmd_flags, ref_flags, tm_flags, ClockMode, CurrentCommand, HalFeedback, ReferenceSample,
+    Refusal, Segment, TelemetrySample,
 };
 use cell_shared::config::{CellConfig, Law};
 use cell_shared::contour::ContourTracker;
@@ -69,7 +69,7 @@ pub struct Stream {
     /// Samples consumed since start, and waiting in the ring.
     pub consumed: u64,
     pub buffered: u64,
-    /// Blocks and samples refused, the job refused last and why (`refusal::*`).
+    /// Blocks and samples refused, the job refused last and why (`Refusal` code).
     pub rejected: u64,
     pub refused_job_id: u64,
     pub refusal: u32,
@@ -176,7 +176,7 @@ impl Cycle {
             buffered: self.refs.buffered(),
             rejected: self.refs.rejected,
             refused_job_id: self.refs.refused.0,
-            refusal: self.refs.refused.1,
+            refusal: self.refs.refused.1.code(),
             given_up_job_id: self.given_up_job_id,
             job_done: self.job_done,
             underruns: self.underruns,
@@ -191,7 +191,10 @@ impl Cycle {
 
     /// Takes a streamed reference block into the ring (see `RefRing::push`).
     #[inline]
-    pub fn take_block(&mut self, b: &cell_shared::channels::ReferenceBlock) -> Result<(), Refusal> {
+    pub fn take_block(
+        &mut self,
+        b: &cell_shared::channels::ReferenceBlock,
+    ) -> Result<(), Rejected> {
         self.refs.push(b)
     }
 
@@ -275,7 +278,7 @@ impl Cycle {
         self.hold = ReferenceSample {
             x_m: x,
             q_rad: [q.x, q.y, q.z],
-            segment: segment::HOLD,
+            segment: Segment::Hold.code(),
             ..Default::default()
         };
         self.last_iq = [0.0; 3];
@@ -378,7 +381,7 @@ impl Cycle {
                     ..s
                 };
                 if s.flags & ref_flags::LAST != 0 {
-                    self.hold.segment = segment::HOLD;
+                    self.hold.segment = Segment::Hold.code();
                     self.hold.flags = 0;
                 }
                 s
@@ -386,7 +389,7 @@ impl Cycle {
             Some(_) => {
                 // A reference the robot cannot follow from here: drop the job,
                 // hold, and leave nothing behind that could refuse the next.
-                self.refs.refuse(refusal::TOO_FAR);
+                self.refs.refuse(Refusal::TooFar);
                 self.hold_still();
                 self.hold
             }

@@ -10,12 +10,12 @@
 //! with any job id cannot keep a later job out.
 
 use cell_shared::channels::{
-    ref_flags, refusal, ReferenceBlock, ReferenceSample, REF_LOOKBACK, REF_RING,
+    ref_flags, ReferenceBlock, ReferenceSample, Refusal, REF_LOOKBACK, REF_RING,
 };
 
-/// Why a block was refused.
+/// Why a block was not taken.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Refusal {
+pub enum Rejected {
     /// Not enough room: keep it in the channel and try later.
     Full,
     /// count is zero or larger than a block.
@@ -26,14 +26,14 @@ pub enum Refusal {
     OutOfSequence,
 }
 
-impl Refusal {
-    /// As `channels::refusal::*`.
-    pub fn code(self) -> u32 {
+impl Rejected {
+    /// The refusal it reports (`Full` is none: the block waits).
+    pub fn refusal(self) -> Refusal {
         match self {
-            Refusal::Full => refusal::NONE,
-            Refusal::BadCount => refusal::BAD_COUNT,
-            Refusal::Invalid => refusal::INVALID,
-            Refusal::OutOfSequence => refusal::OUT_OF_SEQUENCE,
+            Rejected::Full => Refusal::None,
+            Rejected::BadCount => Refusal::BadCount,
+            Rejected::Invalid => Refusal::Invalid,
+            Rejected::OutOfSequence => Refusal::OutOfSequence,
         }
     }
 }
@@ -69,8 +69,8 @@ pub struct RefRing {
     aborted_next: usize,
     limits: Limits,
     pub rejected: u64,
-    /// The job of the last refused block, and why (`channels::refusal::*`).
-    pub refused: (u64, u32),
+    /// The job of the last refused block, and why.
+    pub refused: (u64, Refusal),
 }
 
 impl RefRing {
@@ -88,7 +88,7 @@ impl RefRing {
             aborted_next: 0,
             limits,
             rejected: 0,
-            refused: (0, refusal::NONE),
+            refused: (0, Refusal::None),
         }
     }
 
@@ -112,38 +112,38 @@ impl RefRing {
     }
 
     /// Appends a block. Never panics on any input.
-    pub fn push(&mut self, b: &ReferenceBlock) -> Result<(), Refusal> {
+    pub fn push(&mut self, b: &ReferenceBlock) -> Result<(), Rejected> {
         let r = self.check(b);
         match r {
             Ok(()) => self.append(b),
-            Err(Refusal::Full) => {}
+            Err(Rejected::Full) => {}
             Err(why) => {
                 self.rejected += 1;
-                self.refused = (b.job_id, why.code());
+                self.refused = (b.job_id, why.refusal());
             }
         }
         r
     }
 
     /// Whether `b` may be appended now; changes nothing.
-    fn check(&self, b: &ReferenceBlock) -> Result<(), Refusal> {
+    fn check(&self, b: &ReferenceBlock) -> Result<(), Rejected> {
         let n = b.count as usize;
         if n == 0 || n > b.samples.len() {
-            return Err(Refusal::BadCount);
+            return Err(Rejected::BadCount);
         }
         if !self.has_room(n) {
-            return Err(Refusal::Full);
+            return Err(Rejected::Full);
         }
         let first = &b.samples[0];
         let starts_job = first.flags & ref_flags::FIRST != 0 && first.index == 0;
         let continues = b.job_id == self.job_id && first.index == self.next_index;
         let new_job = starts_job && b.job_id != self.job_id && b.job_id != 0;
         if self.aborted.contains(&b.job_id) || !(new_job || continues) {
-            return Err(Refusal::OutOfSequence);
+            return Err(Rejected::OutOfSequence);
         }
         for (i, s) in b.samples[..n].iter().enumerate() {
             if s.index != first.index + i as u64 || !self.valid(s) {
-                return Err(Refusal::Invalid);
+                return Err(Rejected::Invalid);
             }
         }
         Ok(())
@@ -203,9 +203,9 @@ impl RefRing {
         self.contour_lo = None;
     }
 
-    /// The job being consumed was refused (`refusal::*`): dropped, and it
+    /// The job being consumed was refused for `why`: dropped, and it
     /// leaves nothing behind that could refuse the next one.
-    pub fn refuse(&mut self, why: u32) {
+    pub fn refuse(&mut self, why: Refusal) {
         self.rejected += 1;
         self.refused = (self.job_id, why);
         self.abort(self.job_id);
@@ -280,24 +280,24 @@ mod tests {
     #[test]
     fn refuses_garbage() {
         let mut r = ring();
-        assert_eq!(r.push(&block(1, 64, 10)), Err(Refusal::OutOfSequence));
+        assert_eq!(r.push(&block(1, 64, 10)), Err(Rejected::OutOfSequence));
         let mut b = block(1, 0, 10);
         b.samples[3].q_rad[1] = f64::NAN;
-        assert_eq!(r.push(&b), Err(Refusal::Invalid));
+        assert_eq!(r.push(&b), Err(Rejected::Invalid));
         let mut b = block(1, 0, 10);
         b.samples[3].q_rad[1] = 100.0;
-        assert_eq!(r.push(&b), Err(Refusal::Invalid));
+        assert_eq!(r.push(&b), Err(Rejected::Invalid));
         let mut b = block(1, 0, 10);
         b.count = 1000;
-        assert_eq!(r.push(&b), Err(Refusal::BadCount));
+        assert_eq!(r.push(&b), Err(Rejected::BadCount));
         let mut b = block(1, 0, 10);
         b.samples[5].dq_rad_s[2] = 1e4;
-        assert_eq!(r.push(&b), Err(Refusal::Invalid));
+        assert_eq!(r.push(&b), Err(Rejected::Invalid));
         let mut b = block(1, 0, 10);
         b.samples[5].ddq_rad_s2[0] = -1e6;
-        assert_eq!(r.push(&b), Err(Refusal::Invalid));
+        assert_eq!(r.push(&b), Err(Rejected::Invalid));
         assert_eq!(r.rejected, 6);
-        assert_eq!(r.refused, (1, refusal::INVALID));
+        assert_eq!(r.refused, (1, Refusal::Invalid));
         assert_eq!(r.buffered(), 0);
     }
 
@@ -312,7 +312,7 @@ mod tests {
         for _ in 0..REF_LOOKBACK {
             r.pop();
         }
-        assert_eq!(r.push(&block(1, next, REF_BLOCK)), Err(Refusal::Full));
+        assert_eq!(r.push(&block(1, next, REF_BLOCK)), Err(Rejected::Full));
         for _ in 0..REF_BLOCK {
             r.pop();
         }
@@ -325,7 +325,7 @@ mod tests {
         r.push(&block(1, 0, 10)).unwrap();
         r.abort(1);
         assert!(r.pop().is_none());
-        assert_eq!(r.push(&block(1, 10, 10)), Err(Refusal::OutOfSequence));
+        assert_eq!(r.push(&block(1, 10, 10)), Err(Rejected::OutOfSequence));
         r.push(&block(2, 0, 10)).unwrap();
     }
 
@@ -336,11 +336,11 @@ mod tests {
         let mut r = ring();
         r.push(&block(1 << 60, 0, 1)).unwrap();
         assert!(r.pop().is_some());
-        r.refuse(refusal::TOO_FAR);
-        assert_eq!(r.refused, (1 << 60, refusal::TOO_FAR));
+        r.refuse(Refusal::TooFar);
+        assert_eq!(r.refused, (1 << 60, Refusal::TooFar));
         r.push(&block(7, 0, 10)).unwrap();
         assert_eq!(r.pop().unwrap().index, 0);
         // Its late blocks stay out.
-        assert_eq!(r.push(&block(1 << 60, 1, 10)), Err(Refusal::OutOfSequence));
+        assert_eq!(r.push(&block(1 << 60, 1, 10)), Err(Rejected::OutOfSequence));
     }
 }

@@ -13,7 +13,7 @@
 use crate::pacer::TickStart;
 use crate::plant::Plant;
 use cell_shared::channels::{
-    cmd_flags, fault, miss_runs, CurrentCommand, HalFeedback, HalRequest, HalRequestKind,
+    cmd_flags, miss_runs, CurrentCommand, Fault, HalFeedback, HalRequest, HalRequestKind,
     HalStatus, LoopStats,
 };
 use cell_shared::config::{CellConfig, ClockMode};
@@ -95,7 +95,7 @@ pub struct Hal {
     tick: u64,
     epoch: u32,
     /// HAL-level fault (timeout, invalid command); plant faults come from the plant.
-    fault: u32,
+    fault: Fault,
     ack_seq: u64,
     /// A SET_CLOCK request waiting for the clock loop.
     requested_clock: Option<ClockMode>,
@@ -127,7 +127,7 @@ impl Hal {
             early: None,
             tick: 0,
             epoch: 0,
-            fault: fault::NONE,
+            fault: Fault::None,
             ack_seq: 0,
             requested_clock: None,
             fault_tick: 0,
@@ -149,8 +149,8 @@ impl Hal {
         self.epoch
     }
 
-    pub fn fault(&self) -> u32 {
-        if self.fault != fault::NONE {
+    pub fn fault(&self) -> Fault {
+        if self.fault != Fault::None {
             self.fault
         } else {
             self.plant.fault()
@@ -184,7 +184,7 @@ impl Hal {
     fn screen(&mut self, c: &mut CurrentCommand) -> CommandVerdict {
         if !c.iq_a.iter().all(|x| x.is_finite()) {
             self.counters.rejected_commands += 1;
-            self.trip(fault::INVALID_COMMAND);
+            self.trip(Fault::InvalidCommand);
             return CommandVerdict::Rejected;
         }
         if c.iq_a.iter().any(|x| x.abs() > self.peak_a) {
@@ -192,7 +192,7 @@ impl Hal {
                 *x = x.clamp(-self.peak_a, self.peak_a);
             }
             self.counters.clamped_commands += 1;
-            self.trip(fault::OVER_CURRENT);
+            self.trip(Fault::OverCurrent);
             return CommandVerdict::Clamped;
         }
         CommandVerdict::Accepted
@@ -301,7 +301,7 @@ impl Hal {
                     self.silence_ns += t.elapsed_ns;
                     if self.silence_ns >= self.watchdog_timeout_ns {
                         self.fault_wall_ns = t.start_ns;
-                        self.trip(fault::CONTROLLER_TIMEOUT);
+                        self.trip(Fault::ControllerTimeout);
                     }
                 }
                 // Hold the last set-point until the watchdog decides.
@@ -326,7 +326,7 @@ impl Hal {
             counts: self.plant.encoder_counts(),
             current_a: self.plant.current_a(),
             drives_enabled: self.plant.enabled() as u32,
-            fault: self.fault(),
+            fault: self.fault().code(),
             epoch: self.epoch,
             clock: self.clock.code(),
             missed_commands: self.counters.missed_commands,
@@ -353,7 +353,7 @@ impl Hal {
     pub fn controller_timeout(&mut self) {
         // Disabled drives command nothing, so there is nothing to time out.
         if self.plant.enabled() {
-            self.trip(fault::CONTROLLER_TIMEOUT);
+            self.trip(Fault::ControllerTimeout);
         }
     }
 
@@ -365,7 +365,7 @@ impl Hal {
         };
         match kind {
             HalRequestKind::Enable => {
-                self.fault = fault::NONE;
+                self.fault = Fault::None;
                 self.plant.clear_fault();
                 self.clear_line();
                 self.silence_ns = 0;
@@ -409,14 +409,14 @@ impl Hal {
             pid,
             clock: self.clock.code(),
             drives_enabled: self.plant.enabled() as u32,
-            fault: self.fault(),
+            fault: self.fault().code(),
             ack_seq: self.ack_seq,
             late_commands: self.counters.late_commands,
             missed_commands: self.counters.missed_commands,
             rejected_commands: self.counters.rejected_commands,
             clamped_commands: self.counters.clamped_commands,
             late_ticks: self.counters.late_ticks,
-            fault_tick: if self.fault() == fault::NONE {
+            fault_tick: if self.fault() == Fault::None {
                 0
             } else {
                 self.fault_tick
@@ -435,7 +435,7 @@ impl Hal {
             group_nice: cell_shared::group::code(),
             _pad_sched: 0,
             miss_runs: self.counters.miss_runs,
-            fault_wall_ns: if self.fault() == fault::CONTROLLER_TIMEOUT {
+            fault_wall_ns: if self.fault() == Fault::ControllerTimeout {
                 self.fault_wall_ns
             } else {
                 0
@@ -449,8 +449,8 @@ impl Hal {
         }
     }
 
-    fn trip(&mut self, code: u32) {
-        if self.fault == fault::NONE {
+    fn trip(&mut self, code: Fault) {
+        if self.fault == Fault::None {
             self.fault = code;
             self.fault_tick = self.tick;
         }
@@ -600,7 +600,7 @@ mod tests {
         assert_eq!(h.counters.rejected_commands, 1);
         let mut queue = vec![cmd(u64::MAX / 2, f64::NAN)];
         assert_eq!(h.take_answer(1, || queue.pop()), Answer::Waiting);
-        assert_eq!(h.fault(), fault::INVALID_COMMAND);
+        assert_eq!(h.fault(), Fault::InvalidCommand);
     }
 
     #[test]
@@ -620,12 +620,12 @@ mod tests {
         assert_eq!(h.counters.missed_commands, limit - 2);
         // The controller comes back: the run ends, nothing latched.
         run(&mut h, 10 + limit - 1..20 + limit, |_| true);
-        assert_eq!(h.fault(), fault::NONE);
+        assert_eq!(h.fault(), Fault::None);
         assert_eq!(h.counters.longest_miss_run, limit - 1);
         assert_eq!(h.counters.miss_run, 0);
         // Silent for the whole timeout: off.
         run(&mut h, 20 + limit..21 + 2 * limit, |_| false);
-        assert_eq!(h.fault(), fault::CONTROLLER_TIMEOUT);
+        assert_eq!(h.fault(), Fault::ControllerTimeout);
         assert!(!h.plant.enabled());
     }
 
@@ -690,13 +690,13 @@ mod tests {
     fn non_finite_is_never_applied() {
         let mut h = hal(ClockMode::Lockstep);
         assert_eq!(h.on_command(&cmd(0, f64::NAN)), CommandVerdict::Rejected);
-        assert_eq!(h.fault(), fault::INVALID_COMMAND);
+        assert_eq!(h.fault(), Fault::InvalidCommand);
         assert!(!h.plant.enabled());
         assert_eq!(h.counters.rejected_commands, 1);
         let mut h = hal(ClockMode::Lockstep);
         assert_eq!(h.on_command(&cmd(0, 1e6)), CommandVerdict::Clamped);
-        assert_eq!(h.fault(), fault::OVER_CURRENT);
-        assert!(fault::describe(h.fault()).contains("over the peak current"));
+        assert_eq!(h.fault(), Fault::OverCurrent);
+        assert!(h.fault().describe().contains("over the peak current"));
         assert_eq!(h.counters.clamped_commands, 1);
     }
 

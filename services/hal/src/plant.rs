@@ -10,7 +10,7 @@
 //!   a tick applies.
 //! - Disabled drives engage a holding brake: velocity 0, position frozen. The
 //!   three drives are enabled and disabled together.
-//! - Faults (`fault::I2T`, `fault::JOINT_LIMIT`) latch and disable; enabling
+//! - Faults (`Fault::I2t`, `Fault::JointLimit`) latch and disable; enabling
 //!   is refused until `clear_fault`. A joint faults when it leaves
 //!   [theta_min_rad, theta_max_rad] or moves further out, so after a cleared
 //!   fault it can be driven back in. A pose the kinematics cannot carry
@@ -34,7 +34,7 @@
 use crate::drive::{CurrentSegment, Drive};
 use crate::dynamics::{Dynamics, FlexState, State, StepError};
 use crate::sensors::Sensors;
-use cell_shared::channels::fault;
+use cell_shared::channels::Fault;
 use cell_shared::kinematics::KinematicsError;
 use cell_shared::CellConfig;
 use nalgebra::Vector3;
@@ -75,7 +75,7 @@ pub struct Plant {
     substeps: u32,
     sensors: Sensors,
     enabled: bool,
-    fault: u32,
+    fault: Fault,
     clamped: bool,
     rejected: bool,
     kinematic_error: Option<KinematicsError>,
@@ -131,7 +131,7 @@ impl Plant {
             substeps: cfg.plant.substeps.max(1),
             sensors: Sensors::new(cfg),
             enabled: false,
-            fault: fault::NONE,
+            fault: Fault::None,
             clamped: false,
             rejected: false,
             kinematic_error: None,
@@ -148,7 +148,7 @@ impl Plant {
         self.arm = self.home_arm;
         self.sensors.reset();
         self.position_m = self.home_position_m;
-        self.fault = fault::NONE;
+        self.fault = Fault::None;
         self.clamped = false;
         self.rejected = false;
         self.kinematic_error = None;
@@ -174,7 +174,7 @@ impl Plant {
         self.clamped = self.drives.iter().any(|d| d.clamped());
         self.rejected = self.drives.iter().any(|d| d.rejected());
         if self.drives.iter().any(|d| d.fault()) {
-            self.trip(fault::I2T);
+            self.trip(Fault::I2t);
         }
         if self.arm.is_some() {
             return self.step_flex(&segments, dt_s);
@@ -195,18 +195,18 @@ impl Plant {
         match result {
             Ok(()) => {}
             Err(StepError::JointLimit { .. } | StepError::Diverged { .. }) => {
-                self.trip(fault::JOINT_LIMIT)
+                self.trip(Fault::JointLimit)
             }
             Err(StepError::Kinematics(e)) => {
                 self.kinematic_error = Some(e);
-                self.trip(fault::JOINT_LIMIT);
+                self.trip(Fault::JointLimit);
             }
         }
         match self.dynamics.delta().forward(&arm_theta_rad) {
             Ok(p) => self.position_m = p,
             Err(e) => {
                 self.kinematic_error = Some(e);
-                self.trip(fault::JOINT_LIMIT);
+                self.trip(Fault::JointLimit);
             }
         }
     }
@@ -228,8 +228,8 @@ impl Plant {
     }
 
     /// Latches the first fault and engages the brake.
-    fn trip(&mut self, code: u32) {
-        if self.fault == fault::NONE {
+    fn trip(&mut self, code: Fault) {
+        if self.fault == Fault::None {
             self.fault = code;
         }
         self.enabled = false;
@@ -296,7 +296,7 @@ impl Plant {
 
     /// Enabling is refused while a fault is latched.
     pub fn set_enabled(&mut self, on: bool) {
-        self.enabled = on && self.fault == fault::NONE;
+        self.enabled = on && self.fault == Fault::None;
         self.apply_enable();
         if !self.enabled {
             self.state.dtheta_rad_s = Vector3::zeros();
@@ -307,14 +307,14 @@ impl Plant {
         self.enabled
     }
 
-    /// `fault::*` code, 0 when healthy.
-    pub fn fault(&self) -> u32 {
+    /// The latched fault, `Fault::None` when healthy.
+    pub fn fault(&self) -> Fault {
         self.fault
     }
 
     /// Unlatches the fault; the drives stay disabled until `set_enabled(true)`.
     pub fn clear_fault(&mut self) {
-        self.fault = fault::NONE;
+        self.fault = Fault::None;
         self.kinematic_error = None;
         for d in &mut self.drives {
             d.clear_fault();
@@ -632,7 +632,7 @@ mod tests {
                 break;
             }
         }
-        assert_eq!(plant.fault(), fault::NONE);
+        assert_eq!(plant.fault(), Fault::None);
         println!(
             "dead band: gear output turned {travel_rad:.5e} rad before the arm moved \
              (configured {band_rad:.5e} rad, {per_tick_rad:.2e} rad a tick)"
@@ -892,7 +892,7 @@ mod tests {
         }
         assert_eq!(plant.theta_rad(), theta0);
         assert_eq!(plant.dtheta_rad_s(), [0.0; 3]);
-        assert_eq!(plant.fault(), fault::NONE);
+        assert_eq!(plant.fault(), Fault::None);
         // Stiction: up to the Coulomb level more current still holds, beyond it
         // the arm moves.
         let per_amp = plant.dynamics().params().torque_per_current_nm_a;
@@ -935,7 +935,7 @@ mod tests {
             plant.step([0.0; 3], cfg.period_s());
             assert_eq!(
                 plant.fault(),
-                fault::NONE,
+                Fault::None,
                 "{:?} {:?}",
                 plant.theta_rad(),
                 plant.kinematic_error()
@@ -1021,7 +1021,7 @@ mod tests {
         let amp = 2.5 * cfg.drive.continuous_current_a;
         let mut t = 0.0;
         let mut tick = 0usize;
-        while plant.fault() == fault::NONE && t < 2.0 {
+        while plant.fault() == Fault::None && t < 2.0 {
             let sign = square_wave(tick);
             let h = hold(&plant, theta0);
             plant.step(h.map(|x| x + sign * amp), dt);
@@ -1030,7 +1030,7 @@ mod tests {
         }
         assert_eq!(
             plant.fault(),
-            fault::I2T,
+            Fault::I2t,
             "after {t} s, i2t {:?}",
             plant.i2t_fraction()
         );
@@ -1076,7 +1076,7 @@ mod tests {
             let h = hold(&plant, theta0);
             plant.step(h.map(|x| x + sign * amp), dt);
         }
-        assert_eq!(plant.fault(), fault::NONE, "i2t {:?}", plant.i2t_fraction());
+        assert_eq!(plant.fault(), Fault::None, "i2t {:?}", plant.i2t_fraction());
         let f = plant.i2t_fraction();
         // The current loop's edges take about 20 % off the command's mean square.
         assert!(f.iter().all(|&x| x > 0.7 && x < 1.0), "{f:?}");
@@ -1138,12 +1138,12 @@ mod tests {
         let mut plant = Plant::new(&cfg).unwrap();
         plant.set_enabled(true);
         let (mut ticks, mut speed_rad_s) = (0, 0.0f64);
-        while plant.fault() == fault::NONE && ticks < 20_000 {
+        while plant.fault() == Fault::None && ticks < 20_000 {
             speed_rad_s = speed_rad_s.max(plant.dtheta_rad_s()[0].abs());
             plant.step([-0.3, 0.0, 0.0], dt);
             ticks += 1;
         }
-        assert_eq!(plant.fault(), fault::JOINT_LIMIT, "{:?}", plant.theta_rad());
+        assert_eq!(plant.fault(), Fault::JointLimit, "{:?}", plant.theta_rad());
         // Braked at the last pose inside the range, within a substep of the limit.
         let t0 = plant.theta_rad()[0];
         let substep_rad = speed_rad_s * dt / cfg.plant.substeps as f64;
@@ -1163,7 +1163,7 @@ mod tests {
             plant.step([0.3, 0.0, 0.0], dt);
             assert_eq!(
                 plant.fault(),
-                fault::NONE,
+                Fault::None,
                 "tick {k}: {:?} {:?} {:?}",
                 plant.theta_rad(),
                 plant.dtheta_rad_s(),
@@ -1219,6 +1219,6 @@ mod tests {
             d.bias_acceleration(&t, &Vector3::new(1.0, 2.0, 3.0), &p),
         );
         assert_eq!(allocations() - before, 0);
-        assert_eq!(plant.fault(), fault::NONE);
+        assert_eq!(plant.fault(), Fault::None);
     }
 }

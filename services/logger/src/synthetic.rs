@@ -168,7 +168,7 @@ pub fn publish(opts: &SynthOptions, stop: &AtomicBool) -> Result<Published> {
                 s.job_id = 1;
                 s.ref_index = s.tick;
                 s.law = law_now;
-                s.segment = channels::segment::FEED;
+                s.segment = channels::Segment::Feed.code();
                 s.flags = tm_flags::JOB | tm_flags::CONTOUR;
                 if s.tick.is_multiple_of(OVERRUN_EVERY) {
                     s.flags |= tm_flags::OVERRUN;
@@ -273,7 +273,7 @@ pub fn publish(opts: &SynthOptions, stop: &AtomicBool) -> Result<Published> {
                         -0.25,
                     ];
                     s.flags = channels::ref_flags::CONTOUR;
-                    s.segment = channels::segment::FEED;
+                    s.segment = channels::Segment::Feed.code();
                 }
                 reference
                     .send_copy(rblock)

@@ -1,7 +1,7 @@
 //! Job assembly: from a start position and a point set to the reference
 //! samples the controller consumes, one per tick.
 //!
-//! A job is a sequence of segments (`segment::*` on every sample):
+//! A job is a sequence of segments (`Segment`, its code on every sample):
 //!
 //! - **APPROACH**: a straight line from `start_m` to the path start, rest to
 //!   rest, position `start + d S(u)` with the quintic smoothstep
@@ -38,7 +38,7 @@
 
 use crate::trajectory::{self, SampledPath};
 use crate::validate::{self, Location, Margins, ValidationError};
-use cell_shared::channels::{ref_flags, segment, ReferenceSample};
+use cell_shared::channels::{ref_flags, ReferenceSample, Segment};
 use cell_shared::config::CellConfig;
 use cell_shared::kinematics::{Delta, KinematicsError, Singularity};
 use nalgebra::Vector3;
@@ -66,7 +66,7 @@ pub struct Job {
     /// Sample indices of the FEED section: `samples[contour][i].x_m == contour_m[i]`.
     pub contour: Range<usize>,
     /// Each segment and its sample range, in order.
-    pub segments: Vec<(u32, Range<usize>)>,
+    pub segments: Vec<(Segment, Range<usize>)>,
     pub feed_m_s: f64,
     pub period_ns: u64,
     /// Arc length of the path from its first point to its last [m].
@@ -82,8 +82,8 @@ impl Job {
         self.samples.len() as f64 * self.period_ns as f64 * 1e-9
     }
 
-    /// Sample range of the first segment of `kind` (`segment::*`).
-    pub fn segment(&self, kind: u32) -> Option<Range<usize>> {
+    /// Sample range of the first segment of `kind`.
+    pub fn segment(&self, kind: Segment) -> Option<Range<usize>> {
         self.segments
             .iter()
             .find(|(k, _)| *k == kind)
@@ -134,17 +134,17 @@ fn smoothstep_integral(u: f64) -> f64 {
 }
 
 /// A sample with its task-space part; the joint part is filled later.
-fn task(x: Vector3<f64>, v: Vector3<f64>, a: Vector3<f64>, segment: u32) -> ReferenceSample {
+fn task(x: Vector3<f64>, v: Vector3<f64>, a: Vector3<f64>, segment: Segment) -> ReferenceSample {
     ReferenceSample {
         x_m: x.into(),
         v_m_s: v.into(),
         a_m_s2: a.into(),
-        flags: if segment == segment::FEED {
+        flags: if segment == Segment::Feed {
             ref_flags::CONTOUR
         } else {
             0
         },
-        segment,
+        segment: segment.code(),
         ..ReferenceSample::default()
     }
 }
@@ -364,7 +364,7 @@ impl Shape {
 /// The task-space samples of a job, segment by segment.
 struct Builder {
     tasks: Vec<ReferenceSample>,
-    segments: Vec<(u32, Range<usize>)>,
+    segments: Vec<(Segment, Range<usize>)>,
 }
 
 impl Builder {
@@ -376,7 +376,11 @@ impl Builder {
     }
 
     /// Appends the samples `fill` pushes as one segment of `kind`.
-    fn segment(&mut self, kind: u32, fill: impl FnOnce(&mut Vec<ReferenceSample>)) -> Range<usize> {
+    fn segment(
+        &mut self,
+        kind: Segment,
+        fill: impl FnOnce(&mut Vec<ReferenceSample>),
+    ) -> Range<usize> {
         let start = self.tasks.len();
         fill(&mut self.tasks);
         let range = start..self.tasks.len();
@@ -392,14 +396,14 @@ impl Builder {
         }
         let d = shape.target - start_m;
         let dur = ticks as f64 * period_s;
-        self.segment(segment::APPROACH, |tasks| {
+        self.segment(Segment::Approach, |tasks| {
             for k in 0..ticks {
                 let (p, dp, ddp) = smoothstep(k as f64 / ticks as f64);
                 tasks.push(task(
                     start_m + d * p,
                     d * (dp / dur),
                     d * (ddp / (dur * dur)),
-                    segment::APPROACH,
+                    Segment::Approach,
                 ));
             }
         });
@@ -407,13 +411,13 @@ impl Builder {
 
     /// Offset start: at rest at the offset point.
     fn hold(&mut self, shape: &Shape) {
-        self.segment(segment::HOLD, |tasks| {
+        self.segment(Segment::Hold, |tasks| {
             for _ in 0..shape.ramp_ticks {
                 tasks.push(task(
                     shape.target,
                     Vector3::zeros(),
                     Vector3::zeros(),
-                    segment::HOLD,
+                    Segment::Hold,
                 ));
             }
         });
@@ -422,7 +426,7 @@ impl Builder {
     /// From rest to the feed along the path.
     fn ramp_in(&mut self, shape: &Shape, feed_m_s: f64) {
         let (ticks, ramp_s, curve) = (shape.ramp_ticks, shape.ramp_s, &shape.curve);
-        self.segment(segment::RAMP_IN, |tasks| {
+        self.segment(Segment::RampIn, |tasks| {
             for k in 0..ticks {
                 let u = k as f64 / ticks as f64;
                 let (sv, dsv, _) = smoothstep(u);
@@ -433,14 +437,14 @@ impl Builder {
                 } else {
                     curve.position_at(arc)
                 };
-                tasks.push(task(x, v, a, segment::RAMP_IN));
+                tasks.push(task(x, v, a, Segment::RampIn));
             }
         });
     }
 
     /// The paper's constant-speed samples; returns their sample range.
     fn feed(&mut self, shape: &Shape, feed_m_s: f64) -> Range<usize> {
-        self.segment(segment::FEED, |tasks| {
+        self.segment(Segment::Feed, |tasks| {
             for (g, x) in shape
                 .curve
                 .samples()
@@ -450,7 +454,7 @@ impl Builder {
                 .skip(shape.feed_first)
             {
                 let (v, a) = shape.curve.derivatives(g, feed_m_s);
-                tasks.push(task(*x, v, a, segment::FEED));
+                tasks.push(task(*x, v, a, Segment::Feed));
             }
         })
     }
@@ -460,14 +464,14 @@ impl Builder {
         let (ticks, out_s, curve) = (shape.out_ticks, shape.out_s, &shape.curve);
         let grid = curve.samples();
         let end = grid[grid.len() - 1];
-        self.segment(segment::RAMP_OUT, |tasks| {
+        self.segment(Segment::RampOut, |tasks| {
             for k in 1..=ticks {
                 if k == ticks {
                     tasks.push(task(
                         end,
                         Vector3::zeros(),
                         Vector3::zeros(),
-                        segment::RAMP_OUT,
+                        Segment::RampOut,
                     ));
                     break;
                 }
@@ -476,7 +480,7 @@ impl Builder {
                 let arc = shape.out_from_m + feed_m_s * out_s * (u - smoothstep_integral(u));
                 let (v, a) =
                     curve.derivatives_at(arc, feed_m_s * (1.0 - sv), -feed_m_s / out_s * dsv);
-                tasks.push(task(curve.position_at(arc), v, a, segment::RAMP_OUT));
+                tasks.push(task(curve.position_at(arc), v, a, Segment::RampOut));
             }
         });
     }
@@ -638,14 +642,14 @@ mod tests {
         let (c, d, home, path) = setup();
         let job = build_job(&d, &c, home, &path, 0.08, JobOptions::default()).unwrap();
         let n = job.samples.len();
-        let kinds: Vec<u32> = job.segments.iter().map(|(k, _)| *k).collect();
+        let kinds: Vec<Segment> = job.segments.iter().map(|(k, _)| *k).collect();
         assert_eq!(
             kinds,
             [
-                segment::APPROACH,
-                segment::RAMP_IN,
-                segment::FEED,
-                segment::RAMP_OUT
+                Segment::Approach,
+                Segment::RampIn,
+                Segment::Feed,
+                Segment::RampOut
             ]
         );
         assert_eq!(job.segments.last().unwrap().1.end, n);
@@ -659,7 +663,7 @@ mod tests {
             );
             assert_eq!(
                 s.flags & ref_flags::CONTOUR != 0,
-                s.segment == segment::FEED
+                s.segment == Segment::Feed.code()
             );
         }
         assert_eq!(
@@ -683,7 +687,7 @@ mod tests {
         assert_eq!(job.contour_m.len(), job.contour.len());
         assert_eq!(job.contour_m[0], job.samples[job.contour.start].x_m);
         // The ramp-in starts exactly at the first path point.
-        let ramp = job.segment(segment::RAMP_IN).unwrap();
+        let ramp = job.segment(Segment::RampIn).unwrap();
         assert_eq!(job.samples[ramp.start].x_m, <[f64; 3]>::from(path[0]));
         // 1.5 turns of 10 mm radius rising 10 mm: 94.8 mm.
         assert!(
@@ -792,14 +796,14 @@ mod tests {
             },
         )
         .unwrap();
-        let kinds: Vec<u32> = job.segments.iter().map(|(k, _)| *k).collect();
+        let kinds: Vec<Segment> = job.segments.iter().map(|(k, _)| *k).collect();
         assert_eq!(
             kinds,
             [
-                segment::APPROACH,
-                segment::HOLD,
-                segment::FEED,
-                segment::RAMP_OUT
+                Segment::Approach,
+                Segment::Hold,
+                Segment::Feed,
+                Segment::RampOut
             ]
         );
         let first = &job.samples[job.contour.start];
@@ -824,7 +828,7 @@ mod tests {
                 assert!(((v3(s.v_m_s).norm() - feed) / feed).abs() < 1e-12);
             }
             // Ramp-out ends at rest at the end, within one step of the profile.
-            let out = job.segment(segment::RAMP_OUT).unwrap();
+            let out = job.segment(Segment::RampOut).unwrap();
             let t_out = out.len() as f64 * c.period_s();
             assert!(
                 (t_out - c.supervisor.ramp_s).abs()

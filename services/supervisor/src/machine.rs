@@ -8,7 +8,7 @@
 //! to `fault` with a reason an operator can read; only an explicit enable
 //! (`cellctl enable`) leaves it, and only when the cause is gone.
 
-use cell_shared::channels::{fault, LoopState};
+use cell_shared::channels::{Fault, LoopState};
 use cell_shared::process::Process;
 use cell_shared::rpc::CellState;
 
@@ -80,8 +80,11 @@ impl Health {
                 "HAL not running: {}",
                 self.hal_gone.text(Process::Hal.name())
             ))
-        } else if self.hal_fault != fault::NONE {
-            Some(format!("HAL fault: {}", fault::describe(self.hal_fault)))
+        } else if self.hal_fault != Fault::None.code() {
+            Some(format!(
+                "HAL fault: {}",
+                Fault::describe_code(self.hal_fault)
+            ))
         } else if !self.controller_alive {
             Some(format!(
                 "controller not running: {}",
@@ -164,7 +167,7 @@ impl Machine {
     /// Operator enable: leaves fault when the cause is gone.
     pub fn enable(&mut self, h: &Health) -> Result<(), String> {
         let mut h = *h;
-        h.hal_fault = fault::NONE; // the enable request clears the HAL's latched fault
+        h.hal_fault = Fault::None.code(); // the enable request clears the HAL's latched fault
         if let Some(p) = h.problem() {
             return Err(format!("cannot enable: {p}"));
         }
@@ -249,11 +252,11 @@ mod tests {
     fn a_process_found_gone_after_the_fault_is_added_to_its_reason_once() {
         let mut m = Machine::default();
         assert!(m.update(&Health {
-            hal_fault: fault::CONTROLLER_TIMEOUT,
+            hal_fault: Fault::ControllerTimeout.code(),
             ..healthy()
         }));
         let gone = Health {
-            hal_fault: fault::CONTROLLER_TIMEOUT,
+            hal_fault: Fault::ControllerTimeout.code(),
             controller_alive: false,
             controller_gone: Gone::Stopped(7),
             ..healthy()
@@ -261,7 +264,7 @@ mod tests {
         // The HAL's fault is still the first problem; the controller's is
         // named as what came of it.
         assert!(!m.update(&Health {
-            hal_fault: fault::NONE,
+            hal_fault: Fault::None.code(),
             ..gone
         }));
         assert!(!m.update(&gone));

@@ -8,9 +8,9 @@
 
 use anyhow::{Context, Result};
 use cell_shared::channels::{
-    self, segment, ControllerRequest, ControllerRequestKind, ControllerStatus, HalRequest,
-    HalRequestKind, HalStatus, LoopState, ReferenceBlock, SupervisorState, TelemetryBlock,
-    REF_BLOCK, REF_IN_FLIGHT,
+    self, ControllerRequest, ControllerRequestKind, ControllerStatus, HalRequest, HalRequestKind,
+    HalStatus, LoopState, ReferenceBlock, SupervisorState, TelemetryBlock, REF_BLOCK,
+    REF_IN_FLIGHT,
 };
 use cell_shared::config::{CellConfig, ClockMode, Law};
 use cell_shared::doorbell::{Pulse, Side};
@@ -382,7 +382,7 @@ impl Supervisor {
             for s in &b.samples[..n] {
                 finished |= run.recorder.add(s);
             }
-            if run.recorder.segment != segment::APPROACH && run.recorder.seen > 0 {
+            if run.recorder.segment != channels::Segment::Approach.code() && run.recorder.seen > 0 {
                 self.machine.job_moving();
             }
             if finished {
@@ -403,7 +403,7 @@ impl Supervisor {
         let why = if ctl.refused_job_id == id && ctl.ref_rejected > run.rejected_base {
             format!(
                 "the controller refused the job's reference: {}",
-                channels::refusal::describe(ctl.refusal)
+                channels::Refusal::describe_code(ctl.refusal)
             )
         } else if ctl.given_up_job_id == id {
             "the controller gave the job up: its reference stopped coming for longer than it \
@@ -930,7 +930,7 @@ impl Supervisor {
                 alive: h.hal_alive,
                 drives_enabled: h.drives_enabled,
                 fault: hal.fault,
-                fault_text: channels::fault::describe(hal.fault).into(),
+                fault_text: channels::Fault::describe_code(hal.fault).into(),
                 late_commands: hal.late_commands,
                 missed_commands: hal.missed_commands,
                 rejected_commands: hal.rejected_commands,

@@ -4,7 +4,7 @@
 //! ticks, not from the controller's running counters, so the summary of a
 //! lockstep run depends on nothing but the run itself.
 
-use cell_shared::channels::{segment, tm_flags, TelemetrySample};
+use cell_shared::channels::{tm_flags, Segment, TelemetrySample};
 use cell_shared::config::Law;
 use cell_shared::contour::Section;
 use cell_shared::rpc::JobSummary;
@@ -219,7 +219,7 @@ impl JobRecorder {
                 since_ns as f64 * 1e-9,
                 s.contour_error_m,
                 s.true_contour_error_m,
-                s.segment == segment::FEED,
+                s.segment == Segment::Feed.code(),
             );
             if !self.laws.contains(&s.law) {
                 self.laws.push(s.law);
