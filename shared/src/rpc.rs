@@ -5,6 +5,7 @@
 //! fixed layout here; the real-time channels stay fixed-layout. A request that
 //! does not decode is answered with an error and counted, never acted on.
 
+pub use crate::wire::CellState;
 use crate::wire::{ClockMode, Law};
 use serde::{Deserialize, Serialize};
 
@@ -62,32 +63,6 @@ pub enum Response {
     },
     Done(String),
     Error(String),
-}
-
-/// The cell's state machine.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum CellState {
-    Idle,
-    Approach,
-    Run,
-    Done,
-    Fault,
-}
-
-impl CellState {
-    pub fn code(self) -> u32 {
-        self as u32
-    }
-    pub fn name(self) -> &'static str {
-        match self {
-            CellState::Idle => "idle",
-            CellState::Approach => "approach",
-            CellState::Run => "run",
-            CellState::Done => "done",
-            CellState::Fault => "fault",
-        }
-    }
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

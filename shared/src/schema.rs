@@ -8,6 +8,81 @@
 
 use serde::Serialize;
 
+/// The code tables of the `u32` fields that carry an enum, by type, with
+/// the payload fields that carry each: what `cellctl schema --json` gives
+/// under `codes`, so a client of another language can name what it reads.
+pub fn code_tables() -> Vec<CodeTable> {
+    use crate::wire::*;
+    let table = |ty, fields: &[&'static str], codes: Vec<(u32, &'static str)>| CodeTable {
+        ty,
+        fields: fields.to_vec(),
+        codes: codes
+            .into_iter()
+            .map(|(code, name)| Code { code, name })
+            .collect(),
+    };
+    vec![
+        table(
+            "ClockMode",
+            &[
+                "HalFeedback.clock",
+                "HalStatus.clock",
+                "ControllerStatus.clock",
+                "HalRequest.clock",
+            ],
+            ClockMode::codes(),
+        ),
+        table(
+            "Law",
+            &[
+                "TelemetrySample.law",
+                "ControllerStatus.law",
+                "ControllerRequest.law",
+            ],
+            Law::codes(),
+        ),
+        table(
+            "Fault",
+            &["HalFeedback.fault", "HalStatus.fault"],
+            Fault::codes(),
+        ),
+        table("Refusal", &["ControllerStatus.refusal"], Refusal::codes()),
+        table(
+            "Segment",
+            &["ReferenceSample.segment", "TelemetrySample.segment"],
+            Segment::codes(),
+        ),
+        table("LoopState", &["ControllerStatus.state"], LoopState::codes()),
+        table("CellState", &["SupervisorState.state"], CellState::codes()),
+        table(
+            "HalRequestKind",
+            &["HalRequest.kind"],
+            HalRequestKind::codes(),
+        ),
+        table(
+            "ControllerRequestKind",
+            &["ControllerRequest.kind"],
+            ControllerRequestKind::codes(),
+        ),
+    ]
+}
+
+/// One enum's codes (`code_tables`).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
+pub struct CodeTable {
+    #[serde(rename = "type")]
+    pub ty: &'static str,
+    /// `Payload.field` of every field that carries it.
+    pub fields: Vec<&'static str>,
+    pub codes: Vec<Code>,
+}
+
+#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
+pub struct Code {
+    pub code: u32,
+    pub name: &'static str,
+}
+
 /// One primitive field of a payload.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize)]
 pub struct Field {
@@ -113,4 +188,40 @@ macro_rules! payload {
             }
         }
     };
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::channels::*;
+
+    fn fields_of(payload: &str) -> Vec<Field> {
+        let mut out = Vec::new();
+        let describe: fn(&str, usize, &mut Vec<Field>) = match payload {
+            "HalFeedback" => HalFeedback::describe,
+            "HalStatus" => HalStatus::describe,
+            "HalRequest" => HalRequest::describe,
+            "ControllerStatus" => ControllerStatus::describe,
+            "ControllerRequest" => ControllerRequest::describe,
+            "TelemetrySample" => TelemetrySample::describe,
+            "ReferenceSample" => ReferenceSample::describe,
+            "SupervisorState" => SupervisorState::describe,
+            other => panic!("no payload {other}"),
+        };
+        describe("", 0, &mut out);
+        out
+    }
+
+    #[test]
+    fn every_code_table_names_real_u32_fields() {
+        for t in code_tables() {
+            assert!(!t.codes.is_empty(), "{}", t.ty);
+            for f in &t.fields {
+                let (payload, field) = f.split_once('.').unwrap();
+                let found = fields_of(payload).into_iter().find(|x| x.name == field);
+                let found = found.unwrap_or_else(|| panic!("{f} is not a field"));
+                assert_eq!(found.ty, "u32", "{f}");
+            }
+        }
+    }
 }

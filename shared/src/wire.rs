@@ -34,6 +34,11 @@ macro_rules! wire_enum {
                 }
             }
 
+            /// Every code with its name, for clients of other languages.
+            pub fn codes() -> Vec<(u32, &'static str)> {
+                Self::ALL.iter().map(|v| (v.code(), v.name())).collect()
+            }
+
             /// The valid names, for messages: "a, b".
             pub fn names() -> String {
                 Self::ALL.iter().map(|v| v.name()).collect::<Vec<_>>().join(", ")
@@ -199,6 +204,17 @@ wire_enum! {
         RampIn = 2 => "ramp-in",
         Feed = 3 => "feed",
         RampOut = 4 => "ramp-out",
+    }
+}
+
+wire_enum! {
+    /// The cell's state machine (`SupervisorState::state`, `cellctl status`).
+    CellState, "cell state" {
+        Idle = 0 => "idle",
+        Approach = 1 => "approach",
+        Run = 2 => "run",
+        Done = 3 => "done",
+        Fault = 4 => "fault",
     }
 }
 

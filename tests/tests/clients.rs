@@ -39,6 +39,7 @@ fn the_documented_python_client_reads_a_live_cell() {
         .iter()
         .map(|l| {
             assert!(l.contains("drives_enabled 1"), "{l}");
+            assert!(l.ends_with("clock lockstep fault none"), "{l}");
             l.split_whitespace().nth(1).unwrap().parse().unwrap()
         })
         .collect();

@@ -293,6 +293,7 @@ pub fn schema(as_json: bool) -> Out {
             json!({
                 "iceoryx2": {"root": root, "prefix": prefix, "domain": domain},
                 "services": services,
+                "codes": cell_shared::schema::code_tables(),
             })
         );
         return Ok(());
@@ -333,6 +334,14 @@ pub fn schema(as_json: bool) -> Out {
                 );
             }
         }
+    }
+    for t in cell_shared::schema::code_tables() {
+        let codes: Vec<String> = t
+            .codes
+            .iter()
+            .map(|c| format!("{} {}", c.code, c.name))
+            .collect();
+        println!("{} ({}): {}", t.ty, t.fields.join(", "), codes.join(", "));
     }
     Ok(())
 }
