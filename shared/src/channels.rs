@@ -340,8 +340,11 @@ pub mod tm_flags {
 /// Runs of ticks in a row held without a fresh command, bucketed by length
 /// (`HalStatus::miss_runs`).
 pub mod miss_runs {
+    /// Number of buckets.
+    pub const COUNT: usize = 6;
+
     /// Lower bound of each bucket [ticks] and its label.
-    pub const BUCKETS: [(u64, &str); 6] = [
+    pub const BUCKETS: [(u64, &str); COUNT] = [
         (1, "1"),
         (2, "2-3"),
         (4, "4-7"),
@@ -353,6 +356,31 @@ pub mod miss_runs {
     /// The bucket of a run of `n` ticks.
     pub fn bucket(n: u64) -> usize {
         BUCKETS.iter().rposition(|(lo, _)| n >= *lo).unwrap_or(0)
+    }
+}
+
+/// Lateness of ticks, bucketed (`cellctl latency`, `cellctl monitor`).
+pub mod lateness {
+    /// Upper bound of each bucket but the last, which holds the rest [us].
+    pub const BOUNDS_US: [u64; 8] = [1, 2, 5, 10, 20, 50, 100, 1000];
+
+    /// Number of buckets: below each bound, and at or above the last.
+    pub const COUNT: usize = BOUNDS_US.len() + 1;
+
+    /// The bucket of a lateness of `ns`.
+    pub fn bucket(ns: u64) -> usize {
+        BOUNDS_US
+            .iter()
+            .position(|us| ns < us * 1000)
+            .unwrap_or(BOUNDS_US.len())
+    }
+
+    /// Each bucket's label: "<1", ..., ">=1000" [us].
+    pub fn label(i: usize) -> String {
+        match BOUNDS_US.get(i) {
+            Some(b) => format!("<{b}"),
+            None => format!(">={}", BOUNDS_US[BOUNDS_US.len() - 1]),
+        }
     }
 }
 
@@ -669,7 +697,7 @@ payload! {
         group_nice: i32,
         _pad_sched: i32,
         /// Runs of held ticks by length (`miss_runs::BUCKETS`).
-        miss_runs: [u64; 6],
+        miss_runs: [u64; miss_runs::COUNT],
         /// CLOCK_MONOTONIC of the tick at which the watchdog switched the
         /// drives off, 0 unless that is the current fault [ns].
         fault_wall_ns: u64,
@@ -732,6 +760,17 @@ payload! {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn lateness_buckets_cover_every_lateness_once() {
+        assert_eq!(lateness::bucket(0), 0);
+        assert_eq!(lateness::bucket(999), 0);
+        assert_eq!(lateness::bucket(1_000), 1);
+        assert_eq!(lateness::bucket(999_999), lateness::COUNT - 2);
+        assert_eq!(lateness::bucket(u64::MAX / 2000), lateness::COUNT - 1);
+        assert_eq!(lateness::label(0), "<1");
+        assert_eq!(lateness::label(lateness::COUNT - 1), ">=1000");
+    }
     use core::mem::{align_of, offset_of, size_of};
 
     #[test]

@@ -92,7 +92,7 @@ pub struct HalInfo {
     /// No fresh command for this long switches the drives off [ns].
     pub watchdog_timeout_ns: u64,
     /// Ended runs of held ticks by length (`channels::miss_runs::BUCKETS`).
-    pub miss_runs: [u64; 6],
+    pub miss_runs: [u64; crate::channels::miss_runs::COUNT],
     /// CLOCK_MONOTONIC of the watchdog's trip (0 unless that is the
     /// fault) and of the tick that took in the newest fresh command [ns].
     pub watchdog_trip_wall_ns: u64,

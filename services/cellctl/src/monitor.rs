@@ -7,8 +7,8 @@
 //! drawing has no I/O of its own.
 
 use anyhow::{bail, Result};
-use cell_lab::exchange::LATENESS_BUCKETS_US;
 use cell_readers::taps::Tap;
+use cell_shared::channels::lateness;
 use cell_shared::channels::{tm_flags, TelemetryBlock};
 use cell_shared::config::Law;
 use cell_shared::rpc::{CellState, CellStatus, JobReport, Request, Response};
@@ -86,9 +86,9 @@ struct View {
     events: VecDeque<String>,
     last_state: Option<CellState>,
     readers: Vec<(String, usize)>,
-    /// Ticks by the controller's lateness since the monitor opened: below
-    /// each of `LATENESS_BUCKETS_US`, and above the last.
-    lateness: [u64; 9],
+    /// Ticks by the controller's lateness since the monitor opened
+    /// (`channels::lateness`).
+    lateness: [u64; lateness::COUNT],
     confirm: Option<Action>,
     help: bool,
 }
@@ -150,12 +150,7 @@ impl View {
         let n = (b.count as usize).min(b.samples.len());
         let job = self.status.as_ref().map_or(0, |s| s.job_id);
         for s in &b.samples[..n] {
-            let us = u64::from(s.lateness_ns) / 1000;
-            let bucket = LATENESS_BUCKETS_US
-                .iter()
-                .position(|b| us < *b)
-                .unwrap_or(LATENESS_BUCKETS_US.len());
-            self.lateness[bucket] += 1;
+            self.lateness[lateness::bucket(u64::from(s.lateness_ns))] += 1;
             if s.flags & tm_flags::CONTOUR != 0 && job != 0 {
                 let entry = self.job_stats.get_or_insert((job, JobErrors::default()));
                 if entry.0 != job {
@@ -499,17 +494,12 @@ fn draw_loops(f: &mut Frame, area: Rect, view: &View) {
 }
 
 /// "<1: n  <2: n ... >=1000: n".
-fn lateness_text(hist: &[u64; 9]) -> String {
-    let mut parts: Vec<String> = LATENESS_BUCKETS_US
+fn lateness_text(hist: &[u64; lateness::COUNT]) -> String {
+    let parts: Vec<String> = hist
         .iter()
-        .zip(hist)
-        .map(|(b, n)| format!("<{b}: {n}"))
+        .enumerate()
+        .map(|(i, n)| format!("{}: {n}", lateness::label(i)))
         .collect();
-    parts.push(format!(
-        ">={}: {}",
-        LATENESS_BUCKETS_US[LATENESS_BUCKETS_US.len() - 1],
-        hist[8]
-    ));
     parts.join("  ")
 }
 

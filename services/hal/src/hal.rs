@@ -68,7 +68,7 @@ pub struct Counters {
     pub miss_run: u64,
     pub longest_miss_run: u64,
     /// Ended runs of held ticks by length (`channels::miss_runs`).
-    pub miss_runs: [u64; 6],
+    pub miss_runs: [u64; miss_runs::COUNT],
 }
 
 pub struct Hal {

@@ -195,10 +195,8 @@ impl Setup {
     }
 }
 
+use cell_shared::channels::lateness;
 pub use cell_shared::channels::miss_runs::{bucket as run_bucket, BUCKETS as RUN_BUCKETS};
-
-/// Lateness of the ticks, bucketed: upper bounds [us].
-pub const LATENESS_BUCKETS_US: [u64; 8] = [1, 2, 5, 10, 20, 50, 100, 1000];
 
 /// What the pacer measured; the bench keeps it in its JSON as it is.
 #[derive(Debug, Clone, Default, Serialize, Deserialize)]
@@ -220,15 +218,15 @@ pub struct Stats {
     pub slips: u64,
     pub slipped_ticks: u64,
     /// Runs of consecutive missed answers by length (`RUN_BUCKETS`).
-    pub miss_runs: [u64; 6],
+    pub miss_runs: [u64; cell_shared::channels::miss_runs::COUNT],
     pub longest_miss_run_ticks: u64,
     /// Every run of 20 ticks or more, in ticks, in order.
     pub long_runs: Vec<u64>,
     /// Longest stall of the pacer itself [ns].
     pub longest_stall_ns: u64,
     pub lateness_max_ns: u64,
-    /// Ticks by lateness: below each of `LATENESS_BUCKETS_US`, and above the last.
-    pub lateness_hist: [u64; 9],
+    /// Ticks by lateness (`channels::lateness`).
+    pub lateness_hist: [u64; lateness::COUNT],
     pub pacer_cpu_s: f64,
 }
 
@@ -245,12 +243,12 @@ impl Stats {
             missed: 0,
             slips: 0,
             slipped_ticks: 0,
-            miss_runs: [0; 6],
+            miss_runs: [0; cell_shared::channels::miss_runs::COUNT],
             longest_miss_run_ticks: 0,
             long_runs: Vec::with_capacity(4096),
             longest_stall_ns: 0,
             lateness_max_ns: 0,
-            lateness_hist: [0; 9],
+            lateness_hist: [0; lateness::COUNT],
             pacer_cpu_s: 0.0,
         }
     }
@@ -520,11 +518,7 @@ pub fn pace(
         }
         st.late_ticks += u64::from(late);
         st.lateness_max_ns = st.lateness_max_ns.max(lateness);
-        let bucket = LATENESS_BUCKETS_US
-            .iter()
-            .position(|us| lateness < us * 1000)
-            .unwrap_or(LATENESS_BUCKETS_US.len());
-        st.lateness_hist[bucket] += 1;
+        st.lateness_hist[lateness::bucket(lateness)] += 1;
         prev_late = late;
         tick += 1;
         deadline += period_ns;

@@ -6,8 +6,9 @@
 //! the machine as LinuxCNC's acceptance does: the same figures beside each
 //! load a cell's PC runs (`crate::load`), and a verdict.
 
-use crate::exchange::{self, Setup, Stats, LATENESS_BUCKETS_US, RUN_BUCKETS};
+use crate::exchange::{self, Setup, Stats, RUN_BUCKETS};
 use anyhow::{anyhow, bail, Context, Result};
+use cell_shared::channels::lateness;
 use cell_shared::config::CellConfig;
 use cell_shared::process::Process;
 use serde_json::json;
@@ -256,14 +257,7 @@ fn print_loads(rows: &[Loaded]) {
 
 /// The lateness histogram of `s` as a PNG.
 fn histogram_png(path: &Path, s: &Stats, what: &str) -> Result<()> {
-    let mut labels: Vec<String> = LATENESS_BUCKETS_US
-        .iter()
-        .map(|us| format!("<{us}"))
-        .collect();
-    labels.push(format!(
-        ">={}",
-        LATENESS_BUCKETS_US[LATENESS_BUCKETS_US.len() - 1]
-    ));
+    let labels: Vec<String> = (0..lateness::COUNT).map(lateness::label).collect();
     cell_readers::plots::bars(
         path,
         &format!("tick lateness, {} ({what})", s.setup_name),
@@ -358,10 +352,7 @@ fn print_table(results: &[Stats], cell: &Setup, best: &str) {
 fn print_distributions(s: &Stats) {
     let mut lat = String::from("lateness:");
     for (i, n) in s.lateness_hist.iter().enumerate() {
-        match LATENESS_BUCKETS_US.get(i) {
-            Some(us) => lat += &format!("  <{us} us {n}"),
-            None => lat += &format!("  >={} us {n}", LATENESS_BUCKETS_US[i - 1]),
-        }
+        lat += &format!("  {} us {n}", lateness::label(i));
     }
     println!("{lat}");
     let mut runs = String::from("runs of missed answers [ticks]:");

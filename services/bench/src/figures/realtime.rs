@@ -48,7 +48,7 @@ pub struct Window {
     #[serde(deserialize_with = "or_nan")]
     pub controller_overruns: f64,
     /// Runs of held ticks by length (`channels::miss_runs::BUCKETS`).
-    pub miss_runs: [f64; 6],
+    pub miss_runs: [f64; cell_shared::channels::miss_runs::COUNT],
     pub jobs_done: u64,
     pub jobs_failed: Vec<String>,
     /// The attached logger's own account: telemetry ticks lost, and ticks
@@ -207,7 +207,7 @@ fn baselines(
 /// The HAL's and controller's counters between two `cellctl status --json`.
 fn counted(s0: &CellStatus, s1: &CellStatus, seconds: f64, logger: bool) -> Window {
     let d = |f: fn(&CellStatus) -> u64| f(s1).saturating_sub(f(s0)) as f64;
-    let mut runs = [0.0; 6];
+    let mut runs = [0.0; cell_shared::channels::miss_runs::COUNT];
     for (i, r) in runs.iter_mut().enumerate() {
         *r = s1.hal.miss_runs[i].saturating_sub(s0.hal.miss_runs[i]) as f64;
     }
