@@ -302,6 +302,9 @@ pub mod cmd_flags {
     /// Lockstep only: the HAL puts the plant back to the home pose at rest before the
     /// next tick, so every job starts from the same state.
     pub const RESET_PLANT: u32 = 1;
+    /// The controller has no job to follow and holds: a lockstep HAL then
+    /// ticks at `cell.lockstep_idle_hz`, not as fast as the loops go.
+    pub const IDLE: u32 = 2;
 }
 
 /// Bits of `ReferenceSample::flags`.

@@ -36,6 +36,10 @@ pub struct CellSection {
     pub clock: ClockMode,
     /// How a lockstep loop waits for its peer (see `LockstepWait`).
     pub lockstep_wait: LockstepWait,
+    /// Ticks per second of a lockstep cell with no job to follow [Hz]; 0 =
+    /// as fast as the loops go. An idle cell has nothing to compute, and
+    /// every job starts from a reset plant, so this costs no result.
+    pub lockstep_idle_hz: f64,
 }
 
 /// How a lockstep loop waits for its peer.
@@ -899,6 +903,7 @@ use Must::*;
 /// Every numeric key with its range, in the file's order.
 const RULES: &[Rule] = &[
     rule!(cell.tick_hz => Within(100.0, 100_000.0)),
+    rule!(cell.lockstep_idle_hz => Within(0.0, 100_000.0)),
     rule!(geometry.base_radius_m => Positive),
     rule!(geometry.platform_radius_m => Positive),
     rule!(geometry.upper_arm_m => Positive),

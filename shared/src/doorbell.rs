@@ -297,6 +297,8 @@ pub struct Patience {
     waits: u32,
     /// Looks in this wait.
     polls: u32,
+    /// The peer is in no hurry (`begin_resting`): sleep at once, and long.
+    resting: bool,
 }
 
 /// A peer on another CPU that has not answered within this long is most
@@ -323,6 +325,7 @@ impl Patience {
             recheck: true,
             waits: 0,
             polls: 0,
+            resting: false,
         }
     }
 
@@ -331,16 +334,29 @@ impl Patience {
     pub fn begin(&mut self, now_ns: u64) {
         self.started_ns = now_ns;
         self.polls = 0;
+        self.resting = false;
         self.waits = self.waits.wrapping_add(1);
         if self.waits.is_multiple_of(RECHECK) {
             self.recheck = true;
         }
+    }
+
+    /// A new wait begins at `now_ns` for a peer that is in no hurry (an idle
+    /// lockstep cell): it sleeps at once instead of spinning first.
+    #[inline]
+    pub fn begin_resting(&mut self, now_ns: u64) {
+        self.begin(now_ns);
+        self.resting = true;
     }
 }
 
 /// How long one sleep on the doorbell lasts at most, so that a waiting loop
 /// still looks after its timeouts and status.
 pub const SLEEP: Duration = Duration::from_millis(1);
+
+/// How long one sleep lasts at most while the peer is in no hurry (an idle
+/// lockstep cell ticks at `cell.lockstep_idle_hz`): it is woken by the ring.
+pub const REST: Duration = Duration::from_millis(10);
 
 /// What a lockstep wait does after its next look at the channel.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -349,6 +365,8 @@ pub enum Step {
     Yield,
     /// Sleep unless the peer has rung past this count, read before the look.
     Sleep(u32),
+    /// The same for a peer in no hurry: up to `REST` at a time.
+    Rest(u32),
     /// No doorbell: `rt::backoff`.
     Backoff,
 }
@@ -362,6 +380,9 @@ impl Patience {
         let Some(b) = bell else {
             return Step::Backoff;
         };
+        if self.resting {
+            return Step::Rest(b.rings(peer));
+        }
         if self.recheck {
             self.shared = b.shares_cpu_with(peer);
             self.recheck = false;
@@ -395,6 +416,10 @@ impl Step {
             (Step::Yield, _) => crate::rt::relax(),
             (Step::Sleep(seen), Some(b)) => {
                 b.sleep(peer, seen, SLEEP);
+                return true;
+            }
+            (Step::Rest(seen), Some(b)) => {
+                b.sleep(peer, seen, REST);
                 return true;
             }
             _ => crate::rt::backoff(spins),

@@ -98,6 +98,36 @@ pub fn relax() {
     unsafe { libc::sched_yield() };
 }
 
+/// The sleep of a helper thread that polls: `base` while there is work,
+/// doubling up to `max` while there is none, so that an idle cell wakes it
+/// rarely and a busy one as before.
+#[derive(Debug, Clone, Copy)]
+pub struct PollSleep {
+    base: std::time::Duration,
+    max: std::time::Duration,
+    now: std::time::Duration,
+}
+
+impl PollSleep {
+    pub const fn new(base: std::time::Duration, max: std::time::Duration) -> PollSleep {
+        PollSleep {
+            base,
+            max,
+            now: base,
+        }
+    }
+
+    /// Sleeps after a poll that found work (`worked`) or none.
+    pub fn sleep(&mut self, worked: bool) {
+        self.now = if worked {
+            self.base
+        } else {
+            (self.now * 2).min(self.max)
+        };
+        std::thread::sleep(self.now);
+    }
+}
+
 /// What the real-time set-up achieved, to be logged once.
 #[derive(Debug, Default, Clone)]
 pub struct RtReport {

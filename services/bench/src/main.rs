@@ -130,6 +130,15 @@ enum Cmd {
         #[arg(long)]
         bare_only: bool,
     },
+    /// CPU of an idle lockstep cell, resting against ticking as fast as it
+    /// goes, beside an idle process; the default job after each.
+    Idle {
+        #[command(flatten)]
+        common: Common,
+        /// Length of each idle window [s].
+        #[arg(long, default_value_t = 20.0)]
+        seconds: f64,
+    },
     /// The realtime loop's missed commands and late ticks with `cellctl
     /// monitor` open in a terminal (tmux) against without, alternating.
     Monitor {
@@ -264,6 +273,12 @@ fn run(cli: Cli) -> Result<()> {
             let ctx = common.ctx()?;
             let _l = lock()?;
             let m = cell_bench::figures::monitor::measure(&ctx, seconds, pairs.max(1))?;
+            common.show(&m, &[&m])
+        }
+        Cmd::Idle { common, seconds } => {
+            let ctx = common.ctx()?;
+            let _l = lock()?;
+            let m = cell_bench::figures::idle::measure(&ctx, seconds)?;
             common.show(&m, &[&m])
         }
         Cmd::Contention { common } => {

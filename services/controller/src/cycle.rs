@@ -402,6 +402,8 @@ impl Cycle {
                     if self.dry_ticks >= ABANDON_TICKS {
                         self.abandon();
                     }
+                } else {
+                    cmd_flags_out |= cmd_flags::IDLE;
                 }
                 self.hold
             }

@@ -12,8 +12,8 @@ mod publish;
 use anyhow::{Context, Result};
 use cell_controller::cycle::{Cycle, Tick, Update};
 use cell_shared::channels::{
-    self, ClockMode, ControllerRequest, ControllerRequestKind, ControllerStatus, CurrentCommand,
-    HalFeedback, Law, LoopState, ReferenceBlock, TelemetrySample,
+    self, cmd_flags, ClockMode, ControllerRequest, ControllerRequestKind, ControllerStatus,
+    CurrentCommand, HalFeedback, Law, LoopState, ReferenceBlock, TelemetrySample,
 };
 use cell_shared::config::{CellConfig, LockstepWait, Placement};
 use cell_shared::doorbell::{Doorbell, Patience, Side, Step};
@@ -272,10 +272,11 @@ impl<'a> Loop<'a> {
                 self.wait_for_reference(cycle, stop);
             }
             // Compute time is receive to answer sent: what the HAL waits for.
-            let mut end = start;
+            let (mut end, mut resting) = (start, false);
             let update = cycle.update(&fb, |c| {
                 self.send(*c);
                 end = rt::now_ns();
+                resting = c.flags & cmd_flags::IDLE != 0;
             });
             let Update::Tick(tick) = update else {
                 // A copy answered again, or a sample from before a reset.
@@ -283,7 +284,12 @@ impl<'a> Loop<'a> {
             };
             idle.spins = 0;
             idle.last_sample_ns = start;
-            idle.patience.begin(end);
+            // An idle lockstep HAL answers slowly on purpose: sleep, not spin.
+            if resting {
+                idle.patience.begin_resting(end);
+            } else {
+                idle.patience.begin(end);
+            }
             // Requests and the reference for the next ticks are taken in
             // while the HAL steps its plant, not between its sample and this
             // answer: a switch or an abort acts from the next cycle on.
@@ -323,7 +329,8 @@ impl<'a> Loop<'a> {
     fn idle(&mut self, cycle: &Cycle, idle: &mut Idle, step: Step) {
         idle.spins = idle.spins.wrapping_add(1);
         let slept = match (self.clock, step) {
-            (Some(ClockMode::Realtime), Step::Sleep(_)) | (Some(ClockMode::Lockstep), _) => {
+            (Some(ClockMode::Realtime), Step::Sleep(_) | Step::Rest(_))
+            | (Some(ClockMode::Lockstep), _) => {
                 step.take(self.bell.as_ref(), Side::Hal, idle.spins)
             }
             (Some(ClockMode::Realtime), _) if self.state == LoopState::Running => {

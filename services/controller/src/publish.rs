@@ -18,6 +18,9 @@ use std::sync::Arc;
 /// from the other work of the machine, so it comes rarely: 40 samples (two
 /// blocks) in realtime, about 30 blocks in lockstep.
 const POLL: std::time::Duration = std::time::Duration::from_millis(2);
+/// Its longest sleep while nothing comes (an idle lockstep cell ticks at
+/// `cell.lockstep_idle_hz`).
+const POLL_IDLE: std::time::Duration = std::time::Duration::from_millis(20);
 
 /// The loop's end of the telemetry thread.
 pub struct Telemetry {
@@ -46,6 +49,7 @@ fn publish(mut inbox: Inbox, mut follower: rt::Follower) -> Result<()> {
     let status: Pub<ControllerStatus> = ipc::publisher(&node, &channels::CONTROLLER_STATUS)?;
     let mut blocks = Blocks::default();
     let mut sched_logged = None;
+    let mut poll = rt::PollSleep::new(POLL, POLL_IDLE);
     loop {
         let moved = blocks.send(&mut inbox, &telemetry, BLOCKS_PER_PASS);
         if let Some(s) = cell_shared::status::newest(&mut inbox.status) {
@@ -77,7 +81,7 @@ fn publish(mut inbox: Inbox, mut follower: rt::Follower) -> Result<()> {
             return Ok(());
         }
         if !moved || samples.slots() < TELEMETRY_BLOCK {
-            std::thread::sleep(POLL);
+            poll.sleep(moved);
         }
     }
 }

@@ -249,6 +249,11 @@ impl Hal {
         }
     }
 
+    /// Whether the controller's latest answer says it has no job to follow.
+    pub fn controller_idle(&self) -> bool {
+        self.pending.is_some_and(|c| c.flags & cmd_flags::IDLE != 0)
+    }
+
     /// Has the controller answered the feedback of tick `k`?
     pub fn answered(&self, k: u64) -> bool {
         self.pending.is_some_and(|c| c.tick >= k)
@@ -382,6 +387,11 @@ impl Hal {
     }
 
     /// The clock mode asked for by the last SET_CLOCK request, once.
+    /// Whether a request to change the clock waits for the next tick boundary.
+    pub fn clock_request_pending(&self) -> bool {
+        self.requested_clock.is_some_and(|mode| mode != self.clock)
+    }
+
     pub fn take_clock_request(&mut self) -> Option<ClockMode> {
         self.requested_clock
             .take()

@@ -18,9 +18,17 @@ use cell_shared::status::Outbox;
 use clap::Parser;
 use std::path::PathBuf;
 use std::process::ExitCode;
+use std::time::Duration;
 
 /// Lockstep: after a controller timeout, wait this long per tick for a new controller [ns].
 const ORPHAN_WAIT_NS: u64 = 1_000_000;
+/// Longest sleep of an idle lockstep cell's rest, so that requests and the
+/// status are answered in time [ns].
+const REST_SLICE_NS: u64 = 10_000_000;
+/// The status thread's look at the loop's statuses, and its longest sleep
+/// while none come (an idle lockstep cell pushes few).
+const STATUS_POLL: Duration = Duration::from_millis(2);
+const STATUS_POLL_IDLE: Duration = Duration::from_millis(20);
 
 #[derive(Parser, Debug)]
 #[command(
@@ -169,8 +177,11 @@ fn publish_status(mut rx: rtrb::Consumer<HalStatus>, mut follower: rt::Follower)
     let mut run = || -> Result<()> {
         let node = ipc::node("cell-hal-status", false)?;
         let publisher = ipc::publisher(&node, &channels::HAL_STATUS)?;
+        let mut poll = rt::PollSleep::new(STATUS_POLL, STATUS_POLL_IDLE);
         loop {
-            if let Some(s) = cell_shared::status::newest(&mut rx) {
+            let newest = cell_shared::status::newest(&mut rx);
+            let worked = newest.is_some();
+            if let Some(s) = newest {
                 if let Some(applied) = follower.follow(s.clock) {
                     tracing::info!("status thread: {}", applied.text());
                 }
@@ -179,7 +190,7 @@ fn publish_status(mut rx: rtrb::Consumer<HalStatus>, mut follower: rt::Follower)
             if rx.is_abandoned() && rx.is_empty() {
                 return Ok(());
             }
-            std::thread::sleep(std::time::Duration::from_millis(2));
+            poll.sleep(worked);
         }
     };
     if let Err(e) = run() {
@@ -349,6 +360,26 @@ fn ring(bell: Option<&Doorbell>) {
 /// Lockstep: tick k only after the answer to k - 1. Returns the clock mode
 /// asked for next, or `None` on shutdown. A wait that outlasts a quiet
 /// hand-off sleeps on the doorbell (`cell_shared::doorbell`).
+/// The tick period of an idle lockstep cell, `None` for as fast as it goes.
+fn idle_period_ns(idle_hz: f64) -> Option<u64> {
+    (idle_hz > 0.0).then(|| (1e9 / idle_hz).round() as u64)
+}
+
+/// An idle lockstep cell's pause before its next tick, until `until_ns`:
+/// asleep, still answering requests and pushing status, and over at once
+/// when a stop or a clock change is asked for.
+fn rest_until(until_ns: u64, hal: &mut Hal, ports: &Ports, status: &mut Status, stop: &Shutdown) {
+    loop {
+        let now = rt::now_ns();
+        if now >= until_ns || stop.requested() || hal.clock_request_pending() {
+            return;
+        }
+        std::thread::sleep(Duration::from_nanos((until_ns - now).min(REST_SLICE_NS)));
+        drain_requests(hal, ports);
+        status.push(hal, false);
+    }
+}
+
 fn run_lockstep(
     cfg: &CellConfig,
     hal: &mut Hal,
@@ -358,6 +389,8 @@ fn run_lockstep(
     stop: &Shutdown,
 ) -> Option<ClockMode> {
     let timeout_ns = cfg.drive.lockstep_timeout_ms * 1_000_000;
+    let idle_period_ns = idle_period_ns(cfg.cell.lockstep_idle_hz);
+    let mut last_start = rt::now_ns();
     let mut orphaned = false;
     let mut patience = Patience::new(rt::now_ns());
     // Rung always (it is the loop's pulse), slept on only when configured.
@@ -378,7 +411,12 @@ fn run_lockstep(
         // slowest participant.
         let limit = if orphaned { ORPHAN_WAIT_NS } else { timeout_ns };
         let mut spins = 0u32;
-        patience.begin(waited);
+        let resting = idle_period_ns.is_some() && hal.controller_idle();
+        if resting {
+            patience.begin_resting(waited);
+        } else {
+            patience.begin(waited);
+        }
         loop {
             if k == 0 {
                 // Tick 0 is driven by no answer.
@@ -435,7 +473,11 @@ fn run_lockstep(
             // A long wait must not look like a dead HAL to the supervisor.
             status.push(hal, false);
         }
+        if let Some(period) = idle_period_ns.filter(|_| hal.controller_idle()) {
+            rest_until(last_start + period, hal, ports, status, stop);
+        }
         let start = rt::now_ns();
+        last_start = start;
         if hal.epoch() != epoch {
             // The answer reset the plant: sample k as it is now replaces the
             // one sent before the reset, which the controller then skips.

@@ -38,6 +38,9 @@ const LATE_STATUS: Duration = Duration::from_millis(100);
 /// How long a controller request may wait for its acknowledgement.
 const ACK_TIMEOUT: Duration = Duration::from_secs(2);
 const CYCLE: Duration = Duration::from_millis(1);
+/// The cycle of an idle lockstep cell's supervisor: nothing to stream or
+/// wait for, and its loops tick at `cell.lockstep_idle_hz`.
+const IDLE_CYCLE: Duration = Duration::from_millis(10);
 /// Dead nodes (crashed clients) are cleaned up this often.
 const CLEANUP_PERIOD: Duration = Duration::from_secs(1);
 /// How long the HAL and controller have to show up after the supervisor starts.
@@ -135,6 +138,9 @@ struct Supervisor {
     starting: Option<Starting>,
     switches: Vec<PendingSwitch>,
     clock_change: Option<PendingClock>,
+    /// The tick of the last finished job's last sample: a controller status
+    /// older than it may still count that job's samples as buffered.
+    finished_at_tick: u64,
     /// The run request being planned, and where its answer goes.
     planning: Option<(Planning, RpcActive)>,
     reports: BTreeMap<u64, JobReport>,
@@ -205,6 +211,7 @@ fn run(args: Args) -> Result<()> {
         starting: None,
         switches: Vec::new(),
         clock_change: None,
+        finished_at_tick: 0,
         planning: None,
         reports: BTreeMap::new(),
         seq: seed_seq(),
@@ -225,7 +232,7 @@ fn run(args: Args) -> Result<()> {
             last_cleanup = Instant::now();
             let _ = node.try_cleanup_dead_nodes();
         }
-        std::thread::sleep(CYCLE);
+        std::thread::sleep(if sup.at_rest() { IDLE_CYCLE } else { CYCLE });
     }
     tracing::info!("cell-supervisor stopped");
     Ok(())
@@ -380,7 +387,10 @@ impl Supervisor {
             };
             let mut finished = false;
             for s in &b.samples[..n] {
-                finished |= run.recorder.add(s);
+                if run.recorder.add(s) {
+                    finished = true;
+                    self.finished_at_tick = s.tick;
+                }
             }
             if run.recorder.segment != channels::Segment::Approach.code() && run.recorder.seen > 0 {
                 self.machine.job_moving();
@@ -800,7 +810,9 @@ impl Supervisor {
             return Err("the clock is changing; try again in a moment".into());
         }
         match self.ctl.as_ref() {
-            Some((c, _)) if c.ref_buffered != 0 => {
+            // The telemetry saw the last job's last sample consumed; a status
+            // from before then says nothing about the ring now.
+            Some((c, _)) if c.ref_buffered != 0 && c.tick > self.finished_at_tick => {
                 Err("the controller still holds reference samples of a previous job".into())
             }
             Some(_) => Ok(()),
@@ -907,6 +919,18 @@ impl Supervisor {
                 summary: None,
                 error: None,
             })
+    }
+
+    /// A lockstep cell with nothing under way: no job, no start, no plan,
+    /// no switch, clock change or enable waiting for its answer.
+    fn at_rest(&self) -> bool {
+        self.clock() == Some(ClockMode::Lockstep)
+            && self.running.is_none()
+            && self.starting.is_none()
+            && self.planning.is_none()
+            && self.switches.is_empty()
+            && self.clock_change.is_none()
+            && self.enabling.is_none()
     }
 
     fn status(&self) -> CellStatus {
