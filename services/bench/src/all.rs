@@ -5,7 +5,7 @@
 use crate::context::{self, Ctx};
 use crate::figures::criterion::{self, Criterion};
 use crate::figures::{
-    bridge, compute, contention, handoff, lockstep, logger, realtime, trajectory,
+    bridge, compute, contention, handoff, idle, lockstep, logger, realtime, trajectory,
 };
 use crate::stats::{or_nan, round1};
 use crate::sys::{self, LoadShare, Machine};
@@ -37,6 +37,9 @@ pub struct All {
     /// Older saved runs have none.
     #[serde(default)]
     pub contention: contention::Contention,
+    /// Older saved runs have none.
+    #[serde(default)]
+    pub idle: idle::Idle,
     pub realtime: realtime::Realtime,
     pub logger: logger::Logger,
     /// Older saved runs have none.
@@ -96,6 +99,7 @@ impl All {
         let lockstep_load = load.stop();
         // Outside a load window: its busy loops are the figure's own load.
         let contention = contention::measure(ctx)?;
+        let idle = idle::measure(ctx, if ctx.quick { 5.0 } else { 20.0 })?;
 
         let load = sys::Load::start();
         let realtime = realtime::measure(ctx, seconds)?;
@@ -121,6 +125,7 @@ impl All {
             handoff,
             lockstep,
             contention,
+            idle,
             realtime,
             logger,
             bridge,
@@ -149,6 +154,7 @@ impl All {
         rows.extend(crit.cycle_rows());
         rows.extend(self.lockstep.rows());
         rows.extend(self.contention.rows());
+        rows.extend(self.idle.rows());
         rows.extend(self.realtime.rows());
         rows.extend(self.trajectory.rows());
         rows.extend(crit.trajectory_rows());
@@ -156,6 +162,7 @@ impl All {
         rows.extend(self.bridge.rows());
         let mut notes = self.realtime.notes();
         notes.extend(self.handoff.notes());
+        notes.extend(self.idle.notes());
         notes.extend(self.logger.notes());
         notes.extend(self.bridge.notes());
         let fl = &self.foreign_load;
