@@ -357,9 +357,6 @@ fn ring(bell: Option<&Doorbell>) {
     }
 }
 
-/// Lockstep: tick k only after the answer to k - 1. Returns the clock mode
-/// asked for next, or `None` on shutdown. A wait that outlasts a quiet
-/// hand-off sleeps on the doorbell (`cell_shared::doorbell`).
 /// The tick period of an idle lockstep cell, `None` for as fast as it goes.
 fn idle_period_ns(idle_hz: f64) -> Option<u64> {
     (idle_hz > 0.0).then(|| (1e9 / idle_hz).round() as u64)
@@ -380,6 +377,9 @@ fn rest_until(until_ns: u64, hal: &mut Hal, ports: &Ports, status: &mut Status, 
     }
 }
 
+/// Lockstep: tick k only after the answer to k - 1. Returns the clock mode
+/// asked for next, or `None` on shutdown. A wait that outlasts a quiet
+/// hand-off sleeps on the doorbell (`cell_shared::doorbell`).
 fn run_lockstep(
     cfg: &CellConfig,
     hal: &mut Hal,
