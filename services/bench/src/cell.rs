@@ -7,7 +7,7 @@ use cell_shared::config::ClockMode;
 use cell_shared::ipc;
 use serde_json::Value;
 use std::collections::BTreeMap;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::process::Child;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -28,6 +28,26 @@ pub fn start(bins: &Path, config: &Path, domain: &str, clock: ClockMode) -> Resu
         .keep_logs(std::env::var_os("CELL_BENCH_KEEP").is_some_and(|v| v == "1"))
         .enable_after_start_fault(true)
         .start()
+}
+
+/// A config file `dir/name` that takes `base` and sets `tables` (TOML) over
+/// it, for a figure's cell that differs from the shipped one in a few keys.
+pub fn overlay_config(base: &Path, dir: &Path, name: &str, tables: &str) -> Result<PathBuf> {
+    let base = base
+        .canonicalize()
+        .with_context(|| format!("config {}", base.display()))?;
+    std::fs::create_dir_all(dir)?;
+    let path = dir.join(name);
+    std::fs::write(
+        &path,
+        format!(
+            "base = {:?}
+
+{tables}",
+            base.display().to_string()
+        ),
+    )?;
+    Ok(path)
 }
 
 /// What the bench does with a cell beyond the harness: jobs, loggers.

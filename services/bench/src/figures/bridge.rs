@@ -350,13 +350,15 @@ fn measure_clock(ctx: &Ctx, clock: &str, seconds: f64) -> Result<Run> {
     let port = free_port()?;
     let domain = ctx.domain(&format!("br{}", &clock[..2]));
     let dir = std::env::temp_dir().join(format!("cell-bench-{domain}-config"));
-    std::fs::create_dir_all(&dir)?;
-    let config = dir.join("bridge.toml");
-    std::fs::write(
-        &config,
-        format!(
-            "base = {:?}\n[bridge]\nlisten = [\"tcp/127.0.0.1:{port}\"]\nloopback_tcp = true\nallow_control = false\n",
-            ctx.config_path.canonicalize()?.display().to_string()
+    let config = cell::overlay_config(
+        &ctx.config_path,
+        &dir,
+        "bridge.toml",
+        &format!(
+            "[bridge]\nlisten = [\"tcp/127.0.0.1:{port}\"]\nloopback_tcp = true\nallow_control = false\n{}",
+            // The job ends long before the window in lockstep; the figure is
+            // the bridge at the cell's full tick rate, not at its idle rest.
+            if clock == "lockstep" { "\n[cell]\nlockstep_idle_hz = 0.0\n" } else { "" }
         ),
     )?;
     let clock_mode: ClockMode = clock.parse().map_err(anyhow::Error::msg)?;

@@ -13,7 +13,6 @@ use crate::table::{Figure, Row};
 use anyhow::{Context, Result};
 use cell_shared::config::ClockMode;
 use serde::{Deserialize, Serialize};
-use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
@@ -46,27 +45,15 @@ pub struct Idle {
     pub idle_process_percent: f64,
 }
 
-/// `base` with `[cell] lockstep_idle_hz` set, as an overlay file in `dir`.
-fn overlay(base: &Path, dir: &Path, idle_hz: f64) -> Result<std::path::PathBuf> {
-    let base = base
-        .canonicalize()
-        .with_context(|| format!("config {}", base.display()))?;
-    let path = dir.join(format!("idle-{idle_hz}.toml"));
-    std::fs::create_dir_all(dir)?;
-    std::fs::write(
-        &path,
-        format!(
-            "base = {:?}\n\n[cell]\nlockstep_idle_hz = {idle_hz:.1}\n",
-            base.display().to_string()
-        ),
-    )?;
-    Ok(path)
-}
-
 fn measure_cell(ctx: &Ctx, idle_hz: f64, window: Duration) -> Result<IdleCell> {
     let name = ctx.domain(&format!("idle{}", idle_hz as u64));
     let dir = std::env::temp_dir().join(format!("cell-bench-{name}-config"));
-    let config = overlay(&ctx.config_path, &dir, idle_hz)?;
+    let config = cell::overlay_config(
+        &ctx.config_path,
+        &dir,
+        "idle.toml",
+        &format!("[cell]\nlockstep_idle_hz = {idle_hz:.1}\n"),
+    )?;
     crate::say(&format!(
         "idle: a lockstep cell with lockstep_idle_hz = {idle_hz} in domain {name}, idle for {:.0} s",
         window.as_secs_f64()
