@@ -5,7 +5,7 @@
 //! Checked by counts and states.
 
 use cell_shared::rpc::CellState;
-use cell_tests::{Busy, Cell, Options, Status};
+use cell_tests::{Busy, Cell, Job, Options, Status};
 use std::time::{Duration, Instant};
 
 /// The share of answers a bare two-process exchange with the cell's setup
@@ -43,7 +43,7 @@ fn a_realtime_cell_beside_two_busy_programs_finishes_its_jobs_without_a_fault() 
     let floor = bare_missed_share();
     let cell = Cell::start_holding(lock, "rtbusy", Options::realtime());
     let s = cell.wait_until("drives on", Duration::from_secs(20), Status::healthy);
-    let granted = s["privileges"].as_array().is_some_and(|p| p.is_empty());
+    let granted = s.privileges.is_empty();
     let ticks_before = s.hal.held_ticks;
     for job in 1..=3 {
         let t0 = Instant::now();
@@ -54,33 +54,45 @@ fn a_realtime_cell_beside_two_busy_programs_finishes_its_jobs_without_a_fault() 
             String::from_utf8_lossy(&out.stderr),
             cell.logs()
         );
-        let j: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        let j: Job = serde_json::from_slice(&out.stdout)
+            .and_then(Job::from_json)
+            .unwrap_or_else(|e| {
+                panic!(
+                    "job {job}: not a job summary ({e}): {}",
+                    String::from_utf8_lossy(&out.stdout)
+                )
+            });
         println!(
             "job {job}: speed {} slipped {} missed {} longest miss run {} in {:?}",
-            j["speed_x"],
-            j["slipped_ticks"],
-            j["missed_commands"],
-            j["longest_miss_run_ticks"],
+            j.speed_x,
+            j.slipped_ticks,
+            j.missed_commands,
+            j.longest_miss_run_ticks,
             t0.elapsed()
         );
         // The drives' watchdog (5 ms, 100 ticks) never came near.
-        assert!(j["longest_miss_run_ticks"].as_u64().unwrap() < 100, "{j}");
+        assert!(j.longest_miss_run_ticks < 100, "{j}");
         if granted {
             // With SCHED_FIFO the busy programs cannot take the loops'
-            // CPU: misses stay at what a bare exchange under the same load
-            // misses (four times that and 0.5 % of the ticks: the cell's
-            // loops do more than the bare exchange's, and a few seconds are
-            // noisy), never the several per cent of starved loops; and the
-            // job keeps real time: a HAL that lost its CPU
-            // for a moment catches up, and only stalls of 5 ms and more
-            // (the hypervisor's pauses here) let time slip.
-            let ticks = j["samples"].as_u64().unwrap() as f64;
-            let missed = j["missed_commands"].as_u64().unwrap() as f64;
-            assert!(j["speed_x"].as_f64().unwrap() >= 0.98, "{j}");
+            // CPU: misses stay within 1.5 times what a bare exchange under
+            // the same load misses, and 0.05 % of the ticks; the controller
+            // sees every sample (the HAL hands it the CPU before a sample
+            // would supersede an unanswered one); and the job keeps real
+            // time: a HAL that lost its CPU for a moment catches up, and
+            // only stalls of 5 ms and more (the hypervisor's pauses here)
+            // let time slip.
+            let ticks = j.samples as f64;
+            let missed = j.missed_commands as f64;
+            assert!(j.speed_x >= 0.98, "{j}");
             assert!(
-                missed / ticks <= 4.0 * floor + 5e-3,
+                missed / ticks <= 1.5 * floor + 5e-4,
                 "missed {missed} of {ticks} ticks, the bare exchange {:.3} %: {j}",
                 floor * 100.0
+            );
+            assert!(
+                j.skipped_ticks as f64 / ticks <= 5e-4,
+                "the controller skipped {} of {ticks} samples: {j}",
+                j.skipped_ticks
             );
         }
     }
@@ -113,12 +125,11 @@ fn a_stopped_controller_beside_busy_programs_switches_the_drives_off_and_is_name
         Duration::from_secs(5),
         |v| {
             v.state == CellState::Fault
-                && v["reason"]
-                    .as_str()
-                    .is_some_and(|r| r.contains(&format!("pid {pid}")) && r.contains("stopped"))
+                && v.reason.contains(&format!("pid {pid}"))
+                && v.reason.contains("stopped")
         },
     );
-    println!("reason: {}", s["reason"]);
+    println!("reason: {:?}", s.reason);
     unsafe { libc::kill(pid as i32, libc::SIGCONT) };
     // Back, it is alive again, but the cell stays in fault with its drives
     // off until the operator enables.
@@ -147,11 +158,10 @@ fn a_stalled_hal_leaves_a_faulted_cell_with_its_drives_off() {
     // names the stalled HAL beside that.
     let s = cell.wait_until("the stalled HAL named", Duration::from_secs(5), |v| {
         v.state == CellState::Fault
-            && v["reason"]
-                .as_str()
-                .is_some_and(|r| r.contains("HAL not running") && r.contains(&format!("pid {pid}")))
+            && v.reason.contains("HAL not running")
+            && v.reason.contains(&format!("pid {pid}"))
     });
-    println!("reason: {}", s["reason"]);
+    println!("reason: {:?}", s.reason);
     std::thread::sleep(Duration::from_millis(500));
     unsafe { libc::kill(pid as i32, libc::SIGCONT) };
     // Running again, the HAL takes in the fault's disable before it moves
@@ -163,9 +173,8 @@ fn a_stalled_hal_leaves_a_faulted_cell_with_its_drives_off() {
     let s = cell.status();
     assert_eq!(s.state, CellState::Fault, "{s}");
     assert!(!s.hal.drives_enabled, "{s}");
-    let currents = s["hal"]["current_a"].as_array().unwrap();
     assert!(
-        currents.iter().all(|c| c.as_f64().unwrap().abs() < 1e-3),
+        s.hal.current_a.iter().all(|c| c.abs() < 1e-3),
         "current flows in a faulted cell: {s}"
     );
     let out = cell.cellctl(&["enable"]);

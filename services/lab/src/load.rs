@@ -71,8 +71,13 @@ pub struct Load {
 /// The workspace this binary was built from, if it is still there: load d
 /// builds one of its crates.
 fn workspace() -> Option<PathBuf> {
-    let dir = PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/.."));
-    dir.join("Cargo.toml").is_file().then_some(dir)
+    std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .ancestors()
+        .skip(1)
+        .find(|d| {
+            std::fs::read_to_string(d.join("Cargo.toml")).is_ok_and(|t| t.contains("[workspace]"))
+        })
+        .map(PathBuf::from)
 }
 
 fn own_session(cmd: &mut Command) -> &mut Command {
@@ -114,8 +119,8 @@ impl Load {
             Kind::Build => {
                 let ws = workspace().ok_or_else(|| {
                     anyhow::anyhow!(
-                        "load d builds a crate of the workspace, and {} has none",
-                        concat!(env!("CARGO_MANIFEST_DIR"), "/..")
+                        "load d builds a crate of the workspace, and none is above {} any more",
+                        env!("CARGO_MANIFEST_DIR")
                     )
                 })?;
                 let target = std::env::temp_dir().join(format!("cell-load-{}", std::process::id()));
@@ -242,6 +247,12 @@ pub fn steal_now() -> (u64, u64) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn load_d_finds_the_workspace_it_builds_in() {
+        let ws = workspace().expect("the workspace above the lab crate");
+        assert!(ws.join("shared/Cargo.toml").is_file(), "{}", ws.display());
+    }
 
     #[test]
     fn letters_name_each_load_once() {
