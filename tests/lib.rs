@@ -5,7 +5,7 @@
 //! cells on two cores would make each other's timing meaningless.
 
 use cell_shared::config::{ClockMode, Law};
-use cell_shared::rpc::{CellState, CellStatus};
+use cell_shared::rpc::{CellState, CellStatus, JobSummary};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};
 use std::sync::OnceLock;
@@ -252,8 +252,8 @@ impl Cell {
         self.inner.cellctl(args).expect("cellctl runs")
     }
 
-    /// Runs cellctl, asserts success, parses its stdout as JSON.
-    pub fn json(&self, args: &[&str]) -> serde_json::Value {
+    /// Runs cellctl and asserts it succeeded, with its stderr and the logs.
+    fn succeeded(&self, args: &[&str]) -> Output {
         let out = self.cellctl(args);
         assert!(
             out.status.success(),
@@ -261,6 +261,12 @@ impl Cell {
             String::from_utf8_lossy(&out.stderr),
             self.logs()
         );
+        out
+    }
+
+    /// Runs cellctl, asserts success, parses its stdout as JSON.
+    pub fn json(&self, args: &[&str]) -> serde_json::Value {
+        let out = self.succeeded(args);
         serde_json::from_slice(&out.stdout).unwrap_or_else(|e| {
             panic!(
                 "cellctl {args:?}: not JSON ({e}): {}",
@@ -274,6 +280,20 @@ impl Cell {
         let v = self.json(&["status", "--json"]);
         Status::from_json(v.clone())
             .unwrap_or_else(|e| panic!("cellctl status --json is not a CellStatus ({e}): {v}"))
+    }
+
+    /// `cellctl <args>` that prints a job summary (`run --wait --json`,
+    /// `job --wait --json`), typed and by key (`Job`).
+    pub fn job(&self, args: &[&str]) -> Job {
+        let out = self.succeeded(args);
+        serde_json::from_slice(&out.stdout)
+            .and_then(Job::from_json)
+            .unwrap_or_else(|e| {
+                panic!(
+                    "cellctl {args:?}: not a job summary ({e}): {}",
+                    String::from_utf8_lossy(&out.stdout)
+                )
+            })
     }
 
     /// Polls `cellctl status --json` until `ok`, or panics after `timeout`
@@ -294,25 +314,13 @@ impl Cell {
         timeout: Duration,
         ok: impl Fn(&Status) -> bool,
     ) -> (Status, Duration) {
-        let t0 = Instant::now();
-        loop {
-            let out = self.cellctl(&["status", "--json"]);
-            if out.status.success() {
-                let status = serde_json::from_slice(&out.stdout)
-                    .ok()
-                    .and_then(|v| Status::from_json(v).ok());
-                if let Some(s) = status.filter(|s| ok(s)) {
-                    return (s, t0.elapsed());
-                }
-            }
-            assert!(
-                t0.elapsed() < timeout,
-                "{what} did not happen within {timeout:?}; last status {}:\n{}",
-                String::from_utf8_lossy(&out.stdout),
-                self.logs()
-            );
-            std::thread::sleep(Duration::from_millis(20));
-        }
+        let read = |c: &cell_harness::Cell| -> anyhow::Result<Status> {
+            let v = c.json(&["status", "--json"])?;
+            Ok(Status::from_json(v)?)
+        };
+        self.inner
+            .poll(what, timeout, read, ok)
+            .unwrap_or_else(|e| panic!("{e:#}:\n{}", self.logs()))
     }
 
     /// Runs `cell-rogue <args>` (tests/rogue.rs) in this cell's domain,
@@ -365,27 +373,57 @@ impl Cell {
     }
 }
 
-/// `cellctl status --json` as the tests read it: typed (it derefs to
-/// `CellStatus`: `s.hal.drives_enabled`), and by key for the JSON as a
-/// client sees it (`s["hal"]["fault"]`); printed as that JSON.
-#[derive(Debug, Clone)]
-pub struct Status {
-    typed: CellStatus,
+/// A JSON reply of `cellctl ... --json` as the tests read it: typed (it
+/// derefs to `T`: `s.hal.drives_enabled`, `job.underruns`), and by key for
+/// the JSON as a client sees it (`s["clock"]`, `job["wall_s"]`); printed as that
+/// JSON, in `{}` and `{:?}` alike.
+#[derive(Clone)]
+pub struct Reply<T> {
+    typed: T,
     json: serde_json::Value,
 }
 
-impl Status {
-    pub fn from_json(json: serde_json::Value) -> Result<Status, serde_json::Error> {
-        Ok(Status {
-            typed: serde_json::from_value(json.clone())?,
+/// `cellctl status --json`.
+pub type Status = Reply<CellStatus>;
+
+/// The summary `cellctl run --wait --json` and `cellctl job --wait --json`
+/// print.
+pub type Job = Reply<JobSummary>;
+
+/// A type a `Reply` is read as. Spelled out per type because this crate
+/// does not depend on serde itself, so cannot name `DeserializeOwned`.
+pub trait Typed: Sized {
+    fn from_value(json: serde_json::Value) -> Result<Self, serde_json::Error>;
+}
+
+impl Typed for CellStatus {
+    fn from_value(json: serde_json::Value) -> Result<Self, serde_json::Error> {
+        serde_json::from_value(json)
+    }
+}
+
+impl Typed for JobSummary {
+    fn from_value(json: serde_json::Value) -> Result<Self, serde_json::Error> {
+        serde_json::from_value(json)
+    }
+}
+
+impl<T: Typed> Reply<T> {
+    pub fn from_json(json: serde_json::Value) -> Result<Reply<T>, serde_json::Error> {
+        Ok(Reply {
+            typed: T::from_value(json.clone())?,
             json,
         })
     }
+}
 
+impl<T> Reply<T> {
     pub fn json(&self) -> &serde_json::Value {
         &self.json
     }
+}
 
+impl Reply<CellStatus> {
     /// Drives on, both loops heard from, no fault latched, not in fault.
     pub fn healthy(&self) -> bool {
         self.hal.drives_enabled
@@ -395,30 +433,36 @@ impl Status {
     }
 }
 
-impl std::ops::Deref for Status {
-    type Target = CellStatus;
-    fn deref(&self) -> &CellStatus {
+impl<T> std::ops::Deref for Reply<T> {
+    type Target = T;
+    fn deref(&self) -> &T {
         &self.typed
     }
 }
 
-impl std::ops::Index<&str> for Status {
+impl<T> std::ops::Index<&str> for Reply<T> {
     type Output = serde_json::Value;
     fn index(&self, key: &str) -> &serde_json::Value {
         &self.json[key]
     }
 }
 
-impl std::fmt::Display for Status {
+impl<T> std::fmt::Display for Reply<T> {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        self.json.fmt(f)
+        std::fmt::Display::fmt(&self.json, f)
+    }
+}
+
+impl<T> std::fmt::Debug for Reply<T> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        std::fmt::Display::fmt(&self.json, f)
     }
 }
 
 /// What of a job summary must not depend on the machine: everything but
 /// the job id and the wall-clock figures.
-pub fn physics(v: &serde_json::Value) -> serde_json::Value {
-    let mut v = v.clone();
+pub fn physics(job: &Job) -> serde_json::Value {
+    let mut v = job.json().clone();
     let o = v.as_object_mut().expect("a summary is an object");
     for key in ["job_id", "wall_s", "speed_x"] {
         o.remove(key);

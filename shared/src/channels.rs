@@ -51,6 +51,8 @@ pub struct Qos {
 pub struct Publisher {
     pub process: Process,
     pub thread: Option<&'static str>,
+    /// Other programs that publish on the channel too, each its own samples.
+    pub also: &'static [Process],
 }
 
 impl Publisher {
@@ -58,6 +60,7 @@ impl Publisher {
         Publisher {
             process,
             thread: None,
+            also: &[],
         }
     }
 
@@ -65,16 +68,36 @@ impl Publisher {
         Publisher {
             process,
             thread: Some(thread),
+            also: &[],
         }
+    }
+
+    /// Every reader program, each publishing for itself.
+    const fn readers() -> Publisher {
+        Publisher {
+            process: Process::Logger,
+            thread: None,
+            also: &[Process::View, Process::Bridge],
+        }
+    }
+
+    /// Whether `process` (in `thread`, `None` for its main one) may publish here.
+    pub fn admits(&self, process: &str, thread: Option<&str>) -> bool {
+        (process == self.process.name() && thread == self.thread)
+            || self.also.iter().any(|p| p.name() == process)
     }
 }
 
 impl std::fmt::Display for Publisher {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match self.thread {
-            Some(t) => write!(f, "{} ({t} thread)", self.process),
-            None => f.write_str(self.process.name()),
+            Some(t) => write!(f, "{} ({t} thread)", self.process)?,
+            None => f.write_str(self.process.name())?,
         }
+        for p in self.also {
+            write!(f, ", {p}")?;
+        }
+        Ok(())
     }
 }
 
@@ -281,6 +304,21 @@ pub const SUPERVISOR_STATE: Spec<SupervisorState> = Spec::new(
     &[Process::Logger, Process::Cellctl],
     STATUS,
 );
+pub const READER_STATUS: Spec<ReaderStatus> = Spec::new(
+    "cell/readers/status",
+    "2 Hz wall clock per reader",
+    Publisher::readers(),
+    &[Process::Supervisor, Process::Logger, Process::Cellctl],
+    // Many publishers, each with a few samples a second: a small buffer per
+    // subscriber holds several seconds of all of them.
+    Qos {
+        buffer: 64,
+        history: 0,
+        safe_overflow: true,
+        max_publishers: 16,
+        max_subscribers: 8,
+    },
+);
 
 /// Every publish-subscribe channel of the cell.
 pub fn all() -> Vec<ChannelInfo> {
@@ -294,6 +332,7 @@ pub fn all() -> Vec<ChannelInfo> {
         HAL_REQUEST.info(),
         CONTROLLER_REQUEST.info(),
         SUPERVISOR_STATE.info(),
+        READER_STATUS.info(),
     ]
 }
 
@@ -649,6 +688,55 @@ payload! {
 }
 
 payload! {
+    /// What a reader (a logger, a 3-D view, a bridge) has attached and lost,
+    /// so that the operator sees every reader's losses in one place.
+    ReaderStatus = "cell::ReaderStatus" {
+        /// Readers keep no cell time: 0.
+        tick: u64,
+        time_ns: u64,
+        /// CLOCK_MONOTONIC when published [ns].
+        wall_ns: u64,
+        pid: u32,
+        /// The program (`Process::code`).
+        program: u32,
+        /// Channels attached, of those it wants.
+        attached: u32,
+        wanted: u32,
+        /// Samples received on all channels.
+        samples: u64,
+        /// Samples lost on all channels, in each channel's unit
+        /// (`cellctl report` names them).
+        lost: u64,
+        /// Telemetry ticks lost (part of `lost`).
+        telemetry_lost: u64,
+        /// What it writes or serves (a file, an address), UTF-8, NUL-padded.
+        name: [u8; 64],
+    }
+}
+
+impl ReaderStatus {
+    /// `name` as sent, up to its first NUL.
+    pub fn name_text(&self) -> String {
+        let end = self
+            .name
+            .iter()
+            .position(|b| *b == 0)
+            .unwrap_or(self.name.len());
+        String::from_utf8_lossy(&self.name[..end]).into_owned()
+    }
+
+    /// Sets `name`, cut at a character boundary where it does not fit.
+    pub fn set_name(&mut self, name: &str) {
+        let mut end = name.len().min(self.name.len());
+        while !name.is_char_boundary(end) {
+            end -= 1;
+        }
+        self.name = [0; 64];
+        self.name[..end].copy_from_slice(&name.as_bytes()[..end]);
+    }
+}
+
+payload! {
     /// The HAL's drive state, fault and counters.
     HalStatus = "cell::HalStatus" {
         tick: u64,
@@ -701,6 +789,8 @@ payload! {
         _pad_sched: i32,
         /// Runs of held ticks by length (`miss_runs::BUCKETS`).
         miss_runs: [u64; miss_runs::COUNT],
+        /// Realtime ticks by how late they started (`lateness::BOUNDS_US`).
+        lateness_hist: [u64; lateness::COUNT],
         /// CLOCK_MONOTONIC of the tick at which the watchdog switched the
         /// drives off, 0 unless that is the current fault [ns].
         fault_wall_ns: u64,
@@ -799,10 +889,11 @@ mod tests {
         assert_eq!(size_of::<TelemetryBlock>(), 24 + TELEMETRY_BLOCK * 472);
         assert_eq!(size_of::<LoopStats>(), 72);
         assert_eq!(size_of::<ControllerStatus>(), 320);
-        assert_eq!(size_of::<HalStatus>(), 448);
+        assert_eq!(size_of::<HalStatus>(), 448 + 8 * lateness::COUNT);
         assert_eq!(size_of::<HalRequest>(), 32);
         assert_eq!(size_of::<ControllerRequest>(), 32);
         assert_eq!(size_of::<SupervisorState>(), 56);
+        assert_eq!(size_of::<ReaderStatus>(), 128);
     }
 
     #[test]

@@ -31,6 +31,26 @@ impl Process {
         }
     }
 
+    /// Every program, in the order of their codes.
+    pub const ALL: [Process; 7] = [
+        Process::Hal,
+        Process::Controller,
+        Process::Supervisor,
+        Process::Logger,
+        Process::View,
+        Process::Bridge,
+        Process::Cellctl,
+    ];
+
+    /// The program's number on the wire (`ReaderStatus::program`).
+    pub const fn code(self) -> u32 {
+        self as u32
+    }
+
+    pub fn from_code(code: u32) -> Option<Process> {
+        Self::ALL.get(code as usize).copied()
+    }
+
     /// The names of `list`, joined by `sep`: "cell-hal and cell-controller".
     pub fn names(list: &[Process], sep: &str) -> String {
         let names: Vec<&str> = list.iter().map(|p| p.name()).collect();
@@ -103,5 +123,13 @@ mod tests {
             assert!(e.contains(bad), "{e}");
         }
         assert!(parse_seconds("1e30").unwrap_err().contains("864000"));
+    }
+
+    #[test]
+    fn program_codes_round_trip() {
+        for p in Process::ALL {
+            assert_eq!(Process::from_code(p.code()), Some(p));
+        }
+        assert_eq!(Process::from_code(7), None);
     }
 }

@@ -93,6 +93,9 @@ pub struct HalInfo {
     pub watchdog_timeout_ns: u64,
     /// Ended runs of held ticks by length (`channels::miss_runs::BUCKETS`).
     pub miss_runs: [u64; crate::channels::miss_runs::COUNT],
+    /// Realtime ticks by how late the HAL started them
+    /// (`channels::lateness::BOUNDS_US`: below 1, 2, 5, ... 1000 us, and the rest).
+    pub lateness_hist: [u64; crate::channels::lateness::COUNT],
     /// CLOCK_MONOTONIC of the watchdog's trip (0 unless that is the
     /// fault) and of the tick that took in the newest fresh command [ns].
     pub watchdog_trip_wall_ns: u64,
@@ -185,6 +188,30 @@ pub struct CellStatus {
     /// that costs under load and how to grant it; empty when it got all.
     #[serde(default)]
     pub privileges: Vec<String>,
+    /// The readers (loggers, views, bridges) that said within the last 2 s
+    /// what they attached and lost (`cell/readers/status`).
+    #[serde(default)]
+    pub readers: Vec<ReaderInfo>,
+}
+
+/// A reader of the cell, as its beacon last told it.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ReaderInfo {
+    pub pid: u32,
+    /// `cell-logger`, `cell-view` or `cell-bridge`.
+    pub program: String,
+    /// What it writes or serves: a file, an address.
+    pub name: String,
+    pub attached: u32,
+    pub wanted: u32,
+    /// Samples it received, all channels.
+    pub samples: u64,
+    /// Samples it lost, all channels (each in its channel's unit).
+    pub lost: u64,
+    /// Telemetry ticks it lost.
+    pub telemetry_lost: u64,
+    /// Since its last word [ms].
+    pub age_ms: u64,
 }
 
 impl CellStatus {

@@ -115,8 +115,8 @@ fn the_network_may_watch_and_stop_but_not_move_without_allow_control() {
     }
     let s = cell.status();
     assert_eq!(s.state, CellState::Idle, "{s}");
-    assert_eq!(s["job_id"], 0, "{s}");
-    assert_eq!(s["controller"], "ijc", "{s}");
+    assert_eq!(s.job_id, 0, "{s}");
+    assert_eq!(s.law_name(), "ijc", "{s}");
     // Stopping is always allowed, with the local command's answers.
     let local = cell.cellctl(&["abort"]);
     let out = cell.remote(&e, &["abort"]);
@@ -124,7 +124,8 @@ fn the_network_may_watch_and_stop_but_not_move_without_allow_control() {
     assert!(text(&out).contains("no job is running"), "{}", text(&out));
     let out = cell.remote(&e, &["disable"]);
     assert!(out.status.success(), "{}", text(&out));
-    assert_eq!(cell.status()["hal"]["drives_enabled"], false);
+    let s = cell.status();
+    assert!(!s.hal.drives_enabled, "{s}");
     // A malformed query gets an error reply; the bridge keeps answering.
     let client = Remote::connect(&e, None, None).unwrap();
     let key = cell_shared::remote::key(&cell.domain, "rpc");
@@ -225,7 +226,7 @@ fn killing_a_bridge_mid_job_leaves_the_job_and_the_cell_untouched() {
     assert!(started.status.success(), "{}", text(&started));
     let job: serde_json::Value = serde_json::from_slice(&started.stdout).unwrap();
     let t0 = Instant::now();
-    while cell.status()["state"] != "run" {
+    while cell.status().state != CellState::Run {
         assert!(t0.elapsed() < Duration::from_secs(20), "the job never ran");
         std::thread::sleep(Duration::from_millis(5));
     }
@@ -236,17 +237,17 @@ fn killing_a_bridge_mid_job_leaves_the_job_and_the_cell_untouched() {
         CellState::Run,
         "the job did not outlive the bridge: {s}"
     );
-    let with_kill = cell.json(&["job", &job["job_id"].to_string(), "--wait", "--json"]);
-    assert_eq!(with_kill["ticks_missing"], 0, "{with_kill}");
+    let with_kill = cell.job(&["job", &job["job_id"].to_string(), "--wait", "--json"]);
+    assert_eq!(with_kill.ticks_missing, 0, "{with_kill}");
     // The same job again, no bridge anywhere: bit for bit the same.
-    let alone = cell.json(&["run", "--feed", "0.02", "--wait", "--json"]);
+    let alone = cell.job(&["run", "--feed", "0.02", "--wait", "--json"]);
     assert_eq!(
-        with_kill["telemetry_digest"], alone["telemetry_digest"],
+        with_kill.telemetry_digest, alone.telemetry_digest,
         "{with_kill}\n{alone}"
     );
     let s = cell.status();
     assert_eq!(s.state, CellState::Done, "{s}");
-    assert_eq!(s["reason"], "", "{s}");
+    assert_eq!(s.reason, "", "{s}");
     // The remote side says the cell is gone, with exit 3.
     let out = cell.remote(&e, &["status"]);
     assert_eq!(out.status.code(), Some(3), "{}", text(&out));

@@ -237,7 +237,8 @@ fn a_tls_bridge_lets_in_only_clients_with_a_certificate() {
             && err.contains("disable"),
         "{err}"
     );
-    assert_eq!(cell.status()["hal"]["drives_enabled"], true);
+    let s = cell.status();
+    assert!(s.hal.drives_enabled, "{s}");
     let out = remote(&cell, &endpoint, Some(&watcher));
     assert_eq!(
         out.status.code(),

@@ -68,8 +68,8 @@ fn the_shipped_bridge_answers_its_own_user_only() {
         );
     }
     let s = cell.status();
-    assert_eq!(
-        s["hal"]["drives_enabled"], true,
+    assert!(
+        s.hal.drives_enabled,
         "another user's disable got through: {s}"
     );
     let m = std::fs::metadata(socket.parent().unwrap()).unwrap();
@@ -170,10 +170,10 @@ fn access_rules_give_another_user_what_the_config_names_and_no_more() {
             && err.contains("needs may = \"stop\""),
         "{err}"
     );
-    assert_eq!(
-        cell.status()["hal"]["drives_enabled"],
-        true,
-        "disable through watch.sock got through"
+    let s = cell.status();
+    assert!(
+        s.hal.drives_enabled,
+        "disable through watch.sock got through: {s}"
     );
     let mcap = shared.join("watched.mcap");
     let out = as_nobody(

@@ -3,17 +3,11 @@
 use cell_shared::rpc::CellState;
 use cell_tests::{physics, Cell};
 
-fn run_json(cell: &Cell, args: &[&str]) -> serde_json::Value {
-    let mut a = vec!["run", "--wait", "--json"];
-    a.extend_from_slice(args);
-    cell.json(&a)
-}
-
 #[test]
 fn ijc_spiral_runs_deterministically_within_bound() {
     let cell = Cell::start("ijc");
-    let a = run_json(&cell, &["--controller", "ijc"]);
-    let b = run_json(&cell, &["--controller", "ijc"]);
+    let a = cell.job(&["run", "--wait", "--json", "--controller", "ijc"]);
+    let b = cell.job(&["run", "--wait", "--json", "--controller", "ijc"]);
     assert_eq!(
         physics(&a),
         physics(&b),
@@ -21,12 +15,9 @@ fn ijc_spiral_runs_deterministically_within_bound() {
     );
     // Lockstep runs as fast as the machine allows: at least faster than
     // real time, even on a loaded 2-core VM.
-    let (wall, speed) = (
-        a["wall_s"].as_f64().unwrap(),
-        a["speed_x"].as_f64().unwrap(),
-    );
+    let (wall, speed) = (a.wall_s, a.speed_x);
     assert!(wall > 0.0 && speed > 1.0, "{a}");
-    let duration = a["duration_s"].as_f64().unwrap();
+    let duration = a.duration_s;
     assert!((speed * wall - duration).abs() < 1e-9 * duration, "{a}");
     for key in [
         "controller",
@@ -38,17 +29,16 @@ fn ijc_spiral_runs_deterministically_within_bound() {
         "overruns",
         "underruns",
     ] {
-        assert!(a.get(key).is_some(), "summary lacks {key}: {a}");
+        assert!(a.json().get(key).is_some(), "summary lacks {key}: {a}");
     }
-    assert_eq!(a["controller"], "ijc");
-    assert_eq!(a["feed_m_s"], 0.08);
-    assert_eq!(a["underruns"], 0, "{a}");
-    assert_eq!(a["ticks_missing"], 0, "tick continuity: {a}");
-    assert!(a["samples"].as_u64().unwrap() > 20_000, "{a}");
+    assert_eq!(a.controller, "ijc");
+    assert_eq!(a.feed_m_s, 0.08);
+    assert_eq!(a.underruns, 0, "{a}");
+    assert_eq!(a.ticks_missing, 0, "tick continuity: {a}");
+    assert!(a.samples > 20_000, "{a}");
     // Bound: the encoder step alone is 0.01 deg * 25 mm = 4.4 um per arm, and the
     // friction steps at velocity reversals cost IJC tens of um (see docs/experiments.md).
-    let mean = a["mean_contour_error_m"].as_f64().unwrap();
-    let max = a["max_contour_error_m"].as_f64().unwrap();
+    let (mean, max) = (a.mean_contour_error_m, a.max_contour_error_m);
     assert!(mean > 0.0 && mean < 150e-6, "mean contour error {mean} m");
     assert!(max >= mean && max < 400e-6, "max contour error {max} m");
 }
@@ -60,16 +50,16 @@ fn status_reports_the_documented_keys() {
     assert_eq!(s.state, CellState::Idle, "{s}");
     assert_eq!(s["clock"], "lockstep");
     assert_eq!(s["controller"], "ijc");
-    assert_eq!(s["hal"]["drives_enabled"], true);
-    assert_eq!(s["hal"]["fault"], 0);
+    assert!(s.hal.drives_enabled, "{s}");
+    assert_eq!(s.hal.fault, 0);
     // Lockstep loops spin and must not be FIFO (they would starve the cell),
     // nor pinned or reniced.
-    let sched = s["loop_sched"].as_str().unwrap();
+    let sched = &s.loop_sched;
     assert!(
         sched.ends_with("nice 0, SCHED_OTHER") && sched.contains("not pinned"),
         "{s}"
     );
-    assert_eq!(s["loop_allocations"], 0, "{s}");
+    assert_eq!(s.loop_allocations, 0, "{s}");
     for key in [
         "period_mean_ns",
         "period_max_ns",
@@ -82,10 +72,7 @@ fn status_reports_the_documented_keys() {
     }
     let t1 = s.tick;
     std::thread::sleep(std::time::Duration::from_millis(200));
-    assert!(
-        cell.status()["tick"].as_u64().unwrap() > t1,
-        "ticks do not advance"
-    );
+    assert!(cell.status().tick > t1, "ticks do not advance");
 
     let services = cell.json(&["services", "--json"]);
     let names: Vec<_> = services["services"]
@@ -128,12 +115,9 @@ fn a_second_job_while_one_runs_is_refused() {
     let done = cell.json(&["job", &id.to_string(), "--json"]);
     assert_eq!(done["job_id"], id);
     // Without an id, `job` means the current or last job.
-    let waited = cell.json(&["job", "--wait", "--json"]);
-    assert_eq!(waited["job_id"], id);
-    assert!(
-        waited["samples"].as_u64() > Some(0),
-        "not a summary: {waited}"
-    );
+    let waited = cell.job(&["job", "--wait", "--json"]);
+    assert_eq!(waited.job_id, id);
+    assert!(waited.samples > 0, "not a summary: {waited}");
 }
 
 #[test]

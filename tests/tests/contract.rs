@@ -4,7 +4,7 @@
 
 use cell_shared::channels::{
     self, ControllerRequest, ControllerStatus, CurrentCommand, HalFeedback, HalRequest, HalStatus,
-    ReferenceBlock, Spec, SupervisorState, TelemetryBlock,
+    ReaderStatus, ReferenceBlock, Spec, SupervisorState, TelemetryBlock,
 };
 use cell_shared::ipc::{self, CellNode};
 use cell_shared::schema::Payload;
@@ -21,6 +21,7 @@ fn process_of(node: &str) -> (String, Option<&'static str>) {
             "cell-controller",
             Some("telemetry"),
         ),
+        ("cell-logger-beacon", "cell-logger", None),
         ("cell-hal", "cell-hal", None),
         ("cell-controller", "cell-controller", None),
         ("cell-supervisor", "cell-supervisor", None),
@@ -52,7 +53,7 @@ fn check<T: Payload + std::fmt::Debug + ZeroCopySend>(
     }
     for p in &pubs {
         let (process, thread) = process_of(p);
-        if process != spec.publisher.process.name() || thread != spec.publisher.thread {
+        if !spec.publisher.admits(&process, thread) {
             wrong.push(format!(
                 "{}: published by {process} ({thread:?} thread), the table says {}",
                 spec.name, spec.publisher
@@ -76,7 +77,7 @@ fn every_channel_is_opened_by_the_processes_the_table_names() {
     let cell = Cell::start("contract");
     let mut logger = cell.logger(&cell.dir.join("c.mcap"), &[]);
     // A job, so that the reference and request channels carry traffic too.
-    cell.json(&["run", "--wait", "--json"]);
+    cell.job(&["run", "--wait", "--json"]);
     let node = ipc::node_in(&cell.domain, "contract-test", false).unwrap();
     let t0 = Instant::now();
     let wrong = loop {
@@ -126,6 +127,11 @@ fn every_channel_is_opened_by_the_processes_the_table_names() {
             &cell.domain,
             &channels::SUPERVISOR_STATE,
         ));
+        wrong.extend(check::<ReaderStatus>(
+            &node,
+            &cell.domain,
+            &channels::READER_STATUS,
+        ));
         // The logger opens its channels within a second of starting.
         if wrong.is_empty() || t0.elapsed() > Duration::from_secs(5) {
             break wrong;
@@ -136,5 +142,9 @@ fn every_channel_is_opened_by_the_processes_the_table_names() {
     unsafe { libc::kill(logger.id() as i32, libc::SIGINT) };
     let _ = logger.wait();
     assert!(wrong.is_empty(), "{}", wrong.join("\n"));
-    assert_eq!(channels::all().len(), 9, "a new channel needs a line above");
+    assert_eq!(
+        channels::all().len(),
+        10,
+        "a new channel needs a line above"
+    );
 }

@@ -2,7 +2,7 @@
 //! summary and the same telemetry (its digest) first or later in a cell, on a
 //! quiet machine and with CPU-bound processes beside the cell.
 
-use cell_tests::{physics, Cell};
+use cell_tests::{physics, Cell, Job};
 use std::process::{Child, Command, Stdio};
 
 /// Busy loops beside the cell, stopped when dropped.
@@ -33,10 +33,10 @@ impl Drop for Hogs {
     }
 }
 
-fn run(cell: &Cell, law: &[&str]) -> serde_json::Value {
+fn run(cell: &Cell, law: &[&str]) -> Job {
     let mut a = vec!["run", "--wait", "--json", "--timeout", "600"];
     a.extend_from_slice(law);
-    physics(&cell.json(&a))
+    cell.job(&a)
 }
 
 const JOBS: [&[&str]; 2] = [
@@ -51,17 +51,18 @@ fn lockstep_jobs_are_bit_identical_with_busy_processes_beside_the_cell() {
         let cell = Cell::start("detload");
         for law in JOBS {
             let first = run(&cell, law);
-            assert_eq!(first["ticks_missing"], 0, "{first}");
-            assert_eq!(first["telemetry_digest"].as_str().unwrap().len(), 16);
+            assert_eq!(first.ticks_missing, 0, "{first}");
+            assert_eq!(first.telemetry_digest.len(), 16);
+            let first = physics(&first);
             let loaded = {
                 let _hogs = Hogs::start(2);
-                run(&cell, law)
+                physics(&run(&cell, law))
             };
             let one = {
                 let _hogs = Hogs::start(1);
-                run(&cell, law)
+                physics(&run(&cell, law))
             };
-            let quiet = run(&cell, law);
+            let quiet = physics(&run(&cell, law));
             assert_eq!(first, loaded, "with two busy loops beside the cell");
             assert_eq!(first, one, "with one busy loop beside the cell");
             assert_eq!(first, quiet, "again on a quiet machine");
@@ -73,6 +74,6 @@ fn lockstep_jobs_are_bit_identical_with_busy_processes_beside_the_cell() {
     let _hogs = Hogs::start(2);
     let cell = Cell::start("detload2");
     for (law, quiet) in JOBS.iter().zip(&firsts) {
-        assert_eq!(&run(&cell, law), quiet, "a fresh cell under load");
+        assert_eq!(&physics(&run(&cell, law)), quiet, "a fresh cell under load");
     }
 }

@@ -6,11 +6,8 @@ use cell_shared::rpc::CellState;
 use cell_tests::{Cell, Options, Status};
 use std::time::Duration;
 
-fn dist(a: &serde_json::Value, b: &serde_json::Value) -> f64 {
-    (0..3)
-        .map(|i| (a[i].as_f64().unwrap() - b[i].as_f64().unwrap()).powi(2))
-        .sum::<f64>()
-        .sqrt()
+fn dist(a: &[f64; 3], b: &[f64; 3]) -> f64 {
+    (0..3).map(|i| (a[i] - b[i]).powi(2)).sum::<f64>().sqrt()
 }
 
 /// Tries of the realtime kill test (see the comment inside it).
@@ -46,27 +43,23 @@ fn controller_killed_in_realtime_switches_the_drives_off_at_the_watchdog_timeout
         let (s, t) = cell.wait_timed("fault", Duration::from_secs(5), |v| {
             v.state == CellState::Fault
         });
-        let hal = &s["hal"];
-        assert_eq!(hal["drives_enabled"], false, "{s}");
-        let (fault_tick, last) = (
-            hal["fault_tick"].as_u64().unwrap(),
-            hal["last_command_tick"].as_u64().unwrap(),
-        );
-        let timeout_ns = hal["watchdog_timeout_ns"].as_u64().unwrap();
-        if hal["fault"] == 1 && fault_tick > last {
+        let hal = &s.hal;
+        assert!(!hal.drives_enabled, "{s}");
+        let (fault_tick, last) = (hal.fault_tick, hal.last_command_tick);
+        let timeout_ns = hal.watchdog_timeout_ns;
+        if hal.fault == 1 && fault_tick > last {
             // The drives held the last set-point for the whole timeout (ride
             // through), then went off; the HAL's own record of both moments
             // says so. (How soon after the timeout: `cell-bench realtime`.)
             let ticks = fault_tick - last;
-            let span_ns = hal["watchdog_trip_wall_ns"].as_u64().unwrap()
-                - hal["last_command_wall_ns"].as_u64().unwrap();
+            let span_ns = hal.watchdog_trip_wall_ns - hal.last_command_wall_ns;
             println!("realtime: drives off {ticks} ticks, {span_ns} ns after the last command; supervisor fault after {t:?}");
             assert!(span_ns + 50_000 >= timeout_ns, "tripped early: {s}");
             assert!(
-                hal["longest_miss_run_ticks"].as_u64().unwrap() + 1 >= timeout_ns / 50_000,
+                hal.longest_miss_run_ticks + 1 >= timeout_ns / 50_000,
                 "did not ride through: {s}"
             );
-            assert!(s["reason"].as_str().unwrap().contains("controller"), "{s}");
+            assert!(s.reason.contains("controller"), "{s}");
             return;
         }
         println!("attempt {attempt}: the watchdog tripped before the kill (fault tick {fault_tick}, last command {last}); again");
@@ -98,8 +91,8 @@ fn controller_killed_mid_motion_recovers_without_a_jump() {
     let (s, t) = cell.wait_timed("fault", Duration::from_secs(10), |v| {
         v.state == CellState::Fault && !v.hal.drives_enabled
     });
-    println!("lockstep: fault seen {t:?} after the kill: {}", s["reason"]);
-    assert!(s["reason"].as_str().unwrap().contains("controller"), "{s}");
+    println!("lockstep: fault seen {t:?} after the kill: {:?}", s.reason);
+    assert!(s.reason.contains("controller"), "{s}");
     // No switch and no job while in fault.
     let out = cell.cellctl(&["switch", "cc"]);
     assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("fault"));
@@ -109,12 +102,12 @@ fn controller_killed_mid_motion_recovers_without_a_jump() {
     let (s, _) = cell.wait_timed("controller back", Duration::from_secs(10), |v| {
         v.processes.controller
     });
-    assert_eq!(
-        s["hal"]["drives_enabled"], false,
+    assert!(
+        !s.hal.drives_enabled,
         "drives must stay off until enabled: {s}"
     );
     std::thread::sleep(Duration::from_millis(300));
-    let before = cell.status()["platform_m"].clone();
+    let before = cell.status().platform_m;
     let out = cell.cellctl(&["enable"]);
     assert!(
         out.status.success(),
@@ -125,12 +118,12 @@ fn controller_killed_mid_motion_recovers_without_a_jump() {
         v.state == CellState::Idle && v.hal.drives_enabled
     });
     std::thread::sleep(Duration::from_millis(500));
-    let after = cell.status()["platform_m"].clone();
+    let after = cell.status().platform_m;
     let jump = dist(&before, &after);
     println!("lockstep: position change over enable {:.2} um", jump * 1e6);
     assert!(jump < 10e-6, "the robot moved {jump} m when enabled: {s}");
-    let done = cell.json(&["run", "--wait", "--json"]);
-    assert_eq!(done["underruns"], 0);
+    let done = cell.job(&["run", "--wait", "--json"]);
+    assert_eq!(done.underruns, 0);
 }
 
 #[test]
@@ -144,24 +137,26 @@ fn supervisor_killed_the_controller_holds_and_a_new_supervisor_comes_up_idle() {
     // The controller's status is kept for late subscribers (history 1), its
     // telemetry is not: the position is known from the first block on.
     // Both loops' statuses, not only the controller's: under load the HAL's
-    // may reach the new supervisor a moment later.
+    // may reach the new supervisor a moment later. Until the first block the
+    // position is unknown: null on the wire, a status that does not parse
+    // and is polled past.
     let (s, _) = cell.wait_timed("supervisor back", Duration::from_secs(10), |v| {
-        v.processes.controller && v.processes.hal && v["platform_m"][0].is_f64()
+        v.processes.controller && v.processes.hal && v.platform_m[0].is_finite()
     });
     assert_eq!(s.state, CellState::Idle, "{s}");
     assert!(s.hal.drives_enabled, "{s}");
-    let a = s["platform_m"].clone();
+    let a = s.platform_m;
     std::thread::sleep(Duration::from_millis(500));
     let s2 = cell.status();
-    let drift = dist(&a, &s2["platform_m"]);
+    let drift = dist(&a, &s2.platform_m);
     println!("lockstep: holding drift over 0.5 s {:.3} um", drift * 1e6);
     assert!(drift < 10e-6, "held position drifted {drift} m");
-    assert!(s2["tick"].as_u64() > s["tick"].as_u64(), "loop stopped");
-    cell.json(&["run", "--wait", "--json"]);
+    assert!(s2.tick > s.tick, "loop stopped");
+    cell.job(&["run", "--wait", "--json"]);
     // A new supervisor's reference publisher is set up inside iceoryx2 (counted
     // apart); the loop's own code still allocates nothing.
     let s = cell.status();
-    assert_eq!(s["loop_allocations"], 0, "{s}");
+    assert_eq!(s.loop_allocations, 0, "{s}");
 }
 
 #[test]
@@ -171,11 +166,8 @@ fn hal_killed_the_controller_reports_and_the_cell_faults() {
     let (s, t) = cell.wait_timed("fault", Duration::from_secs(10), |v| {
         v.state == CellState::Fault
     });
-    println!("lockstep: HAL death seen after {t:?}: {}", s["reason"]);
-    assert!(
-        s["reason"].as_str().unwrap().to_lowercase().contains("hal"),
-        "{s}"
-    );
+    println!("lockstep: HAL death seen after {t:?}: {:?}", s.reason);
+    assert!(s.reason.to_lowercase().contains("hal"), "{s}");
 }
 
 #[test]
@@ -188,14 +180,15 @@ fn rogue_publishers_are_rejected_and_counted() {
     let (s, _) = cell.wait_timed(
         "40 rejected reference blocks",
         Duration::from_secs(5),
-        |v| v["reference_rejected"].as_u64().unwrap_or(0) >= 40,
+        |v| v.reference_rejected >= 40,
     );
-    assert_eq!(s["state"], "idle");
-    assert_eq!(s["job_id"], 0, "a rogue reference started a job: {s}");
+    assert_eq!(s.state, CellState::Idle, "{s}");
+    assert_eq!(s.job_id, 0, "a rogue reference started a job: {s}");
 
     let answer = cell.rogue(&["rpc-garbage"]);
     assert!(answer.contains("rejected") || !answer.is_empty());
-    assert!(cell.status()["requests_rejected"].as_u64().unwrap() >= 1);
+    let s = cell.status();
+    assert!(s.requests_rejected >= 1, "{s}");
 
     // A rogue command publisher is refused its port (tests/tests/impostors.rs);
     // the HAL's checks of what the one controller sends are unit tests of
@@ -220,7 +213,8 @@ fn bad_command_lines_fail_with_a_message() {
         assert_eq!(out.status.code(), Some(code), "{args:?}: {err}");
         assert!(err.contains(needle), "{args:?}: {err}");
     }
-    assert_eq!(cell.status()["state"], "idle");
+    let s = cell.status();
+    assert_eq!(s.state, CellState::Idle, "{s}");
 }
 
 #[test]
@@ -230,18 +224,18 @@ fn logger_killed_or_stopped_does_not_touch_the_loop_and_a_new_one_reattaches() {
     let mut l = cell.logger(&first, &[]);
     // SAFETY: signalling our own child.
     unsafe { libc::kill(l.id() as i32, libc::SIGSTOP) };
-    let job = cell.json(&["run", "--wait", "--json"]);
-    assert_eq!(job["underruns"], 0, "{job}");
-    assert_eq!(job["ticks_missing"], 0, "{job}");
+    let job = cell.job(&["run", "--wait", "--json"]);
+    assert_eq!(job.underruns, 0, "{job}");
+    assert_eq!(job.ticks_missing, 0, "{job}");
     unsafe { libc::kill(l.id() as i32, libc::SIGKILL) };
     let _ = l.wait();
     let s = cell.status();
     assert_eq!(s.state, CellState::Done, "{s}");
-    assert_eq!(s["telemetry_lost"], 0, "{s}");
+    assert_eq!(s.telemetry_lost, 0, "{s}");
 
     let second = cell.dir.join("second.mcap");
     let mut l = cell.logger(&second, &[]);
-    cell.json(&["run", "--wait", "--json"]);
+    cell.job(&["run", "--wait", "--json"]);
     unsafe { libc::kill(l.id() as i32, libc::SIGINT) };
     assert!(l.wait().unwrap().success());
     let report = cell.cellctl(&["report", second.to_str().unwrap(), "--json"]);

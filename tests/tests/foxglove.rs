@@ -46,7 +46,7 @@ fn a_default_recording_decodes_with_a_stock_protobuf_decoder_and_matches_the_exp
     let cell = Cell::start("foxrec");
     let file = cell.dir.join("job.mcap");
     let rec = cell.logger(&file, &[]);
-    let summary = cell.json(&["run", "--controller", "cc", "--wait", "--json"]);
+    let summary = cell.job(&["run", "--controller", "cc", "--wait", "--json"]);
     std::thread::sleep(Duration::from_millis(50));
     stop(rec);
 
@@ -79,7 +79,7 @@ fn a_default_recording_decodes_with_a_stock_protobuf_decoder_and_matches_the_exp
                     assert_eq!(tick, last + 1, "ticks are continuous");
                 }
                 last_tick = Some(tick);
-                if u64_of(&msg, "job_id") == summary["job_id"].as_u64().unwrap() {
+                if u64_of(&msg, "job_id") == summary.job_id {
                     let e = f64s(&msg, "contour_error_m")[0];
                     ticks.insert(tick, (f64s(&msg, "q_rad"), f64s(&msg, "iq_a"), e));
                 }
@@ -140,7 +140,7 @@ fn a_default_recording_decodes_with_a_stock_protobuf_decoder_and_matches_the_exp
             "{topic}: {per_topic:?}"
         );
     }
-    let job_ticks = (summary["duration_s"].as_f64().unwrap() * 20_000.0) as usize;
+    let job_ticks = (summary.duration_s * 20_000.0) as usize;
     assert!(
         ticks.len() + 1 >= job_ticks,
         "{} of {job_ticks} ticks",
@@ -148,7 +148,7 @@ fn a_default_recording_decodes_with_a_stock_protobuf_decoder_and_matches_the_exp
     );
     // The job's whole path, a point per 5 ms of its reference.
     assert!(
-        path_points as f64 >= 0.9 * summary["duration_s"].as_f64().unwrap() / 0.005,
+        path_points as f64 >= 0.9 * summary.duration_s / 0.005,
         "{path_points} path points"
     );
     // 50 Hz of cell time over the recording.

@@ -34,7 +34,7 @@ fn a_reset_flag_exempts_no_reference_from_the_limits() {
         });
         cell.rogue(&["reference-reset-far"]);
         let after = cell.wait_until("the refusal", Duration::from_secs(5), |v| {
-            v["reference_rejected"].as_u64() > before["reference_rejected"].as_u64()
+            v.reference_rejected > before.reference_rejected
         });
         std::thread::sleep(Duration::from_millis(600));
         let later = cell.status();
@@ -44,10 +44,7 @@ fn a_reset_flag_exempts_no_reference_from_the_limits() {
             moved(&before, &later)
         );
         assert!(later.hal.drives_enabled, "{later}");
-        assert_eq!(
-            after["job_id"], before["job_id"],
-            "a rogue job started: {after}"
-        );
+        assert_eq!(after.job_id, before.job_id, "a rogue job started: {after}");
         // The cell still runs real jobs.
         let out = cell.cellctl(&["run", "--wait", "--json"]);
         assert!(
@@ -65,7 +62,7 @@ fn a_refused_rogue_job_does_not_wedge_later_jobs() {
     let cell = Cell::start("wedge");
     cell.rogue(&["reference-far-huge-id"]);
     cell.wait_until("the refusal", Duration::from_secs(5), |v| {
-        v["reference_rejected"].as_u64().unwrap_or(0) >= 1
+        v.reference_rejected >= 1
     });
     for _ in 0..2 {
         let out = cell.cellctl(&["run", "--wait", "--json", "--timeout", "60"]);
@@ -178,7 +175,7 @@ fn a_stopped_supervisor_lives_and_agrees_with_the_controller() {
     let s = cell.wait_until("idle again", Duration::from_secs(5), |v| {
         v.state != CellState::Run && v.state != CellState::Approach
     });
-    assert_eq!(s["processes"]["supervisor"], true, "{s}");
+    assert!(s.processes.supervisor, "{s}");
 }
 
 /// A FIFO as a point set is refused at once; the supervisor keeps answering.
@@ -410,8 +407,8 @@ fn another_users_stray_file_in_the_domain_locks_no_one_out() {
     assert_eq!(std::fs::metadata(&stray).unwrap().uid(), 65534);
     let s = cell.status();
     assert_eq!(s.state, CellState::Idle, "{s}");
-    let job = cell.json(&["run", "--feed", "0.05", "--wait", "--json"]);
-    assert_eq!(job["ticks_missing"], 0, "{job}");
+    let job = cell.job(&["run", "--feed", "0.05", "--wait", "--json"]);
+    assert_eq!(job.ticks_missing, 0, "{job}");
     let out = cell.cellctl(&["switch", "cc"]);
     assert!(
         out.status.success(),

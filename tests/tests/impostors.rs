@@ -59,7 +59,7 @@ fn refused(out: &Output, what: &str, needles: &[String]) {
 fn second_loop_processes_and_impostor_publishers_are_refused_by_name() {
     let cell = Cell::start("second");
     let pid = |name: &str| cell.pid(name).unwrap();
-    let quiet = cell.json(&["run", "--feed", "0.01", "--wait", "--json"]);
+    let quiet = cell.job(&["run", "--feed", "0.01", "--wait", "--json"]);
     let idle = cell.status();
 
     // A job runs while each intruder tries to join.
@@ -111,19 +111,16 @@ fn second_loop_processes_and_impostor_publishers_are_refused_by_name() {
         during.state == CellState::Run || during.state == CellState::Approach,
         "the job ended before the intruders: {during}"
     );
-    let done = cell.json(&["job", &id, "--wait", "--json"]);
+    let done = cell.job(&["job", &id, "--wait", "--json"]);
     assert_eq!(
-        done["telemetry_digest"], quiet["telemetry_digest"],
+        done.telemetry_digest, quiet.telemetry_digest,
         "the intruders changed the job: {done}\n{quiet}"
     );
     let s = cell.status();
     assert_eq!(s.state, CellState::Done, "{s}");
-    assert_eq!(s["reason"], "", "{s}");
+    assert_eq!(s.reason, "", "{s}");
     assert!(s.hal.drives_enabled, "{s}");
-    assert_eq!(
-        s["hal"]["rejected_commands"],
-        idle["hal"]["rejected_commands"]
-    );
+    assert_eq!(s.hal.rejected_commands, idle.hal.rejected_commands);
     let services = cell.json(&["services", "--json"]);
     for name in ["cell/hal/feedback", "cell/controller/command"] {
         let row = services["services"]

@@ -1,6 +1,7 @@
 //! `cellctl monitor` as a person uses it: in a terminal (tmux) beside a
 //! lockstep cell, read off the screen, driven by keys.
 
+use cell_shared::rpc::CellState;
 use cell_tests::{bin_dir, Cell};
 use std::process::{Command, Output, Stdio};
 use std::time::{Duration, Instant};
@@ -113,7 +114,8 @@ fn the_monitor_shows_the_cell_and_answers_its_keys() {
         &["switched to cc at tick", "law cc"],
         Duration::from_secs(10),
     );
-    assert_eq!(cell.status()["controller"], "cc");
+    let s = cell.status();
+    assert_eq!(s.law_name(), "cc", "{s}");
     println!("{screen}");
 
     tmux.keys("a");
@@ -121,7 +123,7 @@ fn the_monitor_shows_the_cell_and_answers_its_keys() {
     tmux.keys("y");
     tmux.wait_for(&["job aborted"], Duration::from_secs(10));
     let s = cell.status();
-    assert_ne!(s["state"], "run", "{s}");
+    assert_ne!(s.state, CellState::Run, "{s}");
     let report = cell.cellctl(&["job", &job.to_string()]);
     let err = String::from_utf8_lossy(&report.stderr);
     assert!(err.contains("aborted by operator"), "{err}");

@@ -147,7 +147,7 @@ fn ijc_with_mn_by_pose_beats_the_home_constant_on_the_same_job() {
         );
         let mut got = Vec::new();
         for law in ["ijc", "cc"] {
-            let done = cell.json(&[
+            let done = cell.job(&[
                 "run",
                 "--controller",
                 law,
@@ -155,8 +155,8 @@ fn ijc_with_mn_by_pose_beats_the_home_constant_on_the_same_job() {
                 "--wait",
                 "--json",
             ]);
-            assert_eq!(done["controller"], law, "{done}");
-            got.push(done["steady_mean_contour_error_m"].as_f64().unwrap());
+            assert_eq!(done.controller, law, "{done}");
+            got.push(done.steady_mean_contour_error_m);
         }
         got
     };

@@ -5,22 +5,15 @@
 
 use cell_shared::config::ClockMode;
 use cell_shared::rpc::CellState;
-use cell_tests::{Cell, Options, Status};
+use cell_tests::{Cell, Job, Options, Status};
 use std::time::Duration;
 
 #[test]
 fn a_realtime_job_completes_and_its_summary_says_what_happened() {
     let cell = Cell::start_with("rtjob", Options::realtime());
     cell.wait_until("drives on", Duration::from_secs(20), Status::healthy);
-    let out = cell.cellctl(&["run", "--wait", "--json"]);
-    assert!(
-        out.status.success(),
-        "the realtime job failed: {}\n{}",
-        String::from_utf8_lossy(&out.stderr),
-        cell.logs()
-    );
-    let s: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
-    assert_eq!(s["clock"], "realtime", "{s}");
+    let s = cell.job(&["run", "--wait", "--json"]);
+    assert_eq!(s.clock, "realtime", "{s}");
     for key in [
         "late_ticks",
         "missed_commands",
@@ -30,15 +23,12 @@ fn a_realtime_job_completes_and_its_summary_says_what_happened() {
     ] {
         assert!(s[key].is_u64(), "summary has no {key}: {s}");
     }
-    assert!(s["samples"].as_u64().unwrap() > 40_000, "{s}");
-    assert!(s["mean_contour_error_m"].as_f64().unwrap() < 150e-6, "{s}");
+    assert!(s.samples > 40_000, "{s}");
+    assert!(s.mean_contour_error_m < 150e-6, "{s}");
     // Every tick of the job is either in the telemetry, or one the controller
     // never ran, or lost on the way: the summary accounts for all of them.
-    let missing = s["ticks_missing"].as_u64().unwrap();
-    let (skipped, lost) = (
-        s["skipped_ticks"].as_u64().unwrap(),
-        s["telemetry_lost"].as_u64().unwrap(),
-    );
+    let missing = s.ticks_missing;
+    let (skipped, lost) = (s.skipped_ticks, s.telemetry_lost);
     assert_eq!(missing, skipped + lost, "{s}");
     let text = cell.cellctl(&["run", "--wait"]);
     let text = String::from_utf8_lossy(&text.stdout);
@@ -67,7 +57,7 @@ fn a_stopped_controller_switches_the_drives_off_and_enable_brings_them_back() {
     let s = cell.wait_until("fault state", Duration::from_secs(5), |v| {
         v.state == CellState::Fault
     });
-    assert!(s["reason"].as_str().unwrap().contains("controller"), "{s}");
+    assert!(s.reason.contains("controller"), "{s}");
     let out = cell.cellctl(&["enable"]);
     assert!(
         out.status.success(),
@@ -105,15 +95,15 @@ fn a_stalled_hal_slips_emulated_time_and_is_no_controller_timeout() {
 #[test]
 fn a_lockstep_job_after_a_realtime_stretch_is_the_same_as_before() {
     let cell = Cell::start("clockswap");
-    let physics = |v: &serde_json::Value| {
+    let physics = |v: &Job| {
         (
-            v["duration_s"].clone(),
-            v["mean_contour_error_m"].clone(),
-            v["max_contour_error_m"].clone(),
-            v["samples"].clone(),
+            v.duration_s,
+            v.mean_contour_error_m,
+            v.max_contour_error_m,
+            v.samples,
         )
     };
-    let first = cell.json(&["run", "--wait", "--json"]);
+    let first = cell.job(&["run", "--wait", "--json"]);
     let out = cell.cellctl(&["clock", "realtime"]);
     assert!(
         out.status.success(),
@@ -123,17 +113,17 @@ fn a_lockstep_job_after_a_realtime_stretch_is_the_same_as_before() {
     let s = cell.wait_until("realtime", Duration::from_secs(5), |v| {
         v.clock == Some(ClockMode::Realtime) && v.healthy()
     });
-    assert!(s["loop_sched"].as_str().unwrap().contains("nice"), "{s}");
-    let rt = cell.json(&["run", "--wait", "--json"]);
-    assert_eq!(rt["clock"], "realtime", "{rt}");
+    assert!(s.loop_sched.contains("nice"), "{s}");
+    let rt = cell.job(&["run", "--wait", "--json"]);
+    assert_eq!(rt.clock, "realtime", "{rt}");
     let out = cell.cellctl(&["clock", "lockstep"]);
     assert!(
         out.status.success(),
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    let again = cell.json(&["run", "--wait", "--json"]);
-    assert_eq!(again["clock"], "lockstep");
+    let again = cell.job(&["run", "--wait", "--json"]);
+    assert_eq!(again.clock, "lockstep");
     assert_eq!(physics(&first), physics(&again), "{first}\n{again}");
     // A clock change while a job runs is refused.
     let out = cell.cellctl(&["run", "--feed", "0.01"]);

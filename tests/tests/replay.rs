@@ -3,7 +3,7 @@
 //! bit; another law is replayed open loop; files that are no recording, are
 //! cut short or lack a channel are refused by name.
 
-use cell_tests::{bin_dir, Cell, Reaped};
+use cell_tests::{bin_dir, Cell, Job, Reaped};
 use std::path::Path;
 use std::process::{Command, Output, Stdio};
 use std::time::Duration;
@@ -107,11 +107,11 @@ fn a_recorded_cc_job_with_a_switch_replays_bit_for_bit() {
         }
         assert_eq!(cell.json(&["switch", law, "--json"])["controller"], law);
     }
-    let summary = cell.json(&["job", &job.to_string(), "--wait", "--json"]);
-    assert_eq!(summary["ticks_missing"], 0, "{summary}");
+    let summary = cell.job(&["job", &job.to_string(), "--wait", "--json"]);
+    assert_eq!(summary.ticks_missing, 0, "{summary}");
     // Named after every law it ran, in order, not the last one.
-    assert_eq!(summary["controller"], "cc+ijc", "{summary}");
-    let switches = summary["switch_ticks"].as_array().unwrap().len();
+    assert_eq!(summary.controller, "cc+ijc", "{summary}");
+    let switches = summary.switch_ticks.len();
     assert!(switches >= 2, "{summary}");
     // A stretch of holding after the job, so the recording ends outside it.
     std::thread::sleep(Duration::from_millis(50));
@@ -131,7 +131,7 @@ fn a_recorded_cc_job_with_a_switch_replays_bit_for_bit() {
     assert_eq!(r["open_loop"], false, "{r}");
     assert_eq!(r["lost_at_tick"], serde_json::Value::Null, "{r}");
     assert!(r["jobs"].as_array().unwrap().contains(&job.into()), "{r}");
-    let job_ticks = (summary["duration_s"].as_f64().unwrap() * 20_000.0) as u64;
+    let job_ticks = (summary.duration_s * 20_000.0) as u64;
     assert!(
         r["commands_compared"].as_u64().unwrap() > job_ticks,
         "{r} against a job of {job_ticks} ticks"
@@ -145,7 +145,7 @@ fn a_recorded_cc_job_with_a_switch_replays_bit_for_bit() {
     let unswitched = json(&out);
     assert_eq!(unswitched["open_loop"], false, "{unswitched}");
     let first = unswitched["first_mismatch_tick"].as_u64().unwrap();
-    let switched_at = summary["switch_ticks"][0].as_u64().unwrap();
+    let switched_at = summary.switch_ticks[0];
     assert!(first >= switched_at, "{unswitched} {summary}");
     assert!(
         String::from_utf8_lossy(&out.stderr).contains("differ from the recording"),
@@ -209,7 +209,7 @@ fn a_recording_without_the_channels_replay_needs_is_refused_by_name() {
     let cell = Cell::start("replaych");
     let only_status = cell.dir.join("status.mcap");
     let rec = logger(&cell, &only_status, Some("hal/status"));
-    cell.json(&["run", "--wait", "--json"]);
+    cell.job(&["run", "--wait", "--json"]);
     stop(rec);
     let out = replay(&cell, &[only_status.to_str().unwrap()]);
     let err = String::from_utf8_lossy(&out.stderr);
@@ -218,7 +218,7 @@ fn a_recording_without_the_channels_replay_needs_is_refused_by_name() {
 
     let no_reference = cell.dir.join("telemetry.mcap");
     let rec = logger(&cell, &no_reference, Some("telemetry"));
-    cell.json(&["run", "--wait", "--json"]);
+    cell.job(&["run", "--wait", "--json"]);
     stop(rec);
     let out = replay(&cell, &[no_reference.to_str().unwrap()]);
     let err = String::from_utf8_lossy(&out.stderr);
@@ -269,9 +269,11 @@ fn a_realtime_recording_with_skipped_ticks_replays_bit_for_bit() {
     // replay all the same.
     let waited = cell.cellctl(&["job", &id, "--wait", "--json"]);
     if waited.status.success() {
-        let summary = json(&waited);
-        assert!(summary["skipped_ticks"].as_u64().unwrap() > 0, "{summary}");
-        assert_eq!(summary["telemetry_lost"], 0, "{summary}");
+        let v = json(&waited);
+        let summary = Job::from_json(v.clone())
+            .unwrap_or_else(|e| panic!("job {id}: not a job summary ({e}): {v}"));
+        assert!(summary.skipped_ticks > 0, "{summary}");
+        assert_eq!(summary.telemetry_lost, 0, "{summary}");
     } else {
         let err = String::from_utf8_lossy(&waited.stderr);
         assert!(err.contains("controller timeout"), "{err}");

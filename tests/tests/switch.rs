@@ -1,5 +1,6 @@
 //! Hot swap between IJC and CC while the robot moves (lockstep, real processes).
 
+use cell_shared::rpc::CellState;
 use cell_tests::Cell;
 
 #[test]
@@ -29,37 +30,31 @@ fn fifty_switches_during_one_spiral_are_bumpless_and_acknowledged() {
     );
     let s = cell.status();
     assert_eq!(
-        s["state"],
-        "run",
+        s.state,
+        CellState::Run,
         "the job ended before the last switch (at tick {:?}): the cell ran faster than \
          the test switches, so the job is too short: {s}",
         acked.last()
     );
-    let r = cell.json(&["job", &job.to_string(), "--wait", "--json"]);
-    assert_eq!(r["underruns"], 0, "{r}");
-    assert_eq!(r["ticks_missing"], 0, "{r}");
-    let seen: Vec<u64> = r["switch_ticks"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|t| t.as_u64().unwrap())
-        .collect();
+    let r = cell.job(&["job", &job.to_string(), "--wait", "--json"]);
+    assert_eq!(r.underruns, 0, "{r}");
+    assert_eq!(r.ticks_missing, 0, "{r}");
     assert_eq!(
-        seen, acked,
+        r.switch_ticks, acked,
         "telemetry shows the law changing at other ticks than acknowledged"
     );
     // Per switch and joint: the current may change by IJC's own step plus
     // the CC term switched on or off, within that term's bound.
-    assert_eq!(r["switch_bound_violations"], 0, "{r}");
-    assert!(r["switch_max_step_a"].as_f64().unwrap() > 0.0, "{r}");
+    assert_eq!(r.switch_bound_violations, 0, "{r}");
+    assert!(r.switch_max_step_a > 0.0, "{r}");
     // The whole loop body (receive, requests, reference fill, 50 swaps, the
     // job, send, telemetry push) ran without one allocation of its own; inside
     // iceoryx2 there is one per command loaned (iceoryx2 0.10): one per tick,
     // plus the few answers sent again to a republished sample at start-up.
     let s = cell.status();
-    assert_eq!(s["loop_allocations"], 0, "the loop's code allocated: {s}");
+    assert_eq!(s.loop_allocations, 0, "the loop's code allocated: {s}");
     let transport = s.transport_allocations;
-    let ticks = s["loop"]["cycles"].as_u64().unwrap();
+    let ticks = s.loop_total.cycles;
     assert!(
         transport <= ticks + ticks / 100 + 1000,
         "iceoryx2 allocated {transport} times in {ticks} cycles: {s}"
@@ -74,5 +69,6 @@ fn switch_refuses_unknown_laws_and_faulted_cells() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("ijc, cc"));
     let v = cell.json(&["switch", "cc", "--json"]);
     assert_eq!(v["controller"], "cc");
-    assert_eq!(cell.status()["controller"], "cc");
+    let s = cell.status();
+    assert_eq!(s.law_name(), "cc", "{s}");
 }

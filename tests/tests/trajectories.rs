@@ -38,7 +38,7 @@ fn shipped_point_sets_run_with_cc() {
         ("figure8.txt", "mm"),
     ] {
         let path = repo().join("config/paths").join(file);
-        let s = cell.json(&[
+        let s = cell.job(&[
             "run",
             "--trajectory",
             path.to_str().unwrap(),
@@ -49,13 +49,10 @@ fn shipped_point_sets_run_with_cc() {
             "--wait",
             "--json",
         ]);
-        assert_eq!(s["trajectory"], file);
-        assert_eq!(s["underruns"], 0, "{s}");
-        assert!(s["samples"].as_u64().unwrap() > 1000, "{s}");
-        assert!(
-            s["mean_contour_error_m"].as_f64().unwrap() < 50e-6,
-            "{file}: {s}"
-        );
+        assert_eq!(s.trajectory, file);
+        assert_eq!(s.underruns, 0, "{s}");
+        assert!(s.samples > 1000, "{s}");
+        assert!(s.mean_contour_error_m < 50e-6, "{file}: {s}");
     }
 }
 
@@ -143,7 +140,7 @@ fn bad_point_sets_are_refused_and_nothing_moves() {
         );
         let s = cell.status();
         assert_eq!(s.state, CellState::Idle, "{name} moved the cell: {s}");
-        assert_eq!(s["job_id"], before["job_id"], "{name} started a job");
+        assert_eq!(s.job_id, before.job_id, "{name} started a job");
     }
     // Consecutive duplicates are dropped and said so; the job runs.
     let mut dup = circle(40, 1.0, -0.05);

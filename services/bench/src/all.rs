@@ -5,7 +5,7 @@
 use crate::context::{self, Ctx};
 use crate::figures::criterion::{self, Criterion};
 use crate::figures::{
-    bridge, compute, contention, handoff, idle, lockstep, logger, realtime, trajectory,
+    bridge, compute, contention, handoff, idle, lockstep, logger, monitor, realtime, trajectory,
 };
 use crate::stats::{or_nan, round1};
 use crate::sys::{self, LoadShare, Machine};
@@ -45,6 +45,9 @@ pub struct All {
     /// Older saved runs have none.
     #[serde(default)]
     pub bridge: bridge::Bridge,
+    /// Older saved runs have none.
+    #[serde(default)]
+    pub monitor: monitor::MonitorCost,
     /// Other work on the machine during each figure.
     pub foreign_load: ForeignLoad,
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -64,6 +67,8 @@ pub struct ForeignLoad {
     pub logger: LoadShare,
     #[serde(default)]
     pub bridge: LoadShare,
+    #[serde(default)]
+    pub monitor: LoadShare,
 }
 
 #[derive(Debug, Clone, Default, Serialize, Deserialize)]
@@ -118,6 +123,11 @@ impl All {
         let bridge = bridge::measure(ctx, seconds)?;
         let bridge_load = load.stop();
 
+        // Half a window open, half closed: the realtime loop's counts side by side.
+        let load = sys::Load::start();
+        let monitor = monitor::measure(ctx, (seconds / 2.0).max(2.0), 1)?;
+        let monitor_load = load.stop();
+
         Ok(All {
             machine,
             compute,
@@ -129,12 +139,14 @@ impl All {
             realtime,
             logger,
             bridge,
+            monitor,
             foreign_load: ForeignLoad {
                 compute: compute_load,
                 lockstep: lockstep_load,
                 realtime: realtime_load,
                 logger: logger_load,
                 bridge: bridge_load,
+                monitor: monitor_load,
             },
             criterion: opts.criterion.as_deref().map(criterion::read),
             machine_after: MachineAfter {
@@ -160,19 +172,22 @@ impl All {
         rows.extend(crit.trajectory_rows());
         rows.extend(self.logger.rows());
         rows.extend(self.bridge.rows());
+        rows.extend(self.monitor.rows());
         let mut notes = self.realtime.notes();
         notes.extend(self.handoff.notes());
         notes.extend(self.idle.notes());
         notes.extend(self.logger.notes());
         notes.extend(self.bridge.notes());
+        notes.extend(self.monitor.notes());
         let fl = &self.foreign_load;
         notes.push(format!(
-            "other work on the machine during the figures (cores busy not counting ours): compute {}, lockstep + hand-off {}, realtime {}, logger {}, bridge {}",
+            "other work on the machine during the figures (cores busy not counting ours): compute {}, lockstep + hand-off {}, realtime {}, logger {}, bridge {}, monitor {}",
             js(&fl.compute.foreign_cores),
             js(&fl.lockstep.foreign_cores),
             js(&fl.realtime.foreign_cores),
             js(&fl.logger.foreign_cores),
-            js(&fl.bridge.foreign_cores)
+            js(&fl.bridge.foreign_cores),
+            js(&fl.monitor.foreign_cores)
         ));
         notes.push(format!(
             "load average at the end {}; whole run {:.0} s",

@@ -72,6 +72,12 @@ fn run(args: Args) -> Result<()> {
         }
     }
     let counters = relay::Counters::new(relay::channels());
+    let listening: Vec<&str> = endpoints
+        .iter()
+        .map(|e| e.grant.endpoint.as_str())
+        .filter(|e| !e.is_empty())
+        .collect();
+    let listening = listening.join(" ");
     let opts = operator::Options {
         domain: domain.clone(),
         config: path.display().to_string(),
@@ -81,7 +87,7 @@ fn run(args: Args) -> Result<()> {
     let (relayed, answered) = std::thread::scope(|s| {
         let relay = s.spawn(|| {
             let sessions: Vec<&Session> = endpoints.iter().map(|e| &e.session).collect();
-            let r = relay::run(&sessions, &domain, &counters, &stop);
+            let r = relay::run(&sessions, &domain, &listening, &counters, &stop);
             // A failed relay stops the bridge: a half bridge would look whole.
             shutdown.request();
             r

@@ -8,9 +8,12 @@
 //! tick gaps, here (`Counters::lost`) and at the reader.
 
 use anyhow::{anyhow, Result};
+use cell_readers::beacon::{Beacon, Figures};
 use cell_readers::gaps::GapCounter;
 use cell_readers::taps::{self, Attach, Drained};
+use cell_shared::channels;
 use cell_shared::channels::ChannelInfo;
+use cell_shared::process::Process;
 use cell_shared::remote;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::Duration;
@@ -60,10 +63,12 @@ impl Counters {
     }
 }
 
-/// Relays onto every session until `stop()`.
+/// Relays onto every session until `stop()`; `name` says where (the
+/// endpoints it listens on) in the bridge's beacon.
 pub fn run(
     sessions: &[&Session],
     domain: &str,
+    name: &str,
     counters: &Counters,
     stop: &dyn Fn() -> bool,
 ) -> Result<()> {
@@ -85,6 +90,7 @@ pub fn run(
         gaps.push(GapCounter::for_channel(c));
     }
     let mut drained = Drained::default();
+    let mut beacon = None;
     while !stop() {
         for i in attach.rescan() {
             counters.attached[i].store(true, Ordering::Relaxed);
@@ -105,9 +111,43 @@ pub fn run(
             counters.published[i].fetch_add(drained.len() as u64, Ordering::Relaxed);
             counters.lost[i].store(gaps[i].lost, Ordering::Relaxed);
         }
+        say(&attach, counters, name, &mut beacon);
         std::thread::sleep(POLL);
     }
     Ok(())
+}
+
+/// Tells the cell what the bridge attached and lost (`beacon`), once the
+/// cell's channels are there.
+fn say(attach: &Attach, counters: &Counters, name: &str, beacon: &mut Option<Option<Beacon>>) {
+    let attached = counters
+        .attached
+        .iter()
+        .filter(|a| a.load(Ordering::Relaxed))
+        .count() as u32;
+    if attached == 0 {
+        return;
+    }
+    let b = beacon.get_or_insert_with(|| {
+        Beacon::on(attach.node(), Process::Bridge, name)
+            .map_err(|e| {
+                eprintln!("cell-bridge: warning: {e:#}; its losses are not in `cellctl status`")
+            })
+            .ok()
+    });
+    let Some(b) = b else { return };
+    let sum = |v: &[AtomicU64]| v.iter().map(|x| x.load(Ordering::Relaxed)).sum();
+    let telemetry = counters
+        .channels
+        .iter()
+        .position(|c| c.name == channels::TELEMETRY.name);
+    b.tick(Figures {
+        attached,
+        wanted: counters.channels.len() as u32,
+        samples: sum(&counters.published),
+        lost: sum(&counters.lost),
+        telemetry_lost: telemetry.map_or(0, |i| counters.lost[i].load(Ordering::Relaxed)),
+    });
 }
 
 /// The channels a bridge relays: every channel a logger may record.

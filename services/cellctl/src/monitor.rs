@@ -89,6 +89,8 @@ struct View {
     /// Ticks by the controller's lateness since the monitor opened
     /// (`channels::lateness`).
     lateness: [u64; lateness::COUNT],
+    /// The HAL's tick-lateness counts when the monitor opened.
+    hal_lateness_at_open: Option<[u64; lateness::COUNT]>,
     confirm: Option<Action>,
     help: bool,
 }
@@ -126,6 +128,7 @@ impl View {
             }
             self.last_state = Some(s.state);
         }
+        self.hal_lateness_at_open.get_or_insert(s.hal.lateness_hist);
         let now = Instant::now();
         match &self.second_ago {
             Some((t, old)) if now.duration_since(*t) >= Duration::from_secs(1) => {
@@ -311,7 +314,7 @@ fn draw(f: &mut Frame, view: &View, src: &Sources) {
     let [head, job, loops, drives, bottom, keys] = Layout::vertical([
         Constraint::Length(5),
         Constraint::Length(6),
-        Constraint::Length(7),
+        Constraint::Length(8),
         Constraint::Length(6),
         Constraint::Min(4),
         Constraint::Length(1),
@@ -463,6 +466,9 @@ fn draw_loops(f: &mut Frame, area: Rect, view: &View) {
         .zip(s.hal.miss_runs)
         .map(|((_, label), n)| format!("{label}: {n}"))
         .collect();
+    let at_open = view.hal_lateness_at_open.unwrap_or(s.hal.lateness_hist);
+    let hal_lateness: [u64; lateness::COUNT] =
+        std::array::from_fn(|i| s.hal.lateness_hist[i].saturating_sub(at_open[i]));
     let lines = vec![
         Line::from(format!(
             "per second: ticks {}  missed {}  late {}  slipped {}  overruns {}",
@@ -483,6 +489,10 @@ fn draw_loops(f: &mut Frame, area: Rect, view: &View) {
             "miss runs by length [ticks] {}; longest {} ticks",
             runs.join("  "),
             s.hal.longest_miss_run_ticks,
+        )),
+        Line::from(format!(
+            "HAL tick lateness since opened [us] {}",
+            lateness_text(&hal_lateness)
         )),
         Line::from(format!(
             "controller lateness since opened [us] {}",
@@ -544,6 +554,11 @@ fn draw_readers(f: &mut Frame, area: Rect, view: &View) {
         .map(|(c, n)| Line::from(format!("{}: {n}", c.trim_start_matches("cell/"))))
         .collect();
     if let Some(s) = &view.status {
+        lines.extend(
+            s.readers
+                .iter()
+                .map(|r| Line::from(crate::output::reader_text(r))),
+        );
         lines.push(Line::from(format!(
             "telemetry lost by the cell's ring: {}",
             s.telemetry_lost

@@ -89,10 +89,21 @@ pub fn status(s: &CellStatus, as_json: bool) -> Out {
         ms(l.controller_status_age_ms),
         l.late_statuses
     );
+    for r in &s.readers {
+        println!("  reader      {}", reader_text(r));
+    }
     for p in &s.privileges {
         println!("  privileges  {p}");
     }
     Ok(())
+}
+
+/// One reader as the status and the monitor print it.
+pub fn reader_text(r: &cell_shared::rpc::ReaderInfo) -> String {
+    format!(
+        "{} {} ({}): {} of {} channels, {} samples, lost {} (telemetry ticks {})",
+        r.program, r.pid, r.name, r.attached, r.wanted, r.samples, r.lost, r.telemetry_lost
+    )
 }
 
 fn row(name: &str, l: &LoopInfo) {

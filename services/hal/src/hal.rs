@@ -13,7 +13,7 @@
 use crate::pacer::TickStart;
 use crate::plant::Plant;
 use cell_shared::channels::{
-    cmd_flags, miss_runs, CurrentCommand, Fault, HalFeedback, HalRequest, HalRequestKind,
+    cmd_flags, lateness, miss_runs, CurrentCommand, Fault, HalFeedback, HalRequest, HalRequestKind,
     HalStatus, LoopStats,
 };
 use cell_shared::config::{CellConfig, ClockMode};
@@ -69,6 +69,8 @@ pub struct Counters {
     pub longest_miss_run: u64,
     /// Ended runs of held ticks by length (`channels::miss_runs`).
     pub miss_runs: [u64; miss_runs::COUNT],
+    /// Realtime ticks by how late they started (`channels::lateness`).
+    pub lateness: [u64; lateness::COUNT],
 }
 
 pub struct Hal {
@@ -271,6 +273,7 @@ impl Hal {
         let realtime = self.clock == ClockMode::Realtime;
         if realtime {
             self.counters.late_ticks += u64::from(t.late);
+            self.counters.lateness[lateness::bucket(t.lateness_ns)] += 1;
             if t.slipped > 0 {
                 self.counters.slips += 1;
                 self.counters.slipped_ticks += t.slipped;
@@ -445,6 +448,7 @@ impl Hal {
             group_nice: cell_shared::group::code(),
             _pad_sched: 0,
             miss_runs: self.counters.miss_runs,
+            lateness_hist: self.counters.lateness,
             fault_wall_ns: if self.fault() == Fault::ControllerTimeout {
                 self.fault_wall_ns
             } else {

@@ -319,19 +319,32 @@ impl Cell {
         timeout: Duration,
         ok: impl Fn(&CellStatus) -> bool,
     ) -> Result<CellStatus> {
+        self.poll(what, timeout, Self::status, ok).map(|(s, _)| s)
+    }
+
+    /// Reads with `read` every 20 ms until `ok` holds for what it read, and
+    /// says how long that took. A read that fails is tried again; an error
+    /// after `timeout` names `what`, the last value read (or why it could
+    /// not be read) and the logs' place.
+    pub fn poll<T: std::fmt::Debug>(
+        &self,
+        what: &str,
+        timeout: Duration,
+        read: impl Fn(&Self) -> Result<T>,
+        ok: impl Fn(&T) -> bool,
+    ) -> Result<(T, Duration)> {
         let t0 = Instant::now();
         loop {
-            let last = self.status();
-            match &last {
-                Ok(s) if ok(s) => return Ok(s.clone()),
-                _ => {}
-            }
+            let last = match read(self) {
+                Ok(v) if ok(&v) => return Ok((v, t0.elapsed())),
+                last => last,
+            };
             if t0.elapsed() > timeout {
                 bail!(
                     "{what} did not happen within {timeout:?} in the cell of domain {}; last status {}; logs in {}",
                     self.domain,
                     match last {
-                        Ok(s) => format!("{s:?}"),
+                        Ok(v) => format!("{v:?}"),
                         Err(e) => format!("unreadable: {e:#}"),
                     },
                     self.dir.display()
@@ -468,7 +481,8 @@ mod tests {
                 "last_command_tick": 4, "current_a": [0.0, 0.0, 0.0],
                 "i2t_fraction": [0.0, 0.0, 0.0], "slips": 0, "slipped_ticks": 0,
                 "held_ticks": 0, "longest_miss_run_ticks": 0, "watchdog_timeout_ns": 5000000,
-                "miss_runs": [0, 0, 0, 0, 0, 0], "watchdog_trip_wall_ns": 0,
+                "miss_runs": [0, 0, 0, 0, 0, 0], "lateness_hist": [0, 0, 0, 0, 0, 0, 0, 0, 0],
+                "watchdog_trip_wall_ns": 0,
                 "last_command_wall_ns": 0
             },
             "loop": serde_json::to_value(LoopInfo::default()).unwrap(),

@@ -29,6 +29,7 @@
 
 use crate::direct::RecordingFile;
 use anyhow::{anyhow, bail, Context, Result};
+use cell_readers::beacon::{Beacon, Figures};
 use cell_readers::ctypes::{self, read_uint, CtypesSchema, ENCODING};
 use cell_readers::gaps::GapCounter;
 use cell_readers::proto::{self, Layout, Shape};
@@ -37,6 +38,7 @@ use cell_readers::taps::{logger_node, open_tap, Tap};
 use cell_shared::channels::{self, ChannelInfo, ReferenceBlock, TelemetryBlock};
 use cell_shared::config::Geometry;
 use cell_shared::ipc;
+use cell_shared::process::Process;
 use foxglove::Encode;
 use mcap::records::{MessageHeader, Metadata};
 use mcap::{Compression, WriteOptions, Writer};
@@ -452,10 +454,11 @@ fn receive(
 }
 
 /// Channels whose `time_ns` is not cell time (see `write`).
-pub const NOT_CELL_TIME: [&str; 3] = [
+pub const NOT_CELL_TIME: [&str; 4] = [
     channels::REFERENCE.name,
     channels::HAL_REQUEST.name,
     channels::CONTROLLER_REQUEST.name,
+    channels::READER_STATUS.name,
 ];
 
 struct Chan {
@@ -506,6 +509,36 @@ impl Progress {
             bytes as f64 / 1e6
         );
         let _ = std::io::stderr().flush();
+    }
+}
+
+/// The logger's beacon (`cell_readers::beacon`), for a cell on this machine
+/// only: a remote cell's readers are its own host's to tell. Without one the
+/// recording goes on.
+fn open_beacon(opts: &RecordOptions) -> Option<Beacon> {
+    if !matches!(opts.source, Source::Local) {
+        return None;
+    }
+    let name = opts.out.display().to_string();
+    Beacon::open(&opts.domain, Process::Logger, &name)
+        .map_err(|e| {
+            eprintln!("cell-logger: warning: {e:#}; its losses are not in `cellctl status`")
+        })
+        .ok()
+}
+
+/// What the beacon says: the channels attached and their losses so far.
+fn figures(chans: &[Option<Chan>]) -> Figures {
+    let live = || chans.iter().flatten();
+    Figures {
+        attached: live().count() as u32,
+        wanted: chans.len() as u32,
+        samples: live().map(|c| c.messages).sum(),
+        lost: live().map(|c| c.gaps.lost).sum(),
+        telemetry_lost: live()
+            .filter(|c| c.info.name == channels::TELEMETRY.name)
+            .map(|c| c.gaps.lost)
+            .sum(),
     }
 }
 
@@ -750,6 +783,7 @@ fn write(
     // publish time.
     let mut cell_time_ns = 0u64;
     let mut finishing = false;
+    let mut beacon = None;
     loop {
         if !finishing {
             let over = match started {
@@ -802,6 +836,9 @@ fn write(
                 if writer.is_none() {
                     writer = Some(open_writer(&opts.out, opts.compression)?);
                     started = Some(Instant::now());
+                }
+                if beacon.is_none() {
+                    beacon = Some(open_beacon(opts));
                 }
                 let w = writer.as_mut().expect("opened above");
                 let info = opts.channels[i];
@@ -917,6 +954,9 @@ fn write(
         if let Some(s) = started {
             progress.tick(&chans, s, false);
         }
+        if let Some(Some(b)) = beacon.as_mut() {
+            b.tick(figures(&chans));
+        }
     }
     let Some(mut w) = writer else {
         bail!(
@@ -926,6 +966,9 @@ fn write(
     };
     if let Some(s) = started {
         progress.tick(&chans, s, true);
+    }
+    if let Some(Some(b)) = beacon.as_mut() {
+        b.publish(figures(&chans));
     }
     if progress.enabled {
         eprintln!();

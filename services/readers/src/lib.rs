@@ -6,6 +6,8 @@
 //!   interface, opened (never created), with safe overflow, off the loops'
 //!   CPUs; the two 20 kHz loop channels are refused.
 //! * `gaps`: losses counted from the data itself (ticks on telemetry).
+//! * `beacon`: a reader's attached channels and losses on
+//!   `cell/readers/status`, for `cellctl status` and the monitor.
 //! * `ctypes`: the payloads' field table as JSON, for raw-byte readers.
 //! * With feature `scene`: `proto` (protobuf descriptors generated from the
 //!   field table, which Foxglove decodes as they are) and `scene` (the 3-D
@@ -17,6 +19,7 @@
 /// `toml`), so that `cellctl replay` needs nothing but the file.
 pub const CONFIG_RECORD: &str = "cell-config";
 
+pub mod beacon;
 pub mod ctypes;
 pub mod gaps;
 pub mod taps;

@@ -133,6 +133,7 @@ tap_table!(
     HAL_REQUEST,
     CONTROLLER_REQUEST,
     SUPERVISOR_STATE,
+    READER_STATUS,
 );
 
 /// Every channel a logger may record: the contract less the loop channels (the
@@ -243,6 +244,11 @@ pub struct Attach {
 }
 
 impl Attach {
+    /// The node the taps are on, for a reader's other ports (its beacon).
+    pub fn node(&self) -> &CellNode {
+        &self.node
+    }
+
     /// How often channels not attached yet are looked for.
     pub const RESCAN: std::time::Duration = std::time::Duration::from_millis(500);
 

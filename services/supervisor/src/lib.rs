@@ -5,6 +5,7 @@ pub mod job;
 pub mod machine;
 pub mod plan;
 pub mod points;
+pub mod readers;
 pub mod stats;
 pub mod trajectory;
 pub mod validate;

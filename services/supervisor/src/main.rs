@@ -9,7 +9,7 @@
 use anyhow::{Context, Result};
 use cell_shared::channels::{
     self, ControllerRequest, ControllerRequestKind, ControllerStatus, HalRequest, HalRequestKind,
-    HalStatus, LoopState, ReferenceBlock, SupervisorState, TelemetryBlock, REF_BLOCK,
+    HalStatus, LoopState, ReaderStatus, ReferenceBlock, SupervisorState, TelemetryBlock, REF_BLOCK,
     REF_IN_FLIGHT,
 };
 use cell_shared::config::{CellConfig, ClockMode, Law};
@@ -24,6 +24,7 @@ use cell_shared::rpc::{
 use cell_shared::stopline::{Stop, StopLine};
 use cell_supervisor::machine::{Gone, Health, Machine};
 use cell_supervisor::plan::{self, Planned};
+use cell_supervisor::readers::Readers;
 use cell_supervisor::stats::JobRecorder;
 use clap::Parser;
 use std::collections::BTreeMap;
@@ -73,6 +74,7 @@ struct Ports {
     telemetry: Sub<TelemetryBlock>,
     ctl_status: Sub<ControllerStatus>,
     hal_status: Sub<HalStatus>,
+    reader_status: Sub<ReaderStatus>,
     rpc: RpcServer,
 }
 
@@ -126,6 +128,7 @@ struct Supervisor {
     ports: Ports,
     machine: Machine,
     hal: Option<(HalStatus, Instant)>,
+    readers: Readers,
     ctl: Option<(ControllerStatus, Instant)>,
     /// The loops' pulse (the doorbell's ring counts).
     pulse: Pulse,
@@ -188,6 +191,7 @@ fn run(args: Args) -> Result<()> {
         telemetry: ipc::subscriber(&node, &channels::TELEMETRY, None)?,
         ctl_status: ipc::subscriber(&node, &channels::CONTROLLER_STATUS, None)?,
         hal_status: ipc::subscriber(&node, &channels::HAL_STATUS, None)?,
+        reader_status: ipc::subscriber(&node, &channels::READER_STATUS, None)?,
     };
     tracing::info!(domain = %ipc::domain()?, "cell-supervisor up; {session}");
     let mut sup = Supervisor {
@@ -202,6 +206,7 @@ fn run(args: Args) -> Result<()> {
         ports,
         machine: Machine::default(),
         hal: None,
+        readers: Readers::default(),
         ctl: None,
         pulse: Pulse::new(),
         domain: ipc::domain()?,
@@ -328,6 +333,10 @@ impl Supervisor {
             }
             self.ctl = Some((*s, now));
         }
+        while let Ok(Some(s)) = self.ports.reader_status.receive() {
+            self.readers.take(*s);
+        }
+        self.readers.forget_silent(wall);
     }
 
     /// A loop is alive while its pulse or its status moves: the pulse is
@@ -970,6 +979,7 @@ impl Supervisor {
                 longest_miss_run_ticks: hal.longest_miss_run_ticks,
                 watchdog_timeout_ns: hal.watchdog_timeout_ns,
                 miss_runs: hal.miss_runs,
+                lateness_hist: hal.lateness_hist,
                 watchdog_trip_wall_ns: hal.fault_wall_ns,
                 last_command_wall_ns: hal.last_command_wall_ns,
             },
@@ -995,6 +1005,7 @@ impl Supervisor {
             .text(),
             liveness: self.liveness(),
             privileges: self.privileges(),
+            readers: self.readers.list(cell_shared::rt::now_ns()),
         }
     }
 

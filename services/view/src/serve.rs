@@ -9,6 +9,7 @@
 //! logger does.
 
 use anyhow::{anyhow, Result};
+use cell_readers::beacon::{Beacon, Figures};
 use cell_readers::ctypes::{self, CtypesSchema};
 use cell_readers::gaps::GapCounter;
 use cell_readers::proto::{self, Layout};
@@ -16,6 +17,7 @@ use cell_readers::scene::{self, Scene};
 use cell_readers::taps::{Attach, Drained};
 use cell_shared::channels::{self, ChannelInfo, ReferenceBlock, TelemetryBlock};
 use cell_shared::config::Geometry;
+use cell_shared::process::Process;
 use foxglove::messages::SceneUpdate;
 use foxglove::{ChannelBuilder, Context, PartialMetadata, RawChannel, Schema};
 use std::net::SocketAddr;
@@ -130,9 +132,42 @@ impl Server {
         self.address
     }
 
+    /// Tells the cell what this view attached and lost (`beacon`), once
+    /// the cell's channels are there: before, there is no cell to tell.
+    fn say(&self, attach: &Attach, beacon: &mut Option<Option<Beacon>>) {
+        let attached = attach.taps.iter().filter(|(_, t)| t.is_some()).count() as u32;
+        if attached == 0 {
+            return;
+        }
+        let b = beacon.get_or_insert_with(|| {
+            let name = format!("ws://{}", self.address);
+            Beacon::on(attach.node(), Process::View, &name)
+                .map_err(|e| {
+                    eprintln!("cell-view: warning: {e:#}; its losses are not in `cellctl status`")
+                })
+                .ok()
+        });
+        if let Some(b) = b {
+            let telemetry = |s: &&Served| s.info.name == channels::TELEMETRY.name;
+            b.tick(Figures {
+                attached,
+                wanted: self.served.len() as u32,
+                samples: self.served.iter().map(|s| s.messages).sum(),
+                lost: self.served.iter().map(|s| s.gaps.lost).sum(),
+                telemetry_lost: self
+                    .served
+                    .iter()
+                    .filter(telemetry)
+                    .map(|s| s.gaps.lost)
+                    .sum(),
+            });
+        }
+    }
+
     /// Serves until `stop()`; returns what was served.
     pub fn run(mut self, domain: &str, stop: &dyn Fn() -> bool) -> Result<String> {
         let mut attach = Attach::new(domain, "cell-view", wanted().to_vec())?;
+        let mut beacon = None;
         let mut buf = Vec::new();
         let mut drained = Drained::default();
         let mut clients_max = 0;
@@ -151,6 +186,7 @@ impl Server {
                 }
             }
             clients_max = clients_max.max(self.handle.client_count());
+            self.say(&attach, &mut beacon);
             std::thread::sleep(POLL);
         }
         let served = self
