@@ -1013,7 +1013,8 @@ fn port_counts(node: &CellNode) -> Vec<(&'static str, usize, usize)> {
         channels::HAL_STATUS,
         channels::HAL_REQUEST,
         channels::CONTROLLER_REQUEST,
-        channels::SUPERVISOR_STATE
+        channels::SUPERVISOR_STATE,
+        channels::READER_STATUS
     );
     out
 }

@@ -554,11 +554,19 @@ fn draw_readers(f: &mut Frame, area: Rect, view: &View) {
         .map(|(c, n)| Line::from(format!("{}: {n}", c.trim_start_matches("cell/"))))
         .collect();
     if let Some(s) = &view.status {
-        lines.extend(
-            s.readers
-                .iter()
-                .map(|r| Line::from(crate::output::reader_text(r))),
-        );
+        // Two short lines each: the box is a third of the screen wide.
+        for r in &s.readers {
+            lines.push(Line::from(format!(
+                "{} {}: {}/{} channels, lost {} (telemetry {})",
+                r.program.trim_start_matches("cell-"),
+                r.pid,
+                r.attached,
+                r.wanted,
+                r.lost,
+                r.telemetry_lost
+            )));
+            lines.push(Line::from(format!("  {}", r.name)));
+        }
         lines.push(Line::from(format!(
             "telemetry lost by the cell's ring: {}",
             s.telemetry_lost

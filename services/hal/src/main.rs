@@ -304,17 +304,7 @@ fn wait_for_deadline(
         drain(hal, ports);
         let now = rt::now_ns();
         if now >= deadline_ns {
-            if caught_up(hal) {
-                return Wait::OnTime;
-            }
-            if !behind {
-                // The newest sample is unanswered. The wait may have ended
-                // without this loop leaving the CPU (the host paused the
-                // vCPU through it, or a sleep expired as it began): hand the
-                // CPU over once, so that a controller sharing it answers
-                // before the next sample supersedes this one.
-                rt::relax();
-                drain(hal, ports);
+            if !behind || caught_up(hal) {
                 return Wait::OnTime;
             }
             if now - deadline_ns > catch_up_wait_ns {

@@ -587,11 +587,6 @@ fn wait_for(
                 rt::relax();
             }
             if rt::now_ns() >= deadline_ns {
-                // As the HAL: an unanswered sample gets the CPU handed over
-                // once more, in case the wait never left it.
-                if tick > 0 && answers() != Some(tick - 1) {
-                    rt::relax();
-                }
                 break;
             }
         },
