@@ -137,16 +137,16 @@ fn say(attach: &Attach, counters: &Counters, name: &str, beacon: &mut Option<Opt
     });
     let Some(b) = b else { return };
     let sum = |v: &[AtomicU64]| v.iter().map(|x| x.load(Ordering::Relaxed)).sum();
-    let telemetry = counters
-        .channels
-        .iter()
-        .position(|c| c.name == channels::TELEMETRY.name);
-    b.tick(Figures {
+    b.tick(|| Figures {
         attached,
         wanted: counters.channels.len() as u32,
         samples: sum(&counters.published),
         lost: sum(&counters.lost),
-        telemetry_lost: telemetry.map_or(0, |i| counters.lost[i].load(Ordering::Relaxed)),
+        telemetry_lost: counters
+            .channels
+            .iter()
+            .position(|c| c.name == channels::TELEMETRY.name)
+            .map_or(0, |i| counters.lost[i].load(Ordering::Relaxed)),
     });
 }
 

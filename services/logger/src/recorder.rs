@@ -955,7 +955,7 @@ fn write(
             progress.tick(&chans, s, false);
         }
         if let Some(Some(b)) = beacon.as_mut() {
-            b.tick(figures(&chans));
+            b.tick(|| figures(&chans));
         }
     }
     let Some(mut w) = writer else {

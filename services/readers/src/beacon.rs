@@ -56,12 +56,13 @@ impl Beacon {
         Ok(b)
     }
 
-    /// Publishes `figures` when `PERIOD` has passed since the last time.
-    pub fn tick(&mut self, figures: Figures) {
+    /// Publishes what `figures` sums up when `PERIOD` has passed since the
+    /// last time; between, the sums are not worked out.
+    pub fn tick(&mut self, figures: impl FnOnce() -> Figures) {
         if self.last.is_some_and(|t| t.elapsed() < PERIOD) {
             return;
         }
-        self.publish(figures);
+        self.publish(figures());
     }
 
     /// Publishes `figures` now (a reader's last word before it exits).

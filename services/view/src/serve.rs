@@ -149,7 +149,7 @@ impl Server {
         });
         if let Some(b) = b {
             let telemetry = |s: &&Served| s.info.name == channels::TELEMETRY.name;
-            b.tick(Figures {
+            b.tick(|| Figures {
                 attached,
                 wanted: self.served.len() as u32,
                 samples: self.served.iter().map(|s| s.messages).sum(),
