@@ -386,12 +386,27 @@ pub struct Applied {
 
 impl Sched {
     /// The realtime scheduling of `role` under `[realtime]`.
+    ///
+    /// On a CPU they share, the controller's loop runs one SCHED_FIFO
+    /// priority above the HAL's: the HAL's ring then hands it the CPU at
+    /// once, and a HAL whose timer fires late finds the answer in instead of
+    /// publishing over a sample the woken controller never read. The
+    /// controller sleeps on the doorbell between samples, so it never keeps
+    /// the HAL off the CPU for longer than one answer.
     pub fn realtime(rt: &crate::config::Realtime, layout: &RoleCpus, role: Role) -> Sched {
         let looped = role != Role::Helper;
+        let above_hal = role == Role::ControllerLoop
+            && rt.placement == crate::config::Placement::Shared
+            && rt.fifo_priority > 0;
+        let fifo_priority = match role {
+            Role::Helper => 0,
+            _ if above_hal => (rt.fifo_priority + 1).min(99),
+            _ => rt.fifo_priority,
+        };
         Sched {
             cpus: layout.cpus(role),
             nice: if looped { rt.loop_nice } else { rt.helper_nice },
-            fifo_priority: if looped { rt.fifo_priority } else { 0 },
+            fifo_priority,
             slice_ns: if looped { rt.slice_ns } else { 0 },
         }
     }
@@ -833,6 +848,32 @@ mod tests {
             CpuSet::one(last)
         );
         assert_eq!(RoleCpus::new(Placement::None, -1).hal, all);
+    }
+
+    #[test]
+    fn on_a_shared_cpu_the_controller_loop_runs_above_the_hal() {
+        use crate::config::{CellConfig, Placement};
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../config");
+        let mut rt = CellConfig::load(&dir.join("cell.toml")).unwrap().realtime;
+        let prio = |rt: &crate::config::Realtime, role| {
+            let layout = RoleCpus::new(rt.placement, rt.loop_cpu);
+            Sched::realtime(rt, &layout, role).fifo_priority
+        };
+        rt.placement = Placement::Shared;
+        rt.fifo_priority = 50;
+        assert_eq!(prio(&rt, Role::HalLoop), 50);
+        assert_eq!(prio(&rt, Role::ControllerLoop), 51);
+        assert_eq!(prio(&rt, Role::Helper), 0);
+        rt.fifo_priority = 99;
+        assert_eq!(prio(&rt, Role::ControllerLoop), 99);
+        // A CPU each: neither keeps the other off, so no order between them.
+        rt.placement = Placement::Separate;
+        rt.fifo_priority = 50;
+        assert_eq!(prio(&rt, Role::ControllerLoop), 50);
+        // SCHED_OTHER stays SCHED_OTHER.
+        rt.placement = Placement::Shared;
+        rt.fifo_priority = 0;
+        assert_eq!(prio(&rt, Role::ControllerLoop), 0);
     }
 
     #[test]

@@ -257,7 +257,10 @@ impl<'a> Loop<'a> {
             // Decided before looking: a ring after this wakes a sleep in `idle`.
             let step = match self.clock {
                 Some(ClockMode::Lockstep) => idle.patience.plan(self.lockstep_bell(), Side::Hal),
-                Some(ClockMode::Realtime) if self.state == LoopState::Running => self
+                // Asleep on the HAL's CPU until it rings, also after the HAL
+                // went silent: above the HAL's priority, a spin there would
+                // keep it off.
+                Some(ClockMode::Realtime) => self
                     .realtime_bell()
                     .map_or(Step::Backoff, |b| Step::Sleep(b.rings(Side::Hal))),
                 _ => Step::Backoff,

@@ -185,11 +185,20 @@ impl Setup {
         (CpuSet::one(last), CpuSet::one(below))
     }
 
-    fn sched(&self, cpus: CpuSet) -> Sched {
+    /// The answerer of a doorbell exchange on one CPU runs a SCHED_FIFO
+    /// priority above the pacer, as the cell's controller does above its
+    /// HAL (`Sched::realtime`): it sleeps between samples, and the pacer's
+    /// ring hands it the CPU at once.
+    fn sched(&self, cpus: CpuSet, answerer: bool) -> Sched {
+        let above = answerer && self.shared_cpu && self.wait == Wait::Bell && self.fifo > 0;
         Sched {
             cpus,
             nice: -20,
-            fifo_priority: self.fifo,
+            fifo_priority: if above {
+                (self.fifo + 1).min(99)
+            } else {
+                self.fifo
+            },
             slice_ns: 0,
         }
     }
@@ -380,7 +389,7 @@ pub fn answer(domain: &str, setup: Setup, period_ns: u64) -> Result<(), Exchange
     let node = node(domain, "exchange-answer")?;
     let (tx, rx) = ports::<CurrentCommand, HalFeedback>(&node, domain, BACK, OUT)?;
     let _ = rt::prepare(true);
-    let _ = setup.sched(setup.cpus().1).apply();
+    let _ = setup.sched(setup.cpus().1, true).apply();
     let mut next_due_ns = 0u64;
     let mut idle_since = Instant::now();
     let mut bell: Option<Doorbell> = None;
@@ -460,7 +469,7 @@ pub fn pace(
     };
     handshake(&tx, &rx)?;
     let _ = rt::prepare(true);
-    let _ = setup.sched(setup.cpus().0).apply();
+    let _ = setup.sched(setup.cpus().0, false).apply();
     let mut st = Stats::new(setup, period_ns);
     let cpu0 = thread_cpu_s();
     let t_start = rt::now_ns();
