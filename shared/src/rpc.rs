@@ -167,8 +167,9 @@ pub struct CellStatus {
     /// HAL tick pacing since start.
     pub hal_loop: LoopInfo,
     pub job_id: u64,
-    /// Measured platform position (latest telemetry) [m].
-    pub platform_m: [f64; 3],
+    /// Measured platform position (latest telemetry) [m]; `None` (null)
+    /// until the supervisor has seen a telemetry block.
+    pub platform_m: Option<[f64; 3]>,
     pub reference_rejected: u64,
     pub requests_rejected: u64,
     pub telemetry_lost: u64,

@@ -107,7 +107,7 @@ fn controller_killed_mid_motion_recovers_without_a_jump() {
         "drives must stay off until enabled: {s}"
     );
     std::thread::sleep(Duration::from_millis(300));
-    let before = cell.status().platform_m;
+    let before = cell.status().platform_m.expect("a position");
     let out = cell.cellctl(&["enable"]);
     assert!(
         out.status.success(),
@@ -118,7 +118,7 @@ fn controller_killed_mid_motion_recovers_without_a_jump() {
         v.state == CellState::Idle && v.hal.drives_enabled
     });
     std::thread::sleep(Duration::from_millis(500));
-    let after = cell.status().platform_m;
+    let after = cell.status().platform_m.expect("a position");
     let jump = dist(&before, &after);
     println!("lockstep: position change over enable {:.2} um", jump * 1e6);
     assert!(jump < 10e-6, "the robot moved {jump} m when enabled: {s}");
@@ -138,17 +138,16 @@ fn supervisor_killed_the_controller_holds_and_a_new_supervisor_comes_up_idle() {
     // telemetry is not: the position is known from the first block on.
     // Both loops' statuses, not only the controller's: under load the HAL's
     // may reach the new supervisor a moment later. Until the first block the
-    // position is unknown: null on the wire, a status that does not parse
-    // and is polled past.
+    // position is unknown (null).
     let (s, _) = cell.wait_timed("supervisor back", Duration::from_secs(10), |v| {
-        v.processes.controller && v.processes.hal && v.platform_m[0].is_finite()
+        v.processes.controller && v.processes.hal && v.platform_m.is_some()
     });
     assert_eq!(s.state, CellState::Idle, "{s}");
     assert!(s.hal.drives_enabled, "{s}");
-    let a = s.platform_m;
+    let a = s.platform_m.expect("a position");
     std::thread::sleep(Duration::from_millis(500));
     let s2 = cell.status();
-    let drift = dist(&a, &s2.platform_m);
+    let drift = dist(&a, &s2.platform_m.expect("a position"));
     println!("lockstep: holding drift over 0.5 s {:.3} um", drift * 1e6);
     assert!(drift < 10e-6, "held position drifted {drift} m");
     assert!(s2.tick > s.tick, "loop stopped");

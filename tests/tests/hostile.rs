@@ -11,10 +11,12 @@ use std::time::{Duration, Instant};
 
 /// How far the platform moved between two statuses [m].
 fn moved(a: &Status, b: &Status) -> f64 {
-    (0..3)
-        .map(|i| (a.platform_m[i] - b.platform_m[i]).powi(2))
-        .sum::<f64>()
-        .sqrt()
+    let known = |s: &Status| {
+        s.platform_m
+            .unwrap_or_else(|| panic!("no position yet: {s}"))
+    };
+    let (a, b) = (known(a), known(b));
+    (0..3).map(|i| (a[i] - b[i]).powi(2)).sum::<f64>().sqrt()
 }
 
 /// A RESET-flagged sample far from the robot is refused like any other, in

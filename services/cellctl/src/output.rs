@@ -1,6 +1,7 @@
 //! How cellctl prints: a human table by default, one JSON object with `--json`.
 
 use crate::Failure;
+use cell_readers::report::{Report, Spread};
 use cell_shared::channels;
 use cell_shared::ipc::LiveService;
 use cell_shared::rpc::{CellStatus, JobReport, JobSummary, LoopInfo};
@@ -358,19 +359,102 @@ pub fn schema(as_json: bool) -> Out {
 }
 
 /// A recording's report: the JSON as is, or its main figures.
-pub fn report(v: &serde_json::Value, as_json: bool) -> Out {
+/// `cellctl report FILE`.
+pub fn report(r: &Report, as_json: bool) -> Out {
     if as_json {
         println!(
             "{}",
-            serde_json::to_string_pretty(v).map_err(anyhow::Error::from)?
+            serde_json::to_string_pretty(r).map_err(anyhow::Error::from)?
         );
-        return Ok(());
+    } else {
+        print!("{}", report_text(r));
     }
-    println!(
-        "{}",
-        serde_json::to_string_pretty(v).map_err(anyhow::Error::from)?
-    );
     Ok(())
+}
+
+/// A recording's report as lines for a terminal: one per segment, the loop
+/// timing, one per channel, then the plots.
+pub fn report_text(r: &Report) -> String {
+    let mut out = format!("recording {}: {} messages", r.file, r.messages);
+    if let Some(t) = &r.telemetry {
+        out += &format!(
+            ", telemetry {:.3} to {:.3} s ({} samples, {} lost, {} skipped)",
+            t.start_s,
+            t.end_s,
+            t.samples,
+            count_or_unknown(t.lost_ticks),
+            count_or_unknown(t.skipped_ticks)
+        );
+    }
+    out.push('\n');
+    if let Some(why) = &r.truncated {
+        out += &format!("truncated: {why} (what was read is reported)\n");
+    }
+    for g in &r.segments {
+        let label = if g.job_id == 0 {
+            g.controller.clone()
+        } else {
+            format!("{} job {}", g.controller, g.job_id)
+        };
+        out += &format!(
+            "segment  {label:<12} {:>9.3} to {:>9.3} s {:>9} samples  ",
+            g.start_s, g.end_s, g.samples
+        );
+        out += &match &g.contour {
+            Some(c) => format!(
+                "contour error mean {:.2} um, max {:.2} um after {:.3} s (band {:.2} um)\n",
+                c.mean_um,
+                c.max_um,
+                c.convergence_s,
+                c.band_m * 1e6
+            ),
+            None => "no contour error (no contour section)\n".to_string(),
+        };
+    }
+    if let Some(t) = &r.timing {
+        let us = |s: &Option<Spread>| match s {
+            Some(s) => format!(
+                "{:.2}/{:.2}/{:.2}",
+                s.mean * 1e-3,
+                s.p99 as f64 * 1e-3,
+                s.max as f64 * 1e-3
+            ),
+            None => "-".to_string(),
+        };
+        out += &format!(
+            "timing   {} cycles; mean/p99/max [us]: period {}, compute {}, lateness {}; {} overruns, {} underruns\n",
+            t.cycles,
+            us(&t.period_ns),
+            us(&t.compute_ns),
+            us(&t.lateness_ns),
+            t.overruns,
+            t.underruns
+        );
+    }
+    for c in &r.channels {
+        let lost = match (c.lost, &c.lost_unit) {
+            (_, Some(unit)) if unit.starts_with("not countable") => format!("loss {unit}"),
+            (Some(n), Some(unit)) if unit.starts_with("drawn") => format!("lost {n} ({unit})"),
+            (Some(n), Some(unit)) => format!("lost {n} {unit} ({})", c.lost_source),
+            (Some(n), None) => format!("lost {n} ({})", c.lost_source),
+            (None, _) => format!("lost: {}", c.lost_source),
+        };
+        out += &format!(
+            "channel  {:<34} {:>9} messages {:>12} bytes  {lost}\n",
+            c.channel, c.messages, c.bytes
+        );
+    }
+    for p in &r.plots {
+        out += &format!("plot     {p}\n");
+    }
+    for e in &r.plot_errors {
+        out += &format!("no plot  {e}\n");
+    }
+    out
+}
+
+fn count_or_unknown(n: Option<u64>) -> String {
+    n.map_or("?".to_string(), |n| n.to_string())
 }
 
 /// `cellctl --remote ENDPOINT fleet`.
@@ -403,4 +487,76 @@ pub fn fleet(endpoint: &str, cells: &[cell_shared::remote::FleetEntry], as_json:
         );
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use cell_readers::report::{ChannelReport, ContourReport, SegmentReport, TimingReport};
+
+    #[test]
+    fn a_report_reads_as_one_line_per_segment_and_channel() {
+        let r = Report {
+            file: "run.mcap".into(),
+            truncated: None,
+            messages: 3,
+            channels: vec![ChannelReport {
+                channel: "cell/controller/telemetry".into(),
+                messages: 2,
+                bytes: 4096,
+                lost: Some(0),
+                lost_unit: Some("ticks".into()),
+                lost_source: "logger".into(),
+                upstream_lost: Some(0),
+                skipped_ticks: Some(0),
+            }],
+            telemetry: None,
+            segments: vec![SegmentReport {
+                controller: "cc".into(),
+                law: 1,
+                job_id: 2,
+                start_s: 0.0,
+                end_s: 1.5,
+                samples: 30_000,
+                contour_samples: 20_000,
+                contour: Some(ContourReport {
+                    samples: 20_000,
+                    mean_m: 4e-6,
+                    max_m: 9e-6,
+                    mean_um: 4.0,
+                    max_um: 9.0,
+                    convergence_s: 0.1,
+                    band_m: 5e-6,
+                }),
+            }],
+            timing: Some(TimingReport {
+                cycles: 30_000,
+                period_ns: Some(Spread {
+                    mean: 50_000.0,
+                    p99: 52_000,
+                    max: 70_000,
+                }),
+                compute_ns: None,
+                lateness_ns: None,
+                overruns: 0,
+                underruns: 0,
+            }),
+            logger: None,
+            plots: vec![],
+            plot_errors: vec!["currents.png: no font".into()],
+        };
+        let text = report_text(&r);
+        let lines: Vec<&str> = text.lines().collect();
+        assert_eq!(lines.len(), 5, "{text}");
+        assert!(
+            lines[1].starts_with("segment  cc job 2")
+                && lines[1].contains("mean 4.00 um, max 9.00 um")
+        );
+        assert!(
+            lines[2].contains("period 50.00/52.00/70.00, compute -"),
+            "{text}"
+        );
+        assert!(lines[3].contains("lost 0 ticks (logger)"), "{text}");
+        assert!(lines[4].starts_with("no plot  currents.png"), "{text}");
+    }
 }

@@ -249,55 +249,51 @@ fn records_every_sample_and_reads_back() {
     // report: two segments (the law switched at block 1000), stats, plots.
     let plots = d.dir.join("plots");
     let r = cell_readers::report(&out, Some(&plots)).unwrap();
-    assert!(r["truncated"].is_null(), "{r:#}");
-    assert_eq!(r["telemetry"]["samples"], 60_000);
-    assert_eq!(r["telemetry"]["lost_ticks"], 0);
-    let seg = r["segments"].as_array().unwrap();
+    assert!(r.truncated.is_none(), "{r:#?}");
+    let tm = r.telemetry.as_ref().unwrap();
+    assert_eq!((tm.samples, tm.lost_ticks), (60_000, Some(0)));
+    let seg = &r.segments;
     assert_eq!(
         seg.iter()
-            .map(|s| s["controller"].as_str().unwrap())
+            .map(|s| s.controller.as_str())
             .collect::<Vec<_>>(),
         ["ijc", "cc"],
-        "{r:#}"
+        "{r:#?}"
     );
-    assert_eq!(seg[0]["samples"], 20_000);
+    assert_eq!(seg[0].samples, 20_000);
     for s in seg {
-        let c = &s["contour"];
-        let (mean, max) = (
-            c["mean_um"].as_f64().unwrap(),
-            c["max_um"].as_f64().unwrap(),
-        );
+        let c = s.contour.as_ref().unwrap();
         assert!(
-            mean > 3.0 && mean < 8.0 && max >= mean && max < 10.0,
-            "{s:#}"
+            c.mean_um > 3.0 && c.mean_um < 8.0 && c.max_um >= c.mean_um && c.max_um < 10.0,
+            "{s:#?}"
         );
     }
     assert!(
-        seg[0]["contour"]["convergence_s"].as_f64().unwrap() > 0.05,
+        seg[0].contour.as_ref().unwrap().convergence_s > 0.05,
         "the first segment starts with a decaying error"
     );
-    let t = &r["timing"];
-    assert_eq!(t["overruns"], published.overruns);
+    let t = r.timing.as_ref().unwrap();
+    assert_eq!(t.overruns, published.overruns);
+    let period = t.period_ns.unwrap();
+    assert!((period.mean - 50_000.0).abs() < 500.0, "{t:#?}");
+    assert_eq!(period.max, 120_000);
     assert!(
-        (t["period_ns"]["mean"].as_f64().unwrap() - 50_000.0).abs() < 500.0,
-        "{t:#}"
+        r.channels.iter().all(|c| c.lost.unwrap_or(0) == 0),
+        "{r:#?}"
     );
-    assert_eq!(t["period_ns"]["max"], 120_000);
-    assert!(
-        r["channels"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .all(|c| c["lost"] == 0 || c["lost"].is_null()),
-        "{r:#}"
-    );
-    assert_eq!(r["plots"].as_array().unwrap().len(), 4, "{r:#}");
-    for p in r["plots"].as_array().unwrap() {
-        assert!(
-            std::fs::metadata(p.as_str().unwrap()).unwrap().len() > 10_000,
-            "{p}"
-        );
+    assert_eq!(r.plots.len(), 4, "{r:#?}");
+    for p in &r.plots {
+        assert!(std::fs::metadata(p).unwrap().len() > 10_000, "{p}");
     }
+    // What --json prints reads back as a report (floats to within their
+    // last digit: serde_json's parser is not round-trip exact).
+    let json = serde_json::to_string(&r).unwrap();
+    let back: cell_readers::report::Report = serde_json::from_str(&json).unwrap();
+    assert_eq!(
+        (&back.channels, &back.telemetry),
+        (&r.channels, &r.telemetry)
+    );
+    assert_eq!(back.segments.len(), r.segments.len());
 
     // CSV: one file per channel, one row per telemetry sample.
     let csv = cell_readers::export_csv(&out, &d.dir.join("csv")).unwrap();
@@ -315,8 +311,8 @@ fn records_every_sample_and_reads_back() {
         let keep = PathBuf::from(keep);
         std::fs::create_dir_all(&keep).unwrap();
         std::fs::copy(&out, keep.join("rec.mcap")).unwrap();
-        for p in r["plots"].as_array().unwrap() {
-            let p = Path::new(p.as_str().unwrap());
+        for p in &r.plots {
+            let p = Path::new(p);
             std::fs::copy(p, keep.join(p.file_name().unwrap())).unwrap();
         }
     }
@@ -389,11 +385,9 @@ fn a_killed_logger_leaves_a_readable_file() {
     assert!(n > 500, "only {n} messages readable");
     assert!(topics.contains(channels::TELEMETRY.name), "{topics:?}");
     let r = cell_readers::report(&out, None).unwrap();
-    assert!(
-        r["telemetry"]["samples"].as_u64().unwrap() > 10_000,
-        "{r:#}"
-    );
-    assert_eq!(r["telemetry"]["lost_ticks"], 0);
+    let tm = r.telemetry.as_ref().unwrap();
+    assert!(tm.samples > 10_000, "{r:#?}");
+    assert_eq!(tm.lost_ticks, Some(0));
 }
 
 #[test]

@@ -990,7 +990,7 @@ impl Supervisor {
                 .running
                 .as_ref()
                 .map_or(ctl.job_id, |r| r.planned.job_id),
-            platform_m: self.last_x_m.unwrap_or([f64::NAN; 3]),
+            platform_m: self.last_x_m,
             reference_rejected: ctl.ref_rejected,
             requests_rejected: self.requests_rejected,
             telemetry_lost: ctl.telemetry_lost,
