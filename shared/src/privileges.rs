@@ -24,9 +24,11 @@ pub fn gaps(rt: &Realtime, procs: &[(Process, Option<(i32, i32)>)]) -> Vec<Strin
             "{}: SCHED_FIFO {} refused, the loops run as SCHED_OTHER and get only a fair share of \
              their CPU against other programs, so a busy machine costs real time (slipped ticks); \
              grant it with the systemd unit {UNIT_FILE} (LimitRTPRIO) or the line of {LIMITS_FILE} \
-             (rtprio), then start the cell again",
+             (rtprio, {} or more: the controller's loop runs one above the HAL's), then start the \
+             cell again",
             refused_fifo.join(", "),
-            rt.fifo_priority
+            rt.fifo_priority,
+            rt.fifo_priority + 1
         ));
     }
     for (name, s) in procs {

@@ -400,7 +400,7 @@ impl Sched {
             && rt.fifo_priority > 0;
         let fifo_priority = match role {
             Role::Helper => 0,
-            _ if above_hal => (rt.fifo_priority + 1).min(99),
+            _ if above_hal => rt.fifo_priority + 1,
             _ => rt.fifo_priority,
         };
         Sched {
@@ -864,8 +864,6 @@ mod tests {
         assert_eq!(prio(&rt, Role::HalLoop), 50);
         assert_eq!(prio(&rt, Role::ControllerLoop), 51);
         assert_eq!(prio(&rt, Role::Helper), 0);
-        rt.fifo_priority = 99;
-        assert_eq!(prio(&rt, Role::ControllerLoop), 99);
         // A CPU each: neither keeps the other off, so no order between them.
         rt.placement = Placement::Separate;
         rt.fifo_priority = 50;

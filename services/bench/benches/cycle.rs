@@ -53,5 +53,11 @@ fn bench(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, bench);
+// No plots: the workspace's plotters draws text with ab_glyph, which has no
+// font registered here, and the figures come from criterion's estimates.
+criterion_group! {
+    name = benches;
+    config = Criterion::default().without_plots();
+    targets = bench
+}
 criterion_main!(benches);
