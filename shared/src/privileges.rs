@@ -28,7 +28,7 @@ pub fn gaps(rt: &Realtime, procs: &[(Process, Option<(i32, i32)>)]) -> Vec<Strin
              cell again",
             refused_fifo.join(", "),
             rt.fifo_priority,
-            rt.fifo_priority + 1
+            crate::rt::answering_priority(rt.fifo_priority)
         ));
     }
     for (name, s) in procs {

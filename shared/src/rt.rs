@@ -355,6 +355,17 @@ impl RoleCpus {
     }
 }
 
+/// The SCHED_FIFO priority of a loop that answers another on the CPU they
+/// share and sleeps between its turns: one above the other's, so that its
+/// ring hands the answering loop the CPU at once. 0 (SCHED_OTHER) stays 0.
+pub fn answering_priority(fifo_priority: i32) -> i32 {
+    if fifo_priority > 0 {
+        (fifo_priority + 1).min(99)
+    } else {
+        0
+    }
+}
+
 /// How a thread is scheduled: its CPUs, nice value and SCHED_FIFO priority.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Sched {
@@ -395,12 +406,11 @@ impl Sched {
     /// the HAL off the CPU for longer than one answer.
     pub fn realtime(rt: &crate::config::Realtime, layout: &RoleCpus, role: Role) -> Sched {
         let looped = role != Role::Helper;
-        let above_hal = role == Role::ControllerLoop
-            && rt.placement == crate::config::Placement::Shared
-            && rt.fifo_priority > 0;
+        let above_hal =
+            role == Role::ControllerLoop && rt.placement == crate::config::Placement::Shared;
         let fifo_priority = match role {
             Role::Helper => 0,
-            _ if above_hal => rt.fifo_priority + 1,
+            _ if above_hal => answering_priority(rt.fifo_priority),
             _ => rt.fifo_priority,
         };
         Sched {

@@ -358,8 +358,7 @@ pub fn schema(as_json: bool) -> Out {
     Ok(())
 }
 
-/// A recording's report: the JSON as is, or its main figures.
-/// `cellctl report FILE`.
+/// `cellctl report FILE`: the report as JSON, or its main figures.
 pub fn report(r: &Report, as_json: bool) -> Out {
     if as_json {
         println!(
@@ -391,11 +390,7 @@ pub fn report_text(r: &Report) -> String {
         out += &format!("truncated: {why} (what was read is reported)\n");
     }
     for g in &r.segments {
-        let label = if g.job_id == 0 {
-            g.controller.clone()
-        } else {
-            format!("{} job {}", g.controller, g.job_id)
-        };
+        let label = g.label();
         out += &format!(
             "segment  {label:<12} {:>9.3} to {:>9.3} s {:>9} samples  ",
             g.start_s, g.end_s, g.samples

@@ -403,15 +403,16 @@ impl<'a> Loop<'a> {
     #[inline]
     fn take_in(&mut self, clock: ClockMode) {
         self.state = LoopState::Running;
-        self.follow_clock(clock);
         if !self.bell_tried {
             // Once: the HAL made its doorbell before its first sample. The
             // file and the mapping are set-up of the transport, counted so.
+            // Opened before the scheduling is chosen, which depends on it.
             self.bell_tried = true;
             self.bell = self
                 .allocs
                 .transport(|| ipc::domain().ok().and_then(|d| Doorbell::open(&d).ok()));
         }
+        self.follow_clock(clock);
         self.clock = Some(clock);
     }
 
@@ -494,7 +495,17 @@ impl<'a> Loop<'a> {
         }
         let sched = match clock {
             ClockMode::Realtime => {
-                Sched::realtime(&self.cfg.realtime, &self.layout, Role::ControllerLoop)
+                let s = Sched::realtime(&self.cfg.realtime, &self.layout, Role::ControllerLoop);
+                // Without the doorbell this loop yields between samples
+                // instead of sleeping: above the HAL's priority a yield would
+                // not hand the HAL its CPU.
+                match self.realtime_bell() {
+                    Some(_) => s,
+                    None => Sched {
+                        fifo_priority: self.cfg.realtime.fifo_priority,
+                        ..s
+                    },
+                }
             }
             ClockMode::Lockstep => Sched::lockstep(&self.layout),
         };

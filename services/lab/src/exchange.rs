@@ -190,12 +190,12 @@ impl Setup {
     /// HAL (`Sched::realtime`): it sleeps between samples, and the pacer's
     /// ring hands it the CPU at once.
     fn sched(&self, cpus: CpuSet, answerer: bool) -> Sched {
-        let above = answerer && self.shared_cpu && self.wait == Wait::Bell && self.fifo > 0;
+        let above = answerer && self.shared_cpu && self.wait == Wait::Bell;
         Sched {
             cpus,
             nice: -20,
             fifo_priority: if above {
-                (self.fifo + 1).min(99)
+                rt::answering_priority(self.fifo)
             } else {
                 self.fifo
             },

@@ -82,11 +82,16 @@ struct Segment {
 
 impl Segment {
     fn label(&self) -> String {
-        if self.job_id == 0 {
-            controller_name(self.law)
-        } else {
-            format!("{} job {}", controller_name(self.law), self.job_id)
-        }
+        segment_label(&controller_name(self.law), self.job_id)
+    }
+}
+
+/// A segment's name in plots and text: its law, and its job if any.
+fn segment_label(controller: &str, job_id: u64) -> String {
+    if job_id == 0 {
+        controller.to_string()
+    } else {
+        format!("{controller} job {job_id}")
     }
 }
 
@@ -147,6 +152,13 @@ pub struct SegmentReport {
     pub samples: u64,
     pub contour_samples: usize,
     pub contour: Option<ContourReport>,
+}
+
+impl SegmentReport {
+    /// As the plots' legends name it: "cc job 2".
+    pub fn label(&self) -> String {
+        segment_label(&self.controller, self.job_id)
+    }
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
