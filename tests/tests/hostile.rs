@@ -164,12 +164,31 @@ fn a_stopped_supervisor_lives_and_agrees_with_the_controller() {
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
-    cell.wait_until("the job runs", Duration::from_secs(20), |v| {
+    let running = cell.wait_until("the job runs", Duration::from_secs(20), |v| {
         v.state == CellState::Run
     });
+    // Stopped until the controller itself gives the job up, as its own
+    // status says: how long the reference in flight lasts depends on how
+    // fast the lockstep cell runs, never on a fixed stop.
+    let node = cell_shared::ipc::node_in(&cell.domain, "hostile-test", false).unwrap();
+    let statuses =
+        cell_shared::ipc::subscriber(&node, &cell_shared::channels::CONTROLLER_STATUS, None)
+            .unwrap();
     unsafe { libc::kill(pid, libc::SIGSTOP) };
-    std::thread::sleep(Duration::from_millis(1500));
+    let t0 = Instant::now();
+    let mut given_up = false;
+    while !given_up && t0.elapsed() < Duration::from_secs(60) {
+        while let Ok(Some(s)) = statuses.receive() {
+            given_up |= s.given_up_job_id == running.job_id;
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
     unsafe { libc::kill(pid, libc::SIGCONT) };
+    assert!(
+        given_up,
+        "the controller never gave job {} up with its supervisor stopped for 60 s",
+        running.job_id
+    );
     let out = waiter.wait_with_output().unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
     assert_eq!(out.status.code(), Some(1), "{err}");
