@@ -23,6 +23,8 @@ fn main() -> anyhow::Result<()> {
                     iq_a: [v, 0.0, -v],
                     flags: 0,
                     epoch: 0,
+                    pid: std::process::id(),
+                    _pad: 0,
                 });
                 std::thread::sleep(Duration::from_millis(1));
             }

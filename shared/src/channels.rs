@@ -12,7 +12,8 @@ use crate::payload;
 use crate::process::Process;
 use crate::schema::{Field, Payload};
 pub use crate::wire::{
-    ClockMode, ControllerRequestKind, Fault, HalRequestKind, Law, LoopState, Refusal, Segment,
+    ClockMode, ControllerRequestKind, ControllerRole, Fault, HalRequestKind, HandoverReason, Law,
+    LoopState, Refusal, Segment,
 };
 use core::marker::PhantomData;
 use iceoryx2::prelude::ZeroCopySend;
@@ -200,10 +201,9 @@ pub const RPC: RpcSpec = RpcSpec {
     max_response_bytes: 64 * 1024,
 };
 
-/// The loop channels admit exactly the one publisher this table names: a
-/// second HAL, controller or impostor is refused its port, by name
-/// (`ipc::IpcError::Taken`). A controller tried beside the live one publishes
-/// on a channel of its own, never on the command channel.
+/// The loop channels admit the publishers this table names and no more: a
+/// second HAL, a third controller or an impostor beyond them is refused its
+/// port, by name (`ipc::IpcError::Taken`).
 const RT: Qos = Qos {
     buffer: 4,
     history: 0,
@@ -233,12 +233,19 @@ pub const FEEDBACK: Spec<HalFeedback> = Spec::new(
     &[Process::Controller],
     RT,
 );
+/// Every controller process publishes its answers here, the live one and a
+/// shadow beside it; the HAL applies only the live one's, by `pid`
+/// (`HalFeedback::live_pid`), and names any other (`HalStatus::foreign_pid`).
+/// A third publisher is refused its port.
 pub const COMMAND: Spec<CurrentCommand> = Spec::new(
     "cell/controller/command",
-    "20 kHz (one per feedback)",
+    "20 kHz (one per feedback and controller)",
     Publisher::main(Process::Controller),
     &[Process::Hal],
-    RT,
+    Qos {
+        max_publishers: 2,
+        ..RT
+    },
 );
 pub const REFERENCE: Spec<ReferenceBlock> = Spec::new(
     "cell/supervisor/reference",
@@ -251,6 +258,37 @@ pub const REFERENCE: Spec<ReferenceBlock> = Spec::new(
         safe_overflow: true,
         max_publishers: 4,
         max_subscribers: 8,
+    },
+);
+/// The same blocks as `REFERENCE`, with the last ring's worth kept for a
+/// subscriber that comes late: a shadow controller rebuilds the live one's
+/// reference ring from it.
+pub const REFERENCE_HISTORY: Spec<ReferenceBlock> = Spec::new(
+    "cell/supervisor/reference_history",
+    "as cell/supervisor/reference",
+    Publisher::main(Process::Supervisor),
+    &[Process::Controller],
+    Qos {
+        buffer: REF_RING / REF_BLOCK,
+        history: REF_RING / REF_BLOCK,
+        safe_overflow: true,
+        max_publishers: 1,
+        max_subscribers: 2,
+    },
+);
+/// The live controller's state at a tick boundary, for the shadow that
+/// takes it up.
+pub const SNAPSHOT: Spec<ControllerSnapshot> = Spec::new(
+    "cell/controller/snapshot",
+    "once per shadow start",
+    Publisher::thread(Process::Controller, "telemetry"),
+    &[Process::Controller],
+    Qos {
+        buffer: 4,
+        history: 1,
+        safe_overflow: true,
+        max_publishers: 3,
+        max_subscribers: 3,
     },
 );
 pub const TELEMETRY: Spec<TelemetryBlock> = Spec::new(
@@ -269,12 +307,31 @@ pub const TELEMETRY: Spec<TelemetryBlock> = Spec::new(
         max_subscribers: 8,
     },
 );
+/// The shadow's telemetry: what it computed each tick, commands included,
+/// beside the live controller's on `TELEMETRY`.
+pub const SHADOW_TELEMETRY: Spec<TelemetryBlock> = Spec::new(
+    "cell/controller/shadow_telemetry",
+    "1 kHz blocks of 20 ticks while a shadow runs",
+    Publisher::thread(Process::Controller, "telemetry"),
+    &[Process::Logger, Process::Cellctl],
+    Qos {
+        buffer: 2048,
+        history: 0,
+        safe_overflow: true,
+        max_publishers: 2,
+        max_subscribers: 4,
+    },
+);
+/// Every controller process's status, each with its `role`.
 pub const CONTROLLER_STATUS: Spec<ControllerStatus> = Spec::new(
     "cell/controller/status",
-    "200 Hz wall clock",
+    "200 Hz wall clock per controller",
     Publisher::thread(Process::Controller, "telemetry"),
     &[Process::Supervisor, Process::Logger, Process::Cellctl],
-    STATUS,
+    Qos {
+        max_publishers: 3,
+        ..STATUS
+    },
 );
 pub const HAL_STATUS: Spec<HalStatus> = Spec::new(
     "cell/hal/status",
@@ -326,7 +383,10 @@ pub fn all() -> Vec<ChannelInfo> {
         FEEDBACK.info(),
         COMMAND.info(),
         REFERENCE.info(),
+        REFERENCE_HISTORY.info(),
         TELEMETRY.info(),
+        SHADOW_TELEMETRY.info(),
+        SNAPSHOT.info(),
         CONTROLLER_STATUS.info(),
         HAL_STATUS.info(),
         HAL_REQUEST.info(),
@@ -377,6 +437,8 @@ pub mod tm_flags {
     /// The cycle took the measured pose as its hold and restarted its
     /// observers (new epoch, drives off, or a resync request).
     pub const RESYNCED: u32 = 128;
+    /// A shadow's tick: computed on the live samples, never applied.
+    pub const SHADOW: u32 = 256;
 }
 
 /// Runs of ticks in a row held without a fresh command, bucketed by length
@@ -463,6 +525,10 @@ payload! {
         /// [m]. Not a sensor: the controller only reports it (true contour
         /// error) and never acts on it.
         true_x_m: [f64; 3],
+        /// The controller process whose answer to this sample the HAL
+        /// applies (0 before it adopted one), and the shadow beside it (0 none).
+        live_pid: u32,
+        shadow_pid: u32,
     }
 }
 
@@ -479,6 +545,10 @@ payload! {
         flags: u32,
         /// The feedback epoch this command answers.
         epoch: u32,
+        /// The sending controller process: the HAL applies only the live
+        /// one's (`HalFeedback::live_pid`).
+        pid: u32,
+        _pad: u32,
     }
 }
 
@@ -682,6 +752,10 @@ payload! {
         /// Heap allocations inside iceoryx2 calls on the loop thread: one per
         /// command loaned (iceoryx2 0.10), plus connection set-ups.
         transport_allocations: u64,
+        /// `ControllerRole` code: what the HAL's samples make of this process.
+        role: u32,
+        /// The live controller the newest sample named (0: none adopted yet).
+        live_pid: u32,
         total: LoopStats,
         last_s: LoopStats,
     }
@@ -734,6 +808,80 @@ impl ReaderStatus {
         self.name = [0; 64];
         self.name[..end].copy_from_slice(&name.as_bytes()[..end]);
     }
+}
+
+payload! {
+    /// A controller's state at a tick boundary, before it answers sample
+    /// `tick`: what a shadow takes up to compute from there on exactly as
+    /// the live controller would (`cell_controller::snapshot`).
+    ControllerSnapshot = "cell::ControllerSnapshot" {
+        /// The sample the state is ready for.
+        tick: u64,
+        time_ns: u64,
+        /// The live controller that took it, and the shadow it is for.
+        from_pid: u32,
+        for_pid: u32,
+        /// `Law` code of the live law.
+        law: u32,
+        /// `snapshot_flags::*`.
+        flags: u32,
+        epoch: u32,
+        dry_ticks: u32,
+        job_id: u64,
+        underruns: u64,
+        abandoned: u64,
+        given_up_job_id: u64,
+        switch_tick: u64,
+        reset_at_tick: u64,
+        reset_at_epoch: u32,
+        _pad_reset: u32,
+        last_iq_a: [f64; 3],
+        hold: ReferenceSample,
+        answered_fb: HalFeedback,
+        answered_cmd: CurrentCommand,
+        tracker_segment: u64,
+        true_tracker_segment: u64,
+        /// The observers [rad, rad/s, A], the previous command and the last
+        /// platform position [A, m], the kept TNB frame (columns).
+        q_hat_rad: [f64; 3],
+        dq_hat_rad_s: [f64; 3],
+        dob_z_a: [f64; 3],
+        idis_hat_a: [f64; 3],
+        iq_prev_a: [f64; 3],
+        x_last_m: [f64; 3],
+        frame: [f64; 9],
+        nonfinite_ticks: u64,
+        kinematics_failures: u64,
+        /// The reference ring: positions written and consumed since start,
+        /// the job and next index it expects, where the job and its contour
+        /// start, the jobs aborted, refusals.
+        ring_written: u64,
+        ring_consumed: u64,
+        ring_job_id: u64,
+        ring_next_index: u64,
+        ring_job_lo: u64,
+        ring_contour_lo: u64,
+        ring_contour_hi: u64,
+        ring_aborted: [u64; 4],
+        ring_aborted_next: u64,
+        ring_rejected: u64,
+        ring_refused_job_id: u64,
+        ring_refusal: u32,
+        _pad_ring: u32,
+    }
+}
+
+/// Bits of `ControllerSnapshot::flags`.
+pub mod snapshot_flags {
+    pub const HAS_EPOCH: u32 = 1;
+    pub const IN_JOB: u32 = 2;
+    pub const JOB_DONE: u32 = 4;
+    pub const SWITCH_PENDING: u32 = 8;
+    pub const HAS_RESET_AT: u32 = 16;
+    pub const HAS_ANSWERED: u32 = 32;
+    pub const LAW_STARTED: u32 = 64;
+    pub const HAS_FRAME: u32 = 128;
+    pub const HAS_CONTOUR_LO: u32 = 256;
 }
 
 payload! {
@@ -802,6 +950,34 @@ payload! {
         i2t_fraction: [f64; 3],
         /// Arm angle theta (output shaft) [rad].
         theta_rad: [f64; 3],
+        /// The controller whose commands drive the robot, and its shadow (0 none).
+        live_pid: u32,
+        shadow_pid: u32,
+        /// The shadow's first sample, its answers taken in, those compared
+        /// with the applied ones, and the ticks latched without its answer
+        /// in (realtime: its missed deadlines).
+        shadow_since_tick: u64,
+        shadow_ticks: u64,
+        shadow_compared: u64,
+        shadow_missed: u64,
+        /// |shadow - applied| per joint over the compared answers: largest
+        /// and sum (the mean is sum / compared) [A].
+        shadow_diff_max_a: [f64; 3],
+        shadow_diff_sum_a: [f64; 3],
+        /// Commands of processes neither live nor shadow, never applied, and
+        /// the last such process.
+        foreign_commands: u64,
+        foreign_pid: u32,
+        /// `HandoverReason` of the last swap, and of the last shadow's end.
+        handover_reason: u32,
+        shadow_end: u32,
+        /// The process the last shadow was.
+        shadow_end_pid: u32,
+        /// Swaps of live and shadow, those that were rollbacks, and the first
+        /// sample of the last one.
+        handovers: u64,
+        rollbacks: u64,
+        handover_tick: u64,
         total: LoopStats,
         last_s: LoopStats,
     }
@@ -817,6 +993,10 @@ payload! {
         kind: u32,
         /// `ClockMode` code for SET_CLOCK.
         clock: u32,
+        /// The controller process for SHADOW and HANDOVER.
+        pid: u32,
+        /// `HandoverReason` code for HANDOVER.
+        reason: u32,
     }
 }
 
@@ -871,11 +1051,11 @@ mod tests {
         // A layout change must be deliberate: it breaks every client in every language.
         assert_eq!(
             (size_of::<HalFeedback>(), align_of::<HalFeedback>()),
-            (144, 8)
+            (152, 8)
         );
         assert_eq!(
             (size_of::<CurrentCommand>(), align_of::<CurrentCommand>()),
-            (48, 8)
+            (56, 8)
         );
         assert_eq!(
             (size_of::<ReferenceSample>(), align_of::<ReferenceSample>()),
@@ -888,9 +1068,9 @@ mod tests {
         );
         assert_eq!(size_of::<TelemetryBlock>(), 24 + TELEMETRY_BLOCK * 472);
         assert_eq!(size_of::<LoopStats>(), 72);
-        assert_eq!(size_of::<ControllerStatus>(), 320);
-        assert_eq!(size_of::<HalStatus>(), 448 + 8 * lateness::COUNT);
-        assert_eq!(size_of::<HalRequest>(), 32);
+        assert_eq!(size_of::<ControllerStatus>(), 328);
+        assert_eq!(size_of::<HalStatus>(), 576 + 8 * lateness::COUNT);
+        assert_eq!(size_of::<HalRequest>(), 40);
         assert_eq!(size_of::<ControllerRequest>(), 32);
         assert_eq!(size_of::<SupervisorState>(), 56);
         assert_eq!(size_of::<ReaderStatus>(), 128);

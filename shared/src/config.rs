@@ -23,6 +23,7 @@ pub struct CellConfig {
     pub controller: ControllerSection,
     pub realtime: Realtime,
     pub supervisor: SupervisorSection,
+    pub handover: HandoverSection,
     pub bridge: BridgeSection,
 }
 
@@ -304,6 +305,24 @@ pub struct SupervisorSection {
     pub min_inverse_condition: f64,
     /// Fraction of the peak current a trajectory may need.
     pub current_margin: f64,
+}
+
+/// A shadow controller beside the live one, and hand-overs between them.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct HandoverSection {
+    /// After a hand-over, how long the new live controller is watched and
+    /// handed back on a failure [ms].
+    pub window_ms: u64,
+    /// Within the window: this many commands missed in a row hand back.
+    pub max_missed_in_row: u32,
+    /// Within the window: a contour error above this hands back [m].
+    pub contour_error_bound_m: f64,
+    /// A shadow that sends nothing for this long is dropped; in lockstep
+    /// the HAL waits this long for its answer [ms].
+    pub shadow_timeout_ms: u64,
+    /// How long a candidate waits for the live controller's state [ms].
+    pub snapshot_timeout_ms: u64,
 }
 
 /// `cell-bridge`: the cell's non-real-time face on a zenoh network.
@@ -980,6 +999,11 @@ const RULES: &[Rule] = &[
     rule!(supervisor.max_feed_m_s => Positive),
     rule!(supervisor.min_inverse_condition => Within(1e-6, 1.0)),
     rule!(supervisor.current_margin => Within(0.01, 1.0)),
+    rule!(handover.window_ms => Within(0.0, 3_600_000.0)),
+    rule!(handover.max_missed_in_row => Within(1.0, 1e6)),
+    rule!(handover.contour_error_bound_m => Within(1e-7, 1.0)),
+    rule!(handover.shadow_timeout_ms => Within(1.0, 600_000.0)),
+    rule!(handover.snapshot_timeout_ms => Within(1.0, 600_000.0)),
     rule!(bridge.status_hz => Within(0.1, 1000.0)),
 ];
 

@@ -33,6 +33,26 @@ pub enum Request {
     Clock {
         clock: String,
     },
+    /// Start a candidate controller process beside the live one.
+    ShadowStart(ShadowStart),
+    /// End the shadow: the HAL forgets it and its process is stopped.
+    ShadowStop,
+    /// Make the shadow live at a tick boundary, the live one its shadow;
+    /// `rollback`: hand back to the controller a hand-over replaced.
+    Handover {
+        rollback: bool,
+    },
+}
+
+/// `cellctl shadow start`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ShadowStart {
+    /// The candidate's law (default: the live one's).
+    pub law: Option<String>,
+    /// The controller binary (default: the cell's own `cell-controller`).
+    pub binary: Option<String>,
+    /// Its config file (default: the cell's).
+    pub config: Option<String>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -61,6 +81,8 @@ pub enum Response {
         controller: String,
         tick: u64,
     },
+    Shadow(ShadowInfo),
+    Handover(HandoverInfo),
     Done(String),
     Error(String),
 }
@@ -193,6 +215,54 @@ pub struct CellStatus {
     /// what they attached and lost (`cell/readers/status`).
     #[serde(default)]
     pub readers: Vec<ReaderInfo>,
+    /// The shadow controller beside the live one; null without one.
+    #[serde(default)]
+    pub shadow: Option<ShadowInfo>,
+    #[serde(default)]
+    pub handover: HandoverInfo,
+}
+
+/// The shadow controller, as the HAL compares it and as it reports itself.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ShadowInfo {
+    pub pid: u32,
+    /// `candidate` (started, not yet computing) or `shadow`.
+    pub state: String,
+    /// Its law, `none` until it reports.
+    pub law: String,
+    /// Its binary and config, when this supervisor started it.
+    pub binary: String,
+    pub config: String,
+    /// Its first sample, the answers it sent and the ticks the HAL latched
+    /// without its answer in (realtime: its missed deadlines).
+    pub since_tick: u64,
+    pub ticks: u64,
+    pub missed: u64,
+    /// Its answers compared with the applied ones, and |shadow - applied|
+    /// per joint over them: largest and mean [A].
+    pub compared: u64,
+    pub diff_max_a: [f64; 3],
+    pub diff_mean_a: [f64; 3],
+}
+
+/// Hand-overs between live and shadow, as the HAL counts them.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct HandoverInfo {
+    /// The first sample under the last swap (the answer `cellctl handover` gives).
+    pub tick: u64,
+    pub live_pid: u32,
+    pub shadow_pid: u32,
+    /// Hand-overs to the shadow, and rollbacks to the controller a
+    /// hand-over replaced (by the operator or automatic).
+    pub handovers: u64,
+    pub rollbacks: u64,
+    /// Why the last swap happened (`operator`, `rollback`, `missed-commands`, `contour-error`).
+    pub reason: String,
+    /// How the last shadow ended, empty while none has: why and which process.
+    pub shadow_end: String,
+    /// Commands of processes neither live nor shadow, refused, and the last such process.
+    pub foreign_commands: u64,
+    pub foreign_pid: u32,
 }
 
 /// A reader of the cell, as its beacon last told it.
@@ -344,6 +414,14 @@ pub struct JobSummary {
     /// Per switch and joint: the applied CC term (`iq_a - ijc_a`) changed by
     /// more than its bound `cc_bound_a` (IJC's own step taken out exactly).
     pub switch_bound_violations: u64,
+    /// Hand-overs and rollbacks between live and shadow while the job ran,
+    /// and why each rollback happened (`operator`, `missed-commands`, ...).
+    #[serde(default)]
+    pub handovers: u64,
+    #[serde(default)]
+    pub rollbacks: u64,
+    #[serde(default)]
+    pub rollback_reasons: Vec<String>,
     pub duration_s: f64,
     /// Wall-clock time of the same ticks: the sum of the controller's tick
     /// periods after the first [s] (ticks whose telemetry was lost, see

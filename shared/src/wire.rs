@@ -235,6 +235,60 @@ wire_enum! {
         Disable = 2 => "disable",
         /// Run the clock in mode `HalRequest::clock` from the next tick on.
         SetClock = 3 => "set-clock",
+        /// Compute beside the live controller: the process `HalRequest::pid`
+        /// becomes the shadow from the next sample on (0: no shadow).
+        Shadow = 4 => "shadow",
+        /// The shadow `HalRequest::pid` drives the robot from the next sample
+        /// on, the live controller becomes the shadow (`HalRequest::reason`).
+        Handover = 5 => "handover",
+    }
+}
+
+wire_enum! {
+    /// A controller process's part in the cell, as the HAL's samples name it
+    /// (`ControllerStatus::role`).
+    ControllerRole, "controller role" {
+        /// Not named in the HAL's samples: before the HAL adopts it, or refused.
+        Unowned = 0 => "unowned",
+        /// Its commands drive the robot.
+        Live = 1 => "live",
+        /// Computes on the live samples; its commands are compared, never applied.
+        Shadow = 2 => "shadow",
+        /// Started to shadow, not yet registered or still taking the live state.
+        Candidate = 3 => "candidate",
+    }
+}
+
+wire_enum! {
+    /// Why live and shadow swapped, or the shadow was dropped
+    /// (`HalStatus::handover_reason`, `HalStatus::shadow_end`).
+    HandoverReason, "hand-over reason" {
+        None = 0 => "none",
+        /// `cellctl handover`, or `cellctl shadow stop`.
+        Operator = 1 => "operator",
+        /// `cellctl handover --rollback`.
+        Rollback = 2 => "rollback",
+        /// Within the window, the new live controller missed
+        /// `handover.max_missed_in_row` commands in a row.
+        MissedCommands = 3 => "missed-commands",
+        /// Within the window, the contour error passed `handover.contour_error_bound_m`.
+        ContourError = 4 => "contour-error",
+        /// The shadow sent nothing for `handover.shadow_timeout_ms`.
+        Silent = 5 => "silent",
+        /// The shadow sent a non-finite current or one beyond the peak.
+        Garbage = 6 => "garbage",
+    }
+}
+
+impl HandoverReason {
+    /// An automatic or operator's way back, counted as a rollback.
+    pub const fn is_rollback(self) -> bool {
+        matches!(
+            self,
+            HandoverReason::Rollback
+                | HandoverReason::MissedCommands
+                | HandoverReason::ContourError
+        )
     }
 }
 

@@ -241,6 +241,7 @@ pub fn empty_cycle(fb: &HalFeedback, rad_per_count: f64) -> CurrentCommand {
         iq_a: q,
         flags: 0,
         epoch: fb.epoch,
+        ..Default::default()
     }
 }
 

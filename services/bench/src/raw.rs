@@ -361,6 +361,7 @@ impl Pong {
                             iq_a: [self.proc_prev as f64, 0.0, 0.0],
                             flags: 0,
                             epoch: 0,
+                            ..Default::default()
                         },
                     );
                     self.proc_prev = rt::now_ns() - t_rx;

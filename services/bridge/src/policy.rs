@@ -21,6 +21,9 @@ pub fn name(req: &Request) -> &'static str {
         Request::Disable => "disable",
         Request::Abort => "abort",
         Request::Clock { .. } => "clock",
+        Request::ShadowStart(_) => "shadow start",
+        Request::ShadowStop => "shadow stop",
+        Request::Handover { .. } => "handover",
     }
 }
 
@@ -29,10 +32,20 @@ pub fn needs(req: &Request) -> Privilege {
     match req {
         Request::Status | Request::Job { .. } => Privilege::Watch,
         Request::Abort | Request::Disable => Privilege::Stop,
-        Request::Run(_) | Request::Switch { .. } | Request::Enable | Request::Clock { .. } => {
-            Privilege::Control
-        }
+        Request::Run(_)
+        | Request::Switch { .. }
+        | Request::Enable
+        | Request::Clock { .. }
+        | Request::ShadowStart(_)
+        | Request::ShadowStop
+        | Request::Handover { .. } => Privilege::Control,
     }
+}
+
+/// Commands only someone at the cell may give: starting a program on its
+/// host is not the network's to ask.
+fn local_only(req: &Request) -> bool {
+    matches!(req, Request::ShadowStart(_))
 }
 
 /// Whether `req` may change the cell's state (anything but reading it).
@@ -63,6 +76,13 @@ impl Grant {
 /// `Err(refusal)` when `grant`'s endpoint may not ask `req` of this cell;
 /// the refusal names the rule and what would allow it.
 pub fn check(req: &Request, grant: &Grant, config: &str) -> Result<(), String> {
+    if local_only(req) {
+        return Err(format!(
+            "`{}` is refused over the network: it starts a program on the cell's host; \
+             run it there",
+            name(req)
+        ));
+    }
     let needed = needs(req);
     if grant.may >= needed {
         return Ok(());

@@ -11,6 +11,7 @@
 mod monitor;
 mod output;
 mod replay;
+mod shadow;
 
 use cell_lab::{ablation, experiment, latency};
 
@@ -43,6 +44,29 @@ struct Cli {
     zenoh_config: Option<PathBuf>,
     #[command(subcommand)]
     cmd: Cmd,
+}
+
+#[derive(Subcommand, Debug)]
+enum ShadowCmd {
+    /// Start a candidate and wait until it computes as the shadow.
+    Start {
+        /// Its law (default: the live one's).
+        #[arg(long, value_parser = law_parser())]
+        law: Option<Law>,
+        /// Its binary, e.g. a rebuilt cell-controller (default: the cell's own).
+        #[arg(long)]
+        binary: Option<PathBuf>,
+        /// Its config file, e.g. other gains (default: the cell's).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        #[arg(long)]
+        json: bool,
+    },
+    /// End the shadow: the HAL forgets it, its process is stopped.
+    Stop {
+        #[arg(long)]
+        json: bool,
+    },
 }
 
 #[derive(Subcommand, Debug)]
@@ -103,6 +127,22 @@ enum Cmd {
         /// The law to switch to.
         #[arg(value_parser = law_parser())]
         controller: Law,
+        #[arg(long)]
+        json: bool,
+    },
+    /// A candidate controller process beside the live one: it takes up the
+    /// live state and computes every tick on the same samples, its commands
+    /// compared with the applied ones and never applied.
+    Shadow {
+        #[command(subcommand)]
+        cmd: ShadowCmd,
+    },
+    /// Make the shadow the live controller between two ticks; the former
+    /// live one becomes the shadow, a way back always warm.
+    Handover {
+        /// Hand back to the controller the last hand-over replaced.
+        #[arg(long)]
+        rollback: bool,
         #[arg(long)]
         json: bool,
     },
@@ -530,6 +570,19 @@ fn run(cmd: Cmd, target: &Target) -> Result<(), Failure> {
                 other => unexpected(other),
             }
         }
+        Cmd::Shadow {
+            cmd:
+                ShadowCmd::Start {
+                    law,
+                    binary,
+                    config,
+                    json,
+                },
+        } => shadow::start(&Link::open(target)?, law, binary, config, json),
+        Cmd::Shadow {
+            cmd: ShadowCmd::Stop { json },
+        } => shadow::stop(&Link::open(target)?, json),
+        Cmd::Handover { rollback, json } => shadow::handover(&Link::open(target)?, rollback, json),
         Cmd::Switch { controller, json } => {
             let link = Link::open(target)?;
             let controller = controller.name().to_string();

@@ -96,6 +96,9 @@ pub fn status(s: &CellStatus, as_json: bool) -> Out {
     for p in &s.privileges {
         println!("  privileges  {p}");
     }
+    for line in crate::shadow::status_lines(s) {
+        println!("{line}");
+    }
     Ok(())
 }
 

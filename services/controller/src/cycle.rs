@@ -21,6 +21,8 @@ use cell_shared::contour::ContourTracker;
 use cell_shared::kinematics::{Delta, KinematicsError};
 use nalgebra::Vector3;
 
+mod snapshot;
+
 /// Ticks without reference inside a job before the job is given up (0.1 s at 20 kHz).
 const ABANDON_TICKS: u32 = 2_000;
 
@@ -217,6 +219,12 @@ impl Cycle {
         self.in_job && self.refs.buffered() == 0
     }
 
+    /// The command the motors got during the period that starts now, where
+    /// another controller's answer drove it (see `ControlLaw::set_applied_command`).
+    pub fn set_applied(&mut self, iq_a: [f64; 3]) {
+        self.law.set_applied_command(&iq_a.into());
+    }
+
     /// Switches the law at this cycle boundary; the observers carry on untouched.
     pub fn switch(&mut self, law: Law) {
         self.active = law;
@@ -309,6 +317,9 @@ impl Cycle {
             }
             _ => 0,
         };
+        if skipped > 0 {
+            self.skip_reference(skipped);
+        }
         let command = self.answer(fb);
         send(&command);
         self.answered = Some((*fb, command));
@@ -319,6 +330,26 @@ impl Cycle {
             underrun,
             skipped,
         })
+    }
+
+    /// Realtime ticks this loop never ran still pass on the reference's
+    /// time line: inside a job, the samples they would have used are
+    /// dropped, so the reference stays locked to the HAL's ticks (and a
+    /// shadow that starts late on the live one's). A job's first or last
+    /// sample is never skipped.
+    #[inline]
+    fn skip_reference(&mut self, ticks: u64) {
+        if !self.in_job {
+            return;
+        }
+        for _ in 0..ticks {
+            match self.refs.peek() {
+                Some(s) if s.flags & (ref_flags::FIRST | ref_flags::LAST) == 0 => {
+                    self.refs.pop();
+                }
+                _ => break,
+            }
+        }
     }
 
     /// One cycle for the HAL sample `fb`: `answer`, then `record`.
@@ -439,6 +470,9 @@ impl Cycle {
             iq_a: iq,
             flags: cmd_flags_out,
             epoch: fb.epoch,
+            // The loop puts its process's in as it sends.
+            pid: 0,
+            _pad: 0,
         }
     }
 

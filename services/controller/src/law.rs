@@ -364,6 +364,22 @@ impl Coeffs {
     }
 }
 
+/// The law's state between two ticks, in plain arrays (see `ControlLaw::state`).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct LawState {
+    pub q_hat_rad: [f64; 3],
+    pub dq_hat_rad_s: [f64; 3],
+    pub dob_z_a: [f64; 3],
+    pub idis_hat_a: [f64; 3],
+    pub iq_prev_a: [f64; 3],
+    pub x_last_m: [f64; 3],
+    /// The kept TNB frame, column by column.
+    pub frame: Option<[f64; 9]>,
+    pub started: bool,
+    pub nonfinite_ticks: u64,
+    pub kinematics_failures: u64,
+}
+
 /// State of the two observers, per joint.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 struct Observers {
@@ -498,6 +514,44 @@ impl ControlLaw {
             kinematics_failures: 0,
             pending: Pending::None,
         }
+    }
+
+    /// What the law carries from one tick to the next, at a tick boundary:
+    /// a shadow that takes it up computes the next tick as this law would.
+    pub fn state(&self) -> LawState {
+        LawState {
+            q_hat_rad: self.obs.q_hat_rad.into(),
+            dq_hat_rad_s: self.obs.dq_hat_rad_s.into(),
+            dob_z_a: self.obs.z_a.into(),
+            idis_hat_a: self.obs.idis_hat_a.into(),
+            iq_prev_a: self.iq_prev_a.into(),
+            x_last_m: self.x_last_m.into(),
+            frame: self.frame.map(|m| {
+                let mut f = [0.0; 9];
+                f.copy_from_slice(m.as_slice());
+                f
+            }),
+            started: self.started,
+            nonfinite_ticks: self.nonfinite_ticks,
+            kinematics_failures: self.kinematics_failures,
+        }
+    }
+
+    /// Takes up `state` (see [`ControlLaw::state`]); gains stay this law's own.
+    pub fn set_state(&mut self, state: &LawState) {
+        self.complete();
+        self.obs = Observers {
+            q_hat_rad: state.q_hat_rad.into(),
+            dq_hat_rad_s: state.dq_hat_rad_s.into(),
+            z_a: state.dob_z_a.into(),
+            idis_hat_a: state.idis_hat_a.into(),
+        };
+        self.iq_prev_a = state.iq_prev_a.into();
+        self.x_last_m = state.x_last_m.into();
+        self.frame = state.frame.map(|f| Matrix3::from_column_slice(&f));
+        self.started = state.started;
+        self.nonfinite_ticks = state.nonfinite_ticks;
+        self.kinematics_failures = state.kinematics_failures;
     }
 
     /// Starts the observers at the measured rotor angles, zero velocity, zero

@@ -6,14 +6,21 @@
 //! lock-free rings to a second thread that owns those publishers (`publish`),
 //! so a logger attaching (which makes the publisher's next send set up a
 //! connection) never costs the loop a cycle.
+//!
+//! Started with `--shadow` it is a candidate: it waits until the HAL names
+//! it the shadow, takes up the live controller's state (`snapshot`), then
+//! computes every tick beside it, its commands compared and never applied,
+//! until a hand-over makes it live (`roles`).
 
 mod publish;
+mod roles;
 
 use anyhow::{Context, Result};
 use cell_controller::cycle::{Cycle, Tick, Update};
 use cell_shared::channels::{
-    self, cmd_flags, ClockMode, ControllerRequest, ControllerRequestKind, ControllerStatus,
-    CurrentCommand, HalFeedback, Law, LoopState, ReferenceBlock, TelemetrySample,
+    self, cmd_flags, tm_flags, ClockMode, ControllerRequest, ControllerRequestKind, ControllerRole,
+    ControllerSnapshot, ControllerStatus, CurrentCommand, HalFeedback, Law, LoopState,
+    ReferenceBlock, TelemetrySample,
 };
 use cell_shared::config::{CellConfig, LockstepWait, Placement};
 use cell_shared::doorbell::{Doorbell, Patience, Side, Step};
@@ -58,6 +65,10 @@ struct Args {
     #[arg(long, value_parser = clap::builder::PossibleValuesParser::new(Law::ALL.iter().map(|l| l.name()))
         .try_map(|s| s.parse::<Law>()))]
     controller: Option<Law>,
+    /// Start as a candidate: wait to be named the shadow (`cellctl shadow
+    /// start` does so), take up the live controller's state, compute beside it.
+    #[arg(long)]
+    shadow: bool,
 }
 
 fn main() -> ExitCode {
@@ -74,14 +85,20 @@ fn run(args: Args) -> Result<()> {
     let shutdown = Shutdown::install();
 
     let node = ipc::node(Process::Controller.name(), false)?;
-    let ports = Ports::open(&node)?;
+    let ports = Ports::open(&node, args.shadow)?;
+    let roles = match args.shadow {
+        true => roles::Roles::candidate(&node, &cfg, args.controller.is_some())?,
+        false => roles::Roles::live(&node)?,
+    };
     // Before any thread pins itself: the CPUs this process may use.
     let layout = RoleCpus::new(cfg.realtime.placement, cfg.realtime.loop_cpu);
     let lost = Arc::new(AtomicU64::new(0));
     let (samples, samples_rx) = rtrb::RingBuffer::<TelemetrySample>::new(TELEMETRY_RING);
     let (status, status_rx) = cell_shared::status::outbox(64, cell_shared::status::PERIOD_NS);
+    let (snapshots, snapshots_rx) = rtrb::RingBuffer::<ControllerSnapshot>::new(4);
     let inbox = publish::Inbox {
         samples: samples_rx,
+        snapshots: snapshots_rx,
         status: status_rx,
         lost: lost.clone(),
     };
@@ -99,14 +116,18 @@ fn run(args: Args) -> Result<()> {
     }
     tracing::info!(controller = law.name(), domain = %ipc::domain()?, "cell-controller waiting for the HAL");
 
-    let telemetry = publish::Telemetry { samples, lost };
-    let mut lp = Loop::new(&cfg, &ports, telemetry, status, layout);
-    lp.run(&mut cycle, &shutdown);
+    let telemetry = publish::Telemetry {
+        samples,
+        snapshots,
+        lost,
+    };
+    let mut lp = Loop::new(&cfg, &ports, telemetry, status, layout, roles);
+    let result = lp.run(&mut cycle, &shutdown);
     lp.push_status(&cycle, true);
     drop(lp);
     let _ = telemetry_thread.join();
     tracing::info!("cell-controller stopped");
-    Ok(())
+    result
 }
 
 struct Ports {
@@ -117,14 +138,20 @@ struct Ports {
 }
 
 impl Ports {
-    fn open(node: &CellNode) -> Result<Ports> {
-        // The command port first: a second controller is refused it before
-        // it attaches to anything else.
+    /// A candidate reads the reference from the stream's history, which
+    /// also holds what the live controller took in before it came.
+    fn open(node: &CellNode, candidate: bool) -> Result<Ports> {
+        // The command port first: a controller beyond live and shadow is
+        // refused it before it attaches to anything else.
         let command = ipc::publisher(node, &channels::COMMAND)?;
+        let reference = match candidate {
+            true => &channels::REFERENCE_HISTORY,
+            false => &channels::REFERENCE,
+        };
         Ok(Ports {
             feedback: ipc::subscriber(node, &channels::FEEDBACK, None)?,
             command,
-            reference: ipc::subscriber(node, &channels::REFERENCE, None)?,
+            reference: ipc::subscriber(node, reference, None)?,
             requests: ipc::subscriber(node, &channels::CONTROLLER_REQUEST, None)?,
         })
     }
@@ -201,6 +228,8 @@ struct Loop<'a> {
     /// the HAL is descheduled.
     bell: Option<Doorbell>,
     bell_tried: bool,
+    /// Live, shadow, candidate or refused, from the HAL's samples.
+    roles: roles::Roles,
 }
 
 /// When a tick's cycle ran, under which clock [ns, CLOCK_MONOTONIC].
@@ -219,6 +248,7 @@ impl<'a> Loop<'a> {
         telemetry: publish::Telemetry,
         status: Outbox<ControllerStatus>,
         layout: RoleCpus,
+        roles: roles::Roles,
     ) -> Self {
         Loop {
             cfg,
@@ -241,10 +271,11 @@ impl<'a> Loop<'a> {
             telemetry_stalled: false,
             bell: None,
             bell_tried: false,
+            roles,
         }
     }
 
-    fn run(&mut self, cycle: &mut Cycle, stop: &Shutdown) {
+    fn run(&mut self, cycle: &mut Cycle, stop: &Shutdown) -> Result<()> {
         let mut idle = Idle {
             spins: 0,
             last_sample_ns: rt::now_ns(),
@@ -267,10 +298,39 @@ impl<'a> Loop<'a> {
             };
             let Some((fb, clock)) = self.receive() else {
                 self.idle(cycle, &mut idle, step);
+                if self.state == LoopState::HalLost && self.roles.ends_with_the_hal() {
+                    tracing::info!("the HAL stopped sending samples: this candidate ends with it");
+                    break;
+                }
                 continue;
             };
             let start = rt::now_ns();
             self.take_in(clock);
+            let ports = self.ports;
+            let allocated = cell_shared::alloc::thread_allocations();
+            let act = self.roles.take(
+                &fb,
+                cycle,
+                &mut self.telemetry,
+                self.pid,
+                &ports.reference,
+                stop,
+            );
+            if self.roles.just_took_up() {
+                // Set-up, once: the state taken up and the ring rebuilt.
+                self.allocs.at_start += cell_shared::alloc::thread_allocations() - allocated;
+            }
+            match act {
+                roles::Act::Answer => {}
+                roles::Act::Wait => {
+                    // Requests before the take-up are the live state's past.
+                    while let Ok(Some(_)) = self.allocs.transport(|| ports.requests.receive()) {}
+                    self.push_status(cycle, false);
+                    continue;
+                }
+                roles::Act::Quit(e) => return Err(e),
+            }
+            self.roles.take_applied(&fb, cycle, stop);
             if clock == ClockMode::Lockstep {
                 self.wait_for_reference(cycle, stop);
             }
@@ -303,6 +363,7 @@ impl<'a> Loop<'a> {
             self.push_status(cycle, false);
         }
         // --- hot path end ---
+        Ok(())
     }
 
     /// The next sample to act on, with its clock. In lockstep the HAL runs at
@@ -372,8 +433,9 @@ impl<'a> Loop<'a> {
     /// Sends a command and rings the doorbell: for a lockstep HAL asleep on
     /// it, and as the loop's pulse in either clock.
     #[inline]
-    fn send(&mut self, command: CurrentCommand) {
+    fn send(&mut self, mut command: CurrentCommand) {
         let ports = self.ports;
+        command.pid = self.pid;
         self.allocs.transport(|| ipc::send(&ports.command, command));
         if let Some(b) = &self.bell {
             b.ring(Side::Controller);
@@ -476,6 +538,12 @@ impl<'a> Loop<'a> {
         telemetry.hal_late_ticks = fb.late_ticks;
         telemetry.hal_slipped_ticks = fb.slipped_ticks;
         telemetry.skipped_ticks = self.skipped_ticks;
+        match self.roles.role() {
+            ControllerRole::Shadow => telemetry.flags |= tm_flags::SHADOW,
+            // Refused beside a live controller: its ticks are nobody's.
+            ControllerRole::Unowned if fb.live_pid != 0 => return,
+            _ => {}
+        }
         if clock == ClockMode::Lockstep {
             self.wait_for_telemetry_room(stop);
         }
@@ -546,6 +614,15 @@ impl<'a> Loop<'a> {
         let ports = self.ports;
         while let Ok(Some(r)) = self.allocs.transport(|| ports.requests.receive()) {
             let ok = match ControllerRequestKind::try_from(r.kind) {
+                // A shadow keeps the law it is tried with.
+                Ok(ControllerRequestKind::Switch)
+                    if matches!(
+                        self.roles.role(),
+                        ControllerRole::Shadow | ControllerRole::Candidate
+                    ) =>
+                {
+                    continue
+                }
                 Ok(ControllerRequestKind::Switch) => match Law::try_from(r.law) {
                     Ok(law) => {
                         cycle.switch(law);
@@ -584,6 +661,9 @@ impl<'a> Loop<'a> {
     #[inline]
     fn fill_references(&mut self, cycle: &mut Cycle) {
         let ports = self.ports;
+        if !self.roles.take_backlog(cycle) {
+            return;
+        }
         while cycle.has_room_for_block() {
             match self.allocs.transport(|| ports.reference.receive()) {
                 Ok(Some(b)) => {
@@ -633,6 +713,8 @@ impl<'a> Loop<'a> {
             lockstep_waits: self.lockstep_waits,
             loop_allocations: self.allocs.own(),
             transport_allocations: self.allocs.transport,
+            role: self.roles.role().code(),
+            live_pid: self.roles.live_pid(),
             total: self.timer.total.to_payload(),
             last_s: self.timer.recent().to_payload(),
         };

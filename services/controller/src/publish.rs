@@ -1,5 +1,7 @@
 //! The telemetry thread: packs the loop's samples into blocks and publishes
-//! them and the status. It owns both publishers, so a logger attaching (which
+//! them, the status and the snapshots a shadow takes up. A shadow's ticks
+//! (`tm_flags::SHADOW`) go to `SHADOW_TELEMETRY`, the live ones to
+//! `TELEMETRY`, never mixed in one block. It owns the publishers, so a logger attaching (which
 //! makes a publisher's next send set up a connection) costs this thread,
 //! never the loop. It may stall (a logger attaching, the machine busy)
 //! without the loop noticing; a stall of seconds fills the ring and samples
@@ -7,7 +9,8 @@
 
 use anyhow::Result;
 use cell_shared::channels::{
-    self, ClockMode, ControllerStatus, LoopState, TelemetryBlock, TelemetrySample, TELEMETRY_BLOCK,
+    self, tm_flags, ClockMode, ControllerSnapshot, ControllerStatus, LoopState, TelemetryBlock,
+    TelemetrySample, TELEMETRY_BLOCK,
 };
 use cell_shared::ipc::{self, Pub};
 use cell_shared::rt;
@@ -25,6 +28,7 @@ const POLL_IDLE: std::time::Duration = std::time::Duration::from_millis(20);
 /// The loop's end of the telemetry thread.
 pub struct Telemetry {
     pub samples: rtrb::Producer<TelemetrySample>,
+    pub snapshots: rtrb::Producer<ControllerSnapshot>,
     /// Samples the ring had no room for.
     pub lost: Arc<AtomicU64>,
 }
@@ -32,6 +36,7 @@ pub struct Telemetry {
 /// What the thread reads from the loop.
 pub struct Inbox {
     pub samples: rtrb::Consumer<TelemetrySample>,
+    pub snapshots: rtrb::Consumer<ControllerSnapshot>,
     pub status: rtrb::Consumer<ControllerStatus>,
     pub lost: Arc<AtomicU64>,
 }
@@ -45,12 +50,19 @@ pub fn run(inbox: Inbox, follower: rt::Follower) {
 
 fn publish(mut inbox: Inbox, mut follower: rt::Follower) -> Result<()> {
     let node = ipc::node("cell-controller-telemetry", false)?;
-    let telemetry: Pub<TelemetryBlock> = ipc::publisher(&node, &channels::TELEMETRY)?;
+    let telemetry = Sinks {
+        live: ipc::publisher(&node, &channels::TELEMETRY)?,
+        shadow: ipc::publisher(&node, &channels::SHADOW_TELEMETRY)?,
+    };
+    let snapshots: Pub<ControllerSnapshot> = ipc::publisher(&node, &channels::SNAPSHOT)?;
     let status: Pub<ControllerStatus> = ipc::publisher(&node, &channels::CONTROLLER_STATUS)?;
     let mut blocks = Blocks::default();
     let mut sched_logged = None;
     let mut poll = rt::PollSleep::new(POLL, POLL_IDLE);
     loop {
+        while let Ok(s) = inbox.snapshots.pop() {
+            let _ = snapshots.send_copy(s);
+        }
         let moved = blocks.send(&mut inbox, &telemetry, BLOCKS_PER_PASS);
         if let Some(s) = cell_shared::status::newest(&mut inbox.status) {
             if s.state == LoopState::Running.code() {
@@ -93,6 +105,16 @@ fn publish(mut inbox: Inbox, mut follower: rt::Follower) -> Result<()> {
 /// 50 ms of telemetry.
 const BLOCKS_PER_PASS: usize = 50;
 
+/// Where blocks go: the live controller's ticks and a shadow's.
+struct Sinks {
+    live: Pub<TelemetryBlock>,
+    shadow: Pub<TelemetryBlock>,
+}
+
+fn is_shadow(s: &TelemetrySample) -> bool {
+    s.flags & tm_flags::SHADOW != 0
+}
+
 /// Packs samples into blocks.
 #[derive(Default)]
 struct Blocks {
@@ -105,19 +127,31 @@ impl Blocks {
     /// any went out. Full blocks only, so that a subscriber's buffer of blocks
     /// holds as many ticks as it can; a remainder goes out once it has waited
     /// one poll (a live viewer sees it within two).
-    fn send(
-        &mut self,
-        inbox: &mut Inbox,
-        publisher: &Pub<TelemetryBlock>,
-        max_blocks: usize,
-    ) -> bool {
+    fn send(&mut self, inbox: &mut Inbox, sinks: &Sinks, max_blocks: usize) -> bool {
         let tm = &mut inbox.samples;
         let mut moved = false;
         let flush = std::mem::replace(&mut self.remainder_waiting, false);
         let mut sent = 0;
-        while sent < max_blocks && (tm.slots() >= TELEMETRY_BLOCK || (flush && tm.slots() > 0)) {
+        while sent < max_blocks && tm.slots() > 0 {
+            // The run of samples of one role at the head, up to a block.
+            let (n, shadow, role_ends) = {
+                let Ok(chunk) = tm.read_chunk(tm.slots().min(TELEMETRY_BLOCK)) else {
+                    break;
+                };
+                let (a, b) = chunk.as_slices();
+                let shadow = is_shadow(&a[0]);
+                let n = a
+                    .iter()
+                    .chain(b)
+                    .take_while(|s| is_shadow(s) == shadow)
+                    .count();
+                (n, shadow, n < a.len() + b.len())
+            };
+            if n < TELEMETRY_BLOCK && !flush && !role_ends {
+                break;
+            }
             sent += 1;
-            let n = tm.slots().min(TELEMETRY_BLOCK);
+            let publisher = if shadow { &sinks.shadow } else { &sinks.live };
             let Ok(mut sample) = publisher.loan() else {
                 break;
             };
@@ -136,7 +170,7 @@ impl Blocks {
             self.reported_lost = total_lost;
             let _ = sample.send();
             moved = true;
-            if n < TELEMETRY_BLOCK {
+            if n < TELEMETRY_BLOCK && !role_ends {
                 break;
             }
         }

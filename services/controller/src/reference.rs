@@ -41,6 +41,22 @@ impl Rejected {
 /// How many aborted jobs are remembered, so that their late blocks are dropped.
 const ABORTED_KEPT: usize = 4;
 
+/// A ring's bookkeeping without its samples (`RefRing::state`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RingState {
+    pub written: u64,
+    pub consumed: u64,
+    pub job_id: u64,
+    pub next_index: u64,
+    pub job_lo: u64,
+    pub contour_lo: Option<u64>,
+    pub contour_hi: u64,
+    pub aborted: [u64; ABORTED_KEPT],
+    pub aborted_next: usize,
+    pub rejected: u64,
+    pub refused: (u64, Refusal),
+}
+
 /// What a reference sample may ask for.
 #[derive(Debug, Clone, Copy)]
 pub struct Limits {
@@ -182,6 +198,13 @@ impl RefRing {
     }
 
     /// Takes the next sample.
+    /// The next sample, left in the ring.
+    #[inline]
+    pub fn peek(&self) -> Option<&ReferenceSample> {
+        (self.consumed < self.written)
+            .then(|| &self.buf[(self.consumed % REF_RING as u64) as usize])
+    }
+
     #[inline]
     pub fn pop(&mut self) -> Option<ReferenceSample> {
         if self.consumed == self.written {
@@ -214,6 +237,71 @@ impl RefRing {
     /// The polyline to measure contour error against at the current position:
     /// the contour section when the last consumed sample is on it, else the job.
     /// Returns the absolute index range `lo..hi`.
+    /// The ring's positions and bookkeeping, without its samples.
+    pub fn state(&self) -> RingState {
+        RingState {
+            written: self.written,
+            consumed: self.consumed,
+            job_id: self.job_id,
+            next_index: self.next_index,
+            job_lo: self.job_lo,
+            contour_lo: self.contour_lo,
+            contour_hi: self.contour_hi,
+            aborted: self.aborted,
+            aborted_next: self.aborted_next,
+            rejected: self.rejected,
+            refused: self.refused,
+        }
+    }
+
+    /// The first position a ring in `state` may still read: the oldest of
+    /// its contour look-back within the job, or the next sample to consume.
+    pub fn first_needed(state: &RingState) -> u64 {
+        let keep = state.consumed.saturating_sub(REF_LOOKBACK as u64);
+        state.consumed.min(state.job_lo.max(keep))
+    }
+
+    /// Takes up another ring's `state`, its samples from `first_needed` on
+    /// given by `samples`, oldest first, ending at `state.written`. `Err`:
+    /// too few samples, or a state no ring of this size can be in.
+    pub fn restore(
+        &mut self,
+        state: &RingState,
+        samples: &[ReferenceSample],
+    ) -> Result<(), String> {
+        let lo = Self::first_needed(state);
+        if state.consumed > state.written || state.written - lo > REF_RING as u64 {
+            return Err(format!(
+                "a reference ring with {} samples written and {} consumed",
+                state.written, state.consumed
+            ));
+        }
+        let needed = (state.written - lo) as usize;
+        if samples.len() < needed {
+            return Err(format!(
+                "{needed} reference samples are still needed and {} were found in the stream's history",
+                samples.len()
+            ));
+        }
+        let n = samples.len().min(REF_RING).min(state.written as usize);
+        let first = state.written - n as u64;
+        for (i, s) in samples[samples.len() - n..].iter().enumerate() {
+            self.buf[((first + i as u64) % REF_RING as u64) as usize] = *s;
+        }
+        self.written = state.written;
+        self.consumed = state.consumed;
+        self.job_id = state.job_id;
+        self.next_index = state.next_index;
+        self.job_lo = state.job_lo;
+        self.contour_lo = state.contour_lo;
+        self.contour_hi = state.contour_hi;
+        self.aborted = state.aborted;
+        self.aborted_next = state.aborted_next % ABORTED_KEPT;
+        self.rejected = state.rejected;
+        self.refused = state.refused;
+        Ok(())
+    }
+
     #[inline]
     pub fn curve(&self, on_contour: bool) -> (u64, u64) {
         let keep = self.consumed.saturating_sub(REF_LOOKBACK as u64);

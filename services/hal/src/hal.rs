@@ -10,11 +10,12 @@
 //! after the step, before the answer to k is in (it does not depend on it), so
 //! HAL and controller work in parallel with two samples in flight.
 
+use crate::owners::{Owners, Route};
 use crate::pacer::TickStart;
 use crate::plant::Plant;
 use cell_shared::channels::{
     cmd_flags, lateness, miss_runs, CurrentCommand, Fault, HalFeedback, HalRequest, HalRequestKind,
-    HalStatus, LoopStats,
+    HalStatus, HandoverReason, LoopStats,
 };
 use cell_shared::config::{CellConfig, ClockMode};
 
@@ -109,6 +110,8 @@ pub struct Hal {
     /// Wall time of the watchdog's trip and of the newest fresh command [ns].
     fault_wall_ns: u64,
     last_fresh_wall_ns: u64,
+    /// The live controller, its shadow and everyone else.
+    pub owners: Owners,
 }
 
 impl Hal {
@@ -138,7 +141,40 @@ impl Hal {
             sched: cell_shared::rt::Applied::default(),
             fault_wall_ns: 0,
             last_fresh_wall_ns: 0,
+            owners: Owners::new(
+                cfg.handover.window_ms * 1_000_000 / cfg.period_ns(),
+                u64::from(cfg.handover.max_missed_in_row),
+                (cfg.drive.watchdog_timeout_ns / cfg.period_ns()).max(1),
+            ),
         }
+    }
+
+    /// The tick of the next sample to go out: the answer to it is the
+    /// first under roles changed now. Lockstep has sent the current tick's
+    /// sample already, realtime sends it after the latch.
+    pub fn next_sample(&self) -> u64 {
+        match self.clock {
+            ClockMode::Realtime => self.tick,
+            ClockMode::Lockstep => self.tick + 1,
+        }
+    }
+
+    /// A received command, to whichever owner it belongs: the live
+    /// controller's is offered for the next latch, the shadow's compared,
+    /// anyone else's dropped.
+    #[inline]
+    pub fn offer(&mut self, cmd: &CurrentCommand) -> Route {
+        let route = self.owners.route(cmd, self.tick, self.plant.enabled());
+        match route {
+            Route::Live => {
+                self.on_command(cmd);
+            }
+            Route::Shadow => {
+                self.owners.shadow_answer(cmd, self.peak_a);
+            }
+            Route::Foreign => {}
+        }
+        route
     }
 
     pub fn tick(&self) -> u64 {
@@ -177,6 +213,7 @@ impl Hal {
             c.iq_a = [0.0; 3];
         }
         self.last_command_tick = c.tick;
+        self.owners.applied(c.tick, c.iq_a);
         self.pending = Some(c);
     }
 
@@ -231,8 +268,18 @@ impl Hal {
                     None => return Answer::Waiting,
                 },
             };
-            if !stashed && self.screen(&mut c) == CommandVerdict::Rejected {
-                continue;
+            if !stashed {
+                match self.owners.route(&c, self.tick, self.plant.enabled()) {
+                    Route::Live => {}
+                    Route::Shadow => {
+                        self.owners.shadow_answer(&c, self.peak_a);
+                        continue;
+                    }
+                    Route::Foreign => continue,
+                }
+                if self.screen(&mut c) == CommandVerdict::Rejected {
+                    continue;
+                }
             }
             if c.tick < k || c.epoch != self.epoch {
                 continue;
@@ -248,6 +295,30 @@ impl Hal {
             }
             self.accept(c);
             return Answer::Taken;
+        }
+    }
+
+    /// Lockstep, the live answer to the awaited sample taken: a command
+    /// received while the shadow's answer is awaited. The live
+    /// controller's next answer waits for its own tick, as in `take_answer`.
+    #[inline]
+    pub fn offer_while_shadow_awaited(&mut self, cmd: &CurrentCommand) {
+        match self.owners.route(cmd, self.tick, self.plant.enabled()) {
+            Route::Live => {
+                let mut c = *cmd;
+                let answered = self.pending.map_or(0, |p| p.tick);
+                if c.tick > answered
+                    && c.epoch == self.epoch
+                    && self.early.is_none()
+                    && self.screen(&mut c) != CommandVerdict::Rejected
+                {
+                    self.early = Some(c);
+                }
+            }
+            Route::Shadow => {
+                self.owners.shadow_answer(cmd, self.peak_a);
+            }
+            Route::Foreign => {}
         }
     }
 
@@ -281,6 +352,14 @@ impl Hal {
         }
         let had_whole_period = !self.prev_late && t.slipped == 0;
         self.prev_late = t.late;
+        let fresh = self.pending.is_some();
+        let next_sample = self.next_sample();
+        self.owners.latched(
+            expected,
+            next_sample,
+            fresh || !had_whole_period || !self.plant.enabled(),
+            realtime,
+        );
         let next = match self.pending.take() {
             Some(c) => {
                 if c.tick < expected {
@@ -343,6 +422,8 @@ impl Hal {
             slips: self.counters.slips.min(u32::MAX as u64) as u32,
             miss_run: self.counters.miss_run.min(u32::MAX as u64) as u32,
             true_x_m: self.plant.position_m(),
+            live_pid: self.owners.of(self.tick).0,
+            shadow_pid: self.owners.of(self.tick).1,
         }
     }
 
@@ -385,6 +466,17 @@ impl Hal {
                 Ok(mode) => self.requested_clock = Some(mode),
                 Err(_) => return,
             },
+            HalRequestKind::Shadow => {
+                if !self.owners.set_shadow(req.pid, self.next_sample()) {
+                    return;
+                }
+            }
+            HalRequestKind::Handover => {
+                let why = HandoverReason::try_from(req.reason).unwrap_or(HandoverReason::Operator);
+                if !self.owners.hand_over(req.pid, self.next_sample(), why) {
+                    return;
+                }
+            }
         }
         self.ack_seq = req.seq;
     }
@@ -458,8 +550,32 @@ impl Hal {
             current_a: self.plant.current_a(),
             i2t_fraction: self.plant.i2t_fraction(),
             theta_rad: theta,
+            live_pid: self.owners.live(),
+            shadow_pid: self.owners.shadow(),
+            shadow_since_tick: self.owners.stats.since_tick,
+            shadow_ticks: self.owners.stats.ticks,
+            shadow_compared: self.owners.stats.compared,
+            shadow_missed: self.owners.stats.missed,
+            shadow_diff_max_a: self.owners.stats.diff_max_a,
+            shadow_diff_sum_a: self.owners.stats.diff_sum_a,
+            foreign_commands: self.owners.foreign_commands,
+            foreign_pid: self.owners.foreign_pid,
+            handover_reason: self.owners.handover_reason.code(),
+            shadow_end: self.owners.shadow_end.code(),
+            shadow_end_pid: self.owners.shadow_end_pid,
+            handovers: self.owners.handovers,
+            rollbacks: self.owners.rollbacks,
+            handover_tick: self.owners.handover_tick,
             total,
             last_s,
+        }
+    }
+
+    /// Realtime: drops a shadow silent for `timeout_ticks`.
+    #[inline]
+    pub fn watch_shadow(&mut self, timeout_ticks: u64) {
+        if self.owners.shadow_silent_for(self.tick) > timeout_ticks {
+            self.owners.drop_shadow(HandoverReason::Silent);
         }
     }
 
@@ -504,6 +620,8 @@ mod tests {
             seq: 1,
             kind: HalRequestKind::Enable.code(),
             clock: 0,
+            pid: 0,
+            reason: 0,
         });
         h
     }
@@ -524,6 +642,8 @@ mod tests {
             iq_a: [iq; 3],
             flags: 0,
             epoch: 0,
+            pid: 7,
+            _pad: 0,
         }
     }
 

@@ -5,6 +5,7 @@
 pub mod drive;
 pub mod dynamics;
 pub mod hal;
+pub mod owners;
 pub mod pacer;
 pub mod plant;
 pub mod sensors;

@@ -198,11 +198,12 @@ fn publish_status(mut rx: rtrb::Consumer<HalStatus>, mut follower: rt::Follower)
     }
 }
 
-/// Drains the command and request channels; the newest command wins.
+/// Drains the command and request channels; the live controller's newest
+/// command wins.
 #[inline]
 fn drain(hal: &mut Hal, ports: &Ports) {
     while let Ok(Some(c)) = ports.commands.receive() {
-        hal.on_command(&c);
+        hal.offer(&c);
     }
     while let Ok(Some(r)) = ports.requests.receive() {
         hal.on_request(&r);
@@ -242,6 +243,7 @@ fn run_realtime(
     let period = cfg.period_ns();
     let spin = cfg.realtime.spin_ns;
     let mut pacer = Pacer::new(period, cfg.realtime.slip_after_ticks, rt::now_ns() + period);
+    let shadow_timeout_ticks = cfg.handover.shadow_timeout_ms * 1_000_000 / period;
     // --- hot path start: one iteration per tick, no allocation, no lock, no log ---
     while !stop.requested() {
         if wait_for_deadline(pacer.deadline_ns(), spin, period, hal, ports, bell)
@@ -253,6 +255,7 @@ fn run_realtime(
         let t = pacer.start(start);
         drain(hal, ports);
         hal.latch(t);
+        hal.watch_shadow(shadow_timeout_ticks);
         publish(hal, ports);
         // Wakes a controller asleep until the sample; it runs as soon as
         // this loop sleeps or hands the CPU over.
@@ -377,6 +380,45 @@ fn rest_until(until_ns: u64, hal: &mut Hal, ports: &Ports, status: &mut Status, 
     }
 }
 
+/// Lockstep: a shadow computes on every sample, so tick k waits for its
+/// answer to k - 1 too, up to `handover.shadow_timeout_ms`; a shadow silent
+/// longer is dropped. Its answer changes nothing of the live one's.
+fn wait_for_shadow(
+    cfg: &CellConfig,
+    hal: &mut Hal,
+    ports: &Ports,
+    status: &mut Status,
+    k: u64,
+    stop: &Shutdown,
+) {
+    if k == 0 || hal.owners.shadow_answered(k - 1) {
+        return;
+    }
+    let t0 = rt::now_ns();
+    let limit_ns = cfg.handover.shadow_timeout_ms * 1_000_000;
+    let mut spins = 0u32;
+    while !hal.owners.shadow_answered(k - 1) && !stop.requested() {
+        match ports.commands.receive() {
+            Ok(Some(c)) => {
+                hal.offer_while_shadow_awaited(&c);
+                continue;
+            }
+            _ => {
+                spins += 1;
+                rt::backoff(spins);
+            }
+        }
+        if spins.is_multiple_of(CHECK_EVERY) {
+            // A long wait must not look like a dead HAL to the supervisor.
+            status.push(hal, false);
+        }
+        if rt::now_ns() - t0 > limit_ns {
+            hal.owners
+                .drop_shadow(cell_shared::channels::HandoverReason::Silent);
+        }
+    }
+}
+
 /// Lockstep: tick k only after the answer to k - 1. Returns the clock mode
 /// asked for next, or `None` on shutdown. A wait that outlasts a quiet
 /// hand-off sleeps on the doorbell (`cell_shared::doorbell`).
@@ -472,6 +514,9 @@ fn run_lockstep(
             }
             // A long wait must not look like a dead HAL to the supervisor.
             status.push(hal, false);
+        }
+        if !orphaned {
+            wait_for_shadow(cfg, hal, ports, status, k, stop);
         }
         if let Some(period) = idle_period_ns.filter(|_| hal.controller_idle()) {
             rest_until(last_start + period, hal, ports, status, stop);

@@ -224,9 +224,9 @@ impl Layout {
     /// How the cell writes a contract channel: telemetry one message per tick
     /// (each at its own time), a reference block whole, the rest as they are.
     pub fn for_channel(info: &cell_shared::channels::ChannelInfo) -> Result<Layout> {
-        use cell_shared::channels::{REFERENCE, TELEMETRY};
+        use cell_shared::channels::{REFERENCE, SHADOW_TELEMETRY, TELEMETRY};
         let shape = match info.name {
-            n if n == TELEMETRY.name => Shape::PerSample,
+            n if n == TELEMETRY.name || n == SHADOW_TELEMETRY.name => Shape::PerSample,
             n if n == REFERENCE.name => Shape::Block,
             _ => Shape::Whole,
         };

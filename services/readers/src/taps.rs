@@ -26,6 +26,11 @@ use std::fmt::Debug;
 /// Channels published from a real-time loop thread: never subscribed.
 pub const LOOP_CHANNELS: [&str; 2] = [channels::FEEDBACK.name, channels::COMMAND.name];
 
+/// Channels no reader records either: the reference history carries the
+/// reference's own blocks again, and its few subscriber slots are the
+/// shadow controllers'.
+pub const NOT_RECORDED: [&str; 1] = [channels::REFERENCE_HISTORY.name];
+
 /// A subscriber that hands out the raw bytes of each sample.
 pub trait Tap {
     fn info(&self) -> &ChannelInfo;
@@ -127,7 +132,10 @@ tap_table!(
     FEEDBACK,
     COMMAND,
     REFERENCE,
+    REFERENCE_HISTORY,
     TELEMETRY,
+    SHADOW_TELEMETRY,
+    SNAPSHOT,
     CONTROLLER_STATUS,
     HAL_STATUS,
     HAL_REQUEST,
@@ -141,7 +149,7 @@ tap_table!(
 pub fn recordable() -> Vec<ChannelInfo> {
     channels::all()
         .into_iter()
-        .filter(|c| !LOOP_CHANNELS.contains(&c.name))
+        .filter(|c| !LOOP_CHANNELS.contains(&c.name) && !NOT_RECORDED.contains(&c.name))
         .collect()
 }
 
@@ -466,8 +474,14 @@ mod tests {
             ]
         );
         let all = select(&[]).unwrap();
-        assert_eq!(all.len(), channels::all().len() - 2);
-        assert!(!names(all).contains(&channels::FEEDBACK.name));
+        assert_eq!(
+            all.len(),
+            channels::all().len() - LOOP_CHANNELS.len() - NOT_RECORDED.len()
+        );
+        let all = names(all);
+        assert!(!all.contains(&channels::FEEDBACK.name));
+        assert!(!all.contains(&channels::REFERENCE_HISTORY.name));
+        assert!(all.contains(&channels::SHADOW_TELEMETRY.name));
     }
 
     #[test]

@@ -6,6 +6,8 @@
 //! is on the 20 kHz path; the controller never waits for this process (except in
 //! lockstep, where the clock is virtual).
 
+mod shadow;
+
 use anyhow::{Context, Result};
 use cell_shared::channels::{
     self, ControllerRequest, ControllerRequestKind, ControllerStatus, HalRequest, HalRequestKind,
@@ -27,6 +29,7 @@ use cell_supervisor::plan::{self, Planned};
 use cell_supervisor::readers::Readers;
 use cell_supervisor::stats::JobRecorder;
 use clap::Parser;
+use iceoryx2::port::update_connections::UpdateConnections;
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -68,6 +71,8 @@ struct Args {
 
 struct Ports {
     reference: Pub<ReferenceBlock>,
+    /// The same blocks, kept for a shadow controller that comes late.
+    history: Pub<ReferenceBlock>,
     hal_req: Pub<HalRequest>,
     ctl_req: Pub<ControllerRequest>,
     state: Pub<SupervisorState>,
@@ -87,6 +92,10 @@ struct Running {
     /// The controller's refusal count when the job began: a refusal of this
     /// job's id after it is the controller's verdict on this job.
     rejected_base: u64,
+    /// The HAL's hand-overs and rollbacks when the job began, and why each
+    /// rollback since happened.
+    swaps_base: (u64, u64),
+    rollback_reasons: Vec<String>,
 }
 
 /// A job waiting for the controller to confirm the requested law.
@@ -161,6 +170,12 @@ struct Supervisor {
     stop_line: Option<StopLine>,
     /// The config file the cell was started with (its plant).
     config_file: String,
+    /// A shadow controller beside the live one, and hand-overs.
+    shadow: shadow::Shadow,
+    /// Telemetry held back while a hand-over may reorder it, with when it came.
+    held_telemetry: Vec<(Box<TelemetryBlock>, Instant)>,
+    /// The tick after the last telemetry sample taken in.
+    next_telemetry_tick: Option<u64>,
 }
 
 fn main() -> ExitCode {
@@ -185,6 +200,7 @@ fn run(args: Args) -> Result<()> {
     let ports = Ports {
         rpc,
         reference: ipc::publisher(&node, &channels::REFERENCE)?,
+        history: ipc::publisher(&node, &channels::REFERENCE_HISTORY)?,
         hal_req: ipc::publisher(&node, &channels::HAL_REQUEST)?,
         ctl_req: ipc::publisher(&node, &channels::CONTROLLER_REQUEST)?,
         state: ipc::publisher(&node, &channels::SUPERVISOR_STATE)?,
@@ -228,6 +244,9 @@ fn run(args: Args) -> Result<()> {
         enabling: None,
         sched,
         stop_line: Some(StopLine::bind(&ipc::domain()?).context("binding the stop line")?),
+        shadow: shadow::Shadow::default(),
+        held_telemetry: Vec::new(),
+        next_telemetry_tick: None,
     };
     let mut last_cleanup = Instant::now();
     while !shutdown.requested() {
@@ -273,6 +292,7 @@ fn seed_seq() -> u64 {
 impl Supervisor {
     fn cycle(&mut self) {
         self.read_status();
+        self.tend_shadow();
         let health = self.health();
         // At start the others may not have published yet: that is not a fault.
         let starting_up =
@@ -331,7 +351,7 @@ impl Supervisor {
             if late(s.wall_ns) {
                 self.late_statuses[1] += 1;
             }
-            self.ctl = Some((*s, now));
+            self.take_controller_status(*s, now);
         }
         while let Ok(Some(s)) = self.ports.reader_status.receive() {
             self.readers.take(*s);
@@ -385,28 +405,53 @@ impl Supervisor {
         self.clock().map_or("unknown", ClockMode::name)
     }
 
+    /// The live controller's telemetry, in tick order. Around a hand-over
+    /// two processes publish it, and the former live one's last block may
+    /// come after the new one's first: a block after a gap waits up to
+    /// `shadow::REORDER_HOLD` for the blocks before it.
     fn record_telemetry(&mut self) {
         while let Ok(Some(b)) = self.ports.telemetry.receive() {
-            let n = (b.count as usize).min(b.samples.len());
-            if let Some(last) = b.samples[..n].last() {
-                self.last_x_m = Some(last.x_m);
+            if !self.shadow_reordering() && self.held_telemetry.is_empty() {
+                self.take_telemetry(&b);
+            } else {
+                self.held_telemetry.push((Box::new(*b), Instant::now()));
             }
-            let Some(run) = self.running.as_mut() else {
-                continue;
-            };
-            let mut finished = false;
-            for s in &b.samples[..n] {
-                if run.recorder.add(s) {
-                    finished = true;
-                    self.finished_at_tick = s.tick;
-                }
+        }
+        self.held_telemetry.sort_by_key(|(b, _)| b.tick);
+        while let Some((b, at)) = self.held_telemetry.first() {
+            let gap = self.next_telemetry_tick.is_some_and(|t| b.tick > t);
+            if gap && at.elapsed() < shadow::REORDER_HOLD {
+                break;
             }
-            if run.recorder.segment != channels::Segment::Approach.code() && run.recorder.seen > 0 {
-                self.machine.job_moving();
+            let (b, _) = self.held_telemetry.remove(0);
+            self.take_telemetry(&b);
+        }
+    }
+
+    fn take_telemetry(&mut self, b: &TelemetryBlock) {
+        let n = (b.count as usize).min(b.samples.len());
+        if let Some(last) = b.samples[..n].last() {
+            self.last_x_m = Some(last.x_m);
+            self.next_telemetry_tick = Some(last.tick + 1);
+        }
+        for s in &b.samples[..n] {
+            self.watch_contour(s);
+        }
+        let Some(run) = self.running.as_mut() else {
+            return;
+        };
+        let mut finished = false;
+        for s in &b.samples[..n] {
+            if run.recorder.add(s) {
+                finished = true;
+                self.finished_at_tick = s.tick;
             }
-            if finished {
-                self.finish_job();
-            }
+        }
+        if run.recorder.segment != channels::Segment::Approach.code() && run.recorder.seen > 0 {
+            self.machine.job_moving();
+        }
+        if finished {
+            self.finish_job();
         }
     }
 
@@ -442,9 +487,13 @@ impl Supervisor {
         };
         let p = &run.planned;
         let law = run.recorder.controller();
-        let summary = run
+        let mut summary = run
             .recorder
             .summary(&law, p.feed_m_s, &p.name, self.clock_name());
+        let swaps = self.shadow_swaps();
+        summary.handovers = swaps.0.saturating_sub(run.swaps_base.0);
+        summary.rollbacks = swaps.1.saturating_sub(run.swaps_base.1);
+        summary.rollback_reasons = run.rollback_reasons;
         tracing::info!(
             job = run.recorder.job_id,
             mean_um = summary.mean_contour_error_m * 1e6,
@@ -524,12 +573,17 @@ impl Supervisor {
             sent: 0,
             consumed_base,
             rejected_base,
+            swaps_base: self.shadow_swaps(),
+            rollback_reasons: Vec::new(),
         });
         self.stream();
     }
 
-    /// Sends reference blocks while the controller has room for them.
+    /// Sends reference blocks while the controller has room for them, each
+    /// also into the history a shadow rebuilds the live ring from.
     fn stream(&mut self) {
+        // A shadow that subscribed since gets the history now.
+        let _ = self.ports.history.update_connections();
         let Some(run) = self.running.as_mut() else {
             return;
         };
@@ -554,6 +608,7 @@ impl Supervisor {
             b.count = n as u32;
             b.tick = samples[run.sent].index;
             b.time_ns = samples[run.sent].time_ns;
+            let _ = self.ports.history.send_copy(*b);
             if sample.send().is_err() {
                 break;
             }
@@ -672,6 +727,22 @@ impl Supervisor {
                     }
                     Err(e) => Some(Response::Error(e)),
                 },
+                Ok(Request::ShadowStart(r)) => Some(match self.shadow_start(r) {
+                    Ok(info) => Response::Shadow(info),
+                    Err(e) => Response::Error(e),
+                }),
+                Ok(Request::ShadowStop) => Some(match self.shadow_stop() {
+                    Ok(m) => Response::Done(m),
+                    Err(e) => Response::Error(e),
+                }),
+                // The answer goes out once the HAL swapped (`answer_handover`).
+                Ok(Request::Handover { rollback }) => match self.can_hand_over(rollback) {
+                    Ok(()) => {
+                        self.handover(rollback, req);
+                        continue;
+                    }
+                    Err(e) => Some(Response::Error(e)),
+                },
                 Ok(Request::Clock { clock }) => match self.change_clock(&clock) {
                     Ok((seq, clock)) => {
                         self.clock_change = Some(PendingClock {
@@ -716,9 +787,11 @@ impl Supervisor {
                 Ok(m) => Response::Done(m),
                 Err(e) => Response::Error(e),
             },
-            Request::Switch { .. } | Request::Clock { .. } => {
-                Response::Error("internal: handled elsewhere".into())
-            }
+            Request::Switch { .. }
+            | Request::Clock { .. }
+            | Request::ShadowStart(_)
+            | Request::ShadowStop
+            | Request::Handover { .. } => Response::Error("internal: handled elsewhere".into()),
         }
     }
 
@@ -1006,6 +1079,8 @@ impl Supervisor {
             liveness: self.liveness(),
             privileges: self.privileges(),
             readers: self.readers.list(cell_shared::rt::now_ns()),
+            shadow: self.shadow_info(),
+            handover: self.handover_info(),
         }
     }
 
@@ -1082,6 +1157,8 @@ impl Supervisor {
             seq: self.seq,
             kind: kind.code(),
             clock,
+            pid: 0,
+            reason: 0,
         });
         self.seq
     }

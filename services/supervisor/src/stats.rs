@@ -277,6 +277,10 @@ impl JobRecorder {
             .last_counters
             .since(&self.first_counters.unwrap_or_default());
         JobSummary {
+            // Counted by the supervisor, which sees the hand-overs.
+            handovers: 0,
+            rollbacks: 0,
+            rollback_reasons: Vec::new(),
             job_id: self.job_id,
             controller: controller.to_string(),
             feed_m_s,
