@@ -1069,7 +1069,8 @@ mod tests {
         assert_eq!(size_of::<TelemetryBlock>(), 24 + TELEMETRY_BLOCK * 472);
         assert_eq!(size_of::<LoopStats>(), 72);
         assert_eq!(size_of::<ControllerStatus>(), 328);
-        assert_eq!(size_of::<HalStatus>(), 576 + 8 * lateness::COUNT);
+        assert_eq!(size_of::<HalStatus>(), 584 + 8 * lateness::COUNT);
+        assert_eq!(size_of::<ControllerSnapshot>(), 864);
         assert_eq!(size_of::<HalRequest>(), 40);
         assert_eq!(size_of::<ControllerRequest>(), 32);
         assert_eq!(size_of::<SupervisorState>(), 56);
