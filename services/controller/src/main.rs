@@ -216,9 +216,9 @@ struct Loop<'a> {
     lockstep_waits: u64,
     pid: u32,
     layout: RoleCpus,
-    /// The clock the loop thread's scheduling was set up for, and what that
-    /// achieved.
-    sched: Option<(ClockMode, rt::Applied)>,
+    /// The clock the loop thread's scheduling was set up for (and whether
+    /// as a candidate), and what that achieved.
+    sched: Option<((ClockMode, bool), rt::Applied)>,
     /// Ticks whose samples this loop never acted on.
     skipped_ticks: u64,
     /// Lockstep: the telemetry thread did not make room within
@@ -316,13 +316,20 @@ impl<'a> Loop<'a> {
                 &ports.reference,
                 stop,
             );
+            let allocated = cell_shared::alloc::thread_allocations() - allocated;
             if self.roles.just_took_up() {
                 // Set-up, once: the state taken up and the ring rebuilt.
-                self.allocs.at_start += cell_shared::alloc::thread_allocations() - allocated;
+                self.allocs.at_start += allocated;
+            } else {
+                // Only iceoryx2's receives allocate in there (the history a
+                // candidate keeps).
+                self.allocs.transport += allocated;
             }
             match act {
                 roles::Act::Answer => {}
                 roles::Act::Wait => {
+                    // The HAL is there, only not this process's to answer yet.
+                    idle.last_sample_ns = start;
                     // Requests before the take-up are the live state's past.
                     while let Ok(Some(_)) = self.allocs.transport(|| ports.requests.receive()) {}
                     self.push_status(cycle, false);
@@ -330,7 +337,9 @@ impl<'a> Loop<'a> {
                 }
                 roles::Act::Quit(e) => return Err(e),
             }
-            self.roles.take_applied(&fb, cycle, stop);
+            // Only iceoryx2's receive allocates in there.
+            self.allocs
+                .transport(|| self.roles.take_applied(&fb, cycle, stop));
             if clock == ClockMode::Lockstep {
                 self.wait_for_reference(cycle, stop);
             }
@@ -558,10 +567,14 @@ impl<'a> Loop<'a> {
     /// cell). Allocation-free; the telemetry thread logs the outcome.
     #[inline]
     fn follow_clock(&mut self, clock: ClockMode) {
-        if self.sched.is_some_and(|(c, _)| c == clock) {
+        // A candidate takes up the live state (megabytes copied) off the
+        // loops' CPU, at nice 0: only a shadow shares their CPU and priority.
+        let candidate = self.roles.role() == ControllerRole::Candidate;
+        if self.sched.is_some_and(|(c, _)| c == (clock, candidate)) {
             return;
         }
         let sched = match clock {
+            ClockMode::Realtime if candidate => Sched::lockstep(&self.layout),
             ClockMode::Realtime => {
                 let s = Sched::realtime(&self.cfg.realtime, &self.layout, Role::ControllerLoop);
                 // Without the doorbell this loop yields between samples
@@ -577,7 +590,7 @@ impl<'a> Loop<'a> {
             }
             ClockMode::Lockstep => Sched::lockstep(&self.layout),
         };
-        self.sched = Some((clock, sched.apply()));
+        self.sched = Some(((clock, candidate), sched.apply()));
     }
 
     /// Lockstep has no deadline: a full telemetry ring waits for the telemetry

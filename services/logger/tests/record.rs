@@ -185,7 +185,16 @@ fn records_every_sample_and_reads_back() {
         .values()
         .map(|c| (c.topic.clone(), c.id))
         .collect();
-    let mut expected: Vec<&str> = taps::recordable().iter().map(|c| c.name).collect();
+    // A shadow's channels exist only where a controller runs: not here.
+    let unopened = [
+        cell_shared::channels::SHADOW_TELEMETRY.name,
+        cell_shared::channels::SNAPSHOT.name,
+    ];
+    let mut expected: Vec<&str> = taps::recordable()
+        .iter()
+        .map(|c| c.name)
+        .filter(|n| !unopened.contains(n))
+        .collect();
     expected.sort();
     assert_eq!(
         topics.keys().map(String::as_str).collect::<Vec<_>>(),

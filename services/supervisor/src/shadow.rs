@@ -219,6 +219,14 @@ impl Supervisor {
         if let Some(l) = law {
             cmd.arg("--controller").arg(l.name());
         }
+        // SAFETY: async-signal-safe calls only, between fork and exec.
+        unsafe {
+            use std::os::unix::process::CommandExt;
+            cmd.pre_exec(|| {
+                unbind_from_the_supervisor();
+                Ok(())
+            });
+        }
         let child = cmd
             .stdin(Stdio::null())
             .spawn()
@@ -439,6 +447,21 @@ impl Supervisor {
             foreign_commands: h.foreign_commands,
             foreign_pid: h.foreign_pid,
         }
+    }
+}
+
+/// The candidate must not inherit the supervisor's place: it keeps off the
+/// loops' CPU at a helper's nice, and a shadow runs on that CPU beside the
+/// live loop. Every CPU and nice 0, from which the candidate places itself.
+fn unbind_from_the_supervisor() {
+    // SAFETY: plain syscalls on this (forked) process with a valid set.
+    unsafe {
+        let mut set: libc::cpu_set_t = std::mem::zeroed();
+        for cpu in 0..libc::CPU_SETSIZE as usize {
+            libc::CPU_SET(cpu, &mut set);
+        }
+        libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set);
+        libc::setpriority(libc::PRIO_PROCESS, 0, 0);
     }
 }
 
