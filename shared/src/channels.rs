@@ -241,7 +241,7 @@ pub const COMMAND: Spec<CurrentCommand> = Spec::new(
     "cell/controller/command",
     "20 kHz (one per feedback and controller)",
     Publisher::main(Process::Controller),
-    &[Process::Hal],
+    &[Process::Hal, Process::Controller],
     Qos {
         max_publishers: 2,
         ..RT
@@ -282,7 +282,7 @@ pub const SNAPSHOT: Spec<ControllerSnapshot> = Spec::new(
     "cell/controller/snapshot",
     "once per shadow start",
     Publisher::thread(Process::Controller, "telemetry"),
-    &[Process::Controller],
+    &[Process::Controller, Process::Logger],
     Qos {
         buffer: 4,
         history: 1,

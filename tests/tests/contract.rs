@@ -3,8 +3,8 @@
 //! named process (in the named thread), every subscriber one of those named.
 
 use cell_shared::channels::{
-    self, ControllerRequest, ControllerStatus, CurrentCommand, HalFeedback, HalRequest, HalStatus,
-    ReaderStatus, ReferenceBlock, Spec, SupervisorState, TelemetryBlock,
+    self, ControllerRequest, ControllerSnapshot, ControllerStatus, CurrentCommand, HalFeedback,
+    HalRequest, HalStatus, ReaderStatus, ReferenceBlock, Spec, SupervisorState, TelemetryBlock,
 };
 use cell_shared::ipc::{self, CellNode};
 use cell_shared::schema::Payload;
@@ -102,6 +102,21 @@ fn every_channel_is_opened_by_the_processes_the_table_names() {
             &cell.domain,
             &channels::TELEMETRY,
         ));
+        wrong.extend(check::<TelemetryBlock>(
+            &node,
+            &cell.domain,
+            &channels::SHADOW_TELEMETRY,
+        ));
+        wrong.extend(check::<ControllerSnapshot>(
+            &node,
+            &cell.domain,
+            &channels::SNAPSHOT,
+        ));
+        wrong.extend(check::<ReferenceBlock>(
+            &node,
+            &cell.domain,
+            &channels::REFERENCE_HISTORY,
+        ));
         wrong.extend(check::<ControllerStatus>(
             &node,
             &cell.domain,
@@ -144,7 +159,7 @@ fn every_channel_is_opened_by_the_processes_the_table_names() {
     assert!(wrong.is_empty(), "{}", wrong.join("\n"));
     assert_eq!(
         channels::all().len(),
-        10,
+        13,
         "a new channel needs a line above"
     );
 }

@@ -1,7 +1,8 @@
-//! Second instances and impostor publishers: the loop channels admit the one
-//! publisher the channel table names, and whoever comes second is refused at
-//! start with the running process named, while the cell's job goes on
-//! untouched.
+//! Second instances and impostor publishers: the loop channels admit the
+//! publishers the channel table names, and whoever comes beyond them is
+//! refused with the running process named, while the cell's job goes on
+//! untouched. A controller beside the live one gets a command port, and
+//! the HAL refuses its commands (`handover.rs` has the shadow's case).
 
 use cell_shared::rpc::CellState;
 use cell_tests::{bin_dir, Cell};
@@ -59,53 +60,38 @@ fn refused(out: &Output, what: &str, needles: &[String]) {
 fn second_loop_processes_and_impostor_publishers_are_refused_by_name() {
     let cell = Cell::start("second");
     let pid = |name: &str| cell.pid(name).unwrap();
-    let quiet = cell.job(&["run", "--feed", "0.01", "--wait", "--json"]);
+    let quiet = cell.job(&["run", "--feed", "0.004", "--wait", "--json"]);
     let idle = cell.status();
 
-    // A job runs while each intruder tries to join.
-    let job = cell.json(&["run", "--feed", "0.01", "--json"]);
+    // A job runs while each intruder tries to join. A second controller
+    // gets a command port and tries for a few seconds before it gives up:
+    // it runs beside the others.
+    let job = cell.json(&["run", "--feed", "0.004", "--json"]);
     let id = job["job_id"].as_u64().unwrap().to_string();
     let limit = Duration::from_secs(10);
-    let out = second(&cell, "cell-hal", &["--lockstep"], limit);
+    let controller = std::thread::scope(|scope| {
+        let c = scope.spawn(|| second(&cell, "cell-controller", &[], limit));
+        others(&cell, limit);
+        c.join().unwrap()
+    });
     refused(
-        &out,
-        "a second cell-hal",
-        &[
-            "cell/hal/feedback admits 1 publisher".into(),
-            format!("cell-hal (pid {})", pid("cell-hal")),
-        ],
-    );
-    let out = second(&cell, "cell-controller", &[], limit);
-    refused(
-        &out,
+        &controller,
         "a second cell-controller",
         &[
-            "cell/controller/command admits 1 publisher".into(),
-            format!("cell-controller (pid {})", pid("cell-controller")),
+            format!(
+                "cell-controller (pid {}) drives the robot",
+                pid("cell-controller")
+            ),
+            "neither its live controller nor its shadow".into(),
         ],
     );
-    let out = second(&cell, "cell-supervisor", &[], limit);
-    refused(
-        &out,
-        "a second cell-supervisor",
-        &[
-            "cell/supervisor/rpc admits 1 server".into(),
-            format!("cell-supervisor (pid {})", pid("cell-supervisor")),
-        ],
-    );
-    let out = second(&cell, "cell-rogue", &["feedback-copy"], limit);
-    refused(
-        &out,
-        "an impostor HAL",
-        &[format!("cell-hal (pid {})", pid("cell-hal"))],
-    );
+    // An impostor's commands (non-finite ones) reach the HAL, which
+    // applies only the live controller's: counted and named, never screened.
     let out = second(&cell, "cell-rogue", &["command-nan"], limit);
-    refused(
-        &out,
-        "an impostor controller",
-        &[format!("cell-controller (pid {})", pid("cell-controller"))],
-    );
-
+    assert!(out.status.success(), "{out:?}");
+    let s = cell.status();
+    assert!(s.handover.foreign_commands >= 200, "{s}");
+    assert_ne!(s.handover.foreign_pid, pid("cell-controller"), "{s}");
     let during = cell.status();
     assert!(
         during.state == CellState::Run || during.state == CellState::Approach,
@@ -131,6 +117,35 @@ fn second_loop_processes_and_impostor_publishers_are_refused_by_name() {
             .unwrap_or_else(|| panic!("no {name}: {services}"));
         assert_eq!(row["publishers"], 1, "{row}");
     }
+}
+
+/// The intruders other than a second controller, one after the other.
+fn others(cell: &Cell, limit: Duration) {
+    let pid = |name: &str| cell.pid(name).unwrap();
+    let out = second(cell, "cell-hal", &["--lockstep"], limit);
+    refused(
+        &out,
+        "a second cell-hal",
+        &[
+            "cell/hal/feedback admits 1 publisher".into(),
+            format!("cell-hal (pid {})", pid("cell-hal")),
+        ],
+    );
+    let out = second(cell, "cell-supervisor", &[], limit);
+    refused(
+        &out,
+        "a second cell-supervisor",
+        &[
+            "cell/supervisor/rpc admits 1 server".into(),
+            format!("cell-supervisor (pid {})", pid("cell-supervisor")),
+        ],
+    );
+    let out = second(cell, "cell-rogue", &["feedback-copy"], limit);
+    refused(
+        &out,
+        "an impostor HAL",
+        &[format!("cell-hal (pid {})", pid("cell-hal"))],
+    );
 }
 
 #[test]

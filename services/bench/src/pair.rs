@@ -394,7 +394,9 @@ pub fn controller_side(domain: &str, config: &Path, out: &Path) -> Result<()> {
         let t_rx = rt::now_ns();
         last_fb = Instant::now();
         last_tick = Some(fb.tick);
-        let c = cycle.answer(&fb);
+        let mut c = cycle.answer(&fb);
+        // The HAL applies only the answers of the controller it adopted.
+        c.pid = std::process::id();
         ipc::send(&command, c);
         last_command = c;
         let t_tx = rt::now_ns();

@@ -194,6 +194,7 @@ pub fn run(file: &Path, config: Option<&Path>, controller: Option<Law>) -> Resul
     };
     let mut next_block = 0;
     let mut prev: Option<&TelemetrySample> = None;
+    let mut prev_sample: Option<&TelemetrySample> = None;
     for s in &rec.samples[start..] {
         // Lost on the way: the gap is not all ticks the controller never ran.
         if let Some(p) = prev {
@@ -214,6 +215,26 @@ pub fn run(file: &Path, config: Option<&Path>, controller: Option<Law>) -> Resul
         // tick outside a job, or one that ran dry, found it empty. So a block
         // goes in when the ring is empty and the tick took a job sample, and
         // the blocks of jobs aborted or done before the start are passed by.
+        // Ticks the controller never ran moved its reference on (inside a
+        // job, `Cycle::skip_reference`): so does the replay, feeding the ring
+        // as it goes, up to the sample the recorded tick took.
+        if let Some(p) = prev_sample.filter(|p| s.flags & p.flags & tm_flags::JOB != 0) {
+            let never_ran = s.skipped_ticks.saturating_sub(p.skipped_ticks);
+            for _ in 0..never_ran {
+                if cycle.stream().buffered == 0 {
+                    if let Some(b) = rec.blocks.get(next_block) {
+                        if b.job_id == s.job_id && cycle.take_block(b).is_ok() {
+                            next_block += 1;
+                        }
+                    }
+                }
+                if cycle.next_reference_index() == Some(s.ref_index) {
+                    break;
+                }
+                cycle.skip_reference(1);
+            }
+        }
+        prev_sample = Some(s);
         if s.flags & tm_flags::JOB != 0 && cycle.stream().buffered == 0 {
             let mut fed = false;
             while let Some(b) = rec.blocks.get(next_block) {

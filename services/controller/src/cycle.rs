@@ -332,13 +332,19 @@ impl Cycle {
         })
     }
 
+    /// The index in its job of the next reference sample, `None` with the
+    /// ring empty.
+    pub fn next_reference_index(&self) -> Option<u64> {
+        self.refs.peek().map(|s| s.index)
+    }
+
     /// Realtime ticks this loop never ran still pass on the reference's
     /// time line: inside a job, the samples they would have used are
     /// dropped, so the reference stays locked to the HAL's ticks (and a
     /// shadow that starts late on the live one's). A job's first or last
     /// sample is never skipped.
     #[inline]
-    fn skip_reference(&mut self, ticks: u64) {
+    pub fn skip_reference(&mut self, ticks: u64) {
         if !self.in_job {
             return;
         }
