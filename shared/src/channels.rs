@@ -404,6 +404,10 @@ pub mod cmd_flags {
     /// The controller has no job to follow and holds: a lockstep HAL then
     /// ticks at `cell.lockstep_idle_hz`, not as fast as the loops go.
     pub const IDLE: u32 = 2;
+    /// Inside a job, the contour error of the tick before passed
+    /// `handover.contour_error_bound_m`: right after a hand-over, the HAL
+    /// hands the robot back to the former controller.
+    pub const OVER_BOUND: u32 = 4;
 }
 
 /// Bits of `ReferenceSample::flags`.
@@ -978,6 +982,11 @@ payload! {
         handovers: u64,
         rollbacks: u64,
         handover_tick: u64,
+        /// The HAL's tick when it took the last swap's request in (or, for
+        /// an automatic one, decided it).
+        handover_asked_tick: u64,
+        /// For a rollback on the contour bound: the tick whose contour error passed it.
+        handover_trigger_tick: u64,
         total: LoopStats,
         last_s: LoopStats,
     }
@@ -1069,7 +1078,7 @@ mod tests {
         assert_eq!(size_of::<TelemetryBlock>(), 24 + TELEMETRY_BLOCK * 472);
         assert_eq!(size_of::<LoopStats>(), 72);
         assert_eq!(size_of::<ControllerStatus>(), 328);
-        assert_eq!(size_of::<HalStatus>(), 584 + 8 * lateness::COUNT);
+        assert_eq!(size_of::<HalStatus>(), 600 + 8 * lateness::COUNT);
         assert_eq!(size_of::<ControllerSnapshot>(), 864);
         assert_eq!(size_of::<HalRequest>(), 40);
         assert_eq!(size_of::<ControllerRequest>(), 32);

@@ -250,6 +250,13 @@ pub struct ShadowInfo {
 pub struct HandoverInfo {
     /// The first sample under the last swap (the answer `cellctl handover` gives).
     pub tick: u64,
+    /// The HAL's tick when it took that swap's request in (or decided it).
+    #[serde(default)]
+    pub asked_tick: u64,
+    /// For a rollback on the contour bound: the tick of the first sample
+    /// past it (0 otherwise).
+    #[serde(default)]
+    pub trigger_tick: u64,
     pub live_pid: u32,
     pub shadow_pid: u32,
     /// Hand-overs to the shadow, and rollbacks to the controller a

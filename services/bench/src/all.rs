@@ -5,7 +5,8 @@
 use crate::context::{self, Ctx};
 use crate::figures::criterion::{self, Criterion};
 use crate::figures::{
-    bridge, compute, contention, handoff, idle, lockstep, logger, monitor, realtime, trajectory,
+    bridge, compute, contention, handoff, handover, idle, lockstep, logger, monitor, realtime,
+    trajectory,
 };
 use crate::stats::{or_nan, round1};
 use crate::sys::{self, LoadShare, Machine};
@@ -48,6 +49,9 @@ pub struct All {
     /// Older saved runs have none.
     #[serde(default)]
     pub monitor: monitor::MonitorCost,
+    /// Older saved runs have none.
+    #[serde(default)]
+    pub handover: handover::Handover,
     /// Other work on the machine during each figure.
     pub foreign_load: ForeignLoad,
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -127,6 +131,7 @@ impl All {
         let load = sys::Load::start();
         let monitor = monitor::measure(ctx, (seconds / 2.0).max(2.0), 1)?;
         let monitor_load = load.stop();
+        let handover = handover::measure(ctx)?;
 
         Ok(All {
             machine,
@@ -140,6 +145,7 @@ impl All {
             logger,
             bridge,
             monitor,
+            handover,
             foreign_load: ForeignLoad {
                 compute: compute_load,
                 lockstep: lockstep_load,
@@ -173,12 +179,14 @@ impl All {
         rows.extend(self.logger.rows());
         rows.extend(self.bridge.rows());
         rows.extend(self.monitor.rows());
+        rows.extend(self.handover.rows());
         let mut notes = self.realtime.notes();
         notes.extend(self.handoff.notes());
         notes.extend(self.idle.notes());
         notes.extend(self.logger.notes());
         notes.extend(self.bridge.notes());
         notes.extend(self.monitor.notes());
+        notes.extend(self.handover.notes());
         let fl = &self.foreign_load;
         notes.push(format!(
             "other work on the machine during the figures (cores busy not counting ours): compute {}, lockstep + hand-off {}, realtime {}, logger {}, bridge {}, monitor {}",

@@ -107,6 +107,14 @@ enum Cmd {
         #[command(flatten)]
         common: Common,
     },
+    /// A new controller process taking over a moving robot against the
+    /// in-process hot swap: current step and contour-error excursion
+    /// (lockstep), missed commands over 20 swaps, request to effect and
+    /// automatic rollback latency (realtime).
+    Handover {
+        #[command(flatten)]
+        common: Common,
+    },
     /// Lockstep speed of the real cell with and without a logger (also runs
     /// the hand-off), and with 0, 1, 2 busy processes beside it under the
     /// doorbell and under spin-and-yield.
@@ -273,6 +281,12 @@ fn run(cli: Cli) -> Result<()> {
             let ctx = common.ctx()?;
             let _l = lock()?;
             let m = cell_bench::figures::monitor::measure(&ctx, seconds, pairs.max(1))?;
+            common.show(&m, &[&m])
+        }
+        Cmd::Handover { common } => {
+            let ctx = common.ctx()?;
+            let _l = lock()?;
+            let m = cell_bench::figures::handover::measure(&ctx)?;
             common.show(&m, &[&m])
         }
         Cmd::Idle { common, seconds } => {

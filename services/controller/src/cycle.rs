@@ -63,6 +63,10 @@ pub struct Cycle {
     worked: Worked,
     /// The sample answered last and its command, to answer a copy of it.
     answered: Option<(HalFeedback, CurrentCommand)>,
+    /// `handover.contour_error_bound_m`, and whether the last recorded tick
+    /// of a job passed it (`cmd_flags::OVER_BOUND` in the next command).
+    bound_m: f64,
+    over_bound: bool,
 }
 
 /// The reference stream as the controller's status reports it.
@@ -164,6 +168,8 @@ impl Cycle {
             reset_at: None,
             worked: Worked::default(),
             answered: None,
+            bound_m: cfg.handover.contour_error_bound_m,
+            over_bound: false,
         })
     }
 
@@ -388,7 +394,11 @@ impl Cycle {
             flags |= tm_flags::RESYNCED;
         }
 
-        let mut cmd_flags_out = 0;
+        let mut cmd_flags_out = if self.over_bound {
+            cmd_flags::OVER_BOUND
+        } else {
+            0
+        };
         let mut underrun = false;
         let r = match self.refs.pop() {
             Some(s) if self.reference_ok(&s, &q, fb.clock) => {
@@ -524,6 +534,8 @@ impl Cycle {
             (None, None)
         };
         let contour_error_m = contour.unwrap_or_else(|| dist(&x, &r.x_m));
+        // NaN passes too: no number is no bound kept.
+        self.over_bound = flags & tm_flags::JOB != 0 && !(contour_error_m <= self.bound_m);
         let true_contour_error_m = true_contour.unwrap_or_else(|| dist(&fb.true_x_m, &r.x_m));
 
         let telemetry = TelemetrySample {

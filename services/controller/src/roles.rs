@@ -188,7 +188,11 @@ impl Roles {
     /// controller's observers take the same.
     #[inline]
     pub fn take_applied(&mut self, fb: &HalFeedback, cycle: &mut Cycle, stop: &Shutdown) {
-        let live = std::mem::replace(&mut self.prev_live, fb.live_pid);
+        // Right after the take-up the sample before was the live one's too.
+        let live = match std::mem::replace(&mut self.prev_live, fb.live_pid) {
+            0 => fb.live_pid,
+            p => p,
+        };
         if self.role != ControllerRole::Shadow || fb.tick == 0 {
             return;
         }

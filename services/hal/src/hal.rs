@@ -353,11 +353,16 @@ impl Hal {
         let had_whole_period = !self.prev_late && t.slipped == 0;
         self.prev_late = t.late;
         let fresh = self.pending.is_some();
+        let over_bound = self
+            .pending
+            .is_some_and(|c| c.flags & cmd_flags::OVER_BOUND != 0);
         let next_sample = self.next_sample();
+        self.owners.at_tick(self.tick);
         self.owners.latched(
             expected,
             next_sample,
             fresh || !had_whole_period || !self.plant.enabled(),
+            over_bound,
             realtime,
         );
         let next = match self.pending.take() {
@@ -452,6 +457,7 @@ impl Hal {
         let Ok(kind) = HalRequestKind::try_from(req.kind) else {
             return;
         };
+        self.owners.at_tick(self.tick);
         match kind {
             HalRequestKind::Enable => {
                 self.fault = Fault::None;
@@ -566,6 +572,8 @@ impl Hal {
             handovers: self.owners.handovers,
             rollbacks: self.owners.rollbacks,
             handover_tick: self.owners.handover_tick,
+            handover_asked_tick: self.owners.handover_asked_tick,
+            handover_trigger_tick: self.owners.trigger_tick,
             total,
             last_s,
         }
@@ -701,6 +709,48 @@ mod tests {
             }
             h.step();
         }
+    }
+
+    /// Right after a hand-over, a command flagged `OVER_BOUND` hands the
+    /// robot back at the next sample, in realtime as in lockstep.
+    #[test]
+    fn a_new_live_controller_past_the_contour_bound_is_handed_back() {
+        let mut h = hal(ClockMode::Realtime);
+        let answer = |h: &mut Hal, pid: u32, k: u64, flags: u32| {
+            let mut c = cmd(k, 0.1);
+            c.pid = pid;
+            c.flags = flags;
+            h.offer(&c);
+        };
+        let request = |h: &mut Hal, kind: HalRequestKind, pid: u32| {
+            h.on_request(&HalRequest {
+                seq: 9,
+                kind: kind.code(),
+                pid,
+                reason: HandoverReason::Operator.code(),
+                ..Default::default()
+            });
+        };
+        for k in 0..20 {
+            if k == 5 {
+                request(&mut h, HalRequestKind::Shadow, 8);
+            }
+            if k == 10 {
+                request(&mut h, HalRequestKind::Handover, 8);
+            }
+            h.latch(on_time());
+            let _ = h.feedback(0);
+            let flag = if k >= 15 { cmd_flags::OVER_BOUND } else { 0 };
+            answer(&mut h, 7, k, 0);
+            answer(&mut h, 8, k, flag);
+            h.step();
+        }
+        assert_eq!(
+            (h.owners.handovers, h.owners.rollbacks, h.owners.live()),
+            (1, 1, 7)
+        );
+        assert_eq!(h.owners.handover_reason, HandoverReason::ContourError);
+        assert_eq!(h.owners.handover_tick, 16);
     }
 
     /// A controller that subscribed late answers sample 1 first: tick 1 holds,

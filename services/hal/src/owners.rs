@@ -85,6 +85,11 @@ pub struct Owners {
     pub handovers: u64,
     pub rollbacks: u64,
     pub handover_tick: u64,
+    /// The HAL's tick when the last swap was asked for or decided.
+    pub handover_asked_tick: u64,
+    /// For a rollback on the contour bound: the tick whose contour error
+    /// passed it.
+    pub trigger_tick: u64,
     pub handover_reason: HandoverReason,
     pub shadow_end: HandoverReason,
     pub shadow_end_pid: u32,
@@ -96,6 +101,8 @@ pub struct Owners {
     /// A controller silent this many ticks with the drives off may be
     /// replaced by the next one that commands.
     adopt_after_ticks: u64,
+    /// The HAL's tick (`at_tick`).
+    now: u64,
 }
 
 impl Owners {
@@ -116,6 +123,8 @@ impl Owners {
             handovers: 0,
             rollbacks: 0,
             handover_tick: 0,
+            handover_asked_tick: 0,
+            trigger_tick: 0,
             handover_reason: HandoverReason::None,
             shadow_end: HandoverReason::None,
             shadow_end_pid: 0,
@@ -124,6 +133,7 @@ impl Owners {
             max_missed_in_row: max_missed_in_row.max(1),
             missed_in_row: 0,
             adopt_after_ticks,
+            now: 0,
         }
     }
 
@@ -143,6 +153,11 @@ impl Owners {
 
     pub fn shadow(&self) -> u32 {
         self.shadow
+    }
+
+    /// The HAL's tick, for what it decides between two.
+    pub fn at_tick(&mut self, now: u64) {
+        self.now = now;
     }
 
     /// Where the command `c` goes, `now` being the HAL's tick. The first
@@ -239,12 +254,22 @@ impl Owners {
         answered: u64,
         next: u64,
         fresh: bool,
+        over_bound: bool,
         realtime: bool,
     ) -> Option<HandoverReason> {
         if self.shadow != 0 && !self.shadow_answered(answered) {
             self.stats.missed += 1;
         }
-        if !realtime || next > self.watch_until {
+        if next > self.watch_until {
+            return None;
+        }
+        let shadow_keeps_up = self.shadow_last.is_some_and(|t| t + 2 >= answered);
+        if over_bound && shadow_keeps_up {
+            self.trigger_tick = answered.saturating_sub(1);
+            self.swap(next, HandoverReason::ContourError);
+            return Some(HandoverReason::ContourError);
+        }
+        if !realtime {
             return None;
         }
         if fresh {
@@ -252,7 +277,6 @@ impl Owners {
             return None;
         }
         self.missed_in_row += 1;
-        let shadow_keeps_up = self.shadow_last.is_some_and(|t| t + 2 >= answered);
         if self.missed_in_row >= self.max_missed_in_row && shadow_keeps_up {
             let reason = HandoverReason::MissedCommands;
             self.swap(next, reason);
@@ -316,6 +340,7 @@ impl Owners {
         std::mem::swap(&mut self.live, &mut self.shadow);
         std::mem::swap(&mut self.live_last, &mut self.shadow_last);
         self.handover_tick = next;
+        self.handover_asked_tick = self.now;
         self.handover_reason = why;
         if why.is_rollback() {
             self.rollbacks += 1;
@@ -404,11 +429,11 @@ mod tests {
         o.hand_over(20, 6, HandoverReason::Operator);
         for k in 6..8 {
             assert!(o.shadow_answer(&cmd(10, k, 0.1), 10.0));
-            assert_eq!(o.latched(k, k + 1, false, true), None);
+            assert_eq!(o.latched(k, k + 1, false, false, true), None);
         }
         assert!(o.shadow_answer(&cmd(10, 8, 0.1), 10.0));
         assert_eq!(
-            o.latched(8, 9, false, true),
+            o.latched(8, 9, false, false, true),
             Some(HandoverReason::MissedCommands)
         );
         assert_eq!((o.live(), o.shadow(), o.rollbacks), (10, 20, 1));

@@ -434,9 +434,6 @@ impl Supervisor {
             self.last_x_m = Some(last.x_m);
             self.next_telemetry_tick = Some(last.tick + 1);
         }
-        for s in &b.samples[..n] {
-            self.watch_contour(s);
-        }
         let Some(run) = self.running.as_mut() else {
             return;
         };

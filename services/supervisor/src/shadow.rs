@@ -3,15 +3,14 @@
 //! The supervisor starts the candidate process (`cellctl shadow start`),
 //! names it to the HAL once it runs, and asks the HAL to swap live and
 //! shadow (`cellctl handover`); the HAL swaps between two samples and
-//! counts. Within `handover.window_ms` after a hand-over the supervisor
-//! watches the new live controller's contour error and hands back past
-//! `handover.contour_error_bound_m`; the HAL itself hands back on missed
-//! commands.
+//! counts. Within `handover.window_ms` after a hand-over the HAL hands back
+//! by itself, on missed commands or a command flagged `OVER_BOUND` (the
+//! new live controller's contour error passed the bound), and the
+//! supervisor reports it.
 
 use super::{reply, Supervisor, ACK_TIMEOUT};
 use cell_shared::channels::{
-    tm_flags, ControllerRole, ControllerStatus, HalRequest, HalRequestKind, HandoverReason, Law,
-    TelemetrySample,
+    ControllerRole, ControllerStatus, HalRequest, HalRequestKind, HandoverReason, Law,
 };
 use cell_shared::config::CellConfig;
 use cell_shared::ipc::RpcActive;
@@ -41,8 +40,6 @@ pub struct Shadow {
     status: Option<(ControllerStatus, Instant)>,
     pending: Option<PendingHandover>,
     last_swap_request: Option<Instant>,
-    /// After an operator's hand-over: its first tick, and until when it is watched.
-    watch: Option<(u64, Instant)>,
     /// How the last candidate ended, when this supervisor saw it.
     ended: String,
     /// Swaps seen in the HAL's counters (hand-overs, rollbacks).
@@ -140,7 +137,6 @@ impl Supervisor {
         if swaps.1 > self.shadow.seen.1 {
             let why = HandoverReason::try_from(h.handover_reason).map_or("unknown", |r| r.name());
             tracing::warn!(tick = h.handover_tick, "rolled back: {why}");
-            self.shadow.watch = None;
             if let Some(run) = self.running.as_mut() {
                 run.rollback_reasons.push(why.to_string());
             }
@@ -165,10 +161,6 @@ impl Supervisor {
         let response = if h.ack_seq >= p.seq && reported {
             let reason =
                 HandoverReason::try_from(h.handover_reason).unwrap_or(HandoverReason::None);
-            if !reason.is_rollback() {
-                let window = Duration::from_millis(self.cfg.handover.window_ms);
-                self.shadow.watch = Some((h.handover_tick, Instant::now() + window));
-            }
             tracing::info!(
                 tick = h.handover_tick,
                 live = h.live_pid,
@@ -315,46 +307,6 @@ impl Supervisor {
             .map_or((0, 0), |(h, _)| (h.handovers, h.rollbacks))
     }
 
-    /// Within the window after a hand-over: a live tick whose contour error
-    /// passes the bound hands back at once.
-    pub(crate) fn watch_contour(&mut self, s: &TelemetrySample) {
-        let Some((from, until)) = self.shadow.watch else {
-            return;
-        };
-        if Instant::now() > until {
-            self.shadow.watch = None;
-            return;
-        }
-        let bound = self.cfg.handover.contour_error_bound_m;
-        if s.tick < from || s.flags & tm_flags::JOB == 0 || s.contour_error_m <= bound {
-            return;
-        }
-        let Some(shadow) = self
-            .hal
-            .as_ref()
-            .map(|(h, _)| h.shadow_pid)
-            .filter(|p| *p != 0)
-        else {
-            return;
-        };
-        tracing::warn!(
-            tick = s.tick,
-            error_um = s.contour_error_m * 1e6,
-            "contour error past the bound after a hand-over: handing back"
-        );
-        self.shadow.watch = None;
-        let seq = self.shadow_request(
-            HalRequestKind::Handover,
-            shadow,
-            HandoverReason::ContourError.code(),
-        );
-        self.shadow.pending = self.shadow.pending.take().or(Some(PendingHandover {
-            seq,
-            reply: None,
-            since: Instant::now(),
-        }));
-    }
-
     fn shadow_request(&mut self, kind: HalRequestKind, pid: u32, reason: u32) -> u64 {
         self.seq += 1;
         if kind == HalRequestKind::Handover {
@@ -428,6 +380,8 @@ impl Supervisor {
         let name = |code: u32| HandoverReason::try_from(code).map_or("unknown", |r| r.name());
         HandoverInfo {
             tick: h.handover_tick,
+            asked_tick: h.handover_asked_tick,
+            trigger_tick: h.handover_trigger_tick,
             live_pid: h.live_pid,
             shadow_pid: h.shadow_pid,
             handovers: h.handovers,

@@ -8,6 +8,7 @@ pub mod compute;
 pub mod contention;
 pub mod criterion;
 pub mod handoff;
+pub mod handover;
 pub mod idle;
 pub mod lockstep;
 pub mod logger;
