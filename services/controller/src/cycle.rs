@@ -535,7 +535,8 @@ impl Cycle {
         };
         let contour_error_m = contour.unwrap_or_else(|| dist(&x, &r.x_m));
         // NaN passes too: no number is no bound kept.
-        self.over_bound = flags & tm_flags::JOB != 0 && !(contour_error_m <= self.bound_m);
+        self.over_bound = flags & tm_flags::JOB != 0
+            && (!contour_error_m.is_finite() || contour_error_m > self.bound_m);
         let true_contour_error_m = true_contour.unwrap_or_else(|| dist(&fb.true_x_m, &r.x_m));
 
         let telemetry = TelemetrySample {
