@@ -104,7 +104,12 @@ fn a_hand_over_to_cc_and_back_is_as_smooth_as_a_hot_swap() {
     handover(&cell, &[]);
     let s = cell.status();
     assert_eq!(s.law_name(), "cc", "{s}");
-    std::thread::sleep(Duration::from_millis(100));
+    // The former live controller computes as the shadow, as the HAL counts.
+    cell.wait_until(
+        "the former controller shadows",
+        Duration::from_secs(10),
+        |s| s.shadow.as_ref().is_some_and(|i| i.ticks > 0),
+    );
     let back = handover(&cell, &["--rollback"]);
     assert_eq!(back["reason"], "rollback", "{back}");
     let done = finish(&cell, id);

@@ -281,11 +281,10 @@ impl Supervisor {
         if h.shadow_pid == 0 {
             return Err("no shadow to hand over to: `cellctl shadow start` starts one".into());
         }
-        let ready =
-            self.shadow.status.as_ref().is_some_and(|(s, _)| {
-                s.pid == h.shadow_pid && s.role == ControllerRole::Shadow.code()
-            });
-        if !ready || h.shadow_ticks == 0 {
+        // A candidate answers only once it has taken the live state up:
+        // the HAL counting its answers says so (the former live controller
+        // after a hand-over answers from its first tick as the shadow).
+        if h.shadow_ticks == 0 {
             return Err(format!(
                 "the shadow (pid {}) has not taken up the live state yet",
                 h.shadow_pid

@@ -135,6 +135,18 @@ fn tick_of(c: &cell::Cell) -> Result<u64> {
     Ok(c.json(&["status", "--json"])?["tick"].as_u64().unwrap_or(0))
 }
 
+/// Waits until the job started at tick `t0` is `CHANGE_AT_TICKS` in.
+fn change_point(c: &cell::Cell, t0: u64, what: &str) -> Result<()> {
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while tick_of(c)? < t0 + CHANGE_AT_TICKS {
+        if Instant::now() > deadline {
+            bail!("{what}: the job did not get {CHANGE_AT_TICKS} ticks in");
+        }
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    Ok(())
+}
+
 /// One lockstep job with the law changed to CC `CHANGE_AT_TICKS` in, by
 /// hot swap or by hand-over to a CC shadow.
 fn lockstep_change(ctx: &Ctx, by_handover: bool, run: usize) -> Result<Change> {
@@ -147,13 +159,7 @@ fn lockstep_change(ctx: &Ctx, by_handover: bool, run: usize) -> Result<Change> {
     let tap = Tap::start(&c.domain)?;
     let t0 = tick_of(&c)?;
     c.json(&["run", "--feed", "0.02", "--json"])?;
-    let deadline = Instant::now() + Duration::from_secs(60);
-    while tick_of(&c)? < t0 + CHANGE_AT_TICKS {
-        if Instant::now() > deadline {
-            bail!("{what}: the job did not get {CHANGE_AT_TICKS} ticks in");
-        }
-        std::thread::sleep(Duration::from_millis(2));
-    }
+    change_point(&c, t0, what)?;
     if by_handover {
         c.json(&["handover", "--json"])?;
     } else {
@@ -229,13 +235,7 @@ fn rollbacks(ctx: &Ctx, out: &mut Handover) -> Result<()> {
         ])?;
         let t0 = tick_of(&c)?;
         c.json(&["run", "--feed", "0.02", "--json"])?;
-        let deadline = Instant::now() + Duration::from_secs(60);
-        while tick_of(&c)? < t0 + CHANGE_AT_TICKS {
-            if Instant::now() > deadline {
-                bail!("rollback: the job did not get {CHANGE_AT_TICKS} ticks in");
-            }
-            std::thread::sleep(Duration::from_millis(2));
-        }
+        change_point(&c, t0, "rollback")?;
         let before = c.json(&["status", "--json"])?["handover"]["rollbacks"]
             .as_u64()
             .unwrap_or(0);
