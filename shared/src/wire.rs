@@ -275,7 +275,7 @@ wire_enum! {
         ContourError = 4 => "contour-error",
         /// The shadow sent nothing for `handover.shadow_timeout_ms`.
         Silent = 5 => "silent",
-        /// The shadow sent a non-finite current or one beyond the peak.
+        /// The shadow sent a non-finite current.
         Garbage = 6 => "garbage",
     }
 }

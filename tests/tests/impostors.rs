@@ -60,13 +60,13 @@ fn refused(out: &Output, what: &str, needles: &[String]) {
 fn second_loop_processes_and_impostor_publishers_are_refused_by_name() {
     let cell = Cell::start("second");
     let pid = |name: &str| cell.pid(name).unwrap();
-    let quiet = cell.job(&["run", "--feed", "0.004", "--wait", "--json"]);
+    let quiet = cell.job(&["run", "--feed", "0.002", "--wait", "--json"]);
     let idle = cell.status();
 
     // A job runs while each intruder tries to join. A second controller
     // gets a command port and tries for a few seconds before it gives up:
     // it runs beside the others.
-    let job = cell.json(&["run", "--feed", "0.004", "--json"]);
+    let job = cell.json(&["run", "--feed", "0.002", "--json"]);
     let id = job["job_id"].as_u64().unwrap().to_string();
     let limit = Duration::from_secs(10);
     let controller = std::thread::scope(|scope| {

@@ -338,6 +338,14 @@ impl Cycle {
         })
     }
 
+    /// A state taken up for an earlier sample than `fb` (realtime: the
+    /// samples between were lost while it came): the position observer
+    /// starts from `fb`'s measurement instead of a pose the robot has left.
+    pub fn align_to(&mut self, fb: &HalFeedback) {
+        let q = self.measured_q(fb);
+        self.law.align_position(&q);
+    }
+
     /// The index in its job of the next reference sample, `None` with the
     /// ring empty.
     pub fn next_reference_index(&self) -> Option<u64> {

@@ -537,6 +537,15 @@ impl ControlLaw {
         }
     }
 
+    /// The position observer at the measured rotor angles `q_rad`, velocity
+    /// and disturbance estimates kept: for a state taken up some ticks late,
+    /// whose position the motion since has left behind.
+    pub fn align_position(&mut self, q_rad: &Vector3<f64>) {
+        if finite(q_rad) {
+            self.obs.q_hat_rad = *q_rad;
+        }
+    }
+
     /// Takes up `state` (see [`ControlLaw::state`]); gains stay this law's own.
     pub fn set_state(&mut self, state: &LawState) {
         self.complete();

@@ -283,6 +283,9 @@ impl Roles {
             .restore(&snapshot, history, c.own_law)
             .map_err(|e| anyhow!("taking up the live controller's state: {e}"))?;
         self.backlog.extend(history[next..].iter().copied());
+        if fb.tick > snapshot.tick {
+            cycle.align_to(fb);
+        }
         self.candidate = None;
         self.took_up = true;
         tracing::info!(

@@ -170,7 +170,7 @@ impl Hal {
                 self.on_command(cmd);
             }
             Route::Shadow => {
-                self.owners.shadow_answer(cmd, self.peak_a);
+                self.owners.shadow_answer(cmd);
             }
             Route::Foreign => {}
         }
@@ -272,7 +272,7 @@ impl Hal {
                 match self.owners.route(&c, self.tick, self.plant.enabled()) {
                     Route::Live => {}
                     Route::Shadow => {
-                        self.owners.shadow_answer(&c, self.peak_a);
+                        self.owners.shadow_answer(&c);
                         continue;
                     }
                     Route::Foreign => continue,
@@ -316,7 +316,7 @@ impl Hal {
                 }
             }
             Route::Shadow => {
-                self.owners.shadow_answer(cmd, self.peak_a);
+                self.owners.shadow_answer(cmd);
             }
             Route::Foreign => {}
         }

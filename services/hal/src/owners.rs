@@ -201,11 +201,12 @@ impl Owners {
         }
     }
 
-    /// A shadow's answer. `false`: it is garbage (non-finite or beyond
-    /// `peak_a`), and the shadow is dropped.
+    /// A shadow's answer. `false`: it is garbage (non-finite), and the
+    /// shadow is dropped. One beyond the peak current is compared as sent:
+    /// the difference says what it would ask of the drives.
     #[inline]
-    pub fn shadow_answer(&mut self, c: &CurrentCommand, peak_a: f64) -> bool {
-        if !c.iq_a.iter().all(|x| x.is_finite() && x.abs() <= peak_a) {
+    pub fn shadow_answer(&mut self, c: &CurrentCommand) -> bool {
+        if !c.iq_a.iter().all(|x| x.is_finite()) {
             self.drop_shadow(HandoverReason::Garbage);
             return false;
         }
@@ -403,7 +404,7 @@ mod tests {
         assert_eq!(o.of(5), (10, 20));
         assert_eq!(o.route(&cmd(20, 4, 0.2), 6, true), Route::Foreign);
         assert_eq!(o.route(&cmd(20, 5, 0.2), 6, true), Route::Shadow);
-        assert!(o.shadow_answer(&cmd(20, 5, 0.2), 10.0));
+        assert!(o.shadow_answer(&cmd(20, 5, 0.2)));
         o.applied(5, [0.1, 0.0, -0.1]);
         assert_eq!(o.stats.compared, 1);
         assert!((o.stats.diff_max_a[0] - 0.1).abs() < 1e-12);
@@ -424,14 +425,14 @@ mod tests {
         o.set_shadow(20, 2);
         for k in 2..6 {
             o.route(&cmd(20, k, 0.1), k + 1, true);
-            o.shadow_answer(&cmd(20, k, 0.1), 10.0);
+            o.shadow_answer(&cmd(20, k, 0.1));
         }
         o.hand_over(20, 6, HandoverReason::Operator);
         for k in 6..8 {
-            assert!(o.shadow_answer(&cmd(10, k, 0.1), 10.0));
+            assert!(o.shadow_answer(&cmd(10, k, 0.1)));
             assert_eq!(o.latched(k, k + 1, false, false, true), None);
         }
-        assert!(o.shadow_answer(&cmd(10, 8, 0.1), 10.0));
+        assert!(o.shadow_answer(&cmd(10, 8, 0.1)));
         assert_eq!(
             o.latched(8, 9, false, false, true),
             Some(HandoverReason::MissedCommands)
@@ -444,7 +445,7 @@ mod tests {
         let mut o = Owners::new(100, 3, 100);
         o.route(&cmd(10, 0, 0.1), 1, true);
         o.set_shadow(20, 2);
-        assert!(!o.shadow_answer(&cmd(20, 2, f64::NAN), 10.0));
+        assert!(!o.shadow_answer(&cmd(20, 2, f64::NAN)));
         assert_eq!((o.live(), o.shadow()), (10, 0));
         assert_eq!(o.shadow_end, HandoverReason::Garbage);
         assert_eq!(o.route(&cmd(20, 3, 0.1), 4, true), Route::Foreign);
