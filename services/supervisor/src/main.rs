@@ -1147,15 +1147,19 @@ impl Supervisor {
     }
 
     fn send_hal_request(&mut self, kind: HalRequestKind, clock: u32) -> u64 {
-        self.seq += 1;
-        let _ = self.ports.hal_req.send_copy(HalRequest {
-            tick: 0,
-            time_ns: 0,
-            seq: self.seq,
+        self.send_hal(HalRequest {
             kind: kind.code(),
             clock,
-            pid: 0,
-            reason: 0,
+            ..HalRequest::default()
+        })
+    }
+
+    /// Sends `req` with the next sequence number, which it returns.
+    fn send_hal(&mut self, req: HalRequest) -> u64 {
+        self.seq += 1;
+        let _ = self.ports.hal_req.send_copy(HalRequest {
+            seq: self.seq,
+            ..req
         });
         self.seq
     }

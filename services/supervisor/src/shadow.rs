@@ -307,20 +307,15 @@ impl Supervisor {
     }
 
     fn shadow_request(&mut self, kind: HalRequestKind, pid: u32, reason: u32) -> u64 {
-        self.seq += 1;
         if kind == HalRequestKind::Handover {
             self.shadow.last_swap_request = Some(Instant::now());
         }
-        let _ = self.ports.hal_req.send_copy(HalRequest {
-            tick: 0,
-            time_ns: 0,
-            seq: self.seq,
+        self.send_hal(HalRequest {
             kind: kind.code(),
-            clock: 0,
             pid,
             reason,
-        });
-        self.seq
+            ..HalRequest::default()
+        })
     }
 
     pub(crate) fn shadow_reordering(&self) -> bool {
