@@ -205,6 +205,11 @@ impl Cell {
             .unwrap_or_else(|e| panic!("cannot start {name}: {e:#}"));
     }
 
+    /// The pid of one of the cell's processes, while it runs.
+    pub fn pid(&self, name: &str) -> Option<u32> {
+        self.inner.pid(name)
+    }
+
     /// Sends a signal to one process (SIGKILL for crash tests); after
     /// SIGKILL, SIGTERM or SIGINT it is reaped and forgotten.
     pub fn kill(&mut self, name: &str, signal: i32) {

@@ -9,6 +9,7 @@ pub mod contour;
 pub mod doorbell;
 pub mod group;
 pub mod ipc;
+pub mod keeper;
 pub mod kinematics;
 pub mod locate;
 pub mod model;

@@ -74,6 +74,67 @@ fn controller_killed_in_realtime_switches_the_drives_off_at_the_watchdog_timeout
     );
 }
 
+/// Fields of /proc/<pid>/stat after the command name: state is [0],
+/// pgrp [2], policy [38].
+fn stat_fields(pid: u32) -> Option<Vec<String>> {
+    let s = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+    let rest = &s[s.rfind(')')? + 2..];
+    Some(rest.split_whitespace().map(str::to_string).collect())
+}
+
+/// The `cell-teardown` child of `pid`, if it has one.
+fn keeper_of(pid: u32) -> Option<u32> {
+    std::fs::read_dir("/proc").ok()?.flatten().find_map(|e| {
+        let k: u32 = e.file_name().to_str()?.parse().ok()?;
+        let comm = std::fs::read_to_string(format!("/proc/{k}/comm")).ok()?;
+        let f = stat_fields(k)?;
+        (comm.trim() == "cell-teardown" && f[1] == pid.to_string()).then_some(k)
+    })
+}
+
+/// Gone, or dead and waiting to be reaped.
+fn gone(pid: u32) -> bool {
+    stat_fields(pid).is_none_or(|f| f[0] == "Z" || f[0] == "X")
+}
+
+/// Each loop process leaves its memory's teardown to a keeper: SCHED_OTHER,
+/// no descriptors, a group of its own. A SIGKILLed controller's loop
+/// thread then never unmaps it at SCHED_FIFO on the CPU the HAL needs, and
+/// the keeper goes with its process. (The drives-off time after a SIGKILL
+/// it buys: `cell-bench realtime`.)
+#[test]
+fn a_killed_loop_process_leaves_its_teardown_to_a_keeper_that_goes_with_it() {
+    let mut cell = Cell::start("keeper");
+    for name in ["cell-hal", "cell-controller"] {
+        let pid = cell.pid(name).expect(name);
+        let keeper = keeper_of(pid)
+            .unwrap_or_else(|| panic!("{name} (pid {pid}) has no cell-teardown child"));
+        let f = stat_fields(keeper).expect("the keeper's stat");
+        assert_eq!(f[38], "0", "{name}'s keeper is not SCHED_OTHER: {f:?}");
+        assert_eq!(
+            f[2],
+            keeper.to_string(),
+            "{name}'s keeper shares a group: {f:?}"
+        );
+        let fds = std::fs::read_dir(format!("/proc/{keeper}/fd"))
+            .expect("the keeper's descriptors")
+            .count();
+        assert_eq!(fds, 0, "{name}'s keeper holds descriptors");
+    }
+    let pid = cell.pid("cell-controller").expect("controller");
+    let keeper = keeper_of(pid).expect("the controller's keeper");
+    cell.kill("cell-controller", libc::SIGKILL);
+    let t = std::time::Instant::now();
+    while !gone(keeper) {
+        assert!(
+            t.elapsed() < Duration::from_secs(5),
+            "the keeper {keeper} outlived its controller by 5 s"
+        );
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    assert!(!gone(cell.pid("cell-hal").expect("hal")), "{}", cell.logs());
+}
+
 /// Starts a slow job and returns once the robot moves on the contour: a
 /// fast cell would finish the default job before any fixed sleep ends.
 fn start_moving(cell: &Cell) {

@@ -111,6 +111,12 @@ fn run(args: Args) -> Result<()> {
     // Placement and scheduling come later, once the HAL's samples say which
     // clock runs (see Loop::follow_clock).
     tracing::info!("cell-controller {session}");
+    match cell_shared::keeper::spawn(layout.helpers) {
+        Ok(pid) => tracing::info!("memory torn down off the loop CPU at exit (keeper pid {pid})"),
+        Err(e) => tracing::warn!(
+            "{e}: a SIGKILL may hold the loop CPU while this process's memory is unmapped"
+        ),
+    }
     for line in rt::prepare(cfg.realtime.lock_memory).lines {
         tracing::info!("{line}");
     }

@@ -90,6 +90,12 @@ fn run(args: Args) -> Result<()> {
         .context("starting the status thread")?;
 
     tracing::info!("cell-hal {session}");
+    match cell_shared::keeper::spawn(layout.helpers) {
+        Ok(pid) => tracing::info!("memory torn down off the loop CPU at exit (keeper pid {pid})"),
+        Err(e) => tracing::warn!(
+            "{e}: a SIGKILL may hold the loop CPU while this process's memory is unmapped"
+        ),
+    }
     for line in rt::prepare(cfg.realtime.lock_memory).lines {
         tracing::info!("{line}");
     }
