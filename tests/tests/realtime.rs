@@ -1,7 +1,8 @@
 //! Realtime mode with the real processes: a job completes and says what
 //! happened, the watchdog switches the drives off when the controller stops,
-//! and a HAL that is itself stalled slips emulated time instead of blaming the
-//! controller. Checked by counts and states, never by wall-clock thresholds.
+//! and a HAL that is itself stalled catches up (or, paused with the
+//! controller for longer than `slip_after_ticks`, slips emulated time)
+//! instead of blaming the controller. Checked by counts and states, never by wall-clock thresholds.
 
 use cell_shared::config::ClockMode;
 use cell_shared::rpc::CellState;
@@ -67,29 +68,62 @@ fn a_stopped_controller_switches_the_drives_off_and_enable_brings_them_back() {
     cell.wait_until("drives back on", Duration::from_secs(10), |v| v.healthy());
 }
 
-#[test]
-fn a_stalled_hal_slips_emulated_time_and_is_no_controller_timeout() {
-    let cell = Cell::start_with("rtslip", Options::realtime());
-    let before = cell.wait_until("drives on", Duration::from_secs(20), Status::healthy);
-    let pid = cell.pid("cell-hal").expect("HAL pid");
-    let stops = 5;
-    for _ in 0..stops {
-        // Four times the watchdog's timeout: the controller had no sample
-        // for 20 ms, and must not be blamed for it.
-        // SAFETY: signalling our own child.
-        unsafe { libc::kill(pid as i32, libc::SIGSTOP) };
-        std::thread::sleep(Duration::from_millis(20));
-        unsafe { libc::kill(pid as i32, libc::SIGCONT) };
+/// SIGSTOPs the given processes together for `ms`, `times` times.
+fn pause(pids: &[u32], ms: u64, times: u32) {
+    for _ in 0..times {
+        for p in pids {
+            // SAFETY: signalling our own children.
+            unsafe { libc::kill(*p as i32, libc::SIGSTOP) };
+        }
+        std::thread::sleep(Duration::from_millis(ms));
+        for p in pids {
+            unsafe { libc::kill(*p as i32, libc::SIGCONT) };
+        }
         std::thread::sleep(Duration::from_millis(200));
     }
+}
+
+#[test]
+fn a_stalled_hal_catches_up_a_paused_cell_slips_and_neither_is_a_controller_timeout() {
+    let cell = Cell::start_with("rtslip", Options::realtime());
+    let before = cell.wait_until("drives on", Duration::from_secs(20), Status::healthy);
+    let hal = cell.pid("cell-hal").expect("HAL pid");
+    let ctl = cell.pid("cell-controller").expect("controller pid");
+    // The HAL alone, four times the watchdog's timeout: the controller had
+    // no sample for 20 ms and must not be blamed for it; the HAL owes the
+    // 400 ticks and runs them with the controller's answers.
+    let stops = 5;
+    pause(&[hal], 20, stops);
     let after = cell.wait_until("status after the stalls", Duration::from_secs(5), |v| {
-        v.hal.slips >= before.hal.slips + stops
+        v.hal.late_ticks >= before.hal.late_ticks + u64::from(stops) * 400
     });
     assert!(after.healthy(), "a HAL stall tripped the watchdog: {after}");
     assert_eq!(after.state, CellState::Idle, "{after}");
+    assert_eq!(
+        after.hal.missed_commands, before.hal.missed_commands,
+        "{after}"
+    );
     let slipped = after.hal.slipped_ticks - before.hal.slipped_ticks;
-    // 20 ms is 400 ticks; a stop lasts at least that long.
-    assert!(slipped >= stops * 400, "slipped {slipped} ticks: {after}");
+    assert!(
+        slipped < 400,
+        "a 20 ms stall slipped {slipped} ticks: {after}"
+    );
+    // Both loops, beyond `slip_after_ticks` (100 ms), as the hypervisor's
+    // longest pauses of the CPU they share: emulated time slips.
+    pause(&[hal, ctl], 300, 3);
+    let slipped_after = cell.wait_until("status after the pauses", Duration::from_secs(5), |v| {
+        v.hal.slips >= after.hal.slips + 3
+    });
+    assert!(
+        slipped_after.healthy(),
+        "a pause tripped the watchdog: {slipped_after}"
+    );
+    let slipped = slipped_after.hal.slipped_ticks - after.hal.slipped_ticks;
+    // 300 ms is 6000 ticks; a pause lasts at least that long.
+    assert!(
+        slipped >= 3 * 6000,
+        "slipped {slipped} ticks: {slipped_after}"
+    );
 }
 
 #[test]

@@ -9,12 +9,11 @@
 //! answer to the sample before it (`cell-hal`'s `wait_for_deadline`); a
 //! controller that does not answer gives the catch-up up
 //! (`give_up_catching_up`) and the owed ticks slip.
-//! Only a HAL further behind than `slip_after_ticks` (by default the
-//! watchdog's time) lets emulated time *slip*: the tick runs now, the ticks
-//! it missed never happen, and the next deadline is one period from now. A
-//! stall that long is a stopped process (SIGSTOP, a debugger), not a busy
-//! machine, and a burst of that many ticks would be one the controller
-//! never asked for.
+//! Only a HAL further behind than `slip_after_ticks` (by default 100 ms)
+//! lets emulated time *slip*: the tick runs now, the ticks it missed never
+//! happen, and the next deadline is one period from now. A stall that long
+//! is a stopped process (SIGSTOP, a debugger), not a busy machine: the
+//! hypervisor of these VMs pauses a vCPU for up to about 60 ms.
 
 /// When one tick started, measured against its deadline.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
