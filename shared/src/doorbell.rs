@@ -16,8 +16,15 @@
 //! them, so the supervisor tells a running loop whose helper threads are late
 //! from a stopped or dead one (`Pulse`).
 //!
+//! Two more words wake a resting lockstep cell at once instead of at its
+//! next idle tick: the supervisor rings `Side::Supervisor` after it sent
+//! the loops something (a request, a job's reference), which the resting
+//! HAL sleeps on; an operator's tool rings `Side::Operator` after its
+//! request, which the resting supervisor sleeps on. So an idle cell wakes a
+//! few times a second and still answers at once.
+//!
 //! The words live in a file of the domain in /dev/shm, owner-only, created by
-//! the HAL and opened by the controller and the supervisor.
+//! the HAL and opened by the controller, the supervisor and operator tools.
 
 use std::sync::atomic::{AtomicU32, Ordering};
 use std::time::Duration;
@@ -27,6 +34,10 @@ use std::time::Duration;
 pub enum Side {
     Hal = 0,
     Controller = 1,
+    /// The supervisor, to a resting HAL: something for the loops is waiting.
+    Supervisor = 2,
+    /// An operator's tool, to a resting supervisor: a request is waiting.
+    Operator = 3,
 }
 
 #[repr(C, align(64))]
@@ -57,6 +68,8 @@ fn this_cpu() -> u32 {
 struct Bells {
     hal: Word,
     controller: Word,
+    supervisor: Word,
+    operator: Word,
 }
 
 const SIZE: usize = std::mem::size_of::<Bells>();
@@ -133,6 +146,8 @@ impl Doorbell {
         match side {
             Side::Hal => &bells.hal,
             Side::Controller => &bells.controller,
+            Side::Supervisor => &bells.supervisor,
+            Side::Operator => &bells.operator,
         }
     }
 
@@ -206,6 +221,14 @@ impl Doorbell {
     }
 }
 
+/// Rings `side` on `domain`'s doorbell once, if the HAL has made one (an
+/// operator's tool after its request); nothing without one.
+pub fn ring_once(domain: &str, side: Side) {
+    if let Ok(b) = Doorbell::open(domain) {
+        b.ring(side);
+    }
+}
+
 impl Drop for Doorbell {
     fn drop(&mut self) {
         // SAFETY: unmapping what `map` mapped.
@@ -266,6 +289,11 @@ impl Pulse {
                 self.moved_ns[i] = now_ns;
             }
         }
+    }
+
+    /// The doorbell of the last look, if the HAL has made one.
+    pub fn bell(&self) -> Option<&Doorbell> {
+        self.bell.as_ref()
     }
 
     /// How long `side`'s loop has not rung at `now_ns` [ns]; `None` when it
@@ -355,8 +383,9 @@ impl Patience {
 pub const SLEEP: Duration = Duration::from_millis(1);
 
 /// How long one sleep lasts at most while the peer is in no hurry (an idle
-/// lockstep cell ticks at `cell.lockstep_idle_hz`): it is woken by the ring.
-pub const REST: Duration = Duration::from_millis(10);
+/// lockstep cell ticks at `cell.lockstep_idle_hz`): it is woken by the ring,
+/// and every wake-up of an idle cell costs the machine.
+pub const REST: Duration = Duration::from_millis(100);
 
 /// What a lockstep wait does after its next look at the channel.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

@@ -759,6 +759,8 @@ impl RpcClient {
             .loan_slice_uninit(bytes.len())
             .map_err(|e| err(&e))?;
         let pending = req.write_from_slice(bytes).send().map_err(|e| err(&e))?;
+        // A resting supervisor looks again at once, not at its next cycle.
+        crate::doorbell::ring_once(&self.domain, crate::doorbell::Side::Operator);
         let t0 = std::time::Instant::now();
         loop {
             if let Some(r) = pending.receive().map_err(|e| err(&e))? {

@@ -98,9 +98,10 @@ pub fn relax() {
     unsafe { libc::sched_yield() };
 }
 
-/// The sleep of a helper thread that polls: `base` while there is work,
-/// doubling up to `max` while there is none, so that an idle cell wakes it
-/// rarely and a busy one as before.
+/// The sleep of a helper thread that polls: halving down to `base` while
+/// there is work, doubling up to `max` while there is none, so that an idle
+/// cell that sends a little now and then wakes it about twice for each, and
+/// a busy one soon as often as `base`.
 #[derive(Debug, Clone, Copy)]
 pub struct PollSleep {
     base: std::time::Duration,
@@ -119,12 +120,17 @@ impl PollSleep {
 
     /// Sleeps after a poll that found work (`worked`) or none.
     pub fn sleep(&mut self, worked: bool) {
+        std::thread::sleep(self.next(worked));
+    }
+
+    /// The sleep after a poll that found work (`worked`) or none.
+    pub fn next(&mut self, worked: bool) -> std::time::Duration {
         self.now = if worked {
-            self.base
+            (self.now / 2).max(self.base)
         } else {
             (self.now * 2).min(self.max)
         };
-        std::thread::sleep(self.now);
+        self.now
     }
 }
 
@@ -825,6 +831,19 @@ impl LoopTimer {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_poll_sleep_halves_with_work_and_doubles_without() {
+        let ms = std::time::Duration::from_millis;
+        let mut p = PollSleep::new(ms(2), ms(100));
+        let idle: Vec<_> = (0..7).map(|_| p.next(false).as_millis()).collect();
+        assert_eq!(idle, [4, 8, 16, 32, 64, 100, 100]);
+        // One item now and then: about two wake-ups for each.
+        assert_eq!((p.next(true), p.next(false)), (ms(50), ms(100)));
+        // Steady work: down to the base within a few polls.
+        let busy: Vec<_> = (0..7).map(|_| p.next(true).as_millis()).collect();
+        assert_eq!(busy, [50, 25, 12, 6, 3, 2, 2]);
+    }
 
     #[test]
     fn sleep_until_reaches_the_deadline() {

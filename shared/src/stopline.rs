@@ -129,7 +129,7 @@ pub fn send(
     let sock = UnixDatagram::bind(&own).map_err(io_err)?;
     let result = (|| {
         match sock.send_to(stop.word().as_bytes(), &target) {
-            Ok(_) => {}
+            Ok(_) => crate::doorbell::ring_once(domain, crate::doorbell::Side::Operator),
             Err(e)
                 if matches!(
                     e.kind(),

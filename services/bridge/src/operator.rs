@@ -27,6 +27,9 @@ const CALL_TIMEOUT: Duration = Duration::from_secs(10);
 const STATUS_TIMEOUT: Duration = Duration::from_secs(1);
 /// How often the queryables are looked at.
 const POLL: Duration = Duration::from_millis(2);
+/// The longest sleep while no query comes: an idle bridge wakes rarely, and
+/// a query after a quiet spell waits at most this long.
+const POLL_IDLE: Duration = Duration::from_millis(50);
 
 pub struct Options {
     pub domain: String,
@@ -252,9 +255,12 @@ pub fn run(
         answered: Answered::default(),
     };
     let mut next_status = Instant::now();
+    let mut poll = cell_shared::rt::PollSleep::new(POLL, POLL_IDLE);
     while !stop() {
+        let mut served = false;
         for ports in &all {
             while let Ok(Some(q)) = ports.rpc.try_recv() {
+                served = true;
                 if op.serve_rpc(&q, &ports.grant) {
                     // Publish what the command changed at once.
                     next_status = Instant::now();
@@ -267,9 +273,11 @@ pub fn run(
         }
         for ports in &all {
             while let Ok(Some(q)) = ports.status_query.try_recv() {
+                served = true;
                 op.serve_status(&q);
             }
             while let Ok(Some(q)) = ports.bridge_query.try_recv() {
+                served = true;
                 let mut v = counters.to_json();
                 v["requests"] = op.answered.requests.into();
                 v["refused"] = op.answered.refused.into();
@@ -282,7 +290,9 @@ pub fn run(
                     .wait();
             }
         }
-        std::thread::sleep(POLL);
+        // The status poll is due at its own rate: sleep past it no longer.
+        let due = next_status.saturating_duration_since(Instant::now());
+        std::thread::sleep(poll.next(served).min(due.max(POLL)));
     }
     Ok(op.answered)
 }

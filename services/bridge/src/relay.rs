@@ -21,9 +21,18 @@ use zenoh::bytes::ZBytes;
 use zenoh::qos::CongestionControl;
 use zenoh::{Session, Wait};
 
-/// How often the subscribers are drained: telemetry arrives at 1 kHz, so a
-/// block waits at most this long before it is on the network.
+/// How often the subscribers are drained while samples come: telemetry
+/// arrives at 1 kHz, so a block waits at most this long before it is on
+/// the network.
 const POLL: Duration = Duration::from_millis(1);
+/// The longest sleep while little comes (an idle lockstep cell's statuses
+/// and idle ticks): every wake-up of an idle cell's bridge costs the host,
+/// and 50 ms of the fastest lockstep job is a quarter of the telemetry
+/// subscriber's buffer.
+const POLL_IDLE: Duration = Duration::from_millis(50);
+/// Samples in one pass, over all channels, that count as a flow: fewer
+/// (an idle cell's few a second) let the poll slow down.
+const FLOW: usize = 4;
 
 /// What the relay has done, per channel, for the bridge's status.
 pub struct Counters {
@@ -91,7 +100,9 @@ pub fn run(
     }
     let mut drained = Drained::default();
     let mut beacon = None;
+    let mut poll = cell_shared::rt::PollSleep::new(POLL, POLL_IDLE);
     while !stop() {
+        let mut moved = 0;
         for i in attach.rescan() {
             counters.attached[i].store(true, Ordering::Relaxed);
             eprintln!("cell-bridge: relaying {}", counters.channels[i].name);
@@ -108,11 +119,12 @@ pub fn run(
                         .map_err(|e| anyhow!("zenoh put on {}: {e}", counters.channels[i].name))?;
                 }
             }
+            moved += drained.len();
             counters.published[i].fetch_add(drained.len() as u64, Ordering::Relaxed);
             counters.lost[i].store(gaps[i].lost, Ordering::Relaxed);
         }
         say(&attach, counters, name, &mut beacon);
-        std::thread::sleep(POLL);
+        poll.sleep(moved >= FLOW);
     }
     Ok(())
 }

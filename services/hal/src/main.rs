@@ -22,13 +22,18 @@ use std::time::Duration;
 
 /// Lockstep: after a controller timeout, wait this long per tick for a new controller [ns].
 const ORPHAN_WAIT_NS: u64 = 1_000_000;
-/// Longest sleep of an idle lockstep cell's rest, so that requests and the
-/// status are answered in time [ns].
+/// Longest sleep of an idle lockstep cell's rest without a doorbell (with
+/// one, the supervisor's ring ends it), so that requests are taken in
+/// time [ns].
 const REST_SLICE_NS: u64 = 10_000_000;
+/// Ticks a lockstep HAL woken by the supervisor runs before it rests again:
+/// the controller takes in what was sent after its answer to the first of
+/// them, so that answer still says idle.
+const AWAKE_TICKS: u32 = 4;
 /// The status thread's look at the loop's statuses, and its longest sleep
-/// while none come (an idle lockstep cell pushes few).
+/// while none come (an idle lockstep cell pushes one a tick, 10 a second).
 const STATUS_POLL: Duration = Duration::from_millis(2);
-const STATUS_POLL_IDLE: Duration = Duration::from_millis(20);
+const STATUS_POLL_IDLE: Duration = Duration::from_millis(100);
 
 #[derive(Parser, Debug)]
 #[command(
@@ -372,17 +377,36 @@ fn idle_period_ns(idle_hz: f64) -> Option<u64> {
 }
 
 /// An idle lockstep cell's pause before its next tick, until `until_ns`:
-/// asleep, still answering requests and pushing status, and over at once
-/// when a stop or a clock change is asked for.
-fn rest_until(until_ns: u64, hal: &mut Hal, ports: &Ports, status: &mut Status, stop: &Shutdown) {
+/// asleep on the supervisor's ring (without a doorbell, in slices), and
+/// over at once when the supervisor rang (a request or a job for the
+/// loops), a stop or a clock change is asked for. True when it rang.
+fn rest_until(
+    until_ns: u64,
+    hal: &mut Hal,
+    ports: &Ports,
+    status: &mut Status,
+    bell: Option<&Doorbell>,
+    stop: &Shutdown,
+) -> bool {
     loop {
-        let now = rt::now_ns();
-        if now >= until_ns || stop.requested() || hal.clock_request_pending() {
-            return;
-        }
-        std::thread::sleep(Duration::from_nanos((until_ns - now).min(REST_SLICE_NS)));
+        let seen = bell.map(|b| b.rings(Side::Supervisor));
         drain_requests(hal, ports);
         status.push(hal, false);
+        let now = rt::now_ns();
+        if now >= until_ns || stop.requested() || hal.clock_request_pending() {
+            return false;
+        }
+        let left = Duration::from_nanos(until_ns - now);
+        match (bell, seen) {
+            (Some(b), Some(seen)) => {
+                b.sleep(Side::Supervisor, seen, left);
+                if b.rings(Side::Supervisor) != seen {
+                    drain_requests(hal, ports);
+                    return true;
+                }
+            }
+            _ => std::thread::sleep(left.min(Duration::from_nanos(REST_SLICE_NS))),
+        }
     }
 }
 
@@ -450,6 +474,8 @@ fn run_lockstep(
     // the same samples and commands as one at a time.
     let mut fb = publish(hal, ports);
     ring(bell);
+    // Ticks left without a rest after the supervisor's ring.
+    let mut awake = 0u32;
     while !stop.requested() {
         let k = hal.tick();
         let waited = rt::now_ns();
@@ -524,8 +550,11 @@ fn run_lockstep(
         if !orphaned {
             wait_for_shadow(cfg, hal, ports, status, k, stop);
         }
-        if let Some(period) = idle_period_ns.filter(|_| hal.controller_idle()) {
-            rest_until(last_start + period, hal, ports, status, stop);
+        awake = awake.saturating_sub(1);
+        if let Some(period) = idle_period_ns.filter(|_| hal.controller_idle() && awake == 0) {
+            if rest_until(last_start + period, hal, ports, status, bell, stop) {
+                awake = AWAKE_TICKS;
+            }
         }
         let start = rt::now_ns();
         last_start = start;

@@ -42,9 +42,10 @@ const LATE_STATUS: Duration = Duration::from_millis(100);
 /// How long a controller request may wait for its acknowledgement.
 const ACK_TIMEOUT: Duration = Duration::from_secs(2);
 const CYCLE: Duration = Duration::from_millis(1);
-/// The cycle of an idle lockstep cell's supervisor: nothing to stream or
-/// wait for, and its loops tick at `cell.lockstep_idle_hz`.
-const IDLE_CYCLE: Duration = Duration::from_millis(10);
+/// The longest cycle of an idle lockstep cell's supervisor: nothing to
+/// stream or wait for, its loops tick at `cell.lockstep_idle_hz`, and an
+/// operator's request rings it awake (`Side::Operator`).
+const IDLE_CYCLE: Duration = Duration::from_millis(100);
 /// Dead nodes (crashed clients) are cleaned up this often.
 const CLEANUP_PERIOD: Duration = Duration::from_secs(1);
 /// How long the HAL and controller have to show up after the supervisor starts.
@@ -250,13 +251,20 @@ fn run(args: Args) -> Result<()> {
     };
     let mut last_cleanup = Instant::now();
     while !shutdown.requested() {
+        // Read before the cycle looks for requests: one sent during it ends
+        // the rest at once.
+        let seen = sup.pulse.bell().map(|b| b.rings(Side::Operator));
         sup.cycle();
         if last_cleanup.elapsed() > CLEANUP_PERIOD {
             // Frees the RPC client slots of crashed operator tools.
             last_cleanup = Instant::now();
             let _ = node.try_cleanup_dead_nodes();
         }
-        std::thread::sleep(if sup.at_rest() { IDLE_CYCLE } else { CYCLE });
+        match (sup.at_rest(), sup.pulse.bell(), seen) {
+            (true, Some(b), Some(seen)) => b.sleep(Side::Operator, seen, IDLE_CYCLE),
+            (true, ..) => std::thread::sleep(IDLE_CYCLE),
+            (false, ..) => std::thread::sleep(CYCLE),
+        }
     }
     tracing::info!("cell-supervisor stopped");
     Ok(())
@@ -335,7 +343,14 @@ impl Supervisor {
         let now = Instant::now();
         let wall = cell_shared::rt::now_ns();
         self.pulse.look(&self.domain, wall);
-        let late = |sent_ns: u64| wall.saturating_sub(sent_ns) > LATE_STATUS.as_nanos() as u64;
+        // Resting, this supervisor itself looks only every `IDLE_CYCLE`.
+        let slack = if self.at_rest() {
+            IDLE_CYCLE
+        } else {
+            Duration::ZERO
+        };
+        let late_ns = (LATE_STATUS + slack).as_nanos() as u64;
+        let late = |sent_ns: u64| wall.saturating_sub(sent_ns) > late_ns;
         while let Ok(Some(s)) = self.ports.hal_status.receive() {
             if late(s.wall_ns) {
                 self.late_statuses[0] += 1;
@@ -590,6 +605,7 @@ impl Supervisor {
             .map_or(0, |(c, _)| c.ref_consumed)
             .saturating_sub(run.consumed_base);
         let samples = &run.planned.samples;
+        let sent_before = run.sent;
         while run.sent < samples.len() {
             let in_flight = run.sent as u64 - consumed.min(run.sent as u64);
             let n = REF_BLOCK.min(samples.len() - run.sent);
@@ -610,6 +626,10 @@ impl Supervisor {
                 break;
             }
             run.sent += n;
+        }
+        let started = sent_before == 0 && run.sent > 0;
+        if started {
+            self.wake_loops();
         }
     }
 
@@ -1161,6 +1181,7 @@ impl Supervisor {
             seq: self.seq,
             ..req
         });
+        self.wake_loops();
         self.seq
     }
 
@@ -1173,7 +1194,16 @@ impl Supervisor {
             kind: kind.code(),
             law,
         });
+        self.wake_loops();
         self.seq
+    }
+
+    /// Ends a resting lockstep HAL's pause: the loops take up what was just
+    /// sent at their next tick, not at the next idle one.
+    fn wake_loops(&self) {
+        if let Some(b) = self.pulse.bell() {
+            b.ring(Side::Supervisor);
+        }
     }
 }
 

@@ -100,7 +100,7 @@ fn idle_process(window: Duration) -> Result<f64> {
 
 pub fn measure(ctx: &Ctx, seconds: f64) -> Result<Idle> {
     let window = Duration::from_secs_f64(seconds);
-    let resting = measure_cell(ctx, 100.0, window)?;
+    let resting = measure_cell(ctx, ctx.cfg.cell.lockstep_idle_hz, window)?;
     let spinning = measure_cell(ctx, 0.0, window)?;
     Ok(Idle {
         window_s: seconds,
