@@ -108,7 +108,7 @@ fn a_stalled_hal_catches_up_a_paused_cell_slips_and_neither_is_a_controller_time
         slipped < 400,
         "a 20 ms stall slipped {slipped} ticks: {after}"
     );
-    // Both loops, beyond `slip_after_ticks` (100 ms), as the hypervisor's
+    // Both loops, beyond `slip_after_ticks` (200 ms), as the hypervisor's
     // longest pauses of the CPU they share: emulated time slips.
     pause(&[hal, ctl], 300, 3);
     let slipped_after = cell.wait_until("status after the pauses", Duration::from_secs(5), |v| {

@@ -9,11 +9,11 @@
 //! answer to the sample before it (`cell-hal`'s `wait_for_deadline`); a
 //! controller that does not answer gives the catch-up up
 //! (`give_up_catching_up`) and the owed ticks slip.
-//! Only a HAL further behind than `slip_after_ticks` (by default 100 ms)
+//! Only a HAL further behind than `slip_after_ticks` (by default 200 ms)
 //! lets emulated time *slip*: the tick runs now, the ticks it missed never
 //! happen, and the next deadline is one period from now. A stall that long
 //! is a stopped process (SIGSTOP, a debugger), not a busy machine: the
-//! hypervisor of these VMs pauses a vCPU for up to about 60 ms.
+//! hypervisor of these VMs pauses a vCPU for up to about 100 ms.
 
 /// When one tick started, measured against its deadline.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
