@@ -753,9 +753,13 @@ payload! {
         /// Heap allocations on the loop thread since its hot path started,
         /// outside iceoryx2 calls (counted with `cell_shared::alloc::Counting`).
         loop_allocations: u64,
-        /// Heap allocations inside iceoryx2 calls on the loop thread: one per
-        /// command loaned (iceoryx2 0.10), plus connection set-ups.
+        /// Heap allocations inside iceoryx2 calls on the loop thread: its
+        /// connection set-ups; the `Arc` iceoryx2 0.10 allocates per loaned
+        /// sample comes from the loop's pool while a block is free.
         transport_allocations: u64,
+        /// Blocks the loop thread took from its pool (`alloc::reserve_pool`),
+        /// about one per tick.
+        pooled_allocations: u64,
         /// `ControllerRole` code: what the HAL's samples make of this process.
         role: u32,
         /// The live controller the newest sample named (0: none adopted yet).
@@ -1077,7 +1081,7 @@ mod tests {
         );
         assert_eq!(size_of::<TelemetryBlock>(), 24 + TELEMETRY_BLOCK * 472);
         assert_eq!(size_of::<LoopStats>(), 72);
-        assert_eq!(size_of::<ControllerStatus>(), 328);
+        assert_eq!(size_of::<ControllerStatus>(), 336);
         assert_eq!(size_of::<HalStatus>(), 600 + 8 * lateness::COUNT);
         assert_eq!(size_of::<ControllerSnapshot>(), 864);
         assert_eq!(size_of::<HalRequest>(), 40);

@@ -198,9 +198,13 @@ pub struct CellStatus {
     /// Heap allocations by the controller loop's own code since its hot path
     /// started: 0 in a healthy cell.
     pub loop_allocations: u64,
-    /// Heap allocations inside iceoryx2 calls on that thread (iceoryx2 0.10
-    /// allocates one `Arc` per loaned sample): about one per tick.
+    /// Heap allocations inside iceoryx2 calls on that thread: its connection
+    /// set-ups, none per tick once the loop runs.
     pub transport_allocations: u64,
+    /// Blocks that thread took from the pool it reserved before its hot
+    /// path: iceoryx2 0.10's `Arc` per loaned sample, about one per tick.
+    #[serde(default)]
+    pub pooled_allocations: u64,
     /// The controller loop thread's placement and scheduling, e.g.
     /// "CPU 1, nice -20, SCHED_OTHER" (`rt::Applied::text`).
     pub loop_sched: String,

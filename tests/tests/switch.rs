@@ -48,16 +48,23 @@ fn fifty_switches_during_one_spiral_are_bumpless_and_acknowledged() {
     assert_eq!(r.switch_bound_violations, 0, "{r}");
     assert!(r.switch_max_step_a > 0.0, "{r}");
     // The whole loop body (receive, requests, reference fill, 50 swaps, the
-    // job, send, telemetry push) ran without one allocation of its own; inside
-    // iceoryx2 there is one per command loaned (iceoryx2 0.10): one per tick,
-    // plus the few answers sent again to a republished sample at start-up.
+    // job, send, telemetry push) ran without one allocation of its own;
+    // inside iceoryx2 there is one `Arc` per command loaned (iceoryx2 0.10),
+    // one per tick, which the loop's pool serves: the heap sees only the
+    // connection set-ups.
     let s = cell.status();
     assert_eq!(s.loop_allocations, 0, "the loop's code allocated: {s}");
-    let transport = s.transport_allocations;
     let ticks = s.loop_total.cycles;
+    assert!(ticks > 20_000, "{s}");
     assert!(
-        transport <= ticks + ticks / 100 + 1000,
-        "iceoryx2 allocated {transport} times in {ticks} cycles: {s}"
+        s.transport_allocations < 1000,
+        "iceoryx2 allocated {} times from the heap in {ticks} cycles: {s}",
+        s.transport_allocations
+    );
+    assert!(
+        s.pooled_allocations + 1000 >= ticks,
+        "the pool served {} loans in {ticks} cycles: {s}",
+        s.pooled_allocations
     );
 }
 

@@ -5,8 +5,8 @@
 use crate::context::{self, Ctx};
 use crate::figures::criterion::{self, Criterion};
 use crate::figures::{
-    bridge, compute, contention, handoff, handover, idle, lockstep, logger, monitor, realtime,
-    trajectory,
+    alloc, bridge, compute, contention, handoff, handover, idle, lockstep, logger, monitor,
+    realtime, trajectory,
 };
 use crate::stats::{or_nan, round1};
 use crate::sys::{self, LoadShare, Machine};
@@ -52,6 +52,9 @@ pub struct All {
     /// Older saved runs have none.
     #[serde(default)]
     pub handover: handover::Handover,
+    /// Older saved runs have none.
+    #[serde(default)]
+    pub alloc: alloc::Alloc,
     /// Other work on the machine during each figure.
     pub foreign_load: ForeignLoad,
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -101,6 +104,7 @@ impl All {
         let load = sys::Load::start();
         let compute = compute::measure(ctx, None)?;
         let trajectory = trajectory::measure(ctx)?;
+        let alloc = alloc::measure(ctx)?;
         let compute_load = load.stop();
 
         let load = sys::Load::start();
@@ -146,6 +150,7 @@ impl All {
             bridge,
             monitor,
             handover,
+            alloc,
             foreign_load: ForeignLoad {
                 compute: compute_load,
                 lockstep: lockstep_load,
@@ -180,6 +185,7 @@ impl All {
         rows.extend(self.bridge.rows());
         rows.extend(self.monitor.rows());
         rows.extend(self.handover.rows());
+        rows.extend(self.alloc.rows());
         let mut notes = self.realtime.notes();
         notes.extend(self.handoff.notes());
         notes.extend(self.idle.notes());
@@ -187,6 +193,7 @@ impl All {
         notes.extend(self.bridge.notes());
         notes.extend(self.monitor.notes());
         notes.extend(self.handover.notes());
+        notes.extend(self.alloc.notes());
         let fl = &self.foreign_load;
         notes.push(format!(
             "other work on the machine during the figures (cores busy not counting ours): compute {}, lockstep + hand-off {}, realtime {}, logger {}, bridge {}, monitor {}",

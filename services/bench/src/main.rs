@@ -2,7 +2,7 @@
 //! baseline in the same run (docs/performance.md).
 //!
 //!     cell-bench all [--quick] [--json] [--save FILE]   every figure: the table or one JSON object
-//!     cell-bench compute | handoff | lockstep | contention | realtime | trajectory | logger | bridge
+//!     cell-bench compute | handoff | lockstep | contention | realtime | trajectory | logger | bridge | alloc
 //!     cell-bench table FILE [--markdown]                the table of a saved run
 //!
 //! Figures that run processes take the machine-wide cell lock the end-to-end
@@ -13,7 +13,7 @@ use anyhow::{bail, Context, Result};
 use cell_bench::all::{self, All, Headline};
 use cell_bench::context::{lock, Ctx};
 use cell_bench::figures::{
-    bridge, compute, contention, handoff, lockstep, logger, realtime, trajectory,
+    alloc, bridge, compute, contention, handoff, lockstep, logger, realtime, trajectory,
 };
 use cell_bench::table::{Figure, Table};
 use cell_bench::{pair, raw, say, sys};
@@ -21,6 +21,10 @@ use clap::{Args, Parser, Subcommand};
 use serde::Serialize;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
+
+/// Counts allocations per thread and serves the pool of the `alloc` figure.
+#[global_allocator]
+static ALLOCATOR: cell_shared::alloc::Counting = cell_shared::alloc::Counting;
 
 #[derive(Parser, Debug)]
 #[command(
@@ -161,6 +165,11 @@ enum Cmd {
     },
     /// Generation time of the default job and of a 10 s job.
     Trajectory {
+        #[command(flatten)]
+        common: Common,
+    },
+    /// A loop thread's allocation of a loan's Arc (iceoryx2 0.10) from its pool against the system allocator
+    Alloc {
         #[command(flatten)]
         common: Common,
     },
@@ -332,6 +341,11 @@ fn run(cli: Cli) -> Result<()> {
             let ctx = common.ctx()?;
             let t = trajectory::measure(&ctx)?;
             common.show(&t, &[&t])
+        }
+        Cmd::Alloc { common } => {
+            let ctx = common.ctx()?;
+            let a = alloc::measure(&ctx)?;
+            common.show(&a, &[&a])
         }
         Cmd::Logger { common, seconds } => {
             let ctx = common.ctx()?;

@@ -73,8 +73,8 @@ pub fn status(s: &CellStatus, as_json: bool) -> Out {
     row("controller 1 s", &s.loop_last_s);
     row("hal total", &s.hal_loop);
     println!(
-        "  loop        {}   allocations on the loop thread: own code {}, inside iceoryx2 {}",
-        s.loop_sched, s.loop_allocations, s.transport_allocations
+        "  loop        {}   allocations on the loop thread: own code {}, inside iceoryx2 {} (from its pool {})",
+        s.loop_sched, s.loop_allocations, s.transport_allocations, s.pooled_allocations
     );
     println!(
         "  rejected    reference samples {}  operator requests {}   telemetry lost {}",

@@ -177,13 +177,15 @@ struct Acks {
 struct Allocs {
     at_start: u64,
     transport: u64,
+    pooled_at_start: u64,
 }
 
 impl Allocs {
-    /// Runs an iceoryx2 call and counts what it allocated. iceoryx2 0.10
-    /// allocates one `Arc` per loaned sample (eclipse-iceoryx/iceoryx2#101)
-    /// and some memory when it sets up a connection; counted apart, the
-    /// status can hold the loop's own code to zero allocations.
+    /// Runs an iceoryx2 call and counts what it allocated from the heap.
+    /// iceoryx2 0.10 allocates one `Arc` per loaned sample
+    /// (eclipse-iceoryx/iceoryx2#101), which the loop's pool serves, and some
+    /// memory when it sets up a connection; counted apart, the status can
+    /// hold the loop's own code to zero allocations.
     #[inline(always)]
     fn transport<R>(&mut self, f: impl FnOnce() -> R) -> R {
         let before = cell_shared::alloc::thread_allocations();
@@ -288,7 +290,13 @@ impl<'a> Loop<'a> {
             last_check_ns: rt::now_ns(),
             patience: Patience::new(rt::now_ns()),
         };
+        if !cell_shared::alloc::reserve_pool() {
+            tracing::warn!(
+                "no allocation pool for the loop thread: iceoryx2's loans come from the heap"
+            );
+        }
         self.allocs.at_start = cell_shared::alloc::thread_allocations();
+        self.allocs.pooled_at_start = cell_shared::alloc::thread_pooled();
         // --- hot path start: one iteration per HAL sample; no allocation, lock, log or blocking call ---
         while !stop.requested() {
             // Decided before looking: a ring after this wakes a sleep in `idle`.
@@ -732,6 +740,7 @@ impl<'a> Loop<'a> {
             lockstep_waits: self.lockstep_waits,
             loop_allocations: self.allocs.own(),
             transport_allocations: self.allocs.transport,
+            pooled_allocations: cell_shared::alloc::thread_pooled() - self.allocs.pooled_at_start,
             role: self.roles.role().code(),
             live_pid: self.roles.live_pid(),
             total: self.timer.total.to_payload(),

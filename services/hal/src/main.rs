@@ -35,6 +35,11 @@ const AWAKE_TICKS: u32 = 4;
 const STATUS_POLL: Duration = Duration::from_millis(2);
 const STATUS_POLL_IDLE: Duration = Duration::from_millis(100);
 
+/// Serves the clock loop's small allocations from its pool: iceoryx2 0.10
+/// allocates one `Arc` per loaned sample, one per tick.
+#[global_allocator]
+static ALLOCATOR: cell_shared::alloc::Counting = cell_shared::alloc::Counting;
+
 #[derive(Parser, Debug)]
 #[command(
     name = "cell-hal",
@@ -110,6 +115,11 @@ fn run(args: Args) -> Result<()> {
         pid: std::process::id(),
     };
     hal.set_clock(clock);
+    if !cell_shared::alloc::reserve_pool() {
+        tracing::warn!(
+            "no allocation pool for the clock loop: iceoryx2's loans come from the heap"
+        );
+    }
     let result = loop {
         let mode = hal.clock();
         let sched = match mode {

@@ -490,7 +490,7 @@ mod tests {
             "hal_loop": serde_json::to_value(LoopInfo::default()).unwrap(),
             "job_id": 0, "platform_m": [0.0, 0.0, 0.0], "reference_rejected": 0,
             "requests_rejected": 0, "telemetry_lost": 0, "loop_allocations": 0,
-            "transport_allocations": 0, "loop_sched": ""
+            "transport_allocations": 0, "pooled_allocations": 0, "loop_sched": ""
         });
         serde_json::from_value(v).unwrap()
     }

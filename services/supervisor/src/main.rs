@@ -1086,6 +1086,7 @@ impl Supervisor {
             telemetry_lost: ctl.telemetry_lost,
             loop_allocations: ctl.loop_allocations,
             transport_allocations: ctl.transport_allocations,
+            pooled_allocations: ctl.pooled_allocations,
             loop_sched: cell_shared::rt::Applied {
                 cpu: ctl.loop_cpu,
                 nice: ctl.loop_nice,

@@ -2,6 +2,7 @@
 //! (Serialize + Deserialize, the saved details) and gives its table rows
 //! ([`crate::table::Figure`]), goals included.
 
+pub mod alloc;
 pub mod bridge;
 pub mod busy;
 pub mod compute;
