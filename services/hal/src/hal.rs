@@ -409,6 +409,11 @@ impl Hal {
         self.silence_ns
     }
 
+    /// Whether the watchdog is counting a silence (realtime, drives on).
+    pub fn watchdog_counting(&self) -> bool {
+        self.silence_ns > 0 && self.plant.enabled()
+    }
+
     /// The encoder sample of the current tick.
     pub fn feedback(&self, wall_ns: u64) -> HalFeedback {
         HalFeedback {

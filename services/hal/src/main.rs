@@ -267,7 +267,16 @@ fn run_realtime(
     let shadow_timeout_ticks = cfg.handover.shadow_timeout_ms * 1_000_000 / period;
     // --- hot path start: one iteration per tick, no allocation, no lock, no log ---
     while !stop.requested() {
-        if wait_for_deadline(pacer.deadline_ns(), spin, period, hal, ports, bell)
+        // While the watchdog counts a silent controller the HAL does not
+        // sleep: alone on its CPU, an idle vCPU here wakes up to tens of ms
+        // late (the hypervisor takes it), and the drives' timeout is counted
+        // on these ticks.
+        let spin_now = if hal.watchdog_counting() {
+            period
+        } else {
+            spin
+        };
+        if wait_for_deadline(pacer.deadline_ns(), spin_now, period, hal, ports, bell)
             == Wait::Unanswered
         {
             pacer.give_up_catching_up(rt::now_ns());
