@@ -113,6 +113,7 @@ fn run(args: Args) -> Result<()> {
         outbox,
         timer: LoopTimer::default(),
         pid: std::process::id(),
+        thread: status_thread.thread().clone(),
     };
     hal.set_clock(clock);
     if !cell_shared::alloc::reserve_pool() {
@@ -173,6 +174,8 @@ struct Status {
     outbox: Outbox<HalStatus>,
     timer: LoopTimer,
     pid: u32,
+    /// The status thread, woken when a resting cell's status changed.
+    thread: std::thread::Thread,
 }
 
 impl Status {
@@ -211,7 +214,8 @@ fn publish_status(mut rx: rtrb::Consumer<HalStatus>, mut follower: rt::Follower)
             if rx.is_abandoned() && rx.is_empty() {
                 return Ok(());
             }
-            poll.sleep(worked);
+            // Unparked by a resting loop whose status changed.
+            std::thread::park_timeout(poll.next(worked));
         }
     };
     if let Err(e) = run() {
@@ -569,7 +573,16 @@ fn run_lockstep(
         if !orphaned {
             wait_for_shadow(cfg, hal, ports, status, k, stop);
         }
-        awake = awake.saturating_sub(1);
+        if awake > 0 {
+            awake -= 1;
+            if awake == 0 {
+                // What woke the cell (enable, disable) took effect at a tick
+                // boundary since: the status says so at once, not at the
+                // status thread's next look, which an idle cell makes rare.
+                status.push(hal, true);
+                status.thread.unpark();
+            }
+        }
         if let Some(period) = idle_period_ns.filter(|_| hal.controller_idle() && awake == 0) {
             if rest_until(last_start + period, hal, ports, status, bell, stop) {
                 awake = AWAKE_TICKS;

@@ -8,7 +8,8 @@
 //! new live controller's contour error passed the bound), and the
 //! supervisor reports it.
 
-use super::{reply, Supervisor, ACK_TIMEOUT};
+use super::serve::reply;
+use super::{Supervisor, ACK_TIMEOUT};
 use cell_shared::channels::{
     ControllerRole, ControllerStatus, HalRequest, HalRequestKind, HandoverReason, Law,
 };
