@@ -74,6 +74,10 @@ pub struct Counters {
     pub lateness: [u64; lateness::COUNT],
 }
 
+/// Fresh realtime commands after which a controller counts as running at
+/// its realtime priority (50 ms).
+pub const SETTLED_ANSWERS: u64 = 1000;
+
 pub struct Hal {
     pub plant: Plant,
     clock: ClockMode,
@@ -84,6 +88,10 @@ pub struct Hal {
     /// Wall time since the last fresh command, the HAL's own stalls not
     /// counted [ns].
     silence_ns: u64,
+    /// Fresh commands since the realtime clock began or the drives were
+    /// enabled: a controller that answered this many runs at its realtime
+    /// priority.
+    fresh_in_realtime: u64,
     /// The previous tick started late: its sample gave the controller less
     /// than a period.
     prev_late: bool,
@@ -124,6 +132,7 @@ impl Hal {
             peak_a: cfg.drive.peak_current_a,
             watchdog_timeout_ns: cfg.drive.watchdog_timeout_ns,
             silence_ns: 0,
+            fresh_in_realtime: 0,
             prev_late: false,
             delay: [[0.0; 3]; MAX_DELAY],
             delay_len: (cfg.drive.transport_delay_ticks as usize).clamp(1, MAX_DELAY),
@@ -372,6 +381,9 @@ impl Hal {
                 }
                 self.silence_ns = 0;
                 self.last_fresh_wall_ns = t.start_ns;
+                if realtime {
+                    self.fresh_in_realtime = self.fresh_in_realtime.saturating_add(1);
+                }
                 if self.counters.miss_run > 0 {
                     self.counters.miss_runs[miss_runs::bucket(self.counters.miss_run)] += 1;
                     self.counters.miss_run = 0;
@@ -409,9 +421,13 @@ impl Hal {
         self.silence_ns
     }
 
-    /// Whether the watchdog is counting a silence (realtime, drives on).
+    /// Whether the watchdog counts the silence of a controller that had
+    /// been answering in realtime (at least `SETTLED_ANSWERS` since the
+    /// clock began or the drives were enabled), with the drives on. One
+    /// that has not answered so far may not have taken up its realtime
+    /// priority yet, and must not be kept off the CPU by this loop.
     pub fn watchdog_counting(&self) -> bool {
-        self.silence_ns > 0 && self.plant.enabled()
+        self.silence_ns > 0 && self.plant.enabled() && self.fresh_in_realtime >= SETTLED_ANSWERS
     }
 
     /// The encoder sample of the current tick.
@@ -469,6 +485,7 @@ impl Hal {
                 self.plant.clear_fault();
                 self.clear_line();
                 self.silence_ns = 0;
+                self.fresh_in_realtime = 0;
                 self.fault_wall_ns = 0;
                 self.plant.set_enabled(true);
             }
@@ -513,6 +530,7 @@ impl Hal {
     pub fn set_clock(&mut self, mode: ClockMode) {
         self.clock = mode;
         self.silence_ns = 0;
+        self.fresh_in_realtime = 0;
         self.prev_late = false;
     }
 
@@ -816,6 +834,30 @@ mod tests {
         run(&mut h, 20 + limit..21 + 2 * limit, |_| false);
         assert_eq!(h.fault(), Fault::ControllerTimeout);
         assert!(!h.plant.enabled());
+    }
+
+    #[test]
+    fn the_watchdog_keeps_the_hal_awake_only_for_a_settled_controller() {
+        let mut h = hal(ClockMode::Realtime);
+        // Just taken up the realtime clock: its silence may be a controller
+        // that has not raised its priority yet.
+        let n = SETTLED_ANSWERS;
+        run(&mut h, 0..n - 1, |_| true);
+        run(&mut h, n - 1..n + 1, |_| false);
+        assert!(h.plant.enabled() && !h.watchdog_counting());
+        run(&mut h, n + 1..n + 3, |_| true);
+        run(&mut h, n + 3..n + 5, |_| false);
+        assert!(h.watchdog_counting());
+        // Answering again, or tripped: nothing to count.
+        run(&mut h, n + 5..n + 7, |_| true);
+        assert!(!h.watchdog_counting());
+        let limit = h.watchdog_timeout_ns / P;
+        run(&mut h, n + 7..n + 7 + 2 * limit, |_| false);
+        assert_eq!(h.fault(), Fault::ControllerTimeout);
+        assert!(!h.watchdog_counting());
+        // A new clock starts the count again.
+        h.set_clock(ClockMode::Realtime);
+        assert!(!h.watchdog_counting());
     }
 
     #[test]

@@ -274,12 +274,10 @@ fn run_realtime(
         // While the watchdog counts a silent controller the HAL does not
         // sleep: alone on its CPU, an idle vCPU here wakes up to tens of ms
         // late (the hypervisor takes it), and the drives' timeout is counted
-        // on these ticks.
-        let spin_now = if hal.watchdog_counting() {
-            period
-        } else {
-            spin
-        };
+        // on these ticks. Only a FIFO HAL, below the controller's priority:
+        // it cannot keep a late controller off the CPU.
+        let awake = hal.watchdog_counting() && hal.sched.fifo > 0;
+        let spin_now = if awake { period } else { spin };
         if wait_for_deadline(pacer.deadline_ns(), spin_now, period, hal, ports, bell)
             == Wait::Unanswered
         {
