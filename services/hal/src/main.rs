@@ -421,8 +421,8 @@ fn rest_until(
         match (bell, seen) {
             (Some(b), Some(seen)) => {
                 b.sleep(Side::Supervisor, seen, left);
+                // What it rang for is taken in at the tick boundary next.
                 if b.rings(Side::Supervisor) != seen {
-                    drain_requests(hal, ports);
                     return true;
                 }
             }
