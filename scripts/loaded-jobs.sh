@@ -8,9 +8,11 @@
 #   scripts/loaded-jobs.sh [--jobs N] [--loads LETTERS] [--config FILE]
 #
 # --jobs N        jobs per load (default 20)
-# --loads LETTERS any of "-abcde" ("-": no load; default "-abcde"):
+# --loads LETTERS any of "-abcdef" ("-": no load; default "-abcde"):
 #                 a one busy loop, b two, c one at nice 19,
-#                 d a two-job release build of cell-shared, e an I/O and memory churner
+#                 d a two-job release build of cell-shared, e an I/O and memory churner,
+#                 f headless Chromium (or $CHROMIUM) drawing WebGL from cell-view's
+#                   live channels (scripts/browser-view.html, every channel subscribed)
 # A job keeps real time when its speed_x is at least 0.99 and its
 # slipped_ticks at most 0.5 % of its samples. Steal is the hypervisor's share
 # of all CPU time over the load's jobs (/proc/stat).
@@ -26,12 +28,15 @@ while [ $# -gt 0 ]; do
         --jobs) jobs="${2:?--jobs needs a number}"; shift ;;
         --loads) loads="${2:?--loads needs letters}"; shift ;;
         --config) config="$(realpath "${2:?--config needs a file}")"; shift ;;
-        -h|--help) sed -n '2,16p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
+        -h|--help) sed -n '2,18p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
         *) echo "loaded-jobs.sh: unknown option '$1' (see --help)" >&2; exit 2 ;;
     esac
     shift
 done
 command -v jq >/dev/null || { echo "loaded-jobs.sh: needs jq" >&2; exit 1; }
+chromium="${CHROMIUM:-$(command -v chromium || command -v chromium-browser || command -v google-chrome || true)}"
+case "$loads" in *f*) [ -n "$chromium" ] || { echo "loaded-jobs.sh: load f needs chromium (or CHROMIUM=path)" >&2; exit 1; } ;; esac
+view_port=$(( 20000 + $$ % 20000 ))
 
 bin="${CELL_BIN_DIR:-$root/target/release}"
 export CELL_BIN_DIR="$bin"
@@ -44,11 +49,13 @@ stop_load() {
     local p
     for p in "${load_pids[@]}"; do kill -- "-$p" 2>/dev/null || kill "$p" 2>/dev/null || true; done
     load_pids=()
+    # Chromium's helpers may leave its process group.
+    pkill -f -- "--user-data-dir=$out/browser-profile" 2>/dev/null || true
 }
 cleanup() {
     stop_load
     scripts/down.sh >/dev/null 2>&1 || true
-    rm -rf "$out/build-target"
+    rm -rf "$out/build-target" "$out/browser-profile"
 }
 trap cleanup EXIT
 
@@ -66,7 +73,19 @@ start_load() {
         c) detached "$bin/cellctl" latency-load spin 19 ;;
         d) detached bash -c "while :; do rm -rf '$out/build-target'; CARGO_TARGET_DIR='$out/build-target' cargo build --release -j2 -p cell-shared; done" ;;
         e) detached "$bin/cellctl" latency-load churn 0 ;;
-        *) echo "loaded-jobs.sh: unknown load '$1' (letters of -abcde)" >&2; exit 2 ;;
+        f)
+            detached "$bin/cell-view" --listen "127.0.0.1:$view_port"
+            sleep 1
+            # Its own session as well; the console (stderr) is what it reports.
+            setsid "$chromium" --headless=new --no-sandbox --use-angle=swiftshader \
+                --enable-unsafe-swiftshader --enable-logging=stderr --v=0 --window-size=1280,720 \
+                --user-data-dir="$out/browser-profile" \
+                "file://$root/scripts/browser-view.html#127.0.0.1:$view_port" \
+                >/dev/null 2>"$out/browser.log" </dev/null &
+            load_pids+=($!)
+            sleep 5
+            ;;
+        *) echo "loaded-jobs.sh: unknown load '$1' (letters of -abcdef)" >&2; exit 2 ;;
     esac
 }
 
@@ -89,9 +108,11 @@ for (( i = 0; i < ${#loads}; i++ )); do
     slowest=0
     for (( j = 0; j < jobs; j++ )); do
         "$bin/cellctl" run --wait --json >>"$out/jobs-$l.jsonl" 2>>"$out/errors-$l.log" || echo '{"failed":true}' >>"$out/jobs-$l.jsonl"
-        a=$(date +%s%N)
+        # bash's own clock: a `date` would be one more program to start under the load
+        a=${EPOCHREALTIME/[.,]/}
         "$bin/cellctl" status >/dev/null 2>&1 || true
-        ms=$(( ($(date +%s%N) - a) / 1000000 ))
+        b=${EPOCHREALTIME/[.,]/}
+        ms=$(( (b - a) / 1000 ))
         [ "$ms" -gt "$slowest" ] && slowest=$ms
     done
     read -r s1 t1 < <(cpu_times)
@@ -113,4 +134,7 @@ kill -INT "$logger" 2>/dev/null || true
 wait "$logger" 2>/dev/null || true
 echo
 echo "logger: $(grep -E '^cell/controller/telemetry' "$out/logger.log" | head -1)"
+if [ -f "$out/browser.log" ]; then
+    echo "browser: $(grep -o 'view: [0-9]* messages, [0-9]* bytes' "$out/browser.log" | tail -1 | sed 's/^view: //') received; $(grep -o 'view: [0-9]* frames' "$out/browser.log" | tail -1 | sed 's/^view: //') in its last 5 s"
+fi
 echo "job summaries in $out"

@@ -341,6 +341,21 @@ fn main() -> ExitCode {
             return ExitCode::from(f.code);
         }
     };
+    // The machine's own measurements and their loads go where they are told;
+    // offline work on files may use every CPU.
+    let offline = matches!(
+        cli.cmd,
+        Cmd::Latency { .. }
+            | Cmd::LatencyLoad { .. }
+            | Cmd::LatencyAnswer { .. }
+            | Cmd::Report { .. }
+            | Cmd::Export { .. }
+            | Cmd::Replay { .. }
+            | Cmd::Schema { .. }
+    );
+    if matches!(target, Target::Local) && !offline {
+        cell_readers::taps::operator_off_the_loops();
+    }
     match run(cli.cmd, &target) {
         Ok(()) => ExitCode::SUCCESS,
         Err(f) => {

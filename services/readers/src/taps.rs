@@ -427,6 +427,28 @@ pub fn keep_out_of_the_loops_way(domain: &str) {
     let _ = cell_shared::rt::io_low();
 }
 
+/// An operator's command (`cellctl`) keeps off the CPUs that a realtime
+/// cell's loops hold, from before its first iceoryx2 call: the loops leave
+/// other threads there a few microseconds of each period, so a command the
+/// kernel happens to start on that CPU crawls (hundreds of milliseconds for
+/// a `status` beside a busy program, against tens off it). The layout is the
+/// one the cell's config here gives (`RoleCpus`, as the cell computes it),
+/// read without asking the cell: asking is what would crawl. Nice stays as
+/// it is: an operator's command is not background work.
+pub fn operator_off_the_loops() {
+    let Some((path, _)) = cell_shared::locate::config_file(None, false) else {
+        return;
+    };
+    let Ok(config) = cell_shared::config::CellConfig::load(&path) else {
+        return;
+    };
+    let layout =
+        cell_shared::rt::RoleCpus::new(config.realtime.placement, config.realtime.loop_cpu);
+    if layout.helpers != layout.all {
+        let _ = layout.helpers.pin_this_thread();
+    }
+}
+
 /// A node of `domain` with iceoryx2's signal handling off (the logger installs
 /// its own, see `rt::Shutdown`). The name carries the pid so that several
 /// loggers can run at once.
