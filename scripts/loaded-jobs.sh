@@ -5,9 +5,10 @@
 # Prints one Markdown row per load (the table in docs/performance.md,
 # "Realtime on a busy machine") and keeps each job's JSON summary.
 #
-#   scripts/loaded-jobs.sh [--jobs N] [--loads LETTERS] [--config FILE]
+#   scripts/loaded-jobs.sh [--jobs N] [--loads LETTERS] [--config FILE] [--keep-recording]
 #
 # --jobs N        jobs per load (default 20)
+# --keep-recording keep the logger's MCAP (about 850 MB a minute) in the run's directory
 # --loads LETTERS any of "-abcdef" ("-": no load; default "-abcde"):
 #                 a one busy loop, b two, c one at nice 19,
 #                 d a two-job release build of cell-shared, e an I/O and memory churner,
@@ -22,13 +23,15 @@ cd "$root"
 
 jobs=20
 loads="-abcde"
+keep_recording=0
 config="$root/config/cell.toml"
 while [ $# -gt 0 ]; do
     case "$1" in
         --jobs) jobs="${2:?--jobs needs a number}"; shift ;;
         --loads) loads="${2:?--loads needs letters}"; shift ;;
         --config) config="$(realpath "${2:?--config needs a file}")"; shift ;;
-        -h|--help) sed -n '2,18p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
+        --keep-recording) keep_recording=1 ;;
+        -h|--help) sed -n '2,19p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
         *) echo "loaded-jobs.sh: unknown option '$1' (see --help)" >&2; exit 2 ;;
     esac
     shift
@@ -89,6 +92,18 @@ start_load() {
     esac
 }
 
+# Runs `cellctl $1`, keeping the slowest answer per command in ms. Timed with
+# bash's own clock: a `date` would be one more program to start under the load.
+timed() {
+    local a b
+    a=${EPOCHREALTIME/[.,]/}
+    "$bin/cellctl" "$1" >/dev/null 2>>"$out/errors-$l.log" || echo "cellctl $1 failed" >>"$out/errors-$l.log"
+    b=${EPOCHREALTIME/[.,]/}
+    b=$(( (b - a) / 1000 ))
+    [ "$b" -gt "${slowest[$1]}" ] && slowest[$1]=$b
+    return 0
+}
+
 # steal and total jiffies of all CPUs
 cpu_times() { awk '/^cpu /{t=0; for(i=2;i<=NF;i++) t+=$i; print $9, t}' /proc/stat; }
 
@@ -97,7 +112,7 @@ scripts/up.sh --realtime --config "$config" >"$out/up.log" 2>&1 || { cat "$out/u
 "$bin/cell-logger" --out "$out/recording.mcap" >"$out/logger.log" 2>&1 &
 logger=$!
 
-echo "| load | jobs completed | within 0.99x and 0.5 % slipped | speed_x | slipped ticks per job | missed commands, $jobs jobs | longest miss run | steal | slowest status |"
+echo "| load | jobs completed | within 0.99x and 0.5 % slipped | speed_x | slipped ticks per job | missed commands, $jobs jobs | longest miss run | steal | slowest status, disable, enable, abort |"
 echo "|---|---|---|---|---|---|---|---|---|"
 for (( i = 0; i < ${#loads}; i++ )); do
     l="${loads:$i:1}"
@@ -105,20 +120,19 @@ for (( i = 0; i < ${#loads}; i++ )); do
     sleep 2
     read -r s0 t0 < <(cpu_times)
     : >"$out/jobs-$l.jsonl"
-    slowest=0
+    declare -A slowest=([status]=0 [disable]=0 [enable]=0 [abort]=0)
     for (( j = 0; j < jobs; j++ )); do
         "$bin/cellctl" run --wait --json >>"$out/jobs-$l.jsonl" 2>>"$out/errors-$l.log" || echo '{"failed":true}' >>"$out/jobs-$l.jsonl"
-        # bash's own clock: a `date` would be one more program to start under the load
-        a=${EPOCHREALTIME/[.,]/}
-        "$bin/cellctl" status >/dev/null 2>&1 || true
-        b=${EPOCHREALTIME/[.,]/}
-        ms=$(( (b - a) / 1000 ))
-        [ "$ms" -gt "$slowest" ] && slowest=$ms
+        for c in status disable enable; do timed "$c"; done
     done
+    # One job more, aborted a second in: an operator stopping the robot.
+    "$bin/cellctl" run >/dev/null 2>>"$out/errors-$l.log" && sleep 1 && timed abort
+    sleep 0.5
     read -r s1 t1 < <(cpu_times)
     stop_load
     steal=$(awk -v a="$s0" -v b="$s1" -v c="$t0" -v d="$t1" 'BEGIN { printf "%.2f", 100 * (b - a) / (d - c) }')
-    jq -rs --arg load "$l" --arg steal "$steal" --arg slowest "$slowest" '
+    slow="${slowest[status]}, ${slowest[disable]}, ${slowest[enable]}, ${slowest[abort]} ms"
+    jq -rs --arg load "$l" --arg steal "$steal" --arg slowest "$slow" '
         def range(f): (map(f) | min) as $lo | (map(f) | max) as $hi | "\($lo) to \($hi)";
         (map(select(.speed_x != null))) as $ok
         | ($ok | map(select(.speed_x >= 0.99 and .slipped_ticks * 200 <= .samples)) | length) as $kept
@@ -127,7 +141,7 @@ for (( i = 0; i < ${#loads}; i++ )); do
           + ($ok | range(.slipped_ticks)) + " | "
           + ($ok | map(.missed_commands) | add | tostring) + " | "
           + ($ok | map(.longest_miss_run_ticks) | max | tostring) + " | "
-          + "\($steal) % | \($slowest) ms |"
+          + "\($steal) % | \($slowest) |"
     ' "$out/jobs-$l.jsonl"
 done
 kill -INT "$logger" 2>/dev/null || true
@@ -137,4 +151,5 @@ echo "logger: $(grep -E '^cell/controller/telemetry' "$out/logger.log" | head -1
 if [ -f "$out/browser.log" ]; then
     echo "browser: $(grep -o 'view: [0-9]* messages, [0-9]* bytes' "$out/browser.log" | tail -1 | sed 's/^view: //') received; $(grep -o 'view: [0-9]* frames' "$out/browser.log" | tail -1 | sed 's/^view: //') in its last 5 s"
 fi
+[ "$keep_recording" = 1 ] || rm -f "$out/recording.mcap"
 echo "job summaries in $out"
