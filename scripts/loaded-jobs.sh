@@ -5,10 +5,12 @@
 # Prints one Markdown row per load (the table in docs/performance.md,
 # "Realtime on a busy machine") and keeps each job's JSON summary.
 #
-#   scripts/loaded-jobs.sh [--jobs N] [--loads LETTERS] [--config FILE] [--keep-recording]
+#   scripts/loaded-jobs.sh [--jobs N] [--loads LETTERS] [--config FILE] [--keep-recording] [--cgroup DIR]
 #
 # --jobs N        jobs per load (default 20)
 # --keep-recording keep the logger's MCAP (about 850 MB a minute) in the run's directory
+# --cgroup DIR    start the cell in this cgroup, as a systemd unit is started in its own
+#                 (for example /sys/fs/cgroup/cpu/system.slice/cell.service)
 # --loads LETTERS any of "-abcdef" ("-": no load; default "-abcde"):
 #                 a one busy loop, b two, c one at nice 19,
 #                 d a two-job release build of cell-shared, e an I/O and memory churner,
@@ -24,6 +26,7 @@ cd "$root"
 jobs=20
 loads="-abcde"
 keep_recording=0
+cgroup=""
 config="$root/config/cell.toml"
 while [ $# -gt 0 ]; do
     case "$1" in
@@ -31,7 +34,8 @@ while [ $# -gt 0 ]; do
         --loads) loads="${2:?--loads needs letters}"; shift ;;
         --config) config="$(realpath "${2:?--config needs a file}")"; shift ;;
         --keep-recording) keep_recording=1 ;;
-        -h|--help) sed -n '2,19p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
+        --cgroup) cgroup="${2:?--cgroup needs a directory}"; shift ;;
+        -h|--help) sed -n '2,21p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
         *) echo "loaded-jobs.sh: unknown option '$1' (see --help)" >&2; exit 2 ;;
     esac
     shift
@@ -108,7 +112,9 @@ timed() {
 cpu_times() { awk '/^cpu /{t=0; for(i=2;i<=NF;i++) t+=$i; print $9, t}' /proc/stat; }
 
 [ -x "$bin/cellctl" ] || { echo "loaded-jobs.sh: no binaries in $bin (cargo build --release first)" >&2; exit 1; }
-scripts/up.sh --realtime --config "$config" >"$out/up.log" 2>&1 || { cat "$out/up.log" >&2; exit 1; }
+[ -z "$cgroup" ] || [ -w "$cgroup/cgroup.procs" ] || { echo "loaded-jobs.sh: cannot start a process in cgroup $cgroup" >&2; exit 1; }
+( [ -z "$cgroup" ] || echo "$BASHPID" >"$cgroup/cgroup.procs"
+  exec scripts/up.sh --realtime --config "$config" ) >"$out/up.log" 2>&1 || { cat "$out/up.log" >&2; exit 1; }
 "$bin/cell-logger" --out "$out/recording.mcap" >"$out/logger.log" 2>&1 &
 logger=$!
 

@@ -19,6 +19,7 @@ pub mod process;
 pub mod remote;
 pub mod rpc;
 pub mod rt;
+pub mod rtgroup;
 pub mod schema;
 pub mod status;
 pub mod stopline;

@@ -25,7 +25,9 @@ pub fn gaps(rt: &Realtime, procs: &[(Process, Option<(i32, i32)>)]) -> Vec<Strin
              their CPU against other programs, so a busy machine costs real time (slipped ticks); \
              grant it with the systemd unit {UNIT_FILE} (LimitRTPRIO) or the line of {LIMITS_FILE} \
              (rtprio, {} or more: the controller's loop runs one above the HAL's), then start the \
-             cell again",
+             cell again; in a cgroup of its own on a kernel with RT group scheduling, the cgroup \
+             needs real-time time too (`cellctl rt-runtime` as root in it, the unit's \
+             ExecStartPre line)",
             refused_fifo.join(", "),
             rt.fifo_priority,
             crate::rt::answering_priority(rt.fifo_priority)
@@ -80,6 +82,7 @@ mod tests {
             "{g:?}"
         );
         assert!(g[0].contains(UNIT_FILE) && g[0].contains(LIMITS_FILE));
+        assert!(g[0].contains("cellctl rt-runtime"), "{g:?}");
         assert!(
             g[1].starts_with("cell-hal: session group nice refused"),
             "{g:?}"

@@ -235,3 +235,237 @@ fn an_unprivileged_user_is_told_what_the_cell_could_not_get_and_how_to_grant_it(
         "no line for the refused group nice: {text}"
     );
 }
+
+#[test]
+fn an_ordinary_user_with_the_limits_conf_lines_gets_what_the_cell_needs_by_itself() {
+    use std::process::Command;
+    let have = |p: &str| Command::new(p).arg("--help").output().is_ok();
+    if unsafe { libc::getuid() } != 0 || !have("setpriv") || !have("prlimit") {
+        println!("skipped: needs root, setpriv and prlimit to run as another user with limits");
+        return;
+    }
+    // Raising a hard limit takes CAP_SYS_RESOURCE, which some VMs' root lacks.
+    let raise = Command::new("prlimit")
+        .args(["--rtprio=51", "--nice=40", "--", "true"])
+        .output()
+        .unwrap();
+    if !raise.status.success() {
+        println!(
+            "skipped: the limits cannot be raised here ({})",
+            String::from_utf8_lossy(&raise.stderr).trim()
+        );
+        return;
+    }
+    let bin = cell_tests::bin_dir();
+    let _lock = cell_tests::lock();
+    let dir = std::env::temp_dir().join(format!("cell-test-limits-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    use std::os::unix::fs::PermissionsExt;
+    std::fs::set_permissions(&dir, std::fs::Permissions::from_mode(0o777)).unwrap();
+    // What config/limits.d/cell.conf grants: rtprio 51, nice -20 (RLIMIT_NICE 40).
+    let as_user = |script: &str, args: &[&str]| {
+        Command::new("prlimit")
+            .args(["--rtprio=51", "--nice=40", "--"])
+            .args([
+                "setpriv",
+                "--reuid=65534",
+                "--regid=65534",
+                "--clear-groups",
+            ])
+            .arg(cell_tests::repo().join(script))
+            .args(args)
+            .env("HOME", &dir)
+            .env("CELL_DOMAIN", "limitsrt")
+            .env("CELL_RUN_DIR", &dir)
+            .env("CELL_BIN_DIR", &bin)
+            .output()
+            .unwrap()
+    };
+    let up = as_user("scripts/up.sh", &["--realtime"]);
+    let text = String::from_utf8_lossy(&up.stdout).to_string();
+    let down = as_user("scripts/down.sh", &[]);
+    let _ = std::fs::remove_dir_all(&dir);
+    assert!(
+        up.status.success(),
+        "up.sh as a user with the limits failed: {text}\n{}",
+        String::from_utf8_lossy(&up.stderr)
+    );
+    assert!(
+        down.status.success(),
+        "{}",
+        String::from_utf8_lossy(&down.stderr)
+    );
+    assert!(
+        !text.contains("refused"),
+        "the limits' user was refused something: {text}"
+    );
+    assert!(
+        text.contains("SCHED_FIFO priority 50") && text.contains("SCHED_FIFO priority 51"),
+        "the loops did not get SCHED_FIFO 50 and 51: {text}"
+    );
+}
+
+/// A cgroup of the cpu hierarchy made for a test, two levels deep as a
+/// systemd unit's is (`<test>/<unit>`), removed with everything in it at the end.
+struct TestCgroup {
+    top: std::path::PathBuf,
+    unit: std::path::PathBuf,
+}
+
+impl TestCgroup {
+    /// `None` (the test is skipped) without root or RT group scheduling.
+    fn new(name: &str) -> Option<TestCgroup> {
+        if unsafe { libc::getuid() } != 0 {
+            return None;
+        }
+        let read = |p: &str| std::fs::read_to_string(p).ok();
+        let (mount, _) = cell_shared::rtgroup::cpu_cgroup(
+            &read("/proc/self/cgroup")?,
+            &read("/proc/self/mountinfo")?,
+        )?;
+        if !mount.join("cpu.rt_runtime_us").is_file() {
+            return None;
+        }
+        let top = mount.join(format!("{name}-{}", std::process::id()));
+        let unit = top.join("unit.service");
+        std::fs::create_dir_all(&unit).ok()?;
+        Some(TestCgroup { top, unit })
+    }
+
+    fn runtime_us(&self) -> i64 {
+        std::fs::read_to_string(self.unit.join("cpu.rt_runtime_us"))
+            .unwrap()
+            .trim()
+            .parse()
+            .unwrap()
+    }
+
+    /// `sh -c` moved into the unit's cgroup first, then `cmd`.
+    fn run(&self, cmd: &str) -> std::process::Command {
+        let mut c = std::process::Command::new("sh");
+        c.arg("-c").arg(format!(
+            "echo $$ > '{}/cgroup.procs' && exec {cmd}",
+            self.unit.display()
+        ));
+        c
+    }
+}
+
+impl Drop for TestCgroup {
+    fn drop(&mut self) {
+        // A cgroup goes only when empty, and a parent's time not below its child's.
+        for _ in 0..100 {
+            let procs = std::fs::read_to_string(self.unit.join("cgroup.procs")).unwrap_or_default();
+            if procs.trim().is_empty() {
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        let _ = std::fs::write(self.unit.join("cpu.rt_runtime_us"), "0");
+        let _ = std::fs::write(self.top.join("cpu.rt_runtime_us"), "0");
+        let _ = std::fs::remove_dir(&self.unit);
+        let _ = std::fs::remove_dir(&self.top);
+    }
+}
+
+#[test]
+fn a_cell_in_a_cgroup_of_its_own_gives_it_real_time_and_gets_sched_fifo() {
+    let Some(cg) = TestCgroup::new("cell-test-rt") else {
+        println!("skipped: needs root and RT group scheduling (cpu.rt_runtime_us)");
+        return;
+    };
+    let _lock = cell_tests::lock();
+    // The kernel's part: a new cgroup has no real-time time, even for root.
+    let refused = cg.run("chrt -f 1 true").output().unwrap();
+    assert!(
+        !refused.status.success(),
+        "SCHED_FIFO was granted in a cgroup with cpu.rt_runtime_us {}",
+        cg.runtime_us()
+    );
+    let bin = cell_tests::bin_dir();
+    let dir = std::env::temp_dir().join(format!("cell-test-cgroup-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let env = |c: &mut std::process::Command| {
+        c.env("CELL_DOMAIN", format!("cgrt{}", std::process::id()))
+            .env("CELL_RUN_DIR", &dir)
+            .env("CELL_BIN_DIR", &bin);
+    };
+    let repo = cell_tests::repo();
+    let mut up = cg.run(&format!(
+        "'{}' --realtime",
+        repo.join("scripts/up.sh").display()
+    ));
+    env(&mut up);
+    let up = up.output().unwrap();
+    let text = String::from_utf8_lossy(&up.stdout).to_string();
+    let given = cg.runtime_us();
+    let mut down = std::process::Command::new(repo.join("scripts/down.sh"));
+    env(&mut down);
+    let down = down.output().unwrap();
+    let logs: String = std::fs::read_dir(&dir)
+        .into_iter()
+        .flatten()
+        .flatten()
+        .filter_map(|e| std::fs::read_to_string(e.path()).ok())
+        .collect();
+    let _ = std::fs::remove_dir_all(&dir);
+    assert!(
+        up.status.success(),
+        "up.sh in its own cgroup failed: {text}\n{}",
+        String::from_utf8_lossy(&up.stderr)
+    );
+    assert!(
+        down.status.success(),
+        "{}",
+        String::from_utf8_lossy(&down.stderr)
+    );
+    assert!(given > 0, "the cell left its cgroup without real-time time");
+    assert!(
+        !text.contains("SCHED_FIFO 50 refused"),
+        "the loops were refused SCHED_FIFO in the cell's cgroup: {text}"
+    );
+    assert!(
+        logs.contains("real-time time a second"),
+        "no log line says what the cell gave its cgroup"
+    );
+}
+
+#[test]
+fn cellctl_rt_runtime_gives_a_units_cgroup_real_time_for_its_processes() {
+    let Some(cg) = TestCgroup::new("cell-test-rtcmd") else {
+        println!("skipped: needs root and RT group scheduling (cpu.rt_runtime_us)");
+        return;
+    };
+    // Each grant takes all the real-time time the parent can spare: one at a time.
+    let _lock = cell_tests::lock();
+    let cellctl = cell_tests::bin_dir().join("cellctl");
+    let out = cg
+        .run(&format!("'{}' rt-runtime", cellctl.display()))
+        .output()
+        .unwrap();
+    let said = String::from_utf8_lossy(&out.stdout).to_string();
+    assert!(
+        out.status.success(),
+        "{said}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(
+        said.contains("given") && said.contains("unit.service"),
+        "{said}"
+    );
+    assert!(cg.runtime_us() > 0);
+    // A second time it only says what the cgroup has.
+    let again = cg
+        .run(&format!("'{}' rt-runtime", cellctl.display()))
+        .output()
+        .unwrap();
+    assert!(String::from_utf8_lossy(&again.stdout).contains("has"));
+    let fifo = cg.run("chrt -f 1 true").output().unwrap();
+    assert!(
+        fifo.status.success(),
+        "SCHED_FIFO still refused after rt-runtime: {}",
+        String::from_utf8_lossy(&fifo.stderr)
+    );
+}

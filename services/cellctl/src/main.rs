@@ -221,6 +221,10 @@ enum Cmd {
     /// A load of `latency --load` (started by it).
     #[command(hide = true)]
     LatencyLoad { what: String, nice: i32 },
+    /// Give this process's cgroup real-time time where the kernel's RT group
+    /// scheduling gave it none (a systemd unit's `ExecStartPre=+` line, as
+    /// root): without it SCHED_FIFO is refused there even to root.
+    RtRuntime,
     /// Feed a recording's encoder samples and reference through the
     /// controller offline and compare every command with the recorded one.
     /// Exit status 2 when a command of the recording's own law differs.
@@ -352,6 +356,7 @@ fn main() -> ExitCode {
             | Cmd::Export { .. }
             | Cmd::Replay { .. }
             | Cmd::Schema { .. }
+            | Cmd::RtRuntime
     );
     if matches!(target, Target::Local) && !offline {
         cell_readers::taps::operator_off_the_loops();
@@ -480,6 +485,7 @@ fn fleet(target: &Target, json: bool) -> Result<(), Failure> {
 fn run(cmd: Cmd, target: &Target) -> Result<(), Failure> {
     match cmd {
         Cmd::Schema { json } => output::schema(json),
+        Cmd::RtRuntime => rt_runtime(),
         Cmd::Services { json } => services(json),
         Cmd::Fleet { json } => fleet(target, json),
         Cmd::Monitor => monitor(target),
@@ -1045,6 +1051,25 @@ fn wait_for(link: &Link, job_id: u64, timeout: Duration, progress: bool) -> Resu
         // be a visible share of its wall time. One call costs the supervisor
         // microseconds.
         std::thread::sleep(Duration::from_millis(5));
+    }
+}
+
+/// `cellctl rt-runtime`: what `rtgroup::grant` found or did, or why not.
+fn rt_runtime() -> Result<(), Failure> {
+    match cell_shared::rtgroup::grant() {
+        Ok(g) => {
+            println!(
+                "{}",
+                g.line().unwrap_or_else(|| {
+                    "no RT group scheduling for this process's cgroup: nothing to give".into()
+                })
+            );
+            Ok(())
+        }
+        Err(e) => Err(Failure {
+            code: 1,
+            error: anyhow!(e),
+        }),
     }
 }
 

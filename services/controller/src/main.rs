@@ -120,6 +120,7 @@ fn run(args: Args) -> Result<()> {
     for line in rt::prepare(cfg.realtime.lock_memory).lines {
         tracing::info!("{line}");
     }
+    cell_shared::rtgroup::for_fifo(cfg.realtime.fifo_priority);
     tracing::info!(controller = law.name(), domain = %ipc::domain()?, "cell-controller waiting for the HAL");
 
     let telemetry = publish::Telemetry {

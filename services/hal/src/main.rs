@@ -109,6 +109,7 @@ fn run(args: Args) -> Result<()> {
     for line in rt::prepare(cfg.realtime.lock_memory).lines {
         tracing::info!("{line}");
     }
+    cell_shared::rtgroup::for_fifo(cfg.realtime.fifo_priority);
     let mut status = Status {
         outbox,
         timer: LoopTimer::default(),
