@@ -628,6 +628,83 @@ mod tests {
         assert_eq!(bytes(&d.samples[0]), bytes(&b.samples[1]));
     }
 
+    /// The encoder, driven by the field tables, writes what prost writes,
+    /// field by field, for every channel.
+    #[test]
+    fn every_channel_is_encoded_as_prost_encodes_each_field() {
+        use prost::encoding::{double, float, int32, int64, uint32, uint64};
+        for info in channels::all() {
+            let raw = CtypesSchema::of(&info);
+            let layout = Layout::new(&raw, Shape::Whole).unwrap();
+            // Bytes that make every float and integer a different value.
+            let data: Vec<u8> = (0..info.size).map(|i| (i * 37 + 11) as u8).collect();
+            let mut ours = Vec::new();
+            layout.encode(&data, 0, &mut ours).unwrap();
+            let mut theirs = Vec::new();
+            for s in &layout.slots {
+                let f = &s.field;
+                let Some(prim) = s.prim else {
+                    uint64::encode(s.tag, &0, &mut theirs);
+                    continue;
+                };
+                let vals: Vec<u64> = (0..f.count).map(|i| prim.bits(&data, f, i)).collect();
+                let packed = f.count > 1;
+                let t = &mut theirs;
+                match prim {
+                    Prim::F64 => {
+                        let v: Vec<f64> = vals.iter().map(|b| f64::from_bits(*b)).collect();
+                        if packed {
+                            double::encode_packed(s.tag, &v, t)
+                        } else {
+                            double::encode(s.tag, &v[0], t)
+                        }
+                    }
+                    Prim::F32 => {
+                        let v: Vec<f32> = vals.iter().map(|b| f32::from_bits(*b as u32)).collect();
+                        if packed {
+                            float::encode_packed(s.tag, &v, t)
+                        } else {
+                            float::encode(s.tag, &v[0], t)
+                        }
+                    }
+                    Prim::Signed(w) if w <= 4 => {
+                        let v: Vec<i32> =
+                            vals.iter().map(|b| prim.varint(*b) as i64 as i32).collect();
+                        if packed {
+                            int32::encode_packed(s.tag, &v, t)
+                        } else {
+                            int32::encode(s.tag, &v[0], t)
+                        }
+                    }
+                    Prim::Signed(_) => {
+                        let v: Vec<i64> = vals.iter().map(|b| *b as i64).collect();
+                        if packed {
+                            int64::encode_packed(s.tag, &v, t)
+                        } else {
+                            int64::encode(s.tag, &v[0], t)
+                        }
+                    }
+                    Prim::Unsigned(w) if w <= 4 => {
+                        let v: Vec<u32> = vals.iter().map(|b| *b as u32).collect();
+                        if packed {
+                            uint32::encode_packed(s.tag, &v, t)
+                        } else {
+                            uint32::encode(s.tag, &v[0], t)
+                        }
+                    }
+                    Prim::Unsigned(_) => {
+                        if packed {
+                            uint64::encode_packed(s.tag, &vals, t)
+                        } else {
+                            uint64::encode(s.tag, &vals[0], t)
+                        }
+                    }
+                }
+            }
+            assert_eq!(ours, theirs, "{}", info.name);
+        }
+    }
+
     #[test]
     fn a_reference_block_keeps_its_samples_and_only_those_counted() {
         let raw = CtypesSchema::of(&channels::REFERENCE.info());
