@@ -51,11 +51,12 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 /// How often the receiver drains its subscribers. Telemetry arrives at 1 kHz in
-/// a 2048-block buffer and status at 200 Hz in 256: 5 ms keeps both far from
-/// overflow at 200 wake-ups a second (each costs a context switch). A drain that
-/// finds a buffer a quarter full or more is followed by another at once (a
-/// lockstep cell publishes many times faster than real time).
-pub const POLL: Duration = Duration::from_millis(5);
+/// a 2048-block buffer and status at 200 Hz in 256: 10 ms keeps both far from
+/// overflow at 100 wake-ups a second of each thread (a context switch each: 5
+/// ms cost about 0.3 % of a core more in `logger-bench`). A drain that finds a
+/// buffer a quarter full or more is followed by another at once (a lockstep
+/// cell publishes many times faster than real time).
+pub const POLL: Duration = Duration::from_millis(10);
 /// The stderr line that says every channel asked for is being recorded.
 pub const ATTACHED_ALL: &str = "cell-logger: all channels attached";
 /// How often service discovery looks for channels that appeared.

@@ -10,7 +10,7 @@
 //! time; its CPU time is read from /proc/<pid>/stat (utime + stime, all
 //! threads) just before it is reaped, and its lost count from its final lines.
 //! At the same time a bare subscriber thread that only counts (same channels,
-//! same 2 ms poll) gives the baseline: what receiving alone costs.
+//! same poll, `recorder::POLL`) gives the baseline: what receiving alone costs.
 //! Exit 0 when the logger lost nothing and stayed within the CPU budget.
 
 use anyhow::{bail, Context, Result};
