@@ -1,11 +1,11 @@
 //! Figure 4, busy machine: the realtime cell beside loads a cell's PC runs
 //! (`cell_lab::load`: a, b and d), against the best bare exchange under
 //! the same load, side by side in one run. Per load: the load starts, every
-//! bare exchange runs under it, then a fresh cell runs jobs back to back for
-//! a window, then the load stops. The hypervisor's steal time over each
+//! bare exchange runs under it, then a fresh cell runs 20 default jobs back
+//! to back, then the load stops. The hypervisor's steal time over each
 //! part says what the machine took.
 
-use super::realtime::{baseline, window, Window, GOAL_RATIO};
+use super::realtime::{baseline, jobs_window, Window, GOAL_RATIO};
 use crate::cell;
 use crate::table::{js, pct, Row};
 use anyhow::{Context, Result};
@@ -58,13 +58,13 @@ impl BusyRow {
 }
 
 /// Each load of `LOADS` in turn: bare exchanges of `bare_s` each, then the
-/// cell for `window_s`.
+/// cell for `jobs` default jobs.
 pub fn measure(
     bins: &Path,
     config: &Path,
     cfg: &CellConfig,
     domain: &dyn Fn(&str) -> String,
-    window_s: f64,
+    jobs: u64,
     bare_s: f64,
 ) -> Result<Vec<BusyRow>> {
     let exe = std::env::current_exe().context("own executable")?;
@@ -93,8 +93,7 @@ pub fn measure(
         let mut c = cell::start(bins, config, &name, ClockMode::Realtime)?;
         std::thread::sleep(Duration::from_millis(500));
         let before = load::steal_now();
-        let mcap = c.dir.join("busy.mcap");
-        let w = window(&mut c, window_s, false, None, &mcap)?;
+        let w = jobs_window(&mut c, jobs)?;
         let steal_cell = load::steal_share(before, load::steal_now()) * 100.0;
         drop(c);
         drop(running);

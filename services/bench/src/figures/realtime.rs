@@ -226,10 +226,11 @@ fn counted(s0: &CellStatus, s1: &CellStatus, seconds: f64, logger: bool) -> Wind
     }
 }
 
-/// Jobs back to back on `c` until `stop`; (done, failures, sum of means).
-fn jobs_until(c: &Cell, stop: &AtomicBool) -> (u64, Vec<String>, f64) {
+/// Jobs back to back on `c` until `stop`, or `limit` of them;
+/// (done, failures, sum of means).
+fn jobs_until(c: &Cell, stop: &AtomicBool, limit: Option<u64>) -> (u64, Vec<String>, f64) {
     let (mut ok, mut failed, mut sum) = (0u64, Vec::new(), 0.0);
-    while !stop.load(Ordering::Relaxed) {
+    while !stop.load(Ordering::Relaxed) && limit.is_none_or(|n| ok + (failed.len() as u64) < n) {
         match c.run_job(&[]) {
             Ok((v, _)) => {
                 ok += 1;
@@ -249,6 +250,20 @@ fn jobs_until(c: &Cell, stop: &AtomicBool) -> (u64, Vec<String>, f64) {
     (ok, failed, sum)
 }
 
+/// `n` jobs back to back on `c`, counted as a window.
+pub(crate) fn jobs_window(c: &mut Cell, n: u64) -> Result<Window> {
+    let s0 = c.status()?;
+    let t0 = Instant::now();
+    let (ok, failed, sum) = jobs_until(c, &AtomicBool::new(false), Some(n));
+    let wall = t0.elapsed().as_secs_f64();
+    let s1 = c.status()?;
+    let mut w = counted(&s0, &s1, wall, false);
+    w.jobs_done = ok;
+    w.jobs_failed = failed;
+    w.job_mean_contour_error_m = if ok > 0 { sum / ok as f64 } else { f64::NAN };
+    Ok(w)
+}
+
 /// One window of `seconds`: jobs back to back, a logger attached throughout
 /// when `logger`, stopped for `stall_s` in the middle when given.
 pub(crate) fn window(
@@ -266,7 +281,7 @@ pub(crate) fn window(
     let stop = AtomicBool::new(false);
     let (ok, failed, sum) = std::thread::scope(|sc| -> Result<(u64, Vec<String>, f64)> {
         let cref: &Cell = c;
-        let jobs = sc.spawn(|| jobs_until(cref, &stop));
+        let jobs = sc.spawn(|| jobs_until(cref, &stop, None));
         if let Some(stall) = stall_s {
             let pid = cref.pid("cell-logger").context("logger pid")?;
             std::thread::sleep(Duration::from_secs_f64(((seconds - stall) / 2.0).max(0.5)));
@@ -421,7 +436,8 @@ fn run(
         config,
         cfg,
         domain,
-        window_s * pairs as f64,
+        // 20 jobs per load, fewer in a short run: a default job takes about 3.5 s.
+        ((window_s * pairs as f64 / 3.0) as u64).clamp(1, 20),
         baseline_s / 2.0,
     )?;
     let mut cell = Window::default();
