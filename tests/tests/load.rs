@@ -181,35 +181,36 @@ fn a_stalled_hal_leaves_a_faulted_cell_with_its_drives_off() {
     cell.wait_until("healthy again", Duration::from_secs(10), Status::healthy);
 }
 
-#[test]
-fn an_unprivileged_user_is_told_what_the_cell_could_not_get_and_how_to_grant_it() {
-    use std::process::Command;
-    if unsafe { libc::getuid() } != 0 || Command::new("setpriv").arg("--help").output().is_err() {
-        println!("skipped: needs root and setpriv to run as another user");
-        return;
-    }
+/// `scripts/up.sh --realtime`, then `scripts/down.sh`, as the user nobody in
+/// domain `domain`, each through `prefix` (a command that runs the rest, such
+/// as `prlimit ... --`); up.sh's output, after both have succeeded.
+fn up_and_down_as_nobody(domain: &str, prefix: &[&str]) -> String {
+    use std::os::unix::fs::PermissionsExt;
     let bin = cell_tests::bin_dir();
-    let _lock = cell_tests::lock();
-    let dir = std::env::temp_dir().join(format!("cell-test-nobody-{}", std::process::id()));
+    let dir = std::env::temp_dir().join(format!("cell-test-{domain}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
-    use std::os::unix::fs::PermissionsExt;
     std::fs::set_permissions(&dir, std::fs::Permissions::from_mode(0o777)).unwrap();
-    let as_nobody = |script: &str, args: &[&str]| {
-        Command::new("setpriv")
-            .args(["--reuid=65534", "--regid=65534", "--clear-groups"])
+    let run = |script: &str, args: &[&str]| {
+        let (first, rest) = prefix.split_first().unwrap_or((&"setpriv", &[]));
+        let mut c = std::process::Command::new(first);
+        c.args(rest);
+        if !prefix.is_empty() {
+            c.arg("setpriv");
+        }
+        c.args(["--reuid=65534", "--regid=65534", "--clear-groups"])
             .arg(cell_tests::repo().join(script))
             .args(args)
             .env("HOME", &dir)
-            .env("CELL_DOMAIN", "nobodyrt")
+            .env("CELL_DOMAIN", domain)
             .env("CELL_RUN_DIR", &dir)
             .env("CELL_BIN_DIR", &bin)
             .output()
             .unwrap()
     };
-    let up = as_nobody("scripts/up.sh", &["--realtime"]);
+    let up = run("scripts/up.sh", &["--realtime"]);
     let text = String::from_utf8_lossy(&up.stdout).to_string();
-    let down = as_nobody("scripts/down.sh", &[]);
+    let down = run("scripts/down.sh", &[]);
     let _ = std::fs::remove_dir_all(&dir);
     assert!(
         up.status.success(),
@@ -221,6 +222,18 @@ fn an_unprivileged_user_is_told_what_the_cell_could_not_get_and_how_to_grant_it(
         "{}",
         String::from_utf8_lossy(&down.stderr)
     );
+    text
+}
+
+#[test]
+fn an_unprivileged_user_is_told_what_the_cell_could_not_get_and_how_to_grant_it() {
+    use std::process::Command;
+    if unsafe { libc::getuid() } != 0 || Command::new("setpriv").arg("--help").output().is_err() {
+        println!("skipped: needs root and setpriv to run as another user");
+        return;
+    }
+    let _lock = cell_tests::lock();
+    let text = up_and_down_as_nobody("nobodyrt", &[]);
     // Said once by up.sh's status, with what it costs and the fix.
     let line = text
         .lines()
@@ -256,46 +269,9 @@ fn an_ordinary_user_with_the_limits_conf_lines_gets_what_the_cell_needs_by_itsel
         );
         return;
     }
-    let bin = cell_tests::bin_dir();
     let _lock = cell_tests::lock();
-    let dir = std::env::temp_dir().join(format!("cell-test-limits-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    use std::os::unix::fs::PermissionsExt;
-    std::fs::set_permissions(&dir, std::fs::Permissions::from_mode(0o777)).unwrap();
     // What config/limits.d/cell.conf grants: rtprio 51, nice -20 (RLIMIT_NICE 40).
-    let as_user = |script: &str, args: &[&str]| {
-        Command::new("prlimit")
-            .args(["--rtprio=51", "--nice=40", "--"])
-            .args([
-                "setpriv",
-                "--reuid=65534",
-                "--regid=65534",
-                "--clear-groups",
-            ])
-            .arg(cell_tests::repo().join(script))
-            .args(args)
-            .env("HOME", &dir)
-            .env("CELL_DOMAIN", "limitsrt")
-            .env("CELL_RUN_DIR", &dir)
-            .env("CELL_BIN_DIR", &bin)
-            .output()
-            .unwrap()
-    };
-    let up = as_user("scripts/up.sh", &["--realtime"]);
-    let text = String::from_utf8_lossy(&up.stdout).to_string();
-    let down = as_user("scripts/down.sh", &[]);
-    let _ = std::fs::remove_dir_all(&dir);
-    assert!(
-        up.status.success(),
-        "up.sh as a user with the limits failed: {text}\n{}",
-        String::from_utf8_lossy(&up.stderr)
-    );
-    assert!(
-        down.status.success(),
-        "{}",
-        String::from_utf8_lossy(&down.stderr)
-    );
+    let text = up_and_down_as_nobody("limitsrt", &["prlimit", "--rtprio=51", "--nice=40", "--"]);
     assert!(
         !text.contains("refused"),
         "the limits' user was refused something: {text}"
