@@ -76,7 +76,12 @@ fn pause(pids: &[u32], ms: u64, times: u32) {
             unsafe { libc::kill(*p as i32, libc::SIGSTOP) };
         }
         std::thread::sleep(Duration::from_millis(ms));
-        for p in pids {
+        // The last stopped goes on first: the controller before the HAL, so
+        // that a test thread preempted between the two signals (a busy
+        // machine) leaves a controller waiting for samples, not a HAL ticking
+        // beside a controller that is still stopped, which its watchdog
+        // rightly counts.
+        for p in pids.iter().rev() {
             unsafe { libc::kill(*p as i32, libc::SIGCONT) };
         }
         std::thread::sleep(Duration::from_millis(200));
