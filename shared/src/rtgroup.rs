@@ -134,14 +134,13 @@ pub fn grant() -> Result<Grant, String> {
     if rel.as_os_str().is_empty() || !mount.join(RUNTIME_FILE).is_file() {
         return Ok(Grant::NotNeeded);
     }
-    let dirs: Vec<PathBuf> = rel
+    // Top down: a parent's runtime must be raised before its child's.
+    let mut dirs: Vec<PathBuf> = rel
         .ancestors()
         .filter(|p| !p.as_os_str().is_empty())
         .map(|p| mount.join(p))
-        .collect::<Vec<_>>()
-        .into_iter()
-        .rev()
         .collect();
+    dirs.reverse();
     let leaf = dirs.last().cloned().unwrap_or_else(|| mount.clone());
     let have = read_us(&leaf)?;
     if have > 0 {
