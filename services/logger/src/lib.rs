@@ -29,7 +29,14 @@
 //!   publish time and are logged at the cell time of their arrival.
 //! * **Losses from the data** (`gaps`): ticks make them exact on telemetry.
 //! * **Crash-safe chunks** (`recorder`): chunks are written whole and flushed.
+//! * **Out of a lockstep run's way** (`pace`): while cell time runs faster than
+//!   real time the writer holds what arrives, up to 256 MB, and writes it when
+//!   the run rests, so that it does not take the cores the loops use.
 
 pub mod direct;
+mod drawn;
+pub mod pace;
+mod queue;
+mod receiver;
 pub mod recorder;
 pub mod synthetic;

@@ -3,7 +3,7 @@
 //! Two threads, so that a slow disk or a compression burst never leaves the
 //! subscribers undrained:
 //!
-//! * the *receiver* owns the iceoryx2 node and subscribers (ports stay on the
+//! * the *receiver* (`receiver`) owns the iceoryx2 node and subscribers (ports stay on the
 //!   thread that made them). Every `POLL` it copies waiting samples out, and every
 //!   `RESCAN` it lists the domain's services and subscribes to wanted channels
 //!   that have appeared. It only ever receives: a stalled logger loses its oldest
@@ -12,13 +12,16 @@
 //!   publish time from the payload's `time_ns`, sequence from its `tick`, data =
 //!   the payload as protobuf (`proto`: telemetry one message per tick), or the
 //!   raw bytes with `raw`. It counts losses from the ticks (`gaps`), and draws
-//!   the 3-D scene from the telemetry and reference it writes (`scene`).
+//!   the 3-D scene from the telemetry and reference it writes (`drawn`).
 //!
-//! Between them an in-memory queue absorbs writer stalls up to `QUEUE_LIMIT`
-//! bytes (telemetry is about 7.7 MB/s); beyond it the receiver drops samples,
-//! which the writer then sees as tick gaps and reports as lost.
+//! Between them an in-memory queue (`queue`) absorbs writer stalls up to
+//! `QUEUE_LIMIT` bytes (telemetry is about 7.7 MB/s); beyond it the receiver
+//! drops samples, which the writer then sees as tick gaps and reports as lost.
+//! While a lockstep run goes faster than real time the writer holds the
+//! queue back on purpose and writes when the run rests (`pace`).
 //!
-//! Crash safety: the mcap crate streams each chunk into the file's buffer
+//! Crash safety (a held lockstep run aside, see `pace`): the mcap crate
+//! streams each chunk into the file's buffer
 //! (`direct::RecordingFile`, around the page cache), which holds a whole chunk,
 //! and fills in the chunk's header when it closes; the file is flushed right
 //! after, every `CHUNK_BYTES` of payload or `FLUSH_EVERY`. A killed logger
@@ -28,18 +31,17 @@
 //! buffer (the crate's own chunk buffer, `disable_seeking`, was a second copy).
 
 use crate::direct::RecordingFile;
+use crate::drawn::SceneOut;
+use crate::queue::{give_back, top_up, Batch, Event, Inbox, Next, Received, Shared};
+use crate::receiver::{receive, Attacher, LocalAttacher};
 use anyhow::{anyhow, bail, Context, Result};
 use cell_readers::beacon::{Beacon, Figures};
-use cell_readers::ctypes::{self, read_uint, CtypesSchema, ENCODING};
+use cell_readers::ctypes::{read_uint, CtypesSchema, ENCODING};
 use cell_readers::gaps::GapCounter;
 use cell_readers::proto::{self, Layout, Shape};
-use cell_readers::scene::{self, Scene};
-use cell_readers::taps::{logger_node, open_tap, Tap};
-use cell_shared::channels::{self, ChannelInfo, ReferenceBlock, TelemetryBlock};
+use cell_shared::channels::{self, ChannelInfo};
 use cell_shared::config::Geometry;
-use cell_shared::ipc;
 use cell_shared::process::Process;
-use foxglove::Encode;
 use mcap::records::{MessageHeader, Metadata};
 use mcap::{Compression, WriteOptions, Writer};
 use std::collections::BTreeMap;
@@ -208,60 +210,6 @@ impl RecordSummary {
     }
 }
 
-/// One drain of every subscriber on its way to the writer: the samples back
-/// to back in one buffer, which the writer hands back for the next drain (a
-/// buffer per sample cost the logger a malloc, a free and fresh pages each).
-#[derive(Default)]
-struct Batch {
-    bytes: Vec<u8>,
-    samples: Vec<Received>,
-}
-
-/// One sample of a `Batch`: `bytes[start..end]`.
-struct Received {
-    chan: usize,
-    /// Samples may have been lost just before this one: the subscriber's buffer
-    /// was full when drained, or the queue to the writer was.
-    may_follow_loss: bool,
-    start: usize,
-    end: usize,
-}
-
-impl Batch {
-    fn push(&mut self, chan: usize, may_follow_loss: bool, data: &[u8]) {
-        let start = self.bytes.len();
-        self.bytes.extend_from_slice(data);
-        self.samples.push(Received {
-            chan,
-            may_follow_loss,
-            start,
-            end: self.bytes.len(),
-        });
-    }
-
-    fn clear(&mut self) {
-        self.bytes.clear();
-        self.samples.clear();
-    }
-}
-
-/// Emptied batches kept for reuse; more are dropped, so a writer stall does
-/// not pin its backlog's memory for the rest of the recording.
-const SPARE_BATCHES: usize = 4;
-
-enum Event {
-    Attached(usize),
-    Batch(Batch),
-    Warning(String),
-    Failed(anyhow::Error),
-}
-
-struct Shared {
-    stop: AtomicBool,
-    queued: AtomicUsize,
-    dropped: AtomicU64,
-}
-
 /// Records until `stop()` returns true or the duration is over, then finishes
 /// the file. Fails when no wanted channel is live within `wait_for_cell`.
 pub fn record(opts: &RecordOptions, stop: &dyn Fn() -> bool) -> Result<RecordSummary> {
@@ -272,9 +220,10 @@ pub fn record(opts: &RecordOptions, stop: &dyn Fn() -> bool) -> Result<RecordSum
         stop: AtomicBool::new(false),
         queued: AtomicUsize::new(0),
         dropped: AtomicU64::new(0),
+        spare_bytes: AtomicUsize::new(0),
     });
     let (tx, rx) = mpsc::channel::<Event>();
-    let (spare_tx, spare_rx) = mpsc::sync_channel::<Batch>(SPARE_BATCHES);
+    let (spare_tx, spare_rx) = mpsc::channel::<Batch>();
     let receiver = {
         let (domain, wanted, shared) = (opts.domain.clone(), opts.channels.clone(), shared.clone());
         let source = opts.source.clone();
@@ -296,162 +245,6 @@ pub fn record(opts: &RecordOptions, stop: &dyn Fn() -> bool) -> Result<RecordSum
     shared.stop.store(true, Ordering::Relaxed);
     let _ = receiver.join();
     result
-}
-
-/// The receiver's way to its channels.
-enum Attacher {
-    Local(LocalAttacher),
-    /// The remote, the cell's name, and whether its channels are subscribed.
-    Remote(Arc<cell_shared::remote::Remote>, String, bool),
-}
-
-/// Service discovery in a local domain.
-struct LocalAttacher {
-    domain: String,
-    node: ipc::CellNode,
-    warned: Vec<bool>,
-}
-
-impl LocalAttacher {
-    fn new(domain: &str, n: usize) -> Result<LocalAttacher> {
-        Ok(LocalAttacher {
-            domain: domain.to_string(),
-            node: logger_node(domain, "cell-logger")?,
-            warned: vec![false; n],
-        })
-    }
-
-    /// Subscribes to wanted channels that have appeared.
-    fn scan(
-        &mut self,
-        wanted: &[ChannelInfo],
-        taps: &mut [Option<Box<dyn Tap>>],
-        tx: &mpsc::Sender<Event>,
-    ) -> Result<()> {
-        let live =
-            ipc::list_services(&self.domain).map_err(|e| anyhow!("service discovery: {e}"))?;
-        for (i, c) in wanted.iter().enumerate() {
-            // A service whose nodes are all gone belongs to a dead cell.
-            let is_live = live
-                .iter()
-                .any(|s| s.name == c.name && s.pattern == "publish_subscribe" && s.nodes > 0);
-            if taps[i].is_some() || !is_live {
-                continue;
-            }
-            match open_tap(&self.node, c.name) {
-                Some(Ok(t)) => {
-                    taps[i] = Some(t);
-                    let _ = tx.send(Event::Attached(i));
-                }
-                Some(Err(e)) if e.is::<cell_readers::taps::Full>() => {
-                    let _ = tx.send(Event::Failed(e));
-                }
-                Some(Err(e)) if !self.warned[i] => {
-                    self.warned[i] = true;
-                    let _ = tx.send(Event::Warning(format!("{e:#} (retrying)")));
-                }
-                _ => {}
-            }
-        }
-        Ok(())
-    }
-}
-
-impl Attacher {
-    fn scan(
-        &mut self,
-        wanted: &[ChannelInfo],
-        taps: &mut [Option<Box<dyn Tap>>],
-        tx: &mpsc::Sender<Event>,
-    ) -> Result<()> {
-        match self {
-            Attacher::Local(local) => local.scan(wanted, taps, tx),
-            Attacher::Remote(_, _, true) => Ok(()),
-            Attacher::Remote(remote, cell, subscribed) => {
-                // Subscribed first, then asked: the answer comes back over the
-                // same route, after the subscriptions reached the bridge.
-                let mut opened = Vec::with_capacity(wanted.len());
-                for c in wanted {
-                    opened.push(cell_readers::taps::open_remote(remote, cell, c)?);
-                }
-                match remote.call(
-                    cell,
-                    &cell_shared::rpc::Request::Status,
-                    Duration::from_secs(2),
-                ) {
-                    Ok(_) => {}
-                    Err(cell_shared::remote::RemoteError::NoCell { .. }) => return Ok(()),
-                    Err(e) => return Err(e.into()),
-                }
-                for (i, t) in opened.into_iter().enumerate() {
-                    taps[i] = Some(t);
-                    let _ = tx.send(Event::Attached(i));
-                }
-                *subscribed = true;
-                Ok(())
-            }
-        }
-    }
-}
-
-fn receive(
-    mut attach: Attacher,
-    wanted: &[ChannelInfo],
-    tx: &mpsc::Sender<Event>,
-    spare: &mpsc::Receiver<Batch>,
-    shared: &Shared,
-) -> Result<()> {
-    let mut taps: Vec<Option<Box<dyn Tap>>> = wanted.iter().map(|_| None).collect();
-    let mut dropped_before = vec![false; wanted.len()];
-    let mut last_scan: Option<Instant> = None;
-    let mut unused: Option<Batch> = None;
-    loop {
-        let stopping = shared.stop.load(Ordering::Relaxed);
-        if !stopping && last_scan.is_none_or(|t| t.elapsed() >= RESCAN) {
-            last_scan = Some(Instant::now());
-            attach.scan(wanted, &mut taps, tx)?;
-        }
-        let mut batch = unused
-            .take()
-            .or_else(|| spare.try_recv().ok())
-            .unwrap_or_default();
-        let mut busy = false;
-        for (i, t) in taps.iter_mut().enumerate() {
-            let Some(t) = t else { continue };
-            let first = batch.samples.len();
-            let mut mark = std::mem::take(&mut dropped_before[i]);
-            let n = t.drain(&mut |b: &[u8]| {
-                if shared.queued.load(Ordering::Relaxed) < QUEUE_LIMIT {
-                    shared.queued.fetch_add(b.len(), Ordering::Relaxed);
-                    batch.push(i, mark, b);
-                    mark = false;
-                } else {
-                    shared.dropped.fetch_add(1, Ordering::Relaxed);
-                    mark = true;
-                }
-            })?;
-            dropped_before[i] = mark;
-            busy |= n > 0 && n >= t.buffer().div_ceil(4);
-            // Fewer samples than the buffer holds: it never filled, so safe
-            // overflow dropped nothing since the last drain.
-            if n >= t.buffer() && batch.samples.len() > first {
-                batch.samples[first].may_follow_loss = true;
-            }
-        }
-        if batch.samples.is_empty() {
-            unused = Some(batch);
-        } else if tx.send(Event::Batch(batch)).is_err() {
-            return Ok(());
-        }
-        // The drain above ran after the stop request: what was published up to
-        // the stop is in the file.
-        if stopping {
-            return Ok(());
-        }
-        if !busy {
-            std::thread::sleep(POLL);
-        }
-    }
 }
 
 /// Channels whose `time_ns` is not cell time (see `write`).
@@ -489,7 +282,8 @@ impl Progress {
             eprintln!("{line}");
         }
     }
-    fn tick(&mut self, chans: &[Option<Chan>], started: Instant, force: bool) {
+    /// `held`: bytes waiting while the cell runs faster than real time.
+    fn tick(&mut self, chans: &[Option<Chan>], started: Instant, held: usize, force: bool) {
         if !self.enabled
             || (!force
                 && self
@@ -503,8 +297,12 @@ impl Progress {
         let samples: u64 = live.iter().map(|c| c.messages).sum();
         let bytes: u64 = live.iter().map(|c| c.bytes).sum();
         let lost: u64 = live.iter().map(|c| c.gaps.lost).sum();
+        let held = match held {
+            0 => String::new(),
+            n => format!("  holding {:.1} MB (lockstep run)", n as f64 / 1e6),
+        };
         eprint!(
-            "\r\x1b[K{:7.1} s  {} channels  {samples} samples  {:.1} MB  lost {lost}",
+            "\r\x1b[K{:7.1} s  {} channels  {samples} samples  {:.1} MB  lost {lost}{held}",
             started.elapsed().as_secs_f64(),
             live.len(),
             bytes as f64 / 1e6
@@ -644,393 +442,340 @@ fn add_channel(
     Ok(w.add_channel(schema_id, info.name, encoding, &metadata)?)
 }
 
-/// A channel drawn from the telemetry, and what it has written.
-struct Drawn {
-    topic: &'static str,
-    id: u16,
-    messages: u64,
-    bytes: u64,
-}
-
-impl Drawn {
-    fn add(w: &mut Writer<RecordingFile>, schema_id: u16, topic: &'static str) -> Result<Drawn> {
-        let metadata = BTreeMap::from([(
-            "rate".to_string(),
-            format!("{} Hz of cell time", 1_000_000_000 / scene::PERIOD_NS),
-        )]);
-        let id = w.add_channel(
-            schema_id,
-            topic,
-            &foxglove::messages::SceneUpdate::get_message_encoding(),
-            &metadata,
-        )?;
-        Ok(Drawn {
-            topic,
-            id,
-            messages: 0,
-            bytes: 0,
-        })
-    }
-
-    fn write(
-        &mut self,
-        w: &mut Writer<RecordingFile>,
-        update: &foxglove::messages::SceneUpdate,
-        time_ns: u64,
-        buf: &mut Vec<u8>,
-    ) -> Result<usize> {
-        buf.clear();
-        update
-            .encode(buf)
-            .map_err(|e| anyhow!("encoding {}: {e}", self.topic))?;
-        w.write_to_known_channel(
-            &MessageHeader {
-                channel_id: self.id,
-                sequence: self.messages as u32,
-                log_time: time_ns,
-                publish_time: time_ns,
-            },
-            buf,
-        )?;
-        self.messages += 1;
-        self.bytes += buf.len() as u64;
-        Ok(buf.len())
-    }
-
-    fn stats(&self) -> ChannelStats {
-        ChannelStats {
-            channel: self.topic.to_string(),
-            messages: self.messages,
-            bytes: self.bytes,
-            lost: 0,
-            lost_unit: "drawn from the telemetry",
-            upstream_lost: 0,
-            skipped: 0,
-        }
-    }
-}
-
-/// The 3-D scene and the reference path channels.
-struct SceneOut {
-    scene: Scene,
-    robot: Drawn,
-    path: Drawn,
-    buf: Vec<u8>,
-}
-
-impl SceneOut {
-    fn add(w: &mut Writer<RecordingFile>, geometry: &Geometry) -> Result<SceneOut> {
-        let schema = foxglove::messages::SceneUpdate::get_schema()
-            .ok_or_else(|| anyhow!("the SDK has no schema for foxglove.SceneUpdate"))?;
-        let schema_id = w.add_schema(&schema.name, &schema.encoding, &schema.data)?;
-        Ok(SceneOut {
-            scene: Scene::new(geometry),
-            robot: Drawn::add(w, schema_id, scene::TOPIC)?,
-            path: Drawn::add(w, schema_id, scene::PATH_TOPIC)?,
-            buf: Vec::new(),
-        })
-    }
-
-    /// Feeds one raw payload of `topic`; writes the scene when one is due.
-    fn feed(&mut self, w: &mut Writer<RecordingFile>, topic: &str, data: &[u8]) -> Result<usize> {
-        if topic == channels::REFERENCE.name {
-            if let Some(b) = ctypes::payload::<ReferenceBlock>(data) {
-                self.scene.on_reference(&b);
-            }
-            return Ok(0);
-        }
-        if topic != channels::TELEMETRY.name {
-            return Ok(0);
-        }
-        let Some(b) = ctypes::payload::<TelemetryBlock>(data) else {
-            return Ok(0);
-        };
-        let mut written = 0;
-        for s in &b.samples[..(b.count as usize).min(b.samples.len())] {
-            let Some((update, path)) = self.scene.on_sample(s) else {
-                continue;
-            };
-            written += self.robot.write(w, &update, s.time_ns, &mut self.buf)?;
-            if let Some(path) = path {
-                written += self.path.write(w, &path, s.time_ns, &mut self.buf)?;
-            }
-        }
-        Ok(written)
-    }
-}
-
+/// The writer's loop: takes what the receiver sends until a stop, then
+/// finishes the file.
 fn write(
     opts: &RecordOptions,
     rx: &mpsc::Receiver<Event>,
-    spare: &mpsc::SyncSender<Batch>,
+    spare: &mpsc::Sender<Batch>,
     shared: &Shared,
     stop: &dyn Fn() -> bool,
 ) -> Result<RecordSummary> {
-    let mut progress = Progress {
-        enabled: opts.progress,
-        last: None,
-    };
     let t0 = Instant::now();
-    let mut chans: Vec<Option<Chan>> = opts.channels.iter().map(|_| None).collect();
-    let mut writer: Option<Writer<RecordingFile>> = None;
-    let mut scene: Option<SceneOut> = None;
-    let mut encoded = Vec::new();
-    let mut started: Option<Instant> = None;
-    let mut pending = 0usize;
-    let mut last_flush = Instant::now();
-    // The MCAP time axis is cell time. Reference blocks carry *job* time and
-    // operator requests none (0): they are logged at the latest cell time seen
-    // on the other channels (at most one poll behind), and keep their own time as
-    // publish time.
-    let mut cell_time_ns = 0u64;
+    let mut rec = Recording::new(opts);
     let mut finishing = false;
-    let mut beacon = None;
+    let mut inbox = Inbox::new(&opts.channels);
     loop {
         if !finishing {
-            let over = match started {
-                Some(s) => opts.duration.is_some_and(|d| s.elapsed() >= d),
-                None => false,
-            };
+            let over = rec
+                .started
+                .is_some_and(|s| opts.duration.is_some_and(|d| s.elapsed() >= d));
             if stop() || over {
                 // Let the receiver drain once more, then take what it sent.
                 finishing = true;
                 shared.stop.store(true, Ordering::Relaxed);
-            } else if started.is_none() && t0.elapsed() >= opts.wait_for_cell {
-                if let Source::Remote(r) = &opts.source {
-                    bail!(
-                        "no cell in domain '{}' answered through a cell-bridge at {} within {:.1} s \
-                         (`cellctl --remote {} fleet` lists the cells there)",
-                        opts.domain,
-                        r.endpoint(),
-                        opts.wait_for_cell.as_secs_f64(),
-                        r.endpoint()
-                    );
-                }
-                bail!(
-                    "no cell in domain '{}': none of {} appeared within {:.1} s \
-                     (start the cell with scripts/up.sh, or set CELL_DOMAIN to its domain)",
-                    opts.domain,
-                    opts.channels
-                        .iter()
-                        .map(|c| c.name)
-                        .collect::<Vec<_>>()
-                        .join(", "),
-                    opts.wait_for_cell.as_secs_f64()
-                );
+            } else if rec.started.is_none() && t0.elapsed() >= opts.wait_for_cell {
+                return Err(no_cell(opts));
             }
         }
-        let ev = match rx.recv_timeout(Duration::from_millis(50)) {
-            Ok(ev) => Some(ev),
-            Err(mpsc::RecvTimeoutError::Timeout) => None,
-            // The receiver is gone: after a stop request that is the end.
-            Err(mpsc::RecvTimeoutError::Disconnected) if finishing => break,
-            Err(mpsc::RecvTimeoutError::Disconnected) => {
-                bail!("the receiver thread ended unexpectedly")
-            }
-        };
-        match ev {
-            Some(Event::Failed(e)) => {
+        if inbox.lockstep() && !finishing && inbox.caught_up() {
+            top_up(spare, shared);
+        }
+        match inbox.next(rx, !finishing, shared.queued.load(Ordering::Relaxed)) {
+            Next::Event(Event::Failed(e)) => {
                 return Err(e.context(format!("recording domain '{}'", opts.domain)))
             }
-            Some(Event::Warning(w)) => eprintln!("cell-logger: warning: {w}"),
-            Some(Event::Attached(i)) => {
-                if writer.is_none() {
-                    writer = Some(open_writer(&opts.out, opts.compression)?);
-                    started = Some(Instant::now());
-                }
-                if beacon.is_none() {
-                    beacon = Some(open_beacon(opts));
-                }
-                let w = writer.as_mut().expect("opened above");
-                let info = opts.channels[i];
-                let layout = layout_of(&info, opts.raw)?;
-                let id = add_channel(w, &info, layout.as_ref())
-                    .with_context(|| format!("adding channel {}", info.name))?;
-                if let (Some(g), None, true) =
-                    (&opts.scene, &scene, info.name == channels::TELEMETRY.name)
-                {
-                    scene = Some(SceneOut::add(w, g).context("adding the 3-D scene")?);
-                }
-                let cell_time = !NOT_CELL_TIME.contains(&info.name);
-                chans[i] = Some(Chan {
-                    info,
-                    id,
-                    proto: layout,
-                    cell_time,
-                    gaps: GapCounter::for_channel(&info),
-                    messages: 0,
-                    bytes: 0,
-                });
-                progress.say(&format!("cell-logger: recording {}", info.name));
-                if chans.iter().all(Option::is_some) {
-                    progress.say(&format!("{ATTACHED_ALL} ({})", chans.len()));
-                }
+            Next::Event(Event::Warning(w)) => eprintln!("cell-logger: warning: {w}"),
+            Next::Event(Event::Attached(i)) => rec.attach(i)?,
+            Next::Event(Event::Batch(batch)) => {
+                rec.write_batch(&batch, shared)?;
+                give_back(spare, shared, batch);
             }
-            Some(Event::Batch(mut batch)) => {
-                let w = writer
-                    .as_mut()
-                    .ok_or_else(|| anyhow!("samples before any channel was attached"))?;
-                for &Received {
-                    chan,
-                    may_follow_loss,
-                    start,
-                    end,
-                } in &batch.samples
-                {
-                    let data = &batch.bytes[start..end];
-                    shared.queued.fetch_sub(data.len(), Ordering::Relaxed);
-                    let c = chans[chan]
-                        .as_mut()
-                        .ok_or_else(|| anyhow!("samples of an unattached channel"))?;
-                    let tick = read_uint(data, 0, 8).unwrap_or(0);
-                    let time_ns = read_uint(data, 8, 8).unwrap_or(0);
-                    if c.cell_time {
-                        cell_time_ns = time_ns;
-                    }
-                    let mut header = MessageHeader {
-                        channel_id: c.id,
-                        // MCAP sequences are 32 bits; ticks wrap after 2.5 days at 20 kHz.
-                        sequence: tick as u32,
-                        log_time: if c.cell_time { time_ns } else { cell_time_ns },
-                        publish_time: time_ns,
-                    };
-                    let written = match &c.proto {
-                        None => {
-                            w.write_to_known_channel(&header, data)
-                                .with_context(|| format!("writing {}", opts.out.display()))?;
-                            c.messages += 1;
-                            data.len()
-                        }
-                        Some(l) if l.shape == Shape::PerSample => {
-                            // One message per tick, at the tick's own time.
-                            let mut n = 0;
-                            for k in 0..l.count(data) {
-                                encoded.clear();
-                                l.encode(data, k, &mut encoded)?;
-                                let (t, at) = l.sample_stamp(data, k).unwrap_or((tick, time_ns));
-                                header.sequence = t as u32;
-                                header.log_time = at;
-                                header.publish_time = at;
-                                w.write_to_known_channel(&header, &encoded)
-                                    .with_context(|| format!("writing {}", opts.out.display()))?;
-                                c.messages += 1;
-                                n += encoded.len();
-                            }
-                            n
-                        }
-                        Some(l) => {
-                            encoded.clear();
-                            l.encode(data, 0, &mut encoded)?;
-                            w.write_to_known_channel(&header, &encoded)
-                                .with_context(|| format!("writing {}", opts.out.display()))?;
-                            c.messages += 1;
-                            encoded.len()
-                        }
-                    };
-                    c.gaps.observe(data, may_follow_loss);
-                    c.bytes += written as u64;
-                    pending += written;
-                    if let Some(sc) = scene.as_mut() {
-                        pending += sc
-                            .feed(w, c.info.name, data)
-                            .with_context(|| format!("writing {}", opts.out.display()))?;
-                    }
-                    if pending >= CHUNK_BYTES {
-                        // Per message, so a chunk stays within the file's buffer
-                        // even when a burst (a job's reference) arrives at once.
-                        close_chunk(w, &opts.out, &mut pending, &mut last_flush)?;
-                    }
-                }
-                batch.clear();
-                // Full: enough spares already, this one is freed.
-                let _ = spare.try_send(batch);
+            Next::Idle => {}
+            // The receiver is gone: after a stop request that is the end.
+            Next::Gone if finishing => break,
+            Next::Gone => bail!("the receiver thread ended unexpectedly"),
+        }
+        rec.keep_up(inbox.held_bytes())?;
+    }
+    rec.finish(shared)
+}
+
+/// No wanted channel appeared within `wait_for_cell`.
+fn no_cell(opts: &RecordOptions) -> anyhow::Error {
+    if let Source::Remote(r) = &opts.source {
+        return anyhow!(
+            "no cell in domain '{}' answered through a cell-bridge at {} within {:.1} s \
+             (`cellctl --remote {} fleet` lists the cells there)",
+            opts.domain,
+            r.endpoint(),
+            opts.wait_for_cell.as_secs_f64(),
+            r.endpoint()
+        );
+    }
+    anyhow!(
+        "no cell in domain '{}': none of {} appeared within {:.1} s \
+         (start the cell with scripts/up.sh, or set CELL_DOMAIN to its domain)",
+        opts.domain,
+        opts.channels
+            .iter()
+            .map(|c| c.name)
+            .collect::<Vec<_>>()
+            .join(", "),
+        opts.wait_for_cell.as_secs_f64()
+    )
+}
+
+/// The file being written and what is known about its channels.
+struct Recording<'a> {
+    opts: &'a RecordOptions,
+    writer: Option<Writer<RecordingFile>>,
+    chans: Vec<Option<Chan>>,
+    scene: Option<SceneOut>,
+    /// The protobuf message being written (reused).
+    encoded: Vec<u8>,
+    /// When the first channel was attached.
+    started: Option<Instant>,
+    /// Payload bytes since the last chunk closed.
+    pending: usize,
+    last_flush: Instant,
+    /// The MCAP time axis is cell time. Reference blocks carry *job* time and
+    /// operator requests none (0): they are logged at the latest cell time
+    /// seen on the other channels (at most one poll behind), and keep their
+    /// own time as publish time.
+    cell_time_ns: u64,
+    beacon: Option<Option<Beacon>>,
+    progress: Progress,
+}
+
+impl<'a> Recording<'a> {
+    fn new(opts: &'a RecordOptions) -> Recording<'a> {
+        Recording {
+            opts,
+            writer: None,
+            chans: opts.channels.iter().map(|_| None).collect(),
+            scene: None,
+            encoded: Vec::new(),
+            started: None,
+            pending: 0,
+            last_flush: Instant::now(),
+            cell_time_ns: 0,
+            beacon: None,
+            progress: Progress {
+                enabled: opts.progress,
+                last: None,
+            },
+        }
+    }
+
+    /// Channel `i` is live: its schema and channel records, and the file
+    /// itself with the first.
+    fn attach(&mut self, i: usize) -> Result<()> {
+        let opts = self.opts;
+        if self.writer.is_none() {
+            self.writer = Some(open_writer(&opts.out, opts.compression)?);
+            self.started = Some(Instant::now());
+        }
+        if self.beacon.is_none() {
+            self.beacon = Some(open_beacon(opts));
+        }
+        let w = self.writer.as_mut().expect("opened above");
+        let info = opts.channels[i];
+        let layout = layout_of(&info, opts.raw)?;
+        let id = add_channel(w, &info, layout.as_ref())
+            .with_context(|| format!("adding channel {}", info.name))?;
+        if let (Some(g), None, true) = (
+            &opts.scene,
+            &self.scene,
+            info.name == channels::TELEMETRY.name,
+        ) {
+            self.scene = Some(SceneOut::add(w, g).context("adding the 3-D scene")?);
+        }
+        self.chans[i] = Some(Chan {
+            info,
+            id,
+            proto: layout,
+            cell_time: !NOT_CELL_TIME.contains(&info.name),
+            gaps: GapCounter::for_channel(&info),
+            messages: 0,
+            bytes: 0,
+        });
+        self.progress
+            .say(&format!("cell-logger: recording {}", info.name));
+        if self.chans.iter().all(Option::is_some) {
+            self.progress
+                .say(&format!("{ATTACHED_ALL} ({})", self.chans.len()));
+        }
+        Ok(())
+    }
+
+    fn write_batch(&mut self, batch: &Batch, shared: &Shared) -> Result<()> {
+        let out = &self.opts.out;
+        let w = self
+            .writer
+            .as_mut()
+            .ok_or_else(|| anyhow!("samples before any channel was attached"))?;
+        for &Received {
+            chan,
+            may_follow_loss,
+            start,
+            end,
+        } in &batch.samples
+        {
+            let data = &batch.bytes[start..end];
+            shared.queued.fetch_sub(data.len(), Ordering::Relaxed);
+            let c = self.chans[chan]
+                .as_mut()
+                .ok_or_else(|| anyhow!("samples of an unattached channel"))?;
+            let time_ns = read_uint(data, 8, 8).unwrap_or(0);
+            if c.cell_time {
+                self.cell_time_ns = time_ns;
             }
-            None => {}
-        }
-        if let Some(w) = writer.as_mut() {
-            if pending > 0 && last_flush.elapsed() >= FLUSH_EVERY {
-                close_chunk(w, &opts.out, &mut pending, &mut last_flush)?;
+            let written = write_message(w, c, data, self.cell_time_ns, &mut self.encoded)
+                .with_context(|| format!("writing {}", out.display()))?;
+            c.gaps.observe(data, may_follow_loss);
+            c.bytes += written as u64;
+            self.pending += written;
+            if let Some(sc) = self.scene.as_mut() {
+                self.pending += sc
+                    .feed(w, c.info.name, data)
+                    .with_context(|| format!("writing {}", out.display()))?;
+            }
+            if self.pending >= CHUNK_BYTES {
+                // Per message, so a chunk stays within the file's buffer
+                // even when a burst (a job's reference) arrives at once.
+                close_chunk(w, out, &mut self.pending, &mut self.last_flush)?;
             }
         }
-        if let Some(s) = started {
-            progress.tick(&chans, s, false);
+        Ok(())
+    }
+
+    /// The periodic work between events: a chunk closed at least every
+    /// `FLUSH_EVERY`, the progress line (`held`: bytes held back), the beacon.
+    fn keep_up(&mut self, held: usize) -> Result<()> {
+        if let Some(w) = self.writer.as_mut() {
+            if self.pending > 0 && self.last_flush.elapsed() >= FLUSH_EVERY {
+                close_chunk(w, &self.opts.out, &mut self.pending, &mut self.last_flush)?;
+            }
         }
-        if let Some(Some(b)) = beacon.as_mut() {
-            b.tick(|| figures(&chans));
+        if let Some(s) = self.started {
+            self.progress.tick(&self.chans, s, held, false);
         }
+        if let Some(Some(b)) = self.beacon.as_mut() {
+            b.tick(|| figures(&self.chans));
+        }
+        Ok(())
     }
-    let Some(mut w) = writer else {
-        bail!(
-            "stopped before any channel of domain '{}' was live: no file written",
-            opts.domain
-        )
-    };
-    if let Some(s) = started {
-        progress.tick(&chans, s, true);
-    }
-    if let Some(Some(b)) = beacon.as_mut() {
-        b.publish(figures(&chans));
-    }
-    if progress.enabled {
-        eprintln!();
-    }
-    let seconds = started.map_or(0.0, |s| s.elapsed().as_secs_f64());
-    let stats: Vec<ChannelStats> = chans
-        .iter()
-        .flatten()
-        .map(|c| ChannelStats {
-            channel: c.info.name.to_string(),
-            messages: c.messages,
-            bytes: c.bytes,
-            lost: c.gaps.lost,
-            lost_unit: c.gaps.unit(),
-            upstream_lost: c.gaps.upstream_lost,
-            skipped: c.gaps.skipped,
-        })
-        .chain(
-            scene
-                .iter()
-                .flat_map(|sc| [sc.robot.stats(), sc.path.stats()]),
-        )
-        .collect();
-    let missing: Vec<String> = chans
-        .iter()
-        .zip(&opts.channels)
-        .filter(|(c, _)| c.is_none())
-        .map(|(_, info)| info.name.to_string())
-        .collect();
-    let dropped = shared.dropped.load(Ordering::Relaxed);
-    let mut meta = BTreeMap::new();
-    meta.insert("missing".to_string(), missing.join(","));
-    meta.insert("domain".to_string(), opts.domain.clone());
-    meta.insert("seconds".to_string(), format!("{seconds:.3}"));
-    meta.insert("dropped_in_memory".to_string(), dropped.to_string());
-    meta.insert("channels".to_string(), serde_json::to_string(&stats)?);
-    w.write_metadata(&Metadata {
-        name: "cell-logger".into(),
-        metadata: meta,
-    })?;
-    if let Some(cfg) = &opts.config {
-        let text = toml::to_string(cfg).context("writing the cell's config as TOML")?;
+
+    /// The summary and config metadata, the summary section, the file closed.
+    fn finish(mut self, shared: &Shared) -> Result<RecordSummary> {
+        let opts = self.opts;
+        let Some(mut w) = self.writer.take() else {
+            bail!(
+                "stopped before any channel of domain '{}' was live: no file written",
+                opts.domain
+            )
+        };
+        if let Some(s) = self.started {
+            self.progress.tick(&self.chans, s, 0, true);
+        }
+        if let Some(Some(b)) = self.beacon.as_mut() {
+            b.publish(figures(&self.chans));
+        }
+        if self.progress.enabled {
+            eprintln!();
+        }
+        let seconds = self.started.map_or(0.0, |s| s.elapsed().as_secs_f64());
+        let stats: Vec<ChannelStats> = self
+            .chans
+            .iter()
+            .flatten()
+            .map(|c| ChannelStats {
+                channel: c.info.name.to_string(),
+                messages: c.messages,
+                bytes: c.bytes,
+                lost: c.gaps.lost,
+                lost_unit: c.gaps.unit(),
+                upstream_lost: c.gaps.upstream_lost,
+                skipped: c.gaps.skipped,
+            })
+            .chain(self.scene.iter().flat_map(|sc| sc.stats()))
+            .collect();
+        let missing: Vec<String> = self
+            .chans
+            .iter()
+            .zip(&opts.channels)
+            .filter(|(c, _)| c.is_none())
+            .map(|(_, info)| info.name.to_string())
+            .collect();
+        let dropped = shared.dropped.load(Ordering::Relaxed);
+        let mut meta = BTreeMap::new();
+        meta.insert("missing".to_string(), missing.join(","));
+        meta.insert("domain".to_string(), opts.domain.clone());
+        meta.insert("seconds".to_string(), format!("{seconds:.3}"));
+        meta.insert("dropped_in_memory".to_string(), dropped.to_string());
+        meta.insert("channels".to_string(), serde_json::to_string(&stats)?);
         w.write_metadata(&Metadata {
-            name: cell_readers::CONFIG_RECORD.into(),
-            metadata: BTreeMap::from([("toml".to_string(), text)]),
+            name: "cell-logger".into(),
+            metadata: meta,
         })?;
+        if let Some(cfg) = &opts.config {
+            let text = toml::to_string(cfg).context("writing the cell's config as TOML")?;
+            w.write_metadata(&Metadata {
+                name: cell_readers::CONFIG_RECORD.into(),
+                metadata: BTreeMap::from([("toml".to_string(), text)]),
+            })?;
+        }
+        w.finish()
+            .with_context(|| format!("finishing {}", opts.out.display()))?;
+        w.into_inner()
+            .finish()
+            .with_context(|| format!("writing {}", opts.out.display()))?;
+        let file_bytes = std::fs::metadata(&opts.out).map(|m| m.len()).unwrap_or(0);
+        Ok(RecordSummary {
+            missing,
+            file: opts.out.clone(),
+            file_bytes,
+            seconds,
+            channels: stats,
+            dropped_in_memory: dropped,
+        })
     }
-    w.finish()
-        .with_context(|| format!("finishing {}", opts.out.display()))?;
-    w.into_inner()
-        .finish()
-        .with_context(|| format!("writing {}", opts.out.display()))?;
-    let file_bytes = std::fs::metadata(&opts.out).map(|m| m.len()).unwrap_or(0);
-    Ok(RecordSummary {
-        missing,
-        file: opts.out.clone(),
-        file_bytes,
-        seconds,
-        channels: stats,
-        dropped_in_memory: dropped,
-    })
+}
+
+/// Writes one payload of channel `c` as its messages (telemetry: one per
+/// tick, at the tick's own time); returns the bytes written.
+fn write_message(
+    w: &mut Writer<RecordingFile>,
+    c: &mut Chan,
+    data: &[u8],
+    cell_time_ns: u64,
+    encoded: &mut Vec<u8>,
+) -> Result<usize> {
+    let tick = read_uint(data, 0, 8).unwrap_or(0);
+    let time_ns = read_uint(data, 8, 8).unwrap_or(0);
+    let mut header = MessageHeader {
+        channel_id: c.id,
+        // MCAP sequences are 32 bits; ticks wrap after 2.5 days at 20 kHz.
+        sequence: tick as u32,
+        log_time: if c.cell_time { time_ns } else { cell_time_ns },
+        publish_time: time_ns,
+    };
+    let Some(l) = &c.proto else {
+        w.write_to_known_channel(&header, data)?;
+        c.messages += 1;
+        return Ok(data.len());
+    };
+    if l.shape != Shape::PerSample {
+        encoded.clear();
+        l.encode(data, 0, encoded)?;
+        w.write_to_known_channel(&header, encoded)?;
+        c.messages += 1;
+        return Ok(encoded.len());
+    }
+    let mut n = 0;
+    for k in 0..l.count(data) {
+        encoded.clear();
+        l.encode(data, k, encoded)?;
+        let (t, at) = l.sample_stamp(data, k).unwrap_or((tick, time_ns));
+        header.sequence = t as u32;
+        header.log_time = at;
+        header.publish_time = at;
+        w.write_to_known_channel(&header, encoded)?;
+        c.messages += 1;
+        n += encoded.len();
+    }
+    Ok(n)
 }
 
 /// `cell-<domain>-<UTC date>-<time>.mcap` in the working directory.

@@ -102,18 +102,16 @@ impl Prim {
         }
     }
 
-    /// The raw bits of value `i` of `f`, little-endian, zero-extended; 0
+    /// The raw bits of the value at `at`, little-endian, zero-extended; 0
     /// past the payload's end.
     #[inline]
-    fn bits(self, data: &[u8], f: &FieldDesc, i: usize) -> u64 {
-        let w = self.width();
-        let at = f.offset + i * w;
-        let Some(b) = data.get(at..at + w) else {
-            return 0;
-        };
-        let mut buf = [0u8; 8];
-        buf[..w].copy_from_slice(b);
-        u64::from_le_bytes(buf)
+    fn bits(self, data: &[u8], at: usize) -> u64 {
+        match self.width() {
+            1 => data.get(at).map_or(0, |b| *b as u64),
+            2 => copied::<2>(data, at).map_or(0, |b| u16::from_le_bytes(b) as u64),
+            4 => copied::<4>(data, at).map_or(0, |b| u32::from_le_bytes(b) as u64),
+            _ => copied::<8>(data, at).map_or(0, u64::from_le_bytes),
+        }
     }
 
     /// A varint's value: unsigned as it is, signed sign-extended (as prost
@@ -138,9 +136,19 @@ struct Samples {
     max: usize,
     count: FieldDesc,
     slots: Vec<Slot>,
+    encoder: Encoder,
     type_name: String,
     /// A sample's own `tick` and `time_ns`, where it has them.
     stamp: Option<(FieldDesc, FieldDesc)>,
+}
+
+impl Samples {
+    /// Sample `k` of a block payload (shorter, or empty, past its end).
+    fn sample<'a>(&self, data: &'a [u8], k: usize) -> &'a [u8] {
+        let at = self.base + k * self.stride;
+        data.get(at..(at + self.stride).min(data.len()))
+            .unwrap_or(&[])
+    }
 }
 
 /// A payload's protobuf form: its descriptor and the field mapping both ways.
@@ -154,6 +162,7 @@ pub struct Layout {
     raw: CtypesSchema,
     /// Top-level fields (all of them for `Whole`; the block's own for `Block`).
     slots: Vec<Slot>,
+    encoder: Encoder,
     samples: Option<Samples>,
     /// The number of the nested samples field (`Block`).
     samples_tag: u32,
@@ -307,6 +316,7 @@ impl Layout {
             message_name: format!("{PACKAGE}.{message_name}"),
             descriptor,
             raw: raw.clone(),
+            encoder: Encoder::new(&slots),
             slots,
             samples,
             samples_tag,
@@ -357,12 +367,14 @@ impl Layout {
         // TelemetryBlock -> TelemetrySample, ReferenceBlock -> ReferenceSample.
         let stem = short(&raw.type_name);
         let type_name = format!("{}Sample", stem.strip_suffix("Block").unwrap_or(stem));
+        let slots = numbered(fields.into_iter());
         Ok(Some(Samples {
             base,
             stride,
             max,
             count,
-            slots: numbered(fields.into_iter()),
+            encoder: Encoder::new(&slots),
+            slots,
             type_name,
             stamp,
         }))
@@ -398,21 +410,17 @@ impl Layout {
             self.raw.size
         );
         match (self.shape, &self.samples) {
-            (Shape::PerSample, Some(s)) => {
-                let at = s.base + sample * s.stride;
-                encode_slots(&s.slots, &data[at..at + s.stride], out);
-            }
+            (Shape::PerSample, Some(s)) => s.encoder.encode(s.sample(data, sample), out),
             (Shape::Block, Some(s)) => {
-                encode_slots(&self.slots, data, out);
-                let mut nested = Vec::with_capacity(s.stride);
+                self.encoder.encode(data, out);
+                let mut nested = Vec::with_capacity(s.encoder.room);
                 for i in 0..self.count(data) {
                     nested.clear();
-                    let at = s.base + i * s.stride;
-                    encode_slots(&s.slots, &data[at..at + s.stride], &mut nested);
+                    s.encoder.encode(s.sample(data, i), &mut nested);
                     encoding::bytes::encode(self.samples_tag, &nested, out);
                 }
             }
-            _ => encode_slots(&self.slots, data, out),
+            _ => self.encoder.encode(data, out),
         }
         Ok(())
     }
@@ -458,37 +466,163 @@ impl Layout {
     }
 }
 
-/// Encodes every slot of `data` (fields always written, zeros too, so a reader
-/// sees each field in every message).
-fn encode_slots(slots: &[Slot], data: &[u8], out: &mut Vec<u8>) {
-    for s in slots {
-        let f = &s.field;
-        let Some(prim) = s.prim else {
-            // Not a primitive the descriptor could name: zeros, as before.
-            encoding::encode_key(s.tag, WireType::Varint, out);
-            encoding::encode_varint(0, out);
-            continue;
-        };
-        if f.count > 1 {
-            // Packed: key, length, then the values back to back; the length
-            // is worked out first, so nothing is staged on the heap.
-            let len = match prim {
-                Prim::F64 => 8 * f.count,
-                Prim::F32 => 4 * f.count,
-                _ => (0..f.count)
-                    .map(|i| encoding::encoded_len_varint(prim.varint(prim.bits(data, f, i))))
-                    .sum(),
-            };
-            encoding::encode_key(s.tag, WireType::LengthDelimited, out);
-            encoding::encode_varint(len as u64, out);
-            for i in 0..f.count {
-                put(prim, prim.bits(data, f, i), out);
-            }
-        } else {
-            encoding::encode_key(s.tag, wire_type(&f.ty), out);
-            put(prim, prim.bits(data, f, 0), out);
-        }
+/// The longest head an [`Op`] writes: a key, and a packed field's byte length.
+const HEAD: usize = 10;
+
+/// How a message is written, worked out once from its slots (the logger runs it
+/// per tick, up to hundreds of thousands of times a second in lockstep): each
+/// field's key, and a packed fixed-width field's length, as ready bytes, then
+/// its value. Fields are always written, zeros too, so a reader sees each
+/// field in every message; the bytes are prost's (the tests compare them).
+#[derive(Debug, Clone, Default)]
+struct Encoder {
+    ops: Vec<Op>,
+    /// The longest message it writes, plus the room of one head.
+    room: usize,
+}
+
+#[derive(Debug, Clone)]
+struct Op {
+    head: [u8; HEAD],
+    head_len: usize,
+    /// The value's offset in the payload (or sample).
+    at: usize,
+    put: Put,
+}
+
+#[derive(Debug, Clone, Copy)]
+enum Put {
+    /// Little-endian bytes copied as they are: a double, a float, or a packed
+    /// array of them.
+    Bytes(usize),
+    /// One varint.
+    Varint(Prim),
+    /// A packed array of `count` varints: the length is known only from them.
+    Varints(Prim, usize),
+    /// A field the descriptor could not name: 0.
+    Zero,
+}
+
+impl Encoder {
+    fn new(slots: &[Slot]) -> Encoder {
+        let mut room = HEAD;
+        let ops = slots
+            .iter()
+            .map(|s| {
+                let f = &s.field;
+                let mut head = Vec::with_capacity(HEAD);
+                let put = match s.prim {
+                    None => {
+                        encoding::encode_key(s.tag, WireType::Varint, &mut head);
+                        Put::Zero
+                    }
+                    Some(p @ (Prim::F64 | Prim::F32)) if f.count > 1 => {
+                        let len = p.width() * f.count;
+                        encoding::encode_key(s.tag, WireType::LengthDelimited, &mut head);
+                        encoding::encode_varint(len as u64, &mut head);
+                        Put::Bytes(len)
+                    }
+                    Some(p) if f.count > 1 => {
+                        encoding::encode_key(s.tag, WireType::LengthDelimited, &mut head);
+                        Put::Varints(p, f.count)
+                    }
+                    Some(p) => {
+                        encoding::encode_key(s.tag, wire_type(&f.ty), &mut head);
+                        match p {
+                            Prim::F64 | Prim::F32 => Put::Bytes(p.width()),
+                            _ => Put::Varint(p),
+                        }
+                    }
+                };
+                room += head.len()
+                    + match put {
+                        Put::Bytes(n) => n,
+                        Put::Varint(_) => 10,
+                        Put::Varints(_, count) => 5 + 10 * count,
+                        Put::Zero => 1,
+                    };
+                let mut bytes = [0u8; HEAD];
+                bytes[..head.len()].copy_from_slice(&head);
+                Op {
+                    head: bytes,
+                    head_len: head.len(),
+                    at: f.offset,
+                    put,
+                }
+            })
+            .collect();
+        Encoder { ops, room }
     }
+
+    /// Appends the message of `data` to `out`; a value past `data`'s end is 0.
+    fn encode(&self, data: &[u8], out: &mut Vec<u8>) {
+        let start = out.len();
+        out.resize(start + self.room, 0);
+        let buf = &mut out[start..];
+        let mut p = 0;
+        for op in &self.ops {
+            // Fixed-width stores: a copy of a known size is a few moves, where
+            // one per length would call memcpy for every field.
+            buf[p..p + HEAD].copy_from_slice(&op.head);
+            p += op.head_len;
+            let dst = &mut buf[p..];
+            p += match op.put {
+                Put::Bytes(8) => copy::<8>(data, op.at, dst),
+                Put::Bytes(4) => copy::<4>(data, op.at, dst),
+                Put::Bytes(n) => {
+                    match data.get(op.at..op.at + n) {
+                        Some(b) => dst[..n].copy_from_slice(b),
+                        None => dst[..n].fill(0),
+                    }
+                    n
+                }
+                Put::Varint(prim) => varint(prim.varint(prim.bits(data, op.at)), dst),
+                Put::Varints(prim, count) => {
+                    let w = prim.width();
+                    let value = |i: usize| prim.varint(prim.bits(data, op.at + i * w));
+                    let len: usize = (0..count)
+                        .map(|i| encoding::encoded_len_varint(value(i)))
+                        .sum();
+                    let mut n = varint(len as u64, dst);
+                    for i in 0..count {
+                        n += varint(value(i), &mut dst[n..]);
+                    }
+                    n
+                }
+                Put::Zero => {
+                    dst[0] = 0;
+                    1
+                }
+            };
+        }
+        out.truncate(start + p);
+    }
+}
+
+/// The `N` bytes at `at` of `data`, if it has them.
+#[inline]
+fn copied<const N: usize>(data: &[u8], at: usize) -> Option<[u8; N]> {
+    data.get(at..at + N).and_then(|b| b.try_into().ok())
+}
+
+/// Copies the `N` bytes at `at` of `data` (zeros past its end) to `dst`.
+#[inline]
+fn copy<const N: usize>(data: &[u8], at: usize, dst: &mut [u8]) -> usize {
+    dst[..N].copy_from_slice(&copied::<N>(data, at).unwrap_or([0; N]));
+    N
+}
+
+/// Writes `v` as a varint to `dst`, returning its length.
+#[inline]
+fn varint(mut v: u64, dst: &mut [u8]) -> usize {
+    let mut n = 0;
+    while v >= 0x80 {
+        dst[n] = (v as u8) | 0x80;
+        v >>= 7;
+        n += 1;
+    }
+    dst[n] = v as u8;
+    n + 1
 }
 
 fn wire_type(ty: &str) -> WireType {
@@ -496,16 +630,6 @@ fn wire_type(ty: &str) -> WireType {
         "f64" => WireType::SixtyFourBit,
         "f32" => WireType::ThirtyTwoBit,
         _ => WireType::Varint,
-    }
-}
-
-/// One value without its key, as prost writes it, from its raw bits.
-#[inline]
-fn put(prim: Prim, bits: u64, out: &mut Vec<u8>) {
-    match prim {
-        Prim::F64 => out.extend_from_slice(&bits.to_le_bytes()),
-        Prim::F32 => out.extend_from_slice(&(bits as u32).to_le_bytes()),
-        _ => encoding::encode_varint(prim.varint(bits), out),
     }
 }
 
@@ -628,81 +752,121 @@ mod tests {
         assert_eq!(bytes(&d.samples[0]), bytes(&b.samples[1]));
     }
 
+    /// What prost writes for `slots` of `data`, field by field.
+    fn prost_encoded(slots: &[Slot], data: &[u8]) -> Vec<u8> {
+        use prost::encoding::{double, float, int32, int64, uint32, uint64};
+        let mut theirs = Vec::new();
+        for s in slots {
+            let f = &s.field;
+            let Some(prim) = s.prim else {
+                uint64::encode(s.tag, &0, &mut theirs);
+                continue;
+            };
+            let vals: Vec<u64> = (0..f.count)
+                .map(|i| prim.bits(data, f.offset + i * prim.width()))
+                .collect();
+            let packed = f.count > 1;
+            let t = &mut theirs;
+            match prim {
+                Prim::F64 => {
+                    let v: Vec<f64> = vals.iter().map(|b| f64::from_bits(*b)).collect();
+                    if packed {
+                        double::encode_packed(s.tag, &v, t)
+                    } else {
+                        double::encode(s.tag, &v[0], t)
+                    }
+                }
+                Prim::F32 => {
+                    let v: Vec<f32> = vals.iter().map(|b| f32::from_bits(*b as u32)).collect();
+                    if packed {
+                        float::encode_packed(s.tag, &v, t)
+                    } else {
+                        float::encode(s.tag, &v[0], t)
+                    }
+                }
+                Prim::Signed(w) if w <= 4 => {
+                    let v: Vec<i32> = vals.iter().map(|b| prim.varint(*b) as i64 as i32).collect();
+                    if packed {
+                        int32::encode_packed(s.tag, &v, t)
+                    } else {
+                        int32::encode(s.tag, &v[0], t)
+                    }
+                }
+                Prim::Signed(_) => {
+                    let v: Vec<i64> = vals.iter().map(|b| *b as i64).collect();
+                    if packed {
+                        int64::encode_packed(s.tag, &v, t)
+                    } else {
+                        int64::encode(s.tag, &v[0], t)
+                    }
+                }
+                Prim::Unsigned(w) if w <= 4 => {
+                    let v: Vec<u32> = vals.iter().map(|b| *b as u32).collect();
+                    if packed {
+                        uint32::encode_packed(s.tag, &v, t)
+                    } else {
+                        uint32::encode(s.tag, &v[0], t)
+                    }
+                }
+                Prim::Unsigned(_) => {
+                    if packed {
+                        uint64::encode_packed(s.tag, &vals, t)
+                    } else {
+                        uint64::encode(s.tag, &vals[0], t)
+                    }
+                }
+            }
+        }
+        theirs
+    }
+
+    /// Bytes that make every float and integer a different value.
+    fn patterned(size: usize) -> Vec<u8> {
+        (0..size).map(|i| (i * 37 + 11) as u8).collect()
+    }
+
     /// The encoder, driven by the field tables, writes what prost writes,
     /// field by field, for every channel.
     #[test]
     fn every_channel_is_encoded_as_prost_encodes_each_field() {
-        use prost::encoding::{double, float, int32, int64, uint32, uint64};
         for info in channels::all() {
-            let raw = CtypesSchema::of(&info);
-            let layout = Layout::new(&raw, Shape::Whole).unwrap();
-            // Bytes that make every float and integer a different value.
-            let data: Vec<u8> = (0..info.size).map(|i| (i * 37 + 11) as u8).collect();
+            let layout = Layout::new(&CtypesSchema::of(&info), Shape::Whole).unwrap();
+            let data = patterned(info.size);
             let mut ours = Vec::new();
             layout.encode(&data, 0, &mut ours).unwrap();
-            let mut theirs = Vec::new();
-            for s in &layout.slots {
-                let f = &s.field;
-                let Some(prim) = s.prim else {
-                    uint64::encode(s.tag, &0, &mut theirs);
-                    continue;
-                };
-                let vals: Vec<u64> = (0..f.count).map(|i| prim.bits(&data, f, i)).collect();
-                let packed = f.count > 1;
-                let t = &mut theirs;
-                match prim {
-                    Prim::F64 => {
-                        let v: Vec<f64> = vals.iter().map(|b| f64::from_bits(*b)).collect();
-                        if packed {
-                            double::encode_packed(s.tag, &v, t)
-                        } else {
-                            double::encode(s.tag, &v[0], t)
-                        }
-                    }
-                    Prim::F32 => {
-                        let v: Vec<f32> = vals.iter().map(|b| f32::from_bits(*b as u32)).collect();
-                        if packed {
-                            float::encode_packed(s.tag, &v, t)
-                        } else {
-                            float::encode(s.tag, &v[0], t)
-                        }
-                    }
-                    Prim::Signed(w) if w <= 4 => {
-                        let v: Vec<i32> =
-                            vals.iter().map(|b| prim.varint(*b) as i64 as i32).collect();
-                        if packed {
-                            int32::encode_packed(s.tag, &v, t)
-                        } else {
-                            int32::encode(s.tag, &v[0], t)
-                        }
-                    }
-                    Prim::Signed(_) => {
-                        let v: Vec<i64> = vals.iter().map(|b| *b as i64).collect();
-                        if packed {
-                            int64::encode_packed(s.tag, &v, t)
-                        } else {
-                            int64::encode(s.tag, &v[0], t)
-                        }
-                    }
-                    Prim::Unsigned(w) if w <= 4 => {
-                        let v: Vec<u32> = vals.iter().map(|b| *b as u32).collect();
-                        if packed {
-                            uint32::encode_packed(s.tag, &v, t)
-                        } else {
-                            uint32::encode(s.tag, &v[0], t)
-                        }
-                    }
-                    Prim::Unsigned(_) => {
-                        if packed {
-                            uint64::encode_packed(s.tag, &vals, t)
-                        } else {
-                            uint64::encode(s.tag, &vals[0], t)
-                        }
-                    }
-                }
-            }
-            assert_eq!(ours, theirs, "{}", info.name);
+            assert_eq!(ours, prost_encoded(&layout.slots, &data), "{}", info.name);
         }
+    }
+
+    /// Telemetry's per-tick messages and a reference block's nested samples
+    /// are prost's too.
+    #[test]
+    fn samples_are_encoded_as_prost_encodes_them() {
+        let tel = Layout::for_channel(&channels::TELEMETRY.info()).unwrap();
+        let data = patterned(channels::TELEMETRY.info().size);
+        let s = tel.samples.as_ref().unwrap();
+        for k in [0, 7, s.max - 1] {
+            let mut ours = vec![0xAA];
+            tel.encode(&data, k, &mut ours).unwrap();
+            let at = s.base + k * s.stride;
+            let theirs = prost_encoded(&s.slots, &data[at..at + s.stride]);
+            assert_eq!(ours[0], 0xAA, "appends");
+            assert_eq!(&ours[1..], &theirs[..], "sample {k}");
+        }
+        let refs = Layout::for_channel(&channels::REFERENCE.info()).unwrap();
+        let mut data = patterned(channels::REFERENCE.info().size);
+        let count = refs.raw.field("count").unwrap().clone();
+        write(&mut data, &count, 0, Value::U(3));
+        let mut ours = Vec::new();
+        refs.encode(&data, 0, &mut ours).unwrap();
+        let s = refs.samples.as_ref().unwrap();
+        let mut theirs = prost_encoded(&refs.slots, &data);
+        for i in 0..3 {
+            let at = s.base + i * s.stride;
+            let nested = prost_encoded(&s.slots, &data[at..at + s.stride]);
+            encoding::bytes::encode(refs.samples_tag, &nested, &mut theirs);
+        }
+        assert_eq!(ours, theirs);
     }
 
     #[test]

@@ -19,6 +19,8 @@ use std::time::Duration;
 
 /// The cell with a logger attached must simulate at least this fast.
 pub const GOAL_X: f64 = 10.0;
+/// ... and at least this share of its speed without one.
+pub const GOAL_RATIO: f64 = 0.85;
 
 /// How long a logger runs before the first job it is measured in: past its
 /// start-up, as a logger attached to a running cell is.
@@ -86,7 +88,7 @@ pub struct JobRun {
 
 impl Lockstep {
     pub fn goal_met(&self) -> bool {
-        self.speed_x_with_logger >= GOAL_X
+        self.speed_x_with_logger >= GOAL_X && self.logger_ratio.is_some_and(|r| r >= GOAL_RATIO)
     }
 }
 
@@ -239,7 +241,7 @@ impl Figure for Lockstep {
                 none.clone(),
             )
             .ratio(self.logger_ratio)
-            .goal(">= 10x", self.goal_met()),
+            .goal(">= 0.85x and 10x", self.goal_met()),
             Row::new(
                 "  logger --compression lz4 (base: none)",
                 x(self.speed_x_with_logger_lz4),
