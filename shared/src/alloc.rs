@@ -198,6 +198,44 @@ pub fn thread_pooled() -> u64 {
     POOLED.with(|c| c.get())
 }
 
+/// The calling thread's allocations inside its hot path, over every
+/// entry: heap allocations and pool blocks.
+#[derive(Debug, Default, Clone, Copy)]
+pub struct HotCount {
+    heap: u64,
+    pooled: u64,
+    open: Option<(u64, u64)>,
+}
+
+impl HotCount {
+    /// The hot path starts (again) on this thread.
+    pub fn enter(&mut self) {
+        self.open = Some((thread_allocations(), thread_pooled()));
+    }
+
+    /// The hot path ends.
+    pub fn leave(&mut self) {
+        let (heap, pooled) = self.now();
+        *self = HotCount {
+            heap,
+            pooled,
+            open: None,
+        };
+    }
+
+    /// Heap allocations and pool blocks so far, the open stretch included;
+    /// on the thread that entered.
+    pub fn now(&self) -> (u64, u64) {
+        match self.open {
+            Some((h, p)) => (
+                self.heap + thread_allocations() - h,
+                self.pooled + thread_pooled() - p,
+            ),
+            None => (self.heap, self.pooled),
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -991,6 +991,13 @@ payload! {
         handover_asked_tick: u64,
         /// For a rollback on the contour bound: the tick whose contour error passed it.
         handover_trigger_tick: u64,
+        /// Heap allocations on the clock loop thread inside its loops,
+        /// iceoryx2's calls included (counted with `alloc::Counting`); the
+        /// `Arc` iceoryx2 0.10 allocates per loaned sample comes from the
+        /// loop's pool while a block is free.
+        heap_allocations: u64,
+        /// Blocks the clock loop took from its pool there, about one per tick.
+        pooled_allocations: u64,
         total: LoopStats,
         last_s: LoopStats,
     }
@@ -1082,7 +1089,7 @@ mod tests {
         assert_eq!(size_of::<TelemetryBlock>(), 24 + TELEMETRY_BLOCK * 472);
         assert_eq!(size_of::<LoopStats>(), 72);
         assert_eq!(size_of::<ControllerStatus>(), 336);
-        assert_eq!(size_of::<HalStatus>(), 600 + 8 * lateness::COUNT);
+        assert_eq!(size_of::<HalStatus>(), 616 + 8 * lateness::COUNT);
         assert_eq!(size_of::<ControllerSnapshot>(), 864);
         assert_eq!(size_of::<HalRequest>(), 40);
         assert_eq!(size_of::<ControllerRequest>(), 32);

@@ -122,6 +122,10 @@ pub struct HalInfo {
     /// fault) and of the tick that took in the newest fresh command [ns].
     pub watchdog_trip_wall_ns: u64,
     pub last_command_wall_ns: u64,
+    /// The clock loop's heap allocations in its loops (iceoryx2's included),
+    /// and the blocks its pool served there.
+    pub heap_allocations: u64,
+    pub pooled_allocations: u64,
 }
 
 /// Loop timing, `halcmd show thread` style, in ns.

@@ -66,6 +66,20 @@ fn fifty_switches_during_one_spiral_are_bumpless_and_acknowledged() {
         "the pool served {} loans in {ticks} cycles: {s}",
         s.pooled_allocations
     );
+    // The HAL's clock loop likewise: one feedback loaned per tick, from its
+    // pool; the heap sees its connection set-ups only.
+    let hal_ticks = s.hal_loop.cycles;
+    assert!(hal_ticks > 20_000, "{s}");
+    assert!(
+        s.hal.heap_allocations < 1000,
+        "the HAL's loop allocated {} times from the heap in {hal_ticks} ticks: {s}",
+        s.hal.heap_allocations
+    );
+    assert!(
+        s.hal.pooled_allocations + 1000 >= hal_ticks,
+        "the HAL's pool served {} loans in {hal_ticks} ticks: {s}",
+        s.hal.pooled_allocations
+    );
 }
 
 #[test]

@@ -77,6 +77,10 @@ pub fn status(s: &CellStatus, as_json: bool) -> Out {
         s.loop_sched, s.loop_allocations, s.transport_allocations, s.pooled_allocations
     );
     println!(
+        "  hal loop    allocations on the clock loop: from the heap {} (iceoryx2's included), from its pool {}",
+        s.hal.heap_allocations, s.hal.pooled_allocations
+    );
+    println!(
         "  rejected    reference samples {}  operator requests {}   telemetry lost {}",
         s.reference_rejected, s.requests_rejected, s.telemetry_lost
     );

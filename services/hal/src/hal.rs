@@ -597,6 +597,9 @@ impl Hal {
             handover_tick: self.owners.handover_tick,
             handover_asked_tick: self.owners.handover_asked_tick,
             handover_trigger_tick: self.owners.trigger_tick,
+            // The loop's process fills these in (`alloc::HotCount`).
+            heap_allocations: 0,
+            pooled_allocations: 0,
             total,
             last_s,
         }

@@ -7,6 +7,7 @@ use anyhow::{Context, Result};
 use cell_hal::hal::{Answer, Hal, CHECK_EVERY, REPUBLISH_AT_NS};
 use cell_hal::pacer::{Pacer, TickStart};
 use cell_hal::plant::Plant;
+use cell_shared::alloc::HotCount;
 use cell_shared::channels::CurrentCommand;
 use cell_shared::channels::{self, HalFeedback, HalRequest, HalStatus};
 use cell_shared::config::{CellConfig, ClockMode, LockstepWait};
@@ -113,6 +114,7 @@ fn run(args: Args) -> Result<()> {
     let mut status = Status {
         outbox,
         timer: LoopTimer::default(),
+        allocs: HotCount::default(),
         pid: std::process::id(),
         thread: status_thread.thread().clone(),
     };
@@ -136,6 +138,7 @@ fn run(args: Args) -> Result<()> {
             cfg.cell.tick_hz,
             hal.sched.text()
         );
+        status.allocs.enter();
         let next = match mode {
             ClockMode::Realtime => run_realtime(
                 &cfg,
@@ -154,6 +157,7 @@ fn run(args: Args) -> Result<()> {
                 &shutdown,
             ),
         };
+        status.allocs.leave();
         match next {
             Some(mode) => {
                 hal.set_clock(mode);
@@ -174,6 +178,8 @@ fn run(args: Args) -> Result<()> {
 struct Status {
     outbox: Outbox<HalStatus>,
     timer: LoopTimer,
+    /// The clock loop's allocations inside `run_realtime` and `run_lockstep`.
+    allocs: HotCount,
     pid: u32,
     /// The status thread, woken when a resting cell's status changed.
     thread: std::thread::Thread,
@@ -184,12 +190,13 @@ impl Status {
     fn push(&mut self, hal: &Hal, force: bool) {
         let now = rt::now_ns();
         if force || self.outbox.due(now) {
-            let s = hal.status(
+            let mut s = hal.status(
                 now,
                 self.pid,
                 self.timer.total.to_payload(),
                 self.timer.recent().to_payload(),
             );
+            (s.heap_allocations, s.pooled_allocations) = self.allocs.now();
             self.outbox.push(now, s);
         }
     }

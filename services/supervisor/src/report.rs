@@ -73,6 +73,8 @@ impl Supervisor {
                 lateness_hist: hal.lateness_hist,
                 watchdog_trip_wall_ns: hal.fault_wall_ns,
                 last_command_wall_ns: hal.last_command_wall_ns,
+                heap_allocations: hal.heap_allocations,
+                pooled_allocations: hal.pooled_allocations,
             },
             loop_total: (&ctl.total).into(),
             loop_last_s: (&ctl.last_s).into(),
