@@ -483,7 +483,7 @@ mod tests {
                 "held_ticks": 0, "longest_miss_run_ticks": 0, "watchdog_timeout_ns": 5000000,
                 "miss_runs": [0, 0, 0, 0, 0, 0], "lateness_hist": [0, 0, 0, 0, 0, 0, 0, 0, 0],
                 "watchdog_trip_wall_ns": 0,
-                "last_command_wall_ns": 0
+                "last_command_wall_ns": 0, "heap_allocations": 0, "pooled_allocations": 0
             },
             "loop": serde_json::to_value(LoopInfo::default()).unwrap(),
             "loop_last_s": serde_json::to_value(LoopInfo::default()).unwrap(),
