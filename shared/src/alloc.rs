@@ -215,12 +215,8 @@ impl HotCount {
 
     /// The hot path ends.
     pub fn leave(&mut self) {
-        let (heap, pooled) = self.now();
-        *self = HotCount {
-            heap,
-            pooled,
-            open: None,
-        };
+        (self.heap, self.pooled) = self.now();
+        self.open = None;
     }
 
     /// Heap allocations and pool blocks so far, the open stretch included;

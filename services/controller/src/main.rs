@@ -17,6 +17,7 @@ mod roles;
 
 use anyhow::{Context, Result};
 use cell_controller::cycle::{Cycle, Tick, Update};
+use cell_shared::alloc::HotCount;
 use cell_shared::channels::{
     self, cmd_flags, tm_flags, ClockMode, ControllerRequest, ControllerRequestKind, ControllerRole,
     ControllerSnapshot, ControllerStatus, CurrentCommand, HalFeedback, Law, LoopState,
@@ -176,9 +177,12 @@ struct Acks {
 /// Allocations on the loop thread, counted apart for iceoryx2's calls.
 #[derive(Default)]
 struct Allocs {
-    at_start: u64,
+    /// Everything since the hot path started.
+    hot: HotCount,
+    /// Inside iceoryx2's calls.
     transport: u64,
-    pooled_at_start: u64,
+    /// A candidate's one taking-up of the live state.
+    set_up: u64,
 }
 
 impl Allocs {
@@ -196,7 +200,11 @@ impl Allocs {
     }
 
     fn own(&self) -> u64 {
-        cell_shared::alloc::thread_allocations() - self.at_start - self.transport
+        self.hot.now().0 - self.set_up - self.transport
+    }
+
+    fn pooled(&self) -> u64 {
+        self.hot.now().1
     }
 }
 
@@ -296,8 +304,7 @@ impl<'a> Loop<'a> {
                 "no allocation pool for the loop thread: iceoryx2's loans come from the heap"
             );
         }
-        self.allocs.at_start = cell_shared::alloc::thread_allocations();
-        self.allocs.pooled_at_start = cell_shared::alloc::thread_pooled();
+        self.allocs.hot.enter();
         // --- hot path start: one iteration per HAL sample; no allocation, lock, log or blocking call ---
         while !stop.requested() {
             // Decided before looking: a ring after this wakes a sleep in `idle`.
@@ -334,7 +341,7 @@ impl<'a> Loop<'a> {
             let allocated = cell_shared::alloc::thread_allocations() - allocated;
             if self.roles.just_took_up() {
                 // Set-up, once: the state taken up and the ring rebuilt.
-                self.allocs.at_start += allocated;
+                self.allocs.set_up += allocated;
             } else {
                 // Only iceoryx2's receives allocate in there (the history a
                 // candidate keeps).
@@ -741,7 +748,7 @@ impl<'a> Loop<'a> {
             lockstep_waits: self.lockstep_waits,
             loop_allocations: self.allocs.own(),
             transport_allocations: self.allocs.transport,
-            pooled_allocations: cell_shared::alloc::thread_pooled() - self.allocs.pooled_at_start,
+            pooled_allocations: self.allocs.pooled(),
             role: self.roles.role().code(),
             live_pid: self.roles.live_pid(),
             total: self.timer.total.to_payload(),

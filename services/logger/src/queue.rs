@@ -4,9 +4,10 @@
 
 use crate::pace::{self, Pace};
 use crate::recorder::NOT_CELL_TIME;
-use cell_readers::ctypes::{self, read_uint};
+use cell_readers::ctypes::read_uint;
 use cell_shared::channels::{self, ChannelInfo, ClockMode, HalStatus};
 use std::collections::VecDeque;
+use std::mem::offset_of;
 use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
@@ -14,7 +15,6 @@ use std::time::{Duration, Instant};
 /// One drain of every subscriber on its way to the writer: the samples back
 /// to back in one buffer, which the writer hands back for the next drain (a
 /// buffer per sample cost the logger a malloc, a free and fresh pages each).
-#[derive(Default)]
 pub(crate) struct Batch {
     pub(crate) bytes: Vec<u8>,
     pub(crate) samples: Vec<Received>,
@@ -36,7 +36,7 @@ impl Batch {
     pub(crate) fn fresh() -> Batch {
         Batch {
             bytes: Vec::with_capacity(BATCH_ROOM),
-            samples: Vec::new(),
+            samples: Vec::with_capacity(BATCH_ROOM / 1024),
         }
     }
 
@@ -211,15 +211,16 @@ impl Inbox {
                 let time_ns = read_uint(&b.bytes[r.start..r.end], 8, 8).unwrap_or(0);
                 self.pace.saw(Instant::now(), time_ns);
             }
-            let status = b
-                .samples
-                .iter()
-                .rev()
-                .find(|r| Some(r.chan) == self.hal_status);
-            if let Some(s) =
-                status.and_then(|r| ctypes::payload::<HalStatus>(&b.bytes[r.start..r.end]))
-            {
-                self.lockstep |= s.clock == ClockMode::Lockstep.code();
+            if !self.lockstep {
+                let status = b
+                    .samples
+                    .iter()
+                    .rev()
+                    .find(|r| Some(r.chan) == self.hal_status);
+                let clock = status.and_then(|r| {
+                    read_uint(&b.bytes[r.start..r.end], offset_of!(HalStatus, clock), 4)
+                });
+                self.lockstep = clock == Some(u64::from(ClockMode::Lockstep.code()));
             }
         }
         self.held.push_back(ev);
@@ -257,15 +258,11 @@ pub(crate) fn top_up(spare: &mpsc::Sender<Batch>, shared: &Shared) {
     while shared.spare_bytes.load(Ordering::Relaxed) + BATCH_ROOM <= SPARE_BYTES
         && t0.elapsed() < TOP_UP_SLICE
     {
-        // Written, not only allocated: calloc'd pages are mapped on first touch.
-        let mut bytes = Vec::with_capacity(BATCH_ROOM);
-        bytes.resize(BATCH_ROOM, 0xA5);
-        bytes.clear();
+        // Written, not only allocated: untouched pages are mapped on first touch.
+        let mut batch = Batch::fresh();
+        batch.bytes.resize(BATCH_ROOM, 0xA5);
+        batch.bytes.clear();
         shared.spare_bytes.fetch_add(BATCH_ROOM, Ordering::Relaxed);
-        let batch = Batch {
-            bytes,
-            samples: Vec::with_capacity(BATCH_ROOM / 1024),
-        };
         if spare.send(batch).is_err() {
             return;
         }

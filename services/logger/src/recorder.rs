@@ -283,7 +283,13 @@ impl Progress {
         }
     }
     /// `held`: bytes waiting while the cell runs faster than real time.
-    fn tick(&mut self, chans: &[Option<Chan>], started: Instant, held: usize, force: bool) {
+    fn tick(
+        &mut self,
+        chans: &[Option<Chan>],
+        started: Instant,
+        held: impl Fn() -> usize,
+        force: bool,
+    ) {
         if !self.enabled
             || (!force
                 && self
@@ -297,7 +303,7 @@ impl Progress {
         let samples: u64 = live.iter().map(|c| c.messages).sum();
         let bytes: u64 = live.iter().map(|c| c.bytes).sum();
         let lost: u64 = live.iter().map(|c| c.gaps.lost).sum();
-        let held = match held {
+        let held = match held() {
             0 => String::new(),
             n => format!("  holding {:.1} MB (lockstep run)", n as f64 / 1e6),
         };
@@ -486,7 +492,7 @@ fn write(
             Next::Gone if finishing => break,
             Next::Gone => bail!("the receiver thread ended unexpectedly"),
         }
-        rec.keep_up(inbox.held_bytes())?;
+        rec.keep_up(|| inbox.held_bytes())?;
     }
     rec.finish(shared)
 }
@@ -621,7 +627,7 @@ impl<'a> Recording<'a> {
             if c.cell_time {
                 self.cell_time_ns = time_ns;
             }
-            let written = write_message(w, c, data, self.cell_time_ns, &mut self.encoded)
+            let written = write_message(w, c, data, time_ns, self.cell_time_ns, &mut self.encoded)
                 .with_context(|| format!("writing {}", out.display()))?;
             c.gaps.observe(data, may_follow_loss);
             c.bytes += written as u64;
@@ -642,7 +648,7 @@ impl<'a> Recording<'a> {
 
     /// The periodic work between events: a chunk closed at least every
     /// `FLUSH_EVERY`, the progress line (`held`: bytes held back), the beacon.
-    fn keep_up(&mut self, held: usize) -> Result<()> {
+    fn keep_up(&mut self, held: impl Fn() -> usize) -> Result<()> {
         if let Some(w) = self.writer.as_mut() {
             if self.pending > 0 && self.last_flush.elapsed() >= FLUSH_EVERY {
                 close_chunk(w, &self.opts.out, &mut self.pending, &mut self.last_flush)?;
@@ -667,7 +673,7 @@ impl<'a> Recording<'a> {
             )
         };
         if let Some(s) = self.started {
-            self.progress.tick(&self.chans, s, 0, true);
+            self.progress.tick(&self.chans, s, || 0, true);
         }
         if let Some(Some(b)) = self.beacon.as_mut() {
             b.publish(figures(&self.chans));
@@ -733,17 +739,18 @@ impl<'a> Recording<'a> {
     }
 }
 
-/// Writes one payload of channel `c` as its messages (telemetry: one per
-/// tick, at the tick's own time); returns the bytes written.
+/// Writes one payload of channel `c`, of `time_ns`, as its messages
+/// (telemetry: one per tick, at the tick's own time); returns the bytes
+/// written.
 fn write_message(
     w: &mut Writer<RecordingFile>,
     c: &mut Chan,
     data: &[u8],
+    time_ns: u64,
     cell_time_ns: u64,
     encoded: &mut Vec<u8>,
 ) -> Result<usize> {
     let tick = read_uint(data, 0, 8).unwrap_or(0);
-    let time_ns = read_uint(data, 8, 8).unwrap_or(0);
     let mut header = MessageHeader {
         channel_id: c.id,
         // MCAP sequences are 32 bits; ticks wrap after 2.5 days at 20 kHz.

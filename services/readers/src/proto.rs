@@ -612,17 +612,11 @@ fn copy<const N: usize>(data: &[u8], at: usize, dst: &mut [u8]) -> usize {
     N
 }
 
-/// Writes `v` as a varint to `dst`, returning its length.
+/// Writes `v` as a varint to `dst` (prost's encoder), returning its length.
 #[inline]
-fn varint(mut v: u64, dst: &mut [u8]) -> usize {
-    let mut n = 0;
-    while v >= 0x80 {
-        dst[n] = (v as u8) | 0x80;
-        v >>= 7;
-        n += 1;
-    }
-    dst[n] = v as u8;
-    n + 1
+fn varint(v: u64, mut dst: &mut [u8]) -> usize {
+    encoding::encode_varint(v, &mut dst);
+    encoding::encoded_len_varint(v)
 }
 
 fn wire_type(ty: &str) -> WireType {
