@@ -408,6 +408,9 @@ pub mod cmd_flags {
     /// `handover.contour_error_bound_m`: right after a hand-over, the HAL
     /// hands the robot back to the former controller.
     pub const OVER_BOUND: u32 = 4;
+    /// Inside a job, a joint of the tick before lagged its reference by more
+    /// than `handover.tracking_error_bound_rad`: handed back as `OVER_BOUND`.
+    pub const OVER_TRACKING: u32 = 8;
 }
 
 /// Bits of `ReferenceSample::flags`.

@@ -318,6 +318,11 @@ pub struct HandoverSection {
     pub max_missed_in_row: u32,
     /// Within the window: a contour error above this hands back [m].
     pub contour_error_bound_m: f64,
+    /// Within the window: a joint further than this from its reference
+    /// hands back, rotor side [rad]. A lag along the path is no contour
+    /// error; below `controller.max_reference_step_rad`, so that the
+    /// controller handed back still accepts the job's reference.
+    pub tracking_error_bound_rad: f64,
     /// A shadow that sends nothing for this long is dropped; in lockstep
     /// the HAL waits this long for its answer [ms].
     pub shadow_timeout_ms: u64,
@@ -666,6 +671,14 @@ impl CellConfig {
                 "above the Nyquist rate of cell.tick_hz",
             );
         }
+        let h = &self.handover;
+        if h.tracking_error_bound_rad > k.max_reference_step_rad / 2.0 {
+            return c.fail(
+                "handover.tracking_error_bound_rad",
+                h.tracking_error_bound_rad,
+                "must be at most half of controller.max_reference_step_rad: the controller handed back would refuse the job",
+            );
+        }
         self.check_imperfections(c)?;
         let s = &self.supervisor;
         if s.feed_m_s > s.max_feed_m_s {
@@ -1002,6 +1015,7 @@ const RULES: &[Rule] = &[
     rule!(handover.window_ms => Within(0.0, 3_600_000.0)),
     rule!(handover.max_missed_in_row => Within(1.0, 1e6)),
     rule!(handover.contour_error_bound_m => Within(1e-7, 1.0)),
+    rule!(handover.tracking_error_bound_rad => Positive),
     rule!(handover.shadow_timeout_ms => Within(1.0, 600_000.0)),
     rule!(handover.snapshot_timeout_ms => Within(1.0, 600_000.0)),
     rule!(bridge.status_hz => Within(0.1, 1000.0)),
@@ -1294,6 +1308,11 @@ mod tests {
                 "lockstep_reference_wait_ms = 1000",
                 "lockstep_reference_wait_ms = 1500",
                 "controller.lockstep_reference_wait_ms",
+            ),
+            (
+                "tracking_error_bound_rad = 0.5 ",
+                "tracking_error_bound_rad = 1.5 ",
+                "handover.tracking_error_bound_rad",
             ),
         ] {
             assert!(shipped().contains(from), "{from}");

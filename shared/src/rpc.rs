@@ -271,7 +271,8 @@ pub struct HandoverInfo {
     /// hand-over replaced (by the operator or automatic).
     pub handovers: u64,
     pub rollbacks: u64,
-    /// Why the last swap happened (`operator`, `rollback`, `missed-commands`, `contour-error`).
+    /// Why the last swap happened (`operator`, `rollback`, `missed-commands`, `contour-error`,
+    /// `tracking-error`).
     pub reason: String,
     /// How the last shadow ended, empty while none has: why and which process.
     pub shadow_end: String,

@@ -277,6 +277,9 @@ wire_enum! {
         Silent = 5 => "silent",
         /// The shadow sent a non-finite current.
         Garbage = 6 => "garbage",
+        /// Within the window, a joint lagged its reference by more than
+        /// `handover.tracking_error_bound_rad`.
+        TrackingError = 7 => "tracking-error",
     }
 }
 
@@ -288,6 +291,7 @@ impl HandoverReason {
             HandoverReason::Rollback
                 | HandoverReason::MissedCommands
                 | HandoverReason::ContourError
+                | HandoverReason::TrackingError
         )
     }
 }

@@ -16,7 +16,11 @@ fn run_quiet(cell: &Cell) -> Job {
 
 /// Starts a job and waits until it moves.
 fn start_job(cell: &Cell) -> u64 {
-    let v = cell.json(&["run", "--feed", FEED, "--json"]);
+    start_job_at(cell, FEED)
+}
+
+fn start_job_at(cell: &Cell, feed: &str) -> u64 {
+    let v = cell.json(&["run", "--feed", feed, "--json"]);
     let id = v["job_id"].as_u64().expect("job_id");
     cell.wait_until("the job runs", Duration::from_secs(20), |s| {
         s.state == CellState::Run
@@ -131,10 +135,11 @@ fn a_hand_over_to_cc_and_back_is_as_smooth_as_a_hot_swap() {
 }
 
 #[test]
-fn a_candidate_past_the_contour_bound_is_rolled_back_automatically() {
+fn a_candidate_past_a_bound_is_rolled_back_automatically() {
     let cell = Cell::start("horoll");
     // The candidate's gains: a thousandth of the paper's, its disturbance
-    // observer all but off: the platform sags away from the path.
+    // observer all but off: the platform sags away from the path, across
+    // it (contour error) or, on the approach, along it (tracking error).
     let mut cfg = std::fs::read_to_string(cell.dir.join("cell.toml")).unwrap();
     for (from, to) in [
         ("kp = 1000.0 ", "kp = 1.0 "),
@@ -147,20 +152,23 @@ fn a_candidate_past_the_contour_bound_is_rolled_back_automatically() {
     let weak = cell.dir.join("weak.toml");
     std::fs::write(&weak, cfg).unwrap();
 
-    let id = start_job(&cell);
+    // A slow job: on a loaded machine the candidate may take a while to
+    // start, and the hand-over must land inside the job.
+    let id = start_job_at(&cell, "0.01");
     shadow_start(&cell, &["--config", weak.to_str().unwrap()]);
     handover(&cell, &[]);
     let s = cell.wait_until("rolled back", Duration::from_secs(20), |s| {
         s.handover.rollbacks == 1
     });
-    assert_eq!(s.handover.reason, "contour-error", "{s}");
+    let why = s.handover.reason.clone();
+    assert!(why == "contour-error" || why == "tracking-error", "{s}");
+    assert!(s.handover.trigger_tick > 0, "{s}");
+    // The controller handed back takes the job up where the candidate
+    // left it and finishes it.
     let done = finish(&cell, id);
     assert_eq!((done.handovers, done.rollbacks), (1, 1), "{done}");
-    assert_eq!(
-        done.rollback_reasons,
-        vec!["contour-error".to_string()],
-        "{done}"
-    );
+    assert_eq!(done.rollback_reasons, vec![why], "{done}");
+    assert_eq!(done.ticks_missing, 0, "{done}");
     assert!(cell.status().healthy());
 }
 

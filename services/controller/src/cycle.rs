@@ -63,10 +63,12 @@ pub struct Cycle {
     worked: Worked,
     /// The sample answered last and its command, to answer a copy of it.
     answered: Option<(HalFeedback, CurrentCommand)>,
-    /// `handover.contour_error_bound_m`, and whether the last recorded tick
-    /// of a job passed it (`cmd_flags::OVER_BOUND` in the next command).
+    /// `handover.contour_error_bound_m` and `tracking_error_bound_rad`, and
+    /// which of them the last recorded tick of a job passed
+    /// (`cmd_flags::OVER_BOUND` or `OVER_TRACKING`, in the next command).
     bound_m: f64,
-    over_bound: bool,
+    tracking_bound_rad: f64,
+    past_bound: u32,
 }
 
 /// The reference stream as the controller's status reports it.
@@ -169,7 +171,8 @@ impl Cycle {
             worked: Worked::default(),
             answered: None,
             bound_m: cfg.handover.contour_error_bound_m,
-            over_bound: false,
+            tracking_bound_rad: cfg.handover.tracking_error_bound_rad,
+            past_bound: 0,
         })
     }
 
@@ -402,11 +405,7 @@ impl Cycle {
             flags |= tm_flags::RESYNCED;
         }
 
-        let mut cmd_flags_out = if self.over_bound {
-            cmd_flags::OVER_BOUND
-        } else {
-            0
-        };
+        let mut cmd_flags_out = self.past_bound;
         let mut underrun = false;
         let r = match self.refs.pop() {
             Some(s) if self.reference_ok(&s, &q, fb.clock) => {
@@ -542,9 +541,7 @@ impl Cycle {
             (None, None)
         };
         let contour_error_m = contour.unwrap_or_else(|| dist(&x, &r.x_m));
-        // NaN passes too: no number is no bound kept.
-        self.over_bound = flags & tm_flags::JOB != 0
-            && (!contour_error_m.is_finite() || contour_error_m > self.bound_m);
+        self.past_bound = self.past_bound(flags, contour_error_m, &q, &r.q_rad);
         let true_contour_error_m = true_contour.unwrap_or_else(|| dist(&fb.true_x_m, &r.x_m));
 
         let telemetry = TelemetrySample {
@@ -595,6 +592,30 @@ impl Cycle {
     /// exempts a sample: a lockstep RESET sample is measured against the home
     /// pose the reset puts the plant in, and in realtime, where nothing is
     /// reset, against the robot.
+    /// Which hand-over bound a job's tick passed: its contour error, else a
+    /// joint's lag behind its reference. NaN passes too: no number is no
+    /// bound kept.
+    fn past_bound(
+        &self,
+        flags: u32,
+        contour_error_m: f64,
+        q: &Vector3<f64>,
+        q_ref: &[f64; 3],
+    ) -> u32 {
+        if flags & tm_flags::JOB == 0 {
+            return 0;
+        }
+        if !contour_error_m.is_finite() || contour_error_m > self.bound_m {
+            return cmd_flags::OVER_BOUND;
+        }
+        let within = |i: usize| (q[i] - q_ref[i]).abs() <= self.tracking_bound_rad;
+        if (0..3).all(within) {
+            0
+        } else {
+            cmd_flags::OVER_TRACKING
+        }
+    }
+
     fn reference_ok(&self, s: &ReferenceSample, q: &Vector3<f64>, clock: u32) -> bool {
         let from = if s.flags & ref_flags::RESET != 0 && clock == ClockMode::Lockstep.code() {
             self.home_q
@@ -673,5 +694,33 @@ mod tests {
         let (u, sent) = update(&mut c, &sample(8, ClockMode::Lockstep));
         assert!(matches!(u, Update::Superseded));
         assert!(sent.is_empty());
+    }
+
+    /// Inside a job, the contour error is checked first; a joint lagging its
+    /// reference past the tracking bound is flagged even on the path.
+    #[test]
+    fn a_job_tick_past_a_bound_is_flagged_for_the_next_command() {
+        let c = cycle();
+        let q = Vector3::new(1.0, 2.0, 3.0);
+        let on = [1.0, 2.0, 3.0];
+        let lagging = [1.0, 2.0 + 1.5 * c.tracking_bound_rad, 3.0];
+        let job = tm_flags::JOB;
+        assert_eq!(c.past_bound(job, 0.0, &q, &on), 0);
+        assert_eq!(
+            c.past_bound(job, 2.0 * c.bound_m, &q, &on),
+            cmd_flags::OVER_BOUND
+        );
+        assert_eq!(c.past_bound(job, f64::NAN, &q, &on), cmd_flags::OVER_BOUND);
+        assert_eq!(
+            c.past_bound(job, 0.0, &q, &lagging),
+            cmd_flags::OVER_TRACKING
+        );
+        let lost = [f64::NAN, 2.0, 3.0];
+        assert_eq!(c.past_bound(job, 0.0, &q, &lost), cmd_flags::OVER_TRACKING);
+        assert_eq!(
+            c.past_bound(0, 2.0 * c.bound_m, &q, &lagging),
+            0,
+            "no job, no bound"
+        );
     }
 }

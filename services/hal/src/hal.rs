@@ -362,16 +362,14 @@ impl Hal {
         let had_whole_period = !self.prev_late && t.slipped == 0;
         self.prev_late = t.late;
         let fresh = self.pending.is_some();
-        let over_bound = self
-            .pending
-            .is_some_and(|c| c.flags & cmd_flags::OVER_BOUND != 0);
+        let past_bound = self.pending.and_then(|c| past_bound(c.flags));
         let next_sample = self.next_sample();
         self.owners.at_tick(self.tick);
         self.owners.latched(
             expected,
             next_sample,
             fresh || !had_whole_period || !self.plant.enabled(),
-            over_bound,
+            past_bound,
             realtime,
         );
         let next = match self.pending.take() {
@@ -637,6 +635,17 @@ impl Hal {
     }
 }
 
+/// The bound a command's controller says the tick before passed, if any.
+fn past_bound(flags: u32) -> Option<HandoverReason> {
+    if flags & cmd_flags::OVER_BOUND != 0 {
+        Some(HandoverReason::ContourError)
+    } else if flags & cmd_flags::OVER_TRACKING != 0 {
+        Some(HandoverReason::TrackingError)
+    } else {
+        None
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -737,10 +746,19 @@ mod tests {
         }
     }
 
-    /// Right after a hand-over, a command flagged `OVER_BOUND` hands the
-    /// robot back at the next sample, in realtime as in lockstep.
+    /// Right after a hand-over, a command flagged `OVER_BOUND` or
+    /// `OVER_TRACKING` hands the robot back at the next sample.
     #[test]
-    fn a_new_live_controller_past_the_contour_bound_is_handed_back() {
+    fn a_new_live_controller_past_a_bound_is_handed_back() {
+        for (over, why) in [
+            (cmd_flags::OVER_BOUND, HandoverReason::ContourError),
+            (cmd_flags::OVER_TRACKING, HandoverReason::TrackingError),
+        ] {
+            handed_back_on(over, why);
+        }
+    }
+
+    fn handed_back_on(over: u32, why: HandoverReason) {
         let mut h = hal(ClockMode::Realtime);
         let answer = |h: &mut Hal, pid: u32, k: u64, flags: u32| {
             let mut c = cmd(k, 0.1);
@@ -766,7 +784,7 @@ mod tests {
             }
             h.latch(on_time());
             let _ = h.feedback(0);
-            let flag = if k >= 15 { cmd_flags::OVER_BOUND } else { 0 };
+            let flag = if k >= 15 { over } else { 0 };
             answer(&mut h, 7, k, 0);
             answer(&mut h, 8, k, flag);
             h.step();
@@ -775,7 +793,7 @@ mod tests {
             (h.owners.handovers, h.owners.rollbacks, h.owners.live()),
             (1, 1, 7)
         );
-        assert_eq!(h.owners.handover_reason, HandoverReason::ContourError);
+        assert_eq!(h.owners.handover_reason, why);
         assert_eq!(h.owners.handover_tick, 16);
     }
 

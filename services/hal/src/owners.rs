@@ -246,16 +246,18 @@ impl Owners {
     }
 
     /// Tick boundary: the answer to the sample of `answered` was latched
-    /// (`fresh`: it came in time, or the tick is excused), the sample of
-    /// `next` goes out next. Counts the shadow's misses and watches a new
-    /// live controller: `Some` is an automatic hand-back, carried out.
+    /// (`fresh`: it came in time, or the tick is excused; `past_bound`: its
+    /// controller found the tick before past a bound, `ContourError` or
+    /// `TrackingError`), the sample of `next` goes out next. Counts the
+    /// shadow's misses and watches a new live controller: `Some` is an
+    /// automatic hand-back, carried out.
     #[inline]
     pub fn latched(
         &mut self,
         answered: u64,
         next: u64,
         fresh: bool,
-        over_bound: bool,
+        past_bound: Option<HandoverReason>,
         realtime: bool,
     ) -> Option<HandoverReason> {
         if self.shadow != 0 && !self.shadow_answered(answered) {
@@ -265,10 +267,10 @@ impl Owners {
             return None;
         }
         let shadow_keeps_up = self.shadow_last.is_some_and(|t| t + 2 >= answered);
-        if over_bound && shadow_keeps_up {
+        if let Some(reason) = past_bound.filter(|_| shadow_keeps_up) {
             self.trigger_tick = answered.saturating_sub(1);
-            self.swap(next, HandoverReason::ContourError);
-            return Some(HandoverReason::ContourError);
+            self.swap(next, reason);
+            return Some(reason);
         }
         if !realtime {
             return None;
@@ -430,11 +432,11 @@ mod tests {
         o.hand_over(20, 6, HandoverReason::Operator);
         for k in 6..8 {
             assert!(o.shadow_answer(&cmd(10, k, 0.1)));
-            assert_eq!(o.latched(k, k + 1, false, false, true), None);
+            assert_eq!(o.latched(k, k + 1, false, None, true), None);
         }
         assert!(o.shadow_answer(&cmd(10, 8, 0.1)));
         assert_eq!(
-            o.latched(8, 9, false, false, true),
+            o.latched(8, 9, false, None, true),
             Some(HandoverReason::MissedCommands)
         );
         assert_eq!((o.live(), o.shadow(), o.rollbacks), (10, 20, 1));

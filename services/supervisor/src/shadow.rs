@@ -4,9 +4,9 @@
 //! names it to the HAL once it runs, and asks the HAL to swap live and
 //! shadow (`cellctl handover`); the HAL swaps between two samples and
 //! counts. Within `handover.window_ms` after a hand-over the HAL hands back
-//! by itself, on missed commands or a command flagged `OVER_BOUND` (the
-//! new live controller's contour error passed the bound), and the
-//! supervisor reports it.
+//! by itself, on missed commands or a command flagged `OVER_BOUND` or
+//! `OVER_TRACKING` (the new live controller's contour or tracking error
+//! passed its bound), and the supervisor reports it.
 
 use super::serve::reply;
 use super::{Supervisor, ACK_TIMEOUT};
