@@ -186,6 +186,13 @@ impl Doorbell {
         self.word(side).sleepers.load(Ordering::Relaxed) != 0
     }
 
+    /// The CPU `side` last rang from, if it has rung.
+    #[inline]
+    pub fn cpu_of(&self, side: Side) -> Option<usize> {
+        let c = self.word(side).cpu.load(Ordering::Relaxed);
+        (c != 0).then(|| c as usize - 1)
+    }
+
     /// `side` last rang from the CPU this thread runs on: while it waits
     /// for the CPU there, spinning only keeps it off.
     #[inline]

@@ -463,8 +463,8 @@ pub struct JobSummary {
     /// Job ticks the controller never ran (their samples were superseded
     /// before it looked): together with lost telemetry, `ticks_missing`.
     pub skipped_ticks: u64,
-    /// 64-bit FNV-1a digest (hex) of the job's telemetry after its first
-    /// sample: each sample's tick from the job's start, reference index, law,
+    /// 64-bit digest (hex, a word at a time) of the job's telemetry after
+    /// its first sample: each sample's tick from the job's start, reference index, law,
     /// flags, q, commanded current and contour error, bit for bit. Two
     /// lockstep runs of a job agree on it; the first sample is answered in
     /// the pose the previous job left, before the plant reset.

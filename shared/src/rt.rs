@@ -438,6 +438,34 @@ impl Sched {
         }
     }
 
+    /// A lockstep loop: nice 0, SCHED_OTHER, and where the process may use
+    /// two CPUs or more, on one CPU apart from its peer's: the HAL stays on
+    /// the CPU it runs on (`here`), the controller takes every other one
+    /// (`peer`: the HAL's). Left to the kernel, a busy program beside the
+    /// cell ends with a CPU to itself and both loops on the other: their
+    /// yields to each other halve each one's load, which the balancer reads
+    /// as balanced, and the loops take turns instead of running together
+    /// (docs/performance.md: lockstep beside busy processes). Cells started
+    /// side by side stay where the kernel spread them.
+    pub fn lockstep_loop(layout: &RoleCpus, here: Option<usize>, peer: Option<usize>) -> Sched {
+        let all = layout.all;
+        let cpus = match (here, peer) {
+            (Some(c), _) if all.contains(c) && all.cpus().nth(1).is_some() => CpuSet::one(c),
+            (None, Some(p)) if all.contains(p) && !all.without(p).is_empty() => all.without(p),
+            _ => all,
+        };
+        Sched {
+            cpus,
+            ..Sched::lockstep(layout)
+        }
+    }
+
+    /// The CPU the calling thread runs on now.
+    pub fn current_cpu() -> Option<usize> {
+        // SAFETY: sched_getcpu has no preconditions.
+        usize::try_from(unsafe { libc::sched_getcpu() }).ok()
+    }
+
     /// Applies this to the calling thread. Allocation-free; refusals are
     /// reported in the result, never fatal.
     pub fn apply(&self) -> Applied {
@@ -901,6 +929,35 @@ mod tests {
         rt.placement = Placement::Shared;
         rt.fifo_priority = 0;
         assert_eq!(prio(&rt, Role::ControllerLoop), 0);
+    }
+
+    #[test]
+    fn lockstep_loops_take_cpus_apart_where_there_are_two() {
+        let two = RoleCpus {
+            hal: CpuSet::one(1),
+            controller: CpuSet::one(1),
+            helpers: CpuSet::one(0),
+            all: CpuSet::one(0).with(1),
+        };
+        assert_eq!(
+            Sched::lockstep_loop(&two, Some(0), None).cpus,
+            CpuSet::one(0)
+        );
+        assert_eq!(
+            Sched::lockstep_loop(&two, None, Some(0)).cpus,
+            CpuSet::one(1)
+        );
+        // Not known where the HAL is, or not a CPU of ours: anywhere.
+        assert_eq!(Sched::lockstep_loop(&two, None, None).cpus, two.all);
+        assert_eq!(Sched::lockstep_loop(&two, None, Some(7)).cpus, two.all);
+        let one = RoleCpus {
+            all: CpuSet::one(3),
+            ..two
+        };
+        assert_eq!(Sched::lockstep_loop(&one, Some(3), None).cpus, one.all);
+        assert_eq!(Sched::lockstep_loop(&one, None, Some(3)).cpus, one.all);
+        let s = Sched::lockstep_loop(&two, Some(1), None);
+        assert_eq!((s.nice, s.fifo_priority, s.slice_ns), (0, 0, 0));
     }
 
     #[test]

@@ -52,13 +52,15 @@ fn status_reports_the_documented_keys() {
     assert_eq!(s["controller"], "ijc");
     assert!(s.hal.drives_enabled, "{s}");
     assert_eq!(s.hal.fault, 0);
-    // Lockstep loops spin and must not be FIFO (they would starve the cell),
-    // nor pinned or reniced.
+    // Lockstep loops spin and must not be FIFO (they would starve the cell)
+    // nor reniced; with two CPUs or more the controller's is on a CPU apart
+    // from the HAL's.
     let sched = &s.loop_sched;
-    assert!(
-        sched.ends_with("nice 0, SCHED_OTHER") && sched.contains("not pinned"),
-        "{s}"
-    );
+    assert!(sched.ends_with("nice 0, SCHED_OTHER"), "{s}");
+    let cpus = std::thread::available_parallelism().map_or(1, |n| n.get());
+    if cpus == 2 {
+        assert!(sched.starts_with("CPU "), "{s}");
+    }
     assert_eq!(s.loop_allocations, 0, "{s}");
     for key in [
         "period_mean_ns",

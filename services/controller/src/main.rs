@@ -327,7 +327,7 @@ impl<'a> Loop<'a> {
                 continue;
             };
             let start = rt::now_ns();
-            self.take_in(clock);
+            self.take_in(clock, fb.shadow_pid != 0);
             let ports = self.ports;
             let allocated = cell_shared::alloc::thread_allocations();
             let act = self.roles.take(
@@ -492,9 +492,10 @@ impl<'a> Loop<'a> {
             .filter(|_| self.cfg.realtime.placement == Placement::Shared)
     }
 
-    /// A sample came: the loop runs, under the sample's clock.
+    /// A sample came: the loop runs, under the sample's clock (`shadowed`:
+    /// the sample names a shadow).
     #[inline]
-    fn take_in(&mut self, clock: ClockMode) {
+    fn take_in(&mut self, clock: ClockMode, shadowed: bool) {
         self.state = LoopState::Running;
         if !self.bell_tried {
             // Once: the HAL made its doorbell before its first sample. The
@@ -505,7 +506,7 @@ impl<'a> Loop<'a> {
                 .allocs
                 .transport(|| ipc::domain().ok().and_then(|d| Doorbell::open(&d).ok()));
         }
-        self.follow_clock(clock);
+        self.follow_clock(clock, shadowed);
         self.clock = Some(clock);
     }
 
@@ -585,14 +586,19 @@ impl<'a> Loop<'a> {
 
     /// Sets the loop thread up for `clock` when it changed: in realtime on
     /// the loop CPU at `loop_nice` (SCHED_FIFO if configured), in lockstep
-    /// anywhere at nice 0 (its loop spins on the HAL and must not starve the
-    /// cell). Allocation-free; the telemetry thread logs the outcome.
+    /// at nice 0 on a CPU apart from the HAL's (`Sched::lockstep_loop`).
+    /// Allocation-free; the telemetry thread logs the outcome.
     #[inline]
-    fn follow_clock(&mut self, clock: ClockMode) {
+    fn follow_clock(&mut self, clock: ClockMode, shadowed: bool) {
         // A candidate takes up the live state (megabytes copied) off the
-        // loops' CPU, at nice 0: only a shadow shares their CPU and priority.
-        let candidate = self.roles.role() == ControllerRole::Candidate;
-        if self.sched.is_some_and(|(c, _)| c == (clock, candidate)) {
+        // loops' CPU, at nice 0: only a shadow shares their CPU and priority
+        // in realtime. In lockstep, live and shadow beside each other are
+        // three loops on the HAL's ticks: both controllers placed by the
+        // kernel ran jobs 2.5 times as fast as the live one pinned.
+        let role = self.roles.role();
+        let candidate = role == ControllerRole::Candidate;
+        let free = candidate || (clock == ClockMode::Lockstep && shadowed);
+        if self.sched.is_some_and(|(c, _)| c == (clock, free)) {
             return;
         }
         let sched = match clock {
@@ -610,9 +616,13 @@ impl<'a> Loop<'a> {
                     },
                 }
             }
-            ClockMode::Lockstep => Sched::lockstep(&self.layout),
+            ClockMode::Lockstep if free => Sched::lockstep(&self.layout),
+            ClockMode::Lockstep => {
+                let hal = self.bell.as_ref().and_then(|b| b.cpu_of(Side::Hal));
+                Sched::lockstep_loop(&self.layout, None, hal)
+            }
         };
-        self.sched = Some(((clock, candidate), sched.apply()));
+        self.sched = Some(((clock, free), sched.apply()));
     }
 
     /// Lockstep has no deadline: a full telemetry ring waits for the telemetry

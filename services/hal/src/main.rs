@@ -128,7 +128,7 @@ fn run(args: Args) -> Result<()> {
         let mode = hal.clock();
         let sched = match mode {
             ClockMode::Realtime => Sched::realtime(&cfg.realtime, &layout, Role::HalLoop),
-            ClockMode::Lockstep => Sched::lockstep(&layout),
+            ClockMode::Lockstep => Sched::lockstep_loop(&layout, Sched::current_cpu(), None),
         };
         hal.sched = sched.apply();
         tracing::info!(

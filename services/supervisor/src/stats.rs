@@ -29,7 +29,8 @@ pub struct JobRecorder {
     pub underruns: u64,
     pub overruns: u64,
     pub switches: u64,
-    last: Option<TelemetrySample>,
+    /// What a law switch is checked against: the sample before it.
+    last: Option<SwitchSide>,
     pub switch_ticks: Vec<u64>,
     pub switch_max_step_a: f64,
     pub switch_bound_violations: u64,
@@ -46,7 +47,9 @@ pub struct JobRecorder {
     digest: Digest,
 }
 
-/// FNV-1a, 64 bits, over the job's telemetry (see `JobSummary::telemetry_digest`).
+/// A 64-bit digest of the job's telemetry (see `JobSummary::telemetry_digest`),
+/// a word at a time: each step (xor, odd multiply, xor-shift) is a bijection
+/// of the state, so two runs that differ in one word always differ.
 #[derive(Debug, Clone, Copy)]
 struct Digest {
     hash: u64,
@@ -63,11 +66,10 @@ impl Default for Digest {
 }
 
 impl Digest {
-    fn bytes(&mut self, b: &[u8]) {
-        for x in b {
-            self.hash ^= u64::from(*x);
-            self.hash = self.hash.wrapping_mul(0x0100_0000_01b3);
-        }
+    #[inline]
+    fn word(&mut self, w: u64) {
+        let h = (self.hash ^ w).wrapping_mul(0x0000_0100_0000_01b3);
+        self.hash = h ^ (h >> 32);
     }
 
     fn add(&mut self, s: &TelemetrySample) {
@@ -76,12 +78,31 @@ impl Digest {
             self.first_tick = Some(s.tick);
             return;
         };
-        self.bytes(&(s.tick - first).to_le_bytes());
-        self.bytes(&s.ref_index.to_le_bytes());
-        self.bytes(&s.law.to_le_bytes());
-        self.bytes(&s.flags.to_le_bytes());
+        self.word(s.tick - first);
+        self.word(s.ref_index);
+        self.word(u64::from(s.law) | u64::from(s.flags) << 32);
         for v in s.q_rad.iter().chain(&s.iq_a).chain([&s.contour_error_m]) {
-            self.bytes(&v.to_bits().to_le_bytes());
+            self.word(v.to_bits());
+        }
+    }
+}
+
+/// A sample's law and currents, one side of a law switch.
+#[derive(Debug, Clone, Copy)]
+struct SwitchSide {
+    law: u32,
+    iq_a: [f64; 3],
+    ijc_a: [f64; 3],
+    cc_bound_a: [f64; 3],
+}
+
+impl SwitchSide {
+    fn of(s: &TelemetrySample) -> Self {
+        SwitchSide {
+            law: s.law,
+            iq_a: s.iq_a,
+            ijc_a: s.ijc_a,
+            cc_bound_a: s.cc_bound_a,
         }
     }
 }
@@ -150,7 +171,7 @@ impl JobRecorder {
     /// within its bound (the paper's bounded `k sw(s)`). `iq - ijc` is the CC
     /// term actually applied, so the check needs no statistics: IJC runs
     /// every tick under both laws and its step is taken out exactly.
-    fn check_switch(&mut self, p: &TelemetrySample, s: &TelemetrySample) {
+    fn check_switch(&mut self, p: &SwitchSide, s: &SwitchSide, tick: u64) {
         let bounded = |code: u32| Law::try_from(code).is_ok_and(Law::beyond_ijc_is_the_cc_term);
         let checked = bounded(p.law) && bounded(s.law);
         for j in 0..3 {
@@ -164,7 +185,7 @@ impl JobRecorder {
             if switched > bound + SWITCH_TOLERANCE_A {
                 self.switch_bound_violations += 1;
                 tracing::warn!(
-                    tick = s.tick,
+                    tick,
                     joint = j,
                     step_a = step,
                     switched_a = switched,
@@ -202,12 +223,13 @@ impl JobRecorder {
         if s.flags & tm_flags::OVERRUN != 0 {
             self.overruns += 1;
         }
+        let side = SwitchSide::of(s);
         if let Some(p) = self.last.filter(|p| p.law != s.law) {
             self.switches += 1;
             self.switch_ticks.push(s.tick);
-            self.check_switch(&p, s);
+            self.check_switch(&p, &side, s.tick);
         }
-        self.last = Some(*s);
+        self.last = Some(side);
 
         if s.flags & tm_flags::CONTOUR != 0 {
             // From the job's first tick in integer nanoseconds, so that the
