@@ -22,9 +22,9 @@ use std::process::{Child, Command, Stdio};
 /// Quiet machine: the doorbell keeps at least this share of spinning's speed.
 pub const GOAL_QUIET_RATIO: f64 = 0.95;
 /// Speed with one busy process beside the cell [x real time].
-pub const GOAL_ONE_BUSY_X: f64 = 2.0;
+pub const GOAL_ONE_BUSY_X: f64 = 10.0;
 /// Speed with two busy processes beside the cell [x real time].
-pub const GOAL_TWO_BUSY_X: f64 = 1.0;
+pub const GOAL_TWO_BUSY_X: f64 = 6.0;
 
 /// The policies compared, as `lockstep_wait` spells them.
 const POLICIES: [&str; 2] = ["doorbell", "spin"];
