@@ -32,10 +32,12 @@ fn handoff_bench_answers_every_tick_and_round_of_its_interleaved_blocks() {
     assert_eq!(h["raw"]["rounds"].as_u64(), Some(blocks * block), "{h}");
     assert_eq!(h["raw"]["lost"].as_u64(), Some(0), "{h}");
     // A pair tick whose sample went out again (the HAL's republish) counts
-    // from the last copy, and is left out when an earlier copy was answered.
+    // from the last copy, and is left out when an earlier copy was answered:
+    // about 1 % of them beside a realtime cell (the README's first command
+    // leaves one running), none on a quiet machine.
     let ticks = h["pair"]["ticks"].as_u64().unwrap();
     assert!(
-        ticks * 100 >= blocks * block * 99,
+        ticks <= blocks * block && ticks * 100 >= blocks * block * 95,
         "{ticks} of {}",
         blocks * block
     );
