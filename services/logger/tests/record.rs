@@ -355,7 +355,14 @@ fn a_killed_logger_leaves_a_readable_file() {
             "zstd",
         ],
     );
-    std::thread::sleep(Duration::from_millis(2_500));
+    // Killed once it has written several chunks, however long its start
+    // took (a process started beside a realtime cell's FIFO loops may wait
+    // a second or two for a CPU).
+    let deadline = std::time::Instant::now() + Duration::from_secs(15);
+    let written = || std::fs::metadata(&out).map_or(0, |m| m.len());
+    while written() < 4_000_000 && std::time::Instant::now() < deadline {
+        std::thread::sleep(Duration::from_millis(50));
+    }
     signal(&child, libc::SIGKILL);
     let _ = finish(child, Duration::from_secs(5));
     stop.store(true, Ordering::Relaxed);
@@ -390,7 +397,8 @@ fn a_killed_logger_leaves_a_readable_file() {
         topics.insert(m.channel.topic.clone());
         n += 1;
     }
-    // Chunks close every 1 MiB (~0.13 s of telemetry) or 1 s: most of ~2 s is there.
+    // Chunks close every 1 MiB (~0.13 s of telemetry) or 1 s: all but the
+    // last of what it wrote is there.
     assert!(n > 500, "only {n} messages readable");
     assert!(topics.contains(channels::TELEMETRY.name), "{topics:?}");
     let r = cell_readers::report(&out, None).unwrap();
