@@ -49,6 +49,9 @@ struct Word {
     /// The CPU the ringing side ran on when it last rang, plus one (0: not
     /// known yet).
     cpu: AtomicU32,
+    /// The CPU this side's loop is pinned to, plus one (0: placed by the
+    /// kernel).
+    pinned: AtomicU32,
 }
 
 /// The CPU this thread runs on, plus one (0 if unknown). A load from the
@@ -186,10 +189,17 @@ impl Doorbell {
         self.word(side).sleepers.load(Ordering::Relaxed) != 0
     }
 
-    /// The CPU `side` last rang from, if it has rung.
+    /// Says which CPU this side's loop is pinned to (`None`: placed by the
+    /// kernel).
+    pub fn set_pinned(&self, side: Side, cpu: Option<usize>) {
+        let v = cpu.map_or(0, |c| c as u32 + 1);
+        self.word(side).pinned.store(v, Ordering::Release);
+    }
+
+    /// The CPU `side`'s loop is pinned to, if it is.
     #[inline]
-    pub fn cpu_of(&self, side: Side) -> Option<usize> {
-        let c = self.word(side).cpu.load(Ordering::Relaxed);
+    pub fn pinned(&self, side: Side) -> Option<usize> {
+        let c = self.word(side).pinned.load(Ordering::Acquire);
         (c != 0).then(|| c as usize - 1)
     }
 

@@ -460,6 +460,34 @@ impl Sched {
         }
     }
 
+    /// Whether a process other than `ours` has a SCHED_FIFO or SCHED_RR
+    /// thread (kernel threads aside): a realtime cell on this machine. Its
+    /// loops may hold a CPU all but whole, and a lockstep loop pinned there
+    /// would crawl; the kernel moves an unpinned one away. Reads /proc.
+    pub fn foreign_realtime_threads(ours: &[u32]) -> bool {
+        let Ok(procs) = std::fs::read_dir("/proc") else {
+            return false;
+        };
+        let pids = procs
+            .flatten()
+            .filter_map(|e| e.file_name().to_str()?.parse::<u32>().ok())
+            .filter(|p| !ours.contains(p));
+        for pid in pids {
+            let Ok(tasks) = std::fs::read_dir(format!("/proc/{pid}/task")) else {
+                continue;
+            };
+            for t in tasks.flatten() {
+                let Ok(stat) = std::fs::read_to_string(t.path().join("stat")) else {
+                    continue;
+                };
+                if is_user_realtime(&stat) {
+                    return true;
+                }
+            }
+        }
+        false
+    }
+
     /// The CPU the calling thread runs on now.
     pub fn current_cpu() -> Option<usize> {
         // SAFETY: sched_getcpu has no preconditions.
@@ -499,6 +527,20 @@ impl Sched {
             slice_us,
         }
     }
+}
+
+/// A thread's `/proc/.../stat` line says SCHED_FIFO or SCHED_RR, and not a
+/// kernel thread (`PF_KTHREAD`).
+fn is_user_realtime(stat: &str) -> bool {
+    const PF_KTHREAD: u64 = 0x0020_0000;
+    // Fields after the command, which may hold spaces: state is field 3.
+    let Some((_, rest)) = stat.rsplit_once(')') else {
+        return false;
+    };
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let field = |n: usize| f.get(n - 3).and_then(|v| v.parse::<u64>().ok());
+    let kernel = field(9).is_some_and(|flags| flags & PF_KTHREAD != 0);
+    !kernel && matches!(field(41), Some(1 | 2))
 }
 
 /// The scheduling of a helper thread that follows the cell's clock: off the
@@ -958,6 +1000,22 @@ mod tests {
         assert_eq!(Sched::lockstep_loop(&one, None, Some(3)).cpus, one.all);
         let s = Sched::lockstep_loop(&two, Some(1), None);
         assert_eq!((s.nice, s.fifo_priority, s.slice_ns), (0, 0, 0));
+    }
+
+    #[test]
+    fn realtime_threads_are_told_from_kernel_threads_and_ordinary_ones() {
+        // pid (comm) state ppid ... flags(9) ... policy(41): fields 3 to 41.
+        let stat = |comm: &str, flags: u64, policy: u32| {
+            let mut f: Vec<String> = (3..=41).map(|_| "0".to_string()).collect();
+            f[9 - 3] = flags.to_string();
+            f[41 - 3] = policy.to_string();
+            format!("42 ({comm}) {}", f.join(" "))
+        };
+        assert!(is_user_realtime(&stat("cell-hal", 0x40_0040, 1)));
+        assert!(is_user_realtime(&stat("a (b) c", 0, 2)));
+        assert!(!is_user_realtime(&stat("migration/0", 0x20_8040, 1)));
+        assert!(!is_user_realtime(&stat("bash", 0x40_0000, 0)));
+        assert!(!is_user_realtime("42 (short"));
     }
 
     #[test]

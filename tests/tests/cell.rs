@@ -53,12 +53,12 @@ fn status_reports_the_documented_keys() {
     assert!(s.hal.drives_enabled, "{s}");
     assert_eq!(s.hal.fault, 0);
     // Lockstep loops spin and must not be FIFO (they would starve the cell)
-    // nor reniced; with two CPUs or more the controller's is on a CPU apart
-    // from the HAL's.
+    // nor reniced; on two CPUs the controller's is on the one apart from the
+    // HAL's, unless a realtime cell beside it may hold that CPU.
     let sched = &s.loop_sched;
     assert!(sched.ends_with("nice 0, SCHED_OTHER"), "{s}");
     let cpus = std::thread::available_parallelism().map_or(1, |n| n.get());
-    if cpus == 2 {
+    if cpus == 2 && !cell_shared::rt::Sched::foreign_realtime_threads(&[]) {
         assert!(sched.starts_with("CPU "), "{s}");
     }
     assert_eq!(s.loop_allocations, 0, "{s}");

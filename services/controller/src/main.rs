@@ -618,7 +618,7 @@ impl<'a> Loop<'a> {
             }
             ClockMode::Lockstep if free => Sched::lockstep(&self.layout),
             ClockMode::Lockstep => {
-                let hal = self.bell.as_ref().and_then(|b| b.cpu_of(Side::Hal));
+                let hal = self.bell.as_ref().and_then(|b| b.pinned(Side::Hal));
                 Sched::lockstep_loop(&self.layout, None, hal)
             }
         };

@@ -128,9 +128,18 @@ fn run(args: Args) -> Result<()> {
         let mode = hal.clock();
         let sched = match mode {
             ClockMode::Realtime => Sched::realtime(&cfg.realtime, &layout, Role::HalLoop),
-            ClockMode::Lockstep => Sched::lockstep_loop(&layout, Sched::current_cpu(), None),
+            ClockMode::Lockstep => {
+                let ours = [std::process::id(), hal.owners.live(), hal.owners.shadow()];
+                let here = Sched::current_cpu().filter(|_| !Sched::foreign_realtime_threads(&ours));
+                Sched::lockstep_loop(&layout, here, None)
+            }
         };
         hal.sched = sched.apply();
+        if let Some(b) = &bell {
+            let pinned = (mode == ClockMode::Lockstep && hal.sched.cpu >= 0)
+                .then_some(hal.sched.cpu as usize);
+            b.set_pinned(Side::Hal, pinned);
+        }
         tracing::info!(
             clock = mode.name(),
             domain = %ipc::domain()?,
