@@ -409,7 +409,8 @@ pub mod cmd_flags {
     /// hands the robot back to the former controller.
     pub const OVER_BOUND: u32 = 4;
     /// Inside a job, a joint of the tick before lagged its reference by more
-    /// than `handover.tracking_error_bound_rad`: handed back as `OVER_BOUND`.
+    /// than `handover.tracking_error_bound_rad`: handed back as on
+    /// `OVER_BOUND`, the reason `TrackingError`.
     pub const OVER_TRACKING: u32 = 8;
 }
 

@@ -541,7 +541,7 @@ impl Cycle {
             (None, None)
         };
         let contour_error_m = contour.unwrap_or_else(|| dist(&x, &r.x_m));
-        self.past_bound = self.past_bound(flags, contour_error_m, &q, &r.q_rad);
+        self.past_bound = self.bound_passed(flags, contour_error_m, &q, &r.q_rad);
         let true_contour_error_m = true_contour.unwrap_or_else(|| dist(&fb.true_x_m, &r.x_m));
 
         let telemetry = TelemetrySample {
@@ -595,7 +595,7 @@ impl Cycle {
     /// Which hand-over bound a job's tick passed: its contour error, else a
     /// joint's lag behind its reference. NaN passes too: no number is no
     /// bound kept.
-    fn past_bound(
+    fn bound_passed(
         &self,
         flags: u32,
         contour_error_m: f64,
@@ -705,20 +705,26 @@ mod tests {
         let on = [1.0, 2.0, 3.0];
         let lagging = [1.0, 2.0 + 1.5 * c.tracking_bound_rad, 3.0];
         let job = tm_flags::JOB;
-        assert_eq!(c.past_bound(job, 0.0, &q, &on), 0);
+        assert_eq!(c.bound_passed(job, 0.0, &q, &on), 0);
         assert_eq!(
-            c.past_bound(job, 2.0 * c.bound_m, &q, &on),
+            c.bound_passed(job, 2.0 * c.bound_m, &q, &on),
             cmd_flags::OVER_BOUND
         );
-        assert_eq!(c.past_bound(job, f64::NAN, &q, &on), cmd_flags::OVER_BOUND);
         assert_eq!(
-            c.past_bound(job, 0.0, &q, &lagging),
+            c.bound_passed(job, f64::NAN, &q, &on),
+            cmd_flags::OVER_BOUND
+        );
+        assert_eq!(
+            c.bound_passed(job, 0.0, &q, &lagging),
             cmd_flags::OVER_TRACKING
         );
         let lost = [f64::NAN, 2.0, 3.0];
-        assert_eq!(c.past_bound(job, 0.0, &q, &lost), cmd_flags::OVER_TRACKING);
         assert_eq!(
-            c.past_bound(0, 2.0 * c.bound_m, &q, &lagging),
+            c.bound_passed(job, 0.0, &q, &lost),
+            cmd_flags::OVER_TRACKING
+        );
+        assert_eq!(
+            c.bound_passed(0, 2.0 * c.bound_m, &q, &lagging),
             0,
             "no job, no bound"
         );
