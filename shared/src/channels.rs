@@ -689,6 +689,39 @@ payload! {
     }
 }
 
+/// A payload of up to `CAPACITY` consecutive samples after a header, in a
+/// field `samples`.
+///
+/// # Safety
+/// `SAMPLES_AT` is the offset of `samples`, an array of `CAPACITY` of
+/// `Sample`, and every bit pattern of the header and trailing bytes is a
+/// value (plain numbers): `ipc::loan_block` writes the payload from these.
+pub unsafe trait Block: Copy {
+    type Sample: Copy;
+    const SAMPLES_AT: usize;
+    const CAPACITY: usize;
+}
+
+// SAFETY: the offsets are the compiler's; both payloads are plain numbers.
+unsafe impl Block for TelemetryBlock {
+    type Sample = TelemetrySample;
+    const SAMPLES_AT: usize = core::mem::offset_of!(TelemetryBlock, samples);
+    const CAPACITY: usize = TELEMETRY_BLOCK;
+}
+
+// SAFETY: as above.
+unsafe impl Block for ReferenceBlock {
+    type Sample = ReferenceSample;
+    const SAMPLES_AT: usize = core::mem::offset_of!(ReferenceBlock, samples);
+    const CAPACITY: usize = REF_BLOCK;
+}
+
+const _: () = {
+    let t = <TelemetryBlock as Block>::SAMPLES_AT + TELEMETRY_BLOCK * size_of::<TelemetrySample>();
+    let r = <ReferenceBlock as Block>::SAMPLES_AT + REF_BLOCK * size_of::<ReferenceSample>();
+    assert!(t <= size_of::<TelemetryBlock>() && r <= size_of::<ReferenceBlock>());
+};
+
 payload! {
     /// Loop timing over a window, like `halcmd show thread`.
     LoopStats = "cell::LoopStats" {

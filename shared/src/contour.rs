@@ -126,8 +126,8 @@ pub fn contour_stats(t_s: &[f64], e_m: &[f64]) -> Option<ContourStats> {
         return None;
     }
     let mut tail: Vec<f64> = e_m[n / 2..n].to_vec();
-    tail.sort_by(f64::total_cmp);
-    let p99 = tail[((tail.len() - 1) as f64 * 0.99).round() as usize];
+    let rank = ((tail.len() - 1) as f64 * 0.99).round() as usize;
+    let (_, &mut p99, _) = tail.select_nth_unstable_by(rank, f64::total_cmp);
     let band = (1.5 * p99).max(MIN_BAND_M);
     let start = converged_at(&t_s[..n], &e_m[..n], band).unwrap_or(n - 1);
     let settled = &e_m[start..n];

@@ -500,6 +500,38 @@ pub fn send<T: Debug + ZeroCopySend + Copy>(p: &Pub<T>, v: T) {
     }
 }
 
+/// Loans a block payload holding `parts` (in order, at most the block's
+/// capacity) as its first samples, every other byte zero: what `loan()` and a
+/// copy of each sample give, without the default block `loan()` builds on
+/// the stack and copies in first, two more passes over about 10 KB a block.
+/// The caller sets the header.
+pub fn loan_block<B: crate::channels::Block + Debug + ZeroCopySend>(
+    p: &Pub<B>,
+    parts: [&[B::Sample]; 2],
+) -> Result<iceoryx2::sample_mut::SampleMut<ipc::Service, B, ()>, iceoryx2::port::LoanError> {
+    let mut s = p.loan_uninit()?;
+    let base = s.payload_mut().as_mut_ptr() as *mut u8;
+    let width = std::mem::size_of::<B::Sample>();
+    let end = B::SAMPLES_AT + B::CAPACITY * width;
+    // SAFETY: `Block`'s contract puts `CAPACITY` samples at `SAMPLES_AT`
+    // inside `B` (so `end <= size_of::<B>()`) and makes any bytes of the
+    // header a value; each byte of the payload is written once below, so it
+    // is initialised when `assume_init` runs. The parts are other memory.
+    unsafe {
+        std::ptr::write_bytes(base, 0, B::SAMPLES_AT);
+        let first = base.add(B::SAMPLES_AT) as *mut B::Sample;
+        let mut at = 0;
+        for part in parts {
+            let k = part.len().min(B::CAPACITY - at);
+            std::ptr::copy_nonoverlapping(part.as_ptr(), first.add(at), k);
+            at += k;
+        }
+        std::ptr::write_bytes(first.add(at), 0, B::CAPACITY - at);
+        std::ptr::write_bytes(base.add(end), 0, std::mem::size_of::<B>() - end);
+        Ok(s.assume_init())
+    }
+}
+
 /// A subscriber; `buffer` below the channel's maximum makes a lighter port.
 pub fn subscriber<T: Payload + Debug + ZeroCopySend>(
     node: &CellNode,
@@ -789,4 +821,50 @@ pub fn call(
     timeout: std::time::Duration,
 ) -> Result<Vec<u8>, CallError> {
     RpcClient::connect(node)?.call(bytes, timeout)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::channels::{self, TelemetryBlock, TelemetrySample, TELEMETRY_BLOCK};
+
+    fn sample(tick: u64) -> TelemetrySample {
+        TelemetrySample {
+            tick,
+            q_rad: [tick as f64, -1.5, 2.5],
+            contour_error_m: 1e-6 * tick as f64,
+            ..Default::default()
+        }
+    }
+
+    /// A block from two parts arrives as the parts in order and every other
+    /// byte zero; a full one as it was.
+    #[test]
+    fn a_loaned_block_holds_its_parts_and_zeros_elsewhere() {
+        let domain = format!("blk{}", std::process::id());
+        let node = node_in(&domain, "block-test", false).unwrap();
+        let publisher = publisher(&node, &channels::TELEMETRY).unwrap();
+        let sub = subscriber(&node, &channels::TELEMETRY, None).unwrap();
+        let full: Vec<TelemetrySample> = (100..100 + TELEMETRY_BLOCK as u64).map(sample).collect();
+        let (a, b) = ([sample(1), sample(2)], [sample(3)]);
+        for parts in [[&full[..], &[][..]], [&a[..], &b[..]]] {
+            let mut s = loan_block(&publisher, parts).unwrap();
+            s.payload_mut().count = (parts[0].len() + parts[1].len()) as u32;
+            s.send().unwrap();
+        }
+        let first = *sub.receive().unwrap().unwrap();
+        assert_eq!(first.samples.to_vec(), full);
+        let got: TelemetryBlock = *sub.receive().unwrap().unwrap();
+        let expected = TelemetryBlock {
+            count: 3,
+            samples: std::array::from_fn(|i| match i {
+                0..=2 => sample(i as u64 + 1),
+                _ => TelemetrySample::default(),
+            }),
+            ..Default::default()
+        };
+        assert_eq!(got, expected);
+        drop((sub, publisher, node));
+        remove_domain(&domain);
+    }
 }

@@ -154,16 +154,14 @@ impl Blocks {
             }
             sent += 1;
             let publisher = if shadow { &sinks.shadow } else { &sinks.live };
-            let Ok(mut sample) = publisher.loan() else {
+            let Ok(chunk) = tm.read_chunk(n) else {
                 break;
             };
+            let Ok(mut sample) = ipc::loan_block(publisher, chunk.as_slices().into()) else {
+                break;
+            };
+            chunk.commit_all();
             let b: &mut TelemetryBlock = sample.payload_mut();
-            for i in 0..n {
-                match tm.pop() {
-                    Ok(s) => b.samples[i] = s,
-                    Err(_) => break,
-                }
-            }
             b.count = n as u32;
             b.tick = b.samples[0].tick;
             b.time_ns = b.samples[0].time_ns;

@@ -614,16 +614,21 @@ impl Supervisor {
             if in_flight + n as u64 > REF_IN_FLIGHT as u64 {
                 break;
             }
-            let Ok(mut sample) = self.ports.reference.loan() else {
+            let part = &samples[run.sent..run.sent + n];
+            let header = |b: &mut ReferenceBlock| {
+                b.job_id = run.planned.job_id;
+                b.count = n as u32;
+                b.tick = part[0].index;
+                b.time_ns = part[0].time_ns;
+            };
+            let Ok(mut sample) = ipc::loan_block(&self.ports.reference, [part, &[]]) else {
                 break;
             };
-            let b = sample.payload_mut();
-            b.samples[..n].copy_from_slice(&samples[run.sent..run.sent + n]);
-            b.job_id = run.planned.job_id;
-            b.count = n as u32;
-            b.tick = samples[run.sent].index;
-            b.time_ns = samples[run.sent].time_ns;
-            let _ = self.ports.history.send_copy(*b);
+            header(sample.payload_mut());
+            if let Ok(mut kept) = ipc::loan_block(&self.ports.history, [part, &[]]) {
+                header(kept.payload_mut());
+                let _ = kept.send();
+            }
             if sample.send().is_err() {
                 break;
             }
