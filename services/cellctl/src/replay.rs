@@ -302,6 +302,40 @@ pub fn run(file: &Path, config: Option<&Path>, controller: Option<Law>) -> Resul
     Ok(out)
 }
 
+/// `cellctl replay FILE`: the replay printed; commands that differ from the
+/// recording's own law fail it (exit 2), as `diff` does.
+pub fn command(
+    file: &Path,
+    config: Option<&Path>,
+    controller: Option<Law>,
+    json: bool,
+) -> Result<(), crate::Failure> {
+    let steps = cell_lab::progress::Steps::new("replay", 0, json);
+    steps.doing(format!("{} through the controller", file.display()));
+    let r = run(file, config, controller)?;
+    drop(steps);
+    if json {
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&r).map_err(anyhow::Error::from)?
+        );
+    } else {
+        print(&r);
+    }
+    if r.mismatches > 0 && !r.open_loop {
+        return Err(crate::Failure {
+            code: 2,
+            error: anyhow!(
+                "{} of {} commands differ from the recording (first at tick {})",
+                r.mismatches,
+                r.commands_compared,
+                r.first_mismatch_tick.unwrap_or(0)
+            ),
+        });
+    }
+    Ok(())
+}
+
 pub fn print(r: &Replay) {
     println!(
         "replayed {} ticks from tick {} ({}) with {}{}",
