@@ -148,12 +148,8 @@ fn config_for(file: &Path, explicit: Option<&Path>, kept: Option<&str>) -> Resul
     CellConfig::load(&path).with_context(|| format!("{} config", source.text()))
 }
 
-pub fn run(file: &Path, config: Option<&Path>, controller: Option<Law>) -> Result<Replay> {
-    let rec = read(file)?;
-    let cfg = config_for(file, config, rec.config.as_deref())?;
-    if rec.samples.is_empty() {
-        bail!("{} has no telemetry samples", file.display());
-    }
+/// Where replay starts and why there; refuses a recording it cannot replay.
+fn start_of(rec: &Recording, file: &Path) -> Result<(usize, &'static str)> {
     let (start, sync) = sync_point(&rec.samples).ok_or_else(|| {
         anyhow!(
             "{} has no tick where the controller's state is known (a lockstep job's start, or drives off): record from before a job starts",
@@ -170,29 +166,136 @@ pub fn run(file: &Path, config: Option<&Path>, controller: Option<Law>) -> Resul
             channels::REFERENCE.name
         );
     }
+    Ok((start, sync))
+}
+
+/// The recording's reference blocks, fed to the cycle as the recorded
+/// controller took them.
+struct Feed<'a> {
+    blocks: &'a [ReferenceBlock],
+    next: usize,
+}
+
+impl Feed<'_> {
+    /// Ticks the controller never ran moved its reference on (inside a job,
+    /// `Cycle::skip_reference`): so does the replay, feeding the ring as it
+    /// goes, up to the sample the recorded tick took.
+    fn past_skipped(&mut self, cycle: &mut Cycle, s: &TelemetrySample, never_ran: u64) {
+        for _ in 0..never_ran {
+            if cycle.stream().buffered == 0 {
+                if let Some(b) = self.blocks.get(self.next) {
+                    if b.job_id == s.job_id && cycle.take_block(b).is_ok() {
+                        self.next += 1;
+                    }
+                }
+            }
+            if cycle.next_reference_index() == Some(s.ref_index) {
+                break;
+            }
+            cycle.skip_reference(1);
+        }
+    }
+
+    /// The block the tick's sample starts, into an empty ring; false when
+    /// the recording does not have it.
+    fn next(&mut self, cycle: &mut Cycle, s: &TelemetrySample) -> bool {
+        while let Some(b) = self.blocks.get(self.next) {
+            self.next += 1;
+            // One the controller refused, it refused here too: the next.
+            if b.job_id == s.job_id && b.tick == s.ref_index && cycle.take_block(b).is_ok() {
+                return true;
+            }
+        }
+        false
+    }
+}
+
+impl Replay {
+    /// Nothing replayed yet, from `sync_tick` on.
+    fn starting(
+        controller: String,
+        open_loop: bool,
+        sync_tick: u64,
+        sync: &'static str,
+        ticks_before_sync: u64,
+    ) -> Replay {
+        Replay {
+            ticks: 0,
+            commands_compared: 0,
+            mismatches: 0,
+            first_mismatch_tick: None,
+            max_abs_diff_a: 0.0,
+            controller,
+            open_loop,
+            sync_tick,
+            sync,
+            ticks_before_sync,
+            lost_at_tick: None,
+            lost: None,
+            skipped_ticks: 0,
+            jobs: Vec::new(),
+        }
+    }
+
+    /// One replayed command against the recorded one.
+    fn compare(&mut self, iq_a: &[f64; 3], s: &TelemetrySample) {
+        self.commands_compared += 1;
+        let diff = (0..3)
+            .map(|i| (iq_a[i] - s.iq_a[i]).abs())
+            .fold(0.0, f64::max);
+        if !(0..3).all(|i| iq_a[i].to_bits() == s.iq_a[i].to_bits()) {
+            self.mismatches += 1;
+            self.first_mismatch_tick.get_or_insert(s.tick);
+        }
+        if diff.is_finite() {
+            self.max_abs_diff_a = self.max_abs_diff_a.max(diff);
+        }
+    }
+}
+
+/// The HAL sample the recorded tick answered, from its telemetry.
+fn feedback_of(s: &TelemetrySample, rad_per_count: f64) -> HalFeedback {
+    HalFeedback {
+        tick: s.tick,
+        time_ns: s.time_ns,
+        counts: s.q_rad.map(|q| (q / rad_per_count).round() as i64),
+        current_a: s.iq_meas_a,
+        true_x_m: s.true_x_m,
+        drives_enabled: u32::from(s.flags & tm_flags::DRIVES_OFF == 0),
+        epoch: s.epoch,
+        clock: if s.flags & tm_flags::LOCKSTEP != 0 {
+            channels::ClockMode::Lockstep.code()
+        } else {
+            channels::ClockMode::Realtime.code()
+        },
+        ..Default::default()
+    }
+}
+
+pub fn run(file: &Path, config: Option<&Path>, controller: Option<Law>) -> Result<Replay> {
+    let rec = read(file)?;
+    let cfg = config_for(file, config, rec.config.as_deref())?;
+    if rec.samples.is_empty() {
+        bail!("{} has no telemetry samples", file.display());
+    }
+    let (start, sync) = start_of(&rec, file)?;
     let first = &rec.samples[start];
     let recorded_law = Law::try_from(first.law).map_err(|c| anyhow!("unknown law code {c}"))?;
     let mut cycle =
         Cycle::new(&cfg, controller.unwrap_or(recorded_law)).context("the configured home pose")?;
     let rad_per_count =
         std::f64::consts::TAU / cfg.encoder.counts_per_rev as f64 * cfg.motor.gear_ratio;
-    let mut out = Replay {
-        ticks: 0,
-        commands_compared: 0,
-        mismatches: 0,
-        first_mismatch_tick: None,
-        max_abs_diff_a: 0.0,
-        controller: controller.unwrap_or(recorded_law).name().into(),
-        open_loop: controller.is_some_and(|c| c != recorded_law),
-        sync_tick: first.tick,
+    let mut out = Replay::starting(
+        controller.unwrap_or(recorded_law).name().into(),
+        controller.is_some_and(|c| c != recorded_law),
+        first.tick,
         sync,
-        ticks_before_sync: start as u64,
-        lost_at_tick: None,
-        lost: None,
-        skipped_ticks: 0,
-        jobs: Vec::new(),
+        start as u64,
+    );
+    let mut feed = Feed {
+        blocks: &rec.blocks,
+        next: 0,
     };
-    let mut next_block = 0;
     let mut prev: Option<&TelemetrySample> = None;
     let mut prev_sample: Option<&TelemetrySample> = None;
     for s in &rec.samples[start..] {
@@ -215,41 +318,19 @@ pub fn run(file: &Path, config: Option<&Path>, controller: Option<Law>) -> Resul
         // tick outside a job, or one that ran dry, found it empty. So a block
         // goes in when the ring is empty and the tick took a job sample, and
         // the blocks of jobs aborted or done before the start are passed by.
-        // Ticks the controller never ran moved its reference on (inside a
-        // job, `Cycle::skip_reference`): so does the replay, feeding the ring
-        // as it goes, up to the sample the recorded tick took.
         if let Some(p) = prev_sample.filter(|p| s.flags & p.flags & tm_flags::JOB != 0) {
-            let never_ran = s.skipped_ticks.saturating_sub(p.skipped_ticks);
-            for _ in 0..never_ran {
-                if cycle.stream().buffered == 0 {
-                    if let Some(b) = rec.blocks.get(next_block) {
-                        if b.job_id == s.job_id && cycle.take_block(b).is_ok() {
-                            next_block += 1;
-                        }
-                    }
-                }
-                if cycle.next_reference_index() == Some(s.ref_index) {
-                    break;
-                }
-                cycle.skip_reference(1);
-            }
+            feed.past_skipped(
+                &mut cycle,
+                s,
+                s.skipped_ticks.saturating_sub(p.skipped_ticks),
+            );
         }
         prev_sample = Some(s);
-        if s.flags & tm_flags::JOB != 0 && cycle.stream().buffered == 0 {
-            let mut fed = false;
-            while let Some(b) = rec.blocks.get(next_block) {
-                next_block += 1;
-                // One the controller refused, it refused here too: the next.
-                if b.job_id == s.job_id && b.tick == s.ref_index && cycle.take_block(b).is_ok() {
-                    fed = true;
-                    break;
-                }
-            }
-            if !fed {
-                out.lost_at_tick = Some(s.tick);
-                out.lost = Some("reference");
-                break;
-            }
+        if s.flags & tm_flags::JOB != 0 && cycle.stream().buffered == 0 && !feed.next(&mut cycle, s)
+        {
+            out.lost_at_tick = Some(s.tick);
+            out.lost = Some("reference");
+            break;
         }
         // A switch takes effect at the tick whose telemetry first shows it.
         if controller.is_none() {
@@ -265,36 +346,10 @@ pub fn run(file: &Path, config: Option<&Path>, controller: Option<Law>) -> Resul
             // lead there by themselves).
             cycle.resync();
         }
-        let fb = HalFeedback {
-            tick: s.tick,
-            time_ns: s.time_ns,
-            counts: s.q_rad.map(|q| (q / rad_per_count).round() as i64),
-            current_a: s.iq_meas_a,
-            true_x_m: s.true_x_m,
-            drives_enabled: u32::from(s.flags & tm_flags::DRIVES_OFF == 0),
-            epoch: s.epoch,
-            clock: if s.flags & tm_flags::LOCKSTEP != 0 {
-                channels::ClockMode::Lockstep.code()
-            } else {
-                channels::ClockMode::Realtime.code()
-            },
-            ..Default::default()
-        };
-        let command = cycle.answer(&fb);
+        let command = cycle.answer(&feedback_of(s, rad_per_count));
         let _ = cycle.record();
         out.ticks += 1;
-        out.commands_compared += 1;
-        let diff = (0..3)
-            .map(|i| (command.iq_a[i] - s.iq_a[i]).abs())
-            .fold(0.0, f64::max);
-        let same = (0..3).all(|i| command.iq_a[i].to_bits() == s.iq_a[i].to_bits());
-        if !same {
-            out.mismatches += 1;
-            out.first_mismatch_tick.get_or_insert(s.tick);
-        }
-        if diff.is_finite() {
-            out.max_abs_diff_a = out.max_abs_diff_a.max(diff);
-        }
+        out.compare(&command.iq_a, s);
     }
     if rec.truncated.is_some() && out.lost_at_tick.is_none() {
         eprintln!("cellctl: note: the recording was cut short (its logger was killed); replayed up to its last complete chunk");
