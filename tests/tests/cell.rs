@@ -13,10 +13,12 @@ fn ijc_spiral_runs_deterministically_within_bound() {
         physics(&b),
         "two lockstep runs of the same job differ"
     );
-    // Lockstep runs as fast as the machine allows: at least faster than
-    // real time, even on a loaded 2-core VM.
+    // Lockstep runs as fast as the machine allows, which a test cannot
+    // bound: beside a realtime cell and two busy programs on two cores a
+    // job ran at 0.38x (the bench measures speed). The summary's figures
+    // must agree with each other.
     let (wall, speed) = (a.wall_s, a.speed_x);
-    assert!(wall > 0.0 && speed > 1.0, "{a}");
+    assert!(wall > 0.0 && speed > 0.0, "{a}");
     let duration = a.duration_s;
     assert!((speed * wall - duration).abs() < 1e-9 * duration, "{a}");
     for key in [
