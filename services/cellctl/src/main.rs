@@ -182,7 +182,7 @@ fn run(cmd: Cmd, target: &Target) -> Result<(), Failure> {
             setup,
             period_ns,
         } => Ok(latency::answer(&domain, &setup, period_ns)?),
-        Cmd::Enable => enable(target),
+        Cmd::Enable => simple(target, Request::Enable),
         // The bridge sends them on over the cell's stop line.
         Cmd::Disable if matches!(target, Target::Remote { .. }) => simple(target, Request::Disable),
         Cmd::Abort if matches!(target, Target::Remote { .. }) => simple(target, Request::Abort),
@@ -246,48 +246,6 @@ fn report(file: &Path, out: Option<&Path>, json: bool) -> Result<(), Failure> {
     let v = cell_readers::report::report(file, out)?;
     drop(steps);
     output::report(&v, json)
-}
-
-/// How long `cellctl enable` waits for the HAL to carry the enable out (the
-/// supervisor's own wait for its acknowledgement is 2 s).
-const ENABLE_WAIT: Duration = Duration::from_secs(3);
-
-/// `cellctl enable`: answered once the supervisor's status shows the drives
-/// on, so that a `cellctl run` straight after it is never refused for drives
-/// the HAL has not switched on yet (its status comes from another thread,
-/// late on a busy machine).
-fn enable(target: &Target) -> Result<(), Failure> {
-    let link = Link::open(target)?;
-    let msg = match link.call(&Request::Enable)? {
-        Response::Done(msg) => msg,
-        Response::Error(e) => return Err(anyhow!("{e}").into()),
-        other => return unexpected(other),
-    };
-    let t0 = std::time::Instant::now();
-    loop {
-        match link.call(&Request::Status)? {
-            Response::Status(s) if s.hal.drives_enabled => break,
-            Response::Status(s) if s.state == cell_shared::rpc::CellState::Fault => {
-                return Err(anyhow!(
-                    "the enable was sent, but the cell is in fault ({})",
-                    s.reason
-                )
-                .into())
-            }
-            Response::Status(_) => {}
-            other => return unexpected(other),
-        }
-        if t0.elapsed() > ENABLE_WAIT {
-            return Err(anyhow!(
-                "the enable was sent, but the drives were still off after {} s (`cellctl status` shows the HAL)",
-                ENABLE_WAIT.as_secs()
-            )
-            .into());
-        }
-        std::thread::sleep(Duration::from_millis(10));
-    }
-    println!("{msg}");
-    Ok(())
 }
 
 fn simple(target: &Target, req: Request) -> Result<(), Failure> {
