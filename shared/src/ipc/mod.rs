@@ -318,6 +318,18 @@ pub fn list_services(domain: &str) -> Result<Vec<LiveService>, IpcError> {
     Ok(out)
 }
 
+/// A contract channel's service if it exists; opening it creates no port.
+fn opened<T: Payload + Debug + ZeroCopySend>(
+    node: &CellNode,
+    spec: &Spec<T>,
+) -> Option<iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, T, ()>> {
+    let name = ServiceName::new(spec.name).ok()?;
+    node.service_builder(&name)
+        .publish_subscribe::<T>()
+        .open()
+        .ok()
+}
+
 /// Live publisher and subscriber counts of a contract channel, `None` when the
 /// service does not exist. Opening a service creates no port, so this never
 /// touches a publisher's send path.
@@ -325,12 +337,7 @@ pub fn port_counts<T: Payload + Debug + ZeroCopySend>(
     node: &CellNode,
     spec: &Spec<T>,
 ) -> Option<(usize, usize)> {
-    let name = ServiceName::new(spec.name).ok()?;
-    let f = node
-        .service_builder(&name)
-        .publish_subscribe::<T>()
-        .open()
-        .ok()?;
+    let f = opened(node, spec)?;
     let d = f.dynamic_config();
     Some((d.number_of_publishers(), d.number_of_subscribers()))
 }
@@ -343,12 +350,7 @@ pub fn port_owners<T: Payload + Debug + ZeroCopySend>(
     domain: &str,
     spec: &Spec<T>,
 ) -> Option<(Vec<String>, Vec<String>)> {
-    let name = ServiceName::new(spec.name).ok()?;
-    let f = node
-        .service_builder(&name)
-        .publish_subscribe::<T>()
-        .open()
-        .ok()?;
+    let f = opened(node, spec)?;
     let d = f.dynamic_config();
     let (mut pubs, mut subs) = (Vec::new(), Vec::new());
     d.list_publishers(|p| {
