@@ -14,7 +14,10 @@ pids=()
 for f in "$rundir"/*.pid; do
     [ -f "$f" ] || continue
     p="$(cat "$f")"
-    kill -0 "$p" 2>/dev/null && pids+=("$p")
+    # A pid file outlives its process; a reused pid is someone else's.
+    case "$(tr '\0' ' ' <"/proc/$p/cmdline" 2>/dev/null)" in
+        */cell-*) pids+=("$p") ;;
+    esac
     rm -f "$f"
 done
 for p in $(pgrep -f -x '.*/(cell-hal|cell-controller|cell-supervisor|cell-logger|cell-bridge|cell-view)( .*)?' 2>/dev/null); do

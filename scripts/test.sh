@@ -4,6 +4,25 @@
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 cargo build --release --bins
+# A cell that scripts/up.sh left running (the README's first command leaves
+# one) would hold a CPU with its SCHED_FIFO loops, and the tests' own
+# realtime cells need it: two spinning cells on two cores starve each other.
+for dir in run/*/; do
+    domain="$(basename "$dir")"
+    live=0
+    for f in "$dir"*.pid; do
+        [ -f "$f" ] || continue
+        # A pid file outlives its process; a reused pid is someone else's.
+        case "$(tr '\0' ' ' <"/proc/$(cat "$f")/cmdline" 2>/dev/null)" in
+            */cell-*) live=1 ;;
+        esac
+    done
+    [ "$live" = 1 ] || continue
+    again="scripts/up.sh"
+    [ "$domain" = cell ] || again="CELL_DOMAIN=$domain $again"
+    echo "test.sh: stopping the cell '$domain' that scripts/up.sh started: the tests need both CPUs ($again starts it again)" >&2
+    CELL_DOMAIN="$domain" scripts/down.sh --quiet
+done
 # The end-to-end tests run these binaries as built here, without building
 # them again under the test build's features.
 export CELL_BIN_DIR="${CELL_BIN_DIR:-$PWD/target/release}"
