@@ -175,6 +175,12 @@ fn controller_killed_mid_motion_recovers_without_a_jump() {
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
+    // Answered once the HAL has the drives on: a run straight after it is taken.
+    let now = cell.status();
+    assert!(
+        now.hal.drives_enabled && now.state == CellState::Idle,
+        "enable answered before the drives were on: {now}"
+    );
     let (s, _) = cell.wait_timed("idle", Duration::from_secs(5), |v| {
         v.state == CellState::Idle && v.hal.drives_enabled
     });

@@ -127,6 +127,15 @@ struct PendingClock {
     since: Instant,
 }
 
+/// An enable sent to the HAL, answered once its status shows the outcome:
+/// a `cellctl run` straight after the answer finds the drives on.
+struct Enabling {
+    seq: u64,
+    since: Instant,
+    /// The operator's request, when one asked for it.
+    reply: Option<RpcActive>,
+}
+
 struct PendingSwitch {
     seq: u64,
     law: Law,
@@ -166,7 +175,7 @@ struct Supervisor {
     last_state_pub: Instant,
     started: Instant,
     /// An enable request the HAL has not acknowledged yet.
-    enabling: Option<(u64, Instant)>,
+    enabling: Option<Enabling>,
     /// Keeps this process off the loops' CPUs while the clock is realtime.
     sched: cell_shared::rt::Follower,
     /// Abort and disable, outside the RPC's client limit.
@@ -309,12 +318,7 @@ impl Supervisor {
             (self.hal.is_none() || self.ctl.is_none()) && self.started.elapsed() < STARTUP_GRACE;
         // After an enable, the HAL's latched fault stays in its status until it
         // has carried the request out.
-        if let Some((seq, since)) = self.enabling {
-            let done = self.hal.as_ref().is_some_and(|(h, _)| h.ack_seq >= seq);
-            if done || since.elapsed() > ACK_TIMEOUT {
-                self.enabling = None;
-            }
-        }
+        self.answer_enable();
         if !starting_up && self.enabling.is_none() && self.machine.update(&health) {
             tracing::warn!(reason = %self.machine.reason, "cell fault");
             // A cell in fault has its drives off: a HAL that was stalled

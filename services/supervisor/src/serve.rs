@@ -72,6 +72,35 @@ impl Supervisor {
         }
     }
 
+    /// Ends the wait for an enable once the HAL has carried it out (its
+    /// latched fault stays in its status until then), and answers the
+    /// operator who asked with the drives' state as the HAL reports it.
+    pub(super) fn answer_enable(&mut self) {
+        let Some(e) = self.enabling.as_ref() else {
+            return;
+        };
+        let hal = self.hal.as_ref().map(|(h, _)| *h);
+        let response = match hal {
+            Some(h) if h.ack_seq >= e.seq && h.drives_enabled != 0 => {
+                Response::Done("drives enabled; the controller holds the current position".into())
+            }
+            Some(h) if h.ack_seq >= e.seq => Response::Error(format!(
+                "the HAL kept the drives off: {}",
+                channels::Fault::describe_code(h.fault)
+            )),
+            _ if e.since.elapsed() > ACK_TIMEOUT => {
+                Response::Error("the HAL did not confirm the enable in time".into())
+            }
+            _ => return,
+        };
+        if let Some(Enabling {
+            reply: Some(req), ..
+        }) = self.enabling.take()
+        {
+            reply(&req, &response);
+        }
+    }
+
     pub(super) fn change_clock(&mut self, name: &str) -> Result<(u64, ClockMode), String> {
         let clock: ClockMode = name.parse()?;
         if self.starting.is_some() || self.running.is_some() {
@@ -144,6 +173,17 @@ impl Supervisor {
                     }
                     Err(e) => Some(Response::Error(e)),
                 },
+                Ok(Request::Enable) => match self.enable() {
+                    Ok(seq) => {
+                        self.enabling = Some(Enabling {
+                            seq,
+                            since: Instant::now(),
+                            reply: Some(req),
+                        });
+                        continue;
+                    }
+                    Err(e) => Some(Response::Error(e)),
+                },
                 Ok(r) => Some(self.handle(r)),
             };
             if let Some(r) = response {
@@ -160,28 +200,27 @@ impl Supervisor {
                 Some(r) => Response::Job(r),
                 None => Response::Error(format!("no job {job_id} in this supervisor's memory")),
             },
-            Request::Enable => match self.machine.enable(&self.health()) {
-                Ok(()) => {
-                    let seq = self.hal_request(HalRequestKind::Enable);
-                    self.enabling = Some((seq, Instant::now()));
-                    self.controller_request(ControllerRequestKind::Resync, 0);
-                    Response::Done(
-                        "drives enabled; the controller holds the current position".into(),
-                    )
-                }
-                Err(e) => Response::Error(e),
-            },
             Request::Disable => Response::Done(self.disable()),
             Request::Abort => match self.abort() {
                 Ok(m) => Response::Done(m),
                 Err(e) => Response::Error(e),
             },
             Request::Switch { .. }
+            | Request::Enable
             | Request::Clock { .. }
             | Request::ShadowStart(_)
             | Request::ShadowStop
             | Request::Handover { .. } => Response::Error("internal: handled elsewhere".into()),
         }
+    }
+
+    /// Sends an enable to the HAL when the state machine allows one; the
+    /// request's sequence number.
+    fn enable(&mut self) -> Result<u64, String> {
+        self.machine.enable(&self.health())?;
+        let seq = self.hal_request(HalRequestKind::Enable);
+        self.controller_request(ControllerRequestKind::Resync, 0);
+        Ok(seq)
     }
 
     pub(super) fn disable(&mut self) -> String {
