@@ -77,3 +77,33 @@ fn lockstep_jobs_are_bit_identical_with_busy_processes_beside_the_cell() {
         assert_eq!(&physics(&run(&cell, law)), quiet, "a fresh cell under load");
     }
 }
+
+/// A supervisor that stops mid-job (SIGSTOP, longer than its stream lead) does
+/// not change a lockstep job: the loops wait for the stream, and the contour
+/// error reads the same stretch of path ahead however far the stream is.
+#[test]
+fn a_lockstep_job_is_the_same_with_its_supervisor_stalled_mid_job() {
+    let job = ["--feed", "0.01", "--controller", "cc", "--offset-start"];
+    let cell = Cell::start("detstall");
+    let mut args = vec!["run", "--wait", "--json", "--timeout", "600"];
+    args.extend_from_slice(&job);
+    let quiet = cell.job(&args);
+    let mut args = vec!["run", "--json"];
+    args.extend_from_slice(&job);
+    let id = cell.json(&args)["job_id"].as_u64().unwrap().to_string();
+    let supervisor = cell.pid("cell-supervisor").unwrap() as i32;
+    let stall = std::time::Duration::from_millis(400);
+    for _ in 0..3 {
+        // SAFETY: signalling our own child.
+        unsafe { libc::kill(supervisor, libc::SIGSTOP) };
+        std::thread::sleep(stall);
+        unsafe { libc::kill(supervisor, libc::SIGCONT) };
+        std::thread::sleep(std::time::Duration::from_millis(100));
+    }
+    let stalled = cell.job(&["job", &id, "--wait", "--json"]);
+    assert!(
+        stalled.wall_s >= 3.0 * stall.as_secs_f64(),
+        "the job ended before the stalls: {stalled}"
+    );
+    assert_eq!(physics(&quiet), physics(&stalled), "{quiet}\n{stalled}");
+}

@@ -223,9 +223,12 @@ impl Cycle {
         self.epoch
     }
 
-    /// Inside a job whose next sample has not arrived yet.
+    /// Inside a job, short of what the next tick reads: its sample and the
+    /// path ahead that the contour error looks at. (A job's first tick needs
+    /// no wait: blocks come whole, and its first block holds more of the
+    /// path than the tracker looks ahead from the start.)
     pub fn starved(&self) -> bool {
-        self.in_job && self.refs.buffered() == 0
+        self.in_job && !self.refs.has_horizon()
     }
 
     /// The command the motors got during the period that starts now, where

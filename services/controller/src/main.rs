@@ -511,7 +511,8 @@ impl<'a> Loop<'a> {
     }
 
     /// Lockstep has no deadline: inside a job, wait for the stream rather
-    /// than turning a slow supervisor into a nondeterministic underrun; after
+    /// than turning a slow supervisor into a nondeterministic underrun, or a
+    /// contour error measured against less of the path; after
     /// `lockstep_reference_wait_ms` the stream is taken as gone.
     #[inline]
     fn wait_for_reference(&mut self, cycle: &mut Cycle, stop: &Shutdown) {

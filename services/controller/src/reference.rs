@@ -38,6 +38,12 @@ impl Rejected {
     }
 }
 
+/// Samples of the path beyond the one being followed that the contour error
+/// looks at: more than the tracker's look-ahead, and a fixed number, so that
+/// the error does not depend on how far ahead the stream happens to be (in
+/// lockstep the loop waits for them, which keeps the error deterministic).
+pub const CURVE_AHEAD: u64 = 64;
+
 /// How many aborted jobs are remembered, so that their late blocks are dropped.
 const ABORTED_KEPT: usize = 4;
 
@@ -114,6 +120,20 @@ impl RefRing {
 
     pub fn consumed(&self) -> u64 {
         self.consumed
+    }
+
+    /// Whether the next sample and the `CURVE_AHEAD` after it are here, or
+    /// the job's last sample is: all that the next tick's contour error reads.
+    #[inline]
+    pub fn has_horizon(&self) -> bool {
+        self.buffered() > CURVE_AHEAD || self.end_written()
+    }
+
+    /// The last sample written ends its job.
+    fn end_written(&self) -> bool {
+        self.written > self.job_lo
+            && self.buf[((self.written - 1) % REF_RING as u64) as usize].flags & ref_flags::LAST
+                != 0
     }
 
     /// The job most recently written.
@@ -305,9 +325,10 @@ impl RefRing {
     #[inline]
     pub fn curve(&self, on_contour: bool) -> (u64, u64) {
         let keep = self.consumed.saturating_sub(REF_LOOKBACK as u64);
+        let horizon = self.consumed + CURVE_AHEAD;
         match (on_contour, self.contour_lo) {
-            (true, Some(lo)) => (lo.max(keep), self.contour_hi),
-            _ => (self.job_lo.max(keep), self.written),
+            (true, Some(lo)) => (lo.max(keep), self.contour_hi.min(horizon)),
+            _ => (self.job_lo.max(keep), self.written.min(horizon)),
         }
     }
 
@@ -363,6 +384,35 @@ mod tests {
         }
         assert!(r.pop().is_none());
         assert_eq!(r.consumed(), 128);
+    }
+
+    #[test]
+    fn the_contour_reads_a_fixed_stretch_ahead_however_far_the_stream_is() {
+        let mut near = ring();
+        let mut far = ring();
+        near.push(&block(1, 0, REF_BLOCK)).unwrap();
+        near.push(&block(1, 64, REF_BLOCK)).unwrap();
+        for k in 0..4 {
+            far.push(&block(1, 64 * k, REF_BLOCK)).unwrap();
+        }
+        for r in [&mut near, &mut far] {
+            assert!(r.has_horizon());
+            for _ in 0..10 {
+                r.pop().unwrap();
+            }
+        }
+        assert_eq!(near.curve(true), far.curve(true));
+        assert_eq!(near.curve(false), (0, 10 + CURVE_AHEAD));
+        // Short of the stretch ahead: the loop waits, until the job's end is in.
+        for _ in 0..60 {
+            near.pop().unwrap();
+        }
+        assert!(!near.has_horizon());
+        let mut end = block(1, 128, 5);
+        end.samples[4].flags |= ref_flags::LAST;
+        near.push(&end).unwrap();
+        assert!(near.has_horizon());
+        assert_eq!(near.curve(true).1, 133);
     }
 
     #[test]

@@ -17,6 +17,7 @@ use serde_json::json;
 use std::path::Path;
 use std::time::{Duration, Instant};
 
+use crate::paper_table::Table;
 pub use crate::series::Run;
 
 /// The paper's figures (section V): mean, max contour error [m], convergence [s].
@@ -33,7 +34,7 @@ pub enum Clocks {
 }
 
 impl Clocks {
-    fn names(self) -> &'static [&'static str] {
+    pub(crate) fn names(self) -> &'static [&'static str] {
         match self {
             Clocks::Lockstep => &["lockstep"],
             Clocks::Realtime => &["realtime"],
@@ -42,7 +43,7 @@ impl Clocks {
     }
 }
 
-const FEEDS: [f64; 3] = [0.08, 0.04, 0.16];
+pub(crate) const FEEDS: [f64; 3] = [0.08, 0.04, 0.16];
 
 /// The cell's clock, from its status.
 fn current_clock(call: &dyn Fn(&Request) -> Result<Response>) -> Result<String> {
@@ -122,203 +123,11 @@ pub fn paper(
     if let Some(dir) = out {
         write_outputs(dir, &runs, clocks.names()[0])?;
     }
-    let find = |clock: &str, law: &str, feed: f64| {
-        runs.iter()
-            .find(|r| {
-                r.summary.clock == clock
-                    && r.summary.controller == law
-                    && r.summary.feed_m_s == feed
-            })
-            .map(|r| &r.summary)
-    };
-    let cc_over_ijc = |clock: &str, feed: f64| -> Option<(f64, f64)> {
-        let (i, c) = (find(clock, "ijc", feed)?, find(clock, "cc", feed)?);
-        Some((
-            c.mean_contour_error_m / i.mean_contour_error_m,
-            c.max_contour_error_m / i.max_contour_error_m,
-        ))
-    };
-    let steady_cc_over_ijc = |clock: &str, feed: f64| -> Option<(f64, f64)> {
-        let (i, c) = (find(clock, "ijc", feed)?, find(clock, "cc", feed)?);
-        Some((
-            c.steady_mean_contour_error_m / i.steady_mean_contour_error_m,
-            c.steady_max_contour_error_m / i.steady_max_contour_error_m,
-        ))
-    };
-    let rt_over_lockstep = |law: &str, feed: f64| -> Option<f64> {
-        let (l, r) = (find("lockstep", law, feed)?, find("realtime", law, feed)?);
-        Some(r.mean_contour_error_m / l.mean_contour_error_m)
-    };
-    let mut sorted_feeds = FEEDS;
-    sorted_feeds.sort_by(f64::total_cmp);
+    let table = Table::new(&runs, clocks);
     if as_json {
-        let rows: Vec<_> = runs
-            .iter()
-            .map(|r| {
-                let s = &r.summary;
-                json!({
-                    "controller": s.controller,
-                    "clock": s.clock,
-                    "feed_m_s": s.feed_m_s,
-                    "mean_contour_error_m": s.mean_contour_error_m,
-                    "max_contour_error_m": s.max_contour_error_m,
-                    "convergence_s": s.convergence_s,
-                    "convergence_band_m": s.convergence_band_m,
-                    "convergence_s_at_50um": s.convergence_s_at_50um,
-                    "convergence_s_at_10um": s.convergence_s_at_10um,
-                    "true_mean_contour_error_m": s.true_mean_contour_error_m,
-                    "true_max_contour_error_m": s.true_max_contour_error_m,
-                    "steady_from_s": s.steady_from_s,
-                    "steady_to_s": s.steady_to_s,
-                    "steady_mean_contour_error_m": s.steady_mean_contour_error_m,
-                    "steady_max_contour_error_m": s.steady_max_contour_error_m,
-                    "true_steady_mean_contour_error_m": s.true_steady_mean_contour_error_m,
-                    "true_steady_max_contour_error_m": s.true_steady_max_contour_error_m,
-                    "samples": s.samples,
-                    "underruns": s.underruns,
-                    "late_ticks": s.late_ticks,
-                    "missed_commands": s.missed_commands,
-                    "slipped_ticks": s.slipped_ticks,
-                    "longest_miss_run_ticks": s.longest_miss_run_ticks,
-                })
-            })
-            .collect();
-        let mut ratios = Vec::new();
-        for clock in clocks.names() {
-            for f in sorted_feeds {
-                if let (Some((m, x)), Some((sm, sx))) =
-                    (cc_over_ijc(clock, f), steady_cc_over_ijc(clock, f))
-                {
-                    ratios.push(json!({
-                        "clock": clock, "feed_m_s": f,
-                        "cc_over_ijc_mean": m, "cc_over_ijc_max": x,
-                        "cc_over_ijc_steady_mean": sm, "cc_over_ijc_steady_max": sx,
-                    }));
-                }
-            }
-        }
-        let clock_ratios: Vec<_> = sorted_feeds
-            .iter()
-            .flat_map(|f| Law::ALL.iter().map(move |law| (law.name(), *f)))
-            .filter_map(|(law, f)| {
-                rt_over_lockstep(law, f).map(
-                    |m| json!({"controller": law, "feed_m_s": f, "realtime_over_lockstep_mean": m}),
-                )
-            })
-            .collect();
-        println!(
-            "{}",
-            serde_json::to_string_pretty(&json!({
-                "plant": plant,
-                "steady_after_feed_start_s": cell_shared::contour::STEADY_AFTER_S,
-                "runs": rows,
-                "ratios": ratios,
-                "realtime_over_lockstep": clock_ratios,
-                "paper": {
-                    "ijc": {"mean_contour_error_m": PAPER_IJC.0, "max_contour_error_m": PAPER_IJC.1, "convergence_s": PAPER_IJC.2},
-                    "cc": {"mean_contour_error_m": PAPER_CC.0, "max_contour_error_m": PAPER_CC.1, "convergence_s": PAPER_CC.2},
-                    "cc_over_ijc_mean": PAPER_CC.0 / PAPER_IJC.0,
-                    "cc_over_ijc_max": PAPER_CC.1 / PAPER_IJC.1,
-                },
-            }))?
-        );
-        return Ok(());
-    }
-    println!(
-        "plant: {plant}. mean/max: after convergence into the controller's own band; \
-         steady: from {} s after the constant feed starts to its end, the same window \
-         for both; true: the emulator's platform, not the encoders; conv. 50 um: until \
-         the error stays within 50 um for 50 ms.",
-        cell_shared::contour::STEADY_AFTER_S
-    );
-    println!(
-        "{:<6} {:<9} {:>8} {:>9} {:>9} {:>11} {:>11} {:>12} {:>12} {:>8} {:>9}   {:>10} {:>9} {:>11}",
-        "law",
-        "clock",
-        "feed m/s",
-        "mean um",
-        "max um",
-        "steady mean",
-        "steady max",
-        "true s. mean",
-        "true s. max",
-        "conv. s",
-        "conv. 50um",
-        "paper mean",
-        "paper max",
-        "paper conv."
-    );
-    for r in &runs {
-        let s = &r.summary;
-        let p = if s.controller == "cc" {
-            PAPER_CC
-        } else {
-            PAPER_IJC
-        };
-        let paper = if s.feed_m_s == 0.08 {
-            format!("{:>10.2} {:>9.2} {:>11.1}", p.0 * 1e6, p.1 * 1e6, p.2)
-        } else {
-            format!("{:>10} {:>9} {:>11}", "-", "-", "-")
-        };
-        let at50 = s
-            .convergence_s_at_50um
-            .map_or("never".to_string(), |t| format!("{t:.4}"));
-        println!(
-            "{:<6} {:<9} {:>8.3} {:>9.2} {:>9.2} {:>11.2} {:>11.2} {:>12.2} {:>12.2} {:>8.4} {:>9}   {paper}",
-            s.controller,
-            s.clock,
-            s.feed_m_s,
-            s.mean_contour_error_m * 1e6,
-            s.max_contour_error_m * 1e6,
-            s.steady_mean_contour_error_m * 1e6,
-            s.steady_max_contour_error_m * 1e6,
-            s.true_steady_mean_contour_error_m * 1e6,
-            s.true_steady_max_contour_error_m * 1e6,
-            s.convergence_s,
-            at50,
-        );
-    }
-    println!();
-    for clock in clocks.names() {
-        for f in sorted_feeds {
-            if let Some((m, x)) = cc_over_ijc(clock, f) {
-                let paper = if f == 0.08 {
-                    format!(
-                        "   (paper: {:.3} mean, {:.3} max)",
-                        PAPER_CC.0 / PAPER_IJC.0,
-                        PAPER_CC.1 / PAPER_IJC.1
-                    )
-                } else {
-                    String::new()
-                };
-                let steady = steady_cc_over_ijc(clock, f).map_or(String::new(), |(sm, sx)| {
-                    format!("; steady mean {sm:.3}, max {sx:.3}")
-                });
-                println!("CC/IJC at {f:.2} m/s ({clock}): mean {m:.3}, max {x:.3}{steady}{paper}");
-            }
-        }
-    }
-    if clocks == Clocks::Both {
-        println!();
-        for f in sorted_feeds {
-            if let (Some(i), Some(c)) = (rt_over_lockstep("ijc", f), rt_over_lockstep("cc", f)) {
-                println!("realtime / lockstep mean at {f:.2} m/s: IJC {i:.3}, CC {c:.3}");
-            }
-        }
-        let held: u64 = runs
-            .iter()
-            .filter(|r| r.summary.clock == "realtime")
-            .map(|r| r.summary.missed_commands)
-            .sum();
-        let slipped: u64 = runs
-            .iter()
-            .filter(|r| r.summary.clock == "realtime")
-            .map(|r| r.summary.slipped_ticks)
-            .sum();
-        println!("realtime runs: {held} missed commands, {slipped} slipped ticks in all");
-    }
-    if let Some(dir) = out {
-        println!("\nplots and series in {}", dir.display());
+        println!("{}", serde_json::to_string_pretty(&table.json(&plant))?);
+    } else {
+        table.print(&plant, out);
     }
     Ok(())
 }
