@@ -15,7 +15,7 @@ for f in "$rundir"/*.pid; do
     [ -f "$f" ] || continue
     p="$(cat "$f")"
     # A pid file outlives its process; a reused pid is someone else's.
-    case "$(tr '\0' ' ' <"/proc/$p/cmdline" 2>/dev/null)" in
+    case "$(tr '\0' ' ' 2>/dev/null <"/proc/$p/cmdline")" in
         */cell-*) pids+=("$p") ;;
     esac
     rm -f "$f"

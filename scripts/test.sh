@@ -13,7 +13,7 @@ for dir in run/*/; do
     for f in "$dir"*.pid; do
         [ -f "$f" ] || continue
         # A pid file outlives its process; a reused pid is someone else's.
-        case "$(tr '\0' ' ' <"/proc/$(cat "$f")/cmdline" 2>/dev/null)" in
+        case "$(tr '\0' ' ' 2>/dev/null <"/proc/$(cat "$f")/cmdline")" in
             */cell-*) live=1 ;;
         esac
     done
