@@ -40,26 +40,31 @@ impl<'a> Table<'a> {
 
     /// CC's mean and max contour error over IJC's.
     fn cc_over_ijc(&self, clock: &str, feed: f64) -> Option<(f64, f64)> {
-        let (i, c) = (
-            self.find(clock, "ijc", feed)?,
-            self.find(clock, "cc", feed)?,
-        );
-        Some((
-            c.mean_contour_error_m / i.mean_contour_error_m,
-            c.max_contour_error_m / i.max_contour_error_m,
-        ))
+        self.cc_over_ijc_of(clock, feed, |s| {
+            (s.mean_contour_error_m, s.max_contour_error_m)
+        })
     }
 
     /// The same over the steady window.
     fn steady_cc_over_ijc(&self, clock: &str, feed: f64) -> Option<(f64, f64)> {
+        self.cc_over_ijc_of(clock, feed, |s| {
+            (s.steady_mean_contour_error_m, s.steady_max_contour_error_m)
+        })
+    }
+
+    /// CC's (mean, max) over IJC's, both as `figures` reads them.
+    fn cc_over_ijc_of(
+        &self,
+        clock: &str,
+        feed: f64,
+        figures: impl Fn(&JobSummary) -> (f64, f64),
+    ) -> Option<(f64, f64)> {
         let (i, c) = (
             self.find(clock, "ijc", feed)?,
             self.find(clock, "cc", feed)?,
         );
-        Some((
-            c.steady_mean_contour_error_m / i.steady_mean_contour_error_m,
-            c.steady_max_contour_error_m / i.steady_max_contour_error_m,
-        ))
+        let ((im, ix), (cm, cx)) = (figures(i), figures(c));
+        Some((cm / im, cx / ix))
     }
 
     /// A law's realtime mean contour error over its lockstep one.
