@@ -155,50 +155,7 @@ pub fn publish(opts: &SynthOptions, stop: &AtomicBool) -> Result<Published> {
         };
 
         if gates[0].open(wait, || has_subscriber(&node, &channels::TELEMETRY)) {
-            block.tick = tick;
-            block.time_ns = tick * TICK_NS;
-            block.count = TELEMETRY_BLOCK as u32;
-            block.lost = 0;
-            for (i, s) in block.samples.iter_mut().enumerate() {
-                let t = (tick + i as u64) as f64 * TICK_NS as f64 * 1e-9;
-                let a = t * std::f64::consts::PI; // one turn in 2 s
-                let r = 0.02;
-                s.tick = tick + i as u64;
-                s.time_ns = s.tick * TICK_NS;
-                s.job_id = 1;
-                s.ref_index = s.tick;
-                s.law = law_now;
-                s.segment = channels::Segment::Feed.code();
-                s.flags = tm_flags::JOB | tm_flags::CONTOUR;
-                if s.tick.is_multiple_of(OVERRUN_EVERY) {
-                    s.flags |= tm_flags::OVERRUN;
-                    p.overruns += 1;
-                }
-                s.x_ref_m = [r * a.cos(), r * a.sin(), -0.25];
-                // A contour error that decays from 100 um to a 5 um ripple.
-                let e = 100e-6 * (-t / 0.05).exp()
-                    + 5e-6 * (1.0 + 0.3 * (40.0 * a).sin())
-                    + 0.2e-6 * noise.next();
-                s.contour_error_m = e.abs();
-                s.x_m = [
-                    (r + e) * a.cos(),
-                    (r + e) * a.sin(),
-                    -0.25 + 0.5e-6 * noise.next(),
-                ];
-                for j in 0..3 {
-                    let ph = j as f64 * 2.1;
-                    s.q_rad[j] = 0.4 + 0.1 * (a + ph).sin();
-                    s.q_ref_rad[j] = s.q_rad[j] + 1e-5 * noise.next();
-                    s.iq_a[j] = 1.5 * (a + ph).cos() + 0.05 * noise.next();
-                    s.iq_meas_a[j] = s.iq_a[j] + 0.02 * noise.next();
-                }
-                s.period_ns = (TICK_NS as f64 + 800.0 * noise.next()) as u32;
-                s.compute_ns = (9_000.0 + 1_500.0 * noise.next()) as u32;
-                s.lateness_ns = (3_000.0 + 1_000.0 * noise.next()) as u32;
-                if s.flags & tm_flags::OVERRUN != 0 {
-                    s.period_ns = 120_000;
-                }
-            }
+            p.overruns += telemetry_block(&mut block, tick, law_now, &mut noise);
             telemetry
                 .send_copy(block)
                 .map_err(|e| anyhow!("send telemetry: {e:?}"))?;
@@ -259,22 +216,7 @@ pub fn publish(opts: &SynthOptions, stop: &AtomicBool) -> Result<Published> {
             while (ref_index + 64) * TICK_NS <= k * 1_000_000
                 && gates[4].open(wait, || has_subscriber(&node, &channels::REFERENCE))
             {
-                rblock.tick = ref_index;
-                rblock.time_ns = ref_index * TICK_NS;
-                rblock.job_id = 1;
-                rblock.count = 64;
-                for (i, s) in rblock.samples.iter_mut().enumerate() {
-                    let t = (ref_index + i as u64) as f64 * TICK_NS as f64 * 1e-9;
-                    s.index = ref_index + i as u64;
-                    s.time_ns = s.index * TICK_NS;
-                    s.x_m = [
-                        0.02 * (t * std::f64::consts::PI).cos(),
-                        0.02 * (t * std::f64::consts::PI).sin(),
-                        -0.25,
-                    ];
-                    s.flags = channels::ref_flags::CONTOUR;
-                    s.segment = channels::Segment::Feed.code();
-                }
+                reference_block(&mut rblock, ref_index);
                 reference
                     .send_copy(rblock)
                     .map_err(|e| anyhow!("send reference: {e:?}"))?;
@@ -315,5 +257,76 @@ pub fn publish(opts: &SynthOptions, stop: &AtomicBool) -> Result<Published> {
         if behind > 50_000_000 {
             k += behind / 1_000_000;
         }
+    }
+}
+
+/// Fills `block` with the 20 ticks from `tick` on: a circular contour with a
+/// decaying then steady error and jittered timing. Returns the overruns flagged.
+fn telemetry_block(block: &mut TelemetryBlock, tick: u64, law_now: u32, noise: &mut Lcg) -> u64 {
+    let mut overruns = 0;
+    block.tick = tick;
+    block.time_ns = tick * TICK_NS;
+    block.count = TELEMETRY_BLOCK as u32;
+    block.lost = 0;
+    for (i, s) in block.samples.iter_mut().enumerate() {
+        let t = (tick + i as u64) as f64 * TICK_NS as f64 * 1e-9;
+        let a = t * std::f64::consts::PI; // one turn in 2 s
+        let r = 0.02;
+        s.tick = tick + i as u64;
+        s.time_ns = s.tick * TICK_NS;
+        s.job_id = 1;
+        s.ref_index = s.tick;
+        s.law = law_now;
+        s.segment = channels::Segment::Feed.code();
+        s.flags = tm_flags::JOB | tm_flags::CONTOUR;
+        if s.tick.is_multiple_of(OVERRUN_EVERY) {
+            s.flags |= tm_flags::OVERRUN;
+            overruns += 1;
+        }
+        s.x_ref_m = [r * a.cos(), r * a.sin(), -0.25];
+        // A contour error that decays from 100 um to a 5 um ripple.
+        let e = 100e-6 * (-t / 0.05).exp()
+            + 5e-6 * (1.0 + 0.3 * (40.0 * a).sin())
+            + 0.2e-6 * noise.next();
+        s.contour_error_m = e.abs();
+        s.x_m = [
+            (r + e) * a.cos(),
+            (r + e) * a.sin(),
+            -0.25 + 0.5e-6 * noise.next(),
+        ];
+        for j in 0..3 {
+            let ph = j as f64 * 2.1;
+            s.q_rad[j] = 0.4 + 0.1 * (a + ph).sin();
+            s.q_ref_rad[j] = s.q_rad[j] + 1e-5 * noise.next();
+            s.iq_a[j] = 1.5 * (a + ph).cos() + 0.05 * noise.next();
+            s.iq_meas_a[j] = s.iq_a[j] + 0.02 * noise.next();
+        }
+        s.period_ns = (TICK_NS as f64 + 800.0 * noise.next()) as u32;
+        s.compute_ns = (9_000.0 + 1_500.0 * noise.next()) as u32;
+        s.lateness_ns = (3_000.0 + 1_000.0 * noise.next()) as u32;
+        if s.flags & tm_flags::OVERRUN != 0 {
+            s.period_ns = 120_000;
+        }
+    }
+    overruns
+}
+
+/// Fills `rblock` with the 64 reference samples from index `first` on.
+fn reference_block(rblock: &mut ReferenceBlock, first: u64) {
+    rblock.tick = first;
+    rblock.time_ns = first * TICK_NS;
+    rblock.job_id = 1;
+    rblock.count = 64;
+    for (i, s) in rblock.samples.iter_mut().enumerate() {
+        let t = (first + i as u64) as f64 * TICK_NS as f64 * 1e-9;
+        s.index = first + i as u64;
+        s.time_ns = s.index * TICK_NS;
+        s.x_m = [
+            0.02 * (t * std::f64::consts::PI).cos(),
+            0.02 * (t * std::f64::consts::PI).sin(),
+            -0.25,
+        ];
+        s.flags = channels::ref_flags::CONTOUR;
+        s.segment = channels::Segment::Feed.code();
     }
 }
