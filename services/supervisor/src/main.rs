@@ -132,8 +132,7 @@ struct PendingClock {
 struct Enabling {
     seq: u64,
     since: Instant,
-    /// The operator's request, when one asked for it.
-    reply: Option<RpcActive>,
+    reply: RpcActive,
 }
 
 struct PendingSwitch {

@@ -93,11 +93,8 @@ impl Supervisor {
             }
             _ => return,
         };
-        if let Some(Enabling {
-            reply: Some(req), ..
-        }) = self.enabling.take()
-        {
-            reply(&req, &response);
+        if let Some(e) = self.enabling.take() {
+            reply(&e.reply, &response);
         }
     }
 
@@ -178,7 +175,7 @@ impl Supervisor {
                         self.enabling = Some(Enabling {
                             seq,
                             since: Instant::now(),
-                            reply: Some(req),
+                            reply: req,
                         });
                         continue;
                     }
@@ -217,6 +214,11 @@ impl Supervisor {
     /// Sends an enable to the HAL when the state machine allows one; the
     /// request's sequence number.
     fn enable(&mut self) -> Result<u64, String> {
+        // One answer waits at a time, as for a clock change: a second
+        // request would otherwise leave the first caller unanswered.
+        if self.enabling.is_some() {
+            return Err("an enable is already in progress".into());
+        }
         self.machine.enable(&self.health())?;
         let seq = self.hal_request(HalRequestKind::Enable);
         self.controller_request(ControllerRequestKind::Resync, 0);
