@@ -121,6 +121,16 @@ pub struct Output {
     pub underrun: bool,
 }
 
+/// The reference a tick follows and what taking it said.
+struct Taken {
+    r: ReferenceSample,
+    /// Telemetry flags (`tm_flags`).
+    flags: u32,
+    /// Command flags (`cmd_flags`).
+    cmd_flags: u32,
+    underrun: bool,
+}
+
 /// What `answer` computed that the tick's telemetry still needs.
 #[derive(Clone, Copy, Default)]
 struct Worked {
@@ -408,63 +418,13 @@ impl Cycle {
             flags |= tm_flags::RESYNCED;
         }
 
-        let mut cmd_flags_out = self.past_bound;
-        let mut underrun = false;
-        let r = match self.refs.pop() {
-            Some(s) if self.reference_ok(&s, &q, fb.clock) => {
-                self.dry_ticks = 0;
-                if s.flags & ref_flags::FIRST != 0 {
-                    self.in_job = true;
-                    self.job_done = false;
-                    self.job_id = self.refs_job_id();
-                    self.tracker.reset(0);
-                    self.true_tracker.reset(0);
-                }
-                // Realtime resets nothing: the world does not jump.
-                if s.flags & ref_flags::RESET != 0 && fb.clock == ClockMode::Lockstep.code() {
-                    cmd_flags_out |= cmd_flags::RESET_PLANT;
-                    self.reset_at = Some((fb.epoch, fb.tick));
-                }
-                if s.flags & ref_flags::LAST != 0 {
-                    self.in_job = false;
-                    self.job_done = true;
-                }
-                flags |= tm_flags::JOB;
-                self.hold = ReferenceSample {
-                    v_m_s: [0.0; 3],
-                    a_m_s2: [0.0; 3],
-                    dq_rad_s: [0.0; 3],
-                    ddq_rad_s2: [0.0; 3],
-                    ..s
-                };
-                if s.flags & ref_flags::LAST != 0 {
-                    self.hold.segment = Segment::Hold.code();
-                    self.hold.flags = 0;
-                }
-                s
-            }
-            Some(_) => {
-                // A reference the robot cannot follow from here: drop the job,
-                // hold, and leave nothing behind that could refuse the next.
-                self.refs.refuse(Refusal::TooFar);
-                self.hold_still();
-                self.hold
-            }
-            None => {
-                if self.in_job {
-                    underrun = true;
-                    self.underruns += 1;
-                    flags |= tm_flags::UNDERRUN;
-                    self.dry_ticks += 1;
-                    if self.dry_ticks >= ABANDON_TICKS {
-                        self.abandon();
-                    }
-                } else {
-                    cmd_flags_out |= cmd_flags::IDLE;
-                }
-                self.hold
-            }
-        };
+        let Taken {
+            r,
+            flags: taken_flags,
+            cmd_flags: cmd_flags_out,
+            underrun,
+        } = self.take_reference(fb, &q);
+        flags |= taken_flags;
 
         let joint = JointRef {
             q_rad: r.q_rad.into(),
@@ -500,6 +460,80 @@ impl Cycle {
             pid: 0,
             _pad: 0,
         }
+    }
+
+    /// The reference sample this tick follows: the ring's next one, or the
+    /// hold when it is dry (an underrun in a job) or refused.
+    #[inline]
+    fn take_reference(&mut self, fb: &HalFeedback, q: &Vector3<f64>) -> Taken {
+        let mut taken = Taken {
+            r: self.hold,
+            flags: 0,
+            cmd_flags: self.past_bound,
+            underrun: false,
+        };
+        match self.refs.pop() {
+            Some(s) if self.reference_ok(&s, q, fb.clock) => {
+                self.dry_ticks = 0;
+                taken.cmd_flags |= self.follow(&s, fb);
+                taken.flags |= tm_flags::JOB;
+                taken.r = s;
+            }
+            Some(_) => {
+                // A reference the robot cannot follow from here: drop the job,
+                // hold, and leave nothing behind that could refuse the next.
+                self.refs.refuse(Refusal::TooFar);
+                self.hold_still();
+                taken.r = self.hold;
+            }
+            None if self.in_job => {
+                taken.underrun = true;
+                self.underruns += 1;
+                taken.flags |= tm_flags::UNDERRUN;
+                self.dry_ticks += 1;
+                if self.dry_ticks >= ABANDON_TICKS {
+                    self.abandon();
+                }
+                taken.r = self.hold;
+            }
+            None => taken.cmd_flags |= cmd_flags::IDLE,
+        }
+        taken
+    }
+
+    /// Follows the job's sample `s`: a job starts or ends on its flags, and
+    /// the hold becomes `s` at rest. Returns the command flags it asks for.
+    #[inline]
+    fn follow(&mut self, s: &ReferenceSample, fb: &HalFeedback) -> u32 {
+        let mut out = 0;
+        if s.flags & ref_flags::FIRST != 0 {
+            self.in_job = true;
+            self.job_done = false;
+            self.job_id = self.refs_job_id();
+            self.tracker.reset(0);
+            self.true_tracker.reset(0);
+        }
+        // Realtime resets nothing: the world does not jump.
+        if s.flags & ref_flags::RESET != 0 && fb.clock == ClockMode::Lockstep.code() {
+            out |= cmd_flags::RESET_PLANT;
+            self.reset_at = Some((fb.epoch, fb.tick));
+        }
+        if s.flags & ref_flags::LAST != 0 {
+            self.in_job = false;
+            self.job_done = true;
+        }
+        self.hold = ReferenceSample {
+            v_m_s: [0.0; 3],
+            a_m_s2: [0.0; 3],
+            dq_rad_s: [0.0; 3],
+            ddq_rad_s2: [0.0; 3],
+            ..*s
+        };
+        if s.flags & ref_flags::LAST != 0 {
+            self.hold.segment = Segment::Hold.code();
+            self.hold.flags = 0;
+        }
+        out
     }
 
     /// The telemetry of the last `answer`'s tick, and whether it ran dry of

@@ -219,6 +219,31 @@ struct Idle {
     patience: Patience,
 }
 
+impl Idle {
+    fn new() -> Idle {
+        let now = rt::now_ns();
+        Idle {
+            spins: 0,
+            last_sample_ns: now,
+            last_check_ns: now,
+            patience: Patience::new(now),
+        }
+    }
+
+    /// A tick received at `start_ns` was answered at `end_ns`; an idle
+    /// lockstep HAL answers slowly on purpose: sleep, not spin.
+    #[inline]
+    fn answered(&mut self, start_ns: u64, end_ns: u64, resting: bool) {
+        self.spins = 0;
+        self.last_sample_ns = start_ns;
+        if resting {
+            self.patience.begin_resting(end_ns);
+        } else {
+            self.patience.begin(end_ns);
+        }
+    }
+}
+
 struct Loop<'a> {
     cfg: &'a CellConfig,
     ports: &'a Ports,
@@ -293,12 +318,7 @@ impl<'a> Loop<'a> {
     }
 
     fn run(&mut self, cycle: &mut Cycle, stop: &Shutdown) -> Result<()> {
-        let mut idle = Idle {
-            spins: 0,
-            last_sample_ns: rt::now_ns(),
-            last_check_ns: rt::now_ns(),
-            patience: Patience::new(rt::now_ns()),
-        };
+        let mut idle = Idle::new();
         if !cell_shared::alloc::reserve_pool() {
             tracing::warn!(
                 "no allocation pool for the loop thread: iceoryx2's loans come from the heap"
@@ -308,16 +328,7 @@ impl<'a> Loop<'a> {
         // --- hot path start: one iteration per HAL sample; no allocation, lock, log or blocking call ---
         while !stop.requested() {
             // Decided before looking: a ring after this wakes a sleep in `idle`.
-            let step = match self.clock {
-                Some(ClockMode::Lockstep) => idle.patience.plan(self.lockstep_bell(), Side::Hal),
-                // Asleep on the HAL's CPU until it rings, also after the HAL
-                // went silent: above the HAL's priority, a spin there would
-                // keep it off.
-                Some(ClockMode::Realtime) => self
-                    .realtime_bell()
-                    .map_or(Step::Backoff, |b| Step::Sleep(b.rings(Side::Hal))),
-                _ => Step::Backoff,
-            };
+            let step = self.plan_wait(&mut idle);
             let Some((fb, clock)) = self.receive() else {
                 self.idle(cycle, &mut idle, step);
                 if self.state == LoopState::HalLost && self.roles.ends_with_the_hal() {
@@ -328,31 +339,13 @@ impl<'a> Loop<'a> {
             };
             let start = rt::now_ns();
             self.take_in(clock, fb.shadow_pid != 0);
-            let ports = self.ports;
-            let allocated = cell_shared::alloc::thread_allocations();
-            let act = self.roles.take(
-                &fb,
-                cycle,
-                &mut self.telemetry,
-                self.pid,
-                &ports.reference,
-                stop,
-            );
-            let allocated = cell_shared::alloc::thread_allocations() - allocated;
-            if self.roles.just_took_up() {
-                // Set-up, once: the state taken up and the ring rebuilt.
-                self.allocs.set_up += allocated;
-            } else {
-                // Only iceoryx2's receives allocate in there (the history a
-                // candidate keeps).
-                self.allocs.transport += allocated;
-            }
-            match act {
+            match self.take_role(&fb, cycle, stop) {
                 roles::Act::Answer => {}
                 roles::Act::Wait => {
                     // The HAL is there, only not this process's to answer yet.
                     idle.last_sample_ns = start;
                     // Requests before the take-up are the live state's past.
+                    let ports = self.ports;
                     while let Ok(Some(_)) = self.allocs.transport(|| ports.requests.receive()) {}
                     self.push_status(cycle, false);
                     continue;
@@ -376,14 +369,7 @@ impl<'a> Loop<'a> {
                 // A copy answered again, or a sample from before a reset.
                 continue;
             };
-            idle.spins = 0;
-            idle.last_sample_ns = start;
-            // An idle lockstep HAL answers slowly on purpose: sleep, not spin.
-            if resting {
-                idle.patience.begin_resting(end);
-            } else {
-                idle.patience.begin(end);
-            }
+            idle.answered(start, end, resting);
             // Requests and the reference for the next ticks are taken in
             // while the HAL steps its plant, not between its sample and this
             // answer: a switch or an abort acts from the next cycle on.
@@ -395,6 +381,47 @@ impl<'a> Loop<'a> {
         }
         // --- hot path end ---
         Ok(())
+    }
+
+    /// How the loop waits if no sample is in.
+    #[inline]
+    fn plan_wait(&self, idle: &mut Idle) -> Step {
+        match self.clock {
+            Some(ClockMode::Lockstep) => idle.patience.plan(self.lockstep_bell(), Side::Hal),
+            // Asleep on the HAL's CPU until it rings, also after the HAL
+            // went silent: above the HAL's priority, a spin there would
+            // keep it off.
+            Some(ClockMode::Realtime) => self
+                .realtime_bell()
+                .map_or(Step::Backoff, |b| Step::Sleep(b.rings(Side::Hal))),
+            _ => Step::Backoff,
+        }
+    }
+
+    /// Whether this process answers `fb` (the live controller, a shadow, a
+    /// candidate taking up), with the allocations it cost counted.
+    #[inline]
+    fn take_role(&mut self, fb: &HalFeedback, cycle: &mut Cycle, stop: &Shutdown) -> roles::Act {
+        let ports = self.ports;
+        let allocated = cell_shared::alloc::thread_allocations();
+        let act = self.roles.take(
+            fb,
+            cycle,
+            &mut self.telemetry,
+            self.pid,
+            &ports.reference,
+            stop,
+        );
+        let allocated = cell_shared::alloc::thread_allocations() - allocated;
+        if self.roles.just_took_up() {
+            // Set-up, once: the state taken up and the ring rebuilt.
+            self.allocs.set_up += allocated;
+        } else {
+            // Only iceoryx2's receives allocate in there (the history a
+            // candidate keeps).
+            self.allocs.transport += allocated;
+        }
+        act
     }
 
     /// The next sample to act on, with its clock. In lockstep the HAL runs at

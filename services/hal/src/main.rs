@@ -93,14 +93,29 @@ fn run(args: Args) -> Result<()> {
     let bell = doorbell()?;
     // Before any thread pins itself: the CPUs this process may use.
     let layout = RoleCpus::new(cfg.realtime.placement, cfg.realtime.loop_cpu);
-    let (outbox, status_rx) = cell_shared::status::outbox(64, cell_shared::status::PERIOD_NS);
-    let follower = rt::Follower::new(&cfg.realtime, &layout);
-    let status_thread = std::thread::Builder::new()
-        .name("hal-status".into())
-        .spawn(move || publish_status(status_rx, follower))
-        .context("starting the status thread")?;
-
+    let (mut status, status_thread) = Status::start(&cfg, &layout)?;
     tracing::info!("cell-hal {session}");
+    prepare_process(&cfg, &layout);
+    hal.set_clock(clock);
+    let clocks = Clocks {
+        cfg: &cfg,
+        layout: &layout,
+        ports: &ports,
+        bell: bell.as_ref(),
+        stop: &shutdown,
+    };
+    let result = clocks.run(&mut hal, &mut status);
+    hal.plant.set_enabled(false);
+    status.push(&hal, true);
+    drop(status);
+    let _ = status_thread.join();
+    tracing::info!(tick = hal.tick(), "cell-hal stopped, drives disabled");
+    result
+}
+
+/// Memory kept off the loop CPU at exit, locked in now, the loops' FIFO
+/// group and the clock loop's allocation pool: all before the first tick.
+fn prepare_process(cfg: &CellConfig, layout: &RoleCpus) {
     match cell_shared::keeper::spawn(layout.helpers) {
         Ok(pid) => tracing::info!("memory torn down off the loop CPU at exit (keeper pid {pid})"),
         Err(e) => tracing::warn!(
@@ -111,76 +126,71 @@ fn run(args: Args) -> Result<()> {
         tracing::info!("{line}");
     }
     cell_shared::rtgroup::for_fifo(cfg.realtime.fifo_priority);
-    let mut status = Status {
-        outbox,
-        timer: LoopTimer::default(),
-        allocs: HotCount::default(),
-        pid: std::process::id(),
-        thread: status_thread.thread().clone(),
-    };
-    hal.set_clock(clock);
     if !cell_shared::alloc::reserve_pool() {
         tracing::warn!(
             "no allocation pool for the clock loop: iceoryx2's loans come from the heap"
         );
     }
-    let result = loop {
-        let mode = hal.clock();
+}
+
+/// What the clock loops run with, whichever clock runs.
+struct Clocks<'a> {
+    cfg: &'a CellConfig,
+    layout: &'a RoleCpus,
+    ports: &'a Ports,
+    bell: Option<&'a Doorbell>,
+    stop: &'a Shutdown,
+}
+
+impl Clocks<'_> {
+    /// Runs the clock the HAL is set to, then the one asked for next,
+    /// until shutdown.
+    fn run(&self, hal: &mut Hal, status: &mut Status) -> Result<()> {
+        let (cfg, ports, bell, stop) = (self.cfg, self.ports, self.bell, self.stop);
+        loop {
+            let mode = hal.clock();
+            self.schedule(hal, mode);
+            tracing::info!(
+                clock = mode.name(),
+                domain = %ipc::domain()?,
+                "cell-hal running at {} Hz; clock loop: {}",
+                cfg.cell.tick_hz,
+                hal.sched.text()
+            );
+            status.allocs.enter();
+            let next = match mode {
+                ClockMode::Realtime => run_realtime(cfg, hal, ports, status, bell, stop),
+                ClockMode::Lockstep => run_lockstep(cfg, hal, ports, status, bell, stop),
+            };
+            status.allocs.leave();
+            match next {
+                Some(mode) => {
+                    hal.set_clock(mode);
+                    status.timer.restart();
+                }
+                None => return Ok(()),
+            }
+        }
+    }
+
+    /// The clock loop's CPU and priority for `mode`, and the doorbell told
+    /// where it runs.
+    fn schedule(&self, hal: &mut Hal, mode: ClockMode) {
         let sched = match mode {
-            ClockMode::Realtime => Sched::realtime(&cfg.realtime, &layout, Role::HalLoop),
+            ClockMode::Realtime => Sched::realtime(&self.cfg.realtime, self.layout, Role::HalLoop),
             ClockMode::Lockstep => {
                 let ours = [std::process::id(), hal.owners.live(), hal.owners.shadow()];
                 let here = Sched::current_cpu().filter(|_| !Sched::foreign_realtime_threads(&ours));
-                Sched::lockstep_loop(&layout, here, None)
+                Sched::lockstep_loop(self.layout, here, None)
             }
         };
         hal.sched = sched.apply();
-        if let Some(b) = &bell {
+        if let Some(b) = self.bell {
             let pinned = (mode == ClockMode::Lockstep && hal.sched.cpu >= 0)
                 .then_some(hal.sched.cpu as usize);
             b.set_pinned(Side::Hal, pinned);
         }
-        tracing::info!(
-            clock = mode.name(),
-            domain = %ipc::domain()?,
-            "cell-hal running at {} Hz; clock loop: {}",
-            cfg.cell.tick_hz,
-            hal.sched.text()
-        );
-        status.allocs.enter();
-        let next = match mode {
-            ClockMode::Realtime => run_realtime(
-                &cfg,
-                &mut hal,
-                &ports,
-                &mut status,
-                bell.as_ref(),
-                &shutdown,
-            ),
-            ClockMode::Lockstep => run_lockstep(
-                &cfg,
-                &mut hal,
-                &ports,
-                &mut status,
-                bell.as_ref(),
-                &shutdown,
-            ),
-        };
-        status.allocs.leave();
-        match next {
-            Some(mode) => {
-                hal.set_clock(mode);
-                status.timer.restart();
-            }
-            None => break Ok(()),
-        }
-    };
-    hal.plant.set_enabled(false);
-    status.push(&hal, true);
-    drop(status);
-    let _ = status_thread.join();
-    tracing::info!(tick = hal.tick(), "cell-hal stopped, drives disabled");
-    result
+    }
 }
 
 /// The clock loop's timing and its status snapshots for the status thread.
@@ -195,6 +205,24 @@ struct Status {
 }
 
 impl Status {
+    /// The status snapshots' outbox and the thread that publishes them.
+    fn start(cfg: &CellConfig, layout: &RoleCpus) -> Result<(Status, std::thread::JoinHandle<()>)> {
+        let (outbox, rx) = cell_shared::status::outbox(64, cell_shared::status::PERIOD_NS);
+        let follower = rt::Follower::new(&cfg.realtime, layout);
+        let thread = std::thread::Builder::new()
+            .name("hal-status".into())
+            .spawn(move || publish_status(rx, follower))
+            .context("starting the status thread")?;
+        let status = Status {
+            outbox,
+            timer: LoopTimer::default(),
+            allocs: HotCount::default(),
+            pid: std::process::id(),
+            thread: thread.thread().clone(),
+        };
+        Ok((status, thread))
+    }
+
     #[inline]
     fn push(&mut self, hal: &Hal, force: bool) {
         let now = rt::now_ns();
@@ -498,55 +526,119 @@ fn run_lockstep(
     bell: Option<&Doorbell>,
     stop: &Shutdown,
 ) -> Option<ClockMode> {
-    let timeout_ns = cfg.drive.lockstep_timeout_ms * 1_000_000;
-    let idle_period_ns = idle_period_ns(cfg.cell.lockstep_idle_hz);
-    let mut last_start = rt::now_ns();
-    let mut orphaned = false;
-    let mut patience = Patience::new(rt::now_ns());
-    // Rung always (it is the loop's pulse), slept on only when configured.
-    let sleep_bell = bell.filter(|_| cfg.cell.lockstep_wait == LockstepWait::Doorbell);
     // Sample k goes out as soon as tick k - 1 is integrated, before the answer
     // to k - 1 is in: with a transport delay of at least one tick it does not
     // depend on that answer. So the controller works on k while this loop waits
     // for, latches and integrates the answer to k - 1: two samples in flight,
     // the same samples and commands as one at a time.
-    let mut fb = publish(hal, ports);
+    let mut ls = Lockstep::new(cfg, bell, publish(hal, ports));
     ring(bell);
-    // Ticks left without a rest after the supervisor's ring.
-    let mut awake = 0u32;
+    // --- hot path start: one iteration per tick, no allocation, no lock, no log ---
     while !stop.requested() {
         let k = hal.tick();
+        let epoch = hal.epoch();
+        ls.await_answer(k, hal, ports, status, stop);
+        if !ls.orphaned {
+            wait_for_shadow(cfg, hal, ports, status, k, stop);
+        }
+        ls.rest_while_idle(hal, ports, status, stop);
+        let start = rt::now_ns();
+        ls.last_start = start;
+        if hal.epoch() != epoch {
+            // The answer reset the plant: sample k as it is now replaces the
+            // one sent before the reset, which the controller then skips.
+            publish(hal, ports);
+        }
+        // Requests (enable, disable) take effect at a tick boundary.
+        drain_requests(hal, ports);
+        hal.latch(TickStart::default());
+        hal.step();
+        ls.fb = publish(hal, ports);
+        ring(bell);
+        let end = rt::now_ns();
+        status.timer.cycle(start, end, 0);
+        status.push(hal, false);
+        if let Some(mode) = hal.take_clock_request() {
+            return Some(mode);
+        }
+    }
+    // --- hot path end ---
+    None
+}
+
+/// What the lockstep loop carries from one tick to the next.
+struct Lockstep<'a> {
+    /// The wait for a live controller's answer before it counts as gone [ns].
+    timeout_ns: u64,
+    /// The tick period of an idle cell, `None` for as fast as it goes.
+    idle_period_ns: Option<u64>,
+    /// Rung always (it is the loop's pulse).
+    bell: Option<&'a Doorbell>,
+    /// The same, slept on only when configured.
+    sleep_bell: Option<&'a Doorbell>,
+    patience: Patience,
+    /// The controller timed out and none has answered since.
+    orphaned: bool,
+    /// When the last tick started [ns].
+    last_start: u64,
+    /// Ticks left without a rest after the supervisor's ring.
+    awake: u32,
+    /// The sample out last, sent again to a controller that missed it.
+    fb: HalFeedback,
+}
+
+impl<'a> Lockstep<'a> {
+    fn new(cfg: &CellConfig, bell: Option<&'a Doorbell>, fb: HalFeedback) -> Lockstep<'a> {
+        let now = rt::now_ns();
+        Lockstep {
+            timeout_ns: cfg.drive.lockstep_timeout_ms * 1_000_000,
+            idle_period_ns: idle_period_ns(cfg.cell.lockstep_idle_hz),
+            bell,
+            sleep_bell: bell.filter(|_| cfg.cell.lockstep_wait == LockstepWait::Doorbell),
+            patience: Patience::new(now),
+            orphaned: false,
+            last_start: now,
+            awake: 0,
+            fb,
+        }
+    }
+
+    /// Waits for the answer to k - 1, which drives tick k: the clock is the
+    /// slowest participant. Tick 0 is driven by no answer.
+    #[inline]
+    fn await_answer(
+        &mut self,
+        k: u64,
+        hal: &mut Hal,
+        ports: &Ports,
+        status: &mut Status,
+        stop: &Shutdown,
+    ) {
         let waited = rt::now_ns();
         let mut republished = 0;
-        let epoch = hal.epoch();
-        // Wait for the answer to k - 1, which drives tick k: the clock is the
-        // slowest participant.
-        let limit = if orphaned { ORPHAN_WAIT_NS } else { timeout_ns };
         let mut spins = 0u32;
-        let resting = idle_period_ns.is_some() && hal.controller_idle();
-        if resting {
-            patience.begin_resting(waited);
+        if self.idle_period_ns.is_some() && hal.controller_idle() {
+            self.patience.begin_resting(waited);
         } else {
-            patience.begin(waited);
+            self.patience.begin(waited);
+        }
+        if k == 0 {
+            return;
         }
         loop {
-            if k == 0 {
-                // Tick 0 is driven by no answer.
-                break;
-            }
             // Decided before looking: a ring after this wakes the sleep below.
-            let step = patience.plan(sleep_bell, Side::Controller);
+            let step = self.patience.plan(self.sleep_bell, Side::Controller);
             // The answer first, and nothing else before acting on it: this is
             // the hand-off's critical path.
             let answer = hal.take_answer(k - 1, || {
                 ports.commands.receive().ok().flatten().map(|c| *c)
             });
             if answer != Answer::Waiting {
-                orphaned = false;
-                break;
+                self.orphaned = false;
+                return;
             }
             spins += 1;
-            let slept = step.take(sleep_bell, Side::Controller, spins);
+            let slept = step.take(self.sleep_bell, Side::Controller, spins);
             if !slept && !spins.is_multiple_of(CHECK_EVERY) {
                 continue;
             }
@@ -558,39 +650,57 @@ fn run_lockstep(
             {
                 // A controller that subscribed after the sample went out never saw
                 // it; it answers a sample it has already answered again.
-                fb.wall_ns = now;
-                send(&fb, ports);
-                ring(bell);
+                self.fb.wall_ns = now;
+                send(&self.fb, ports);
+                ring(self.bell);
                 republished += 1;
             }
-            // Disabled drives command nothing, so a silent controller holds
-            // nothing up (a fault disabled them after it died): the plant
-            // coasts on at the orphan's pace, and a new controller finds
-            // samples to take up.
-            let limit = if hal.plant.enabled() {
-                limit
-            } else {
-                limit.min(ORPHAN_WAIT_NS)
-            };
-            if now - waited > limit {
-                if !orphaned {
+            if now - waited > self.wait_limit_ns(hal) {
+                if !self.orphaned {
                     hal.controller_timeout();
-                    orphaned = true;
+                    self.orphaned = true;
                 }
-                break;
+                return;
             }
             if stop.requested() {
-                break;
+                return;
             }
             // A long wait must not look like a dead HAL to the supervisor.
             status.push(hal, false);
         }
-        if !orphaned {
-            wait_for_shadow(cfg, hal, ports, status, k, stop);
+    }
+
+    /// How long a silent controller may hold a tick up. Disabled drives
+    /// command nothing, so a silent controller holds nothing up (a fault
+    /// disabled them after it died): the plant coasts on at the orphan's
+    /// pace, and a new controller finds samples to take up.
+    #[inline]
+    fn wait_limit_ns(&self, hal: &Hal) -> u64 {
+        let limit = if self.orphaned {
+            ORPHAN_WAIT_NS
+        } else {
+            self.timeout_ns
+        };
+        if hal.plant.enabled() {
+            limit
+        } else {
+            limit.min(ORPHAN_WAIT_NS)
         }
-        if awake > 0 {
-            awake -= 1;
-            if awake == 0 {
+    }
+
+    /// An idle cell ticks at `cell.lockstep_idle_hz`, resting in between;
+    /// a ring of the supervisor keeps it awake for `AWAKE_TICKS`.
+    #[inline]
+    fn rest_while_idle(
+        &mut self,
+        hal: &mut Hal,
+        ports: &Ports,
+        status: &mut Status,
+        stop: &Shutdown,
+    ) {
+        if self.awake > 0 {
+            self.awake -= 1;
+            if self.awake == 0 {
                 // What woke the cell (enable, disable) took effect at a tick
                 // boundary since: the status says so at once, not at the
                 // status thread's next look, which an idle cell makes rare.
@@ -598,30 +708,18 @@ fn run_lockstep(
                 status.thread.unpark();
             }
         }
-        if let Some(period) = idle_period_ns.filter(|_| hal.controller_idle() && awake == 0) {
-            if rest_until(last_start + period, hal, ports, status, bell, stop) {
-                awake = AWAKE_TICKS;
+        let idle = hal.controller_idle() && self.awake == 0;
+        if let Some(period) = self.idle_period_ns.filter(|_| idle) {
+            if rest_until(
+                self.last_start + period,
+                hal,
+                ports,
+                status,
+                self.bell,
+                stop,
+            ) {
+                self.awake = AWAKE_TICKS;
             }
         }
-        let start = rt::now_ns();
-        last_start = start;
-        if hal.epoch() != epoch {
-            // The answer reset the plant: sample k as it is now replaces the
-            // one sent before the reset, which the controller then skips.
-            publish(hal, ports);
-        }
-        // Requests (enable, disable) take effect at a tick boundary.
-        drain_requests(hal, ports);
-        hal.latch(TickStart::default());
-        hal.step();
-        fb = publish(hal, ports);
-        ring(bell);
-        let end = rt::now_ns();
-        status.timer.cycle(start, end, 0);
-        status.push(hal, false);
-        if let Some(mode) = hal.take_clock_request() {
-            return Some(mode);
-        }
     }
-    None
 }
