@@ -82,15 +82,7 @@ impl Lcg {
     }
 }
 
-fn has_subscriber<
-    T: cell_shared::schema::Payload + std::fmt::Debug + iceoryx2::prelude::ZeroCopySend,
->(
-    node: &CellNode,
-    spec: &channels::Spec<T>,
-) -> bool {
-    ipc::port_counts(node, spec).is_some_and(|(_, subs)| subs > 0)
-}
-
+#[derive(Default)]
 struct Gate {
     ready: bool,
 }
@@ -103,69 +95,183 @@ impl Gate {
     }
 }
 
+/// One gate per channel: open once the channel may be published on.
+#[derive(Default)]
+struct Gates {
+    telemetry: Gate,
+    controller_status: Gate,
+    hal_status: Gate,
+    supervisor_state: Gate,
+    reference: Gate,
+    hal_request: Gate,
+    controller_request: Gate,
+}
+
+/// The synthetic cell's publishers.
+struct Ports {
+    node: CellNode,
+    telemetry: Pub<TelemetryBlock>,
+    ctl: Pub<ControllerStatus>,
+    hal: Pub<HalStatus>,
+    sup: Pub<SupervisorState>,
+    /// Opened after `SynthOptions::late_channels`.
+    late: Option<LatePorts>,
+}
+
+struct LatePorts {
+    reference: Pub<ReferenceBlock>,
+    hal_req: Pub<HalRequest>,
+    ctl_req: Pub<ControllerRequest>,
+}
+
+fn ipc_error(e: ipc::IpcError) -> anyhow::Error {
+    anyhow!("{e}")
+}
+
+impl Ports {
+    fn open(domain: &str) -> Result<Ports> {
+        let node = logger_node(domain, "synthetic-cell")?;
+        Ok(Ports {
+            telemetry: ipc::publisher(&node, &channels::TELEMETRY).map_err(ipc_error)?,
+            ctl: ipc::publisher(&node, &channels::CONTROLLER_STATUS).map_err(ipc_error)?,
+            hal: ipc::publisher(&node, &channels::HAL_STATUS).map_err(ipc_error)?,
+            sup: ipc::publisher(&node, &channels::SUPERVISOR_STATE).map_err(ipc_error)?,
+            late: None,
+            node,
+        })
+    }
+
+    /// Opens the late channels once `elapsed_ns` since the start reaches `after`.
+    fn open_late(&mut self, elapsed_ns: u64, after: Duration) -> Result<()> {
+        if self.late.is_none() && elapsed_ns >= after.as_nanos() as u64 {
+            self.late = Some(LatePorts {
+                reference: ipc::publisher(&self.node, &channels::REFERENCE).map_err(ipc_error)?,
+                hal_req: ipc::publisher(&self.node, &channels::HAL_REQUEST).map_err(ipc_error)?,
+                ctl_req: ipc::publisher(&self.node, &channels::CONTROLLER_REQUEST)
+                    .map_err(ipc_error)?,
+            });
+        }
+        Ok(())
+    }
+
+    fn has_subscriber<
+        T: cell_shared::schema::Payload + std::fmt::Debug + iceoryx2::prelude::ZeroCopySend,
+    >(
+        &self,
+        spec: &channels::Spec<T>,
+    ) -> bool {
+        ipc::port_counts(&self.node, spec).is_some_and(|(_, subs)| subs > 0)
+    }
+}
+
+/// The synthetic cell from one millisecond to the next. Its buffers are
+/// made once, so a millisecond allocates nothing.
+struct Cell {
+    p: Published,
+    gates: Gates,
+    wait: bool,
+    noise: Lcg,
+    pid: u32,
+    start: u64,
+    tick: u64,
+    ref_index: u64,
+    seq: u64,
+    /// Milliseconds since start.
+    k: u64,
+    block: TelemetryBlock,
+    rblock: ReferenceBlock,
+}
+
 /// Publishes until `stop`, the block count or the time is reached; returns the counts.
 pub fn publish(opts: &SynthOptions, stop: &AtomicBool) -> Result<Published> {
-    let node = logger_node(&opts.domain, "synthetic-cell")?;
-    let e = |e: ipc::IpcError| anyhow!("{e}");
-    let telemetry: Pub<TelemetryBlock> = ipc::publisher(&node, &channels::TELEMETRY).map_err(e)?;
-    let ctl: Pub<ControllerStatus> =
-        ipc::publisher(&node, &channels::CONTROLLER_STATUS).map_err(e)?;
-    let hal: Pub<HalStatus> = ipc::publisher(&node, &channels::HAL_STATUS).map_err(e)?;
-    let sup: Pub<SupervisorState> =
-        ipc::publisher(&node, &channels::SUPERVISOR_STATE).map_err(e)?;
-    let mut late: Option<(Pub<ReferenceBlock>, Pub<HalRequest>, Pub<ControllerRequest>)> = None;
-    let mut gates: Vec<Gate> = (0..7).map(|_| Gate { ready: false }).collect();
-    let wait = opts.wait_for_subscribers;
-
-    let mut p = Published::default();
-    let mut noise = Lcg(0x5eed);
-    let pid = std::process::id();
-    let start = rt::now_ns();
-    let mut tick = 1_000u64; // a cell that has been running a while
-    let mut ref_index = 0u64;
-    let mut seq = 100u64;
-    let mut k = 0u64; // milliseconds since start
-    let mut block = TelemetryBlock::default();
-    let mut rblock = ReferenceBlock::default();
+    let mut ports = Ports::open(&opts.domain)?;
+    let mut cell = Cell::new(opts.wait_for_subscribers);
     loop {
-        if stop.load(Ordering::Relaxed)
-            || opts.blocks.is_some_and(|n| p.telemetry_blocks >= n)
+        if cell.done(opts, stop) {
+            return Ok(cell.p);
+        }
+        rt::sleep_until(cell.start + cell.k * 1_000_000, 0);
+        let wall = rt::now_ns();
+        ports.open_late(wall - cell.start, opts.late_channels)?;
+        cell.millisecond(&ports, opts, wall)?;
+        cell.next_millisecond();
+    }
+}
+
+impl Cell {
+    fn new(wait: bool) -> Cell {
+        Cell {
+            p: Published::default(),
+            gates: Gates::default(),
+            wait,
+            noise: Lcg(0x5eed),
+            pid: std::process::id(),
+            start: rt::now_ns(),
+            tick: 1_000, // a cell that has been running a while
+            ref_index: 0,
+            seq: 100,
+            k: 0,
+            block: TelemetryBlock::default(),
+            rblock: ReferenceBlock::default(),
+        }
+    }
+
+    /// Stopped, or the block count or the time reached.
+    fn done(&self, opts: &SynthOptions, stop: &AtomicBool) -> bool {
+        stop.load(Ordering::Relaxed)
+            || opts.blocks.is_some_and(|n| self.p.telemetry_blocks >= n)
             || opts
                 .seconds
-                .is_some_and(|s| (rt::now_ns() - start) as f64 * 1e-9 >= s)
-        {
-            return Ok(p);
-        }
-        rt::sleep_until(start + k * 1_000_000, 0);
-        let wall = rt::now_ns();
-        if late.is_none() && wall - start >= opts.late_channels.as_nanos() as u64 {
-            late = Some((
-                ipc::publisher(&node, &channels::REFERENCE).map_err(e)?,
-                ipc::publisher(&node, &channels::HAL_REQUEST).map_err(e)?,
-                ipc::publisher(&node, &channels::CONTROLLER_REQUEST).map_err(e)?,
-            ));
-        }
+                .is_some_and(|s| (rt::now_ns() - self.start) as f64 * 1e-9 >= s)
+    }
+
+    /// One millisecond: a telemetry block, the statuses and the state at
+    /// their rates, then on the late channels the references due and a
+    /// request every 500 ms.
+    fn millisecond(&mut self, ports: &Ports, opts: &SynthOptions, wall: u64) -> Result<()> {
         let law_now = if opts
             .switch_at_block
-            .is_some_and(|s| p.telemetry_blocks >= s)
+            .is_some_and(|s| self.p.telemetry_blocks >= s)
         {
             Law::Cc.code()
         } else {
             Law::Ijc.code()
         };
-
-        if gates[0].open(wait, || has_subscriber(&node, &channels::TELEMETRY)) {
-            p.overruns += telemetry_block(&mut block, tick, law_now, &mut noise);
-            telemetry
-                .send_copy(block)
-                .map_err(|e| anyhow!("send telemetry: {e:?}"))?;
-            tick += TELEMETRY_BLOCK as u64;
-            p.telemetry_blocks += 1;
-            p.telemetry_ticks += TELEMETRY_BLOCK as u64;
+        self.send_telemetry(ports, law_now)?;
+        self.send_statuses(ports, law_now, wall)?;
+        if let Some(late) = &ports.late {
+            self.send_references(ports, late)?;
+            self.send_request(ports, late)?;
         }
-        let now_tick = tick;
+        Ok(())
+    }
+
+    fn send_telemetry(&mut self, ports: &Ports, law_now: u32) -> Result<()> {
+        if self
+            .gates
+            .telemetry
+            .open(self.wait, || ports.has_subscriber(&channels::TELEMETRY))
+        {
+            self.p.overruns +=
+                telemetry_block(&mut self.block, self.tick, law_now, &mut self.noise);
+            ports
+                .telemetry
+                .send_copy(self.block)
+                .map_err(|e| anyhow!("send telemetry: {e:?}"))?;
+            self.tick += TELEMETRY_BLOCK as u64;
+            self.p.telemetry_blocks += 1;
+            self.p.telemetry_ticks += TELEMETRY_BLOCK as u64;
+        }
+        Ok(())
+    }
+
+    /// Controller and HAL status every 5 ms, supervisor state every 50 ms.
+    fn send_statuses(&mut self, ports: &Ports, law_now: u32, wall: u64) -> Result<()> {
+        let (k, now_tick, pid, wait) = (self.k, self.tick, self.pid, self.wait);
+        let g = &mut self.gates;
         if k.is_multiple_of(5)
-            && gates[1].open(wait, || has_subscriber(&node, &channels::CONTROLLER_STATUS))
+            && g.controller_status
+                .open(wait, || ports.has_subscriber(&channels::CONTROLLER_STATUS))
         {
             let s = ControllerStatus {
                 tick: now_tick,
@@ -176,13 +282,17 @@ pub fn publish(opts: &SynthOptions, stop: &AtomicBool) -> Result<Published> {
                 state: LoopState::Running.code(),
                 ..Default::default()
             };
-            ctl.send_copy(s)
+            ports
+                .ctl
+                .send_copy(s)
                 .map_err(|e| anyhow!("send status: {e:?}"))?;
-            p.controller_status += 1;
+            self.p.controller_status += 1;
         }
         if k.is_multiple_of(5)
-            && gates[2].open(wait, || has_subscriber(&node, &channels::HAL_STATUS))
+            && g.hal_status
+                .open(wait, || ports.has_subscriber(&channels::HAL_STATUS))
         {
+            let noise = &mut self.noise;
             let s = HalStatus {
                 tick: now_tick,
                 time_ns: now_tick * TICK_NS,
@@ -192,12 +302,15 @@ pub fn publish(opts: &SynthOptions, stop: &AtomicBool) -> Result<Published> {
                 current_a: [noise.next(), noise.next(), noise.next()],
                 ..Default::default()
             };
-            hal.send_copy(s)
+            ports
+                .hal
+                .send_copy(s)
                 .map_err(|e| anyhow!("send status: {e:?}"))?;
-            p.hal_status += 1;
+            self.p.hal_status += 1;
         }
         if k.is_multiple_of(50)
-            && gates[3].open(wait, || has_subscriber(&node, &channels::SUPERVISOR_STATE))
+            && g.supervisor_state
+                .open(wait, || ports.has_subscriber(&channels::SUPERVISOR_STATE))
         {
             let s = SupervisorState {
                 tick: now_tick,
@@ -208,54 +321,78 @@ pub fn publish(opts: &SynthOptions, stop: &AtomicBool) -> Result<Published> {
                 job_id: 1,
                 ..Default::default()
             };
-            sup.send_copy(s).map_err(|e| anyhow!("send state: {e:?}"))?;
-            p.supervisor_state += 1;
+            ports
+                .sup
+                .send_copy(s)
+                .map_err(|e| anyhow!("send state: {e:?}"))?;
+            self.p.supervisor_state += 1;
         }
-        if let Some((reference, hal_req, ctl_req)) = &late {
-            // Reference: 64 samples per block at 20 kHz, i.e. a block every 3.2 ms.
-            while (ref_index + 64) * TICK_NS <= k * 1_000_000
-                && gates[4].open(wait, || has_subscriber(&node, &channels::REFERENCE))
+        Ok(())
+    }
+
+    /// Reference: 64 samples per block at 20 kHz, i.e. a block every 3.2 ms.
+    fn send_references(&mut self, ports: &Ports, late: &LatePorts) -> Result<()> {
+        while (self.ref_index + 64) * TICK_NS <= self.k * 1_000_000
+            && self
+                .gates
+                .reference
+                .open(self.wait, || ports.has_subscriber(&channels::REFERENCE))
+        {
+            reference_block(&mut self.rblock, self.ref_index);
+            late.reference
+                .send_copy(self.rblock)
+                .map_err(|e| anyhow!("send reference: {e:?}"))?;
+            self.ref_index += 64;
+            self.p.reference_blocks += 1;
+        }
+        Ok(())
+    }
+
+    /// Every 500 ms a request, to the HAL and the controller in turn.
+    fn send_request(&mut self, ports: &Ports, late: &LatePorts) -> Result<()> {
+        let k = self.k;
+        if !(k.is_multiple_of(500) && k > 0) {
+            return Ok(());
+        }
+        self.seq += 1;
+        let seq = self.seq;
+        if (k / 500).is_multiple_of(2) {
+            if self
+                .gates
+                .hal_request
+                .open(self.wait, || ports.has_subscriber(&channels::HAL_REQUEST))
             {
-                reference_block(&mut rblock, ref_index);
-                reference
-                    .send_copy(rblock)
-                    .map_err(|e| anyhow!("send reference: {e:?}"))?;
-                ref_index += 64;
-                p.reference_blocks += 1;
+                late.hal_req
+                    .send_copy(HalRequest {
+                        seq,
+                        kind: HalRequestKind::Enable.code(),
+                        ..Default::default()
+                    })
+                    .map_err(|e| anyhow!("send request: {e:?}"))?;
+                self.p.hal_requests += 1;
             }
-            if k.is_multiple_of(500) && k > 0 {
-                seq += 1;
-                if (k / 500).is_multiple_of(2) {
-                    if gates[5].open(wait, || has_subscriber(&node, &channels::HAL_REQUEST)) {
-                        hal_req
-                            .send_copy(HalRequest {
-                                seq,
-                                kind: HalRequestKind::Enable.code(),
-                                ..Default::default()
-                            })
-                            .map_err(|e| anyhow!("send request: {e:?}"))?;
-                        p.hal_requests += 1;
-                    }
-                } else if gates[6].open(wait, || {
-                    has_subscriber(&node, &channels::CONTROLLER_REQUEST)
-                }) {
-                    ctl_req
-                        .send_copy(ControllerRequest {
-                            seq,
-                            kind: ControllerRequestKind::Resync.code(),
-                            ..Default::default()
-                        })
-                        .map_err(|e| anyhow!("send request: {e:?}"))?;
-                    p.controller_requests += 1;
-                }
-            }
+        } else if self.gates.controller_request.open(self.wait, || {
+            ports.has_subscriber(&channels::CONTROLLER_REQUEST)
+        }) {
+            late.ctl_req
+                .send_copy(ControllerRequest {
+                    seq,
+                    kind: ControllerRequestKind::Resync.code(),
+                    ..Default::default()
+                })
+                .map_err(|e| anyhow!("send request: {e:?}"))?;
+            self.p.controller_requests += 1;
         }
-        k += 1;
-        // Behind by more than 50 ms (the machine is busy): skip ahead instead of
-        // bursting, as a paced cell would.
-        let behind = rt::now_ns().saturating_sub(start + k * 1_000_000);
+        Ok(())
+    }
+
+    /// On to the next millisecond. Behind by more than 50 ms (the machine is
+    /// busy): skip ahead instead of bursting, as a paced cell would.
+    fn next_millisecond(&mut self) {
+        self.k += 1;
+        let behind = rt::now_ns().saturating_sub(self.start + self.k * 1_000_000);
         if behind > 50_000_000 {
-            k += behind / 1_000_000;
+            self.k += behind / 1_000_000;
         }
     }
 }

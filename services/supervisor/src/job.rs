@@ -278,34 +278,15 @@ impl Shape {
         let s = &cfg.supervisor;
         let period_s = cfg.period_s();
         let step_m = feed_m_s * period_s;
-        // Refuse before allocating: the enhanced curve is close to the input
-        // polyline's length (a few percent longer at most on sensible data).
-        let polyline_m: f64 = path.windows(2).map(|w| (w[1] - w[0]).norm()).sum();
-        let approach_m = (path[0] - start_m).norm() + s.offset_start_m;
-        let estimate = 1.5 * polyline_m / step_m
-            + approach_m / (s.approach_speed_m_s * period_s)
-            + 4.0 * s.ramp_s / period_s;
-        if estimate.is_nan() || estimate > MAX_JOB_SAMPLES as f64 {
-            return Err(JobError::TooLong { samples: estimate });
-        }
-
-        let passes = passes.unwrap_or_else(|| trajectory::passes_for(path, step_m));
-        let fine = trajectory::enhance(path, passes);
-        let fine_points = fine.len();
-        // What enhance applied (it stops short of MAX_FINE_POINTS): N - 1 grew by 2^k.
-        let passes = ((fine_points - 1) / (path.len() - 1)).trailing_zeros();
-        let curve = SampledPath::new(&fine, step_m).ok_or(JobError::TooFewPoints {
-            count: distinct_points(path),
-        })?;
-        drop(fine);
+        check_estimate(cfg, start_m, path, step_m)?;
+        let (curve, passes, fine_points) = resample(path, step_m, passes)?;
         let length_m = curve.length_m();
-        let grid = curve.samples();
 
         // Ramps: an even number of ticks, so V T_r / 2 is a whole number of steps.
         let ramp_ticks = (((s.ramp_s / period_s) / 2.0).round() as usize).max(1) * 2;
         let ramp_s = ramp_ticks as f64 * period_s;
         let ramp_m = feed_m_s * ramp_s / 2.0;
-        let last_full = grid.len() - 2; // the last sample R from its predecessor
+        let last_full = curve.samples().len() - 2; // the last sample R from its predecessor
         let feed_first = if opts.offset_start { 0 } else { ramp_ticks / 2 };
         let feed_last = (((length_m - ramp_m) / step_m).floor().max(0.0) as usize).min(last_full);
         if feed_last <= feed_first {
@@ -321,17 +302,7 @@ impl Shape {
             });
         }
 
-        let target = if opts.offset_start {
-            grid[0] + offset_direction(&curve) * s.offset_start_m
-        } else {
-            grid[0]
-        };
-        let dist = (target - start_m).norm();
-        let approach_ticks = if dist > 1e-12 {
-            (dist / (s.approach_speed_m_s * period_s)).ceil().max(1.0) as usize
-        } else {
-            0
-        };
+        let (target, approach_ticks) = approach(cfg, &curve, start_m, opts);
         // Ramp-out over what is left, D' in [V T_r / 2, V T_r / 2 + R): T' = 2 D' / V.
         let out_from_m = feed_last as f64 * step_m;
         let out_s = 2.0 * (length_m - out_from_m) / feed_m_s;
@@ -359,6 +330,70 @@ impl Shape {
             total,
         })
     }
+}
+
+/// Refuses before allocating: the enhanced curve is close to the input
+/// polyline's length (a few percent longer at most on sensible data).
+fn check_estimate(
+    cfg: &CellConfig,
+    start_m: Vector3<f64>,
+    path: &[Vector3<f64>],
+    step_m: f64,
+) -> Result<(), JobError> {
+    let s = &cfg.supervisor;
+    let period_s = cfg.period_s();
+    let polyline_m: f64 = path.windows(2).map(|w| (w[1] - w[0]).norm()).sum();
+    let approach_m = (path[0] - start_m).norm() + s.offset_start_m;
+    let estimate = 1.5 * polyline_m / step_m
+        + approach_m / (s.approach_speed_m_s * period_s)
+        + 4.0 * s.ramp_s / period_s;
+    if estimate.is_nan() || estimate > MAX_JOB_SAMPLES as f64 {
+        return Err(JobError::TooLong { samples: estimate });
+    }
+    Ok(())
+}
+
+/// The path enhanced and resampled at `step_m`, with the passes the
+/// enhancement applied and the points it made.
+fn resample(
+    path: &[Vector3<f64>],
+    step_m: f64,
+    passes: Option<u32>,
+) -> Result<(SampledPath, u32, usize), JobError> {
+    let passes = passes.unwrap_or_else(|| trajectory::passes_for(path, step_m));
+    let fine = trajectory::enhance(path, passes);
+    let fine_points = fine.len();
+    // What enhance applied (it stops short of MAX_FINE_POINTS): N - 1 grew by 2^k.
+    let passes = ((fine_points - 1) / (path.len() - 1)).trailing_zeros();
+    let curve = SampledPath::new(&fine, step_m).ok_or(JobError::TooFewPoints {
+        count: distinct_points(path),
+    })?;
+    Ok((curve, passes, fine_points))
+}
+
+/// Where the approach from `start_m` ends, and its ticks.
+fn approach(
+    cfg: &CellConfig,
+    curve: &SampledPath,
+    start_m: Vector3<f64>,
+    opts: JobOptions,
+) -> (Vector3<f64>, usize) {
+    let s = &cfg.supervisor;
+    let first = curve.samples()[0];
+    let target = if opts.offset_start {
+        first + offset_direction(curve) * s.offset_start_m
+    } else {
+        first
+    };
+    let dist = (target - start_m).norm();
+    let approach_ticks = if dist > 1e-12 {
+        (dist / (s.approach_speed_m_s * cfg.period_s()))
+            .ceil()
+            .max(1.0) as usize
+    } else {
+        0
+    };
+    (target, approach_ticks)
 }
 
 /// The task-space samples of a job, segment by segment.

@@ -18,7 +18,7 @@ use cell_shared::channels::{
 };
 use cell_shared::config::{CellConfig, ClockMode, Law};
 use cell_shared::doorbell::{Pulse, Side};
-use cell_shared::ipc::{self, Pub, RpcActive, RpcServer, Sub};
+use cell_shared::ipc::{self, CellNode, Pub, RpcActive, RpcServer, Sub};
 use cell_shared::kinematics::Delta;
 use cell_shared::process::Process;
 use cell_shared::rpc::{
@@ -33,7 +33,7 @@ use cell_supervisor::stats::JobRecorder;
 use clap::Parser;
 use iceoryx2::port::update_connections::UpdateConnections;
 use std::collections::BTreeMap;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::time::{Duration, Instant};
 
@@ -205,79 +205,103 @@ fn run(args: Args) -> Result<()> {
     // supervisor that was merely stopped must carry on.
     let shutdown = cell_shared::rt::Shutdown::install();
     let node = ipc::node(Process::Supervisor.name(), false)?;
-    // The RPC server first: a second supervisor is refused it before it
-    // publishes anything.
-    let rpc = ipc::rpc_server(&node)?;
-    let ports = Ports {
-        rpc,
-        reference: ipc::publisher(&node, &channels::REFERENCE)?,
-        history: ipc::publisher(&node, &channels::REFERENCE_HISTORY)?,
-        hal_req: ipc::publisher(&node, &channels::HAL_REQUEST)?,
-        ctl_req: ipc::publisher(&node, &channels::CONTROLLER_REQUEST)?,
-        state: ipc::publisher(&node, &channels::SUPERVISOR_STATE)?,
-        telemetry: ipc::subscriber(&node, &channels::TELEMETRY, None)?,
-        ctl_status: ipc::subscriber(&node, &channels::CONTROLLER_STATUS, None)?,
-        hal_status: ipc::subscriber(&node, &channels::HAL_STATUS, None)?,
-        reader_status: ipc::subscriber(&node, &channels::READER_STATUS, None)?,
-    };
+    let ports = Ports::open(&node)?;
     tracing::info!(domain = %ipc::domain()?, "cell-supervisor up; {session}");
-    let mut sup = Supervisor {
-        delta: Delta::new(&cfg.geometry),
-        // Absolute, so that a tool in another directory finds the same file
-        // (`cell_shared::locate`).
-        config_file: std::fs::canonicalize(&config)
-            .unwrap_or_else(|_| config.clone())
-            .display()
-            .to_string(),
-        cfg,
-        ports,
-        machine: Machine::default(),
-        hal: None,
-        readers: Readers::default(),
-        ctl: None,
-        pulse: Pulse::new(),
-        domain: ipc::domain()?,
-        late_statuses: [0; 2],
-        last_x_m: None,
-        running: None,
-        starting: None,
-        switches: Vec::new(),
-        clock_change: None,
-        finished_at_tick: 0,
-        planning: None,
-        reports: BTreeMap::new(),
-        seq: seed_seq(),
-        next_job: 1,
-        auto_enable: !args.no_auto_enable,
-        requests_rejected: 0,
-        last_state_pub: Instant::now(),
-        started: Instant::now(),
-        enabling: None,
-        sched,
-        stop_line: Some(StopLine::bind(&ipc::domain()?).context("binding the stop line")?),
-        shadow: shadow::Shadow::default(),
-        held_telemetry: Vec::new(),
-        next_telemetry_tick: None,
-    };
-    let mut last_cleanup = Instant::now();
-    while !shutdown.requested() {
-        // Read before the cycle looks for requests: one sent during it ends
-        // the rest at once.
-        let seen = sup.pulse.bell().map(|b| b.rings(Side::Operator));
-        sup.cycle();
-        if last_cleanup.elapsed() > CLEANUP_PERIOD {
-            // Frees the RPC client slots of crashed operator tools.
-            last_cleanup = Instant::now();
-            let _ = node.try_cleanup_dead_nodes();
-        }
-        match (sup.at_rest(), sup.pulse.bell(), seen) {
-            (true, Some(b), Some(seen)) => b.sleep(Side::Operator, seen, IDLE_CYCLE),
-            (true, ..) => std::thread::sleep(IDLE_CYCLE),
-            (false, ..) => std::thread::sleep(CYCLE),
-        }
-    }
+    let mut sup = Supervisor::new(cfg, &config, ports, sched, !args.no_auto_enable)?;
+    sup.run_until(&shutdown, &node);
     tracing::info!("cell-supervisor stopped");
     Ok(())
+}
+
+impl Ports {
+    fn open(node: &CellNode) -> Result<Ports> {
+        // The RPC server first: a second supervisor is refused it before it
+        // publishes anything.
+        let rpc = ipc::rpc_server(node)?;
+        Ok(Ports {
+            rpc,
+            reference: ipc::publisher(node, &channels::REFERENCE)?,
+            history: ipc::publisher(node, &channels::REFERENCE_HISTORY)?,
+            hal_req: ipc::publisher(node, &channels::HAL_REQUEST)?,
+            ctl_req: ipc::publisher(node, &channels::CONTROLLER_REQUEST)?,
+            state: ipc::publisher(node, &channels::SUPERVISOR_STATE)?,
+            telemetry: ipc::subscriber(node, &channels::TELEMETRY, None)?,
+            ctl_status: ipc::subscriber(node, &channels::CONTROLLER_STATUS, None)?,
+            hal_status: ipc::subscriber(node, &channels::HAL_STATUS, None)?,
+            reader_status: ipc::subscriber(node, &channels::READER_STATUS, None)?,
+        })
+    }
+}
+
+impl Supervisor {
+    fn new(
+        cfg: CellConfig,
+        config: &Path,
+        ports: Ports,
+        sched: cell_shared::rt::Follower,
+        auto_enable: bool,
+    ) -> Result<Supervisor> {
+        Ok(Supervisor {
+            delta: Delta::new(&cfg.geometry),
+            // Absolute, so that a tool in another directory finds the same file
+            // (`cell_shared::locate`).
+            config_file: std::fs::canonicalize(config)
+                .unwrap_or_else(|_| config.to_owned())
+                .display()
+                .to_string(),
+            cfg,
+            ports,
+            machine: Machine::default(),
+            hal: None,
+            readers: Readers::default(),
+            ctl: None,
+            pulse: Pulse::new(),
+            domain: ipc::domain()?,
+            late_statuses: [0; 2],
+            last_x_m: None,
+            running: None,
+            starting: None,
+            switches: Vec::new(),
+            clock_change: None,
+            finished_at_tick: 0,
+            planning: None,
+            reports: BTreeMap::new(),
+            seq: seed_seq(),
+            next_job: 1,
+            auto_enable,
+            requests_rejected: 0,
+            last_state_pub: Instant::now(),
+            started: Instant::now(),
+            enabling: None,
+            sched,
+            stop_line: Some(StopLine::bind(&ipc::domain()?).context("binding the stop line")?),
+            shadow: shadow::Shadow::default(),
+            held_telemetry: Vec::new(),
+            next_telemetry_tick: None,
+        })
+    }
+
+    /// Cycles until a shutdown is asked for: every `CYCLE` while busy, at
+    /// rest up to `IDLE_CYCLE` or until an operator's request rings.
+    fn run_until(&mut self, shutdown: &cell_shared::rt::Shutdown, node: &CellNode) {
+        let mut last_cleanup = Instant::now();
+        while !shutdown.requested() {
+            // Read before the cycle looks for requests: one sent during it ends
+            // the rest at once.
+            let seen = self.pulse.bell().map(|b| b.rings(Side::Operator));
+            self.cycle();
+            if last_cleanup.elapsed() > CLEANUP_PERIOD {
+                // Frees the RPC client slots of crashed operator tools.
+                last_cleanup = Instant::now();
+                let _ = node.try_cleanup_dead_nodes();
+            }
+            match (self.at_rest(), self.pulse.bell(), seen) {
+                (true, Some(b), Some(seen)) => b.sleep(Side::Operator, seen, IDLE_CYCLE),
+                (true, ..) => std::thread::sleep(IDLE_CYCLE),
+                (false, ..) => std::thread::sleep(CYCLE),
+            }
+        }
+    }
 }
 
 /// What became of a loop process that is not alive, from its last pid.

@@ -210,123 +210,164 @@ fn read_line_bounded(r: &mut impl BufRead, buf: &mut Vec<u8>, max: usize) -> io:
 
 /// Parses a point set from `text_reader` (see the module comment for the format).
 pub fn parse_points(mut text_reader: impl BufRead, units: Units) -> Result<PointSet, PointsError> {
-    let scale = units.scale();
     let mut buf = Vec::with_capacity(MAX_LINE_BYTES + 2);
-    let mut points: Vec<Vector3<f64>> = Vec::new();
-    let mut dropped_duplicates = 0;
-    let mut point_lines = 0usize;
-    let mut first_point_line = 0;
-    let mut header = false;
-    let mut seen_content = false;
+    let mut collected = Collected::default();
     let mut line = 0usize;
-    loop {
-        // One byte of slack for a '\r' before the '\n'.
-        match read_line_bounded(&mut text_reader, &mut buf, MAX_LINE_BYTES + 1) {
-            Ok(LineRead::Eof) => break,
-            Ok(LineRead::Line) => {}
-            Ok(LineRead::TooLong) => return Err(PointsError::LineTooLong { line: line + 1 }),
-            Err(source) => {
-                return Err(PointsError::Read {
-                    line: line + 1,
-                    source,
-                })
-            }
-        }
-        line += 1;
-        if line > MAX_LINES {
-            return Err(PointsError::TooManyLines);
-        }
-        if buf.last() == Some(&b'\r') {
-            buf.pop();
-        }
-        if buf.len() > MAX_LINE_BYTES {
-            return Err(PointsError::LineTooLong { line });
-        }
-        let text = std::str::from_utf8(&buf).map_err(|_| PointsError::NotText { line })?;
-        let text = if line == 1 {
-            text.trim_start_matches('\u{feff}')
-        } else {
-            text
-        };
+    while let Some(text) = next_line(&mut text_reader, &mut buf, &mut line)? {
         let content = text.split('#').next().unwrap_or("").trim();
-        if content.is_empty() {
-            continue;
+        if !content.is_empty() {
+            collected.content_line(content, line, units)?;
         }
+    }
+    collected.finish(line)
+}
+
+/// The next line as text, counted in `line`, without its line end or a
+/// leading byte-order mark; `None` at the end of the input.
+fn next_line<'b>(
+    r: &mut impl BufRead,
+    buf: &'b mut Vec<u8>,
+    line: &mut usize,
+) -> Result<Option<&'b str>, PointsError> {
+    // One byte of slack for a '\r' before the '\n'.
+    match read_line_bounded(r, buf, MAX_LINE_BYTES + 1) {
+        Ok(LineRead::Eof) => return Ok(None),
+        Ok(LineRead::Line) => {}
+        Ok(LineRead::TooLong) => return Err(PointsError::LineTooLong { line: *line + 1 }),
+        Err(source) => {
+            return Err(PointsError::Read {
+                line: *line + 1,
+                source,
+            })
+        }
+    }
+    *line += 1;
+    let line = *line;
+    if line > MAX_LINES {
+        return Err(PointsError::TooManyLines);
+    }
+    if buf.last() == Some(&b'\r') {
+        buf.pop();
+    }
+    if buf.len() > MAX_LINE_BYTES {
+        return Err(PointsError::LineTooLong { line });
+    }
+    let text = std::str::from_utf8(buf).map_err(|_| PointsError::NotText { line })?;
+    Ok(Some(if line == 1 {
+        text.trim_start_matches('\u{feff}')
+    } else {
+        text
+    }))
+}
+
+/// What the lines read so far hold.
+#[derive(Default)]
+struct Collected {
+    points: Vec<Vector3<f64>>,
+    dropped_duplicates: usize,
+    point_lines: usize,
+    first_point_line: usize,
+    header: bool,
+    seen_content: bool,
+}
+
+impl Collected {
+    /// Takes in a line's content (comment cut, trimmed, not empty): the
+    /// header, or a point.
+    fn content_line(
+        &mut self,
+        content: &str,
+        line: usize,
+        units: Units,
+    ) -> Result<(), PointsError> {
         let fields: Vec<&str> = if content.contains(',') {
             content.split(',').map(str::trim).collect()
         } else {
             content.split_whitespace().collect()
         };
-        let first_content = !seen_content;
-        seen_content = true;
+        let first_content = !self.seen_content;
+        self.seen_content = true;
         if first_content && fields.len() == 3 && fields.iter().all(|f| f.parse::<f64>().is_err()) {
-            header = true;
-            continue;
+            self.header = true;
+            return Ok(());
         }
-        if fields.len() != 3 {
-            return Err(PointsError::ColumnCount {
-                line,
-                found: fields.len(),
-            });
-        }
-        let mut xyz = [0.0; 3];
-        for (i, field) in fields.iter().enumerate() {
-            let column = i + 1;
-            let value: f64 = field.parse().map_err(|_| PointsError::NonNumeric {
-                line,
-                column,
-                field: quote(field),
-            })?;
-            if !value.is_finite() {
-                return Err(PointsError::NonFinite {
-                    line,
-                    column,
-                    field: quote(field),
-                });
-            }
-            if units == Units::Metres && value.abs() > MM_SUSPECT_M {
-                return Err(PointsError::LooksLikeMillimetres {
-                    line,
-                    column,
-                    value,
-                });
-            }
-            xyz[i] = value * scale;
-        }
-        point_lines += 1;
-        if point_lines > MAX_POINTS {
+        let xyz = point(&fields, line, units)?;
+        self.point_lines += 1;
+        if self.point_lines > MAX_POINTS {
             return Err(PointsError::TooManyPoints { line });
         }
-        if point_lines == 1 {
-            first_point_line = line;
+        if self.point_lines == 1 {
+            self.first_point_line = line;
         }
         let p = Vector3::from(xyz);
-        match points.last() {
-            Some(last) if (p - last).norm() <= DUPLICATE_TOLERANCE_M => dropped_duplicates += 1,
-            _ => points.push(p),
+        match self.points.last() {
+            Some(last) if (p - last).norm() <= DUPLICATE_TOLERANCE_M => {
+                self.dropped_duplicates += 1
+            }
+            _ => self.points.push(p),
         }
+        Ok(())
     }
-    match (point_lines, points.len()) {
-        (0, _) => Err(PointsError::Empty),
-        (1, _) => Err(PointsError::SinglePoint {
-            line: first_point_line,
-        }),
-        (count, 1) => Err(PointsError::AllIdentical {
-            count,
-            x_m: points[0].into(),
-        }),
-        _ => Ok(PointSet {
-            points,
-            dropped_duplicates,
-            header,
-            lines: line,
-        }),
+
+    /// The point set of a file of `lines` lines, if it makes a path.
+    fn finish(self, lines: usize) -> Result<PointSet, PointsError> {
+        match (self.point_lines, self.points.len()) {
+            (0, _) => Err(PointsError::Empty),
+            (1, _) => Err(PointsError::SinglePoint {
+                line: self.first_point_line,
+            }),
+            (count, 1) => Err(PointsError::AllIdentical {
+                count,
+                x_m: self.points[0].into(),
+            }),
+            _ => Ok(PointSet {
+                points: self.points,
+                dropped_duplicates: self.dropped_duplicates,
+                header: self.header,
+                lines,
+            }),
+        }
     }
 }
 
-/// Opens and parses a point-set file; open errors name the path.
-/// Opens a point-set file: a regular file only. A FIFO, a device or a
-/// socket could block the reader forever or never end, so it is refused
+/// A point line's three fields as coordinates in metres.
+fn point(fields: &[&str], line: usize, units: Units) -> Result<[f64; 3], PointsError> {
+    if fields.len() != 3 {
+        return Err(PointsError::ColumnCount {
+            line,
+            found: fields.len(),
+        });
+    }
+    let mut xyz = [0.0; 3];
+    for (i, field) in fields.iter().enumerate() {
+        let column = i + 1;
+        let value: f64 = field.parse().map_err(|_| PointsError::NonNumeric {
+            line,
+            column,
+            field: quote(field),
+        })?;
+        if !value.is_finite() {
+            return Err(PointsError::NonFinite {
+                line,
+                column,
+                field: quote(field),
+            });
+        }
+        if units == Units::Metres && value.abs() > MM_SUSPECT_M {
+            return Err(PointsError::LooksLikeMillimetres {
+                line,
+                column,
+                value,
+            });
+        }
+        xyz[i] = value * units.scale();
+    }
+    Ok(xyz)
+}
+
+/// Opens and parses a point-set file; open errors name the path. A regular
+/// file only: a FIFO, a device or a socket could block the reader forever
+/// or never end, so it is refused
 /// before it is read; the open itself never waits (`O_NONBLOCK`), and the
 /// type is checked on the opened file, not on the name.
 pub fn load_points(path: &Path, units: Units) -> Result<PointSet, PointsError> {

@@ -15,11 +15,11 @@
 
 use anyhow::{bail, Context, Result};
 use cell_logger::recorder::POLL;
-use cell_logger::synthetic::{self, SynthOptions};
+use cell_logger::synthetic::{self, Published, SynthOptions};
 use cell_readers::gaps::GapCounter;
 use cell_readers::taps::{self, logger_node};
-use std::path::PathBuf;
-use std::process::{Command, Stdio};
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output, Stdio};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -157,6 +157,24 @@ fn main() {
 fn run() -> Result<bool> {
     let a = args()?;
     let domain = format!("lgb{}", std::process::id());
+    let exe = logger_exe()?;
+    let dir = a.keep.clone().unwrap_or_else(|| {
+        std::env::temp_dir().join(format!("logger-bench-{}", std::process::id()))
+    });
+    std::fs::create_dir_all(&dir)?;
+    let out = dir.join("bench.mcap");
+    let stop = Arc::new(AtomicBool::new(false));
+    let result = bench(&a, &domain, &exe, &out, &stop);
+    stop.store(true, Ordering::Relaxed);
+    cell_shared::ipc::remove_domain(&domain);
+    if a.keep.is_none() {
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+    result
+}
+
+/// The `cell-logger` binary beside this one.
+fn logger_exe() -> Result<PathBuf> {
     let exe = std::env::current_exe()?
         .parent()
         .context("bench directory")?
@@ -167,78 +185,120 @@ fn run() -> Result<bool> {
             exe.display()
         );
     }
-    let dir = a.keep.clone().unwrap_or_else(|| {
-        std::env::temp_dir().join(format!("logger-bench-{}", std::process::id()))
-    });
-    std::fs::create_dir_all(&dir)?;
-    let out = dir.join("bench.mcap");
-    let stop = Arc::new(AtomicBool::new(false));
-    let result = (|| -> Result<bool> {
-        let publisher = {
-            let (stop, opts) = (
-                stop.clone(),
-                SynthOptions {
-                    domain: domain.clone(),
-                    blocks: None,
-                    seconds: Some(a.seconds + 30.0),
-                    switch_at_block: None,
-                    wait_for_subscribers: false,
-                    late_channels: Duration::ZERO,
-                },
-            );
-            std::thread::spawn(move || synthetic::publish(&opts, &stop))
-        };
-        std::thread::sleep(Duration::from_millis(300));
-        let base = {
-            let (stop, domain) = (stop.clone(), domain.clone());
-            std::thread::spawn(move || baseline(&domain, &stop))
-        };
-        eprintln!(
-            "logger-bench: recording {} s of synthetic 20 kHz traffic in domain {domain}",
-            a.seconds
+    Ok(exe)
+}
+
+/// Publishes, records and counts at the same time, then reports; true on a pass.
+fn bench(a: &Args, domain: &str, exe: &Path, out: &Path, stop: &Arc<AtomicBool>) -> Result<bool> {
+    let publisher = {
+        let (stop, opts) = (
+            stop.clone(),
+            SynthOptions {
+                domain: domain.to_owned(),
+                blocks: None,
+                seconds: Some(a.seconds + 30.0),
+                switch_at_block: None,
+                wait_for_subscribers: false,
+                late_channels: Duration::ZERO,
+            },
         );
-        let t0 = Instant::now();
-        let child = Command::new(&exe)
-            .args([
-                "--out",
-                out.to_str().context("path")?,
-                "--duration",
-                &a.seconds.to_string(),
-            ])
-            .args(a.raw.then_some("--raw"))
-            .env("CELL_DOMAIN", &domain)
-            .stdout(Stdio::piped())
-            .stderr(Stdio::piped())
-            .spawn()
-            .with_context(|| format!("starting {}", exe.display()))?;
-        let pid = child.id();
-        // CPU after start-up (2 s in) to the end: the steady-state share.
-        let mut at_2s: Option<(f64, Instant)> = None;
-        let (cpu, t_end) = loop {
-            let Some((cpu, state)) = proc_cpu(pid) else {
-                bail!("lost track of the logger (pid {pid})")
-            };
-            if at_2s.is_none() && t0.elapsed() >= Duration::from_secs(2) {
-                at_2s = Some((cpu, Instant::now()));
-            }
-            if state == 'Z' {
-                break (cpu, Instant::now());
-            }
-            std::thread::sleep(Duration::from_millis(20));
+        std::thread::spawn(move || synthetic::publish(&opts, &stop))
+    };
+    std::thread::sleep(Duration::from_millis(300));
+    let base = {
+        let (stop, domain) = (stop.clone(), domain.to_owned());
+        std::thread::spawn(move || baseline(&domain, &stop))
+    };
+    eprintln!(
+        "logger-bench: recording {} s of synthetic 20 kHz traffic in domain {domain}",
+        a.seconds
+    );
+    let rec = record(a, exe, out, domain)?;
+    stop.store(true, Ordering::Relaxed);
+    let base = base.join().expect("baseline thread")?;
+    let published = publisher.join().expect("publisher thread")?;
+    if !rec.output.status.success() {
+        bail!(
+            "cell-logger failed ({}): {}",
+            rec.output.status,
+            String::from_utf8_lossy(&rec.output.stderr)
+        );
+    }
+    report(a, &published, &base, &rec)
+}
+
+/// The logger's run, measured from outside.
+struct Recording {
+    /// CPU time over the whole run [s], and the wall time it took [s].
+    cpu_s: f64,
+    wall_s: f64,
+    /// CPU share of one core from 2 s in to the end.
+    steady: Option<f64>,
+    output: Output,
+}
+
+/// Runs `cell-logger` for the bench's time, watching its CPU time until it exits.
+fn record(a: &Args, exe: &Path, out: &Path, domain: &str) -> Result<Recording> {
+    let t0 = Instant::now();
+    let child = Command::new(exe)
+        .args([
+            "--out",
+            out.to_str().context("path")?,
+            "--duration",
+            &a.seconds.to_string(),
+        ])
+        .args(a.raw.then_some("--raw"))
+        .env("CELL_DOMAIN", domain)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .with_context(|| format!("starting {}", exe.display()))?;
+    let pid = child.id();
+    // CPU after start-up (2 s in) to the end: the steady-state share.
+    let mut at_2s: Option<(f64, Instant)> = None;
+    let (cpu_s, t_end) = loop {
+        let Some((cpu, state)) = proc_cpu(pid) else {
+            bail!("lost track of the logger (pid {pid})")
         };
-        let wall = t_end.duration_since(t0).as_secs_f64();
-        let output = child.wait_with_output()?;
-        stop.store(true, Ordering::Relaxed);
-        let base = base.join().expect("baseline thread")?;
-        let published = publisher.join().expect("publisher thread")?;
-        let stdout = String::from_utf8_lossy(&output.stdout);
-        if !output.status.success() {
-            bail!(
-                "cell-logger failed ({}): {}",
-                output.status,
-                String::from_utf8_lossy(&output.stderr)
-            );
+        if at_2s.is_none() && t0.elapsed() >= Duration::from_secs(2) {
+            at_2s = Some((cpu, Instant::now()));
         }
+        if state == 'Z' {
+            break (cpu, Instant::now());
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    let wall_s = t_end.duration_since(t0).as_secs_f64();
+    let output = child.wait_with_output()?;
+    let steady = at_2s.map(|(c, t)| (cpu_s - c) / t_end.duration_since(t).as_secs_f64().max(1e-3));
+    Ok(Recording {
+        cpu_s,
+        wall_s,
+        steady,
+        output,
+    })
+}
+
+impl Recording {
+    /// CPU share of one core over the whole run.
+    fn share(&self) -> f64 {
+        self.cpu_s / self.wall_s
+    }
+}
+
+/// What cell-logger's final `total` and telemetry lines say.
+struct Totals {
+    samples: f64,
+    lost: f64,
+    file_bytes: f64,
+    payload_bytes: f64,
+    seconds: f64,
+    telemetry_samples: f64,
+}
+
+impl Totals {
+    /// From the logger's stdout; `seconds` stands in for a missing duration.
+    fn parse(stdout: &str, seconds: f64) -> Result<Totals> {
         let total = stdout
             .lines()
             .find(|l| l.starts_with("total"))
@@ -247,88 +307,86 @@ fn run() -> Result<bool> {
             .lines()
             .find(|l| l.starts_with(cell_shared::channels::TELEMETRY.name))
             .unwrap_or("");
-        let (samples, lost) = (
-            field(total, "samples").unwrap_or(0.0),
-            field(total, "lost").unwrap_or(f64::NAN),
-        );
-        let (file_bytes, secs) = (
-            field(total, "file_bytes").unwrap_or(0.0),
-            field(total, "seconds").unwrap_or(a.seconds),
-        );
-        let share = cpu / wall;
-        let steady =
-            at_2s.map(|(c, t)| (cpu - c) / t_end.duration_since(t).as_secs_f64().max(1e-3));
-        let base_share = base.cpu_s / base.wall_s;
-
-        println!(
-            "logger-bench: {} s, synthetic cell at 20 kHz (all recordable channels), {}",
-            a.seconds,
-            if a.raw {
-                "cell-logger --raw"
-            } else {
-                "cell-logger (protobuf, 3-D scene)"
-            }
-        );
-        println!("  published: {} telemetry blocks ({} ticks), {} reference blocks, {} status/state messages",
-            published.telemetry_blocks, published.telemetry_ticks, published.reference_blocks,
-            published.controller_status + published.hal_status + published.supervisor_state);
-        println!(
-            "  {:<34} {:>14} {:>16}",
-            "", "cell-logger", "bare subscriber"
-        );
-        println!(
-            "  {:<34} {:>13.2}% {:>15.2}%",
-            "CPU share of one core (whole run)",
-            share * 100.0,
-            base_share * 100.0
-        );
-        if let Some(s) = steady {
-            println!(
-                "  {:<34} {:>13.2}% {:>16}",
-                "CPU share of one core (after 2 s)",
-                s * 100.0,
-                ""
-            );
-        }
-        println!(
-            "  {:<34} {:>14} {:>16}",
-            "samples (messages)", samples, base.messages
-        );
-        println!(
-            "  {:<34} {:>14} {:>16}",
-            "telemetry messages",
-            field(tm, "samples").unwrap_or(0.0),
-            ""
-        );
-        println!("  {:<34} {:>14} {:>16}", "lost", lost, base.lost_ticks);
-        println!(
-            "  {:<34} {:>11.1} MB {:>16}",
-            "MCAP bytes per minute",
-            file_bytes / secs * 60.0 / 1e6,
-            ""
-        );
-        println!(
-            "  {:<34} {:>11.1} MB {:>16}",
-            "payload bytes per minute",
-            field(total, "bytes").unwrap_or(0.0) / secs * 60.0 / 1e6,
-            ""
-        );
-        println!("  cell-logger's own figures:");
-        for l in stdout.lines() {
-            println!("    {l}");
-        }
-        let pass = lost == 0.0 && share <= CPU_BUDGET;
-        println!(
-            "logger-bench: {} (budget: no lost sample, at most {:.0} % of one core)",
-            if pass { "PASS" } else { "FAIL" },
-            CPU_BUDGET * 100.0
-        );
-        Ok(pass)
-    })();
-    stop.store(true, Ordering::Relaxed);
-    cell_shared::ipc::remove_domain(&domain);
-    if a.keep.is_none() {
-        let _ = std::fs::remove_dir_all(&dir);
+        Ok(Totals {
+            samples: field(total, "samples").unwrap_or(0.0),
+            lost: field(total, "lost").unwrap_or(f64::NAN),
+            file_bytes: field(total, "file_bytes").unwrap_or(0.0),
+            payload_bytes: field(total, "bytes").unwrap_or(0.0),
+            seconds: field(total, "seconds").unwrap_or(seconds),
+            telemetry_samples: field(tm, "samples").unwrap_or(0.0),
+        })
     }
-    result
+}
+
+/// Prints the comparison and the verdict; true when the logger passed.
+fn report(a: &Args, published: &Published, base: &Baseline, rec: &Recording) -> Result<bool> {
+    let stdout = String::from_utf8_lossy(&rec.output.stdout);
+    let totals = Totals::parse(&stdout, a.seconds)?;
+    println!(
+        "logger-bench: {} s, synthetic cell at 20 kHz (all recordable channels), {}",
+        a.seconds,
+        if a.raw {
+            "cell-logger --raw"
+        } else {
+            "cell-logger (protobuf, 3-D scene)"
+        }
+    );
+    println!("  published: {} telemetry blocks ({} ticks), {} reference blocks, {} status/state messages",
+        published.telemetry_blocks, published.telemetry_ticks, published.reference_blocks,
+        published.controller_status + published.hal_status + published.supervisor_state);
+    print_table(base, rec, &totals);
+    println!("  cell-logger's own figures:");
+    for l in stdout.lines() {
+        println!("    {l}");
+    }
+    let pass = totals.lost == 0.0 && rec.share() <= CPU_BUDGET;
+    println!(
+        "logger-bench: {} (budget: no lost sample, at most {:.0} % of one core)",
+        if pass { "PASS" } else { "FAIL" },
+        CPU_BUDGET * 100.0
+    );
+    Ok(pass)
+}
+
+/// The logger beside the bare subscriber.
+fn print_table(base: &Baseline, rec: &Recording, t: &Totals) {
+    println!(
+        "  {:<34} {:>14} {:>16}",
+        "", "cell-logger", "bare subscriber"
+    );
+    println!(
+        "  {:<34} {:>13.2}% {:>15.2}%",
+        "CPU share of one core (whole run)",
+        rec.share() * 100.0,
+        base.cpu_s / base.wall_s * 100.0
+    );
+    if let Some(s) = rec.steady {
+        println!(
+            "  {:<34} {:>13.2}% {:>16}",
+            "CPU share of one core (after 2 s)",
+            s * 100.0,
+            ""
+        );
+    }
+    println!(
+        "  {:<34} {:>14} {:>16}",
+        "samples (messages)", t.samples, base.messages
+    );
+    println!(
+        "  {:<34} {:>14} {:>16}",
+        "telemetry messages", t.telemetry_samples, ""
+    );
+    println!("  {:<34} {:>14} {:>16}", "lost", t.lost, base.lost_ticks);
+    println!(
+        "  {:<34} {:>11.1} MB {:>16}",
+        "MCAP bytes per minute",
+        t.file_bytes / t.seconds * 60.0 / 1e6,
+        ""
+    );
+    println!(
+        "  {:<34} {:>11.1} MB {:>16}",
+        "payload bytes per minute",
+        t.payload_bytes / t.seconds * 60.0 / 1e6,
+        ""
+    );
 }
