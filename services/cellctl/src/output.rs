@@ -17,6 +17,16 @@ pub fn status(s: &CellStatus, as_json: bool) -> Out {
         );
         return Ok(());
     }
+    print_state(s);
+    print_hal(s);
+    print_loops(s);
+    print_liveness(s);
+    print_extras(s);
+    Ok(())
+}
+
+/// The cell's state, its processes and what it runs.
+fn print_state(s: &CellStatus) {
     let yes = |b: bool| if b { "up" } else { "DOWN" };
     println!(
         "cell '{}': {}{}",
@@ -41,6 +51,10 @@ pub fn status(s: &CellStatus, as_json: bool) -> Out {
         s.law_name(),
         s.job_id
     );
+}
+
+/// The drives, the HAL's command counters and its watchdog.
+fn print_hal(s: &CellStatus) {
     println!(
         "  drives      {}   fault: {}   current [{:+.4} {:+.4} {:+.4}] A   I2t [{:.0}% {:.0}% {:.0}%]",
         if s.hal.drives_enabled { "enabled" } else { "disabled" },
@@ -68,6 +82,10 @@ pub fn status(s: &CellStatus, as_json: bool) -> Out {
         s.hal.slips,
         s.hal.slipped_ticks
     );
+}
+
+/// The loops' timing and their allocations.
+fn print_loops(s: &CellStatus) {
     println!("  thread            cycles     period mean/max [us]   compute mean/max [us]   lateness mean/max [us]  overruns underruns");
     row("controller total", &s.loop_total);
     row("controller 1 s", &s.loop_last_s);
@@ -80,6 +98,10 @@ pub fn status(s: &CellStatus, as_json: bool) -> Out {
         "  hal loop    allocations on the clock loop: from the heap {} (iceoryx2's included), from its pool {}",
         s.hal.heap_allocations, s.hal.pooled_allocations
     );
+}
+
+/// What was rejected or lost, and how fresh the processes' signs of life are.
+fn print_liveness(s: &CellStatus) {
     println!(
         "  rejected    reference samples {}  operator requests {}   telemetry lost {}",
         s.reference_rejected, s.requests_rejected, s.telemetry_lost
@@ -94,6 +116,10 @@ pub fn status(s: &CellStatus, as_json: bool) -> Out {
         ms(l.controller_status_age_ms),
         l.late_statuses
     );
+}
+
+/// The readers, what the kernel did not grant, the shadow and the hand-overs.
+fn print_extras(s: &CellStatus) {
     for r in &s.readers {
         println!("  reader      {}", reader_text(r));
     }
@@ -103,7 +129,6 @@ pub fn status(s: &CellStatus, as_json: bool) -> Out {
     for line in crate::shadow::status_lines(s) {
         println!("{line}");
     }
-    Ok(())
 }
 
 /// One reader as the status and the monitor print it.
@@ -264,40 +289,8 @@ pub fn services(
 }
 
 pub fn schema(as_json: bool) -> Out {
-    let rpc = &channels::RPC;
-    let mut services: Vec<_> = channels::all()
-        .iter()
-        .map(|c| {
-            json!({
-                "name": c.name,
-                "pattern": "publish_subscribe",
-                "type_name": c.type_name,
-                "size": c.size,
-                "alignment": c.align,
-                "rate": c.rate,
-                "publisher": c.publisher.to_string(),
-                "subscribers": c.subscribers_text(),
-                "qos": {
-                    "buffer": c.qos.buffer,
-                    "history": c.qos.history,
-                    "safe_overflow": c.qos.safe_overflow,
-                    "max_publishers": c.qos.max_publishers,
-                    "max_subscribers": c.qos.max_subscribers,
-                },
-                "fields": (c.fields)(),
-            })
-        })
-        .collect();
-    services.push(json!({
-        "name": rpc.name,
-        "pattern": "request_response",
-        "type_name": "[u8] (bincode rpc::Request / rpc::Response)",
-        "server": rpc.server.name(),
-        "clients": cell_shared::process::Process::names(rpc.clients, ", "),
-        "max_clients": rpc.max_clients,
-        "max_request_bytes": rpc.max_request_bytes,
-        "max_response_bytes": rpc.max_response_bytes,
-    }));
+    let mut services: Vec<_> = channels::all().iter().map(channel_json).collect();
+    services.push(rpc_json());
     // Where a client of another language finds the services: iceoryx2's
     // root directory and this domain's name prefix (`cell_shared::ipc`).
     let domain = cell_shared::ipc::domain().map_err(anyhow::Error::from)?;
@@ -319,40 +312,7 @@ pub fn schema(as_json: bool) -> Out {
     }
     println!("iceoryx2 root {root}, prefix {prefix} (domain {domain})");
     for c in channels::all() {
-        println!(
-            "{}  ({}, {} bytes, align {}, {}; {} -> {})",
-            c.name,
-            c.type_name,
-            c.size,
-            c.align,
-            c.rate,
-            c.publisher,
-            c.subscribers_text()
-        );
-        let fields = (c.fields)();
-        if fields.len() > 40 {
-            let shown: Vec<_> = fields
-                .iter()
-                .filter(|f| !f.name.contains('[') || f.name.contains("[0]"))
-                .collect();
-            for f in shown {
-                println!(
-                    "    {:>6}  {:<4} x{:<3} {}",
-                    f.offset, f.ty, f.count, f.name
-                );
-            }
-            println!(
-                "    ... {} fields in all (`cellctl schema --json` lists every one)",
-                fields.len()
-            );
-        } else {
-            for f in fields {
-                println!(
-                    "    {:>6}  {:<4} x{:<3} {}",
-                    f.offset, f.ty, f.count, f.name
-                );
-            }
-        }
+        print_channel(&c);
     }
     for t in cell_shared::schema::code_tables() {
         let codes: Vec<String> = t
@@ -363,6 +323,80 @@ pub fn schema(as_json: bool) -> Out {
         println!("{} ({}): {}", t.ty, t.fields.join(", "), codes.join(", "));
     }
     Ok(())
+}
+
+fn channel_json(c: &channels::ChannelInfo) -> serde_json::Value {
+    json!({
+        "name": c.name,
+        "pattern": "publish_subscribe",
+        "type_name": c.type_name,
+        "size": c.size,
+        "alignment": c.align,
+        "rate": c.rate,
+        "publisher": c.publisher.to_string(),
+        "subscribers": c.subscribers_text(),
+        "qos": {
+            "buffer": c.qos.buffer,
+            "history": c.qos.history,
+            "safe_overflow": c.qos.safe_overflow,
+            "max_publishers": c.qos.max_publishers,
+            "max_subscribers": c.qos.max_subscribers,
+        },
+        "fields": (c.fields)(),
+    })
+}
+
+fn rpc_json() -> serde_json::Value {
+    let rpc = &channels::RPC;
+    json!({
+        "name": rpc.name,
+        "pattern": "request_response",
+        "type_name": "[u8] (bincode rpc::Request / rpc::Response)",
+        "server": rpc.server.name(),
+        "clients": cell_shared::process::Process::names(rpc.clients, ", "),
+        "max_clients": rpc.max_clients,
+        "max_request_bytes": rpc.max_request_bytes,
+        "max_response_bytes": rpc.max_response_bytes,
+    })
+}
+
+/// A channel and its fields; a long layout shows only each array's first
+/// element, so that it stays readable.
+fn print_channel(c: &channels::ChannelInfo) {
+    println!(
+        "{}  ({}, {} bytes, align {}, {}; {} -> {})",
+        c.name,
+        c.type_name,
+        c.size,
+        c.align,
+        c.rate,
+        c.publisher,
+        c.subscribers_text()
+    );
+    let fields = (c.fields)();
+    if fields.len() > 40 {
+        let shown = fields
+            .iter()
+            .filter(|f| !f.name.contains('[') || f.name.contains("[0]"));
+        for f in shown {
+            print_field(f);
+        }
+        println!(
+            "    ... {} fields in all (`cellctl schema --json` lists every one)",
+            fields.len()
+        );
+    } else {
+        for f in &fields {
+            print_field(f);
+        }
+    }
+}
+
+fn print_field(f: &cell_shared::schema::Field) {
+    println!(
+        "    {:>6}  {:<4} x{:<3} {}",
+        f.offset, f.ty, f.count, f.name
+    );
 }
 
 /// `cellctl report FILE`: the report as JSON, or its main figures.

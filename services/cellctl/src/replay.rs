@@ -281,80 +281,118 @@ pub fn run(file: &Path, config: Option<&Path>, controller: Option<Law>) -> Resul
     let (start, sync) = start_of(&rec, file)?;
     let first = &rec.samples[start];
     let recorded_law = Law::try_from(first.law).map_err(|c| anyhow!("unknown law code {c}"))?;
-    let mut cycle =
-        Cycle::new(&cfg, controller.unwrap_or(recorded_law)).context("the configured home pose")?;
-    let rad_per_count =
-        std::f64::consts::TAU / cfg.encoder.counts_per_rev as f64 * cfg.motor.gear_ratio;
-    let mut out = Replay::starting(
-        controller.unwrap_or(recorded_law).name().into(),
-        controller.is_some_and(|c| c != recorded_law),
-        first.tick,
-        sync,
-        start as u64,
-    );
-    let mut feed = Feed {
-        blocks: &rec.blocks,
-        next: 0,
+    let mut replayer = Replayer {
+        cycle: Cycle::new(&cfg, controller.unwrap_or(recorded_law))
+            .context("the configured home pose")?,
+        feed: Feed {
+            blocks: &rec.blocks,
+            next: 0,
+        },
+        controller,
+        rad_per_count: std::f64::consts::TAU / cfg.encoder.counts_per_rev as f64
+            * cfg.motor.gear_ratio,
+        out: Replay::starting(
+            controller.unwrap_or(recorded_law).name().into(),
+            controller.is_some_and(|c| c != recorded_law),
+            first.tick,
+            sync,
+            start as u64,
+        ),
+        prev: None,
     };
-    let mut prev: Option<&TelemetrySample> = None;
-    let mut prev_sample: Option<&TelemetrySample> = None;
     for s in &rec.samples[start..] {
-        // Lost on the way: the gap is not all ticks the controller never ran.
-        if let Some(p) = prev {
-            let gap = s.tick.saturating_sub(p.tick + 1);
-            let never_ran = s.skipped_ticks.saturating_sub(p.skipped_ticks);
-            if s.epoch == p.epoch && gap > never_ran {
-                out.lost_at_tick = Some(p.tick + 1);
-                out.lost = Some("telemetry");
-                break;
-            }
-            out.skipped_ticks += gap;
+        if !replayer.tick(s)? {
+            break;
         }
-        prev = Some(s);
-        if s.flags & tm_flags::JOB != 0 && !out.jobs.contains(&s.job_id) {
-            out.jobs.push(s.job_id);
+    }
+    let out = replayer.out;
+    if rec.truncated.is_some() && out.lost_at_tick.is_none() {
+        eprintln!("cellctl: note: the recording was cut short (its logger was killed); replayed up to its last complete chunk");
+    }
+    Ok(out)
+}
+
+/// The replay under way, tick by tick.
+struct Replayer<'a> {
+    cycle: Cycle,
+    feed: Feed<'a>,
+    /// The law asked for; `None` follows the recording's.
+    controller: Option<Law>,
+    rad_per_count: f64,
+    out: Replay,
+    /// The sample of the tick replayed last.
+    prev: Option<&'a TelemetrySample>,
+}
+
+impl<'a> Replayer<'a> {
+    /// Replays one recorded tick; false where the exact comparison ends.
+    fn tick(&mut self, s: &'a TelemetrySample) -> Result<bool> {
+        let prev = self.prev.replace(s);
+        if prev.is_some_and(|p| self.lost_between(p, s)) {
+            return Ok(false);
+        }
+        if s.flags & tm_flags::JOB != 0 && !self.out.jobs.contains(&s.job_id) {
+            self.out.jobs.push(s.job_id);
         }
         // The ring holds a sample exactly when the recorded tick took one: a
         // tick outside a job, or one that ran dry, found it empty. So a block
         // goes in when the ring is empty and the tick took a job sample, and
         // the blocks of jobs aborted or done before the start are passed by.
-        if let Some(p) = prev_sample.filter(|p| s.flags & p.flags & tm_flags::JOB != 0) {
-            feed.past_skipped(
-                &mut cycle,
+        if let Some(p) = prev.filter(|p| s.flags & p.flags & tm_flags::JOB != 0) {
+            self.feed.past_skipped(
+                &mut self.cycle,
                 s,
                 s.skipped_ticks.saturating_sub(p.skipped_ticks),
             );
         }
-        prev_sample = Some(s);
-        if s.flags & tm_flags::JOB != 0 && cycle.stream().buffered == 0 && !feed.next(&mut cycle, s)
+        if s.flags & tm_flags::JOB != 0
+            && self.cycle.stream().buffered == 0
+            && !self.feed.next(&mut self.cycle, s)
         {
-            out.lost_at_tick = Some(s.tick);
-            out.lost = Some("reference");
-            break;
+            self.out.lost_at_tick = Some(s.tick);
+            self.out.lost = Some("reference");
+            return Ok(false);
         }
-        // A switch takes effect at the tick whose telemetry first shows it.
-        if controller.is_none() {
-            let law = Law::try_from(s.law)
-                .map_err(|c| anyhow!("tick {}: unknown law code {c}", s.tick))?;
-            if law != cycle.law() {
-                cycle.switch(law);
-            }
-        }
+        self.follow_law(s)?;
         if s.flags & tm_flags::RESYNCED != 0 {
             // Took the measured pose as its hold: a resync request the
             // recording does not hold otherwise (a new epoch and drives off
             // lead there by themselves).
-            cycle.resync();
+            self.cycle.resync();
         }
-        let command = cycle.answer(&feedback_of(s, rad_per_count));
-        let _ = cycle.record();
-        out.ticks += 1;
-        out.compare(&command.iq_a, s);
+        let command = self.cycle.answer(&feedback_of(s, self.rad_per_count));
+        let _ = self.cycle.record();
+        self.out.ticks += 1;
+        self.out.compare(&command.iq_a, s);
+        Ok(true)
     }
-    if rec.truncated.is_some() && out.lost_at_tick.is_none() {
-        eprintln!("cellctl: note: the recording was cut short (its logger was killed); replayed up to its last complete chunk");
+
+    /// Whether telemetry was lost on the way between `p` and `s`: the gap is
+    /// not all ticks the controller never ran. Else counts the ticks it
+    /// never ran.
+    fn lost_between(&mut self, p: &TelemetrySample, s: &TelemetrySample) -> bool {
+        let gap = s.tick.saturating_sub(p.tick + 1);
+        let never_ran = s.skipped_ticks.saturating_sub(p.skipped_ticks);
+        if s.epoch == p.epoch && gap > never_ran {
+            self.out.lost_at_tick = Some(p.tick + 1);
+            self.out.lost = Some("telemetry");
+            return true;
+        }
+        self.out.skipped_ticks += gap;
+        false
     }
-    Ok(out)
+
+    /// A switch takes effect at the tick whose telemetry first shows it.
+    fn follow_law(&mut self, s: &TelemetrySample) -> Result<()> {
+        if self.controller.is_none() {
+            let law = Law::try_from(s.law)
+                .map_err(|c| anyhow!("tick {}: unknown law code {c}", s.tick))?;
+            if law != self.cycle.law() {
+                self.cycle.switch(law);
+            }
+        }
+        Ok(())
+    }
 }
 
 /// `cellctl replay FILE`: the replay printed; commands that differ from the

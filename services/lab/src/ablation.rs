@@ -170,7 +170,31 @@ fn ratio(a: f64, b: f64) -> f64 {
 }
 
 pub fn ablation(plant: &Path, out: &Path, as_json: bool) -> Result<()> {
-    // The realistic plant must load as it is before any variant is built on it.
+    let plant = realistic_plant(plant)?;
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let bins = cell_bins()?;
+    let steps = crate::progress::Steps::new("ablation", VARIANTS.len() as u64, as_json);
+    let mut rows = Vec::new();
+    for (i, v) in VARIANTS.iter().enumerate() {
+        rows.push(run_variant(&plant, &bins, out, i, v, &steps)?);
+    }
+    let json = summary_json(&plant, &rows);
+    std::fs::write(
+        out.join("ablation.json"),
+        serde_json::to_string_pretty(&json)?,
+    )?;
+    if as_json {
+        println!("{}", serde_json::to_string_pretty(&json)?);
+        return Ok(());
+    }
+    print_table(&plant, &rows);
+    println!("\nconfigs, logs and ablation.json in {}", out.display());
+    Ok(())
+}
+
+/// `plant`, canonical, once it is known to load with something to ablate:
+/// every variant is built on it.
+fn realistic_plant(plant: &Path) -> Result<PathBuf> {
     let cfg = CellConfig::load(plant)?;
     if cfg.imperfections.all_off() {
         bail!(
@@ -178,10 +202,13 @@ pub fn ablation(plant: &Path, out: &Path, as_json: bool) -> Result<()> {
             plant.display()
         );
     }
-    let plant = plant
+    plant
         .canonicalize()
-        .with_context(|| format!("config {}", plant.display()))?;
-    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+        .with_context(|| format!("config {}", plant.display()))
+}
+
+/// This program's directory, once every cell binary is found in it.
+fn cell_bins() -> Result<PathBuf> {
     let bins: PathBuf = std::env::current_exe()?
         .parent()
         .context("this program's directory")?
@@ -194,26 +221,40 @@ pub fn ablation(plant: &Path, out: &Path, as_json: bool) -> Result<()> {
             );
         }
     }
-    let mut rows = Vec::new();
-    let steps = crate::progress::Steps::new("ablation", VARIANTS.len() as u64, as_json);
-    for (i, v) in VARIANTS.iter().enumerate() {
-        let path = out.join(format!("ablation-{}.toml", v.name));
-        std::fs::write(&path, variant_config(&plant, v))
-            .with_context(|| format!("writing {}", path.display()))?;
-        // The variant's config must load before a cell is started on it.
-        CellConfig::load(&path)?;
-        steps.doing(format!("{}: {}", v.name, v.what));
-        let domain = format!("abl{}v{i}", std::process::id());
-        let cell = Cell::builder(&bins, &domain)
-            .dir(out.join(format!("logs-{}", v.name)))
-            .keep_logs(true)
-            .config(&path)
-            .start()?;
-        let ijc = run(&cell, Law::Ijc)?;
-        let cc = run(&cell, Law::Cc)?;
-        drop(cell);
-        steps.done_one();
-        rows.push(Row {
+    Ok(bins)
+}
+
+/// Variant `v` (the `i`th) in a cell of its own: its config, its two runs.
+fn run_variant(
+    plant: &Path,
+    bins: &Path,
+    out: &Path,
+    i: usize,
+    v: &Variant,
+    steps: &crate::progress::Steps,
+) -> Result<Row> {
+    let path = out.join(format!("ablation-{}.toml", v.name));
+    std::fs::write(&path, variant_config(plant, v))
+        .with_context(|| format!("writing {}", path.display()))?;
+    // The variant's config must load before a cell is started on it.
+    CellConfig::load(&path)?;
+    steps.doing(format!("{}: {}", v.name, v.what));
+    let domain = format!("abl{}v{i}", std::process::id());
+    let cell = Cell::builder(bins, &domain)
+        .dir(out.join(format!("logs-{}", v.name)))
+        .keep_logs(true)
+        .config(&path)
+        .start()?;
+    let ijc = run(&cell, Law::Ijc)?;
+    let cc = run(&cell, Law::Cc)?;
+    drop(cell);
+    steps.done_one();
+    Ok(Row::new(v, ijc, cc))
+}
+
+impl Row {
+    fn new(v: &Variant, ijc: JobSummary, cc: JobSummary) -> Row {
+        Row {
             variant: v.name.into(),
             what: v.what.into(),
             cc_over_ijc_steady_mean: ratio(
@@ -230,29 +271,32 @@ pub fn ablation(plant: &Path, out: &Path, as_json: bool) -> Result<()> {
             ),
             ijc,
             cc,
-        });
+        }
     }
+}
+
+/// What `ablation.json` holds (and `--json` prints).
+fn summary_json(plant: &Path, rows: &[Row]) -> serde_json::Value {
     let paper = serde_json::json!({
         "ijc": {"mean_contour_error_m": PAPER_IJC.0, "max_contour_error_m": PAPER_IJC.1},
         "cc": {"mean_contour_error_m": PAPER_CC.0, "max_contour_error_m": PAPER_CC.1},
         "cc_over_ijc_mean": PAPER_CC.0 / PAPER_IJC.0,
         "cc_over_ijc_max": PAPER_CC.1 / PAPER_IJC.1,
     });
-    let json = serde_json::json!({
+    serde_json::json!({
         "plant": plant.display().to_string(),
         "feed_m_s": FEED_M_S,
         "steady_after_feed_start_s": cell_shared::contour::STEADY_AFTER_S,
         "variants": rows,
         "paper": paper,
-    });
-    std::fs::write(
-        out.join("ablation.json"),
-        serde_json::to_string_pretty(&json)?,
-    )?;
-    if as_json {
-        println!("{}", serde_json::to_string_pretty(&json)?);
-        return Ok(());
-    }
+    })
+}
+
+fn um(v: f64) -> f64 {
+    v * 1e6
+}
+
+fn print_table(plant: &Path, rows: &[Row]) {
     println!(
         "ablation on {} at {FEED_M_S} m/s, 1 mm offset start, lockstep. Steady state: from {} s \
          after the constant feed starts to its end. Measured: from the encoders; true: the \
@@ -275,25 +319,32 @@ pub fn ablation(plant: &Path, out: &Path, as_json: bool) -> Result<()> {
         "max",
         "true"
     );
-    let um = |v: f64| v * 1e6;
-    for r in &rows {
-        let (i, c) = (&r.ijc, &r.cc);
-        println!(
-            "{:<13} {:>9.2} {:>9.2} {:>9.2} {:>9.2}   {:>9.2} {:>9.2} {:>9.2} {:>9.2}   {:>7.3} {:>7.3} {:>7.3}",
-            r.variant,
-            um(i.steady_mean_contour_error_m),
-            um(i.steady_max_contour_error_m),
-            um(i.true_steady_mean_contour_error_m),
-            um(i.true_steady_max_contour_error_m),
-            um(c.steady_mean_contour_error_m),
-            um(c.steady_max_contour_error_m),
-            um(c.true_steady_mean_contour_error_m),
-            um(c.true_steady_max_contour_error_m),
-            r.cc_over_ijc_steady_mean,
-            r.cc_over_ijc_steady_max,
-            r.true_cc_over_ijc_steady_mean,
-        );
+    for r in rows {
+        print_row(r);
     }
+    print_paper_row();
+}
+
+fn print_row(r: &Row) {
+    let (i, c) = (&r.ijc, &r.cc);
+    println!(
+        "{:<13} {:>9.2} {:>9.2} {:>9.2} {:>9.2}   {:>9.2} {:>9.2} {:>9.2} {:>9.2}   {:>7.3} {:>7.3} {:>7.3}",
+        r.variant,
+        um(i.steady_mean_contour_error_m),
+        um(i.steady_max_contour_error_m),
+        um(i.true_steady_mean_contour_error_m),
+        um(i.true_steady_max_contour_error_m),
+        um(c.steady_mean_contour_error_m),
+        um(c.steady_max_contour_error_m),
+        um(c.true_steady_mean_contour_error_m),
+        um(c.true_steady_max_contour_error_m),
+        r.cc_over_ijc_steady_mean,
+        r.cc_over_ijc_steady_max,
+        r.true_cc_over_ijc_steady_mean,
+    );
+}
+
+fn print_paper_row() {
     println!(
         "{:<13} {:>9.2} {:>9.2} {:>9} {:>9}   {:>9.2} {:>9.2} {:>9} {:>9}   {:>7.3} {:>7.3} {:>7}",
         "paper",
@@ -309,8 +360,6 @@ pub fn ablation(plant: &Path, out: &Path, as_json: bool) -> Result<()> {
         PAPER_CC.1 / PAPER_IJC.1,
         "-"
     );
-    println!("\nconfigs, logs and ablation.json in {}", out.display());
-    Ok(())
 }
 
 #[cfg(test)]

@@ -461,13 +461,8 @@ pub fn pace(
     seconds: f64,
     period_ns: u64,
 ) -> Result<Stats, ExchangeError> {
-    let node = node(domain, "exchange-pace")?;
-    let (tx, rx) = ports::<HalFeedback, CurrentCommand>(&node, domain, OUT, BACK)?;
-    let bell = match setup.wait {
-        Wait::Bell => Some(Doorbell::create(domain).map_err(|e| ipc_err(domain, e))?),
-        _ => None,
-    };
-    handshake(&tx, &rx)?;
+    let end = PacerEnd::connect(domain, setup)?;
+    let (tx, rx, bell) = (&end.tx, &end.rx, end.bell.as_ref());
     let _ = rt::prepare(true);
     let _ = setup.sched(setup.cpus().0, false).apply();
     let mut st = Stats::new(setup, period_ns);
@@ -479,6 +474,8 @@ pub fn pace(
     let mut answered: Option<u64> = None;
     let mut prev_late = false;
     let mut run = 0u64;
+    // The tick loop stays whole: everything a tick does is here, in the
+    // order it is timed, with nothing between the deadline and the send.
     loop {
         let mut answers = || {
             while let Ok(Some(c)) = rx.receive() {
@@ -486,7 +483,7 @@ pub fn pace(
             }
             answered
         };
-        wait_for(deadline, setup.wait, bell.as_ref(), tick, &mut answers);
+        wait_for(deadline, setup.wait, bell, tick, &mut answers);
         let start = rt::now_ns();
         if start >= t_end {
             break;
@@ -514,7 +511,7 @@ pub fn pace(
             }
         }
         send(
-            &tx,
+            tx,
             HalFeedback {
                 tick,
                 time_ns: tick * period_ns,
@@ -522,7 +519,7 @@ pub fn pace(
                 ..Default::default()
             },
         );
-        if let Some(b) = &bell {
+        if let Some(b) = bell {
             b.ring(Side::Hal);
         }
         st.late_ticks += u64::from(late);
@@ -536,17 +533,50 @@ pub fn pace(
     st.ticks = tick;
     st.seconds = (rt::now_ns() - t_start) as f64 * 1e-9;
     st.pacer_cpu_s = thread_cpu_s() - cpu0;
-    for _ in 0..5 {
-        send(
-            &tx,
-            HalFeedback {
-                fault: STOP,
-                ..Default::default()
-            },
-        );
-        std::thread::sleep(Duration::from_millis(5));
-    }
+    end.stop_answerer();
     Ok(st)
+}
+
+/// The pacer's end of the exchange. Fields drop bell first, node last.
+struct PacerEnd {
+    bell: Option<Doorbell>,
+    rx: XSub<CurrentCommand>,
+    tx: XPub<HalFeedback>,
+    _node: Node<ipc::Service>,
+}
+
+impl PacerEnd {
+    /// The ports (and for `Wait::Bell` the doorbell), once the answerer
+    /// answers.
+    fn connect(domain: &str, setup: Setup) -> Result<PacerEnd, ExchangeError> {
+        let node = node(domain, "exchange-pace")?;
+        let (tx, rx) = ports::<HalFeedback, CurrentCommand>(&node, domain, OUT, BACK)?;
+        let bell = match setup.wait {
+            Wait::Bell => Some(Doorbell::create(domain).map_err(|e| ipc_err(domain, e))?),
+            _ => None,
+        };
+        handshake(&tx, &rx)?;
+        Ok(PacerEnd {
+            bell,
+            rx,
+            tx,
+            _node: node,
+        })
+    }
+
+    /// Tells the answerer to stop, a few times over.
+    fn stop_answerer(&self) {
+        for _ in 0..5 {
+            send(
+                &self.tx,
+                HalFeedback {
+                    fault: STOP,
+                    ..Default::default()
+                },
+            );
+            std::thread::sleep(Duration::from_millis(5));
+        }
+    }
 }
 
 /// Sends hello samples until the answerer replies to one.

@@ -264,17 +264,35 @@ pub fn switch(
     after_s: f64,
     as_json: bool,
 ) -> Result<()> {
+    require_lockstep(call)?;
+    let steps = crate::progress::Steps::new("experiment switch", 0, as_json);
+    steps.doing("IJC on the spiral, then the switch to CC");
+    let telemetry = ipc::subscriber(node, &channels::TELEMETRY, None)?;
+    let job_id = start_ijc(call)?;
+    let (trace, switch_tick, summary) = run_with_switch(call, &telemetry, job_id, after_s)?;
+    let outcome = SwitchOutcome::new(&trace, switch_tick, summary)?;
+    drop(steps);
+    if as_json {
+        println!("{}", serde_json::to_string_pretty(&outcome.json())?);
+    } else {
+        outcome.print();
+    }
+    Ok(())
+}
+
+fn require_lockstep(call: &dyn Fn(&Request) -> Result<Response>) -> Result<()> {
     match call(&Request::Status)? {
-        Response::Status(s) if s.clock == Some(ClockMode::Lockstep) => {}
+        Response::Status(s) if s.clock == Some(ClockMode::Lockstep) => Ok(()),
         Response::Status(s) => bail!(
             "the experiment needs the lockstep clock, the cell runs {}",
             s.clock_name()
         ),
         other => bail!("unexpected answer: {other:?}"),
     }
-    let steps = crate::progress::Steps::new("experiment switch", 0, as_json);
-    steps.doing("IJC on the spiral, then the switch to CC");
-    let telemetry = ipc::subscriber(node, &channels::TELEMETRY, None)?;
+}
+
+/// Starts IJC on the configured trajectory, to its job id.
+fn start_ijc(call: &dyn Fn(&Request) -> Result<Response>) -> Result<u64> {
     let req = RunRequest {
         controller: Some("ijc".into()),
         feed_m_s: None,
@@ -282,38 +300,66 @@ pub fn switch(
         units_mm: false,
         offset_start: false,
     };
-    let job_id = match call(&Request::Run(req))? {
-        Response::Started { job_id, .. } => job_id,
+    match call(&Request::Run(req))? {
+        Response::Started { job_id, .. } => Ok(job_id),
         Response::Error(e) => bail!("{e}"),
         other => bail!("unexpected answer: {other:?}"),
-    };
-    let (mut t, mut e, mut ticks) = (Vec::new(), Vec::new(), Vec::new());
-    let mut t0 = None;
-    let mut switch_tick = None;
-    let started = Instant::now();
-    loop {
+    }
+}
+
+/// A job's contour samples: time from its first sample [s], error [m], tick.
+#[derive(Default)]
+struct Trace {
+    t: Vec<f64>,
+    e: Vec<f64>,
+    ticks: Vec<u64>,
+    t0: Option<f64>,
+}
+
+impl Trace {
+    /// Takes in the job's contour samples received so far. While the job
+    /// runs, the first sample sets the time origin; the samples that arrive
+    /// after it has finished only use the origin there is.
+    fn drain(&mut self, telemetry: &ipc::Sub<TelemetryBlock>, job_id: u64, finished: bool) {
         while let Ok(Some(b)) = telemetry.receive() {
             for s in &b.samples[..(b.count as usize).min(b.samples.len())] {
                 if s.job_id == job_id && s.flags & tm_flags::CONTOUR != 0 {
                     let ts = s.time_ns as f64 * 1e-9;
-                    t.push(ts - *t0.get_or_insert(ts));
-                    e.push(s.contour_error_m);
-                    ticks.push(s.tick);
+                    let origin = if finished {
+                        self.t0.unwrap_or(0.0)
+                    } else {
+                        *self.t0.get_or_insert(ts)
+                    };
+                    self.t.push(ts - origin);
+                    self.e.push(s.contour_error_m);
+                    self.ticks.push(s.tick);
                 }
             }
         }
-        // Switch while IJC's error is large, so there is something to settle from.
-        if switch_tick.is_none()
-            && t.last().is_some_and(|x| *x >= after_s)
-            && e.last().is_some_and(|x| *x > SWITCH_ABOVE_M)
-        {
-            match call(&Request::Switch {
-                controller: "cc".into(),
-            })? {
-                Response::Switched { tick, .. } => switch_tick = Some(tick),
-                Response::Error(e) => bail!("switch refused: {e}"),
-                other => bail!("unexpected answer: {other:?}"),
-            }
+    }
+
+    /// Switch while IJC's error is large, so there is something to settle from.
+    fn due(&self, after_s: f64) -> bool {
+        self.t.last().is_some_and(|x| *x >= after_s)
+            && self.e.last().is_some_and(|x| *x > SWITCH_ABOVE_M)
+    }
+}
+
+/// Follows the IJC job, switches it to CC once due, and waits for its end:
+/// its trace, the tick of the switch and its summary.
+fn run_with_switch(
+    call: &dyn Fn(&Request) -> Result<Response>,
+    telemetry: &ipc::Sub<TelemetryBlock>,
+    job_id: u64,
+    after_s: f64,
+) -> Result<(Trace, u64, JobSummary)> {
+    let mut trace = Trace::default();
+    let mut switch_tick = None;
+    let started = Instant::now();
+    loop {
+        trace.drain(telemetry, job_id, false);
+        if switch_tick.is_none() && trace.due(after_s) {
+            switch_tick = Some(switch_to_cc(call)?);
         }
         if let Response::Job(r) = call(&Request::Job { job_id })? {
             if r.finished {
@@ -321,66 +367,91 @@ pub fn switch(
                     .summary
                     .ok_or_else(|| anyhow!("job {job_id} failed: {:?}", r.error))?;
                 std::thread::sleep(Duration::from_millis(20));
-                while let Ok(Some(b)) = telemetry.receive() {
-                    for s in &b.samples[..(b.count as usize).min(b.samples.len())] {
-                        if s.job_id == job_id && s.flags & tm_flags::CONTOUR != 0 {
-                            t.push(s.time_ns as f64 * 1e-9 - t0.unwrap_or(0.0));
-                            e.push(s.contour_error_m);
-                            ticks.push(s.tick);
-                        }
-                    }
-                }
+                trace.drain(telemetry, job_id, true);
                 let k = switch_tick
                     .ok_or_else(|| anyhow!("the job ended before {after_s} s of contour"))?;
-                let at = ticks
-                    .iter()
-                    .position(|x| *x >= k)
-                    .ok_or_else(|| anyhow!("no telemetry after the switch"))?;
-                let before: Vec<f64> = e[..at].to_vec();
-                let stats = cell_shared::contour::contour_stats(&t[at..], &e[at..])
-                    .ok_or_else(|| anyhow!("too few samples after the switch"))?;
-                let ijc_mean = before.iter().sum::<f64>() / before.len().max(1) as f64;
-                let v = json!({
-                    "switch_tick": k,
-                    "switch_at_s": t[at],
-                    "ijc_mean_contour_error_m": ijc_mean,
-                    "cc_mean_contour_error_m": stats.mean_m,
-                    "cc_band_m": stats.band_m,
-                    "settling_s": stats.convergence_s,
-                    "switch_max_step_a": summary.switch_max_step_a,
-                    "switch_bound_violations": summary.switch_bound_violations,
-                    "underruns": summary.underruns,
-                });
-                drop(steps);
-                if as_json {
-                    println!("{}", serde_json::to_string_pretty(&v)?);
-                } else {
-                    println!(
-                        "switch IJC -> CC at tick {k} ({:.3} s into the contour)",
-                        t[at]
-                    );
-                    println!("  IJC mean before  {:.2} um", ijc_mean * 1e6);
-                    println!(
-                        "  CC mean after    {:.2} um (band {:.2} um)",
-                        stats.mean_m * 1e6,
-                        stats.band_m * 1e6
-                    );
-                    println!(
-                        "  settled into CC's band {:.4} s after the switch",
-                        stats.convergence_s
-                    );
-                    println!(
-                        "  largest current step at the switch {:.2} mA; bound violations {}",
-                        summary.switch_max_step_a * 1e3,
-                        summary.switch_bound_violations
-                    );
-                }
-                return Ok(());
+                return Ok((trace, k, summary));
             }
         }
         if started.elapsed() > Duration::from_secs(600) {
             bail!("job {job_id} did not finish");
         }
         std::thread::sleep(Duration::from_millis(2));
+    }
+}
+
+/// Switches the running job to CC, to the tick of the switch.
+fn switch_to_cc(call: &dyn Fn(&Request) -> Result<Response>) -> Result<u64> {
+    match call(&Request::Switch {
+        controller: "cc".into(),
+    })? {
+        Response::Switched { tick, .. } => Ok(tick),
+        Response::Error(e) => bail!("switch refused: {e}"),
+        other => bail!("unexpected answer: {other:?}"),
+    }
+}
+
+/// The switch's figures: IJC before it, CC's settling after it.
+struct SwitchOutcome {
+    tick: u64,
+    at_s: f64,
+    ijc_mean_m: f64,
+    cc: cell_shared::contour::ContourStats,
+    summary: JobSummary,
+}
+
+impl SwitchOutcome {
+    fn new(trace: &Trace, tick: u64, summary: JobSummary) -> Result<SwitchOutcome> {
+        let at = trace
+            .ticks
+            .iter()
+            .position(|x| *x >= tick)
+            .ok_or_else(|| anyhow!("no telemetry after the switch"))?;
+        let before = &trace.e[..at];
+        let cc = cell_shared::contour::contour_stats(&trace.t[at..], &trace.e[at..])
+            .ok_or_else(|| anyhow!("too few samples after the switch"))?;
+        Ok(SwitchOutcome {
+            tick,
+            at_s: trace.t[at],
+            ijc_mean_m: before.iter().sum::<f64>() / before.len().max(1) as f64,
+            cc,
+            summary,
+        })
+    }
+
+    fn json(&self) -> serde_json::Value {
+        json!({
+            "switch_tick": self.tick,
+            "switch_at_s": self.at_s,
+            "ijc_mean_contour_error_m": self.ijc_mean_m,
+            "cc_mean_contour_error_m": self.cc.mean_m,
+            "cc_band_m": self.cc.band_m,
+            "settling_s": self.cc.convergence_s,
+            "switch_max_step_a": self.summary.switch_max_step_a,
+            "switch_bound_violations": self.summary.switch_bound_violations,
+            "underruns": self.summary.underruns,
+        })
+    }
+
+    fn print(&self) {
+        println!(
+            "switch IJC -> CC at tick {} ({:.3} s into the contour)",
+            self.tick, self.at_s
+        );
+        println!("  IJC mean before  {:.2} um", self.ijc_mean_m * 1e6);
+        println!(
+            "  CC mean after    {:.2} um (band {:.2} um)",
+            self.cc.mean_m * 1e6,
+            self.cc.band_m * 1e6
+        );
+        println!(
+            "  settled into CC's band {:.4} s after the switch",
+            self.cc.convergence_s
+        );
+        println!(
+            "  largest current step at the switch {:.2} mA; bound violations {}",
+            self.summary.switch_max_step_a * 1e3,
+            self.summary.switch_bound_violations
+        );
     }
 }

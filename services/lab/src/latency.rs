@@ -7,12 +7,13 @@
 //! load a cell's PC runs (`crate::load`), and a verdict.
 
 use crate::exchange::{self, Setup, Stats, RUN_BUCKETS};
+use crate::load::{self, Kind, Load};
 use anyhow::{anyhow, bail, Context, Result};
 use cell_shared::channels::lateness;
 use cell_shared::config::CellConfig;
 use cell_shared::process::Process;
 use serde_json::json;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 /// Runs every setup (`all`) or the cell's own for `seconds` each and prints
@@ -127,23 +128,17 @@ pub fn qualify(
     out: Option<&Path>,
     as_json: bool,
 ) -> Result<()> {
-    use crate::load::{self, Kind, Load};
     check_seconds(seconds)?;
-    let kinds: Vec<Kind> = match letters {
-        None => Kind::ALL.to_vec(),
-        Some(l) => l
-            .chars()
-            .map(|c| {
-                Kind::from_letter(c)
-                    .ok_or_else(|| anyhow!("--loads {l}: '{c}' is no load (a to e)"))
-            })
-            .collect::<Result<_>>()?,
-    };
+    let kinds = parse_loads(letters)?;
     let cfg = CellConfig::load(config)?;
-    let period_ns = cfg.period_ns();
-    let setup = Setup::of_config(&cfg.realtime);
-    let timeout_ns = cfg.drive.watchdog_timeout_ns;
-    let exe = std::env::current_exe().context("finding cellctl's own executable")?;
+    let bench = LoadBench {
+        exe: std::env::current_exe().context("finding cellctl's own executable")?,
+        setup: Setup::of_config(&cfg.realtime),
+        seconds,
+        period_ns: cfg.period_ns(),
+        timeout_ns: cfg.drive.watchdog_timeout_ns,
+        out,
+    };
     let mut rows = Vec::new();
     for kind in kinds {
         if !as_json {
@@ -153,54 +148,18 @@ pub fn qualify(
                 kind.name()
             );
         }
-        let running = Load::start(kind, &exe, "latency-load")?;
-        // Let it take hold (a build starts slowly).
-        std::thread::sleep(Duration::from_secs(1));
-        let before = load::steal_now();
-        let stats = measure(setup, seconds, period_ns);
-        let steal = load::steal_share(before, load::steal_now()) * 100.0;
-        drop(running);
-        let stats = stats?;
-        let trips = stats.trips(timeout_ns);
-        if let Some(dir) = out {
-            let png = dir.join(format!("latency-load-{}.png", kind.letter()));
-            histogram_png(&png, &stats, kind.name())?;
-        }
-        rows.push(Loaded {
-            load: kind.letter().to_string(),
-            name: kind.name().into(),
-            stats,
-            steal_percent: steal,
-            watchdog_trips: trips,
-            pass: trips == 0,
-        });
+        rows.push(bench.under(kind)?);
     }
     let pass = rows.iter().all(|r| r.pass);
-    let verdict = format!(
-        "{}: the watchdog ({:.1} ms) {} under {} of {} loads with the cell's setup ({})",
-        if pass { "PASS" } else { "FAIL" },
-        timeout_ns as f64 * 1e-6,
-        if pass {
-            "would not have tripped"
-        } else {
-            "would have tripped"
-        },
-        if pass {
-            rows.len()
-        } else {
-            rows.iter().filter(|r| !r.pass).count()
-        },
-        rows.len(),
-        setup.name()
-    );
+    let verdict = bench.verdict(&rows, pass);
     if as_json {
         println!(
             "{}",
             serde_json::to_string_pretty(&json!({
-                "period_ns": period_ns,
+                "period_ns": bench.period_ns,
                 "seconds_per_load": seconds,
-                "setup": setup.name(),
-                "watchdog_timeout_ns": timeout_ns,
+                "setup": bench.setup.name(),
+                "watchdog_timeout_ns": bench.timeout_ns,
                 "loads": rows,
                 "pass": pass,
                 "verdict": verdict,
@@ -215,6 +174,79 @@ pub fn qualify(
         Ok(())
     } else {
         Err(anyhow!("{verdict}"))
+    }
+}
+
+/// `--loads` as load kinds; every one without it.
+fn parse_loads(letters: Option<&str>) -> Result<Vec<Kind>> {
+    match letters {
+        None => Ok(Kind::ALL.to_vec()),
+        Some(l) => l
+            .chars()
+            .map(|c| {
+                Kind::from_letter(c)
+                    .ok_or_else(|| anyhow!("--loads {l}: '{c}' is no load (a to e)"))
+            })
+            .collect(),
+    }
+}
+
+/// What every load of `latency --load` is measured with.
+struct LoadBench<'a> {
+    /// Started again as each load's processes.
+    exe: PathBuf,
+    setup: Setup,
+    seconds: f64,
+    period_ns: u64,
+    timeout_ns: u64,
+    /// Where the histograms go, if anywhere.
+    out: Option<&'a Path>,
+}
+
+impl LoadBench<'_> {
+    /// The cell's setup while `kind` runs beside it.
+    fn under(&self, kind: Kind) -> Result<Loaded> {
+        let running = Load::start(kind, &self.exe, "latency-load")?;
+        // Let it take hold (a build starts slowly).
+        std::thread::sleep(Duration::from_secs(1));
+        let before = load::steal_now();
+        let stats = measure(self.setup, self.seconds, self.period_ns);
+        let steal = load::steal_share(before, load::steal_now()) * 100.0;
+        drop(running);
+        let stats = stats?;
+        let trips = stats.trips(self.timeout_ns);
+        if let Some(dir) = self.out {
+            let png = dir.join(format!("latency-load-{}.png", kind.letter()));
+            histogram_png(&png, &stats, kind.name())?;
+        }
+        Ok(Loaded {
+            load: kind.letter().to_string(),
+            name: kind.name().into(),
+            stats,
+            steal_percent: steal,
+            watchdog_trips: trips,
+            pass: trips == 0,
+        })
+    }
+
+    fn verdict(&self, rows: &[Loaded], pass: bool) -> String {
+        format!(
+            "{}: the watchdog ({:.1} ms) {} under {} of {} loads with the cell's setup ({})",
+            if pass { "PASS" } else { "FAIL" },
+            self.timeout_ns as f64 * 1e-6,
+            if pass {
+                "would not have tripped"
+            } else {
+                "would have tripped"
+            },
+            if pass {
+                rows.len()
+            } else {
+                rows.iter().filter(|r| !r.pass).count()
+            },
+            rows.len(),
+            self.setup.name()
+        )
     }
 }
 

@@ -31,27 +31,37 @@ use cell_shared::channels::{self, ChannelInfo};
 #[derive(Debug, Clone, Copy, PartialEq)]
 enum Kind {
     /// Telemetry blocks: ticks and skipped-tick counters of each sample.
-    Telemetry {
-        count_at: usize,
-        upstream_at: usize,
-        tick_at: usize,
-        skipped_at: usize,
-        stride: usize,
-    },
+    Telemetry(TelemetryAt),
     /// Consecutive ticks: next = tick + count (count 1 when `count_at` is None).
-    Ticks {
-        count_at: Option<usize>,
-        upstream_at: Option<usize>,
-        key_at: Option<usize>,
-    },
+    Ticks(TicksAt),
     /// Fixed wall-clock rate.
-    Periodic {
-        wall_at: usize,
-        pid_at: Option<usize>,
-        period_ns: u64,
-    },
+    Periodic(PeriodicAt),
     /// Losses cannot be counted.
     Uncountable,
+}
+
+/// Where a telemetry block keeps what the counter reads.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct TelemetryAt {
+    count_at: usize,
+    upstream_at: usize,
+    tick_at: usize,
+    skipped_at: usize,
+    stride: usize,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct TicksAt {
+    count_at: Option<usize>,
+    upstream_at: Option<usize>,
+    key_at: Option<usize>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct PeriodicAt {
+    wall_at: usize,
+    pid_at: Option<usize>,
+    period_ns: u64,
 }
 
 /// Loss counter of one channel.
@@ -99,31 +109,31 @@ impl GapCounter {
         let kind = if let (true, (Some(c), Some(u), Some(t), Some(k), Some(t1))) =
             (name == channels::TELEMETRY.name, telemetry)
         {
-            Kind::Telemetry {
+            Kind::Telemetry(TelemetryAt {
                 count_at: c,
                 upstream_at: u,
                 tick_at: t,
                 skipped_at: k,
                 stride: t1 - t,
-            }
+            })
         } else if name == channels::REFERENCE.name {
-            Kind::Ticks {
+            Kind::Ticks(TicksAt {
                 count_at: at("count"),
                 upstream_at: None,
                 key_at: at("job_id"),
-            }
+            })
         } else if name == channels::FEEDBACK.name || name == channels::COMMAND.name {
-            Kind::Ticks {
+            Kind::Ticks(TicksAt {
                 count_at: None,
                 upstream_at: None,
                 key_at: None,
-            }
+            })
         } else if let (Some(wall_at), Some(hz)) = (at("wall_ns"), rate_hz(info.rate)) {
-            Kind::Periodic {
+            Kind::Periodic(PeriodicAt {
                 wall_at,
                 pid_at: at("pid"),
                 period_ns: (1e9 / hz) as u64,
-            }
+            })
         } else {
             Kind::Uncountable
         };
@@ -143,13 +153,13 @@ impl GapCounter {
     /// What `lost` counts.
     pub fn unit(&self) -> &'static str {
         match self.kind {
-            Kind::Ticks {
+            Kind::Ticks(TicksAt {
                 count_at: Some(_),
                 key_at: Some(_),
                 ..
-            } => "reference samples",
-            Kind::Ticks { .. } | Kind::Telemetry { .. } => "ticks",
-            Kind::Periodic { .. } => "messages (estimated)",
+            }) => "reference samples",
+            Kind::Ticks(_) | Kind::Telemetry(_) => "ticks",
+            Kind::Periodic(_) => "messages (estimated)",
             Kind::Uncountable => "not countable",
         }
     }
@@ -160,101 +170,97 @@ impl GapCounter {
 
     /// true when `lost` is exact (ticks), false when estimated or not countable.
     pub fn exact(&self) -> bool {
-        matches!(self.kind, Kind::Ticks { .. } | Kind::Telemetry { .. })
+        matches!(self.kind, Kind::Ticks(_) | Kind::Telemetry(_))
     }
 
     /// Takes one recorded payload into account; `may_follow_loss`: samples may
     /// have been dropped just before this one (see the module comment).
     pub fn observe(&mut self, data: &[u8], may_follow_loss: bool) {
         match self.kind {
-            Kind::Telemetry {
-                count_at,
-                upstream_at,
-                tick_at,
-                skipped_at,
-                stride,
-            } => {
-                let count = read_uint(data, count_at, 4).unwrap_or(0) as usize;
-                let upstream = read_uint(data, upstream_at, 4).unwrap_or(0);
-                let sample = |i: usize| {
-                    Some((
-                        read_uint(data, tick_at + i * stride, 8)?,
-                        read_uint(data, skipped_at + i * stride, 8)?,
-                    ))
-                };
-                let (Some(first), Some(last)) = (sample(0), sample(count.max(1) - 1)) else {
-                    return;
-                };
-                if count == 0 {
-                    return;
-                }
-                match self.last_sample {
-                    // The first block: its `lost` refers to a gap before it
-                    // that this logger never saw.
-                    None => {}
-                    Some((tick, skipped)) if first.0 > tick && first.1 >= skipped => {
-                        let gap = first.0 - tick - 1;
-                        let never_ran = first.1 - skipped;
-                        self.skipped += never_ran;
-                        self.upstream_lost += upstream;
-                        self.lost += gap.saturating_sub(never_ran).saturating_sub(upstream);
-                    }
-                    // Tick went backwards: the publisher restarted.
-                    Some(_) => {}
-                }
-                self.skipped += last.1.saturating_sub(first.1);
-                self.last_sample = Some(last);
-            }
-            Kind::Ticks {
-                count_at,
-                upstream_at,
-                key_at,
-            } => {
-                let Some(tick) = read_uint(data, 0, 8) else {
-                    return;
-                };
-                let count = count_at
-                    .map_or(Some(1), |o| read_uint(data, o, 4))
-                    .unwrap_or(1);
-                let key = key_at.and_then(|o| read_uint(data, o, 8)).unwrap_or(0);
-                let upstream = upstream_at.and_then(|o| read_uint(data, o, 4)).unwrap_or(0);
-                match self.next_tick {
-                    // The first block: its `lost` refers to a gap before it that
-                    // this logger never saw.
-                    None => {}
-                    // A new job starts at index 0: what is missing at its start was lost.
-                    Some(_) if key_at.is_some() && key != self.key => self.lost += tick,
-                    Some(next) if tick >= next => {
-                        let gap = tick - next;
-                        self.upstream_lost += upstream;
-                        self.lost += gap.saturating_sub(upstream);
-                    }
-                    // Tick went backwards: the publisher restarted.
-                    Some(_) => {}
-                }
-                self.key = key;
-                self.next_tick = Some(tick + count);
-            }
-            Kind::Periodic {
-                wall_at,
-                pid_at,
-                period_ns,
-            } => {
-                let Some(wall) = read_uint(data, wall_at, 8) else {
-                    return;
-                };
-                let pid = pid_at.and_then(|o| read_uint(data, o, 4)).unwrap_or(0);
-                if let Some(last) = self.last_wall {
-                    if may_follow_loss && pid == self.pid && wall > last && period_ns > 0 {
-                        let periods = ((wall - last) as f64 / period_ns as f64).round() as u64;
-                        self.lost += periods.saturating_sub(1);
-                    }
-                }
-                self.last_wall = Some(wall);
-                self.pid = pid;
-            }
+            Kind::Telemetry(at) => self.observe_telemetry(data, at),
+            Kind::Ticks(at) => self.observe_ticks(data, at),
+            Kind::Periodic(at) => self.observe_periodic(data, at, may_follow_loss),
             Kind::Uncountable => {}
         }
+    }
+
+    fn observe_telemetry(&mut self, data: &[u8], at: TelemetryAt) {
+        let count = read_uint(data, at.count_at, 4).unwrap_or(0) as usize;
+        let upstream = read_uint(data, at.upstream_at, 4).unwrap_or(0);
+        let sample = |i: usize| {
+            Some((
+                read_uint(data, at.tick_at + i * at.stride, 8)?,
+                read_uint(data, at.skipped_at + i * at.stride, 8)?,
+            ))
+        };
+        let (Some(first), Some(last)) = (sample(0), sample(count.max(1) - 1)) else {
+            return;
+        };
+        if count == 0 {
+            return;
+        }
+        match self.last_sample {
+            // The first block: its `lost` refers to a gap before it
+            // that this logger never saw.
+            None => {}
+            Some((tick, skipped)) if first.0 > tick && first.1 >= skipped => {
+                let gap = first.0 - tick - 1;
+                let never_ran = first.1 - skipped;
+                self.skipped += never_ran;
+                self.upstream_lost += upstream;
+                self.lost += gap.saturating_sub(never_ran).saturating_sub(upstream);
+            }
+            // Tick went backwards: the publisher restarted.
+            Some(_) => {}
+        }
+        self.skipped += last.1.saturating_sub(first.1);
+        self.last_sample = Some(last);
+    }
+
+    fn observe_ticks(&mut self, data: &[u8], at: TicksAt) {
+        let Some(tick) = read_uint(data, 0, 8) else {
+            return;
+        };
+        let count = at
+            .count_at
+            .map_or(Some(1), |o| read_uint(data, o, 4))
+            .unwrap_or(1);
+        let key = at.key_at.and_then(|o| read_uint(data, o, 8)).unwrap_or(0);
+        let upstream = at
+            .upstream_at
+            .and_then(|o| read_uint(data, o, 4))
+            .unwrap_or(0);
+        match self.next_tick {
+            // The first block: its `lost` refers to a gap before it that
+            // this logger never saw.
+            None => {}
+            // A new job starts at index 0: what is missing at its start was lost.
+            Some(_) if at.key_at.is_some() && key != self.key => self.lost += tick,
+            Some(next) if tick >= next => {
+                let gap = tick - next;
+                self.upstream_lost += upstream;
+                self.lost += gap.saturating_sub(upstream);
+            }
+            // Tick went backwards: the publisher restarted.
+            Some(_) => {}
+        }
+        self.key = key;
+        self.next_tick = Some(tick + count);
+    }
+
+    fn observe_periodic(&mut self, data: &[u8], at: PeriodicAt, may_follow_loss: bool) {
+        let Some(wall) = read_uint(data, at.wall_at, 8) else {
+            return;
+        };
+        let pid = at.pid_at.and_then(|o| read_uint(data, o, 4)).unwrap_or(0);
+        if let Some(last) = self.last_wall {
+            if may_follow_loss && pid == self.pid && wall > last && at.period_ns > 0 {
+                let periods = ((wall - last) as f64 / at.period_ns as f64).round() as u64;
+                self.lost += periods.saturating_sub(1);
+            }
+        }
+        self.last_wall = Some(wall);
+        self.pid = pid;
     }
 }
 

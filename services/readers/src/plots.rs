@@ -198,6 +198,33 @@ fn draw_paths(
     series: &[(&str, Runs)],
     equal_scale: bool,
 ) -> Result<()> {
+    let [x, y, z] = path_ranges(title, series, equal_scale)?;
+    prepare(out)?;
+    let root = BitMapBackend::new(out, (1400, 1400)).into_drawing_area();
+    root.fill(&WHITE).map_err(err)?;
+    let root = root.titled(title, (FONT, 28)).map_err(err)?;
+    let areas = root.split_evenly((2, 2));
+    draw_3d(&areas[0], unit, series, [x, y, z])?;
+    let views: [View; 3] = [
+        ("top view x-y", 0, 1, x, y),
+        ("side view x-z", 0, 2, x, z),
+        ("side view y-z", 1, 2, y, z),
+    ];
+    for (area, view) in areas[1..].iter().zip(views) {
+        draw_view(area, view, unit, series)?;
+    }
+    root.present()
+        .map_err(err)
+        .with_context(|| format!("writing {}", out.display()))
+}
+
+type Area<'a> = DrawingArea<BitMapBackend<'a>, plotters::coord::Shift>;
+
+/// (caption, horizontal axis, vertical axis, their ranges)
+type View<'a> = (&'a str, usize, usize, (f64, f64), (f64, f64));
+
+/// The x, y and z ranges `series` is drawn in.
+fn path_ranges(title: &str, series: &[(&str, Runs)], equal_scale: bool) -> Result<[(f64, f64); 3]> {
     let all = || series.iter().flat_map(|(_, r)| r.iter().flatten());
     let (Some(x), Some(y), Some(z)) = (
         span(all().map(|p| p.0)),
@@ -206,108 +233,102 @@ fn draw_paths(
     ) else {
         bail!("plotting {title}: no finite point to draw");
     };
+    if !equal_scale {
+        return Ok([x, y, z]);
+    }
     // One scale for all axes: the widest span, centred on each axis.
-    let (x, y, z) = if equal_scale {
-        let half = [x, y, z]
-            .iter()
-            .map(|(l, h)| (h - l) / 2.0)
-            .fold(0.0, f64::max);
-        let c = |(l, h): (f64, f64)| (l + h) / 2.0;
-        (
-            (c(x) - half, c(x) + half),
-            (c(y) - half, c(y) + half),
-            (c(z) - half, c(z) + half),
-        )
-    } else {
-        (x, y, z)
-    };
-    prepare(out)?;
-    let root = BitMapBackend::new(out, (1400, 1400)).into_drawing_area();
-    root.fill(&WHITE).map_err(err)?;
-    let root = root.titled(title, (FONT, 28)).map_err(err)?;
-    let areas = root.split_evenly((2, 2));
+    let half = [x, y, z]
+        .iter()
+        .map(|(l, h)| (h - l) / 2.0)
+        .fold(0.0, f64::max);
+    let c = |(l, h): (f64, f64)| (l + h) / 2.0;
+    Ok([
+        (c(x) - half, c(x) + half),
+        (c(y) - half, c(y) + half),
+        (c(z) - half, c(z) + half),
+    ])
+}
 
-    // 3-D view; plotters' vertical axis is its y, so the cell's z goes there.
-    {
-        let mut chart = ChartBuilder::on(&areas[0])
-            .caption(format!("3-D (x, y, z up) [{unit}]"), (FONT, 20))
-            .margin(20)
-            .build_cartesian_3d(x.0..x.1, z.0..z.1, y.0..y.1)
-            .map_err(err)?;
-        chart.with_projection(|mut p| {
-            p.yaw = 0.6;
-            p.pitch = 0.35;
-            p.scale = 0.8;
-            p.into_matrix()
-        });
-        chart
-            .configure_axes()
-            .light_grid_style(BLACK.mix(0.08))
-            .max_light_lines(4)
-            .draw()
-            .map_err(err)?;
-        for (i, (name, rs)) in series.iter().enumerate() {
-            let col = color(i);
-            for (k, r) in rs.iter().enumerate() {
-                let s = chart
-                    .draw_series(LineSeries::new(
-                        r.iter().map(|p| (p.0, p.2, p.1)),
-                        col.stroke_width(width(i)),
-                    ))
-                    .map_err(err)?;
-                if k == 0 {
-                    s.label(*name).legend(move |(a, b)| {
-                        PathElement::new(vec![(a, b), (a + 18, b)], col.stroke_width(2))
-                    });
-                }
+/// The 3-D view, with the legend.
+fn draw_3d(
+    area: &Area,
+    unit: &str,
+    series: &[(&str, Runs)],
+    [x, y, z]: [(f64, f64); 3],
+) -> Result<()> {
+    // plotters' vertical axis is its y, so the cell's z goes there.
+    let mut chart = ChartBuilder::on(area)
+        .caption(format!("3-D (x, y, z up) [{unit}]"), (FONT, 20))
+        .margin(20)
+        .build_cartesian_3d(x.0..x.1, z.0..z.1, y.0..y.1)
+        .map_err(err)?;
+    chart.with_projection(|mut p| {
+        p.yaw = 0.6;
+        p.pitch = 0.35;
+        p.scale = 0.8;
+        p.into_matrix()
+    });
+    chart
+        .configure_axes()
+        .light_grid_style(BLACK.mix(0.08))
+        .max_light_lines(4)
+        .draw()
+        .map_err(err)?;
+    for (i, (name, rs)) in series.iter().enumerate() {
+        let col = color(i);
+        for (k, r) in rs.iter().enumerate() {
+            let s = chart
+                .draw_series(LineSeries::new(
+                    r.iter().map(|p| (p.0, p.2, p.1)),
+                    col.stroke_width(width(i)),
+                ))
+                .map_err(err)?;
+            if k == 0 {
+                s.label(*name).legend(move |(a, b)| {
+                    PathElement::new(vec![(a, b), (a + 18, b)], col.stroke_width(2))
+                });
             }
         }
-        chart
-            .configure_series_labels()
-            .background_style(WHITE.mix(0.85))
-            .border_style(BLACK)
-            .draw()
-            .map_err(err)?;
     }
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .draw()
+        .map_err(err)?;
+    Ok(())
+}
 
-    // (caption, horizontal axis, vertical axis, their ranges)
-    type View<'a> = (&'a str, usize, usize, (f64, f64), (f64, f64));
-    let views: [View; 3] = [
-        ("top view x-y", 0, 1, x, y),
-        ("side view x-z", 0, 2, x, z),
-        ("side view y-z", 1, 2, y, z),
-    ];
+/// One projection of the paths.
+fn draw_view(area: &Area, view: View, unit: &str, series: &[(&str, Runs)]) -> Result<()> {
+    let (name, a, b, ra, rb) = view;
     let axis = ["x", "y", "z"];
-    for (area, (name, a, b, ra, rb)) in areas[1..].iter().zip(views) {
-        let mut chart = ChartBuilder::on(area)
-            .caption(name, (FONT, 20))
-            .margin(15)
-            .x_label_area_size(40)
-            .y_label_area_size(60)
-            .build_cartesian_2d(ra.0..ra.1, rb.0..rb.1)
-            .map_err(err)?;
-        chart
-            .configure_mesh()
-            .x_desc(format!("{} [{unit}]", axis[a]))
-            .y_desc(format!("{} [{unit}]", axis[b]))
-            .light_line_style(BLACK.mix(0.05))
-            .draw()
-            .map_err(err)?;
-        let pick = |p: &(f64, f64, f64), i: usize| [p.0, p.1, p.2][i];
-        for (i, (_, rs)) in series.iter().enumerate() {
-            for r in rs {
-                chart
-                    .draw_series(LineSeries::new(
-                        r.iter().map(|p| (pick(p, a), pick(p, b))),
-                        color(i).stroke_width(width(i)),
-                    ))
-                    .map_err(err)?;
-            }
+    let mut chart = ChartBuilder::on(area)
+        .caption(name, (FONT, 20))
+        .margin(15)
+        .x_label_area_size(40)
+        .y_label_area_size(60)
+        .build_cartesian_2d(ra.0..ra.1, rb.0..rb.1)
+        .map_err(err)?;
+    chart
+        .configure_mesh()
+        .x_desc(format!("{} [{unit}]", axis[a]))
+        .y_desc(format!("{} [{unit}]", axis[b]))
+        .light_line_style(BLACK.mix(0.05))
+        .draw()
+        .map_err(err)?;
+    let pick = |p: &(f64, f64, f64), i: usize| [p.0, p.1, p.2][i];
+    for (i, (_, rs)) in series.iter().enumerate() {
+        for r in rs {
+            chart
+                .draw_series(LineSeries::new(
+                    r.iter().map(|p| (pick(p, a), pick(p, b))),
+                    color(i).stroke_width(width(i)),
+                ))
+                .map_err(err)?;
         }
     }
-    root.present()
-        .map_err(err)
-        .with_context(|| format!("writing {}", out.display()))
+    Ok(())
 }
 
 /// Lines against time: `series` = (label, t [s], y), y in `y_label`'s unit.
