@@ -40,7 +40,32 @@ echo "bench.sh: building (release) ..." >&2
 cargo build --release --quiet --bins >&2
 
 snap="$(mktemp -d "${TMPDIR:-/tmp}/cell-bench-bin.XXXXXX")"
-trap 'rm -rf "$snap"' EXIT
+# Each long step runs in a process group of its own, which is stopped whole
+# when this script is: a bench stopped by Ctrl-C or `timeout` must not leave
+# its cells, loggers or the tunnel running on the machine. A cell's processes
+# lead sessions of their own, out of the group's reach; their domains and
+# config paths carry cell-bench's tag (its pid).
+group=""
+stop_group() {
+    [ -n "$group" ] || return 0
+    local tag="bench$((group % 100000))[a-z]"
+    kill -TERM -- "-$group" 2>/dev/null || true
+    pkill -TERM -f "$tag" 2>/dev/null || true
+    sleep 2
+    kill -KILL -- "-$group" 2>/dev/null || true
+    pkill -KILL -f "$tag" 2>/dev/null || true
+    rm -rf "${TMPDIR:-/tmp}"/cell-bench-*bench$((group % 100000))[a-z]*
+}
+trap 'stop_group; rm -rf "$snap"' EXIT
+trap 'exit 143' TERM INT HUP
+grouped() {
+    setsid "$@" &
+    group=$!
+    local rc=0
+    wait "$group" || rc=$?
+    group=""
+    return "$rc"
+}
 for b in cell-hal cell-controller cell-supervisor cellctl cell-logger cell-bridge logger-bench cell-bench; do
     cp "target/release/$b" "$snap/"
 done
@@ -56,7 +81,7 @@ export CELL_TUNNEL_BIN="$tunnel"
 config="$root/config/cell.toml"
 
 if [ "$quick" = 1 ]; then
-    "$snap/cell-bench" all --quick --json --config "$config" \
+    grouped "$snap/cell-bench" all --quick --json --config "$config" \
         --wait-quiet "${wait_quiet:-0}" "${seconds[@]}"
     exit 0
 fi
@@ -73,12 +98,12 @@ cargo bench --quiet --no-run "${benches[@]}" >&2
 "$snap/cell-bench" wait-quiet --seconds "${wait_quiet:-300}"
 echo "bench.sh: criterion: Cycle::step (IJC, CC, empty) and trajectory generation" >&2
 # The lock keeps a test cell from sharing the machine with the measurement.
-flock "$lock" cargo bench --quiet -p cell-bench --bench cycle >&2
+grouped flock "$lock" cargo bench --quiet -p cell-bench --bench cycle >&2
 if [ -f services/supervisor/benches/trajectory.rs ]; then
-    flock "$lock" cargo bench --quiet -p cell-supervisor --bench trajectory >&2
+    grouped flock "$lock" cargo bench --quiet -p cell-supervisor --bench trajectory >&2
 fi
 details="$root/target/bench/bench-$(date -u +%Y%m%dT%H%M%SZ).json"
-"$snap/cell-bench" all --config "$config" --criterion "$root/target/criterion" \
+grouped "$snap/cell-bench" all --config "$config" --criterion "$root/target/criterion" \
     --wait-quiet "${wait_quiet:-60}" --save "$details" "${seconds[@]}"
 ln -sf "$(basename "$details")" "$root/target/bench/latest.json"
 echo "bench.sh: every run and distribution behind the table: $details (also target/bench/latest.json)" >&2

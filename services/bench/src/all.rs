@@ -175,6 +175,10 @@ impl All {
         let mut rows = self.handoff.rows();
         rows.extend(self.compute.rows());
         rows.extend(crit.cycle_rows());
+        rows.push(
+            self.lockstep
+                .quiet_row(self.handoff.cell.lockstep_tick.median_ns),
+        );
         rows.extend(self.lockstep.rows());
         rows.extend(self.contention.rows());
         rows.extend(self.idle.rows());

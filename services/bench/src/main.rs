@@ -58,6 +58,23 @@ impl Common {
         Ctx::new(self.bin_dir.clone(), self.config.clone(), self.quick)
     }
 
+    /// One figure measured under the machine-wide cell lock, then shown.
+    fn locked<F: Figure + Serialize>(&self, measure: impl FnOnce(&Ctx) -> Result<F>) -> Result<()> {
+        let ctx = self.ctx()?;
+        let _l = lock()?;
+        let f = measure(&ctx)?;
+        self.show(&f, &[&f])
+    }
+
+    /// One figure that starts no cell, measured and shown.
+    fn unlocked<F: Figure + Serialize>(
+        &self,
+        measure: impl FnOnce(&Ctx) -> Result<F>,
+    ) -> Result<()> {
+        let f = measure(&self.ctx()?)?;
+        self.show(&f, &[&f])
+    }
+
     /// The figure's JSON with `--json`, else its rows as a table.
     fn show<T: Serialize>(&self, result: &T, figures: &[&dyn Figure]) -> Result<()> {
         if self.json {
@@ -237,22 +254,12 @@ fn run(cli: Cli) -> Result<()> {
             wait_quiet,
             save,
         } => {
-            let ctx = common.ctx()?;
             let opts = all::Options {
                 seconds,
                 criterion,
                 wait_quiet_s: wait_quiet,
             };
-            let all = All::measure(&ctx, &opts)?;
-            if let Some(path) = &save {
-                save_details(path, &all)?;
-            }
-            if common.json {
-                println!("{}", serde_json::to_string(&Headline::of(all))?);
-            } else {
-                print!("{}", all.table().text());
-            }
-            Ok(())
+            every_figure(&common, &opts, save.as_deref())
         }
         Cmd::Table { file, markdown } => {
             let all = read_details(&file)?;
@@ -263,19 +270,10 @@ fn run(cli: Cli) -> Result<()> {
             }
             Ok(())
         }
-        Cmd::Bridge { common, seconds } => {
-            let ctx = common.ctx()?;
-            let _l = lock()?;
-            let seconds = seconds.unwrap_or(if ctx.quick { 4.0 } else { 60.0 });
-            let b = bridge::measure(&ctx, seconds)?;
-            common.show(&b, &[&b])
-        }
-        Cmd::Compute { common, samples } => {
-            let ctx = common.ctx()?;
-            let _l = lock()?;
-            let c = compute::measure(&ctx, samples)?;
-            common.show(&c, &[&c])
-        }
+        Cmd::Bridge { common, seconds } => common.locked(|ctx| {
+            bridge::measure(ctx, seconds.unwrap_or(if ctx.quick { 4.0 } else { 60.0 }))
+        }),
+        Cmd::Compute { common, samples } => common.locked(|ctx| compute::measure(ctx, samples)),
         Cmd::Handoff { common } => {
             let ctx = common.ctx()?;
             let _l = lock()?;
@@ -286,74 +284,31 @@ fn run(cli: Cli) -> Result<()> {
             common,
             seconds,
             pairs,
-        } => {
-            let ctx = common.ctx()?;
-            let _l = lock()?;
-            let m = cell_bench::figures::monitor::measure(&ctx, seconds, pairs.max(1))?;
-            common.show(&m, &[&m])
-        }
-        Cmd::Handover { common } => {
-            let ctx = common.ctx()?;
-            let _l = lock()?;
-            let m = cell_bench::figures::handover::measure(&ctx)?;
-            common.show(&m, &[&m])
-        }
+        } => common.locked(|ctx| cell_bench::figures::monitor::measure(ctx, seconds, pairs.max(1))),
+        Cmd::Handover { common } => common.locked(cell_bench::figures::handover::measure),
         Cmd::Idle { common, seconds } => {
-            let ctx = common.ctx()?;
-            let _l = lock()?;
-            let m = cell_bench::figures::idle::measure(&ctx, seconds)?;
-            common.show(&m, &[&m])
+            common.locked(|ctx| cell_bench::figures::idle::measure(ctx, seconds))
         }
-        Cmd::Contention { common } => {
-            let ctx = common.ctx()?;
-            let _l = lock()?;
-            let c = contention::measure(&ctx)?;
-            common.show(&c, &[&c])
-        }
-        Cmd::Lockstep { common } => {
-            let ctx = common.ctx()?;
-            let _l = lock()?;
-            let contention = contention::measure(&ctx)?;
-            let r = lockstep::measure_with_handoff(&ctx)?;
-            let both = LockstepRun {
-                handoff: r.handoff,
-                lockstep: r.lockstep,
-                contention,
-            };
-            common.show(&both, &[&both.handoff, &both.lockstep, &both.contention])
-        }
+        Cmd::Contention { common } => common.locked(contention::measure),
+        Cmd::Lockstep { common } => LockstepRun::show(&common),
         Cmd::Realtime {
             common,
             seconds,
             bare_only,
         } => {
-            let ctx = common.ctx()?;
-            let _l = lock()?;
-            let s = seconds.unwrap_or(realtime::default_seconds(ctx.quick));
+            let s = |ctx: &Ctx| seconds.unwrap_or(realtime::default_seconds(ctx.quick));
             if bare_only {
-                let b = realtime::measure_baselines(&ctx, s)?;
-                return common.show(&b, &[&b]);
+                common.locked(|ctx| realtime::measure_baselines(ctx, s(ctx)))
+            } else {
+                common.locked(|ctx| realtime::measure(ctx, s(ctx)))
             }
-            let r = realtime::measure(&ctx, s)?;
-            common.show(&r, &[&r])
         }
-        Cmd::Trajectory { common } => {
-            let ctx = common.ctx()?;
-            let t = trajectory::measure(&ctx)?;
-            common.show(&t, &[&t])
-        }
-        Cmd::Alloc { common } => {
-            let ctx = common.ctx()?;
-            let a = alloc::measure(&ctx)?;
-            common.show(&a, &[&a])
-        }
-        Cmd::Logger { common, seconds } => {
-            let ctx = common.ctx()?;
-            let _l = lock()?;
-            let s = seconds.unwrap_or(logger::default_seconds(ctx.quick));
-            let l = logger::measure(&ctx, s)?;
-            common.show(&l, &[&l])
-        }
+        // In this process alone: no cell, so no lock.
+        Cmd::Trajectory { common } => common.unlocked(trajectory::measure),
+        Cmd::Alloc { common } => common.unlocked(alloc::measure),
+        Cmd::Logger { common, seconds } => common.locked(|ctx| {
+            logger::measure(ctx, seconds.unwrap_or(logger::default_seconds(ctx.quick)))
+        }),
         Cmd::WaitQuiet { seconds } => {
             let (w, b) = sys::wait_quiet(Duration::from_secs_f64(seconds), 0.25);
             say(&format!(
@@ -388,6 +343,22 @@ fn run(cli: Cli) -> Result<()> {
     }
 }
 
+/// `cell-bench all`: every figure, saved in full where asked, then the
+/// table or the headline JSON.
+fn every_figure(common: &Common, opts: &all::Options, save: Option<&Path>) -> Result<()> {
+    let ctx = common.ctx()?;
+    let all = All::measure(&ctx, opts)?;
+    if let Some(path) = save {
+        save_details(path, &all)?;
+    }
+    if common.json {
+        println!("{}", serde_json::to_string(&Headline::of(all))?);
+    } else {
+        print!("{}", all.table().text());
+    }
+    Ok(())
+}
+
 /// Every figure's details as pretty JSON, for `cell-bench table`.
 fn save_details(path: &Path, all: &All) -> Result<()> {
     if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
@@ -416,4 +387,39 @@ struct LockstepRun {
     handoff: handoff::Handoff,
     lockstep: lockstep::Lockstep,
     contention: contention::Contention,
+}
+
+impl LockstepRun {
+    fn show(common: &Common) -> Result<()> {
+        let ctx = common.ctx()?;
+        let _l = lock()?;
+        let contention = contention::measure(&ctx)?;
+        let r = lockstep::measure_with_handoff(&ctx)?;
+        let run = LockstepRun {
+            handoff: r.handoff,
+            lockstep: r.lockstep,
+            contention,
+        };
+        let quiet = run
+            .lockstep
+            .quiet_row(run.handoff.cell.lockstep_tick.median_ns);
+        common.show(
+            &run,
+            &[
+                &run.handoff,
+                &Rows(vec![quiet]),
+                &run.lockstep,
+                &run.contention,
+            ],
+        )
+    }
+}
+
+/// Rows that need two figures' data.
+struct Rows(Vec<cell_bench::table::Row>);
+
+impl Figure for Rows {
+    fn rows(&self) -> Vec<cell_bench::table::Row> {
+        self.0.clone()
+    }
 }

@@ -23,6 +23,8 @@ use std::time::Duration;
 
 /// The per-block median ratio may be at most this.
 pub const GOAL_MEDIAN_RATIO: f64 = 1.25;
+/// ... and its p99 at most this many times the raw ping-pong's.
+pub const GOAL_P99_RATIO: f64 = 1.5;
 
 const METHOD: &str = "pair: the HAL's tick logic, plant and lockstep wait and the controller's Cycle and loop over the cell's channels in two processes, stamped per tick, hand-off = round trip minus the controller's receive-to-sent time; raw: busy-polling iceoryx2 ping-pong of HalFeedback/CurrentCommand on bare services between the same two processes, in blocks interleaved with the pair's, minus the peer's receive-to-sent time (raw_own_processes: the same in two processes of its own, run after); block_ratio: per block, the pair's median over the raw block's next to it; cell: per-tick telemetry of the real binaries in a lockstep default job";
 
@@ -311,7 +313,11 @@ impl Figure for Handoff {
             )
             .ratio(self.ratio_median),
             Row::new("  hand-off p99", us(p.handoff.p99_ns), us(r.handoff.p99_ns))
-                .ratio(self.ratio_p99),
+                .ratio(self.ratio_p99)
+                .goal(
+                    format!("<= {GOAL_P99_RATIO}x"),
+                    self.ratio_p99.is_some_and(|r| r <= GOAL_P99_RATIO),
+                ),
             Row::new(
                 "  raw ping-pong, processes of its own",
                 "",

@@ -21,6 +21,8 @@ use std::time::Duration;
 pub const GOAL_X: f64 = 10.0;
 /// ... and at least this share of its speed without one.
 pub const GOAL_RATIO: f64 = 0.85;
+/// The cell without a logger, on a quiet machine, at least this fast.
+pub const GOAL_QUIET_X: f64 = 25.0;
 
 /// How long a logger runs before the first job it is measured in: past its
 /// start-up, as a logger attached to a running cell is.
@@ -50,6 +52,10 @@ pub struct Lockstep {
     /// The last uncompressed logger's summary lines.
     pub logger_summary: Vec<String>,
     pub goal_x: f64,
+    /// The cell's tick period [ns]: with the hand-off's tick median, the
+    /// speed a job would run at if every tick took the median.
+    #[serde(default)]
+    pub period_ns: u64,
 }
 
 /// The lockstep figure and the hand-off, measured together: the hand-off's
@@ -226,8 +232,35 @@ pub fn measure(ctx: &Ctx) -> Result<(Lockstep, TapJob)> {
             .map(String::from)
             .collect(),
         goal_x: GOAL_X,
+        period_ns: ctx.cfg.period_ns(),
     };
     Ok((lockstep, tap))
+}
+
+impl Lockstep {
+    /// The quiet speed without a logger against the speed every tick at the
+    /// real cell's median tick (`tick_median_ns`) would give: what the
+    /// tail of slow ticks costs.
+    pub fn quiet_row(&self, tick_median_ns: f64) -> Row {
+        let limit = self.period_ns as f64 / tick_median_ns;
+        let x = |v: f64| {
+            if v.is_finite() {
+                format!("{v:.2}x")
+            } else {
+                "-".into()
+            }
+        };
+        Row::new(
+            "3 lockstep speed (base: every tick median)",
+            x(self.speed_x_without_logger),
+            x(limit),
+        )
+        .ratio(ratio(self.speed_x_without_logger, limit))
+        .goal(
+            format!(">= {GOAL_QUIET_X:.0}x"),
+            self.speed_x_without_logger >= GOAL_QUIET_X,
+        )
+    }
 }
 
 impl Figure for Lockstep {

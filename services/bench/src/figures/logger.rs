@@ -13,6 +13,10 @@ use std::process::Command;
 
 /// The logger may take this share of one core, losing nothing.
 pub const BUDGET_CPU_SHARE: f64 = 0.15;
+/// The default format's target: this share of one core, losing nothing.
+pub const GOAL_CPU_SHARE: f64 = 0.05;
+/// The default recording of a 20 kHz cell, MB a minute, at most.
+pub const GOAL_MB_PER_MINUTE: f64 = 300.0;
 
 /// logger-bench's length with `--quick` [s].
 pub const QUICK_SECONDS: f64 = 2.0;
@@ -51,7 +55,12 @@ pub struct Logger {
 
 impl Logger {
     pub fn goal_met(&self) -> bool {
-        self.logger_cpu_share.is_some_and(|s| s <= BUDGET_CPU_SHARE) && self.lost == Some(0.0)
+        self.within(BUDGET_CPU_SHARE)
+    }
+
+    /// At most `share` of one core, nothing lost.
+    fn within(&self, share: f64) -> bool {
+        self.logger_cpu_share.is_some_and(|s| s <= share) && self.lost == Some(0.0)
     }
 }
 
@@ -134,23 +143,41 @@ fn measure_one(ctx: &Ctx, seconds: f64, raw: bool) -> Result<Logger> {
 impl Figure for Logger {
     fn rows(&self) -> Vec<Row> {
         let share = |s: Option<f64>| pct(s.unwrap_or(f64::NAN));
-        let row = |name: &str, l: &Logger| {
+        let row = |name: &str, l: &Logger, goal: f64| {
             Row::new(
                 name,
                 share(l.logger_cpu_share),
                 share(l.bare_subscriber_cpu_share),
             )
             .ratio(l.cpu_ratio)
-            .goal("<= 15 %, 0 lost", l.goal_met())
+            .goal(format!("<= {:.0} %, 0 lost", goal * 100.0), l.within(goal))
         };
         let mut rows = vec![row(
             "5 logger CPU share, protobuf + scene (base: bare subscriber)",
             self,
+            GOAL_CPU_SHARE,
         )];
-        rows.extend(
-            self.raw
-                .iter()
-                .map(|r| row("5 logger CPU share, --raw (base: bare subscriber)", r)),
+        rows.extend(self.raw.iter().map(|r| {
+            row(
+                "5 logger CPU share, --raw (base: bare subscriber)",
+                r,
+                BUDGET_CPU_SHARE,
+            )
+        }));
+        let mb = |l: &Logger| l.mcap_mb_per_minute;
+        let text = |v: Option<f64>| v.map_or("-".into(), |v| format!("{v:.0} MB"));
+        let raw_mb = self.raw.as_deref().and_then(mb);
+        rows.push(
+            Row::new(
+                "5 recording a minute, protobuf + scene (base: --raw)",
+                text(mb(self)),
+                text(raw_mb),
+            )
+            .ratio(mb(self).and_then(|a| ratio(a, raw_mb?)))
+            .goal(
+                format!("<= {GOAL_MB_PER_MINUTE:.0} MB"),
+                mb(self).is_some_and(|v| v <= GOAL_MB_PER_MINUTE),
+            ),
         );
         rows
     }
