@@ -52,6 +52,7 @@ use cell_shared::ipc::{self, Pub, Sub};
 use cell_shared::rt;
 use std::io::Write;
 use std::path::Path;
+use std::process::Child;
 use std::time::{Duration, Instant};
 
 /// Pair ticks, and raw round trips, per block.
@@ -98,16 +99,7 @@ pub fn run(cfg: &CellConfig, config_path: &Path, domain: &str, blocks: usize) ->
     let dir = std::env::temp_dir().join(format!("cell-bench-pair-{domain}"));
     std::fs::create_dir_all(&dir)?;
     let rec = dir.join("controller.bin");
-    let exe = std::env::current_exe()?;
-    let mut child = std::process::Command::new(exe)
-        .args(["peer", "controller", "--domain", domain, "--config"])
-        .arg(config_path)
-        .arg("--out")
-        .arg(&rec)
-        .stdin(std::process::Stdio::null())
-        .stdout(std::process::Stdio::null())
-        .spawn()
-        .context("starting the controller side")?;
+    let child = spawn_controller(config_path, domain, &rec)?;
     let cfg2 = cfg.clone();
     let d = domain.to_string();
     let total = blocks + WARMUP_BLOCKS;
@@ -117,6 +109,41 @@ pub fn run(cfg: &CellConfig, config_path: &Path, domain: &str, blocks: usize) ->
     let hal = hal_side
         .join()
         .map_err(|_| anyhow!("the HAL side panicked"))?;
+    let peer = reap(child);
+    cell_shared::ipc::remove_domain(domain);
+    let (hal, raws, wall_s) = hal.with_context(|| format!("the hand-off pair failed; {peer}"))?;
+    let bytes =
+        std::fs::read(&rec).with_context(|| format!("the controller side's record ({peer})"));
+    let _ = std::fs::remove_dir_all(&dir);
+    let ctl = controller_record(&bytes?);
+    let r = matched(&hal, raws, &ctl, wall_s);
+    let ticks = blocks * BLOCK;
+    if r.handoff.len() < ticks / 2 || r.raw.handoff.len() < ticks / 2 {
+        bail!(
+            "the pair matched only {} of {ticks} ticks and {} raw round trips",
+            r.handoff.len(),
+            r.raw.handoff.len()
+        );
+    }
+    Ok(r)
+}
+
+/// The controller side, a child process of this binary writing its record to `rec`.
+fn spawn_controller(config_path: &Path, domain: &str, rec: &Path) -> Result<Child> {
+    let exe = std::env::current_exe()?;
+    std::process::Command::new(exe)
+        .args(["peer", "controller", "--domain", domain, "--config"])
+        .arg(config_path)
+        .arg("--out")
+        .arg(rec)
+        .stdin(std::process::Stdio::null())
+        .stdout(std::process::Stdio::null())
+        .spawn()
+        .context("starting the controller side")
+}
+
+/// Waits up to 5 s for the controller side to exit, else kills it; how it ended.
+fn reap(mut child: Child) -> String {
     let t0 = Instant::now();
     let mut exit = None;
     while exit.is_none() && t0.elapsed() < Duration::from_secs(5) {
@@ -127,22 +154,28 @@ pub fn run(cfg: &CellConfig, config_path: &Path, domain: &str, blocks: usize) ->
         let _ = child.kill();
         let _ = child.wait();
     }
-    cell_shared::ipc::remove_domain(domain);
-    let peer = match exit {
+    match exit {
         Some(s) if s.success() => "the controller side exited cleanly".to_string(),
         Some(s) => format!("the controller side ended with {s}"),
         None => "the controller side did not exit and was killed".to_string(),
-    };
-    let (hal, raws, wall_s) = hal.with_context(|| format!("the hand-off pair failed; {peer}"))?;
-    let bytes =
-        std::fs::read(&rec).with_context(|| format!("the controller side's record ({peer})"));
-    let _ = std::fs::remove_dir_all(&dir);
-    let bytes = bytes?;
-    let mut ctl = std::collections::HashMap::with_capacity(bytes.len() / 24);
+    }
+}
+
+/// Per tick: the controller's receipt and send [ns], from [`write_record`]'s file.
+type ControllerRecord = std::collections::HashMap<u64, (u64, u64)>;
+
+fn controller_record(bytes: &[u8]) -> ControllerRecord {
+    let mut ctl = ControllerRecord::with_capacity(bytes.len() / 24);
     for c in bytes.chunks_exact(24) {
         let v = |i: usize| u64::from_le_bytes(c[i * 8..i * 8 + 8].try_into().unwrap());
         ctl.insert(v(0), (v(1), v(2)));
     }
+    ctl
+}
+
+/// The HAL side's ticks matched with the controller's, block by block past
+/// the warm-up, each block's ratio against the raw block after it.
+fn matched(hal: &HalRecord, raws: Vec<PingPong>, ctl: &ControllerRecord, wall_s: f64) -> PairRun {
     let mut r = PairRun {
         wall_s,
         ..Default::default()
@@ -170,15 +203,7 @@ pub fn run(cfg: &CellConfig, config_path: &Path, domain: &str, blocks: usize) ->
         }
         r.raw.extend(raw);
     }
-    let ticks = blocks * BLOCK;
-    if r.handoff.len() < ticks / 2 || r.raw.handoff.len() < ticks / 2 {
-        bail!(
-            "the pair matched only {} of {ticks} ticks and {} raw round trips",
-            r.handoff.len(),
-            r.raw.handoff.len()
-        );
-    }
-    Ok(r)
+    r
 }
 
 /// Per tick: (tick, sample stamp, answer seen, plant step) [ns].
@@ -323,18 +348,76 @@ fn hal_side(
     Ok((out, raws, wall_s))
 }
 
+/// The controller side's ports, `Cycle` and job.
+struct Controller {
+    cfg: CellConfig,
+    node: raw::RawNode,
+    feedback: Sub<HalFeedback>,
+    command: Pub<CurrentCommand>,
+    reference: Sub<ReferenceBlock>,
+    requests: Sub<ControllerRequest>,
+    law: Law,
+    cycle: Cycle,
+    blocks: Vec<ReferenceBlock>,
+}
+
+impl Controller {
+    fn open(domain: &str, config: &Path) -> Result<Controller> {
+        let cfg = CellConfig::load(config)?;
+        let node = crate::raw::node(domain, "bench-pair-ctl")?;
+        let feedback = ipc::subscriber(&node, &channels::FEEDBACK, None)?;
+        let command = ipc::publisher(&node, &channels::COMMAND)?;
+        let reference = ipc::subscriber(&node, &channels::REFERENCE, None)?;
+        let requests = ipc::subscriber(&node, &channels::CONTROLLER_REQUEST, None)?;
+        let law: Law = cfg.controller.law;
+        let cycle = Cycle::new(&cfg, law)?;
+        let blocks = compute::blocks(&compute::default_job(&cfg)?, 1);
+        Ok(Controller {
+            cfg,
+            node,
+            feedback,
+            command,
+            reference,
+            requests,
+            law,
+            cycle,
+            blocks,
+        })
+    }
+}
+
+/// The controller's reference fill: the channel (empty here), then the job.
+fn fill(
+    cycle: &mut Cycle,
+    next_block: &mut usize,
+    reference: &Sub<ReferenceBlock>,
+    blocks: &[ReferenceBlock],
+) {
+    while cycle.has_room_for_block() {
+        if let Ok(Some(b)) = reference.receive() {
+            let _ = cycle.take_block(&b);
+        } else if *next_block < blocks.len() {
+            let _ = cycle.take_block(&blocks[*next_block]);
+            *next_block += 1;
+        } else {
+            break;
+        }
+    }
+}
+
 /// The controller side (runs in the child process).
 pub fn controller_side(domain: &str, config: &Path, out: &Path) -> Result<()> {
-    let cfg = CellConfig::load(config)?;
-    let node = crate::raw::node(domain, "bench-pair-ctl")?;
-    let feedback: Sub<HalFeedback> = ipc::subscriber(&node, &channels::FEEDBACK, None)?;
-    let command: Pub<CurrentCommand> = ipc::publisher(&node, &channels::COMMAND)?;
-    let reference: Sub<ReferenceBlock> = ipc::subscriber(&node, &channels::REFERENCE, None)?;
-    let requests: Sub<ControllerRequest> =
-        ipc::subscriber(&node, &channels::CONTROLLER_REQUEST, None)?;
-    let law: Law = cfg.controller.law;
-    let mut cycle = Cycle::new(&cfg, law)?;
-    let blocks = compute::blocks(&compute::default_job(&cfg)?, 1);
+    let Controller {
+        cfg,
+        node,
+        feedback,
+        command,
+        reference,
+        requests,
+        law,
+        mut cycle,
+        blocks,
+    } = Controller::open(domain, config)?;
     let mut next_block = 0usize;
     // As the controller in lockstep: FIFO only comes with a realtime HAL.
     let _ = rt::prepare(cfg.realtime.lock_memory);
@@ -343,20 +426,7 @@ pub fn controller_side(domain: &str, config: &Path, out: &Path) -> Result<()> {
     let mut last_command = CurrentCommand::default();
     let mut spins = 0u32;
     let mut last_fb = Instant::now();
-    // The controller's reference fill: the channel (empty here), then the job.
-    let fill = |cycle: &mut Cycle, next_block: &mut usize| {
-        while cycle.has_room_for_block() {
-            if let Ok(Some(b)) = reference.receive() {
-                let _ = cycle.take_block(&b);
-            } else if *next_block < blocks.len() {
-                let _ = cycle.take_block(&blocks[*next_block]);
-                *next_block += 1;
-            } else {
-                break;
-            }
-        }
-    };
-    fill(&mut cycle, &mut next_block);
+    fill(&mut cycle, &mut next_block, &reference, &blocks);
     let mut pong = raw::Pong::open(&node, "spin")?;
     // The handshake and the HAL side's go come in a raw block.
     if pong.serve()? == Served::Stopped {
@@ -409,8 +479,13 @@ pub fn controller_side(domain: &str, config: &Path, out: &Path) -> Result<()> {
             cycle = Cycle::new(&cfg, law)?;
             next_block = 0;
         }
-        fill(&mut cycle, &mut next_block);
+        fill(&mut cycle, &mut next_block, &reference, &blocks);
     }
+    write_record(out, &rec)
+}
+
+/// Per tick: tick, receipt and send [ns], little-endian, for [`controller_record`].
+fn write_record(out: &Path, rec: &[(u64, u64, u64)]) -> Result<()> {
     let mut f = std::io::BufWriter::new(std::fs::File::create(out)?);
     for (k, a, b) in rec {
         f.write_all(&k.to_le_bytes())?;

@@ -258,8 +258,30 @@ fn measure_tunnel(ctx: &Ctx, cell: &Cell, window: Duration) -> Result<Tunnel> {
             ..Default::default()
         });
     }
-    let port = free_port()?;
     let far_domain = format!("{}tb", cell.domain);
+    let [mut send, mut receive] = start_tunnel(&exe, cell, &far_domain)?;
+    let result = tunnel_window(&cell.domain, &far_domain, [send.id(), receive.id()], window);
+    for c in [&mut send, &mut receive] {
+        let _ = c.kill();
+        let _ = c.wait();
+    }
+    ipc::remove_domain(&far_domain);
+    result.or_else(|e| {
+        Ok(Tunnel {
+            error: Some(format!("{e:#}")),
+            ..Default::default()
+        })
+    })
+}
+
+/// The tunnel's two sides over loopback TCP, relaying the cell's telemetry
+/// into `far_domain`: [sending, receiving].
+fn start_tunnel(
+    exe: &std::path::Path,
+    cell: &Cell,
+    far_domain: &str,
+) -> Result<[std::process::Child; 2]> {
+    let port = free_port()?;
     let root = cell.dir.join("tunnel");
     let zenoh = |listen: &str, connect: &str| {
         format!(
@@ -269,10 +291,10 @@ fn measure_tunnel(ctx: &Ctx, cell: &Cell, window: Duration) -> Result<Tunnel> {
     };
     let ep = format!("\"tcp/127.0.0.1:{port}\"");
     tunnel_side(&root.join("send"), &cell.domain, &zenoh(&ep, ""), false)?;
-    tunnel_side(&root.join("receive"), &far_domain, &zenoh("", &ep), true)?;
+    tunnel_side(&root.join("receive"), far_domain, &zenoh("", &ep), true)?;
     let spawn = |side: &str, extra: &[&str]| -> Result<std::process::Child> {
         let log = std::fs::File::create(root.join(format!("{side}.log")))?;
-        Ok(std::process::Command::new(&exe)
+        Ok(std::process::Command::new(exe)
             .current_dir(root.join(side))
             .args([
                 "-z",
@@ -287,52 +309,71 @@ fn measure_tunnel(ctx: &Ctx, cell: &Cell, window: Duration) -> Result<Tunnel> {
             .stderr(log)
             .spawn()?)
     };
-    let mut send = spawn("send", &[])?;
+    let send = spawn("send", &[])?;
     // Without --poll the receiving side stopped delivering in tests here.
-    let mut receive = spawn("receive", &["--reactive"])?;
-    let result = (|| -> Result<Tunnel> {
-        let t0 = Instant::now();
-        let far = loop {
-            match iceoryx_reader("bench-tunnel", &far_domain) {
-                Ok(r) => break r,
-                Err(_) if t0.elapsed() < Duration::from_secs(20) => {
-                    std::thread::sleep(Duration::from_millis(200))
-                }
-                Err(e) => return Err(e.context("the tunnel's mirrored service never appeared")),
+    let receive = spawn("receive", &["--reactive"])?;
+    Ok([send, receive])
+}
+
+/// Telemetry read directly in `domain` and through the tunnel in
+/// `far_domain` for `window`, with the CPU of the tunnel's sides `pids`.
+fn tunnel_window(
+    domain: &str,
+    far_domain: &str,
+    pids: [u32; 2],
+    window: Duration,
+) -> Result<Tunnel> {
+    let t0 = Instant::now();
+    let far = loop {
+        match iceoryx_reader("bench-tunnel", far_domain) {
+            Ok(r) => break r,
+            Err(_) if t0.elapsed() < Duration::from_secs(20) => {
+                std::thread::sleep(Duration::from_millis(200))
             }
-        };
-        let near = iceoryx_reader("bench-direct", &cell.domain)?;
-        let c0 = [send.id(), receive.id()].map(|p| crate::sys::proc_cpu_s(p).unwrap_or(f64::NAN));
-        let w0 = Instant::now();
-        std::thread::sleep(window);
-        let wall = w0.elapsed().as_secs_f64();
-        let c1 = [send.id(), receive.id()].map(|p| crate::sys::proc_cpu_s(p).unwrap_or(f64::NAN));
-        let near = near.stop()?;
-        let far = far.stop()?;
-        let lat = latencies(&far, &near);
-        Ok(Tunnel {
-            blocks: far.blocks,
-            ticks: far.ticks,
-            lost_ticks: far.gaps.lost,
-            latency_median_ms: quantile(&lat, 0.5),
-            latency_p99_ms: quantile(&lat, 0.99),
-            latency_max_ms: lat.last().copied().unwrap_or(f64::NAN),
-            cpu_share_send: (c1[0] - c0[0]) / wall,
-            cpu_share_receive: (c1[1] - c0[1]) / wall,
-            error: None,
-        })
-    })();
-    for c in [&mut send, &mut receive] {
-        let _ = c.kill();
-        let _ = c.wait();
-    }
-    ipc::remove_domain(&far_domain);
-    result.or_else(|e| {
-        Ok(Tunnel {
-            error: Some(format!("{e:#}")),
-            ..Default::default()
-        })
+            Err(e) => return Err(e.context("the tunnel's mirrored service never appeared")),
+        }
+    };
+    let near = iceoryx_reader("bench-direct", domain)?;
+    let cpu = || pids.map(|p| crate::sys::proc_cpu_s(p).unwrap_or(f64::NAN));
+    let c0 = cpu();
+    let w0 = Instant::now();
+    std::thread::sleep(window);
+    let wall = w0.elapsed().as_secs_f64();
+    let c1 = cpu();
+    let near = near.stop()?;
+    let far = far.stop()?;
+    let lat = Latency::of(&far, &near);
+    Ok(Tunnel {
+        blocks: far.blocks,
+        ticks: far.ticks,
+        lost_ticks: far.gaps.lost,
+        latency_median_ms: lat.median_ms,
+        latency_p99_ms: lat.p99_ms,
+        latency_max_ms: lat.max_ms,
+        cpu_share_send: (c1[0] - c0[0]) / wall,
+        cpu_share_receive: (c1[1] - c0[1]) / wall,
+        error: None,
     })
+}
+
+/// One-way latencies [ms] of the blocks both readers saw.
+struct Latency {
+    median_ms: f64,
+    p99_ms: f64,
+    max_ms: f64,
+    matched: u64,
+}
+
+impl Latency {
+    fn of(far: &Seen, near: &Seen) -> Latency {
+        let lat = latencies(far, near);
+        Latency {
+            median_ms: quantile(&lat, 0.5),
+            p99_ms: quantile(&lat, 0.99),
+            max_ms: lat.last().copied().unwrap_or(f64::NAN),
+            matched: lat.len() as u64,
+        }
+    }
 }
 
 fn counters(cell: &Cell) -> Result<(u64, u64)> {
@@ -348,6 +389,57 @@ fn free_port() -> Result<u16> {
 
 fn measure_clock(ctx: &Ctx, clock: &str, seconds: f64) -> Result<Run> {
     let port = free_port()?;
+    let mut cell = start_cell(ctx, clock, port, seconds)?;
+    let window = Duration::from_secs_f64(seconds);
+    let realtime = clock == "realtime";
+    let without = if realtime {
+        crate::say(&format!("bridge: realtime, {seconds} s without the bridge"));
+        let a = counters(&cell)?;
+        std::thread::sleep(window);
+        let b = counters(&cell)?;
+        Some((b.0 - a.0, b.1 - a.1))
+    } else {
+        None
+    };
+    let pid = cell.spawn("cell-bridge", &[])?;
+    let remote = connect(&format!("tcp/127.0.0.1:{port}"), &cell.domain)?;
+    crate::say(&format!("bridge: {clock}, {seconds} s with the bridge"));
+    let with = bridge_window(&cell, &remote, pid, window)?;
+    let tunnel = if realtime {
+        cell.signal("cell-bridge", libc::SIGTERM);
+        crate::say(&format!(
+            "bridge: realtime, {seconds} s through the iceoryx2 zenoh tunnel"
+        ));
+        Some(measure_tunnel(ctx, &cell, window)?)
+    } else {
+        None
+    };
+    let _ = cell.cellctl(&["abort"]);
+    cell.stop();
+    let lat = Latency::of(&with.far, &with.near);
+    Ok(Run {
+        clock: clock.into(),
+        seconds: with.wall,
+        blocks: with.far.blocks,
+        ticks: with.far.ticks,
+        lost_ticks: with.far.gaps.lost,
+        direct_blocks: with.near.blocks,
+        latency_median_ms: lat.median_ms,
+        latency_p99_ms: lat.p99_ms,
+        latency_max_ms: lat.max_ms,
+        matched: lat.matched,
+        bridge_cpu_share: with.cpu_s / with.wall,
+        missed_without: without.map(|w| w.0),
+        missed_with: realtime.then_some(with.counters.0),
+        overruns_without: without.map(|w| w.1),
+        overruns_with: realtime.then_some(with.counters.1),
+        tunnel,
+    })
+}
+
+/// The cell with the bridge configured on `port`, running a job that
+/// outlasts the windows.
+fn start_cell(ctx: &Ctx, clock: &str, port: u16, seconds: f64) -> Result<Cell> {
     let domain = ctx.domain(&format!("br{}", &clock[..2]));
     let dir = std::env::temp_dir().join(format!("cell-bench-{domain}-config"));
     let config = cell::overlay_config(
@@ -362,84 +454,63 @@ fn measure_clock(ctx: &Ctx, clock: &str, seconds: f64) -> Result<Run> {
         ),
     )?;
     let clock_mode: ClockMode = clock.parse().map_err(anyhow::Error::msg)?;
-    let mut cell = cell::start(&ctx.bins, &config, &domain, clock_mode)?;
-    let window = Duration::from_secs_f64(seconds);
-    // A job that outlasts the windows: the default spiral at a slow feed
-    // (realtime: 2 x window; lockstep runs it many times faster).
+    let cell = cell::start(&ctx.bins, &config, &domain, clock_mode)?;
+    // The default spiral at a slow feed (realtime: 2 x window; lockstep runs
+    // it many times faster).
     let feed = (0.28 / (2.5 * seconds)).clamp(0.0005, 0.08);
     let _ = cell.cellctl(&["run", "--feed", &format!("{feed:.5}")])?;
-    let realtime = clock == "realtime";
-    let without = if realtime {
-        crate::say(&format!("bridge: realtime, {seconds} s without the bridge"));
-        let a = counters(&cell)?;
-        std::thread::sleep(window);
-        let b = counters(&cell)?;
-        Some((b.0 - a.0, b.1 - a.1))
-    } else {
-        None
-    };
-    let pid = cell.spawn("cell-bridge", &[])?;
-    let endpoint = format!("tcp/127.0.0.1:{port}");
+    Ok(cell)
+}
+
+/// The bridge at `endpoint`, once it answers a status call for `domain`.
+fn connect(endpoint: &str, domain: &str) -> Result<Remote> {
     let t0 = Instant::now();
-    let remote = loop {
-        if let Ok(r) = Remote::connect(&endpoint, None, None) {
+    loop {
+        if let Ok(r) = Remote::connect(endpoint, None, None) {
             if r.call(
-                &domain,
+                domain,
                 &cell_shared::rpc::Request::Status,
                 Duration::from_secs(2),
             )
             .is_ok()
             {
-                break r;
+                return Ok(r);
             }
         }
         if t0.elapsed() > Duration::from_secs(20) {
             return Err(anyhow!("the bridge did not answer at {endpoint}"));
         }
         std::thread::sleep(Duration::from_millis(100));
-    };
-    crate::say(&format!("bridge: {clock}, {seconds} s with the bridge"));
-    let direct = iceoryx_reader("bench-direct", &domain)?;
-    let far = remote_reader(&remote, &domain)?;
-    let c0 = counters(&cell)?;
+    }
+}
+
+/// One window with the bridge: both readers, the bridge's CPU, the cell's counters.
+struct BridgeWindow {
+    near: Seen,
+    far: Seen,
+    wall: f64,
+    /// The bridge's CPU time over the window [s].
+    cpu_s: f64,
+    /// Missed commands and overruns over the window.
+    counters: (u64, u64),
+}
+
+fn bridge_window(cell: &Cell, remote: &Remote, pid: u32, window: Duration) -> Result<BridgeWindow> {
+    let direct = iceoryx_reader("bench-direct", &cell.domain)?;
+    let far = remote_reader(remote, &cell.domain)?;
+    let c0 = counters(cell)?;
     let cpu0 = crate::sys::proc_cpu_s(pid).unwrap_or(f64::NAN);
     let w0 = Instant::now();
     std::thread::sleep(window);
     let wall = w0.elapsed().as_secs_f64();
     let cpu1 = crate::sys::proc_cpu_s(pid).unwrap_or(f64::NAN);
-    let c1 = counters(&cell)?;
-    let near = direct.stop()?;
-    let far = far.stop()?;
-    let tunnel = if realtime {
-        cell.signal("cell-bridge", libc::SIGTERM);
-        crate::say(&format!(
-            "bridge: realtime, {seconds} s through the iceoryx2 zenoh tunnel"
-        ));
-        Some(measure_tunnel(ctx, &cell, window)?)
-    } else {
-        None
-    };
-    let _ = cell.cellctl(&["abort"]);
-    cell.stop();
-    let lat = latencies(&far, &near);
-    let q = |p: f64| quantile(&lat, p);
-    Ok(Run {
-        clock: clock.into(),
-        seconds: wall,
-        blocks: far.blocks,
-        ticks: far.ticks,
-        lost_ticks: far.gaps.lost,
-        direct_blocks: near.blocks,
-        latency_median_ms: q(0.5),
-        latency_p99_ms: q(0.99),
-        latency_max_ms: lat.last().copied().unwrap_or(f64::NAN),
-        matched: lat.len() as u64,
-        bridge_cpu_share: (cpu1 - cpu0) / wall,
-        missed_without: without.map(|w| w.0),
-        missed_with: realtime.then_some(c1.0 - c0.0),
-        overruns_without: without.map(|w| w.1),
-        overruns_with: realtime.then_some(c1.1 - c0.1),
-        tunnel,
+    let c1 = counters(cell)?;
+    Ok(BridgeWindow {
+        near: direct.stop()?,
+        far: far.stop()?,
+        wall,
+        cpu_s: cpu1 - cpu0,
+        counters: (c1.0 - c0.0, c1.1 - c0.1),
     })
 }
 

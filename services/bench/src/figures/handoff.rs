@@ -194,10 +194,23 @@ pub fn measure(ctx: &Ctx, tap: &TapJob) -> Result<Handoff> {
     } else {
         (8, 50, 200_000)
     };
+    let pr = pair_runs_interleaved(ctx, pair_runs, pair_blocks)?;
+    let (pp, pp_backoff) = own_processes(ctx, own_rounds)?;
+    Ok(summarise(
+        pr,
+        &pp,
+        pp_backoff.as_ref(),
+        real_cell(tap),
+        pair_runs,
+    ))
+}
+
+/// `runs` runs of the pair, each of `blocks` blocks interleaved with the raw ping-pong.
+fn pair_runs_interleaved(ctx: &Ctx, runs: usize, blocks: usize) -> Result<pair::PairRun> {
     let mut pr = pair::PairRun::default();
-    for r in 0..pair_runs {
+    for r in 0..runs {
         crate::say(&format!(
-            "handoff {}/{pair_runs}: HAL/controller pair (real Hal, Plant, Cycle and channels) and raw iceoryx2 ping-pong, {pair_blocks} blocks of {} ticks each, interleaved",
+            "handoff {}/{runs}: HAL/controller pair (real Hal, Plant, Cycle and channels) and raw iceoryx2 ping-pong, {blocks} blocks of {} ticks each, interleaved",
             r + 1,
             pair::BLOCK
         ));
@@ -205,59 +218,54 @@ pub fn measure(ctx: &Ctx, tap: &TapJob) -> Result<Handoff> {
             &ctx.cfg,
             &ctx.config_path,
             &ctx.domain(&format!("pr{r}")),
-            pair_blocks,
+            blocks,
         )?);
     }
+    Ok(pr)
+}
+
+/// The raw ping-pong in processes of its own, busy polling, and (full runs
+/// only) with the cell's `rt::backoff` on the answering side.
+fn own_processes(ctx: &Ctx, rounds: usize) -> Result<(raw::PingPong, Option<raw::PingPong>)> {
     crate::say(&format!(
-        "handoff: raw iceoryx2 ping-pong in processes of its own, {own_rounds} round trips (busy poll)"
+        "handoff: raw iceoryx2 ping-pong in processes of its own, {rounds} round trips (busy poll)"
     ));
-    let pp = raw::ping_pong(
-        &ctx.domain("pp"),
-        own_rounds,
-        2_000,
-        Duration::from_secs(20),
-        "spin",
-    )?;
+    let ping_pong = |domain: &str, poll: &str| {
+        raw::ping_pong(
+            &ctx.domain(domain),
+            rounds,
+            2_000,
+            Duration::from_secs(20),
+            poll,
+        )
+    };
+    let pp = ping_pong("pp", "spin")?;
     let pp_backoff = if ctx.quick {
         None
     } else {
         crate::say(
             "handoff: raw ping-pong with the cell's rt::backoff polling on the answering side",
         );
-        Some(raw::ping_pong(
-            &ctx.domain("pb"),
-            own_rounds,
-            2_000,
-            Duration::from_secs(20),
-            "backoff",
-        )?)
+        Some(ping_pong("pb", "backoff")?)
     };
+    Ok((pp, pp_backoff))
+}
 
-    let cell = real_cell(tap);
+fn summarise(
+    mut pr: pair::PairRun,
+    pp: &raw::PingPong,
+    pp_backoff: Option<&raw::PingPong>,
+    cell: RealCell,
+    runs: usize,
+) -> Handoff {
     let pair_h = Summary::of_u64(&pr.handoff);
     let raw_h = Summary::of_u64(&pr.raw.handoff);
     let raw_out = Summary::of_u64(&pr.raw.out);
     let block_ratio = Summary::of(&mut pr.block_ratio);
-    Ok(Handoff {
+    Handoff {
         method: METHOD.into(),
-        pair: Pair {
-            handoff: pair_h.distribution(),
-            out_leg: Distribution::of_ns(&pr.out),
-            back_leg: Distribution::of_ns(&pr.back),
-            controller: Distribution::of_ns(&pr.ctl),
-            rtt: Distribution::of_ns(&pr.rtt),
-            plant_step: Distribution::of_ns(&pr.plant_step),
-            ticks: pr.handoff.len(),
-        },
-        raw: Raw {
-            handoff: raw_h.distribution(),
-            rtt: Distribution::of_ns(&pr.raw.rtt),
-            out_leg: raw_out.distribution(),
-            back_leg: Distribution::of_ns(&pr.raw.back),
-            rounds: pr.raw.handoff.len(),
-            lost: pr.raw.lost,
-            interleaved_with_pair: true,
-        },
+        pair: Pair::of(&pr, &pair_h),
+        raw: Raw::of(&pr.raw, &raw_h, &raw_out),
         blocks: pr.block_ratio.len(),
         block_ticks: pair::BLOCK,
         block_ratio: BlockRatio {
@@ -265,7 +273,53 @@ pub fn measure(ctx: &Ctx, tap: &TapJob) -> Result<Handoff> {
             mean: round3(block_ratio.mean),
             max: round3(block_ratio.max),
         },
-        raw_own_processes: RawOwnProcesses {
+        raw_own_processes: RawOwnProcesses::of(pp),
+        raw_backoff: pp_backoff.map(|b| RawBackoff {
+            handoff: Distribution::of_ns(&b.handoff),
+            rtt: Distribution::of_ns(&b.rtt),
+            out_leg: Distribution::of_ns(&b.out),
+        }),
+        ratio: round3(block_ratio.median),
+        ratio_median: ratio(pair_h.median, raw_h.median),
+        ratio_p99: ratio(pair_h.p99, raw_h.p99),
+        runs,
+        cell_out_leg_ratio_median: ratio(cell.out_leg.median_ns, raw_out.median),
+        goal_median_ratio: GOAL_MEDIAN_RATIO,
+        cell,
+    }
+}
+
+impl Pair {
+    fn of(pr: &pair::PairRun, handoff: &Summary) -> Pair {
+        Pair {
+            handoff: handoff.distribution(),
+            out_leg: Distribution::of_ns(&pr.out),
+            back_leg: Distribution::of_ns(&pr.back),
+            controller: Distribution::of_ns(&pr.ctl),
+            rtt: Distribution::of_ns(&pr.rtt),
+            plant_step: Distribution::of_ns(&pr.plant_step),
+            ticks: pr.handoff.len(),
+        }
+    }
+}
+
+impl Raw {
+    fn of(raw: &raw::PingPong, handoff: &Summary, out: &Summary) -> Raw {
+        Raw {
+            handoff: handoff.distribution(),
+            rtt: Distribution::of_ns(&raw.rtt),
+            out_leg: out.distribution(),
+            back_leg: Distribution::of_ns(&raw.back),
+            rounds: raw.handoff.len(),
+            lost: raw.lost,
+            interleaved_with_pair: true,
+        }
+    }
+}
+
+impl RawOwnProcesses {
+    fn of(pp: &raw::PingPong) -> RawOwnProcesses {
+        RawOwnProcesses {
             handoff: Distribution::of_ns(&pp.handoff),
             rtt: Distribution::of_ns(&pp.rtt),
             out_leg: Distribution::of_ns(&pp.out),
@@ -276,20 +330,8 @@ pub fn measure(ctx: &Ctx, tap: &TapJob) -> Result<Handoff> {
                 ping: pp.own_cpu_s / pp.wall_s,
                 pong: pp.peer_cpu_s / pp.wall_s,
             },
-        },
-        raw_backoff: pp_backoff.as_ref().map(|b| RawBackoff {
-            handoff: Distribution::of_ns(&b.handoff),
-            rtt: Distribution::of_ns(&b.rtt),
-            out_leg: Distribution::of_ns(&b.out),
-        }),
-        ratio: round3(block_ratio.median),
-        ratio_median: ratio(pair_h.median, raw_h.median),
-        ratio_p99: ratio(pair_h.p99, raw_h.p99),
-        runs: pair_runs,
-        cell_out_leg_ratio_median: ratio(cell.out_leg.median_ns, raw_out.median),
-        goal_median_ratio: GOAL_MEDIAN_RATIO,
-        cell,
-    })
+        }
+    }
 }
 
 impl Figure for Handoff {

@@ -14,7 +14,7 @@ use anyhow::Result;
 use cell_shared::config::ClockMode;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 /// The cell with a logger attached must simulate at least this fast.
@@ -133,27 +133,63 @@ pub(crate) fn median_of(runs: &[JobRun], x: impl Fn(&JobRun) -> Option<f64>) -> 
 /// of blocks of 3 jobs after a warm-up job, `--quick` 1 of 1), then the
 /// hand-off's tap job.
 pub fn measure(ctx: &Ctx) -> Result<(Lockstep, TapJob)> {
-    // Rounds of: jobs without a logger; a logger attached (LOGGER_SETTLE
-    // before) for a block of jobs; the same with lz4; one job right after a
-    // fresh logger's attach, whose start-up (mapping the channels, first
-    // buffers) then lands in the job.
     let (rounds, per_block) = if ctx.quick { (1, 1) } else { (3, 3) };
     let domain = ctx.domain("ls");
     crate::say(&format!("lockstep: starting the cell in domain {domain}"));
     let mut c = cell::start(&ctx.bins, &ctx.config_path, &domain, ClockMode::Lockstep)?;
     let start_faults = c.start_faults.clone();
-    let mcap = c.dir.join("bench.mcap");
-    let lz4_mcap = c.dir.join("bench-lz4.mcap");
-    let fresh_mcap = c.dir.join("bench-fresh.mcap");
-    let mut plain = Vec::new();
-    let mut logged = Vec::new();
-    let mut logged_lz4 = Vec::new();
-    let mut fresh = Vec::new();
-    let mut logger_lines = String::new();
+    let files = McapFiles::in_dir(&c.dir);
     if !ctx.quick {
         // Warm-up: the first job pays for page faults and cold caches.
         let _ = job_speed(&c, "warm-up job", &[])?;
     }
+    let jobs = job_rounds(&mut c, &files, rounds, per_block)?;
+    let (mcap_bytes, lz4_mcap_bytes) = files.bytes();
+    let (tapped, tap) = tap_job(c, &domain)?;
+    let lockstep = summarise(ctx, jobs, tapped, start_faults, mcap_bytes, lz4_mcap_bytes);
+    Ok((lockstep, tap))
+}
+
+/// Where the loggers of [`job_rounds`] write.
+struct McapFiles {
+    plain: PathBuf,
+    lz4: PathBuf,
+    fresh: PathBuf,
+}
+
+impl McapFiles {
+    fn in_dir(dir: &Path) -> McapFiles {
+        McapFiles {
+            plain: dir.join("bench.mcap"),
+            lz4: dir.join("bench-lz4.mcap"),
+            fresh: dir.join("bench-fresh.mcap"),
+        }
+    }
+
+    /// Sizes of the uncompressed and the lz4 logger's files.
+    fn bytes(&self) -> (u64, u64) {
+        let file_bytes = |f: &Path| std::fs::metadata(f).map(|m| m.len()).unwrap_or(0);
+        (file_bytes(&self.plain), file_bytes(&self.lz4))
+    }
+}
+
+/// The jobs of [`job_rounds`], by logger.
+#[derive(Default)]
+struct Jobs {
+    plain: Vec<JobRun>,
+    logged: Vec<JobRun>,
+    logged_lz4: Vec<JobRun>,
+    fresh: Vec<JobRun>,
+    /// The last uncompressed logger's summary.
+    logger_lines: String,
+}
+
+/// Rounds of: jobs without a logger; a logger attached (LOGGER_SETTLE
+/// before) for a block of jobs; the same with lz4; one job right after a
+/// fresh logger's attach, whose start-up (mapping the channels, first
+/// buffers) then lands in the job.
+fn job_rounds(c: &mut Cell, files: &McapFiles, rounds: usize, per_block: usize) -> Result<Jobs> {
+    let mut j = Jobs::default();
     let block = |c: &Cell, runs: &mut Vec<JobRun>, what: &str| -> Result<()> {
         for _ in 0..per_block {
             runs.push(job_speed(c, what, &[])?);
@@ -161,32 +197,32 @@ pub fn measure(ctx: &Ctx) -> Result<(Lockstep, TapJob)> {
         Ok(())
     };
     for _ in 0..rounds {
-        block(&c, &mut plain, "default job, no logger")?;
-        c.attach_logger(&mcap, &[])?;
+        block(c, &mut j.plain, "default job, no logger")?;
+        c.attach_logger(&files.plain, &[])?;
         std::thread::sleep(LOGGER_SETTLE);
-        block(&c, &mut logged, "default job, cell-logger attached")?;
-        logger_lines = c.detach_logger();
+        block(c, &mut j.logged, "default job, cell-logger attached")?;
+        j.logger_lines = c.detach_logger();
         // What the default (no compression) saves, side by side.
-        c.attach_logger(&lz4_mcap, &["--compression", "lz4"])?;
+        c.attach_logger(&files.lz4, &["--compression", "lz4"])?;
         std::thread::sleep(LOGGER_SETTLE);
         block(
-            &c,
-            &mut logged_lz4,
+            c,
+            &mut j.logged_lz4,
             "default job, cell-logger --compression lz4",
         )?;
         c.detach_logger();
-        c.attach_logger(&fresh_mcap, &[])?;
-        fresh.push(job_speed(
-            &c,
-            "default job, cell-logger just attached",
-            &[],
-        )?);
+        c.attach_logger(&files.fresh, &[])?;
+        j.fresh
+            .push(job_speed(c, "default job, cell-logger just attached", &[])?);
         c.detach_logger();
     }
-    let file_bytes = |f: &Path| std::fs::metadata(f).map(|m| m.len()).unwrap_or(0);
-    let (mcap_bytes, lz4_mcap_bytes) = (file_bytes(&mcap), file_bytes(&lz4_mcap));
-    // The hand-off's real-cell rows: per-tick timing from the controller's own telemetry.
-    let tap = TelemetryTap::start(&domain)?;
+    Ok(j)
+}
+
+/// The hand-off's real-cell rows: per-tick timing from the controller's own
+/// telemetry over one job, then the HAL loop's means; stops the cell.
+fn tap_job(c: Cell, domain: &str) -> Result<(JobRun, TapJob)> {
+    let tap = TelemetryTap::start(domain)?;
     let tapped = job_speed(&c, "default job, telemetry tap (hand-off)", &[])?;
     std::thread::sleep(Duration::from_millis(200));
     let (ticks, tap_lost) = tap.stop()?;
@@ -198,16 +234,32 @@ pub fn measure(ctx: &Ctx) -> Result<(Lockstep, TapJob)> {
         hal_compute_mean_ns: status.as_ref().map(|s| s.hal_loop.compute_mean_ns),
         hal_period_mean_ns: status.as_ref().map(|s| s.hal_loop.period_mean_ns),
     };
+    Ok((tapped, tap))
+}
 
+fn summarise(
+    ctx: &Ctx,
+    jobs: Jobs,
+    tapped: JobRun,
+    start_faults: Vec<String>,
+    mcap_bytes: u64,
+    lz4_mcap_bytes: u64,
+) -> Lockstep {
     let speed = |r: &JobRun| r.speed_x;
     let end_to_end = |r: &JobRun| Some(r.end_to_end_x);
-    let (sp, sl) = (median_of(&plain, speed), median_of(&logged, speed));
-    let (sz, sf) = (median_of(&logged_lz4, speed), median_of(&fresh, speed));
-    let (ep, el) = (
-        median_of(&plain, end_to_end),
-        median_of(&logged, end_to_end),
+    let (sp, sl) = (
+        median_of(&jobs.plain, speed),
+        median_of(&jobs.logged, speed),
     );
-    let lockstep = Lockstep {
+    let (sz, sf) = (
+        median_of(&jobs.logged_lz4, speed),
+        median_of(&jobs.fresh, speed),
+    );
+    let (ep, el) = (
+        median_of(&jobs.plain, end_to_end),
+        median_of(&jobs.logged, end_to_end),
+    );
+    Lockstep {
         speed_x_with_logger: sl,
         speed_x_without_logger: sp,
         logger_ratio: ratio(sl, sp),
@@ -219,22 +271,22 @@ pub fn measure(ctx: &Ctx) -> Result<(Lockstep, TapJob)> {
         end_to_end_x_with_logger: el,
         end_to_end_x_without_logger: ep,
         with_telemetry_tap: tapped,
-        runs_without_logger: plain,
-        runs_with_logger: logged,
-        runs_with_logger_lz4: logged_lz4,
-        runs_with_fresh_logger: fresh,
+        runs_without_logger: jobs.plain,
+        runs_with_logger: jobs.logged,
+        runs_with_logger_lz4: jobs.logged_lz4,
+        runs_with_fresh_logger: jobs.fresh,
         mcap_bytes,
         lz4_mcap_bytes,
         cell_start_faults: start_faults,
-        logger_summary: logger_lines
+        logger_summary: jobs
+            .logger_lines
             .lines()
             .filter(|l| !l.contains("INFO"))
             .map(String::from)
             .collect(),
         goal_x: GOAL_X,
         period_ns: ctx.cfg.period_ns(),
-    };
-    Ok((lockstep, tap))
+    }
 }
 
 impl Lockstep {

@@ -401,9 +401,43 @@ fn run(
     baseline_s: f64,
 ) -> Result<Realtime> {
     let mut base = baselines(domain, cfg, baseline_s / 2.0, "before")?;
-    let name = domain("rt");
+    let cell_run = cell_windows(bins, config, cfg, &domain("rt"), window_s, pairs)?;
+    let after = baselines(domain, cfg, baseline_s / 2.0, "after")?;
+    for (b, a) in base.iter_mut().zip(&after) {
+        b.merge(a);
+    }
+    let busy = super::busy::measure(
+        bins,
+        config,
+        cfg,
+        domain,
+        // 20 jobs per load, fewer in a short run: a default job takes about 3.5 s.
+        ((window_s * pairs as f64 / 3.0) as u64).clamp(1, 20),
+        baseline_s / 2.0,
+    )?;
+    Ok(summarise(cfg, window_s, base, cell_run, busy))
+}
+
+/// What the realtime cell itself gave, between the bare exchanges.
+struct CellRun {
+    windows: Vec<Window>,
+    stalled: Window,
+    drives_off: DrivesOff,
+    start_faults: Vec<String>,
+}
+
+/// The realtime cell in domain `name`: `pairs` pairs of windows without and
+/// with a logger, the stalled logger, then the watchdog; stops the cell.
+fn cell_windows(
+    bins: &Path,
+    config: &Path,
+    cfg: &CellConfig,
+    name: &str,
+    window_s: f64,
+    pairs: usize,
+) -> Result<CellRun> {
     crate::say(&format!("realtime: starting the cell in domain {name}"));
-    let mut c = cell::start(bins, config, &name, ClockMode::Realtime)?;
+    let mut c = cell::start(bins, config, name, ClockMode::Realtime)?;
     let start_faults = c.start_faults.clone();
     std::thread::sleep(Duration::from_millis(500));
     let mcap = c.dir.join("rt.mcap");
@@ -426,79 +460,85 @@ fn run(
     let stalled = window(&mut c, window_s.max(stall + 2.0), true, Some(stall), &mcap)?;
     let mut drives_off = watchdog(&mut c, 3)?;
     drives_off.watchdog_timeout_ms = cfg.drive.watchdog_timeout_ns as f64 * 1e-6;
-    drop(c);
-    let after = baselines(domain, cfg, baseline_s / 2.0, "after")?;
-    for (b, a) in base.iter_mut().zip(&after) {
-        b.merge(a);
+    Ok(CellRun {
+        windows,
+        stalled,
+        drives_off,
+        start_faults,
+    })
+}
+
+fn summarise(
+    cfg: &CellConfig,
+    window_s: f64,
+    baselines: Vec<Stats>,
+    run: CellRun,
+    busy: Vec<super::busy::BusyRow>,
+) -> Realtime {
+    let (cell, cell_logger) = pooled(&run.windows);
+    let timeout = cfg.drive.watchdog_timeout_ns;
+    let best = baselines
+        .iter()
+        .min_by_key(|s| (s.trips(timeout), s.missed))
+        .map(|s| s.setup_name.clone())
+        .unwrap_or_default();
+    Realtime {
+        window_s,
+        best_baseline: best,
+        cell_setup: Setup::of_config(&cfg.realtime).name(),
+        logger_ratios: LoggerRatios::of(&cell_logger, &cell),
+        baselines,
+        cell_noise: noise(&run.windows),
+        windows: run.windows,
+        cell,
+        cell_logger,
+        stalled_logger: run.stalled,
+        drives_off: run.drives_off,
+        cell_start_faults: run.start_faults,
+        busy,
     }
-    let busy = super::busy::measure(
-        bins,
-        config,
-        cfg,
-        domain,
-        // 20 jobs per load, fewer in a short run: a default job takes about 3.5 s.
-        ((window_s * pairs as f64 / 3.0) as u64).clamp(1, 20),
-        baseline_s / 2.0,
-    )?;
+}
+
+/// The windows pooled: those without a logger, and those with one.
+fn pooled(windows: &[Window]) -> (Window, Window) {
     let mut cell = Window::default();
     let mut cell_logger = Window {
         logger: true,
         ..Default::default()
     };
-    for w in &windows {
+    for w in windows {
         if w.logger {
             cell_logger.add(w);
         } else {
             cell.add(w);
         }
     }
+    (cell, cell_logger)
+}
+
+/// The most missed commands over the fewest, among the windows without a logger.
+fn noise(windows: &[Window]) -> f64 {
     let plain: Vec<f64> = windows
         .iter()
         .filter(|w| !w.logger)
         .map(|w| w.missed_commands)
         .collect();
-    let noise = count_ratio(
+    count_ratio(
         plain.iter().cloned().fold(0.0, f64::max),
         plain.iter().cloned().fold(f64::INFINITY, f64::min),
-    );
-    let timeout = cfg.drive.watchdog_timeout_ns;
-    let best = base
-        .iter()
-        .min_by_key(|s| (s.trips(timeout), s.missed))
-        .map(|s| s.setup_name.clone())
-        .unwrap_or_default();
-    Ok(Realtime {
-        window_s,
-        best_baseline: best,
-        cell_setup: Setup::of_config(&cfg.realtime).name(),
-        logger_ratios: LoggerRatios {
-            missed_commands: count_ratio(
-                cell_logger.rate(cell_logger.missed_commands),
-                cell.rate(cell.missed_commands),
-            ),
-            late_ticks: count_ratio(
-                cell_logger.rate(cell_logger.late_ticks),
-                cell.rate(cell.late_ticks),
-            ),
-            controller_overruns: count_ratio(
-                cell_logger.rate(cell_logger.controller_overruns),
-                cell.rate(cell.controller_overruns),
-            ),
-            held_ticks: count_ratio(
-                cell_logger.rate(cell_logger.held_ticks),
-                cell.rate(cell.held_ticks),
-            ),
-        },
-        baselines: base.to_vec(),
-        windows,
-        cell,
-        cell_logger,
-        cell_noise: noise,
-        stalled_logger: stalled,
-        drives_off,
-        cell_start_faults: start_faults,
-        busy,
-    })
+    )
+}
+
+impl LoggerRatios {
+    fn of(with: &Window, without: &Window) -> LoggerRatios {
+        let r = |w: fn(&Window) -> f64| count_ratio(with.rate(w(with)), without.rate(w(without)));
+        LoggerRatios {
+            missed_commands: r(|w| w.missed_commands),
+            late_ticks: r(|w| w.late_ticks),
+            controller_overruns: r(|w| w.controller_overruns),
+            held_ticks: r(|w| w.held_ticks),
+        }
+    }
 }
 
 /// The cell's rates may be at most this many times the best bare exchange's.
