@@ -3,7 +3,7 @@
 //! one speaking plain TCP, does not.
 
 use cell_tests::{bin_dir, free_port, Cell, Options};
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::process::Command;
 
 fn openssl(dir: &Path, args: &[&str]) {
@@ -135,10 +135,10 @@ fn remote_cmd(
         .unwrap()
 }
 
-#[test]
-fn a_tls_bridge_lets_in_only_clients_with_a_certificate() {
-    let port = free_port();
-    let tls_edits = vec![
+/// Config edits that move the bridge's only listener to TLS on `port`, with
+/// the certificates `certificates` makes in the cell's directory.
+fn tls_edits(port: u16) -> Vec<(String, String)> {
+    vec![
         (
             r#"listen = ["local"]"#.to_string(),
             format!(r#"listen = ["tls/localhost:{port}"]"#),
@@ -155,18 +155,13 @@ fn a_tls_bridge_lets_in_only_clients_with_a_certificate() {
             r#"tls_private_key = """#.to_string(),
             r#"tls_private_key = "bridge-key.pem""#.to_string(),
         ),
-    ];
-    let mut cell = Cell::start_with(
-        "brtls",
-        Options {
-            config_edits: tls_edits,
-            ..Options::default()
-        },
-    );
-    certificates(&cell.dir, &["bridge", "client"]);
-    let dir = cell.dir.clone();
-    // A second endpoint for the certificates of a second CA, watch only.
-    let watchers = dir.join("watchers");
+    ]
+}
+
+/// A second endpoint for the certificates of a second CA, watch only: returns
+/// the watchers' certificate directory and the endpoint.
+fn add_watchers_endpoint(cell: &Cell) -> (PathBuf, String) {
+    let watchers = cell.dir.join("watchers");
     std::fs::create_dir_all(&watchers).unwrap();
     certificates(&watchers, &["watcher"]);
     let watch_port = free_port();
@@ -176,12 +171,15 @@ fn a_tls_bridge_lets_in_only_clients_with_a_certificate() {
         "\n[[bridge.access]]\nlisten = \"{watch_endpoint}\"\nmay = \"watch\"\ntls_root_ca = \"watchers/ca.pem\"\n"
     ));
     std::fs::write(&cell.config, text).unwrap();
-    let with_cert = client_config(&dir, Some(&dir.join("client")));
-    let endpoint = format!("tls/localhost:{port}");
-    cell.spawn("cell-bridge", &[]);
+    (watchers, watch_endpoint)
+}
+
+/// Retries `status` for up to 20 s while the bridge comes up, and checks the
+/// client with a certificate gets the cell's status.
+fn assert_certified_client_gets_in(cell: &Cell, endpoint: &str, with_cert: &Path) {
     let t0 = std::time::Instant::now();
     let out = loop {
-        let out = remote(&cell, &endpoint, Some(&with_cert));
+        let out = remote(cell, endpoint, Some(with_cert));
         if out.status.success() || t0.elapsed() > std::time::Duration::from_secs(20) {
             break out;
         }
@@ -195,12 +193,16 @@ fn a_tls_bridge_lets_in_only_clients_with_a_certificate() {
     );
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(v["domain"], cell.domain.as_str());
+}
+
+fn assert_uncertified_clients_are_refused(cell: &Cell, endpoint: &str, port: u16) {
+    let dir = &cell.dir;
     // A certificate the cell's CA did not sign: refused (its own CA).
     let stranger_dir = dir.join("stranger");
     std::fs::create_dir_all(&stranger_dir).unwrap();
     certificates(&stranger_dir, &["stranger"]);
-    let stranger = client_config(&dir, Some(&stranger_dir.join("stranger")));
-    let out = remote(&cell, &endpoint, Some(&stranger));
+    let stranger = client_config(dir, Some(&stranger_dir.join("stranger")));
+    let out = remote(cell, endpoint, Some(&stranger));
     assert_eq!(
         out.status.code(),
         Some(3),
@@ -208,27 +210,28 @@ fn a_tls_bridge_lets_in_only_clients_with_a_certificate() {
         String::from_utf8_lossy(&out.stdout)
     );
     // No certificate at all, and plain TCP to the TLS port: refused.
-    let no_cert = client_config(&dir, None);
-    let out = remote(&cell, &endpoint, Some(&no_cert));
+    let no_cert = client_config(dir, None);
+    let out = remote(cell, endpoint, Some(&no_cert));
     assert_eq!(
         out.status.code(),
         Some(3),
         "a client without a certificate got in"
     );
-    let out = remote(&cell, &format!("tcp/127.0.0.1:{port}"), None);
+    let out = remote(cell, &format!("tcp/127.0.0.1:{port}"), None);
     assert_eq!(out.status.code(), Some(3), "plain TCP got in");
+}
 
-    // The watchers' CA: status on its own endpoint, a named refusal for
-    // disable, and nothing at all on the main endpoint.
-    let watcher = client_config(&dir, Some(&watchers.join("watcher")));
-    let out = remote(&cell, &watch_endpoint, Some(&watcher));
+/// The watchers' CA: status on its own endpoint, a named refusal for disable,
+/// and nothing at all on the main endpoint.
+fn assert_watchers_only_watch_on_their_endpoint(cell: &Cell, watcher: &Path, watch_endpoint: &str) {
+    let out = remote(cell, watch_endpoint, Some(watcher));
     assert!(
         out.status.success(),
         "a watcher's certificate was refused on its endpoint: {}\n{}",
         String::from_utf8_lossy(&out.stderr),
         cell.log("cell-bridge")
     );
-    let out = remote_cmd(&cell, &watch_endpoint, Some(&watcher), &["disable"]);
+    let out = remote_cmd(cell, watch_endpoint, Some(watcher), &["disable"]);
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success(), "a watcher disabled the drives");
     assert!(
@@ -239,22 +242,55 @@ fn a_tls_bridge_lets_in_only_clients_with_a_certificate() {
     );
     let s = cell.status();
     assert!(s.hal.drives_enabled, "{s}");
-    let out = remote(&cell, &endpoint, Some(&watcher));
+}
+
+/// Neither CA's clients get onto the other's endpoint, and the main one can
+/// still stop the drives.
+fn assert_endpoints_keep_to_their_own_ca(
+    cell: &Cell,
+    endpoint: &str,
+    watch_endpoint: &str,
+    watcher: &Path,
+    with_cert: &Path,
+) {
+    let out = remote(cell, endpoint, Some(watcher));
     assert_eq!(
         out.status.code(),
         Some(3),
         "a watcher got onto the main endpoint"
     );
-    let out = remote(&cell, &watch_endpoint, Some(&with_cert));
+    let out = remote(cell, watch_endpoint, Some(with_cert));
     assert_eq!(
         out.status.code(),
         Some(3),
         "the main CA's client got onto the watchers' endpoint"
     );
-    let out = remote_cmd(&cell, &endpoint, Some(&with_cert), &["disable"]);
+    let out = remote_cmd(cell, endpoint, Some(with_cert), &["disable"]);
     assert!(
         out.status.success(),
         "the main endpoint's client could not stop: {}",
         String::from_utf8_lossy(&out.stderr)
     );
+}
+
+#[test]
+fn a_tls_bridge_lets_in_only_clients_with_a_certificate() {
+    let port = free_port();
+    let mut cell = Cell::start_with(
+        "brtls",
+        Options {
+            config_edits: tls_edits(port),
+            ..Options::default()
+        },
+    );
+    certificates(&cell.dir, &["bridge", "client"]);
+    let (watchers, watch_endpoint) = add_watchers_endpoint(&cell);
+    let with_cert = client_config(&cell.dir, Some(&cell.dir.join("client")));
+    let endpoint = format!("tls/localhost:{port}");
+    cell.spawn("cell-bridge", &[]);
+    assert_certified_client_gets_in(&cell, &endpoint, &with_cert);
+    assert_uncertified_clients_are_refused(&cell, &endpoint, port);
+    let watcher = client_config(&cell.dir, Some(&watchers.join("watcher")));
+    assert_watchers_only_watch_on_their_endpoint(&cell, &watcher, &watch_endpoint);
+    assert_endpoints_keep_to_their_own_ca(&cell, &endpoint, &watch_endpoint, &watcher, &with_cert);
 }

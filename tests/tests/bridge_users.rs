@@ -4,6 +4,8 @@
 //! refused unless the config accepts that by name.
 
 use cell_tests::{bin_dir, Cell};
+use std::os::unix::fs::PermissionsExt;
+use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
 use std::time::Duration;
 
@@ -73,7 +75,6 @@ fn the_shipped_bridge_answers_its_own_user_only() {
         "another user's disable got through: {s}"
     );
     let m = std::fs::metadata(socket.parent().unwrap()).unwrap();
-    use std::os::unix::fs::PermissionsExt;
     assert_eq!(m.permissions().mode() & 0o777, 0o700);
 }
 
@@ -115,39 +116,36 @@ fn nobodys_group() -> String {
         .expect("a group with id 65534")
 }
 
-#[test]
-fn access_rules_give_another_user_what_the_config_names_and_no_more() {
-    use std::os::unix::fs::PermissionsExt;
-    let mut cell = Cell::start("bridgeaccess");
-    // Sockets others may reach need directories that let them through.
-    let shared = std::path::PathBuf::from(format!("/tmp/cell-access-{}", std::process::id()));
+/// Appends `extra` (TOML) to the cell's config file.
+fn append_to_config(cell: &Cell, extra: &str) {
+    let mut text = std::fs::read_to_string(&cell.config).unwrap();
+    text.push_str(extra);
+    std::fs::write(&cell.config, text).unwrap();
+}
+
+/// Sockets others may reach need directories that let them through.
+fn directory_open_to_everyone() -> PathBuf {
+    let shared = PathBuf::from(format!("/tmp/cell-access-{}", std::process::id()));
     std::fs::create_dir_all(&shared).unwrap();
     std::fs::set_permissions(&shared, std::fs::Permissions::from_mode(0o777)).unwrap();
-    let watch = format!("unixsock-stream/{}/watch.sock", shared.display());
-    let stop = format!("unixsock-stream/{}/stop.sock", shared.display());
-    let mut text = std::fs::read_to_string(&cell.config).unwrap();
-    text.push_str(&format!(
-        "\n[[bridge.access]]\nlisten = \"{watch}\"\nmay = \"watch\"\nwho = \"anyone\"\n\
-         \n[[bridge.access]]\nlisten = \"{stop}\"\nmay = \"stop\"\nwho = \"group:{}\"\n",
-        nobodys_group()
-    ));
-    std::fs::write(&cell.config, text).unwrap();
-    cell.bridge("local");
-    let mode = |name: &str| {
-        std::fs::metadata(shared.join(name))
-            .unwrap()
-            .permissions()
-            .mode()
-            & 0o777
-    };
-    assert_eq!((mode("watch.sock"), mode("stop.sock")), (0o666, 0o660));
-    let d = cell.domain.clone();
+    shared
+}
 
-    // Watch: status and telemetry, a named refusal for disable.
+fn socket_mode(dir: &Path, name: &str) -> u32 {
+    std::fs::metadata(dir.join(name))
+        .unwrap()
+        .permissions()
+        .mode()
+        & 0o777
+}
+
+/// Watch: status and telemetry, a named refusal for disable.
+fn assert_watch_socket_lets_nobody_only_watch(cell: &Cell, watch: &str) {
+    let d = cell.domain.as_str();
     let out = as_nobody(
-        &cell,
+        cell,
         "cellctl",
-        &["--remote", &watch, "--cell", &d, "status", "--json"],
+        &["--remote", watch, "--cell", d, "status", "--json"],
     );
     assert!(
         out.status.success(),
@@ -155,9 +153,9 @@ fn access_rules_give_another_user_what_the_config_names_and_no_more() {
         String::from_utf8_lossy(&out.stderr)
     );
     let out = as_nobody(
-        &cell,
+        cell,
         "cellctl",
-        &["--remote", &watch, "--cell", &d, "disable"],
+        &["--remote", watch, "--cell", d, "disable"],
     );
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(
@@ -175,15 +173,18 @@ fn access_rules_give_another_user_what_the_config_names_and_no_more() {
         s.hal.drives_enabled,
         "disable through watch.sock got through: {s}"
     );
+}
+
+fn assert_nobodys_logger_records_telemetry_through(cell: &Cell, watch: &str, shared: &Path) {
     let mcap = shared.join("watched.mcap");
     let out = as_nobody(
-        &cell,
+        cell,
         "cell-logger",
         &[
             "--remote",
-            &watch,
+            watch,
             "--cell",
-            &d,
+            &cell.domain,
             "--duration",
             "1",
             "--wait",
@@ -206,13 +207,12 @@ fn access_rules_give_another_user_what_the_config_names_and_no_more() {
         telemetry.contains("samples=") && !telemetry.contains("samples=0 "),
         "no telemetry reached another user's logger: {summary}"
     );
+}
 
-    // Stop, for nobody's group: disable works, enable is refused by name.
-    let out = as_nobody(
-        &cell,
-        "cellctl",
-        &["--remote", &stop, "--cell", &d, "enable"],
-    );
+/// Stop, for nobody's group: disable works, enable is refused by name.
+fn assert_stop_socket_lets_nobodys_group_only_stop(cell: &Cell, stop: &str) {
+    let d = cell.domain.as_str();
+    let out = as_nobody(cell, "cellctl", &["--remote", stop, "--cell", d, "enable"]);
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(
         !out.status.success()
@@ -220,11 +220,7 @@ fn access_rules_give_another_user_what_the_config_names_and_no_more() {
             && err.contains("needs may = \"control\""),
         "{err}"
     );
-    let out = as_nobody(
-        &cell,
-        "cellctl",
-        &["--remote", &stop, "--cell", &d, "disable"],
-    );
+    let out = as_nobody(cell, "cellctl", &["--remote", stop, "--cell", d, "disable"]);
     assert!(
         out.status.success(),
         "disable through stop.sock: {}",
@@ -233,8 +229,11 @@ fn access_rules_give_another_user_what_the_config_names_and_no_more() {
     cell.wait_until("the drives off", Duration::from_secs(10), |s| {
         !s.hal.drives_enabled
     });
-    // The owner's own socket keeps what bridge.listen grants (stop), and the
-    // operator at the cell enables again.
+}
+
+/// The owner's own socket keeps what bridge.listen grants (stop), and the
+/// operator at the cell enables again.
+fn assert_owner_still_stops_and_operator_enables(cell: &Cell) {
     let out = cell.remote("local", &["abort"]);
     assert!(
         String::from_utf8_lossy(&out.stderr).contains("no job"),
@@ -247,6 +246,34 @@ fn access_rules_give_another_user_what_the_config_names_and_no_more() {
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
+}
+
+#[test]
+fn access_rules_give_another_user_what_the_config_names_and_no_more() {
+    let mut cell = Cell::start("bridgeaccess");
+    let shared = directory_open_to_everyone();
+    let watch = format!("unixsock-stream/{}/watch.sock", shared.display());
+    let stop = format!("unixsock-stream/{}/stop.sock", shared.display());
+    append_to_config(
+        &cell,
+        &format!(
+            "\n[[bridge.access]]\nlisten = \"{watch}\"\nmay = \"watch\"\nwho = \"anyone\"\n\
+             \n[[bridge.access]]\nlisten = \"{stop}\"\nmay = \"stop\"\nwho = \"group:{}\"\n",
+            nobodys_group()
+        ),
+    );
+    cell.bridge("local");
+    assert_eq!(
+        (
+            socket_mode(&shared, "watch.sock"),
+            socket_mode(&shared, "stop.sock")
+        ),
+        (0o666, 0o660)
+    );
+    assert_watch_socket_lets_nobody_only_watch(&cell, &watch);
+    assert_nobodys_logger_records_telemetry_through(&cell, &watch, &shared);
+    assert_stop_socket_lets_nobodys_group_only_stop(&cell, &stop);
+    assert_owner_still_stops_and_operator_enables(&cell);
     drop(cell);
     let _ = std::fs::remove_dir_all(&shared);
 }
@@ -254,16 +281,16 @@ fn access_rules_give_another_user_what_the_config_names_and_no_more() {
 #[test]
 fn a_shared_socket_behind_a_closed_directory_stops_the_bridge_by_name() {
     let cell = Cell::start("bridgeclosed");
-    use std::os::unix::fs::PermissionsExt;
     let closed = cell.dir.join("closed");
     std::fs::create_dir_all(&closed).unwrap();
     std::fs::set_permissions(&closed, std::fs::Permissions::from_mode(0o700)).unwrap();
-    let mut text = std::fs::read_to_string(&cell.config).unwrap();
-    text.push_str(&format!(
-        "\n[[bridge.access]]\nlisten = \"unixsock-stream/{}/watch.sock\"\nmay = \"watch\"\nwho = \"anyone\"\n",
-        closed.display()
-    ));
-    std::fs::write(&cell.config, text).unwrap();
+    append_to_config(
+        &cell,
+        &format!(
+            "\n[[bridge.access]]\nlisten = \"unixsock-stream/{}/watch.sock\"\nmay = \"watch\"\nwho = \"anyone\"\n",
+            closed.display()
+        ),
+    );
     let out = Command::new(bin_dir().join("cell-bridge"))
         .env("CELL_DOMAIN", &cell.domain)
         .arg("--config")

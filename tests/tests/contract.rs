@@ -72,87 +72,49 @@ fn check<T: Payload + std::fmt::Debug + ZeroCopySend>(
     wrong
 }
 
+/// Everything wrong with the live ports of every channel in the table, in
+/// table order.
+fn channel_problems(node: &CellNode, domain: &str) -> Vec<String> {
+    [
+        check::<HalFeedback>(node, domain, &channels::FEEDBACK),
+        check::<CurrentCommand>(node, domain, &channels::COMMAND),
+        check::<ReferenceBlock>(node, domain, &channels::REFERENCE),
+        check::<TelemetryBlock>(node, domain, &channels::TELEMETRY),
+        check::<TelemetryBlock>(node, domain, &channels::SHADOW_TELEMETRY),
+        check::<ControllerSnapshot>(node, domain, &channels::SNAPSHOT),
+        check::<ReferenceBlock>(node, domain, &channels::REFERENCE_HISTORY),
+        check::<ControllerStatus>(node, domain, &channels::CONTROLLER_STATUS),
+        check::<HalStatus>(node, domain, &channels::HAL_STATUS),
+        check::<HalRequest>(node, domain, &channels::HAL_REQUEST),
+        check::<ControllerRequest>(node, domain, &channels::CONTROLLER_REQUEST),
+        check::<SupervisorState>(node, domain, &channels::SUPERVISOR_STATE),
+        check::<ReaderStatus>(node, domain, &channels::READER_STATUS),
+    ]
+    .concat()
+}
+
+/// Polls until every channel agrees with the table or five seconds pass, and
+/// returns what was still wrong at the end.
+fn problems_once_settled(cell: &Cell) -> Vec<String> {
+    let node = ipc::node_in(&cell.domain, "contract-test", false).unwrap();
+    let t0 = Instant::now();
+    loop {
+        let wrong = channel_problems(&node, &cell.domain);
+        // The logger opens its channels within a second of starting.
+        if wrong.is_empty() || t0.elapsed() > Duration::from_secs(5) {
+            return wrong;
+        }
+        std::thread::sleep(Duration::from_millis(200));
+    }
+}
+
 #[test]
 fn every_channel_is_opened_by_the_processes_the_table_names() {
     let cell = Cell::start("contract");
     let mut logger = cell.logger(&cell.dir.join("c.mcap"), &[]);
     // A job, so that the reference and request channels carry traffic too.
     cell.job(&["run", "--wait", "--json"]);
-    let node = ipc::node_in(&cell.domain, "contract-test", false).unwrap();
-    let t0 = Instant::now();
-    let wrong = loop {
-        let mut wrong = Vec::new();
-        wrong.extend(check::<HalFeedback>(
-            &node,
-            &cell.domain,
-            &channels::FEEDBACK,
-        ));
-        wrong.extend(check::<CurrentCommand>(
-            &node,
-            &cell.domain,
-            &channels::COMMAND,
-        ));
-        wrong.extend(check::<ReferenceBlock>(
-            &node,
-            &cell.domain,
-            &channels::REFERENCE,
-        ));
-        wrong.extend(check::<TelemetryBlock>(
-            &node,
-            &cell.domain,
-            &channels::TELEMETRY,
-        ));
-        wrong.extend(check::<TelemetryBlock>(
-            &node,
-            &cell.domain,
-            &channels::SHADOW_TELEMETRY,
-        ));
-        wrong.extend(check::<ControllerSnapshot>(
-            &node,
-            &cell.domain,
-            &channels::SNAPSHOT,
-        ));
-        wrong.extend(check::<ReferenceBlock>(
-            &node,
-            &cell.domain,
-            &channels::REFERENCE_HISTORY,
-        ));
-        wrong.extend(check::<ControllerStatus>(
-            &node,
-            &cell.domain,
-            &channels::CONTROLLER_STATUS,
-        ));
-        wrong.extend(check::<HalStatus>(
-            &node,
-            &cell.domain,
-            &channels::HAL_STATUS,
-        ));
-        wrong.extend(check::<HalRequest>(
-            &node,
-            &cell.domain,
-            &channels::HAL_REQUEST,
-        ));
-        wrong.extend(check::<ControllerRequest>(
-            &node,
-            &cell.domain,
-            &channels::CONTROLLER_REQUEST,
-        ));
-        wrong.extend(check::<SupervisorState>(
-            &node,
-            &cell.domain,
-            &channels::SUPERVISOR_STATE,
-        ));
-        wrong.extend(check::<ReaderStatus>(
-            &node,
-            &cell.domain,
-            &channels::READER_STATUS,
-        ));
-        // The logger opens its channels within a second of starting.
-        if wrong.is_empty() || t0.elapsed() > Duration::from_secs(5) {
-            break wrong;
-        }
-        std::thread::sleep(Duration::from_millis(200));
-    };
+    let wrong = problems_once_settled(&cell);
     // SAFETY: signalling our own child.
     unsafe { libc::kill(logger.id() as i32, libc::SIGINT) };
     let _ = logger.wait();

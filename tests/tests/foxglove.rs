@@ -7,9 +7,10 @@
 //! messages that decode from the advertised schemas.
 
 use base64::Engine;
-use cell_tests::{bin_dir, Cell, Reaped};
+use cell_tests::{bin_dir, Cell, Job, Reaped};
 use prost_reflect::{DescriptorPool, DynamicMessage, MessageDescriptor, Value};
 use std::collections::{BTreeMap, HashMap};
+use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
@@ -41,91 +42,105 @@ fn f64s(m: &DynamicMessage, field: &str) -> Vec<f64> {
     }
 }
 
-#[test]
-fn a_default_recording_decodes_with_a_stock_protobuf_decoder_and_matches_the_export() {
-    let cell = Cell::start("foxrec");
-    let file = cell.dir.join("job.mcap");
-    let rec = cell.logger(&file, &[]);
-    let summary = cell.job(&["run", "--controller", "cc", "--wait", "--json"]);
-    std::thread::sleep(Duration::from_millis(50));
-    stop(rec);
+/// What a recording decodes to, topic by topic.
+#[derive(Default)]
+struct Decoded {
+    per_topic: BTreeMap<String, u64>,
+    /// tick -> (q_rad, iq_a, contour_error_m) of the job's ticks.
+    ticks: BTreeMap<u64, (Vec<f64>, Vec<f64>, f64)>,
+    last_tick: Option<u64>,
+    robots: usize,
+    path_points: usize,
+}
 
-    let buf = std::fs::read(&file).unwrap();
+/// The `id` of every entity in a `foxglove.SceneUpdate`.
+fn entity_ids(msg: &DynamicMessage) -> Vec<String> {
+    let entities = msg.get_field_by_name("entities").unwrap();
+    entities
+        .as_list()
+        .unwrap()
+        .iter()
+        .map(|e| {
+            e.as_message()
+                .unwrap()
+                .get_field_by_name("id")
+                .unwrap()
+                .as_str()
+                .unwrap()
+                .to_string()
+        })
+        .collect()
+}
+
+/// The points of the path scene's `reference` line.
+fn reference_points(msg: &DynamicMessage) -> usize {
+    let entities = msg.get_field_by_name("entities").unwrap();
+    let entity = entities.as_list().unwrap()[0].as_message().unwrap().clone();
+    assert_eq!(
+        entity.get_field_by_name("id").unwrap().as_str(),
+        Some("reference")
+    );
+    let lines = entity.get_field_by_name("lines").unwrap();
+    let line = lines.as_list().unwrap()[0].as_message().unwrap().clone();
+    line.get_field_by_name("points")
+        .unwrap()
+        .as_list()
+        .unwrap()
+        .len()
+}
+
+/// Decodes every message of the recording from its own descriptors alone,
+/// checking the encodings and that telemetry ticks are continuous.
+fn decode_recording(buf: &[u8], job_id: u64) -> Decoded {
     let mut descriptors: HashMap<u16, MessageDescriptor> = HashMap::new();
-    let mut per_topic: BTreeMap<String, u64> = BTreeMap::new();
-    // tick -> (q_rad, iq_a, contour_error_m) of the job's ticks.
-    let mut ticks: BTreeMap<u64, (Vec<f64>, Vec<f64>, f64)> = BTreeMap::new();
-    let mut last_tick: Option<u64> = None;
-    let mut robots = 0;
-    let mut path_points = 0;
-    for m in mcap::MessageStream::new(&buf).unwrap() {
+    let mut d = Decoded::default();
+    for m in mcap::MessageStream::new(buf).unwrap() {
         let m = m.unwrap();
         let ch = &m.channel;
         let schema = ch.schema.as_ref().expect("every channel has a schema");
         assert_eq!(schema.encoding, "protobuf", "{}", ch.topic);
         assert_eq!(ch.message_encoding, "protobuf", "{}", ch.topic);
-        let d = descriptors
+        let desc = descriptors
             .entry(ch.id)
             .or_insert_with(|| descriptor(&schema.name, &schema.data))
             .clone();
-        let msg = DynamicMessage::decode(d, m.data.as_ref())
+        let msg = DynamicMessage::decode(desc, m.data.as_ref())
             .unwrap_or_else(|e| panic!("{}: {e}", ch.topic));
-        *per_topic.entry(ch.topic.clone()).or_default() += 1;
+        *d.per_topic.entry(ch.topic.clone()).or_default() += 1;
         match ch.topic.as_str() {
             "cell/controller/telemetry" => {
                 let tick = u64_of(&msg, "tick");
                 assert_eq!(m.log_time, u64_of(&msg, "time_ns"), "each tick at its time");
-                if let Some(last) = last_tick {
+                if let Some(last) = d.last_tick {
                     assert_eq!(tick, last + 1, "ticks are continuous");
                 }
-                last_tick = Some(tick);
-                if u64_of(&msg, "job_id") == summary.job_id {
+                d.last_tick = Some(tick);
+                if u64_of(&msg, "job_id") == job_id {
                     let e = f64s(&msg, "contour_error_m")[0];
-                    ticks.insert(tick, (f64s(&msg, "q_rad"), f64s(&msg, "iq_a"), e));
+                    d.ticks
+                        .insert(tick, (f64s(&msg, "q_rad"), f64s(&msg, "iq_a"), e));
                 }
             }
             "cell/view/scene" => {
                 assert_eq!(schema.name, "foxglove.SceneUpdate");
-                let entities = msg.get_field_by_name("entities").unwrap();
-                let ids: Vec<String> = entities
-                    .as_list()
-                    .unwrap()
-                    .iter()
-                    .map(|e| {
-                        e.as_message()
-                            .unwrap()
-                            .get_field_by_name("id")
-                            .unwrap()
-                            .as_str()
-                            .unwrap()
-                            .to_string()
-                    })
-                    .collect();
-                if ids.iter().any(|i| i == "robot") {
-                    robots += 1;
+                if entity_ids(&msg).iter().any(|i| i == "robot") {
+                    d.robots += 1;
                 }
             }
             "cell/view/path" => {
                 assert_eq!(schema.name, "foxglove.SceneUpdate");
-                let entities = msg.get_field_by_name("entities").unwrap();
-                let entity = entities.as_list().unwrap()[0].as_message().unwrap().clone();
-                assert_eq!(
-                    entity.get_field_by_name("id").unwrap().as_str(),
-                    Some("reference")
-                );
-                let lines = entity.get_field_by_name("lines").unwrap();
-                let line = lines.as_list().unwrap()[0].as_message().unwrap().clone();
-                let points = line
-                    .get_field_by_name("points")
-                    .unwrap()
-                    .as_list()
-                    .unwrap()
-                    .len();
-                path_points = path_points.max(points);
+                d.path_points = d.path_points.max(reference_points(&msg));
             }
             _ => {}
         }
     }
+    d
+}
+
+/// Every channel is there, with the whole job, its whole path and the scene
+/// at its rate.
+fn assert_recording_is_complete(d: &Decoded, summary: &Job) {
+    let per_topic = &d.per_topic;
     for topic in [
         "cell/controller/telemetry",
         "cell/controller/status",
@@ -142,23 +157,32 @@ fn a_default_recording_decodes_with_a_stock_protobuf_decoder_and_matches_the_exp
     }
     let job_ticks = (summary.duration_s * 20_000.0) as usize;
     assert!(
-        ticks.len() + 1 >= job_ticks,
+        d.ticks.len() + 1 >= job_ticks,
         "{} of {job_ticks} ticks",
-        ticks.len()
+        d.ticks.len()
     );
     // The job's whole path, a point per 5 ms of its reference.
+    let path_points = d.path_points;
     assert!(
         path_points as f64 >= 0.9 * summary.duration_s / 0.005,
         "{path_points} path points"
     );
     // 50 Hz of cell time over the recording.
     let recorded_s = per_topic["cell/controller/telemetry"] as f64 / 20_000.0;
+    let robots = d.robots;
     assert!(
         (robots as f64 - recorded_s * 50.0).abs() <= 2.0,
         "{robots} scenes in {recorded_s} s"
     );
+}
 
-    // The same ticks through cellctl export (which reads the protobuf back).
+/// The same ticks through cellctl export (which reads the protobuf back),
+/// bit for bit.
+fn assert_export_matches(
+    cell: &Cell,
+    file: &Path,
+    ticks: &BTreeMap<u64, (Vec<f64>, Vec<f64>, f64)>,
+) {
     let csv = cell.dir.join("csv");
     let out = cell.cellctl(&[
         "export",
@@ -201,6 +225,21 @@ fn a_default_recording_decodes_with_a_stock_protobuf_decoder_and_matches_the_exp
     assert_eq!(compared, ticks.len(), "every job tick is in the export");
 }
 
+#[test]
+fn a_default_recording_decodes_with_a_stock_protobuf_decoder_and_matches_the_export() {
+    let cell = Cell::start("foxrec");
+    let file = cell.dir.join("job.mcap");
+    let rec = cell.logger(&file, &[]);
+    let summary = cell.job(&["run", "--controller", "cc", "--wait", "--json"]);
+    std::thread::sleep(Duration::from_millis(50));
+    stop(rec);
+
+    let buf = std::fs::read(&file).unwrap();
+    let decoded = decode_recording(&buf, summary.job_id);
+    assert_recording_is_complete(&decoded, &summary);
+    assert_export_matches(&cell, &file, &decoded.ticks);
+}
+
 /// A `foxglove.websocket.v1` client, as the app connects.
 struct Client {
     ws: tungstenite::WebSocket<tungstenite::stream::MaybeTlsStream<std::net::TcpStream>>,
@@ -241,10 +280,17 @@ impl Client {
     }
 }
 
-#[test]
-fn cell_view_serves_a_live_cell_to_a_foxglove_websocket_client() {
-    let cell = Cell::start("foxview");
-    // Port 0: the test asks the server which one it took.
+/// The channels the view is subscribed to, by topic and subscription id.
+const SUBSCRIPTIONS: [(&str, u32); 3] = [
+    ("cell/controller/telemetry", 1),
+    ("cell/view/scene", 2),
+    ("cell/view/path", 3),
+];
+
+type Advertised = HashMap<String, (u64, MessageDescriptor)>;
+
+/// Starts `cell-view` on port 0 and returns it with the port it took.
+fn start_view(cell: &Cell) -> (Reaped, u16) {
     let mut view = Command::new(bin_dir().join("cell-view"))
         .args(["--listen", "127.0.0.1:0", "--rate", "500", "--config"])
         .arg(&cell.config)
@@ -263,18 +309,15 @@ fn cell_view_serves_a_live_cell_to_a_foxglove_websocket_client() {
             break rest.split_whitespace().next().unwrap().parse().unwrap();
         }
     };
-    let mut c = Client::connect(port);
-    // serverInfo, then the advertisement of every channel (possibly in pieces).
-    let mut channels: HashMap<String, (u64, MessageDescriptor)> = HashMap::new();
+    (view, port)
+}
+
+/// serverInfo, then the advertisement of every channel (possibly in pieces):
+/// reads until the subscribed topics are all advertised.
+fn advertised_channels(c: &mut Client) -> Advertised {
+    let mut channels = Advertised::new();
     let t0 = Instant::now();
-    while ![
-        "cell/controller/telemetry",
-        "cell/view/scene",
-        "cell/view/path",
-    ]
-    .iter()
-    .all(|t| channels.contains_key(*t))
-    {
+    while !SUBSCRIPTIONS.iter().all(|(t, _)| channels.contains_key(*t)) {
         assert!(
             t0.elapsed() < Duration::from_secs(20),
             "{:?}",
@@ -298,29 +341,23 @@ fn cell_view_serves_a_live_cell_to_a_foxglove_websocket_client() {
             }
         }
     }
-    let subs = [
-        ("cell/controller/telemetry", 1u32),
-        ("cell/view/scene", 2),
-        ("cell/view/path", 3),
-    ];
+    channels
+}
+
+fn subscribe_message(channels: &Advertised) -> tungstenite::Message {
     let subscribe = serde_json::json!({
         "op": "subscribe",
-        "subscriptions": subs
+        "subscriptions": SUBSCRIPTIONS
             .iter()
             .map(|(t, id)| serde_json::json!({"id": id, "channelId": channels[*t].0}))
             .collect::<Vec<_>>(),
     });
-    c.ws.send(tungstenite::Message::Text(subscribe.to_string().into()))
-        .unwrap();
-    // A second viewer that subscribes and then never reads: its queue fills
-    // and drops, the first one is served all the same.
-    let mut stalled = Client::connect(port);
-    stalled
-        .ws
-        .send(tungstenite::Message::Text(subscribe.to_string().into()))
-        .unwrap();
-    // A job, so that the scene has a path and the telemetry moves.
-    let job = cell.json(&["run", "--json"]);
+    tungstenite::Message::Text(subscribe.to_string().into())
+}
+
+/// Reads messageData until 200 telemetry ticks, 5 scenes and a path came,
+/// checking each decodes from its advertised schema; returns the ticks.
+fn receive_live_data(c: &mut Client, channels: &Advertised) -> Vec<u64> {
     let mut ticks = Vec::new();
     let (mut scenes, mut paths) = (0, 0);
     let t0 = Instant::now();
@@ -339,7 +376,7 @@ fn cell_view_serves_a_live_cell_to_a_foxglove_websocket_client() {
         }
         let sub = u32::from_le_bytes(b[1..5].try_into().unwrap());
         let log_time = u64::from_le_bytes(b[5..13].try_into().unwrap());
-        let (topic, _) = subs.iter().find(|(_, id)| *id == sub).unwrap();
+        let (topic, _) = SUBSCRIPTIONS.iter().find(|(_, id)| *id == sub).unwrap();
         let msg = DynamicMessage::decode(channels[*topic].1.clone(), &b[13..]).unwrap();
         if sub == 1 {
             assert_eq!(log_time, u64_of(&msg, "time_ns"));
@@ -351,10 +388,12 @@ fn cell_view_serves_a_live_cell_to_a_foxglove_websocket_client() {
             paths += 1;
         }
     }
-    // --rate 500: one tick in 40 of the 20 kHz.
-    assert!(ticks.iter().all(|t| t % 40 == 0), "{:?}", &ticks[..10]);
-    assert!(ticks.windows(2).all(|w| w[1] > w[0]));
-    let _ = cell.cellctl(&["job", &job["job_id"].to_string(), "--wait", "--json"]);
+    ticks
+}
+
+/// Stops the view and checks from its summary that it lost nothing of the
+/// cell and served both clients.
+fn assert_view_stops_having_lost_nothing(view: Reaped) {
     // SAFETY: signalling our own child.
     unsafe { libc::kill(view.id() as i32, libc::SIGINT) };
     let out = view.into_inner().wait_with_output().unwrap();
@@ -369,5 +408,27 @@ fn cell_view_serves_a_live_cell_to_a_foxglove_websocket_client() {
         "the view missed none of the cell: {line}"
     );
     assert!(served.contains("clients at most=2"), "{served}");
+}
+
+#[test]
+fn cell_view_serves_a_live_cell_to_a_foxglove_websocket_client() {
+    let cell = Cell::start("foxview");
+    // Port 0: the test asks the server which one it took.
+    let (view, port) = start_view(&cell);
+    let mut c = Client::connect(port);
+    let channels = advertised_channels(&mut c);
+    c.ws.send(subscribe_message(&channels)).unwrap();
+    // A second viewer that subscribes and then never reads: its queue fills
+    // and drops, the first one is served all the same.
+    let mut stalled = Client::connect(port);
+    stalled.ws.send(subscribe_message(&channels)).unwrap();
+    // A job, so that the scene has a path and the telemetry moves.
+    let job = cell.json(&["run", "--json"]);
+    let ticks = receive_live_data(&mut c, &channels);
+    // --rate 500: one tick in 40 of the 20 kHz.
+    assert!(ticks.iter().all(|t| t % 40 == 0), "{:?}", &ticks[..10]);
+    assert!(ticks.windows(2).all(|w| w[1] > w[0]));
+    let _ = cell.cellctl(&["job", &job["job_id"].to_string(), "--wait", "--json"]);
+    assert_view_stops_having_lost_nothing(view);
     drop(stalled);
 }

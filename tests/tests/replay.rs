@@ -81,11 +81,10 @@ fn json(out: &Output) -> serde_json::Value {
     })
 }
 
-#[test]
-fn a_recorded_cc_job_with_a_switch_replays_bit_for_bit() {
-    let cell = Cell::start("replay");
-    let file = cell.dir.join("job.mcap");
-    let rec = logger_elsewhere(&cell, &file);
+/// Records a CC job switched to IJC a quarter of the way in and back to CC
+/// halfway, and returns its id and summary once the recording is closed.
+fn record_a_switched_cc_job(cell: &Cell, file: &Path) -> (u64, Job) {
+    let rec = logger_elsewhere(cell, file);
     // Half the default feed: the job outlasts the two switches however fast
     // the cell runs beside the `cellctl` calls.
     let started = cell.json(&["run", "--controller", "cc", "--feed", "0.04", "--json"]);
@@ -94,17 +93,7 @@ fn a_recorded_cc_job_with_a_switch_replays_bit_for_bit() {
     // to IJC a quarter of the way in, back to CC halfway.
     let id = job.to_string();
     for (law, at) in [("ijc", 0.25), ("cc", 0.5)] {
-        loop {
-            let p = cell.json(&["job", &id, "--json"]);
-            assert!(
-                p["state"] == "approach" || p["state"] == "run",
-                "the job ended before the switch: {p}"
-            );
-            if p["progress"].as_f64().unwrap() >= at * p["total"].as_f64().unwrap() {
-                break;
-            }
-            std::thread::sleep(Duration::from_millis(5));
-        }
+        wait_for_progress(cell, &id, at);
         assert_eq!(cell.json(&["switch", law, "--json"])["controller"], law);
     }
     let summary = cell.job(&["job", &job.to_string(), "--wait", "--json"]);
@@ -116,8 +105,28 @@ fn a_recorded_cc_job_with_a_switch_replays_bit_for_bit() {
     // A stretch of holding after the job, so the recording ends outside it.
     std::thread::sleep(Duration::from_millis(50));
     stop(rec);
-    let path = file.to_str().unwrap();
+    (job, summary)
+}
 
+/// Waits until job `id` has covered the fraction `at` of its contour,
+/// failing if it ends first.
+fn wait_for_progress(cell: &Cell, id: &str, at: f64) {
+    loop {
+        let p = cell.json(&["job", id, "--json"]);
+        assert!(
+            p["state"] == "approach" || p["state"] == "run",
+            "the job ended before the switch: {p}"
+        );
+        if p["progress"].as_f64().unwrap() >= at * p["total"].as_f64().unwrap() {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+}
+
+/// The recording alone replays every command of the job exactly; returns the
+/// replay's report.
+fn assert_replays_bit_for_bit(path: &str, job: u64, summary: &Job) -> serde_json::Value {
     let out = replay_alone(&[path, "--json"]);
     assert!(
         out.status.success(),
@@ -137,10 +146,13 @@ fn a_recorded_cc_job_with_a_switch_replays_bit_for_bit() {
         "{r} against a job of {job_ticks} ticks"
     );
     assert_eq!(r["ticks"], r["commands_compared"], "{r}");
+    r
+}
 
-    // The recording's first law without its switches: the IJC stretch
-    // differs, and a regression run fails with exit status 2.
-    let out = replay(&cell, &[path, "--controller", "cc", "--json"]);
+/// The recording's first law without its switches: the IJC stretch differs,
+/// and a regression run fails with exit status 2.
+fn assert_unswitched_replay_differs_from_the_switch(cell: &Cell, path: &str, summary: &Job) {
+    let out = replay(cell, &[path, "--controller", "cc", "--json"]);
     assert_eq!(out.status.code(), Some(2));
     let unswitched = json(&out);
     assert_eq!(unswitched["open_loop"], false, "{unswitched}");
@@ -152,9 +164,11 @@ fn a_recorded_cc_job_with_a_switch_replays_bit_for_bit() {
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
+}
 
-    // The other law, open loop on the same samples: said so, and it differs.
-    let out = replay(&cell, &[path, "--controller", "ijc", "--json"]);
+/// The other law, open loop on the same samples: said so, and it differs.
+fn assert_other_law_replays_open_loop(cell: &Cell, path: &str) {
+    let out = replay(cell, &[path, "--controller", "ijc", "--json"]);
     assert!(
         out.status.success(),
         "{}",
@@ -165,43 +179,59 @@ fn a_recorded_cc_job_with_a_switch_replays_bit_for_bit() {
     assert_eq!(o["controller"], "ijc", "{o}");
     assert!(o["mismatches"].as_u64().unwrap() > 0, "{o}");
     assert!(o["max_abs_diff_a"].as_f64().unwrap() > 0.0, "{o}");
-    let text = replay(&cell, &[path, "--controller", "ijc"]);
+    let text = replay(cell, &[path, "--controller", "ijc"]);
     assert!(
         String::from_utf8_lossy(&text.stdout).contains("open loop"),
         "{}",
         String::from_utf8_lossy(&text.stdout)
     );
+}
 
-    // A recording cut short: replayed to its last whole chunk, or refused
-    // by name; never a panic, never a silent full-length answer.
-    let bytes = std::fs::read(&file).unwrap();
+/// A recording cut short: replayed to its last whole chunk, or refused by
+/// name; never a panic, never a silent full-length answer.
+fn assert_cut_recording_is_short_or_refused(cell: &Cell, file: &Path, whole: &serde_json::Value) {
+    let bytes = std::fs::read(file).unwrap();
     let cut = cell.dir.join("cut.mcap");
     std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
-    let out = replay(&cell, &[cut.to_str().unwrap(), "--json"]);
+    let out = replay(cell, &[cut.to_str().unwrap(), "--json"]);
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!err.contains("panicked"), "{err}");
     if out.status.success() {
         let c = json(&out);
         assert!(err.contains("cut short"), "{err}");
         assert_eq!(c["mismatches"], 0, "{c}");
-        assert!(c["ticks"].as_u64() < r["ticks"].as_u64(), "{c}");
+        assert!(c["ticks"].as_u64() < whole["ticks"].as_u64(), "{c}");
     } else {
         assert!(err.contains("cut.mcap"), "{err}");
     }
+}
 
-    // Not a recording at all.
+fn assert_junk_and_missing_files_are_refused_by_name(cell: &Cell) {
     let junk = cell.dir.join("junk.mcap");
     std::fs::write(&junk, b"this is not an MCAP file, just text\n").unwrap();
-    let out = replay(&cell, &[junk.to_str().unwrap()]);
+    let out = replay(cell, &[junk.to_str().unwrap()]);
     let err = String::from_utf8_lossy(&out.stderr);
     assert_eq!(out.status.code(), Some(1), "{err}");
     assert!(
         err.contains("junk.mcap") && err.contains("not a cell recording"),
         "{err}"
     );
-    let missing = replay(&cell, &[cell.dir.join("nowhere.mcap").to_str().unwrap()]);
+    let missing = replay(cell, &[cell.dir.join("nowhere.mcap").to_str().unwrap()]);
     assert_eq!(missing.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&missing.stderr).contains("nowhere.mcap"));
+}
+
+#[test]
+fn a_recorded_cc_job_with_a_switch_replays_bit_for_bit() {
+    let cell = Cell::start("replay");
+    let file = cell.dir.join("job.mcap");
+    let (job, summary) = record_a_switched_cc_job(&cell, &file);
+    let path = file.to_str().unwrap();
+    let whole = assert_replays_bit_for_bit(path, job, &summary);
+    assert_unswitched_replay_differs_from_the_switch(&cell, path, &summary);
+    assert_other_law_replays_open_loop(&cell, path);
+    assert_cut_recording_is_short_or_refused(&cell, &file, &whole);
+    assert_junk_and_missing_files_are_refused_by_name(&cell);
 }
 
 #[test]

@@ -2,7 +2,7 @@
 //! refused before anything moves.
 
 use cell_shared::rpc::CellState;
-use cell_tests::{repo, Cell};
+use cell_tests::{repo, Cell, Status};
 use std::fmt::Write as _;
 use std::path::PathBuf;
 
@@ -56,16 +56,17 @@ fn shipped_point_sets_run_with_cc() {
     }
 }
 
-#[test]
-fn bad_point_sets_are_refused_and_nothing_moves() {
-    let cell = Cell::start("badpaths");
-    let before = cell.status();
+/// A refused point set: file name, contents, extra `cellctl run` arguments,
+/// and a word the refusal must contain.
+type BadCase = (&'static str, String, Vec<&'static str>, &'static str);
+
+fn bad_cases() -> Vec<BadCase> {
     let long_line = format!("0.0,0.0,-0.05{}\n", " ".repeat(5000));
     let mut million = String::with_capacity(30_000_000);
     for i in 0..1_000_001 {
         writeln!(million, "{},0.0,-0.05", i as f64 * 1e-9).unwrap();
     }
-    let cases: Vec<(&str, String, Vec<&str>, &str)> = vec![
+    vec![
         ("empty.csv", String::new(), vec![], "empty"),
         ("one.csv", "0.0,0.0,-0.05\n".into(), vec![], "point"),
         (
@@ -120,34 +121,40 @@ fn bad_point_sets_are_refused_and_nothing_moves() {
             vec!["--feed", "5"],
             "feed",
         ),
-    ];
-    for (name, text, extra, needle) in &cases {
-        let path = write(&cell, name, text);
-        let mut args = vec!["run", "--trajectory", path.to_str().unwrap(), "--wait"];
-        args.extend_from_slice(extra);
-        let t0 = std::time::Instant::now();
-        let out = cell.cellctl(&args);
-        let err = String::from_utf8_lossy(&out.stderr);
-        assert!(!out.status.success(), "{name} was accepted");
-        assert!(
-            err.to_lowercase().contains(&needle.to_lowercase()),
-            "{name}: message does not say '{needle}': {err}"
-        );
-        assert!(
-            t0.elapsed().as_secs() < 20,
-            "{name} took {:?}",
-            t0.elapsed()
-        );
-        let s = cell.status();
-        assert_eq!(s.state, CellState::Idle, "{name} moved the cell: {s}");
-        assert_eq!(s.job_id, before.job_id, "{name} started a job");
-    }
-    // Consecutive duplicates are dropped and said so; the job runs.
+    ]
+}
+
+/// Runs one bad case and checks it is refused quickly, with a message naming
+/// the problem, and without the cell moving or starting a job.
+fn assert_refused(cell: &Cell, before: &Status, (name, text, extra, needle): &BadCase) {
+    let path = write(cell, name, text);
+    let mut args = vec!["run", "--trajectory", path.to_str().unwrap(), "--wait"];
+    args.extend_from_slice(extra);
+    let t0 = std::time::Instant::now();
+    let out = cell.cellctl(&args);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{name} was accepted");
+    assert!(
+        err.to_lowercase().contains(&needle.to_lowercase()),
+        "{name}: message does not say '{needle}': {err}"
+    );
+    assert!(
+        t0.elapsed().as_secs() < 20,
+        "{name} took {:?}",
+        t0.elapsed()
+    );
+    let s = cell.status();
+    assert_eq!(s.state, CellState::Idle, "{name} moved the cell: {s}");
+    assert_eq!(s.job_id, before.job_id, "{name} started a job");
+}
+
+/// Consecutive duplicates are dropped and said so; the job runs.
+fn assert_duplicates_dropped_with_a_warning(cell: &Cell) {
     let mut dup = circle(40, 1.0, -0.05);
     let last = dup.lines().last().unwrap().to_string();
     dup.push_str(&last);
     dup.push('\n');
-    let path = write(&cell, "dup.csv", &dup);
+    let path = write(cell, "dup.csv", &dup);
     let out = cell.cellctl(&["run", "--trajectory", path.to_str().unwrap(), "--wait"]);
     assert!(
         out.status.success(),
@@ -155,6 +162,16 @@ fn bad_point_sets_are_refused_and_nothing_moves() {
         String::from_utf8_lossy(&out.stderr)
     );
     assert!(String::from_utf8_lossy(&out.stderr).contains("duplicate"));
+}
+
+#[test]
+fn bad_point_sets_are_refused_and_nothing_moves() {
+    let cell = Cell::start("badpaths");
+    let before = cell.status();
+    for case in &bad_cases() {
+        assert_refused(&cell, &before, case);
+    }
+    assert_duplicates_dropped_with_a_warning(&cell);
     let missing = cell.cellctl(&["run", "--trajectory", "/nonexistent/path.csv"]);
     assert!(!missing.status.success());
     assert!(String::from_utf8_lossy(&missing.stderr).contains("/nonexistent/path.csv"));

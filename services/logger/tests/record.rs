@@ -106,15 +106,13 @@ fn publisher(
     )
 }
 
-#[test]
-fn records_every_sample_and_reads_back() {
-    let _l = lock();
-    let d = Domain::new("a");
-    let out = d.dir.join("rec.mcap");
-    // The logger first: it must wait for the cell, and pick up the reference
-    // and request channels that appear a second later still.
+/// Starts the logger first (it must wait for the cell, and pick up the
+/// reference and request channels that appear a second later still), then a
+/// synthetic cell of 3000 blocks with a law switch at block 1000; returns what
+/// was published and the logger's output once stopped.
+fn record_synthetic_cell(d: &Domain, out: &Path) -> (Published, Output) {
     let child = logger(
-        &d,
+        d,
         &[
             "--out",
             out.to_str().unwrap(),
@@ -128,7 +126,7 @@ fn records_every_sample_and_reads_back() {
     );
     std::thread::sleep(Duration::from_millis(500));
     let (stop, pubh) = publisher(
-        &d,
+        d,
         SynthOptions {
             domain: d.name.clone(),
             blocks: Some(3_000),
@@ -143,6 +141,12 @@ fn records_every_sample_and_reads_back() {
     signal(&child, libc::SIGINT);
     let o = finish(child, Duration::from_secs(20));
     stop.store(true, Ordering::Relaxed);
+    (published, o)
+}
+
+/// The logger exits cleanly, quietly off a terminal, and its summary has a
+/// line per channel with every published sample and nothing lost.
+fn assert_logger_summary_counts_everything(o: &Output, published: &Published) {
     let stdout = String::from_utf8_lossy(&o.stdout);
     assert!(
         o.status.success(),
@@ -174,17 +178,10 @@ fn records_every_sample_and_reads_back() {
         );
         assert!(line.contains("lost=0 "), "{line}");
     }
+}
 
-    // The file, with the mcap crate and no code of ours.
-    let buf = std::fs::read(&out).unwrap();
-    let summary = mcap::Summary::read(&buf)
-        .unwrap()
-        .expect("finished file has a summary");
-    let topics: BTreeMap<String, u16> = summary
-        .channels
-        .values()
-        .map(|c| (c.topic.clone(), c.id))
-        .collect();
+/// The recordable channels a synthetic cell opens, sorted.
+fn expected_topics() -> Vec<&'static str> {
     // A shadow's channels exist only where a controller runs: not here.
     let unopened = [
         cell_shared::channels::SHADOW_TELEMETRY.name,
@@ -196,6 +193,25 @@ fn records_every_sample_and_reads_back() {
         .filter(|n| !unopened.contains(n))
         .collect();
     expected.sort();
+    expected
+}
+
+/// The file's summary section, with the mcap crate and no code of ours:
+/// the expected channels, uncompressed chunks, every message counted, and a
+/// ctypes schema per channel. Returns the channel id of each topic.
+fn assert_mcap_summary(
+    buf: &[u8],
+    published: &Published,
+    expected: &[&str],
+) -> BTreeMap<String, u16> {
+    let summary = mcap::Summary::read(buf)
+        .unwrap()
+        .expect("finished file has a summary");
+    let topics: BTreeMap<String, u16> = summary
+        .channels
+        .values()
+        .map(|c| (c.topic.clone(), c.id))
+        .collect();
     assert_eq!(
         topics.keys().map(String::as_str).collect::<Vec<_>>(),
         expected
@@ -235,9 +251,15 @@ fn records_every_sample_and_reads_back() {
             "metadata carries the same schema"
         );
     }
+    topics
+}
+
+/// Each message's sequence and times agree with its payload's tick and time;
+/// telemetry is consecutive and logged at its own time.
+fn assert_message_times(buf: &[u8], topics: &BTreeMap<String, u16>) {
     let mut next_tick = None;
     let tm = topics[channels::TELEMETRY.name];
-    for m in mcap::MessageStream::new(&buf).unwrap() {
+    for m in mcap::MessageStream::new(buf).unwrap() {
         let m = m.unwrap();
         let tick = u64::from_le_bytes(m.data[0..8].try_into().unwrap());
         let time_ns = u64::from_le_bytes(m.data[8..16].try_into().unwrap());
@@ -254,10 +276,12 @@ fn records_every_sample_and_reads_back() {
             assert!(m.log_time >= 1_000 * synthetic::TICK_NS, "{}", m.log_time);
         }
     }
+}
 
-    // report: two segments (the law switched at block 1000), stats, plots.
+/// report: two segments (the law switched at block 1000), stats, plots.
+fn assert_report(d: &Domain, out: &Path, published: &Published) -> cell_readers::report::Report {
     let plots = d.dir.join("plots");
-    let r = cell_readers::report(&out, Some(&plots)).unwrap();
+    let r = cell_readers::report(out, Some(&plots)).unwrap();
     assert!(r.truncated.is_none(), "{r:#?}");
     let tm = r.telemetry.as_ref().unwrap();
     assert_eq!((tm.samples, tm.lost_ticks), (60_000, Some(0)));
@@ -294,19 +318,25 @@ fn records_every_sample_and_reads_back() {
     for p in &r.plots {
         assert!(std::fs::metadata(p).unwrap().len() > 10_000, "{p}");
     }
-    // What --json prints reads back as a report (floats to within their
-    // last digit: serde_json's parser is not round-trip exact).
-    let json = serde_json::to_string(&r).unwrap();
+    r
+}
+
+/// What --json prints reads back as a report (floats to within their last
+/// digit: serde_json's parser is not round-trip exact).
+fn assert_report_json_reads_back(r: &cell_readers::report::Report) {
+    let json = serde_json::to_string(r).unwrap();
     let back: cell_readers::report::Report = serde_json::from_str(&json).unwrap();
     assert_eq!(
         (&back.channels, &back.telemetry),
         (&r.channels, &r.telemetry)
     );
     assert_eq!(back.segments.len(), r.segments.len());
+}
 
-    // CSV: one file per channel, one row per telemetry sample.
-    let csv = cell_readers::export_csv(&out, &d.dir.join("csv")).unwrap();
-    assert_eq!(csv.len(), expected.len());
+/// CSV: one file per channel, one row per telemetry sample.
+fn assert_csv_export(d: &Domain, out: &Path, channels: usize) {
+    let csv = cell_readers::export_csv(out, &d.dir.join("csv")).unwrap();
+    assert_eq!(csv.len(), channels);
     let tm_csv = csv
         .iter()
         .find(|p| p.ends_with("cell_controller_telemetry.csv"))
@@ -316,15 +346,39 @@ fn records_every_sample_and_reads_back() {
     let header: Vec<&str> = lines.next().unwrap().split(',').collect();
     assert!(header.contains(&"x_m[2]") && header.contains(&"contour_error_m"));
     assert_eq!(lines.count(), 60_000);
+}
+
+/// Copies the recording and its plots to `CELL_LOGGER_KEEP`, when set, for a
+/// look by hand.
+fn keep_if_asked(out: &Path, r: &cell_readers::report::Report) {
     if let Some(keep) = std::env::var_os("CELL_LOGGER_KEEP") {
         let keep = PathBuf::from(keep);
         std::fs::create_dir_all(&keep).unwrap();
-        std::fs::copy(&out, keep.join("rec.mcap")).unwrap();
+        std::fs::copy(out, keep.join("rec.mcap")).unwrap();
         for p in &r.plots {
             let p = Path::new(p);
             std::fs::copy(p, keep.join(p.file_name().unwrap())).unwrap();
         }
     }
+}
+
+#[test]
+fn records_every_sample_and_reads_back() {
+    let _l = lock();
+    let d = Domain::new("a");
+    let out = d.dir.join("rec.mcap");
+    let (published, o) = record_synthetic_cell(&d, &out);
+    assert_logger_summary_counts_everything(&o, &published);
+
+    let buf = std::fs::read(&out).unwrap();
+    let expected = expected_topics();
+    let topics = assert_mcap_summary(&buf, &published, &expected);
+    assert_message_times(&buf, &topics);
+
+    let r = assert_report(&d, &out, &published);
+    assert_report_json_reads_back(&r);
+    assert_csv_export(&d, &out, expected.len());
+    keep_if_asked(&out, &r);
 }
 
 #[test]
