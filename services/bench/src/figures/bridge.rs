@@ -416,6 +416,7 @@ fn measure_clock(ctx: &Ctx, clock: &str, seconds: f64) -> Result<Run> {
     };
     let _ = cell.cellctl(&["abort"]);
     cell.stop();
+    let _ = std::fs::remove_dir_all(overlay_dir(&cell.domain));
     let lat = Latency::of(&with.far, &with.near);
     Ok(Run {
         clock: clock.into(),
@@ -441,10 +442,9 @@ fn measure_clock(ctx: &Ctx, clock: &str, seconds: f64) -> Result<Run> {
 /// outlasts the windows.
 fn start_cell(ctx: &Ctx, clock: &str, port: u16, seconds: f64) -> Result<Cell> {
     let domain = ctx.domain(&format!("br{}", &clock[..2]));
-    let dir = std::env::temp_dir().join(format!("cell-bench-{domain}-config"));
     let config = cell::overlay_config(
         &ctx.config_path,
-        &dir,
+        &overlay_dir(&domain),
         "bridge.toml",
         &format!(
             "[bridge]\nlisten = [\"tcp/127.0.0.1:{port}\"]\nloopback_tcp = true\nallow_control = false\n{}",
@@ -460,6 +460,11 @@ fn start_cell(ctx: &Ctx, clock: &str, port: u16, seconds: f64) -> Result<Cell> {
     let feed = (0.28 / (2.5 * seconds)).clamp(0.0005, 0.08);
     let _ = cell.cellctl(&["run", "--feed", &format!("{feed:.5}")])?;
     Ok(cell)
+}
+
+/// Where the cell of `domain` keeps its config with the bridge's section.
+fn overlay_dir(domain: &str) -> std::path::PathBuf {
+    std::env::temp_dir().join(format!("cell-bench-{domain}-config"))
 }
 
 /// The bridge at `endpoint`, once it answers a status call for `domain`.
