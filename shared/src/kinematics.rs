@@ -23,8 +23,9 @@
 //!   ideal unit diagonal. The plain max/min ratio of the diagonal would read 1
 //!   when all three arms stretch out together at the bottom of the workspace,
 //!   which is exactly the serial singularity it is meant to catch.
-//! - The hot-path functions (`forward`, `jacobian`, `bias_acceleration`,
-//!   `jacobian_and_bias`, and `motion`, which is the plant's all-in-one) use
+//! - The hot-path functions (`forward`, `pose`, `jacobian`, `bias_acceleration`,
+//!   `jacobian_and_bias`, and `motion` and `motion_at`, the plant's
+//!   all-in-one, which `pose` lets start from a pose already computed) use
 //!   fixed-size nalgebra types only and decide the 1e-9 singularity test with
 //!   a determinant bound first; 1/cond itself is computed only when that
 //!   bound cannot decide, and then (as in `inverse_condition`, which path
@@ -98,6 +99,7 @@ struct ArmVectors {
 
 /// Sines and cosines of the three arm angles, computed once and shared by
 /// forward kinematics, the arm vectors and gravity.
+#[derive(Debug, Clone, Copy, PartialEq)]
 struct ArmTrig {
     sin: [f64; 3],
     cos: [f64; 3],
@@ -110,6 +112,37 @@ impl ArmTrig {
             sin: [t[0].0, t[1].0, t[2].0],
             cos: [t[0].1, t[1].1, t[2].1],
         }
+    }
+}
+
+/// Arm angles with their platform position (`Delta::pose`), kept with the
+/// sines and cosines that produced it, so a dynamics evaluation at the same
+/// angles (`Delta::motion_at`) starts from them instead of computing them
+/// again.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Pose {
+    theta_rad: Vector3<f64>,
+    trig: ArmTrig,
+    position_m: Vector3<f64>,
+}
+
+impl Pose {
+    /// The arm angles [rad].
+    pub fn theta_rad(&self) -> &Vector3<f64> {
+        &self.theta_rad
+    }
+
+    /// The platform position [m].
+    pub fn position_m(&self) -> &Vector3<f64> {
+        &self.position_m
+    }
+
+    /// Whether these are exactly the angles `theta_rad`, bit for bit.
+    pub fn is_at(&self, theta_rad: &Vector3<f64>) -> bool {
+        self.theta_rad
+            .iter()
+            .zip(theta_rad.iter())
+            .all(|(a, b)| a.to_bits() == b.to_bits())
     }
 }
 
@@ -246,10 +279,20 @@ impl Delta {
 
     /// Platform position [m] for arm angles `theta` [rad] (the lower assembly branch).
     pub fn forward(&self, theta: &Vector3<f64>) -> Result<Vector3<f64>, KinematicsError> {
+        self.pose(theta).map(|p| p.position_m)
+    }
+
+    /// `forward`, with what it computed on the way kept for `motion_at`.
+    pub fn pose(&self, theta: &Vector3<f64>) -> Result<Pose, KinematicsError> {
         if !finite3(theta) {
             return Err(KinematicsError::NonFinite);
         }
-        self.forward_trig(&ArmTrig::of(theta))
+        let trig = ArmTrig::of(theta);
+        Ok(Pose {
+            theta_rad: *theta,
+            trig,
+            position_m: self.forward_trig(&trig)?,
+        })
     }
 
     fn forward_trig(&self, trig: &ArmTrig) -> Result<Vector3<f64>, KinematicsError> {
@@ -487,15 +530,22 @@ impl Delta {
         if !finite3(theta) || !finite3(dtheta) {
             return Err(KinematicsError::NonFinite);
         }
-        let trig = ArmTrig::of(theta);
-        let position_m = self.forward_trig(&trig)?;
-        let arms = self.arm_vectors(&trig, &position_m);
+        self.motion_at(&self.pose(theta)?, dtheta)
+    }
+
+    /// `motion` at a pose already computed: the same values, bit for bit,
+    /// without the pose's sines, cosines and forward kinematics.
+    pub fn motion_at(&self, pose: &Pose, dtheta: &Vector3<f64>) -> Result<Motion, KinematicsError> {
+        if !finite3(dtheta) {
+            return Err(KinematicsError::NonFinite);
+        }
+        let arms = self.arm_vectors(&pose.trig, &pose.position_m);
         let (jacobian, bias_m_s2) = self.jacobian_and_bias_of(&arms, dtheta)?;
         Ok(Motion {
-            position_m,
+            position_m: pose.position_m,
             jacobian,
             bias_m_s2,
-            cos_theta: Vector3::from(trig.cos),
+            cos_theta: Vector3::from(pose.trig.cos),
         })
     }
 
@@ -770,6 +820,10 @@ mod tests {
             assert_eq!(m.jacobian, j);
             assert_eq!(m.bias_m_s2, h);
             assert_eq!(m.cos_theta, theta.map(|t| t.sin_cos().1));
+            let pose = d.pose(&theta).unwrap();
+            assert!(pose.is_at(&theta) && !pose.is_at(&(theta * (1.0 + 1e-15))));
+            assert_eq!(*pose.position_m(), x);
+            assert_eq!(d.motion_at(&pose, &dtheta).unwrap(), m);
         }
         let nan = Vector3::new(f64::NAN, 0.0, 0.0);
         assert_eq!(

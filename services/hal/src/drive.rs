@@ -38,7 +38,13 @@ pub struct CurrentSegment {
 impl CurrentSegment {
     /// Current at `t_s` into the tick [A].
     pub fn current_at(&self, t_s: f64) -> f64 {
-        self.target_a + (self.start_a - self.target_a) * (-t_s / self.time_constant_s).exp()
+        self.current_with((-t_s / self.time_constant_s).exp())
+    }
+
+    /// Current where the lag has decayed to `decay` = exp(-t/tau) [A].
+    #[inline]
+    pub fn current_with(&self, decay: f64) -> f64 {
+        self.target_a + (self.start_a - self.target_a) * decay
     }
 
     /// Torque-producing current at `t_s` into the tick [A]; 0 when disabled.
@@ -50,28 +56,62 @@ impl CurrentSegment {
         }
     }
 
-    /// Exact mean of i^2 over `[0, dt_s]`.
-    fn mean_square(&self, dt_s: f64) -> f64 {
-        let (a, b, tau) = (
-            self.target_a,
-            self.start_a - self.target_a,
-            self.time_constant_s,
-        );
-        let x = dt_s / tau;
-        // (1 - e^-x)/x and (1 - e^-2x)/(2x), written to stay exact for small x.
-        let m1 = if x > 0.0 { -(-x).exp_m1() / x } else { 1.0 };
-        let m2 = if x > 0.0 {
-            -(-2.0 * x).exp_m1() / (2.0 * x)
-        } else {
-            1.0
-        };
-        a * a + 2.0 * a * b * m1 + b * b * m2
+    /// `torque_current_at` of three segments: one exp for the drives that
+    /// share the first one's time constant (the same values) [A].
+    #[inline]
+    pub fn torque_currents_at(segments: &[CurrentSegment; 3], t_s: f64) -> [f64; 3] {
+        let tau = segments[0].time_constant_s;
+        let shared = (-t_s / tau).exp();
+        segments.map(
+            |c| match (c.torque, c.time_constant_s.to_bits() == tau.to_bits()) {
+                (false, _) => 0.0,
+                (true, true) => c.current_with(shared),
+                (true, false) => c.current_at(t_s),
+            },
+        )
+    }
+
+    /// Exact mean of i^2 over the tick whose exponentials `d` holds.
+    fn mean_square(&self, d: &TickDecay) -> f64 {
+        let (a, b) = (self.target_a, self.start_a - self.target_a);
+        a * a + 2.0 * a * b * d.mean + b * b * d.mean_square
+    }
+}
+
+/// The exponentials of a tick of `dt_s`: the same for every tick of a
+/// cell, so they are computed when the tick length changes, not per tick.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct TickDecay {
+    dt_s: f64,
+    /// exp(-dt/tau) of the current loop.
+    current: f64,
+    /// exp(-dt/tau) of the thermal model.
+    i2t: f64,
+    /// (1 - e^-x)/x and (1 - e^-2x)/(2x), x = dt/tau: the means of the
+    /// lag's decay and of its square over the tick.
+    mean: f64,
+    mean_square: f64,
+}
+
+impl TickDecay {
+    fn new(dt_s: f64, time_constant_s: f64, i2t_time_constant_s: f64) -> Self {
+        let x = dt_s / time_constant_s;
+        // Written to stay exact for small x.
+        let over = |x: f64| if x > 0.0 { -(-x).exp_m1() / x } else { 1.0 };
+        Self {
+            dt_s,
+            current: (-dt_s / time_constant_s).exp(),
+            i2t: (-dt_s / i2t_time_constant_s).exp(),
+            mean: over(x),
+            mean_square: over(2.0 * x),
+        }
     }
 }
 
 /// One current-mode drive.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Drive {
+    decay: TickDecay,
     time_constant_s: f64,
     peak_a: f64,
     i2t_limit_a2: f64,
@@ -88,6 +128,7 @@ impl Drive {
     /// A disabled drive at zero current and cold.
     pub fn new(cfg: &DriveConfig) -> Self {
         Self {
+            decay: TickDecay::new(0.0, cfg.current_time_constant_s, cfg.i2t_time_constant_s),
             time_constant_s: cfg.current_time_constant_s,
             peak_a: cfg.peak_current_a,
             i2t_limit_a2: cfg.continuous_current_a * cfg.continuous_current_a,
@@ -127,9 +168,12 @@ impl Drive {
                 ..segment
             };
         }
-        self.current_a = segment.current_at(dt_s);
-        let decay = (-dt_s / self.i2t_time_constant_s).exp();
-        self.i2t_a2 = self.i2t_a2 * decay + segment.mean_square(dt_s) * (1.0 - decay);
+        if self.decay.dt_s.to_bits() != dt_s.to_bits() {
+            self.decay = TickDecay::new(dt_s, self.time_constant_s, self.i2t_time_constant_s);
+        }
+        let d = self.decay;
+        self.current_a = segment.current_with(d.current);
+        self.i2t_a2 = self.i2t_a2 * d.i2t + segment.mean_square(&d) * (1.0 - d.i2t);
         if self.i2t_a2 >= self.i2t_limit_a2 {
             self.fault = true;
             self.enabled = false;
@@ -336,6 +380,35 @@ mod tests {
     }
 
     #[test]
+    fn three_currents_at_once_are_each_one_alone() {
+        let seg = |start_a, time_constant_s, torque| CurrentSegment {
+            start_a,
+            target_a: 0.3,
+            time_constant_s,
+            torque,
+        };
+        let sets = [
+            [
+                seg(1.0, 1e-4, true),
+                seg(-2.0, 1e-4, true),
+                seg(0.5, 1e-4, true),
+            ],
+            [
+                seg(1.0, 1e-4, true),
+                seg(-2.0, 3e-4, true),
+                seg(0.5, 1e-4, false),
+            ],
+        ];
+        for segments in sets {
+            for t_s in [0.0, DT / 2.0, DT] {
+                let one = segments.map(|c| c.torque_current_at(t_s));
+                let all = CurrentSegment::torque_currents_at(&segments, t_s);
+                assert_eq!(all.map(f64::to_bits), one.map(f64::to_bits), "{t_s}");
+            }
+        }
+    }
+
+    #[test]
     fn mean_square_is_exact() {
         let seg = CurrentSegment {
             start_a: 2.0,
@@ -358,10 +431,7 @@ mod tests {
             sum += w * seg.current_at(k as f64 * h).powi(2);
         }
         let numeric = sum * h / 3.0 / DT;
-        assert!(
-            (seg.mean_square(DT) - numeric).abs() < 1e-12,
-            "{} {numeric}",
-            seg.mean_square(DT)
-        );
+        let exact = seg.mean_square(&TickDecay::new(DT, seg.time_constant_s, 1.0));
+        assert!((exact - numeric).abs() < 1e-12, "{exact} {numeric}");
     }
 }

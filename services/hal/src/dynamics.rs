@@ -48,7 +48,7 @@
 //!   exactly as before.
 
 use crate::drive::CurrentSegment;
-use cell_shared::kinematics::{Delta, KinematicsError};
+use cell_shared::kinematics::{Delta, KinematicsError, Pose};
 use cell_shared::model::Lumped;
 use cell_shared::CellConfig;
 use nalgebra::{Matrix3, Vector3};
@@ -296,8 +296,21 @@ impl Dynamics {
     }
 
     fn forces(&self, s: &State, torque_nm: &Vector3<f64>) -> Result<Forces, KinematicsError> {
+        self.forces_at(s, None, torque_nm)
+    }
+
+    /// `forces`, from `pose` when it is the pose of `s` (the same values).
+    fn forces_at(
+        &self,
+        s: &State,
+        pose: Option<&Pose>,
+        torque_nm: &Vector3<f64>,
+    ) -> Result<Forces, KinematicsError> {
         let q = &self.params;
-        let m = self.delta.motion(&s.theta_rad, &s.dtheta_rad_s)?;
+        let m = match pose {
+            Some(p) if p.is_at(&s.theta_rad) => self.delta.motion_at(p, &s.dtheta_rad_s)?,
+            _ => self.delta.motion(&s.theta_rad, &s.dtheta_rad_s)?,
+        };
         let j = &m.jacobian;
         let torque_nm = &self.with_cogging(&s.theta_rad, torque_nm);
         let force = torque_nm + q.lumped.gravity_nm(&m.cos_theta, j)
@@ -307,6 +320,13 @@ impl Dynamics {
             mass: self.mass(j),
             force,
         })
+    }
+
+    /// The motors' torque at `t_s` into the tick, output side [N m].
+    #[inline]
+    fn motor_torque_at(&self, currents: &[CurrentSegment; 3], t_s: f64) -> Vector3<f64> {
+        Vector3::from(CurrentSegment::torque_currents_at(currents, t_s))
+            * self.params.torque_per_current_nm_a
     }
 
     /// Accelerations under `mode`: stuck joints held at zero acceleration,
@@ -387,12 +407,15 @@ impl Dynamics {
     }
 
     /// Advances one tick of `dt_s` in `substeps` RK4 steps, with the motor
-    /// currents of the tick. On any error the state is put back to the start
-    /// of the failing substep (the last pose known good, within one substep of
-    /// where the joint crossed), at rest.
+    /// currents of the tick. `pose` is the pose of `s` if the caller has it
+    /// (the last tick's `Delta::pose`): the first stage then starts from it.
+    /// On any error the state is put back to the start of the failing substep
+    /// (the last pose known good, within one substep of where the joint
+    /// crossed), at rest.
     pub fn advance(
         &self,
         s: &mut State,
+        pose: Option<&Pose>,
         currents: &[CurrentSegment; 3],
         dt_s: f64,
         substeps: u32,
@@ -400,17 +423,12 @@ impl Dynamics {
         let q = &self.params;
         let n = substeps.max(1);
         let h = dt_s / n as f64;
-        let torque = |t: f64| {
-            Vector3::new(
-                currents[0].torque_current_at(t),
-                currents[1].torque_current_at(t),
-                currents[2].torque_current_at(t),
-            ) * q.torque_per_current_nm_a
-        };
+        let torque = |t: f64| self.motor_torque_at(currents, t);
         for k in 0..n {
             let t0 = k as f64 * h;
             let start = *s;
-            let result = self.rk4(s, &torque, t0, h);
+            let pose = pose.filter(|_| k == 0);
+            let result = self.rk4(s, pose, &torque, t0, h);
             if let Err(e) = result {
                 *s = State::at_rest(start.theta_rad);
                 return Err(e.into());
@@ -434,11 +452,12 @@ impl Dynamics {
     fn rk4(
         &self,
         s: &mut State,
+        pose: Option<&Pose>,
         torque: &impl Fn(f64) -> Vector3<f64>,
         t0: f64,
         h: f64,
     ) -> Result<(), KinematicsError> {
-        let f1 = self.forces(s, &torque(t0))?;
+        let f1 = self.forces_at(s, pose, &torque(t0))?;
         let mode = self.mode(s, &f1)?;
         let shifted = |dq: Vector3<f64>, dv: Vector3<f64>, by: f64| State {
             theta_rad: s.theta_rad + dq * by,
@@ -597,13 +616,7 @@ impl Dynamics {
         };
         let n = substeps.max(1);
         let h = dt_s / n as f64;
-        let torque = |t: f64| {
-            Vector3::new(
-                currents[0].torque_current_at(t),
-                currents[1].torque_current_at(t),
-                currents[2].torque_current_at(t),
-            ) * q.torque_per_current_nm_a
-        };
+        let torque = |t: f64| self.motor_torque_at(currents, t);
         if held {
             s.motor.dtheta_rad_s = Vector3::zeros();
         }
@@ -905,12 +918,13 @@ mod tests {
             q.coulomb_nm
         );
         let mut s = State::at_rest(theta);
-        d.advance(&mut s, &constant([0.0; 3]), 50e-6, 4).unwrap();
+        d.advance(&mut s, None, &constant([0.0; 3]), 50e-6, 4)
+            .unwrap();
         assert_eq!(s, State::at_rest(theta));
         // A torque on joint 0 that beats friction moves it, the others stay.
         let i = -(g[0] + 2.0 * q.coulomb_nm) / q.torque_per_current_nm_a;
         for _ in 0..20 {
-            d.advance(&mut s, &constant([i, 0.0, 0.0]), 50e-6, 4)
+            d.advance(&mut s, None, &constant([i, 0.0, 0.0]), 50e-6, 4)
                 .unwrap();
         }
         assert!(s.dtheta_rad_s[0] < 0.0 && s.theta_rad[0] < theta[0]);
@@ -918,11 +932,13 @@ mod tests {
         assert_eq!((s.theta_rad[1], s.theta_rad[2]), (theta[1], theta[2]));
         // Released, it decelerates and sticks again, exactly still.
         for _ in 0..400 {
-            d.advance(&mut s, &constant([0.0; 3]), 50e-6, 4).unwrap();
+            d.advance(&mut s, None, &constant([0.0; 3]), 50e-6, 4)
+                .unwrap();
         }
         assert_eq!(s.dtheta_rad_s, Vector3::zeros());
         let held = s;
-        d.advance(&mut s, &constant([0.0; 3]), 50e-6, 4).unwrap();
+        d.advance(&mut s, None, &constant([0.0; 3]), 50e-6, 4)
+            .unwrap();
         assert_eq!(s, held);
     }
 }

@@ -225,7 +225,13 @@ impl Status {
 
     #[inline]
     fn push(&mut self, hal: &Hal, force: bool) {
-        let now = rt::now_ns();
+        self.push_at(hal, rt::now_ns(), force);
+    }
+
+    /// `push` with the time already read: a clock read costs the loop about
+    /// as much as its whole bookkeeping.
+    #[inline]
+    fn push_at(&mut self, hal: &Hal, now: u64, force: bool) {
         if force || self.outbox.due(now) {
             let mut s = hal.status(
                 now,
@@ -340,7 +346,7 @@ fn run_realtime(
         hal.step();
         let end = rt::now_ns();
         status.timer.cycle(start, end, t.lateness_ns);
-        status.push(hal, false);
+        status.push_at(hal, end, false);
         if let Some(mode) = hal.take_clock_request() {
             return Some(mode);
         }
@@ -556,8 +562,9 @@ fn run_lockstep(
         ls.fb = publish(hal, ports);
         ring(bell);
         let end = rt::now_ns();
+        ls.last_end = end;
         status.timer.cycle(start, end, 0);
-        status.push(hal, false);
+        status.push_at(hal, end, false);
         if let Some(mode) = hal.take_clock_request() {
             return Some(mode);
         }
@@ -581,6 +588,9 @@ struct Lockstep<'a> {
     orphaned: bool,
     /// When the last tick started [ns].
     last_start: u64,
+    /// When the last tick's sample went out [ns]: where the wait for its
+    /// answer begins, within a few bookkeeping steps.
+    last_end: u64,
     /// Ticks left without a rest after the supervisor's ring.
     awake: u32,
     /// The sample out last, sent again to a controller that missed it.
@@ -598,6 +608,7 @@ impl<'a> Lockstep<'a> {
             patience: Patience::new(now),
             orphaned: false,
             last_start: now,
+            last_end: now,
             awake: 0,
             fb,
         }
@@ -614,7 +625,7 @@ impl<'a> Lockstep<'a> {
         status: &mut Status,
         stop: &Shutdown,
     ) {
-        let waited = rt::now_ns();
+        let waited = self.last_end;
         let mut republished = 0;
         let mut spins = 0u32;
         if self.idle_period_ns.is_some() && hal.controller_idle() {

@@ -35,7 +35,7 @@ use crate::drive::{CurrentSegment, Drive};
 use crate::dynamics::{Dynamics, FlexState, State, StepError};
 use crate::sensors::Sensors;
 use cell_shared::channels::Fault;
-use cell_shared::kinematics::KinematicsError;
+use cell_shared::kinematics::{KinematicsError, Pose};
 use cell_shared::CellConfig;
 use nalgebra::Vector3;
 
@@ -72,6 +72,9 @@ pub struct Plant {
     arm: Option<State>,
     home_arm: Option<State>,
     position_m: Vector3<f64>,
+    /// The last pose computed, of the arm angles: the next step of a rigid
+    /// joint starts from it when the angles have not moved since.
+    pose: Option<Pose>,
     substeps: u32,
     sensors: Sensors,
     enabled: bool,
@@ -128,6 +131,7 @@ impl Plant {
             arm: home_arm,
             home_arm,
             position_m: position,
+            pose: None,
             substeps: cfg.plant.substeps.max(1),
             sensors: Sensors::new(cfg),
             enabled: false,
@@ -148,6 +152,7 @@ impl Plant {
         self.arm = self.home_arm;
         self.sensors.reset();
         self.position_m = self.home_position_m;
+        self.pose = None;
         self.fault = Fault::None;
         self.clamped = false;
         self.rejected = false;
@@ -183,9 +188,13 @@ impl Plant {
             self.state.dtheta_rad_s = Vector3::zeros();
             return;
         }
-        let result = self
-            .dynamics
-            .advance(&mut self.state, &segments, dt_s, self.substeps);
+        let result = self.dynamics.advance(
+            &mut self.state,
+            self.pose.as_ref(),
+            &segments,
+            dt_s,
+            self.substeps,
+        );
         self.settle(result, self.state.theta_rad);
     }
 
@@ -202,8 +211,11 @@ impl Plant {
                 self.trip(Fault::JointLimit);
             }
         }
-        match self.dynamics.delta().forward(&arm_theta_rad) {
-            Ok(p) => self.position_m = p,
+        match self.dynamics.delta().pose(&arm_theta_rad) {
+            Ok(p) => {
+                self.position_m = *p.position_m();
+                self.pose = Some(p);
+            }
             Err(e) => {
                 self.kinematic_error = Some(e);
                 self.trip(Fault::JointLimit);
