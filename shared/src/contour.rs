@@ -10,16 +10,28 @@
 /// Distance from `p` to the segment `a`-`b` [m].
 #[inline]
 pub fn point_segment_distance(p: &[f64; 3], a: &[f64; 3], b: &[f64; 3]) -> f64 {
+    squared_distance(p, a, b).sqrt()
+}
+
+/// `point_segment_distance` squared [m^2].
+#[inline]
+fn squared_distance(p: &[f64; 3], a: &[f64; 3], b: &[f64; 3]) -> f64 {
     let ab = [b[0] - a[0], b[1] - a[1], b[2] - a[2]];
     let ap = [p[0] - a[0], p[1] - a[1], p[2] - a[2]];
     let len2 = ab[0] * ab[0] + ab[1] * ab[1] + ab[2] * ab[2];
-    let t = if len2 > 0.0 {
-        ((ap[0] * ab[0] + ap[1] * ab[1] + ap[2] * ab[2]) / len2).clamp(0.0, 1.0)
-    } else {
+    let along = ap[0] * ab[0] + ap[1] * ab[1] + ap[2] * ab[2];
+    // The projection's parameter, clamped to the segment: the same value as
+    // `(along / len2).clamp(0.0, 1.0)`, dividing only when it falls inside,
+    // which it does for one or two of the segments a search looks at.
+    let t = if !(len2 > 0.0) || along <= 0.0 {
         0.0
+    } else if along >= len2 {
+        1.0
+    } else {
+        along / len2
     };
     let d = [ap[0] - t * ab[0], ap[1] - t * ab[1], ap[2] - t * ab[2]];
-    (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt()
+    d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
 }
 
 /// Segments examined beyond the current best before the search stops.
@@ -56,9 +68,10 @@ impl ContourTracker {
             return None;
         }
         let last_seg = hi - 2;
-        let d = |s: usize| point_segment_distance(p, &point(s), &point(s + 1));
+        let squared = |s: usize| squared_distance(p, &point(s), &point(s + 1));
         let mut best = self.seg.clamp(lo, last_seg);
-        let mut best_d = d(best);
+        let mut best_d2 = squared(best);
+        let mut best_d = best_d2.sqrt();
         for dir in [1isize, -1] {
             let mut s = best;
             let mut since_better = 0;
@@ -68,9 +81,13 @@ impl ContourTracker {
                     break;
                 }
                 s = next as usize;
-                let ds = d(s);
-                if ds < best_d {
-                    best_d = ds;
+                let ds2 = squared(s);
+                // The root only where the square may be nearer: sqrt is
+                // monotonic, so this picks what comparing distances picks,
+                // without a root per segment (66 a tick).
+                if ds2 < best_d2 && ds2.sqrt() < best_d {
+                    best_d2 = ds2;
+                    best_d = ds2.sqrt();
                     best = s;
                     since_better = 0;
                 } else {
@@ -301,6 +318,49 @@ mod tests {
             let lo = k.saturating_sub(200);
             let slow = distance_to_polyline(&p, &pts[lo..(k + 200).min(pts.len())]).unwrap();
             assert!((fast - slow).abs() < 1e-12, "k={k} fast={fast} slow={slow}");
+        }
+    }
+
+    /// The search on distances, one root per segment.
+    fn search_on_distances(seg: &mut usize, p: &[f64; 3], pts: &[[f64; 3]]) -> f64 {
+        let d = |s: usize| point_segment_distance(p, &pts[s], &pts[s + 1]);
+        let (mut best, mut best_d) = (*seg, d(*seg));
+        for dir in [1isize, -1] {
+            let (mut s, mut since_better) = (best, 0);
+            while since_better < LOOK_AHEAD {
+                let next = s as isize + dir;
+                if next < 0 || next > pts.len() as isize - 2 {
+                    break;
+                }
+                s = next as usize;
+                if d(s) < best_d {
+                    (best, best_d, since_better) = (s, d(s), 0);
+                } else {
+                    since_better += 1;
+                }
+            }
+        }
+        *seg = best;
+        best_d
+    }
+
+    #[test]
+    fn tracker_takes_the_segments_a_search_on_distances_takes() {
+        // Points on a 1 um grid: many segments at exactly equal distances.
+        let q = |x: f64| (x * 1e6).round() * 1e-6;
+        let pts: Vec<[f64; 3]> = circle(4_000, 0.01).iter().map(|p| p.map(q)).collect();
+        let (mut tr, mut seg) = (ContourTracker::default(), 0);
+        for k in 0..3_900usize {
+            let a = k as f64 / 4_000.0 * std::f64::consts::TAU;
+            let r = 0.01 + 3e-6 * (k as f64 * 0.37).sin();
+            let p = [q(r * a.cos()), q(r * a.sin()), 0.0];
+            let fast = tr.distance(&p, 0, pts.len(), |i| pts[i]).unwrap();
+            let plain = search_on_distances(&mut seg, &p, &pts);
+            assert_eq!(
+                (fast.to_bits(), tr.segment()),
+                (plain.to_bits(), seg),
+                "k={k}"
+            );
         }
     }
 
