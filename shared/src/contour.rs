@@ -23,12 +23,14 @@ fn squared_distance(p: &[f64; 3], a: &[f64; 3], b: &[f64; 3]) -> f64 {
     // The projection's parameter, clamped to the segment: the same value as
     // `(along / len2).clamp(0.0, 1.0)`, dividing only when it falls inside,
     // which it does for one or two of the segments a search looks at.
-    let t = if !(len2 > 0.0) || along <= 0.0 {
-        0.0
-    } else if along >= len2 {
-        1.0
+    let t = if len2 > 0.0 && (along > 0.0 || along.is_nan()) {
+        if along >= len2 {
+            1.0
+        } else {
+            along / len2
+        }
     } else {
-        along / len2
+        0.0
     };
     let d = [ap[0] - t * ab[0], ap[1] - t * ab[1], ap[2] - t * ab[2]];
     d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
