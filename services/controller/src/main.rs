@@ -377,7 +377,7 @@ impl<'a> Loop<'a> {
             self.handle_requests(cycle);
             self.fill_references(cycle);
             self.account(&fb, tick, Timing { clock, start, end }, stop);
-            self.push_status(cycle, false);
+            self.push_status_at(cycle, end, false);
         }
         // --- hot path end ---
         Ok(())
@@ -749,7 +749,12 @@ impl<'a> Loop<'a> {
 
     #[inline]
     fn push_status(&mut self, cycle: &Cycle, force: bool) {
-        let now = rt::now_ns();
+        self.push_status_at(cycle, rt::now_ns(), force);
+    }
+
+    /// `push_status` with the time the loop has just read: a clock read costs
+    /// about 30 ns on these VMs, a few percent of a lockstep tick.
+    fn push_status_at(&mut self, cycle: &Cycle, now: u64, force: bool) {
         if !force && !self.status.due(now) {
             return;
         }

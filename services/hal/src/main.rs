@@ -228,8 +228,8 @@ impl Status {
         self.push_at(hal, rt::now_ns(), force);
     }
 
-    /// `push` with the time already read: a clock read costs the loop about
-    /// as much as its whole bookkeeping.
+    /// `push` with the time the loop has just read: a clock read costs
+    /// about 30 ns on these VMs, a few percent of a lockstep tick.
     #[inline]
     fn push_at(&mut self, hal: &Hal, now: u64, force: bool) {
         if force || self.outbox.due(now) {
