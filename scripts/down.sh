@@ -9,17 +9,14 @@ quiet=0
 [ "${1:-}" = "--quiet" ] && quiet=1
 say() { [ "$quiet" = 1 ] || echo "$@"; }
 
-# Processes: by pid file first, then any cell binary still running in this domain.
+# Processes: by pid file first, then any cell binary still running in this
+# domain. The supervisor comes first, so it has its signal before the others
+# go and does not report their exit as a fault.
 pids=()
-for f in "$rundir"/*.pid; do
-    [ -f "$f" ] || continue
-    p="$(cat "$f")"
-    # A pid file outlives its process; a reused pid is someone else's.
-    case "$(tr '\0' ' ' 2>/dev/null <"/proc/$p/cmdline")" in
-        */cell-*) pids+=("$p") ;;
-    esac
-    rm -f "$f"
-done
+while read -r name p; do
+    if [ "$name" = supervisor ]; then pids=("$p" "${pids[@]}"); else pids+=("$p"); fi
+done < <("$root/scripts/cell-pids.sh" "$rundir")
+rm -f "$rundir"/*.pid
 for p in $(pgrep -f -x '.*/(cell-hal|cell-controller|cell-supervisor|cell-logger|cell-bridge|cell-view)( .*)?' 2>/dev/null); do
     if tr '\0' '\n' <"/proc/$p/environ" 2>/dev/null | grep -qx "CELL_DOMAIN=$domain" ||
        { [ "$domain" = cell ] && ! tr '\0' '\n' <"/proc/$p/environ" 2>/dev/null | grep -q '^CELL_DOMAIN='; }; then
@@ -27,7 +24,6 @@ for p in $(pgrep -f -x '.*/(cell-hal|cell-controller|cell-supervisor|cell-logger
     fi
 done
 if [ ${#pids[@]} -gt 0 ]; then
-    # Supervisor first so it does not report the others' exit as a fault.
     kill -TERM "${pids[@]}" 2>/dev/null
     for _ in $(seq 1 50); do
         alive=0

@@ -9,15 +9,7 @@ cargo build --release --bins
 # realtime cells need it: two spinning cells on two cores starve each other.
 for dir in run/*/; do
     domain="$(basename "$dir")"
-    live=0
-    for f in "$dir"*.pid; do
-        [ -f "$f" ] || continue
-        # A pid file outlives its process; a reused pid is someone else's.
-        case "$(tr '\0' ' ' 2>/dev/null <"/proc/$(cat "$f")/cmdline")" in
-            */cell-*) live=1 ;;
-        esac
-    done
-    [ "$live" = 1 ] || continue
+    [ -n "$(scripts/cell-pids.sh "$dir")" ] || continue
     again="scripts/up.sh"
     [ "$domain" = cell ] || again="CELL_DOMAIN=$domain $again"
     echo "test.sh: stopping the cell '$domain' that scripts/up.sh started: the tests need both CPUs ($again starts it again)" >&2
