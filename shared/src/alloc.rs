@@ -280,12 +280,13 @@ mod tests {
             // Held by another thread and freed there: the block comes back.
             let held: Vec<Box<[u8; 64]>> = (0..BLOCKS).map(|_| Box::new([7; 64])).collect();
             let (heap, pooled) = (thread_allocations(), thread_pooled());
-            let extra = Box::new([1u8; 64]);
+            // black_box: an allocation nothing reads may be elided.
+            let extra = std::hint::black_box(Box::new([1u8; 64]));
             assert_eq!((thread_allocations(), thread_pooled()), (heap + 1, pooled));
             drop(extra);
             std::thread::spawn(move || drop(held)).join().unwrap();
             let pooled = thread_pooled();
-            let again = Box::new([2u8; 64]);
+            let again = std::hint::black_box(Box::new([2u8; 64]));
             assert_eq!(thread_pooled(), pooled + 1);
             // Grown past a block: moved to the heap with its contents.
             let mut v: Vec<u8> = Vec::with_capacity(8);

@@ -9,7 +9,7 @@
 //! plots.
 
 use anyhow::{anyhow, bail, Result};
-use cell_shared::channels::{self, tm_flags, TelemetryBlock};
+use cell_shared::channels::{self, tm_flags, TelemetryBlock, TelemetrySample};
 use cell_shared::config::{ClockMode, Law};
 use cell_shared::ipc::{self, CellNode};
 use cell_shared::rpc::{JobSummary, Request, Response, RunRequest};
@@ -160,22 +160,19 @@ pub fn record(
         x_ref_m: Vec::new(),
     };
     let mut t0 = None;
+    let mut take = |run: &mut Run, finished: bool| {
+        each_contour_sample(&telemetry, job_id, |s| {
+            run.t_s
+                .push(s.time_ns as f64 * 1e-9 - origin(&mut t0, s, finished));
+            run.e_m.push(s.contour_error_m);
+            run.x_m.push(s.x_m);
+            run.x_ref_m.push(s.x_ref_m);
+        })
+    };
     let started = Instant::now();
     let mut last_poll = Instant::now();
     loop {
-        while let Ok(Some(b)) = telemetry.receive() {
-            let b: &TelemetryBlock = &b;
-            for s in &b.samples[..(b.count as usize).min(b.samples.len())] {
-                if s.job_id == job_id && s.flags & tm_flags::CONTOUR != 0 {
-                    let t = s.time_ns as f64 * 1e-9;
-                    let start = *t0.get_or_insert(t);
-                    run.t_s.push(t - start);
-                    run.e_m.push(s.contour_error_m);
-                    run.x_m.push(s.x_m);
-                    run.x_ref_m.push(s.x_ref_m);
-                }
-            }
-        }
+        take(&mut run, false);
         if last_poll.elapsed() > Duration::from_millis(50) {
             last_poll = Instant::now();
             match call(&Request::Job { job_id })? {
@@ -188,16 +185,7 @@ pub fn record(
                         .ok_or_else(|| anyhow!("job {job_id} finished without a summary"))?;
                     // The last blocks may still be in flight.
                     std::thread::sleep(Duration::from_millis(20));
-                    while let Ok(Some(b)) = telemetry.receive() {
-                        for s in &b.samples[..(b.count as usize).min(b.samples.len())] {
-                            if s.job_id == job_id && s.flags & tm_flags::CONTOUR != 0 {
-                                run.t_s.push(s.time_ns as f64 * 1e-9 - t0.unwrap_or(0.0));
-                                run.e_m.push(s.contour_error_m);
-                                run.x_m.push(s.x_m);
-                                run.x_ref_m.push(s.x_ref_m);
-                            }
-                        }
-                    }
+                    take(&mut run, true);
                     return Ok(run);
                 }
                 Response::Job(_) => {}
@@ -307,6 +295,32 @@ fn start_ijc(call: &dyn Fn(&Request) -> Result<Response>) -> Result<u64> {
     }
 }
 
+/// Hands each of the job's contour samples received so far to `take`.
+fn each_contour_sample(
+    telemetry: &ipc::Sub<TelemetryBlock>,
+    job_id: u64,
+    mut take: impl FnMut(&TelemetrySample),
+) {
+    while let Ok(Some(b)) = telemetry.receive() {
+        for s in &b.samples[..(b.count as usize).min(b.samples.len())] {
+            if s.job_id == job_id && s.flags & tm_flags::CONTOUR != 0 {
+                take(s);
+            }
+        }
+    }
+}
+
+/// The time origin of a job's contour samples [s]: while the job runs, its
+/// first sample sets it; samples that arrive after it has finished only use
+/// the origin there is.
+fn origin(t0: &mut Option<f64>, s: &TelemetrySample, finished: bool) -> f64 {
+    if finished {
+        t0.unwrap_or(0.0)
+    } else {
+        *t0.get_or_insert(s.time_ns as f64 * 1e-9)
+    }
+}
+
 /// A job's contour samples: time from its first sample [s], error [m], tick.
 #[derive(Default)]
 struct Trace {
@@ -317,25 +331,15 @@ struct Trace {
 }
 
 impl Trace {
-    /// Takes in the job's contour samples received so far. While the job
-    /// runs, the first sample sets the time origin; the samples that arrive
-    /// after it has finished only use the origin there is.
+    /// Takes in the job's contour samples received so far (`origin` says
+    /// where their time starts).
     fn drain(&mut self, telemetry: &ipc::Sub<TelemetryBlock>, job_id: u64, finished: bool) {
-        while let Ok(Some(b)) = telemetry.receive() {
-            for s in &b.samples[..(b.count as usize).min(b.samples.len())] {
-                if s.job_id == job_id && s.flags & tm_flags::CONTOUR != 0 {
-                    let ts = s.time_ns as f64 * 1e-9;
-                    let origin = if finished {
-                        self.t0.unwrap_or(0.0)
-                    } else {
-                        *self.t0.get_or_insert(ts)
-                    };
-                    self.t.push(ts - origin);
-                    self.e.push(s.contour_error_m);
-                    self.ticks.push(s.tick);
-                }
-            }
-        }
+        each_contour_sample(telemetry, job_id, |s| {
+            self.t
+                .push(s.time_ns as f64 * 1e-9 - origin(&mut self.t0, s, finished));
+            self.e.push(s.contour_error_m);
+            self.ticks.push(s.tick);
+        });
     }
 
     /// Switch while IJC's error is large, so there is something to settle from.
