@@ -368,6 +368,11 @@ mod tests {
                 "tracking_error_bound_rad = 1.5 ",
                 "handover.tracking_error_bound_rad",
             ),
+            (
+                "shadow_timeout_ms = 1000 ",
+                "shadow_timeout_ms = 1001 ",
+                "handover.shadow_timeout_ms",
+            ),
         ] {
             assert!(shipped().contains(from), "{from}");
             let e =

@@ -109,6 +109,16 @@ impl CellConfig {
                 "must be at most half of controller.max_reference_step_rad: the controller handed back would refuse the job",
             );
         }
+        // Lockstep holds the tick while it waits for a silent shadow; the live
+        // controller, which gets no sample meanwhile, must not take that wait
+        // for a lost HAL before the shadow is dropped.
+        if h.shadow_timeout_ms * 2 > self.drive.lockstep_timeout_ms {
+            return c.fail(
+                "handover.shadow_timeout_ms",
+                h.shadow_timeout_ms,
+                "must be at most half of drive.lockstep_timeout_ms: the live controller would take the HAL for lost while it waits for a silent shadow",
+            );
+        }
         Ok(())
     }
 
