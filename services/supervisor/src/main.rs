@@ -48,8 +48,11 @@ const CYCLE: Duration = Duration::from_millis(1);
 /// stream or wait for, its loops tick at `cell.lockstep_idle_hz`, and an
 /// operator's request rings it awake (`Side::Operator`).
 const IDLE_CYCLE: Duration = Duration::from_millis(100);
-/// Dead nodes (crashed clients) are cleaned up this often.
-const CLEANUP_PERIOD: Duration = Duration::from_secs(1);
+/// Dead nodes (crashed clients) are cleaned up this often. A sweep reads
+/// every node's details (a file each): at once a second it was about half
+/// of an idle supervisor's CPU. A client that finds the RPC's slots taken
+/// sweeps first itself (`RpcClient::connect`), so this is only tidying.
+const CLEANUP_PERIOD: Duration = Duration::from_secs(10);
 /// How long the HAL and controller have to show up after the supervisor starts.
 const STARTUP_GRACE: Duration = Duration::from_secs(5);
 const STATE_PERIOD: Duration = Duration::from_millis(50);

@@ -21,7 +21,7 @@ use crate::schema::Payload;
 
 use iceoryx2::port::publisher::{Publisher, PublisherCreateError};
 
-use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::port::subscriber::{Subscriber, SubscriberCreateError};
 
 use iceoryx2::prelude::*;
 
@@ -195,24 +195,26 @@ pub fn publisher<T: Payload + Debug + ZeroCopySend>(
     spec: &Spec<T>,
 ) -> Result<Pub<T>, IpcError> {
     let f = service(node, spec)?;
-    f.publisher_builder()
-        .max_loaned_samples(2)
-        .create()
-        .map_err(|e| match e {
-            PublisherCreateError::ExceedsMaxSupportedPublishers => {
-                let mut ids = Vec::new();
-                f.dynamic_config().list_publishers(|p| {
-                    ids.push(p.node_id);
-                    CallbackProgression::Continue
-                });
-                taken("publisher", spec.name, spec.qos.max_publishers, &ids)
-            }
-            e => IpcError::Port {
-                port: "publisher",
-                channel: spec.name.into(),
-                detail: format!("{e:?}"),
-            },
-        })
+    with_dead_swept(
+        node,
+        || f.publisher_builder().max_loaned_samples(2).create(),
+        |e| matches!(e, PublisherCreateError::ExceedsMaxSupportedPublishers),
+    )
+    .map_err(|e| match e {
+        PublisherCreateError::ExceedsMaxSupportedPublishers => {
+            let mut ids = Vec::new();
+            f.dynamic_config().list_publishers(|p| {
+                ids.push(p.node_id);
+                CallbackProgression::Continue
+            });
+            taken("publisher", spec.name, spec.qos.max_publishers, &ids)
+        }
+        e => IpcError::Port {
+            port: "publisher",
+            channel: spec.name.into(),
+            detail: format!("{e:?}"),
+        },
+    })
 }
 
 /// Sends `v` on a loop channel: loan, write, send. A failed loan (every
@@ -263,16 +265,39 @@ pub fn subscriber<T: Payload + Debug + ZeroCopySend>(
     buffer: Option<usize>,
 ) -> Result<Sub<T>, IpcError> {
     let f = service(node, spec)?;
-    let b = f.subscriber_builder();
-    let b = match buffer {
-        Some(n) => b.buffer_size(n.min(spec.qos.buffer)),
-        None => b,
+    let build = || {
+        let b = f.subscriber_builder();
+        match buffer {
+            Some(n) => b.buffer_size(n.min(spec.qos.buffer)),
+            None => b,
+        }
+        .create()
     };
-    b.create().map_err(|e| IpcError::Port {
+    with_dead_swept(node, build, |e| {
+        matches!(e, SubscriberCreateError::ExceedsMaxSupportedSubscribers)
+    })
+    .map_err(|e| IpcError::Port {
         port: "subscriber",
         channel: spec.name.into(),
         detail: format!("{e:?}"),
     })
+}
+
+/// `create()`, and once more after a sweep of dead nodes when the service is
+/// full (`full`): a crashed process's ports hold their slots until someone
+/// sweeps, and the supervisor sweeps only every few seconds.
+pub(crate) fn with_dead_swept<T, E>(
+    node: &CellNode,
+    create: impl Fn() -> Result<T, E>,
+    full: impl Fn(&E) -> bool,
+) -> Result<T, E> {
+    match create() {
+        Err(e) if full(&e) => {
+            let _ = node.try_cleanup_dead_nodes();
+            create()
+        }
+        other => other,
+    }
 }
 
 /// A live service of the domain, as discovery sees it.

@@ -123,19 +123,27 @@ pub struct RpcClient {
 }
 
 impl RpcClient {
+    /// A client of the supervisor's RPC. With every slot taken it frees
+    /// those of crashed clients first (their nodes are dead) and tries once
+    /// more: the supervisor's own sweep of dead nodes is slow.
     pub fn connect(node: &CellNode) -> Result<RpcClient, CallError> {
         let domain = domain()?;
         let factory = rpc_factory(node, false).map_err(|_| CallError::NoCell(domain.clone()))?;
-        let client = factory
-            .client_builder()
-            .initial_max_slice_len(RPC_MAX_REQUEST)
-            .create()
-            .map_err(|e| match e {
-                iceoryx2::service::port_factory::client::ClientCreateError::ExceedsMaxSupportedClients => {
-                    CallError::Busy(domain.clone())
-                }
-                e => client_error(format!("{e:?}")).into(),
-            })?;
+        use iceoryx2::service::port_factory::client::ClientCreateError;
+        let client = super::with_dead_swept(
+            node,
+            || {
+                factory
+                    .client_builder()
+                    .initial_max_slice_len(RPC_MAX_REQUEST)
+                    .create()
+            },
+            |e| matches!(e, ClientCreateError::ExceedsMaxSupportedClients),
+        )
+        .map_err(|e| match e {
+            ClientCreateError::ExceedsMaxSupportedClients => CallError::Busy(domain.clone()),
+            e => client_error(format!("{e:?}")).into(),
+        })?;
         Ok(RpcClient {
             factory,
             client,
