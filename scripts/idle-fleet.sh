@@ -17,7 +17,8 @@ cfg="$(mktemp -d)"
 prefix="fleet$$x"
 cleanup() {
     for (( i = 0; i < n; i++ )); do CELL_DOMAIN="$prefix$i" scripts/down.sh --quiet >/dev/null 2>&1 || true; done
-    rm -rf "$cfg"
+    # The cells' logs go with them: each run would leave N directories in run/.
+    rm -rf "$cfg" "$root/run/$prefix"*
 }
 trap cleanup EXIT
 hub="unixsock-stream/${CELL_SOCKET_DIR:-/tmp/cell-$(id -u)}/${prefix}0.bridge.sock"
