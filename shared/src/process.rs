@@ -69,6 +69,66 @@ impl std::fmt::Display for Process {
     }
 }
 
+/// What `/proc` says of a process.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ProcState {
+    /// It runs, or sleeps, or waits on the disk.
+    Running,
+    /// Stopped by a signal (SIGSTOP) or a debugger: it may go on.
+    Stopped,
+    /// It no longer runs: no such pid, or a zombie waiting to be reaped.
+    Gone,
+}
+
+/// What became of `pid`, from its `/proc/<pid>/stat`, without allocating:
+/// a loop thread may ask it while it waits for that process. A zombie is
+/// gone, though `kill(pid, 0)` would still find it.
+pub fn proc_state(pid: u32) -> ProcState {
+    let mut path = [0u8; 32];
+    let mut n = 0;
+    for part in [&b"/proc/"[..], digits(pid, &mut [0u8; 10]), b"/stat"] {
+        path[n..n + part.len()].copy_from_slice(part);
+        n += part.len();
+    }
+    // SAFETY: `path` is NUL-terminated (zeroed past `n`); the descriptor is
+    // ours alone and closed before returning; `read` writes within `buf`.
+    let mut buf = [0u8; 256];
+    let len = unsafe {
+        let fd = libc::open(path.as_ptr().cast(), libc::O_RDONLY | libc::O_CLOEXEC);
+        if fd < 0 {
+            return ProcState::Gone;
+        }
+        let len = libc::read(fd, buf.as_mut_ptr().cast(), buf.len());
+        libc::close(fd);
+        len
+    };
+    let stat = &buf[..usize::try_from(len).unwrap_or(0)];
+    // The state is the field after the parenthesised command name, which
+    // may itself hold ')' or spaces.
+    let state = stat
+        .iter()
+        .rposition(|&b| b == b')')
+        .and_then(|at| stat.get(at + 2));
+    match state {
+        Some(b'T' | b't') => ProcState::Stopped,
+        Some(b'Z' | b'X') | None => ProcState::Gone,
+        Some(_) => ProcState::Running,
+    }
+}
+
+/// The decimal digits of `v`, written into the end of `out`.
+fn digits(mut v: u32, out: &mut [u8; 10]) -> &[u8] {
+    let mut at = out.len();
+    loop {
+        at -= 1;
+        out[at] = b'0' + (v % 10) as u8;
+        v /= 10;
+        if v == 0 {
+            return &out[at..];
+        }
+    }
+}
+
 /// Logs to stderr, level from `RUST_LOG` (default info).
 pub fn init_logging() {
     let filter =
@@ -123,6 +183,36 @@ mod tests {
             assert!(e.contains(bad), "{e}");
         }
         assert!(parse_seconds("1e30").unwrap_err().contains("864000"));
+    }
+
+    #[test]
+    fn proc_state_tells_running_stopped_and_gone_apart() {
+        assert_eq!(proc_state(std::process::id()), ProcState::Running);
+        let mut child = std::process::Command::new("sleep")
+            .arg("30")
+            .spawn()
+            .unwrap();
+        let pid = child.id();
+        assert_eq!(proc_state(pid), ProcState::Running);
+        // SAFETY: plain signals to our own child.
+        unsafe { libc::kill(pid as i32, libc::SIGSTOP) };
+        let stopped = (0..200).any(|_| {
+            std::thread::sleep(std::time::Duration::from_millis(5));
+            proc_state(pid) == ProcState::Stopped
+        });
+        assert!(stopped, "{:?}", proc_state(pid));
+        unsafe { libc::kill(pid as i32, libc::SIGKILL) };
+        // Killed and not yet reaped: a zombie, which is gone.
+        let zombie = (0..200).any(|_| {
+            std::thread::sleep(std::time::Duration::from_millis(5));
+            proc_state(pid) == ProcState::Gone
+        });
+        assert!(zombie, "{:?}", proc_state(pid));
+        child.wait().unwrap();
+        assert_eq!(proc_state(pid), ProcState::Gone);
+        assert_eq!(proc_state(u32::MAX), ProcState::Gone);
+        assert_eq!(digits(0, &mut [0; 10]), b"0");
+        assert_eq!(digits(4_294_967_295, &mut [0; 10]), b"4294967295");
     }
 
     #[test]

@@ -280,6 +280,9 @@ wire_enum! {
         /// Within the window, a joint lagged its reference by more than
         /// `handover.tracking_error_bound_rad`.
         TrackingError = 7 => "tracking-error",
+        /// The shadow's process is gone (exited, or killed) while a
+        /// lockstep tick waited for its answer.
+        Exited = 8 => "exited",
     }
 }
 

@@ -89,6 +89,8 @@ fn a_same_law_hand_over_mid_job_is_bit_identical_and_the_old_one_can_die() {
     let s = cell.wait_until("the dead shadow dropped", Duration::from_secs(10), |s| {
         s.shadow.is_none()
     });
+    // Found gone while a tick waited for it, not merely silent for its timeout.
+    assert!(s.handover.shadow_end.ends_with(": exited"), "{s}");
     assert!(s.healthy(), "{s}");
     assert!(tick > 0 && s.handover.live_pid == shadow_pid, "{s}");
     // The new live controller runs the next job as the old one did.

@@ -9,11 +9,11 @@ use cell_hal::pacer::{Pacer, TickStart};
 use cell_hal::plant::Plant;
 use cell_shared::alloc::HotCount;
 use cell_shared::channels::CurrentCommand;
-use cell_shared::channels::{self, HalFeedback, HalRequest, HalStatus};
+use cell_shared::channels::{self, HalFeedback, HalRequest, HalStatus, HandoverReason};
 use cell_shared::config::{CellConfig, ClockMode, LockstepWait};
 use cell_shared::doorbell::{Doorbell, Patience, Side};
 use cell_shared::ipc::{self, Pub, Sub};
-use cell_shared::process::Process;
+use cell_shared::process::{self, ProcState, Process};
 use cell_shared::rt::{self, LoopTimer, Role, RoleCpus, Sched, Shutdown};
 use cell_shared::status::Outbox;
 use clap::Parser;
@@ -482,9 +482,14 @@ fn rest_until(
     }
 }
 
+/// How often a lockstep wait for the shadow asks `/proc` whether it still
+/// runs: a live shadow answers within microseconds.
+const SHADOW_LOOK_NS: u64 = 1_000_000;
+
 /// Lockstep: a shadow computes on every sample, so tick k waits for its
 /// answer to k - 1 too, up to `handover.shadow_timeout_ms`; a shadow silent
-/// longer is dropped. Its answer changes nothing of the live one's.
+/// longer, or found gone, is dropped. Its answer changes nothing of the
+/// live one's.
 fn wait_for_shadow(
     cfg: &CellConfig,
     hal: &mut Hal,
@@ -498,6 +503,7 @@ fn wait_for_shadow(
     }
     let t0 = rt::now_ns();
     let limit_ns = cfg.handover.shadow_timeout_ms * 1_000_000;
+    let mut looked_ns = t0;
     let mut spins = 0u32;
     while !hal.owners.shadow_answered(k - 1) && !stop.requested() {
         match ports.commands.receive() {
@@ -514,9 +520,17 @@ fn wait_for_shadow(
             // A long wait must not look like a dead HAL to the supervisor.
             status.push(hal, false);
         }
-        if rt::now_ns() - t0 > limit_ns {
-            hal.owners
-                .drop_shadow(cell_shared::channels::HandoverReason::Silent);
+        let now = rt::now_ns();
+        if now - t0 > limit_ns {
+            hal.owners.drop_shadow(HandoverReason::Silent);
+        } else if now - looked_ns > SHADOW_LOOK_NS {
+            // A shadow that died answers nothing: let go of it now instead
+            // of holding the cell for the whole timeout. A stopped one may
+            // go on, and keeps its timeout.
+            looked_ns = now;
+            if process::proc_state(hal.owners.shadow()) == ProcState::Gone {
+                hal.owners.drop_shadow(HandoverReason::Exited);
+            }
         }
     }
 }

@@ -20,7 +20,7 @@ use cell_shared::config::{CellConfig, ClockMode, Law};
 use cell_shared::doorbell::{Pulse, Side};
 use cell_shared::ipc::{self, CellNode, Pub, RpcActive, RpcServer, Sub};
 use cell_shared::kinematics::Delta;
-use cell_shared::process::Process;
+use cell_shared::process::{self, ProcState, Process};
 use cell_shared::rpc::{
     self, CellState, CellStatus, HalInfo, JobReport, Liveness, Processes, Request, Response,
     RunRequest,
@@ -312,17 +312,10 @@ fn gone(pid: Option<u32>) -> Gone {
     let Some(pid) = pid.filter(|p| *p != 0) else {
         return Gone::Silent;
     };
-    // The state is the field after the parenthesised command name.
-    match std::fs::read_to_string(format!("/proc/{pid}/stat")) {
-        Err(_) => Gone::Exited(pid),
-        Ok(stat) => match stat
-            .rsplit_once(')')
-            .and_then(|(_, r)| r.trim().chars().next())
-        {
-            Some('T' | 't') => Gone::Stopped(pid),
-            Some('Z' | 'X') | None => Gone::Exited(pid),
-            Some(_) => Gone::Hung(pid),
-        },
+    match process::proc_state(pid) {
+        ProcState::Gone => Gone::Exited(pid),
+        ProcState::Stopped => Gone::Stopped(pid),
+        ProcState::Running => Gone::Hung(pid),
     }
 }
 
