@@ -122,22 +122,74 @@ pub(crate) fn wait_for(
 ) -> Result<JobReport> {
     let bar = cell_lab::progress::Steps::new(&format!("job {job_id}"), 1, !progress);
     let t0 = Instant::now();
+    let mut poll = Poll::default();
     loop {
-        match link.call(&Request::Job { job_id })? {
+        let pause = match link.call(&Request::Job { job_id })? {
             Response::Job(r) if r.finished => return Ok(r),
-            Response::Job(r) => bar.at(r.progress, r.total, r.state.name()),
+            Response::Job(r) => {
+                bar.at(r.progress, r.total, r.state.name());
+                poll.next(r.progress, r.total, Instant::now())
+            }
             Response::Error(e) => bail!("{e}"),
             other => bail!("unexpected answer from the supervisor: {other:?}"),
-        }
+        };
         if t0.elapsed() > timeout {
             bail!(
                 "job {job_id} not done after {:.0} s (it keeps running; `cellctl abort` stops it)",
                 timeout.as_secs_f64()
             );
         }
-        // A lockstep job can finish in a few hundred ms: a coarse poll would
-        // be a visible share of its wall time. One call costs the supervisor
-        // microseconds.
-        std::thread::sleep(Duration::from_millis(5));
+        std::thread::sleep(pause);
+    }
+}
+
+/// When to ask about a running job again. Near its end every `FINE`, so
+/// `--wait` returns within a few ms of it (a lockstep job can take a few
+/// hundred ms in all); before, half the time its progress says is left, up
+/// to `COARSE`: on two CPUs each call wakes this process and the supervisor,
+/// and either preempts a loop of the cell.
+#[derive(Debug, Default)]
+struct Poll {
+    /// The first progress seen moving, and when.
+    since: Option<(u64, Instant)>,
+}
+
+impl Poll {
+    const FINE: Duration = Duration::from_millis(5);
+    const COARSE: Duration = Duration::from_millis(50);
+
+    fn next(&mut self, progress: u64, total: u64, now: Instant) -> Duration {
+        let Some((from, at)) = self.since.filter(|(from, _)| progress > *from) else {
+            if progress > 0 && self.since.is_none() {
+                self.since = Some((progress, now));
+            }
+            return Self::FINE;
+        };
+        let rate = (progress - from) as f64 / now.duration_since(at).as_secs_f64().max(1e-9);
+        let left_s = total.saturating_sub(progress) as f64 / rate;
+        Duration::from_secs_f64(left_s / 2.0).clamp(Self::FINE, Self::COARSE)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn polls_finely_until_the_job_moves_and_again_near_its_end() {
+        let t0 = Instant::now();
+        let at = |ms: u64| t0 + Duration::from_millis(ms);
+        let mut p = Poll::default();
+        // Planned, not moving yet; then moving, with no rate yet.
+        assert_eq!(p.next(0, 70_000, at(0)), Poll::FINE);
+        assert_eq!(p.next(1_000, 70_000, at(5)), Poll::FINE);
+        // 100 samples a ms: 590 ms left is far, 40 ms left is near.
+        assert_eq!(p.next(11_000, 70_000, at(105)), Poll::COARSE);
+        assert_eq!(p.next(66_000, 70_000, at(655)), Duration::from_millis(20));
+        assert_eq!(p.next(69_900, 70_000, at(694)), Poll::FINE);
+        // A stalled job is asked about finely, not given up on.
+        let mut q = Poll::default();
+        q.next(500, 1_000, at(0));
+        assert_eq!(q.next(500, 1_000, at(100)), Poll::FINE);
     }
 }

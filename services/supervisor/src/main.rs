@@ -48,6 +48,13 @@ const CYCLE: Duration = Duration::from_millis(1);
 /// stream or wait for, its loops tick at `cell.lockstep_idle_hz`, and an
 /// operator's request rings it awake (`Side::Operator`).
 const IDLE_CYCLE: Duration = Duration::from_millis(100);
+/// The longest cycle while a lockstep job runs with nothing else under way.
+/// Its reference is `REF_IN_FLIGHT` samples ahead and this supervisor's
+/// telemetry buffer holds as many ticks, each about 80 ms of a job at 20x,
+/// so a slower cycle keeps up; on two CPUs each wake-up of this process
+/// preempts one of the loops and stalls the tick chain. An operator's
+/// request rings it awake (`Side::Operator`).
+const LOCKSTEP_JOB_CYCLE: Duration = Duration::from_millis(5);
 /// Dead nodes (crashed clients) are cleaned up this often. A sweep reads
 /// every node's details (a file each): at once a second it was about half
 /// of an idle supervisor's CPU. A client that finds the RPC's slots taken
@@ -298,10 +305,10 @@ impl Supervisor {
                 last_cleanup = Instant::now();
                 let _ = node.try_cleanup_dead_nodes();
             }
-            match (self.at_rest(), self.pulse.bell(), seen) {
-                (true, Some(b), Some(seen)) => b.sleep(Side::Operator, seen, IDLE_CYCLE),
-                (true, ..) => std::thread::sleep(IDLE_CYCLE),
-                (false, ..) => std::thread::sleep(CYCLE),
+            let (longest, rung) = self.next_cycle();
+            match (rung, self.pulse.bell(), seen) {
+                (true, Some(b), Some(seen)) => b.sleep(Side::Operator, seen, longest),
+                _ => std::thread::sleep(longest),
             }
         }
     }
@@ -666,13 +673,30 @@ impl Supervisor {
     /// A lockstep cell with nothing under way: no job, no start, no plan,
     /// no switch, clock change or enable waiting for its answer.
     fn at_rest(&self) -> bool {
+        self.running.is_none() && self.only_streaming()
+    }
+
+    /// A lockstep cell with nothing under way but a running job, if any.
+    fn only_streaming(&self) -> bool {
         self.clock() == Some(ClockMode::Lockstep)
-            && self.running.is_none()
             && self.starting.is_none()
             && self.planning.is_none()
             && self.switches.is_empty()
             && self.clock_change.is_none()
             && self.enabling.is_none()
+            && !self.shadow.handover_pending()
+    }
+
+    /// How long the next cycle may wait, and whether an operator's ring
+    /// ends the wait.
+    fn next_cycle(&self) -> (Duration, bool) {
+        if self.at_rest() {
+            (IDLE_CYCLE, true)
+        } else if self.only_streaming() {
+            (LOCKSTEP_JOB_CYCLE, true)
+        } else {
+            (CYCLE, false)
+        }
     }
 
     fn hal_request(&mut self, kind: HalRequestKind) -> u64 {

@@ -65,6 +65,11 @@ impl Drop for Shadow {
 }
 
 impl Shadow {
+    /// A hand-over was asked for and is not answered yet.
+    pub(crate) fn handover_pending(&self) -> bool {
+        self.pending.is_some()
+    }
+
     /// Telemetry may come out of order: a hand-over was asked for lately.
     pub fn reordering(&self) -> bool {
         self.last_swap_request
