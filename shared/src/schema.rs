@@ -1,6 +1,6 @@
 //! A language-neutral description of every payload, generated from the types.
 //!
-//! The `payload!` macro in `channels.rs` declares each wire struct and, from the
+//! The `payload!` macro in `channels/payloads.rs` declares each wire struct and, from the
 //! same token list, its field table (`offset_of!`), so the schema can never drift
 //! from the layout. Nested structs and arrays of structs are flattened into
 //! primitive fields (`samples[3].q_rad`), which is what a `ctypes` or MCAP

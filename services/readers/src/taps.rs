@@ -79,7 +79,7 @@ impl<T: Payload + Debug + ZeroCopySend> Tap for Typed<T> {
 /// A channel whose subscriber slots are all taken: the cell runs, but this
 /// reader cannot join it until another leaves.
 #[derive(Debug, thiserror::Error)]
-#[error("the cell runs, but all {max} subscriber slots of {channel} are taken by other readers (its max_subscribers in the channel table, shared/src/channels.rs; `cellctl services` counts them): stop a logger, view or bridge and retry")]
+#[error("the cell runs, but all {max} subscriber slots of {channel} are taken by other readers (its max_subscribers in the channel table, shared/src/channels/mod.rs; `cellctl services` counts them): stop a logger, view or bridge and retry")]
 pub struct Full {
     pub channel: &'static str,
     pub max: usize,

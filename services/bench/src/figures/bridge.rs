@@ -234,7 +234,7 @@ fn tunnel_side(dir: &std::path::Path, domain: &str, zenoh: &str, qos: bool) -> R
     );
     if qos {
         // The receiving side creates the mirrored service with its defaults:
-        // the telemetry's own QoS (channels.rs), or our subscriber is refused.
+        // the telemetry's own QoS (`cell_shared::channels`), or our subscriber is refused.
         let q = channels::TELEMETRY.qos;
         iox.push_str(&format!(
             "[defaults.publish-subscribe]\nmax-subscribers = {}\nmax-publishers = {}\nmax-nodes = 14\n\
