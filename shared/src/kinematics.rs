@@ -463,7 +463,17 @@ impl Delta {
         theta: &Vector3<f64>,
         p: &Vector3<f64>,
     ) -> Result<Matrix3<f64>, KinematicsError> {
-        let (jx_inv, jtheta) = self.parts(&self.checked_arms(theta, p)?)?;
+        self.jacobian_of(&self.checked_arms(theta, p)?)
+    }
+
+    /// `jacobian` at a pose already computed: the same values, bit for bit,
+    /// without the pose's sines and cosines again.
+    pub fn jacobian_at(&self, pose: &Pose) -> Result<Matrix3<f64>, KinematicsError> {
+        self.jacobian_of(&self.arm_vectors(&pose.trig, &pose.position_m))
+    }
+
+    fn jacobian_of(&self, v: &ArmVectors) -> Result<Matrix3<f64>, KinematicsError> {
+        let (jx_inv, jtheta) = self.parts(v)?;
         let j = jx_inv * Matrix3::from_diagonal(&jtheta);
         if !finite_matrix(&j) {
             return Err(KinematicsError::NonFinite);
@@ -696,6 +706,27 @@ mod tests {
         let home = Vector3::from(geometry().home_m);
         let j = d.jacobian(&d.inverse(&home).unwrap(), &home).unwrap();
         assert!(j.row(2).iter().all(|&v| v < 0.0), "{j}");
+    }
+
+    #[test]
+    fn jacobian_at_a_pose_is_the_jacobian_to_the_bit() {
+        let d = delta();
+        let home = d.inverse(&CUBE_CENTRE).unwrap();
+        for theta in grid(home, 0.3, 7) {
+            let (Ok(pose), Ok(p)) = (d.pose(&theta), d.forward(&theta)) else {
+                continue;
+            };
+            let (a, b) = (d.jacobian_at(&pose), d.jacobian(&theta, &p));
+            match (a, b) {
+                (Ok(a), Ok(b)) => assert!(
+                    a.iter()
+                        .zip(b.iter())
+                        .all(|(x, y)| x.to_bits() == y.to_bits()),
+                    "{theta:?}"
+                ),
+                (a, b) => assert_eq!(a.err(), b.err(), "{theta:?}"),
+            }
+        }
     }
 
     #[test]

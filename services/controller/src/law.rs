@@ -659,9 +659,10 @@ impl ControlLaw {
         // Kinematics every tick: x_m is telemetry under IJC too, and CC must be
         // ready the moment it is switched in.
         let theta = q_rad * c.inv_gear;
-        let kin = self
-            .platform_m(q_rad)
-            .and_then(|x| self.delta.jacobian(&theta, &x).map(|j| (x, j)));
+        let kin = self.delta.pose(&theta).and_then(|pose| {
+            let j = self.delta.jacobian_at(&pose)?;
+            Ok((*pose.position_m(), j))
+        });
         let kin = match kin {
             Ok((x, j)) if finite(&x) && finite_m(&j) => Some((x, j)),
             _ => None,
