@@ -3,7 +3,7 @@
 //! loop goes, two samples in flight. An idle cell rests between slow
 //! ticks until the supervisor rings.
 
-use crate::{drain_requests, publish, ring, send, Ports, Status};
+use crate::{drain_requests, publish, ring, send, Clocks, Ports, Status};
 use cell_hal::hal::{Answer, Hal, CHECK_EVERY, REPUBLISH_AT_NS};
 use cell_hal::pacer::TickStart;
 use cell_shared::channels::{HalFeedback, HandoverReason};
@@ -120,13 +120,11 @@ fn wait_for_shadow(
 /// asked for next, or `None` on shutdown. A wait that outlasts a quiet
 /// hand-off sleeps on the doorbell (`cell_shared::doorbell`).
 pub(crate) fn run_lockstep(
-    cfg: &CellConfig,
+    clocks: &Clocks,
     hal: &mut Hal,
-    ports: &Ports,
     status: &mut Status,
-    bell: Option<&Doorbell>,
-    stop: &Shutdown,
 ) -> Option<ClockMode> {
+    let (cfg, ports, bell, stop) = (clocks.cfg, clocks.ports, clocks.bell, clocks.stop);
     // Sample k goes out as soon as tick k - 1 is integrated, before the answer
     // to k - 1 is in: with a transport delay of at least one tick it does not
     // depend on that answer. So the controller works on k while this loop waits

@@ -138,7 +138,6 @@ impl Clocks<'_> {
     /// Runs the clock the HAL is set to, then the one asked for next,
     /// until shutdown.
     fn run(&self, hal: &mut Hal, status: &mut Status) -> Result<()> {
-        let (cfg, ports, bell, stop) = (self.cfg, self.ports, self.bell, self.stop);
         loop {
             let mode = hal.clock();
             self.schedule(hal, mode);
@@ -146,13 +145,13 @@ impl Clocks<'_> {
                 clock = mode.name(),
                 domain = %ipc::domain()?,
                 "cell-hal running at {} Hz; clock loop: {}",
-                cfg.cell.tick_hz,
+                self.cfg.cell.tick_hz,
                 hal.sched.text()
             );
             status.allocs.enter();
             let next = match mode {
-                ClockMode::Realtime => realtime::run_realtime(cfg, hal, ports, status, bell, stop),
-                ClockMode::Lockstep => lockstep::run_lockstep(cfg, hal, ports, status, bell, stop),
+                ClockMode::Realtime => realtime::run_realtime(self, hal, status),
+                ClockMode::Lockstep => lockstep::run_lockstep(self, hal, status),
             };
             status.allocs.leave();
             match next {

@@ -4,23 +4,21 @@
 //! behind its deadlines catches up tick by tick, each after the
 //! controller's answer to the one before.
 
-use crate::{drain, publish, ring, Ports, Status};
+use crate::{drain, publish, ring, Clocks, Ports, Status};
 use cell_hal::hal::Hal;
 use cell_hal::pacer::Pacer;
-use cell_shared::config::{CellConfig, ClockMode};
+use cell_shared::config::ClockMode;
 use cell_shared::doorbell::{Doorbell, Side};
-use cell_shared::rt::{self, Shutdown};
+use cell_shared::rt;
 
 /// Realtime: one tick per period on the wall clock. Returns the clock mode
 /// asked for next, or `None` on shutdown.
 pub(crate) fn run_realtime(
-    cfg: &CellConfig,
+    clocks: &Clocks,
     hal: &mut Hal,
-    ports: &Ports,
     status: &mut Status,
-    bell: Option<&Doorbell>,
-    stop: &Shutdown,
 ) -> Option<ClockMode> {
+    let (cfg, ports, bell, stop) = (clocks.cfg, clocks.ports, clocks.bell, clocks.stop);
     let period = cfg.period_ns();
     let spin = cfg.realtime.spin_ns;
     let mut pacer = Pacer::new(period, cfg.realtime.slip_after_ticks, rt::now_ns() + period);
