@@ -1,6 +1,7 @@
-//! The contour controller's geometry (paper, section 3): the Frenet-Serret
-//! frame of the reference, the frame kept through straight stretches, and
-//! the sliding-mode correction `Jd^T J^T i_TNB` with its switching function.
+//! The contour controller's geometry: the Frenet-Serret frame of the
+//! reference (the paper's eq. 3), the frame kept through straight
+//! stretches, and the sliding-mode correction `Jd^T J^T i_TNB` with its
+//! switching function (section III-B, eqs. 14 to 22).
 
 use nalgebra::{Matrix3, Vector3};
 
