@@ -35,11 +35,13 @@ pub(crate) enum ShadowCmd {
         /// Its config file, e.g. other gains (default: the cell's).
         #[arg(long)]
         config: Option<PathBuf>,
+        /// Print JSON instead of text, for scripts.
         #[arg(long)]
         json: bool,
     },
     /// End the shadow: the HAL forgets it, its process is stopped.
     Stop {
+        /// Print JSON instead of text, for scripts.
         #[arg(long)]
         json: bool,
     },
@@ -50,6 +52,7 @@ pub(crate) enum Cmd {
     /// The cells on a zenoh network (with --remote): name, state, clock,
     /// controller, tick and fault of each.
     Fleet {
+        /// Print JSON instead of text, for scripts.
         #[arg(long)]
         json: bool,
     },
@@ -59,6 +62,7 @@ pub(crate) enum Cmd {
     Monitor,
     /// Processes, state, clock, controller, drives and loop timing.
     Status {
+        /// Print JSON instead of text, for scripts.
         #[arg(long)]
         json: bool,
     },
@@ -71,6 +75,7 @@ pub(crate) enum Cmd {
         /// Return when the job is done.
         #[arg(long)]
         wait: bool,
+        /// Print JSON instead of text, for scripts.
         #[arg(long)]
         json: bool,
     },
@@ -79,6 +84,7 @@ pub(crate) enum Cmd {
         /// The law to switch to.
         #[arg(value_parser = law_parser())]
         controller: Law,
+        /// Print JSON instead of text, for scripts.
         #[arg(long)]
         json: bool,
     },
@@ -95,6 +101,7 @@ pub(crate) enum Cmd {
         /// Hand back to the controller the last hand-over replaced.
         #[arg(long)]
         rollback: bool,
+        /// Print JSON instead of text, for scripts.
         #[arg(long)]
         json: bool,
     },
@@ -107,6 +114,7 @@ pub(crate) enum Cmd {
     /// Run the cell's clock as realtime (20 kHz on the wall clock) or
     /// lockstep (deterministic, as fast as the machine allows); between jobs.
     Clock {
+        /// The clock to run.
         #[arg(value_enum)]
         clock: ClockArg,
     },
@@ -117,26 +125,32 @@ pub(crate) enum Cmd {
     },
     /// Statistics and plots of a recording made by cell-logger.
     Report {
+        /// A recording (.mcap) made by cell-logger.
         file: PathBuf,
         /// Write PNG plots here.
         #[arg(long)]
         out: Option<PathBuf>,
+        /// Print JSON instead of text, for scripts.
         #[arg(long)]
         json: bool,
     },
     /// One CSV per channel of a recording, for spreadsheets and pandas.
     Export {
+        /// A recording (.mcap) made by cell-logger.
         file: PathBuf,
+        /// Write the CSV files into this directory (made if missing).
         #[arg(long, value_name = "DIR")]
         csv: PathBuf,
     },
     /// The cell's live channels.
     Services {
+        /// Print JSON instead of text, for scripts.
         #[arg(long)]
         json: bool,
     },
     /// Every channel's layout, generated from the payload types.
     Schema {
+        /// Print JSON instead of text, for scripts.
         #[arg(long)]
         json: bool,
     },
@@ -167,6 +181,7 @@ pub(crate) enum Cmd {
         /// Write a lateness histogram PNG per load to this directory.
         #[arg(long)]
         out: Option<PathBuf>,
+        /// Print JSON instead of text, for scripts.
         #[arg(long)]
         json: bool,
     },
@@ -181,6 +196,8 @@ pub(crate) enum Cmd {
     /// controller offline and compare every command with the recorded one.
     /// Exit status 2 when a command of the recording's own law differs.
     Replay {
+        /// A recording (.mcap) made by cell-logger with the telemetry and
+        /// the reference in it (its default channels).
         file: PathBuf,
         /// Replay another law than the recording's (open loop).
         #[arg(long, value_parser = law_parser())]
@@ -189,6 +206,7 @@ pub(crate) enum Cmd {
         /// the recording keeps.
         #[arg(long)]
         config: Option<PathBuf>,
+        /// Print JSON instead of text, for scripts.
         #[arg(long)]
         json: bool,
     },
@@ -228,6 +246,7 @@ pub(crate) struct RunArgs {
     /// With --wait: give up after this many seconds.
     #[arg(long, default_value_t = 900.0, value_parser = cell_shared::process::parse_seconds)]
     pub(crate) timeout: f64,
+    /// Print JSON instead of text, for scripts.
     #[arg(long)]
     pub(crate) json: bool,
 }
@@ -239,6 +258,7 @@ pub(crate) enum Experiment {
         /// Seconds into the contour at which to switch.
         #[arg(long, default_value_t = 1.0)]
         after: f64,
+        /// Print JSON instead of text, for scripts.
         #[arg(long)]
         json: bool,
     },
@@ -255,6 +275,7 @@ pub(crate) enum Experiment {
         /// config file the cell runs with, e.g. `robot`).
         #[arg(long)]
         plant_name: Option<String>,
+        /// Print JSON instead of text, for scripts.
         #[arg(long)]
         json: bool,
     },
@@ -268,6 +289,7 @@ pub(crate) enum Experiment {
         /// The realistic plant to take apart.
         #[arg(long, default_value = "config/robot.toml")]
         plant: PathBuf,
+        /// Print JSON instead of text, for scripts.
         #[arg(long)]
         json: bool,
     },
