@@ -1,12 +1,16 @@
 //! The cell end to end: real binaries, real iceoryx2 channels, lockstep clock.
 
+use cell_shared::channels::TelemetrySample;
 use cell_shared::rpc::CellState;
 use cell_tests::{physics, Cell};
 
 #[test]
 fn ijc_spiral_runs_deterministically_within_bound() {
     let cell = Cell::start("ijc");
+    let controller = cell.pid("cell-controller").expect("controller");
+    let faults_before = loop_thread_faults(controller);
     let a = cell.job(&["run", "--wait", "--json", "--controller", "ijc"]);
+    let first_job_faults = loop_thread_faults(controller) - faults_before;
     let b = cell.job(&["run", "--wait", "--json", "--controller", "ijc"]);
     assert_eq!(
         physics(&a),
@@ -43,6 +47,28 @@ fn ijc_spiral_runs_deterministically_within_bound() {
     let (mean, max) = (a.mean_contour_error_m, a.max_contour_error_m);
     assert!(mean > 0.0 && mean < 150e-6, "mean contour error {mean} m");
     assert!(max >= mean && max < 400e-6, "max contour error {max} m");
+    // The telemetry ring is written through before the loop starts: in the
+    // cell's first job the loop thread's page faults are those of mapping
+    // the reference it reads (about 2 800), not one per page of the ring
+    // besides (7 000 more).
+    let ring_pages = (1u64 << 16) * std::mem::size_of::<TelemetrySample>() as u64 / 4096;
+    assert!(
+        first_job_faults < ring_pages,
+        "the controller's loop thread took {first_job_faults} page faults in the first job \
+         (the telemetry ring alone has {ring_pages} pages)"
+    );
+}
+
+/// Minor page faults of a process's main thread, its loop thread, so far.
+fn loop_thread_faults(pid: u32) -> u64 {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/task/{pid}/stat")).expect("stat");
+    let after_name = &stat[stat.rfind(')').expect("stat's name") + 2..];
+    after_name
+        .split(' ')
+        .nth(7)
+        .expect("minflt")
+        .parse()
+        .expect("minflt")
 }
 
 #[test]

@@ -85,7 +85,8 @@ fn run(args: Args) -> Result<()> {
     // Before any thread pins itself: the CPUs this process may use.
     let layout = RoleCpus::new(cfg.realtime.placement, cfg.realtime.loop_cpu);
     let lost = Arc::new(AtomicU64::new(0));
-    let (samples, samples_rx) = rtrb::RingBuffer::<TelemetrySample>::new(TELEMETRY_RING);
+    let (mut samples, samples_rx) = rtrb::RingBuffer::<TelemetrySample>::new(TELEMETRY_RING);
+    rt::prefault_ring(&mut samples);
     let (status, status_rx) = cell_shared::status::outbox(64, cell_shared::status::PERIOD_NS);
     let (snapshots, snapshots_rx) = rtrb::RingBuffer::<ControllerSnapshot>::new(4);
     let inbox = publish::Inbox {

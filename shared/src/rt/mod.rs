@@ -192,9 +192,37 @@ fn prefault_stack() {
     std::hint::black_box(&buf);
 }
 
+/// Writes every slot of a ring once now without publishing any, so that the
+/// loop's first pass through it does not page-fault: the kernel would
+/// otherwise find and zero a fresh page on the hot path every few samples
+/// (the controller's telemetry ring is about 7 000 pages). Run it before
+/// the loop starts; a ring with samples in it is left as it is.
+pub fn prefault_ring<T>(ring: &mut rtrb::Producer<T>) {
+    let Ok(mut chunk) = ring.write_chunk_uninit(ring.slots()) else {
+        return;
+    };
+    let (a, b) = chunk.as_mut_slices();
+    for slot in a.iter_mut().chain(b.iter_mut()) {
+        *slot = std::mem::MaybeUninit::zeroed();
+    }
+    std::hint::black_box(chunk.as_mut_slices());
+    // Dropped uncommitted: the consumer sees no sample.
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_prefaulted_ring_publishes_nothing_and_keeps_its_room() {
+        let (mut tx, mut rx) = rtrb::RingBuffer::<[u64; 64]>::new(1000);
+        prefault_ring(&mut tx);
+        assert_eq!(tx.slots(), 1000);
+        assert!(rx.pop().is_err());
+        tx.push([7; 64]).unwrap();
+        assert_eq!(rx.pop().unwrap(), [7; 64]);
+        assert!(rx.pop().is_err());
+    }
 
     #[test]
     fn a_poll_sleep_halves_with_work_and_doubles_without() {
