@@ -116,6 +116,41 @@ pub fn proc_state(pid: u32) -> ProcState {
     }
 }
 
+/// The fields of a `/proc/.../stat` line after the command name, which may
+/// itself hold spaces and ')': field n of stat(5) is `[n - 3]`, the state
+/// `[0]`. For tools and tests; a loop thread uses `proc_state`.
+pub fn stat_fields(stat: &str) -> Option<Vec<&str>> {
+    let (_, rest) = stat.rsplit_once(')')?;
+    Some(rest.split_whitespace().collect())
+}
+
+/// The fields of `/proc/<pid>/stat` (or `/proc/<pid>/task/<tid>/stat` with
+/// `tid`), as `stat_fields` splits them; `None` once it is gone.
+pub fn read_stat(pid: u32, tid: Option<u32>) -> Option<Vec<String>> {
+    let path = match tid {
+        Some(t) => format!("/proc/{pid}/task/{t}/stat"),
+        None => format!("/proc/{pid}/stat"),
+    };
+    let stat = std::fs::read_to_string(path).ok()?;
+    Some(
+        stat_fields(&stat)?
+            .into_iter()
+            .map(str::to_string)
+            .collect(),
+    )
+}
+
+/// utime + stime of a process, all its threads [s], and its state letter;
+/// `None` once it is gone.
+pub fn cpu_time_s(pid: u32) -> Option<(f64, char)> {
+    let f = read_stat(pid, None)?;
+    let state = f.first()?.chars().next()?;
+    let ticks = f.get(11)?.parse::<u64>().ok()? + f.get(12)?.parse::<u64>().ok()?;
+    // SAFETY: sysconf has no preconditions.
+    let hz = unsafe { libc::sysconf(libc::_SC_CLK_TCK) } as f64;
+    Some((ticks as f64 / hz, state))
+}
+
 /// The decimal digits of `v`, written into the end of `out`.
 fn digits(mut v: u32, out: &mut [u8; 10]) -> &[u8] {
     let mut at = out.len();
@@ -183,6 +218,25 @@ mod tests {
             assert!(e.contains(bad), "{e}");
         }
         assert!(parse_seconds("1e30").unwrap_err().contains("864000"));
+    }
+
+    #[test]
+    fn stat_fields_split_after_a_name_with_spaces_and_parentheses() {
+        let line = "42 (a b) c) S 1 42 42 0 -1 4194560 7 0 0 0 3 2";
+        let f = stat_fields(line).unwrap();
+        assert_eq!(f[0], "S");
+        assert_eq!(f[1], "1", "ppid, field 4");
+        assert_eq!(f[7], "7", "minflt, field 10");
+        assert_eq!(stat_fields("no name"), None);
+        let me = read_stat(std::process::id(), None).unwrap();
+        assert_eq!(me[1], std::os::unix::process::parent_id().to_string());
+        // SAFETY: gettid has no preconditions.
+        let tid = unsafe { libc::gettid() } as u32;
+        let this_thread = read_stat(std::process::id(), Some(tid)).unwrap();
+        assert_eq!(this_thread[0], "R", "{this_thread:?}");
+        let (cpu_s, state) = cpu_time_s(std::process::id()).unwrap();
+        assert!(cpu_s >= 0.0 && "RSD".contains(state), "{state}");
+        assert_eq!(read_stat(u32::MAX, None), None);
     }
 
     #[test]

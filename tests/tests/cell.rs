@@ -61,14 +61,8 @@ fn ijc_spiral_runs_deterministically_within_bound() {
 
 /// Minor page faults of a process's main thread, its loop thread, so far.
 fn loop_thread_faults(pid: u32) -> u64 {
-    let stat = std::fs::read_to_string(format!("/proc/{pid}/task/{pid}/stat")).expect("stat");
-    let after_name = &stat[stat.rfind(')').expect("stat's name") + 2..];
-    after_name
-        .split(' ')
-        .nth(7)
-        .expect("minflt")
-        .parse()
-        .expect("minflt")
+    let f = cell_shared::process::read_stat(pid, Some(pid)).expect("the controller's stat");
+    f[7].parse().expect("minflt")
 }
 
 #[test]

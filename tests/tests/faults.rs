@@ -2,6 +2,7 @@
 //! the result must not depend on the machine, realtime where the watchdog is
 //! the point. Detection times are printed for the record (run with --nocapture).
 
+use cell_shared::process::read_stat;
 use cell_shared::rpc::CellState;
 use cell_tests::{Cell, Options, Status};
 use std::time::Duration;
@@ -74,27 +75,19 @@ fn controller_killed_in_realtime_switches_the_drives_off_at_the_watchdog_timeout
     );
 }
 
-/// Fields of /proc/<pid>/stat after the command name: state is [0],
-/// pgrp [2], policy [38].
-fn stat_fields(pid: u32) -> Option<Vec<String>> {
-    let s = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
-    let rest = &s[s.rfind(')')? + 2..];
-    Some(rest.split_whitespace().map(str::to_string).collect())
-}
-
 /// The `cell-teardown` child of `pid`, if it has one.
 fn keeper_of(pid: u32) -> Option<u32> {
     std::fs::read_dir("/proc").ok()?.flatten().find_map(|e| {
         let k: u32 = e.file_name().to_str()?.parse().ok()?;
         let comm = std::fs::read_to_string(format!("/proc/{k}/comm")).ok()?;
-        let f = stat_fields(k)?;
+        let f = read_stat(k, None)?;
         (comm.trim() == "cell-teardown" && f[1] == pid.to_string()).then_some(k)
     })
 }
 
 /// Gone, or dead and waiting to be reaped.
 fn gone(pid: u32) -> bool {
-    stat_fields(pid).is_none_or(|f| f[0] == "Z" || f[0] == "X")
+    read_stat(pid, None).is_none_or(|f| f[0] == "Z" || f[0] == "X")
 }
 
 /// Each loop process leaves its memory's teardown to a keeper: SCHED_OTHER,
@@ -109,7 +102,7 @@ fn a_killed_loop_process_leaves_its_teardown_to_a_keeper_that_goes_with_it() {
         let pid = cell.pid(name).expect(name);
         let keeper = keeper_of(pid)
             .unwrap_or_else(|| panic!("{name} (pid {pid}) has no cell-teardown child"));
-        let f = stat_fields(keeper).expect("the keeper's stat");
+        let f = read_stat(keeper, None).expect("the keeper's stat");
         assert_eq!(f[38], "0", "{name}'s keeper is not SCHED_OTHER: {f:?}");
         assert_eq!(
             f[2],

@@ -17,11 +17,7 @@ pub fn lock() -> std::io::Result<(CellLock, Duration)> {
 
 /// utime + stime of a process, all threads [s]; `None` once it is gone.
 pub fn proc_cpu_s(pid: u32) -> Option<f64> {
-    let s = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
-    let rest = &s[s.rfind(')')? + 2..];
-    let f: Vec<&str> = rest.split_whitespace().collect();
-    let ticks: u64 = f.get(11)?.parse::<u64>().ok()? + f.get(12)?.parse::<u64>().ok()?;
-    Some(ticks as f64 / clk_tck())
+    cell_shared::process::cpu_time_s(pid).map(|(s, _)| s)
 }
 
 fn clk_tck() -> f64 {
@@ -213,13 +209,9 @@ fn utc(secs: u64) -> String {
 /// CPU time of this process and of its reaped children (cellctl calls, peers,
 /// cells once stopped) [s].
 pub fn own_cpu_s() -> f64 {
-    let Ok(s) = std::fs::read_to_string("/proc/self/stat") else {
+    let Some(f) = cell_shared::process::read_stat(std::process::id(), None) else {
         return f64::NAN;
     };
-    let Some(close) = s.rfind(')') else {
-        return f64::NAN;
-    };
-    let f: Vec<&str> = s[close + 2..].split_whitespace().collect();
     // stat(5) fields 14..17 (utime, stime, cutime, cstime) are 11..14 after the name.
     let t: u64 = (11..15)
         .filter_map(|i| f.get(i).and_then(|x| x.parse::<u64>().ok()))

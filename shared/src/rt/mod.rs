@@ -195,8 +195,8 @@ fn prefault_stack() {
 /// Writes every slot of a ring once now without publishing any, so that the
 /// loop's first pass through it does not page-fault: the kernel would
 /// otherwise find and zero a fresh page on the hot path every few samples
-/// (the controller's telemetry ring is about 7 000 pages). Run it before
-/// the loop starts; a ring with samples in it is left as it is.
+/// (the controller's telemetry ring is about 7 500 pages). Run it before
+/// the loop starts; only free slots are written, samples in the ring stay.
 pub fn prefault_ring<T>(ring: &mut rtrb::Producer<T>) {
     let Ok(mut chunk) = ring.write_chunk_uninit(ring.slots()) else {
         return;

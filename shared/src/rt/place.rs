@@ -358,11 +358,9 @@ impl Sched {
 /// kernel thread (`PF_KTHREAD`).
 fn is_user_realtime(stat: &str) -> bool {
     const PF_KTHREAD: u64 = 0x0020_0000;
-    // Fields after the command, which may hold spaces: state is field 3.
-    let Some((_, rest)) = stat.rsplit_once(')') else {
+    let Some(f) = crate::process::stat_fields(stat) else {
         return false;
     };
-    let f: Vec<&str> = rest.split_whitespace().collect();
     let field = |n: usize| f.get(n - 3).and_then(|v| v.parse::<u64>().ok());
     let kernel = field(9).is_some_and(|flags| flags & PF_KTHREAD != 0);
     !kernel && matches!(field(41), Some(1 | 2))

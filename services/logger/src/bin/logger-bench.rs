@@ -65,20 +65,6 @@ fn args() -> Result<Args> {
     Ok(a)
 }
 
-/// utime + stime [s] and the state letter of a process, from /proc/<pid>/stat.
-fn proc_cpu(pid: u32) -> Option<(f64, char)> {
-    let s = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
-    // The command name is in parentheses and may hold spaces: split after it.
-    let rest = &s[s.rfind(')')? + 2..];
-    let f: Vec<&str> = rest.split_whitespace().collect();
-    let state = f.first()?.chars().next()?;
-    // Fields 14 and 15 of stat(5) are 12 and 13 after the name.
-    let ticks: u64 = f.get(11)?.parse::<u64>().ok()? + f.get(12)?.parse::<u64>().ok()?;
-    // SAFETY: sysconf has no preconditions.
-    let hz = unsafe { libc::sysconf(libc::_SC_CLK_TCK) } as f64;
-    Some((ticks as f64 / hz, state))
-}
-
 fn thread_cpu_s() -> f64 {
     let mut ts = libc::timespec {
         tv_sec: 0,
@@ -257,7 +243,7 @@ fn record(a: &Args, exe: &Path, out: &Path, domain: &str) -> Result<Recording> {
     // CPU after start-up (2 s in) to the end: the steady-state share.
     let mut at_2s: Option<(f64, Instant)> = None;
     let (cpu_s, t_end) = loop {
-        let Some((cpu, state)) = proc_cpu(pid) else {
+        let Some((cpu, state)) = cell_shared::process::cpu_time_s(pid) else {
             bail!("lost track of the logger (pid {pid})")
         };
         if at_2s.is_none() && t0.elapsed() >= Duration::from_secs(2) {
