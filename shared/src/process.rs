@@ -146,9 +146,13 @@ pub fn cpu_time_s(pid: u32) -> Option<(f64, char)> {
     let f = read_stat(pid, None)?;
     let state = f.first()?.chars().next()?;
     let ticks = f.get(11)?.parse::<u64>().ok()? + f.get(12)?.parse::<u64>().ok()?;
+    Some((ticks as f64 / clock_ticks_per_s(), state))
+}
+
+/// The unit of `/proc`'s CPU times (`_SC_CLK_TCK`) [1/s].
+pub fn clock_ticks_per_s() -> f64 {
     // SAFETY: sysconf has no preconditions.
-    let hz = unsafe { libc::sysconf(libc::_SC_CLK_TCK) } as f64;
-    Some((ticks as f64 / hz, state))
+    unsafe { libc::sysconf(libc::_SC_CLK_TCK) as f64 }
 }
 
 /// The decimal digits of `v`, written into the end of `out`.

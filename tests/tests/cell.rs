@@ -50,8 +50,9 @@ fn ijc_spiral_runs_deterministically_within_bound() {
     // The telemetry ring is written through before the loop starts: in the
     // cell's first job the loop thread's page faults are those of mapping
     // the reference it reads (about 2 800), not one per page of the ring
-    // besides (7 000 more).
-    let ring_pages = (1u64 << 16) * std::mem::size_of::<TelemetrySample>() as u64 / 4096;
+    // besides (about 7 500 more).
+    let ring_bytes = cell_controller::TELEMETRY_RING * std::mem::size_of::<TelemetrySample>();
+    let ring_pages = ring_bytes as u64 / 4096;
     assert!(
         first_job_faults < ring_pages,
         "the controller's loop thread took {first_job_faults} page faults in the first job \

@@ -20,11 +20,6 @@ pub fn proc_cpu_s(pid: u32) -> Option<f64> {
     cell_shared::process::cpu_time_s(pid).map(|(s, _)| s)
 }
 
-fn clk_tck() -> f64 {
-    // SAFETY: sysconf has no preconditions.
-    unsafe { libc::sysconf(libc::_SC_CLK_TCK) as f64 }
-}
-
 /// CPU time of this thread [s].
 pub fn thread_cpu_s() -> f64 {
     let mut ts = libc::timespec {
@@ -216,7 +211,7 @@ pub fn own_cpu_s() -> f64 {
     let t: u64 = (11..15)
         .filter_map(|i| f.get(i).and_then(|x| x.parse::<u64>().ok()))
         .sum();
-    t as f64 / clk_tck()
+    t as f64 / cell_shared::process::clock_ticks_per_s()
 }
 
 /// What else the machine did while a figure was measured: the machine's busy
@@ -243,7 +238,7 @@ impl Load {
         let busy = cpu_jiffies()
             .map_or(0, |(b, _)| b)
             .saturating_sub(self.busy0) as f64
-            / clk_tck();
+            / cell_shared::process::clock_ticks_per_s();
         let ours = own_cpu_s() - self.ours0;
         let r = |x: f64| (x * 100.0).round() / 100.0;
         LoadShare {

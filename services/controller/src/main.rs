@@ -34,9 +34,6 @@ use std::process::ExitCode;
 use std::sync::atomic::AtomicU64;
 use std::sync::Arc;
 
-/// Telemetry samples buffered between the loop and the telemetry thread (3.3 s at 20 kHz).
-const TELEMETRY_RING: usize = 1 << 16;
-
 // Counts allocations per thread: the loop reports its own in the status, and
 // the end-to-end tests hold it to zero.
 #[global_allocator]
@@ -85,7 +82,8 @@ fn run(args: Args) -> Result<()> {
     // Before any thread pins itself: the CPUs this process may use.
     let layout = RoleCpus::new(cfg.realtime.placement, cfg.realtime.loop_cpu);
     let lost = Arc::new(AtomicU64::new(0));
-    let (mut samples, samples_rx) = rtrb::RingBuffer::<TelemetrySample>::new(TELEMETRY_RING);
+    let (mut samples, samples_rx) =
+        rtrb::RingBuffer::<TelemetrySample>::new(cell_controller::TELEMETRY_RING);
     rt::prefault_ring(&mut samples);
     let (status, status_rx) = cell_shared::status::outbox(64, cell_shared::status::PERIOD_NS);
     let (snapshots, snapshots_rx) = rtrb::RingBuffer::<ControllerSnapshot>::new(4);

@@ -22,9 +22,9 @@ use std::sync::Arc;
 /// blocks) in realtime, about 30 blocks in lockstep.
 const POLL: std::time::Duration = std::time::Duration::from_millis(2);
 /// Its longest sleep while nothing comes (an idle lockstep cell ticks at
-/// `cell.lockstep_idle_hz`). The ring holds `TELEMETRY_RING` samples, 160
-/// ms of the fastest lockstep job: a job that starts during the sleep
-/// fills a third of it.
+/// `cell.lockstep_idle_hz`). The ring holds `cell_controller::TELEMETRY_RING`
+/// samples, 160 ms of the fastest lockstep job: a job that starts during the
+/// sleep fills a third of it.
 const POLL_IDLE: std::time::Duration = std::time::Duration::from_millis(50);
 
 /// The loop's end of the telemetry thread.
